@@ -1,0 +1,54 @@
+"""ament_python setup for virtual_cavity.
+
+colcon (on a ROS 2 install) and pip (on PyPI wheels) both use this file.  The ROS 2
+Python wheels are an *extra* (``pip install .[ros]``) and not a hard requirement, so
+that a colcon build on a real ROS 2 Jazzy install, where rclpy comes from the distro,
+does not look for the PyPI wheel names.
+"""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'virtual_cavity'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(include=['virtual_cavity', 'virtual_cavity.*',
+                                    'llrf_controller', 'llrf_controller.*',
+                                    'tuner_controller', 'tuner_controller.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
+    ],
+    python_requires='>=3.10',
+    install_requires=[
+        'numpy>=1.24',
+        'scipy>=1.10',
+        'pyyaml>=6',
+        'matplotlib>=3.7',
+        'control>=0.10',
+        'mcap>=1.1',
+        'mcap-ros2-support>=0.5',
+        'tqdm>=4.60',
+    ],
+    extras_require={
+        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
+        'test': ['pytest>=7', 'hypothesis>=6', 'colcon-core', 'colcon-ros',
+                 'colcon-python-setup-py'],
+    },
+    zip_safe=True,
+    maintainer='virtual_cavity developers',
+    maintainer_email='virtual-cavity@example.org',
+    description='Virtual CW TESLA SRF cavity with LLRF and piezo-tuner control loops.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'vcav = virtual_cavity.cli:main',
+            'cavity_node = virtual_cavity.cavity_node:main',
+            'llrf_node = llrf_controller.node:main',
+            'tuner_node = tuner_controller.node:main',
+        ],
+    },
+)
