@@ -1,0 +1,79 @@
+# virtual_cavity plant: 9-cell TESLA cavity, 1.3 GHz, CW (ROS 2 parameter-file form).
+#
+# Every value is SI with its unit in the name.  "paper" = stated by the source paper
+# (../shared/seed, Jugo et al.); "assumed" / "calibrated" = our choice, with the reason here and
+# in docs/model.md.  The `/**` section is shared by every node: the controllers are model based
+# (ADRC needs B0, the AFF needs the piezo path), so they read the same plant description.
+/**:
+  ros__parameters:
+    use_sim_time: true
+    # RF sample period [s] (paper: Ts = 1e-5 s for the PI of Eq. 1)
+    ts_s: 1.0e-5
+    electrical:
+      f_rf_hz: 1.3e9              # paper
+      q0: 5.0e10                  # paper (enters only through QL; QL << Q0)
+      # assumed: loaded Q of a CW TESLA cavity (DESY/HZB CW literature: 1e7 .. 4e7 and above);
+      # f_half = f_rf / (2 QL) = 32.5 Hz, w_half = 204 rad/s
+      ql: 2.0e7
+      r_over_q_ohm: 900.0         # paper (TESLA: 1036 linac / 518 circuit; 900 is kept)
+      r_over_q_convention: linac  # assumed: 900 is nearer the linac value 1036 than 518
+      length_m: 1.038             # 9 cells x lambda/2 at 1.3 GHz: E = |V| / 1.038 m
+      # assumed/calibrated: coupler ratio m, so that B0 = R_L w_half / m = 4.99e9 V/s per drive
+      # unit: the paper's RF PI (Kp 2e-6, Ki 5e-3, Ts 1e-5) is then critically damped
+      # (zeta = 1.0, docs/model.md "Choice of QL and m")
+      coupler_ratio: 368.0
+      detuning_offset_hz: 0.0     # extra static detuning [Hz] (slow tuner mis-set)
+      # assumed: the motor tuner pre-tunes the cavity so that the static Lorentz detuning at
+      # this field [V] is cancelled (the paper does not say how its 600 Hz are handled)
+      pretune_field_v: 9.0e6
+    mechanics:
+      # 20 modes.  Modes 1-4: paper's Table 2, omega_n read as rad/s (41.7, 93.7, 171.7,
+      # 193.5 Hz; read as Hz the stated tuner PI is unstable with the 114 us delay), damping
+      # read as the damping ratio zeta.  Modes 5-20 are not in the paper: assumed 250 Hz .. 1 kHz.
+      omega_n_rad_s: [262.0, 589.0, 1079.0, 1216.0, 1570.796, 1759.292, 1979.203, 2199.115,
+        2450.442, 2701.77, 2984.513, 3267.256, 3581.416, 3895.575, 4272.566, 4649.557,
+        5026.548, 5434.955, 5843.362, 6283.185]
+      damping_ratio: [0.0025, 0.0045, 0.0036, 0.0047, 0.004, 0.005, 0.004, 0.006, 0.005,
+        0.004, 0.006, 0.005, 0.004, 0.006, 0.005, 0.004, 0.006, 0.005, 0.004, 0.006]
+      # Hz/(MV/m)^2.  Modes 1-4: paper (0.5 each: 150 Hz at 9 MV).  Modes 5-20: calibrated so
+      # that the sum is 7.982 Hz/(MV/m)^2 -> static LFD = -600 Hz at 9 MV (paper: "about 600 Hz")
+      lorentz_hz_per_mv_m2: [0.5, 0.5, 0.5, 0.5, 0.37386, 0.37386, 0.37386, 0.37386, 0.37386,
+        0.37386, 0.37386, 0.37386, 0.37386, 0.37386, 0.37386, 0.37386, 0.37386, 0.37386,
+        0.37386, 0.37386]
+      # Hz/V.  Modes 1-4: paper.  Modes 5-20: assumed small, alternating sign (non-collocated)
+      piezo_hz_per_v: [-0.008, 0.048, -0.052, 0.038, 0.01, -0.01, 0.01, -0.01, 0.01, -0.01,
+        0.01, -0.01, 0.01, -0.01, 0.01, -0.01, 0.01, -0.01, 0.01, -0.01]
+      # assumed: microphonics drive the paper's 4 "main" modes with equal force
+      microphonics_weight: [1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    piezo:
+      delay_s: 1.14e-4            # paper: 114 us (11.4 samples, exact fractional delay)
+      lag_s: 0.0                  # optional first-order lag [s]
+      v_min: -200.0               # assumed actuator range [V]
+      v_max: 200.0
+      # assumed/calibrated quasi-static piezo path k / (1 + s / (2 pi f_c)): high-frequency gain
+      # b = k 2 pi f_c = 4456 Hz/s per V = 28000 rad/s^2 per V, the paper's tuner-ADRC
+      # B0 = 3.5714e-5 read as 1/b ("relative order one"); static gain 4 Hz/V (typical)
+      static_hz_per_v: 4.0
+      corner_hz: 177.3
+    microphonics:
+      enabled: true
+      rms_hz: 1.7                 # paper: RMS 1.7 Hz, "within -5..5 Hz" = Gaussian, 3 sigma
+      line_hz: 80.0               # paper: a pure 80 Hz line
+      line_amplitude_hz: 2.0      # assumed (the paper gives no amplitude)
+      line_phase_deg: 0.0
+    amplifier:
+      bandwidth_hz: 0.0           # 0 = ideal amplifier
+      saturation: 0.0             # 0 = no saturation (drive units)
+      latency_samples: 0          # loop latency in whole samples
+    beam:
+      current_a: 0.0              # DC beam current [A] (0 = no beam)
+      on_s: 0.0
+      off_s: 0.0
+      phase_deg: 180.0
+    run:
+      seed: 1
+      duration_s: 0.5
+      settle_s: 0.05
+      divergence_field_factor: 3.0
+      divergence_detuning_hz: 1.0e5

@@ -1,0 +1,191 @@
+"""Mechanical model: N second-order modes plus an optional quasi-static piezo path.
+
+Each mode k is a resonator whose output x_k is a detuning contribution in Hz:
+
+    x_k'' + 2 zeta_k w_k x_k' + w_k^2 x_k = w_k^2 * (-KL_k E^2 + KP_k V_p(t) + s_k n_k(t))
+
+with E the accelerating gradient [MV/m], KL_k the Lorentz coupling [Hz/(MV/m)^2], KP_k the
+piezo coupling [Hz/V] (so the static response of a mode is -KL_k E^2 + KP_k V), V_p the piezo
+voltage after the actuator delay [V] and n_k unit white noise (microphonics, scaled by s_k).
+The quasi-static piezo path is q' = w_c (k_qs V_p - q): static gain k_qs [Hz/V], above the
+corner w_c it acts as an integrator with gain b = k_qs w_c [Hz/s per V] ("relative order one").
+
+The three sources are kept in three copies of the modal state so that the Lorentz,
+microphonics and piezo parts of the detuning are known separately (superposition: the model is
+linear).  Discretisation is exact for zero-order-hold inputs; a piezo delay of D = (d + f) Ts
+(d whole samples, 0 <= f < 1) is exact too: within a step the delayed voltage is V[k-d-1] for
+the first f Ts and V[k-d] for the rest, which gives two input matrices (modified z-transform).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm, solve_discrete_lyapunov
+
+from .params import MechanicsParams, PiezoParams
+
+
+def zoh(a: np.ndarray, b: np.ndarray, t_s: float):
+    """Exact zero-order-hold discretisation over t_s: (Phi, Gamma) = (e^{A t}, int_0^t e^{A s} ds B)."""
+    n, m = a.shape[0], b.shape[1]
+    blk = np.zeros((n + m, n + m))
+    blk[:n, :n] = a * t_s
+    blk[:n, n:] = b * t_s
+    e = expm(blk)
+    return e[:n, :n], e[:n, n:]
+
+
+def mode_matrices(w: float, zeta: float):
+    """Continuous state space of one mode, state [x, x'], unit static gain input."""
+    a = np.array([[0.0, 1.0], [-w * w, -2.0 * zeta * w]])
+    b = np.array([[0.0], [w * w]])
+    return a, b
+
+
+@dataclass(frozen=True)
+class DelaySplit:
+    """A delay of (whole + frac) samples."""
+    whole: int
+    frac: float
+
+    @staticmethod
+    def of(delay_s: float, ts_s: float) -> 'DelaySplit':
+        n = delay_s / ts_s
+        whole = int(math.floor(n + 1e-9))
+        frac = n - whole
+        if frac < 1e-9:
+            frac = 0.0
+        return DelaySplit(whole, frac)
+
+
+class Mechanics:
+    """Modal mechanics with Lorentz, microphonics and piezo inputs; exact per-step update.
+
+    ``step(e2, v_early, v_late, noise_row)`` advances one sample: ``e2`` = E^2 [(MV/m)^2] held
+    over the step, ``v_early`` / ``v_late`` = piezo voltage over the first ``frac`` / the rest of
+    the step (equal when the delay is whole), ``noise_row`` = this step's precomputed microphonics
+    input (from :meth:`noise_input`).  :meth:`parts` gives (lorentz, microphonics, piezo) Hz.
+    """
+
+    def __init__(self, m: MechanicsParams, pz: PiezoParams, ts_s: float, micro_rms_hz: float):
+        self.ts_s = ts_s
+        self.n = n = len(m.omega_n_rad_s)
+        w = np.asarray(m.omega_n_rad_s, float)
+        z = np.asarray(m.damping_ratio, float)
+        self.kl = np.asarray(m.lorentz_hz_per_mv_m2, float)
+        self.kp = np.asarray(m.piezo_hz_per_v, float)
+        weights = np.asarray(m.microphonics_weight, float)
+        self.split = DelaySplit.of(pz.delay_s, ts_s)
+        f = self.split.frac
+        has_qs = pz.static_hz_per_v > 0
+        self.k_qs = pz.static_hz_per_v
+        self.w_c = 2 * math.pi * pz.corner_hz if has_qs else 0.0
+
+        phi = np.zeros((2 * n, 2 * n))
+        gam = np.zeros((2 * n, 1))
+        gam_a = np.zeros((2 * n, 1))
+        gam_b = np.zeros((2 * n, 1))
+        var_unit = np.zeros(n)
+        for k in range(n):
+            a, b = mode_matrices(w[k], z[k])
+            ph, g = zoh(a, b, ts_s)
+            ph_b, g_b = zoh(a, b, (1.0 - f) * ts_s)
+            _, g_f = zoh(a, b, f * ts_s) if f > 0 else (None, np.zeros((2, 1)))
+            sl = slice(2 * k, 2 * k + 2)
+            phi[sl, sl] = ph
+            gam[sl] = g
+            gam_b[sl] = g_b
+            gam_a[sl] = ph_b @ g_f
+            var_unit[k] = solve_discrete_lyapunov(ph, g @ g.T)[0, 0]
+        self._phi_mode, self._gam_mode = phi, gam
+        #: microphonics force scale per mode so that the open-loop random detuning has RMS
+        #: micro_rms_hz: var = sum_k (w_k s)^2 var_unit_k
+        tot = float(np.sum(weights ** 2 * var_unit))
+        scale = micro_rms_hz / math.sqrt(tot) if tot > 0 and micro_rms_hz > 0 else 0.0
+        self.noise_scale = weights * scale
+        self.var_unit = var_unit
+
+        # Big state: [S_L (2n), S_M (2n), S_P (2n), q (1)]
+        N = 6 * n + 1
+        self.size = N
+        A = np.zeros((N, N))
+        for i in range(3):
+            A[2 * n * i:2 * n * (i + 1), 2 * n * i:2 * n * (i + 1)] = phi
+        G = np.zeros((N, 3))  # inputs: e2, v_early, v_late
+        x_rows = np.arange(0, 2 * n, 2)
+        G[0:2 * n, 0] = (gam[:, 0] * np.repeat(-self.kl, 2))
+        G[4 * n:6 * n, 1] = gam_a[:, 0] * np.repeat(self.kp, 2)
+        G[4 * n:6 * n, 2] = gam_b[:, 0] * np.repeat(self.kp, 2)
+        if has_qs:
+            aq, bq = np.array([[-self.w_c]]), np.array([[self.w_c * self.k_qs]])
+            phq, gq = zoh(aq, bq, ts_s)
+            phq_b, gq_b = zoh(aq, bq, (1.0 - f) * ts_s)
+            gq_f = zoh(aq, bq, f * ts_s)[1] if f > 0 else np.zeros((1, 1))
+            A[N - 1, N - 1] = phq[0, 0]
+            G[N - 1, 1] = float(phq_b[0, 0] * gq_f[0, 0])
+            G[N - 1, 2] = float(gq_b[0, 0])
+        self.A, self.G = A, G
+        # noise input matrix: unit normal per mode -> big-state increment
+        Gn = np.zeros((n, N))
+        for k in range(n):
+            Gn[k, 2 * n + 2 * k:2 * n + 2 * k + 2] = gam[2 * k:2 * k + 2, 0] * self.noise_scale[k]
+        self.Gn = Gn
+        C = np.zeros((3, N))
+        C[0, x_rows] = 1.0
+        C[1, 2 * n + x_rows] = 1.0
+        C[2, 4 * n + x_rows] = 1.0
+        C[2, N - 1] = 1.0
+        self.C = C
+        self.s = np.zeros(N)
+        self._u = np.zeros(3)
+
+    def reset(self) -> None:
+        self.s = np.zeros(self.size)
+
+    def noise_input(self, normals: np.ndarray) -> np.ndarray:
+        """Map a block of unit normals (steps x n) to big-state increments (steps x size)."""
+        return normals @ self.Gn
+
+    def step(self, e2: float, v_early: float, v_late: float, noise_row=None) -> None:
+        u = self._u
+        u[0] = e2
+        u[1] = v_early
+        u[2] = v_late
+        s = self.A @ self.s
+        s += self.G @ u
+        if noise_row is not None:
+            s += noise_row
+        self.s = s
+
+    def parts(self):
+        """(lorentz_hz, microphonics_hz, piezo_hz) of the current state."""
+        p = self.C @ self.s
+        return float(p[0]), float(p[1]), float(p[2])
+
+    # ---- analysis helpers (not on the hot path) ----------------------------------------
+
+    def static_lorentz_hz(self, gradient_mv_m: float) -> float:
+        """Static Lorentz detuning at a gradient: -sum(KL) E^2."""
+        return -float(np.sum(self.kl)) * gradient_mv_m ** 2
+
+
+def piezo_frequency_response(m: MechanicsParams, pz: PiezoParams, f_hz) -> np.ndarray:
+    """Continuous frequency response piezo voltage -> detuning [Hz/V], delay and lag included."""
+    f = np.atleast_1d(np.asarray(f_hz, float))
+    s = 2j * math.pi * f
+    h = np.zeros_like(s)
+    for w, z, kp in zip(m.omega_n_rad_s, m.damping_ratio, m.piezo_hz_per_v):
+        h += kp * w * w / (s * s + 2 * z * w * s + w * w)
+    if pz.static_hz_per_v > 0:
+        wc = 2 * math.pi * pz.corner_hz
+        h += pz.static_hz_per_v * wc / (s + wc)
+    if pz.lag_s > 0:
+        h /= (1 + s * pz.lag_s)
+    return h * np.exp(-s * pz.delay_s)
+
+
+def piezo_hf_gain_hz_per_s_v(pz: PiezoParams) -> float:
+    """High-frequency gain b of the quasi-static path: d(detuning)/dt per volt [Hz/s/V]."""
+    return pz.static_hz_per_v * 2 * math.pi * pz.corner_hz

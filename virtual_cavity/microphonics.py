@@ -1,0 +1,58 @@
+"""Microphonics: seeded Gaussian white noise into the mechanical modes plus a sinusoidal line.
+
+The random part is a sequence of unit normals, one per mode and step, from numpy's PCG64
+generator seeded with the run's seed; it is drawn in blocks (the block size does not change the
+sequence: numpy fills row-major from one stream).  The scale that makes the open-loop detuning
+RMS equal to ``rms_hz`` is computed by :class:`virtual_cavity.mechanics.Mechanics` from the
+discrete Lyapunov equation.  The line (default 80 Hz) is added to the detuning directly:
+``line_amplitude_hz * sin(2 pi line_hz t + phase)``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .params import MicrophonicsParams
+
+BLOCK_STEPS = 4096
+
+
+class Microphonics:
+    def __init__(self, p: MicrophonicsParams, n_modes: int, ts_s: float, seed: int,
+                 noise_map=None):
+        """``noise_map`` maps a (steps x n_modes) block of unit normals to plant inputs."""
+        self.p = p
+        self.n_modes = n_modes
+        self.ts_s = ts_s
+        self.seed = seed
+        self._map = noise_map
+        self._w = 2 * math.pi * p.line_hz
+        self._phase = math.radians(p.line_phase_deg)
+        self.reset()
+
+    def reset(self) -> None:
+        self._rng = np.random.Generator(np.random.PCG64(self.seed))
+        self._block = None
+        self._i = BLOCK_STEPS
+
+    @property
+    def random_enabled(self) -> bool:
+        return self.p.enabled and self.p.rms_hz > 0
+
+    def next_input(self):
+        """The random input of the next step (a row of the mapped block), or None."""
+        if not self.random_enabled:
+            return None
+        if self._i >= BLOCK_STEPS:
+            normals = self._rng.standard_normal((BLOCK_STEPS, self.n_modes))
+            self._block = self._map(normals) if self._map is not None else normals
+            self._i = 0
+        row = self._block[self._i]
+        self._i += 1
+        return row
+
+    def line_hz(self, t_s: float) -> float:
+        if not self.p.enabled or self.p.line_amplitude_hz == 0:
+            return 0.0
+        return self.p.line_amplitude_hz * math.sin(self._w * t_s + self._phase)

@@ -1,0 +1,132 @@
+"""The complete plant: amplifier -> cavity <-> mechanics <- piezo actuator, with microphonics.
+
+One call of :meth:`Plant.step` advances the simulated time from t_k to t_k+1 = (k+1) Ts with
+the drive and piezo command held over the step; :meth:`Plant.sample` gives the signals at t_k.
+The detuning that the cavity sees over a step is the one at t_k (held), the Lorentz force over
+a step is the one of |V(t_k)|^2 (held): both are exact zero-order holds at Ts = 1e-5 s, where
+the mechanics (<= 1 kHz) move by less than 1 % of a period per step.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from . import cavity as cav
+from .amplifier import Amplifier
+from .beam import Beam
+from .mechanics import Mechanics, piezo_frequency_response, piezo_hf_gain_hz_per_s_v
+from .microphonics import Microphonics
+from .params import PlantParams
+from .piezo import PiezoActuator
+
+
+@dataclass
+class PlantSample:
+    """Signals at t_s = k * Ts.  Voltages are complex envelopes [V], detunings in Hz."""
+    k: int
+    t_s: float
+    probe: complex
+    forward: complex
+    reflected: complex
+    detuning_hz: float
+    lorentz_hz: float
+    microphonics_hz: float
+    piezo_hz: float
+    #: piezo command in effect (after clipping, before the delay) [V]
+    piezo_v: float
+    #: drive that reached the cavity over the last step (after the amplifier), drive units
+    drive: complex
+
+
+class Plant:
+    """Virtual cavity.  ``Plant(params, seed)``; ``sample()``; ``step(drive, piezo_v)``."""
+
+    def __init__(self, p: PlantParams, seed: int = 1):
+        self.p = p
+        self.ts_s = p.ts_s
+        self.seed = seed
+        self.cavity = cav.Cavity(p.electrical, p.ts_s)
+        self.consts = self.cavity.c
+        mic_rms = p.microphonics.rms_hz if p.microphonics.enabled else 0.0
+        self.mech = Mechanics(p.mechanics, p.piezo, p.ts_s, mic_rms)
+        self.piezo = PiezoActuator(p.piezo, p.ts_s)
+        self.amp = Amplifier(p.amplifier, p.ts_s)
+        self.beam = Beam(p.beam)
+        self.micro = Microphonics(p.microphonics, self.mech.n, p.ts_s, seed,
+                                  noise_map=self.mech.noise_input)
+        g = self.consts.gradient_mv_m_per_v
+        self._g2 = g * g
+        e_pre = p.electrical.pretune_field_v * g
+        #: static detuning set by the motor tuner [Hz]: cancels the static LFD at pretune_field_v
+        self.pretune_hz = -self.mech.static_lorentz_hz(e_pre)
+        self.offset_hz = self.pretune_hz + p.electrical.detuning_offset_hz
+        self.reset()
+
+    # ------------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        self.k = 0
+        self.cavity.reset()
+        self.mech.reset()
+        self.piezo.reset()
+        self.amp.reset()
+        self.micro.reset()
+        self._drive = 0j
+        self._update_detuning()
+
+    def _update_detuning(self) -> None:
+        lor, mic, pz = self.mech.parts()
+        mic += self.micro.line_hz(self.k * self.ts_s)
+        self._parts = (lor, mic, pz)
+        self._det = self.offset_hz + lor + mic + pz
+
+    @property
+    def t_s(self) -> float:
+        return self.k * self.ts_s
+
+    @property
+    def detuning_hz(self) -> float:
+        return self._det
+
+    def sample(self) -> PlantSample:
+        v = self.cavity.v
+        fwd = self.cavity.forward(self._drive)
+        lor, mic, pz = self._parts
+        return PlantSample(k=self.k, t_s=self.k * self.ts_s, probe=v, forward=fwd,
+                           reflected=v - fwd, detuning_hz=self._det, lorentz_hz=lor,
+                           microphonics_hz=mic, piezo_hz=pz, piezo_v=self.piezo.command_v,
+                           drive=self._drive)
+
+    def step(self, drive: complex, piezo_v: float) -> None:
+        """Apply ``drive`` (drive units) and the piezo command ``piezo_v`` [V] over one step."""
+        t = self.k * self.ts_s
+        u = self.amp.push(complex(drive))
+        v_early, v_late = self.piezo.push(float(piezo_v))
+        v = self.cavity.v
+        e2 = (v.real * v.real + v.imag * v.imag) * self._g2
+        self.cavity.step(self._det, u, self.beam.current(t))
+        self.mech.step(e2, v_early, v_late, self.micro.next_input())
+        self._drive = u
+        self.k += 1
+        self._update_detuning()
+
+    # ---- model knowledge handed to model-based controllers -------------------------------
+
+    @property
+    def b0_per_s(self) -> float:
+        return self.consts.b0_per_s
+
+
+def b0_per_s(p: PlantParams) -> float:
+    """The RF plant's B0 = R_L w_half / m [V/s per drive unit]."""
+    return cav.constants(p.electrical).b0_per_s
+
+
+def tuner_plant_info(p: PlantParams, rate_divider: int = 1):
+    """What a model-based tuner controller knows of the plant (tuner_controller.TunerPlantInfo)."""
+    from tuner_controller import TunerPlantInfo
+
+    return TunerPlantInfo(
+        b_hf_hz_per_s_v=piezo_hf_gain_hz_per_s_v(p.piezo),
+        path_response=lambda f: piezo_frequency_response(p.mechanics, p.piezo, f),
+        ts_plant_s=p.ts_s)

@@ -1,0 +1,59 @@
+"""Time series of a run: one row per simulated sample, SI units, saved as ``series.npz``.
+
+Fields (arrays of equal length n, sample k at t_s[k] = k Ts):
+- ``t_s`` [s]; ``probe``, ``forward``, ``reflected`` complex envelopes [V] at t_k;
+- ``drive``: the LLRF controller's answer to the probe sample k (drive units), applied over
+  [t_k, t_k+1); ``piezo_v``: the tuner command in effect over that step [V];
+- ``detuning_hz`` total, and its parts ``lorentz_hz``, ``microphonics_hz`` (random + line),
+  ``piezo_hz`` [Hz], at t_k.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict
+
+import numpy as np
+
+COMPLEX_FIELDS = ('probe', 'forward', 'reflected', 'drive')
+REAL_FIELDS = ('t_s', 'detuning_hz', 'lorentz_hz', 'microphonics_hz', 'piezo_hz', 'piezo_v')
+FIELDS = REAL_FIELDS + COMPLEX_FIELDS
+
+
+@dataclass
+class Series:
+    ts_s: float
+    data: Dict[str, np.ndarray] = field(default_factory=dict)
+
+    @classmethod
+    def empty(cls, n: int, ts_s: float) -> 'Series':
+        d = {f: np.zeros(n) for f in REAL_FIELDS}
+        d.update({f: np.zeros(n, complex) for f in COMPLEX_FIELDS})
+        return cls(ts_s, d)
+
+    def __getattr__(self, name):
+        data = self.__dict__.get('data', {})
+        if name in data:
+            return data[name]
+        raise AttributeError(name)
+
+    def __len__(self) -> int:
+        return len(self.data['t_s'])
+
+    def truncated(self, n: int) -> 'Series':
+        return Series(self.ts_s, {k: v[:n] for k, v in self.data.items()})
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        np.savez_compressed(path, ts_s=self.ts_s, **self.data)
+        return path
+
+    @classmethod
+    def load(cls, path) -> 'Series':
+        with np.load(path) as z:
+            return cls(float(z['ts_s']), {k: z[k] for k in FIELDS})
+
+    def equal(self, other: 'Series') -> bool:
+        """Bit-identical (same length, same bytes in every field)."""
+        return len(self) == len(other) and all(
+            np.array_equal(self.data[f], other.data[f]) for f in FIELDS)
