@@ -1,0 +1,60 @@
+"""RF field (LLRF) controllers: the paper's I/Q PI and MIMO ADRC, plain numpy/scipy.
+
+Use :func:`make_controller`; the returned object has ``reset()`` and
+``step(t_s, probe_i_v, probe_q_v) -> (drive_i, drive_q)`` (python floats, drive units), called
+at ``t_k`` with the probe sample of ``t_k``; its drive acts over ``[t_k, t_k + Ts)``
+(docs/interfaces.md).
+
+Modules: :mod:`.discrete_pi` (the Eq. 1 core, shared with the tuner loop), :mod:`.pi` (I/Q PI),
+:mod:`.eso` (ESO gains, ZOH), :mod:`.adrc` (MIMO ADRC), :mod:`.setpoint` (set point and ramp).
+"""
+from __future__ import annotations
+
+from typing import Union
+
+from virtual_cavity.params import LlrfParams
+
+from .adrc import RfAdrc
+from .discrete_pi import DiscretePI
+from .pi import IqPiController
+from .setpoint import Setpoint
+
+__all__ = ['make_controller', 'IqPiController', 'RfAdrc', 'DiscretePI', 'Setpoint']
+
+RfController = Union[IqPiController, RfAdrc]
+
+
+def make_controller(params: LlrfParams, ts_s: float, b0_per_s: float) -> RfController:
+    """Build the field controller selected by ``params.algorithm``.
+
+    Parameters
+    ----------
+    params : LlrfParams
+        ``algorithm`` ('pi' or 'adrc'), gains, set point, observer pole, drive limit.
+    ts_s : float
+        Sampling period of the RF loop [s].
+    b0_per_s : float
+        The plant's input gain ``B0 = R_L w_half / m`` [V/s per drive unit].  The ADRC uses it
+        unless ``params.b0_per_s > 0``, which then overrides it (model-mismatch studies).  The PI
+        does not use it.
+
+    Returns
+    -------
+    IqPiController or RfAdrc
+        Object with ``reset()`` and ``step(t_s, probe_i_v, probe_q_v) -> (drive_i, drive_q)``.
+
+    Raises
+    ------
+    ValueError
+        Unknown algorithm, non-positive ``ts_s`` or (ADRC) no positive ``B0``.
+    """
+    if not ts_s > 0.0:
+        raise ValueError(f'ts_s must be > 0, got {ts_s}')
+    setpoint = Setpoint(params.setpoint_v, params.setpoint_phase_deg, params.setpoint_ramp_s)
+    if params.algorithm == 'pi':
+        return IqPiController(params.kp, params.ki, ts_s, setpoint, params.drive_limit)
+    if params.algorithm == 'adrc':
+        b0 = params.b0_per_s if params.b0_per_s > 0.0 else b0_per_s
+        return RfAdrc(params.adrc_kp_rad_s, params.observer_pole_hz, b0, ts_s, setpoint,
+                      params.drive_limit)
+    raise ValueError(f"unknown LLRF algorithm {params.algorithm!r} (expected 'pi' or 'adrc')")

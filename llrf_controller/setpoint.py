@@ -1,0 +1,58 @@
+"""RF field set point: amplitude, phase and an optional linear ramp from 0.
+
+The set point is the complex envelope ``r(t) = a(t) * exp(j phi)`` [V], returned as the pair
+``(r_i, r_q)``, with
+
+.. math::  a(t) = A \\cdot \\min(1, t / T_{ramp}) \\quad (t \\ge 0), \\qquad a(t) = 0 \\quad (t < 0)
+
+and ``a(t) = A`` for every ``t >= 0`` when ``T_ramp = 0`` (a step at ``t = 0``).  Shared by the
+PI and the ADRC field controllers.
+"""
+from __future__ import annotations
+
+import math
+
+__all__ = ['Setpoint']
+
+
+class Setpoint:
+    """Field set point ``r(t)`` in I/Q [V].
+
+    Parameters
+    ----------
+    amplitude_v : float
+        Final amplitude ``A`` [V] (the paper: 9 MV).
+    phase_deg : float
+        Phase ``phi`` of the set point [deg].
+    ramp_s : float
+        Duration of the linear ramp from 0 to ``A`` [s]; 0 means a step at ``t = 0``.
+
+    Examples
+    --------
+    >>> r = Setpoint(9e6, 0.0, 1e-3)
+    >>> r(0.5e-3)
+    (4500000.0, 0.0)
+    """
+
+    __slots__ = ('amplitude_v', 'phase_deg', 'ramp_s', '_ri', '_rq')
+
+    def __init__(self, amplitude_v: float, phase_deg: float = 0.0, ramp_s: float = 0.0) -> None:
+        if ramp_s < 0.0:
+            raise ValueError(f'ramp_s must be >= 0, got {ramp_s}')
+        self.amplitude_v = float(amplitude_v)
+        self.phase_deg = float(phase_deg)
+        self.ramp_s = float(ramp_s)
+        phi = math.radians(self.phase_deg)
+        self._ri = self.amplitude_v * math.cos(phi)
+        self._rq = self.amplitude_v * math.sin(phi)
+
+    def __call__(self, t_s: float) -> tuple[float, float]:
+        """Set point ``(r_i, r_q)`` [V] at time ``t_s`` [s]."""
+        if t_s >= self.ramp_s:
+            if t_s < 0.0:
+                return (0.0, 0.0)
+            return (self._ri, self._rq)
+        if t_s <= 0.0:
+            return (0.0, 0.0)
+        frac = t_s / self.ramp_s
+        return (self._ri * frac, self._rq * frac)

@@ -1,0 +1,184 @@
+"""Tests of the RF field controllers (llrf_controller), each against an independent reference.
+
+The cavity model used here is written in this file: the exact discretisation of the baseband
+equation dV/dt = (-w_half + j dw) V + B0 (u + d) with a piecewise-constant drive.
+"""
+import math
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+from scipy.signal import freqz, lfilter
+
+import llrf_controller
+from llrf_controller.adrc import RfAdrc, rf_eso_matrices
+from llrf_controller.discrete_pi import DiscretePI
+from llrf_controller.setpoint import Setpoint
+from virtual_cavity.params import LlrfParams
+
+TS_S = 1e-5
+W_HALF = math.pi * 1.3e9 / 2e7          # 204.2 rad/s, QL = 2e7
+B0 = 5e9                                 # V/s per drive unit
+SETPOINT_V = 9e6
+
+
+def simulate(ctrl, n, dist=0.0, dist_on=0, dw_rad_s=0.0, b0_plant=B0):
+    """Closed loop with the exact-ZOH first-order cavity; returns field and drive arrays."""
+    p = complex(-W_HALF, dw_rad_s)
+    a = complex(np.exp(p * TS_S))
+    b = complex(b0_plant * (a - 1.0) / p)
+    ctrl.reset()
+    v = 0j
+    fields = np.empty(n, dtype=complex)
+    drives = np.empty(n, dtype=complex)
+    for k in range(n):
+        u_i, u_q = ctrl.step(k * TS_S, v.real, v.imag)
+        u = complex(u_i, u_q)
+        fields[k] = v
+        drives[k] = u
+        v = a * v + b * (u + (dist if k >= dist_on else 0.0))
+    return fields, drives
+
+
+# --------------------------------------------------------------------------- DiscretePI (Eq. 1)
+def test_discrete_pi_equals_eq1_lfilter():
+    kp, ki, ts = 2e-6, 5e-3, TS_S
+    rng = np.random.default_rng(0)
+    e = rng.normal(scale=1e6, size=5000)
+    pi = DiscretePI(kp, ki, ts)
+    u = np.array([pi.step(float(x)) for x in e])
+    # g(z) = Kp + Ki Ts/(z - 1) = (Kp z + Ki Ts - Kp)/(z - 1), in powers of z^-1
+    ref = lfilter([kp, ki * ts - kp], [1.0, -1.0], e)
+    np.testing.assert_allclose(u, ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+
+
+def test_discrete_pi_integrator_uses_past_errors_only():
+    pi = DiscretePI(kp=2.0, ki=10.0, ts_s=0.1)
+    assert pi.step(1.0) == 2.0          # x_0 = 0: no integral action yet at k = 0
+    assert pi.step(0.0) == 1.0          # x_1 = Ki Ts e_0
+    assert pi.step(0.0) == 1.0
+
+
+def test_discrete_pi_frequency_response_matches_freqz():
+    pi = DiscretePI(0.55, 20.0, 1e-4)
+    f = np.array([1.0, 80.0, 350.0, 2000.0])
+    _, h = freqz([0.55, 20.0 * 1e-4 - 0.55], [1.0, -1.0], worN=f, fs=1e4)
+    np.testing.assert_allclose(pi.frequency_response(f), h, rtol=1e-12)
+    assert pi.frequency_response(80.0) == pytest.approx(h[1], rel=1e-12)
+
+
+def test_discrete_pi_clamped_does_not_wind_up():
+    pi = DiscretePI(kp=1.0, ki=100.0, ts_s=0.01)
+    for _ in range(100):
+        assert pi.step_clamped(5.0, -2.0, 2.0) == 2.0
+    assert pi.x == 0.0                  # saturated from the first sample: never integrated
+    assert pi.step_clamped(-1.0, -2.0, 2.0) == -1.0
+
+
+# --------------------------------------------------------------------------- set point
+def test_setpoint_ramp_and_phase():
+    r = Setpoint(9e6, 30.0, 1e-3)
+    assert r(-1e-6) == (0.0, 0.0)
+    assert r(0.0) == (0.0, 0.0)
+    i, q = r(0.25e-3)
+    assert complex(i, q) == pytest.approx(0.25 * 9e6 * np.exp(1j * np.pi / 6), rel=1e-12)
+    i, q = r(2e-3)
+    assert complex(i, q) == pytest.approx(9e6 * np.exp(1j * np.pi / 6), rel=1e-12)
+    assert Setpoint(9e6, 0.0, 0.0)(0.0) == (9e6, 0.0)
+
+
+# --------------------------------------------------------------------------- RF ESO
+def test_rf_eso_gains_are_the_papers():
+    ctrl = llrf_controller.make_controller(LlrfParams(algorithm='adrc'), TS_S, B0)
+    assert ctrl.l1 == pytest.approx(12000.0 * math.pi, rel=1e-12)          # l11 = l22
+    assert ctrl.l2 == pytest.approx(36e6 * math.pi ** 2, rel=1e-12)        # l31 = l42
+    a_o = ctrl.a_o
+    assert a_o[0, 0] == a_o[1, 1] == -ctrl.l1
+    assert a_o[2, 0] == a_o[3, 1] == -ctrl.l2
+    assert a_o[0, 1] == a_o[1, 0] == a_o[2, 1] == a_o[3, 0] == 0.0         # l12 = l21 = l32 = l41 = 0
+
+
+def test_rf_eso_continuous_and_discrete_poles():
+    w_o = 2 * math.pi * 3000.0
+    a_o, b_o = rf_eso_matrices(3000.0, B0)
+    # characteristic polynomial (s + w_o)^4 (robust for the repeated pole)
+    np.testing.assert_allclose(np.poly(a_o), np.poly([-w_o] * 4), rtol=1e-9)
+    np.testing.assert_allclose(np.linalg.eigvals(a_o), -w_o, rtol=1e-5)
+    ctrl = RfAdrc([6283.2, 0.0, 0.0, 6283.2], 3000.0, B0, TS_S, Setpoint(9e6))
+    z_o = math.exp(-w_o * TS_S)
+    np.testing.assert_allclose(np.poly(ctrl.a_d), np.poly([z_o] * 4), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.abs(np.linalg.eigvals(ctrl.a_d)), z_o, rtol=1e-5)
+    # exact ZOH, computed here independently with the augmented matrix exponential
+    m = np.zeros((8, 8))
+    m[:4, :4] = a_o * TS_S
+    m[:4, 4:] = b_o * TS_S
+    e = expm(m)
+    np.testing.assert_allclose(ctrl.a_d, e[:4, :4], rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(ctrl.b_d, e[:4, 4:], rtol=1e-10, atol=1e-12 * np.abs(e[:4, 4:]).max())
+
+
+# --------------------------------------------------------------------------- closed loops
+@pytest.mark.parametrize('algorithm', ['pi', 'adrc'])
+def test_closed_loop_tracks_9mv(algorithm):
+    ctrl = llrf_controller.make_controller(LlrfParams(algorithm=algorithm), TS_S, B0)
+    fields, drives = simulate(ctrl, 1000)
+    k5ms = 500
+    err = np.abs(fields[k5ms:] - SETPOINT_V) / SETPOINT_V
+    assert err.max() < 1e-4
+    assert isinstance(drives[0].real, float)
+    u_i, u_q = ctrl.step(0.0, 0.0, 0.0)
+    assert type(u_i) is float and type(u_q) is float
+
+
+@pytest.mark.parametrize('algorithm', ['pi', 'adrc'])
+def test_closed_loop_rejects_constant_disturbance(algorithm):
+    # a constant beam-like drive offset of 0.1 drive units (27 % of the 0.37 needed at 9 MV)
+    ctrl = llrf_controller.make_controller(LlrfParams(algorithm=algorithm), TS_S, B0)
+    fields, _ = simulate(ctrl, 1500, dist=0.1 * np.exp(0.7j), dist_on=500)
+    err = np.abs(fields - SETPOINT_V) / SETPOINT_V
+    assert err[500:].max() > 1e-3                 # the disturbance is felt ...
+    assert err[1000:].max() < 1e-4                # ... and rejected 5 ms later
+
+
+@pytest.mark.parametrize('algorithm', ['pi', 'adrc'])
+def test_closed_loop_detuned_cavity_with_phase(algorithm):
+    params = LlrfParams(algorithm=algorithm, setpoint_phase_deg=40.0)
+    ctrl = llrf_controller.make_controller(params, TS_S, B0)
+    fields, _ = simulate(ctrl, 1000, dw_rad_s=2 * math.pi * 50.0)   # 50 Hz detuning
+    target = SETPOINT_V * np.exp(1j * math.radians(40.0))
+    assert np.abs(fields[500:] - target).max() / SETPOINT_V < 1e-4
+
+
+@pytest.mark.parametrize('algorithm', ['pi', 'adrc'])
+def test_drive_limit_and_anti_windup(algorithm):
+    params = LlrfParams(algorithm=algorithm, drive_limit=0.5)
+    ctrl = llrf_controller.make_controller(params, TS_S, B0)
+    fields, drives = simulate(ctrl, 2000)
+    assert np.abs(drives).max() <= 0.5 * (1 + 1e-12)
+    assert np.abs(drives[:100]).min() == pytest.approx(0.5)    # filling is drive-limited
+    # no windup: a plain clipped PI overshoots by 32 % here; with anti-windup < 0.1 %
+    assert np.abs(fields).max() < SETPOINT_V * 1.001
+    assert np.abs(fields[1500:] - SETPOINT_V).max() / SETPOINT_V < 1e-4
+
+
+def test_adrc_b0_override_and_mismatch():
+    # the controller's B0 from params overrides the plant value passed in
+    ctrl = llrf_controller.make_controller(LlrfParams(algorithm='adrc', b0_per_s=2.5e9), TS_S, B0)
+    assert ctrl.b0_per_s == 2.5e9
+    fields, _ = simulate(ctrl, 1000)          # plant B0 is 2x the model's
+    assert np.abs(fields[500:] - SETPOINT_V).max() / SETPOINT_V < 1e-4
+
+
+def test_setpoint_ramp_in_the_loop():
+    params = LlrfParams(algorithm='adrc', setpoint_ramp_s=2e-3)
+    ctrl = llrf_controller.make_controller(params, TS_S, B0)
+    fields, _ = simulate(ctrl, 600)
+    # on the ramp at 1 ms, lagging by the closed-loop time constant 1/Kp (type-1 loop)
+    slope_v_s = SETPOINT_V / 2e-3
+    assert abs(fields[100]) == pytest.approx(slope_v_s * (1e-3 - 1.0 / 6283.2), rel=0.02)
+    assert np.abs(fields[500:] - SETPOINT_V).max() / SETPOINT_V < 1e-4
+
+
+def test_unknown_algorithm():
+    with pytest.raises(ValueError):
+        llrf_controller.make_controller(LlrfParams(algorithm='pid'), TS_S, B0)
