@@ -107,62 +107,84 @@ class Mechanics:
         self.noise_scale = weights * scale
         self.var_unit = var_unit
 
-        # Big state: [S_L (2n), S_M (2n), S_P (2n), q (1)]
-        N = 6 * n + 1
+        # Big state S: [S_L (2n), S_M (2 n_m: only modes with microphonics), S_P (2n), q (0/1)]
+        mic_modes = [k for k in range(n) if self.noise_scale[k] > 0]
+        self.mic_modes = mic_modes
+        nm = len(mic_modes)
+        off_m, off_p = 2 * n, 2 * n + 2 * nm
+        off_q = off_p + 2 * n
+        N = off_q + (1 if has_qs else 0)
         self.size = N
         A = np.zeros((N, N))
-        for i in range(3):
-            A[2 * n * i:2 * n * (i + 1), 2 * n * i:2 * n * (i + 1)] = phi
+        A[0:2 * n, 0:2 * n] = phi
+        A[off_p:off_p + 2 * n, off_p:off_p + 2 * n] = phi
+        for j, k in enumerate(mic_modes):
+            A[off_m + 2 * j:off_m + 2 * j + 2, off_m + 2 * j:off_m + 2 * j + 2] = \
+                phi[2 * k:2 * k + 2, 2 * k:2 * k + 2]
         G = np.zeros((N, 3))  # inputs: e2, v_early, v_late
         x_rows = np.arange(0, 2 * n, 2)
-        G[0:2 * n, 0] = (gam[:, 0] * np.repeat(-self.kl, 2))
-        G[4 * n:6 * n, 1] = gam_a[:, 0] * np.repeat(self.kp, 2)
-        G[4 * n:6 * n, 2] = gam_b[:, 0] * np.repeat(self.kp, 2)
+        G[0:2 * n, 0] = gam[:, 0] * np.repeat(-self.kl, 2)
+        G[off_p:off_p + 2 * n, 1] = gam_a[:, 0] * np.repeat(self.kp, 2)
+        G[off_p:off_p + 2 * n, 2] = gam_b[:, 0] * np.repeat(self.kp, 2)
         if has_qs:
             aq, bq = np.array([[-self.w_c]]), np.array([[self.w_c * self.k_qs]])
-            phq, gq = zoh(aq, bq, ts_s)
+            phq, _ = zoh(aq, bq, ts_s)
             phq_b, gq_b = zoh(aq, bq, (1.0 - f) * ts_s)
             gq_f = zoh(aq, bq, f * ts_s)[1] if f > 0 else np.zeros((1, 1))
-            A[N - 1, N - 1] = phq[0, 0]
-            G[N - 1, 1] = float(phq_b[0, 0] * gq_f[0, 0])
-            G[N - 1, 2] = float(gq_b[0, 0])
-        self.A, self.G = A, G
-        # noise input matrix: unit normal per mode -> big-state increment
-        Gn = np.zeros((n, N))
-        for k in range(n):
-            Gn[k, 2 * n + 2 * k:2 * n + 2 * k + 2] = gam[2 * k:2 * k + 2, 0] * self.noise_scale[k]
-        self.Gn = Gn
+            A[off_q, off_q] = phq[0, 0]
+            G[off_q, 1] = float(phq_b[0, 0] * gq_f[0, 0])
+            G[off_q, 2] = float(gq_b[0, 0])
         C = np.zeros((3, N))
         C[0, x_rows] = 1.0
-        C[1, 2 * n + x_rows] = 1.0
-        C[2, 4 * n + x_rows] = 1.0
-        C[2, N - 1] = 1.0
-        self.C = C
-        self.s = np.zeros(N)
-        self._u = np.zeros(3)
+        C[1, off_m + np.arange(0, 2 * nm, 2)] = 1.0
+        C[2, off_p + x_rows] = 1.0
+        if has_qs:
+            C[2, off_q] = 1.0
+        self.A, self.G, self.C = A, G, C
+        # Augmented one-matrix update: [S'; parts'] = M @ [S; e2; v_early; v_late] (+ noise)
+        M = np.zeros((N + 3, N + 3))
+        M[:N, :N] = A
+        M[:N, N:] = G
+        M[N:, :N] = C @ A
+        M[N:, N:] = C @ G
+        self.M = M
+        # noise input: unit normal per microphonics mode -> increment of [S; parts]
+        Gn = np.zeros((nm, N + 3))
+        for j, k in enumerate(mic_modes):
+            Gn[j, off_m + 2 * j:off_m + 2 * j + 2] = gam[2 * k:2 * k + 2, 0] * self.noise_scale[k]
+        Gn[:, N:] = Gn[:, :N] @ C.T
+        self.Gn = Gn
+        self.n_noise = nm
+        self.reset()
 
     def reset(self) -> None:
-        self.s = np.zeros(self.size)
+        self._x = np.zeros(self.size + 3)
+        self._y = np.zeros(self.size + 3)
+        self._parts = (0.0, 0.0, 0.0)
+
+    @property
+    def s(self) -> np.ndarray:
+        """The mechanical state S (copy)."""
+        return self._x[:self.size].copy()
 
     def noise_input(self, normals: np.ndarray) -> np.ndarray:
-        """Map a block of unit normals (steps x n) to big-state increments (steps x size)."""
+        """Map a block of unit normals (steps x n_noise) to increments of [S; parts]."""
         return normals @ self.Gn
 
     def step(self, e2: float, v_early: float, v_late: float, noise_row=None) -> None:
-        u = self._u
-        u[0] = e2
-        u[1] = v_early
-        u[2] = v_late
-        s = self.A @ self.s
-        s += self.G @ u
+        x, y, n = self._x, self._y, self.size
+        x[n] = e2
+        x[n + 1] = v_early
+        x[n + 2] = v_late
+        np.dot(self.M, x, out=y)
         if noise_row is not None:
-            s += noise_row
-        self.s = s
+            np.add(y, noise_row, out=y)
+        self._parts = tuple(y[n:].tolist())
+        self._x, self._y = y, x
 
     def parts(self):
         """(lorentz_hz, microphonics_hz, piezo_hz) of the current state."""
-        p = self.C @ self.s
-        return float(p[0]), float(p[1]), float(p[2])
+        return self._parts
 
     # ---- analysis helpers (not on the hot path) ----------------------------------------
 

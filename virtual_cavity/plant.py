@@ -20,7 +20,7 @@ from .params import PlantParams
 from .piezo import PiezoActuator
 
 
-@dataclass
+@dataclass(slots=True)
 class PlantSample:
     """Signals at t_s = k * Ts.  Voltages are complex envelopes [V], detunings in Hz."""
     k: int
@@ -52,7 +52,7 @@ class Plant:
         self.piezo = PiezoActuator(p.piezo, p.ts_s)
         self.amp = Amplifier(p.amplifier, p.ts_s)
         self.beam = Beam(p.beam)
-        self.micro = Microphonics(p.microphonics, self.mech.n, p.ts_s, seed,
+        self.micro = Microphonics(p.microphonics, self.mech.n_noise, p.ts_s, seed,
                                   noise_map=self.mech.noise_input)
         g = self.consts.gradient_mv_m_per_v
         self._g2 = g * g
