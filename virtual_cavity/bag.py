@@ -228,10 +228,14 @@ class BagWriter:
             self._sink = _UnbufferedFile(self._dir / self._file_name)
         except OSError as e:
             raise BagError(f'cannot create bag {self._dir}: {e}') from None
-        self._writer = Writer(self._sink, chunk_size=int(chunk_size), compression=comp,
-                              enable_crcs=True)
-        self._writer.start(profile=PROFILE,
-                           library=f'virtual_cavity.bag; {LIBRARY_IDENTIFIER}')
+        try:
+            self._writer = Writer(self._sink, chunk_size=int(chunk_size), compression=comp,
+                                  enable_crcs=True)
+            self._writer.start(profile=PROFILE,
+                               library=f'virtual_cavity.bag; {LIBRARY_IDENTIFIER}')
+        except Exception as e:
+            self._sink.close(sync=False)
+            raise BagError(f'cannot start the MCAP writer for {self._dir}: {e}') from None
         self._add_message = self._writer.add_message
         self._lock = threading.Lock()
         self._ros_distro = os.environ.get('ROS_DISTRO') or 'jazzy'
