@@ -785,7 +785,7 @@ def _iter_file_messages(path: Path, topics, decode: bool):
                     yield (channel.topic, schema.name if schema else '', msg.log_time, msg.data)
     except BagError:
         raise
-    except _mcap_errors() as e:
+    except Exception as e:  # noqa: BLE001 - mcap, struct, zstd and mcap_ros2 parser errors
         raise BagError(f'{path}: cannot read messages: {type(e).__name__}: {e}') from None
 
 
