@@ -1,0 +1,117 @@
+"""Resonance (piezo tuner) controllers: PI, ADRC, open loop, plus adaptive feedforward.
+
+Use :func:`make_controller`; the returned object has ``reset()`` and
+``step(t_s, detuning_hz) -> piezo_v`` [Hz in, V out], called every ``rate_divider`` RF samples
+with the detuning of ``t_s``; its output acts over ``[t_s, t_s + ts_s)`` (docs/interfaces.md).
+
+Sign convention: detuning = f_cavity - f_RF; the plant's quasi-static piezo path has a positive
+gain [Hz/V]; every feedback law acts on ``e = 0 - detuning`` so that it opposes the detuning.
+
+Modules: :mod:`.pi` (the paper's Eq. 1 on Hz), :mod:`.adrc` (first-order ESO + law),
+:mod:`.aff` (filtered-x LMS at one line), :mod:`.loop` (sum, limits, anti-windup).  The PI core
+(:class:`llrf_controller.discrete_pi.DiscretePI`) and the ESO design helpers
+(:mod:`llrf_controller.eso`) are shared with the RF loop.
+"""
+from __future__ import annotations
+
+import cmath
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from virtual_cavity.params import TunerParams
+
+from .adrc import TunerAdrc, resolve_b0
+from .aff import AdaptiveFeedforward, feedforward_path
+from .loop import OpenLoop, TunerController
+from .pi import TunerPi
+
+__all__ = ['TunerPlantInfo', 'make_controller', 'TunerController', 'TunerPi', 'TunerAdrc',
+           'OpenLoop', 'AdaptiveFeedforward', 'feedforward_path']
+
+
+@dataclass
+class TunerPlantInfo:
+    """What a model-based tuner controller may know of the plant."""
+
+    #: high-frequency gain of the piezo-to-detuning path, d(detuning_hz)/dt per volt [Hz/s/V]
+    b_hf_hz_per_s_v: float
+    #: continuous frequency response piezo voltage -> detuning [Hz/V], actuator delay included;
+    #: called with an ndarray of frequencies [Hz], returns a complex ndarray of the same length
+    path_response: Callable[[np.ndarray], np.ndarray]
+    #: sampling period of the plant [s] (the tuner period is an integer multiple of it)
+    ts_plant_s: float
+
+
+def make_controller(params: TunerParams, ts_s: float, plant_info: TunerPlantInfo
+                    ) -> TunerController:
+    """Build the tuner controller selected by ``params``.
+
+    Parameters
+    ----------
+    params : TunerParams
+        ``algorithm`` ('pi', 'adrc', 'none'), ``feedforward`` ('aff', 'none'), gains, limits.
+    ts_s : float
+        The tuner's own period, ``rate_divider * plant Ts`` [s].
+    plant_info : TunerPlantInfo
+        Plant knowledge: ``b_hf_hz_per_s_v`` (ADRC with ``b0_source='plant'``) and
+        ``path_response`` (AFF with ``aff_path_auto``).
+
+    Returns
+    -------
+    TunerController
+        ``reset()``, ``step(t_s, detuning_hz) -> piezo_v``.  Its ``aff_path_hz_per_v`` holds the
+        complex path estimate the AFF uses (None without AFF).
+
+    Notes
+    -----
+    With ``aff_path_auto`` the AFF's path is :func:`feedforward_path` at ``aff_line_hz``: the
+    plant's path, held at ``ts_s``, in closed loop with the chosen feedback law.  Otherwise it is
+    ``aff_path_gain_hz_per_v * exp(j aff_path_phase_deg)``, to be given as the path *seen by the
+    feedforward* (closed loop when a feedback law is active).
+
+    Raises
+    ------
+    ValueError
+        Unknown algorithm or feedforward, ``ts_s`` not a positive multiple of
+        ``plant_info.ts_plant_s``, non-positive ADRC ``b0`` or AFF path gain.
+    """
+    if not ts_s > 0.0:
+        raise ValueError(f'ts_s must be > 0, got {ts_s}')
+    ts_plant = plant_info.ts_plant_s
+    if ts_plant > 0.0:
+        ratio = ts_s / ts_plant
+        if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6 * ratio:
+            raise ValueError(f'tuner period {ts_s} s is not a multiple of the plant period '
+                             f'{ts_plant} s')
+    if params.algorithm == 'pi':
+        feedback = TunerPi(params.kp, params.ki, ts_s)
+    elif params.algorithm == 'adrc':
+        b0 = resolve_b0(params.b0_source, plant_info.b_hf_hz_per_s_v, params.b0_value_hz_per_s_v)
+        feedback = TunerAdrc(params.adrc_kc_rad_s, params.observer_pole_hz, b0, ts_s)
+    elif params.algorithm == 'none':
+        feedback = OpenLoop()
+    else:
+        raise ValueError(f"unknown tuner algorithm {params.algorithm!r} "
+                         "(expected 'pi', 'adrc' or 'none')")
+
+    feedforward = None
+    path = None
+    if params.feedforward == 'aff':
+        if params.aff_path_auto:
+            path = feedforward_path(params.aff_line_hz, ts_s, plant_info.path_response,
+                                    feedback.frequency_response)
+        else:
+            path = params.aff_path_gain_hz_per_v * cmath.exp(
+                1j * math.radians(params.aff_path_phase_deg))
+        feedforward = AdaptiveFeedforward(
+            params.aff_line_hz, params.aff_gain, ts_s, abs(path), cmath.phase(path),
+            amplitude_limit_v=max(abs(params.v_min), abs(params.v_max)))
+    elif params.feedforward != 'none':
+        raise ValueError(f"unknown feedforward {params.feedforward!r} (expected 'aff' or 'none')")
+
+    ctrl = TunerController(feedback, feedforward, params.v_min, params.v_max, ts_s)
+    ctrl.aff_path_hz_per_v = path
+    return ctrl

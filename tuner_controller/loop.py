@@ -1,0 +1,98 @@
+"""The tuner loop's output stage: feedback law + optional feedforward, clipped to the piezo range.
+
+Per tuner sample ``k`` (period ``Ts``, called with the detuning of ``t_k``):
+
+1. ``V_fb = feedback.update(detuning)`` (PI, ADRC, or 0 for the open loop);
+2. ``V_req = V_fb + V_ff`` with ``V_ff`` the AFF output (if any);
+3. ``V = clip(V_req, v_min, v_max)``, applied over ``[t_k, t_k + Ts)``;
+4. ``feedback.commit(V, V_req)``: the PI integrates conditionally (anti-windup), the ADRC's ESO
+   takes ``V`` as its input.
+"""
+from __future__ import annotations
+
+from typing import Optional, Protocol
+
+from .aff import AdaptiveFeedforward
+
+__all__ = ['FeedbackLaw', 'OpenLoop', 'TunerController']
+
+
+class FeedbackLaw(Protocol):
+    """Two-phase feedback law of the tuner loop."""
+
+    def reset(self) -> None: ...
+
+    def update(self, detuning_hz: float) -> float: ...
+
+    def commit(self, v_applied: float, v_requested: float) -> None: ...
+
+    def frequency_response(self, f_hz: float) -> tuple[complex, complex]: ...
+
+
+class OpenLoop:
+    """No feedback (algorithm 'none'): ``V_fb = 0``."""
+
+    def reset(self) -> None:
+        """Nothing to reset."""
+
+    def update(self, detuning_hz: float) -> float:
+        """Always 0 V."""
+        return 0.0
+
+    def commit(self, v_applied: float, v_requested: float) -> None:
+        """Nothing to remember."""
+
+    def frequency_response(self, f_hz: float) -> tuple[complex, complex]:
+        """``(0, 0)``: no feedback."""
+        return (0j, 0j)
+
+
+class TunerController:
+    """Feedback + feedforward + output limits; ``step(t_s, detuning_hz) -> piezo_v``.
+
+    Parameters
+    ----------
+    feedback : FeedbackLaw
+        The feedback law (:class:`~tuner_controller.pi.TunerPi`,
+        :class:`~tuner_controller.adrc.TunerAdrc` or :class:`OpenLoop`).
+    feedforward : AdaptiveFeedforward or None
+        Added to the feedback output before the limits.
+    v_min, v_max : float
+        Output limits [V].
+    ts_s : float
+        Tuner period [s] (for information).
+    """
+
+    def __init__(self, feedback: FeedbackLaw, feedforward: Optional[AdaptiveFeedforward],
+                 v_min: float, v_max: float, ts_s: float) -> None:
+        if not v_max > v_min:
+            raise ValueError(f'v_max ({v_max}) must be above v_min ({v_min})')
+        self.feedback = feedback
+        self.feedforward = feedforward
+        self.v_min = float(v_min)
+        self.v_max = float(v_max)
+        self.ts_s = float(ts_s)
+        #: the path estimate the AFF uses [Hz/V] (None without AFF); set by make_controller
+        self.aff_path_hz_per_v: Optional[complex] = None
+
+    def reset(self) -> None:
+        """Reset the feedback law and the feedforward."""
+        self.feedback.reset()
+        if self.feedforward is not None:
+            self.feedforward.reset()
+
+    def step(self, t_s: float, detuning_hz: float) -> float:
+        """One tuner sample: detuning [Hz] at ``t_s`` [s] -> piezo voltage [V] (python float)."""
+        det = float(detuning_hz)
+        v_req = self.feedback.update(det)
+        ff = self.feedforward
+        if ff is not None:
+            v_req += ff.step(t_s, det)
+        if v_req > self.v_max:
+            v = self.v_max
+        elif v_req < self.v_min:
+            v = self.v_min
+        else:
+            v = v_req
+        self.feedback.commit(v, v_req)
+        return v

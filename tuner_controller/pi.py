@@ -1,0 +1,76 @@
+"""Tuner PI: the paper's Eq. 1 on the detuning [Hz] with a 0 Hz set point, output piezo [V].
+
+Sign convention
+---------------
+The plant's quasi-static piezo path has a positive gain (a positive piezo voltage raises the
+cavity frequency, i.e. the detuning ``f_cavity - f_RF``).  The loop is closed on the error
+``e = r - y = 0 - detuning_hz``:
+
+.. math::  V_k = K_p e_k + x_k, \\qquad x_{k+1} = x_k + K_i T_s e_k, \\qquad e_k = -\\Delta f_k
+
+so ``V = -g(z) * detuning``: a positive detuning drives the piezo negative, which lowers the
+detuning (negative feedback for a positive-gain path).  ``Kp`` is in V/Hz, ``Ki`` in V/(Hz s)
+(paper: 0.55 and 20).
+
+Anti-windup: when the applied voltage (feedback + feedforward, clipped to the piezo range by
+the caller) differs from the requested one, the integrator is not advanced if that would drive
+it further into the limit (conditional integration).
+"""
+from __future__ import annotations
+
+from llrf_controller.discrete_pi import DiscretePI
+
+__all__ = ['TunerPi']
+
+
+class TunerPi:
+    """Discrete PI feedback law of the tuner loop (two-phase step: ``update`` then ``commit``).
+
+    Parameters
+    ----------
+    kp : float
+        Proportional gain [V/Hz].
+    ki : float
+        Integral gain [V/(Hz s)].
+    ts_s : float
+        Tuner sampling period [s] (``rate_divider * plant Ts``).
+    """
+
+    def __init__(self, kp: float, ki: float, ts_s: float) -> None:
+        self.pi = DiscretePI(kp, ki, ts_s)
+        self.ts_s = float(ts_s)
+        self._e = 0.0
+
+    def reset(self) -> None:
+        """Zero the integrator."""
+        self.pi.reset()
+        self._e = 0.0
+
+    def update(self, detuning_hz: float) -> float:
+        """Requested voltage [V] for the detuning sample ``detuning_hz`` [Hz] (state unchanged)."""
+        e = -detuning_hz
+        self._e = e
+        return self.pi.output(e)
+
+    def commit(self, v_applied: float, v_requested: float) -> None:
+        """Advance the integrator, unless the output is limited in the integrating direction.
+
+        Parameters
+        ----------
+        v_applied : float
+            Voltage actually output this sample (after the total was clipped) [V].
+        v_requested : float
+            Total voltage before clipping [V].
+        """
+        e = self._e
+        pi = self.pi
+        if v_applied != v_requested and pi.kits * e * (v_requested - v_applied) > 0.0:
+            return
+        pi.x += pi.kits * e
+
+    def frequency_response(self, f_hz: float) -> tuple[complex, complex]:
+        """Linear response ``(c_y, c_u)`` at ``f_hz``: ``V_fb = c_y * detuning + c_u * V_applied``.
+
+        For the PI ``c_y = -g(exp(j 2 pi f Ts))`` and ``c_u = 0``.
+        """
+        return (-complex(self.pi.frequency_response(float(f_hz))), 0j)
