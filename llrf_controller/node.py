@@ -1,0 +1,56 @@
+"""llrf_node: the RF field controller as a ROS 2 node (thin adapter; see virtual_cavity.topics).
+
+Subscribes ``/cavity/probe`` (x = I, y = Q [V]); answers every sample on ``/llrf/drive``
+(x = I, y = Q [drive units]) with the stamp of the probe sample it answers.  The algorithm is
+``llrf_controller.make_controller`` with the node's parameters (section ``llrf_node`` of the
+parameter file: ``algorithm: pi | adrc`` and the other LlrfParams fields) and the shared plant
+parameters (section ``/**``).
+"""
+from __future__ import annotations
+
+import sys
+
+NODE_NAME = 'llrf_node'
+
+
+def build(sc):
+    """compute(k, probe_msg) -> (drive_i, drive_q, 0.0), exactly as the in-process engine."""
+    import llrf_controller
+    from virtual_cavity.plant import b0_per_s
+
+    p = sc.plant
+    ctrl = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p))
+    ts_s = p.ts_s
+    step = ctrl.step
+
+    def compute(k, msg):
+        v = msg.vector
+        di, dq = step(k * ts_s, v.x, v.y)
+        return float(di), float(dq), 0.0
+
+    return compute
+
+
+def _body(argv):
+    """llrf_node: RF field controller of the virtual cavity (ROS 2 node).
+
+usage: llrf_node --ros-args --params-file FILE [-p name:=value ...]
+
+  /cavity/probe -> /llrf/drive, one answer per probe sample, stamp echoed.
+  parameters: the llrf_node section (algorithm: pi | adrc, setpoint_v, kp, ki, ...) and the
+  shared plant section (/**) of a scenario file; runtime: idle_timeout_s (10.0, exit when no
+  sample for that long), start_timeout_s (0.0 = wait for the cavity node forever).
+"""
+    from virtual_cavity.common_node import ControllerNode
+
+    return ControllerNode('llrf', NODE_NAME, build).spin()
+
+
+def main(args=None) -> int:
+    from virtual_cavity.common_node import run_main
+
+    return run_main(_body, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,61 @@
+"""tuner_node: the resonance (piezo) controller as a ROS 2 node (thin adapter).
+
+Subscribes ``/cavity/detuning`` (x = measured detuning [Hz]); answers the samples with
+``k % rate_divider == 0`` on ``/tuner/piezo`` (x = piezo voltage [V]) with the stamp of the
+detuning sample it answers.  The algorithm is ``tuner_controller.make_controller`` with the
+node's parameters (section ``tuner_node``: ``algorithm: pi | adrc | none``,
+``feedforward: aff | none``, ``rate_divider`` and the other TunerParams fields) and the shared
+plant parameters (section ``/**``).
+"""
+from __future__ import annotations
+
+import sys
+
+NODE_NAME = 'tuner_node'
+
+
+def build(sc):
+    """compute(k, detuning_msg) -> (piezo_v, 0.0, 0.0), exactly as the in-process engine."""
+    import tuner_controller
+    from virtual_cavity.plant import tuner_plant_info
+
+    p = sc.plant
+    div = sc.tuner.rate_divider
+    ctrl = tuner_controller.make_controller(sc.tuner, p.ts_s * div, tuner_plant_info(p, div))
+    ts_s = p.ts_s
+    step = ctrl.step
+
+    def compute(k, msg):
+        return float(step(k * ts_s, msg.vector.x)), 0.0, 0.0
+
+    return compute
+
+
+def answers(sc):
+    div = sc.tuner.rate_divider
+    return lambda k: k % div == 0
+
+
+def _body(argv):
+    """tuner_node: piezo tuner controller of the virtual cavity (ROS 2 node).
+
+usage: tuner_node --ros-args --params-file FILE [-p name:=value ...]
+
+  /cavity/detuning -> /tuner/piezo, one answer every rate_divider samples, stamp echoed.
+  parameters: the tuner_node section (algorithm: pi | adrc | none, feedforward: aff | none,
+  rate_divider, kp, ki, ...) and the shared plant section (/**) of a scenario file; runtime:
+  idle_timeout_s (10.0), start_timeout_s (0.0 = wait for the cavity node forever).
+"""
+    from virtual_cavity.common_node import ControllerNode
+
+    return ControllerNode('tuner', NODE_NAME, build, answers).spin()
+
+
+def main(args=None) -> int:
+    from virtual_cavity.common_node import run_main
+
+    return run_main(_body, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""The ROS 2 topic contract of the virtual cavity, in one place.
+
+Every node of this package (and ``examples/external_llrf_controller.py``, which copies the few
+names it needs so that it imports nothing from here) speaks this contract.  It is the interface a
+third party codes to; ``docs/distributed.md`` shows it as a table.
+
+Sample topics carry ``geometry_msgs/msg/Vector3Stamped``: ``header.stamp`` is the simulated time
+of the sample it carries, or of the sample it answers, as an exact integer number of
+nanoseconds ``t_k = k * Ts_ns``; ``header.frame_id`` names the signal.  SI units, float64
+fields, so values travel bit-exactly.
+
+=========================  =====================================================  =========
+topic                      content                                                 frame_id
+=========================  =====================================================  =========
+/cavity/probe              x = I, y = Q of the cavity voltage [V]                  probe
+/cavity/forward            x = I, y = Q of the forward wave [V]                    forward
+/cavity/reflected          x = I, y = Q of the reflected wave [V]                  reflected
+/cavity/detuning           x = measured total detuning [Hz]                        detuning
+/cavity/detuning_parts     x = Lorentz, y = microphonics, z = piezo part [Hz]      detuning_parts
+/llrf/drive                x = I, y = Q of the drive [drive units]; stamp = probe  drive
+/tuner/piezo               x = piezo voltage [V]; stamp = the detuning answered    piezo
+/clock                     rosgraph_msgs/msg/Clock (every ``clock_every`` steps)   -
+/cavity/status             std_msgs/msg/String, latched: 'waiting', 'running',     -
+                           'finished <status>' (end of run: controllers exit)
+=========================  =====================================================  =========
+
+Lockstep rules (the cavity node is the time master):
+
+* at step k the cavity node publishes every sample topic stamped t_k, then waits until every
+  configured controller has answered with stamp t_k; only then it applies the answers over
+  [t_k, t_k + Ts) and advances.  A reply with any other stamp never advances the plant.
+* the LLRF controller answers every probe sample; the tuner answers the detuning samples with
+  ``k % rate_divider == 0`` (the plant holds the last piezo command in between).
+* the master may publish the sample of the current step again (same stamp) when no answer came
+  within ``resend_s`` (start-up races of discovery); a controller answers a repeated stamp
+  with its previous answer, without stepping its algorithm again.
+
+The two ``/lockstep/*`` topics are only for the round-trip baseline of the benchmark: the
+cavity node publishes a ping whose ``frame_id`` names the role that must echo it
+(``llrf`` or ``tuner``); that node publishes the message back unchanged on the pong topic.
+"""
+from __future__ import annotations
+
+#: QoS depth of every topic of the contract.  Lockstep needs 2 (one sample in flight and its
+#: possible repetition); the rest is headroom for observers that are not in the lockstep (a
+#: recorder) so that a short stall of theirs (up to 1000 steps) loses nothing either.
+QOS_DEPTH = 1000
+
+PROBE = '/cavity/probe'
+FORWARD = '/cavity/forward'
+REFLECTED = '/cavity/reflected'
+DETUNING = '/cavity/detuning'
+DETUNING_PARTS = '/cavity/detuning_parts'
+DRIVE = '/llrf/drive'
+PIEZO = '/tuner/piezo'
+CLOCK = '/clock'
+STATUS = '/cavity/status'
+PING = '/lockstep/ping'
+PONG = '/lockstep/pong'
+
+#: frame_id of each sample topic
+FRAME_IDS = {
+    PROBE: 'probe',
+    FORWARD: 'forward',
+    REFLECTED: 'reflected',
+    DETUNING: 'detuning',
+    DETUNING_PARTS: 'detuning_parts',
+    DRIVE: 'drive',
+    PIEZO: 'piezo',
+    PING: 'ping',
+    PONG: 'pong',
+}
+
+VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+STRING_TYPE = 'std_msgs/msg/String'
+
+#: message type of every topic (ROS type names)
+TYPES = {
+    PROBE: VECTOR3_STAMPED,
+    FORWARD: VECTOR3_STAMPED,
+    REFLECTED: VECTOR3_STAMPED,
+    DETUNING: VECTOR3_STAMPED,
+    DETUNING_PARTS: VECTOR3_STAMPED,
+    DRIVE: VECTOR3_STAMPED,
+    PIEZO: VECTOR3_STAMPED,
+    CLOCK: CLOCK_TYPE,
+    STATUS: STRING_TYPE,
+    PING: VECTOR3_STAMPED,
+    PONG: VECTOR3_STAMPED,
+}
+
+#: topics the cavity node publishes at every step (in this order: the controllers' inputs first)
+CAVITY_SAMPLE_TOPICS = (PROBE, DETUNING, FORWARD, REFLECTED, DETUNING_PARTS)
+
+#: the controller roles of the lockstep: (input topic, reply topic, default node name)
+ROLES = {
+    'llrf': (PROBE, DRIVE, 'llrf_node'),
+    'tuner': (DETUNING, PIEZO, 'tuner_node'),
+}
+
+#: status texts on /cavity/status
+STATUS_WAITING = 'waiting'
+STATUS_RUNNING = 'running'
+STATUS_FINISHED_PREFIX = 'finished'
+
+
+def sample_qos():
+    """QoS of every sample topic: reliable, keep-last QOS_DEPTH, volatile."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QOS_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def clock_qos():
+    """QoS of /clock: as the sample topics (rclpy's own /clock subscription is best effort or
+    reliable depending on the version; a reliable publisher serves both)."""
+    return sample_qos()
+
+
+def status_qos():
+    """QoS of /cavity/status: reliable, transient local (latched), depth 1."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def message_class(topic: str):
+    """The Python message class of a topic of the contract."""
+    t = TYPES[topic]
+    if t == VECTOR3_STAMPED:
+        from geometry_msgs.msg import Vector3Stamped
+        return Vector3Stamped
+    if t == CLOCK_TYPE:
+        from rosgraph_msgs.msg import Clock
+        return Clock
+    from std_msgs.msg import String
+    return String
