@@ -95,23 +95,35 @@ class DiscretePI:
         self.x += self.kits * e
         return u
 
-    def step_clamped(self, e: float, u_min: float, u_max: float) -> float:
-        """One sample with the action clipped to ``[u_min, u_max]`` and clamping anti-windup.
+    def integrate_unless_limited(self, e: float, u_applied: float, u_requested: float) -> None:
+        """Clamping anti-windup: integrate ``e`` unless the action is limited in that direction.
 
-        The integrator is not advanced when the action is clipped and the increment would drive
-        it further into the limit (conditional integration).
+        Parameters
+        ----------
+        e : float
+            Error of this sample.
+        u_applied : float
+            Action actually output (after a limit).
+        u_requested : float
+            Action before the limit (``output(e)`` plus any feedforward).
+
+        Notes
+        -----
+        The integrator is frozen only when ``u_applied != u_requested`` and the increment
+        ``ki*ts*e`` has the sign of the excess ``u_requested - u_applied`` (conditional
+        integration); an increment that brings the action back inside the limits is applied.
         """
+        d = self.kits * e
+        if u_applied != u_requested and d * (u_requested - u_applied) > 0.0:
+            return
+        self.x += d
+
+    def step_clamped(self, e: float, u_min: float, u_max: float) -> float:
+        """One sample with the action clipped to ``[u_min, u_max]`` and clamping anti-windup."""
         u = self.kp * e + self.x
-        if u > u_max:
-            if self.kits * e < 0.0:
-                self.x += self.kits * e
-            return u_max
-        if u < u_min:
-            if self.kits * e > 0.0:
-                self.x += self.kits * e
-            return u_min
-        self.x += self.kits * e
-        return u
+        v = u_max if u > u_max else (u_min if u < u_min else u)
+        self.integrate_unless_limited(e, v, u)
+        return v
 
     # ----------------------------------------------------------------------------- analysis
     def transfer_function(self) -> tuple[np.ndarray, np.ndarray]:

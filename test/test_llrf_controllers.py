@@ -169,6 +169,44 @@ def test_adrc_b0_override_and_mismatch():
     assert np.abs(fields[500:] - SETPOINT_V).max() / SETPOINT_V < 1e-4
 
 
+@pytest.mark.parametrize('plant_over_model', [0.5, 10.0, 30.0])
+def test_adrc_current_form_robust_to_plant_gain(plant_over_model):
+    # current-measurement ESO: stable up to a plant B0 ~66x the model's (the predictive,
+    # one-sample-delayed form loses stability near 7x, llrf_controller/adrc.py)
+    ctrl = llrf_controller.make_controller(LlrfParams(algorithm='adrc'), TS_S, B0)
+    fields, _ = simulate(ctrl, 1000, b0_plant=B0 * plant_over_model)
+    assert np.abs(fields[500:] - SETPOINT_V).max() / SETPOINT_V < 1e-4
+
+
+def _closed_loop_radius(ctrl, plant_over_model, form):
+    """Spectral radius of cavity + ESO + law, built here from the controller's A_d, B_d."""
+    a = math.exp(-W_HALF * TS_S)
+    b = plant_over_model * B0 * (1 - a) / W_HALF
+    kp = np.array(ctrl.kp_rad_s).reshape(2, 2)
+    k = np.hstack([kp, np.eye(2)]) / ctrl.b0_per_s           # u = -k x_hat (r = 0)
+    ad, by, bu = ctrl.a_d, ctrl.b_d[:, :2], ctrl.b_d[:, 2:]
+    eye, z = np.eye(2), np.zeros
+    if form == 'current':       # z = [V_k, x_hat_{k-1}, u_{k-1}]
+        x = np.hstack([by, ad, bu])
+        u = -k @ x
+        m = np.vstack([np.hstack([a * eye, z((2, 6))]) + b * u, x, u])
+    else:                       # predictive: z = [V_k, x_hat_k]
+        m = np.block([[a * eye, -b * k], [by, ad - bu @ k]])
+    return np.abs(np.linalg.eigvals(m)).max()
+
+
+def test_adrc_observer_form_decision():
+    ctrl = llrf_controller.make_controller(LlrfParams(algorithm='adrc'), TS_S, B0)
+    # the implemented form is the 'current' one: its linear model reproduces the simulation
+    assert _closed_loop_radius(ctrl, 1.0, 'current') < 0.95
+    assert _closed_loop_radius(ctrl, 1.0, 'predictive') < 0.95
+    assert _closed_loop_radius(ctrl, 30.0, 'current') < 1.0
+    assert _closed_loop_radius(ctrl, 10.0, 'predictive') > 1.0     # unstable at 10x
+    assert _closed_loop_radius(ctrl, 70.0, 'current') > 1.0
+    fields, _ = simulate(ctrl, 400, b0_plant=70.0 * B0)
+    assert np.abs(fields[-1]) > 100 * SETPOINT_V                   # ... and so is the simulation
+
+
 def test_setpoint_ramp_in_the_loop():
     params = LlrfParams(algorithm='adrc', setpoint_ramp_s=2e-3)
     ctrl = llrf_controller.make_controller(params, TS_S, B0)

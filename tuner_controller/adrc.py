@@ -11,9 +11,9 @@ disturbance [Hz/s] (relative order one, the paper).  ESO state ``[det_hat, f_hat
     \\qquad l_1 = 2 w_o, \\; l_2 = w_o^2, \\; w_o = 2 \\pi f_o
 
 (paper, 50 Hz: ``l1 = 628``, ``l2 = 98696``).  The input matrix is the standard ESO one; the
-paper's equation multiplies ``l1`` and ``l2`` by ``B0`` as well, which would make the observer
-poles depend on ``B0`` and contradict its own ``l1, l2`` for 50 Hz poles
-(/work/shared/reference/paper_notes.md).
+paper's equation multiplies ``l1`` and ``l2`` by ``B0`` as well.  That leaves the poles alone
+but scales the measurement input: its observer would converge to ``B0 * detuning`` (DC gain of
+the ``y -> det_hat`` path ``B0`` instead of 1), so it is read as a typo.
 
 Control law: ``V = (kc (0 - det_hat) - f_hat) / b0``, ``kc`` in rad/s.
 

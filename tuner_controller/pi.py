@@ -62,11 +62,7 @@ class TunerPi:
         v_requested : float
             Total voltage before clipping [V].
         """
-        e = self._e
-        pi = self.pi
-        if v_applied != v_requested and pi.kits * e * (v_requested - v_applied) > 0.0:
-            return
-        pi.x += pi.kits * e
+        self.pi.integrate_unless_limited(self._e, v_applied, v_requested)
 
     def frequency_response(self, f_hz: float) -> tuple[complex, complex]:
         """Linear response ``(c_y, c_u)`` at ``f_hz``: ``V_fb = c_y * detuning + c_u * V_applied``.
