@@ -54,5 +54,5 @@ class Setpoint:
             return (self._ri, self._rq)
         if t_s <= 0.0:
             return (0.0, 0.0)
-        frac = t_s / self.ramp_s
+        frac = float(t_s) / self.ramp_s
         return (self._ri * frac, self._rq * frac)
