@@ -72,8 +72,8 @@
       off_s: 0.0
       phase_deg: 180.0
     run:
-      seed: 1
-      duration_s: 0.5
-      settle_s: 0.05
+      seed: 1                     # microphonics seed
+      duration_s: 1.0             # default duration of `vcav run` [s]
+      settle_s: 0.3               # metrics window starts here [s] (after the 0.1 s ramp)
       divergence_field_factor: 3.0
       divergence_detuning_hz: 1.0e5

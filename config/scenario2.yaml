@@ -7,6 +7,9 @@
       description: "ADRC / PI"
 llrf_node:
   ros__parameters:
+    # CW start-up: a 0.1 s raised-cosine ramp to 9 MV (a step would ring the mechanical modes
+    # with up to 600 Hz through the Lorentz force; docs/model.md "Start-up")
+    setpoint_ramp_s: 0.1
     algorithm: adrc
 tuner_node:
   ros__parameters:

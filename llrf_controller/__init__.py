@@ -50,7 +50,8 @@ def make_controller(params: LlrfParams, ts_s: float, b0_per_s: float) -> RfContr
     """
     if not ts_s > 0.0:
         raise ValueError(f'ts_s must be > 0, got {ts_s}')
-    setpoint = Setpoint(params.setpoint_v, params.setpoint_phase_deg, params.setpoint_ramp_s)
+    setpoint = Setpoint(params.setpoint_v, params.setpoint_phase_deg, params.setpoint_ramp_s,
+                        params.setpoint_ramp_shape)
     if params.algorithm == 'pi':
         return IqPiController(params.kp, params.ki, ts_s, setpoint, params.drive_limit)
     if params.algorithm == 'adrc':

@@ -1,11 +1,14 @@
-"""RF field set point: amplitude, phase and an optional linear ramp from 0.
+"""RF field set point: amplitude, phase and an optional ramp from 0 (linear or raised cosine).
 
 The set point is the complex envelope ``r(t) = a(t) * exp(j phi)`` [V], returned as the pair
 ``(r_i, r_q)``, with
 
 .. math::  a(t) = A \\cdot \\min(1, t / T_{ramp}) \\quad (t \\ge 0), \\qquad a(t) = 0 \\quad (t < 0)
 
-and ``a(t) = A`` for every ``t >= 0`` when ``T_ramp = 0`` (a step at ``t = 0``).  Shared by the
+and ``a(t) = A`` for every ``t >= 0`` when ``T_ramp = 0`` (a step at ``t = 0``).  With
+``shape='cosine'`` the ramp is ``a(t) = A (1 - cos(pi t / T_ramp)) / 2``: its slope is zero at
+both ends, so it excites the mechanical modes (through the Lorentz force) far less than a
+linear ramp or a step (residual ringing ~ pi^2 / (w T_ramp)^2 of a mode's static response).  Shared by the
 PI and the ADRC field controllers.
 """
 from __future__ import annotations
@@ -34,11 +37,16 @@ class Setpoint:
     (4500000.0, 0.0)
     """
 
-    __slots__ = ('amplitude_v', 'phase_deg', 'ramp_s', '_ri', '_rq')
+    __slots__ = ('amplitude_v', 'phase_deg', 'ramp_s', 'shape', '_ri', '_rq', '_cos')
 
-    def __init__(self, amplitude_v: float, phase_deg: float = 0.0, ramp_s: float = 0.0) -> None:
+    def __init__(self, amplitude_v: float, phase_deg: float = 0.0, ramp_s: float = 0.0,
+                 shape: str = 'linear') -> None:
         if ramp_s < 0.0:
             raise ValueError(f'ramp_s must be >= 0, got {ramp_s}')
+        if shape not in ('linear', 'cosine'):
+            raise ValueError(f"shape must be 'linear' or 'cosine', got {shape!r}")
+        self.shape = shape
+        self._cos = shape == 'cosine'
         self.amplitude_v = float(amplitude_v)
         self.phase_deg = float(phase_deg)
         self.ramp_s = float(ramp_s)
@@ -55,4 +63,6 @@ class Setpoint:
         if t_s <= 0.0:
             return (0.0, 0.0)
         frac = float(t_s) / self.ramp_s
+        if self._cos:
+            frac = 0.5 * (1.0 - math.cos(math.pi * frac))
         return (self._ri * frac, self._rq * frac)

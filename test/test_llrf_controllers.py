@@ -208,7 +208,8 @@ def test_adrc_observer_form_decision():
 
 
 def test_setpoint_ramp_in_the_loop():
-    params = LlrfParams(algorithm='adrc', setpoint_ramp_s=2e-3)
+    params = LlrfParams(algorithm='adrc', setpoint_ramp_s=2e-3,
+                        setpoint_ramp_shape='linear')
     ctrl = llrf_controller.make_controller(params, TS_S, B0)
     fields, _ = simulate(ctrl, 600)
     # on the ramp at 1 ms, lagging by the closed-loop time constant 1/Kp (type-1 loop)
@@ -220,3 +221,15 @@ def test_setpoint_ramp_in_the_loop():
 def test_unknown_algorithm():
     with pytest.raises(ValueError):
         llrf_controller.make_controller(LlrfParams(algorithm='pid'), TS_S, B0)
+
+
+def test_setpoint_cosine_ramp_is_smooth():
+    r = Setpoint(9e6, 0.0, 1e-3, 'cosine')
+    assert r(0.5e-3)[0] == pytest.approx(4.5e6)
+    assert r(0.25e-3)[0] == pytest.approx(9e6 * (1 - math.cos(math.pi / 4)) / 2)
+    # zero slope at both ends (finite differences)
+    h = 1e-7
+    assert abs(r(h)[0] - r(0.0)[0]) / h < 1e-3 * 9e6 / 1e-3
+    assert abs(r(1e-3)[0] - r(1e-3 - h)[0]) / h < 1e-3 * 9e6 / 1e-3
+    with pytest.raises(ValueError):
+        Setpoint(9e6, 0.0, 1e-3, 'square')

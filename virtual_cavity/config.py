@@ -46,6 +46,7 @@ _ROS_KEYS = {'use_sim_time', 'start_type_description_service', 'qos_overrides'}
 CHOICES = {
     ('ElectricalParams', 'r_over_q_convention'): ('linac', 'circuit'),
     ('LlrfParams', 'algorithm'): ('pi', 'adrc'),
+    ('LlrfParams', 'setpoint_ramp_shape'): ('cosine', 'linear'),
     ('TunerParams', 'algorithm'): ('pi', 'adrc', 'none'),
     ('TunerParams', 'feedforward'): ('aff', 'none'),
     ('TunerParams', 'b0_source'): ('plant', 'paper', 'value'),

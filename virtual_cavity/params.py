@@ -134,8 +134,10 @@ class LlrfParams:
     algorithm: str = 'pi'
     setpoint_v: float = 9.0e6
     setpoint_phase_deg: float = 0.0
-    #: linear set-point ramp from 0 to setpoint_v, s (0 = step)
+    #: set-point ramp from 0 to setpoint_v, s (0 = step)
     setpoint_ramp_s: float = 0.0
+    #: 'cosine' (raised cosine, smooth at both ends) or 'linear'
+    setpoint_ramp_shape: str = 'cosine'
     #: PI of the paper's Eq. 1, one per I and Q
     kp: float = 2e-6
     ki: float = 5e-3
@@ -171,7 +173,7 @@ class TunerParams:
     b0_value_hz_per_s_v: float = 0.0
     #: adaptive feedforward (filtered-x LMS)
     aff_line_hz: float = 80.0
-    aff_gain: float = 0.02
+    aff_gain: float = 0.1
     #: phase of the piezo-to-detuning path at the line, deg; 'auto' is not a float, so:
     #: aff_path_auto = True derives it from the plant model and the feedback law
     aff_path_auto: bool = True
@@ -186,9 +188,9 @@ class TunerParams:
 class RunParams:
     seed: int = 1
     #: default duration of `vcav run`, s
-    duration_s: float = 0.5
+    duration_s: float = 1.0
     #: settling window excluded from the steady-state metrics, s
-    settle_s: float = 0.05
+    settle_s: float = 0.3
     #: divergence bound: |V| above this many times the set point, or |detuning| above
     #: divergence_detuning_hz, stops the run as unstable
     divergence_field_factor: float = 3.0

@@ -1,0 +1,86 @@
+"""In-process engine and the vcav command line."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from virtual_cavity import metrics as mx
+from virtual_cavity.cli import main
+from virtual_cavity.config import load_scenario
+from virtual_cavity.engine import open_loop_variant, run_inprocess
+
+
+@pytest.mark.parametrize('scenario', [1, 2])
+def test_pi_and_adrc_track_the_9mv_set_point(scenario):
+    sc = load_scenario(scenario)  # with microphonics and Lorentz force, 0.1 s ramp
+    res = run_inprocess(sc, 0.15)
+    assert res.status == 'completed'
+    amp, ph = mx.field_errors(res.series, 9e6, 0.0)
+    late = res.series.t_s >= 0.11
+    assert np.max(np.abs(amp[late])) < 1e-4
+    assert np.max(np.abs(ph[late])) < 0.5   # deg; a few Hz of microphonics remain
+    # the set point is followed during the ramp too (within 1 % of the final value)
+    r = 9e6 * 0.5 * (1 - np.cos(np.pi * np.clip(res.series.t_s / 0.1, 0, 1)))
+    assert np.max(np.abs(np.abs(res.series.probe) - r)) < 0.01 * 9e6
+
+
+def test_same_seed_identical_series_different_seed_differs():
+    a = run_inprocess(load_scenario(5), 0.01).series
+    b = run_inprocess(load_scenario(5), 0.01).series
+    c = run_inprocess(load_scenario(5, {'run.seed': 2}), 0.01).series
+    assert a.equal(b)
+    assert not a.equal(c)
+
+
+def test_unstable_loop_is_detected_and_stops_early():
+    sc = load_scenario(1, {'llrf_node.kp': 1e-3})   # Kp B0 Ts = 50: the discrete loop diverges
+    res = run_inprocess(sc, 0.05)
+    assert res.status == 'unstable'
+    assert res.stopped_at_s is not None and res.stopped_at_s < 0.01
+    assert len(res.series) < 0.05 / sc.plant.ts_s
+
+
+def test_open_loop_variant_keeps_the_seed_and_opens_the_tuner():
+    sc = load_scenario(5)
+    ol = open_loop_variant(sc)
+    assert ol.tuner.algorithm == 'none' and ol.tuner.feedforward == 'none'
+    assert ol.run.seed == sc.run.seed and ol.plant == sc.plant
+    res = run_inprocess(ol, 0.005)
+    assert np.all(res.series.piezo_v == 0.0)
+
+
+def test_cli_run_writes_outputs(tmp_path, capsys):
+    out = tmp_path / 'run'
+    rc = main(['run', '1', '--duration', '0.02', '--out', str(out), '--quiet'])
+    assert rc == 0
+    doc = json.loads((out / 'metrics.json').read_text())
+    assert doc['status'] == 'completed' and doc['scenario'] == '1'
+    assert doc['metrics']['n_samples'] == 2000
+    assert 'suppression_factor' in doc['metrics']
+    for f in ('series.npz', 'params.yaml', 'filling.png', 'detuning_time.png',
+              'detuning_spectrum.png'):
+        assert (out / f).is_file(), f
+    assert 'scenario 1' in capsys.readouterr().out
+
+
+def test_cli_bad_input_exit_2_names_key(tmp_path, capsys):
+    rc = main(['run', '1', '--duration', '0.01', '--out', str(tmp_path), '--set',
+               'electrical.ql=-5'])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert 'electrical.ql' in err and 'must be > 0' in err
+
+
+def test_cli_unstable_exit_3(tmp_path):
+    rc = main(['run', '1', '--duration', '0.02', '--out', str(tmp_path), '--quiet',
+               '--no-figures', '--no-open-loop', '--set', 'llrf_node.kp=1e-3'])
+    assert rc == 3
+    assert json.loads((tmp_path / 'metrics.json').read_text())['status'] == 'unstable'
+
+
+def test_vcav_help_is_installed():
+    r = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', '--help'],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and 'scenario' in r.stdout and 'exit status' in r.stdout
