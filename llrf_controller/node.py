@@ -14,7 +14,7 @@ NODE_NAME = 'llrf_node'
 
 
 def build(sc):
-    """compute(k, probe_msg) -> (drive_i, drive_q, 0.0), exactly as the in-process engine."""
+    """compute(k, probe_i, probe_q, _) -> (drive_i, drive_q, 0.0), as the in-process engine."""
     import llrf_controller
     from virtual_cavity.plant import b0_per_s
 
@@ -23,9 +23,8 @@ def build(sc):
     ts_s = p.ts_s
     step = ctrl.step
 
-    def compute(k, msg):
-        v = msg.vector
-        di, dq = step(k * ts_s, v.x, v.y)
+    def compute(k, x, y, z):
+        di, dq = step(k * ts_s, x, y)
         return float(di), float(dq), 0.0
 
     return compute

@@ -15,7 +15,7 @@ NODE_NAME = 'tuner_node'
 
 
 def build(sc):
-    """compute(k, detuning_msg) -> (piezo_v, 0.0, 0.0), exactly as the in-process engine."""
+    """compute(k, detuning_hz, _, _) -> (piezo_v, 0.0, 0.0), as the in-process engine."""
     import tuner_controller
     from virtual_cavity.plant import tuner_plant_info
 
@@ -25,8 +25,8 @@ def build(sc):
     ts_s = p.ts_s
     step = ctrl.step
 
-    def compute(k, msg):
-        return float(step(k * ts_s, msg.vector.x)), 0.0, 0.0
+    def compute(k, x, y, z):
+        return float(step(k * ts_s, x)), 0.0, 0.0
 
     return compute
 

@@ -27,7 +27,8 @@ real_time_factor         0.0         0 = as fast as possible; r > 0 paces t_sim 
 check_every              100         divergence check period [steps], as the in-process engine
 out_dir                  ''          where to write series.npz and cavity_run.json at the end
 baseline_round_trips     0           N > 0: measure N bare ping/pong round trips with the llrf
-                                     node (N/2 before, N/2 after the run) for the benchmark
+                                     node ('pair') and N with every controller at once
+                                     ('pattern'), half before, half after the run (benchmark)
 linger_s                 0.3         keep the node up after 'finished' so it reaches everyone
 =======================  ==========  =========================================================
 
@@ -44,6 +45,8 @@ import sys
 import time
 from pathlib import Path
 from typing import Dict, List, Optional
+
+from .common_node import Waiter
 
 NODE_NAME = 'cavity_node'
 
@@ -63,51 +66,6 @@ OWN_PARAMETERS = {
 
 SERIES_FILE = 'series.npz'
 RUN_FILE = 'cavity_run.json'
-
-
-class _ReplyWaiter:
-    """Wait for messages on a few subscriptions with one reusable rcl wait set.
-
-    The pattern of ``rclpy.wait_for_message``: a wait set holding the subscriptions (and the
-    SIGINT guard condition), then ``take_message`` on each.  It avoids the executor's per-call
-    rebuilding of its wait set, which is most of the cost of a round trip in rclpy.
-    """
-
-    def __init__(self, node, subs):
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-        from rclpy.signals import SignalHandlerGuardCondition
-
-        self.node = node
-        self.subs = list(subs)
-        self.context = node.context
-        self.sigint = SignalHandlerGuardCondition(context=self.context)
-        self.ws = _rclpy.WaitSet(len(self.subs), 1, 0, 0, 0, 0, self.context.handle)
-        self.handles = [s.handle for s in self.subs]
-        self.types = [s.msg_type for s in self.subs]
-        for h in self.handles:
-            h.__enter__()
-
-    def close(self):
-        for h in self.handles:
-            h.__exit__(None, None, None)
-        self.sigint.destroy()
-
-    def take(self, i: int):
-        """Next message of subscription i, or None."""
-        r = self.handles[i].take_message(self.types[i], False)
-        return None if r is None else r[0]
-
-    def wait(self, timeout_s: float) -> None:
-        ws = self.ws
-        ws.clear_entities()
-        for h in self.handles:
-            ws.add_subscription(h)
-        ws.add_guard_condition(self.sigint.handle)
-        ws.wait(max(0, int(timeout_s * 1e9)))
-        if not self.context.ok():
-            raise KeyboardInterrupt
-        if self.sigint.handle.pointer in ws.get_ready_entities('guard_condition'):
-            raise KeyboardInterrupt
 
 
 class CavityNode:
@@ -167,11 +125,13 @@ class CavityNode:
         # reply subscriptions: callbacks unused, the lockstep loop takes the messages itself
         self.reply_topics = {r: T.ROLES[r][1] for r in ('llrf', 'tuner')}
         self.reply_subs = [n.create_subscription(Vector3Stamped, self.reply_topics[r],
-                                                 lambda m: None, q) for r in ('llrf', 'tuner')]
-        self.ping_pub = n.create_publisher(Vector3Stamped, T.PING, q)
-        self.pong_sub = n.create_subscription(Vector3Stamped, T.PONG, lambda m: None, q)
-        self.ping_msg = Vector3Stamped()
-        self.ping_msg.header.frame_id = 'llrf'
+                                                 lambda m: None, q, raw=True)
+                           for r in ('llrf', 'tuner')]
+        self.ping_pubs = {r: n.create_publisher(Vector3Stamped, T.PING_PONG[r][0], q)
+                          for r in ('llrf', 'tuner')}
+        self.pong_subs = [n.create_subscription(Vector3Stamped, T.PING_PONG[r][1],
+                                                lambda m: None, q, raw=True)
+                          for r in ('llrf', 'tuner')]
 
     # ------------------------------------------------------------------------------------
 
@@ -181,7 +141,7 @@ class CavityNode:
     def _who(self, role: str) -> str:
         return f'{self.T.ROLES[role][2]} ({role} controller, answers on {self.T.ROLES[role][1]})'
 
-    def wait_for_discovery(self, waiter: _ReplyWaiter) -> float:
+    def wait_for_discovery(self, waiter: Waiter) -> float:
         """Wait until every awaited controller's endpoints are matched; returns the wait [s]."""
         T = self.T
         t0 = time.monotonic()
@@ -197,10 +157,12 @@ class CavityNode:
                 if sub.get_publisher_count() < 1:
                     missing.append(f'no publisher on {out_topic} ({node_name})')
             if need_ping:
-                if self.ping_pub.get_subscription_count() < 1:
-                    missing.append(f'no subscriber on {T.PING} (llrf_node)')
-                if self.pong_sub.get_publisher_count() < 1:
-                    missing.append(f'no publisher on {T.PONG} (llrf_node)')
+                for i, role in enumerate(self.roles_baseline()):
+                    ping, pong = T.PING_PONG[role]
+                    if self.ping_pubs[role].get_subscription_count() < 1:
+                        missing.append(f'no subscriber on {ping} ({T.ROLES[role][2]})')
+                    if self.pong_subs[0 if role == 'llrf' else 1].get_publisher_count() < 1:
+                        missing.append(f'no publisher on {pong} ({T.ROLES[role][2]})')
             if not missing:
                 return time.monotonic() - t0
             if time.monotonic() > deadline:
@@ -211,51 +173,75 @@ class CavityNode:
             waiter.wait(0.02)
             self._drain(waiter)
 
-    def _drain(self, waiter: _ReplyWaiter) -> None:
+    def _drain(self, waiter: Waiter) -> None:
         for i in range(len(waiter.subs)):
             while waiter.take(i) is not None:
                 pass
 
-    def baseline(self, waiter: _ReplyWaiter, n: int) -> Dict[str, float]:
-        """n bare ping/pong round trips with the llrf node (same message type, same waiting)."""
-        from .common_node import set_stamp
+    def roles_baseline(self):
+        return [r for r in ('llrf', 'tuner') if r in self.roles]
+
+    def baseline(self, waiter: Waiter, n: int, roles) -> Dict[str, float]:
+        """n bare ping/pong round trips with the nodes of ``roles``, all at once per round trip.
+
+        Same processes, message type, QoS and waiting as the lockstep, no computation: with
+        roles ('llrf',) it is the bare round trip between two processes; with every configured
+        role it is the lockstep's message pattern without the plant, the controllers and the
+        analysis topics.
+        """
+        from .msgdefs import decode_vector3_stamped, encode_vector3_stamped
 
         if n <= 0:
             return {'round_trips': 0, 'seconds': 0.0}
-        msg, pub = self.ping_msg, self.ping_pub
-        ip = len(waiter.subs) - 1  # the pong subscription is last
+        T = self.T
+        pubs = [self.ping_pubs[r] for r in roles]
+        want = {2 + (0 if r == 'llrf' else 1) for r in roles}
         timeout = self.own['reply_timeout_s']
         resend = self.own['resend_s'] or timeout
+        take, wait = waiter.take, waiter.wait
         t0 = time.perf_counter()
         for i in range(1, n + 1):
-            set_stamp(msg.header.stamp, i)
-            pub.publish(msg)
-            t_resend = time.monotonic() + resend
-            deadline = time.monotonic() + timeout
-            while True:
-                m = waiter.take(ip)
-                if m is not None:
-                    if m.header.stamp.nanosec == msg.header.stamp.nanosec and \
-                            m.header.stamp.sec == msg.header.stamp.sec:
-                        break
-                    continue
+            data = encode_vector3_stamped(0, i, 'ping', 0.0, 0.0, 0.0)
+            for pub in pubs:
+                pub.publish(data)
+            now = time.monotonic()
+            t_resend, deadline = now + resend, now + timeout
+            pending = set(want)
+            while pending:
+                for j in wait(min(t_resend, deadline) - now):
+                    m = take(j)
+                    if m is not None and j in pending and decode_vector3_stamped(m)[1] == i:
+                        pending.discard(j)
+                if not pending:
+                    break
                 now = time.monotonic()
                 if now > deadline:
-                    raise self.NodeError(f'baseline: no pong from llrf_node on {self.T.PONG} '
-                                         f'within {timeout:g} s')
+                    who = ', '.join(T.PING_PONG['llrf' if j == 2 else 'tuner'][1]
+                                    for j in sorted(pending))
+                    raise self.NodeError(f'baseline: no pong on {who} within {timeout:g} s')
                 if now > t_resend:
-                    pub.publish(msg)
+                    for pub in pubs:
+                        pub.publish(data)
                     t_resend = now + resend
-                waiter.wait(min(t_resend, deadline) - now)
         return {'round_trips': n, 'seconds': time.perf_counter() - t0}
+
+    def baselines(self, waiter: Waiter, n: int) -> Dict[str, Dict[str, float]]:
+        """Both baselines, n round trips each: 'pair' (llrf only) and 'pattern' (all roles)."""
+        out = {}
+        if n > 0:
+            out['pair'] = self.baseline(waiter, n, ('llrf',))
+            if len(self.roles_baseline()) > 1:
+                out['pattern'] = self.baseline(waiter, n, tuple(self.roles_baseline()))
+        return out
 
     # ------------------------------------------------------------------------------------
 
     def run(self) -> int:
         import numpy as np  # noqa: F401
 
-        from .common_node import set_stamp
         from .engine import DivergenceCheck
+        from .msgdefs import decode_vector3_stamped as dec
+        from .msgdefs import encode_vector3_stamped as enc
         from .lockstep import ACCEPTED, Pacer, n_steps
         from .plant import Plant
         from .series import Series
@@ -272,9 +258,10 @@ class CavityNode:
         t_a, pr, fw, rf, dr = d['t_s'], d['probe'], d['forward'], d['reflected'], d['drive']
         det_a, lor_a, mic_a, pz_a, pv_a = (d['detuning_hz'], d['lorentz_hz'],
                                            d['microphonics_hz'], d['piezo_hz'], d['piezo_v'])
-        subs = self.reply_subs + [self.pong_sub]
-        waiter = _ReplyWaiter(self.node, subs)
+        subs = self.reply_subs + self.pong_subs
+        waiter = Waiter(self.node, subs)
         tracker = self.tracker
+        offer = tracker.offer
         pacer = Pacer(own['real_time_factor'], ts)
         clock_every = own['clock_every']
         timeout = own['reply_timeout_s']
@@ -283,12 +270,12 @@ class CavityNode:
         has_llrf, has_tuner = 'llrf' in roles, 'tuner' in roles
         div = self.schedule.rate_divider
         p_probe, p_det, p_fwd, p_ref, p_parts = (self.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS)
-        m_probe, m_det, m_fwd, m_ref, m_parts = (self.msgs[t] for t in T.CAVITY_SAMPLE_TOPICS)
-        msgs = (m_probe, m_det, m_fwd, m_ref, m_parts)
-        stamps = [m.header.stamp for m in msgs]
+        f_probe, f_det, f_fwd, f_ref, f_parts = (T.FRAME_IDS[t] for t in T.CAVITY_SAMPLE_TOPICS)
         clock_pub, clock_msg = self.clock_pub, self.clock_msg
         take, wait = waiter.take, waiter.wait
         monotonic = time.monotonic
+        roles_of = ('llrf', 'tuner')
+        never = float('inf')
 
         summary: Dict[str, object] = {'steps_planned': n, 'controllers': list(roles),
                                       'tuner_rate_divider': div}
@@ -302,7 +289,7 @@ class CavityNode:
             log.info(f'discovery done in {summary["discovery_s"]:.2f} s; controllers: '
                      f'{", ".join(roles) or "none (open loop)"}; {n} steps of {ts:g} s')
             nb = own['baseline_round_trips']
-            b1 = self.baseline(waiter, nb // 2)
+            b1 = self.baselines(waiter, nb // 2)
             self.status(T.STATUS_RUNNING)
             piezo_v = 0.0
             drive = 0j
@@ -311,57 +298,52 @@ class CavityNode:
                 if pacer.enabled:
                     pacer.wait(k)
                 s = plant.sample()
-                t_ns = k * ts_ns
-                sec, nsec = divmod(t_ns, 1_000_000_000)
-                for st in stamps:
-                    st.sec = sec
-                    st.nanosec = nsec
+                sec, nsec = divmod(k * ts_ns, 1_000_000_000)
                 v = s.probe
-                vec = m_probe.vector
-                vec.x = v.real
-                vec.y = v.imag
-                m_det.vector.x = s.detuning_hz
+                det = s.detuning_hz
                 tracker.begin(k)
-                p_probe.publish(m_probe)
-                p_det.publish(m_det)
+                # the controllers' inputs first: they compute while the rest is published
+                probe_b = enc(sec, nsec, f_probe, v.real, v.imag, 0.0)
+                p_probe.publish(probe_b)
+                det_b = enc(sec, nsec, f_det, det, 0.0, 0.0)
+                p_det.publish(det_b)
                 f = s.forward
-                vec = m_fwd.vector
-                vec.x = f.real
-                vec.y = f.imag
                 r = s.reflected
-                vec = m_ref.vector
-                vec.x = r.real
-                vec.y = r.imag
-                vec = m_parts.vector
-                vec.x = s.lorentz_hz
-                vec.y = s.microphonics_hz
-                vec.z = s.piezo_hz
-                p_fwd.publish(m_fwd)
-                p_ref.publish(m_ref)
-                p_parts.publish(m_parts)
+                p_fwd.publish(enc(sec, nsec, f_fwd, f.real, f.imag, 0.0))
+                p_ref.publish(enc(sec, nsec, f_ref, r.real, r.imag, 0.0))
+                p_parts.publish(enc(sec, nsec, f_parts, s.lorentz_hz, s.microphonics_hz,
+                                    s.piezo_hz))
                 if clock_every and k % clock_every == 0:
                     clock_msg.clock.sec = sec
                     clock_msg.clock.nanosec = nsec
                     clock_pub.publish(clock_msg)
+                t_a[k] = s.t_s
+                pr[k] = v
+                fw[k] = f
+                rf[k] = r
+                det_a[k] = det
+                lor_a[k] = s.lorentz_hz
+                mic_a[k] = s.microphonics_hz
+                pz_a[k] = s.piezo_hz
                 # --- wait for the answers of step k
                 if not tracker.complete:
-                    t_wait = monotonic()
-                    deadline = t_wait + timeout
-                    t_resend = t_wait + (resend if resend > 0 else timeout + 1.0)
-                    if k == 0 and resend > 0:
-                        t_resend = t_wait + min(resend, 0.05)
+                    now = monotonic()
+                    deadline = now + timeout
+                    if resend > 0:
+                        t_resend = now + (min(resend, 0.05) if k == 0 else resend)
+                    else:
+                        t_resend = never
                     while True:
-                        for i in (0, 1):
-                            m = take(i)
-                            while m is not None:
-                                role = 'llrf' if i == 0 else 'tuner'
-                                st = m.header.stamp
-                                kind = tracker.offer(role, st.sec * 1_000_000_000 + st.nanosec,
-                                                     m.vector.x if i else
-                                                     complex(m.vector.x, m.vector.y))
-                                if kind != ACCEPTED:
-                                    self._log_rejected(role, kind, st, k)
-                                m = take(i)
+                        for i in wait(min(deadline, t_resend) - now):
+                            data = take(i)
+                            if data is None or i > 1:
+                                continue
+                            a_sec, a_nsec, _, x, y, _z = dec(data)
+                            role = roles_of[i]
+                            kind = offer(role, a_sec * 1_000_000_000 + a_nsec,
+                                         x if i else complex(x, y))
+                            if kind != ACCEPTED:
+                                self._log_rejected(role, kind, a_sec, a_nsec, k)
                         if tracker.complete:
                             break
                         now = monotonic()
@@ -373,46 +355,37 @@ class CavityNode:
                                 + ' and '.join(self._who(r) for r in missing))
                         if now >= t_resend:
                             if 'llrf' in tracker.pending:
-                                p_probe.publish(m_probe)
+                                p_probe.publish(probe_b)
                             if 'tuner' in tracker.pending:
-                                p_det.publish(m_det)
-                            t_resend = now + (resend if resend > 0 else timeout + 1.0)
-                        wait(min(deadline, t_resend) - now)
+                                p_det.publish(det_b)
+                            t_resend = now + resend
                 vals = tracker.values
                 if has_llrf:
                     drive = vals['llrf']
                 if has_tuner and k % div == 0:
                     piezo_v = vals['tuner']
-                t_a[k] = s.t_s
-                pr[k] = v
-                fw[k] = f
-                rf[k] = r
                 dr[k] = drive
-                det_a[k] = s.detuning_hz
-                lor_a[k] = s.lorentz_hz
-                mic_a[k] = s.microphonics_hz
-                pz_a[k] = s.piezo_hz
                 pv_a[k] = piezo_v
                 k_done = k + 1
                 if k % check_every == 0:
-                    why = check(v, s.detuning_hz, drive)
+                    why = check(v, det, drive)
                     if why:
                         status, reason, stopped = 'unstable', why, s.t_s
                         log.warning(f'run stopped as unstable at t={s.t_s:.6g} s: {why}')
                         break
                 plant.step(drive, piezo_v)
             wall = time.perf_counter() - wall0
-            b2 = self.baseline(waiter, nb - nb // 2)
+            b2 = self.baselines(waiter, nb - nb // 2)
         except self.NodeError as e:
             status, reason = 'failed', str(e)
             wall = time.perf_counter() - wall0
-            b1 = b2 = {'round_trips': 0, 'seconds': 0.0}
+            b1 = b2 = {}
             log.error(reason)
             exit_code = 2
         except KeyboardInterrupt:
             status, reason = 'failed', 'interrupted (SIGINT/SIGTERM)'
             wall = time.perf_counter() - wall0
-            b1 = b2 = {'round_trips': 0, 'seconds': 0.0}
+            b1 = b2 = {}
             exit_code = 130
         summary.update({
             'status': status, 'reason': reason, 'stopped_at_s': stopped,
@@ -423,14 +396,14 @@ class CavityNode:
             'pacing_overruns': pacer.overruns, 'real_time_factor': own['real_time_factor'],
             'scenario': sc.name, 'seed': sc.run.seed, 'ts_s': ts,
         })
-        rt = b1['round_trips'] + b2['round_trips']
-        if rt:
-            secs = b1['seconds'] + b2['seconds']
-            summary['baseline'] = {'round_trips': rt, 'seconds': secs,
-                                   'round_trips_per_s': rt / secs,
-                                   'before_per_s': b1['round_trips'] / b1['seconds'],
-                                   'after_per_s': (b2['round_trips'] / b2['seconds']
-                                                   if b2['seconds'] else None)}
+        for kind in ('pair', 'pattern'):
+            blocks = [b[kind] for b in (b1, b2) if kind in b]
+            rt = sum(b['round_trips'] for b in blocks)
+            if rt:
+                secs = sum(b['seconds'] for b in blocks)
+                summary.setdefault('baseline', {})[kind] = {
+                    'round_trips': rt, 'seconds': secs, 'round_trips_per_s': rt / secs,
+                    'blocks_per_s': [b['round_trips'] / b['seconds'] for b in blocks]}
         rejected = tracker.rejected_total()
         if exit_code != 130:
             try:
@@ -442,8 +415,8 @@ class CavityNode:
         log.info(f'{status}: {k_done}/{n} steps in {wall:.3f} s '
                  f'({summary["steps_per_s"]:.0f} steps/s); {rejected} answers rejected'
                  + (f'; {pacer.overruns} pacing overruns' if pacer.enabled else '')
-                 + (f'; baseline {summary["baseline"]["round_trips_per_s"]:.0f} round trips/s'
-                    if 'baseline' in summary else ''))
+                 + ''.join(f'; baseline {kind} {b["round_trips_per_s"]:.0f} round trips/s'
+                           for kind, b in summary.get('baseline', {}).items()))
         if exit_code != 130 and own['linger_s'] > 0:
             t_end = time.monotonic() + own['linger_s']
             try:
@@ -457,11 +430,11 @@ class CavityNode:
             print(f'error: {reason}', file=sys.stderr, flush=True)
         return exit_code
 
-    def _log_rejected(self, role, kind, stamp, k):
+    def _log_rejected(self, role, kind, sec, nanosec, k):
         total = self.tracker.rejected_total()
         if total <= 10 or total % 1000 == 0:
             self.log.warning(f'answer of {role} rejected ({kind}): stamp '
-                             f'{stamp.sec}.{stamp.nanosec:09d} at step k={k} '
+                             f'{sec}.{nanosec:09d} at step k={k} '
                              f'(t_k = {k * self.ts_ns} ns); total rejected {total}')
 
     def _write(self, out_dir: str, ser, summary) -> None:

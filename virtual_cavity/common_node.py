@@ -20,6 +20,7 @@ from rclpy.node import Node
 
 from . import topics as T
 from .lockstep import AnswerCache, join_ns, step_of_stamp, ts_ns_of
+from .msgdefs import decode_vector3_stamped, encode_vector3_stamped
 
 #: exit code of a node that stops on an error (bad parameters, timeout, lost peer)
 EXIT_ERROR = 2
@@ -95,6 +96,64 @@ def steady_clock() -> Clock:
     return Clock(clock_type=ClockType.STEADY_TIME)
 
 
+class Waiter:
+    """Wait for messages on a few subscriptions with one reusable rcl wait set.
+
+    The pattern of ``rclpy.wait_for_message``: a wait set holding the subscriptions (and the
+    SIGINT/SIGTERM guard condition), then ``take_message`` on the ready ones.  It avoids the
+    executor's rebuilding of its wait set over every entity of the node at every wake-up,
+    which is most of the CPU cost of a round trip in rclpy.  Messages are taken as serialized
+    CDR bytes when the subscription was created with ``raw=True``.
+    """
+
+    def __init__(self, node: Node, subs):
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        from rclpy.signals import SignalHandlerGuardCondition
+
+        self.subs = list(subs)
+        self.context = node.context
+        self.sigint = SignalHandlerGuardCondition(context=self.context)
+        self.ws = _rclpy.WaitSet(len(self.subs), 1, 0, 0, 0, 0, self.context.handle)
+        self.handles = [s.handle for s in self.subs]
+        self.types = [s.msg_type for s in self.subs]
+        self.raw = [bool(s.raw) for s in self.subs]
+        self.index = {}
+        for i, h in enumerate(self.handles):
+            h.__enter__()
+            self.index[h.pointer] = i
+        self._closed = False
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            for h in self.handles:
+                h.__exit__(None, None, None)
+            self.sigint.destroy()
+
+    def take(self, i: int):
+        """Next message (or bytes) of subscription i, or None."""
+        r = self.handles[i].take_message(self.types[i], self.raw[i])
+        return None if r is None else r[0]
+
+    def wait(self, timeout_s: float):
+        """Block up to ``timeout_s``; return the indices of the ready subscriptions.
+
+        Raises KeyboardInterrupt on SIGINT/SIGTERM (rclpy's signal handler) or shutdown.
+        """
+        ws = self.ws
+        ws.clear_entities()
+        for h in self.handles:
+            ws.add_subscription(h)
+        ws.add_guard_condition(self.sigint.handle)
+        ws.wait(max(0, int(timeout_s * 1e9)))
+        if not self.context.ok():
+            raise KeyboardInterrupt
+        if ws.get_ready_entities('guard_condition'):
+            raise KeyboardInterrupt
+        index = self.index
+        return [index[p] for p in ws.get_ready_entities('subscription')]
+
+
 def run_main(factory: Callable[[Optional[list]], int], args=None) -> int:
     """Run a node's body with rclpy set up and torn down; map errors to exit codes."""
     argv = sys.argv if args is None else args
@@ -130,7 +189,7 @@ class ControllerNode:
     """Adapter of a controller algorithm to the lockstep contract.
 
     It answers each input sample of its role (the LLRF every probe sample, the tuner the
-    detuning samples with ``k % rate_divider == 0``) with ``compute(k, msg)``, stamped as the
+    detuning samples with ``k % rate_divider == 0``) with ``compute(k, x, y, z)``, stamped as the
     sample; a repeated sample gets the previous answer (the algorithm is not stepped twice).
     No timer drives the control: a steady-clock timer only watches for the end of the run.
     It exits when the cavity node reports the end of the run on ``/cavity/status``, or when
@@ -141,7 +200,7 @@ class ControllerNode:
     OWN = {'idle_timeout_s': 10.0, 'start_timeout_s': 0.0}
 
     def __init__(self, role: str, node_name: str,
-                 build: Callable[[Any], Callable[[int, Any], Tuple[float, float, float]]],
+                 build: Callable[[Any], Callable[[int, float, float, float], Tuple[float, float, float]]],
                  answers: Callable[[Any], Callable[[int], bool]] = lambda sc: (lambda k: True)):
         self.role = role
         in_topic, out_topic, _ = T.ROLES[role]
@@ -169,22 +228,35 @@ class ControllerNode:
 
         q = T.sample_qos()
         self.out_topic = out_topic
+        self.frame_id = T.FRAME_IDS[out_topic]
         self.pub = self.node.create_publisher(Vector3Stamped, out_topic, q)
-        self.pong = self.node.create_publisher(Vector3Stamped, T.PONG, q)
-        self.out = Vector3Stamped()
-        self.out.header.frame_id = T.FRAME_IDS[out_topic]
-        self.node.create_subscription(Vector3Stamped, in_topic, self._on_sample, q)
-        self.node.create_subscription(Vector3Stamped, T.PING, self._on_ping, q)
+        self.sample_sub = self.node.create_subscription(Vector3Stamped, in_topic,
+                                                        self._on_sample, q, raw=True)
+        self.hot = [self.sample_sub]
+        self.handlers = [self._on_sample]
+        # the round-trip baseline of the benchmark (see topics.py): echo the bytes back
+        ping, pong = T.PING_PONG[role]
+        self.pong = self.node.create_publisher(Vector3Stamped, pong, q)
+        self.hot.append(self.node.create_subscription(Vector3Stamped, ping, self._on_ping, q,
+                                                      raw=True))
+        self.handlers.append(self._on_ping)
         self.node.create_subscription(String, T.STATUS, self._on_status, T.status_qos())
-        self.node.create_timer(0.25, self._watch, clock=steady_clock())
         self.node.get_logger().info(
             f'{role} controller ready: {in_topic} -> {out_topic}, scenario {self.scenario.name!r}')
 
     # --- callbacks -----------------------------------------------------------------------
 
-    def _on_sample(self, msg) -> None:
+    def _on_sample(self, data: bytes) -> None:
+        """Answer one input sample (serialized CDR bytes of Vector3Stamped)."""
         self.t_last = time.monotonic()
-        ns = stamp_to_ns(msg.header.stamp)
+        try:
+            sec, nanosec, _, x, y, z = decode_vector3_stamped(data)
+        except ValueError as e:
+            self.bad_stamps += 1
+            if self.bad_stamps <= 5:
+                self.node.get_logger().warning(f'ignoring an undecodable sample: {e}')
+            return
+        ns = sec * 1_000_000_000 + nanosec
         k = step_of_stamp(ns, self.ts_ns)
         if k is None:
             self.bad_stamps += 1
@@ -194,19 +266,15 @@ class ControllerNode:
             return
         if not self.answers(k):
             return
-        reply, fresh = self.cache.answer(ns, lambda: self.compute(k, msg))
+        reply, fresh = self.cache.answer(ns, lambda: self.compute(k, x, y, z))
         if reply is None:
             return
-        out = self.out
-        out.header.stamp = msg.header.stamp
-        v = out.vector
-        v.x, v.y, v.z = reply
-        self.pub.publish(out)
+        self.pub.publish(encode_vector3_stamped(sec, nanosec, self.frame_id, *reply))
         self.answered += fresh
 
-    def _on_ping(self, msg) -> None:
-        if msg.header.frame_id == self.role:
-            self.pong.publish(msg)
+    def _on_ping(self, data: bytes) -> None:
+        self.t_last = time.monotonic()
+        self.pong.publish(data)
 
     def _on_status(self, msg) -> None:
         if msg.data.startswith(T.STATUS_FINISHED_PREFIX):
@@ -224,17 +292,40 @@ class ControllerNode:
 
     # --- main loop -----------------------------------------------------------------------
 
-    def spin(self) -> int:
+    def spin(self, housekeeping_s: float = 0.2) -> int:
+        """Answer samples until the end of the run.
+
+        The samples (and pings) are taken by a :class:`Waiter` on their subscriptions; every
+        ``housekeeping_s`` the executor serves the rest of the node (status, /clock, parameter
+        services) without blocking.  Both paths call the same callbacks.
+        """
         ex = SingleThreadedExecutor()
         ex.add_node(self.node)
+        waiter = Waiter(self.node, self.hot)
+        handlers = self.handlers
+        take, wait = waiter.take, waiter.wait
+        t_house = 0.0
         try:
             while not self.done:
-                ex.spin_once()
+                for i in wait(housekeeping_s):
+                    data = take(i)
+                    if data is not None:
+                        handlers[i](data)
+                now = time.monotonic()
+                if now >= t_house:
+                    t_house = now + housekeeping_s
+                    for _ in range(20):
+                        ex.spin_once(timeout_sec=0)
+                    self._watch()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            self.done = self.done or 'interrupted'
+            return 130
         finally:
             self.node.get_logger().info(
                 f'stopping: {self.done or "shutdown"}; answered {self.answered} samples, '
                 f'{self.cache.repeats} repeated, {self.cache.stale} stale, '
                 f'{self.bad_stamps} bad stamps')
+            waiter.close()
             ex.remove_node(self.node)
             self.node.destroy_node()
         return 0

@@ -158,7 +158,9 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
                     node_overrides: Optional[Mapping[str, Mapping[str, object]]] = None,
                     node_prefix: Optional[Mapping[str, Sequence[str]]] = None,
                     python: str = sys.executable,
-                    log: Optional[Callable[[str], None]] = None) -> DistributedRunResult:
+                    log: Optional[Callable[[str], None]] = None,
+                    on_started: Optional[Callable[[Dict[str, int]], None]] = None,
+                    ) -> DistributedRunResult:
     """Run ``scenario`` with the cavity, LLRF and tuner nodes as separate processes.
 
     Parameters
@@ -194,6 +196,8 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
         Interpreter of the nodes (default: this one).
     log : callable, optional
         Receives progress lines (default: silent).
+    on_started : callable, optional
+        Called with ``{node name: pid}`` once every process is started (tests, monitoring).
 
     Returns
     -------
@@ -263,6 +267,8 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
         say(f'started {", ".join(f"{NODES[r][0]} (pid {p.pid})" for r, p in procs.items())}; '
             f'ROS_DOMAIN_ID={penv.get("ROS_DOMAIN_ID", "0 (default)")}'
             + (f'; waiting for external {", ".join(external)} controller(s)' if external else ''))
+        if on_started is not None:
+            on_started({NODES[r][0]: p.pid for r, p in procs.items()})
         cav = procs['cavity']
         deadline = t_start + run_timeout_s
         while True:
@@ -270,7 +276,10 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
             if rc is not None:
                 break
             for role, p in procs.items():
-                if role != 'cavity' and p.poll() is not None:
+                # a controller exits 0 by itself when the cavity node reports the end of the
+                # run (slightly before the cavity node exits); an early exit 0 surfaces as the
+                # cavity node's reply timeout, which names the node
+                if role != 'cavity' and p.poll() not in (None, 0):
                     failure = (f'{NODES[role][0]} (pid {p.pid}) exited with code '
                                f'{_code(p.poll())} during the run; the run is stopped.\n'
                                f'  last lines of {p.log_path}:\n{p.tail()}')

@@ -35,9 +35,10 @@ Lockstep rules (the cavity node is the time master):
   within ``resend_s`` (start-up races of discovery); a controller answers a repeated stamp
   with its previous answer, without stepping its algorithm again.
 
-The two ``/lockstep/*`` topics are only for the round-trip baseline of the benchmark: the
-cavity node publishes a ping whose ``frame_id`` names the role that must echo it
-(``llrf`` or ``tuner``); that node publishes the message back unchanged on the pong topic.
+The ``/lockstep/<role>/ping`` and ``/lockstep/<role>/pong`` topics are only for the round-trip
+baseline of the benchmark: the cavity node publishes a ping, the node of that role publishes
+the bytes back unchanged on its pong topic (no computation).  A third-party controller need not
+implement them.
 """
 from __future__ import annotations
 
@@ -55,8 +56,11 @@ DRIVE = '/llrf/drive'
 PIEZO = '/tuner/piezo'
 CLOCK = '/clock'
 STATUS = '/cavity/status'
-PING = '/lockstep/ping'
-PONG = '/lockstep/pong'
+#: baseline topics by role: (ping, pong)
+PING_PONG = {
+    'llrf': ('/lockstep/llrf/ping', '/lockstep/llrf/pong'),
+    'tuner': ('/lockstep/tuner/ping', '/lockstep/tuner/pong'),
+}
 
 #: frame_id of each sample topic
 FRAME_IDS = {
@@ -67,9 +71,9 @@ FRAME_IDS = {
     DETUNING_PARTS: 'detuning_parts',
     DRIVE: 'drive',
     PIEZO: 'piezo',
-    PING: 'ping',
-    PONG: 'pong',
 }
+for _ping, _pong in PING_PONG.values():
+    FRAME_IDS[_ping], FRAME_IDS[_pong] = 'ping', 'pong'
 
 VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
@@ -86,9 +90,9 @@ TYPES = {
     PIEZO: VECTOR3_STAMPED,
     CLOCK: CLOCK_TYPE,
     STATUS: STRING_TYPE,
-    PING: VECTOR3_STAMPED,
-    PONG: VECTOR3_STAMPED,
 }
+for _ping, _pong in PING_PONG.values():
+    TYPES[_ping] = TYPES[_pong] = VECTOR3_STAMPED
 
 #: topics the cavity node publishes at every step (in this order: the controllers' inputs first)
 CAVITY_SAMPLE_TOPICS = (PROBE, DETUNING, FORWARD, REFLECTED, DETUNING_PARTS)
