@@ -1,9 +1,13 @@
 """``vcav``: the command line of virtual_cavity.
 
     vcav run SCENARIO [--duration S] [--out DIR] [--engine inprocess|distributed] [--seed N]
-                      [--set KEY=VALUE ...] [--no-open-loop] [--no-figures] [--quiet]
+                      [--set KEY=VALUE ...] [--no-open-loop] [--no-figures] [--no-bag] [--quiet]
+    vcav report BAG [--out DIR]          metrics and figures recomputed from a recording alone
+    vcav bag info BAG                    topics, types, counts, duration, run status
+    vcav bag recover BAG --out DIR       rewrite a truncated recording as a valid bag
 
-Exit status: 0 completed, 2 bad input (configuration), 3 unstable closed loop, 4 failed run.
+Exit status: 0 completed, 2 bad input (configuration or file), 3 unstable closed loop,
+4 failed run, 130 interrupted (Ctrl-C / SIGTERM; the recording is finalised).
 """
 from __future__ import annotations
 
@@ -15,7 +19,7 @@ import time
 from pathlib import Path
 from typing import List, Optional
 
-EXIT_OK, EXIT_BAD_INPUT, EXIT_UNSTABLE, EXIT_FAILED = 0, 2, 3, 4
+EXIT_OK, EXIT_BAD_INPUT, EXIT_UNSTABLE, EXIT_FAILED, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
 _EPILOG = """\
 scenarios (config/scenarioN.yaml, RF loop / tuner loop):
@@ -28,9 +32,11 @@ outputs of `vcav run` in --out DIR:
   series.npz       every sample: t_s, probe, forward, reflected, drive (complex), detuning_hz,
                    lorentz_hz, microphonics_hz, piezo_hz, piezo_v
   params.yaml      the resolved parameters (a --params-file for the ROS 2 nodes)
+  bag/             the recording: a rosbag2 bag (metadata.yaml + MCAP, ros2 profile, CDR) of
+                   every topic of the contract, log time = simulated time (unless --no-bag)
   filling.png, detuning_time.png, detuning_spectrum.png
 
-exit status: 0 completed, 2 bad input, 3 unstable closed loop, 4 failed run
+exit status: 0 completed, 2 bad input, 3 unstable closed loop, 4 failed run, 130 interrupted
 """
 
 
@@ -57,7 +63,21 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument('--no-open-loop', action='store_true',
                    help='skip the tuner-open-loop companion run (no suppression factor)')
     r.add_argument('--no-figures', action='store_true', help='do not write figures')
+    r.add_argument('--no-bag', action='store_true', help='do not record DIR/bag/')
     r.add_argument('--quiet', action='store_true', help='no progress display')
+    rp = sub.add_parser('report', help='recompute metrics and figures from a recording alone')
+    rp.add_argument('bag', help='bag directory (or .mcap file) written by vcav run')
+    rp.add_argument('--out', default=None, metavar='DIR',
+                    help='where to write metrics.json and figures (default: next to the bag)')
+    rp.add_argument('--no-figures', action='store_true', help='do not write figures')
+    b = sub.add_parser('bag', help='inspect or recover recordings')
+    bsub = b.add_subparsers(dest='bag_command', metavar='BAG_COMMAND')
+    bi = bsub.add_parser('info', help='topics, types, counts, duration, run status')
+    bi.add_argument('bag')
+    br = bsub.add_parser('recover', help='rewrite a truncated recording (killed recorder) as a '
+                                         'valid bag with every complete chunk')
+    br.add_argument('bag')
+    br.add_argument('--out', required=True, metavar='DIR', help='new bag directory')
     return p
 
 
@@ -68,6 +88,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         return EXIT_BAD_INPUT
     if args.command == 'run':
         return cmd_run(args)
+    if args.command == 'report':
+        return cmd_report(args)
+    if args.command == 'bag':
+        return cmd_bag(args)
     return EXIT_BAD_INPUT
 
 
@@ -98,23 +122,122 @@ def cmd_run(args) -> int:
     t0 = time.perf_counter()
     if args.engine == 'distributed':
         from . import orchestrate
-        res = orchestrate.run_distributed(sc, duration, out)
+        res = orchestrate.run_distributed(sc, duration, out, record=not args.no_bag)
     else:
-        from .engine import run_inprocess
-        res = run_inprocess(sc, duration, progress=not args.quiet)
+        res = _run_inprocess_recorded(sc, duration, out, bag=not args.no_bag,
+                                      progress=not args.quiet)
     wall = time.perf_counter() - t0
+    if res is None:  # interrupted
+        return EXIT_INTERRUPTED
     open_loop = None
-    if not args.no_open_loop and sc.tuner.algorithm != 'none':
+    if not args.no_open_loop and sc.tuner.algorithm != 'none' and res.status != 'failed':
         from .engine import open_loop_variant, run_inprocess
         open_loop = run_inprocess(open_loop_variant(sc), duration, progress=not args.quiet).series
     return finish(sc, res, out, wall, open_loop, figures=not args.no_figures)
 
 
-def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True) -> int:
+class _Terminated(Exception):
+    pass
+
+
+def _run_inprocess_recorded(sc, duration, out: Path, bag: bool, progress: bool):
+    """In-process run streaming into out/bag; Ctrl-C / SIGTERM finalise the bag (returns None)."""
+    import shutil
+    import signal as _signal
+
+    from .engine import run_inprocess
+    from .recording import BagSink
+
+    sinks = []
+    if bag:
+        if (out / 'bag').exists():
+            shutil.rmtree(out / 'bag')
+        sinks.append(BagSink(out / 'bag', sc, 'inprocess'))
+
+    def on_term(signum, frame):
+        raise _Terminated()
+    old = _signal.signal(_signal.SIGTERM, on_term)
+    try:
+        res = run_inprocess(sc, duration, progress=progress, sinks=sinks)
+    except (KeyboardInterrupt, _Terminated):
+        for s in sinks:
+            s.close('interrupted', 'Ctrl-C or SIGTERM')
+        print(f'vcav: interrupted; the recording in {out / "bag"} is finalised', file=sys.stderr)
+        return None
+    except BaseException as e:
+        for s in sinks:
+            s.close('failed', f'{type(e).__name__}: {e}')
+        raise
+    finally:
+        _signal.signal(_signal.SIGTERM, old)
+    for s in sinks:
+        s.close(res.status, res.reason, res.stopped_at_s)
+    return res
+
+
+def cmd_report(args) -> int:
+    from .bag import BagError, bag_info
+    from .config import ConfigError, load_scenario
+    from .engine import RunResult
+    from .recording import series_from_bag
+
+    try:
+        info = bag_info(args.bag)
+        ser = series_from_bag(args.bag)
+    except BagError as e:
+        print(f'vcav: error: {e}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    prov = info['metadata'].get('run_provenance', {})
+    st = info['metadata'].get('run_status', {})
+    bag_path = Path(args.bag)
+    out = Path(args.out) if args.out else (bag_path.parent if bag_path.is_dir() else bag_path.parent)
+    out = out / 'report' if not args.out else out
+    out.mkdir(parents=True, exist_ok=True)
+    sc = None
+    if prov.get('resolved_parameters'):
+        tmp = out / 'params_from_bag.yaml'
+        tmp.write_text(prov['resolved_parameters'])
+        try:
+            sc = load_scenario(tmp)
+        except ConfigError as e:
+            print(f'vcav: error: parameters recorded in {args.bag}: {e}', file=sys.stderr)
+            return EXIT_BAD_INPUT
+    if sc is None:
+        from .params import Scenario
+        sc = Scenario(name='?')
+    res = RunResult(sc, ser, st.get('status', 'unknown'), st.get('reason', ''),
+                    engine=prov.get('engine', 'unknown'))
+    rc = finish(sc, res, out, math.nan, None, figures=not args.no_figures, save_series=False)
+    return rc
+
+
+def cmd_bag(args) -> int:
+    from .bag import BagError, format_bag_info, recover_bag
+
+    try:
+        if args.bag_command == 'info':
+            print(format_bag_info(args.bag))
+            return EXIT_OK
+        if args.bag_command == 'recover':
+            rep = recover_bag(args.bag, args.out)
+            print(f"recovered {rep.get('messages')} messages from {rep.get('chunks')} complete "
+                  f"chunks of {args.bag} into {args.out}"
+                  + (f" (dropped: {rep.get('reason')})" if rep.get('truncated') else ''))
+            return EXIT_OK
+    except BagError as e:
+        print(f'vcav: error: {e}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print('vcav bag: give a command: info or recover', file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
+           save_series: bool = True) -> int:
     """Write series, metrics.json and figures of a run result; print a summary; exit code."""
     from . import metrics as mx
 
-    res.series.save(out / 'series.npz')
+    if save_series:
+        res.series.save(out / 'series.npz')
     m = mx.compute(res.series, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg, sc.run.settle_s,
                    sc.plant.microphonics.line_hz if sc.plant.microphonics.enabled else 0.0,
                    open_loop=open_loop)
@@ -123,6 +246,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         'status': res.status, 'reason': res.reason, 'stopped_at_s': res.stopped_at_s,
         'seed': sc.run.seed, 'ts_s': sc.plant.ts_s, 'wall_time_s': wall_s,
         'simulated_s_per_wall_s': m['duration_s'] / wall_s if wall_s > 0 else math.nan,
+        'bag': str(out / 'bag') if (out / 'bag').is_dir() else None,
         'piezo_clip_count': res.piezo_clip_count, 'metrics': m,
     }
     (out / 'metrics.json').write_text(json.dumps(doc, indent=2, default=_json_default) + '\n')
@@ -131,6 +255,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         run_figures(res.series, sc, out, open_loop)
     print(summary(doc))
     print(f'outputs in {out}/ (metrics.json, series.npz, params.yaml'
+          + (', bag/' if doc['bag'] else '')
           + (', filling.png, detuning_time.png, detuning_spectrum.png)' if figures else ')'))
     return {'completed': EXIT_OK, 'unstable': EXIT_UNSTABLE}.get(res.status, EXIT_FAILED)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence
 
 import llrf_controller
 import tuner_controller
@@ -62,52 +62,82 @@ class DivergenceCheck:
 
 
 def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bool = False,
-                  check_every: int = 100) -> RunResult:
-    """Run ``sc`` for ``duration_s`` (default: the scenario's) and return the series."""
+                  check_every: int = 100, sinks: Sequence = (), keep_series: bool = True,
+                  block_steps: int = 8192) -> RunResult:
+    """Run ``sc`` for ``duration_s`` (default: the scenario's) and return the series.
+
+    The series is produced in blocks of ``block_steps`` samples; each block is handed to every
+    sink (``sink.write_block(block, k0)``, e.g. a :class:`virtual_cavity.recording.BagSink`) as
+    soon as it is complete, so a long run can be streamed to disk with ``keep_series=False`` and
+    bounded memory.  The divergence check runs every ``check_every`` samples.  On an exception
+    (KeyboardInterrupt included) the samples computed so far still reach the sinks.
+    """
     duration = sc.run.duration_s if duration_s is None else duration_s
     ts = sc.plant.ts_s
     n = int(round(duration / ts))
     plant, llrf, tuner = make_objects(sc)
     div = sc.tuner.rate_divider
     check = DivergenceCheck(sc)
-    ser = Series.empty(n, ts)
-    d = ser.data
+    B = max(1, min(block_steps, n))
+    blk = Series.empty(B, ts)
+    d = blk.data
     t_a, pr, fw, rf, dr = d['t_s'], d['probe'], d['forward'], d['reflected'], d['drive']
     det_a, lor_a, mic_a, pz_a, pv_a = (d['detuning_hz'], d['lorentz_hz'], d['microphonics_hz'],
                                        d['piezo_hz'], d['piezo_v'])
+    kept = []
     bar = _progress(n, progress, sc.name)
     piezo_v = 0.0
     status, reason, stopped = 'completed', '', None
     llrf_step, tuner_step, plant_step, sample = llrf.step, tuner.step, plant.step, plant.sample
-    for k in range(n):
-        s = sample()
-        t = s.t_s
-        v = s.probe
-        di, dq = llrf_step(t, v.real, v.imag)
-        if k % div == 0:
-            piezo_v = tuner_step(t, s.detuning_hz)
-        drive = complex(di, dq)
-        t_a[k] = t
-        pr[k] = v
-        fw[k] = s.forward
-        rf[k] = s.reflected
-        dr[k] = drive
-        det_a[k] = s.detuning_hz
-        lor_a[k] = s.lorentz_hz
-        mic_a[k] = s.microphonics_hz
-        pz_a[k] = s.piezo_hz
-        pv_a[k] = piezo_v
-        if k % check_every == 0:
-            why = check(v, s.detuning_hz, drive)
-            if why:
-                status, reason, stopped = 'unstable', why, t
-                ser = ser.truncated(k + 1)
-                break
-            if bar is not None and k:
-                bar.update(check_every)
-        plant_step(drive, piezo_v)
-    if bar is not None:
-        bar.close()
+    k0 = 0   # first sample of the current block
+    i = 0    # index in the block
+    k = 0
+
+    def flush(count):
+        part = blk if count == B else blk.truncated(count)
+        for sink in sinks:
+            sink.write_block(part, k0)
+        if keep_series:
+            kept.append(Series(ts, {f: a.copy() for f, a in part.data.items()}))
+
+    try:
+        for k in range(n):
+            s = sample()
+            t = s.t_s
+            v = s.probe
+            di, dq = llrf_step(t, v.real, v.imag)
+            if k % div == 0:
+                piezo_v = tuner_step(t, s.detuning_hz)
+            drive = complex(di, dq)
+            t_a[i] = t
+            pr[i] = v
+            fw[i] = s.forward
+            rf[i] = s.reflected
+            dr[i] = drive
+            det_a[i] = s.detuning_hz
+            lor_a[i] = s.lorentz_hz
+            mic_a[i] = s.microphonics_hz
+            pz_a[i] = s.piezo_hz
+            pv_a[i] = piezo_v
+            i += 1
+            if k % check_every == 0:
+                why = check(v, s.detuning_hz, drive)
+                if why:
+                    status, reason, stopped = 'unstable', why, t
+                    break
+                if bar is not None and k:
+                    bar.update(check_every)
+            if i == B:
+                flush(B)
+                k0 += B
+                i = 0
+            plant_step(drive, piezo_v)
+    finally:
+        if i:
+            flush(i)
+        if bar is not None:
+            bar.close()
+    ser = Series.concatenate(kept, ts) if keep_series else Series.empty(0, ts)
     return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.piezo.clip_count)
 
 

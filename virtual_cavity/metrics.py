@@ -2,7 +2,8 @@
 
 Definitions (all written to ``metrics.json`` with these names):
 - ``amplitude_error_rel``: (|V| - A_set) / A_set; ``phase_error_deg``: arg(V) - phase_set,
-  wrapped to (-180, 180].  ``*_rms`` / ``*_peak`` over the window t >= settle_s.
+  wrapped to (-180, 180].  ``*_rms`` / ``*_peak`` over the window t >= settle_s (for a run
+  shorter than settle_s: its second half; ``settle_s`` in the output says which).
 - ``settling_time_s``: the first time after which |amplitude error| stays below
   ``AMP_TOL`` (1e-3) and |phase error| below ``PHASE_TOL_DEG`` (0.1 deg) to the end of the run.
 - ``detuning_rms_hz`` (about zero, not about the mean) / ``detuning_peak_hz`` /
@@ -76,9 +77,9 @@ def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s:
     if len(ser) == 0:
         return out
     amp, ph = field_errors(ser, setpoint_v, setpoint_phase_deg)
+    if t[-1] <= settle_s:   # a run shorter than the settling window: use its second half
+        settle_s = float(t[len(t) // 2])
     w = t >= settle_s
-    if not np.any(w):
-        w = np.ones_like(t, bool)
     out['settle_s'] = float(settle_s)
     out['amplitude_error_rel_rms'] = float(np.sqrt(np.mean(amp[w] ** 2)))
     out['amplitude_error_rel_peak'] = float(np.max(np.abs(amp[w])))
@@ -96,7 +97,7 @@ def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s:
     if line_hz > 0:
         out['line_hz'] = float(line_hz)
         out['line_amplitude_hz'] = line_amplitude(det, ser.ts_s, line_hz)
-    if open_loop is not None and len(open_loop):
+    if open_loop is not None and len(open_loop) and open_loop.t_s[-1] >= settle_s:
         wo = open_loop.t_s >= settle_s
         ol = float(np.sqrt(np.mean(open_loop.detuning_hz[wo] ** 2)))
         out['open_loop_detuning_rms_hz'] = ol

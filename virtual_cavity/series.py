@@ -40,6 +40,12 @@ class Series:
     def __len__(self) -> int:
         return len(self.data['t_s'])
 
+    @classmethod
+    def concatenate(cls, parts, ts_s: float) -> 'Series':
+        if not parts:
+            return cls.empty(0, ts_s)
+        return cls(ts_s, {f: np.concatenate([p.data[f] for p in parts]) for f in FIELDS})
+
     def truncated(self, n: int) -> 'Series':
         return Series(self.ts_s, {k: v[:n] for k, v in self.data.items()})
 
