@@ -57,6 +57,7 @@ class ConfigError(ValueError):
     """A configuration value is missing, unknown, of the wrong type or non-physical."""
 
     def __init__(self, source: str, key: str, message: str):
+        key = str(key) if str(key).strip() else repr(str(key))  # an empty key is shown as ''
         self.source, self.key, self.message = source, key, message
         super().__init__(f'{source}: {key}: {message}')
 
