@@ -330,7 +330,7 @@ class CavityNode:
                     now = monotonic()
                     deadline = now + timeout
                     if resend > 0:
-                        t_resend = now + (min(resend, 0.05) if k == 0 else resend)
+                        t_resend = now + (min(resend, 0.25) if k == 0 else resend)
                     else:
                         t_resend = never
                     while True:

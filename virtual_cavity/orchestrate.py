@@ -102,10 +102,12 @@ class _Proc:
 def node_command(role: str, params_file: Union[str, Path], overrides: Mapping[str, object] = (),
                  python: str = sys.executable, extra_ros_args: Sequence[str] = ()) -> List[str]:
     """The command line that starts the node of ``role`` ('cavity', 'llrf', 'tuner')."""
-    _, module = NODES[role]
+    name, module = NODES[role]
     cmd = [python, '-m', module, '--ros-args', '--params-file', str(params_file)]
+    # 'node:name:=value': a node-specific override beats the file's node section (a bare
+    # '-p name:=value' is a '/**' rule, which a value in the node's own section overrides)
     for k, v in dict(overrides).items():
-        cmd += ['-p', f'{k}:={_ros_value(v)}']
+        cmd += ['-p', f'{name}:{k}:={_ros_value(v)}']
     return cmd + list(extra_ros_args)
 
 

@@ -1,0 +1,204 @@
+"""The distributed engine with real processes: cavity_node, llrf_node, tuner_node over DDS.
+
+Every test uses its own ROS_DOMAIN_ID (40-59), discovery on LOCALHOST, bounds its wall time
+(run_timeout_s / subprocess timeouts) and checks that no process it started is left.
+"""
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from virtual_cavity.config import load_scenario, write_ros_params_file  # noqa: E402
+from virtual_cavity.engine import run_inprocess  # noqa: E402
+from virtual_cavity.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
+                                        node_command, ros_env, run_distributed)
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE = REPO / 'examples' / 'external_llrf_controller.py'
+RUN = dict(discovery_range='LOCALHOST', run_timeout_s=90.0, discovery_timeout_s=30.0)
+
+
+def _run(sc, duration, tmp_path, domain, **kw):
+    pids = {}
+    args = dict(RUN)
+    args.update(kw)
+    try:
+        return run_distributed(sc, duration, tmp_path, domain_id=domain,
+                               on_started=pids.update, **args), pids
+    finally:
+        assert leftover_processes(pids.values()) == [], f'processes left: {pids}'
+
+
+def _no_rejects(res):
+    """No answer was rejected, except the echo of a repeated start-up sample (stale, step 0)."""
+    rej = res.lockstep['rejected']
+    bad = sum(n for c in rej.values() for kind, n in c.items() if kind != 'stale')
+    stale_ok = all(e[1] != 'stale' or e[2] == 0 for e in res.lockstep['rejected_examples'])
+    return bad == 0 and stale_ok
+
+
+def test_distributed_bit_identical_to_inprocess(tmp_path):
+    sc = load_scenario(5)
+    res, pids = _run(sc, 0.02, tmp_path, 41)
+    ref = run_inprocess(sc, 0.02)
+    assert res.engine == 'distributed' and res.status == ref.status == 'completed'
+    assert len(res.series) == 2000
+    assert res.series.equal(ref.series), 'distributed series differ from the in-process engine'
+    assert _no_rejects(res)
+    assert set(pids) == {'cavity_node', 'llrf_node', 'tuner_node'}
+    assert Path(res.files['params']).is_file()
+
+
+def test_multi_rate_tuner_bit_identical(tmp_path):
+    sc = load_scenario(5, {'tuner_node.rate_divider': 4, '/**.run.seed': 7})
+    res, _ = _run(sc, 0.01, tmp_path, 42)
+    assert res.lockstep['tuner_rate_divider'] == 4
+    assert res.series.equal(run_inprocess(sc, 0.01).series)
+    # the piezo command changes only on tuner steps
+    pv = res.series.piezo_v
+    changes = np.nonzero(np.diff(pv))[0] + 1
+    assert len(changes) > 0 and np.all(changes % 4 == 0)
+
+
+def test_ros_args_overrides_reach_the_nodes(tmp_path):
+    # -p overrides on the command line of each node (not in the parameter file): the series is
+    # that of the overridden scenario, bit for bit, so every override arrived and was used
+    sc = load_scenario(5)
+    over = {'llrf': {'algorithm': 'pi', 'kp': 1.0e-5, 'setpoint_ramp_s': 0.0},
+            'tuner': {'kp': 0.3},
+            'cavity': {'run.duration_s': 0.005, 'run.seed': 3}}
+    res, _ = _run(sc, 0.02, tmp_path, 43, node_overrides=over)
+    ref_sc = load_scenario(5, {'llrf_node.algorithm': 'pi', 'llrf_node.kp': 1.0e-5,
+                               'llrf_node.setpoint_ramp_s': 0.0, 'tuner_node.kp': 0.3,
+                               '/**.run.seed': 3})
+    ref = run_inprocess(ref_sc, 0.005)
+    assert len(res.series) == 500
+    assert res.series.equal(ref.series)
+    assert not res.series.equal(run_inprocess(sc, 0.005).series)
+
+
+def test_invalid_override_stops_the_node_naming_the_parameter(tmp_path):
+    sc = load_scenario(5)
+    params = write_ros_params_file(sc, tmp_path / 'p.yaml')
+    env = ros_env(44, 'LOCALHOST')
+    # a value in the file's llrf_node section is overridden by naming the node ('node:name:=v')
+    for override, word in (('llrf_node:algorithm:=bogus', 'algorithm'),
+                           ('no_such_thing:=1', 'no_such_thing')):
+        cmd = node_command('llrf', params) + ['-p', override, '-p', 'start_timeout_s:=5.0']
+        p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2, p.stderr
+        assert word in p.stderr and 'error' in p.stderr
+
+
+def test_help_of_each_node():
+    for role in ('cavity', 'llrf', 'tuner'):
+        cmd = [sys.executable, '-m', node_command(role, 'x')[2], '--help']
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0 and '--ros-args' in p.stdout
+
+
+def test_external_example_controls_the_field(tmp_path):
+    sc = load_scenario(5)
+    env = ros_env(45, 'LOCALHOST')
+    ext = subprocess.Popen([sys.executable, str(EXAMPLE), '--ros-args', '-p', 'setpoint_v:=3.0e6'],
+                           env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        res, pids = _run(sc, 0.02, tmp_path, 45, external=('llrf',), external_wait_s=60.0)
+        assert 'llrf_node' not in pids
+        v = np.abs(res.series.probe)
+        assert abs(v[-500:].mean() / 3.0e6 - 1.0) < 1e-3, v[-500:].mean()
+        assert np.max(np.abs(v[-500:] / 3.0e6 - 1.0)) < 1e-2
+        out, _ = ext.communicate(timeout=30)   # it exits by itself at the end of the run
+        assert ext.returncode == 0, out
+    finally:
+        if ext.poll() is None:
+            ext.kill()
+            ext.wait(10)
+
+
+def test_killed_controller_stops_the_run_with_a_clear_error(tmp_path):
+    sc = load_scenario(5)
+    started = {}
+    killer_done = threading.Event()
+
+    def kill_llrf_when_running(pids):
+        started.update(pids)
+
+        def kill():
+            log = tmp_path / 'distributed' / 'logs' / 'cavity_node.log'
+            t_end = time.monotonic() + 60
+            while time.monotonic() < t_end and 'discovery done' not in (
+                    log.read_text() if log.exists() else ''):
+                time.sleep(0.05)
+            time.sleep(0.5)
+            os.kill(pids['llrf_node'], 9)
+            killer_done.set()
+        threading.Thread(target=kill, daemon=True).start()
+
+    t0 = time.monotonic()
+    with pytest.raises(DistributedRunError) as ei:
+        run_distributed(sc, 5.0, tmp_path, domain_id=46, on_started=kill_llrf_when_running,
+                        **RUN)
+    assert killer_done.is_set()
+    msg = str(ei.value)
+    assert 'llrf_node' in msg and 'SIGKILL' in msg, msg
+    assert time.monotonic() - t0 < 60
+    assert leftover_processes(started.values()) == []
+    # the partial series is still collected
+    res = ei.value.result
+    assert res is not None and res.status == 'failed' and 0 < len(res.series) < 500000
+
+
+def test_silent_controller_is_named_by_the_reply_timeout(tmp_path):
+    # a tuner that is stopped (SIGSTOP) answers nothing: the cavity node's reply timeout names it
+    sc = load_scenario(5)
+    started = {}
+
+    def stop_tuner(pids):
+        started.update(pids)
+
+        def stop():
+            log = tmp_path / 'distributed' / 'logs' / 'cavity_node.log'
+            t_end = time.monotonic() + 60
+            while time.monotonic() < t_end and 'discovery done' not in (
+                    log.read_text() if log.exists() else ''):
+                time.sleep(0.05)
+            time.sleep(0.3)
+            os.kill(pids['tuner_node'], 19)   # SIGSTOP
+        threading.Thread(target=stop, daemon=True).start()
+
+    with pytest.raises(DistributedRunError) as ei:
+        run_distributed(sc, 5.0, tmp_path, domain_id=47, on_started=stop_tuner,
+                        reply_timeout_s=1.0, grace_s=1.0, **RUN)
+    msg = str(ei.value)
+    assert 'tuner_node' in msg and '/tuner/piezo' in msg and 'reply_timeout_s' in msg, msg
+    assert leftover_processes(started.values()) == []
+
+
+def test_two_runs_in_different_domains_do_not_interfere(tmp_path):
+    scs = [load_scenario(5, {'/**.run.seed': 11}), load_scenario(5, {'/**.run.seed': 12})]
+    results, errors = [None, None], []
+
+    def one(i):
+        try:
+            results[i] = _run(scs[i], 0.01, tmp_path / f'r{i}', 48 + i)[0]
+        except BaseException as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors, errors
+    for sc, res in zip(scs, results):
+        assert res.series.equal(run_inprocess(sc, 0.01).series)
+        assert _no_rejects(res)
+    assert not results[0].series.equal(results[1].series)
