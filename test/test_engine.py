@@ -84,3 +84,22 @@ def test_vcav_help_is_installed():
     r = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', '--help'],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and 'scenario' in r.stdout and 'exit status' in r.stdout
+
+
+def test_long_run_path_streams_metrics_and_keeps_a_decimated_series(tmp_path, monkeypatch):
+    """Above LONG_RUN_SAMPLES the series is decimated; the streamed metrics equal full ones."""
+    import virtual_cavity.cli as cli
+    monkeypatch.setattr(cli, 'LONG_RUN_SAMPLES', 10000)
+    out = tmp_path / 'long'
+    rc = main(['run', '5', '--duration', '0.4', '--out', str(out), '--quiet', '--no-figures',
+               '--no-bag'])
+    assert rc == 0
+    doc = json.loads((out / 'metrics.json').read_text())
+    assert doc['series_decimated'] is True
+    full = run_inprocess(load_scenario(5), 0.4)
+    ref = mx.compute(full.series, 9e6, 0.0, 0.3, 80.0,
+                     open_loop=run_inprocess(open_loop_variant(load_scenario(5)), 0.4).series)
+    for k, v in ref.items():
+        assert doc['metrics'][k] == pytest.approx(v, rel=1e-9, nan_ok=True), k
+    z = np.load(out / 'series.npz')
+    assert len(z['t_s']) == 1000 + (40000 - 1000) // 10

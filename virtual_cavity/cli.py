@@ -120,59 +120,89 @@ def cmd_run(args) -> int:
     write_ros_params_file(sc, out / 'params.yaml')
     duration = sc.run.duration_s if args.duration is None else args.duration
     t0 = time.perf_counter()
+    metrics = None
     if args.engine == 'distributed':
         from . import orchestrate
         res = orchestrate.run_distributed(sc, duration, out, record=not args.no_bag)
     else:
-        res = _run_inprocess_recorded(sc, duration, out, bag=not args.no_bag,
+        got = _run_inprocess_streamed(sc, duration, out, bag=not args.no_bag,
                                       progress=not args.quiet)
+        if got is None:  # interrupted
+            return EXIT_INTERRUPTED
+        res, metrics = got
     wall = time.perf_counter() - t0
-    if res is None:  # interrupted
-        return EXIT_INTERRUPTED
     open_loop = None
     if not args.no_open_loop and sc.tuner.algorithm != 'none' and res.status != 'failed':
-        from .engine import open_loop_variant, run_inprocess
-        open_loop = run_inprocess(open_loop_variant(sc), duration, progress=not args.quiet).series
-    return finish(sc, res, out, wall, open_loop, figures=not args.no_figures)
+        from .engine import open_loop_variant
+        ol_res, ol_metrics = _run_inprocess_streamed(open_loop_variant(sc), duration, out,
+                                                     bag=False, progress=not args.quiet)
+        open_loop = ol_res.series
+        if metrics is not None:
+            from .metrics import with_open_loop
+            metrics = with_open_loop(metrics, ol_metrics)
+    return finish(sc, res, out, wall, open_loop, figures=not args.no_figures, metrics=metrics)
+
+
+#: runs longer than this many samples keep only a decimated series in memory (and in
+#: series.npz); metrics are streamed either way (virtual_cavity.streaming)
+LONG_RUN_SAMPLES = 2_000_000
 
 
 class _Terminated(Exception):
     pass
 
 
-def _run_inprocess_recorded(sc, duration, out: Path, bag: bool, progress: bool):
-    """In-process run streaming into out/bag; Ctrl-C / SIGTERM finalise the bag (returns None)."""
+def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):
+    """In-process run streaming into out/bag and the metrics; returns (result, metrics).
+
+    Ctrl-C / SIGTERM finalise the bag with status 'interrupted' and return None.
+    """
     import shutil
     import signal as _signal
 
     from .engine import run_inprocess
     from .recording import BagSink
+    from .streaming import DecimatedSeries, StreamingMetrics
 
-    sinks = []
+    n = int(round(duration / sc.plant.ts_s))
+    mic = sc.plant.microphonics
+    acc = StreamingMetrics(sc.plant.ts_s, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg,
+                           sc.run.settle_s, mic.line_hz if mic.enabled else 0.0, expected_n=n)
+    sinks = [acc]
+    long_run = n > LONG_RUN_SAMPLES
+    dec = DecimatedSeries(sc.plant.ts_s) if long_run else None
+    if dec is not None:
+        sinks.append(dec)
+    bag_sink = None
     if bag:
         if (out / 'bag').exists():
             shutil.rmtree(out / 'bag')
-        sinks.append(BagSink(out / 'bag', sc, 'inprocess'))
+        bag_sink = BagSink(out / 'bag', sc, 'inprocess')
+        sinks.append(bag_sink)
 
     def on_term(signum, frame):
         raise _Terminated()
     old = _signal.signal(_signal.SIGTERM, on_term)
     try:
-        res = run_inprocess(sc, duration, progress=progress, sinks=sinks)
+        res = run_inprocess(sc, duration, progress=progress, sinks=sinks,
+                            keep_series=not long_run)
     except (KeyboardInterrupt, _Terminated):
-        for s in sinks:
-            s.close('interrupted', 'Ctrl-C or SIGTERM')
+        if bag_sink:
+            bag_sink.close('interrupted', 'Ctrl-C or SIGTERM')
         print(f'vcav: interrupted; the recording in {out / "bag"} is finalised', file=sys.stderr)
         return None
     except BaseException as e:
-        for s in sinks:
-            s.close('failed', f'{type(e).__name__}: {e}')
+        if bag_sink:
+            bag_sink.close('failed', f'{type(e).__name__}: {e}')
         raise
     finally:
         _signal.signal(_signal.SIGTERM, old)
-    for s in sinks:
-        s.close(res.status, res.reason, res.stopped_at_s)
-    return res
+    if bag_sink:
+        bag_sink.close(res.status, res.reason, res.stopped_at_s)
+    if dec is not None:
+        res.series = dec.series()
+        res.decimated = True
+    return res, acc.result()
 
 
 def cmd_report(args) -> int:
@@ -232,22 +262,29 @@ def cmd_bag(args) -> int:
 
 
 def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
-           save_series: bool = True) -> int:
-    """Write series, metrics.json and figures of a run result; print a summary; exit code."""
+           save_series: bool = True, metrics=None) -> int:
+    """Write series, metrics.json and figures of a run result; print a summary; exit code.
+
+    ``metrics``: precomputed (streamed) metrics; else they are computed from the series.
+    """
     from . import metrics as mx
 
     if save_series:
         res.series.save(out / 'series.npz')
-    m = mx.compute(res.series, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg, sc.run.settle_s,
-                   sc.plant.microphonics.line_hz if sc.plant.microphonics.enabled else 0.0,
-                   open_loop=open_loop)
+    m = metrics
+    if m is None:
+        m = mx.compute(res.series, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg,
+                       sc.run.settle_s,
+                       sc.plant.microphonics.line_hz if sc.plant.microphonics.enabled else 0.0,
+                       open_loop=open_loop)
     doc = {
         'scenario': sc.name, 'description': sc.description, 'engine': res.engine,
         'status': res.status, 'reason': res.reason, 'stopped_at_s': res.stopped_at_s,
         'seed': sc.run.seed, 'ts_s': sc.plant.ts_s, 'wall_time_s': wall_s,
         'simulated_s_per_wall_s': m['duration_s'] / wall_s if wall_s > 0 else math.nan,
         'bag': str(out / 'bag') if (out / 'bag').is_dir() else None,
-        'piezo_clip_count': res.piezo_clip_count, 'metrics': m,
+        'piezo_clip_count': res.piezo_clip_count,
+        'series_decimated': bool(getattr(res, 'decimated', False)), 'metrics': m,
     }
     (out / 'metrics.json').write_text(json.dumps(doc, indent=2, default=_json_default) + '\n')
     if figures and len(res.series) > 1:

@@ -31,6 +31,8 @@ class RunResult:
     stopped_at_s: Optional[float] = None
     engine: str = 'inprocess'
     piezo_clip_count: int = 0
+    #: True when ``series`` keeps only the filling at full rate and every 10th sample after
+    decimated: bool = False
 
 
 def make_objects(sc: Scenario):
