@@ -58,6 +58,8 @@
       corner_hz: 177.3
     microphonics:
       enabled: true
+      source: model               # model (seeded noise + line) or bag (replay a recorded run's)
+      bag_path: ""                # with source: bag, the bag directory of the recorded run
       rms_hz: 1.7                 # paper: RMS 1.7 Hz, "within -5..5 Hz" = Gaussian, 3 sigma
       line_hz: 80.0               # paper: a pure 80 Hz line
       line_amplitude_hz: 2.0      # assumed (the paper gives no amplitude)

@@ -110,9 +110,21 @@ def _load(args):
 def cmd_run(args) -> int:
     from .config import ConfigError, write_ros_params_file
 
+    from .bag import BagError
+    from .microphonics import DisturbanceExhausted
+
     try:
         sc = _load(args)
-    except ConfigError as e:
+        if sc.plant.microphonics.enabled and sc.plant.microphonics.source == 'bag':
+            from .microphonics import load_recorded
+            rec = load_recorded(sc.plant.microphonics.bag_path, sc.plant.ts_s)
+            need = int(round((sc.run.duration_s if args.duration is None else args.duration)
+                             / sc.plant.ts_s))
+            if len(rec) < need:
+                raise DisturbanceExhausted(
+                    f'microphonics.bag_path {sc.plant.microphonics.bag_path}: the recording has '
+                    f'{len(rec)} samples, the run needs {need}')
+    except (ConfigError, BagError, DisturbanceExhausted) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT
     out = Path(args.out or f'out/scenario{sc.name}')

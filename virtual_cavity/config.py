@@ -45,6 +45,7 @@ _ROS_KEYS = {'use_sim_time', 'start_type_description_service', 'qos_overrides'}
 #: allowed values of the string choices, by (dataclass, field)
 CHOICES = {
     ('ElectricalParams', 'r_over_q_convention'): ('linac', 'circuit'),
+    ('MicrophonicsParams', 'source'): ('model', 'bag'),
     ('LlrfParams', 'algorithm'): ('pi', 'adrc'),
     ('LlrfParams', 'setpoint_ramp_shape'): ('cosine', 'linear'),
     ('TunerParams', 'algorithm'): ('pi', 'adrc', 'none'),
@@ -304,6 +305,12 @@ def validate(sc: P.Scenario, src: str) -> None:
     _nonneg(src, 'microphonics.rms_hz', mic.rms_hz)
     _nonneg(src, 'microphonics.line_hz', mic.line_hz)
     _nonneg(src, 'microphonics.line_amplitude_hz', mic.line_amplitude_hz)
+    if mic.enabled and mic.source == 'bag':
+        if not mic.bag_path:
+            raise ConfigError(src, 'microphonics.bag_path', "needed when microphonics.source is 'bag'")
+        bp = Path(mic.bag_path)
+        if not bp.exists():
+            raise ConfigError(src, 'microphonics.bag_path', f'no such bag: {mic.bag_path}')
     if mic.enabled and mic.rms_hz > 0 and not any(w > 0 for w in m.microphonics_weight):
         raise ConfigError(src, 'mechanics.microphonics_weight',
                           'all zero: no mode to carry microphonics.rms_hz')

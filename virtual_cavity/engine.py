@@ -78,6 +78,12 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
     ts = sc.plant.ts_s
     n = int(round(duration / ts))
     plant, llrf, tuner = make_objects(sc)
+    rec = plant.micro.recorded
+    if rec is not None and len(rec) < n:
+        from .microphonics import DisturbanceExhausted
+        raise DisturbanceExhausted(
+            f'microphonics.bag_path {sc.plant.microphonics.bag_path}: the recording has '
+            f'{len(rec)} samples ({len(rec) * ts:g} s), the run needs {n} ({duration:g} s)')
     div = sc.tuner.rate_divider
     check = DivergenceCheck(sc)
     B = max(1, min(block_steps, n))

@@ -6,6 +6,10 @@ sequence: numpy fills row-major from one stream).  The scale that makes the open
 RMS equal to ``rms_hz`` is computed by :class:`virtual_cavity.mechanics.Mechanics` from the
 discrete Lyapunov equation.  The line (default 80 Hz) is added to the detuning directly:
 ``line_amplitude_hz * sin(2 pi line_hz t + phase)``.
+
+With ``source: bag`` the microphonics part of a recorded run (random part and line, as recorded
+on /cavity/detuning_parts) is added to the detuning instead, sample by sample.  The model is
+linear, so this is exactly the perturbation the recorded run saw, whatever the controllers do.
 """
 from __future__ import annotations
 
@@ -16,6 +20,21 @@ import numpy as np
 from .params import MicrophonicsParams
 
 BLOCK_STEPS = 4096
+
+
+class DisturbanceExhausted(RuntimeError):
+    """A replayed disturbance recording is shorter than the run."""
+
+
+def load_recorded(bag_path: str, ts_s: float):
+    """The microphonics part [Hz] of a recorded run, one value per sample (checks Ts)."""
+    from .bag import BagError
+    from .recording import series_from_bag
+
+    ser = series_from_bag(bag_path)
+    if abs(ser.ts_s - ts_s) > 1e-12 * ts_s:
+        raise BagError(f'{bag_path}: recorded with Ts = {ser.ts_s} s, this run uses {ts_s} s')
+    return ser.microphonics_hz.copy()
 
 
 class Microphonics:
@@ -29,6 +48,9 @@ class Microphonics:
         self._map = noise_map
         self._w = 2 * math.pi * p.line_hz
         self._phase = math.radians(p.line_phase_deg)
+        #: replayed microphonics [Hz] per sample (source 'bag'), else None
+        self.recorded = (load_recorded(p.bag_path, ts_s)
+                         if p.enabled and p.source == 'bag' else None)
         self.reset()
 
     def reset(self) -> None:
@@ -38,7 +60,7 @@ class Microphonics:
 
     @property
     def random_enabled(self) -> bool:
-        return self.p.enabled and self.p.rms_hz > 0
+        return self.p.enabled and self.p.rms_hz > 0 and self.recorded is None
 
     def next_input(self):
         """The random input of the next step (a row of the mapped block), or None."""
@@ -52,7 +74,12 @@ class Microphonics:
         self._i += 1
         return row
 
-    def line_hz(self, t_s: float) -> float:
+    def line_hz(self, t_s: float, k: int = 0) -> float:
+        """The part added to the detuning directly: the line, or the replayed recording."""
+        if self.recorded is not None:
+            # beyond the recording: NaN (the engines refuse runs longer than the recording
+            # before they start; the state after the last step is never published)
+            return float(self.recorded[k]) if k < len(self.recorded) else math.nan
         if not self.p.enabled or self.p.line_amplitude_hz == 0:
             return 0.0
         return self.p.line_amplitude_hz * math.sin(self._w * t_s + self._phase)

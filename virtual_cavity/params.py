@@ -88,6 +88,12 @@ class PiezoParams:
 @dataclass
 class MicrophonicsParams:
     enabled: bool = True
+    #: 'model' (seeded noise into the modes + line) or 'bag' (replay the microphonics part of
+    #: a recorded run, /cavity/detuning_parts y, so that different controllers face the
+    #: identical perturbation)
+    source: str = 'model'
+    #: the recording to replay when source is 'bag' (a bag directory written by vcav run)
+    bag_path: str = ''
     #: RMS of the open-loop random detuning, Hz (Gaussian; 3 sigma = 5.1 Hz)
     rms_hz: float = 1.7
     #: sinusoidal line added to the detuning (0 amplitude = none)

@@ -76,7 +76,7 @@ class Plant:
 
     def _update_detuning(self) -> None:
         lor, mic, pz = self.mech.parts()
-        mic += self.micro.line_hz(self.k * self.ts_s)
+        mic += self.micro.line_hz(self.k * self.ts_s, self.k)
         self._parts = (lor, mic, pz)
         self._det = self.offset_hz + lor + mic + pz
 
