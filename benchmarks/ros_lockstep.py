@@ -1,0 +1,83 @@
+"""Benchmark: the distributed lockstep rate (simulated steps per wall second), scenario 5.
+
+Starts cavity_node, llrf_node and tuner_node as separate processes (run_distributed) and, in
+the same run and the same processes, measures two baselines with the same message type
+(Vector3Stamped), QoS and waiting code as the lockstep, and no computation:
+
+* pair:    a bare publish/echo round trip between two processes (cavity_node <-> llrf_node);
+* pattern: the lockstep's message pattern without any computation: the cavity node pings
+           both controllers at once and waits for both echoes (what one step of scenario 5
+           needs at the very least: the tuner answers every sample, rate_divider = 1).
+
+Half of each baseline is measured before the run, half after, so that drift of the machine's
+load affects both figures alike.  Prints the figures and the ratios; target: lockstep >= 0.8 x
+baseline.  ``--repeat N`` repeats the whole measurement and prints the median.
+"""
+import argparse
+import statistics
+import sys
+import tempfile
+
+from virtual_cavity.config import load_scenario
+from virtual_cavity.orchestrate import run_distributed
+
+
+def one(args, domain):
+    overrides = {}
+    if args.rate_divider:
+        overrides['tuner_node.rate_divider'] = args.rate_divider
+    sc = load_scenario(5, overrides or None)
+    with tempfile.TemporaryDirectory(prefix='vcav-bench-') as out:
+        res = run_distributed(sc, args.duration, out, domain_id=domain,
+                              discovery_range=args.discovery_range,
+                              baseline_round_trips=args.baseline)
+    ls = res.lockstep
+    b = ls['baseline']
+    return {'lockstep': ls['steps_per_s'], 'pair': b['pair']['round_trips_per_s'],
+            'pattern': b.get('pattern', b['pair'])['round_trips_per_s'],
+            'steps': ls['steps'], 'rejected': sum(v for c in ls['rejected'].values()
+                                                  for v in c.values()),
+            'rate_divider': ls['tuner_rate_divider']}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--duration', type=float, default=0.1,
+                    help='simulated seconds of the lockstep run (default 0.1 = 10000 steps)')
+    ap.add_argument('--baseline', type=int, default=8000,
+                    help='round trips of each baseline (default 8000)')
+    ap.add_argument('--repeat', type=int, default=1, help='repetitions (median printed)')
+    ap.add_argument('--domain', type=int, default=97, help='ROS_DOMAIN_ID (default 97)')
+    ap.add_argument('--discovery-range', default='LOCALHOST')
+    ap.add_argument('--rate-divider', type=int, default=0,
+                    help='override the tuner rate_divider (default: the scenario\'s)')
+    ap.add_argument('--check', action='store_true', help='exit 1 if lockstep < 0.8 x pattern')
+    args = ap.parse_args(argv)
+    runs = []
+    for i in range(args.repeat):
+        r = one(args, args.domain)
+        runs.append(r)
+        print(f'run {i + 1}: {r["steps"]} steps, tuner rate_divider {r["rate_divider"]}: '
+              f'lockstep {r["lockstep"]:,.0f} steps/s; baseline pair {r["pair"]:,.0f} '
+              f'round trips/s, pattern {r["pattern"]:,.0f} round trips/s; ratio to pair '
+              f'{r["lockstep"] / r["pair"]:.2f}, to pattern {r["lockstep"] / r["pattern"]:.2f}'
+              f'; {r["rejected"]} answers rejected', flush=True)
+    med = {k: statistics.median(r[k] for r in runs) for k in ('lockstep', 'pair', 'pattern')}
+    ratio_pair = statistics.median(r['lockstep'] / r['pair'] for r in runs)
+    ratio_pattern = statistics.median(r['lockstep'] / r['pattern'] for r in runs)
+    print(f'baseline (pair, 2 processes, bare round trip): {med["pair"]:,.0f} round trips/s '
+          f'({1e6 / med["pair"]:.0f} us)')
+    print(f'baseline (pattern, both controllers echo):     {med["pattern"]:,.0f} round trips/s '
+          f'({1e6 / med["pattern"]:.0f} us)')
+    print(f'lockstep scenario 5:                           {med["lockstep"]:,.0f} steps/s '
+          f'({1e6 / med["lockstep"]:.0f} us/step, {med["lockstep"] * 1e-5:.3f} x real time)')
+    print(f'ratio lockstep / pattern baseline: {ratio_pattern:.2f} (target >= 0.8); '
+          f'lockstep / pair baseline: {ratio_pair:.2f}')
+    if args.check and ratio_pattern < 0.8:
+        return 1
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
