@@ -162,4 +162,6 @@ def _progress(n: int, enabled: bool, name: str):
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is a dependency
         return None
-    return tqdm(total=n, unit='step', unit_scale=True, desc=f'scenario {name}', leave=False)
+    # disable=None: no bar when stderr is not a terminal (logs, CI)
+    return tqdm(total=n, unit='step', unit_scale=True, desc=f'scenario {name}', leave=False,
+                disable=None, mininterval=0.5)
