@@ -9,11 +9,13 @@ the same run and the same processes, measures two baselines with the same messag
            both controllers at once and waits for both echoes (what one step of scenario 5
            needs at the very least: the tuner answers every sample, rate_divider = 1).
 
-Half of each baseline is measured before the run, half after, so that drift of the machine's
-load affects both figures alike.  Prints the figures and the ratios; target: lockstep >= 0.8 x
+The baselines are measured in blocks interleaved with the run (before it, between its 10
+segments, after it; the lockstep rate excludes those pauses), so that a drift of the machine's
+load (other processes) affects both figures alike.  Prints the figures and the ratios; target: lockstep >= 0.8 x
 baseline.  ``--repeat N`` repeats the whole measurement and prints the median.
 """
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -55,6 +57,7 @@ def main(argv=None):
     ap.add_argument('--check', action='store_true', help='exit 1 if lockstep < 0.8 x pattern')
     args = ap.parse_args(argv)
     runs = []
+    print('load average before: %.2f %.2f %.2f (cores: %d)' % (os.getloadavg() + (os.cpu_count(),)))
     for i in range(args.repeat):
         r = one(args, args.domain)
         runs.append(r)
@@ -72,6 +75,7 @@ def main(argv=None):
           f'({1e6 / med["pattern"]:.0f} us)')
     print(f'lockstep scenario 5:                           {med["lockstep"]:,.0f} steps/s '
           f'({1e6 / med["lockstep"]:.0f} us/step, {med["lockstep"] * 1e-5:.3f} x real time)')
+    print('load average after: %.2f %.2f %.2f' % os.getloadavg())
     print(f'ratio lockstep / pattern baseline: {ratio_pattern:.2f} (target >= 0.8); '
           f'lockstep / pair baseline: {ratio_pair:.2f}')
     if args.check and ratio_pattern < 0.8:

@@ -28,7 +28,9 @@ check_every              100         divergence check period [steps], as the in-
 out_dir                  ''          where to write series.npz and cavity_run.json at the end
 baseline_round_trips     0           N > 0: measure N bare ping/pong round trips with the llrf
                                      node ('pair') and N with every controller at once
-                                     ('pattern'), half before, half after the run (benchmark)
+                                     ('pattern') for the benchmark, in baseline_blocks + 1
+                                     blocks: before, between segments of the run, after
+baseline_blocks          10          number of run segments the baseline blocks interleave
 linger_s                 0.3         keep the node up after 'finished' so it reaches everyone
 =======================  ==========  =========================================================
 
@@ -61,6 +63,7 @@ OWN_PARAMETERS = {
     'check_every': 100,
     'out_dir': '',
     'baseline_round_trips': 0,
+    'baseline_blocks': 10,
     'linger_s': 0.3,
 }
 
@@ -103,6 +106,8 @@ class CavityNode:
         for name in ('clock_every', 'baseline_round_trips'):
             if own[name] < 0:
                 raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
+        if own['baseline_blocks'] < 1:
+            raise NodeError(f"parameter 'baseline_blocks' = {own['baseline_blocks']!r}: must be >= 1")
         if own['check_every'] < 1:
             raise NodeError(f"parameter 'check_every' = {own['check_every']!r}: must be >= 1")
         if own['baseline_round_trips'] and 'llrf' not in self.roles:
@@ -200,6 +205,7 @@ class CavityNode:
         resend = self.own['resend_s'] or timeout
         take, wait = waiter.take, waiter.wait
         t0 = time.perf_counter()
+        cpu0 = time.process_time()
         for i in range(1, n + 1):
             data = encode_vector3_stamped(0, i, 'ping', 0.0, 0.0, 0.0)
             for pub in pubs:
@@ -223,7 +229,8 @@ class CavityNode:
                     for pub in pubs:
                         pub.publish(data)
                     t_resend = now + resend
-        return {'round_trips': n, 'seconds': time.perf_counter() - t0}
+        return {'round_trips': n, 'seconds': time.perf_counter() - t0,
+                'cpu_s': time.process_time() - cpu0}
 
     def baselines(self, waiter: Waiter, n: int) -> Dict[str, Dict[str, float]]:
         """Both baselines, n round trips each: 'pair' (llrf only) and 'pattern' (all roles)."""
@@ -258,8 +265,10 @@ class CavityNode:
         t_a, pr, fw, rf, dr = d['t_s'], d['probe'], d['forward'], d['reflected'], d['drive']
         det_a, lor_a, mic_a, pz_a, pv_a = (d['detuning_hz'], d['lorentz_hz'],
                                            d['microphonics_hz'], d['piezo_hz'], d['piezo_v'])
-        subs = self.reply_subs + self.pong_subs
-        waiter = Waiter(self.node, subs)
+        # one wait set with the pongs for discovery and the baselines, one with the two reply
+        # subscriptions only for the steps
+        waiter = Waiter(self.node, self.reply_subs + self.pong_subs)
+        step_waiter = Waiter(self.node, self.reply_subs)
         tracker = self.tracker
         offer = tracker.offer
         pacer = Pacer(own['real_time_factor'], ts)
@@ -272,7 +281,7 @@ class CavityNode:
         p_probe, p_det, p_fwd, p_ref, p_parts = (self.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS)
         f_probe, f_det, f_fwd, f_ref, f_parts = (T.FRAME_IDS[t] for t in T.CAVITY_SAMPLE_TOPICS)
         clock_pub, clock_msg = self.clock_pub, self.clock_msg
-        take, wait = waiter.take, waiter.wait
+        take, wait = step_waiter.take, step_waiter.wait
         monotonic = time.monotonic
         roles_of = ('llrf', 'tuner')
         never = float('inf')
@@ -289,12 +298,23 @@ class CavityNode:
             log.info(f'discovery done in {summary["discovery_s"]:.2f} s; controllers: '
                      f'{", ".join(roles) or "none (open loop)"}; {n} steps of {ts:g} s')
             nb = own['baseline_round_trips']
-            b1 = self.baselines(waiter, nb // 2)
+            # the baselines are measured in blocks interleaved with the run (before, between
+            # segments of the run, after), so that a drift of the machine's load hits both
+            nblk = max(1, min(own['baseline_blocks'], n)) if nb else 0
+            seg = (n + nblk - 1) // nblk if nblk else n + 1
+            per_block = nb // (nblk + 1) if nblk else 0
+            blocks = [self.baselines(waiter, per_block)] if nb else []
+            paused = 0.0
+            cpu0 = time.process_time()
             self.status(T.STATUS_RUNNING)
             piezo_v = 0.0
             drive = 0j
             wall0 = time.perf_counter()
             for k in range(n):
+                if nb and k and k % seg == 0:
+                    t_p = time.perf_counter()
+                    blocks.append(self.baselines(waiter, per_block))
+                    paused += time.perf_counter() - t_p
                 if pacer.enabled:
                     pacer.wait(k)
                 s = plant.sample()
@@ -336,7 +356,7 @@ class CavityNode:
                     while True:
                         for i in wait(min(deadline, t_resend) - now):
                             data = take(i)
-                            if data is None or i > 1:
+                            if data is None:
                                 continue
                             a_sec, a_nsec, _, x, y, _z = dec(data)
                             role = roles_of[i]
@@ -374,18 +394,20 @@ class CavityNode:
                         log.warning(f'run stopped as unstable at t={s.t_s:.6g} s: {why}')
                         break
                 plant.step(drive, piezo_v)
-            wall = time.perf_counter() - wall0
-            b2 = self.baselines(waiter, nb - nb // 2)
+            wall = time.perf_counter() - wall0 - paused
+            summary['cpu_s'] = time.process_time() - cpu0
+            if nb:
+                blocks.append(self.baselines(waiter, per_block))
         except self.NodeError as e:
             status, reason = 'failed', str(e)
             wall = time.perf_counter() - wall0
-            b1 = b2 = {}
+            blocks = []
             log.error(reason)
             exit_code = 2
         except KeyboardInterrupt:
             status, reason = 'failed', 'interrupted (SIGINT/SIGTERM)'
             wall = time.perf_counter() - wall0
-            b1 = b2 = {}
+            blocks = []
             exit_code = 130
         summary.update({
             'status': status, 'reason': reason, 'stopped_at_s': stopped,
@@ -397,13 +419,14 @@ class CavityNode:
             'scenario': sc.name, 'seed': sc.run.seed, 'ts_s': ts,
         })
         for kind in ('pair', 'pattern'):
-            blocks = [b[kind] for b in (b1, b2) if kind in b]
-            rt = sum(b['round_trips'] for b in blocks)
+            blocks_k = [b[kind] for b in blocks if kind in b]
+            rt = sum(b['round_trips'] for b in blocks_k)
             if rt:
-                secs = sum(b['seconds'] for b in blocks)
+                secs = sum(b['seconds'] for b in blocks_k)
                 summary.setdefault('baseline', {})[kind] = {
                     'round_trips': rt, 'seconds': secs, 'round_trips_per_s': rt / secs,
-                    'blocks_per_s': [b['round_trips'] / b['seconds'] for b in blocks]}
+                    'cpu_us_per_round_trip': 1e6 * sum(b['cpu_s'] for b in blocks_k) / rt,
+                    'blocks_per_s': [b['round_trips'] / b['seconds'] for b in blocks_k]}
         rejected = tracker.rejected_total()
         if exit_code != 130:
             try:
@@ -426,6 +449,7 @@ class CavityNode:
             except KeyboardInterrupt:
                 pass
         waiter.close()
+        step_waiter.close()
         if exit_code == 2:
             print(f'error: {reason}', file=sys.stderr, flush=True)
         return exit_code

@@ -113,6 +113,7 @@ class Waiter:
         self.subs = list(subs)
         self.context = node.context
         self.sigint = SignalHandlerGuardCondition(context=self.context)
+        self.sigint_handle = self.sigint.handle
         self.ws = _rclpy.WaitSet(len(self.subs), 1, 0, 0, 0, 0, self.context.handle)
         self.handles = [s.handle for s in self.subs]
         self.types = [s.msg_type for s in self.subs]
@@ -144,14 +145,17 @@ class Waiter:
         ws.clear_entities()
         for h in self.handles:
             ws.add_subscription(h)
-        ws.add_guard_condition(self.sigint.handle)
+        ws.add_guard_condition(self.sigint_handle)
         ws.wait(max(0, int(timeout_s * 1e9)))
-        if not self.context.ok():
-            raise KeyboardInterrupt
         if ws.get_ready_entities('guard_condition'):
             raise KeyboardInterrupt
-        index = self.index
-        return [index[p] for p in ws.get_ready_entities('subscription')]
+        ready = ws.get_ready_entities('subscription')
+        if ready:
+            index = self.index
+            return [index[p] for p in ready]
+        if not self.context.ok():
+            raise KeyboardInterrupt
+        return []
 
 
 def run_main(factory: Callable[[Optional[list]], int], args=None) -> int:
@@ -305,6 +309,7 @@ class ControllerNode:
         handlers = self.handlers
         take, wait = waiter.take, waiter.wait
         t_house = 0.0
+        cpu0 = time.process_time()
         try:
             while not self.done:
                 for i in wait(housekeeping_s):
@@ -324,7 +329,7 @@ class ControllerNode:
             self.node.get_logger().info(
                 f'stopping: {self.done or "shutdown"}; answered {self.answered} samples, '
                 f'{self.cache.repeats} repeated, {self.cache.stale} stale, '
-                f'{self.bad_stamps} bad stamps')
+                f'{self.bad_stamps} bad stamps; cpu {time.process_time() - cpu0:.2f} s')
             waiter.close()
             ex.remove_node(self.node)
             self.node.destroy_node()

@@ -162,6 +162,7 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
                     python: str = sys.executable,
                     log: Optional[Callable[[str], None]] = None,
                     on_started: Optional[Callable[[Dict[str, int]], None]] = None,
+                    record: bool = False,
                     ) -> DistributedRunResult:
     """Run ``scenario`` with the cavity, LLRF and tuner nodes as separate processes.
 
@@ -200,6 +201,11 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
         Receives progress lines (default: silent).
     on_started : callable, optional
         Called with ``{node name: pid}`` once every process is started (tests, monitoring).
+    record : bool
+        Also write ``<out_dir>/bag`` (rosbag2, the topic contract's messages) from the series
+        the cavity node collected, with ``recording.write_series_bag`` (engine 'distributed';
+        also for a failed run's partial series).  A recorder node subscribing to the topics
+        replaces this in a later version.
 
     Returns
     -------
@@ -312,6 +318,16 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
                                for r, c in codes.items()))
     files['logs'] = str(logs)
     result = _collect(sc, run_dir, files)
+    if record and result is not None:
+        import shutil
+
+        from .recording import write_series_bag
+        bag = base / 'bag'
+        if bag.exists():
+            shutil.rmtree(bag)
+        write_series_bag(bag, sc, result.series, 'failed' if failure else result.status,
+                         failure or result.reason, engine='distributed')
+        files['bag'] = result.files['bag'] = str(bag)
     if failure:
         if result is not None:
             result.status, result.reason = 'failed', failure
