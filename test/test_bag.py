@@ -508,3 +508,446 @@ def test_write_rate_100_byte_payloads(tmp_path):
         shutil.rmtree(tmp_path / f'rate{trial}')
     print(f'BagWriter.write, 100-byte payloads: {best:,.0f} msg/s')
     assert best > 100_000
+
+
+# ------------------------------------------------------------------------------------------
+# Write paths: write / write_many / write_table, against mcap's own Writer
+# ------------------------------------------------------------------------------------------
+def _ops_mixed(rng, chunk_size, n_rows=600):
+    """A recording using every write path: (op, args) tuples for _apply/_replay_with_mcap.
+
+    Includes chunks whose data reach exactly ``chunk_size`` bytes (a chunk ends only when it
+    exceeds it) through each path, and an early message with the latest log time."""
+    np = pytest.importorskip('numpy')
+    ops = [('topic', '/clock', B.CLOCK), ('topic', '/cavity/probe', B.VECTOR3_STAMPED),
+           ('meta', 'run_provenance', {'seed': '7'})]
+    t = 0
+    for i in range(200):                                   # single writes, varying sizes
+        t += int(rng.integers(0, 3))
+        ops.append(('write', '/cavity/probe',
+                    bytes(rng.integers(0, 256, int(rng.integers(0, 200)), dtype=np.uint8)),
+                    t, t + 5))
+        if i == 10:
+            ops.append(('write', '/clock', B.encode_clock(9, 9), 10 ** 15, None))
+    # exactly chunk_size bytes of records after a flush: 1 message, then 128-byte records
+    assert chunk_size % 128 == 0
+    ops.append(('flush',))
+    ops.append(('write', '/cavity/probe', bytes(chunk_size - 31), t, None))
+    ops.append(('many', '/cavity/probe', [bytes([i % 256]) * 97 for i in range(200)],
+                list(range(t, t + 200)), None))
+    ops.append(('flush',))
+    # a schema larger than a chunk: the open chunk exceeds chunk_size before its first message
+    ops.append(('topic', '/big', 'std_msgs/msg/String', '#' * (chunk_size + 100)))
+    ops.append(('table', ['/cavity/probe'], [rng.integers(0, 256, (200, 97), dtype=np.uint8)],
+                np.arange(t, t + 200), None))
+    ops.append(('topic', '/cavity/detuning', B.VECTOR3_STAMPED))   # registered mid-chunk
+    times = list(range(t, t + 300))
+    ops.append(('many', ['/clock', '/cavity/detuning', 2] * 100,
+                [B.encode_clock(0, k) if k % 3 == 0 else
+                 B.encode_vector3_stamped(0, k, 'detuning', k, 0.0, 1.0) for k in range(300)],
+                times, None))
+    ops.append(('meta', 'run_status', {'status': 'running'}))
+    ops.append(('flush',))
+    k = np.arange(n_rows, dtype=np.int64)
+    tt = t + 300 + 1000 * k
+    sec, nsec = np.divmod(tt, 1_000_000_000)
+    x = rng.normal(size=n_rows)
+    sparse = k % 3 == 0
+    ops.append(('table', ['/cavity/probe', '/cavity/detuning', '/clock'],
+                [msgdefs.encode_vector3_stamped_array(sec, nsec, 'probe', x, -x, 0.0),
+                 msgdefs.encode_vector3_stamped_array(sec, nsec, 'detuning', x * 2, 0.0, 1.0),
+                 msgdefs.encode_clock_array(sec[sparse], nsec[sparse])],
+                tt, [None, None, sparse]))
+    ops.append(('write', '/clock', B.encode_clock(9, 9), int(tt[-1]) + 1, None))
+    return ops
+
+
+def _apply(w, ops):
+    for op, *args in ops:
+        if op == 'topic':
+            w.add_topic(args[0], args[1], definition=args[2] if len(args) > 2 else None)
+        elif op == 'write':
+            w.write(*args)
+        elif op == 'many':
+            w.write_many(*args)
+        elif op == 'table':
+            w.write_table(*args)
+        elif op == 'meta':
+            w.write_metadata(*args)
+        elif op == 'flush':
+            w.flush()
+
+
+def _expected_messages(ops):
+    """[(topic, log_time, publish_time, data)] in write order."""
+    out = []
+    names = {}
+    for op, *args in ops:
+        if op == 'topic':
+            names.setdefault(len(names) + 1, args[0])
+        elif op == 'write':
+            topic, data, t, pt = args
+            out.append((topic, t, t if pt is None else pt, data))
+        elif op == 'many':
+            topics, datas, times, pts = args
+            if isinstance(topics, (str, int)):
+                topics = [topics] * len(datas)
+            for tp, d, t, pt in zip(topics, datas, times, pts or times):
+                out.append((names.get(tp, tp), t, pt, d))
+        elif op == 'table':
+            topics, payloads, times, present = args
+            present = present or [None] * len(topics)
+            rows = [iter(p) for p in payloads]
+            for i, t in enumerate(times):
+                for j, tp in enumerate(topics):
+                    if present[j] is None or present[j][i]:
+                        out.append((tp, int(t), int(t), bytes(next(rows[j]))))
+                    elif len(payloads[j]) == len(times):
+                        next(rows[j])
+    return out
+
+
+def _replay_with_mcap(ops, path, chunk_size, rosbag2_records, library):
+    """The same recording written by mcap.writer.Writer itself (the previous write path)."""
+    import io
+    from mcap.writer import CompressionType
+    f = io.BytesIO()
+    w = Writer(f, chunk_size=chunk_size, compression=CompressionType.NONE, enable_crcs=True)
+    w.start(profile='ros2', library=library)
+    w.add_metadata('rosbag2', rosbag2_records[0])
+    schemas, channels = {}, {}
+    for op, *args in ops:
+        if op == 'topic':
+            name, typ = args[:2]
+            typ = msgdefs.normalize_type(typ)
+            if typ not in schemas:
+                text = args[2] if len(args) > 2 else msgdefs.full_definition(typ)
+                schemas[typ] = w.register_schema(typ, 'ros2msg', text.encode())
+            channels[name] = w.register_channel(
+                name, 'cdr', schemas[typ],
+                {'offered_qos_profiles': B.DEFAULT_QOS_PROFILES,
+                 'topic_type_hash': msgdefs.type_description_hash(typ)})
+        elif op == 'meta':
+            w.add_metadata(args[0], {k: str(v) for k, v in args[1].items()})
+        elif op == 'flush':
+            w.flush()
+        elif op in ('write', 'many', 'table'):
+            for topic, t, pt, data in _expected_messages([('topic', c) for c in channels]
+                                                         + [(op, *args)]):
+                w.add_message(channels[topic], t, data, pt)
+    w.add_metadata('rosbag2', rosbag2_records[1])
+    w.finish()
+    return f.getvalue()
+
+
+def test_every_write_path_writes_exactly_the_bytes_of_mcaps_writer(tmp_path):
+    np = pytest.importorskip('numpy')
+    ops = _ops_mixed(np.random.default_rng(3), 4096)
+    bag = tmp_path / 'mixed'
+    with B.BagWriter(bag, metadata={'scenario': '5'}, chunk_size=4096) as w:
+        _apply(w, ops)
+    ours = (bag / 'mixed_0.mcap').read_bytes()
+    with open(bag / 'mixed_0.mcap', 'rb') as f:
+        reader = make_reader(f, validate_crcs=True)
+        library = reader.get_header().library
+        rosbag2 = [dict(m.metadata) for m in reader.iter_metadata() if m.name == 'rosbag2']
+        assert reader.get_summary().statistics.chunk_count > 10
+    assert library.startswith('virtual_cavity.bag; mcap-python/')
+    assert ours == _replay_with_mcap(ops, bag, 4096, rosbag2, library)
+
+
+def _message_index_check(mcap_path):
+    """Every chunk: CRC, and MessageIndex records (at the ChunkIndex offsets) that list
+    exactly its message records, with their channel and log time.
+    Returns {chunk start offset: number of messages}."""
+    import zlib
+    from mcap.records import Chunk, MessageIndex
+    from mcap.data_stream import ReadDataStream
+    data = open(mcap_path, 'rb').read()
+    with open(mcap_path, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    counts = {}
+    for ci in summary.chunk_indexes:
+        assert data[ci.chunk_start_offset] == 0x06
+        chunk = Chunk.read(ReadDataStream(io_bytes(
+            data[ci.chunk_start_offset + 9:ci.chunk_start_offset + ci.chunk_length])))
+        assert chunk.compression == '' and zlib.crc32(chunk.data) == chunk.uncompressed_crc
+        records, off = {}, 0
+        while off < len(chunk.data):
+            op, ln = B._REC_HEAD.unpack_from(chunk.data, off)
+            if op == 0x05:
+                cid, _seq, t, _pt = B._MSG_HEAD.unpack_from(chunk.data, off + 9)
+                records[off] = (cid, t)
+            off += 9 + ln
+        listed = {}
+        pos = ci.chunk_start_offset + ci.chunk_length
+        assert min(ci.message_index_offsets.values()) == pos
+        for cid, mi_off in ci.message_index_offsets.items():
+            assert data[mi_off] == 0x07
+            (ln,) = B._U64.unpack_from(data, mi_off + 1)
+            mi = MessageIndex.read(ReadDataStream(io_bytes(data[mi_off + 9:mi_off + 9 + ln])))
+            assert mi.channel_id == cid and mi.records
+            for t, o in mi.records:
+                listed[o] = (cid, t)
+            pos += 9 + ln
+        assert pos - (ci.chunk_start_offset + ci.chunk_length) == ci.message_index_length
+        assert listed == records
+        times = [t for _, t in records.values()]
+        assert (ci.message_start_time, ci.message_end_time) == (min(times), max(times))
+        counts[ci.chunk_start_offset] = len(records)
+    return counts
+
+
+def io_bytes(b):
+    import io
+    return io.BytesIO(b)
+
+
+def test_fast_path_round_trip_statistics_message_indexes_and_recovery(tmp_path):
+    np = pytest.importorskip('numpy')
+    from mcap.reader import NonSeekingReader
+    ops = _ops_mixed(np.random.default_rng(5), 8192, n_rows=2000)
+    expected = _expected_messages(ops)
+    bag = tmp_path / 'fast'
+    with B.BagWriter(bag, chunk_size=8192) as w:
+        _apply(w, ops)
+        assert w.message_count == len(expected)
+    path = bag / 'fast_0.mcap'
+    with open(path, 'rb') as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        got = [(c.topic, m.log_time, m.publish_time, m.data)
+               for _, c, m in reader.iter_messages(log_time_order=False)]
+        assert got == expected
+        st = summary.statistics
+        assert st.message_count == len(expected)
+        by_topic = {c.topic: st.channel_message_counts.get(c.id, 0)
+                    for c in summary.channels.values()}
+        assert by_topic == {tp: sum(1 for e in expected if e[0] == tp) for tp in by_topic}
+        assert st.message_start_time == min(e[1] for e in expected)
+        assert st.message_end_time == max(e[1] for e in expected)
+        assert st.chunk_count == len(summary.chunk_indexes) > 10
+        # indexed reads: topic filter and time range use the chunk indexes
+        t0, t1 = expected[400][1], expected[1500][1]
+        sub = [(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages(
+            topics=['/cavity/detuning'], starting_at=t0, ending_before=t1)]
+        assert sub == [(e[0], e[1], e[3]) for e in expected
+                       if e[0] == '/cavity/detuning' and t0 <= e[1] < t1]
+        dec = [d for _, c, m, d in reader.iter_decoded_messages(topics='/cavity/detuning')]
+        assert dec[-1].header.frame_id == 'detuning' and dec[-1].vector.z == 1.0
+    with open(path, 'rb') as f:          # linear read: chunk CRCs checked on the way
+        assert sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages()) \
+            == len(expected)
+    per_chunk = _message_index_check(path)
+    assert len(per_chunk) == st.chunk_count and sum(per_chunk.values()) == len(expected)
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert meta['message_count'] == st.message_count
+    assert meta['starting_time']['nanoseconds_since_epoch'] == st.message_start_time
+
+    # Truncated in the middle of chunk k: recover keeps the messages of chunks 0..k-1.
+    chunks = _chunk_indexes(path)
+    k = len(chunks) // 2
+    cut = chunks[k].chunk_start_offset + chunks[k].chunk_length // 2
+    broken = tmp_path / 'broken'
+    broken.mkdir()
+    (broken / 'broken_0.mcap').write_bytes(path.read_bytes()[:cut])
+    n_complete = sum(per_chunk[c.chunk_start_offset] for c in chunks[:k])
+    report = B.recover_bag(broken, tmp_path / 'rec')
+    assert report['truncated'] and report['chunks'] == k
+    assert report['messages'] == n_complete
+    rec = [(tp, t, d) for tp, _, t, d in B.read_raw_messages(tmp_path / 'rec')]
+    written_first = [(e[0], e[1], e[3]) for e in expected[:n_complete]]
+    assert sorted(rec, key=lambda r: r[1]) == sorted(written_first, key=lambda r: r[1])
+    assert sum(_message_index_check(tmp_path / 'rec' / 'rec_0.mcap').values()) == n_complete
+
+
+def test_write_many_and_write_table_equal_single_writes(tmp_path):
+    np = pytest.importorskip('numpy')
+    rng = np.random.default_rng(11)
+    n = 1500
+    t = np.cumsum(rng.integers(0, 2000, n)).astype(np.int64)
+    sec, nsec = np.divmod(t, 1_000_000_000)
+    a = msgdefs.encode_vector3_stamped_array(sec, nsec, 'probe', rng.normal(size=n), 0.0, 2.0)
+    c_mask = rng.random(n) < 0.1
+    c = msgdefs.encode_clock_array(sec[c_mask], nsec[c_mask])
+    c_full = msgdefs.encode_clock_array(sec, nsec)
+    bags = {}
+    for how in ('write', 'many', 'table', 'table_full_payload'):
+        d = tmp_path / how / 'same'
+        with B.BagWriter(d, chunk_size=2048) as w:
+            w.add_topic('/p', B.VECTOR3_STAMPED)
+            w.add_topic('/c', B.CLOCK)
+            if how == 'write':
+                ci = 0
+                for i in range(n):
+                    w.write('/p', bytes(a[i]), int(t[i]))
+                    if c_mask[i]:
+                        w.write('/c', bytes(c[ci]), int(t[i]))
+                        ci += 1
+            elif how == 'many':
+                topics, datas, times = [], [], []
+                ci = 0
+                for i in range(n):
+                    topics.append(1)
+                    datas.append(bytes(a[i]))
+                    times.append(t[i])                     # numpy ints are accepted
+                    if c_mask[i]:
+                        topics.append('/c')
+                        datas.append(bytes(c[ci]))
+                        times.append(t[i])
+                        ci += 1
+                w.write_many(topics, datas, times)
+            elif how == 'table':
+                assert w.write_table(['/p', '/c'], [a, c], t, [None, c_mask]) == n + len(c)
+            else:
+                w.write_table(['/p', 2], [a, c_full], t, [np.ones(n, bool), c_mask])
+        bags[how] = (d / 'same_0.mcap').read_bytes()
+    assert bags['many'] == bags['write']
+    assert bags['table'] == bags['write']
+    assert bags['table_full_payload'] == bags['write']
+
+
+def test_batch_write_errors(tmp_path):
+    np = pytest.importorskip('numpy')
+    w = B.BagWriter(tmp_path / 'e')
+    w.add_topic('/c', B.CLOCK)
+    good = msgdefs.encode_clock_array([0, 0], [1, 2])
+    with pytest.raises(B.BagError, match='was not added'):
+        w.write_many('/nope', [b'x'], [1])
+    with pytest.raises(B.BagError, match='was not added'):
+        w.write_many([1, 7], [b'x', b'y'], [1, 2])
+    with pytest.raises(B.BagError, match=r'integers.*message 1'):
+        w.write_many('/c', [b'x', b'y'], [1, 2.5])
+    with pytest.raises(B.BagError, match=r'\[0, 2\*\*64\).*message 0'):
+        w.write_many('/c', [b'x'], [-1])
+    with pytest.raises(B.BagError, match=r'bytes.*message 0'):
+        w.write_many('/c', ['text'], [1])
+    with pytest.raises(B.BagError, match='2 payloads, 1 log times'):
+        w.write_many('/c', [b'x', b'y'], [1])
+    with pytest.raises(B.BagError, match='was not added'):
+        w.write_table(['/nope'], [good], [1, 2])
+    with pytest.raises(B.BagError, match='uint8 array of shape'):
+        w.write_table(['/c'], [good.astype(np.int16)], [1, 2])
+    with pytest.raises(B.BagError, match='uint8 array of shape'):
+        w.write_table(['/c'], [good], [1, 2, 3])
+    with pytest.raises(B.BagError, match='integers'):
+        w.write_table(['/c'], [good], [1.0, 2.0])
+    with pytest.raises(B.BagError, match=r'\[0, 2\*\*64\)'):
+        w.write_table(['/c'], [good], [1, -2])
+    with pytest.raises(B.BagError, match='presence column 0'):
+        w.write_table(['/c'], [good], [1, 2], [np.ones(3, bool)])
+    assert w.message_count == 0          # nothing of a rejected batch was written
+    w.write_many('/c', [bytearray(b'\x00\x01\x00\x00' + bytes(8))], [np.uint64(3)])
+    w.write('/c', B.encode_clock(0, 4), np.int64(4))
+    assert w.write_table(['/c'], [good], [5, 6], [np.zeros(2, bool)]) == 0
+    assert w.write_table(['/c'], [good[:0]], np.zeros(0, np.int64)) == 0
+    w.close()
+    for call in (lambda: w.write_many('/c', [b'x'], [1]),
+                 lambda: w.write_table(['/c'], [good], [1, 2])):
+        with pytest.raises(B.BagError, match='closed'):
+            call()
+    info = B.bag_info(tmp_path / 'e')
+    assert info['message_count'] == 2 and (info['start_ns'], info['end_ns']) == (3, 4)
+
+
+def test_array_encoders_equal_the_scalar_encoders():
+    np = pytest.importorskip('numpy')
+    for sec, nsec, fid, x, y, z in V3S_CASES:
+        rows = msgdefs.encode_vector3_stamped_array([sec, 0], [nsec, 1], fid, [x, 1.5], y, z)
+        assert rows.dtype == np.uint8 and rows.shape[0] == 2
+        assert bytes(rows[0]) == B.encode_vector3_stamped(sec, nsec, fid, x, y, z)
+        assert bytes(rows[1]) == B.encode_vector3_stamped(0, 1, fid, 1.5, y, z)
+    secs, nsecs = zip(*CLOCK_CASES)
+    rows = msgdefs.encode_clock_array(np.array(secs), np.array(nsecs, dtype=np.uint64))
+    assert [bytes(r) for r in rows] == [B.encode_clock(s, ns) for s, ns in CLOCK_CASES]
+    with pytest.raises(ValueError, match='sec out of range'):
+        msgdefs.encode_clock_array([2 ** 31], [0])
+    with pytest.raises(ValueError, match='nanosec out of range'):
+        msgdefs.encode_vector3_stamped_array([0], [-1], 'f', 0.0, 0.0, 0.0)
+    with pytest.raises(TypeError, match='integers'):
+        msgdefs.encode_clock_array([0.5], [0])
+    with pytest.raises(TypeError, match='real numbers'):
+        msgdefs.encode_vector3_stamped_array([0], [0], 'f', [1j], 0.0, 0.0)
+
+
+def _write_block_reference(sink, ser, k0):
+    """BagSink.write_block as it was: one BagWriter.write per message."""
+    import virtual_cavity.topics as T
+    w, enc, d = sink.writer.write, B.encode_vector3_stamped, ser.data
+    probe, fwd, refl, drive = (d['probe'].tolist(), d['forward'].tolist(),
+                               d['reflected'].tolist(), d['drive'].tolist())
+    det, lor, mic, pz, pv = (d['detuning_hz'].tolist(), d['lorentz_hz'].tolist(),
+                             d['microphonics_hz'].tolist(), d['piezo_hz'].tolist(),
+                             d['piezo_v'].tolist())
+    for i in range(len(probe)):
+        k = k0 + i
+        t = k * sink.dt_ns
+        sec, nsec = divmod(t, 1_000_000_000)
+        w(T.PROBE, enc(sec, nsec, 'probe', probe[i].real, probe[i].imag, 0.0), t)
+        w(T.DETUNING, enc(sec, nsec, 'detuning', det[i], 0.0, 0.0), t)
+        w(T.FORWARD, enc(sec, nsec, 'forward', fwd[i].real, fwd[i].imag, 0.0), t)
+        w(T.REFLECTED, enc(sec, nsec, 'reflected', refl[i].real, refl[i].imag, 0.0), t)
+        w(T.DETUNING_PARTS, enc(sec, nsec, 'detuning_parts', lor[i], mic[i], pz[i]), t)
+        w(T.DRIVE, enc(sec, nsec, 'drive', drive[i].real, drive[i].imag, 0.0), t)
+        if k % sink.div == 0:
+            w(T.PIEZO, enc(sec, nsec, 'piezo', pv[i], 0.0, 0.0), t)
+            sink.counts[T.PIEZO] += 1
+        if sink.clock_every and k % sink.clock_every == 0:
+            w(T.CLOCK, B.encode_clock(sec, nsec), t)
+            sink.counts[T.CLOCK] += 1
+    for topic in (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE):
+        sink.counts[topic] += len(probe)
+
+
+@pytest.mark.parametrize('div, clock_every', [(1, 100), (3, 7), (2, 0)])
+def test_bag_sink_write_block_writes_the_bytes_of_one_write_per_message(tmp_path, div,
+                                                                         clock_every):
+    np = pytest.importorskip('numpy')
+    from virtual_cavity.config import load_scenario
+    from virtual_cavity.recording import BagSink
+    from virtual_cavity.series import Series
+    sc = load_scenario(5)
+    rng = np.random.default_rng(div)
+    n = 2500
+    ser = Series.empty(n, sc.plant.ts_s)
+    for key, v in ser.data.items():
+        v[:] = rng.normal(size=n) * 1e3 if v.dtype.kind == 'f' else \
+            rng.normal(size=n) + 1j * rng.normal(size=n)
+    ser.data['detuning_hz'][5] = -0.0
+    out = {}
+    for how in ('reference', 'write_block'):
+        sink = BagSink(tmp_path / how / 'run', sc, clock_every=clock_every)
+        sink.div = div
+        k0 = 0
+        for m in (1, 99, 1000, 0, 1400):                # block boundaries off the periods
+            blk = Series(ser.ts_s, {key: v[k0:k0 + m] for key, v in ser.data.items()})
+            if how == 'reference':
+                _write_block_reference(sink, blk, k0 + 17)
+            else:
+                sink.write_block(blk, k0 + 17)
+            k0 += m
+        sink.close('completed')
+        out[how] = ((tmp_path / how / 'run' / 'run_0.mcap').read_bytes(),
+                    (tmp_path / how / 'run' / 'metadata.yaml').read_text(), dict(sink.counts))
+    assert out['write_block'] == out['reference']
+
+
+def test_write_table_rate(tmp_path):
+    np = pytest.importorskip('numpy')
+    n = 20000
+    t = np.arange(n, dtype=np.int64) * 10_000
+    sec, nsec = np.divmod(t, 1_000_000_000)
+    cols = [msgdefs.encode_vector3_stamped_array(sec, nsec, f'frame{j}', t * 1.0, 0.0, 1.0)
+            for j in range(7)]
+    best = 0.0
+    for trial in range(3):
+        with B.BagWriter(tmp_path / f'rate{trial}') as w:
+            topics = [f'/t{j}' for j in range(7)]
+            for tp in topics:
+                w.add_topic(tp, B.VECTOR3_STAMPED)
+            t0 = time.perf_counter()
+            w.write_table(topics, cols, t)
+            best = max(best, 7 * n / (time.perf_counter() - t0))
+        shutil.rmtree(tmp_path / f'rate{trial}')
+    print(f'BagWriter.write_table, 7 topics: {best:,.0f} msg/s')
+    assert best > 500_000

@@ -27,6 +27,14 @@ plugin in ROS 2 Jazzy.  What was checked against rosbag2 (branch ``jazzy``):
 The MCAP file is written chunked (``chunk_size`` bytes, default 256 KiB) through an unbuffered
 file: each chunk reaches the kernel as soon as it is complete, so killing the process loses only
 the chunk being filled.  :func:`recover_bag` rewrites such a truncated file as a valid bag.
+
+The file is byte for byte what mcap-python's ``Writer`` (1.6.0) writes for the same calls
+(chunk CRCs on, summary with statistics, chunk/metadata indexes and summary offsets, message
+indexes after every chunk), but messages do not go through its per-message record objects:
+:class:`_McapChunkWriter` appends prebuilt message records to a bytearray and keeps the message
+index entries as ints (``BagWriter.write``, ``write_many``), or takes whole blocks of records
+built with numpy (``BagWriter.write_table``); schema, channel, metadata and summary records
+are still built by ``mcap.records``.
 """
 from __future__ import annotations
 
@@ -69,8 +77,14 @@ _MAGIC = b'\x89MCAP0\r\n'
 _FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
 _OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
+_OP_MESSAGE_INDEX = 0x07
 _REC_HEAD = struct.Struct('<BQ')
 _MSG_HEAD = struct.Struct('<HIQQ')
+_MSG_REC = struct.Struct('<BQHIQQ')       # Message record before its data: opcode .. publish time
+_MSG_REC_PACK = _MSG_REC.pack
+_CHUNK_HEAD = struct.Struct('<BQQQQII')   # Chunk record up to its compression string
+_MSG_INDEX_HEAD = struct.Struct('<BQHI')  # MessageIndex record before its entries
+_U64 = struct.Struct('<Q')
 
 
 class BagError(ValueError):
@@ -186,14 +200,366 @@ class _UnbufferedFile:
                 self._fd = -1
 
 
-def _compression(value: Optional[str]):
-    from mcap.writer import CompressionType
-    table = {None: CompressionType.NONE, '': CompressionType.NONE, 'none': CompressionType.NONE,
-             'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4}
+def _compression(value: Optional[str]) -> str:
+    """The chunk compression name as MCAP records it ('', 'zstd', 'lz4')."""
+    table = {None: '', '': '', 'none': '', 'zstd': 'zstd', 'lz4': 'lz4'}
     key = value.lower() if isinstance(value, str) else value
     if key not in table:
         raise BagError(f'unknown chunk compression {value!r} (use None, "zstd" or "lz4")')
     return table[key]
+
+
+def _compressor(name: str):
+    """The function mcap's Writer compresses chunk data with (None for no compression)."""
+    if name == 'zstd':
+        import zstandard
+        return zstandard.compress
+    if name == 'lz4':
+        import lz4.frame
+        return lz4.frame.compress
+    return None
+
+
+def _pack_u64s(flat) -> bytes:
+    """``flat`` (ints) as consecutive little-endian uint64 (message index entries)."""
+    return struct.pack(f'<{len(flat)}Q', *flat)
+
+
+class _McapChunkWriter:
+    """Chunked MCAP output with a message path of its own.
+
+    The file is, record for record and byte for byte, what ``mcap.writer.Writer`` (mcap 1.6.0)
+    writes when configured as this module used it: ``chunk_size``, the given compression,
+    ``enable_crcs=True`` (chunk CRC over the uncompressed data, summary CRC in the footer), no
+    data-section CRC, every index type, statistics, summary offsets, schemas and channels
+    repeated in the summary.  That is:
+
+    * schema and channel records go into the open chunk when registered (one registered after
+      the last message is in the summary only, since a chunk without messages is never
+      written); metadata records are written at once, outside chunks (so before the chunk
+      that was open at that time);
+    * message records (sequence 0) are appended to the open chunk; the chunk is ended after the
+      message (or schema/channel) that makes its uncompressed data exceed ``chunk_size`` bytes,
+      by :meth:`finalize_chunk`;
+    * an ended chunk is one Chunk record followed by one MessageIndex record per channel, in
+      the order of the channels' first message in the chunk, each listing ``(log_time,
+      offset in the uncompressed chunk data)`` in write order -- chunk and indexes in one
+      ``write`` call;
+    * :meth:`finish` writes DataEnd (CRC 0), the summary (schemas, channels, statistics, chunk
+      indexes, attachment indexes (none), metadata indexes), the summary offsets and the
+      footer, as mcap's ``Writer.finish``.
+
+    The rare records (header, schema, channel, metadata, summary) are built by ``mcap.records``
+    itself.  Messages are not: :meth:`add_message` appends a prebuilt 31-byte record head and
+    the payload to a bytearray and two ints to a per-channel list; :meth:`add_block` appends a
+    whole buffer of message records (from numpy) at once.  Message counts and time ranges are
+    derived from the index entries when a chunk ends, not per message.
+    """
+
+    def __init__(self, sink, chunk_size: int, compression: str, profile: str, library: str):
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import Header
+        self._sink = sink
+        self._chunk_size = int(chunk_size)
+        self._compression = compression
+        self._compression_raw = compression.encode('utf-8')
+        self._compress = _compressor(compression)
+        self._schemas: Dict[int, Any] = {}
+        self._channels: Dict[int, Any] = {}
+        self._chunk_indexes: List[Any] = []
+        self._metadata_indexes: List[Any] = []
+        self._counts: Dict[int, int] = {}     # channel id -> messages in written chunks
+        self._n_written = 0
+        self._t_min: Optional[int] = None     # log time range of the written chunks
+        self._t_max: Optional[int] = None
+        self._new_chunk()
+        rb = RecordBuilder()
+        Header(profile, library).write(rb)
+        sink.write(_MAGIC)
+        sink.write(rb.end())
+
+    def _new_chunk(self) -> None:
+        self._buf = bytearray()               # uncompressed chunk data
+        self._idx: Dict[int, List[int]] = {}  # channel id -> [log_time, offset, ...] (chunk order)
+        self._packed: Dict[int, List[bytes]] = {}   # channel id -> packed entries before _idx's
+        self._c_tmin: Optional[int] = None    # log time range of the _packed entries
+        self._c_tmax: Optional[int] = None
+
+    # -- records written rarely ---------------------------------------------------------------
+    @staticmethod
+    def _record_bytes(record) -> bytes:
+        from mcap.data_stream import RecordBuilder
+        rb = RecordBuilder()
+        record.write(rb)
+        return rb.end()
+
+    def _append_to_chunk(self, record) -> None:
+        self._buf += self._record_bytes(record)
+        if len(self._buf) > self._chunk_size:
+            self.finalize_chunk()
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        from mcap.records import Schema
+        schema = Schema(id=len(self._schemas) + 1, data=data, encoding=encoding, name=name)
+        self._schemas[schema.id] = schema
+        self._append_to_chunk(schema)
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
+                         metadata: Dict[str, str]) -> int:
+        from mcap.records import Channel
+        channel = Channel(id=len(self._channels) + 1, topic=topic,
+                          message_encoding=message_encoding, schema_id=schema_id,
+                          metadata=metadata)
+        self._channels[channel.id] = channel
+        self._append_to_chunk(channel)
+        return channel.id
+
+    def add_metadata(self, name: str, data: Dict[str, str]) -> None:
+        from mcap.records import Metadata, MetadataIndex
+        rec = self._record_bytes(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(
+            MetadataIndex(offset=self._sink.tell(), length=len(rec), name=name))
+        self._sink.write(rec)
+
+    # -- messages -----------------------------------------------------------------------------
+    def add_message(self, cid: int, head: bytes, data: bytes, log_time: int) -> None:
+        """Append one message: ``head`` = ``_MSG_REC.pack(...)`` of ``data`` (validated)."""
+        buf = self._buf
+        idx = self._idx.get(cid)
+        if idx is None:
+            idx = self._idx[cid] = []
+        idx.append(log_time)
+        idx.append(len(buf))
+        buf += head
+        buf += data
+        if len(buf) > self._chunk_size:
+            self.finalize_chunk()
+
+    def add_messages(self, cids, heads, datas, log_times) -> None:
+        """:meth:`add_message` for each item of the (validated) sequences."""
+        limit = self._chunk_size
+        buf, index = self._buf, self._idx
+        for cid, head, data, t in zip(cids, heads, datas, log_times):
+            idx = index.get(cid)
+            if idx is None:
+                idx = index[cid] = []
+            idx.append(t)
+            idx.append(len(buf))
+            buf += head
+            buf += data
+            if len(buf) > limit:
+                self.finalize_chunk()
+                buf, index = self._buf, self._idx
+
+    def add_block(self, data, starts, ends, cids, log_times) -> None:
+        """Append complete message records laid out in ``data`` (uint8 numpy array).
+
+        Record r is ``data[starts[r]:ends[r]]`` with ``starts[r + 1] == ends[r]``, on channel
+        ``cids[r]`` at ``log_times[r]`` (numpy arrays).  Chunks end exactly where
+        :meth:`add_message` would end them.
+        """
+        import numpy as np
+        n = len(starts)
+        if n == 0:
+            return
+        # Records of each channel, in record order: (channel, record numbers, times, starts).
+        order = np.argsort(cids, kind='stable')
+        sorted_cids = cids[order]
+        cut = np.flatnonzero(sorted_cids[1:] != sorted_cids[:-1]) + 1
+        per_channel = []
+        for lo, hi in zip([0] + cut.tolist(), cut.tolist() + [n]):
+            rec = order[lo:hi]
+            per_channel.append((int(sorted_cids[lo]), rec, log_times[rec], starts[rec]))
+        pos = 0
+        while pos < n:
+            buf = self._buf
+            l0 = len(buf)
+            base = int(starts[pos])
+            # first record after which the chunk data would exceed chunk_size
+            i = max(pos, int(np.searchsorted(ends, self._chunk_size - l0 + base, side='right')))
+            last = i + 1 if i < n else n
+            buf += memoryview(data[base:int(ends[last - 1])])   # (not ndarray.__radd__)
+            pieces = []
+            for cid, rec, times, offs in per_channel:
+                a, b = np.searchsorted(rec, (pos, last)).tolist()
+                if a < b:
+                    pieces.append((int(rec[a]), cid, times[a:b], offs[a:b]))
+            pieces.sort(key=lambda p: p[0])          # channels in order of first message
+            shift = l0 - base
+            for _, cid, times, offs in pieces:
+                pairs = np.empty((len(times), 2), dtype='<u8')
+                pairs[:, 0] = times
+                pairs[:, 1] = offs + shift
+                self._pack_pending(cid).append(pairs.tobytes())
+            piece_times = log_times[pos:last]
+            lo_t, hi_t = int(piece_times.min()), int(piece_times.max())
+            self._c_tmin = lo_t if self._c_tmin is None else min(lo_t, self._c_tmin)
+            self._c_tmax = hi_t if self._c_tmax is None else max(hi_t, self._c_tmax)
+            if i < n:
+                self.finalize_chunk()
+            pos = last
+
+    def _pack_pending(self, cid: int) -> List[bytes]:
+        """The packed entry list of channel ``cid``, its pending list entries packed first."""
+        flat = self._idx.get(cid)
+        if flat is None:
+            self._idx[cid] = []
+        elif flat:
+            times = flat[0::2]
+            lo, hi = int(min(times)), int(max(times))
+            self._c_tmin = lo if self._c_tmin is None else min(lo, self._c_tmin)
+            self._c_tmax = hi if self._c_tmax is None else max(hi, self._c_tmax)
+            self._packed.setdefault(cid, []).append(_pack_u64s(flat))
+            flat.clear()
+        return self._packed.setdefault(cid, [])
+
+    def _chunk_entries(self):
+        """[(channel id, packed index entries)] of the open chunk and its log time range."""
+        tmin, tmax = self._c_tmin, self._c_tmax
+        out = []
+        for cid, flat in self._idx.items():
+            parts = list(self._packed.get(cid, ()))
+            if flat:
+                times = flat[0::2]
+                lo, hi = int(min(times)), int(max(times))
+                tmin = lo if tmin is None else min(lo, tmin)
+                tmax = hi if tmax is None else max(hi, tmax)
+                parts.append(_pack_u64s(flat))
+            out.append((cid, b''.join(parts)))
+        return out, tmin, tmax
+
+    def finalize_chunk(self) -> None:
+        """Write the open chunk and its message indexes (nothing if it holds no message)."""
+        from mcap.records import ChunkIndex
+        if not self._idx:
+            return
+        entries, tmin, tmax = self._chunk_entries()
+        data = self._buf
+        compressed = self._compress(data) if self._compress is not None else data
+        comp = self._compression_raw
+        start = self._sink.tell()
+        head = (_CHUNK_HEAD.pack(_OP_CHUNK, 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + len(compressed),
+                                 tmin, tmax, len(data), zlib.crc32(data), len(comp))
+                + comp + _U64.pack(len(compressed)))
+        chunk_length = len(head) + len(compressed)
+        pieces = [head, compressed]
+        offsets: Dict[int, int] = {}
+        pos = index_start = start + chunk_length
+        for cid, packed in entries:
+            offsets[cid] = pos
+            pieces.append(_MSG_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + len(packed), cid,
+                                               len(packed)))
+            pieces.append(packed)
+            pos += _MSG_INDEX_HEAD.size + len(packed)
+            n = len(packed) >> 4
+            self._counts[cid] = self._counts.get(cid, 0) + n
+            self._n_written += n
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=tmin, message_end_time=tmax, chunk_start_offset=start,
+            chunk_length=chunk_length, message_index_offsets=offsets,
+            message_index_length=pos - index_start, compression=self._compression,
+            compressed_size=len(compressed), uncompressed_size=len(data)))
+        self._t_min = tmin if self._t_min is None else min(tmin, self._t_min)
+        self._t_max = tmax if self._t_max is None else max(tmax, self._t_max)
+        self._new_chunk()
+        self._sink.write(b''.join(pieces))
+
+    # -- state --------------------------------------------------------------------------------
+    def message_counts(self) -> Dict[int, int]:
+        """Messages per channel id (written chunks and the open one), first-message order."""
+        counts = dict(self._counts)
+        for cid, flat in self._idx.items():
+            n = len(flat) // 2 + sum(len(p) for p in self._packed.get(cid, ())) // 16
+            counts[cid] = counts.get(cid, 0) + n
+        return counts
+
+    def time_range(self) -> Tuple[Optional[int], Optional[int]]:
+        """(first, last) log time of all messages so far, or (None, None)."""
+        _, tmin, tmax = self._chunk_entries() if self._idx else ((), None, None)
+        lo = [t for t in (self._t_min, tmin) if t is not None]
+        hi = [t for t in (self._t_max, tmax) if t is not None]
+        return (min(lo) if lo else None), (max(hi) if hi else None)
+
+    def finish(self) -> None:
+        """End the open chunk; write DataEnd, the summary, its offsets and the footer."""
+        from mcap.data_stream import RecordBuilder
+        from mcap.opcode import Opcode
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+        self.finalize_chunk()
+        self._sink.write(self._record_bytes(DataEnd(0)))
+        summary_start = self._sink.tell()
+        sb = RecordBuilder()
+        groups = []
+
+        def group(opcode, records) -> None:
+            g0 = sb.count
+            for r in records:
+                r.write(sb)
+            groups.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + g0,
+                                        group_length=sb.count - g0))
+
+        stats = Statistics(
+            attachment_count=0, channel_count=len(self._channels),
+            channel_message_counts=dict(self._counts), chunk_count=len(self._chunk_indexes),
+            message_count=self._n_written,
+            message_start_time=self._t_min if self._t_min is not None else 0,
+            message_end_time=self._t_max if self._t_max is not None else 0,
+            metadata_count=len(self._metadata_indexes), schema_count=len(self._schemas))
+        group(Opcode.SCHEMA, self._schemas.values())
+        group(Opcode.CHANNEL, self._channels.values())
+        group(Opcode.STATISTICS, [stats])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.ATTACHMENT_INDEX, [])
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        summary_offset_start = summary_start + sb.count
+        for g in groups:
+            g.write(sb)
+        summary = sb.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack('<BQQQ', _OP_FOOTER, 8 + 8 + 4,
+                                     summary_start if summary else 0, summary_offset_start), crc)
+        self._sink.write(summary)
+        self._sink.write(self._record_bytes(Footer(
+            summary_start=summary_start if summary else 0,
+            summary_offset_start=summary_offset_start, summary_crc=crc)) + _MAGIC)
+
+
+def _time_array(values, what: str):
+    """``values`` as a 1-D uint64 numpy array of nanoseconds, or BagError."""
+    import numpy as np
+    try:
+        a = np.asarray(values)
+    except (TypeError, ValueError, OverflowError):
+        a = np.asarray(values, dtype=object)
+    if a.ndim != 1:
+        raise BagError(f'{what} must be a 1-D sequence of integers (ns), got shape {a.shape}')
+    if a.dtype.kind not in 'iu':
+        if a.dtype.kind == 'O' and all(isinstance(v, int) for v in a.tolist()):
+            if a.size and (min(a.tolist()) < 0 or max(a.tolist()) > _U64_MAX):
+                raise BagError(f'{what}: timestamps must be in [0, 2**64)')
+            return a.astype(np.uint64)
+        raise BagError(f'{what}: timestamps must be integers (ns), got dtype {a.dtype}')
+    if a.dtype.kind == 'i' and a.size and int(a.min()) < 0:
+        raise BagError(f'{what}: timestamps must be in [0, 2**64), got {int(a.min())}')
+    return a.astype(np.uint64, copy=False)
+
+
+#: write_table builds its records in row slices of about this many bytes (cache-sized)
+_TABLE_SLICE_BYTES = 2 << 20
+
+#: numpy dtype of a Message record up to its data (as _MSG_REC), built on first use
+_MSG_REC_DTYPE = None
+
+
+def _msg_rec_dtype():
+    global _MSG_REC_DTYPE
+    if _MSG_REC_DTYPE is None:
+        import numpy as np
+        _MSG_REC_DTYPE = np.dtype([('op', 'u1'), ('len', '<u8'), ('cid', '<u2'), ('seq', '<u4'),
+                                   ('log', '<u8'), ('pub', '<u8')])
+        assert _MSG_REC_DTYPE.itemsize == _MSG_REC.size
+    return _MSG_REC_DTYPE
 
 
 class BagWriter:
@@ -204,12 +570,16 @@ class BagWriter:
     chunk and metadata indexes) and writes ``metadata.yaml``.  ``metadata`` is rosbag2's
     ``custom_data`` (str -> str; values are converted with ``str``).  Use as a context manager.
 
-    ``write`` is thread-safe (one lock) and takes already-serialised CDR bytes.
+    Messages are already-serialised CDR bytes.  :meth:`write` appends one; :meth:`write_many`
+    a sequence (one lock, one validation pass); :meth:`write_table` a table of fixed-size
+    messages in numpy arrays (rows in order, a row's topics in order), without a Python loop
+    per message.  All three are thread-safe (one lock) and produce the same bytes for the same
+    messages: the MCAP records of mcap-python's Writer (see :class:`_McapChunkWriter`).
     """
 
     def __init__(self, dir_path: PathLike, *, metadata: Optional[Mapping[str, Any]] = None,
                  chunk_size: int = DEFAULT_CHUNK_SIZE, compression: Optional[str] = None):
-        from mcap.writer import LIBRARY_IDENTIFIER, Writer
+        from mcap.writer import LIBRARY_IDENTIFIER
 
         self._dir = Path(dir_path)
         if self._dir.exists():
@@ -223,28 +593,28 @@ class BagWriter:
         comp = _compression(compression)
         self._custom_data = self._check_str_dict(metadata or {}, 'custom_data (metadata=)')
         try:
+            _compressor(comp)
+        except ImportError as e:
+            raise BagError(f'cannot start the MCAP writer for {self._dir}: chunk compression '
+                           f'{comp!r} needs a module that is not installed ({e})') from None
+        try:
             self._dir.mkdir(parents=True, exist_ok=True)
             self._file_name = f'{self._dir.name}_0.mcap'
             self._sink = _UnbufferedFile(self._dir / self._file_name)
         except OSError as e:
             raise BagError(f'cannot create bag {self._dir}: {e}') from None
         try:
-            self._writer = Writer(self._sink, chunk_size=int(chunk_size), compression=comp,
-                                  enable_crcs=True)
-            self._writer.start(profile=PROFILE,
-                               library=f'virtual_cavity.bag; {LIBRARY_IDENTIFIER}')
+            self._mcap = _McapChunkWriter(self._sink, int(chunk_size), comp, PROFILE,
+                                          f'virtual_cavity.bag; {LIBRARY_IDENTIFIER}')
         except Exception as e:
             self._sink.close(sync=False)
             raise BagError(f'cannot start the MCAP writer for {self._dir}: {e}') from None
-        self._add_message = self._writer.add_message
         self._lock = threading.Lock()
         self._ros_distro = os.environ.get('ROS_DISTRO') or 'jazzy'
         self._topics: Dict[str, Dict[str, Any]] = {}   # name -> info (insertion ordered)
         self._channel_ids: Dict[str, int] = {}
+        self._channel_set: set = set()
         self._schema_ids: Dict[str, int] = {}
-        self._counts: List[int] = [0]                  # indexed by channel id
-        self._t_min = _U64_MAX
-        self._t_max = -1
         self._closed = False
         # As rosbag2's SequentialWriter::open: a first 'rosbag2' record (empty topics).
         self._write_rosbag2_record()
@@ -266,7 +636,8 @@ class BagWriter:
 
     @property
     def message_count(self) -> int:
-        return sum(self._counts)
+        with self._lock:
+            return sum(self._mcap.message_counts().values())
 
     def __enter__(self) -> 'BagWriter':
         return self
@@ -316,22 +687,282 @@ class BagWriter:
                         raise BagError(f'{where}: {e}') from None
                 data = definition.encode('utf-8') if isinstance(definition, str) \
                     else bytes(definition)
-                schema_id = self._writer.register_schema(full_type, definition_encoding, data)
+                schema_id = self._mcap.register_schema(full_type, definition_encoding, data)
                 self._schema_ids[full_type] = schema_id
-            channel_id = self._writer.register_channel(
+            channel_id = self._mcap.register_channel(
                 name, MESSAGE_ENCODING, schema_id,
                 {'offered_qos_profiles': offered_qos_profiles or '',
                  'topic_type_hash': type_description_hash or ''})
             self._topics[name] = {'type': full_type, 'qos': qos_list,
                                   'hash': type_description_hash or '', 'channel_id': channel_id}
             self._channel_ids[name] = channel_id
-            while len(self._counts) <= channel_id:
-                self._counts.append(0)
+            self._channel_set.add(channel_id)
         return channel_id
 
     def write(self, topic: str, cdr_bytes: bytes, log_time_ns: int,
               publish_time_ns: Optional[int] = None) -> None:
         """Append one serialised message (``log_time_ns``: receive / sim time, ns)."""
+        try:
+            cid = self._channel_ids[topic]
+            if type(cdr_bytes) is not bytes:
+                raise TypeError
+            head = _MSG_REC_PACK(_OP_MESSAGE, 22 + len(cdr_bytes), cid, 0, log_time_ns,
+                                 log_time_ns if publish_time_ns is None else publish_time_ns)
+        except (KeyError, TypeError, struct.error):
+            cid, cdr_bytes, log_time_ns, publish_time_ns = self._checked_message(
+                topic, cdr_bytes, log_time_ns, publish_time_ns)
+            head = _MSG_REC_PACK(_OP_MESSAGE, 22 + len(cdr_bytes), cid, 0, log_time_ns,
+                                 publish_time_ns)
+        with self._lock:
+            if self._closed:
+                raise BagError(f'{self._dir}: bag writer is closed')
+            self._mcap.add_message(cid, head, cdr_bytes, log_time_ns)
+
+    def write_many(self, topics: Union[str, int, Sequence[Union[str, int]]],
+                   payloads: Sequence[bytes], log_times_ns: Sequence[int],
+                   publish_times_ns: Optional[Sequence[int]] = None) -> None:
+        """Append ``len(payloads)`` messages, as many :meth:`write` calls would, in order.
+
+        ``topics``: one topic for all messages, or one per message; a topic is its name or the
+        channel id :meth:`add_topic` returned.  ``log_times_ns`` (and ``publish_times_ns``,
+        default the log times): one per message.  Everything is validated before the first
+        message is written (a BagError names the index of the offending message).
+        """
+        self._check_open()
+        payloads = list(payloads)
+        n = len(payloads)
+        if isinstance(topics, (str, int)):
+            cids = [self._channel_of(topics)] * n
+        else:
+            cache: Dict[Any, int] = {}
+            cids = []
+            for tp in topics:
+                cid = cache.get(tp) if isinstance(tp, (str, int)) and not isinstance(tp, bool) \
+                    else None
+                if cid is None:
+                    cid = cache[tp] = self._channel_of(tp)
+                cids.append(cid)
+        log_times = list(log_times_ns)
+        pub_times = log_times if publish_times_ns is None else list(publish_times_ns)
+        if not (len(cids) == len(log_times) == len(pub_times) == n):
+            raise BagError(f'{self._dir}: write_many: {len(cids)} topics, {n} payloads, '
+                           f'{len(log_times)} log times, {len(pub_times)} publish times')
+        pack = _MSG_REC_PACK
+        heads = []
+        append = heads.append
+        i = 0
+        try:
+            for i in range(n):
+                data = payloads[i]
+                if type(data) is not bytes:
+                    raise TypeError
+                append(pack(_OP_MESSAGE, 22 + len(data), cids[i], 0, log_times[i], pub_times[i]))
+        except (TypeError, struct.error):
+            names = self._topics_by_cid()
+            for j in range(i, n):    # diagnose (or normalise) the rest one by one
+                topic = names[cids[j]]
+                try:
+                    _, payloads[j], log_times[j], pt = self._checked_message(
+                        topic, payloads[j], log_times[j],
+                        None if publish_times_ns is None else pub_times[j])
+                except BagError as e:
+                    raise BagError(f'{e} (write_many: message {j})') from None
+                if publish_times_ns is not None:
+                    pub_times[j] = pt
+                append(pack(_OP_MESSAGE, 22 + len(payloads[j]), cids[j], 0, log_times[j],
+                            pt))
+        with self._lock:
+            if self._closed:
+                raise BagError(f'{self._dir}: bag writer is closed')
+            self._mcap.add_messages(cids, heads, payloads, log_times)
+
+    def write_table(self, topics: Sequence[Union[str, int]], payloads: Sequence[Any],
+                    log_times_ns, present: Optional[Sequence[Any]] = None,
+                    publish_times_ns=None) -> int:
+        """Append a table of fixed-size messages (numpy), without a Python loop per message.
+
+        Row ``i`` holds, for each column ``j``, the message ``payloads[j][i]`` on
+        ``topics[j]`` (name or channel id) at ``log_times_ns[i]`` (publish time
+        ``publish_times_ns[i]``, default the log time); ``payloads[j]`` is a 2-D ``uint8``
+        array ``(n, size_j)`` (e.g. from
+        :func:`virtual_cavity.msgdefs.encode_vector3_stamped_array`).  ``present[j]``
+        (``None`` = every row) is a boolean array of length n: column ``j`` has a message
+        only in the rows where it is true; its payload array then has either n rows or one
+        row per such row.  Messages are written row by row, in column order within a row --
+        the bytes of the same :meth:`write` calls in that order.  Everything is validated
+        before anything is written.  Returns the number of messages written.
+        """
+        import numpy as np
+        self._check_open()
+        topics = list(topics)
+        payloads = list(payloads)
+        m = len(topics)
+        if len(payloads) != m or (present is not None and len(present) != m):
+            raise BagError(f'{self._dir}: write_table: {m} topics, {len(payloads)} payload '
+                           f'columns' + ('' if present is None else
+                                         f', {len(present)} presence columns'))
+        t = _time_array(log_times_ns, f'{self._dir}: write_table log_times_ns')
+        n = len(t)
+        pt = t if publish_times_ns is None else _time_array(
+            publish_times_ns, f'{self._dir}: write_table publish_times_ns')
+        if len(pt) != n:
+            raise BagError(f'{self._dir}: write_table: {n} log times, {len(pt)} publish times')
+        cols = []      # (channel id, payload, mask or None, payload has a row per row)
+        for j in range(m):
+            cid = self._channel_of(topics[j])
+            p = payloads[j]
+            mask = None if present is None or present[j] is None \
+                else np.asarray(present[j], dtype=bool)
+            if mask is not None and mask.shape != (n,):
+                raise BagError(f'{self._dir}: write_table: presence column {j} must have '
+                               f'shape ({n},), got {mask.shape}')
+            k = n if mask is None else int(np.count_nonzero(mask))
+            if not isinstance(p, np.ndarray) or p.dtype != np.uint8 or p.ndim != 2 \
+                    or p.shape[0] not in (n, k):
+                raise BagError(f'{self._dir}: write_table: payload column {j} ({topics[j]!r}) '
+                               f'must be a uint8 array of shape ({n}, size)'
+                               + (f' or ({k}, size)' if k != n else '') + ', got '
+                               f'{getattr(p, "dtype", type(p).__name__)} '
+                               f'{getattr(p, "shape", "")}')
+            if k == 0:
+                continue
+            cols.append((cid, p, None if k == n else mask, p.shape[0] == n))
+        if n == 0 or not cols:
+            return 0
+        sizes = np.array([_MSG_REC.size + c[1].shape[1] for c in cols], dtype=np.int64)
+        # Sparse payload columns: payload row of table row r0 = number of rows before it kept.
+        first_payload_row = [None if full else np.concatenate(([0], np.cumsum(mask)))
+                             for _, _, mask, full in cols]
+        step = max(64, _TABLE_SLICE_BYTES // int(sizes.sum()))   # rows per cache-sized slice
+        total = 0
+        with self._lock:
+            if self._closed:
+                raise BagError(f'{self._dir}: bag writer is closed')
+            for r0 in range(0, n, step):
+                r1 = min(n, r0 + step)
+                part = []
+                for (cid, p, mask, full), fp in zip(cols, first_payload_row):
+                    if full:
+                        part.append((cid, p[r0:r1], None if mask is None else mask[r0:r1]))
+                    else:
+                        part.append((cid, p[int(fp[r0]):int(fp[r1])], mask[r0:r1]))
+                total += self._add_table_rows(part, sizes, t[r0:r1], pt[r0:r1])
+        return total
+
+    def _add_table_rows(self, cols, sizes, t, pt) -> int:
+        """Rows of :meth:`write_table` (validated; payloads of kept rows only where masked)."""
+        import numpy as np
+        n = len(t)
+        width = int(sizes.sum())
+        rows = np.empty((n, width), dtype=np.uint8)
+        head = np.empty(n, dtype=_msg_rec_dtype())
+        head['op'] = _OP_MESSAGE
+        head['seq'] = 0
+        head['log'] = t
+        head['pub'] = pt
+        head_bytes = head.view(np.uint8).reshape(n, _MSG_REC.size)
+        masks = []
+        o = 0
+        for (cid, p, mask), size in zip(cols, sizes.tolist()):
+            if mask is not None and mask.all():
+                mask = None
+            masks.append(mask)
+            head['len'] = size - 9
+            head['cid'] = cid
+            rows[:, o:o + _MSG_REC.size] = head_bytes
+            if len(p) == n:
+                rows[:, o + _MSG_REC.size:o + size] = p
+            else:      # only the rows that keep this column
+                rows[mask, o + _MSG_REC.size:o + size] = p
+            o += size
+        col_cids = np.array([c[0] for c in cols], dtype=np.int64)
+        mc = len(cols)
+        if all(mask is None for mask in masks):
+            data = rows.reshape(-1)
+            rec_col = np.tile(np.arange(mc), n)
+            rec_row = np.repeat(np.arange(n), mc)
+        else:
+            keep = np.ones((n, mc), dtype=bool)
+            for j, mask in enumerate(masks):
+                if mask is not None:
+                    keep[:, j] = mask
+            data = rows[np.repeat(keep, sizes, axis=1)]
+            flat = np.flatnonzero(keep)
+            rec_col, rec_row = flat % mc, flat // mc
+        rec_size = sizes[rec_col]
+        ends = np.cumsum(rec_size)
+        starts = ends - rec_size
+        self._mcap.add_block(data, starts, ends, col_cids[rec_col], t[rec_row])
+        return len(starts)
+
+    def write_metadata(self, name: str, data: Mapping[str, Any]) -> None:
+        """Write an MCAP metadata record (e.g. ``run_provenance``, ``run_status``).
+
+        Values are converted with ``str``.  Several records may share a name; readers here
+        take the last one.  ``rosbag2`` is reserved.
+        """
+        self._check_open()
+        if not isinstance(name, str) or not name:
+            raise BagError(f'{self._dir}: metadata record name must be a non-empty string')
+        if name == ROSBAG2_RECORD:
+            raise BagError(f'{self._dir}: metadata record name {ROSBAG2_RECORD!r} is reserved')
+        payload = self._check_str_dict(data, f'metadata record {name!r}')
+        with self._lock:
+            self._mcap.add_metadata(name, payload)
+
+    def flush(self) -> None:
+        """End the current chunk now so that it is on disk (e.g. from a timer at low rates)."""
+        self._check_open()
+        with self._lock:
+            self._mcap.finalize_chunk()
+
+    def close(self) -> None:
+        """Finalise the MCAP file and write ``metadata.yaml``.  Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                node = self._metadata_node()
+                self._mcap.add_metadata(
+                    ROSBAG2_RECORD, {'serialized_metadata': _dump_yaml(node)})
+                self._mcap.finish()
+            finally:
+                self._sink.close()
+            tmp = self._dir / (METADATA_FILENAME + '.tmp')
+            try:
+                tmp.write_text(_dump_yaml({'rosbag2_bagfile_information': node}),
+                               encoding='utf-8')
+                os.replace(tmp, self._dir / METADATA_FILENAME)
+            except OSError as e:
+                raise BagError(f'cannot write {self._dir / METADATA_FILENAME}: {e}') from None
+
+    # -- internals ----------------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BagError(f'{self._dir}: bag writer is closed')
+
+    def _channel_of(self, topic: Union[str, int]) -> int:
+        """Channel id of a topic name or of a channel id; BagError if not added."""
+        if isinstance(topic, str):
+            cid = self._channel_ids.get(topic)
+            if cid is not None:
+                return cid
+        elif not isinstance(topic, bool):
+            try:
+                cid = operator.index(topic)       # int, numpy integer
+            except TypeError:
+                cid = None
+            if cid in self._channel_set:
+                return cid
+        self._check_open()
+        raise BagError(f'{self._dir}: topic {topic!r} was not added (call add_topic first)')
+
+    def _topics_by_cid(self) -> Dict[int, str]:
+        return {cid: name for name, cid in self._channel_ids.items()}
+
+    def _checked_message(self, topic, cdr_bytes, log_time_ns, publish_time_ns):
+        """(channel id, bytes, log time, publish time) of a valid message, else BagError."""
         try:
             cid = self._channel_ids[topic]
         except (KeyError, TypeError):
@@ -353,64 +984,7 @@ class BagWriter:
                 raise BagError(f'{self._dir}: topic {topic!r}: message data must be bytes, '
                                f'got {type(cdr_bytes).__name__}')
             cdr_bytes = bytes(cdr_bytes)
-        with self._lock:
-            if self._closed:
-                raise BagError(f'{self._dir}: bag writer is closed')
-            self._add_message(cid, log_time_ns, cdr_bytes, publish_time_ns)
-            self._counts[cid] += 1
-            if log_time_ns < self._t_min:
-                self._t_min = log_time_ns
-            if log_time_ns > self._t_max:
-                self._t_max = log_time_ns
-
-    def write_metadata(self, name: str, data: Mapping[str, Any]) -> None:
-        """Write an MCAP metadata record (e.g. ``run_provenance``, ``run_status``).
-
-        Values are converted with ``str``.  Several records may share a name; readers here
-        take the last one.  ``rosbag2`` is reserved.
-        """
-        self._check_open()
-        if not isinstance(name, str) or not name:
-            raise BagError(f'{self._dir}: metadata record name must be a non-empty string')
-        if name == ROSBAG2_RECORD:
-            raise BagError(f'{self._dir}: metadata record name {ROSBAG2_RECORD!r} is reserved')
-        payload = self._check_str_dict(data, f'metadata record {name!r}')
-        with self._lock:
-            self._writer.add_metadata(name, payload)
-
-    def flush(self) -> None:
-        """End the current chunk now so that it is on disk (e.g. from a timer at low rates)."""
-        self._check_open()
-        finalize = getattr(self._writer, '_Writer__finalize_chunk', None)
-        if finalize is not None:      # private in mcap.writer.Writer (1.1 .. 1.6)
-            with self._lock:
-                finalize()
-
-    def close(self) -> None:
-        """Finalise the MCAP file and write ``metadata.yaml``.  Idempotent."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            try:
-                node = self._metadata_node()
-                self._writer.add_metadata(
-                    ROSBAG2_RECORD, {'serialized_metadata': _dump_yaml(node)})
-                self._writer.finish()
-            finally:
-                self._sink.close()
-            tmp = self._dir / (METADATA_FILENAME + '.tmp')
-            try:
-                tmp.write_text(_dump_yaml({'rosbag2_bagfile_information': node}),
-                               encoding='utf-8')
-                os.replace(tmp, self._dir / METADATA_FILENAME)
-            except OSError as e:
-                raise BagError(f'cannot write {self._dir / METADATA_FILENAME}: {e}') from None
-
-    # -- internals ----------------------------------------------------------------------------
-    def _check_open(self) -> None:
-        if self._closed:
-            raise BagError(f'{self._dir}: bag writer is closed')
+        return cid, cdr_bytes, log_time_ns, publish_time_ns
 
     @staticmethod
     def _check_str_dict(data: Mapping[str, Any], what: str) -> Dict[str, str]:
@@ -425,9 +999,11 @@ class BagWriter:
 
     def _metadata_node(self) -> Dict[str, Any]:
         """rosbag2_storage::BagMetadata as YAML::convert<BagMetadata>::encode lays it out."""
-        total = sum(self._counts)
-        start = self._t_min if total else _INT64_MAX
-        duration = (self._t_max - self._t_min) if total else 0
+        counts = self._mcap.message_counts()
+        total = sum(counts.values())
+        t_min, t_max = self._mcap.time_range()
+        start = t_min if total else _INT64_MAX
+        duration = (t_max - t_min) if total else 0
         topics = []
         for name, t in self._topics.items():
             topics.append({
@@ -438,7 +1014,7 @@ class BagWriter:
                     'offered_qos_profiles': t['qos'],
                     'type_description_hash': t['hash'],
                 },
-                'message_count': self._counts[t['channel_id']],
+                'message_count': counts.get(t['channel_id'], 0),
             })
         return {
             'version': METADATA_VERSION,
@@ -461,7 +1037,7 @@ class BagWriter:
         }
 
     def _write_rosbag2_record(self) -> None:
-        self._writer.add_metadata(
+        self._mcap.add_metadata(
             ROSBAG2_RECORD, {'serialized_metadata': _dump_yaml(self._metadata_node())})
 
 

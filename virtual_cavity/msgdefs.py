@@ -17,6 +17,9 @@ No rclpy here (the in-process engine writes bags without ROS).
   ``rclpy.serialization.serialize_message`` produces (little-endian plain CDR, XCDR1
   alignment: 8-byte alignment of float64 counted from the end of the 4-byte encapsulation
   header; ``test/test_bag.py`` checks byte identity against rclpy).
+  :func:`encode_vector3_stamped_array` / :func:`encode_clock_array` produce the same bytes for
+  n messages at once, as the rows of a ``uint8`` numpy array (the input of
+  :meth:`virtual_cavity.bag.BagWriter.write_table`).
 """
 from __future__ import annotations
 
@@ -33,7 +36,8 @@ from typing import Dict, List, Set, Tuple
 __all__ = [
     'MessageDefinitionError', 'normalize_type', 'find_msg_file', 'full_definition',
     'type_description_hash', 'split_ns', 'encode_vector3_stamped', 'encode_clock',
-    'decode_vector3_stamped', 'decode_clock', 'VECTOR3_STAMPED', 'CLOCK',
+    'decode_vector3_stamped', 'decode_clock', 'encode_vector3_stamped_array',
+    'encode_clock_array', 'VECTOR3_STAMPED', 'CLOCK',
 ]
 
 VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
@@ -231,3 +235,67 @@ def decode_clock(data: bytes) -> Tuple[int, int]:
     except (struct.error, ValueError) as e:
         raise ValueError(f'not a CDR rosgraph_msgs/msg/Clock: {e}') from e
     return sec, nanosec
+
+
+# Many messages at once (numpy): the same bytes as the scalar encoders, one message per row.
+def _int_column(values, n: int, lo: int, hi: int, what: str):
+    import numpy as np
+    a = np.asarray(values)
+    if a.dtype.kind not in 'iub':
+        raise TypeError(f'{what} must be integers, got dtype {a.dtype}')
+    if a.size and (int(a.min()) < lo or int(a.max()) > hi):
+        raise ValueError(f'{what} out of range [{lo}, {hi}]')
+    return np.broadcast_to(a, (n,))
+
+
+def _float_column(values, n: int, what: str):
+    import numpy as np
+    a = np.asarray(values)
+    if a.dtype.kind not in 'fiub':
+        raise TypeError(f'{what} must be real numbers, got dtype {a.dtype}')
+    return np.broadcast_to(a, (n,))
+
+
+def _rows(template: bytes, n: int, fields):
+    """(n, len(template)) uint8 array: ``template`` in every row, then the given fields."""
+    import numpy as np
+    size = len(template)
+    out = np.empty((n, size), dtype=np.uint8)
+    out[:] = np.frombuffer(template, dtype=np.uint8)
+    view = out.view(np.dtype({'names': [f[0] for f in fields],
+                              'formats': [f[1] for f in fields],
+                              'offsets': [f[2] for f in fields],
+                              'itemsize': size})).reshape(n)
+    for name, _fmt, _off, values in fields:
+        view[name] = values
+    return out
+
+
+def encode_vector3_stamped_array(sec, nanosec, frame_id: str, x, y, z):
+    """CDR bytes of n geometry_msgs/msg/Vector3Stamped with one frame_id: a ``(n, size)``
+    uint8 array whose row i is ``encode_vector3_stamped(sec[i], nanosec[i], frame_id, x[i],
+    y[i], z[i])``.  Arguments are arrays of length n or scalars (broadcast)."""
+    import numpy as np
+    n = int(np.broadcast(*(np.asarray(v) for v in (sec, nanosec, x, y, z))).size)
+    if np.ndim(sec) > 1 or np.ndim(nanosec) > 1 or any(np.ndim(v) > 1 for v in (x, y, z)):
+        raise ValueError('encode_vector3_stamped_array takes 1-D arrays or scalars')
+    st, _raw, _n = _v3s_struct(frame_id)
+    xo = st.size - 24
+    return _rows(encode_vector3_stamped(0, 0, frame_id, 0.0, 0.0, 0.0), n, (
+        ('sec', '<i4', 4, _int_column(sec, n, -2 ** 31, 2 ** 31 - 1, 'sec')),
+        ('nanosec', '<u4', 8, _int_column(nanosec, n, 0, 2 ** 32 - 1, 'nanosec')),
+        ('x', '<f8', xo, _float_column(x, n, 'x')),
+        ('y', '<f8', xo + 8, _float_column(y, n, 'y')),
+        ('z', '<f8', xo + 16, _float_column(z, n, 'z'))))
+
+
+def encode_clock_array(sec, nanosec):
+    """CDR bytes of n rosgraph_msgs/msg/Clock: a ``(n, 12)`` uint8 array whose row i is
+    ``encode_clock(sec[i], nanosec[i])``."""
+    import numpy as np
+    if np.ndim(sec) > 1 or np.ndim(nanosec) > 1:
+        raise ValueError('encode_clock_array takes 1-D arrays or scalars')
+    n = int(np.broadcast(np.asarray(sec), np.asarray(nanosec)).size)
+    return _rows(encode_clock(0, 0), n, (
+        ('sec', '<i4', 4, _int_column(sec, n, -2 ** 31, 2 ** 31 - 1, 'sec')),
+        ('nanosec', '<u4', 8, _int_column(nanosec, n, 0, 2 ** 32 - 1, 'nanosec'))))

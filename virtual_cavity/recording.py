@@ -72,40 +72,50 @@ class BagSink:
         self.counts = {t: 0 for t in RECORDED_TOPICS}
 
     def write_block(self, ser: Series, k0: int) -> None:
-        """Write samples k0 .. k0 + len(ser) - 1 of the run."""
-        w = self.writer.write
-        enc = encode_vector3_stamped
+        """Write samples k0 .. k0 + len(ser) - 1 of the run.
+
+        One :meth:`BagWriter.write_table` call: a row per step, its messages in the order
+        /cavity/probe, /cavity/detuning, /cavity/forward, /cavity/reflected,
+        /cavity/detuning_parts, /llrf/drive, /tuner/piezo (steps ``k % rate_divider == 0``),
+        /clock (steps ``k % clock_every == 0``), all stamped and logged at t_k = k Ts.
+        """
+        from .msgdefs import encode_clock_array, encode_vector3_stamped_array
         d = ser.data
-        probe, fwd, refl, drive = (d['probe'].tolist(), d['forward'].tolist(),
-                                   d['reflected'].tolist(), d['drive'].tolist())
-        det, lor, mic, pz, pv = (d['detuning_hz'].tolist(), d['lorentz_hz'].tolist(),
-                                 d['microphonics_hz'].tolist(), d['piezo_hz'].tolist(),
-                                 d['piezo_v'].tolist())
+        n = len(d['probe'])
+        if n == 0:
+            return
+        k = np.arange(k0, k0 + n, dtype=np.int64)
+        t = k * self.dt_ns
+        sec, nsec = np.divmod(t, 1_000_000_000)
+        probe, fwd, refl, drive = d['probe'], d['forward'], d['reflected'], d['drive']
+        enc = encode_vector3_stamped_array
+        topics = [T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE]
+        payloads = [
+            enc(sec, nsec, 'probe', probe.real, probe.imag, 0.0),
+            enc(sec, nsec, 'detuning', d['detuning_hz'], 0.0, 0.0),
+            enc(sec, nsec, 'forward', fwd.real, fwd.imag, 0.0),
+            enc(sec, nsec, 'reflected', refl.real, refl.imag, 0.0),
+            enc(sec, nsec, 'detuning_parts', d['lorentz_hz'], d['microphonics_hz'],
+                d['piezo_hz']),
+            enc(sec, nsec, 'drive', drive.real, drive.imag, 0.0),
+        ]
+        present = [None] * len(topics)
         c = self.counts
-        div, ce, dt = self.div, self.clock_every, self.dt_ns
-        for i in range(len(probe)):
-            k = k0 + i
-            t = k * dt
-            sec, nsec = divmod(t, 1_000_000_000)
-            v = probe[i]
-            w(T.PROBE, enc(sec, nsec, 'probe', v.real, v.imag, 0.0), t)
-            w(T.DETUNING, enc(sec, nsec, 'detuning', det[i], 0.0, 0.0), t)
-            v = fwd[i]
-            w(T.FORWARD, enc(sec, nsec, 'forward', v.real, v.imag, 0.0), t)
-            v = refl[i]
-            w(T.REFLECTED, enc(sec, nsec, 'reflected', v.real, v.imag, 0.0), t)
-            w(T.DETUNING_PARTS, enc(sec, nsec, 'detuning_parts', lor[i], mic[i], pz[i]), t)
-            v = drive[i]
-            w(T.DRIVE, enc(sec, nsec, 'drive', v.real, v.imag, 0.0), t)
-            if k % div == 0:
-                w(T.PIEZO, enc(sec, nsec, 'piezo', pv[i], 0.0, 0.0), t)
-                c[T.PIEZO] += 1
-            if ce and k % ce == 0:
-                w(T.CLOCK, encode_clock(sec, nsec), t)
-                c[T.CLOCK] += 1
-        n = len(probe)
+        piezo = (k % self.div) == 0
+        if piezo.any():
+            topics.append(T.PIEZO)
+            payloads.append(enc(sec[piezo], nsec[piezo], 'piezo', d['piezo_v'][piezo], 0.0, 0.0))
+            present.append(piezo)
+        clock = (k % self.clock_every) == 0 if self.clock_every else np.zeros(n, dtype=bool)
+        if clock.any():
+            topics.append(T.CLOCK)
+            payloads.append(encode_clock_array(sec[clock], nsec[clock]))
+            present.append(clock)
+        self.writer.write_table(topics, payloads, t, present)
         for topic in (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE):
             c[topic] += n
+        c[T.PIEZO] += int(np.count_nonzero(piezo))
+        c[T.CLOCK] += int(np.count_nonzero(clock))
 
     def close(self, status: str, reason: str = '', stopped_at_s: Optional[float] = None,
               extra: Optional[Dict[str, str]] = None) -> None:
