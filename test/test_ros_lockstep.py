@@ -122,3 +122,25 @@ def test_topic_contract_is_complete():
     assert T.ROLES['llrf'][:2] == (T.PROBE, T.DRIVE)
     assert T.ROLES['tuner'][:2] == (T.DETUNING, T.PIEZO)
     assert T.QOS_DEPTH >= 2
+
+
+def test_codec_matches_rclpy_serialization():
+    rclpy_ser = pytest.importorskip('rclpy.serialization')
+    from geometry_msgs.msg import Vector3Stamped
+
+    for frame in ('drive', 'piezo', 'probe', 'detuning_parts', '', 'x' * 13):
+        m = Vector3Stamped()
+        m.header.stamp.sec, m.header.stamp.nanosec = 12, 345_670_000
+        m.header.frame_id = frame
+        m.vector.x, m.vector.y, m.vector.z = 9.0e6 + 1e-7, -3.25e-300, float('-inf')
+        ref = rclpy_ser.serialize_message(m)
+        ours = L.Vector3StampedCodec(frame).encode(12, 345_670_000, m.vector.x, m.vector.y,
+                                                   m.vector.z)
+        # same layout (rclpy leaves the alignment padding uninitialised, so compare fields)
+        assert len(ours) == len(ref)
+        back = rclpy_ser.deserialize_message(ours, Vector3Stamped)
+        assert back == m
+        assert L.decode_vector3_stamped(ref) == (12, 345_670_000, m.vector.x, m.vector.y,
+                                                 m.vector.z)
+    with pytest.raises(ValueError):
+        L.decode_vector3_stamped(b'\x00\x01\x00\x00\x01')

@@ -194,8 +194,9 @@ class CavityNode:
         role it is the lockstep's message pattern without the plant, the controllers and the
         analysis topics.
         """
-        from .msgdefs import decode_vector3_stamped, encode_vector3_stamped
+        from .lockstep import Vector3StampedCodec, decode_vector3_stamped
 
+        encode = Vector3StampedCodec('ping').encode
         if n <= 0:
             return {'round_trips': 0, 'seconds': 0.0}
         T = self.T
@@ -207,7 +208,7 @@ class CavityNode:
         t0 = time.perf_counter()
         cpu0 = time.process_time()
         for i in range(1, n + 1):
-            data = encode_vector3_stamped(0, i, 'ping', 0.0, 0.0, 0.0)
+            data = encode(0, i, 0.0, 0.0, 0.0)
             for pub in pubs:
                 pub.publish(data)
             now = time.monotonic()
@@ -247,8 +248,8 @@ class CavityNode:
         import numpy as np  # noqa: F401
 
         from .engine import DivergenceCheck
-        from .msgdefs import decode_vector3_stamped as dec
-        from .msgdefs import encode_vector3_stamped as enc
+        from .lockstep import Vector3StampedCodec
+        from .lockstep import decode_vector3_stamped as dec
         from .lockstep import ACCEPTED, Pacer, n_steps
         from .plant import Plant
         from .series import Series
@@ -279,7 +280,8 @@ class CavityNode:
         has_llrf, has_tuner = 'llrf' in roles, 'tuner' in roles
         div = self.schedule.rate_divider
         p_probe, p_det, p_fwd, p_ref, p_parts = (self.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS)
-        f_probe, f_det, f_fwd, f_ref, f_parts = (T.FRAME_IDS[t] for t in T.CAVITY_SAMPLE_TOPICS)
+        e_probe, e_det, e_fwd, e_ref, e_parts = (Vector3StampedCodec(T.FRAME_IDS[t]).encode
+                                                 for t in T.CAVITY_SAMPLE_TOPICS)
         clock_pub, clock_msg = self.clock_pub, self.clock_msg
         take, wait = step_waiter.take, step_waiter.wait
         monotonic = time.monotonic
@@ -323,16 +325,16 @@ class CavityNode:
                 det = s.detuning_hz
                 tracker.begin(k)
                 # the controllers' inputs first: they compute while the rest is published
-                probe_b = enc(sec, nsec, f_probe, v.real, v.imag, 0.0)
+                probe_b = e_probe(sec, nsec, v.real, v.imag, 0.0)
                 p_probe.publish(probe_b)
-                det_b = enc(sec, nsec, f_det, det, 0.0, 0.0)
+                det_b = e_det(sec, nsec, det, 0.0, 0.0)
                 p_det.publish(det_b)
                 f = s.forward
                 r = s.reflected
-                p_fwd.publish(enc(sec, nsec, f_fwd, f.real, f.imag, 0.0))
-                p_ref.publish(enc(sec, nsec, f_ref, r.real, r.imag, 0.0))
-                p_parts.publish(enc(sec, nsec, f_parts, s.lorentz_hz, s.microphonics_hz,
-                                    s.piezo_hz))
+                p_fwd.publish(e_fwd(sec, nsec, f.real, f.imag, 0.0))
+                p_ref.publish(e_ref(sec, nsec, r.real, r.imag, 0.0))
+                p_parts.publish(e_parts(sec, nsec, s.lorentz_hz, s.microphonics_hz,
+                                        s.piezo_hz))
                 if clock_every and k % clock_every == 0:
                     clock_msg.clock.sec = sec
                     clock_msg.clock.nanosec = nsec
@@ -358,7 +360,7 @@ class CavityNode:
                             data = take(i)
                             if data is None:
                                 continue
-                            a_sec, a_nsec, _, x, y, _z = dec(data)
+                            a_sec, a_nsec, x, y, _z = dec(data)
                             role = roles_of[i]
                             kind = offer(role, a_sec * 1_000_000_000 + a_nsec,
                                          x if i else complex(x, y))

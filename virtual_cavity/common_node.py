@@ -19,8 +19,8 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from . import topics as T
-from .lockstep import AnswerCache, join_ns, step_of_stamp, ts_ns_of
-from .msgdefs import decode_vector3_stamped, encode_vector3_stamped
+from .lockstep import AnswerCache, Vector3StampedCodec, join_ns, ts_ns_of
+from .lockstep import decode_vector3_stamped as decode_v3s
 
 #: exit code of a node that stops on an error (bad parameters, timeout, lost peer)
 EXIT_ERROR = 2
@@ -205,7 +205,7 @@ class ControllerNode:
 
     def __init__(self, role: str, node_name: str,
                  build: Callable[[Any], Callable[[int, float, float, float], Tuple[float, float, float]]],
-                 answers: Callable[[Any], Callable[[int], bool]] = lambda sc: (lambda k: True)):
+                 answers: Optional[Callable[[Any], Callable[[int], bool]]] = None):
         self.role = role
         in_topic, out_topic, _ = T.ROLES[role]
         self.node = Node(node_name, automatically_declare_parameters_from_overrides=True)
@@ -219,8 +219,9 @@ class ControllerNode:
         except ValueError as e:
             raise NodeError(str(e)) from None
         self.compute = build(self.scenario)
-        self.answers = answers(self.scenario)
+        self.answers = answers(self.scenario) if answers is not None else None
         self.cache = AnswerCache()
+        self.n_in = self._n_seen = 0
         self.bad_stamps = 0
         self.answered = 0
         self.done = ''
@@ -234,6 +235,8 @@ class ControllerNode:
         self.out_topic = out_topic
         self.frame_id = T.FRAME_IDS[out_topic]
         self.pub = self.node.create_publisher(Vector3Stamped, out_topic, q)
+        self.publish = self.pub.publish
+        self.encode = Vector3StampedCodec(self.frame_id).encode
         self.sample_sub = self.node.create_subscription(Vector3Stamped, in_topic,
                                                         self._on_sample, q, raw=True)
         self.hot = [self.sample_sub]
@@ -252,32 +255,40 @@ class ControllerNode:
 
     def _on_sample(self, data: bytes) -> None:
         """Answer one input sample (serialized CDR bytes of Vector3Stamped)."""
-        self.t_last = time.monotonic()
+        self.n_in += 1
         try:
-            sec, nanosec, _, x, y, z = decode_vector3_stamped(data)
+            sec, nanosec, x, y, z = decode_v3s(data)
         except ValueError as e:
-            self.bad_stamps += 1
-            if self.bad_stamps <= 5:
-                self.node.get_logger().warning(f'ignoring an undecodable sample: {e}')
+            self._bad(f'ignoring an undecodable sample: {e}')
             return
         ns = sec * 1_000_000_000 + nanosec
-        k = step_of_stamp(ns, self.ts_ns)
-        if k is None:
-            self.bad_stamps += 1
-            if self.bad_stamps <= 5:
-                self.node.get_logger().warning(
-                    f'ignoring a sample stamped {ns} ns: not a multiple of Ts = {self.ts_ns} ns')
+        k, rem = divmod(ns, self.ts_ns)
+        if rem or ns < 0:
+            self._bad(f'ignoring a sample stamped {ns} ns: not a multiple of Ts = {self.ts_ns} ns')
             return
-        if not self.answers(k):
+        if self.answers is not None and not self.answers(k):
             return
-        reply, fresh = self.cache.answer(ns, lambda: self.compute(k, x, y, z))
-        if reply is None:
-            return
-        self.pub.publish(encode_vector3_stamped(sec, nanosec, self.frame_id, *reply))
-        self.answered += fresh
+        cache = self.cache
+        last = cache.last_stamp
+        if last is not None and ns <= last:
+            if ns < last:          # older than the last answered sample: ignore
+                cache.stale += 1
+                return
+            cache.repeats += 1     # repeated sample: the same answer, no new step
+            reply = cache.last_reply
+        else:
+            reply = self.compute(k, x, y, z)
+            cache.last_stamp, cache.last_reply = ns, reply
+            self.answered += 1
+        self.publish(self.encode(sec, nanosec, *reply))
+
+    def _bad(self, text: str) -> None:
+        self.bad_stamps += 1
+        if self.bad_stamps <= 5:
+            self.node.get_logger().warning(text)
 
     def _on_ping(self, data: bytes) -> None:
-        self.t_last = time.monotonic()
+        self.n_in += 1
         self.pong.publish(data)
 
     def _on_status(self, msg) -> None:
@@ -286,6 +297,10 @@ class ControllerNode:
 
     def _watch(self) -> None:
         now = time.monotonic()
+        if self.n_in != self._n_seen:       # something arrived since the last look
+            self._n_seen = self.n_in
+            self.t_last = now
+            return
         if self.t_last is not None:
             if self.idle_timeout_s > 0 and now - self.t_last > self.idle_timeout_s:
                 self.done = (f'no sample for {self.idle_timeout_s:g} s '

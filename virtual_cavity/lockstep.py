@@ -13,6 +13,7 @@
 """
 from __future__ import annotations
 
+import struct
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Iterable, Optional, Sequence, Tuple
@@ -215,3 +216,37 @@ def parse_roles(value: Sequence[str]) -> Tuple[str, ...]:
     roles = tuple(str(v).strip() for v in value if str(v).strip() and str(v).strip() != 'none')
     Schedule(roles)  # validates
     return roles
+
+
+# ------------------------------------------------------------------------------------------
+# the hot path's codec of geometry_msgs/msg/Vector3Stamped (plain little-endian CDR, the bytes
+# rclpy.serialization.serialize_message produces; test/test_ros_lockstep.py checks it)
+
+_CDR_LE = b'\x00\x01\x00\x00'
+_HEAD = struct.Struct('<4xiII')   # sec, nanosec, frame_id length including the NUL
+_XYZ = struct.Struct('<3d')
+
+
+class Vector3StampedCodec:
+    """Encoder of Vector3Stamped with a fixed frame_id: ``encode(sec, nanosec, x, y, z)``."""
+
+    def __init__(self, frame_id: str):
+        raw = frame_id.encode('utf-8')
+        n = len(raw) + 1
+        pad = (-(12 + n)) % 8          # x is 8-aligned, counted after the encapsulation
+        self.frame_id = frame_id
+        self._pack = struct.Struct(f'<4siII{n}s{pad}x3d').pack
+        self._n, self._raw = n, raw
+
+    def encode(self, sec: int, nanosec: int, x: float, y: float, z: float) -> bytes:
+        return self._pack(_CDR_LE, sec, nanosec, self._n, self._raw, x, y, z)
+
+
+def decode_vector3_stamped(data: bytes) -> Tuple[int, int, float, float, float]:
+    """CDR bytes of a Vector3Stamped -> (sec, nanosec, x, y, z); ValueError if malformed."""
+    try:
+        sec, nanosec, n = _HEAD.unpack_from(data, 0)
+        x, y, z = _XYZ.unpack_from(data, 4 + (n + 19) // 8 * 8)
+    except struct.error as e:
+        raise ValueError(f'not a CDR geometry_msgs/msg/Vector3Stamped: {e}') from None
+    return sec, nanosec, x, y, z
