@@ -108,8 +108,13 @@ def main(args=None) -> int:
         pass
     node.get_logger().info(f'stopping ({node.finished or "interrupted"}); '
                            f'answered {node.answered} samples')
+    # Fast DDS 2.14 can livelock while destroying a participant just as a remote one leaves;
+    # a C-level watchdog ends the process (exit code 1) if the teardown hangs
+    import faulthandler
+    faulthandler.dump_traceback_later(5.0, exit=True)
     node.destroy_node()
     rclpy.try_shutdown()
+    faulthandler.cancel_dump_traceback_later()
     return 0
 
 

@@ -82,11 +82,11 @@ class CavityNode:
         from std_msgs.msg import String
 
         from . import topics as T
-        from .common_node import NodeError, scenario_of, take_own_parameters
+        from .common_node import NodeError, own_node, scenario_of, take_own_parameters
         from .lockstep import LockstepError, ReplyTracker, Schedule, parse_roles, ts_ns_of
 
         self.T = T
-        self.node = Node(NODE_NAME, automatically_declare_parameters_from_overrides=True)
+        self.node = own_node(Node(NODE_NAME, automatically_declare_parameters_from_overrides=True))
         self.log = self.node.get_logger()
         own, rest = take_own_parameters(self.node, OWN_PARAMETERS)
         self.own = own
@@ -486,11 +486,7 @@ usage: cavity_node --ros-args --params-file FILE [-p name:=value ...]
   resend_s, clock_every, real_time_factor, check_every, out_dir, baseline_round_trips,
   linger_s (see the module docstring of virtual_cavity.cavity_node).
 """
-    node = CavityNode()
-    try:
-        return node.run()
-    finally:
-        node.node.destroy_node()
+    return CavityNode().run()
 
 
 def main(args=None) -> int:

@@ -158,25 +158,59 @@ class Waiter:
         return []
 
 
+#: nodes to destroy when the process ends (see run_main)
+_OWNED_NODES: list = []
+#: the DDS teardown of a process must end within this time, else the process exits (code 1)
+CLEANUP_TIMEOUT_S = 5.0
+
+
+def own_node(node: Node) -> Node:
+    """Register ``node`` to be destroyed by :func:`run_main` at the end of the process."""
+    _OWNED_NODES.append(node)
+    return node
+
+
 def run_main(factory: Callable[[Optional[list]], int], args=None) -> int:
-    """Run a node's body with rclpy set up and torn down; map errors to exit codes."""
+    """Run a node's body with rclpy set up and torn down; map errors to exit codes.
+
+    The teardown (destroying the nodes, shutting rclpy down) runs under a C-level watchdog
+    (``faulthandler``, independent of the GIL): Fast DDS 2.14 can livelock in
+    ``DomainParticipant::set_listener`` while destroying a participant at the moment a remote
+    participant leaves (seen here as a node spinning at 100 % CPU after its run); the watchdog
+    then prints the stack and ends the process with exit code 1 after CLEANUP_TIMEOUT_S.
+    """
+    import faulthandler
+
     argv = sys.argv if args is None else args
     if any(a in ('-h', '--help') for a in argv[1:]) and '--ros-args' not in argv[1:2]:
         print(factory.__doc__ or '')
         return 0
     rclpy.init(args=argv)
+    code = EXIT_ERROR
     try:
-        return factory(argv)
+        code = factory(argv)
     except NodeError as e:
         print(f'error: {e}', file=sys.stderr, flush=True)
-        return EXIT_ERROR
+        code = EXIT_ERROR
     except (KeyboardInterrupt, ExternalShutdownException):
-        return 130
+        code = 130
     finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        faulthandler.dump_traceback_later(CLEANUP_TIMEOUT_S, exit=True)
         try:
-            rclpy.try_shutdown()
-        except Exception:  # noqa: BLE001 - already shut down by a signal
-            pass
+            while _OWNED_NODES:
+                try:
+                    _OWNED_NODES.pop().destroy_node()
+                except Exception:  # noqa: BLE001 - context already shut down by a signal
+                    pass
+            try:
+                rclpy.try_shutdown()
+            except Exception:  # noqa: BLE001 - already shut down by a signal
+                pass
+        finally:
+            faulthandler.cancel_dump_traceback_later()
+    return code
 
 
 def scenario_of(node: Node, params: Mapping[str, Any], section: str):
@@ -208,7 +242,7 @@ class ControllerNode:
                  answers: Optional[Callable[[Any], Callable[[int], bool]]] = None):
         self.role = role
         in_topic, out_topic, _ = T.ROLES[role]
-        self.node = Node(node_name, automatically_declare_parameters_from_overrides=True)
+        self.node = own_node(Node(node_name, automatically_declare_parameters_from_overrides=True))
         own, rest = take_own_parameters(self.node, self.OWN)
         self.idle_timeout_s = own['idle_timeout_s']
         self.start_timeout_s = own['start_timeout_s']
@@ -347,5 +381,5 @@ class ControllerNode:
                 f'{self.bad_stamps} bad stamps; cpu {time.process_time() - cpu0:.2f} s')
             waiter.close()
             ex.remove_node(self.node)
-            self.node.destroy_node()
+            ex.shutdown(0)
         return 0

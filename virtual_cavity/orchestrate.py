@@ -336,13 +336,13 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
         raise DistributedRunError(f'cavity_node wrote no series in {run_dir}')
     if result.status == 'failed':
         raise DistributedRunError(result.reason, result)
-    bad = {r: c for r, c in codes.items() if r != 'cavity' and c not in (0, None)
-           and not procs[r].stopped_by_us}
-    if bad:
-        r = sorted(bad)[0]
-        raise DistributedRunError(f'{NODES[r][0]} (pid {procs[r].pid}) exited with code '
-                                  f'{_code(bad[r])}\n  last lines of {procs[r].log_path}:\n'
-                                  f'{procs[r].tail()}', result)
+    # the run is complete and its series collected: a controller's exit code now only tells
+    # how its teardown went (stopped by us after grace_s, or the DDS teardown watchdog)
+    result.lockstep['exit_codes'] = {NODES[r][0]: c for r, c in codes.items()}
+    for r, c in codes.items():
+        if r != 'cavity' and c not in (0, None):
+            say(f'warning: {NODES[r][0]} (pid {procs[r].pid}) ended with code {_code(c)} after '
+                f'the run' + (' (stopped after grace_s)' if procs[r].stopped_by_us else ''))
     ls = result.lockstep
     say(f'{result.status}: {ls.get("steps")} steps in {ls.get("wall_s", 0):.2f} s '
         f'({ls.get("steps_per_s", 0):.0f} steps/s)')
