@@ -78,6 +78,21 @@ def _parser() -> argparse.ArgumentParser:
                                          'valid bag with every complete chunk')
     br.add_argument('bag')
     br.add_argument('--out', required=True, metavar='DIR', help='new bag directory')
+    pa = sub.add_parser('paper', help='reproduce the paper: scenarios 1-5, its figures and the '
+                                      'claims P1-P7 (DIR/reproduction.md)')
+    pa.add_argument('--out', default='out/paper', metavar='DIR', help='output directory')
+    pa.add_argument('--engine', choices=('inprocess', 'distributed'), default='inprocess',
+                    help='engine of the scenario and filling runs')
+    pa.add_argument('--duration', type=float, default=1.0, metavar='S',
+                    help='simulated duration of each scenario run (default 1)')
+    pa.add_argument('--jobs', type=int, default=None, metavar='N',
+                    help='worker processes (default: CPUs, at most 2)')
+    ca = sub.add_parser('calibrate', help='calibrate the paper\'s open parameters and compare '
+                                          'with config/plant.yaml')
+    ca.add_argument('--scenario', default='1', help='scenario whose plant and PI gains are used')
+    ca.add_argument('--json', default=None, metavar='FILE', help='also write the results as JSON')
+    ca.add_argument('--check', action='store_true',
+                    help='exit status 1 if a configured value differs from its calibration')
     return p
 
 
@@ -92,6 +107,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         return cmd_report(args)
     if args.command == 'bag':
         return cmd_bag(args)
+    if args.command == 'paper':
+        from . import paper
+        return paper.run(args)
+    if args.command == 'calibrate':
+        from . import calibrate
+        return calibrate.run(args)
     return EXIT_BAD_INPUT
 
 

@@ -1,0 +1,255 @@
+"""The paper's claims as measured by `vcav paper`, and the linear loop analysis behind them.
+
+Every number with a tolerance here was measured (seed 1, the packaged configuration) and is
+documented in docs/reproduction/reproduction.md; a change of the model or of a controller that
+moves it fails the test.  Claims the model does not reproduce are tested for what the model
+does (e.g. P3b: 2.5x, not 5x), so that a change of the verdict is noticed.
+
+The simulations run in one batch on `paper.run_all`'s worker processes (single-threaded BLAS,
+as `vcav paper` runs them).
+"""
+import dataclasses
+import math
+
+import control as ct
+import numpy as np
+import pytest
+
+import tuner_controller
+from virtual_cavity import loop_analysis as la
+from virtual_cavity import paper as P
+from virtual_cavity.config import load_scenario
+from virtual_cavity.engine import run_inprocess
+from virtual_cavity.mechanics import Mechanics, piezo_frequency_response
+from virtual_cavity.piezo import PiezoActuator
+from virtual_cavity.plant import tuner_plant_info
+
+TS = 1e-5
+
+
+# --------------------------------------------------------------------------------------------
+# the linear model is the simulator's model
+
+
+def test_piezo_path_state_space_equals_the_simulated_mechanics():
+    p = load_scenario(1).plant
+    mech = Mechanics(p.mechanics, p.piezo, p.ts_s, 0.0)
+    act = PiezoActuator(p.piezo, p.ts_s)
+    v = np.random.default_rng(0).standard_normal(4000) * 10.0
+    sim = np.zeros(len(v))
+    for k in range(len(v)):
+        sim[k] = mech.parts()[2]
+        mech.step(0.0, *act.push(v[k]), None)
+    lin = ct.forced_response(la.piezo_path(p, noise=False), T=np.arange(len(v)) * p.ts_s, U=v).y[0]
+    assert np.max(np.abs(sim - lin)) < 1e-10 * np.max(np.abs(sim))
+
+
+def test_piezo_path_response_fast_form_generic_form_and_continuous_agree():
+    p = load_scenario(1).plant
+    sys = la.piezo_path(p, noise=False)
+    f = np.array([3.0, 41.7, 80.0, 171.0, 350.0, 999.0])
+    fast = la.system_response(sys, f)
+    generic = la.ss_response(sys, f)
+    w = 2 * np.pi * f
+    cont = piezo_frequency_response(p.mechanics, p.piezo, f) * (1 - np.exp(-1j * w * TS)) / (1j * w * TS)
+    assert np.max(np.abs(fast - generic) / np.abs(generic)) < 1e-9
+    assert np.max(np.abs(fast - cont) / np.abs(cont)) < 1e-3      # ZOH aliasing neglected
+
+
+@pytest.mark.parametrize('scenario', [1, 3, 5])
+def test_feedback_law_state_space_equals_the_controller_objects(scenario):
+    """PI, ADRC (ESO with the applied voltage as input) and PI + AFF (LMS as an LTI resonator)."""
+    sc = load_scenario(scenario)
+    ctrl = tuner_controller.make_controller(sc.tuner, TS, tuner_plant_info(sc.plant))
+    y = np.random.default_rng(1).standard_normal(3000) * 2.0    # small: no output limit
+    v_obj = np.array([ctrl.step(k * TS, y[k]) for k in range(len(y))])
+    law = la.feedback_law(sc.tuner, sc.plant)
+    v_lin = ct.forced_response(law, T=np.arange(len(y)) * TS, U=y).y[0]
+    assert np.max(np.abs(v_obj - v_lin)) < 1e-9 * max(1.0, np.max(np.abs(v_obj)))
+
+
+def test_open_loop_stationary_microphonics_rms_is_the_papers_1p7_hz():
+    assert la.open_loop_rms_hz(load_scenario(1).plant) == pytest.approx(1.7, rel=1e-9)
+
+
+def test_injection_loop_with_zero_injection_is_the_engine():
+    sc = load_scenario(1)
+    n = 1500
+    a = P.run_with_injection(sc, n * TS, np.zeros(n)).series
+    b = run_inprocess(sc, n * TS).series
+    assert a.equal(b)
+
+
+# --------------------------------------------------------------------------------------------
+# linear results quoted in the report
+
+
+def test_tuner_pi_loop_margins_and_the_mode3_anti_resonance():
+    lp = la.tuner_loop(load_scenario(1))
+    m = lp.margins()
+    assert lp.stable
+    assert m['gain_margin_db_scan'] == pytest.approx(5.65, abs=0.1)
+    assert m['phase_crossover_hz'] == pytest.approx(170.7, abs=1.0)      # mode 3 (171.7 Hz)
+    assert m['max_sensitivity_db'] == pytest.approx(6.84, abs=0.2)
+    # |S| at the four driven modes: no 5x anywhere in the microphonics band
+    s = np.abs(lp.sensitivity(np.array([41.7, 93.7, 171.7, 193.5])))
+    assert np.all(s > 0.2) and np.all(s < 0.35)
+
+
+def test_tuner_pi_stationary_suppression_is_about_2_not_5():
+    sc = load_scenario(1)
+    lp, lo = la.tuner_loop(sc), la.tuner_loop(P.open_loop_variant(sc))
+    line = lp.line_amplitude_hz(80.0, 2.0)
+    closed = math.hypot(lp.stationary_rms_hz(), line / math.sqrt(2))
+    opened = math.hypot(lo.stationary_rms_hz(), 2.0 / math.sqrt(2))
+    assert opened / closed == pytest.approx(2.23, abs=0.05)
+
+
+def test_tuner_adrc_paper_parameters_stable_and_delay_barely_matters():
+    with_d = la.tuner_loop(load_scenario(3))
+    no_d = la.tuner_loop(load_scenario(3, P.NO_DELAY))
+    assert with_d.stable and no_d.stable
+    assert no_d.stationary_rms_hz() == pytest.approx(with_d.stationary_rms_hz(), rel=0.03)
+
+
+def test_fast_tuner_adrc_is_unstable_fast_with_the_delay_slow_without():
+    fast = P.adrc_overrides(P.FAST_FO_HZ, P.FAST_KC_HZ)
+    g_d = math.log(la.tuner_loop(load_scenario(4, fast)).spectral_radius) / TS
+    g_n = math.log(la.tuner_loop(load_scenario(4, {**fast, **P.NO_DELAY})).spectral_radius) / TS
+    assert g_d == pytest.approx(1442, rel=0.05)
+    assert 0 < g_n < 30
+
+
+def test_rf_loop_margins():
+    sc = load_scenario(1)
+    pi, adrc = la.rf_loop(sc, 'pi').summary(), la.rf_loop(sc, 'adrc').summary()
+    assert pi['gain_margin_db_scan'] == pytest.approx(26.1, abs=0.3)
+    assert pi['phase_margin_deg'] == pytest.approx(74.3, abs=0.5)
+    assert pi['continuous_damping'] == pytest.approx(1.02, abs=0.01)
+    assert adrc['gain_margin_db_scan'] == pytest.approx(36.4, abs=0.3)
+    assert adrc['phase_margin_deg'] == pytest.approx(59.2, abs=0.5)
+
+
+def test_aff_equivalent_is_a_notch_of_the_sensitivity_at_80_hz():
+    lp = la.tuner_loop(load_scenario(5))
+    assert lp.stable
+    assert abs(lp.sensitivity(np.array([80.0]))[0]) < 1e-6
+    assert abs(lp.sensitivity(np.array([60.0]))[0]) > 0.2
+
+
+# --------------------------------------------------------------------------------------------
+# simulations (one batch)
+
+
+@pytest.fixture(scope='module')
+def runs():
+    specs = {s.key: s for s in P.build_specs(1.0, (200.0, 2000.0), (200.0, 2000.0))}
+    short = lambda k, d: dataclasses.replace(specs[k], duration_s=d)  # noqa: E731
+    todo = [specs['ol_pi'], specs['ol_pi_q'], specs['s1'], specs['s1_q'], specs['inj_s1'],
+            short('s2', 0.6), short('s5', 0.6), specs['fill_s1'], specs['fill_s2'],
+            specs['fill_s4'], specs['fill_ol_pi'], short('fast_s4', 0.2),
+            short('fast_s4_wide', 0.05)]
+    return P.run_all(todo, 2, lambda s: None), specs
+
+
+def test_p3b_pi_tuner_suppression_of_the_microphonics_is_2p5_not_5(runs):
+    R, specs = runs
+    ws = {k: P.window_stats(R, k, 80.0) for k in ('ol_pi', 's1')}
+    sup = ws['ol_pi']['resp_rms'] / ws['s1']['resp_rms']
+    assert sup == pytest.approx(2.49, rel=0.1)       # measured, seed 1, t >= 0.3 s of 1 s
+    assert sup < 0.7 * P.PAPER_SUPPRESSION            # the paper's 5x is not reproduced
+    assert ws['s1']['same_saturation']                # the twin difference is exact
+    # and the linear model predicts it for this window
+    lo = P.linear_prediction(specs['ol_pi'], 0.3, 1.0)
+    l1 = P.linear_prediction(specs['s1'], 0.3, 1.0)
+    assert sup == pytest.approx(lo['window_total_rms_hz'] / l1['window_total_rms_hz'], rel=0.15)
+
+
+def test_start_up_transient_is_the_pi_tuner_kicking_the_piezo(runs):
+    R, _ = runs
+    ws = P.window_stats(R, 's1', 80.0)
+    assert R['s1']['saturated_samples'] > 0          # the +600 Hz pre-tune at zero field
+    assert ws['transient_rms'] == pytest.approx(0.98, rel=0.1)
+
+
+def test_p3c_measured_bandwidth_agrees_with_the_linear_model(runs):
+    R, specs = runs
+    inj = P.injection_signal(len(R['s1']['det_full']), TS)
+    y = R['inj_s1']['det_full'] - R['s1']['det_full']
+    i0 = int(round(0.3 / TS))
+    f, h1, _ = P.h1_sensitivity(inj[i0:], y[i0:], TS)
+    lp = la.tuner_loop(load_scenario(1))
+    meas = P.broadband_minus3db_hz(f[1:], np.abs(h1[1:]))
+    lin = P.broadband_minus3db_hz(P.FINE_F, np.abs(lp.sensitivity(P.FINE_F)))
+    assert meas == pytest.approx(lin, rel=0.1)
+    assert lin == pytest.approx(382, rel=0.05)
+    fchk = np.array(P.CHECK_F_HZ)
+    d_db = 20 * np.log10(np.interp(fchk, f, np.abs(h1)) / np.abs(lp.sensitivity(fchk)))
+    assert np.max(np.abs(d_db)) < 0.5
+
+
+def test_p4_aff_reduces_the_80_hz_line_by_more_than_20_db(runs):
+    R, _ = runs
+    l2 = R['s2']['metrics']['line_amplitude_hz']
+    l5 = R['s5']['metrics']['line_amplitude_hz']
+    assert 20 * math.log10(l2 / l5) >= 20.0
+    assert l2 == pytest.approx(0.66, rel=0.1)         # |S(80 Hz)| x 2 Hz of the PI alone
+
+
+def test_p1_adrc_final_phase_error_below_0p01_deg_and_below_pi(runs):
+    R, _ = runs
+    ph_adrc = R['s2']['metrics']['phase_error_deg_rms']
+    assert ph_adrc < 0.01
+    assert ph_adrc < R['s5']['metrics']['phase_error_deg_rms'] * 1.5
+
+
+def test_p1_filling_adrc_settles_faster_amplitude_error_small(runs):
+    R, _ = runs
+    f1, f2 = R['fill_s1']['fill'], R['fill_s2']['fill']
+    t = f1['t_s']
+    a1, a2 = P.fill_settling(t, f1['amp'], 1e-3), P.fill_settling(t, f2['amp'], 1e-3)
+    assert a2 < a1 < 3e-3
+    p2 = P.fill_settling(t, f2['ph'], 1.0)
+    assert p2 < 2e-3 and math.isnan(P.fill_settling(t, f1['ph'], 1.0))
+    for f in (f1, f2):
+        assert np.sqrt(np.mean(f['amp'][t >= 3e-3] ** 2)) < 1e-3
+
+
+def test_p2_adrc_tuner_leaves_the_filling_alone_pi_tuner_does_not(runs):
+    R, _ = runs
+
+    def rel(a, b):
+        d = R[a]['fill']['ph'] - R[b]['fill']['ph']
+        return np.sqrt(np.mean(d ** 2)) / np.sqrt(np.mean(R[b]['fill']['ph'] ** 2))
+    assert rel('fill_s4', 'fill_ol_pi') < 0.1
+    assert rel('fill_s1', 'fill_ol_pi') > 0.3         # the PI tuner saturates at zero field
+
+
+def test_p6_fast_tuner_adrc_detected_unstable_without_piezo_limits(runs):
+    R, _ = runs
+    assert R['fast_s4_wide']['status'] == 'unstable'
+    assert R['fast_s4_wide']['stopped_at_s'] < 0.02
+    # with the +-200 V limits the divergence check cannot see it: a bounded limit cycle
+    assert R['fast_s4']['status'] == 'completed'
+    assert R['fast_s4']['saturated_samples'] > 0.3 * 0.2 / TS
+    assert R['fast_s4']['det_rms_second_half'] > 20.0
+
+
+def test_vcav_paper_writes_the_report_and_figures(tmp_path):
+    """End to end with very short runs (the numbers are meaningless at 50 ms, the pipeline is
+    what is tested): report with the claims table P1-P7, the figures, small PNGs."""
+    from virtual_cavity.cli import main
+    out = tmp_path / 'paper'
+    assert main(['paper', '--out', str(out), '--duration', '0.05', '--jobs', '2']) == 0
+    text = (out / 'reproduction.md').read_text()
+    for claim in ('P1', 'P2', 'P3a', 'P3b', 'P3c', 'P4', 'P5', 'P6', 'P7'):
+        row = next(ln for ln in text.splitlines() if ln.startswith(f'| {claim} |'))
+        assert any(f'**{v}**' in row for v in ('reproduced', 'partly', 'not',
+                                              'used for calibration')), row
+    assert '**used for calibration**' in next(
+        ln for ln in text.splitlines() if ln.startswith('| P3c |'))
+    for png in ('filling.png', 'detuning_time.png', 'detuning_spectra_delay.png',
+                'detuning_spectra_no_delay.png', 'sensitivity.png'):
+        assert (out / png).is_file() and (out / png).stat().st_size < 300_000, png
+        assert f'({png})' in text
+    assert '## Timing' in text
