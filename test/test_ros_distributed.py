@@ -56,11 +56,15 @@ def test_distributed_bit_identical_to_inprocess(tmp_path):
     assert Path(res.files['params']).is_file()
 
 
-def test_multi_rate_tuner_bit_identical(tmp_path):
+def test_multi_rate_tuner_bit_identical_and_real_time_pacing(tmp_path):
     sc = load_scenario(5, {'tuner_node.rate_divider': 4, '/**.run.seed': 7})
-    res, _ = _run(sc, 0.01, tmp_path, 42)
+    # paced at 0.005 x real time (2 ms of wall per step, several times the lockstep's own
+    # step time): 0.005 s simulated take >= 1 s of wall time
+    res, _ = _run(sc, 0.005, tmp_path, 42, real_time_factor=0.005)
     assert res.lockstep['tuner_rate_divider'] == 4
-    assert res.series.equal(run_inprocess(sc, 0.01).series)
+    assert res.lockstep['wall_s'] >= 0.99 and res.lockstep['real_time_factor'] == 0.005
+    assert 0 <= res.lockstep['pacing_overruns'] < 500   # counted (a loaded machine has some)
+    assert res.series.equal(run_inprocess(sc, 0.005).series)
     # the piezo command changes only on tuner steps
     pv = res.series.piezo_v
     changes = np.nonzero(np.diff(pv))[0] + 1
@@ -95,6 +99,16 @@ def test_invalid_override_stops_the_node_naming_the_parameter(tmp_path):
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
         assert p.returncode == 2, p.stderr
         assert word in p.stderr and 'error' in p.stderr
+
+
+def test_controller_exits_by_itself_without_a_cavity_node(tmp_path):
+    params = write_ros_params_file(load_scenario(5), tmp_path / 'p.yaml')
+    cmd = node_command('tuner', params, {'start_timeout_s': 1.0})
+    t0 = time.monotonic()
+    p = subprocess.run(cmd, env=ros_env(44, 'LOCALHOST'), capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert 'no cavity node' in p.stderr and time.monotonic() - t0 < 30
 
 
 def test_help_of_each_node():
