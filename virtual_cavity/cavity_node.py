@@ -40,6 +40,7 @@ discovery, a controller that does not answer).
 """
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -309,6 +310,9 @@ class CavityNode:
             paused = 0.0
             cpu0 = time.process_time()
             self.status(T.STATUS_RUNNING)
+            # the hot loop makes no reference cycles: the cyclic collector would only add
+            # pauses (it runs again after the run)
+            gc.disable()
             piezo_v = 0.0
             drive = 0j
             wall0 = time.perf_counter()
@@ -411,6 +415,7 @@ class CavityNode:
             wall = time.perf_counter() - wall0
             blocks = []
             exit_code = 130
+        gc.enable()
         summary.update({
             'status': status, 'reason': reason, 'stopped_at_s': stopped,
             'steps': k_done, 'wall_s': wall,

@@ -9,6 +9,7 @@ place (an unknown or invalid parameter stops the node with a message naming it).
 from __future__ import annotations
 
 import array
+import gc
 import sys
 import time
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple
@@ -359,6 +360,7 @@ class ControllerNode:
         take, wait = waiter.take, waiter.wait
         t_house = 0.0
         cpu0 = time.process_time()
+        gc.disable()   # the sample path makes no reference cycles; no collector pauses
         try:
             while not self.done:
                 for i in wait(housekeeping_s):
@@ -375,6 +377,7 @@ class ControllerNode:
             self.done = self.done or 'interrupted'
             return 130
         finally:
+            gc.enable()
             self.node.get_logger().info(
                 f'stopping: {self.done or "shutdown"}; answered {self.answered} samples, '
                 f'{self.cache.repeats} repeated, {self.cache.stale} stale, '
