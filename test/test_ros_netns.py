@@ -53,7 +53,10 @@ def two_namespaces():
             _ip('netns', 'add', ns)
             made.append(ns)
             _ip('-n', ns, 'link', 'set', 'lo', 'up')
-        _ip('-n', a, 'link', 'add', 'vcav0', 'type', 'veth', 'peer', 'name', 'vcav1', 'netns', b)
+        r = _ip('-n', a, 'link', 'add', 'vcav0', 'type', 'veth', 'peer', 'name', 'vcav1',
+                'netns', b, check=False)
+        if r.returncode != 0:
+            pytest.skip(f'cannot create a veth pair here: {r.stderr.strip()}')
         for ns, dev, addr in ((a, 'vcav0', ip_a), (b, 'vcav1', ip_b)):
             _ip('-n', ns, 'addr', 'add', f'{addr}/24', 'dev', dev)
             _ip('-n', ns, 'link', 'set', dev, 'up')
