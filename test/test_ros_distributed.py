@@ -46,8 +46,12 @@ def _no_rejects(res):
 
 def test_distributed_bit_identical_to_inprocess(tmp_path):
     sc = load_scenario(5)
-    res, pids = _run(sc, 0.02, tmp_path, 41)
+    res, pids = _run(sc, 0.02, tmp_path, 41, baseline_round_trips=220)
     ref = run_inprocess(sc, 0.02)
+    # the benchmark's baselines ran in the same processes, interleaved with the run
+    base = res.lockstep['baseline']
+    assert base['pair']['round_trips'] == base['pattern']['round_trips'] == 220
+    assert len(base['pair']['blocks_per_s']) == 11 and base['pattern']['round_trips_per_s'] > 0
     assert res.engine == 'distributed' and res.status == ref.status == 'completed'
     assert len(res.series) == 2000
     assert res.series.equal(ref.series), 'distributed series differ from the in-process engine'

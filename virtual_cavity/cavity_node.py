@@ -192,8 +192,8 @@ class CavityNode:
 
         Same processes, message type, QoS and waiting as the lockstep, no computation: with
         roles ('llrf',) it is the bare round trip between two processes; with every configured
-        role it is the lockstep's message pattern without the plant, the controllers and the
-        analysis topics.
+        role it is the lockstep's message pattern (the tuner at every rate_divider-th round
+        trip) without the plant, the controllers and the analysis topics.
         """
         from .lockstep import Vector3StampedCodec, decode_vector3_stamped
 
@@ -201,8 +201,13 @@ class CavityNode:
         if n <= 0:
             return {'round_trips': 0, 'seconds': 0.0}
         T = self.T
-        pubs = [self.ping_pubs[r] for r in roles]
-        want = {2 + (0 if r == 'llrf' else 1) for r in roles}
+        div = self.schedule.rate_divider
+        # the tuner is pinged at the lockstep's tuner steps only (i % rate_divider == 0)
+        sets = {}
+        for tuner_step in (False, True):
+            rs = [r for r in roles if r == 'llrf' or tuner_step]
+            sets[tuner_step] = ([self.ping_pubs[r] for r in rs],
+                                {2 + (0 if r == 'llrf' else 1) for r in rs})
         timeout = self.own['reply_timeout_s']
         resend = self.own['resend_s'] or timeout
         take, wait = waiter.take, waiter.wait
@@ -210,6 +215,7 @@ class CavityNode:
         cpu0 = time.process_time()
         for i in range(1, n + 1):
             data = encode(0, i, 0.0, 0.0, 0.0)
+            pubs, want = sets[i % div == 0]
             for pub in pubs:
                 pub.publish(data)
             now = time.monotonic()
