@@ -370,7 +370,7 @@ class ControllerNode:
                 now = time.monotonic()
                 if now >= t_house:
                     t_house = now + housekeeping_s
-                    for _ in range(20):
+                    for _ in range(4):   # status, /clock (depth 1), parameter services
                         ex.spin_once(timeout_sec=0)
                     self._watch()
         except (KeyboardInterrupt, ExternalShutdownException):
