@@ -64,6 +64,9 @@ from .series import Series
 DEFAULT_DURATION_S = 1.0
 FILL_S = 0.01
 STABILITY_S = 0.3
+TIME_FIG_SPAN_S = 0.2
+#: line styles of the spectra (runs that coincide stay visible)
+SPEC_STYLES = ('-', '-', (0, (5, 3)), '-', (0, (5, 3)), (0, (1, 2)), '-', (0, (5, 3)))
 INJ_RMS_HZ = 2.0
 INJ_BAND_HZ = 2000.0
 INJ_SEED = 1001
@@ -356,8 +359,9 @@ def execute(spec: RunSpec) -> Dict[str, object]:
     if spec.kind == 'stability':
         late = det[t >= min(0.1, 0.5 * t[-1])] if len(t) else det
         n_half = len(late) // 2
-        out['det_rms_first_half'] = float(np.sqrt(np.mean(late[:n_half] ** 2))) if n_half else math.nan
-        out['det_rms_second_half'] = float(np.sqrt(np.mean(late[n_half:] ** 2))) if n_half else math.nan
+        rms = lambda x: float(np.sqrt(np.mean(x ** 2))) if len(x) else math.nan  # noqa: E731
+        out['det_rms_first_half'] = rms(late[:n_half])
+        out['det_rms_second_half'] = rms(late[n_half:])
         out['det_peak'] = float(np.max(np.abs(late))) if len(late) else math.nan
         out['piezo_peak'] = float(np.max(np.abs(ser.piezo_v))) if len(det) else math.nan
     return out
@@ -533,10 +537,12 @@ def alternatives_table() -> List[Dict[str, object]]:
             lp = la.tuner_loop(s)
             lo = la.tuner_loop(open_loop_variant(s))
             mic = s.plant.microphonics
-            row = {'weights': name, 'k': k, 'stable': lp.stable}
+            from .calibrate import design_crossover_of
+            row = {'weights': name, 'k': k, 'stable': lp.stable,
+                   'design_crossover_hz': design_crossover_of(s)}
             if lp.stable:
-                cl = math.hypot(lp.stationary_rms_hz(),
-                                lp.line_amplitude_hz(mic.line_hz, mic.line_amplitude_hz) / math.sqrt(2))
+                line = lp.line_amplitude_hz(mic.line_hz, mic.line_amplitude_hz)
+                cl = math.hypot(lp.stationary_rms_hz(), line / math.sqrt(2))
                 op = math.hypot(lo.stationary_rms_hz(), mic.line_amplitude_hz / math.sqrt(2))
                 row['suppression_random'] = lo.stationary_rms_hz() / lp.stationary_rms_hz()
                 row['suppression_total'] = op / cl
@@ -614,6 +620,8 @@ def fig_detuning_time(R: Dict[str, Dict], W: Dict[str, Dict], path: Path) -> Non
         for i, k in enumerate(keys):
             w = W[k]
             t, d = w['t_dec'], w['resp_dec'] if what == 'resp' else w['quiet_dec']
+            sel = t <= t[0] + TIME_FIG_SPAN_S
+            t, d = t[sel], d[sel]
             lab = R[k]['label'] + (', no microphonics' if what == 'quiet' else '')
             ax.plot(t, d, lw=0.8 if i == 0 else 0.6, color='0.6' if i == 0 else f'C{i - 1}',
                     label=lab)
@@ -622,7 +630,8 @@ def fig_detuning_time(R: Dict[str, Dict], W: Dict[str, Dict], path: Path) -> Non
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6.5, loc='upper right', ncol=2)
     axs[2].set_xlabel('time [s]')
-    fig.suptitle('Microphonics control in the time domain (114 us piezo delay)', fontsize=11)
+    fig.suptitle(f'Microphonics control in the time domain (114 us piezo delay; the first '
+                 f'{TIME_FIG_SPAN_S:g} s of the metrics window)', fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
@@ -635,7 +644,7 @@ def fig_spectra(R: Dict[str, Dict], W: Dict[str, Dict], keys: Sequence[str], pat
     for i, k in enumerate(keys):
         f, a = W[k]['resp_spectrum']
         sel = (f > 0) & (f <= 500)
-        ax.semilogy(f[sel], a[sel], lw=1.2 if i == 0 else 0.9,
+        ax.semilogy(f[sel], a[sel], lw=1.4 if i == 0 else 1.0, ls=SPEC_STYLES[i % len(SPEC_STYLES)],
                     color='0.5' if i == 0 else f'C{i - 1}', label=R[k]['label'])
     ax.set_xlabel('frequency [Hz]')
     ax.set_ylabel('detuning ASD [Hz/sqrt(Hz)]')
@@ -804,15 +813,18 @@ def window_stats(R: Dict[str, Dict], key: str, line_hz: float) -> Dict[str, obje
     resp = det - qd
     w, wq, wr = det[i0:], qd[i0:], resp[i0:]
     f, a = mx.spectrum(wr, ts, NPERSEG)
+    fq, aq = mx.spectrum(wq, ts, NPERSEG)
     k = f <= 3000
     t = np.arange(len(det)) * ts
     dec = 5
-    return {'raw_rms': float(np.sqrt(np.mean(w ** 2))), 'resp_rms': float(np.sqrt(np.mean(wr ** 2))),
+    return {'raw_rms': float(np.sqrt(np.mean(w ** 2))),
+            'resp_rms': float(np.sqrt(np.mean(wr ** 2))),
             'transient_rms': float(np.sqrt(np.mean(wq ** 2))),
             'raw_line': lockin(w, ts, line_hz), 'resp_line': lockin(wr, ts, line_hz),
             'resp_spectrum': (f[k], a[k]),
             't_dec': t[i0::dec], 'resp_dec': resp[i0::dec], 'quiet_dec': qd[i0::dec],
             'same_saturation': r['saturated_samples'] == q['saturated_samples'],
+            'transient_peak_hz': float(fq[1:][np.argmax(aq[1:])]) if len(fq) > 1 else math.nan,
             'saturated_samples': r['saturated_samples'], 'window': (i0 * ts, len(det) * ts)}
 
 
@@ -833,7 +845,8 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> Dict[str, object]:
         row = {'label': r['label'], 'status': r['status'], 'raw_rms': w['raw_rms'],
                'resp_rms': w['resp_rms'], 'transient_rms': w['transient_rms'],
                'raw_line': w['raw_line'], 'resp_line': w['resp_line'],
-               'phase_rms': m.get('phase_error_deg_rms'), 'amp_rms': m.get('amplitude_error_rel_rms'),
+               'phase_rms': m.get('phase_error_deg_rms'),
+               'amp_rms': m.get('amplitude_error_rel_rms'),
                'piezo_peak': m.get('piezo_v_peak'), 'saturated': w['saturated_samples'],
                'same_saturation': w['same_saturation'], 'window': w['window']}
         row['linear'] = linear_prediction(by_key[k], *w['window'])
@@ -871,6 +884,13 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> Dict[str, object]:
                      'smoothed_crossover_linear_hz': la.crossings_hz(
                          BAND_CENTRES, band_median(FINE_F, np.abs(lp1.loop_gain(FINE_F)),
                                                    BAND_CENTRES), 1.0, 'down')}
+    ev = np.log(np.linalg.eigvals(np.asarray(lp1.closed.A)).astype(complex)) / ts
+    near = ev[(ev.imag > TWO_PI * 150) & (ev.imag < TWO_PI * 200)]
+    weakest = near[np.argmin(-near.real / np.abs(near))]
+    A['pi_weakest_pole'] = {'f_hz': float(weakest.imag / TWO_PI),
+                            'damping': float(-weakest.real / abs(weakest))}
+    fband = np.linspace(10.0, 300.0, 2901)
+    A['design_min_s_10_300'] = float(np.min(np.abs(design.sensitivity(fband))))
     fm_ = (41.7, 80.0, 93.7, 171.7, 193.5)
     A['s_at_modes'] = {f: float(abs(lp1.sensitivity(np.array([f]))[0])) for f in fm_}
     A['design_s_at_modes'] = {f: float(abs(design.sensitivity(np.array([f]))[0])) for f in fm_}
@@ -895,9 +915,10 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> Dict[str, object]:
                                        / np.abs(loop.sensitivity(fchk))),
              'same_saturation': R[key_inj]['saturated_samples'] == R[key_run]['saturated_samples']}
         # whole-band agreement 10 Hz .. 1 kHz in 1/3-octave medians
-        cen = BAND_CENTRES[BAND_CENTRES <= 1000]
-        c['band_rms_db'] = float(np.sqrt(np.mean((20 * np.log10(
-            band_median(f[1:], np.abs(h1[1:]), cen) / band_median(FINE_F, np.abs(lin_fine), cen))) ** 2)))
+        cen = BAND_CENTRES[(BAND_CENTRES >= 20) & (BAND_CENTRES <= 1000)]
+        ratio_db = 20 * np.log10(band_median(f[1:], np.abs(h1[1:]), cen)
+                                 / band_median(FINE_F, np.abs(lin_fine), cen))
+        c['band_rms_db'] = float(np.sqrt(np.mean(ratio_db ** 2)))
         curves[name] = c
     meas('inj_s1', 's1', lp1, scenario_label(1), 'pi')
     meas('inj_s3', 's3', la.tuner_loop(load_scenario(3)), scenario_label(3), 'adrc')
@@ -958,7 +979,8 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> Dict[str, object]:
         return {'amp_max_diff': float(np.max(np.abs(fa['amp'] - fb['amp']))),
                 'phase_rms_diff_deg': float(np.sqrt(np.mean(dph ** 2))),
                 'phase_rms_deg': float(np.sqrt(np.mean(fb['ph'] ** 2))),
-                'phase_rel_diff': float(np.sqrt(np.mean(dph ** 2)) / np.sqrt(np.mean(fb['ph'] ** 2)))}
+                'phase_rel_diff': float(np.sqrt(np.mean(dph ** 2))
+                                        / np.sqrt(np.mean(fb['ph'] ** 2)))}
     A['fills'] = fills
     A['fill_diffs'] = {'RF PI: tuner PI vs open': diff('fill_s1', 'fill_ol_pi'),
                        'RF PI: tuner ADRC vs open': diff('fill_s4', 'fill_ol_pi'),
@@ -1013,8 +1035,8 @@ def verdicts(A) -> Dict[str, Dict[str, str]]:
     amp_small = f1['amp_rms_after_3ms'] < 1e-3 and f2['amp_rms_after_3ms'] < 1e-3
     adrc_faster_amp = f2['amp_settle_1e-3_s'] < f1['amp_settle_1e-3_s'] or (
         math.isnan(f1['amp_settle_1e-3_s']) and not math.isnan(f2['amp_settle_1e-3_s']))
-    adrc_faster_ph = (not math.isnan(f2['phase_settle_1deg_s'])) and (
-        math.isnan(f1['phase_settle_1deg_s']) or f2['phase_settle_1deg_s'] < f1['phase_settle_1deg_s'])
+    p1, p2 = f1['phase_settle_1deg_s'], f2['phase_settle_1deg_s']
+    adrc_faster_ph = (not math.isnan(p2)) and (math.isnan(p1) or p2 < p1)
     adrc_final = ph_adrc < 0.01
     parts = [amp_small, adrc_faster_amp, adrc_faster_ph, adrc_final]
     V['P1'] = {'verdict': 'reproduced' if all(parts) else ('partly' if any(parts) else 'not'),
@@ -1069,7 +1091,8 @@ def verdicts(A) -> Dict[str, Dict[str, str]]:
         f"{sm[41.7]:.2f} / {sm[93.7]:.2f} / {sm[171.7]:.2f} / {sm[193.5]:.2f} at the driven modes "
         f"41.7 / 93.7 / 171.7 / 193.5 Hz, which carry 13 / 16 / 38 / 33 % of the microphonics "
         f"variance, and mode 3 sits at an anti-resonance of the piezo path; even without modes the "
-        f"design loop gives |S| >= 0.3 below 200 Hz (Kp k = 2.2); see 'Why not 5x'")}
+        f"design loop's |S| stays above {A['design_min_s_10_300']:.2f} from 10 to 300 Hz "
+        f"(Kp k = 2.2); see 'Why not 5x'")}
     # P3c
     bw = A['tuner_pi']
     C = A['sens']['curves']
@@ -1158,14 +1181,16 @@ def report(R, A, engine: str, duration_s: float) -> str:
         '350 Hz tuner-loop bandwidth (design-loop crossover) - claim P3c is therefore "used for '
         'calibration"; RF coupler ratio m = 368 (critically damped RF PI, a design assumption).')
     add('')
+    tq = A['W']['s1']
     add('**How the detuning is measured.** Every scenario run starts from rest with the tuner loop '
-        'on, while the motor pre-tune assumes 9 MV: at zero field the tuner sees +600 Hz and '
-        'the PI drives the piezo into its limit for a few samples; the piezo\'s modal couplings '
-        'ring the lightly damped modes (mode 1 decays with 1/(zeta w) = 1.5 s), which the window '
-        f't >= {t0w:g} s still contains. So each run has a *twin* without microphonics, and the '
-        '*microphonics response* is the run minus its twin (exact: the model is linear and both '
-        'clip on the same samples, checked below). Claims P3-P5 use the microphonics response; the '
-        'raw figures are given next to it.')
+        'on, while the motor pre-tune assumes 9 MV: at zero field the tuner sees +600 Hz and the '
+        f"PI steps the piezo to its -200 V limit ({rows['s1']['saturated']} samples); through the "
+        'modal piezo couplings the step rings the lightly damped modes (in scenario 1 mostly at '
+        f"{tq['transient_peak_hz']:.0f} Hz), and the window t >= {t0w:g} s still holds "
+        f"{tq['transient_rms']:.2f} Hz RMS of it, as much as the microphonics response. So each run "
+        'has a *twin* without microphonics, and the *microphonics response* is the run minus its '
+        'twin (exact: the model is linear and both clip on the same samples, checked below). '
+        'Claims P3-P5 use the microphonics response; the raw figures are given next to it.')
     add('')
     add('## Claims')
     add('')
@@ -1285,7 +1310,7 @@ def report(R, A, engine: str, duration_s: float) -> str:
         f"{m['phase_margin_deg']:.1f} deg at {m['gain_crossover_hz']:.0f} Hz |")
     add('')
     add('Measured minus linear |S| [dB] at frequencies away from the modes, the RMS of that '
-        'difference over 1/3-octave bands 10 Hz - 1 kHz, and the broadband -3 dB frequencies:')
+        'difference over 1/3-octave bands 20 Hz - 1 kHz, and the broadband -3 dB frequencies:')
     add('')
     add('| loop | ' + ' | '.join(f'{f:g} Hz' for f in C['pi']['check_f'])
         + ' | band RMS [dB] | -3 dB lin. / meas. [Hz] |')
@@ -1315,12 +1340,16 @@ def report(R, A, engine: str, duration_s: float) -> str:
     add('')
     add('Exactly at a mode |S| is small (the mode\'s pole is a zero of S), but mode 3\'s piezo '
         'coupling (-0.052 Hz/V, Q = 139) is opposite to the quasi-static path: beside the mode the '
-        'piezo path has an anti-resonance, |S| rises above 1 there (+6.8 dB at 170.8 Hz) and the '
-        'closed loop keeps a lightly damped pole near 170 Hz. Even without the modes, Kp = 0.55 '
-        'V/Hz on k = 4 Hz/V is a loop gain of about 2.2 below the 177 Hz corner, |S| ~ 0.3. '
-        'Nothing that keeps the stated PI gains, the stated B0 and a ~350 Hz crossover gives 5x '
-        'over a 40-200 Hz disturbance. Predicted suppression (linear, stationary, with the 80 Hz '
-        'line) under other readings of the open points:')
+        f"piezo path has an anti-resonance, |S| rises above 1 there ({m['max_sensitivity_db']:+.1f} "
+        f"dB at {m['max_sensitivity_hz']:.1f} Hz) and the "
+        f"closed loop has its least damped pole at {A['pi_weakest_pole']['f_hz']:.1f} Hz with a "
+        f"damping ratio of {A['pi_weakest_pole']['damping']:.4f}, less than mode 3's own 0.0036: "
+        'the loop cannot damp mode 3, it moves and sharpens its peak. Even without the modes, '
+        'Kp = 0.55 V/Hz on k = 4 Hz/V is a loop gain of about 2.2 below the 177 Hz corner: the '
+        f"design loop's |S| stays above {A['design_min_s_10_300']:.2f} from 10 to 300 Hz, at most "
+        f"{1 / A['design_min_s_10_300']:.1f}x for any disturbance in that band. Predicted "
+        'suppression (linear, stationary, with the 80 Hz line) under other readings of the open '
+        'points:')
     add('')
     add('| microphonics distribution | k = 4 Hz/V | k = 8 Hz/V | k = 20 Hz/V |')
     add('|---|---|---|---|')
@@ -1334,8 +1363,9 @@ def report(R, A, engine: str, duration_s: float) -> str:
                  else 'unstable' for r in alts if r['weights'] == nm]
         add(f'| {nm} | ' + ' | '.join(cells) + ' |')
     add('')
+    crs = ' / '.join(f"{r['design_crossover_hz']:.0f}" for r in alts if r['weights'] == names[0])
     add('Cells: total (random part only). b stays 4456 Hz/s/V, so the corner is b/(2 pi k) and the '
-        'design crossover 347 / 383 / 388 Hz: all three "about 350 Hz". A larger k raises the '
+        f'design crossover {crs} Hz: all three "about 350 Hz". A larger k raises the '
         'low-frequency loop gain, but also the loop gain at the mode-3 anti-resonance, where the '
         'gain margin is lost: k = 8 amplifies mode 3, k = 20 is unstable. Only a disturbance in '
         'the two lowest modes approaches 5x (with k = 8).')
@@ -1361,7 +1391,7 @@ def report(R, A, engine: str, duration_s: float) -> str:
         add('|---|' + '---|' * len(ADRC_KC_HZ))
         for fo in ADRC_FO_HZ:
             cells = [f"{r['rms_hz']:.3f} / {r['line_hz']:.2f}" if r['stable']
-                     else f"U {r['growth_per_s']:.1f}" for r in scan if r['fo_hz'] == fo]
+                     else f"U {r['growth_per_s']:.2g}" for r in scan if r['fo_hz'] == fo]
             add(f'| {fo:g} | ' + ' | '.join(cells) + ' |')
         add('')
     bd, bn = A['best_adrc_delay'], A['best_adrc_no_delay']
