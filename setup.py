@@ -32,6 +32,7 @@ setup(
         'mcap>=1.1',
         'mcap-ros2-support>=0.5',
         'tqdm>=4.60',
+        'threadpoolctl>=3',
     ],
     extras_require={
         'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],

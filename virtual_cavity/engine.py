@@ -14,6 +14,7 @@ from typing import Optional, Sequence
 
 import llrf_controller
 import tuner_controller
+from threadpoolctl import threadpool_limits
 
 from .params import Scenario
 from .plant import Plant, b0_per_s, tuner_plant_info
@@ -108,6 +109,9 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
         if keep_series:
             kept.append(Series(ts, {f: a.copy() for f, a in part.data.items()}))
 
+    # The per-step linear algebra is small (a ~90x90 matrix-vector product): a multi-threaded
+    # BLAS only adds thread hand-offs (measured 2x slower on this 2-core machine).
+    blas = threadpool_limits(limits=1, user_api='blas')
     try:
         for k in range(n):
             s = sample()
@@ -141,6 +145,7 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
                 i = 0
             plant_step(drive, piezo_v)
     finally:
+        blas.restore_original_limits()
         if i:
             flush(i)
         if bar is not None:
