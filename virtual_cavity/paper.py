@@ -155,6 +155,8 @@ def adrc_overrides(fo_hz: float, kc_hz: float) -> Dict[str, object]:
 
 
 QUIET = {'microphonics.enabled': False}
+#: key suffix of the in-process copy of a run made on another engine
+CHECK_SUFFIX = '_inprocess'
 
 
 def twin_key(key: str) -> str:
@@ -178,40 +180,36 @@ def build_specs(duration_s: float, best_delay: Tuple[float, float],
                 spec, key=twin_key(spec.key), overrides=_ovd(ov), kind='quiet',
                 label=spec.label + ', no microphonics'))
     # open-loop baselines (the delay is irrelevant with the tuner open)
-    add(RunSpec('ol_pi', 1, (), d, 'open', 'tuner open loop (RF PI)', open_loop=True,
-                engine=engine), twin=True)
-    add(RunSpec('ol_adrc', 2, (), d, 'open', 'tuner open loop (RF ADRC)', open_loop=True,
-                engine=engine), twin=True)
+    add(RunSpec('ol_pi', 1, (), d, 'open', 'tuner open loop (RF PI)', open_loop=True), twin=True)
+    add(RunSpec('ol_adrc', 2, (), d, 'open', 'tuner open loop (RF ADRC)', open_loop=True), twin=True)
     for n in range(1, 6):
-        add(RunSpec(f's{n}', n, (), d, 'main', scenario_label(n), engine=engine), twin=True)
-        add(RunSpec(f's{n}_nd', n, _ovd(NO_DELAY), d, 'main', scenario_label(n, 'no delay'),
-                    engine=engine), twin=True)
+        add(RunSpec(f's{n}', n, (), d, 'main', scenario_label(n)), twin=True)
+        add(RunSpec(f's{n}_nd', n, _ovd(NO_DELAY), d, 'main', scenario_label(n, 'no delay')), twin=True)
     # tuner ADRC variants (claim P5): raised observer poles, and the best tuning found
     add(RunSpec('s3_fo500', 3, _ovd(adrc_overrides(500, 50)), d, 'main',
-                scenario_label(3, 'observer 500 Hz'), engine=engine), twin=True)
+                scenario_label(3, 'observer 500 Hz')), twin=True)
     add(RunSpec('s3_fo500_nd', 3, _ovd({**adrc_overrides(500, 50), **NO_DELAY}), d, 'main',
-                scenario_label(3, 'observer 500 Hz, no delay'), engine=engine), twin=True)
+                scenario_label(3, 'observer 500 Hz, no delay')), twin=True)
     add(RunSpec('s3_best', 3, _ovd(adrc_overrides(*best_delay)), d, 'main',
                 scenario_label(3, f'best ADRC (observer {best_delay[0]:g} Hz, '
-                                  f'kc 2 pi {best_delay[1]:g} Hz)'), engine=engine), twin=True)
+                                  f'kc 2 pi {best_delay[1]:g} Hz)')), twin=True)
     add(RunSpec('s3_best_nd', 3, _ovd({**adrc_overrides(*best_nodelay), **NO_DELAY}), d, 'main',
                 scenario_label(3, f'best ADRC, no delay (observer {best_nodelay[0]:g} Hz, '
-                                  f'kc 2 pi {best_nodelay[1]:g} Hz)'), engine=engine), twin=True)
+                                  f'kc 2 pi {best_nodelay[1]:g} Hz)')), twin=True)
     # seeds (spread of the measured suppression); their twins are those of seed 1
     for sd in EXTRA_SEEDS:
         add(RunSpec(f'ol_pi_seed{sd}', 1, _ov(**{'run.seed': sd}), d, 'open',
-                    f'tuner open loop (RF PI), seed {sd}', open_loop=True, engine=engine))
+                    f'tuner open loop (RF PI), seed {sd}', open_loop=True))
         add(RunSpec(f's1_seed{sd}', 1, _ov(**{'run.seed': sd}), d, 'main',
-                    scenario_label(1, f'seed {sd}'), engine=engine))
+                    scenario_label(1, f'seed {sd}')))
     # filling: step set point
     step = {'llrf_node.setpoint_ramp_s': 0.0}
     for n in range(1, 6):
-        add(RunSpec(f'fill_s{n}', n, _ovd(step), FILL_S, 'fill', scenario_label(n, 'step'),
-                    engine=engine))
+        add(RunSpec(f'fill_s{n}', n, _ovd(step), FILL_S, 'fill', scenario_label(n, 'step')))
     add(RunSpec('fill_ol_pi', 1, _ovd(step), FILL_S, 'fill', 'RF PI, tuner open, step',
-                open_loop=True, engine=engine))
+                open_loop=True))
     add(RunSpec('fill_ol_adrc', 2, _ovd(step), FILL_S, 'fill', 'RF ADRC, tuner open, step',
-                open_loop=True, engine=engine))
+                open_loop=True))
     # injection (measured sensitivity): always in-process; the response to the injection is
     # the injected run minus the same run without it (s1, s3, s5, s1_nd)
     add(RunSpec('inj_ol', 1, (), d, 'inject', 'injection, tuner open loop', open_loop=True))
@@ -227,13 +225,25 @@ def build_specs(duration_s: float, best_delay: Tuple[float, float],
     st = min(STABILITY_S, d)
     for n in (4, 3):
         add(RunSpec(f'fast_s{n}', n, _ovd(fast), st, 'stability',
-                    scenario_label(n, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz'), engine=engine))
+                    scenario_label(n, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz')))
         add(RunSpec(f'fast_s{n}_wide', n, _ovd({**fast, **wide}), st, 'stability',
-                    scenario_label(n, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz, no piezo limits'),
-                    engine=engine))
+                    scenario_label(n, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz, no piezo limits')))
     add(RunSpec('fast_s4_wide_nd', 4, _ovd({**fast, **wide, **NO_DELAY}), st, 'stability',
                 scenario_label(4, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz, no piezo limits, '
-                                  'no delay'), engine=engine))
+                                  'no delay')))
+    if engine != 'inprocess':
+        # the paper's scenario and filling runs on the requested engine; each also in-process,
+        # to check the engines agree (bit-identical); every auxiliary run in-process
+        chosen = {f's{n}' for n in range(1, 6)} | {f's{n}_nd' for n in range(1, 6)} | {
+            sp.key for sp in specs if sp.kind == 'fill'}
+        out = []
+        for sp in specs:
+            if sp.key in chosen:
+                out.append(dataclasses.replace(sp, engine=engine))
+                out.append(dataclasses.replace(sp, key=sp.key + CHECK_SUFFIX))
+            else:
+                out.append(sp)
+        specs = out
     return specs
 
 
@@ -831,6 +841,18 @@ def window_stats(R: Dict[str, Dict], key: str, line_hz: float) -> Dict[str, obje
 def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> Dict[str, object]:
     A: Dict[str, object] = {'best_adrc_delay': best_d, 'best_adrc_no_delay': best_nd,
                             'scan_delay': scan_d, 'scan_no_delay': scan_nd}
+    # runs made on another engine against their in-process copies
+    check = {}
+    for k in R:
+        if k.endswith(CHECK_SUFFIX):
+            a, b = R[k[:-len(CHECK_SUFFIX)]], R[k]
+            arr = lambda r: r['det_full'] if 'det_full' in r else r['fill']['det']  # noqa: E731
+            check[k[:-len(CHECK_SUFFIX)]] = {
+                'engine': a['engine'], 'identical': bool(np.array_equal(arr(a), arr(b))),
+                'max_abs_diff_hz': float(np.max(np.abs(arr(a) - arr(b)))) if len(arr(a)) == len(arr(b)) else math.inf,
+                'wall_s': a['wall_s'], 'wall_inprocess_s': b['wall_s']}
+    A['engine_check'] = check
+    R = {k: v for k, v in R.items() if not k.endswith(CHECK_SUFFIX)}
     sc1 = load_scenario(1)
     ts = sc1.plant.ts_s
     line_hz = sc1.plant.microphonics.line_hz
@@ -1467,6 +1489,20 @@ def report(R, A, engine: str, duration_s: float) -> str:
     add('')
     add('![filling](filling.png)')
     add('')
+
+    # ---------------- engines
+    if A['engine_check']:
+        add('## Engines')
+        add('')
+        add('The scenario and filling runs were made on the distributed engine (ROS 2 nodes in '
+            'lockstep) and repeated in-process; every other run is in-process.')
+        add('')
+        add('| run | engine | identical to in-process | max difference [Hz] | wall [s] / in-process [s] |')
+        add('|---|---|---|---|---|')
+        for k, c in A['engine_check'].items():
+            add(f"| {R[k]['label']} | {c['engine']} | {'yes' if c['identical'] else 'NO'} | "
+                f"{c['max_abs_diff_hz']:.1e} | {c['wall_s']:.1f} / {c['wall_inprocess_s']:.1f} |")
+        add('')
 
     # ---------------- timing
     T = A['timing']
