@@ -30,9 +30,12 @@ def one(args, domain):
         overrides['tuner_node.rate_divider'] = args.rate_divider
     sc = load_scenario(5, overrides or None)
     with tempfile.TemporaryDirectory(prefix='vcav-bench-') as out:
+        prefix = None
+        if args.nice:
+            prefix = {r: ['nice', '-n', str(args.nice)] for r in ('cavity', 'llrf', 'tuner')}
         res = run_distributed(sc, args.duration, out, domain_id=domain,
                               discovery_range=args.discovery_range,
-                              baseline_round_trips=args.baseline)
+                              baseline_round_trips=args.baseline, node_prefix=prefix)
     ls = res.lockstep
     b = ls['baseline']
     return {'lockstep': ls['steps_per_s'], 'pair': b['pair']['round_trips_per_s'],
@@ -55,6 +58,9 @@ def main(argv=None):
     ap.add_argument('--rate-divider', type=int, default=0,
                     help='override the tuner rate_divider (default: the scenario\'s)')
     ap.add_argument('--check', action='store_true', help='exit 1 if lockstep < 0.8 x pattern')
+    ap.add_argument('--nice', type=int, default=0,
+                    help='run the nodes with this niceness (e.g. -10 as root, to shield the '
+                         'measurement from background jobs on a shared machine)')
     args = ap.parse_args(argv)
     runs = []
     print('load average before: %.2f %.2f %.2f (cores: %d)' % (os.getloadavg() + (os.cpu_count(),)))
