@@ -30,20 +30,12 @@ loop can).
 """
 from __future__ import annotations
 
-import os
-
-# Small matrices only (a 70-state update per step, 2x2 .. 60x60 linear algebra): a multi-threaded
-# BLAS is 3-100x slower here on a loaded 2-core machine (thread hand-offs per call).  Effective
-# when this module is imported before numpy (as by `vcav paper`) and for the worker processes,
-# which are started fresh ('spawn') with this environment.
-for _v in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
-    os.environ.setdefault(_v, '1')
-
 import concurrent.futures as cf
 import dataclasses
 import json
 import math
 import multiprocessing
+import os
 import sys
 import tempfile
 import time
@@ -86,38 +78,12 @@ CTRL = {'1': ('PI', 'PI'), '2': ('ADRC', 'PI'), '3': ('ADRC', 'ADRC'), '4': ('PI
         '5': ('ADRC', 'PI + AFF')}
 
 
-class single_thread_blas:
-    """Context manager: the loaded OpenBLAS libraries run single-threaded inside it (restored on
-    exit).  The environment default above only works before numpy is imported; this covers a
-    process that imported numpy first (a test session).  Best effort: no OpenBLAS, no effect."""
-
-    def __enter__(self):
-        import ctypes
-        self._saved = []
-        try:
-            paths = {ln.split()[-1] for ln in open('/proc/self/maps') if 'openblas' in ln.lower()
-                     and ln.split()[-1].startswith('/')}
-        except OSError:
-            return self
-        for path in paths:
-            try:
-                lib = ctypes.CDLL(path)
-            except OSError:
-                continue
-            for prefix in ('scipy_openblas_', 'openblas_'):
-                for suffix in ('64_', ''):
-                    get = getattr(lib, f'{prefix}get_num_threads{suffix}', None)
-                    put = getattr(lib, f'{prefix}set_num_threads{suffix}', None)
-                    if get is not None and put is not None:
-                        self._saved.append((put, int(get())))
-                        put(1)
-                        break
-        return self
-
-    def __exit__(self, *exc):
-        for put, n in self._saved:
-            put(n)
-        return False
+def single_thread_blas():
+    """Single-threaded BLAS inside the ``with`` block: the linear analysis works on small
+    matrices (2x2 .. 90x90), where a multi-threaded BLAS only adds thread hand-offs (up to 100x
+    slower on a loaded 2-core machine).  The engine does the same for its runs."""
+    from threadpoolctl import threadpool_limits
+    return threadpool_limits(limits=1, user_api='blas')
 
 
 # --------------------------------------------------------------------------------------------
@@ -273,6 +239,11 @@ def run_with_injection(sc: Scenario, duration_s: float, injection_hz: np.ndarray
     detuning ``injection_hz[k]`` (k >= 1) in the plant, through its static offset
     ``Plant.offset_hz``, so the cavity and the tuner both see it.  With a zero injection the
     series is bit-identical to the engine's (a test checks it)."""
+    with single_thread_blas():
+        return _run_with_injection(sc, duration_s, injection_hz)
+
+
+def _run_with_injection(sc: Scenario, duration_s: float, injection_hz: np.ndarray) -> RunResult:
     ts = sc.plant.ts_s
     n = int(round(duration_s / ts))
     if len(injection_hz) < n:
@@ -392,7 +363,7 @@ def run_all(specs: Sequence[RunSpec], jobs: int, log: Callable[[str], None]) -> 
     # longest first keeps both workers busy to the end
     pool_specs.sort(key=lambda s: -s.duration_s)
     if jobs > 1 and len(pool_specs) > 1:
-        # fresh interpreters: they read the single-thread BLAS setting above at numpy import
+        # fresh interpreters (no state shared with the parent's numpy/BLAS threads)
         ctx = multiprocessing.get_context('spawn')
         with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
             futs = [ex.submit(execute, s) for s in pool_specs]
