@@ -171,6 +171,16 @@ def own_node(node: Node) -> Node:
     return node
 
 
+def _single_threaded_blas() -> None:
+    """One BLAS thread: the per-step linear algebra is tiny, and BLAS worker threads only
+    compete with the other nodes' processes for the cores (the in-process engine does the same)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+        return
+    threadpool_limits(limits=1, user_api='blas')
+
+
 def run_main(factory: Callable[[Optional[list]], int], args=None) -> int:
     """Run a node's body with rclpy set up and torn down; map errors to exit codes.
 
@@ -186,6 +196,7 @@ def run_main(factory: Callable[[Optional[list]], int], args=None) -> int:
     if any(a in ('-h', '--help') for a in argv[1:]) and '--ros-args' not in argv[1:2]:
         print(factory.__doc__ or '')
         return 0
+    _single_threaded_blas()
     rclpy.init(args=argv)
     code = EXIT_ERROR
     try:
