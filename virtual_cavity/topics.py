@@ -21,7 +21,7 @@ topic                      content                                              
 /tuner/piezo               x = piezo voltage [V]; stamp = the detuning answered    piezo
 /clock                     rosgraph_msgs/msg/Clock (every ``clock_every`` steps)   -
 /cavity/status             std_msgs/msg/String, latched: 'waiting', 'running',     -
-                           'finished <status>' (end of run: controllers exit)
+                           'finished <status>[: <reason>]' (end: controllers exit)
 =========================  =====================================================  =========
 
 Lockstep rules (the cavity node is the time master):
@@ -34,6 +34,15 @@ Lockstep rules (the cavity node is the time master):
 * the master may publish the sample of the current step again (same stamp) when no answer came
   within ``resend_s`` (start-up races of discovery); a controller answers a repeated stamp
   with its previous answer, without stepping its algorithm again.
+
+Recording (``recorder_node``): a recorder subscribes to every sample topic and ``/clock`` and
+acknowledges on ``/recorder/ack`` (Vector3Stamped, frame_id ``recorder_ack``, reliable, transient
+local, depth 1): x = the number of steps n such that every message of steps 0 .. n-1 is recorded,
+y = messages recorded so far, stamp = t_(n-1).  Its first ack (x = 0) says it is subscribed to
+every topic.  A time master started with ``recorder: true`` waits for that ack before step 0,
+for x >= 1 after step 0 (re-publishing step 0 until then), for x >= k - recorder_window at
+steps k % recorder_window == 0 (so that no subscriber queue of depth QOS_DEPTH ever overflows),
+and for x = all steps before it publishes ``finished``.
 
 The ``/lockstep/<role>/ping`` and ``/lockstep/<role>/pong`` topics are only for the round-trip
 baseline of the benchmark: the cavity node publishes a ping, the node of that role publishes
@@ -56,6 +65,8 @@ DRIVE = '/llrf/drive'
 PIEZO = '/tuner/piezo'
 CLOCK = '/clock'
 STATUS = '/cavity/status'
+#: the recorder's acknowledgement of the steps it has recorded (see the module docstring)
+RECORDER_ACK = '/recorder/ack'
 #: baseline topics by role: (ping, pong)
 PING_PONG = {
     'llrf': ('/lockstep/llrf/ping', '/lockstep/llrf/pong'),
@@ -71,6 +82,7 @@ FRAME_IDS = {
     DETUNING_PARTS: 'detuning_parts',
     DRIVE: 'drive',
     PIEZO: 'piezo',
+    RECORDER_ACK: 'recorder_ack',
 }
 for _ping, _pong in PING_PONG.values():
     FRAME_IDS[_ping], FRAME_IDS[_pong] = 'ping', 'pong'
@@ -90,6 +102,7 @@ TYPES = {
     PIEZO: VECTOR3_STAMPED,
     CLOCK: CLOCK_TYPE,
     STATUS: STRING_TYPE,
+    RECORDER_ACK: VECTOR3_STAMPED,
 }
 for _ping, _pong in PING_PONG.values():
     TYPES[_ping] = TYPES[_pong] = VECTOR3_STAMPED
@@ -107,6 +120,20 @@ ROLES = {
 STATUS_WAITING = 'waiting'
 STATUS_RUNNING = 'running'
 STATUS_FINISHED_PREFIX = 'finished'
+
+
+def finished_text(status: str, reason: str = '') -> str:
+    """The /cavity/status text of the end of a run: 'finished <status>[: <reason>]' (one line)."""
+    reason = ' '.join(str(reason).split())
+    return f'{STATUS_FINISHED_PREFIX} {status}' + (f': {reason}' if reason else '')
+
+
+def parse_finished(text: str):
+    """'finished <status>[: <reason>]' -> (status, reason); ('', '') for any other text."""
+    if not text.startswith(STATUS_FINISHED_PREFIX):
+        return '', ''
+    status, _, reason = text[len(STATUS_FINISHED_PREFIX):].strip().partition(':')
+    return (status.strip() or 'completed'), reason.strip()
 
 
 def sample_qos():
@@ -131,6 +158,16 @@ def status_qos():
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def ack_qos():
+    """QoS of /recorder/ack: reliable, transient local (a late subscriber gets the last ack),
+    depth 1 (only the newest ack matters)."""
+    return status_qos()
+
+
+#: the default recorder window [steps]: at most 2 x this many steps unacknowledged (< QOS_DEPTH)
+RECORDER_WINDOW = 400
 
 
 def message_class(topic: str):
