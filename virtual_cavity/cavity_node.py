@@ -32,6 +32,10 @@ baseline_round_trips     0           N > 0: measure N bare ping/pong round trips
                                      blocks: before, between segments of the run, after
 baseline_blocks          10          number of run segments the baseline blocks interleave
 linger_s                 0.3         keep the node up after 'finished' so it reaches everyone
+recorder                 false       a recorder_node takes part: wait for its /recorder/ack
+                                     before step 0, after step 0, every recorder_window steps
+                                     and before 'finished' (see virtual_cavity.recorder_node)
+recorder_window          400         at most 2 x this many steps unacknowledged (< QOS_DEPTH)
 =======================  ==========  =========================================================
 
 The run lasts ``run.duration_s`` (a scenario parameter) = round(duration / Ts) steps.
@@ -66,6 +70,8 @@ OWN_PARAMETERS = {
     'baseline_round_trips': 0,
     'baseline_blocks': 10,
     'linger_s': 0.3,
+    'recorder': False,
+    'recorder_window': 400,
 }
 
 SERIES_FILE = 'series.npz'
@@ -138,6 +144,12 @@ class CavityNode:
         self.pong_subs = [n.create_subscription(Vector3Stamped, T.PING_PONG[r][1],
                                                 lambda m: None, q, raw=True)
                           for r in ('llrf', 'tuner')]
+        # recorder: true -> the recorder handshake (virtual_cavity.recorder_node.RecorderSync)
+        self.rec = None
+        if own['recorder']:
+            from .recorder_node import RecorderSync
+            self.rec = RecorderSync(n, own['recorder_window'], own['reply_timeout_s'],
+                                    NodeError)
 
     # ------------------------------------------------------------------------------------
 
@@ -294,6 +306,8 @@ class CavityNode:
         monotonic = time.monotonic
         roles_of = ('llrf', 'tuner')
         never = float('inf')
+        rec = self.rec
+        rec_w = rec.window if rec is not None else 0
 
         summary: Dict[str, object] = {'steps_planned': n, 'controllers': list(roles),
                                       'tuner_rate_divider': div}
@@ -304,6 +318,8 @@ class CavityNode:
         try:
             self.status(T.STATUS_WAITING)
             summary['discovery_s'] = self.wait_for_discovery(waiter)
+            if self.rec is not None:
+                self.rec.wait_for(0, own['discovery_timeout_s'], what='(recorder ready)')
             log.info(f'discovery done in {summary["discovery_s"]:.2f} s; controllers: '
                      f'{", ".join(roles) or "none (open loop)"}; {n} steps of {ts:g} s')
             nb = own['baseline_round_trips']
@@ -329,6 +345,8 @@ class CavityNode:
                     paused += time.perf_counter() - t_p
                 if pacer.enabled:
                     pacer.wait(k)
+                if rec_w and k % rec_w == 0:
+                    rec.before_step(k)
                 s = plant.sample()
                 sec, nsec = divmod(k * ts_ns, 1_000_000_000)
                 v = s.probe
@@ -399,6 +417,9 @@ class CavityNode:
                 dr[k] = drive
                 pv_a[k] = piezo_v
                 k_done = k + 1
+                if k == 0 and rec is not None:   # re-publish step 0 until recorded
+                    rec.wait_for(1, resend=lambda: self._again(s, probe_b, det_b),
+                                 what='after step 0')
                 if k % check_every == 0:
                     why = check(v, det, drive)
                     if why:
@@ -410,6 +431,8 @@ class CavityNode:
             summary['cpu_s'] = time.process_time() - cpu0
             if nb:
                 blocks.append(self.baselines(waiter, per_block))
+            if rec is not None:
+                rec.wait_for(k_done, what='at the end of the run')
         except self.NodeError as e:
             status, reason = 'failed', str(e)
             wall = time.perf_counter() - wall0
@@ -441,9 +464,16 @@ class CavityNode:
                     'cpu_us_per_round_trip': 1e6 * sum(b['cpu_s'] for b in blocks_k) / rt,
                     'blocks_per_s': [b['round_trips'] / b['seconds'] for b in blocks_k]}
         rejected = tracker.rejected_total()
+        if rec is not None:
+            if exit_code == 2:        # a failed run: let the recorder take what was published
+                try:
+                    rec.wait_for(k_done, min(2.0, own['reply_timeout_s']))
+                except (self.NodeError, KeyboardInterrupt):
+                    pass
+            summary['recorder'] = rec.summary()
         if exit_code != 130:
             try:
-                self.status(f'{T.STATUS_FINISHED_PREFIX} {status}')
+                self.status(T.finished_text(status, reason))
             except Exception:  # noqa: BLE001 - context already shut down
                 pass
         if own['out_dir']:
@@ -463,9 +493,28 @@ class CavityNode:
                 pass
         waiter.close()
         step_waiter.close()
+        if rec is not None:
+            rec.close()
         if exit_code == 2:
             print(f'error: {reason}', file=sys.stderr, flush=True)
         return exit_code
+
+    def _again(self, s, probe_b, det_b) -> None:
+        """Publish the samples of step 0 again (the recorder missed some at start-up)."""
+        T = self.T
+        probe, det, fwd, ref, parts = (self.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS)
+        probe.publish(probe_b)
+        det.publish(det_b)
+        for pub, t, (x, y, z) in ((fwd, T.FORWARD, (s.forward.real, s.forward.imag, 0.0)),
+                                  (ref, T.REFLECTED, (s.reflected.real, s.reflected.imag, 0.0)),
+                                  (parts, T.DETUNING_PARTS,
+                                   (s.lorentz_hz, s.microphonics_hz, s.piezo_hz))):
+            m = self.msgs[t]
+            m.header.stamp.sec = m.header.stamp.nanosec = 0
+            m.vector.x, m.vector.y, m.vector.z = x, y, z
+            pub.publish(m)
+        if self.own['clock_every']:
+            self.clock_pub.publish(self.clock_msg)
 
     def _log_rejected(self, role, kind, sec, nanosec, k):
         total = self.tracker.rejected_total()
