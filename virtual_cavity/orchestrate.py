@@ -36,6 +36,7 @@ NODES = {
     'cavity': ('cavity_node', 'virtual_cavity.cavity_node'),
     'llrf': ('llrf_node', 'llrf_controller.node'),
     'tuner': ('tuner_node', 'tuner_controller.node'),
+    'recorder': ('recorder_node', 'virtual_cavity.recorder_node'),
 }
 CONTROLLER_ROLES = ('llrf', 'tuner')
 SUBDIR = 'distributed'
@@ -202,10 +203,10 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
     on_started : callable, optional
         Called with ``{node name: pid}`` once every process is started (tests, monitoring).
     record : bool
-        Also write ``<out_dir>/bag`` (rosbag2, the topic contract's messages) from the series
-        the cavity node collected, with ``recording.write_series_bag`` (engine 'distributed';
-        also for a failed run's partial series).  A recorder node subscribing to the topics
-        replaces this in a later version.
+        Also start a ``recorder_node`` that records every topic into ``<out_dir>/bag``
+        (rosbag2, see ``virtual_cavity.recorder_node``); the cavity node waits for its
+        acknowledgements (``recorder: true``), so the bag has every message of the run.  It
+        is finalised when the run ends, fails (status 'failed' and why) or is interrupted.
 
     Returns
     -------
@@ -255,6 +256,12 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
         'out_dir': str(run_dir),
     }
     cavity_p.update(overrides['cavity'])
+    rec_p = None
+    if record:
+        from . import recorder_node
+        cavity_p['recorder'] = True
+        rec_p = recorder_node.setup_for_run(sc, base / 'bag', run_dir, cavity_p, env=penv)
+        rec_p.update(overrides['recorder'])
     ctrl_p = {'start_timeout_s': float(disc + 30.0),
               'idle_timeout_s': float(reply_timeout_s + 10.0)}
 
@@ -264,6 +271,12 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
     failure = ''
     t_start = time.monotonic()
     try:
+        if rec_p is not None:
+            log_path = logs / 'recorder_node.log'
+            files['log_recorder'] = str(log_path)
+            procs['recorder'] = _Proc('recorder_node',
+                                      list((node_prefix or {}).get('recorder', ()))
+                                      + recorder_node.command(rec_p, python), penv, log_path)
         for role in CONTROLLER_ROLES:
             if role in external:
                 continue
@@ -311,23 +324,20 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
                         p.poll() is None for r, p in procs.items() if r != 'cavity'):
                     time.sleep(0.02)
     finally:
+        if failure and rec_p is not None:     # why the run stops, for the bag's run_status
+            Path(rec_p['abort_reason_file']).write_text(failure)
         codes = {}
-        for role, p in procs.items():
-            codes[role] = p.stop(grace_s)
+        # the recorder last: it takes what the others published before they stopped
+        for role in sorted(procs, key=lambda r: r == 'recorder'):
+            codes[role] = procs[role].stop(grace_s)
     say('stopped ' + ', '.join(f'{NODES[r][0]} (pid {procs[r].pid}, exit {_code(c)})'
                                for r, c in codes.items()))
     files['logs'] = str(logs)
     result = _collect(sc, run_dir, files)
-    if record and result is not None:
-        import shutil
-
-        from .recording import write_series_bag
-        bag = base / 'bag'
-        if bag.exists():
-            shutil.rmtree(bag)
-        write_series_bag(bag, sc, result.series, 'failed' if failure else result.status,
-                         failure or result.reason, engine='distributed')
-        files['bag'] = result.files['bag'] = str(bag)
+    if rec_p is not None and (base / 'bag').is_dir():
+        files['bag'] = str(base / 'bag')
+        if result is not None:
+            result.files['bag'] = files['bag']
     if failure:
         if result is not None:
             result.status, result.reason = 'failed', failure
