@@ -50,6 +50,8 @@ setup(
             'cavity_node = virtual_cavity.cavity_node:main',
             'llrf_node = llrf_controller.node:main',
             'tuner_node = tuner_controller.node:main',
+            'recorder_node = virtual_cavity.recorder_node:main',
+            'player_node = virtual_cavity.player_node:main',
         ],
     },
 )

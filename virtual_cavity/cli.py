@@ -5,6 +5,8 @@
     vcav report BAG [--out DIR]          metrics and figures recomputed from a recording alone
     vcav bag info BAG                    topics, types, counts, duration, run status
     vcav bag recover BAG --out DIR       rewrite a truncated recording as a valid bag
+    vcav replay BAG [--into llrf|tuner] [--params FILE] [--set K=V ...] [--out DIR]
+                    [--real-time-factor X]  play a recording back (into a live controller)
 
 Exit status: 0 completed, 2 bad input (configuration or file), 3 unstable closed loop,
 4 failed run, 130 interrupted (Ctrl-C / SIGTERM; the recording is finalised).
@@ -78,6 +80,8 @@ def _parser() -> argparse.ArgumentParser:
                                          'valid bag with every complete chunk')
     br.add_argument('bag')
     br.add_argument('--out', required=True, metavar='DIR', help='new bag directory')
+    from .replay import add_parser as add_replay_parser
+    add_replay_parser(sub)
     pa = sub.add_parser('paper', help='reproduce the paper: scenarios 1-5, its figures and the '
                                       'claims P1-P7 (DIR/reproduction.md)')
     pa.add_argument('--out', default='out/paper', metavar='DIR', help='output directory')
@@ -107,6 +111,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         return cmd_report(args)
     if args.command == 'bag':
         return cmd_bag(args)
+    if args.command == 'replay':
+        from .replay import cmd_replay
+        return cmd_replay(args)
     if args.command == 'paper':
         from . import paper
         return paper.run(args)
@@ -155,8 +162,9 @@ def cmd_run(args) -> int:
     t0 = time.perf_counter()
     metrics = None
     if args.engine == 'distributed':
-        from . import orchestrate
-        res = orchestrate.run_distributed(sc, duration, out, record=not args.no_bag)
+        res = _run_distributed(sc, duration, out, record=not args.no_bag)
+        if isinstance(res, int):
+            return res
     else:
         got = _run_inprocess_streamed(sc, duration, out, bag=not args.no_bag,
                                       progress=not args.quiet)
@@ -183,6 +191,40 @@ LONG_RUN_SAMPLES = 2_000_000
 
 class _Terminated(Exception):
     pass
+
+
+def _run_distributed(sc, duration, out: Path, record: bool):
+    """The distributed run (its recorder_node writes out/bag); an exit code when it did not
+    complete: Ctrl-C / SIGTERM stop every node (the bag is finalised as 'interrupted'), a
+    failure is reported (the bag is finalised as 'failed', with the reason)."""
+    import signal as _signal
+
+    from .orchestrate import DistributedRunError, run_distributed
+
+    def on_signal(signum, frame):
+        # the first Ctrl-C / SIGTERM stops the run; further ones must not cut the cleanup
+        # (stopping every node by pid, the recorder last) short
+        _signal.signal(_signal.SIGTERM, _signal.SIG_IGN)
+        _signal.signal(_signal.SIGINT, _signal.SIG_IGN)
+        raise _Terminated()
+    old = _signal.signal(_signal.SIGTERM, on_signal)
+    old_int = _signal.signal(_signal.SIGINT, on_signal)
+    try:
+        return run_distributed(sc, duration, out, record=record)
+    except (KeyboardInterrupt, _Terminated):
+        print('vcav: interrupted; every node is stopped'
+              + (f' and the recording in {out / "bag"} is finalised' if record else ''),
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except DistributedRunError as e:
+        print(f'vcav: error: the distributed run failed: {e}', file=sys.stderr)
+        if record and (out / 'bag').is_dir():
+            print(f'vcav: the recording in {out / "bag"} is finalised (status failed)',
+                  file=sys.stderr)
+        return EXIT_FAILED
+    finally:
+        _signal.signal(_signal.SIGTERM, old)
+        _signal.signal(_signal.SIGINT, old_int)
 
 
 def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):

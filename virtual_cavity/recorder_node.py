@@ -565,7 +565,8 @@ class RecorderNode:
         log.info(f'bag {own["bag"]} closed: status {status or "failed"}'
                  + (f' ({reason})' if reason else '')
                  + f'; {written} messages, {asm.complete_steps} complete steps, '
-                 f'{sum(asm.repeated)} repeated dropped; cpu {time.process_time() - cpu0:.2f} s'
+                 f'{sum(asm.repeated)} repeated dropped; '
+                 f'cpu {time.process_time() - cpu0:.2f} s in run()'
                  + _thread_cpu())
         if exit_code == 2:
             print(f'error: {reason}', file=sys.stderr, flush=True)
@@ -714,7 +715,7 @@ def _thread_cpu() -> str:
                 main += cpu
             else:
                 other += cpu
-        return f' (main thread {main:.2f} s, other threads {other:.2f} s)'
+        return f' (since start: main thread {main:.2f} s, other threads {other:.2f} s)'
     except (OSError, ValueError, IndexError):
         return ''
 
