@@ -79,3 +79,4 @@
       settle_s: 0.3               # metrics window starts here [s] (after the 0.1 s ramp)
       divergence_field_factor: 3.0
       divergence_detuning_hz: 1.0e5
+      saturation_limit_s: 0.02    # piezo held at a voltage limit this long = unstable [s]

@@ -13,5 +13,7 @@ llrf_node:
     algorithm: adrc
 tuner_node:
   ros__parameters:
+    # the piezo loop closes once the field is at its flat top (docs/model.md "Start-up")
+    enable_s: 0.12
     algorithm: pi
     feedforward: aff

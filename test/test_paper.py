@@ -59,7 +59,7 @@ def test_piezo_path_response_fast_form_generic_form_and_continuous_agree():
 @pytest.mark.parametrize('scenario', [1, 3, 5])
 def test_feedback_law_state_space_equals_the_controller_objects(scenario):
     """PI, ADRC (ESO with the applied voltage as input) and PI + AFF (LMS as an LTI resonator)."""
-    sc = load_scenario(scenario)
+    sc = load_scenario(scenario, {'tuner_node.enable_s': 0.0})   # the loop closed from t = 0
     ctrl = tuner_controller.make_controller(sc.tuner, TS, tuner_plant_info(sc.plant))
     y = np.random.default_rng(1).standard_normal(3000) * 2.0    # small: no output limit
     v_obj = np.array([ctrl.step(k * TS, y[k]) for k in range(len(y))])
@@ -147,7 +147,7 @@ def runs():
     short = lambda k, d: dataclasses.replace(specs[k], duration_s=d)  # noqa: E731
     todo = [specs['ol_pi'], specs['ol_pi_q'], specs['s1'], specs['s1_q'], specs['inj_s1'],
             short('s2', 0.6), short('s5', 0.6), specs['fill_s1'], specs['fill_s2'],
-            specs['fill_s4'], specs['fill_ol_pi'], short('fast_s4', 0.2),
+            specs['fill_s4'], specs['fill_ol_pi'], short('fast_s4', 0.3),
             short('fast_s4_wide', 0.05)]
     return P.run_all(todo, 2, lambda s: None), specs
 
@@ -165,11 +165,11 @@ def test_p3b_pi_tuner_suppression_of_the_microphonics_is_2p5_not_5(runs):
     assert sup == pytest.approx(lo['window_total_rms_hz'] / l1['window_total_rms_hz'], rel=0.15)
 
 
-def test_start_up_transient_is_the_pi_tuner_kicking_the_piezo(runs):
+def test_start_up_closing_the_tuner_at_flat_top_leaves_no_transient(runs):
     R, _ = runs
     ws = P.window_stats(R, 's1', 80.0)
-    assert R['s1']['saturated_samples'] > 0          # the +600 Hz pre-tune at zero field
-    assert ws['transient_rms'] == pytest.approx(0.98, rel=0.1)
+    assert R['s1']['saturated_samples'] == 0         # loop closed at 0.12 s: no piezo kick
+    assert ws['transient_rms'] < 0.15                # Hz, against 1.7 Hz of microphonics
 
 
 def test_p3c_measured_bandwidth_agrees_with_the_linear_model(runs):
@@ -229,10 +229,9 @@ def test_p6_fast_tuner_adrc_detected_unstable_without_piezo_limits(runs):
     R, _ = runs
     assert R['fast_s4_wide']['status'] == 'unstable'
     assert R['fast_s4_wide']['stopped_at_s'] < 0.02
-    # with the +-200 V limits the divergence check cannot see it: a bounded limit cycle
-    assert R['fast_s4']['status'] == 'completed'
-    assert R['fast_s4']['saturated_samples'] > 0.3 * 0.2 / TS
-    assert R['fast_s4']['det_rms_second_half'] > 20.0
+    # with the +-200 V limits it is a bounded limit cycle: the saturation check reports it
+    assert R['fast_s4']['status'] == 'unstable'
+    assert R['fast_s4']['saturated_samples'] > 0.02 / TS * 0.5
 
 
 def test_vcav_paper_writes_the_report_and_figures(tmp_path):

@@ -112,6 +112,7 @@ def make_controller(params: TunerParams, ts_s: float, plant_info: TunerPlantInfo
     elif params.feedforward != 'none':
         raise ValueError(f"unknown feedforward {params.feedforward!r} (expected 'aff' or 'none')")
 
-    ctrl = TunerController(feedback, feedforward, params.v_min, params.v_max, ts_s)
+    ctrl = TunerController(feedback, feedforward, params.v_min, params.v_max, ts_s,
+                           params.enable_s)
     ctrl.aff_path_hz_per_v = path
     return ctrl

@@ -61,10 +61,13 @@ class TunerController:
         Output limits [V].
     ts_s : float
         Tuner period [s] (for information).
+    enable_s : float
+        Time at which the loop closes [s]: before it the output is 0 V and neither the feedback
+        law nor the feedforward is stepped (they start from their reset state at ``enable_s``).
     """
 
     def __init__(self, feedback: FeedbackLaw, feedforward: Optional[AdaptiveFeedforward],
-                 v_min: float, v_max: float, ts_s: float) -> None:
+                 v_min: float, v_max: float, ts_s: float, enable_s: float = 0.0) -> None:
         if not v_max > v_min:
             raise ValueError(f'v_max ({v_max}) must be above v_min ({v_min})')
         self.feedback = feedback
@@ -72,6 +75,8 @@ class TunerController:
         self.v_min = float(v_min)
         self.v_max = float(v_max)
         self.ts_s = float(ts_s)
+        #: the loop closes at this time [s]; before it: 0 V and no state update
+        self.enable_s = float(enable_s)
         #: the path estimate the AFF uses [Hz/V] (None without AFF); set by make_controller
         self.aff_path_hz_per_v: Optional[complex] = None
 
@@ -83,6 +88,8 @@ class TunerController:
 
     def step(self, t_s: float, detuning_hz: float) -> float:
         """One tuner sample: detuning [Hz] at ``t_s`` [s] -> piezo voltage [V] (python float)."""
+        if t_s < self.enable_s:
+            return 0.0
         det = float(detuning_hz)
         v_req = self.feedback.update(det)
         ff = self.feedforward

@@ -278,8 +278,8 @@ class CavityNode:
         ts_ns = self.ts_ns
         n = n_steps(sc.run.duration_s, ts)
         plant = Plant(sc.plant, seed=sc.run.seed)
-        check = DivergenceCheck(sc)
         check_every = own['check_every']
+        check = DivergenceCheck(sc, check_every, plant)
         ser = Series.empty(n, ts)
         d = ser.data
         t_a, pr, fw, rf, dr = d['t_s'], d['probe'], d['forward'], d['reflected'], d['drive']

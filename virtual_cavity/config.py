@@ -359,6 +359,8 @@ def validate(sc: P.Scenario, src: str) -> None:
     _nonneg(src, 'run.settle_s', r.settle_s)
     _positive(src, 'run.divergence_field_factor', r.divergence_field_factor)
     _positive(src, 'run.divergence_detuning_hz', r.divergence_detuning_hz)
+    _nonneg(src, 'run.saturation_limit_s', r.saturation_limit_s)
+    _nonneg(src, 'tuner_node.enable_s', t.enable_s)
 
 
 # --------------------------------------------------------------------------------------------

@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
+import numpy as np
+
 import llrf_controller
 import tuner_controller
 from threadpoolctl import threadpool_limits
@@ -47,11 +49,26 @@ def make_objects(sc: Scenario):
 
 
 class DivergenceCheck:
-    """Stop a run whose field or detuning leaves the physical range, or becomes non-finite."""
+    """Stop a run whose field or detuning leaves the physical range, or becomes non-finite, or
+    whose piezo is held at its voltage limits (a limit cycle that the clipping keeps bounded).
 
-    def __init__(self, sc: Scenario):
+    Called every ``check_every`` samples by both engines with the same values, so both stop at
+    the same sample.  Saturation: the plant's piezo actuator counts the steps with the command at
+    or beyond a limit; when more than half of the steps of every check period are at a limit for
+    ``run.saturation_limit_s`` in a row, the run is reported unstable.  ``plant`` None: no
+    saturation check.
+    """
+
+    def __init__(self, sc: Scenario, check_every: int = 100, plant=None):
         self.v_max = sc.run.divergence_field_factor * max(sc.llrf.setpoint_v, 1.0)
         self.det_max = sc.run.divergence_detuning_hz
+        self.check_every = check_every
+        self.piezo = plant.piezo if plant is not None else None
+        period_s = check_every * sc.plant.ts_s
+        self.sat_calls = (max(1, int(math.ceil(sc.run.saturation_limit_s / period_s - 1e-9)))
+                          if sc.run.saturation_limit_s > 0 else 0)
+        self._sat = 0
+        self._last_count = 0
 
     def __call__(self, probe: complex, detuning_hz: float, drive: complex) -> str:
         a = abs(probe)
@@ -61,12 +78,25 @@ class DivergenceCheck:
             return f'|V| = {a:.4g} V exceeds {self.v_max:.4g} V (divergence_field_factor)'
         if abs(detuning_hz) > self.det_max:
             return f'|detuning| = {abs(detuning_hz):.4g} Hz exceeds {self.det_max:.4g} Hz'
+        if self.sat_calls and self.piezo is not None:
+            count = self.piezo.at_limit_count
+            if 2 * (count - self._last_count) > self.check_every:
+                self._sat += 1
+                if self._sat >= self.sat_calls:
+                    return (f'piezo voltage at its limits on most steps for '
+                            f'{self._sat * self.check_every} steps in a row '
+                            f'(run.saturation_limit_s): a limit cycle, or a disturbance beyond '
+                            f'the actuator range')
+            else:
+                self._sat = 0
+            self._last_count = count
         return ''
 
 
 def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bool = False,
                   check_every: int = 100, sinks: Sequence = (), keep_series: bool = True,
-                  block_steps: int = 8192) -> RunResult:
+                  block_steps: int = 8192,
+                  detuning_injection_hz: Optional[np.ndarray] = None) -> RunResult:
     """Run ``sc`` for ``duration_s`` (default: the scenario's) and return the series.
 
     The series is produced in blocks of ``block_steps`` samples; each block is handed to every
@@ -74,6 +104,10 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
     soon as it is complete, so a long run can be streamed to disk with ``keep_series=False`` and
     bounded memory.  The divergence check runs every ``check_every`` samples.  On an exception
     (KeyboardInterrupt included) the samples computed so far still reach the sinks.
+
+    ``detuning_injection_hz`` (optional, one value per sample): an additive detuning [Hz] that
+    both the cavity and the tuner see from sample 1 on (through the plant's static offset), for
+    measuring the tuner loop's sensitivity; sample 0 is the plant's initial state.
     """
     duration = sc.run.duration_s if duration_s is None else duration_s
     ts = sc.plant.ts_s
@@ -85,8 +119,12 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
         raise DisturbanceExhausted(
             f'microphonics.bag_path {sc.plant.microphonics.bag_path}: the recording has '
             f'{len(rec)} samples ({len(rec) * ts:g} s), the run needs {n} ({duration:g} s)')
+    inj = detuning_injection_hz
+    if inj is not None and len(inj) < n:
+        raise ValueError(f'detuning_injection_hz has {len(inj)} samples, the run needs {n}')
+    offset0 = plant.offset_hz
     div = sc.tuner.rate_divider
-    check = DivergenceCheck(sc)
+    check = DivergenceCheck(sc, check_every, plant)
     B = max(1, min(block_steps, n))
     blk = Series.empty(B, ts)
     d = blk.data
@@ -143,6 +181,8 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
                 flush(B)
                 k0 += B
                 i = 0
+            if inj is not None and k + 1 < n:
+                plant.offset_hz = offset0 + float(inj[k + 1])
             plant_step(drive, piezo_v)
     finally:
         blas.restore_original_limits()

@@ -169,7 +169,9 @@ def build_specs(duration_s: float, best_delay: Tuple[float, float],
         add(RunSpec(f's1_seed{sd}', 1, _ov(**{'run.seed': sd}), d, 'main',
                     scenario_label(1, f'seed {sd}')))
     # filling: step set point
-    step = {'llrf_node.setpoint_ramp_s': 0.0}
+    # the tuner loop closed from t = 0 (not at flat top as in the scenarios): claim P2 asks how
+    # the tuner loop affects the filling
+    step = {'llrf_node.setpoint_ramp_s': 0.0, 'tuner_node.enable_s': 0.0}
     for n in range(1, 6):
         add(RunSpec(f'fill_s{n}', n, _ovd(step), FILL_S, 'fill', scenario_label(n, 'step')))
     add(RunSpec('fill_ol_pi', 1, _ovd(step), FILL_S, 'fill', 'RF PI, tuner open, step',
@@ -185,7 +187,7 @@ def build_specs(duration_s: float, best_delay: Tuple[float, float],
     add(RunSpec('inj_s1_nd', 1, _ovd(NO_DELAY), d, 'inject',
                 'injection, ' + scenario_label(1, 'no delay')))
     # instability (claim P6): fast tuner ADRC, both RF controllers; nominal and removed limits
-    fast = adrc_overrides(FAST_FO_HZ, FAST_KC_HZ)
+    fast = {**adrc_overrides(FAST_FO_HZ, FAST_KC_HZ), 'tuner_node.enable_s': 0.0}
     wide = {'piezo.v_min': -1e9, 'piezo.v_max': 1e9, 'tuner_node.v_min': -1e9,
             'tuner_node.v_max': 1e9}
     st = min(STABILITY_S, d)
@@ -239,52 +241,7 @@ def run_with_injection(sc: Scenario, duration_s: float, injection_hz: np.ndarray
     detuning ``injection_hz[k]`` (k >= 1) in the plant, through its static offset
     ``Plant.offset_hz``, so the cavity and the tuner both see it.  With a zero injection the
     series is bit-identical to the engine's (a test checks it)."""
-    with single_thread_blas():
-        return _run_with_injection(sc, duration_s, injection_hz)
-
-
-def _run_with_injection(sc: Scenario, duration_s: float, injection_hz: np.ndarray) -> RunResult:
-    ts = sc.plant.ts_s
-    n = int(round(duration_s / ts))
-    if len(injection_hz) < n:
-        raise ValueError(f'injection has {len(injection_hz)} samples, the run needs {n}')
-    plant, llrf, tuner = make_objects(sc)
-    base = plant.offset_hz
-    check = DivergenceCheck(sc)
-    ser = Series.empty(n, ts)
-    d = ser.data
-    div = sc.tuner.rate_divider
-    piezo_v = 0.0
-    status, reason, stopped = 'completed', '', None
-    # injection_hz[0] is not applied: sample 0 is the plant's initial state (the signal from
-    # injection_signal() starts at 0)
-    for k in range(n):
-        s = plant.sample()
-        v = s.probe
-        di, dq = llrf.step(s.t_s, v.real, v.imag)
-        if k % div == 0:
-            piezo_v = tuner.step(s.t_s, s.detuning_hz)
-        drive = complex(di, dq)
-        d['t_s'][k] = s.t_s
-        d['probe'][k] = v
-        d['forward'][k] = s.forward
-        d['reflected'][k] = s.reflected
-        d['drive'][k] = drive
-        d['detuning_hz'][k] = s.detuning_hz
-        d['lorentz_hz'][k] = s.lorentz_hz
-        d['microphonics_hz'][k] = s.microphonics_hz
-        d['piezo_hz'][k] = s.piezo_hz
-        d['piezo_v'][k] = piezo_v
-        if k % 100 == 0:
-            why = check(v, s.detuning_hz, drive)
-            if why:
-                status, reason, stopped = 'unstable', why, s.t_s
-                ser = ser.truncated(k + 1)
-                break
-        if k + 1 < n:
-            plant.offset_hz = base + float(injection_hz[k + 1])
-        plant.step(drive, piezo_v)
-    return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.piezo.clip_count)
+    return run_inprocess(sc, duration_s, detuning_injection_hz=injection_hz)
 
 
 def _distributed(sc: Scenario, duration_s: float):
@@ -1134,9 +1091,9 @@ def verdicts(A) -> Dict[str, Dict[str, str]]:
         f"raised gains, equally with PI and ADRC in the RF loop: observer {FAST_FO_HZ:g} Hz, kc 2 pi "
         f"{FAST_KC_HZ:g} Hz grows at {f4['linear_growth_per_s']:.0f} /s with the delay and "
         f"{f4n['linear_growth_per_s']:.0f} /s without; the engine stops it as '{f4w['status']}' when "
-        f"the piezo limits are removed, but with the +-200 V limits the run ends '{f4['status']}' "
-        f"as a bounded limit cycle (piezo saturated on {f4['saturated']} samples, detuning RMS "
-        f"{f4['rms_second_half']:.0f} Hz)")}
+        f"the piezo limits are removed, and with the +-200 V limits as '{f4['status']}' too: the "
+        f"clipping bounds it to a limit cycle, which the saturation check (piezo held at its limit "
+        f"for run.saturation_limit_s) reports (piezo saturated on {f4['saturated']} samples)")}
     # P7
     allok = all(rows[k]['status'] == 'completed' and rows[k]['linear']['stable']
                 for k in ('s1', 's2', 's3', 's4', 's5'))
@@ -1175,14 +1132,15 @@ def report(R, A, engine: str, duration_s: float) -> str:
         'calibration"; RF coupler ratio m = 368 (critically damped RF PI, a design assumption).')
     add('')
     tq = A['W']['s1']
-    add('**How the detuning is measured.** Every scenario run starts from rest with the tuner loop '
-        'on, while the motor pre-tune assumes 9 MV: at zero field the tuner sees +600 Hz and the '
-        f"PI steps the piezo to its -200 V limit ({rows['s1']['saturated']} samples); through the "
-        'modal piezo couplings the step rings the lightly damped modes (in scenario 1 mostly at '
-        f"{tq['transient_peak_hz']:.0f} Hz), and the window t >= {t0w:g} s still holds "
-        f"{tq['transient_rms']:.2f} Hz RMS of it, as much as the microphonics response. So each run "
-        'has a *twin* without microphonics, and the *microphonics response* is the run minus its '
-        'twin (exact: the model is linear and both clip on the same samples, checked below). '
+    add('**How the detuning is measured.** Every scenario run starts from rest: the set point is '
+        'ramped to 9 MV in 0.1 s (raised cosine) with the motor pre-tune set for 9 MV, and the piezo '
+        'loop closes at 0.12 s, at flat top (`docs/model.md` "Start-up"). Closing the loop at zero '
+        'field instead would make the PI see the +600 Hz pre-tune offset and kick the piezo to its '
+        'limit, ringing the modes (claim P2 shows it). What is left of the start-up in the window '
+        f"t >= {t0w:g} s is {tq['transient_rms']:.3f} Hz RMS in scenario 1 (piezo saturated on "
+        f"{rows['s1']['saturated']} samples). Each run still has a *twin* without microphonics, and "
+        'the *microphonics response* is the run minus its twin (exact: the model is linear and both '
+        'clip on the same samples, checked below). '
         'Claims P3-P5 use the microphonics response; the raw figures are given next to it.')
     add('')
     add('## Claims')

@@ -166,6 +166,9 @@ class TunerParams:
     feedforward: str = 'none'
     #: the tuner runs every rate_divider RF samples
     rate_divider: int = 1
+    #: the tuner loop closes at this time [s]; before it the controller is idle and outputs 0 V
+    #: (CW start-up: the field is ramped with the motor pre-tune, then the piezo loop closes)
+    enable_s: float = 0.0
     #: PI (the paper's Eq. 1 form) on detuning in Hz -> V
     kp: float = 0.55
     ki: float = 20.0
@@ -201,6 +204,8 @@ class RunParams:
     #: divergence_detuning_hz, stops the run as unstable
     divergence_field_factor: float = 3.0
     divergence_detuning_hz: float = 1.0e5
+    #: a piezo command held at its voltage limit this long is reported as unstable (0 = off), s
+    saturation_limit_s: float = 0.02
 
 
 @dataclass

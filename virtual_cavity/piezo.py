@@ -26,17 +26,23 @@ class PiezoActuator:
         self._fifo = deque([0.0] * n, maxlen=n)
         self._lag = 0.0
         self.clip_count = 0
+        #: steps whose command was at or beyond a limit (the saturation check reads it)
+        self.at_limit_count = 0
         self.command_v = 0.0
 
     def push(self, command_v: float) -> tuple:
         """Take the command for this step; return (v_early, v_late) acting over this step."""
         v = command_v
-        if v > self.p.v_max:
-            v = self.p.v_max
-            self.clip_count += 1
-        elif v < self.p.v_min:
-            v = self.p.v_min
-            self.clip_count += 1
+        if v >= self.p.v_max:
+            self.at_limit_count += 1
+            if v > self.p.v_max:
+                v = self.p.v_max
+                self.clip_count += 1
+        elif v <= self.p.v_min:
+            self.at_limit_count += 1
+            if v < self.p.v_min:
+                v = self.p.v_min
+                self.clip_count += 1
         self.command_v = v
         if self._alpha:
             self._lag = self._alpha * self._lag + (1.0 - self._alpha) * v
