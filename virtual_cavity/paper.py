@@ -1036,8 +1036,8 @@ def verdicts(A) -> Dict[str, Dict[str, str]]:
     V['P3b'] = {'verdict': 'reproduced' if in_band else ('partly' if sup >= 3.5 else 'not'), 'why': (
         f"suppression = RMS open loop / RMS closed loop of the microphonics response, same seed: "
         f"{sup:.2f} (seeds 1-3: {', '.join(f'{x:.2f}' for x in seeds)}); linear model {pr['window']:.2f} "
-        f"for this window, {pr['stationary']:.2f} stationary. Raw run RMS ratio (with the start-up "
-        f"transient): {', '.join(f'{x:.2f}' for x in A['suppression_raw_s1_seeds'])}. Not 5x: |S| is "
+        f"for this window, {pr['stationary']:.2f} stationary. Raw run RMS ratio (no twin subtracted, "
+        f"start-up included): {', '.join(f'{x:.2f}' for x in A['suppression_raw_s1_seeds'])}. Not 5x: |S| is "
         f"{sm[41.7]:.2f} / {sm[93.7]:.2f} / {sm[171.7]:.2f} / {sm[193.5]:.2f} at the driven modes "
         f"41.7 / 93.7 / 171.7 / 193.5 Hz, which carry 13 / 16 / 38 / 33 % of the microphonics "
         f"variance, and mode 3 sits at an anti-resonance of the piezo path; even without modes the "
