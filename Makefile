@@ -5,8 +5,8 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-DEMO_DURATION ?= 0.3
-DEMO_ENGINE ?= inprocess
+DEMO_DURATION ?= 1.0
+DEMO_ENGINE ?= distributed
 
 .PHONY: venv demo test bench clean
 

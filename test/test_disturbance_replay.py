@@ -42,6 +42,6 @@ def test_recording_too_short_or_missing_is_a_clear_error(recorded, tmp_path, cap
         run_inprocess(sc, 0.2)
     with pytest.raises(ConfigError, match='microphonics.bag_path'):
         load_scenario(1, {'microphonics.source': 'bag', 'microphonics.bag_path': str(tmp_path / 'x')})
-    rc = main(['run', '1', '--duration', '0.2', '--out', str(tmp_path / 'o'), '--set',
+    rc = main(['run', '1', '--engine', 'inprocess', '--duration', '0.2', '--out', str(tmp_path / 'o'), '--set',
                'microphonics.source=bag', '--set', f'microphonics.bag_path={bag}'])
     assert rc == 2 and 'the run needs' in capsys.readouterr().err

@@ -53,7 +53,7 @@ def test_open_loop_variant_keeps_the_seed_and_opens_the_tuner():
 
 def test_cli_run_writes_outputs(tmp_path, capsys):
     out = tmp_path / 'run'
-    rc = main(['run', '1', '--duration', '0.02', '--out', str(out), '--quiet'])
+    rc = main(['run', '1', '--engine', 'inprocess', '--duration', '0.02', '--out', str(out), '--quiet'])
     assert rc == 0
     doc = json.loads((out / 'metrics.json').read_text())
     assert doc['status'] == 'completed' and doc['scenario'] == '1'
@@ -66,7 +66,7 @@ def test_cli_run_writes_outputs(tmp_path, capsys):
 
 
 def test_cli_bad_input_exit_2_names_key(tmp_path, capsys):
-    rc = main(['run', '1', '--duration', '0.01', '--out', str(tmp_path), '--set',
+    rc = main(['run', '1', '--engine', 'inprocess', '--duration', '0.01', '--out', str(tmp_path), '--set',
                'electrical.ql=-5'])
     assert rc == 2
     err = capsys.readouterr().err
@@ -74,7 +74,7 @@ def test_cli_bad_input_exit_2_names_key(tmp_path, capsys):
 
 
 def test_cli_unstable_exit_3(tmp_path):
-    rc = main(['run', '1', '--duration', '0.02', '--out', str(tmp_path), '--quiet',
+    rc = main(['run', '1', '--engine', 'inprocess', '--duration', '0.02', '--out', str(tmp_path), '--quiet',
                '--no-figures', '--no-open-loop', '--set', 'llrf_node.kp=1e-3'])
     assert rc == 3
     assert json.loads((tmp_path / 'metrics.json').read_text())['status'] == 'unstable'
@@ -91,7 +91,7 @@ def test_long_run_path_streams_metrics_and_keeps_a_decimated_series(tmp_path, mo
     import virtual_cavity.cli as cli
     monkeypatch.setattr(cli, 'LONG_RUN_SAMPLES', 10000)
     out = tmp_path / 'long'
-    rc = main(['run', '5', '--duration', '0.4', '--out', str(out), '--quiet', '--no-figures',
+    rc = main(['run', '5', '--engine', 'inprocess', '--duration', '0.4', '--out', str(out), '--quiet', '--no-figures',
                '--no-bag'])
     assert rc == 0
     doc = json.loads((out / 'metrics.json').read_text())

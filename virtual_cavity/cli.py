@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -55,9 +56,17 @@ def _parser() -> argparse.ArgumentParser:
                    help='simulated duration in seconds (default: run.duration_s of the scenario)')
     r.add_argument('--out', default=None, metavar='DIR',
                    help='output directory (default: out/scenarioN)')
-    r.add_argument('--engine', choices=('inprocess', 'distributed'), default='inprocess',
-                   help='inprocess: plant and controllers in one loop (fast); distributed: '
-                        'ROS 2 nodes as separate processes in lockstep')
+    r.add_argument('--engine', choices=('distributed', 'inprocess'), default='distributed',
+                   help='distributed (default): the cavity, LLRF and tuner ROS 2 nodes as '
+                        'separate processes in lockstep (about 2500 steps/s); inprocess: the same '
+                        'objects in one loop, bit-identical and about 50x faster')
+    r.add_argument('--external', action='append', default=[], choices=('llrf', 'tuner'),
+                   metavar='ROLE', help='distributed engine: do not start this controller '
+                   '(llrf or tuner) and wait for an external node that speaks the topic '
+                   'contract (README); repeatable')
+    r.add_argument('--real-time-factor', type=float, default=0.0, metavar='X',
+                   help='distributed engine: pace simulated time to X times wall time '
+                        '(0 = as fast as possible)')
     r.add_argument('--seed', type=int, default=None, help='microphonics seed (run.seed)')
     r.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='override a parameter, e.g. --set llrf_node.kp=1e-6 '
@@ -162,7 +171,9 @@ def cmd_run(args) -> int:
     t0 = time.perf_counter()
     metrics = None
     if args.engine == 'distributed':
-        res = _run_distributed(sc, duration, out, record=not args.no_bag)
+        res = _run_distributed(sc, duration, out, record=not args.no_bag,
+                               external=tuple(args.external),
+                               real_time_factor=args.real_time_factor)
         if isinstance(res, int):
             return res
     else:
@@ -193,7 +204,8 @@ class _Terminated(Exception):
     pass
 
 
-def _run_distributed(sc, duration, out: Path, record: bool):
+def _run_distributed(sc, duration, out: Path, record: bool, external=(),
+                     real_time_factor: float = 0.0):
     """The distributed run (its recorder_node writes out/bag); an exit code when it did not
     complete: Ctrl-C / SIGTERM stop every node (the bag is finalised as 'interrupted'), a
     failure is reported (the bag is finalised as 'failed', with the reason)."""
@@ -210,7 +222,11 @@ def _run_distributed(sc, duration, out: Path, record: bool):
     old = _signal.signal(_signal.SIGTERM, on_signal)
     old_int = _signal.signal(_signal.SIGINT, on_signal)
     try:
-        return run_distributed(sc, duration, out, record=record)
+        if external:
+            print(f"vcav: waiting for external node(s): {', '.join(external)} "
+                  f"(ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')})", file=sys.stderr)
+        return run_distributed(sc, duration, out, external=external, record=record,
+                               real_time_factor=real_time_factor)
     except (KeyboardInterrupt, _Terminated):
         print('vcav: interrupted; every node is stopped'
               + (f' and the recording in {out / "bag"} is finalised' if record else ''),
