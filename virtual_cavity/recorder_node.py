@@ -47,6 +47,9 @@ idle_timeout_s          10.0        finalise as 'failed' and exit when no messag
                                     long after the first one (0 = never)
 start_timeout_s         0.0         ... before the first one (0 = wait forever)
 drain_s                 0.1         after 'finished': keep taking messages until idle this long
+nice                    0           raise the niceness of every thread of the recorder by this
+                                    much (Linux; the recorder is not on the lockstep's critical
+                                    path, the acknowledgement window lets it lag)
 ======================  ==========  ==========================================================
 
 Exit code: 0 after a recorded run ('finished' received), 130 after SIGINT/SIGTERM, 2 on an
@@ -81,6 +84,7 @@ OWN_PARAMETERS = {
     'idle_timeout_s': 10.0,
     'start_timeout_s': 0.0,
     'drain_s': 0.1,
+    'nice': 0,
 }
 
 _STAMP = struct.Struct('<iI')       # header.stamp (or Clock.clock) after the CDR encapsulation
@@ -418,6 +422,8 @@ class RecorderNode:
         from .common_node import Waiter
 
         T, own, asm, log = self.T, self.own, self.asm, self.log
+        if own['nice']:
+            _renice(own['nice'])
         # SIGINT/SIGTERM only set a flag: the bag is never left half-written by an exception
         from rclpy.signals import uninstall_signal_handlers
         uninstall_signal_handlers()
@@ -697,6 +703,19 @@ def command(params, python: str = sys.executable) -> List[str]:
     for k, v in params.items():
         cmd += ['-p', f'{k}:={_ros_value(v)}']
     return cmd
+
+
+def _renice(inc: int) -> None:
+    """Add ``inc`` to the niceness of every thread of this process (Linux: per thread)."""
+    import glob
+    import os
+    for f in glob.glob('/proc/self/task/*'):
+        try:
+            tid = int(f.rsplit('/', 1)[1])
+            os.setpriority(os.PRIO_PROCESS, tid,
+                           min(19, os.getpriority(os.PRIO_PROCESS, tid) + int(inc)))
+        except (OSError, ValueError):
+            pass
 
 
 def _thread_cpu() -> str:
