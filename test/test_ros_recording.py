@@ -8,11 +8,12 @@
 * replaying a run into the same LLRF controller reproduces its recorded drive exactly, into
   another one gives its answers to the same probe samples; a plain (paced) replay re-records
   the same messages;
-* SIGTERM on ``vcav run --engine distributed`` stops every node and leaves a finalised bag;
+* SIGTERM on ``vcav run --engine distributed`` stops every node and leaves a finalised bag
+  ('interrupted'); a killed controller too ('failed', naming it);
 * malformed or truncated input to ``vcav bag info`` / ``report`` / ``replay``: exit 2 with a
   clear message, never a traceback.
 
-Every test with processes uses its own ROS_DOMAIN_ID (100-109), discovery on LOCALHOST, bounds
+Every test with processes uses its own ROS_DOMAIN_ID (100-110), discovery on LOCALHOST, bounds
 its wall time and checks that no process it started is left.
 """
 import dataclasses
@@ -265,6 +266,39 @@ def test_sigterm_on_vcav_run_distributed_finalises_the_bag(tmp_path):
     # every process of the run is gone
     ps = subprocess.run(['pgrep', '-f', str(out)], capture_output=True, text=True)
     assert ps.stdout.strip() == '', ps.stdout
+
+
+def test_a_killed_controller_leaves_a_finalised_bag_with_the_reason(tmp_path):
+    import threading
+
+    from virtual_cavity.orchestrate import DistributedRunError
+    started = {}
+
+    def kill_llrf_when_running(pids):
+        started.update(pids)
+
+        def kill():
+            log = tmp_path / 'distributed' / 'logs' / 'cavity_node.log'
+            t_end = time.monotonic() + 60
+            while time.monotonic() < t_end and 'discovery done' not in (
+                    log.read_text() if log.exists() else ''):
+                time.sleep(0.05)
+            time.sleep(0.5)
+            os.kill(pids['llrf_node'], signal.SIGKILL)
+        threading.Thread(target=kill, daemon=True).start()
+
+    with pytest.raises(DistributedRunError) as ei:
+        run_distributed(load_scenario(5), 5.0, tmp_path, domain_id=106, record=True,
+                        on_started=kill_llrf_when_running, **RUN)
+    assert leftover_processes(started.values()) == []
+    assert 'llrf_node' in str(ei.value)
+    info = bag_info(tmp_path / 'bag')
+    st = info['metadata']['run_status']
+    assert st['status'] == 'failed' and 'llrf_node' in st['reason'] and 'SIGKILL' in st['reason']
+    counts = {t: v['count'] for t, v in info['topics'].items()}
+    steps = int(st['steps_recorded'])
+    assert steps > 0 and counts[T.DRIVE] == steps
+    assert all(steps <= counts[t] <= steps + 1 for t in PER_STEP), (steps, counts)
 
 
 def test_step_assembler_orders_deduplicates_and_knows_complete_steps():
