@@ -61,9 +61,10 @@ def test_distributed_bit_identical_to_inprocess(tmp_path):
 
 
 def test_multi_rate_tuner_bit_identical_and_real_time_pacing(tmp_path):
-    # the tuner loop closes at once (enable_s 0), so that the piezo moves in this short run
+    # the tuner loop closes at once (enable_s 0) and without the motor pre-tune (whose +600 Hz
+    # at zero field would hold the piezo at its limit), so that the piezo moves in this short run
     sc = load_scenario(5, {'tuner_node.rate_divider': 4, 'tuner_node.enable_s': 0.0,
-                           '/**.run.seed': 7})
+                           '/**.run.seed': 7, 'electrical.pretune_field_v': 0.0})
     # paced at 0.005 x real time (2 ms of wall per step, several times the lockstep's own
     # step time): 0.005 s simulated take >= 1 s of wall time
     res, _ = _run(sc, 0.005, tmp_path, 42, real_time_factor=0.005)
