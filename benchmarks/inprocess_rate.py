@@ -25,7 +25,9 @@ def main():
     print(f'scenario 5, {n_modes} modes, Ts = {sc.plant.ts_s:g} s: {n} steps in {wall:.2f} s wall')
     print(f'in-process rate: {rate:.3f} simulated s per wall s '
           f'({n / wall:,.0f} steps/s, {wall / n * 1e6:.2f} us/step); target >= 10')
-    # parts, same run conditions
+    # parts, same run conditions (single-threaded BLAS, as the engine runs)
+    from threadpoolctl import threadpool_limits
+    blas = threadpool_limits(limits=1, user_api='blas')
     plant, llrf, tuner = make_objects(sc)
     m = 50000
     t = time.perf_counter()
@@ -41,6 +43,7 @@ def main():
     for k in range(m):
         tuner.step(k * 1e-5, 1.0)
     tt = (time.perf_counter() - t) / m
+    blas.restore_original_limits()
     print(f'per step: plant {tp * 1e6:.2f} us, llrf {tl * 1e6:.2f} us, tuner {tt * 1e6:.2f} us, '
           f'engine loop overhead {(wall / n - tp - tl - tt) * 1e6:.2f} us')
 
