@@ -40,8 +40,8 @@ ts_s                    0.0         sample period when neither file gives it
 engine                  distributed engine name in the bag's custom_data and provenance
 abort_reason_file       ''          on SIGTERM: if this file exists, status 'failed' with its
                                     text as the reason
-ack_every               100         acknowledge every N complete steps (and whenever idle)
-batch_s                 0.002       while messages arrive, take them every batch_s [s] (0 = as
+ack_every               200         acknowledge every N complete steps (and whenever idle)
+batch_s                 0.01        while messages arrive, take them every batch_s [s] (0 = as
                                     they come); nothing queued = idle: write and acknowledge
 idle_timeout_s          10.0        finalise as 'failed' and exit when no message came for this
                                     long after the first one (0 = never)
@@ -79,8 +79,8 @@ OWN_PARAMETERS = {
     'ts_s': 0.0,
     'engine': 'distributed',
     'abort_reason_file': '',
-    'ack_every': 100,
-    'batch_s': 0.002,
+    'ack_every': 200,
+    'batch_s': 0.01,
     'idle_timeout_s': 10.0,
     'start_timeout_s': 0.0,
     'drain_s': 0.1,
