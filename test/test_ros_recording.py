@@ -289,16 +289,18 @@ def test_a_killed_controller_leaves_a_finalised_bag_with_the_reason(tmp_path):
 
     with pytest.raises(DistributedRunError) as ei:
         run_distributed(load_scenario(5), 5.0, tmp_path, domain_id=106, record=True,
-                        on_started=kill_llrf_when_running, **RUN)
+                        on_started=kill_llrf_when_running, reply_timeout_s=4.0, **RUN)
     assert leftover_processes(started.values()) == []
-    assert 'llrf_node' in str(ei.value)
+    assert 'llrf_node' in str(ei.value), str(ei.value)
     info = bag_info(tmp_path / 'bag')
     st = info['metadata']['run_status']
-    assert st['status'] == 'failed' and 'llrf_node' in st['reason'] and 'SIGKILL' in st['reason']
+    # (the reason: the cavity node's 'no answer from llrf_node', or the orchestrator's
+    # 'llrf_node exited with code -9 (SIGKILL)' when it stops the run first)
+    assert st['status'] == 'failed' and 'llrf_node' in st['reason'], st
     counts = {t: v['count'] for t, v in info['topics'].items()}
     steps = int(st['steps_recorded'])
-    assert steps > 0 and counts[T.DRIVE] == steps
-    assert all(steps <= counts[t] <= steps + 1 for t in PER_STEP), (steps, counts)
+    assert steps > 0 and counts[T.DRIVE] == steps, (steps, counts, st)
+    assert all(steps <= counts[t] <= steps + 1 for t in PER_STEP), (steps, counts, st)
 
 
 def test_step_assembler_orders_deduplicates_and_knows_complete_steps():
