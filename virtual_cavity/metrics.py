@@ -25,6 +25,11 @@ from scipy import signal
 
 from .series import Series
 
+#: block size of the in-process engine's streaming (``engine.run_inprocess(block_steps=...)``):
+#: :func:`compute` feeds a series in blocks of this size, so that every path to the metrics (a
+#: streamed in-process run, a distributed run's collected series, ``vcav report`` from a bag)
+#: sums in the same order and gives the same numbers, bit for bit
+BLOCK_STEPS = 8192
 
 
 def field_errors(ser: Series, setpoint_v: float, setpoint_phase_deg: float):
@@ -45,16 +50,18 @@ def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s:
             line_hz: float = 0.0, open_loop: Optional[Series] = None) -> Dict[str, float]:
     """All scalar metrics of a run (see the module docstring).
 
-    The numbers come from :class:`virtual_cavity.streaming.StreamingMetrics` fed the whole
-    series as one block, so a long run streamed block by block gives the same metrics.
+    The numbers come from :class:`virtual_cavity.streaming.StreamingMetrics` fed the series
+    in blocks of BLOCK_STEPS samples, as the in-process engine streams a run, so a streamed run
+    gives the same metrics, bit for bit.
     """
     from .streaming import StreamingMetrics
 
     def run_metrics(s: Series) -> Dict[str, float]:
         acc = StreamingMetrics(s.ts_s, setpoint_v, setpoint_phase_deg, settle_s, line_hz,
                                expected_n=len(s))
-        if len(s):
-            acc.write_block(s, 0)
+        for k0 in range(0, len(s), BLOCK_STEPS):
+            acc.write_block(Series(s.ts_s, {f: a[k0:k0 + BLOCK_STEPS]
+                                            for f, a in s.data.items()}), k0)
         return acc.result()
 
     out = run_metrics(ser)
