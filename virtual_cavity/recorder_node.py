@@ -14,7 +14,9 @@ and acknowledges on ``/recorder/ack`` (see ``virtual_cavity.topics``): x = numbe
 steps.  A time master (cavity_node or player_node with ``recorder: true``) waits for these acks
 so that nothing is ever lost (no subscriber queue of depth QOS_DEPTH can overflow) and the run
 does not end before the recorder has everything.  A repeated sample (the master re-publishes
-the current step at start-up, and the controllers answer it again) is recorded once.
+the current step at start-up, and the controllers answer it again) is recorded once; any other
+message is recorded, also a stray one (a faulty controller's answer with a stale, future or
+repeated stamp and other bytes, which the time master ignores): nothing published is lost.
 
 The run's provenance (``provenance_file``: a JSON object written by the orchestrator, or built
 from ``params_file``) is the ``run_provenance`` metadata record; the final status is the
@@ -95,7 +97,8 @@ class StepAssembler:
 
     ``topics``: the recorded topics in the order of one step; ``periods[j]``: topic j has a
     message at the steps k with ``k % periods[j] == 0``.  :meth:`offer` takes one message (its
-    stamp in ns) and drops a repeated or older stamp of the same topic; :attr:`complete_ns`
+    stamp in ns) and drops a repeat (the same bytes with the stamp of the topic's last message);
+    a message stamped before the last one is kept, in stamp order; :attr:`complete_ns`
     is the time bound below which every expected message has arrived; :meth:`pop_ready`
     returns the messages of the complete steps, step by step in topic order.  No ROS here.
     """
@@ -113,7 +116,9 @@ class StepAssembler:
         self.covered = [0] * n                               # last + span, per topic
         self.pending = [collections.deque() for _ in range(n)]
         self.counts = [0] * n                                # accepted messages per topic
-        self.repeated = [0] * n                              # dropped (stamp <= last)
+        self.repeated = [0] * n                              # dropped (repeats)
+        self.last_data: List[bytes] = [b''] * n              # bytes of the last message
+        self.out_of_order = [0] * n                          # kept, stamped before the last
         self.complete_ns = 0
         self.emitted_ns = 0                                  # pop_ready released below this
         self.last_probe_ns: Optional[int] = None
@@ -124,11 +129,22 @@ class StepAssembler:
         return -(-self.complete_ns // self.ts_ns)
 
     def offer(self, j: int, t: int, data: bytes) -> bool:
-        """Take message ``data`` of topic j stamped t [ns]; False if dropped (repeated/old)."""
+        """Take message ``data`` of topic j stamped t [ns]; False if dropped (a repeat)."""
         if t <= self.last[j]:
-            self.repeated[j] += 1
-            return False
+            if t == self.last[j] and data == self.last_data[j]:
+                self.repeated[j] += 1
+                return False
+            # a stray message (a faulty publisher's stamp): kept, in stamp order
+            self.out_of_order[j] += t < self.last[j]
+            self.counts[j] += 1
+            q = self.pending[j]
+            i = len(q)
+            while i and q[i - 1][0] > t:
+                i -= 1
+            q.insert(i, (t, data))
+            return True
         self.last[j] = t
+        self.last_data[j] = data
         self.counts[j] += 1
         self.pending[j].append((t, data))
         c = t + self.span[j]
@@ -176,7 +192,7 @@ class StepAssembler:
         while t < end:
             for j in range(nt):
                 q = pend[j]
-                if q and q[0][0] == t:
+                while q and q[0][0] == t:
                     d = q.popleft()[1]
                     idx.append(j)
                     out.append(d)
@@ -600,6 +616,7 @@ class RecorderNode:
                'message_counts': json.dumps(counts),
                'steps_recorded': str(steps),
                'repeated_messages_dropped': str(sum(self.asm.repeated)),
+               'out_of_order_messages': str(sum(self.asm.out_of_order)),
                'undecodable_messages': str(undecodable),
                'recorder': NODE_NAME}
         w.write_metadata('run_status', rec)
