@@ -8,6 +8,13 @@ waits until every configured controller has answered with the stamp t_k (the tun
 answer with another stamp never advances the plant: it is counted and logged.  The arithmetic
 is the in-process engine's (same objects, same order), so the series are bit-identical.
 
+Faults: an answer that is NaN or infinite stops the run at once with status ``failed`` (it never
+reaches the plant); a second publisher on a reply topic (two LLRF nodes by mistake) or on
+``/cavity/probe`` (a second time master) stops the run with status ``failed`` naming the nodes,
+at discovery or at the next divergence check; a controller (or recorder) that does not answer
+within ``reply_timeout_s`` stops it with status ``failed`` naming the node and the topic.  The
+'finished' status text adds how many piezo commands were clipped and answers rejected.
+
 Runtime parameters (own; everything else is the scenario, validated by virtual_cavity.config):
 
 =======================  ==========  =========================================================
@@ -40,7 +47,8 @@ recorder_window          400         at most 2 x this many steps unacknowledged 
 
 The run lasts ``run.duration_s`` (a scenario parameter) = round(duration / Ts) steps.
 Exit code: 0 for a completed (or physically unstable) run, 2 for an error (parameters,
-discovery, a controller that does not answer).
+discovery, a controller or recorder that does not answer, a non-finite answer, a second
+publisher), 130 after SIGINT/SIGTERM.
 """
 from __future__ import annotations
 
@@ -157,7 +165,54 @@ class CavityNode:
         self.status_pub.publish(self.String(data=text))
 
     def _who(self, role: str) -> str:
-        return f'{self.T.ROLES[role][2]} ({role} controller, answers on {self.T.ROLES[role][1]})'
+        """'llrf_node (llrf controller, answers on /llrf/drive)', with the name of the node
+        that publishes on the topic when it is another (an external controller)."""
+        _, topic, default = self.T.ROLES[role]
+        names = self._endpoint_names(topic)
+        return f'{names or default} ({role} controller, answers on {topic})'
+
+    def _endpoint_names(self, topic: str) -> str:
+        try:
+            infos = self.node.get_publishers_info_by_topic(topic)
+        except Exception:  # noqa: BLE001 - graph query during shutdown
+            return ''
+        names = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos)
+        return ', '.join(names)
+
+    def check_single_publishers(self) -> None:
+        """NodeError when a reply topic has more than one publisher (two controllers of a role,
+        e.g. two LLRF nodes started by mistake: the first answer would win, whichever it is) or
+        /cavity/probe has another publisher than this node (a second time master)."""
+        T = self.T
+        for i, role in enumerate(('llrf', 'tuner')):
+            if role not in self.roles:
+                continue
+            n = self.reply_subs[i].get_publisher_count()
+            if n > 1:
+                topic = T.ROLES[role][1]
+                raise self.NodeError(
+                    f'{n} publishers on {topic} ({self._endpoint_names(topic) or "?"}): exactly '
+                    f'one {role} controller may answer (two {T.ROLES[role][2]}s started by '
+                    'mistake, or another run in the same ROS_DOMAIN_ID?); the run is refused')
+        n = self.node.count_publishers(T.PROBE)
+        if n > 1:
+            raise self.NodeError(
+                f'{n} publishers on {T.PROBE} ({self._endpoint_names(T.PROBE) or "?"}): another '
+                'time master (cavity_node or player_node) runs in this ROS_DOMAIN_ID; the run '
+                'is refused')
+
+    def notes(self, clip_count: int) -> str:
+        """What the 'finished' text adds to the reason: clipped piezo commands, rejected answers."""
+        from .engine import clip_note
+        out = [clip_note(clip_count)] if clip_count else []
+        rej = []
+        for role, c in self.tracker.counts.items():
+            kinds = ', '.join(f'{n} {kind}' for kind, n in c.items() if n)
+            if kinds:
+                rej.append(f'{role}: {kinds}')
+        if rej:
+            out.append(f'{self.tracker.rejected_total()} answers rejected ({"; ".join(rej)})')
+        return '; '.join(out)
 
     def wait_for_discovery(self, waiter: Waiter) -> float:
         """Wait until every awaited controller's endpoints are matched; returns the wait [s]."""
@@ -182,6 +237,7 @@ class CavityNode:
                     if self.pong_subs[0 if role == 'llrf' else 1].get_publisher_count() < 1:
                         missing.append(f'no publisher on {pong} ({T.ROLES[role][2]})')
             if not missing:
+                self.check_single_publishers()
                 return time.monotonic() - t0
             if time.monotonic() > deadline:
                 raise self.NodeError(
@@ -266,7 +322,7 @@ class CavityNode:
     def run(self) -> int:
         import numpy as np  # noqa: F401
 
-        from .engine import DivergenceCheck
+        from .engine import DivergenceCheck, with_note
         from .lockstep import Vector3StampedCodec
         from .lockstep import decode_vector3_stamped as dec
         from .lockstep import ACCEPTED, Pacer, n_steps
@@ -304,6 +360,7 @@ class CavityNode:
         clock_pub, clock_msg = self.clock_pub, self.clock_msg
         take, wait = step_waiter.take, step_waiter.wait
         monotonic = time.monotonic
+        isfinite = math.isfinite
         roles_of = ('llrf', 'tuner')
         never = float('inf')
         rec = self.rec
@@ -320,6 +377,7 @@ class CavityNode:
             summary['discovery_s'] = self.wait_for_discovery(waiter)
             if self.rec is not None:
                 self.rec.wait_for(0, own['discovery_timeout_s'], what='(recorder ready)')
+            self.check_single_publishers()
             log.info(f'discovery done in {summary["discovery_s"]:.2f} s; controllers: '
                      f'{", ".join(roles) or "none (open loop)"}; {n} steps of {ts:g} s')
             nb = own['baseline_round_trips']
@@ -412,8 +470,12 @@ class CavityNode:
                 vals = tracker.values
                 if has_llrf:
                     drive = vals['llrf']
+                    if not (isfinite(drive.real) and isfinite(drive.imag)):
+                        raise self.NodeError(self._non_finite('llrf', k, drive))
                 if has_tuner and k % div == 0:
                     piezo_v = vals['tuner']
+                    if not isfinite(piezo_v):
+                        raise self.NodeError(self._non_finite('tuner', k, piezo_v))
                 dr[k] = drive
                 pv_a[k] = piezo_v
                 k_done = k + 1
@@ -421,6 +483,7 @@ class CavityNode:
                     rec.wait_for(1, resend=lambda: self._again(s, probe_b, det_b),
                                  what='after step 0')
                 if k % check_every == 0:
+                    self.check_single_publishers()
                     why = check(v, det, drive)
                     if why:
                         status, reason, stopped = 'unstable', why, s.t_s
@@ -473,7 +536,8 @@ class CavityNode:
             summary['recorder'] = rec.summary()
         if exit_code != 130:
             try:
-                self.status(T.finished_text(status, reason))
+                self.status(T.finished_text(status, with_note(reason,
+                                                              self.notes(plant.piezo.clip_count))))
             except Exception:  # noqa: BLE001 - context already shut down
                 pass
         if own['out_dir']:
@@ -515,6 +579,12 @@ class CavityNode:
             pub.publish(m)
         if self.own['clock_every']:
             self.clock_pub.publish(self.clock_msg)
+
+    def _non_finite(self, role: str, k: int, value) -> str:
+        what = 'drive' if role == 'llrf' else 'piezo voltage'
+        return (f'non-finite answer (NaN or infinity) from {self._who(role)} at step k={k} '
+                f'(t={k * self.ts_ns / 1e9:.6g} s): {what} = {value!r}; the run is stopped '
+                'before it reaches the plant')
 
     def _log_rejected(self, role, kind, sec, nanosec, k):
         total = self.tracker.rejected_total()

@@ -18,6 +18,7 @@ import llrf_controller
 import tuner_controller
 from threadpoolctl import threadpool_limits
 
+from .metrics import BLOCK_STEPS
 from .params import Scenario
 from .plant import Plant, b0_per_s, tuner_plant_info
 from .series import Series
@@ -95,7 +96,7 @@ class DivergenceCheck:
 
 def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bool = False,
                   check_every: int = 100, sinks: Sequence = (), keep_series: bool = True,
-                  block_steps: int = 8192,
+                  block_steps: int = BLOCK_STEPS,
                   detuning_injection_hz: Optional[np.ndarray] = None) -> RunResult:
     """Run ``sc`` for ``duration_s`` (default: the scenario's) and return the series.
 
@@ -192,6 +193,17 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
             bar.close()
     ser = Series.concatenate(kept, ts) if keep_series else Series.empty(0, ts)
     return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.piezo.clip_count)
+
+
+def clip_note(clip_count: int) -> str:
+    """What a run's status reason adds about clipped piezo commands ('' when none were)."""
+    return (f'piezo command clipped to its voltage limits on {clip_count} steps'
+            if clip_count else '')
+
+
+def with_note(reason: str, *notes: str) -> str:
+    """``reason`` and the non-empty ``notes``, joined by '; '."""
+    return '; '.join(x for x in (reason,) + notes if x)
 
 
 def open_loop_variant(sc: Scenario) -> Scenario:
