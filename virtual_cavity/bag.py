@@ -1157,12 +1157,13 @@ def _validate_mcap(path: Path):
             header = _read_header(f, path)
             if size < 8 + _FOOTER_RECORD_SIZE + 8:
                 raise BagError(f'{path} is truncated (no footer); recover it with '
-                               'virtual_cavity.bag.recover_bag()')
+                               '`vcav bag recover BAG --out DIR` (recover_bag())')
             f.seek(size - 8 - _FOOTER_RECORD_SIZE)
             tail = f.read(_FOOTER_RECORD_SIZE + 8)
             if tail[-8:] != _MAGIC or tail[0] != _OP_FOOTER:
                 raise BagError(f'{path} is truncated (no footer/summary: the recording was '
-                               'interrupted); recover it with virtual_cavity.bag.recover_bag()')
+                               'interrupted); recover it with `vcav bag recover BAG --out DIR` '
+                               '(virtual_cavity.bag.recover_bag())')
             f.seek(0)
             summary = SeekingReader(f, record_size_limit=size).get_summary()
     except BagError:
@@ -1513,7 +1514,9 @@ def recover_bag(src_mcap_or_dir: PathLike, out_dir: PathLike) -> Dict[str, Any]:
         if not files:
             files = sorted(src.glob('*.mcap'))
         if not files:
-            raise BagError(f'{src} is not a bag: it has neither {METADATA_FILENAME} '
+            raise BagError(f'{src} has a {METADATA_FILENAME} but no .mcap file: nothing to '
+                           'recover' if meta_file.is_file() else
+                           f'{src} is not a bag: it has neither {METADATA_FILENAME} '
                            'nor an .mcap file')
     else:
         files = [src]

@@ -67,6 +67,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument('--real-time-factor', type=float, default=0.0, metavar='X',
                    help='distributed engine: pace simulated time to X times wall time '
                         '(0 = as fast as possible)')
+    r.add_argument('--reply-timeout', type=float, default=10.0, metavar='S',
+                   help='distributed engine: wall-clock wait for the answers of one step (and '
+                        'the recorder\'s acknowledgements); a controller that is killed, hung or '
+                        'gone fails the run after this long, naming it (default 10)')
     r.add_argument('--seed', type=int, default=None, help='microphonics seed (run.seed)')
     r.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='override a parameter, e.g. --set llrf_node.kp=1e-6 '
@@ -154,7 +158,11 @@ def cmd_run(args) -> int:
         sc = _load(args)
         if sc.plant.microphonics.enabled and sc.plant.microphonics.source == 'bag':
             from .microphonics import load_recorded
-            rec = load_recorded(sc.plant.microphonics.bag_path, sc.plant.ts_s)
+            try:
+                rec = load_recorded(sc.plant.microphonics.bag_path, sc.plant.ts_s)
+            except BagError as e:
+                raise BagError(f'microphonics.bag_path {sc.plant.microphonics.bag_path}: '
+                               f'{e}') from None
             need = int(round((sc.run.duration_s if args.duration is None else args.duration)
                              / sc.plant.ts_s))
             if len(rec) < need:
@@ -163,6 +171,10 @@ def cmd_run(args) -> int:
                     f'{len(rec)} samples, the run needs {need}')
     except (ConfigError, BagError, DisturbanceExhausted) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if not (args.reply_timeout > 0 and math.isfinite(args.reply_timeout)):
+        print(f'vcav: error: --reply-timeout {args.reply_timeout:g}: must be > 0 (seconds)',
+              file=sys.stderr)
         return EXIT_BAD_INPUT
     out = Path(args.out or f'out/scenario{sc.name}')
     out.mkdir(parents=True, exist_ok=True)
@@ -173,7 +185,8 @@ def cmd_run(args) -> int:
     if args.engine == 'distributed':
         res = _run_distributed(sc, duration, out, record=not args.no_bag,
                                external=tuple(args.external),
-                               real_time_factor=args.real_time_factor)
+                               real_time_factor=args.real_time_factor,
+                               reply_timeout_s=args.reply_timeout)
         if isinstance(res, int):
             return res
     else:
@@ -192,7 +205,8 @@ def cmd_run(args) -> int:
         if metrics is not None:
             from .metrics import with_open_loop
             metrics = with_open_loop(metrics, ol_metrics)
-    return finish(sc, res, out, wall, open_loop, figures=not args.no_figures, metrics=metrics)
+    return finish(sc, res, out, wall, open_loop,
+                  figures=not args.no_figures and res.status != 'failed', metrics=metrics)
 
 
 #: runs longer than this many samples keep only a decimated series in memory (and in
@@ -205,13 +219,14 @@ class _Terminated(Exception):
 
 
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
-                     real_time_factor: float = 0.0):
-    """The distributed run (its recorder_node writes out/bag); an exit code when it did not
-    complete: Ctrl-C / SIGTERM stop every node (the bag is finalised as 'interrupted'), a
-    failure is reported (the bag is finalised as 'failed', with the reason)."""
+                     real_time_factor: float = 0.0, reply_timeout_s: float = 10.0):
+    """The distributed run (its recorder_node writes out/bag).  Ctrl-C / SIGTERM stop every
+    node (the bag is finalised as 'interrupted'): exit code EXIT_INTERRUPTED.  A failure is
+    reported (the bag is finalised as 'failed', with the reason); the partial result (status
+    'failed') is returned so that metrics.json says so, or EXIT_FAILED when there is none."""
     import signal as _signal
 
-    from .orchestrate import DistributedRunError, run_distributed
+    from .orchestrate import DistributedRunError, bag_problem, run_distributed
 
     def on_signal(signum, frame):
         # the first Ctrl-C / SIGTERM stops the run; further ones must not cut the cleanup
@@ -226,17 +241,26 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
             print(f"vcav: waiting for external node(s): {', '.join(external)} "
                   f"(ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')})", file=sys.stderr)
         return run_distributed(sc, duration, out, external=external, record=record,
-                               real_time_factor=real_time_factor)
+                               real_time_factor=real_time_factor,
+                               reply_timeout_s=reply_timeout_s)
     except (KeyboardInterrupt, _Terminated):
+        problem = bag_problem(out / 'bag') if record else ''
         print('vcav: interrupted; every node is stopped'
-              + (f' and the recording in {out / "bag"} is finalised' if record else ''),
-              file=sys.stderr)
+              + (f' and the recording in {out / "bag"} is finalised' if record and not problem
+                 else '') + (f'; {problem}' if problem else ''), file=sys.stderr)
         return EXIT_INTERRUPTED
     except DistributedRunError as e:
         print(f'vcav: error: the distributed run failed: {e}', file=sys.stderr)
-        if record and (out / 'bag').is_dir():
+        if record and not bag_problem(out / 'bag'):
             print(f'vcav: the recording in {out / "bag"} is finalised (status failed)',
                   file=sys.stderr)
+        if e.result is not None:
+            # metrics.json gets the reason without the log excerpts
+            e.result.status = 'failed'
+            e.result.reason = ' '.join(
+                x.strip() for x in str(e).splitlines()
+                if x.strip() and not x.startswith('    ') and not x.strip().startswith('last lines'))
+            return e.result
         return EXIT_FAILED
     finally:
         _signal.signal(_signal.SIGTERM, old)
@@ -289,7 +313,9 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):
     finally:
         _signal.signal(_signal.SIGTERM, old)
     if bag_sink:
-        bag_sink.close(res.status, res.reason, res.stopped_at_s)
+        from .engine import clip_note, with_note
+        bag_sink.close(res.status, with_note(res.reason, clip_note(res.piezo_clip_count)),
+                       res.stopped_at_s)
     if dec is not None:
         res.series = dec.series()
         res.decimated = True
@@ -375,6 +401,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         'simulated_s_per_wall_s': m['duration_s'] / wall_s if wall_s > 0 else math.nan,
         'bag': str(out / 'bag') if (out / 'bag').is_dir() else None,
         'piezo_clip_count': res.piezo_clip_count,
+        'rejected_answers': (getattr(res, 'lockstep', None) or {}).get('rejected'),
         'series_decimated': bool(getattr(res, 'decimated', False)), 'metrics': m,
     }
     (out / 'metrics.json').write_text(json.dumps(doc, indent=2, default=_json_default) + '\n')

@@ -5,9 +5,14 @@
 --params-file FILE -p ...``, in its own session, output to a log file), lets the cavity node
 wait for discovery and run the lockstep, and collects the series the cavity node writes at the
 end.  Every process it started is stopped by pid (SIGTERM, then SIGKILL after a grace period),
-also on errors and on KeyboardInterrupt.  A process that dies, or a controller that does not
-answer (the cavity node's ``reply_timeout_s``), stops the run with a
-:class:`DistributedRunError` whose message names the node.
+also on errors and on KeyboardInterrupt (a stopped process gets SIGCONT after SIGTERM).  A
+controller that does not answer (killed, hung, or gone with its host) stops the run with a
+:class:`DistributedRunError` whose message names the node and its topic: the cavity node
+notices within ``reply_timeout_s``, ends the run as 'failed' after the recorder has every
+completed step, and reports the end on ``/cavity/status``; when a process of the run dies, the
+orchestrator waits for that (at most ``reply_timeout_s`` + 2 ``grace_s`` + 5 s) and names the
+process and its exit code too.  A recording that is not finalised (the recorder was killed)
+fails the run with the ``vcav bag recover`` command that repairs it.
 
 Files (under ``<out_dir>/distributed/``): ``params.yaml`` (the resolved parameter file, usable
 by hand), ``series.npz`` and ``cavity_run.json`` (written by the cavity node), ``logs/<node>.log``.
@@ -82,6 +87,8 @@ class _Proc:
             self.stopped_by_us = True
             try:
                 self.popen.send_signal(signal.SIGTERM)
+                # a stopped (SIGSTOP, hung) process handles SIGTERM only once it runs again
+                self.popen.send_signal(signal.SIGCONT)
                 self.popen.wait(grace_s)
             except subprocess.TimeoutExpired:
                 self.popen.kill()
@@ -292,28 +299,47 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
             on_started({NODES[r][0]: p.pid for r, p in procs.items()})
         cav = procs['cavity']
         deadline = t_start + run_timeout_s
+        dead = None            # (role, exit code) of the first other process that died
         while True:
             rc = cav.poll()
             if rc is not None:
                 break
-            for role, p in procs.items():
-                # a controller exits 0 by itself when the cavity node reports the end of the
-                # run (slightly before the cavity node exits); an early exit 0 surfaces as the
-                # cavity node's reply timeout, which names the node
-                if role != 'cavity' and p.poll() not in (None, 0):
-                    failure = (f'{NODES[role][0]} (pid {p.pid}) exited with code '
-                               f'{_code(p.poll())} during the run; the run is stopped.\n'
-                               f'  last lines of {p.log_path}:\n{p.tail()}')
-                    break
-            if failure:
-                break
+            if dead is None:
+                for role, p in procs.items():
+                    # a controller exits 0 by itself when the cavity node reports the end of
+                    # the run (slightly before the cavity node exits); an early exit 0
+                    # surfaces as the cavity node's reply timeout, which names the node
+                    if role != 'cavity' and p.poll() not in (None, 0):
+                        dead = (role, p.poll())
+                        # the cavity node notices by itself (no answer / no acknowledgement
+                        # within reply_timeout_s): it then ends the run as 'failed', lets the
+                        # recorder take every completed step and reports the end to everyone
+                        deadline = min(deadline, time.monotonic() + reply_timeout_s
+                                       + 2.0 * grace_s + 5.0)
+                        say(f'{NODES[role][0]} (pid {p.pid}) exited with code '
+                            f'{_code(p.poll())}; waiting for cavity_node to notice '
+                            f'(reply_timeout_s = {reply_timeout_s:g} s)')
+                        break
             if time.monotonic() > deadline:
-                failure = (f'the run did not finish within {run_timeout_s:.0f} s '
-                           '(run_timeout_s); cavity_node is stopped.\n'
-                           f'  last lines of {cav.log_path}:\n{cav.tail()}')
+                if dead is None:
+                    failure = (f'the run did not finish within {run_timeout_s:.0f} s '
+                               '(run_timeout_s); cavity_node is stopped.\n'
+                               f'  last lines of {cav.log_path}:\n{cav.tail()}')
                 break
             time.sleep(0.05)
-        if not failure:
+        if dead is not None and rc != 0:
+            role, code = dead
+            p = procs[role]
+            what = f'{_role_text(role, p.pid)} exited with code {_code(code)} during the run'
+            if rc is None:
+                failure = (f'{what}; cavity_node did not stop by itself, it is stopped.\n'
+                           f'  last lines of {p.log_path}:\n{p.tail()}')
+            else:
+                failure = (f'{what}; cavity_node (exit code {_code(rc)}): {_error_line(cav)}\n'
+                           f'  last lines of {p.log_path}:\n{p.tail()}')
+        elif not failure:
+            # (a process that died after the cavity node had every answer of the run does not
+            # fail it; its exit code is reported below, the recorder's bag is checked)
             if rc != 0:
                 failure = (f'cavity_node (pid {cav.pid}) exited with code {_code(rc)}: '
                            f'{_error_line(cav)}\n  last lines of {cav.log_path}:\n{cav.tail()}')
@@ -334,10 +360,19 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
                                for r, c in codes.items()))
     files['logs'] = str(logs)
     result = _collect(sc, run_dir, files)
-    if rec_p is not None and (base / 'bag').is_dir():
-        files['bag'] = str(base / 'bag')
-        if result is not None:
-            result.files['bag'] = files['bag']
+    if rec_p is not None:
+        bag_error = bag_problem(base / 'bag')
+        if (base / 'bag').is_dir():
+            files['bag'] = str(base / 'bag')
+            if result is not None:
+                result.files['bag'] = files['bag']
+        if bag_error:
+            if result is not None:
+                result.lockstep['bag_error'] = bag_error
+            code = codes.get('recorder')
+            failure = (failure + '\n' if failure else
+                       f'the run ended but recorder_node (pid {procs["recorder"].pid}) ended with '
+                       f'code {_code(code)}: ') + bag_error
     if failure:
         if result is not None:
             result.status, result.reason = 'failed', failure
@@ -366,6 +401,18 @@ def _start(role, params_file, overrides, python, env, logs, node_prefix, files) 
     log_path = logs / f'{name}.log'
     files[f'log_{role}'] = str(log_path)
     return _Proc(name, cmd, env, log_path)
+
+
+def _role_text(role: str, pid: int) -> str:
+    """'llrf_node (pid N, the llrf controller answering on /llrf/drive)' and the like."""
+    from . import topics as T
+    if role in T.ROLES:
+        what = f'the {role} controller answering on {T.ROLES[role][1]}'
+    elif role == 'recorder':
+        what = f'recording the run, acknowledging on {T.RECORDER_ACK}'
+    else:
+        what = role
+    return f'{NODES[role][0]} (pid {pid}, {what})'
 
 
 def _code(rc) -> str:
@@ -401,6 +448,20 @@ def _collect(sc: Scenario, run_dir: Path, files: Dict[str, str]) -> Optional[Dis
         reason=summary.get('reason', ''), stopped_at_s=summary.get('stopped_at_s'),
         engine='distributed', piezo_clip_count=int(summary.get('piezo_clip_count', 0)),
         lockstep=summary, files=dict(files))
+
+
+def bag_problem(bag_dir: Union[str, Path]) -> str:
+    """'' when ``bag_dir`` is a finalised, readable bag; else what is wrong and what to do."""
+    from .bag import BagError, bag_info
+    bag_dir = Path(bag_dir)
+    if not bag_dir.exists():
+        return f'no recording was written ({bag_dir} does not exist)'
+    try:
+        bag_info(bag_dir)
+    except BagError as e:
+        return (f'the recording {bag_dir} is not finalised ({e}); `vcav bag recover {bag_dir} '
+                '--out DIR` rewrites every complete chunk of it as a valid bag')
+    return ''
 
 
 def leftover_processes(pids: Iterable[int]) -> List[int]:
