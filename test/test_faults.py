@@ -1,0 +1,804 @@
+"""Faults, bad input and determinism (issue 5), with real processes.
+
+Faults of a distributed run (each with the cavity, controller and recorder processes):
+
+* a controller killed (SIGKILL) or hung (SIGSTOP): the cavity node notices within
+  ``reply_timeout_s`` (``vcav run --reply-timeout``), the run ends ``failed`` naming the node and
+  its topic, the bag is finalised with every completed step (counts = steps), ``vcav run``
+  exits 4, no process is left;
+* the cavity node killed together with its orchestrator: the controllers and the recorder exit
+  by themselves within their ``idle_timeout_s`` (the recorder finalises its bag);
+* the recorder killed: the run fails saying so and how to recover the bag; ``vcav bag recover``
+  restores every complete chunk;
+* two LLRF nodes: the run is refused at start naming both;
+* a faulty controller (a rogue process answering with stale, future, duplicate and off-grid
+  stamps, then NaN; or out-of-range piezo voltages, then +inf): the stray answers are ignored and
+  counted (the series stays bit-identical to the in-process engine), clipped commands are
+  counted into metrics.json and the bag's run status, the non-finite answer fails the run
+  before it reaches the plant;
+* Ctrl-C (SIGINT to the process group) on ``vcav run``: every child stops, the bag is finalised
+  as interrupted, exit 130.
+
+Bad files for every vcav command that reads a recording; determinism of payloads and
+metrics.json run after run and between the engines.
+
+Every ROS test uses its own ROS_DOMAIN_ID (150-199), discovery on LOCALHOST, bounds its wall
+time, stops every process it started by pid and checks by pid that none is left.  The measured
+detection times are printed (``pytest -s``) and in the README table.
+"""
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from virtual_cavity import topics as T  # noqa: E402
+from virtual_cavity.bag import bag_info, read_raw_messages  # noqa: E402
+from virtual_cavity.cli import main as vcav  # noqa: E402
+from virtual_cavity.config import load_scenario, write_ros_params_file  # noqa: E402
+from virtual_cavity.engine import run_inprocess  # noqa: E402
+from virtual_cavity.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
+                                        node_command, ros_env, run_distributed)
+from virtual_cavity.recorder_node import StepAssembler  # noqa: E402
+from virtual_cavity.recording import series_from_bag  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+TS_NS = 10_000
+PER_STEP = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE, T.PIEZO)
+RUN = dict(discovery_range='LOCALHOST', run_timeout_s=120.0, discovery_timeout_s=30.0)
+MODULES = {'cavity_node': 'virtual_cavity.cavity_node', 'llrf_node': 'llrf_controller.node',
+           'tuner_node': 'tuner_controller.node', 'recorder_node': 'virtual_cavity.recorder_node'}
+#: measured detection times, for the report (printed at the end of the module)
+MEASURED = {}
+
+
+@pytest.fixture(scope='module', autouse=True)
+def _report_measured():
+    yield
+    for what, (a, b) in MEASURED.items():
+        print(f'\n[faults] {what}: noticed after {a if a is None else round(a, 2)} s'
+              + ('' if b is None else f', ended after {b:.2f} s'))
+
+
+def _env(domain):
+    return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+                PYTHONUNBUFFERED='1')
+
+
+def _read(path):
+    try:
+        return Path(path).read_text(errors='replace')
+    except OSError:
+        return ''
+
+
+def _wait_for_text(path, text, timeout=90.0, proc=None):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if text in _read(path):
+            return True
+        if proc is not None and proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
+def _children(out):
+    """{node name: pid} of the processes whose command line mentions ``out`` (a run's nodes)."""
+    found = {}
+    for d in Path('/proc').iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / 'cmdline').read_bytes().split(b'\0')
+        except OSError:
+            continue
+        text = ' '.join(c.decode(errors='replace') for c in cmd)
+        if str(out) not in text:
+            continue
+        for name, module in MODULES.items():
+            if module in cmd[:4] or module.encode() in cmd[:4]:
+                found[name] = int(d.name)
+    return found
+
+
+def _stop(pids):
+    """SIGKILL what is left of ``pids`` (after a test's own checks)."""
+    for pid in leftover_processes(pids):
+        try:
+            os.kill(pid, signal.SIGCONT)
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def _ros_log_time(log, pattern):
+    """Wall time (s since the epoch) of the first ROS log line of ``log`` matching ``pattern``."""
+    for line in _read(log).splitlines():
+        m = re.match(r'\[\w+\] \[(\d+\.\d+)\] \[[^\]]*\]: (.*)', line)
+        if m and re.search(pattern, m.group(2)):
+            return float(m.group(1))
+    return None
+
+
+def _counts_below(bag, steps):
+    """Messages per topic with a stamp of the steps 0 .. steps-1, and all of them."""
+    below, total = {}, {}
+    for topic, _typ, t, _raw in read_raw_messages(bag):
+        total[topic] = total.get(topic, 0) + 1
+        if t < steps * TS_NS:
+            below[topic] = below.get(topic, 0) + 1
+    return below, total
+
+
+def _expected(steps, div=1, clock_every=100):
+    want = {t: steps for t in PER_STEP}
+    want[T.PIEZO] = -(-steps // div)
+    want[T.CLOCK] = -(-steps // clock_every)
+    return want
+
+
+def _same_prefix(ser, ref, n):
+    """The first n samples of two series are bit-identical (t_s of a bag is stamp / 1e9)."""
+    assert len(ser) >= n and len(ref) >= n
+    assert np.allclose(ser.t_s[:n], ref.t_s[:n], rtol=0, atol=1e-12)
+    for key in ref.data:
+        if key == 't_s':
+            continue
+        a, b = ser.data[key][:n], ref.data[key][:n]
+        assert np.array_equal(a, b), key
+
+
+def _vcav_run(out, domain, *extra, duration='5'):
+    cmd = [sys.executable, '-m', 'virtual_cavity.cli', 'run', '5', '--engine', 'distributed',
+           '--duration', duration, '--out', str(out), '--no-open-loop', '--no-figures', '--quiet',
+           *extra]
+    return subprocess.Popen(cmd, env=_env(domain), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def _finish(p, timeout):
+    try:
+        return p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+
+
+def _check_failed_bag(bag, steps, *words):
+    """The bag of a failed run: finalised, status failed naming ``words``, every message of the
+    ``steps`` completed steps (exactly), at most the inputs of the step that was waiting."""
+    info = bag_info(bag)
+    assert info['has_metadata_yaml']
+    st = info['metadata']['run_status']
+    assert st['status'] == 'failed', st
+    for w in words:
+        assert w in st['reason'], (w, st['reason'])
+    assert int(st['steps_recorded']) == steps, (st['steps_recorded'], steps)
+    below, total = _counts_below(bag, steps)
+    assert below == _expected(steps), below
+    for topic, n in total.items():
+        assert n - below[topic] <= 1, (topic, n, below[topic])
+    return info
+
+
+# ------------------------------------------------------------------------------------------
+# a controller killed or hung
+
+def test_killed_llrf_fails_vcav_run_within_the_reply_timeout_bag_has_every_step(tmp_path):
+    out = tmp_path / 'run'
+    p = _vcav_run(out, 150, '--reply-timeout', '1')
+    pids = {}
+    try:
+        assert _wait_for_text(out / 'distributed' / 'logs' / 'cavity_node.log', 'discovery done',
+                              proc=p), _finish(p, 30)
+        time.sleep(1.0)
+        pids = _children(out)
+        assert set(pids) == set(MODULES), pids
+        t_kill = time.time()
+        os.kill(pids['llrf_node'], signal.SIGKILL)
+        _, err = _finish(p, 60)
+        t_exit = time.time()
+        assert p.returncode == 4, err
+        assert 'Traceback' not in err
+        for w in ('llrf_node', 'SIGKILL', '/llrf/drive', 'reply_timeout_s'):
+            assert w in err, (w, err)
+        t_err = _ros_log_time(out / 'distributed' / 'logs' / 'cavity_node.log', 'no answer at step')
+        assert t_err is not None
+        MEASURED['llrf SIGKILL'] = (t_err - t_kill, t_exit - t_kill)
+        assert t_err - t_kill < 1.0 + 2.0, t_err - t_kill     # reply_timeout_s 1 s + load
+        doc = json.loads((out / 'metrics.json').read_text())
+        assert doc['status'] == 'failed' and 'llrf_node' in doc['reason'] \
+            and '/llrf/drive' in doc['reason']
+        run = json.loads((out / 'distributed' / 'cavity_run.json').read_text())
+        steps = run['steps']
+        assert steps > 0 and doc['metrics']['n_samples'] == steps
+        _check_failed_bag(out / 'bag', steps, 'llrf_node', '/llrf/drive')
+        # every completed step is in the bag as the plant computed it
+        sc = load_scenario(5)
+        ref = run_inprocess(sc, steps * 1e-5).series
+        _same_prefix(series_from_bag(out / 'bag'), ref, steps)
+        assert leftover_processes(pids.values()) == [], pids
+    finally:
+        _stop(pids.values())
+
+
+def test_hung_tuner_is_named_by_the_cavity_node_and_the_bag_is_finalised(tmp_path):
+    sc = load_scenario(5)
+    started = {}
+    t_stop = []
+
+    def stop_tuner(pids):
+        started.update(pids)
+
+        def stop():
+            if _wait_for_text(tmp_path / 'distributed' / 'logs' / 'cavity_node.log',
+                              'discovery done', 60):
+                time.sleep(0.8)
+                t_stop.append(time.time())
+                os.kill(pids['tuner_node'], signal.SIGSTOP)
+        threading.Thread(target=stop, daemon=True).start()
+
+    try:
+        with pytest.raises(DistributedRunError) as ei:
+            run_distributed(sc, 5.0, tmp_path, domain_id=151, on_started=stop_tuner, record=True,
+                            reply_timeout_s=1.0, grace_s=1.0, **RUN)
+        msg = str(ei.value)
+        for w in ('tuner_node', '/tuner/piezo', 'reply_timeout_s'):
+            assert w in msg, (w, msg)
+        t_err = _ros_log_time(tmp_path / 'distributed' / 'logs' / 'cavity_node.log',
+                              'no answer at step')
+        MEASURED['tuner SIGSTOP'] = (t_err - t_stop[0], None)
+        assert t_err - t_stop[0] < 1.0 + 2.0
+        res = ei.value.result
+        assert res.status == 'failed' and res.lockstep['steps'] > 0
+        assert res.lockstep['status'] == 'failed' and 'tuner_node' in res.lockstep['reason']
+        steps = res.lockstep['steps']
+        _check_failed_bag(tmp_path / 'bag', steps, 'tuner_node', '/tuner/piezo')
+        assert res.series.equal(run_inprocess(sc, steps * 1e-5).series)
+        assert leftover_processes(started.values()) == [], started
+    finally:
+        _stop(started.values())
+
+
+# ------------------------------------------------------------------------------------------
+# the cavity node killed (with its orchestrator): the others end by themselves
+
+ORCHESTRATOR = textwrap.dedent('''
+    import json, sys
+    from virtual_cavity.config import load_scenario
+    from virtual_cavity.orchestrate import run_distributed
+    out, domain, idle = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+    over = {r: {'idle_timeout_s': idle} for r in ('llrf', 'tuner', 'recorder')}
+    run_distributed(load_scenario(5), 5.0, out, domain_id=domain, discovery_range='LOCALHOST',
+                    record=True, reply_timeout_s=1.0, node_overrides=over,
+                    on_started=lambda pids: print(json.dumps(pids), flush=True))
+''')
+
+
+def test_killed_cavity_node_controllers_and_recorder_exit_by_themselves(tmp_path):
+    idle = 3.0
+    orch = subprocess.Popen([sys.executable, '-c', ORCHESTRATOR, str(tmp_path), '172', str(idle)],
+                            env=_env(172), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+    pids = {}
+    try:
+        pids = json.loads(orch.stdout.readline() or '{}')
+        assert set(pids) == set(MODULES), pids
+        assert _wait_for_text(tmp_path / 'distributed' / 'logs' / 'cavity_node.log',
+                              'discovery done', proc=orch)
+        time.sleep(1.0)
+        # the orchestrator first (it would stop the others), then the time master
+        os.kill(orch.pid, signal.SIGKILL)
+        orch.wait(10)
+        t_kill = time.monotonic()
+        os.kill(pids['cavity_node'], signal.SIGKILL)
+        others = {n: pid for n, pid in pids.items() if n != 'cavity_node'}
+        gone = {}
+        while time.monotonic() < t_kill + idle + 20 and len(gone) < len(others):
+            for n, pid in others.items():
+                if n not in gone and not leftover_processes([pid]):
+                    gone[n] = time.monotonic() - t_kill
+            time.sleep(0.05)
+        MEASURED['cavity_node SIGKILL'] = (min(gone.values(), default=None),
+                                          max(gone.values(), default=None))
+        assert set(gone) == set(others), (gone, others)
+        # each noticed the silence (idle_timeout_s) and ended, within its DDS teardown bound
+        assert max(gone.values()) < idle + 8.0, gone
+        logs = tmp_path / 'distributed' / 'logs'
+        for n in ('llrf_node', 'tuner_node'):
+            assert 'idle_timeout_s' in _read(logs / f'{n}.log'), n
+        info = bag_info(tmp_path / 'bag')                # finalised by the recorder itself
+        st = info['metadata']['run_status']
+        assert st['status'] == 'failed' and 'time master is gone' in st['reason'], st
+        steps = int(st['steps_recorded'])
+        below, _ = _counts_below(tmp_path / 'bag', steps)
+        assert steps > 0 and below == _expected(steps), (steps, below)
+        assert leftover_processes(pids.values()) == [], pids
+    finally:
+        if orch.poll() is None:
+            os.kill(orch.pid, signal.SIGKILL)
+            orch.wait(10)
+        _stop(pids.values())
+
+
+# ------------------------------------------------------------------------------------------
+# the recorder killed
+
+def test_killed_recorder_fails_the_run_saying_how_to_recover_the_bag(tmp_path):
+    out = tmp_path / 'run'
+    p = _vcav_run(out, 153, '--reply-timeout', '1')
+    pids = {}
+    try:
+        assert _wait_for_text(out / 'distributed' / 'logs' / 'cavity_node.log', 'discovery done',
+                              proc=p), _finish(p, 30)
+        time.sleep(2.0)                  # a few chunks of the bag are on disk
+        pids = _children(out)
+        assert set(pids) == set(MODULES), pids
+        t_kill = time.time()
+        os.kill(pids['recorder_node'], signal.SIGKILL)
+        _, err = _finish(p, 60)
+        t_exit = time.time()
+        t_err = _ros_log_time(out / 'distributed' / 'logs' / 'cavity_node.log', 'recorder_node')
+        MEASURED['recorder SIGKILL'] = (None if t_err is None else t_err - t_kill,
+                                       t_exit - t_kill)
+        assert p.returncode == 4, err
+        assert 'Traceback' not in err
+        for w in ('recorder_node', 'SIGKILL', 'not finalised', 'vcav bag recover'):
+            assert w in err, (w, err)
+        doc = json.loads((out / 'metrics.json').read_text())
+        assert doc['status'] == 'failed' and 'vcav bag recover' in doc['reason']
+        assert leftover_processes(pids.values()) == [], pids
+    finally:
+        _stop(pids.values())
+    # the truncated bag: a clear error from bag info, and recover keeps every complete chunk
+    assert vcav(['bag', 'info', str(out / 'bag')]) == 2
+    assert vcav(['bag', 'recover', str(out / 'bag'), '--out', str(tmp_path / 'fixed')]) == 0
+    info = bag_info(tmp_path / 'fixed')
+    n = info['topics'][T.PROBE]['count']
+    assert n > 300, info['topics']
+    ser = series_from_bag(tmp_path / 'fixed')
+    ref = run_inprocess(load_scenario(5), len(ser) * 1e-5).series
+    complete = min(v['count'] for t, v in info['topics'].items() if t != T.CLOCK)
+    _same_prefix(ser, ref, complete)
+
+
+# ------------------------------------------------------------------------------------------
+# two LLRF nodes by mistake
+
+def test_second_llrf_node_is_refused_at_start_naming_both(tmp_path):
+    sc = load_scenario(5)
+    params = write_ros_params_file(sc, tmp_path / 'extra.yaml')
+    log = tmp_path / 'extra_llrf.log'
+    with open(log, 'wb') as f:
+        extra = subprocess.Popen(node_command('llrf', params, {'start_timeout_s': 60.0}),
+                                 env=ros_env(154, 'LOCALHOST'), stdout=f,
+                                 stderr=subprocess.STDOUT, start_new_session=True)
+    started = {}
+    try:
+        assert _wait_for_text(log, 'controller ready', 60, extra)
+        with pytest.raises(DistributedRunError) as ei:
+            run_distributed(sc, 0.05, tmp_path / 'run', domain_id=154, on_started=started.update,
+                            **RUN)
+        msg = str(ei.value)
+        assert '2 publishers on /llrf/drive' in msg and msg.count('/llrf_node') >= 2, msg
+        assert 'refused' in msg
+        res = ei.value.result
+        # refused before step 0 (or at the first check, step 0, if discovered a moment late)
+        assert res is not None and res.lockstep['steps'] <= 1, res.lockstep['steps']
+        MEASURED['second llrf_node'] = (res.lockstep.get('discovery_s'), None)
+        assert leftover_processes(started.values()) == [], started
+    finally:
+        extra.send_signal(signal.SIGTERM)
+        try:
+            extra.wait(20)
+        except subprocess.TimeoutExpired:
+            extra.kill()
+            extra.wait(10)
+        _stop(started.values())
+
+
+# ------------------------------------------------------------------------------------------
+# a faulty controller: stray stamps, out-of-range and non-finite values
+
+ROGUE = textwrap.dedent('''
+    """A faulty controller of role argv[1]: the real algorithm of scenario 5 (llrf_node's or
+    tuner_node's compute), answering every sample, plus what the plan argv[2] says: stray
+    answers (NaN, with a future / stale / off-grid stamp, or a second one with the right
+    stamp) and replaced values at given steps.  argv[3]: where to write what it sent."""
+    import json, math, sys, time
+    import rclpy
+    from rclpy.node import Node
+    from geometry_msgs.msg import Vector3Stamped
+    from std_msgs.msg import String
+    from virtual_cavity import topics as T
+    from virtual_cavity.config import load_scenario
+    from virtual_cavity.lockstep import Vector3StampedCodec, decode_vector3_stamped
+
+    role, plan, report = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3]
+    if role == 'llrf':
+        from llrf_controller.node import build
+    else:
+        from tuner_controller.node import build
+    compute = build(load_scenario(5))
+    in_topic, out_topic, _ = T.ROLES[role]
+    TS = 10_000
+    enc = Vector3StampedCodec(T.FRAME_IDS[out_topic]).encode
+    values = {int(k): float(v) for k, v in plan.get('value', {}).items()}
+    sent = dict(stale=0, future=0, duplicate=0, bad_stamp=0, repeats=0, value=0)
+    last, done = [None, None], []
+    rclpy.init()
+    node = Node('rogue_' + role)
+    pub = node.create_publisher(Vector3Stamped, out_topic, T.sample_qos())
+    NAN = (math.nan, math.nan, 0.0)
+
+    def send(ns, reply):
+        pub.publish(enc(ns // 10**9, ns % 10**9, *reply))
+
+    def on_sample(data):
+        sec, nsec, x, y, z = decode_vector3_stamped(data)
+        ns = sec * 10**9 + nsec
+        k = ns // TS
+        if last[0] is not None and ns <= last[0]:
+            if ns == last[0]:            # a repeated sample: the same answer again
+                sent['repeats'] += 1
+                send(ns, last[1])
+            return
+        reply = compute(k, x, y, z)
+        if k in values:
+            reply = (values[k], 0.0, 0.0)
+            sent['value'] += 1
+        last[0], last[1] = ns, reply
+        if k in plan.get('future', ()):
+            send(ns + 3 * TS, NAN)
+            sent['future'] += 1
+        send(ns, reply)
+        if k in plan.get('duplicate', ()):
+            send(ns, NAN)
+            sent['duplicate'] += 1
+        if k in plan.get('stale', ()):
+            send(ns - TS, NAN)
+            sent['stale'] += 1
+        if k in plan.get('bad_stamp', ()):
+            send(ns + 1, NAN)
+            sent['bad_stamp'] += 1
+
+    node.create_subscription(Vector3Stamped, in_topic, on_sample, T.sample_qos(), raw=True)
+    node.create_subscription(String, T.STATUS,
+                             lambda m: done.append(m.data) if m.data.startswith('finished')
+                             else None, T.status_qos())
+    t_end = time.monotonic() + 150
+    while not done and time.monotonic() < t_end:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    with open(report, 'w') as f:
+        json.dump({'sent': sent, 'finished': done}, f)
+    node.destroy_node()
+    rclpy.try_shutdown()
+''')
+
+
+def _start_rogue(tmp_path, role, plan, domain):
+    report = tmp_path / f'rogue_{role}.json'
+    log = open(tmp_path / f'rogue_{role}.log', 'wb')
+    p = subprocess.Popen([sys.executable, '-c', ROGUE, role, json.dumps(plan), str(report)],
+                         env=_env(domain), stdout=log, stderr=subprocess.STDOUT,
+                         start_new_session=True)
+    log.close()
+    return p, report
+
+
+def _end_rogue(p, report):
+    try:
+        p.wait(30)                                 # it ends by itself on 'finished'
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(10)
+    assert report.is_file(), 'the rogue controller did not see the end of the run'
+    return json.loads(report.read_text())
+
+
+def test_stray_answers_are_ignored_and_counted_a_nan_answer_fails_the_run(tmp_path):
+    plan = {'future': [60, 200], 'duplicate': [70, 71, 400], 'stale': [50, 120, 300],
+            'bad_stamp': [80, 90], 'value': {'1500': 'nan'}}
+    rogue, report = _start_rogue(tmp_path, 'llrf', plan, 155)
+    started = {}
+    try:
+        with pytest.raises(DistributedRunError) as ei:
+            run_distributed(load_scenario(5), 0.05, tmp_path / 'run', domain_id=155,
+                            external=('llrf',), external_wait_s=60.0, record=True,
+                            on_started=started.update, reply_timeout_s=2.0, **RUN)
+        got = _end_rogue(rogue, report)
+        assert leftover_processes(started.values()) == [], started
+    finally:
+        if rogue.poll() is None:
+            rogue.kill()
+            rogue.wait(10)
+        _stop(started.values())
+    sent = got['sent']
+    msg = str(ei.value)
+    for w in ('non-finite', 'rogue_llrf', '/llrf/drive', 'k=1500'):
+        assert w in msg, (w, msg)
+    res = ei.value.result
+    ls = res.lockstep
+    assert ls['steps'] == 1500 and ls['status'] == 'failed'
+    # no stray answer was taken: the series is the in-process engine's, bit for bit
+    assert res.series.equal(run_inprocess(load_scenario(5), 0.015).series)
+    assert np.all(np.isfinite(res.series.probe)) and np.all(np.isfinite(res.series.drive))
+    rej = ls['rejected']['llrf']
+    assert rej['future'] == sent['future'] == 2
+    assert rej['bad_stamp'] == sent['bad_stamp'] == 2
+    assert rej['stale'] + rej['duplicate'] == sent['stale'] + sent['duplicate'] + sent['repeats']
+    assert rej['unexpected'] == 0
+    # the bag: finalised, the reason and the counts in its run status, every message of the
+    # wire recorded (the stray ones too), and each step's accepted answer is there
+    info = bag_info(tmp_path / 'run' / 'bag')
+    st = info['metadata']['run_status']
+    assert st['status'] == 'failed' and 'non-finite' in st['reason']
+    assert 'answers rejected' in st['reason'] and 'future' in st['reason']
+    strays = sent['future'] + sent['duplicate'] + sent['stale'] + sent['bad_stamp']
+    assert info['topics'][T.DRIVE]['count'] == 1501 + strays
+    accepted = {}
+    for _topic, _typ, t, raw in read_raw_messages(tmp_path / 'run' / 'bag', [T.DRIVE]):
+        x = np.frombuffer(raw[-24:], '<f8')[0]
+        if np.isfinite(x):
+            accepted.setdefault(t, x)
+    ref = res.series.drive.real
+    assert [accepted[k * TS_NS] for k in range(1500)] == ref.tolist()
+
+
+def test_out_of_range_piezo_clipped_and_counted_an_infinite_one_fails_vcav_run(tmp_path):
+    plan = {'value': {**{str(k): '500' for k in range(100, 110)},
+                      **{str(k): '-1e4' for k in range(300, 305)}, '1000': 'inf'}}
+    rogue, report = _start_rogue(tmp_path, 'tuner', plan, 156)
+    out = tmp_path / 'run'
+    pids = {}
+    try:
+        p = _vcav_run(out, 156, '--external', 'tuner', '--reply-timeout', '2', duration='0.05')
+        while p.poll() is None and not pids.get('cavity_node'):
+            pids = _children(out)
+            time.sleep(0.2)
+        _, err = _finish(p, 120)
+        got = _end_rogue(rogue, report)
+        assert leftover_processes(pids.values()) == [], pids
+    finally:
+        if rogue.poll() is None:
+            rogue.kill()
+            rogue.wait(10)
+        _stop(pids.values())
+    assert got['sent']['value'] == 16
+    assert p.returncode == 4, err
+    for w in ('non-finite', 'rogue_tuner', '/tuner/piezo', 'k=1000'):
+        assert w in err, (w, err)
+    doc = json.loads((out / 'metrics.json').read_text())
+    assert doc['status'] == 'failed' and 'non-finite' in doc['reason']
+    assert doc['piezo_clip_count'] == 15 and doc['metrics']['n_samples'] == 1000
+    ser = np.load(out / 'series.npz')
+    assert np.all(np.isfinite(ser['piezo_v'])) and np.all(np.isfinite(ser['probe']))
+    assert sorted(np.nonzero(ser['piezo_v'])[0].tolist()) == \
+        list(range(100, 110)) + list(range(300, 305))
+    st = bag_info(out / 'bag')['metadata']['run_status']
+    assert st['status'] == 'failed'
+    assert 'piezo command clipped to its voltage limits on 15 steps' in st['reason'], st
+
+
+# ------------------------------------------------------------------------------------------
+# Ctrl-C on vcav run
+
+def test_ctrl_c_on_vcav_run_stops_every_child_and_finalises_the_bag(tmp_path):
+    out = tmp_path / 'run'
+    p = _vcav_run(out, 157)
+    pids = {}
+    try:
+        assert _wait_for_text(out / 'distributed' / 'logs' / 'cavity_node.log', 'discovery done',
+                              proc=p), _finish(p, 30)
+        time.sleep(0.5)
+        pids = _children(out)
+        assert set(pids) == set(MODULES), pids
+        t0 = time.monotonic()
+        os.killpg(p.pid, signal.SIGINT)        # what a terminal sends on Ctrl-C
+        _, err = _finish(p, 40)
+        MEASURED['Ctrl-C'] = (None, time.monotonic() - t0)
+        assert p.returncode == 130, err
+        assert 'interrupted' in err and 'finalised' in err and 'Traceback' not in err, err
+        assert leftover_processes(pids.values()) == [], pids
+    finally:
+        _stop(pids.values())
+    info = bag_info(out / 'bag')
+    st = info['metadata']['run_status']
+    assert info['has_metadata_yaml'] and st['status'] == 'interrupted', st
+    steps = int(st['steps_recorded'])
+    below, _ = _counts_below(out / 'bag', steps)
+    assert steps > 0 and below == _expected(steps)
+
+
+# ------------------------------------------------------------------------------------------
+# determinism: payloads and metrics.json, run after run and between the engines
+
+#: fields of metrics.json that depend on the wall clock, the output directory or the engine
+NOT_DETERMINISTIC = ('wall_time_s', 'simulated_s_per_wall_s', 'bag', 'engine', 'rejected_answers')
+
+
+def _metrics(out):
+    doc = json.loads((out / 'metrics.json').read_text())
+    return {k: v for k, v in doc.items() if k not in NOT_DETERMINISTIC}
+
+
+def test_same_scenario_and_seed_give_identical_payloads_and_metrics(tmp_path, capsys):
+    common = ['--duration', '0.1', '--seed', '3', '--no-figures', '--quiet']
+    for name in ('a', 'b'):
+        assert vcav(['run', '5', '--engine', 'inprocess', '--out', str(tmp_path / name)]
+                    + common) == 0
+    p = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', 'run', '5', '--engine',
+                        'distributed', '--out', str(tmp_path / 'd')] + common, env=_env(158),
+                       capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr
+    capsys.readouterr()
+    a, b, d = (_metrics(tmp_path / n) for n in 'abd')
+    assert a == b == d                     # 10000 steps: streamed in blocks vs. one block
+    assert a['metrics']['n_samples'] == 10000 and 'suppression_factor' in a['metrics']
+    bags = {n: list(read_raw_messages(tmp_path / n / 'bag')) for n in 'abd'}
+    assert bags['a'] == bags['b'] == bags['d']     # topic, type, log time, CDR bytes, order
+    # the in-process bags are the same files, byte for byte
+    assert (tmp_path / 'a' / 'bag' / 'bag_0.mcap').read_bytes() == \
+        (tmp_path / 'b' / 'bag' / 'bag_0.mcap').read_bytes()
+    for n in 'abd':
+        st = bag_info(tmp_path / n / 'bag')['metadata']['run_status']
+        assert st['status'] == 'completed'
+    za, zd = np.load(tmp_path / 'a' / 'series.npz'), np.load(tmp_path / 'd' / 'series.npz')
+    assert sorted(za.files) == sorted(zd.files)
+    assert all(np.array_equal(za[f], zd[f]) for f in za.files)
+
+
+def test_clipped_piezo_count_reaches_metrics_and_the_inprocess_bag(tmp_path, capsys):
+    out = tmp_path / 'clip'
+    rc = vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.02', '--out', str(out),
+               '--no-figures', '--no-open-loop', '--quiet', '--set', 'tuner_node.enable_s=0',
+               '--set', 'piezo.v_max=0.5', '--set', 'piezo.v_min=-0.5',
+               '--set', 'run.saturation_limit_s=0'])
+    capsys.readouterr()
+    doc = json.loads((out / 'metrics.json').read_text())
+    assert rc == 0 and doc['status'] == 'completed'
+    n = doc['piezo_clip_count']
+    assert n > 0
+    st = bag_info(out / 'bag')['metadata']['run_status']
+    assert f'piezo command clipped to its voltage limits on {n} steps' in st['reason'], st
+
+
+# ------------------------------------------------------------------------------------------
+# bad files, for every command that reads a recording
+
+FILE_KINDS = ('missing', 'random_bytes', 'text_file', 'foreign_mcap', 'truncated_dir',
+              'truncated_file', 'empty_dir', 'garbage_metadata', 'metadata_without_mcap',
+              'not_a_run', 'mcap_without_metadata_yaml')
+#: what each command gives (exit code) where it is not 2 (a clear error)
+FILE_OK = {('truncated_dir', 'bag recover'): 0, ('truncated_file', 'bag recover'): 0,
+           ('not_a_run', 'bag info'): 0, ('not_a_run', 'bag recover'): 0,
+           ('mcap_without_metadata_yaml', 'bag info'): 0,
+           ('mcap_without_metadata_yaml', 'report'): 0,
+           ('mcap_without_metadata_yaml', 'bag recover'): 0,
+           ('mcap_without_metadata_yaml', 'run'): 0}
+
+
+def _bad_file(kind, d, good):
+    from virtual_cavity.bag import BagWriter, encode_clock
+    src = next(good.glob('*.mcap'))
+    data = src.read_bytes()
+    p = d / kind
+    if kind == 'random_bytes':
+        p = d / 'random.mcap'
+        p.write_bytes(np.random.default_rng(1).bytes(5000))
+    elif kind == 'text_file':
+        p = d / 'notes.txt'
+        p.write_text('not a recording\n')
+    elif kind == 'foreign_mcap':         # a valid MCAP file, but not a ROS 2 bag
+        from mcap.writer import Writer
+        p = d / 'foreign.mcap'
+        with open(p, 'wb') as f:
+            w = Writer(f)
+            w.start(profile='', library='someone else')
+            sid = w.register_schema(name='x', encoding='jsonschema', data=b'{}')
+            cid = w.register_channel(topic=T.PROBE, message_encoding='json', schema_id=sid)
+            w.add_message(channel_id=cid, log_time=0, data=b'{}', publish_time=0)
+            w.finish()
+    elif kind == 'truncated_dir':
+        p.mkdir()
+        (p / src.name).write_bytes(data[:len(data) // 2])
+        shutil.copy(good / 'metadata.yaml', p / 'metadata.yaml')
+    elif kind == 'truncated_file':
+        p = d / 'truncated.mcap'
+        p.write_bytes(data[:len(data) // 2])
+    elif kind == 'empty_dir':
+        p.mkdir()
+    elif kind == 'garbage_metadata':
+        p.mkdir()
+        (p / 'metadata.yaml').write_text(': [unbalanced\n\x00')
+    elif kind == 'metadata_without_mcap':
+        p.mkdir()
+        shutil.copy(good / 'metadata.yaml', p / 'metadata.yaml')
+    elif kind == 'not_a_run':
+        with BagWriter(p) as w:
+            w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
+            w.write('/clock', encode_clock(0, 0), 0)
+    elif kind == 'mcap_without_metadata_yaml':
+        p.mkdir()
+        shutil.copy(src, p / src.name)
+    return p
+
+
+def test_bad_files_give_a_clear_error_from_every_command(tmp_path, capsys):
+    assert vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.01', '--out',
+                 str(tmp_path / 'good'), '--no-figures', '--no-open-loop', '--quiet']) == 0
+    good = tmp_path / 'good' / 'bag'
+    d = tmp_path / 'inputs'
+    d.mkdir()
+    inputs = {k: _bad_file(k, d, good) for k in FILE_KINDS}
+    commands = {
+        'bag info': lambda p, o: ['bag', 'info', str(p)],
+        'report': lambda p, o: ['report', str(p), '--out', str(o), '--no-figures'],
+        'replay': lambda p, o: ['replay', str(p), '--into', 'llrf', '--out', str(o), '--quiet'],
+        'bag recover': lambda p, o: ['bag', 'recover', str(p), '--out', str(o)],
+        'run': lambda p, o: ['run', '5', '--engine', 'inprocess', '--duration', '0.005', '--out',
+                             str(o), '--no-figures', '--no-open-loop', '--no-bag', '--quiet',
+                             '--set', 'microphonics.source=bag',
+                             '--set', f'microphonics.bag_path={p}'],
+    }
+    capsys.readouterr()
+    seen = {}
+    for kind, path in inputs.items():
+        for name, argv in commands.items():
+            if kind == 'mcap_without_metadata_yaml' and name == 'replay':
+                continue                 # a readable recording: replayed elsewhere (ROS)
+            o = tmp_path / 'o' / f'{kind}_{name.replace(" ", "_")}'
+            rc = vcav(argv(path, o))
+            err = capsys.readouterr().err
+            want = FILE_OK.get((kind, name), 2)
+            seen[kind, name] = rc
+            assert rc == want, (kind, name, rc, err)
+            if want == 2:
+                assert err.startswith('vcav: error:') and len(err.strip().splitlines()) <= 3, \
+                    (kind, name, err)
+                assert str(path) in err, (kind, name, err)
+                assert 'Traceback' not in err
+                if name == 'run':
+                    assert 'microphonics.bag_path' in err, err
+    assert len(seen) == len(FILE_KINDS) * len(commands) - 1
+    # the recovered truncated recording is a valid bag again
+    assert bag_info(tmp_path / 'o' / 'truncated_dir_bag_recover')['topics'][T.PROBE]['count'] > 0
+    # and as the user runs it: the entry point, no traceback
+    p = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', 'bag', 'recover',
+                        str(inputs['foreign_mcap']), '--out', str(tmp_path / 'o' / 'sub')],
+                       capture_output=True, text=True, timeout=60, env=_env(159))
+    assert p.returncode == 2 and p.stderr.startswith('vcav: error:') \
+        and 'Traceback' not in p.stderr, p.stderr
+    assert 'not a ROS 2 bag' in p.stderr
+
+
+def test_step_assembler_keeps_stray_messages_and_drops_only_repeats():
+    ts = 10
+    asm = StepAssembler(['probe', 'drive'], [1, 1], ts)
+    for k in range(3):
+        asm.offer(0, k * ts, b'p%d' % k)
+    assert asm.offer(1, 0, b'd0')
+    assert not asm.offer(1, 0, b'd0')          # a repeat (re-published sample): dropped
+    assert asm.offer(1, 4 * ts, b'future')     # a stray future stamp: kept
+    assert asm.offer(1, 1 * ts, b'd1')         # ... and the real answers after it are too
+    assert asm.offer(1, 0, b'stale')           # a stale stamp with other bytes: kept
+    assert asm.offer(1, 2 * ts, b'd2')
+    assert asm.repeated == [0, 1] and asm.out_of_order == [0, 3]
+    assert asm.update() == 3
+    _, data, times = asm.pop_ready()
+    assert data == [b'p0', b'd0', b'stale', b'p1', b'd1', b'p2', b'd2']
+    assert times == [0, 0, 0, 10, 10, 20, 20]
+    assert asm.pop_ready(everything=True)[1:] == ([b'future'], [40])
