@@ -389,16 +389,26 @@ def test_second_llrf_node_is_refused_at_start_naming_both(tmp_path):
     started = {}
     try:
         assert _wait_for_text(log, 'controller ready', 60, extra)
+        t0 = time.monotonic()
         with pytest.raises(DistributedRunError) as ei:
             run_distributed(sc, 0.05, tmp_path / 'run', domain_id=154, on_started=started.update,
                             **RUN)
+        t_refused = time.monotonic() - t0
         msg = str(ei.value)
         assert '2 publishers on /llrf/drive' in msg and msg.count('/llrf_node') >= 2, msg
         assert 'refused' in msg
         res = ei.value.result
-        # refused before step 0 (or at the first check, step 0, if discovered a moment late)
-        assert res is not None and res.lockstep['steps'] <= 1, res.lockstep['steps']
-        MEASURED['second llrf_node'] = (res.lockstep.get('discovery_s'), None)
+        assert res is not None and res.lockstep['status'] == 'failed'
+        # refused before step 0 (discovery_settle_s) when DDS has found both by then, else at the
+        # next divergence check after it finds the second one (seen: up to 1.4 s later here)
+        log = tmp_path / 'run' / 'distributed' / 'logs' / 'cavity_node.log'
+        t_disc = _ros_log_time(log, 'discovery done')
+        t_ref = _ros_log_time(log, '2 publishers on')
+        assert t_ref is not None
+        noticed = t_ref - t_disc if t_disc is not None else 0.0
+        MEASURED[f'second llrf_node (refused after {res.lockstep["steps"]} steps)'] = \
+            (noticed, t_refused)
+        assert noticed < 5.0, noticed
         assert leftover_processes(started.values()) == [], started
     finally:
         extra.send_signal(signal.SIGTERM)

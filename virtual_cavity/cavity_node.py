@@ -13,7 +13,8 @@ reaches the plant); a second publisher on a reply topic (two LLRF nodes by mista
 ``/cavity/probe`` (a second time master) stops the run with status ``failed`` naming the nodes,
 at discovery or at the next divergence check; a controller (or recorder) that does not answer
 within ``reply_timeout_s`` stops it with status ``failed`` naming the node and the topic.  The
-'finished' status text adds how many piezo commands were clipped and answers rejected.
+'finished' status text adds how many piezo commands were clipped and answers rejected (not
+counting the echoes of samples it published again, ``rejected_echoes`` in the summary).
 
 Runtime parameters (own; everything else is the scenario, validated by virtual_cavity.config):
 
@@ -27,6 +28,8 @@ tuner_rate_divider       1           the tuner answers every Nth sample (= tuner
 reply_timeout_s          10.0        wall-clock wait for the answers of one step, then stop
                                      with an error naming the node and topic (exit 2)
 discovery_timeout_s      30.0        wall-clock wait for the controllers' endpoints
+discovery_settle_s       0.5         then watch this long for a second publisher on a reply
+                                     topic (two controllers of a role: the run is refused)
 resend_s                 0.5         re-publish the current sample (same stamp) when no answer
                                      came for this long (start-up races); 0 = never
 clock_every              100         publish /clock every N steps (0 = never)
@@ -70,6 +73,7 @@ OWN_PARAMETERS = {
     'tuner_rate_divider': 1,
     'reply_timeout_s': 10.0,
     'discovery_timeout_s': 30.0,
+    'discovery_settle_s': 0.5,
     'resend_s': 0.5,
     'clock_every': 100,
     'real_time_factor': 0.0,
@@ -115,7 +119,7 @@ class CavityNode:
         for name in ('reply_timeout_s', 'discovery_timeout_s'):
             if not own[name] > 0:
                 raise NodeError(f'parameter {name!r} = {own[name]!r}: must be > 0')
-        for name in ('resend_s', 'real_time_factor', 'linger_s'):
+        for name in ('resend_s', 'real_time_factor', 'linger_s', 'discovery_settle_s'):
             if not (own[name] >= 0 and math.isfinite(own[name])):
                 raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
         for name in ('clock_every', 'baseline_round_trips'):
@@ -154,6 +158,11 @@ class CavityNode:
                           for r in ('llrf', 'tuner')]
         # recorder: true -> the recorder handshake (virtual_cavity.recorder_node.RecorderSync)
         self.rec = None
+        #: steps whose samples were published again (resend_s, the recorder's step 0), and the
+        #: answers to those repeats that came late (stale) or twice (duplicate): expected
+        #: echoes, not faults of a controller
+        self.resent: set = set()
+        self.echoes: Dict[str, Dict[str, int]] = {}
         if own['recorder']:
             from .recorder_node import RecorderSync
             self.rec = RecorderSync(n, own['recorder_window'], own['reply_timeout_s'],
@@ -171,12 +180,21 @@ class CavityNode:
         names = self._endpoint_names(topic)
         return f'{names or default} ({role} controller, answers on {topic})'
 
-    def _endpoint_names(self, topic: str) -> str:
-        try:
-            infos = self.node.get_publishers_info_by_topic(topic)
-        except Exception:  # noqa: BLE001 - graph query during shutdown
-            return ''
-        names = sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos)
+    def _endpoint_names(self, topic: str, wait_s: float = 0.0) -> str:
+        """The nodes publishing on ``topic``; waits up to ``wait_s`` for the names of nodes
+        whose endpoints DDS has found before their ROS node information."""
+        t_end = time.monotonic() + wait_s
+        while True:
+            try:
+                infos = self.node.get_publishers_info_by_topic(topic)
+            except Exception:  # noqa: BLE001 - graph query during shutdown
+                return ''
+            unknown = any('_UNKNOWN_' in i.node_name for i in infos)
+            if not unknown or time.monotonic() >= t_end:
+                break
+            time.sleep(0.05)
+        names = sorted('a node not yet named' if '_UNKNOWN_' in i.node_name else
+                       f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos)
         return ', '.join(names)
 
     def check_single_publishers(self) -> None:
@@ -191,13 +209,15 @@ class CavityNode:
             if n > 1:
                 topic = T.ROLES[role][1]
                 raise self.NodeError(
-                    f'{n} publishers on {topic} ({self._endpoint_names(topic) or "?"}): exactly '
+                    f'{n} publishers on {topic} ({self._endpoint_names(topic, 2.0) or "?"}): '
+                    'exactly '
                     f'one {role} controller may answer (two {T.ROLES[role][2]}s started by '
                     'mistake, or another run in the same ROS_DOMAIN_ID?); the run is refused')
         n = self.node.count_publishers(T.PROBE)
         if n > 1:
             raise self.NodeError(
-                f'{n} publishers on {T.PROBE} ({self._endpoint_names(T.PROBE) or "?"}): another '
+                f'{n} publishers on {T.PROBE} ({self._endpoint_names(T.PROBE, 2.0) or "?"}): '
+                'another '
                 'time master (cavity_node or player_node) runs in this ROS_DOMAIN_ID; the run '
                 'is refused')
 
@@ -205,19 +225,27 @@ class CavityNode:
         """What the 'finished' text adds to the reason: clipped piezo commands, rejected answers."""
         from .engine import clip_note
         out = [clip_note(clip_count)] if clip_count else []
-        rej = []
+        rej, total = [], 0
         for role, c in self.tracker.counts.items():
-            kinds = ', '.join(f'{n} {kind}' for kind, n in c.items() if n)
+            echo = self.echoes.get(role, {})
+            got = {kind: n - echo.get(kind, 0) for kind, n in c.items()}
+            total += sum(got.values())
+            kinds = ', '.join(f'{n} {kind}' for kind, n in got.items() if n)
             if kinds:
                 rej.append(f'{role}: {kinds}')
         if rej:
-            out.append(f'{self.tracker.rejected_total()} answers rejected ({"; ".join(rej)})')
+            out.append(f'{total} answers rejected ({"; ".join(rej)})')
         return '; '.join(out)
 
     def wait_for_discovery(self, waiter: Waiter) -> float:
-        """Wait until every awaited controller's endpoints are matched; returns the wait [s]."""
+        """Wait until every awaited controller's endpoints are matched; returns the wait [s].
+
+        Then it keeps watching for ``discovery_settle_s`` more: a second publisher on a reply
+        topic (found a moment after the first) refuses the run before step 0.
+        """
         T = self.T
         t0 = time.monotonic()
+        t_found = None
         deadline = t0 + self.own['discovery_timeout_s']
         need_ping = self.own['baseline_round_trips'] > 0
         while True:
@@ -238,8 +266,12 @@ class CavityNode:
                         missing.append(f'no publisher on {pong} ({T.ROLES[role][2]})')
             if not missing:
                 self.check_single_publishers()
-                return time.monotonic() - t0
-            if time.monotonic() > deadline:
+                now = time.monotonic()
+                if t_found is None:
+                    t_found = now
+                if now - t_found >= self.own['discovery_settle_s']:
+                    return t_found - t0
+            elif time.monotonic() > deadline:
                 raise self.NodeError(
                     f'discovery timeout after {self.own["discovery_timeout_s"]:g} s: '
                     + '; '.join(missing) + ' (is the node running, in the same ROS_DOMAIN_ID, '
@@ -466,6 +498,7 @@ class CavityNode:
                                 p_probe.publish(probe_b)
                             if 'tuner' in tracker.pending:
                                 p_det.publish(det_b)
+                            self.resent.add(k)
                             t_resend = now + resend
                 vals = tracker.values
                 if has_llrf:
@@ -514,6 +547,7 @@ class CavityNode:
             'steps_per_s': (k_done / wall) if wall > 0 else 0.0,
             'piezo_clip_count': plant.piezo.clip_count,
             'rejected': tracker.counts, 'rejected_examples': tracker.examples,
+            'rejected_echoes': self.echoes,
             'pacing_overruns': pacer.overruns, 'real_time_factor': own['real_time_factor'],
             'scenario': sc.name, 'seed': sc.run.seed, 'ts_s': ts,
         })
@@ -566,6 +600,7 @@ class CavityNode:
     def _again(self, s, probe_b, det_b) -> None:
         """Publish the samples of step 0 again (the recorder missed some at start-up)."""
         T = self.T
+        self.resent.add(0)
         probe, det, fwd, ref, parts = (self.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS)
         probe.publish(probe_b)
         det.publish(det_b)
@@ -587,6 +622,13 @@ class CavityNode:
                 'before it reaches the plant')
 
     def _log_rejected(self, role, kind, sec, nanosec, k):
+        from .lockstep import DUPLICATE, STALE
+        if kind in (STALE, DUPLICATE):
+            ks, rem = divmod(sec * 1_000_000_000 + nanosec, self.ts_ns)
+            if not rem and ks in self.resent:     # the answer to a sample published again
+                c = self.echoes.setdefault(role, {})
+                c[kind] = c.get(kind, 0) + 1
+                return
         total = self.tracker.rejected_total()
         if total <= 10 or total % 1000 == 0:
             self.log.warning(f'answer of {role} rejected ({kind}): stamp '
