@@ -28,20 +28,20 @@ from virtual_cavity.orchestrate import run_distributed
 from virtual_cavity.recorder_node import add_fastdds_profile
 
 
-def one(args, nice, domain: int):
-    """One run: without the recorder (nice None) or with it (its niceness increment)."""
-    record = nice is not None
+def one(args, variant, domain: int):
+    """One run: without the recorder (variant None) or with it (variant: its parameters)."""
+    record = variant is not None
     sc = load_scenario(5)
     with tempfile.TemporaryDirectory(prefix='vcav-bench-rec-') as out:
         env = dict(os.environ)
         add_fastdds_profile(env, out)
-        over = {'recorder': {'nice': int(nice)}} if record else None
+        over = {'recorder': dict(variant)} if record else None
         res = run_distributed(sc, args.duration, out, domain_id=domain,
                               discovery_range=args.discovery_range, env=env, record=record,
                               node_overrides=over)
         ls = res.lockstep
         n = ls['steps']
-        r = {'mode': _mode(nice), 'rate': ls['steps_per_s'], 'steps': n,
+        r = {'mode': _mode(variant), 'rate': ls['steps_per_s'], 'steps': n,
              'cpu_us_per_step': {'cavity': 1e6 * ls.get('cpu_s', 0.0) / max(1, n)}}
         logs = Path(out) / 'distributed' / 'logs'
         for node in ('llrf_node', 'tuner_node') + (('recorder_node',) if record else ()):
@@ -60,9 +60,21 @@ def one(args, nice, domain: int):
     return r
 
 
-def _mode(nice) -> str:
-    return 'without recorder' if nice is None else \
-        'with recorder' + (f' (nice +{nice})' if nice else '')
+def _mode(variant) -> str:
+    if variant is None:
+        return 'without recorder'
+    return 'with recorder' + (' (' + ', '.join(f'{k} {v}' for k, v in variant) + ')'
+                              if variant else '')
+
+
+def _variant(text):
+    """'name:=value,name:=value' -> ((name, value), ...) of recorder parameters."""
+    import yaml
+    out = []
+    for item in filter(None, (text or '').split(',')):
+        k, _, v = item.partition(':=')
+        out.append((k.strip(), yaml.safe_load(v)))
+    return tuple(out)
 
 
 def main(argv=None):
@@ -73,15 +85,15 @@ def main(argv=None):
     ap.add_argument('--repeat', type=int, default=3, help='rounds of runs (default 3)')
     ap.add_argument('--domain', type=int, default=98, help='ROS_DOMAIN_ID (default 98)')
     ap.add_argument('--discovery-range', default='LOCALHOST')
-    ap.add_argument('--nice', type=int, default=0,
-                    help='recorder_node parameter nice of the recorded runs (default 0)')
-    ap.add_argument('--also-nice', type=int, default=None, metavar='N',
-                    help='a third kind of run: recorded with nice N')
+    ap.add_argument('--recorder', default='', metavar='NAME:=VALUE,...',
+                    help='recorder_node parameters of the recorded runs (default: none)')
+    ap.add_argument('--also', default=None, metavar='NAME:=VALUE,...',
+                    help='a third kind of run: recorded with these recorder parameters')
     ap.add_argument('--json', default=None, metavar='FILE', help='also write the runs as JSON')
     ap.add_argument('--check', action='store_true',
                     help='exit 1 if the ratio is below 0.9 or a bag misses a message')
     args = ap.parse_args(argv)
-    modes = [None, args.nice] + ([args.also_nice] if args.also_nice is not None else [])
+    modes = [None, _variant(args.recorder)] + ([_variant(args.also)] if args.also else [])
     print('load average before: %.2f %.2f %.2f (cores: %d)' % (os.getloadavg() + (os.cpu_count(),)),
           flush=True)
     runs = []
@@ -89,18 +101,18 @@ def main(argv=None):
     for i in range(args.repeat):
         order = modes[i % len(modes):] + modes[:i % len(modes)]    # rotate the order
         rnd = {}
-        for nice in order:
-            r = one(args, nice, args.domain)
+        for variant in order:
+            r = one(args, variant, args.domain)
             runs.append(r)
-            rnd[nice] = r
+            rnd[variant] = r
             cpu = ', '.join(f'{k} {v:.0f}' for k, v in r['cpu_us_per_step'].items())
             extra = ''
-            if nice is not None:
+            if variant is not None:
                 per_msg = r['cpu_us_per_step']['recorder'] * r['steps'] / r['messages']
                 extra = (f'; {r["messages"]} messages, per topic = steps: {r["counts_ok"]}; '
                          f'recorder {per_msg:.1f} us/message; window waits '
                          f'{r["recorder_window_waits"]}')
-            print(f'round {i + 1}, {_mode(nice)}: {r["steps"]} steps, {r["rate"]:,.0f} steps/s '
+            print(f'round {i + 1}, {_mode(variant)}: {r["steps"]} steps, {r["rate"]:,.0f} steps/s '
                   f'(cpu us/step: {cpu}){extra}; load {os.getloadavg()[0]:.2f}', flush=True)
         for m in modes[1:]:
             ratios[m].append(rnd[m]['rate'] / rnd[None]['rate'])
@@ -123,7 +135,7 @@ def main(argv=None):
     if args.json:
         Path(args.json).write_text(json.dumps({'runs': runs, 'ratios': {
             _mode(m): v for m, v in ratios.items()}}, indent=1))
-    if args.check and (statistics.median(ratios[args.nice]) < 0.9 or not ok):
+    if args.check and (statistics.median(ratios[modes[1]]) < 0.9 or not ok):
         return 1
     return 0
 
