@@ -274,7 +274,35 @@ def test_hung_tuner_is_named_by_the_cavity_node_and_the_bag_is_finalised(tmp_pat
 
 
 # ------------------------------------------------------------------------------------------
-# the cavity node killed (with its orchestrator): the others end by themselves
+# the cavity node killed: vcav run stops the others; without vcav they end by themselves
+
+def test_killed_cavity_node_fails_vcav_run_and_the_others_are_stopped(tmp_path):
+    out = tmp_path / 'run'
+    p = _vcav_run(out, 162, '--reply-timeout', '1')
+    pids = {}
+    try:
+        assert _wait_for_text(out / 'distributed' / 'logs' / 'cavity_node.log', 'discovery done',
+                              proc=p), _finish(p, 30)
+        time.sleep(1.0)
+        pids = _children(out)
+        assert set(pids) == set(MODULES), pids
+        t0 = time.monotonic()
+        os.kill(pids['cavity_node'], signal.SIGKILL)
+        _, err = _finish(p, 60)
+        MEASURED['cavity_node SIGKILL, vcav alive'] = (None, time.monotonic() - t0)
+        assert p.returncode == 4, err
+        assert 'cavity_node' in err and 'SIGKILL' in err and 'Traceback' not in err, err
+        doc = json.loads((out / 'metrics.json').read_text())
+        assert doc['status'] == 'failed' and 'SIGKILL' in doc['reason']
+        assert leftover_processes(pids.values()) == [], pids
+    finally:
+        _stop(pids.values())
+    st = bag_info(out / 'bag')['metadata']['run_status']
+    assert st['status'] == 'failed' and 'cavity_node' in st['reason'] and 'SIGKILL' in st['reason']
+    steps = int(st['steps_recorded'])
+    below, _ = _counts_below(out / 'bag', steps)
+    assert steps > 0 and below == _expected(steps)
+
 
 ORCHESTRATOR = textwrap.dedent('''
     import json, sys

@@ -223,7 +223,8 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
     """The distributed run (its recorder_node writes out/bag).  Ctrl-C / SIGTERM stop every
     node (the bag is finalised as 'interrupted'): exit code EXIT_INTERRUPTED.  A failure is
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
-    'failed') is returned so that metrics.json says so, or EXIT_FAILED when there is none."""
+    'failed'; no samples when the cavity node left none) is returned so that metrics.json
+    says so."""
     import signal as _signal
 
     from .orchestrate import DistributedRunError, bag_problem, run_distributed
@@ -254,14 +255,18 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
         if record and not bag_problem(out / 'bag'):
             print(f'vcav: the recording in {out / "bag"} is finalised (status failed)',
                   file=sys.stderr)
-        if e.result is not None:
-            # metrics.json gets the reason without the log excerpts
-            e.result.status = 'failed'
-            e.result.reason = ' '.join(
-                x.strip() for x in str(e).splitlines()
-                if x.strip() and not x.startswith('    ') and not x.strip().startswith('last lines'))
-            return e.result
-        return EXIT_FAILED
+        # metrics.json says so too (the reason without the log excerpts; no samples when the
+        # cavity node left none)
+        res = e.result
+        if res is None:
+            from .engine import RunResult
+            from .series import Series
+            res = RunResult(sc, Series.empty(0, sc.plant.ts_s), engine='distributed')
+        res.status = 'failed'
+        res.reason = ' '.join(
+            x.strip() for x in str(e).splitlines()
+            if x.strip() and not x.startswith('    ') and not x.strip().startswith('last lines'))
+        return res
     finally:
         _signal.signal(_signal.SIGTERM, old)
         _signal.signal(_signal.SIGINT, old_int)

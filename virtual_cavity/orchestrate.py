@@ -341,8 +341,10 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
             # (a process that died after the cavity node had every answer of the run does not
             # fail it; its exit code is reported below, the recorder's bag is checked)
             if rc != 0:
-                failure = (f'cavity_node (pid {cav.pid}) exited with code {_code(rc)}: '
-                           f'{_error_line(cav)}\n  last lines of {cav.log_path}:\n{cav.tail()}')
+                why = (f'killed by a signal ({_code(rc)}): the run is stopped' if rc < 0
+                       else _error_line(cav))
+                failure = (f'cavity_node (pid {cav.pid}) exited with code {_code(rc)}: {why}\n'
+                           f'  last lines of {cav.log_path}:\n{cav.tail()}')
             else:
                 # the controllers exit by themselves on 'finished'; give them a moment
                 t_end = time.monotonic() + grace_s
