@@ -14,6 +14,7 @@ Exit status: 0 completed, 2 bad input (configuration or file), 3 unstable closed
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -178,8 +179,10 @@ def cmd_run(args) -> int:
         return EXIT_BAD_INPUT
     out = Path(args.out or f'out/scenario{sc.name}')
     out.mkdir(parents=True, exist_ok=True)
-    write_ros_params_file(sc, out / 'params.yaml')
     duration = sc.run.duration_s if args.duration is None else args.duration
+    # the run's own duration goes into params.yaml and the recorded provenance
+    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration_s=duration))
+    write_ros_params_file(sc, out / 'params.yaml')
     t0 = time.perf_counter()
     metrics = None
     if args.engine == 'distributed':
