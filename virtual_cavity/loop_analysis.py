@@ -442,16 +442,23 @@ class TunerLoop:
         b = np.asarray(self.closed.B)[:, 1:]
         return b @ b.T
 
+    def _stationary_cov(self):
+        """(A, P_inf, c) of the stable closed loop: P_inf = A P_inf A^T + B_n B_n^T; None if
+        there is no noise input."""
+        a = np.asarray(self.closed.A)
+        q = self._noise_cov()
+        if q.size == 0:
+            return None
+        return a, solve_discrete_lyapunov(a, q), np.asarray(self.closed.C)[0]
+
     def stationary_rms_hz(self) -> float:
         """RMS of the closed-loop random (microphonics) detuning in the stationary state."""
         if not self.stable:
             return math.inf
-        a = np.asarray(self.closed.A)
-        q = self._noise_cov()
-        if q.size == 0:
+        cov = self._stationary_cov()
+        if cov is None:
             return 0.0
-        pinf = solve_discrete_lyapunov(a, q)
-        c = np.asarray(self.closed.C)[0]
+        _, pinf, c = cov
         return float(math.sqrt(max(c @ pinf @ c, 0.0)))
 
     def window_rms_hz(self, t0_s: float, t1_s: float, points: int = 61) -> float:
@@ -463,12 +470,10 @@ class TunerLoop:
         """
         if not self.stable:
             return math.inf
-        a = np.asarray(self.closed.A)
-        q = self._noise_cov()
-        if q.size == 0:
+        cov = self._stationary_cov()
+        if cov is None:
             return 0.0
-        pinf = solve_discrete_lyapunov(a, q)
-        c = np.asarray(self.closed.C)[0]
+        a, pinf, c = cov
         ts = self.closed.dt
         ks = np.linspace(t0_s / ts, t1_s / ts, points).round().astype(int)
         ak = np.linalg.matrix_power(a, int(ks[0]))
