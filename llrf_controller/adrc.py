@@ -46,11 +46,11 @@ The hot path is unrolled in python floats (16 + 16 multiply-adds, no numpy).
 """
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import numpy as np
 
+from .drive_limit import limit_magnitude
 from .eso import eso_gains, zoh
 from .setpoint import Setpoint
 
@@ -166,12 +166,7 @@ class RfAdrc:
         inv_b0 = self._inv_b0
         u_i = k00 * e0 + k01 * e1 - n2 * inv_b0
         u_q = k10 * e0 + k11 * e1 - n3 * inv_b0
-        limit = self.drive_limit
-        if limit > 0.0:
-            m2 = u_i * u_i + u_q * u_q
-            if m2 > limit * limit:
-                scale = limit / math.sqrt(m2)
-                u_i *= scale
-                u_q *= scale
+        if self.drive_limit > 0.0:
+            u_i, u_q, _ = limit_magnitude(u_i, u_q, self.drive_limit)
         self._u_prev = (u_i, u_q)
         return (u_i, u_q)

@@ -19,9 +19,8 @@ integrators cannot wind up in amplitude, but the loop keeps correcting the phase
 """
 from __future__ import annotations
 
-import math
-
 from .discrete_pi import DiscretePI
+from .drive_limit import limit_magnitude
 from .setpoint import Setpoint
 
 __all__ = ['IqPiController']
@@ -75,12 +74,8 @@ class IqPiController:
         u_q = pi_q.output(e_q)
         limit = self.drive_limit
         if limit > 0.0:
-            m2 = u_i * u_i + u_q * u_q
-            if m2 > limit * limit:
-                # clip the magnitude, keep the phase
-                scale = limit / math.sqrt(m2)
-                u_i *= scale
-                u_q *= scale
+            u_i, u_q, clipped = limit_magnitude(u_i, u_q, limit)
+            if clipped:
                 # anti-windup: drop the outward radial part of the increment
                 d_i = pi_i.kits * e_i
                 d_q = pi_q.kits * e_q

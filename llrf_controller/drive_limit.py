@@ -1,0 +1,17 @@
+"""Drive magnitude limit shared by the RF controllers: clip |u|, keep the phase."""
+from __future__ import annotations
+
+import math
+
+
+def limit_magnitude(u_i: float, u_q: float, limit: float) -> tuple:
+    """``(u_i, u_q, clipped)``: the drive scaled to magnitude ``limit`` when it is above it.
+
+    ``limit`` <= 0 means no limit.  The phase of the drive is kept.
+    """
+    if limit > 0.0:
+        m2 = u_i * u_i + u_q * u_q
+        if m2 > limit * limit:
+            scale = limit / math.sqrt(m2)
+            return u_i * scale, u_q * scale, True
+    return u_i, u_q, False
