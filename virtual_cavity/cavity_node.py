@@ -64,7 +64,7 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional
 
-from .common_node import Waiter
+from .common_node import Waiter, missing_lockstep_peers
 
 NODE_NAME = 'cavity_node'
 
@@ -249,14 +249,7 @@ class CavityNode:
         deadline = t0 + self.own['discovery_timeout_s']
         need_ping = self.own['baseline_round_trips'] > 0
         while True:
-            missing = []
-            for role in self.roles:
-                in_topic, out_topic, node_name = T.ROLES[role]
-                if self.pubs[in_topic].get_subscription_count() < 1:
-                    missing.append(f'no subscriber on {in_topic} ({node_name})')
-                sub = self.reply_subs[0 if role == 'llrf' else 1]
-                if sub.get_publisher_count() < 1:
-                    missing.append(f'no publisher on {out_topic} ({node_name})')
+            missing = missing_lockstep_peers(self.roles, self.pubs, self.reply_subs)
             if need_ping:
                 for i, role in enumerate(self.roles_baseline()):
                     ping, pong = T.PING_PONG[role]

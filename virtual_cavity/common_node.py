@@ -165,6 +165,19 @@ _OWNED_NODES: list = []
 CLEANUP_TIMEOUT_S = 5.0
 
 
+def missing_lockstep_peers(roles, pubs, reply_subs) -> list:
+    """What a time master still misses of its controllers: for each role a subscriber on its
+    input topic and a publisher on its reply topic (``reply_subs[0]`` llrf, ``[1]`` tuner)."""
+    missing = []
+    for role in roles:
+        in_topic, out_topic, node_name = T.ROLES[role]
+        if pubs[in_topic].get_subscription_count() < 1:
+            missing.append(f'no subscriber on {in_topic} ({node_name})')
+        if reply_subs[0 if role == 'llrf' else 1].get_publisher_count() < 1:
+            missing.append(f'no publisher on {out_topic} ({node_name})')
+    return missing
+
+
 def own_node(node: Node) -> Node:
     """Register ``node`` to be destroyed by :func:`run_main` at the end of the process."""
     _OWNED_NODES.append(node)

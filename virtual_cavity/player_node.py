@@ -165,17 +165,12 @@ class PlayerNode:
         self.status_pub.publish(self.String(data=text))
 
     def wait_for_discovery(self, waiter) -> float:
-        T = self.T
+        from .common_node import missing_lockstep_peers
+
         t0 = time.monotonic()
         deadline = t0 + self.own['discovery_timeout_s']
         while True:
-            missing = []
-            for role in self.roles:
-                in_topic, out_topic, node_name = T.ROLES[role]
-                if self.pubs[in_topic].get_subscription_count() < 1:
-                    missing.append(f'no subscriber on {in_topic} ({node_name})')
-                if self.reply_subs[0 if role == 'llrf' else 1].get_publisher_count() < 1:
-                    missing.append(f'no publisher on {out_topic} ({node_name})')
+            missing = missing_lockstep_peers(self.roles, self.pubs, self.reply_subs)
             if not missing:
                 return time.monotonic() - t0
             if time.monotonic() > deadline:
