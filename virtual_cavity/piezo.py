@@ -22,16 +22,27 @@ class PiezoActuator:
         self.reset()
 
     def reset(self) -> None:
-        n = self.split.whole + 2
-        self._fifo = deque([0.0] * n, maxlen=n)
+        d = self.split.whole
+        #: _hist[i] = V[_base + i], the commands still needed (V[m] = 0 for m < 0)
+        self._hist = deque([0.0] * (d + 1))
+        self._base = -d - 1
         self._lag = 0.0
         self.clip_count = 0
         #: steps whose command was at or beyond a limit (the saturation check reads it)
         self.at_limit_count = 0
+        #: the latest command given (after clipping, before the lag and the delay) [V]
         self.command_v = 0.0
+        #: number of commands given so far (= the step the next command is for)
+        self.n_commands = 0
 
-    def push(self, command_v: float) -> tuple:
-        """Take the command for this step; return (v_early, v_late) acting over this step."""
+    @property
+    def lead_steps(self) -> int:
+        """How many steps the actuator may be advanced ahead of its commands: the whole samples
+        d of the delay (the command of step j first acts in step j + d)."""
+        return self.split.whole
+
+    def command(self, command_v: float) -> None:
+        """Give the command of the next step (step ``n_commands``) [V]: clipped and counted."""
         v = command_v
         if v >= self.p.v_max:
             self.at_limit_count += 1
@@ -47,7 +58,22 @@ class PiezoActuator:
         if self._alpha:
             self._lag = self._alpha * self._lag + (1.0 - self._alpha) * v
             v = self._lag
-        fifo = self._fifo
-        fifo.append(v)          # fifo[-1] = V[k], fifo[-1-d] = V[k-d]
-        d = self.split.whole
-        return fifo[-2 - d], fifo[-1 - d]
+        self._hist.append(v)
+        self.n_commands += 1
+
+    def delayed(self) -> tuple:
+        """(v_early, v_late) acting over the next step k = V[k-d-1], V[k-d]; then advance.
+
+        RuntimeError when the command of step k - d has not been given yet."""
+        h = self._hist
+        if len(h) < 2:
+            raise RuntimeError(f'piezo command of step {self._base + 1} not given yet '
+                               f'(the actuator may run only {self.split.whole} steps ahead)')
+        early = h.popleft()
+        self._base += 1
+        return early, h[0]
+
+    def push(self, command_v: float) -> tuple:
+        """Take the command for this step; return (v_early, v_late) acting over this step."""
+        self.command(command_v)
+        return self.delayed()

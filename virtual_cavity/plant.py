@@ -72,6 +72,7 @@ class Plant:
         self.amp.reset()
         self.micro.reset()
         self._drive = 0j
+        self._mech_k = -1
         self._update_detuning()
 
     def _update_detuning(self) -> None:
@@ -99,13 +100,41 @@ class Plant:
 
     def step(self, drive: complex, piezo_v: float) -> None:
         """Apply ``drive`` (drive units) and the piezo command ``piezo_v`` [V] over one step."""
-        t = self.k * self.ts_s
-        u = self.amp.push(complex(drive))
-        v_early, v_late = self.piezo.push(float(piezo_v))
+        self.piezo.command(float(piezo_v))
+        self.step_mechanics()
+        self.step_rf(drive)
+
+    # The two halves of :meth:`step`, for a time master that computes the mechanics while it
+    # waits for the drive, and that takes the piezo commands up to ``piezo_lead_steps`` late
+    # (virtual_cavity.cavity_node).  Same arithmetic in the same order: bit-identical.
+
+    @property
+    def piezo_lead_steps(self) -> int:
+        """How many steps the plant may be advanced ahead of its piezo commands: the command of
+        step j first acts in step j + d (d = whole samples of the piezo delay)."""
+        return self.piezo.lead_steps
+
+    def command_piezo(self, piezo_v: float) -> None:
+        """The piezo command [V] of the next step not yet commanded (``piezo.n_commands``)."""
+        self.piezo.command(float(piezo_v))
+
+    def step_mechanics(self) -> None:
+        """First half of step k: the mechanics over [t_k, t_k+1) (Lorentz force of |V(t_k)|^2,
+        the delayed piezo voltage, microphonics).  Needs the piezo commands up to step
+        k - piezo_lead_steps; the detuning the cavity sees over the step stays the one at t_k."""
+        v_early, v_late = self.piezo.delayed()
         v = self.cavity.v
         e2 = (v.real * v.real + v.imag * v.imag) * self._g2
-        self.cavity.step(self._det, u, self.beam.current(t))
         self.mech.step(e2, v_early, v_late, self.micro.next_input())
+        self._mech_k = self.k
+
+    def step_rf(self, drive: complex) -> None:
+        """Second half of step k: the drive over [t_k, t_k+1); the plant is then at t_k+1."""
+        if self._mech_k != self.k:
+            raise RuntimeError(f'step_rf at step {self.k} before step_mechanics')
+        t = self.k * self.ts_s
+        u = self.amp.push(complex(drive))
+        self.cavity.step(self._det, u, self.beam.current(t))
         self._drive = u
         self.k += 1
         self._update_detuning()
