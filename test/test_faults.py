@@ -45,6 +45,7 @@ pytest.importorskip('rclpy')
 
 from virtual_cavity import topics as T  # noqa: E402
 from virtual_cavity.bag import bag_info, read_raw_messages  # noqa: E402
+from virtual_cavity.cavity_node import piezo_lead_of  # noqa: E402
 from virtual_cavity.cli import main as vcav  # noqa: E402
 from virtual_cavity.config import load_scenario, write_ros_params_file  # noqa: E402
 from virtual_cavity.engine import run_inprocess  # noqa: E402
@@ -177,9 +178,11 @@ def _finish(p, timeout):
             p.wait(10)
 
 
-def _check_failed_bag(bag, steps, *words):
+def _check_failed_bag(bag, steps, *words, ahead=1):
     """The bag of a failed run: finalised, status failed naming ``words``, every message of the
-    ``steps`` completed steps (exactly), at most the inputs of the step that was waiting."""
+    ``steps`` completed steps (exactly), at most the samples of the ``ahead`` steps after them
+    (1: the step that was waiting for the LLRF; the master runs up to the piezo delay ahead of
+    the tuner's answers, so a missing tuner answer leaves more)."""
     info = bag_info(bag)
     assert info['has_metadata_yaml']
     st = info['metadata']['run_status']
@@ -190,7 +193,7 @@ def _check_failed_bag(bag, steps, *words):
     below, total = _counts_below(bag, steps)
     assert below == _expected(steps), below
     for topic, n in total.items():
-        assert n - below[topic] <= 1, (topic, n, below[topic])
+        assert n - below[topic] <= ahead, (topic, n, below[topic])
     return info
 
 
@@ -266,7 +269,9 @@ def test_hung_tuner_is_named_by_the_cavity_node_and_the_bag_is_finalised(tmp_pat
         assert res.status == 'failed' and res.lockstep['steps'] > 0
         assert res.lockstep['status'] == 'failed' and 'tuner_node' in res.lockstep['reason']
         steps = res.lockstep['steps']
-        _check_failed_bag(tmp_path / 'bag', steps, 'tuner_node', '/tuner/piezo')
+        ahead = piezo_lead_of(sc) + 1
+        assert ahead == 12          # the 114 us piezo delay is 11.4 samples
+        _check_failed_bag(tmp_path / 'bag', steps, 'tuner_node', '/tuner/piezo', ahead=ahead)
         assert res.series.equal(run_inprocess(sc, steps * 1e-5).series)
         assert leftover_processes(started.values()) == [], started
     finally:
@@ -834,9 +839,11 @@ def test_step_assembler_keeps_stray_messages_and_drops_only_repeats():
     assert asm.offer(1, 1 * ts, b'd1')         # ... and the real answers after it are too
     assert asm.offer(1, 0, b'stale')           # a stale stamp with other bytes: kept
     assert asm.offer(1, 2 * ts, b'd2')
-    assert asm.repeated == [0, 1] and asm.out_of_order == [0, 3]
+    # a master that ran ahead publishes an earlier sample again: still a repeat
+    assert not asm.offer(0, 1 * ts, b'p1') and asm.offer(0, 1 * ts, b'p1 other bytes')
+    assert asm.repeated == [1, 1] and asm.out_of_order == [1, 3]
     assert asm.update() == 3
     _, data, times = asm.pop_ready()
-    assert data == [b'p0', b'd0', b'stale', b'p1', b'd1', b'p2', b'd2']
-    assert times == [0, 0, 0, 10, 10, 20, 20]
+    assert data == [b'p0', b'd0', b'stale', b'p1', b'p1 other bytes', b'd1', b'p2', b'd2']
+    assert times == [0, 0, 0, 10, 10, 10, 20, 20]
     assert asm.pop_ready(everything=True)[1:] == ([b'future'], [40])

@@ -223,3 +223,22 @@ def test_two_runs_in_different_domains_do_not_interfere(tmp_path):
         assert res.series.equal(run_inprocess(sc, 0.01).series)
         assert _no_rejects(res)
     assert not results[0].series.equal(results[1].series)
+
+
+def test_tuner_answers_taken_late_or_at_every_step_give_the_same_bits(tmp_path):
+    # the plant runs up to tuner_lead_steps ahead of the tuner's answers (the piezo delay is
+    # 11.4 samples): the series must be the in-process engine's whatever the lead and the
+    # burst size, multi-rate and with the piezo moving from the first step
+    sc = load_scenario(5, {'tuner_node.rate_divider': 3, 'tuner_node.enable_s': 0.0,
+                           'electrical.pretune_field_v': 0.0, '/**.run.seed': 5})
+    ref = run_inprocess(sc, 0.01).series
+    assert np.count_nonzero(np.diff(ref.piezo_v)) > 100
+    for i, (lead, batch) in enumerate(((0, 1), (3, 2))):
+        over = {'cavity': {'tuner_lead_steps': lead, 'tuner_batch_steps': batch}}
+        res, _ = _run(sc, 0.01, tmp_path / str(i), 63, node_overrides=over)
+        assert res.series.equal(ref), (lead, batch)
+        assert _no_rejects(res)
+    # more than the delay allows: refused, naming the parameter
+    with pytest.raises(DistributedRunError) as ei:
+        _run(sc, 0.01, tmp_path / 'bad', 63, node_overrides={'cavity': {'tuner_lead_steps': 12}})
+    assert 'tuner_lead_steps' in str(ei.value) and '0 .. 11' in str(ei.value)

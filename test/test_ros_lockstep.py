@@ -144,3 +144,29 @@ def test_codec_matches_rclpy_serialization():
                                                  m.vector.z)
     with pytest.raises(ValueError):
         L.decode_vector3_stamped(b'\x00\x01\x00\x00\x01')
+
+
+def test_late_answers_accepts_each_tuner_step_once_and_holds_its_command():
+    ts = 10_000
+    tr = L.ReplyTracker(ts, L.Schedule(('llrf',), 1))
+    la = L.LateAnswers(ts, 2, tr)
+    for k in range(5):                      # the master runs ahead: tuner steps 0, 2, 4 out
+        la.published(k)
+    assert la.oldest_missing() == 0 and la.next_command() is None
+    assert la.offer(2 * ts, 0.2) == L.ACCEPTED         # out of order is fine
+    assert la.next_command() is None                    # step 0 still missing
+    assert la.offer(0, 0.1) == L.ACCEPTED
+    assert la.oldest_missing() == 4
+    # the command of step m is the answer of tuner step m - m % 2
+    assert [la.next_command() for _ in range(4)] == [0.1, 0.1, 0.2, 0.2]
+    assert la.next_command() is None and la.n_given == 4
+    assert la.offer(2 * ts, 9.0) == L.DUPLICATE          # the latest answered step again
+    assert la.offer(0, 9.0) == L.STALE                   # an older one
+    assert la.offer(3 * ts, 9.0) == L.UNEXPECTED         # not a tuner step
+    assert la.offer(6 * ts, 9.0) == L.FUTURE             # beyond the master's step 4
+    assert la.offer(4 * ts + 1, 9.0) == L.BAD_STAMP
+    assert la.offer(4 * ts, 0.0) == L.ACCEPTED           # 0.0 is a command, not 'missing'
+    assert la.next_command() == 0.0 and la.oldest_missing() is None
+    assert tr.counts['tuner'] == {L.STALE: 1, L.FUTURE: 1, L.BAD_STAMP: 1, L.DUPLICATE: 1,
+                                  L.UNEXPECTED: 1}
+    assert 9.0 not in la.values.values()

@@ -33,6 +33,7 @@ pytest.importorskip('rclpy')
 
 from virtual_cavity import topics as T  # noqa: E402
 from virtual_cavity.bag import bag_info, read_raw_messages  # noqa: E402
+from virtual_cavity.cavity_node import piezo_lead_of  # noqa: E402
 from virtual_cavity.config import load_scenario  # noqa: E402
 from virtual_cavity.engine import run_inprocess  # noqa: E402
 from virtual_cavity.orchestrate import leftover_processes, run_distributed  # noqa: E402
@@ -262,7 +263,10 @@ def test_sigterm_on_vcav_run_distributed_finalises_the_bag(tmp_path):
     counts = {t: v['count'] for t, v in info['topics'].items()}
     steps = int(st['steps_recorded'])
     assert 0 < steps < 500000
-    assert all(steps <= counts[t] <= steps + 1 for t in PER_STEP), (steps, counts)
+    # complete steps, and the samples of the steps the master ran ahead of the tuner's answers
+    # (at most the piezo delay in whole samples, + the step in flight)
+    ahead = piezo_lead_of(load_scenario(5)) + 1
+    assert all(steps <= counts[t] <= steps + ahead for t in PER_STEP), (steps, counts)
     # every process of the run is gone
     ps = subprocess.run(['pgrep', '-f', str(out)], capture_output=True, text=True)
     assert ps.stdout.strip() == '', ps.stdout

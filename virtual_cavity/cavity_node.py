@@ -1,12 +1,16 @@
 """cavity_node: the plant as a ROS 2 node, and the time master of the lockstep.
 
 At step k (t_k = k * Ts, stamped as the exact integer k * Ts_ns nanoseconds) it publishes the
-plant's samples (``/cavity/probe``, ``/cavity/detuning`` first, then ``/cavity/forward``,
-``/cavity/reflected``, ``/cavity/detuning_parts``; ``/clock`` every ``clock_every`` steps),
-waits until every configured controller has answered with the stamp t_k (the tuner only at
-``k % tuner_rate_divider == 0``), applies the answers over [t_k, t_k + Ts) and advances.  An
-answer with another stamp never advances the plant: it is counted and logged.  The arithmetic
-is the in-process engine's (same objects, same order), so the series are bit-identical.
+plant's samples (``/cavity/probe`` first, then ``/cavity/detuning``, ``/cavity/forward``,
+``/cavity/reflected``, ``/cavity/detuning_parts`` in bursts of ``tuner_batch_steps`` steps;
+``/clock`` every ``clock_every`` steps), computes the mechanics of the step while the LLRF
+controller works, waits for the LLRF's answer stamped t_k, applies it over [t_k, t_k + Ts) and
+advances.  The tuner's answers (at ``k % tuner_rate_divider == 0``) are applied over
+[t_k, t_k + Ts) as well, but they act through the piezo delay (d whole samples), so the node
+waits for the answer of step j only when it advances step j + ``tuner_lead_steps``
+(lockstep.LateAnswers), at the divergence checks and at the end.  An answer with another stamp
+never advances the plant: it is counted and logged.  The arithmetic is the in-process engine's
+(same objects, same order), so the series are bit-identical.
 
 Faults: an answer that is NaN or infinite stops the run at once with status ``failed`` (it never
 reaches the plant); a second publisher on a reply topic (two LLRF nodes by mistake) or on
@@ -46,6 +50,10 @@ recorder                 false       a recorder_node takes part: wait for its /r
                                      before step 0, after step 0, every recorder_window steps
                                      and before 'finished' (see virtual_cavity.recorder_node)
 recorder_window          400         at most 2 x this many steps unacknowledged (< QOS_DEPTH)
+tuner_lead_steps         -1          steps the plant may run ahead of the tuner's answers: -1 =
+                                     the piezo delay in whole samples, 0 = wait at every step
+tuner_batch_steps        0           detuning and analysis samples in bursts of N steps (0 =
+                                     min(4, lead // 2), at least 1; must divide check_every)
 =======================  ==========  =========================================================
 
 The run lasts ``run.duration_s`` (a scenario parameter) = round(duration / Ts) steps.
@@ -62,7 +70,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List
 
 from .common_node import Waiter, missing_lockstep_peers
 
@@ -84,9 +92,34 @@ OWN_PARAMETERS = {
     'linger_s': 0.3,
     'recorder': False,
     'recorder_window': 400,
+    'tuner_lead_steps': -1,
+    'tuner_batch_steps': 0,
 }
 
 SERIES_FILE = 'series.npz'
+
+
+class _OpenLoopTuner:
+    """No tuner controller: the piezo command is 0 V at every step."""
+
+    def __init__(self):
+        self.n_given = 0
+        self.values: Dict[int, float] = {}
+
+    def published(self, k: int) -> None:
+        pass
+
+    def next_command(self) -> float:
+        self.n_given += 1
+        return 0.0
+
+
+def piezo_lead_of(sc) -> int:
+    """Whole samples of the scenario's piezo delay: how far the master may run ahead of the
+    tuner's answers without changing the result (see lockstep.LateAnswers)."""
+    from .mechanics import DelaySplit
+
+    return DelaySplit.of(sc.plant.piezo.delay_s, sc.plant.ts_s).whole
 RUN_FILE = 'cavity_run.json'
 
 
@@ -131,8 +164,25 @@ class CavityNode:
             raise NodeError(f"parameter 'check_every' = {own['check_every']!r}: must be >= 1")
         if own['baseline_round_trips'] and 'llrf' not in self.roles:
             raise NodeError('baseline_round_trips needs the llrf controller in controllers')
-        self.tracker = ReplyTracker(self.ts_ns, self.schedule)
+        # the llrf is awaited at every step; the tuner's answers go through LateAnswers
+        self.tracker = ReplyTracker(self.ts_ns,
+                                    Schedule(tuple(r for r in self.roles if r == 'llrf'), 1))
+        lead = int(own['tuner_lead_steps'])
+        self.max_lead = ts_lead = piezo_lead_of(sc)
+        if lead < -1 or lead > ts_lead:
+            raise NodeError(f"parameter 'tuner_lead_steps' = {lead}: must be -1 (= the piezo "
+                            f'delay in whole samples, {ts_lead} here) or 0 .. {ts_lead}')
+        self.lead = ts_lead if lead == -1 else lead
+        batch = int(own['tuner_batch_steps'])
+        if batch == 0:
+            batch = max(1, min(4, self.lead // 2))
+        if not 1 <= batch <= self.lead + 1 or own['check_every'] % batch:
+            raise NodeError(f"parameter 'tuner_batch_steps' = {batch}: must be 0 (auto) or 1 .. "
+                            f'tuner_lead_steps + 1 = {self.lead + 1}, and divide check_every')
+        self.batch = batch
         self.NodeError = NodeError
+        #: the tuner failed the run (no answer, non-finite): nothing more to wait for
+        self.tuner_failed = False
 
         q = T.sample_qos()
         n = self.node
@@ -345,12 +395,10 @@ class CavityNode:
     # ------------------------------------------------------------------------------------
 
     def run(self) -> int:
-        import numpy as np  # noqa: F401
-
         from .engine import DivergenceCheck, with_note
         from .lockstep import Vector3StampedCodec
         from .lockstep import decode_vector3_stamped as dec
-        from .lockstep import ACCEPTED, Pacer, n_steps
+        from .lockstep import ACCEPTED, LateAnswers, Pacer, n_steps
         from .plant import Plant
         from .series import Series
 
@@ -369,9 +417,109 @@ class CavityNode:
         # one wait set with the pongs for discovery and the baselines, one with the two reply
         # subscriptions only for the steps
         waiter = Waiter(self.node, self.reply_subs + self.pong_subs)
-        step_waiter = Waiter(self.node, self.reply_subs)
+        step_waiter = Waiter(self.node, self.reply_subs[:1])
+        tuner_waiter = Waiter(self.node, self.reply_subs[1:])
         tracker = self.tracker
         offer = tracker.offer
+        late = LateAnswers(ts_ns, self.schedule.rate_divider, tracker) if 'tuner' in self.roles \
+            else _OpenLoopTuner()
+        self.late = late
+        lead = self.lead
+        t_take, t_wait = tuner_waiter.take, tuner_waiter.wait
+        command_piezo, step_mechanics, step_rf = (plant.command_piezo, plant.step_mechanics,
+                                                  plant.step_rf)
+        det_sent: Dict[int, bytes] = {}
+        NodeError = self.NodeError
+
+        def on_tuner(data, k):
+            a_sec, a_nsec, x, _y, _z = dec(data)
+            ns = a_sec * 1_000_000_000 + a_nsec
+            kind = late.offer(ns, x)
+            if kind == ACCEPTED:
+                kr = ns // ts_ns
+                det_sent.pop(kr, None)
+                if not isfinite(x):
+                    del late.values[kr]
+                    self.tuner_failed = True
+                    raise NodeError(self._non_finite('tuner', kr, x))
+            else:
+                self._log_rejected('tuner', kind, a_sec, a_nsec, k)
+
+        def poll_tuner(k):
+            while True:
+                data = t_take(0)
+                if data is None:
+                    return
+                on_tuner(data, k)
+
+        batch = self.batch
+        held: List[tuple] = []        # (publisher, bytes): the detuning samples held back
+        held_an: List[tuple] = []     # and the analysis samples
+
+        def flush():
+            """Publish the samples held back: one burst, one wake-up of the tuner (recorder)."""
+            for pub, b in held:
+                pub.publish(b)
+            for pub, b in held_an:
+                pub.publish(b)
+            held.clear()
+            held_an.clear()
+
+        def wait_tuner(k, m):
+            """Block until the tuner's answer that gives the command of step m has come."""
+            flush()
+            j = m - m % div
+            now = monotonic()
+            deadline = now + timeout
+            t_resend = now + resend if resend > 0 else never
+            while late.values.get(j) is None:
+                for _ in t_wait(min(deadline, t_resend) - now):
+                    poll_tuner(k)
+                if late.values.get(j) is not None:
+                    return
+                now = monotonic()
+                if now >= deadline:
+                    self.tuner_failed = True
+                    raise NodeError(
+                        f'no answer at step k={j} (t={j * ts:.6g} s) within {timeout:g} s '
+                        f'(reply_timeout_s) from {self._who("tuner")}')
+                if now >= t_resend:
+                    b = det_sent.get(j)
+                    if b is not None:
+                        p_det.publish(b)
+                        self.resent.add(j)
+                    t_resend = now + resend
+
+        def give(target, need, k):
+            """Hand the piezo commands of the steps up to ``target`` to the plant, as far as the
+            tuner has answered; wait for its answers until the one of step ``need`` is given."""
+            while late.n_given <= target:
+                m = late.n_given
+                v = late.next_command()
+                if v is None:
+                    if m > need:
+                        return
+                    wait_tuner(k, m)
+                    continue
+                command_piezo(v)
+                pv_a[m] = v
+
+        def settle(k_done, wait_s):
+            """After a failure: give the plant the tuner's answers that are here (waiting up to
+            ``wait_s`` for the missing ones); the run ends at the last step with every answer."""
+            t_end = monotonic() + wait_s
+            try:
+                flush()
+                while True:
+                    if has_tuner:
+                        poll_tuner(k_done)
+                    give(k_done - 1, -1, k_done)
+                    if late.n_given >= k_done or monotonic() >= t_end:
+                        break
+                    t_wait(0.02)
+            except (NodeError, KeyboardInterrupt):
+                pass
+            return min(k_done, late.n_given)
         pacer = Pacer(own['real_time_factor'], ts)
         clock_every = own['clock_every']
         timeout = own['reply_timeout_s']
@@ -386,7 +534,6 @@ class CavityNode:
         take, wait = step_waiter.take, step_waiter.wait
         monotonic = time.monotonic
         isfinite = math.isfinite
-        roles_of = ('llrf', 'tuner')
         never = float('inf')
         rec = self.rec
         rec_w = rec.window if rec is not None else 0
@@ -418,11 +565,12 @@ class CavityNode:
             # the hot loop makes no reference cycles: the cyclic collector would only add
             # pauses (it runs again after the run)
             gc.disable()
-            piezo_v = 0.0
             drive = 0j
+            listen_fwd = listen_ref = listen_parts = True
             wall0 = time.perf_counter()
             for k in range(n):
                 if nb and k and k % seg == 0:
+                    give(k - 1, k - 1, k)       # the baseline's waiter would drop late answers
                     t_p = time.perf_counter()
                     blocks.append(self.baselines(waiter, per_block))
                     paused += time.perf_counter() - t_p
@@ -439,13 +587,24 @@ class CavityNode:
                 probe_b = e_probe(sec, nsec, v.real, v.imag, 0.0)
                 p_probe.publish(probe_b)
                 det_b = e_det(sec, nsec, det, 0.0, 0.0)
-                p_det.publish(det_b)
+                late.published(k)
+                if has_tuner and k % div == 0:
+                    det_sent[k] = det_b
                 f = s.forward
                 r = s.reflected
-                p_fwd.publish(e_fwd(sec, nsec, f.real, f.imag, 0.0))
-                p_ref.publish(e_ref(sec, nsec, r.real, r.imag, 0.0))
-                p_parts.publish(e_parts(sec, nsec, s.lorentz_hz, s.microphonics_hz,
-                                        s.piezo_hz))
+                # the detuning and the analysis topics go out in bursts of `batch` steps (one
+                # wake-up of the tuner and of a recorder per burst); an analysis topic nobody
+                # subscribes to is not published (looked up every check_every steps)
+                held.append((p_det, det_b))
+                if listen_fwd:
+                    held_an.append((p_fwd, e_fwd(sec, nsec, f.real, f.imag, 0.0)))
+                if listen_ref:
+                    held_an.append((p_ref, e_ref(sec, nsec, r.real, r.imag, 0.0)))
+                if listen_parts:
+                    held_an.append((p_parts, e_parts(sec, nsec, s.lorentz_hz,
+                                                     s.microphonics_hz, s.piezo_hz)))
+                if batch == 1 or k == 0 or (k + 1) % batch == 0:
+                    flush()
                 if clock_every and k % clock_every == 0:
                     clock_msg.clock.sec = sec
                     clock_msg.clock.nanosec = nsec
@@ -458,7 +617,19 @@ class CavityNode:
                 lor_a[k] = s.lorentz_hz
                 mic_a[k] = s.microphonics_hz
                 pz_a[k] = s.piezo_hz
-                # --- wait for the answers of step k
+                # the tuner's answers that came (not awaited: the piezo delay lets them be late)
+                if has_tuner:
+                    poll_tuner(k)
+                checking = k % check_every == 0
+                if checking:
+                    listen_fwd, listen_ref, listen_parts = (
+                        p.get_subscription_count() > 0 for p in (p_fwd, p_ref, p_parts))
+                if not checking:
+                    # the mechanics of this step need the piezo commands up to k - lead only:
+                    # computed while the LLRF controller works
+                    give(k, k - lead, k)
+                    step_mechanics()
+                # --- wait for the LLRF's answer of step k
                 if not tracker.complete:
                     now = monotonic()
                     deadline = now + timeout
@@ -472,50 +643,46 @@ class CavityNode:
                             if data is None:
                                 continue
                             a_sec, a_nsec, x, y, _z = dec(data)
-                            role = roles_of[i]
-                            kind = offer(role, a_sec * 1_000_000_000 + a_nsec,
-                                         x if i else complex(x, y))
+                            kind = offer('llrf', a_sec * 1_000_000_000 + a_nsec, complex(x, y))
                             if kind != ACCEPTED:
-                                self._log_rejected(role, kind, a_sec, a_nsec, k)
+                                self._log_rejected('llrf', kind, a_sec, a_nsec, k)
                         if tracker.complete:
                             break
                         now = monotonic()
                         if now >= deadline:
-                            missing = sorted(tracker.pending)
                             raise self.NodeError(
                                 f'no answer at step k={k} (t={k * ts:.6g} s) within '
-                                f'{timeout:g} s (reply_timeout_s) from '
-                                + ' and '.join(self._who(r) for r in missing))
+                                f'{timeout:g} s (reply_timeout_s) from ' + self._who('llrf'))
                         if now >= t_resend:
-                            if 'llrf' in tracker.pending:
-                                p_probe.publish(probe_b)
-                            if 'tuner' in tracker.pending:
-                                p_det.publish(det_b)
+                            p_probe.publish(probe_b)
+                            flush()
                             self.resent.add(k)
                             t_resend = now + resend
-                vals = tracker.values
                 if has_llrf:
-                    drive = vals['llrf']
+                    drive = tracker.values['llrf']
                     if not (isfinite(drive.real) and isfinite(drive.imag)):
                         raise self.NodeError(self._non_finite('llrf', k, drive))
-                if has_tuner and k % div == 0:
-                    piezo_v = vals['tuner']
-                    if not isfinite(piezo_v):
-                        raise self.NodeError(self._non_finite('tuner', k, piezo_v))
                 dr[k] = drive
-                pv_a[k] = piezo_v
-                k_done = k + 1
                 if k == 0 and rec is not None:   # re-publish step 0 until recorded
                     rec.wait_for(1, resend=lambda: self._again(s, probe_b, det_b),
                                  what='after step 0')
-                if k % check_every == 0:
+                if checking:
+                    # the check sees what the in-process engine sees: the commands of the
+                    # steps before k (the saturation count), the drive of step k
+                    give(k - 1, k - 1, k)
                     self.check_single_publishers()
                     why = check(v, det, drive)
                     if why:
                         status, reason, stopped = 'unstable', why, s.t_s
                         log.warning(f'run stopped as unstable at t={s.t_s:.6g} s: {why}')
                         break
-                plant.step(drive, piezo_v)
+                    give(k, k - lead, k)
+                    step_mechanics()
+                step_rf(drive)
+                k_done = k + 1
+            else:
+                # every step done: the tuner's last answers, for the series and the recorder
+                give(n - 1, n - 1, n - 1)
             wall = time.perf_counter() - wall0 - paused
             summary['cpu_s'] = time.process_time() - cpu0
             if nb:
@@ -528,11 +695,13 @@ class CavityNode:
             blocks = []
             log.error(reason)
             exit_code = 2
+            k_done = settle(k_done, 0.0 if self.tuner_failed else min(1.0, timeout))
         except KeyboardInterrupt:
             status, reason = 'failed', 'interrupted (SIGINT/SIGTERM)'
             wall = time.perf_counter() - wall0
             blocks = []
             exit_code = 130
+            k_done = settle(k_done, 0.0)
         gc.enable()
         summary.update({
             'status': status, 'reason': reason, 'stopped_at_s': stopped,
@@ -584,6 +753,7 @@ class CavityNode:
                 pass
         waiter.close()
         step_waiter.close()
+        tuner_waiter.close()
         if rec is not None:
             rec.close()
         if exit_code == 2:

@@ -7,6 +7,8 @@
 * :class:`ReplyTracker`: the master's book-keeping of one step: an answer with the awaited
   stamp is accepted once; any other answer is classified (stale, future, duplicate,
   unexpected) and counted, and never completes the step.
+* :class:`LateAnswers`: the tuner's answers when the master runs ahead of them by up to the
+  piezo delay (the answer of step j is applied over [t_j, t_j + Ts) but needed only at j + d).
 * :class:`AnswerCache`: a controller's memory of its last answer, so that a repeated sample
   (same stamp, re-published by the master) is answered again without stepping the algorithm.
 * :class:`Pacer`: optional real-time pacing (``real_time_factor``) with an overrun count.
@@ -140,6 +142,10 @@ class ReplyTracker:
             kind = DUPLICATE
         else:
             kind = UNEXPECTED
+        return self.reject(role, kind, kr)
+
+    def reject(self, role: str, kind: str, kr: Optional[int]) -> str:
+        """Count a rejected answer of ``role`` (for step ``kr``, None if off the grid)."""
         self.counts.setdefault(role, {x: 0 for x in KINDS})[kind] += 1
         if len(self.examples) < self.max_examples:
             self.examples.append((role, kind, kr, self.k))
@@ -147,6 +153,77 @@ class ReplyTracker:
 
     def rejected_total(self, kinds: Iterable[str] = KINDS) -> int:
         return sum(c[k] for c in self.counts.values() for k in kinds)
+
+
+class LateAnswers:
+    """The tuner's answers when the master runs up to ``lead`` steps ahead of them.
+
+    The piezo delay of the plant is d whole samples (and a fraction): the command answering the
+    detuning sample of step j first acts in step j + d, so the master may publish sample j, go
+    on, and apply that answer over [t_j, t_j + Ts) as late as just before it advances step
+    j + lead (lead <= d; lead 0 is the plain lockstep).  Nothing of the arithmetic changes.
+
+    ``published(k)``: the master is at step k (its samples are out).  ``offer(stamp, value)``
+    classifies an answer like :meth:`ReplyTracker.offer` (counted in ``tracker``): accepted once
+    for a published tuner step that is not answered yet, ``future`` beyond step k,
+    ``unexpected`` for a step the tuner does not answer (k % rate_divider != 0), ``duplicate``
+    for the latest answered step, ``stale`` for an older one.  ``next_command()``: the command
+    of the next step not yet handed out (the tuner's answer held over rate_divider steps), or
+    None while that answer has not come.
+    """
+
+    def __init__(self, ts_ns: int, rate_divider: int, tracker: 'ReplyTracker',
+                 role: str = 'tuner'):
+        self.ts_ns, self.div, self.tracker, self.role = ts_ns, rate_divider, tracker, role
+        self.k = -1
+        #: tuner steps published and not answered yet
+        self.outstanding: set = set()
+        #: answered tuner steps whose command is still to be handed out: step -> value
+        self.values: Dict[int, object] = {}
+        self.latest_answered = -1
+        #: commands handed out so far (= the step of the next one)
+        self.n_given = 0
+
+    def published(self, k: int) -> None:
+        self.k = k
+        if k % self.div == 0:
+            self.outstanding.add(k)
+
+    def offer(self, stamp: int, value: object = None) -> str:
+        kr = step_of_stamp(stamp, self.ts_ns)
+        if kr is None:
+            kind = BAD_STAMP
+        elif kr > self.k:
+            kind = FUTURE
+        elif kr % self.div:
+            kind = UNEXPECTED
+        elif kr in self.outstanding:
+            self.outstanding.discard(kr)
+            self.values[kr] = value
+            if kr > self.latest_answered:
+                self.latest_answered = kr
+            return ACCEPTED
+        elif kr == self.latest_answered:
+            kind = DUPLICATE
+        else:
+            kind = STALE
+        return self.tracker.reject(self.role, kind, kr)
+
+    def next_command(self):
+        """The command of step ``n_given`` (then advance), or None while its answer is missing."""
+        m = self.n_given
+        j = m - m % self.div
+        v = self.values.get(j)
+        if v is None:
+            return None
+        self.n_given = m + 1
+        if (m + 1) % self.div == 0:
+            del self.values[j]
+        return v
+
+    def oldest_missing(self) -> Optional[int]:
+        """The earliest published tuner step still unanswered (None: all answered)."""
+        return min(self.outstanding) if self.outstanding else None
 
 
 class AnswerCache:

@@ -97,7 +97,8 @@ class StepAssembler:
 
     ``topics``: the recorded topics in the order of one step; ``periods[j]``: topic j has a
     message at the steps k with ``k % periods[j] == 0``.  :meth:`offer` takes one message (its
-    stamp in ns) and drops a repeat (the same bytes with the stamp of the topic's last message);
+    stamp in ns) and drops a repeat (the same bytes with the stamp of the topic's last message,
+or of one of its messages not released yet);
     a message stamped before the last one is kept, in stamp order; :attr:`complete_ns`
     is the time bound below which every expected message has arrived; :meth:`pop_ready`
     returns the messages of the complete steps, step by step in topic order.  No ROS here.
@@ -131,7 +132,7 @@ class StepAssembler:
     def offer(self, j: int, t: int, data: bytes) -> bool:
         """Take message ``data`` of topic j stamped t [ns]; False if dropped (a repeat)."""
         if t <= self.last[j]:
-            if t == self.last[j] and data == self.last_data[j]:
+            if (t == self.last[j] and data == self.last_data[j]) or self._pending(j, t, data):
                 self.repeated[j] += 1
                 return False
             # a stray message (a faulty publisher's stamp): kept, in stamp order
@@ -151,6 +152,18 @@ class StepAssembler:
         if c > self.covered[j]:
             self.covered[j] = c
         return True
+
+    def _pending(self, j: int, t: int, data: bytes) -> bool:
+        """A message of topic j with stamp t and these bytes waits to be released (a sample
+        published again by a master that ran ahead of its answers)."""
+        q = self.pending[j]
+        for i in range(len(q) - 1, -1, -1):
+            ti, di = q[i]
+            if ti < t:
+                return False
+            if ti == t and di == data:
+                return True
+        return False
 
     def update(self) -> int:
         """Recompute :attr:`complete_ns` after offers; returns :attr:`complete_steps`."""

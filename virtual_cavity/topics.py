@@ -26,11 +26,16 @@ topic                      content                                              
 
 Lockstep rules (the cavity node is the time master):
 
-* at step k the cavity node publishes every sample topic stamped t_k, then waits until every
-  configured controller has answered with stamp t_k; only then it applies the answers over
-  [t_k, t_k + Ts) and advances.  A reply with any other stamp never advances the plant.
+* at step k the cavity node publishes every sample topic stamped t_k, then waits until the
+  LLRF controller has answered with stamp t_k; it applies the answers over [t_k, t_k + Ts) and
+  advances.  A reply with any other stamp never advances the plant.
 * the LLRF controller answers every probe sample; the tuner answers the detuning samples with
-  ``k % rate_divider == 0`` (the plant holds the last piezo command in between).
+  ``k % rate_divider == 0``, in order (the plant holds the last piezo command in between).
+  The piezo command of step j enters the plant through the actuator delay (d whole samples),
+  so the cavity node needs it only before it advances step j + ``tuner_lead_steps`` (<= d):
+  a tuner sees up to that many samples before its first answer is needed.  The detuning and
+  analysis samples go out in bursts of ``tuner_batch_steps`` steps.  Same bits as waiting at
+  every step (docs/distributed.md, lockstep rules 3-5).
 * the master may publish the sample of the current step again (same stamp) when no answer came
   within ``resend_s`` (start-up races of discovery); a controller answers a repeated stamp
   with its previous answer, without stepping its algorithm again.
