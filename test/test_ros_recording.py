@@ -382,3 +382,18 @@ def test_malformed_input_is_a_clear_error_exit_2_never_a_traceback(recorded, tmp
             assert p.returncode == 2, (kind, cmd, p.stderr)
             assert 'Traceback' not in p.stderr and p.stderr.startswith('vcav: error:'), p.stderr
             assert str(inputs[kind]) in p.stderr
+
+
+@pytest.mark.skipif(not hasattr(os, 'SCHED_IDLE'), reason='Linux only')
+def test_recorder_threads_go_under_sched_idle():
+    # the recorder takes only the CPU time the lockstep leaves idle: every thread of its
+    # process (the DDS threads too) is put under SCHED_IDLE
+    code = ('import os, threading; from virtual_cavity.recorder_node import _sched_idle; '
+            'ev = threading.Event(); t = threading.Thread(target=ev.wait); t.start(); '
+            'before = [os.sched_getscheduler(int(x)) for x in os.listdir("/proc/self/task")]; '
+            '_sched_idle(); '
+            'after = [os.sched_getscheduler(int(x)) for x in os.listdir("/proc/self/task")]; '
+            'ev.set(); print(before.count(os.SCHED_IDLE), after.count(os.SCHED_IDLE), len(after))')
+    p = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ['0', '2', '2']

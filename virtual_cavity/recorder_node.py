@@ -52,6 +52,10 @@ drain_s                 0.1         after 'finished': keep taking messages until
 nice                    0           raise the niceness of every thread of the recorder by this
                                     much (Linux; the recorder is not on the lockstep's critical
                                     path, the acknowledgement window lets it lag)
+sched_idle              true        run every thread of the recorder under SCHED_IDLE (Linux):
+                                    it takes only CPU time the lockstep leaves idle, and while
+                                    it waits its turn the samples queue up, so a burst costs
+                                    the publishers one wake-up instead of one per message
 ======================  ==========  ==========================================================
 
 Exit code: 0 after a recorded run ('finished' received), 130 after SIGINT/SIGTERM, 2 on an
@@ -87,6 +91,7 @@ OWN_PARAMETERS = {
     'start_timeout_s': 0.0,
     'drain_s': 0.1,
     'nice': 0,
+    'sched_idle': True,
 }
 
 _STAMP = struct.Struct('<iI')       # header.stamp (or Clock.clock) after the CDR encapsulation
@@ -453,6 +458,8 @@ class RecorderNode:
         T, own, asm, log = self.T, self.own, self.asm, self.log
         if own['nice']:
             _renice(own['nice'])
+        if own['sched_idle']:
+            _sched_idle()
         # SIGINT/SIGTERM only set a flag: the bag is never left half-written by an exception
         from rclpy.signals import uninstall_signal_handlers
         uninstall_signal_handlers()
@@ -744,6 +751,20 @@ def _renice(inc: int) -> None:
             tid = int(f.rsplit('/', 1)[1])
             os.setpriority(os.PRIO_PROCESS, tid,
                            min(19, os.getpriority(os.PRIO_PROCESS, tid) + int(inc)))
+        except (OSError, ValueError):
+            pass
+
+
+def _sched_idle() -> None:
+    """Put every thread of this process under SCHED_IDLE (Linux: per thread; threads made
+    later inherit it).  Lowering the policy needs no privilege; elsewhere it is a no-op."""
+    import glob
+    import os
+    if not hasattr(os, 'SCHED_IDLE'):
+        return
+    for f in glob.glob('/proc/self/task/*'):
+        try:
+            os.sched_setscheduler(int(f.rsplit('/', 1)[1]), os.SCHED_IDLE, os.sched_param(0))
         except (OSError, ValueError):
             pass
 
