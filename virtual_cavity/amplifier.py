@@ -6,7 +6,6 @@ optional soft saturation |y| -> sat * tanh(|y| / sat) that keeps the phase.
 """
 from __future__ import annotations
 
-import cmath
 import math
 from collections import deque
 

@@ -138,7 +138,7 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 def _load(args):
-    from .config import ConfigError, load_scenario, parse_override
+    from .config import load_scenario, parse_override
 
     overrides = {}
     for item in args.set:

@@ -27,11 +27,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import sys
 import typing
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Union
+from typing import Any, Dict, List, Mapping, Optional, Union
 
 import yaml
 

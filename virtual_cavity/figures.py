@@ -1,9 +1,8 @@
 """Figures of a run (matplotlib, Agg backend): filling, detuning in time, detuning spectrum."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import List, Optional, Sequence
 
 import matplotlib
 

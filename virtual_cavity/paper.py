@@ -49,9 +49,8 @@ from scipy import signal
 from . import loop_analysis as la
 from . import metrics as mx
 from .config import load_scenario
-from .engine import RunResult, make_objects, open_loop_variant, run_inprocess, DivergenceCheck
+from .engine import RunResult, open_loop_variant, run_inprocess
 from .params import Scenario
-from .series import Series
 
 DEFAULT_DURATION_S = 1.0
 FILL_S = 0.01

@@ -8,7 +8,6 @@ the mechanics (<= 1 kHz) move by less than 1 % of a period per step.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from . import cavity as cav

@@ -11,19 +11,18 @@ Messages of step k (stamp t_k = k Ts in integer ns): /cavity/probe, /cavity/detu
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from pathlib import Path
-from typing import Dict, Iterable, Optional
+from typing import Dict, Optional
 
 import numpy as np
 import yaml
 
 from . import __version__
 from . import topics as T
-from .bag import (BagError, BagWriter, bag_info, decode_vector3_stamped, encode_clock,
-                  encode_vector3_stamped, qos_profile_yaml, read_raw_messages)
+from .bag import (BagError, BagWriter, bag_info, decode_vector3_stamped, qos_profile_yaml,
+                  read_raw_messages)
 from .series import Series
 
 #: default /clock period in steps (as the cavity node's clock_every)

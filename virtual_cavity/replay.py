@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import struct
 import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Union
+from typing import Callable, Dict, List, Mapping, Optional
 
 ROLES_INTO = ('llrf', 'tuner')
 
@@ -148,7 +147,7 @@ def run_replay(bag, into: Optional[str] = None, params_file=None,
     from . import orchestrate as O
     from . import recorder_node, player_node
     from . import topics as T
-    from .bag import BagError, bag_info, read_raw_messages
+    from .bag import BagError, bag_info
     from .config import ConfigError, write_ros_params_file
 
     say = log or (lambda s: None)
