@@ -33,9 +33,15 @@ def one(args, domain):
         prefix = None
         if args.nice:
             prefix = {r: ['nice', '-n', str(args.nice)] for r in ('cavity', 'llrf', 'tuner')}
+        cavity = {}
+        if args.tuner_lead is not None:
+            cavity['tuner_lead_steps'] = args.tuner_lead
+        if args.tuner_batch is not None:
+            cavity['tuner_batch_steps'] = args.tuner_batch
         res = run_distributed(sc, args.duration, out, domain_id=domain,
                               discovery_range=args.discovery_range,
-                              baseline_round_trips=args.baseline, node_prefix=prefix)
+                              baseline_round_trips=args.baseline, node_prefix=prefix,
+                              node_overrides={'cavity': cavity})
     ls = res.lockstep
     b = ls['baseline']
     return {'lockstep': ls['steps_per_s'], 'pair': b['pair']['round_trips_per_s'],
@@ -57,6 +63,11 @@ def main(argv=None):
     ap.add_argument('--discovery-range', default='LOCALHOST')
     ap.add_argument('--rate-divider', type=int, default=0,
                     help='override the tuner rate_divider (default: the scenario\'s)')
+    ap.add_argument('--tuner-lead', type=int, default=None,
+                    help="cavity_node tuner_lead_steps (default: the node's, -1 = the piezo "
+                         'delay; 0 = wait for the tuner at every step)')
+    ap.add_argument('--tuner-batch', type=int, default=None,
+                    help="cavity_node tuner_batch_steps (default: the node's; 1 = no bursts)")
     ap.add_argument('--check', action='store_true', help='exit 1 if lockstep < 0.8 x pattern')
     ap.add_argument('--nice', type=int, default=0,
                     help='run the nodes with this niceness (e.g. -10 as root, to shield the '
