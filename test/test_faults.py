@@ -28,13 +28,11 @@ detection times are printed (``pytest -s``) and in the README table.
 """
 import json
 import os
-import re
 import shutil
 import signal
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from pathlib import Path
 
@@ -54,12 +52,11 @@ from virtual_cavity.orchestrate import (DistributedRunError, leftover_processes,
 from virtual_cavity.recorder_node import StepAssembler  # noqa: E402
 from virtual_cavity.recording import series_from_bag  # noqa: E402
 
+import ros_helpers as H  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 TS_NS = 10_000
 PER_STEP = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE, T.PIEZO)
-RUN = dict(discovery_range='LOCALHOST', run_timeout_s=120.0, discovery_timeout_s=30.0)
-MODULES = {'cavity_node': 'virtual_cavity.cavity_node', 'llrf_node': 'llrf_controller.node',
-           'tuner_node': 'tuner_controller.node', 'recorder_node': 'virtual_cavity.recorder_node'}
 #: measured detection times, for the report (printed at the end of the module)
 MEASURED = {}
 
@@ -72,65 +69,10 @@ def _report_measured():
               + ('' if b is None else f', ended after {b:.2f} s'))
 
 
-def _env(domain):
-    return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-                PYTHONUNBUFFERED='1')
 
 
-def _read(path):
-    try:
-        return Path(path).read_text(errors='replace')
-    except OSError:
-        return ''
 
 
-def _wait_for_text(path, text, timeout=90.0, proc=None):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if text in _read(path):
-            return True
-        if proc is not None and proc.poll() is not None:
-            return False
-        time.sleep(0.05)
-    return False
-
-
-def _children(out):
-    """{node name: pid} of the processes whose command line mentions ``out`` (a run's nodes)."""
-    found = {}
-    for d in Path('/proc').iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            cmd = (d / 'cmdline').read_bytes().split(b'\0')
-        except OSError:
-            continue
-        text = ' '.join(c.decode(errors='replace') for c in cmd)
-        if str(out) not in text:
-            continue
-        for name, module in MODULES.items():
-            if module in cmd[:4] or module.encode() in cmd[:4]:
-                found[name] = int(d.name)
-    return found
-
-
-def _stop(pids):
-    """SIGKILL what is left of ``pids`` (after a test's own checks)."""
-    for pid in leftover_processes(pids):
-        try:
-            os.kill(pid, signal.SIGCONT)
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-
-
-def _ros_log_time(log, pattern):
-    """Wall time (s since the epoch) of the first ROS log line of ``log`` matching ``pattern``."""
-    for line in _read(log).splitlines():
-        m = re.match(r'\[\w+\] \[(\d+\.\d+)\] \[[^\]]*\]: (.*)', line)
-        if m and re.search(pattern, m.group(2)):
-            return float(m.group(1))
-    return None
 
 
 def _counts_below(bag, steps):
@@ -165,8 +107,18 @@ def _vcav_run(out, domain, *extra, duration='5'):
     cmd = [sys.executable, '-m', 'virtual_cavity.cli', 'run', '5', '--engine', 'distributed',
            '--duration', duration, '--out', str(out), '--no-open-loop', '--no-figures', '--quiet',
            *extra]
-    return subprocess.Popen(cmd, env=_env(domain), stdout=subprocess.PIPE,
+    return subprocess.Popen(cmd, env=H.env(domain), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def _running(p, out, settle_s):
+    """Wait until the run of ``p`` (a vcav run) is in its loop, then ``settle_s`` more; the
+    {node: pid} of its four nodes."""
+    assert H.wait_for_text(H.cavity_log(out), 'discovery done', proc=p), _finish(p, 30)
+    time.sleep(settle_s)
+    pids = H.children(out)
+    assert set(pids) == set(H.MODULES), pids
+    return pids
 
 
 def _finish(p, timeout):
@@ -205,11 +157,7 @@ def test_killed_llrf_fails_vcav_run_within_the_reply_timeout_bag_has_every_step(
     p = _vcav_run(out, 150, '--reply-timeout', '1')
     pids = {}
     try:
-        assert _wait_for_text(out / 'distributed' / 'logs' / 'cavity_node.log', 'discovery done',
-                              proc=p), _finish(p, 30)
-        time.sleep(1.0)
-        pids = _children(out)
-        assert set(pids) == set(MODULES), pids
+        pids = _running(p, out, 1.0)
         t_kill = time.time()
         os.kill(pids['llrf_node'], signal.SIGKILL)
         _, err = _finish(p, 60)
@@ -218,7 +166,7 @@ def test_killed_llrf_fails_vcav_run_within_the_reply_timeout_bag_has_every_step(
         assert 'Traceback' not in err
         for w in ('llrf_node', 'SIGKILL', '/llrf/drive', 'reply_timeout_s'):
             assert w in err, (w, err)
-        t_err = _ros_log_time(out / 'distributed' / 'logs' / 'cavity_node.log', 'no answer at step')
+        t_err = H.ros_log_time(H.cavity_log(out), 'no answer at step')
         assert t_err is not None
         MEASURED['llrf SIGKILL'] = (t_err - t_kill, t_exit - t_kill)
         assert t_err - t_kill < 1.0 + 2.0, t_err - t_kill     # reply_timeout_s 1 s + load
@@ -235,33 +183,24 @@ def test_killed_llrf_fails_vcav_run_within_the_reply_timeout_bag_has_every_step(
         _same_prefix(series_from_bag(out / 'bag'), ref, steps)
         assert leftover_processes(pids.values()) == [], pids
     finally:
-        _stop(pids.values())
+        H.stop(pids.values())
 
 
 def test_hung_tuner_is_named_by_the_cavity_node_and_the_bag_is_finalised(tmp_path):
     sc = load_scenario(5)
     started = {}
     t_stop = []
-
-    def stop_tuner(pids):
-        started.update(pids)
-
-        def stop():
-            if _wait_for_text(tmp_path / 'distributed' / 'logs' / 'cavity_node.log',
-                              'discovery done', 60):
-                time.sleep(0.8)
-                t_stop.append(time.time())
-                os.kill(pids['tuner_node'], signal.SIGSTOP)
-        threading.Thread(target=stop, daemon=True).start()
+    stop_tuner = H.signal_when_running(tmp_path, 'tuner_node', signal.SIGSTOP, 0.8, started,
+                                       t_stop)
 
     try:
         with pytest.raises(DistributedRunError) as ei:
             run_distributed(sc, 5.0, tmp_path, domain_id=151, on_started=stop_tuner, record=True,
-                            reply_timeout_s=1.0, grace_s=1.0, **RUN)
+                            reply_timeout_s=1.0, grace_s=1.0, **H.RUN)
         msg = str(ei.value)
         for w in ('tuner_node', '/tuner/piezo', 'reply_timeout_s'):
             assert w in msg, (w, msg)
-        t_err = _ros_log_time(tmp_path / 'distributed' / 'logs' / 'cavity_node.log',
+        t_err = H.ros_log_time(H.cavity_log(tmp_path),
                               'no answer at step')
         MEASURED['tuner SIGSTOP'] = (t_err - t_stop[0], None)
         assert t_err - t_stop[0] < 1.0 + 2.0
@@ -275,7 +214,7 @@ def test_hung_tuner_is_named_by_the_cavity_node_and_the_bag_is_finalised(tmp_pat
         assert res.series.equal(run_inprocess(sc, steps * 1e-5).series)
         assert leftover_processes(started.values()) == [], started
     finally:
-        _stop(started.values())
+        H.stop(started.values())
 
 
 # ------------------------------------------------------------------------------------------
@@ -286,11 +225,7 @@ def test_killed_cavity_node_fails_vcav_run_and_the_others_are_stopped(tmp_path):
     p = _vcav_run(out, 162, '--reply-timeout', '1')
     pids = {}
     try:
-        assert _wait_for_text(out / 'distributed' / 'logs' / 'cavity_node.log', 'discovery done',
-                              proc=p), _finish(p, 30)
-        time.sleep(1.0)
-        pids = _children(out)
-        assert set(pids) == set(MODULES), pids
+        pids = _running(p, out, 1.0)
         t0 = time.monotonic()
         os.kill(pids['cavity_node'], signal.SIGKILL)
         _, err = _finish(p, 60)
@@ -301,7 +236,7 @@ def test_killed_cavity_node_fails_vcav_run_and_the_others_are_stopped(tmp_path):
         assert doc['status'] == 'failed' and 'SIGKILL' in doc['reason']
         assert leftover_processes(pids.values()) == [], pids
     finally:
-        _stop(pids.values())
+        H.stop(pids.values())
     st = bag_info(out / 'bag')['metadata']['run_status']
     assert st['status'] == 'failed' and 'cavity_node' in st['reason'] and 'SIGKILL' in st['reason']
     steps = int(st['steps_recorded'])
@@ -324,13 +259,13 @@ ORCHESTRATOR = textwrap.dedent('''
 def test_killed_cavity_node_controllers_and_recorder_exit_by_themselves(tmp_path):
     idle = 3.0
     orch = subprocess.Popen([sys.executable, '-c', ORCHESTRATOR, str(tmp_path), '172', str(idle)],
-                            env=_env(172), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env=H.env(172), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, start_new_session=True)
     pids = {}
     try:
         pids = json.loads(orch.stdout.readline() or '{}')
-        assert set(pids) == set(MODULES), pids
-        assert _wait_for_text(tmp_path / 'distributed' / 'logs' / 'cavity_node.log',
+        assert set(pids) == set(H.MODULES), pids
+        assert H.wait_for_text(H.cavity_log(tmp_path),
                               'discovery done', proc=orch)
         time.sleep(1.0)
         # the orchestrator first (it would stop the others), then the time master
@@ -352,7 +287,7 @@ def test_killed_cavity_node_controllers_and_recorder_exit_by_themselves(tmp_path
         assert max(gone.values()) < idle + 8.0, gone
         logs = tmp_path / 'distributed' / 'logs'
         for n in ('llrf_node', 'tuner_node'):
-            assert 'idle_timeout_s' in _read(logs / f'{n}.log'), n
+            assert 'idle_timeout_s' in H.read(logs / f'{n}.log'), n
         info = bag_info(tmp_path / 'bag')                # finalised by the recorder itself
         st = info['metadata']['run_status']
         assert st['status'] == 'failed' and 'time master is gone' in st['reason'], st
@@ -364,7 +299,7 @@ def test_killed_cavity_node_controllers_and_recorder_exit_by_themselves(tmp_path
         if orch.poll() is None:
             os.kill(orch.pid, signal.SIGKILL)
             orch.wait(10)
-        _stop(pids.values())
+        H.stop(pids.values())
 
 
 # ------------------------------------------------------------------------------------------
@@ -375,16 +310,12 @@ def test_killed_recorder_fails_the_run_saying_how_to_recover_the_bag(tmp_path):
     p = _vcav_run(out, 153, '--reply-timeout', '1')
     pids = {}
     try:
-        assert _wait_for_text(out / 'distributed' / 'logs' / 'cavity_node.log', 'discovery done',
-                              proc=p), _finish(p, 30)
-        time.sleep(2.0)                  # a few chunks of the bag are on disk
-        pids = _children(out)
-        assert set(pids) == set(MODULES), pids
+        pids = _running(p, out, 2.0)                  # a few chunks of the bag are on disk
         t_kill = time.time()
         os.kill(pids['recorder_node'], signal.SIGKILL)
         _, err = _finish(p, 60)
         t_exit = time.time()
-        t_err = _ros_log_time(out / 'distributed' / 'logs' / 'cavity_node.log', 'recorder_node')
+        t_err = H.ros_log_time(H.cavity_log(out), 'recorder_node')
         MEASURED['recorder SIGKILL'] = (None if t_err is None else t_err - t_kill,
                                        t_exit - t_kill)
         assert p.returncode == 4, err
@@ -395,7 +326,7 @@ def test_killed_recorder_fails_the_run_saying_how_to_recover_the_bag(tmp_path):
         assert doc['status'] == 'failed' and 'vcav bag recover' in doc['reason']
         assert leftover_processes(pids.values()) == [], pids
     finally:
-        _stop(pids.values())
+        H.stop(pids.values())
     # the truncated bag: a clear error from bag info, and recover keeps every complete chunk
     assert vcav(['bag', 'info', str(out / 'bag')]) == 2
     assert vcav(['bag', 'recover', str(out / 'bag'), '--out', str(tmp_path / 'fixed')]) == 0
@@ -421,11 +352,11 @@ def test_second_llrf_node_is_refused_at_start_naming_both(tmp_path):
                                  stderr=subprocess.STDOUT, start_new_session=True)
     started = {}
     try:
-        assert _wait_for_text(log, 'controller ready', 60, extra)
+        assert H.wait_for_text(log, 'controller ready', 60, extra)
         t0 = time.monotonic()
         with pytest.raises(DistributedRunError) as ei:
             run_distributed(sc, 0.05, tmp_path / 'run', domain_id=154, on_started=started.update,
-                            **RUN)
+                            **H.RUN)
         t_refused = time.monotonic() - t0
         msg = str(ei.value)
         assert '2 publishers on /llrf/drive' in msg and msg.count('/llrf_node') >= 2, msg
@@ -435,8 +366,8 @@ def test_second_llrf_node_is_refused_at_start_naming_both(tmp_path):
         # refused before step 0 (discovery_settle_s) when DDS has found both by then, else at the
         # next divergence check after it finds the second one (seen: up to 1.4 s later here)
         log = tmp_path / 'run' / 'distributed' / 'logs' / 'cavity_node.log'
-        t_disc = _ros_log_time(log, 'discovery done')
-        t_ref = _ros_log_time(log, '2 publishers on')
+        t_disc = H.ros_log_time(log, 'discovery done')
+        t_ref = H.ros_log_time(log, '2 publishers on')
         assert t_ref is not None
         noticed = t_ref - t_disc if t_disc is not None else 0.0
         MEASURED[f'second llrf_node (refused after {res.lockstep["steps"]} steps)'] = \
@@ -450,7 +381,7 @@ def test_second_llrf_node_is_refused_at_start_naming_both(tmp_path):
         except subprocess.TimeoutExpired:
             extra.kill()
             extra.wait(10)
-        _stop(started.values())
+        H.stop(started.values())
 
 
 # ------------------------------------------------------------------------------------------
@@ -536,7 +467,7 @@ def _start_rogue(tmp_path, role, plan, domain):
     report = tmp_path / f'rogue_{role}.json'
     log = open(tmp_path / f'rogue_{role}.log', 'wb')
     p = subprocess.Popen([sys.executable, '-c', ROGUE, role, json.dumps(plan), str(report)],
-                         env=_env(domain), stdout=log, stderr=subprocess.STDOUT,
+                         env=H.env(domain), stdout=log, stderr=subprocess.STDOUT,
                          start_new_session=True)
     log.close()
     return p, report
@@ -561,14 +492,14 @@ def test_stray_answers_are_ignored_and_counted_a_nan_answer_fails_the_run(tmp_pa
         with pytest.raises(DistributedRunError) as ei:
             run_distributed(load_scenario(5), 0.05, tmp_path / 'run', domain_id=155,
                             external=('llrf',), external_wait_s=60.0, record=True,
-                            on_started=started.update, reply_timeout_s=2.0, **RUN)
+                            on_started=started.update, reply_timeout_s=2.0, **H.RUN)
         got = _end_rogue(rogue, report)
         assert leftover_processes(started.values()) == [], started
     finally:
         if rogue.poll() is None:
             rogue.kill()
             rogue.wait(10)
-        _stop(started.values())
+        H.stop(started.values())
     sent = got['sent']
     msg = str(ei.value)
     for w in ('non-finite', 'rogue_llrf', '/llrf/drive', 'k=1500'):
@@ -610,7 +541,7 @@ def test_out_of_range_piezo_clipped_and_counted_an_infinite_one_fails_vcav_run(t
     try:
         p = _vcav_run(out, 156, '--external', 'tuner', '--reply-timeout', '2', duration='0.05')
         while p.poll() is None and not pids.get('cavity_node'):
-            pids = _children(out)
+            pids = H.children(out)
             time.sleep(0.2)
         _, err = _finish(p, 120)
         got = _end_rogue(rogue, report)
@@ -619,7 +550,7 @@ def test_out_of_range_piezo_clipped_and_counted_an_infinite_one_fails_vcav_run(t
         if rogue.poll() is None:
             rogue.kill()
             rogue.wait(10)
-        _stop(pids.values())
+        H.stop(pids.values())
     assert got['sent']['value'] == 16
     assert p.returncode == 4, err
     for w in ('non-finite', 'rogue_tuner', '/tuner/piezo', 'k=1000'):
@@ -644,11 +575,7 @@ def test_ctrl_c_on_vcav_run_stops_every_child_and_finalises_the_bag(tmp_path):
     p = _vcav_run(out, 157)
     pids = {}
     try:
-        assert _wait_for_text(out / 'distributed' / 'logs' / 'cavity_node.log', 'discovery done',
-                              proc=p), _finish(p, 30)
-        time.sleep(0.5)
-        pids = _children(out)
-        assert set(pids) == set(MODULES), pids
+        pids = _running(p, out, 0.5)
         t0 = time.monotonic()
         os.killpg(p.pid, signal.SIGINT)        # what a terminal sends on Ctrl-C
         _, err = _finish(p, 40)
@@ -657,7 +584,7 @@ def test_ctrl_c_on_vcav_run_stops_every_child_and_finalises_the_bag(tmp_path):
         assert 'interrupted' in err and 'finalised' in err and 'Traceback' not in err, err
         assert leftover_processes(pids.values()) == [], pids
     finally:
-        _stop(pids.values())
+        H.stop(pids.values())
     info = bag_info(out / 'bag')
     st = info['metadata']['run_status']
     assert info['has_metadata_yaml'] and st['status'] == 'interrupted', st
@@ -684,7 +611,7 @@ def test_same_scenario_and_seed_give_identical_payloads_and_metrics(tmp_path, ca
         assert vcav(['run', '5', '--engine', 'inprocess', '--out', str(tmp_path / name)]
                     + common) == 0
     p = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', 'run', '5', '--engine',
-                        'distributed', '--out', str(tmp_path / 'd')] + common, env=_env(158),
+                        'distributed', '--out', str(tmp_path / 'd')] + common, env=H.env(158),
                        capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr
     capsys.readouterr()
@@ -822,7 +749,7 @@ def test_bad_files_give_a_clear_error_from_every_command(tmp_path, capsys):
     # and as the user runs it: the entry point, no traceback
     p = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', 'bag', 'recover',
                         str(inputs['foreign_mcap']), '--out', str(tmp_path / 'o' / 'sub')],
-                       capture_output=True, text=True, timeout=60, env=_env(159))
+                       capture_output=True, text=True, timeout=60, env=H.env(159))
     assert p.returncode == 2 and p.stderr.startswith('vcav: error:') \
         and 'Traceback' not in p.stderr, p.stderr
     assert 'not a ROS 2 bag' in p.stderr

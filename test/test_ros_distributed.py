@@ -3,7 +3,7 @@
 Every test uses its own ROS_DOMAIN_ID (40-59), discovery on LOCALHOST, bounds its wall time
 (run_timeout_s / subprocess timeouts) and checks that no process it started is left.
 """
-import os
+import signal
 import subprocess
 import sys
 import threading
@@ -20,14 +20,15 @@ from virtual_cavity.engine import run_inprocess  # noqa: E402
 from virtual_cavity.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
                                         node_command, ros_env, run_distributed)
 
+import ros_helpers as H  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / 'examples' / 'external_llrf_controller.py'
-RUN = dict(discovery_range='LOCALHOST', run_timeout_s=90.0, discovery_timeout_s=30.0)
 
 
 def _run(sc, duration, tmp_path, domain, **kw):
     pids = {}
-    args = dict(RUN)
+    args = dict(H.RUN)
     args.update(kw)
     try:
         return run_distributed(sc, duration, tmp_path, domain_id=domain,
@@ -146,28 +147,15 @@ def test_external_example_controls_the_field(tmp_path):
 
 def test_killed_controller_stops_the_run_with_a_clear_error(tmp_path):
     sc = load_scenario(5)
-    started = {}
-    killer_done = threading.Event()
-
-    def kill_llrf_when_running(pids):
-        started.update(pids)
-
-        def kill():
-            log = tmp_path / 'distributed' / 'logs' / 'cavity_node.log'
-            t_end = time.monotonic() + 60
-            while time.monotonic() < t_end and 'discovery done' not in (
-                    log.read_text() if log.exists() else ''):
-                time.sleep(0.05)
-            time.sleep(0.5)
-            os.kill(pids['llrf_node'], 9)
-            killer_done.set()
-        threading.Thread(target=kill, daemon=True).start()
+    started, killed = {}, []
+    kill_llrf_when_running = H.signal_when_running(tmp_path, 'llrf_node', signal.SIGKILL, 0.5,
+                                                   started, killed)
 
     t0 = time.monotonic()
     with pytest.raises(DistributedRunError) as ei:
         run_distributed(sc, 5.0, tmp_path, domain_id=46, on_started=kill_llrf_when_running,
-                        **RUN)
-    assert killer_done.is_set()
+                        **H.RUN)
+    assert killed
     msg = str(ei.value)
     assert 'llrf_node' in msg and 'SIGKILL' in msg, msg
     assert time.monotonic() - t0 < 60
@@ -175,32 +163,6 @@ def test_killed_controller_stops_the_run_with_a_clear_error(tmp_path):
     # the partial series is still collected
     res = ei.value.result
     assert res is not None and res.status == 'failed' and 0 < len(res.series) < 500000
-
-
-def test_silent_controller_is_named_by_the_reply_timeout(tmp_path):
-    # a tuner that is stopped (SIGSTOP) answers nothing: the cavity node's reply timeout names it
-    sc = load_scenario(5)
-    started = {}
-
-    def stop_tuner(pids):
-        started.update(pids)
-
-        def stop():
-            log = tmp_path / 'distributed' / 'logs' / 'cavity_node.log'
-            t_end = time.monotonic() + 60
-            while time.monotonic() < t_end and 'discovery done' not in (
-                    log.read_text() if log.exists() else ''):
-                time.sleep(0.05)
-            time.sleep(0.3)
-            os.kill(pids['tuner_node'], 19)   # SIGSTOP
-        threading.Thread(target=stop, daemon=True).start()
-
-    with pytest.raises(DistributedRunError) as ei:
-        run_distributed(sc, 5.0, tmp_path, domain_id=47, on_started=stop_tuner,
-                        reply_timeout_s=1.0, grace_s=1.0, **RUN)
-    msg = str(ei.value)
-    assert 'tuner_node' in msg and '/tuner/piezo' in msg and 'reply_timeout_s' in msg, msg
-    assert leftover_processes(started.values()) == []
 
 
 def test_two_runs_in_different_domains_do_not_interfere(tmp_path):

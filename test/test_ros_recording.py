@@ -41,16 +41,11 @@ from virtual_cavity.recorder_node import StepAssembler  # noqa: E402
 from virtual_cavity.recording import BagSink  # noqa: E402
 from virtual_cavity.replay import run_replay  # noqa: E402
 
+import ros_helpers as H  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 DURATION = 0.02          # 2000 steps
-RUN = dict(discovery_range='LOCALHOST', run_timeout_s=90.0, discovery_timeout_s=30.0)
 PER_STEP = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE)
-
-
-def _env(domain):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-               PYTHONUNBUFFERED='1')
-    return env
 
 
 def _by_topic(path):
@@ -69,7 +64,7 @@ def recorded(tmp_path_factory):
     pids = {}
     try:
         res = run_distributed(sc, DURATION, d / 'dist', domain_id=100, record=True,
-                              on_started=pids.update, **RUN)
+                              on_started=pids.update, **H.RUN)
     finally:
         assert leftover_processes(pids.values()) == [], pids
     assert 'recorder_node' in pids
@@ -221,7 +216,7 @@ def test_replay_into_another_controller_cli(recorded, tmp_path):
     p = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', 'replay',
                         str(recorded['dist']), '--into', 'llrf', '--set',
                         'llrf_node.algorithm=pi', '--out', str(out), '--quiet'],
-                       env=_env(102), capture_output=True, text=True, timeout=90)
+                       env=H.env(102), capture_output=True, text=True, timeout=90)
     assert p.returncode == 0, p.stdout + p.stderr
     assert '/llrf/drive: 2000 answers' in p.stdout
     doc = json.loads((out / 'replay.json').read_text())
@@ -239,7 +234,7 @@ def test_sigterm_on_vcav_run_distributed_finalises_the_bag(tmp_path):
     out = tmp_path / 'run'
     cmd = [sys.executable, '-m', 'virtual_cavity.cli', 'run', '5', '--engine', 'distributed',
            '--duration', '5', '--out', str(out), '--no-open-loop', '--no-figures', '--quiet']
-    p = subprocess.Popen(cmd, env=_env(103), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    p = subprocess.Popen(cmd, env=H.env(103), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                          text=True)
     log = out / 'distributed' / 'logs' / 'cavity_node.log'
     try:
@@ -270,41 +265,6 @@ def test_sigterm_on_vcav_run_distributed_finalises_the_bag(tmp_path):
     # every process of the run is gone
     ps = subprocess.run(['pgrep', '-f', str(out)], capture_output=True, text=True)
     assert ps.stdout.strip() == '', ps.stdout
-
-
-def test_a_killed_controller_leaves_a_finalised_bag_with_the_reason(tmp_path):
-    import threading
-
-    from virtual_cavity.orchestrate import DistributedRunError
-    started = {}
-
-    def kill_llrf_when_running(pids):
-        started.update(pids)
-
-        def kill():
-            log = tmp_path / 'distributed' / 'logs' / 'cavity_node.log'
-            t_end = time.monotonic() + 60
-            while time.monotonic() < t_end and 'discovery done' not in (
-                    log.read_text() if log.exists() else ''):
-                time.sleep(0.05)
-            time.sleep(0.5)
-            os.kill(pids['llrf_node'], signal.SIGKILL)
-        threading.Thread(target=kill, daemon=True).start()
-
-    with pytest.raises(DistributedRunError) as ei:
-        run_distributed(load_scenario(5), 5.0, tmp_path, domain_id=106, record=True,
-                        on_started=kill_llrf_when_running, reply_timeout_s=4.0, **RUN)
-    assert leftover_processes(started.values()) == []
-    assert 'llrf_node' in str(ei.value), str(ei.value)
-    info = bag_info(tmp_path / 'bag')
-    st = info['metadata']['run_status']
-    # (the reason: the cavity node's 'no answer from llrf_node', or the orchestrator's
-    # 'llrf_node exited with code -9 (SIGKILL)' when it stops the run first)
-    assert st['status'] == 'failed' and 'llrf_node' in st['reason'], st
-    counts = {t: v['count'] for t, v in info['topics'].items()}
-    steps = int(st['steps_recorded'])
-    assert steps > 0 and counts[T.DRIVE] == steps, (steps, counts, st)
-    assert all(steps <= counts[t] <= steps + 1 for t in PER_STEP), (steps, counts, st)
 
 
 def test_step_assembler_orders_deduplicates_and_knows_complete_steps():
@@ -378,7 +338,7 @@ def test_malformed_input_is_a_clear_error_exit_2_never_a_traceback(recorded, tmp
         for cmd in commands:
             p = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli'] + cmd
                                + [str(inputs[kind])], capture_output=True, text=True, timeout=60,
-                               env=_env(104))
+                               env=H.env(104))
             assert p.returncode == 2, (kind, cmd, p.stderr)
             assert 'Traceback' not in p.stderr and p.stderr.startswith('vcav: error:'), p.stderr
             assert str(inputs[kind]) in p.stderr

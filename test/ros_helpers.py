@@ -1,0 +1,107 @@
+"""Helpers of the tests that start ROS 2 node processes, in one place.
+
+Every such test uses its own ROS_DOMAIN_ID with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+(:func:`env`, :data:`RUN`), bounds every wait, and stops every process it started
+(:func:`stop`, by pid).
+"""
+import os
+import re
+import signal
+import threading
+import time
+from pathlib import Path
+
+from virtual_cavity.orchestrate import leftover_processes, ros_env
+
+#: run_distributed keyword arguments of the tests: local discovery and bounded waits
+RUN = dict(discovery_range='LOCALHOST', run_timeout_s=120.0, discovery_timeout_s=30.0)
+#: node name -> the module its process runs (``python -m <module>``)
+MODULES = {'cavity_node': 'virtual_cavity.cavity_node', 'llrf_node': 'llrf_controller.node',
+           'tuner_node': 'tuner_controller.node', 'recorder_node': 'virtual_cavity.recorder_node'}
+
+
+def env(domain: int) -> dict:
+    """Environment of a test's processes: its own domain, discovery on this host only."""
+    return ros_env(domain, 'LOCALHOST')
+
+
+def read(path) -> str:
+    try:
+        return Path(path).read_text(errors='replace')
+    except OSError:
+        return ''
+
+
+def cavity_log(run_dir) -> Path:
+    """The cavity node's log of a run_distributed run in ``run_dir``."""
+    return Path(run_dir) / 'distributed' / 'logs' / 'cavity_node.log'
+
+
+def wait_for_text(path, text: str, timeout: float = 90.0, proc=None) -> bool:
+    """True once ``text`` is in the file ``path``; False after ``timeout`` s or when ``proc``
+    (a Popen) has ended."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if text in read(path):
+            return True
+        if proc is not None and proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
+def signal_when_running(run_dir, node: str, sig: int, delay_s: float, started: dict,
+                        fired: list = None):
+    """An ``on_started`` callback for run_distributed: it records the pids in ``started`` and,
+    once the cavity node has logged 'discovery done', waits ``delay_s`` and sends ``sig`` to
+    ``node``; the wall time of the signal (time.time()) is appended to ``fired``."""
+    def on_started(pids):
+        started.update(pids)
+
+        def send():
+            if wait_for_text(cavity_log(run_dir), 'discovery done', 60):
+                time.sleep(delay_s)
+                if fired is not None:
+                    fired.append(time.time())
+                os.kill(pids[node], sig)
+        threading.Thread(target=send, daemon=True).start()
+    return on_started
+
+
+def children(out) -> dict:
+    """{node name: pid} of the processes whose command line mentions ``out`` (a run's nodes)."""
+    found = {}
+    for d in Path('/proc').iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / 'cmdline').read_bytes().split(b'\0')
+        except OSError:
+            continue
+        text = ' '.join(c.decode(errors='replace') for c in cmd)
+        if str(out) not in text:
+            continue
+        for name, module in MODULES.items():
+            if module.encode() in cmd[:4]:
+                found[name] = int(d.name)
+    return found
+
+
+def stop(pids) -> None:
+    """SIGKILL what is left of ``pids`` (after a test's own checks; SIGCONT first, for the
+    processes a test stopped)."""
+    for pid in leftover_processes(pids):
+        try:
+            os.kill(pid, signal.SIGCONT)
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def ros_log_time(log, pattern: str):
+    """Wall time (s since the epoch) of the first ROS log line of ``log`` matching ``pattern``."""
+    for line in read(log).splitlines():
+        m = re.match(r'\[\w+\] \[(\d+\.\d+)\] \[[^\]]*\]: (.*)', line)
+        if m and re.search(pattern, m.group(2)):
+            return float(m.group(1))
+    return None
