@@ -217,10 +217,6 @@ def cmd_run(args) -> int:
 LONG_RUN_SAMPLES = 2_000_000
 
 
-class _Terminated(Exception):
-    pass
-
-
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                      real_time_factor: float = 0.0, reply_timeout_s: float = 10.0):
     """The distributed run (its recorder_node writes out/bag).  Ctrl-C / SIGTERM stop every
@@ -228,26 +224,18 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
     'failed'; no samples when the cavity node left none) is returned so that metrics.json
     says so."""
-    import signal as _signal
+    from .orchestrate import (DistributedRunError, Terminated, bag_problem, run_distributed,
+                              signals_stop_the_run)
 
-    from .orchestrate import DistributedRunError, bag_problem, run_distributed
-
-    def on_signal(signum, frame):
-        # the first Ctrl-C / SIGTERM stops the run; further ones must not cut the cleanup
-        # (stopping every node by pid, the recorder last) short
-        _signal.signal(_signal.SIGTERM, _signal.SIG_IGN)
-        _signal.signal(_signal.SIGINT, _signal.SIG_IGN)
-        raise _Terminated()
-    old = _signal.signal(_signal.SIGTERM, on_signal)
-    old_int = _signal.signal(_signal.SIGINT, on_signal)
     try:
-        if external:
-            print(f"vcav: waiting for external node(s): {', '.join(external)} "
-                  f"(ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')})", file=sys.stderr)
-        return run_distributed(sc, duration, out, external=external, record=record,
-                               real_time_factor=real_time_factor,
-                               reply_timeout_s=reply_timeout_s)
-    except (KeyboardInterrupt, _Terminated):
+        with signals_stop_the_run():
+            if external:
+                print(f"vcav: waiting for external node(s): {', '.join(external)} "
+                      f"(ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')})", file=sys.stderr)
+            return run_distributed(sc, duration, out, external=external, record=record,
+                                   real_time_factor=real_time_factor,
+                                   reply_timeout_s=reply_timeout_s)
+    except (KeyboardInterrupt, Terminated):
         problem = bag_problem(out / 'bag') if record else ''
         print('vcav: interrupted; every node is stopped'
               + (f' and the recording in {out / "bag"} is finalised' if record and not problem
@@ -270,9 +258,7 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
             x.strip() for x in str(e).splitlines()
             if x.strip() and not x.startswith('    ') and not x.strip().startswith('last lines'))
         return res
-    finally:
-        _signal.signal(_signal.SIGTERM, old)
-        _signal.signal(_signal.SIGINT, old_int)
+
 
 
 def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):
@@ -303,13 +289,15 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):
         bag_sink = BagSink(out / 'bag', sc, 'inprocess')
         sinks.append(bag_sink)
 
+    from .orchestrate import Terminated
+
     def on_term(signum, frame):
-        raise _Terminated()
+        raise Terminated()
     old = _signal.signal(_signal.SIGTERM, on_term)
     try:
         res = run_inprocess(sc, duration, progress=progress, sinks=sinks,
                             keep_series=not long_run)
-    except (KeyboardInterrupt, _Terminated):
+    except (KeyboardInterrupt, Terminated):
         if bag_sink:
             bag_sink.close('interrupted', 'Ctrl-C or SIGTERM')
         print(f'vcav: interrupted; the recording in {out / "bag"} is finalised', file=sys.stderr)

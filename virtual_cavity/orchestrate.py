@@ -19,6 +19,7 @@ by hand), ``series.npz`` and ``cavity_run.json`` (written by the cavity node), `
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -105,6 +106,28 @@ class _Proc:
         except OSError:
             return ''
         return '\n'.join('    ' + x for x in lines[-n:])
+
+
+class Terminated(Exception):
+    """SIGINT or SIGTERM arrived while :func:`signals_stop_the_run` was in effect."""
+
+
+@contextlib.contextmanager
+def signals_stop_the_run():
+    """While in effect, the first SIGINT / SIGTERM raises :class:`Terminated` and further ones
+    are ignored, so that they cannot cut the cleanup (stopping every node by pid, the recorder
+    last) short.  The previous handlers are back afterwards.  Main thread only."""
+    def on_signal(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        raise Terminated()
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
 
 
 def node_command(role: str, params_file: Union[str, Path], overrides: Mapping[str, object] = (),

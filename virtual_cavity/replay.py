@@ -351,8 +351,6 @@ def add_parser(sub) -> None:
 
 def cmd_replay(args) -> int:
     """``vcav replay``: exit 0 done, 2 bad input, 4 failed, 130 interrupted."""
-    import signal
-
     from .bag import BagError
     from .config import ConfigError, parse_override
 
@@ -374,21 +372,14 @@ def cmd_replay(args) -> int:
         return 2
     out = Path(args.out or 'out/replay')
 
-    class _Term(Exception):
-        pass
+    from .orchestrate import Terminated, signals_stop_the_run
 
-    def on_signal(signum, frame):
-        # the first Ctrl-C / SIGTERM stops the replay; further ones must not cut the cleanup
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        raise _Term()
-    old = signal.signal(signal.SIGTERM, on_signal)
-    old_int = signal.signal(signal.SIGINT, on_signal)
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     try:
-        res = run_replay(args.bag, args.into, args.params, overrides, out,
-                         real_time_factor=args.real_time_factor, domain_id=args.domain,
-                         log=say)
+        with signals_stop_the_run():
+            res = run_replay(args.bag, args.into, args.params, overrides, out,
+                             real_time_factor=args.real_time_factor, domain_id=args.domain,
+                             log=say)
     except (BagError, ConfigError) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return 2
@@ -398,13 +389,10 @@ def cmd_replay(args) -> int:
             print(f'vcav: the new recording {e.result.bag} is finalised (status failed)',
                   file=sys.stderr)
         return 4
-    except (KeyboardInterrupt, _Term):
+    except (KeyboardInterrupt, Terminated):
         print(f'vcav: interrupted; every node is stopped and {out / "bag"} is finalised',
               file=sys.stderr)
         return 130
-    finally:
-        signal.signal(signal.SIGTERM, old)
-        signal.signal(signal.SIGINT, old_int)
     p = res.player
     print(f'replayed {res.steps} steps of {res.source} in {p.get("wall_s", 0.0):.2f} s '
           f'({p.get("steps_per_s", 0.0):.0f} steps/s)'
