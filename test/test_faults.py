@@ -591,6 +591,44 @@ def test_ctrl_c_on_vcav_run_stops_every_child_and_finalises_the_bag(tmp_path):
     steps = int(st['steps_recorded'])
     below, _ = _counts_below(out / 'bag', steps)
     assert steps > 0 and below == _expected(steps)
+    # metrics.json and series.npz of the steps done, status interrupted
+    _check_interrupted_outputs(out, load_scenario(5), at_least=steps)
+
+
+def _check_interrupted_outputs(out, sc, at_least):
+    doc = json.loads((out / 'metrics.json').read_text())
+    assert doc['status'] == 'interrupted' and 'Ctrl-C or SIGTERM' in doc['reason'], doc
+    n = doc['metrics']['n_samples']
+    assert n >= at_least and n < 500000
+    ser = np.load(out / 'series.npz')
+    assert len(ser['probe']) == n and np.all(np.isfinite(ser['probe']))
+    # the samples are the run's own: the in-process engine's first ones, bit for bit
+    ref = run_inprocess(sc, min(n, 2000) * 1e-5).series
+    assert np.array_equal(ser['probe'][:len(ref)], ref.probe)
+    assert np.array_equal(ser['piezo_v'][:len(ref)], ref.piezo_v)
+    return doc
+
+
+def test_sigterm_on_an_inprocess_vcav_run_keeps_its_outputs(tmp_path):
+    out = tmp_path / 'run'
+    cmd = [sys.executable, '-m', 'virtual_cavity.cli', 'run', '5', '--engine', 'inprocess',
+           '--duration', '20', '--out', str(out), '--no-open-loop', '--quiet']
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    # the bag's first chunks on disk: the run is in its loop
+    assert H.wait_for_text(out / 'params.yaml', 'ros__parameters', 60, p)
+    t_end = time.monotonic() + 60
+    while time.monotonic() < t_end and not list((out / 'bag').glob('*.mcap')):
+        time.sleep(0.05)
+    time.sleep(1.5)
+    p.send_signal(signal.SIGTERM)
+    _, err = _finish(p, 60)
+    assert p.returncode == 130, err
+    assert 'interrupted' in err and 'finalised' in err and 'Traceback' not in err, err
+    st = bag_info(out / 'bag')['metadata']['run_status']
+    assert st['status'] == 'interrupted'
+    doc = _check_interrupted_outputs(out, load_scenario(5), at_least=1000)
+    assert doc['metrics']['n_samples'] == int(st['steps_recorded'])
 
 
 # ------------------------------------------------------------------------------------------

@@ -193,28 +193,37 @@ def cmd_run(args) -> int:
         if isinstance(res, int):
             return res
     else:
-        got = _run_inprocess_streamed(sc, duration, out, bag=not args.no_bag,
-                                      progress=not args.quiet)
-        if got is None:  # interrupted
-            return EXIT_INTERRUPTED
-        res, metrics = got
+        res, metrics = _run_inprocess_streamed(sc, duration, out, bag=not args.no_bag,
+                                               progress=not args.quiet)
     wall = time.perf_counter() - t0
     open_loop = None
-    if not args.no_open_loop and sc.tuner.algorithm != 'none' and res.status != 'failed':
+    done = res.status in ('completed', 'unstable')
+    interrupted = False
+    if not args.no_open_loop and sc.tuner.algorithm != 'none' and done:
         from .engine import open_loop_variant
         ol_res, ol_metrics = _run_inprocess_streamed(open_loop_variant(sc), duration, out,
                                                      bag=False, progress=not args.quiet)
-        open_loop = ol_res.series
-        if metrics is not None:
-            from .metrics import with_open_loop
-            metrics = with_open_loop(metrics, ol_metrics)
-    return finish(sc, res, out, wall, open_loop,
-                  figures=not args.no_figures and res.status != 'failed', metrics=metrics)
+        if ol_res.status == 'interrupted':      # the run's own outputs, without the reference
+            interrupted = True
+        else:
+            open_loop = ol_res.series
+            if metrics is not None:
+                from .metrics import with_open_loop
+                metrics = with_open_loop(metrics, ol_metrics)
+    try:
+        code = finish(sc, res, out, wall, open_loop, figures=not args.no_figures and done,
+                      metrics=metrics)
+    except KeyboardInterrupt:       # a second Ctrl-C while the outputs are written
+        return EXIT_INTERRUPTED
+    return EXIT_INTERRUPTED if interrupted else code
 
 
 #: runs longer than this many samples keep only a decimated series in memory (and in
 #: series.npz); metrics are streamed either way (virtual_cavity.streaming)
 LONG_RUN_SAMPLES = 2_000_000
+#: the reason of a run stopped by Ctrl-C or SIGTERM (status 'interrupted')
+INTERRUPTED_REASON = 'interrupted (Ctrl-C or SIGTERM)'
+
 
 
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
@@ -224,8 +233,8 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
     'failed'; no samples when the cavity node left none) is returned so that metrics.json
     says so."""
-    from .orchestrate import (DistributedRunError, Terminated, bag_problem, run_distributed,
-                              signals_stop_the_run)
+    from .orchestrate import (SUBDIR, DistributedRunError, Terminated, _collect, bag_problem,
+                              run_distributed, signals_stop_the_run)
 
     try:
         with signals_stop_the_run():
@@ -240,7 +249,12 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
         print('vcav: interrupted; every node is stopped'
               + (f' and the recording in {out / "bag"} is finalised' if record and not problem
                  else '') + (f'; {problem}' if problem else ''), file=sys.stderr)
-        return EXIT_INTERRUPTED
+        # the steps done so far (the cavity node writes them when it is stopped)
+        res = _collect(sc, out / SUBDIR, {})
+        if res is None:
+            return EXIT_INTERRUPTED
+        res.status, res.reason = 'interrupted', INTERRUPTED_REASON
+        return res
     except DistributedRunError as e:
         print(f'vcav: error: the distributed run failed: {e}', file=sys.stderr)
         if record and not bag_problem(out / 'bag'):
@@ -264,7 +278,8 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
 def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):
     """In-process run streaming into out/bag and the metrics; returns (result, metrics).
 
-    Ctrl-C / SIGTERM finalise the bag with status 'interrupted' and return None.
+    Ctrl-C / SIGTERM end the run at the engine's next check: the result then has status
+    'interrupted' and the samples computed so far, and the bag is finalised so.
     """
     import shutil
     import signal as _signal
@@ -289,29 +304,33 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):
         bag_sink = BagSink(out / 'bag', sc, 'inprocess')
         sinks.append(bag_sink)
 
-    from .orchestrate import Terminated
+    # Ctrl-C / SIGTERM only raise a flag: the engine ends the run at its next check (every 100
+    # samples) as 'interrupted', and every sink gets every sample computed
+    asked = []
 
-    def on_term(signum, frame):
-        raise Terminated()
-    old = _signal.signal(_signal.SIGTERM, on_term)
+    def on_signal(signum, frame):
+        asked.append(signum)
+    old = _signal.signal(_signal.SIGTERM, on_signal)
+    old_int = _signal.signal(_signal.SIGINT, on_signal)
     try:
         res = run_inprocess(sc, duration, progress=progress, sinks=sinks,
-                            keep_series=not long_run)
-    except (KeyboardInterrupt, Terminated):
-        if bag_sink:
-            bag_sink.close('interrupted', 'Ctrl-C or SIGTERM')
-        print(f'vcav: interrupted; the recording in {out / "bag"} is finalised', file=sys.stderr)
-        return None
+                            keep_series=not long_run, stop=lambda: bool(asked))
     except BaseException as e:
         if bag_sink:
             bag_sink.close('failed', f'{type(e).__name__}: {e}')
         raise
     finally:
         _signal.signal(_signal.SIGTERM, old)
+        _signal.signal(_signal.SIGINT, old_int)
+    if res.status == 'interrupted':
+        res.reason = INTERRUPTED_REASON
     if bag_sink:
         from .engine import clip_note, with_note
         bag_sink.close(res.status, with_note(res.reason, clip_note(res.piezo_clip_count)),
                        res.stopped_at_s)
+    if res.status == 'interrupted':
+        print('vcav: interrupted' + (f'; the recording in {out / "bag"} is finalised'
+                                     if bag_sink else ''), file=sys.stderr)
     if dec is not None:
         res.series = dec.series()
         res.decimated = True
@@ -408,7 +427,8 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     print(f'outputs in {out}/ (metrics.json, series.npz, params.yaml'
           + (', bag/' if doc['bag'] else '')
           + (', filling.png, detuning_time.png, detuning_spectrum.png)' if figures else ')'))
-    return {'completed': EXIT_OK, 'unstable': EXIT_UNSTABLE}.get(res.status, EXIT_FAILED)
+    return {'completed': EXIT_OK, 'unstable': EXIT_UNSTABLE,
+            'interrupted': EXIT_INTERRUPTED}.get(res.status, EXIT_FAILED)
 
 
 def summary(doc) -> str:

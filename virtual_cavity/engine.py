@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -28,7 +28,7 @@ from .series import Series
 class RunResult:
     scenario: Scenario
     series: Series
-    #: 'completed' or 'unstable' (or 'failed' from the distributed engine)
+    #: 'completed', 'unstable' or 'interrupted' (or 'failed' from the distributed engine)
     status: str = 'completed'
     reason: str = ''
     #: time at which the run stopped early [s] (unstable), else None
@@ -97,7 +97,8 @@ class DivergenceCheck:
 def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bool = False,
                   check_every: int = 100, sinks: Sequence = (), keep_series: bool = True,
                   block_steps: int = BLOCK_STEPS,
-                  detuning_injection_hz: Optional[np.ndarray] = None) -> RunResult:
+                  detuning_injection_hz: Optional[np.ndarray] = None,
+                  stop: Optional[Callable[[], bool]] = None) -> RunResult:
     """Run ``sc`` for ``duration_s`` (default: the scenario's) and return the series.
 
     The series is produced in blocks of ``block_steps`` samples; each block is handed to every
@@ -109,6 +110,10 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
     ``detuning_injection_hz`` (optional, one value per sample): an additive detuning [Hz] that
     both the cavity and the tuner see from sample 1 on (through the plant's static offset), for
     measuring the tuner loop's sensitivity; sample 0 is the plant's initial state.
+
+    ``stop`` (optional): asked at every divergence check; True ends the run there with status
+    'interrupted' (e.g. set by a SIGTERM handler: the run ends cleanly, every sink gets every
+    sample computed).
     """
     duration = sc.run.duration_s if duration_s is None else duration_s
     ts = sc.plant.ts_s
@@ -175,6 +180,9 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
                 why = check(v, s.detuning_hz, drive)
                 if why:
                     status, reason, stopped = 'unstable', why, t
+                    break
+                if stop is not None and stop():
+                    status, reason, stopped = 'interrupted', 'stopped by the caller', t
                     break
                 if bar is not None and k:
                     bar.update(check_every)

@@ -123,7 +123,9 @@ class BagSink:
             return
         rec = {'status': status, 'reason': reason,
                'stopped_at_s': '' if stopped_at_s is None else repr(stopped_at_s),
-               'message_counts': json.dumps(self.counts)}
+               'message_counts': json.dumps(self.counts),
+               # every step is written whole: as the recorder_node's count of complete steps
+               'steps_recorded': str(self.counts[T.PROBE])}
         if extra:
             rec.update({k: str(v) for k, v in extra.items()})
         self.writer.write_metadata('run_status', rec)
