@@ -17,7 +17,8 @@ Faults of a distributed run (each with the cavity, controller and recorder proce
   counted into metrics.json and the bag's run status, the non-finite answer fails the run
   before it reaches the plant;
 * Ctrl-C (SIGINT to the process group) on ``vcav run``: every child stops, the bag is finalised
-  as interrupted, exit 130.
+  as interrupted, exit 130; metrics.json and series.npz hold the steps done (in-process too,
+  after SIGTERM).
 
 Bad files for every vcav command that reads a recording; determinism of payloads and
 metrics.json run after run and between the engines.
