@@ -578,14 +578,14 @@ class CavityNode:
                     pacer.wait(k)
                 if rec_w and k % rec_w == 0:
                     rec.before_step(k)
-                s = plant.sample()
                 sec, nsec = divmod(k * ts_ns, 1_000_000_000)
-                v = s.probe
-                det = s.detuning_hz
                 tracker.begin(k)
-                # the controllers' inputs first: they compute while the rest is published
+                # the RF loop's input first: the LLRF computes while the rest is done
+                v = plant.probe
                 probe_b = e_probe(sec, nsec, v.real, v.imag, 0.0)
                 p_probe.publish(probe_b)
+                s = plant.sample()
+                det = s.detuning_hz
                 det_b = e_det(sec, nsec, det, 0.0, 0.0)
                 late.published(k)
                 if has_tuner and k % div == 0:

@@ -88,6 +88,11 @@ class Plant:
     def detuning_hz(self) -> float:
         return self._det
 
+    @property
+    def probe(self) -> complex:
+        """The cavity voltage at t_k [V] (= ``sample().probe``, without building the sample)."""
+        return self.cavity.v
+
     def sample(self) -> PlantSample:
         v = self.cavity.v
         fwd = self.cavity.forward(self._drive)
