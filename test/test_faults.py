@@ -356,7 +356,9 @@ def test_second_llrf_node_is_refused_at_start_naming_both(tmp_path):
         assert H.wait_for_text(log, 'controller ready', 60, extra)
         t0 = time.monotonic()
         with pytest.raises(DistributedRunError) as ei:
-            run_distributed(sc, 0.05, tmp_path / 'run', domain_id=154, on_started=started.update,
+            # (long enough that the divergence checks find a second node that DDS discovers
+            # late; the run ends as soon as it is refused)
+            run_distributed(sc, 0.5, tmp_path / 'run', domain_id=154, on_started=started.update,
                             **H.RUN)
         t_refused = time.monotonic() - t0
         msg = str(ei.value)

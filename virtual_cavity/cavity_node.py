@@ -683,6 +683,9 @@ class CavityNode:
             else:
                 # every step done: the tuner's last answers, for the series and the recorder
                 give(n - 1, n - 1, n - 1)
+                # a second controller of a role that DDS found only during the run (it is
+                # checked at every divergence check too) still fails a run that ended first
+                self.check_single_publishers()
             wall = time.perf_counter() - wall0 - paused
             summary['cpu_s'] = time.process_time() - cpu0
             if nb:
