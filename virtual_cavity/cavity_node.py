@@ -320,12 +320,7 @@ class CavityNode:
                     + '; '.join(missing) + ' (is the node running, in the same ROS_DOMAIN_ID, '
                     'within ROS_AUTOMATIC_DISCOVERY_RANGE / ROS_STATIC_PEERS?)')
             waiter.wait(0.02)
-            self._drain(waiter)
-
-    def _drain(self, waiter: Waiter) -> None:
-        for i in range(len(waiter.subs)):
-            while waiter.take(i) is not None:
-                pass
+            waiter.drain()
 
     def roles_baseline(self):
         return [r for r in ('llrf', 'tuner') if r in self.roles]
@@ -747,13 +742,7 @@ class CavityNode:
                  + ''.join(f'; baseline {kind} {b["round_trips_per_s"]:.0f} round trips/s'
                            for kind, b in summary.get('baseline', {}).items()))
         if exit_code != 130 and own['linger_s'] > 0:
-            t_end = time.monotonic() + own['linger_s']
-            try:
-                while time.monotonic() < t_end:
-                    waiter.wait(0.05)
-                    self._drain(waiter)
-            except KeyboardInterrupt:
-                pass
+            waiter.linger(own['linger_s'])
         waiter.close()
         step_waiter.close()
         tuner_waiter.close()

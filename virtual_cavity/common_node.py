@@ -132,6 +132,23 @@ class Waiter:
                 h.__exit__(None, None, None)
             self.sigint.destroy()
 
+    def drain(self) -> None:
+        """Take (and drop) every queued message of every subscription."""
+        for i in range(len(self.subs)):
+            while self.take(i) is not None:
+                pass
+
+    def linger(self, seconds: float) -> None:
+        """Keep taking and dropping messages for ``seconds`` (a master stays up so that its
+        last status reaches everyone); SIGINT/SIGTERM end it early."""
+        t_end = time.monotonic() + seconds
+        try:
+            while time.monotonic() < t_end:
+                self.wait(0.05)
+                self.drain()
+        except KeyboardInterrupt:
+            pass
+
     def take(self, i: int):
         """Next message (or bytes) of subscription i, or None."""
         r = self.handles[i].take_message(self.types[i], self.raw[i])

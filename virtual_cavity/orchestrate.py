@@ -370,10 +370,7 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
                            f'  last lines of {cav.log_path}:\n{cav.tail()}')
             else:
                 # the controllers exit by themselves on 'finished'; give them a moment
-                t_end = time.monotonic() + grace_s
-                while time.monotonic() < t_end and any(
-                        p.poll() is None for r, p in procs.items() if r != 'cavity'):
-                    time.sleep(0.02)
+                wait_for_exit(procs, 'cavity', grace_s)
     finally:
         if failure and rec_p is not None:     # why the run stops, for the bag's run_status
             Path(rec_p['abort_reason_file']).write_text(failure)
@@ -417,6 +414,15 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
     say(f'{result.status}: {ls.get("steps")} steps in {ls.get("wall_s", 0):.2f} s '
         f'({ls.get("steps_per_s", 0):.0f} steps/s)')
     return result
+
+
+def wait_for_exit(procs: Mapping[str, '_Proc'], master: str, grace_s: float) -> None:
+    """Give the processes other than ``master`` up to ``grace_s`` to exit by themselves (they
+    do on the master's 'finished' status)."""
+    t_end = time.monotonic() + grace_s
+    while time.monotonic() < t_end and any(
+            p.poll() is None for r, p in procs.items() if r != master):
+        time.sleep(0.02)
 
 
 def _start(role, params_file, overrides, python, env, logs, node_prefix, files) -> _Proc:

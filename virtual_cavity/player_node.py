@@ -332,15 +332,7 @@ class PlayerNode:
                  f'({summary["steps_per_s"]:.0f} steps/s)'
                  + ''.join(f'; {n} answers from {r}' for r, n in answers.items()))
         if exit_code != 130 and own['linger_s'] > 0:
-            t_end = time.monotonic() + own['linger_s']
-            try:
-                while time.monotonic() < t_end:
-                    waiter.wait(0.05)
-                    for i in range(len(waiter.subs)):
-                        while waiter.take(i) is not None:
-                            pass
-            except KeyboardInterrupt:
-                pass
+            waiter.linger(own['linger_s'])
         waiter.close()
         if rec is not None:
             rec.close()

@@ -254,10 +254,7 @@ def run_replay(bag, into: Optional[str] = None, params_file=None,
                            f'{O._error_line(player)}\n  last lines of {player.log_path}:\n'
                            f'{player.tail()}')
             else:
-                t_end = time.monotonic() + grace_s
-                while time.monotonic() < t_end and any(
-                        p.poll() is None for r, p in procs.items() if r != 'player'):
-                    time.sleep(0.02)
+                O.wait_for_exit(procs, 'player', grace_s)
     finally:
         if failure:
             Path(rec_p['abort_reason_file']).write_text(failure)
