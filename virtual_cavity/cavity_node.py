@@ -104,7 +104,6 @@ class _OpenLoopTuner:
 
     def __init__(self):
         self.n_given = 0
-        self.values: Dict[int, float] = {}
 
     def published(self, k: int) -> None:
         pass
@@ -168,7 +167,7 @@ class CavityNode:
         self.tracker = ReplyTracker(self.ts_ns,
                                     Schedule(tuple(r for r in self.roles if r == 'llrf'), 1))
         lead = int(own['tuner_lead_steps'])
-        self.max_lead = ts_lead = piezo_lead_of(sc)
+        ts_lead = piezo_lead_of(sc)
         if lead < -1 or lead > ts_lead:
             raise NodeError(f"parameter 'tuner_lead_steps' = {lead}: must be -1 (= the piezo "
                             f'delay in whole samples, {ts_lead} here) or 0 .. {ts_lead}')

@@ -233,8 +233,8 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
     'failed'; no samples when the cavity node left none) is returned so that metrics.json
     says so."""
-    from .orchestrate import (SUBDIR, DistributedRunError, Terminated, _collect, bag_problem,
-                              run_distributed, signals_stop_the_run)
+    from .orchestrate import (SUBDIR, DistributedRunError, Terminated, bag_problem,
+                              collect_result, run_distributed, signals_stop_the_run)
 
     try:
         with signals_stop_the_run():
@@ -250,7 +250,7 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
               + (f' and the recording in {out / "bag"} is finalised' if record and not problem
                  else '') + (f'; {problem}' if problem else ''), file=sys.stderr)
         # the steps done so far (the cavity node writes them when it is stopped)
-        res = _collect(sc, out / SUBDIR, {})
+        res = collect_result(sc, out / SUBDIR, {})
         if res is None:
             return EXIT_INTERRUPTED
         res.status, res.reason = 'interrupted', INTERRUPTED_REASON

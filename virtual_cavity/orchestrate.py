@@ -381,7 +381,7 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
     say('stopped ' + ', '.join(f'{NODES[r][0]} (pid {procs[r].pid}, exit {_code(c)})'
                                for r, c in codes.items()))
     files['logs'] = str(logs)
-    result = _collect(sc, run_dir, files)
+    result = collect_result(sc, run_dir, files)
     if rec_p is not None:
         bag_error = bag_problem(base / 'bag')
         if (base / 'bag').is_dir():
@@ -468,7 +468,9 @@ def _error_line(p: _Proc) -> str:
     return lines[-1] if lines else '(empty log)'
 
 
-def _collect(sc: Scenario, run_dir: Path, files: Dict[str, str]) -> Optional[DistributedRunResult]:
+def collect_result(sc: Scenario, run_dir: Path,
+                   files: Dict[str, str]) -> Optional[DistributedRunResult]:
+    """The result a cavity node left in ``run_dir`` (series.npz, cavity_run.json), or None."""
     run_json, series = run_dir / 'cavity_run.json', run_dir / 'series.npz'
     if not (run_json.is_file() and series.is_file()):
         return None
