@@ -60,6 +60,71 @@ class DelaySplit:
         return DelaySplit(whole, frac)
 
 
+@dataclass(frozen=True)
+class ModeTables:
+    """Exact per-step matrices of every mode (one decoupled 2x2 block each), state [x, x'].
+
+    ``phi[k]`` (2x2) advances mode k over Ts; ``gam[k]`` is its response to a unit input held
+    over the step (ZOH), ``gam_early[k]`` / ``gam_late[k]`` to a unit piezo voltage held over
+    the first ``frac`` Ts / the rest of the step (delay ``(d + frac) Ts``, modified z-transform).
+    ``noise_scale[k]`` scales the unit normal driving mode k (microphonics), ``var_unit[k]``
+    is the stationary variance of x_k for a unit normal per step.  ``q_*``: the quasi-static
+    piezo path (a first-order lag), zero when it is disabled.
+    """
+    phi: np.ndarray
+    gam: np.ndarray
+    gam_early: np.ndarray
+    gam_late: np.ndarray
+    noise_scale: np.ndarray
+    var_unit: np.ndarray
+    has_qs: bool
+    q_phi: float
+    q_gam_early: float
+    q_gam_late: float
+
+
+def mode_tables(m: MechanicsParams, pz: PiezoParams, ts_s: float,
+                micro_rms_hz: float) -> ModeTables:
+    """The per-mode discretisation shared by the compiled core and the dense reference."""
+    n = len(m.omega_n_rad_s)
+    w = np.asarray(m.omega_n_rad_s, float)
+    z = np.asarray(m.damping_ratio, float)
+    weights = np.asarray(m.microphonics_weight, float)
+    f = DelaySplit.of(pz.delay_s, ts_s).frac
+    phi = np.zeros((n, 2, 2))
+    gam = np.zeros((n, 2))
+    gam_a = np.zeros((n, 2))
+    gam_b = np.zeros((n, 2))
+    var_unit = np.zeros(n)
+    for k in range(n):
+        a, b = mode_matrices(w[k], z[k])
+        ph, g = zoh(a, b, ts_s)
+        ph_b, g_b = zoh(a, b, (1.0 - f) * ts_s)
+        g_f = zoh(a, b, f * ts_s)[1] if f > 0 else np.zeros((2, 1))
+        phi[k] = ph
+        gam[k] = g[:, 0]
+        gam_b[k] = g_b[:, 0]
+        gam_a[k] = (ph_b @ g_f)[:, 0]
+        var_unit[k] = solve_discrete_lyapunov(ph, g @ g.T)[0, 0]
+    # microphonics force scale per mode so that the open-loop random detuning has RMS
+    # micro_rms_hz: var = sum_k (w_k s)^2 var_unit_k
+    tot = float(np.sum(weights ** 2 * var_unit))
+    scale = micro_rms_hz / math.sqrt(tot) if tot > 0 and micro_rms_hz > 0 else 0.0
+    has_qs = pz.static_hz_per_v > 0
+    q_phi = q_early = q_late = 0.0
+    if has_qs:
+        w_c = 2 * math.pi * pz.corner_hz
+        aq, bq = np.array([[-w_c]]), np.array([[w_c * pz.static_hz_per_v]])
+        phq, _ = zoh(aq, bq, ts_s)
+        phq_b, gq_b = zoh(aq, bq, (1.0 - f) * ts_s)
+        gq_f = zoh(aq, bq, f * ts_s)[1] if f > 0 else np.zeros((1, 1))
+        q_phi = float(phq[0, 0])
+        q_early = float(phq_b[0, 0] * gq_f[0, 0])
+        q_late = float(gq_b[0, 0])
+    return ModeTables(phi, gam, gam_a, gam_b, weights * scale, var_unit, has_qs,
+                      q_phi, q_early, q_late)
+
+
 class Mechanics:
     """Modal mechanics with Lorentz, microphonics and piezo inputs; exact per-step update.
 
@@ -72,40 +137,24 @@ class Mechanics:
     def __init__(self, m: MechanicsParams, pz: PiezoParams, ts_s: float, micro_rms_hz: float):
         self.ts_s = ts_s
         self.n = n = len(m.omega_n_rad_s)
-        w = np.asarray(m.omega_n_rad_s, float)
-        z = np.asarray(m.damping_ratio, float)
         self.kl = np.asarray(m.lorentz_hz_per_mv_m2, float)
         self.kp = np.asarray(m.piezo_hz_per_v, float)
-        weights = np.asarray(m.microphonics_weight, float)
         self.split = DelaySplit.of(pz.delay_s, ts_s)
-        f = self.split.frac
         has_qs = pz.static_hz_per_v > 0
         self.k_qs = pz.static_hz_per_v
         self.w_c = 2 * math.pi * pz.corner_hz if has_qs else 0.0
 
+        tab = mode_tables(m, pz, ts_s, micro_rms_hz)
+        self.tables = tab
         phi = np.zeros((2 * n, 2 * n))
-        gam = np.zeros((2 * n, 1))
-        gam_a = np.zeros((2 * n, 1))
-        gam_b = np.zeros((2 * n, 1))
-        var_unit = np.zeros(n)
+        gam = tab.gam.reshape(2 * n, 1)
+        gam_a = tab.gam_early.reshape(2 * n, 1)
+        gam_b = tab.gam_late.reshape(2 * n, 1)
         for k in range(n):
-            a, b = mode_matrices(w[k], z[k])
-            ph, g = zoh(a, b, ts_s)
-            ph_b, g_b = zoh(a, b, (1.0 - f) * ts_s)
-            _, g_f = zoh(a, b, f * ts_s) if f > 0 else (None, np.zeros((2, 1)))
-            sl = slice(2 * k, 2 * k + 2)
-            phi[sl, sl] = ph
-            gam[sl] = g
-            gam_b[sl] = g_b
-            gam_a[sl] = ph_b @ g_f
-            var_unit[k] = solve_discrete_lyapunov(ph, g @ g.T)[0, 0]
+            phi[2 * k:2 * k + 2, 2 * k:2 * k + 2] = tab.phi[k]
         self._phi_mode, self._gam_mode = phi, gam
-        #: microphonics force scale per mode so that the open-loop random detuning has RMS
-        #: micro_rms_hz: var = sum_k (w_k s)^2 var_unit_k
-        tot = float(np.sum(weights ** 2 * var_unit))
-        scale = micro_rms_hz / math.sqrt(tot) if tot > 0 and micro_rms_hz > 0 else 0.0
-        self.noise_scale = weights * scale
-        self.var_unit = var_unit
+        self.noise_scale = tab.noise_scale
+        self.var_unit = tab.var_unit
 
         # Big state S: [S_L (2n), S_M (2 n_m: only modes with microphonics), S_P (2n), q (0/1)]
         mic_modes = [k for k in range(n) if self.noise_scale[k] > 0]
@@ -127,13 +176,9 @@ class Mechanics:
         G[off_p:off_p + 2 * n, 1] = gam_a[:, 0] * np.repeat(self.kp, 2)
         G[off_p:off_p + 2 * n, 2] = gam_b[:, 0] * np.repeat(self.kp, 2)
         if has_qs:
-            aq, bq = np.array([[-self.w_c]]), np.array([[self.w_c * self.k_qs]])
-            phq, _ = zoh(aq, bq, ts_s)
-            phq_b, gq_b = zoh(aq, bq, (1.0 - f) * ts_s)
-            gq_f = zoh(aq, bq, f * ts_s)[1] if f > 0 else np.zeros((1, 1))
-            A[off_q, off_q] = phq[0, 0]
-            G[off_q, 1] = float(phq_b[0, 0] * gq_f[0, 0])
-            G[off_q, 2] = float(gq_b[0, 0])
+            A[off_q, off_q] = tab.q_phi
+            G[off_q, 1] = tab.q_gam_early
+            G[off_q, 2] = tab.q_gam_late
         C = np.zeros((3, N))
         C[0, x_rows] = 1.0
         C[1, off_m + np.arange(0, 2 * nm, 2)] = 1.0
