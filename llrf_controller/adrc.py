@@ -42,7 +42,7 @@ constant set point is tracked and a constant disturbance rejected without error.
 Drive limit: with ``drive_limit > 0`` the drive magnitude is clipped (phase kept) and the ESO is
 fed the clipped drive, so it stays consistent with the plant (no windup).
 
-The hot path is unrolled in python floats (16 + 16 multiply-adds, no numpy).
+The step is compiled (:func:`llrf_controller.kernels.adrc_step`, 16 + 16 multiply-adds).
 """
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .drive_limit import limit_magnitude
+from . import kernels as kn
 from .eso import eso_gains, zoh
 from .setpoint import Setpoint
 
@@ -129,44 +129,30 @@ class RfAdrc:
         self.l1, self.l2 = eso_gains(observer_pole_hz)
         self.a_o, self.b_o = rf_eso_matrices(observer_pole_hz, self.b0_per_s)
         self.a_d, self.b_d = zoh(self.a_o, self.b_o, self.ts_s)
-        # python-float copies for the hot path
-        self._ad = tuple(float(v) for v in self.a_d.ravel())
-        self._bd = tuple(float(v) for v in self.b_d.ravel())
+        #: parameters and state of the compiled step (llrf_controller.kernels)
+        self.prm = np.zeros(kn.PRM_SIZE)
+        self.st = np.zeros(kn.ST_SIZE)
+        setpoint.pack_into(self.prm)
+        self.prm[kn.LIMIT] = self.drive_limit
+        self.prm[kn.AD:kn.AD + 16] = self.a_d.ravel()
+        self.prm[kn.BD:kn.BD + 16] = self.b_d.ravel()
         inv_b0 = 1.0 / self.b0_per_s
-        self._k = tuple(k * inv_b0 for k in self.kp_rad_s)
-        self._inv_b0 = inv_b0
-        self.reset()
+        self.prm[kn.KB:kn.KB + 4] = [k * inv_b0 for k in self.kp_rad_s]
+        self.prm[kn.INV_B0] = inv_b0
+
+    #: the compiled kind (llrf_controller.kernels.ADRC)
+    kind = kn.ADRC
+
+    @property
+    def x_hat(self) -> list:
+        """``[y_hat_I, y_hat_Q, f_hat_I, f_hat_Q]`` after the last step [V, V, V/s, V/s]."""
+        return [float(v) for v in self.st[kn.X_HAT:kn.X_HAT + 4]]
 
     def reset(self) -> None:
         """Zero the observer state and the remembered drive (empty cavity, no drive)."""
-        self.x_hat = [0.0, 0.0, 0.0, 0.0]
-        self._u_prev = (0.0, 0.0)
+        self.st[:] = 0.0
 
     def step(self, t_s: float, probe_i_v: float, probe_q_v: float) -> tuple[float, float]:
         """One sample: probe ``(I, Q)`` [V] at ``t_s`` [s] -> drive ``(I, Q)`` [drive units]."""
-        (a00, a01, a02, a03, a10, a11, a12, a13,
-         a20, a21, a22, a23, a30, a31, a32, a33) = self._ad
-        (b00, b01, b02, b03, b10, b11, b12, b13,
-         b20, b21, b22, b23, b30, b31, b32, b33) = self._bd
-        x0, x1, x2, x3 = self.x_hat
-        u0, u1 = self._u_prev
-        y0 = float(probe_i_v)
-        y1 = float(probe_q_v)
-        # observer update over [t_{k-1}, t_k]: applied drive u_{k-1}, newest probe y_k
-        n0 = a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b00 * y0 + b01 * y1 + b02 * u0 + b03 * u1
-        n1 = a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b10 * y0 + b11 * y1 + b12 * u0 + b13 * u1
-        n2 = a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b20 * y0 + b21 * y1 + b22 * u0 + b23 * u1
-        n3 = a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b30 * y0 + b31 * y1 + b32 * u0 + b33 * u1
-        self.x_hat = [n0, n1, n2, n3]
-        # control law u = (Kp (r - y_hat) - f_hat) / B0
-        r_i, r_q = self.setpoint(t_s)
-        e0 = r_i - n0
-        e1 = r_q - n1
-        k00, k01, k10, k11 = self._k
-        inv_b0 = self._inv_b0
-        u_i = k00 * e0 + k01 * e1 - n2 * inv_b0
-        u_q = k10 * e0 + k11 * e1 - n3 * inv_b0
-        if self.drive_limit > 0.0:
-            u_i, u_q, _ = limit_magnitude(u_i, u_q, self.drive_limit)
-        self._u_prev = (u_i, u_q)
-        return (u_i, u_q)
+        return kn.llrf_step(kn.ADRC, self.prm, self.st, float(t_s), float(probe_i_v),
+                            float(probe_q_v))

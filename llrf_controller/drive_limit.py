@@ -1,9 +1,13 @@
-"""Drive magnitude limit shared by the RF controllers: clip |u|, keep the phase."""
+"""Drive magnitude limit shared by the RF controllers: clip |u|, keep the phase (compiled)."""
 from __future__ import annotations
 
 import math
 
+from virtual_cavity.jit import kernel
 
+
+
+@kernel
 def limit_magnitude(u_i: float, u_q: float, limit: float) -> tuple:
     """``(u_i, u_q, clipped)``: the drive scaled to magnitude ``limit`` when it is above it.
 

@@ -19,8 +19,9 @@ integrators cannot wind up in amplitude, but the loop keeps correcting the phase
 """
 from __future__ import annotations
 
-from .discrete_pi import DiscretePI
-from .drive_limit import limit_magnitude
+import numpy as np
+
+from . import kernels as kn
 from .setpoint import Setpoint
 
 __all__ = ['IqPiController']
@@ -52,40 +53,34 @@ class IqPiController:
                  drive_limit: float = 0.0) -> None:
         if drive_limit < 0.0:
             raise ValueError(f'drive_limit must be >= 0, got {drive_limit}')
-        self.pi_i = DiscretePI(kp, ki, ts_s)
-        self.pi_q = DiscretePI(kp, ki, ts_s)
+        if not ts_s > 0.0:
+            raise ValueError(f'ts_s must be > 0, got {ts_s}')
+        self.kp = float(kp)
+        self.ki = float(ki)
         self.setpoint = setpoint
         self.ts_s = float(ts_s)
         self.drive_limit = float(drive_limit)
+        #: parameters and state of the compiled step (llrf_controller.kernels)
+        self.prm = np.zeros(kn.PRM_SIZE)
+        self.st = np.zeros(kn.ST_SIZE)
+        setpoint.pack_into(self.prm)
+        self.prm[kn.LIMIT] = self.drive_limit
+        self.prm[kn.PI_KP] = self.kp
+        self.prm[kn.PI_KITS] = self.ki * self.ts_s
+
+    #: the compiled kind (llrf_controller.kernels.PI)
+    kind = kn.PI
+
+    @property
+    def integrators(self) -> tuple[float, float]:
+        """The integrator states (x_I, x_Q) [drive units]."""
+        return float(self.st[kn.PI_XI]), float(self.st[kn.PI_XQ])
 
     def reset(self) -> None:
         """Zero both integrators."""
-        self.pi_i.reset()
-        self.pi_q.reset()
+        self.st[:] = 0.0
 
     def step(self, t_s: float, probe_i_v: float, probe_q_v: float) -> tuple[float, float]:
         """One sample: probe ``(I, Q)`` [V] at ``t_s`` [s] -> drive ``(I, Q)`` [drive units]."""
-        r_i, r_q = self.setpoint(t_s)
-        e_i = r_i - float(probe_i_v)
-        e_q = r_q - float(probe_q_v)
-        pi_i = self.pi_i
-        pi_q = self.pi_q
-        u_i = pi_i.output(e_i)
-        u_q = pi_q.output(e_q)
-        limit = self.drive_limit
-        if limit > 0.0:
-            u_i, u_q, clipped = limit_magnitude(u_i, u_q, limit)
-            if clipped:
-                # anti-windup: drop the outward radial part of the increment
-                d_i = pi_i.kits * e_i
-                d_q = pi_q.kits * e_q
-                radial = (d_i * u_i + d_q * u_q) / (limit * limit)
-                if radial > 0.0:
-                    d_i -= radial * u_i
-                    d_q -= radial * u_q
-                pi_i.x += d_i
-                pi_q.x += d_q
-                return (u_i, u_q)
-        pi_i.integrate(e_i)
-        pi_q.integrate(e_q)
-        return (u_i, u_q)
+        return kn.llrf_step(kn.PI, self.prm, self.st, float(t_s), float(probe_i_v),
+                            float(probe_q_v))

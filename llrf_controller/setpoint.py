@@ -54,6 +54,14 @@ class Setpoint:
         self._ri = self.amplitude_v * math.cos(phi)
         self._rq = self.amplitude_v * math.sin(phi)
 
+    def pack_into(self, prm) -> None:
+        """Write the set point into a compiled controller's parameters (llrf_controller.kernels)."""
+        from . import kernels as kn
+        prm[kn.SP_RI] = self._ri
+        prm[kn.SP_RQ] = self._rq
+        prm[kn.SP_RAMP] = self.ramp_s
+        prm[kn.SP_COS] = 1.0 if self._cos else 0.0
+
     def __call__(self, t_s: float) -> tuple[float, float]:
         """Set point ``(r_i, r_q)`` [V] at time ``t_s`` [s]."""
         if t_s >= self.ramp_s:

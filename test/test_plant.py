@@ -11,6 +11,7 @@ from virtual_cavity.config import load_scenario
 from virtual_cavity.mechanics import Mechanics, piezo_frequency_response
 from virtual_cavity.params import (MechanicsParams, MicrophonicsParams, PiezoParams,
                                    PlantParams)
+from virtual_cavity.cavity import Cavity
 from virtual_cavity.plant import Plant
 
 
@@ -43,7 +44,7 @@ def test_open_loop_filling_matches_analytic(detuning_hz):
     # detuned steady state |V| = |V0| / sqrt(1 + (dw / w_half)^2)
     v0 = c.b0_per_s * abs(u) / c.w_half_rad_s
     dw = 2 * math.pi * detuning_hz
-    assert abs(plant.cavity.steady_state(detuning_hz, u)) == pytest.approx(
+    assert abs(Cavity(p.electrical, p.ts_s).steady_state(detuning_hz, u)) == pytest.approx(
         v0 / math.sqrt(1 + (dw / c.w_half_rad_s) ** 2), rel=1e-12)
     for _ in range(60000):  # 0.6 s = 120 time constants
         plant.step(u, 0.0)

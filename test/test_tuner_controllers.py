@@ -110,7 +110,7 @@ def test_tuner_pi_clips_at_v_max_without_windup():
     assert np.all(volts[5000:20000] == 200.0)                      # held at the limit
     assert det[19000] == pytest.approx(-1000.0 + 200.0 * K_HZ_PER_V, abs=1e-6)
     # clamping leaves the integrator where the output just reaches the limit (here 90 V)
-    assert 0.0 < ctrl.feedback.pi.x <= 200.0
+    assert 0.0 < ctrl.feedback.integrator_v <= 200.0
     det_wu, volts_wu = simulate_first_order(_ClippedPiWithoutAntiWindup(TS_S), n, dist)
     # without anti-windup the piezo stays at +200 V long after the release ...
     assert np.all(volts_wu[20000:21000] == 200.0)

@@ -35,6 +35,8 @@ import numpy as np
 
 from llrf_controller.eso import eso_gains, zoh
 
+from . import kernels as kn
+
 __all__ = ['TunerAdrc', 'resolve_b0', 'PAPER_B0', 'PAPER_B_HZ_PER_S_V']
 
 #: the paper's tuner "B0" [s^2 V / rad], read as 1/b with detuning in rad/s
@@ -106,32 +108,40 @@ class TunerAdrc:
         self.a_o = np.array([[-self.l1, 1.0], [-self.l2, 0.0]])
         self.b_o = np.array([[self.b0_hz_per_s_v, self.l1], [0.0, self.l2]])
         self.a_d, self.b_d = zoh(self.a_o, self.b_o, self.ts_s)
-        self._ad = tuple(float(v) for v in self.a_d.ravel())
-        self._bd = tuple(float(v) for v in self.b_d.ravel())
         self._k_det = self.kc_rad_s / self.b0_hz_per_s_v
         self._k_f = 1.0 / self.b0_hz_per_s_v
-        self.reset()
+        self.st = None
+        self.bind(np.zeros(kn.PRM_SIZE), np.zeros(kn.ST_SIZE))
+
+    kind = kn.ADRC
+
+    def bind(self, prm, st) -> None:
+        """Write the ESO and the law into ``prm`` and keep the state in ``st`` (it moves)."""
+        prm[kn.FB] = kn.ADRC
+        prm[kn.AD:kn.AD + 4] = self.a_d.ravel()
+        prm[kn.BD:kn.BD + 4] = self.b_d.ravel()
+        prm[kn.K_DET] = self._k_det
+        prm[kn.K_F] = self._k_f
+        if self.st is not None:
+            st[kn.X_HAT:kn.V_PREV + 1] = self.st[kn.X_HAT:kn.V_PREV + 1]
+        self.prm, self.st = prm, st
+
+    @property
+    def x_hat(self) -> tuple:
+        """``(det_hat [Hz], f_hat [Hz/s])`` after the last update."""
+        return float(self.st[kn.X_HAT]), float(self.st[kn.X_HAT + 1])
 
     def reset(self) -> None:
         """Zero the ESO state and the remembered applied voltage."""
-        self.x_hat = (0.0, 0.0)
-        self._v_prev = 0.0
+        self.st[kn.X_HAT:kn.V_PREV + 1] = 0.0
 
     def update(self, detuning_hz: float) -> float:
         """ESO update with the detuning sample [Hz]; return the requested voltage [V]."""
-        a00, a01, a10, a11 = self._ad
-        b00, b01, b10, b11 = self._bd
-        x0, x1 = self.x_hat
-        v = self._v_prev
-        y = detuning_hz
-        n0 = a00 * x0 + a01 * x1 + b00 * v + b01 * y
-        n1 = a10 * x0 + a11 * x1 + b10 * v + b11 * y
-        self.x_hat = (n0, n1)
-        return -self._k_det * n0 - self._k_f * n1
+        return kn.adrc_update(self.prm, self.st, float(detuning_hz))
 
     def commit(self, v_applied: float, v_requested: float) -> None:
         """Remember the voltage actually applied this sample [V] (the ESO input of the next)."""
-        self._v_prev = v_applied
+        kn.adrc_commit(self.prm, self.st, float(v_applied))
 
     def frequency_response(self, f_hz: float) -> tuple[complex, complex]:
         """Linear response ``(c_y, c_u)`` at ``f_hz``: ``V_fb = c_y * detuning + c_u * V_applied``.

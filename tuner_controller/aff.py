@@ -52,6 +52,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from . import kernels as kn
+
 __all__ = ['AdaptiveFeedforward', 'feedforward_path', 'zoh_response']
 
 
@@ -140,32 +142,43 @@ class AdaptiveFeedforward:
         self._w0 = 2.0 * math.pi * self.line_hz
         # mu' = g w0 Ts / |P_hat|: time constant 2 / (g w0), independent of Ts and of |P|
         self._mu = self.gain * self._w0 * self.ts_s / self.path_gain_hz_per_v
-        self._cp = math.cos(self.path_phase_rad)
-        self._sp = math.sin(self.path_phase_rad)
-        self.reset()
+        self.st = None
+        self.bind(np.zeros(kn.PRM_SIZE), np.zeros(kn.ST_SIZE))
+
+    def bind(self, prm, st) -> None:
+        """Write the LMS constants into ``prm`` and keep the weights in ``st`` (they move)."""
+        prm[kn.FF] = 1.0
+        prm[kn.W0] = self._w0
+        prm[kn.MU] = self._mu
+        prm[kn.CP] = math.cos(self.path_phase_rad)
+        prm[kn.SP] = math.sin(self.path_phase_rad)
+        prm[kn.LIM] = self.amplitude_limit_v
+        if self.st is not None:
+            st[kn.A1:kn.A2 + 1] = self.st[kn.A1:kn.A2 + 1]
+        self.prm, self.st = prm, st
+
+    @property
+    def a1(self) -> float:
+        """LMS weight of sin(theta) [V]."""
+        return float(self.st[kn.A1])
+
+    @a1.setter
+    def a1(self, value: float) -> None:
+        self.st[kn.A1] = value
+
+    @property
+    def a2(self) -> float:
+        """LMS weight of cos(theta) [V]."""
+        return float(self.st[kn.A2])
+
+    @a2.setter
+    def a2(self, value: float) -> None:
+        self.st[kn.A2] = value
 
     def reset(self) -> None:
         """Zero the weights."""
-        self.a1 = 0.0
-        self.a2 = 0.0
+        self.st[kn.A1:kn.A2 + 1] = 0.0
 
     def step(self, t_s: float, detuning_hz: float) -> float:
         """Update the weights with the detuning at ``t_s`` [s, Hz]; return the voltage [V]."""
-        th = self._w0 * t_s
-        s = math.sin(th)
-        c = math.cos(th)
-        # reference filtered by the path estimate: sin/cos(theta + phi_hat)
-        cp = self._cp
-        sp = self._sp
-        g = self._mu * detuning_hz
-        a1 = self.a1 - g * (s * cp + c * sp)
-        a2 = self.a2 - g * (c * cp - s * sp)
-        m2 = a1 * a1 + a2 * a2
-        lim = self.amplitude_limit_v
-        if m2 > lim * lim:
-            scale = lim / math.sqrt(m2)
-            a1 *= scale
-            a2 *= scale
-        self.a1 = a1
-        self.a2 = a2
-        return a1 * s + a2 * c
+        return kn.aff_step(self.prm, self.st, float(t_s), float(detuning_hz))

@@ -12,6 +12,9 @@ from __future__ import annotations
 
 from typing import Optional, Protocol
 
+import numpy as np
+
+from . import kernels as kn
 from .aff import AdaptiveFeedforward
 
 __all__ = ['FeedbackLaw', 'OpenLoop', 'TunerController']
@@ -31,6 +34,12 @@ class FeedbackLaw(Protocol):
 
 class OpenLoop:
     """No feedback (algorithm 'none'): ``V_fb = 0``."""
+
+    kind = kn.NONE
+
+    def bind(self, prm, st) -> None:
+        """No parameters, no state."""
+        prm[kn.FB] = kn.NONE
 
     def reset(self) -> None:
         """Nothing to reset."""
@@ -79,6 +88,16 @@ class TunerController:
         self.enable_s = float(enable_s)
         #: the path estimate the AFF uses [Hz/V] (None without AFF); set by make_controller
         self.aff_path_hz_per_v: Optional[complex] = None
+        #: parameters and state of the compiled step (tuner_controller.kernels), shared with
+        #: the feedback law and the feedforward
+        self.prm = np.zeros(kn.PRM_SIZE)
+        self.st = np.zeros(kn.ST_SIZE)
+        self.prm[kn.V_MIN] = self.v_min
+        self.prm[kn.V_MAX] = self.v_max
+        self.prm[kn.ENABLE_S] = self.enable_s
+        feedback.bind(self.prm, self.st)
+        if feedforward is not None:
+            feedforward.bind(self.prm, self.st)
 
     def reset(self) -> None:
         """Reset the feedback law and the feedforward."""
@@ -88,18 +107,4 @@ class TunerController:
 
     def step(self, t_s: float, detuning_hz: float) -> float:
         """One tuner sample: detuning [Hz] at ``t_s`` [s] -> piezo voltage [V] (python float)."""
-        if t_s < self.enable_s:
-            return 0.0
-        det = float(detuning_hz)
-        v_req = self.feedback.update(det)
-        ff = self.feedforward
-        if ff is not None:
-            v_req += ff.step(t_s, det)
-        if v_req > self.v_max:
-            v = self.v_max
-        elif v_req < self.v_min:
-            v = self.v_min
-        else:
-            v = v_req
-        self.feedback.commit(v, v_req)
-        return v
+        return kn.tuner_step(self.prm, self.st, float(t_s), float(detuning_hz))

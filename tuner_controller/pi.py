@@ -18,7 +18,11 @@ it further into the limit (conditional integration).
 """
 from __future__ import annotations
 
+import numpy as np
+
 from llrf_controller.discrete_pi import DiscretePI
+
+from . import kernels as kn
 
 __all__ = ['TunerPi']
 
@@ -34,23 +38,43 @@ class TunerPi:
         Integral gain [V/(Hz s)].
     ts_s : float
         Tuner sampling period [s] (``rate_divider * plant Ts``).
+
+    Notes
+    -----
+    The state lives in the compiled tuner loop's arrays (:mod:`tuner_controller.kernels`);
+    :class:`~tuner_controller.loop.TunerController` binds the law to its own arrays.
     """
 
+    kind = kn.PI
+
     def __init__(self, kp: float, ki: float, ts_s: float) -> None:
+        #: the Eq. 1 transfer function (analysis: frequency response); not stepped
         self.pi = DiscretePI(kp, ki, ts_s)
         self.ts_s = float(ts_s)
-        self._e = 0.0
+        self.bind(np.zeros(kn.PRM_SIZE), np.zeros(kn.ST_SIZE))
+
+    def bind(self, prm, st) -> None:
+        """Write the gains into ``prm`` and keep the state in ``st`` (the current state moves)."""
+        prm[kn.FB] = kn.PI
+        prm[kn.PI_KP] = self.pi.kp
+        prm[kn.PI_KITS] = self.pi.kits
+        if getattr(self, 'st', None) is not None:
+            st[kn.PI_X:kn.PI_E + 1] = self.st[kn.PI_X:kn.PI_E + 1]
+        self.prm, self.st = prm, st
+
+    @property
+    def integrator_v(self) -> float:
+        """The integrator state x [V]."""
+        return float(self.st[kn.PI_X])
 
     def reset(self) -> None:
         """Zero the integrator."""
-        self.pi.reset()
-        self._e = 0.0
+        self.st[kn.PI_X] = 0.0
+        self.st[kn.PI_E] = 0.0
 
     def update(self, detuning_hz: float) -> float:
         """Requested voltage [V] for the detuning sample ``detuning_hz`` [Hz] (state unchanged)."""
-        e = -detuning_hz
-        self._e = e
-        return self.pi.output(e)
+        return kn.pi_update(self.prm, self.st, float(detuning_hz))
 
     def commit(self, v_applied: float, v_requested: float) -> None:
         """Advance the integrator, unless the output is limited in the integrating direction.
@@ -62,7 +86,7 @@ class TunerPi:
         v_requested : float
             Total voltage before clipping [V].
         """
-        self.pi.integrate_unless_limited(self._e, v_applied, v_requested)
+        kn.pi_commit(self.prm, self.st, float(v_applied), float(v_requested))
 
     def frequency_response(self, f_hz: float) -> tuple[complex, complex]:
         """Linear response ``(c_y, c_u)`` at ``f_hz``: ``V_fb = c_y * detuning + c_u * V_applied``.

@@ -704,7 +704,7 @@ class CavityNode:
             'status': status, 'reason': reason, 'stopped_at_s': stopped,
             'steps': k_done, 'wall_s': wall,
             'steps_per_s': (k_done / wall) if wall > 0 else 0.0,
-            'piezo_clip_count': plant.piezo.clip_count,
+            'piezo_clip_count': plant.clip_count,
             'rejected': tracker.counts, 'rejected_examples': tracker.examples,
             'rejected_echoes': self.echoes,
             'pacing_overruns': pacer.overruns, 'real_time_factor': own['real_time_factor'],
@@ -730,7 +730,7 @@ class CavityNode:
         if exit_code != 130:
             try:
                 self.status(T.finished_text(status, with_note(reason,
-                                                              self.notes(plant.piezo.clip_count))))
+                                                              self.notes(plant.clip_count))))
             except Exception:  # noqa: BLE001 - context already shut down
                 pass
         if own['out_dir']:

@@ -57,10 +57,30 @@ class Microphonics:
         self._rng = np.random.Generator(np.random.PCG64(self.seed))
         self._block = None
         self._i = BLOCK_STEPS
+        self._buf = np.zeros((0, self.n_modes))
+        self._pos = 0
 
     @property
     def random_enabled(self) -> bool:
         return self.p.enabled and self.p.rms_hz > 0 and self.recorded is None
+
+    def normals(self, n: int) -> np.ndarray:
+        """The next ``n`` rows of unit normals (one column per microphonics mode) of the run's
+        stream: the same numbers however the rows are taken (a row at a time or in blocks)."""
+        rest = self._buf[self._pos:self._pos + n]
+        self._pos += len(rest)
+        if len(rest) == n:
+            return rest
+        fresh = self._rng.standard_normal((n - len(rest), self.n_modes))
+        return np.concatenate([rest, fresh]) if len(rest) else fresh
+
+    def normal_row(self):
+        """``(block, row)``: where the next row of unit normals is (for a step at a time)."""
+        if self._pos >= len(self._buf):
+            self._buf = self._rng.standard_normal((BLOCK_STEPS, self.n_modes))
+            self._pos = 0
+        self._pos += 1
+        return self._buf, self._pos - 1
 
     def next_input(self):
         """The random input of the next step (a row of the mapped block), or None."""
