@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import cont2discrete
+from virtual_cavity import discretise
 
 __all__ = ['eso_gains', 'zoh']
 
@@ -55,8 +55,8 @@ def eso_gains(observer_pole_hz: float) -> tuple[float, float]:
 def zoh(a_c: np.ndarray, b_c: np.ndarray, ts_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation ``(A_d, B_d)`` of ``dx/dt = A_c x + B_c w``.
 
-    Thin wrapper of :func:`scipy.signal.cont2discrete` (method ``'zoh'``, matrix exponential of
-    the augmented matrix).
+    :func:`virtual_cavity.discretise.zoh`: the contract of :func:`scipy.signal.cont2discrete`
+    (method ``'zoh'``), computed without BLAS so that the constants are the same on every CPU.
 
     Parameters
     ----------
@@ -67,9 +67,4 @@ def zoh(a_c: np.ndarray, b_c: np.ndarray, ts_s: float) -> tuple[np.ndarray, np.n
     ts_s : float
         Sampling period [s].
     """
-    a_c = np.asarray(a_c, dtype=float)
-    b_c = np.asarray(b_c, dtype=float)
-    n, m = b_c.shape
-    a_d, b_d, _, _, _ = cont2discrete((a_c, b_c, np.eye(n), np.zeros((n, m))), ts_s,
-                                      method='zoh')
-    return np.asarray(a_d), np.asarray(b_d)
+    return discretise.zoh(a_c, b_c, ts_s)

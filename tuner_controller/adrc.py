@@ -150,8 +150,14 @@ class TunerAdrc:
         ``c_y = -K M B_{d,y}`` and ``c_u = -K M B_{d,V} / z``, ``z = exp(j 2 pi f Ts)``.
         """
         z = cmath.exp(2j * math.pi * float(f_hz) * self.ts_s)
-        m = np.linalg.inv(np.eye(2) - self.a_d / z)
-        k = np.array([self._k_det, self._k_f])
-        c_y = -complex(k @ m @ self.b_d[:, 1])
-        c_u = -complex(k @ m @ self.b_d[:, 0]) / z
+        # M = (I - A_d / z)^-1 of the 2x2, written out (no LAPACK: the same bits on every CPU)
+        (a00, a01), (a10, a11) = self.a_d / z
+        m00, m01, m10, m11 = 1.0 - a00, -a01, -a10, 1.0 - a11
+        det = m00 * m11 - m01 * m10
+        i00, i01, i10, i11 = m11 / det, -m01 / det, -m10 / det, m00 / det
+        k0, k1 = self._k_det, self._k_f
+        km0 = k0 * i00 + k1 * i10
+        km1 = k0 * i01 + k1 * i11
+        c_y = -complex(km0 * self.b_d[0, 1] + km1 * self.b_d[1, 1])
+        c_u = -complex(km0 * self.b_d[0, 0] + km1 * self.b_d[1, 0]) / z
         return (c_y, c_u)

@@ -682,7 +682,7 @@ def rf_loop(sc: Scenario, algorithm: Optional[str] = None) -> RfLoop:
     ctrl_obj = llrf_controller.make_controller(llrf, ts, plant_b0(p))
     extra = {}
     if llrf.algorithm == 'pi':
-        kp, kits = ctrl_obj.pi_i.kp, ctrl_obj.pi_i.kits
+        kp, kits = ctrl_obj.kp, ctrl_obj.ki * ctrl_obj.ts_s
         ctrl = ct.ss([[1.0]], [[-kits]], [[1.0]], [[-kp]], ts)
         # continuous approximation: s^2 + (w_half + Kp B0) s + Ki B0
         wn = math.sqrt(llrf.ki * b0)

@@ -22,8 +22,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm, solve_discrete_lyapunov
+from scipy.linalg import expm
 
+from .discretise import matmul
+from .discretise import solve_discrete_lyapunov as dlyap
+from .discretise import zoh as zoh_exact
 from .params import MechanicsParams, PiezoParams
 
 
@@ -85,7 +88,10 @@ class ModeTables:
 
 def mode_tables(m: MechanicsParams, pz: PiezoParams, ts_s: float,
                 micro_rms_hz: float) -> ModeTables:
-    """The per-mode discretisation shared by the compiled core and the dense reference."""
+    """The per-mode discretisation shared by the compiled core and the dense reference.
+
+    Computed without BLAS (:mod:`virtual_cavity.discretise`), sums with ``math.fsum``: the
+    same constants on every CPU."""
     n = len(m.omega_n_rad_s)
     w = np.asarray(m.omega_n_rad_s, float)
     z = np.asarray(m.damping_ratio, float)
@@ -98,26 +104,26 @@ def mode_tables(m: MechanicsParams, pz: PiezoParams, ts_s: float,
     var_unit = np.zeros(n)
     for k in range(n):
         a, b = mode_matrices(w[k], z[k])
-        ph, g = zoh(a, b, ts_s)
-        ph_b, g_b = zoh(a, b, (1.0 - f) * ts_s)
-        g_f = zoh(a, b, f * ts_s)[1] if f > 0 else np.zeros((2, 1))
+        ph, g = zoh_exact(a, b, ts_s)
+        ph_b, g_b = zoh_exact(a, b, (1.0 - f) * ts_s)
+        g_f = zoh_exact(a, b, f * ts_s)[1] if f > 0 else np.zeros((2, 1))
         phi[k] = ph
         gam[k] = g[:, 0]
         gam_b[k] = g_b[:, 0]
-        gam_a[k] = (ph_b @ g_f)[:, 0]
-        var_unit[k] = solve_discrete_lyapunov(ph, g @ g.T)[0, 0]
+        gam_a[k] = matmul(ph_b, g_f)[:, 0]
+        var_unit[k] = dlyap(ph, np.outer(g[:, 0], g[:, 0]))[0, 0]
     # microphonics force scale per mode so that the open-loop random detuning has RMS
     # micro_rms_hz: var = sum_k (w_k s)^2 var_unit_k
-    tot = float(np.sum(weights ** 2 * var_unit))
+    tot = math.fsum(weights ** 2 * var_unit)
     scale = micro_rms_hz / math.sqrt(tot) if tot > 0 and micro_rms_hz > 0 else 0.0
     has_qs = pz.static_hz_per_v > 0
     q_phi = q_early = q_late = 0.0
     if has_qs:
         w_c = 2 * math.pi * pz.corner_hz
         aq, bq = np.array([[-w_c]]), np.array([[w_c * pz.static_hz_per_v]])
-        phq, _ = zoh(aq, bq, ts_s)
-        phq_b, gq_b = zoh(aq, bq, (1.0 - f) * ts_s)
-        gq_f = zoh(aq, bq, f * ts_s)[1] if f > 0 else np.zeros((1, 1))
+        phq, _ = zoh_exact(aq, bq, ts_s)
+        phq_b, gq_b = zoh_exact(aq, bq, (1.0 - f) * ts_s)
+        gq_f = zoh_exact(aq, bq, f * ts_s)[1] if f > 0 else np.zeros((1, 1))
         q_phi = float(phq[0, 0])
         q_early = float(phq_b[0, 0] * gq_f[0, 0])
         q_late = float(gq_b[0, 0])

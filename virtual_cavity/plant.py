@@ -114,7 +114,7 @@ def build_model(p: PlantParams, seed: int = 1):
     rec = micro.recorded if micro.recorded is not None else np.zeros(0)
     e_pre = p.electrical.pretune_field_v * c.gradient_mv_m_per_v
     #: the motor tuner cancels the static Lorentz detuning -sum(KL) E^2 at pretune_field_v
-    pretune_hz = float(np.sum(kl)) * e_pre ** 2
+    pretune_hz = math.fsum(kl) * e_pre ** 2
     return mf, mi, np.ascontiguousarray(rec, dtype=float), micro, pretune_hz
 
 
