@@ -33,6 +33,7 @@ setup(
         'mcap-ros2-support>=0.5',
         'tqdm>=4.60',
         'threadpoolctl>=3',
+        'numba>=0.60',
     ],
     extras_require={
         'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],

@@ -602,7 +602,7 @@ def _check_interrupted_outputs(out, sc, at_least):
     doc = json.loads((out / 'metrics.json').read_text())
     assert doc['status'] == 'interrupted' and 'Ctrl-C or SIGTERM' in doc['reason'], doc
     n = doc['metrics']['n_samples']
-    assert n >= at_least and n < 500000
+    assert n >= at_least and n < int(round(sc.run.duration_s / sc.plant.ts_s))
     ser = np.load(out / 'series.npz')
     assert len(ser['probe']) == n and np.all(np.isfinite(ser['probe']))
     # the samples are the run's own: the in-process engine's first ones, bit for bit
@@ -622,8 +622,7 @@ def test_sigterm_on_an_inprocess_vcav_run_keeps_its_outputs(tmp_path):
     assert H.wait_for_text(out / 'params.yaml', 'ros__parameters', 60, p)
     t_end = time.monotonic() + 60
     while time.monotonic() < t_end and not list((out / 'bag').glob('*.mcap')):
-        time.sleep(0.05)
-    time.sleep(1.5)
+        time.sleep(0.01)
     p.send_signal(signal.SIGTERM)
     _, err = _finish(p, 60)
     assert p.returncode == 130, err

@@ -297,21 +297,26 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):
     dec = DecimatedSeries(sc.plant.ts_s) if long_run else None
     if dec is not None:
         sinks.append(dec)
-    bag_sink = None
-    if bag:
-        if (out / 'bag').exists():
-            shutil.rmtree(out / 'bag')
-        bag_sink = BagSink(out / 'bag', sc, 'inprocess')
-        sinks.append(bag_sink)
-
-    # Ctrl-C / SIGTERM only raise a flag: the engine ends the run at its next check (every 100
-    # samples) as 'interrupted', and every sink gets every sample computed
+    # Ctrl-C / SIGTERM only raise a flag: the engine ends the run after its current block as
+    # 'interrupted', and every sink gets every sample computed (installed before the bag is
+    # created, so that a signal never leaves a bag without its end)
     asked = []
 
     def on_signal(signum, frame):
         asked.append(signum)
     old = _signal.signal(_signal.SIGTERM, on_signal)
     old_int = _signal.signal(_signal.SIGINT, on_signal)
+    bag_sink = None
+    if bag:
+        if (out / 'bag').exists():
+            shutil.rmtree(out / 'bag')
+        try:
+            bag_sink = BagSink(out / 'bag', sc, 'inprocess')
+        except BaseException:
+            _signal.signal(_signal.SIGTERM, old)
+            _signal.signal(_signal.SIGINT, old_int)
+            raise
+        sinks.append(bag_sink)
     try:
         res = run_inprocess(sc, duration, progress=progress, sinks=sinks,
                             keep_series=not long_run, stop=lambda: bool(asked))

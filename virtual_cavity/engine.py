@@ -304,3 +304,22 @@ def _progress(n: int, enabled: bool, name: str):
     # disable=None: no bar when stderr is not a terminal (logs, CI)
     return tqdm(total=n, unit='step', unit_scale=True, desc=f'scenario {name}', leave=False,
                 disable=None, mininterval=0.5)
+
+
+def compile_kernels() -> float:
+    """Compile (or load from the disk cache) every kernel with the argument types the engines
+    use; returns the seconds it took.  The first run after an install or a change of the
+    kernel sources compiles; later runs load the cache (virtual_cavity.jit)."""
+    import time
+
+    from .params import Scenario
+    t0 = time.perf_counter()
+    sc = Scenario()
+    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration_s=2e-4))
+    run_inprocess(sc)                           # the block loop
+    plant, llrf, tuner = make_objects(sc)       # the per-step functions (the nodes)
+    s = plant.sample()
+    d = llrf.step(s.t_s, s.probe.real, s.probe.imag)
+    plant.step(complex(*d), tuner.step(s.t_s, s.detuning_hz))
+    DivergenceCheck(sc, 100, plant)(s.probe, s.detuning_hz, complex(*d))
+    return time.perf_counter() - t0
