@@ -150,6 +150,7 @@ def _load(args):
 
 
 def cmd_run(args) -> int:
+    t_start = time.perf_counter()
     from .config import ConfigError, write_ros_params_file
 
     from .bag import BagError
@@ -183,6 +184,11 @@ def cmd_run(args) -> int:
     # the run's own duration goes into params.yaml and the recorded provenance
     sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration_s=duration))
     write_ros_params_file(sc, out / 'params.yaml')
+    # start-up apart from the run: imports and the compiled kernels (loaded from their cache;
+    # compiled on the first run after an install or a change of their sources)
+    from .engine import compile_kernels
+    compile_kernels()
+    startup_s = time.perf_counter() - t_start
     t0 = time.perf_counter()
     metrics = None
     if args.engine == 'distributed':
@@ -192,17 +198,25 @@ def cmd_run(args) -> int:
                                reply_timeout_s=args.reply_timeout)
         if isinstance(res, int):
             return res
-    else:
-        res, metrics = _run_inprocess_streamed(sc, duration, out, bag=not args.no_bag,
-                                               progress=not args.quiet)
+    twin = not args.no_open_loop and sc.tuner.algorithm != 'none'
+    ol = None
+    if args.engine != 'distributed':
+        # the open-loop twin runs beside the run, on the other core (the compiled loop
+        # releases the GIL)
+        res, metrics, ol = _run_inprocess_streamed(sc, duration, out, bag=not args.no_bag,
+                                                   progress=not args.quiet, twin=twin)
     wall = time.perf_counter() - t0
     open_loop = None
     done = res.status in ('completed', 'unstable')
     interrupted = False
-    if not args.no_open_loop and sc.tuner.algorithm != 'none' and done:
+    if twin and done and ol is None:
         from .engine import open_loop_variant
-        ol_res, ol_metrics = _run_inprocess_streamed(open_loop_variant(sc), duration, out,
-                                                     bag=False, progress=not args.quiet)
+        ol_res, ol_metrics, _ = _run_inprocess_streamed(open_loop_variant(sc), duration, out,
+                                                        bag=False, progress=not args.quiet,
+                                                        main=False)
+        ol = (ol_res, ol_metrics)
+    if twin and done and ol is not None:
+        ol_res, ol_metrics = ol
         if ol_res.status == 'interrupted':      # the run's own outputs, without the reference
             interrupted = True
         else:
@@ -212,7 +226,7 @@ def cmd_run(args) -> int:
                 metrics = with_open_loop(metrics, ol_metrics)
     try:
         code = finish(sc, res, out, wall, open_loop, figures=not args.no_figures and done,
-                      metrics=metrics)
+                      metrics=metrics, startup_s=startup_s)
     except KeyboardInterrupt:       # a second Ctrl-C while the outputs are written
         return EXIT_INTERRUPTED
     return EXIT_INTERRUPTED if interrupted else code
@@ -275,28 +289,37 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
 
 
 
-def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):
-    """In-process run streaming into out/bag and the metrics; returns (result, metrics).
+def _streamed_sinks(sc, n):
+    """The metrics accumulator and, for a long run, the decimated series of a run."""
+    from .streaming import DecimatedSeries, StreamingMetrics
 
-    Ctrl-C / SIGTERM end the run at the engine's next check: the result then has status
+    mic = sc.plant.microphonics
+    acc = StreamingMetrics(sc.plant.ts_s, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg,
+                           sc.run.settle_s, mic.line_hz if mic.enabled else 0.0, expected_n=n)
+    dec = DecimatedSeries(sc.plant.ts_s) if n > LONG_RUN_SAMPLES else None
+    return acc, dec
+
+
+def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
+                            twin: bool = False, main: bool = True):
+    """In-process run streaming into out/bag and the metrics; returns (result, metrics, ol).
+
+    ``twin``: the same scenario and seed with the tuner loop open runs at the same time in a
+    second thread (metrics and series, no bag); ``ol`` is its ``(result, metrics)``, else
+    None.  ``main`` False: the run is itself the twin (no bag, no progress, no message).
+    Ctrl-C / SIGTERM end both runs after their current block: the result then has status
     'interrupted' and the samples computed so far, and the bag is finalised so.
     """
     import shutil
     import signal as _signal
+    from concurrent.futures import ThreadPoolExecutor
 
-    from .engine import run_inprocess
+    from .engine import open_loop_variant, run_inprocess
     from .recording import BagSink
-    from .streaming import DecimatedSeries, StreamingMetrics
 
     n = int(round(duration / sc.plant.ts_s))
-    mic = sc.plant.microphonics
-    acc = StreamingMetrics(sc.plant.ts_s, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg,
-                           sc.run.settle_s, mic.line_hz if mic.enabled else 0.0, expected_n=n)
-    sinks = [acc]
-    long_run = n > LONG_RUN_SAMPLES
-    dec = DecimatedSeries(sc.plant.ts_s) if long_run else None
-    if dec is not None:
-        sinks.append(dec)
+    acc, dec = _streamed_sinks(sc, n)
+    sinks = [acc] + ([dec] if dec is not None else [])
     # Ctrl-C / SIGTERM only raise a flag: the engine ends the run after its current block as
     # 'interrupted', and every sink gets every sample computed (installed before the bag is
     # created, so that a signal never leaves a bag without its end)
@@ -306,6 +329,10 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):
         asked.append(signum)
     old = _signal.signal(_signal.SIGTERM, on_signal)
     old_int = _signal.signal(_signal.SIGINT, on_signal)
+
+    def restore():
+        _signal.signal(_signal.SIGTERM, old)
+        _signal.signal(_signal.SIGINT, old_int)
     bag_sink = None
     if bag:
         if (out / 'bag').exists():
@@ -313,33 +340,52 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool):
         try:
             bag_sink = BagSink(out / 'bag', sc, 'inprocess')
         except BaseException:
-            _signal.signal(_signal.SIGTERM, old)
-            _signal.signal(_signal.SIGINT, old_int)
+            restore()
             raise
         sinks.append(bag_sink)
+    pool = ThreadPoolExecutor(max_workers=1) if twin else None
+    ol_future = None
     try:
-        res = run_inprocess(sc, duration, progress=progress, sinks=sinks,
-                            keep_series=not long_run, stop=lambda: bool(asked))
+        if pool is not None:
+            sc_ol = open_loop_variant(sc)
+            ol_acc, ol_dec = _streamed_sinks(sc_ol, n)
+            ol_sinks = [ol_acc] + ([ol_dec] if ol_dec is not None else [])
+            ol_future = pool.submit(run_inprocess, sc_ol, duration, sinks=ol_sinks,
+                                    keep_series=ol_dec is None, stop=lambda: bool(asked))
+        res = run_inprocess(sc, duration, progress=progress and main, sinks=sinks,
+                            keep_series=dec is None, stop=lambda: bool(asked))
+        ol = None
+        if ol_future is not None:
+            ol_res = ol_future.result()
+            if ol_res.status == 'interrupted':
+                ol_res.reason = INTERRUPTED_REASON
+            if ol_dec is not None:
+                ol_res.series = ol_dec.series()
+                ol_res.decimated = True
+            ol = (ol_res, ol_acc.result())
     except BaseException as e:
+        if ol_future is not None:
+            asked.append('error')           # the twin stops after its block
         if bag_sink:
             bag_sink.close('failed', f'{type(e).__name__}: {e}')
         raise
     finally:
-        _signal.signal(_signal.SIGTERM, old)
-        _signal.signal(_signal.SIGINT, old_int)
+        if pool is not None:
+            pool.shutdown(wait=True)
+        restore()
     if res.status == 'interrupted':
         res.reason = INTERRUPTED_REASON
     if bag_sink:
         from .engine import clip_note, with_note
         bag_sink.close(res.status, with_note(res.reason, clip_note(res.piezo_clip_count)),
                        res.stopped_at_s)
-    if res.status == 'interrupted':
+    if res.status == 'interrupted' and main:
         print('vcav: interrupted' + (f'; the recording in {out / "bag"} is finalised'
                                      if bag_sink else ''), file=sys.stderr)
     if dec is not None:
         res.series = dec.series()
         res.decimated = True
-    return res, acc.result()
+    return res, acc.result(), ol
 
 
 def cmd_report(args) -> int:
@@ -399,10 +445,11 @@ def cmd_bag(args) -> int:
 
 
 def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
-           save_series: bool = True, metrics=None) -> int:
+           save_series: bool = True, metrics=None, startup_s: Optional[float] = None) -> int:
     """Write series, metrics.json and figures of a run result; print a summary; exit code.
 
     ``metrics``: precomputed (streamed) metrics; else they are computed from the series.
+    ``startup_s``: the start-up before the run (printed, not in metrics.json).
     """
     from . import metrics as mx
 
@@ -428,7 +475,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     if figures and len(res.series) > 1:
         from .figures import run_figures
         run_figures(res.series, sc, out, open_loop)
-    print(summary(doc))
+    print(summary(doc, startup_s))
     print(f'outputs in {out}/ (metrics.json, series.npz, params.yaml'
           + (', bag/' if doc['bag'] else '')
           + (', filling.png, detuning_time.png, detuning_spectrum.png)' if figures else ')'))
@@ -436,7 +483,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
             'interrupted': EXIT_INTERRUPTED}.get(res.status, EXIT_FAILED)
 
 
-def summary(doc) -> str:
+def summary(doc, startup_s: Optional[float] = None) -> str:
     m = doc['metrics']
     lines = [f"scenario {doc['scenario']} ({doc['description']}), {doc['engine']}: "
              f"{doc['status']}" + (f" - {doc['reason']}" if doc['reason'] else '')]
@@ -445,7 +492,9 @@ def summary(doc) -> str:
         v = m.get(k)
         return 'n/a' if v is None else fmt.format(v)
     lines.append(f"  simulated {g('duration_s')} s in {doc['wall_time_s']:.2f} s wall "
-                 f"({doc['simulated_s_per_wall_s']:.3g} x real time)")
+                 f"({doc['simulated_s_per_wall_s']:.3g} x real time"
+                 + (f"; start-up before it {startup_s:.2f} s" if startup_s is not None else '')
+                 + ")")
     lines.append(f"  field after {g('settle_s')} s: amplitude error RMS {g('amplitude_error_rel_rms')} "
                  f"(rel), phase error RMS {g('phase_error_deg_rms')} deg; settling time "
                  f"{g('settling_time_s')} s")

@@ -154,8 +154,9 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
     inj = np.zeros(0) if inj is None else np.ascontiguousarray(inj, dtype=float)
     check = DivergenceCheck(sc, check_every, plant)
     B = max(1, min(block_steps, n))
-    blk = Series.empty(B, ts)
-    kept = []
+    # the blocks are views into the whole series when it is kept (no copy), else one buffer
+    whole = Series.empty(n, ts) if keep_series else None
+    buf = None if keep_series else Series.empty(B, ts)
     bar = _progress(n, progress, sc.name)
     status, reason, stopped = 'completed', '', None
     step_block = (_compiled_block(plant, llrf, tuner, sc, check, inj, n)
@@ -166,6 +167,8 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
     try:
         while k0 < n:
             m = min(B, n - k0)
+            blk = (Series(ts, {f: a[k0:k0 + m] for f, a in whole.data.items()})
+                   if keep_series else buf)
             try:
                 done, code = step_block(blk, m)
             except BaseException:
@@ -176,11 +179,9 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
                     for sink in sinks:
                         sink.write_block(part, k0)
                 raise
-            part = blk if done == B else blk.truncated(done)
+            part = blk if done == len(blk) else blk.truncated(done)
             for sink in sinks:
                 sink.write_block(part, k0)
-            if keep_series:
-                kept.append(Series(ts, {f: a.copy() for f, a in part.data.items()}))
             k0 += done
             done = 0
             if bar is not None:
@@ -196,7 +197,7 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
     finally:
         if bar is not None:
             bar.close()
-    ser = Series.concatenate(kept, ts) if keep_series else Series.empty(0, ts)
+    ser = whole.truncated(k0) if keep_series else Series.empty(0, ts)
     return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.clip_count)
 
 

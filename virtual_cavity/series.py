@@ -51,7 +51,7 @@ class Series:
 
     def save(self, path) -> Path:
         path = Path(path)
-        np.savez_compressed(path, ts_s=self.ts_s, **self.data)
+        np.savez(path, ts_s=self.ts_s, **self.data)
         return path
 
     @classmethod
