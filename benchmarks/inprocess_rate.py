@@ -36,9 +36,10 @@ from virtual_cavity.engine import (DivergenceCheck, _compiled_block, make_object
 from virtual_cavity.series import Series  # noqa: E402
 
 
-def modes_file(path: Path, n: int) -> Path:
+def modes_file(path: Path, n: int, all_driven: bool = False) -> Path:
     """A scenario-5 file with ``n`` mechanical modes (the paper's 4 + n - 4 between 250 Hz and
-    1.5 kHz), all with microphonics, Lorentz couplings that keep 600 Hz static LFD at 9 MV."""
+    1.5 kHz), Lorentz couplings that keep 600 Hz static LFD at 9 MV; the microphonics drive the
+    paper's 4 main modes, as the default table does (``all_driven``: every mode)."""
     rng = np.random.default_rng(7)
     base = load_scenario(5).plant.mechanics
     f_extra = np.linspace(250.0, 1500.0, n - 4)
@@ -47,12 +48,12 @@ def modes_file(path: Path, n: int) -> Path:
     kl_total = sum(base.lorentz_hz_per_mv_m2)
     kl = [round(kl_total / n, 6)] * n
     kp = list(base.piezo_hz_per_v[:4]) + [0.01 * (-1) ** i for i in range(n - 4)]
-    w = [1.0] * n
+    w = [1.0] * n if all_driven else [1.0] * 4 + [0.0] * (n - 4)
     doc = yaml.safe_load((ROOT / 'config' / 'scenario5.yaml').read_text())
     shared = doc.setdefault('/**', {}).setdefault('ros__parameters', {})
-    shared['mechanics'] = {'omega_n_rad_s': omega, 'damping_ratio': zeta,
-                           'lorentz_hz_per_mv_m2': kl, 'piezo_hz_per_v': kp,
-                           'microphonics_weight': w}
+    shared['mechanics'] = {k: [float(x) for x in v] for k, v in (
+        ('omega_n_rad_s', omega), ('damping_ratio', zeta), ('lorentz_hz_per_mv_m2', kl),
+        ('piezo_hz_per_v', kp), ('microphonics_weight', w))}
     path.write_text(f'# scenario 5 with {n} mechanical modes (benchmarks/inprocess_rate.py):\n'
                     f'# vcav run {path.name}\n' + yaml.safe_dump(doc, sort_keys=False))
     return path
@@ -102,7 +103,7 @@ def main():
                     help='simulated seconds of the compiled runs (default 2)')
     ap.add_argument('--reference-duration', type=float, default=0.2,
                     help='simulated seconds of the pure-Python reference loop (default 0.2)')
-    ap.add_argument('--repeat', type=int, default=3, help='rounds, the best counts (default 3)')
+    ap.add_argument('--repeat', type=int, default=5, help='rounds, the best counts (default 5)')
     ap.add_argument('--modes', type=int, default=100, help='size of the large mode table (100)')
     ap.add_argument('--modes-file', type=Path, default=None,
                     help='where to write the large mode table (default: a temporary file)')
@@ -117,11 +118,14 @@ def main():
     mf = args.modes_file or Path(tmp.name) / f'scenario5_{args.modes}modes.yaml'
     modes_file(mf, args.modes)
     sc_big = load_scenario(mf)
+    sc_all = load_scenario(modes_file(Path(tmp.name) / 'all_driven.yaml', args.modes, True))
     run_inprocess(sc, 0.001)                      # compile (or load the cache) first
     run_inprocess(sc_big, 0.001)
+    run_inprocess(sc_all, 0.001)
 
     t20 = compiled_us_per_step(sc, n, args.repeat)
     tbig = compiled_us_per_step(sc_big, n, args.repeat)
+    tall = compiled_us_per_step(sc_all, n, args.repeat)
     t_eng = timed(lambda: len(run_inprocess(sc, args.duration).series), args.repeat)
 
     def user_loop():
@@ -138,6 +142,7 @@ def main():
           f'({args.duration:g} s simulated per compiled run)')
     line(f'compiled closed loop, {n20} modes (target >= 25 x)', t20)
     line(f'compiled closed loop, {args.modes} modes (from {mf.name})', tbig)
+    line(f'  the same, microphonics into all {args.modes} modes', tall)
     line('run_inprocess (series kept, as vcav run)', t_eng)
     line('controllers of your own (Python objects) + compiled plant', t_user)
     line('pure-Python reference loop (dense numpy plant)', t_ref)

@@ -45,13 +45,17 @@ def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
     ts = mf[core.TS]
     check_every = int(cp[core.CP_EVERY])
     has_inj = inj.shape[0] > 0
+    # k % rate_divider and k % check_every, counted instead of divided at every step
+    c_div = si[core.K] % rate_divider
+    c_chk = si[core.K] % check_every
     for i in range(n):
         k = si[core.K]
         t = k * ts
         core.sample_into(mf, sf, out)
         d_i, d_q = llrf_step(llrf_kind, lp, ls, t, out[0], out[1])
-        if k % rate_divider == 0:
+        if c_div == 0:
             hold[HOLD_PIEZO_V] = tuner_step(tp, tst, t, out[6])
+        c_div = 0 if c_div + 1 == rate_divider else c_div + 1
         piezo_v = hold[HOLD_PIEZO_V]
         t_a[i] = t
         probe[i] = complex(out[0], out[1])
@@ -63,7 +67,9 @@ def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
         mic_a[i] = out[8]
         pz_a[i] = out[9]
         pv_a[i] = piezo_v
-        if k % check_every == 0:
+        checking = c_chk == 0
+        c_chk = 0 if c_chk + 1 == check_every else c_chk + 1
+        if checking:
             code = core.divergence_code(cp, cs, out[0], out[1], out[6], d_i, d_q,
                                         si[core.AT_LIMIT])
             if code != core.HEALTHY:

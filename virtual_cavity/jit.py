@@ -52,6 +52,9 @@ def kernel(fn):
     Kernels are inlined into the kernels that call them (numba IR inlining): a call between
     compiled functions costs an atomic reference-count update per array argument, about 50 ns
     for a step of the plant, more than the arithmetic of most steps.  Each kernel is still
-    callable from Python on its own.
+    callable from Python on its own.  ``error_model='numpy'``: a float division by zero gives
+    inf/NaN as IEEE arithmetic does (the divergence check catches it) instead of a check and a
+    Python exception at every division; the quotients of non-zero divisors are the same bits.
     """
-    return numba.njit(cache=True, fastmath=False, nogil=True, inline='always')(fn)
+    return numba.njit(cache=True, fastmath=False, nogil=True, inline='always',
+                      error_model='numpy')(fn)

@@ -113,7 +113,9 @@ CLIPS = 2         # commands clipped to the limits
 AT_LIMIT = 3      # commands at or beyond a limit
 FIFO_HEAD = 4
 MECH_K = 5        # the last step whose mechanics are done (-1: none)
-SI_SIZE = 6
+HIST_W = 6        # delay-line slot of the next command (= N_CMD mod HIST_LEN)
+HIST_R = 7        # delay-line slot of V[k - d - 1] (= (k - d - 1) mod HIST_LEN)
+SI_SIZE = 8
 
 #: return codes of command_piezo / step_mechanics / step_rf
 OK = 0
@@ -168,8 +170,9 @@ def command_piezo(mf, mi, sf, si, v):
     if a != 0.0:
         sf[LAG] = a * sf[LAG] + (1.0 - a) * v
         v = sf[LAG]
-    n_hist = mi[HIST_LEN]
-    sf[mi[OFF_HIST] + si[N_CMD] % n_hist] = v
+    w = si[HIST_W]
+    sf[mi[OFF_HIST] + w] = v
+    si[HIST_W] = 0 if w + 1 == mi[HIST_LEN] else w + 1
     si[N_CMD] += 1
     return OK
 
@@ -186,8 +189,10 @@ def step_mechanics(mf, mi, sf, si, normals, row):
         return NO_COMMAND
     n_hist = mi[HIST_LEN]
     h0 = mi[OFF_HIST]
-    v_early = sf[h0 + (k - d - 1 + n_hist) % n_hist]
-    v_late = sf[h0 + (k - d + n_hist) % n_hist]
+    r = si[HIST_R]
+    r_next = 0 if r + 1 == n_hist else r + 1
+    v_early = sf[h0 + r]
+    v_late = sf[h0 + r_next]
     e2 = (sf[V_RE] * sf[V_RE] + sf[V_IM] * sf[V_IM]) * mf[G2]
     n = mi[N_MODES]
     lor = 0.0
@@ -232,6 +237,7 @@ def step_mechanics(mf, mi, sf, si, normals, row):
     sf[MIC_MODAL] = mic
     sf[PZ] = pz
     si[MECH_K] = k
+    si[HIST_R] = r_next
     return OK
 
 
@@ -245,7 +251,7 @@ def _amplifier(mf, mi, sf, si, d_re, d_im):
         o_im = sf[i + 1]
         sf[i] = d_re
         sf[i + 1] = d_im
-        si[FIFO_HEAD] = (si[FIFO_HEAD] + 1) % lat
+        si[FIFO_HEAD] = 0 if si[FIFO_HEAD] + 1 == lat else si[FIFO_HEAD] + 1
         d_re = o_re
         d_im = o_im
     a = mf[AMP_ALPHA]
@@ -386,5 +392,7 @@ def new_state(mi: np.ndarray, offset_hz: float):
     sf = np.zeros(n_sf)
     si = np.zeros(SI_SIZE, dtype=np.int64)
     si[MECH_K] = -1
+    # V[-d-1] is in slot (-d-1) mod (d+2) = 1 (the commands before step 0 are 0 V)
+    si[HIST_R] = 1 % int(mi[HIST_LEN])
     sf[OFFSET] = offset_hz
     return sf, si
