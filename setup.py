@@ -48,11 +48,11 @@ setup(
     entry_points={
         'console_scripts': [
             'vcav = virtual_cavity.cli:main',
-            'cavity_node = virtual_cavity.cavity_node:main',
+            'cavity_node = virtual_cavity.ros.cavity_node:main',
             'llrf_node = llrf_controller.node:main',
             'tuner_node = tuner_controller.node:main',
-            'recorder_node = virtual_cavity.recorder_node:main',
-            'player_node = virtual_cavity.player_node:main',
+            'recorder_node = virtual_cavity.ros.recorder_node:main',
+            'player_node = virtual_cavity.ros.player_node:main',
         ],
     },
 )

@@ -25,12 +25,12 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from virtual_cavity import bag as B
-from virtual_cavity import msgdefs
-from virtual_cavity import topics as T
-from virtual_cavity.config import load_scenario
-from virtual_cavity.engine import run_inprocess
-from virtual_cavity.recording import CLOCK_EVERY, RECORDED_TOPICS, BagSink, ts_ns
+from virtual_cavity.storage import bag as B
+from virtual_cavity.storage import msgdefs
+from virtual_cavity.lockstep import topics as T
+from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.sim.engine import run_inprocess
+from virtual_cavity.storage.recording import CLOCK_EVERY, RECORDED_TOPICS, BagSink, ts_ns
 
 
 class PreviousWriter:

@@ -14,7 +14,7 @@ import tempfile
 import time
 import os
 
-CODE = ('import time; t = time.perf_counter(); from virtual_cavity.engine import compile_kernels; '
+CODE = ('import time; t = time.perf_counter(); from virtual_cavity.sim.engine import compile_kernels; '
         'ti = time.perf_counter() - t; print(ti, compile_kernels())')
 
 

@@ -3,7 +3,7 @@
 Scenario 5 (ADRC RF loop, PI + AFF tuner loop), Ts = 1e-5 s, one core.  Measured in the same
 run, each the best of ``--repeat`` rounds:
 
-- the compiled closed loop (:func:`virtual_cavity.blockloop.run_block`, blocks of 8192 steps,
+- the compiled closed loop (:func:`virtual_cavity.sim.blockloop.run_block`, blocks of 8192 steps,
   the microphonics normals drawn per block as the engine does), 20 modes and 100 modes;
 - ``run_inprocess`` as ``vcav run`` calls it (series kept per block);
 - the loop with controllers of the user's own (plain Python objects) around the compiled plant;
@@ -30,10 +30,10 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / 'test'))
 
-from virtual_cavity.config import load_scenario  # noqa: E402
-from virtual_cavity.engine import (DivergenceCheck, _compiled_block, make_objects,  # noqa: E402
+from virtual_cavity.sim.config import load_scenario  # noqa: E402
+from virtual_cavity.sim.engine import (DivergenceCheck, _compiled_block, make_objects,  # noqa: E402
                                    run_inprocess)
-from virtual_cavity.series import Series  # noqa: E402
+from virtual_cavity.sim.series import Series  # noqa: E402
 
 
 def modes_file(path: Path, n: int, all_driven: bool = False) -> Path:

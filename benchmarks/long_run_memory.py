@@ -8,9 +8,9 @@ import argparse
 import resource
 import time
 
-from virtual_cavity.config import load_scenario
-from virtual_cavity.engine import run_inprocess
-from virtual_cavity.streaming import DecimatedSeries, StreamingMetrics
+from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.sim.engine import run_inprocess
+from virtual_cavity.analysis.streaming import DecimatedSeries, StreamingMetrics
 
 
 def main():
@@ -24,7 +24,7 @@ def main():
     dec = DecimatedSeries(sc.plant.ts_s)
     sinks = [acc, dec]
     if a.bag:
-        from virtual_cavity.recording import BagSink
+        from virtual_cavity.storage.recording import BagSink
         bag = BagSink(a.bag, sc)
         sinks.append(bag)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

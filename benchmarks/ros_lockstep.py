@@ -20,8 +20,8 @@ import statistics
 import sys
 import tempfile
 
-from virtual_cavity.config import load_scenario
-from virtual_cavity.orchestrate import run_distributed
+from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.launch.orchestrate import run_distributed
 
 
 def one(args, domain):

@@ -22,10 +22,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-from virtual_cavity.bag import bag_info
-from virtual_cavity.config import load_scenario
-from virtual_cavity.orchestrate import run_distributed
-from virtual_cavity.recorder_node import add_fastdds_profile
+from virtual_cavity.storage.bag import bag_info
+from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.launch.orchestrate import run_distributed
+from virtual_cavity.ros.recorder_node import add_fastdds_profile
 
 
 def one(args, variant, domain: int):

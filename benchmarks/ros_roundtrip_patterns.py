@@ -1,6 +1,6 @@
 """Benchmark: cross-process publish/echo round trips in rclpy, by waiting pattern.
 
-The measurement that chose the lockstep's hot path (virtual_cavity.common_node.Waiter).  A
+The measurement that chose the lockstep's hot path (virtual_cavity.ros.common_node.Waiter).  A
 master publishes geometry_msgs/msg/Vector3Stamped on /rt/ping (reliable, keep-last) and waits
 for the echo on /rt/pong from a second process, for each pattern:
 
@@ -48,7 +48,7 @@ def echo(mode: str) -> None:
         pub.publish(m)
     sub = node.create_subscription(Vector3Stamped, '/rt/ping', cb, _qos(), raw=raw)
     if raw:
-        from virtual_cavity.common_node import Waiter
+        from virtual_cavity.ros.common_node import Waiter
         w = Waiter(node, [sub])
         try:
             while not done:
@@ -72,8 +72,8 @@ def master(mode: str, n: int) -> float:
     from geometry_msgs.msg import Vector3Stamped
     from rclpy.executors import SingleThreadedExecutor
 
-    from virtual_cavity.common_node import Waiter
-    from virtual_cavity.lockstep import Vector3StampedCodec, decode_vector3_stamped
+    from virtual_cavity.ros.common_node import Waiter
+    from virtual_cavity.lockstep.protocol import Vector3StampedCodec, decode_vector3_stamped
 
     rclpy.init()
     node = rclpy.create_node('rt_master')

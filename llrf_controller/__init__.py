@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Union
 
-from virtual_cavity.params import LlrfParams
+from virtual_cavity.model.params import LlrfParams
 
 from .adrc import RfAdrc
 from .discrete_pi import DiscretePI

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from virtual_cavity import discretise
+from virtual_cavity.model import discretise
 
 __all__ = ['eso_gains', 'zoh']
 
@@ -55,7 +55,7 @@ def eso_gains(observer_pole_hz: float) -> tuple[float, float]:
 def zoh(a_c: np.ndarray, b_c: np.ndarray, ts_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation ``(A_d, B_d)`` of ``dx/dt = A_c x + B_c w``.
 
-    :func:`virtual_cavity.discretise.zoh`: the contract of :func:`scipy.signal.cont2discrete`
+    :func:`virtual_cavity.model.discretise.zoh`: the contract of :func:`scipy.signal.cont2discrete`
     (method ``'zoh'``), computed without BLAS so that the constants are the same on every CPU.
 
     Parameters

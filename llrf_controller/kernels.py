@@ -3,7 +3,7 @@
 The controller classes (:class:`~llrf_controller.pi.IqPiController`,
 :class:`~llrf_controller.adrc.RfAdrc`) hold their parameters and state in two float arrays
 laid out as below and call :func:`llrf_step`; the in-process engine's compiled block loop
-(:mod:`virtual_cavity.blockloop`) calls the same function, so both give the same bits.  The
+(:mod:`virtual_cavity.sim.blockloop`) calls the same function, so both give the same bits.  The
 arithmetic is the one documented in :mod:`llrf_controller.pi` and :mod:`llrf_controller.adrc`.
 """
 from __future__ import annotations

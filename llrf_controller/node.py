@@ -1,4 +1,4 @@
-"""llrf_node: the RF field controller as a ROS 2 node (thin adapter; see virtual_cavity.topics).
+"""llrf_node: the RF field controller as a ROS 2 node (thin adapter; see virtual_cavity.lockstep.topics).
 
 Subscribes ``/cavity/probe`` (x = I, y = Q [V]); answers every sample on ``/llrf/drive``
 (x = I, y = Q [drive units]) with the stamp of the probe sample it answers.  The algorithm is
@@ -16,7 +16,7 @@ NODE_NAME = 'llrf_node'
 def build(sc):
     """compute(k, probe_i, probe_q, _) -> (drive_i, drive_q, 0.0), as the in-process engine."""
     import llrf_controller
-    from virtual_cavity.plant import b0_per_s
+    from virtual_cavity.model.plant import b0_per_s
 
     p = sc.plant
     ctrl = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p))
@@ -40,13 +40,13 @@ usage: llrf_node --ros-args --params-file FILE [-p name:=value ...]
   shared plant section (/**) of a scenario file; runtime: idle_timeout_s (10.0, exit when no
   sample for that long), start_timeout_s (0.0 = wait for the cavity node forever).
 """
-    from virtual_cavity.common_node import ControllerNode
+    from virtual_cavity.ros.common_node import ControllerNode
 
     return ControllerNode('llrf', NODE_NAME, build).spin()
 
 
 def main(args=None) -> int:
-    from virtual_cavity.common_node import run_main
+    from virtual_cavity.ros.common_node import run_main
 
     return run_main(_body, args)
 

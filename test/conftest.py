@@ -5,6 +5,6 @@ import pytest
 
 @pytest.fixture(scope='session', autouse=True)
 def compiled_kernels():
-    from virtual_cavity.engine import compile_kernels
+    from virtual_cavity.sim.engine import compile_kernels
 
     compile_kernels()

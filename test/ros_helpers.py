@@ -11,13 +11,13 @@ import threading
 import time
 from pathlib import Path
 
-from virtual_cavity.orchestrate import leftover_processes, ros_env
+from virtual_cavity.launch.orchestrate import leftover_processes, ros_env
 
 #: run_distributed keyword arguments of the tests: local discovery and bounded waits
 RUN = dict(discovery_range='LOCALHOST', run_timeout_s=120.0, discovery_timeout_s=30.0)
 #: node name -> the module its process runs (``python -m <module>``)
-MODULES = {'cavity_node': 'virtual_cavity.cavity_node', 'llrf_node': 'llrf_controller.node',
-           'tuner_node': 'tuner_controller.node', 'recorder_node': 'virtual_cavity.recorder_node'}
+MODULES = {'cavity_node': 'virtual_cavity.ros.cavity_node', 'llrf_node': 'llrf_controller.node',
+           'tuner_node': 'tuner_controller.node', 'recorder_node': 'virtual_cavity.ros.recorder_node'}
 
 
 def env(domain: int) -> dict:

@@ -1,4 +1,4 @@
-"""Tests of virtual_cavity.bag (rosbag2-compatible MCAP bags) and virtual_cavity.msgdefs."""
+"""Tests of virtual_cavity.storage.bag (rosbag2-compatible MCAP bags) and virtual_cavity.storage.msgdefs."""
 import math
 import os
 import shutil
@@ -14,8 +14,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_ros2.decoder import DecoderFactory
 
-from virtual_cavity import bag as B
-from virtual_cavity import msgdefs
+from virtual_cavity.storage import bag as B
+from virtual_cavity.storage import msgdefs
 
 # (sec, nanosec, frame_id, x, y, z): negative, zero, large values, frame_id lengths 0..13 so
 # that every alignment of the float64 block after the string occurs.
@@ -270,7 +270,7 @@ def test_truncated_file_raises_and_recover_keeps_complete_chunks(tmp_path, cut):
 
 _KILL_SCRIPT = textwrap.dedent('''
     import os, signal, sys
-    from virtual_cavity import bag as B
+    from virtual_cavity.storage import bag as B
     assert 'rclpy' not in sys.modules, 'bag must not import rclpy'
     w = B.BagWriter(sys.argv[1], metadata={'engine': 'inprocess'}, chunk_size=4096)
     w.add_topic('/clock', B.CLOCK)
@@ -652,7 +652,7 @@ def test_every_write_path_writes_exactly_the_bytes_of_mcaps_writer(tmp_path):
         library = reader.get_header().library
         rosbag2 = [dict(m.metadata) for m in reader.iter_metadata() if m.name == 'rosbag2']
         assert reader.get_summary().statistics.chunk_count > 10
-    assert library.startswith('virtual_cavity.bag; mcap-python/')
+    assert library.startswith('virtual_cavity.storage.bag; mcap-python/')
     assert ours == _replay_with_mcap(ops, bag, 4096, rosbag2, library)
 
 
@@ -872,7 +872,7 @@ def test_array_encoders_equal_the_scalar_encoders():
 
 def _write_block_reference(sink, ser, k0):
     """BagSink.write_block as it was: one BagWriter.write per message."""
-    import virtual_cavity.topics as T
+    import virtual_cavity.lockstep.topics as T
     w, enc, d = sink.writer.write, B.encode_vector3_stamped, ser.data
     probe, fwd, refl, drive = (d['probe'].tolist(), d['forward'].tolist(),
                                d['reflected'].tolist(), d['drive'].tolist())
@@ -903,9 +903,9 @@ def _write_block_reference(sink, ser, k0):
 def test_bag_sink_write_block_writes_the_bytes_of_one_write_per_message(tmp_path, div,
                                                                          clock_every):
     np = pytest.importorskip('numpy')
-    from virtual_cavity.config import load_scenario
-    from virtual_cavity.recording import BagSink
-    from virtual_cavity.series import Series
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.storage.recording import BagSink
+    from virtual_cavity.sim.series import Series
     sc = load_scenario(5)
     rng = np.random.default_rng(div)
     n = 2500

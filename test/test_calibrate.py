@@ -3,10 +3,10 @@ import math
 
 import pytest
 
-from virtual_cavity import calibrate as C
+from virtual_cavity.analysis import calibrate as C
 from virtual_cavity.cli import main
-from virtual_cavity.config import load_scenario
-from virtual_cavity.mechanics import piezo_hf_gain_hz_per_s_v
+from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.model.mechanics import piezo_hf_gain_hz_per_s_v
 
 
 @pytest.fixture(scope='module')

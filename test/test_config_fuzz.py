@@ -5,7 +5,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from virtual_cavity.config import ConfigError, config_dir, load_scenario
+from virtual_cavity.sim.config import ConfigError, config_dir, load_scenario
 
 SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-10 ** 12, 10 ** 12),
                     st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12))

@@ -6,10 +6,10 @@ import sys
 import numpy as np
 import pytest
 
-from virtual_cavity import metrics as mx
+from virtual_cavity.analysis import metrics as mx
 from virtual_cavity.cli import main
-from virtual_cavity.config import load_scenario
-from virtual_cavity.engine import open_loop_variant, run_inprocess
+from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.sim.engine import open_loop_variant, run_inprocess
 
 
 @pytest.mark.parametrize('scenario', [1, 2])

@@ -42,16 +42,16 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from virtual_cavity import topics as T  # noqa: E402
-from virtual_cavity.bag import bag_info, read_raw_messages  # noqa: E402
-from virtual_cavity.cavity_node import piezo_lead_of  # noqa: E402
+from virtual_cavity.lockstep import topics as T  # noqa: E402
+from virtual_cavity.storage.bag import bag_info, read_raw_messages  # noqa: E402
+from virtual_cavity.ros.cavity_node import piezo_lead_of  # noqa: E402
 from virtual_cavity.cli import main as vcav  # noqa: E402
-from virtual_cavity.config import load_scenario, write_ros_params_file  # noqa: E402
-from virtual_cavity.engine import run_inprocess  # noqa: E402
-from virtual_cavity.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
+from virtual_cavity.sim.config import load_scenario, write_ros_params_file  # noqa: E402
+from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
+from virtual_cavity.launch.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
                                         node_command, ros_env, run_distributed)
-from virtual_cavity.recorder_node import StepAssembler  # noqa: E402
-from virtual_cavity.recording import series_from_bag  # noqa: E402
+from virtual_cavity.ros.recorder_node import StepAssembler  # noqa: E402
+from virtual_cavity.storage.recording import series_from_bag  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
 
@@ -247,8 +247,8 @@ def test_killed_cavity_node_fails_vcav_run_and_the_others_are_stopped(tmp_path):
 
 ORCHESTRATOR = textwrap.dedent('''
     import json, sys
-    from virtual_cavity.config import load_scenario
-    from virtual_cavity.orchestrate import run_distributed
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.launch.orchestrate import run_distributed
     out, domain, idle = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
     over = {r: {'idle_timeout_s': idle} for r in ('llrf', 'tuner', 'recorder')}
     run_distributed(load_scenario(5), 5.0, out, domain_id=domain, discovery_range='LOCALHOST',
@@ -400,9 +400,9 @@ ROGUE = textwrap.dedent('''
     from rclpy.node import Node
     from geometry_msgs.msg import Vector3Stamped
     from std_msgs.msg import String
-    from virtual_cavity import topics as T
-    from virtual_cavity.config import load_scenario
-    from virtual_cavity.lockstep import Vector3StampedCodec, decode_vector3_stamped
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.lockstep.protocol import Vector3StampedCodec, decode_vector3_stamped
 
     role, plan, report = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3]
     if role == 'llrf':
@@ -702,7 +702,7 @@ FILE_OK = {('truncated_dir', 'bag recover'): 0, ('truncated_file', 'bag recover'
 
 
 def _bad_file(kind, d, good):
-    from virtual_cavity.bag import BagWriter, encode_clock
+    from virtual_cavity.storage.bag import BagWriter, encode_clock
     src = next(good.glob('*.mcap'))
     data = src.read_bytes()
     p = d / kind

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from virtual_cavity import metrics as mx
-from virtual_cavity.series import Series
-from virtual_cavity.streaming import DecimatedSeries, StreamingMetrics
+from virtual_cavity.analysis import metrics as mx
+from virtual_cavity.sim.series import Series
+from virtual_cavity.analysis.streaming import DecimatedSeries, StreamingMetrics
 
 
 def synthetic(n=60000, ts=1e-5, seed=0):

@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 
 import tuner_controller
-from virtual_cavity import loop_analysis as la
-from virtual_cavity import paper as P
-from virtual_cavity.config import load_scenario
-from virtual_cavity.engine import run_inprocess
-from virtual_cavity.mechanics import Mechanics, piezo_frequency_response
-from virtual_cavity.piezo import PiezoActuator
-from virtual_cavity.plant import tuner_plant_info
+from virtual_cavity.analysis import loop_analysis as la
+from virtual_cavity.paper import reproduction as P
+from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.sim.engine import run_inprocess
+from virtual_cavity.model.mechanics import Mechanics, piezo_frequency_response
+from virtual_cavity.model.piezo import PiezoActuator
+from virtual_cavity.model.plant import tuner_plant_info
 
 TS = 1e-5
 

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from virtual_cavity.config import load_scenario
-from virtual_cavity.mechanics import Mechanics, piezo_frequency_response
-from virtual_cavity.params import (MechanicsParams, MicrophonicsParams, PiezoParams,
+from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.model.mechanics import Mechanics, piezo_frequency_response
+from virtual_cavity.model.params import (MechanicsParams, MicrophonicsParams, PiezoParams,
                                    PlantParams)
-from virtual_cavity.cavity import Cavity
-from virtual_cavity.plant import Plant
+from virtual_cavity.model.cavity import Cavity
+from virtual_cavity.model.plant import Plant
 
 
 def quiet_plant(detuning_hz=0.0, ts_s=1e-5) -> PlantParams:
@@ -108,7 +108,7 @@ def test_fractional_delay_is_exact():
                          piezo_hz_per_v=[1.0], microphonics_weight=[0.0])
     ts = 1e-5
     pz = PiezoParams(delay_s=114e-6, static_hz_per_v=0.0)
-    from virtual_cavity.piezo import PiezoActuator
+    from virtual_cavity.model.piezo import PiezoActuator
     mech, act = Mechanics(mp, pz, ts, 0.0), PiezoActuator(pz, ts)
     out = []
     for k in range(200):
@@ -133,7 +133,7 @@ def test_microphonics_rms_open_loop():
                          microphonics_weight=[1.0] * 4)
     ts = 1e-4
     mech = Mechanics(mp, PiezoParams(static_hz_per_v=0.0), ts, 1.7)
-    from virtual_cavity.microphonics import Microphonics
+    from virtual_cavity.model.microphonics import Microphonics
     mic = Microphonics(MicrophonicsParams(line_amplitude_hz=0.0), mech.n_noise, ts, seed=3,
                        noise_map=mech.noise_input)
     n = 300000  # 30 s, about 20 decay times of the slowest mode

@@ -1,8 +1,8 @@
-"""Pure lockstep logic (virtual_cavity.lockstep) and the topic contract: no processes, no DDS."""
+"""Pure lockstep logic (virtual_cavity.lockstep.protocol) and the topic contract: no processes, no DDS."""
 import pytest
 
-from virtual_cavity import lockstep as L
-from virtual_cavity import topics as T
+from virtual_cavity.lockstep import protocol as L
+from virtual_cavity.lockstep import topics as T
 
 
 def test_ts_ns_exact_and_rejects_fractional_ns():

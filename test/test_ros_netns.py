@@ -16,9 +16,9 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from virtual_cavity.config import load_scenario  # noqa: E402
-from virtual_cavity.engine import run_inprocess  # noqa: E402
-from virtual_cavity.orchestrate import leftover_processes, ros_env, run_distributed  # noqa: E402
+from virtual_cavity.sim.config import load_scenario  # noqa: E402
+from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
+from virtual_cavity.launch.orchestrate import leftover_processes, ros_env, run_distributed  # noqa: E402
 
 
 def _ip(*args, check=True):

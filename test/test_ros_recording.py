@@ -31,15 +31,15 @@ import pytest
 
 pytest.importorskip('rclpy')
 
-from virtual_cavity import topics as T  # noqa: E402
-from virtual_cavity.bag import bag_info, read_raw_messages  # noqa: E402
-from virtual_cavity.cavity_node import piezo_lead_of  # noqa: E402
-from virtual_cavity.config import load_scenario  # noqa: E402
-from virtual_cavity.engine import run_inprocess  # noqa: E402
-from virtual_cavity.orchestrate import leftover_processes, run_distributed  # noqa: E402
-from virtual_cavity.recorder_node import StepAssembler  # noqa: E402
-from virtual_cavity.recording import BagSink  # noqa: E402
-from virtual_cavity.replay import run_replay  # noqa: E402
+from virtual_cavity.lockstep import topics as T  # noqa: E402
+from virtual_cavity.storage.bag import bag_info, read_raw_messages  # noqa: E402
+from virtual_cavity.ros.cavity_node import piezo_lead_of  # noqa: E402
+from virtual_cavity.sim.config import load_scenario  # noqa: E402
+from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
+from virtual_cavity.launch.orchestrate import leftover_processes, run_distributed  # noqa: E402
+from virtual_cavity.ros.recorder_node import StepAssembler  # noqa: E402
+from virtual_cavity.storage.recording import BagSink  # noqa: E402
+from virtual_cavity.launch.replay import run_replay  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
 
@@ -311,7 +311,7 @@ def _bad_input(kind, tmp_path, good):
     elif kind == 'empty_dir':
         p.mkdir()
     elif kind == 'not_a_run':          # a valid bag, but not of a run (no /cavity/probe)
-        from virtual_cavity.bag import BagWriter, encode_clock
+        from virtual_cavity.storage.bag import BagWriter, encode_clock
         with BagWriter(p) as w:
             w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
             w.write('/clock', encode_clock(0, 0), 0)
@@ -348,7 +348,7 @@ def test_malformed_input_is_a_clear_error_exit_2_never_a_traceback(recorded, tmp
 def test_recorder_threads_go_under_sched_idle():
     # the recorder takes only the CPU time the lockstep leaves idle: every thread of its
     # process (the DDS threads too) is put under SCHED_IDLE
-    code = ('import os, threading; from virtual_cavity.recorder_node import _sched_idle; '
+    code = ('import os, threading; from virtual_cavity.ros.recorder_node import _sched_idle; '
             'ev = threading.Event(); t = threading.Thread(target=ev.wait); t.start(); '
             'before = [os.sched_getscheduler(int(x)) for x in os.listdir("/proc/self/task")]; '
             '_sched_idle(); '

@@ -1,7 +1,7 @@
 """The compiled step core against the dense numpy reference, and its bit-identity contracts.
 
 - every scenario (and a plant with every optional effect on) agrees with the dense reference
-  (:class:`virtual_cavity.reference_plant.ReferencePlant`, the pre-compiled model, with the
+  (:class:`virtual_cavity.model.reference_plant.ReferencePlant`, the pre-compiled model, with the
   controllers called from Python in the same order) to 1e-12 relative in every series field;
 - the per-step path (a controller of the user's own, called from Python around the compiled
   plant) gives the same bits as the compiled block loop;
@@ -20,12 +20,12 @@ import pytest
 
 import llrf_controller
 import tuner_controller
-from virtual_cavity import stepcore as core
-from virtual_cavity.config import load_scenario
-from virtual_cavity.engine import run_inprocess
-from virtual_cavity.plant import Plant, b0_per_s, tuner_plant_info
-from virtual_cavity.reference_plant import ReferencePlant
-from virtual_cavity.series import FIELDS, Series
+from virtual_cavity.model import stepcore as core
+from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.sim.engine import run_inprocess
+from virtual_cavity.model.plant import Plant, b0_per_s, tuner_plant_info
+from virtual_cavity.model.reference_plant import ReferencePlant
+from virtual_cavity.sim.series import FIELDS, Series
 
 REL = 1e-12
 ROOT = Path(__file__).resolve().parent.parent
@@ -105,7 +105,7 @@ class Wrapped:
 
 @pytest.mark.parametrize('scenario,effects', [(5, False), (3, True)])
 def test_python_controller_path_gives_the_compiled_bits(scenario, effects):
-    from virtual_cavity.engine import make_objects
+    from virtual_cavity.sim.engine import make_objects
 
     sc = load_scenario(scenario)
     if effects:
@@ -154,8 +154,8 @@ def test_plant_refuses_steps_out_of_order():
 
 SCRIPT = r'''
 import hashlib, json, sys
-from virtual_cavity.config import load_scenario
-from virtual_cavity.engine import run_inprocess
+from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.sim.engine import run_inprocess
 from threadpoolctl import threadpool_info
 res = run_inprocess(load_scenario(5), 0.13)
 h = hashlib.sha256()

@@ -21,7 +21,7 @@ from typing import Callable
 
 import numpy as np
 
-from virtual_cavity.params import TunerParams
+from virtual_cavity.model.params import TunerParams
 
 from .adrc import TunerAdrc, resolve_b0
 from .aff import AdaptiveFeedforward, feedforward_path

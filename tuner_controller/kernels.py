@@ -5,7 +5,7 @@ A :class:`~tuner_controller.loop.TunerController` and its parts (the feedback la
 :class:`~tuner_controller.loop.OpenLoop`, the feedforward
 :class:`~tuner_controller.aff.AdaptiveFeedforward`) share one parameter array and one state
 array laid out as below; :func:`tuner_step` is the controller's step, and the in-process
-engine's compiled block loop (:mod:`virtual_cavity.blockloop`) calls the same function.  The
+engine's compiled block loop (:mod:`virtual_cavity.sim.blockloop`) calls the same function.  The
 arithmetic is the one documented in the modules of the parts.
 """
 from __future__ import annotations

@@ -17,7 +17,7 @@ NODE_NAME = 'tuner_node'
 def build(sc):
     """compute(k, detuning_hz, _, _) -> (piezo_v, 0.0, 0.0), as the in-process engine."""
     import tuner_controller
-    from virtual_cavity.plant import tuner_plant_info
+    from virtual_cavity.model.plant import tuner_plant_info
 
     p = sc.plant
     div = sc.tuner.rate_divider
@@ -46,13 +46,13 @@ usage: tuner_node --ros-args --params-file FILE [-p name:=value ...]
   rate_divider, kp, ki, ...) and the shared plant section (/**) of a scenario file; runtime:
   idle_timeout_s (10.0), start_timeout_s (0.0 = wait for the cavity node forever).
 """
-    from virtual_cavity.common_node import ControllerNode
+    from virtual_cavity.ros.common_node import ControllerNode
 
     return ControllerNode('tuner', NODE_NAME, build, answers).spin()
 
 
 def main(args=None) -> int:
-    from virtual_cavity.common_node import run_main
+    from virtual_cavity.ros.common_node import run_main
 
     return run_main(_body, args)
 

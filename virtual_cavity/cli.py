@@ -94,7 +94,7 @@ def _parser() -> argparse.ArgumentParser:
                                          'valid bag with every complete chunk')
     br.add_argument('bag')
     br.add_argument('--out', required=True, metavar='DIR', help='new bag directory')
-    from .replay import add_parser as add_replay_parser
+    from virtual_cavity.launch.replay import add_parser as add_replay_parser
     add_replay_parser(sub)
     pa = sub.add_parser('paper', help='reproduce the paper: scenarios 1-5, its figures and the '
                                       'claims P1-P7 (DIR/reproduction.md)')
@@ -126,19 +126,19 @@ def main(argv: Optional[List[str]] = None) -> int:
     if args.command == 'bag':
         return cmd_bag(args)
     if args.command == 'replay':
-        from .replay import cmd_replay
+        from virtual_cavity.launch.replay import cmd_replay
         return cmd_replay(args)
     if args.command == 'paper':
-        from . import paper
+        from virtual_cavity.paper import reproduction as paper
         return paper.run(args)
     if args.command == 'calibrate':
-        from . import calibrate
+        from virtual_cavity.analysis import calibrate
         return calibrate.run(args)
     return EXIT_BAD_INPUT
 
 
 def _load(args):
-    from .config import load_scenario, parse_override
+    from virtual_cavity.sim.config import load_scenario, parse_override
 
     overrides = {}
     for item in args.set:
@@ -151,15 +151,15 @@ def _load(args):
 
 def cmd_run(args) -> int:
     t_start = time.perf_counter()
-    from .config import ConfigError, write_ros_params_file
+    from virtual_cavity.sim.config import ConfigError, write_ros_params_file
 
-    from .bag import BagError
-    from .microphonics import DisturbanceExhausted
+    from virtual_cavity.storage.bag import BagError
+    from virtual_cavity.model.microphonics import DisturbanceExhausted
 
     try:
         sc = _load(args)
         if sc.plant.microphonics.enabled and sc.plant.microphonics.source == 'bag':
-            from .microphonics import load_recorded
+            from virtual_cavity.model.microphonics import load_recorded
             try:
                 rec = load_recorded(sc.plant.microphonics.bag_path, sc.plant.ts_s)
             except BagError as e:
@@ -186,7 +186,7 @@ def cmd_run(args) -> int:
     write_ros_params_file(sc, out / 'params.yaml')
     # start-up apart from the run: imports and the compiled kernels (loaded from their cache;
     # compiled on the first run after an install or a change of their sources)
-    from .engine import compile_kernels
+    from virtual_cavity.sim.engine import compile_kernels
     compile_kernels()
     startup_s = time.perf_counter() - t_start
     t0 = time.perf_counter()
@@ -210,7 +210,7 @@ def cmd_run(args) -> int:
     done = res.status in ('completed', 'unstable')
     interrupted = False
     if twin and done and ol is None:
-        from .engine import open_loop_variant
+        from virtual_cavity.sim.engine import open_loop_variant
         ol_res, ol_metrics, _ = _run_inprocess_streamed(open_loop_variant(sc), duration, out,
                                                         bag=False, progress=not args.quiet,
                                                         main=False)
@@ -222,7 +222,7 @@ def cmd_run(args) -> int:
         else:
             open_loop = ol_res.series
             if metrics is not None:
-                from .metrics import with_open_loop
+                from virtual_cavity.analysis.metrics import with_open_loop
                 metrics = with_open_loop(metrics, ol_metrics)
     try:
         code = finish(sc, res, out, wall, open_loop, figures=not args.no_figures and done,
@@ -233,7 +233,7 @@ def cmd_run(args) -> int:
 
 
 #: runs longer than this many samples keep only a decimated series in memory (and in
-#: series.npz); metrics are streamed either way (virtual_cavity.streaming)
+#: series.npz); metrics are streamed either way (virtual_cavity.analysis.streaming)
 LONG_RUN_SAMPLES = 2_000_000
 #: the reason of a run stopped by Ctrl-C or SIGTERM (status 'interrupted')
 INTERRUPTED_REASON = 'interrupted (Ctrl-C or SIGTERM)'
@@ -247,7 +247,7 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
     'failed'; no samples when the cavity node left none) is returned so that metrics.json
     says so."""
-    from .orchestrate import (SUBDIR, DistributedRunError, Terminated, bag_problem,
+    from virtual_cavity.launch.orchestrate import (SUBDIR, DistributedRunError, Terminated, bag_problem,
                               collect_result, run_distributed, signals_stop_the_run)
 
     try:
@@ -278,8 +278,8 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
         # cavity node left none)
         res = e.result
         if res is None:
-            from .engine import RunResult
-            from .series import Series
+            from virtual_cavity.sim.engine import RunResult
+            from virtual_cavity.sim.series import Series
             res = RunResult(sc, Series.empty(0, sc.plant.ts_s), engine='distributed')
         res.status = 'failed'
         res.reason = ' '.join(
@@ -291,7 +291,7 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
 
 def _streamed_sinks(sc, n):
     """The metrics accumulator and, for a long run, the decimated series of a run."""
-    from .streaming import DecimatedSeries, StreamingMetrics
+    from virtual_cavity.analysis.streaming import DecimatedSeries, StreamingMetrics
 
     mic = sc.plant.microphonics
     acc = StreamingMetrics(sc.plant.ts_s, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg,
@@ -314,8 +314,8 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
     import signal as _signal
     from concurrent.futures import ThreadPoolExecutor
 
-    from .engine import open_loop_variant, run_inprocess
-    from .recording import BagSink
+    from virtual_cavity.sim.engine import open_loop_variant, run_inprocess
+    from virtual_cavity.storage.recording import BagSink
 
     n = int(round(duration / sc.plant.ts_s))
     acc, dec = _streamed_sinks(sc, n)
@@ -376,7 +376,7 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
     if res.status == 'interrupted':
         res.reason = INTERRUPTED_REASON
     if bag_sink:
-        from .engine import clip_note, with_note
+        from virtual_cavity.sim.engine import clip_note, with_note
         bag_sink.close(res.status, with_note(res.reason, clip_note(res.piezo_clip_count)),
                        res.stopped_at_s)
     if res.status == 'interrupted' and main:
@@ -389,10 +389,10 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
 
 
 def cmd_report(args) -> int:
-    from .bag import BagError, bag_info
-    from .config import ConfigError, load_scenario
-    from .engine import RunResult
-    from .recording import series_from_bag
+    from virtual_cavity.storage.bag import BagError, bag_info
+    from virtual_cavity.sim.config import ConfigError, load_scenario
+    from virtual_cavity.sim.engine import RunResult
+    from virtual_cavity.storage.recording import series_from_bag
 
     try:
         info = bag_info(args.bag)
@@ -416,7 +416,7 @@ def cmd_report(args) -> int:
             print(f'vcav: error: parameters recorded in {args.bag}: {e}', file=sys.stderr)
             return EXIT_BAD_INPUT
     if sc is None:
-        from .params import Scenario
+        from virtual_cavity.model.params import Scenario
         sc = Scenario(name='?')
     res = RunResult(sc, ser, st.get('status', 'unknown'), st.get('reason', ''),
                     engine=prov.get('engine', 'unknown'))
@@ -425,7 +425,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_bag(args) -> int:
-    from .bag import BagError, format_bag_info, recover_bag
+    from virtual_cavity.storage.bag import BagError, format_bag_info, recover_bag
 
     try:
         if args.bag_command == 'info':
@@ -451,7 +451,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     ``metrics``: precomputed (streamed) metrics; else they are computed from the series.
     ``startup_s``: the start-up before the run (printed, not in metrics.json).
     """
-    from . import metrics as mx
+    from virtual_cavity.analysis import metrics as mx
 
     if save_series:
         res.series.save(out / 'series.npz')
@@ -473,7 +473,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     }
     (out / 'metrics.json').write_text(json.dumps(doc, indent=2, default=_json_default) + '\n')
     if figures and len(res.series) > 1:
-        from .figures import run_figures
+        from virtual_cavity.analysis.figures import run_figures
         run_figures(res.series, sc, out, open_loop)
     print(summary(doc, startup_s))
     print(f'outputs in {out}/ (metrics.json, series.npz, params.yaml'

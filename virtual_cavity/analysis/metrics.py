@@ -1,0 +1,83 @@
+"""Metrics of a run, computed from its series alone (so a recording gives the same numbers).
+
+Definitions (all written to ``metrics.json`` with these names):
+- ``amplitude_error_rel``: (|V| - A_set) / A_set; ``phase_error_deg``: arg(V) - phase_set,
+  wrapped to (-180, 180].  ``*_rms`` / ``*_peak`` over the window t >= settle_s (for a run
+  shorter than settle_s: its second half; ``settle_s`` in the output says which).
+- ``settling_time_s``: the first time after which |amplitude error| stays below
+  1e-3 and |phase error| below 0.1 deg to the end of the run (NaN if never).
+- ``detuning_rms_hz`` (about zero, not about the mean) / ``detuning_peak_hz`` /
+  ``detuning_mean_hz`` over t >= settle_s.
+- ``line_amplitude_hz``: amplitude of the detuning at the microphonics line frequency,
+  by projection on sin/cos over the largest whole number of line periods from the start of the
+  window (lock-in).
+- ``spectrum``: Welch amplitude spectral density of the detuning [Hz/sqrt(Hz)],
+  scipy.signal.welch, Hann window, nperseg = min(2^14, window length).
+- ``suppression_factor``: detuning_rms of the open-loop run (same seed) / detuning_rms.
+"""
+from __future__ import annotations
+
+import math
+from typing import Dict, Optional
+
+import numpy as np
+from scipy import signal
+
+from virtual_cavity.sim.series import Series
+
+#: block size of the in-process engine's streaming (``engine.run_inprocess(block_steps=...)``):
+#: :func:`compute` feeds a series in blocks of this size, so that every path to the metrics (a
+#: streamed in-process run, a distributed run's collected series, ``vcav report`` from a bag)
+#: sums in the same order and gives the same numbers, bit for bit
+BLOCK_STEPS = 8192
+
+
+def field_errors(ser: Series, setpoint_v: float, setpoint_phase_deg: float):
+    v = ser.probe
+    amp = (np.abs(v) - setpoint_v) / setpoint_v
+    ph = np.degrees(np.angle(v * np.exp(-1j * math.radians(setpoint_phase_deg))))
+    return amp, ph
+
+
+def spectrum(x: np.ndarray, ts_s: float, nperseg_max: int = 2 ** 14):
+    """Welch amplitude spectral density [unit/sqrt(Hz)]: (f_hz, asd)."""
+    nper = min(nperseg_max, len(x))
+    f, pxx = signal.welch(x, fs=1.0 / ts_s, window='hann', nperseg=nper, detrend=False)
+    return f, np.sqrt(pxx)
+
+
+def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s: float,
+            line_hz: float = 0.0, open_loop: Optional[Series] = None) -> Dict[str, float]:
+    """All scalar metrics of a run (see the module docstring).
+
+    The numbers come from :class:`virtual_cavity.analysis.streaming.StreamingMetrics` fed the series
+    in blocks of BLOCK_STEPS samples, as the in-process engine streams a run, so a streamed run
+    gives the same metrics, bit for bit.
+    """
+    from virtual_cavity.analysis.streaming import StreamingMetrics
+
+    def run_metrics(s: Series) -> Dict[str, float]:
+        acc = StreamingMetrics(s.ts_s, setpoint_v, setpoint_phase_deg, settle_s, line_hz,
+                               expected_n=len(s))
+        for k0 in range(0, len(s), BLOCK_STEPS):
+            acc.write_block(Series(s.ts_s, {f: a[k0:k0 + BLOCK_STEPS]
+                                            for f, a in s.data.items()}), k0)
+        return acc.result()
+
+    out = run_metrics(ser)
+    if open_loop is not None and len(open_loop) and 'detuning_rms_hz' in out:
+        return with_open_loop(out, run_metrics(open_loop))
+    return out
+
+
+def with_open_loop(out: Dict[str, float], ol: Dict[str, float]) -> Dict[str, float]:
+    """Add the open-loop figures and the suppression factor to a run's metrics."""
+    out = dict(out)
+    if 'detuning_rms_hz' not in ol:
+        return out
+    out['open_loop_detuning_rms_hz'] = ol['detuning_rms_hz']
+    out['suppression_factor'] = (ol['detuning_rms_hz'] / out['detuning_rms_hz']
+                                 if out['detuning_rms_hz'] else math.inf)
+    if 'line_amplitude_hz' in ol:
+        out['open_loop_line_amplitude_hz'] = ol['line_amplitude_hz']
+    return out

@@ -1,0 +1,180 @@
+"""Metrics accumulated block by block, so that a long run needs bounded memory.
+
+:class:`StreamingMetrics` is a sink of the engine (``write_block(series_block, k0)``); fed the
+blocks of a run in order it gives the same numbers as :func:`virtual_cavity.analysis.metrics.compute` on
+the whole series (the definitions are in that module): RMS and peak values from running sums,
+the settling time from the last out-of-tolerance sample, the line amplitude from running
+projections snapshotted at whole periods, and the Welch spectrum from segments taken at the same
+offsets as ``scipy.signal.welch`` (Hann window, 50 % overlap, density scaling).
+
+:class:`DecimatedSeries` keeps the first ``full_s`` seconds at full rate (the filling) and every
+``every``-th sample after that, for the figures of a long run.
+"""
+from __future__ import annotations
+
+import math
+from typing import Dict, List, Optional
+
+import numpy as np
+from scipy import signal
+
+from virtual_cavity.analysis.metrics import field_errors
+from virtual_cavity.sim.series import FIELDS, Series
+
+AMP_TOL = 1e-3
+PHASE_TOL_DEG = 0.1
+
+
+class StreamingMetrics:
+    def __init__(self, ts_s: float, setpoint_v: float, setpoint_phase_deg: float, settle_s: float,
+                 line_hz: float = 0.0, nperseg_max: int = 2 ** 14, expected_n: Optional[int] = None):
+        self.ts = ts_s
+        self.sp = setpoint_v
+        self.phase_deg = setpoint_phase_deg
+        self.settle_s = settle_s
+        if expected_n is not None and (expected_n - 1) * ts_s <= settle_s:
+            # a run shorter than the settling window: its second half
+            self.settle_s = (expected_n // 2) * ts_s
+        self.line_hz = line_hz
+        self.n = 0                 # samples seen
+        self.nw = 0                # samples in the window
+        self.sums: Dict[str, float] = {k: 0.0 for k in ('amp2', 'ph2', 'det', 'det2', 'pv2')}
+        self.peaks: Dict[str, float] = {k: 0.0 for k in ('amp', 'ph', 'det', 'pv', 'drive')}
+        self.last_bad_k = -1
+        # line projection, snapshotted at whole periods of the window
+        self._per = 1.0 / (line_hz * ts_s) if line_hz > 0 else 0.0
+        self._proj = np.zeros(2)
+        self._proj_whole = (0, 0.0, 0.0)  # (samples, sum cos, sum sin) at the last whole period
+        self._next_period = 1
+        # Welch
+        self.nperseg_max = nperseg_max
+        self._seg_buf = np.zeros(0)
+        self._psd_sum: Optional[np.ndarray] = None
+        self._psd_count = 0
+        self._nperseg: Optional[int] = None
+        self.expected_n = expected_n
+
+    # ------------------------------------------------------------------------------------
+
+    def write_block(self, ser: Series, k0: int) -> None:
+        t = ser.t_s
+        amp, ph = field_errors(ser, self.sp, self.phase_deg)
+        bad = np.flatnonzero((np.abs(amp) > AMP_TOL) | (np.abs(ph) > PHASE_TOL_DEG))
+        if len(bad):
+            self.last_bad_k = k0 + int(bad[-1])
+        self.peaks['drive'] = max(self.peaks['drive'], float(np.max(np.abs(ser.drive))))
+        self.n = k0 + len(t)
+        w = t >= self.settle_s
+        if not np.any(w):
+            return
+        i0 = int(np.argmax(w))
+        a, p = amp[i0:], ph[i0:]
+        det = ser.detuning_hz[i0:]
+        pv = ser.piezo_v[i0:]
+        s, pk = self.sums, self.peaks
+        s['amp2'] += float(np.dot(a, a))
+        s['ph2'] += float(np.dot(p, p))
+        s['det'] += float(np.sum(det))
+        s['det2'] += float(np.dot(det, det))
+        s['pv2'] += float(np.dot(pv, pv))
+        pk['amp'] = max(pk['amp'], float(np.max(np.abs(a))))
+        pk['ph'] = max(pk['ph'], float(np.max(np.abs(p))))
+        pk['det'] = max(pk['det'], float(np.max(np.abs(det))))
+        pk['pv'] = max(pk['pv'], float(np.max(np.abs(pv))))
+        start = self.nw
+        self.nw += len(det)
+        if self._per:
+            self._line(det, start)
+        self._welch(det)
+
+    def _line(self, det: np.ndarray, start: int) -> None:
+        # time measured from the first window sample, as metrics.line_amplitude does
+        idx = np.arange(start, start + len(det))
+        wt = 2 * math.pi * self.line_hz * self.ts * idx
+        cs = np.cumsum(det * np.cos(wt)) + self._proj[0]
+        sn = np.cumsum(det * np.sin(wt)) + self._proj[1]
+        self._proj = np.array([cs[-1], sn[-1]])
+        while True:
+            n_whole = int(round(math.floor(self._next_period * self._per)))
+            if n_whole > start + len(det):
+                break
+            j = n_whole - start - 1
+            if j >= 0:
+                self._proj_whole = (n_whole, float(cs[j]), float(sn[j]))
+            self._next_period += 1
+
+    def _welch(self, det: np.ndarray) -> None:
+        if self._nperseg is None:
+            n_window = None
+            if self.expected_n is not None:
+                n_window = self.expected_n - int(math.ceil(self.settle_s / self.ts - 1e-9))
+            self._nperseg = min(self.nperseg_max, n_window) if n_window else self.nperseg_max
+        nper = self._nperseg
+        step = nper - nper // 2
+        buf = np.concatenate([self._seg_buf, det])
+        pos = 0
+        win = signal.get_window('hann', nper)
+        scale = 1.0 / ((1.0 / self.ts) * np.sum(win ** 2))
+        while pos + nper <= len(buf):
+            seg = buf[pos:pos + nper]
+            spec = np.abs(np.fft.rfft(seg * win)) ** 2 * scale
+            if nper % 2:
+                spec[1:] *= 2
+            else:
+                spec[1:-1] *= 2
+            self._psd_sum = spec if self._psd_sum is None else self._psd_sum + spec
+            self._psd_count += 1
+            pos += step
+        self._seg_buf = buf[pos:]
+
+    # ------------------------------------------------------------------------------------
+
+    def spectrum(self):
+        """(f_hz, asd) of the detuning over the window, as metrics.spectrum."""
+        if not self._psd_count:
+            return np.zeros(0), np.zeros(0)
+        f = np.fft.rfftfreq(self._nperseg, self.ts)
+        return f, np.sqrt(self._psd_sum / self._psd_count)
+
+    def result(self) -> Dict[str, float]:
+        out: Dict[str, float] = {'n_samples': int(self.n), 'duration_s': float(self.n * self.ts)}
+        if self.n == 0 or self.nw == 0:
+            return out
+        s, pk, n = self.sums, self.peaks, self.nw
+        out['settle_s'] = float(self.settle_s)
+        out['amplitude_error_rel_rms'] = math.sqrt(s['amp2'] / n)
+        out['amplitude_error_rel_peak'] = pk['amp']
+        out['phase_error_deg_rms'] = math.sqrt(s['ph2'] / n)
+        out['phase_error_deg_peak'] = pk['ph']
+        out['settling_time_s'] = ((self.last_bad_k + 1) * self.ts if self.last_bad_k + 1 < self.n
+                                  else math.nan)
+        out['detuning_rms_hz'] = math.sqrt(s['det2'] / n)
+        out['detuning_peak_hz'] = pk['det']
+        out['detuning_mean_hz'] = s['det'] / n
+        out['detuning_std_hz'] = math.sqrt(max(s['det2'] / n - (s['det'] / n) ** 2, 0.0))
+        out['piezo_v_rms'] = math.sqrt(s['pv2'] / n)
+        out['piezo_v_peak'] = pk['pv']
+        out['drive_peak'] = pk['drive']
+        if self._per:
+            out['line_hz'] = float(self.line_hz)
+            m, c, sn = self._proj_whole
+            out['line_amplitude_hz'] = float(2.0 / m * math.hypot(c, sn)) if m else math.nan
+        return out
+
+
+class DecimatedSeries:
+    """Keep the first ``full_s`` at full rate, then every ``every``-th sample (for figures)."""
+
+    def __init__(self, ts_s: float, full_s: float = 0.01, every: int = 10):
+        self.ts = ts_s
+        self.full_n = int(round(full_s / ts_s))
+        self.every = every
+        self.parts: List[Series] = []
+
+    def write_block(self, ser: Series, k0: int) -> None:
+        k = np.arange(k0, k0 + len(ser))
+        keep = (k < self.full_n) | (k % self.every == 0)
+        self.parts.append(Series(self.ts, {f: ser.data[f][keep].copy() for f in FIELDS}))
+
+    def series(self) -> Series:
+        return Series.concatenate(self.parts, self.ts)

@@ -1,0 +1,518 @@
+"""Distributed engine: the three nodes as separate processes, in lockstep over ROS 2 (DDS).
+
+:func:`run_distributed` writes the resolved scenario as a ROS 2 parameter file, starts
+``cavity_node``, ``llrf_node`` and ``tuner_node`` (each ``python -m <module> --ros-args
+--params-file FILE -p ...``, in its own session, output to a log file), lets the cavity node
+wait for discovery and run the lockstep, and collects the series the cavity node writes at the
+end.  Every process it started is stopped by pid (SIGTERM, then SIGKILL after a grace period),
+also on errors and on KeyboardInterrupt (a stopped process gets SIGCONT after SIGTERM).  A
+controller that does not answer (killed, hung, or gone with its host) stops the run with a
+:class:`DistributedRunError` whose message names the node and its topic: the cavity node
+notices within ``reply_timeout_s``, ends the run as 'failed' after the recorder has every
+completed step, and reports the end on ``/cavity/status``; when a process of the run dies, the
+orchestrator waits for that (at most ``reply_timeout_s`` + 2 ``grace_s`` + 5 s) and names the
+process and its exit code too.  A recording that is not finalised (the recorder was killed)
+fails the run with the ``vcav bag recover`` command that repairs it.
+
+Files (under ``<out_dir>/distributed/``): ``params.yaml`` (the resolved parameter file, usable
+by hand), ``series.npz`` and ``cavity_run.json`` (written by the cavity node), ``logs/<node>.log``.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Union
+
+from virtual_cavity.sim.engine import RunResult
+from virtual_cavity.lockstep.protocol import n_steps
+from virtual_cavity.model.params import Scenario
+from virtual_cavity.sim.series import Series
+
+#: node of each role: (name, python module)
+NODES = {
+    'cavity': ('cavity_node', 'virtual_cavity.ros.cavity_node'),
+    'llrf': ('llrf_node', 'llrf_controller.node'),
+    'tuner': ('tuner_node', 'tuner_controller.node'),
+    'recorder': ('recorder_node', 'virtual_cavity.ros.recorder_node'),
+}
+CONTROLLER_ROLES = ('llrf', 'tuner')
+SUBDIR = 'distributed'
+
+
+class DistributedRunError(RuntimeError):
+    """The distributed run failed; ``result`` holds what was collected (may be None)."""
+
+    def __init__(self, message: str, result: Optional['DistributedRunResult'] = None):
+        super().__init__(message)
+        self.result = result
+
+
+@dataclass
+class DistributedRunResult(RunResult):
+    """A :class:`~virtual_cavity.sim.engine.RunResult` plus what the lockstep reported."""
+
+    #: the cavity node's summary (cavity_run.json): steps, wall_s, steps_per_s, rejected
+    #: answers by role and kind, pacing overruns, baseline round trips if measured, ...
+    lockstep: Dict[str, object] = field(default_factory=dict)
+    #: files of the run: params, series, run json, logs
+    files: Dict[str, str] = field(default_factory=dict)
+
+
+class _Proc:
+    def __init__(self, name: str, cmd: List[str], env: Mapping[str, str], log_path: Path):
+        self.name = name
+        self.cmd = cmd
+        self.log_path = log_path
+        self._log = open(log_path, 'wb')
+        self.popen = subprocess.Popen(cmd, env=dict(env), stdout=self._log,
+                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                      start_new_session=True)
+        self.pid = self.popen.pid
+        self.stopped_by_us = False
+
+    def poll(self) -> Optional[int]:
+        return self.popen.poll()
+
+    def stop(self, grace_s: float) -> Optional[int]:
+        """SIGTERM, wait ``grace_s``, SIGKILL; returns the exit code."""
+        if self.popen.poll() is None:
+            self.stopped_by_us = True
+            try:
+                self.popen.send_signal(signal.SIGTERM)
+                # a stopped (SIGSTOP, hung) process handles SIGTERM only once it runs again
+                self.popen.send_signal(signal.SIGCONT)
+                self.popen.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                try:
+                    self.popen.wait(5.0)
+                except subprocess.TimeoutExpired:  # pragma: no cover - unkillable
+                    pass
+        self._log.close()
+        return self.popen.returncode
+
+    def tail(self, n: int = 12) -> str:
+        try:
+            lines = self.log_path.read_text(errors='replace').splitlines()
+        except OSError:
+            return ''
+        return '\n'.join('    ' + x for x in lines[-n:])
+
+
+class Terminated(Exception):
+    """SIGINT or SIGTERM arrived while :func:`signals_stop_the_run` was in effect."""
+
+
+@contextlib.contextmanager
+def signals_stop_the_run():
+    """While in effect, the first SIGINT / SIGTERM raises :class:`Terminated` and further ones
+    are ignored, so that they cannot cut the cleanup (stopping every node by pid, the recorder
+    last) short.  The previous handlers are back afterwards.  Main thread only."""
+    def on_signal(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        raise Terminated()
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
+
+
+def node_command(role: str, params_file: Union[str, Path], overrides: Mapping[str, object] = (),
+                 python: str = sys.executable, extra_ros_args: Sequence[str] = ()) -> List[str]:
+    """The command line that starts the node of ``role`` ('cavity', 'llrf', 'tuner')."""
+    name, module = NODES[role]
+    cmd = [python, '-m', module, '--ros-args', '--params-file', str(params_file)]
+    # 'node:name:=value': a node-specific override beats the file's node section (a bare
+    # '-p name:=value' is a '/**' rule, which a value in the node's own section overrides)
+    for k, v in dict(overrides).items():
+        cmd += ['-p', f'{name}:{k}:={_ros_value(v)}']
+    return cmd + list(extra_ros_args)
+
+
+def _ros_value(v) -> str:
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return '[' + ','.join(_ros_value(x) for x in v) + ']'
+    if isinstance(v, str):
+        return v if v else "''"
+    return str(v)
+
+
+def ros_env(domain_id: Optional[int] = None, discovery_range: Optional[str] = None,
+            static_peers: Optional[Iterable[str]] = None,
+            base: Optional[Mapping[str, str]] = None) -> Dict[str, str]:
+    """Environment of the node processes: ``base`` (default os.environ) plus the DDS settings."""
+    env = dict(os.environ if base is None else base)
+    if domain_id is not None:
+        if not 0 <= int(domain_id) <= 232:
+            raise ValueError(f'domain_id {domain_id}: must be 0..232')
+        env['ROS_DOMAIN_ID'] = str(int(domain_id))
+    if discovery_range is not None:
+        if discovery_range not in ('OFF', 'LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT'):
+            raise ValueError(f'discovery_range {discovery_range!r}: must be OFF, LOCALHOST, '
+                             'SUBNET or SYSTEM_DEFAULT')
+        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = discovery_range
+    if static_peers is not None:
+        env['ROS_STATIC_PEERS'] = ';'.join(static_peers)
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
+                    out_dir: Union[str, Path, None] = None, external: Iterable[str] = (),
+                    domain_id: Optional[int] = None, *,
+                    discovery_range: Optional[str] = None,
+                    static_peers: Optional[Iterable[str]] = None,
+                    env: Optional[Mapping[str, str]] = None,
+                    reply_timeout_s: float = 10.0,
+                    discovery_timeout_s: float = 30.0,
+                    external_wait_s: float = 120.0,
+                    real_time_factor: float = 0.0,
+                    clock_every: int = 100,
+                    baseline_round_trips: int = 0,
+                    run_timeout_s: Optional[float] = None,
+                    grace_s: float = 3.0,
+                    node_overrides: Optional[Mapping[str, Mapping[str, object]]] = None,
+                    node_prefix: Optional[Mapping[str, Sequence[str]]] = None,
+                    python: str = sys.executable,
+                    log: Optional[Callable[[str], None]] = None,
+                    on_started: Optional[Callable[[Dict[str, int]], None]] = None,
+                    record: bool = False,
+                    ) -> DistributedRunResult:
+    """Run ``scenario`` with the cavity, LLRF and tuner nodes as separate processes.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The validated scenario (``config.load_scenario``); its ``run.seed`` seeds the plant.
+    duration_s : float, optional
+        Simulated duration [s] (default ``scenario.run.duration_s``).
+    out_dir : path, optional
+        Directory of the run; the distributed files go to ``<out_dir>/distributed/``
+        (default: a new temporary directory).
+    external : iterable of 'llrf' / 'tuner'
+        Roles NOT started here: the cavity node waits (``external_wait_s``) for another node
+        that speaks the topic contract (e.g. ``examples/external_llrf_controller.py``).
+    domain_id : int, optional
+        ROS_DOMAIN_ID of every node (default: the caller's environment).
+    discovery_range, static_peers
+        ROS_AUTOMATIC_DISCOVERY_RANGE ('LOCALHOST', 'SUBNET', ...) and ROS_STATIC_PEERS of the
+        nodes (default: the caller's environment).
+    env : mapping, optional
+        Base environment of the nodes (default ``os.environ``).
+    reply_timeout_s, discovery_timeout_s, real_time_factor, clock_every, baseline_round_trips
+        The cavity node's parameters of the same names (see ``virtual_cavity.ros.cavity_node``).
+    run_timeout_s : float, optional
+        Wall-clock bound of the whole run (default: generous, from the number of steps).
+    grace_s : float
+        Time between SIGTERM and SIGKILL when stopping a process.
+    node_overrides : {role: {parameter: value}}, optional
+        Extra ``-p name:=value`` per node ('cavity', 'llrf', 'tuner').
+    node_prefix : {role: [argv...]}, optional
+        A command prefix per node, e.g. ``{'llrf': ['ip', 'netns', 'exec', 'ns1']}``.
+    python : str
+        Interpreter of the nodes (default: this one).
+    log : callable, optional
+        Receives progress lines (default: silent).
+    on_started : callable, optional
+        Called with ``{node name: pid}`` once every process is started (tests, monitoring).
+    record : bool
+        Also start a ``recorder_node`` that records every topic into ``<out_dir>/bag``
+        (rosbag2, see ``virtual_cavity.ros.recorder_node``); the cavity node waits for its
+        acknowledgements (``recorder: true``), so the bag has every message of the run.  It
+        is finalised when the run ends, fails (status 'failed' and why) or is interrupted.
+
+    Returns
+    -------
+    DistributedRunResult
+        ``engine='distributed'``, the series recorded by the cavity node (bit-identical to
+        ``engine.run_inprocess`` for the same scenario), ``status`` 'completed' or 'unstable',
+        and ``lockstep`` (the cavity node's summary).
+
+    Raises
+    ------
+    DistributedRunError
+        A node died, did not answer, or could not be discovered; the message names it (and
+        shows the end of its log); ``.result`` holds the partial result when there is one.
+    """
+    from virtual_cavity.sim.config import write_ros_params_file
+
+    say = log or (lambda s: None)
+    external = tuple(external)
+    for r in external:
+        if r not in CONTROLLER_ROLES:
+            raise ValueError(f'external role {r!r}: must be one of {", ".join(CONTROLLER_ROLES)}')
+    duration = scenario.run.duration_s if duration_s is None else float(duration_s)
+    sc = dataclasses.replace(scenario, run=dataclasses.replace(scenario.run,
+                                                               duration_s=duration))
+    base = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix='vcav-'))
+    run_dir = base / SUBDIR
+    logs = run_dir / 'logs'
+    logs.mkdir(parents=True, exist_ok=True)
+    for stale in ('series.npz', 'cavity_run.json'):
+        (run_dir / stale).unlink(missing_ok=True)
+    params_file = write_ros_params_file(sc, run_dir / 'params.yaml')
+    penv = ros_env(domain_id, discovery_range, static_peers, env)
+    n = n_steps(duration, sc.plant.ts_s)
+    disc = max(discovery_timeout_s, external_wait_s) if external else discovery_timeout_s
+    if run_timeout_s is None:
+        per_step = 2e-3 if real_time_factor <= 0 else max(2e-3, 2 * sc.plant.ts_s / real_time_factor)
+        run_timeout_s = disc + 60.0 + n * per_step + baseline_round_trips * 2e-3
+    overrides = {r: dict((node_overrides or {}).get(r, {})) for r in NODES}
+    cavity_p = {
+        'controllers': list(CONTROLLER_ROLES),
+        'tuner_rate_divider': sc.tuner.rate_divider,
+        'reply_timeout_s': float(reply_timeout_s),
+        'discovery_timeout_s': float(disc),
+        'real_time_factor': float(real_time_factor),
+        'clock_every': int(clock_every),
+        'baseline_round_trips': int(baseline_round_trips),
+        'out_dir': str(run_dir),
+    }
+    cavity_p.update(overrides['cavity'])
+    rec_p = None
+    if record:
+        from virtual_cavity.ros import recorder_node
+        cavity_p['recorder'] = True
+        rec_p = recorder_node.setup_for_run(sc, base / 'bag', run_dir, cavity_p, env=penv)
+        rec_p.update(overrides['recorder'])
+    ctrl_p = {'start_timeout_s': float(disc + 30.0),
+              'idle_timeout_s': float(reply_timeout_s + 10.0)}
+
+    procs: Dict[str, _Proc] = {}
+    files = {'params': str(params_file), 'series': str(run_dir / 'series.npz'),
+             'run': str(run_dir / 'cavity_run.json')}
+    failure = ''
+    t_start = time.monotonic()
+    try:
+        if rec_p is not None:
+            log_path = logs / 'recorder_node.log'
+            files['log_recorder'] = str(log_path)
+            procs['recorder'] = _Proc('recorder_node',
+                                      list((node_prefix or {}).get('recorder', ()))
+                                      + recorder_node.command(rec_p, python), penv, log_path)
+        for role in CONTROLLER_ROLES:
+            if role in external:
+                continue
+            p = dict(ctrl_p)
+            p.update(overrides[role])
+            procs[role] = _start(role, params_file, p, python, penv, logs, node_prefix, files)
+        procs['cavity'] = _start('cavity', params_file, cavity_p, python, penv, logs,
+                                 node_prefix, files)
+        say(f'started {", ".join(f"{NODES[r][0]} (pid {p.pid})" for r, p in procs.items())}; '
+            f'ROS_DOMAIN_ID={penv.get("ROS_DOMAIN_ID", "0 (default)")}'
+            + (f'; waiting for external {", ".join(external)} controller(s)' if external else ''))
+        if on_started is not None:
+            on_started({NODES[r][0]: p.pid for r, p in procs.items()})
+        cav = procs['cavity']
+        deadline = t_start + run_timeout_s
+        dead = None            # (role, exit code) of the first other process that died
+        while True:
+            rc = cav.poll()
+            if rc is not None:
+                break
+            if dead is None:
+                for role, p in procs.items():
+                    # a controller exits 0 by itself when the cavity node reports the end of
+                    # the run (slightly before the cavity node exits); an early exit 0
+                    # surfaces as the cavity node's reply timeout, which names the node
+                    if role != 'cavity' and p.poll() not in (None, 0):
+                        dead = (role, p.poll())
+                        # the cavity node notices by itself (no answer / no acknowledgement
+                        # within reply_timeout_s): it then ends the run as 'failed', lets the
+                        # recorder take every completed step and reports the end to everyone
+                        deadline = min(deadline, time.monotonic() + reply_timeout_s
+                                       + 2.0 * grace_s + 5.0)
+                        say(f'{NODES[role][0]} (pid {p.pid}) exited with code '
+                            f'{_code(p.poll())}; waiting for cavity_node to notice '
+                            f'(reply_timeout_s = {reply_timeout_s:g} s)')
+                        break
+            if time.monotonic() > deadline:
+                if dead is None:
+                    failure = (f'the run did not finish within {run_timeout_s:.0f} s '
+                               '(run_timeout_s); cavity_node is stopped.\n'
+                               f'  last lines of {cav.log_path}:\n{cav.tail()}')
+                break
+            time.sleep(0.05)
+        if dead is not None and rc != 0:
+            role, code = dead
+            p = procs[role]
+            what = f'{_role_text(role, p.pid)} exited with code {_code(code)} during the run'
+            if rc is None:
+                failure = (f'{what}; cavity_node did not stop by itself, it is stopped.\n'
+                           f'  last lines of {p.log_path}:\n{p.tail()}')
+            else:
+                failure = (f'{what}; cavity_node (exit code {_code(rc)}): {_error_line(cav)}\n'
+                           f'  last lines of {p.log_path}:\n{p.tail()}')
+        elif not failure:
+            # (a process that died after the cavity node had every answer of the run does not
+            # fail it; its exit code is reported below, the recorder's bag is checked)
+            if rc != 0:
+                why = (f'killed by a signal ({_code(rc)}): the run is stopped' if rc < 0
+                       else _error_line(cav))
+                failure = (f'cavity_node (pid {cav.pid}) exited with code {_code(rc)}: {why}\n'
+                           f'  last lines of {cav.log_path}:\n{cav.tail()}')
+            else:
+                # the controllers exit by themselves on 'finished'; give them a moment
+                wait_for_exit(procs, 'cavity', grace_s)
+    finally:
+        if failure and rec_p is not None:     # why the run stops, for the bag's run_status
+            Path(rec_p['abort_reason_file']).write_text(failure)
+        codes = {}
+        # the recorder last: it takes what the others published before they stopped
+        for role in sorted(procs, key=lambda r: r == 'recorder'):
+            codes[role] = procs[role].stop(grace_s)
+    say('stopped ' + ', '.join(f'{NODES[r][0]} (pid {procs[r].pid}, exit {_code(c)})'
+                               for r, c in codes.items()))
+    files['logs'] = str(logs)
+    result = collect_result(sc, run_dir, files)
+    if rec_p is not None:
+        bag_error = bag_problem(base / 'bag')
+        if (base / 'bag').is_dir():
+            files['bag'] = str(base / 'bag')
+            if result is not None:
+                result.files['bag'] = files['bag']
+        if bag_error:
+            if result is not None:
+                result.lockstep['bag_error'] = bag_error
+            code = codes.get('recorder')
+            failure = (failure + '\n' if failure else
+                       f'the run ended but recorder_node (pid {procs["recorder"].pid}) ended with '
+                       f'code {_code(code)}: ') + bag_error
+    if failure:
+        if result is not None:
+            result.status, result.reason = 'failed', failure
+        raise DistributedRunError(failure, result)
+    if result is None:
+        raise DistributedRunError(f'cavity_node wrote no series in {run_dir}')
+    if result.status == 'failed':
+        raise DistributedRunError(result.reason, result)
+    # the run is complete and its series collected: a controller's exit code now only tells
+    # how its teardown went (stopped by us after grace_s, or the DDS teardown watchdog)
+    result.lockstep['exit_codes'] = {NODES[r][0]: c for r, c in codes.items()}
+    for r, c in codes.items():
+        if r != 'cavity' and c not in (0, None):
+            say(f'warning: {NODES[r][0]} (pid {procs[r].pid}) ended with code {_code(c)} after '
+                f'the run' + (' (stopped after grace_s)' if procs[r].stopped_by_us else ''))
+    ls = result.lockstep
+    say(f'{result.status}: {ls.get("steps")} steps in {ls.get("wall_s", 0):.2f} s '
+        f'({ls.get("steps_per_s", 0):.0f} steps/s)')
+    return result
+
+
+def wait_for_exit(procs: Mapping[str, '_Proc'], master: str, grace_s: float) -> None:
+    """Give the processes other than ``master`` up to ``grace_s`` to exit by themselves (they
+    do on the master's 'finished' status)."""
+    t_end = time.monotonic() + grace_s
+    while time.monotonic() < t_end and any(
+            p.poll() is None for r, p in procs.items() if r != master):
+        time.sleep(0.02)
+
+
+def _start(role, params_file, overrides, python, env, logs, node_prefix, files) -> _Proc:
+    name = NODES[role][0]
+    cmd = list((node_prefix or {}).get(role, ())) + node_command(role, params_file, overrides,
+                                                                 python)
+    log_path = logs / f'{name}.log'
+    files[f'log_{role}'] = str(log_path)
+    return _Proc(name, cmd, env, log_path)
+
+
+def _role_text(role: str, pid: int) -> str:
+    """'llrf_node (pid N, the llrf controller answering on /llrf/drive)' and the like."""
+    from virtual_cavity.lockstep import topics as T
+    if role in T.ROLES:
+        what = f'the {role} controller answering on {T.ROLES[role][1]}'
+    elif role == 'recorder':
+        what = f'recording the run, acknowledging on {T.RECORDER_ACK}'
+    else:
+        what = role
+    return f'{NODES[role][0]} (pid {pid}, {what})'
+
+
+def _code(rc) -> str:
+    if rc is None:
+        return 'none (still running)'
+    if rc < 0:
+        try:
+            return f'{rc} ({signal.Signals(-rc).name})'
+        except ValueError:
+            return str(rc)
+    return str(rc)
+
+
+def _error_line(p: _Proc) -> str:
+    try:
+        lines = p.log_path.read_text(errors='replace').splitlines()
+    except OSError:
+        return '(no log)'
+    for line in reversed(lines):
+        if line.startswith('error:'):
+            return line[len('error:'):].strip()
+    return lines[-1] if lines else '(empty log)'
+
+
+def collect_result(sc: Scenario, run_dir: Path,
+                   files: Dict[str, str]) -> Optional[DistributedRunResult]:
+    """The result a cavity node left in ``run_dir`` (series.npz, cavity_run.json), or None."""
+    run_json, series = run_dir / 'cavity_run.json', run_dir / 'series.npz'
+    if not (run_json.is_file() and series.is_file()):
+        return None
+    summary = json.loads(run_json.read_text())
+    ser = Series.load(series)
+    return DistributedRunResult(
+        scenario=sc, series=ser, status=summary.get('status', 'failed'),
+        reason=summary.get('reason', ''), stopped_at_s=summary.get('stopped_at_s'),
+        engine='distributed', piezo_clip_count=int(summary.get('piezo_clip_count', 0)),
+        lockstep=summary, files=dict(files))
+
+
+def bag_problem(bag_dir: Union[str, Path]) -> str:
+    """'' when ``bag_dir`` is a finalised, readable bag; else what is wrong and what to do."""
+    from virtual_cavity.storage.bag import BagError, bag_info
+    bag_dir = Path(bag_dir)
+    if not bag_dir.exists():
+        return f'no recording was written ({bag_dir} does not exist)'
+    try:
+        bag_info(bag_dir)
+    except BagError as e:
+        return (f'the recording {bag_dir} is not finalised ({e}); `vcav bag recover {bag_dir} '
+                '--out DIR` rewrites every complete chunk of it as a valid bag')
+    return ''
+
+
+def leftover_processes(pids: Iterable[int]) -> List[int]:
+    """Those of ``pids`` that still exist (for tests)."""
+    out = []
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        except PermissionError:
+            pass
+        # a zombie is gone for our purposes
+        try:
+            with open(f'/proc/{pid}/stat') as f:
+                if f.read().split(')')[-1].split()[0] == 'Z':
+                    continue
+        except OSError:
+            continue
+        out.append(pid)
+    return out

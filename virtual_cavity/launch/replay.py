@@ -1,0 +1,407 @@
+"""``vcav replay``: play a recording back, optionally into a live controller, and record it.
+
+:func:`run_replay` checks the bag (readable, a run recording, every message's stamp), resolves
+the parameters of the node under test (``--params FILE`` or the recording's own resolved
+parameters, plus ``--set`` overrides), then starts, in one ROS domain, a ``recorder_node``
+(the new bag ``OUT/bag``), the controller node of ``into`` (``llrf_node`` or ``tuner_node``) if
+any, and a ``player_node`` that publishes the recorded topics step by step with their recorded
+stamps (``/clock`` too) and, with ``into``, waits for the controller's answer at every step
+instead of publishing the recorded one.  Every process is stopped by pid at the end (SIGTERM,
+SIGKILL after a grace period), also on errors and Ctrl-C; the new bag is finalised in every case.
+
+Open-loop re-evaluation: ``into='llrf'`` feeds the recorded probe samples into a (possibly
+different) LLRF controller; with the controller and parameters of the recording, the new
+``/llrf/drive`` is the recorded one, byte for byte (``ReplayResult.comparison``).
+
+Files under ``OUT/replay/``: ``params.yaml`` (the node's resolved parameters), ``logs/``,
+``player_run.json``, ``provenance.json``; ``OUT/replay.json`` is the summary.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import struct
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, List, Mapping, Optional
+
+ROLES_INTO = ('llrf', 'tuner')
+
+
+class ReplayError(RuntimeError):
+    """The replay failed (a node died or did not answer); ``result`` holds what there is."""
+
+    def __init__(self, message: str, result: Optional['ReplayResult'] = None):
+        super().__init__(message)
+        self.result = result
+
+
+@dataclass
+class ReplayResult:
+    status: str
+    reason: str
+    bag: str                       # the new recording
+    source: str                    # the replayed recording
+    into: Optional[str]
+    steps: int
+    player: Dict[str, object] = field(default_factory=dict)
+    counts: Dict[str, int] = field(default_factory=dict)
+    #: into: the answered topic against the recorded one (same stamps, identical bytes, ...)
+    comparison: Dict[str, object] = field(default_factory=dict)
+    files: Dict[str, str] = field(default_factory=dict)
+
+    def to_json(self) -> Dict[str, object]:
+        return dataclasses.asdict(self)
+
+
+_STAMP = struct.Struct('<iI')
+
+
+def scan_bag(path) -> Dict[str, object]:
+    """Check a run recording completely and describe it (BagError if it is not one).
+
+    Reads every message (so that a corrupt chunk is found before anything starts): counts per
+    topic, the sample period, the first step, and the period in steps of /tuner/piezo and
+    /clock (the schedule the recorder of the replay must expect).
+    """
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
+    from virtual_cavity.ros.player_node import bag_ts_ns
+    from virtual_cavity.storage.recording import RECORDED_TOPICS
+
+    info = bag_info(path)
+    if T.PROBE not in info['topics']:
+        raise BagError(f'{path}: no /cavity/probe topic: not a recording of a virtual_cavity run')
+    for t, meta in info['topics'].items():
+        if t in T.TYPES and meta['type'] and meta['type'] != T.TYPES[t]:
+            raise BagError(f'{path}: topic {t} has type {meta["type"]}, the contract says '
+                           f'{T.TYPES[t]}')
+    ts_ns = bag_ts_ns(path, info)
+    topics = [t for t in RECORDED_TOPICS if t in info['topics']]
+    counts = {t: 0 for t in topics}
+    first: Dict[str, List[int]] = {t: [] for t in topics}
+    for topic, _typ, t, raw in read_raw_messages(path, topics):
+        try:
+            sec, nsec = _STAMP.unpack_from(raw, 4)
+        except struct.error:
+            raise BagError(f'{path}: message on {topic} at {t} ns is too short to be a '
+                           f'{T.TYPES[topic]}') from None
+        if sec * 1_000_000_000 + nsec != t:
+            raise BagError(f'{path}: message on {topic}: stamp {sec}.{nsec:09d} differs from '
+                           f'its log time {t} ns (not a run recording)')
+        counts[topic] += 1
+        if len(first[topic]) < 2:
+            first[topic].append(t)
+    if not counts[T.PROBE]:
+        raise BagError(f'{path}: no /cavity/probe messages: nothing to replay')
+
+    def period(topic) -> int:
+        s = first.get(topic) or []
+        return (s[1] - s[0]) // ts_ns if len(s) == 2 else 1
+
+    return {'info': info, 'ts_ns': ts_ns, 'topics': topics, 'counts': counts,
+            'first_step': first[T.PROBE][0] // ts_ns,
+            'piezo_every': period(T.PIEZO), 'clock_every': period(T.CLOCK) if first.get(T.CLOCK)
+            else 0}
+
+
+def node_scenario(scan, params_file=None, overrides: Optional[Mapping[str, object]] = None,
+                  work_dir=None):
+    """The scenario of the node under test: ``params_file`` (a scenario number or file), or
+    the recording's resolved parameters, with ``overrides``; ConfigError / BagError."""
+    from virtual_cavity.storage.bag import BagError
+    from virtual_cavity.sim.config import load_scenario
+
+    if params_file is not None:
+        return load_scenario(params_file, dict(overrides) if overrides else None)
+    prov = scan['info']['metadata'].get('run_provenance', {})
+    text = prov.get('resolved_parameters')
+    if not text:
+        raise BagError(f'{scan["info"]["path"]}: the recording has no resolved parameters '
+                       '(run_provenance); give --params FILE')
+    d = Path(work_dir or tempfile.mkdtemp(prefix='vcav-replay-'))
+    d.mkdir(parents=True, exist_ok=True)
+    f = d / 'params_from_bag.yaml'
+    f.write_text(text)
+    return load_scenario(f, dict(overrides) if overrides else None)
+
+
+def run_replay(bag, into: Optional[str] = None, params_file=None,
+               overrides: Optional[Mapping[str, object]] = None, out_dir=None, *,
+               real_time_factor: float = 0.0, domain_id: Optional[int] = None,
+               discovery_range: Optional[str] = None, env: Optional[Mapping[str, str]] = None,
+               reply_timeout_s: float = 10.0, discovery_timeout_s: float = 30.0,
+               run_timeout_s: Optional[float] = None, grace_s: float = 3.0,
+               python: str = sys.executable, log: Optional[Callable[[str], None]] = None,
+               on_started: Optional[Callable[[Dict[str, int]], None]] = None) -> ReplayResult:
+    """Replay recording ``bag`` (into the controller ``into``) and record it in ``OUT/bag``.
+
+    Raises BagError / ConfigError (bad input, nothing started), ReplayError (a node failed;
+    ``.result``), KeyboardInterrupt (after stopping every process; the bag is finalised).
+    """
+    import shutil
+
+    from virtual_cavity.launch import orchestrate as O
+    from virtual_cavity.ros import recorder_node
+    from virtual_cavity.ros import player_node
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.storage.bag import BagError, bag_info
+    from virtual_cavity.sim.config import ConfigError, write_ros_params_file
+
+    say = log or (lambda s: None)
+    if into is not None and into not in ROLES_INTO:
+        raise ConfigError(f'--into {into!r}: must be one of {", ".join(ROLES_INTO)}')
+    scan = scan_bag(bag)
+    base = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix='vcav-replay-'))
+    run_dir = base / 'replay'
+    logs = run_dir / 'logs'
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    logs.mkdir(parents=True, exist_ok=True)
+    source_prov = dict(scan['info']['metadata'].get('run_provenance', {}))
+    sc = None
+    if into is not None or params_file is not None or overrides:
+        sc = node_scenario(scan, params_file, overrides, run_dir)
+        from virtual_cavity.storage.recording import ts_ns as ts_ns_of
+        if ts_ns_of(sc.plant.ts_s) != scan['ts_ns']:
+            raise ConfigError(f'the parameters have ts_s = {sc.plant.ts_s:g} s, the recording '
+                              f'{scan["ts_ns"] / 1e9:g} s')
+    files = {'source': str(bag)}
+    new_bag = base / 'bag'
+    if sc is not None:
+        params = write_ros_params_file(sc, run_dir / 'params.yaml')
+        files['params'] = str(params)
+        from virtual_cavity.storage.recording import provenance
+        prov = provenance(sc, 'replay')
+    else:
+        prov = dict(source_prov)
+        prov['engine'] = 'replay'
+    prov.update({'replay_source': str(Path(bag).resolve()), 'replay_into': into or 'none',
+                 'replay_source_engine': source_prov.get('engine', ''),
+                 'replay_source_scenario': source_prov.get('scenario', '')})
+    penv = O.ros_env(domain_id, discovery_range, None, env)
+    div = sc.tuner.rate_divider if (sc is not None and into == 'tuner') else scan['piezo_every']
+    master = {'controllers': [into] if into else [], 'clock_every': scan['clock_every'],
+              'tuner_rate_divider': div, 'reply_timeout_s': reply_timeout_s}
+    rec_p = recorder_node.setup_for_run(sc, new_bag, run_dir, master, engine='replay',
+                                        provenance=prov, env=penv)
+    topics = list(scan['topics'])
+    if into and T.ROLES[into][1] not in topics:
+        topics.append(T.ROLES[into][1])
+    from virtual_cavity.storage.recording import RECORDED_TOPICS
+    rec_p['topics'] = [t for t in RECORDED_TOPICS if t in topics]
+    rec_p['ts_s'] = scan['ts_ns'] / 1e9
+    rec_p['tuner_rate_divider'] = div
+    rec_p['clock_every'] = scan['clock_every']
+    rec_p['idle_timeout_s'] = reply_timeout_s + 10.0
+    play_p = {'bag': str(Path(bag).resolve()), 'tuner_rate_divider': div,
+              'reply_timeout_s': float(reply_timeout_s),
+              'discovery_timeout_s': float(discovery_timeout_s),
+              'real_time_factor': float(real_time_factor), 'recorder': True,
+              'out_dir': str(run_dir)}
+    if into:
+        play_p['into'] = [into]
+    n = scan['counts'][T.PROBE]
+    if run_timeout_s is None:
+        per_step = 2e-3 if real_time_factor <= 0 else max(2e-3, 2 * scan['ts_ns'] / 1e9
+                                                          / real_time_factor)
+        run_timeout_s = discovery_timeout_s + 60.0 + n * per_step
+
+    procs: Dict[str, O._Proc] = {}
+    failure = ''
+    t_start = time.monotonic()
+    try:
+        procs['recorder'] = O._Proc('recorder_node', recorder_node.command(rec_p, python), penv,
+                                    logs / 'recorder_node.log')
+        if into:
+            ctrl_p = {'start_timeout_s': float(discovery_timeout_s + 30.0),
+                      'idle_timeout_s': float(reply_timeout_s + 10.0)}
+            name = O.NODES[into][0]
+            procs[into] = O._Proc(name, O.node_command(into, files['params'], ctrl_p, python),
+                                  penv, logs / f'{name}.log')
+        procs['player'] = O._Proc('player_node', player_node.command(play_p, python), penv,
+                                  logs / 'player_node.log')
+        for r, p in procs.items():
+            files[f'log_{r}'] = str(p.log_path)
+        say(f'started {", ".join(f"{p.name} (pid {p.pid})" for p in procs.values())}; '
+            f'ROS_DOMAIN_ID={penv.get("ROS_DOMAIN_ID", "0 (default)")}')
+        if on_started is not None:
+            on_started({p.name: p.pid for p in procs.values()})
+        player = procs['player']
+        deadline = t_start + run_timeout_s
+        while True:
+            rc = player.poll()
+            if rc is not None:
+                break
+            for r, p in procs.items():
+                if r != 'player' and p.poll() not in (None, 0):
+                    failure = (f'{p.name} (pid {p.pid}) exited with code {O._code(p.poll())} '
+                               f'during the replay.\n  last lines of {p.log_path}:\n{p.tail()}')
+                    break
+            if failure:
+                break
+            if time.monotonic() > deadline:
+                failure = (f'the replay did not finish within {run_timeout_s:.0f} s; '
+                           f'player_node is stopped.\n  last lines of {player.log_path}:\n'
+                           f'{player.tail()}')
+                break
+            time.sleep(0.05)
+        if not failure:
+            if rc != 0:
+                failure = (f'player_node (pid {player.pid}) exited with code {O._code(rc)}: '
+                           f'{O._error_line(player)}\n  last lines of {player.log_path}:\n'
+                           f'{player.tail()}')
+            else:
+                O.wait_for_exit(procs, 'player', grace_s)
+    finally:
+        if failure:
+            Path(rec_p['abort_reason_file']).write_text(failure)
+        codes = {}
+        for r in sorted(procs, key=lambda r: r == 'recorder'):
+            codes[r] = procs[r].stop(grace_s)
+    say('stopped ' + ', '.join(f'{procs[r].name} (exit {O._code(c)})' for r, c in codes.items()))
+    files['logs'] = str(logs)
+    summary = {}
+    pf = run_dir / player_node.RUN_FILE
+    if pf.is_file():
+        summary = json.loads(pf.read_text())
+    counts: Dict[str, int] = {}
+    status, reason = summary.get('status', 'failed'), summary.get('reason', '')
+    comparison: Dict[str, object] = {}
+    if new_bag.is_dir():
+        files['bag'] = str(new_bag)
+        try:
+            info = bag_info(new_bag)
+            counts = {t: v['count'] for t, v in info['topics'].items()}
+            st = info['metadata'].get('run_status', {})
+            if st.get('status') and status == 'completed':
+                status, reason = st['status'], st.get('reason', '')
+            if into:
+                comparison = compare_topic(bag, new_bag, T.ROLES[into][1])
+        except BagError as e:
+            failure = failure or f'the new recording {new_bag} is not readable: {e}'
+    res = ReplayResult(status='failed' if failure else status, reason=failure or reason,
+                       bag=str(new_bag), source=str(bag), into=into,
+                       steps=int(summary.get('steps', 0)), player=summary, counts=counts,
+                       comparison=comparison, files=files)
+    (base / 'replay.json').write_text(json.dumps(res.to_json(), indent=1, default=str))
+    if failure:
+        raise ReplayError(failure, res)
+    if res.status == 'failed':
+        raise ReplayError(res.reason or 'the replay failed', res)
+    return res
+
+
+def compare_topic(recorded, replayed, topic: str) -> Dict[str, object]:
+    """The messages of ``topic`` in two bags, stamp by stamp: counts, stamps in both, how
+    many payloads are byte-identical, the largest difference of x, y, z."""
+    from virtual_cavity.storage.bag import read_raw_messages
+    from virtual_cavity.lockstep.protocol import decode_vector3_stamped as dec
+
+    a = {t: raw for _tp, _ty, t, raw in read_raw_messages(recorded, [topic])}
+    b = {t: raw for _tp, _ty, t, raw in read_raw_messages(replayed, [topic])}
+    common = sorted(set(a) & set(b))
+    identical = sum(1 for t in common if a[t] == b[t])
+    max_diff = 0.0
+    for t in common:
+        if a[t] != b[t]:
+            xa, xb = dec(a[t])[2:], dec(b[t])[2:]
+            max_diff = max(max_diff, max(abs(p - q) for p, q in zip(xa, xb)))
+    return {'topic': topic, 'recorded': len(a), 'replayed': len(b), 'common_stamps': len(common),
+            'identical': identical, 'all_identical': identical == len(a) == len(b),
+            'max_abs_difference': max_diff}
+
+
+# --------------------------------------------------------------------------------------------
+# command line (vcav replay)
+
+def add_parser(sub) -> None:
+    """The ``vcav replay`` sub-command on the argparse sub-parsers ``sub``."""
+    p = sub.add_parser(
+        'replay', help='play a recording back (into a live controller) and record it anew',
+        description='Play a recording back onto the topics of the contract, with its recorded '
+                    'stamps and /clock, as fast as possible (or paced), and record it into '
+                    'OUT/bag.  --into llrf|tuner starts that controller (parameters: --params '
+                    'FILE, else those of the recording, and --set) and feeds it the recorded '
+                    'inputs instead of publishing its recorded answers (open-loop '
+                    're-evaluation); the new bag holds its answers.')
+    p.add_argument('bag', help='the recording (bag directory or .mcap file)')
+    p.add_argument('--into', choices=ROLES_INTO, default=None,
+                   help='controller to feed with the recorded inputs (its answers are recorded)')
+    p.add_argument('--params', default=None, metavar='FILE',
+                   help='scenario number or parameter file of that controller (default: the '
+                        'resolved parameters recorded in the bag)')
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                   help='override a parameter, e.g. --set llrf_node.kp=1e-6 (repeatable)')
+    p.add_argument('--out', default=None, metavar='DIR',
+                   help='output directory: DIR/bag, DIR/replay/, DIR/replay.json '
+                        '(default: out/replay)')
+    p.add_argument('--real-time-factor', type=float, default=0.0, metavar='X',
+                   help='pace simulated time to X times wall time (default 0: as fast as '
+                        'possible)')
+    p.add_argument('--domain', type=int, default=None, metavar='ID',
+                   help='ROS_DOMAIN_ID of the replay (default: the environment\'s)')
+    p.add_argument('--quiet', action='store_true', help='no progress lines')
+
+
+def cmd_replay(args) -> int:
+    """``vcav replay``: exit 0 done, 2 bad input, 4 failed, 130 interrupted."""
+    from virtual_cavity.storage.bag import BagError
+    from virtual_cavity.sim.config import ConfigError, parse_override
+
+    try:
+        overrides = {}
+        for item in args.set:
+            k, v = parse_override(item)
+            overrides[k] = v
+        if args.real_time_factor < 0 or args.real_time_factor != args.real_time_factor:
+            raise ConfigError(f'--real-time-factor {args.real_time_factor}: must be >= 0')
+        if args.domain is not None and not 0 <= args.domain <= 232:
+            raise ConfigError(f'--domain {args.domain}: must be 0..232')
+        if args.into is None and (args.params or overrides):
+            raise ConfigError('--params / --set configure the controller of --into; give '
+                              '--into llrf or --into tuner')
+        scan_bag(args.bag)      # bad input is reported before anything starts
+    except (BagError, ConfigError) as e:
+        print(f'vcav: error: {e}', file=sys.stderr)
+        return 2
+    out = Path(args.out or 'out/replay')
+
+    from virtual_cavity.launch.orchestrate import Terminated, signals_stop_the_run
+
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    try:
+        with signals_stop_the_run():
+            res = run_replay(args.bag, args.into, args.params, overrides, out,
+                             real_time_factor=args.real_time_factor, domain_id=args.domain,
+                             log=say)
+    except (BagError, ConfigError) as e:
+        print(f'vcav: error: {e}', file=sys.stderr)
+        return 2
+    except ReplayError as e:
+        print(f'vcav: error: replay failed: {e}', file=sys.stderr)
+        if e.result is not None and Path(e.result.bag).is_dir():
+            print(f'vcav: the new recording {e.result.bag} is finalised (status failed)',
+                  file=sys.stderr)
+        return 4
+    except (KeyboardInterrupt, Terminated):
+        print(f'vcav: interrupted; every node is stopped and {out / "bag"} is finalised',
+              file=sys.stderr)
+        return 130
+    p = res.player
+    print(f'replayed {res.steps} steps of {res.source} in {p.get("wall_s", 0.0):.2f} s '
+          f'({p.get("steps_per_s", 0.0):.0f} steps/s)'
+          + (f' into {res.into}' if res.into else '') + f': {res.status}'
+          + (f' - {res.reason}' if res.reason else ''))
+    c = res.comparison
+    if c:
+        print(f'  {c["topic"]}: {c["replayed"]} answers, {c["identical"]} of {c["recorded"]} '
+              f'recorded messages byte-identical'
+              + ('' if c['all_identical'] else
+                 f' (largest difference {c["max_abs_difference"]:.6g})'))
+    print(f'  new recording: {res.bag} ({sum(res.counts.values())} messages); '
+          f'summary: {out / "replay.json"}')
+    return 0 if res.status == 'completed' else 4

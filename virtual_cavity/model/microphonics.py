@@ -1,0 +1,105 @@
+"""Microphonics: seeded Gaussian white noise into the mechanical modes plus a sinusoidal line.
+
+The random part is a sequence of unit normals, one per mode and step, from numpy's PCG64
+generator seeded with the run's seed; it is drawn in blocks (the block size does not change the
+sequence: numpy fills row-major from one stream).  The scale that makes the open-loop detuning
+RMS equal to ``rms_hz`` is computed by :class:`virtual_cavity.model.mechanics.Mechanics` from the
+discrete Lyapunov equation.  The line (default 80 Hz) is added to the detuning directly:
+``line_amplitude_hz * sin(2 pi line_hz t + phase)``.
+
+With ``source: bag`` the microphonics part of a recorded run (random part and line, as recorded
+on /cavity/detuning_parts) is added to the detuning instead, sample by sample.  The model is
+linear, so this is exactly the perturbation the recorded run saw, whatever the controllers do.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from virtual_cavity.model.params import MicrophonicsParams
+
+BLOCK_STEPS = 4096
+
+
+class DisturbanceExhausted(RuntimeError):
+    """A replayed disturbance recording is shorter than the run."""
+
+
+def load_recorded(bag_path: str, ts_s: float):
+    """The microphonics part [Hz] of a recorded run, one value per sample (checks Ts)."""
+    from virtual_cavity.storage.bag import BagError
+    from virtual_cavity.storage.recording import series_from_bag
+
+    ser = series_from_bag(bag_path)
+    if abs(ser.ts_s - ts_s) > 1e-12 * ts_s:
+        raise BagError(f'{bag_path}: recorded with Ts = {ser.ts_s} s, this run uses {ts_s} s')
+    return ser.microphonics_hz.copy()
+
+
+class Microphonics:
+    def __init__(self, p: MicrophonicsParams, n_modes: int, ts_s: float, seed: int,
+                 noise_map=None):
+        """``noise_map`` maps a (steps x n_modes) block of unit normals to plant inputs."""
+        self.p = p
+        self.n_modes = n_modes
+        self.ts_s = ts_s
+        self.seed = seed
+        self._map = noise_map
+        self._w = 2 * math.pi * p.line_hz
+        self._phase = math.radians(p.line_phase_deg)
+        #: replayed microphonics [Hz] per sample (source 'bag'), else None
+        self.recorded = (load_recorded(p.bag_path, ts_s)
+                         if p.enabled and p.source == 'bag' else None)
+        self.reset()
+
+    def reset(self) -> None:
+        self._rng = np.random.Generator(np.random.PCG64(self.seed))
+        self._block = None
+        self._i = BLOCK_STEPS
+        self._buf = np.zeros((0, self.n_modes))
+        self._pos = 0
+
+    @property
+    def random_enabled(self) -> bool:
+        return self.p.enabled and self.p.rms_hz > 0 and self.recorded is None
+
+    def normals(self, n: int) -> np.ndarray:
+        """The next ``n`` rows of unit normals (one column per microphonics mode) of the run's
+        stream: the same numbers however the rows are taken (a row at a time or in blocks)."""
+        rest = self._buf[self._pos:self._pos + n]
+        self._pos += len(rest)
+        if len(rest) == n:
+            return rest
+        fresh = self._rng.standard_normal((n - len(rest), self.n_modes))
+        return np.concatenate([rest, fresh]) if len(rest) else fresh
+
+    def normal_row(self):
+        """``(block, row)``: where the next row of unit normals is (for a step at a time)."""
+        if self._pos >= len(self._buf):
+            self._buf = self._rng.standard_normal((BLOCK_STEPS, self.n_modes))
+            self._pos = 0
+        self._pos += 1
+        return self._buf, self._pos - 1
+
+    def next_input(self):
+        """The random input of the next step (a row of the mapped block), or None."""
+        if not self.random_enabled:
+            return None
+        if self._i >= BLOCK_STEPS:
+            normals = self._rng.standard_normal((BLOCK_STEPS, self.n_modes))
+            self._block = self._map(normals) if self._map is not None else normals
+            self._i = 0
+        row = self._block[self._i]
+        self._i += 1
+        return row
+
+    def line_hz(self, t_s: float, k: int = 0) -> float:
+        """The part added to the detuning directly: the line, or the replayed recording."""
+        if self.recorded is not None:
+            # beyond the recording: NaN (the engines refuse runs longer than the recording
+            # before they start; the state after the last step is never published)
+            return float(self.recorded[k]) if k < len(self.recorded) else math.nan
+        if not self.p.enabled or self.p.line_amplitude_hz == 0:
+            return 0.0
+        return self.p.line_amplitude_hz * math.sin(self._w * t_s + self._phase)

@@ -1,0 +1,220 @@
+"""Typed parameter sets of the plant and the controllers (SI units, unit in every name).
+
+These dataclasses are the only place defaults live.  They are filled from the YAML files in
+``config/`` by :mod:`virtual_cavity.sim.config`, which validates every value once, at the edge;
+code that receives one of these objects may trust it.
+
+Nested dataclasses map to nested YAML mappings (ROS 2 parameter-file form flattens them to
+dotted names such as ``electrical.ql``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import List
+
+# The 4 modes listed in the paper (Table 2) followed by 16 modes that the paper does not list.
+# omega_n is read as rad/s (see docs/model.md, "Mechanical modes").  The 16 unlisted modes are
+# spread between 250 Hz and 1 kHz; their Lorentz couplings are a calibration to the paper's
+# "about 600 Hz at 9 MV" (docs/model.md), their piezo couplings are small and of alternating
+# sign (non-collocated actuator).
+_PAPER_OMEGA = [262.0, 589.0, 1079.0, 1216.0]
+_PAPER_ZETA = [0.0025, 0.0045, 0.0036, 0.0047]
+_PAPER_KL = [0.5, 0.5, 0.5, 0.5]
+_PAPER_KP = [-0.008, 0.048, -0.052, 0.038]
+
+_EXTRA_F_HZ = [250.0, 280.0, 315.0, 350.0, 390.0, 430.0, 475.0, 520.0,
+               570.0, 620.0, 680.0, 740.0, 800.0, 865.0, 930.0, 1000.0]
+_EXTRA_ZETA = [0.004, 0.005, 0.004, 0.006, 0.005, 0.004, 0.006, 0.005,
+               0.004, 0.006, 0.005, 0.004, 0.006, 0.005, 0.004, 0.006]
+# Sum of all 20 Lorentz couplings = 7.980 Hz/(MV/m)^2 -> 600 Hz at 9 MV over 1.038 m.
+_EXTRA_KL = [0.37386] * 16
+_EXTRA_KP = [0.01, -0.01, 0.01, -0.01, 0.01, -0.01, 0.01, -0.01,
+             0.01, -0.01, 0.01, -0.01, 0.01, -0.01, 0.01, -0.01]
+
+
+def _two_pi():
+    import math
+    return 2.0 * math.pi
+
+
+DEFAULT_OMEGA_RAD_S = _PAPER_OMEGA + [round(_two_pi() * f, 3) for f in _EXTRA_F_HZ]
+
+
+@dataclass
+class ElectricalParams:
+    """Baseband cavity: dV/dt = (-w_half + i 2 pi detuning_hz) V + B0 u + R_L w_half I_beam."""
+    f_rf_hz: float = 1.3e9
+    q0: float = 5.0e10
+    ql: float = 2.0e7
+    r_over_q_ohm: float = 900.0
+    #: 'linac' (V^2 / (w W), TESLA 1036 Ohm) or 'circuit' (V^2 / (2 w W), TESLA 518 Ohm)
+    r_over_q_convention: str = 'linac'
+    #: active length used for the gradient E = |V| / length_m (9 cells x lambda/2)
+    length_m: float = 1.038
+    #: coupler transformation ratio m: the line-side drive current u enters as u / m
+    coupler_ratio: float = 368.0
+    #: static detuning set by the slow (motor) tuner, Hz, added to everything else
+    detuning_offset_hz: float = 0.0
+    #: the motor tuner pre-tunes the cavity so that the static Lorentz detuning at this field
+    #: [V] is cancelled (0 = no pre-tune).  See docs/model.md "Static Lorentz detuning".
+    pretune_field_v: float = 9.0e6
+
+
+@dataclass
+class MechanicsParams:
+    """N second-order mechanical modes, each a detuning contribution in Hz."""
+    omega_n_rad_s: List[float] = field(default_factory=lambda: list(DEFAULT_OMEGA_RAD_S))
+    damping_ratio: List[float] = field(default_factory=lambda: _PAPER_ZETA + _EXTRA_ZETA)
+    lorentz_hz_per_mv_m2: List[float] = field(default_factory=lambda: _PAPER_KL + _EXTRA_KL)
+    piezo_hz_per_v: List[float] = field(default_factory=lambda: _PAPER_KP + _EXTRA_KP)
+    #: relative weight of the microphonics force on each mode (the total is scaled to
+    #: microphonics.rms_hz).  Default: the paper's 4 "main" modes only, equal force.
+    microphonics_weight: List[float] = field(default_factory=lambda: [1.0] * 4 + [0.0] * 16)
+
+
+@dataclass
+class PiezoParams:
+    """Saclay-style piezo tuner: transport delay, optional lag, voltage limits, quasi-static path."""
+    delay_s: float = 114e-6
+    #: optional first-order lag of the actuator (0 = none), s
+    lag_s: float = 0.0
+    v_min: float = -200.0
+    v_max: float = 200.0
+    #: quasi-static piezo path G(s) = static_hz_per_v / (1 + s / (2 pi corner_hz)); 0 disables
+    static_hz_per_v: float = 4.0
+    corner_hz: float = 177.3
+
+
+@dataclass
+class MicrophonicsParams:
+    enabled: bool = True
+    #: 'model' (seeded noise into the modes + line) or 'bag' (replay the microphonics part of
+    #: a recorded run, /cavity/detuning_parts y, so that different controllers face the
+    #: identical perturbation)
+    source: str = 'model'
+    #: the recording to replay when source is 'bag' (a bag directory written by vcav run)
+    bag_path: str = ''
+    #: RMS of the open-loop random detuning, Hz (Gaussian; 3 sigma = 5.1 Hz)
+    rms_hz: float = 1.7
+    #: sinusoidal line added to the detuning (0 amplitude = none)
+    line_hz: float = 80.0
+    line_amplitude_hz: float = 2.0
+    line_phase_deg: float = 0.0
+
+
+@dataclass
+class AmplifierParams:
+    """RF amplifier (klystron/IOT/SSA) between the controller and the cavity."""
+    #: first-order bandwidth (-3 dB), Hz; 0 = ideal
+    bandwidth_hz: float = 0.0
+    #: drive magnitude at which the output saturates (tanh-like soft limit), drive units; 0 = none
+    saturation: float = 0.0
+    #: loop latency: whole samples between the controller's answer and its effect
+    latency_samples: int = 0
+
+
+@dataclass
+class BeamParams:
+    current_a: float = 0.0
+    on_s: float = 0.0
+    off_s: float = 0.0
+    #: beam phase relative to the cavity field, deg (180 = on crest, decelerating the field)
+    phase_deg: float = 180.0
+
+
+@dataclass
+class PlantParams:
+    ts_s: float = 1e-5
+    electrical: ElectricalParams = field(default_factory=ElectricalParams)
+    mechanics: MechanicsParams = field(default_factory=MechanicsParams)
+    piezo: PiezoParams = field(default_factory=PiezoParams)
+    microphonics: MicrophonicsParams = field(default_factory=MicrophonicsParams)
+    amplifier: AmplifierParams = field(default_factory=AmplifierParams)
+    beam: BeamParams = field(default_factory=BeamParams)
+
+
+@dataclass
+class LlrfParams:
+    """RF field loop.  Drive in drive units (line-side current, A); field in V."""
+    #: 'pi' or 'adrc'
+    algorithm: str = 'pi'
+    setpoint_v: float = 9.0e6
+    setpoint_phase_deg: float = 0.0
+    #: set-point ramp from 0 to setpoint_v, s (0 = step)
+    setpoint_ramp_s: float = 0.0
+    #: 'cosine' (raised cosine, smooth at both ends) or 'linear'
+    setpoint_ramp_shape: str = 'cosine'
+    #: PI of the paper's Eq. 1, one per I and Q
+    kp: float = 2e-6
+    ki: float = 5e-3
+    #: ADRC: observer poles (all four) at -2 pi observer_pole_hz
+    observer_pole_hz: float = 3000.0
+    #: ADRC proportional gain matrix Kp [rad/s], row-major [k11, k12, k21, k22]
+    adrc_kp_rad_s: List[float] = field(default_factory=lambda: [6283.2, 0.0, 0.0, 6283.2])
+    #: ADRC B0 [V/s per drive unit]; 0 = derive from the plant (R_L w_half / m)
+    b0_per_s: float = 0.0
+    #: drive magnitude limit of the controller output (0 = none)
+    drive_limit: float = 0.0
+
+
+@dataclass
+class TunerParams:
+    """Resonance (piezo) loop.  Input detuning in Hz, output piezo voltage in V."""
+    #: 'pi', 'adrc' or 'none' (open loop)
+    algorithm: str = 'pi'
+    #: 'aff' or 'none'
+    feedforward: str = 'none'
+    #: the tuner runs every rate_divider RF samples
+    rate_divider: int = 1
+    #: the tuner loop closes at this time [s]; before it the controller is idle and outputs 0 V
+    #: (CW start-up: the field is ramped with the motor pre-tune, then the piezo loop closes)
+    enable_s: float = 0.0
+    #: PI (the paper's Eq. 1 form) on detuning in Hz -> V
+    kp: float = 0.55
+    ki: float = 20.0
+    #: ADRC: first-order ESO poles at -2 pi observer_pole_hz (paper: 50 Hz, l1 = 628, l2 = 98696)
+    observer_pole_hz: float = 50.0
+    #: ADRC closed-loop (controller) gain, rad/s
+    adrc_kc_rad_s: float = 314.16
+    #: ADRC b0: 'plant' (high-frequency gain of the piezo path, Hz/s per V) or 'paper' (the
+    #: paper's 3.5714e-5 read as 1/b with detuning in rad/s; see docs/model.md) or 'value'
+    b0_source: str = 'plant'
+    b0_value_hz_per_s_v: float = 0.0
+    #: adaptive feedforward (filtered-x LMS)
+    aff_line_hz: float = 80.0
+    aff_gain: float = 0.1
+    #: phase of the piezo-to-detuning path at the line, deg; 'auto' is not a float, so:
+    #: aff_path_auto = True derives it from the plant model and the feedback law
+    aff_path_auto: bool = True
+    aff_path_phase_deg: float = 0.0
+    aff_path_gain_hz_per_v: float = 1.0
+    #: output limits (the plant clips as well)
+    v_min: float = -200.0
+    v_max: float = 200.0
+
+
+@dataclass
+class RunParams:
+    seed: int = 1
+    #: default duration of `vcav run`, s
+    duration_s: float = 1.0
+    #: settling window excluded from the steady-state metrics, s
+    settle_s: float = 0.3
+    #: divergence bound: |V| above this many times the set point, or |detuning| above
+    #: divergence_detuning_hz, stops the run as unstable
+    divergence_field_factor: float = 3.0
+    divergence_detuning_hz: float = 1.0e5
+    #: a piezo command held at its voltage limit this long is reported as unstable (0 = off), s
+    saturation_limit_s: float = 0.02
+
+
+@dataclass
+class Scenario:
+    name: str = 'custom'
+    description: str = ''
+    plant: PlantParams = field(default_factory=PlantParams)
+    llrf: LlrfParams = field(default_factory=LlrfParams)
+    tuner: TunerParams = field(default_factory=TunerParams)
+    run: RunParams = field(default_factory=RunParams)
+    #: the files this scenario was read from (provenance)
+    sources: List[str] = field(default_factory=list)

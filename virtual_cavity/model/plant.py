@@ -1,0 +1,270 @@
+"""The complete plant: amplifier -> cavity <-> mechanics <- piezo actuator, with microphonics.
+
+:class:`Plant` holds the model's constants and its state in the flat arrays of the compiled step
+core (:mod:`virtual_cavity.model.stepcore`, where the order of operations of a step is written) and
+calls its functions; every engine uses it, so every engine does the same arithmetic.  One call
+of :meth:`Plant.step` advances the simulated time from t_k to t_k+1 = (k+1) Ts with the drive and
+piezo command held over the step; :meth:`Plant.sample` gives the signals at t_k.  The detuning
+that the cavity sees over a step is the one at t_k (held), the Lorentz force over a step is the
+one of |V(t_k)|^2 (held): both are exact zero-order holds at Ts = 1e-5 s, where the mechanics
+(<= 1 kHz) move by less than 1 % of a period per step.
+
+The dense numpy model it replaced stays as the tests' reference
+(:mod:`virtual_cavity.model.reference_plant`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from virtual_cavity.model import cavity as cav
+from virtual_cavity.model import stepcore as core
+from virtual_cavity.model.mechanics import (DelaySplit, mode_tables, piezo_frequency_response,
+                        piezo_hf_gain_hz_per_s_v)
+from virtual_cavity.model.microphonics import Microphonics
+from virtual_cavity.model.params import PlantParams
+
+
+@dataclass(slots=True)
+class PlantSample:
+    """Signals at t_s = k * Ts.  Voltages are complex envelopes [V], detunings in Hz."""
+    k: int
+    t_s: float
+    probe: complex
+    forward: complex
+    reflected: complex
+    detuning_hz: float
+    lorentz_hz: float
+    microphonics_hz: float
+    piezo_hz: float
+    #: piezo command in effect (after clipping, before the delay) [V]
+    piezo_v: float
+    #: drive that reached the cavity over the last step (after the amplifier), drive units
+    drive: complex
+
+
+def build_model(p: PlantParams, seed: int = 1):
+    """The compiled core's constants ``(mf, mi, rec, micro, pretune_hz)`` of a plant.
+
+    ``micro`` is the :class:`Microphonics` source (seeded normals, replayed recording)."""
+    c = cav.constants(p.electrical)
+    mic_on = p.microphonics.enabled
+    tab = mode_tables(p.mechanics, p.piezo, p.ts_s, p.microphonics.rms_hz if mic_on else 0.0)
+    n = len(p.mechanics.omega_n_rad_s)
+    mic_modes = [k for k in range(n) if tab.noise_scale[k] > 0]
+    nm = len(mic_modes)
+    micro = Microphonics(p.microphonics, nm, p.ts_s, seed)
+    split = DelaySplit.of(p.piezo.delay_s, p.ts_s)
+
+    mf = np.zeros(core.MF_SCALARS + core.MODE_COLS * n + 2 * nm)
+    mf[core.TS] = p.ts_s
+    mf[core.W_HALF] = c.w_half_rad_s
+    mf[core.DECAY] = math.exp(-c.w_half_rad_s * p.ts_s)
+    mf[core.B0] = c.b0_per_s
+    mf[core.BEAM_GAIN] = c.beam_gain_per_s
+    mf[core.FWD_GAIN] = 0.5 * c.b0_per_s / c.w_half_rad_s
+    mf[core.G2] = c.gradient_mv_m_per_v ** 2
+    mp = p.microphonics
+    mf[core.LINE_AMP] = mp.line_amplitude_hz
+    mf[core.LINE_W] = 2 * math.pi * mp.line_hz
+    mf[core.LINE_PHASE] = math.radians(mp.line_phase_deg)
+    b = p.beam
+    mf[core.BEAM_RE] = 2.0 * b.current_a * math.cos(math.radians(b.phase_deg))
+    mf[core.BEAM_IM] = 2.0 * b.current_a * math.sin(math.radians(b.phase_deg))
+    mf[core.BEAM_ON] = b.on_s
+    mf[core.BEAM_OFF] = b.off_s
+    mf[core.BEAM_A] = b.current_a
+    a = p.amplifier
+    mf[core.AMP_ALPHA] = math.exp(-2 * math.pi * a.bandwidth_hz * p.ts_s) if a.bandwidth_hz > 0 else 0.0
+    mf[core.AMP_SAT] = a.saturation
+    pz = p.piezo
+    mf[core.PZ_VMIN] = pz.v_min
+    mf[core.PZ_VMAX] = pz.v_max
+    mf[core.PZ_LAG] = math.exp(-p.ts_s / pz.lag_s) if pz.lag_s > 0 else 0.0
+    mf[core.Q_PHI] = tab.q_phi
+    mf[core.Q_EARLY] = tab.q_gam_early
+    mf[core.Q_LATE] = tab.q_gam_late
+    kl = np.asarray(p.mechanics.lorentz_hz_per_mv_m2, float)
+    kp = np.asarray(p.mechanics.piezo_hz_per_v, float)
+    modes = mf[core.MF_SCALARS:core.MF_SCALARS + core.MODE_COLS * n].reshape(n, core.MODE_COLS)
+    modes[:, 0:4] = tab.phi.reshape(n, 4)
+    modes[:, 4:6] = tab.gam * -kl[:, None]
+    modes[:, 6:8] = tab.gam_early * kp[:, None]
+    modes[:, 8:10] = tab.gam_late * kp[:, None]
+    off_mic = core.MF_SCALARS + core.MODE_COLS * n
+    for i, k in enumerate(mic_modes):
+        mf[off_mic + 2 * i:off_mic + 2 * i + 2] = tab.gam[k] * tab.noise_scale[k]
+
+    mi = np.zeros(core.MI_SCALARS + nm, dtype=np.int64)
+    mi[core.N_MODES] = n
+    mi[core.N_MIC] = nm
+    mi[core.DELAY_WHOLE] = split.whole
+    mi[core.HIST_LEN] = split.whole + 2
+    mi[core.AMP_LATENCY] = a.latency_samples
+    mi[core.HAS_QS] = int(tab.has_qs)
+    mi[core.RANDOM_ON] = int(micro.random_enabled and nm > 0)
+    mi[core.HAS_REC] = int(micro.recorded is not None)
+    mi[core.LINE_ON] = int(mic_on and mp.line_amplitude_hz != 0)
+    mi[core.OFF_HIST] = core.SF_SCALARS + core.STATE_COLS * n
+    mi[core.OFF_FIFO] = mi[core.OFF_HIST] + mi[core.HIST_LEN]
+    mi[core.OFF_MIC] = off_mic
+    mi[core.MI_SCALARS:] = mic_modes
+    rec = micro.recorded if micro.recorded is not None else np.zeros(0)
+    e_pre = p.electrical.pretune_field_v * c.gradient_mv_m_per_v
+    #: the motor tuner cancels the static Lorentz detuning -sum(KL) E^2 at pretune_field_v
+    pretune_hz = math.fsum(kl) * e_pre ** 2
+    return mf, mi, np.ascontiguousarray(rec, dtype=float), micro, pretune_hz
+
+
+class Plant:
+    """Virtual cavity.  ``Plant(params, seed)``; ``sample()``; ``step(drive, piezo_v)``."""
+
+    def __init__(self, p: PlantParams, seed: int = 1):
+        self.p = p
+        self.ts_s = p.ts_s
+        self.seed = seed
+        self.consts = cav.constants(p.electrical)
+        self.mf, self.mi, self.rec, self.micro, self.pretune_hz = build_model(p, seed)
+        #: static detuning [Hz]: the motor pre-tune plus the configured offset
+        self.offset0_hz = self.pretune_hz + p.electrical.detuning_offset_hz
+        self._out = np.zeros(10)
+        self._no_normals = np.zeros((1, max(1, int(self.mi[core.N_MIC]))))
+        self.reset()
+
+    def reset(self) -> None:
+        self.sf, self.si = core.new_state(self.mi, self.offset0_hz)
+        self.micro.reset()
+        core.update_detuning(self.mf, self.mi, self.sf, self.si, self.rec)
+
+    # ---- state ---------------------------------------------------------------------------
+
+    @property
+    def k(self) -> int:
+        return int(self.si[core.K])
+
+    @property
+    def t_s(self) -> float:
+        return self.k * self.ts_s
+
+    @property
+    def detuning_hz(self) -> float:
+        return float(self.sf[core.DET])
+
+    @property
+    def offset_hz(self) -> float:
+        """The static detuning in force [Hz] (the engine's detuning injection changes it)."""
+        return float(self.sf[core.OFFSET])
+
+    @offset_hz.setter
+    def offset_hz(self, value: float) -> None:
+        self.sf[core.OFFSET] = value
+
+    @property
+    def probe(self) -> complex:
+        """The cavity voltage at t_k [V] (= ``sample().probe``, without building the sample)."""
+        return complex(self.sf[core.V_RE], self.sf[core.V_IM])
+
+    @property
+    def clip_count(self) -> int:
+        """Piezo commands clipped to the voltage limits so far."""
+        return int(self.si[core.CLIPS])
+
+    @property
+    def at_limit_count(self) -> int:
+        """Piezo commands at or beyond a voltage limit so far (the saturation check reads it)."""
+        return int(self.si[core.AT_LIMIT])
+
+    @property
+    def piezo_command_v(self) -> float:
+        """The latest piezo command given, after clipping [V]."""
+        return float(self.sf[core.CMD_V])
+
+    def sample(self) -> PlantSample:
+        o = self._out
+        core.sample_into(self.mf, self.sf, o)
+        k = self.k
+        return PlantSample(k=k, t_s=k * self.ts_s, probe=complex(o[0], o[1]),
+                           forward=complex(o[2], o[3]), reflected=complex(o[4], o[5]),
+                           detuning_hz=float(o[6]), lorentz_hz=float(o[7]),
+                           microphonics_hz=float(o[8]), piezo_hz=float(o[9]),
+                           piezo_v=self.piezo_command_v,
+                           drive=complex(self.sf[core.U_RE], self.sf[core.U_IM]))
+
+    # ---- stepping ------------------------------------------------------------------------
+
+    def step(self, drive: complex, piezo_v: float) -> None:
+        """Apply ``drive`` (drive units) and the piezo command ``piezo_v`` [V] over one step."""
+        self.command_piezo(piezo_v)
+        self.step_mechanics()
+        self.step_rf(drive)
+
+    # The parts of :meth:`step`, for a time master that computes the mechanics while it waits
+    # for the drive, and that takes the piezo commands up to ``piezo_lead_steps`` late
+    # (virtual_cavity.ros.cavity_node).  The same compiled functions as step: the same bits.
+
+    @property
+    def piezo_lead_steps(self) -> int:
+        """How many steps the plant may be advanced ahead of its piezo commands: the command of
+        step j first acts in step j + d (d = whole samples of the piezo delay)."""
+        return int(self.mi[core.DELAY_WHOLE])
+
+    @property
+    def n_commands(self) -> int:
+        """Piezo commands given so far (= the step the next command is for)."""
+        return int(self.si[core.N_CMD])
+
+    def command_piezo(self, piezo_v: float) -> None:
+        """The piezo command [V] of the next step not yet commanded (:attr:`n_commands`)."""
+        if core.command_piezo(self.mf, self.mi, self.sf, self.si, float(piezo_v)) != core.OK:
+            raise RuntimeError(f'piezo command of step {self.n_commands} given before the '
+                               f'mechanics of step {self.n_commands - 1}: the delay line holds '
+                               f'no more')
+
+    def step_mechanics(self) -> None:
+        """First half of step k: the mechanics over [t_k, t_k+1) (Lorentz force of |V(t_k)|^2,
+        the delayed piezo voltage, microphonics).  Needs the piezo commands up to step
+        k - piezo_lead_steps; the detuning the cavity sees over the step stays the one at t_k."""
+        if self.mi[core.RANDOM_ON]:
+            block, row = self.micro.normal_row()
+        else:
+            block, row = self._no_normals, 0
+        if core.step_mechanics(self.mf, self.mi, self.sf, self.si, block, row) != core.OK:
+            raise RuntimeError(f'piezo command of step {self.k - self.piezo_lead_steps} not '
+                               f'given yet (the actuator may run only {self.piezo_lead_steps} '
+                               f'steps ahead)')
+
+    def step_rf(self, drive: complex) -> None:
+        """Second half of step k: the drive over [t_k, t_k+1); the plant is then at t_k+1."""
+        drive = complex(drive)
+        if core.step_rf(self.mf, self.mi, self.sf, self.si, self.rec, drive.real,
+                        drive.imag) != core.OK:
+            raise RuntimeError(f'step_rf at step {self.k} before step_mechanics')
+
+    def normals(self, n: int) -> np.ndarray:
+        """The microphonics normals of the next ``n`` steps (for a block of steps)."""
+        if self.mi[core.RANDOM_ON]:
+            return self.micro.normals(n)
+        return self._no_normals
+
+    # ---- model knowledge handed to model-based controllers -------------------------------
+
+    @property
+    def b0_per_s(self) -> float:
+        return self.consts.b0_per_s
+
+
+def b0_per_s(p: PlantParams) -> float:
+    """The RF plant's B0 = R_L w_half / m [V/s per drive unit]."""
+    return cav.constants(p.electrical).b0_per_s
+
+
+def tuner_plant_info(p: PlantParams, rate_divider: int = 1):
+    """What a model-based tuner controller knows of the plant (tuner_controller.TunerPlantInfo)."""
+    from tuner_controller import TunerPlantInfo
+
+    return TunerPlantInfo(
+        b_hf_hz_per_s_v=piezo_hf_gain_hz_per_s_v(p.piezo),
+        path_response=lambda f: piezo_frequency_response(p.mechanics, p.piezo, f),
+        ts_plant_s=p.ts_s)

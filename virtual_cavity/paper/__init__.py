@@ -1,0 +1,1 @@
+"""The reproduction of the paper (vcav paper): runs, estimators, verdicts, report."""

@@ -1,0 +1,429 @@
+"""What the three nodes share: parameter handling, stamps, and the controller node adapter.
+
+Parameters: every node is created with ``automatically_declare_parameters_from_overrides``, so
+whatever ``--params-file`` and ``-p name:=value`` give it is declared.  The node's own runtime
+parameters (timeouts, ...) are taken out with their defaults; every other parameter goes to
+:func:`virtual_cavity.sim.config.scenario_from_ros_params`, which validates the scenario in one
+place (an unknown or invalid parameter stops the node with a message naming it).
+"""
+from __future__ import annotations
+
+import array
+import gc
+import sys
+import time
+from typing import Any, Callable, Dict, Mapping, Optional, Tuple
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+from virtual_cavity.lockstep import topics as T
+from virtual_cavity.lockstep.protocol import AnswerCache, Vector3StampedCodec, join_ns, ts_ns_of
+from virtual_cavity.lockstep.protocol import decode_vector3_stamped as decode_v3s
+
+#: exit code of a node that stops on an error (bad parameters, timeout, lost peer)
+EXIT_ERROR = 2
+
+
+class NodeError(RuntimeError):
+    """A node cannot go on; the message says why (printed, exit code EXIT_ERROR)."""
+
+
+def plain(value: Any) -> Any:
+    """ROS parameter value -> plain python (arrays become lists)."""
+    if isinstance(value, (array.array, tuple)):
+        return list(value)
+    if hasattr(value, 'tolist'):
+        return value.tolist()
+    return value
+
+
+def all_parameters(node: Node) -> Dict[str, Any]:
+    """Every declared parameter of ``node`` as {dotted name: plain value}."""
+    return {name: plain(p.value) for name, p in node.get_parameters_by_prefix('').items()}
+
+
+def take_own_parameters(node: Node, defaults: Mapping[str, Any]) -> Tuple[Dict[str, Any], Dict[str, Any]]:
+    """Split the node's parameters into (own runtime parameters with defaults, the rest).
+
+    An own parameter given with a type other than its default's (e.g. an int where a float is
+    expected) is converted when that is lossless, else :class:`NodeError`.
+    """
+    for name, default in defaults.items():
+        if not node.has_parameter(name):
+            node.declare_parameter(name, default)
+    params = all_parameters(node)
+    own: Dict[str, Any] = {}
+    for name, default in defaults.items():
+        v = params.pop(name)
+        own[name] = _coerce(name, v, default)
+    return own, params
+
+
+def _coerce(name: str, v: Any, default: Any) -> Any:
+    if isinstance(default, bool):
+        if isinstance(v, bool):
+            return v
+    elif isinstance(default, float):
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return float(v)
+    elif isinstance(default, int):
+        if isinstance(v, int) and not isinstance(v, bool):
+            return v
+        if isinstance(v, float) and v.is_integer():
+            return int(v)
+    elif isinstance(default, str):
+        if isinstance(v, str):
+            return v
+    elif isinstance(default, list):
+        if isinstance(v, list):
+            return v
+        if isinstance(v, str):
+            return [x.strip() for x in v.split(',') if x.strip()]
+    raise NodeError(f'parameter {name!r}: expected {type(default).__name__}, got {v!r}')
+
+
+def stamp_to_ns(stamp) -> int:
+    return join_ns(stamp.sec, stamp.nanosec)
+
+
+def set_stamp(stamp, ns: int) -> None:
+    stamp.sec, stamp.nanosec = divmod(ns, 1_000_000_000)
+
+
+def steady_clock() -> Clock:
+    return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+class Waiter:
+    """Wait for messages on a few subscriptions with one reusable rcl wait set.
+
+    The pattern of ``rclpy.wait_for_message``: a wait set holding the subscriptions (and the
+    SIGINT/SIGTERM guard condition), then ``take_message`` on the ready ones.  It avoids the
+    executor's rebuilding of its wait set over every entity of the node at every wake-up,
+    which is most of the CPU cost of a round trip in rclpy.  Messages are taken as serialized
+    CDR bytes when the subscription was created with ``raw=True``.
+    """
+
+    def __init__(self, node: Node, subs):
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        from rclpy.signals import SignalHandlerGuardCondition
+
+        self.subs = list(subs)
+        self.context = node.context
+        self.sigint = SignalHandlerGuardCondition(context=self.context)
+        self.sigint_handle = self.sigint.handle
+        self.ws = _rclpy.WaitSet(len(self.subs), 1, 0, 0, 0, 0, self.context.handle)
+        self.handles = [s.handle for s in self.subs]
+        self.types = [s.msg_type for s in self.subs]
+        self.raw = [bool(s.raw) for s in self.subs]
+        self.index = {}
+        for i, h in enumerate(self.handles):
+            h.__enter__()
+            self.index[h.pointer] = i
+        self._closed = False
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            for h in self.handles:
+                h.__exit__(None, None, None)
+            self.sigint.destroy()
+
+    def drain(self) -> None:
+        """Take (and drop) every queued message of every subscription."""
+        for i in range(len(self.subs)):
+            while self.take(i) is not None:
+                pass
+
+    def linger(self, seconds: float) -> None:
+        """Keep taking and dropping messages for ``seconds`` (a master stays up so that its
+        last status reaches everyone); SIGINT/SIGTERM end it early."""
+        t_end = time.monotonic() + seconds
+        try:
+            while time.monotonic() < t_end:
+                self.wait(0.05)
+                self.drain()
+        except KeyboardInterrupt:
+            pass
+
+    def take(self, i: int):
+        """Next message (or bytes) of subscription i, or None."""
+        r = self.handles[i].take_message(self.types[i], self.raw[i])
+        return None if r is None else r[0]
+
+    def wait(self, timeout_s: float):
+        """Block up to ``timeout_s``; return the indices of the ready subscriptions.
+
+        Raises KeyboardInterrupt on SIGINT/SIGTERM (rclpy's signal handler) or shutdown.
+        """
+        ws = self.ws
+        ws.clear_entities()
+        for h in self.handles:
+            ws.add_subscription(h)
+        ws.add_guard_condition(self.sigint_handle)
+        ws.wait(max(0, int(timeout_s * 1e9)))
+        if ws.get_ready_entities('guard_condition'):
+            raise KeyboardInterrupt
+        ready = ws.get_ready_entities('subscription')
+        if ready:
+            index = self.index
+            return [index[p] for p in ready]
+        if not self.context.ok():
+            raise KeyboardInterrupt
+        return []
+
+
+#: nodes to destroy when the process ends (see run_main)
+_OWNED_NODES: list = []
+#: the DDS teardown of a process must end within this time, else the process exits (code 1)
+CLEANUP_TIMEOUT_S = 5.0
+
+
+def missing_lockstep_peers(roles, pubs, reply_subs) -> list:
+    """What a time master still misses of its controllers: for each role a subscriber on its
+    input topic and a publisher on its reply topic (``reply_subs[0]`` llrf, ``[1]`` tuner)."""
+    missing = []
+    for role in roles:
+        in_topic, out_topic, node_name = T.ROLES[role]
+        if pubs[in_topic].get_subscription_count() < 1:
+            missing.append(f'no subscriber on {in_topic} ({node_name})')
+        if reply_subs[0 if role == 'llrf' else 1].get_publisher_count() < 1:
+            missing.append(f'no publisher on {out_topic} ({node_name})')
+    return missing
+
+
+def own_node(node: Node) -> Node:
+    """Register ``node`` to be destroyed by :func:`run_main` at the end of the process."""
+    _OWNED_NODES.append(node)
+    return node
+
+
+def _single_threaded_blas() -> None:
+    """One BLAS thread: the per-step linear algebra is tiny, and BLAS worker threads only
+    compete with the other nodes' processes for the cores (the in-process engine does the same)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+        return
+    threadpool_limits(limits=1, user_api='blas')
+
+
+def run_main(factory: Callable[[Optional[list]], int], args=None) -> int:
+    """Run a node's body with rclpy set up and torn down; map errors to exit codes.
+
+    The teardown (destroying the nodes, shutting rclpy down) runs under a C-level watchdog
+    (``faulthandler``, independent of the GIL): Fast DDS 2.14 can livelock in
+    ``DomainParticipant::set_listener`` while destroying a participant at the moment a remote
+    participant leaves (seen here as a node spinning at 100 % CPU after its run); the watchdog
+    then prints the stack and ends the process with exit code 1 after CLEANUP_TIMEOUT_S.
+    """
+    import faulthandler
+
+    argv = sys.argv if args is None else args
+    if any(a in ('-h', '--help') for a in argv[1:]) and '--ros-args' not in argv[1:2]:
+        print(factory.__doc__ or '')
+        return 0
+    _single_threaded_blas()
+    rclpy.init(args=argv)
+    code = EXIT_ERROR
+    try:
+        code = factory(argv)
+    except NodeError as e:
+        print(f'error: {e}', file=sys.stderr, flush=True)
+        code = EXIT_ERROR
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 130
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        faulthandler.dump_traceback_later(CLEANUP_TIMEOUT_S, exit=True)
+        try:
+            while _OWNED_NODES:
+                try:
+                    _OWNED_NODES.pop().destroy_node()
+                except Exception:  # noqa: BLE001 - context already shut down by a signal
+                    pass
+            try:
+                rclpy.try_shutdown()
+            except Exception:  # noqa: BLE001 - already shut down by a signal
+                pass
+        finally:
+            faulthandler.cancel_dump_traceback_later()
+    return code
+
+
+def scenario_of(node: Node, params: Mapping[str, Any], section: str):
+    """The validated scenario from the node's non-runtime parameters (config errors -> NodeError)."""
+    from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
+
+    try:
+        return scenario_from_ros_params(dict(params), f'{node.get_name()} parameters', section)
+    except ConfigError as e:
+        raise NodeError(f'invalid parameter: {e}') from None
+
+
+class ControllerNode:
+    """Adapter of a controller algorithm to the lockstep contract.
+
+    It answers each input sample of its role (the LLRF every probe sample, the tuner the
+    detuning samples with ``k % rate_divider == 0``) with ``compute(k, x, y, z)``, stamped as the
+    sample; a repeated sample gets the previous answer (the algorithm is not stepped twice).
+    No timer drives the control: a steady-clock timer only watches for the end of the run.
+    It exits when the cavity node reports the end of the run on ``/cavity/status``, or when
+    no sample arrived for ``idle_timeout_s`` (after the first one) or ``start_timeout_s``
+    (before it; 0 = wait forever).
+    """
+
+    OWN = {'idle_timeout_s': 10.0, 'start_timeout_s': 0.0}
+
+    def __init__(self, role: str, node_name: str,
+                 build: Callable[[Any], Callable[[int, float, float, float], Tuple[float, float, float]]],
+                 answers: Optional[Callable[[Any], Callable[[int], bool]]] = None):
+        self.role = role
+        in_topic, out_topic, _ = T.ROLES[role]
+        self.node = own_node(Node(node_name, automatically_declare_parameters_from_overrides=True))
+        own, rest = take_own_parameters(self.node, self.OWN)
+        self.idle_timeout_s = own['idle_timeout_s']
+        self.start_timeout_s = own['start_timeout_s']
+        self.scenario = scenario_of(self.node, rest, node_name)
+        self.ts_s = self.scenario.plant.ts_s
+        try:
+            self.ts_ns = ts_ns_of(self.ts_s)
+        except ValueError as e:
+            raise NodeError(str(e)) from None
+        self.compute = build(self.scenario)
+        self.answers = answers(self.scenario) if answers is not None else None
+        self.cache = AnswerCache()
+        self.n_in = self._n_seen = 0
+        self.bad_stamps = 0
+        self.answered = 0
+        self.done = ''
+        self.t_last = None
+        self.t_start = time.monotonic()
+
+        from geometry_msgs.msg import Vector3Stamped
+        from std_msgs.msg import String
+
+        q = T.sample_qos()
+        self.out_topic = out_topic
+        self.frame_id = T.FRAME_IDS[out_topic]
+        self.pub = self.node.create_publisher(Vector3Stamped, out_topic, q)
+        self.publish = self.pub.publish
+        self.encode = Vector3StampedCodec(self.frame_id).encode
+        self.sample_sub = self.node.create_subscription(Vector3Stamped, in_topic,
+                                                        self._on_sample, q, raw=True)
+        self.hot = [self.sample_sub]
+        self.handlers = [self._on_sample]
+        # the round-trip baseline of the benchmark (see topics.py): echo the bytes back
+        ping, pong = T.PING_PONG[role]
+        self.pong = self.node.create_publisher(Vector3Stamped, pong, q)
+        self.hot.append(self.node.create_subscription(Vector3Stamped, ping, self._on_ping, q,
+                                                      raw=True))
+        self.handlers.append(self._on_ping)
+        self.node.create_subscription(String, T.STATUS, self._on_status, T.status_qos())
+        self.node.get_logger().info(
+            f'{role} controller ready: {in_topic} -> {out_topic}, scenario {self.scenario.name!r}')
+
+    # --- callbacks -----------------------------------------------------------------------
+
+    def _on_sample(self, data: bytes) -> None:
+        """Answer one input sample (serialized CDR bytes of Vector3Stamped)."""
+        self.n_in += 1
+        try:
+            sec, nanosec, x, y, z = decode_v3s(data)
+        except ValueError as e:
+            self._bad(f'ignoring an undecodable sample: {e}')
+            return
+        ns = sec * 1_000_000_000 + nanosec
+        k, rem = divmod(ns, self.ts_ns)
+        if rem or ns < 0:
+            self._bad(f'ignoring a sample stamped {ns} ns: not a multiple of Ts = {self.ts_ns} ns')
+            return
+        if self.answers is not None and not self.answers(k):
+            return
+        cache = self.cache
+        last = cache.last_stamp
+        if last is not None and ns <= last:
+            if ns < last:          # older than the last answered sample: ignore
+                cache.stale += 1
+                return
+            cache.repeats += 1     # repeated sample: the same answer, no new step
+            reply = cache.last_reply
+        else:
+            reply = self.compute(k, x, y, z)
+            cache.last_stamp, cache.last_reply = ns, reply
+            self.answered += 1
+        self.publish(self.encode(sec, nanosec, *reply))
+
+    def _bad(self, text: str) -> None:
+        self.bad_stamps += 1
+        if self.bad_stamps <= 5:
+            self.node.get_logger().warning(text)
+
+    def _on_ping(self, data: bytes) -> None:
+        self.n_in += 1
+        self.pong.publish(data)
+
+    def _on_status(self, msg) -> None:
+        if msg.data.startswith(T.STATUS_FINISHED_PREFIX):
+            self.done = f'the cavity node reported: {msg.data}'
+
+    def _watch(self) -> None:
+        now = time.monotonic()
+        if self.n_in != self._n_seen:       # something arrived since the last look
+            self._n_seen = self.n_in
+            self.t_last = now
+            return
+        if self.t_last is not None:
+            if self.idle_timeout_s > 0 and now - self.t_last > self.idle_timeout_s:
+                self.done = (f'no sample for {self.idle_timeout_s:g} s '
+                             '(idle_timeout_s): the cavity node is gone')
+        elif self.start_timeout_s > 0 and now - self.t_start > self.start_timeout_s:
+            self.done = (f'no sample within {self.start_timeout_s:g} s (start_timeout_s): '
+                         'no cavity node')
+
+    # --- main loop -----------------------------------------------------------------------
+
+    def spin(self, housekeeping_s: float = 0.2) -> int:
+        """Answer samples until the end of the run.
+
+        The samples (and pings) are taken by a :class:`Waiter` on their subscriptions; every
+        ``housekeeping_s`` the executor serves the rest of the node (status, /clock, parameter
+        services) without blocking.  Both paths call the same callbacks.
+        """
+        ex = SingleThreadedExecutor()
+        ex.add_node(self.node)
+        waiter = Waiter(self.node, self.hot)
+        handlers = self.handlers
+        take, wait = waiter.take, waiter.wait
+        t_house = 0.0
+        cpu0 = time.process_time()
+        gc.disable()   # the sample path makes no reference cycles; no collector pauses
+        try:
+            while not self.done:
+                for i in wait(housekeeping_s):
+                    data = take(i)
+                    if data is not None:
+                        handlers[i](data)
+                now = time.monotonic()
+                if now >= t_house:
+                    t_house = now + housekeeping_s
+                    for _ in range(4):   # status, /clock (depth 1), parameter services
+                        ex.spin_once(timeout_sec=0)
+                    self._watch()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            self.done = self.done or 'interrupted'
+            return 130
+        finally:
+            gc.enable()
+            self.node.get_logger().info(
+                f'stopping: {self.done or "shutdown"}; answered {self.answered} samples, '
+                f'{self.cache.repeats} repeated, {self.cache.stale} stale, '
+                f'{self.bad_stamps} bad stamps; cpu {time.process_time() - cpu0:.2f} s')
+            waiter.close()
+            ex.remove_node(self.node)
+            ex.shutdown(0)
+        return 0

@@ -1,0 +1,823 @@
+"""recorder_node: records every topic of the contract into a rosbag2 (MCAP) bag directory.
+
+Raw (serialized) subscriptions to the sample topics and ``/clock`` (no decode / re-encode):
+each message is written as received, with log time = its header stamp (the simulated time of
+the sample; for ``/clock`` its own time), so that two runs of the same scenario and seed give
+the same message stream, and the bag equals the one the in-process engine writes
+(:class:`virtual_cavity.storage.recording.BagSink`: same topics, types, QoS metadata, stamps, payloads
+and, step by step, the same message order).
+
+The recorder knows the step schedule (``tuner_rate_divider``, ``clock_every``; every other topic
+has a message per step), so it knows when every message of a step has arrived: it writes the
+messages of complete steps in the canonical order of one step (``recording.RECORDED_TOPICS``)
+and acknowledges on ``/recorder/ack`` (see ``virtual_cavity.lockstep.topics``): x = number of complete
+steps.  A time master (cavity_node or player_node with ``recorder: true``) waits for these acks
+so that nothing is ever lost (no subscriber queue of depth QOS_DEPTH can overflow) and the run
+does not end before the recorder has everything.  A repeated sample (the master re-publishes
+the current step at start-up, and the controllers answer it again) is recorded once; any other
+message is recorded, also a stray one (a faulty controller's answer with a stale, future or
+repeated stamp and other bytes, which the time master ignores): nothing published is lost.
+
+The run's provenance (``provenance_file``: a JSON object written by the orchestrator, or built
+from ``params_file``) is the ``run_provenance`` metadata record; the final status is the
+``run_status`` record: from ``/cavity/status`` ('finished <status>[: <reason>]'), or
+'interrupted' on SIGINT/SIGTERM (or 'failed' with the text of ``abort_reason_file`` when the
+orchestrator wrote one before stopping the run), or 'failed' after ``idle_timeout_s`` without a
+message.  The bag is finalised (summary, statistics, metadata.yaml) in every case; if the
+recorder is killed (SIGKILL), every chunk written before survives (``vcav bag recover``).
+
+Parameters:
+
+======================  ==========  ==========================================================
+name                    default     meaning
+======================  ==========  ==========================================================
+bag                     (required)  bag directory to create (must not exist or be empty)
+topics                  all         topics to record (default: recording.RECORDED_TOPICS)
+tuner_rate_divider      0           /tuner/piezo every N steps (0: from params_file, else 1)
+clock_every             100         /clock every N steps (0 = no /clock expected)
+params_file             ''          resolved parameter file of the run (Ts, provenance)
+provenance_file         ''          JSON object: the run_provenance record (wins over the
+                                    one built from params_file)
+ts_s                    0.0         sample period when neither file gives it
+engine                  distributed engine name in the bag's custom_data and provenance
+abort_reason_file       ''          on SIGTERM: if this file exists, status 'failed' with its
+                                    text as the reason
+ack_every               200         acknowledge every N complete steps (and whenever idle)
+batch_s                 0.01        while messages arrive, take them every batch_s [s] (0 = as
+                                    they come); nothing queued = idle: write and acknowledge
+idle_timeout_s          10.0        finalise as 'failed' and exit when no message came for this
+                                    long after the first one (0 = never)
+start_timeout_s         0.0         ... before the first one (0 = wait forever)
+drain_s                 0.1         after 'finished': keep taking messages until idle this long
+nice                    0           raise the niceness of every thread of the recorder by this
+                                    much (Linux; the recorder is not on the lockstep's critical
+                                    path, the acknowledgement window lets it lag)
+sched_idle              true        run every thread of the recorder under SCHED_IDLE (Linux):
+                                    it takes only CPU time the lockstep leaves idle, and while
+                                    it waits its turn the samples queue up, so a burst costs
+                                    the publishers one wake-up instead of one per message
+======================  ==========  ==========================================================
+
+Exit code: 0 after a recorded run ('finished' received), 130 after SIGINT/SIGTERM, 2 on an
+error (bad parameters, bag directory not empty, idle timeout).
+"""
+from __future__ import annotations
+
+import collections
+import json
+import math
+import signal
+import struct
+import sys
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+NODE_NAME = 'recorder_node'
+
+OWN_PARAMETERS = {
+    'bag': '',
+    'topics': ['all'],
+    'tuner_rate_divider': 0,
+    'clock_every': 100,
+    'params_file': '',
+    'provenance_file': '',
+    'ts_s': 0.0,
+    'engine': 'distributed',
+    'abort_reason_file': '',
+    'ack_every': 200,
+    'batch_s': 0.01,
+    'idle_timeout_s': 10.0,
+    'start_timeout_s': 0.0,
+    'drain_s': 0.1,
+    'nice': 0,
+    'sched_idle': True,
+}
+
+_STAMP = struct.Struct('<iI')       # header.stamp (or Clock.clock) after the CDR encapsulation
+
+
+class StepAssembler:
+    """Collects the messages of a run and releases them step by step, in canonical order.
+
+    ``topics``: the recorded topics in the order of one step; ``periods[j]``: topic j has a
+    message at the steps k with ``k % periods[j] == 0``.  :meth:`offer` takes one message (its
+    stamp in ns) and drops a repeat (the same bytes with the stamp of the topic's last message,
+or of one of its messages not released yet);
+    a message stamped before the last one is kept, in stamp order; :attr:`complete_ns`
+    is the time bound below which every expected message has arrived; :meth:`pop_ready`
+    returns the messages of the complete steps, step by step in topic order.  No ROS here.
+    """
+
+    def __init__(self, topics: Sequence[str], periods: Sequence[int], ts_ns: int):
+        if len(topics) != len(periods):
+            raise ValueError('one period per topic')
+        if ts_ns <= 0:
+            raise ValueError('ts_ns must be > 0')
+        self.topics = list(topics)
+        self.ts_ns = int(ts_ns)
+        self.span = [int(p) * self.ts_ns for p in periods]   # ns covered by one message
+        n = len(self.topics)
+        self.last = [-1] * n                                 # last stamp per topic
+        self.covered = [0] * n                               # last + span, per topic
+        self.pending = [collections.deque() for _ in range(n)]
+        self.counts = [0] * n                                # accepted messages per topic
+        self.repeated = [0] * n                              # dropped (repeats)
+        self.last_data: List[bytes] = [b''] * n              # bytes of the last message
+        self.out_of_order = [0] * n                          # kept, stamped before the last
+        self.complete_ns = 0
+        self.emitted_ns = 0                                  # pop_ready released below this
+        self.last_probe_ns: Optional[int] = None
+
+    @property
+    def complete_steps(self) -> int:
+        """Steps 0 .. n-1 are complete: n (= complete_ns / Ts)."""
+        return -(-self.complete_ns // self.ts_ns)
+
+    def offer(self, j: int, t: int, data: bytes) -> bool:
+        """Take message ``data`` of topic j stamped t [ns]; False if dropped (a repeat)."""
+        if t <= self.last[j]:
+            if (t == self.last[j] and data == self.last_data[j]) or self._pending(j, t, data):
+                self.repeated[j] += 1
+                return False
+            # a stray message (a faulty publisher's stamp): kept, in stamp order
+            self.out_of_order[j] += t < self.last[j]
+            self.counts[j] += 1
+            q = self.pending[j]
+            i = len(q)
+            while i and q[i - 1][0] > t:
+                i -= 1
+            q.insert(i, (t, data))
+            return True
+        self.last[j] = t
+        self.last_data[j] = data
+        self.counts[j] += 1
+        self.pending[j].append((t, data))
+        c = t + self.span[j]
+        if c > self.covered[j]:
+            self.covered[j] = c
+        return True
+
+    def _pending(self, j: int, t: int, data: bytes) -> bool:
+        """A message of topic j with stamp t and these bytes waits to be released (a sample
+        published again by a master that ran ahead of its answers)."""
+        q = self.pending[j]
+        for i in range(len(q) - 1, -1, -1):
+            ti, di = q[i]
+            if ti < t:
+                return False
+            if ti == t and di == data:
+                return True
+        return False
+
+    def update(self) -> int:
+        """Recompute :attr:`complete_ns` after offers; returns :attr:`complete_steps`."""
+        c = min(self.covered) if self.covered else 0
+        if c > self.complete_ns:
+            self.complete_ns = c
+        return self.complete_steps
+
+    def pop_ready(self, everything: bool = False) -> Tuple[List[int], List[bytes], List[int]]:
+        """(topic indices, payloads, log times) of the complete steps not released yet.
+
+        Step by step, topics in order within a step.  A message whose stamp is off the step
+        grid (or that arrived after its step was released) comes out too, after them.
+        ``everything``: release all pending messages (end of the recording), sorted by
+        (stamp, topic order).
+        """
+        idx: List[int] = []
+        out: List[bytes] = []
+        times: List[int] = []
+        pend = self.pending
+        if everything:
+            items = sorted(((t, j, d) for j, q in enumerate(pend) for t, d in q),
+                           key=lambda x: (x[0], x[1]))
+            for q in pend:
+                q.clear()
+            for t, j, d in items:
+                idx.append(j)
+                out.append(d)
+                times.append(t)
+            self.emitted_ns = max(self.emitted_ns, self.complete_ns,
+                                  (items[-1][0] + 1) if items else 0)
+            return idx, out, times
+        end = self.complete_ns
+        if end <= self.emitted_ns:
+            return idx, out, times
+        ts = self.ts_ns
+        t = self.emitted_ns
+        nt = len(pend)
+        while t < end:
+            for j in range(nt):
+                q = pend[j]
+                while q and q[0][0] == t:
+                    d = q.popleft()[1]
+                    idx.append(j)
+                    out.append(d)
+                    times.append(t)
+            t += ts
+        for j in range(nt):     # off-grid or late messages below the bound
+            q = pend[j]
+            while q and q[0][0] < end:
+                tt, d = q.popleft()
+                idx.append(j)
+                out.append(d)
+                times.append(tt)
+        self.emitted_ns = end
+        return idx, out, times
+
+
+# ------------------------------------------------------------------------------------------
+# the time master's side of the recorder handshake (cavity_node, player_node)
+
+class RecorderSync:
+    """A time master's view of the recorder's acknowledgements on ``/recorder/ack``.
+
+    ``wait_for(n)`` blocks until the recorder has acknowledged n complete steps (calling
+    ``resend`` every ``resend_s`` meanwhile), or raises ``error_cls`` after ``timeout_s``.
+    :meth:`before_step` is the window rule (at steps k % window == 0, the recorder must have
+    k - window steps), cheap when the recorder keeps up (it only takes the queued acks).
+    """
+
+    def __init__(self, node, window: int, timeout_s: float, error_cls=RuntimeError):
+        from geometry_msgs.msg import Vector3Stamped
+
+        from virtual_cavity.lockstep import topics as T
+        from virtual_cavity.ros.common_node import Waiter
+
+        if not 1 <= int(window) <= T.QOS_DEPTH // 2:
+            raise error_cls(f'parameter recorder_window = {window!r}: must be 1 .. '
+                            f'{T.QOS_DEPTH // 2} (QOS_DEPTH / 2)')
+        self.window = int(window)
+        self.timeout_s = float(timeout_s)
+        self.error_cls = error_cls
+        self.sub = node.create_subscription(Vector3Stamped, T.RECORDER_ACK, lambda m: None,
+                                            T.ack_qos(), raw=True)
+        self.waiter = Waiter(node, [self.sub])
+        self.acked = -1            # -1: no ack yet (recorder not ready)
+        self.waits = 0             # window checks that had to wait
+        self.examples: list = []   # the first few: (step, acked before, wait [s])
+        self.long_waits: list = []  # the first few waits > 50 ms: (steps, what, wait [s])
+        self.wait_s = 0.0
+
+    def poll(self) -> int:
+        from virtual_cavity.lockstep.protocol import decode_vector3_stamped
+        take = self.waiter.take
+        while True:
+            d = take(0)
+            if d is None:
+                return self.acked
+            try:
+                n = int(decode_vector3_stamped(d)[2])
+            except (ValueError, OverflowError):
+                continue
+            if n > self.acked:
+                self.acked = n
+
+    def wait_for(self, n: int, timeout_s: Optional[float] = None, resend=None,
+                 resend_s: float = 0.25, what: str = '') -> float:
+        """Block until the recorder acknowledged >= n steps; returns the time waited [s]."""
+        if self.poll() >= n:
+            return 0.0
+        timeout = self.timeout_s if timeout_s is None else float(timeout_s)
+        t0 = time.monotonic()
+        deadline = t0 + timeout
+        t_resend = t0 + resend_s if resend is not None else math.inf
+        while True:
+            now = time.monotonic()
+            if now >= deadline:
+                got = 'no acknowledgement' if self.acked < 0 else \
+                    f'acknowledged {self.acked} steps'
+                raise self.error_cls(
+                    f'recorder_node (on /recorder/ack) {got} within {timeout:g} s, '
+                    f'{n} needed{" " + what if what else ""} (is it running, subscribed to '
+                    'every topic, keeping up?)')
+            if now >= t_resend:
+                resend()
+                t_resend = now + resend_s
+            self.waiter.wait(min(deadline, t_resend) - now)
+            if self.poll() >= n:
+                dt = time.monotonic() - t0
+                self.wait_s += dt
+                if len(self.long_waits) < 10 and dt > 0.05:
+                    self.long_waits.append((n, what, round(dt, 3)))
+                return dt
+
+    def before_step(self, k: int) -> None:
+        """The window rule, called before step k is published."""
+        w = self.window
+        if k and k % w == 0 and self.poll() < k - w:
+            self.waits += 1
+            before = self.acked
+            dt = self.wait_for(k - w, what=f'before step {k} (recorder_window {w})')
+            if len(self.examples) < 10:
+                self.examples.append((k, before, round(dt, 4)))
+
+    def close(self) -> None:
+        self.waiter.close()
+
+    def summary(self) -> Dict[str, object]:
+        return {'acked_steps': self.acked, 'window': self.window,
+                'window_waits': self.waits, 'wait_s': self.wait_s,
+                'window_wait_examples': self.examples, 'long_waits': self.long_waits}
+
+
+# ------------------------------------------------------------------------------------------
+# the node
+
+class RecorderNode:
+    """The recorder.  Build with the parsed ROS arguments (after rclpy.init), then :meth:`run`."""
+
+    def __init__(self):
+        from geometry_msgs.msg import Vector3Stamped  # noqa: F401
+        from rclpy.node import Node
+        from std_msgs.msg import String
+
+        from virtual_cavity.lockstep import topics as T
+        from virtual_cavity.storage.bag import BagError, BagWriter, qos_profile_yaml
+        from virtual_cavity.ros.common_node import NodeError, own_node, take_own_parameters
+        from virtual_cavity.lockstep.protocol import Vector3StampedCodec
+        from virtual_cavity.storage.recording import RECORDED_TOPICS
+
+        self.T = T
+        self.NodeError = NodeError
+        self.node = own_node(Node(NODE_NAME, automatically_declare_parameters_from_overrides=True))
+        self.log = self.node.get_logger()
+        own, rest = take_own_parameters(self.node, OWN_PARAMETERS)
+        self.own = own
+        # parameters the node does not know are ignored (e.g. a whole --params-file of a run)
+        if not own['bag']:
+            raise NodeError("parameter 'bag' (the bag directory to write) is required")
+        topics = [t for t in own['topics'] if t] or ['all']
+        if topics == ['all']:
+            topics = list(RECORDED_TOPICS)
+        for t in topics:
+            if t not in T.TYPES or t in (T.STATUS, T.RECORDER_ACK):
+                raise NodeError(f'parameter topics: {t!r} is not a recordable topic of the '
+                                f'contract ({", ".join(RECORDED_TOPICS)})')
+        # canonical order of one step, whatever order the parameter lists them in
+        rank = {t: i for i, t in enumerate(RECORDED_TOPICS)}
+        self.topics = sorted(dict.fromkeys(topics), key=lambda t: rank.get(t, len(rank)))
+        for name in ('ack_every',):
+            if own[name] < 1:
+                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 1')
+        for name in ('clock_every', 'tuner_rate_divider'):
+            if own[name] < 0:
+                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
+        for name in ('batch_s', 'idle_timeout_s', 'start_timeout_s', 'drain_s', 'ts_s'):
+            if not (own[name] >= 0 and math.isfinite(own[name])):
+                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
+
+        prov, div_from_params = self._provenance(own)
+        self.provenance = prov
+        ts_s = own['ts_s'] or _float(prov.get('ts_s'))
+        if not ts_s:
+            raise NodeError('no sample period: give params_file, provenance_file (with ts_s) '
+                            'or ts_s')
+        from virtual_cavity.lockstep.protocol import LockstepError, ts_ns_of
+        try:
+            self.ts_ns = ts_ns_of(ts_s)
+        except LockstepError as e:
+            raise NodeError(str(e)) from None
+        div = own['tuner_rate_divider'] or div_from_params or 1
+        clock_every = own['clock_every']
+        if T.CLOCK in self.topics and clock_every == 0:
+            self.topics.remove(T.CLOCK)
+        self.rate_divider, self.clock_every = div, clock_every
+        periods = [div if t == T.PIEZO else clock_every if t == T.CLOCK else 1
+                   for t in self.topics]
+        self.asm = StepAssembler(self.topics, periods, self.ts_ns)
+
+        try:
+            self.writer = BagWriter(own['bag'], metadata={'scenario': prov.get('scenario', ''),
+                                                         'engine': own['engine']})
+        except BagError as e:
+            raise NodeError(str(e)) from None
+        qos = qos_profile_yaml(depth=T.QOS_DEPTH)
+        # every topic of the in-process bag, in its order (the channels are those of BagSink)
+        self.cids = [self.writer.add_topic(t, T.TYPES[t], qos) for t in self.topics]
+        self.writer.write_metadata('run_provenance', prov)
+
+        n = self.node
+        q = T.sample_qos()
+        self.subs = [n.create_subscription(T.message_class(t), t, lambda m: None, q, raw=True)
+                     for t in self.topics]
+        self.status_sub = n.create_subscription(String, T.STATUS, lambda m: None,
+                                                T.status_qos())
+        self.ack_pub = n.create_publisher(T.message_class(T.RECORDER_ACK), T.RECORDER_ACK,
+                                          T.ack_qos())
+        self.ack_encode = Vector3StampedCodec(T.FRAME_IDS[T.RECORDER_ACK]).encode
+        self.stop_signal = ''
+        self.log.info(f'recording {", ".join(self.topics)} into {own["bag"]} '
+                      f'(tuner every {div}, /clock every {clock_every} steps)')
+
+    # ------------------------------------------------------------------------------------
+
+    def _provenance(self, own) -> Tuple[Dict[str, str], int]:
+        """(run_provenance record, tuner rate divider from params_file or 0)."""
+        from virtual_cavity import __version__
+        prov: Dict[str, str] = {}
+        div = 0
+        if own['params_file']:
+            from virtual_cavity.sim.config import ConfigError, load_scenario
+            from virtual_cavity.storage.recording import provenance
+            try:
+                sc = load_scenario(own['params_file'])
+            except ConfigError as e:
+                raise self.NodeError(f'params_file: {e}') from None
+            prov = provenance(sc, own['engine'])
+            div = sc.tuner.rate_divider
+        if own['provenance_file']:
+            try:
+                doc = json.loads(Path(own['provenance_file']).read_text())
+            except (OSError, ValueError) as e:
+                raise self.NodeError(f'provenance_file {own["provenance_file"]}: {e}') from None
+            if not isinstance(doc, dict):
+                raise self.NodeError(f'provenance_file {own["provenance_file"]}: not a JSON object')
+            prov = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in doc.items()}
+        if not prov:
+            prov = {'package': 'virtual_cavity', 'version': __version__,
+                    'engine': own['engine']}
+        return prov, div
+
+    def _on_signal(self, signum, frame) -> None:
+        self.stop_signal = signal.Signals(signum).name
+
+    def _ack(self, n: int) -> None:
+        t = max(0, (n - 1) * self.ts_ns)
+        sec, nsec = divmod(t, 1_000_000_000)
+        self.ack_pub.publish(self.ack_encode(sec, nsec, float(n), float(sum(self.asm.counts)),
+                                             0.0))
+
+    def _ready(self) -> bool:
+        return all(s.get_publisher_count() >= 1 for s in self.subs)
+
+    def run(self) -> int:
+        from virtual_cavity.ros.common_node import Waiter
+
+        T, own, asm, log = self.T, self.own, self.asm, self.log
+        if own['nice']:
+            _renice(own['nice'])
+        if own['sched_idle']:
+            _sched_idle()
+        # SIGINT/SIGTERM only set a flag: the bag is never left half-written by an exception
+        from rclpy.signals import uninstall_signal_handlers
+        uninstall_signal_handlers()
+        signal.signal(signal.SIGINT, self._on_signal)
+        signal.signal(signal.SIGTERM, self._on_signal)
+
+        subs = self.subs
+        ns = len(subs)
+        waiter = Waiter(self.node, subs + [self.status_sub])
+        wait = waiter.wait
+        takes = [h.take_message for h in waiter.handles]
+        types = waiter.types
+        offer, update = asm.offer, asm.update
+        unpack = _STAMP.unpack_from
+        probe_j = self.topics.index(T.PROBE) if T.PROBE in self.topics else -1
+        ack_every = own['ack_every']
+        batch_s = own['batch_s']
+        acked = -1
+        written = 0
+        ready = False
+        seen_run = False         # a sample or a 'waiting'/'running' status was seen
+        finishing = False
+        status, reason = '', ''
+        undecodable = 0
+        t_start = t_last = time.monotonic()
+        n_in = 0
+        exit_code = 0
+        cpu0 = time.process_time()
+        sleep, monotonic = time.sleep, time.monotonic
+
+        def drain() -> int:
+            """Take every queued message of every subscription; returns the samples taken."""
+            nonlocal undecodable, seen_run, finishing, status, reason
+            got = 0
+            for i in range(ns):
+                tm, typ = takes[i], types[i]
+                while True:
+                    r = tm(typ, True)
+                    if r is None:
+                        break
+                    data = r[0]
+                    try:
+                        sec, nsec = unpack(data, 4)
+                    except struct.error:
+                        undecodable += 1
+                        continue
+                    got += 1
+                    t = sec * 1_000_000_000 + nsec
+                    if offer(i, t, data) and i == probe_j:
+                        asm.last_probe_ns = t
+            while True:                       # /cavity/status
+                r = takes[ns](types[ns], False)
+                if r is None:
+                    break
+                text = r[0].data
+                if text in (T.STATUS_WAITING, T.STATUS_RUNNING):
+                    seen_run = True
+                st, why = T.parse_finished(text)
+                if st and (seen_run or got):
+                    finishing, status, reason = True, st, why
+            return got
+
+        def write_ready(everything=False):
+            nonlocal written
+            idx, payloads, times = asm.pop_ready(everything)
+            if idx:
+                cids = self.cids
+                self.writer.write_many([cids[j] for j in idx], payloads, times)
+                written += len(idx)
+
+        try:
+            while not self.stop_signal:
+                # Messages are taken in batches: one pass over the queues every batch_s while
+                # they arrive (waking up per message would cost more than the message), a
+                # blocking wait when nothing came.
+                got = drain()
+                if got:
+                    n_in += got
+                    seen_run = True
+                    t_last = monotonic()
+                    c = update()
+                    if c - acked >= ack_every:
+                        write_ready()
+                        self._ack(c)
+                        acked = c
+                    if batch_s:
+                        sleep(batch_s)
+                    continue
+                # nothing queued: write what is complete, acknowledge, watch the timeouts
+                c = update()
+                write_ready()
+                if not ready:
+                    ready = self._ready()
+                    if ready:
+                        log.info('subscribed to every topic and matched with its publisher')
+                if ready and c != acked:
+                    self._ack(c)
+                    acked = c
+                now = monotonic()
+                if finishing and now - t_last >= own['drain_s']:
+                    break
+                if n_in:
+                    if own['idle_timeout_s'] and now - t_last > own['idle_timeout_s']:
+                        status = 'failed'
+                        reason = (f'recorder_node: no message for {own["idle_timeout_s"]:g} s '
+                                  '(idle_timeout_s): the time master is gone')
+                        exit_code = 2
+                        break
+                elif own['start_timeout_s'] and now - t_start > own['start_timeout_s']:
+                    status = 'failed'
+                    reason = (f'recorder_node: no message within {own["start_timeout_s"]:g} s '
+                              '(start_timeout_s)')
+                    exit_code = 2
+                    break
+                wait(min(own['drain_s'], 0.05) if finishing else 0.1)
+            if self.stop_signal:
+                exit_code = 130
+                status, reason = self._stopped_status()
+                # take what is already queued or in flight (published before the stop)
+                t_end = monotonic() + 0.3
+                while monotonic() < t_end and wait(0.05):
+                    drain()
+                drain()
+        except BaseException as e:  # noqa: BLE001 - the bag is finalised in every case
+            status, reason = 'failed', f'recorder_node: {type(e).__name__}: {e}'
+            exit_code = 2
+            log.error(reason)
+        finally:
+            try:
+                c = update()
+                write_ready()
+                write_ready(everything=True)
+                stopped = None
+                if status == 'unstable' and asm.last_probe_ns is not None:
+                    stopped = asm.last_probe_ns / 1e9
+                counts = {t: asm.counts[j] for j, t in enumerate(self.topics)}
+                self.writer_close(status or 'failed', reason, stopped, counts, c, undecodable)
+                if ready and exit_code == 0:
+                    try:
+                        self._ack(c)
+                    except Exception:  # noqa: BLE001 - context gone
+                        pass
+            finally:
+                waiter.close()
+        log.info(f'bag {own["bag"]} closed: status {status or "failed"}'
+                 + (f' ({reason})' if reason else '')
+                 + f'; {written} messages, {asm.complete_steps} complete steps, '
+                 f'{sum(asm.repeated)} repeated dropped; '
+                 f'cpu {time.process_time() - cpu0:.2f} s in run()'
+                 + _thread_cpu())
+        if exit_code == 2:
+            print(f'error: {reason}', file=sys.stderr, flush=True)
+        return exit_code
+
+    def _stopped_status(self) -> Tuple[str, str]:
+        f = self.own['abort_reason_file']
+        if f:
+            try:
+                text = Path(f).read_text(errors='replace').strip()
+            except OSError:
+                text = ''
+            if text:
+                return 'failed', text
+        last = self.asm.last_probe_ns
+        at = f' at t = {last / 1e9:.6g} s' if last is not None else ' before the first sample'
+        return 'interrupted', f'{self.stop_signal} to recorder_node{at} (Ctrl-C or SIGTERM)'
+
+    def writer_close(self, status, reason, stopped, counts, steps, undecodable) -> None:
+        w = self.writer
+        if w.closed:
+            return
+        rec = {'status': status, 'reason': reason,
+               'stopped_at_s': '' if stopped is None else repr(stopped),
+               'message_counts': json.dumps(counts),
+               'steps_recorded': str(steps),
+               'repeated_messages_dropped': str(sum(self.asm.repeated)),
+               'out_of_order_messages': str(sum(self.asm.out_of_order)),
+               'undecodable_messages': str(undecodable),
+               'recorder': NODE_NAME}
+        w.write_metadata('run_status', rec)
+        w.close()
+
+
+# ------------------------------------------------------------------------------------------
+# how an orchestrator starts the recorder (run_distributed, vcav replay)
+
+def recorded_topics(roles, clock_every: int) -> List[str]:
+    """The topics a run with the controller ``roles`` publishes (in the order of one step)."""
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.storage.recording import RECORDED_TOPICS
+    out = []
+    for t in RECORDED_TOPICS:
+        if (t == T.DRIVE and 'llrf' not in roles) or (t == T.PIEZO and 'tuner' not in roles) \
+                or (t == T.CLOCK and not clock_every):
+            continue
+        out.append(t)
+    return out
+
+
+#: Fast DDS profile of the processes of a recorded run: reliable writers send a heartbeat
+#: every 20 ms (Fast DDS default: 3 s).  A sample lost on the way to the recorder (a full
+#: shared-memory port queue or socket buffer while its receive thread waits for a CPU, seen on
+#: a loaded 2-core machine) is then repaired within tens of ms instead of 1-3 s, a stall that
+#: would hold the lockstep at the recorder window.  Only the writers' timing changes.
+FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <data_writer profile_name="virtual_cavity_recorded_run" is_default_profile="true">
+    <times>
+      <heartbeatPeriod>
+        <sec>0</sec>
+        <nanosec>20000000</nanosec>
+      </heartbeatPeriod>
+    </times>
+  </data_writer>
+</profiles>
+"""
+PROFILE_ENV = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+
+
+def add_fastdds_profile(env: Dict[str, str], run_dir) -> Optional[str]:
+    """Write FASTDDS_PROFILE to ``run_dir/fastdds_profiles.xml`` and point ``env`` at it,
+    unless ``env`` already names a profiles file (then that one is used as it is)."""
+    if any(env.get(k) for k in PROFILE_ENV):
+        return None
+    path = Path(run_dir) / 'fastdds_profiles.xml'
+    path.write_text(FASTDDS_PROFILE)
+    for k in PROFILE_ENV:
+        env[k] = str(path)
+    return str(path)
+
+
+def setup_for_run(sc, bag_dir, run_dir, master_params, engine: str = 'distributed',
+                  provenance: Optional[Dict[str, str]] = None,
+                  env: Optional[Dict[str, str]] = None) -> Dict[str, object]:
+    """Parameters of the recorder of a run whose time master has ``master_params``.
+
+    Writes ``run_dir/provenance.json`` (the run_provenance record of ``sc``, or
+    ``provenance``) and removes an old ``bag_dir``; ``run_dir/abort_reason.txt`` is where the
+    orchestrator writes why it stops a failed run (removed here).  ``env`` (the environment of
+    every process of the run) gets the Fast DDS profile (:func:`add_fastdds_profile`).
+    """
+    if env is not None:
+        add_fastdds_profile(env, run_dir)
+    import shutil
+
+    from virtual_cavity.lockstep.protocol import parse_roles
+    from virtual_cavity.storage.recording import provenance as make_provenance
+
+    run_dir = Path(run_dir)
+    bag_dir = Path(bag_dir)
+    if bag_dir.exists():
+        shutil.rmtree(bag_dir)
+    prov = dict(provenance) if provenance is not None else make_provenance(sc, engine)
+    prov_file = run_dir / 'provenance.json'
+    prov_file.write_text(json.dumps(prov, indent=1))
+    abort = run_dir / 'abort_reason.txt'
+    abort.unlink(missing_ok=True)
+    roles = parse_roles(master_params.get('controllers', ['llrf', 'tuner']))
+    clock_every = int(master_params.get('clock_every', 100))
+    return {
+        'bag': str(bag_dir),
+        'topics': recorded_topics(roles, clock_every),
+        'tuner_rate_divider': int(master_params.get('tuner_rate_divider',
+                                                    sc.tuner.rate_divider if sc else 1)),
+        'clock_every': clock_every,
+        'provenance_file': str(prov_file),
+        'ts_s': float(sc.plant.ts_s) if sc is not None else 0.0,
+        'engine': engine,
+        'abort_reason_file': str(abort),
+        'idle_timeout_s': float(master_params.get('reply_timeout_s', 10.0)) + 10.0,
+    }
+
+
+def command(params, python: str = sys.executable) -> List[str]:
+    """``python -m virtual_cavity.ros.recorder_node --ros-args -p name:=value ...``"""
+    from virtual_cavity.launch.orchestrate import _ros_value
+    cmd = [python, '-m', 'virtual_cavity.ros.recorder_node', '--ros-args']
+    for k, v in params.items():
+        cmd += ['-p', f'{k}:={_ros_value(v)}']
+    return cmd
+
+
+def _renice(inc: int) -> None:
+    """Add ``inc`` to the niceness of every thread of this process (Linux: per thread)."""
+    import glob
+    import os
+    for f in glob.glob('/proc/self/task/*'):
+        try:
+            tid = int(f.rsplit('/', 1)[1])
+            os.setpriority(os.PRIO_PROCESS, tid,
+                           min(19, os.getpriority(os.PRIO_PROCESS, tid) + int(inc)))
+        except (OSError, ValueError):
+            pass
+
+
+def _sched_idle() -> None:
+    """Put every thread of this process under SCHED_IDLE (Linux: per thread; threads made
+    later inherit it).  Lowering the policy needs no privilege; elsewhere it is a no-op."""
+    import glob
+    import os
+    if not hasattr(os, 'SCHED_IDLE'):
+        return
+    for f in glob.glob('/proc/self/task/*'):
+        try:
+            os.sched_setscheduler(int(f.rsplit('/', 1)[1]), os.SCHED_IDLE, os.sched_param(0))
+        except (OSError, ValueError):
+            pass
+
+
+def _thread_cpu() -> str:
+    """' (main thread X s, DDS threads Y s)': CPU of this process by thread (Linux)."""
+    import glob
+    import os
+    try:
+        tick = os.sysconf('SC_CLK_TCK')
+        main, other = 0.0, 0.0
+        for f in glob.glob('/proc/self/task/*/stat'):
+            with open(f) as fh:
+                head, tail = fh.read().rsplit(')', 1)
+            fields = tail.split()
+            cpu = (int(fields[11]) + int(fields[12])) / tick
+            if f.split('/')[-2] == str(os.getpid()):
+                main += cpu
+            else:
+                other += cpu
+        return f' (since start: main thread {main:.2f} s, other threads {other:.2f} s)'
+    except (OSError, ValueError, IndexError):
+        return ''
+
+
+def _float(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return 0.0
+
+
+def _body(argv):
+    """recorder_node: records the virtual cavity's topics into a rosbag2 (MCAP) bag (ROS 2 node).
+
+usage: recorder_node --ros-args -p bag:=DIR [-p params_file:=FILE] [-p name:=value ...]
+
+  raw subscriptions to /cavity/probe, /cavity/detuning, /cavity/forward, /cavity/reflected,
+  /cavity/detuning_parts, /llrf/drive, /tuner/piezo, /clock; log time = header stamp
+  (simulated time); acknowledges complete steps on /recorder/ack; finalises the bag on
+  'finished' (/cavity/status), SIGINT/SIGTERM or idle_timeout_s.
+  parameters: bag, topics, tuner_rate_divider, clock_every, params_file, provenance_file, ts_s,
+  engine, abort_reason_file, ack_every, batch_s, idle_timeout_s, start_timeout_s, drain_s
+  (see the module docstring of virtual_cavity.ros.recorder_node).
+"""
+    return RecorderNode().run()
+
+
+def main(args=None) -> int:
+    from virtual_cavity.ros.common_node import run_main
+
+    return run_main(_body, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,82 @@
+"""The in-process closed loop, compiled: a block of steps of the plant and the built-in
+controllers in one call (numba, no fastmath, cached).
+
+Step k of :func:`run_block` is the order every engine follows (docs/model.md, "Step order"):
+
+1. the plant's sample at t_k (:func:`virtual_cavity.model.stepcore.sample_into`);
+2. the LLRF controller answers the probe (:func:`llrf_controller.kernels.llrf_step`);
+3. every ``rate_divider`` steps the tuner answers the detuning
+   (:func:`tuner_controller.kernels.tuner_step`); its last answer is held in between;
+4. the sample, the drive and the piezo command in force are written to the block's series;
+5. every ``check_every`` steps the divergence check (:func:`stepcore.divergence_code`): a
+   non-zero code ends the block after this sample;
+6. the optional detuning injection of sample k + 1 is put into the plant's static offset;
+7. the plant advances with both answers (:func:`stepcore.advance`).
+
+The cavity node does the same through the per-step functions, one message at a time.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from llrf_controller.kernels import llrf_step
+from tuner_controller.kernels import tuner_step
+
+from virtual_cavity.model import stepcore as core
+
+from virtual_cavity.jit import kernel
+
+#: loop state (hold): the piezo command in force [V]
+HOLD_PIEZO_V = 0
+
+
+@kernel
+def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
+              llrf_kind, lp, ls, tp, tst, rate_divider, hold, cp, cs,
+              t_a, probe, fwd, refl, drive, det_a, lor_a, mic_a, pz_a, pv_a, n):
+    """Run ``n`` steps from the plant's step k0 = si[K] into the block arrays (index 0..n-1).
+
+    ``inj`` (empty, or one value per sample of the run): the detuning injection [Hz] added to
+    ``offset0``; ``n_total``: the run's number of steps.  Returns ``(done, code)``: the samples
+    written and the divergence code (stepcore.HEALTHY when the block ran through), or a negative
+    stepcore code if the plant refused a step.
+    """
+    out = np.empty(10)
+    ts = mf[core.TS]
+    check_every = int(cp[core.CP_EVERY])
+    has_inj = inj.shape[0] > 0
+    # k % rate_divider and k % check_every, counted instead of divided at every step
+    c_div = si[core.K] % rate_divider
+    c_chk = si[core.K] % check_every
+    for i in range(n):
+        k = si[core.K]
+        t = k * ts
+        core.sample_into(mf, sf, out)
+        d_i, d_q = llrf_step(llrf_kind, lp, ls, t, out[0], out[1])
+        if c_div == 0:
+            hold[HOLD_PIEZO_V] = tuner_step(tp, tst, t, out[6])
+        c_div = 0 if c_div + 1 == rate_divider else c_div + 1
+        piezo_v = hold[HOLD_PIEZO_V]
+        t_a[i] = t
+        probe[i] = complex(out[0], out[1])
+        fwd[i] = complex(out[2], out[3])
+        refl[i] = complex(out[4], out[5])
+        drive[i] = complex(d_i, d_q)
+        det_a[i] = out[6]
+        lor_a[i] = out[7]
+        mic_a[i] = out[8]
+        pz_a[i] = out[9]
+        pv_a[i] = piezo_v
+        checking = c_chk == 0
+        c_chk = 0 if c_chk + 1 == check_every else c_chk + 1
+        if checking:
+            code = core.divergence_code(cp, cs, out[0], out[1], out[6], d_i, d_q,
+                                        si[core.AT_LIMIT])
+            if code != core.HEALTHY:
+                return i + 1, code
+        if has_inj and k + 1 < n_total:
+            sf[core.OFFSET] = offset0 + inj[k + 1]
+        code = core.advance(mf, mi, sf, si, rec, normals, i, d_i, d_q, piezo_v)
+        if code != core.OK:
+            return i + 1, -code
+    return n, core.HEALTHY

@@ -1,0 +1,326 @@
+"""In-process engine: the plant and both controllers in one loop, without ROS.
+
+At step k (t_k = k Ts): the plant gives its sample; the LLRF controller answers the probe; every
+``rate_divider`` steps the tuner answers the detuning (the last answer is held in between); the
+plant applies both over [t_k, t_k+1).  With the built-in controllers a whole block of steps is
+one call of the compiled loop (:mod:`virtual_cavity.sim.blockloop`).  The ROS 2 nodes do exactly
+this, one message at a time, through the same compiled functions, so both engines give
+bit-identical series for the same scenario, whatever the BLAS kernel.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+import llrf_controller
+import tuner_controller
+from threadpoolctl import threadpool_limits
+
+from virtual_cavity.model import stepcore as core
+from virtual_cavity.sim.blockloop import run_block
+from virtual_cavity.analysis.metrics import BLOCK_STEPS
+from virtual_cavity.model.params import Scenario
+from virtual_cavity.model.plant import Plant, b0_per_s, tuner_plant_info
+from virtual_cavity.sim.series import Series
+
+
+@dataclass
+class RunResult:
+    scenario: Scenario
+    series: Series
+    #: 'completed', 'unstable' or 'interrupted' (or 'failed' from the distributed engine)
+    status: str = 'completed'
+    reason: str = ''
+    #: time at which the run stopped early [s] (unstable), else None
+    stopped_at_s: Optional[float] = None
+    engine: str = 'inprocess'
+    piezo_clip_count: int = 0
+    #: True when ``series`` keeps only the filling at full rate and every 10th sample after
+    decimated: bool = False
+
+
+def make_objects(sc: Scenario):
+    """The plant and the two controllers of a scenario, as every engine builds them."""
+    p = sc.plant
+    plant = Plant(p, seed=sc.run.seed)
+    llrf = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p))
+    div = sc.tuner.rate_divider
+    tuner = tuner_controller.make_controller(sc.tuner, p.ts_s * div, tuner_plant_info(p, div))
+    return plant, llrf, tuner
+
+
+class DivergenceCheck:
+    """Stop a run whose field or detuning leaves the physical range, or becomes non-finite, or
+    whose piezo is held at its voltage limits (a limit cycle that the clipping keeps bounded).
+
+    Called every ``check_every`` samples by both engines with the same values, so both stop at
+    the same sample; the decision is the compiled :func:`virtual_cavity.model.stepcore.divergence_code`
+    in both.  Saturation: the plant counts the steps with the piezo command at or beyond a
+    limit; when more than half of the steps of every check period are at a limit for
+    ``run.saturation_limit_s`` in a row, the run is reported unstable.  ``plant`` None: no
+    saturation check.
+    """
+
+    def __init__(self, sc: Scenario, check_every: int = 100, plant=None):
+        self.v_max = sc.run.divergence_field_factor * max(sc.llrf.setpoint_v, 1.0)
+        self.det_max = sc.run.divergence_detuning_hz
+        self.check_every = check_every
+        self.plant = plant
+        period_s = check_every * sc.plant.ts_s
+        sat_calls = (max(1, int(math.ceil(sc.run.saturation_limit_s / period_s - 1e-9)))
+                     if sc.run.saturation_limit_s > 0 and plant is not None else 0)
+        self.cp = np.array([self.v_max, self.det_max, float(check_every), float(sat_calls)])
+        self.cs = np.zeros(3)
+
+    def __call__(self, probe: complex, detuning_hz: float, drive: complex) -> str:
+        count = self.plant.at_limit_count if self.plant is not None else 0
+        code = core.divergence_code(self.cp, self.cs, probe.real, probe.imag, float(detuning_hz),
+                                    drive.real, drive.imag, count)
+        return self.reason(code)
+
+    def reason(self, code: int) -> str:
+        """The message of a divergence code ('' when healthy)."""
+        value = self.cs[core.CS_VALUE]
+        if code == core.HEALTHY:
+            return ''
+        if code == core.NON_FINITE:
+            return 'non-finite state (NaN or infinity)'
+        if code == core.FIELD:
+            return f'|V| = {value:.4g} V exceeds {self.v_max:.4g} V (divergence_field_factor)'
+        if code == core.DETUNING:
+            return f'|detuning| = {value:.4g} Hz exceeds {self.det_max:.4g} Hz'
+        return (f'piezo voltage at its limits on most steps for {int(value)} steps in a row '
+                f'(run.saturation_limit_s): a limit cycle, or a disturbance beyond the actuator '
+                f'range')
+
+
+def compiled_controllers(llrf, tuner) -> bool:
+    """True when both controllers are built-in ones, which the compiled block loop runs."""
+    return (type(llrf) in (llrf_controller.IqPiController, llrf_controller.RfAdrc)
+            and type(tuner) is tuner_controller.TunerController)
+
+
+def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bool = False,
+                  check_every: int = 100, sinks: Sequence = (), keep_series: bool = True,
+                  block_steps: int = BLOCK_STEPS,
+                  detuning_injection_hz: Optional[np.ndarray] = None,
+                  stop: Optional[Callable[[], bool]] = None,
+                  llrf=None, tuner=None) -> RunResult:
+    """Run ``sc`` for ``duration_s`` (default: the scenario's) and return the series.
+
+    The series is produced in blocks of ``block_steps`` samples; each block is handed to every
+    sink (``sink.write_block(block, k0)``, e.g. a :class:`virtual_cavity.storage.recording.BagSink`) as
+    soon as it is complete, so a long run can be streamed to disk with ``keep_series=False`` and
+    bounded memory.  The divergence check runs every ``check_every`` samples.  On an exception
+    (KeyboardInterrupt included) the samples computed so far still reach the sinks.
+
+    With the built-in controllers a block is one call of the compiled loop
+    (:func:`virtual_cavity.sim.blockloop.run_block`).  ``llrf`` / ``tuner`` (optional): controller
+    objects of your own, with the interface of the built-in ones (``step(t_s, probe_i_v,
+    probe_q_v) -> (drive_i, drive_q)``, ``step(t_s, detuning_hz) -> piezo_v``), used instead of
+    the scenario's; the loop then calls them each step around the compiled plant, in the same
+    order (docs/model.md, "Step order").
+
+    ``detuning_injection_hz`` (optional, one value per sample): an additive detuning [Hz] that
+    both the cavity and the tuner see from sample 1 on (through the plant's static offset), for
+    measuring the tuner loop's sensitivity; sample 0 is the plant's initial state.
+
+    ``stop`` (optional): asked after every block; True ends the run there with status
+    'interrupted' (e.g. set by a SIGTERM handler: the run ends cleanly, every sink gets every
+    sample computed).
+    """
+    duration = sc.run.duration_s if duration_s is None else duration_s
+    ts = sc.plant.ts_s
+    n = int(round(duration / ts))
+    # construction (scipy expm of small matrices): one BLAS thread (multi-threaded, 30x slower
+    # under load on this 2-core machine: thread hand-offs)
+    with threadpool_limits(limits=1, user_api='blas'):
+        plant, llrf_b, tuner_b = make_objects(sc)
+    llrf = llrf_b if llrf is None else llrf
+    tuner = tuner_b if tuner is None else tuner
+    rec = plant.micro.recorded
+    if rec is not None and len(rec) < n:
+        from virtual_cavity.model.microphonics import DisturbanceExhausted
+        raise DisturbanceExhausted(
+            f'microphonics.bag_path {sc.plant.microphonics.bag_path}: the recording has '
+            f'{len(rec)} samples ({len(rec) * ts:g} s), the run needs {n} ({duration:g} s)')
+    inj = detuning_injection_hz
+    if inj is not None and len(inj) < n:
+        raise ValueError(f'detuning_injection_hz has {len(inj)} samples, the run needs {n}')
+    inj = np.zeros(0) if inj is None else np.ascontiguousarray(inj, dtype=float)
+    check = DivergenceCheck(sc, check_every, plant)
+    B = max(1, min(block_steps, n))
+    # the blocks are views into the whole series when it is kept (no copy), else one buffer
+    whole = Series.empty(n, ts) if keep_series else None
+    buf = None if keep_series else Series.empty(B, ts)
+    bar = _progress(n, progress, sc.name)
+    status, reason, stopped = 'completed', '', None
+    step_block = (_compiled_block(plant, llrf, tuner, sc, check, inj, n)
+                  if compiled_controllers(llrf, tuner)
+                  else _python_block(plant, llrf, tuner, sc, check, inj, n))
+    k0 = 0
+    done = 0
+    try:
+        while k0 < n:
+            m = min(B, n - k0)
+            blk = (Series(ts, {f: a[k0:k0 + m] for f, a in whole.data.items()})
+                   if keep_series else buf)
+            try:
+                done, code = step_block(blk, m)
+            except BaseException:
+                # the samples computed so far still reach the sinks
+                done = getattr(step_block, 'partial', 0)
+                if done:
+                    part = blk.truncated(done)
+                    for sink in sinks:
+                        sink.write_block(part, k0)
+                raise
+            part = blk if done == len(blk) else blk.truncated(done)
+            for sink in sinks:
+                sink.write_block(part, k0)
+            k0 += done
+            done = 0
+            if bar is not None:
+                bar.update(m)
+            if code != core.HEALTHY:
+                if code < 0:
+                    raise RuntimeError(f'the plant refused step {k0 - 1} (code {-code})')
+                status, reason, stopped = 'unstable', check.reason(code), (k0 - 1) * ts
+                break
+            if stop is not None and k0 < n and stop():
+                status, reason, stopped = 'interrupted', 'stopped by the caller', (k0 - 1) * ts
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    ser = whole.truncated(k0) if keep_series else Series.empty(0, ts)
+    return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.clip_count)
+
+
+def _block_arrays(blk: Series):
+    d = blk.data
+    return (d['t_s'], d['probe'], d['forward'], d['reflected'], d['drive'], d['detuning_hz'],
+            d['lorentz_hz'], d['microphonics_hz'], d['piezo_hz'], d['piezo_v'])
+
+
+def _compiled_block(plant, llrf, tuner, sc, check, inj, n):
+    """``step_block(blk, m) -> (done, code)``: m steps of the compiled loop into ``blk``."""
+    hold = np.zeros(1)
+    offset0 = plant.offset_hz
+    div = sc.tuner.rate_divider
+
+    def step_block(blk, m):
+        return run_block(plant.mf, plant.mi, plant.sf, plant.si, plant.rec, plant.normals(m),
+                         inj, n, offset0, llrf.kind, llrf.prm, llrf.st, tuner.prm, tuner.st,
+                         div, hold, check.cp, check.cs, *_block_arrays(blk), m)
+    return step_block
+
+
+def _python_block(plant, llrf, tuner, sc, check, inj, n):
+    """The same loop as :func:`virtual_cavity.sim.blockloop.run_block`, with controllers called
+    from Python each step (a controller of the user's own) around the compiled plant."""
+    mf, mi, sf, si, rec = plant.mf, plant.mi, plant.sf, plant.si, plant.rec
+    sample_into, advance = core.sample_into, core.advance
+    llrf_step, tuner_step = llrf.step, tuner.step
+    offset0 = plant.offset_hz
+    div = sc.tuner.rate_divider
+    check_every = check.check_every
+    cp, cs = check.cp, check.cs
+    has_inj = len(inj) > 0
+    out = np.empty(10)
+    state = {'piezo_v': 0.0}
+
+    def step_block(blk, m):
+        t_a, pr, fw, rf, dr, det_a, lor_a, mic_a, pz_a, pv_a = _block_arrays(blk)
+        normals = plant.normals(m)
+        piezo_v = state['piezo_v']
+        i = 0
+        try:
+            for i in range(m):
+                k = int(si[core.K])
+                t = k * ts
+                sample_into(mf, sf, out)
+                p_i, p_q, det = float(out[0]), float(out[1]), float(out[6])
+                d_i, d_q = llrf_step(t, p_i, p_q)
+                d_i, d_q = float(d_i), float(d_q)
+                if k % div == 0:
+                    piezo_v = float(tuner_step(t, det))
+                t_a[i] = t
+                pr[i] = complex(p_i, p_q)
+                fw[i] = complex(out[2], out[3])
+                rf[i] = complex(out[4], out[5])
+                dr[i] = complex(d_i, d_q)
+                det_a[i] = det
+                lor_a[i] = out[7]
+                mic_a[i] = out[8]
+                pz_a[i] = out[9]
+                pv_a[i] = piezo_v
+                if k % check_every == 0:
+                    code = core.divergence_code(cp, cs, p_i, p_q, det, d_i, d_q, si[core.AT_LIMIT])
+                    if code != core.HEALTHY:
+                        return i + 1, code
+                if has_inj and k + 1 < n:
+                    sf[core.OFFSET] = offset0 + inj[k + 1]
+                code = advance(mf, mi, sf, si, rec, normals, i, d_i, d_q, piezo_v)
+                if code != core.OK:
+                    return i + 1, -code
+        except BaseException:
+            # the whole steps done (sample i was written, the plant not advanced past it)
+            step_block.partial = i
+            raise
+        state['piezo_v'] = piezo_v
+        return m, core.HEALTHY
+    ts = plant.ts_s
+    return step_block
+
+
+def clip_note(clip_count: int) -> str:
+    """What a run's status reason adds about clipped piezo commands ('' when none were)."""
+    return (f'piezo command clipped to its voltage limits on {clip_count} steps'
+            if clip_count else '')
+
+
+def with_note(reason: str, *notes: str) -> str:
+    """``reason`` and the non-empty ``notes``, joined by '; '."""
+    return '; '.join(x for x in (reason,) + notes if x)
+
+
+def open_loop_variant(sc: Scenario) -> Scenario:
+    """The same scenario and seed with the tuner loop open (no piezo action)."""
+    t = dataclasses.replace(sc.tuner, algorithm='none', feedforward='none')
+    return dataclasses.replace(sc, tuner=t, name=f'{sc.name} (tuner open loop)')
+
+
+def _progress(n: int, enabled: bool, name: str):
+    if not enabled:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        return None
+    # disable=None: no bar when stderr is not a terminal (logs, CI)
+    return tqdm(total=n, unit='step', unit_scale=True, desc=f'scenario {name}', leave=False,
+                disable=None, mininterval=0.5)
+
+
+def compile_kernels() -> float:
+    """Compile (or load from the disk cache) every kernel with the argument types the engines
+    use; returns the seconds it took.  The first run after an install or a change of the
+    kernel sources compiles; later runs load the cache (virtual_cavity.jit)."""
+    import time
+
+    from virtual_cavity.model.params import Scenario
+    t0 = time.perf_counter()
+    sc = Scenario()
+    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration_s=2e-4))
+    run_inprocess(sc)                           # the block loop
+    plant, llrf, tuner = make_objects(sc)       # the per-step functions (the nodes)
+    s = plant.sample()
+    d = llrf.step(s.t_s, s.probe.real, s.probe.imag)
+    plant.step(complex(*d), tuner.step(s.t_s, s.detuning_hz))
+    DivergenceCheck(sc, 100, plant)(s.probe, s.detuning_hz, complex(*d))
+    return time.perf_counter() - t0
