@@ -30,7 +30,7 @@ from virtual_cavity.storage import msgdefs
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
-from virtual_cavity.storage.recording import CLOCK_EVERY, RECORDED_TOPICS, BagSink, ts_ns
+from virtual_cavity.sim.recording import CLOCK_EVERY, RECORDED_TOPICS, BagSink, ts_ns
 
 
 class PreviousWriter:

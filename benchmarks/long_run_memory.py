@@ -24,7 +24,7 @@ def main():
     dec = DecimatedSeries(sc.plant.ts_s)
     sinks = [acc, dec]
     if a.bag:
-        from virtual_cavity.storage.recording import BagSink
+        from virtual_cavity.sim.recording import BagSink
         bag = BagSink(a.bag, sc)
         sinks.append(bag)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

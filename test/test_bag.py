@@ -904,7 +904,7 @@ def test_bag_sink_write_block_writes_the_bytes_of_one_write_per_message(tmp_path
                                                                          clock_every):
     np = pytest.importorskip('numpy')
     from virtual_cavity.sim.config import load_scenario
-    from virtual_cavity.storage.recording import BagSink
+    from virtual_cavity.sim.recording import BagSink
     from virtual_cavity.sim.series import Series
     sc = load_scenario(5)
     rng = np.random.default_rng(div)

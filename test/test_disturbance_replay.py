@@ -6,7 +6,7 @@ from virtual_cavity.cli import main
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import run_inprocess
 from virtual_cavity.model.microphonics import DisturbanceExhausted
-from virtual_cavity.storage.recording import write_series_bag
+from virtual_cavity.sim.recording import write_series_bag
 
 
 @pytest.fixture(scope='module')

@@ -51,7 +51,7 @@ from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
 from virtual_cavity.launch.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
                                         node_command, ros_env, run_distributed)
 from virtual_cavity.ros.recorder_node import StepAssembler  # noqa: E402
-from virtual_cavity.storage.recording import series_from_bag  # noqa: E402
+from virtual_cavity.sim.recording import series_from_bag  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
 
@@ -401,6 +401,7 @@ ROGUE = textwrap.dedent('''
     from geometry_msgs.msg import Vector3Stamped
     from std_msgs.msg import String
     from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.ros import qos as Q
     from virtual_cavity.sim.config import load_scenario
     from virtual_cavity.lockstep.protocol import Vector3StampedCodec, decode_vector3_stamped
 
@@ -418,7 +419,7 @@ ROGUE = textwrap.dedent('''
     last, done = [None, None], []
     rclpy.init()
     node = Node('rogue_' + role)
-    pub = node.create_publisher(Vector3Stamped, out_topic, T.sample_qos())
+    pub = node.create_publisher(Vector3Stamped, out_topic, Q.sample_qos())
     NAN = (math.nan, math.nan, 0.0)
 
     def send(ns, reply):
@@ -452,10 +453,10 @@ ROGUE = textwrap.dedent('''
             send(ns + 1, NAN)
             sent['bad_stamp'] += 1
 
-    node.create_subscription(Vector3Stamped, in_topic, on_sample, T.sample_qos(), raw=True)
+    node.create_subscription(Vector3Stamped, in_topic, on_sample, Q.sample_qos(), raw=True)
     node.create_subscription(String, T.STATUS,
                              lambda m: done.append(m.data) if m.data.startswith('finished')
-                             else None, T.status_qos())
+                             else None, Q.status_qos())
     t_end = time.monotonic() + 150
     while not done and time.monotonic() < t_end:
         rclpy.spin_once(node, timeout_sec=0.1)

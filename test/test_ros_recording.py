@@ -38,7 +38,7 @@ from virtual_cavity.sim.config import load_scenario  # noqa: E402
 from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
 from virtual_cavity.launch.orchestrate import leftover_processes, run_distributed  # noqa: E402
 from virtual_cavity.ros.recorder_node import StepAssembler  # noqa: E402
-from virtual_cavity.storage.recording import BagSink  # noqa: E402
+from virtual_cavity.sim.recording import BagSink  # noqa: E402
 from virtual_cavity.launch.replay import run_replay  # noqa: E402
 
 import ros_helpers as H  # noqa: E402

@@ -17,7 +17,7 @@ NODE_NAME = 'tuner_node'
 def build(sc):
     """compute(k, detuning_hz, _, _) -> (piezo_v, 0.0, 0.0), as the in-process engine."""
     import tuner_controller
-    from virtual_cavity.model.plant import tuner_plant_info
+    from virtual_cavity.sim.engine import tuner_plant_info
 
     p = sc.plant
     div = sc.tuner.rate_divider

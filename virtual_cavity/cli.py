@@ -159,9 +159,9 @@ def cmd_run(args) -> int:
     try:
         sc = _load(args)
         if sc.plant.microphonics.enabled and sc.plant.microphonics.source == 'bag':
-            from virtual_cavity.model.microphonics import load_recorded
+            from virtual_cavity.sim.recording import recorded_microphonics
             try:
-                rec = load_recorded(sc.plant.microphonics.bag_path, sc.plant.ts_s)
+                rec = recorded_microphonics(sc.plant.microphonics.bag_path, sc.plant.ts_s)
             except BagError as e:
                 raise BagError(f'microphonics.bag_path {sc.plant.microphonics.bag_path}: '
                                f'{e}') from None
@@ -315,7 +315,7 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
     from concurrent.futures import ThreadPoolExecutor
 
     from virtual_cavity.sim.engine import open_loop_variant, run_inprocess
-    from virtual_cavity.storage.recording import BagSink
+    from virtual_cavity.sim.recording import BagSink
 
     n = int(round(duration / sc.plant.ts_s))
     acc, dec = _streamed_sinks(sc, n)
@@ -392,7 +392,7 @@ def cmd_report(args) -> int:
     from virtual_cavity.storage.bag import BagError, bag_info
     from virtual_cavity.sim.config import ConfigError, load_scenario
     from virtual_cavity.sim.engine import RunResult
-    from virtual_cavity.storage.recording import series_from_bag
+    from virtual_cavity.sim.recording import series_from_bag
 
     try:
         info = bag_info(args.bag)

@@ -314,7 +314,7 @@ def aff_equivalent(mu: float, phase_rad: float, w0_rad_s: float, ts_s: float) ->
 
 def _controller_objects(tuner: TunerParams, p: PlantParams):
     import tuner_controller
-    from virtual_cavity.model.plant import tuner_plant_info
+    from virtual_cavity.sim.engine import tuner_plant_info
     div = tuner.rate_divider
     if div != 1:
         raise NotImplementedError('loop_analysis supports rate_divider = 1 only (the paper\'s '

@@ -23,20 +23,9 @@ from typing import Dict, Optional
 import numpy as np
 from scipy import signal
 
-from virtual_cavity.sim.series import Series
+from virtual_cavity.analysis.streaming import StreamingMetrics, field_errors  # noqa: F401
+from virtual_cavity.sim.series import BLOCK_STEPS, Series
 
-#: block size of the in-process engine's streaming (``engine.run_inprocess(block_steps=...)``):
-#: :func:`compute` feeds a series in blocks of this size, so that every path to the metrics (a
-#: streamed in-process run, a distributed run's collected series, ``vcav report`` from a bag)
-#: sums in the same order and gives the same numbers, bit for bit
-BLOCK_STEPS = 8192
-
-
-def field_errors(ser: Series, setpoint_v: float, setpoint_phase_deg: float):
-    v = ser.probe
-    amp = (np.abs(v) - setpoint_v) / setpoint_v
-    ph = np.degrees(np.angle(v * np.exp(-1j * math.radians(setpoint_phase_deg))))
-    return amp, ph
 
 
 def spectrum(x: np.ndarray, ts_s: float, nperseg_max: int = 2 ** 14):
@@ -54,8 +43,6 @@ def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s:
     in blocks of BLOCK_STEPS samples, as the in-process engine streams a run, so a streamed run
     gives the same metrics, bit for bit.
     """
-    from virtual_cavity.analysis.streaming import StreamingMetrics
-
     def run_metrics(s: Series) -> Dict[str, float]:
         acc = StreamingMetrics(s.ts_s, setpoint_v, setpoint_phase_deg, settle_s, line_hz,
                                expected_n=len(s))

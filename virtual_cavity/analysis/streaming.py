@@ -18,8 +18,15 @@ from typing import Dict, List, Optional
 import numpy as np
 from scipy import signal
 
-from virtual_cavity.analysis.metrics import field_errors
 from virtual_cavity.sim.series import FIELDS, Series
+
+def field_errors(ser: Series, setpoint_v: float, setpoint_phase_deg: float):
+    """Relative amplitude error and phase error [deg] of the probe against the set point."""
+    v = ser.probe
+    amp = (np.abs(v) - setpoint_v) / setpoint_v
+    ph = np.degrees(np.angle(v * np.exp(-1j * math.radians(setpoint_phase_deg))))
+    return amp, ph
+
 
 AMP_TOL = 1e-3
 PHASE_TOL_DEG = 0.1

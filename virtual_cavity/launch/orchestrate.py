@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Union
 
+from virtual_cavity.sim.config import ros_value
 from virtual_cavity.sim.engine import RunResult
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.model.params import Scenario
@@ -138,20 +139,8 @@ def node_command(role: str, params_file: Union[str, Path], overrides: Mapping[st
     # 'node:name:=value': a node-specific override beats the file's node section (a bare
     # '-p name:=value' is a '/**' rule, which a value in the node's own section overrides)
     for k, v in dict(overrides).items():
-        cmd += ['-p', f'{name}:{k}:={_ros_value(v)}']
+        cmd += ['-p', f'{name}:{k}:={ros_value(v)}']
     return cmd + list(extra_ros_args)
-
-
-def _ros_value(v) -> str:
-    if isinstance(v, bool):
-        return 'true' if v else 'false'
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, (list, tuple)):
-        return '[' + ','.join(_ros_value(x) for x in v) + ']'
-    if isinstance(v, str):
-        return v if v else "''"
-    return str(v)
 
 
 def ros_env(domain_id: Optional[int] = None, discovery_range: Optional[str] = None,

@@ -70,7 +70,7 @@ def scan_bag(path) -> Dict[str, object]:
     from virtual_cavity.lockstep import topics as T
     from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
     from virtual_cavity.ros.player_node import bag_ts_ns
-    from virtual_cavity.storage.recording import RECORDED_TOPICS
+    from virtual_cavity.sim.recording import RECORDED_TOPICS
 
     info = bag_info(path)
     if T.PROBE not in info['topics']:
@@ -165,7 +165,7 @@ def run_replay(bag, into: Optional[str] = None, params_file=None,
     sc = None
     if into is not None or params_file is not None or overrides:
         sc = node_scenario(scan, params_file, overrides, run_dir)
-        from virtual_cavity.storage.recording import ts_ns as ts_ns_of
+        from virtual_cavity.sim.recording import ts_ns as ts_ns_of
         if ts_ns_of(sc.plant.ts_s) != scan['ts_ns']:
             raise ConfigError(f'the parameters have ts_s = {sc.plant.ts_s:g} s, the recording '
                               f'{scan["ts_ns"] / 1e9:g} s')
@@ -174,7 +174,7 @@ def run_replay(bag, into: Optional[str] = None, params_file=None,
     if sc is not None:
         params = write_ros_params_file(sc, run_dir / 'params.yaml')
         files['params'] = str(params)
-        from virtual_cavity.storage.recording import provenance
+        from virtual_cavity.sim.recording import provenance
         prov = provenance(sc, 'replay')
     else:
         prov = dict(source_prov)
@@ -191,7 +191,7 @@ def run_replay(bag, into: Optional[str] = None, params_file=None,
     topics = list(scan['topics'])
     if into and T.ROLES[into][1] not in topics:
         topics.append(T.ROLES[into][1])
-    from virtual_cavity.storage.recording import RECORDED_TOPICS
+    from virtual_cavity.sim.recording import RECORDED_TOPICS
     rec_p['topics'] = [t for t in RECORDED_TOPICS if t in topics]
     rec_p['ts_s'] = scan['ts_ns'] / 1e9
     rec_p['tuner_rate_divider'] = div

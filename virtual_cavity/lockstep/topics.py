@@ -141,48 +141,5 @@ def parse_finished(text: str):
     return (status.strip() or 'completed'), reason.strip()
 
 
-def sample_qos():
-    """QoS of every sample topic: reliable, keep-last QOS_DEPTH, volatile."""
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QOS_DEPTH,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
-
-
-def clock_qos():
-    """QoS of /clock: as the sample topics (rclpy's own /clock subscription is best effort or
-    reliable depending on the version; a reliable publisher serves both)."""
-    return sample_qos()
-
-
-def status_qos():
-    """QoS of /cavity/status: reliable, transient local (latched), depth 1."""
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def ack_qos():
-    """QoS of /recorder/ack: reliable, transient local (a late subscriber gets the last ack),
-    depth 1 (only the newest ack matters)."""
-    return status_qos()
-
-
 #: the default recorder window [steps]: at most 2 x this many steps unacknowledged (< QOS_DEPTH)
 RECORDER_WINDOW = 400
-
-
-def message_class(topic: str):
-    """The Python message class of a topic of the contract."""
-    t = TYPES[topic]
-    if t == VECTOR3_STAMPED:
-        from geometry_msgs.msg import Vector3Stamped
-        return Vector3Stamped
-    if t == CLOCK_TYPE:
-        from rosgraph_msgs.msg import Clock
-        return Clock
-    from std_msgs.msg import String
-    return String

@@ -26,21 +26,12 @@ class DisturbanceExhausted(RuntimeError):
     """A replayed disturbance recording is shorter than the run."""
 
 
-def load_recorded(bag_path: str, ts_s: float):
-    """The microphonics part [Hz] of a recorded run, one value per sample (checks Ts)."""
-    from virtual_cavity.storage.bag import BagError
-    from virtual_cavity.storage.recording import series_from_bag
-
-    ser = series_from_bag(bag_path)
-    if abs(ser.ts_s - ts_s) > 1e-12 * ts_s:
-        raise BagError(f'{bag_path}: recorded with Ts = {ser.ts_s} s, this run uses {ts_s} s')
-    return ser.microphonics_hz.copy()
-
-
 class Microphonics:
     def __init__(self, p: MicrophonicsParams, n_modes: int, ts_s: float, seed: int,
-                 noise_map=None):
-        """``noise_map`` maps a (steps x n_modes) block of unit normals to plant inputs."""
+                 noise_map=None, recorded=None):
+        """``noise_map`` maps a (steps x n_modes) block of unit normals to plant inputs;
+        ``recorded``: the replayed microphonics [Hz] per sample when ``p.source`` is 'bag'
+        (read by :func:`virtual_cavity.sim.recording.recorded_microphonics`)."""
         self.p = p
         self.n_modes = n_modes
         self.ts_s = ts_s
@@ -49,8 +40,11 @@ class Microphonics:
         self._w = 2 * math.pi * p.line_hz
         self._phase = math.radians(p.line_phase_deg)
         #: replayed microphonics [Hz] per sample (source 'bag'), else None
-        self.recorded = (load_recorded(p.bag_path, ts_s)
-                         if p.enabled and p.source == 'bag' else None)
+        replay = p.enabled and p.source == 'bag'
+        if replay and recorded is None:
+            raise ValueError("microphonics.source is 'bag': the recorded microphonics must be "
+                             "given (virtual_cavity.sim.recording.recorded_microphonics)")
+        self.recorded = np.asarray(recorded, dtype=float) if replay else None
         self.reset()
 
     def reset(self) -> None:

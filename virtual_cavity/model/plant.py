@@ -21,8 +21,7 @@ import numpy as np
 
 from virtual_cavity.model import cavity as cav
 from virtual_cavity.model import stepcore as core
-from virtual_cavity.model.mechanics import (DelaySplit, mode_tables, piezo_frequency_response,
-                        piezo_hf_gain_hz_per_s_v)
+from virtual_cavity.model.mechanics import DelaySplit, mode_tables
 from virtual_cavity.model.microphonics import Microphonics
 from virtual_cavity.model.params import PlantParams
 
@@ -45,7 +44,7 @@ class PlantSample:
     drive: complex
 
 
-def build_model(p: PlantParams, seed: int = 1):
+def build_model(p: PlantParams, seed: int = 1, recorded_microphonics=None):
     """The compiled core's constants ``(mf, mi, rec, micro, pretune_hz)`` of a plant.
 
     ``micro`` is the :class:`Microphonics` source (seeded normals, replayed recording)."""
@@ -55,7 +54,7 @@ def build_model(p: PlantParams, seed: int = 1):
     n = len(p.mechanics.omega_n_rad_s)
     mic_modes = [k for k in range(n) if tab.noise_scale[k] > 0]
     nm = len(mic_modes)
-    micro = Microphonics(p.microphonics, nm, p.ts_s, seed)
+    micro = Microphonics(p.microphonics, nm, p.ts_s, seed, recorded=recorded_microphonics)
     split = DelaySplit.of(p.piezo.delay_s, p.ts_s)
 
     mf = np.zeros(core.MF_SCALARS + core.MODE_COLS * n + 2 * nm)
@@ -119,14 +118,19 @@ def build_model(p: PlantParams, seed: int = 1):
 
 
 class Plant:
-    """Virtual cavity.  ``Plant(params, seed)``; ``sample()``; ``step(drive, piezo_v)``."""
+    """Virtual cavity.  ``Plant(params, seed)``; ``sample()``; ``step(drive, piezo_v)``.
 
-    def __init__(self, p: PlantParams, seed: int = 1):
+    ``recorded_microphonics`` [Hz per sample]: the disturbance replayed when
+    ``microphonics.source`` is 'bag' (:func:`virtual_cavity.sim.engine.make_plant` reads it).
+    """
+
+    def __init__(self, p: PlantParams, seed: int = 1, recorded_microphonics=None):
         self.p = p
         self.ts_s = p.ts_s
         self.seed = seed
         self.consts = cav.constants(p.electrical)
-        self.mf, self.mi, self.rec, self.micro, self.pretune_hz = build_model(p, seed)
+        self.mf, self.mi, self.rec, self.micro, self.pretune_hz = build_model(p, seed,
+                                                                     recorded_microphonics)
         #: static detuning [Hz]: the motor pre-tune plus the configured offset
         self.offset0_hz = self.pretune_hz + p.electrical.detuning_offset_hz
         self._out = np.zeros(10)
@@ -258,13 +262,3 @@ class Plant:
 def b0_per_s(p: PlantParams) -> float:
     """The RF plant's B0 = R_L w_half / m [V/s per drive unit]."""
     return cav.constants(p.electrical).b0_per_s
-
-
-def tuner_plant_info(p: PlantParams, rate_divider: int = 1):
-    """What a model-based tuner controller knows of the plant (tuner_controller.TunerPlantInfo)."""
-    from tuner_controller import TunerPlantInfo
-
-    return TunerPlantInfo(
-        b_hf_hz_per_s_v=piezo_hf_gain_hz_per_s_v(p.piezo),
-        path_response=lambda f: piezo_frequency_response(p.mechanics, p.piezo, f),
-        ts_plant_s=p.ts_s)

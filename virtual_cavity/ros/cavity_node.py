@@ -133,6 +133,8 @@ class CavityNode:
         from std_msgs.msg import String
 
         from virtual_cavity.lockstep import topics as T
+
+        from virtual_cavity.ros import qos as Q
         from virtual_cavity.ros.common_node import NodeError, own_node, scenario_of, take_own_parameters
         from virtual_cavity.lockstep.protocol import LockstepError, ReplyTracker, Schedule, parse_roles, ts_ns_of
 
@@ -183,7 +185,7 @@ class CavityNode:
         #: the tuner failed the run (no answer, non-finite): nothing more to wait for
         self.tuner_failed = False
 
-        q = T.sample_qos()
+        q = Q.sample_qos()
         n = self.node
         self.pubs = {t: n.create_publisher(Vector3Stamped, t, q) for t in T.CAVITY_SAMPLE_TOPICS}
         self.msgs = {}
@@ -191,9 +193,9 @@ class CavityNode:
             m = Vector3Stamped()
             m.header.frame_id = T.FRAME_IDS[t]
             self.msgs[t] = m
-        self.clock_pub = n.create_publisher(Clock, T.CLOCK, T.clock_qos())
+        self.clock_pub = n.create_publisher(Clock, T.CLOCK, Q.clock_qos())
         self.clock_msg = Clock()
-        self.status_pub = n.create_publisher(String, T.STATUS, T.status_qos())
+        self.status_pub = n.create_publisher(String, T.STATUS, Q.status_qos())
         self.String = String
         # reply subscriptions: callbacks unused, the lockstep loop takes the messages itself
         self.reply_topics = {r: T.ROLES[r][1] for r in ('llrf', 'tuner')}
@@ -393,14 +395,14 @@ class CavityNode:
         from virtual_cavity.lockstep.protocol import Vector3StampedCodec
         from virtual_cavity.lockstep.protocol import decode_vector3_stamped as dec
         from virtual_cavity.lockstep.protocol import ACCEPTED, LateAnswers, Pacer, n_steps
-        from virtual_cavity.model.plant import Plant
+        from virtual_cavity.sim.engine import make_plant
         from virtual_cavity.sim.series import Series
 
         T, sc, own, log = self.T, self.scenario, self.own, self.log
         ts = sc.plant.ts_s
         ts_ns = self.ts_ns
         n = n_steps(sc.run.duration_s, ts)
-        plant = Plant(sc.plant, seed=sc.run.seed)
+        plant = make_plant(sc)
         check_every = own['check_every']
         check = DivergenceCheck(sc, check_every, plant)
         ser = Series.empty(n, ts)

@@ -20,6 +20,8 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 
 from virtual_cavity.lockstep import topics as T
+
+from virtual_cavity.ros import qos as Q
 from virtual_cavity.lockstep.protocol import AnswerCache, Vector3StampedCodec, join_ns, ts_ns_of
 from virtual_cavity.lockstep.protocol import decode_vector3_stamped as decode_v3s
 
@@ -307,7 +309,7 @@ class ControllerNode:
         from geometry_msgs.msg import Vector3Stamped
         from std_msgs.msg import String
 
-        q = T.sample_qos()
+        q = Q.sample_qos()
         self.out_topic = out_topic
         self.frame_id = T.FRAME_IDS[out_topic]
         self.pub = self.node.create_publisher(Vector3Stamped, out_topic, q)
@@ -323,7 +325,7 @@ class ControllerNode:
         self.hot.append(self.node.create_subscription(Vector3Stamped, ping, self._on_ping, q,
                                                       raw=True))
         self.handlers.append(self._on_ping)
-        self.node.create_subscription(String, T.STATUS, self._on_status, T.status_qos())
+        self.node.create_subscription(String, T.STATUS, self._on_status, Q.status_qos())
         self.node.get_logger().info(
             f'{role} controller ready: {in_topic} -> {out_topic}, scenario {self.scenario.name!r}')
 

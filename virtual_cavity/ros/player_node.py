@@ -108,10 +108,12 @@ class PlayerNode:
         from std_msgs.msg import String
 
         from virtual_cavity.lockstep import topics as T
+
+        from virtual_cavity.ros import qos as Q
         from virtual_cavity.storage.bag import BagError, bag_info
         from virtual_cavity.ros.common_node import NodeError, own_node, take_own_parameters
         from virtual_cavity.lockstep.protocol import LockstepError, ReplyTracker, Schedule, parse_roles
-        from virtual_cavity.storage.recording import RECORDED_TOPICS
+        from virtual_cavity.sim.recording import RECORDED_TOPICS
 
         self.T = T
         self.NodeError = NodeError
@@ -147,13 +149,13 @@ class PlayerNode:
         self.tracker = ReplyTracker(self.ts_ns, self.schedule)
 
         n = self.node
-        q = T.sample_qos()
-        self.pubs = {t: n.create_publisher(T.message_class(t), t,
-                                           T.clock_qos() if t == T.CLOCK else q)
+        q = Q.sample_qos()
+        self.pubs = {t: n.create_publisher(Q.message_class(t), t,
+                                           Q.clock_qos() if t == T.CLOCK else q)
                      for t in self.topics}
-        self.status_pub = n.create_publisher(String, T.STATUS, T.status_qos())
+        self.status_pub = n.create_publisher(String, T.STATUS, Q.status_qos())
         self.String = String
-        self.reply_subs = [n.create_subscription(T.message_class(T.ROLES[r][1]), T.ROLES[r][1],
+        self.reply_subs = [n.create_subscription(Q.message_class(T.ROLES[r][1]), T.ROLES[r][1],
                                                  lambda m: None, q, raw=True)
                            for r in ('llrf', 'tuner')]
         self.rec = None
@@ -350,10 +352,10 @@ class PlayerNode:
 
 def command(params, python: str = sys.executable) -> List[str]:
     """``python -m virtual_cavity.ros.player_node --ros-args -p name:=value ...``"""
-    from virtual_cavity.launch.orchestrate import _ros_value
+    from virtual_cavity.sim.config import ros_value
     cmd = [python, '-m', 'virtual_cavity.ros.player_node', '--ros-args']
     for k, v in params.items():
-        cmd += ['-p', f'{k}:={_ros_value(v)}']
+        cmd += ['-p', f'{k}:={ros_value(v)}']
     return cmd
 
 

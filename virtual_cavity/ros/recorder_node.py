@@ -4,7 +4,7 @@ Raw (serialized) subscriptions to the sample topics and ``/clock`` (no decode / 
 each message is written as received, with log time = its header stamp (the simulated time of
 the sample; for ``/clock`` its own time), so that two runs of the same scenario and seed give
 the same message stream, and the bag equals the one the in-process engine writes
-(:class:`virtual_cavity.storage.recording.BagSink`: same topics, types, QoS metadata, stamps, payloads
+(:class:`virtual_cavity.sim.recording.BagSink`: same topics, types, QoS metadata, stamps, payloads
 and, step by step, the same message order).
 
 The recorder knows the step schedule (``tuner_rate_divider``, ``clock_every``; every other topic
@@ -243,6 +243,7 @@ class RecorderSync:
         from geometry_msgs.msg import Vector3Stamped
 
         from virtual_cavity.lockstep import topics as T
+        from virtual_cavity.ros import qos as Q
         from virtual_cavity.ros.common_node import Waiter
 
         if not 1 <= int(window) <= T.QOS_DEPTH // 2:
@@ -252,7 +253,7 @@ class RecorderSync:
         self.timeout_s = float(timeout_s)
         self.error_cls = error_cls
         self.sub = node.create_subscription(Vector3Stamped, T.RECORDER_ACK, lambda m: None,
-                                            T.ack_qos(), raw=True)
+                                            Q.ack_qos(), raw=True)
         self.waiter = Waiter(node, [self.sub])
         self.acked = -1            # -1: no ack yet (recorder not ready)
         self.waits = 0             # window checks that had to wait
@@ -334,10 +335,12 @@ class RecorderNode:
         from std_msgs.msg import String
 
         from virtual_cavity.lockstep import topics as T
+
+        from virtual_cavity.ros import qos as Q
         from virtual_cavity.storage.bag import BagError, BagWriter, qos_profile_yaml
         from virtual_cavity.ros.common_node import NodeError, own_node, take_own_parameters
         from virtual_cavity.lockstep.protocol import Vector3StampedCodec
-        from virtual_cavity.storage.recording import RECORDED_TOPICS
+        from virtual_cavity.sim.recording import RECORDED_TOPICS
 
         self.T = T
         self.NodeError = NodeError
@@ -399,13 +402,13 @@ class RecorderNode:
         self.writer.write_metadata('run_provenance', prov)
 
         n = self.node
-        q = T.sample_qos()
-        self.subs = [n.create_subscription(T.message_class(t), t, lambda m: None, q, raw=True)
+        q = Q.sample_qos()
+        self.subs = [n.create_subscription(Q.message_class(t), t, lambda m: None, q, raw=True)
                      for t in self.topics]
         self.status_sub = n.create_subscription(String, T.STATUS, lambda m: None,
-                                                T.status_qos())
-        self.ack_pub = n.create_publisher(T.message_class(T.RECORDER_ACK), T.RECORDER_ACK,
-                                          T.ack_qos())
+                                                Q.status_qos())
+        self.ack_pub = n.create_publisher(Q.message_class(T.RECORDER_ACK), T.RECORDER_ACK,
+                                          Q.ack_qos())
         self.ack_encode = Vector3StampedCodec(T.FRAME_IDS[T.RECORDER_ACK]).encode
         self.stop_signal = ''
         self.log.info(f'recording {", ".join(self.topics)} into {own["bag"]} '
@@ -420,7 +423,7 @@ class RecorderNode:
         div = 0
         if own['params_file']:
             from virtual_cavity.sim.config import ConfigError, load_scenario
-            from virtual_cavity.storage.recording import provenance
+            from virtual_cavity.sim.recording import provenance
             try:
                 sc = load_scenario(own['params_file'])
             except ConfigError as e:
@@ -649,7 +652,7 @@ class RecorderNode:
 def recorded_topics(roles, clock_every: int) -> List[str]:
     """The topics a run with the controller ``roles`` publishes (in the order of one step)."""
     from virtual_cavity.lockstep import topics as T
-    from virtual_cavity.storage.recording import RECORDED_TOPICS
+    from virtual_cavity.sim.recording import RECORDED_TOPICS
     out = []
     for t in RECORDED_TOPICS:
         if (t == T.DRIVE and 'llrf' not in roles) or (t == T.PIEZO and 'tuner' not in roles) \
@@ -706,7 +709,7 @@ def setup_for_run(sc, bag_dir, run_dir, master_params, engine: str = 'distribute
     import shutil
 
     from virtual_cavity.lockstep.protocol import parse_roles
-    from virtual_cavity.storage.recording import provenance as make_provenance
+    from virtual_cavity.sim.recording import provenance as make_provenance
 
     run_dir = Path(run_dir)
     bag_dir = Path(bag_dir)
@@ -735,10 +738,10 @@ def setup_for_run(sc, bag_dir, run_dir, master_params, engine: str = 'distribute
 
 def command(params, python: str = sys.executable) -> List[str]:
     """``python -m virtual_cavity.ros.recorder_node --ros-args -p name:=value ...``"""
-    from virtual_cavity.launch.orchestrate import _ros_value
+    from virtual_cavity.sim.config import ros_value
     cmd = [python, '-m', 'virtual_cavity.ros.recorder_node', '--ros-args']
     for k, v in params.items():
-        cmd += ['-p', f'{k}:={_ros_value(v)}']
+        cmd += ['-p', f'{k}:={ros_value(v)}']
     return cmd
 
 

@@ -510,3 +510,15 @@ def write_ros_params_file(sc: P.Scenario, path: Union[str, Path]) -> Path:
     text = yaml.safe_dump(to_sections(sc), sort_keys=False, default_flow_style=None, width=100)
     path.write_text(f'# resolved scenario {sc.name!r} from: {", ".join(sc.sources)}\n' + text)
     return path
+
+
+def ros_value(v) -> str:
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return '[' + ','.join(ros_value(x) for x in v) + ']'
+    if isinstance(v, str):
+        return v if v else "''"
+    return str(v)

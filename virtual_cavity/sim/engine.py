@@ -22,10 +22,13 @@ from threadpoolctl import threadpool_limits
 
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.sim.blockloop import run_block
-from virtual_cavity.analysis.metrics import BLOCK_STEPS
 from virtual_cavity.model.params import Scenario
-from virtual_cavity.model.plant import Plant, b0_per_s, tuner_plant_info
-from virtual_cavity.sim.series import Series
+from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
+from virtual_cavity.model.params import PlantParams
+from virtual_cavity.model.plant import Plant, b0_per_s
+from virtual_cavity.sim.recording import recorded_microphonics
+from tuner_controller import TunerPlantInfo
+from virtual_cavity.sim.series import BLOCK_STEPS, Series
 
 
 @dataclass
@@ -43,10 +46,28 @@ class RunResult:
     decimated: bool = False
 
 
+def tuner_plant_info(p: PlantParams, rate_divider: int = 1) -> TunerPlantInfo:
+    """What a model-based tuner controller knows of the plant."""
+    return TunerPlantInfo(
+        b_hf_hz_per_s_v=piezo_hf_gain_hz_per_s_v(p.piezo),
+        path_response=lambda f: piezo_frequency_response(p.mechanics, p.piezo, f),
+        ts_plant_s=p.ts_s)
+
+
+def make_plant(sc: Scenario) -> Plant:
+    """The plant of a scenario, with its replayed disturbance when ``microphonics.source`` is
+    'bag' (read from ``microphonics.bag_path``)."""
+    p = sc.plant
+    recorded = None
+    if p.microphonics.enabled and p.microphonics.source == 'bag':
+        recorded = recorded_microphonics(p.microphonics.bag_path, p.ts_s)
+    return Plant(p, seed=sc.run.seed, recorded_microphonics=recorded)
+
+
 def make_objects(sc: Scenario):
     """The plant and the two controllers of a scenario, as every engine builds them."""
     p = sc.plant
-    plant = Plant(p, seed=sc.run.seed)
+    plant = make_plant(sc)
     llrf = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p))
     div = sc.tuner.rate_divider
     tuner = tuner_controller.make_controller(sc.tuner, p.ts_s * div, tuner_plant_info(p, div))
@@ -113,7 +134,7 @@ def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bo
     """Run ``sc`` for ``duration_s`` (default: the scenario's) and return the series.
 
     The series is produced in blocks of ``block_steps`` samples; each block is handed to every
-    sink (``sink.write_block(block, k0)``, e.g. a :class:`virtual_cavity.storage.recording.BagSink`) as
+    sink (``sink.write_block(block, k0)``, e.g. a :class:`virtual_cavity.sim.recording.BagSink`) as
     soon as it is complete, so a long run can be streamed to disk with ``keep_series=False`` and
     bounded memory.  The divergence check runs every ``check_every`` samples.  On an exception
     (KeyboardInterrupt included) the samples computed so far still reach the sinks.

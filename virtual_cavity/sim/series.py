@@ -18,6 +18,11 @@ import numpy as np
 COMPLEX_FIELDS = ('probe', 'forward', 'reflected', 'drive')
 REAL_FIELDS = ('t_s', 'detuning_hz', 'lorentz_hz', 'microphonics_hz', 'piezo_hz', 'piezo_v')
 FIELDS = REAL_FIELDS + COMPLEX_FIELDS
+#: block size of the in-process engine's streaming (``engine.run_inprocess(block_steps=...)``):
+#: :func:`compute` feeds a series in blocks of this size, so that every path to the metrics (a
+#: streamed in-process run, a distributed run's collected series, ``vcav report`` from a bag)
+#: sums in the same order and gives the same numbers, bit for bit
+BLOCK_STEPS = 8192
 
 
 @dataclass

@@ -143,6 +143,15 @@ def write_series_bag(bag_dir, sc, ser: Series, status: str = 'completed', reason
     return Path(bag_dir)
 
 
+def recorded_microphonics(bag_path: str, ts_s: float) -> np.ndarray:
+    """The microphonics part [Hz] of a recorded run, one value per sample (checks Ts): the
+    disturbance that ``microphonics.source: bag`` replays."""
+    ser = series_from_bag(bag_path)
+    if abs(ser.ts_s - ts_s) > 1e-12 * ts_s:
+        raise BagError(f'{bag_path}: recorded with Ts = {ser.ts_s} s, this run uses {ts_s} s')
+    return ser.microphonics_hz.copy()
+
+
 def series_from_bag(path) -> Series:
     """Rebuild the series of a run from its bag: one row per /cavity/probe sample.
 

@@ -1,0 +1,46 @@
+"""The rclpy side of the topic contract: the QoS of each kind of topic and the message class of
+each topic (virtual_cavity.lockstep.topics holds the names, types and depths, without rclpy)."""
+from __future__ import annotations
+
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import String
+
+from virtual_cavity.lockstep.topics import CLOCK_TYPE, QOS_DEPTH, TYPES, VECTOR3_STAMPED
+
+
+def sample_qos():
+    """QoS of every sample topic: reliable, keep-last QOS_DEPTH, volatile."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QOS_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def clock_qos():
+    """QoS of /clock: as the sample topics (rclpy's own /clock subscription is best effort or
+    reliable depending on the version; a reliable publisher serves both)."""
+    return sample_qos()
+
+
+def status_qos():
+    """QoS of /cavity/status: reliable, transient local (latched), depth 1."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def ack_qos():
+    """QoS of /recorder/ack: reliable, transient local (a late subscriber gets the last ack),
+    depth 1 (only the newest ack matters)."""
+    return status_qos()
+
+
+def message_class(topic: str):
+    """The Python message class of a topic of the contract."""
+    t = TYPES[topic]
+    if t == VECTOR3_STAMPED:
+        return Vector3Stamped
+    if t == CLOCK_TYPE:
+        return Clock
+    return String
