@@ -37,7 +37,7 @@ setup(
     ],
     extras_require={
         'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
-        'test': ['pytest>=7', 'hypothesis>=6', 'colcon-core', 'colcon-ros',
+        'test': ['pytest>=7', 'hypothesis>=6', 'ruff>=0.6', 'colcon-core', 'colcon-ros',
                  'colcon-python-setup-py'],
     },
     zip_safe=True,

@@ -10,8 +10,6 @@ Modules: :mod:`.discrete_pi` (the Eq. 1 core, shared with the tuner loop), :mod:
 """
 from __future__ import annotations
 
-from typing import Union
-
 from virtual_cavity.model.params import LlrfParams
 
 from .adrc import RfAdrc
@@ -21,7 +19,7 @@ from .setpoint import Setpoint
 
 __all__ = ['make_controller', 'IqPiController', 'RfAdrc', 'DiscretePI', 'Setpoint']
 
-RfController = Union[IqPiController, RfAdrc]
+RfController = IqPiController | RfAdrc
 
 
 def make_controller(params: LlrfParams, ts_s: float, b0_per_s: float) -> RfController:

@@ -46,7 +46,7 @@ The step is compiled (:func:`llrf_controller.kernels.adrc_step`, 16 + 16 multipl
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -1,11 +1,9 @@
 """Configuration files: packaged files load, bad files give an error naming file and key."""
-import dataclasses
 
 import pytest
 
-from virtual_cavity.sim.config import (ConfigError, config_dir, load_scenario, read_param_file,
-                                   scenario_from_ros_params, write_ros_params_file)
-from virtual_cavity.model.params import PlantParams, Scenario, RunParams
+from virtual_cavity.sim.config import (ConfigError, load_scenario, scenario_from_ros_params, write_ros_params_file)
+from virtual_cavity.model.params import PlantParams, RunParams
 
 
 def test_dataclass_defaults_equal_the_packaged_plant_file():

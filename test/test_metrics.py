@@ -1,5 +1,4 @@
 """Metrics against independent computations; streaming (block by block) equals one block."""
-import math
 
 import numpy as np
 import pytest

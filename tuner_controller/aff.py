@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import cmath
 import math
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import numpy as np
 
@@ -70,7 +70,7 @@ def zoh_response(f_hz: float, ts_s: float) -> complex:
 
 def feedforward_path(f_hz: float, ts_s: float,
                      path_response: Callable[[np.ndarray], np.ndarray],
-                     feedback_response: Optional[Callable[[float], tuple]] = None) -> complex:
+                     feedback_response: Callable[[float], tuple] | None = None) -> complex:
     """Discrete path from the feedforward voltage to the measured detuning at ``f_hz`` [Hz/V].
 
     Parameters

@@ -10,7 +10,7 @@ Per tuner sample ``k`` (period ``Ts``, called with the detuning of ``t_k``):
 """
 from __future__ import annotations
 
-from typing import Optional, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -75,7 +75,7 @@ class TunerController:
         law nor the feedforward is stepped (they start from their reset state at ``enable_s``).
     """
 
-    def __init__(self, feedback: FeedbackLaw, feedforward: Optional[AdaptiveFeedforward],
+    def __init__(self, feedback: FeedbackLaw, feedforward: AdaptiveFeedforward | None,
                  v_min: float, v_max: float, ts_s: float, enable_s: float = 0.0) -> None:
         if not v_max > v_min:
             raise ValueError(f'v_max ({v_max}) must be above v_min ({v_min})')
@@ -87,7 +87,7 @@ class TunerController:
         #: the loop closes at this time [s]; before it: 0 V and no state update
         self.enable_s = float(enable_s)
         #: the path estimate the AFF uses [Hz/V] (None without AFF); set by make_controller
-        self.aff_path_hz_per_v: Optional[complex] = None
+        self.aff_path_hz_per_v: complex | None = None
         #: parameters and state of the compiled step (tuner_controller.kernels), shared with
         #: the feedback law and the feedforward
         self.prm = np.zeros(kn.PRM_SIZE)

@@ -21,7 +21,6 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import List, Optional
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_UNSTABLE, EXIT_FAILED, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
@@ -114,7 +113,7 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command is None:
         _parser().print_help()
@@ -445,7 +444,7 @@ def cmd_bag(args) -> int:
 
 
 def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
-           save_series: bool = True, metrics=None, startup_s: Optional[float] = None) -> int:
+           save_series: bool = True, metrics=None, startup_s: float | None = None) -> int:
     """Write series, metrics.json and figures of a run result; print a summary; exit code.
 
     ``metrics``: precomputed (streamed) metrics; else they are computed from the series.
@@ -483,7 +482,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
             'interrupted': EXIT_INTERRUPTED}.get(res.status, EXIT_FAILED)
 
 
-def summary(doc, startup_s: Optional[float] = None) -> str:
+def summary(doc, startup_s: float | None = None) -> str:
     m = doc['metrics']
     lines = [f"scenario {doc['scenario']} ({doc['description']}), {doc['engine']}: "
              f"{doc['status']}" + (f" - {doc['reason']}" if doc['reason'] else '')]

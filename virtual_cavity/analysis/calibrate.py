@@ -41,7 +41,6 @@ import dataclasses
 import json
 import math
 import sys
-from typing import Dict, List, Optional
 
 import numpy as np
 from scipy.optimize import brentq
@@ -65,7 +64,7 @@ TOL = {'lorentz_rel': 1e-3, 'mic_rms_rel': 1e-6, 'b_rel': 1e-3, 'bandwidth_rel':
        'rf_damping_abs': 0.05}
 
 
-def lorentz_step(sc: Scenario) -> Dict[str, object]:
+def lorentz_step(sc: Scenario) -> dict[str, object]:
     m = sc.plant.mechanics
     e_mv_m = PAPER_SETPOINT_V * 1e-6 / sc.plant.electrical.length_m
     total = PAPER_LFD_HZ / e_mv_m ** 2
@@ -82,7 +81,7 @@ def lorentz_step(sc: Scenario) -> Dict[str, object]:
             'config_static_lfd_hz': lfd_cfg, 'ok': ok}
 
 
-def microphonics_step(sc: Scenario) -> Dict[str, object]:
+def microphonics_step(sc: Scenario) -> dict[str, object]:
     p = sc.plant
     mech = Mechanics(p.mechanics, p.piezo, p.ts_s, p.microphonics.rms_hz)
     w = np.asarray(p.mechanics.microphonics_weight, float)
@@ -101,7 +100,7 @@ def microphonics_step(sc: Scenario) -> Dict[str, object]:
             and abs(rms_check - p.microphonics.rms_hz) <= 1e-6 * p.microphonics.rms_hz}
 
 
-def piezo_b_step(sc: Scenario) -> Dict[str, object]:
+def piezo_b_step(sc: Scenario) -> dict[str, object]:
     b = 1.0 / PAPER_TUNER_B0 / (2 * math.pi)
     cfg = piezo_hf_gain_hz_per_s_v(sc.plant.piezo)
     return {'target': f'tuner ADRC B0 = {PAPER_TUNER_B0:g} = 1 / b (b in rad/s^2 per V)',
@@ -109,8 +108,8 @@ def piezo_b_step(sc: Scenario) -> Dict[str, object]:
             'config_b_hz_per_s_v': cfg, 'ok': abs(cfg - b) <= TOL['b_rel'] * b}
 
 
-def design_crossover_of(sc: Scenario, k_hz_per_v: Optional[float] = None,
-                        b_hz_per_s_v: Optional[float] = None) -> float:
+def design_crossover_of(sc: Scenario, k_hz_per_v: float | None = None,
+                        b_hz_per_s_v: float | None = None) -> float:
     """Crossover of the relative-order-one design loop for a static gain k at fixed b."""
     pz = sc.plant.piezo
     b = piezo_hf_gain_hz_per_s_v(pz) if b_hz_per_s_v is None else b_hz_per_s_v
@@ -121,7 +120,7 @@ def design_crossover_of(sc: Scenario, k_hz_per_v: Optional[float] = None,
     return 0.0 if math.isnan(f) else f   # |L| < 1 everywhere: no crossover
 
 
-def piezo_k_step(sc: Scenario, bandwidth_hz: float = PAPER_BANDWIDTH_HZ) -> Dict[str, object]:
+def piezo_k_step(sc: Scenario, bandwidth_hz: float = PAPER_BANDWIDTH_HZ) -> dict[str, object]:
     b = 1.0 / PAPER_TUNER_B0 / (2 * math.pi)
     # crossover rises monotonically with k (the corner falls) towards Kp b / (2 pi)
     f_inf = sc.tuner.kp * b / (2 * math.pi)
@@ -142,8 +141,8 @@ def piezo_k_step(sc: Scenario, bandwidth_hz: float = PAPER_BANDWIDTH_HZ) -> Dict
             'ok': abs(cfg_cross - bandwidth_hz) <= TOL['bandwidth_rel'] * bandwidth_hz}
 
 
-def rf_pair_damping(sc: Scenario, coupler_ratio: Optional[float] = None,
-                    ql: Optional[float] = None) -> Dict[str, float]:
+def rf_pair_damping(sc: Scenario, coupler_ratio: float | None = None,
+                    ql: float | None = None) -> dict[str, float]:
     """Damping and natural frequency of the two dominant poles of the discrete RF PI loop."""
     el = sc.plant.electrical
     el = dataclasses.replace(el, coupler_ratio=coupler_ratio or el.coupler_ratio, ql=ql or el.ql)
@@ -159,7 +158,7 @@ def rf_pair_damping(sc: Scenario, coupler_ratio: Optional[float] = None,
             'b0_per_s': r.b0_per_s}
 
 
-def rf_m_step(sc: Scenario) -> Dict[str, object]:
+def rf_m_step(sc: Scenario) -> dict[str, object]:
     el = sc.plant.electrical
     ll = sc.llrf
 
@@ -186,7 +185,7 @@ def rf_m_step(sc: Scenario) -> Dict[str, object]:
             'ok': abs(cfg['damping'] - 1.0) <= TOL['rf_damping_abs']}
 
 
-def calibrate(sc: Optional[Scenario] = None) -> Dict[str, Dict[str, object]]:
+def calibrate(sc: Scenario | None = None) -> dict[str, dict[str, object]]:
     """All calibration steps for ``sc`` (default: the packaged plant with scenario 1's PI)."""
     sc = load_scenario(1) if sc is None else sc
     return {'lorentz': lorentz_step(sc), 'microphonics': microphonics_step(sc),
@@ -195,7 +194,7 @@ def calibrate(sc: Optional[Scenario] = None) -> Dict[str, Dict[str, object]]:
                    'config_ql': sc.plant.electrical.ql, 'ok': True}}
 
 
-def format_report(res: Dict[str, Dict[str, object]]) -> str:
+def format_report(res: dict[str, dict[str, object]]) -> str:
     L, M, B, K, R = (res[k] for k in ('lorentz', 'microphonics', 'piezo_b', 'piezo_k', 'rf_m'))
 
     def ok(d):
@@ -227,7 +226,7 @@ def format_report(res: Dict[str, Dict[str, object]]) -> str:
         f"exact discrete) / m = {R['calibrated_m_continuous']:.1f} (continuous approximation); "
         f"config m = {R['config_m']:g} (B0 = {R['config_b0']:.4g}): damping {R['config_damping']:.3f}, "
         f"w_n {R['config_wn_rad_s']:.0f} rad/s",
-        f"   m for damping 1 at QL = " + ', '.join(f'{q}: {v:.1f}' for q, v in R['m_for_ql'].items()),
+        "   m for damping 1 at QL = " + ', '.join(f'{q}: {v:.1f}' for q, v in R['m_for_ql'].items()),
         f"   RF PI margins: gain {R['margins_pi']['gain_margin_db_scan']:.1f} dB, phase "
         f"{R['margins_pi']['phase_margin_deg']:.1f} deg at {R['margins_pi']['gain_crossover_hz']:.0f} Hz, "
         f"delay margin {1e6 * R['margins_pi']['delay_margin_s']:.0f} us",
@@ -239,7 +238,7 @@ def format_report(res: Dict[str, Dict[str, object]]) -> str:
     return '\n'.join(lines)
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog='vcav calibrate', description=__doc__.split('\n')[0])
     add_arguments(ap)
     return run(ap.parse_args(argv))

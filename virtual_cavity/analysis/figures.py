@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional, Sequence
+from collections.abc import Sequence
 
 import matplotlib
 
@@ -69,7 +69,7 @@ def detuning_spectrum(runs: Sequence[tuple], path, t0_s: float = 0.0, f_max_hz: 
     return _save(fig, path)
 
 
-def run_figures(ser: Series, sc, out_dir, open_loop: Optional[Series] = None) -> List[Path]:
+def run_figures(ser: Series, sc, out_dir, open_loop: Series | None = None) -> list[Path]:
     """The three standard figures of one run into out_dir."""
     out = Path(out_dir)
     label = f'scenario {sc.name}: {sc.description}' if sc.description else f'scenario {sc.name}'

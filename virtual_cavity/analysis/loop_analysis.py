@@ -42,7 +42,6 @@ import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional
 
 import control as ct
 import numpy as np
@@ -94,7 +93,7 @@ def ss_response(sys: ct.StateSpace, f_hz: np.ndarray, inp: int = 0, out: int = 0
 
 
 def crossings_hz(f_hz: np.ndarray, mag: np.ndarray, level: float = 1.0,
-                 direction: str = 'down') -> List[float]:
+                 direction: str = 'down') -> list[float]:
     """Frequencies where ``mag`` crosses ``level`` ('down': from above, 'up': from below),
     linearly interpolated in log-magnitude."""
     lm = np.log(np.maximum(mag, 1e-300)) - math.log(level)
@@ -116,7 +115,7 @@ def first_rise_above_hz(f_hz: np.ndarray, mag: np.ndarray, level: float) -> floa
 # the tuner loop's plant: piezo voltage (+ microphonics noise) -> detuning
 
 
-def piezo_path(p: PlantParams, delay_s: Optional[float] = None, modes: bool = True,
+def piezo_path(p: PlantParams, delay_s: float | None = None, modes: bool = True,
                noise: bool = True) -> ct.StateSpace:
     """Discrete state space (``dt = Ts``) of the piezo path, as sampled by the simulator.
 
@@ -279,7 +278,7 @@ class _PathCore:
 
 
 #: fast responses of the systems piezo_path built (keyed by id, the system kept alive with it)
-_PATH_CORES: Dict[int, tuple] = {}
+_PATH_CORES: dict[int, tuple] = {}
 
 
 def system_response(sys: ct.StateSpace, f_hz, inp: int = 0, out: int = 0) -> np.ndarray:
@@ -417,7 +416,7 @@ class TunerLoop:
     def stable(self) -> bool:
         return self.spectral_radius < 1.0
 
-    def margins(self, f_hz: Optional[np.ndarray] = None) -> Dict[str, float]:
+    def margins(self, f_hz: np.ndarray | None = None) -> dict[str, float]:
         """Gain/phase/stability margins from the exact frequency response (python-control)."""
         f = default_grid() if f_hz is None else np.asarray(f_hz, float)
         m = margins_from_response(f, self.loop_gain(f))
@@ -426,7 +425,7 @@ class TunerLoop:
         m['gain_margin_db_scan'] = float(20 * math.log10(kc)) if 0 < kc < math.inf else kc
         return m
 
-    def bandwidths(self, f_hz: Optional[np.ndarray] = None) -> Dict[str, object]:
+    def bandwidths(self, f_hz: np.ndarray | None = None) -> dict[str, object]:
         """Crossovers of |L| = 1, the -3 dB and 0 dB rise of |S|, the peak of |S|."""
         f = default_grid() if f_hz is None else np.asarray(f_hz, float)
         lg = np.abs(self.loop_gain(f))
@@ -524,7 +523,7 @@ def default_grid(f_min: float = 1.0, f_max: float = 5000.0, n: int = 6000) -> np
     return np.logspace(math.log10(f_min), math.log10(f_max), n)
 
 
-def margins_from_response(f_hz: np.ndarray, l_resp: np.ndarray) -> Dict[str, float]:
+def margins_from_response(f_hz: np.ndarray, l_resp: np.ndarray) -> dict[str, float]:
     """Minimum gain/phase/stability margins of a loop gain given on a grid (python-control)."""
     w = 2 * math.pi * np.asarray(f_hz, float)
     gm, pm, sm, wpc, wgc, wms = ct.stability_margins(ct.frd(np.asarray(l_resp), w),
@@ -565,8 +564,8 @@ def _close(plant: ct.StateSpace, ctrl: ct.StateSpace) -> ct.StateSpace:
                  outputs=['detuning_hz', 'piezo_v'])
 
 
-def tuner_loop(sc: Scenario, delay_s: Optional[float] = None, modes: bool = True,
-               plant: Optional[ct.StateSpace] = None) -> TunerLoop:
+def tuner_loop(sc: Scenario, delay_s: float | None = None, modes: bool = True,
+               plant: ct.StateSpace | None = None) -> TunerLoop:
     """The linearised tuner loop of a scenario (its plant and its tuner controller).
 
     ``plant`` (from :func:`piezo_path` of the same plant parameters and delay) may be passed to
@@ -622,7 +621,7 @@ class RfLoop:
     b0_per_s: float
     w_half_rad_s: float
     ts_s: float
-    extra: Dict[str, float] = field(default_factory=dict)
+    extra: dict[str, float] = field(default_factory=dict)
 
     def loop_gain(self, f_hz) -> np.ndarray:
         return -ss_response(self.controller, f_hz) * ss_response(self.plant, f_hz)
@@ -631,7 +630,7 @@ class RfLoop:
         cl = _close(self.plant, self.controller)
         return np.linalg.eigvals(np.asarray(cl.A))
 
-    def summary(self) -> Dict[str, float]:
+    def summary(self) -> dict[str, float]:
         """Margins (python-control on the exact discrete response), dominant closed-loop pole."""
         f = default_grid(0.1, 0.5 / self.ts_s * 0.999, 8000)
         m = margins_from_response(f, self.loop_gain(f))
@@ -663,7 +662,7 @@ class RfLoop:
         return m
 
 
-def rf_loop(sc: Scenario, algorithm: Optional[str] = None) -> RfLoop:
+def rf_loop(sc: Scenario, algorithm: str | None = None) -> RfLoop:
     """The RF loop of a scenario, one channel on resonance (``algorithm`` overrides the
     scenario's)."""
     import llrf_controller

@@ -18,7 +18,6 @@ Definitions (all written to ``metrics.json`` with these names):
 from __future__ import annotations
 
 import math
-from typing import Dict, Optional
 
 import numpy as np
 from scipy import signal
@@ -36,14 +35,14 @@ def spectrum(x: np.ndarray, ts_s: float, nperseg_max: int = 2 ** 14):
 
 
 def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s: float,
-            line_hz: float = 0.0, open_loop: Optional[Series] = None) -> Dict[str, float]:
+            line_hz: float = 0.0, open_loop: Series | None = None) -> dict[str, float]:
     """All scalar metrics of a run (see the module docstring).
 
     The numbers come from :class:`virtual_cavity.analysis.streaming.StreamingMetrics` fed the series
     in blocks of BLOCK_STEPS samples, as the in-process engine streams a run, so a streamed run
     gives the same metrics, bit for bit.
     """
-    def run_metrics(s: Series) -> Dict[str, float]:
+    def run_metrics(s: Series) -> dict[str, float]:
         acc = StreamingMetrics(s.ts_s, setpoint_v, setpoint_phase_deg, settle_s, line_hz,
                                expected_n=len(s))
         for k0 in range(0, len(s), BLOCK_STEPS):
@@ -57,7 +56,7 @@ def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s:
     return out
 
 
-def with_open_loop(out: Dict[str, float], ol: Dict[str, float]) -> Dict[str, float]:
+def with_open_loop(out: dict[str, float], ol: dict[str, float]) -> dict[str, float]:
     """Add the open-loop figures and the suppression factor to a run's metrics."""
     out = dict(out)
     if 'detuning_rms_hz' not in ol:

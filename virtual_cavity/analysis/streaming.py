@@ -13,7 +13,6 @@ offsets as ``scipy.signal.welch`` (Hann window, 50 % overlap, density scaling).
 from __future__ import annotations
 
 import math
-from typing import Dict, List, Optional
 
 import numpy as np
 from scipy import signal
@@ -34,7 +33,7 @@ PHASE_TOL_DEG = 0.1
 
 class StreamingMetrics:
     def __init__(self, ts_s: float, setpoint_v: float, setpoint_phase_deg: float, settle_s: float,
-                 line_hz: float = 0.0, nperseg_max: int = 2 ** 14, expected_n: Optional[int] = None):
+                 line_hz: float = 0.0, nperseg_max: int = 2 ** 14, expected_n: int | None = None):
         self.ts = ts_s
         self.sp = setpoint_v
         self.phase_deg = setpoint_phase_deg
@@ -45,8 +44,8 @@ class StreamingMetrics:
         self.line_hz = line_hz
         self.n = 0                 # samples seen
         self.nw = 0                # samples in the window
-        self.sums: Dict[str, float] = {k: 0.0 for k in ('amp2', 'ph2', 'det', 'det2', 'pv2')}
-        self.peaks: Dict[str, float] = {k: 0.0 for k in ('amp', 'ph', 'det', 'pv', 'drive')}
+        self.sums: dict[str, float] = {k: 0.0 for k in ('amp2', 'ph2', 'det', 'det2', 'pv2')}
+        self.peaks: dict[str, float] = {k: 0.0 for k in ('amp', 'ph', 'det', 'pv', 'drive')}
         self.last_bad_k = -1
         # line projection, snapshotted at whole periods of the window
         self._per = 1.0 / (line_hz * ts_s) if line_hz > 0 else 0.0
@@ -56,9 +55,9 @@ class StreamingMetrics:
         # Welch
         self.nperseg_max = nperseg_max
         self._seg_buf = np.zeros(0)
-        self._psd_sum: Optional[np.ndarray] = None
+        self._psd_sum: np.ndarray | None = None
         self._psd_count = 0
-        self._nperseg: Optional[int] = None
+        self._nperseg: int | None = None
         self.expected_n = expected_n
 
     # ------------------------------------------------------------------------------------
@@ -143,8 +142,8 @@ class StreamingMetrics:
         f = np.fft.rfftfreq(self._nperseg, self.ts)
         return f, np.sqrt(self._psd_sum / self._psd_count)
 
-    def result(self) -> Dict[str, float]:
-        out: Dict[str, float] = {'n_samples': int(self.n), 'duration_s': float(self.n * self.ts)}
+    def result(self) -> dict[str, float]:
+        out: dict[str, float] = {'n_samples': int(self.n), 'duration_s': float(self.n * self.ts)}
         if self.n == 0 or self.nw == 0:
             return out
         s, pk, n = self.sums, self.peaks, self.nw
@@ -176,7 +175,7 @@ class DecimatedSeries:
         self.ts = ts_s
         self.full_n = int(round(full_s / ts_s))
         self.every = every
-        self.parts: List[Series] = []
+        self.parts: list[Series] = []
 
     def write_block(self, ser: Series, k0: int) -> None:
         k = np.arange(k0, k0 + len(ser))

@@ -30,7 +30,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Union
+from collections.abc import Callable, Iterable, Mapping, Sequence
 
 from virtual_cavity.sim.config import ros_value
 from virtual_cavity.sim.engine import RunResult
@@ -52,7 +52,7 @@ SUBDIR = 'distributed'
 class DistributedRunError(RuntimeError):
     """The distributed run failed; ``result`` holds what was collected (may be None)."""
 
-    def __init__(self, message: str, result: Optional['DistributedRunResult'] = None):
+    def __init__(self, message: str, result: DistributedRunResult | None = None):
         super().__init__(message)
         self.result = result
 
@@ -63,13 +63,13 @@ class DistributedRunResult(RunResult):
 
     #: the cavity node's summary (cavity_run.json): steps, wall_s, steps_per_s, rejected
     #: answers by role and kind, pacing overruns, baseline round trips if measured, ...
-    lockstep: Dict[str, object] = field(default_factory=dict)
+    lockstep: dict[str, object] = field(default_factory=dict)
     #: files of the run: params, series, run json, logs
-    files: Dict[str, str] = field(default_factory=dict)
+    files: dict[str, str] = field(default_factory=dict)
 
 
 class _Proc:
-    def __init__(self, name: str, cmd: List[str], env: Mapping[str, str], log_path: Path):
+    def __init__(self, name: str, cmd: list[str], env: Mapping[str, str], log_path: Path):
         self.name = name
         self.cmd = cmd
         self.log_path = log_path
@@ -80,10 +80,10 @@ class _Proc:
         self.pid = self.popen.pid
         self.stopped_by_us = False
 
-    def poll(self) -> Optional[int]:
+    def poll(self) -> int | None:
         return self.popen.poll()
 
-    def stop(self, grace_s: float) -> Optional[int]:
+    def stop(self, grace_s: float) -> int | None:
         """SIGTERM, wait ``grace_s``, SIGKILL; returns the exit code."""
         if self.popen.poll() is None:
             self.stopped_by_us = True
@@ -131,8 +131,8 @@ def signals_stop_the_run():
         signal.signal(signal.SIGINT, old_int)
 
 
-def node_command(role: str, params_file: Union[str, Path], overrides: Mapping[str, object] = (),
-                 python: str = sys.executable, extra_ros_args: Sequence[str] = ()) -> List[str]:
+def node_command(role: str, params_file: str | Path, overrides: Mapping[str, object] = (),
+                 python: str = sys.executable, extra_ros_args: Sequence[str] = ()) -> list[str]:
     """The command line that starts the node of ``role`` ('cavity', 'llrf', 'tuner')."""
     name, module = NODES[role]
     cmd = [python, '-m', module, '--ros-args', '--params-file', str(params_file)]
@@ -143,9 +143,9 @@ def node_command(role: str, params_file: Union[str, Path], overrides: Mapping[st
     return cmd + list(extra_ros_args)
 
 
-def ros_env(domain_id: Optional[int] = None, discovery_range: Optional[str] = None,
-            static_peers: Optional[Iterable[str]] = None,
-            base: Optional[Mapping[str, str]] = None) -> Dict[str, str]:
+def ros_env(domain_id: int | None = None, discovery_range: str | None = None,
+            static_peers: Iterable[str] | None = None,
+            base: Mapping[str, str] | None = None) -> dict[str, str]:
     """Environment of the node processes: ``base`` (default os.environ) plus the DDS settings."""
     env = dict(os.environ if base is None else base)
     if domain_id is not None:
@@ -163,25 +163,25 @@ def ros_env(domain_id: Optional[int] = None, discovery_range: Optional[str] = No
     return env
 
 
-def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
-                    out_dir: Union[str, Path, None] = None, external: Iterable[str] = (),
-                    domain_id: Optional[int] = None, *,
-                    discovery_range: Optional[str] = None,
-                    static_peers: Optional[Iterable[str]] = None,
-                    env: Optional[Mapping[str, str]] = None,
+def run_distributed(scenario: Scenario, duration_s: float | None = None,
+                    out_dir: str | Path | None = None, external: Iterable[str] = (),
+                    domain_id: int | None = None, *,
+                    discovery_range: str | None = None,
+                    static_peers: Iterable[str] | None = None,
+                    env: Mapping[str, str] | None = None,
                     reply_timeout_s: float = 10.0,
                     discovery_timeout_s: float = 30.0,
                     external_wait_s: float = 120.0,
                     real_time_factor: float = 0.0,
                     clock_every: int = 100,
                     baseline_round_trips: int = 0,
-                    run_timeout_s: Optional[float] = None,
+                    run_timeout_s: float | None = None,
                     grace_s: float = 3.0,
-                    node_overrides: Optional[Mapping[str, Mapping[str, object]]] = None,
-                    node_prefix: Optional[Mapping[str, Sequence[str]]] = None,
+                    node_overrides: Mapping[str, Mapping[str, object]] | None = None,
+                    node_prefix: Mapping[str, Sequence[str]] | None = None,
                     python: str = sys.executable,
-                    log: Optional[Callable[[str], None]] = None,
-                    on_started: Optional[Callable[[Dict[str, int]], None]] = None,
+                    log: Callable[[str], None] | None = None,
+                    on_started: Callable[[dict[str, int]], None] | None = None,
                     record: bool = False,
                     ) -> DistributedRunResult:
     """Run ``scenario`` with the cavity, LLRF and tuner nodes as separate processes.
@@ -284,7 +284,7 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
     ctrl_p = {'start_timeout_s': float(disc + 30.0),
               'idle_timeout_s': float(reply_timeout_s + 10.0)}
 
-    procs: Dict[str, _Proc] = {}
+    procs: dict[str, _Proc] = {}
     files = {'params': str(params_file), 'series': str(run_dir / 'series.npz'),
              'run': str(run_dir / 'cavity_run.json')}
     failure = ''
@@ -405,7 +405,7 @@ def run_distributed(scenario: Scenario, duration_s: Optional[float] = None,
     return result
 
 
-def wait_for_exit(procs: Mapping[str, '_Proc'], master: str, grace_s: float) -> None:
+def wait_for_exit(procs: Mapping[str, _Proc], master: str, grace_s: float) -> None:
     """Give the processes other than ``master`` up to ``grace_s`` to exit by themselves (they
     do on the master's 'finished' status)."""
     t_end = time.monotonic() + grace_s
@@ -458,7 +458,7 @@ def _error_line(p: _Proc) -> str:
 
 
 def collect_result(sc: Scenario, run_dir: Path,
-                   files: Dict[str, str]) -> Optional[DistributedRunResult]:
+                   files: dict[str, str]) -> DistributedRunResult | None:
     """The result a cavity node left in ``run_dir`` (series.npz, cavity_run.json), or None."""
     run_json, series = run_dir / 'cavity_run.json', run_dir / 'series.npz'
     if not (run_json.is_file() and series.is_file()):
@@ -472,7 +472,7 @@ def collect_result(sc: Scenario, run_dir: Path,
         lockstep=summary, files=dict(files))
 
 
-def bag_problem(bag_dir: Union[str, Path]) -> str:
+def bag_problem(bag_dir: str | Path) -> str:
     """'' when ``bag_dir`` is a finalised, readable bag; else what is wrong and what to do."""
     from virtual_cavity.storage.bag import BagError, bag_info
     bag_dir = Path(bag_dir)
@@ -486,7 +486,7 @@ def bag_problem(bag_dir: Union[str, Path]) -> str:
     return ''
 
 
-def leftover_processes(pids: Iterable[int]) -> List[int]:
+def leftover_processes(pids: Iterable[int]) -> list[int]:
     """Those of ``pids`` that still exist (for tests)."""
     out = []
     for pid in pids:

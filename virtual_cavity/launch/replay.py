@@ -26,7 +26,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, List, Mapping, Optional
+from collections.abc import Callable, Mapping
 
 ROLES_INTO = ('llrf', 'tuner')
 
@@ -34,7 +34,7 @@ ROLES_INTO = ('llrf', 'tuner')
 class ReplayError(RuntimeError):
     """The replay failed (a node died or did not answer); ``result`` holds what there is."""
 
-    def __init__(self, message: str, result: Optional['ReplayResult'] = None):
+    def __init__(self, message: str, result: ReplayResult | None = None):
         super().__init__(message)
         self.result = result
 
@@ -45,22 +45,22 @@ class ReplayResult:
     reason: str
     bag: str                       # the new recording
     source: str                    # the replayed recording
-    into: Optional[str]
+    into: str | None
     steps: int
-    player: Dict[str, object] = field(default_factory=dict)
-    counts: Dict[str, int] = field(default_factory=dict)
+    player: dict[str, object] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
     #: into: the answered topic against the recorded one (same stamps, identical bytes, ...)
-    comparison: Dict[str, object] = field(default_factory=dict)
-    files: Dict[str, str] = field(default_factory=dict)
+    comparison: dict[str, object] = field(default_factory=dict)
+    files: dict[str, str] = field(default_factory=dict)
 
-    def to_json(self) -> Dict[str, object]:
+    def to_json(self) -> dict[str, object]:
         return dataclasses.asdict(self)
 
 
 _STAMP = struct.Struct('<iI')
 
 
-def scan_bag(path) -> Dict[str, object]:
+def scan_bag(path) -> dict[str, object]:
     """Check a run recording completely and describe it (BagError if it is not one).
 
     Reads every message (so that a corrupt chunk is found before anything starts): counts per
@@ -82,7 +82,7 @@ def scan_bag(path) -> Dict[str, object]:
     ts_ns = bag_ts_ns(path, info)
     topics = [t for t in RECORDED_TOPICS if t in info['topics']]
     counts = {t: 0 for t in topics}
-    first: Dict[str, List[int]] = {t: [] for t in topics}
+    first: dict[str, list[int]] = {t: [] for t in topics}
     for topic, _typ, t, raw in read_raw_messages(path, topics):
         try:
             sec, nsec = _STAMP.unpack_from(raw, 4)
@@ -108,7 +108,7 @@ def scan_bag(path) -> Dict[str, object]:
             else 0}
 
 
-def node_scenario(scan, params_file=None, overrides: Optional[Mapping[str, object]] = None,
+def node_scenario(scan, params_file=None, overrides: Mapping[str, object] | None = None,
                   work_dir=None):
     """The scenario of the node under test: ``params_file`` (a scenario number or file), or
     the recording's resolved parameters, with ``overrides``; ConfigError / BagError."""
@@ -129,14 +129,14 @@ def node_scenario(scan, params_file=None, overrides: Optional[Mapping[str, objec
     return load_scenario(f, dict(overrides) if overrides else None)
 
 
-def run_replay(bag, into: Optional[str] = None, params_file=None,
-               overrides: Optional[Mapping[str, object]] = None, out_dir=None, *,
-               real_time_factor: float = 0.0, domain_id: Optional[int] = None,
-               discovery_range: Optional[str] = None, env: Optional[Mapping[str, str]] = None,
+def run_replay(bag, into: str | None = None, params_file=None,
+               overrides: Mapping[str, object] | None = None, out_dir=None, *,
+               real_time_factor: float = 0.0, domain_id: int | None = None,
+               discovery_range: str | None = None, env: Mapping[str, str] | None = None,
                reply_timeout_s: float = 10.0, discovery_timeout_s: float = 30.0,
-               run_timeout_s: Optional[float] = None, grace_s: float = 3.0,
-               python: str = sys.executable, log: Optional[Callable[[str], None]] = None,
-               on_started: Optional[Callable[[Dict[str, int]], None]] = None) -> ReplayResult:
+               run_timeout_s: float | None = None, grace_s: float = 3.0,
+               python: str = sys.executable, log: Callable[[str], None] | None = None,
+               on_started: Callable[[dict[str, int]], None] | None = None) -> ReplayResult:
     """Replay recording ``bag`` (into the controller ``into``) and record it in ``OUT/bag``.
 
     Raises BagError / ConfigError (bad input, nothing started), ReplayError (a node failed;
@@ -210,7 +210,7 @@ def run_replay(bag, into: Optional[str] = None, params_file=None,
                                                           / real_time_factor)
         run_timeout_s = discovery_timeout_s + 60.0 + n * per_step
 
-    procs: Dict[str, O._Proc] = {}
+    procs: dict[str, O._Proc] = {}
     failure = ''
     t_start = time.monotonic()
     try:
@@ -268,9 +268,9 @@ def run_replay(bag, into: Optional[str] = None, params_file=None,
     pf = run_dir / player_node.RUN_FILE
     if pf.is_file():
         summary = json.loads(pf.read_text())
-    counts: Dict[str, int] = {}
+    counts: dict[str, int] = {}
     status, reason = summary.get('status', 'failed'), summary.get('reason', '')
-    comparison: Dict[str, object] = {}
+    comparison: dict[str, object] = {}
     if new_bag.is_dir():
         files['bag'] = str(new_bag)
         try:
@@ -295,7 +295,7 @@ def run_replay(bag, into: Optional[str] = None, params_file=None,
     return res
 
 
-def compare_topic(recorded, replayed, topic: str) -> Dict[str, object]:
+def compare_topic(recorded, replayed, topic: str) -> dict[str, object]:
     """The messages of ``topic`` in two bags, stamp by stamp: counts, stamps in both, how
     many payloads are byte-identical, the largest difference of x, y, z."""
     from virtual_cavity.storage.bag import read_raw_messages

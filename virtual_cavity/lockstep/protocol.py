@@ -18,7 +18,7 @@ from __future__ import annotations
 import struct
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Dict, Iterable, Optional, Sequence, Tuple
+from collections.abc import Callable, Iterable, Sequence
 
 #: the classification of an answer by :meth:`ReplyTracker.offer`
 ACCEPTED = 'accepted'
@@ -50,7 +50,7 @@ def stamp_ns(k: int, ts_ns: int) -> int:
     return k * ts_ns
 
 
-def split_ns(ns: int) -> Tuple[int, int]:
+def split_ns(ns: int) -> tuple[int, int]:
     """Integer nanoseconds -> (sec, nanosec) of builtin_interfaces/Time."""
     return ns // NS_PER_S, ns % NS_PER_S
 
@@ -59,7 +59,7 @@ def join_ns(sec: int, nanosec: int) -> int:
     return sec * NS_PER_S + nanosec
 
 
-def step_of_stamp(ns: int, ts_ns: int) -> Optional[int]:
+def step_of_stamp(ns: int, ts_ns: int) -> int | None:
     """The step k whose stamp is ``ns``, or None when ``ns`` is not k * ts_ns (k >= 0)."""
     if ns < 0:
         return None
@@ -76,7 +76,7 @@ def n_steps(duration_s: float, ts_s: float) -> int:
 class Schedule:
     """Which roles answer at step k: 'llrf' at every step, 'tuner' at k % rate_divider == 0."""
 
-    roles: Tuple[str, ...] = ('llrf', 'tuner')
+    roles: tuple[str, ...] = ('llrf', 'tuner')
     rate_divider: int = 1
 
     def __post_init__(self):
@@ -91,7 +91,7 @@ class Schedule:
     def tuner_step(self, k: int) -> bool:
         return k % self.rate_divider == 0
 
-    def awaited(self, k: int) -> Tuple[str, ...]:
+    def awaited(self, k: int) -> tuple[str, ...]:
         return tuple(r for r in self.roles if r == 'llrf' or self.tuner_step(k))
 
 
@@ -103,8 +103,8 @@ class ReplyTracker:
     schedule: Schedule
     k: int = -1
     pending: set = field(default_factory=set)
-    values: Dict[str, object] = field(default_factory=dict)
-    counts: Dict[str, Dict[str, int]] = field(default_factory=dict)
+    values: dict[str, object] = field(default_factory=dict)
+    counts: dict[str, dict[str, int]] = field(default_factory=dict)
     #: the first few rejected answers, for the log: (role, kind, step k or None, at step)
     examples: list = field(default_factory=list)
     max_examples: int = 20
@@ -113,7 +113,7 @@ class ReplyTracker:
         for r in ('llrf', 'tuner'):
             self.counts.setdefault(r, {kind: 0 for kind in KINDS})
 
-    def begin(self, k: int) -> Tuple[str, ...]:
+    def begin(self, k: int) -> tuple[str, ...]:
         """Start step k; returns the awaited roles."""
         self.k = k
         aw = self.schedule.awaited(k)
@@ -144,7 +144,7 @@ class ReplyTracker:
             kind = UNEXPECTED
         return self.reject(role, kind, kr)
 
-    def reject(self, role: str, kind: str, kr: Optional[int]) -> str:
+    def reject(self, role: str, kind: str, kr: int | None) -> str:
         """Count a rejected answer of ``role`` (for step ``kr``, None if off the grid)."""
         self.counts.setdefault(role, {x: 0 for x in KINDS})[kind] += 1
         if len(self.examples) < self.max_examples:
@@ -172,14 +172,14 @@ class LateAnswers:
     None while that answer has not come.
     """
 
-    def __init__(self, ts_ns: int, rate_divider: int, tracker: 'ReplyTracker',
+    def __init__(self, ts_ns: int, rate_divider: int, tracker: ReplyTracker,
                  role: str = 'tuner'):
         self.ts_ns, self.div, self.tracker, self.role = ts_ns, rate_divider, tracker, role
         self.k = -1
         #: tuner steps published and not answered yet
         self.outstanding: set = set()
         #: answered tuner steps whose command is still to be handed out: step -> value
-        self.values: Dict[int, object] = {}
+        self.values: dict[int, object] = {}
         self.latest_answered = -1
         #: commands handed out so far (= the step of the next one)
         self.n_given = 0
@@ -221,7 +221,7 @@ class LateAnswers:
             del self.values[j]
         return v
 
-    def oldest_missing(self) -> Optional[int]:
+    def oldest_missing(self) -> int | None:
         """The earliest published tuner step still unanswered (None: all answered)."""
         return min(self.outstanding) if self.outstanding else None
 
@@ -235,7 +235,7 @@ class AnswerCache:
     """
 
     def __init__(self):
-        self.last_stamp: Optional[int] = None
+        self.last_stamp: int | None = None
         self.last_reply = None
         self.repeats = 0
         self.stale = 0
@@ -266,7 +266,7 @@ class Pacer:
         self.rtf = float(real_time_factor)
         self.period = ts_s / self.rtf if self.rtf > 0 else 0.0
         self.clock, self.sleep = clock, sleep
-        self.t0: Optional[float] = None
+        self.t0: float | None = None
         self.overruns = 0
 
     @property
@@ -286,7 +286,7 @@ class Pacer:
             self.overruns += 1
 
 
-def parse_roles(value: Sequence[str]) -> Tuple[str, ...]:
+def parse_roles(value: Sequence[str]) -> tuple[str, ...]:
     """Controller roles from a parameter (list of names, or one comma-separated string)."""
     if isinstance(value, str):
         value = [v for v in value.split(',')]
@@ -319,7 +319,7 @@ class Vector3StampedCodec:
         return self._pack(_CDR_LE, sec, nanosec, self._n, self._raw, x, y, z)
 
 
-def decode_vector3_stamped(data: bytes) -> Tuple[int, int, float, float, float]:
+def decode_vector3_stamped(data: bytes) -> tuple[int, int, float, float, float]:
     """CDR bytes of a Vector3Stamped -> (sec, nanosec, x, y, z); ValueError if malformed."""
     try:
         sec, nanosec, n = _HEAD.unpack_from(data, 0)

@@ -54,7 +54,7 @@ class DelaySplit:
     frac: float
 
     @staticmethod
-    def of(delay_s: float, ts_s: float) -> 'DelaySplit':
+    def of(delay_s: float, ts_s: float) -> DelaySplit:
         n = delay_s / ts_s
         whole = int(math.floor(n + 1e-9))
         frac = n - whole

@@ -10,7 +10,6 @@ dotted names such as ``electrical.ql``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List
 
 # The 4 modes listed in the paper (Table 2) followed by 16 modes that the paper does not list.
 # omega_n is read as rad/s (see docs/model.md, "Mechanical modes").  The 16 unlisted modes are
@@ -63,13 +62,13 @@ class ElectricalParams:
 @dataclass
 class MechanicsParams:
     """N second-order mechanical modes, each a detuning contribution in Hz."""
-    omega_n_rad_s: List[float] = field(default_factory=lambda: list(DEFAULT_OMEGA_RAD_S))
-    damping_ratio: List[float] = field(default_factory=lambda: _PAPER_ZETA + _EXTRA_ZETA)
-    lorentz_hz_per_mv_m2: List[float] = field(default_factory=lambda: _PAPER_KL + _EXTRA_KL)
-    piezo_hz_per_v: List[float] = field(default_factory=lambda: _PAPER_KP + _EXTRA_KP)
+    omega_n_rad_s: list[float] = field(default_factory=lambda: list(DEFAULT_OMEGA_RAD_S))
+    damping_ratio: list[float] = field(default_factory=lambda: _PAPER_ZETA + _EXTRA_ZETA)
+    lorentz_hz_per_mv_m2: list[float] = field(default_factory=lambda: _PAPER_KL + _EXTRA_KL)
+    piezo_hz_per_v: list[float] = field(default_factory=lambda: _PAPER_KP + _EXTRA_KP)
     #: relative weight of the microphonics force on each mode (the total is scaled to
     #: microphonics.rms_hz).  Default: the paper's 4 "main" modes only, equal force.
-    microphonics_weight: List[float] = field(default_factory=lambda: [1.0] * 4 + [0.0] * 16)
+    microphonics_weight: list[float] = field(default_factory=lambda: [1.0] * 4 + [0.0] * 16)
 
 
 @dataclass
@@ -150,7 +149,7 @@ class LlrfParams:
     #: ADRC: observer poles (all four) at -2 pi observer_pole_hz
     observer_pole_hz: float = 3000.0
     #: ADRC proportional gain matrix Kp [rad/s], row-major [k11, k12, k21, k22]
-    adrc_kp_rad_s: List[float] = field(default_factory=lambda: [6283.2, 0.0, 0.0, 6283.2])
+    adrc_kp_rad_s: list[float] = field(default_factory=lambda: [6283.2, 0.0, 0.0, 6283.2])
     #: ADRC B0 [V/s per drive unit]; 0 = derive from the plant (R_L w_half / m)
     b0_per_s: float = 0.0
     #: drive magnitude limit of the controller output (0 = none)
@@ -217,4 +216,4 @@ class Scenario:
     tuner: TunerParams = field(default_factory=TunerParams)
     run: RunParams = field(default_factory=RunParams)
     #: the files this scenario was read from (provenance)
-    sources: List[str] = field(default_factory=list)
+    sources: list[str] = field(default_factory=list)

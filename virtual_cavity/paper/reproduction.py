@@ -41,7 +41,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy import signal
@@ -93,7 +93,7 @@ def single_thread_blas():
 class RunSpec:
     key: str
     scenario: int
-    overrides: Tuple[Tuple[str, object], ...]
+    overrides: tuple[tuple[str, object], ...]
     duration_s: float
     kind: str               # 'main' | 'open' | 'quiet' | 'fill' | 'inject' | 'stability'
     label: str
@@ -101,11 +101,11 @@ class RunSpec:
     engine: str = 'inprocess'
 
 
-def _ov(**kw) -> Tuple[Tuple[str, object], ...]:
+def _ov(**kw) -> tuple[tuple[str, object], ...]:
     return tuple(sorted(kw.items()))
 
 
-def _ovd(d: Dict[str, object]) -> Tuple[Tuple[str, object], ...]:
+def _ovd(d: dict[str, object]) -> tuple[tuple[str, object], ...]:
     return tuple(sorted(d.items()))
 
 
@@ -114,7 +114,7 @@ def scenario_label(n: int, extra: str = '') -> str:
     return f'scenario {n} (RF {rf} / tuner {tu})' + (f', {extra}' if extra else '')
 
 
-def adrc_overrides(fo_hz: float, kc_hz: float) -> Dict[str, object]:
+def adrc_overrides(fo_hz: float, kc_hz: float) -> dict[str, object]:
     return {'tuner_node.observer_pole_hz': float(fo_hz),
             'tuner_node.adrc_kc_rad_s': float(TWO_PI * kc_hz)}
 
@@ -131,10 +131,10 @@ def twin_key(key: str) -> str:
     return base + '_q'
 
 
-def build_specs(duration_s: float, best_delay: Tuple[float, float],
-                best_nodelay: Tuple[float, float], engine: str = 'inprocess') -> List[RunSpec]:
+def build_specs(duration_s: float, best_delay: tuple[float, float],
+                best_nodelay: tuple[float, float], engine: str = 'inprocess') -> list[RunSpec]:
     d = duration_s
-    specs: List[RunSpec] = []
+    specs: list[RunSpec] = []
 
     def add(spec: RunSpec, twin: bool = False):
         specs.append(spec)
@@ -253,7 +253,7 @@ def _distributed(sc: Scenario, duration_s: float):
         return fn(sc, duration_s, tmp)
 
 
-def execute(spec: RunSpec) -> Dict[str, object]:
+def execute(spec: RunSpec) -> dict[str, object]:
     """Run one spec; return a compact, picklable result (metrics, spectra, arrays)."""
     t0 = time.perf_counter()
     sc = load_spec(spec)
@@ -272,7 +272,7 @@ def execute(spec: RunSpec) -> Dict[str, object]:
     ser = res.series
     line_hz = sc.plant.microphonics.line_hz if sc.plant.microphonics.enabled else 0.0
     m = mx.compute(ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg, sc.run.settle_s, line_hz)
-    out: Dict[str, object] = {
+    out: dict[str, object] = {
         'key': spec.key, 'label': spec.label, 'kind': spec.kind, 'status': res.status,
         'reason': res.reason, 'stopped_at_s': res.stopped_at_s, 'clips': res.piezo_clip_count,
         'wall_s': wall, 'sim_s': len(ser) * ts, 'ts_s': ts, 'metrics': m,
@@ -304,9 +304,9 @@ def execute(spec: RunSpec) -> Dict[str, object]:
     return out
 
 
-def run_all(specs: Sequence[RunSpec], jobs: int, log: Callable[[str], None]) -> Dict[str, Dict]:
+def run_all(specs: Sequence[RunSpec], jobs: int, log: Callable[[str], None]) -> dict[str, dict]:
     """Run every spec (in-process ones in a process pool, distributed ones one by one)."""
-    results: Dict[str, Dict] = {}
+    results: dict[str, dict] = {}
 
     def done(r):
         results[r['key']] = r
@@ -407,7 +407,7 @@ def _db(x: float) -> float:
 # the linear analysis
 
 
-def adrc_scan(delay: bool) -> List[Dict[str, object]]:
+def adrc_scan(delay: bool) -> list[dict[str, object]]:
     """Linear stability and predicted RMS of the tuner ADRC over (observer pole, kc) grids."""
     base = load_scenario(3, None if delay else NO_DELAY)
     plant = la.piezo_path(base.plant)
@@ -429,13 +429,13 @@ def adrc_scan(delay: bool) -> List[Dict[str, object]]:
     return rows
 
 
-def best_adrc(rows: List[Dict[str, object]], min_gain_factor: float = 2.0) -> Tuple[float, float]:
+def best_adrc(rows: list[dict[str, object]], min_gain_factor: float = 2.0) -> tuple[float, float]:
     ok = [r for r in rows if r['stable'] and r.get('gain_factor', 0) >= min_gain_factor]
     r = min(ok, key=lambda r: r['rms_hz'])
     return float(r['fo_hz']), float(r['kc_hz'])
 
 
-def linear_prediction(spec: RunSpec, t0_s: float, t1_s: float) -> Dict[str, float]:
+def linear_prediction(spec: RunSpec, t0_s: float, t1_s: float) -> dict[str, float]:
     sc = load_spec(spec)
     lp = la.tuner_loop(sc)
     mic = sc.plant.microphonics
@@ -451,7 +451,7 @@ def linear_prediction(spec: RunSpec, t0_s: float, t1_s: float) -> Dict[str, floa
     return out
 
 
-def alternatives_table() -> List[Dict[str, object]]:
+def alternatives_table() -> list[dict[str, object]]:
     """Predicted PI-tuner suppression under other readings of the open points (linear model)."""
     from virtual_cavity.model.mechanics import Mechanics
     sc = load_scenario(1)
@@ -487,7 +487,7 @@ def alternatives_table() -> List[Dict[str, object]]:
     return rows
 
 
-def collocated_variant() -> Dict[str, Dict[str, float]]:
+def collocated_variant() -> dict[str, dict[str, float]]:
     """PI tuner loop with the modal piezo couplings given the sign of the quasi-static path."""
     out = {}
     for name, ov in (('model (signed couplings)', {}),
@@ -518,7 +518,7 @@ def _plt():
 DPI = 90
 
 
-def fig_filling(R: Dict[str, Dict], path: Path) -> None:
+def fig_filling(R: dict[str, dict], path: Path) -> None:
     plt = _plt()
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
     curves = [('fill_s1', scenario_label(1), 'C0', '-'), ('fill_s2', scenario_label(2), 'C1', '-'),
@@ -544,7 +544,7 @@ def fig_filling(R: Dict[str, Dict], path: Path) -> None:
     plt.close(fig)
 
 
-def fig_detuning_time(R: Dict[str, Dict], W: Dict[str, Dict], path: Path) -> None:
+def fig_detuning_time(R: dict[str, dict], W: dict[str, dict], path: Path) -> None:
     plt = _plt()
     fig, axs = plt.subplots(3, 1, figsize=(8, 8.5), sharex=True)
     groups = [(['ol_pi', 's1', 's2', 's5'], 'response to the microphonics, PI in the tuner loop '
@@ -574,7 +574,7 @@ def fig_detuning_time(R: Dict[str, Dict], W: Dict[str, Dict], path: Path) -> Non
     plt.close(fig)
 
 
-def fig_spectra(R: Dict[str, Dict], W: Dict[str, Dict], keys: Sequence[str], path: Path,
+def fig_spectra(R: dict[str, dict], W: dict[str, dict], keys: Sequence[str], path: Path,
                 title: str) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(10, 4.5))
@@ -594,7 +594,7 @@ def fig_spectra(R: Dict[str, Dict], W: Dict[str, Dict], keys: Sequence[str], pat
     plt.close(fig)
 
 
-def fig_sensitivity(S: Dict[str, object], path: Path) -> None:
+def fig_sensitivity(S: dict[str, object], path: Path) -> None:
     plt = _plt()
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(8, 10.5), sharex=True)
     sel_f = FINE_F >= 5
@@ -654,13 +654,13 @@ def fig_sensitivity(S: Dict[str, object], path: Path) -> None:
 
 
 def run_paper(out_dir, engine: str = 'inprocess', duration_s: float = DEFAULT_DURATION_S,
-              jobs: Optional[int] = None, log: Callable[[str], None] = print) -> Dict[str, object]:
+              jobs: int | None = None, log: Callable[[str], None] = print) -> dict[str, object]:
     """Run everything, write ``out_dir/reproduction.md`` and the figures; return the numbers."""
     with single_thread_blas():
         return _run_paper(out_dir, engine, duration_s, jobs, log)
 
 
-def _run_paper(out_dir, engine, duration_s, jobs, log) -> Dict[str, object]:
+def _run_paper(out_dir, engine, duration_s, jobs, log) -> dict[str, object]:
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -734,7 +734,7 @@ def lockin(x: np.ndarray, ts_s: float, f_hz: float) -> float:
     return float(math.hypot(c, sn))
 
 
-def window_stats(R: Dict[str, Dict], key: str, line_hz: float) -> Dict[str, object]:
+def window_stats(R: dict[str, dict], key: str, line_hz: float) -> dict[str, object]:
     """Raw and microphonics-only figures of a run over its window (t >= settle).
 
     The microphonics response is the run minus its microphonics-free twin (same scenario and
@@ -765,8 +765,8 @@ def window_stats(R: Dict[str, Dict], key: str, line_hz: float) -> Dict[str, obje
             'saturated_samples': r['saturated_samples'], 'window': (i0 * ts, len(det) * ts)}
 
 
-def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> Dict[str, object]:
-    A: Dict[str, object] = {'best_adrc_delay': best_d, 'best_adrc_no_delay': best_nd,
+def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
+    A: dict[str, object] = {'best_adrc_delay': best_d, 'best_adrc_no_delay': best_nd,
                             'scan_delay': scan_d, 'scan_no_delay': scan_nd}
     # runs made on another engine against their in-process copies
     check = {}
@@ -975,8 +975,8 @@ def write_figures(R, A, out: Path) -> None:
 # verdicts
 
 
-def verdicts(A) -> Dict[str, Dict[str, str]]:
-    V: Dict[str, Dict[str, str]] = {}
+def verdicts(A) -> dict[str, dict[str, str]]:
+    V: dict[str, dict[str, str]] = {}
     rows, fills = A['rows'], A['fills']
     # P1
     f1, f2 = fills['fill_s1'], fills['fill_s2']
@@ -1048,7 +1048,8 @@ def verdicts(A) -> Dict[str, Dict[str, str]]:
     V['P3c'] = {'verdict': 'used for calibration', 'why': (
         f"the piezo static gain k is calibrated so that the relative-order-one design loop crosses "
         f"over at 350 Hz (config k = 4 Hz/V gives {bw['design_crossover_hz']:.1f} Hz). Measured "
-        f"(injection) broadband -3 dB frequency of |S|: {_fmt(C['pi']['broadband_minus3db_measured_hz'], '{:.0f}')} Hz, "
+        f"(injection) broadband -3 dB frequency of |S|: "
+        f"{_fmt(C['pi']['broadband_minus3db_measured_hz'], '{:.0f}')} Hz, "
         f"linear {_fmt(C['pi']['broadband_minus3db_linear_hz'], '{:.0f}')} Hz; the unsmoothed |S| first reaches "
         f"-3 dB at {bw['bandwidths']['s_minus3db_hz']:.1f} Hz (mode 3 anti-resonance)")}
     # P4
@@ -1112,7 +1113,7 @@ def verdicts(A) -> Dict[str, Dict[str, str]]:
 
 def report(R, A, engine: str, duration_s: float) -> str:
     rows, V = A['rows'], A['verdicts']
-    L: List[str] = []
+    L: list[str] = []
     add = L.append
     t0w = rows['s1']['window'][0]
     add('# Reproduction of Jugo, Elejaga, Echevarria: "Control algorithm tests using a virtual CW '
@@ -1286,7 +1287,8 @@ def report(R, A, engine: str, duration_s: float) -> str:
     add('| frequency | 41.7 Hz | 80 Hz (line) | 93.7 Hz | 171.7 Hz | 193.5 Hz |')
     add('|---|---|---|---|---|---|')
     add('| \\|S\\| full loop | ' + ' | '.join(f'{sm[f]:.3f}' for f in (41.7, 80.0, 93.7, 171.7, 193.5)) + ' |')
-    add('| \\|S\\| design loop (no modes) | ' + ' | '.join(f'{dm[f]:.3f}' for f in (41.7, 80.0, 93.7, 171.7, 193.5)) + ' |')
+    add('| \\|S\\| design loop (no modes) | '
+        + ' | '.join(f'{dm[f]:.3f}' for f in (41.7, 80.0, 93.7, 171.7, 193.5)) + ' |')
     add('')
     add('Exactly at a mode |S| is small (the mode\'s pole is a zero of S), but mode 3\'s piezo '
         'coupling (-0.052 Hz/V, Q = 139) is opposite to the quasi-static path: beside the mode the '
@@ -1304,7 +1306,7 @@ def report(R, A, engine: str, duration_s: float) -> str:
     add('| microphonics distribution | k = 4 Hz/V | k = 8 Hz/V | k = 20 Hz/V |')
     add('|---|---|---|---|')
     alts = A['alternatives']
-    names: List[str] = []
+    names: list[str] = []
     for r in alts:
         if r['weights'] not in names:
             names.append(r['weights'])
@@ -1378,7 +1380,8 @@ def report(R, A, engine: str, duration_s: float) -> str:
     add('| | PI (Kp 2e-6, Ki 5e-3) | ADRC (observer 3 kHz, Kp 2 pi 1 kHz) |')
     add('|---|---|---|')
     p, a = A['rf']['pi'], A['rf']['adrc']
-    add(f"| gain margin (critical gain factor) | {p['gain_margin_db_scan']:.1f} dB (x{p['critical_gain_factor']:.1f}) | "
+    add(f"| gain margin (critical gain factor) | {p['gain_margin_db_scan']:.1f} dB "
+        f"(x{p['critical_gain_factor']:.1f}) | "
         f"{a['gain_margin_db_scan']:.1f} dB (x{a['critical_gain_factor']:.1f}) |")
     add(f"| phase margin at the crossover | {p['phase_margin_deg']:.1f} deg at {p['gain_crossover_hz']:.0f} Hz | "
         f"{a['phase_margin_deg']:.1f} deg at {a['gain_crossover_hz']:.0f} Hz |")
@@ -1468,7 +1471,7 @@ def run(args) -> int:
     return 0
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     import argparse
     ap = argparse.ArgumentParser(prog='vcav paper', description=__doc__.split('\n')[0])
     add_arguments(ap)

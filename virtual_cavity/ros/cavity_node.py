@@ -70,7 +70,6 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List
 
 from virtual_cavity.ros.common_node import Waiter, missing_lockstep_peers
 
@@ -213,7 +212,7 @@ class CavityNode:
         #: answers to those repeats that came late (stale) or twice (duplicate): expected
         #: echoes, not faults of a controller
         self.resent: set = set()
-        self.echoes: Dict[str, Dict[str, int]] = {}
+        self.echoes: dict[str, dict[str, int]] = {}
         if own['recorder']:
             from virtual_cavity.ros.recorder_node import RecorderSync
             self.rec = RecorderSync(n, own['recorder_window'], own['reply_timeout_s'],
@@ -326,7 +325,7 @@ class CavityNode:
     def roles_baseline(self):
         return [r for r in ('llrf', 'tuner') if r in self.roles]
 
-    def baseline(self, waiter: Waiter, n: int, roles) -> Dict[str, float]:
+    def baseline(self, waiter: Waiter, n: int, roles) -> dict[str, float]:
         """n bare ping/pong round trips with the nodes of ``roles``, all at once per round trip.
 
         Same processes, message type, QoS and waiting as the lockstep, no computation: with
@@ -379,7 +378,7 @@ class CavityNode:
         return {'round_trips': n, 'seconds': time.perf_counter() - t0,
                 'cpu_s': time.process_time() - cpu0}
 
-    def baselines(self, waiter: Waiter, n: int) -> Dict[str, Dict[str, float]]:
+    def baselines(self, waiter: Waiter, n: int) -> dict[str, dict[str, float]]:
         """Both baselines, n round trips each: 'pair' (llrf only) and 'pattern' (all roles)."""
         out = {}
         if n > 0:
@@ -424,7 +423,7 @@ class CavityNode:
         t_take, t_wait = tuner_waiter.take, tuner_waiter.wait
         command_piezo, step_mechanics, step_rf = (plant.command_piezo, plant.step_mechanics,
                                                   plant.step_rf)
-        det_sent: Dict[int, bytes] = {}
+        det_sent: dict[int, bytes] = {}
         NodeError = self.NodeError
 
         def on_tuner(data, k):
@@ -449,8 +448,8 @@ class CavityNode:
                 on_tuner(data, k)
 
         batch = self.batch
-        held: List[tuple] = []        # (publisher, bytes): the detuning samples held back
-        held_an: List[tuple] = []     # and the analysis samples
+        held: list[tuple] = []        # (publisher, bytes): the detuning samples held back
+        held_an: list[tuple] = []     # and the analysis samples
 
         def flush():
             """Publish the samples held back: one burst, one wake-up of the tuner (recorder)."""
@@ -534,7 +533,7 @@ class CavityNode:
         rec = self.rec
         rec_w = rec.window if rec is not None else 0
 
-        summary: Dict[str, object] = {'steps_planned': n, 'controllers': list(roles),
+        summary: dict[str, object] = {'steps_planned': n, 'controllers': list(roles),
                                       'tuner_rate_divider': div}
         status, reason, stopped = 'completed', '', None
         k_done = 0

@@ -12,7 +12,8 @@ import array
 import gc
 import sys
 import time
-from typing import Any, Callable, Dict, Mapping, Optional, Tuple
+from typing import Any
+from collections.abc import Callable, Mapping
 
 import rclpy
 from rclpy.clock import Clock, ClockType
@@ -42,12 +43,12 @@ def plain(value: Any) -> Any:
     return value
 
 
-def all_parameters(node: Node) -> Dict[str, Any]:
+def all_parameters(node: Node) -> dict[str, Any]:
     """Every declared parameter of ``node`` as {dotted name: plain value}."""
     return {name: plain(p.value) for name, p in node.get_parameters_by_prefix('').items()}
 
 
-def take_own_parameters(node: Node, defaults: Mapping[str, Any]) -> Tuple[Dict[str, Any], Dict[str, Any]]:
+def take_own_parameters(node: Node, defaults: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """Split the node's parameters into (own runtime parameters with defaults, the rest).
 
     An own parameter given with a type other than its default's (e.g. an int where a float is
@@ -57,7 +58,7 @@ def take_own_parameters(node: Node, defaults: Mapping[str, Any]) -> Tuple[Dict[s
         if not node.has_parameter(name):
             node.declare_parameter(name, default)
     params = all_parameters(node)
-    own: Dict[str, Any] = {}
+    own: dict[str, Any] = {}
     for name, default in defaults.items():
         v = params.pop(name)
         own[name] = _coerce(name, v, default)
@@ -213,7 +214,7 @@ def _single_threaded_blas() -> None:
     threadpool_limits(limits=1, user_api='blas')
 
 
-def run_main(factory: Callable[[Optional[list]], int], args=None) -> int:
+def run_main(factory: Callable[[list | None], int], args=None) -> int:
     """Run a node's body with rclpy set up and torn down; map errors to exit codes.
 
     The teardown (destroying the nodes, shutting rclpy down) runs under a C-level watchdog
@@ -282,8 +283,8 @@ class ControllerNode:
     OWN = {'idle_timeout_s': 10.0, 'start_timeout_s': 0.0}
 
     def __init__(self, role: str, node_name: str,
-                 build: Callable[[Any], Callable[[int, float, float, float], Tuple[float, float, float]]],
-                 answers: Optional[Callable[[Any], Callable[[int], bool]]] = None):
+                 build: Callable[[Any], Callable[[int, float, float, float], tuple[float, float, float]]],
+                 answers: Callable[[Any], Callable[[int], bool]] | None = None):
         self.role = role
         in_topic, out_topic, _ = T.ROLES[role]
         self.node = own_node(Node(node_name, automatically_declare_parameters_from_overrides=True))

@@ -44,7 +44,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Dict, Iterator, List, Tuple
+from collections.abc import Iterator
 
 NODE_NAME = 'player_node'
 
@@ -86,7 +86,7 @@ def bag_ts_ns(path, info=None) -> int:
                    'than two /cavity/probe messages)')
 
 
-def steps_of(path, topics) -> Iterator[Tuple[int, Dict[str, bytes]]]:
+def steps_of(path, topics) -> Iterator[tuple[int, dict[str, bytes]]]:
     """(log time, {topic: CDR bytes}) per log time, in time order (one step of a run)."""
     from virtual_cavity.storage.bag import read_raw_messages
     cur_t, cur = None, {}
@@ -208,7 +208,7 @@ class PlayerNode:
         roles_of = ('llrf', 'tuner')
         rec = self.rec
         monotonic = time.monotonic
-        summary: Dict[str, object] = {'bag': own['bag'], 'into': list(roles),
+        summary: dict[str, object] = {'bag': own['bag'], 'into': list(roles),
                                       'tuner_rate_divider': div, 'ts_ns': ts_ns,
                                       'topics_published': self.topics}
         status, reason = 'completed', ''
@@ -216,7 +216,7 @@ class PlayerNode:
         n_steps = 0
         first_k = last_k = None
         exit_code = 0
-        answers: Dict[str, int] = {r: 0 for r in roles}
+        answers: dict[str, int] = {r: 0 for r in roles}
         wall0 = time.perf_counter()
         wall = 0.0
         try:
@@ -342,7 +342,7 @@ class PlayerNode:
             print(f'error: {reason}', file=sys.stderr, flush=True)
         return exit_code
 
-    def _again(self, msgs: Dict[str, bytes]) -> None:
+    def _again(self, msgs: dict[str, bytes]) -> None:
         """Publish the messages of the first step again (the recorder missed some)."""
         for topic, data in msgs.items():
             pub = self.pubs.get(topic)
@@ -350,7 +350,7 @@ class PlayerNode:
                 pub.publish(data)
 
 
-def command(params, python: str = sys.executable) -> List[str]:
+def command(params, python: str = sys.executable) -> list[str]:
     """``python -m virtual_cavity.ros.player_node --ros-args -p name:=value ...``"""
     from virtual_cavity.sim.config import ros_value
     cmd = [python, '-m', 'virtual_cavity.ros.player_node', '--ros-args']

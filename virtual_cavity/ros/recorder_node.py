@@ -71,7 +71,7 @@ import struct
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from collections.abc import Sequence
 
 NODE_NAME = 'recorder_node'
 
@@ -123,11 +123,11 @@ or of one of its messages not released yet);
         self.pending = [collections.deque() for _ in range(n)]
         self.counts = [0] * n                                # accepted messages per topic
         self.repeated = [0] * n                              # dropped (repeats)
-        self.last_data: List[bytes] = [b''] * n              # bytes of the last message
+        self.last_data: list[bytes] = [b''] * n              # bytes of the last message
         self.out_of_order = [0] * n                          # kept, stamped before the last
         self.complete_ns = 0
         self.emitted_ns = 0                                  # pop_ready released below this
-        self.last_probe_ns: Optional[int] = None
+        self.last_probe_ns: int | None = None
 
     @property
     def complete_steps(self) -> int:
@@ -177,7 +177,7 @@ or of one of its messages not released yet);
             self.complete_ns = c
         return self.complete_steps
 
-    def pop_ready(self, everything: bool = False) -> Tuple[List[int], List[bytes], List[int]]:
+    def pop_ready(self, everything: bool = False) -> tuple[list[int], list[bytes], list[int]]:
         """(topic indices, payloads, log times) of the complete steps not released yet.
 
         Step by step, topics in order within a step.  A message whose stamp is off the step
@@ -185,9 +185,9 @@ or of one of its messages not released yet);
         ``everything``: release all pending messages (end of the recording), sorted by
         (stamp, topic order).
         """
-        idx: List[int] = []
-        out: List[bytes] = []
-        times: List[int] = []
+        idx: list[int] = []
+        out: list[bytes] = []
+        times: list[int] = []
         pend = self.pending
         if everything:
             items = sorted(((t, j, d) for j, q in enumerate(pend) for t, d in q),
@@ -275,7 +275,7 @@ class RecorderSync:
             if n > self.acked:
                 self.acked = n
 
-    def wait_for(self, n: int, timeout_s: Optional[float] = None, resend=None,
+    def wait_for(self, n: int, timeout_s: float | None = None, resend=None,
                  resend_s: float = 0.25, what: str = '') -> float:
         """Block until the recorder acknowledged >= n steps; returns the time waited [s]."""
         if self.poll() >= n:
@@ -317,7 +317,7 @@ class RecorderSync:
     def close(self) -> None:
         self.waiter.close()
 
-    def summary(self) -> Dict[str, object]:
+    def summary(self) -> dict[str, object]:
         return {'acked_steps': self.acked, 'window': self.window,
                 'window_waits': self.waits, 'wait_s': self.wait_s,
                 'window_wait_examples': self.examples, 'long_waits': self.long_waits}
@@ -416,10 +416,10 @@ class RecorderNode:
 
     # ------------------------------------------------------------------------------------
 
-    def _provenance(self, own) -> Tuple[Dict[str, str], int]:
+    def _provenance(self, own) -> tuple[dict[str, str], int]:
         """(run_provenance record, tuner rate divider from params_file or 0)."""
         from virtual_cavity import __version__
-        prov: Dict[str, str] = {}
+        prov: dict[str, str] = {}
         div = 0
         if own['params_file']:
             from virtual_cavity.sim.config import ConfigError, load_scenario
@@ -617,7 +617,7 @@ class RecorderNode:
             print(f'error: {reason}', file=sys.stderr, flush=True)
         return exit_code
 
-    def _stopped_status(self) -> Tuple[str, str]:
+    def _stopped_status(self) -> tuple[str, str]:
         f = self.own['abort_reason_file']
         if f:
             try:
@@ -649,7 +649,7 @@ class RecorderNode:
 # ------------------------------------------------------------------------------------------
 # how an orchestrator starts the recorder (run_distributed, vcav replay)
 
-def recorded_topics(roles, clock_every: int) -> List[str]:
+def recorded_topics(roles, clock_every: int) -> list[str]:
     """The topics a run with the controller ``roles`` publishes (in the order of one step)."""
     from virtual_cavity.lockstep import topics as T
     from virtual_cavity.sim.recording import RECORDED_TOPICS
@@ -682,7 +682,7 @@ FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 PROFILE_ENV = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 
 
-def add_fastdds_profile(env: Dict[str, str], run_dir) -> Optional[str]:
+def add_fastdds_profile(env: dict[str, str], run_dir) -> str | None:
     """Write FASTDDS_PROFILE to ``run_dir/fastdds_profiles.xml`` and point ``env`` at it,
     unless ``env`` already names a profiles file (then that one is used as it is)."""
     if any(env.get(k) for k in PROFILE_ENV):
@@ -695,8 +695,8 @@ def add_fastdds_profile(env: Dict[str, str], run_dir) -> Optional[str]:
 
 
 def setup_for_run(sc, bag_dir, run_dir, master_params, engine: str = 'distributed',
-                  provenance: Optional[Dict[str, str]] = None,
-                  env: Optional[Dict[str, str]] = None) -> Dict[str, object]:
+                  provenance: dict[str, str] | None = None,
+                  env: dict[str, str] | None = None) -> dict[str, object]:
     """Parameters of the recorder of a run whose time master has ``master_params``.
 
     Writes ``run_dir/provenance.json`` (the run_provenance record of ``sc``, or
@@ -736,7 +736,7 @@ def setup_for_run(sc, bag_dir, run_dir, master_params, engine: str = 'distribute
     }
 
 
-def command(params, python: str = sys.executable) -> List[str]:
+def command(params, python: str = sys.executable) -> list[str]:
     """``python -m virtual_cavity.ros.recorder_node --ros-args -p name:=value ...``"""
     from virtual_cavity.sim.config import ros_value
     cmd = [python, '-m', 'virtual_cavity.ros.recorder_node', '--ros-args']

@@ -30,7 +30,8 @@ import math
 import sys
 import typing
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Union
+from typing import Any
+from collections.abc import Mapping
 
 import yaml
 
@@ -79,7 +80,7 @@ def config_dir() -> Path:
                             f'looked in: {", ".join(str(c) for c in candidates)}')
 
 
-def scenario_path(scenario: Union[str, int, Path]) -> Path:
+def scenario_path(scenario: str | int | Path) -> Path:
     """Resolve a scenario given as a number 1-5, a packaged name or a path to a YAML file."""
     s = str(scenario)
     if s.isdigit():
@@ -102,7 +103,7 @@ def scenario_path(scenario: Union[str, int, Path]) -> Path:
 # reading files
 
 
-def read_param_file(path: Union[str, Path]) -> Dict[str, Dict[str, Any]]:
+def read_param_file(path: str | Path) -> dict[str, dict[str, Any]]:
     """Read a ROS 2 parameter file; return {section: nested parameter mapping}."""
     src = str(path)
     try:
@@ -118,7 +119,7 @@ def read_param_file(path: Union[str, Path]) -> Dict[str, Dict[str, Any]]:
     if not isinstance(doc, dict):
         raise ConfigError(src, '<top level>', 'expected a mapping of node names '
                           f'({", ".join(NODE_SECTIONS)})')
-    out: Dict[str, Dict[str, Any]] = {}
+    out: dict[str, dict[str, Any]] = {}
     for node, body in doc.items():
         node_s = str(node)
         if node_s not in NODE_SECTIONS:
@@ -133,9 +134,9 @@ def read_param_file(path: Union[str, Path]) -> Dict[str, Dict[str, Any]]:
     return out
 
 
-def _nest(prm: Mapping[str, Any], src: str, prefix: str) -> Dict[str, Any]:
+def _nest(prm: Mapping[str, Any], src: str, prefix: str) -> dict[str, Any]:
     """Turn dotted keys ('electrical.ql') into nested mappings; keep nested ones."""
-    out: Dict[str, Any] = {}
+    out: dict[str, Any] = {}
     for k, v in prm.items():
         parts = str(k).split('.')
         d = out
@@ -150,7 +151,7 @@ def _nest(prm: Mapping[str, Any], src: str, prefix: str) -> Dict[str, Any]:
     return out
 
 
-def _merge(base: Dict[str, Any], top: Mapping[str, Any]) -> Dict[str, Any]:
+def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in top.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
@@ -189,7 +190,7 @@ def _convert(value: Any, typ: Any, src: str, key: str) -> Any:
         if not isinstance(value, str):
             raise ConfigError(src, key, f'expected a string, got {value!r}')
         return value
-    if origin in (list, List):
+    if origin in (list, list):
         (inner,) = typing.get_args(typ)
         if not isinstance(value, (list, tuple)):
             raise ConfigError(src, key, f'expected a list, got {value!r}')
@@ -207,7 +208,7 @@ def build(cls: type, mapping: Mapping[str, Any], src: str, prefix: str) -> Any:
     """Build dataclass ``cls`` from ``mapping`` over its defaults; reject unknown keys."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs: Dict[str, Any] = {}
+    kwargs: dict[str, Any] = {}
     for k, v in mapping.items():
         key = f'{prefix}.{k}' if prefix else str(k)
         if k not in fields:
@@ -232,7 +233,7 @@ def _update(obj: Any, mapping: Mapping[str, Any], src: str, prefix: str) -> Any:
     cls = type(obj)
     fields = {f.name for f in dataclasses.fields(cls)}
     hints = typing.get_type_hints(cls)
-    changes: Dict[str, Any] = {}
+    changes: dict[str, Any] = {}
     for k, v in mapping.items():
         key = f'{prefix}.{k}' if prefix else str(k)
         if k not in fields:
@@ -405,9 +406,9 @@ def _apply_sections(sc: P.Scenario, sections: Mapping[str, Mapping[str, Any]], s
     return sc
 
 
-def load_scenario(scenario: Union[str, int, Path, None] = None,
-                  overrides: Optional[Mapping[str, Any]] = None,
-                  plant_file: Union[str, Path, None] = None) -> P.Scenario:
+def load_scenario(scenario: str | int | Path | None = None,
+                  overrides: Mapping[str, Any] | None = None,
+                  plant_file: str | Path | None = None) -> P.Scenario:
     """Load the plant file, then a scenario file, then ``overrides``; validate; return it.
 
     ``scenario`` is a number 1-5, a file name in ``config/`` or a path (None: plant only).
@@ -426,7 +427,7 @@ def load_scenario(scenario: Union[str, int, Path, None] = None,
         sc = _apply_sections(sc, read_param_file(path), src)
         sources.append(src)
     if overrides:
-        sections: Dict[str, Dict[str, Any]] = {}
+        sections: dict[str, dict[str, Any]] = {}
         for k, v in overrides.items():
             sec, rest = _split_section(str(k))
             sections.setdefault(sec, {})[rest] = v
@@ -461,8 +462,8 @@ def scenario_from_ros_params(params: Mapping[str, Any], source: str = '<ros para
     'algorithm'); the node's own parameters (its section, e.g. 'llrf_node') and the shared ones
     arrive mixed, so the known plant/run keys go to '/**' and the rest to ``section``.
     """
-    shared: Dict[str, Any] = {}
-    own: Dict[str, Any] = {}
+    shared: dict[str, Any] = {}
+    own: dict[str, Any] = {}
     shared_roots = {f.name for f in dataclasses.fields(P.PlantParams)} | {'run', 'scenario'}
     for k, v in params.items():
         root = k.split('.', 1)[0]
@@ -480,7 +481,7 @@ def scenario_from_ros_params(params: Mapping[str, Any], source: str = '<ros para
     return dataclasses.replace(sc, sources=[source])
 
 
-def to_sections(sc: P.Scenario) -> Dict[str, Dict[str, Any]]:
+def to_sections(sc: P.Scenario) -> dict[str, dict[str, Any]]:
     """The resolved scenario as a ROS 2 parameter-file mapping (all values explicit)."""
     plant = dataclasses.asdict(sc.plant)
     shared = dict(plant)
@@ -503,7 +504,7 @@ def _floats_explicit(d: Any) -> Any:
     return d
 
 
-def write_ros_params_file(sc: P.Scenario, path: Union[str, Path]) -> Path:
+def write_ros_params_file(sc: P.Scenario, path: str | Path) -> Path:
     """Write the resolved scenario as a parameter file that every node accepts."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

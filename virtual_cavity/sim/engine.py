@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Callable, Optional, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -39,7 +39,7 @@ class RunResult:
     status: str = 'completed'
     reason: str = ''
     #: time at which the run stopped early [s] (unstable), else None
-    stopped_at_s: Optional[float] = None
+    stopped_at_s: float | None = None
     engine: str = 'inprocess'
     piezo_clip_count: int = 0
     #: True when ``series`` keeps only the filling at full rate and every 10th sample after
@@ -125,11 +125,11 @@ def compiled_controllers(llrf, tuner) -> bool:
             and type(tuner) is tuner_controller.TunerController)
 
 
-def run_inprocess(sc: Scenario, duration_s: Optional[float] = None, progress: bool = False,
+def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool = False,
                   check_every: int = 100, sinks: Sequence = (), keep_series: bool = True,
                   block_steps: int = BLOCK_STEPS,
-                  detuning_injection_hz: Optional[np.ndarray] = None,
-                  stop: Optional[Callable[[], bool]] = None,
+                  detuning_injection_hz: np.ndarray | None = None,
+                  stop: Callable[[], bool] | None = None,
                   llrf=None, tuner=None) -> RunResult:
     """Run ``sc`` for ``duration_s`` (default: the scenario's) and return the series.
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Dict, Optional
 
 import numpy as np
 import yaml
@@ -37,7 +36,7 @@ def ts_ns(ts_s: float) -> int:
     return int(round(ts_s * 1e9))
 
 
-def provenance(sc, engine: str) -> Dict[str, str]:
+def provenance(sc, engine: str) -> dict[str, str]:
     """Run provenance for the bag's metadata: scenario files, resolved parameters, seed..."""
     from virtual_cavity.sim.config import to_sections
 
@@ -116,8 +115,8 @@ class BagSink:
         c[T.PIEZO] += int(np.count_nonzero(piezo))
         c[T.CLOCK] += int(np.count_nonzero(clock))
 
-    def close(self, status: str, reason: str = '', stopped_at_s: Optional[float] = None,
-              extra: Optional[Dict[str, str]] = None) -> None:
+    def close(self, status: str, reason: str = '', stopped_at_s: float | None = None,
+              extra: dict[str, str] | None = None) -> None:
         """Record the run status and finalise the bag (summary, statistics, metadata.yaml)."""
         if self.writer.closed:
             return
@@ -164,7 +163,7 @@ def series_from_bag(path) -> Series:
         ts = float(prov['ts_s'])
     except (KeyError, ValueError):
         ts = None
-    rows: Dict[str, Dict[int, tuple]] = {t: {} for t in RECORDED_TOPICS if t != T.CLOCK}
+    rows: dict[str, dict[int, tuple]] = {t: {} for t in RECORDED_TOPICS if t != T.CLOCK}
     for topic, _typ, t_ns, raw in read_raw_messages(path, [t for t in rows]):
         try:
             sec, nsec, _frame, x, y, z = decode_vector3_stamped(raw)

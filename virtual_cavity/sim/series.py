@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict
 
 import numpy as np
 
@@ -28,10 +27,10 @@ BLOCK_STEPS = 8192
 @dataclass
 class Series:
     ts_s: float
-    data: Dict[str, np.ndarray] = field(default_factory=dict)
+    data: dict[str, np.ndarray] = field(default_factory=dict)
 
     @classmethod
-    def empty(cls, n: int, ts_s: float) -> 'Series':
+    def empty(cls, n: int, ts_s: float) -> Series:
         d = {f: np.zeros(n) for f in REAL_FIELDS}
         d.update({f: np.zeros(n, complex) for f in COMPLEX_FIELDS})
         return cls(ts_s, d)
@@ -46,12 +45,12 @@ class Series:
         return len(self.data['t_s'])
 
     @classmethod
-    def concatenate(cls, parts, ts_s: float) -> 'Series':
+    def concatenate(cls, parts, ts_s: float) -> Series:
         if not parts:
             return cls.empty(0, ts_s)
         return cls(ts_s, {f: np.concatenate([p.data[f] for p in parts]) for f in FIELDS})
 
-    def truncated(self, n: int) -> 'Series':
+    def truncated(self, n: int) -> Series:
         return Series(self.ts_s, {k: v[:n] for k, v in self.data.items()})
 
     def save(self, path) -> Path:
@@ -60,11 +59,11 @@ class Series:
         return path
 
     @classmethod
-    def load(cls, path) -> 'Series':
+    def load(cls, path) -> Series:
         with np.load(path) as z:
             return cls(float(z['ts_s']), {k: z[k] for k in FIELDS})
 
-    def equal(self, other: 'Series') -> bool:
+    def equal(self, other: Series) -> bool:
         """Bit-identical (same length, same bytes in every field)."""
         return len(self) == len(other) and all(
             np.array_equal(self.data[f], other.data[f]) for f in FIELDS)

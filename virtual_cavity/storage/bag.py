@@ -46,7 +46,8 @@ import threading
 import time
 import zlib
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Union
+from collections.abc import Iterator, Mapping, Sequence
 
 import yaml
 
@@ -99,10 +100,10 @@ _INFINITE = (9223372036, 854775807)   # RMW_DURATION_INFINITE as rosbag2 writes 
 
 def qos_profile_yaml(*, history: str = 'keep_last', depth: int = 10,
                      reliability: str = 'reliable', durability: str = 'volatile',
-                     deadline: Tuple[int, int] = _INFINITE,
-                     lifespan: Tuple[int, int] = _INFINITE,
+                     deadline: tuple[int, int] = _INFINITE,
+                     lifespan: tuple[int, int] = _INFINITE,
                      liveliness: str = 'automatic',
-                     liveliness_lease_duration: Tuple[int, int] = _INFINITE,
+                     liveliness_lease_duration: tuple[int, int] = _INFINITE,
                      avoid_ros_namespace_conventions: bool = False) -> str:
     """One offered QoS profile as the YAML string rosbag2 (Jazzy, v9) stores per channel.
 
@@ -110,7 +111,7 @@ def qos_profile_yaml(*, history: str = 'keep_last', depth: int = 10,
     ``reliable``, ``best_effort``, ``volatile``, ``transient_local``, ``automatic``, ...);
     durations are ``(sec, nsec)``.  Concatenate several results for several publishers.
     """
-    def dur(name: str, v: Tuple[int, int]) -> str:
+    def dur(name: str, v: tuple[int, int]) -> str:
         return f'  {name}:\n    sec: {int(v[0])}\n    nsec: {int(v[1])}\n'
     return (f'- history: {history}\n  depth: {int(depth)}\n  reliability: {reliability}\n'
             f'  durability: {durability}\n' + dur('deadline', deadline)
@@ -124,7 +125,7 @@ def qos_profile_yaml(*, history: str = 'keep_last', depth: int = 10,
 DEFAULT_QOS_PROFILES = qos_profile_yaml()
 
 
-def _parse_qos(text: str, where: str) -> List[Any]:
+def _parse_qos(text: str, where: str) -> list[Any]:
     if text is None or text == '':
         return []
     if not isinstance(text, str):
@@ -200,7 +201,7 @@ class _UnbufferedFile:
                 self._fd = -1
 
 
-def _compression(value: Optional[str]) -> str:
+def _compression(value: str | None) -> str:
     """The chunk compression name as MCAP records it ('', 'zstd', 'lz4')."""
     table = {None: '', '': '', 'none': '', 'zstd': 'zstd', 'lz4': 'lz4'}
     key = value.lower() if isinstance(value, str) else value
@@ -264,14 +265,14 @@ class _McapChunkWriter:
         self._compression = compression
         self._compression_raw = compression.encode('utf-8')
         self._compress = _compressor(compression)
-        self._schemas: Dict[int, Any] = {}
-        self._channels: Dict[int, Any] = {}
-        self._chunk_indexes: List[Any] = []
-        self._metadata_indexes: List[Any] = []
-        self._counts: Dict[int, int] = {}     # channel id -> messages in written chunks
+        self._schemas: dict[int, Any] = {}
+        self._channels: dict[int, Any] = {}
+        self._chunk_indexes: list[Any] = []
+        self._metadata_indexes: list[Any] = []
+        self._counts: dict[int, int] = {}     # channel id -> messages in written chunks
         self._n_written = 0
-        self._t_min: Optional[int] = None     # log time range of the written chunks
-        self._t_max: Optional[int] = None
+        self._t_min: int | None = None     # log time range of the written chunks
+        self._t_max: int | None = None
         self._new_chunk()
         rb = RecordBuilder()
         Header(profile, library).write(rb)
@@ -280,10 +281,10 @@ class _McapChunkWriter:
 
     def _new_chunk(self) -> None:
         self._buf = bytearray()               # uncompressed chunk data
-        self._idx: Dict[int, List[int]] = {}  # channel id -> [log_time, offset, ...] (chunk order)
-        self._packed: Dict[int, List[bytes]] = {}   # channel id -> packed entries before _idx's
-        self._c_tmin: Optional[int] = None    # log time range of the _packed entries
-        self._c_tmax: Optional[int] = None
+        self._idx: dict[int, list[int]] = {}  # channel id -> [log_time, offset, ...] (chunk order)
+        self._packed: dict[int, list[bytes]] = {}   # channel id -> packed entries before _idx's
+        self._c_tmin: int | None = None    # log time range of the _packed entries
+        self._c_tmax: int | None = None
 
     # -- records written rarely ---------------------------------------------------------------
     @staticmethod
@@ -306,7 +307,7 @@ class _McapChunkWriter:
         return schema.id
 
     def register_channel(self, topic: str, message_encoding: str, schema_id: int,
-                         metadata: Dict[str, str]) -> int:
+                         metadata: dict[str, str]) -> int:
         from mcap.records import Channel
         channel = Channel(id=len(self._channels) + 1, topic=topic,
                           message_encoding=message_encoding, schema_id=schema_id,
@@ -315,7 +316,7 @@ class _McapChunkWriter:
         self._append_to_chunk(channel)
         return channel.id
 
-    def add_metadata(self, name: str, data: Dict[str, str]) -> None:
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
         from mcap.records import Metadata, MetadataIndex
         rec = self._record_bytes(Metadata(name=name, metadata=data))
         self._metadata_indexes.append(
@@ -400,7 +401,7 @@ class _McapChunkWriter:
                 self.finalize_chunk()
             pos = last
 
-    def _pack_pending(self, cid: int) -> List[bytes]:
+    def _pack_pending(self, cid: int) -> list[bytes]:
         """The packed entry list of channel ``cid``, its pending list entries packed first."""
         flat = self._idx.get(cid)
         if flat is None:
@@ -444,7 +445,7 @@ class _McapChunkWriter:
                 + comp + _U64.pack(len(compressed)))
         chunk_length = len(head) + len(compressed)
         pieces = [head, compressed]
-        offsets: Dict[int, int] = {}
+        offsets: dict[int, int] = {}
         pos = index_start = start + chunk_length
         for cid, packed in entries:
             offsets[cid] = pos
@@ -466,7 +467,7 @@ class _McapChunkWriter:
         self._sink.write(b''.join(pieces))
 
     # -- state --------------------------------------------------------------------------------
-    def message_counts(self) -> Dict[int, int]:
+    def message_counts(self) -> dict[int, int]:
         """Messages per channel id (written chunks and the open one), first-message order."""
         counts = dict(self._counts)
         for cid, flat in self._idx.items():
@@ -474,7 +475,7 @@ class _McapChunkWriter:
             counts[cid] = counts.get(cid, 0) + n
         return counts
 
-    def time_range(self) -> Tuple[Optional[int], Optional[int]]:
+    def time_range(self) -> tuple[int | None, int | None]:
         """(first, last) log time of all messages so far, or (None, None)."""
         _, tmin, tmax = self._chunk_entries() if self._idx else ((), None, None)
         lo = [t for t in (self._t_min, tmin) if t is not None]
@@ -577,8 +578,8 @@ class BagWriter:
     messages: the MCAP records of mcap-python's Writer (see :class:`_McapChunkWriter`).
     """
 
-    def __init__(self, dir_path: PathLike, *, metadata: Optional[Mapping[str, Any]] = None,
-                 chunk_size: int = DEFAULT_CHUNK_SIZE, compression: Optional[str] = None):
+    def __init__(self, dir_path: PathLike, *, metadata: Mapping[str, Any] | None = None,
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, compression: str | None = None):
         from mcap.writer import LIBRARY_IDENTIFIER
 
         self._dir = Path(dir_path)
@@ -611,10 +612,10 @@ class BagWriter:
             raise BagError(f'cannot start the MCAP writer for {self._dir}: {e}') from None
         self._lock = threading.Lock()
         self._ros_distro = os.environ.get('ROS_DISTRO') or 'jazzy'
-        self._topics: Dict[str, Dict[str, Any]] = {}   # name -> info (insertion ordered)
-        self._channel_ids: Dict[str, int] = {}
+        self._topics: dict[str, dict[str, Any]] = {}   # name -> info (insertion ordered)
+        self._channel_ids: dict[str, int] = {}
         self._channel_set: set = set()
-        self._schema_ids: Dict[str, int] = {}
+        self._schema_ids: dict[str, int] = {}
         self._closed = False
         # As rosbag2's SequentialWriter::open: a first 'rosbag2' record (empty topics).
         self._write_rosbag2_record()
@@ -639,7 +640,7 @@ class BagWriter:
         with self._lock:
             return sum(self._mcap.message_counts().values())
 
-    def __enter__(self) -> 'BagWriter':
+    def __enter__(self) -> BagWriter:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -651,9 +652,9 @@ class BagWriter:
     # -- API ----------------------------------------------------------------------------------
     def add_topic(self, name: str, msg_type: str,
                   offered_qos_profiles: str = DEFAULT_QOS_PROFILES, *,
-                  definition: Union[str, bytes, None] = None,
+                  definition: str | bytes | None = None,
                   definition_encoding: str = SCHEMA_ENCODING,
-                  type_description_hash: Optional[str] = None) -> int:
+                  type_description_hash: str | None = None) -> int:
         """Register topic ``name`` of ``msg_type`` (``pkg/msg/Type``); returns the channel id.
 
         The schema is the rosbag2-style full definition built from the installed ``.msg``
@@ -700,7 +701,7 @@ class BagWriter:
         return channel_id
 
     def write(self, topic: str, cdr_bytes: bytes, log_time_ns: int,
-              publish_time_ns: Optional[int] = None) -> None:
+              publish_time_ns: int | None = None) -> None:
         """Append one serialised message (``log_time_ns``: receive / sim time, ns)."""
         try:
             cid = self._channel_ids[topic]
@@ -718,9 +719,9 @@ class BagWriter:
                 raise BagError(f'{self._dir}: bag writer is closed')
             self._mcap.add_message(cid, head, cdr_bytes, log_time_ns)
 
-    def write_many(self, topics: Union[str, int, Sequence[Union[str, int]]],
+    def write_many(self, topics: str | int | Sequence[str | int],
                    payloads: Sequence[bytes], log_times_ns: Sequence[int],
-                   publish_times_ns: Optional[Sequence[int]] = None) -> None:
+                   publish_times_ns: Sequence[int] | None = None) -> None:
         """Append ``len(payloads)`` messages, as many :meth:`write` calls would, in order.
 
         ``topics``: one topic for all messages, or one per message; a topic is its name or the
@@ -734,7 +735,7 @@ class BagWriter:
         if isinstance(topics, (str, int)):
             cids = [self._channel_of(topics)] * n
         else:
-            cache: Dict[Any, int] = {}
+            cache: dict[Any, int] = {}
             cids = []
             for tp in topics:
                 cid = cache.get(tp) if isinstance(tp, (str, int)) and not isinstance(tp, bool) \
@@ -776,8 +777,8 @@ class BagWriter:
                 raise BagError(f'{self._dir}: bag writer is closed')
             self._mcap.add_messages(cids, heads, payloads, log_times)
 
-    def write_table(self, topics: Sequence[Union[str, int]], payloads: Sequence[Any],
-                    log_times_ns, present: Optional[Sequence[Any]] = None,
+    def write_table(self, topics: Sequence[str | int], payloads: Sequence[Any],
+                    log_times_ns, present: Sequence[Any] | None = None,
                     publish_times_ns=None) -> int:
         """Append a table of fixed-size messages (numpy), without a Python loop per message.
 
@@ -942,7 +943,7 @@ class BagWriter:
         if self._closed:
             raise BagError(f'{self._dir}: bag writer is closed')
 
-    def _channel_of(self, topic: Union[str, int]) -> int:
+    def _channel_of(self, topic: str | int) -> int:
         """Channel id of a topic name or of a channel id; BagError if not added."""
         if isinstance(topic, str):
             cid = self._channel_ids.get(topic)
@@ -958,7 +959,7 @@ class BagWriter:
         self._check_open()
         raise BagError(f'{self._dir}: topic {topic!r} was not added (call add_topic first)')
 
-    def _topics_by_cid(self) -> Dict[int, str]:
+    def _topics_by_cid(self) -> dict[int, str]:
         return {cid: name for name, cid in self._channel_ids.items()}
 
     def _checked_message(self, topic, cdr_bytes, log_time_ns, publish_time_ns):
@@ -987,7 +988,7 @@ class BagWriter:
         return cid, cdr_bytes, log_time_ns, publish_time_ns
 
     @staticmethod
-    def _check_str_dict(data: Mapping[str, Any], what: str) -> Dict[str, str]:
+    def _check_str_dict(data: Mapping[str, Any], what: str) -> dict[str, str]:
         if not isinstance(data, Mapping):
             raise BagError(f'{what} must be a mapping of str to str, got {type(data).__name__}')
         out = {}
@@ -997,7 +998,7 @@ class BagWriter:
             out[k] = v if isinstance(v, str) else str(v)
         return out
 
-    def _metadata_node(self) -> Dict[str, Any]:
+    def _metadata_node(self) -> dict[str, Any]:
         """rosbag2_storage::BagMetadata as YAML::convert<BagMetadata>::encode lays it out."""
         counts = self._mcap.message_counts()
         total = sum(counts.values())
@@ -1047,12 +1048,12 @@ class BagWriter:
 class _Bag:
     __slots__ = ('path', 'dir', 'files', 'metadata_yaml')
 
-    def __init__(self, path: Path, bag_dir: Optional[Path], files: List[Path],
-                 metadata_yaml: Optional[Dict[str, Any]]):
+    def __init__(self, path: Path, bag_dir: Path | None, files: list[Path],
+                 metadata_yaml: dict[str, Any] | None):
         self.path, self.dir, self.files, self.metadata_yaml = path, bag_dir, files, metadata_yaml
 
 
-def _load_metadata_yaml(f: Path) -> Dict[str, Any]:
+def _load_metadata_yaml(f: Path) -> dict[str, Any]:
     try:
         doc = yaml.safe_load(f.read_text(encoding='utf-8'))
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
@@ -1176,9 +1177,9 @@ def _validate_mcap(path: Path):
 def _scan_statistics(path: Path):
     """(channels, schemas, counts, start, end) by reading every message (no summary)."""
     from mcap.reader import make_reader
-    counts: Dict[int, int] = {}
-    channels: Dict[int, Any] = {}
-    schemas: Dict[int, Any] = {}
+    counts: dict[int, int] = {}
+    channels: dict[int, Any] = {}
+    schemas: dict[int, Any] = {}
     t0, t1 = None, None
     with open(path, 'rb') as f:
         for schema, channel, msg in make_reader(f).iter_messages(log_time_order=False):
@@ -1194,7 +1195,7 @@ def _scan_statistics(path: Path):
 # --------------------------------------------------------------------------------------------
 # Reading
 # --------------------------------------------------------------------------------------------
-def bag_info(path: PathLike) -> Dict[str, Any]:
+def bag_info(path: PathLike) -> dict[str, Any]:
     """Summary of a bag directory (or a single .mcap file), from the MCAP summary sections.
 
     Keys: ``path``, ``storage_identifier``, ``ros_distro``, ``relative_file_paths``,
@@ -1207,9 +1208,9 @@ def bag_info(path: PathLike) -> Dict[str, Any]:
     """
     from mcap.reader import SeekingReader
     bag = _resolve_bag(path)
-    topics: Dict[str, Dict[str, Any]] = {}
+    topics: dict[str, dict[str, Any]] = {}
     files_info = []
-    records: Dict[str, Dict[str, str]] = {}
+    records: dict[str, dict[str, str]] = {}
     ros_distro, custom_data = '', {}
     total, g0, g1 = 0, None, None
     for p in bag.files:
@@ -1308,7 +1309,7 @@ def _fmt_time_point(ns: int) -> str:
     return f'{date} {clock}.{frac:09d} ({sec}.{frac:09d})'
 
 
-def format_bag_info(info: Union[Dict[str, Any], PathLike]) -> str:
+def format_bag_info(info: dict[str, Any] | PathLike) -> str:
     """``ros2 bag info``-style text (rosbag2_py format_bag_metadata.cpp), plus the metadata
     records.  Accepts a :func:`bag_info` dict or a bag path."""
     if not isinstance(info, dict):
@@ -1366,7 +1367,7 @@ def _iter_file_messages(path: Path, topics, decode: bool):
         raise BagError(f'{path}: cannot read messages: {type(e).__name__}: {e}') from None
 
 
-def _topic_filter(topics: Union[None, str, Sequence[str]]):
+def _topic_filter(topics: None | str | Sequence[str]):
     if topics is None:
         return None
     if isinstance(topics, str):
@@ -1379,8 +1380,8 @@ def _iter_bag(bag: _Bag, sel, decode: bool):
         yield from _iter_file_messages(p, sel, decode)
 
 
-def read_messages(path: PathLike, topics: Union[None, str, Sequence[str]] = None
-                  ) -> Iterator[Tuple[str, str, int, Any]]:
+def read_messages(path: PathLike, topics: None | str | Sequence[str] = None
+                  ) -> Iterator[tuple[str, str, int, Any]]:
     """Iterate ``(topic, msg_type, log_time_ns, decoded_msg)`` in log-time order per file.
 
     Decoding uses mcap_ros2's DecoderFactory (attribute access: ``m.header.stamp.sec``).
@@ -1392,8 +1393,8 @@ def read_messages(path: PathLike, topics: Union[None, str, Sequence[str]] = None
     return _iter_bag(bag, _topic_filter(topics), decode=True)
 
 
-def read_raw_messages(path: PathLike, topics: Union[None, str, Sequence[str]] = None
-                      ) -> Iterator[Tuple[str, str, int, bytes]]:
+def read_raw_messages(path: PathLike, topics: None | str | Sequence[str] = None
+                      ) -> Iterator[tuple[str, str, int, bytes]]:
     """Iterate ``(topic, msg_type, log_time_ns, cdr_bytes)`` in log-time order per file."""
     bag = _resolve_bag(path)
     for p in bag.files:
@@ -1404,7 +1405,7 @@ def read_raw_messages(path: PathLike, topics: Union[None, str, Sequence[str]] = 
 # --------------------------------------------------------------------------------------------
 # Recovery of truncated files
 # --------------------------------------------------------------------------------------------
-def _iter_records_lenient(f, size: int, path: Path, state: Dict[str, Any]):
+def _iter_records_lenient(f, size: int, path: Path, state: dict[str, Any]):
     """Yield (opcode, record) for the valid prefix of an MCAP data section.
 
     Top-level records are accepted only when entirely inside the file; a chunk only when its
@@ -1489,7 +1490,7 @@ def _iter_records_lenient(f, size: int, path: Path, state: Dict[str, Any]):
         state['valid_bytes'] = pos
 
 
-def recover_bag(src_mcap_or_dir: PathLike, out_dir: PathLike) -> Dict[str, Any]:
+def recover_bag(src_mcap_or_dir: PathLike, out_dir: PathLike) -> dict[str, Any]:
     """Rewrite the valid part of a (possibly truncated) bag as a new, complete bag.
 
     Reads ``src`` (an .mcap file, or a bag directory: its .mcap files in order) record by
@@ -1525,13 +1526,13 @@ def recover_bag(src_mcap_or_dir: PathLike, out_dir: PathLike) -> Dict[str, Any]:
     parsed = []
     for p in files:
         size = p.stat().st_size
-        state: Dict[str, Any] = {}
+        state: dict[str, Any] = {}
         with open(p, 'rb') as f:
             _read_header(f, p)
             recs = list(_iter_records_lenient(f, size, p, state))
         parsed.append((p, size, state, recs))
 
-    custom: Dict[str, str] = {}
+    custom: dict[str, str] = {}
     for _p, _s, _st, recs in parsed:
         for op, r in recs:
             if op == _OP_METADATA and r.name == ROSBAG2_RECORD:
@@ -1546,8 +1547,8 @@ def recover_bag(src_mcap_or_dir: PathLike, out_dir: PathLike) -> Dict[str, Any]:
     n_msgs, skipped = 0, 0
     try:
         for p, size, state, recs in parsed:
-            schemas: Dict[int, Any] = {}
-            channels: Dict[int, str] = {}   # source channel id -> topic in the output
+            schemas: dict[int, Any] = {}
+            channels: dict[int, str] = {}   # source channel id -> topic in the output
             for op, r in recs:
                 if op == _OP_MESSAGE:
                     topic = channels.get(r.channel_id)

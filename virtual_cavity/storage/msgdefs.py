@@ -31,7 +31,6 @@ import re
 import struct
 import sys
 from pathlib import Path
-from typing import Dict, List, Set, Tuple
 
 __all__ = [
     'MessageDefinitionError', 'normalize_type', 'find_msg_file', 'full_definition',
@@ -68,9 +67,9 @@ def normalize_type(msg_type: str) -> str:
     return f'{m.group(1)}/msg/{m.group(2)}'
 
 
-def _candidate_share_dirs(package: str) -> List[Path]:
+def _candidate_share_dirs(package: str) -> list[Path]:
     """Directories that may hold ``msg/<Type>.msg`` of ``package``, in search order."""
-    out: List[Path] = []
+    out: list[Path] = []
     # 1. The ament index (needs AMENT_PREFIX_PATH; raises OSError when it is unset).
     try:
         from ament_index_python.packages import get_package_share_directory
@@ -97,7 +96,7 @@ def _candidate_share_dirs(package: str) -> List[Path]:
     return list(dict.fromkeys(out))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def find_msg_file(msg_type: str) -> Path:
     """Path of the installed ``.msg`` file of ``msg_type`` (``pkg/Type`` or ``pkg/msg/Type``)."""
     m = _PACKAGE_TYPENAME_RE.match(msg_type or '')
@@ -116,8 +115,8 @@ def find_msg_file(msg_type: str) -> Path:
         f'{searched} (is the ROS 2 interface package {package!r} installed?)')
 
 
-@functools.lru_cache(maxsize=None)
-def _load_spec(type_name: str) -> Tuple[str, Tuple[str, ...]]:
+@functools.cache
+def _load_spec(type_name: str) -> tuple[str, tuple[str, ...]]:
     """(text, sorted dependency names) of one definition, as rosbag2's MessageSpec."""
     f = find_msg_file(type_name)
     try:
@@ -125,7 +124,7 @@ def _load_spec(type_name: str) -> Tuple[str, Tuple[str, ...]]:
     except (OSError, UnicodeDecodeError) as e:
         raise MessageDefinitionError(f'cannot read {f} for {type_name!r}: {e}') from e
     package = _PACKAGE_TYPENAME_RE.match(type_name).group(1)
-    deps: Set[str] = set()
+    deps: set[str] = set()
     for m in _MSG_FIELD_TYPE_RE.finditer(text):
         t = m.group(1)
         if t in _PRIMITIVE_TYPES:
@@ -134,10 +133,10 @@ def _load_spec(type_name: str) -> Tuple[str, Tuple[str, ...]]:
     return text, tuple(sorted(deps))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def full_definition(msg_type: str) -> str:
     """rosbag2-style full ``ros2msg`` definition text of ``msg_type`` with its dependencies."""
-    seen: Set[str] = set()
+    seen: set[str] = set()
 
     def append_recursive(type_name: str, depth: int) -> str:
         if depth <= 0:
@@ -155,7 +154,7 @@ def full_definition(msg_type: str) -> str:
     return append_recursive(msg_type, _MAX_DEPTH)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def type_description_hash(msg_type: str) -> str:
     """REP-2011 type hash ``RIHS01_<sha256>`` from the installed ``.json``; ``""`` if unknown."""
     try:
@@ -177,17 +176,17 @@ _ENCAPSULATION = b'\x00\x01\x00\x00'   # CDR_LE, options 0
 _CLOCK_STRUCT = struct.Struct('<4siI')
 _HEAD_STRUCT = struct.Struct('<4xiII')  # sec, nanosec, frame_id length incl. NUL
 _XYZ_STRUCT = struct.Struct('<3d')
-_V3S_CACHE: Dict[str, Tuple[struct.Struct, bytes, int]] = {}
+_V3S_CACHE: dict[str, tuple[struct.Struct, bytes, int]] = {}
 _NS = 1_000_000_000
 
 
-def split_ns(t_ns: int) -> Tuple[int, int]:
+def split_ns(t_ns: int) -> tuple[int, int]:
     """Nanoseconds -> (sec, nanosec) with 0 <= nanosec < 1e9 (as rclpy.time.Time.to_msg)."""
     sec, nanosec = divmod(int(t_ns), _NS)
     return sec, nanosec
 
 
-def _v3s_struct(frame_id: str) -> Tuple[struct.Struct, bytes, int]:
+def _v3s_struct(frame_id: str) -> tuple[struct.Struct, bytes, int]:
     entry = _V3S_CACHE.get(frame_id)
     if entry is None:
         raw = frame_id.encode('utf-8')
@@ -211,7 +210,7 @@ def encode_clock(sec: int, nanosec: int) -> bytes:
     return _CLOCK_STRUCT.pack(_ENCAPSULATION, sec, nanosec)
 
 
-def decode_vector3_stamped(data: bytes) -> Tuple[int, int, str, float, float, float]:
+def decode_vector3_stamped(data: bytes) -> tuple[int, int, str, float, float, float]:
     """Inverse of :func:`encode_vector3_stamped`: (sec, nanosec, frame_id, x, y, z)."""
     try:
         if data[:2] != b'\x00\x01':
@@ -226,7 +225,7 @@ def decode_vector3_stamped(data: bytes) -> Tuple[int, int, str, float, float, fl
     return sec, nanosec, frame_id, x, y, z
 
 
-def decode_clock(data: bytes) -> Tuple[int, int]:
+def decode_clock(data: bytes) -> tuple[int, int]:
     """Inverse of :func:`encode_clock`: (sec, nanosec)."""
     try:
         if data[:2] != b'\x00\x01':
