@@ -63,7 +63,10 @@ def signal_when_running(run_dir, node: str, sig: int, delay_s: float, started: d
                 time.sleep(delay_s)
                 if fired is not None:
                     fired.append(time.time())
-                os.kill(pids[node], sig)
+                try:
+                    os.kill(pids[node], sig)
+                except ProcessLookupError:    # it has already exited: the test sees why
+                    pass
         threading.Thread(target=send, daemon=True).start()
     return on_started
 

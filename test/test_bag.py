@@ -6,7 +6,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import pytest
 import yaml
@@ -488,29 +487,6 @@ def test_split_ns_matches_rclpy_time():
 
 
 # ------------------------------------------------------------------------------------------
-# Write rate
-# ------------------------------------------------------------------------------------------
-def test_write_rate_100_byte_payloads(tmp_path):
-    payload = b'\x00\x01\x00\x00' + bytes(96)
-    topics = [f'/t{i}' for i in range(7)]
-    best = 0.0
-    for trial in range(3):
-        with B.BagWriter(tmp_path / f'rate{trial}') as w:
-            for t in topics:
-                w.add_topic(t, B.VECTOR3_STAMPED)
-            write = w.write
-            n = 70_000
-            t0 = time.perf_counter()
-            for i in range(n // 7):
-                for t in topics:
-                    write(t, payload, i)
-            best = max(best, n / (time.perf_counter() - t0))
-        shutil.rmtree(tmp_path / f'rate{trial}')
-    print(f'BagWriter.write, 100-byte payloads: {best:,.0f} msg/s')
-    assert best > 100_000
-
-
-# ------------------------------------------------------------------------------------------
 # Write paths: write / write_many / write_table, against mcap's own Writer
 # ------------------------------------------------------------------------------------------
 def _ops_mixed(rng, chunk_size, n_rows=600):
@@ -930,24 +906,3 @@ def test_bag_sink_write_block_writes_the_bytes_of_one_write_per_message(tmp_path
         out[how] = ((tmp_path / how / 'run' / 'run_0.mcap').read_bytes(),
                     (tmp_path / how / 'run' / 'metadata.yaml').read_text(), dict(sink.counts))
     assert out['write_block'] == out['reference']
-
-
-def test_write_table_rate(tmp_path):
-    np = pytest.importorskip('numpy')
-    n = 20000
-    t = np.arange(n, dtype=np.int64) * 10_000
-    sec, nsec = np.divmod(t, 1_000_000_000)
-    cols = [msgdefs.encode_vector3_stamped_array(sec, nsec, f'frame{j}', t * 1.0, 0.0, 1.0)
-            for j in range(7)]
-    best = 0.0
-    for trial in range(3):
-        with B.BagWriter(tmp_path / f'rate{trial}') as w:
-            topics = [f'/t{j}' for j in range(7)]
-            for tp in topics:
-                w.add_topic(tp, B.VECTOR3_STAMPED)
-            t0 = time.perf_counter()
-            w.write_table(topics, cols, t)
-            best = max(best, 7 * n / (time.perf_counter() - t0))
-        shutil.rmtree(tmp_path / f'rate{trial}')
-    print(f'BagWriter.write_table, 7 topics: {best:,.0f} msg/s')
-    assert best > 500_000

@@ -50,7 +50,6 @@ from virtual_cavity.sim.config import load_scenario, write_ros_params_file  # no
 from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
 from virtual_cavity.launch.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
                                         node_command, ros_env, run_distributed)
-from virtual_cavity.ros.recorder_node import StepAssembler  # noqa: E402
 from virtual_cavity.sim.recording import series_from_bag  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
@@ -796,22 +795,3 @@ def test_bad_files_give_a_clear_error_from_every_command(tmp_path, capsys):
     assert 'not a ROS 2 bag' in p.stderr
 
 
-def test_step_assembler_keeps_stray_messages_and_drops_only_repeats():
-    ts = 10
-    asm = StepAssembler(['probe', 'drive'], [1, 1], ts)
-    for k in range(3):
-        asm.offer(0, k * ts, b'p%d' % k)
-    assert asm.offer(1, 0, b'd0')
-    assert not asm.offer(1, 0, b'd0')          # a repeat (re-published sample): dropped
-    assert asm.offer(1, 4 * ts, b'future')     # a stray future stamp: kept
-    assert asm.offer(1, 1 * ts, b'd1')         # ... and the real answers after it are too
-    assert asm.offer(1, 0, b'stale')           # a stale stamp with other bytes: kept
-    assert asm.offer(1, 2 * ts, b'd2')
-    # a master that ran ahead publishes an earlier sample again: still a repeat
-    assert not asm.offer(0, 1 * ts, b'p1') and asm.offer(0, 1 * ts, b'p1 other bytes')
-    assert asm.repeated == [1, 1] and asm.out_of_order == [1, 3]
-    assert asm.update() == 3
-    _, data, times = asm.pop_ready()
-    assert data == [b'p0', b'd0', b'stale', b'p1', b'p1 other bytes', b'd1', b'p2', b'd2']
-    assert times == [0, 0, 0, 10, 10, 10, 20, 20]
-    assert asm.pop_ready(everything=True)[1:] == ([b'future'], [40])

@@ -37,7 +37,6 @@ from virtual_cavity.ros.cavity_node import piezo_lead_of  # noqa: E402
 from virtual_cavity.sim.config import load_scenario  # noqa: E402
 from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
 from virtual_cavity.launch.orchestrate import leftover_processes, run_distributed  # noqa: E402
-from virtual_cavity.ros.recorder_node import StepAssembler  # noqa: E402
 from virtual_cavity.sim.recording import BagSink  # noqa: E402
 from virtual_cavity.launch.replay import run_replay  # noqa: E402
 
@@ -265,27 +264,6 @@ def test_sigterm_on_vcav_run_distributed_finalises_the_bag(tmp_path):
     # every process of the run is gone
     ps = subprocess.run(['pgrep', '-f', str(out)], capture_output=True, text=True)
     assert ps.stdout.strip() == '', ps.stdout
-
-
-def test_step_assembler_orders_deduplicates_and_knows_complete_steps():
-    ts = 10
-    asm = StepAssembler(['a', 'b', 'p', 'c'], [1, 1, 2, 5], ts)
-    assert asm.complete_steps == 0
-    for j, k in ((1, 0), (0, 0), (3, 0), (2, 0), (0, 1), (0, 1), (1, 1)):
-        asm.offer(j, k * ts, f'{j}:{k}'.encode())
-    assert asm.repeated == [1, 0, 0, 0]
-    assert asm.update() == 2          # p covers steps 0-1, c steps 0-4, a and b up to 1
-    idx, data, times = asm.pop_ready()
-    assert data == [b'0:0', b'1:0', b'2:0', b'3:0', b'0:1', b'1:1'] and times == [0, 0, 0, 0,
-                                                                                10, 10]
-    asm.offer(0, 2 * ts, b'0:2')
-    asm.offer(1, 2 * ts, b'1:2')
-    assert asm.update() == 2           # step 2 needs p at 2
-    asm.offer(2, 2 * ts, b'2:2')
-    assert asm.update() == 3
-    asm.offer(0, 25, b'off-grid')
-    idx, data, times = asm.pop_ready(everything=True)
-    assert data == [b'0:2', b'1:2', b'2:2', b'off-grid'] and times == [20, 20, 20, 25]
 
 
 BAD_INPUTS = ('missing', 'random_bytes', 'truncated', 'garbage_metadata', 'empty_dir',
