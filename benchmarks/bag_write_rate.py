@@ -27,6 +27,7 @@ import numpy as np
 
 from virtual_cavity.storage import bag as B
 from virtual_cavity.storage import msgdefs
+from virtual_cavity.wire import cdr
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
@@ -92,7 +93,7 @@ class PreviousWriter:
 def previous_write_block(sink, writer, ser, k0):
     """BagSink.write_block before this change: one encode + write() per message
     (``sink``: div, clock_every, dt_ns)."""
-    w, enc, d = writer.write, msgdefs.encode_vector3_stamped, ser.data
+    w, enc, d = writer.write, cdr.encode_vector3_stamped, ser.data
     probe, fwd, refl, drive = (d['probe'].tolist(), d['forward'].tolist(),
                                d['reflected'].tolist(), d['drive'].tolist())
     det, lor, mic, pz, pv = (d['detuning_hz'].tolist(), d['lorentz_hz'].tolist(),
@@ -116,7 +117,7 @@ def previous_write_block(sink, writer, ser, k0):
         if k % div == 0:
             w(T.PIEZO, enc(sec, nsec, 'piezo', pv[i], 0.0, 0.0), t)
         if ce and k % ce == 0:
-            w(T.CLOCK, msgdefs.encode_clock(sec, nsec), t)
+            w(T.CLOCK, cdr.encode_clock(sec, nsec), t)
 
 
 def best_of(repeat, setup, run, teardown):
@@ -153,7 +154,7 @@ def run_benchmarks(args, tmp):
     t = np.arange(rows, dtype=np.int64) * 10_000
     sec, nsec = np.divmod(t, 1_000_000_000)
     x = np.linspace(-1.0, 1.0, rows)
-    columns = [msgdefs.encode_vector3_stamped_array(sec, nsec, f, x, -x, 0.0) for f in frames]
+    columns = [cdr.encode_vector3_stamped_array(sec, nsec, f, x, -x, 0.0) for f in frames]
     flat_topics = topics * rows
     flat_payloads = [bytes(columns[j][i]) for i in range(rows) for j in range(len(topics))]
     flat_times = np.repeat(t, len(topics)).tolist()

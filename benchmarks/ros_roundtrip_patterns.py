@@ -73,7 +73,7 @@ def master(mode: str, n: int) -> float:
     from rclpy.executors import SingleThreadedExecutor
 
     from virtual_cavity.ros.common_node import Waiter
-    from virtual_cavity.lockstep.protocol import Vector3StampedCodec, decode_vector3_stamped
+    from virtual_cavity.wire.cdr import Vector3StampedCodec, decode_vector3_stamped
 
     rclpy.init()
     node = rclpy.create_node('rt_master')

@@ -15,6 +15,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from virtual_cavity.storage import bag as B
 from virtual_cavity.storage import msgdefs
+from virtual_cavity.wire import cdr
 
 # (sec, nanosec, frame_id, x, y, z): negative, zero, large values, frame_id lengths 0..13 so
 # that every alignment of the float64 block after the string occurs.
@@ -39,7 +40,7 @@ def _write_demo_bag(path, n=400, chunk_size=B.DEFAULT_CHUNK_SIZE, metadata=None)
     written = []
     with B.BagWriter(path, metadata=metadata or {'scenario': '5'},
                      chunk_size=chunk_size) as w:
-        w.add_topic('/clock', B.CLOCK)
+        w.add_topic('/clock', B.CLOCK_TYPE)
         w.add_topic('/cavity/probe', B.VECTOR3_STAMPED)
         w.write_metadata('run_provenance', {'git_commit': 'deadbeef', 'seed': 7})
         for i in range(n):
@@ -152,7 +153,7 @@ def test_metadata_yaml_equals_mcap_summary_statistics(tmp_path):
     assert info['topics']['/clock'] == {
         'type': 'rosgraph_msgs/msg/Clock', 'count': 1234, 'serialization_format': 'cdr',
         'offered_qos_profiles': B.DEFAULT_QOS_PROFILES,
-        'type_description_hash': msgdefs.type_description_hash(B.CLOCK)}
+        'type_description_hash': msgdefs.type_description_hash(B.CLOCK_TYPE)}
     assert info['metadata']['run_status'] == {'status': 'finished', 'steps': '1234'}
     assert info['metadata']['run_provenance']['git_commit'] == 'deadbeef'
     assert 'rosbag2' not in info['metadata']
@@ -168,7 +169,7 @@ def test_metadata_yaml_equals_mcap_summary_statistics(tmp_path):
 def test_empty_bag_metadata_like_rosbag2(tmp_path):
     bag = tmp_path / 'empty'
     with B.BagWriter(bag) as w:
-        w.add_topic('/clock', B.CLOCK)
+        w.add_topic('/clock', B.CLOCK_TYPE)
     meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
     assert meta['message_count'] == 0 and meta['duration'] == {'nanoseconds': 0}
     assert meta['starting_time'] == {'nanoseconds_since_epoch': 2 ** 63 - 1}
@@ -191,7 +192,7 @@ def test_schema_text_has_dependencies_appended_like_rosbag2(tmp_path):
     assert 'float64 x' in parts[1] and 'string frame_id' in parts[2]
     assert 'int32 sec' in parts[3] and 'uint32 nanosec' in parts[3]
     assert parts[0] == msgdefs.find_msg_file(B.VECTOR3_STAMPED).read_text() + ''
-    clock = msgdefs.full_definition(B.CLOCK).split(sep)
+    clock = msgdefs.full_definition(B.CLOCK_TYPE).split(sep)
     assert [p.splitlines()[0] for p in clock[1:]] == ['MSG: builtin_interfaces/Time']
     # What the bag holds is exactly that text.
     bag = tmp_path / 'schema'
@@ -226,7 +227,7 @@ def test_truncated_file_raises_and_recover_keeps_complete_chunks(tmp_path, cut):
     bag = tmp_path / 'full'
     n = 3000
     with B.BagWriter(bag, metadata={'who': 'test'}, chunk_size=4096) as w:
-        w.add_topic('/clock', B.CLOCK)
+        w.add_topic('/clock', B.CLOCK_TYPE)
         w.write_metadata('run_status', {'status': 'running'})
         for i in range(n):   # log time i: a chunk's first log time = messages before it
             w.write('/clock', B.encode_clock(0, i), i)
@@ -264,7 +265,7 @@ def test_truncated_file_raises_and_recover_keeps_complete_chunks(tmp_path, cut):
     assert all(typ == 'rosgraph_msgs/msg/Clock' for _, typ, _, _ in got)
     with open(_mcap_file(tmp_path / 'recovered'), 'rb') as f:
         schema = next(iter(make_reader(f).get_summary().schemas.values()))
-    assert schema.data.decode() == msgdefs.full_definition(B.CLOCK)
+    assert schema.data.decode() == msgdefs.full_definition(B.CLOCK_TYPE)
 
 
 _KILL_SCRIPT = textwrap.dedent('''
@@ -272,7 +273,7 @@ _KILL_SCRIPT = textwrap.dedent('''
     from virtual_cavity.storage import bag as B
     assert 'rclpy' not in sys.modules, 'bag must not import rclpy'
     w = B.BagWriter(sys.argv[1], metadata={'engine': 'inprocess'}, chunk_size=4096)
-    w.add_topic('/clock', B.CLOCK)
+    w.add_topic('/clock', B.CLOCK_TYPE)
     w.add_topic('/cavity/probe', B.VECTOR3_STAMPED)
     w.write_metadata('run_status', {'status': 'running'})
     size, durable = os.path.getsize(w.mcap_path), 0
@@ -313,7 +314,7 @@ def test_killed_writer_keeps_every_written_chunk(tmp_path):
 def test_flush_puts_the_open_chunk_on_disk_and_dir_without_metadata_yaml_reads(tmp_path):
     bag = tmp_path / 'flushed'
     w = B.BagWriter(bag)                       # 256 KiB chunks: 3 messages stay in memory
-    w.add_topic('/clock', B.CLOCK)
+    w.add_topic('/clock', B.CLOCK_TYPE)
     for i in range(3):
         w.write('/clock', B.encode_clock(0, i), i)
     before = os.path.getsize(w.mcap_path)
@@ -409,8 +410,8 @@ def test_writer_errors(tmp_path):
     with pytest.raises(B.BagError, match='not empty'):
         B.BagWriter(tmp_path / 'full')
     w = B.BagWriter(tmp_path / 'w')
-    w.add_topic('/clock', B.CLOCK)
-    assert w.add_topic('/clock', 'rosgraph_msgs/Clock') == w.add_topic('/clock', B.CLOCK)
+    w.add_topic('/clock', B.CLOCK_TYPE)
+    assert w.add_topic('/clock', 'rosgraph_msgs/Clock') == w.add_topic('/clock', B.CLOCK_TYPE)
     with pytest.raises(B.BagError, match='already added'):
         w.add_topic('/clock', B.VECTOR3_STAMPED)
     with pytest.raises(B.BagError, match='was not added'):
@@ -422,7 +423,7 @@ def test_writer_errors(tmp_path):
     with pytest.raises(B.BagError, match='bytes'):
         w.write('/clock', 'text', 1)
     with pytest.raises(B.BagError, match='YAML'):
-        w.add_topic('/y', B.CLOCK, 'history: [')
+        w.add_topic('/y', B.CLOCK_TYPE, 'history: [')
     with pytest.raises(B.BagError, match='reserved'):
         w.write_metadata('rosbag2', {})
     w.write('/clock', bytearray(B.encode_clock(0, 1)), 5)   # bytes-like is accepted
@@ -495,7 +496,7 @@ def _ops_mixed(rng, chunk_size, n_rows=600):
     Includes chunks whose data reach exactly ``chunk_size`` bytes (a chunk ends only when it
     exceeds it) through each path, and an early message with the latest log time."""
     np = pytest.importorskip('numpy')
-    ops = [('topic', '/clock', B.CLOCK), ('topic', '/cavity/probe', B.VECTOR3_STAMPED),
+    ops = [('topic', '/clock', B.CLOCK_TYPE), ('topic', '/cavity/probe', B.VECTOR3_STAMPED),
            ('meta', 'run_provenance', {'seed': '7'})]
     t = 0
     for i in range(200):                                   # single writes, varying sizes
@@ -530,9 +531,9 @@ def _ops_mixed(rng, chunk_size, n_rows=600):
     x = rng.normal(size=n_rows)
     sparse = k % 3 == 0
     ops.append(('table', ['/cavity/probe', '/cavity/detuning', '/clock'],
-                [msgdefs.encode_vector3_stamped_array(sec, nsec, 'probe', x, -x, 0.0),
-                 msgdefs.encode_vector3_stamped_array(sec, nsec, 'detuning', x * 2, 0.0, 1.0),
-                 msgdefs.encode_clock_array(sec[sparse], nsec[sparse])],
+                [cdr.encode_vector3_stamped_array(sec, nsec, 'probe', x, -x, 0.0),
+                 cdr.encode_vector3_stamped_array(sec, nsec, 'detuning', x * 2, 0.0, 1.0),
+                 cdr.encode_clock_array(sec[sparse], nsec[sparse])],
                 tt, [None, None, sparse]))
     ops.append(('write', '/clock', B.encode_clock(9, 9), int(tt[-1]) + 1, None))
     return ops
@@ -743,16 +744,16 @@ def test_write_many_and_write_table_equal_single_writes(tmp_path):
     n = 1500
     t = np.cumsum(rng.integers(0, 2000, n)).astype(np.int64)
     sec, nsec = np.divmod(t, 1_000_000_000)
-    a = msgdefs.encode_vector3_stamped_array(sec, nsec, 'probe', rng.normal(size=n), 0.0, 2.0)
+    a = cdr.encode_vector3_stamped_array(sec, nsec, 'probe', rng.normal(size=n), 0.0, 2.0)
     c_mask = rng.random(n) < 0.1
-    c = msgdefs.encode_clock_array(sec[c_mask], nsec[c_mask])
-    c_full = msgdefs.encode_clock_array(sec, nsec)
+    c = cdr.encode_clock_array(sec[c_mask], nsec[c_mask])
+    c_full = cdr.encode_clock_array(sec, nsec)
     bags = {}
     for how in ('write', 'many', 'table', 'table_full_payload'):
         d = tmp_path / how / 'same'
         with B.BagWriter(d, chunk_size=2048) as w:
             w.add_topic('/p', B.VECTOR3_STAMPED)
-            w.add_topic('/c', B.CLOCK)
+            w.add_topic('/c', B.CLOCK_TYPE)
             if how == 'write':
                 ci = 0
                 for i in range(n):
@@ -786,8 +787,8 @@ def test_write_many_and_write_table_equal_single_writes(tmp_path):
 def test_batch_write_errors(tmp_path):
     np = pytest.importorskip('numpy')
     w = B.BagWriter(tmp_path / 'e')
-    w.add_topic('/c', B.CLOCK)
-    good = msgdefs.encode_clock_array([0, 0], [1, 2])
+    w.add_topic('/c', B.CLOCK_TYPE)
+    good = cdr.encode_clock_array([0, 0], [1, 2])
     with pytest.raises(B.BagError, match='was not added'):
         w.write_many('/nope', [b'x'], [1])
     with pytest.raises(B.BagError, match='was not added'):
@@ -829,21 +830,21 @@ def test_batch_write_errors(tmp_path):
 def test_array_encoders_equal_the_scalar_encoders():
     np = pytest.importorskip('numpy')
     for sec, nsec, fid, x, y, z in V3S_CASES:
-        rows = msgdefs.encode_vector3_stamped_array([sec, 0], [nsec, 1], fid, [x, 1.5], y, z)
+        rows = cdr.encode_vector3_stamped_array([sec, 0], [nsec, 1], fid, [x, 1.5], y, z)
         assert rows.dtype == np.uint8 and rows.shape[0] == 2
         assert bytes(rows[0]) == B.encode_vector3_stamped(sec, nsec, fid, x, y, z)
         assert bytes(rows[1]) == B.encode_vector3_stamped(0, 1, fid, 1.5, y, z)
     secs, nsecs = zip(*CLOCK_CASES)
-    rows = msgdefs.encode_clock_array(np.array(secs), np.array(nsecs, dtype=np.uint64))
+    rows = cdr.encode_clock_array(np.array(secs), np.array(nsecs, dtype=np.uint64))
     assert [bytes(r) for r in rows] == [B.encode_clock(s, ns) for s, ns in CLOCK_CASES]
     with pytest.raises(ValueError, match='sec out of range'):
-        msgdefs.encode_clock_array([2 ** 31], [0])
+        cdr.encode_clock_array([2 ** 31], [0])
     with pytest.raises(ValueError, match='nanosec out of range'):
-        msgdefs.encode_vector3_stamped_array([0], [-1], 'f', 0.0, 0.0, 0.0)
+        cdr.encode_vector3_stamped_array([0], [-1], 'f', 0.0, 0.0, 0.0)
     with pytest.raises(TypeError, match='integers'):
-        msgdefs.encode_clock_array([0.5], [0])
+        cdr.encode_clock_array([0.5], [0])
     with pytest.raises(TypeError, match='real numbers'):
-        msgdefs.encode_vector3_stamped_array([0], [0], 'f', [1j], 0.0, 0.0)
+        cdr.encode_vector3_stamped_array([0], [0], 'f', [1j], 0.0, 0.0)
 
 
 def _write_block_reference(sink, ser, k0):

@@ -402,7 +402,7 @@ ROGUE = textwrap.dedent('''
     from virtual_cavity.lockstep import topics as T
     from virtual_cavity.ros import qos as Q
     from virtual_cavity.sim.config import load_scenario
-    from virtual_cavity.lockstep.protocol import Vector3StampedCodec, decode_vector3_stamped
+    from virtual_cavity.wire.cdr import Vector3StampedCodec, decode_vector3_stamped
 
     role, plan, report = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3]
     if role == 'llrf':
@@ -425,7 +425,7 @@ ROGUE = textwrap.dedent('''
         pub.publish(enc(ns // 10**9, ns % 10**9, *reply))
 
     def on_sample(data):
-        sec, nsec, x, y, z = decode_vector3_stamped(data)
+        sec, nsec, _frame, x, y, z = decode_vector3_stamped(data)
         ns = sec * 10**9 + nsec
         k = ns // TS
         if last[0] is not None and ns <= last[0]:

@@ -71,10 +71,11 @@ def test_multi_rate_tuner_bit_identical_and_real_time_pacing(tmp_path):
     res, _ = _run(sc, 0.005, tmp_path, 42, real_time_factor=0.005)
     assert res.lockstep['tuner_rate_divider'] == 4
     assert res.lockstep['wall_s'] >= 0.99 and res.lockstep['real_time_factor'] == 0.005
-    # 2 ms slots against a step of about 0.4 ms: a loaded machine overruns some, a pacer that
-    # does not pace (or counts every step) would overrun most of the 500
+    # the overrun count is reported (its rule is tested with a controlled clock in
+    # test_ros_lockstep.py::test_pacer_sleeps_to_the_slot_and_counts_overruns; here one slow
+    # start-up, a recorder handshake or a loaded machine, makes every step late until the
+    # lockstep has caught up, so the number is not a property of the pacing)
     assert isinstance(res.lockstep['pacing_overruns'], int)
-    assert res.lockstep['pacing_overruns'] <= 125
     assert res.series.equal(run_inprocess(sc, 0.005).series)
     # the piezo command changes only on tuner steps
     pv = res.series.piezo_v

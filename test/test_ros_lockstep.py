@@ -2,6 +2,7 @@
 import pytest
 
 from virtual_cavity.lockstep import protocol as L
+from virtual_cavity.wire import cdr as C
 from virtual_cavity.lockstep import topics as T
 
 
@@ -18,9 +19,9 @@ def test_stamps_round_trip_and_non_multiples():
     ts_ns = 10_000
     for k in (0, 1, 99_999, 123_456_789):
         ns = L.stamp_ns(k, ts_ns)
-        sec, nsec = L.split_ns(ns)
+        sec, nsec = C.split_ns(ns)
         assert 0 <= nsec < 1_000_000_000
-        assert L.join_ns(sec, nsec) == ns
+        assert C.join_ns(sec, nsec) == ns
         assert L.step_of_stamp(ns, ts_ns) == k
     assert L.step_of_stamp(10_001, ts_ns) is None
     assert L.step_of_stamp(-10_000, ts_ns) is None
@@ -134,16 +135,17 @@ def test_codec_matches_rclpy_serialization():
         m.header.frame_id = frame
         m.vector.x, m.vector.y, m.vector.z = 9.0e6 + 1e-7, -3.25e-300, float('-inf')
         ref = rclpy_ser.serialize_message(m)
-        ours = L.Vector3StampedCodec(frame).encode(12, 345_670_000, m.vector.x, m.vector.y,
+        ours = C.Vector3StampedCodec(frame).encode(12, 345_670_000, m.vector.x, m.vector.y,
                                                    m.vector.z)
         # same layout (rclpy leaves the alignment padding uninitialised, so compare fields)
         assert len(ours) == len(ref)
         back = rclpy_ser.deserialize_message(ours, Vector3Stamped)
         assert back == m
-        assert L.decode_vector3_stamped(ref) == (12, 345_670_000, m.vector.x, m.vector.y,
-                                                 m.vector.z)
+        got = C.decode_vector3_stamped(ref)
+        assert got == (12, 345_670_000, frame, m.vector.x, m.vector.y, m.vector.z)
+        assert (got.sec, got.frame_id, got.z) == (12, frame, m.vector.z)
     with pytest.raises(ValueError):
-        L.decode_vector3_stamped(b'\x00\x01\x00\x00\x01')
+        C.decode_vector3_stamped(b'\x00\x01\x00\x00\x01')
 
 
 def test_late_answers_accepts_each_tuner_step_once_and_holds_its_command():

@@ -299,7 +299,7 @@ def compare_topic(recorded, replayed, topic: str) -> dict[str, object]:
     """The messages of ``topic`` in two bags, stamp by stamp: counts, stamps in both, how
     many payloads are byte-identical, the largest difference of x, y, z."""
     from virtual_cavity.storage.bag import read_raw_messages
-    from virtual_cavity.lockstep.protocol import decode_vector3_stamped as dec
+    from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
     a = {t: raw for _tp, _ty, t, raw in read_raw_messages(recorded, [topic])}
     b = {t: raw for _tp, _ty, t, raw in read_raw_messages(replayed, [topic])}
@@ -308,7 +308,7 @@ def compare_topic(recorded, replayed, topic: str) -> dict[str, object]:
     max_diff = 0.0
     for t in common:
         if a[t] != b[t]:
-            xa, xb = dec(a[t])[2:], dec(b[t])[2:]
+            xa, xb = dec(a[t])[3:], dec(b[t])[3:]
             max_diff = max(max_diff, max(abs(p - q) for p, q in zip(xa, xb)))
     return {'topic': topic, 'recorded': len(a), 'replayed': len(b), 'common_stamps': len(common),
             'identical': identical, 'all_identical': identical == len(a) == len(b),

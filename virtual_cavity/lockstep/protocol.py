@@ -15,9 +15,10 @@
 """
 from __future__ import annotations
 
-import struct
 import time
 from dataclasses import dataclass, field
+
+from virtual_cavity.wire.cdr import NS_PER_S
 from collections.abc import Callable, Iterable, Sequence
 
 #: the classification of an answer by :meth:`ReplyTracker.offer`
@@ -29,7 +30,6 @@ UNEXPECTED = 'unexpected'  # the stamp of this step from a role that is not awai
 BAD_STAMP = 'bad_stamp'  # a stamp that is not k * Ts_ns
 KINDS = (STALE, FUTURE, DUPLICATE, UNEXPECTED, BAD_STAMP)
 
-NS_PER_S = 1_000_000_000
 
 
 class LockstepError(RuntimeError):
@@ -48,15 +48,6 @@ def ts_ns_of(ts_s: float) -> int:
 
 def stamp_ns(k: int, ts_ns: int) -> int:
     return k * ts_ns
-
-
-def split_ns(ns: int) -> tuple[int, int]:
-    """Integer nanoseconds -> (sec, nanosec) of builtin_interfaces/Time."""
-    return ns // NS_PER_S, ns % NS_PER_S
-
-
-def join_ns(sec: int, nanosec: int) -> int:
-    return sec * NS_PER_S + nanosec
 
 
 def step_of_stamp(ns: int, ts_ns: int) -> int | None:
@@ -293,37 +284,3 @@ def parse_roles(value: Sequence[str]) -> tuple[str, ...]:
     roles = tuple(str(v).strip() for v in value if str(v).strip() and str(v).strip() != 'none')
     Schedule(roles)  # validates
     return roles
-
-
-# ------------------------------------------------------------------------------------------
-# the hot path's codec of geometry_msgs/msg/Vector3Stamped (plain little-endian CDR, the bytes
-# rclpy.serialization.serialize_message produces; test/test_ros_lockstep.py checks it)
-
-_CDR_LE = b'\x00\x01\x00\x00'
-_HEAD = struct.Struct('<4xiII')   # sec, nanosec, frame_id length including the NUL
-_XYZ = struct.Struct('<3d')
-
-
-class Vector3StampedCodec:
-    """Encoder of Vector3Stamped with a fixed frame_id: ``encode(sec, nanosec, x, y, z)``."""
-
-    def __init__(self, frame_id: str):
-        raw = frame_id.encode('utf-8')
-        n = len(raw) + 1
-        pad = (-(12 + n)) % 8          # x is 8-aligned, counted after the encapsulation
-        self.frame_id = frame_id
-        self._pack = struct.Struct(f'<4siII{n}s{pad}x3d').pack
-        self._n, self._raw = n, raw
-
-    def encode(self, sec: int, nanosec: int, x: float, y: float, z: float) -> bytes:
-        return self._pack(_CDR_LE, sec, nanosec, self._n, self._raw, x, y, z)
-
-
-def decode_vector3_stamped(data: bytes) -> tuple[int, int, float, float, float]:
-    """CDR bytes of a Vector3Stamped -> (sec, nanosec, x, y, z); ValueError if malformed."""
-    try:
-        sec, nanosec, n = _HEAD.unpack_from(data, 0)
-        x, y, z = _XYZ.unpack_from(data, 4 + (n + 19) // 8 * 8)
-    except struct.error as e:
-        raise ValueError(f'not a CDR geometry_msgs/msg/Vector3Stamped: {e}') from None
-    return sec, nanosec, x, y, z

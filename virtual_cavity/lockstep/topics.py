@@ -56,6 +56,8 @@ implement them.
 """
 from __future__ import annotations
 
+from virtual_cavity.wire.cdr import CLOCK_TYPE, STRING_TYPE, VECTOR3_STAMPED  # noqa: F401
+
 #: QoS depth of every topic of the contract.  Lockstep needs 2 (one sample in flight and its
 #: possible repetition); the rest is headroom for observers that are not in the lockstep (a
 #: recorder) so that a short stall of theirs (up to 1000 steps) loses nothing either.
@@ -92,9 +94,6 @@ FRAME_IDS = {
 for _ping, _pong in PING_PONG.values():
     FRAME_IDS[_ping], FRAME_IDS[_pong] = 'ping', 'pong'
 
-VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
-CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
-STRING_TYPE = 'std_msgs/msg/String'
 
 #: message type of every topic (ROS type names)
 TYPES = {

@@ -333,7 +333,7 @@ class CavityNode:
         role it is the lockstep's message pattern (the tuner at every rate_divider-th round
         trip) without the plant, the controllers and the analysis topics.
         """
-        from virtual_cavity.lockstep.protocol import Vector3StampedCodec, decode_vector3_stamped
+        from virtual_cavity.wire.cdr import Vector3StampedCodec, decode_vector3_stamped
 
         encode = Vector3StampedCodec('ping').encode
         if n <= 0:
@@ -391,8 +391,8 @@ class CavityNode:
 
     def run(self) -> int:
         from virtual_cavity.sim.engine import DivergenceCheck, with_note
-        from virtual_cavity.lockstep.protocol import Vector3StampedCodec
-        from virtual_cavity.lockstep.protocol import decode_vector3_stamped as dec
+        from virtual_cavity.wire.cdr import Vector3StampedCodec
+        from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
         from virtual_cavity.lockstep.protocol import ACCEPTED, LateAnswers, Pacer, n_steps
         from virtual_cavity.sim.engine import make_plant
         from virtual_cavity.sim.series import Series
@@ -427,7 +427,7 @@ class CavityNode:
         NodeError = self.NodeError
 
         def on_tuner(data, k):
-            a_sec, a_nsec, x, _y, _z = dec(data)
+            a_sec, a_nsec, _frame, x, _y, _z = dec(data)
             ns = a_sec * 1_000_000_000 + a_nsec
             kind = late.offer(ns, x)
             if kind == ACCEPTED:
@@ -637,7 +637,7 @@ class CavityNode:
                             data = take(i)
                             if data is None:
                                 continue
-                            a_sec, a_nsec, x, y, _z = dec(data)
+                            a_sec, a_nsec, _frame, x, y, _z = dec(data)
                             kind = offer('llrf', a_sec * 1_000_000_000 + a_nsec, complex(x, y))
                             if kind != ACCEPTED:
                                 self._log_rejected('llrf', kind, a_sec, a_nsec, k)

@@ -23,8 +23,9 @@ from rclpy.node import Node
 from virtual_cavity.lockstep import topics as T
 
 from virtual_cavity.ros import qos as Q
-from virtual_cavity.lockstep.protocol import AnswerCache, Vector3StampedCodec, join_ns, ts_ns_of
-from virtual_cavity.lockstep.protocol import decode_vector3_stamped as decode_v3s
+from virtual_cavity.lockstep.protocol import AnswerCache, ts_ns_of
+from virtual_cavity.wire.cdr import Vector3StampedCodec, join_ns
+from virtual_cavity.wire.cdr import decode_vector3_stamped as decode_v3s
 
 #: exit code of a node that stops on an error (bad parameters, timeout, lost peer)
 EXIT_ERROR = 2
@@ -336,7 +337,7 @@ class ControllerNode:
         """Answer one input sample (serialized CDR bytes of Vector3Stamped)."""
         self.n_in += 1
         try:
-            sec, nanosec, x, y, z = decode_v3s(data)
+            sec, nanosec, _frame, x, y, z = decode_v3s(data)
         except ValueError as e:
             self._bad(f'ignoring an undecodable sample: {e}')
             return

@@ -189,7 +189,7 @@ class PlayerNode:
         from virtual_cavity.storage.bag import BagError
         from virtual_cavity.ros.common_node import Waiter
         from virtual_cavity.lockstep.protocol import ACCEPTED, Pacer
-        from virtual_cavity.lockstep.protocol import decode_vector3_stamped as dec
+        from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
         T, own, log = self.T, self.own, self.log
         ts_ns = self.ts_ns
@@ -264,7 +264,7 @@ class PlayerNode:
                             if data is None:
                                 continue
                             try:
-                                a_sec, a_nsec, x, y, _z = dec(data)
+                                a_sec, a_nsec, _frame, x, y, _z = dec(data)
                             except ValueError:
                                 continue
                             role = roles_of[i]

@@ -262,14 +262,14 @@ class RecorderSync:
         self.wait_s = 0.0
 
     def poll(self) -> int:
-        from virtual_cavity.lockstep.protocol import decode_vector3_stamped
+        from virtual_cavity.wire.cdr import decode_vector3_stamped
         take = self.waiter.take
         while True:
             d = take(0)
             if d is None:
                 return self.acked
             try:
-                n = int(decode_vector3_stamped(d)[2])
+                n = int(decode_vector3_stamped(d).x)
             except (ValueError, OverflowError):
                 continue
             if n > self.acked:
@@ -339,7 +339,7 @@ class RecorderNode:
         from virtual_cavity.ros import qos as Q
         from virtual_cavity.storage.bag import BagError, BagWriter, qos_profile_yaml
         from virtual_cavity.ros.common_node import NodeError, own_node, take_own_parameters
-        from virtual_cavity.lockstep.protocol import Vector3StampedCodec
+        from virtual_cavity.wire.cdr import Vector3StampedCodec
         from virtual_cavity.sim.recording import RECORDED_TOPICS
 
         self.T = T

@@ -77,7 +77,7 @@ class BagSink:
         /cavity/detuning_parts, /llrf/drive, /tuner/piezo (steps ``k % rate_divider == 0``),
         /clock (steps ``k % clock_every == 0``), all stamped and logged at t_k = k Ts.
         """
-        from virtual_cavity.storage.msgdefs import encode_clock_array, encode_vector3_stamped_array
+        from virtual_cavity.wire.cdr import encode_clock_array, encode_vector3_stamped_array
         d = ser.data
         n = len(d['probe'])
         if n == 0:

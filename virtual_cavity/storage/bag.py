@@ -52,14 +52,15 @@ from collections.abc import Iterator, Mapping, Sequence
 import yaml
 
 from virtual_cavity.storage import msgdefs
-from virtual_cavity.storage.msgdefs import (CLOCK, VECTOR3_STAMPED, decode_clock, decode_vector3_stamped,  # noqa: F401
-                      encode_clock, encode_vector3_stamped, split_ns)
+from virtual_cavity.wire.cdr import (CLOCK_TYPE, VECTOR3_STAMPED, decode_clock,  # noqa: F401
+                                     decode_vector3_stamped, encode_clock, encode_vector3_stamped,
+                                     split_ns)
 
 __all__ = [
     'BagError', 'BagWriter', 'bag_info', 'format_bag_info', 'read_messages',
     'read_raw_messages', 'recover_bag', 'qos_profile_yaml', 'DEFAULT_QOS_PROFILES',
     'DEFAULT_CHUNK_SIZE', 'encode_vector3_stamped', 'encode_clock', 'decode_vector3_stamped',
-    'decode_clock', 'split_ns', 'VECTOR3_STAMPED', 'CLOCK',
+    'decode_clock', 'split_ns', 'VECTOR3_STAMPED', 'CLOCK_TYPE',
 ]
 
 PathLike = Union[str, 'os.PathLike[str]']
@@ -786,7 +787,7 @@ class BagWriter:
         ``topics[j]`` (name or channel id) at ``log_times_ns[i]`` (publish time
         ``publish_times_ns[i]``, default the log time); ``payloads[j]`` is a 2-D ``uint8``
         array ``(n, size_j)`` (e.g. from
-        :func:`virtual_cavity.storage.msgdefs.encode_vector3_stamped_array`).  ``present[j]``
+        :func:`virtual_cavity.wire.cdr.encode_vector3_stamped_array`).  ``present[j]``
         (``None`` = every row) is a boolean array of length n: column ``j`` has a message
         only in the rows where it is true; its payload array then has either n rows or one
         row per such row.  Messages are written row by row, in column order within a row --

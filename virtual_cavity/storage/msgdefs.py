@@ -1,4 +1,4 @@
-"""ROS 2 message definitions for bags, and a CDR codec for the engine's two message types.
+"""ROS 2 message definitions for bags (the schemas; the CDR codec is virtual_cavity.wire.cdr).
 
 No rclpy here (the in-process engine writes bags without ROS).
 
@@ -12,14 +12,6 @@ No rclpy here (the in-process engine writes bags without ROS).
 * :func:`type_description_hash` reads the REP-2011 hash (``RIHS01_...``) that
   rosidl_generator_type_description installs next to the ``.msg`` file
   (``share/<pkg>/msg/<Type>.json``); ``""`` when that file is absent, as rosbag2 does.
-* :func:`encode_vector3_stamped` / :func:`encode_clock` serialise
-  ``geometry_msgs/msg/Vector3Stamped`` and ``rosgraph_msgs/msg/Clock`` to the bytes
-  ``rclpy.serialization.serialize_message`` produces (little-endian plain CDR, XCDR1
-  alignment: 8-byte alignment of float64 counted from the end of the 4-byte encapsulation
-  header; ``test/test_bag.py`` checks byte identity against rclpy).
-  :func:`encode_vector3_stamped_array` / :func:`encode_clock_array` produce the same bytes for
-  n messages at once, as the rows of a ``uint8`` numpy array (the input of
-  :meth:`virtual_cavity.storage.bag.BagWriter.write_table`).
 """
 from __future__ import annotations
 
@@ -28,19 +20,14 @@ import importlib.util
 import json
 import os
 import re
-import struct
 import sys
 from pathlib import Path
 
 __all__ = [
     'MessageDefinitionError', 'normalize_type', 'find_msg_file', 'full_definition',
-    'type_description_hash', 'split_ns', 'encode_vector3_stamped', 'encode_clock',
-    'decode_vector3_stamped', 'decode_clock', 'encode_vector3_stamped_array',
-    'encode_clock_array', 'VECTOR3_STAMPED', 'CLOCK',
+    'type_description_hash',
 ]
 
-VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
-CLOCK = 'rosgraph_msgs/msg/Clock'
 
 #: Line that separates the appended definitions (80 '=').
 DELIMITER_LINE = '=' * 80
@@ -167,134 +154,3 @@ def type_description_hash(msg_type: str) -> str:
     except (MessageDefinitionError, OSError, ValueError, AttributeError, TypeError):
         pass
     return ''
-
-
-# --------------------------------------------------------------------------------------------
-# CDR (little-endian, XCDR1 as rmw_fastrtps / rclpy.serialization use for these types)
-# --------------------------------------------------------------------------------------------
-_ENCAPSULATION = b'\x00\x01\x00\x00'   # CDR_LE, options 0
-_CLOCK_STRUCT = struct.Struct('<4siI')
-_HEAD_STRUCT = struct.Struct('<4xiII')  # sec, nanosec, frame_id length incl. NUL
-_XYZ_STRUCT = struct.Struct('<3d')
-_V3S_CACHE: dict[str, tuple[struct.Struct, bytes, int]] = {}
-_NS = 1_000_000_000
-
-
-def split_ns(t_ns: int) -> tuple[int, int]:
-    """Nanoseconds -> (sec, nanosec) with 0 <= nanosec < 1e9 (as rclpy.time.Time.to_msg)."""
-    sec, nanosec = divmod(int(t_ns), _NS)
-    return sec, nanosec
-
-
-def _v3s_struct(frame_id: str) -> tuple[struct.Struct, bytes, int]:
-    entry = _V3S_CACHE.get(frame_id)
-    if entry is None:
-        raw = frame_id.encode('utf-8')
-        n = len(raw) + 1                      # length field counts the terminating NUL
-        pad = (-(12 + n)) % 8                 # align x to 8, counted after the encapsulation
-        entry = (struct.Struct(f'<4siII{n}s{pad}x3d'), raw, n)
-        if len(_V3S_CACHE) < 1024:
-            _V3S_CACHE[frame_id] = entry
-    return entry
-
-
-def encode_vector3_stamped(sec: int, nanosec: int, frame_id: str,
-                           x: float, y: float, z: float) -> bytes:
-    """CDR bytes of geometry_msgs/msg/Vector3Stamped (header.stamp, header.frame_id, vector)."""
-    st, raw, n = _v3s_struct(frame_id)
-    return st.pack(_ENCAPSULATION, sec, nanosec, n, raw, x, y, z)
-
-
-def encode_clock(sec: int, nanosec: int) -> bytes:
-    """CDR bytes of rosgraph_msgs/msg/Clock."""
-    return _CLOCK_STRUCT.pack(_ENCAPSULATION, sec, nanosec)
-
-
-def decode_vector3_stamped(data: bytes) -> tuple[int, int, str, float, float, float]:
-    """Inverse of :func:`encode_vector3_stamped`: (sec, nanosec, frame_id, x, y, z)."""
-    try:
-        if data[:2] != b'\x00\x01':
-            raise ValueError('not little-endian plain CDR')
-        sec, nanosec, n = _HEAD_STRUCT.unpack_from(data, 0)
-        end = 16 + n
-        frame_id = bytes(data[16:end - 1]).decode('utf-8')
-        off = 4 + ((end - 4) + 7) // 8 * 8
-        x, y, z = _XYZ_STRUCT.unpack_from(data, off)
-    except (struct.error, ValueError) as e:
-        raise ValueError(f'not a CDR geometry_msgs/msg/Vector3Stamped: {e}') from e
-    return sec, nanosec, frame_id, x, y, z
-
-
-def decode_clock(data: bytes) -> tuple[int, int]:
-    """Inverse of :func:`encode_clock`: (sec, nanosec)."""
-    try:
-        if data[:2] != b'\x00\x01':
-            raise ValueError('not little-endian plain CDR')
-        _, sec, nanosec = _CLOCK_STRUCT.unpack_from(data, 0)
-    except (struct.error, ValueError) as e:
-        raise ValueError(f'not a CDR rosgraph_msgs/msg/Clock: {e}') from e
-    return sec, nanosec
-
-
-# Many messages at once (numpy): the same bytes as the scalar encoders, one message per row.
-def _int_column(values, n: int, lo: int, hi: int, what: str):
-    import numpy as np
-    a = np.asarray(values)
-    if a.dtype.kind not in 'iub':
-        raise TypeError(f'{what} must be integers, got dtype {a.dtype}')
-    if a.size and (int(a.min()) < lo or int(a.max()) > hi):
-        raise ValueError(f'{what} out of range [{lo}, {hi}]')
-    return np.broadcast_to(a, (n,))
-
-
-def _float_column(values, n: int, what: str):
-    import numpy as np
-    a = np.asarray(values)
-    if a.dtype.kind not in 'fiub':
-        raise TypeError(f'{what} must be real numbers, got dtype {a.dtype}')
-    return np.broadcast_to(a, (n,))
-
-
-def _rows(template: bytes, n: int, fields):
-    """(n, len(template)) uint8 array: ``template`` in every row, then the given fields."""
-    import numpy as np
-    size = len(template)
-    out = np.empty((n, size), dtype=np.uint8)
-    out[:] = np.frombuffer(template, dtype=np.uint8)
-    view = out.view(np.dtype({'names': [f[0] for f in fields],
-                              'formats': [f[1] for f in fields],
-                              'offsets': [f[2] for f in fields],
-                              'itemsize': size})).reshape(n)
-    for name, _fmt, _off, values in fields:
-        view[name] = values
-    return out
-
-
-def encode_vector3_stamped_array(sec, nanosec, frame_id: str, x, y, z):
-    """CDR bytes of n geometry_msgs/msg/Vector3Stamped with one frame_id: a ``(n, size)``
-    uint8 array whose row i is ``encode_vector3_stamped(sec[i], nanosec[i], frame_id, x[i],
-    y[i], z[i])``.  Arguments are arrays of length n or scalars (broadcast)."""
-    import numpy as np
-    n = int(np.broadcast(*(np.asarray(v) for v in (sec, nanosec, x, y, z))).size)
-    if np.ndim(sec) > 1 or np.ndim(nanosec) > 1 or any(np.ndim(v) > 1 for v in (x, y, z)):
-        raise ValueError('encode_vector3_stamped_array takes 1-D arrays or scalars')
-    st, _raw, _n = _v3s_struct(frame_id)
-    xo = st.size - 24
-    return _rows(encode_vector3_stamped(0, 0, frame_id, 0.0, 0.0, 0.0), n, (
-        ('sec', '<i4', 4, _int_column(sec, n, -2 ** 31, 2 ** 31 - 1, 'sec')),
-        ('nanosec', '<u4', 8, _int_column(nanosec, n, 0, 2 ** 32 - 1, 'nanosec')),
-        ('x', '<f8', xo, _float_column(x, n, 'x')),
-        ('y', '<f8', xo + 8, _float_column(y, n, 'y')),
-        ('z', '<f8', xo + 16, _float_column(z, n, 'z'))))
-
-
-def encode_clock_array(sec, nanosec):
-    """CDR bytes of n rosgraph_msgs/msg/Clock: a ``(n, 12)`` uint8 array whose row i is
-    ``encode_clock(sec[i], nanosec[i])``."""
-    import numpy as np
-    if np.ndim(sec) > 1 or np.ndim(nanosec) > 1:
-        raise ValueError('encode_clock_array takes 1-D arrays or scalars')
-    n = int(np.broadcast(np.asarray(sec), np.asarray(nanosec)).size)
-    return _rows(encode_clock(0, 0), n, (
-        ('sec', '<i4', 4, _int_column(sec, n, -2 ** 31, 2 ** 31 - 1, 'sec')),
-        ('nanosec', '<u4', 8, _int_column(nanosec, n, 0, 2 ** 32 - 1, 'nanosec'))))

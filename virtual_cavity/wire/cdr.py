@@ -1,0 +1,180 @@
+"""CDR codec of the topic contract's message types, and their time stamps.
+
+:func:`encode_vector3_stamped` / :func:`encode_clock` serialise ``geometry_msgs/msg/Vector3Stamped``
+and ``rosgraph_msgs/msg/Clock`` to the bytes ``rclpy.serialization.serialize_message`` produces
+(little-endian plain CDR, XCDR1 alignment: 8-byte alignment of float64 counted from the end of the
+4-byte encapsulation header; test_bag.py and test_ros_lockstep.py check byte identity against
+rclpy).  :class:`Vector3StampedCodec` is the same encoder with its frame_id prepared once (the
+nodes' hot path); :func:`encode_vector3_stamped_array` / :func:`encode_clock_array` produce the
+same bytes for n messages at once, as the rows of a ``uint8`` numpy array (the input of
+:meth:`virtual_cavity.storage.bag.BagWriter.write_table`).  :func:`decode_vector3_stamped`
+returns a named tuple.  Stamps: integer nanoseconds <-> (sec, nanosec).
+"""
+from __future__ import annotations
+
+import struct
+from typing import NamedTuple
+
+#: ROS 2 type names of the messages (topic names are in virtual_cavity.lockstep.topics)
+VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+STRING_TYPE = 'std_msgs/msg/String'
+NS_PER_S = 1_000_000_000
+
+
+# --------------------------------------------------------------------------------------------
+# CDR (little-endian, XCDR1 as rmw_fastrtps / rclpy.serialization use for these types)
+# --------------------------------------------------------------------------------------------
+_ENCAPSULATION = b'\x00\x01\x00\x00'   # CDR_LE, options 0
+_CLOCK_STRUCT = struct.Struct('<4siI')
+_HEAD_STRUCT = struct.Struct('<4xiII')  # sec, nanosec, frame_id length incl. NUL
+_XYZ_STRUCT = struct.Struct('<3d')
+_V3S_CACHE: dict[str, tuple[struct.Struct, bytes, int]] = {}
+
+
+def split_ns(t_ns: int) -> tuple[int, int]:
+    """Nanoseconds -> (sec, nanosec) with 0 <= nanosec < 1e9 (as rclpy.time.Time.to_msg)."""
+    sec, nanosec = divmod(int(t_ns), NS_PER_S)
+    return sec, nanosec
+
+
+def join_ns(sec: int, nanosec: int) -> int:
+    return sec * NS_PER_S + nanosec
+
+
+def _v3s_struct(frame_id: str) -> tuple[struct.Struct, bytes, int]:
+    entry = _V3S_CACHE.get(frame_id)
+    if entry is None:
+        raw = frame_id.encode('utf-8')
+        n = len(raw) + 1                      # length field counts the terminating NUL
+        pad = (-(12 + n)) % 8                 # align x to 8, counted after the encapsulation
+        entry = (struct.Struct(f'<4siII{n}s{pad}x3d'), raw, n)
+        if len(_V3S_CACHE) < 1024:
+            _V3S_CACHE[frame_id] = entry
+    return entry
+
+
+def encode_vector3_stamped(sec: int, nanosec: int, frame_id: str,
+                           x: float, y: float, z: float) -> bytes:
+    """CDR bytes of geometry_msgs/msg/Vector3Stamped (header.stamp, header.frame_id, vector)."""
+    st, raw, n = _v3s_struct(frame_id)
+    return st.pack(_ENCAPSULATION, sec, nanosec, n, raw, x, y, z)
+
+
+def encode_clock(sec: int, nanosec: int) -> bytes:
+    """CDR bytes of rosgraph_msgs/msg/Clock."""
+    return _CLOCK_STRUCT.pack(_ENCAPSULATION, sec, nanosec)
+
+
+class Vector3StampedMsg(NamedTuple):
+    """A decoded geometry_msgs/msg/Vector3Stamped: header stamp, frame_id and the vector."""
+    sec: int
+    nanosec: int
+    frame_id: str
+    x: float
+    y: float
+    z: float
+
+
+class Vector3StampedCodec:
+    """Encoder of Vector3Stamped with a fixed frame_id (the hot path of the nodes):
+    ``encode(sec, nanosec, x, y, z)`` = ``encode_vector3_stamped(sec, nanosec, frame_id, ...)``."""
+
+    def __init__(self, frame_id: str):
+        self.frame_id = frame_id
+        st, self._raw, self._n = _v3s_struct(frame_id)
+        self._pack = st.pack
+
+    def encode(self, sec: int, nanosec: int, x: float, y: float, z: float) -> bytes:
+        return self._pack(_ENCAPSULATION, sec, nanosec, self._n, self._raw, x, y, z)
+
+
+def decode_vector3_stamped(data: bytes) -> Vector3StampedMsg:
+    """Inverse of :func:`encode_vector3_stamped`: (sec, nanosec, frame_id, x, y, z), named;
+    ValueError when the bytes are not a little-endian CDR Vector3Stamped."""
+    try:
+        if data[:2] != b'\x00\x01':
+            raise ValueError('not little-endian plain CDR')
+        sec, nanosec, n = _HEAD_STRUCT.unpack_from(data, 0)
+        end = 16 + n
+        frame_id = bytes(data[16:end - 1]).decode('utf-8')
+        off = 4 + ((end - 4) + 7) // 8 * 8
+        x, y, z = _XYZ_STRUCT.unpack_from(data, off)
+    except (struct.error, ValueError) as e:
+        raise ValueError(f'not a CDR geometry_msgs/msg/Vector3Stamped: {e}') from e
+    return Vector3StampedMsg(sec, nanosec, frame_id, x, y, z)
+
+
+def decode_clock(data: bytes) -> tuple[int, int]:
+    """Inverse of :func:`encode_clock`: (sec, nanosec)."""
+    try:
+        if data[:2] != b'\x00\x01':
+            raise ValueError('not little-endian plain CDR')
+        _, sec, nanosec = _CLOCK_STRUCT.unpack_from(data, 0)
+    except (struct.error, ValueError) as e:
+        raise ValueError(f'not a CDR rosgraph_msgs/msg/Clock: {e}') from e
+    return sec, nanosec
+
+
+# Many messages at once (numpy): the same bytes as the scalar encoders, one message per row.
+def _int_column(values, n: int, lo: int, hi: int, what: str):
+    import numpy as np
+    a = np.asarray(values)
+    if a.dtype.kind not in 'iub':
+        raise TypeError(f'{what} must be integers, got dtype {a.dtype}')
+    if a.size and (int(a.min()) < lo or int(a.max()) > hi):
+        raise ValueError(f'{what} out of range [{lo}, {hi}]')
+    return np.broadcast_to(a, (n,))
+
+
+def _float_column(values, n: int, what: str):
+    import numpy as np
+    a = np.asarray(values)
+    if a.dtype.kind not in 'fiub':
+        raise TypeError(f'{what} must be real numbers, got dtype {a.dtype}')
+    return np.broadcast_to(a, (n,))
+
+
+def _rows(template: bytes, n: int, fields):
+    """(n, len(template)) uint8 array: ``template`` in every row, then the given fields."""
+    import numpy as np
+    size = len(template)
+    out = np.empty((n, size), dtype=np.uint8)
+    out[:] = np.frombuffer(template, dtype=np.uint8)
+    view = out.view(np.dtype({'names': [f[0] for f in fields],
+                              'formats': [f[1] for f in fields],
+                              'offsets': [f[2] for f in fields],
+                              'itemsize': size})).reshape(n)
+    for name, _fmt, _off, values in fields:
+        view[name] = values
+    return out
+
+
+def encode_vector3_stamped_array(sec, nanosec, frame_id: str, x, y, z):
+    """CDR bytes of n geometry_msgs/msg/Vector3Stamped with one frame_id: a ``(n, size)``
+    uint8 array whose row i is ``encode_vector3_stamped(sec[i], nanosec[i], frame_id, x[i],
+    y[i], z[i])``.  Arguments are arrays of length n or scalars (broadcast)."""
+    import numpy as np
+    n = int(np.broadcast(*(np.asarray(v) for v in (sec, nanosec, x, y, z))).size)
+    if np.ndim(sec) > 1 or np.ndim(nanosec) > 1 or any(np.ndim(v) > 1 for v in (x, y, z)):
+        raise ValueError('encode_vector3_stamped_array takes 1-D arrays or scalars')
+    st, _raw, _n = _v3s_struct(frame_id)
+    xo = st.size - 24
+    return _rows(encode_vector3_stamped(0, 0, frame_id, 0.0, 0.0, 0.0), n, (
+        ('sec', '<i4', 4, _int_column(sec, n, -2 ** 31, 2 ** 31 - 1, 'sec')),
+        ('nanosec', '<u4', 8, _int_column(nanosec, n, 0, 2 ** 32 - 1, 'nanosec')),
+        ('x', '<f8', xo, _float_column(x, n, 'x')),
+        ('y', '<f8', xo + 8, _float_column(y, n, 'y')),
+        ('z', '<f8', xo + 16, _float_column(z, n, 'z'))))
+
+
+def encode_clock_array(sec, nanosec):
+    """CDR bytes of n rosgraph_msgs/msg/Clock: a ``(n, 12)`` uint8 array whose row i is
+    ``encode_clock(sec[i], nanosec[i])``."""
+    import numpy as np
+    if np.ndim(sec) > 1 or np.ndim(nanosec) > 1:
+        raise ValueError('encode_clock_array takes 1-D arrays or scalars')
+    n = int(np.broadcast(np.asarray(sec), np.asarray(nanosec)).size)
+    return _rows(encode_clock(0, 0), n, (
+        ('sec', '<i4', 4, _int_column(sec, n, -2 ** 31, 2 ** 31 - 1, 'sec')),
+        ('nanosec', '<u4', 8, _int_column(nanosec, n, 0, 2 ** 32 - 1, 'nanosec'))))
