@@ -29,7 +29,9 @@ setup(
         'pyyaml>=6',
         'matplotlib>=3.7',
         'control>=0.10',
-        'mcap>=1.1',
+        # the chunk writer (virtual_cavity/storage/mcap_writer.py) writes what mcap 1.6's Writer
+        # writes, byte for byte (tested against it): pinned to that release line
+        'mcap>=1.6,<1.7',
         'mcap-ros2-support>=0.5',
         'tqdm>=4.60',
         'threadpoolctl>=3',

@@ -26,6 +26,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from virtual_cavity.storage import bag as B
+from virtual_cavity.storage import layout, mcap_writer
 from virtual_cavity.storage import msgdefs
 from virtual_cavity.wire import cdr
 from virtual_cavity.lockstep import topics as T
@@ -40,14 +41,14 @@ class PreviousWriter:
     def __init__(self, path, chunk_size=B.DEFAULT_CHUNK_SIZE):
         from mcap.writer import CompressionType, Writer
         os.makedirs(path)
-        self._sink = B._UnbufferedFile(os.path.join(path, 'previous.mcap'))
+        self._sink = mcap_writer._UnbufferedFile(os.path.join(path, 'previous.mcap'))
         self._writer = Writer(self._sink, chunk_size=chunk_size,
                               compression=CompressionType.NONE, enable_crcs=True)
         self._writer.start(profile='ros2', library='benchmark')
         self._add_message = self._writer.add_message
         self._lock = threading.Lock()
         self._channel_ids, self._counts = {}, [0]
-        self._t_min, self._t_max, self._closed = B._U64_MAX, -1, False
+        self._t_min, self._t_max, self._closed = layout._U64_MAX, -1, False
         self._schema_ids = {}
 
     def add_topic(self, name, msg_type, *_args, **_kw):
@@ -70,7 +71,7 @@ class PreviousWriter:
                 else operator.index(publish_time_ns)
         except TypeError:
             raise B.BagError('timestamps must be integers') from None
-        if not (0 <= log_time_ns <= B._U64_MAX and 0 <= publish_time_ns <= B._U64_MAX):
+        if not (0 <= log_time_ns <= layout._U64_MAX and 0 <= publish_time_ns <= layout._U64_MAX):
             raise B.BagError('range')
         if type(cdr_bytes) is not bytes:
             cdr_bytes = bytes(cdr_bytes)

@@ -14,6 +14,7 @@ from mcap.writer import Writer
 from mcap_ros2.decoder import DecoderFactory
 
 from virtual_cavity.storage import bag as B
+from virtual_cavity.storage import layout
 from virtual_cavity.storage import msgdefs
 from virtual_cavity.wire import cdr
 
@@ -651,9 +652,9 @@ def _message_index_check(mcap_path):
         assert chunk.compression == '' and zlib.crc32(chunk.data) == chunk.uncompressed_crc
         records, off = {}, 0
         while off < len(chunk.data):
-            op, ln = B._REC_HEAD.unpack_from(chunk.data, off)
+            op, ln = layout._REC_HEAD.unpack_from(chunk.data, off)
             if op == 0x05:
-                cid, _seq, t, _pt = B._MSG_HEAD.unpack_from(chunk.data, off + 9)
+                cid, _seq, t, _pt = layout._MSG_HEAD.unpack_from(chunk.data, off + 9)
                 records[off] = (cid, t)
             off += 9 + ln
         listed = {}
@@ -661,7 +662,7 @@ def _message_index_check(mcap_path):
         assert min(ci.message_index_offsets.values()) == pos
         for cid, mi_off in ci.message_index_offsets.items():
             assert data[mi_off] == 0x07
-            (ln,) = B._U64.unpack_from(data, mi_off + 1)
+            (ln,) = layout._U64.unpack_from(data, mi_off + 1)
             mi = MessageIndex.read(ReadDataStream(io_bytes(data[mi_off + 9:mi_off + 9 + ln])))
             assert mi.channel_id == cid and mi.records
             for t, o in mi.records:
