@@ -11,7 +11,7 @@
     ts_s: 1.0e-5
     electrical:
       f_rf_hz: 1.3e9              # paper
-      q0: 5.0e10                  # paper (enters only through QL; QL << Q0)
+      q0: 5.0e10                  # paper (QL << Q0; the coupler: beta = Q0/Q_ext = 2499, wall loss 1.8 W at 9 MV)
       # assumed: loaded Q of a CW TESLA cavity (DESY/HZB CW literature: 1e7 .. 4e7 and above);
       # f_half = f_rf / (2 QL) = 32.5 Hz, w_half = 204 rad/s
       ql: 2.0e7

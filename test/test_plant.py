@@ -11,7 +11,7 @@ from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.model.mechanics import Mechanics, piezo_frequency_response
 from virtual_cavity.model.params import (MechanicsParams, MicrophonicsParams, PiezoParams,
                                    PlantParams)
-from virtual_cavity.model.cavity import Cavity
+from virtual_cavity.model.cavity import Cavity, powers_w
 from virtual_cavity.model.plant import Plant
 
 
@@ -53,13 +53,48 @@ def test_open_loop_filling_matches_analytic(detuning_hz):
 
 
 def test_forward_and_reflected_on_resonance():
-    plant = Plant(quiet_plant(0.0))
+    p = quiet_plant(0.0)
+    plant = Plant(p)
     u = 0.37
     for _ in range(100000):
         plant.step(u, 0.0)
     s = plant.sample()
-    assert abs(s.probe) == pytest.approx(2 * abs(s.forward), rel=1e-9)
+    beta = p.electrical.q0 / (1.0 / (1.0 / p.electrical.ql - 1.0 / p.electrical.q0))
+    # steady state on resonance: V = 2 beta / (1 + beta) V_for, V_refl = (beta - 1)/(beta + 1) V_for
+    assert abs(s.probe) == pytest.approx(2 * beta / (1 + beta) * abs(s.forward), rel=1e-9)
+    assert abs(s.reflected) == pytest.approx((beta - 1) / (beta + 1) * abs(s.forward), rel=1e-9)
     assert s.reflected == pytest.approx(s.probe - s.forward)
+
+
+@pytest.mark.parametrize('detuning_hz,beam_a', [(0.0, 0.0), (40.0, 0.0), (0.0, 1e-4),
+                                                (-25.0, 2e-4)])
+def test_energy_balance_with_finite_q0(detuning_hz, beam_a):
+    """P_for - P_refl = P_wall + P_beam + dW/dt at every sample, to 1e-9 of the forward power:
+    the forward wave carries the wall loss of a finite Q0 (1.8 W at 9 MV) and the beam power."""
+    p = quiet_plant(detuning_hz)
+    p = dataclasses.replace(p, beam=dataclasses.replace(p.beam, current_a=beam_a, on_s=2e-3,
+                                                        phase_deg=160.0))
+    plant = Plant(p)
+    c = plant.consts
+    f_rf = p.electrical.f_rf_hz
+    w = 2 * math.pi * f_rf
+    worst, p_max = 0.0, 0.0
+    for k in range(8000):
+        u = 0.37 * (1.0 if k < 5000 else 0.5) * cmath.exp(0.3j * (k > 6000))
+        plant.step(u, 0.0)
+        s = plant.sample()
+        t_prev = (plant.k - 1) * p.ts_s          # drive, detuning, beam held over [t_k-1, t_k)
+        ib = (2 * beam_a * cmath.exp(1j * math.radians(160.0))
+              if beam_a and t_prev >= p.beam.on_s else 0j)
+        pw = powers_w(c, s.probe, s.forward, f_rf, ib)
+        # dW/dt from the envelope equation at t_k- (the rotation does not change |V|^2)
+        dv = -c.w_half_rad_s * s.probe + c.b0_per_s * s.drive + c.beam_gain_per_s * ib
+        dw_dt = 2 * (s.probe.conjugate() * dv).real / (w * c.r_over_q_linac_ohm)
+        worst = max(worst, abs(pw['forward'] - pw['reflected'] - pw['wall'] - pw['beam'] - dw_dt))
+        p_max = max(p_max, pw['forward'])
+    assert worst <= 1e-9 * p_max, (worst, p_max)
+    # and the wall loss is the one of Q0 (1.8 W at 9 MV with R/Q = 900 Ohm, Q0 = 5e10)
+    assert powers_w(c, 9e6 + 0j, 0j, f_rf)['wall'] == pytest.approx(1.8, rel=1e-12)
 
 
 def test_static_lfd_at_9mv_is_minus_sum_of_couplings_times_e2():

@@ -33,6 +33,13 @@ class CavityConstants:
     beam_gain_per_s: float
     #: field -> gradient: E [MV/m] = |V| [V] * gradient_per_v
     gradient_mv_m_per_v: float
+    #: external Q of the input coupler, 1/Q_ext = 1/QL - 1/Q0, and the coupling beta = Q0/Q_ext
+    q_ext: float
+    beta: float
+    #: forward wave per drive unit [V]: V_for = B0 u Q_ext / w_RF (= R_L u (1 + beta) / (2 m beta))
+    forward_v_per_drive: float
+    #: (R/Q) in the linac convention [Ohm]: P = |V|^2 / ((R/Q) Q) for the power through a Q
+    r_over_q_linac_ohm: float
 
     @property
     def f_half_hz(self) -> float:
@@ -44,9 +51,29 @@ def constants(p: ElectricalParams) -> CavityConstants:
     w_half = math.pi * p.f_rf_hz / p.ql
     r_over_q_circuit = p.r_over_q_ohm / 2.0 if p.r_over_q_convention == 'linac' else p.r_over_q_ohm
     r_l = r_over_q_circuit * p.ql
-    return CavityConstants(w_half_rad_s=w_half, r_l_ohm=r_l, b0_per_s=r_l * w_half / p.coupler_ratio,
+    b0 = r_l * w_half / p.coupler_ratio
+    q_ext = 1.0 / (1.0 / p.ql - 1.0 / p.q0)
+    return CavityConstants(w_half_rad_s=w_half, r_l_ohm=r_l, b0_per_s=b0,
                            beam_gain_per_s=r_l * w_half,
-                           gradient_mv_m_per_v=1e-6 / p.length_m)
+                           gradient_mv_m_per_v=1e-6 / p.length_m,
+                           q_ext=q_ext, beta=p.q0 / q_ext,
+                           forward_v_per_drive=b0 * q_ext / (2.0 * math.pi * p.f_rf_hz),
+                           r_over_q_linac_ohm=2.0 * r_over_q_circuit)
+
+
+def powers_w(c: CavityConstants, v: complex, v_for: complex, f_rf_hz: float,
+             beam_a: complex = 0j) -> dict:
+    """Power balance of the cavity at one instant [W, J]: forward and reflected power through
+    the coupler (``|V_for|^2`` and ``|V - V_for|^2`` over ``(R/Q) Q_ext``), wall loss
+    ``|V|^2 / ((R/Q) Q0)``, beam power ``-Re(V conj(I_b)) / 2`` (taken by the beam), stored
+    energy ``|V|^2 / (w_RF (R/Q))``.  (R/Q) in the linac convention."""
+    rq = c.r_over_q_linac_ohm
+    q0 = c.q_ext * c.beta
+    return {'forward': abs(v_for) ** 2 / (rq * c.q_ext),
+            'reflected': abs(v - v_for) ** 2 / (rq * c.q_ext),
+            'wall': abs(v) ** 2 / (rq * q0),
+            'beam': -(v * beam_a.conjugate()).real / 2.0,
+            'stored_j': abs(v) ** 2 / (2.0 * math.pi * f_rf_hz * rq)}
 
 
 class Cavity:
@@ -74,12 +101,15 @@ class Cavity:
         return self.v
 
     def forward(self, drive: complex) -> complex:
-        """Forward (incident) wave referred to the cavity probe [V]: V_for = R_L u / (2 m).
+        """Forward (incident) wave referred to the cavity probe [V]:
+        V_for = B0 u Q_ext / w_RF = R_L u (1 + beta) / (2 m beta).
 
-        On resonance and in steady state without beam, V = 2 V_for and the reflected wave
-        V_refl = V - V_for equals V_for (full reflection of a strongly over-coupled cavity).
+        On resonance and in steady state without beam, V = 2 beta / (1 + beta) V_for and the
+        reflected wave V_refl = V - V_for = (beta - 1) / (beta + 1) V_for: the energy balance
+        P_for - P_refl = P_wall + P_beam + dW/dt holds with the wall loss of a finite Q0
+        (:func:`powers_w`).
         """
-        return 0.5 * self._b0 / self._w_half * drive
+        return self.c.forward_v_per_drive * drive
 
     def steady_state(self, detuning_hz: float, drive: complex) -> complex:
         """Analytic steady state V = B0 u / (w_half - i 2 pi detuning)."""

@@ -63,7 +63,7 @@ def build_model(p: PlantParams, seed: int = 1, recorded_microphonics=None):
     mf[core.DECAY] = math.exp(-c.w_half_rad_s * p.ts_s)
     mf[core.B0] = c.b0_per_s
     mf[core.BEAM_GAIN] = c.beam_gain_per_s
-    mf[core.FWD_GAIN] = 0.5 * c.b0_per_s / c.w_half_rad_s
+    mf[core.FWD_GAIN] = c.forward_v_per_drive
     mf[core.G2] = c.gradient_mv_m_per_v ** 2
     mp = p.microphonics
     mf[core.LINE_AMP] = mp.line_amplitude_hz

@@ -11,7 +11,7 @@ BLAS kernel or the CPU's vector width (no fastmath, so no re-association or fuse
 Order of operations in step k (t_k = k Ts), as every engine runs it:
 
 1. the sample at t_k is read (:func:`sample`): probe V_k, the detuning at t_k and its parts, the
-   drive that reached the cavity over the last step, forward = R_L u / (2 m), reflected = V - fwd;
+   drive that reached the cavity over the last step, forward = B0 u Q_ext / w_RF, reflected = V - fwd;
 2. the controllers answer it (outside this module, or in :func:`run_block`);
 3. :func:`command_piezo`: the tuner's command for step k is clipped to [v_min, v_max] (counted),
    low-passed by the optional lag and stored in the delay line;
@@ -47,7 +47,7 @@ TS = 0            # sample period [s]
 W_HALF = 1        # half bandwidth [rad/s]
 B0 = 2            # drive gain [V/s per drive unit]
 BEAM_GAIN = 3     # R_L w_half [V/s per A]
-FWD_GAIN = 4      # forward wave per drive unit [V] (R_L / (2 m))
+FWD_GAIN = 4      # forward wave per drive unit [V] (B0 Q_ext / w_RF: finite Q0, cavity.py)
 G2 = 5            # (gradient per volt)^2 [(MV/m)^2 / V^2]
 LINE_AMP = 6      # microphonics line amplitude [Hz]
 LINE_W = 7        # line angular frequency [rad/s]
