@@ -16,10 +16,18 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- the compiled step core (rosdep key python3-numba) -->
+  <exec_depend>python3-tqdm</exec_depend>
+  <!-- the compiled step core -->
   <exec_depend>python3-numba</exec_depend>
+  <!-- the config directory of a colcon install (sim/config.py) -->
+  <exec_depend>ament_index_python</exec_depend>
+  <!-- Runtime dependencies without a rosdep key (ros/rosdistro rosdep/python.yaml has none for
+       them): installed from PyPI by `pip install .` (setup.py install_requires):
+       control (python-control, loop analysis), mcap >= 1.6 < 1.7 and mcap-ros2-support
+       (recordings), threadpoolctl (one BLAS thread at construction). -->
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

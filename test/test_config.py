@@ -86,3 +86,14 @@ def test_scenario_from_flat_ros_parameters():
     with pytest.raises(ConfigError) as e:
         scenario_from_ros_params({'electrical.ql': -1.0}, source='cavity_node')
     assert 'cavity_node' in str(e.value) and 'electrical.ql' in str(e.value)
+
+
+def test_packaged_scenarios_by_number_or_name_and_the_hint_lists_what_is_accepted():
+    assert load_scenario('scenario1').name == load_scenario(1).name == '1'
+    assert load_scenario('scenario5.yaml').llrf == load_scenario(5).llrf
+    for bad in ('9', 'scenario9'):
+        with pytest.raises(ConfigError) as e:
+            load_scenario(bad)
+        assert '1, 2, 3, 4, 5' in str(e.value)
+    for n in '12345':   # every name the hint offers is accepted
+        assert load_scenario(n).name == n

@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Callable, Mapping
 
+from virtual_cavity.lockstep import topics as T
+
 ROLES_INTO = ('llrf', 'tuner')
 
 
@@ -67,7 +69,6 @@ def scan_bag(path) -> dict[str, object]:
     topic, the sample period, the first step, and the period in steps of /tuner/piezo and
     /clock (the schedule the recorder of the replay must expect).
     """
-    from virtual_cavity.lockstep import topics as T
     from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
     from virtual_cavity.ros.player_node import bag_ts_ns
     from virtual_cavity.sim.recording import RECORDED_TOPICS
@@ -147,7 +148,6 @@ def run_replay(bag, into: str | None = None, params_file=None,
     from virtual_cavity.launch import orchestrate as O
     from virtual_cavity.ros import recorder_node
     from virtual_cavity.ros import player_node
-    from virtual_cavity.lockstep import topics as T
     from virtual_cavity.storage.bag import BagError, bag_info
     from virtual_cavity.sim.config import ConfigError, write_ros_params_file
 
@@ -401,7 +401,8 @@ def cmd_replay(args) -> int:
         print(f'  {c["topic"]}: {c["replayed"]} answers, {c["identical"]} of {c["recorded"]} '
               f'recorded messages byte-identical'
               + ('' if c['all_identical'] else
-                 f' (largest difference {c["max_abs_difference"]:.6g})'))
+                 f' (largest difference {c["max_abs_difference"]:.6g} '
+                 f'{T.UNITS.get(c["topic"], "")})'.replace(' )', ')')))
     print(f'  new recording: {res.bag} ({sum(res.counts.values())} messages); '
           f'summary: {out / "replay.json"}')
     return 0 if res.status == 'completed' else 4

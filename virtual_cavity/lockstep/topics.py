@@ -140,5 +140,9 @@ def parse_finished(text: str):
     return (status.strip() or 'completed'), reason.strip()
 
 
+#: unit of the x, y, z of each sample topic (as the topic table of the README says)
+UNITS = {PROBE: 'V', FORWARD: 'V', REFLECTED: 'V', DETUNING: 'Hz', DETUNING_PARTS: 'Hz',
+         DRIVE: 'drive units', PIEZO: 'V'}
+
 #: the default recorder window [steps]: at most 2 x this many steps unacknowledged (< QOS_DEPTH)
 RECORDER_WINDOW = 400

@@ -81,22 +81,25 @@ def config_dir() -> Path:
 
 
 def scenario_path(scenario: str | int | Path) -> Path:
-    """Resolve a scenario given as a number 1-5, a packaged name or a path to a YAML file."""
+    """Resolve a scenario given as a number 1-5, a packaged name (``scenario5``, with or without
+    ``.yaml``) or a path to a YAML file."""
     s = str(scenario)
+    packaged = sorted(x.stem for x in config_dir().glob('scenario*.yaml'))
+    numbers = ', '.join(sorted((n[len('scenario'):] for n in packaged if n[len('scenario'):].isdigit()),
+                               key=int))
     if s.isdigit():
         p = config_dir() / f'scenario{s}.yaml'
         if not p.is_file():
-            raise ConfigError(s, 'scenario', f'no packaged scenario {s} (have: '
-                              + ', '.join(sorted(x.stem for x in config_dir().glob('scenario*.yaml')))
-                              + ')')
+            raise ConfigError(s, 'scenario', f'no packaged scenario {s} (have: {numbers})')
         return p
     p = Path(s)
     if p.is_file():
         return p
-    q = config_dir() / s
-    if q.is_file():
-        return q
-    raise ConfigError(s, 'scenario', 'no such file (give a number 1-5 or a path to a YAML file)')
+    for q in (config_dir() / s, config_dir() / f'{s}.yaml'):
+        if q.name.startswith('scenario') and q.is_file():
+            return q
+    raise ConfigError(s, 'scenario', f'no such file (give a packaged scenario, {numbers}, by number '
+                      f'or name, or a path to a YAML file)')
 
 
 # --------------------------------------------------------------------------------------------
