@@ -416,11 +416,20 @@ def cmd_report(args) -> int:
             return EXIT_BAD_INPUT
     if sc is None:
         from virtual_cavity.model.params import Scenario
-        sc = Scenario(name='?')
-    res = RunResult(sc, ser, st.get('status', 'unknown'), st.get('reason', ''),
+        sc = Scenario(name='unknown', description='no run_provenance record in the recording: '
+                      'the default set point and metrics window')
+        print(f'vcav report: {args.bag} has no run_provenance record (it went through another '
+              f'tool?): the metrics use the default set point and settle window', file=sys.stderr)
+    status = st.get('status')
+    if status is None:
+        print(f'vcav report: {args.bag} has no run_status record: the status of the run is '
+              f'unknown', file=sys.stderr)
+    res = RunResult(sc, ser, status or 'unknown', st.get('reason', ''),
                     engine=prov.get('engine', 'unknown'))
-    rc = finish(sc, res, out, math.nan, None, figures=not args.no_figures, save_series=False)
-    return rc
+    rc = finish(sc, res, out, math.nan, None, figures=not args.no_figures, save_series=False,
+                extra_files=('params_from_bag.yaml',) if prov.get('resolved_parameters') else ())
+    # the report itself succeeded: a run of unknown status is not a failed report
+    return EXIT_OK if status is None else rc
 
 
 def cmd_bag(args) -> int:
@@ -444,11 +453,14 @@ def cmd_bag(args) -> int:
 
 
 def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
-           save_series: bool = True, metrics=None, startup_s: float | None = None) -> int:
+           save_series: bool = True, metrics=None, startup_s: float | None = None,
+           extra_files: tuple = ('params.yaml',)) -> int:
     """Write series, metrics.json and figures of a run result; print a summary; exit code.
 
     ``metrics``: precomputed (streamed) metrics; else they are computed from the series.
-    ``startup_s``: the start-up before the run (printed, not in metrics.json).
+    ``startup_s``: the start-up before the run (printed, not in metrics.json).  ``wall_s`` NaN:
+    not known (a report from a recording).  ``extra_files``: the other files the command wrote
+    into ``out`` (named in the list of outputs).
     """
     from virtual_cavity.analysis import metrics as mx
 
@@ -463,8 +475,9 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     doc = {
         'scenario': sc.name, 'description': sc.description, 'engine': res.engine,
         'status': res.status, 'reason': res.reason, 'stopped_at_s': res.stopped_at_s,
-        'seed': sc.run.seed, 'ts_s': sc.plant.ts_s, 'wall_time_s': wall_s,
-        'simulated_s_per_wall_s': m['duration_s'] / wall_s if wall_s > 0 else math.nan,
+        'seed': sc.run.seed, 'ts_s': sc.plant.ts_s,
+        'wall_time_s': wall_s if math.isfinite(wall_s) else None,
+        'simulated_s_per_wall_s': m['duration_s'] / wall_s if wall_s > 0 else None,
         'bag': str(out / 'bag') if (out / 'bag').is_dir() else None,
         'piezo_clip_count': res.piezo_clip_count,
         'rejected_answers': (getattr(res, 'lockstep', None) or {}).get('rejected'),
@@ -475,9 +488,11 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         from virtual_cavity.analysis.figures import run_figures
         run_figures(res.series, sc, out, open_loop)
     print(summary(doc, startup_s))
-    print(f'outputs in {out}/ (metrics.json, series.npz, params.yaml'
-          + (', bag/' if doc['bag'] else '')
-          + (', filling.png, detuning_time.png, detuning_spectrum.png)' if figures else ')'))
+    names = ['metrics.json'] + (['series.npz'] if save_series else []) + list(extra_files) \
+        + (['bag/'] if doc['bag'] else []) \
+        + (['filling.png', 'detuning_time.png', 'detuning_spectrum.png']
+           if figures and len(res.series) > 1 else [])
+    print(f'outputs in {out}/ ({", ".join(names)})')
     return {'completed': EXIT_OK, 'unstable': EXIT_UNSTABLE,
             'interrupted': EXIT_INTERRUPTED}.get(res.status, EXIT_FAILED)
 
@@ -490,10 +505,14 @@ def summary(doc, startup_s: float | None = None) -> str:
     def g(k, fmt='{:.4g}'):
         v = m.get(k)
         return 'n/a' if v is None else fmt.format(v)
-    lines.append(f"  simulated {g('duration_s')} s in {doc['wall_time_s']:.2f} s wall "
-                 f"({doc['simulated_s_per_wall_s']:.3g} x real time"
-                 + (f"; start-up before it {startup_s:.2f} s" if startup_s is not None else '')
-                 + ")")
+    wall = doc['wall_time_s']
+    if wall is None or not math.isfinite(wall):
+        lines.append(f"  simulated {g('duration_s')} s (from the recording)")
+    else:
+        lines.append(f"  simulated {g('duration_s')} s in {wall:.2f} s wall "
+                     f"({doc['simulated_s_per_wall_s']:.3g} x real time"
+                     + (f"; start-up before it {startup_s:.2f} s" if startup_s is not None else '')
+                     + ")")
     lines.append(f"  field after {g('settle_s')} s: amplitude error RMS {g('amplitude_error_rel_rms')} "
                  f"(rel), phase error RMS {g('phase_error_deg_rms')} deg; settling time "
                  f"{g('settling_time_s')} s")

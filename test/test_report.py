@@ -1,0 +1,53 @@
+"""vcav report: from a bag alone, with and without the provenance and status records."""
+import json
+
+from virtual_cavity.cli import main
+from virtual_cavity.lockstep import topics as T
+from virtual_cavity.storage.bag import BagWriter, read_raw_messages
+
+
+def _run(tmp_path):
+    out = tmp_path / 'run'
+    assert main(['run', '1', '--engine', 'inprocess', '--duration', '0.05', '--out', str(out),
+                 '--quiet', '--no-figures', '--no-open-loop']) == 0
+    return out
+
+
+def test_report_of_a_run_bag_names_what_it_writes_and_no_nan(tmp_path, capsys):
+    out = _run(tmp_path)
+    capsys.readouterr()
+    rep = tmp_path / 'rep'
+    assert main(['report', str(out / 'bag'), '--out', str(rep), '--no-figures']) == 0
+    text = capsys.readouterr().out
+    assert 'nan s wall' not in text and 'nan x real time' not in text
+    assert 'simulated 0.05 s (from the recording)' in text
+    assert 'params_from_bag.yaml' in text and 'series.npz' not in text and 'params.yaml,' not in text
+    assert (rep / 'params_from_bag.yaml').is_file() and not (rep / 'series.npz').exists()
+    doc = json.loads((rep / 'metrics.json').read_text())
+    ran = json.loads((out / 'metrics.json').read_text())
+    assert doc['wall_time_s'] is None and doc['status'] == 'completed'
+    assert doc['metrics']['detuning_rms_hz'] == ran['metrics']['detuning_rms_hz']
+
+
+def test_report_of_a_bag_without_provenance(tmp_path, capsys):
+    out = _run(tmp_path)
+    ran = json.loads((out / 'metrics.json').read_text())
+    bare = tmp_path / 'bare'
+    with BagWriter(bare) as w:      # the messages only, as another tool might copy them
+        seen = set()
+        for topic, typ, t, raw in read_raw_messages(out / 'bag'):
+            if topic not in seen:
+                w.add_topic(topic, typ)
+                seen.add(topic)
+            w.write(topic, raw, t)
+    assert T.PROBE in seen
+    capsys.readouterr()
+    rc = main(['report', str(bare), '--out', str(tmp_path / 'rep'), '--no-figures'])
+    cap = capsys.readouterr()
+    assert rc == 0
+    assert 'no run_provenance record' in cap.err and 'no run_status record' in cap.err
+    assert 'scenario ? ()' not in cap.out and 'scenario unknown' in cap.out
+    doc = json.loads((tmp_path / 'rep' / 'metrics.json').read_text())
+    assert doc['status'] == 'unknown'
+    # scenario 1 uses the default set point and settle window: the same numbers
+    assert doc['metrics']['detuning_rms_hz'] == ran['metrics']['detuning_rms_hz']
