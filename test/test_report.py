@@ -51,3 +51,41 @@ def test_report_of_a_bag_without_provenance(tmp_path, capsys):
     assert doc['status'] == 'unknown'
     # scenario 1 uses the default set point and settle window: the same numbers
     assert doc['metrics']['detuning_rms_hz'] == ran['metrics']['detuning_rms_hz']
+
+
+def test_long_run_spectrum_figure_uses_the_full_rate_spectrum(tmp_path, monkeypatch):
+    """A long run keeps a decimated series; its spectrum figure must come from the streamed
+    full-rate spectrum (a Welch of the decimated samples with the full-rate Ts puts the peaks
+    at 10x their frequency)."""
+    import numpy as np
+
+    from virtual_cavity import cli
+    from virtual_cavity.analysis import figures, metrics as mx
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.sim.engine import run_inprocess
+
+    monkeypatch.setattr(cli, 'LONG_RUN_SAMPLES', 20_000)       # 0.2 s: this run is "long"
+    seen = {}
+    real = figures.run_figures
+
+    def spy(ser, sc, out, open_loop=None, spectrum=None, open_loop_spectrum=None):
+        seen.update(ser=ser, spectrum=spectrum)
+        return real(ser, sc, out, open_loop, spectrum, open_loop_spectrum)
+    monkeypatch.setattr(figures, 'run_figures', spy)
+    assert main(['run', '1', '--engine', 'inprocess', '--duration', '0.6', '--out',
+                 str(tmp_path / 'long'), '--quiet', '--no-open-loop']) == 0
+    assert (tmp_path / 'long' / 'detuning_spectrum.png').is_file()
+    sc = load_scenario(1)
+    full = run_inprocess(sc, 0.6).series
+    w = full.t_s >= sc.run.settle_s
+    f_ref, a_ref = mx.spectrum(full.detuning_hz[w], full.ts_s)
+
+    def peak(f, a):
+        k = (f > 20) & (f <= 1000)
+        return f[k][np.argmax(a[k])]
+    f_fig, a_fig = figures.spectrum_of(seen['ser'], sc.run.settle_s, seen['spectrum'])
+    assert len(seen['ser']) < len(full)                          # the series was decimated
+    assert abs(peak(f_fig, a_fig) - peak(f_ref, a_ref)) <= f_ref[1] - f_ref[0]
+    # what the figure showed before: the decimated samples taken at the full-rate Ts
+    f_bad, a_bad = figures.spectrum_of(seen['ser'], sc.run.settle_s, None)
+    assert abs(peak(f_bad, a_bad) - peak(f_ref, a_ref)) > 5 * (f_ref[1] - f_ref[0])

@@ -205,7 +205,7 @@ def cmd_run(args) -> int:
         res, metrics, ol = _run_inprocess_streamed(sc, duration, out, bag=not args.no_bag,
                                                    progress=not args.quiet, twin=twin)
     wall = time.perf_counter() - t0
-    open_loop = None
+    open_loop = open_loop_spectrum = None
     done = res.status in ('completed', 'unstable')
     interrupted = False
     if twin and done and ol is None:
@@ -220,11 +220,13 @@ def cmd_run(args) -> int:
             interrupted = True
         else:
             open_loop = ol_res.series
+            open_loop_spectrum = ol_res.spectrum
             if metrics is not None:
                 from virtual_cavity.analysis.metrics import with_open_loop
                 metrics = with_open_loop(metrics, ol_metrics)
     try:
         code = finish(sc, res, out, wall, open_loop, figures=not args.no_figures and done,
+                      open_loop_spectrum=open_loop_spectrum,
                       metrics=metrics, startup_s=startup_s)
     except KeyboardInterrupt:       # a second Ctrl-C while the outputs are written
         return EXIT_INTERRUPTED
@@ -361,6 +363,7 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
             if ol_dec is not None:
                 ol_res.series = ol_dec.series()
                 ol_res.decimated = True
+                ol_res.spectrum = ol_acc.spectrum()
             ol = (ol_res, ol_acc.result())
     except BaseException as e:
         if ol_future is not None:
@@ -384,6 +387,7 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
     if dec is not None:
         res.series = dec.series()
         res.decimated = True
+        res.spectrum = acc.spectrum()
     return res, acc.result(), ol
 
 
@@ -453,6 +457,7 @@ def cmd_bag(args) -> int:
 
 
 def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
+           open_loop_spectrum=None,
            save_series: bool = True, metrics=None, startup_s: float | None = None,
            extra_files: tuple = ('params.yaml',)) -> int:
     """Write series, metrics.json and figures of a run result; print a summary; exit code.
@@ -486,7 +491,8 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     (out / 'metrics.json').write_text(json.dumps(doc, indent=2, default=_json_default) + '\n')
     if figures and len(res.series) > 1:
         from virtual_cavity.analysis.figures import run_figures
-        run_figures(res.series, sc, out, open_loop)
+        run_figures(res.series, sc, out, open_loop, spectrum=res.spectrum,
+                    open_loop_spectrum=open_loop_spectrum)
     print(summary(doc, startup_s))
     names = ['metrics.json'] + (['series.npz'] if save_series else []) + list(extra_files) \
         + (['bag/'] if doc['bag'] else []) \

@@ -51,13 +51,22 @@ def detuning_time(runs: Sequence[tuple], path, t0_s: float = 0.0) -> Path:
     return _save(fig, path)
 
 
+def spectrum_of(ser: Series, t0_s: float, streamed: tuple | None = None):
+    """(f_hz, asd) of the detuning from ``t0_s`` on: ``streamed`` (the full-rate spectrum of a
+    run whose series is decimated) when given, else the Welch spectrum of the series."""
+    if streamed is not None:
+        return streamed
+    w = ser.t_s >= t0_s
+    return mx.spectrum(ser.detuning_hz[w], ser.ts_s)
+
+
 def detuning_spectrum(runs: Sequence[tuple], path, t0_s: float = 0.0, f_max_hz: float = 1000.0,
                       title: str = 'Detuning spectrum') -> Path:
-    """Welch amplitude spectral density of the detuning; runs = [(label, series)]."""
+    """Welch amplitude spectral density of the detuning; runs = [(label, series)] or
+    [(label, series, (f_hz, asd))] with a precomputed (streamed) spectrum."""
     fig, ax = plt.subplots(figsize=(8, 4))
-    for label, ser in runs:
-        w = ser.t_s >= t0_s
-        f, asd = mx.spectrum(ser.detuning_hz[w], ser.ts_s)
+    for label, ser, *streamed in runs:
+        f, asd = spectrum_of(ser, t0_s, streamed[0] if streamed else None)
         k = (f > 0) & (f <= f_max_hz)
         ax.semilogy(f[k], asd[k], label=label, lw=0.9)
     ax.set_xlabel('frequency [Hz]')
@@ -69,17 +78,21 @@ def detuning_spectrum(runs: Sequence[tuple], path, t0_s: float = 0.0, f_max_hz: 
     return _save(fig, path)
 
 
-def run_figures(ser: Series, sc, out_dir, open_loop: Series | None = None) -> list[Path]:
-    """The three standard figures of one run into out_dir."""
+def run_figures(ser: Series, sc, out_dir, open_loop: Series | None = None,
+                spectrum: tuple | None = None, open_loop_spectrum: tuple | None = None) -> list[Path]:
+    """The three standard figures of one run into out_dir.  ``spectrum`` /
+    ``open_loop_spectrum``: the streamed full-rate spectra of runs whose series are decimated."""
     out = Path(out_dir)
     label = f'scenario {sc.name}: {sc.description}' if sc.description else f'scenario {sc.name}'
     paths = [filling([(label, ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg)],
                      out / 'filling.png')]
     runs = [(label, ser)]
+    spectra = [(label, ser, spectrum)]
     if open_loop is not None:
         runs.insert(0, ('tuner open loop (same seed)', open_loop))
+        spectra.insert(0, ('tuner open loop (same seed)', open_loop, open_loop_spectrum))
     paths.append(detuning_time(runs, out / 'detuning_time.png', t0_s=sc.run.settle_s))
-    paths.append(detuning_spectrum(runs, out / 'detuning_spectrum.png', t0_s=sc.run.settle_s))
+    paths.append(detuning_spectrum(spectra, out / 'detuning_spectrum.png', t0_s=sc.run.settle_s))
     return paths
 
 

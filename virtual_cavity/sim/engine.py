@@ -44,6 +44,9 @@ class RunResult:
     piezo_clip_count: int = 0
     #: True when ``series`` keeps only the filling at full rate and every 10th sample after
     decimated: bool = False
+    #: (f_hz, asd) of the detuning over the metrics window, streamed at full rate (set with a
+    #: decimated series: a spectrum of the decimated samples would be wrong)
+    spectrum: tuple | None = None
 
 
 def tuner_plant_info(p: PlantParams, rate_divider: int = 1) -> TunerPlantInfo:
