@@ -89,3 +89,14 @@ def test_long_run_spectrum_figure_uses_the_full_rate_spectrum(tmp_path, monkeypa
     # what the figure showed before: the decimated samples taken at the full-rate Ts
     f_bad, a_bad = figures.spectrum_of(seen['ser'], sc.run.settle_s, None)
     assert abs(peak(f_bad, a_bad) - peak(f_ref, a_ref)) > 5 * (f_ref[1] - f_ref[0])
+
+
+def test_external_roles_are_named_in_the_description():
+    from virtual_cavity.cli import external_description
+
+    assert external_description('ADRC / PI + adaptive feedforward', ('llrf',)) == \
+        'external RF controller / PI + adaptive feedforward'
+    assert external_description('PI / PI', ('tuner',)) == 'PI / external tuner'
+    assert external_description('PI / PI', ('llrf', 'tuner')) == \
+        'external RF controller / external tuner'
+    assert external_description('my run', ('tuner',)) == 'my run; external: tuner'

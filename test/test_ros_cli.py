@@ -17,7 +17,7 @@ def test_vcav_run_external_llrf_with_the_example_controller(tmp_path):
         out = tmp_path / 'run'
         r = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', 'run', '1', '--external',
                             'llrf', '--duration', '0.02', '--out', str(out), '--no-figures',
-                            '--no-open-loop', '--quiet'], env=env, capture_output=True, text=True,
+                            '--quiet'], env=env, capture_output=True, text=True,
                            timeout=240)
         assert r.returncode == 0, r.stdout + r.stderr
         assert 'waiting for external node(s): llrf' in r.stderr
@@ -29,6 +29,15 @@ def test_vcav_run_external_llrf_with_the_example_controller(tmp_path):
         assert doc['metrics']['amplitude_error_rel_peak'] < 1e-3
         assert doc['metrics']['phase_error_deg_peak'] < 2.0
         assert (out / 'bag' / 'metadata.yaml').is_file()
+        # the run says which controller was external, everywhere, and compares it with no
+        # open loop of the built-in RF controller
+        assert doc['external'] == ['llrf'] and doc['description'] == 'external RF controller / PI'
+        assert 'suppression_factor' not in doc['metrics']
+        assert doc['open_loop_reference'].startswith('not comparable')
+        assert 'scenario 1 (external RF controller / PI)' in r.stdout
+        from virtual_cavity.storage.bag import bag_info
+        prov = bag_info(out / 'bag')['metadata']['run_provenance']
+        assert prov['description'] == 'external RF controller / PI'
     finally:
         ext.send_signal(signal.SIGTERM)
         try:

@@ -182,6 +182,10 @@ def cmd_run(args) -> int:
     duration = sc.run.duration_s if args.duration is None else args.duration
     # the run's own duration goes into params.yaml and the recorded provenance
     sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration_s=duration))
+    external = tuple(getattr(args, 'external', ()) or ())
+    if external:
+        # the header, legend, metrics.json and the recorded provenance name the external node
+        sc = dataclasses.replace(sc, description=external_description(sc.description, external))
     write_ros_params_file(sc, out / 'params.yaml')
     # start-up apart from the run: imports and the compiled kernels (loaded from their cache;
     # compiled on the first run after an install or a change of their sources)
@@ -197,7 +201,9 @@ def cmd_run(args) -> int:
                                reply_timeout_s=args.reply_timeout)
         if isinstance(res, int):
             return res
-    twin = not args.no_open_loop and sc.tuner.algorithm != 'none'
+    # the open-loop twin runs the built-in RF controller: a run with an external RF controller
+    # has no comparable open loop (its suppression factor would compare two RF controllers)
+    twin = not args.no_open_loop and sc.tuner.algorithm != 'none' and 'llrf' not in external
     ol = None
     if args.engine != 'distributed':
         # the open-loop twin runs beside the run, on the other core (the compiled loop
@@ -227,7 +233,7 @@ def cmd_run(args) -> int:
     try:
         code = finish(sc, res, out, wall, open_loop, figures=not args.no_figures and done,
                       open_loop_spectrum=open_loop_spectrum,
-                      metrics=metrics, startup_s=startup_s)
+                      metrics=metrics, startup_s=startup_s, external=external)
     except KeyboardInterrupt:       # a second Ctrl-C while the outputs are written
         return EXIT_INTERRUPTED
     return EXIT_INTERRUPTED if interrupted else code
@@ -239,6 +245,18 @@ LONG_RUN_SAMPLES = 2_000_000
 #: the reason of a run stopped by Ctrl-C or SIGTERM (status 'interrupted')
 INTERRUPTED_REASON = 'interrupted (Ctrl-C or SIGTERM)'
 
+
+
+def external_description(description: str, external) -> str:
+    """The scenario description with the external roles named: 'RF / tuner' descriptions get
+    'external RF controller' or 'external tuner' in the place of the built-in one."""
+    parts = description.split(' / ', 1)
+    if len(parts) == 2:
+        rf, tu = parts
+        rf = 'external RF controller' if 'llrf' in external else rf
+        tu = 'external tuner' if 'tuner' in external else tu
+        return f'{rf} / {tu}'
+    return (description + '; ' if description else '') + 'external: ' + ', '.join(external)
 
 
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
@@ -459,7 +477,7 @@ def cmd_bag(args) -> int:
 def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
            open_loop_spectrum=None,
            save_series: bool = True, metrics=None, startup_s: float | None = None,
-           extra_files: tuple = ('params.yaml',)) -> int:
+           extra_files: tuple = ('params.yaml',), external: tuple = ()) -> int:
     """Write series, metrics.json and figures of a run result; print a summary; exit code.
 
     ``metrics``: precomputed (streamed) metrics; else they are computed from the series.
@@ -486,7 +504,13 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         'bag': str(out / 'bag') if (out / 'bag').is_dir() else None,
         'piezo_clip_count': res.piezo_clip_count,
         'rejected_answers': (getattr(res, 'lockstep', None) or {}).get('rejected'),
-        'series_decimated': bool(getattr(res, 'decimated', False)), 'metrics': m,
+        'series_decimated': bool(getattr(res, 'decimated', False)),
+        'external': list(external),
+        'open_loop_reference': ('not comparable: the RF controller is external'
+                                if 'llrf' in external else
+                                'same scenario and seed, tuner loop open' if open_loop is not None
+                                or 'suppression_factor' in m else 'none'),
+        'metrics': m,
     }
     (out / 'metrics.json').write_text(json.dumps(doc, indent=2, default=_json_default) + '\n')
     if figures and len(res.series) > 1:
