@@ -1,6 +1,8 @@
 """vcav report: from a bag alone, with and without the provenance and status records."""
 import json
 
+import pytest
+
 from virtual_cavity.cli import main
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.storage.bag import BagWriter, read_raw_messages
@@ -100,3 +102,28 @@ def test_external_roles_are_named_in_the_description():
     assert external_description('PI / PI', ('llrf', 'tuner')) == \
         'external RF controller / external tuner'
     assert external_description('my run', ('tuner',)) == 'my run; external: tuner'
+
+
+def test_start_up_figure_covers_the_ramp_and_measures_against_the_set_point(tmp_path):
+    import numpy as np
+
+    from virtual_cavity.analysis import figures, metrics as mx
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.sim.engine import run_inprocess
+
+    sc = load_scenario(5)
+    t_end = figures.start_up_window_s(sc, 1.0)
+    # the whole ramp (0.1 s), the tuner closing (0.12 s) and the metrics window start (0.3 s)
+    assert t_end >= 1.1 * sc.run.settle_s > sc.tuner.enable_s > sc.llrf.setpoint_ramp_s
+    assert figures.start_up_window_s(sc, 0.05) == 0.05
+    ser = run_inprocess(sc, 0.15).series
+    mag, amp, ph = figures.setpoint_errors(ser, sc)
+    ramp = (ser.t_s > 0.01) & (ser.t_s < sc.llrf.setpoint_ramp_s)
+    # against the set point of the same instant the ADRC follows the ramp closely ...
+    assert np.nanmax(np.abs(amp[ramp])) < 5e-3 and np.nanmax(np.abs(ph[ramp])) < 2.0
+    # ... against the final set point (what the figure showed before) it is tens of percent off
+    amp_final, _ = mx.field_errors(ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg)
+    assert np.max(np.abs(amp_final[ramp])) > 0.5
+    assert mag[np.searchsorted(ser.t_s, 0.05)] == pytest.approx(0.5 * sc.llrf.setpoint_v, rel=1e-6)
+    path = figures.start_up(ser, sc, tmp_path / 'filling.png')
+    assert path.stat().st_size > 10_000

@@ -1,4 +1,5 @@
-"""Figures of a run (matplotlib, Agg backend): filling, detuning in time, detuning spectrum."""
+"""Figures of a run (matplotlib, Agg backend): the CW start-up (filling.png), detuning in time,
+detuning spectrum."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -14,24 +15,61 @@ from virtual_cavity.analysis import metrics as mx  # noqa: E402
 from virtual_cavity.sim.series import Series  # noqa: E402
 
 
-def filling(runs: Sequence[tuple], path, t_max_s: float = 5e-3) -> Path:
-    """Amplitude [MV] and phase error [deg] during filling; runs = [(label, series, sp_v, sp_deg)]."""
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    for label, ser, sp, ph in runs:
-        n = min(len(ser), int(round(t_max_s / ser.ts_s)) + 1)
-        t = ser.t_s[:n] * 1e3
-        a1.plot(t, np.abs(ser.probe[:n]) / 1e6, label=label)
-        _, pe = mx.field_errors(ser.truncated(n), sp, ph)
-        a2.plot(t, pe, label=label)
-    a1.set_ylabel('|V| [MV]')
-    a1.set_title('Cavity filling')
-    a1.grid(True, alpha=0.3)
-    a1.legend()
-    a2.set_ylabel('phase error [deg]')
-    a2.set_xlabel('time [ms]')
-    a2.grid(True, alpha=0.3)
-    lim = 2.0
-    a2.set_ylim(-lim, lim)
+def start_up_window_s(sc, duration_s: float) -> float:
+    """End of the start-up figure [s]: the whole set-point ramp, the closing of the tuner loop
+    and the start of the metrics window (10 % beyond the latest), at least 5 ms, at most the run."""
+    t = max(5e-3, 1.1 * max(sc.llrf.setpoint_ramp_s, sc.tuner.enable_s, sc.run.settle_s))
+    return min(duration_s, t)
+
+
+def setpoint_errors(ser: Series, sc):
+    """(set point |r(t)| [V], relative amplitude error, phase error [deg]) of the probe against
+    the set point of the same instant (NaN while |r| < 1 % of the final amplitude)."""
+    from llrf_controller.setpoint import Setpoint
+    ll = sc.llrf
+    r = Setpoint(ll.setpoint_v, ll.setpoint_phase_deg, ll.setpoint_ramp_s, ll.setpoint_ramp_shape)
+    ref = np.array([complex(*r(t)) for t in ser.t_s])
+    mag = np.abs(ref)
+    ok = mag >= 0.01 * ll.setpoint_v
+    with np.errstate(divide='ignore', invalid='ignore'):
+        amp = np.where(ok, (np.abs(ser.probe) - mag) / ll.setpoint_v, np.nan)
+        ph = np.where(ok, np.degrees(np.angle(ser.probe * np.conj(ref))), np.nan)
+    return mag, amp, ph
+
+
+def start_up(ser: Series, sc, path, duration_s: float | None = None) -> Path:
+    """The CW start-up of a run: field and set point [MV], amplitude and phase error against the
+    set point of the same instant, forward power [kW]; the metrics window is shaded."""
+    from virtual_cavity.model.cavity import constants, powers_w
+    t_end = start_up_window_s(sc, ser.t_s[-1] if duration_s is None else duration_s)
+    k = ser.t_s <= t_end
+    part = Series(ser.ts_s, {f: a[k] for f, a in ser.data.items()})
+    t = part.t_s
+    mag, amp, ph = setpoint_errors(part, sc)
+    c = constants(sc.plant.electrical)
+    p_for = np.array([powers_w(c, 0j, f, sc.plant.electrical.f_rf_hz)['forward'] for f in part.forward])
+    fig, (a1, a2, a3, a4) = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    a1.plot(t, np.abs(part.probe) / 1e6, label='|V|')
+    a1.plot(t, mag / 1e6, '--', label='set point')
+    a1.set_ylabel('field [MV]')
+    a1.set_title(f'CW start-up, scenario {sc.name}' + (f' ({sc.description})' if sc.description else ''))
+    a1.legend(fontsize=8)
+    a2.plot(t, amp)
+    a2.set_ylabel('amplitude error\n(rel. to set point)')
+    a3.plot(t, ph)
+    a3.set_ylabel('phase error [deg]')
+    a4.plot(t, p_for / 1e3)
+    a4.set_ylabel('forward power [kW]')
+    a4.set_xlabel('time [s]')
+    for ax in (a1, a2, a3, a4):
+        ax.grid(True, alpha=0.3)
+        if sc.run.settle_s < t_end:
+            ax.axvspan(sc.run.settle_s, t_end, color='0.9', zorder=0)
+    if sc.tuner.enable_s > 0 and sc.tuner.algorithm != 'none':
+        for ax in (a1, a2, a3, a4):
+            ax.axvline(sc.tuner.enable_s, color='0.5', lw=0.8, ls=':')
+    a4.text(0.99, 0.9, 'shaded: metrics window; dotted: tuner loop closes', transform=a4.transAxes,
+            ha='right', va='top', fontsize=7)
     fig.tight_layout()
     return _save(fig, path)
 
@@ -84,8 +122,7 @@ def run_figures(ser: Series, sc, out_dir, open_loop: Series | None = None,
     ``open_loop_spectrum``: the streamed full-rate spectra of runs whose series are decimated."""
     out = Path(out_dir)
     label = f'scenario {sc.name}: {sc.description}' if sc.description else f'scenario {sc.name}'
-    paths = [filling([(label, ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg)],
-                     out / 'filling.png')]
+    paths = [start_up(ser, sc, out / 'filling.png')]
     runs = [(label, ser)]
     spectra = [(label, ser, spectrum)]
     if open_loop is not None:
