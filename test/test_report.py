@@ -127,3 +127,24 @@ def test_start_up_figure_covers_the_ramp_and_measures_against_the_set_point(tmp_
     assert mag[np.searchsorted(ser.t_s, 0.05)] == pytest.approx(0.5 * sc.llrf.setpoint_v, rel=1e-6)
     path = figures.start_up(ser, sc, tmp_path / 'filling.png')
     assert path.stat().st_size > 10_000
+
+
+def test_peak_forward_power_is_in_the_metrics_of_every_run(tmp_path):
+    import numpy as np
+
+    from virtual_cavity.model.cavity import constants, powers_w
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.sim.series import Series
+
+    out = _run(tmp_path)
+    doc = json.loads((out / 'metrics.json').read_text())
+    ser = Series.load(out / 'series.npz')
+    sc = load_scenario(1)
+    c = constants(sc.plant.electrical)
+    p = [powers_w(c, 0j, f, sc.plant.electrical.f_rf_hz)['forward'] for f in ser.forward]
+    assert doc['metrics']['forward_power_peak_w'] == pytest.approx(max(p), rel=1e-12)
+    assert max(p) > 1e3       # the step to 9 MV of scenario 1's PI (more than the CW 1.1 kW)
+    rep = tmp_path / 'rep'    # and from the bag alone
+    assert main(['report', str(out / 'bag'), '--out', str(rep), '--no-figures']) == 0
+    again = json.loads((rep / 'metrics.json').read_text())['metrics']['forward_power_peak_w']
+    assert again == doc['metrics']['forward_power_peak_w'] and np.isfinite(again)

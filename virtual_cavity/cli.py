@@ -310,11 +310,13 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
 
 def _streamed_sinks(sc, n):
     """The metrics accumulator and, for a long run, the decimated series of a run."""
+    from virtual_cavity.analysis.metrics import forward_w_per_v2
     from virtual_cavity.analysis.streaming import DecimatedSeries, StreamingMetrics
 
     mic = sc.plant.microphonics
     acc = StreamingMetrics(sc.plant.ts_s, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg,
-                           sc.run.settle_s, mic.line_hz if mic.enabled else 0.0, expected_n=n)
+                           sc.run.settle_s, mic.line_hz if mic.enabled else 0.0, expected_n=n,
+                           forward_w_per_v2=forward_w_per_v2(sc.plant))
     dec = DecimatedSeries(sc.plant.ts_s) if n > LONG_RUN_SAMPLES else None
     return acc, dec
 
@@ -494,7 +496,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         m = mx.compute(res.series, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg,
                        sc.run.settle_s,
                        sc.plant.microphonics.line_hz if sc.plant.microphonics.enabled else 0.0,
-                       open_loop=open_loop)
+                       open_loop=open_loop, forward_w_per_v2=mx.forward_w_per_v2(sc.plant))
     doc = {
         'scenario': sc.name, 'description': sc.description, 'engine': res.engine,
         'status': res.status, 'reason': res.reason, 'stopped_at_s': res.stopped_at_s,
@@ -543,6 +545,8 @@ def summary(doc, startup_s: float | None = None) -> str:
                      f"({doc['simulated_s_per_wall_s']:.3g} x real time"
                      + (f"; start-up before it {startup_s:.2f} s" if startup_s is not None else '')
                      + ")")
+    if 'forward_power_peak_w' in m:
+        lines.append(f"  forward power peak {m['forward_power_peak_w'] / 1e3:.4g} kW (the whole run)")
     lines.append(f"  field after {g('settle_s')} s: amplitude error RMS {g('amplitude_error_rel_rms')} "
                  f"(rel), phase error RMS {g('phase_error_deg_rms')} deg; settling time "
                  f"{g('settling_time_s')} s")

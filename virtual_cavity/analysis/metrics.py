@@ -35,7 +35,8 @@ def spectrum(x: np.ndarray, ts_s: float, nperseg_max: int = 2 ** 14):
 
 
 def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s: float,
-            line_hz: float = 0.0, open_loop: Series | None = None) -> dict[str, float]:
+            line_hz: float = 0.0, open_loop: Series | None = None,
+            forward_w_per_v2: float = 0.0) -> dict[str, float]:
     """All scalar metrics of a run (see the module docstring).
 
     The numbers come from :class:`virtual_cavity.analysis.streaming.StreamingMetrics` fed the series
@@ -44,7 +45,7 @@ def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s:
     """
     def run_metrics(s: Series) -> dict[str, float]:
         acc = StreamingMetrics(s.ts_s, setpoint_v, setpoint_phase_deg, settle_s, line_hz,
-                               expected_n=len(s))
+                               expected_n=len(s), forward_w_per_v2=forward_w_per_v2)
         for k0 in range(0, len(s), BLOCK_STEPS):
             acc.write_block(Series(s.ts_s, {f: a[k0:k0 + BLOCK_STEPS]
                                             for f, a in s.data.items()}), k0)
@@ -54,6 +55,13 @@ def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s:
     if open_loop is not None and len(open_loop) and 'detuning_rms_hz' in out:
         return with_open_loop(out, run_metrics(open_loop))
     return out
+
+
+def forward_w_per_v2(plant) -> float:
+    """The factor of the forward power of a plant: P_for = factor |V_for|^2 [W / V^2]."""
+    from virtual_cavity.model.cavity import constants
+    c = constants(plant.electrical)
+    return 1.0 / (c.r_over_q_linac_ohm * c.q_ext)
 
 
 def with_open_loop(out: dict[str, float], ol: dict[str, float]) -> dict[str, float]:

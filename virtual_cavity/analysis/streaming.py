@@ -33,7 +33,8 @@ PHASE_TOL_DEG = 0.1
 
 class StreamingMetrics:
     def __init__(self, ts_s: float, setpoint_v: float, setpoint_phase_deg: float, settle_s: float,
-                 line_hz: float = 0.0, nperseg_max: int = 2 ** 14, expected_n: int | None = None):
+                 line_hz: float = 0.0, nperseg_max: int = 2 ** 14, expected_n: int | None = None,
+                 forward_w_per_v2: float = 0.0):
         self.ts = ts_s
         self.sp = setpoint_v
         self.phase_deg = setpoint_phase_deg
@@ -59,6 +60,9 @@ class StreamingMetrics:
         self._psd_count = 0
         self._nperseg: int | None = None
         self.expected_n = expected_n
+        #: P_for = forward_w_per_v2 |V_for|^2 [W] (1 / ((R/Q) Q_ext)); 0: no forward power
+        self.forward_w_per_v2 = forward_w_per_v2
+        self._fwd2_peak = 0.0
 
     # ------------------------------------------------------------------------------------
 
@@ -69,6 +73,9 @@ class StreamingMetrics:
         if len(bad):
             self.last_bad_k = k0 + int(bad[-1])
         self.peaks['drive'] = max(self.peaks['drive'], float(np.max(np.abs(ser.drive))))
+        if self.forward_w_per_v2 and len(t):
+            f = ser.forward
+            self._fwd2_peak = max(self._fwd2_peak, float(np.max(f.real * f.real + f.imag * f.imag)))
         self.n = k0 + len(t)
         w = t >= self.settle_s
         if not np.any(w):
@@ -144,6 +151,9 @@ class StreamingMetrics:
 
     def result(self) -> dict[str, float]:
         out: dict[str, float] = {'n_samples': int(self.n), 'duration_s': float(self.n * self.ts)}
+        if self.forward_w_per_v2 and self.n:
+            # over the whole run (the start-up included: the amplifier must deliver it)
+            out['forward_power_peak_w'] = self.forward_w_per_v2 * self._fwd2_peak
         if self.n == 0 or self.nw == 0:
             return out
         s, pk, n = self.sums, self.peaks, self.nw
