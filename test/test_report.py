@@ -148,3 +148,16 @@ def test_peak_forward_power_is_in_the_metrics_of_every_run(tmp_path):
     assert main(['report', str(out / 'bag'), '--out', str(rep), '--no-figures']) == 0
     again = json.loads((rep / 'metrics.json').read_text())['metrics']['forward_power_peak_w']
     assert again == doc['metrics']['forward_power_peak_w'] and np.isfinite(again)
+
+
+def test_progress_is_a_line_every_few_seconds_in_a_log(monkeypatch, capsys):
+    from virtual_cavity.sim import progress
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.sim.engine import run_inprocess
+
+    monkeypatch.setattr(progress, 'LOG_INTERVAL_S', 0.0)       # every block
+    run_inprocess(load_scenario(1), 0.05, progress=True, block_steps=1000)
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith('scenario 1:')]
+    assert len(lines) >= 5 and lines[-1].startswith('scenario 1: 5000/5000 steps (100 %)')
+    run_inprocess(load_scenario(1), 0.01, progress=False)         # --quiet: nothing
+    assert 'scenario 1:' not in capsys.readouterr().err

@@ -22,6 +22,7 @@ from threadpoolctl import threadpool_limits
 
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.sim.blockloop import run_block
+from virtual_cavity.sim.progress import Progress
 from virtual_cavity.model.params import Scenario
 from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
 from virtual_cavity.model.params import PlantParams
@@ -181,7 +182,7 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
     # the blocks are views into the whole series when it is kept (no copy), else one buffer
     whole = Series.empty(n, ts) if keep_series else None
     buf = None if keep_series else Series.empty(B, ts)
-    bar = _progress(n, progress, sc.name)
+    bar = Progress(n, f'scenario {sc.name}', enabled=progress) if progress else None
     status, reason, stopped = 'completed', '', None
     step_block = (_compiled_block(plant, llrf, tuner, sc, check, inj, n)
                   if compiled_controllers(llrf, tuner)
@@ -317,18 +318,6 @@ def open_loop_variant(sc: Scenario) -> Scenario:
     """The same scenario and seed with the tuner loop open (no piezo action)."""
     t = dataclasses.replace(sc.tuner, algorithm='none', feedforward='none')
     return dataclasses.replace(sc, tuner=t, name=f'{sc.name} (tuner open loop)')
-
-
-def _progress(n: int, enabled: bool, name: str):
-    if not enabled:
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        return None
-    # disable=None: no bar when stderr is not a terminal (logs, CI)
-    return tqdm(total=n, unit='step', unit_scale=True, desc=f'scenario {name}', leave=False,
-                disable=None, mininterval=0.5)
 
 
 def compile_kernels() -> float:

@@ -1,0 +1,55 @@
+"""Progress of long work: a bar on a terminal (tqdm), a line every few seconds in a log.
+
+``Progress(total, desc)`` with ``update(n)`` and ``close()``; on a terminal (stderr is a TTY) a
+tqdm bar, else one line ``<desc>: <done>/<total> <unit>s (<percent> %), <elapsed> s`` on stderr
+every ``LOG_INTERVAL_S`` seconds and one at the end, so that a run in a log or under CI shows it
+is alive.  ``enabled`` False (``--quiet``): nothing.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+#: seconds between two progress lines in a log
+LOG_INTERVAL_S = 5.0
+
+
+class Progress:
+    def __init__(self, total: int, desc: str, unit: str = 'step', enabled: bool = True,
+                 stream=None):
+        self.total, self.desc, self.unit = int(total), desc, unit
+        self.stream = sys.stderr if stream is None else stream
+        self.done = 0
+        self.enabled = bool(enabled) and self.total > 0
+        self._bar = None
+        self._t0 = self._last = time.monotonic()
+        if self.enabled and getattr(self.stream, 'isatty', lambda: False)():
+            from tqdm import tqdm
+            self._bar = tqdm(total=self.total, unit=unit, unit_scale=True, desc=desc,
+                             leave=False, mininterval=0.5, file=self.stream)
+
+    def update(self, n: int) -> None:
+        if not self.enabled:
+            return
+        self.done += n
+        if self._bar is not None:
+            self._bar.update(n)
+            return
+        now = time.monotonic()
+        if now - self._last >= LOG_INTERVAL_S:
+            self._last = now
+            self._line(now)
+
+    def _line(self, now: float) -> None:
+        pct = 100.0 * self.done / self.total
+        print(f'{self.desc}: {self.done}/{self.total} {self.unit}s ({pct:.0f} %), '
+              f'{now - self._t0:.1f} s', file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            self._bar.close()
+        elif self.done:
+            self._line(time.monotonic())
+        self.enabled = False
