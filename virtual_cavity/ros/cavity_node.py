@@ -699,7 +699,18 @@ class CavityNode:
             wall = time.perf_counter() - wall0
             blocks = []
             exit_code = 130
-            k_done = settle(k_done, 0.0)
+            # the recorder (another process) may already hold the step in progress and tuner
+            # answers this node has not read yet: take the answers that are on their way (a
+            # short wait), and keep the step in progress when its drive and every command up
+            # to it are here, so that the series covers every step the bag holds
+            k_done = settle(k_done, 0.3)
+            k_now = k_done
+            if (has_llrf and k_now < n and tracker.k == k_now and tracker.complete
+                    and late.n_given > k_now):
+                drive_now = tracker.values.get('llrf')
+                if drive_now is not None and isfinite(drive_now.real) and isfinite(drive_now.imag):
+                    dr[k_now] = drive_now
+                    k_done = k_now + 1
         gc.enable()
         summary.update({
             'status': status, 'reason': reason, 'stopped_at_s': stopped,
