@@ -161,3 +161,16 @@ def test_progress_is_a_line_every_few_seconds_in_a_log(monkeypatch, capsys):
     assert len(lines) >= 5 and lines[-1].startswith('scenario 1: 5000/5000 steps (100 %)')
     run_inprocess(load_scenario(1), 0.01, progress=False)         # --quiet: nothing
     assert 'scenario 1:' not in capsys.readouterr().err
+
+
+def test_distributed_runs_are_isolated_by_default():
+    from virtual_cavity.cli import isolation
+
+    dom, rng, note = isolation((), None, env={}, pid=4237)
+    assert (dom, rng) == (137, 'LOCALHOST') and 'ROS_DOMAIN_ID=137' in note
+    # the environment, --domain and an external node of yours decide otherwise
+    assert isolation((), None, env={'ROS_DOMAIN_ID': '7'})[:2] == (None, None)
+    assert isolation((), 42, env={'ROS_DOMAIN_ID': '7'})[:2] == (42, None)
+    assert isolation(('llrf',), None, env={})[:2] == (None, None)
+    assert isolation((), None, env={'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'}, pid=1)[:2] == \
+        (101, None)

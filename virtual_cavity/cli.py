@@ -64,6 +64,9 @@ def _parser() -> argparse.ArgumentParser:
                    metavar='ROLE', help='distributed engine: do not start this controller '
                    '(llrf or tuner) and wait for an external node that speaks the topic '
                    'contract (README); repeatable')
+    r.add_argument('--domain', type=int, default=None, metavar='N',
+                   help='distributed engine: ROS_DOMAIN_ID of the run (default: the environment\'s; '
+                   'without one, an own domain id with localhost discovery, printed)')
     r.add_argument('--real-time-factor', type=float, default=0.0, metavar='X',
                    help='distributed engine: pace simulated time to X times wall time '
                         '(0 = as fast as possible)')
@@ -198,7 +201,7 @@ def cmd_run(args) -> int:
         res = _run_distributed(sc, duration, out, record=not args.no_bag,
                                external=tuple(args.external),
                                real_time_factor=args.real_time_factor,
-                               reply_timeout_s=args.reply_timeout)
+                               reply_timeout_s=args.reply_timeout, domain=args.domain)
         if isinstance(res, int):
             return res
     # the open-loop twin runs the built-in RF controller: a run with an external RF controller
@@ -259,8 +262,28 @@ def external_description(description: str, external) -> str:
     return (description + '; ' if description else '') + 'external: ' + ', '.join(external)
 
 
+def isolation(external=(), domain: int | None = None, env=None, pid: int | None = None):
+    """``(domain_id, discovery_range, note)`` of a distributed run: ``domain`` (--domain) or the
+    environment's ROS_DOMAIN_ID when given, and also when a node of your own takes part
+    (``external``: it is found on your shell's domain); otherwise an own domain id, 100 + the
+    process id modulo 100, with localhost discovery unless ROS_AUTOMATIC_DISCOVERY_RANGE is set,
+    so that a run does not meet other ROS 2 users on the network.  ``note`` is what to print."""
+    env = os.environ if env is None else env
+    if domain is not None:
+        return int(domain), None, f'ROS_DOMAIN_ID={int(domain)} (--domain)'
+    if 'ROS_DOMAIN_ID' in env or external:
+        return None, None, f"ROS_DOMAIN_ID={env.get('ROS_DOMAIN_ID', '0')} (the environment's)"
+    own = 100 + (os.getpid() if pid is None else pid) % 100
+    rng = None if 'ROS_AUTOMATIC_DISCOVERY_RANGE' in env else 'LOCALHOST'
+    return own, rng, (f'isolated run: ROS_DOMAIN_ID={own}, '
+                      + ('localhost discovery' if rng else
+                         f"discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']} (the environment's)")
+                      + ' (set ROS_DOMAIN_ID or --domain to choose)')
+
+
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
-                     real_time_factor: float = 0.0, reply_timeout_s: float = 10.0):
+                     real_time_factor: float = 0.0, reply_timeout_s: float = 10.0,
+                     domain: int | None = None):
     """The distributed run (its recorder_node writes out/bag).  Ctrl-C / SIGTERM stop every
     node (the bag is finalised as 'interrupted'): exit code EXIT_INTERRUPTED.  A failure is
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
@@ -269,14 +292,17 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
     from virtual_cavity.launch.orchestrate import (SUBDIR, DistributedRunError, Terminated, bag_problem,
                               collect_result, run_distributed, signals_stop_the_run)
 
+    domain_id, discovery_range, note = isolation(external, domain)
     try:
         with signals_stop_the_run():
+            print(f'vcav: {note}', file=sys.stderr)
             if external:
                 print(f"vcav: waiting for external node(s): {', '.join(external)} "
                       f"(ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')})", file=sys.stderr)
             return run_distributed(sc, duration, out, external=external, record=record,
                                    real_time_factor=real_time_factor,
-                                   reply_timeout_s=reply_timeout_s)
+                                   reply_timeout_s=reply_timeout_s, domain_id=domain_id,
+                                   discovery_range=discovery_range)
     except (KeyboardInterrupt, Terminated):
         problem = bag_problem(out / 'bag') if record else ''
         print('vcav: interrupted; every node is stopped'
