@@ -24,7 +24,7 @@
   <!-- Runtime dependencies without a rosdep key (ros/rosdistro rosdep/python.yaml has none for
        them): installed from PyPI by `pip install .` (setup.py install_requires):
        control (python-control, loop analysis), mcap >= 1.6 < 1.7 and mcap-ros2-support
-       (recordings), threadpoolctl (one BLAS thread at construction). -->
+       (recordings), threadpoolctl (one BLAS thread in the nodes and the paper analysis). -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

@@ -334,17 +334,30 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
 
 
 
-def _streamed_sinks(sc, n):
-    """The metrics accumulator and, for a long run, the decimated series of a run."""
+def _run_streamed(sc, duration, extra_sinks=(), progress: bool = False, stop=None):
+    """``run_inprocess`` into the streamed metrics (and, for a long run, a decimated series) and
+    ``extra_sinks``; returns ``(result, metrics)``, the result with its reason when interrupted
+    and, for a long run, the decimated series and the streamed full-rate spectrum."""
     from virtual_cavity.analysis.metrics import forward_w_per_v2
     from virtual_cavity.analysis.streaming import DecimatedSeries, StreamingMetrics
+    from virtual_cavity.sim.engine import run_inprocess
 
+    n = int(round(duration / sc.plant.ts_s))
     mic = sc.plant.microphonics
     acc = StreamingMetrics(sc.plant.ts_s, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg,
                            sc.run.settle_s, mic.line_hz if mic.enabled else 0.0, expected_n=n,
                            forward_w_per_v2=forward_w_per_v2(sc.plant))
     dec = DecimatedSeries(sc.plant.ts_s) if n > LONG_RUN_SAMPLES else None
-    return acc, dec
+    sinks = [acc] + ([dec] if dec is not None else []) + list(extra_sinks)
+    res = run_inprocess(sc, duration, progress=progress, sinks=sinks, keep_series=dec is None,
+                        stop=stop)
+    if res.status == 'interrupted':
+        res.reason = INTERRUPTED_REASON
+    if dec is not None:
+        res.series = dec.series()
+        res.decimated = True
+        res.spectrum = acc.spectrum()
+    return res, acc.result()
 
 
 def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
@@ -361,12 +374,9 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
     import signal as _signal
     from concurrent.futures import ThreadPoolExecutor
 
-    from virtual_cavity.sim.engine import open_loop_variant, run_inprocess
+    from virtual_cavity.sim.engine import open_loop_variant
     from virtual_cavity.sim.recording import BagSink
 
-    n = int(round(duration / sc.plant.ts_s))
-    acc, dec = _streamed_sinks(sc, n)
-    sinks = [acc] + ([dec] if dec is not None else [])
     # Ctrl-C / SIGTERM only raise a flag: the engine ends the run after its current block as
     # 'interrupted', and every sink gets every sample computed (installed before the bag is
     # created, so that a signal never leaves a bag without its end)
@@ -389,28 +399,17 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
         except BaseException:
             restore()
             raise
-        sinks.append(bag_sink)
     pool = ThreadPoolExecutor(max_workers=1) if twin else None
     ol_future = None
+
+    def stop():
+        return bool(asked)
     try:
         if pool is not None:
-            sc_ol = open_loop_variant(sc)
-            ol_acc, ol_dec = _streamed_sinks(sc_ol, n)
-            ol_sinks = [ol_acc] + ([ol_dec] if ol_dec is not None else [])
-            ol_future = pool.submit(run_inprocess, sc_ol, duration, sinks=ol_sinks,
-                                    keep_series=ol_dec is None, stop=lambda: bool(asked))
-        res = run_inprocess(sc, duration, progress=progress and main, sinks=sinks,
-                            keep_series=dec is None, stop=lambda: bool(asked))
-        ol = None
-        if ol_future is not None:
-            ol_res = ol_future.result()
-            if ol_res.status == 'interrupted':
-                ol_res.reason = INTERRUPTED_REASON
-            if ol_dec is not None:
-                ol_res.series = ol_dec.series()
-                ol_res.decimated = True
-                ol_res.spectrum = ol_acc.spectrum()
-            ol = (ol_res, ol_acc.result())
+            ol_future = pool.submit(_run_streamed, open_loop_variant(sc), duration, stop=stop)
+        res, metrics = _run_streamed(sc, duration, [bag_sink] if bag_sink else [],
+                                     progress=progress and main, stop=stop)
+        ol = ol_future.result() if ol_future is not None else None
     except BaseException as e:
         if ol_future is not None:
             asked.append('error')           # the twin stops after its block
@@ -421,8 +420,6 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
         if pool is not None:
             pool.shutdown(wait=True)
         restore()
-    if res.status == 'interrupted':
-        res.reason = INTERRUPTED_REASON
     if bag_sink:
         from virtual_cavity.sim.engine import clip_note, with_note
         bag_sink.close(res.status, with_note(res.reason, clip_note(res.piezo_clip_count)),
@@ -430,11 +427,7 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
     if res.status == 'interrupted' and main:
         print('vcav: interrupted' + (f'; the recording in {out / "bag"} is finalised'
                                      if bag_sink else ''), file=sys.stderr)
-    if dec is not None:
-        res.series = dec.series()
-        res.decimated = True
-        res.spectrum = acc.spectrum()
-    return res, acc.result(), ol
+    return res, metrics, ol
 
 
 def cmd_report(args) -> int:

@@ -18,14 +18,12 @@ import numpy as np
 
 import llrf_controller
 import tuner_controller
-from threadpoolctl import threadpool_limits
 
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.sim.blockloop import run_block
 from virtual_cavity.sim.progress import Progress
-from virtual_cavity.model.params import Scenario
 from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
-from virtual_cavity.model.params import PlantParams
+from virtual_cavity.model.params import PlantParams, Scenario
 from virtual_cavity.model.plant import Plant, b0_per_s
 from virtual_cavity.sim.recording import recorded_microphonics
 from tuner_controller import TunerPlantInfo
@@ -161,10 +159,8 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
     duration = sc.run.duration_s if duration_s is None else duration_s
     ts = sc.plant.ts_s
     n = int(round(duration / ts))
-    # construction (scipy expm of small matrices): one BLAS thread (multi-threaded, 30x slower
-    # under load on this 2-core machine: thread hand-offs)
-    with threadpool_limits(limits=1, user_api='blas'):
-        plant, llrf_b, tuner_b = make_objects(sc)
+    # (the construction uses no BLAS: virtual_cavity.model.discretise)
+    plant, llrf_b, tuner_b = make_objects(sc)
     llrf = llrf_b if llrf is None else llrf
     tuner = tuner_b if tuner is None else tuner
     rec = plant.micro.recorded
@@ -182,13 +178,12 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
     # the blocks are views into the whole series when it is kept (no copy), else one buffer
     whole = Series.empty(n, ts) if keep_series else None
     buf = None if keep_series else Series.empty(B, ts)
-    bar = Progress(n, f'scenario {sc.name}', enabled=progress) if progress else None
+    bar = Progress(n, f'scenario {sc.name}', enabled=progress)
     status, reason, stopped = 'completed', '', None
     step_block = (_compiled_block(plant, llrf, tuner, sc, check, inj, n)
                   if compiled_controllers(llrf, tuner)
                   else _python_block(plant, llrf, tuner, sc, check, inj, n))
     k0 = 0
-    done = 0
     try:
         while k0 < n:
             m = min(B, n - k0)
@@ -208,9 +203,7 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
             for sink in sinks:
                 sink.write_block(part, k0)
             k0 += done
-            done = 0
-            if bar is not None:
-                bar.update(m)
+            bar.update(m)
             if code != core.HEALTHY:
                 if code < 0:
                     raise RuntimeError(f'the plant refused step {k0 - 1} (code {-code})')
@@ -220,8 +213,7 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
                 status, reason, stopped = 'interrupted', 'stopped by the caller', (k0 - 1) * ts
                 break
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     ser = whole.truncated(k0) if keep_series else Series.empty(0, ts)
     return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.clip_count)
 
@@ -249,6 +241,7 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
     """The same loop as :func:`virtual_cavity.sim.blockloop.run_block`, with controllers called
     from Python each step (a controller of the user's own) around the compiled plant."""
     mf, mi, sf, si, rec = plant.mf, plant.mi, plant.sf, plant.si, plant.rec
+    ts = plant.ts_s
     sample_into, advance = core.sample_into, core.advance
     llrf_step, tuner_step = llrf.step, tuner.step
     offset0 = plant.offset_hz
@@ -257,12 +250,13 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
     cp, cs = check.cp, check.cs
     has_inj = len(inj) > 0
     out = np.empty(10)
-    state = {'piezo_v': 0.0}
+    held_v = 0.0          # the tuner's last answer, held from block to block [V]
 
     def step_block(blk, m):
+        nonlocal held_v
         t_a, pr, fw, rf, dr, det_a, lor_a, mic_a, pz_a, pv_a = _block_arrays(blk)
         normals = plant.normals(m)
-        piezo_v = state['piezo_v']
+        piezo_v = held_v
         i = 0
         try:
             for i in range(m):
@@ -297,9 +291,8 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
             # the whole steps done (sample i was written, the plant not advanced past it)
             step_block.partial = i
             raise
-        state['piezo_v'] = piezo_v
+        held_v = piezo_v
         return m, core.HEALTHY
-    ts = plant.ts_s
     return step_block
 
 
@@ -326,7 +319,6 @@ def compile_kernels() -> float:
     kernel sources compiles; later runs load the cache (virtual_cavity.jit)."""
     import time
 
-    from virtual_cavity.model.params import Scenario
     t0 = time.perf_counter()
     sc = Scenario()
     sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration_s=2e-4))
