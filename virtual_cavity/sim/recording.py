@@ -54,62 +54,122 @@ def provenance(sc, engine: str) -> dict[str, str]:
     }
 
 
-class BagSink:
-    """Write blocks of a run's series into a bag directory, as the ROS 2 nodes publish them."""
+#: blocks a background BagSink holds before write_block waits for the writer (bounded memory)
+QUEUE_BLOCKS = 4
 
-    def __init__(self, bag_dir, sc, engine: str = 'inprocess', clock_every: int = CLOCK_EVERY):
+
+class BagSink:
+    """Write blocks of a run's series into a bag directory, as the ROS 2 nodes publish them.
+
+    ``background=True`` (the default): :meth:`write_block` copies the block and returns; a
+    writer thread encodes and writes it (the encoding and the chunk layout are compiled and
+    release the GIL, so the writing runs on the other core beside the simulation).  At most
+    ``QUEUE_BLOCKS`` blocks wait; a full queue makes :meth:`write_block` wait for the writer.
+    An error of the writer is raised by the next :meth:`write_block` or by :meth:`close`.
+    :meth:`close` writes every block handed over before it finalises the bag.
+    """
+
+    def __init__(self, bag_dir, sc, engine: str = 'inprocess', clock_every: int = CLOCK_EVERY,
+                 background: bool = True, compression: str | None = None):
         self.sc = sc
         self.div = sc.tuner.rate_divider
         self.clock_every = clock_every
         self.dt_ns = ts_ns(sc.plant.ts_s)
-        self.writer = BagWriter(bag_dir, metadata={'scenario': sc.name, 'engine': engine})
+        self.writer = BagWriter(bag_dir, metadata={'scenario': sc.name, 'engine': engine},
+                                compression=compression)
         qos = qos_profile_yaml(depth=T.QOS_DEPTH)
         for topic in RECORDED_TOPICS:
             self.writer.add_topic(topic, T.TYPES[topic], qos)
         self.writer.write_metadata('run_provenance', provenance(sc, engine))
         self.counts = {t: 0 for t in RECORDED_TOPICS}
+        self._queue = None
+        self._error: BaseException | None = None
+        if background:
+            import queue
+            import threading
+            self._queue = queue.Queue(maxsize=QUEUE_BLOCKS)
+            self._thread = threading.Thread(target=self._drain, name='bag-writer', daemon=True)
+            self._thread.start()
+
+    def _drain(self) -> None:
+        """The writer thread: write the queued blocks until the end marker (None)."""
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            if self._error is None:
+                try:
+                    self._write_table(*item)
+                except BaseException as e:     # raised again in the caller's thread
+                    self._error = e
+
+    def _raise_writer_error(self) -> None:
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise BagError(f'{self.writer.path}: the bag writer failed: {err}') from err
 
     def write_block(self, ser: Series, k0: int) -> None:
-        """Write samples k0 .. k0 + len(ser) - 1 of the run.
+        """Write samples k0 .. k0 + len(ser) - 1 of the run (in the background: their values
+        are copied into the table the writer thread encodes; ``ser`` may then be reused)."""
+        table = self._table(ser, k0)
+        if table is None:
+            return
+        if self._queue is None:
+            self._write_table(*table)
+            return
+        self._raise_writer_error()
+        self._queue.put(table)
 
-        One :meth:`BagWriter.write_table` call: a row per step, its messages in the order
-        /cavity/probe, /cavity/detuning, /cavity/forward, /cavity/reflected,
-        /cavity/detuning_parts, /llrf/drive, /tuner/piezo (steps ``k % rate_divider == 0``),
-        /clock (steps ``k % clock_every == 0``), all stamped and logged at t_k = k Ts.
-        """
-        from virtual_cavity.wire.cdr import encode_clock_array, encode_vector3_stamped_array
+    #: the float64 rows of a block's table, in this order (see _columns)
+    _ROWS = ('probe_i', 'probe_q', 'detuning', 'forward_i', 'forward_q', 'reflected_i',
+             'reflected_q', 'lorentz', 'microphonics', 'piezo_hz', 'drive_i', 'drive_q',
+             'piezo_v')
+
+    def _table(self, ser: Series, k0: int):
+        """(values (13, n), stamps [ns], /tuner/piezo rows, /clock rows) of a block, or None."""
         d = ser.data
         n = len(d['probe'])
         if n == 0:
-            return
+            return None
+        vals = np.empty((len(self._ROWS), n))
+        for i, (field, part) in enumerate((('probe', 'real'), ('probe', 'imag'),
+                                           ('detuning_hz', None), ('forward', 'real'),
+                                           ('forward', 'imag'), ('reflected', 'real'),
+                                           ('reflected', 'imag'), ('lorentz_hz', None),
+                                           ('microphonics_hz', None), ('piezo_hz', None),
+                                           ('drive', 'real'), ('drive', 'imag'),
+                                           ('piezo_v', None))):
+            a = d[field]
+            vals[i] = a if part is None else getattr(a, part)
         k = np.arange(k0, k0 + n, dtype=np.int64)
-        t = k * self.dt_ns
-        sec, nsec = np.divmod(t, 1_000_000_000)
-        probe, fwd, refl, drive = d['probe'], d['forward'], d['reflected'], d['drive']
-        enc = encode_vector3_stamped_array
-        topics = [T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE]
-        payloads = [
-            enc(sec, nsec, 'probe', probe.real, probe.imag, 0.0),
-            enc(sec, nsec, 'detuning', d['detuning_hz'], 0.0, 0.0),
-            enc(sec, nsec, 'forward', fwd.real, fwd.imag, 0.0),
-            enc(sec, nsec, 'reflected', refl.real, refl.imag, 0.0),
-            enc(sec, nsec, 'detuning_parts', d['lorentz_hz'], d['microphonics_hz'],
-                d['piezo_hz']),
-            enc(sec, nsec, 'drive', drive.real, drive.imag, 0.0),
-        ]
-        present = [None] * len(topics)
-        c = self.counts
         piezo = (k % self.div) == 0
-        if piezo.any():
-            topics.append(T.PIEZO)
-            payloads.append(enc(sec[piezo], nsec[piezo], 'piezo', d['piezo_v'][piezo], 0.0, 0.0))
-            present.append(piezo)
         clock = (k % self.clock_every) == 0 if self.clock_every else np.zeros(n, dtype=bool)
-        if clock.any():
-            topics.append(T.CLOCK)
-            payloads.append(encode_clock_array(sec[clock], nsec[clock]))
-            present.append(clock)
-        self.writer.write_table(topics, payloads, t, present)
+        return vals, k * self.dt_ns, piezo, clock
+
+    def _columns(self, piezo, clock):
+        """The columns of :meth:`BagWriter.write_stamped_table` for a block's table."""
+        from virtual_cavity.wire.cdr import clock_layout, vector3_stamped_layout as v3
+        row = {name: i for i, name in enumerate(self._ROWS)}
+        return [
+            (T.PROBE, v3('probe'), (row['probe_i'], row['probe_q'], -1), None),
+            (T.DETUNING, v3('detuning'), (row['detuning'], -1, -1), None),
+            (T.FORWARD, v3('forward'), (row['forward_i'], row['forward_q'], -1), None),
+            (T.REFLECTED, v3('reflected'), (row['reflected_i'], row['reflected_q'], -1), None),
+            (T.DETUNING_PARTS, v3('detuning_parts'),
+             (row['lorentz'], row['microphonics'], row['piezo_hz']), None),
+            (T.DRIVE, v3('drive'), (row['drive_i'], row['drive_q'], -1), None),
+            (T.PIEZO, v3('piezo'), (row['piezo_v'], -1, -1), piezo),
+            (T.CLOCK, clock_layout(), (), clock),
+        ]
+
+    def _write_table(self, vals, t, piezo, clock) -> None:
+        """Write one block's table: a row per step, its messages in the order /cavity/probe,
+        /cavity/detuning, /cavity/forward, /cavity/reflected, /cavity/detuning_parts,
+        /llrf/drive, /tuner/piezo (steps ``k % rate_divider == 0``), /clock (steps
+        ``k % clock_every == 0``), all stamped and logged at t_k = k Ts."""
+        self.writer.write_stamped_table(self._columns(piezo, clock), vals, t)
+        n = len(t)
+        c = self.counts
         for topic in (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE):
             c[topic] += n
         c[T.PIEZO] += int(np.count_nonzero(piezo))
@@ -117,9 +177,17 @@ class BagSink:
 
     def close(self, status: str, reason: str = '', stopped_at_s: float | None = None,
               extra: dict[str, str] | None = None) -> None:
-        """Record the run status and finalise the bag (summary, statistics, metadata.yaml)."""
+        """Write every block handed over, record the run status and finalise the bag (summary,
+        statistics, metadata.yaml).  Raises BagError if the writer thread failed (the bag is
+        finalised first, with the blocks written before the failure)."""
         if self.writer.closed:
             return
+        if self._queue is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._queue = None
+            if self._error is not None:
+                status, reason = 'failed', f'the bag writer failed: {self._error}'
         rec = {'status': status, 'reason': reason,
                'stopped_at_s': '' if stopped_at_s is None else repr(stopped_at_s),
                'message_counts': json.dumps(self.counts),
@@ -129,6 +197,7 @@ class BagSink:
             rec.update({k: str(v) for k, v in extra.items()})
         self.writer.write_metadata('run_status', rec)
         self.writer.close()
+        self._raise_writer_error()
 
 
 def write_series_bag(bag_dir, sc, ser: Series, status: str = 'completed', reason: str = '',

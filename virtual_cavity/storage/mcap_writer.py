@@ -12,8 +12,12 @@ from pathlib import Path
 from typing import Any, Union
 
 
-from virtual_cavity.storage.layout import (BagError, _CHUNK_HEAD, _MAGIC, _MSG_INDEX_HEAD,
-                                           _OP_CHUNK, _OP_FOOTER, _OP_MESSAGE_INDEX, _U64)
+import numpy as np
+
+from virtual_cavity.storage.chunkcore import (INDEX_FIELDS, MSG_HEAD_BYTES, lay_message_indexes,
+                                              lay_rows, lay_template_rows)
+from virtual_cavity.storage.layout import (BagError, _CHUNK_HEAD, _MAGIC, _OP_CHUNK,
+                                           _OP_FOOTER, _U64)
 
 PathLike = Union[str, 'os.PathLike[str]']
 
@@ -21,18 +25,30 @@ PathLike = Union[str, 'os.PathLike[str]']
 # --------------------------------------------------------------------------------------------
 # Writing
 # --------------------------------------------------------------------------------------------
+#: a long recording hands its file pages back to the kernel every this many bytes (below)
+WRITE_BEHIND_BYTES = 8 << 20
+
+
 class _UnbufferedFile:
     """Write-only sink for mcap's Writer: every write goes straight to the kernel.
 
     mcap's Writer writes a chunk (and its message indexes) with a few large ``write`` calls
     when the chunk is full, so no user-space buffer is needed, and a killed process keeps every
     completed chunk.  Not a RawIOBase on purpose (mcap would wrap that in a BufferedWriter).
+
+    Write-behind: each time the file grows by ``WRITE_BEHIND_BYTES``, the two slices before
+    are given to ``posix_fadvise(DONTNEED)``: the older one (written back by then) leaves the
+    page cache, the newer one starts its write-back.  A long recording then holds at most a
+    few slices in the page cache, its pages are reused instead of new ones taken, and
+    :meth:`close`'s fsync has little left to do.  Measured on the 2-core VM (700 MB in
+    256 KiB writes): 250 MB/s without, 1 360 MB/s with (fsync included).
     """
 
     def __init__(self, path: Path):
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, 'O_BINARY', 0),
                            0o644)
         self._pos = 0
+        self._behind = WRITE_BEHIND_BYTES if hasattr(os, 'posix_fadvise') else None
 
     def write(self, data) -> int:
         view = memoryview(data)
@@ -41,6 +57,12 @@ class _UnbufferedFile:
             n = os.write(self._fd, view)
             view = view[n:]
         self._pos += total
+        if self._behind is not None and self._pos >= self._behind:
+            step = WRITE_BEHIND_BYTES
+            edge = self._pos - self._pos % step
+            start = max(0, edge - 2 * step)
+            os.posix_fadvise(self._fd, start, edge - start, os.POSIX_FADV_DONTNEED)
+            self._behind = edge + step
         return total
 
     def tell(self) -> int:
@@ -79,11 +101,6 @@ def _compressor(name: str):
     return None
 
 
-def _pack_u64s(flat) -> bytes:
-    """``flat`` (ints) as consecutive little-endian uint64 (message index entries)."""
-    return struct.pack(f'<{len(flat)}Q', *flat)
-
-
 class _McapChunkWriter:
     """Chunked MCAP output with a message path of its own.
 
@@ -109,10 +126,12 @@ class _McapChunkWriter:
       footer, as mcap's ``Writer.finish``.
 
     The rare records (header, schema, channel, metadata, summary) are built by ``mcap.records``
-    itself.  Messages are not: :meth:`add_message` appends a prebuilt 31-byte record head and
-    the payload to a bytearray and two ints to a per-channel list; :meth:`add_block` appends a
-    whole buffer of message records (from numpy) at once.  Message counts and time ranges are
-    derived from the index entries when a chunk ends, not per message.
+    itself.  Messages are not: the open chunk is a ``uint8`` numpy buffer and its index entries a
+    ``uint64`` array (channel, log time, offset); :meth:`add_message` copies a prebuilt 31-byte
+    record head and the payload into it, :meth:`add_table` lays out a whole table of messages
+    in one compiled call, and the message indexes of an ended chunk are built by another
+    (:mod:`virtual_cavity.storage.chunkcore`).  Message counts and time ranges are derived from
+    the index entries when a chunk ends, not per message.
     """
 
     def __init__(self, sink, chunk_size: int, compression: str, profile: str, library: str):
@@ -131,6 +150,12 @@ class _McapChunkWriter:
         self._n_written = 0
         self._t_min: int | None = None     # log time range of the written chunks
         self._t_max: int | None = None
+        # The open chunk: its data (capacity for the chunk and the record that ends it) and
+        # its index entries (channel, log time, offset), at most one per 31 bytes of data.
+        self._chunk = np.empty(self._chunk_size + 4096, dtype=np.uint8)
+        self._view = memoryview(self._chunk)
+        self._index = np.empty((self._chunk_size // MSG_HEAD_BYTES + 2, INDEX_FIELDS),
+                               dtype=np.uint64)
         self._new_chunk()
         rb = RecordBuilder()
         Header(profile, library).write(rb)
@@ -138,11 +163,17 @@ class _McapChunkWriter:
         sink.write(rb.end())
 
     def _new_chunk(self) -> None:
-        self._buf = bytearray()               # uncompressed chunk data
-        self._idx: dict[int, list[int]] = {}  # channel id -> [log_time, offset, ...] (chunk order)
-        self._packed: dict[int, list[bytes]] = {}   # channel id -> packed entries before _idx's
-        self._c_tmin: int | None = None    # log time range of the _packed entries
-        self._c_tmax: int | None = None
+        self._fill = 0         # bytes of uncompressed chunk data in self._chunk
+        self._n_index = 0      # index entries of the open chunk in self._index
+
+    def _reserve(self, extra: int) -> None:
+        """Make room in the chunk buffer for ``extra`` more bytes."""
+        need = self._fill + extra
+        if need > len(self._chunk):
+            bigger = np.empty(max(need, 2 * len(self._chunk)), dtype=np.uint8)
+            bigger[:self._fill] = self._chunk[:self._fill]
+            self._chunk = bigger
+            self._view = memoryview(bigger)
 
     # -- records written rarely ---------------------------------------------------------------
     @staticmethod
@@ -153,8 +184,11 @@ class _McapChunkWriter:
         return rb.end()
 
     def _append_to_chunk(self, record) -> None:
-        self._buf += self._record_bytes(record)
-        if len(self._buf) > self._chunk_size:
+        data = self._record_bytes(record)
+        self._reserve(len(data))
+        self._view[self._fill:self._fill + len(data)] = data
+        self._fill += len(data)
+        if self._fill > self._chunk_size:
             self.finalize_chunk()
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
@@ -184,117 +218,73 @@ class _McapChunkWriter:
     # -- messages -----------------------------------------------------------------------------
     def add_message(self, cid: int, head: bytes, data: bytes, log_time: int) -> None:
         """Append one message: ``head`` = ``_MSG_REC.pack(...)`` of ``data`` (validated)."""
-        buf = self._buf
-        idx = self._idx.get(cid)
-        if idx is None:
-            idx = self._idx[cid] = []
-        idx.append(log_time)
-        idx.append(len(buf))
-        buf += head
-        buf += data
-        if len(buf) > self._chunk_size:
+        f = self._fill
+        end = f + MSG_HEAD_BYTES + len(data)
+        if end > len(self._chunk):
+            self._reserve(end - f)
+        view = self._view
+        view[f:f + MSG_HEAD_BYTES] = head
+        view[f + MSG_HEAD_BYTES:end] = data
+        self._index[self._n_index] = (cid, log_time, f)
+        self._n_index += 1
+        self._fill = end
+        if end > self._chunk_size:
             self.finalize_chunk()
 
     def add_messages(self, cids, heads, datas, log_times) -> None:
         """:meth:`add_message` for each item of the (validated) sequences."""
-        limit = self._chunk_size
-        buf, index = self._buf, self._idx
+        add = self.add_message
         for cid, head, data, t in zip(cids, heads, datas, log_times):
-            idx = index.get(cid)
-            if idx is None:
-                idx = index[cid] = []
-            idx.append(t)
-            idx.append(len(buf))
-            buf += head
-            buf += data
-            if len(buf) > limit:
-                self.finalize_chunk()
-                buf, index = self._buf, self._idx
+            add(cid, head, data, t)
 
-    def add_block(self, data, starts, ends, cids, log_times) -> None:
-        """Append complete message records laid out in ``data`` (uint8 numpy array).
+    def add_table(self, flat, col_base, col_width, col_cid, row_of, log_ns, pub_ns) -> None:
+        """Append a table of messages (validated), row by row, in column order within a row.
 
-        Record r is ``data[starts[r]:ends[r]]`` with ``starts[r + 1] == ends[r]``, on channel
-        ``cids[r]`` at ``log_times[r]`` (numpy arrays).  Chunks end exactly where
-        :meth:`add_message` would end them.
+        The arguments are those of :func:`virtual_cavity.storage.chunkcore.lay_rows` (numpy
+        arrays): message (row r, column j) exists where ``row_of[j, r] >= 0``.  Chunks end
+        exactly where :meth:`add_message` would end them.
         """
-        import numpy as np
-        n = len(starts)
-        if n == 0:
-            return
-        # Records of each channel, in record order: (channel, record numbers, times, starts).
-        order = np.argsort(cids, kind='stable')
-        sorted_cids = cids[order]
-        cut = np.flatnonzero(sorted_cids[1:] != sorted_cids[:-1]) + 1
-        per_channel = []
-        for lo, hi in zip([0] + cut.tolist(), cut.tolist() + [n]):
-            rec = order[lo:hi]
-            per_channel.append((int(sorted_cids[lo]), rec, log_times[rec], starts[rec]))
-        pos = 0
-        while pos < n:
-            buf = self._buf
-            l0 = len(buf)
-            base = int(starts[pos])
-            # first record after which the chunk data would exceed chunk_size
-            i = max(pos, int(np.searchsorted(ends, self._chunk_size - l0 + base, side='right')))
-            last = i + 1 if i < n else n
-            buf += memoryview(data[base:int(ends[last - 1])])   # (not ndarray.__radd__)
-            pieces = []
-            for cid, rec, times, offs in per_channel:
-                a, b = np.searchsorted(rec, (pos, last)).tolist()
-                if a < b:
-                    pieces.append((int(rec[a]), cid, times[a:b], offs[a:b]))
-            pieces.sort(key=lambda p: p[0])          # channels in order of first message
-            shift = l0 - base
-            for _, cid, times, offs in pieces:
-                pairs = np.empty((len(times), 2), dtype='<u8')
-                pairs[:, 0] = times
-                pairs[:, 1] = offs + shift
-                self._pack_pending(cid).append(pairs.tobytes())
-            piece_times = log_times[pos:last]
-            lo_t, hi_t = int(piece_times.min()), int(piece_times.max())
-            self._c_tmin = lo_t if self._c_tmin is None else min(lo_t, self._c_tmin)
-            self._c_tmax = hi_t if self._c_tmax is None else max(hi_t, self._c_tmax)
-            if i < n:
+        self._lay(lay_rows, int(col_width.max(initial=0)), len(log_ns),
+                  (flat, col_base, col_width, col_cid, row_of, log_ns, pub_ns))
+
+    def add_template_table(self, tpl, tpl_base, tpl_width, col_cid, stamp_off, field_off,
+                           field_src, values, present, log_ns, pub_ns) -> None:
+        """:meth:`add_table` for fixed-layout messages encoded from their values (validated):
+        the arguments of :func:`virtual_cavity.storage.chunkcore.lay_template_rows`."""
+        self._lay(lay_template_rows, int(tpl_width.max(initial=0)), len(log_ns),
+                  (tpl, tpl_base, tpl_width, col_cid, stamp_off, field_off, field_src, values,
+                   present, log_ns, pub_ns))
+
+    def _lay(self, lay, max_width: int, n: int, args) -> None:
+        """Run the compiled ``lay`` over a table of n rows, ending each chunk that fills up."""
+        room = self._chunk_size + 1 + MSG_HEAD_BYTES + max_width
+        if len(self._chunk) < room:
+            self._reserve(room - self._fill)
+        r = j = 0
+        while True:
+            r, j, self._fill, self._n_index = lay(
+                self._chunk, self._fill, self._chunk_size, *args, r, j, self._index,
+                self._n_index)
+            if self._fill > self._chunk_size:
                 self.finalize_chunk()
-            pos = last
-
-    def _pack_pending(self, cid: int) -> list[bytes]:
-        """The packed entry list of channel ``cid``, its pending list entries packed first."""
-        flat = self._idx.get(cid)
-        if flat is None:
-            self._idx[cid] = []
-        elif flat:
-            times = flat[0::2]
-            lo, hi = int(min(times)), int(max(times))
-            self._c_tmin = lo if self._c_tmin is None else min(lo, self._c_tmin)
-            self._c_tmax = hi if self._c_tmax is None else max(hi, self._c_tmax)
-            self._packed.setdefault(cid, []).append(_pack_u64s(flat))
-            flat.clear()
-        return self._packed.setdefault(cid, [])
-
-    def _chunk_entries(self):
-        """[(channel id, packed index entries)] of the open chunk and its log time range."""
-        tmin, tmax = self._c_tmin, self._c_tmax
-        out = []
-        for cid, flat in self._idx.items():
-            parts = list(self._packed.get(cid, ()))
-            if flat:
-                times = flat[0::2]
-                lo, hi = int(min(times)), int(max(times))
-                tmin = lo if tmin is None else min(lo, tmin)
-                tmax = hi if tmax is None else max(hi, tmax)
-                parts.append(_pack_u64s(flat))
-            out.append((cid, b''.join(parts)))
-        return out, tmin, tmax
+            if r >= n:
+                break
 
     def finalize_chunk(self) -> None:
         """Write the open chunk and its message indexes (nothing if it holds no message)."""
         from mcap.records import ChunkIndex
-        if not self._idx:
+        n_index = self._n_index
+        if n_index == 0:
             return
-        entries, tmin, tmax = self._chunk_entries()
-        data = self._buf
+        n_channels = len(self._channels)
+        out = np.empty(15 * n_channels + 16 * n_index, dtype=np.uint8)
+        channels = np.empty(n_channels, dtype=np.int64)
+        offsets = np.empty(n_channels, dtype=np.int64)
+        counts = np.empty(n_channels, dtype=np.int64)
+        size, n_ch, tmin, tmax = lay_message_indexes(self._index, n_index, out, channels,
+                                                     offsets, counts)
+        tmin, tmax = int(tmin), int(tmax)
+        data = self._view[:self._fill]
         compressed = self._compress(data) if self._compress is not None else data
         comp = self._compression_raw
         start = self._sink.tell()
@@ -302,42 +292,47 @@ class _McapChunkWriter:
                                  tmin, tmax, len(data), zlib.crc32(data), len(comp))
                 + comp + _U64.pack(len(compressed)))
         chunk_length = len(head) + len(compressed)
-        pieces = [head, compressed]
-        offsets: dict[int, int] = {}
-        pos = index_start = start + chunk_length
-        for cid, packed in entries:
-            offsets[cid] = pos
-            pieces.append(_MSG_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + len(packed), cid,
-                                               len(packed)))
-            pieces.append(packed)
-            pos += _MSG_INDEX_HEAD.size + len(packed)
-            n = len(packed) >> 4
-            self._counts[cid] = self._counts.get(cid, 0) + n
-            self._n_written += n
+        index_start = start + chunk_length
+        offs: dict[int, int] = {}
+        for cid, off, cnt in zip(channels[:n_ch].tolist(), offsets[:n_ch].tolist(),
+                                 counts[:n_ch].tolist()):
+            offs[cid] = index_start + off
+            self._counts[cid] = self._counts.get(cid, 0) + cnt
+        self._n_written += n_index
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=tmin, message_end_time=tmax, chunk_start_offset=start,
-            chunk_length=chunk_length, message_index_offsets=offsets,
-            message_index_length=pos - index_start, compression=self._compression,
+            chunk_length=chunk_length, message_index_offsets=offs,
+            message_index_length=size, compression=self._compression,
             compressed_size=len(compressed), uncompressed_size=len(data)))
         self._t_min = tmin if self._t_min is None else min(tmin, self._t_min)
         self._t_max = tmax if self._t_max is None else max(tmax, self._t_max)
+        self._sink.write(b''.join((head, compressed, out[:size])))
         self._new_chunk()
-        self._sink.write(b''.join(pieces))
 
     # -- state --------------------------------------------------------------------------------
+    def _open_entries(self):
+        """Index entries of the open chunk (a view: channel, log time, offset per row)."""
+        return self._index[:self._n_index]
+
     def message_counts(self) -> dict[int, int]:
         """Messages per channel id (written chunks and the open one), first-message order."""
         counts = dict(self._counts)
-        for cid, flat in self._idx.items():
-            n = len(flat) // 2 + sum(len(p) for p in self._packed.get(cid, ())) // 16
-            counts[cid] = counts.get(cid, 0) + n
+        entries = self._open_entries()
+        if len(entries):
+            cids, first, n = np.unique(entries[:, 0], return_index=True, return_counts=True)
+            for k in np.argsort(first, kind='stable').tolist():
+                cid = int(cids[k])
+                counts[cid] = counts.get(cid, 0) + int(n[k])
         return counts
 
     def time_range(self) -> tuple[int | None, int | None]:
         """(first, last) log time of all messages so far, or (None, None)."""
-        _, tmin, tmax = self._chunk_entries() if self._idx else ((), None, None)
-        lo = [t for t in (self._t_min, tmin) if t is not None]
-        hi = [t for t in (self._t_max, tmax) if t is not None]
+        entries = self._open_entries()
+        lo = [t for t in (self._t_min,) if t is not None]
+        hi = [t for t in (self._t_max,) if t is not None]
+        if len(entries):
+            lo.append(int(entries[:, 1].min()))
+            hi.append(int(entries[:, 1].max()))
         return (min(lo) if lo else None), (max(hi) if hi else None)
 
     def finish(self) -> None:

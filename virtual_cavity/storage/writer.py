@@ -18,7 +18,7 @@ from virtual_cavity.storage import msgdefs
 from virtual_cavity.storage.layout import (BagError, DEFAULT_CHUNK_SIZE, DEFAULT_QOS_PROFILES,
                                            MESSAGE_ENCODING, METADATA_FILENAME, METADATA_VERSION,
                                            PROFILE, ROSBAG2_RECORD, SCHEMA_ENCODING,
-                                           STORAGE_IDENTIFIER, _INT64_MAX, _MSG_REC, _MSG_REC_PACK,
+                                           STORAGE_IDENTIFIER, _INT64_MAX, _MSG_REC_PACK,
                                            _OP_MESSAGE, _U64_MAX, _dump_yaml, _parse_qos)
 from virtual_cavity.storage.mcap_writer import _McapChunkWriter, _UnbufferedFile, _compression, _compressor
 
@@ -43,23 +43,6 @@ def _time_array(values, what: str):
     if a.dtype.kind == 'i' and a.size and int(a.min()) < 0:
         raise BagError(f'{what}: timestamps must be in [0, 2**64), got {int(a.min())}')
     return a.astype(np.uint64, copy=False)
-
-
-#: write_table builds its records in row slices of about this many bytes (cache-sized)
-_TABLE_SLICE_BYTES = 2 << 20
-
-#: numpy dtype of a Message record up to its data (as _MSG_REC), built on first use
-_MSG_REC_DTYPE = None
-
-
-def _msg_rec_dtype():
-    global _MSG_REC_DTYPE
-    if _MSG_REC_DTYPE is None:
-        import numpy as np
-        _MSG_REC_DTYPE = np.dtype([('op', 'u1'), ('len', '<u8'), ('cid', '<u2'), ('seq', '<u4'),
-                                   ('log', '<u8'), ('pub', '<u8')])
-        assert _MSG_REC_DTYPE.itemsize == _MSG_REC.size
-    return _MSG_REC_DTYPE
 
 
 class BagWriter:
@@ -329,71 +312,99 @@ class BagWriter:
             cols.append((cid, p, None if k == n else mask, p.shape[0] == n))
         if n == 0 or not cols:
             return 0
-        sizes = np.array([_MSG_REC.size + c[1].shape[1] for c in cols], dtype=np.int64)
-        # Sparse payload columns: payload row of table row r0 = number of rows before it kept.
-        first_payload_row = [None if full else np.concatenate(([0], np.cumsum(mask)))
-                             for _, _, mask, full in cols]
-        step = max(64, _TABLE_SLICE_BYTES // int(sizes.sum()))   # rows per cache-sized slice
-        total = 0
+        arange = np.arange(n, dtype=np.int64)
+        row_of = np.empty((len(cols), n), dtype=np.int64)
+        for j, (_, p, mask, full) in enumerate(cols):
+            if mask is None:
+                row_of[j] = arange
+            elif full:
+                row_of[j] = np.where(mask, arange, -1)
+            else:      # one payload row per kept row
+                row_of[j] = np.where(mask, np.cumsum(mask) - 1, -1)
+        width = np.array([c[1].shape[1] for c in cols], dtype=np.int64)
+        base = np.zeros(len(cols), dtype=np.int64)
+        base[1:] = np.cumsum([c[1].size for c in cols])[:-1]
+        flat = np.concatenate([np.ascontiguousarray(c[1]).reshape(-1) for c in cols])
+        cids = np.array([c[0] for c in cols], dtype=np.int64)
         with self._lock:
             if self._closed:
                 raise BagError(f'{self._dir}: bag writer is closed')
-            for r0 in range(0, n, step):
-                r1 = min(n, r0 + step)
-                part = []
-                for (cid, p, mask, full), fp in zip(cols, first_payload_row):
-                    if full:
-                        part.append((cid, p[r0:r1], None if mask is None else mask[r0:r1]))
-                    else:
-                        part.append((cid, p[int(fp[r0]):int(fp[r1])], mask[r0:r1]))
-                total += self._add_table_rows(part, sizes, t[r0:r1], pt[r0:r1])
-        return total
+            self._mcap.add_table(flat, base, width, cids, row_of, t, pt)
+        return int(np.count_nonzero(row_of >= 0))
 
-    def _add_table_rows(self, cols, sizes, t, pt) -> int:
-        """Rows of :meth:`write_table` (validated; payloads of kept rows only where masked)."""
+    def write_stamped_table(self, columns: Sequence[Any], values, log_times_ns,
+                            publish_times_ns=None) -> int:
+        """Append a table of fixed-size stamped messages encoded from their values (compiled).
+
+        ``columns``: one ``(topic, layout, sources, present)`` per column, ``layout`` a
+        :class:`virtual_cavity.wire.cdr.StampedLayout`, ``sources`` one row number of
+        ``values`` (or -1: the template's 0.0) per float64 field of the layout, ``present``
+        ``None`` (every row) or a boolean array of length n.  ``values``: float64 array
+        ``(k, n)``.  Row ``i`` holds, for each column, the message stamped ``log_times_ns[i]``
+        (header.stamp = log time) with field f = ``values[sources[f], i]``; messages are
+        written as :meth:`write_table` writes them (rows in order, columns in order) and are
+        byte for byte the messages ``encode_vector3_stamped`` / ``encode_clock`` give.
+        Validated before anything is written; returns the number of messages written.
+        """
         import numpy as np
+        self._check_open()
+        t = _time_array(log_times_ns, f'{self._dir}: write_stamped_table log_times_ns')
         n = len(t)
-        width = int(sizes.sum())
-        rows = np.empty((n, width), dtype=np.uint8)
-        head = np.empty(n, dtype=_msg_rec_dtype())
-        head['op'] = _OP_MESSAGE
-        head['seq'] = 0
-        head['log'] = t
-        head['pub'] = pt
-        head_bytes = head.view(np.uint8).reshape(n, _MSG_REC.size)
-        masks = []
-        o = 0
-        for (cid, p, mask), size in zip(cols, sizes.tolist()):
-            if mask is not None and mask.all():
-                mask = None
-            masks.append(mask)
-            head['len'] = size - 9
-            head['cid'] = cid
-            rows[:, o:o + _MSG_REC.size] = head_bytes
-            if len(p) == n:
-                rows[:, o + _MSG_REC.size:o + size] = p
-            else:      # only the rows that keep this column
-                rows[mask, o + _MSG_REC.size:o + size] = p
-            o += size
-        col_cids = np.array([c[0] for c in cols], dtype=np.int64)
-        mc = len(cols)
-        if all(mask is None for mask in masks):
-            data = rows.reshape(-1)
-            rec_col = np.tile(np.arange(mc), n)
-            rec_row = np.repeat(np.arange(n), mc)
-        else:
-            keep = np.ones((n, mc), dtype=bool)
-            for j, mask in enumerate(masks):
-                if mask is not None:
-                    keep[:, j] = mask
-            data = rows[np.repeat(keep, sizes, axis=1)]
-            flat = np.flatnonzero(keep)
-            rec_col, rec_row = flat % mc, flat // mc
-        rec_size = sizes[rec_col]
-        ends = np.cumsum(rec_size)
-        starts = ends - rec_size
-        self._mcap.add_block(data, starts, ends, col_cids[rec_col], t[rec_row])
-        return len(starts)
+        pt = t if publish_times_ns is None else _time_array(
+            publish_times_ns, f'{self._dir}: write_stamped_table publish_times_ns')
+        if len(pt) != n:
+            raise BagError(f'{self._dir}: write_stamped_table: {n} log times, {len(pt)} '
+                           f'publish times')
+        if n and int(t.max()) >= (2 ** 31) * 1_000_000_000:
+            raise BagError(f'{self._dir}: write_stamped_table: log times must be below 2**31 s '
+                           f'(header.stamp.sec is int32)')
+        vals = np.ascontiguousarray(values, dtype=np.float64)
+        if vals.ndim != 2 or vals.shape[1] != n:
+            raise BagError(f'{self._dir}: write_stamped_table: values must have shape (k, {n}), '
+                           f'got {vals.shape}')
+        m = len(columns)
+        cids = np.empty(m, dtype=np.int64)
+        width = np.empty(m, dtype=np.int64)
+        stamp = np.empty((m, 2), dtype=np.int64)
+        field_off = np.full((m, 3), -1, dtype=np.int64)
+        field_src = np.full((m, 3), -1, dtype=np.int64)
+        present = np.ones((m, n), dtype=np.uint8)
+        templates = []
+        for j, (topic, layout, sources, mask) in enumerate(columns):
+            where = f'{self._dir}: write_stamped_table column {j} ({topic!r})'
+            cids[j] = self._channel_of(topic)
+            tpl = bytes(layout.template)
+            w = len(tpl)
+            if not (0 <= layout.sec_offset <= w - 4 and 0 <= layout.nanosec_offset <= w - 4) \
+                    or len(layout.field_offsets) > 3 \
+                    or any(not 0 <= o <= w - 8 for o in layout.field_offsets):
+                raise BagError(f'{where}: the layout\'s offsets lie outside its {w}-byte template')
+            sources = list(sources)
+            if len(sources) != len(layout.field_offsets) or any(
+                    not -1 <= int(k) < vals.shape[0] for k in sources):
+                raise BagError(f'{where}: {len(layout.field_offsets)} field sources in '
+                               f'[-1, {vals.shape[0]}) expected, got {sources}')
+            templates.append(tpl)
+            width[j] = w
+            stamp[j] = (layout.sec_offset, layout.nanosec_offset)
+            field_off[j, :len(sources)] = layout.field_offsets
+            field_src[j, :len(sources)] = sources
+            if mask is not None:
+                mask = np.asarray(mask, dtype=bool)
+                if mask.shape != (n,):
+                    raise BagError(f'{where}: present must have shape ({n},), got {mask.shape}')
+                present[j] = mask
+        if n == 0 or m == 0:
+            return 0
+        base = np.zeros(m, dtype=np.int64)
+        base[1:] = np.cumsum(width)[:-1]
+        tpl = np.frombuffer(b''.join(templates), dtype=np.uint8)
+        with self._lock:
+            if self._closed:
+                raise BagError(f'{self._dir}: bag writer is closed')
+            self._mcap.add_template_table(tpl, base, width, cids, stamp, field_off, field_src,
+                                          vals, present, t, pt)
+        return int(np.count_nonzero(present))
 
     def write_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Write an MCAP metadata record (e.g. ``run_provenance``, ``run_status``).

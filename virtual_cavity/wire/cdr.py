@@ -66,6 +66,32 @@ def encode_clock(sec: int, nanosec: int) -> bytes:
     return _CLOCK_STRUCT.pack(_ENCAPSULATION, sec, nanosec)
 
 
+class StampedLayout(NamedTuple):
+    """Where a fixed-size stamped message keeps its stamp and its float64 fields.
+
+    ``template``: the CDR bytes with stamp 0 and fields 0.0; ``sec_offset`` (int32) and
+    ``nanosec_offset`` (uint32): byte offsets of header.stamp; ``field_offsets``: byte offsets
+    of the float64 fields (x, y, z of a Vector3Stamped; none for a Clock).
+    """
+    template: bytes
+    sec_offset: int
+    nanosec_offset: int
+    field_offsets: tuple[int, ...]
+
+
+def vector3_stamped_layout(frame_id: str) -> StampedLayout:
+    """The :class:`StampedLayout` of geometry_msgs/msg/Vector3Stamped with this frame_id."""
+    st, _raw, _n = _v3s_struct(frame_id)
+    xo = st.size - 24
+    return StampedLayout(encode_vector3_stamped(0, 0, frame_id, 0.0, 0.0, 0.0), 4, 8,
+                         (xo, xo + 8, xo + 16))
+
+
+def clock_layout() -> StampedLayout:
+    """The :class:`StampedLayout` of rosgraph_msgs/msg/Clock."""
+    return StampedLayout(encode_clock(0, 0), 4, 8, ())
+
+
 class Vector3StampedMsg(NamedTuple):
     """A decoded geometry_msgs/msg/Vector3Stamped: header stamp, frame_id and the vector."""
     sec: int
