@@ -8,7 +8,10 @@ Sign convention: detuning = f_cavity - f_RF; the plant's quasi-static piezo path
 gain [Hz/V]; every feedback law acts on ``e = 0 - detuning`` so that it opposes the detuning.
 
 Modules: :mod:`.pi` (the paper's Eq. 1 on Hz), :mod:`.adrc` (first-order ESO + law),
-:mod:`.aff` (filtered-x LMS at one line), :mod:`.loop` (sum, limits, anti-windup).  The PI core
+:mod:`.aff` (filtered-x LMS at one line), :mod:`.loop` (sum, limits, anti-windup); beyond the
+paper, for the actuator delay: :mod:`.dadrc` (ESO fed the delayed voltage, 'dadrc'),
+:mod:`.smith` (Smith predictor PI, 'smith_pi'), :mod:`.kalman` (Kalman narrowband canceller,
+feedforward 'kalman'), with the assumed delay and plant model of :mod:`.delaymodel`.  The PI core
 (:class:`llrf_controller.discrete_pi.DiscretePI`) and the ESO design helpers
 (:mod:`llrf_controller.eso`) are shared with the RF loop.
 """
@@ -25,11 +28,16 @@ from virtual_cavity.model.params import TunerParams
 
 from .adrc import TunerAdrc, resolve_b0
 from .aff import AdaptiveFeedforward, feedforward_path
+from .dadrc import TunerDelayedAdrc
+from .delaymodel import FirstOrderModel
+from .kalman import KalmanCanceller
 from .loop import OpenLoop, TunerController
 from .pi import TunerPi
+from .smith import TunerSmithPi
 
 __all__ = ['TunerPlantInfo', 'make_controller', 'TunerController', 'TunerPi', 'TunerAdrc',
-           'OpenLoop', 'AdaptiveFeedforward', 'feedforward_path']
+           'TunerDelayedAdrc', 'TunerSmithPi', 'KalmanCanceller', 'OpenLoop',
+           'AdaptiveFeedforward', 'feedforward_path', 'assumed_delay_s']
 
 
 @dataclass
@@ -43,6 +51,21 @@ class TunerPlantInfo:
     path_response: Callable[[np.ndarray], np.ndarray]
     #: sampling period of the plant [s] (the tuner period is an integer multiple of it)
     ts_plant_s: float
+    #: the actuator's transport delay [s] (delay_source 'plant' of the delay-aware controllers)
+    delay_s: float = 0.0
+    #: quasi-static path k w_c / (s + w_c): static gain [Hz/V] and corner [Hz] (the model of
+    #: smith_pi and of the Kalman canceller; 0: not known)
+    static_hz_per_v: float = 0.0
+    corner_hz: float = 0.0
+
+
+def assumed_delay_s(params: TunerParams, plant_info: TunerPlantInfo) -> float:
+    """The delay [s] the delay-aware controllers assume (``delay_source``)."""
+    if params.delay_source == 'plant':
+        return float(plant_info.delay_s)
+    if params.delay_source == 'value':
+        return float(params.delay_value_s)
+    raise ValueError(f"unknown delay_source {params.delay_source!r} (expected 'plant' or 'value')")
 
 
 def make_controller(params: TunerParams, ts_s: float, plant_info: TunerPlantInfo
@@ -52,12 +75,14 @@ def make_controller(params: TunerParams, ts_s: float, plant_info: TunerPlantInfo
     Parameters
     ----------
     params : TunerParams
-        ``algorithm`` ('pi', 'adrc', 'none'), ``feedforward`` ('aff', 'none'), gains, limits.
+        ``algorithm`` ('pi', 'adrc', 'none', 'dadrc', 'smith_pi'), ``feedforward`` ('aff',
+        'kalman', 'none'), gains, limits, the assumed delay (``delay_source``).
     ts_s : float
         The tuner's own period, ``rate_divider * plant Ts`` [s].
     plant_info : TunerPlantInfo
-        Plant knowledge: ``b_hf_hz_per_s_v`` (ADRC with ``b0_source='plant'``) and
-        ``path_response`` (AFF with ``aff_path_auto``).
+        Plant knowledge: ``b_hf_hz_per_s_v`` (ADRC with ``b0_source='plant'``),
+        ``path_response`` (AFF with ``aff_path_auto``, the Kalman canceller), ``delay_s``,
+        ``static_hz_per_v`` and ``corner_hz`` (the delay-aware controllers).
 
     Returns
     -------
@@ -86,16 +111,31 @@ def make_controller(params: TunerParams, ts_s: float, plant_info: TunerPlantInfo
         if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6 * ratio:
             raise ValueError(f'tuner period {ts_s} s is not a multiple of the plant period '
                              f'{ts_plant} s')
+    model = None
+
+    def plant_model():
+        nonlocal model
+        if model is None:
+            model = FirstOrderModel(plant_info.static_hz_per_v, plant_info.corner_hz,
+                                    assumed_delay_s(params, plant_info), ts_s)
+        return model
+
     if params.algorithm == 'pi':
         feedback = TunerPi(params.kp, params.ki, ts_s)
-    elif params.algorithm == 'adrc':
+    elif params.algorithm in ('adrc', 'dadrc'):
         b0 = resolve_b0(params.b0_source, plant_info.b_hf_hz_per_s_v, params.b0_value_hz_per_s_v)
-        feedback = TunerAdrc(params.adrc_kc_rad_s, params.observer_pole_hz, b0, ts_s)
+        if params.algorithm == 'adrc':
+            feedback = TunerAdrc(params.adrc_kc_rad_s, params.observer_pole_hz, b0, ts_s)
+        else:
+            feedback = TunerDelayedAdrc(params.adrc_kc_rad_s, params.observer_pole_hz, b0, ts_s,
+                                        assumed_delay_s(params, plant_info))
+    elif params.algorithm == 'smith_pi':
+        feedback = TunerSmithPi(params.kp, params.ki, ts_s, plant_model())
     elif params.algorithm == 'none':
         feedback = OpenLoop()
     else:
         raise ValueError(f"unknown tuner algorithm {params.algorithm!r} "
-                         "(expected 'pi', 'adrc' or 'none')")
+                         "(expected 'pi', 'adrc', 'none', 'dadrc' or 'smith_pi')")
 
     feedforward = None
     path = None
@@ -109,8 +149,13 @@ def make_controller(params: TunerParams, ts_s: float, plant_info: TunerPlantInfo
         feedforward = AdaptiveFeedforward(
             params.aff_line_hz, params.aff_gain, ts_s, abs(path), cmath.phase(path),
             amplitude_limit_v=max(abs(params.v_min), abs(params.v_max)))
+    elif params.feedforward == 'kalman':
+        path = feedforward_path(params.aff_line_hz, ts_s, plant_info.path_response)
+        feedforward = KalmanCanceller(params.aff_line_hz, params.kalman_q_ratio, ts_s, path,
+                                      plant_model())
     elif params.feedforward != 'none':
-        raise ValueError(f"unknown feedforward {params.feedforward!r} (expected 'aff' or 'none')")
+        raise ValueError(f"unknown feedforward {params.feedforward!r} "
+                         "(expected 'aff', 'kalman' or 'none')")
 
     ctrl = TunerController(feedback, feedforward, params.v_min, params.v_max, ts_s,
                            params.enable_s)

@@ -147,7 +147,7 @@ class AdaptiveFeedforward:
 
     def bind(self, prm, st) -> None:
         """Write the LMS constants into ``prm`` and keep the weights in ``st`` (they move)."""
-        prm[kn.FF] = 1.0
+        prm[kn.FF] = kn.FF_AFF
         prm[kn.W0] = self._w0
         prm[kn.MU] = self._mu
         prm[kn.CP] = math.cos(self.path_phase_rad)

@@ -6,7 +6,8 @@ Per tuner sample ``k`` (period ``Ts``, called with the detuning of ``t_k``):
 2. ``V_req = V_fb + V_ff`` with ``V_ff`` the AFF output (if any);
 3. ``V = clip(V_req, v_min, v_max)``, applied over ``[t_k, t_k + Ts)``;
 4. ``feedback.commit(V, V_req)``: the PI integrates conditionally (anti-windup), the ADRC's ESO
-   takes ``V`` as its input.
+   takes ``V`` as its input; ``V`` joins the history of applied voltages and the plant model of
+   the delay-aware parts (Smith predictor, Kalman canceller) advances.
 """
 from __future__ import annotations
 
@@ -64,7 +65,7 @@ class TunerController:
     feedback : FeedbackLaw
         The feedback law (:class:`~tuner_controller.pi.TunerPi`,
         :class:`~tuner_controller.adrc.TunerAdrc` or :class:`OpenLoop`).
-    feedforward : AdaptiveFeedforward or None
+    feedforward : AdaptiveFeedforward, KalmanCanceller or None
         Added to the feedback output before the limits.
     v_min, v_max : float
         Output limits [V].
@@ -100,10 +101,11 @@ class TunerController:
             feedforward.bind(self.prm, self.st)
 
     def reset(self) -> None:
-        """Reset the feedback law and the feedforward."""
+        """Reset the feedback law, the feedforward and the history of applied voltages."""
         self.feedback.reset()
         if self.feedforward is not None:
             self.feedforward.reset()
+        self.st[kn.POS:] = 0.0
 
     def step(self, t_s: float, detuning_hz: float) -> float:
         """One tuner sample: detuning [Hz] at ``t_s`` [s] -> piezo voltage [V] (python float)."""

@@ -3,8 +3,8 @@
 Subscribes ``/cavity/detuning`` (x = measured detuning [Hz]); answers the samples with
 ``k % rate_divider == 0`` on ``/tuner/piezo`` (x = piezo voltage [V]) with the stamp of the
 detuning sample it answers.  The algorithm is ``tuner_controller.make_controller`` with the
-node's parameters (section ``tuner_node``: ``algorithm: pi | adrc | none``,
-``feedforward: aff | none``, ``rate_divider`` and the other TunerParams fields) and the shared
+node's parameters (section ``tuner_node``: ``algorithm: pi | adrc | none | dadrc | smith_pi``,
+``feedforward: aff | kalman | none``, ``rate_divider`` and the other TunerParams fields) and the shared
 plant parameters (section ``/**``).
 """
 from __future__ import annotations
@@ -42,7 +42,8 @@ def _body(argv):
 usage: tuner_node --ros-args --params-file FILE [-p name:=value ...]
 
   /cavity/detuning -> /tuner/piezo, one answer every rate_divider samples, stamp echoed.
-  parameters: the tuner_node section (algorithm: pi | adrc | none, feedforward: aff | none,
+  parameters: the tuner_node section (algorithm: pi | adrc | none | dadrc | smith_pi,
+  feedforward: aff | kalman | none,
   rate_divider, kp, ki, ...) and the shared plant section (/**) of a scenario file; runtime:
   idle_timeout_s (10.0), start_timeout_s (0.0 = wait for the cavity node forever).
 """

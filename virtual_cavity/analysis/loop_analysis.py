@@ -353,6 +353,8 @@ def feedback_law(tuner: TunerParams, p: PlantParams) -> ct.StateSpace:
         Bu[2, 0] = 1.0
         Cf = -k @ Af[:2, :]
         Dy = float(-(k @ bd[:, 1:2])[0, 0])
+    elif hasattr(fb, 'lti'):         # the delay-aware laws (delayed ADRC, Smith predictor)
+        Af, By, Bu, Cf, Dy = fb.lti()
     else:  # open loop
         Af = np.zeros((0, 0))
         By = np.zeros((0, 1))
@@ -360,6 +362,16 @@ def feedback_law(tuner: TunerParams, p: PlantParams) -> ct.StateSpace:
         Cf = np.zeros((1, 0))
         Dy = 0.0
     ff = ctrl.feedforward
+    if ff is not None and hasattr(ff, 'lti'):
+        # a feedforward that also sees the applied voltage (the Kalman canceller): one more
+        # part of the law, V = Cf s + Ck q + (Dy + Dk) y
+        Ak, Byk, Buk, Ck, Dk = ff.lti()
+        ns, nk = Af.shape[0], Ak.shape[0]
+        A2 = np.zeros((ns + nk, ns + nk))
+        A2[:ns, :ns], A2[ns:, ns:] = Af, Ak
+        Af, By, Bu = A2, np.vstack([By, Byk]), np.vstack([Bu, Buk])
+        Cf, Dy = np.hstack([Cf, Ck]), Dy + Dk
+        ff = None
     if ff is not None:
         mu = ff.gain * 2 * math.pi * ff.line_hz * ff.ts_s / ff.path_gain_hz_per_v
         f_ss = aff_equivalent(mu, ff.path_phase_rad, 2 * math.pi * ff.line_hz, ff.ts_s)

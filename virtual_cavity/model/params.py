@@ -159,9 +159,9 @@ class LlrfParams:
 @dataclass
 class TunerParams:
     """Resonance (piezo) loop.  Input detuning in Hz, output piezo voltage in V."""
-    #: 'pi', 'adrc' or 'none' (open loop)
+    #: 'pi', 'adrc', 'none' (open loop), 'dadrc' (delayed-input ESO), 'smith_pi' (Smith predictor)
     algorithm: str = 'pi'
-    #: 'aff' or 'none'
+    #: 'aff' (LMS), 'kalman' (Kalman narrowband canceller) or 'none'
     feedforward: str = 'none'
     #: the tuner runs every rate_divider RF samples
     rate_divider: int = 1
@@ -190,6 +190,11 @@ class TunerParams:
     #: output limits (the plant clips as well)
     v_min: float = -200.0
     v_max: float = 200.0
+    #: the delay assumed by dadrc, smith_pi and kalman: 'plant' (piezo.delay_s) or 'value' [s]
+    delay_source: str = 'plant'
+    delay_value_s: float = 0.0
+    #: Kalman canceller (at aff_line_hz): process over measurement noise variance per period
+    kalman_q_ratio: float = 1.0e-6
 
 
 @dataclass

@@ -48,8 +48,9 @@ CHOICES = {
     ('MicrophonicsParams', 'source'): ('model', 'bag'),
     ('LlrfParams', 'algorithm'): ('pi', 'adrc'),
     ('LlrfParams', 'setpoint_ramp_shape'): ('cosine', 'linear'),
-    ('TunerParams', 'algorithm'): ('pi', 'adrc', 'none'),
-    ('TunerParams', 'feedforward'): ('aff', 'none'),
+    ('TunerParams', 'algorithm'): ('pi', 'adrc', 'none', 'dadrc', 'smith_pi'),
+    ('TunerParams', 'feedforward'): ('aff', 'none', 'kalman'),
+    ('TunerParams', 'delay_source'): ('plant', 'value'),
     ('TunerParams', 'b0_source'): ('plant', 'paper', 'value'),
 }
 
@@ -356,6 +357,19 @@ def validate(sc: P.Scenario, src: str) -> None:
     if t.aff_line_hz * tuner_ts >= 0.5:
         raise ConfigError(src, 'tuner_node.aff_line_hz', f'{t.aff_line_hz} Hz is above the '
                           f'Nyquist frequency of the tuner loop ({0.5 / tuner_ts:g} Hz)')
+
+    _nonneg(src, 'tuner_node.delay_value_s', t.delay_value_s)
+    _positive(src, 'tuner_node.kalman_q_ratio', t.kalman_q_ratio)
+    if t.algorithm in ('dadrc', 'smith_pi') or t.feedforward == 'kalman':
+        from tuner_controller.kernels import NBUF
+        key = 'piezo.delay_s' if t.delay_source == 'plant' else 'tuner_node.delay_value_s'
+        assumed = z.delay_s if t.delay_source == 'plant' else t.delay_value_s
+        if assumed / tuner_ts + 2 >= NBUF - 1e-9:
+            raise ConfigError(src, key, f'{assumed} s is {assumed / tuner_ts:.1f} tuner periods: '
+                              f'the delay-aware tuner controllers hold at most {NBUF - 3}')
+        if (t.algorithm == 'smith_pi' or t.feedforward == 'kalman') and not z.static_hz_per_v > 0:
+            raise ConfigError(src, 'piezo.static_hz_per_v', 'must be > 0 for tuner_node.algorithm '
+                              "smith_pi and feedforward kalman (their plant model)")
 
     r = sc.run
     _positive(src, 'run.duration_s', r.duration_s)

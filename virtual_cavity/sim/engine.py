@@ -53,7 +53,8 @@ def tuner_plant_info(p: PlantParams, rate_divider: int = 1) -> TunerPlantInfo:
     return TunerPlantInfo(
         b_hf_hz_per_s_v=piezo_hf_gain_hz_per_s_v(p.piezo),
         path_response=lambda f: piezo_frequency_response(p.mechanics, p.piezo, f),
-        ts_plant_s=p.ts_s)
+        ts_plant_s=p.ts_s, delay_s=p.piezo.delay_s, static_hz_per_v=p.piezo.static_hz_per_v,
+        corner_hz=p.piezo.corner_hz)
 
 
 def make_plant(sc: Scenario) -> Plant:

@@ -1,0 +1,130 @@
+"""The delay and the plant model that the delay-aware tuner controllers assume.
+
+The piezo's transport delay ``D`` [s] is, at the tuner period ``Ts``, ``D = (d + f) Ts`` with
+``d`` whole periods and ``0 <= f < 1``: a voltage held over ``[t_j, t_j + Ts)`` acts on the
+cavity over ``[t_j + D, t_j + D + Ts)``, so over the period ``[t_k, t_k + Ts)`` the delayed
+input is ``V[k-d-1]`` for the first ``f Ts`` and ``V[k-d]`` for the rest (the modified
+z-transform, as the plant: docs/model.md, "Piezo actuator").  Every discretisation below splits
+the period that way, so it is exact for the whole and the fractional part of the delay.
+
+The plant model of the Smith predictor and of the Kalman canceller is the quasi-static piezo
+path ``G_m(s) = k w_c / (s + w_c) e^{-s D}`` (``k`` [Hz/V], ``w_c = 2 pi corner_hz``), the
+relative-order-one design model of the paper; the 20 modes are not in it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from llrf_controller.eso import zoh
+
+from . import kernels as kn
+
+__all__ = ['DelaySplit', 'split_delay', 'FirstOrderModel', 'split_input_matrices']
+
+
+@dataclass(frozen=True)
+class DelaySplit:
+    """``D = (whole + frac) Ts``."""
+
+    whole: int
+    frac: float
+
+
+def split_delay(delay_s: float, ts_s: float) -> DelaySplit:
+    """Split ``delay_s`` [s] into whole tuner periods and a fraction; ``ValueError`` when the
+    history of :mod:`tuner_controller.kernels` (``NBUF`` periods) cannot hold it."""
+    if not delay_s >= 0.0:
+        raise ValueError(f'assumed delay must be >= 0 s, got {delay_s}')
+    n = delay_s / ts_s
+    whole = int(math.floor(n + 1e-9))
+    frac = n - whole
+    if frac < 1e-9:
+        frac = 0.0
+    if whole + 2 >= kn.NBUF:
+        raise ValueError(f'assumed delay {delay_s} s is {n:.1f} tuner periods; at most '
+                         f'{kn.NBUF - 3} are supported')
+    return DelaySplit(whole, float(frac))
+
+
+def split_input_matrices(a_c: np.ndarray, b_c: np.ndarray, ts_s: float, frac: float):
+    """``(A_d, B_early, B_late)`` of ``dx/dt = A x + B u(t - D)`` over one period ``ts_s``.
+
+    ``x_{k+1} = A_d x_k + B_early V[k-d-1] + B_late V[k-d]``: ``B_late = Gamma((1 - f) Ts)``,
+    ``B_early = e^{A (1 - f) Ts} Gamma(f Ts)`` (``Gamma(t) = int_0^t e^{A s} ds B``).
+    """
+    a_d, _ = zoh(a_c, b_c, ts_s)
+    late_t = (1.0 - frac) * ts_s
+    phi_l, b_late = zoh(a_c, b_c, late_t)
+    if frac > 0.0:
+        _, g_e = zoh(a_c, b_c, frac * ts_s)
+        b_early = np.array([[sum(phi_l[i, j] * g_e[j, c] for j in range(phi_l.shape[1]))
+                             for c in range(g_e.shape[1])] for i in range(phi_l.shape[0])])
+    else:
+        b_early = np.zeros_like(b_late)
+    return a_d, b_early, b_late
+
+
+class FirstOrderModel:
+    """``k w_c / (s + w_c)``, with and without the delay ``D``, exact at the tuner period.
+
+    ``m_u[k+1] = a m_u[k] + b V[k]`` (undelayed), ``m_d[k+1] = a m_d[k] + g_a V[k-d-1] +
+    g_b V[k-d]`` (delayed): ``a = exp(-w_c Ts)``, ``b = k (1 - a)``,
+    ``g_b = k (1 - exp(-w_c (1 - f) Ts))``, ``g_a = k (1 - exp(-w_c f Ts)) exp(-w_c (1 - f) Ts)``.
+
+    Parameters
+    ----------
+    static_hz_per_v : float
+        Static gain ``k`` [Hz/V], > 0.
+    corner_hz : float
+        Corner ``w_c / (2 pi)`` [Hz], > 0.
+    delay_s : float
+        Assumed delay ``D`` [s].
+    ts_s : float
+        Tuner period [s].
+    """
+
+    def __init__(self, static_hz_per_v: float, corner_hz: float, delay_s: float,
+                 ts_s: float) -> None:
+        if not static_hz_per_v > 0.0 or not corner_hz > 0.0:
+            raise ValueError('the plant model needs a quasi-static piezo path: static gain '
+                             f'{static_hz_per_v} Hz/V and corner {corner_hz} Hz must be > 0')
+        self.k = float(static_hz_per_v)
+        self.wc = 2.0 * math.pi * float(corner_hz)
+        self.ts_s = float(ts_s)
+        self.split = split_delay(delay_s, ts_s)
+        f = self.split.frac
+        self.a = math.exp(-self.wc * ts_s)
+        self.b = self.k * (1.0 - self.a)
+        late = math.exp(-self.wc * (1.0 - f) * ts_s)
+        self.g_b = self.k * (1.0 - late)
+        self.g_a = self.k * (1.0 - math.exp(-self.wc * f * ts_s)) * late
+
+    def bind(self, prm) -> None:
+        """Write the model into ``prm``."""
+        prm[kn.DLY] = float(self.split.whole)
+        prm[kn.MA] = self.a
+        prm[kn.MB] = self.b
+        prm[kn.MGA] = self.g_a
+        prm[kn.MGB] = self.g_b
+
+    def responses(self, z: complex) -> tuple[complex, complex]:
+        """``(P_u(z), P_d(z))``: the undelayed and the delayed model from V to the output."""
+        d = self.split.whole
+        den = 1.0 - self.a / z
+        p_u = self.b / z / den
+        p_d = (self.g_a * z ** (-d - 2) + self.g_b * z ** (-d - 1)) / den
+        return p_u, p_d
+
+
+def history_shift(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A shift register of the applied voltage: ``h_{k+1} = S h_k + e_1 u_k``, ``h_j = u[k-j]``
+    (``j = 1..n``); for the state-space forms of the analysis."""
+    s = np.zeros((n, n))
+    for j in range(1, n):
+        s[j, j - 1] = 1.0
+    e = np.zeros((n, 1))
+    e[0, 0] = 1.0
+    return s, e
