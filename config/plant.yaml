@@ -26,6 +26,9 @@
       # assumed: the motor tuner pre-tunes the cavity so that the static Lorentz detuning at
       # this field [V] is cancelled (the paper does not say how its 600 Hz are handled)
       pretune_field_v: 9.0e6
+      # medium-field Q-slope 1/Q0(E) = (1/q0)(1 + (E/q0_slope_field_mv_m)^2) [MV/m]; 0 = none
+      # (off: the paper's Q0 = 5e10 at every field; docs/model.md "Q-slope and quench")
+      q0_slope_field_mv_m: 0.0
     mechanics:
       # 20 modes.  Modes 1-4: paper's Table 2, omega_n read as rad/s (41.7, 93.7, 171.7,
       # 193.5 Hz; read as Hz the stated tuner PI is unstable with the 114 us delay), damping
@@ -64,15 +67,29 @@
       line_hz: 80.0               # paper: a pure 80 Hz line
       line_amplitude_hz: 2.0      # assumed (the paper gives no amplitude)
       line_phase_deg: 0.0
+    # assumed: a CW solid-state amplifier (docs/model.md "RF amplifier"): 3.8 kW saturated
+    # output, the rating of the LCLS-II SSAs that drive one 9-cell TESLA cavity each in CW
+    # (3.3x the 1.14 kW needed at 9 MV here); Rapp AM/AM curve (smoothness 2: 4 % power
+    # compression, 0.18 dB, at 1.14 kW); bandwidth of a few MHz (acts within one 10 us sample); one sample of loop
+    # latency (a digital controller clocked at Ts answers the sample of t_k from t_k+1; the
+    # ADC-FPGA-DAC chain of a MicroTCA.4 LLRF takes about 1 us, within it).  The paper's
+    # reading (ideal amplifier) is what `vcav paper` runs.
     amplifier:
-      bandwidth_hz: 0.0           # 0 = ideal amplifier
-      saturation: 0.0             # 0 = no saturation (drive units)
-      latency_samples: 0          # loop latency in whole samples
+      bandwidth_hz: 1.0e6         # -3 dB bandwidth [Hz] (0 = ideal)
+      saturation_power_w: 3800.0  # saturated output power [W] (0 = use saturation)
+      saturation: 0.0             # saturation in drive units (only with saturation_power_w 0)
+      rapp_smoothness: 2.0        # Rapp AM/AM smoothness p (0 = tanh curve)
+      latency_samples: 1          # loop latency in whole samples
     beam:
       current_a: 0.0              # DC beam current [A] (0 = no beam)
       on_s: 0.0
       off_s: 0.0
       phase_deg: 180.0
+    quench:
+      field_mv_m: 0.0             # quench gradient [MV/m] (0 = no quench)
+      dwell_s: 0.0                # time at or above it before the quench starts [s]
+      time_s: 1.0e-3              # assumed: collapse time of Q0 [s]
+      q0_quenched: 1.0e7          # assumed: Q0 with a normal-conducting zone
     run:
       seed: 1                     # microphonics seed
       duration_s: 1.0             # default duration of `vcav run` [s]

@@ -5,6 +5,14 @@
     scenario:
       name: "4"
       description: "PI / ADRC"
+    # the paper's reading: an ideal amplifier (no power limit, bandwidth or latency).  With the
+    # default 3.8 kW amplifier of plant.yaml this start-up (motor pre-tune for 9 MV, piezo loop
+    # closed at flat top) cannot reach 9 MV: on the ramp the cavity is up to 450 Hz off
+    # resonance and needs 58 kW (docs/model.md "RF amplifier")
+    amplifier:
+      bandwidth_hz: 0.0
+      saturation_power_w: 0.0
+      latency_samples: 0
 llrf_node:
   ros__parameters:
     # CW start-up: a 0.1 s raised-cosine ramp to 9 MV (a step would ring the mechanical modes

@@ -10,19 +10,21 @@ Modules: :mod:`.discrete_pi` (the Eq. 1 core, shared with the tuner loop), :mod:
 """
 from __future__ import annotations
 
-from virtual_cavity.model.params import LlrfParams
+from virtual_cavity.model.params import LlrfParams, PlantParams
 
 from .adrc import RfAdrc
 from .discrete_pi import DiscretePI
 from .pi import IqPiController
+from . import quench
 from .setpoint import Setpoint
 
-__all__ = ['make_controller', 'IqPiController', 'RfAdrc', 'DiscretePI', 'Setpoint']
+__all__ = ['make_controller', 'IqPiController', 'RfAdrc', 'DiscretePI', 'Setpoint', 'quench']
 
 RfController = IqPiController | RfAdrc
 
 
-def make_controller(params: LlrfParams, ts_s: float, b0_per_s: float) -> RfController:
+def make_controller(params: LlrfParams, ts_s: float, b0_per_s: float,
+                    plant: PlantParams | None = None) -> RfController:
     """Build the field controller selected by ``params.algorithm``.
 
     Parameters
@@ -35,6 +37,10 @@ def make_controller(params: LlrfParams, ts_s: float, b0_per_s: float) -> RfContr
         The plant's input gain ``B0 = R_L w_half / m`` [V/s per drive unit].  The ADRC uses it
         unless ``params.b0_per_s > 0``, which then overrides it (model-mismatch studies).  The PI
         does not use it.
+    plant : PlantParams, optional
+        The shared plant parameters: with them (and ``params.quench_detector``) the controller
+        runs the quench detector (:mod:`.quench`: loaded Q from probe and forward; the drive
+        is switched off when it trips).  Without them, no detector.
 
     Returns
     -------
@@ -51,9 +57,12 @@ def make_controller(params: LlrfParams, ts_s: float, b0_per_s: float) -> RfContr
     setpoint = Setpoint(params.setpoint_v, params.setpoint_phase_deg, params.setpoint_ramp_s,
                         params.setpoint_ramp_shape)
     if params.algorithm == 'pi':
-        return IqPiController(params.kp, params.ki, ts_s, setpoint, params.drive_limit)
-    if params.algorithm == 'adrc':
+        ctrl = IqPiController(params.kp, params.ki, ts_s, setpoint, params.drive_limit)
+    elif params.algorithm == 'adrc':
         b0 = params.b0_per_s if params.b0_per_s > 0.0 else b0_per_s
-        return RfAdrc(params.adrc_kp_rad_s, params.observer_pole_hz, b0, ts_s, setpoint,
+        ctrl = RfAdrc(params.adrc_kp_rad_s, params.observer_pole_hz, b0, ts_s, setpoint,
                       params.drive_limit)
-    raise ValueError(f"unknown LLRF algorithm {params.algorithm!r} (expected 'pi' or 'adrc')")
+    else:
+        raise ValueError(f"unknown LLRF algorithm {params.algorithm!r} (expected 'pi' or 'adrc')")
+    quench.configure(ctrl, params, plant)
+    return ctrl

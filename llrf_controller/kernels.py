@@ -13,6 +13,8 @@ import math
 
 from .drive_limit import limit_magnitude
 
+from virtual_cavity.model.stepcore import saturate
+
 from virtual_cavity.jit import kernel
 
 #: controller kinds
@@ -31,14 +33,45 @@ AD = 5            # ADRC: A_d (16, row-major), B_d (16), Kp / B0 (4), 1 / B0
 BD = 21
 KB = 37
 INV_B0 = 41
-PRM_SIZE = 42
+# quench detector (llrf_controller.quench), both kinds
+QD_ON = 42        # 1: detector on
+QD_FWD = 43       # forward wave per drive unit [V] (B0 Q_ext / w_RF)
+QD_2WEXT = 44     # w_RF / Q_ext [rad/s]: B0 u = (w_RF / Q_ext) V_for
+QD_W_NOM = 45     # nominal w_half [rad/s] (the estimate's start value)
+QD_TRIP = 46      # trip level of the estimated w_half: w_half_nominal / quench_ql_ratio
+QD_ALPHA = 47     # low pass of the estimate exp(-Ts / tau) (0 = none)
+QD_VMIN2 = 48     # |V|^2 below which no estimate is made [V^2]
+QD_INV_TS = 49    # 1 / Ts [1/s]
+QD_AMP_ALPHA = 50  # the amplifier's low pass, saturation [drive units], Rapp p, latency
+QD_AMP_SAT = 51
+QD_AMP_RAPP = 52
+QD_AMP_LAT = 53
+QD_BEAM_RE = 54   # the beam's forcing R_L w_half I_b [V/s] (I_b the RF beam current phasor)
+QD_BEAM_IM = 55
+QD_BEAM_ON = 56   # beam on at [s], off at [s] (0 = never); QD_BEAM_RE/IM 0 = no beam
+QD_BEAM_OFF = 57
+PRM_SIZE = 58
 
 # ---- state (st) --------------------------------------------------------------------------
 PI_XI = 0         # PI: integrators of I and Q [drive units]
 PI_XQ = 1
 X_HAT = 0         # ADRC: observer state (4), the drive of the last step (2)
 U_PREV = 4
-ST_SIZE = 6
+QD_PREV_RE = 6    # quench detector: the probe of the last step [V]
+QD_PREV_IM = 7
+QD_APP_RE = 8     # the drive the amplifier applied over the last step [drive units]
+QD_APP_IM = 9
+QD_Y_RE = 10      # the amplifier replica's low-pass state
+QD_Y_IM = 11
+QD_EST = 12       # filtered estimate of w_half [rad/s]
+QD_RAW = 13       # the last unfiltered estimate [rad/s]
+QD_STARTED = 14   # 1 once a probe sample was seen
+QD_TRIPPED = 15   # 1 once tripped (latched: the drive stays off)
+QD_TRIP_T = 16    # trip time [s]
+QD_HEAD = 17      # FIFO head of the amplifier replica
+QD_PREV_T = 18    # the time of the last step [s]
+QD_FIFO = 19      # the replica's latency FIFO (re, im pairs), QD_AMP_LAT of them
+ST_SIZE = 19      # without the FIFO (llrf_controller.quench.state_size)
 
 @kernel
 def setpoint_at(prm, t_s):
@@ -125,8 +158,90 @@ def adrc_step(prm, st, t_s, y_i, y_q):
 
 
 @kernel
+def quench_check(prm, st, t_s, y_i, y_q):
+    """The quench detector at t_s (llrf_controller.quench): the decay rate w_half over the
+    last step estimated from the probe and the forward wave,
+
+        w_est = (Re(2 w_ext V_for conj(V_m)) - Re((V_k - V_k-1) / Ts conj(V_m))) / |V_m|^2,
+
+    V_m = (V_k + V_k-1) / 2, plus the beam's forcing (known to the LLRF, as the beam current
+    of the timing system is) in the first term; low-passed; trips (latched) when above
+    QD_TRIP.  True if tripped."""
+    if st[QD_TRIPPED] != 0.0:
+        return True
+    p_re = st[QD_PREV_RE]
+    p_im = st[QD_PREV_IM]
+    st[QD_PREV_RE] = y_i
+    st[QD_PREV_IM] = y_q
+    t_prev = st[QD_PREV_T]
+    st[QD_PREV_T] = t_s
+    if st[QD_STARTED] == 0.0:
+        st[QD_STARTED] = 1.0
+        st[QD_EST] = prm[QD_W_NOM]
+        return False
+    m_re = 0.5 * (y_i + p_re)
+    m_im = 0.5 * (y_q + p_im)
+    m2 = m_re * m_re + m_im * m_im
+    if m2 <= prm[QD_VMIN2]:
+        return False
+    f_re = prm[QD_FWD] * st[QD_APP_RE]
+    f_im = prm[QD_FWD] * st[QD_APP_IM]
+    drive = prm[QD_2WEXT] * (f_re * m_re + f_im * m_im)
+    if (prm[QD_BEAM_RE] != 0.0 or prm[QD_BEAM_IM] != 0.0) and t_prev >= prm[QD_BEAM_ON] \
+            and not (prm[QD_BEAM_OFF] != 0.0 and t_prev >= prm[QD_BEAM_OFF]):
+        drive += prm[QD_BEAM_RE] * m_re + prm[QD_BEAM_IM] * m_im
+    slope = ((y_i - p_re) * m_re + (y_q - p_im) * m_im) * prm[QD_INV_TS]
+    w = (drive - slope) / m2
+    st[QD_RAW] = w
+    a = prm[QD_ALPHA]
+    est = a * st[QD_EST] + (1.0 - a) * w
+    st[QD_EST] = est
+    if est > prm[QD_TRIP]:
+        st[QD_TRIPPED] = 1.0
+        st[QD_TRIP_T] = t_s
+        return True
+    return False
+
+
+@kernel
+def amplifier_replica(prm, st, d_re, d_im):
+    """What the amplifier applies of the drive (d_re, d_im) over this step, as the plant's
+    amplifier computes it (stepcore._amplifier, same operations): kept for the next step's
+    forward wave."""
+    lat = int(prm[QD_AMP_LAT])
+    if lat > 0:
+        h = int(st[QD_HEAD])
+        i = QD_FIFO + 2 * h
+        o_re = st[i]
+        o_im = st[i + 1]
+        st[i] = d_re
+        st[i + 1] = d_im
+        st[QD_HEAD] = 0.0 if h + 1 == lat else h + 1.0
+        d_re = o_re
+        d_im = o_im
+    a = prm[QD_AMP_ALPHA]
+    if a != 0.0:
+        st[QD_Y_RE] = a * st[QD_Y_RE] + (1.0 - a) * d_re
+        st[QD_Y_IM] = a * st[QD_Y_IM] + (1.0 - a) * d_im
+        d_re = st[QD_Y_RE]
+        d_im = st[QD_Y_IM]
+    d_re, d_im = saturate(d_re, d_im, prm[QD_AMP_SAT], prm[QD_AMP_RAPP])
+    st[QD_APP_RE] = d_re
+    st[QD_APP_IM] = d_im
+
+
+@kernel
 def llrf_step(kind, prm, st, t_s, y_i, y_q):
-    """One sample of the controller ``kind``: probe (I, Q) [V] at t_s -> drive (I, Q)."""
+    """One sample of the controller ``kind``: probe (I, Q) [V] at t_s -> drive (I, Q); with
+    the quench detector on, (0, 0) from its trip on."""
+    detect = prm[QD_ON] != 0.0
+    if detect and quench_check(prm, st, t_s, y_i, y_q):
+        amplifier_replica(prm, st, 0.0, 0.0)
+        return 0.0, 0.0
     if kind == ADRC:
-        return adrc_step(prm, st, t_s, y_i, y_q)
-    return pi_step(prm, st, t_s, y_i, y_q)
+        u_i, u_q = adrc_step(prm, st, t_s, y_i, y_q)
+    else:
+        u_i, u_q = pi_step(prm, st, t_s, y_i, y_q)
+    if detect:
+        amplifier_replica(prm, st, u_i, u_q)
+    return u_i, u_q

@@ -19,7 +19,7 @@ def build(sc):
     from virtual_cavity.model.plant import b0_per_s
 
     p = sc.plant
-    ctrl = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p))
+    ctrl = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p), plant=p)
     ts_s = p.ts_s
     step = ctrl.step
 

@@ -9,20 +9,22 @@ from scipy import signal
 
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.model.mechanics import Mechanics, piezo_frequency_response
-from virtual_cavity.model.params import (MechanicsParams, MicrophonicsParams, PiezoParams,
-                                   PlantParams)
+from virtual_cavity.model.params import (AmplifierParams, MechanicsParams, MicrophonicsParams,
+                                         PiezoParams, PlantParams)
 from virtual_cavity.model.cavity import Cavity, powers_w
 from virtual_cavity.model.plant import Plant
 
 
 def quiet_plant(detuning_hz=0.0, ts_s=1e-5) -> PlantParams:
-    """No Lorentz force, no microphonics, no piezo, no pre-tune: a fixed detuning."""
+    """No Lorentz force, no microphonics, no piezo, no pre-tune, an ideal amplifier: a fixed
+    detuning."""
     p = PlantParams(ts_s=ts_s)
     n = len(p.mechanics.omega_n_rad_s)
     mech = dataclasses.replace(p.mechanics, lorentz_hz_per_mv_m2=[0.0] * n)
     el = dataclasses.replace(p.electrical, pretune_field_v=0.0, detuning_offset_hz=detuning_hz)
     mic = dataclasses.replace(p.microphonics, enabled=False)
-    return dataclasses.replace(p, mechanics=mech, electrical=el, microphonics=mic)
+    amp = AmplifierParams(bandwidth_hz=0.0, saturation_power_w=0.0, latency_samples=0)
+    return dataclasses.replace(p, mechanics=mech, electrical=el, microphonics=mic, amplifier=amp)
 
 
 @pytest.mark.parametrize('detuning_hz', [0.0, 25.0, -80.0])

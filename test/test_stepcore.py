@@ -36,7 +36,7 @@ def reference_run(sc, n: int) -> Series:
     """The pre-compiled engine's loop: dense reference plant, controllers called from Python."""
     p = sc.plant
     plant = ReferencePlant(p, seed=sc.run.seed)
-    llrf = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p))
+    llrf = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p), plant=p)
     div = sc.tuner.rate_divider
     tuner = tuner_controller.make_controller(sc.tuner, p.ts_s * div, tuner_plant_info(p, div))
     ser = Series.empty(n, p.ts_s)
@@ -63,6 +63,7 @@ def every_effect(sc):
     plant = dataclasses.replace(
         p,
         amplifier=dataclasses.replace(p.amplifier, bandwidth_hz=20e3, saturation=0.6,
+                                      saturation_power_w=0.0, rapp_smoothness=0.0,
                                       latency_samples=2),
         beam=dataclasses.replace(p.beam, current_a=1e-4, on_s=0.02, off_s=0.05, phase_deg=160.0),
         piezo=dataclasses.replace(p.piezo, lag_s=5e-5, delay_s=100e-6))
@@ -92,6 +93,32 @@ def test_compiled_core_agrees_with_the_dense_reference(scenario, effects):
     assert np.max(np.abs(ref.piezo_v)) > 0.1
     if effects:
         assert np.ptp(np.abs(ref.drive[2000:])) > 0.0
+
+
+def test_quench_and_q_slope_agree_with_the_dense_reference():
+    """The field-dependent Q0 (Q-slope) and a quench (the decay rate computed every step, the
+    LLRF's detector switching the drive off) against the dense reference, to 1e-12; the beam
+    scenario likewise."""
+    sc = load_scenario('scenario_quench')
+    sc = dataclasses.replace(sc, plant=dataclasses.replace(
+        sc.plant, quench=dataclasses.replace(sc.plant.quench, dwell_s=0.02)))
+    got = run_inprocess(sc, 0.2)
+    assert got.status == 'quench'
+    n = len(got.series)
+    ref = reference_run(sc, n)
+    for f in FIELDS:
+        a, b = got.series.data[f], ref.data[f]
+        scale = float(np.max(np.abs(b)))
+        assert float(np.max(np.abs(a - b))) <= REL * max(scale, 1e-300), f
+    assert ref.drive[-1] == 0 and got.quench["drive_off_s"] is not None
+    sc = load_scenario('scenario_beam')
+    sc = dataclasses.replace(sc, plant=dataclasses.replace(
+        sc.plant, beam=dataclasses.replace(sc.plant.beam, on_s=0.04, off_s=0.07)))
+    got = run_inprocess(sc, 0.1)
+    ref = reference_run(sc, len(got.series))
+    for f in FIELDS:
+        a, b = got.series.data[f], ref.data[f]
+        assert float(np.max(np.abs(a - b))) <= REL * max(float(np.max(np.abs(b))), 1e-300), f
 
 
 class Wrapped:

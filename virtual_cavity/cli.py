@@ -8,7 +8,7 @@
     vcav replay BAG [--into llrf|tuner] [--params FILE] [--set K=V ...] [--out DIR]
                     [--real-time-factor X]  play a recording back (into a live controller)
 
-Exit status: 0 completed, 2 bad input (configuration or file), 3 unstable closed loop,
+Exit status: 0 completed (or ended by a detected quench), 2 bad input (configuration or file), 3 unstable closed loop,
 4 failed run, 130 interrupted (Ctrl-C / SIGTERM; the recording is finalised).
 """
 from __future__ import annotations
@@ -215,7 +215,7 @@ def cmd_run(args) -> int:
                                                    progress=not args.quiet, twin=twin)
     wall = time.perf_counter() - t0
     open_loop = open_loop_spectrum = None
-    done = res.status in ('completed', 'unstable')
+    done = res.status in ('completed', 'unstable', 'quench')
     interrupted = False
     if twin and done and ol is None:
         from virtual_cavity.sim.engine import open_loop_variant
@@ -516,6 +516,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
                        sc.run.settle_s,
                        sc.plant.microphonics.line_hz if sc.plant.microphonics.enabled else 0.0,
                        open_loop=open_loop, forward_w_per_v2=mx.forward_w_per_v2(sc.plant))
+    m = mx.with_quench(m, getattr(res, 'quench', None))
     doc = {
         'scenario': sc.name, 'description': sc.description, 'engine': res.engine,
         'status': res.status, 'reason': res.reason, 'stopped_at_s': res.stopped_at_s,
@@ -544,7 +545,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         + (['filling.png', 'detuning_time.png', 'detuning_spectrum.png']
            if figures and len(res.series) > 1 else [])
     print(f'outputs in {out}/ ({", ".join(names)})')
-    return {'completed': EXIT_OK, 'unstable': EXIT_UNSTABLE,
+    return {'completed': EXIT_OK, 'unstable': EXIT_UNSTABLE, 'quench': EXIT_OK,
             'interrupted': EXIT_INTERRUPTED}.get(res.status, EXIT_FAILED)
 
 

@@ -14,6 +14,8 @@ Definitions (all written to ``metrics.json`` with these names):
 - ``spectrum``: Welch amplitude spectral density of the detuning [Hz/sqrt(Hz)],
   scipy.signal.welch, Hann window, nperseg = min(2^14, window length).
 - ``suppression_factor``: detuning_rms of the open-loop run (same seed) / detuning_rms.
+- ``quench_onset_s``, ``quench_drive_off_s``, ``quench_detection_time_s``: a run with a quench
+  (:func:`with_quench`).
 """
 from __future__ import annotations
 
@@ -74,4 +76,17 @@ def with_open_loop(out: dict[str, float], ol: dict[str, float]) -> dict[str, flo
                                  if out['detuning_rms_hz'] else math.inf)
     if 'line_amplitude_hz' in ol:
         out['open_loop_line_amplitude_hz'] = ol['line_amplitude_hz']
+    return out
+
+
+def with_quench(out: dict[str, float], quench: dict | None) -> dict[str, float]:
+    """Add a run's quench (``RunResult.quench``) to its metrics: ``quench_onset_s``,
+    ``quench_drive_off_s`` (the LLRF's detector switched the drive off; None: not) and
+    ``quench_detection_time_s`` (drive off minus onset).  Unchanged without a quench."""
+    if not quench:
+        return out
+    out = dict(out)
+    out['quench_onset_s'] = quench['onset_s']
+    out['quench_drive_off_s'] = quench['drive_off_s']
+    out['quench_detection_time_s'] = quench['detection_time_s']
     return out

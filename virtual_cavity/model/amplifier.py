@@ -2,7 +2,11 @@
 
 latency_samples whole samples of pure delay (a FIFO), then an optional first-order low pass of
 bandwidth_hz (exact ZOH, the updated output is what drives the cavity over the step) and an
-optional soft saturation |y| -> sat * tanh(|y| / sat) that keeps the phase.
+optional soft saturation that keeps the phase: the Rapp curve
+|y| = |x| / (1 + (|x|/sat)^(2p))^(1/(2p)) (p = rapp_smoothness > 0; the AM/AM model of solid-state
+amplifiers) or |y| = sat tanh(|x| / sat) (p = 0).  ``sat`` is the drive whose forward wave
+carries saturation_power_w (virtual_cavity.model.cavity.saturation_drive), the output power's
+asymptote.  The dense reference of the compiled amplifier (stepcore._amplifier).
 """
 from __future__ import annotations
 
@@ -13,8 +17,10 @@ from virtual_cavity.model.params import AmplifierParams
 
 
 class Amplifier:
-    def __init__(self, p: AmplifierParams, ts_s: float):
+    def __init__(self, p: AmplifierParams, ts_s: float, saturation_drive: float | None = None):
         self.p = p
+        #: the saturation in drive units (default: ``p.saturation``)
+        self.sat = p.saturation if saturation_drive is None else saturation_drive
         self._alpha = math.exp(-2 * math.pi * p.bandwidth_hz * ts_s) if p.bandwidth_hz > 0 else 0.0
         self.reset()
 
@@ -32,8 +38,14 @@ class Amplifier:
         if self._alpha:
             self._y = self._alpha * self._y + (1.0 - self._alpha) * drive
             drive = self._y
-        sat = self.p.saturation
-        if sat > 0 and drive != 0:
-            mag = abs(drive)
-            drive = drive / mag * sat * math.tanh(mag / sat)
-        return drive
+        return saturate(drive, self.sat, self.p.rapp_smoothness)
+
+
+def saturate(x: complex, sat: float, p: float) -> complex:
+    """The AM/AM curve (phase kept): Rapp of smoothness p > 0, tanh for p = 0, linear if sat 0."""
+    if sat > 0 and x != 0:
+        mag = abs(x)
+        if p > 0:
+            return x / (1.0 + (mag / sat) ** (2.0 * p)) ** (1.0 / (2.0 * p))
+        return x / mag * sat * math.tanh(mag / sat)
+    return x

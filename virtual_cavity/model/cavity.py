@@ -61,14 +61,24 @@ def constants(p: ElectricalParams) -> CavityConstants:
                            r_over_q_linac_ohm=2.0 * r_over_q_circuit)
 
 
+def saturation_drive(a, c: CavityConstants) -> float:
+    """The amplifier's saturation in drive units (0 = none): from ``saturation_power_w``, the
+    drive whose forward wave carries that power, ``sqrt(P (R/Q) Q_ext) / forward_v_per_drive``
+    (the asymptote of the AM/AM curve), else ``saturation``."""
+    if a.saturation_power_w > 0:
+        return math.sqrt(a.saturation_power_w * c.r_over_q_linac_ohm * c.q_ext) / c.forward_v_per_drive
+    return a.saturation
+
+
 def powers_w(c: CavityConstants, v: complex, v_for: complex, f_rf_hz: float,
-             beam_a: complex = 0j) -> dict:
+             beam_a: complex = 0j, q0: float | None = None) -> dict:
     """Power balance of the cavity at one instant [W, J]: forward and reflected power through
     the coupler (``|V_for|^2`` and ``|V - V_for|^2`` over ``(R/Q) Q_ext``), wall loss
     ``|V|^2 / ((R/Q) Q0)``, beam power ``-Re(V conj(I_b)) / 2`` (taken by the beam), stored
-    energy ``|V|^2 / (w_RF (R/Q))``.  (R/Q) in the linac convention."""
+    energy ``|V|^2 / (w_RF (R/Q))``.  (R/Q) in the linac convention.  ``q0``: the Q0 in force
+    (Q-slope, quench; default the low-field one)."""
     rq = c.r_over_q_linac_ohm
-    q0 = c.q_ext * c.beta
+    q0 = c.q_ext * c.beta if q0 is None else q0
     return {'forward': abs(v_for) ** 2 / (rq * c.q_ext),
             'reflected': abs(v - v_for) ** 2 / (rq * c.q_ext),
             'wall': abs(v) ** 2 / (rq * q0),
@@ -85,14 +95,22 @@ class Cavity:
         self._w_half = self.c.w_half_rad_s
         self._b0 = self.c.b0_per_s
         self._bg = self.c.beam_gain_per_s
+        w_rf = 2.0 * math.pi * p.f_rf_hz
+        #: coupler and low-field wall decay rates [rad/s]: w_half = w_ext + w0
+        self.w_ext = w_rf / (2.0 * self.c.q_ext)
+        self.w0_low = w_rf / (2.0 * p.q0)
         self.v = 0j
 
     def reset(self, v0: complex = 0j) -> None:
         self.v = complex(v0)
 
-    def step(self, detuning_hz: float, drive: complex, beam_a: complex = 0j) -> complex:
-        """Advance V over [t, t + Ts) with detuning, drive and beam held; return the new V."""
-        a = complex(-self._w_half, 2.0 * math.pi * detuning_hz)
+    def step(self, detuning_hz: float, drive: complex, beam_a: complex = 0j,
+             w0_rad_s: float | None = None) -> complex:
+        """Advance V over [t, t + Ts) with detuning, drive and beam held; return the new V.
+        ``w0_rad_s``: the wall decay rate w_RF / (2 Q0) over the step when Q0 varies (Q-slope,
+        quench): w_half = w_ext + w0; default the constant w_half of QL."""
+        w_half = self._w_half if w0_rad_s is None else self.w_ext + w0_rad_s
+        a = complex(-w_half, 2.0 * math.pi * detuning_hz)
         e = cmath.exp(a * self.ts_s)
         forcing = self._b0 * drive
         if beam_a:

@@ -57,6 +57,9 @@ class ElectricalParams:
     #: the motor tuner pre-tunes the cavity so that the static Lorentz detuning at this field
     #: [V] is cancelled (0 = no pre-tune).  See docs/model.md "Static Lorentz detuning".
     pretune_field_v: float = 9.0e6
+    #: medium-field Q-slope: 1/Q0(E) = (1/q0) (1 + (E / q0_slope_field_mv_m)^2), E in MV/m
+    #: (q0 is the low-field value; 0 = no Q-slope, Q0 = q0 at every field)
+    q0_slope_field_mv_m: float = 0.0
 
 
 @dataclass
@@ -103,13 +106,22 @@ class MicrophonicsParams:
 
 @dataclass
 class AmplifierParams:
-    """RF amplifier (klystron/IOT/SSA) between the controller and the cavity."""
+    """RF amplifier (klystron/IOT/SSA) between the controller and the cavity.
+
+    Default: a CW solid-state amplifier of 3.8 kW saturated output (docs/model.md "RF
+    amplifier"): Rapp AM/AM curve of smoothness 2, 1 MHz bandwidth, one sample of loop latency."""
     #: first-order bandwidth (-3 dB), Hz; 0 = ideal
-    bandwidth_hz: float = 0.0
-    #: drive magnitude at which the output saturates (tanh-like soft limit), drive units; 0 = none
+    bandwidth_hz: float = 1.0e6
+    #: saturated output power [W] of the forward wave (the asymptote of the AM/AM curve); sets
+    #: the drive magnitude of saturation from the coupler (0 = use ``saturation``)
+    saturation_power_w: float = 3800.0
+    #: drive magnitude of saturation [drive units], used when saturation_power_w is 0; 0 = none
     saturation: float = 0.0
+    #: AM/AM curve: Rapp |y| = |x| / (1 + (|x|/sat)^(2p))^(1/(2p)) with p = rapp_smoothness;
+    #: 0 = sat tanh(|x|/sat)
+    rapp_smoothness: float = 2.0
     #: loop latency: whole samples between the controller's answer and its effect
-    latency_samples: int = 0
+    latency_samples: int = 1
 
 
 @dataclass
@@ -122,6 +134,20 @@ class BeamParams:
 
 
 @dataclass
+class QuenchParams:
+    """Quench: once the gradient has been at or above ``field_mv_m`` for ``dwell_s``, 1/Q0 rises
+    linearly to 1/q0_quenched within ``time_s`` and stays there (docs/model.md "Quench")."""
+    #: quench gradient [MV/m] (0 = no quench)
+    field_mv_m: float = 0.0
+    #: time the gradient must stay at or above field_mv_m before the quench starts [s]
+    dwell_s: float = 0.0
+    #: collapse time of Q0 [s] (0 = at once)
+    time_s: float = 1.0e-3
+    #: Q0 of the quenched cavity (a normal-conducting zone)
+    q0_quenched: float = 1.0e7
+
+
+@dataclass
 class PlantParams:
     ts_s: float = 1e-5
     electrical: ElectricalParams = field(default_factory=ElectricalParams)
@@ -130,6 +156,7 @@ class PlantParams:
     microphonics: MicrophonicsParams = field(default_factory=MicrophonicsParams)
     amplifier: AmplifierParams = field(default_factory=AmplifierParams)
     beam: BeamParams = field(default_factory=BeamParams)
+    quench: QuenchParams = field(default_factory=QuenchParams)
 
 
 @dataclass
@@ -154,6 +181,14 @@ class LlrfParams:
     b0_per_s: float = 0.0
     #: drive magnitude limit of the controller output (0 = none)
     drive_limit: float = 0.0
+    #: quench detector: the loaded Q estimated from probe and forward every sample; below
+    #: quench_ql_ratio x the nominal QL the drive is switched off (llrf_controller.quench)
+    quench_detector: bool = True
+    quench_ql_ratio: float = 0.5
+    #: time constant of the low pass on the decay-rate estimate [s]
+    quench_filter_s: float = 5.0e-5
+    #: the estimate is made only while |V| is above this fraction of the set point
+    quench_min_field_rel: float = 0.1
 
 
 @dataclass

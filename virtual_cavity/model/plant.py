@@ -77,7 +77,18 @@ def build_model(p: PlantParams, seed: int = 1, recorded_microphonics=None):
     mf[core.BEAM_A] = b.current_a
     a = p.amplifier
     mf[core.AMP_ALPHA] = math.exp(-2 * math.pi * a.bandwidth_hz * p.ts_s) if a.bandwidth_hz > 0 else 0.0
-    mf[core.AMP_SAT] = a.saturation
+    mf[core.AMP_SAT] = cav.saturation_drive(p.amplifier, c)
+    mf[core.AMP_RAPP] = a.rapp_smoothness
+    e = p.electrical
+    w_rf = 2.0 * math.pi * e.f_rf_hz
+    mf[core.W_EXT] = w_rf / (2.0 * c.q_ext)
+    mf[core.W0] = w_rf / (2.0 * e.q0)
+    mf[core.QSLOPE] = 1.0 / e.q0_slope_field_mv_m ** 2 if e.q0_slope_field_mv_m > 0 else 0.0
+    qp = p.quench
+    mf[core.QUENCH_E2] = qp.field_mv_m ** 2
+    mf[core.QUENCH_DWELL] = qp.dwell_s
+    mf[core.QUENCH_TIME] = qp.time_s
+    mf[core.W0_QUENCHED] = w_rf / (2.0 * qp.q0_quenched)
     pz = p.piezo
     mf[core.PZ_VMIN] = pz.v_min
     mf[core.PZ_VMAX] = pz.v_max
@@ -109,6 +120,7 @@ def build_model(p: PlantParams, seed: int = 1, recorded_microphonics=None):
     mi[core.OFF_HIST] = core.SF_SCALARS + core.STATE_COLS * n
     mi[core.OFF_FIFO] = mi[core.OFF_HIST] + mi[core.HIST_LEN]
     mi[core.OFF_MIC] = off_mic
+    mi[core.DYN_Q0] = int(mf[core.QSLOPE] > 0 or mf[core.QUENCH_E2] > 0)
     mi[core.MI_SCALARS:] = mic_modes
     rec = micro.recorded if micro.recorded is not None else np.zeros(0)
     e_pre = p.electrical.pretune_field_v * c.gradient_mv_m_per_v
@@ -139,6 +151,7 @@ class Plant:
 
     def reset(self) -> None:
         self.sf, self.si = core.new_state(self.mi, self.offset0_hz)
+        self.sf[core.W0_NOW] = self.mf[core.W0]
         self.micro.reset()
         core.update_detuning(self.mf, self.mi, self.sf, self.si, self.rec)
 
@@ -179,6 +192,25 @@ class Plant:
     def at_limit_count(self) -> int:
         """Piezo commands at or beyond a voltage limit so far (the saturation check reads it)."""
         return int(self.si[core.AT_LIMIT])
+
+    @property
+    def wall_rate_rad_s(self) -> float:
+        """The wall decay rate w_RF / (2 Q0) [rad/s] in force over the last step (the Q-slope
+        and the quench make it change; P_wall = 2 w0 |V|^2 / (w_RF (R/Q)))."""
+        return float(self.sf[core.W0_NOW])
+
+    @property
+    def quench_onset_s(self) -> float | None:
+        """When the cavity quenched [s], None if it has not."""
+        t = float(self.sf[core.QUENCH_T])
+        return t if t >= 0 else None
+
+    @property
+    def drive_off_s(self) -> float | None:
+        """The first step start after the quench onset with the drive exactly 0 [s] (the LLRF's
+        quench detector switched it off), None if none."""
+        t = float(self.sf[core.DRIVE_OFF_T])
+        return t if t >= 0 else None
 
     @property
     def piezo_command_v(self) -> float:

@@ -16,6 +16,8 @@ the mechanics (<= 1 kHz) move by less than 1 % of a period per step.
 """
 from __future__ import annotations
 
+import math
+
 from virtual_cavity.model import cavity as cav
 from virtual_cavity.model.amplifier import Amplifier
 from virtual_cavity.model.beam import Beam
@@ -38,7 +40,7 @@ class ReferencePlant:
         mic_rms = p.microphonics.rms_hz if p.microphonics.enabled else 0.0
         self.mech = Mechanics(p.mechanics, p.piezo, p.ts_s, mic_rms)
         self.piezo = PiezoActuator(p.piezo, p.ts_s)
-        self.amp = Amplifier(p.amplifier, p.ts_s)
+        self.amp = Amplifier(p.amplifier, p.ts_s, cav.saturation_drive(p.amplifier, self.consts))
         self.beam = Beam(p.beam)
         self.micro = Microphonics(p.microphonics, self.mech.n_noise, p.ts_s, seed,
                                   noise_map=self.mech.noise_input)
@@ -61,6 +63,9 @@ class ReferencePlant:
         self.micro.reset()
         self._drive = 0j
         self._mech_k = -1
+        self._above_t = None
+        self.quench_onset_s = None
+        self.w0 = self.cavity.w0_low
         self._update_detuning()
 
     def _update_detuning(self) -> None:
@@ -127,10 +132,35 @@ class ReferencePlant:
             raise RuntimeError(f'step_rf at step {self.k} before step_mechanics')
         t = self.k * self.ts_s
         u = self.amp.push(complex(drive))
-        self.cavity.step(self._det, u, self.beam.current(t))
+        self.cavity.step(self._det, u, self.beam.current(t), self._wall_rate(t))
         self._drive = u
         self.k += 1
         self._update_detuning()
+
+    def _wall_rate(self, t: float):
+        """w_RF / (2 Q0) over the step from t (None: the constant Q0 of QL): Q-slope, quench."""
+        e = self.p.electrical
+        q = self.p.quench
+        if not (e.q0_slope_field_mv_m > 0 or q.field_mv_m > 0):
+            return None
+        g = self.consts.gradient_mv_m_per_v
+        e2 = abs(self.cavity.v) ** 2 * g * g
+        w0 = self.cavity.w0_low * (1.0 + (e2 / e.q0_slope_field_mv_m ** 2
+                                          if e.q0_slope_field_mv_m > 0 else 0.0))
+        if q.field_mv_m > 0:
+            if self.quench_onset_s is None:
+                if e2 >= q.field_mv_m ** 2:
+                    self._above_t = t if self._above_t is None else self._above_t
+                    if t - self._above_t >= q.dwell_s:
+                        self.quench_onset_s = t
+                else:
+                    self._above_t = None
+            if self.quench_onset_s is not None:
+                frac = 1.0 if q.time_s <= 0 else min(1.0, (t - self.quench_onset_s) / q.time_s)
+                w0q = 2.0 * math.pi * e.f_rf_hz / (2.0 * q.q0_quenched)
+                w0 = w0 + frac * (w0q - w0)
+        self.w0 = w0
+        return w0
 
     # ---- model knowledge handed to model-based controllers -------------------------------
 

@@ -66,7 +66,15 @@ Q_PHI = 19        # quasi-static piezo path: phi, early and late input gains
 Q_EARLY = 20
 Q_LATE = 21
 DECAY = 22        # exp(-w_half Ts)
-MF_SCALARS = 23
+AMP_RAPP = 23     # Rapp smoothness p of the amplifier's AM/AM curve (0 = tanh)
+W_EXT = 24        # coupler decay rate w_RF / (2 Q_ext) [rad/s]
+W0 = 25           # wall decay rate w_RF / (2 Q0) at low field [rad/s]
+QSLOPE = 26       # Q-slope 1 / E_q^2 [(MV/m)^-2]: w0(E) = W0 (1 + E^2 / E_q^2)
+QUENCH_E2 = 27    # quench gradient squared [(MV/m)^2] (0 = no quench)
+QUENCH_DWELL = 28  # time at or above it before the quench starts [s]
+QUENCH_TIME = 29  # collapse time of Q0 [s]
+W0_QUENCHED = 30  # wall decay rate of the quenched cavity [rad/s]
+MF_SCALARS = 31
 #: the mode table starts at MF_SCALARS: one row of MODE_COLS per mode
 MODE_COLS = 10    # phi00 phi01 phi10 phi11, Lorentz gain (2), piezo early (2), piezo late (2)
 
@@ -83,7 +91,8 @@ LINE_ON = 8       # the line is on
 OFF_HIST = 9      # offsets into sf of the delay line and the amplifier FIFO (re, im pairs)
 OFF_FIFO = 10
 OFF_MIC = 11      # offset into mf of the microphonics table (N_MIC rows of [gain x, gain x'])
-MI_SCALARS = 12
+DYN_Q0 = 12       # Q0 depends on the field or quenches (w_half computed every step)
+MI_SCALARS = 13
 #: the indices of the microphonics modes follow at MI_SCALARS
 
 # ---- state, floats (sf) ------------------------------------------------------------------
@@ -102,7 +111,11 @@ LAG = 11          # piezo lag state [V]
 CMD_V = 12        # the latest piezo command after clipping [V]
 Q = 13            # quasi-static piezo path state [Hz]
 MIC_MODAL = 14    # modal microphonics part at t_k [Hz]
-SF_SCALARS = 15
+W0_NOW = 15       # wall decay rate w_RF / (2 Q0) in force over the last step [rad/s]
+ABOVE_T = 16      # since when the gradient is at or above the quench gradient [s] (-1: below)
+QUENCH_T = 17     # quench onset [s] (-1: none)
+DRIVE_OFF_T = 18  # first step start after the onset with a drive of exactly 0 [s] (-1: none)
+SF_SCALARS = 19
 #: the mode states start at SF_SCALARS: one row of STATE_COLS per mode
 STATE_COLS = 6    # Lorentz x, x'; piezo x, x'; microphonics x, x'
 
@@ -242,6 +255,22 @@ def step_mechanics(mf, mi, sf, si, normals, row):
 
 
 @kernel
+def saturate(d_re, d_im, sat, p):
+    """The amplifier's AM/AM curve at the drive (d_re, d_im), phase kept: Rapp
+    ``|y| = |x| / (1 + (|x|/sat)^(2p))^(1/(2p))`` for p > 0, ``sat tanh(|x|/sat)`` for p = 0;
+    sat = 0: linear."""
+    if sat > 0.0 and (d_re != 0.0 or d_im != 0.0):
+        mag = math.hypot(d_re, d_im)
+        if p > 0.0:
+            g = 1.0 / (1.0 + (mag / sat) ** (2.0 * p)) ** (1.0 / (2.0 * p))
+        else:
+            g = sat * math.tanh(mag / sat) / mag
+        d_re *= g
+        d_im *= g
+    return d_re, d_im
+
+
+@kernel
 def _amplifier(mf, mi, sf, si, d_re, d_im):
     """The drive that reaches the cavity over this step (latency, low pass, saturation)."""
     lat = mi[AMP_LATENCY]
@@ -260,13 +289,30 @@ def _amplifier(mf, mi, sf, si, d_re, d_im):
         sf[AMP_Y_IM] = a * sf[AMP_Y_IM] + (1.0 - a) * d_im
         d_re = sf[AMP_Y_RE]
         d_im = sf[AMP_Y_IM]
-    sat = mf[AMP_SAT]
-    if sat > 0.0 and (d_re != 0.0 or d_im != 0.0):
-        mag = math.hypot(d_re, d_im)
-        g = sat * math.tanh(mag / sat) / mag
-        d_re *= g
-        d_im *= g
-    return d_re, d_im
+    return saturate(d_re, d_im, mf[AMP_SAT], mf[AMP_RAPP])
+
+
+@kernel
+def wall_rate(mf, sf, t, e2):
+    """The wall decay rate w_RF / (2 Q0) [rad/s] over the step from t [s] with the gradient
+    squared e2 [(MV/m)^2] at t: the Q-slope, then the quench (its onset, once the gradient has
+    been at or above the quench gradient for the dwell time; 1/Q0 then rises linearly to the
+    quenched value within the collapse time and stays there)."""
+    w0 = mf[W0] * (1.0 + mf[QSLOPE] * e2)
+    if mf[QUENCH_E2] > 0.0:
+        if sf[QUENCH_T] < 0.0:
+            if e2 >= mf[QUENCH_E2]:
+                if sf[ABOVE_T] < 0.0:
+                    sf[ABOVE_T] = t
+                if t - sf[ABOVE_T] >= mf[QUENCH_DWELL]:
+                    sf[QUENCH_T] = t
+            else:
+                sf[ABOVE_T] = -1.0
+        if sf[QUENCH_T] >= 0.0:
+            tq = mf[QUENCH_TIME]
+            frac = 1.0 if tq <= 0.0 else min(1.0, (t - sf[QUENCH_T]) / tq)
+            w0 = w0 + frac * (mf[W0_QUENCHED] - w0)
+    return w0
 
 
 @kernel
@@ -298,19 +344,30 @@ def step_rf(mf, mi, sf, si, rec, d_re, d_im):
     ts = mf[TS]
     t = k * ts
     u_re, u_im = _amplifier(mf, mi, sf, si, d_re, d_im)
+    w_half = mf[W_HALF]
+    decay = mf[DECAY]
+    if mi[DYN_Q0]:
+        # field-dependent Q0 (Q-slope, quench): w_half = w_ext + w0(E, t) for this step
+        e2 = (sf[V_RE] * sf[V_RE] + sf[V_IM] * sf[V_IM]) * mf[G2]
+        w0 = wall_rate(mf, sf, t, e2)
+        sf[W0_NOW] = w0
+        w_half = mf[W_EXT] + w0
+        decay = math.exp(-w_half * ts)
+        if sf[QUENCH_T] >= 0.0 and sf[DRIVE_OFF_T] < 0.0 and d_re == 0.0 and d_im == 0.0:
+            sf[DRIVE_OFF_T] = t
     # V <- e V + (e - 1) / a * forcing, a = -w_half + i w_det, e = exp(a Ts)
     #      = exp(-w_half Ts) (cos(w_det Ts) + i sin(w_det Ts)), in real arithmetic
     w_det = 2.0 * math.pi * sf[DET]
     th = w_det * ts
-    e_re = mf[DECAY] * math.cos(th)
-    e_im = mf[DECAY] * math.sin(th)
+    e_re = decay * math.cos(th)
+    e_im = decay * math.sin(th)
     f_re = mf[B0] * u_re
     f_im = mf[B0] * u_im
     if mf[BEAM_A] != 0.0 and t >= mf[BEAM_ON] and not (mf[BEAM_OFF] != 0.0 and t >= mf[BEAM_OFF]):
         f_re += mf[BEAM_GAIN] * mf[BEAM_RE]
         f_im += mf[BEAM_GAIN] * mf[BEAM_IM]
     # g = (e - 1) / a = (e - 1) conj(a) / |a|^2
-    a_re = -mf[W_HALF]
+    a_re = -w_half
     inv = 1.0 / (a_re * a_re + w_det * w_det)
     em_re = e_re - 1.0
     g_re = (em_re * a_re + e_im * w_det) * inv
@@ -358,13 +415,18 @@ NON_FINITE = 1
 FIELD = 2
 DETUNING = 3
 SATURATED = 4
+QUENCH = 5        # the cavity quenched and the LLRF switched its drive off
 
 
 @kernel
-def divergence_code(cp, cs, v_re, v_im, det, d_re, d_im, at_limit_count):
-    """HEALTHY, or why the run is to stop: a non-finite state, |V| or |detuning| beyond their
-    bounds, or the piezo at its limits on more than half of the steps of CP_SAT_CALLS check
-    periods in a row.  ``cs[CS_VALUE]`` gets the offending value."""
+def divergence_code(cp, cs, v_re, v_im, det, d_re, d_im, at_limit_count, drive_off_t):
+    """HEALTHY, or why the run is to stop: the cavity quenched and the drive was switched off
+    (``drive_off_t`` >= 0, the plant's DRIVE_OFF_T), a non-finite state, |V| or |detuning|
+    beyond their bounds, or the piezo at its limits on more than half of the steps of
+    CP_SAT_CALLS check periods in a row.  ``cs[CS_VALUE]`` gets the offending value."""
+    if drive_off_t >= 0.0:
+        cs[CS_VALUE] = drive_off_t
+        return QUENCH
     a = math.hypot(v_re, v_im)
     if not (math.isfinite(a) and math.isfinite(det) and math.isfinite(math.hypot(d_re, d_im))):
         return NON_FINITE
@@ -395,4 +457,7 @@ def new_state(mi: np.ndarray, offset_hz: float):
     # V[-d-1] is in slot (-d-1) mod (d+2) = 1 (the commands before step 0 are 0 V)
     si[HIST_R] = 1 % int(mi[HIST_LEN])
     sf[OFFSET] = offset_hz
+    sf[ABOVE_T] = -1.0
+    sf[QUENCH_T] = -1.0
+    sf[DRIVE_OFF_T] = -1.0
     return sf, si

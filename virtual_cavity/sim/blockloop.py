@@ -71,7 +71,7 @@ def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
         c_chk = 0 if c_chk + 1 == check_every else c_chk + 1
         if checking:
             code = core.divergence_code(cp, cs, out[0], out[1], out[6], d_i, d_q,
-                                        si[core.AT_LIMIT])
+                                        si[core.AT_LIMIT], sf[core.DRIVE_OFF_T])
             if code != core.HEALTHY:
                 return i + 1, code
         if has_inj and k + 1 < n_total:

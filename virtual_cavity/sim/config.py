@@ -321,7 +321,21 @@ def validate(sc: P.Scenario, src: str) -> None:
     a = p.amplifier
     _nonneg(src, 'amplifier.bandwidth_hz', a.bandwidth_hz)
     _nonneg(src, 'amplifier.saturation', a.saturation)
+    _nonneg(src, 'amplifier.saturation_power_w', a.saturation_power_w)
+    if a.saturation_power_w > 0 and a.saturation > 0:
+        raise ConfigError(src, 'amplifier.saturation', 'give the saturation as a power '
+                          '(amplifier.saturation_power_w) or in drive units, not both')
+    _nonneg(src, 'amplifier.rapp_smoothness', a.rapp_smoothness)
     _nonneg(src, 'amplifier.latency_samples', a.latency_samples)
+    _nonneg(src, 'electrical.q0_slope_field_mv_m', p.electrical.q0_slope_field_mv_m)
+    qp = p.quench
+    _nonneg(src, 'quench.field_mv_m', qp.field_mv_m)
+    _nonneg(src, 'quench.dwell_s', qp.dwell_s)
+    _nonneg(src, 'quench.time_s', qp.time_s)
+    _positive(src, 'quench.q0_quenched', qp.q0_quenched)
+    if qp.q0_quenched > p.electrical.q0:
+        raise ConfigError(src, 'quench.q0_quenched', f'must not exceed electrical.q0 '
+                          f'({p.electrical.q0:g}): a quench lowers Q0')
     b = p.beam
     _nonneg(src, 'beam.current_a', b.current_a)
     _nonneg(src, 'beam.on_s', b.on_s)
@@ -339,6 +353,11 @@ def validate(sc: P.Scenario, src: str) -> None:
                           f'expected 4 numbers (2x2 row-major), got {len(ll.adrc_kp_rad_s)}')
     _nonneg(src, 'llrf_node.b0_per_s', ll.b0_per_s)
     _nonneg(src, 'llrf_node.drive_limit', ll.drive_limit)
+    if not 0.0 < ll.quench_ql_ratio < 1.0:
+        raise ConfigError(src, 'llrf_node.quench_ql_ratio',
+                          f'must be in (0, 1) (a fraction of the nominal QL), got {ll.quench_ql_ratio}')
+    _nonneg(src, 'llrf_node.quench_filter_s', ll.quench_filter_s)
+    _nonneg(src, 'llrf_node.quench_min_field_rel', ll.quench_min_field_rel)
 
     t = sc.tuner
     if t.rate_divider < 1:

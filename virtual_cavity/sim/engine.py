@@ -34,7 +34,8 @@ from virtual_cavity.sim.series import BLOCK_STEPS, Series
 class RunResult:
     scenario: Scenario
     series: Series
-    #: 'completed', 'unstable' or 'interrupted' (or 'failed' from the distributed engine)
+    #: 'completed', 'unstable', 'quench' (the cavity quenched and the LLRF's detector switched
+    #: the drive off) or 'interrupted' (or 'failed' from the distributed engine)
     status: str = 'completed'
     reason: str = ''
     #: time at which the run stopped early [s] (unstable), else None
@@ -46,6 +47,8 @@ class RunResult:
     #: (f_hz, asd) of the detuning over the metrics window, streamed at full rate (set with a
     #: decimated series: a spectrum of the decimated samples would be wrong)
     spectrum: tuple | None = None
+    #: the quench of the run (engine.quench_info: onset, drive off, detection time), or None
+    quench: dict | None = None
 
 
 def tuner_plant_info(p: PlantParams, rate_divider: int = 1) -> TunerPlantInfo:
@@ -71,7 +74,7 @@ def make_objects(sc: Scenario):
     """The plant and the two controllers of a scenario, as every engine builds them."""
     p = sc.plant
     plant = make_plant(sc)
-    llrf = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p))
+    llrf = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p), plant=p)
     div = sc.tuner.rate_divider
     tuner = tuner_controller.make_controller(sc.tuner, p.ts_s * div, tuner_plant_info(p, div))
     return plant, llrf, tuner
@@ -102,15 +105,24 @@ class DivergenceCheck:
 
     def __call__(self, probe: complex, detuning_hz: float, drive: complex) -> str:
         count = self.plant.at_limit_count if self.plant is not None else 0
+        off = float(self.plant.sf[core.DRIVE_OFF_T]) if self.plant is not None else -1.0
         code = core.divergence_code(self.cp, self.cs, probe.real, probe.imag, float(detuning_hz),
-                                    drive.real, drive.imag, count)
+                                    drive.real, drive.imag, count, off)
         return self.reason(code)
+
+    @staticmethod
+    def status(code: int) -> str:
+        """The run status of a stopping code: 'quench' (a quench, and the LLRF switched the
+        drive off), else 'unstable'."""
+        return "quench" if code == core.QUENCH else "unstable"
 
     def reason(self, code: int) -> str:
         """The message of a divergence code ('' when healthy)."""
         value = self.cs[core.CS_VALUE]
         if code == core.HEALTHY:
             return ''
+        if code == core.QUENCH:
+            return quench_reason(self.plant)
         if code == core.NON_FINITE:
             return 'non-finite state (NaN or infinity)'
         if code == core.FIELD:
@@ -120,6 +132,29 @@ class DivergenceCheck:
         return (f'piezo voltage at its limits on most steps for {int(value)} steps in a row '
                 f'(run.saturation_limit_s): a limit cycle, or a disturbance beyond the actuator '
                 f'range')
+
+
+def quench_info(plant) -> dict | None:
+    """The quench of a run (None: none): its onset [s], the quench gradient [MV/m], and when
+    the drive was switched off [s] (None: not switched off) with the detection time [s]."""
+    if plant is None or plant.quench_onset_s is None:
+        return None
+    onset, off = plant.quench_onset_s, plant.drive_off_s
+    return {'onset_s': onset, 'drive_off_s': off,
+            'detection_time_s': None if off is None else off - onset,
+            'threshold_mv_m': plant.p.quench.field_mv_m}
+
+
+def quench_reason(plant) -> str:
+    """The status reason of a run that ended with a quench."""
+    q = quench_info(plant)
+    if q is None:
+        return 'quench'
+    det = ('' if q['drive_off_s'] is None else
+           f"; the LLRF's quench detector switched the drive off at t = {q['drive_off_s']:.6f} s, "
+           f"{q['detection_time_s'] * 1e6:.0f} us after the onset")
+    return (f"quench at t = {q['onset_s']:.6f} s (gradient at or above {q['threshold_mv_m']:g} "
+            f"MV/m{det})")
 
 
 def compiled_controllers(llrf, tuner) -> bool:
@@ -208,7 +243,7 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
             if code != core.HEALTHY:
                 if code < 0:
                     raise RuntimeError(f'the plant refused step {k0 - 1} (code {-code})')
-                status, reason, stopped = 'unstable', check.reason(code), (k0 - 1) * ts
+                status, reason, stopped = check.status(code), check.reason(code), (k0 - 1) * ts
                 break
             if stop is not None and k0 < n and stop():
                 status, reason, stopped = 'interrupted', 'stopped by the caller', (k0 - 1) * ts
@@ -216,7 +251,8 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
     finally:
         bar.close()
     ser = whole.truncated(k0) if keep_series else Series.empty(0, ts)
-    return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.clip_count)
+    return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.clip_count,
+                     quench=quench_info(plant))
 
 
 def _block_arrays(blk: Series):
@@ -280,7 +316,8 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
                 pz_a[i] = out[9]
                 pv_a[i] = piezo_v
                 if k % check_every == 0:
-                    code = core.divergence_code(cp, cs, p_i, p_q, det, d_i, d_q, si[core.AT_LIMIT])
+                    code = core.divergence_code(cp, cs, p_i, p_q, det, d_i, d_q, si[core.AT_LIMIT],
+                                                sf[core.DRIVE_OFF_T])
                     if code != core.HEALTHY:
                         return i + 1, code
                 if has_inj and k + 1 < n:
