@@ -668,8 +668,9 @@ class CavityNode:
                     self.check_single_publishers()
                     why = check(v, det, drive)
                     if why:
-                        status, reason, stopped = 'unstable', why, s.t_s
-                        log.warning(f'run stopped as unstable at t={s.t_s:.6g} s: {why}')
+                        status, reason, stopped = ('quench' if why.startswith('quench')
+                                                   else 'unstable'), why, s.t_s
+                        log.warning(f'run stopped as {status} at t={s.t_s:.6g} s: {why}')
                         break
                     give(k, k - lead, k)
                     step_mechanics()
