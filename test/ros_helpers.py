@@ -18,6 +18,8 @@ RUN = dict(discovery_range='LOCALHOST', run_timeout_s=120.0, discovery_timeout_s
 #: node name -> the module its process runs (``python -m <module>``)
 MODULES = {'cavity_node': 'virtual_cavity.ros.cavity_node', 'llrf_node': 'llrf_controller.node',
            'tuner_node': 'tuner_controller.node', 'recorder_node': 'virtual_cavity.ros.recorder_node'}
+#: the nodes of a recorded vcav run (the cavity node writes the bag itself)
+RUN_NODES = ('cavity_node', 'llrf_node', 'tuner_node')
 
 
 def env(domain: int) -> dict:

@@ -1,15 +1,15 @@
 """Faults, bad input and determinism (issue 5), with real processes.
 
-Faults of a distributed run (each with the cavity, controller and recorder processes):
+Faults of a distributed run (each with the cavity and controller processes):
 
 * a controller killed (SIGKILL) or hung (SIGSTOP): the cavity node notices within
   ``reply_timeout_s`` (``vcav run --reply-timeout``), the run ends ``failed`` naming the node and
   its topic, the bag is finalised with every completed step (counts = steps), ``vcav run``
   exits 4, no process is left;
-* the cavity node killed together with its orchestrator: the controllers and the recorder exit
-  by themselves within their ``idle_timeout_s`` (the recorder finalises its bag);
-* the recorder killed: the run fails saying so and how to recover the bag; ``vcav bag recover``
-  restores every complete chunk;
+* the cavity node killed: the run fails saying so and how to recover the bag (the time master
+  writes it); ``vcav bag recover`` restores every complete chunk and says how many steps;
+  killed together with its orchestrator: the controllers exit by themselves within their
+  ``idle_timeout_s``;
 * two LLRF nodes: the run is refused at start naming both;
 * a faulty controller (a rogue process answering with stale, future, duplicate and off-grid
   stamps, then NaN; or out-of-range piezo voltages, then +inf): the stray answers are ignored and
@@ -113,11 +113,16 @@ def _vcav_run(out, domain, *extra, duration='5'):
 
 def _running(p, out, settle_s):
     """Wait until the run of ``p`` (a vcav run) is in its loop, then ``settle_s`` more; the
-    {node: pid} of its four nodes."""
+    {node: pid} of its three nodes."""
     assert H.wait_for_text(H.cavity_log(out), 'discovery done', proc=p), _finish(p, 30)
     time.sleep(settle_s)
     pids = H.children(out)
-    assert set(pids) == set(H.MODULES), pids
+    if set(pids) != set(H.RUN_NODES):
+        H.stop(pids.values())
+        if p.poll() is None:    # the whole run: its process group
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+    assert set(pids) == set(H.RUN_NODES), pids
     return pids
 
 
@@ -220,28 +225,42 @@ def test_hung_tuner_is_named_by_the_cavity_node_and_the_bag_is_finalised(tmp_pat
 # ------------------------------------------------------------------------------------------
 # the cavity node killed: vcav run stops the others; without vcav they end by themselves
 
-def test_killed_cavity_node_fails_vcav_run_and_the_others_are_stopped(tmp_path):
+def test_killed_cavity_node_fails_vcav_run_the_others_are_stopped_the_bag_recovers(tmp_path,
+                                                                                   capsys):
     out = tmp_path / 'run'
     p = _vcav_run(out, 162, '--reply-timeout', '1')
     pids = {}
     try:
-        pids = _running(p, out, 1.0)
+        pids = _running(p, out, 2.0)                  # a few chunks of the bag are on disk
         t0 = time.monotonic()
         os.kill(pids['cavity_node'], signal.SIGKILL)
         _, err = _finish(p, 60)
         MEASURED['cavity_node SIGKILL, vcav alive'] = (None, time.monotonic() - t0)
         assert p.returncode == 4, err
         assert 'cavity_node' in err and 'SIGKILL' in err and 'Traceback' not in err, err
+        for w in ('not finalised', 'vcav bag recover'):
+            assert w in err, (w, err)
         doc = json.loads((out / 'metrics.json').read_text())
-        assert doc['status'] == 'failed' and 'SIGKILL' in doc['reason']
+        assert doc['status'] == 'failed' and 'SIGKILL' in doc['reason'] \
+            and 'vcav bag recover' in doc['reason']
         assert leftover_processes(pids.values()) == [], pids
     finally:
         H.stop(pids.values())
-    st = bag_info(out / 'bag')['metadata']['run_status']
-    assert st['status'] == 'failed' and 'cavity_node' in st['reason'] and 'SIGKILL' in st['reason']
-    steps = int(st['steps_recorded'])
-    below, _ = _counts_below(out / 'bag', steps)
-    assert steps > 0 and below == _expected(steps)
+    # the time master wrote the bag: cut off, a clear error from bag info, and recover keeps
+    # every complete chunk and says how many steps that is
+    assert vcav(['bag', 'info', str(out / 'bag')]) == 2
+    capsys.readouterr()
+    assert vcav(['bag', 'recover', str(out / 'bag'), '--out', str(tmp_path / 'fixed')]) == 0
+    said = capsys.readouterr().out
+    info = bag_info(tmp_path / 'fixed')
+    steps = min(v['count'] for t, v in info['topics'].items() if t not in (T.CLOCK, T.PIEZO))
+    assert steps > 300, info['topics']
+    assert f'({steps} complete steps)' in said, said
+    below, _ = _counts_below(tmp_path / 'fixed', steps)
+    assert below == _expected(steps), below
+    ser = series_from_bag(tmp_path / 'fixed')
+    ref = run_inprocess(load_scenario(5), len(ser) * 1e-5).series
+    _same_prefix(ser, ref, steps)
 
 
 ORCHESTRATOR = textwrap.dedent('''
@@ -249,14 +268,14 @@ ORCHESTRATOR = textwrap.dedent('''
     from virtual_cavity.sim.config import load_scenario
     from virtual_cavity.launch.orchestrate import run_distributed
     out, domain, idle = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
-    over = {r: {'idle_timeout_s': idle} for r in ('llrf', 'tuner', 'recorder')}
+    over = {r: {'idle_timeout_s': idle} for r in ('llrf', 'tuner')}
     run_distributed(load_scenario(5), 5.0, out, domain_id=domain, discovery_range='LOCALHOST',
                     record=True, reply_timeout_s=1.0, node_overrides=over,
                     on_started=lambda pids: print(json.dumps(pids), flush=True))
 ''')
 
 
-def test_killed_cavity_node_controllers_and_recorder_exit_by_themselves(tmp_path):
+def test_killed_cavity_node_and_orchestrator_controllers_exit_by_themselves(tmp_path):
     idle = 3.0
     orch = subprocess.Popen([sys.executable, '-c', ORCHESTRATOR, str(tmp_path), '172', str(idle)],
                             env=H.env(172), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -264,7 +283,7 @@ def test_killed_cavity_node_controllers_and_recorder_exit_by_themselves(tmp_path
     pids = {}
     try:
         pids = json.loads(orch.stdout.readline() or '{}')
-        assert set(pids) == set(H.MODULES), pids
+        assert set(pids) == set(H.RUN_NODES), pids
         assert H.wait_for_text(H.cavity_log(tmp_path),
                               'discovery done', proc=orch)
         time.sleep(1.0)
@@ -288,11 +307,12 @@ def test_killed_cavity_node_controllers_and_recorder_exit_by_themselves(tmp_path
         logs = tmp_path / 'distributed' / 'logs'
         for n in ('llrf_node', 'tuner_node'):
             assert 'idle_timeout_s' in H.read(logs / f'{n}.log'), n
-        info = bag_info(tmp_path / 'bag')                # finalised by the recorder itself
-        st = info['metadata']['run_status']
-        assert st['status'] == 'failed' and 'time master is gone' in st['reason'], st
-        steps = int(st['steps_recorded'])
-        below, _ = _counts_below(tmp_path / 'bag', steps)
+        # the time master's bag, cut off: every complete chunk is recoverable
+        from virtual_cavity.storage.bag import recover_bag
+        from virtual_cavity.sim.recording import complete_steps
+        recover_bag(tmp_path / 'bag', tmp_path / 'fixed')
+        steps = complete_steps(tmp_path / 'fixed')
+        below, _ = _counts_below(tmp_path / 'fixed', steps)
         assert steps > 0 and below == _expected(steps), (steps, below)
         assert leftover_processes(pids.values()) == [], pids
     finally:
@@ -300,43 +320,6 @@ def test_killed_cavity_node_controllers_and_recorder_exit_by_themselves(tmp_path
             os.kill(orch.pid, signal.SIGKILL)
             orch.wait(10)
         H.stop(pids.values())
-
-
-# ------------------------------------------------------------------------------------------
-# the recorder killed
-
-def test_killed_recorder_fails_the_run_saying_how_to_recover_the_bag(tmp_path):
-    out = tmp_path / 'run'
-    p = _vcav_run(out, 153, '--reply-timeout', '1')
-    pids = {}
-    try:
-        pids = _running(p, out, 2.0)                  # a few chunks of the bag are on disk
-        t_kill = time.time()
-        os.kill(pids['recorder_node'], signal.SIGKILL)
-        _, err = _finish(p, 60)
-        t_exit = time.time()
-        t_err = H.ros_log_time(H.cavity_log(out), 'recorder_node')
-        MEASURED['recorder SIGKILL'] = (None if t_err is None else t_err - t_kill,
-                                       t_exit - t_kill)
-        assert p.returncode == 4, err
-        assert 'Traceback' not in err
-        for w in ('recorder_node', 'SIGKILL', 'not finalised', 'vcav bag recover'):
-            assert w in err, (w, err)
-        doc = json.loads((out / 'metrics.json').read_text())
-        assert doc['status'] == 'failed' and 'vcav bag recover' in doc['reason']
-        assert leftover_processes(pids.values()) == [], pids
-    finally:
-        H.stop(pids.values())
-    # the truncated bag: a clear error from bag info, and recover keeps every complete chunk
-    assert vcav(['bag', 'info', str(out / 'bag')]) == 2
-    assert vcav(['bag', 'recover', str(out / 'bag'), '--out', str(tmp_path / 'fixed')]) == 0
-    info = bag_info(tmp_path / 'fixed')
-    n = info['topics'][T.PROBE]['count']
-    assert n > 300, info['topics']
-    ser = series_from_bag(tmp_path / 'fixed')
-    ref = run_inprocess(load_scenario(5), len(ser) * 1e-5).series
-    complete = min(v['count'] for t, v in info['topics'].items() if t != T.CLOCK)
-    _same_prefix(ser, ref, complete)
 
 
 # ------------------------------------------------------------------------------------------
@@ -518,19 +501,18 @@ def test_stray_answers_are_ignored_and_counted_a_nan_answer_fails_the_run(tmp_pa
     assert rej['bad_stamp'] == sent['bad_stamp'] == 2
     assert rej['stale'] + rej['duplicate'] == sent['stale'] + sent['duplicate'] + sent['repeats']
     assert rej['unexpected'] == 0
-    # the bag: finalised, the reason and the counts in its run status, every message of the
-    # wire recorded (the stray ones too), and each step's accepted answer is there
+    # the bag: finalised, the reason and the counts in its run status; it holds the answers
+    # the plant used (a stray answer never reached it: counted in run_status, not recorded)
     info = bag_info(tmp_path / 'run' / 'bag')
     st = info['metadata']['run_status']
     assert st['status'] == 'failed' and 'non-finite' in st['reason']
     assert 'answers rejected' in st['reason'] and 'future' in st['reason']
-    strays = sent['future'] + sent['duplicate'] + sent['stale'] + sent['bad_stamp']
-    assert info['topics'][T.DRIVE]['count'] == 1501 + strays
+    assert json.loads(st['rejected_answers'])['llrf'] == rej
+    assert {e[1] for e in json.loads(st['rejected_examples'])} >= {'future', 'bad_stamp'}
+    assert info['topics'][T.DRIVE]['count'] == 1500
     accepted = {}
     for _topic, _typ, t, raw in read_raw_messages(tmp_path / 'run' / 'bag', [T.DRIVE]):
-        x = np.frombuffer(raw[-24:], '<f8')[0]
-        if np.isfinite(x):
-            accepted.setdefault(t, x)
+        accepted[t] = np.frombuffer(raw[-24:], '<f8')[0]
     ref = res.series.drive.real
     assert [accepted[k * TS_NS] for k in range(1500)] == ref.tolist()
 

@@ -1,6 +1,6 @@
-"""Recording and replay with real processes: recorder_node, player_node, vcav replay.
+"""Recording and replay with real processes: the time master's bag, player_node, vcav replay.
 
-* a distributed run recorded by the recorder_node has one message per step on every per-step
+* a distributed run recorded by its time master (cavity_node) has one message per step on every per-step
   topic, and its bag has the topics, types, stamps and CDR payloads (byte for byte) of the
   in-process bag of the same scenario and seed;
 * both bags read back with mcap's reader and mcap_ros2's decoder give the published values;
@@ -56,7 +56,7 @@ def _by_topic(path):
 
 @pytest.fixture(scope='module')
 def recorded(tmp_path_factory):
-    """Scenario 5, seed 1: a distributed run recorded by the recorder_node, and the bag of the
+    """Scenario 5, seed 1: a distributed run recorded by its cavity node, and the bag of the
     in-process engine for the same scenario and seed."""
     d = tmp_path_factory.mktemp('rec')
     sc = load_scenario(5)
@@ -66,7 +66,8 @@ def recorded(tmp_path_factory):
                               on_started=pids.update, **H.RUN)
     finally:
         assert leftover_processes(pids.values()) == [], pids
-    assert 'recorder_node' in pids
+    # the time master writes the bag: no fourth process
+    assert set(pids) == {'cavity_node', 'llrf_node', 'tuner_node'}, pids
     # (the provenance records the resolved parameters of the run done: its duration too)
     sc_run = dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration_s=DURATION))
     sink = BagSink(d / 'inproc' / 'bag', sc_run, 'inprocess')
@@ -90,8 +91,10 @@ def test_recorded_messages_per_topic_equal_the_steps_published(recorded):
     st = info['metadata']['run_status']
     assert st['status'] == 'completed' and st['steps_recorded'] == str(n)
     assert json.loads(st['message_counts']) == want
-    # the lockstep waited for the recorder: its last ack covers every step
-    assert res.lockstep['recorder']['acked_steps'] == n
+    # the cavity node handed every step to its bag
+    assert res.lockstep['bag']['steps'] == n and res.lockstep['bag']['message_counts'] == want
+    rejected = json.loads(st['rejected_answers'])
+    assert 'llrf' in rejected and all(not any(v.values()) for v in rejected.values()), rejected
     prov = info['metadata']['run_provenance']
     ref_prov = bag_info(recorded['inproc'])['metadata']['run_provenance']
     assert prov['engine'] == 'distributed' and ref_prov['engine'] == 'inprocess'

@@ -92,7 +92,7 @@ def _parser() -> argparse.ArgumentParser:
     bsub = b.add_subparsers(dest='bag_command', metavar='BAG_COMMAND')
     bi = bsub.add_parser('info', help='topics, types, counts, duration, run status')
     bi.add_argument('bag')
-    br = bsub.add_parser('recover', help='rewrite a truncated recording (killed recorder) as a '
+    br = bsub.add_parser('recover', help='rewrite a truncated recording (killed time master) as a '
                                          'valid bag with every complete chunk')
     br.add_argument('bag')
     br.add_argument('--out', required=True, metavar='DIR', help='new bag directory')
@@ -483,10 +483,13 @@ def cmd_bag(args) -> int:
             print(format_bag_info(args.bag))
             return EXIT_OK
         if args.bag_command == 'recover':
+            from virtual_cavity.sim.recording import complete_steps
             rep = recover_bag(args.bag, args.out)
             print(f"recovered {rep.get('messages')} messages from {rep.get('chunks')} complete "
                   f"chunks of {args.bag} into {args.out}"
                   + (f" (dropped: {rep.get('reason')})" if rep.get('truncated') else ''))
+            print(f'the recovered bag holds every message of steps 0 .. '
+                  f'{complete_steps(args.out) - 1} ({complete_steps(args.out)} complete steps)')
             return EXIT_OK
     except BagError as e:
         print(f'vcav: error: {e}', file=sys.stderr)

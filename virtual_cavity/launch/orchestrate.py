@@ -275,12 +275,10 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         'out_dir': str(run_dir),
     }
     cavity_p.update(overrides['cavity'])
-    rec_p = None
+    abort_file = None
     if record:
-        from virtual_cavity.ros import recorder_node
-        cavity_p['recorder'] = True
-        rec_p = recorder_node.setup_for_run(sc, base / 'bag', run_dir, cavity_p, env=penv)
-        rec_p.update(overrides['recorder'])
+        # the time master writes the bag itself (docs/distributed.md, "Recording")
+        abort_file = prepare_bag(sc, base / 'bag', run_dir, cavity_p)
     ctrl_p = {'start_timeout_s': float(disc + 30.0),
               'idle_timeout_s': float(reply_timeout_s + 10.0)}
 
@@ -290,12 +288,6 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     failure = ''
     t_start = time.monotonic()
     try:
-        if rec_p is not None:
-            log_path = logs / 'recorder_node.log'
-            files['log_recorder'] = str(log_path)
-            procs['recorder'] = _Proc('recorder_node',
-                                      list((node_prefix or {}).get('recorder', ()))
-                                      + recorder_node.command(rec_p, python), penv, log_path)
         for role in CONTROLLER_ROLES:
             if role in external:
                 continue
@@ -361,8 +353,8 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
                 # the controllers exit by themselves on 'finished'; give them a moment
                 wait_for_exit(procs, 'cavity', grace_s)
     finally:
-        if failure and rec_p is not None:     # why the run stops, for the bag's run_status
-            Path(rec_p['abort_reason_file']).write_text(failure)
+        if failure and abort_file is not None:     # why the run stops, for the bag's run_status
+            abort_file.write_text(failure)
         codes = {}
         # the recorder last: it takes what the others published before they stopped
         for role in sorted(procs, key=lambda r: r == 'recorder'):
@@ -371,7 +363,7 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
                                for r, c in codes.items()))
     files['logs'] = str(logs)
     result = collect_result(sc, run_dir, files)
-    if rec_p is not None:
+    if record:
         bag_error = bag_problem(base / 'bag')
         if (base / 'bag').is_dir():
             files['bag'] = str(base / 'bag')
@@ -380,10 +372,10 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         if bag_error:
             if result is not None:
                 result.lockstep['bag_error'] = bag_error
-            code = codes.get('recorder')
+            code = codes.get('cavity')
             failure = (failure + '\n' if failure else
-                       f'the run ended but recorder_node (pid {procs["recorder"].pid}) ended with '
-                       f'code {_code(code)}: ') + bag_error
+                       f'the run ended but cavity_node (pid {procs["cavity"].pid}), which '
+                       f'writes the recording, ended with code {_code(code)}: ') + bag_error
     if failure:
         if result is not None:
             result.status, result.reason = 'failed', failure
@@ -403,6 +395,29 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     say(f'{result.status}: {ls.get("steps")} steps in {ls.get("wall_s", 0):.2f} s '
         f'({ls.get("steps_per_s", 0):.0f} steps/s)')
     return result
+
+
+def prepare_bag(sc: Scenario, bag_dir: Path, run_dir: Path, master_params: dict,
+                engine: str = 'distributed', provenance: Mapping[str, str] | None = None) -> Path:
+    """Set up the time master's recording into ``bag_dir``: remove an old one, write the
+    run_provenance record to ``run_dir/provenance.json`` and add the ``bag``,
+    ``provenance_file`` and ``abort_reason_file`` parameters to ``master_params``.  Returns the
+    abort-reason file (where the orchestrator writes why it stops a failed run)."""
+    import json
+    import shutil
+
+    from virtual_cavity.sim.recording import provenance as make_provenance
+    bag_dir, run_dir = Path(bag_dir), Path(run_dir)
+    if bag_dir.exists():
+        shutil.rmtree(bag_dir)
+    prov = dict(provenance) if provenance is not None else make_provenance(sc, engine)
+    prov_file = run_dir / 'provenance.json'
+    prov_file.write_text(json.dumps(prov, indent=1))
+    abort = run_dir / 'abort_reason.txt'
+    abort.unlink(missing_ok=True)
+    master_params.update({'bag': str(bag_dir), 'provenance_file': str(prov_file),
+                          'abort_reason_file': str(abort)})
+    return abort
 
 
 def wait_for_exit(procs: Mapping[str, _Proc], master: str, grace_s: float) -> None:

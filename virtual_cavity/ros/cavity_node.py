@@ -54,7 +54,32 @@ tuner_lead_steps         -1          steps the plant may run ahead of the tuner'
                                      the piezo delay in whole samples, 0 = wait at every step
 tuner_batch_steps        0           detuning and analysis samples in bursts of N steps (0 =
                                      min(4, lead // 2), at least 1; must divide check_every)
+bag                      ''          record the run into this rosbag2 (MCAP) directory (must
+                                     not exist or be empty): every sample published, every
+                                     answer applied, /clock, the provenance and the run status
+                                     (see "Recording" below)
+bag_compression          ''          chunk compression of the bag: '' (none), 'zstd', 'lz4'
+bag_analysis_topics      true        false: leave /cavity/forward, /cavity/reflected and
+                                     /cavity/detuning_parts out of the bag
+bag_block_steps          2048        hand the steps to the bag writer in blocks of N
+provenance_file          ''          JSON object: the bag's run_provenance record (default:
+                                     built from the scenario)
+abort_reason_file        ''          on SIGINT/SIGTERM: if this file exists, the bag's status
+                                     is 'failed' with its text as the reason (the orchestrator
+                                     writes why it stops a run), else 'interrupted'
 =======================  ==========  =========================================================
+
+Recording (``bag``): the time master writes the bag itself, so that no fourth process reads
+every message.  The steps go to a :class:`virtual_cavity.sim.recording.BagSink` -- the writer
+of the in-process engine, so both engines' bags hold the same messages in the same order, byte
+for byte -- in blocks of ``bag_block_steps`` once every value of a step is final (its drive
+received, the piezo command of the step given); a writer thread encodes them (compiled) and
+writes the chunks, beside the lockstep.  An answer is recorded as applied: the value and stamp
+the plant used, in the contract's encoding (frame_id 'drive' / 'piezo').  Answers that never
+reached the plant (stray, stale, future or repeated stamps) are counted, with the first
+examples, in the bag's ``run_status`` record (``rejected_answers``): on their topic they would
+give the bag two messages for one step.  A SIGKILLed node leaves every chunk written before
+(``vcav bag recover``).
 
 The run lasts ``run.duration_s`` (a scenario parameter) = round(duration / Ts) steps.
 Exit code: 0 for a completed (or physically unstable) run, 2 for an error (parameters,
@@ -93,6 +118,12 @@ OWN_PARAMETERS = {
     'recorder_window': 400,
     'tuner_lead_steps': -1,
     'tuner_batch_steps': 0,
+    'bag': '',
+    'bag_compression': '',
+    'bag_analysis_topics': True,
+    'bag_block_steps': 2048,
+    'provenance_file': '',
+    'abort_reason_file': '',
 }
 
 SERIES_FILE = 'series.npz'
@@ -181,6 +212,10 @@ class CavityNode:
                             f'tuner_lead_steps + 1 = {self.lead + 1}, and divide check_every')
         self.batch = batch
         self.NodeError = NodeError
+        if own['bag_block_steps'] < 1:
+            raise NodeError(f"parameter 'bag_block_steps' = {own['bag_block_steps']!r}: "
+                            'must be >= 1')
+        self.bag = self._open_bag(own, sc) if own['bag'] else None
         #: the tuner failed the run (no answer, non-finite): nothing more to wait for
         self.tuner_failed = False
 
@@ -217,6 +252,49 @@ class CavityNode:
             from virtual_cavity.ros.recorder_node import RecorderSync
             self.rec = RecorderSync(n, own['recorder_window'], own['reply_timeout_s'],
                                     NodeError)
+
+    def _open_bag(self, own, sc):
+        """The BagSink of ``own['bag']`` (NodeError naming the parameter when it cannot be)."""
+        from virtual_cavity.storage.bag import BagError
+        from virtual_cavity.sim.recording import BagSink, recording_topics
+        prov = None
+        if own['provenance_file']:
+            try:
+                doc = json.loads(Path(own['provenance_file']).read_text())
+            except (OSError, ValueError) as e:
+                raise self.NodeError(f"parameter 'provenance_file' = {own['provenance_file']!r}: "
+                                     f'{e}') from None
+            if not isinstance(doc, dict):
+                raise self.NodeError(f"parameter 'provenance_file' = {own['provenance_file']!r}: "
+                                     'not a JSON object')
+            prov = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in doc.items()}
+        topics = recording_topics(bool(own['bag_analysis_topics']), self.roles,
+                                  int(own['clock_every']))
+        try:
+            return BagSink(own['bag'], sc, 'distributed', clock_every=int(own['clock_every']),
+                           compression=own['bag_compression'] or None, topics=topics,
+                           rate_divider=self.schedule.rate_divider, provenance_record=prov)
+        except BagError as e:
+            raise self.NodeError(f"parameter 'bag' = {own['bag']!r}: {e}") from None
+
+    def _close_bag(self, status: str, reason: str, stopped, exit_code: int) -> int:
+        """Finalise the bag with the run's status; returns the exit code (2 if it failed)."""
+        from virtual_cavity.storage.bag import BagError
+        if exit_code == 130:
+            abort = self.own['abort_reason_file']
+            if abort and Path(abort).is_file():
+                status, reason = 'failed', Path(abort).read_text().strip()
+            else:
+                status = 'interrupted'
+        extra = {'rejected_answers': json.dumps(self.tracker.counts),
+                 'rejected_examples': json.dumps(self.tracker.examples, default=str),
+                 'rejected_echoes': json.dumps(self.echoes)}
+        try:
+            self.bag.close(status, reason, stopped, extra)
+        except BagError as e:
+            self.log.error(f'recording: {e}')
+            return exit_code or 2
+        return exit_code
 
     # ------------------------------------------------------------------------------------
 
@@ -515,6 +593,21 @@ class CavityNode:
             except (NodeError, KeyboardInterrupt):
                 pass
             return min(k_done, late.n_given)
+        bag = self.bag
+        bag_block = int(own['bag_block_steps'])
+        bag_k = 0        # steps handed to the bag
+
+        def to_bag(upto):
+            """Hand the final steps below ``upto`` (drive and piezo command in) to the bag."""
+            nonlocal bag_k
+            from virtual_cavity.storage.bag import BagError
+            upto = min(upto, late.n_given)
+            if upto > bag_k:
+                try:
+                    bag.write_block(Series(ts, {f: a[bag_k:upto] for f, a in d.items()}), bag_k)
+                except BagError as e:
+                    raise NodeError(f'recording: {e}') from None
+                bag_k = upto
         pacer = Pacer(own['real_time_factor'], ts)
         clock_every = own['clock_every']
         timeout = own['reply_timeout_s']
@@ -571,6 +664,8 @@ class CavityNode:
                     paused += time.perf_counter() - t_p
                 if pacer.enabled:
                     pacer.wait(k)
+                if bag is not None and k - bag_k >= bag_block:
+                    to_bag(k)
                 if rec_w and k % rec_w == 0:
                     rec.before_step(k)
                 sec, nsec = divmod(k * ts_ns, 1_000_000_000)
@@ -713,6 +808,17 @@ class CavityNode:
                     dr[k_now] = drive_now
                     k_done = k_now + 1
         gc.enable()
+        if bag is not None:
+            try:
+                to_bag(k_done)
+            except NodeError as e:
+                status, reason = 'failed', str(e)
+                exit_code = exit_code or 2
+            # the reason as the 'finished' status text gives it (clipped and rejected counts)
+            exit_code = self._close_bag(status, with_note(reason, self.notes(plant.clip_count)),
+                                        stopped, exit_code)
+            summary['bag'] = {'dir': own['bag'], 'steps': bag_k,
+                              'message_counts': dict(bag.counts)}
         summary.update({
             'status': status, 'reason': reason, 'stopped_at_s': stopped,
             'steps': k_done, 'wall_s': wall,

@@ -29,6 +29,23 @@ CLOCK_EVERY = 100
 #: topics recorded, in the order of one step
 RECORDED_TOPICS = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE,
                    T.PIEZO, T.CLOCK)
+#: the topics for analysis only (no controller reads them): a recording may leave them out
+ANALYSIS_TOPICS = (T.FORWARD, T.REFLECTED, T.DETUNING_PARTS)
+
+
+def recording_topics(analysis: bool = True, roles=('llrf', 'tuner'),
+                     clock_every: int = CLOCK_EVERY) -> tuple[str, ...]:
+    """The topics a run records, in the order of one step: every one of RECORDED_TOPICS, less
+    the analysis topics (``analysis`` False), the answers of controller roles the run does not
+    have, and /clock when it is not published (``clock_every`` 0)."""
+    drop = set() if analysis else set(ANALYSIS_TOPICS)
+    if 'llrf' not in roles:
+        drop.add(T.DRIVE)
+    if 'tuner' not in roles:
+        drop.add(T.PIEZO)
+    if not clock_every:
+        drop.add(T.CLOCK)
+    return tuple(t for t in RECORDED_TOPICS if t not in drop)
 
 
 def ts_ns(ts_s: float) -> int:
@@ -70,18 +87,32 @@ class BagSink:
     """
 
     def __init__(self, bag_dir, sc, engine: str = 'inprocess', clock_every: int = CLOCK_EVERY,
-                 background: bool = True, compression: str | None = None):
+                 background: bool = True, compression: str | None = None,
+                 topics=None, rate_divider: int | None = None,
+                 provenance_record: dict[str, str] | None = None):
+        """``topics``: the recorded topics (default RECORDED_TOPICS; see
+        :func:`recording_topics`), /cavity/probe always among them; ``compression``: chunk
+        compression (None, 'zstd', 'lz4'); ``rate_divider``: the tuner's (default the
+        scenario's); ``provenance_record``: the run_provenance record (default built from
+        ``sc``)."""
         self.sc = sc
-        self.div = sc.tuner.rate_divider
+        self.div = sc.tuner.rate_divider if rate_divider is None else int(rate_divider)
         self.clock_every = clock_every
         self.dt_ns = ts_ns(sc.plant.ts_s)
+        wanted = RECORDED_TOPICS if topics is None else tuple(topics)
+        bad = [t for t in wanted if t not in RECORDED_TOPICS]
+        if bad or T.PROBE not in wanted:
+            raise BagError(f'{bag_dir}: recorded topics {list(wanted)}: must be among '
+                           f'{", ".join(RECORDED_TOPICS)}, with {T.PROBE}')
+        self.topics = tuple(t for t in RECORDED_TOPICS if t in wanted)
         self.writer = BagWriter(bag_dir, metadata={'scenario': sc.name, 'engine': engine},
                                 compression=compression)
         qos = qos_profile_yaml(depth=T.QOS_DEPTH)
-        for topic in RECORDED_TOPICS:
+        for topic in self.topics:
             self.writer.add_topic(topic, T.TYPES[topic], qos)
-        self.writer.write_metadata('run_provenance', provenance(sc, engine))
-        self.counts = {t: 0 for t in RECORDED_TOPICS}
+        self.writer.write_metadata('run_provenance', provenance_record
+                                   if provenance_record is not None else provenance(sc, engine))
+        self.counts = {t: 0 for t in self.topics}
         self._queue = None
         self._error: BaseException | None = None
         if background:
@@ -150,7 +181,7 @@ class BagSink:
         """The columns of :meth:`BagWriter.write_stamped_table` for a block's table."""
         from virtual_cavity.wire.cdr import clock_layout, vector3_stamped_layout as v3
         row = {name: i for i, name in enumerate(self._ROWS)}
-        return [
+        columns = [
             (T.PROBE, v3('probe'), (row['probe_i'], row['probe_q'], -1), None),
             (T.DETUNING, v3('detuning'), (row['detuning'], -1, -1), None),
             (T.FORWARD, v3('forward'), (row['forward_i'], row['forward_q'], -1), None),
@@ -161,6 +192,7 @@ class BagSink:
             (T.PIEZO, v3('piezo'), (row['piezo_v'], -1, -1), piezo),
             (T.CLOCK, clock_layout(), (), clock),
         ]
+        return [c for c in columns if c[0] in self.counts]
 
     def _write_table(self, vals, t, piezo, clock) -> None:
         """Write one block's table: a row per step, its messages in the order /cavity/probe,
@@ -170,10 +202,9 @@ class BagSink:
         self.writer.write_stamped_table(self._columns(piezo, clock), vals, t)
         n = len(t)
         c = self.counts
-        for topic in (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE):
-            c[topic] += n
-        c[T.PIEZO] += int(np.count_nonzero(piezo))
-        c[T.CLOCK] += int(np.count_nonzero(clock))
+        for topic in self.topics:
+            c[topic] += (int(np.count_nonzero(piezo)) if topic == T.PIEZO else
+                         int(np.count_nonzero(clock)) if topic == T.CLOCK else n)
 
     def close(self, status: str, reason: str = '', stopped_at_s: float | None = None,
               extra: dict[str, str] | None = None) -> None:
@@ -198,6 +229,19 @@ class BagSink:
         self.writer.write_metadata('run_status', rec)
         self.writer.close()
         self._raise_writer_error()
+
+
+def complete_steps(bag_path) -> int:
+    """Steps 0 .. n-1 of which a run recording holds every per-step message: n.
+
+    A recording is written step by step, so a bag cut off (a killed time master, then
+    ``vcav bag recover``) ends inside at most one step: n is the least count of the per-step
+    topics it records (/cavity/probe, and /cavity/detuning ... /llrf/drive where recorded).
+    """
+    topics = bag_info(bag_path)['topics']
+    per_step = [t for t in RECORDED_TOPICS if t not in (T.PIEZO, T.CLOCK)]
+    counts = [topics[t]['count'] for t in per_step if t in topics]
+    return min(counts) if counts else 0
 
 
 def write_series_bag(bag_dir, sc, ser: Series, status: str = 'completed', reason: str = '',
