@@ -96,4 +96,6 @@
       settle_s: 0.3               # metrics window starts here [s] (after the 0.1 s ramp)
       divergence_field_factor: 3.0
       divergence_detuning_hz: 1.0e5
-      saturation_limit_s: 0.02    # piezo held at a voltage limit this long = unstable [s]
+      # the piezo at a voltage limit on more than this much time within the last 3x this
+      # (a sliding window) = unstable (a limit cycle) [s]
+      saturation_limit_s: 0.02

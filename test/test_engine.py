@@ -103,3 +103,39 @@ def test_long_run_path_streams_metrics_and_keeps_a_decimated_series(tmp_path, mo
         assert doc['metrics'][k] == pytest.approx(v, rel=1e-9, nan_ok=True), k
     z = np.load(out / 'series.npz')
     assert len(z['t_s']) == 1000 + (40000 - 1000) // 10
+
+
+def _saturation_steps(pattern):
+    """Feed a DivergenceCheck the at-limit counts of ``pattern`` (steps at a limit in each
+    1 ms check period); return the period index at which it reports SATURATED, or None."""
+    from virtual_cavity.model import stepcore as core
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.sim.engine import DivergenceCheck
+
+    class FakePlant:
+        at_limit_count = 0
+        sf = np.full(core.SF_SCALARS, -1.0)
+        quench_onset_s = None
+
+    plant = FakePlant()
+    check = DivergenceCheck(load_scenario(1), 100, plant)
+    for i, n in enumerate(pattern):
+        plant.at_limit_count += n
+        if check(9e6 + 0j, 0.0, 0.3 + 0j):
+            return i
+    return None
+
+
+def test_saturation_rule_is_a_sliding_window():
+    """More than 20 ms worth of steps (2000) at a piezo limit within the last 60 ms: a piezo held
+    at its limit is caught after 20 ms, a limit cycle at the limit 49 % of the time (periods of
+    60 and 38 steps: the old rule, 'most steps of every period for 20 periods in a row', never
+    fired) after about 41 ms, a 19 ms start-up saturation never."""
+    assert _saturation_steps([100] * 100) == 20              # 2100 > 2000 in the 21st period
+    cycle = [60, 38] * 100
+    i = _saturation_steps(cycle)
+    assert i is not None and 38 <= i <= 42
+    assert _saturation_steps([100] * 19 + [0] * 200) is None
+    # a 40 % duty cycle: 2400 in 60 ms: caught; 30 %: 1800: never
+    assert _saturation_steps([40] * 200) is not None
+    assert _saturation_steps([30] * 200) is None

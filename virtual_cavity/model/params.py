@@ -243,7 +243,8 @@ class RunParams:
     #: divergence_detuning_hz, stops the run as unstable
     divergence_field_factor: float = 3.0
     divergence_detuning_hz: float = 1.0e5
-    #: a piezo command held at its voltage limit this long is reported as unstable (0 = off), s
+    #: the piezo command at its voltage limits on more than this much time within the last
+    #: 3 x this (a sliding window) is reported as unstable, a limit cycle (0 = off), s
     saturation_limit_s: float = 0.02
 
 

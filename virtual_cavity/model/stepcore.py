@@ -398,17 +398,23 @@ def advance(mf, mi, sf, si, rec, normals, row, d_re, d_im, piezo_v):
 
 
 # ---- divergence check --------------------------------------------------------------------
-#: check parameters (cp): field bound [V], detuning bound [Hz], samples per check, number of
-#: checks in a row with the piezo mostly at its limits that make a limit cycle (0 = off)
+#: check parameters (cp): field bound [V], detuning bound [Hz], samples per check, the
+#: saturation window in check periods (0 = no saturation check), the steps at a piezo limit
+#: within that window that make a limit cycle
 CP_V_MAX = 0
 CP_DET_MAX = 1
 CP_EVERY = 2
 CP_SAT_CALLS = 3
-#: check state (cs): checks in a row with the piezo mostly at its limits, the AT_LIMIT count
-#: at the last check; the value that failed (for the message)
+CP_SAT_STEPS = 4
+CP_SIZE = 5
+#: check state (cs): ring head of the window, the AT_LIMIT count at the last check, the value
+#: that failed (for the message), the steps at a limit within the window; then the window's
+#: ring of per-period counts (CP_SAT_CALLS of them)
 CS_SAT = 0
 CS_LAST = 1
 CS_VALUE = 2
+CS_SUM = 3
+CS_RING = 4
 #: divergence codes
 HEALTHY = 0
 NON_FINITE = 1
@@ -422,8 +428,10 @@ QUENCH = 5        # the cavity quenched and the LLRF switched its drive off
 def divergence_code(cp, cs, v_re, v_im, det, d_re, d_im, at_limit_count, drive_off_t):
     """HEALTHY, or why the run is to stop: the cavity quenched and the drive was switched off
     (``drive_off_t`` >= 0, the plant's DRIVE_OFF_T), a non-finite state, |V| or |detuning|
-    beyond their bounds, or the piezo at its limits on more than half of the steps of
-    CP_SAT_CALLS check periods in a row.  ``cs[CS_VALUE]`` gets the offending value."""
+    beyond their bounds, or the piezo at its limits on more than CP_SAT_STEPS steps within the
+    last CP_SAT_CALLS check periods (a sliding window: a limit cycle that spends half its time
+    at a limit is caught as surely as a piezo held there).  ``cs[CS_VALUE]`` gets the offending
+    value (the steps at a limit in the window)."""
     if drive_off_t >= 0.0:
         cs[CS_VALUE] = drive_off_t
         return QUENCH
@@ -437,14 +445,15 @@ def divergence_code(cp, cs, v_re, v_im, det, d_re, d_im, at_limit_count, drive_o
         cs[CS_VALUE] = abs(det)
         return DETUNING
     if cp[CP_SAT_CALLS] > 0:
-        if 2.0 * (at_limit_count - cs[CS_LAST]) > cp[CP_EVERY]:
-            cs[CS_SAT] += 1.0
-            if cs[CS_SAT] >= cp[CP_SAT_CALLS]:
-                cs[CS_VALUE] = cs[CS_SAT] * cp[CP_EVERY]
-                return SATURATED
-        else:
-            cs[CS_SAT] = 0.0
+        new = at_limit_count - cs[CS_LAST]
         cs[CS_LAST] = at_limit_count
+        h = int(cs[CS_SAT])
+        cs[CS_SUM] += new - cs[CS_RING + h]
+        cs[CS_RING + h] = new
+        cs[CS_SAT] = 0.0 if h + 1 == int(cp[CP_SAT_CALLS]) else h + 1.0
+        if cs[CS_SUM] > cp[CP_SAT_STEPS]:
+            cs[CS_VALUE] = cs[CS_SUM]
+            return SATURATED
     return HEALTHY
 
 

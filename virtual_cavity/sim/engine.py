@@ -80,6 +80,10 @@ def make_objects(sc: Scenario):
     return plant, llrf, tuner
 
 
+#: the saturation check's window, in units of run.saturation_limit_s
+SATURATION_WINDOW_FACTOR = 3
+
+
 class DivergenceCheck:
     """Stop a run whose field or detuning leaves the physical range, or becomes non-finite, or
     whose piezo is held at its voltage limits (a limit cycle that the clipping keeps bounded).
@@ -87,21 +91,28 @@ class DivergenceCheck:
     Called every ``check_every`` samples by both engines with the same values, so both stop at
     the same sample; the decision is the compiled :func:`virtual_cavity.model.stepcore.divergence_code`
     in both.  Saturation: the plant counts the steps with the piezo command at or beyond a
-    limit; when more than half of the steps of every check period are at a limit for
-    ``run.saturation_limit_s`` in a row, the run is reported unstable.  ``plant`` None: no
-    saturation check.
+    limit; when more than ``run.saturation_limit_s`` worth of steps (2000) are at a limit within
+    the last ``3 x run.saturation_limit_s`` (60 ms, a sliding window of check periods), the run is
+    reported unstable: a piezo held at its limit is caught after 20 ms as before, a limit cycle
+    at its limit half of the time after about 40 ms (before: never, when it left the limit once
+    in a 1 ms period), a start-up transient at the limit for less than 20 ms never.  ``plant``
+    None: no saturation check.
     """
 
     def __init__(self, sc: Scenario, check_every: int = 100, plant=None):
         self.v_max = sc.run.divergence_field_factor * max(sc.llrf.setpoint_v, 1.0)
         self.det_max = sc.run.divergence_detuning_hz
         self.check_every = check_every
+        self.ts_s = sc.plant.ts_s
         self.plant = plant
         period_s = check_every * sc.plant.ts_s
-        sat_calls = (max(1, int(math.ceil(sc.run.saturation_limit_s / period_s - 1e-9)))
-                     if sc.run.saturation_limit_s > 0 and plant is not None else 0)
-        self.cp = np.array([self.v_max, self.det_max, float(check_every), float(sat_calls)])
-        self.cs = np.zeros(3)
+        limit_calls = (max(1, int(math.ceil(sc.run.saturation_limit_s / period_s - 1e-9)))
+                       if sc.run.saturation_limit_s > 0 and plant is not None else 0)
+        sat_calls = SATURATION_WINDOW_FACTOR * limit_calls
+        sat_steps = round(sc.run.saturation_limit_s / sc.plant.ts_s) if limit_calls else 0
+        self.cp = np.array([self.v_max, self.det_max, float(check_every), float(sat_calls),
+                            float(sat_steps)])
+        self.cs = np.zeros(core.CS_RING + max(1, sat_calls))
 
     def __call__(self, probe: complex, detuning_hz: float, drive: complex) -> str:
         count = self.plant.at_limit_count if self.plant is not None else 0
@@ -129,9 +140,11 @@ class DivergenceCheck:
             return f'|V| = {value:.4g} V exceeds {self.v_max:.4g} V (divergence_field_factor)'
         if code == core.DETUNING:
             return f'|detuning| = {value:.4g} Hz exceeds {self.det_max:.4g} Hz'
-        return (f'piezo voltage at its limits on most steps for {int(value)} steps in a row '
-                f'(run.saturation_limit_s): a limit cycle, or a disturbance beyond the actuator '
-                f'range')
+        window_s = self.cp[core.CP_SAT_CALLS] * self.check_every * self.ts_s
+        return (f'piezo voltage at its limits on {int(value)} of the steps of the last '
+                f'{window_s * 1e3:g} ms (more than run.saturation_limit_s worth, '
+                f'{int(self.cp[core.CP_SAT_STEPS])}): a limit cycle, or a disturbance beyond the '
+                f'actuator range')
 
 
 def quench_info(plant) -> dict | None:
