@@ -98,6 +98,8 @@ def _parser() -> argparse.ArgumentParser:
     br.add_argument('--out', required=True, metavar='DIR', help='new bag directory')
     from virtual_cavity.launch.replay import add_parser as add_replay_parser
     add_replay_parser(sub)
+    from virtual_cavity.analysis.sweep_figures import add_parser as add_sweep_parser
+    add_sweep_parser(sub)
     pa = sub.add_parser('paper', help='reproduce the paper: scenarios 1-5, its figures and the '
                                       'claims P1-P7 (DIR/reproduction.md)')
     pa.add_argument('--out', default='out/paper', metavar='DIR', help='output directory')
@@ -136,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == 'calibrate':
         from virtual_cavity.analysis import calibrate
         return calibrate.run(args)
+    if args.command == 'sweep':
+        from virtual_cavity.analysis.sweep_figures import cmd_sweep
+        return cmd_sweep(args)
     return EXIT_BAD_INPUT
 
 

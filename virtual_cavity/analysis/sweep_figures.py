@@ -1,0 +1,168 @@
+"""Figures of a parameter sweep (:mod:`virtual_cavity.sim.sweep`) and the ``vcav sweep`` command.
+
+- ``map_<x>__<y>.png`` for every pair of ``maps``: the points in the (x, y) plane coloured by
+  ``detuning_rms_hz`` (log colour scale; with more than one point per cell, e.g. over seeds,
+  the cell shows their median), unstable points as red crosses, failed or invalid ones grey,
+  and the base scenario's operating point (for the paper's scenarios: the paper's) as a star;
+- ``distribution.png``: the distribution of ``detuning_rms_hz`` over the stable points (over
+  the seeds when a seed is swept), with the base scenario's value of every other parameter.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from virtual_cavity.sim import sweep as S
+
+__all__ = ['write_figures', 'add_parser', 'cmd_sweep']
+
+
+def _safe(name: str) -> str:
+    return ''.join(c if c.isalnum() or c in '._-' else '_' for c in name.replace('/**.', ''))
+
+
+def _is_log(spec: S.SweepSpec, name: str, vals: np.ndarray) -> bool:
+    for p in spec.parameters:
+        if p.name == name:
+            if p.values is None:
+                return p.scale == 'log'
+            v = vals[np.isfinite(vals)]
+            return bool(len(v) and np.all(v > 0) and v.max() / v.min() > 20)
+    return False
+
+
+def write_figures(spec: S.SweepSpec, rows: list[dict], out: str | Path) -> list[Path]:
+    """Write the stability maps and the distribution figure; return their paths."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    from virtual_cavity.sim.config import load_scenario
+
+    out = Path(out)
+    base = S.apply_overrides(load_scenario(spec.scenario), spec.fixed, spec.source)
+    written = []
+    rms = np.array([float(r.get('detuning_rms_hz', math.nan)) for r in rows])
+    stable = np.array([bool(r.get('stable')) for r in rows])
+    status = [r.get('status', '') for r in rows]
+    for x, y in spec.maps:
+        xv = np.array([float(r[x]) for r in rows])
+        yv = np.array([float(r[y]) for r in rows])
+        fig, ax = plt.subplots(figsize=(6.4, 4.8))
+        # one value per (x, y): the median over the other parameters (seeds)
+        cells: dict[tuple, list] = {}
+        for xi, yi, ri, si in zip(xv, yv, rms, stable):
+            if si:
+                cells.setdefault((xi, yi), []).append(ri)
+        if cells:
+            cx = np.array([k[0] for k in cells])
+            cy = np.array([k[1] for k in cells])
+            cz = np.array([float(np.median(v)) for v in cells.values()])
+            pos = cz[cz > 0]
+            norm = LogNorm(vmin=pos.min(), vmax=max(pos.max(), pos.min() * 1.01)) if len(pos) else None
+            sc = ax.scatter(cx, cy, c=cz, cmap='viridis', norm=norm, s=60, marker='s',
+                            edgecolors='none')
+            fig.colorbar(sc, ax=ax, label='detuning RMS [Hz] (median)')
+        bad = ~stable & np.array([s == 'unstable' for s in status])
+        if bad.any():
+            ax.scatter(xv[bad], yv[bad], marker='x', color='red', s=50, label='unstable')
+        other = ~stable & ~bad
+        if other.any():
+            ax.scatter(xv[other], yv[other], marker='o', facecolors='none', edgecolors='grey',
+                       s=50, label='failed / invalid / non-finite')
+        bx, by = S.value_of(base, x), S.value_of(base, y)
+        if isinstance(bx, (int, float)) and isinstance(by, (int, float)):
+            ax.scatter([bx], [by], marker='*', s=250, color='orange', edgecolors='black',
+                       zorder=5, label=f'operating point of scenario {base.name}')
+        if _is_log(spec, x, xv):
+            ax.set_xscale('log')
+        if _is_log(spec, y, yv):
+            ax.set_yscale('log')
+        ax.set_xlabel(x)
+        ax.set_ylabel(y)
+        ax.set_title(f'stability map ({len(rows)} points, {int(stable.sum())} stable)')
+        ax.legend(loc='best', fontsize=8)
+        fig.tight_layout()
+        p = out / f'map_{_safe(x)}__{_safe(y)}.png'
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        written.append(p)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    good = rms[stable & np.isfinite(rms)]
+    if len(good):
+        ax.hist(good, bins=min(40, max(5, len(good) // 3)), color='tab:blue')
+    ax.set_xlabel('detuning RMS [Hz] over the metrics window')
+    ax.set_ylabel('points')
+    ax.set_title(f'distribution over the {len(good)} stable points of {len(rows)}')
+    fig.tight_layout()
+    p = out / 'distribution.png'
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    written.append(p)
+    return written
+
+
+# --------------------------------------------------------------------------------------------
+# vcav sweep
+
+_HELP = """\
+Run a grid or a random sample of short closed-loop runs (virtual_cavity/sim/sweep.py describes
+the spec file) and write DIR/results.csv (one row per point: its parameters, status, stable,
+detuning_rms_hz, detuning_peak_hz, line_amplitude_hz, piezo_peak_v, steps, reason),
+DIR/points.jsonl (what --resume keeps), DIR/sweep.json (counts, run-steps/s) and the figures
+(stability maps, distribution).  Exit status: 0 every point ran (unstable points included),
+2 bad spec, 130 interrupted (the finished points are kept: --resume continues).
+"""
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    sw = sub.add_parser('sweep', help='parameter grids and Monte Carlo: many short closed-loop '
+                                      'runs, locally or on a Dask cluster',
+                        description=_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sw.add_argument('spec', help='sweep spec (YAML)')
+    sw.add_argument('--out', required=True, metavar='DIR', help='output directory')
+    sw.add_argument('--workers', type=int, default=2, metavar='N',
+                    help='local worker processes (default 2; 1 = in this process), or the '
+                         'LocalCluster size with --scheduler local')
+    sw.add_argument('--scheduler', default=None, metavar='ADDR',
+                    help='a Dask scheduler (tcp://HOST:8786) or "local" (a LocalCluster)')
+    sw.add_argument('--resume', action='store_true',
+                    help='keep the finished points of DIR and run only the others')
+    sw.add_argument('--no-figures', action='store_true', help='the table only')
+    return sw
+
+
+def cmd_sweep(args) -> int:
+    from virtual_cavity.sim.config import ConfigError
+
+    try:
+        spec = S.load_spec(args.spec)
+        if args.workers < 1:
+            raise ConfigError('--workers', str(args.workers), 'must be >= 1')
+    except ConfigError as e:
+        print(f'vcav: error: {e}', file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    try:
+        summary = S.run_sweep(spec, args.out, workers=args.workers, scheduler=args.scheduler,
+                              resume=args.resume)
+    except ConfigError as e:
+        print(f'vcav: error: {e}', file=sys.stderr)
+        return 2
+    except S.SweepInterrupted as e:
+        print(f'vcav sweep: {e}', file=sys.stderr)
+        return 130
+    rows = S.read_table(Path(args.out) / 'results.csv')
+    if not args.no_figures:
+        write_figures(spec, rows, args.out)
+    counts = ', '.join(f'{v} {k}' for k, v in sorted(summary['counts'].items()))
+    print(f'{summary["finished_points"]} points ({counts}); {summary["new_points"]} run in '
+          f'{summary["wall_s"]:.1f} s: {summary["run_steps_per_s"] / 1e6:.2f} M run-steps/s; '
+          f'total {time.perf_counter() - t0:.1f} s; table {Path(args.out) / "results.csv"}')
+    return 0
