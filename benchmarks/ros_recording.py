@@ -1,17 +1,16 @@
-"""Benchmark: the distributed lockstep rate of scenario 5 with and without the recorder_node.
+"""Benchmark: the distributed lockstep rate of scenario 5 with and without recording.
 
-Runs scenario 5 with ``run_distributed`` alternately without (``record=False``) and with
-(``record=True``: a recorder_node records every topic into DIR/bag and the cavity node waits for
-its acknowledgements) the recorder, ``--repeat`` pairs, the order inside a pair alternating, so
-that a drift of the machine's load (other processes) hits both alike.  Both kinds of run use the
-same DDS configuration (the recorded run's Fast DDS profile, ``recorder_node.FASTDDS_PROFILE``),
-so the difference is the recorder alone: its process, the extra subscriber of every topic and
-the acknowledgements.
+The time master (cavity_node) writes the bag itself (docs/distributed.md, "Recording").  Runs
+scenario 5 with ``run_distributed`` alternately without (``record=False``) and with
+(``record=True``) the bag, ``--repeat`` rounds, the order inside a round rotating, so that a
+drift of the machine's load hits both alike; ``--also`` adds a third kind of recorded run with
+other cavity-node bag parameters (for example ``bag_compression:=zstd``).
 
 Prints the lockstep rate (steps per wall second of the cavity node's loop) of every run, the
-medians, the ratio (with / without; target >= 0.9: recording slows the loop by at most 10 %),
-the recorder's CPU per message, and checks that every recorded bag has one message per step on
-every per-step topic (and the /tuner/piezo, /clock counts of the schedule).
+medians, the ratio (with / without, median of the rounds; target >= 0.95: recording slows the
+loop by at most 5 %), the CPU per step of each process (the cavity node's includes its bag
+writer thread), the bag's size per simulated second, and checks that every bag has one message
+per step on every per-step topic (and the /tuner/piezo, /clock counts of the schedule).
 """
 import argparse
 import json
@@ -25,26 +24,23 @@ from pathlib import Path
 from virtual_cavity.storage.bag import bag_info
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.launch.orchestrate import run_distributed
-from virtual_cavity.ros.recorder_node import add_fastdds_profile
 
 
 def one(args, variant, domain: int):
-    """One run: without the recorder (variant None) or with it (variant: its parameters)."""
+    """One run: without the bag (variant None) or with it (variant: cavity-node parameters)."""
     record = variant is not None
     sc = load_scenario(5)
     with tempfile.TemporaryDirectory(prefix='vcav-bench-rec-') as out:
-        env = dict(os.environ)
-        add_fastdds_profile(env, out)
-        over = {'recorder': dict(variant)} if record else None
+        over = {'cavity': dict(variant)} if record else None
         res = run_distributed(sc, args.duration, out, domain_id=domain,
-                              discovery_range=args.discovery_range, env=env, record=record,
+                              discovery_range=args.discovery_range, record=record,
                               node_overrides=over)
         ls = res.lockstep
         n = ls['steps']
         r = {'mode': _mode(variant), 'rate': ls['steps_per_s'], 'steps': n,
              'cpu_us_per_step': {'cavity': 1e6 * ls.get('cpu_s', 0.0) / max(1, n)}}
         logs = Path(out) / 'distributed' / 'logs'
-        for node in ('llrf_node', 'tuner_node') + (('recorder_node',) if record else ()):
+        for node in ('llrf_node', 'tuner_node'):
             m = re.search(r'cpu ([0-9.]+) s', (logs / f'{node}.log').read_text())
             r['cpu_us_per_step'][node.split('_')[0]] = (1e6 * float(m.group(1)) / max(1, n)
                                                         if m else float('nan'))
@@ -56,19 +52,19 @@ def one(args, variant, domain: int):
             want['/clock'] = -(-n // 100)
             r['counts_ok'] = counts == want
             r['messages'] = info['message_count']
-            r['recorder_window_waits'] = ls.get('recorder', {}).get('window_waits')
+            r['mb_per_sim_s'] = info['bag_size'] / 1e6 / (n * sc.plant.ts_s)
     return r
 
 
 def _mode(variant) -> str:
     if variant is None:
-        return 'without recorder'
-    return 'with recorder' + (' (' + ', '.join(f'{k} {v}' for k, v in variant) + ')'
+        return 'without bag'
+    return 'with bag' + (' (' + ', '.join(f'{k} {v}' for k, v in variant) + ')'
                               if variant else '')
 
 
 def _variant(text):
-    """'name:=value,name:=value' -> ((name, value), ...) of recorder parameters."""
+    """'name:=value,name:=value' -> ((name, value), ...) of cavity-node parameters."""
     import yaml
     out = []
     for item in filter(None, (text or '').split(',')):
@@ -85,15 +81,15 @@ def main(argv=None):
     ap.add_argument('--repeat', type=int, default=3, help='rounds of runs (default 3)')
     ap.add_argument('--domain', type=int, default=98, help='ROS_DOMAIN_ID (default 98)')
     ap.add_argument('--discovery-range', default='LOCALHOST')
-    ap.add_argument('--recorder', default='', metavar='NAME:=VALUE,...',
-                    help='recorder_node parameters of the recorded runs (default: none)')
+    ap.add_argument('--bag', default='', metavar='NAME:=VALUE,...',
+                    help='cavity-node parameters of the recorded runs (default: none)')
     ap.add_argument('--also', default=None, metavar='NAME:=VALUE,...',
-                    help='a third kind of run: recorded with these recorder parameters')
+                    help='a third kind of run: recorded with these cavity-node parameters')
     ap.add_argument('--json', default=None, metavar='FILE', help='also write the runs as JSON')
     ap.add_argument('--check', action='store_true',
-                    help='exit 1 if the ratio is below 0.9 or a bag misses a message')
+                    help='exit 1 if the ratio is below 0.95 or a bag misses a message')
     args = ap.parse_args(argv)
-    modes = [None, _variant(args.recorder)] + ([_variant(args.also)] if args.also else [])
+    modes = [None, _variant(args.bag)] + ([_variant(args.also)] if args.also else [])
     print('load average before: %.2f %.2f %.2f (cores: %d)' % (os.getloadavg() + (os.cpu_count(),)),
           flush=True)
     runs = []
@@ -108,10 +104,8 @@ def main(argv=None):
             cpu = ', '.join(f'{k} {v:.0f}' for k, v in r['cpu_us_per_step'].items())
             extra = ''
             if variant is not None:
-                per_msg = r['cpu_us_per_step']['recorder'] * r['steps'] / r['messages']
                 extra = (f'; {r["messages"]} messages, per topic = steps: {r["counts_ok"]}; '
-                         f'recorder {per_msg:.1f} us/message; window waits '
-                         f'{r["recorder_window_waits"]}')
+                         f'{r["mb_per_sim_s"]:.1f} MB per simulated s')
             print(f'round {i + 1}, {_mode(variant)}: {r["steps"]} steps, {r["rate"]:,.0f} steps/s '
                   f'(cpu us/step: {cpu}){extra}; load {os.getloadavg()[0]:.2f}', flush=True)
         for m in modes[1:]:
@@ -127,7 +121,7 @@ def main(argv=None):
     for m in modes[1:]:
         ratio = statistics.median(ratios[m])
         print(f'ratio {_mode(m)} / without (median of {len(ratios[m])} rounds): {ratio:.3f} '
-              f'(slow-down {100 * (1 - ratio):.1f} %, target <= 10 %); rounds: '
+              f'(slow-down {100 * (1 - ratio):.1f} %, target <= 5 %); rounds: '
               + ', '.join(f'{x:.3f}' for x in ratios[m]))
     ok = all(r['counts_ok'] for r in runs if 'counts_ok' in r)
     print(f'every bag has one message per step per topic: {ok}')
@@ -135,7 +129,7 @@ def main(argv=None):
     if args.json:
         Path(args.json).write_text(json.dumps({'runs': runs, 'ratios': {
             _mode(m): v for m, v in ratios.items()}}, indent=1))
-    if args.check and (statistics.median(ratios[modes[1]]) < 0.9 or not ok):
+    if args.check and (statistics.median(ratios[modes[1]]) < 0.95 or not ok):
         return 1
     return 0
 

@@ -908,3 +908,34 @@ def test_bag_sink_write_block_writes_the_bytes_of_one_write_per_message(tmp_path
         out[how] = ((tmp_path / how / 'run' / 'run_0.mcap').read_bytes(),
                     (tmp_path / how / 'run' / 'metadata.yaml').read_text(), dict(sink.counts))
     assert out['write_block'] == out['reference']
+
+
+def test_vcav_run_bag_options_compression_and_control_topics(tmp_path, capsys):
+    """--bag-compression zstd --bag-topics control: a zstd-chunked bag of the control topics
+    only, whose values are the run's own (bit for bit) and which `vcav report` reads (the
+    forward power unknown, not 0)."""
+    np = pytest.importorskip('numpy')
+    import json
+    from virtual_cavity.cli import main as vcav
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.sim.recording import series_from_bag
+    bag_info = B.bag_info
+    out = tmp_path / 'run'
+    assert vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.05', '--out', str(out),
+                 '--quiet', '--no-figures', '--no-open-loop', '--bag-compression', 'zstd',
+                 '--bag-topics', 'control']) == 0
+    info = bag_info(out / 'bag')
+    assert list(info['topics']) == [T.PROBE, T.DETUNING, T.DRIVE, T.PIEZO, T.CLOCK]
+    with open(next((out / 'bag').glob('*.mcap')), 'rb') as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert chunks and {c.compression for c in chunks} == {'zstd'}
+    assert all(c.compressed_size < c.uncompressed_size / 2 for c in chunks)
+    ser, ref = series_from_bag(out / 'bag'), np.load(out / 'series.npz')
+    for key in ('probe', 'drive', 'detuning_hz', 'piezo_v'):
+        assert np.array_equal(ser.data[key], ref[key]), key
+    assert np.all(np.isnan(ser.forward)) and np.all(np.isnan(ser.lorentz_hz))
+    capsys.readouterr()
+    assert vcav(['report', str(out / 'bag'), '--no-figures']) == 0
+    doc = json.loads((out / 'report' / 'metrics.json').read_text())
+    assert 'forward_power_peak_w' not in doc['metrics']
+    assert doc['metrics']['detuning_rms_hz'] > 0

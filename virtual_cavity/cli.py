@@ -82,6 +82,12 @@ def _parser() -> argparse.ArgumentParser:
                    help='skip the tuner-open-loop companion run (no suppression factor)')
     r.add_argument('--no-figures', action='store_true', help='do not write figures')
     r.add_argument('--no-bag', action='store_true', help='do not record DIR/bag/')
+    r.add_argument('--bag-compression', choices=('none', 'zstd', 'lz4'), default='none',
+                   help='chunk compression of DIR/bag/ (default none; zstd: about 3x smaller, '
+                        'README "Recording")')
+    r.add_argument('--bag-topics', choices=('all', 'control'), default='all',
+                   help='all (default): every topic; control: leave out the analysis topics '
+                        '/cavity/forward, /cavity/reflected, /cavity/detuning_parts')
     r.add_argument('--quiet', action='store_true', help='no progress display')
     rp = sub.add_parser('report', help='recompute metrics and figures from a recording alone')
     rp.add_argument('bag', help='bag directory (or .mcap file) written by vcav run')
@@ -206,7 +212,8 @@ def cmd_run(args) -> int:
         res = _run_distributed(sc, duration, out, record=not args.no_bag,
                                external=tuple(args.external),
                                real_time_factor=args.real_time_factor,
-                               reply_timeout_s=args.reply_timeout, domain=args.domain)
+                               reply_timeout_s=args.reply_timeout, domain=args.domain,
+                               bag_options=_bag_options(args))
         if isinstance(res, int):
             return res
     # the open-loop twin runs the built-in RF controller: a run with an external RF controller
@@ -217,7 +224,8 @@ def cmd_run(args) -> int:
         # the open-loop twin runs beside the run, on the other core (the compiled loop
         # releases the GIL)
         res, metrics, ol = _run_inprocess_streamed(sc, duration, out, bag=not args.no_bag,
-                                                   progress=not args.quiet, twin=twin)
+                                                   progress=not args.quiet, twin=twin,
+                                                   bag_options=_bag_options(args))
     wall = time.perf_counter() - t0
     open_loop = open_loop_spectrum = None
     done = res.status in ('completed', 'unstable', 'quench')
@@ -288,8 +296,8 @@ def isolation(external=(), domain: int | None = None, env=None, pid: int | None 
 
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                      real_time_factor: float = 0.0, reply_timeout_s: float = 10.0,
-                     domain: int | None = None):
-    """The distributed run (its recorder_node writes out/bag).  Ctrl-C / SIGTERM stop every
+                     domain: int | None = None, bag_options: dict | None = None):
+    """The distributed run (its time master, the cavity node, writes out/bag).  Ctrl-C / SIGTERM stop every
     node (the bag is finalised as 'interrupted'): exit code EXIT_INTERRUPTED.  A failure is
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
     'failed'; no samples when the cavity node left none) is returned so that metrics.json
@@ -304,10 +312,14 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
             if external:
                 print(f"vcav: waiting for external node(s): {', '.join(external)} "
                       f"(ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')})", file=sys.stderr)
+            opts = bag_options or {}
+            over = {'cavity': {'bag_compression': opts.get('compression') or '',
+                               'bag_analysis_topics': opts.get('analysis', True)}}
             return run_distributed(sc, duration, out, external=external, record=record,
                                    real_time_factor=real_time_factor,
                                    reply_timeout_s=reply_timeout_s, domain_id=domain_id,
-                                   discovery_range=discovery_range)
+                                   discovery_range=discovery_range,
+                                   node_overrides=over if record else None)
     except (KeyboardInterrupt, Terminated):
         problem = bag_problem(out / 'bag') if record else ''
         print('vcav: interrupted; every node is stopped'
@@ -365,8 +377,14 @@ def _run_streamed(sc, duration, extra_sinks=(), progress: bool = False, stop=Non
     return res, acc.result()
 
 
+def _bag_options(args) -> dict:
+    """The bag options of ``vcav run``: chunk compression and whether the analysis topics go in."""
+    return {'compression': None if args.bag_compression == 'none' else args.bag_compression,
+            'analysis': args.bag_topics == 'all'}
+
+
 def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
-                            twin: bool = False, main: bool = True):
+                            twin: bool = False, main: bool = True, bag_options: dict | None = None):
     """In-process run streaming into out/bag and the metrics; returns (result, metrics, ol).
 
     ``twin``: the same scenario and seed with the tuner loop open runs at the same time in a
@@ -400,7 +418,10 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
         if (out / 'bag').exists():
             shutil.rmtree(out / 'bag')
         try:
-            bag_sink = BagSink(out / 'bag', sc, 'inprocess')
+            from virtual_cavity.sim.recording import recording_topics
+            opts = bag_options or {}
+            bag_sink = BagSink(out / 'bag', sc, 'inprocess', compression=opts.get('compression'),
+                               topics=recording_topics(opts.get('analysis', True)))
         except BaseException:
             restore()
             raise

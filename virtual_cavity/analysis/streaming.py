@@ -75,7 +75,9 @@ class StreamingMetrics:
         self.peaks['drive'] = max(self.peaks['drive'], float(np.max(np.abs(ser.drive))))
         if self.forward_w_per_v2 and len(t):
             f = ser.forward
-            self._fwd2_peak = max(self._fwd2_peak, float(np.max(f.real * f.real + f.imag * f.imag)))
+            peak = float(np.max(f.real * f.real + f.imag * f.imag))
+            # NaN: the forward wave is not known (a recording without /cavity/forward)
+            self._fwd2_peak = peak if math.isnan(peak) else max(self._fwd2_peak, peak)
         self.n = k0 + len(t)
         w = t >= self.settle_s
         if not np.any(w):
@@ -153,7 +155,8 @@ class StreamingMetrics:
         out: dict[str, float] = {'n_samples': int(self.n), 'duration_s': float(self.n * self.ts)}
         if self.forward_w_per_v2 and self.n:
             # over the whole run (the start-up included: the amplifier must deliver it)
-            out['forward_power_peak_w'] = self.forward_w_per_v2 * self._fwd2_peak
+            if not math.isnan(self._fwd2_peak):
+                out['forward_power_peak_w'] = self.forward_w_per_v2 * self._fwd2_peak
         if self.n == 0 or self.nw == 0:
             return out
         s, pk, n = self.sums, self.peaks, self.nw

@@ -304,6 +304,8 @@ def series_from_bag(path) -> Series:
         r = rows[T.DETUNING_PARTS].get(s)
         if r:
             d['lorentz_hz'][i], d['microphonics_hz'][i], d['piezo_hz'][i] = r
+        else:       # not recorded (a recording without the analysis topics)
+            d['lorentz_hz'][i] = d['microphonics_hz'][i] = d['piezo_hz'][i] = math.nan
         r = rows[T.PIEZO].get(s)
         if r:
             last_pv = r[0]
