@@ -148,7 +148,7 @@ def runs():
     todo = [specs['ol_pi'], specs['ol_pi_q'], specs['s1'], specs['s1_q'], specs['inj_s1'],
             short('s2', 0.6), short('s5', 0.6), specs['fill_s1'], specs['fill_s2'],
             specs['fill_s4'], specs['fill_ol_pi'], short('fast_s4', 0.3),
-            short('fast_s4_wide', 0.05)]
+            short('fast_s4_wide', 0.05), short('fast_s3', 0.3), specs['fill_amp_s2']]
     return P.run_all(todo, 2, lambda s: None), specs
 
 
@@ -234,6 +234,27 @@ def test_p6_fast_tuner_adrc_detected_unstable_without_piezo_limits(runs):
     assert R['fast_s4']['saturated_samples'] > 0.02 / TS * 0.5
 
 
+def test_p6_limit_cycle_is_unstable_with_both_rf_controllers(runs):
+    """The raised-gain tuner ADRC with RF ADRC (scenario 3), at its +-200 V limits about half
+    of the time, is reported unstable by the sliding-window saturation check, as with RF PI
+    (it completed under the former 'most steps of every period' rule)."""
+    R, _ = runs
+    assert R['fast_s3']['status'] == 'unstable' and 'limit cycle' in R['fast_s3']['reason']
+    assert R['fast_s3']['stopped_at_s'] < 0.3
+
+
+def test_p1_with_the_default_amplifier_does_not_fill(runs):
+    """The step filling asks 2.7 MW (PI) / 1.07 MW (ADRC) of an ideal amplifier; with the
+    default plant's 3.8 kW one the forward power stays at or below 3.8 kW and the field far
+    below 9 MV after 10 ms (the lower branch of the Lorentz-detuned resonance)."""
+    R, _ = runs
+    assert R['fill_s1']['metrics']['forward_power_peak_w'] == pytest.approx(2.69e6, rel=0.02)
+    assert R['fill_s2']['metrics']['forward_power_peak_w'] == pytest.approx(1.07e6, rel=0.02)
+    r = R['fill_amp_s2']
+    assert r['metrics']['forward_power_peak_w'] <= 3800.0 * (1 + 1e-9)
+    assert r['fill']['v_abs'][-1] < 0.6 * 9e6
+
+
 def test_vcav_paper_writes_the_report_and_figures(tmp_path):
     """End to end with very short runs (the numbers are meaningless at 50 ms, the pipeline is
     what is tested): report with the claims table P1-P7, the figures, small PNGs."""
@@ -241,10 +262,17 @@ def test_vcav_paper_writes_the_report_and_figures(tmp_path):
     out = tmp_path / 'paper'
     assert main(['paper', '--out', str(out), '--duration', '0.05', '--jobs', '2']) == 0
     text = (out / 'reproduction.md').read_text()
-    for claim in ('P1', 'P2', 'P3a', 'P3b', 'P3c', 'P4', 'P5', 'P6', 'P7'):
+    for claim in ('P1a', 'P1b', 'P1c', 'P2', 'P3a', 'P3b', 'P3c', 'P4', 'P5a', 'P5b', 'P6', 'P7'):
         row = next(ln for ln in text.splitlines() if ln.startswith(f'| {claim} |'))
-        assert any(f'**{v}**' in row for v in ('reproduced', 'partly', 'not',
-                                              'used for calibration')), row
+        assert any(f'**{v}**' in row for v in ('reproduced', 'partly', 'not', 'not reproduced',
+                                              'used for calibration', 'depends on assumptions',
+                                              'stability only')), row
+    # every verdict names its rule, its assumptions and what would change it
+    assert '### Assumptions behind each verdict' in text
+    table = text.split('### Assumptions behind each verdict')[1]
+    for claim in ('P1a', 'P1b', 'P1c', 'P2', 'P3a', 'P3b', 'P3c', 'P4', 'P5a', 'P5b', 'P6', 'P7'):
+        row = next(ln for ln in table.splitlines() if ln.startswith(f'| {claim} |'))
+        assert row.count(' | ') >= 4 and all(c.strip() for c in row.strip('|').split(' | ')), row
     assert '**used for calibration**' in next(
         ln for ln in text.splitlines() if ln.startswith('| P3c |'))
     for png in ('filling.png', 'detuning_time.png', 'detuning_spectra_delay.png',

@@ -72,6 +72,16 @@ ADRC_KC_HZ = (25, 50, 100, 200, 300, 500, 1000, 2000)
 #: the tuner ADRC combination used to show a clear instability (claim P6)
 FAST_FO_HZ, FAST_KC_HZ = 2000.0, 2000.0
 NO_DELAY = {'piezo.delay_s': 0.0}
+#: the default plant's amplifier (plant.yaml: a 3.8 kW CW solid-state amplifier), which the
+#: paper's scenario files replace by an ideal one: claim P1 is also read with it
+REAL_AMP = {'amplifier.saturation_power_w': 3800.0, 'amplifier.latency_samples': 1,
+            'amplifier.bandwidth_hz': 1.0e6}
+#: and the LLRF's drive limit matched to it (1.2 x its saturation drive, anti-windup)
+REAL_AMP_LIMIT = {**REAL_AMP, 'llrf_node.drive_limit': 0.8114}
+#: P2's other reading: the motor tuner sets the resonance at zero field (no +600 Hz pre-tune)
+PRETUNE_ZERO = {'electrical.pretune_field_v': 0.0}
+#: P3a's other reading: no 80 Hz line
+NO_LINE = {'microphonics.line_amplitude_hz': 0.0}
 TWO_PI = 2 * math.pi
 CTRL = {'1': ('PI', 'PI'), '2': ('ADRC', 'PI'), '3': ('ADRC', 'ADRC'), '4': ('PI', 'ADRC'),
         '5': ('ADRC', 'PI + AFF')}
@@ -161,6 +171,10 @@ def build_specs(duration_s: float, best_delay: tuple[float, float],
     add(RunSpec('s3_best_nd', 3, _ovd({**adrc_overrides(*best_nodelay), **NO_DELAY}), d, 'main',
                 scenario_label(3, f'best ADRC, no delay (observer {best_nodelay[0]:g} Hz, '
                                   f'kc 2 pi {best_nodelay[1]:g} Hz)')), twin=True)
+    # P3a under another reading of the open points: without the 80 Hz line
+    for n in (1, 2, 5):
+        add(RunSpec(f's{n}_noline', n, _ovd(NO_LINE), d, 'main',
+                    scenario_label(n, 'no 80 Hz line')), twin=True)
     # seeds (spread of the measured suppression); their twins are those of seed 1
     for sd in EXTRA_SEEDS:
         add(RunSpec(f'ol_pi_seed{sd}', 1, _ov(**{'run.seed': sd}), d, 'open',
@@ -177,6 +191,20 @@ def build_specs(duration_s: float, best_delay: tuple[float, float],
                 open_loop=True))
     add(RunSpec('fill_ol_adrc', 2, _ovd(step), FILL_S, 'fill', 'RF ADRC, tuner open, step',
                 open_loop=True))
+    # P1 with the default plant's 3.8 kW amplifier (without and with the matched drive limit)
+    for n in (1, 2):
+        add(RunSpec(f'fill_amp_s{n}', n, _ovd({**step, **REAL_AMP}), FILL_S, 'fill',
+                    scenario_label(n, 'step, 3.8 kW amplifier')))
+        add(RunSpec(f'fill_amplim_s{n}', n, _ovd({**step, **REAL_AMP_LIMIT}), FILL_S, 'fill',
+                    scenario_label(n, 'step, 3.8 kW amplifier, drive limit')))
+    # P2 under the other reading: no motor pre-tune (resonance at zero field)
+    for n in (1, 2):
+        add(RunSpec(f'fill_pt0_s{n}', n, _ovd({**step, **PRETUNE_ZERO}), FILL_S, 'fill',
+                    scenario_label(n, 'step, no pre-tune')))
+    add(RunSpec('fill_pt0_ol_pi', 1, _ovd({**step, **PRETUNE_ZERO}), FILL_S, 'fill',
+                'RF PI, tuner open, step, no pre-tune', open_loop=True))
+    add(RunSpec('fill_pt0_ol_adrc', 2, _ovd({**step, **PRETUNE_ZERO}), FILL_S, 'fill',
+                'RF ADRC, tuner open, step, no pre-tune', open_loop=True))
     # injection (measured sensitivity): always in-process; the response to the injection is
     # the injected run minus the same run without it (s1, s3, s5, s1_nd)
     add(RunSpec('inj_ol', 1, (), d, 'inject', 'injection, tuner open loop', open_loop=True))
@@ -271,7 +299,8 @@ def execute(spec: RunSpec) -> dict[str, object]:
     wall = time.perf_counter() - t0
     ser = res.series
     line_hz = sc.plant.microphonics.line_hz if sc.plant.microphonics.enabled else 0.0
-    m = mx.compute(ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg, sc.run.settle_s, line_hz)
+    m = mx.compute(ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg, sc.run.settle_s, line_hz,
+                   forward_w_per_v2=mx.forward_w_per_v2(sc.plant))
     out: dict[str, object] = {
         'key': spec.key, 'label': spec.label, 'kind': spec.kind, 'status': res.status,
         'reason': res.reason, 'stopped_at_s': res.stopped_at_s, 'clips': res.piezo_clip_count,
@@ -906,7 +935,11 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
 
     # ---- filling
     fills = {}
-    for k in ('fill_s1', 'fill_s2', 'fill_s3', 'fill_s4', 'fill_s5', 'fill_ol_pi', 'fill_ol_adrc'):
+    fill_keys = [k for k in ('fill_s1', 'fill_s2', 'fill_s3', 'fill_s4', 'fill_s5', 'fill_ol_pi',
+                             'fill_ol_adrc', 'fill_amp_s1', 'fill_amp_s2', 'fill_amplim_s1',
+                             'fill_amplim_s2', 'fill_pt0_s1', 'fill_pt0_s2', 'fill_pt0_ol_pi',
+                             'fill_pt0_ol_adrc') if k in R]
+    for k in fill_keys:
         fl = R[k]['fill']
         t = fl['t_s']
         fills[k] = {
@@ -920,6 +953,8 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
             'phase_rms_last_2ms_deg': float(np.sqrt(np.mean(fl['ph'][t >= t[-1] - 2e-3] ** 2))),
             'det_min_hz': float(np.min(fl['det'])),
             'piezo_peak_v': float(np.max(np.abs(fl['piezo_v']))),
+            'v_final_mv': float(fl['v_abs'][-1] / 1e6),
+            'forward_peak_w': float(R[k]['metrics'].get('forward_power_peak_w', math.nan)),
             'saturated_samples': R[k]['saturated_samples']}
 
     def diff(a, b):
@@ -935,7 +970,10 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
                        'RF PI: tuner ADRC vs open': diff('fill_s4', 'fill_ol_pi'),
                        'RF ADRC: tuner PI vs open': diff('fill_s2', 'fill_ol_adrc'),
                        'RF ADRC: tuner ADRC vs open': diff('fill_s3', 'fill_ol_adrc'),
-                       'RF ADRC: tuner PI + AFF vs open': diff('fill_s5', 'fill_ol_adrc')}
+                       'RF ADRC: tuner PI + AFF vs open': diff('fill_s5', 'fill_ol_adrc'),
+                       'no pre-tune, RF PI: tuner PI vs open': diff('fill_pt0_s1', 'fill_pt0_ol_pi'),
+                       'no pre-tune, RF ADRC: tuner PI vs open': diff('fill_pt0_s2',
+                                                                      'fill_pt0_ol_adrc')}
 
     # ---- stability runs
     stab = {}
@@ -975,32 +1013,105 @@ def write_figures(R, A, out: Path) -> None:
 # verdicts
 
 
+def _v(verdict: str, why: str, rule: str, assumptions: str, changes: str) -> dict[str, str]:
+    """One verdict: what was measured, the rule applied, the assumptions it rests on and what
+    would change it."""
+    return {'verdict': verdict, 'why': why, 'rule': rule, 'assumptions': assumptions,
+            'changes': changes}
+
+
+#: the claims, each part with its own verdict (the paper's statement)
+CLAIMS = {
+    'P1a': 'Filling: amplitude error negligible with PI and with ADRC',
+    'P1b': 'Filling: ADRC settles faster than PI',
+    'P1c': 'ADRC final phase error < 0.01 deg',
+    'P2': 'The tuner loop barely affects the filling (only scenarios 1 and 2 shown)',
+    'P3a': 'Best detuning results with PI in the tuner loop (scenarios 1, 2, 5); Fig. 4: ADRC-PI, '
+           'PI-PI and ADRC-PI/AFF overlap',
+    'P3b': 'The PI reduces the detuning about 5x in the time domain against open loop',
+    'P3c': 'Tuner PI loop bandwidth about 350 Hz',
+    'P4': 'AFF (scenario 5) cancels the 80 Hz line',
+    'P5a': 'Tuner ADRC (observer 50 Hz) is limited',
+    'P5b': '... by the 114 us delay: without the delay it does very well',
+    'P6': 'One ADRC-tuner combination (scenario 4 in the text) is unstable',
+    'P7': 'The non-collocated configuration still works with these controllers',
+}
+
+
 def verdicts(A) -> dict[str, dict[str, str]]:
     V: dict[str, dict[str, str]] = {}
     rows, fills = A['rows'], A['fills']
-    # P1
     f1, f2 = fills['fill_s1'], fills['fill_s2']
-    ph_adrc, ph_pi = rows['s2']['phase_rms'], rows['s1']['phase_rms']
+    ms = lambda x, none='not in 10 ms': _fmt(x * 1e3, '{:.2f}', none)  # noqa: E731
+    real = {n: fills.get(f'fill_amp_s{n}') for n in (1, 2)}
+    reall = {n: fills.get(f'fill_amplim_s{n}') for n in (1, 2)}
+    amp_txt = ('' if real[1] is None else
+               f" With the default plant's 3.8 kW amplifier (the ideal one asks "
+               f"{f1['forward_peak_w'] / 1e6:.2f} MW (PI) / {f2['forward_peak_w'] / 1e6:.2f} MW "
+               f"(ADRC) for this step, against 1.14 kW in CW) neither fills: after 10 ms "
+               f"|V| = {real[1]['v_final_mv']:.2f} MV (PI) / {real[2]['v_final_mv']:.2f} MV (ADRC), "
+               f"with the matched drive limit {reall[1]['v_final_mv']:.2f} / "
+               f"{reall[2]['v_final_mv']:.2f} MV: the +600 Hz pre-tuned cavity stays on the lower "
+               f"branch of its Lorentz-detuned resonance (docs/model.md \"RF amplifier\").")
+    # ---- P1a
     amp_small = f1['amp_rms_after_3ms'] < 1e-3 and f2['amp_rms_after_3ms'] < 1e-3
+    real_fills = real[1] is not None and min(real[1]['v_final_mv'], real[2]['v_final_mv']) > 8.91
+    V['P1a'] = _v(
+        ('depends on assumptions' if amp_small and real[1] is not None and not real_fills else
+         'reproduced' if amp_small else 'not'),
+        f"Step to 9 MV at t = 0 (10 ms), ideal amplifier: RMS amplitude error 3-10 ms "
+        f"{f2['amp_rms_after_3ms']:.1e} (ADRC) / {f1['amp_rms_after_3ms']:.1e} (PI); the PI "
+        f"overshoots {100 * f1['amp_overshoot']:.1f} % on the way (ADRC "
+        f"{100 * f2['amp_overshoot']:.1f} %)." + amp_txt,
+        'reproduced when the RMS amplitude error from 3 to 10 ms is below 1e-3 for both; '
+        '"depends on assumptions" when that holds only with the ideal amplifier',
+        'an ideal amplifier (no power limit: the paper models none); the step set point; QL 2e7 '
+        'and m 368 (B0)',
+        'a real amplifier (3.8 kW): not reproduced, the field does not reach 9 MV; "negligible" '
+        'read as including the overshoot: not for the PI (12.8 %)')
+    # ---- P1b
     adrc_faster_amp = f2['amp_settle_1e-3_s'] < f1['amp_settle_1e-3_s'] or (
         math.isnan(f1['amp_settle_1e-3_s']) and not math.isnan(f2['amp_settle_1e-3_s']))
     p1, p2 = f1['phase_settle_1deg_s'], f2['phase_settle_1deg_s']
     adrc_faster_ph = (not math.isnan(p2)) and (math.isnan(p1) or p2 < p1)
+    faster = adrc_faster_amp and adrc_faster_ph
+    V['P1b'] = _v(
+        ('depends on assumptions' if faster and real[1] is not None else
+         'reproduced' if faster else 'not'),
+        f"ideal amplifier: amplitude within 1e-3 after {ms(f2['amp_settle_1e-3_s'])} ms (ADRC) vs "
+        f"{ms(f1['amp_settle_1e-3_s'])} ms (PI); phase within 1 deg after "
+        f"{ms(f2['phase_settle_1deg_s'])} ms (ADRC) vs "
+        f"{ms(f1['phase_settle_1deg_s'], 'more than 10')} ms (PI). The ADRC is faster because it "
+        f"asks for more power at once: peak forward power {f2['forward_peak_w'] / 1e6:.2f} MW "
+        f"against the PI's {f1['forward_peak_w'] / 1e6:.2f} MW, both unavailable from a CW "
+        f"amplifier." + ('' if real[1] is None else
+                         f" With 3.8 kW, amplitude within 1e-3: ADRC "
+                         f"{ms(real[2]['amp_settle_1e-3_s'], 'not in 10 ms')}, PI "
+                         f"{ms(real[1]['amp_settle_1e-3_s'], 'not in 10 ms')} (ms): neither is "
+                         f"faster, the amplifier sets the pace."),
+        'reproduced when the ADRC reaches 1e-3 in amplitude and 1 deg in phase before the PI; '
+        '"depends on assumptions" when that holds only with the ideal amplifier',
+        'an ideal amplifier (MW of forward power for 1 ms); the step set point',
+        'any power limit of a real amplifier: the speed is then set by the amplifier, not the '
+        'controller; a ramped set point (the CW start-up of the scenarios)')
+    # ---- P1c
+    ph_adrc, ph_pi = rows['s2']['phase_rms'], rows['s1']['phase_rms']
     adrc_final = ph_adrc < 0.01
-    parts = [amp_small, adrc_faster_amp, adrc_faster_ph, adrc_final]
-    V['P1'] = {'verdict': 'reproduced' if all(parts) else ('partly' if any(parts) else 'not'),
-               'why': (
-        f"Step to 9 MV at t = 0 (10 ms). Amplitude within 1e-3 after "
-        f"{_fmt(f2['amp_settle_1e-3_s'] * 1e3)} ms (ADRC) vs {_fmt(f1['amp_settle_1e-3_s'] * 1e3)} ms "
-        f"(PI, {100 * f1['amp_overshoot']:.1f} % overshoot on the way); RMS amplitude error 3-10 ms "
-        f"{f2['amp_rms_after_3ms']:.1e} (ADRC) / {f1['amp_rms_after_3ms']:.1e} (PI). Phase within "
-        f"1 deg after {_fmt(f2['phase_settle_1deg_s'] * 1e3)} ms (ADRC) vs "
-        f"{_fmt(f1['phase_settle_1deg_s'] * 1e3, none='more than 10')} ms (PI); neither is within "
-        f"0.1 deg at 10 ms: the step rings the modes through the Lorentz force (detuning +600 -> "
-        f"{f2['det_min_hz']:.0f} Hz within 1 ms). Final phase error, RMS over t >= "
-        f"{rows['s2']['window'][0]:g} s with microphonics: ADRC {ph_adrc:.4f} deg "
-        f"({'<' if adrc_final else '>='} 0.01), PI {ph_pi:.4f} deg")}
-    # P2
+    V['P1c'] = _v(
+        'reproduced' if adrc_final else 'not',
+        f"measured on the 1 s scenario runs (0.1 s ramp, RMS over t >= "
+        f"{rows['s2']['window'][0]:g} s with microphonics), not on the filling: ADRC "
+        f"{ph_adrc:.4f} deg ({'<' if adrc_final else '>='} 0.01), PI {ph_pi:.4f} deg. In the "
+        f"10 ms step filling neither is within 0.1 deg at 10 ms (RMS of the last 2 ms: ADRC "
+        f"{f2['phase_rms_last_2ms_deg']:.2f} deg, PI {f1['phase_rms_last_2ms_deg']:.2f} deg): the "
+        f"step rings the modes through the Lorentz force (detuning +600 -> "
+        f"{f2['det_min_hz']:.0f} Hz within 1 ms)",
+        'reproduced when the ADRC\'s phase-error RMS over the metrics window of scenario 2 is '
+        'below 0.01 deg',
+        '"final" read as the CW flat top after a ramped start-up (the paper\'s filling figure is '
+        'not in our text); the microphonics reading (1.7 Hz RMS into modes 1-4, a 2 Hz line)',
+        'reading "final" as the end of the 10 ms step filling: not reproduced (about 1 deg)')
+    # ---- P2
     dif = A['fill_diffs']
     d_adrc = max(dif['RF PI: tuner ADRC vs open']['phase_rel_diff'],
                  dif['RF ADRC: tuner ADRC vs open']['phase_rel_diff'])
@@ -1009,105 +1120,193 @@ def verdicts(A) -> dict[str, dict[str, str]]:
     a_pi = max(dif['RF PI: tuner PI vs open']['amp_max_diff'],
                dif['RF ADRC: tuner PI vs open']['amp_max_diff'])
     small = lambda rel: rel < 0.2  # noqa: E731
-    v = 'reproduced' if small(d_pi) and small(d_adrc) else (
-        'partly' if small(d_pi) or small(d_adrc) else 'not')
-    V['P2'] = {'verdict': v, 'why': (
-        f"filling traces with the tuner loop closed vs open (same RF controller): ADRC tuner "
-        f"changes the phase-error trace by {100 * d_adrc:.0f} % of its RMS; the PI tuner by "
-        f"{100 * d_pi:.0f} % (amplitude up to {a_pi:.1e}): at zero field it sees the +600 Hz motor "
-        f"pre-tune, drives the piezo to its {fills['fill_s1']['piezo_peak_v']:.0f} V limit and its "
-        f"quasi-static path moves the detuning during the filling (min {f1['det_min_hz']:.0f} Hz "
-        f"vs {fills['fill_ol_pi']['det_min_hz']:.0f} Hz open). The amplitude is barely touched, the "
-        f"phase is (figure: filling.png)")}
-    # P3a
+    alt = [dif[k]['phase_rel_diff'] for k in dif if k.startswith('no pre-tune')]
+    alt_txt = ('' if not alt else
+               f" The other pre-tune reading, the motor tuner setting the resonance at zero field: "
+               f"the PI tuner changes the phase trace by {100 * max(alt):.0f} % of its RMS "
+               f"({'small' if small(max(alt)) else 'not small'}: it now follows the Lorentz "
+               f"detuning of the step, 0 -> -600 Hz). So with the PI tuner the claim holds only if "
+               f"the tuner loop is closed after the filling (as in the scenarios, where it cannot "
+               f"affect it); with the ADRC tuner it holds.")
+    both = small(d_pi) and small(d_adrc) and all(small(x) for x in alt)
+    V['P2'] = _v(
+        'reproduced' if both else 'depends on assumptions',
+        f"filling traces with the tuner loop closed from t = 0 vs open (same RF controller), the "
+        f"motor pre-tune for 9 MV (+600 Hz at zero field): ADRC tuner {100 * d_adrc:.0f} % of the "
+        f"phase-error RMS; PI tuner {100 * d_pi:.0f} % (amplitude up to {a_pi:.1e}): at zero field "
+        f"it sees the +600 Hz, drives the piezo to its {fills['fill_s1']['piezo_peak_v']:.0f} V "
+        f"limit and its quasi-static path moves the detuning (min {f1['det_min_hz']:.0f} Hz vs "
+        f"{fills['fill_ol_pi']['det_min_hz']:.0f} Hz open)." + alt_txt + " (figure: filling.png)",
+        'reproduced when closing the tuner loop changes the phase-error trace by < 20 % of its '
+        'RMS for both tuner controllers under every reading; "depends on assumptions" when it '
+        'holds under some readings of the open points (when the loop closes, the pre-tune) only',
+        'two assumptions the paper does not state: the +600 Hz motor pre-tune at zero field (for '
+        '9 MV) and a tuner loop closed from t = 0 during the filling',
+        'no pre-tune (see the other reading), or the tuner loop closed only at flat top (as the '
+        'scenarios do: then it cannot affect the filling at all)')
+    # ---- P3a
     det = {k: rows[k]['resp_rms'] for k in ('s1', 's2', 's3', 's4', 's5')}
     best_pi = max(det['s1'], det['s2'], det['s5']) < min(det['s3'], det['s4'])
-    V['P3a'] = {'verdict': 'reproduced' if best_pi else 'not', 'why': (
+    spread = (max(det['s1'], det['s2'], det['s5']) - min(det['s1'], det['s2'], det['s5'])) / det['s2']
+    nl = {k: rows[f'{k}_noline']['resp_rms'] for k in ('s1', 's2', 's5') if f'{k}_noline' in rows}
+    nl_spread = ((max(nl.values()) - min(nl.values())) / nl['s2']) if len(nl) == 3 else math.nan
+    line2 = rows['s2']['resp_line']
+    V['P3a'] = _v(
+        ('reproduced' if best_pi and spread < 0.1 else
+         'depends on assumptions' if best_pi else 'not'),
         'RMS of the response to the microphonics (run minus its microphonics-free twin, t >= '
-        f"{rows['s1']['window'][0]:g} s): " + ', '.join(f'scenario {k[1]} {v:.3f} Hz' for k, v in det.items())
-        + ('; PI tuner (1, 2, 5) lowest' if best_pi else ''))}
-    # P3b
+        f"{rows['s1']['window'][0]:g} s): " + ', '.join(f'scenario {k[1]} {v:.3f} Hz'
+                                                      for k, v in det.items())
+        + ('; PI tuner (1, 2, 5) lowest' if best_pi else '')
+        + f". They do not overlap: scenario 5 is {100 * (1 - det['s5'] / det['s2']):.0f} % below "
+          f"scenario 2, because the AFF removes the 80 Hz line, whose assumed 2 Hz amplitude "
+          f"leaves {line2:.2f} Hz of line under the PI alone, comparable to the 1.7 Hz random "
+          f"part."
+        + ('' if not nl else
+           " Without the line (the reading under which they overlap): "
+           + ', '.join(f'scenario {k[1]} {v:.3f} Hz' for k, v in nl.items())
+           + f", spread {100 * nl_spread:.1f} %."),
+        'reproduced when the PI-tuner scenarios (1, 2, 5) have the three lowest responses and lie '
+        'within 10 % of each other; "depends on assumptions" when they are lowest but overlap only '
+        'under another reading',
+        'the 80 Hz line\'s amplitude (2 Hz, not given by the paper); the microphonics '
+        'distribution (equal force on modes 1-4)',
+        'a line amplitude well below the random part: they overlap (see the no-line runs); a '
+        'different microphonics distribution can change the ranking only through the PI/ADRC '
+        'gap, which is 2.4x here')
+    # ---- P3b
     sup = A['suppression']['s1']
     seeds = A['suppression_s1_seeds']
     pr = A['pred_suppression_s1']
     in_band = 0.7 * PAPER_SUPPRESSION <= sup <= 1.3 * PAPER_SUPPRESSION
     sm = A['s_at_modes']
-    V['P3b'] = {'verdict': 'reproduced' if in_band else ('partly' if sup >= 3.5 else 'not'), 'why': (
+    others = {k: [r['suppression_total'] for r in A['alternatives']
+                  if r['k'] == k and r['stable'] and not r['weights'].endswith('(the model)')]
+              for k in (4.0, 8.0)}
+    V['P3b'] = _v(
+        'reproduced' if in_band else ('partly' if sup >= 3.5 else 'not'),
         f"suppression = RMS open loop / RMS closed loop of the microphonics response, same seed: "
-        f"{sup:.2f} (seeds 1-3: {', '.join(f'{x:.2f}' for x in seeds)}); linear model {pr['window']:.2f} "
-        f"for this window, {pr['stationary']:.2f} stationary. Raw run RMS ratio (no twin subtracted, "
-        f"start-up included): {', '.join(f'{x:.2f}' for x in A['suppression_raw_s1_seeds'])}. Not 5x: |S| is "
+        f"{sup:.2f} (seeds 1-3: {', '.join(f'{x:.2f}' for x in seeds)}); linear model "
+        f"{pr['window']:.2f} for this window, {pr['stationary']:.2f} stationary; raw run RMS ratio "
+        f"{', '.join(f'{x:.2f}' for x in A['suppression_raw_s1_seeds'])}. |S| is "
         f"{sm[41.7]:.2f} / {sm[93.7]:.2f} / {sm[171.7]:.2f} / {sm[193.5]:.2f} at the driven modes "
-        f"41.7 / 93.7 / 171.7 / 193.5 Hz, which carry 13 / 16 / 38 / 33 % of the microphonics "
-        f"variance, and mode 3 sits at an anti-resonance of the piezo path; even without modes the "
-        f"design loop's |S| stays above {A['design_min_s_10_300']:.2f} from 10 to 300 Hz "
-        f"(Kp k = 2.2); see 'Why not 5x'")}
-    # P3c
+        f"41.7 / 93.7 / 171.7 / 193.5 Hz (13 / 16 / 38 / 33 % of the variance), mode 3 at an "
+        f"anti-resonance of the piezo path. This holds under the equal-force microphonics "
+        f"assumption only: the other distributions of 'Why not 5x' give "
+        f"{min(others[4.0]):.1f}-{max(others[4.0]):.1f}x at k = 4 Hz/V and up to "
+        f"{max(others[8.0]):.1f}x at k = 8 Hz/V (mode 1 or modes 1-2 only), so the verdict "
+        f"'not' is that of the equal-force reading; no reading reaches 5x",
+        'reproduced within 5x +- 30 %; partly for >= 3.5x',
+        'the microphonics drive modes 1-4 with equal force (the paper does not say where); the '
+        'piezo static gain k = 4 Hz/V (calibrated to 350 Hz); the 2 Hz line',
+        'a microphonics spectrum concentrated in the lowest modes (3.1x at k = 4 Hz/V, 4.3-4.4x '
+        'with k = 8 Hz/V: partly); no reading reaches 5x')
+    # ---- P3c
     bw = A['tuner_pi']
     C = A['sens']['curves']
-    V['P3c'] = {'verdict': 'used for calibration', 'why': (
+    V['P3c'] = _v(
+        'used for calibration',
         f"the piezo static gain k is calibrated so that the relative-order-one design loop crosses "
         f"over at 350 Hz (config k = 4 Hz/V gives {bw['design_crossover_hz']:.1f} Hz). Measured "
         f"(injection) broadband -3 dB frequency of |S|: "
-        f"{_fmt(C['pi']['broadband_minus3db_measured_hz'], '{:.0f}')} Hz, "
-        f"linear {_fmt(C['pi']['broadband_minus3db_linear_hz'], '{:.0f}')} Hz; the unsmoothed |S| first reaches "
-        f"-3 dB at {bw['bandwidths']['s_minus3db_hz']:.1f} Hz (mode 3 anti-resonance)")}
-    # P4
+        f"{_fmt(C['pi']['broadband_minus3db_measured_hz'], '{:.0f}')} Hz, linear "
+        f"{_fmt(C['pi']['broadband_minus3db_linear_hz'], '{:.0f}')} Hz; the unsmoothed |S| first "
+        f"reaches -3 dB at {bw['bandwidths']['s_minus3db_hz']:.1f} Hz (mode 3 anti-resonance)",
+        'a figure used to fix a parameter is never "reproduced"',
+        '"bandwidth" read as the design loop\'s crossover',
+        'another definition of bandwidth (the -3 dB rise of |S|: 169 Hz) would not fix k')
+    # ---- P4
     l2, l5 = rows['s2']['resp_line'], rows['s5']['resp_line']
     red = _db(l2 / l5) if l5 else math.inf
-    V['P4'] = {'verdict': 'reproduced' if red >= 20 else ('partly' if red >= 6 else 'not'), 'why': (
+    V['P4'] = _v(
+        'reproduced' if red >= 20 else ('partly' if red >= 6 else 'not'),
         f"80 Hz line amplitude of the microphonics response (lock-in over whole periods of t >= "
         f"{rows['s5']['window'][0]:g} s): scenario 2 (PI alone) {l2:.3f} Hz, scenario 5 (PI + AFF) "
         f"{l5:.4f} Hz: {red:.1f} dB lower (raw runs: {rows['s2']['raw_line']:.3f} / "
-        f"{rows['s5']['raw_line']:.4f} Hz); open loop {rows['ol_adrc']['resp_line']:.2f} Hz; without "
-        f"the delay scenario 5 {rows['s5_nd']['resp_line']:.4f} Hz")}
-    # P5
+        f"{rows['s5']['raw_line']:.4f} Hz); open loop {rows['ol_adrc']['resp_line']:.2f} Hz; "
+        f"without the delay scenario 5 {rows['s5_nd']['resp_line']:.4f} Hz",
+        'reproduced for >= 20 dB line reduction against PI alone; partly for >= 6 dB',
+        'a stationary line of known frequency (80 Hz) added to the detuning; the AFF\'s path '
+        'phase from the plant model',
+        'a drifting line frequency or a wrong path phase (not tested here)')
+    # ---- P5
     r3, r3n = rows['s3']['resp_rms'], rows['s3_nd']['resp_rms']
     rb, rbn = rows['s3_best']['resp_rms'], rows['s3_best_nd']['resp_rms']
     fu = A['adrc_first_unstable']
     limited = r3 > 1.5 * min(det['s1'], det['s2'])
     delay_matters = r3n < 0.8 * r3 or rbn < 0.8 * rb
     good_nd = min(rbn, r3n) <= 1.1 * det['s2']
-    V['P5'] = {'verdict': ('reproduced' if limited and good_nd and delay_matters else
-                           'partly' if limited else 'not'), 'why': (
-        f"with the paper's 50 Hz observer the tuner ADRC is poor: {r3:.3f} Hz vs {det['s2']:.3f} Hz "
-        f"for the PI (scenario 2) - that limitation is reproduced. Removing the delay changes "
-        f"little: {r3n:.3f} Hz (50 Hz observer), {rows['s3_fo500_nd']['resp_rms']:.3f} Hz (500 Hz), "
-        f"{rbn:.3f} Hz (best tuning found without the delay) against {rb:.3f} Hz (best with the "
-        f"delay). In this model the delay is not what limits the tuner ADRC: at kc = 2 pi 50 Hz the "
-        f"first unstable observer pole is {fu['delay'][0]} Hz with the delay and {fu['no delay'][0]} Hz "
-        f"without, both a slow instability at the 170 Hz anti-resonance of the non-collocated "
-        f"mode 3; the delay only adds fast instabilities at kHz bandwidths (see 'Tuner ADRC')")}
-    # P6
+    V['P5a'] = _v(
+        'reproduced' if limited else 'not',
+        f"with the paper's 50 Hz observer the tuner ADRC is poor: {r3:.3f} Hz vs {det['s2']:.3f} "
+        f"Hz for the PI (scenario 2), suppression {A['suppression']['s3']:.2f}x",
+        'reproduced when the tuner ADRC\'s response is more than 1.5x the PI tuner\'s',
+        'kc = 2 pi 50 Hz (not given by the paper); b0 from the plant (the paper\'s B0 read as 1/b)',
+        'a faster kc with a faster observer: the best tuning found (observer 200 Hz, kc 2 pi '
+        '2000 Hz) comes within 5 % of the PI')
+    V['P5b'] = _v(
+        'reproduced' if delay_matters and good_nd else 'not reproduced',
+        f"removing the delay changes little: {r3:.3f} -> {r3n:.3f} Hz (50 Hz observer), "
+        f"{rows['s3_fo500']['resp_rms']:.3f} -> {rows['s3_fo500_nd']['resp_rms']:.3f} Hz (500 Hz), "
+        f"{rb:.3f} -> {rbn:.3f} Hz (best tuning with / without the delay). At kc = 2 pi 50 Hz the "
+        f"first unstable observer pole is {fu['delay'][0]} Hz with the delay and "
+        f"{fu['no delay'][0]} Hz without, both a slow instability at the 170 Hz anti-resonance of "
+        f"the non-collocated mode 3: the observer and kc choice limit the ADRC, not the delay, "
+        f"which only adds fast instabilities at kHz bandwidths (see 'Tuner ADRC')",
+        'reproduced when removing the delay gains > 20 % and the no-delay ADRC comes within 10 % '
+        'of the PI; the causal claim needs both',
+        'the non-collocated mode couplings (signs -, +, -, + of the paper, the 16 unlisted modes '
+        'at +-0.01 Hz/V); kc; the 11.4-sample delay exact',
+        'a collocated piezo (all couplings positive) or a plant without the mode-3 '
+        'anti-resonance might let a fast observer use the gain the delay takes; not found here')
+    # ---- P6
     st = A['stability']
     s3s, s4s = rows['s3']['status'], rows['s4']['status']
     paper_unstable = s3s != 'completed' or s4s != 'completed' or not rows['s4']['linear']['stable']
-    f4, f4w, f4n = st['fast_s4'], st['fast_s4_wide'], st['fast_s4_wide_nd']
-    V['P6'] = {'verdict': 'reproduced' if paper_unstable else 'not', 'why': (
+    f3, f4, f4w, f4n = st['fast_s3'], st['fast_s4'], st['fast_s4_wide'], st['fast_s4_wide_nd']
+    both = f3['status'] == f4['status']
+    V['P6'] = _v(
+        'reproduced' if paper_unstable else 'not',
         f"with the paper's parameters scenarios 3 and 4 are stable (linear spectral radius "
-        f"{rows['s4']['linear']['spectral_radius']:.7f}; runs {s3s} / {s4s}, microphonics response "
-        f"{rows['s3']['resp_rms']:.3f} / {rows['s4']['resp_rms']:.3f} Hz: the RF controller makes no "
-        f"difference, the loops barely interact). Unstable ADRC-tuner combinations exist only with "
-        f"raised gains, equally with PI and ADRC in the RF loop: observer {FAST_FO_HZ:g} Hz, kc 2 pi "
-        f"{FAST_KC_HZ:g} Hz grows at {f4['linear_growth_per_s']:.0f} /s with the delay and "
-        f"{f4n['linear_growth_per_s']:.0f} /s without; the engine stops it as '{f4w['status']}' when "
-        f"the piezo limits are removed, and with the +-200 V limits as '{f4['status']}' too: the "
-        f"clipping bounds it to a limit cycle, which the saturation check (piezo held at its limit "
-        f"for run.saturation_limit_s) reports (piezo saturated on {f4['saturated']} samples)")}
-    # P7
+        f"{rows['s4']['linear']['spectral_radius']:.7f}; runs {s3s} / {s4s}, microphonics "
+        f"response {rows['s3']['resp_rms']:.3f} / {rows['s4']['resp_rms']:.3f} Hz). Unstable "
+        f"ADRC-tuner combinations exist only with raised gains, equally with PI and ADRC in the "
+        f"RF loop: observer {FAST_FO_HZ:g} Hz, kc 2 pi {FAST_KC_HZ:g} Hz grows at "
+        f"{f4['linear_growth_per_s']:.0f} /s with the delay and {f4n['linear_growth_per_s']:.0f} /s "
+        f"without; without piezo limits the engine stops it as '{f4w['status']}'; with the "
+        f"+-200 V limits the clipping bounds it to a limit cycle, which the saturation check "
+        f"(more than 20 ms at a limit within a sliding 60 ms) reports as '{f4['status']}' (RF PI, "
+        f"{f4['saturated']} samples at the limit) and '{f3['status']}' (RF ADRC, "
+        f"{f3['saturated']} samples)" + ('' if both else ': the two differ (!)'),
+        'reproduced only for an unstable run or linear loop with the paper\'s parameters',
+        'kc = 2 pi 50 Hz for the tuner ADRC (the paper gives the observer only); the paper\'s '
+        '"scenario 4" read as the PI/ADRC combination of its list',
+        'another kc: the linear scan (Tuner ADRC) shows which (observer, kc) are unstable; with '
+        'kc = 2 pi 50 Hz the first unstable observer is at 2000 Hz')
+    # ---- P7
     allok = all(rows[k]['status'] == 'completed' and rows[k]['linear']['stable']
                 for k in ('s1', 's2', 's3', 's4', 's5'))
     col = A['collocated']
     mod, clo = col['model (signed couplings)'], col['collocated (|KP|, all positive)']
-    V['P7'] = {'verdict': 'reproduced' if allok else 'not', 'why': (
-        f"the model is non-collocated by construction (microphonics drive modes 1-4 with equal force; "
-        f"the piezo couples with signs -, +, -, + and mostly through its quasi-static path); all "
-        f"five scenarios run stable. The price shows in the PI loop: gain margin "
+    works = allok and A['suppression']['s3'] >= 2.0 and A['suppression']['s1'] >= 2.0
+    V['P7'] = _v(
+        ('reproduced' if works else 'stability only' if allok else 'not'),
+        f"the model is non-collocated by construction (microphonics drive modes 1-4 with equal "
+        f"force; the piezo couples with signs -, +, -, + and mostly through its quasi-static "
+        f"path); all five scenarios run stable - evidence of stability only: the PI tuner "
+        f"suppresses {A['suppression']['s1']:.2f}x, the ADRC tuner "
+        f"{A['suppression']['s3']:.2f}x. The price of non-collocation in the PI loop: gain margin "
         f"{mod['gain_margin_db']:.1f} dB, |S| peak {mod['max_sensitivity_db']:.1f} dB at "
         f"{mod['max_sensitivity_hz']:.1f} Hz (mode 3 anti-resonance), against "
         f"{clo['gain_margin_db']:.1f} dB and {clo['max_sensitivity_db']:.1f} dB with all modal "
-        f"couplings positive (collocated variant; stationary random RMS {mod['random_rms_hz']:.3f} vs "
-        f"{clo['random_rms_hz']:.3f} Hz)")}
+        f"couplings positive (stationary random RMS {mod['random_rms_hz']:.3f} vs "
+        f"{clo['random_rms_hz']:.3f} Hz)",
+        '"works" needs every scenario stable and both tuner controllers suppressing at least 2x; '
+        '"stability only" when they are stable but one suppresses less',
+        'the sign pattern of the modal piezo couplings (paper) and of the 16 unlisted modes '
+        '(assumed alternating); equal-force microphonics',
+        'a tuner ADRC tuning with >= 2x suppression (the best one found gives 2.4x) would make '
+        'it "reproduced"')
     return V
 
 
@@ -1141,35 +1340,30 @@ def report(R, A, engine: str, duration_s: float) -> str:
         f"{rows['s1']['saturated']} samples). Each run still has a *twin* without microphonics, and "
         'the *microphonics response* is the run minus its twin (exact: the model is linear and both '
         'clip on the same samples, checked below). '
-        'Claims P3-P5 use the microphonics response; the raw figures are given next to it.')
+        'Claims P3-P5 use the microphonics response; the raw figures are given next to it. '
+        'The paper\'s reading of the amplifier: ideal (no power limit, bandwidth or latency; '
+        'scenario files 1-5); the default plant\'s 3.8 kW amplifier is used for claim P1\'s '
+        'second reading only (`docs/model.md` "RF amplifier").')
     add('')
     add('## Claims')
     add('')
     add('| id | the paper | measured here (definition) | verdict |')
     add('|---|---|---|---|')
-    stmt = {
-        'P1': 'Filling: amplitude error negligible with PI and ADRC; ADRC settles faster; ADRC '
-              'final phase error < 0.01 deg',
-        'P2': 'The tuner loop barely affects the filling (only scenarios 1 and 2 shown)',
-        'P3a': 'Best detuning results with PI in the tuner loop (scenarios 1, 2, 5)',
-        'P3b': 'The PI reduces the detuning about 5x in the time domain against open loop',
-        'P3c': 'Tuner PI loop bandwidth about 350 Hz',
-        'P4': 'AFF (scenario 5) cancels the 80 Hz line',
-        'P5': 'Tuner ADRC limited by the 114 us delay (observer 50 Hz); without the delay it does '
-              'very well',
-        'P6': 'One ADRC-tuner combination (scenario 4 in the text) is unstable',
-        'P7': 'The non-collocated configuration still works with these controllers',
-    }
-    for k in ('P1', 'P2', 'P3a', 'P3b', 'P3c', 'P4', 'P5', 'P6', 'P7'):
-        add(f"| {k} | {stmt[k]} | {V[k]['why']} | **{V[k]['verdict']}** |")
+    for k, claim in CLAIMS.items():
+        add(f"| {k} | {claim} | {V[k]['why']} | **{V[k]['verdict']}** |")
     add('')
-    add('Verdict rules: P1 reproduced when all four parts hold (amplitude RMS < 1e-3 after 3 ms for '
-        'both, ADRC faster to 1e-3 in amplitude and to 1 deg in phase, ADRC final phase RMS < 0.01 '
-        'deg); P2 when closing the tuner loop changes the phase-error trace by < 20 % of its RMS '
-        '(partly: for one tuner controller only); P3b within 5x +- 30 % (partly: >= 3.5); P4 for '
-        '>= 20 dB line reduction against PI alone (partly: >= 6 dB); P5 needs the limitation with '
-        'the delay, a > 20 % gain from removing it and a no-delay ADRC within 10 % of the PI; P6 '
-        'an unstable run or linear loop with the paper\'s parameters.')
+    add('Verdicts: *reproduced*, *partly*, *not* (*not reproduced*: the data refute the claim), '
+        '*used for calibration* (the figure fixed a parameter), *depends on assumptions* (one '
+        'reading of the paper\'s open points gives the claim, another does not: both are shown), '
+        '*stability only* (the runs are stable, the evidence for "works" is missing).')
+    add('')
+    add('### Assumptions behind each verdict')
+    add('')
+    add('| id | verdict | rule | assumptions it rests on | what would change it |')
+    add('|---|---|---|---|---|')
+    for k in CLAIMS:
+        v = V[k]
+        add(f"| {k} | {v['verdict']} | {v['rule']} | {v['assumptions']} | {v['changes']} |")
     add('')
 
     # ---------------- scenario table
@@ -1187,8 +1381,8 @@ def report(R, A, engine: str, duration_s: float) -> str:
         'piezo peak [V] |')
     add('|---|---|---|---|---|---|---|---|---|---|')
     order = ['ol_pi', 'ol_adrc', 's1', 's2', 's3', 's4', 's5', 's1_nd', 's2_nd', 's3_nd', 's4_nd',
-             's5_nd', 's3_fo500', 's3_fo500_nd', 's3_best', 's3_best_nd', 'ol_pi_seed2',
-             's1_seed2', 'ol_pi_seed3', 's1_seed3']
+             's5_nd', 's3_fo500', 's3_fo500_nd', 's3_best', 's3_best_nd', 's1_noline',
+             's2_noline', 's5_noline', 'ol_pi_seed2', 's1_seed2', 'ol_pi_seed3', 's1_seed3']
     for k in order:
         r = rows[k]
         lin = r['linear']
@@ -1368,10 +1562,14 @@ def report(R, A, engine: str, duration_s: float) -> str:
             f"{_fmt(s['rms_first_half'], '{:.3g}')} / {_fmt(s['rms_second_half'], '{:.3g}')} | "
             f"{_fmt(s['det_peak'], '{:.3g}')} | {_fmt(s['piezo_peak'], '{:.3g}')} | {s['saturated']} |")
     add('')
-    add('The engine\'s divergence check (|V| above 3x the set point, |detuning| above 1e5 Hz) cannot '
-        'see an unstable tuner loop whose piezo is held at +-200 V: the detuning stays bounded (a '
-        'limit cycle) and the run "completes". Here the linear spectral radius, the saturation count '
-        'and the detuning RMS are the evidence.')
+    add('The field and detuning bounds of the divergence check (|V| above 3x the set point, '
+        '|detuning| above 1e5 Hz) cannot see an unstable tuner loop whose piezo the +-200 V limits '
+        'clip: the detuning stays bounded (a limit cycle). The saturation check sees it: more than '
+        'run.saturation_limit_s (20 ms) worth of steps at a piezo limit within a sliding window of '
+        '60 ms (`docs/model.md` "Unstable runs"; the former rule, "most steps of every 1 ms period '
+        'for 20 ms in a row", let the RF-ADRC variant, at the limit about half of the time, '
+        'complete). The linear spectral radius, the saturation count and the detuning RMS are the '
+        'evidence beside the status.')
     add('')
 
     # ---------------- RF loop
