@@ -339,3 +339,21 @@ def test_no_false_trip(name):
         est, _ = qd.estimate_rad_s(llrf)
         assert est == pytest.approx(plant.consts.w_half_rad_s, rel=0.01), (name, variant)
     assert core.QUENCH == 5
+
+
+def test_vcav_run_reports_the_quench(tmp_path):
+    """`vcav run scenario_quench`: exit 0, metrics.json with status 'quench' (not 'unstable'),
+    the reason, and the onset, drive-off and detection time in the metrics."""
+    import json
+
+    from virtual_cavity.cli import main
+    out = tmp_path / 'q'
+    code = main(['run', 'scenario_quench', '--engine', 'inprocess', '--out', str(out), '--quiet',
+                 '--no-bag', '--no-figures', '--no-open-loop'])
+    assert code == 0
+    doc = json.loads((out / 'metrics.json').read_text())
+    assert doc['status'] == 'quench' and 'quench detector switched the drive off' in doc['reason']
+    m = doc['metrics']
+    assert 0 < m['quench_detection_time_s'] <= DETECTION_BOUND_S
+    assert m['quench_drive_off_s'] == pytest.approx(m['quench_onset_s'] + m['quench_detection_time_s'])
+    assert m['forward_power_peak_w'] <= 3800.0 * (1 + 1e-9)
