@@ -22,9 +22,17 @@ def build(sc):
     ctrl = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p), plant=p)
     ts_s = p.ts_s
     step = ctrl.step
+    tripped = [False]
 
     def compute(k, x, y, z):
         di, dq = step(k * ts_s, x, y)
+        if not tripped[0] and di == 0.0 and dq == 0.0:
+            t_trip = llrf_controller.quench.trip_time_s(ctrl)
+            if t_trip is not None:
+                tripped[0] = True
+                print(f'llrf_node: quench detected at t = {t_trip:.6f} s (estimated QL below '
+                      f'{sc.llrf.quench_ql_ratio:g} x nominal): drive switched off',
+                      file=sys.stderr, flush=True)
         return float(di), float(dq), 0.0
 
     return compute
