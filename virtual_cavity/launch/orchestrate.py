@@ -484,7 +484,7 @@ def collect_result(sc: Scenario, run_dir: Path,
         scenario=sc, series=ser, status=summary.get('status', 'failed'),
         reason=summary.get('reason', ''), stopped_at_s=summary.get('stopped_at_s'),
         engine='distributed', piezo_clip_count=int(summary.get('piezo_clip_count', 0)),
-        lockstep=summary, files=dict(files))
+        quench=summary.get('quench'), lockstep=summary, files=dict(files))
 
 
 def bag_problem(bag_dir: str | Path) -> str:

@@ -468,7 +468,7 @@ class CavityNode:
     # ------------------------------------------------------------------------------------
 
     def run(self) -> int:
-        from virtual_cavity.sim.engine import DivergenceCheck, with_note
+        from virtual_cavity.sim.engine import DivergenceCheck, quench_info, with_note
         from virtual_cavity.wire.cdr import Vector3StampedCodec
         from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
         from virtual_cavity.lockstep.protocol import ACCEPTED, LateAnswers, Pacer, n_steps
@@ -823,7 +823,7 @@ class CavityNode:
             'status': status, 'reason': reason, 'stopped_at_s': stopped,
             'steps': k_done, 'wall_s': wall,
             'steps_per_s': (k_done / wall) if wall > 0 else 0.0,
-            'piezo_clip_count': plant.clip_count,
+            'piezo_clip_count': plant.clip_count, 'quench': quench_info(plant),
             'rejected': tracker.counts, 'rejected_examples': tracker.examples,
             'rejected_echoes': self.echoes,
             'pacing_overruns': pacer.overruns, 'real_time_factor': own['real_time_factor'],
