@@ -32,14 +32,16 @@ HOLD_PIEZO_V = 0
 
 @kernel
 def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
-              llrf_kind, lp, ls, tp, tst, rate_divider, hold, cp, cs,
+              llrf_kind, lp, ls, tp, tst, rate_divider, tuner_external, hold, cp, cs,
               t_a, probe, fwd, refl, drive, det_a, lor_a, mic_a, pz_a, pv_a, n):
     """Run ``n`` steps from the plant's step k0 = si[K] into the block arrays (index 0..n-1).
 
     ``inj`` (empty, or one value per sample of the run): the detuning injection [Hz] added to
     ``offset0``; ``n_total``: the run's number of steps.  Returns ``(done, code)``: the samples
     written and the divergence code (stepcore.HEALTHY when the block ran through), or a negative
-    stepcore code if the plant refused a step.
+    stepcore code if the plant refused a step.  ``tuner_external`` non-zero: the tuner is not
+    stepped here; the piezo command in force is ``hold[HOLD_PIEZO_V]``, set by the caller (the
+    real-time mode applies a tuner node's answers between blocks).
     """
     out = np.empty(10)
     ts = mf[core.TS]
@@ -53,7 +55,7 @@ def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
         t = k * ts
         core.sample_into(mf, sf, out)
         d_i, d_q = llrf_step(llrf_kind, lp, ls, t, out[0], out[1])
-        if c_div == 0:
+        if c_div == 0 and tuner_external == 0:
             hold[HOLD_PIEZO_V] = tuner_step(tp, tst, t, out[6])
         c_div = 0 if c_div + 1 == rate_divider else c_div + 1
         piezo_v = hold[HOLD_PIEZO_V]

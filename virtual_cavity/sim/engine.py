@@ -283,7 +283,7 @@ def _compiled_block(plant, llrf, tuner, sc, check, inj, n):
     def step_block(blk, m):
         return run_block(plant.mf, plant.mi, plant.sf, plant.si, plant.rec, plant.normals(m),
                          inj, n, offset0, llrf.kind, llrf.prm, llrf.st, tuner.prm, tuner.st,
-                         div, hold, check.cp, check.cs, *_block_arrays(blk), m)
+                         div, 0, hold, check.cp, check.cs, *_block_arrays(blk), m)
     return step_block
 
 

@@ -1,0 +1,94 @@
+"""The plant and the RF loop advanced in short blocks with the piezo command held from outside.
+
+The real-time mode (``cavity_node`` with ``real_time: true``, ``vcav run --real-time``) runs the
+compiled plant and the RF controller in one process at wall-clock pace, and applies the answers
+of a tuner node that lives elsewhere (over ROS 2) at the first step after they arrive, held
+until the next one.  This module is that loop without ROS and without a clock: a
+:class:`HeldPiezoLoop` advances m steps with a given piezo command, and
+:func:`replay_schedule` re-runs a recorded schedule of applied commands, which gives the
+recorded series bit for bit (the only nondeterminism of a real-time run is when the answers
+arrived; the bag records it).
+
+The arithmetic of a step is the in-process engine's (:func:`virtual_cavity.sim.blockloop.run_block`
+with ``tuner_external``), so the step order is the one of docs/model.md; only the tuner's answer
+is taken from the schedule instead of being computed in the loop.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block
+from virtual_cavity.sim.engine import (DivergenceCheck, _block_arrays, compiled_controllers,
+                                       make_objects)
+from virtual_cavity.sim.series import Series
+
+
+class HeldPiezoLoop:
+    """Plant + RF controller of scenario ``sc``, advanced block by block; the piezo command in
+    force [V] is given to each :meth:`advance`.
+
+    The RF controller is the scenario's (compiled: a 100 kHz loop in Python would take about
+    half a core).  ``n_total``: the run's number of steps.  The samples of each
+    block are written into the given :class:`Series` view (``advance(out, m, piezo_v)``).
+    """
+
+    def __init__(self, sc, n_total: int, check_every: int = 100):
+        plant, llrf_b, tuner_b = make_objects(sc)
+        if not compiled_controllers(llrf_b, tuner_b):
+            raise ValueError(f'scenario {sc.name}: the real-time loop needs the built-in '
+                             'RF controller')
+        self.sc = sc
+        self.plant = plant
+        self.llrf = llrf_b
+        self.tuner = tuner_b
+        self.check = DivergenceCheck(sc, check_every, plant)
+        self.n_total = int(n_total)
+        self._hold = np.zeros(1)
+        self._inj = np.zeros(0)
+        self._offset0 = plant.offset_hz
+
+    @property
+    def k(self) -> int:
+        """The next step of the plant."""
+        return self.plant.k
+
+    def advance(self, out: Series, m: int, piezo_v: float) -> tuple[int, int]:
+        """m steps with the piezo command ``piezo_v`` [V] into ``out`` (m samples or more);
+        returns ``(done, code)`` as :func:`run_block` (code != stepcore.HEALTHY: stop)."""
+        p, lc, tc = self.plant, self.llrf, self.tuner
+        self._hold[HOLD_PIEZO_V] = piezo_v
+        return run_block(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), self._inj, self.n_total,
+                         self._offset0, lc.kind, lc.prm, lc.st, tc.prm, tc.st,
+                         self.sc.tuner.rate_divider, 1, self._hold, self.check.cp,
+                         self.check.cs, *_block_arrays(out), m)
+
+
+def replay_schedule(sc, n: int, applied_steps, applied_v) -> tuple[Series, int]:
+    """Re-run ``n`` steps of scenario ``sc`` with the piezo command ``applied_v[i]`` [V] in force
+    from step ``applied_steps[i]`` on (0 V before the first); returns ``(series, code)``.
+
+    The steps must increase.  With the same scenario, seed and RF controller this is the
+    series of the real-time run that recorded the schedule, bit for bit (the block lengths do
+    not change a step's arithmetic).
+    """
+    steps = np.asarray(applied_steps, dtype=np.int64)
+    vals = np.asarray(applied_v, dtype=float)
+    if len(steps) != len(vals) or np.any(np.diff(steps) <= 0) or (len(steps) and steps[0] < 0):
+        raise ValueError('applied_steps must increase from 0 on, one value per step')
+    loop = HeldPiezoLoop(sc, n)
+    ser = Series.empty(n, sc.plant.ts_s)
+    edges = [int(s) for s in steps if s < n] + [n]
+    k, v, i = 0, 0.0, 0
+    code = 0
+    for edge in edges:
+        while k < edge:
+            m = edge - k
+            view = Series(ser.ts_s, {f: a[k:k + m] for f, a in ser.data.items()})
+            done, code = loop.advance(view, m, v)
+            k += done
+            if done < m:
+                return ser.truncated(k), code
+        if i < len(vals) and edge < n:
+            v = float(vals[i])
+            i += 1
+    return ser, code
