@@ -67,6 +67,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument('--domain', type=int, default=None, metavar='N',
                    help='distributed engine: ROS_DOMAIN_ID of the run (default: the environment\'s; '
                    'without one, an own domain id with localhost discovery, printed)')
+    r.add_argument('--real-time', action='store_true',
+                   help='distributed engine, real-time mode: the plant and the RF loop in the '
+                        'cavity node at wall-clock pace, the tuner node over ROS 2 with its real '
+                        'latency (README "Real-time mode"; try the scenario realtime)')
     r.add_argument('--real-time-factor', type=float, default=0.0, metavar='X',
                    help='distributed engine: pace simulated time to X times wall time '
                         '(0 = as fast as possible)')
@@ -187,6 +191,10 @@ def cmd_run(args) -> int:
     except (ConfigError, BagError, DisturbanceExhausted) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT
+    if args.real_time and (args.engine != 'distributed' or 'llrf' in args.external):
+        print('vcav: error: --real-time runs the distributed engine with the RF loop in the '
+              'cavity node: no --engine inprocess, no --external llrf', file=sys.stderr)
+        return EXIT_BAD_INPUT
     if not (args.reply_timeout > 0 and math.isfinite(args.reply_timeout)):
         print(f'vcav: error: --reply-timeout {args.reply_timeout:g}: must be > 0 (seconds)',
               file=sys.stderr)
@@ -213,7 +221,7 @@ def cmd_run(args) -> int:
                                external=tuple(args.external),
                                real_time_factor=args.real_time_factor,
                                reply_timeout_s=args.reply_timeout, domain=args.domain,
-                               bag_options=_bag_options(args))
+                               bag_options=_bag_options(args), real_time=args.real_time)
         if isinstance(res, int):
             return res
     # the open-loop twin runs the built-in RF controller: a run with an external RF controller
@@ -296,7 +304,8 @@ def isolation(external=(), domain: int | None = None, env=None, pid: int | None 
 
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                      real_time_factor: float = 0.0, reply_timeout_s: float = 10.0,
-                     domain: int | None = None, bag_options: dict | None = None):
+                     domain: int | None = None, bag_options: dict | None = None,
+                     real_time: bool = False):
     """The distributed run (its time master, the cavity node, writes out/bag).  Ctrl-C / SIGTERM stop every
     node (the bag is finalised as 'interrupted'): exit code EXIT_INTERRUPTED.  A failure is
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
@@ -319,7 +328,8 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                                    real_time_factor=real_time_factor,
                                    reply_timeout_s=reply_timeout_s, domain_id=domain_id,
                                    discovery_range=discovery_range,
-                                   node_overrides=over if record else None)
+                                   node_overrides=over if record else None,
+                                   real_time=real_time)
     except (KeyboardInterrupt, Terminated):
         problem = bag_problem(out / 'bag') if record else ''
         print('vcav: interrupted; every node is stopped'

@@ -183,6 +183,7 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
                     log: Callable[[str], None] | None = None,
                     on_started: Callable[[dict[str, int]], None] | None = None,
                     record: bool = False,
+                    real_time: bool = False,
                     ) -> DistributedRunResult:
     """Run ``scenario`` with the cavity, LLRF and tuner nodes as separate processes.
 
@@ -221,6 +222,10 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         Receives progress lines (default: silent).
     on_started : callable, optional
         Called with ``{node name: pid}`` once every process is started (tests, monitoring).
+    real_time : bool
+        The real-time mode (``virtual_cavity.ros.realtime_loop``): the cavity node runs the
+        plant and the RF controller at wall-clock pace; only the tuner node is started (or
+        awaited, ``external=('tuner',)``) and answers over ROS 2 with its real latency.
     record : bool
         Also start a ``recorder_node`` that records every topic into ``<out_dir>/bag``
         (rosbag2, see ``virtual_cavity.ros.recorder_node``); the cavity node waits for its
@@ -247,6 +252,9 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     for r in external:
         if r not in CONTROLLER_ROLES:
             raise ValueError(f'external role {r!r}: must be one of {", ".join(CONTROLLER_ROLES)}')
+    if real_time and 'llrf' in external:
+        raise ValueError('real_time: the RF loop runs in the cavity node; no external llrf')
+    roles = tuple(r for r in CONTROLLER_ROLES if not (real_time and r == 'llrf'))
     duration = scenario.run.duration_s if duration_s is None else float(duration_s)
     sc = dataclasses.replace(scenario, run=dataclasses.replace(scenario.run,
                                                                duration_s=duration))
@@ -262,10 +270,14 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     disc = max(discovery_timeout_s, external_wait_s) if external else discovery_timeout_s
     if run_timeout_s is None:
         per_step = 2e-3 if real_time_factor <= 0 else max(2e-3, 2 * sc.plant.ts_s / real_time_factor)
+        if real_time:
+            per_step = 2 * sc.plant.ts_s
         run_timeout_s = disc + 60.0 + n * per_step + baseline_round_trips * 2e-3
     overrides = {r: dict((node_overrides or {}).get(r, {})) for r in NODES}
     cavity_p = {
-        'controllers': list(CONTROLLER_ROLES),
+        'controllers': list(roles),
+        'real_time': bool(real_time),
+        'scenario_file': str(params_file) if real_time else '',
         'tuner_rate_divider': sc.tuner.rate_divider,
         'reply_timeout_s': float(reply_timeout_s),
         'discovery_timeout_s': float(disc),
@@ -281,6 +293,8 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         abort_file = prepare_bag(sc, base / 'bag', run_dir, cavity_p)
     ctrl_p = {'start_timeout_s': float(disc + 30.0),
               'idle_timeout_s': float(reply_timeout_s + 10.0)}
+    if real_time:
+        ctrl_p['latest_only'] = True     # the newest sample only: no backlog, no old answers
 
     procs: dict[str, _Proc] = {}
     files = {'params': str(params_file), 'series': str(run_dir / 'series.npz'),
@@ -288,7 +302,7 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     failure = ''
     t_start = time.monotonic()
     try:
-        for role in CONTROLLER_ROLES:
+        for role in roles:
             if role in external:
                 continue
             p = dict(ctrl_p)

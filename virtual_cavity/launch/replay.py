@@ -347,6 +347,30 @@ def add_parser(sub) -> None:
     p.add_argument('--quiet', action='store_true', help='no progress lines')
 
 
+def _replay_realtime(args) -> int:
+    """``vcav replay`` of a real-time recording: re-run it in-process with its recorded schedule
+    of applied piezo commands and compare; exit 0 when bit-identical, 4 when not."""
+    from virtual_cavity.sim.recording import replay_realtime
+    out = Path(args.out or 'out/replay')
+    out.mkdir(parents=True, exist_ok=True)
+    ser, rec, differ = replay_realtime(args.bag)
+    ser.save(out / 'series.npz')
+    print(f'vcav replay: {args.bag} is a real-time recording: re-ran {len(ser)} steps in-process '
+          f'with its {_applied_count(args.bag)} recorded piezo applications -> {out / "series.npz"}')
+    if differ:
+        print(f'vcav replay: differs from the recording in: {", ".join(differ)}', file=sys.stderr)
+        return 4
+    print('vcav replay: bit-identical to the recorded series (every field)')
+    return 0
+
+
+def _applied_count(bag) -> int:
+    """Messages on /cavity/piezo_applied of a real-time recording."""
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.storage.bag import bag_info
+    return bag_info(bag)['topics'][T.PIEZO_APPLIED]['count']
+
+
 def cmd_replay(args) -> int:
     """``vcav replay``: exit 0 done, 2 bad input, 4 failed, 130 interrupted."""
     from virtual_cavity.storage.bag import BagError
@@ -364,6 +388,10 @@ def cmd_replay(args) -> int:
         if args.into is None and (args.params or overrides):
             raise ConfigError('--params / --set configure the controller of --into; give '
                               '--into llrf or --into tuner')
+        from virtual_cavity.lockstep import topics as T
+        from virtual_cavity.storage.bag import bag_info
+        if args.into is None and T.PIEZO_APPLIED in bag_info(args.bag)['topics']:
+            return _replay_realtime(args)
         scan_bag(args.bag)      # bad input is reported before anything starts
     except (BagError, ConfigError) as e:
         print(f'vcav: error: {e}', file=sys.stderr)

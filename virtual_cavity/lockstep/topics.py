@@ -72,6 +72,9 @@ DRIVE = '/llrf/drive'
 PIEZO = '/tuner/piezo'
 CLOCK = '/clock'
 STATUS = '/cavity/status'
+#: real-time recordings only: the piezo command the cavity node applied (stamp: the step it
+#: acts from; x = voltage [V], y = the step of the sample it answers, z = its latency [s])
+PIEZO_APPLIED = '/cavity/piezo_applied'
 #: the recorder's acknowledgement of the steps it has recorded (see the module docstring)
 RECORDER_ACK = '/recorder/ack'
 #: baseline topics by role: (ping, pong)
@@ -89,6 +92,7 @@ FRAME_IDS = {
     DETUNING_PARTS: 'detuning_parts',
     DRIVE: 'drive',
     PIEZO: 'piezo',
+    PIEZO_APPLIED: 'piezo_applied',
     RECORDER_ACK: 'recorder_ack',
 }
 for _ping, _pong in PING_PONG.values():
@@ -104,6 +108,7 @@ TYPES = {
     DETUNING_PARTS: VECTOR3_STAMPED,
     DRIVE: VECTOR3_STAMPED,
     PIEZO: VECTOR3_STAMPED,
+    PIEZO_APPLIED: VECTOR3_STAMPED,
     CLOCK: CLOCK_TYPE,
     STATUS: STRING_TYPE,
     RECORDER_ACK: VECTOR3_STAMPED,

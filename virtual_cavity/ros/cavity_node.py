@@ -67,6 +67,18 @@ provenance_file          ''          JSON object: the bag's run_provenance recor
 abort_reason_file        ''          on SIGINT/SIGTERM: if this file exists, the bag's status
                                      is 'failed' with its text as the reason (the orchestrator
                                      writes why it stops a run), else 'interrupted'
+real_time                false       true: the real-time mode (virtual_cavity.ros.realtime_loop):
+                                     the plant and the RF controller here at wall-clock pace,
+                                     only the tuner over ROS 2 (controllers: [tuner] or none)
+rt_block_steps           10          real-time mode: steps per block (10 = 100 us)
+monitor_every            100         real-time mode: probe, forward, reflected, detuning parts
+                                     published every N steps (the live view; 0 = never)
+rt_priority              10          real-time mode: SCHED_FIFO priority of the loop (0 = do
+                                     not ask); what was in force is reported
+rt_mlock                 true        real-time mode: mlockall (reported)
+scenario_file            ''          real-time mode: the run's parameter file, whose llrf_node
+                                     section configures the RF controller run here (a node
+                                     gets only its own and the shared section)
 =======================  ==========  =========================================================
 
 Recording (``bag``): the time master writes the bag itself, so that no fourth process reads
@@ -124,6 +136,12 @@ OWN_PARAMETERS = {
     'bag_block_steps': 2048,
     'provenance_file': '',
     'abort_reason_file': '',
+    'real_time': False,
+    'rt_block_steps': 10,
+    'monitor_every': 100,
+    'rt_priority': 10,
+    'rt_mlock': True,
+    'scenario_file': '',
 }
 
 SERIES_FILE = 'series.npz'
@@ -215,6 +233,28 @@ class CavityNode:
         if own['bag_block_steps'] < 1:
             raise NodeError(f"parameter 'bag_block_steps' = {own['bag_block_steps']!r}: "
                             'must be >= 1')
+        if own['real_time']:
+            if 'llrf' in self.roles:
+                raise NodeError("parameter 'controllers': the real-time mode runs the RF loop in "
+                                "this node (a 100 kHz loop cannot cross DDS): give [tuner] or none")
+            for name in ('rt_block_steps',):
+                if own[name] < 1:
+                    raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 1')
+            for name in ('monitor_every', 'rt_priority'):
+                if own[name] < 0:
+                    raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
+            if not own['scenario_file']:
+                raise NodeError("parameter 'scenario_file' is required in the real-time mode: "
+                                "the run's parameter file (its llrf_node section configures the "
+                                'RF controller of this node)')
+            from virtual_cavity.sim.config import ConfigError, load_scenario
+            try:
+                whole = load_scenario(own['scenario_file'])
+            except ConfigError as e:
+                raise NodeError(f"parameter 'scenario_file': {e}") from None
+            # the RF controller's parameters from the file; the plant and run as given here
+            import dataclasses
+            self.scenario = sc = dataclasses.replace(sc, llrf=whole.llrf)
         self.bag = self._open_bag(own, sc) if own['bag'] else None
         #: the tuner failed the run (no answer, non-finite): nothing more to wait for
         self.tuner_failed = False
@@ -268,16 +308,28 @@ class CavityNode:
                 raise self.NodeError(f"parameter 'provenance_file' = {own['provenance_file']!r}: "
                                      'not a JSON object')
             prov = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in doc.items()}
-        topics = recording_topics(bool(own['bag_analysis_topics']), self.roles,
-                                  int(own['clock_every']))
+        extra = ()
+        if own['real_time']:
+            # the drive is this node's; the tuner's answers go in as they came, with the steps
+            # they were applied at (virtual_cavity.ros.realtime_loop)
+            topics = recording_topics(bool(own['bag_analysis_topics']), ('llrf',),
+                                      int(own['clock_every']))
+            extra = ((self.T.PIEZO, self.T.TYPES[self.T.PIEZO]),
+                     (self.T.PIEZO_APPLIED, self.T.TYPES[self.T.PIEZO_APPLIED]))
+        else:
+            topics = recording_topics(bool(own['bag_analysis_topics']), self.roles,
+                                      int(own['clock_every']))
         try:
-            return BagSink(own['bag'], sc, 'distributed', clock_every=int(own['clock_every']),
+            return BagSink(own['bag'], sc, 'real-time' if own['real_time'] else 'distributed',
+                           clock_every=int(own['clock_every']),
                            compression=own['bag_compression'] or None, topics=topics,
-                           rate_divider=self.schedule.rate_divider, provenance_record=prov)
+                           rate_divider=self.schedule.rate_divider, provenance_record=prov,
+                           extra_topics=extra)
         except BagError as e:
             raise self.NodeError(f"parameter 'bag' = {own['bag']!r}: {e}") from None
 
-    def _close_bag(self, status: str, reason: str, stopped, exit_code: int) -> int:
+    def _close_bag(self, status: str, reason: str, stopped, exit_code: int,
+                   extra: dict[str, str] | None = None) -> int:
         """Finalise the bag with the run's status; returns the exit code (2 if it failed)."""
         from virtual_cavity.storage.bag import BagError
         if exit_code == 130:
@@ -286,11 +338,12 @@ class CavityNode:
                 status, reason = 'failed', Path(abort).read_text().strip()
             else:
                 status = 'interrupted'
-        extra = {'rejected_answers': json.dumps(self.tracker.counts),
-                 'rejected_examples': json.dumps(self.tracker.examples, default=str),
-                 'rejected_echoes': json.dumps(self.echoes)}
+        record = {'rejected_answers': json.dumps(self.tracker.counts),
+                  'rejected_examples': json.dumps(self.tracker.examples, default=str),
+                  'rejected_echoes': json.dumps(self.echoes)}
+        record.update(extra or {})
         try:
-            self.bag.close(status, reason, stopped, extra)
+            self.bag.close(status, reason, stopped, record)
         except BagError as e:
             self.log.error(f'recording: {e}')
             return exit_code or 2
@@ -468,6 +521,9 @@ class CavityNode:
     # ------------------------------------------------------------------------------------
 
     def run(self) -> int:
+        if self.own['real_time']:
+            from virtual_cavity.ros.realtime_loop import RealTimeRun
+            return RealTimeRun(self).run()
         from virtual_cavity.sim.engine import DivergenceCheck, quench_info, with_note
         from virtual_cavity.wire.cdr import Vector3StampedCodec
         from virtual_cavity.wire.cdr import decode_vector3_stamped as dec

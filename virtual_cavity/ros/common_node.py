@@ -276,12 +276,14 @@ class ControllerNode:
     detuning samples with ``k % rate_divider == 0``) with ``compute(k, x, y, z)``, stamped as the
     sample; a repeated sample gets the previous answer (the algorithm is not stepped twice).
     No timer drives the control: a steady-clock timer only watches for the end of the run.
-    It exits when the cavity node reports the end of the run on ``/cavity/status``, or when
+    With ``latest_only`` (the real-time mode) it answers only the newest of the samples queued
+    when it wakes up.  It exits when the cavity node reports the end of the run on
+    ``/cavity/status``, or when
     no sample arrived for ``idle_timeout_s`` (after the first one) or ``start_timeout_s``
     (before it; 0 = wait forever).
     """
 
-    OWN = {'idle_timeout_s': 10.0, 'start_timeout_s': 0.0}
+    OWN = {'idle_timeout_s': 10.0, 'start_timeout_s': 0.0, 'latest_only': False}
 
     def __init__(self, role: str, node_name: str,
                  build: Callable[[Any], Callable[[int, float, float, float], tuple[float, float, float]]],
@@ -292,6 +294,10 @@ class ControllerNode:
         own, rest = take_own_parameters(self.node, self.OWN)
         self.idle_timeout_s = own['idle_timeout_s']
         self.start_timeout_s = own['start_timeout_s']
+        #: answer only the newest of the samples that have queued up (the real-time mode: an
+        #: old sample's answer would only be overtaken); the others are counted as skipped
+        self.latest_only = bool(own['latest_only'])
+        self.skipped = 0
         self.scenario = scenario_of(self.node, rest, node_name)
         self.ts_s = self.scenario.plant.ts_s
         try:
@@ -407,9 +413,17 @@ class ControllerNode:
         cpu0 = time.process_time()
         gc.disable()   # the sample path makes no reference cycles; no collector pauses
         try:
+            latest_only = self.latest_only
             while not self.done:
                 for i in wait(housekeeping_s):
                     data = take(i)
+                    if latest_only and i == 0 and data is not None:
+                        while True:            # the newest sample of the queue
+                            newer = take(0)
+                            if newer is None:
+                                break
+                            self.skipped += 1
+                            data = newer
                     if data is not None:
                         handlers[i](data)
                 now = time.monotonic()
@@ -426,7 +440,9 @@ class ControllerNode:
             self.node.get_logger().info(
                 f'stopping: {self.done or "shutdown"}; answered {self.answered} samples, '
                 f'{self.cache.repeats} repeated, {self.cache.stale} stale, '
-                f'{self.bad_stamps} bad stamps; cpu {time.process_time() - cpu0:.2f} s')
+                f'{self.bad_stamps} bad stamps'
+                + (f', {self.skipped} skipped (latest_only)' if self.latest_only else '')
+                + f'; cpu {time.process_time() - cpu0:.2f} s')
             waiter.close()
             ex.remove_node(self.node)
             ex.shutdown(0)

@@ -96,11 +96,13 @@ def scenario_path(scenario: str | int | Path) -> Path:
     p = Path(s)
     if p.is_file():
         return p
-    for q in (config_dir() / s, config_dir() / f'{s}.yaml'):
+    for q in (config_dir() / s, config_dir() / f'{s}.yaml', config_dir() / f'scenario_{s}.yaml'):
         if q.name.startswith('scenario') and q.is_file():
             return q
-    raise ConfigError(s, 'scenario', f'no such file (give a packaged scenario, {numbers}, by number '
-                      f'or name, or a path to a YAML file)')
+    named = ', '.join(n[len('scenario_'):] for n in packaged if n.startswith('scenario_'))
+    raise ConfigError(s, 'scenario', f'no such file (give a packaged scenario, {numbers}'
+                      + (f', {named}' if named else '') + ', by number or name, or a path to a '
+                      'YAML file)')
 
 
 # --------------------------------------------------------------------------------------------

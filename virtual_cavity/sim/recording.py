@@ -89,12 +89,13 @@ class BagSink:
     def __init__(self, bag_dir, sc, engine: str = 'inprocess', clock_every: int = CLOCK_EVERY,
                  background: bool = True, compression: str | None = None,
                  topics=None, rate_divider: int | None = None,
-                 provenance_record: dict[str, str] | None = None):
+                 provenance_record: dict[str, str] | None = None, extra_topics=()):
         """``topics``: the recorded topics (default RECORDED_TOPICS; see
         :func:`recording_topics`), /cavity/probe always among them; ``compression``: chunk
         compression (None, 'zstd', 'lz4'); ``rate_divider``: the tuner's (default the
         scenario's); ``provenance_record``: the run_provenance record (default built from
-        ``sc``)."""
+        ``sc``); ``extra_topics``: ``(name, type)`` of topics written message by message with
+        :meth:`write_message` (after the table topics)."""
         self.sc = sc
         self.div = sc.tuner.rate_divider if rate_divider is None else int(rate_divider)
         self.clock_every = clock_every
@@ -110,9 +111,12 @@ class BagSink:
         qos = qos_profile_yaml(depth=T.QOS_DEPTH)
         for topic in self.topics:
             self.writer.add_topic(topic, T.TYPES[topic], qos)
+        for topic, typ in extra_topics:
+            self.writer.add_topic(topic, typ, qos)
         self.writer.write_metadata('run_provenance', provenance_record
                                    if provenance_record is not None else provenance(sc, engine))
         self.counts = {t: 0 for t in self.topics}
+        self.counts.update({t: 0 for t, _ in extra_topics})
         self._queue = None
         self._error: BaseException | None = None
         if background:
@@ -133,6 +137,11 @@ class BagSink:
                     self._write_table(*item)
                 except BaseException as e:     # raised again in the caller's thread
                     self._error = e
+
+    def write_message(self, topic: str, cdr: bytes, log_time_ns: int) -> None:
+        """Write one message of an extra topic now (thread-safe beside the writer thread)."""
+        self.writer.write(topic, cdr, log_time_ns)
+        self.counts[topic] += 1
 
     def _raise_writer_error(self) -> None:
         if self._error is not None:
@@ -192,7 +201,7 @@ class BagSink:
             (T.PIEZO, v3('piezo'), (row['piezo_v'], -1, -1), piezo),
             (T.CLOCK, clock_layout(), (), clock),
         ]
-        return [c for c in columns if c[0] in self.counts]
+        return [c for c in columns if c[0] in self.topics]
 
     def _write_table(self, vals, t, piezo, clock) -> None:
         """Write one block's table: a row per step, its messages in the order /cavity/probe,
@@ -255,6 +264,45 @@ def write_series_bag(bag_dir, sc, ser: Series, status: str = 'completed', reason
     return Path(bag_dir)
 
 
+def replay_realtime(bag_path):
+    """Re-run a real-time recording in-process with its recorded schedule of applied piezo
+    commands: ``(replayed series, recorded series, [fields that differ])``.  The plant and the
+    RF controller are those of the recorded resolved parameters; the only nondeterminism of a
+    real-time run (when the tuner's answers arrived) is in the schedule, so the list is empty.
+    BagError for a bag that is not a real-time recording."""
+    import tempfile
+
+    from virtual_cavity.sim.config import ConfigError, load_scenario
+    from virtual_cavity.sim.realtime import replay_schedule
+    from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
+
+    info = bag_info(bag_path)
+    if T.PIEZO_APPLIED not in info['topics']:
+        raise BagError(f'{bag_path}: no {T.PIEZO_APPLIED} topic: not a real-time recording')
+    prov = info['metadata'].get('run_provenance', {})
+    if not prov.get('resolved_parameters'):
+        raise BagError(f'{bag_path}: no resolved parameters in run_provenance')
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(tmp) / 'params.yaml'
+        p.write_text(prov['resolved_parameters'])
+        try:
+            sc = load_scenario(p)
+        except ConfigError as e:
+            raise BagError(f'{bag_path}: recorded parameters: {e}') from None
+    dt = ts_ns(sc.plant.ts_s)
+    steps, vals = [], []
+    for _topic, _typ, t_ns, raw in read_raw_messages(bag_path, [T.PIEZO_APPLIED]):
+        steps.append(t_ns // dt)
+        vals.append(dec(raw).x)
+    rec = series_from_bag(bag_path)
+    ser, _code = replay_schedule(sc, len(rec), steps, vals)
+    differ = [f for f in rec.data if f != 't_s' and not np.array_equal(
+        ser.data[f][:len(rec)], rec.data[f], equal_nan=True)]
+    if len(ser) != len(rec):
+        differ.append(f'length ({len(ser)} replayed, {len(rec)} recorded)')
+    return ser, rec, differ
+
+
 def recorded_microphonics(bag_path: str, ts_s: float) -> np.ndarray:
     """The microphonics part [Hz] of a recorded run, one value per sample (checks Ts): the
     disturbance that ``microphonics.source: bag`` replays."""
@@ -276,7 +324,13 @@ def series_from_bag(path) -> Series:
         ts = float(prov['ts_s'])
     except (KeyError, ValueError):
         ts = None
+    real_time = T.PIEZO_APPLIED in info['topics']
     rows: dict[str, dict[int, tuple]] = {t: {} for t in RECORDED_TOPICS if t != T.CLOCK}
+    if real_time:
+        # a real-time recording: /tuner/piezo holds the answers as they came; the piezo
+        # command in force is that of the applications (virtual_cavity.ros.realtime_loop)
+        del rows[T.PIEZO]
+        rows[T.PIEZO_APPLIED] = {}
     for topic, _typ, t_ns, raw in read_raw_messages(path, [t for t in rows]):
         try:
             sec, nsec, _frame, x, y, z = decode_vector3_stamped(raw)
@@ -306,7 +360,7 @@ def series_from_bag(path) -> Series:
             d['lorentz_hz'][i], d['microphonics_hz'][i], d['piezo_hz'][i] = r
         else:       # not recorded (a recording without the analysis topics)
             d['lorentz_hz'][i] = d['microphonics_hz'][i] = d['piezo_hz'][i] = math.nan
-        r = rows[T.PIEZO].get(s)
+        r = rows[T.PIEZO_APPLIED if real_time else T.PIEZO].get(s)
         if r:
             last_pv = r[0]
         d['piezo_v'][i] = last_pv

@@ -1,0 +1,105 @@
+"""The real-time mode with real processes: the plant and the RF loop in the cavity node at
+wall-clock pace, the tuner node over ROS 2 (virtual_cavity.ros.realtime_loop).
+
+* a 2 s real-time run of the scenario ``realtime`` completes, at real time within 5 %, with
+  its tuner latency measured, and ``vcav replay`` of its bag re-runs it bit for bit;
+* a tuner node that stops answering (SIGSTOP) leaves its last command in force and fails the
+  run after reply_timeout_s naming it; the bag is finalised.
+
+Each test uses its own ROS_DOMAIN_ID (210-219), discovery on LOCALHOST, bounds its wall time and
+stops every process it started by pid.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+
+from virtual_cavity.cli import main as vcav  # noqa: E402
+from virtual_cavity.launch.orchestrate import leftover_processes  # noqa: E402
+from virtual_cavity.storage.bag import bag_info  # noqa: E402
+from virtual_cavity.lockstep import topics as T  # noqa: E402
+
+import ros_helpers as H  # noqa: E402
+
+
+def _run(out, domain, *extra, duration='2'):
+    cmd = [sys.executable, '-m', 'virtual_cavity.cli', 'run', 'realtime', '--real-time',
+           '--duration', duration, '--out', str(out), '--no-open-loop', '--no-figures',
+           '--quiet', *extra]
+    return subprocess.Popen(cmd, env=H.env(domain), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def _finish(p, timeout):
+    try:
+        return p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+
+
+def test_real_time_run_keeps_real_time_and_its_bag_replays_bit_for_bit(tmp_path, capsys):
+    out = tmp_path / 'rt'
+    p = _run(out, 210)
+    pids = {}
+    try:
+        while p.poll() is None and len(pids) < 2:
+            pids = H.children(out)
+            time.sleep(0.1)
+        _, err = _finish(p, 120)
+        assert p.returncode == 0, err
+        assert leftover_processes(pids.values()) == [], pids
+    finally:
+        H.stop(pids.values())
+    assert set(pids) <= {'cavity_node', 'tuner_node'}, pids    # no LLRF node: it runs inside
+    run = json.loads((out / 'distributed' / 'cavity_run.json').read_text())
+    rt = run['real_time']
+    assert run['status'] == 'completed' and run['steps'] == 200000
+    assert abs(rt['real_time_factor'] - 1.0) < 0.05, rt
+    lat = rt['tuner_latency']
+    assert rt['answers']['applied'] == lat['n'] > 100, rt
+    assert 0 < lat['p50_s'] <= lat['p99_s'] <= lat['max_s'], lat
+    info = bag_info(out / 'bag')
+    assert info['topics'][T.PIEZO_APPLIED]['count'] == rt['answers']['applied']
+    assert info['topics'][T.PIEZO]['count'] == rt['answers']['answers']
+    assert info['topics'][T.DRIVE]['count'] == 200000
+    assert json.loads(info['metadata']['run_status']['real_time'])['answers'] == rt['answers']
+    capsys.readouterr()
+    assert vcav(['replay', str(out / 'bag'), '--out', str(tmp_path / 'replay')]) == 0
+    assert 'bit-identical' in capsys.readouterr().out
+    rec, again = np.load(out / 'series.npz'), np.load(tmp_path / 'replay' / 'series.npz')
+    for key in ('probe', 'drive', 'detuning_hz', 'piezo_v'):
+        assert np.array_equal(rec[key], again[key]), key
+
+
+def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path):
+    out = tmp_path / 'rt'
+    p = _run(out, 211, '--reply-timeout', '1', duration='20')
+    pids = {}
+    try:
+        assert H.wait_for_text(H.cavity_log(out), 'real-time scheduling', proc=p), _finish(p, 5)
+        pids = H.children(out)
+        time.sleep(0.5)
+        t_stop = time.time()
+        os.kill(pids['tuner_node'], signal.SIGSTOP)
+        _, err = _finish(p, 60)
+        t_end = time.time()
+        assert p.returncode == 4, err
+        assert 'tuner_node' in err and 'reply_timeout_s' in err and 'Traceback' not in err, err
+        assert t_end - t_stop < 1.0 + 10.0, t_end - t_stop
+    finally:
+        H.stop(pids.values())
+    st = bag_info(out / 'bag')['metadata']['run_status']
+    assert st['status'] == 'failed' and 'tuner_node' in st['reason'], st
+    ser = np.load(out / 'series.npz')
+    # the last command stayed in force: the piezo voltage is constant after the last answer
+    pv = ser['piezo_v']
+    assert len(pv) > 50000 and np.all(pv[-50000:] == pv[-1])
