@@ -66,8 +66,25 @@ def make_plant(sc: Scenario) -> Plant:
     p = sc.plant
     recorded = None
     if p.microphonics.enabled and p.microphonics.source == 'bag':
-        recorded = recorded_microphonics(p.microphonics.bag_path, p.ts_s)
+        recorded = _recorded(p.microphonics.bag_path, p.ts_s)
     return Plant(p, seed=sc.run.seed, recorded_microphonics=recorded)
+
+
+#: the last replayed disturbance read: (bag path, Ts, the bag's metadata mtime) -> samples
+_RECORDED: dict[tuple, np.ndarray] = {}
+
+
+def _recorded(bag_path: str, ts_s: float) -> np.ndarray:
+    """recorded_microphonics, read once per bag (a sweep replays one bag in every point; the
+    bag's metadata.yaml changing re-reads it); a copy for every plant."""
+    from pathlib import Path
+
+    meta = Path(bag_path) / 'metadata.yaml'
+    key = (str(bag_path), float(ts_s), meta.stat().st_mtime_ns if meta.is_file() else None)
+    if key not in _RECORDED:
+        _RECORDED.clear()
+        _RECORDED[key] = recorded_microphonics(bag_path, ts_s)
+    return _RECORDED[key].copy()
 
 
 def make_objects(sc: Scenario):

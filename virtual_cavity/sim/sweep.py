@@ -508,6 +508,7 @@ def _results(spec: SweepSpec, todo, workers: int, scheduler: str | None) -> Iter
     import concurrent.futures as cf
     from concurrent.futures.process import BrokenProcessPool
 
+    _preload(raw, src)                      # the forked workers inherit it
     ex = _executor_local(workers)
     try:
         futs = [ex.submit(run_point, raw, src, i, p) for i, p in todo]
@@ -518,6 +519,15 @@ def _results(spec: SweepSpec, todo, workers: int, scheduler: str | None) -> Iter
                 raise SweepInterrupted('a worker process died') from None
     finally:
         ex.shutdown(wait=False, cancel_futures=True)
+
+
+def _preload(raw, src) -> None:
+    """Read what every point needs once: the base scenario and a replayed disturbance."""
+    from virtual_cavity.sim import engine
+
+    mic = _base(raw, src).plant.microphonics
+    if mic.enabled and mic.source == 'bag':
+        engine._recorded(mic.bag_path, _base(raw, src).plant.ts_s)
 
 
 def _results_dask(raw, src, todo, workers, scheduler) -> Iterable[dict]:
