@@ -2,8 +2,9 @@
 runs, in one process, on a local pool of worker processes and on a Dask LocalCluster.
 
 Prints, for each way of running, the run-steps/s of the whole sweep (wall time from the
-submission of the first point to the last row written: the pool's or the cluster's start-up
-included) and whether its table is the one-process table bit for bit.
+submission of the first point to the last row written: the pool's start-up included; the
+LocalCluster once with its start-up, once already running with its workers' kernels loaded,
+as a cluster is) and whether its table is the one-process table bit for bit.
 
 usage: .venv/bin/python benchmarks/sweep_rate.py [--points 64] [--duration 0.5] [--workers 2]
        [--no-dask] [--no-serial]
@@ -42,9 +43,17 @@ def main() -> int:
     if not args.no_serial:
         ways.append(('one process', dict(workers=1)))
     ways.append((f'local pool of {args.workers} processes', dict(workers=args.workers)))
+    cluster = None
     if not args.no_dask:
-        ways.append((f'Dask LocalCluster of {args.workers} workers',
+        ways.append((f'Dask LocalCluster of {args.workers} (started)',
                      dict(workers=args.workers, scheduler='local')))
+        from dask.distributed import Client, LocalCluster
+        cluster = LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        with Client(cluster) as c:                       # the workers load the kernels once
+            c.run(S.run_point, spec.raw, spec.source, 0, S.points(spec)[0])
+        ways.append((f'Dask cluster of {args.workers}, running', dict(
+            workers=args.workers, scheduler=cluster.scheduler_address)))
     ref = None
     with tempfile.TemporaryDirectory() as tmp:
         for label, kw in ways:
@@ -57,6 +66,8 @@ def main() -> int:
             print(f'{label:38s} {s["run_steps_per_s"] / 1e6:6.2f} M run-steps/s '
                   f'({wall:.2f} s wall; counts {s["counts"]}; '
                   f'table {"= " if table == ref else "!= "}the first)')
+    if cluster is not None:
+        cluster.close()
     return 0
 
 

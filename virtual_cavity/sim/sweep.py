@@ -405,6 +405,17 @@ def run_point(raw: dict, src: str, index: int, values: dict[str, Any]) -> dict[s
     return row | {'status': status, 'stable': stable, 'reason': reason} | m
 
 
+def run_points(raw: dict, src: str, items: list) -> list[dict[str, Any]]:
+    """:func:`run_point` of every ``(index, values)`` of ``items``: one task of a pool or a
+    cluster (a few points per task: the task overhead of Dask is about a millisecond)."""
+    return [run_point(raw, src, i, p) for i, p in items]
+
+
+def _chunks(todo: list, workers: int) -> list[list]:
+    size = max(1, min(8, len(todo) // max(1, 4 * workers)))
+    return [todo[i:i + size] for i in range(0, len(todo), size)]
+
+
 # --------------------------------------------------------------------------------------------
 # the sweep
 
@@ -511,10 +522,10 @@ def _results(spec: SweepSpec, todo, workers: int, scheduler: str | None) -> Iter
     _preload(raw, src)                      # the forked workers inherit it
     ex = _executor_local(workers)
     try:
-        futs = [ex.submit(run_point, raw, src, i, p) for i, p in todo]
+        futs = [ex.submit(run_points, raw, src, c) for c in _chunks(todo, workers)]
         for f in cf.as_completed(futs):
             try:
-                yield f.result()
+                yield from f.result()
             except BrokenProcessPool:
                 raise SweepInterrupted('a worker process died') from None
     finally:
@@ -548,9 +559,10 @@ def _results_dask(raw, src, todo, workers, scheduler) -> Iterable[dict]:
     else:
         client = Client(scheduler)
     try:
-        futs = [client.submit(run_point, raw, src, i, p, pure=False) for i, p in todo]
+        n = max(workers, len(client.scheduler_info().get('workers', {})) or workers)
+        futs = [client.submit(run_points, raw, src, c, pure=False) for c in _chunks(todo, n)]
         for f in as_completed(futs):
-            yield f.result()
+            yield from f.result()
     finally:
         client.close()
         if cluster is not None:
