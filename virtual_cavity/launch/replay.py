@@ -350,7 +350,7 @@ def add_parser(sub) -> None:
 def _replay_realtime(args) -> int:
     """``vcav replay`` of a real-time recording: re-run it in-process with its recorded schedule
     of applied piezo commands and compare; exit 0 when bit-identical, 4 when not."""
-    from virtual_cavity.sim.recording import replay_realtime
+    from virtual_cavity.sim.realtime import replay_realtime
     out = Path(args.out or 'out/replay')
     out.mkdir(parents=True, exist_ok=True)
     ser, rec, differ = replay_realtime(args.bag)

@@ -92,3 +92,45 @@ def replay_schedule(sc, n: int, applied_steps, applied_v) -> tuple[Series, int]:
             v = float(vals[i])
             i += 1
     return ser, code
+
+
+def replay_realtime(bag_path):
+    """Re-run a real-time recording in-process with its recorded schedule of applied piezo
+    commands: ``(replayed series, recorded series, [fields that differ])``.  The plant and the
+    RF controller are those of the recorded resolved parameters; the only nondeterminism of a
+    real-time run (when the tuner's answers arrived) is in the schedule, so the list is empty.
+    BagError for a bag that is not a real-time recording."""
+    import tempfile
+    from pathlib import Path
+
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.sim.config import ConfigError, load_scenario
+    from virtual_cavity.sim.recording import series_from_bag, ts_ns
+    from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
+    from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
+
+    info = bag_info(bag_path)
+    if T.PIEZO_APPLIED not in info['topics']:
+        raise BagError(f'{bag_path}: no {T.PIEZO_APPLIED} topic: not a real-time recording')
+    prov = info['metadata'].get('run_provenance', {})
+    if not prov.get('resolved_parameters'):
+        raise BagError(f'{bag_path}: no resolved parameters in run_provenance')
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(tmp) / 'params.yaml'
+        p.write_text(prov['resolved_parameters'])
+        try:
+            sc = load_scenario(p)
+        except ConfigError as e:
+            raise BagError(f'{bag_path}: recorded parameters: {e}') from None
+    dt = ts_ns(sc.plant.ts_s)
+    steps, vals = [], []
+    for _topic, _typ, t_ns, raw in read_raw_messages(bag_path, [T.PIEZO_APPLIED]):
+        steps.append(t_ns // dt)
+        vals.append(dec(raw).x)
+    rec = series_from_bag(bag_path)
+    ser, _code = replay_schedule(sc, len(rec), steps, vals)
+    differ = [f for f in rec.data if f != 't_s' and not np.array_equal(
+        ser.data[f][:len(rec)], rec.data[f], equal_nan=True)]
+    if len(ser) != len(rec):
+        differ.append(f'length ({len(ser)} replayed, {len(rec)} recorded)')
+    return ser, rec, differ
