@@ -1,7 +1,9 @@
 """llrf_node: the RF field controller as a ROS 2 node (thin adapter; see virtual_cavity.lockstep.topics).
 
 Subscribes ``/cavity/probe`` (x = I, y = Q [V]); answers every sample on ``/llrf/drive``
-(x = I, y = Q [drive units]) with the stamp of the probe sample it answers.  The algorithm is
+(x = I, y = Q [drive units]) with the stamp of the probe sample it answers.  When its quench
+detector trips it publishes the event on ``/llrf/events`` (std_msgs/String, latched) and
+answers a drive of 0 from then on.  The algorithm is
 ``llrf_controller.make_controller`` with the node's parameters (section ``llrf_node`` of the
 parameter file: ``algorithm: pi | adrc`` and the other LlrfParams fields) and the shared plant
 parameters (section ``/**``).
@@ -23,6 +25,7 @@ def build(sc):
     ts_s = p.ts_s
     step = ctrl.step
     tripped = [False]
+    events: list[str] = []
 
     def compute(k, x, y, z):
         di, dq = step(k * ts_s, x, y)
@@ -30,11 +33,12 @@ def build(sc):
             t_trip = llrf_controller.quench.trip_time_s(ctrl)
             if t_trip is not None:
                 tripped[0] = True
-                print(f'llrf_node: quench detected at t = {t_trip:.6f} s (estimated QL below '
-                      f'{sc.llrf.quench_ql_ratio:g} x nominal): drive switched off',
-                      file=sys.stderr, flush=True)
+                events.append(f'quench detected at t = {t_trip:.6f} s (estimated QL below '
+                              f'{sc.llrf.quench_ql_ratio:g} x nominal): drive switched off')
         return float(di), float(dq), 0.0
 
+    # published on /llrf/events (latched) and logged by the node (common_node.ControllerNode)
+    compute.events = events
     return compute
 
 

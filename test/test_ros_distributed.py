@@ -208,3 +208,45 @@ def test_tuner_answers_taken_late_or_at_every_step_give_the_same_bits(tmp_path):
     with pytest.raises(DistributedRunError) as ei:
         _run(sc, 0.01, tmp_path / 'bad', 63, node_overrides={'cavity': {'tuner_lead_steps': 12}})
     assert 'tuner_lead_steps' in str(ei.value) and '0 .. 11' in str(ei.value)
+
+
+def test_quench_in_a_distributed_run_is_detected_published_and_reported(tmp_path):
+    """The quench scenario over ROS 2: the LLRF node's detector trips, publishes the event on
+    /llrf/events (latched), the run ends with status 'quench' as in-process, bit for bit."""
+    import os
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import String
+
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.ros import qos as Q
+
+    domain = 58
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    got = []
+    node = rclpy.create_node('quench_events_test', context=ctx)
+    node.create_subscription(String, T.EVENTS['llrf'], lambda m: got.append(m.data),
+                             Q.status_qos())
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    stop = threading.Event()
+    spinner = threading.Thread(target=lambda: [ex.spin_once(timeout_sec=0.05)
+                                               for _ in iter(stop.is_set, True)], daemon=True)
+    spinner.start()
+    try:
+        sc = load_scenario('quench')
+        res, _pids = _run(sc, 0.45, tmp_path, domain)
+    finally:
+        stop.set()
+        spinner.join(10)
+        ex.shutdown(0)
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    ref = run_inprocess(sc, 0.45)
+    assert ref.status == 'quench' and res.status == 'quench', (res.status, res.reason)
+    n = len(res.series)
+    assert n > 44000 and ref.series.truncated(n).equal(res.series)
+    assert len(got) == 1 and got[0].startswith('quench detected at t = 0.44'), got

@@ -75,6 +75,8 @@ STATUS = '/cavity/status'
 #: real-time recordings only: the piezo command the cavity node applied (stamp: the step it
 #: acts from; x = voltage [V], y = the step of the sample it answers, z = its latency [s])
 PIEZO_APPLIED = '/cavity/piezo_applied'
+#: events of a controller (std_msgs/String, latched): the LLRF's quench detector trips
+EVENTS = {'llrf': '/llrf/events', 'tuner': '/tuner/events'}
 #: the recorder's acknowledgement of the steps it has recorded (see the module docstring)
 RECORDER_ACK = '/recorder/ack'
 #: baseline topics by role: (ping, pong)
@@ -113,6 +115,8 @@ TYPES = {
     STATUS: STRING_TYPE,
     RECORDER_ACK: VECTOR3_STAMPED,
 }
+for _events in EVENTS.values():
+    TYPES[_events] = STRING_TYPE
 for _ping, _pong in PING_PONG.values():
     TYPES[_ping] = TYPES[_pong] = VECTOR3_STAMPED
 

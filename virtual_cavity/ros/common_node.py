@@ -334,6 +334,10 @@ class ControllerNode:
                                                       raw=True))
         self.handlers.append(self._on_ping)
         self.node.create_subscription(String, T.STATUS, self._on_status, Q.status_qos())
+        # events of the algorithm (``compute.events``: texts, e.g. the LLRF's quench detector)
+        self.events = getattr(self.compute, 'events', None)
+        self.events_pub = self.node.create_publisher(String, T.EVENTS[role], Q.status_qos())
+        self.String = String
         self.node.get_logger().info(
             f'{role} controller ready: {in_topic} -> {out_topic}, scenario {self.scenario.name!r}')
 
@@ -366,6 +370,11 @@ class ControllerNode:
             reply = self.compute(k, x, y, z)
             cache.last_stamp, cache.last_reply = ns, reply
             self.answered += 1
+            if self.events:
+                for text in self.events:
+                    self.events_pub.publish(self.String(data=text))
+                    self.node.get_logger().warning(text)
+                self.events.clear()
         self.publish(self.encode(sec, nanosec, *reply))
 
     def _bad(self, text: str) -> None:
