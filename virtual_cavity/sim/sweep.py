@@ -15,6 +15,7 @@ Spec file (YAML)::
       tuner_node.kp: {values: [0.2, 0.55, 1.0]}
       tuner_node.ki: {range: [5, 500], num: 5, scale: log}   # grid: num points; random: drawn
       /**.run.seed: {values: [1, 2, 3]}
+      # a list parameter takes values only, e.g. /**.mechanics.piezo_hz_per_v: {values: [[...]]}
     maps: [[tuner_node.kp, tuner_node.ki]]   # stability maps (default: the first two)
 
 Every point is ``run_inprocess`` of the base scenario with ``set`` and the point's values
@@ -265,7 +266,7 @@ def spec_from_mapping(raw: Any, src: str = '<spec>') -> SweepSpec:
 def _param(src: str, name: str, body: Any, base: P.Scenario, mode: str) -> ParamSpec:
     key = f'parameters.{name}'
     current = value_of(base, name)
-    if current is None or dataclasses.is_dataclass(current) or isinstance(current, list):
+    if current is None or dataclasses.is_dataclass(current):
         raise _err(src, key, 'unknown parameter (name it as for --set: tuner_node.kp, '
                    '/**.piezo.delay_s, /**.run.seed, ...)')
     if not isinstance(body, dict):
@@ -273,6 +274,9 @@ def _param(src: str, name: str, body: Any, base: P.Scenario, mode: str) -> Param
     for k in body:
         if k not in PARAM_KEYS:
             raise _err(src, f'{key}.{k}', 'unknown key (allowed: ' + ', '.join(PARAM_KEYS) + ')')
+    if isinstance(current, list) and 'values' not in body:
+        raise _err(src, key, 'a list parameter (e.g. the modal couplings) is swept over '
+                   'values: [[...], [...]] only')
     integer = isinstance(current, int) and not isinstance(current, bool)
     if 'values' in body:
         if 'range' in body:
