@@ -90,6 +90,7 @@ class TunerDelayedAdrc:
     def bind(self, prm, st) -> None:
         """Write the ESO and the law into ``prm``; keep the state in ``st`` (it moves)."""
         prm[kn.FB] = kn.DADRC
+        prm[kn.HIST] = 1.0
         prm[kn.AD:kn.AD + 4] = self.a_d.ravel()
         prm[kn.BD:kn.BD + 4] = self.b_d.ravel()
         prm[kn.EA:kn.EA + 2] = self.b_early

@@ -132,6 +132,7 @@ class KalmanCanceller:
     def bind(self, prm, st) -> None:
         """Write the filter and the model into ``prm``; keep the state in ``st``."""
         prm[kn.FF] = kn.FF_KALMAN
+        prm[kn.HIST] = 1.0
         prm[kn.KR:kn.KR + 4] = self.r_mat.ravel()
         prm[kn.KK:kn.KK + 2] = self.gain
         prm[kn.KO:kn.KO + 2] = self.out_row

@@ -58,7 +58,8 @@ MGB = 28
 KR = 29           # Kalman: line oscillator R (4, row-major), gain K (2), output row O (2)
 KK = 33
 KO = 35
-PRM_SIZE = 37
+HIST = 37         # 1: keep the history of applied voltages (the delay-aware parts)
+PRM_SIZE = 38
 
 # ---- state (st) --------------------------------------------------------------------------
 PI_X = 0          # PI integrator [V], error of the last update [Hz]
@@ -220,12 +221,13 @@ def tuner_step(prm, st, t_s, detuning_hz):
         pi_commit(prm, st, v, v_req)
     elif fb == ADRC:
         adrc_commit(prm, st, v)
-    # the history of applied voltages and the plant model (delay-aware parts)
-    pos = int(st[POS]) + 1
-    if pos == NBUF:
-        pos = 0
-    st[POS] = pos
-    st[BUF + pos] = v
-    if fb == SMITH_PI or ff == FF_KALMAN:
-        model_commit(prm, st)
+    # the history of applied voltages and the plant model (delay-aware parts only)
+    if prm[HIST] != 0.0:
+        pos = int(st[POS]) + 1
+        if pos == NBUF:
+            pos = 0
+        st[POS] = pos
+        st[BUF + pos] = v
+        if fb == SMITH_PI or ff == FF_KALMAN:
+            model_commit(prm, st)
     return v

@@ -66,6 +66,7 @@ class TunerSmithPi:
     def bind(self, prm, st) -> None:
         """Write the gains and the model into ``prm``; keep the state in ``st`` (it moves)."""
         prm[kn.FB] = kn.SMITH_PI
+        prm[kn.HIST] = 1.0
         prm[kn.PI_KP] = self.pi.kp
         prm[kn.PI_KITS] = self.pi.kits
         self.model.bind(prm)
