@@ -566,6 +566,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         'piezo_clip_count': res.piezo_clip_count,
         'rejected_answers': (getattr(res, 'lockstep', None) or {}).get('rejected'),
         'series_decimated': bool(getattr(res, 'decimated', False)),
+        'real_time': (getattr(res, 'lockstep', None) or {}).get('real_time'),
         'external': list(external),
         'open_loop_reference': ('not comparable: the RF controller is external'
                                 if 'llrf' in external else
@@ -578,14 +579,29 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         from virtual_cavity.analysis.figures import run_figures
         run_figures(res.series, sc, out, open_loop, spectrum=res.spectrum,
                     open_loop_spectrum=open_loop_spectrum)
+    latency_png = figures and doc['real_time'] and doc['bag'] and _latency_figure(sc, doc, out)
     print(summary(doc, startup_s))
     names = ['metrics.json'] + (['series.npz'] if save_series else []) + list(extra_files) \
         + (['bag/'] if doc['bag'] else []) \
         + (['filling.png', 'detuning_time.png', 'detuning_spectrum.png']
-           if figures and len(res.series) > 1 else [])
+           if figures and len(res.series) > 1 else []) + (['tuner_latency.png'] if latency_png else [])
     print(f'outputs in {out}/ ({", ".join(names)})')
     return {'completed': EXIT_OK, 'unstable': EXIT_UNSTABLE, 'quench': EXIT_OK,
             'interrupted': EXIT_INTERRUPTED}.get(res.status, EXIT_FAILED)
+
+
+def _latency_figure(sc, doc, out: Path) -> bool:
+    """tuner_latency.png of a recorded real-time run (the latencies of /cavity/piezo_applied)."""
+    from virtual_cavity.analysis.figures import latency_histogram
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.storage.bag import read_raw_messages
+    from virtual_cavity.wire.cdr import decode_vector3_stamped
+    lat = [decode_vector3_stamped(raw).z
+           for _t, _ty, _ns, raw in read_raw_messages(doc['bag'], [T.PIEZO_APPLIED])]
+    rate = 1.0 / (sc.plant.ts_s * doc['real_time']['rate_divider'])
+    latency_histogram(lat, out / 'tuner_latency.png', rate,
+                      f'scenario {sc.name}, real-time mode, tuner at {rate / 1e3:g} kHz over ROS 2')
+    return True
 
 
 def summary(doc, startup_s: float | None = None) -> str:
@@ -596,6 +612,14 @@ def summary(doc, startup_s: float | None = None) -> str:
     def g(k, fmt='{:.4g}'):
         v = m.get(k)
         return 'n/a' if v is None else fmt.format(v)
+    rt = doc.get('real_time')
+    if rt:
+        lat = rt['tuner_latency']
+        lines.append(f"  real-time mode: x{rt['real_time_factor']:.4f} real time; plant lateness "
+                     f"max {1e3 * rt['lateness_max_s']:.2f} ms, {rt['blocks_late_over_1ms']} "
+                     f"blocks > 1 ms; tuner latency p50 {1e6 * lat['p50_s']:.0f} us, p99 "
+                     f"{1e6 * lat['p99_s']:.0f} us, max {1e6 * lat['max_s']:.0f} us; "
+                     f"{rt['answers']['late']} late, {rt['missing']} missing answers")
     wall = doc['wall_time_s']
     if wall is None or not math.isfinite(wall):
         lines.append(f"  simulated {g('duration_s')} s (from the recording)")

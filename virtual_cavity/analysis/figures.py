@@ -133,6 +133,31 @@ def run_figures(ser: Series, sc, out_dir, open_loop: Series | None = None,
     return paths
 
 
+def latency_histogram(latency_s, path, tuner_rate_hz: float, title: str = '') -> Path:
+    """Histogram of the tuner latencies of a real-time run [s -> us]: from the publication of
+    a detuning sample to the application of its answer, with p50 / p99 marked and the tuner
+    period (an answer later than that is 'late') as a reference line."""
+    a = 1e6 * np.asarray(latency_s, dtype=float)
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    if len(a):
+        hi = max(float(np.percentile(a, 99.5)), 1e6 / tuner_rate_hz) * 1.2
+        ax.hist(np.clip(a, 0, hi), bins=120, range=(0, hi), color='tab:blue')
+        for q, style in ((50, '-'), (99, '--')):
+            v = float(np.percentile(a, q))
+            ax.axvline(v, color='k', ls=style, lw=1, label=f'p{q} {v:.0f} us')
+        ax.axvline(1e6 / tuner_rate_hz, color='tab:red', lw=1,
+                   label=f'tuner period {1e6 / tuner_rate_hz:.0f} us')
+        ax.set_title((title + '\n' if title else '')
+                     + f'{len(a)} answers applied; max {a.max():.0f} us (clipped at the right edge)',
+                     fontsize=9)
+        ax.legend(fontsize=8)
+    ax.set_xlabel('tuner latency: sample published -> answer applied [us]')
+    ax.set_ylabel('answers')
+    ax.set_yscale('log')
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _save(fig, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

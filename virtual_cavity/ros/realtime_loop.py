@@ -135,6 +135,9 @@ class RealTimeRun:
         mon = int(own['monitor_every'])
         clock_every = int(own['clock_every'])
         timeout = float(own['reply_timeout_s'])
+        # every kernel loaded (or compiled) now, not in the first block of the real-time loop
+        from virtual_cavity.sim.engine import compile_kernels
+        t_compile = compile_kernels()
         loop = HeldPiezoLoop(sc, n)
         ser = Series.empty(n, ts)
         d = ser.data
@@ -214,7 +217,8 @@ class RealTimeRun:
                 disc = cav.wait_for_discovery(disc_waiter)
             finally:
                 disc_waiter.close()
-            log.info(f'discovery done in {disc:.2f} s; real-time mode: {n} steps of {ts:g} s in '
+            log.info(f'kernels ready in {t_compile:.2f} s; discovery done in {disc:.2f} s; '
+                     f'real-time mode: {n} steps of {ts:g} s in '
                      f'blocks of {B}; tuner every {div} steps over ROS 2'
                      + ('' if has_tuner else ' (none: open loop)'))
             rt_os = try_realtime_os(int(own['rt_priority']), bool(own['rt_mlock']))
