@@ -59,7 +59,10 @@ FAMILIES = {
 PAPER_POINT = {'pi': {'tuner_node.kp': 0.55, 'tuner_node.ki': 20.0},
                'adrc': {'tuner_node.observer_pole_hz': 50.0, 'tuner_node.adrc_kc_rad_s': 314.16},
                'pi_aff': {'tuner_node.kp': 0.55, 'tuner_node.ki': 20.0}}
-DELAYS_US = (0, 50, 114, 200, 300, 400, 500)
+#: 254 us: the 114 us piezo delay plus the real-time mode's measured ROS 2 tuner latency
+#: (p50 112-139 us at 10 kHz, README "Real-time mode"; its p99 of milliseconds is not modelled)
+REALTIME_US = 254
+DELAYS_US = (0, 50, 114, 200, REALTIME_US, 300, 400, 500)
 
 
 def record_disturbance(work: Path, duration_s: float) -> Path:
@@ -182,6 +185,9 @@ def figure(results: dict, delays_us, path: Path) -> None:
             ax.plot(xs, [res['paper'][d]['detuning_rms_hz'] for d in xs], 'x--', color='grey'
                     if name == 'pi' else 'black', label=f'{res["label"]}, the paper\'s gains')
     ax.axvline(114, color='k', lw=0.6, ls=':')
+    ax.axvline(REALTIME_US, color='tab:red', lw=0.6, ls=':')
+    ax.text(REALTIME_US, ax.get_ylim()[1], ' 114 us + ROS 2 latency', fontsize=7, va='top',
+            color='tab:red')
     ax.set_xlabel('piezo transport delay [us]')
     ax.set_ylabel('detuning RMS, t >= 0.3 s [Hz]')
     ax.set_title('tuner controllers on the same recorded disturbance')
@@ -247,6 +253,11 @@ def write_report(results: dict, delays_us, out: Path, meta: dict) -> Path:
         lines.append(f'| {d} us | {ranked[0][1]} | {ranked[0][0]:.3f} | {nxt[1]} ({nxt[0]:.3f}) '
                      f'| {nxt[0] / ranked[0][0]:.2f}x | '
                      + (f'{pi["detuning_rms_hz"] / ranked[0][0]:.2f}x' if pi else '-') + ' |')
+    if REALTIME_US in delays_us:
+        lines += ['', f'{REALTIME_US} us is the 114 us piezo delay plus the median ROS 2 tuner '
+                  'latency measured in the real-time mode (112-139 us at 10 kHz, README '
+                  '"Real-time mode"), as a fixed delay; the measured latency jitters (p99 of '
+                  'milliseconds), which this constant delay does not represent.']
     lines += ['', '![RMS against delay](rms_vs_delay.png)', '']
     path = out / 'tuner_study.md'
     path.write_text('\n'.join(lines) + '\n')
