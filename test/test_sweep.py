@@ -132,3 +132,46 @@ def test_cli_sweep(tmp_path, capsys):
     assert (tmp_path / 'g' / 'distribution.png').is_file()
     rows = _rows(tmp_path / 'g')
     assert {r['status'] for r in rows} == {'completed', 'unstable'}
+
+
+def test_a_failing_point_is_a_row(monkeypatch, tmp_path):
+    from virtual_cavity.sim import engine
+
+    real = engine.run_inprocess
+
+    def flaky(sc, **kw):
+        if sc.tuner.kp == 60.0:
+            raise FloatingPointError('boom')
+        return real(sc, **kw)
+
+    monkeypatch.setattr(engine, 'run_inprocess', flaky)
+    s = spec(GRID)
+    summary = S.run_sweep(s, tmp_path / 'f', workers=1, log=lambda m: None)
+    rows = _rows(tmp_path / 'f')
+    assert summary['counts'] == {'completed': 2, 'failed': 2} and summary['finished']
+    bad = [r for r in rows if r['status'] == 'failed']
+    assert all(r['reason'] == 'FloatingPointError: boom' and not r['stable'] for r in bad)
+
+
+def test_a_dead_worker_keeps_the_finished_points(monkeypatch, tmp_path):
+    import os
+
+    real = S.run_point
+
+    def dying(raw, src, index, values):
+        if index == 3:
+            os._exit(1)                     # the worker process dies (as SIGKILL would)
+        return real(raw, src, index, values)
+
+    s = spec(GRID)
+    S.run_sweep(s, tmp_path / 'fresh', workers=1, log=lambda m: None)
+    monkeypatch.setattr(S, 'run_point', dying)      # the forked workers inherit it
+    with pytest.raises(S.SweepInterrupted, match='worker process died'):
+        S.run_sweep(s, tmp_path / 'd', workers=2, log=lambda m: None)
+    kept = _rows(tmp_path / 'd')
+    fresh = {r['point']: r for r in _rows(tmp_path / 'fresh')}
+    assert len(kept) < 4 and all(r == fresh[r['point']] for r in kept)
+    monkeypatch.setattr(S, 'run_point', real)
+    S.run_sweep(s, tmp_path / 'd', workers=2, resume=True, log=lambda m: None)
+    assert (tmp_path / 'd' / 'results.csv').read_bytes() == \
+        (tmp_path / 'fresh' / 'results.csv').read_bytes()
