@@ -175,3 +175,37 @@ def test_a_dead_worker_keeps_the_finished_points(monkeypatch, tmp_path):
     S.run_sweep(s, tmp_path / 'd', workers=2, resume=True, log=lambda m: None)
     assert (tmp_path / 'd' / 'results.csv').read_bytes() == \
         (tmp_path / 'fresh' / 'results.csv').read_bytes()
+
+
+def test_ctrl_c_keeps_the_finished_points_and_resume_completes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    spec_file = tmp_path / 'long.yaml'
+    spec_file.write_text(yaml.safe_dump(BASE | {'duration_s': 0.2, 'parameters': {
+        'tuner_node.kp': {'range': [0.2, 1.0], 'num': 40}}}, sort_keys=False))
+    out = tmp_path / 'c'
+    cmd = [sys.executable, '-m', 'virtual_cavity.cli', 'sweep', str(spec_file), '--out', str(out),
+           '--no-figures']
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.time()
+        while time.time() - t0 < 60:
+            if (out / 'points.jsonl').exists() and (out / 'points.jsonl').read_text().count('\n') >= 2:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert '--resume' in err
+    kept = _rows(out)
+    assert 2 <= len(kept) < 40
+    assert cli.main(['sweep', str(spec_file), '--out', str(out), '--resume', '--no-figures']) == 0
+    rows = _rows(out)
+    assert [r['point'] for r in rows] == list(range(40))
+    assert all(rows[r['point']] == r for r in kept)

@@ -424,11 +424,19 @@ def _chunks(todo: list, workers: int) -> list[list]:
 # the sweep
 
 
+def _ignore_sigint() -> None:
+    """Workers leave Ctrl-C to the sweep (which keeps the finished points and stops them)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _executor_local(workers: int):
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context('fork'))
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context('fork'),
+                                  initializer=_ignore_sigint)
 
 
 def run_sweep(spec: SweepSpec, out: str | Path, workers: int = 2, scheduler: str | None = None,
