@@ -209,3 +209,19 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_completes(tmp_path):
     rows = _rows(out)
     assert [r['point'] for r in rows] == list(range(40))
     assert all(rows[r['point']] == r for r in kept)
+
+
+def test_parquet_table_is_the_csv_table(tmp_path):
+    pq = pytest.importorskip('pyarrow.parquet')
+    s = spec(GRID)
+    S.run_sweep(s, tmp_path / 'p', workers=1, log=lambda m: None)
+    csv_rows = _rows(tmp_path / 'p')
+    table = pq.read_table(tmp_path / 'p' / 'results.parquet').to_pylist()
+    assert len(table) == len(csv_rows) == 4
+    for a, b in zip(table, csv_rows):
+        assert a.keys() == b.keys()
+        for k in a:
+            if isinstance(a[k], float) and math.isnan(a[k]):
+                assert math.isnan(b[k])
+            else:
+                assert a[k] == b[k] or (a[k] is None and b[k] == ''), (k, a[k], b[k])

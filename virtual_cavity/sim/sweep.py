@@ -29,7 +29,7 @@ so a point gives the same bits wherever it runs (one process, a pool, a Dask clu
 
 Output directory: ``spec.yaml`` (the spec as read), ``points.jsonl`` (one line per finished
 point, appended as it finishes: what ``--resume`` keeps), ``results.csv`` (every row, by
-point), ``sweep.json`` (counts, wall time, aggregate run-steps/s) and the figures
+point; ``results.parquet`` too when pyarrow is installed), ``sweep.json`` (counts, wall time, aggregate run-steps/s) and the figures
 (:mod:`virtual_cavity.analysis.sweep_figures`).
 """
 from __future__ import annotations
@@ -501,6 +501,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, workers: int = 2, scheduler: str
     wall = time.perf_counter() - t0
     rows = [done[i] for i in sorted(done)]
     write_table(out / 'results.csv', spec.names, rows)
+    write_parquet(out / 'results.parquet', spec.names, rows)
     summary |= {'finished_points': len(rows), 'new_points': len(rows) - summary['resumed_points'],
                 'new_run_steps': new_steps, 'wall_s': wall,
                 'run_steps_per_s': new_steps / wall if wall > 0 else math.nan,
@@ -598,6 +599,24 @@ def write_table(path: Path, names: list[str], rows: list[dict]) -> Path:
         w.writerow(cols)
         for r in rows:
             w.writerow([repr(v) if isinstance(v, float) else v for v in (r.get(c, '') for c in cols)])
+    return path
+
+
+def write_parquet(path: Path, names: list[str], rows: list[dict]) -> Path | None:
+    """The table of :func:`write_table` as Parquet (the same columns, typed: float64 metrics
+    and parameters, int64 point and steps, bool stable), when pyarrow is installed (extra
+    'sweep'); None without it."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return None
+    cols = ['point', *names, *STATUS_COLUMNS, *METRICS, 'reason']
+    data = {c: [r.get(c) for r in rows] for c in cols}
+    for c in ('point', 'steps'):
+        data[c] = [int(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
+                   for v in data[c]]
+    pq.write_table(pa.table(data), path)
     return path
 
 
