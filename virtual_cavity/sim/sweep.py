@@ -29,8 +29,8 @@ so a point gives the same bits wherever it runs (one process, a pool, a Dask clu
 
 Output directory: ``spec.yaml`` (the spec as read), ``points.jsonl`` (one line per finished
 point, appended as it finishes: what ``--resume`` keeps), ``results.csv`` (every row, by
-point; ``results.parquet`` too when pyarrow is installed), ``sweep.json`` (counts, wall time, aggregate run-steps/s) and the figures
-(:mod:`virtual_cavity.analysis.sweep_figures`).
+point; ``results.parquet`` too when pyarrow is installed), ``sweep.json`` (counts, wall time,
+aggregate run-steps/s) and the figures (:mod:`virtual_cavity.analysis.sweep_figures`).
 """
 from __future__ import annotations
 
