@@ -221,7 +221,7 @@ def write_report(results: dict, delays_us, out: Path, meta: dict) -> Path:
         cells = []
         for d in delays_us:
             r = res['best'][d]
-            cells.append('unstable everywhere' if r is None else
+            cells.append('no stable point with the margin' if r is None else
                          f'{r["detuning_rms_hz"]:.3f} / {r["detuning_peak_hz"]:.2f} / '
                          f'{r["line_amplitude_hz"]:.3f}')
         lines.append(f'| {res["label"]} (tuned) | ' + ' | '.join(cells) + ' |')
