@@ -206,8 +206,8 @@ def run_benchmarks(args, tmp):
         sim = min(sim, (time.perf_counter() - t0) / len(ser))
     steps = len(ser)
 
-    def new_sink(_r):
-        return BagSink(os.path.join(tmp, f's{next(counter)}'), sc)
+    def new_sink(_r):       # in the caller's thread: the writer's whole cost is timed
+        return BagSink(os.path.join(tmp, f's{next(counter)}'), sc, background=False)
 
     params = SimpleNamespace(div=sc.tuner.rate_divider, clock_every=CLOCK_EVERY,
                              dt_ns=ts_ns(sc.plant.ts_s))
@@ -224,13 +224,13 @@ def run_benchmarks(args, tmp):
                            lambda w: previous_write_block(params, w, ser, 0), close) / steps
     probe = BagSink(os.path.join(tmp, f's{next(counter)}'), sc)
     probe.write_block(ser, 0)
-    per_step_msgs = sum(probe.counts.values()) / steps
     probe.close('completed')
+    per_step_msgs = sum(probe.counts.values()) / steps
     print(f'\nBagSink.write_block, scenario 5, {steps} steps ({per_step_msgs:.2f} messages per '
           f'step, encoding included), best of {args.repeat}:')
     print(f'  previous (encode + write() per message)    {per_step_old * 1e6:7.2f} us/step  '
           f'{per_step_old / per_step_msgs * 1e6:6.3f} us/msg')
-    print(f'  current (array encoders + write_table)      {per_step_new * 1e6:7.2f} us/step  '
+    print(f'  current (compiled write_stamped_table)      {per_step_new * 1e6:7.2f} us/step  '
           f'{per_step_new / per_step_msgs * 1e6:6.3f} us/msg')
     print(f'  simulation (run_inprocess, best of 3)       {sim * 1e6:7.2f} us/step')
 
