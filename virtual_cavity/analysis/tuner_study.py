@@ -205,8 +205,10 @@ def write_report(results: dict, delays_us, out: Path, meta: dict) -> Path:
              'microphonics of one recorded run of scenario 1 (seed 1; 1.7 Hz RMS random part and '
              'the 2 Hz line at 80 Hz; open-loop detuning RMS over the window: '
              f'{meta["open_loop_rms_hz"]:.3f} Hz); RF loop PI; tuner closed at 0.12 s; metrics '
-             f'over t >= 0.3 s of {meta["duration_s"]:g} s.  {meta["runs"]} runs in '
-             f'{meta["wall_s"]:.0f} s ({meta["run_steps_per_s"] / 1e6:.2f} M run-steps/s).', '',
+             f'over t >= 0.3 s of {meta["duration_s"]:g} s.  {meta["runs"]} runs, '
+             + (f'{meta["new_runs"]} of them run now in {meta["wall_s"]:.0f} s with their linear '
+                f'checks ({meta["run_steps_per_s"] / 1e6:.2f} M run-steps/s).'
+                if meta['new_runs'] else 'all kept from an earlier run of the same grids.'), '',
              '**Tuned**: the grid point of least detuning RMS at that delay (grids in '
              '`FAMILIES`) among those whose run completed (no divergence, no limit cycle at the '
              'piezo limits) and whose linearised tuner loop (`loop_analysis.tuner_loop`: 20 '
@@ -281,7 +283,7 @@ def main(argv=None) -> int:
     delays = [int(x) for x in args.delays_us.split(',')]
     bag = record_disturbance(work, args.duration)
     t0 = time.perf_counter()
-    results, runs, steps = {}, 0, 0
+    results, runs, steps, new_runs = {}, 0, 0, 0
     for name in args.families.split(','):
         spec = family_spec(name, bag, args.duration, delays)
         try:        # keep the points of an earlier run of the same grid
@@ -291,6 +293,7 @@ def main(argv=None) -> int:
             s = S.run_sweep(spec, work / name, workers=args.workers, scheduler=args.scheduler)
         rows = S.read_table(work / name / 'results.csv')
         runs += len(rows)
+        new_runs += s['new_points']
         steps += s['new_run_steps']
         results[name] = {'label': FAMILIES[name][0], 'best': best_rows(rows, delays, spec),
                          'paper': paper_rows(name, rows, delays)}
@@ -300,7 +303,7 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - t0
     ol = S.run_point(family_spec('pi', bag, args.duration, [114]).raw, 'tuner study: open loop',
                      0, {'tuner_node.algorithm': 'none'})
-    meta = {'duration_s': args.duration, 'runs': runs, 'wall_s': wall,
+    meta = {'duration_s': args.duration, 'runs': runs, 'new_runs': new_runs, 'wall_s': wall,
             'run_steps_per_s': steps / wall if wall > 0 else math.nan,
             'open_loop_rms_hz': ol['detuning_rms_hz'], 'delays_us': delays}
     figure(results, delays, out / 'rms_vs_delay.png')
