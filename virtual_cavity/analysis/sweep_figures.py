@@ -52,8 +52,11 @@ def write_figures(spec: S.SweepSpec, rows: list[dict], out: str | Path) -> list[
     stable = np.array([bool(r.get('stable')) for r in rows])
     status = [r.get('status', '') for r in rows]
     for x, y in spec.maps:
-        xv = np.array([float(r[x]) for r in rows])
-        yv = np.array([float(r[y]) for r in rows])
+        try:
+            xv = np.array([float(r[x]) for r in rows])
+            yv = np.array([float(r[y]) for r in rows])
+        except (TypeError, ValueError):
+            continue                  # a list parameter (modal couplings): no plane to map
         fig, ax = plt.subplots(figsize=(6.4, 4.8))
         # one value per (x, y): the median over the other parameters (seeds)
         cells: dict[tuple, list] = {}
