@@ -52,6 +52,20 @@ def wait_for_text(path, text: str, timeout: float = 90.0, proc=None) -> bool:
     return False
 
 
+def wait_for_bag_bytes(bag_dir, n_bytes: int, timeout: float = 90.0, proc=None) -> bool:
+    """True once the .mcap file of ``bag_dir`` holds ``n_bytes`` (chunks on disk); False after
+    ``timeout`` s or when ``proc`` has ended."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        files = list(Path(bag_dir).glob('*.mcap'))
+        if files and files[0].stat().st_size >= n_bytes:
+            return True
+        if proc is not None and proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
 def signal_when_running(run_dir, node: str, sig: int, delay_s: float, started: dict,
                         fired: list = None):
     """An ``on_started`` callback for run_distributed: it records the pids in ``started`` and,

@@ -231,7 +231,9 @@ def test_killed_cavity_node_fails_vcav_run_the_others_are_stopped_the_bag_recove
     p = _vcav_run(out, 162, '--reply-timeout', '1')
     pids = {}
     try:
-        pids = _running(p, out, 2.0)                  # a few chunks of the bag are on disk
+        pids = _running(p, out, 0.0)
+        # a few chunks of the bag on disk (about 400 steps each)
+        assert H.wait_for_bag_bytes(out / 'bag', 3 * 262144, proc=p), _finish(p, 5)
         t0 = time.monotonic()
         os.kill(pids['cavity_node'], signal.SIGKILL)
         _, err = _finish(p, 60)
@@ -286,7 +288,8 @@ def test_killed_cavity_node_and_orchestrator_controllers_exit_by_themselves(tmp_
         assert set(pids) == set(H.RUN_NODES), pids
         assert H.wait_for_text(H.cavity_log(tmp_path),
                               'discovery done', proc=orch)
-        time.sleep(1.0)
+        # a chunk of the bag on disk
+        assert H.wait_for_bag_bytes(tmp_path / 'bag', 262144, proc=orch)
         # the orchestrator first (it would stop the others), then the time master
         os.kill(orch.pid, signal.SIGKILL)
         orch.wait(10)
