@@ -417,18 +417,8 @@ def prepare_bag(sc: Scenario, bag_dir: Path, run_dir: Path, master_params: dict,
     run_provenance record to ``run_dir/provenance.json`` and add the ``bag``,
     ``provenance_file`` and ``abort_reason_file`` parameters to ``master_params``.  Returns the
     abort-reason file (where the orchestrator writes why it stops a failed run)."""
-    import json
-    import shutil
-
-    from virtual_cavity.sim.recording import provenance as make_provenance
-    bag_dir, run_dir = Path(bag_dir), Path(run_dir)
-    if bag_dir.exists():
-        shutil.rmtree(bag_dir)
-    prov = dict(provenance) if provenance is not None else make_provenance(sc, engine)
-    prov_file = run_dir / 'provenance.json'
-    prov_file.write_text(json.dumps(prov, indent=1))
-    abort = run_dir / 'abort_reason.txt'
-    abort.unlink(missing_ok=True)
+    from virtual_cavity.sim.recording import prepare_recording
+    prov_file, abort = prepare_recording(sc, bag_dir, run_dir, engine, provenance)
     master_params.update({'bag': str(bag_dir), 'provenance_file': str(prov_file),
                           'abort_reason_file': str(abort)})
     return abort

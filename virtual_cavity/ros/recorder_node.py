@@ -706,20 +706,11 @@ def setup_for_run(sc, bag_dir, run_dir, master_params, engine: str = 'distribute
     """
     if env is not None:
         add_fastdds_profile(env, run_dir)
-    import shutil
-
     from virtual_cavity.lockstep.protocol import parse_roles
-    from virtual_cavity.sim.recording import provenance as make_provenance
+    from virtual_cavity.sim.recording import prepare_recording
 
-    run_dir = Path(run_dir)
     bag_dir = Path(bag_dir)
-    if bag_dir.exists():
-        shutil.rmtree(bag_dir)
-    prov = dict(provenance) if provenance is not None else make_provenance(sc, engine)
-    prov_file = run_dir / 'provenance.json'
-    prov_file.write_text(json.dumps(prov, indent=1))
-    abort = run_dir / 'abort_reason.txt'
-    abort.unlink(missing_ok=True)
+    prov_file, abort = prepare_recording(sc, bag_dir, run_dir, engine, provenance)
     roles = parse_roles(master_params.get('controllers', ['llrf', 'tuner']))
     clock_every = int(master_params.get('clock_every', 100))
     return {

@@ -75,6 +75,24 @@ def provenance(sc, engine: str) -> dict[str, str]:
 QUEUE_BLOCKS = 4
 
 
+def prepare_recording(sc, bag_dir, run_dir, engine: str = 'distributed',
+                      provenance_record: dict[str, str] | None = None):
+    """The files of a recording made by a process of a run: removes an old ``bag_dir``, writes
+    the run_provenance record (of ``sc``, or ``provenance_record``) to
+    ``run_dir/provenance.json`` and removes ``run_dir/abort_reason.txt`` (where the
+    orchestrator writes why it stops a failed run).  Returns ``(provenance file, abort file)``."""
+    import shutil
+    bag_dir, run_dir = Path(bag_dir), Path(run_dir)
+    if bag_dir.exists():
+        shutil.rmtree(bag_dir)
+    prov = dict(provenance_record) if provenance_record is not None else provenance(sc, engine)
+    prov_file = run_dir / 'provenance.json'
+    prov_file.write_text(json.dumps(prov, indent=1))
+    abort = run_dir / 'abort_reason.txt'
+    abort.unlink(missing_ok=True)
+    return prov_file, abort
+
+
 class BagSink:
     """Write blocks of a run's series into a bag directory, as the ROS 2 nodes publish them.
 
