@@ -52,6 +52,17 @@ def wait_for_text(path, text: str, timeout: float = 90.0, proc=None) -> bool:
     return False
 
 
+def finish(p, timeout):
+    """``p.communicate(timeout)`` of a run started in its own session; kills its process group
+    when it is still running after that (the run and every node it started)."""
+    try:
+        return p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+
+
 def wait_for_bag_bytes(bag_dir, n_bytes: int, timeout: float = 90.0, proc=None) -> bool:
     """True once the .mcap file of ``bag_dir`` holds ``n_bytes`` (chunks on disk); False after
     ``timeout`` s or when ``proc`` has ended."""

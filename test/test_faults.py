@@ -114,7 +114,7 @@ def _vcav_run(out, domain, *extra, duration='5'):
 def _running(p, out, settle_s):
     """Wait until the run of ``p`` (a vcav run) is in its loop, then ``settle_s`` more; the
     {node: pid} of its three nodes."""
-    assert H.wait_for_text(H.cavity_log(out), 'discovery done', proc=p), _finish(p, 30)
+    assert H.wait_for_text(H.cavity_log(out), 'discovery done', proc=p), H.finish(p, 30)
     time.sleep(settle_s)
     pids = H.children(out)
     if set(pids) != set(H.RUN_NODES):
@@ -124,15 +124,6 @@ def _running(p, out, settle_s):
             p.wait(10)
     assert set(pids) == set(H.RUN_NODES), pids
     return pids
-
-
-def _finish(p, timeout):
-    try:
-        return p.communicate(timeout=timeout)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(10)
 
 
 def _check_failed_bag(bag, steps, *words, ahead=1):
@@ -165,7 +156,7 @@ def test_killed_llrf_fails_vcav_run_within_the_reply_timeout_bag_has_every_step(
         pids = _running(p, out, 1.0)
         t_kill = time.time()
         os.kill(pids['llrf_node'], signal.SIGKILL)
-        _, err = _finish(p, 60)
+        _, err = H.finish(p, 60)
         t_exit = time.time()
         assert p.returncode == 4, err
         assert 'Traceback' not in err
@@ -233,10 +224,10 @@ def test_killed_cavity_node_fails_vcav_run_the_others_are_stopped_the_bag_recove
     try:
         pids = _running(p, out, 0.0)
         # a few chunks of the bag on disk (about 400 steps each)
-        assert H.wait_for_bag_bytes(out / 'bag', 3 * 262144, proc=p), _finish(p, 5)
+        assert H.wait_for_bag_bytes(out / 'bag', 3 * 262144, proc=p), H.finish(p, 5)
         t0 = time.monotonic()
         os.kill(pids['cavity_node'], signal.SIGKILL)
-        _, err = _finish(p, 60)
+        _, err = H.finish(p, 60)
         MEASURED['cavity_node SIGKILL, vcav alive'] = (None, time.monotonic() - t0)
         assert p.returncode == 4, err
         assert 'cavity_node' in err and 'SIGKILL' in err and 'Traceback' not in err, err
@@ -531,7 +522,7 @@ def test_out_of_range_piezo_clipped_and_counted_an_infinite_one_fails_vcav_run(t
         while p.poll() is None and not pids.get('cavity_node'):
             pids = H.children(out)
             time.sleep(0.2)
-        _, err = _finish(p, 120)
+        _, err = H.finish(p, 120)
         got = _end_rogue(rogue, report)
         assert leftover_processes(pids.values()) == [], pids
     finally:
@@ -566,7 +557,7 @@ def test_ctrl_c_on_vcav_run_stops_every_child_and_finalises_the_bag(tmp_path):
         pids = _running(p, out, 0.5)
         t0 = time.monotonic()
         os.killpg(p.pid, signal.SIGINT)        # what a terminal sends on Ctrl-C
-        _, err = _finish(p, 40)
+        _, err = H.finish(p, 40)
         MEASURED['Ctrl-C'] = (None, time.monotonic() - t0)
         assert p.returncode == 130, err
         assert 'interrupted' in err and 'finalised' in err and 'Traceback' not in err, err
@@ -609,7 +600,7 @@ def test_sigterm_on_an_inprocess_vcav_run_keeps_its_outputs(tmp_path):
     while time.monotonic() < t_end and not list((out / 'bag').glob('*.mcap')):
         time.sleep(0.01)
     p.send_signal(signal.SIGTERM)
-    _, err = _finish(p, 60)
+    _, err = H.finish(p, 60)
     assert p.returncode == 130, err
     assert 'interrupted' in err and 'finalised' in err and 'Traceback' not in err, err
     st = bag_info(out / 'bag')['metadata']['run_status']

@@ -37,15 +37,6 @@ def _run(out, domain, *extra, duration='2'):
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
-def _finish(p, timeout):
-    try:
-        return p.communicate(timeout=timeout)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(10)
-
-
 def test_real_time_run_keeps_real_time_and_its_bag_replays_bit_for_bit(tmp_path, capsys):
     out = tmp_path / 'rt'
     p = _run(out, 210)
@@ -54,7 +45,7 @@ def test_real_time_run_keeps_real_time_and_its_bag_replays_bit_for_bit(tmp_path,
         while p.poll() is None and len(pids) < 2:
             pids = H.children(out)
             time.sleep(0.1)
-        _, err = _finish(p, 120)
+        _, err = H.finish(p, 120)
         assert p.returncode == 0, err
         assert leftover_processes(pids.values()) == [], pids
     finally:
@@ -85,12 +76,12 @@ def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path
     p = _run(out, 211, '--reply-timeout', '1', duration='20')
     pids = {}
     try:
-        assert H.wait_for_text(H.cavity_log(out), 'real-time scheduling', proc=p), _finish(p, 5)
+        assert H.wait_for_text(H.cavity_log(out), 'real-time scheduling', proc=p), H.finish(p, 5)
         pids = H.children(out)
         time.sleep(0.5)
         t_stop = time.time()
         os.kill(pids['tuner_node'], signal.SIGSTOP)
-        _, err = _finish(p, 60)
+        _, err = H.finish(p, 60)
         t_end = time.time()
         assert p.returncode == 4, err
         assert 'tuner_node' in err and 'reply_timeout_s' in err and 'Traceback' not in err, err

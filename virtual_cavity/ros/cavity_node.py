@@ -650,20 +650,13 @@ class CavityNode:
                 pass
             return min(k_done, late.n_given)
         bag = self.bag
-        bag_block = int(own['bag_block_steps'])
-        bag_k = 0        # steps handed to the bag
+        if bag is not None:
+            from virtual_cavity.sim.recording import BlockFeed
+            feed = BlockFeed(bag, ser, own['bag_block_steps'], NodeError)
 
         def to_bag(upto):
             """Hand the final steps below ``upto`` (drive and piezo command in) to the bag."""
-            nonlocal bag_k
-            from virtual_cavity.storage.bag import BagError
-            upto = min(upto, late.n_given)
-            if upto > bag_k:
-                try:
-                    bag.write_block(Series(ts, {f: a[bag_k:upto] for f, a in d.items()}), bag_k)
-                except BagError as e:
-                    raise NodeError(f'recording: {e}') from None
-                bag_k = upto
+            feed.feed(min(upto, late.n_given))
         pacer = Pacer(own['real_time_factor'], ts)
         clock_every = own['clock_every']
         timeout = own['reply_timeout_s']
@@ -720,7 +713,7 @@ class CavityNode:
                     paused += time.perf_counter() - t_p
                 if pacer.enabled:
                     pacer.wait(k)
-                if bag is not None and k - bag_k >= bag_block:
+                if bag is not None and feed.due(k):
                     to_bag(k)
                 if rec_w and k % rec_w == 0:
                     rec.before_step(k)
@@ -873,7 +866,7 @@ class CavityNode:
             # the reason as the 'finished' status text gives it (clipped and rejected counts)
             exit_code = self._close_bag(status, with_note(reason, self.notes(plant.clip_count)),
                                         stopped, exit_code)
-            summary['bag'] = {'dir': own['bag'], 'steps': bag_k,
+            summary['bag'] = {'dir': own['bag'], 'steps': feed.steps,
                               'message_counts': dict(bag.counts)}
         summary.update({
             'status': status, 'reason': reason, 'stopped_at_s': stopped,

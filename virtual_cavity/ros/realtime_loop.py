@@ -119,7 +119,6 @@ class RealTimeRun:
         from virtual_cavity.sim.realtime import HeldPiezoLoop
         from virtual_cavity.sim.series import Series
         from virtual_cavity.model import stepcore as core
-        from virtual_cavity.storage.bag import BagError
         from virtual_cavity.wire.cdr import Vector3StampedCodec
         from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
@@ -164,7 +163,6 @@ class RealTimeRun:
         applied_j = -1
         late_max = 0.0
         late_1ms = 0
-        bag_k = 0
         t_last_answer = None
         status, reason, stopped = 'completed', '', None
         exit_code = 0
@@ -199,14 +197,9 @@ class RealTimeRun:
                 t_last_answer = monotonic()
                 pending = (j, x)
 
-        def to_bag(upto):
-            nonlocal bag_k
-            if bag is not None and upto > bag_k:
-                try:
-                    bag.write_block(Series(ts, {f: a[bag_k:upto] for f, a in d.items()}), bag_k)
-                except BagError as e:
-                    raise NodeError(f'recording: {e}') from None
-                bag_k = upto
+        if bag is not None:
+            from virtual_cavity.sim.recording import BlockFeed
+            feed = BlockFeed(bag, ser, own['bag_block_steps'], NodeError)
 
         wall = 0.0
         t0 = monotonic()
@@ -310,8 +303,8 @@ class RealTimeRun:
                     stopped = (k - 1) * ts
                     log.warning(f'run stopped as {status} at t={stopped:.6g} s: {reason}')
                     break
-                if k - bag_k >= 2048:
-                    to_bag(k)
+                if bag is not None and feed.due(k):
+                    feed.feed(k)
             wall = monotonic() - t0
             cpu = time.process_time() - cpu0
         except NodeError as e:
@@ -349,7 +342,7 @@ class RealTimeRun:
         log.info(f'{status}: {k_done}/{n} steps; {note}')
         if bag is not None:
             try:
-                to_bag(k_done)
+                feed.feed(k_done)
             except NodeError as e:
                 status, reason, exit_code = 'failed', str(e), exit_code or 2
             rejected = {'tuner': {kind: counts[kind] for kind in ('stale', 'future', 'bad_stamp')}}
@@ -364,7 +357,7 @@ class RealTimeRun:
                    'scenario': sc.name, 'seed': sc.run.seed, 'ts_s': ts,
                    'engine_mode': 'real-time'}
         if bag is not None:
-            summary['bag'] = {'dir': own['bag'], 'steps': bag_k,
+            summary['bag'] = {'dir': own['bag'], 'steps': feed.steps,
                               'message_counts': dict(bag.counts)}
         if exit_code != 130:
             try:

@@ -271,6 +271,32 @@ def complete_steps(bag_path) -> int:
     return min(counts) if counts else 0
 
 
+class BlockFeed:
+    """Hands the steps of a series filled step by step (a node's run) to a :class:`BagSink`,
+    in blocks of ``block_steps``; a BagError comes out as ``error_cls('recording: ...')``."""
+
+    def __init__(self, sink: BagSink, ser: Series, block_steps: int, error_cls=BagError):
+        self.sink, self.ser, self.block_steps, self.error_cls = sink, ser, int(block_steps), error_cls
+        #: steps handed to the sink (0 .. steps - 1)
+        self.steps = 0
+
+    def due(self, k: int) -> bool:
+        """A block is ready at step k (the steps below k are final)."""
+        return k - self.steps >= self.block_steps
+
+    def feed(self, upto: int) -> None:
+        """Hand the steps ``steps .. upto - 1`` (their values final) to the sink."""
+        if upto <= self.steps:
+            return
+        k0 = self.steps
+        try:
+            self.sink.write_block(Series(self.ser.ts_s, {f: a[k0:upto] for f, a in
+                                                         self.ser.data.items()}), k0)
+        except BagError as e:
+            raise self.error_cls(f'recording: {e}') from None
+        self.steps = upto
+
+
 def write_series_bag(bag_dir, sc, ser: Series, status: str = 'completed', reason: str = '',
                      engine: str = 'inprocess') -> Path:
     """Write a whole series as a bag (convenience around :class:`BagSink`)."""
