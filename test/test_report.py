@@ -1,5 +1,6 @@
 """vcav report: from a bag alone, with and without the provenance and status records."""
 import json
+import os
 
 import pytest
 
@@ -164,7 +165,7 @@ def test_progress_is_a_line_every_few_seconds_in_a_log(monkeypatch, capsys):
 
 
 def test_distributed_runs_are_isolated_by_default():
-    from virtual_cavity.cli import isolation
+    from virtual_cavity.launch.orchestrate import isolation
 
     dom, rng, note = isolation((), None, env={}, pid=4237)
     assert (dom, rng) == (137, 'LOCALHOST') and 'ROS_DOMAIN_ID=137' in note
@@ -174,3 +175,43 @@ def test_distributed_runs_are_isolated_by_default():
     assert isolation(('llrf',), None, env={})[:2] == (None, None)
     assert isolation((), None, env={'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'}, pid=1)[:2] == \
         (101, None)
+
+
+@pytest.mark.parametrize('env, domain, want', [
+    ({}, None, 'isolated'),                         # own domain id, localhost discovery
+    ({'ROS_DOMAIN_ID': '7'}, None, 'environment'),  # the shell's domain
+    ({'ROS_DOMAIN_ID': '7'}, 42, 'option'),         # --domain
+])
+def test_vcav_replay_is_isolated_like_vcav_run(tmp_path, capsys, monkeypatch, env, domain, want):
+    import virtual_cavity.launch.replay as R
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.sim.engine import run_inprocess
+    from virtual_cavity.sim.recording import write_series_bag
+
+    for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
+        monkeypatch.delenv(k, raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    sc = load_scenario(1)
+    bag = write_series_bag(tmp_path / 'bag', sc, run_inprocess(sc, 0.001).series)
+    seen = {}
+
+    def fake_run_replay(*a, **kw):
+        seen.update(kw)
+        raise KeyboardInterrupt
+    monkeypatch.setattr(R, 'run_replay', fake_run_replay)
+    argv = ['replay', str(bag), '--out', str(tmp_path / 'r'), '--quiet']
+    if domain is not None:
+        argv += ['--domain', str(domain)]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    own = 100 + os.getpid() % 100
+    if want == 'isolated':
+        assert (seen['domain_id'], seen['discovery_range']) == (own, 'LOCALHOST')
+        assert f'isolated run: ROS_DOMAIN_ID={own}, localhost discovery' in err
+    elif want == 'environment':
+        assert (seen['domain_id'], seen['discovery_range']) == (None, None)
+        assert "ROS_DOMAIN_ID=7 (the environment's)" in err
+    else:
+        assert (seen['domain_id'], seen['discovery_range']) == (42, None)
+        assert 'ROS_DOMAIN_ID=42 (--domain)' in err

@@ -283,25 +283,6 @@ def external_description(description: str, external) -> str:
     return (description + '; ' if description else '') + 'external: ' + ', '.join(external)
 
 
-def isolation(external=(), domain: int | None = None, env=None, pid: int | None = None):
-    """``(domain_id, discovery_range, note)`` of a distributed run: ``domain`` (--domain) or the
-    environment's ROS_DOMAIN_ID when given, and also when a node of your own takes part
-    (``external``: it is found on your shell's domain); otherwise an own domain id, 100 + the
-    process id modulo 100, with localhost discovery unless ROS_AUTOMATIC_DISCOVERY_RANGE is set,
-    so that a run does not meet other ROS 2 users on the network.  ``note`` is what to print."""
-    env = os.environ if env is None else env
-    if domain is not None:
-        return int(domain), None, f'ROS_DOMAIN_ID={int(domain)} (--domain)'
-    if 'ROS_DOMAIN_ID' in env or external:
-        return None, None, f"ROS_DOMAIN_ID={env.get('ROS_DOMAIN_ID', '0')} (the environment's)"
-    own = 100 + (os.getpid() if pid is None else pid) % 100
-    rng = None if 'ROS_AUTOMATIC_DISCOVERY_RANGE' in env else 'LOCALHOST'
-    return own, rng, (f'isolated run: ROS_DOMAIN_ID={own}, '
-                      + ('localhost discovery' if rng else
-                         f"discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']} (the environment's)")
-                      + ' (set ROS_DOMAIN_ID or --domain to choose)')
-
-
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                      real_time_factor: float = 0.0, reply_timeout_s: float = 10.0,
                      domain: int | None = None, bag_options: dict | None = None,
@@ -313,6 +294,8 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
     says so."""
     from virtual_cavity.launch.orchestrate import (SUBDIR, DistributedRunError, Terminated, bag_problem,
                               collect_result, run_distributed, signals_stop_the_run)
+
+    from virtual_cavity.launch.orchestrate import isolation
 
     domain_id, discovery_range, note = isolation(external, domain)
     try:

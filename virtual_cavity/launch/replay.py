@@ -343,7 +343,8 @@ def add_parser(sub) -> None:
                    help='pace simulated time to X times wall time (default 0: as fast as '
                         'possible)')
     p.add_argument('--domain', type=int, default=None, metavar='ID',
-                   help='ROS_DOMAIN_ID of the replay (default: the environment\'s)')
+                   help='ROS_DOMAIN_ID of the replay (default: ROS_DOMAIN_ID when set, '
+                        'without one an own domain id with localhost discovery, printed)')
     p.add_argument('--quiet', action='store_true', help='no progress lines')
 
 
@@ -398,14 +399,18 @@ def cmd_replay(args) -> int:
         return 2
     out = Path(args.out or 'out/replay')
 
-    from virtual_cavity.launch.orchestrate import Terminated, signals_stop_the_run
+    from virtual_cavity.launch.orchestrate import Terminated, isolation, signals_stop_the_run
 
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
+    # isolated as vcav run: an own domain id with localhost discovery unless ROS_DOMAIN_ID or
+    # --domain says otherwise
+    domain_id, discovery_range, note = isolation((), args.domain)
+    print(f'vcav: {note}', file=sys.stderr)
     try:
         with signals_stop_the_run():
             res = run_replay(args.bag, args.into, args.params, overrides, out,
-                             real_time_factor=args.real_time_factor, domain_id=args.domain,
-                             log=say)
+                             real_time_factor=args.real_time_factor, domain_id=domain_id,
+                             discovery_range=discovery_range, log=say)
     except (BagError, ConfigError) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return 2
