@@ -17,6 +17,8 @@ setup(
     packages=find_packages(include=['virtual_cavity', 'virtual_cavity.*',
                                     'llrf_controller', 'llrf_controller.*',
                                     'tuner_controller', 'tuner_controller.*']),
+    # the report templates of vcav paper (read with importlib.resources)
+    package_data={'virtual_cavity.paper': ['templates/*.md']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

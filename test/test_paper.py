@@ -280,3 +280,19 @@ def test_vcav_paper_writes_the_report_and_figures(tmp_path):
         assert (out / png).is_file() and (out / png).stat().st_size < 300_000, png
         assert f'({png})' in text
     assert '## Timing' in text
+
+
+def test_report_templates_are_valid_and_shipped_with_the_package():
+    """The report is ``templates/report.md`` filled in: every placeholder is well formed, each
+    is one that ``report.fields`` fills, and setup.py installs the templates."""
+    from pathlib import Path
+
+    from virtual_cavity.paper import report
+    for name in ('report.md', 'engines.md'):
+        assert report.template(name).is_valid(), name
+    names = set(report.template('report.md').get_identifiers())
+    src = Path(report.__file__).read_text()
+    missing = sorted(n for n in names if f"'{n}':" not in src)
+    assert not missing, missing
+    setup = (Path(__file__).resolve().parent.parent / 'setup.py').read_text()
+    assert "'virtual_cavity.paper': ['templates/*.md']" in setup

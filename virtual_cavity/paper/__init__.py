@@ -1,1 +1,2 @@
-"""The reproduction of the paper (vcav paper): runs, estimators, verdicts, report."""
+"""The reproduction of the paper (vcav paper): specs, runs, estimators, predictions, results,
+verdicts, figures and the report from its template; :mod:`.reproduction` runs the whole."""

@@ -1,0 +1,111 @@
+"""Estimators on the simulated series: sensitivity (H1), band medians, the broadband -3 dB
+frequency, settling times, the lock-in amplitude of a line and the window statistics of a run
+against its microphonics-free twin.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import signal
+
+from virtual_cavity.analysis import loop_analysis as la
+from virtual_cavity.analysis import metrics as mx
+from virtual_cavity.paper.specs import TWO_PI, twin_key
+
+#: Welch segment length [samples] of the spectra and the sensitivity estimates
+NPERSEG = 2 ** 14
+
+
+def h1_sensitivity(x_open: np.ndarray, y_closed: np.ndarray, ts_s: float,
+                   nperseg: int = NPERSEG):
+    """Sensitivity estimate from the open- and closed-loop detuning of identical inputs.
+
+    Returns ``(f, H1, ratio)`` with ``H1 = P_xy / P_xx`` (cross-spectral, complex) and
+    ``ratio = sqrt(P_yy / P_xx)`` (plain spectra ratio), Welch, Hann, 50 % overlap.
+    """
+    n = min(len(x_open), len(y_closed))
+    x, y = x_open[:n], y_closed[:n]
+    nper = min(nperseg, n)
+    f, pxx = signal.welch(x, fs=1 / ts_s, window='hann', nperseg=nper, detrend=False)
+    _, pyy = signal.welch(y, fs=1 / ts_s, window='hann', nperseg=nper, detrend=False)
+    _, pxy = signal.csd(x, y, fs=1 / ts_s, window='hann', nperseg=nper, detrend=False)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        return f, pxy / pxx, np.sqrt(pyy / pxx)
+
+
+def band_median(f: np.ndarray, mag: np.ndarray, centres: np.ndarray,
+                frac_octave: float = 1 / 3) -> np.ndarray:
+    """Median of ``mag`` in fractional-octave bands around ``centres`` (nearest bin if empty)."""
+    out = np.empty(len(centres))
+    half = 2 ** (frac_octave / 2)
+    for i, fc in enumerate(centres):
+        sel = (f >= fc / half) & (f <= fc * half)
+        out[i] = np.median(mag[sel]) if np.any(sel) else mag[np.argmin(np.abs(f - fc))]
+    return out
+
+
+BAND_CENTRES = np.logspace(math.log10(2.0), math.log10(2000.0), 240)
+#: frequencies between the modes of the model, where measured and linear |S| are compared
+CHECK_F_HZ = (20.0, 60.0, 130.0, 220.0, 452.0, 710.0)
+FINE_F = np.arange(0.25, 3000.0, 0.25)
+
+
+def broadband_minus3db_hz(f: np.ndarray, mag: np.ndarray) -> float:
+    """The broadband -3 dB frequency: first band centre (>= 2 Hz) where the 1/3-octave median
+    of |S| reaches 1/sqrt(2)."""
+    b = band_median(f, mag, BAND_CENTRES)
+    return la.first_rise_above_hz(BAND_CENTRES, b, 1 / math.sqrt(2))
+
+
+def fill_settling(t: np.ndarray, x: np.ndarray, tol: float) -> float:
+    """First time after which |x| stays below tol to the end (NaN: not within the run)."""
+    bad = np.flatnonzero(np.abs(x) > tol)
+    if not len(bad):
+        return float(t[0])
+    return float(t[bad[-1] + 1]) if bad[-1] + 1 < len(t) else math.nan
+
+
+
+def lockin(x: np.ndarray, ts_s: float, f_hz: float) -> float:
+    """Amplitude of the f_hz component of x by projection over the whole periods it holds."""
+    per = 1.0 / (f_hz * ts_s)
+    n = int(round(math.floor(len(x) / per) * per))
+    if n < per:
+        return math.nan
+    t = np.arange(n) * ts_s
+    xs = x[:n]
+    c = 2.0 / n * np.dot(xs, np.cos(TWO_PI * f_hz * t))
+    sn = 2.0 / n * np.dot(xs, np.sin(TWO_PI * f_hz * t))
+    return float(math.hypot(c, sn))
+
+
+def window_stats(R: dict[str, dict], key: str, line_hz: float) -> dict[str, object]:
+    """Raw and microphonics-only figures of a run over its window (t >= settle).
+
+    The microphonics response is the run minus its microphonics-free twin (same scenario and
+    overrides): the model is linear and the two runs clip the piezo on the same samples (checked),
+    so the difference is exactly the closed loop's response to the microphonics from rest.
+    """
+    r = R[key]
+    ts = r['ts_s']
+    det = r['det_full']
+    i0 = int(math.ceil(r['t0_window_s'] / ts - 1e-9))
+    q = R[twin_key(key)]
+    qd = q['det_full'][:len(det)]
+    resp = det - qd
+    w, wq, wr = det[i0:], qd[i0:], resp[i0:]
+    f, a = mx.spectrum(wr, ts, NPERSEG)
+    fq, aq = mx.spectrum(wq, ts, NPERSEG)
+    k = f <= 3000
+    t = np.arange(len(det)) * ts
+    dec = 5
+    return {'raw_rms': float(np.sqrt(np.mean(w ** 2))),
+            'resp_rms': float(np.sqrt(np.mean(wr ** 2))),
+            'transient_rms': float(np.sqrt(np.mean(wq ** 2))),
+            'raw_line': lockin(w, ts, line_hz), 'resp_line': lockin(wr, ts, line_hz),
+            'resp_spectrum': (f[k], a[k]),
+            't_dec': t[i0::dec], 'resp_dec': resp[i0::dec], 'quiet_dec': qd[i0::dec],
+            'same_saturation': r['saturated_samples'] == q['saturated_samples'],
+            'transient_peak_hz': float(fq[1:][np.argmax(aq[1:])]) if len(fq) > 1 else math.nan,
+            'saturated_samples': r['saturated_samples'], 'window': (i0 * ts, len(det) * ts)}

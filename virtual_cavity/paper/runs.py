@@ -1,0 +1,134 @@
+"""Running the specs: the injection signal, one run (:func:`execute`) and the process pool.
+
+:func:`execute` returns a compact, picklable result of one run (its metrics and the arrays
+the report needs); :func:`run_all` runs a list of specs, the in-process ones on a pool of
+worker processes.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import math
+import multiprocessing
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from scipy import signal
+
+from virtual_cavity.analysis import metrics as mx
+from virtual_cavity.model.params import Scenario
+from virtual_cavity.paper.specs import INJ_BAND_HZ, INJ_RMS_HZ, INJ_SEED, RunSpec, load_spec
+from virtual_cavity.sim.engine import RunResult, run_inprocess
+
+
+def injection_signal(n: int, ts_s: float, rms_hz: float = INJ_RMS_HZ,
+                     band_hz: float = INJ_BAND_HZ, seed: int = INJ_SEED) -> np.ndarray:
+    """Band-limited white noise [Hz]: 4th-order Butterworth low pass, scaled to ``rms_hz``."""
+    rng = np.random.Generator(np.random.PCG64(seed))
+    w = rng.standard_normal(n)
+    sos = signal.butter(4, band_hz, fs=1.0 / ts_s, output='sos')
+    x = signal.sosfilt(sos, w)
+    x *= rms_hz / math.sqrt(np.mean(x ** 2))
+    x[0] = 0.0
+    return x
+
+
+def run_with_injection(sc: Scenario, duration_s: float, injection_hz: np.ndarray) -> RunResult:
+    """The in-process loop of :func:`virtual_cavity.sim.engine.run_inprocess` with an additive
+    detuning ``injection_hz[k]`` (k >= 1) in the plant, through its static offset
+    ``Plant.offset_hz``, so the cavity and the tuner both see it.  With a zero injection the
+    series is bit-identical to the engine's (a test checks it)."""
+    return run_inprocess(sc, duration_s, detuning_injection_hz=injection_hz)
+
+
+def _distributed(sc: Scenario, duration_s: float):
+    try:
+        from virtual_cavity.launch import orchestrate  # local: needs a ROS 2 install (optional)
+        fn = orchestrate.run_distributed
+    except (ImportError, AttributeError) as e:  # pragma: no cover - depends on the install
+        raise RuntimeError(f'the distributed engine is not available ({e})') from None
+    with tempfile.TemporaryDirectory(prefix='vcav_paper_') as tmp:
+        return fn(sc, duration_s, tmp)
+
+
+def execute(spec: RunSpec) -> dict[str, object]:
+    """Run one spec; return a compact, picklable result (metrics, spectra, arrays)."""
+    t0 = time.perf_counter()
+    sc = load_spec(spec)
+    ts = sc.plant.ts_s
+    if spec.kind == 'inject':
+        n = int(round(spec.duration_s / ts))
+        inj = injection_signal(n, ts)
+        res = run_with_injection(sc, spec.duration_s, inj)
+    elif spec.engine == 'distributed':
+        res = _distributed(sc, spec.duration_s)
+        inj = None
+    else:
+        res = run_inprocess(sc, spec.duration_s)
+        inj = None
+    wall = time.perf_counter() - t0
+    ser = res.series
+    line_hz = sc.plant.microphonics.line_hz if sc.plant.microphonics.enabled else 0.0
+    m = mx.compute(ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg, sc.run.settle_s, line_hz,
+                   forward_w_per_v2=mx.forward_w_per_v2(sc.plant))
+    out: dict[str, object] = {
+        'key': spec.key, 'label': spec.label, 'kind': spec.kind, 'status': res.status,
+        'reason': res.reason, 'stopped_at_s': res.stopped_at_s, 'clips': res.piezo_clip_count,
+        'wall_s': wall, 'sim_s': len(ser) * ts, 'ts_s': ts, 'metrics': m,
+        'engine': getattr(res, 'engine', spec.engine) if spec.kind != 'inject' else 'inprocess',
+        'seed': sc.run.seed}
+    t = ser.t_s
+    t0w = m.get('settle_s', 0.0)
+    det = ser.detuning_hz
+    vmax = min(abs(sc.tuner.v_min), abs(sc.tuner.v_max), abs(sc.plant.piezo.v_min),
+               abs(sc.plant.piezo.v_max))
+    out['saturated_samples'] = int(np.count_nonzero(np.abs(ser.piezo_v) >= vmax * (1 - 1e-9)))
+    out['t0_window_s'] = t0w
+    if spec.kind in ('main', 'open', 'inject', 'quiet'):
+        out['det_full'] = det.copy()
+        if inj is not None:
+            out['injection'] = inj[:len(det)].copy()
+    if spec.kind == 'fill':
+        amp, ph = mx.field_errors(ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg)
+        out['fill'] = {'t_s': t.copy(), 'v_abs': np.abs(ser.probe), 'amp': amp, 'ph': ph,
+                       'det': det.copy(), 'piezo_v': ser.piezo_v.copy()}
+    if spec.kind == 'stability':
+        late = det[t >= min(0.1, 0.5 * t[-1])] if len(t) else det
+        n_half = len(late) // 2
+        rms = lambda x: float(np.sqrt(np.mean(x ** 2))) if len(x) else math.nan  # noqa: E731
+        out['det_rms_first_half'] = rms(late[:n_half])
+        out['det_rms_second_half'] = rms(late[n_half:])
+        out['det_peak'] = float(np.max(np.abs(late))) if len(late) else math.nan
+        out['piezo_peak'] = float(np.max(np.abs(ser.piezo_v))) if len(det) else math.nan
+    return out
+
+
+def run_all(specs: Sequence[RunSpec], jobs: int, log: Callable[[str], None]) -> dict[str, dict]:
+    """Run every spec (in-process ones in a process pool, distributed ones one by one)."""
+    results: dict[str, dict] = {}
+
+    def done(r):
+        results[r['key']] = r
+        extra = f" - {r['reason']}" if r['reason'] else ''
+        log(f"  {r['wall_s']:6.2f} s wall  {r['sim_s']:.3g} s simulated  [{r['engine']}] "
+            f"{r['label']}: {r['status']}{extra}")
+
+    pool_specs = [s for s in specs if s.engine == 'inprocess' or s.kind == 'inject']
+    seq_specs = [s for s in specs if s not in pool_specs]
+    # longest first keeps both workers busy to the end
+    pool_specs.sort(key=lambda s: -s.duration_s)
+    if jobs > 1 and len(pool_specs) > 1:
+        # fresh interpreters (no state shared with the parent's numpy/BLAS threads)
+        ctx = multiprocessing.get_context('spawn')
+        with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
+            futs = [ex.submit(execute, s) for s in pool_specs]
+            for fut in cf.as_completed(futs):
+                done(fut.result())
+    else:
+        for s in pool_specs:
+            done(execute(s))
+    for s in seq_specs:
+        done(execute(s))
+    return results
+
