@@ -98,6 +98,7 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument('--out', default=None, metavar='DIR',
                     help='where to write metrics.json and figures (default: next to the bag)')
     rp.add_argument('--no-figures', action='store_true', help='do not write figures')
+    rp.add_argument('--quiet', action='store_true', help='no progress display')
     b = sub.add_parser('bag', help='inspect or recover recordings')
     bsub = b.add_subparsers(dest='bag_command', metavar='BAG_COMMAND')
     bi = bsub.add_parser('info', help='topics, types, counts, duration, run status')
@@ -119,6 +120,8 @@ def _parser() -> argparse.ArgumentParser:
                     help='simulated duration of each scenario run (default 1)')
     pa.add_argument('--jobs', type=int, default=None, metavar='N',
                     help='worker processes (default: CPUs, at most 2)')
+    pa.add_argument('--quiet', action='store_true',
+                    help='no progress display (a bar on a terminal, a line every 5 s in a log)')
     ca = sub.add_parser('calibrate', help='calibrate the paper\'s open parameters and compare '
                                           'with config/plant.yaml')
     ca.add_argument('--scenario', default='1', help='scenario whose plant and PI gains are used')
@@ -221,7 +224,8 @@ def cmd_run(args) -> int:
                                external=tuple(args.external),
                                real_time_factor=args.real_time_factor,
                                reply_timeout_s=args.reply_timeout, domain=args.domain,
-                               bag_options=_bag_options(args), real_time=args.real_time)
+                               bag_options=_bag_options(args), real_time=args.real_time,
+                               progress=not args.quiet)
         if isinstance(res, int):
             return res
     # the open-loop twin runs the built-in RF controller: a run with an external RF controller
@@ -286,7 +290,7 @@ def external_description(description: str, external) -> str:
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                      real_time_factor: float = 0.0, reply_timeout_s: float = 10.0,
                      domain: int | None = None, bag_options: dict | None = None,
-                     real_time: bool = False):
+                     real_time: bool = False, progress: bool = False):
     """The distributed run (its time master, the cavity node, writes out/bag).  Ctrl-C / SIGTERM stop every
     node (the bag is finalised as 'interrupted'): exit code EXIT_INTERRUPTED.  A failure is
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
@@ -312,7 +316,7 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                                    reply_timeout_s=reply_timeout_s, domain_id=domain_id,
                                    discovery_range=discovery_range,
                                    node_overrides=over if record else None,
-                                   real_time=real_time)
+                                   real_time=real_time, progress=progress)
     except (KeyboardInterrupt, Terminated):
         problem = bag_problem(out / 'bag') if record else ''
         print('vcav: interrupted; every node is stopped'
@@ -457,7 +461,7 @@ def cmd_report(args) -> int:
 
     try:
         info = bag_info(args.bag)
-        ser = series_from_bag(args.bag)
+        ser = series_from_bag(args.bag, progress=not args.quiet)
     except BagError as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -204,6 +204,7 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
                     on_started: Callable[[dict[str, int]], None] | None = None,
                     record: bool = False,
                     real_time: bool = False,
+                    progress: bool = False,
                     ) -> DistributedRunResult:
     """Run ``scenario`` with the cavity, LLRF and tuner nodes as separate processes.
 
@@ -246,6 +247,9 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         The real-time mode (``virtual_cavity.ros.realtime_loop``): the cavity node runs the
         plant and the RF controller at wall-clock pace; only the tuner node is started (or
         awaited, ``external=('tuner',)``) and answers over ROS 2 with its real latency.
+    progress : bool
+        Show the run's progress, followed on ``/clock`` (``virtual_cavity.launch.clock_watch``):
+        a bar on a terminal, a line every few seconds in a log (stderr).
     record : bool
         Also start a ``recorder_node`` that records every topic into ``<out_dir>/bag``
         (rosbag2, see ``virtual_cavity.ros.recorder_node``); the cavity node waits for its
@@ -320,6 +324,7 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     files = {'params': str(params_file), 'series': str(run_dir / 'series.npz'),
              'run': str(run_dir / 'cavity_run.json')}
     failure = ''
+    watch = None
     t_start = time.monotonic()
     try:
         for role in roles:
@@ -335,6 +340,11 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
             + (f'; waiting for external {", ".join(external)} controller(s)' if external else ''))
         if on_started is not None:
             on_started({NODES[r][0]: p.pid for r, p in procs.items()})
+        if progress:
+            from virtual_cavity.launch.clock_watch import ClockProgress
+            watch = ClockProgress(n, sc.plant.ts_s, f'scenario {sc.name}', penv, python=python,
+                                  log_path=logs / 'progress.log',
+                                  enabled=clock_every > 0)
         cav = procs['cavity']
         deadline = t_start + run_timeout_s
         dead = None            # (role, exit code) of the first other process that died
@@ -387,6 +397,8 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
                 # the controllers exit by themselves on 'finished'; give them a moment
                 wait_for_exit(procs, 'cavity', grace_s)
     finally:
+        if watch is not None:
+            watch.close(_steps_done(run_dir / 'cavity_run.json'))
         if failure and abort_file is not None:     # why the run stops, for the bag's run_status
             abort_file.write_text(failure)
         codes = {}
@@ -442,6 +454,14 @@ def prepare_bag(sc: Scenario, bag_dir: Path, run_dir: Path, master_params: dict,
     master_params.update({'bag': str(bag_dir), 'provenance_file': str(prov_file),
                           'abort_reason_file': str(abort)})
     return abort
+
+
+def _steps_done(run_json: Path) -> int | None:
+    """The steps a time master reports in its summary file (None when unreadable)."""
+    try:
+        return int(json.loads(run_json.read_text()).get('steps'))
+    except (OSError, ValueError, TypeError):
+        return None
 
 
 def wait_for_exit(procs: Mapping[str, _Proc], master: str, grace_s: float) -> None:

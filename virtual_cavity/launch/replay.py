@@ -137,8 +137,12 @@ def run_replay(bag, into: str | None = None, params_file=None,
                reply_timeout_s: float = 10.0, discovery_timeout_s: float = 30.0,
                run_timeout_s: float | None = None, grace_s: float = 3.0,
                python: str = sys.executable, log: Callable[[str], None] | None = None,
-               on_started: Callable[[dict[str, int]], None] | None = None) -> ReplayResult:
+               on_started: Callable[[dict[str, int]], None] | None = None,
+               progress: bool = False) -> ReplayResult:
     """Replay recording ``bag`` (into the controller ``into``) and record it in ``OUT/bag``.
+
+    ``progress``: show the replay's progress, followed on the replayed ``/clock`` (on
+    ``/cavity/probe`` when the recording has none; ``virtual_cavity.launch.clock_watch``).
 
     Raises BagError / ConfigError (bad input, nothing started), ReplayError (a node failed;
     ``.result``), KeyboardInterrupt (after stopping every process; the bag is finalised).
@@ -212,6 +216,7 @@ def run_replay(bag, into: str | None = None, params_file=None,
 
     procs: dict[str, O._Proc] = {}
     failure = ''
+    watch = None
     t_start = time.monotonic()
     try:
         procs['recorder'] = O._Proc('recorder_node', recorder_node.command(rec_p, python), penv,
@@ -230,6 +235,12 @@ def run_replay(bag, into: str | None = None, params_file=None,
             f'ROS_DOMAIN_ID={penv.get("ROS_DOMAIN_ID", "0 (default)")}')
         if on_started is not None:
             on_started({p.name: p.pid for p in procs.values()})
+        if progress:
+            from virtual_cavity.launch.clock_watch import ClockProgress
+            watch = ClockProgress(n, scan['ts_ns'] / 1e9, f'replay of {Path(bag).name}', penv,
+                                  first_step=scan['first_step'], python=python,
+                                  topic=T.CLOCK if scan['clock_every'] else T.PROBE,
+                                  log_path=logs / 'progress.log')
         player = procs['player']
         deadline = t_start + run_timeout_s
         while True:
@@ -257,6 +268,8 @@ def run_replay(bag, into: str | None = None, params_file=None,
             else:
                 O.wait_for_exit(procs, 'player', grace_s)
     finally:
+        if watch is not None:
+            watch.close(O._steps_done(run_dir / player_node.RUN_FILE))
         if failure:
             Path(rec_p['abort_reason_file']).write_text(failure)
         codes = {}
@@ -345,7 +358,9 @@ def add_parser(sub) -> None:
     p.add_argument('--domain', type=int, default=None, metavar='ID',
                    help='ROS_DOMAIN_ID of the replay (default: ROS_DOMAIN_ID when set, '
                         'without one an own domain id with localhost discovery, printed)')
-    p.add_argument('--quiet', action='store_true', help='no progress lines')
+    p.add_argument('--quiet', action='store_true',
+                   help='no progress display (a bar on a terminal, a line every 5 s in a log) '
+                        'and no progress lines')
 
 
 def _replay_realtime(args) -> int:
@@ -410,7 +425,7 @@ def cmd_replay(args) -> int:
         with signals_stop_the_run():
             res = run_replay(args.bag, args.into, args.params, overrides, out,
                              real_time_factor=args.real_time_factor, domain_id=domain_id,
-                             discovery_range=discovery_range, log=say)
+                             discovery_range=discovery_range, log=say, progress=not args.quiet)
     except (BagError, ConfigError) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return 2

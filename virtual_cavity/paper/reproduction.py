@@ -88,13 +88,15 @@ def single_thread_blas():
 
 
 def run_paper(out_dir, engine: str = 'inprocess', duration_s: float = DEFAULT_DURATION_S,
-              jobs: int | None = None, log: Callable[[str], None] = print) -> dict[str, object]:
-    """Run everything, write ``out_dir/reproduction.md`` and the figures; return the numbers."""
+              jobs: int | None = None, log: Callable[[str], None] = print,
+              progress: bool = False) -> dict[str, object]:
+    """Run everything, write ``out_dir/reproduction.md`` and the figures; return the numbers.
+    ``progress``: show the runs done (a bar on a terminal, a line every few seconds in a log)."""
     with single_thread_blas():
-        return _run_paper(out_dir, engine, duration_s, jobs, log)
+        return _run_paper(out_dir, engine, duration_s, jobs, log, progress)
 
 
-def _run_paper(out_dir, engine, duration_s, jobs, log) -> dict[str, object]:
+def _run_paper(out_dir, engine, duration_s, jobs, log, progress=False) -> dict[str, object]:
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -120,7 +122,7 @@ def _run_paper(out_dir, engine, duration_s, jobs, log) -> dict[str, object]:
     log(f'{len(specs)} runs ({sum(s.duration_s for s in specs):.1f} simulated s), '
         f'{jobs} worker(s), engine {engine}:')
     t0 = time.perf_counter()
-    R = run_all(specs, jobs, log)
+    R = run_all(specs, jobs, log, progress)
     wall_runs = time.perf_counter() - t0
     by_key = {s.key: s for s in specs}
 
@@ -154,11 +156,13 @@ def add_arguments(ap) -> None:
                     help=f'simulated duration of each scenario run (default {DEFAULT_DURATION_S:g})')
     ap.add_argument('--jobs', type=int, default=None, metavar='N',
                     help='worker processes for the in-process runs (default: CPUs, at most 2)')
+    ap.add_argument('--quiet', action='store_true', help='no progress display')
 
 
 def run(args) -> int:
     """``vcav paper`` with parsed arguments (:func:`add_arguments`)."""
-    run_paper(args.out, args.engine, args.duration, args.jobs)
+    run_paper(args.out, args.engine, args.duration, args.jobs,
+              progress=not getattr(args, 'quiet', False))
     return 0
 
 

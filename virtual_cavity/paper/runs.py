@@ -104,15 +104,21 @@ def execute(spec: RunSpec) -> dict[str, object]:
     return out
 
 
-def run_all(specs: Sequence[RunSpec], jobs: int, log: Callable[[str], None]) -> dict[str, dict]:
-    """Run every spec (in-process ones in a process pool, distributed ones one by one)."""
+def run_all(specs: Sequence[RunSpec], jobs: int, log: Callable[[str], None],
+            progress: bool = False) -> dict[str, dict]:
+    """Run every spec (in-process ones in a process pool, distributed ones one by one);
+    ``progress``: the runs done (``sim.progress``: a bar on a terminal, a line in a log)."""
+    from virtual_cavity.sim.progress import Progress
     results: dict[str, dict] = {}
+    bar = Progress(len(specs), 'vcav paper', unit='run', enabled=progress)
 
     def done(r):
         results[r['key']] = r
         extra = f" - {r['reason']}" if r['reason'] else ''
-        log(f"  {r['wall_s']:6.2f} s wall  {r['sim_s']:.3g} s simulated  [{r['engine']}] "
+        (bar.write if bar.on_terminal else log)(
+            f"  {r['wall_s']:6.2f} s wall  {r['sim_s']:.3g} s simulated  [{r['engine']}] "
             f"{r['label']}: {r['status']}{extra}")
+        bar.update(1)
 
     pool_specs = [s for s in specs if s.engine == 'inprocess' or s.kind == 'inject']
     seq_specs = [s for s in specs if s not in pool_specs]
@@ -130,5 +136,6 @@ def run_all(specs: Sequence[RunSpec], jobs: int, log: Callable[[str], None]) -> 
             done(execute(s))
     for s in seq_specs:
         done(execute(s))
+    bar.close()
     return results
 

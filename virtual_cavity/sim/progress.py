@@ -22,6 +22,7 @@ class Progress:
         self.done = 0
         self.enabled = bool(enabled) and self.total > 0
         self._bar = None
+        self._shown = 0         # units done at the last line printed
         self._t0 = self._last = time.monotonic()
         if self.enabled and getattr(self.stream, 'isatty', lambda: False)():
             from tqdm import tqdm
@@ -40,16 +41,40 @@ class Progress:
             self._last = now
             self._line(now)
 
+    def update_to(self, done: int) -> None:
+        """Advance to ``done`` units (never backwards)."""
+        if done > self.done:
+            self.update(min(int(done), self.total) - self.done)
+
+    @property
+    def on_terminal(self) -> bool:
+        """A bar is shown (print other lines with :meth:`write`)."""
+        return self._bar is not None
+
+    def write(self, text: str, file=None) -> None:
+        """Print a line of text without breaking the bar (``file``: default stdout)."""
+        if self._bar is not None:
+            self._bar.write(text, file=file or sys.stdout)
+        else:
+            print(text, file=file or sys.stdout, flush=True)
+
     def _line(self, now: float) -> None:
+        self._shown = self.done
         pct = 100.0 * self.done / self.total
         print(f'{self.desc}: {self.done}/{self.total} {self.unit}s ({pct:.0f} %), '
               f'{now - self._t0:.1f} s', file=self.stream, flush=True)
+
+    def __enter__(self) -> Progress:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def close(self) -> None:
         if not self.enabled:
             return
         if self._bar is not None:
             self._bar.close()
-        elif self.done:
+        elif self.done and self.done != self._shown:
             self._line(time.monotonic())
         self.enabled = False

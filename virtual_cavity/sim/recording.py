@@ -317,12 +317,15 @@ def recorded_microphonics(bag_path: str, ts_s: float) -> np.ndarray:
     return ser.microphonics_hz.copy()
 
 
-def series_from_bag(path) -> Series:
+def series_from_bag(path, progress: bool = False) -> Series:
     """Rebuild the series of a run from its bag: one row per /cavity/probe sample.
 
     /tuner/piezo (sent every rate_divider samples) is held between its samples, as the plant
     holds it.  Raises :class:`BagError` for anything that is not a readable run bag.
+    ``progress``: show the messages read and the rows built (``sim.progress``; about 10 us
+    per message).
     """
+    from virtual_cavity.sim.progress import Progress
     info = bag_info(path)
     prov = info['metadata'].get('run_provenance', {})
     try:
@@ -336,12 +339,19 @@ def series_from_bag(path) -> Series:
         # command in force is that of the applications (virtual_cavity.ros.realtime_loop)
         del rows[T.PIEZO]
         rows[T.PIEZO_APPLIED] = {}
-    for topic, _typ, t_ns, raw in read_raw_messages(path, [t for t in rows]):
-        try:
-            sec, nsec, _frame, x, y, z = decode_vector3_stamped(raw)
-        except ValueError as e:
-            raise BagError(f'{path}: message on {topic} at {t_ns} ns cannot be decoded: {e}') from None
-        rows[topic][sec * 1_000_000_000 + nsec] = (x, y, z)
+    total = sum(info['topics'].get(t, {}).get('count', 0) for t in rows)
+    every = 10_000
+    with Progress(total, f'reading {path}', 'message', enabled=progress) as bar:
+        for i, (topic, _typ, t_ns, raw) in enumerate(read_raw_messages(path, [t for t in rows])):
+            try:
+                sec, nsec, _frame, x, y, z = decode_vector3_stamped(raw)
+            except ValueError as e:
+                raise BagError(f'{path}: message on {topic} at {t_ns} ns cannot be decoded: '
+                               f'{e}') from None
+            rows[topic][sec * 1_000_000_000 + nsec] = (x, y, z)
+            if i % every == every - 1:
+                bar.update(every)
+        bar.update_to(total)
     stamps = sorted(rows[T.PROBE])
     if not stamps:
         raise BagError(f'{path}: no /cavity/probe messages: not a run recording')
@@ -352,7 +362,10 @@ def series_from_bag(path) -> Series:
     d = ser.data
     d['t_s'][:] = np.array(stamps, dtype=np.int64) / 1e9
     last_pv = 0.0
+    bar = Progress(n, f'building the series of {path}', 'row', enabled=progress)
     for i, s in enumerate(stamps):
+        if i % every == 0:
+            bar.update_to(i)
         x, y, _ = rows[T.PROBE][s]
         d['probe'][i] = complex(x, y)
         for topic, key in ((T.FORWARD, 'forward'), (T.REFLECTED, 'reflected'), (T.DRIVE, 'drive')):
@@ -369,5 +382,7 @@ def series_from_bag(path) -> Series:
         if r:
             last_pv = r[0]
         d['piezo_v'][i] = last_pv
+    bar.update_to(n)
+    bar.close()
     return ser
 
