@@ -37,9 +37,24 @@ def build(sc):
                               f'{sc.llrf.quench_ql_ratio:g} x nominal): drive switched off')
         return float(di), float(dq), 0.0
 
+    def retune(sc2):
+        """Apply the live parameters of ``sc2`` (gains, set point) from the next step: the
+        controller's parameters are rebuilt, its state (integrators, observer) is kept."""
+        new = llrf_controller.make_controller(sc2.llrf, p.ts_s, b0_per_s(p), plant=p)
+        ctrl.prm[:] = new.prm
+
     # published on /llrf/events (latched) and logged by the node (common_node.ControllerNode)
     compute.events = events
+    compute.retune = retune
+    compute.live = live_parameters(sc)
     return compute
+
+
+def live_parameters(sc) -> tuple[str, ...]:
+    """The parameters ``ros2 param set`` changes during a run for this node's algorithm."""
+    gains = ('kp', 'ki') if sc.llrf.algorithm == 'pi' else ('observer_pole_hz', 'adrc_kp_rad_s',
+                                                            'b0_per_s')
+    return gains + ('setpoint_v', 'setpoint_phase_deg')
 
 
 def _body(argv):

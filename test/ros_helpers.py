@@ -135,3 +135,52 @@ def ros_log_time(log, pattern: str):
         if m and re.search(pattern, m.group(2)):
             return float(m.group(1))
     return None
+
+
+class ParamClient:
+    """Parameter services of other nodes, called from the test process (as ``ros2 param``
+    does): one rclpy context and node of its own in ``domain``, each call bounded by a timeout;
+    ``close()`` at the end."""
+
+    def __init__(self, domain: int):
+        import rclpy
+        from rclpy.context import Context
+        os.environ['ROS_DOMAIN_ID'] = str(domain)
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(f'test_param_client_{os.getpid()}', context=self.context)
+        from rclpy.executors import SingleThreadedExecutor
+        self.ex = SingleThreadedExecutor(context=self.context)
+        self.ex.add_node(self.node)
+        self.clients = {}
+
+    def client(self, target: str):
+        from rclpy.parameter_client import AsyncParameterClient
+        if target not in self.clients:
+            self.clients[target] = AsyncParameterClient(self.node, target)
+        return self.clients[target]
+
+    def wait_ready(self, target: str, timeout: float = 30.0) -> bool:
+        c = self.client(target)
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if c.services_are_ready():
+                return True
+            self.ex.spin_once(timeout_sec=0.05)
+        return False
+
+    def call(self, target: str, what: str, *args, timeout: float = 10.0):
+        """(result, seconds) of ``what`` ('list_parameters', 'get_parameters', ...) on node
+        ``target``; result None after ``timeout``."""
+        c = self.client(target)
+        t0 = time.monotonic()
+        fut = getattr(c, what)(*args)
+        self.ex.spin_until_future_complete(fut, timeout_sec=timeout)
+        return (fut.result() if fut.done() else None), time.monotonic() - t0
+
+    def close(self):
+        import rclpy
+        self.ex.shutdown(0)
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)

@@ -28,7 +28,25 @@ def build(sc):
     def compute(k, x, y, z):
         return float(step(k * ts_s, x)), 0.0, 0.0
 
+    def retune(sc2):
+        """Apply the live parameters of ``sc2`` (gains) from the next step: the controller's
+        parameters are rebuilt (the AFF's path estimate with them), its state is kept."""
+        new = tuner_controller.make_controller(sc2.tuner, p.ts_s * div, tuner_plant_info(p, div))
+        ctrl.prm[:] = new.prm
+
+    compute.retune = retune
+    compute.live = live_parameters(sc)
     return compute
+
+
+def live_parameters(sc) -> tuple[str, ...]:
+    """The parameters ``ros2 param set`` changes during a run for this node's algorithm."""
+    t = sc.tuner
+    live = {'pi': ('kp', 'ki'), 'smith_pi': ('kp', 'ki'),
+            'adrc': ('observer_pole_hz', 'adrc_kc_rad_s'),
+            'dadrc': ('observer_pole_hz', 'adrc_kc_rad_s')}.get(t.algorithm, ())
+    live += {'aff': ('aff_gain',), 'kalman': ('kalman_q_ratio',)}.get(t.feedforward, ())
+    return live
 
 
 def answers(sc):

@@ -1,10 +1,12 @@
 """What the three nodes share: parameter handling, stamps, and the controller node adapter.
 
 Parameters: every node is created with ``automatically_declare_parameters_from_overrides``, so
-whatever ``--params-file`` and ``-p name:=value`` give it is declared.  The node's own runtime
+whatever ``--params-file`` and ``-p name:=value`` give it is seen.  The node's own runtime
 parameters (timeouts, ...) are taken out with their defaults; every other parameter goes to
 :func:`virtual_cavity.sim.config.scenario_from_ros_params`, which validates the scenario in one
-place (an unknown or invalid parameter stops the node with a message naming it).
+place (an unknown or invalid parameter stops the node with a message naming it).  Then every
+parameter the node uses is declared with the value it uses and its descriptor, and a set is
+applied (the live ones) or refused with the reason (:mod:`virtual_cavity.ros.parameters`).
 """
 from __future__ import annotations
 
@@ -306,6 +308,12 @@ class ControllerNode:
             raise NodeError(str(e)) from None
         self.compute = build(self.scenario)
         self.answers = answers(self.scenario) if answers is not None else None
+        self.node_name = node_name
+        #: (scenario, {name: (old, new)}) of an accepted ``ros2 param set``, applied before the
+        #: next new sample is computed; the applications so far (name, value, step)
+        self.pending = None
+        self.applied: list[tuple[str, Any, int]] = []
+        self._declare_parameters(own)
         self.cache = AnswerCache()
         self.n_in = self._n_seen = 0
         self.bad_stamps = 0
@@ -341,6 +349,77 @@ class ControllerNode:
         self.node.get_logger().info(
             f'{role} controller ready: {in_topic} -> {out_topic}, scenario {self.scenario.name!r}')
 
+    # --- parameters ----------------------------------------------------------------------
+
+    def _declare_parameters(self, own: Mapping[str, Any]) -> None:
+        """Declare every parameter the node uses (descriptors) and guard ``ros2 param set``."""
+        from virtual_cavity.ros.parameters import SetGuard, declare_all, scenario_values
+        from virtual_cavity.sim import param_info as PI
+
+        section = self.node_name
+        self.values = scenario_values(self.scenario, section)
+        values = dict(self.values)
+        values.update(own)
+
+        def infos(name):
+            if name in self.OWN:
+                return PI.info('controller', name)
+            return PI.info(section, name) or PI.info('/**', name)
+
+        declare_all(self.node, values, infos, NodeError)
+        live = tuple(getattr(self.compute, 'live', ()))
+        fixed = [n for n in values if n not in live]
+        unused = [n for n in PI.live_names(section) if n not in live]
+        self.node.add_on_set_parameters_callback(SetGuard(
+            section, fixed, live, self._on_set_live,
+            how_to_change=(f'give another value at the start (vcav run ... --set '
+                           f'{section}.NAME=VALUE)'),
+            unused={n: f"not used by this node's algorithm ({self.scenario_algorithm()})"
+                    for n in unused}))
+
+    def scenario_algorithm(self) -> str:
+        c = self.scenario.llrf if self.role == 'llrf' else self.scenario.tuner
+        ff = getattr(c, 'feedforward', None)
+        return c.algorithm + (f' + {ff}' if ff and ff != 'none' else '')
+
+    def _on_set_live(self, params) -> str:
+        """Validate a set of live parameters with the whole scenario; '' = accepted (applied
+        before the next new sample), else the reason."""
+        from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
+        current = all_parameters(self.node)
+        for name in self.OWN:
+            current.pop(name, None)
+        changes = {}
+        for p in params:
+            current[p.name] = plain(p.value)
+            changes[p.name] = plain(p.value)
+        try:
+            sc2 = scenario_from_ros_params(current, f'{self.node_name} (ros2 param set)',
+                                           self.node_name)
+        except ConfigError as e:
+            return str(e)
+        if self.pending is not None:           # two sets before a step: both are applied
+            changes = {**self.pending[1], **changes}
+        self.pending = (sc2, changes)
+        return ''
+
+    def _apply_pending(self, k: int) -> None:
+        """Apply the accepted set from step k (a step boundary) and say so on the events
+        topic (the cavity node records it in its bag) and in the log."""
+        sc2, changes = self.pending
+        self.pending = None
+        self.compute.retune(sc2)
+        self.scenario = sc2
+        parts = []
+        for name, value in changes.items():
+            parts.append(f'{name} = {value!r} (was {self.values.get(name)!r})')
+            self.values[name] = value
+            self.applied.append((name, value, k))
+        text = (f'parameters set: {", ".join(parts)}; applied from step k={k} '
+                f'(t = {k * self.ts_s:.9g} s)')
+        self.events_pub.publish(self.String(data=text))
+        self.node.get_logger().info(text)
+
     # --- callbacks -----------------------------------------------------------------------
 
     def _on_sample(self, data: bytes) -> None:
@@ -367,6 +446,8 @@ class ControllerNode:
             cache.repeats += 1     # repeated sample: the same answer, no new step
             reply = cache.last_reply
         else:
+            if self.pending is not None:
+                self._apply_pending(k)
             reply = self.compute(k, x, y, z)
             cache.last_stamp, cache.last_reply = ns, reply
             self.answered += 1

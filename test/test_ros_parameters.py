@@ -1,0 +1,165 @@
+"""The nodes' parameters as ROS 2 parameters (issue 14): what ``ros2 param list/get/describe``
+show is what the node uses, ``ros2 param set`` is applied (a controller's live gains, at a step
+boundary, recorded) or refused with the reason, never accepted and ignored; the parameter
+services answer within 2 s while the lockstep runs.
+
+Each test with processes has its own ROS_DOMAIN_ID (111-115), discovery on LOCALHOST, and stops
+every process it started, by pid.
+"""
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip('rclpy')
+
+from virtual_cavity.sim.config import load_scenario  # noqa: E402
+from virtual_cavity.launch.orchestrate import leftover_processes  # noqa: E402
+
+import ros_helpers as H  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / 'config'
+
+
+def _start(module, args, domain, log):
+    return subprocess.Popen([sys.executable, '-m', module, '--ros-args'] + args,
+                            env=H.env(domain), stdout=log, stderr=subprocess.STDOUT)
+
+
+def _stop(p):
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+def _value(pv):
+    from rclpy.parameter import parameter_value_to_python
+    return parameter_value_to_python(pv)
+
+
+def test_tuner_node_two_file_form_declares_describes_and_guards(tmp_path):
+    """plant.yaml + scenario5.yaml (which does not give kp): the node declares kp with the
+    value it uses, describes it with unit and range, applies nothing it does not use."""
+    from rcl_interfaces.msg import ParameterType
+    from rclpy.parameter import Parameter
+
+    sc = load_scenario(5)
+    with open(tmp_path / 'tuner.log', 'w') as log:
+        p = _start('tuner_controller.node', ['--params-file', str(CONFIG / 'plant.yaml'),
+                                             '--params-file', str(CONFIG / 'scenario5.yaml')],
+                   111, log)
+    pc = H.ParamClient(111)
+    try:
+        assert pc.wait_ready('/tuner_node'), H.read(tmp_path / 'tuner.log')
+        res, _ = pc.call('/tuner_node', 'list_parameters', None, 0)
+        names = set(res.result.names)
+        # every parameter the node uses: its section, the shared plant and run, its runtime
+        for want in ('kp', 'ki', 'aff_gain', 'rate_divider', 'algorithm', 'feedforward', 'ts_s',
+                     'electrical.ql', 'mechanics.omega_n_rad_s', 'piezo.delay_s', 'run.seed',
+                     'idle_timeout_s', 'start_timeout_s'):
+            assert want in names, want
+        res, _ = pc.call('/tuner_node', 'get_parameters', ['kp', 'aff_gain', 'ts_s',
+                                                           'mechanics.omega_n_rad_s'])
+        kp, aff, ts, omega = (_value(v) for v in res.values)
+        assert kp == sc.tuner.kp == 0.55           # not in scenario5.yaml: the default in use
+        assert aff == sc.tuner.aff_gain and ts == sc.plant.ts_s
+        assert list(omega) == sc.plant.mechanics.omega_n_rad_s
+        res, _ = pc.call('/tuner_node', 'describe_parameters', ['kp', 'rate_divider', 'ts_s'])
+        d_kp, d_div, d_ts = res.descriptors
+        assert '[V/Hz]' in d_kp.description and d_kp.type == ParameterType.PARAMETER_DOUBLE
+        r = d_kp.floating_point_range[0]
+        assert r.from_value == 0.0 and math.isinf(r.to_value)
+        assert 'applied at the next step' in d_kp.additional_constraints
+        assert d_div.integer_range[0].from_value == 1
+        assert d_ts.floating_point_range[0].to_value == 1e-3 and '[s]' in d_ts.description
+        assert 'fixed for the run' in d_ts.additional_constraints
+        # a structural parameter: refused with the reason
+        res, _ = pc.call('/tuner_node', 'set_parameters', [Parameter('ts_s', value=2e-5)])
+        assert not res.results[0].successful
+        assert 'ts_s is fixed for the run' in res.results[0].reason
+        # a gain of another algorithm (ADRC's observer on a PI tuner): refused, it would do nothing
+        res, _ = pc.call('/tuner_node', 'set_parameters',
+                         [Parameter('observer_pole_hz', value=80.0)])
+        assert not res.results[0].successful and 'not used' in res.results[0].reason
+        # an invalid gain: refused (the range)
+        res, _ = pc.call('/tuner_node', 'set_parameters', [Parameter('kp', value=-1.0)])
+        assert not res.results[0].successful
+        # a live gain: accepted, and what get answers
+        res, _ = pc.call('/tuner_node', 'set_parameters', [Parameter('kp', value=0.4)])
+        assert res.results[0].successful, res.results[0].reason
+        res, _ = pc.call('/tuner_node', 'get_parameters', ['kp', 'ts_s'])
+        assert [_value(v) for v in res.values] == [0.4, sc.plant.ts_s]
+    finally:
+        pc.close()
+        _stop(p)
+        assert leftover_processes([p.pid]) == []
+
+
+def test_idle_poller_serves_parameter_services_without_an_executor(monkeypatch):
+    """A node never spun by an executor answers list/get/set through IdlePoller.poll, and its
+    on-set callback runs (the refusal's reason reaches the client); subscriptions are taken."""
+    import rclpy
+    from rcl_interfaces.msg import SetParametersResult
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+
+    from virtual_cavity.ros.service_poller import IdlePoller
+
+    monkeypatch.setenv('ROS_DOMAIN_ID', '112')
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('polled_node', context=ctx)
+    node.declare_parameter('gain', 2.0)
+    node.declare_parameter('fixed', 1)
+    node.add_on_set_parameters_callback(
+        lambda ps: SetParametersResult(successful=all(p.name != 'fixed' for p in ps),
+                                       reason='fixed: read at start'))
+    got = []
+    sub = node.create_subscription(String, '/poll_test', lambda m: None, 10)
+    poller = IdlePoller(node, [(sub, lambda m: got.append(m.data))], period_s=0.05)
+    pc = H.ParamClient(112)
+    pub = pc.node.create_publisher(String, '/poll_test', 10)
+
+    def call(what, *args, timeout=10.0):
+        fut = getattr(pc.client('/polled_node'), what)(*args)
+        t_end = time.monotonic() + timeout
+        while not fut.done() and time.monotonic() < t_end:
+            poller.poll()                 # at most every period_s: as the lockstep calls it
+            pc.ex.spin_once(timeout_sec=0.005)
+        assert fut.done(), f'{what}: no answer within {timeout} s'
+        return fut.result()
+
+    try:
+        t_end = time.monotonic() + 30
+        while not pc.client('/polled_node').services_are_ready() and time.monotonic() < t_end:
+            poller.poll()
+            pc.ex.spin_once(timeout_sec=0.01)
+        assert set(call('list_parameters', None, 0).result.names) >= {'gain', 'fixed'}
+        assert [_value(v) for v in call('get_parameters', ['gain', 'fixed']).values] == [2.0, 1]
+        r = call('set_parameters', [Parameter('fixed', value=3)]).results[0]
+        assert not r.successful and r.reason == 'fixed: read at start'
+        assert call('set_parameters', [Parameter('gain', value=5.0)]).results[0].successful
+        assert node.get_parameter('gain').value == 5.0
+        assert poller.served == 4          # list, get, set, set
+        t_end = time.monotonic() + 10
+        while not got and time.monotonic() < t_end:
+            pub.publish(String(data='hello'))
+            poller.poll(force=True)
+            pc.ex.spin_once(timeout_sec=0.01)
+        assert got and got[0] == 'hello'
+    finally:
+        poller.close()
+        pc.close()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
