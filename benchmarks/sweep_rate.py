@@ -59,7 +59,7 @@ def main() -> int:
         for label, kw in ways:
             out = Path(tmp) / label.replace(' ', '_')
             t0 = time.perf_counter()
-            s = S.run_sweep(spec, out, log=lambda m: None, **kw)
+            s = S.run_sweep(spec, out, **kw)
             wall = time.perf_counter() - t0
             table = (out / 'results.csv').read_bytes()
             ref = ref or table

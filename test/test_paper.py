@@ -10,6 +10,7 @@ as `vcav paper` runs them).
 """
 import dataclasses
 import math
+from pathlib import Path
 
 import control as ct
 import numpy as np
@@ -17,6 +18,7 @@ import pytest
 
 import tuner_controller
 from virtual_cavity.analysis import loop_analysis as la
+from virtual_cavity.paper import report
 from virtual_cavity.paper import reproduction as P
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
@@ -149,7 +151,7 @@ def runs():
             short('s2', 0.6), short('s5', 0.6), specs['fill_s1'], specs['fill_s2'],
             specs['fill_s4'], specs['fill_ol_pi'], short('fast_s4', 0.3),
             short('fast_s4_wide', 0.05), short('fast_s3', 0.3), specs['fill_amp_s2']]
-    return P.run_all(todo, 2, lambda s: None), specs
+    return P.run_all(todo, 2), specs
 
 
 def test_p3b_pi_tuner_suppression_of_the_microphonics_is_2p5_not_5(runs):
@@ -255,12 +257,17 @@ def test_p1_with_the_default_amplifier_does_not_fill(runs):
     assert r['fill']['v_abs'][-1] < 0.6 * 9e6
 
 
-def test_vcav_paper_writes_the_report_and_figures(tmp_path):
+def test_vcav_paper_writes_the_report_and_figures(tmp_path, capsys):
     """End to end with very short runs (the numbers are meaningless at 50 ms, the pipeline is
-    what is tested): report with the claims table P1-P7, the figures, small PNGs."""
+    what is tested): report with the claims table P1-P7, the figures, small PNGs; a line per
+    run on stderr (the module loggers), the report's path on stdout."""
     from virtual_cavity.cli import main
     out = tmp_path / 'paper'
     assert main(['paper', '--out', str(out), '--duration', '0.05', '--jobs', '2']) == 0
+    cap = capsys.readouterr()
+    assert cap.out.strip() == f'report: {out / "reproduction.md"}'
+    ran = [ln for ln in cap.err.splitlines() if ' s simulated  [inprocess] ' in ln]
+    assert len(ran) == len(P.build_specs(0.05, (200.0, 2000.0), (200.0, 2000.0))), cap.err[-2000:]
     text = (out / 'reproduction.md').read_text()
     for claim in ('P1a', 'P1b', 'P1c', 'P2', 'P3a', 'P3b', 'P3c', 'P4', 'P5a', 'P5b', 'P6', 'P7'):
         row = next(ln for ln in text.splitlines() if ln.startswith(f'| {claim} |'))
@@ -285,9 +292,6 @@ def test_vcav_paper_writes_the_report_and_figures(tmp_path):
 def test_report_templates_are_valid_and_shipped_with_the_package():
     """The report is ``templates/report.md`` filled in: every placeholder is well formed, each
     is one that ``report.fields`` fills, and setup.py installs the templates."""
-    from pathlib import Path
-
-    from virtual_cavity.paper import report
     for name in ('report.md', 'engines.md'):
         assert report.template(name).is_valid(), name
     names = set(report.template('report.md').get_identifiers())

@@ -96,8 +96,11 @@ def test_a_report_shows_the_messages_read(run_dir, tmp_path, capsys, monkeypatch
 
 
 def test_paper_shows_the_runs_done(monkeypatch, capsys):
+    from virtual_cavity import logconfig
     from virtual_cavity.paper import runs as P
     from virtual_cavity.paper.specs import build_specs
+
+    logconfig.configure()       # the library logs; the command line shows it on stderr
 
     monkeypatch.setattr(progress, 'LOG_INTERVAL_S', 0.0)
     specs = build_specs(0.1, (100.0, 50.0), (100.0, 50.0), 'inprocess')
@@ -106,10 +109,10 @@ def test_paper_shows_the_runs_done(monkeypatch, capsys):
         return {'key': spec.key, 'label': spec.label, 'reason': '', 'wall_s': 0.0,
                 'sim_s': spec.duration_s, 'engine': 'inprocess', 'status': 'completed'}
     monkeypatch.setattr(P, 'execute', fake)
-    res = P.run_all(specs, 1, print, progress=True)
+    res = P.run_all(specs, 1, progress=True)
     assert len(res) == len(specs)
     seen = _counts(capsys.readouterr().err, 'vcav paper')
     assert [d for d, _ in seen] == list(range(1, len(specs) + 1))
     assert {t for _, t in seen} == {len(specs)}
-    P.run_all(specs, 1, print, progress=False)
+    P.run_all(specs, 1, progress=False)
     assert not _counts(capsys.readouterr().err, 'vcav paper')

@@ -151,17 +151,31 @@ def test_peak_forward_power_is_in_the_metrics_of_every_run(tmp_path):
     assert again == doc['metrics']['forward_power_peak_w'] and np.isfinite(again)
 
 
-def test_progress_is_a_line_every_few_seconds_in_a_log(monkeypatch, capsys):
+def test_progress_is_a_line_every_few_seconds_in_a_log(monkeypatch, caplog, capsys):
+    import logging
+
+    from virtual_cavity import logconfig
     from virtual_cavity.sim import progress
     from virtual_cavity.sim.config import load_scenario
     from virtual_cavity.sim.engine import run_inprocess
 
     monkeypatch.setattr(progress, 'LOG_INTERVAL_S', 0.0)       # every block
-    run_inprocess(load_scenario(1), 0.05, progress=True, block_steps=1000)
-    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith('scenario 1:')]
-    assert len(lines) >= 5 and lines[-1].startswith('scenario 1: 5000/5000 steps (100 %)')
-    run_inprocess(load_scenario(1), 0.01, progress=False)         # --quiet: nothing
+    with caplog.at_level(logging.INFO, logger='virtual_cavity.sim.progress'):
+        run_inprocess(load_scenario(1), 0.05, progress=True, block_steps=1000)
+        lines = [x for x in caplog.messages if x.startswith('scenario 1:')]
+        assert len(lines) >= 5 and lines[-1].startswith('scenario 1: 5000/5000 steps (100 %)')
+        caplog.clear()
+        run_inprocess(load_scenario(1), 0.01, progress=False)         # --quiet: nothing
+        assert not any(x.startswith('scenario 1:') for x in caplog.messages)
+    # the command line shows them on stderr, one plain line each; --quiet hides them
+    capsys.readouterr()
+    logconfig.configure()
+    run_inprocess(load_scenario(1), 0.01, progress=True, block_steps=1000)
+    assert 'scenario 1: 1000/1000 steps (100 %), ' in capsys.readouterr().err.splitlines()[-1]
+    logconfig.configure(quiet=True)
+    run_inprocess(load_scenario(1), 0.01, progress=True, block_steps=1000)
     assert 'scenario 1:' not in capsys.readouterr().err
+    logconfig.configure()               # as any vcav command leaves it
 
 
 def test_distributed_runs_are_isolated_by_default():

@@ -88,9 +88,9 @@ def _rows(out):
 def test_pool_and_dask_local_cluster_give_the_same_bits(tmp_path):
     pytest.importorskip('dask.distributed')
     s = spec(GRID)
-    S.run_sweep(s, tmp_path / 'one', workers=1, log=lambda m: None)
-    S.run_sweep(s, tmp_path / 'pool', workers=2, log=lambda m: None)
-    S.run_sweep(s, tmp_path / 'dask', workers=2, scheduler='local', log=lambda m: None)
+    S.run_sweep(s, tmp_path / 'one', workers=1)
+    S.run_sweep(s, tmp_path / 'pool', workers=2)
+    S.run_sweep(s, tmp_path / 'dask', workers=2, scheduler='local')
     one = (tmp_path / 'one' / 'results.csv').read_bytes()
     assert (tmp_path / 'pool' / 'results.csv').read_bytes() == one
     assert (tmp_path / 'dask' / 'results.csv').read_bytes() == one
@@ -103,20 +103,20 @@ def test_an_interrupted_sweep_resumes_where_it_stopped(tmp_path):
     s = spec(GRID)
     out = tmp_path / 's'
     with pytest.raises(S.SweepInterrupted):
-        raise_after = S.run_sweep(s, out, workers=1, todo_limit=2, log=lambda m: None)
+        raise_after = S.run_sweep(s, out, workers=1, todo_limit=2)
         assert raise_after['finished'] is False
         raise S.SweepInterrupted('stopped')
     assert len(_rows(out)) == 2
     # a line cut by a kill is ignored
     with open(out / 'points.jsonl', 'a') as fh:
         fh.write('{"point": 3, "tuner_n')
-    summary = S.run_sweep(s, out, workers=1, resume=True, log=lambda m: None)
+    summary = S.run_sweep(s, out, workers=1, resume=True)
     assert summary['resumed_points'] == 2 and summary['new_points'] == 2 and summary['finished']
-    S.run_sweep(s, tmp_path / 'fresh', workers=1, log=lambda m: None)
+    S.run_sweep(s, tmp_path / 'fresh', workers=1)
     assert (out / 'results.csv').read_bytes() == (tmp_path / 'fresh' / 'results.csv').read_bytes()
     other = spec({'tuner_node.kp': {'values': [0.4]}})
     with pytest.raises(ConfigError, match='another spec'):
-        S.run_sweep(other, out, workers=1, resume=True, log=lambda m: None)
+        S.run_sweep(other, out, workers=1, resume=True)
 
 
 def test_cli_sweep(tmp_path, capsys):
@@ -146,7 +146,7 @@ def test_a_failing_point_is_a_row(monkeypatch, tmp_path):
 
     monkeypatch.setattr(engine, 'run_inprocess', flaky)
     s = spec(GRID)
-    summary = S.run_sweep(s, tmp_path / 'f', workers=1, log=lambda m: None)
+    summary = S.run_sweep(s, tmp_path / 'f', workers=1)
     rows = _rows(tmp_path / 'f')
     assert summary['counts'] == {'completed': 2, 'failed': 2} and summary['finished']
     bad = [r for r in rows if r['status'] == 'failed']
@@ -164,15 +164,15 @@ def test_a_dead_worker_keeps_the_finished_points(monkeypatch, tmp_path):
         return real(raw, src, index, values)
 
     s = spec(GRID)
-    S.run_sweep(s, tmp_path / 'fresh', workers=1, log=lambda m: None)
+    S.run_sweep(s, tmp_path / 'fresh', workers=1)
     monkeypatch.setattr(S, 'run_point', dying)      # the forked workers inherit it
     with pytest.raises(S.SweepInterrupted, match='worker process died'):
-        S.run_sweep(s, tmp_path / 'd', workers=2, log=lambda m: None)
+        S.run_sweep(s, tmp_path / 'd', workers=2)
     kept = _rows(tmp_path / 'd')
     fresh = {r['point']: r for r in _rows(tmp_path / 'fresh')}
     assert len(kept) < 4 and all(r == fresh[r['point']] for r in kept)
     monkeypatch.setattr(S, 'run_point', real)
-    S.run_sweep(s, tmp_path / 'd', workers=2, resume=True, log=lambda m: None)
+    S.run_sweep(s, tmp_path / 'd', workers=2, resume=True)
     assert (tmp_path / 'd' / 'results.csv').read_bytes() == \
         (tmp_path / 'fresh' / 'results.csv').read_bytes()
 
@@ -214,7 +214,7 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_completes(tmp_path):
 def test_parquet_table_is_the_csv_table(tmp_path):
     pq = pytest.importorskip('pyarrow.parquet')
     s = spec(GRID)
-    S.run_sweep(s, tmp_path / 'p', workers=1, log=lambda m: None)
+    S.run_sweep(s, tmp_path / 'p', workers=1)
     csv_rows = _rows(tmp_path / 'p')
     table = pq.read_table(tmp_path / 'p' / 'results.parquet').to_pylist()
     assert len(table) == len(csv_rows) == 4

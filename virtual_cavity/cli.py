@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from virtual_cavity import logconfig
+
 EXIT_OK, EXIT_BAD_INPUT, EXIT_UNSTABLE, EXIT_FAILED, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
 _EPILOG = """\
@@ -121,7 +123,7 @@ def _parser() -> argparse.ArgumentParser:
     pa.add_argument('--jobs', type=int, default=None, metavar='N',
                     help='worker processes (default: CPUs, at most 2)')
     pa.add_argument('--quiet', action='store_true',
-                    help='no progress display (a bar on a terminal, a line every 5 s in a log)')
+                    help='no progress display and no line per run (warnings only)')
     ca = sub.add_parser('calibrate', help='calibrate the paper\'s open parameters and compare '
                                           'with config/plant.yaml')
     ca.add_argument('--scenario', default='1', help='scenario whose plant and PI gains are used')
@@ -133,6 +135,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    # the library's diagnostics (module loggers) on stderr; --quiet: warnings only
+    logconfig.configure(quiet=getattr(args, 'quiet', False))
     if args.command is None:
         _parser().print_help()
         return EXIT_BAD_INPUT

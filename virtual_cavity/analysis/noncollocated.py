@@ -145,8 +145,7 @@ def main(argv=None) -> int:
                'duration_s': args.duration, 'settle_s': 0.3,
                'parameters': {PARAM: {'values': [kp for _, kp in pats]}}, 'maps': []}
         spec = S.spec_from_mapping(raw, f'non-collocated: {c["label"]}')
-        S.run_sweep(spec, work / name, workers=args.workers, scheduler=args.scheduler,
-                    log=lambda m: None)
+        S.run_sweep(spec, work / name, workers=args.workers, scheduler=args.scheduler)
         rows = {int(r['point']): r for r in S.read_table(work / name / 'results.csv')}
         res = []
         for i, (label, kp) in enumerate(pats):

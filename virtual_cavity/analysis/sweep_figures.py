@@ -138,6 +138,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     sw.add_argument('--resume', action='store_true',
                     help='keep the finished points of DIR and run only the others')
     sw.add_argument('--no-figures', action='store_true', help='the table only')
+    sw.add_argument('--quiet', action='store_true', help='no start line (warnings only)')
     return sw
 
 

@@ -26,6 +26,7 @@ import math
 import time
 from pathlib import Path
 
+from virtual_cavity import logconfig
 from virtual_cavity.sim import sweep as S
 from virtual_cavity.sim.config import ConfigError
 
@@ -277,6 +278,7 @@ def main(argv=None) -> int:
     ap.add_argument('--families', default=','.join(FAMILIES))
     ap.add_argument('--delays-us', default=','.join(str(d) for d in DELAYS_US))
     args = ap.parse_args(argv)
+    logconfig.configure()            # the sweeps' start lines, as before
     out, work = Path(args.out), Path(args.work)
     out.mkdir(parents=True, exist_ok=True)
     work.mkdir(parents=True, exist_ok=True)

@@ -18,7 +18,8 @@ What it runs (all on the same microphonics seed, ``run.seed`` of the scenarios):
   with the limits removed (claim P6).
 
 It writes ``DIR/reproduction.md`` (the claims table and every figure it rests on, with their
-definitions) and the PNG figures, and prints the wall time of every run.  The linear loop
+definitions) and the PNG figures, and logs the wall time of every run (INFO: shown on stderr by
+the command line unless ``--quiet``).  The linear loop
 analysis (:mod:`virtual_cavity.analysis.loop_analysis`) runs next to the simulations and its predictions
 are shown beside the measurements.
 
@@ -39,10 +40,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 from threadpoolctl import threadpool_limits
@@ -64,7 +65,10 @@ from virtual_cavity.paper.specs import (ADRC_FO_HZ, ADRC_KC_HZ, CHECK_SUFFIX, DE
                                         adrc_overrides, build_specs, load_spec, scenario_label,
                                         twin_key)
 from virtual_cavity.paper.verdicts import CLAIMS, verdicts
+from virtual_cavity import logconfig
 from virtual_cavity.sim.engine import open_loop_variant
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     'ADRC_FO_HZ', 'ADRC_KC_HZ', 'BAND_CENTRES', 'CHECK_F_HZ', 'CHECK_SUFFIX', 'CLAIMS',
@@ -88,15 +92,33 @@ def single_thread_blas():
 
 
 def run_paper(out_dir, engine: str = 'inprocess', duration_s: float = DEFAULT_DURATION_S,
-              jobs: int | None = None, log: Callable[[str], None] = print,
-              progress: bool = False) -> dict[str, object]:
+              jobs: int | None = None, progress: bool = False) -> dict[str, object]:
     """Run everything, write ``out_dir/reproduction.md`` and the figures; return the numbers.
-    ``progress``: show the runs done (a bar on a terminal, a line every few seconds in a log)."""
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Output directory (created).
+    engine : {'inprocess', 'distributed'}
+        Engine of the scenario and filling runs.
+    duration_s : float
+        Simulated duration of each scenario run [s].
+    jobs : int, optional
+        Worker processes of the in-process runs (default: the CPUs, at most 2).
+    progress : bool
+        Show the runs done (a bar on a terminal, a line every few seconds in a log).
+
+    Returns
+    -------
+    dict
+        The numbers of the report (:func:`virtual_cavity.paper.results.analyse`, with
+        ``'timing'``).
+    """
     with single_thread_blas():
-        return _run_paper(out_dir, engine, duration_s, jobs, log, progress)
+        return _run_paper(out_dir, engine, duration_s, jobs, progress)
 
 
-def _run_paper(out_dir, engine, duration_s, jobs, log, progress=False) -> dict[str, object]:
+def _run_paper(out_dir, engine, duration_s, jobs, progress=False) -> dict[str, object]:
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -106,27 +128,27 @@ def _run_paper(out_dir, engine, duration_s, jobs, log, progress=False) -> dict[s
             from virtual_cavity.launch import orchestrate
             getattr(orchestrate, 'run_distributed')
         except (ImportError, AttributeError) as e:
-            log(f'vcav paper: the distributed engine is not available ({e}); '
-                'running in-process instead')
+            log.warning('vcav paper: the distributed engine is not available (%s); '
+                        'running in-process instead', e)
             engine = 'inprocess'
     jobs = jobs or min(2, os.cpu_count() or 1)
 
-    log('linear analysis: tuner ADRC stability scan (with and without the delay) ...')
+    log.info('linear analysis: tuner ADRC stability scan (with and without the delay) ...')
     t0 = time.perf_counter()
     scan_d, scan_nd = adrc_scan(True), adrc_scan(False)
     best_d, best_nd = best_adrc(scan_d), best_adrc(scan_nd)
-    log(f'  {time.perf_counter() - t0:.1f} s: best ADRC with delay observer {best_d[0]:g} Hz, '
-        f'kc 2 pi {best_d[1]:g} Hz; without delay {best_nd[0]:g} Hz, {best_nd[1]:g} Hz')
+    log.info('  %.1f s: best ADRC with delay observer %g Hz, kc 2 pi %g Hz; without delay %g Hz, '
+             '%g Hz', time.perf_counter() - t0, best_d[0], best_d[1], best_nd[0], best_nd[1])
 
     specs = build_specs(duration_s, best_d, best_nd, engine)
-    log(f'{len(specs)} runs ({sum(s.duration_s for s in specs):.1f} simulated s), '
-        f'{jobs} worker(s), engine {engine}:')
+    log.info('%d runs (%.1f simulated s), %d worker(s), engine %s:', len(specs),
+             sum(s.duration_s for s in specs), jobs, engine)
     t0 = time.perf_counter()
-    R = run_all(specs, jobs, log, progress)
+    R = run_all(specs, jobs, progress)
     wall_runs = time.perf_counter() - t0
     by_key = {s.key: s for s in specs}
 
-    log('analysis and figures ...')
+    log.info('analysis and figures ...')
     t0 = time.perf_counter()
     A = analyse(R, by_key, scan_d, scan_nd, best_d, best_nd)
     write_figures(R, A, out)
@@ -137,8 +159,7 @@ def _run_paper(out_dir, engine, duration_s, jobs, log, progress=False) -> dict[s
     (out / 'reproduction.md').write_text(report(R, A, engine, duration_s))
     summary = {k: v for k, v in A.items() if k not in ('W', 'sens')}
     (out / 'reproduction.json').write_text(json.dumps(jsonable(summary), indent=1) + '\n')
-    log(f'analysis {time.perf_counter() - t0:.1f} s; total {wall_total:.1f} s wall; '
-        f'report: {out / "reproduction.md"}')
+    log.info('analysis %.1f s; total %.1f s wall', time.perf_counter() - t0, wall_total)
     return A
 
 
@@ -156,20 +177,24 @@ def add_arguments(ap) -> None:
                     help=f'simulated duration of each scenario run (default {DEFAULT_DURATION_S:g})')
     ap.add_argument('--jobs', type=int, default=None, metavar='N',
                     help='worker processes for the in-process runs (default: CPUs, at most 2)')
-    ap.add_argument('--quiet', action='store_true', help='no progress display')
+    ap.add_argument('--quiet', action='store_true',
+                    help='no progress display and no line per run (warnings only)')
 
 
 def run(args) -> int:
     """``vcav paper`` with parsed arguments (:func:`add_arguments`)."""
     run_paper(args.out, args.engine, args.duration, args.jobs,
               progress=not getattr(args, 'quiet', False))
+    print(f'report: {Path(args.out) / "reproduction.md"}')
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog='vcav paper', description=__doc__.split('\n')[0])
     add_arguments(ap)
-    return run(ap.parse_args(argv))
+    args = ap.parse_args(argv)
+    logconfig.configure(quiet=args.quiet)
+    return run(args)
 
 
 if __name__ == '__main__':  # pragma: no cover

@@ -7,11 +7,12 @@ worker processes.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import logging
 import math
 import multiprocessing
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from scipy import signal
@@ -20,6 +21,9 @@ from virtual_cavity.analysis import metrics as mx
 from virtual_cavity.model.params import Scenario
 from virtual_cavity.paper.specs import INJ_BAND_HZ, INJ_RMS_HZ, INJ_SEED, RunSpec, load_spec
 from virtual_cavity.sim.engine import RunResult, run_inprocess
+from virtual_cavity.sim.progress import Progress
+
+log = logging.getLogger(__name__)
 
 
 def injection_signal(n: int, ts_s: float, rms_hz: float = INJ_RMS_HZ,
@@ -104,20 +108,22 @@ def execute(spec: RunSpec) -> dict[str, object]:
     return out
 
 
-def run_all(specs: Sequence[RunSpec], jobs: int, log: Callable[[str], None],
-            progress: bool = False) -> dict[str, dict]:
-    """Run every spec (in-process ones in a process pool, distributed ones one by one);
-    ``progress``: the runs done (``sim.progress``: a bar on a terminal, a line in a log)."""
-    from virtual_cavity.sim.progress import Progress
+def run_all(specs: Sequence[RunSpec], jobs: int, progress: bool = False) -> dict[str, dict]:
+    """Run every spec (in-process ones in a process pool of ``jobs`` workers, distributed ones
+    one by one); a line per run (INFO, or above the bar on a terminal); ``progress``: the runs
+    done (``sim.progress``: a bar on a terminal, a line in a log).  Returns the results by key."""
     results: dict[str, dict] = {}
     bar = Progress(len(specs), 'vcav paper', unit='run', enabled=progress)
 
     def done(r):
         results[r['key']] = r
         extra = f" - {r['reason']}" if r['reason'] else ''
-        (bar.write if bar.on_terminal else log)(
-            f"  {r['wall_s']:6.2f} s wall  {r['sim_s']:.3g} s simulated  [{r['engine']}] "
-            f"{r['label']}: {r['status']}{extra}")
+        line = (f"  {r['wall_s']:6.2f} s wall  {r['sim_s']:.3g} s simulated  [{r['engine']}] "
+                f"{r['label']}: {r['status']}{extra}")
+        if bar.on_terminal:
+            bar.write(line)
+        else:
+            log.info('%s', line)
         bar.update(1)
 
     pool_specs = [s for s in specs if s.engine == 'inprocess' or s.kind == 'inject']

@@ -1,20 +1,29 @@
 """Progress of long work: a bar on a terminal (tqdm), a line every few seconds in a log.
 
 ``Progress(total, desc)`` with ``update(n)`` and ``close()``; on a terminal (stderr is a TTY) a
-tqdm bar, else one line ``<desc>: <done>/<total> <unit>s (<percent> %), <elapsed> s`` on stderr
-every ``LOG_INTERVAL_S`` seconds and one at the end, so that a run in a log or under CI shows it
-is alive.  ``enabled`` False (``--quiet``): nothing.
+tqdm bar, else one INFO message ``<desc>: <done>/<total> <unit>s (<percent> %), <elapsed> s``
+on this module's logger every ``LOG_INTERVAL_S`` seconds and one at the end, so that a run in a
+log or under CI shows it is alive (the command line shows them on stderr:
+:func:`virtual_cavity.logconfig.configure`).  ``enabled`` False (``--quiet``): nothing.
 """
 from __future__ import annotations
 
+import logging
 import sys
 import time
+
+from tqdm import tqdm
+
+log = logging.getLogger(__name__)
 
 #: seconds between two progress lines in a log
 LOG_INTERVAL_S = 5.0
 
 
 class Progress:
+    """Progress of ``total`` units of work named ``desc``: a tqdm bar on ``stream`` (default
+    stderr) when it is a terminal, else a log line every ``LOG_INTERVAL_S`` seconds."""
+
     def __init__(self, total: int, desc: str, unit: str = 'step', enabled: bool = True,
                  stream=None):
         self.total, self.desc, self.unit = int(total), desc, unit
@@ -25,7 +34,6 @@ class Progress:
         self._shown = 0         # units done at the last line printed
         self._t0 = self._last = time.monotonic()
         if self.enabled and getattr(self.stream, 'isatty', lambda: False)():
-            from tqdm import tqdm
             self._bar = tqdm(total=self.total, unit=unit, unit_scale=True, desc=desc,
                              leave=False, mininterval=0.5, file=self.stream)
 
@@ -61,8 +69,8 @@ class Progress:
     def _line(self, now: float) -> None:
         self._shown = self.done
         pct = 100.0 * self.done / self.total
-        print(f'{self.desc}: {self.done}/{self.total} {self.unit}s ({pct:.0f} %), '
-              f'{now - self._t0:.1f} s', file=self.stream, flush=True)
+        log.info('%s: %d/%d %ss (%.0f %%), %.1f s', self.desc, self.done, self.total, self.unit,
+                 pct, now - self._t0)
 
     def __enter__(self) -> Progress:
         return self

@@ -39,9 +39,10 @@ import dataclasses
 import hashlib
 import itertools
 import json
+import logging
 import math
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,8 @@ from virtual_cavity.model import params as P
 from virtual_cavity.sim import config as C
 from virtual_cavity.sim.config import ConfigError
 from virtual_cavity.sim.series import BLOCK_STEPS
+
+log = logging.getLogger(__name__)
 
 __all__ = ['SweepSpec', 'ParamSpec', 'load_spec', 'points', 'run_point', 'run_sweep',
            'apply_overrides', 'value_of', 'METRICS', 'SweepInterrupted']
@@ -440,8 +443,7 @@ def _executor_local(workers: int):
 
 
 def run_sweep(spec: SweepSpec, out: str | Path, workers: int = 2, scheduler: str | None = None,
-              resume: bool = False, log: Callable[[str], None] = print,
-              todo_limit: int | None = None) -> dict[str, Any]:
+              resume: bool = False, todo_limit: int | None = None) -> dict[str, Any]:
     """Run every point of ``spec`` not yet in ``out``; write the table; return the summary.
 
     ``workers``: processes of the local pool (1: in this process); ``scheduler``: a Dask
@@ -478,8 +480,8 @@ def run_sweep(spec: SweepSpec, out: str | Path, workers: int = 2, scheduler: str
     summary = {'spec': spec.source, 'spec_digest': spec.digest(), 'points': len(pts),
                'resumed_points': len(done), 'scheduler': scheduler or f'local ({workers})'}
     meta.write_text(json.dumps(summary | {'finished': False}, indent=2))
-    log(f'sweep {spec.source}: {len(pts)} points ({len(done)} kept), {len(todo)} to run on '
-        + (f'Dask {scheduler}' if scheduler else f'{workers} local worker(s)'))
+    log.info('sweep %s: %d points (%d kept), %d to run on %s', spec.source, len(pts), len(done),
+             len(todo), f'Dask {scheduler}' if scheduler else f'{workers} local worker(s)')
     t0 = time.perf_counter()
     new_steps = 0
     interrupted = None
