@@ -101,10 +101,12 @@ def _plt():
 
 
 def fig_beam(runs: dict, path: Path) -> None:
+    """Beam on and off: amplitude error [1e-3, relative], forward power [kW] and the ADRC's
+    estimated disturbance f_hat, RF PI against RF ADRC (tuner PI, scenario beam)."""
     plt = _plt()
-    fig, axs = plt.subplots(3, 2, figsize=(10, 8), sharex='col')
-    for col, t0 in enumerate((runs['adrc']['sc'].plant.beam.on_s,
-                              runs['adrc']['sc'].plant.beam.off_s)):
+    fig, axs = plt.subplots(3, 2, figsize=(10, 8.5), sharex='col')
+    sc0 = runs['adrc']['sc']
+    for col, t0 in enumerate((sc0.plant.beam.on_s, sc0.plant.beam.off_s)):
         for alg, color in (('adrc', 'C1'), ('pi', 'C0')):
             x = runs[alg]
             ser, sc = x['res'].series, x['sc']
@@ -113,31 +115,43 @@ def fig_beam(runs: dict, path: Path) -> None:
             amp, ph = mx.field_errors(ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg)
             tm = (t[m] - t0) * 1e3
             axs[0, col].plot(tm, amp[m] * 1e3, color=color, label=f'RF {alg.upper()}')
-            axs[1, col].plot(tm, x['fw'] * np.abs(ser.forward[m]) ** 2 / 1e3, color=color)
+            axs[1, col].plot(tm, x['fw'] * np.abs(ser.forward[m]) ** 2 / 1e3, color=color,
+                             label=f'RF {alg.upper()}')
             if alg == 'adrc':
                 axs[2, col].plot(tm, x['f_hat'][m].real / 1e8,
-                                 color=color, label='ADRC f_hat (I)')
+                                 color=color, label='ADRC f_hat, I part')
                 d0 = x['f_hat'][np.flatnonzero(m)[0]].real
                 step = x['forcing'].real if col == 0 else -x['forcing'].real
                 axs[2, col].axhline((d0 + step) / 1e8, color='k', ls=':', lw=0.8,
-                                    label='before + R_L w_half I_b (the beam alone; the '
-                                    'rest of the step: the amplifier\'s compression)')
+                                    label='before + the beam\'s forcing R_L w_half I_b')
+        axs[0, col].axhline(0.0, color='0.5', lw=0.6)
         axs[0, col].set_title(f"beam {'on' if col == 0 else 'off'} at {t0:g} s")
         axs[2, col].set_xlabel('time from the switching [ms]')
         for a in axs[:, col]:
+            a.axvline(0.0, color='0.4', ls='--', lw=0.7)
             a.grid(alpha=0.3)
-    axs[0, 0].set_ylabel('amplitude error [1e-3]')
+    axs[0, 0].set_ylabel('amplitude error [1e-3]\n(|V| - 9 MV) / 9 MV')
     axs[1, 0].set_ylabel('forward power [kW]')
     axs[2, 0].set_ylabel('f_hat, I part [1e8 V/s]')
-    axs[0, 0].legend(fontsize=8)
-    axs[2, 0].legend(fontsize=8)
-    fig.suptitle('0.1 mA beam on crest, 9 MV, 3.8 kW amplifier: RF PI against RF ADRC')
+    axs[0, 0].legend(fontsize=8, loc='lower right')
+    axs[2, 0].legend(fontsize=8, loc='center right')
+    axs[2, 1].text(0.98, 0.05, 'the rest of the step: the amplifier\'s compression',
+                   transform=axs[2, 1].transAxes, ha='right', va='bottom', fontsize=7,
+                   color='0.3')
+    b = sc0.plant.beam
+    fig.suptitle(f'scenario {sc0.name}: a {b.current_a * 1e3:g} mA beam on crest, '
+                 f'{sc0.llrf.setpoint_v / 1e6:g} MV, '
+                 f'{sc0.plant.amplifier.saturation_power_w / 1e3:g} kW amplifier, tuner '
+                 f'{sc0.tuner.algorithm.upper()}: RF PI against RF ADRC')
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def fig_quench(q: dict, path: Path) -> None:
+    """The quench: field [MV] with its set point, forward and reflected power [kW], the drive,
+    from 2 ms before the onset to the end of the run; the onset and the detector's trip
+    marked."""
     plt = _plt()
     r, sc = q['res'], q['sc']
     ser = r.series
@@ -147,21 +161,27 @@ def fig_quench(q: dict, path: Path) -> None:
     tm = (t[m] - on) * 1e3
     c = cav.constants(sc.plant.electrical)
     fw = 1.0 / (c.r_over_q_linac_ohm * c.q_ext)
-    fig, axs = plt.subplots(3, 1, figsize=(7.5, 7), sharex=True)
-    axs[0].plot(tm, np.abs(ser.probe[m]) / 1e6)
+    det_ms = r.quench['detection_time_s'] * 1e3
+    fig, axs = plt.subplots(3, 1, figsize=(7.5, 7.5), sharex=True)
+    axs[0].plot(tm, np.abs(ser.probe[m]) / 1e6, label='|V|')
+    axs[0].axhline(sc.llrf.setpoint_v / 1e6, color='C1', ls='--', lw=0.8,
+                   label=f'set point {sc.llrf.setpoint_v / 1e6:g} MV')
     axs[0].set_ylabel('|V| [MV]')
     axs[1].plot(tm, fw * np.abs(ser.forward[m]) ** 2 / 1e3, label='forward')
     axs[1].plot(tm, fw * np.abs(ser.reflected[m]) ** 2 / 1e3, label='reflected')
     axs[1].set_ylabel('power [kW]')
-    axs[1].legend(fontsize=8)
-    axs[2].plot(tm, np.abs(ser.drive[m]))
+    axs[2].plot(tm, np.abs(ser.drive[m]), label='|drive|')
     axs[2].set_ylabel('|drive| [drive units]')
     axs[2].set_xlabel('time from the quench onset [ms]')
+    axs[1].legend(fontsize=7, loc='upper left')
     for a in axs:
-        a.axvline(0.0, color='r', ls=':', lw=0.8)
-        a.axvline(r.quench['detection_time_s'] * 1e3, color='k', ls='--', lw=0.8)
+        a.axvline(0.0, color='r', ls=':', lw=0.8, label='quench onset')
+        a.axvline(det_ms, color='k', ls='--', lw=0.8,
+                  label=f'detector trips, drive off (+{det_ms * 1e3:.0f} us)')
         a.grid(alpha=0.3)
-    axs[0].set_title(f"quench at {on:.4f} s (Q0 -> {sc.plant.quench.q0_quenched:g} in "
+    axs[0].legend(fontsize=7, loc='lower left')
+    axs[0].set_title(f"scenario {sc.name} ({sc.description})\nquench at {on:.4f} s "
+                     f"(Q0 -> {sc.plant.quench.q0_quenched:g} in "
                      f"{sc.plant.quench.time_s * 1e3:g} ms); detected and drive off after "
                      f"{r.quench['detection_time_s'] * 1e6:.0f} us", fontsize=9)
     fig.tight_layout()

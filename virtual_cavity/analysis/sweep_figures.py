@@ -26,6 +26,28 @@ def _safe(name: str) -> str:
     return ''.join(c if c.isalnum() or c in '._-' else '_' for c in name.replace('/**.', ''))
 
 
+#: units of parameters whose name does not end in one (README, parameter table)
+_UNITS = {'tuner_node.kp': 'V/Hz', 'tuner_node.ki': 'V/(Hz s)',
+          'tuner_node.adrc_kc_rad_s': 'rad/s', 'tuner_node.observer_pole_hz': 'Hz'}
+#: the unit of a name ending in _<suffix> (SI, the configuration's convention)
+_SUFFIX_UNITS = {'s': 's', 'hz': 'Hz', 'v': 'V', 'w': 'W', 'deg': 'deg', 'a': 'A', 'ohm': 'Ohm',
+                 'rad_s': 'rad/s', 'per_s': '1/s', 'mv_m': 'MV/m', 'hz_per_v': 'Hz/V'}
+
+
+def axis_label(name: str) -> str:
+    """'piezo.delay_s [s]', 'tuner_node.kp [V/Hz]': a swept parameter with its unit (none
+    when the name does not tell it)."""
+    key = name.replace('/**.', '')
+    unit = _UNITS.get(key)
+    if unit is None:
+        last = key.rsplit('.', 1)[-1]
+        for suffix in sorted(_SUFFIX_UNITS, key=len, reverse=True):
+            if last.endswith('_' + suffix):
+                unit = _SUFFIX_UNITS[suffix]
+                break
+    return f'{key} [{unit}]' if unit else key
+
+
 def _is_log(spec: S.SweepSpec, name: str, vals: np.ndarray) -> bool:
     for p in spec.parameters:
         if p.name == name:
@@ -48,6 +70,8 @@ def write_figures(spec: S.SweepSpec, rows: list[dict], out: str | Path) -> list[
     out = Path(out)
     base = S.apply_overrides(load_scenario(spec.scenario), spec.fixed, spec.source)
     written = []
+    what = (f'scenario {base.name}' + (f' ({base.description})' if base.description else '')
+            + f', {spec.duration_s:g} s runs, metrics over t >= {spec.settle_s:g} s')
     rms = np.array([float(r.get('detuning_rms_hz', math.nan)) for r in rows])
     stable = np.array([bool(r.get('stable')) for r in rows])
     status = [r.get('status', '') for r in rows]
@@ -71,7 +95,8 @@ def write_figures(spec: S.SweepSpec, rows: list[dict], out: str | Path) -> list[
             norm = LogNorm(vmin=pos.min(), vmax=max(pos.max(), pos.min() * 1.01)) if len(pos) else None
             sc = ax.scatter(cx, cy, c=cz, cmap='viridis', norm=norm, s=60, marker='s',
                             edgecolors='none')
-            fig.colorbar(sc, ax=ax, label='detuning RMS [Hz] (median)')
+            fig.colorbar(sc, ax=ax, label='detuning RMS [Hz]' + (
+                ' (median over the other parameters)' if len(cells) < int(stable.sum()) else ''))
         bad = ~stable & np.array([s == 'unstable' for s in status])
         if bad.any():
             ax.scatter(xv[bad], yv[bad], marker='x', color='red', s=50, label='unstable')
@@ -87,22 +112,31 @@ def write_figures(spec: S.SweepSpec, rows: list[dict], out: str | Path) -> list[
             ax.set_xscale('log')
         if _is_log(spec, y, yv):
             ax.set_yscale('log')
-        ax.set_xlabel(x)
-        ax.set_ylabel(y)
-        ax.set_title(f'stability map ({len(rows)} points, {int(stable.sum())} stable)')
-        ax.legend(loc='best', fontsize=8)
+        ax.set_xlabel(axis_label(x))
+        ax.set_ylabel(axis_label(y))
+        ax.set_title(f'{what}\nstability map: {len(rows)} points, {int(stable.sum())} stable',
+                     fontsize=9)
+        # below the axes: never over the points
+        ax.legend(loc='upper center', bbox_to_anchor=(0.5, -0.16), ncol=3, fontsize=8,
+                  frameon=False)
         fig.tight_layout()
         p = out / f'map_{_safe(x)}__{_safe(y)}.png'
         fig.savefig(p, dpi=110)
         plt.close(fig)
         written.append(p)
+    from matplotlib.ticker import MaxNLocator
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     good = rms[stable & np.isfinite(rms)]
     if len(good):
         ax.hist(good, bins=min(40, max(5, len(good) // 3)), color='tab:blue')
-    ax.set_xlabel('detuning RMS [Hz] over the metrics window')
+        med = float(np.median(good))
+        ax.axvline(med, color='k', ls='--', lw=1, label=f'median {med:.3g} Hz')
+        ax.legend(fontsize=8)
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel(f'detuning RMS [Hz] over t >= {spec.settle_s:g} s')
     ax.set_ylabel('points')
-    ax.set_title(f'distribution over the {len(good)} stable points of {len(rows)}')
+    ax.set_title(f'{what}\ndistribution over the {len(good)} stable points of {len(rows)}',
+                 fontsize=9)
     fig.tight_layout()
     p = out / 'distribution.png'
     fig.savefig(p, dpi=110)

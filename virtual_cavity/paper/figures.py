@@ -34,16 +34,19 @@ def fig_filling(R: dict[str, dict], path: Path) -> None:
         t = fl['t_s'] * 1e3
         a1.plot(t, fl['v_abs'] / 1e6, color=col, ls=ls, lw=1.2, label=lab)
         a2.plot(t, fl['ph'], color=col, ls=ls, lw=1.0, label=lab)
-    a1.axhline(9.0, color='k', lw=0.5)
+    a1.axhline(9.0, color='k', lw=0.5, label='set point 9 MV')
     a1.set_ylabel('|V| [MV]')
     a1.set_title('Cavity filling, step set point 9 MV at t = 0 (Lorentz force on)')
     a1.legend(fontsize=8, loc='lower right')
     a1.grid(alpha=0.3)
-    a2.set_ylabel('phase error [deg]')
+    a2.axhline(0.0, color='k', lw=0.5)
+    a2.set_ylabel('phase error [deg]\n(symmetric log axis)')
     a2.set_xlabel('time [ms]')
-    a2.set_ylim(-10, 10)
-    a2.set_title('phase error (axis clipped at +-10 deg; the first 1 ms reaches more)', fontsize=9)
-    a2.grid(alpha=0.3)
+    # the whole error: linear within +-1 deg, logarithmic beyond (the first 1 ms reaches tens
+    # of degrees, the settled error is below 0.1 deg)
+    a2.set_yscale('symlog', linthresh=1.0)
+    a2.set_title('phase error against the 0 deg set point', fontsize=9)
+    a2.grid(alpha=0.3, which='both')
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
@@ -70,6 +73,7 @@ def fig_detuning_time(R: dict[str, dict], W: dict[str, dict], path: Path) -> Non
         ax.set_ylabel('detuning [Hz]')
         ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3)
+        ax.margins(y=0.3)             # the legend above the curves, not over them
         ax.legend(fontsize=6.5, loc='upper right', ncol=2)
     axs[2].set_xlabel('time [s]')
     fig.suptitle(f'Microphonics control in the time domain (114 us piezo delay; the first '
