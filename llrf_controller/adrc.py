@@ -153,6 +153,19 @@ class RfAdrc:
         self.st[:] = 0.0
 
     def step(self, t_s: float, probe_i_v: float, probe_q_v: float) -> tuple[float, float]:
-        """One sample: probe ``(I, Q)`` [V] at ``t_s`` [s] -> drive ``(I, Q)`` [drive units]."""
+        """One sample: probe ``(I, Q)`` at ``t_s`` -> drive ``(I, Q)``.
+
+        Parameters
+        ----------
+        t_s : float
+            Time of the probe sample [s].
+        probe_i_v, probe_q_v : float
+            I and Q of the probe [V].
+
+        Returns
+        -------
+        drive_i, drive_q : float
+            I and Q of the drive over [t_s, t_s + Ts) [drive units].
+        """
         return kn.llrf_step(kn.ADRC, self.prm, self.st, float(t_s), float(probe_i_v),
                             float(probe_q_v))

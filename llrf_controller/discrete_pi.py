@@ -78,7 +78,13 @@ class DiscretePI:
         self.x = 0.0
 
     def reset(self, x0: float = 0.0) -> None:
-        """Set the integrator state to ``x0`` (default 0)."""
+        """Set the integrator state.
+
+        Parameters
+        ----------
+        x0 : float
+            The integrator state (in the unit of the action).
+        """
         self.x = float(x0)
 
     def output(self, e: float) -> float:
@@ -90,7 +96,18 @@ class DiscretePI:
         self.x += self.kits * e
 
     def step(self, e: float) -> float:
-        """One unlimited sample: return ``u_k`` and advance the integrator with ``e_k``."""
+        """One unlimited sample: return ``u_k`` and advance the integrator with ``e_k``.
+
+        Parameters
+        ----------
+        e : float
+            Error of this sample.
+
+        Returns
+        -------
+        float
+            The action ``u_k = kp e_k + x_k``.
+        """
         u = self.kp * e + self.x
         self.x += self.kits * e
         return u

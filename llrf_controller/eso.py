@@ -66,5 +66,10 @@ def zoh(a_c: np.ndarray, b_c: np.ndarray, ts_s: float) -> tuple[np.ndarray, np.n
         Continuous input matrix.
     ts_s : float
         Sampling period [s].
+
+    Returns
+    -------
+    a_d, b_d : ndarray
+        The discrete state and input matrices.
     """
     return discretise.zoh(a_c, b_c, ts_s)

@@ -41,14 +41,35 @@ __all__ = ['configure', 'state_size', 'trip_time_s', 'estimate_rad_s']
 
 
 def state_size(plant: PlantParams | None) -> int:
-    """Length of a controller's state array: the fixed part and the replica's latency FIFO."""
+    """Length of a controller's state array: the fixed part and the replica's latency FIFO.
+
+    Parameters
+    ----------
+    plant : PlantParams or None
+        The plant (its amplifier's latency [samples]); None: no replica.
+
+    Returns
+    -------
+    int
+        Elements of the state array.
+    """
     lat = plant.amplifier.latency_samples if plant is not None else 0
     return kn.ST_SIZE + 2 * lat
 
 
 def configure(ctrl, params: LlrfParams, plant: PlantParams | None) -> None:
     """Set the quench detector of a built-in controller (its ``prm``, a new ``st``) from the
-    LLRF and plant parameters; off without plant parameters or with ``quench_detector`` off."""
+    LLRF and plant parameters; off without plant parameters or with ``quench_detector`` off.
+
+    Parameters
+    ----------
+    ctrl : IqPiController or RfAdrc
+        The controller (its ``prm`` is set, its ``st`` replaced).
+    params : LlrfParams
+        The detector's settings (QL ratio, filter time constant [s], minimum field).
+    plant : PlantParams or None
+        The plant (cavity, amplifier, beam) the detector models.
+    """
     ctrl.st = np.zeros(state_size(plant))
     prm = ctrl.prm
     if plant is None or not params.quench_detector:
@@ -80,7 +101,18 @@ def configure(ctrl, params: LlrfParams, plant: PlantParams | None) -> None:
 
 
 def trip_time_s(ctrl) -> float | None:
-    """When the controller's quench detector tripped [s], None if it has not."""
+    """When the controller's quench detector tripped.
+
+    Parameters
+    ----------
+    ctrl : IqPiController or RfAdrc
+        The controller.
+
+    Returns
+    -------
+    float or None
+        The trip time [s], None if it has not tripped.
+    """
     st = getattr(ctrl, 'st', None)
     if st is None or len(st) < kn.ST_SIZE or st[kn.QD_TRIPPED] == 0.0:
         return None
@@ -88,11 +120,33 @@ def trip_time_s(ctrl) -> float | None:
 
 
 def estimate_rad_s(ctrl) -> tuple[float, float]:
-    """The detector's filtered and last raw estimate of w_half [rad/s]."""
+    """The detector's estimates of the decay rate w_half.
+
+    Parameters
+    ----------
+    ctrl : IqPiController or RfAdrc
+        The controller.
+
+    Returns
+    -------
+    filtered, raw : float
+        The low-passed and the last raw estimate [rad/s].
+    """
     return float(ctrl.st[kn.QD_EST]), float(ctrl.st[kn.QD_RAW])
 
 
 def forward_v(ctrl) -> complex:
-    """The forward wave [V] of the drive applied over the last step (the replica's)."""
+    """The forward wave of the drive applied over the last step (the replica's).
+
+    Parameters
+    ----------
+    ctrl : IqPiController or RfAdrc
+        The controller.
+
+    Returns
+    -------
+    complex
+        The forward wave referred to the probe [V].
+    """
     return complex(ctrl.prm[kn.QD_FWD] * ctrl.st[kn.QD_APP_RE],
                    ctrl.prm[kn.QD_FWD] * ctrl.st[kn.QD_APP_IM])

@@ -28,7 +28,9 @@ class Setpoint:
     phase_deg : float
         Phase ``phi`` of the set point [deg].
     ramp_s : float
-        Duration of the linear ramp from 0 to ``A`` [s]; 0 means a step at ``t = 0``.
+        Duration of the ramp from 0 to ``A`` [s]; 0 means a step at ``t = 0``.
+    shape : {'linear', 'cosine'}
+        Shape of the ramp (raised cosine: zero slope at both ends).
 
     Examples
     --------

@@ -56,6 +56,16 @@ def resolve_b0(b0_source: str, plant_b_hf_hz_per_s_v: float, value_hz_per_s_v: f
         High-frequency gain of the plant's piezo path [Hz/s per V] (used by 'plant').
     value_hz_per_s_v : float
         Explicit value [Hz/s per V] (used by 'value').
+
+    Returns
+    -------
+    float
+        ``b0`` [Hz/s per V].
+
+    Raises
+    ------
+    ValueError
+        An unknown source, or a ``b0`` not above 0.
     """
     if b0_source == 'plant':
         b0 = plant_b_hf_hz_per_s_v

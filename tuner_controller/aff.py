@@ -61,6 +61,18 @@ def zoh_response(f_hz: float, ts_s: float) -> complex:
     """Fundamental-band response of a zero-order hold of period ``ts_s`` [s] at ``f_hz`` [Hz].
 
     ``(1 - exp(-j w T)) / (j w T)`` (= ``sinc(f T) exp(-j pi f T)``); 1 at ``f = 0``.
+
+    Parameters
+    ----------
+    f_hz : float
+        Frequency [Hz].
+    ts_s : float
+        Hold period [s].
+
+    Returns
+    -------
+    complex
+        The response [1].
     """
     x = 2.0 * math.pi * float(f_hz) * float(ts_s)
     if x == 0.0:
@@ -180,5 +192,18 @@ class AdaptiveFeedforward:
         self.st[kn.A1:kn.A2 + 1] = 0.0
 
     def step(self, t_s: float, detuning_hz: float) -> float:
-        """Update the weights with the detuning at ``t_s`` [s, Hz]; return the voltage [V]."""
+        """Update the weights with the detuning at ``t_s``; return the feedforward voltage.
+
+        Parameters
+        ----------
+        t_s : float
+            Time of the sample [s].
+        detuning_hz : float
+            Measured detuning [Hz].
+
+        Returns
+        -------
+        float
+            The feedforward piezo voltage [V].
+        """
         return kn.aff_step(self.prm, self.st, float(t_s), float(detuning_hz))

@@ -27,7 +27,15 @@ __all__ = ['DelaySplit', 'split_delay', 'FirstOrderModel', 'split_input_matrices
 
 @dataclass(frozen=True)
 class DelaySplit:
-    """``D = (whole + frac) Ts``."""
+    """``D = (whole + frac) Ts``.
+
+    Attributes
+    ----------
+    whole : int
+        Whole tuner periods of the delay.
+    frac : float
+        The fraction of a period left, 0 <= frac < 1.
+    """
 
     whole: int
     frac: float
@@ -35,7 +43,20 @@ class DelaySplit:
 
 def split_delay(delay_s: float, ts_s: float) -> DelaySplit:
     """Split ``delay_s`` [s] into whole tuner periods and a fraction; ``ValueError`` when the
-    history of :mod:`tuner_controller.kernels` (``NBUF`` periods) cannot hold it."""
+    history of :mod:`tuner_controller.kernels` (``NBUF`` periods) cannot hold it.
+
+    Parameters
+    ----------
+    delay_s : float
+        The assumed delay [s], >= 0.
+    ts_s : float
+        Tuner period [s].
+
+    Returns
+    -------
+    DelaySplit
+        Whole periods and the fraction.
+    """
     if not delay_s >= 0.0:
         raise ValueError(f'assumed delay must be >= 0 s, got {delay_s}')
     n = delay_s / ts_s
@@ -54,6 +75,22 @@ def split_input_matrices(a_c: np.ndarray, b_c: np.ndarray, ts_s: float, frac: fl
 
     ``x_{k+1} = A_d x_k + B_early V[k-d-1] + B_late V[k-d]``: ``B_late = Gamma((1 - f) Ts)``,
     ``B_early = e^{A (1 - f) Ts} Gamma(f Ts)`` (``Gamma(t) = int_0^t e^{A s} ds B``).
+
+    Parameters
+    ----------
+    a_c : ndarray, shape (n, n)
+        Continuous state matrix [1/s].
+    b_c : ndarray, shape (n, m)
+        Continuous input matrix.
+    ts_s : float
+        Period [s].
+    frac : float
+        Fractional part f of the delay in periods, 0 <= f < 1.
+
+    Returns
+    -------
+    a_d, b_early, b_late : ndarray
+        The discrete state matrix and the two input matrices.
     """
     a_d, _ = zoh(a_c, b_c, ts_s)
     late_t = (1.0 - frac) * ts_s
@@ -121,7 +158,20 @@ class FirstOrderModel:
 
 def history_shift(n: int) -> tuple[np.ndarray, np.ndarray]:
     """A shift register of the applied voltage: ``h_{k+1} = S h_k + e_1 u_k``, ``h_j = u[k-j]``
-    (``j = 1..n``); for the state-space forms of the analysis."""
+    (``j = 1..n``); for the state-space forms of the analysis.
+
+    Parameters
+    ----------
+    n : int
+        Length of the register [periods].
+
+    Returns
+    -------
+    s : ndarray, shape (n, n)
+        The shift matrix.
+    e : ndarray, shape (n, 1)
+        The input vector e_1.
+    """
     s = np.zeros((n, n))
     for j in range(1, n):
         s[j, j - 1] = 1.0

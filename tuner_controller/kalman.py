@@ -63,7 +63,22 @@ def _inv(a):
 
 def prediction_covariance(r_mat, q: float, r: float = 1.0):
     """``P = R P R^T - R P c^T (c P c^T + r)^-1 c P R^T + q I`` (``c = [1, 0]``), by the
-    structure-preserving doubling algorithm (quadratic convergence, 2x2 arithmetic)."""
+    structure-preserving doubling algorithm (quadratic convergence, 2x2 arithmetic).
+
+    Parameters
+    ----------
+    r_mat : 2x2 nested sequence
+        The oscillator's transition matrix R (a rotation by 2 pi f Ts).
+    q : float
+        Process-noise variance of each state per period [relative to r].
+    r : float
+        Measurement-noise variance.
+
+    Returns
+    -------
+    2x2 tuple of float
+        The stationary prediction covariance P.
+    """
     a = _tr(r_mat)                                  # the dual (control) DARE with A = R^T
     g = ((1.0 / r, 0.0), (0.0, 0.0))                # B R^-1 B^T, B = c^T
     h = ((q, 0.0), (0.0, q))
@@ -82,7 +97,22 @@ def prediction_covariance(r_mat, q: float, r: float = 1.0):
 
 
 def steady_state_gain(line_hz: float, ts_s: float, q_ratio: float) -> tuple[float, float]:
-    """The steady-state Kalman gain ``K`` (2) of the line oscillator (module notes)."""
+    """The steady-state Kalman gain ``K`` (2) of the line oscillator (module notes).
+
+    Parameters
+    ----------
+    line_hz : float
+        Line frequency [Hz].
+    ts_s : float
+        Tuner period [s].
+    q_ratio : float
+        Process over measurement noise variance per period (> 0).
+
+    Returns
+    -------
+    k1, k2 : float
+        The gain of the two oscillator states [1].
+    """
     if not q_ratio > 0.0:
         raise ValueError(f'kalman_q_ratio must be > 0, got {q_ratio}')
     wt = 2.0 * math.pi * line_hz * ts_s

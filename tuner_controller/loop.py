@@ -24,7 +24,8 @@ __all__ = ['FeedbackLaw', 'OpenLoop', 'TunerController']
 class FeedbackLaw(Protocol):
     """Two-phase feedback law of the tuner loop."""
 
-    def reset(self) -> None: ...
+    def reset(self) -> None:
+        """Zero the law's state."""
 
     def update(self, detuning_hz: float) -> float: ...
 
@@ -108,5 +109,19 @@ class TunerController:
         self.st[kn.POS:] = 0.0
 
     def step(self, t_s: float, detuning_hz: float) -> float:
-        """One tuner sample: detuning [Hz] at ``t_s`` [s] -> piezo voltage [V] (python float)."""
+        """One tuner sample: detuning at ``t_s`` -> piezo voltage.
+
+        Parameters
+        ----------
+        t_s : float
+            Time of the sample [s].
+        detuning_hz : float
+            Measured detuning f_cavity - f_RF [Hz].
+
+        Returns
+        -------
+        float
+            The piezo voltage command [V]: feedback plus feedforward within [v_min, v_max]; 0
+            before ``enable_s``.
+        """
         return kn.tuner_step(self.prm, self.st, float(t_s), float(detuning_hz))

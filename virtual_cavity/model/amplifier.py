@@ -17,6 +17,19 @@ from virtual_cavity.model.params import AmplifierParams
 
 
 class Amplifier:
+    """The RF amplifier: latency, first-order bandwidth and soft saturation (phase kept).
+
+    Parameters
+    ----------
+    p : AmplifierParams
+        Latency [samples], bandwidth [Hz], Rapp smoothness, saturation [drive units].
+    ts_s : float
+        Sample time [s].
+    saturation_drive : float, optional
+        The saturation [drive units] (default ``p.saturation``; from a power:
+        :func:`virtual_cavity.model.cavity.saturation_drive`).
+    """
+
     def __init__(self, p: AmplifierParams, ts_s: float, saturation_drive: float | None = None):
         self.p = p
         #: the saturation in drive units (default: ``p.saturation``)
@@ -25,12 +38,24 @@ class Amplifier:
         self.reset()
 
     def reset(self) -> None:
+        """Zero drive in the latency line and the low pass."""
         n = self.p.latency_samples
         self._fifo = deque([0j] * n, maxlen=n) if n > 0 else None
         self._y = 0j
 
     def push(self, drive: complex) -> complex:
-        """Take the controller's drive for this step; return what reaches the cavity."""
+        """Take the controller's drive for this step; return what reaches the cavity.
+
+        Parameters
+        ----------
+        drive : complex
+            The controller's drive [drive units].
+
+        Returns
+        -------
+        complex
+            The drive that reaches the cavity over this step [drive units].
+        """
         if self._fifo is not None:
             out = self._fifo[0]
             self._fifo.append(drive)
@@ -42,7 +67,22 @@ class Amplifier:
 
 
 def saturate(x: complex, sat: float, p: float) -> complex:
-    """The AM/AM curve (phase kept): Rapp of smoothness p > 0, tanh for p = 0, linear if sat 0."""
+    """The AM/AM curve (phase kept): Rapp of smoothness p > 0, tanh for p = 0, linear if sat 0.
+
+    Parameters
+    ----------
+    x : complex
+        Input drive [drive units].
+    sat : float
+        Saturation (the asymptote of abs(output)) [drive units]; 0: none.
+    p : float
+        Rapp smoothness [1]; 0: tanh.
+
+    Returns
+    -------
+    complex
+        The output drive [drive units], same phase as ``x``.
+    """
     if sat > 0 and x != 0:
         mag = abs(x)
         if p > 0:

@@ -12,12 +12,32 @@ from virtual_cavity.model.params import BeamParams
 
 
 class Beam:
+    """The beam current: a DC current between ``on_s`` and ``off_s``, loading the cavity with an
+    RF component of twice its value at ``phase_deg``.
+
+    Parameters
+    ----------
+    p : BeamParams
+        DC current [A], phase [deg], on and off times [s].
+    """
+
     def __init__(self, p: BeamParams):
         self.p = p
         self._phasor = 2.0 * p.current_a * cmath.exp(1j * math.radians(p.phase_deg))
 
     def current(self, t_s: float) -> complex:
-        """RF beam current phasor [A] at t_s."""
+        """RF beam current phasor at a time.
+
+        Parameters
+        ----------
+        t_s : float
+            Time [s].
+
+        Returns
+        -------
+        complex
+            The RF beam current [A] (0 outside [on_s, off_s)).
+        """
         p = self.p
         if p.current_a == 0 or t_s < p.on_s or (p.off_s and t_s >= p.off_s):
             return 0j

@@ -25,7 +25,29 @@ from virtual_cavity.model.params import ElectricalParams
 
 @dataclass(frozen=True)
 class CavityConstants:
-    """Derived electrical constants (SI)."""
+    """Derived electrical constants (SI).
+
+    Attributes
+    ----------
+    w_half_rad_s : float
+        Half bandwidth w_half = pi f_RF / QL [rad/s].
+    r_l_ohm : float
+        Loaded shunt impedance R_L = (R/Q)_circuit QL [Ohm].
+    b0_per_s : float
+        Drive gain B0 = R_L w_half / m [V/s per drive unit].
+    beam_gain_per_s : float
+        Beam-current gain R_L w_half [V/s per A].
+    gradient_mv_m_per_v : float
+        Field to gradient: E [MV/m] = abs(V) [V] * gradient_mv_m_per_v.
+    q_ext : float
+        External Q of the input coupler, 1/Q_ext = 1/QL - 1/Q0 [1].
+    beta : float
+        Coupling beta = Q0 / Q_ext [1].
+    forward_v_per_drive : float
+        Forward wave per drive unit [V]: V_for = B0 u Q_ext / w_RF.
+    r_over_q_linac_ohm : float
+        (R/Q) in the linac convention [Ohm].
+    """
     w_half_rad_s: float
     r_l_ohm: float
     b0_per_s: float
@@ -43,11 +65,23 @@ class CavityConstants:
 
     @property
     def f_half_hz(self) -> float:
+        """Half bandwidth [Hz]."""
         return self.w_half_rad_s / (2 * math.pi)
 
 
 def constants(p: ElectricalParams) -> CavityConstants:
-    """Half bandwidth, loaded shunt impedance and B0 from the electrical parameters."""
+    """Half bandwidth, loaded shunt impedance and B0 from the electrical parameters.
+
+    Parameters
+    ----------
+    p : ElectricalParams
+        The cavity's electrical parameters (f_RF [Hz], Q0, QL, R/Q [Ohm], length [m], m).
+
+    Returns
+    -------
+    CavityConstants
+        The derived constants (SI).
+    """
     w_half = math.pi * p.f_rf_hz / p.ql
     r_over_q_circuit = p.r_over_q_ohm / 2.0 if p.r_over_q_convention == 'linac' else p.r_over_q_ohm
     r_l = r_over_q_circuit * p.ql
@@ -64,7 +98,20 @@ def constants(p: ElectricalParams) -> CavityConstants:
 def saturation_drive(a, c: CavityConstants) -> float:
     """The amplifier's saturation in drive units (0 = none): from ``saturation_power_w``, the
     drive whose forward wave carries that power, ``sqrt(P (R/Q) Q_ext) / forward_v_per_drive``
-    (the asymptote of the AM/AM curve), else ``saturation``."""
+    (the asymptote of the AM/AM curve), else ``saturation``.
+
+    Parameters
+    ----------
+    a : AmplifierParams
+        The amplifier: ``saturation_power_w`` [W] or ``saturation`` [drive units].
+    c : CavityConstants
+        The cavity's constants (forward wave per drive unit [V], (R/Q) [Ohm], Q_ext).
+
+    Returns
+    -------
+    float
+        The saturation drive [drive units]; 0 for none.
+    """
     if a.saturation_power_w > 0:
         return math.sqrt(a.saturation_power_w * c.r_over_q_linac_ohm * c.q_ext) / c.forward_v_per_drive
     return a.saturation
@@ -76,7 +123,28 @@ def powers_w(c: CavityConstants, v: complex, v_for: complex, f_rf_hz: float,
     the coupler (``|V_for|^2`` and ``|V - V_for|^2`` over ``(R/Q) Q_ext``), wall loss
     ``|V|^2 / ((R/Q) Q0)``, beam power ``-Re(V conj(I_b)) / 2`` (taken by the beam), stored
     energy ``|V|^2 / (w_RF (R/Q))``.  (R/Q) in the linac convention.  ``q0``: the Q0 in force
-    (Q-slope, quench; default the low-field one)."""
+    (Q-slope, quench; default the low-field one).
+
+    Parameters
+    ----------
+    c : CavityConstants
+        The cavity's constants.
+    v : complex
+        Cavity voltage envelope [V].
+    v_for : complex
+        Forward wave referred to the probe [V] (:meth:`Cavity.forward`).
+    f_rf_hz : float
+        RF frequency [Hz].
+    beam_a : complex
+        RF beam current [A].
+    q0 : float, optional
+        Unloaded Q in force [1].
+
+    Returns
+    -------
+    dict
+        ``forward``, ``reflected``, ``wall``, ``beam`` [W] and ``stored_j`` [J].
+    """
     rq = c.r_over_q_linac_ohm
     q0 = c.q_ext * c.beta if q0 is None else q0
     return {'forward': abs(v_for) ** 2 / (rq * c.q_ext),
@@ -87,7 +155,15 @@ def powers_w(c: CavityConstants, v: complex, v_for: complex, f_rf_hz: float,
 
 
 class Cavity:
-    """Complex envelope V of the cavity field, advanced exactly over one sample."""
+    """Complex envelope V of the cavity field, advanced exactly over one sample.
+
+    Parameters
+    ----------
+    p : ElectricalParams
+        The cavity's electrical parameters.
+    ts_s : float
+        Sample time [s].
+    """
 
     def __init__(self, p: ElectricalParams, ts_s: float):
         self.c = constants(p)
@@ -102,13 +178,37 @@ class Cavity:
         self.v = 0j
 
     def reset(self, v0: complex = 0j) -> None:
+        """Set the field envelope.
+
+        Parameters
+        ----------
+        v0 : complex
+            Cavity voltage envelope [V].
+        """
         self.v = complex(v0)
 
     def step(self, detuning_hz: float, drive: complex, beam_a: complex = 0j,
              w0_rad_s: float | None = None) -> complex:
         """Advance V over [t, t + Ts) with detuning, drive and beam held; return the new V.
         ``w0_rad_s``: the wall decay rate w_RF / (2 Q0) over the step when Q0 varies (Q-slope,
-        quench): w_half = w_ext + w0; default the constant w_half of QL."""
+        quench): w_half = w_ext + w0; default the constant w_half of QL.
+
+        Parameters
+        ----------
+        detuning_hz : float
+            f_cavity - f_RF over the step [Hz].
+        drive : complex
+            Generator drive [drive units].
+        beam_a : complex
+            RF beam current [A].
+        w0_rad_s : float, optional
+            Wall decay rate over the step [rad/s].
+
+        Returns
+        -------
+        complex
+            The voltage envelope at t + Ts [V].
+        """
         w_half = self._w_half if w0_rad_s is None else self.w_ext + w0_rad_s
         a = complex(-w_half, 2.0 * math.pi * detuning_hz)
         e = cmath.exp(a * self.ts_s)
@@ -126,9 +226,32 @@ class Cavity:
         reflected wave V_refl = V - V_for = (beta - 1) / (beta + 1) V_for: the energy balance
         P_for - P_refl = P_wall + P_beam + dW/dt holds with the wall loss of a finite Q0
         (:func:`powers_w`).
+
+        Parameters
+        ----------
+        drive : complex
+            Generator drive [drive units].
+
+        Returns
+        -------
+        complex
+            The forward wave [V].
         """
         return self.c.forward_v_per_drive * drive
 
     def steady_state(self, detuning_hz: float, drive: complex) -> complex:
-        """Analytic steady state V = B0 u / (w_half - i 2 pi detuning)."""
+        """Analytic steady state V = B0 u / (w_half - i 2 pi detuning).
+
+        Parameters
+        ----------
+        detuning_hz : float
+            f_cavity - f_RF [Hz].
+        drive : complex
+            Generator drive [drive units].
+
+        Returns
+        -------
+        complex
+            The steady-state voltage envelope [V].
+        """
         return self._b0 * drive / complex(self._w_half, -2.0 * math.pi * detuning_hz)

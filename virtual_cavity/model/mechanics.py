@@ -31,7 +31,22 @@ from virtual_cavity.model.params import MechanicsParams, PiezoParams
 
 
 def zoh(a: np.ndarray, b: np.ndarray, t_s: float):
-    """Exact zero-order-hold discretisation over t_s: (Phi, Gamma) = (e^{A t}, int_0^t e^{A s} ds B)."""
+    """Exact zero-order-hold discretisation over t_s: (Phi, Gamma) = (e^{A t}, int_0^t e^{A s} ds B).
+
+    Parameters
+    ----------
+    a : ndarray, shape (n, n)
+        Continuous state matrix [1/s].
+    b : ndarray, shape (n, m)
+        Continuous input matrix [state unit / s per input unit].
+    t_s : float
+        Hold time [s].
+
+    Returns
+    -------
+    phi, gamma : ndarray
+        The discrete state matrix (n, n) and input matrix (n, m).
+    """
     n, m = a.shape[0], b.shape[1]
     blk = np.zeros((n + m, n + m))
     blk[:n, :n] = a * t_s
@@ -41,7 +56,20 @@ def zoh(a: np.ndarray, b: np.ndarray, t_s: float):
 
 
 def mode_matrices(w: float, zeta: float):
-    """Continuous state space of one mode, state [x, x'], unit static gain input."""
+    """Continuous state space of one mode, state [x, x'], unit static gain input.
+
+    Parameters
+    ----------
+    w : float
+        Natural angular frequency [rad/s].
+    zeta : float
+        Damping ratio [1].
+
+    Returns
+    -------
+    a, b : ndarray
+        The state matrix (2, 2) [1/s] and the input matrix (2, 1) [1/s^2].
+    """
     a = np.array([[0.0, 1.0], [-w * w, -2.0 * zeta * w]])
     b = np.array([[0.0], [w * w]])
     return a, b
@@ -49,12 +77,34 @@ def mode_matrices(w: float, zeta: float):
 
 @dataclass(frozen=True)
 class DelaySplit:
-    """A delay of (whole + frac) samples."""
+    """A delay of (whole + frac) samples.
+
+    Attributes
+    ----------
+    whole : int
+        Whole samples of the delay.
+    frac : float
+        The fraction of a sample left, 0 <= frac < 1.
+    """
     whole: int
     frac: float
 
     @staticmethod
     def of(delay_s: float, ts_s: float) -> DelaySplit:
+        """The split of a delay.
+
+        Parameters
+        ----------
+        delay_s : float
+            The delay [s].
+        ts_s : float
+            Sample time [s].
+
+        Returns
+        -------
+        DelaySplit
+            ``delay_s / ts_s`` as whole samples and a fraction (below 1e-9: 0).
+        """
         n = delay_s / ts_s
         whole = int(math.floor(n + 1e-9))
         frac = n - whole
@@ -73,6 +123,26 @@ class ModeTables:
     ``noise_scale[k]`` scales the unit normal driving mode k (microphonics), ``var_unit[k]``
     is the stationary variance of x_k for a unit normal per step.  ``q_*``: the quasi-static
     piezo path (a first-order lag), zero when it is disabled.
+
+    Attributes
+    ----------
+    phi : ndarray, shape (n, 2, 2)
+        State transition of each mode over Ts.
+    gam : ndarray, shape (n, 2)
+        Response of each mode to a unit input held over the step.
+    gam_early, gam_late : ndarray, shape (n, 2)
+        Response to a unit piezo voltage [V] held over the first ``frac`` Ts / the rest.
+    noise_scale : ndarray, shape (n,)
+        Scale of the unit normal driving each mode [Hz].
+    var_unit : ndarray, shape (n,)
+        Stationary variance of x_k for a unit normal per step [Hz^2 per unit force^2].
+    has_qs : bool
+        The quasi-static piezo path is enabled.
+    q_phi : float
+        Quasi-static path: its state transition over Ts.
+    q_gam_early, q_gam_late : float
+        Quasi-static path: its response to a unit voltage over the first ``frac`` Ts / the
+        rest [Hz/V].
     """
     phi: np.ndarray
     gam: np.ndarray
@@ -91,7 +161,24 @@ def mode_tables(m: MechanicsParams, pz: PiezoParams, ts_s: float,
     """The per-mode discretisation shared by the compiled core and the dense reference.
 
     Computed without BLAS (:mod:`virtual_cavity.model.discretise`), sums with ``math.fsum``: the
-    same constants on every CPU."""
+    same constants on every CPU.
+
+    Parameters
+    ----------
+    m : MechanicsParams
+        The modes: natural frequencies [rad/s], damping ratios, couplings, microphonics weights.
+    pz : PiezoParams
+        The actuator (its delay [s] and quasi-static path [Hz/V, Hz]).
+    ts_s : float
+        Sample time [s].
+    micro_rms_hz : float
+        Open-loop RMS of the random microphonics detuning [Hz] the force is scaled to.
+
+    Returns
+    -------
+    ModeTables
+        The per-step matrices of every mode.
+    """
     n = len(m.omega_n_rad_s)
     w = np.asarray(m.omega_n_rad_s, float)
     z = np.asarray(m.damping_ratio, float)
@@ -138,6 +225,17 @@ class Mechanics:
     over the step, ``v_early`` / ``v_late`` = piezo voltage over the first ``frac`` / the rest of
     the step (equal when the delay is whole), ``noise_row`` = this step's precomputed microphonics
     input (from :meth:`noise_input`).  :meth:`parts` gives (lorentz, microphonics, piezo) Hz.
+
+    Parameters
+    ----------
+    m : MechanicsParams
+        The modes.
+    pz : PiezoParams
+        The piezo actuator (delay [s], quasi-static path).
+    ts_s : float
+        Sample time [s].
+    micro_rms_hz : float
+        Open-loop RMS of the random microphonics detuning [Hz].
     """
 
     def __init__(self, m: MechanicsParams, pz: PiezoParams, ts_s: float, micro_rms_hz: float):
@@ -209,6 +307,7 @@ class Mechanics:
         self.reset()
 
     def reset(self) -> None:
+        """All modes at rest (zero detuning)."""
         self._x = np.zeros(self.size + 3)
         self._y = np.zeros(self.size + 3)
         self._parts = (0.0, 0.0, 0.0)
@@ -219,10 +318,32 @@ class Mechanics:
         return self._x[:self.size].copy()
 
     def noise_input(self, normals: np.ndarray) -> np.ndarray:
-        """Map a block of unit normals (steps x n_noise) to increments of [S; parts]."""
+        """Map a block of unit normals (steps x n_noise) to increments of [S; parts].
+
+        Parameters
+        ----------
+        normals : ndarray, shape (steps, n_noise)
+            Unit normals, one row per step.
+
+        Returns
+        -------
+        ndarray, shape (steps, size + 3)
+            The increments, one row per step (``noise_row`` of :meth:`step`).
+        """
         return normals @ self.Gn
 
     def step(self, e2: float, v_early: float, v_late: float, noise_row=None) -> None:
+        """Advance one sample with the inputs held over the step.
+
+        Parameters
+        ----------
+        e2 : float
+            Squared gradient E^2 [(MV/m)^2].
+        v_early, v_late : float
+            Delayed piezo voltage over the first ``frac`` Ts / the rest of the step [V].
+        noise_row : ndarray, optional
+            This step's microphonics increment (a row of :meth:`noise_input`).
+        """
         x, y, n = self._x, self._y, self.size
         x[n] = e2
         x[n + 1] = v_early
@@ -234,18 +355,50 @@ class Mechanics:
         self._x, self._y = y, x
 
     def parts(self):
-        """(lorentz_hz, microphonics_hz, piezo_hz) of the current state."""
+        """The detuning parts of the current state.
+
+        Returns
+        -------
+        tuple of float
+            (lorentz_hz, microphonics_hz, piezo_hz) [Hz].
+        """
         return self._parts
 
     # ---- analysis helpers (not on the hot path) ----------------------------------------
 
     def static_lorentz_hz(self, gradient_mv_m: float) -> float:
-        """Static Lorentz detuning at a gradient: -sum(KL) E^2."""
+        """Static Lorentz detuning at a gradient: -sum(KL) E^2.
+
+        Parameters
+        ----------
+        gradient_mv_m : float
+            Accelerating gradient E [MV/m].
+
+        Returns
+        -------
+        float
+            The static Lorentz detuning [Hz].
+        """
         return -float(np.sum(self.kl)) * gradient_mv_m ** 2
 
 
 def piezo_frequency_response(m: MechanicsParams, pz: PiezoParams, f_hz) -> np.ndarray:
-    """Continuous frequency response piezo voltage -> detuning [Hz/V], delay and lag included."""
+    """Continuous frequency response piezo voltage -> detuning [Hz/V], delay and lag included.
+
+    Parameters
+    ----------
+    m : MechanicsParams
+        The modes.
+    pz : PiezoParams
+        The actuator (delay [s], lag [s], quasi-static path).
+    f_hz : float or array_like
+        Frequencies [Hz].
+
+    Returns
+    -------
+    ndarray of complex
+        The response at ``f_hz`` [Hz/V].
+    """
     f = np.atleast_1d(np.asarray(f_hz, float))
     s = 2j * math.pi * f
     h = np.zeros_like(s)
@@ -260,5 +413,16 @@ def piezo_frequency_response(m: MechanicsParams, pz: PiezoParams, f_hz) -> np.nd
 
 
 def piezo_hf_gain_hz_per_s_v(pz: PiezoParams) -> float:
-    """High-frequency gain b of the quasi-static path: d(detuning)/dt per volt [Hz/s/V]."""
+    """High-frequency gain b of the quasi-static path: d(detuning)/dt per volt [Hz/s/V].
+
+    Parameters
+    ----------
+    pz : PiezoParams
+        The actuator (static gain [Hz/V], corner [Hz]).
+
+    Returns
+    -------
+    float
+        b = k_qs 2 pi f_c [Hz/s/V].
+    """
     return pz.static_hz_per_v * 2 * math.pi * pz.corner_hz

@@ -27,11 +27,33 @@ class DisturbanceExhausted(RuntimeError):
 
 
 class Microphonics:
+    """The microphonics of a run: seeded unit normals into the modes and the line, or a
+    replayed recording.
+
+    Parameters
+    ----------
+    p : MicrophonicsParams
+        RMS [Hz], line frequency [Hz], amplitude [Hz] and phase [deg], source.
+    n_modes : int
+        Columns of the unit normals (modes driven by the microphonics).
+    ts_s : float
+        Sample time [s].
+    seed : int
+        Seed of the PCG64 stream.
+    noise_map : callable, optional
+        Maps a (steps x n_modes) block of unit normals to plant inputs.
+    recorded : array_like, optional
+        The replayed microphonics [Hz] per sample when ``p.source`` is 'bag' (read by
+        :func:`virtual_cavity.sim.recording.recorded_microphonics`).
+
+    Raises
+    ------
+    ValueError
+        ``p.source`` is 'bag' and ``recorded`` is not given.
+    """
+
     def __init__(self, p: MicrophonicsParams, n_modes: int, ts_s: float, seed: int,
                  noise_map=None, recorded=None):
-        """``noise_map`` maps a (steps x n_modes) block of unit normals to plant inputs;
-        ``recorded``: the replayed microphonics [Hz] per sample when ``p.source`` is 'bag'
-        (read by :func:`virtual_cavity.sim.recording.recorded_microphonics`)."""
         self.p = p
         self.n_modes = n_modes
         self.ts_s = ts_s
@@ -48,6 +70,7 @@ class Microphonics:
         self.reset()
 
     def reset(self) -> None:
+        """Back to the start of the seeded stream (and of the recording)."""
         self._rng = np.random.Generator(np.random.PCG64(self.seed))
         self._block = None
         self._i = BLOCK_STEPS
@@ -56,11 +79,23 @@ class Microphonics:
 
     @property
     def random_enabled(self) -> bool:
+        """The random part is on (enabled, rms_hz > 0, not replayed)."""
         return self.p.enabled and self.p.rms_hz > 0 and self.recorded is None
 
     def normals(self, n: int) -> np.ndarray:
         """The next ``n`` rows of unit normals (one column per microphonics mode) of the run's
-        stream: the same numbers however the rows are taken (a row at a time or in blocks)."""
+        stream: the same numbers however the rows are taken (a row at a time or in blocks).
+
+        Parameters
+        ----------
+        n : int
+            Rows (steps).
+
+        Returns
+        -------
+        ndarray, shape (n, n_modes)
+            Unit normals.
+        """
         rest = self._buf[self._pos:self._pos + n]
         self._pos += len(rest)
         if len(rest) == n:
@@ -69,7 +104,15 @@ class Microphonics:
         return np.concatenate([rest, fresh]) if len(rest) else fresh
 
     def normal_row(self):
-        """``(block, row)``: where the next row of unit normals is (for a step at a time)."""
+        """Where the next row of unit normals is (for a step at a time).
+
+        Returns
+        -------
+        block : ndarray, shape (BLOCK_STEPS, n_modes)
+            The block of unit normals holding it.
+        row : int
+            Its row in ``block``.
+        """
         if self._pos >= len(self._buf):
             self._buf = self._rng.standard_normal((BLOCK_STEPS, self.n_modes))
             self._pos = 0
@@ -77,7 +120,14 @@ class Microphonics:
         return self._buf, self._pos - 1
 
     def next_input(self):
-        """The random input of the next step (a row of the mapped block), or None."""
+        """The random input of the next step.
+
+        Returns
+        -------
+        ndarray or None
+            A row of the mapped block (``noise_map`` of the unit normals), None when the random
+            part is off.
+        """
         if not self.random_enabled:
             return None
         if self._i >= BLOCK_STEPS:
@@ -89,7 +139,20 @@ class Microphonics:
         return row
 
     def line_hz(self, t_s: float, k: int = 0) -> float:
-        """The part added to the detuning directly: the line, or the replayed recording."""
+        """The part added to the detuning directly: the line, or the replayed recording.
+
+        Parameters
+        ----------
+        t_s : float
+            Time [s] (the line).
+        k : int
+            Step (the recording).
+
+        Returns
+        -------
+        float
+            Detuning [Hz]; NaN beyond the end of a recording.
+        """
         if self.recorded is not None:
             # beyond the recording: NaN (the engines refuse runs longer than the recording
             # before they start; the state after the last step is never published)

@@ -41,64 +41,125 @@ DEFAULT_OMEGA_RAD_S = _PAPER_OMEGA + [round(_two_pi() * f, 3) for f in _EXTRA_F_
 
 @dataclass
 class ElectricalParams:
-    """Baseband cavity: dV/dt = (-w_half + i 2 pi detuning_hz) V + B0 u + R_L w_half I_beam."""
+    """Baseband cavity: dV/dt = (-w_half + i 2 pi detuning_hz) V + B0 u + R_L w_half I_beam.
+
+    Attributes
+    ----------
+    f_rf_hz : float
+        RF frequency [Hz].
+    q0 : float
+        Unloaded quality factor at low field [1].
+    ql : float
+        Loaded quality factor [1].
+    r_over_q_ohm : float
+        R/Q [Ohm] in the convention of ``r_over_q_convention``.
+    r_over_q_convention : str
+        'linac' (V^2 / (w W), TESLA 1036 Ohm) or 'circuit' (V^2 / (2 w W), TESLA 518 Ohm).
+    length_m : float
+        Active length used for the gradient E = abs(V) / length_m [m] (9 cells x lambda/2).
+    coupler_ratio : float
+        Coupler transformation ratio m [1]: the line-side drive current u enters as u / m.
+    detuning_offset_hz : float
+        Static detuning set by the slow (motor) tuner [Hz], added to everything else.
+    pretune_field_v : float
+        The motor tuner pre-tunes the cavity so that the static Lorentz detuning at this field [V]
+        is cancelled (0 = no pre-tune).  See docs/model.md "Static Lorentz detuning".
+    q0_slope_field_mv_m : float
+        Medium-field Q-slope [MV/m]: 1/Q0(E) = (1/q0) (1 + (E / q0_slope_field_mv_m)^2) (q0 is the
+        low-field value; 0 = no Q-slope).
+    """
     f_rf_hz: float = 1.3e9
     q0: float = 5.0e10
     ql: float = 2.0e7
     r_over_q_ohm: float = 900.0
-    #: 'linac' (V^2 / (w W), TESLA 1036 Ohm) or 'circuit' (V^2 / (2 w W), TESLA 518 Ohm)
     r_over_q_convention: str = 'linac'
-    #: active length used for the gradient E = |V| / length_m (9 cells x lambda/2)
     length_m: float = 1.038
-    #: coupler transformation ratio m: the line-side drive current u enters as u / m
     coupler_ratio: float = 368.0
-    #: static detuning set by the slow (motor) tuner, Hz, added to everything else
     detuning_offset_hz: float = 0.0
-    #: the motor tuner pre-tunes the cavity so that the static Lorentz detuning at this field
-    #: [V] is cancelled (0 = no pre-tune).  See docs/model.md "Static Lorentz detuning".
     pretune_field_v: float = 9.0e6
-    #: medium-field Q-slope: 1/Q0(E) = (1/q0) (1 + (E / q0_slope_field_mv_m)^2), E in MV/m
-    #: (q0 is the low-field value; 0 = no Q-slope, Q0 = q0 at every field)
     q0_slope_field_mv_m: float = 0.0
 
 
 @dataclass
 class MechanicsParams:
-    """N second-order mechanical modes, each a detuning contribution in Hz."""
+    """N second-order mechanical modes, each a detuning contribution in Hz.
+
+    Attributes
+    ----------
+    omega_n_rad_s : list of float
+        Natural angular frequency of each mode [rad/s].
+    damping_ratio : list of float
+        Damping ratio of each mode [1].
+    lorentz_hz_per_mv_m2 : list of float
+        Lorentz coupling KL of each mode [Hz/(MV/m)^2] (static response -KL E^2).
+    piezo_hz_per_v : list of float
+        Piezo coupling KP of each mode [Hz/V].
+    microphonics_weight : list of float
+        Relative weight of the microphonics force on each mode (the total is scaled to
+        microphonics.rms_hz).  Default: the paper's 4 "main" modes only, equal force.
+    """
     omega_n_rad_s: list[float] = field(default_factory=lambda: list(DEFAULT_OMEGA_RAD_S))
     damping_ratio: list[float] = field(default_factory=lambda: _PAPER_ZETA + _EXTRA_ZETA)
     lorentz_hz_per_mv_m2: list[float] = field(default_factory=lambda: _PAPER_KL + _EXTRA_KL)
     piezo_hz_per_v: list[float] = field(default_factory=lambda: _PAPER_KP + _EXTRA_KP)
-    #: relative weight of the microphonics force on each mode (the total is scaled to
-    #: microphonics.rms_hz).  Default: the paper's 4 "main" modes only, equal force.
     microphonics_weight: list[float] = field(default_factory=lambda: [1.0] * 4 + [0.0] * 16)
 
 
 @dataclass
 class PiezoParams:
-    """Saclay-style piezo tuner: transport delay, optional lag, voltage limits, quasi-static path."""
+    """Saclay-style piezo tuner: transport delay, optional lag, voltage limits, quasi-static path.
+
+    Attributes
+    ----------
+    delay_s : float
+        Transport delay of the actuator [s].
+    lag_s : float
+        Time constant of an optional first-order lag of the actuator [s] (0 = none).
+    v_min : float
+        Lower voltage limit [V] (commands are clipped and counted).
+    v_max : float
+        Upper voltage limit [V].
+    static_hz_per_v : float
+        Static gain of the quasi-static piezo path G(s) = static_hz_per_v / (1 + s / (2 pi
+        corner_hz)) [Hz/V]; 0 disables it.
+    corner_hz : float
+        Corner frequency of the quasi-static path [Hz].
+    """
     delay_s: float = 114e-6
-    #: optional first-order lag of the actuator (0 = none), s
     lag_s: float = 0.0
     v_min: float = -200.0
     v_max: float = 200.0
-    #: quasi-static piezo path G(s) = static_hz_per_v / (1 + s / (2 pi corner_hz)); 0 disables
     static_hz_per_v: float = 4.0
     corner_hz: float = 177.3
 
 
 @dataclass
 class MicrophonicsParams:
+    """Microphonics: seeded white noise into the modes plus a sinusoidal line, or a replayed recording.
+
+    Attributes
+    ----------
+    enabled : bool
+        Microphonics on.
+    source : str
+        'model' (seeded noise into the modes + line) or 'bag' (replay the microphonics part of a
+        recorded run, /cavity/detuning_parts y, so that different controllers face the identical
+        perturbation).
+    bag_path : str
+        The recording to replay when source is 'bag' (a bag directory written by vcav run).
+    rms_hz : float
+        RMS of the open-loop random detuning [Hz] (Gaussian; 3 sigma = 5.1 Hz).
+    line_hz : float
+        Frequency of the sinusoidal line added to the detuning [Hz].
+    line_amplitude_hz : float
+        Amplitude of the line [Hz] (0 = none).
+    line_phase_deg : float
+        Phase of the line at t = 0 [deg].
+    """
     enabled: bool = True
-    #: 'model' (seeded noise into the modes + line) or 'bag' (replay the microphonics part of
-    #: a recorded run, /cavity/detuning_parts y, so that different controllers face the
-    #: identical perturbation)
     source: str = 'model'
-    #: the recording to replay when source is 'bag' (a bag directory written by vcav run)
     bag_path: str = ''
-    #: RMS of the open-loop random detuning, Hz (Gaussian; 3 sigma = 5.1 Hz)
     rms_hz: float = 1.7
-    #: sinusoidal line added to the detuning (0 amplitude = none)
     line_hz: float = 80.0
     line_amplitude_hz: float = 2.0
     line_phase_deg: float = 0.0
@@ -109,46 +170,96 @@ class AmplifierParams:
     """RF amplifier (klystron/IOT/SSA) between the controller and the cavity.
 
     Default: a CW solid-state amplifier of 3.8 kW saturated output (docs/model.md "RF
-    amplifier"): Rapp AM/AM curve of smoothness 2, 1 MHz bandwidth, one sample of loop latency."""
-    #: first-order bandwidth (-3 dB), Hz; 0 = ideal
+    amplifier"): Rapp AM/AM curve of smoothness 2, 1 MHz bandwidth, one sample of loop latency.
+
+    Attributes
+    ----------
+    bandwidth_hz : float
+        First-order bandwidth (-3 dB) [Hz]; 0 = ideal.
+    saturation_power_w : float
+        Saturated output power [W] of the forward wave (the asymptote of the AM/AM curve); sets the
+        drive magnitude of saturation from the coupler (0 = use ``saturation``).
+    saturation : float
+        Drive magnitude of saturation [drive units], used when saturation_power_w is 0; 0 = none.
+    rapp_smoothness : float
+        AM/AM curve: Rapp |y| = |x| / (1 + (|x|/sat)^(2p))^(1/(2p)) with p = rapp_smoothness; 0 =
+        sat tanh(|x|/sat).
+    latency_samples : int
+        Loop latency: whole samples between the controller's answer and its effect.
+    """
     bandwidth_hz: float = 1.0e6
-    #: saturated output power [W] of the forward wave (the asymptote of the AM/AM curve); sets
-    #: the drive magnitude of saturation from the coupler (0 = use ``saturation``)
     saturation_power_w: float = 3800.0
-    #: drive magnitude of saturation [drive units], used when saturation_power_w is 0; 0 = none
     saturation: float = 0.0
-    #: AM/AM curve: Rapp |y| = |x| / (1 + (|x|/sat)^(2p))^(1/(2p)) with p = rapp_smoothness;
-    #: 0 = sat tanh(|x|/sat)
     rapp_smoothness: float = 2.0
-    #: loop latency: whole samples between the controller's answer and its effect
     latency_samples: int = 1
 
 
 @dataclass
 class BeamParams:
+    """Beam current: a DC current switched on at ``on_s`` and off at ``off_s``.
+
+    Attributes
+    ----------
+    current_a : float
+        DC beam current [A] (the RF component is twice it); 0 = no beam.
+    on_s : float
+        Time the beam is switched on [s].
+    off_s : float
+        Time the beam is switched off [s] (0 = never).
+    phase_deg : float
+        Beam phase relative to the cavity field [deg] (180 = on crest, decelerating the field).
+    """
     current_a: float = 0.0
     on_s: float = 0.0
     off_s: float = 0.0
-    #: beam phase relative to the cavity field, deg (180 = on crest, decelerating the field)
     phase_deg: float = 180.0
 
 
 @dataclass
 class QuenchParams:
     """Quench: once the gradient has been at or above ``field_mv_m`` for ``dwell_s``, 1/Q0 rises
-    linearly to 1/q0_quenched within ``time_s`` and stays there (docs/model.md "Quench")."""
-    #: quench gradient [MV/m] (0 = no quench)
+    linearly to 1/q0_quenched within ``time_s`` and stays there (docs/model.md "Quench").
+
+    Attributes
+    ----------
+    field_mv_m : float
+        Quench gradient [MV/m] (0 = no quench).
+    dwell_s : float
+        Time the gradient must stay at or above field_mv_m before the quench starts [s].
+    time_s : float
+        Collapse time of Q0 [s] (0 = at once).
+    q0_quenched : float
+        Q0 of the quenched cavity (a normal-conducting zone) [1].
+    """
     field_mv_m: float = 0.0
-    #: time the gradient must stay at or above field_mv_m before the quench starts [s]
     dwell_s: float = 0.0
-    #: collapse time of Q0 [s] (0 = at once)
     time_s: float = 1.0e-3
-    #: Q0 of the quenched cavity (a normal-conducting zone)
     q0_quenched: float = 1.0e7
 
 
 @dataclass
 class PlantParams:
+    """The plant: sample time and every part of the virtual cavity.
+
+    Attributes
+    ----------
+    ts_s : float
+        Sample time [s].
+    electrical : ElectricalParams
+        The cavity.
+    mechanics : MechanicsParams
+        The mechanical modes.
+    piezo : PiezoParams
+        The piezo actuator.
+    microphonics : MicrophonicsParams
+        The microphonics.
+    amplifier : AmplifierParams
+        The RF amplifier.
+    beam : BeamParams
+        The beam.
+    quench : QuenchParams
+        The quench model.
+    """
     ts_s: float = 1e-5
     electrical: ElectricalParams = field(default_factory=ElectricalParams)
     mechanics: MechanicsParams = field(default_factory=MechanicsParams)
@@ -161,100 +272,187 @@ class PlantParams:
 
 @dataclass
 class LlrfParams:
-    """RF field loop.  Drive in drive units (line-side current, A); field in V."""
-    #: 'pi' or 'adrc'
+    """RF field loop.  Drive in drive units (line-side current, A); field in V.
+
+    Attributes
+    ----------
+    algorithm : str
+        'pi' or 'adrc'.
+    setpoint_v : float
+        Field set point [V].
+    setpoint_phase_deg : float
+        Phase set point [deg].
+    setpoint_ramp_s : float
+        Set-point ramp from 0 to setpoint_v [s] (0 = step).
+    setpoint_ramp_shape : str
+        'cosine' (raised cosine, smooth at both ends) or 'linear'.
+    kp : float
+        Proportional gain of the I/Q PI (the paper's Eq. 1, one per I and Q) [drive unit / V].
+    ki : float
+        Integral gain of the I/Q PI [drive unit / (V s)].
+    observer_pole_hz : float
+        ADRC: observer poles (all four) at -2 pi observer_pole_hz [Hz].
+    adrc_kp_rad_s : list of float
+        ADRC proportional gain matrix Kp [rad/s], row-major [k11, k12, k21, k22].
+    b0_per_s : float
+        ADRC B0 [V/s per drive unit]; 0 = derive from the plant (R_L w_half / m).
+    drive_limit : float
+        Drive magnitude limit of the controller output [drive units] (0 = none).
+    quench_detector : bool
+        Quench detector: the loaded Q estimated from probe and forward every sample; below
+        quench_ql_ratio x the nominal QL the drive is switched off (llrf_controller.quench).
+    quench_ql_ratio : float
+        Quench threshold: loaded Q below this fraction of the nominal QL [1].
+    quench_filter_s : float
+        Time constant of the low pass on the decay-rate estimate [s].
+    quench_min_field_rel : float
+        The estimate is made only while abs(V) is above this fraction of the set point [1].
+    """
     algorithm: str = 'pi'
     setpoint_v: float = 9.0e6
     setpoint_phase_deg: float = 0.0
-    #: set-point ramp from 0 to setpoint_v, s (0 = step)
     setpoint_ramp_s: float = 0.0
-    #: 'cosine' (raised cosine, smooth at both ends) or 'linear'
     setpoint_ramp_shape: str = 'cosine'
-    #: PI of the paper's Eq. 1, one per I and Q
     kp: float = 2e-6
     ki: float = 5e-3
-    #: ADRC: observer poles (all four) at -2 pi observer_pole_hz
     observer_pole_hz: float = 3000.0
-    #: ADRC proportional gain matrix Kp [rad/s], row-major [k11, k12, k21, k22]
     adrc_kp_rad_s: list[float] = field(default_factory=lambda: [6283.2, 0.0, 0.0, 6283.2])
-    #: ADRC B0 [V/s per drive unit]; 0 = derive from the plant (R_L w_half / m)
     b0_per_s: float = 0.0
-    #: drive magnitude limit of the controller output (0 = none)
     drive_limit: float = 0.0
-    #: quench detector: the loaded Q estimated from probe and forward every sample; below
-    #: quench_ql_ratio x the nominal QL the drive is switched off (llrf_controller.quench)
     quench_detector: bool = True
     quench_ql_ratio: float = 0.5
-    #: time constant of the low pass on the decay-rate estimate [s]
     quench_filter_s: float = 5.0e-5
-    #: the estimate is made only while |V| is above this fraction of the set point
     quench_min_field_rel: float = 0.1
 
 
 @dataclass
 class TunerParams:
-    """Resonance (piezo) loop.  Input detuning in Hz, output piezo voltage in V."""
-    #: 'pi', 'adrc', 'none' (open loop), 'dadrc' (delayed-input ESO), 'smith_pi' (Smith predictor)
+    """Resonance (piezo) loop.  Input detuning in Hz, output piezo voltage in V.
+
+    Attributes
+    ----------
+    algorithm : str
+        'pi', 'adrc', 'none' (open loop), 'dadrc' (delayed-input ESO), 'smith_pi' (Smith predictor).
+    feedforward : str
+        'aff' (LMS), 'kalman' (Kalman narrowband canceller) or 'none'.
+    rate_divider : int
+        The tuner runs every rate_divider RF samples.
+    enable_s : float
+        The tuner loop closes at this time [s]; before it the controller is idle and outputs 0 V (CW
+        start-up: the field is ramped with the motor pre-tune, then the piezo loop closes).
+    kp : float
+        Proportional gain of the PI (the paper's Eq. 1 form) on the detuning [V/Hz].
+    ki : float
+        PI integral gain [V/(Hz s)].
+    observer_pole_hz : float
+        ADRC: first-order ESO poles at -2 pi observer_pole_hz [Hz] (paper: 50 Hz, l1 = 628, l2 =
+        98696).
+    adrc_kc_rad_s : float
+        ADRC closed-loop (controller) gain [rad/s].
+    b0_source : str
+        ADRC b0: 'plant' (high-frequency gain of the piezo path, Hz/s per V) or 'paper' (the paper's
+        3.5714e-5 read as 1/b with detuning in rad/s; see docs/model.md) or 'value'.
+    b0_value_hz_per_s_v : float
+        The b0 when ``b0_source`` is 'value' [Hz/s/V].
+    aff_line_hz : float
+        Frequency of the line the adaptive feedforward (filtered-x LMS) or the Kalman canceller
+        cancels [Hz].
+    aff_gain : float
+        LMS step size [1].
+    aff_path_auto : bool
+        Derive the phase of the piezo-to-detuning path at the line from the plant model and the
+        feedback law (else ``aff_path_phase_deg``).
+    aff_path_phase_deg : float
+        Phase of the piezo-to-detuning path at the line when not derived [deg].
+    aff_path_gain_hz_per_v : float
+        Gain of that path [Hz/V].
+    v_min : float
+        Lower output limit [V] (the plant clips as well).
+    v_max : float
+        Upper output limit [V].
+    delay_source : str
+        The delay assumed by dadrc, smith_pi and kalman: 'plant' (piezo.delay_s) or 'value' [s].
+    delay_value_s : float
+        The delay assumed when ``delay_source`` is 'value' [s].
+    kalman_q_ratio : float
+        Kalman canceller (at aff_line_hz): process over measurement noise variance per period [1].
+    """
     algorithm: str = 'pi'
-    #: 'aff' (LMS), 'kalman' (Kalman narrowband canceller) or 'none'
     feedforward: str = 'none'
-    #: the tuner runs every rate_divider RF samples
     rate_divider: int = 1
-    #: the tuner loop closes at this time [s]; before it the controller is idle and outputs 0 V
-    #: (CW start-up: the field is ramped with the motor pre-tune, then the piezo loop closes)
     enable_s: float = 0.0
-    #: PI (the paper's Eq. 1 form) on detuning in Hz -> V
     kp: float = 0.55
     ki: float = 20.0
-    #: ADRC: first-order ESO poles at -2 pi observer_pole_hz (paper: 50 Hz, l1 = 628, l2 = 98696)
     observer_pole_hz: float = 50.0
-    #: ADRC closed-loop (controller) gain, rad/s
     adrc_kc_rad_s: float = 314.16
-    #: ADRC b0: 'plant' (high-frequency gain of the piezo path, Hz/s per V) or 'paper' (the
-    #: paper's 3.5714e-5 read as 1/b with detuning in rad/s; see docs/model.md) or 'value'
     b0_source: str = 'plant'
     b0_value_hz_per_s_v: float = 0.0
-    #: adaptive feedforward (filtered-x LMS)
     aff_line_hz: float = 80.0
     aff_gain: float = 0.1
-    #: phase of the piezo-to-detuning path at the line, deg; 'auto' is not a float, so:
-    #: aff_path_auto = True derives it from the plant model and the feedback law
     aff_path_auto: bool = True
     aff_path_phase_deg: float = 0.0
     aff_path_gain_hz_per_v: float = 1.0
-    #: output limits (the plant clips as well)
     v_min: float = -200.0
     v_max: float = 200.0
-    #: the delay assumed by dadrc, smith_pi and kalman: 'plant' (piezo.delay_s) or 'value' [s]
     delay_source: str = 'plant'
     delay_value_s: float = 0.0
-    #: Kalman canceller (at aff_line_hz): process over measurement noise variance per period
     kalman_q_ratio: float = 1.0e-6
 
 
 @dataclass
 class RunParams:
+    """A run: seed, duration, metrics window and the instability checks.
+
+    Attributes
+    ----------
+    seed : int
+        Seed of the microphonics (and of everything random in a run).
+    duration_s : float
+        Default duration of `vcav run` [s].
+    settle_s : float
+        Settling window excluded from the steady-state metrics [s].
+    divergence_field_factor : float
+        Divergence bound [1]: abs(V) above this many times the set point, or abs(detuning) above
+        divergence_detuning_hz, stops the run as unstable.
+    divergence_detuning_hz : float
+        Divergence bound on abs(detuning) [Hz].
+    saturation_limit_s : float
+        The piezo command at its voltage limits on more than this much time [s] within the last 3 x
+        this (a sliding window) is reported as unstable, a limit cycle (0 = off).
+    """
     seed: int = 1
-    #: default duration of `vcav run`, s
     duration_s: float = 1.0
-    #: settling window excluded from the steady-state metrics, s
     settle_s: float = 0.3
-    #: divergence bound: |V| above this many times the set point, or |detuning| above
-    #: divergence_detuning_hz, stops the run as unstable
     divergence_field_factor: float = 3.0
     divergence_detuning_hz: float = 1.0e5
-    #: the piezo command at its voltage limits on more than this much time within the last
-    #: 3 x this (a sliding window) is reported as unstable, a limit cycle (0 = off), s
     saturation_limit_s: float = 0.02
 
 
 @dataclass
 class Scenario:
+    """A complete scenario: the plant, both controllers and the run.
+
+    Attributes
+    ----------
+    name : str
+        Name of the scenario.
+    description : str
+        One line about it.
+    plant : PlantParams
+        The plant.
+    llrf : LlrfParams
+        The RF field controller.
+    tuner : TunerParams
+        The tuner controller.
+    run : RunParams
+        The run.
+    sources : list[str]
+        The files this scenario was read from (provenance).
+    """
     name: str = 'custom'
     description: str = ''
     plant: PlantParams = field(default_factory=PlantParams)
     llrf: LlrfParams = field(default_factory=LlrfParams)
     tuner: TunerParams = field(default_factory=TunerParams)
     run: RunParams = field(default_factory=RunParams)
-    #: the files this scenario was read from (provenance)
     sources: list[str] = field(default_factory=list)

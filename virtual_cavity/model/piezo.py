@@ -15,6 +15,16 @@ from virtual_cavity.model.params import PiezoParams
 
 
 class PiezoActuator:
+    """The piezo actuator: clipping to [v_min, v_max] (counted), first-order lag, delay.
+
+    Parameters
+    ----------
+    p : PiezoParams
+        Limits [V], lag time constant [s], delay [s].
+    ts_s : float
+        Sample time [s].
+    """
+
     def __init__(self, p: PiezoParams, ts_s: float):
         self.p = p
         self.split = DelaySplit.of(p.delay_s, ts_s)
@@ -22,6 +32,7 @@ class PiezoActuator:
         self.reset()
 
     def reset(self) -> None:
+        """No command given yet: zero voltage in the delay line and the lag, counts zero."""
         d = self.split.whole
         #: _hist[i] = V[_base + i], the commands still needed (V[m] = 0 for m < 0)
         self._hist = deque([0.0] * (d + 1))
@@ -42,7 +53,13 @@ class PiezoActuator:
         return self.split.whole
 
     def command(self, command_v: float) -> None:
-        """Give the command of the next step (step ``n_commands``) [V]: clipped and counted."""
+        """Give the command of the next step (step ``n_commands``): clipped and counted.
+
+        Parameters
+        ----------
+        command_v : float
+            The tuner's command [V].
+        """
         v = command_v
         if v >= self.p.v_max:
             self.at_limit_count += 1
@@ -64,7 +81,16 @@ class PiezoActuator:
     def delayed(self) -> tuple:
         """(v_early, v_late) acting over the next step k = V[k-d-1], V[k-d]; then advance.
 
-        RuntimeError when the command of step k - d has not been given yet."""
+        Returns
+        -------
+        v_early, v_late : float
+            The delayed voltage over the first ``frac`` Ts / the rest of the step [V].
+
+        Raises
+        ------
+        RuntimeError
+            When the command of step k - d has not been given yet.
+        """
         h = self._hist
         if len(h) < 2:
             raise RuntimeError(f'piezo command of step {self._base + 1} not given yet '
@@ -74,6 +100,17 @@ class PiezoActuator:
         return early, h[0]
 
     def push(self, command_v: float) -> tuple:
-        """Take the command for this step; return (v_early, v_late) acting over this step."""
+        """Take the command for this step; return what acts over this step.
+
+        Parameters
+        ----------
+        command_v : float
+            The tuner's command [V].
+
+        Returns
+        -------
+        v_early, v_late : float
+            The delayed voltage over the first ``frac`` Ts / the rest of the step [V].
+        """
         self.command(command_v)
         return self.delayed()

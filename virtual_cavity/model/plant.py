@@ -28,7 +28,25 @@ from virtual_cavity.model.params import PlantParams
 
 @dataclass(slots=True)
 class PlantSample:
-    """Signals at t_s = k * Ts.  Voltages are complex envelopes [V], detunings in Hz."""
+    """Signals at t_s = k * Ts.  Voltages are complex envelopes [V], detunings in Hz.
+
+    Attributes
+    ----------
+    k : int
+        Step.
+    t_s : float
+        Time k Ts [s].
+    probe, forward, reflected : complex
+        Cavity voltage, forward and reflected wave, referred to the probe [V].
+    detuning_hz : float
+        f_cavity - f_RF [Hz].
+    lorentz_hz, microphonics_hz, piezo_hz : float
+        Its Lorentz, microphonics and piezo parts [Hz].
+    piezo_v : float
+        Piezo command in effect (after clipping, before the delay) [V].
+    drive : complex
+        Drive that reached the cavity over the last step [drive units].
+    """
     k: int
     t_s: float
     probe: complex
@@ -47,7 +65,30 @@ class PlantSample:
 def build_model(p: PlantParams, seed: int = 1, recorded_microphonics=None):
     """The compiled core's constants ``(mf, mi, rec, micro, pretune_hz)`` of a plant.
 
-    ``micro`` is the :class:`Microphonics` source (seeded normals, replayed recording)."""
+    ``micro`` is the :class:`Microphonics` source (seeded normals, replayed recording).
+
+    Parameters
+    ----------
+    p : PlantParams
+        The plant.
+    seed : int
+        Seed of the microphonics.
+    recorded_microphonics : array_like, optional
+        The replayed microphonics [Hz per sample] (``microphonics.source`` 'bag').
+
+    Returns
+    -------
+    mf : ndarray of float
+        The core's float constants (:mod:`virtual_cavity.model.stepcore` layout).
+    mi : ndarray of int64
+        Its integer constants.
+    rec : ndarray of float
+        The replayed microphonics [Hz] (empty without).
+    micro : Microphonics
+        The microphonics source.
+    pretune_hz : float
+        The motor pre-tune [Hz]: the static Lorentz detuning it cancels.
+    """
     c = cav.constants(p.electrical)
     mic_on = p.microphonics.enabled
     tab = mode_tables(p.mechanics, p.piezo, p.ts_s, p.microphonics.rms_hz if mic_on else 0.0)
@@ -134,6 +175,15 @@ class Plant:
 
     ``recorded_microphonics`` [Hz per sample]: the disturbance replayed when
     ``microphonics.source`` is 'bag' (:func:`virtual_cavity.sim.engine.make_plant` reads it).
+
+    Parameters
+    ----------
+    p : PlantParams
+        The plant (sample time [s], cavity, mechanics, piezo, amplifier, beam, microphonics).
+    seed : int
+        Seed of the microphonics.
+    recorded_microphonics : array_like, optional
+        The replayed microphonics [Hz per sample].
     """
 
     def __init__(self, p: PlantParams, seed: int = 1, recorded_microphonics=None):
@@ -150,6 +200,7 @@ class Plant:
         self.reset()
 
     def reset(self) -> None:
+        """Back to t = 0: field and mechanics at rest, microphonics at the start of the stream."""
         self.sf, self.si = core.new_state(self.mi, self.offset0_hz)
         self.sf[core.W0_NOW] = self.mf[core.W0]
         self.micro.reset()
@@ -159,14 +210,17 @@ class Plant:
 
     @property
     def k(self) -> int:
+        """The step the plant is at (t = k Ts)."""
         return int(self.si[core.K])
 
     @property
     def t_s(self) -> float:
+        """Simulated time k Ts [s]."""
         return self.k * self.ts_s
 
     @property
     def detuning_hz(self) -> float:
+        """The detuning at t_k [Hz]."""
         return float(self.sf[core.DET])
 
     @property
@@ -176,6 +230,7 @@ class Plant:
 
     @offset_hz.setter
     def offset_hz(self, value: float) -> None:
+        """Set the static detuning [Hz]."""
         self.sf[core.OFFSET] = value
 
     @property
@@ -218,6 +273,13 @@ class Plant:
         return float(self.sf[core.CMD_V])
 
     def sample(self) -> PlantSample:
+        """The signals at t_k.
+
+        Returns
+        -------
+        PlantSample
+            Probe, forward and reflected wave [V], detuning and its parts [Hz], piezo [V].
+        """
         o = self._out
         core.sample_into(self.mf, self.sf, o)
         k = self.k
@@ -231,7 +293,15 @@ class Plant:
     # ---- stepping ------------------------------------------------------------------------
 
     def step(self, drive: complex, piezo_v: float) -> None:
-        """Apply ``drive`` (drive units) and the piezo command ``piezo_v`` [V] over one step."""
+        """Apply ``drive`` and the piezo command ``piezo_v`` over one step.
+
+        Parameters
+        ----------
+        drive : complex
+            The LLRF drive [drive units].
+        piezo_v : float
+            The tuner's piezo command [V].
+        """
         self.command_piezo(piezo_v)
         self.step_mechanics()
         self.step_rf(drive)
@@ -252,7 +322,18 @@ class Plant:
         return int(self.si[core.N_CMD])
 
     def command_piezo(self, piezo_v: float) -> None:
-        """The piezo command [V] of the next step not yet commanded (:attr:`n_commands`)."""
+        """The piezo command of the next step not yet commanded (:attr:`n_commands`).
+
+        Parameters
+        ----------
+        piezo_v : float
+            The command [V].
+
+        Raises
+        ------
+        RuntimeError
+            The delay line holds no more commands ahead of the mechanics.
+        """
         if core.command_piezo(self.mf, self.mi, self.sf, self.si, float(piezo_v)) != core.OK:
             raise RuntimeError(f'piezo command of step {self.n_commands} given before the '
                                f'mechanics of step {self.n_commands - 1}: the delay line holds '
@@ -272,14 +353,36 @@ class Plant:
                                f'steps ahead)')
 
     def step_rf(self, drive: complex) -> None:
-        """Second half of step k: the drive over [t_k, t_k+1); the plant is then at t_k+1."""
+        """Second half of step k: the drive over [t_k, t_k+1); the plant is then at t_k+1.
+
+        Parameters
+        ----------
+        drive : complex
+            The LLRF drive [drive units].
+
+        Raises
+        ------
+        RuntimeError
+            Called before :meth:`step_mechanics` of the step.
+        """
         drive = complex(drive)
         if core.step_rf(self.mf, self.mi, self.sf, self.si, self.rec, drive.real,
                         drive.imag) != core.OK:
             raise RuntimeError(f'step_rf at step {self.k} before step_mechanics')
 
     def normals(self, n: int) -> np.ndarray:
-        """The microphonics normals of the next ``n`` steps (for a block of steps)."""
+        """The microphonics normals of the next ``n`` steps (for a block of steps).
+
+        Parameters
+        ----------
+        n : int
+            Steps.
+
+        Returns
+        -------
+        ndarray
+            (n, modes driven) unit normals; a (1, 1) zero block when the random part is off.
+        """
         if self.mi[core.RANDOM_ON]:
             return self.micro.normals(n)
         return self._no_normals
@@ -288,9 +391,21 @@ class Plant:
 
     @property
     def b0_per_s(self) -> float:
+        """The RF plant's B0 [V/s per drive unit]."""
         return self.consts.b0_per_s
 
 
 def b0_per_s(p: PlantParams) -> float:
-    """The RF plant's B0 = R_L w_half / m [V/s per drive unit]."""
+    """The RF plant's B0 = R_L w_half / m.
+
+    Parameters
+    ----------
+    p : PlantParams
+        The plant.
+
+    Returns
+    -------
+    float
+        B0 [V/s per drive unit].
+    """
     return cav.constants(p.electrical).b0_per_s
