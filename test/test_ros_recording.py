@@ -185,8 +185,13 @@ def test_replay_into_the_same_llrf_controller_reproduces_its_drive(recorded, tmp
                          discovery_range='LOCALHOST', on_started=pids.update)
     finally:
         assert leftover_processes(pids.values()) == [], pids
-    assert set(pids) == {'recorder_node', 'llrf_node', 'player_node'}
+    # the player records the replay itself: no recorder process
+    assert set(pids) == {'llrf_node', 'player_node'}
     assert res.status == 'completed' and res.steps == 2000
+    # one message per step on every per-step topic, the tuner's every rate_divider steps
+    div = recorded['res'].lockstep['tuner_rate_divider']
+    assert {t: res.counts[t] for t in PER_STEP} == {t: 2000 for t in PER_STEP}, res.counts
+    assert res.counts[T.PIEZO] == -(-2000 // div) and res.counts[T.CLOCK] == 20
     c = res.comparison
     assert c['all_identical'] and c['identical'] == c['recorded'] == c['replayed'] == 2000, c
     # the new bag: the replayed inputs as recorded, the controller's answers, same stamps
@@ -206,7 +211,7 @@ def test_plain_paced_replay_records_the_same_messages(recorded, tmp_path):
                          on_started=pids.update)
     finally:
         assert leftover_processes(pids.values()) == [], pids
-    assert set(pids) == {'recorder_node', 'player_node'}
+    assert set(pids) == {'player_node'}
     assert res.status == 'completed' and res.steps == 2000
     assert res.player['wall_s'] >= 0.39                 # 0.02 s simulated at 0.05 x real time
     assert _by_topic(recorded['dist']) == _by_topic(res.bag)

@@ -2,12 +2,14 @@
 
 :func:`run_replay` checks the bag (readable, a run recording, every message's stamp), resolves
 the parameters of the node under test (``--params FILE`` or the recording's own resolved
-parameters, plus ``--set`` overrides), then starts, in one ROS domain, a ``recorder_node``
-(the new bag ``OUT/bag``), the controller node of ``into`` (``llrf_node`` or ``tuner_node``) if
-any, and a ``player_node`` that publishes the recorded topics step by step with their recorded
-stamps (``/clock`` too) and, with ``into``, waits for the controller's answer at every step
-instead of publishing the recorded one.  Every process is stopped by pid at the end (SIGTERM,
-SIGKILL after a grace period), also on errors and Ctrl-C; the new bag is finalised in every case.
+parameters, plus ``--set`` overrides), then starts, in one ROS domain, the controller node of
+``into`` (``llrf_node`` or ``tuner_node``) if any, and a ``player_node`` that publishes the
+recorded topics step by step with their recorded stamps (``/clock`` too) and, with ``into``,
+waits for the controller's answer at every step instead of publishing the recorded one.  The
+player, the time master of the replay, records it itself into the new bag ``OUT/bag`` (as the
+cavity node records a run: no recorder process).  Every process is stopped by pid at the end
+(SIGTERM, SIGKILL after a grace period), also on errors and Ctrl-C; the new bag is finalised in
+every case.
 
 Open-loop re-evaluation: ``into='llrf'`` feeds the recorded probe samples into a (possibly
 different) LLRF controller; with the controller and parameters of the recording, the new
@@ -67,7 +69,7 @@ def scan_bag(path) -> dict[str, object]:
 
     Reads every message (so that a corrupt chunk is found before anything starts): counts per
     topic, the sample period, the first step, and the period in steps of /tuner/piezo and
-    /clock (the schedule the recorder of the replay must expect).
+    /clock (the schedule of the replay).
     """
     from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
     from virtual_cavity.ros.player_node import bag_ts_ns
@@ -150,10 +152,10 @@ def run_replay(bag, into: str | None = None, params_file=None,
     import shutil
 
     from virtual_cavity.launch import orchestrate as O
-    from virtual_cavity.ros import recorder_node
     from virtual_cavity.ros import player_node
-    from virtual_cavity.storage.bag import BagError, bag_info
     from virtual_cavity.sim.config import ConfigError, write_ros_params_file
+    from virtual_cavity.sim.recording import prepare_recording
+    from virtual_cavity.storage.bag import BagError, bag_info
 
     say = log or (lambda s: None)
     if into is not None and into not in ROLES_INTO:
@@ -188,24 +190,14 @@ def run_replay(bag, into: str | None = None, params_file=None,
                  'replay_source_scenario': source_prov.get('scenario', '')})
     penv = O.ros_env(domain_id, discovery_range, None, env)
     div = sc.tuner.rate_divider if (sc is not None and into == 'tuner') else scan['piezo_every']
-    master = {'controllers': [into] if into else [], 'clock_every': scan['clock_every'],
-              'tuner_rate_divider': div, 'reply_timeout_s': reply_timeout_s}
-    rec_p = recorder_node.setup_for_run(sc, new_bag, run_dir, master, engine='replay',
-                                        provenance=prov, env=penv)
-    topics = list(scan['topics'])
-    if into and T.ROLES[into][1] not in topics:
-        topics.append(T.ROLES[into][1])
-    from virtual_cavity.sim.recording import RECORDED_TOPICS
-    rec_p['topics'] = [t for t in RECORDED_TOPICS if t in topics]
-    rec_p['ts_s'] = scan['ts_ns'] / 1e9
-    rec_p['tuner_rate_divider'] = div
-    rec_p['clock_every'] = scan['clock_every']
-    rec_p['idle_timeout_s'] = reply_timeout_s + 10.0
+    # the player records the replay (the provenance of the replay, the old bag removed)
+    prov_file, abort_file = prepare_recording(sc, new_bag, run_dir, 'replay', prov)
     play_p = {'bag': str(Path(bag).resolve()), 'tuner_rate_divider': div,
               'reply_timeout_s': float(reply_timeout_s),
               'discovery_timeout_s': float(discovery_timeout_s),
-              'real_time_factor': float(real_time_factor), 'recorder': True,
-              'out_dir': str(run_dir)}
+              'real_time_factor': float(real_time_factor),
+              'out_dir': str(run_dir), 'record_bag': str(new_bag),
+              'provenance_file': str(prov_file), 'abort_reason_file': str(abort_file)}
     if into:
         play_p['into'] = [into]
     n = scan['counts'][T.PROBE]
@@ -219,8 +211,6 @@ def run_replay(bag, into: str | None = None, params_file=None,
     watch = None
     t_start = time.monotonic()
     try:
-        procs['recorder'] = O._Proc('recorder_node', recorder_node.command(rec_p, python), penv,
-                                    logs / 'recorder_node.log')
         if into:
             ctrl_p = {'start_timeout_s': float(discovery_timeout_s + 30.0),
                       'idle_timeout_s': float(reply_timeout_s + 10.0)}
@@ -271,9 +261,10 @@ def run_replay(bag, into: str | None = None, params_file=None,
         if watch is not None:
             watch.close(O._steps_done(run_dir / player_node.RUN_FILE))
         if failure:
-            Path(rec_p['abort_reason_file']).write_text(failure)
+            abort_file.write_text(failure)
         codes = {}
-        for r in sorted(procs, key=lambda r: r == 'recorder'):
+        # the player last: it finalises the bag with why the replay stopped
+        for r in sorted(procs, key=lambda r: r == 'player'):
             codes[r] = procs[r].stop(grace_s)
     say('stopped ' + ', '.join(f'{procs[r].name} (exit {O._code(c)})' for r, c in codes.items()))
     files['logs'] = str(logs)

@@ -10,7 +10,9 @@ that role to the replayed input with its stamp (the lockstep rules of the cavity
 repeated sample after ``resend_s``, answers with another stamp are counted and ignored) --
 open-loop re-evaluation: a (possibly different) controller sees exactly the recorded signals.
 Without ``into`` it plays as fast as possible (or paced by ``real_time_factor``), in lockstep
-only with a recorder (``recorder: true``).  It publishes 'waiting', 'running' and
+only with a recorder (``recorder: true``).  The loop is the cavity node's
+(:class:`virtual_cavity.lockstep.master.LockstepMaster`), with the bag as its step source
+(:class:`BagSteps`).  It publishes 'waiting', 'running' and
 'finished <status>[: <reason>]' on ``/cavity/status``, so controllers and a recorder end with it.
 
 Parameters:
@@ -32,19 +34,34 @@ recorder                false       wait for a recorder_node's acknowledgements 
 recorder_window         400         see cavity_node
 linger_s                0.3         stay up after 'finished' so that it reaches everyone
 out_dir                 ''          write player_run.json (summary) here
+record_bag              ''          record the replay into this rosbag2 (MCAP) directory (must
+                                    not exist or be empty): every message it publishes and
+                                    every answer it accepts, as they are, step by step in the
+                                    order of one step, with the provenance and the run status
+bag_block_steps         2048        hand the steps to the bag writer in blocks of N
+provenance_file         ''          JSON object: the new bag's run_provenance record (default:
+                                    that of the played bag)
+abort_reason_file       ''          on SIGINT/SIGTERM: if this file exists, the bag's status is
+                                    'failed' with its text as the reason, else 'interrupted'
 ======================  ==========  ==========================================================
+
+Recording (``record_bag``): the player writes the bag itself, through the cavity node's path
+(:class:`virtual_cavity.sim.recording.BagSink`, a writer thread): a step goes in once every
+awaited answer of it is here.  Answers that never counted (stray, stale, future or repeated
+stamps) are counted, with the first examples, in the bag's ``run_status`` record
+(``rejected_answers``), as the cavity node does.
 
 Exit code: 0 when the whole bag was played, 2 on an error (unreadable bag, no answer).
 """
 from __future__ import annotations
 
-import json
 import math
-import os
 import sys
-import time
-from pathlib import Path
 from collections.abc import Iterator
+
+from virtual_cavity.lockstep.master import LockstepMaster
+from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.ros.time_master import TimeMasterNode
 
 NODE_NAME = 'player_node'
 
@@ -60,6 +77,10 @@ OWN_PARAMETERS = {
     'recorder_window': 400,
     'linger_s': 0.3,
     'out_dir': '',
+    'record_bag': '',
+    'bag_block_steps': 2048,
+    'provenance_file': '',
+    'abort_reason_file': '',
 }
 
 RUN_FILE = 'player_run.json'
@@ -100,27 +121,17 @@ def steps_of(path, topics) -> Iterator[tuple[int, dict[str, bytes]]]:
         yield cur_t, cur
 
 
-class PlayerNode:
+class PlayerNode(TimeMasterNode):
     """The player.  Build with the parsed ROS arguments (after rclpy.init), then :meth:`run`."""
 
     def __init__(self):
-        from rclpy.node import Node
-        from std_msgs.msg import String
-
-        from virtual_cavity.lockstep import topics as T
-
+        from virtual_cavity.lockstep.protocol import LockstepError, Schedule, parse_roles
         from virtual_cavity.ros import qos as Q
-        from virtual_cavity.storage.bag import BagError, bag_info
-        from virtual_cavity.ros.common_node import NodeError, own_node, take_own_parameters
-        from virtual_cavity.lockstep.protocol import LockstepError, ReplyTracker, Schedule, parse_roles
         from virtual_cavity.sim.recording import RECORDED_TOPICS
+        from virtual_cavity.storage.bag import BagError, bag_info
 
-        self.T = T
-        self.NodeError = NodeError
-        self.node = own_node(Node(NODE_NAME, automatically_declare_parameters_from_overrides=True))
-        self.log = self.node.get_logger()
-        own, _rest = take_own_parameters(self.node, OWN_PARAMETERS)
-        self.own = own
+        super().__init__(NODE_NAME, OWN_PARAMETERS)
+        T, own, NodeError = self.T, self.own, self.NodeError
         if not own['bag']:
             raise NodeError("parameter 'bag' (the recording to play) is required")
         try:
@@ -146,208 +157,176 @@ class PlayerNode:
             if T.ROLES[r][0] not in info['topics']:
                 raise NodeError(f'bag {own["bag"]} has no {T.ROLES[r][0]}: nothing to feed the '
                                 f'{r} controller')
-        self.tracker = ReplyTracker(self.ts_ns, self.schedule)
-
         n = self.node
         q = Q.sample_qos()
         self.pubs = {t: n.create_publisher(Q.message_class(t), t,
                                            Q.clock_qos() if t == T.CLOCK else q)
                      for t in self.topics}
-        self.status_pub = n.create_publisher(String, T.STATUS, Q.status_qos())
-        self.String = String
-        self.reply_subs = [n.create_subscription(Q.message_class(T.ROLES[r][1]), T.ROLES[r][1],
-                                                 lambda m: None, q, raw=True)
-                           for r in ('llrf', 'tuner')]
+        self.reply_subscriptions()
         self.rec = None
         if own['recorder']:
             from virtual_cavity.ros.recorder_node import RecorderSync
             self.rec = RecorderSync(n, own['recorder_window'], own['reply_timeout_s'], NodeError)
+        if own['bag_block_steps'] < 1:
+            raise NodeError(f"parameter 'bag_block_steps' = {own['bag_block_steps']!r}: "
+                            'must be >= 1')
+        self.bag = self._open_bag() if own['record_bag'] else None
 
-    def status(self, text: str) -> None:
-        self.status_pub.publish(self.String(data=text))
-
-    def wait_for_discovery(self, waiter) -> float:
-        from virtual_cavity.ros.common_node import missing_lockstep_peers
-
-        t0 = time.monotonic()
-        deadline = t0 + self.own['discovery_timeout_s']
-        while True:
-            missing = missing_lockstep_peers(self.roles, self.pubs, self.reply_subs)
-            if not missing:
-                return time.monotonic() - t0
-            if time.monotonic() > deadline:
-                raise self.NodeError(f'discovery timeout after {self.own["discovery_timeout_s"]:g}'
-                                     ' s: ' + '; '.join(missing))
-            waiter.wait(0.02)
-            for i in range(len(waiter.subs)):
-                while waiter.take(i) is not None:
-                    pass
+    def _open_bag(self):
+        """The BagSink of ``record_bag``: the topics published and the answers awaited."""
+        from virtual_cavity.sim.recording import RECORDED_TOPICS, BagSink
+        from virtual_cavity.storage.bag import BagError
+        T, own = self.T, self.own
+        prov = self.provenance_record()
+        if prov is None:
+            prov = dict(self.info['metadata'].get('run_provenance', {}))
+        answers = {T.ROLES[r][1] for r in self.roles}
+        #: the recorded topics, in the order of one step: (topic, role whose answer it is)
+        self.bag_topics = [(t, next((r for r in self.roles if T.ROLES[r][1] == t), None))
+                           for t in RECORDED_TOPICS if t in self.topics or t in answers]
+        try:
+            return BagSink(own['record_bag'], None, 'replay', clock_every=0,
+                           topics=[t for t, _ in self.bag_topics],
+                           rate_divider=self.schedule.rate_divider, provenance_record=prov,
+                           ts_s=self.ts_ns / 1e9)
+        except BagError as e:
+            raise self.NodeError(f"parameter 'record_bag' = {own['record_bag']!r}: {e}") from None
 
     def run(self) -> int:
-        import gc
-
-        from virtual_cavity.storage.bag import BagError
-        from virtual_cavity.ros.common_node import Waiter
-        from virtual_cavity.lockstep.protocol import ACCEPTED, Pacer
-        from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
-
-        T, own, log = self.T, self.own, self.log
-        ts_ns = self.ts_ns
+        own = self.own
         waiter = Waiter(self.node, self.reply_subs)
-        take, wait = waiter.take, waiter.wait
-        tracker = self.tracker
-        offer = tracker.offer
-        pacer = Pacer(own['real_time_factor'], ts_ns / 1e9)
-        timeout, resend = own['reply_timeout_s'], own['resend_s']
-        roles = self.roles
-        div = self.schedule.rate_divider
-        inputs = [t for t in (T.PROBE, T.DETUNING) if t in self.pubs]
-        rest = [t for t in self.topics if t not in inputs]
+        master = LockstepMaster(
+            self.ts_ns, self.schedule, waiter, ('llrf', 'tuner'),
+            timeout_s=own['reply_timeout_s'], resend_s=own['resend_s'],
+            error_cls=self.NodeError, log=self.log, who=self._who, status=self.status,
+            real_time_factor=own['real_time_factor'], recorder=self.rec,
+            discovery_timeout_s=own['discovery_timeout_s'], linger_s=own['linger_s'])
+        master.raw_answers = True
+        if self.bag is not None:
+            from virtual_cavity.sim.recording import MessageFeed
+            master.feed = MessageFeed(self.bag, own['bag_block_steps'], self.NodeError)
+            master.bag, master.bag_dir, master.bag_key = self.bag, own['record_bag'], 'recording'
+        return master.run(BagSteps(self, master, waiter), self._close_bag)
+
+
+class BagSteps:
+    """A recorded bag as the step source of the player's :class:`LockstepMaster`: one step =
+    the messages of one log time, published unchanged (the controllers' inputs first); the
+    answers of the roles ``into`` are awaited instead of published."""
+
+    def __init__(self, player: PlayerNode, master: LockstepMaster, waiter):
+        T = player.T
+        self.player, self.master, self.waiter = player, master, waiter
+        self.pubs = player.pubs
+        self.inputs = [t for t in (T.PROBE, T.DETUNING) if t in self.pubs]
+        self.rest = [t for t in player.topics if t not in self.inputs]
+        self.input_of = {r: T.ROLES[r][0] for r in player.roles}
+        self.msgs: dict[str, bytes] = {}
+        self.t = 0
+        self.first_msgs: dict[str, bytes] | None = None
+        self.first_k = self.last_k = None
+        self.n_steps = 0
+
+    def discover(self) -> float:
+        return self.player.wait_for_discovery(self.waiter, check=False)
+
+    def ready(self) -> None:
+        p = self.player
+        p.log.info(f'playing {p.own["bag"]}: {", ".join(p.topics)}'
+                   + (f'; answers from {", ".join(p.roles)}' if p.roles else ''))
+
+    def steps(self):
+        from virtual_cavity.storage.bag import BagError
+        p = self.player
+        ts_ns = p.ts_ns
         pubs = self.pubs
-        input_of = {r: T.ROLES[r][0] for r in roles}
-        roles_of = ('llrf', 'tuner')
-        rec = self.rec
-        monotonic = time.monotonic
-        summary: dict[str, object] = {'bag': own['bag'], 'into': list(roles),
-                                      'tuner_rate_divider': div, 'ts_ns': ts_ns,
-                                      'topics_published': self.topics}
-        status, reason = 'completed', ''
-        k_done = 0       # steps played (answers complete)
-        n_steps = 0
-        first_k = last_k = None
-        exit_code = 0
-        answers: dict[str, int] = {r: 0 for r in roles}
-        wall0 = time.perf_counter()
-        wall = 0.0
+        feed = self.master.feed
         try:
-            self.status(T.STATUS_WAITING)
-            summary['discovery_s'] = self.wait_for_discovery(waiter)
-            if rec is not None:
-                rec.wait_for(0, own['discovery_timeout_s'], what='(recorder ready)')
-            log.info(f'playing {own["bag"]}: {", ".join(self.topics)}'
-                     + (f'; answers from {", ".join(roles)}' if roles else ''))
-            self.status(T.STATUS_RUNNING)
-            gc.disable()
-            wall0 = time.perf_counter()
-            for t, msgs in steps_of(own['bag'], self.topics):
+            for t, msgs in steps_of(p.own['bag'], p.topics):
                 k, rem = divmod(t, ts_ns)
                 if rem:
-                    log.warning(f'log time {t} ns is not a multiple of Ts = {ts_ns} ns: its '
-                                'messages are published without waiting for answers')
+                    p.log.warning(f'log time {t} ns is not a multiple of Ts = {ts_ns} ns: its '
+                                  'messages are published without waiting for answers')
                     for topic, data in msgs.items():
                         pubs[topic].publish(data)
+                    if feed is not None:
+                        feed.add([(tp, msgs[tp]) for tp, _ in p.bag_topics if tp in msgs], t,
+                                 whole_step=False)
                     continue
-                if rec is not None and k % rec.window == 0:
-                    rec.before_step(k)
-                if pacer.enabled:
-                    pacer.wait(k)
-                tracker.begin(k)
-                for r in roles:
-                    if input_of[r] not in msgs:
-                        tracker.pending.discard(r)      # nothing to answer at this step
-                for topic in inputs:
-                    data = msgs.get(topic)
-                    if data is not None:
-                        pubs[topic].publish(data)
-                for topic in rest:
-                    data = msgs.get(topic)
-                    if data is not None:
-                        pubs[topic].publish(data)
-                if not tracker.complete:
-                    now = monotonic()
-                    deadline = now + timeout
-                    t_resend = now + (min(resend, 0.25) if first_k is None else resend) \
-                        if resend > 0 else math.inf
-                    while True:
-                        for i in wait(min(deadline, t_resend) - now):
-                            data = take(i)
-                            if data is None:
-                                continue
-                            try:
-                                a_sec, a_nsec, _frame, x, y, _z = dec(data)
-                            except ValueError:
-                                continue
-                            role = roles_of[i]
-                            kind = offer(role, a_sec * 1_000_000_000 + a_nsec)
-                            if kind == ACCEPTED:
-                                answers[role] += 1
-                        if tracker.complete:
-                            break
-                        now = monotonic()
-                        if now >= deadline:
-                            who = ' and '.join(f'{T.ROLES[r][2]} (on {T.ROLES[r][1]})'
-                                               for r in sorted(tracker.pending))
-                            raise self.NodeError(f'no answer at step k={k} (t={t / 1e9:.6g} s) '
-                                                 f'within {timeout:g} s (reply_timeout_s) from '
-                                                 f'{who}')
-                        if now >= t_resend:
-                            for r in tracker.pending:
-                                pubs[input_of[r]].publish(msgs[input_of[r]])
-                            t_resend = now + resend
-                if first_k is None:
-                    first_k = k
-                    if rec is not None:          # re-publish the first step until recorded
-                        rec.wait_for(k + 1, resend=lambda m=msgs: self._again(m),
-                                     what='after the first step')
-                last_k = k
-                n_steps += 1
-                k_done = k + 1
-            wall = time.perf_counter() - wall0
-            if rec is not None and last_k is not None:
-                rec.wait_for(k_done, what='at the end of the bag')
-        except (self.NodeError, BagError) as e:
-            status, reason = 'failed', str(e)
-            wall = time.perf_counter() - wall0
-            log.error(reason)
-            exit_code = 2
-        except KeyboardInterrupt:
-            status, reason = 'failed', 'interrupted (SIGINT/SIGTERM)'
-            wall = time.perf_counter() - wall0
-            exit_code = 130
-        gc.enable()
-        if rec is not None and exit_code == 2:
-            try:
-                rec.wait_for(k_done, min(2.0, timeout))
-            except (self.NodeError, KeyboardInterrupt):
-                pass
-        summary.update({
-            'status': status, 'reason': reason, 'steps': n_steps, 'first_step': first_k,
-            'last_step': last_k, 'answers': answers, 'wall_s': wall,
-            'steps_per_s': n_steps / wall if wall > 0 else 0.0,
-            'rejected': tracker.counts, 'pacing_overruns': pacer.overruns,
-            'real_time_factor': own['real_time_factor'],
-        })
-        if rec is not None:
-            summary['recorder'] = rec.summary()
-        if exit_code != 130:
-            try:
-                self.status(T.finished_text(status, reason))
-            except Exception:  # noqa: BLE001 - context already shut down
-                pass
-        if own['out_dir']:
-            out = Path(own['out_dir'])
-            out.mkdir(parents=True, exist_ok=True)
-            tmp = out / (RUN_FILE + '.tmp')
-            tmp.write_text(json.dumps(summary, indent=1, default=str))
-            os.replace(tmp, out / RUN_FILE)
-        log.info(f'{status}: {n_steps} steps played in {wall:.3f} s '
-                 f'({summary["steps_per_s"]:.0f} steps/s)'
-                 + ''.join(f'; {n} answers from {r}' for r, n in answers.items()))
-        if exit_code != 130 and own['linger_s'] > 0:
-            waiter.linger(own['linger_s'])
-        waiter.close()
-        if rec is not None:
-            rec.close()
-        if exit_code == 2:
-            print(f'error: {reason}', file=sys.stderr, flush=True)
-        return exit_code
+                self.msgs, self.t = msgs, t
+                yield k
+        except BagError as e:
+            raise p.NodeError(str(e)) from None
 
-    def _again(self, msgs: dict[str, bytes]) -> None:
+    def publish(self, k: int) -> None:
+        msgs, pubs = self.msgs, self.pubs
+        pending = self.master.tracker.pending
+        for r, topic in self.input_of.items():
+            if topic not in msgs:
+                pending.discard(r)          # nothing to answer at this step
+        for topic in self.inputs:
+            data = msgs.get(topic)
+            if data is not None:
+                pubs[topic].publish(data)
+        for topic in self.rest:
+            data = msgs.get(topic)
+            if data is not None:
+                pubs[topic].publish(data)
+
+    def resend(self, k: int, pending) -> None:
+        for r in pending:
+            self.pubs[self.input_of[r]].publish(self.msgs[self.input_of[r]])
+
+    def again(self) -> None:
         """Publish the messages of the first step again (the recorder missed some)."""
-        for topic, data in msgs.items():
+        for topic, data in self.first_msgs.items():
             pub = self.pubs.get(topic)
             if pub is not None:
                 pub.publish(data)
+
+    def answered(self, k: int, values: dict) -> None:
+        if self.first_k is None:
+            self.first_k = k
+            self.first_msgs = self.msgs
+        feed = self.master.feed
+        if feed is not None:             # the step, as published and answered, to the bag
+            msgs = self.msgs
+            feed.add([(t, values[r] if r is not None else msgs[t])
+                      for t, r in self.player.bag_topics
+                      if (r is None and t in msgs) or (r is not None and r in values)], self.t)
+
+    def advance(self, k: int):
+        self.last_k = k
+        self.n_steps += 1
+        return None
+
+    def end(self) -> None:
+        pass
+
+    def failed(self, k_done: int, interrupted: bool) -> int:
+        return k_done
+
+    def finished_reason(self, reason: str) -> str:
+        return reason
+
+    def summary(self, summary: dict, k_done: int, wall_s: float) -> None:
+        p = self.player
+        summary.update({
+            'bag': p.own['bag'], 'into': list(p.roles),
+            'tuner_rate_divider': p.schedule.rate_divider, 'ts_ns': p.ts_ns,
+            'topics_published': p.topics, 'steps': self.n_steps, 'first_step': self.first_k,
+            'last_step': self.last_k,
+            'answers': {r: self.master.accepted[r] for r in p.roles},
+            'steps_per_s': self.n_steps / wall_s if wall_s > 0 else 0.0})
+
+    def write(self, summary: dict, k_done: int) -> None:
+        if self.player.own['out_dir']:
+            self.player.write_summary(self.player.own['out_dir'], RUN_FILE, summary)
+
+    def final_line(self, summary: dict) -> str:
+        return (f'{summary["status"]}: {self.n_steps} steps played in {summary["wall_s"]:.3f} s '
+                f'({summary["steps_per_s"]:.0f} steps/s)'
+                + ''.join(f'; {n} answers from {r}' for r, n in summary['answers'].items()))
 
 
 def command(params, python: str = sys.executable) -> list[str]:

@@ -346,9 +346,9 @@ class RealTimeRun:
             except NodeError as e:
                 status, reason, exit_code = 'failed', str(e), exit_code or 2
             rejected = {'tuner': {kind: counts[kind] for kind in ('stale', 'future', 'bad_stamp')}}
-            exit_code = cav._close_bag(status, with_note(reason, note), stopped, exit_code, extra={
-                'real_time': json.dumps(rt, default=str),
-                'rejected_answers': json.dumps(rejected), 'rejected_examples': '[]'})
+            exit_code = cav._close_bag(status, with_note(reason, note), stopped, exit_code, {
+                'rejected_answers': json.dumps(rejected), 'rejected_examples': '[]',
+                'rejected_echoes': '{}', 'real_time': json.dumps(rt, default=str)})
         summary = {'steps_planned': n, 'steps': k_done, 'status': status, 'reason': reason,
                    'stopped_at_s': stopped, 'wall_s': wall,
                    'steps_per_s': k_done / wall if wall > 0 else 0.0,

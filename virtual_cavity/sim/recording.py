@@ -107,24 +107,28 @@ class BagSink:
     def __init__(self, bag_dir, sc, engine: str = 'inprocess', clock_every: int = CLOCK_EVERY,
                  background: bool = True, compression: str | None = None,
                  topics=None, rate_divider: int | None = None,
-                 provenance_record: dict[str, str] | None = None, extra_topics=()):
+                 provenance_record: dict[str, str] | None = None, extra_topics=(),
+                 ts_s: float | None = None):
         """``topics``: the recorded topics (default RECORDED_TOPICS; see
         :func:`recording_topics`), /cavity/probe always among them; ``compression``: chunk
         compression (None, 'zstd', 'lz4'); ``rate_divider``: the tuner's (default the
         scenario's); ``provenance_record``: the run_provenance record (default built from
         ``sc``); ``extra_topics``: ``(name, type)`` of topics written message by message with
-        :meth:`write_message` (after the table topics)."""
+        :meth:`write_message` (after the table topics).  ``sc`` may be None (a recording of
+        recorded messages, :meth:`write_messages`: a replay) when ``provenance_record``,
+        ``rate_divider`` and ``ts_s`` [s] are given."""
         self.sc = sc
         self.div = sc.tuner.rate_divider if rate_divider is None else int(rate_divider)
         self.clock_every = clock_every
-        self.dt_ns = ts_ns(sc.plant.ts_s)
+        self.dt_ns = ts_ns(sc.plant.ts_s if ts_s is None else ts_s)
         wanted = RECORDED_TOPICS if topics is None else tuple(topics)
         bad = [t for t in wanted if t not in RECORDED_TOPICS]
         if bad or T.PROBE not in wanted:
             raise BagError(f'{bag_dir}: recorded topics {list(wanted)}: must be among '
                            f'{", ".join(RECORDED_TOPICS)}, with {T.PROBE}')
         self.topics = tuple(t for t in RECORDED_TOPICS if t in wanted)
-        self.writer = BagWriter(bag_dir, metadata={'scenario': sc.name, 'engine': engine},
+        name = sc.name if sc is not None else (provenance_record or {}).get('scenario', '')
+        self.writer = BagWriter(bag_dir, metadata={'scenario': name, 'engine': engine},
                                 compression=compression)
         qos = qos_profile_yaml(depth=T.QOS_DEPTH)
         for topic in self.topics:
@@ -152,7 +156,7 @@ class BagSink:
                 return
             if self._error is None:
                 try:
-                    self._write_table(*item)
+                    item[0](*item[1])
                 except BaseException as e:     # raised again in the caller's thread
                     self._error = e
 
@@ -176,7 +180,26 @@ class BagSink:
             self._write_table(*table)
             return
         self._raise_writer_error()
-        self._queue.put(table)
+        self._queue.put((self._write_table, table))
+
+    def write_messages(self, topics, payloads, log_times_ns) -> None:
+        """Write serialised messages of the recorded topics as they are (``topics[i]``,
+        ``payloads[i]`` CDR bytes, ``log_times_ns[i]``), in this order: the messages of a
+        replay (recorded ones and live answers).  In the background like :meth:`write_block`
+        (the lists are the sink's after the call)."""
+        if not payloads:
+            return
+        if self._queue is None:
+            self._write_raw(topics, payloads, log_times_ns)
+            return
+        self._raise_writer_error()
+        self._queue.put((self._write_raw, (topics, payloads, log_times_ns)))
+
+    def _write_raw(self, topics, payloads, log_times_ns) -> None:
+        self.writer.write_many(topics, payloads, log_times_ns)
+        c = self.counts
+        for t in topics:
+            c[t] += 1
 
     #: the float64 rows of a block's table, in this order (see _columns)
     _ROWS = ('probe_i', 'probe_q', 'detuning', 'forward_i', 'forward_q', 'reflected_i',
@@ -295,6 +318,47 @@ class BlockFeed:
         except BagError as e:
             raise self.error_cls(f'recording: {e}') from None
         self.steps = upto
+
+
+class MessageFeed:
+    """Hands the messages of a node's steps (a replay: recorded messages and live answers,
+    step by step) to a :class:`BagSink`, in blocks of ``block_steps`` steps; the interface of
+    :class:`BlockFeed` (a BagError comes out as ``error_cls('recording: ...')``)."""
+
+    def __init__(self, sink: BagSink, block_steps: int, error_cls=BagError):
+        self.sink, self.block_steps, self.error_cls = sink, int(block_steps), error_cls
+        #: steps handed to the sink
+        self.steps = 0
+        self._held = 0
+        self._topics: list[str] = []
+        self._payloads: list[bytes] = []
+        self._times: list[int] = []
+
+    def add(self, messages, log_time_ns: int, whole_step: bool = True) -> None:
+        """Hold the messages ``[(topic, bytes), ...]`` logged at ``log_time_ns`` (one step
+        of the run when ``whole_step``; else messages off the step grid)."""
+        for topic, data in messages:
+            self._topics.append(topic)
+            self._payloads.append(data)
+            self._times.append(log_time_ns)
+        self._held += bool(whole_step)
+
+    def due(self, k: int) -> bool:
+        """A block of steps is held."""
+        return self._held >= self.block_steps
+
+    def feed(self, upto: int) -> None:
+        """Hand every message held (the steps before ``upto``) to the sink."""
+        if not self._payloads:
+            return
+        topics, payloads, times = self._topics, self._payloads, self._times
+        self._topics, self._payloads, self._times = [], [], []
+        try:
+            self.sink.write_messages(topics, payloads, times)
+        except BagError as e:
+            raise self.error_cls(f'recording: {e}') from None
+        self.steps += self._held
+        self._held = 0
 
 
 def write_series_bag(bag_dir, sc, ser: Series, status: str = 'completed', reason: str = '',
