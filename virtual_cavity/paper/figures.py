@@ -73,7 +73,8 @@ def fig_detuning_time(R: dict[str, dict], W: dict[str, dict], path: Path) -> Non
         ax.set_ylabel('detuning [Hz]')
         ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3)
-        ax.margins(y=0.3)             # the legend above the curves, not over them
+        lo, hi = ax.get_ylim()        # room above the curves for the legend, not over them
+        ax.set_ylim(lo, hi + 0.5 * (hi - lo))
         ax.legend(fontsize=6.5, loc='upper right', ncol=2)
     axs[2].set_xlabel('time [s]')
     fig.suptitle(f'Microphonics control in the time domain (114 us piezo delay; the first '
