@@ -30,19 +30,19 @@ def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp('progress') / 'run'
     import io
     import contextlib
-    err = io.StringIO()
+    err, std = io.StringIO(), io.StringIO()
     try:
-        with contextlib.redirect_stderr(err):
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std):
             rc = main(['run', '1', '--duration', str(DURATION), '--out', str(out), '--domain',
                        '226', '--no-open-loop', '--no-figures'])
     finally:
         mp.undo()
     assert rc == 0, err.getvalue()
-    return out, err.getvalue()
+    return out, err.getvalue(), std.getvalue()
 
 
 def test_a_distributed_run_shows_its_progress_during_the_run(run_dir):
-    out, err = run_dir
+    out, err, _ = run_dir
     seen = _counts(err, 'scenario 1')
     assert seen, err
     assert all(total == STEPS for _, total in seen)
@@ -51,6 +51,13 @@ def test_a_distributed_run_shows_its_progress_during_the_run(run_dir):
     assert [d for d, _ in seen] == sorted(d for d, _ in seen)
     assert seen[-1] == (STEPS, STEPS)
     assert (out / 'distributed' / 'logs' / 'progress.log').is_file()
+
+
+def test_a_distributed_run_lists_what_it_wrote(run_dir):
+    out, _, printed = run_dir
+    listed = re.search(rf'outputs in {re.escape(str(out))}/ \((.*)\)', printed).group(1)
+    written = {p.name + ('/' if p.is_dir() else '') for p in out.iterdir()}
+    assert set(listed.split(', ')) == written and 'distributed/' in written
 
 
 def test_a_quiet_distributed_run_shows_none(tmp_path, capsys, monkeypatch):
@@ -64,7 +71,7 @@ def test_a_quiet_distributed_run_shows_none(tmp_path, capsys, monkeypatch):
 
 
 def test_a_replay_shows_its_progress_during_the_replay(run_dir, tmp_path, capsys, monkeypatch):
-    out, _ = run_dir
+    out, _, _ = run_dir
     monkeypatch.setattr(progress, 'LOG_INTERVAL_S', 0.0)
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     # paced at 0.05 x real time: 3 s of wall time to follow
@@ -80,7 +87,7 @@ def test_a_replay_shows_its_progress_during_the_replay(run_dir, tmp_path, capsys
 
 
 def test_a_report_shows_the_messages_read(run_dir, tmp_path, capsys, monkeypatch):
-    out, _ = run_dir
+    out, _, _ = run_dir
     monkeypatch.setattr(progress, 'LOG_INTERVAL_S', 0.0)
     assert main(['report', str(out / 'bag'), '--out', str(tmp_path / 'rep'), '--no-figures']) == 0
     err = capsys.readouterr().err

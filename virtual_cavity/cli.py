@@ -30,6 +30,7 @@ _EPILOG = """\
 scenarios (config/scenarioN.yaml, RF loop / tuner loop):
   1  PI / PI        2  ADRC / PI        3  ADRC / ADRC        4  PI / ADRC
   5  ADRC / PI + adaptive feedforward (80 Hz)
+  beam, quench, realtime   (config/scenario_<name>.yaml: README, "Running scenarios")
 
 outputs of `vcav run` in --out DIR:
   metrics.json     status and metrics (field errors, settling, detuning RMS/peak, 80 Hz line,
@@ -39,7 +40,10 @@ outputs of `vcav run` in --out DIR:
   params.yaml      the resolved parameters (a --params-file for the ROS 2 nodes)
   bag/             the recording: a rosbag2 bag (metadata.yaml + MCAP, ros2 profile, CDR) of
                    every topic of the contract, log time = simulated time (unless --no-bag)
-  filling.png, detuning_time.png, detuning_spectrum.png
+  distributed/     distributed engine: the nodes' logs/, cavity_run.json, series.npz,
+                   params.yaml and provenance.json given to the nodes
+  filling.png, detuning_time.png, detuning_spectrum.png   (unless --no-figures)
+  tuner_latency.png                                        (--real-time)
 
 exit status: 0 completed, 2 bad input, 3 unstable closed loop, 4 failed run, 130 interrupted
 """
@@ -574,6 +578,8 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     print(summary(doc, startup_s))
     names = ['metrics.json'] + (['series.npz'] if save_series else []) + list(extra_files) \
         + (['bag/'] if doc['bag'] else []) \
+        + (['distributed/'] if res.engine == 'distributed' and (out / 'distributed').is_dir()
+           else []) \
         + (['filling.png', 'detuning_time.png', 'detuning_spectrum.png']
            if figures and len(res.series) > 1 else []) + (['tuner_latency.png'] if latency_png else [])
     print(f'outputs in {out}/ ({", ".join(names)})')
@@ -602,14 +608,18 @@ def summary(doc, startup_s: float | None = None) -> str:
 
     def g(k, fmt='{:.4g}'):
         v = m.get(k)
-        return 'n/a' if v is None else fmt.format(v)
+        return 'n/a' if v is None or (isinstance(v, float) and not math.isfinite(v)) \
+            else fmt.format(v)
+
+    def us(x) -> str:
+        return f'{1e6 * x:.0f} us' if x is not None and math.isfinite(x) else 'n/a'
     rt = doc.get('real_time')
     if rt:
         lat = rt['tuner_latency']
         lines.append(f"  real-time mode: x{rt['real_time_factor']:.4f} real time; plant lateness "
                      f"max {1e3 * rt['lateness_max_s']:.2f} ms, {rt['blocks_late_over_1ms']} "
-                     f"blocks > 1 ms; tuner latency p50 {1e6 * lat['p50_s']:.0f} us, p99 "
-                     f"{1e6 * lat['p99_s']:.0f} us, max {1e6 * lat['max_s']:.0f} us; "
+                     f"blocks > 1 ms; tuner latency p50 {us(lat['p50_s'])}, p99 "
+                     f"{us(lat['p99_s'])}, max {us(lat['max_s'])}; "
                      f"{rt['answers']['late']} late, {rt['missing']} missing answers")
     wall = doc['wall_time_s']
     if wall is None or not math.isfinite(wall):
@@ -623,7 +633,8 @@ def summary(doc, startup_s: float | None = None) -> str:
         lines.append(f"  forward power peak {m['forward_power_peak_w'] / 1e3:.4g} kW (the whole run)")
     lines.append(f"  field after {g('settle_s')} s: amplitude error RMS {g('amplitude_error_rel_rms')} "
                  f"(rel), phase error RMS {g('phase_error_deg_rms')} deg; settling time "
-                 f"{g('settling_time_s')} s")
+                 + (f"{g('settling_time_s')} s" if g('settling_time_s') != 'n/a'
+                    else 'n/a (not settled within the run)'))
     lines.append(f"  detuning: RMS {g('detuning_rms_hz')} Hz, peak {g('detuning_peak_hz')} Hz, "
                  f"line {g('line_amplitude_hz')} Hz"
                  + (f"; open loop RMS {g('open_loop_detuning_rms_hz')} Hz, suppression "

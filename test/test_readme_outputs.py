@@ -1,0 +1,79 @@
+"""README's outputs table ("What the outputs mean") and the outputs paragraphs of `vcav report`
+are what the commands write, and what they print as written; the printed summary has no 'nan'."""
+import re
+from pathlib import Path
+
+from virtual_cavity.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+FIGURES = {'filling.png', 'detuning_time.png', 'detuning_spectrum.png'}
+
+
+def _section(title: str) -> str:
+    text = (ROOT / 'README.md').read_text()
+    start = text.index(title)
+    return text[start:text.index('\n## ', start)]
+
+
+def _table_rows():
+    """(names in the first cell, the first cell) of every row of the outputs table."""
+    rows = []
+    for line in _section('### What the outputs mean').splitlines():
+        if line.startswith('| `'):
+            first = line.split(' | ')[0]
+            rows.append(([n for n in re.findall(r'`([^`]+)`', first) if not n.startswith('-')],
+                         first))
+    return rows
+
+
+def _written(out: Path) -> set[str]:
+    return {p.name + ('/' if p.is_dir() else '') for p in out.iterdir()}
+
+
+def _printed(text: str, out: Path) -> set[str]:
+    m = re.search(rf'outputs in {re.escape(str(out))}/ \((.*)\)', text)
+    assert m, text
+    return set(m.group(1).split(', '))
+
+
+def test_an_inprocess_run_writes_what_the_table_says(tmp_path, capsys):
+    out = tmp_path / 'run'
+    assert main(['run', '5', '--engine', 'inprocess', '--duration', '0.05', '--out', str(out),
+                 '--quiet', '--no-open-loop']) == 0
+    printed = capsys.readouterr().out
+    expected = set()
+    for names, first in _table_rows():
+        if 'distributed engine only' in first or '--real-time' in first:
+            continue
+        expected |= set(names)
+    assert _written(out) == expected
+    assert _printed(printed, out) == expected
+    # a run that has not settled says so (it printed 'nan s' before)
+    assert ' nan' not in printed and 'not settled within the run' in printed
+
+
+def test_the_table_names_the_distributed_and_real_time_outputs():
+    rows = {n: first for names, first in _table_rows() for n in names}
+    assert 'distributed engine only' in rows['distributed/']
+    assert '--real-time' in rows['tuner_latency.png']
+    table = _section('### What the outputs mean')
+    # the files the distributed run writes (test_ros_*: run_distributed's files)
+    for name in ('logs/', 'progress.log', 'cavity_run.json', 'provenance.json', 'params.yaml'):
+        assert name in table
+    assert 'fastdds_profiles.xml' not in table       # the time master records: none written
+
+
+def test_a_report_writes_what_the_readme_says(tmp_path, capsys):
+    run = tmp_path / 'run'
+    assert main(['run', '1', '--engine', 'inprocess', '--duration', '0.05', '--out', str(run),
+                 '--quiet', '--no-open-loop', '--no-figures']) == 0
+    capsys.readouterr()
+    assert main(['report', str(run / 'bag'), '--quiet']) == 0       # default: beside the bag
+    out = run / 'report'
+    assert _written(out) == {'metrics.json', 'params_from_bag.yaml'} | FIGURES
+    assert _printed(capsys.readouterr().out, out) == _written(out)
+    para = next(p for p in _section('### What the outputs mean').split('\n\n')
+                if p.startswith('`vcav report BAG'))
+    for name in _written(out):
+        assert f'`{name}`' in para or (name in FIGURES and 'the three figures' in para)
+    assert 'no `series.npz`' in para and '`report/` beside the bag' in para
