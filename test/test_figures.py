@@ -146,3 +146,23 @@ def test_paper_filling_figure_shows_the_whole_phase_error(tmp_path, saved):
     # the first millisecond's error (tens of degrees) is inside the axes (it was clipped)
     peak = max(np.nanmax(np.abs(R[k]['fill']['ph'])) for k in R)
     assert peak > 10 and fig.axes[1].get_ylim()[1] >= peak
+
+
+def test_latency_histogram_shows_every_answer_on_log_axes(tmp_path, saved):
+    from virtual_cavity.analysis.figures import latency_histogram
+
+    rng = np.random.default_rng(1)
+    lat = np.concatenate([rng.lognormal(np.log(250e-6), 0.5, 2000), [0.12]])   # one 120 ms
+    latency_histogram(lat, tmp_path / 'tuner_latency.png', 1000.0, 'scenario realtime (PI / PI)')
+    fig = saved['tuner_latency.png']
+    ax = fig.axes[0]
+    assert ax.get_xscale() == ax.get_yscale() == 'log'
+    lo, hi = ax.get_xlim()
+    assert lo <= 1e6 * lat.min() and 1e6 * lat.max() <= hi          # nothing clipped
+    counts = sum(p.get_height() for p in ax.patches)
+    assert counts == len(lat)
+    late = int(np.count_nonzero(lat > 1e-3))
+    assert f'{len(lat)} answers applied, {late} later than the period' in ax.get_title()
+    _check(fig, 'tuner_latency.png', ('scenario realtime', 'p50', 'tuner period 1000 us'))
+    latency_histogram([], tmp_path / 'none.png', 1000.0, 'scenario realtime')
+    assert 'no tuner answer was applied' in saved['none.png'].axes[0].get_title()

@@ -597,7 +597,9 @@ def _latency_figure(sc, doc, out: Path) -> bool:
            for _t, _ty, _ns, raw in read_raw_messages(doc['bag'], [T.PIEZO_APPLIED])]
     rate = 1.0 / (sc.plant.ts_s * doc['real_time']['rate_divider'])
     latency_histogram(lat, out / 'tuner_latency.png', rate,
-                      f'scenario {sc.name}, real-time mode, tuner at {rate / 1e3:g} kHz over ROS 2')
+                      f'scenario {sc.name} ({sc.description}), real-time mode: the tuner node '
+                      f'at {rate / 1e3:g} kHz over ROS 2' if sc.description else
+                      f'scenario {sc.name}, real-time mode')
     return True
 
 

@@ -201,22 +201,35 @@ def run_figures(ser: Series, sc, out_dir, open_loop: Series | None = None,
 
 def latency_histogram(latency_s, path, tuner_rate_hz: float, title: str = '') -> Path:
     """Histogram of the tuner latencies of a real-time run [s -> us]: from the publication of
-    a detuning sample to the application of its answer, with p50 / p99 marked and the tuner
-    period (an answer later than that is 'late') as a reference line."""
+    a detuning sample to the application of its answer, on log-log axes (the latencies span
+    decades: every answer is shown, none clipped), with p50 / p99 marked and the tuner period
+    (an answer later than that is 'late') as a reference line."""
+    import textwrap
     a = 1e6 * np.asarray(latency_s, dtype=float)
+    a = a[np.isfinite(a)]
+    period_us = 1e6 / tuner_rate_hz
+    title = textwrap.fill(title, 95)
     fig, ax = plt.subplots(figsize=(7, 3.6))
     if len(a):
-        hi = max(float(np.percentile(a, 99.5)), 1e6 / tuner_rate_hz) * 1.2
-        ax.hist(np.clip(a, 0, hi), bins=120, range=(0, hi), color='tab:blue')
+        lo = max(float(a.min()), 1.0)
+        hi = max(float(a.max()), period_us) * 1.05
+        ax.hist(np.clip(a, lo, None), bins=np.geomspace(lo, hi, 100), color='tab:blue')
         for q, style in ((50, '-'), (99, '--')):
             v = float(np.percentile(a, q))
             ax.axvline(v, color='k', ls=style, lw=1, label=f'p{q} {v:.0f} us')
-        ax.axvline(1e6 / tuner_rate_hz, color='tab:red', lw=1,
-                   label=f'tuner period {1e6 / tuner_rate_hz:.0f} us')
+        ax.axvline(period_us, color='tab:red', lw=1,
+                   label=f'tuner period {period_us:.0f} us')
+        late = int(np.count_nonzero(a > period_us))
         ax.set_title((title + '\n' if title else '')
-                     + f'{len(a)} answers applied; max {a.max():.0f} us (clipped at the right edge)',
-                     fontsize=9)
+                     + f'{len(a)} answers applied, {late} later than the period; '
+                     f'max {a.max():.0f} us', fontsize=9)
+        ax.set_xscale('log')
         ax.legend(fontsize=8)
+    else:
+        ax.set_title((title + '\n' if title else '') + 'no tuner answer was applied', fontsize=9)
+        ax.text(0.5, 0.5, 'no answer of the tuner node reached the plant during the run\n'
+                '(metrics.json: real_time.missing)', transform=ax.transAxes, ha='center',
+                va='center', fontsize=9)
     ax.set_xlabel('tuner latency: sample published -> answer applied [us]')
     ax.set_ylabel('answers')
     ax.set_yscale('log')
