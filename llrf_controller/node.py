@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import sys
 
+import llrf_controller
+from virtual_cavity.model.plant import b0_per_s
+
 NODE_NAME = 'llrf_node'
 
 
 def build(sc):
     """compute(k, probe_i, probe_q, _) -> (drive_i, drive_q, 0.0), as the in-process engine."""
-    import llrf_controller
-    from virtual_cavity.model.plant import b0_per_s
-
     p = sc.plant
     ctrl = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p), plant=p)
     ts_s = p.ts_s
@@ -67,12 +67,14 @@ usage: llrf_node --ros-args --params-file FILE [-p name:=value ...]
   shared plant section (/**) of a scenario file; runtime: idle_timeout_s (10.0, exit when no
   sample for that long), start_timeout_s (0.0 = wait for the cavity node forever).
 """
+    # local: rclpy only when the node runs (build() and --help work without ROS 2)
     from virtual_cavity.ros.common_node import ControllerNode
 
     return ControllerNode('llrf', NODE_NAME, build).spin()
 
 
 def main(args=None) -> int:
+    # local: rclpy only when the node runs (build() and --help work without ROS 2)
     from virtual_cavity.ros.common_node import run_main
 
     return run_main(_body, args)

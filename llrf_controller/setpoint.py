@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import math
 
+from . import kernels as kn
+
 __all__ = ['Setpoint']
 
 
@@ -58,7 +60,6 @@ class Setpoint:
 
     def pack_into(self, prm) -> None:
         """Write the set point into a compiled controller's parameters (llrf_controller.kernels)."""
-        from . import kernels as kn
         prm[kn.SP_RI] = self._ri
         prm[kn.SP_RQ] = self._rq
         prm[kn.SP_RAMP] = self.ramp_s

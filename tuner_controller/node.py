@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import sys
 
+import tuner_controller
+from virtual_cavity.sim.engine import tuner_plant_info
+
 NODE_NAME = 'tuner_node'
 
 
 def build(sc):
     """compute(k, detuning_hz, _, _) -> (piezo_v, 0.0, 0.0), as the in-process engine."""
-    import tuner_controller
-    from virtual_cavity.sim.engine import tuner_plant_info
-
     p = sc.plant
     div = sc.tuner.rate_divider
     ctrl = tuner_controller.make_controller(sc.tuner, p.ts_s * div, tuner_plant_info(p, div))
@@ -65,12 +65,14 @@ usage: tuner_node --ros-args --params-file FILE [-p name:=value ...]
   rate_divider, kp, ki, ...) and the shared plant section (/**) of a scenario file; runtime:
   idle_timeout_s (10.0), start_timeout_s (0.0 = wait for the cavity node forever).
 """
+    # local: rclpy only when the node runs (build() and --help work without ROS 2)
     from virtual_cavity.ros.common_node import ControllerNode
 
     return ControllerNode('tuner', NODE_NAME, build, answers).spin()
 
 
 def main(args=None) -> int:
+    # local: rclpy only when the node runs (build() and --help work without ROS 2)
     from virtual_cavity.ros.common_node import run_main
 
     return run_main(_body, args)

@@ -41,15 +41,16 @@ import dataclasses
 import json
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import brentq
 
 from virtual_cavity.analysis import loop_analysis as la
 from virtual_cavity.model.cavity import constants
-from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.model.mechanics import Mechanics, piezo_hf_gain_hz_per_s_v
 from virtual_cavity.model.params import Scenario
+from virtual_cavity.sim.config import load_scenario
 
 #: the paper's figures used by the calibration
 PAPER_LFD_HZ = 600.0           # "about 600 Hz" at the set point
@@ -256,7 +257,6 @@ def run(args) -> int:
     res = calibrate(load_scenario(args.scenario))
     print(format_report(res))
     if args.json:
-        from pathlib import Path
         Path(args.json).write_text(json.dumps(res, indent=2, default=float) + '\n')
     bad = [k for k, v in res.items() if not v['ok']]
     if bad:

@@ -2,8 +2,8 @@
 detuning spectrum."""
 from __future__ import annotations
 
-from pathlib import Path
 from collections.abc import Sequence
+from pathlib import Path
 
 import matplotlib
 
@@ -11,7 +11,9 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from llrf_controller.setpoint import Setpoint  # noqa: E402
 from virtual_cavity.analysis import metrics as mx  # noqa: E402
+from virtual_cavity.model.cavity import constants  # noqa: E402
 from virtual_cavity.sim.series import Series  # noqa: E402
 
 
@@ -25,7 +27,6 @@ def start_up_window_s(sc, duration_s: float) -> float:
 def setpoint_errors(ser: Series, sc):
     """(set point |r(t)| [V], relative amplitude error, phase error [deg]) of the probe against
     the set point of the same instant (NaN while |r| < 1 % of the final amplitude)."""
-    from llrf_controller.setpoint import Setpoint
     ll = sc.llrf
     r = Setpoint(ll.setpoint_v, ll.setpoint_phase_deg, ll.setpoint_ramp_s, ll.setpoint_ramp_shape)
     ref = np.array([complex(*r(t)) for t in ser.t_s])
@@ -46,7 +47,6 @@ def start_up(ser: Series, sc, path, duration_s: float | None = None) -> Path:
     """The CW start-up of a run: field and set point [MV], amplitude error [%] and phase error
     [deg] against the set point of the same instant, forward and reflected power [kW] with the
     forward peak marked; the metrics window is shaded, the closing of the tuner loop dotted."""
-    from virtual_cavity.model.cavity import constants
     t_end = start_up_window_s(sc, ser.t_s[-1] if duration_s is None else duration_s)
     k = ser.t_s <= t_end
     part = Series(ser.ts_s, {f: a[k] for f, a in ser.data.items()})

@@ -47,8 +47,15 @@ import control as ct
 import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
+import llrf_controller
+import tuner_controller
+from tuner_controller.adrc import TunerAdrc
+from tuner_controller.pi import TunerPi
+from virtual_cavity.model.cavity import constants
 from virtual_cavity.model.mechanics import DelaySplit, Mechanics, mode_matrices, zoh
 from virtual_cavity.model.params import MechanicsParams, PiezoParams, PlantParams, Scenario, TunerParams
+from virtual_cavity.model.plant import b0_per_s as plant_b0
+from virtual_cavity.sim.engine import tuner_plant_info
 
 __all__ = ['piezo_path', 'feedback_law', 'aff_equivalent', 'TunerLoop', 'tuner_loop',
            'RfLoop', 'rf_loop', 'crossings_hz', 'first_rise_above_hz', 'design_crossover_hz',
@@ -312,8 +319,6 @@ def aff_equivalent(mu: float, phase_rad: float, w0_rad_s: float, ts_s: float) ->
 
 
 def _controller_objects(tuner: TunerParams, p: PlantParams):
-    import tuner_controller
-    from virtual_cavity.sim.engine import tuner_plant_info
     div = tuner.rate_divider
     if div != 1:
         raise NotImplementedError('loop_analysis supports rate_divider = 1 only (the paper\'s '
@@ -327,8 +332,6 @@ def feedback_law(tuner: TunerParams, p: PlantParams) -> ct.StateSpace:
     Built from the objects ``tuner_controller.make_controller`` returns (same gains, same ESO
     matrices, same AFF path estimate), without the output limits.
     """
-    from tuner_controller.adrc import TunerAdrc
-    from tuner_controller.pi import TunerPi
 
     ctrl = _controller_objects(tuner, p)
     ts = ctrl.ts_s
@@ -677,9 +680,6 @@ class RfLoop:
 def rf_loop(sc: Scenario, algorithm: str | None = None) -> RfLoop:
     """The RF loop of a scenario, one channel on resonance (``algorithm`` overrides the
     scenario's)."""
-    import llrf_controller
-    from virtual_cavity.model.plant import b0_per_s as plant_b0
-    from virtual_cavity.model.cavity import constants
 
     p = sc.plant
     ts = p.ts_s

@@ -25,8 +25,8 @@ import numpy as np
 from scipy import signal
 
 from virtual_cavity.analysis.streaming import StreamingMetrics, field_errors  # noqa: F401
+from virtual_cavity.model.cavity import constants
 from virtual_cavity.sim.series import BLOCK_STEPS, Series
-
 
 
 def spectrum(x: np.ndarray, ts_s: float, nperseg_max: int = 2 ** 14):
@@ -61,7 +61,6 @@ def compute(ser: Series, setpoint_v: float, setpoint_phase_deg: float, settle_s:
 
 def forward_w_per_v2(plant) -> float:
     """The factor of the forward power of a plant: P_for = factor |V_for|^2 [W / V^2]."""
-    from virtual_cavity.model.cavity import constants
     c = constants(plant.electrical)
     return 1.0 / (c.r_over_q_linac_ohm * c.q_ext)
 

@@ -37,6 +37,7 @@ import numpy as np
 from scipy.linalg import eig
 
 from virtual_cavity.analysis import tuner_study as TS
+from virtual_cavity.analysis.loop_analysis import critical_gain_factor, tuner_loop
 from virtual_cavity.sim import sweep as S
 from virtual_cavity.sim.config import load_scenario
 
@@ -153,7 +154,6 @@ def main(argv=None) -> int:
             sc = S.apply_overrides(base, {'/**.microphonics.source': 'bag',
                                           '/**.microphonics.bag_path': str(bag),
                                           **c['set'], PARAM: kp}, 'non-collocated')
-            from virtual_cavity.analysis.loop_analysis import critical_gain_factor, tuner_loop
             loop = tuner_loop(sc)
             g = (critical_gain_factor(loop.plant, loop.controller, k_max=64.0, rel_tol=1e-3)
                  if loop.stable else 0.0)
@@ -186,6 +186,7 @@ def _cell(x: dict) -> str:
 
 
 def write_report(out: Path, pats, zinfo, ctrls, cells, wall) -> None:
+    # local: matplotlib (Agg backend) only when a figure is drawn
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt

@@ -94,6 +94,7 @@ def quench_run() -> dict:
 
 
 def _plt():
+    # local: matplotlib (Agg backend) only when a figure is drawn
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt

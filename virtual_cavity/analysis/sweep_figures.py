@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from virtual_cavity.sim import sweep as S
+from virtual_cavity.sim.config import ConfigError, load_scenario
 
 __all__ = ['write_figures', 'add_parser', 'cmd_sweep']
 
@@ -60,12 +61,11 @@ def _is_log(spec: S.SweepSpec, name: str, vals: np.ndarray) -> bool:
 
 def write_figures(spec: S.SweepSpec, rows: list[dict], out: str | Path) -> list[Path]:
     """Write the stability maps and the distribution figure; return their paths."""
+    # local: matplotlib (Agg backend) only when a figure is drawn
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
-
-    from virtual_cavity.sim.config import load_scenario
 
     out = Path(out)
     base = S.apply_overrides(load_scenario(spec.scenario), spec.fixed, spec.source)
@@ -124,6 +124,7 @@ def write_figures(spec: S.SweepSpec, rows: list[dict], out: str | Path) -> list[
         fig.savefig(p, dpi=110)
         plt.close(fig)
         written.append(p)
+    # local: matplotlib (Agg backend) only when a figure is drawn
     from matplotlib.ticker import MaxNLocator
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     good = rms[stable & np.isfinite(rms)]
@@ -177,8 +178,6 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def cmd_sweep(args) -> int:
-    from virtual_cavity.sim.config import ConfigError
-
     try:
         spec = S.load_spec(args.spec)
         if args.workers < 1:

@@ -27,8 +27,12 @@ import time
 from pathlib import Path
 
 from virtual_cavity import logconfig
+from virtual_cavity.analysis.loop_analysis import critical_gain_factor, tuner_loop
+from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim import sweep as S
-from virtual_cavity.sim.config import ConfigError
+from virtual_cavity.sim.config import ConfigError, load_scenario
+from virtual_cavity.sim.engine import run_inprocess
+from virtual_cavity.sim.recording import BagSink
 
 #: the 80 Hz line is in the disturbance; PI 0.55/20 and ADRC 50/50 Hz are the paper's
 TWO_PI = 2.0 * math.pi
@@ -68,15 +72,11 @@ DELAYS_US = (0, 50, 114, 200, REALTIME_US, 300, 400, 500)
 
 def record_disturbance(work: Path, duration_s: float) -> Path:
     """Scenario 1 (seed 1) in-process, recorded: the bag whose microphonics every run replays."""
-    from virtual_cavity.sim.config import load_scenario
-    from virtual_cavity.sim.engine import run_inprocess
-    from virtual_cavity.sim.recording import BagSink
 
     bag = work / 'disturbance_bag'
     if (bag / 'metadata.yaml').is_file():
         return bag
     sc = load_scenario(1)
-    from virtual_cavity.lockstep import topics as T
     sink = BagSink(bag, sc, topics=(T.PROBE, T.DETUNING_PARTS))
     status = 'failed'
     try:
@@ -101,8 +101,6 @@ def family_spec(name: str, bag: Path, duration_s: float, delays_us) -> S.SweepSp
 def linear_margin(spec: S.SweepSpec, row: dict) -> float:
     """The critical gain factor of the linearised tuner loop of a point (loop_analysis: the
     exact discrete loop, 20 modes and the fractional delay; 0 when unstable)."""
-    from virtual_cavity.analysis.loop_analysis import critical_gain_factor, tuner_loop
-    from virtual_cavity.sim.config import load_scenario
 
     base = S.apply_overrides(load_scenario(spec.scenario), spec.fixed, spec.source)
     sc = S.apply_overrides(base, {k: row[k] for k in spec.names}, spec.source)
@@ -171,6 +169,7 @@ def _gains(name: str, r: dict) -> str:
 
 
 def figure(results: dict, delays_us, path: Path) -> None:
+    # local: matplotlib (Agg backend) only when a figure is drawn
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt

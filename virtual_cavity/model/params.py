@@ -9,6 +9,7 @@ dotted names such as ``electrical.ql``).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 # The 4 modes listed in the paper (Table 2) followed by 16 modes that the paper does not list.
@@ -31,12 +32,7 @@ _EXTRA_KP = [0.01, -0.01, 0.01, -0.01, 0.01, -0.01, 0.01, -0.01,
              0.01, -0.01, 0.01, -0.01, 0.01, -0.01, 0.01, -0.01]
 
 
-def _two_pi():
-    import math
-    return 2.0 * math.pi
-
-
-DEFAULT_OMEGA_RAD_S = _PAPER_OMEGA + [round(_two_pi() * f, 3) for f in _EXTRA_F_HZ]
+DEFAULT_OMEGA_RAD_S = _PAPER_OMEGA + [round(2.0 * math.pi * f, 3) for f in _EXTRA_F_HZ]
 
 
 @dataclass

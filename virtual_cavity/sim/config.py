@@ -29,9 +29,9 @@ import dataclasses
 import math
 import sys
 import typing
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
-from collections.abc import Mapping
 
 import yaml
 
@@ -70,6 +70,7 @@ def config_dir() -> Path:
     candidates = [here.parent.parent / 'config',
                   Path(sys.prefix) / 'share' / 'virtual_cavity' / 'config']
     try:  # a colcon install on a ROS 2 system
+        # local: the ament index exists only on a ROS 2 install (optional)
         from ament_index_python.packages import get_package_share_directory
         candidates.append(Path(get_package_share_directory('virtual_cavity')) / 'config')
     except Exception:  # noqa: BLE001 - ament index absent or package not in it
@@ -382,6 +383,8 @@ def validate(sc: P.Scenario, src: str) -> None:
     _nonneg(src, 'tuner_node.delay_value_s', t.delay_value_s)
     _positive(src, 'tuner_node.kalman_q_ratio', t.kalman_q_ratio)
     if t.algorithm in ('dadrc', 'smith_pi') or t.feedforward == 'kalman':
+        # local: the compiled kernels (numba) only for these algorithms: the CLI reads the
+        # configuration at start-up without them
         from tuner_controller.kernels import NBUF
         key = 'piezo.delay_s' if t.delay_source == 'plant' else 'tuner_node.delay_value_s'
         assumed = z.delay_s if t.delay_source == 'plant' else t.delay_value_s

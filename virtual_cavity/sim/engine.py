@@ -11,22 +11,24 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 import llrf_controller
 import tuner_controller
-
+from tuner_controller import TunerPlantInfo
 from virtual_cavity.model import stepcore as core
-from virtual_cavity.sim.blockloop import run_block
-from virtual_cavity.sim.progress import Progress
 from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
+from virtual_cavity.model.microphonics import DisturbanceExhausted
 from virtual_cavity.model.params import PlantParams, Scenario
 from virtual_cavity.model.plant import Plant, b0_per_s
+from virtual_cavity.sim.blockloop import run_block
+from virtual_cavity.sim.progress import Progress
 from virtual_cavity.sim.recording import recorded_microphonics
-from tuner_controller import TunerPlantInfo
 from virtual_cavity.sim.series import BLOCK_STEPS, Series
 
 
@@ -77,7 +79,6 @@ _RECORDED: dict[tuple, np.ndarray] = {}
 def _recorded(bag_path: str, ts_s: float) -> np.ndarray:
     """recorded_microphonics, read once per bag (a sweep replays one bag in every point; the
     bag's metadata.yaml changing re-reads it); a copy for every plant."""
-    from pathlib import Path
 
     meta = Path(bag_path) / 'metadata.yaml'
     key = (str(bag_path), float(ts_s), meta.stat().st_mtime_ns if meta.is_file() else None)
@@ -231,7 +232,6 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
     tuner = tuner_b if tuner is None else tuner
     rec = plant.micro.recorded
     if rec is not None and len(rec) < n:
-        from virtual_cavity.model.microphonics import DisturbanceExhausted
         raise DisturbanceExhausted(
             f'microphonics.bag_path {sc.plant.microphonics.bag_path}: the recording has '
             f'{len(rec)} samples ({len(rec) * ts:g} s), the run needs {n} ({duration:g} s)')
@@ -385,7 +385,6 @@ def compile_kernels() -> float:
     """Compile (or load from the disk cache) every kernel with the argument types the engines
     use; returns the seconds it took.  The first run after an install or a change of the
     kernel sources compiles; later runs load the cache (virtual_cavity.jit)."""
-    import time
 
     t0 = time.perf_counter()
     sc = Scenario()

@@ -15,12 +15,19 @@ is taken from the schedule instead of being computed in the loop.
 """
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
+
 import numpy as np
 
+from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block
-from virtual_cavity.sim.engine import (DivergenceCheck, _block_arrays, compiled_controllers,
-                                       make_objects)
+from virtual_cavity.sim.config import ConfigError, load_scenario
+from virtual_cavity.sim.engine import DivergenceCheck, _block_arrays, compiled_controllers, make_objects
+from virtual_cavity.sim.recording import series_from_bag, ts_ns
 from virtual_cavity.sim.series import Series
+from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
+from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
 
 class HeldPiezoLoop:
@@ -100,14 +107,7 @@ def replay_realtime(bag_path):
     RF controller are those of the recorded resolved parameters; the only nondeterminism of a
     real-time run (when the tuner's answers arrived) is in the schedule, so the list is empty.
     BagError for a bag that is not a real-time recording."""
-    import tempfile
-    from pathlib import Path
 
-    from virtual_cavity.lockstep import topics as T
-    from virtual_cavity.sim.config import ConfigError, load_scenario
-    from virtual_cavity.sim.recording import series_from_bag, ts_ns
-    from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
-    from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
     info = bag_info(bag_path)
     if T.PIEZO_APPLIED not in info['topics']:

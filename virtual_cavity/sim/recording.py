@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import json
 import math
+import queue
+import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +23,19 @@ import yaml
 
 from virtual_cavity import __version__
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.storage.bag import (BagError, BagWriter, bag_info, decode_vector3_stamped, qos_profile_yaml,
-                  read_raw_messages)
+from virtual_cavity.sim.config import to_sections
+from virtual_cavity.sim.progress import Progress
 from virtual_cavity.sim.series import Series
+from virtual_cavity.storage.bag import (
+    BagError,
+    BagWriter,
+    bag_info,
+    decode_vector3_stamped,
+    qos_profile_yaml,
+    read_raw_messages,
+)
+from virtual_cavity.wire.cdr import clock_layout
+from virtual_cavity.wire.cdr import vector3_stamped_layout as v3
 
 #: default /clock period in steps (as the cavity node's clock_every)
 CLOCK_EVERY = 100
@@ -55,7 +68,6 @@ def ts_ns(ts_s: float) -> int:
 
 def provenance(sc, engine: str) -> dict[str, str]:
     """Run provenance for the bag's metadata: scenario files, resolved parameters, seed..."""
-    from virtual_cavity.sim.config import to_sections
 
     files = {}
     for src in sc.sources:
@@ -81,7 +93,6 @@ def prepare_recording(sc, bag_dir, run_dir, engine: str = 'distributed',
     the run_provenance record (of ``sc``, or ``provenance_record``) to
     ``run_dir/provenance.json`` and removes ``run_dir/abort_reason.txt`` (where the
     orchestrator writes why it stops a failed run).  Returns ``(provenance file, abort file)``."""
-    import shutil
     bag_dir, run_dir = Path(bag_dir), Path(run_dir)
     if bag_dir.exists():
         shutil.rmtree(bag_dir)
@@ -142,8 +153,6 @@ class BagSink:
         self._queue = None
         self._error: BaseException | None = None
         if background:
-            import queue
-            import threading
             self._queue = queue.Queue(maxsize=QUEUE_BLOCKS)
             self._thread = threading.Thread(target=self._drain, name='bag-writer', daemon=True)
             self._thread.start()
@@ -229,7 +238,6 @@ class BagSink:
 
     def _columns(self, piezo, clock):
         """The columns of :meth:`BagWriter.write_stamped_table` for a block's table."""
-        from virtual_cavity.wire.cdr import clock_layout, vector3_stamped_layout as v3
         row = {name: i for i, name in enumerate(self._ROWS)}
         columns = [
             (T.PROBE, v3('probe'), (row['probe_i'], row['probe_q'], -1), None),
@@ -389,7 +397,6 @@ def series_from_bag(path, progress: bool = False) -> Series:
     ``progress``: show the messages read and the rows built (``sim.progress``; about 10 us
     per message).
     """
-    from virtual_cavity.sim.progress import Progress
     info = bag_info(path)
     prov = info['metadata'].get('run_provenance', {})
     try:

@@ -34,6 +34,7 @@ aggregate run-steps/s) and the figures (:mod:`virtual_cavity.analysis.sweep_figu
 """
 from __future__ import annotations
 
+import concurrent.futures as cf
 import csv
 import dataclasses
 import hashlib
@@ -41,8 +42,11 @@ import itertools
 import json
 import logging
 import math
+import multiprocessing as mp
+import signal
 import time
 from collections.abc import Iterable
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -387,6 +391,8 @@ def _base(raw: dict, src: str) -> P.Scenario:
 def run_point(raw: dict, src: str, index: int, values: dict[str, Any]) -> dict[str, Any]:
     """Run one point of the spec ``raw`` (the parsed YAML): its row.  Never raises for a point
     that fails: the row says so.  A pure function of its arguments (any process, any host)."""
+    # local: the engine (numba kernels) only when a point runs: vcav builds its parser from this
+    # module
     from virtual_cavity.sim.engine import run_inprocess
 
     base = _base(raw, src)
@@ -429,14 +435,11 @@ def _chunks(todo: list, workers: int) -> list[list]:
 
 def _ignore_sigint() -> None:
     """Workers leave Ctrl-C to the sweep (which keeps the finished points and stops them)."""
-    import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _executor_local(workers: int):
-    import concurrent.futures as cf
-    import multiprocessing as mp
 
     return cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context('fork'),
                                   initializer=_ignore_sigint)
@@ -531,8 +534,6 @@ def _results(spec: SweepSpec, todo, workers: int, scheduler: str | None) -> Iter
         for i, p in todo:
             yield run_point(raw, src, i, p)
         return
-    import concurrent.futures as cf
-    from concurrent.futures.process import BrokenProcessPool
 
     _preload(raw, src)                      # the forked workers inherit it
     ex = _executor_local(workers)
@@ -549,6 +550,7 @@ def _results(spec: SweepSpec, todo, workers: int, scheduler: str | None) -> Iter
 
 def _preload(raw, src) -> None:
     """Read what every point needs once: the base scenario and a replayed disturbance."""
+    # local: the engine only when a sweep runs (start-up of the CLI, as in run_point)
     from virtual_cavity.sim import engine
 
     mic = _base(raw, src).plant.microphonics
@@ -558,6 +560,7 @@ def _preload(raw, src) -> None:
 
 def _results_dask(raw, src, todo, workers, scheduler) -> Iterable[dict]:
     try:
+        # local: dask is optional (extra 'sweep')
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError:
         raise ConfigError('--scheduler', scheduler, 'needs dask.distributed: pip install '
@@ -609,6 +612,7 @@ def write_parquet(path: Path, names: list[str], rows: list[dict]) -> Path | None
     and parameters, int64 point and steps, bool stable), when pyarrow is installed (extra
     'sweep'); None without it."""
     try:
+        # local: pyarrow is optional (extra 'sweep')
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:

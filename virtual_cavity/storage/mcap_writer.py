@@ -11,13 +11,32 @@ import zlib
 from pathlib import Path
 from typing import Any, Union
 
-
+import lz4.frame
 import numpy as np
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 
-from virtual_cavity.storage.chunkcore import (INDEX_FIELDS, MSG_HEAD_BYTES, lay_message_indexes,
-                                              lay_rows, lay_template_rows)
-from virtual_cavity.storage.layout import (BagError, _CHUNK_HEAD, _MAGIC, _OP_CHUNK,
-                                           _OP_FOOTER, _U64)
+from virtual_cavity.storage.chunkcore import (
+    INDEX_FIELDS,
+    MSG_HEAD_BYTES,
+    lay_message_indexes,
+    lay_rows,
+    lay_template_rows,
+)
+from virtual_cavity.storage.layout import _CHUNK_HEAD, _MAGIC, _OP_CHUNK, _OP_FOOTER, _U64, BagError
 
 PathLike = Union[str, 'os.PathLike[str]']
 
@@ -93,10 +112,8 @@ def _compression(value: str | None) -> str:
 def _compressor(name: str):
     """The function mcap's Writer compresses chunk data with (None for no compression)."""
     if name == 'zstd':
-        import zstandard
         return zstandard.compress
     if name == 'lz4':
-        import lz4.frame
         return lz4.frame.compress
     return None
 
@@ -135,8 +152,6 @@ class _McapChunkWriter:
     """
 
     def __init__(self, sink, chunk_size: int, compression: str, profile: str, library: str):
-        from mcap.data_stream import RecordBuilder
-        from mcap.records import Header
         self._sink = sink
         self._chunk_size = int(chunk_size)
         self._compression = compression
@@ -178,7 +193,6 @@ class _McapChunkWriter:
     # -- records written rarely ---------------------------------------------------------------
     @staticmethod
     def _record_bytes(record) -> bytes:
-        from mcap.data_stream import RecordBuilder
         rb = RecordBuilder()
         record.write(rb)
         return rb.end()
@@ -192,7 +206,6 @@ class _McapChunkWriter:
             self.finalize_chunk()
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
-        from mcap.records import Schema
         schema = Schema(id=len(self._schemas) + 1, data=data, encoding=encoding, name=name)
         self._schemas[schema.id] = schema
         self._append_to_chunk(schema)
@@ -200,7 +213,6 @@ class _McapChunkWriter:
 
     def register_channel(self, topic: str, message_encoding: str, schema_id: int,
                          metadata: dict[str, str]) -> int:
-        from mcap.records import Channel
         channel = Channel(id=len(self._channels) + 1, topic=topic,
                           message_encoding=message_encoding, schema_id=schema_id,
                           metadata=metadata)
@@ -209,7 +221,6 @@ class _McapChunkWriter:
         return channel.id
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        from mcap.records import Metadata, MetadataIndex
         rec = self._record_bytes(Metadata(name=name, metadata=data))
         self._metadata_indexes.append(
             MetadataIndex(offset=self._sink.tell(), length=len(rec), name=name))
@@ -272,7 +283,6 @@ class _McapChunkWriter:
 
     def finalize_chunk(self) -> None:
         """Write the open chunk and its message indexes (nothing if it holds no message)."""
-        from mcap.records import ChunkIndex
         n_index = self._n_index
         if n_index == 0:
             return
@@ -337,9 +347,6 @@ class _McapChunkWriter:
 
     def finish(self) -> None:
         """End the open chunk; write DataEnd, the summary, its offsets and the footer."""
-        from mcap.data_stream import RecordBuilder
-        from mcap.opcode import Opcode
-        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
         self.finalize_chunk()
         self._sink.write(self._record_bytes(DataEnd(0)))
         summary_start = self._sink.tell()

@@ -59,6 +59,7 @@ def _candidate_share_dirs(package: str) -> list[Path]:
     out: list[Path] = []
     # 1. The ament index (needs AMENT_PREFIX_PATH; raises OSError when it is unset).
     try:
+        # local: the ament index exists only on a ROS 2 install (optional)
         from ament_index_python.packages import get_package_share_directory
         out.append(Path(get_package_share_directory(package)))
     except Exception:  # noqa: BLE001 - not installed, not indexed, env unset: try the others

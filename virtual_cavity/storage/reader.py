@@ -10,15 +10,29 @@ import os
 import struct
 import time
 import zlib
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Union
-from collections.abc import Iterator, Sequence
 
 import yaml
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader, make_reader
+from mcap.records import Header
+from mcap_ros2.decoder import DecoderFactory
 
-from virtual_cavity.storage.layout import (BagError, METADATA_FILENAME, PROFILE, ROSBAG2_RECORD,
-                                           STORAGE_IDENTIFIER, _FOOTER_RECORD_SIZE, _MAGIC,
-                                           _OP_FOOTER, _OP_HEADER, _REC_HEAD)
+from virtual_cavity.storage.layout import (
+    _FOOTER_RECORD_SIZE,
+    _MAGIC,
+    _OP_FOOTER,
+    _OP_HEADER,
+    _REC_HEAD,
+    METADATA_FILENAME,
+    PROFILE,
+    ROSBAG2_RECORD,
+    STORAGE_IDENTIFIER,
+    BagError,
+)
 
 PathLike = Union[str, 'os.PathLike[str]']
 
@@ -87,7 +101,6 @@ def _strict_stream(data: bytes):
     """mcap ReadDataStream over ``data`` that raises on a short read (the original does not)."""
     global _STRICT_CLASS
     if _STRICT_CLASS is None:
-        from mcap.data_stream import ReadDataStream
 
         class _Strict(ReadDataStream):
             def read(self, length: int) -> bytes:
@@ -103,7 +116,6 @@ def _strict_stream(data: bytes):
 
 def _read_header(f, path: Path):
     """Check magic and Header record of an open MCAP file; returns the mcap Header."""
-    from mcap.records import Header
     magic = f.read(8)
     if magic != _MAGIC:
         raise BagError(f'{path} is not an MCAP file (bad magic {magic[:8]!r})')
@@ -125,14 +137,12 @@ def _read_header(f, path: Path):
 
 
 def _mcap_errors():
-    from mcap.exceptions import McapError
     return (McapError, struct.error, EOFError, ValueError, KeyError, IndexError,
             UnicodeDecodeError, OSError, MemoryError, zlib.error, AssertionError)
 
 
 def _validate_mcap(path: Path):
     """Header and summary of a complete ROS 2 MCAP file, or BagError."""
-    from mcap.reader import SeekingReader
     try:
         size = path.stat().st_size
         with open(path, 'rb') as f:
@@ -157,7 +167,6 @@ def _validate_mcap(path: Path):
 
 def _scan_statistics(path: Path):
     """(channels, schemas, counts, start, end) by reading every message (no summary)."""
-    from mcap.reader import make_reader
     counts: dict[int, int] = {}
     channels: dict[int, Any] = {}
     schemas: dict[int, Any] = {}
@@ -187,7 +196,6 @@ def bag_info(path: PathLike) -> dict[str, Any]:
     for the MCAP metadata records except ``rosbag2``; the last record of a name wins),
     ``custom_data``, ``has_metadata_yaml``.
     """
-    from mcap.reader import SeekingReader
     bag = _resolve_bag(path)
     topics: dict[str, dict[str, Any]] = {}
     files_info = []
@@ -326,10 +334,8 @@ def format_bag_info(info: dict[str, Any] | PathLike) -> str:
 
 
 def _iter_file_messages(path: Path, topics, decode: bool):
-    from mcap.reader import make_reader
     factories = ()
     if decode:
-        from mcap_ros2.decoder import DecoderFactory
         factories = (DecoderFactory(),)
     try:
         with open(path, 'rb') as f:

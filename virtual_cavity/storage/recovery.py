@@ -9,11 +9,25 @@ from pathlib import Path
 from typing import Any, Union
 
 import yaml
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import get_chunk_data_stream
 
-from virtual_cavity.storage.layout import (BagError, DEFAULT_QOS_PROFILES, METADATA_FILENAME,
-                                           ROSBAG2_RECORD, _MSG_HEAD, _OP_CHANNEL, _OP_CHUNK,
-                                           _OP_DATA_END, _OP_FOOTER, _OP_HEADER, _OP_MESSAGE,
-                                           _OP_METADATA, _OP_SCHEMA, _REC_HEAD)
+from virtual_cavity.storage.layout import (
+    _MSG_HEAD,
+    _OP_CHANNEL,
+    _OP_CHUNK,
+    _OP_DATA_END,
+    _OP_FOOTER,
+    _OP_HEADER,
+    _OP_MESSAGE,
+    _OP_METADATA,
+    _OP_SCHEMA,
+    _REC_HEAD,
+    DEFAULT_QOS_PROFILES,
+    METADATA_FILENAME,
+    ROSBAG2_RECORD,
+    BagError,
+)
 from virtual_cavity.storage.reader import _load_metadata_yaml, _mcap_errors, _read_header, _strict_stream
 from virtual_cavity.storage.writer import BagWriter
 
@@ -31,8 +45,6 @@ def _iter_records_lenient(f, size: int, path: Path, state: dict[str, Any]):
     Stops at the first invalid record, at DataEnd, or at the end of the file; ``state`` gets
     ``valid_bytes`` (end of the last accepted record), ``reason`` and ``chunks``.
     """
-    from mcap.records import Channel, Chunk, Message, Metadata, Schema
-    from mcap.stream_reader import get_chunk_data_stream
 
     pos = f.tell()
     state['valid_bytes'] = pos

@@ -9,25 +9,39 @@ import operator
 import os
 import struct
 import threading
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Union
-from collections.abc import Mapping, Sequence
+
+import numpy as np
+from mcap.writer import LIBRARY_IDENTIFIER
 
 from virtual_cavity.storage import msgdefs
-
-from virtual_cavity.storage.layout import (BagError, DEFAULT_CHUNK_SIZE, DEFAULT_QOS_PROFILES,
-                                           MESSAGE_ENCODING, METADATA_FILENAME, METADATA_VERSION,
-                                           PROFILE, ROSBAG2_RECORD, SCHEMA_ENCODING,
-                                           STORAGE_IDENTIFIER, _INT64_MAX, _MSG_REC_PACK,
-                                           _OP_MESSAGE, _U64_MAX, _dump_yaml, _parse_qos)
-from virtual_cavity.storage.mcap_writer import _McapChunkWriter, _UnbufferedFile, _compression, _compressor
+from virtual_cavity.storage.layout import (
+    _INT64_MAX,
+    _MSG_REC_PACK,
+    _OP_MESSAGE,
+    _U64_MAX,
+    DEFAULT_CHUNK_SIZE,
+    DEFAULT_QOS_PROFILES,
+    MESSAGE_ENCODING,
+    METADATA_FILENAME,
+    METADATA_VERSION,
+    PROFILE,
+    ROSBAG2_RECORD,
+    SCHEMA_ENCODING,
+    STORAGE_IDENTIFIER,
+    BagError,
+    _dump_yaml,
+    _parse_qos,
+)
+from virtual_cavity.storage.mcap_writer import _compression, _compressor, _McapChunkWriter, _UnbufferedFile
 
 PathLike = Union[str, 'os.PathLike[str]']
 
 
 def _time_array(values, what: str):
     """``values`` as a 1-D uint64 numpy array of nanoseconds, or BagError."""
-    import numpy as np
     try:
         a = np.asarray(values)
     except (TypeError, ValueError, OverflowError):
@@ -62,7 +76,6 @@ class BagWriter:
 
     def __init__(self, dir_path: PathLike, *, metadata: Mapping[str, Any] | None = None,
                  chunk_size: int = DEFAULT_CHUNK_SIZE, compression: str | None = None):
-        from mcap.writer import LIBRARY_IDENTIFIER
 
         self._dir = Path(dir_path)
         if self._dir.exists():
@@ -275,7 +288,6 @@ class BagWriter:
         the bytes of the same :meth:`write` calls in that order.  Everything is validated
         before anything is written.  Returns the number of messages written.
         """
-        import numpy as np
         self._check_open()
         topics = list(topics)
         payloads = list(payloads)
@@ -346,7 +358,6 @@ class BagWriter:
         byte for byte the messages ``encode_vector3_stamped`` / ``encode_clock`` give.
         Validated before anything is written; returns the number of messages written.
         """
-        import numpy as np
         self._check_open()
         t = _time_array(log_times_ns, f'{self._dir}: write_stamped_table log_times_ns')
         n = len(t)

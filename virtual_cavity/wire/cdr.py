@@ -15,6 +15,8 @@ from __future__ import annotations
 import struct
 from typing import NamedTuple
 
+import numpy as np
+
 #: ROS 2 type names of the messages (topic names are in virtual_cavity.lockstep.topics)
 VECTOR3_STAMPED = 'geometry_msgs/msg/Vector3Stamped'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
@@ -144,7 +146,6 @@ def decode_clock(data: bytes) -> tuple[int, int]:
 
 # Many messages at once (numpy): the same bytes as the scalar encoders, one message per row.
 def _int_column(values, n: int, lo: int, hi: int, what: str):
-    import numpy as np
     a = np.asarray(values)
     if a.dtype.kind not in 'iub':
         raise TypeError(f'{what} must be integers, got dtype {a.dtype}')
@@ -154,7 +155,6 @@ def _int_column(values, n: int, lo: int, hi: int, what: str):
 
 
 def _float_column(values, n: int, what: str):
-    import numpy as np
     a = np.asarray(values)
     if a.dtype.kind not in 'fiub':
         raise TypeError(f'{what} must be real numbers, got dtype {a.dtype}')
@@ -163,7 +163,6 @@ def _float_column(values, n: int, what: str):
 
 def _rows(template: bytes, n: int, fields):
     """(n, len(template)) uint8 array: ``template`` in every row, then the given fields."""
-    import numpy as np
     size = len(template)
     out = np.empty((n, size), dtype=np.uint8)
     out[:] = np.frombuffer(template, dtype=np.uint8)
@@ -180,7 +179,6 @@ def encode_vector3_stamped_array(sec, nanosec, frame_id: str, x, y, z):
     """CDR bytes of n geometry_msgs/msg/Vector3Stamped with one frame_id: a ``(n, size)``
     uint8 array whose row i is ``encode_vector3_stamped(sec[i], nanosec[i], frame_id, x[i],
     y[i], z[i])``.  Arguments are arrays of length n or scalars (broadcast)."""
-    import numpy as np
     n = int(np.broadcast(*(np.asarray(v) for v in (sec, nanosec, x, y, z))).size)
     if np.ndim(sec) > 1 or np.ndim(nanosec) > 1 or any(np.ndim(v) > 1 for v in (x, y, z)):
         raise ValueError('encode_vector3_stamped_array takes 1-D arrays or scalars')
@@ -197,7 +195,6 @@ def encode_vector3_stamped_array(sec, nanosec, frame_id: str, x, y, z):
 def encode_clock_array(sec, nanosec):
     """CDR bytes of n rosgraph_msgs/msg/Clock: a ``(n, 12)`` uint8 array whose row i is
     ``encode_clock(sec[i], nanosec[i])``."""
-    import numpy as np
     if np.ndim(sec) > 1 or np.ndim(nanosec) > 1:
         raise ValueError('encode_clock_array takes 1-D arrays or scalars')
     n = int(np.broadcast(np.asarray(sec), np.asarray(nanosec)).size)
