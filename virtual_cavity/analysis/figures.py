@@ -2,6 +2,7 @@
 detuning spectrum."""
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -204,7 +205,6 @@ def latency_histogram(latency_s, path, tuner_rate_hz: float, title: str = '') ->
     a detuning sample to the application of its answer, on log-log axes (the latencies span
     decades: every answer is shown, none clipped), with p50 / p99 marked and the tuner period
     (an answer later than that is 'late') as a reference line."""
-    import textwrap
     a = 1e6 * np.asarray(latency_s, dtype=float)
     a = a[np.isfinite(a)]
     period_us = 1e6 / tuner_rate_hz
