@@ -166,3 +166,41 @@ def test_latency_histogram_shows_every_answer_on_log_axes(tmp_path, saved):
     _check(fig, 'tuner_latency.png', ('scenario realtime', 'p50', 'tuner period 1000 us'))
     latency_histogram([], tmp_path / 'none.png', 1000.0, 'scenario realtime')
     assert 'no tuner answer was applied' in saved['none.png'].axes[0].get_title()
+
+
+def _docs_json(name):
+    import json
+    return json.loads((Path(__file__).resolve().parent.parent / 'docs' / name).read_text())
+
+
+def test_tuner_study_figure_from_its_results(tmp_path, saved):
+    from virtual_cavity.analysis.tuner_study import figure
+
+    d = _docs_json('tuner_study/tuner_study.json')
+    res = {n: {'label': r['label'], 'best': {int(k): v for k, v in r['best'].items()},
+               'paper': {int(k): v for k, v in r['paper'].items()}}
+           for n, r in d['results'].items()}
+    figure(res, d['meta']['delays_us'], tmp_path / 'rms_vs_delay.png',
+           d['meta']['open_loop_rms_hz'], d['meta']['duration_s'])
+    fig = saved['rms_vs_delay.png']
+    _check(fig, 'rms_vs_delay.png', ('scenario 1', 'tuner open loop 1.90 Hz', '114 us'))
+    ax = fig.axes[0]
+    fig.canvas.draw()         # the legend beside the axes, not over the curves
+    assert ax.get_legend().get_window_extent().x0 >= ax.get_window_extent().x1
+    assert ax.get_ylim()[1] > d['meta']['open_loop_rms_hz']
+
+
+def test_noncollocated_figure_keeps_its_tick_labels(tmp_path):
+    from PIL import Image
+
+    from virtual_cavity.analysis.noncollocated import figure
+
+    d = _docs_json('noncollocated/noncollocated.json')
+    c = d['controllers']
+    path = tmp_path / 'noncollocated.png'
+    figure([p['label'] for p in d['patterns']], [c[n]['label'] for n in c],
+           [c[n]['cells'] for n in c], path)
+    # the x label is drawn near the bottom and the last rows are the white padding: no text is
+    # cut by the image's edge (the rotated tick labels were)
+    img = np.asarray(Image.open(path).convert('L'))
+    assert (img[-25:] < 128).any() and (img[-3:] > 250).all()

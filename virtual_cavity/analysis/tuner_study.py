@@ -168,13 +168,16 @@ def _gains(name: str, r: dict) -> str:
     return ', '.join(parts)
 
 
-def figure(results: dict, delays_us, path: Path) -> None:
+def figure(results: dict, delays_us, path: Path, open_loop_rms_hz: float | None = None,
+           duration_s: float = 1.0) -> None:
+    """Detuning RMS against the piezo delay of every tuner controller (tuned at each delay, and
+    the paper's PI and ADRC gains), the open loop as reference; legend beside the axes."""
     # local: matplotlib (Agg backend) only when a figure is drawn
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    fig, ax = plt.subplots(figsize=(10, 4.8))
     for name, res in results.items():
         xs = [d for d in delays_us if res['best'][d]]
         ax.plot(xs, [res['best'][d]['detuning_rms_hz'] for d in xs], 'o-',
@@ -184,15 +187,22 @@ def figure(results: dict, delays_us, path: Path) -> None:
         if xs and name in ('pi', 'adrc'):
             ax.plot(xs, [res['paper'][d]['detuning_rms_hz'] for d in xs], 'x--', color='grey'
                     if name == 'pi' else 'black', label=f'{res["label"]}, the paper\'s gains')
-    ax.axvline(114, color='k', lw=0.6, ls=':')
-    ax.axvline(REALTIME_US, color='tab:red', lw=0.6, ls=':')
-    ax.text(REALTIME_US, ax.get_ylim()[1], ' 114 us + ROS 2 latency', fontsize=7, va='top',
-            color='tab:red')
+    if open_loop_rms_hz is not None and math.isfinite(open_loop_rms_hz):
+        ax.axhline(open_loop_rms_hz, color='0.4', lw=1.0, ls='-.',
+                   label=f'tuner open loop {open_loop_rms_hz:.2f} Hz')
+    ax.axvline(114, color='k', lw=0.6, ls=':', label='114 us: the paper\'s piezo delay')
+    ax.axvline(REALTIME_US, color='tab:red', lw=0.6, ls=':',
+               label=f'{REALTIME_US} us: 114 us + the median ROS 2 tuner latency')
+    top = ax.get_ylim()[1]
+    if open_loop_rms_hz is not None and math.isfinite(open_loop_rms_hz):
+        top = max(top, 1.08 * open_loop_rms_hz)        # the reference inside the axes
+    ax.set_ylim(0.0, top)
     ax.set_xlabel('piezo transport delay [us]')
     ax.set_ylabel('detuning RMS, t >= 0.3 s [Hz]')
-    ax.set_title('tuner controllers on the same recorded disturbance')
+    ax.set_title('scenario 1 (RF PI), tuner controllers on the same recorded microphonics, '
+                 f'{duration_s:g} s runs', fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc='best')
+    ax.legend(fontsize=7, loc='upper left', bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -307,7 +317,7 @@ def main(argv=None) -> int:
     meta = {'duration_s': args.duration, 'runs': runs, 'new_runs': new_runs, 'wall_s': wall,
             'run_steps_per_s': steps / wall if wall > 0 else math.nan,
             'open_loop_rms_hz': ol['detuning_rms_hz'], 'delays_us': delays}
-    figure(results, delays, out / 'rms_vs_delay.png')
+    figure(results, delays, out / 'rms_vs_delay.png', meta['open_loop_rms_hz'], args.duration)
     write_report(results, delays, out, meta)
     (out / 'tuner_study.json').write_text(json.dumps({'meta': meta, 'results': {
         n: {'label': r['label'], 'best': {str(d): r['best'][d] for d in delays},
