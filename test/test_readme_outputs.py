@@ -77,3 +77,42 @@ def test_a_report_writes_what_the_readme_says(tmp_path, capsys):
     for name in _written(out):
         assert f'`{name}`' in para or (name in FIGURES and 'the three figures' in para)
     assert 'no `series.npz`' in para and '`report/` beside the bag' in para
+
+
+def _options(parser) -> set[str]:
+    """Every --option of ``parser`` and of its sub-commands."""
+    import argparse
+    out = set()
+    for action in parser._actions:
+        out |= {s for s in action.option_strings if s.startswith('--')}
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                out |= _options(sub)
+    return out
+
+
+def test_every_vcav_command_of_the_readme_parses(monkeypatch):
+    import pytest
+
+    from virtual_cavity.cli import _parser
+    from virtual_cavity.sim.config import load_scenario
+
+    text = (ROOT / 'README.md').read_text()
+    commands = re.findall(r'^    \.venv/bin/vcav (.*?)(?:\s+#.*)?$', text, re.M)
+    assert len(commands) > 15
+    for cmd in commands:
+        argv = cmd.split()
+        if argv == ['--help']:
+            continue
+        try:
+            args = _parser().parse_args(argv)
+        except SystemExit:
+            pytest.fail(f'README: `vcav {cmd}` is not a valid command line')
+        if args.command == 'run' and not args.scenario.endswith('.yaml'):
+            load_scenario(args.scenario)             # a scenario that exists
+    # every --option the README names is one of vcav's (or of the tools it names beside it)
+    others = {'--params-file', '--ros-args',          # ROS 2 nodes
+              '--nthreads', '--nworkers',             # dask worker
+              '--tuner-lead', '--tuner-batch'}        # benchmarks/ros_lockstep.py
+    unknown = set(re.findall(r'(?<![\w-])--[a-z][a-z0-9-]*', text)) - _options(_parser()) - others
+    assert not unknown, f'README names options vcav does not have: {sorted(unknown)}'
