@@ -1,6 +1,7 @@
 """Benchmark: the distributed lockstep rate (simulated steps per wall second), scenario 5.
 
-Starts cavity_node, llrf_node and tuner_node as separate processes (run_distributed) and, in
+Starts cavity_node (the benchmark's, ``benchmarks/pingpong_node.py``: the production lockstep
+plus the baselines), llrf_node and tuner_node as separate processes (run_distributed) and, in
 the same run and the same processes, measures two baselines with the same message type
 (Vector3Stamped), QoS and waiting code as the lockstep, and no computation:
 
@@ -19,9 +20,22 @@ import os
 import statistics
 import sys
 import tempfile
+from pathlib import Path
 
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.launch.orchestrate import run_distributed
+
+#: the repository root: ``python -m benchmarks.pingpong_node`` is found from there
+ROOT = Path(__file__).resolve().parents[1]
+PINGPONG = 'benchmarks.pingpong_node'
+
+
+def node_env() -> dict:
+    """The environment of the nodes: this one, with the repository root on PYTHONPATH."""
+    env = dict(os.environ)
+    env['PYTHONPATH'] = os.pathsep.join([str(ROOT)] + [p for p in env.get('PYTHONPATH', '')
+                                                       .split(os.pathsep) if p])
+    return env
 
 
 def one(args, domain):
@@ -33,15 +47,17 @@ def one(args, domain):
         prefix = None
         if args.nice:
             prefix = {r: ['nice', '-n', str(args.nice)] for r in ('cavity', 'llrf', 'tuner')}
-        cavity = {}
+        cavity = {'baseline_round_trips': args.baseline}
         if args.tuner_lead is not None:
             cavity['tuner_lead_steps'] = args.tuner_lead
         if args.tuner_batch is not None:
             cavity['tuner_batch_steps'] = args.tuner_batch
+        n = round(args.duration / sc.plant.ts_s)
         res = run_distributed(sc, args.duration, out, domain_id=domain,
-                              discovery_range=args.discovery_range,
-                              baseline_round_trips=args.baseline, node_prefix=prefix,
-                              node_overrides={'cavity': cavity})
+                              discovery_range=args.discovery_range, node_prefix=prefix,
+                              node_overrides={'cavity': cavity}, env=node_env(),
+                              node_modules={'cavity': PINGPONG},
+                              run_timeout_s=90.0 + 2e-3 * (n + 2 * args.baseline))
     ls = res.lockstep
     b = ls['baseline']
     return {'lockstep': ls['steps_per_s'], 'pair': b['pair']['round_trips_per_s'],

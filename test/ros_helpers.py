@@ -27,6 +27,16 @@ def env(domain: int) -> dict:
     return ros_env(domain, 'LOCALHOST')
 
 
+def env_with_repo(base=None) -> dict:
+    """``base`` (default os.environ) with the repository root on PYTHONPATH, so that node
+    processes find ``benchmarks.pingpong_node``."""
+    root = str(Path(__file__).resolve().parents[1])
+    out = dict(os.environ if base is None else base)
+    out['PYTHONPATH'] = os.pathsep.join([root] + [p for p in out.get('PYTHONPATH', '')
+                                                  .split(os.pathsep) if p])
+    return out
+
+
 def read(path) -> str:
     try:
         return Path(path).read_text(errors='replace')

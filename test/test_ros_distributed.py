@@ -47,7 +47,11 @@ def _no_rejects(res):
 
 def test_distributed_bit_identical_to_inprocess(tmp_path):
     sc = load_scenario(5)
-    res, pids = _run(sc, 0.02, tmp_path, 41, baseline_round_trips=220)
+    # the benchmark's cavity node (benchmarks/pingpong_node.py: the lockstep, paused for
+    # ping/pong round-trip baselines) gives the same bits
+    res, pids = _run(sc, 0.02, tmp_path, 41, node_modules={'cavity': 'benchmarks.pingpong_node'},
+                     node_overrides={'cavity': {'baseline_round_trips': 220}},
+                     env=H.env_with_repo())
     ref = run_inprocess(sc, 0.02)
     # the benchmark's baselines ran in the same processes, interleaved with the run
     base = res.lockstep['baseline']

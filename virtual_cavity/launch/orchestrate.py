@@ -62,7 +62,7 @@ class DistributedRunResult(RunResult):
     """A :class:`~virtual_cavity.sim.engine.RunResult` plus what the lockstep reported."""
 
     #: the cavity node's summary (cavity_run.json): steps, wall_s, steps_per_s, rejected
-    #: answers by role and kind, pacing overruns, baseline round trips if measured, ...
+    #: answers by role and kind, pacing overruns, ...
     lockstep: dict[str, object] = field(default_factory=dict)
     #: files of the run: params, series, run json, logs
     files: dict[str, str] = field(default_factory=dict)
@@ -132,9 +132,12 @@ def signals_stop_the_run():
 
 
 def node_command(role: str, params_file: str | Path, overrides: Mapping[str, object] = (),
-                 python: str = sys.executable, extra_ros_args: Sequence[str] = ()) -> list[str]:
-    """The command line that starts the node of ``role`` ('cavity', 'llrf', 'tuner')."""
-    name, module = NODES[role]
+                 python: str = sys.executable, extra_ros_args: Sequence[str] = (),
+                 module: str | None = None) -> list[str]:
+    """The command line that starts the node of ``role`` ('cavity', 'llrf', 'tuner'):
+    ``python -m <module>`` (default the role's, ``NODES``)."""
+    name, default = NODES[role]
+    module = module or default
     cmd = [python, '-m', module, '--ros-args', '--params-file', str(params_file)]
     # 'node:name:=value': a node-specific override beats the file's node section (a bare
     # '-p name:=value' is a '/**' rule, which a value in the node's own section overrides)
@@ -194,11 +197,11 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
                     external_wait_s: float = 120.0,
                     real_time_factor: float = 0.0,
                     clock_every: int = 100,
-                    baseline_round_trips: int = 0,
                     run_timeout_s: float | None = None,
                     grace_s: float = 3.0,
                     node_overrides: Mapping[str, Mapping[str, object]] | None = None,
                     node_prefix: Mapping[str, Sequence[str]] | None = None,
+                    node_modules: Mapping[str, str] | None = None,
                     python: str = sys.executable,
                     log: Callable[[str], None] | None = None,
                     on_started: Callable[[dict[str, int]], None] | None = None,
@@ -227,7 +230,7 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         nodes (default: the caller's environment).
     env : mapping, optional
         Base environment of the nodes (default ``os.environ``).
-    reply_timeout_s, discovery_timeout_s, real_time_factor, clock_every, baseline_round_trips
+    reply_timeout_s, discovery_timeout_s, real_time_factor, clock_every
         The cavity node's parameters of the same names (see ``virtual_cavity.ros.cavity_node``).
     run_timeout_s : float, optional
         Wall-clock bound of the whole run (default: generous, from the number of steps).
@@ -237,6 +240,9 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         Extra ``-p name:=value`` per node ('cavity', 'llrf', 'tuner').
     node_prefix : {role: [argv...]}, optional
         A command prefix per node, e.g. ``{'llrf': ['ip', 'netns', 'exec', 'ns1']}``.
+    node_modules : {role: module}, optional
+        Another python module for a role's node (``python -m <module>``), e.g. the
+        benchmark's cavity node with its round-trip baselines (``benchmarks/pingpong_node.py``).
     python : str
         Interpreter of the nodes (default: this one).
     log : callable, optional
@@ -296,7 +302,7 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         per_step = 2e-3 if real_time_factor <= 0 else max(2e-3, 2 * sc.plant.ts_s / real_time_factor)
         if real_time:
             per_step = 2 * sc.plant.ts_s
-        run_timeout_s = disc + 60.0 + n * per_step + baseline_round_trips * 2e-3
+        run_timeout_s = disc + 60.0 + n * per_step
     overrides = {r: dict((node_overrides or {}).get(r, {})) for r in NODES}
     cavity_p = {
         'controllers': list(roles),
@@ -307,7 +313,6 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         'discovery_timeout_s': float(disc),
         'real_time_factor': float(real_time_factor),
         'clock_every': int(clock_every),
-        'baseline_round_trips': int(baseline_round_trips),
         'out_dir': str(run_dir),
     }
     cavity_p.update(overrides['cavity'])
@@ -332,9 +337,10 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
                 continue
             p = dict(ctrl_p)
             p.update(overrides[role])
-            procs[role] = _start(role, params_file, p, python, penv, logs, node_prefix, files)
+            procs[role] = _start(role, params_file, p, python, penv, logs, node_prefix, files,
+                                 node_modules)
         procs['cavity'] = _start('cavity', params_file, cavity_p, python, penv, logs,
-                                 node_prefix, files)
+                                 node_prefix, files, node_modules)
         say(f'started {", ".join(f"{NODES[r][0]} (pid {p.pid})" for r, p in procs.items())}; '
             f'ROS_DOMAIN_ID={penv.get("ROS_DOMAIN_ID", "0 (default)")}'
             + (f'; waiting for external {", ".join(external)} controller(s)' if external else ''))
@@ -473,10 +479,11 @@ def wait_for_exit(procs: Mapping[str, _Proc], master: str, grace_s: float) -> No
         time.sleep(0.02)
 
 
-def _start(role, params_file, overrides, python, env, logs, node_prefix, files) -> _Proc:
+def _start(role, params_file, overrides, python, env, logs, node_prefix, files,
+           node_modules=None) -> _Proc:
     name = NODES[role][0]
-    cmd = list((node_prefix or {}).get(role, ())) + node_command(role, params_file, overrides,
-                                                                 python)
+    cmd = list((node_prefix or {}).get(role, ())) + node_command(
+        role, params_file, overrides, python, module=(node_modules or {}).get(role))
     log_path = logs / f'{name}.log'
     files[f'log_{role}'] = str(log_path)
     return _Proc(name, cmd, env, log_path)

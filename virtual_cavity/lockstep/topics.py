@@ -50,7 +50,8 @@ steps k % recorder_window == 0 (so that no subscriber queue of depth QOS_DEPTH e
 and for x = all steps before it publishes ``finished``.
 
 The ``/lockstep/<role>/ping`` and ``/lockstep/<role>/pong`` topics are only for the round-trip
-baseline of the benchmark: the cavity node publishes a ping, the node of that role publishes
+baseline of the benchmark: the benchmark's cavity node (``benchmarks/pingpong_node.py``)
+publishes a ping, the node of that role publishes
 the bytes back unchanged on its pong topic (no computation).  A third-party controller need not
 implement them.
 """

@@ -42,11 +42,6 @@ clock_every              100         publish /clock every N steps (0 = never)
 real_time_factor         0.0         0 = as fast as possible; r > 0 paces t_sim = r * t_wall
 check_every              100         divergence check period [steps], as the in-process engine
 out_dir                  ''          where to write series.npz and cavity_run.json at the end
-baseline_round_trips     0           N > 0: measure N bare ping/pong round trips with the llrf
-                                     node ('pair') and N with every controller at once
-                                     ('pattern') for the benchmark, in baseline_blocks + 1
-                                     blocks: before, between segments of the run, after
-baseline_blocks          10          number of run segments the baseline blocks interleave
 linger_s                 0.3         keep the node up after 'finished' so it reaches everyone
 recorder                 false       a recorder_node takes part: wait for its /recorder/ack
                                      before step 0, after step 0, every recorder_window steps
@@ -104,7 +99,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from pathlib import Path
 
 from virtual_cavity.lockstep.master import LockstepMaster
@@ -124,8 +118,6 @@ OWN_PARAMETERS = {
     'real_time_factor': 0.0,
     'check_every': 100,
     'out_dir': '',
-    'baseline_round_trips': 0,
-    'baseline_blocks': 10,
     'linger_s': 0.3,
     'recorder': False,
     'recorder_window': 400,
@@ -162,6 +154,9 @@ RUN_FILE = 'cavity_run.json'
 class CavityNode(TimeMasterNode):
     """The time master.  Build with the parsed ROS arguments, then :meth:`run`."""
 
+    #: the node's own runtime parameters and their defaults (a subclass may add its own)
+    OWN_PARAMETERS = OWN_PARAMETERS
+
     def __init__(self):
         from geometry_msgs.msg import Vector3Stamped
         from rosgraph_msgs.msg import Clock
@@ -170,7 +165,7 @@ class CavityNode(TimeMasterNode):
         from virtual_cavity.ros import qos as Q
         from virtual_cavity.ros.common_node import scenario_of
 
-        super().__init__(NODE_NAME, OWN_PARAMETERS)
+        super().__init__(NODE_NAME, self.OWN_PARAMETERS)
         T, own = self.T, self.own
         NodeError = self.NodeError
         self.scenario = sc = scenario_of(self.node, self.rest, '/**')
@@ -186,15 +181,10 @@ class CavityNode(TimeMasterNode):
         for name in ('resend_s', 'real_time_factor', 'linger_s', 'discovery_settle_s'):
             if not (own[name] >= 0 and math.isfinite(own[name])):
                 raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
-        for name in ('clock_every', 'baseline_round_trips'):
-            if own[name] < 0:
-                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
-        if own['baseline_blocks'] < 1:
-            raise NodeError(f"parameter 'baseline_blocks' = {own['baseline_blocks']!r}: must be >= 1")
+        if own['clock_every'] < 0:
+            raise NodeError(f"parameter 'clock_every' = {own['clock_every']!r}: must be >= 0")
         if own['check_every'] < 1:
             raise NodeError(f"parameter 'check_every' = {own['check_every']!r}: must be >= 1")
-        if own['baseline_round_trips'] and 'llrf' not in self.roles:
-            raise NodeError('baseline_round_trips needs the llrf controller in controllers')
         lead = int(own['tuner_lead_steps'])
         ts_lead = piezo_lead_of(sc)
         if lead < -1 or lead > ts_lead:
@@ -246,11 +236,6 @@ class CavityNode(TimeMasterNode):
         self.clock_pub = n.create_publisher(Clock, T.CLOCK, Q.clock_qos())
         self.clock_msg = Clock()
         self.reply_subscriptions()
-        self.ping_pubs = {r: n.create_publisher(Vector3Stamped, T.PING_PONG[r][0], q)
-                          for r in ('llrf', 'tuner')}
-        self.pong_subs = [n.create_subscription(Vector3Stamped, T.PING_PONG[r][1],
-                                                lambda m: None, q, raw=True)
-                          for r in ('llrf', 'tuner')]
         # recorder: true -> the recorder handshake (virtual_cavity.ros.recorder_node.RecorderSync)
         self.rec = None
         if own['recorder']:
@@ -294,92 +279,13 @@ class CavityNode(TimeMasterNode):
         ser.save(Path(out_dir) / SERIES_FILE)
         self.write_summary(out_dir, RUN_FILE, summary)
 
-    def _discovery_missing(self) -> list:
-        """The ping/pong endpoints the baselines need (baseline_round_trips > 0)."""
-        T = self.T
-        missing = []
-        for role in self.roles_baseline():
-            ping, pong = T.PING_PONG[role]
-            if self.ping_pubs[role].get_subscription_count() < 1:
-                missing.append(f'no subscriber on {ping} ({T.ROLES[role][2]})')
-            if self.pong_subs[0 if role == 'llrf' else 1].get_publisher_count() < 1:
-                missing.append(f'no publisher on {pong} ({T.ROLES[role][2]})')
-        return missing
-
     def wait_for_discovery(self, waiter: Waiter) -> float:
         """Wait until every awaited controller's endpoints are matched; returns the wait [s].
 
         Then it keeps watching for ``discovery_settle_s`` more: a second publisher on a reply
         topic (found a moment after the first) refuses the run before step 0.
         """
-        need_ping = self.own['baseline_round_trips'] > 0
-        return super().wait_for_discovery(waiter, self.own['discovery_settle_s'], True,
-                                          self._discovery_missing if need_ping else None)
-
-    def roles_baseline(self):
-        return [r for r in ('llrf', 'tuner') if r in self.roles]
-
-    def baseline(self, waiter: Waiter, n: int, roles) -> dict[str, float]:
-        """n bare ping/pong round trips with the nodes of ``roles``, all at once per round trip.
-
-        Same processes, message type, QoS and waiting as the lockstep, no computation: with
-        roles ('llrf',) it is the bare round trip between two processes; with every configured
-        role it is the lockstep's message pattern (the tuner at every rate_divider-th round
-        trip) without the plant, the controllers and the analysis topics.
-        """
-        from virtual_cavity.wire.cdr import Vector3StampedCodec, decode_vector3_stamped
-
-        encode = Vector3StampedCodec('ping').encode
-        if n <= 0:
-            return {'round_trips': 0, 'seconds': 0.0}
-        T = self.T
-        div = self.schedule.rate_divider
-        # the tuner is pinged at the lockstep's tuner steps only (i % rate_divider == 0)
-        sets = {}
-        for tuner_step in (False, True):
-            rs = [r for r in roles if r == 'llrf' or tuner_step]
-            sets[tuner_step] = ([self.ping_pubs[r] for r in rs],
-                                {2 + (0 if r == 'llrf' else 1) for r in rs})
-        timeout = self.own['reply_timeout_s']
-        resend = self.own['resend_s'] or timeout
-        take, wait = waiter.take, waiter.wait
-        t0 = time.perf_counter()
-        cpu0 = time.process_time()
-        for i in range(1, n + 1):
-            data = encode(0, i, 0.0, 0.0, 0.0)
-            pubs, want = sets[i % div == 0]
-            for pub in pubs:
-                pub.publish(data)
-            now = time.monotonic()
-            t_resend, deadline = now + resend, now + timeout
-            pending = set(want)
-            while pending:
-                for j in wait(min(t_resend, deadline) - now):
-                    m = take(j)
-                    if m is not None and j in pending and decode_vector3_stamped(m)[1] == i:
-                        pending.discard(j)
-                if not pending:
-                    break
-                now = time.monotonic()
-                if now > deadline:
-                    who = ', '.join(T.PING_PONG['llrf' if j == 2 else 'tuner'][1]
-                                    for j in sorted(pending))
-                    raise self.NodeError(f'baseline: no pong on {who} within {timeout:g} s')
-                if now > t_resend:
-                    for pub in pubs:
-                        pub.publish(data)
-                    t_resend = now + resend
-        return {'round_trips': n, 'seconds': time.perf_counter() - t0,
-                'cpu_s': time.process_time() - cpu0}
-
-    def baselines(self, waiter: Waiter, n: int) -> dict[str, dict[str, float]]:
-        """Both baselines, n round trips each: 'pair' (llrf only) and 'pattern' (all roles)."""
-        out = {}
-        if n > 0:
-            out['pair'] = self.baseline(waiter, n, ('llrf',))
-            if len(self.roles_baseline()) > 1:
-                out['pattern'] = self.baseline(waiter, n, tuple(self.roles_baseline()))
-        return out
+        return super().wait_for_discovery(waiter, self.own['discovery_settle_s'], True)
 
     # ------------------------------------------------------------------------------------
 
@@ -391,8 +297,8 @@ class CavityNode(TimeMasterNode):
         own, T = self.own, self.T
         step_waiter = Waiter(self.node, self.reply_subs[:1])
         tuner_waiter = Waiter(self.node, self.reply_subs[1:])
-        # one wait set with the pongs for discovery and the baselines
-        self.disc_waiter = Waiter(self.node, self.reply_subs + self.pong_subs)
+        # one wait set with both reply subscriptions for the discovery (and the linger)
+        self.disc_waiter = Waiter(self.node, self.reply_subs)
         late = ((tuner_waiter, self.schedule.rate_divider, self.pubs[T.DETUNING])
                 if 'tuner' in self.roles else None)
         master = LockstepMaster(
@@ -410,44 +316,7 @@ class CavityNode(TimeMasterNode):
             from virtual_cavity.ros.realtime_loop import RealTimeRun
             return RealTimeRun(self).run()
         master = self.make_master()
-        steps = PlantSteps(self, master)
-        if self.own['baseline_round_trips']:
-            steps.baselines = Baselines(self, master, steps)
-        return master.run(steps, self._close_bag)
-
-
-class Baselines:
-    """The benchmark's round-trip baselines, in blocks interleaved with the run (before it,
-    between ``baseline_blocks`` segments, after it), so that a drift of the machine's load hits
-    both figures alike; the lockstep rate excludes those pauses."""
-
-    def __init__(self, cav: CavityNode, master: LockstepMaster, steps: PlantSteps):
-        self.cav, self.master, self.flush = cav, master, steps.flush
-        n = steps.n
-        nb = cav.own['baseline_round_trips']
-        nblk = max(1, min(cav.own['baseline_blocks'], n))
-        self.per_block = nb // (nblk + 1)
-        self.blocks: list = []
-        master.pause_every = (n + nblk - 1) // nblk
-        master.on_pause = self.block
-
-    def block(self, k: int) -> None:
-        """One block at step k (0: before the run, -1: after it)."""
-        if k > 0:
-            self.master.give(k - 1, k - 1, k, self.flush)   # its waiter would drop late answers
-        self.blocks.append(self.cav.baselines(self.cav.disc_waiter, self.per_block))
-
-    def summary(self, summary: dict, failed: bool) -> None:
-        blocks = [] if failed else self.blocks
-        for kind in ('pair', 'pattern'):
-            blocks_k = [b[kind] for b in blocks if kind in b]
-            rt = sum(b['round_trips'] for b in blocks_k)
-            if rt:
-                secs = sum(b['seconds'] for b in blocks_k)
-                summary.setdefault('baseline', {})[kind] = {
-                    'round_trips': rt, 'seconds': secs, 'round_trips_per_s': rt / secs,
-                    'cpu_us_per_round_trip': 1e6 * sum(b['cpu_s'] for b in blocks_k) / rt,
-                    'blocks_per_s': [b['round_trips'] / b['seconds'] for b in blocks_k]}
+        return master.run(PlantSteps(self, master), self._close_bag)
 
 
 class PlantSteps:
@@ -495,9 +364,7 @@ class PlantSteps:
         self.checking = False
         self.s = self.v = self.probe_b = self.det_b = None
         self.discovery_s = 0.0
-        self.failed_run = False
         self.first = None                 # (sample, probe bytes, detuning bytes) of step 0
-        self.baselines: Baselines | None = None
         pv = self.piezo_a
         command_piezo = plant.command_piezo
 
@@ -523,8 +390,6 @@ class PlantSteps:
         cav.log.info(f'discovery done in {self.discovery_s:.2f} s; controllers: '
                      f'{", ".join(cav.roles) or "none (open loop)"}; {self.n} steps of '
                      f'{self.ts:g} s')
-        if self.baselines is not None:
-            self.baselines.block(0)
 
     def steps(self):
         return range(self.n)
@@ -660,7 +525,6 @@ class PlantSteps:
 
     def failed(self, k_done: int, interrupted: bool) -> int:
         master = self.master
-        self.failed_run = True
         if not interrupted:
             wait_s = 0.0 if master.tuner_failed else min(1.0, master.timeout_s)
             return master.settle(k_done, wait_s, self.flush)
@@ -699,8 +563,6 @@ class PlantSteps:
             'piezo_clip_count': self.plant.clip_count, 'quench': quench_info(self.plant),
             'scenario': sc.name, 'seed': sc.run.seed, 'ts_s': self.ts,
         })
-        if self.baselines is not None:
-            self.baselines.summary(summary, self.failed_run)
 
     def write(self, summary: dict, k_done: int) -> None:
         if self.cav.own['out_dir']:
@@ -711,9 +573,7 @@ class PlantSteps:
         return (f'{summary["status"]}: {summary["steps"]}/{self.n} steps in '
                 f'{summary["wall_s"]:.3f} s ({summary["steps_per_s"]:.0f} steps/s); '
                 f'{self.master.tracker.rejected_total()} answers rejected'
-                + (f'; {pacer.overruns} pacing overruns' if pacer.enabled else '')
-                + ''.join(f'; baseline {kind} {b["round_trips_per_s"]:.0f} round trips/s'
-                          for kind, b in summary.get('baseline', {}).items()))
+                + (f'; {pacer.overruns} pacing overruns' if pacer.enabled else ''))
 
 
 def _body(argv):
@@ -727,7 +587,7 @@ usage: cavity_node --ros-args --params-file FILE [-p name:=value ...]
   stamped t_k, then advances the plant.
   parameters: the shared section (/**) of a scenario file (plant, run.duration_s, run.seed)
   and runtime ones: controllers, tuner_rate_divider, reply_timeout_s, discovery_timeout_s,
-  resend_s, clock_every, real_time_factor, check_every, out_dir, baseline_round_trips,
+  resend_s, clock_every, real_time_factor, check_every, out_dir,
   linger_s (see the module docstring of virtual_cavity.ros.cavity_node).
 """
     return CavityNode().run()
