@@ -5,7 +5,7 @@ function is allowed only with a ``# local: <reason>`` comment on its line or on 
 lines just above its block of imports: an optional dependency (dask, pyarrow, a ROS 2 install),
 matplotlib's backend chosen only when a figure is drawn, the start-up time of the command line
 (the numba kernels), rclpy only when a node runs.  Every other import is at module level, where
-test_layers sees the layer it crosses.  (ros/, launch/, lockstep/ and cli.py are not covered yet.)
+test_layers sees the layer it crosses.  (ros/, launch/ and lockstep/ are not covered yet.)
 """
 from __future__ import annotations
 
@@ -19,7 +19,8 @@ COVERED = ['virtual_cavity/model', 'virtual_cavity/analysis', 'virtual_cavity/si
            'virtual_cavity/storage', 'virtual_cavity/wire', 'virtual_cavity/paper',
            'llrf_controller', 'tuner_controller']
 FILES = sorted(str(p.relative_to(ROOT)) for d in COVERED for p in (ROOT / d).rglob('*.py')) + [
-    'virtual_cavity/__init__.py', 'virtual_cavity/jit.py', 'virtual_cavity/logconfig.py']
+    'virtual_cavity/__init__.py', 'virtual_cavity/jit.py', 'virtual_cavity/logconfig.py',
+    'virtual_cavity/cli.py']
 
 
 def unexplained(source: str) -> list[int]:

@@ -18,11 +18,25 @@ import dataclasses
 import json
 import math
 import os
+import shutil
+import signal as _signal
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from virtual_cavity import logconfig
+# what the parser needs is loaded at start-up (light: no numba, scipy, mcap or matplotlib);
+# the layers a command runs on are imported in its function ('# local: start-up')
+from virtual_cavity.analysis.sweep_figures import add_parser as add_sweep_parser
+from virtual_cavity.analysis.sweep_figures import cmd_sweep
+from virtual_cavity.launch.replay import add_parser as add_replay_parser
+from virtual_cavity.launch.replay import cmd_replay
+from virtual_cavity.lockstep import topics as T
+from virtual_cavity.model.params import Scenario
+from virtual_cavity.sim.config import ConfigError, load_scenario, parse_override, write_ros_params_file
+from virtual_cavity.sim.series import Series
+from virtual_cavity.wire.cdr import decode_vector3_stamped
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_UNSTABLE, EXIT_FAILED, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
@@ -113,9 +127,7 @@ def _parser() -> argparse.ArgumentParser:
                                          'valid bag with every complete chunk')
     br.add_argument('bag')
     br.add_argument('--out', required=True, metavar='DIR', help='new bag directory')
-    from virtual_cavity.launch.replay import add_parser as add_replay_parser
     add_replay_parser(sub)
-    from virtual_cavity.analysis.sweep_figures import add_parser as add_sweep_parser
     add_sweep_parser(sub)
     pa = sub.add_parser('paper', help='reproduce the paper: scenarios 1-5, its figures and the '
                                       'claims P1-P7 (DIR/reproduction.md)')
@@ -151,22 +163,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == 'bag':
         return cmd_bag(args)
     if args.command == 'replay':
-        from virtual_cavity.launch.replay import cmd_replay
         return cmd_replay(args)
     if args.command == 'paper':
+        # local: start-up of vcav (the layers of a command load when it runs)
         from virtual_cavity.paper import reproduction as paper
         return paper.run(args)
     if args.command == 'calibrate':
+        # local: start-up of vcav (the layers of a command load when it runs)
         from virtual_cavity.analysis import calibrate
         return calibrate.run(args)
     if args.command == 'sweep':
-        from virtual_cavity.analysis.sweep_figures import cmd_sweep
         return cmd_sweep(args)
     return EXIT_BAD_INPUT
 
 
 def _load(args):
-    from virtual_cavity.sim.config import load_scenario, parse_override
 
     overrides = {}
     for item in args.set:
@@ -179,14 +190,15 @@ def _load(args):
 
 def cmd_run(args) -> int:
     t_start = time.perf_counter()
-    from virtual_cavity.sim.config import ConfigError, write_ros_params_file
 
-    from virtual_cavity.storage.bag import BagError
+    # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.model.microphonics import DisturbanceExhausted
+    from virtual_cavity.storage.bag import BagError
 
     try:
         sc = _load(args)
         if sc.plant.microphonics.enabled and sc.plant.microphonics.source == 'bag':
+            # local: start-up of vcav (the layers of a command load when it runs)
             from virtual_cavity.sim.recording import recorded_microphonics
             try:
                 rec = recorded_microphonics(sc.plant.microphonics.bag_path, sc.plant.ts_s)
@@ -222,6 +234,7 @@ def cmd_run(args) -> int:
     write_ros_params_file(sc, out / 'params.yaml')
     # start-up apart from the run: imports and the compiled kernels (loaded from their cache;
     # compiled on the first run after an install or a change of their sources)
+    # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.sim.engine import compile_kernels
     compile_kernels()
     startup_s = time.perf_counter() - t_start
@@ -251,6 +264,7 @@ def cmd_run(args) -> int:
     done = res.status in ('completed', 'unstable', 'quench')
     interrupted = False
     if twin and done and ol is None:
+        # local: start-up of vcav (the layers of a command load when it runs)
         from virtual_cavity.sim.engine import open_loop_variant
         ol_res, ol_metrics, _ = _run_inprocess_streamed(open_loop_variant(sc), duration, out,
                                                         bag=False, progress=not args.quiet,
@@ -264,6 +278,7 @@ def cmd_run(args) -> int:
             open_loop = ol_res.series
             open_loop_spectrum = ol_res.spectrum
             if metrics is not None:
+                # local: start-up of vcav (the layers of a command load when it runs)
                 from virtual_cavity.analysis.metrics import with_open_loop
                 metrics = with_open_loop(metrics, ol_metrics)
     try:
@@ -304,10 +319,10 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
     'failed'; no samples when the cavity node left none) is returned so that metrics.json
     says so."""
+    # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.launch.orchestrate import (SUBDIR, DistributedRunError, Terminated, bag_problem,
-                              collect_result, run_distributed, signals_stop_the_run)
-
-    from virtual_cavity.launch.orchestrate import isolation
+                                                   collect_result, isolation, run_distributed,
+                                                   signals_stop_the_run)
 
     domain_id, discovery_range, note = isolation(external, domain)
     try:
@@ -345,8 +360,8 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
         # cavity node left none)
         res = e.result
         if res is None:
+            # local: start-up of vcav (the layers of a command load when it runs)
             from virtual_cavity.sim.engine import RunResult
-            from virtual_cavity.sim.series import Series
             res = RunResult(sc, Series.empty(0, sc.plant.ts_s), engine='distributed')
         res.status = 'failed'
         res.reason = ' '.join(
@@ -360,6 +375,7 @@ def _run_streamed(sc, duration, extra_sinks=(), progress: bool = False, stop=Non
     """``run_inprocess`` into the streamed metrics (and, for a long run, a decimated series) and
     ``extra_sinks``; returns ``(result, metrics)``, the result with its reason when interrupted
     and, for a long run, the decimated series and the streamed full-rate spectrum."""
+    # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.analysis.metrics import forward_w_per_v2
     from virtual_cavity.analysis.streaming import DecimatedSeries, StreamingMetrics
     from virtual_cavity.sim.engine import run_inprocess
@@ -398,10 +414,8 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
     Ctrl-C / SIGTERM end both runs after their current block: the result then has status
     'interrupted' and the samples computed so far, and the bag is finalised so.
     """
-    import shutil
-    import signal as _signal
-    from concurrent.futures import ThreadPoolExecutor
 
+    # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.sim.engine import open_loop_variant
     from virtual_cavity.sim.recording import BagSink
 
@@ -423,6 +437,7 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
         if (out / 'bag').exists():
             shutil.rmtree(out / 'bag')
         try:
+            # local: start-up of vcav (the layers of a command load when it runs)
             from virtual_cavity.sim.recording import recording_topics
             opts = bag_options or {}
             bag_sink = BagSink(out / 'bag', sc, 'inprocess', compression=opts.get('compression'),
@@ -452,6 +467,7 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
             pool.shutdown(wait=True)
         restore()
     if bag_sink:
+        # local: start-up of vcav (the layers of a command load when it runs)
         from virtual_cavity.sim.engine import clip_note, with_note
         bag_sink.close(res.status, with_note(res.reason, clip_note(res.piezo_clip_count)),
                        res.stopped_at_s)
@@ -462,10 +478,10 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
 
 
 def cmd_report(args) -> int:
-    from virtual_cavity.storage.bag import BagError, bag_info
-    from virtual_cavity.sim.config import ConfigError, load_scenario
+    # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.sim.engine import RunResult
     from virtual_cavity.sim.recording import series_from_bag
+    from virtual_cavity.storage.bag import BagError, bag_info
 
     try:
         info = bag_info(args.bag)
@@ -489,7 +505,6 @@ def cmd_report(args) -> int:
             print(f'vcav: error: parameters recorded in {args.bag}: {e}', file=sys.stderr)
             return EXIT_BAD_INPUT
     if sc is None:
-        from virtual_cavity.model.params import Scenario
         sc = Scenario(name='unknown', description='no run_provenance record in the recording: '
                       'the default set point and metrics window')
         print(f'vcav report: {args.bag} has no run_provenance record (it went through another '
@@ -507,6 +522,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_bag(args) -> int:
+    # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.storage.bag import BagError, format_bag_info, recover_bag
 
     try:
@@ -514,6 +530,7 @@ def cmd_bag(args) -> int:
             print(format_bag_info(args.bag))
             return EXIT_OK
         if args.bag_command == 'recover':
+            # local: start-up of vcav (the layers of a command load when it runs)
             from virtual_cavity.sim.recording import complete_steps
             rep = recover_bag(args.bag, args.out)
             print(f"recovered {rep.get('messages')} messages from {rep.get('chunks')} complete "
@@ -540,6 +557,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     not known (a report from a recording).  ``extra_files``: the other files the command wrote
     into ``out`` (named in the list of outputs).
     """
+    # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.analysis import metrics as mx
 
     if save_series:
@@ -571,6 +589,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     }
     (out / 'metrics.json').write_text(json.dumps(doc, indent=2, default=_json_default) + '\n')
     if figures and len(res.series) > 1:
+        # local: start-up of vcav (the layers of a command load when it runs)
         from virtual_cavity.analysis.figures import run_figures
         run_figures(res.series, sc, out, open_loop, spectrum=res.spectrum,
                     open_loop_spectrum=open_loop_spectrum)
@@ -589,10 +608,9 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
 
 def _latency_figure(sc, doc, out: Path) -> bool:
     """tuner_latency.png of a recorded real-time run (the latencies of /cavity/piezo_applied)."""
+    # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.analysis.figures import latency_histogram
-    from virtual_cavity.lockstep import topics as T
     from virtual_cavity.storage.bag import read_raw_messages
-    from virtual_cavity.wire.cdr import decode_vector3_stamped
     lat = [decode_vector3_stamped(raw).z
            for _t, _ty, _ns, raw in read_raw_messages(doc['bag'], [T.PIEZO_APPLIED])]
     rate = 1.0 / (sc.plant.ts_s * doc['real_time']['rate_divider'])
