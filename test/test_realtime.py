@@ -1,11 +1,15 @@
 """The real-time mode's loop without ROS: the plant and the RF loop with the piezo command held
 from outside (virtual_cavity.sim.realtime)."""
+import control as ct
 import numpy as np
 import pytest
 
+from virtual_cavity.analysis.loop_analysis import (critical_delay_s, delayed_command, held_rate,
+                                                   ss_response, tuner_loop)
+from virtual_cavity.model.stepcore import HEALTHY
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
-from virtual_cavity.sim.realtime import HeldPiezoLoop, replay_schedule
+from virtual_cavity.sim.realtime import HeldPiezoLoop, replay_schedule, run_with_latency
 from virtual_cavity.sim.series import Series
 
 
@@ -58,3 +62,44 @@ def test_bad_schedules_are_refused():
         replay_schedule(sc, 100, [5, 3], [1.0, 2.0])
     with pytest.raises(ValueError, match='increase'):
         replay_schedule(sc, 100, [5], [1.0, 2.0])
+
+
+# ---- the tuner loop at the tuner's own rate, with a latency --------------------------------
+
+def test_held_rate_of_a_first_order_system_is_its_exact_sampled_form():
+    a, b, bw, n = 0.97, 0.5, 0.2, 7
+    sys = ct.ss([[a]], [[b, bw]], [[1.0]], [[0.0, 0.0]], 1e-5)
+    h = held_rate(sys, n)
+    assert h.dt == pytest.approx(7e-5)
+    assert float(h.A[0, 0]) == pytest.approx(a ** n, rel=1e-14)
+    assert float(h.B[0, 0]) == pytest.approx(b * (1 - a ** n) / (1 - a), rel=1e-13)
+    # the noise of n steps: variance sum a^2i bw^2
+    assert float(h.B[0, 1]) ** 2 == pytest.approx(bw ** 2 * (1 - a ** (2 * n)) / (1 - a ** 2),
+                                                  rel=1e-12)
+    assert held_rate(sys, 1) is sys
+
+
+def test_delayed_command_multiplies_the_response_by_z_to_the_minus_q():
+    sys = ct.ss([[0.9, 0.1], [0.0, 0.5]], [[1.0], [0.3]], [[1.0, 2.0]], [[0.25]], 1e-3)
+    f = np.array([1.0, 37.0, 211.0, 480.0])
+    z = np.exp(2j * np.pi * f * 1e-3)
+    got = ss_response(delayed_command(sys, 4), f)
+    assert np.allclose(got, ss_response(sys, f) * z ** -4, rtol=1e-12, atol=1e-14)
+
+
+def test_the_loop_analysis_predicts_the_latency_the_real_time_tuner_loop_can_take():
+    """The scenario 'realtime' (tuner PI at 1 kHz): the linearised loop at the tuner's rate
+    becomes unstable at a latency L_c; the in-process real-time loop with a constant latency
+    (the answer to a sample in force L later, held) stays bounded at 0.7 L_c, with the
+    analysis' stationary RMS within 30 %, and diverges at 1.3 L_c."""
+    sc = load_scenario('realtime')
+    pz = sc.plant.piezo.delay_s
+    lat_c = critical_delay_s(sc) - pz
+    assert 1e-3 < lat_c < 10e-3, lat_c
+    ser, code = run_with_latency(sc, 12.0, 0.7 * lat_c)
+    assert code == HEALTHY and len(ser) == 1200000
+    rms = float(np.sqrt(np.mean(ser.detuning_hz[600000:] ** 2)))
+    expect = tuner_loop(sc, delay_s=pz + 0.7 * lat_c).stationary_rms_hz()
+    assert rms == pytest.approx(expect, rel=0.3), (rms, expect)
+    ser, code = run_with_latency(sc, 12.0, 1.3 * lat_c)
+    assert code != HEALTHY and len(ser) < 1200000, (code, len(ser))

@@ -4,7 +4,9 @@ wall-clock pace, the tuner node over ROS 2 (virtual_cavity.ros.realtime_loop).
 * a 2 s real-time run of the scenario ``realtime`` completes, at real time within 5 %, with
   its tuner latency measured, and ``vcav replay`` of its bag re-runs it bit for bit;
 * a tuner node that stops answering (SIGSTOP) leaves its last command in force and fails the
-  run after reply_timeout_s naming it; the bag is finalised.
+  run after reply_timeout_s naming it; the bag is finalised;
+* Ctrl-C (SIGINT to the run's process group, as a terminal sends it) stops every process within
+  2 s and leaves a finalised bag and the run's outputs.
 
 Each test uses its own ROS_DOMAIN_ID (210-219), discovery on LOCALHOST, bounds its wall time and
 stops every process it started by pid.
@@ -58,6 +60,11 @@ def test_real_time_run_keeps_real_time_and_its_bag_replays_bit_for_bit(tmp_path,
     lat = rt['tuner_latency']
     assert rt['answers']['applied'] == lat['n'] > 100, rt
     assert 0 < lat['p50_s'] <= lat['p99_s'] <= lat['max_s'], lat
+    # the linearised tuner loop with the measured latency agrees with the run: it completed, and
+    # the analysis finds the loop stable at the median latency, with a latency limit above it
+    tl = json.loads((out / 'metrics.json').read_text())['real_time']['tuner_loop']
+    assert tl['p50']['stable'] is True and tl['p50']['phase_margin_deg'] > 0, tl
+    assert tl['latency_limit_s'] > lat['p50_s'], tl
     info = bag_info(out / 'bag')
     assert info['topics'][T.PIEZO_APPLIED]['count'] == rt['answers']['applied']
     assert info['topics'][T.PIEZO]['count'] == rt['answers']['answers']
@@ -78,7 +85,8 @@ def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path
     try:
         assert H.wait_for_text(H.cavity_log(out), 'real-time scheduling', proc=p), H.finish(p, 5)
         pids = H.children(out)
-        time.sleep(0.5)
+        # answers have been applied: some chunks of the run are on disk (a condition, not a time)
+        assert H.wait_for_bag_bytes(out / 'bag', 4 << 20, proc=p), H.finish(p, 5)
         t_stop = time.time()
         os.kill(pids['tuner_node'], signal.SIGSTOP)
         _, err = H.finish(p, 60)
@@ -94,3 +102,29 @@ def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path
     # the last command stayed in force: the piezo voltage is constant after the last answer
     pv = ser['piezo_v']
     assert len(pv) > 50000 and np.all(pv[-50000:] == pv[-1])
+
+
+def test_ctrl_c_stops_a_real_time_run_within_2_s_and_keeps_its_outputs(tmp_path):
+    out = tmp_path / 'rt'
+    p = _run(out, 212, duration='30')
+    pids = {}
+    try:
+        assert H.wait_for_text(H.cavity_log(out), 'real-time scheduling', proc=p), H.finish(p, 5)
+        pids = H.children(out)
+        assert H.wait_for_bag_bytes(out / 'bag', 4 << 20, proc=p), H.finish(p, 5)
+        t_int = time.monotonic()
+        os.killpg(p.pid, signal.SIGINT)          # what a terminal sends on Ctrl-C
+        alive = [p.pid] + list(pids.values())
+        while time.monotonic() - t_int < 10 and leftover_processes(alive):
+            time.sleep(0.02)
+        stopped_s = time.monotonic() - t_int
+        _, err = H.finish(p, 10)
+        assert stopped_s < 2.0, (stopped_s, leftover_processes(alive), err)
+        assert p.returncode == 130, err
+        assert 'Traceback' not in err, err
+    finally:
+        H.stop(pids.values())
+    st = bag_info(out / 'bag')['metadata']['run_status']
+    assert st['status'] in ('interrupted', 'failed') and 'interrupt' in st['reason'], st
+    ser = np.load(out / 'series.npz')
+    assert 0 < len(ser['probe']) < 3000000

@@ -237,6 +237,10 @@ def cmd_run(args) -> int:
     # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.sim.engine import compile_kernels
     compile_kernels()
+    # local: imported here, in the start-up, not after the run: the metrics need scipy.signal
+    # (about 0.5 s to import, 1.3 s on a loaded machine), which would delay the end of a run
+    # stopped by Ctrl-C
+    import virtual_cavity.analysis.metrics  # noqa: F401
     startup_s = time.perf_counter() - t_start
     t0 = time.perf_counter()
     metrics = None
@@ -587,6 +591,8 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
                                 or 'suppression_factor' in m else 'none'),
         'metrics': m,
     }
+    if doc['real_time'] and doc['real_time'].get('tuner_latency') and res.status != 'interrupted':
+        doc['real_time'] = dict(doc['real_time'], tuner_loop=_latency_margins(sc, doc['real_time']))
     (out / 'metrics.json').write_text(json.dumps(doc, indent=2, default=_json_default) + '\n')
     if figures and len(res.series) > 1:
         # local: start-up of vcav (the layers of a command load when it runs)
@@ -604,6 +610,20 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     print(f'outputs in {out}/ ({", ".join(names)})')
     return {'completed': EXIT_OK, 'unstable': EXIT_UNSTABLE, 'quench': EXIT_OK,
             'interrupted': EXIT_INTERRUPTED}.get(res.status, EXIT_FAILED)
+
+
+def _latency_margins(sc, rt: dict) -> dict:
+    """The linearised tuner loop with the run's measured tuner latency (p50, p99) added to
+    the piezo delay (analysis.loop_analysis.latency_margins), at the tuner rate of the run."""
+    from threadpoolctl import threadpool_limits
+
+    from virtual_cavity.analysis.loop_analysis import latency_margins
+    lat = rt['tuner_latency']
+    sc_rt = dataclasses.replace(sc, tuner=dataclasses.replace(sc.tuner,
+                                                              rate_divider=rt['rate_divider']))
+    # small matrices: one BLAS thread (two threads on a loaded 2-core machine took 9x longer)
+    with threadpool_limits(limits=1, user_api='blas'):
+        return latency_margins(sc_rt, {q: lat.get(f'{q}_s') for q in ('p50', 'p99')})
 
 
 def _latency_figure(sc, doc, out: Path) -> bool:
@@ -641,6 +661,19 @@ def summary(doc, startup_s: float | None = None) -> str:
                      f"blocks > 1 ms; tuner latency p50 {us(lat['p50_s'])}, p99 "
                      f"{us(lat['p99_s'])}, max {us(lat['max_s'])}; "
                      f"{rt['answers']['late']} late, {rt['missing']} missing answers")
+        tl = rt.get('tuner_loop')
+        if tl:
+            def at(q):
+                r = tl.get(q)
+                if not r:
+                    return f'{q} n/a'
+                if not r['stable']:
+                    return f"{q} ({1e6 * r['latency_s']:.0f} us) unstable"
+                return (f"{q} ({1e6 * r['latency_s']:.0f} us) phase margin "
+                        f"{r['phase_margin_deg']:.1f} deg, gain margin {r['gain_margin_db']:.1f} dB")
+            lines.append(f"  tuner loop with the measured latency added to the piezo delay "
+                         f"(linearised): {'; '.join(at(q) for q in ('p50', 'p99'))}; "
+                         f"unstable from a latency of {1e3 * tl['latency_limit_s']:.3g} ms")
     wall = doc['wall_time_s']
     if wall is None or not math.isfinite(wall):
         lines.append(f"  simulated {g('duration_s')} s (from the recording)")

@@ -57,7 +57,8 @@ from virtual_cavity.model.params import MechanicsParams, PiezoParams, PlantParam
 from virtual_cavity.model.plant import b0_per_s as plant_b0
 from virtual_cavity.sim.engine import tuner_plant_info
 
-__all__ = ['piezo_path', 'feedback_law', 'aff_equivalent', 'TunerLoop', 'tuner_loop',
+__all__ = ['piezo_path', 'held_rate', 'delayed_command', 'feedback_law', 'aff_equivalent', 'TunerLoop',
+           'tuner_loop', 'critical_delay_s', 'latency_margins',
            'RfLoop', 'rf_loop', 'crossings_hz', 'first_rise_above_hz', 'design_crossover_hz',
            'ss_response']
 
@@ -320,9 +321,6 @@ def aff_equivalent(mu: float, phase_rad: float, w0_rad_s: float, ts_s: float) ->
 
 def _controller_objects(tuner: TunerParams, p: PlantParams):
     div = tuner.rate_divider
-    if div != 1:
-        raise NotImplementedError('loop_analysis supports rate_divider = 1 only (the paper\'s '
-                                  f'single-rate loop); got {div}')
     return tuner_controller.make_controller(tuner, p.ts_s * div, tuner_plant_info(p, div))
 
 
@@ -432,17 +430,23 @@ class TunerLoop:
         return self.spectral_radius < 1.0
 
     def margins(self, f_hz: np.ndarray | None = None) -> dict[str, float]:
-        """Gain/phase/stability margins from the exact frequency response (python-control)."""
-        f = default_grid() if f_hz is None else np.asarray(f_hz, float)
+        """Gain/phase/stability margins from the exact frequency response (python-control);
+        the default grid ends below the Nyquist frequency of the loop's sampling."""
+        f = self.grid() if f_hz is None else np.asarray(f_hz, float)
         m = margins_from_response(f, self.loop_gain(f))
         kc = critical_gain_factor(self.plant, self.controller)
         m['critical_gain_factor'] = kc
         m['gain_margin_db_scan'] = float(20 * math.log10(kc)) if 0 < kc < math.inf else kc
         return m
 
+    def grid(self) -> np.ndarray:
+        """The default frequency grid [Hz]: 1 Hz to 5 kHz, or to 0.999 x the Nyquist frequency
+        of a tuner sampled slower than 10 kHz."""
+        return default_grid(f_max=min(5000.0, 0.999 * 0.5 / self.closed.dt))
+
     def bandwidths(self, f_hz: np.ndarray | None = None) -> dict[str, object]:
         """Crossovers of |L| = 1, the -3 dB and 0 dB rise of |S|, the peak of |S|."""
-        f = default_grid() if f_hz is None else np.asarray(f_hz, float)
+        f = self.grid() if f_hz is None else np.asarray(f_hz, float)
         lg = np.abs(self.loop_gain(f))
         s = np.abs(1.0 / (1.0 + self.loop_gain(f)))
         i = int(np.argmax(s))
@@ -579,20 +583,153 @@ def _close(plant: ct.StateSpace, ctrl: ct.StateSpace) -> ct.StateSpace:
                  outputs=['detuning_hz', 'piezo_v'])
 
 
+def held_rate(plant: ct.StateSpace, n: int) -> ct.StateSpace:
+    """The discrete system ``plant`` (``dt = Ts``) seen by a controller sampled every ``n``
+    steps whose command is held for ``n`` steps (``dt = n Ts``).
+
+    Input 0 (the command) is held: ``B_n = sum_{i<n} A^i B_0``, ``A_n = A^n``; the output is
+    read every ``n``-th step (``C``, ``D`` unchanged).  The other inputs (unit white noise per
+    step) enter as ``n`` independent draws: they are replaced by inputs of the same covariance
+    over the held period, ``sum_{i<n} A^i B_w B_w^T A^iT`` (eigen-factored, rank kept), so that
+    the closed loop's stationary RMS at the coarse instants is exact.
+    """
+    n = int(n)
+    if n < 1:
+        raise ValueError(f'held_rate: n = {n}: must be >= 1')
+    if n == 1:
+        return plant
+    a = np.asarray(plant.A, float)
+    b = np.asarray(plant.B, float)
+    c, d = np.asarray(plant.C, float), np.asarray(plant.D, float)
+    an = np.eye(a.shape[0])
+    bu = np.zeros((a.shape[0], 1))
+    bw = b[:, 1:]
+    q = np.zeros((a.shape[0], a.shape[0]))
+    for _ in range(n):
+        bu += an @ b[:, :1]
+        if bw.size:
+            g = an @ bw
+            q += g @ g.T
+        an = a @ an
+    inputs = [plant.input_labels[0]]
+    cols = [bu]
+    if bw.size:
+        lam, v = np.linalg.eigh(0.5 * (q + q.T))
+        keep = lam > 1e-12 * max(float(lam.max()), 1e-300)
+        cols.append(v[:, keep] * np.sqrt(lam[keep]))
+        inputs += [f'noise_{i}' for i in range(int(keep.sum()))]
+    bn = np.hstack(cols)
+    dn = np.zeros((d.shape[0], bn.shape[1]))
+    dn[:, 0] = d[:, 0]
+    return ct.ss(an, bn, c, dn, plant.dt * n, inputs=inputs, outputs=list(plant.output_labels))
+
+
+def delayed_command(plant: ct.StateSpace, q: int) -> ct.StateSpace:
+    """``plant`` with its input 0 (the command) delayed by ``q`` whole samples (a delay line of
+    ``q`` states ahead of it); the other inputs are unchanged."""
+    q = int(q)
+    if q <= 0:
+        return plant
+    a, b = np.asarray(plant.A, float), np.asarray(plant.B, float)
+    c, d = np.asarray(plant.C, float), np.asarray(plant.D, float)
+    nx, ni = a.shape[0], b.shape[1]
+    A = np.zeros((nx + q, nx + q))
+    A[:nx, :nx] = a
+    A[:nx, nx + q - 1] = b[:, 0]           # the plant sees z_q = u[k - q]
+    for j in range(1, q):
+        A[nx + j, nx + j - 1] = 1.0
+    B = np.zeros((nx + q, ni))
+    B[:nx, 1:] = b[:, 1:]
+    B[nx, 0] = 1.0                          # z_1 = u[k - 1]
+    C = np.hstack([c, np.zeros((c.shape[0], q))])
+    C[:, nx + q - 1] = d[:, 0]              # the feedthrough of u[k - q]
+    D = d.copy()
+    D[:, 0] = 0.0
+    return ct.ss(A, B, C, D, plant.dt, inputs=list(plant.input_labels),
+                 outputs=list(plant.output_labels))
+
+
 def tuner_loop(sc: Scenario, delay_s: float | None = None, modes: bool = True,
                plant: ct.StateSpace | None = None) -> TunerLoop:
     """The linearised tuner loop of a scenario (its plant and its tuner controller).
 
-    ``plant`` (from :func:`piezo_path` of the same plant parameters and delay) may be passed to
-    avoid rebuilding it when only the controller changes.
+    ``delay_s``: the loop's whole transport delay from the detuning sample to the piezo [s]
+    (default the piezo's ``delay_s``; add a measured communication latency to it).  A tuner
+    sampled every ``rate_divider`` steps sees the piezo path through :func:`held_rate` (its
+    command held over its period), so the loop is exact at the tuner's own rate.  ``plant``
+    (from :func:`piezo_path` of the same plant parameters and delay, at the tuner's rate) may
+    be passed to avoid rebuilding it when only the controller changes.
     """
     p = sc.plant
     if plant is None:
-        plant = piezo_path(p, delay_s, modes=modes, noise=modes)
+        div = sc.tuner.rate_divider
+        total = p.piezo.delay_s if delay_s is None else float(delay_s)
+        # whole tuner periods of the delay as a delay line at the tuner's rate (exact, and far
+        # smaller than the same delay at Ts), the rest inside the sampled piezo path
+        q = int(math.floor(total / (div * p.ts_s) + 1e-9)) if div > 1 else 0
+        plant = delayed_command(held_rate(piezo_path(p, total - q * div * p.ts_s, modes=modes,
+                                                     noise=modes), div), q)
     ctrl = feedback_law(sc.tuner, p)
+    if not math.isclose(plant.dt, ctrl.dt, rel_tol=1e-12):
+        raise ValueError(f'tuner_loop: the plant is sampled every {plant.dt:g} s, the tuner '
+                         f'every {ctrl.dt:g} s (rate_divider {sc.tuner.rate_divider}: pass a '
+                         f'plant from held_rate)')
     d = p.piezo.delay_s if delay_s is None else float(delay_s)
     return TunerLoop(plant, ctrl, _close(plant, ctrl), d,
                      label=f'scenario {sc.name}' + (f' ({sc.description})' if sc.description else ''))
+
+
+def critical_delay_s(sc: Scenario, d_max_s: float = 0.05, rel_tol: float = 1e-3,
+                     modes: bool = True) -> float:
+    """Smallest loop delay [s] (piezo delay plus latency) at which the scenario's linearised
+    tuner loop is unstable, by bisection on the spectral radius (the loop is assumed stable
+    below it); ``inf`` if stable up to ``d_max_s``, 0 if unstable with no delay at all.
+
+    The delay margin of the loop: for a real-time run, ``critical_delay_s - piezo delay`` is
+    the latency the tuner loop can take.
+    """
+    def stable(d):
+        return tuner_loop(sc, delay_s=d, modes=modes).stable
+    lo, hi = 0.0, max(sc.plant.piezo.delay_s, sc.plant.ts_s)
+    if not stable(lo):
+        return 0.0
+    while stable(hi):
+        lo, hi = hi, 2.0 * hi
+        if hi > d_max_s:
+            return math.inf
+    while hi - lo > rel_tol * hi:
+        mid = 0.5 * (lo + hi)
+        if stable(mid):
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def latency_margins(sc: Scenario, latencies_s: dict[str, float]) -> dict[str, object]:
+    """The scenario's tuner loop with measured communication latencies added to the piezo
+    delay: for each named latency [s] (e.g. ``{'p50': ..., 'p99': ...}``) whether the
+    linearised loop is stable and its margins (gain margin [dB], phase margin [deg], gain and
+    phase crossover [Hz]); and ``latency_limit_s``, the latency [s] at which the loop becomes
+    unstable (:func:`critical_delay_s` less the piezo delay; ``inf`` when none up to 50 ms).
+    """
+    pz = sc.plant.piezo.delay_s
+    out: dict[str, object] = {'piezo_delay_s': pz}
+    for name, lat in latencies_s.items():
+        if lat is None or not math.isfinite(lat):
+            continue
+        loop = tuner_loop(sc, delay_s=pz + max(0.0, float(lat)))
+        m = loop.margins() if loop.stable else {}
+        out[name] = {'latency_s': float(lat), 'stable': loop.stable,
+                     'spectral_radius': loop.spectral_radius,
+                     'gain_margin_db': m.get('gain_margin_db'),
+                     'phase_margin_deg': m.get('phase_margin_deg'),
+                     'gain_crossover_hz': m.get('gain_crossover_hz'),
+                     'phase_crossover_hz': m.get('phase_crossover_hz')}
+    crit = critical_delay_s(sc)
+    out['latency_limit_s'] = crit - pz if math.isfinite(crit) and crit > 0 else (
+        math.inf if not math.isfinite(crit) else 0.0)
+    return out
 
 
 def open_loop_rms_hz(p: PlantParams) -> float:

@@ -83,21 +83,31 @@ class _Proc:
     def poll(self) -> int | None:
         return self.popen.poll()
 
-    def stop(self, grace_s: float) -> int | None:
-        """SIGTERM, wait ``grace_s``, SIGKILL; returns the exit code."""
+    def terminate(self) -> None:
+        """SIGTERM (and SIGCONT: a stopped, SIGSTOP'ed process handles SIGTERM only once it
+        runs again), if it still runs."""
         if self.popen.poll() is None:
             self.stopped_by_us = True
             try:
                 self.popen.send_signal(signal.SIGTERM)
-                # a stopped (SIGSTOP, hung) process handles SIGTERM only once it runs again
                 self.popen.send_signal(signal.SIGCONT)
-                self.popen.wait(grace_s)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                try:
-                    self.popen.wait(5.0)
-                except subprocess.TimeoutExpired:  # pragma: no cover - unkillable
-                    pass
+            except ProcessLookupError:      # it has just exited
+                pass
+
+    def stop(self, grace_s: float, deadline: float | None = None) -> int | None:
+        """SIGTERM, wait until ``grace_s`` from now (or the monotonic ``deadline``), SIGKILL;
+        returns the exit code."""
+        self.terminate()
+        if deadline is None:
+            deadline = time.monotonic() + grace_s
+        try:
+            self.popen.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            try:
+                self.popen.wait(5.0)
+            except subprocess.TimeoutExpired:  # pragma: no cover - unkillable
+                pass
         self._log.close()
         return self.popen.returncode
 
@@ -407,10 +417,10 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
             watch.close(_steps_done(run_dir / 'cavity_run.json'))
         if failure and abort_file is not None:     # why the run stops, for the bag's run_status
             abort_file.write_text(failure)
-        codes = {}
-        # the recorder last: it takes what the others published before they stopped
-        for role in sorted(procs, key=lambda r: r == 'recorder'):
-            codes[role] = procs[role].stop(grace_s)
+        # every node at once (so that stopping takes the slowest node's time, not the sum:
+        # Ctrl-C ends a run within about a second), the recorder last: it takes what the
+        # others published before they stopped
+        codes = stop_processes(procs, grace_s)
     say('stopped ' + ', '.join(f'{NODES[r][0]} (pid {procs[r].pid}, exit {_code(c)})'
                                for r, c in codes.items()))
     files['logs'] = str(logs)
@@ -468,6 +478,19 @@ def _steps_done(run_json: Path) -> int | None:
         return int(json.loads(run_json.read_text()).get('steps'))
     except (OSError, ValueError, TypeError):
         return None
+
+
+def stop_processes(procs: Mapping[str, _Proc], grace_s: float) -> dict[str, int | None]:
+    """Stop every process of ``procs`` by pid: SIGTERM to all but the recorder at once, each
+    given ``grace_s`` from then before SIGKILL; then the recorder.  Returns the exit codes."""
+    first = [r for r in procs if r != 'recorder']
+    for r in first:
+        procs[r].terminate()
+    deadline = time.monotonic() + grace_s
+    codes = {r: procs[r].stop(grace_s, deadline) for r in first}
+    if 'recorder' in procs:
+        codes['recorder'] = procs['recorder'].stop(grace_s)
+    return codes
 
 
 def wait_for_exit(procs: Mapping[str, _Proc], master: str, grace_s: float) -> None:

@@ -318,6 +318,15 @@ class RealTimeRun:
             wall = monotonic() - t0
             cpu = 0.0
             exit_code = 130
+        except Exception:
+            if cav.node.context.ok():
+                raise
+            # SIGINT/SIGTERM: rclpy's signal handler shut the context down under a publish
+            # (RCLError 'context is invalid'): an interruption, the bag is finalised as one
+            status, reason = 'failed', 'interrupted (SIGINT/SIGTERM)'
+            wall = monotonic() - t0
+            cpu = 0.0
+            exit_code = 130
         finally:
             gc.enable()
             undo_realtime_os(rt_os)

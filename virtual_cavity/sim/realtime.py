@@ -101,6 +101,43 @@ def replay_schedule(sc, n: int, applied_steps, applied_v) -> tuple[Series, int]:
     return ser, code
 
 
+def run_with_latency(sc, duration_s: float, latency_s: float) -> tuple[Series, int]:
+    """The real-time loop with a fixed tuner latency, in-process and deterministic: the tuner's
+    answer to the sample of step k (every ``rate_divider`` steps) is in force from step
+    ``k + L``, ``L = round(latency_s / Ts) >= 1``, held until the next one; returns
+    ``(series, code)`` as :func:`replay_schedule`.
+
+    What a real-time run does with a constant latency: the time-domain check of the loop
+    analysis with the latency added to the piezo delay
+    (:func:`virtual_cavity.analysis.loop_analysis.tuner_loop` with ``delay_s`` = piezo delay +
+    latency).  The tuner is the scenario's built-in controller object.
+    """
+    ts = sc.plant.ts_s
+    n = int(round(duration_s / ts))
+    lat = max(1, int(round(latency_s / ts)))
+    div = sc.tuner.rate_divider
+    loop = HeldPiezoLoop(sc, n)
+    tuner = make_objects(sc)[2]
+    ser = Series.empty(n, ts)
+    pending: list[tuple[int, float]] = []      # (step it acts from, V), in step order
+    k, v, sample, code = 0, 0.0, 0, 0
+    while k < n:
+        edge = min(sample + 1, pending[0][0] if pending else n, n)
+        m = edge - k
+        view = Series(ts, {f: a[k:k + m] for f, a in ser.data.items()})
+        done, code = loop.advance(view, m, v)
+        k += done
+        if done < m:
+            return ser.truncated(k), code
+        if k == sample + 1:
+            pending.append((sample + lat, float(tuner.step(sample * ts,
+                                                           float(ser.detuning_hz[sample])))))
+            sample += div
+        while pending and pending[0][0] <= k:
+            v = pending.pop(0)[1]
+    return ser, code
+
+
 def replay_realtime(bag_path):
     """Re-run a real-time recording in-process with its recorded schedule of applied piezo
     commands: ``(replayed series, recorded series, [fields that differ])``.  The plant and the
