@@ -6,8 +6,9 @@ For each scenario and tuner rate (``--dividers``: the tuner's rate_divider, 10 =
 (target 1.00 +- 0.01), the plant's lateness against the wall clock (max, blocks more than 1 ms
 late), the tuner latency (sample publication to application: p50, p99, max), late, stale and
 missing answers, the cost of a 100 us block in the loop, which of SCHED_FIFO / mlockall were in
-force, the run's status and its detuning RMS against the in-process (= lockstep) run of the
-same scenario, seed and tuner rate.
+force, the run's status, its detuning RMS against the in-process (= lockstep) run of the
+same scenario, seed and tuner rate, and the linearised tuner loop with the measured p50/p99
+latency added to the piezo delay (stable or not, phase and gain margins, the latency limit).
 """
 import argparse
 import json
@@ -29,6 +30,8 @@ def one(scenario: str, div: int, duration: float, out: Path, domain: int) -> dic
            '--quiet', '--domain', str(domain), '--set', f'tuner_node.rate_divider={div}']
     r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ))
     run = json.loads((out / 'distributed' / 'cavity_run.json').read_text())
+    metrics = json.loads((out / 'metrics.json').read_text()) if (out / 'metrics.json').is_file() \
+        else {}
     ser = np.load(out / 'series.npz')
     half = len(ser['detuning_hz']) // 2
     det = ser['detuning_hz'][half:]
@@ -39,7 +42,23 @@ def one(scenario: str, div: int, duration: float, out: Path, domain: int) -> dic
             'steps': run['steps'], 'rt': run['real_time'],
             'rms_hz': float(np.sqrt(np.mean(det ** 2))) if len(det) else float('nan'),
             'lockstep_rms_hz': float(np.sqrt(np.mean(ref_det ** 2))) if len(ref_det) else float('nan'),
-            'lockstep_status': res.status}
+            'lockstep_status': res.status,
+            'tuner_loop': (metrics.get('real_time') or {}).get('tuner_loop') or {}}
+
+
+def _loop_text(tl: dict) -> str:
+    """The linearised tuner loop with the measured latency (metrics.json real_time.tuner_loop)."""
+    if not tl:
+        return 'tuner loop analysis: n/a'
+    parts = []
+    for q in ('p50', 'p99'):
+        r = tl.get(q)
+        if r:
+            parts.append(f"{q} {'stable' if r['stable'] else 'UNSTABLE'}"
+                         + (f", PM {r['phase_margin_deg']:.0f} deg, GM {r['gain_margin_db']:.1f} dB"
+                            if r['stable'] else ''))
+    return (f"tuner loop with the latency: {'; '.join(parts)}; latency limit "
+            f"{1e3 * tl['latency_limit_s']:.2f} ms")
 
 
 def main(argv=None) -> int:
@@ -74,7 +93,8 @@ def main(argv=None) -> int:
                       f"missing {rt['missing']}; loop us/block: answers {cost['answers']:.0f}, "
                       f"plant+RF {cost['plant_and_rf']:.0f}, publishing {cost['publishing']:.0f}; "
                       f"detuning RMS (2nd half) {r['rms_hz']:.3f} Hz vs in-process "
-                      f"{r['lockstep_rms_hz']:.3f} Hz ({r['lockstep_status']}); os {rt['os']}; load "
+                      f"{r['lockstep_rms_hz']:.3f} Hz ({r['lockstep_status']}); "
+                      f"{_loop_text(r['tuner_loop'])}; os {rt['os']}; load "
                       f"{os.getloadavg()[0]:.2f}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1, default=str))
