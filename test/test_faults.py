@@ -554,7 +554,10 @@ def test_ctrl_c_on_vcav_run_stops_every_child_and_finalises_the_bag(tmp_path):
     p = _vcav_run(out, 157)
     pids = {}
     try:
-        pids = _running(p, out, 0.5)
+        pids = _running(p, out, 0.0)
+        # steps are done: chunks of the run on disk (a condition: after the discovery the
+        # master watches 0.5 s for a second publisher, longer on a loaded machine)
+        assert H.wait_for_bag_bytes(out / 'bag', 1 << 20, proc=p), H.finish(p, 5)
         t0 = time.monotonic()
         os.killpg(p.pid, signal.SIGINT)        # what a terminal sends on Ctrl-C
         _, err = H.finish(p, 40)

@@ -185,6 +185,11 @@ class LockstepMaster:
         self.linger_s = float(linger_s)
         #: called at most every IDLE_EVERY_S while the master waits for answers (None: never)
         self.idle = idle
+        #: ``interrupted(exc) -> bool``: whether an exception raised by a publication or a take
+        #: is the effect of SIGINT/SIGTERM (rclpy's signal handler shuts the context down, and
+        #: a publication in that moment raises); such a run ends as interrupted, its bag
+        #: finalised.  None: only KeyboardInterrupt is.
+        self.interrupted: Callable[[BaseException], bool] | None = None
         #: the hand-off of final steps to the bag: ``due(k)``, ``feed(upto)``, ``steps``
         #: (virtual_cavity.sim.recording.BlockFeed), with ``bag`` its BagSink; None: no bag
         self.feed = None
@@ -394,6 +399,9 @@ class LockstepMaster:
                     self.late_channel.wait(0.02)
         except (self.error_cls, KeyboardInterrupt):
             pass
+        except Exception as e:  # noqa: BLE001 - re-raised unless it is an interruption
+            if not (self.interrupted is not None and self.interrupted(e)):
+                raise
         return min(k_done, self.late.n_given)
 
     # --- the bag -------------------------------------------------------------------------
@@ -488,6 +496,13 @@ class LockstepMaster:
             log.error(reason)
             exit_code = 2
             k_done = source.failed(k_done, False)
+        except Exception as e:  # noqa: BLE001 - re-raised unless it is an interruption
+            if not (self.interrupted is not None and self.interrupted(e)):
+                raise
+            status, reason = 'failed', 'interrupted (SIGINT/SIGTERM)'
+            wall = perf() - wall0
+            exit_code = 130
+            k_done = source.failed(k_done, True)
         except KeyboardInterrupt:
             status, reason = 'failed', 'interrupted (SIGINT/SIGTERM)'
             wall = perf() - wall0

@@ -308,6 +308,8 @@ class CavityNode(TimeMasterNode):
             late=late, real_time_factor=own['real_time_factor'], recorder=self.rec,
             discovery_timeout_s=own['discovery_timeout_s'], linger_s=own['linger_s'])
         master.channels += [tuner_waiter, self.disc_waiter]
+        # a publication in the moment of SIGINT/SIGTERM raises (context shut down): interrupted
+        master.interrupted = lambda e: not self.node.context.ok()
         master.linger_channel = self.disc_waiter
         return master
 

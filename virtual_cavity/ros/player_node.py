@@ -202,6 +202,8 @@ class PlayerNode(TimeMasterNode):
             real_time_factor=own['real_time_factor'], recorder=self.rec,
             discovery_timeout_s=own['discovery_timeout_s'], linger_s=own['linger_s'])
         master.raw_answers = True
+        # a publication in the moment of SIGINT/SIGTERM raises (context shut down): interrupted
+        master.interrupted = lambda e: not self.node.context.ok()
         if self.bag is not None:
             from virtual_cavity.sim.recording import MessageFeed
             master.feed = MessageFeed(self.bag, own['bag_block_steps'], self.NodeError)
