@@ -18,6 +18,11 @@ drive, without stepping the controller again.
 
 The controller is a plain discrete PI on I and Q (u = kp e + x, x += ki Ts e) towards a set
 point of magnitude ``setpoint_v`` at phase 0, with Ts taken from the stamps.
+
+Diagnostics (not part of the contract; the cavity node does not see them): every
+``diagnostics_every`` samples (0 = never) its integrator state on
+/external_llrf/integrator (Vector3Stamped, stamp = the sample's, x = I, y = Q [drive units]).
+Record them with the run: ``vcav run 5 --external llrf --record-extra /external_llrf/integrator``.
 """
 import sys
 
@@ -44,6 +49,7 @@ class ExternalPi(Node):
         self.ki = float(self.declare_parameter('ki', 0.05).value)
         #: exit when no probe sample came for this long after the first one [s]
         self.idle_timeout_s = float(self.declare_parameter('idle_timeout_s', 10.0).value)
+        self.diagnostics_every = int(self.declare_parameter('diagnostics_every', 10).value)
         self.xi = self.xq = 0.0
         self.last_stamp = None   # (sec, nanosec) of the last sample answered
         self.last_drive = (0.0, 0.0)
@@ -56,6 +62,10 @@ class ExternalPi(Node):
         self.create_subscription(String, '/cavity/status', self.on_status, STATUS_QOS)
         self.out = Vector3Stamped()
         self.out.header.frame_id = 'drive'
+        self.diag_pub = self.create_publisher(Vector3Stamped, '/external_llrf/integrator',
+                                              SAMPLE_QOS)
+        self.diag = Vector3Stamped()
+        self.diag.header.frame_id = 'integrator'
         self.get_logger().info(f'external PI ready: set point {self.setpoint_v:g} V, '
                                f'kp {self.kp:g}, ki {self.ki:g}')
 
@@ -78,6 +88,10 @@ class ExternalPi(Node):
         self.xq += self.ki * ts * e_q
         self.last_stamp, self.last_drive = stamp, (u_i, u_q)
         self.send(msg, u_i, u_q)
+        if self.diagnostics_every and self.answered % self.diagnostics_every == 0:
+            self.diag.header.stamp = msg.header.stamp
+            self.diag.vector.x, self.diag.vector.y = float(self.xi), float(self.xq)
+            self.diag_pub.publish(self.diag)
         self.answered += 1
 
     def send(self, probe: Vector3Stamped, u_i: float, u_q: float) -> None:

@@ -939,3 +939,36 @@ def test_vcav_run_bag_options_compression_and_control_topics(tmp_path, capsys):
     doc = json.loads((out / 'report' / 'metrics.json').read_text())
     assert 'forward_power_peak_w' not in doc['metrics']
     assert doc['metrics']['detuning_rms_hz'] > 0
+
+
+def test_a_second_storage_file_added_to_a_bag_reads_as_one_bag(tmp_path):
+    from virtual_cavity.storage.merge import add_storage_file
+    from virtual_cavity.storage.bag import BagError, BagWriter, bag_info, read_raw_messages
+    from virtual_cavity.wire.cdr import encode_vector3_stamped
+    v3 = 'geometry_msgs/msg/Vector3Stamped'
+    with BagWriter(tmp_path / 'bag') as w:
+        w.add_topic('/a', v3)
+        for k in range(5):
+            w.write('/a', encode_vector3_stamped(0, k * 10, 'a', k, 0, 0), k * 10)
+    with BagWriter(tmp_path / 'x') as w:
+        w.add_topic('/extra', v3)
+        for k in range(3):
+            w.write('/extra', encode_vector3_stamped(0, 7 + k * 20, 'e', k, 0, 0), 7 + k * 20)
+    moved = add_storage_file(tmp_path / 'bag', tmp_path / 'x')
+    assert moved.name == 'bag_1.mcap' and not (tmp_path / 'x').exists()
+    info = bag_info(tmp_path / 'bag')
+    assert info['relative_file_paths'] == ['bag_0.mcap', 'bag_1.mcap']
+    assert {t: v['count'] for t, v in info['topics'].items()} == {'/a': 5, '/extra': 3}
+    assert info['message_count'] == 8 and info['start_ns'] == 0 and info['end_ns'] == 47
+    meta = (tmp_path / 'bag' / 'metadata.yaml').read_text()
+    assert 'message_count: 8' in meta and 'nanoseconds: 47' in meta
+    assert sorted(t for _, _, t, _ in read_raw_messages(tmp_path / 'bag')) == \
+        sorted([0, 10, 20, 30, 40, 7, 27, 47])
+    # a topic with two types, or an unfinished bag, is refused naming the bag
+    with BagWriter(tmp_path / 'y') as w:
+        w.add_topic('/a', 'std_msgs/msg/String')
+    with pytest.raises(BagError, match='y.*topic /a'):
+        add_storage_file(tmp_path / 'bag', tmp_path / 'y')
+    (tmp_path / 'z').mkdir()
+    with pytest.raises(BagError, match='z.*not finalised'):
+        add_storage_file(tmp_path / 'bag', tmp_path / 'z')

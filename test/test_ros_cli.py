@@ -45,3 +45,59 @@ def test_vcav_run_external_llrf_with_the_example_controller(tmp_path):
         except subprocess.TimeoutExpired:
             ext.kill()
             ext.wait(timeout=10)
+
+
+def test_record_extra_puts_a_foreign_controllers_diagnostics_into_the_run_bag(tmp_path):
+    """--record-extra: the example controller's integrator state (a topic the cavity node does
+    not see), recorded by recorder_node into a second storage file of the run's bag."""
+    from virtual_cavity.storage.bag import bag_info, read_raw_messages
+    from virtual_cavity.wire.cdr import decode_vector3_stamped
+    from virtual_cavity.sim.recording import series_from_bag
+    env = dict(os.environ, ROS_DOMAIN_ID='62', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    ext = subprocess.Popen([sys.executable, str(REPO / 'examples' / 'external_llrf_controller.py'),
+                            '--ros-args', '-p', 'diagnostics_every:=10'],
+                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    topic = '/external_llrf/integrator'
+    try:
+        out = tmp_path / 'run'
+        r = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', 'run', '1', '--external',
+                            'llrf', '--duration', '0.02', '--out', str(out), '--no-figures',
+                            '--quiet', '--record-extra', topic], env=env, capture_output=True,
+                           text=True, timeout=240)
+        assert r.returncode == 0, r.stdout + r.stderr
+    finally:
+        ext.send_signal(signal.SIGTERM)
+        try:
+            ext.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            ext.kill()
+            ext.wait(timeout=10)
+    bag = out / 'bag'
+    info = bag_info(bag)
+    assert info['relative_file_paths'] == ['bag_0.mcap', 'bag_1.mcap'], info['relative_file_paths']
+    assert not (out / 'bag.extra').exists()
+    # one message per 10 samples answered (2000 samples), each logged at its sample's stamp
+    assert info['topics'][topic]['count'] == 200, info['topics'][topic]
+    assert info['topics'][topic]['type'] == 'geometry_msgs/msg/Vector3Stamped'
+    msgs = list(read_raw_messages(bag, [topic]))
+    stamps = []
+    for _t, _ty, log_ns, raw in msgs:
+        m = decode_vector3_stamped(raw)
+        assert m.sec * 1_000_000_000 + m.nanosec == log_ns
+        stamps.append(log_ns)
+    assert sorted(stamps) == [k * 10_000 for k in range(0, 2000, 10)]
+    # the run's own topics are untouched: a message per step, the series as before
+    assert info['topics']['/cavity/probe']['count'] == 2000
+    assert len(series_from_bag(bag)) == 2000
+    meta = (bag / 'metadata.yaml').read_text()
+    assert 'bag_1.mcap' in meta and f'message_count: {info["message_count"]}' in meta
+
+
+def test_record_extra_refuses_what_it_cannot_record(tmp_path):
+    r = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', 'run', '1', '--engine',
+                        'inprocess', '--duration', '0.001', '--out', str(tmp_path),
+                        '--record-extra', '/cavity/probe', 'relative/name'],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert '--record-extra' in r.stderr and '/cavity/probe' in r.stderr
+    assert 'relative/name' in r.stderr and 'Traceback' not in r.stderr

@@ -112,6 +112,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument('--bag-topics', choices=('all', 'control'), default='all',
                    help='all (default): every topic; control: leave out the analysis topics '
                         '/cavity/forward, /cavity/reflected, /cavity/detuning_parts')
+    r.add_argument('--record-extra', nargs='+', default=[], metavar='TOPIC',
+                   help='distributed engine: also record these topics of other nodes (e.g. a '
+                        'foreign controller\'s diagnostics) into the bag, as a second storage '
+                        'file (recorder_node; README, "Recording")')
     r.add_argument('--quiet', action='store_true', help='no progress display')
     rp = sub.add_parser('report', help='recompute metrics and figures from a recording alone')
     rp.add_argument('bag', help='bag directory (or .mcap file) written by vcav run')
@@ -214,6 +218,14 @@ def cmd_run(args) -> int:
     except (ConfigError, BagError, DisturbanceExhausted) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT
+    from virtual_cavity.lockstep.topics import TYPES as RUN_TOPICS
+    bad_topics = [t for t in args.record_extra if not t.startswith('/') or t in RUN_TOPICS]
+    if args.record_extra and (args.engine != 'distributed' or args.no_bag or bad_topics):
+        print('vcav: error: --record-extra TOPIC...: records topics of other nodes into the bag '
+              'of a distributed run (no --engine inprocess, no --no-bag); each an absolute name '
+              'that the cavity node does not record already'
+              + (f' (not: {", ".join(bad_topics)})' if bad_topics else ''), file=sys.stderr)
+        return EXIT_BAD_INPUT
     if args.real_time and (args.engine != 'distributed' or 'llrf' in args.external):
         print('vcav: error: --real-time runs the distributed engine with the RF loop in the '
               'cavity node: no --engine inprocess, no --external llrf', file=sys.stderr)
@@ -250,7 +262,7 @@ def cmd_run(args) -> int:
                                real_time_factor=args.real_time_factor,
                                reply_timeout_s=args.reply_timeout, domain=args.domain,
                                bag_options=_bag_options(args), real_time=args.real_time,
-                               progress=not args.quiet)
+                               progress=not args.quiet, record_extra=args.record_extra)
         if isinstance(res, int):
             return res
     # the open-loop twin runs the built-in RF controller: a run with an external RF controller
@@ -317,7 +329,7 @@ def external_description(description: str, external) -> str:
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                      real_time_factor: float = 0.0, reply_timeout_s: float = 10.0,
                      domain: int | None = None, bag_options: dict | None = None,
-                     real_time: bool = False, progress: bool = False):
+                     real_time: bool = False, progress: bool = False, record_extra=()):
     """The distributed run (its time master, the cavity node, writes out/bag).  Ctrl-C / SIGTERM stop every
     node (the bag is finalised as 'interrupted'): exit code EXIT_INTERRUPTED.  A failure is
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
@@ -343,7 +355,8 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                                    reply_timeout_s=reply_timeout_s, domain_id=domain_id,
                                    discovery_range=discovery_range,
                                    node_overrides=over if record else None,
-                                   real_time=real_time, progress=progress)
+                                   real_time=real_time, progress=progress,
+                                   record_extra=tuple(record_extra))
     except (KeyboardInterrupt, Terminated):
         problem = bag_problem(out / 'bag') if record else ''
         print('vcav: interrupted; every node is stopped'

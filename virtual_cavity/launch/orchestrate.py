@@ -23,6 +23,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -218,6 +219,7 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
                     record: bool = False,
                     real_time: bool = False,
                     progress: bool = False,
+                    record_extra: Sequence[str] = (),
                     ) -> DistributedRunResult:
     """Run ``scenario`` with the cavity, LLRF and tuner nodes as separate processes.
 
@@ -327,9 +329,19 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     }
     cavity_p.update(overrides['cavity'])
     abort_file = None
+    extra_bag = base / EXTRA_BAG
     if record:
         # the time master writes the bag itself (docs/distributed.md, "Recording")
         abort_file = prepare_bag(sc, base / 'bag', run_dir, cavity_p)
+    if record_extra and not record:
+        raise ValueError('record_extra: the extra topics go into the run\'s bag (record=True)')
+    if record_extra:
+        # foreign topics: a recorder_node beside the time master, its storage file added to
+        # the run's bag when the run has ended (storage/merge.py)
+        if extra_bag.exists():
+            shutil.rmtree(extra_bag)
+        recorder_p = {'bag': str(extra_bag), 'extra_topics': list(record_extra),
+                      'engine': 'distributed', 'drain_s': 0.3}
     ctrl_p = {'start_timeout_s': float(disc + 30.0),
               'idle_timeout_s': float(reply_timeout_s + 10.0)}
     if real_time:
@@ -342,6 +354,9 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     watch = None
     t_start = time.monotonic()
     try:
+        if record_extra:
+            procs['recorder'] = _start('recorder', params_file, recorder_p, python, penv, logs,
+                                       node_prefix, files)
         for role in roles:
             if role in external:
                 continue
@@ -431,6 +446,11 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
             files['bag'] = str(base / 'bag')
             if result is not None:
                 result.files['bag'] = files['bag']
+        if record_extra and not bag_error:
+            extra = add_extra_topics(base / 'bag', extra_bag)
+            if result is not None:
+                result.lockstep['extra_topics'] = extra
+            say(f'extra topics in {base / "bag"}: {extra}')
         if bag_error:
             if result is not None:
                 result.lockstep['bag_error'] = bag_error
@@ -559,6 +579,24 @@ def collect_result(sc: Scenario, run_dir: Path,
         reason=summary.get('reason', ''), stopped_at_s=summary.get('stopped_at_s'),
         engine='distributed', piezo_clip_count=int(summary.get('piezo_clip_count', 0)),
         quench=summary.get('quench'), lockstep=summary, files=dict(files))
+
+
+#: the recorder of extra topics writes here (beside the run's bag), until the merge
+EXTRA_BAG = 'bag.extra'
+
+
+def add_extra_topics(bag_dir: Path, extra_bag: Path) -> dict[str, object]:
+    """Add the extra topics' storage file (``extra_bag``, the recorder's bag) to the run's bag
+    ``bag_dir``; returns {topic: message count}, or {'error': why} when the recorder left no
+    finalised bag (it is then kept where it is)."""
+    from virtual_cavity.storage.bag import BagError, bag_info
+    from virtual_cavity.storage.merge import add_storage_file
+    try:
+        topics = bag_info(extra_bag)['topics']
+        add_storage_file(bag_dir, extra_bag)
+    except BagError as e:
+        return {'error': f'the extra topics were not added to {bag_dir}: {e}'}
+    return {t: v['count'] for t, v in topics.items()}
 
 
 def bag_problem(bag_dir: str | Path) -> str:

@@ -56,6 +56,10 @@ sched_idle              true        run every thread of the recorder under SCHED
                                     it takes only CPU time the lockstep leaves idle, and while
                                     it waits its turn the samples queue up, so a burst costs
                                     the publishers one wake-up instead of one per message
+extra_topics            []          record these foreign topics instead (topics the time master
+                                    does not see, e.g. a foreign controller's diagnostics;
+                                    virtual_cavity.ros.extra_recorder), until drain_s after
+                                    'finished' or SIGINT/SIGTERM
 ======================  ==========  ==========================================================
 
 Exit code: 0 after a recorded run ('finished' received), 130 after SIGINT/SIGTERM, 2 on an
@@ -92,6 +96,7 @@ OWN_PARAMETERS = {
     'drain_s': 0.1,
     'nice': 0,
     'sched_idle': True,
+    'extra_topics': [''],
 }
 
 _STAMP = struct.Struct('<iI')       # header.stamp (or Clock.clock) after the CDR encapsulation
@@ -351,6 +356,13 @@ class RecorderNode:
         # parameters the node does not know are ignored (e.g. a whole --params-file of a run)
         if not own['bag']:
             raise NodeError("parameter 'bag' (the bag directory to write) is required")
+        #: the recording of foreign topics (extra_topics), or None: the contract's topics
+        self.extra = None
+        if any(own['extra_topics']):
+            from virtual_cavity.ros.extra_recorder import ExtraRecording
+            self.extra = ExtraRecording(self.node, own['extra_topics'], own['bag'],
+                                        own['engine'], own['drain_s'], NodeError)
+            return
         topics = [t for t in own['topics'] if t] or ['all']
         if topics == ['all']:
             topics = list(RECORDED_TOPICS)
@@ -457,6 +469,9 @@ class RecorderNode:
 
     def run(self) -> int:
         from virtual_cavity.ros.common_node import Waiter
+
+        if self.extra is not None:
+            return self.extra.run()
 
         T, own, asm, log = self.T, self.own, self.asm, self.log
         if own['nice']:
