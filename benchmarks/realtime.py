@@ -53,7 +53,9 @@ def _loop_text(tl: dict) -> str:
     parts = []
     for q in ('p50', 'p99'):
         r = tl.get(q)
-        if r:
+        if r and r['stable'] is None:
+            parts.append(f"{q} {r['note']}")
+        elif r:
             parts.append(f"{q} {'stable' if r['stable'] else 'UNSTABLE'}"
                          + (f", PM {r['phase_margin_deg']:.0f} deg, GM {r['gain_margin_db']:.1f} dB"
                             if r['stable'] else ''))

@@ -253,6 +253,7 @@ def cmd_run(args) -> int:
     # (about 0.5 s to import, 1.3 s on a loaded machine), which would delay the end of a run
     # stopped by Ctrl-C
     import virtual_cavity.analysis.metrics  # noqa: F401
+    import mcap.reader  # noqa: F401  (local: the check of the bag at the end, likewise)
     startup_s = time.perf_counter() - t_start
     t0 = time.perf_counter()
     metrics = None
@@ -604,7 +605,10 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
                                 or 'suppression_factor' in m else 'none'),
         'metrics': m,
     }
-    if doc['real_time'] and doc['real_time'].get('tuner_latency') and res.status != 'interrupted':
+    # the loop analysis with the measured latency, for a run whose tuner loop ran to its end
+    # (not for one stopped by a fault or Ctrl-C: it would only delay the end)
+    if doc['real_time'] and doc['real_time'].get('tuner_latency') and res.status in (
+            'completed', 'unstable', 'quench'):
         doc['real_time'] = dict(doc['real_time'], tuner_loop=_latency_margins(sc, doc['real_time']))
     (out / 'metrics.json').write_text(json.dumps(doc, indent=2, default=_json_default) + '\n')
     if figures and len(res.series) > 1:
@@ -680,6 +684,8 @@ def summary(doc, startup_s: float | None = None) -> str:
                 r = tl.get(q)
                 if not r:
                     return f'{q} n/a'
+                if r['stable'] is None:
+                    return f"{q} ({1e6 * r['latency_s']:.0f} us) {r['note']}"
                 if not r['stable']:
                     return f"{q} ({1e6 * r['latency_s']:.0f} us) unstable"
                 return (f"{q} ({1e6 * r['latency_s']:.0f} us) phase margin "

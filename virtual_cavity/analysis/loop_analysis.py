@@ -706,17 +706,28 @@ def critical_delay_s(sc: Scenario, d_max_s: float = 0.05, rel_tol: float = 1e-3,
     return 0.5 * (lo + hi)
 
 
+#: latencies above this are not analysed by :func:`latency_margins` [s]
+MAX_LATENCY_S = 0.05
+
+
 def latency_margins(sc: Scenario, latencies_s: dict[str, float]) -> dict[str, object]:
     """The scenario's tuner loop with measured communication latencies added to the piezo
     delay: for each named latency [s] (e.g. ``{'p50': ..., 'p99': ...}``) whether the
     linearised loop is stable and its margins (gain margin [dB], phase margin [deg], gain and
     phase crossover [Hz]); and ``latency_limit_s``, the latency [s] at which the loop becomes
     unstable (:func:`critical_delay_s` less the piezo delay; ``inf`` when none up to 50 ms).
+    A latency above ``MAX_LATENCY_S`` is not analysed (``stable`` None, with a note).
     """
     pz = sc.plant.piezo.delay_s
     out: dict[str, object] = {'piezo_delay_s': pz}
     for name, lat in latencies_s.items():
         if lat is None or not math.isfinite(lat):
+            continue
+        if lat > MAX_LATENCY_S:
+            # (a delay line of one state per tuner period: seconds of latency would take
+            # minutes of eigenvalues, and no tuner loop here holds 50 ms)
+            out[name] = {'latency_s': float(lat), 'stable': None,
+                         'note': f'not analysed: beyond {1e3 * MAX_LATENCY_S:g} ms'}
             continue
         loop = tuner_loop(sc, delay_s=pz + max(0.0, float(lat)))
         m = loop.margins() if loop.stable else {}
