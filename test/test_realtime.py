@@ -103,3 +103,20 @@ def test_the_loop_analysis_predicts_the_latency_the_real_time_tuner_loop_can_tak
     assert rms == pytest.approx(expect, rel=0.3), (rms, expect)
     ser, code = run_with_latency(sc, 12.0, 1.3 * lat_c)
     assert code != HEALTHY and len(ser) < 1200000, (code, len(ser))
+
+
+def test_the_delay_aware_tuner_of_realtime_dadrc_holds_latencies_that_break_the_pi():
+    """config/scenario_realtime_dadrc.yaml: at 8 ms of latency (3.5 x the limit of the PI of
+    'realtime') the linearised loop is stable and the in-process real-time loop stays bounded,
+    its detuning RMS that of the analysis with the 80 Hz line added, within 30 %."""
+    sc = load_scenario('realtime_dadrc')
+    pz = sc.plant.piezo.delay_s
+    loop = tuner_loop(sc, delay_s=pz + 8e-3)
+    assert loop.stable and loop.margins()['phase_margin_deg'] > 45
+    ser, code = run_with_latency(sc, 6.0, 8e-3)
+    assert code == HEALTHY and len(ser) == 600000
+    rms = float(np.sqrt(np.mean(ser.detuning_hz[300000:] ** 2)))
+    line = sc.plant.microphonics.line_amplitude_hz if sc.plant.microphonics.enabled else 0.0
+    expect = float(np.hypot(loop.stationary_rms_hz(),
+                            loop.line_amplitude_hz(sc.plant.microphonics.line_hz, line) / np.sqrt(2)))
+    assert rms == pytest.approx(expect, rel=0.3), (rms, expect)
