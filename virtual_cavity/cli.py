@@ -218,8 +218,7 @@ def cmd_run(args) -> int:
     except (ConfigError, BagError, DisturbanceExhausted) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT
-    from virtual_cavity.lockstep.topics import TYPES as RUN_TOPICS
-    bad_topics = [t for t in args.record_extra if not t.startswith('/') or t in RUN_TOPICS]
+    bad_topics = [t for t in args.record_extra if not t.startswith('/') or t in T.TYPES]
     if args.record_extra and (args.engine != 'distributed' or args.no_bag or bad_topics):
         print('vcav: error: --record-extra TOPIC...: records topics of other nodes into the bag '
               'of a distributed run (no --engine inprocess, no --no-bag); each an absolute name '
@@ -256,6 +255,7 @@ def cmd_run(args) -> int:
     import mcap.reader  # noqa: F401  (local: the check of the bag at the end, likewise)
     startup_s = time.perf_counter() - t_start
     t0 = time.perf_counter()
+    cpu0 = time.process_time()
     metrics = None
     if args.engine == 'distributed':
         res = _run_distributed(sc, duration, out, record=not args.no_bag,
@@ -277,6 +277,7 @@ def cmd_run(args) -> int:
                                                    progress=not args.quiet, twin=twin,
                                                    bag_options=_bag_options(args))
     wall = time.perf_counter() - t0
+    cpu_s = time.process_time() - cpu0
     open_loop = open_loop_spectrum = None
     done = res.status in ('completed', 'unstable', 'quench')
     interrupted = False
@@ -301,7 +302,7 @@ def cmd_run(args) -> int:
     try:
         code = finish(sc, res, out, wall, open_loop, figures=not args.no_figures and done,
                       open_loop_spectrum=open_loop_spectrum,
-                      metrics=metrics, startup_s=startup_s, external=external)
+                      metrics=metrics, startup_s=startup_s, external=external, cpu_s=cpu_s)
     except KeyboardInterrupt:       # a second Ctrl-C while the outputs are written
         return EXIT_INTERRUPTED
     return EXIT_INTERRUPTED if interrupted else code
@@ -567,13 +568,15 @@ def cmd_bag(args) -> int:
 def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
            open_loop_spectrum=None,
            save_series: bool = True, metrics=None, startup_s: float | None = None,
-           extra_files: tuple = ('params.yaml',), external: tuple = ()) -> int:
+           extra_files: tuple = ('params.yaml',), external: tuple = (),
+           cpu_s: float | None = None) -> int:
     """Write series, metrics.json and figures of a run result; print a summary; exit code.
 
     ``metrics``: precomputed (streamed) metrics; else they are computed from the series.
     ``startup_s``: the start-up before the run (printed, not in metrics.json).  ``wall_s`` NaN:
     not known (a report from a recording).  ``extra_files``: the other files the command wrote
-    into ``out`` (named in the list of outputs).
+    into ``out`` (named in the list of outputs).  ``cpu_s``: the CPU time of this process
+    over the run [core-s], every thread (the in-process engine's run, twin and bag writer).
     """
     # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.analysis import metrics as mx
@@ -592,6 +595,7 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         'status': res.status, 'reason': res.reason, 'stopped_at_s': res.stopped_at_s,
         'seed': sc.run.seed, 'ts_s': sc.plant.ts_s,
         'wall_time_s': wall_s if math.isfinite(wall_s) else None,
+        'cpu_time_s': cpu_s,
         'simulated_s_per_wall_s': m['duration_s'] / wall_s if wall_s > 0 else None,
         'bag': str(out / 'bag') if (out / 'bag').is_dir() else None,
         'piezo_clip_count': res.piezo_clip_count,
@@ -632,9 +636,9 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
 def _latency_margins(sc, rt: dict) -> dict:
     """The linearised tuner loop with the run's measured tuner latency (p50, p99) added to
     the piezo delay (analysis.loop_analysis.latency_margins), at the tuner rate of the run."""
-    from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_limits  # local: start-up
 
-    from virtual_cavity.analysis.loop_analysis import latency_margins
+    from virtual_cavity.analysis.loop_analysis import latency_margins  # local: start-up (scipy)
     lat = rt['tuner_latency']
     sc_rt = dataclasses.replace(sc, tuner=dataclasses.replace(sc.tuner,
                                                               rate_divider=rt['rate_divider']))
