@@ -119,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     from virtual_cavity.ros.qos import message_class
 
     rclpy.init(args=[])     # its default handlers: SIGINT / SIGTERM shut the context down
-    node = rclpy.create_node(NODE_NAME)
+    # no parameter services, no /rosout: the least discovery traffic beside the run
+    node = rclpy.create_node(NODE_NAME, start_parameter_services=False, enable_rosout=False)
     latest = []
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                      reliability=ReliabilityPolicy.BEST_EFFORT,
