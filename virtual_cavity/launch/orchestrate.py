@@ -376,57 +376,9 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
             watch = ClockProgress(n, sc.plant.ts_s, f'scenario {sc.name}', penv, python=python,
                                   log_path=logs / 'progress.log',
                                   enabled=clock_every > 0)
-        cav = procs['cavity']
-        deadline = t_start + run_timeout_s
-        dead = None            # (role, exit code) of the first other process that died
-        while True:
-            rc = cav.poll()
-            if rc is not None:
-                break
-            if dead is None:
-                for role, p in procs.items():
-                    # a controller exits 0 by itself when the cavity node reports the end of
-                    # the run (slightly before the cavity node exits); an early exit 0
-                    # surfaces as the cavity node's reply timeout, which names the node
-                    if role != 'cavity' and p.poll() not in (None, 0):
-                        dead = (role, p.poll())
-                        # the cavity node notices by itself (no answer / no acknowledgement
-                        # within reply_timeout_s): it then ends the run as 'failed', lets the
-                        # recorder take every completed step and reports the end to everyone
-                        deadline = min(deadline, time.monotonic() + reply_timeout_s
-                                       + 2.0 * grace_s + 5.0)
-                        say(f'{NODES[role][0]} (pid {p.pid}) exited with code '
-                            f'{_code(p.poll())}; waiting for cavity_node to notice '
-                            f'(reply_timeout_s = {reply_timeout_s:g} s)')
-                        break
-            if time.monotonic() > deadline:
-                if dead is None:
-                    failure = (f'the run did not finish within {run_timeout_s:.0f} s '
-                               '(run_timeout_s); cavity_node is stopped.\n'
-                               f'  last lines of {cav.log_path}:\n{cav.tail()}')
-                break
-            time.sleep(0.05)
-        if dead is not None and rc != 0:
-            role, code = dead
-            p = procs[role]
-            what = f'{_role_text(role, p.pid)} exited with code {_code(code)} during the run'
-            if rc is None:
-                failure = (f'{what}; cavity_node did not stop by itself, it is stopped.\n'
-                           f'  last lines of {p.log_path}:\n{p.tail()}')
-            else:
-                failure = (f'{what}; cavity_node (exit code {_code(rc)}): {_error_line(cav)}\n'
-                           f'  last lines of {p.log_path}:\n{p.tail()}')
-        elif not failure:
-            # (a process that died after the cavity node had every answer of the run does not
-            # fail it; its exit code is reported below, the recorder's bag is checked)
-            if rc != 0:
-                why = (f'killed by a signal ({_code(rc)}): the run is stopped' if rc < 0
-                       else _error_line(cav))
-                failure = (f'cavity_node (pid {cav.pid}) exited with code {_code(rc)}: {why}\n'
-                           f'  last lines of {cav.log_path}:\n{cav.tail()}')
-            else:
-                # the controllers exit by themselves on 'finished'; give them a moment
-                wait_for_exit(procs, 'cavity', grace_s)
+        rc, dead, failure = _watch_time_master(procs, t_start + run_timeout_s, run_timeout_s,
+                                               reply_timeout_s, grace_s, say)
+        failure = failure or _failure_of(procs, rc, dead, grace_s)
     finally:
         if watch is not None:
             watch.close(_steps_done(run_dir / 'cavity_run.json'))
@@ -441,23 +393,99 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     files['logs'] = str(logs)
     result = collect_result(sc, run_dir, files)
     if record:
-        bag_error = bag_problem(base / 'bag')
-        if (base / 'bag').is_dir():
-            files['bag'] = str(base / 'bag')
-            if result is not None:
-                result.files['bag'] = files['bag']
-        if record_extra and not bag_error:
-            extra = add_extra_topics(base / 'bag', extra_bag)
-            if result is not None:
-                result.lockstep['extra_topics'] = extra
-            say(f'extra topics in {base / "bag"}: {extra}')
-        if bag_error:
-            if result is not None:
-                result.lockstep['bag_error'] = bag_error
-            code = codes.get('cavity')
-            failure = (failure + '\n' if failure else
-                       f'the run ended but cavity_node (pid {procs["cavity"].pid}), which '
-                       f'writes the recording, ended with code {_code(code)}: ') + bag_error
+        failure = _check_recording(base, result, files, failure, codes, procs, record_extra, say)
+    return _final_result(result, failure, run_dir, codes, procs, say)
+
+
+def _watch_time_master(procs: Mapping[str, _Proc], deadline: float, run_timeout_s: float,
+                       reply_timeout_s: float, grace_s: float, say):
+    """Wait for the cavity node (the time master) to exit, watching the other processes:
+    ``(its exit code or None, (role, code) of the first other process that died or None,
+    failure text or '')``.  A node that dies gives the cavity node ``reply_timeout_s`` (and
+    the teardown) to notice by itself; the run's own deadline gives the failure text."""
+    cav = procs['cavity']
+    dead = None            # (role, exit code) of the first other process that died
+    while True:
+        rc = cav.poll()
+        if rc is not None:
+            return rc, dead, ''
+        if dead is None:
+            for role, p in procs.items():
+                # a controller exits 0 by itself when the cavity node reports the end of
+                # the run (slightly before the cavity node exits); an early exit 0
+                # surfaces as the cavity node's reply timeout, which names the node
+                if role != 'cavity' and p.poll() not in (None, 0):
+                    dead = (role, p.poll())
+                    # the cavity node notices by itself (no answer / no acknowledgement
+                    # within reply_timeout_s): it then ends the run as 'failed', lets the
+                    # recorder take every completed step and reports the end to everyone
+                    deadline = min(deadline, time.monotonic() + reply_timeout_s
+                                   + 2.0 * grace_s + 5.0)
+                    say(f'{NODES[role][0]} (pid {p.pid}) exited with code '
+                        f'{_code(p.poll())}; waiting for cavity_node to notice '
+                        f'(reply_timeout_s = {reply_timeout_s:g} s)')
+                    break
+        if time.monotonic() > deadline:
+            if dead is None:
+                return None, None, (f'the run did not finish within {run_timeout_s:.0f} s '
+                                    '(run_timeout_s); cavity_node is stopped.\n'
+                                    f'  last lines of {cav.log_path}:\n{cav.tail()}')
+            return None, dead, ''
+        time.sleep(0.05)
+
+
+def _failure_of(procs: Mapping[str, _Proc], rc, dead, grace_s: float) -> str:
+    """What failed, from the cavity node's exit code ``rc`` and the first other process that
+    died (``dead``), or '' after a clean end (then the controllers get ``grace_s`` to exit by
+    themselves)."""
+    cav = procs['cavity']
+    if dead is not None and rc != 0:
+        role, code = dead
+        p = procs[role]
+        what = f'{_role_text(role, p.pid)} exited with code {_code(code)} during the run'
+        if rc is None:
+            return (f'{what}; cavity_node did not stop by itself, it is stopped.\n'
+                    f'  last lines of {p.log_path}:\n{p.tail()}')
+        return (f'{what}; cavity_node (exit code {_code(rc)}): {_error_line(cav)}\n'
+                f'  last lines of {p.log_path}:\n{p.tail()}')
+    # (a process that died after the cavity node had every answer of the run does not
+    # fail it; its exit code is reported below, the recorder's bag is checked)
+    if rc != 0:
+        why = (f'killed by a signal ({_code(rc)}): the run is stopped' if rc < 0
+               else _error_line(cav))
+        return (f'cavity_node (pid {cav.pid}) exited with code {_code(rc)}: {why}\n'
+                f'  last lines of {cav.log_path}:\n{cav.tail()}')
+    # the controllers exit by themselves on 'finished'; give them a moment
+    wait_for_exit(procs, 'cavity', grace_s)
+    return ''
+
+
+def _check_recording(base: Path, result, files: dict, failure: str, codes, procs,
+                     record_extra, say) -> str:
+    """After a recorded run: the bag's files in ``files``/``result``, the extra topics added
+    to it, and the failure text extended when the bag is not finalised."""
+    bag_error = bag_problem(base / 'bag')
+    if (base / 'bag').is_dir():
+        files['bag'] = str(base / 'bag')
+        if result is not None:
+            result.files['bag'] = files['bag']
+    if record_extra and not bag_error:
+        extra = add_extra_topics(base / 'bag', base / EXTRA_BAG)
+        if result is not None:
+            result.lockstep['extra_topics'] = extra
+        say(f'extra topics in {base / "bag"}: {extra}')
+    if bag_error:
+        if result is not None:
+            result.lockstep['bag_error'] = bag_error
+        code = codes.get('cavity')
+        failure = (failure + '\n' if failure else
+                   f'the run ended but cavity_node (pid {procs["cavity"].pid}), which '
+                   f'writes the recording, ended with code {_code(code)}: ') + bag_error
+    return failure
+
+
+def _final_result(result, failure: str, run_dir: Path, codes, procs, say):
+    """The result of a run, or DistributedRunError (with the partial result) when it failed."""
     if failure:
         if result is not None:
             result.status, result.reason = 'failed', failure
