@@ -616,7 +616,7 @@ def test_sigterm_on_an_inprocess_vcav_run_keeps_its_outputs(tmp_path):
 # determinism: payloads and metrics.json, run after run and between the engines
 
 #: fields of metrics.json that depend on the wall clock, the output directory or the engine
-NOT_DETERMINISTIC = ('wall_time_s', 'simulated_s_per_wall_s', 'bag', 'engine', 'rejected_answers')
+NOT_DETERMINISTIC = ('wall_time_s', 'cpu_time_s', 'simulated_s_per_wall_s', 'bag', 'engine', 'rejected_answers')
 
 
 def _metrics(out):

@@ -340,8 +340,10 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         # the run's bag when the run has ended (storage/merge.py)
         if extra_bag.exists():
             shutil.rmtree(extra_bag)
+        ready = run_dir / 'extra_recorder.ready'
+        ready.unlink(missing_ok=True)
         recorder_p = {'bag': str(extra_bag), 'extra_topics': list(record_extra),
-                      'engine': 'distributed', 'drain_s': 0.3}
+                      'engine': 'distributed', 'drain_s': 0.3, 'extra_ready_file': str(ready)}
     ctrl_p = {'start_timeout_s': float(disc + 30.0),
               'idle_timeout_s': float(reply_timeout_s + 10.0)}
     if real_time:
@@ -357,6 +359,11 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         if record_extra:
             procs['recorder'] = _start('recorder', params_file, recorder_p, python, penv, logs,
                                        node_prefix, files)
+            # the run starts once the extra topics are subscribed (their first messages are
+            # not lost), or after EXTRA_WAIT_S when one of them has no publisher yet
+            if not _wait_for_file(ready, procs['recorder'], EXTRA_WAIT_S):
+                say(f'not every extra topic has a publisher after {EXTRA_WAIT_S:g} s: the run '
+                    'starts; they are recorded from when they appear')
         for role in roles:
             if role in external:
                 continue
@@ -611,6 +618,20 @@ def collect_result(sc: Scenario, run_dir: Path,
 
 #: the recorder of extra topics writes here (beside the run's bag), until the merge
 EXTRA_BAG = 'bag.extra'
+#: how long a run waits for the extra topics to be subscribed before it starts [s]
+EXTRA_WAIT_S = 10.0
+
+
+def _wait_for_file(path: Path, proc: _Proc, timeout_s: float) -> bool:
+    """True once ``path`` exists; False after ``timeout_s`` or when ``proc`` has exited."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if path.exists():
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.02)
+    return False
 
 
 def add_extra_topics(bag_dir: Path, extra_bag: Path) -> dict[str, object]:

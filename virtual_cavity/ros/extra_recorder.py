@@ -21,6 +21,7 @@ import importlib
 import signal
 import struct
 import time
+from pathlib import Path
 
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -58,8 +59,13 @@ class ExtraRecording:
     ``error_cls``: the node's error (a bag directory that exists and is not empty).
     """
 
-    def __init__(self, node, topics, bag_dir: str, engine: str, drain_s: float, error_cls):
+    def __init__(self, node, topics, bag_dir: str, engine: str, drain_s: float, error_cls,
+                 ready_file: str = ''):
         self.node, self.log = node, node.get_logger()
+        #: written once every extra topic is subscribed and matched with a publisher (the
+        #: orchestrator starts the run after it, so that the first messages are not lost)
+        self.ready_file = ready_file
+        self._ready = False
         self.topics = list(dict.fromkeys(t for t in topics if t))
         self.drain_s = float(drain_s)
         try:
@@ -132,6 +138,18 @@ class ExtraRecording:
             self.log.info(f'recording {topic} ({type_name}'
                           f'{", best effort" if best_effort else ""})')
 
+    def check_ready(self) -> bool:
+        """True (and the ready file written, once) when every extra topic is subscribed and
+        matched with at least one publisher."""
+        if not self._ready and all(self.subs.get(t) is not None
+                                   and self.subs[t].get_publisher_count() >= 1
+                                   for t in self.topics):
+            self._ready = True
+            self.log.info('every extra topic is subscribed and matched')
+            if self.ready_file:
+                Path(self.ready_file).write_text('ready\n')
+        return self._ready
+
     # ---- the loop -----------------------------------------------------------------------
     def _on_signal(self, signum, frame) -> None:
         self.stop_signal = signal.Signals(signum).name
@@ -150,7 +168,8 @@ class ExtraRecording:
                 now = time.monotonic()
                 if now >= t_discover:
                     self.subscribe_new()
-                    t_discover = now + DISCOVER_EVERY_S
+                    self.check_ready()
+                    t_discover = now + (DISCOVER_EVERY_S if self.finished_at is None else 1e9)
                 if self.finished_at is not None and now - self.finished_at >= self.drain_s:
                     break
                 ex.spin_once(timeout_sec=0.05)

@@ -60,6 +60,8 @@ extra_topics            []          record these foreign topics instead (topics 
                                     does not see, e.g. a foreign controller's diagnostics;
                                     virtual_cavity.ros.extra_recorder), until drain_s after
                                     'finished' or SIGINT/SIGTERM
+extra_ready_file        ''          with extra_topics: written once every one of them is
+                                    subscribed and matched with a publisher
 ======================  ==========  ==========================================================
 
 Exit code: 0 after a recorded run ('finished' received), 130 after SIGINT/SIGTERM, 2 on an
@@ -97,6 +99,7 @@ OWN_PARAMETERS = {
     'nice': 0,
     'sched_idle': True,
     'extra_topics': [''],
+    'extra_ready_file': '',
 }
 
 _STAMP = struct.Struct('<iI')       # header.stamp (or Clock.clock) after the CDR encapsulation
@@ -361,7 +364,8 @@ class RecorderNode:
         if any(own['extra_topics']):
             from virtual_cavity.ros.extra_recorder import ExtraRecording
             self.extra = ExtraRecording(self.node, own['extra_topics'], own['bag'],
-                                        own['engine'], own['drain_s'], NodeError)
+                                        own['engine'], own['drain_s'], NodeError,
+                                        own['extra_ready_file'])
             return
         topics = [t for t in own['topics'] if t] or ['all']
         if topics == ['all']:
