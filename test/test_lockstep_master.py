@@ -32,14 +32,21 @@ def test_wait_with_deadline_resends_calls_idle_and_stops_when_done():
         assert dt >= 0
         clock.t += dt            # nothing arrives: the wait runs out
 
+    idle = M.Every(lambda: idles.append(clock.t))
     M.wait_with_deadline(lambda: clock.t >= 1.2, poll, 10.0, 0.5,
                          lambda: resends.append(clock.t), lambda: RuntimeError('late'),
-                         first_resend_s=0.25, idle=lambda: idles.append(clock.t), clock=clock)
+                         first_resend_s=0.25, idle=idle, clock=clock)
     assert resends == pytest.approx([0.25, 0.75])
-    # the idle hook at most every IDLE_EVERY_S, and not less often while waiting
+    # the idle hook when the wait starts, then every IDLE_EVERY_S while it goes on
     gaps = [b - a for a, b in zip(idles, idles[1:])]
-    assert min(gaps) >= M.IDLE_EVERY_S - 1e-12 and max(gaps) <= M.IDLE_EVERY_S + 1e-12
-    assert len(idles) == int(1.2 / M.IDLE_EVERY_S) - 1 or len(idles) == int(1.2 / M.IDLE_EVERY_S)
+    assert idles[0] == 0.0 and gaps == pytest.approx([M.IDLE_EVERY_S] * len(gaps))
+    assert abs(len(idles) - 1.2 / M.IDLE_EVERY_S) <= 1.5
+    # a wait that starts before the period is over does not call it again
+    n = len(idles)
+    clock.t = idles[-1] + M.IDLE_EVERY_S / 2
+    M.wait_with_deadline(lambda: True, poll, 1.0, 0.5, lambda: None,
+                         lambda: RuntimeError('late'), idle=idle, clock=clock)
+    assert len(idles) == n
 
 
 def test_wait_with_deadline_raises_at_the_deadline_and_never_resends_with_resend_0():
@@ -137,6 +144,22 @@ def test_master_accepts_each_steps_answer_once_and_counts_the_others():
     assert m.accepted['llrf'] == 3 and src.resends == []
     assert statuses == ['waiting', 'running', 'finished completed'] and ch.closed
     assert m.rejected_notes() == '4 answers rejected (llrf: 1 stale, 3 future)'
+
+
+def test_master_calls_its_idle_hook_during_a_fast_run_at_most_every_period():
+    # every answer is there at once: the waits are short, the hook still runs now and then
+    ch, statuses = Channel(), []
+    calls = []
+    m = _master(ch, statuses)
+    m.set_idle(lambda: calls.append(time.monotonic()), period_s=0.001)
+    src = Source(ch, n=3000)
+    t0 = time.monotonic()
+    assert m.run(src) == 0
+    wall = time.monotonic() - t0
+    gaps = [b - a for a, b in zip(calls, calls[1:])]
+    # (the hook's own clock reading comes a moment after the master's)
+    assert calls and min(gaps, default=1.0) >= 0.001 - 1e-4
+    assert len(calls) <= wall / 0.001 + 1
 
 
 def test_master_without_an_answer_resends_then_fails_naming_the_node():

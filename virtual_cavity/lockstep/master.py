@@ -15,9 +15,12 @@ The ROS side (publishers, wait sets, the graph) is given as plain objects: a *ch
 ``wait(timeout_s) -> [ready indices]`` and ``take(i) -> bytes | None`` (the interface of
 ``virtual_cavity.ros.common_node.Waiter``), a publisher has ``publish(bytes)``.  No rclpy here.
 
-The wait loop calls ``idle()`` (default: nothing), at most every :data:`IDLE_EVERY_S` while it
-waits for answers: the place for a node to serve its other duties (e.g. parameter services)
-during a long wait, without a thread.
+The wait loop (:func:`wait_with_deadline`) is the one place where the master calls its idle
+hook (``LockstepMaster(idle=fn)`` or :meth:`LockstepMaster.set_idle`; default none): ``fn()``
+at most every :data:`IDLE_EVERY_S`, when a wait starts or goes on, so also during a fast run
+(about every 5 ms of it) and during a long wait: the place for a node to serve its other
+duties (e.g. its parameter services) without a thread.  An open-loop run awaits nothing and
+never calls it.
 """
 from __future__ import annotations
 
@@ -37,18 +40,31 @@ IDLE_EVERY_S = 0.005
 FIRST_RESEND_S = 0.25
 
 
+class Every:
+    """``fn()`` at most every ``period_s``: :meth:`maybe` calls it when it is due."""
+
+    def __init__(self, fn: Callable[[], object], period_s: float = IDLE_EVERY_S):
+        self.fn, self.period_s = fn, float(period_s)
+        self.t_next = -math.inf
+
+    def maybe(self, now: float) -> None:
+        if now >= self.t_next:
+            self.t_next = now + self.period_s
+            self.fn()
+
+
 def wait_with_deadline(done: Callable[[], bool], poll: Callable[[float], object],
                        timeout_s: float, resend_s: float, resend: Callable[[], object],
                        timeout: Callable[[], BaseException], first_resend_s: float | None = None,
-                       idle: Callable[[], object] | None = None,
+                       idle: Every | None = None,
                        clock: Callable[[], float] = time.monotonic) -> None:
     """Wait until ``done()`` with a deadline, re-publishing the input meanwhile.
 
     Call it when ``done()`` is False.  ``poll(t)`` blocks up to t seconds for answers and
     takes them; after ``timeout_s`` without ``done()`` the exception ``timeout()`` returns is
     raised; every ``resend_s`` (the first after ``first_resend_s``, default ``resend_s``;
-    ``resend_s`` 0 = never) ``resend()`` is called; ``idle()`` (when given) at most every
-    :data:`IDLE_EVERY_S`.
+    ``resend_s`` 0 = never) ``resend()`` is called.  ``idle`` (an :class:`Every`): its
+    function when due, at the start of the wait and while it goes on.
     """
     now = clock()
     deadline = now + timeout_s
@@ -56,15 +72,15 @@ def wait_with_deadline(done: Callable[[], bool], poll: Callable[[float], object]
         t_resend = now + (resend_s if first_resend_s is None else first_resend_s)
     else:
         t_resend = math.inf
-    t_idle = now + IDLE_EVERY_S if idle is not None else math.inf
+    if idle is not None:
+        idle.maybe(now)                # the one periodic hook of the master (module doc)
     while True:
-        poll(min(deadline, t_resend, t_idle) - now)
+        poll(min(deadline, t_resend, idle.t_next if idle is not None else math.inf) - now)
         if done():
             return
         now = clock()
-        if now >= t_idle:
-            idle()                     # the one periodic hook of the wait (see module doc)
-            t_idle = now + IDLE_EVERY_S
+        if idle is not None:
+            idle.maybe(now)
         if now >= deadline:
             raise timeout()
         if now >= t_resend:
@@ -183,8 +199,10 @@ class LockstepMaster:
         self.rec = recorder
         self.discovery_timeout_s = float(discovery_timeout_s)
         self.linger_s = float(linger_s)
-        #: called at most every IDLE_EVERY_S while the master waits for answers (None: never)
-        self.idle = idle
+        #: the idle hook (an Every, None: none): see set_idle
+        self.idle = None
+        if idle is not None:
+            self.set_idle(idle)
         #: ``interrupted(exc) -> bool``: whether an exception raised by a publication or a take
         #: is the effect of SIGINT/SIGTERM (rclpy's signal handler shuts the context down, and
         #: a publication in that moment raises); such a run ends as interrupted, its bag
@@ -230,6 +248,12 @@ class LockstepMaster:
             self.late_input = None
         #: the bytes of the detuning samples not answered yet, by step (re-published by wait)
         self.late_sent: dict[int, bytes] = {}
+        self._waiting = (-1, None)      # (step, source) of the wait in progress
+
+    def set_idle(self, fn: Callable[[], object] | None, period_s: float = IDLE_EVERY_S) -> None:
+        """Call ``fn()`` at most every ``period_s`` while the master waits for answers (at
+        the start of every wait and while it goes on; None: never)."""
+        self.idle = Every(fn, period_s) if fn is not None else None
 
     # --- answers -------------------------------------------------------------------------
 
@@ -260,19 +284,21 @@ class LockstepMaster:
 
     def await_answers(self, k: int, source, first: bool = False) -> None:
         """Wait for every awaited answer of step k (re-publishing its input meanwhile)."""
-        tracker = self.tracker
-
-        def resend():
-            source.resend(k, tracker.pending)
-            self.resent.add(k)
-
-        def timeout():
-            who = ' and '.join(self.who(r) for r in sorted(tracker.pending))
-            return self.error_cls(f'no answer at step k={k} (t={k * self.ts_ns / 1e9:.6g} s) '
-                                  f'within {self.timeout_s:g} s (reply_timeout_s) from {who}')
+        self._waiting = (k, source)
         wait_with_deadline(self._step_complete, self._take_answers, self.timeout_s,
-                           self.resend_s, resend, timeout,
+                           self.resend_s, self._resend_step, self._no_answer,
                            min(self.resend_s, FIRST_RESEND_S) if first else None, self.idle)
+
+    def _resend_step(self) -> None:
+        k, source = self._waiting
+        source.resend(k, self.tracker.pending)
+        self.resent.add(k)
+
+    def _no_answer(self) -> BaseException:
+        k = self._waiting[0]
+        who = ' and '.join(self.who(r) for r in sorted(self.tracker.pending))
+        return self.error_cls(f'no answer at step k={k} (t={k * self.ts_ns / 1e9:.6g} s) '
+                              f'within {self.timeout_s:g} s (reply_timeout_s) from {who}')
 
     def log_rejected(self, role: str, kind: str, sec: int, nanosec: int, k: int) -> None:
         """Log a rejected answer (the first ten, then every 1000th); the answer to a sample
