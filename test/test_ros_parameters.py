@@ -163,3 +163,100 @@ def test_idle_poller_serves_parameter_services_without_an_executor(monkeypatch):
         pc.close()
         node.destroy_node()
         rclpy.shutdown(context=ctx)
+
+
+def test_parameter_services_answer_during_a_run_and_a_set_gain_is_applied_and_recorded(tmp_path):
+    """While the lockstep runs: list/get of the cavity node and of both controllers answer
+    within 2 s; a structural set on the cavity node is refused with the reason; the LLRF's kp
+    set from the test is applied from one step k (its drive changes exactly there: before, the
+    undisturbed run's; from k, a PI whose proportional gain is switched at k, bit for bit) and
+    the bag records the parameter event and the application."""
+    import threading
+
+    import numpy as np
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import deserialize_message
+    from rcl_interfaces.msg import ParameterEvent
+
+    import llrf_controller
+    from llrf_controller import kernels as kn
+    from virtual_cavity.launch.orchestrate import run_distributed
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.model.plant import b0_per_s
+    from virtual_cavity.sim.engine import run_inprocess
+    from virtual_cavity.storage.bag import read_raw_messages
+
+    domain, duration, kp2 = 113, 0.3, 1.0e-6
+    sc = load_scenario(1)
+    assert sc.llrf.algorithm == 'pi' and sc.llrf.kp != kp2
+    out = tmp_path / 'run'
+    result, pids = {}, {}
+
+    def run():
+        try:
+            result['res'] = run_distributed(sc, duration, out, domain_id=domain, record=True,
+                                            on_started=pids.update, **H.RUN)
+        except BaseException as e:      # noqa: BLE001 - reported by the test
+            result['error'] = e
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    pc = H.ParamClient(domain)
+    times = {}
+    try:
+        assert H.wait_for_text(H.cavity_log(out), 'discovery done', 90), \
+            H.read(H.cavity_log(out))
+        for node in ('/cavity_node', '/llrf_node', '/tuner_node'):
+            assert pc.wait_ready(node, 10), node
+        assert th.is_alive(), result            # the lockstep is running
+        r, times['list cavity'] = pc.call('/cavity_node', 'list_parameters', None, 0)
+        assert r is not None and {'run.duration_s', 'reply_timeout_s'} <= set(r.result.names)
+        r, times['get cavity'] = pc.call('/cavity_node', 'get_parameters', ['run.duration_s'])
+        assert r is not None and _value(r.values[0]) == duration
+        r, times['set cavity'] = pc.call('/cavity_node', 'set_parameters',
+                                         [Parameter('ts_s', value=2e-5)])
+        assert r is not None and not r.results[0].successful
+        assert 'ts_s is fixed for the run: cavity_node built its plant' in r.results[0].reason
+        r, times['list tuner'] = pc.call('/tuner_node', 'list_parameters', None, 0)
+        assert r is not None and 'kp' in r.result.names
+        r, times['set llrf kp'] = pc.call('/llrf_node', 'set_parameters',
+                                          [Parameter('kp', value=kp2)])
+        assert r is not None and r.results[0].successful, r
+        assert th.is_alive(), 'the run ended before the queries were done: lengthen it'
+        th.join(180)
+    finally:
+        pc.close()
+        assert leftover_processes(pids.values()) == [], pids
+    print('parameter service round trips during the lockstep [s]:', times)
+    assert all(t < 2.0 for t in times.values()), times
+    res = result['res']
+    assert res.status == 'completed', (res.status, res.reason)
+    bag = res.files['bag']
+    msgs = {}
+    for topic, _typ, t, raw in read_raw_messages(bag, [T.PARAMETER_EVENTS, T.EVENTS['llrf']]):
+        msgs.setdefault(topic, []).append((t, raw))
+    (t_ev, raw_ev), = msgs[T.PARAMETER_EVENTS]
+    ev = deserialize_message(raw_ev, ParameterEvent)
+    assert ev.node == '/llrf_node' and [p.name for p in ev.changed_parameters] == ['kp']
+    assert ev.changed_parameters[0].value.double_value == kp2
+    (t_app, raw_app), = msgs[T.EVENTS['llrf']]
+    text = raw_app[8:].split(b'\0')[0].decode()
+    assert text.startswith(f'parameters set: kp = {kp2!r} (was {sc.llrf.kp!r}); applied from')
+    k_apply = int(text.split('step k=')[1].split()[0])
+    assert 0 < k_apply < res.lockstep['steps']
+    ts_ns = round(sc.plant.ts_s * 1e9)
+    assert t_app >= k_apply * ts_ns        # the master took it at or after the application
+    # the drive: the undisturbed run's before k_apply, a PI switched to kp2 at k_apply after
+    ser = res.series
+    ref = run_inprocess(sc, duration).series
+    assert np.array_equal(ser.drive[:k_apply], ref.drive[:k_apply])
+    assert not np.array_equal(ser.drive[k_apply:k_apply + 10], ref.drive[k_apply:k_apply + 10])
+    ctrl = llrf_controller.make_controller(sc.llrf, sc.plant.ts_s, b0_per_s(sc.plant),
+                                           plant=sc.plant)
+    drive = np.empty(len(ser.drive), dtype=complex)
+    for k, v in enumerate(ser.probe):
+        if k == k_apply:
+            ctrl.prm[kn.PI_KP] = kp2
+        di, dq = ctrl.step(k * sc.plant.ts_s, v.real, v.imag)
+        drive[k] = complex(di, dq)
+    assert np.array_equal(drive, ser.drive)

@@ -80,6 +80,9 @@ PIEZO_APPLIED = '/cavity/piezo_applied'
 EVENTS = {'llrf': '/llrf/events', 'tuner': '/tuner/events'}
 #: the recorder's acknowledgement of the steps it has recorded (see the module docstring)
 RECORDER_ACK = '/recorder/ack'
+#: rclpy's parameter events (every accepted ``ros2 param set``): recorded by the time master
+PARAMETER_EVENTS = '/parameter_events'
+PARAMETER_EVENT_TYPE = 'rcl_interfaces/msg/ParameterEvent'
 #: baseline topics by role: (ping, pong)
 PING_PONG = {
     'llrf': ('/lockstep/llrf/ping', '/lockstep/llrf/pong'),
@@ -118,6 +121,7 @@ TYPES = {
 }
 for _events in EVENTS.values():
     TYPES[_events] = STRING_TYPE
+TYPES[PARAMETER_EVENTS] = PARAMETER_EVENT_TYPE
 for _ping, _pong in PING_PONG.values():
     TYPES[_ping] = TYPES[_pong] = VECTOR3_STAMPED
 

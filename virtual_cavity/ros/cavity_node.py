@@ -242,6 +242,13 @@ class CavityNode(TimeMasterNode):
             from virtual_cavity.ros.recorder_node import RecorderSync
             self.rec = RecorderSync(n, own['recorder_window'], own['reply_timeout_s'],
                                     NodeError)
+        # every parameter declared with its descriptor (a set is refused: the plant and the run
+        # are built from them), the parameter services served from the waits of the lockstep,
+        # other nodes' parameter changes and events recorded into the bag
+        from virtual_cavity.ros.master_services import MasterServices
+        from virtual_cavity.ros.parameters import scenario_values
+        self.services = MasterServices(n, NODE_NAME, {**scenario_values(sc, '/**'), **own},
+                                       OWN_PARAMETERS, self.bag, self.ts_ns, NodeError)
 
     def _open_bag(self, own, sc):
         """The BagSink of ``own['bag']`` (NodeError naming the parameter when it cannot be)."""
@@ -307,10 +314,14 @@ class CavityNode(TimeMasterNode):
             error_cls=self.NodeError, log=self.log, who=self._who, status=self.status,
             late=late, real_time_factor=own['real_time_factor'], recorder=self.rec,
             discovery_timeout_s=own['discovery_timeout_s'], linger_s=own['linger_s'])
-        master.channels += [tuner_waiter, self.disc_waiter]
+        master.channels += [tuner_waiter, self.disc_waiter, self.services]
         # a publication in the moment of SIGINT/SIGTERM raises (context shut down): interrupted
         master.interrupted = lambda e: not self.node.context.ok()
         master.linger_channel = self.disc_waiter
+        # the lockstep's waits serve the parameter services (every 50 ms at most; master_services)
+        k_now = lambda: max(master.tracker.k, 0)  # noqa: E731
+        for w in (step_waiter, tuner_waiter, self.disc_waiter):
+            w.wait = self.services.waiting(w.wait, k_now)
         return master
 
     def run(self) -> int:

@@ -226,6 +226,7 @@ class RealTimeRun:
             cpu0 = time.process_time()
             t0 = monotonic() + 0.01
             t_last_answer = t0
+            poller = cav.services.poller
             while k < n:
                 due = t0 + k * ts
                 now = monotonic()
@@ -238,6 +239,8 @@ class RealTimeRun:
                 if lateness > 1e-3:
                     late_1ms += 1
                 pc0 = perf()
+                if now >= poller.t_next:     # the parameter services, every 50 ms at most
+                    cav.services.idle(k, now)
                 if has_tuner:
                     take_answers(k)
                     if pending is not None:
@@ -378,6 +381,7 @@ class RealTimeRun:
         if exit_code != 130 and own['linger_s'] > 0:
             waiter.linger(own['linger_s'])
         waiter.close()
+        cav.services.close()
         if exit_code == 2:
             print(f'error: {reason}', file=sys.stderr, flush=True)
         return exit_code

@@ -170,7 +170,12 @@ class BagSink:
                     self._error = e
 
     def write_message(self, topic: str, cdr: bytes, log_time_ns: int) -> None:
-        """Write one message of an extra topic now (thread-safe beside the writer thread)."""
+        """Write one message of an extra topic now (thread-safe beside the writer thread).  A
+        topic of the contract not given in ``extra_topics`` is added at its first message
+        (parameter events, controller events: a run without any has no such topic)."""
+        if topic not in self.counts:
+            self.writer.add_topic(topic, T.TYPES[topic], qos_profile_yaml(depth=T.QOS_DEPTH))
+            self.counts[topic] = 0
         self.writer.write(topic, cdr, log_time_ns)
         self.counts[topic] += 1
 
