@@ -925,7 +925,7 @@ def test_vcav_run_bag_options_compression_and_control_topics(tmp_path, capsys):
                  '--quiet', '--no-figures', '--no-open-loop', '--bag-compression', 'zstd',
                  '--bag-topics', 'control']) == 0
     info = bag_info(out / 'bag')
-    assert list(info['topics']) == [T.PROBE, T.DETUNING, T.DRIVE, T.PIEZO, T.CLOCK]
+    assert list(info['topics']) == [T.PROBE, T.DETUNING, T.DRIVE, T.PIEZO, T.CLOCK, T.STATUS]
     with open(next((out / 'bag').glob('*.mcap')), 'rb') as f:
         chunks = make_reader(f).get_summary().chunk_indexes
     assert chunks and {c.compression for c in chunks} == {'zstd'}
@@ -972,3 +972,36 @@ def test_a_second_storage_file_added_to_a_bag_reads_as_one_bag(tmp_path):
     (tmp_path / 'z').mkdir()
     with pytest.raises(BagError, match='z.*not finalised'):
         add_storage_file(tmp_path / 'bag', tmp_path / 'z')
+
+
+def test_the_bag_records_cavity_status_as_the_time_master_publishes_it(tmp_path):
+    """/cavity/status (README contract) in the bag: 'running' at t = 0 before the first step's
+    messages, 'finished <status>[: <reason>]' (the run_status record's) at the last step, after
+    its messages; std_msgs/String encoded as rclpy does."""
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.sim.engine import run_inprocess
+    from virtual_cavity.sim.recording import BagSink
+    from virtual_cavity.wire.cdr import decode_string, encode_string
+
+    serialization = pytest.importorskip('rclpy.serialization')
+    from std_msgs.msg import String
+    for text in ('running', 'finished unstable: |V| above 3 x the set point at t = 0.1 s', ''):
+        assert encode_string(text) == bytes(serialization.serialize_message(String(data=text)))
+        assert decode_string(encode_string(text)) == text
+
+    for name, over, want in (('ok', {}, 'finished completed'),
+                             ('bad', {'llrf_node.kp': 1e-3}, 'finished unstable: ')):
+        s2 = load_scenario(1, over)
+        sink = BagSink(tmp_path / name, s2, 'inprocess')
+        ref = run_inprocess(s2, 0.01, sinks=[sink])
+        sink.close(ref.status, ref.reason, ref.stopped_at_s)
+        msgs = list(B.read_raw_messages(tmp_path / name))
+        status = [(t, decode_string(raw)) for topic, _typ, t, raw in msgs if topic == T.STATUS]
+        n = len(ref.series)
+        assert status[0] == (0, 'running') and msgs[0][0] == T.STATUS
+        assert status[1][0] == (n - 1) * 10_000 and msgs[-1][0] == T.STATUS
+        assert status[1][1].startswith(want) and len(status) == 2, status
+        st = B.bag_info(tmp_path / name)['metadata']['run_status']
+        assert status[1][1] == T.finished_text(st['status'], st['reason'])
+        assert B.bag_info(tmp_path / name)['topics'][T.STATUS]['type'] == 'std_msgs/msg/String'

@@ -76,9 +76,12 @@ def _report_measured():
 
 
 def _counts_below(bag, steps):
-    """Messages per topic with a stamp of the steps 0 .. steps-1, and all of them."""
+    """Messages per topic with a stamp of the steps 0 .. steps-1, and all of them (the
+    per-step topics: /cavity/status has its own check, _status_texts)."""
     below, total = {}, {}
     for topic, _typ, t, _raw in read_raw_messages(bag):
+        if topic == T.STATUS:
+            continue
         total[topic] = total.get(topic, 0) + 1
         if t < steps * TS_NS:
             below[topic] = below.get(topic, 0) + 1
@@ -142,7 +145,14 @@ def _check_failed_bag(bag, steps, *words, ahead=1):
     assert below == _expected(steps), below
     for topic, n in total.items():
         assert n - below[topic] <= ahead, (topic, n, below[topic])
+    # /cavity/status as published: running, then the failure with its reason
+    assert _status_texts(bag) == ['running', T.finished_text('failed', st['reason'])]
     return info
+
+
+def _status_texts(bag):
+    from virtual_cavity.wire.cdr import decode_string
+    return [decode_string(raw) for _t, _typ, _ns, raw in read_raw_messages(bag, [T.STATUS])]
 
 
 # ------------------------------------------------------------------------------------------

@@ -87,6 +87,7 @@ def test_recorded_messages_per_topic_equal_the_steps_published(recorded):
     want = {t: n for t in PER_STEP}
     want[T.PIEZO] = -(-n // div)
     want[T.CLOCK] = -(-n // 100)
+    want[T.STATUS] = 2                      # running, finished completed
     assert counts == want
     st = info['metadata']['run_status']
     assert st['status'] == 'completed' and st['steps_recorded'] == str(n)
@@ -142,9 +143,13 @@ def test_both_bags_decode_with_mcap_ros2_to_the_published_values(recorded):
               T.PIEZO: (ser.piezo_v, 0 * ser.t_s, 0 * ser.t_s)}
     for path in (recorded['dist'], recorded['inproc']):
         dec, _ = _decoded(path)
-        assert set(dec) == set(fields) | {T.CLOCK}
+        assert set(dec) == set(fields) | {T.CLOCK, T.STATUS}
+        assert [(t, m.data) for _, t, m in dec[T.STATUS]] == [
+            (0, 'running'), ((n - 1) * ts_ns, 'finished completed')]
         for topic, msgs in dec.items():
             assert {s for s, _, _ in msgs} == {T.TYPES[topic]}
+            if topic == T.STATUS:
+                continue
             if topic == T.CLOCK:
                 assert [m.clock.sec * 10**9 + m.clock.nanosec for _, _, m in msgs] == \
                     [t for _, t, _ in msgs] == list(range(0, n * ts_ns, 100 * ts_ns))

@@ -415,7 +415,12 @@ class RecorderNode:
         qos = qos_profile_yaml(depth=T.QOS_DEPTH)
         # every topic of the in-process bag, in its order (the channels are those of BagSink)
         self.cids = [self.writer.add_topic(t, T.TYPES[t], qos) for t in self.topics]
+        # /cavity/status as a BagSink records it: 'running' first, 'finished ...' at the end
+        from virtual_cavity.sim.recording import add_status_topic
+        from virtual_cavity.wire.cdr import encode_string
+        add_status_topic(self.writer)
         self.writer.write_metadata('run_provenance', prov)
+        self.writer.write(T.STATUS, encode_string(T.STATUS_RUNNING), 0)
 
         n = self.node
         q = Q.sample_qos()
@@ -653,6 +658,12 @@ class RecorderNode:
         w = self.writer
         if w.closed:
             return
+        from virtual_cavity.wire.cdr import encode_string
+        T = self.T
+        w.write(T.STATUS, encode_string(T.finished_text(status, reason)),
+                max(steps - 1, 0) * self.ts_ns)
+        counts = dict(counts)
+        counts[T.STATUS] = 2
         rec = {'status': status, 'reason': reason,
                'stopped_at_s': '' if stopped is None else repr(stopped),
                'message_counts': json.dumps(counts),

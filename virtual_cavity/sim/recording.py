@@ -7,7 +7,9 @@ rebuilds the series of a run from a bag alone (``vcav report``).
 
 Messages of step k (stamp t_k = k Ts in integer ns): /cavity/probe, /cavity/detuning,
 /cavity/forward, /cavity/reflected, /cavity/detuning_parts, /llrf/drive, and, when
-``k % rate_divider == 0``, /tuner/piezo; /clock every ``clock_every`` steps.
+``k % rate_divider == 0``, /tuner/piezo; /clock every ``clock_every`` steps.  /cavity/status
+as the time master publishes it: ``running`` at t = 0 before the first step, ``finished
+<status>[: <reason>]`` (the run status record's) at the time of the last step recorded, after it.
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ from virtual_cavity.storage.bag import (
     qos_profile_yaml,
     read_raw_messages,
 )
-from virtual_cavity.wire.cdr import clock_layout
+from virtual_cavity.wire.cdr import clock_layout, encode_string
 from virtual_cavity.wire.cdr import vector3_stamped_layout as v3
 
 #: default /clock period in steps (as the cavity node's clock_every)
@@ -81,6 +83,12 @@ def provenance(sc, engine: str) -> dict[str, str]:
         'scenario_files': json.dumps(files),
         'resolved_parameters': yaml.safe_dump(to_sections(sc), sort_keys=False),
     }
+
+
+def add_status_topic(writer) -> None:
+    """Add /cavity/status to a bag writer with its QoS (reliable, transient local, depth 1)."""
+    writer.add_topic(T.STATUS, T.TYPES[T.STATUS],
+                     qos_profile_yaml(depth=1, durability='transient_local'))
 
 
 #: blocks a background BagSink holds before write_block waits for the writer (bounded memory)
@@ -144,12 +152,15 @@ class BagSink:
         qos = qos_profile_yaml(depth=T.QOS_DEPTH)
         for topic in self.topics:
             self.writer.add_topic(topic, T.TYPES[topic], qos)
+        add_status_topic(self.writer)
         for topic, typ in extra_topics:
             self.writer.add_topic(topic, typ, qos)
         self.writer.write_metadata('run_provenance', provenance_record
                                    if provenance_record is not None else provenance(sc, engine))
         self.counts = {t: 0 for t in self.topics}
+        self.counts[T.STATUS] = 0
         self.counts.update({t: 0 for t, _ in extra_topics})
+        self.write_message(T.STATUS, encode_string(T.STATUS_RUNNING), 0)
         self._queue = None
         self._error: BaseException | None = None
         if background:
@@ -282,6 +293,9 @@ class BagSink:
             self._queue = None
             if self._error is not None:
                 status, reason = 'failed', f'the bag writer failed: {self._error}'
+        steps = self.counts[T.PROBE]
+        self.write_message(T.STATUS, encode_string(T.finished_text(status, reason)),
+                           max(steps - 1, 0) * self.dt_ns)
         rec = {'status': status, 'reason': reason,
                'stopped_at_s': '' if stopped_at_s is None else repr(stopped_at_s),
                'message_counts': json.dumps(self.counts),

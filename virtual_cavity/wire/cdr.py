@@ -63,6 +63,18 @@ def encode_vector3_stamped(sec: int, nanosec: int, frame_id: str,
     return st.pack(_ENCAPSULATION, sec, nanosec, n, raw, x, y, z)
 
 
+def encode_string(text: str) -> bytes:
+    """CDR bytes of std_msgs/msg/String (as rclpy serializes it: the UTF-8 text with its NUL)."""
+    raw = text.encode('utf-8') + b'\0'
+    return _ENCAPSULATION + struct.pack('<I', len(raw)) + raw
+
+
+def decode_string(data: bytes) -> str:
+    """The text of a std_msgs/msg/String in CDR bytes."""
+    (n,) = struct.unpack_from('<I', data, 4)
+    return bytes(data[8:8 + n]).rstrip(b'\0').decode('utf-8', errors='replace')
+
+
 def encode_clock(sec: int, nanosec: int) -> bytes:
     """CDR bytes of rosgraph_msgs/msg/Clock."""
     return _CLOCK_STRUCT.pack(_ENCAPSULATION, sec, nanosec)
