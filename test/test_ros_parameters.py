@@ -169,8 +169,9 @@ def test_parameter_services_answer_during_a_run_and_a_set_gain_is_applied_and_re
     """While the lockstep runs: list/get of the cavity node and of both controllers answer
     within 2 s; a structural set on the cavity node is refused with the reason; the LLRF's kp
     set from the test is applied from one step k (its drive changes exactly there: before, the
-    undisturbed run's; from k, a PI whose proportional gain is switched at k, bit for bit) and
-    the bag records the parameter event and the application."""
+    undisturbed run's; from k, a PI whose proportional gain is switched at k, bit for bit), the
+    bag records the parameter event and the application, and a replay into the LLRF applies
+    the recorded set at that step: the recorded drive byte for byte."""
     import threading
 
     import numpy as np
@@ -186,7 +187,7 @@ def test_parameter_services_answer_during_a_run_and_a_set_gain_is_applied_and_re
     from virtual_cavity.sim.engine import run_inprocess
     from virtual_cavity.storage.bag import read_raw_messages
 
-    domain, duration, kp2 = 113, 0.3, 1.0e-6
+    domain, duration, kp2 = 113, 0.2, 1.0e-6
     sc = load_scenario(1)
     assert sc.llrf.algorithm == 'pi' and sc.llrf.kp != kp2
     out = tmp_path / 'run'
@@ -260,3 +261,17 @@ def test_parameter_services_answer_during_a_run_and_a_set_gain_is_applied_and_re
         di, dq = ctrl.step(k * sc.plant.ts_s, v.real, v.imag)
         drive[k] = complex(di, dq)
     assert np.array_equal(drive, ser.drive)
+    # a replay knows: vcav replay --into llrf applies the recorded set at its step, and the
+    # re-evaluated controller answers the recorded drive byte for byte
+    from virtual_cavity.launch.replay import run_replay
+    from virtual_cavity.sim.recording import parameter_changes
+    assert parameter_changes(bag) == {'llrf': [(k_apply, {'kp': kp2})]}
+    pids2 = {}
+    try:
+        rep = run_replay(bag, 'llrf', out_dir=tmp_path / 'replay', domain_id=domain,
+                         discovery_range='LOCALHOST', on_started=pids2.update)
+    finally:
+        assert leftover_processes(pids2.values()) == [], pids2
+    assert rep.status == 'completed', (rep.status, rep.reason)
+    c = rep.comparison
+    assert c['replayed'] == c['recorded'] == len(ser.drive) and c['all_identical'], c

@@ -214,6 +214,10 @@ def run_replay(bag, into: str | None = None, params_file=None,
         if into:
             ctrl_p = {'start_timeout_s': float(discovery_timeout_s + 30.0),
                       'idle_timeout_s': float(reply_timeout_s + 10.0)}
+            sched = _recorded_sets(bag, into, params_file is None and not overrides,
+                                   run_dir, say)
+            if sched:
+                ctrl_p['parameter_schedule_file'] = files['parameter_schedule'] = sched
             name = O.NODES[into][0]
             procs[into] = O._Proc(name, O.node_command(into, files['params'], ctrl_p, python),
                                   penv, logs / f'{name}.log')
@@ -297,6 +301,26 @@ def run_replay(bag, into: str | None = None, params_file=None,
     if res.status == 'failed':
         raise ReplayError(res.reason or 'the replay failed', res)
     return res
+
+
+def _recorded_sets(bag, into: str, apply: bool, run_dir: Path, say) -> str:
+    """The recording's parameter sets of the controller ``into`` as a schedule file for it
+    (its path), when the replay runs it with the recorded parameters (``apply``); else ''
+    (said when there are sets it will not apply)."""
+    from virtual_cavity.sim.recording import parameter_changes
+    sets = parameter_changes(bag).get(into, [])
+    if not sets:
+        return ''
+    what = '; '.join(f'step {k}: ' + ', '.join(f'{n} = {v!r}' for n, v in vals.items())
+                     for k, vals in sets)
+    if not apply:
+        say(f'the recording has parameter sets of the {into} controller ({what}); not applied '
+            '(--params / --set give the parameters)')
+        return ''
+    path = run_dir / f'parameter_schedule_{into}.json'
+    path.write_text(json.dumps([[k, vals] for k, vals in sets]))
+    say(f'applying the recorded parameter sets of the {into} controller: {what}')
+    return str(path)
 
 
 def compare_topic(recorded, replayed, topic: str) -> dict[str, object]:

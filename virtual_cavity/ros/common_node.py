@@ -285,7 +285,8 @@ class ControllerNode:
     (before it; 0 = wait forever).
     """
 
-    OWN = {'idle_timeout_s': 10.0, 'start_timeout_s': 0.0, 'latest_only': False}
+    OWN = {'idle_timeout_s': 10.0, 'start_timeout_s': 0.0, 'latest_only': False,
+           'parameter_schedule_file': ''}
 
     def __init__(self, role: str, node_name: str,
                  build: Callable[[Any], Callable[[int, float, float, float], tuple[float, float, float]]],
@@ -314,6 +315,8 @@ class ControllerNode:
         self.pending = None
         self.applied: list[tuple[str, Any, int]] = []
         self._declare_parameters(own)
+        #: [(k, {name: value})]: sets applied from step k (a replay of a recording with sets)
+        self.schedule = self._load_schedule(own['parameter_schedule_file'])
         self.cache = AnswerCache()
         self.n_in = self._n_seen = 0
         self.bad_stamps = 0
@@ -403,6 +406,37 @@ class ControllerNode:
         self.pending = (sc2, changes)
         return ''
 
+    def _load_schedule(self, path: str) -> list:
+        """The sets of ``parameter_schedule_file`` (JSON: [[k, {name: value}], ...])."""
+        if not path:
+            return []
+        import json
+        where = f"parameter 'parameter_schedule_file' = {path!r}"
+        try:
+            doc = json.loads(open(path).read())
+            sched = sorted((int(k), dict(v)) for k, v in doc)
+        except (OSError, ValueError, TypeError) as e:
+            raise NodeError(f'{where}: {e}') from None
+        live = set(getattr(self.compute, 'live', ()))
+        for k, values in sched:
+            bad = [n for n in values if n not in live]
+            if bad or k < 0:
+                raise NodeError(f'{where}: step {k}: {", ".join(bad) or "negative step"}: '
+                                f'not a live parameter of this node ({", ".join(sorted(live))})')
+        return sched
+
+    def _scheduled(self, k: int) -> None:
+        """Set the scheduled parameters of step k (as ``ros2 param set`` would: validated,
+        then applied from this step)."""
+        from rclpy.parameter import Parameter
+        while self.schedule and self.schedule[0][0] <= k:
+            _k, values = self.schedule.pop(0)
+            params = [Parameter(n, value=float(v) if isinstance(self.values.get(n), float)
+                                and isinstance(v, int) else v) for n, v in values.items()]
+            for r in self.node.set_parameters(params):
+                if not r.successful:
+                    raise NodeError(f'parameter_schedule_file: step {_k}: {r.reason}')
+
     def _apply_pending(self, k: int) -> None:
         """Apply the accepted set from step k (a step boundary) and say so on the events
         topic (the cavity node records it in its bag) and in the log."""
@@ -446,6 +480,8 @@ class ControllerNode:
             cache.repeats += 1     # repeated sample: the same answer, no new step
             reply = cache.last_reply
         else:
+            if self.schedule and self.schedule[0][0] <= k:
+                self._scheduled(k)
             if self.pending is not None:
                 self._apply_pending(k)
             reply = self.compute(k, x, y, z)

@@ -169,6 +169,8 @@ CONTROLLER_RUNTIME = {
     'idle_timeout_s': _n('s', 'exit when no sample came for this long (0 = never)'),
     'start_timeout_s': _n('s', 'exit when no first sample within this (0 = wait forever)'),
     'latest_only': _a('-', 'answer only the newest queued sample (the real-time mode)'),
+    'parameter_schedule_file': _a('-', 'JSON [[k, {name: value}], ...]: live parameters set '
+                                  'from step k (a replay of a recording with sets)'),
 }
 
 #: the runtime parameters of the cavity node (cavity_node.OWN_PARAMETERS; its docstring)

@@ -13,9 +13,11 @@ as the time master publishes it: ``running`` at t = 0 before the first step, ``f
 """
 from __future__ import annotations
 
+import ast
 import json
 import math
 import queue
+import re
 import shutil
 import threading
 from pathlib import Path
@@ -36,7 +38,7 @@ from virtual_cavity.storage.bag import (
     qos_profile_yaml,
     read_raw_messages,
 )
-from virtual_cavity.wire.cdr import clock_layout, encode_string
+from virtual_cavity.wire.cdr import clock_layout, decode_string, encode_string
 from virtual_cavity.wire.cdr import vector3_stamped_layout as v3
 
 #: default /clock period in steps (as the cavity node's clock_every)
@@ -386,6 +388,33 @@ class MessageFeed:
             raise self.error_cls(f'recording: {e}') from None
         self.steps += self._held
         self._held = 0
+
+
+#: the text of a controller's event for an applied ``ros2 param set`` (common_node)
+_APPLIED = re.compile(r'^parameters set: (?P<items>.*); applied from step k=(?P<k>\d+) ')
+_ITEM = re.compile(r'(?P<name>[A-Za-z_][\w.]*) = (?P<value>.*?) \(was .*?\)(?:, |$)')
+
+
+def parameter_changes(bag_path) -> dict[str, list[tuple[int, dict[str, object]]]]:
+    """The parameter sets a recording holds, by controller role: ``{'llrf': [(k, {name:
+    value}), ...], 'tuner': [...]}``, each applied from step k (read from the controllers'
+    events topics, which say the step; /parameter_events has no step)."""
+    topics = {topic: role for role, topic in T.EVENTS.items()}
+    out: dict[str, list] = {}
+    present = [t for t in topics if t in bag_info(bag_path)['topics']]
+    for topic, _typ, _t, raw in read_raw_messages(bag_path, present):
+        m = _APPLIED.match(decode_string(raw))
+        if m is None:
+            continue
+        values = {}
+        for it in _ITEM.finditer(m.group('items')):
+            try:
+                values[it.group('name')] = ast.literal_eval(it.group('value'))
+            except (ValueError, SyntaxError):
+                raise BagError(f'{bag_path}: {topic}: cannot read the value of '
+                               f'{it.group("name")!r} in {decode_string(raw)!r}') from None
+        out.setdefault(topics[topic], []).append((int(m.group('k')), values))
+    return out
 
 
 def write_series_bag(bag_dir, sc, ser: Series, status: str = 'completed', reason: str = '',
