@@ -256,11 +256,12 @@ def test_killed_cavity_node_fails_vcav_run_the_others_are_stopped_the_bag_recove
     assert vcav(['bag', 'recover', str(out / 'bag'), '--out', str(tmp_path / 'fixed')]) == 0
     said = capsys.readouterr().out
     info = bag_info(tmp_path / 'fixed')
-    steps = min(v['count'] for t, v in info['topics'].items() if t not in (T.CLOCK, T.PIEZO))
+    steps = min(v['count'] for t, v in info['topics'].items() if t not in (T.CLOCK, T.PIEZO, T.STATUS))
     assert steps > 300, info['topics']
     assert f'({steps} complete steps)' in said, said
     below, _ = _counts_below(tmp_path / 'fixed', steps)
     assert below == _expected(steps), below
+    assert _status_texts(tmp_path / 'fixed') == ['running']   # killed: no 'finished'
     ser = series_from_bag(tmp_path / 'fixed')
     ref = run_inprocess(load_scenario(5), len(ser) * 1e-5).series
     _same_prefix(ser, ref, steps)

@@ -92,9 +92,10 @@ def test_a_report_shows_the_messages_read(run_dir, tmp_path, capsys, monkeypatch
     assert main(['report', str(out / 'bag'), '--out', str(tmp_path / 'rep'), '--no-figures']) == 0
     err = capsys.readouterr().err
     read = _counts(err, f'reading {out / "bag"}')
-    # every message of the topics the series is built from (all but /clock)
+    # every message of the topics the series is built from (all but /clock and /cavity/status)
     from virtual_cavity.storage.bag import bag_info
-    total = sum(v['count'] for t, v in bag_info(out / 'bag')['topics'].items() if t != '/clock')
+    total = sum(v['count'] for t, v in bag_info(out / 'bag')['topics'].items()
+                if t not in ('/clock', '/cavity/status'))
     assert read and read[-1] == (total, total) and len(read) >= 2
     assert _counts(err, f'building the series of {out / "bag"}')[-1] == (STEPS, STEPS)
     assert main(['report', str(out / 'bag'), '--out', str(tmp_path / 'q'), '--no-figures',
