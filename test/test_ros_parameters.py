@@ -275,3 +275,43 @@ def test_parameter_services_answer_during_a_run_and_a_set_gain_is_applied_and_re
     assert rep.status == 'completed', (rep.status, rep.reason)
     c = rep.comparison
     assert c['replayed'] == c['recorded'] == len(ser.drive) and c['all_identical'], c
+
+
+def test_player_node_answers_its_parameter_services_while_it_plays(tmp_path):
+    """The other time master, player_node (vcav replay): list/get within 2 s while it plays a
+    recording (paced, 5 s), its parameters described, a set refused with the reason."""
+    from rclpy.parameter import Parameter
+
+    from virtual_cavity.ros import player_node
+    from virtual_cavity.sim.engine import run_inprocess
+    from virtual_cavity.sim.recording import write_series_bag
+
+    sc = load_scenario(1)
+    bag = write_series_bag(tmp_path / 'bag', sc, run_inprocess(sc, 0.05).series)
+    cmd = player_node.command({'bag': str(bag), 'real_time_factor': 0.01,
+                               'out_dir': str(tmp_path / 'play')})
+    with open(tmp_path / 'player.log', 'w') as log:
+        p = subprocess.Popen(cmd, env=H.env(116), stdout=log, stderr=subprocess.STDOUT)
+    pc = H.ParamClient(116)
+    times = {}
+    try:
+        assert pc.wait_ready('/player_node', 30), H.read(tmp_path / 'player.log')
+        assert H.wait_for_text(tmp_path / 'player.log', 'playing', 30), \
+            H.read(tmp_path / 'player.log')
+        r, times['list'] = pc.call('/player_node', 'list_parameters', None, 0)
+        assert r is not None and {'bag', 'real_time_factor'} <= set(r.result.names)
+        r, times['get'] = pc.call('/player_node', 'get_parameters', ['real_time_factor'])
+        assert r is not None and _value(r.values[0]) == 0.01
+        r, times['describe'] = pc.call('/player_node', 'describe_parameters', ['resend_s'])
+        assert r is not None and '[s]' in r.descriptors[0].description
+        r, times['set'] = pc.call('/player_node', 'set_parameters',
+                                  [Parameter('real_time_factor', value=1.0)])
+        assert r is not None and not r.results[0].successful
+        assert 'fixed for the run: player_node built its replay' in r.results[0].reason
+        assert p.poll() is None, 'the player finished before the queries: pace it slower'
+    finally:
+        pc.close()
+        _stop(p)
+        assert leftover_processes([p.pid]) == []
+    print('player_node parameter services while it plays [s]:', times)
+    assert all(t < 2.0 for t in times.values()), times

@@ -329,7 +329,9 @@ class CavityNode(TimeMasterNode):
             from virtual_cavity.ros.realtime_loop import RealTimeRun
             return RealTimeRun(self).run()
         master = self.make_master()
-        return master.run(PlantSteps(self, master), self._close_bag)
+        steps = PlantSteps(self, master)
+        steps.publish = self.services.each_step(steps.publish)   # also when nothing is awaited
+        return master.run(steps, self._close_bag)
 
 
 class PlantSteps:

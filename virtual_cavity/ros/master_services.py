@@ -1,4 +1,4 @@
-"""What the time master (the cavity node) serves beside its lockstep: its parameters (declared
+"""What a time master (the cavity node, the player node) serves beside its lockstep: its parameters (declared
 with descriptors, every set refused with the reason: the plant and the run are built from
 them), its parameter services during the run (:class:`~virtual_cavity.ros.service_poller.IdlePoller`,
 called from the lockstep's wait loop), and, when it records, the parameter changes of the
@@ -28,17 +28,20 @@ class MasterServices:
 
     def __init__(self, node, node_name: str, values: Mapping[str, Any], own_names,
                  bag=None, ts_ns: int = 0, error_cls=ValueError,
-                 period_s: float = IDLE_PERIOD_S):
+                 period_s: float = IDLE_PERIOD_S, also_fixed=()):
+        """``values``: the parameters to declare (the node's runtime ones, ``own_names``,
+        described by param_info's table of ``node_name``, and the shared ones); ``also_fixed``:
+        other declared parameters a set is refused for too."""
         own_names = set(own_names)
 
         def infos(name):
             if name in own_names:
-                return PI.info('cavity_node', name)
+                return PI.info(node_name, name)
             return PI.info('/**', name)
 
         declare_all(node, values, infos, error_cls)
         node.add_on_set_parameters_callback(SetGuard(
-            node_name, fixed=list(values), live=(),
+            node_name, fixed=list(values) + list(also_fixed), live=(),
             how_to_change='give another value at the start (vcav run --set ..., or the '
                           "node's --params-file / -p)"))
         self.bag = bag
@@ -85,6 +88,20 @@ class MasterServices:
             return wait(timeout_s if timeout_s < period else period)
 
         return wait_serving
+
+    def each_step(self, publish: Callable[[int], object]) -> Callable[[int], object]:
+        """A step source's ``publish(k)`` that serves the services first when they are due: a
+        run that never waits (no controller awaited, flat out) serves them too."""
+        poller = self.poller
+        monotonic = time.monotonic
+
+        def publish_serving(k: int):
+            now = monotonic()
+            if now >= poller.t_next:
+                self.idle(k, now)
+            return publish(k)
+
+        return publish_serving
 
     def _write(self, topic: str, data: bytes) -> None:
         bag = self.bag

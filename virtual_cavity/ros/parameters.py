@@ -104,6 +104,10 @@ def declare_all(node: Node, values: Mapping[str, Any],
             raise error_cls(f'parameter {name!r} = {value!r}: {e}') from None
 
 
+#: what a node builds from its parameters at start (for the reason of a refused set)
+_BUILT = {'cavity_node': 'plant', 'player_node': 'replay'}
+
+
 class SetGuard:
     """The on-set-parameters callback of a node: refuses every parameter of ``fixed`` with the
     reason, hands the live ones to ``apply`` (which returns '' to accept, else the reason)."""
@@ -131,8 +135,8 @@ class SetGuard:
                 return SetParametersResult(
                     successful=False,
                     reason=(f'{p.name} is fixed for the run: {self.node_name} built its '
-                            f'{"plant" if self.node_name == "cavity_node" else "controller"} '
-                            f'and run from it at start; {self.how_to_change}{live}'))
+                            f'{_BUILT.get(self.node_name, "controller")} and run from it at '
+                            f'start; {self.how_to_change}{live}'))
         live = [p for p in params if p.name in self.live]
         if live and self.apply is not None:
             why = self.apply(live)

@@ -171,6 +171,11 @@ class PlayerNode(TimeMasterNode):
             raise NodeError(f"parameter 'bag_block_steps' = {own['bag_block_steps']!r}: "
                             'must be >= 1')
         self.bag = self._open_bag() if own['record_bag'] else None
+        # its parameters described, every set refused with the reason; the services answer from
+        # the waits of the lockstep; parameter events of the controllers into its bag
+        from virtual_cavity.ros.master_services import MasterServices
+        self.services = MasterServices(n, NODE_NAME, dict(own), OWN_PARAMETERS, self.bag,
+                                       self.ts_ns, NodeError, also_fixed=self.rest)
 
     def _open_bag(self):
         """The BagSink of ``record_bag``: the topics published and the answers awaited."""
@@ -202,13 +207,17 @@ class PlayerNode(TimeMasterNode):
             real_time_factor=own['real_time_factor'], recorder=self.rec,
             discovery_timeout_s=own['discovery_timeout_s'], linger_s=own['linger_s'])
         master.raw_answers = True
+        master.channels.append(self.services)
+        waiter.wait = self.services.waiting(waiter.wait, lambda: max(master.tracker.k, 0))
         # a publication in the moment of SIGINT/SIGTERM raises (context shut down): interrupted
         master.interrupted = lambda e: not self.node.context.ok()
         if self.bag is not None:
             from virtual_cavity.sim.recording import MessageFeed
             master.feed = MessageFeed(self.bag, own['bag_block_steps'], self.NodeError)
             master.bag, master.bag_dir, master.bag_key = self.bag, own['record_bag'], 'recording'
-        return master.run(BagSteps(self, master, waiter), self._close_bag)
+        steps = BagSteps(self, master, waiter)
+        steps.publish = self.services.each_step(steps.publish)
+        return master.run(steps, self._close_bag)
 
 
 class BagSteps:

@@ -207,14 +207,35 @@ CAVITY_RUNTIME = {
     'scenario_file': _a('-', "real-time mode: the run's parameter file"),
 }
 
+#: the runtime parameters of the player node (player_node.OWN_PARAMETERS; its docstring)
+PLAYER_RUNTIME = {
+    'bag': _a('-', 'the recording to play'),
+    'into': _a('-', 'controller roles that answer (llrf, tuner)'),
+    'tuner_rate_divider': ParamInfo('RF samples', 'the tuner answers every Nth sample', 1.0, None),
+    'reply_timeout_s': _p('s', 'wall-clock wait for an answer'),
+    'discovery_timeout_s': _p('s', 'wall-clock wait for the answering nodes'),
+    'resend_s': _n('s', 're-publish the current input after this without an answer (0 = never)'),
+    'real_time_factor': _n('1', 'pace simulated time to this x wall time (0 = flat out)'),
+    'recorder': _a('-', "wait for a recorder_node's acknowledgements"),
+    'recorder_window': ParamInfo('steps', 'at most 2 x this many steps unacknowledged', 1.0, None),
+    'linger_s': _n('s', "stay up after 'finished' so that it reaches everyone"),
+    'out_dir': _a('-', 'directory for player_run.json'),
+    'record_bag': _a('-', 'record the replay into this bag directory'),
+    'bag_block_steps': ParamInfo('steps', 'steps handed to the bag writer per block', 1.0, None),
+    'provenance_file': _a('-', "JSON file of the new bag's run_provenance record"),
+    'abort_reason_file': _a('-', 'reason of a stop by the orchestrator'),
+}
+
 #: the tables of each section a node reads
 SECTIONS = {'/**': SHARED, 'llrf_node': LLRF, 'tuner_node': TUNER}
 
 
 def info(section: str, name: str) -> ParamInfo | None:
     """The ParamInfo of ``name`` in ``section`` ('/**', 'llrf_node', 'tuner_node',
-    'controller' or 'cavity_node' for the runtime parameters), None when unknown."""
-    table = {'controller': CONTROLLER_RUNTIME, 'cavity_node': CAVITY_RUNTIME}.get(section)
+    'controller', 'cavity_node' or 'player_node' for the runtime parameters), None when
+    unknown."""
+    table = {'controller': CONTROLLER_RUNTIME, 'cavity_node': CAVITY_RUNTIME,
+             'player_node': PLAYER_RUNTIME}.get(section)
     if table is None:
         table = SECTIONS.get(section, {})
     return table.get(name)
