@@ -9,6 +9,16 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _stop(ext) -> None:
+    """Stop the example controller by pid (SIGTERM, then SIGKILL after 20 s)."""
+    ext.send_signal(signal.SIGTERM)
+    try:
+        ext.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        ext.kill()
+        ext.wait(timeout=10)
+
+
 def test_vcav_run_external_llrf_with_the_example_controller(tmp_path):
     env = dict(os.environ, ROS_DOMAIN_ID='61', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     ext = subprocess.Popen([sys.executable, str(REPO / 'examples' / 'external_llrf_controller.py')],
@@ -39,12 +49,7 @@ def test_vcav_run_external_llrf_with_the_example_controller(tmp_path):
         prov = bag_info(out / 'bag')['metadata']['run_provenance']
         assert prov['description'] == 'external RF controller / PI'
     finally:
-        ext.send_signal(signal.SIGTERM)
-        try:
-            ext.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            ext.kill()
-            ext.wait(timeout=10)
+        _stop(ext)
 
 
 def test_record_extra_puts_a_foreign_controllers_diagnostics_into_the_run_bag(tmp_path):
@@ -66,12 +71,7 @@ def test_record_extra_puts_a_foreign_controllers_diagnostics_into_the_run_bag(tm
                            text=True, timeout=240)
         assert r.returncode == 0, r.stdout + r.stderr
     finally:
-        ext.send_signal(signal.SIGTERM)
-        try:
-            ext.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            ext.kill()
-            ext.wait(timeout=10)
+        _stop(ext)
     bag = out / 'bag'
     info = bag_info(bag)
     assert info['relative_file_paths'] == ['bag_0.mcap', 'bag_1.mcap'], info['relative_file_paths']

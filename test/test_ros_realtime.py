@@ -39,6 +39,15 @@ def _run(out, domain, *extra, duration='2'):
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
+def _in_its_loop(p, out) -> dict:
+    """Wait until the real-time run of ``p`` is in its loop with answers applied (chunks of
+    the run on disk: a condition, not a time); its {node: pid}."""
+    assert H.wait_for_text(H.cavity_log(out), 'real-time scheduling', proc=p), H.finish(p, 5)
+    pids = H.children(out)
+    assert H.wait_for_bag_bytes(out / 'bag', 4 << 20, proc=p), H.finish(p, 5)
+    return pids
+
+
 def test_real_time_run_keeps_real_time_and_its_bag_replays_bit_for_bit(tmp_path, capsys):
     out = tmp_path / 'rt'
     p = _run(out, 210)
@@ -83,10 +92,7 @@ def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path
     p = _run(out, 211, '--reply-timeout', '1', duration='20')
     pids = {}
     try:
-        assert H.wait_for_text(H.cavity_log(out), 'real-time scheduling', proc=p), H.finish(p, 5)
-        pids = H.children(out)
-        # answers have been applied: some chunks of the run are on disk (a condition, not a time)
-        assert H.wait_for_bag_bytes(out / 'bag', 4 << 20, proc=p), H.finish(p, 5)
+        pids = _in_its_loop(p, out)
         t_stop = time.time()
         os.kill(pids['tuner_node'], signal.SIGSTOP)
         _, err = H.finish(p, 60)
@@ -109,9 +115,7 @@ def test_ctrl_c_stops_a_real_time_run_within_2_s_and_keeps_its_outputs(tmp_path)
     p = _run(out, 212, duration='30')
     pids = {}
     try:
-        assert H.wait_for_text(H.cavity_log(out), 'real-time scheduling', proc=p), H.finish(p, 5)
-        pids = H.children(out)
-        assert H.wait_for_bag_bytes(out / 'bag', 4 << 20, proc=p), H.finish(p, 5)
+        pids = _in_its_loop(p, out)
         t_int = time.monotonic()
         os.killpg(p.pid, signal.SIGINT)          # what a terminal sends on Ctrl-C
         nodes = list(pids.values())
