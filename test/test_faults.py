@@ -201,8 +201,12 @@ def test_hung_tuner_is_named_by_the_cavity_node_and_the_bag_is_finalised(tmp_pat
 
     try:
         with pytest.raises(DistributedRunError) as ei:
+            # UDP only: with the shared-memory transport this test failed about 3 times in 20
+            # loaded runs naming llrf_node instead (probably: the tuner stopped while it held
+            # the lock of a shared-memory port, which stalls the messages of the others)
             run_distributed(sc, 5.0, tmp_path, domain_id=151, on_started=stop_tuner, record=True,
-                            reply_timeout_s=1.0, grace_s=1.0, **H.RUN)
+                            reply_timeout_s=1.0, grace_s=1.0,
+                            env=dict(os.environ, FASTDDS_BUILTIN_TRANSPORTS='UDPv4'), **H.RUN)
         msg = str(ei.value)
         for w in ('tuner_node', '/tuner/piezo', 'reply_timeout_s'):
             assert w in msg, (w, msg)
