@@ -21,6 +21,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from virtual_cavity.lockstep import topics as T
+from virtual_cavity.sim.recording import RECORDED_TOPICS
 from virtual_cavity.storage.bag import bag_info
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.launch.orchestrate import run_distributed
@@ -46,8 +48,11 @@ def one(args, variant, domain: int):
                                                         if m else float('nan'))
         if record:
             info = bag_info(Path(out) / 'bag')
-            counts = {t: v['count'] for t, v in info['topics'].items()}
-            want = {t: n for t in counts}
+            # the step schedule's topics (the bag also holds /cavity/status: 'running' and
+            # 'finished', two messages; and any event topics, not per step)
+            counts = {t: v['count'] for t, v in info['topics'].items() if t in RECORDED_TOPICS}
+            want = {t: n for t in RECORDED_TOPICS if t in counts}
+            r['status_messages'] = info['topics'].get(T.STATUS, {}).get('count', 0)
             want['/tuner/piezo'] = -(-n // ls['tuner_rate_divider'])
             want['/clock'] = -(-n // 100)
             r['counts_ok'] = counts == want
