@@ -113,6 +113,7 @@ def test_every_vcav_command_of_the_readme_parses(monkeypatch):
     # every --option the README names is one of vcav's (or of the tools it names beside it)
     others = {'--params-file', '--ros-args',          # ROS 2 nodes
               '--nthreads', '--nworkers',             # dask worker
-              '--tuner-lead', '--tuner-batch'}        # benchmarks/ros_lockstep.py
+              '--tuner-lead', '--tuner-batch',        # benchmarks/ros_lockstep.py
+              '--no-lost-messages'}                   # ros2 topic echo
     unknown = set(re.findall(r'(?<![\w-])--[a-z][a-z0-9-]*', text)) - _options(_parser()) - others
     assert not unknown, f'README names options vcav does not have: {sorted(unknown)}'
