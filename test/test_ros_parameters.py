@@ -315,3 +315,35 @@ def test_player_node_answers_its_parameter_services_while_it_plays(tmp_path):
         assert leftover_processes([p.pid]) == []
     print('player_node parameter services while it plays [s]:', times)
     assert all(t < 2.0 for t in times.values()), times
+
+
+def test_recorder_node_answers_its_parameter_services_while_it_records(tmp_path):
+    """recorder_node (recording by hand): its parameters described, list/get within 2 s while
+    its loop waits for the run, a set refused with the reason."""
+    from rclpy.parameter import Parameter
+
+    cmd = [sys.executable, '-m', 'virtual_cavity.ros.recorder_node', '--ros-args',
+           '-p', f'bag:={tmp_path / "rec"}', '-p', 'ts_s:=1.0e-5']
+    with open(tmp_path / 'recorder.log', 'w') as log:
+        p = subprocess.Popen(cmd, env=H.env(117), stdout=log, stderr=subprocess.STDOUT)
+    pc = H.ParamClient(117)
+    times = {}
+    try:
+        assert pc.wait_ready('/recorder_node', 30), H.read(tmp_path / 'recorder.log')
+        assert H.wait_for_text(tmp_path / 'recorder.log', 'recording', 30, p), \
+            H.read(tmp_path / 'recorder.log')
+        r, times['list'] = pc.call('/recorder_node', 'list_parameters', None, 0)
+        assert r is not None and {'bag', 'batch_s', 'ts_s'} <= set(r.result.names)
+        r, times['describe'] = pc.call('/recorder_node', 'describe_parameters', ['batch_s'])
+        assert r is not None and '[s]' in r.descriptors[0].description
+        r, times['set'] = pc.call('/recorder_node', 'set_parameters',
+                                  [Parameter('batch_s', value=0.5)])
+        assert r is not None and not r.results[0].successful
+        assert 'fixed for the run: recorder_node built its recording' in r.results[0].reason
+        assert p.poll() is None
+    finally:
+        pc.close()
+        _stop(p)
+        assert leftover_processes([p.pid]) == []
+    print('recorder_node parameter services [s]:', times)
+    assert all(t < 2.0 for t in times.values()), times

@@ -1,4 +1,5 @@
-"""What a time master (the cavity node, the player node) serves beside its lockstep: its parameters (declared
+"""What a time master (the cavity node, the player node; the recorder node too) serves beside
+its loop: its parameters (declared
 with descriptors, every set refused with the reason: the plant and the run are built from
 them), its parameter services during the run (:class:`~virtual_cavity.ros.service_poller.IdlePoller`,
 called from the lockstep's wait loop), and, when it records, the parameter changes of the
@@ -88,6 +89,19 @@ class MasterServices:
             return wait(timeout_s if timeout_s < period else period)
 
         return wait_serving
+
+    def serving(self, fn: Callable, step_of: Callable[[], int]) -> Callable:
+        """``fn`` (e.g. a sleep) that serves the services first when they are due."""
+        poller = self.poller
+        monotonic = time.monotonic
+
+        def fn_serving(*args):
+            now = monotonic()
+            if now >= poller.t_next:
+                self.idle(step_of(), now)
+            return fn(*args)
+
+        return fn_serving
 
     def each_step(self, publish: Callable[[int], object]) -> Callable[[int], object]:
         """A step source's ``publish(k)`` that serves the services first when they are due: a

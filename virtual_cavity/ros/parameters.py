@@ -105,7 +105,7 @@ def declare_all(node: Node, values: Mapping[str, Any],
 
 
 #: what a node builds from its parameters at start (for the reason of a refused set)
-_BUILT = {'cavity_node': 'plant', 'player_node': 'replay'}
+_BUILT = {'cavity_node': 'plant', 'player_node': 'replay', 'recorder_node': 'recording'}
 
 
 class SetGuard:

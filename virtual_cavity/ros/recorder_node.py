@@ -356,6 +356,11 @@ class RecorderNode:
         self.log = self.node.get_logger()
         own, rest = take_own_parameters(self.node, OWN_PARAMETERS)
         self.own = own
+        # its parameters described, every set refused with the reason; the services answer from
+        # the waits and the batch pauses of its loop (virtual_cavity.ros.master_services)
+        from virtual_cavity.ros.master_services import MasterServices
+        self.services = MasterServices(self.node, NODE_NAME, dict(own), OWN_PARAMETERS,
+                                       error_cls=NodeError, also_fixed=rest)
         # parameters the node does not know are ignored (e.g. a whole --params-file of a run)
         if not own['bag']:
             raise NodeError("parameter 'bag' (the bag directory to write) is required")
@@ -516,6 +521,9 @@ class RecorderNode:
         exit_code = 0
         cpu0 = time.process_time()
         sleep, monotonic = time.sleep, time.monotonic
+        step_now = lambda: asm.complete_steps  # noqa: E731
+        wait = self.services.waiting(wait, step_now)
+        sleep = self.services.serving(sleep, step_now)
 
         def drain() -> int:
             """Take every queued message of every subscription; returns the samples taken."""
@@ -631,6 +639,7 @@ class RecorderNode:
                         pass
             finally:
                 waiter.close()
+                self.services.close()
         log.info(f'bag {own["bag"]} closed: status {status or "failed"}'
                  + (f' ({reason})' if reason else '')
                  + f'; {written} messages, {asm.complete_steps} complete steps, '

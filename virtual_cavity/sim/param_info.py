@@ -226,16 +226,38 @@ PLAYER_RUNTIME = {
     'abort_reason_file': _a('-', 'reason of a stop by the orchestrator'),
 }
 
+#: the runtime parameters of the recorder node (recorder_node.OWN_PARAMETERS; its docstring)
+RECORDER_RUNTIME = {
+    'bag': _a('-', 'bag directory to create'),
+    'topics': _a('-', "topics to record ('all': the contract's)"),
+    'tuner_rate_divider': _n('RF samples', '/tuner/piezo every N steps (0 = from params_file)'),
+    'clock_every': _n('steps', '/clock every N steps (0 = none expected)'),
+    'params_file': _a('-', 'resolved parameter file of the run (Ts, provenance)'),
+    'provenance_file': _a('-', "JSON file of the bag's run_provenance record"),
+    'ts_s': _n('s', 'sample period when neither file gives it'),
+    'engine': _a('-', "engine name in the bag's provenance"),
+    'abort_reason_file': _a('-', 'reason of a stop by the orchestrator'),
+    'ack_every': ParamInfo('steps', 'acknowledge every N complete steps', 1.0, None),
+    'batch_s': _n('s', 'while messages arrive, take them every batch_s'),
+    'idle_timeout_s': _n('s', "finalise as 'failed' after this without a message (0 = never)"),
+    'start_timeout_s': _n('s', 'the same before the first message (0 = wait forever)'),
+    'drain_s': _n('s', "after 'finished': take messages until idle this long"),
+    'nice': _n('1', 'raise the niceness of every thread by this much'),
+    'sched_idle': _a('-', 'run every thread under SCHED_IDLE'),
+    'extra_topics': _a('-', 'record these foreign topics instead'),
+    'extra_ready_file': _a('-', 'written once every extra topic is subscribed and matched'),
+}
+
 #: the tables of each section a node reads
 SECTIONS = {'/**': SHARED, 'llrf_node': LLRF, 'tuner_node': TUNER}
 
 
 def info(section: str, name: str) -> ParamInfo | None:
     """The ParamInfo of ``name`` in ``section`` ('/**', 'llrf_node', 'tuner_node',
-    'controller', 'cavity_node' or 'player_node' for the runtime parameters), None when
-    unknown."""
+    'controller', 'cavity_node', 'player_node' or 'recorder_node' for the runtime
+    parameters), None when unknown."""
     table = {'controller': CONTROLLER_RUNTIME, 'cavity_node': CAVITY_RUNTIME,
-             'player_node': PLAYER_RUNTIME}.get(section)
+             'player_node': PLAYER_RUNTIME, 'recorder_node': RECORDER_RUNTIME}.get(section)
     if table is None:
         table = SECTIONS.get(section, {})
     return table.get(name)
