@@ -184,14 +184,15 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_completes(tmp_path):
     import time
 
     spec_file = tmp_path / 'long.yaml'
-    # 1 s points: the sweep lasts long enough after its first two points for the Ctrl-C to
-    # land in it on a loaded machine (with 0.2 s points a loaded run had finished all 40)
-    spec_file.write_text(yaml.safe_dump(BASE | {'duration_s': 1.0, 'parameters': {
+    spec_file.write_text(yaml.safe_dump(BASE | {'duration_s': 0.2, 'parameters': {
         'tuner_node.kp': {'range': [0.2, 1.0], 'num': 40}}}, sort_keys=False))
     out = tmp_path / 'c'
     cmd = [sys.executable, '-m', 'virtual_cavity.cli', 'sweep', str(spec_file), '--out', str(out),
            '--no-figures']
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT as in a terminal's foreground job: a suite started from a script in the
+    # background inherits SIGINT ignored, and Python then keeps it ignored (no Ctrl-C at all)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         t0 = time.time()
         while time.time() - t0 < 60:
