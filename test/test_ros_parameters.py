@@ -322,8 +322,11 @@ def test_recorder_node_answers_its_parameter_services_while_it_records(tmp_path)
     its loop waits for the run, a set refused with the reason."""
     from rclpy.parameter import Parameter
 
+    # sched_idle false: under SCHED_IDLE (its default, for runs that share the cores with a
+    # lockstep) two busy processes starve it: a loaded suite run saw it take more than 20 s to
+    # end after SIGTERM and SIGKILL
     cmd = [sys.executable, '-m', 'virtual_cavity.ros.recorder_node', '--ros-args',
-           '-p', f'bag:={tmp_path / "rec"}', '-p', 'ts_s:=1.0e-5']
+           '-p', f'bag:={tmp_path / "rec"}', '-p', 'ts_s:=1.0e-5', '-p', 'sched_idle:=false']
     with open(tmp_path / 'recorder.log', 'w') as log:
         p = subprocess.Popen(cmd, env=H.env(117), stdout=log, stderr=subprocess.STDOUT)
     pc = H.ParamClient(117)
