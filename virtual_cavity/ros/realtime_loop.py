@@ -41,8 +41,22 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 
 import numpy as np
+
+from virtual_cavity.lockstep.protocol import n_steps
+from virtual_cavity.model import stepcore as core
+from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.sim.engine import compile_kernels, with_note
+from virtual_cavity.sim.realtime import HeldPiezoLoop
+from virtual_cavity.sim.recording import BlockFeed
+from virtual_cavity.sim.series import Series
+from virtual_cavity.wire.cdr import Vector3StampedCodec
+from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
+
 
 def try_realtime_os(priority: int, lock_memory: bool) -> dict[str, str]:
     """Ask Linux for SCHED_FIFO (``priority`` > 0) for this thread and for mlockall; returns
@@ -82,6 +96,8 @@ def tight_timers() -> str:
 
 
 def undo_realtime_os(state: dict[str, str]) -> None:
+    """Back to SCHED_OTHER and no memory lock, where :func:`try_realtime_os` put them in force
+    (``state`` is what it returned)."""
     if state.get('sched_fifo', '').startswith('on'):
         try:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -92,6 +108,43 @@ def undo_realtime_os(state: dict[str, str]) -> None:
             ctypes.CDLL(None).munlockall()
         except (OSError, AttributeError):
             pass
+
+
+@contextmanager
+def realtime_os(priority: int, lock_memory: bool) -> Iterator[dict[str, str]]:
+    """The operating system set for the loop inside the ``with`` block, and set back after it.
+
+    Inside: SCHED_FIFO and mlockall where Linux allows them (:func:`try_realtime_os`), a timer
+    slack of 1 ns (:func:`tight_timers`) and a GIL switch interval of 100 us (a thread that wants
+    the GIL, this loop after its sleep, gets it within 100 us, not 5 ms, from the bag writer
+    thread).  After: the garbage collector enabled (the loop disables it), the scheduling and
+    the memory lock undone, the switch interval restored.
+
+    Parameters
+    ----------
+    priority : int
+        SCHED_FIFO priority (0: none).
+    lock_memory : bool
+        Ask for mlockall.
+
+    Yields
+    ------
+    dict
+        What is in force: ``sched_fifo``, ``mlockall``, ``timer_slack`` ('on ...' or why not).
+    """
+    state: dict[str, str] = {}
+    switch0 = None
+    try:
+        state.update(try_realtime_os(priority, lock_memory))
+        state['timer_slack'] = tight_timers()
+        switch0 = sys.getswitchinterval()
+        sys.setswitchinterval(1e-4)
+        yield state
+    finally:
+        gc.enable()
+        undo_realtime_os(state)
+        if switch0 is not None:
+            sys.setswitchinterval(switch0)
 
 
 def latency_stats(latency_s) -> dict[str, float]:
@@ -105,194 +158,389 @@ def latency_stats(latency_s) -> dict[str, float]:
             'mean_s': float(a.mean())}
 
 
+@dataclass
+class Outcome:
+    """How a real-time run ended.
+
+    Attributes
+    ----------
+    status : str
+        'completed', the divergence check's verdict or 'failed'.
+    reason : str
+        Why it did not complete ('' when it did).
+    stopped_at_s : float or None
+        Simulated time at which the plant stopped [s] (None: it did not).
+    exit_code : int
+        0, 2 (a failure) or 130 (interrupted).
+    wall_s : float
+        Wall time of the loop [s].
+    cpu_s : float
+        CPU time of the process during the loop [s] (0 when it failed).
+    """
+
+    status: str = 'completed'
+    reason: str = ''
+    stopped_at_s: float | None = None
+    exit_code: int = 0
+    wall_s: float = 0.0
+    cpu_s: float = 0.0
+
+    def failed(self, reason: str, exit_code: int, wall_s: float) -> None:
+        """Record a failure (``exit_code`` 2) or an interruption (130) after ``wall_s`` [s]."""
+        self.status, self.reason, self.exit_code = 'failed', reason, exit_code
+        self.wall_s, self.cpu_s = wall_s, 0.0
+
+
+class Pacing:
+    """The plant against the wall clock: block k0 is computed when the monotonic clock reaches
+    t0 + k0 Ts (a sleep), never ahead; how late each block started is measured.
+
+    Parameters
+    ----------
+    ts_s : float
+        Sample time of the plant [s].
+
+    Attributes
+    ----------
+    t0 : float
+        Monotonic time of step 0 [s].
+    late_max_s : float
+        The largest lateness of a block against its due time [s].
+    late_1ms : int
+        Blocks that started more than 1 ms late.
+    """
+
+    def __init__(self, ts_s: float):
+        self.ts_s = ts_s
+        self.t0 = time.monotonic()
+        self.late_max_s = 0.0
+        self.late_1ms = 0
+
+    def start(self) -> float:
+        """Step 0 is due 10 ms from now; returns its monotonic time [s]."""
+        self.t0 = time.monotonic() + 0.01
+        return self.t0
+
+    def wait_for(self, k: int) -> float:
+        """Sleep until step ``k`` is due (at once when it is late); returns the monotonic time
+        [s] at which it starts."""
+        due = self.t0 + k * self.ts_s
+        now = time.monotonic()
+        if now < due:                # wait for the wall clock (answers queue meanwhile)
+            time.sleep(due - now)
+            now = time.monotonic()
+        lateness = now - due
+        if lateness > self.late_max_s:
+            self.late_max_s = lateness
+        if lateness > 1e-3:
+            self.late_1ms += 1
+        return now
+
+
+class TunerLink:
+    """The tuner loop across ROS 2: the samples out, the answers in, the newest one applied.
+
+    Every ``div``-th sample goes out on ``/cavity/detuning`` (:meth:`publish_samples`); at the
+    start of each block the answers that have come are taken without waiting and the newest
+    valid one is applied, held until another one comes (:meth:`take_and_apply`).  An answer
+    whose stamp is no tuner sample is counted ``bad_stamp``, one for a sample not yet published
+    ``future``, one overtaken by a newer answer ``stale``; a non-finite one fails the run, and
+    so does ``timeout_s`` without any answer.  With a bag, every answer is written as it came
+    (log time = the step at which it was taken) and every application on
+    ``/cavity/piezo_applied``.
+
+    Parameters
+    ----------
+    cav : CavityNode
+        The node: its bag, sample time, error class and names of the controllers.
+    take : callable
+        ``take(0)``: the next raw answer that has come, or None (:meth:`Waiter.take`).
+    publish : callable
+        Publishes a serialised ``/cavity/detuning`` sample.
+    encode : callable
+        Encodes a ``/cavity/detuning`` sample ``(sec, nsec, x, y, z)``.
+    div : int
+        The tuner's rate divider [steps].
+    timeout_s : float
+        ``reply_timeout_s``: the longest time without any answer [s].
+
+    Attributes
+    ----------
+    hold : float
+        The piezo command in force [V].
+    counts : dict
+        Answers taken, applied, late, stale, future, bad_stamp; samples published.
+    latency_s : list of float
+        Sample publication to application of each applied answer [s].
+    """
+
+    def __init__(self, cav, take: Callable, publish: Callable, encode: Callable, div: int,
+                 timeout_s: float):
+        self.cav, self.take, self.publish, self.encode = cav, take, publish, encode
+        self.bag, self.ts_ns, self.ts_s, self.T = cav.bag, cav.ts_ns, cav.scenario.plant.ts_s, cav.T
+        self.div, self.timeout_s = div, timeout_s
+        self.encode_applied = Vector3StampedCodec(cav.T.FRAME_IDS[cav.T.PIEZO_APPLIED]).encode
+        self.counts = {'answers': 0, 'applied': 0, 'late': 0, 'stale': 0, 'future': 0,
+                       'bad_stamp': 0, 'published': 0}
+        self.latency_s: list[float] = []
+        self.sent_wall: dict[int, float] = {}  # tuner sample step -> wall time of publication
+        self.last_published = -1               # the newest tuner sample out
+        self.newest_j = -1                     # the newest answered sample (taken)
+        self.pending = None                    # (j, v) of the newest answer not applied
+        self.hold = 0.0
+        self.applied_j = -1
+        self.t_last_answer = 0.0
+
+    def start(self, t0: float) -> None:
+        """The wait for the first answer counts from ``t0`` (monotonic, [s])."""
+        self.t_last_answer = t0
+
+    def take_answers(self, k_now: int) -> None:
+        """Take every answer that has come; keep the newest valid one as ``pending``."""
+        counts, bag, ts_ns, div = self.counts, self.bag, self.ts_ns, self.div
+        while True:
+            raw = self.take(0)
+            if raw is None:
+                return
+            counts['answers'] += 1
+            if bag is not None:
+                bag.write_message(self.T.PIEZO, bytes(raw), k_now * ts_ns)
+            sec, nsec, _f, x, _y, _z = dec(raw)
+            j, rem = divmod(sec * 1_000_000_000 + nsec, ts_ns)
+            if rem or j % div:
+                counts['bad_stamp'] += 1
+                continue
+            if j > self.last_published:
+                counts['future'] += 1
+                continue
+            if j <= self.newest_j:
+                counts['stale'] += 1
+                continue
+            if not math.isfinite(x):
+                raise self.cav.NodeError(self.cav._non_finite('tuner', j, x))
+            self.newest_j = j
+            self.t_last_answer = time.monotonic()
+            self.pending = (j, x)
+
+    def take_and_apply(self, k: int, now: float) -> None:
+        """At the start of the block from step ``k`` (monotonic time ``now`` [s]): take the
+        answers, apply the newest; fail the run after ``timeout_s`` without any."""
+        self.take_answers(k)
+        if self.pending is not None:
+            self.apply(k, now)
+        elif now - self.t_last_answer > self.timeout_s and self.counts['published']:
+            raise self.cav.NodeError(
+                f'no answer from {self.cav._who("tuner")} for {self.timeout_s:g} s '
+                f'(reply_timeout_s) at step k={k} (t={k * self.ts_s:.6g} s); last applied '
+                f'answer: sample {self.applied_j}')
+
+    def apply(self, k: int, now: float) -> None:
+        """The pending answer in force from step ``k`` (monotonic time ``now`` [s]): its
+        latency measured, the application recorded."""
+        j, v = self.pending
+        self.pending = None
+        self.hold = v
+        sent_wall = self.sent_wall
+        lat = now - sent_wall.pop(j, now)
+        self.latency_s.append(lat)
+        self.counts['applied'] += 1
+        if self.last_published > j:
+            self.counts['late'] += 1
+        self.applied_j = j
+        if self.bag is not None:
+            sec, nsec = divmod(k * self.ts_ns, 1_000_000_000)
+            self.bag.write_message(self.T.PIEZO_APPLIED,
+                                   self.encode_applied(sec, nsec, v, float(j), lat),
+                                   k * self.ts_ns)
+        for old in [s for s in sent_wall if s < j]:
+            del sent_wall[old]
+
+    def publish_samples(self, k: int, k_end: int, detuning_hz) -> None:
+        """Publish the tuner's samples among steps ``k`` .. ``k_end - 1`` (``detuning_hz``:
+        the run's detuning [Hz] by step) and note when each went out."""
+        counts, ts_ns, div = self.counts, self.ts_ns, self.div
+        for j in range(k + (-k) % div, k_end, div):
+            sec, nsec = divmod(j * ts_ns, 1_000_000_000)
+            self.publish(self.encode(sec, nsec, float(detuning_hz[j]), 0.0, 0.0))
+            self.sent_wall[j] = time.monotonic()
+            self.last_published = j
+            counts['published'] += 1
+
+    @property
+    def missing(self) -> int:
+        """Samples published whose answer was never applied nor overtaken."""
+        c = self.counts
+        return max(0, c['published'] - c['applied'] - c['stale'])
+
+
+class LiveView:
+    """The live view of a real-time run: ``/clock`` every ``clock_every`` steps and the probe,
+    forward, reflected and detuning parts every ``monitor_every`` steps (the newest sample).
+
+    Parameters
+    ----------
+    clock : tuple
+        ``(publisher, message)`` of ``/clock``.
+    monitors : tuple
+        ``(publisher, encode)`` of the probe, forward, reflected and detuning-parts topics.
+    clock_every : int
+        Steps between ``/clock`` messages (0: none).
+    monitor_every : int
+        Steps between the monitor samples (0: none).
+    ts_ns : int
+        Sample time [ns].
+    """
+
+    def __init__(self, clock: tuple, monitors: tuple, clock_every: int, monitor_every: int,
+                 ts_ns: int):
+        self.clock_pub, self.clock_msg = clock
+        self.monitors = monitors
+        self.clock_every, self.mon, self.ts_ns = clock_every, monitor_every, ts_ns
+
+    def publish(self, k: int, k_end: int, d: dict) -> None:
+        """The live view of the block of steps ``k`` .. ``k_end - 1`` (``d``: the run's series
+        data by field)."""
+        ts_ns, every, msg = self.ts_ns, self.clock_every, self.clock_msg
+        for j in range(k + (-k) % every if every else k_end, k_end, every or 1):
+            sec, nsec = divmod(j * ts_ns, 1_000_000_000)
+            msg.clock.sec, msg.clock.nanosec = sec, nsec
+            self.clock_pub.publish(msg)
+        mon = self.mon
+        if mon and k_end // mon > k // mon:
+            j = k_end - 1
+            sec, nsec = divmod(j * ts_ns, 1_000_000_000)
+            (p_probe, e_probe), (p_fwd, e_fwd), (p_ref, e_ref), (p_parts, e_parts) = self.monitors
+            v, f, r = d['probe'][j], d['forward'][j], d['reflected'][j]
+            p_probe.publish(e_probe(sec, nsec, v.real, v.imag, 0.0))
+            p_fwd.publish(e_fwd(sec, nsec, f.real, f.imag, 0.0))
+            p_ref.publish(e_ref(sec, nsec, r.real, r.imag, 0.0))
+            p_parts.publish(e_parts(sec, nsec, float(d['lorentz_hz'][j]),
+                                    float(d['microphonics_hz'][j]), float(d['piezo_hz'][j])))
+
+
 class RealTimeRun:
     """The real-time loop of a :class:`virtual_cavity.ros.cavity_node.CavityNode` (its node,
-    publishers, tuner subscription, parameters and bag)."""
+    publishers, tuner subscription, parameters and bag).
+
+    :meth:`run` prepares the loop (:meth:`prepare`), runs it guarded against failures and
+    interruptions (:meth:`guarded_loop`, :meth:`loop`), measures it (:meth:`measured`) and
+    closes the bag and writes the outputs (:meth:`finish`).
+
+    Parameters
+    ----------
+    cav : CavityNode
+        The node of the run.
+    """
 
     def __init__(self, cav):
         self.cav = cav
 
     def run(self) -> int:
-        from virtual_cavity.lockstep.protocol import n_steps
-        from virtual_cavity.ros.common_node import Waiter
-        from virtual_cavity.sim.engine import with_note
-        from virtual_cavity.sim.realtime import HeldPiezoLoop
-        from virtual_cavity.sim.series import Series
-        from virtual_cavity.model import stepcore as core
-        from virtual_cavity.wire.cdr import Vector3StampedCodec
-        from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
+        """The real-time run from discovery to outputs; returns the exit code (0, 2 when it
+        failed, 130 when interrupted)."""
+        self.prepare()
+        out = self.guarded_loop()
+        rt, note = self.measured(out)
+        self.finish(out, rt, note)
+        return out.exit_code
 
+    def prepare(self) -> None:
+        """Settings, kernels (loaded or compiled now, not in the first block), the plant's
+        loop, the series, the tuner link, the live view and the bag feed."""
         cav = self.cav
-        T, sc, own, log = cav.T, cav.scenario, cav.own, cav.log
-        NodeError = cav.NodeError
-        ts = sc.plant.ts_s
-        ts_ns = cav.ts_ns
-        n = n_steps(sc.run.duration_s, ts)
-        div = cav.schedule.rate_divider
-        has_tuner = 'tuner' in cav.roles
-        B = int(own['rt_block_steps'])
-        mon = int(own['monitor_every'])
-        clock_every = int(own['clock_every'])
-        timeout = float(own['reply_timeout_s'])
-        # every kernel loaded (or compiled) now, not in the first block of the real-time loop
-        from virtual_cavity.sim.engine import compile_kernels
-        t_compile = compile_kernels()
-        loop = HeldPiezoLoop(sc, n)
-        ser = Series.empty(n, ts)
-        d = ser.data
-        bag = cav.bag
-        waiter = Waiter(cav.node, cav.reply_subs[1:])
-        tw_take = waiter.take
-        p_probe, p_det, p_fwd, p_ref, p_parts = (cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS)
-        e_probe, e_det, e_fwd, e_ref, e_parts = (Vector3StampedCodec(T.FRAME_IDS[t]).encode
-                                                 for t in T.CAVITY_SAMPLE_TOPICS)
-        e_applied = Vector3StampedCodec(T.FRAME_IDS[T.PIEZO_APPLIED]).encode
-        clock_pub, clock_msg = cav.clock_pub, cav.clock_msg
-        monotonic, sleep, perf = time.monotonic, time.sleep, time.perf_counter
-        cost = [0.0, 0.0, 0.0]      # wall time in: answers, plant + RF loop, publishing [s]
-        isfinite = math.isfinite
+        T, sc, own = cav.T, cav.scenario, cav.own
+        self.ts = sc.plant.ts_s
+        self.n = n_steps(sc.run.duration_s, self.ts)
+        self.div = cav.schedule.rate_divider
+        self.has_tuner = 'tuner' in cav.roles
+        self.block_steps = int(own['rt_block_steps'])
+        self.t_compile = compile_kernels()
+        self.plant_loop = HeldPiezoLoop(sc, self.n)
+        self.ser = Series.empty(self.n, self.ts)
+        self.waiter = Waiter(cav.node, cav.reply_subs[1:])
+        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS]
+        enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
+        self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
+                               float(own['reply_timeout_s']))
+        self.live = LiveView((cav.clock_pub, cav.clock_msg),
+                             tuple((pubs[i], enc[i]) for i in (0, 2, 3, 4)),
+                             int(own['clock_every']), int(own['monitor_every']), cav.ts_ns)
+        self.feed = (None if cav.bag is None else
+                     BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError))
+        self.pacing = Pacing(self.ts)
+        self.cost = [0.0, 0.0, 0.0]      # wall time in: answers, plant + RF loop, publishing [s]
+        self.k = self.blocks = 0
+        self.rt_os: dict[str, str] = {}
 
-        counts = {'answers': 0, 'applied': 0, 'late': 0, 'stale': 0, 'future': 0,
-                  'bad_stamp': 0, 'published': 0}
-        latency: list[float] = []
-        sent_wall: dict[int, float] = {}     # tuner sample step -> wall time of publication
-        last_published = -1                  # the newest tuner sample out
-        newest_j = -1                        # the newest answered sample (taken)
-        pending = None                       # (j, v, raw) of the newest answer not applied
-        hold = 0.0
-        applied_j = -1
-        late_max = 0.0
-        late_1ms = 0
-        t_last_answer = None
-        status, reason, stopped = 'completed', '', None
-        exit_code = 0
-        k = 0
-        block = 0
-        rt_os: dict[str, str] = {}
-
-        def take_answers(k_now):
-            """Take every answer that has come; keep the newest valid one as ``pending``."""
-            nonlocal pending, newest_j, t_last_answer
-            while True:
-                raw = tw_take(0)
-                if raw is None:
-                    return
-                counts['answers'] += 1
-                if bag is not None:
-                    bag.write_message(T.PIEZO, bytes(raw), k_now * ts_ns)
-                sec, nsec, _f, x, _y, _z = dec(raw)
-                j, rem = divmod(sec * 1_000_000_000 + nsec, ts_ns)
-                if rem or j % div:
-                    counts['bad_stamp'] += 1
-                    continue
-                if j > last_published:
-                    counts['future'] += 1
-                    continue
-                if j <= newest_j:
-                    counts['stale'] += 1
-                    continue
-                if not isfinite(x):
-                    raise NodeError(cav._non_finite('tuner', j, x))
-                newest_j = j
-                t_last_answer = monotonic()
-                pending = (j, x)
-
-        if bag is not None:
-            from virtual_cavity.sim.recording import BlockFeed
-            feed = BlockFeed(bag, ser, own['bag_block_steps'], NodeError)
-
-        wall = 0.0
-        t0 = monotonic()
+    def discover(self) -> None:
+        """Wait for the controllers' endpoints (status ``waiting``) and say what will run."""
+        cav = self.cav
+        cav.status(cav.T.STATUS_WAITING)
+        disc_waiter = Waiter(cav.node, cav.reply_subs)
         try:
-            cav.status(T.STATUS_WAITING)
-            disc_waiter = Waiter(cav.node, cav.reply_subs)
-            try:
-                disc = cav.wait_for_discovery(disc_waiter)
-            finally:
-                disc_waiter.close()
-            log.info(f'kernels ready in {t_compile:.2f} s; discovery done in {disc:.2f} s; '
-                     f'real-time mode: {n} steps of {ts:g} s in '
-                     f'blocks of {B}; tuner every {div} steps over ROS 2'
-                     + ('' if has_tuner else ' (none: open loop)'))
-            rt_os = try_realtime_os(int(own['rt_priority']), bool(own['rt_mlock']))
-            rt_os['timer_slack'] = tight_timers()
-            # a thread that wants the GIL (this loop, after its sleep) gets it within 100 us,
-            # not 5 ms, from the bag writer thread
-            switch0 = sys.getswitchinterval()
-            sys.setswitchinterval(1e-4)
-            log.info(f'real-time scheduling: {rt_os}')
-            cav.status(T.STATUS_RUNNING)
-            gc.disable()
-            cpu0 = time.process_time()
-            t0 = monotonic() + 0.01
-            t_last_answer = t0
-            poller = cav.services.poller
+            disc = cav.wait_for_discovery(disc_waiter)
+        finally:
+            disc_waiter.close()
+        cav.log.info(f'kernels ready in {self.t_compile:.2f} s; discovery done in {disc:.2f} s; '
+                     f'real-time mode: {self.n} steps of {self.ts:g} s in '
+                     f'blocks of {self.block_steps}; tuner every {self.div} steps over ROS 2'
+                     + ('' if self.has_tuner else ' (none: open loop)'))
+
+    def guarded_loop(self) -> Outcome:
+        """Discovery, then the loop with the operating system set for it (:func:`realtime_os`,
+        the garbage collector off); a failure or an interruption ends it with its outcome."""
+        cav, own, out = self.cav, self.cav.own, Outcome()
+        try:
+            self.discover()
+            with realtime_os(int(own['rt_priority']), bool(own['rt_mlock'])) as self.rt_os:
+                cav.log.info(f'real-time scheduling: {self.rt_os}')
+                cav.status(cav.T.STATUS_RUNNING)
+                gc.disable()
+                cpu0 = time.process_time()
+                self.tuner.start(self.pacing.start())
+                self.loop(out)
+                out.wall_s = time.monotonic() - self.pacing.t0
+                out.cpu_s = time.process_time() - cpu0
+        except cav.NodeError as e:
+            out.failed(str(e), 2, time.monotonic() - self.pacing.t0)
+            cav.log.error(out.reason)
+        except KeyboardInterrupt:
+            out.failed('interrupted (SIGINT/SIGTERM)', 130, time.monotonic() - self.pacing.t0)
+        except Exception:
+            if cav.node.context.ok():
+                raise
+            # SIGINT/SIGTERM: rclpy's signal handler shut the context down under a publish
+            # (RCLError 'context is invalid'): an interruption, the bag is finalised as one
+            out.failed('interrupted (SIGINT/SIGTERM)', 130, time.monotonic() - self.pacing.t0)
+        return out
+
+    def loop(self, out: Outcome) -> None:
+        """The blocks of the run at wall-clock pace, each: the parameter services when due,
+        the tuner's answers, the plant and the RF loop, the tuner's samples and the live view,
+        the bag fed.  Ends after the last step or when the plant stops (``out`` says why)."""
+        services, poller = self.cav.services, self.cav.services.poller
+        tuner, live, pacing, feed = self.tuner, self.live, self.pacing, self.feed
+        advance, has_tuner, cost = self.plant_loop.advance, self.has_tuner, self.cost
+        n, B, ts, d = self.n, self.block_steps, self.ts, self.ser.data
+        detuning_hz = d['detuning_hz']
+        perf = time.perf_counter
+        k = block = 0
+        try:
             while k < n:
-                due = t0 + k * ts
-                now = monotonic()
-                if now < due:                # wait for the wall clock (answers queue meanwhile)
-                    sleep(due - now)
-                    now = monotonic()
-                lateness = now - due
-                if lateness > late_max:
-                    late_max = lateness
-                if lateness > 1e-3:
-                    late_1ms += 1
+                now = pacing.wait_for(k)
                 pc0 = perf()
                 if now >= poller.t_next:     # the parameter services, every 50 ms at most
-                    cav.services.idle(k, now)
+                    services.idle(k, now)
                 if has_tuner:
-                    take_answers(k)
-                    if pending is not None:
-                        j, v = pending
-                        pending = None
-                        hold = v
-                        lat = now - sent_wall.pop(j, now)
-                        latency.append(lat)
-                        counts['applied'] += 1
-                        if last_published > j:
-                            counts['late'] += 1
-                        applied_j = j
-                        if bag is not None:
-                            sec, nsec = divmod(k * ts_ns, 1_000_000_000)
-                            bag.write_message(T.PIEZO_APPLIED,
-                                              e_applied(sec, nsec, v, float(j), lat), k * ts_ns)
-                        for old in [s for s in sent_wall if s < j]:
-                            del sent_wall[old]
-                    elif now - t_last_answer > timeout and counts['published']:
-                        raise NodeError(
-                            f'no answer from {cav._who("tuner")} for {timeout:g} s '
-                            f'(reply_timeout_s) at step k={k} (t={k * ts:.6g} s); last applied '
-                            f'answer: sample {applied_j}')
+                    tuner.take_and_apply(k, now)
                 m = min(B, n - k)
                 pc1 = perf()
-                view = Series(ts, {f: a[k:k + m] for f, a in d.items()})
-                done, code = loop.advance(view, m, hold)
+                done, code = advance(Series(ts, {f: a[k:k + m] for f, a in d.items()}), m,
+                                     tuner.hold)
                 pc2 = perf()
-                # the tuner's samples of the block, then the live view
-                if has_tuner:
-                    j0 = k + (-k) % div
-                    for j in range(j0, k + done, div):
-                        sec, nsec = divmod(j * ts_ns, 1_000_000_000)
-                        p_det.publish(e_det(sec, nsec, float(d['detuning_hz'][j]), 0.0, 0.0))
-                        sent_wall[j] = monotonic()
-                        last_published = j
-                        counts['published'] += 1
-                for j in range(k + (-k) % clock_every if clock_every else k + done, k + done,
-                               clock_every or 1):
-                    sec, nsec = divmod(j * ts_ns, 1_000_000_000)
-                    clock_msg.clock.sec, clock_msg.clock.nanosec = sec, nsec
-                    clock_pub.publish(clock_msg)
-                if mon and (k + done) // mon > k // mon:
-                    j = k + done - 1
-                    sec, nsec = divmod(j * ts_ns, 1_000_000_000)
-                    v, f, r = d['probe'][j], d['forward'][j], d['reflected'][j]
-                    p_probe.publish(e_probe(sec, nsec, v.real, v.imag, 0.0))
-                    p_fwd.publish(e_fwd(sec, nsec, f.real, f.imag, 0.0))
-                    p_ref.publish(e_ref(sec, nsec, r.real, r.imag, 0.0))
-                    p_parts.publish(e_parts(sec, nsec, float(d['lorentz_hz'][j]),
-                                            float(d['microphonics_hz'][j]),
-                                            float(d['piezo_hz'][j])))
+                if has_tuner:                # the tuner's samples of the block, then the live view
+                    tuner.publish_samples(k, k + done, detuning_hz)
+                live.publish(k, k + done, d)
                 pc3 = perf()
                 cost[0] += pc1 - pc0
                 cost[1] += pc2 - pc1
@@ -300,88 +548,92 @@ class RealTimeRun:
                 k += done
                 block += 1
                 if code != core.HEALTHY:
-                    status = loop.check.status(code) if code > 0 else 'failed'
-                    reason = (loop.check.reason(code) if code > 0 else
-                              f'the plant refused step {k - 1} (code {-code})')
-                    stopped = (k - 1) * ts
-                    log.warning(f'run stopped as {status} at t={stopped:.6g} s: {reason}')
+                    self.plant_stopped(out, code, k)
                     break
-                if bag is not None and feed.due(k):
+                if feed is not None and feed.due(k):
                     feed.feed(k)
-            wall = monotonic() - t0
-            cpu = time.process_time() - cpu0
-        except NodeError as e:
-            status, reason = 'failed', str(e)
-            wall = monotonic() - t0
-            cpu = 0.0
-            log.error(reason)
-            exit_code = 2
-        except KeyboardInterrupt:
-            status, reason = 'failed', 'interrupted (SIGINT/SIGTERM)'
-            wall = monotonic() - t0
-            cpu = 0.0
-            exit_code = 130
-        except Exception:
-            if cav.node.context.ok():
-                raise
-            # SIGINT/SIGTERM: rclpy's signal handler shut the context down under a publish
-            # (RCLError 'context is invalid'): an interruption, the bag is finalised as one
-            status, reason = 'failed', 'interrupted (SIGINT/SIGTERM)'
-            wall = monotonic() - t0
-            cpu = 0.0
-            exit_code = 130
         finally:
-            gc.enable()
-            undo_realtime_os(rt_os)
-            if 'switch0' in locals():
-                sys.setswitchinterval(switch0)
-        k_done = k
-        lat = latency_stats(latency)
-        rt = {'block_steps': B, 'rate_divider': div, 'wall_s': wall,
-              'real_time_factor': (k_done * ts / wall) if wall > 0 else 0.0,
-              'lateness_max_s': late_max, 'blocks_late_over_1ms': late_1ms,
-              'tuner_latency': lat, 'answers': dict(counts),
-              'missing': max(0, counts['published'] - counts['applied'] - counts['stale']),
-              'os': rt_os, 'cpu_s': cpu,
-              'loop_us_per_block': {'answers': 1e6 * cost[0] / max(1, block),
-                                    'plant_and_rf': 1e6 * cost[1] / max(1, block),
-                                    'publishing': 1e6 * cost[2] / max(1, block)}}
+            self.k, self.blocks = k, block
+
+    def plant_stopped(self, out: Outcome, code: int, k: int) -> None:
+        """The plant stopped the run with ``code`` (> 0: the divergence check's, < 0: a
+        refused step) before step ``k``: its status, reason and time in ``out``."""
+        check = self.plant_loop.check
+        out.status = check.status(code) if code > 0 else 'failed'
+        out.reason = (check.reason(code) if code > 0 else
+                      f'the plant refused step {k - 1} (code {-code})')
+        out.stopped_at_s = (k - 1) * self.ts
+        self.cav.log.warning(f'run stopped as {out.status} at t={out.stopped_at_s:.6g} s: '
+                             f'{out.reason}')
+
+    def measured(self, out: Outcome) -> tuple[dict, str]:
+        """What the run achieved (``cavity_run.json``'s ``real_time``) and its one-line note:
+        the real-time factor, the lateness, the tuner latency and answers, the OS settings
+        and the loop's cost per block [us]."""
+        tuner, pacing, wall, per = self.tuner, self.pacing, out.wall_s, max(1, self.blocks)
+        counts, lat = tuner.counts, latency_stats(tuner.latency_s)
+        rt = {'block_steps': self.block_steps, 'rate_divider': self.div, 'wall_s': wall,
+              'real_time_factor': (self.k * self.ts / wall) if wall > 0 else 0.0,
+              'lateness_max_s': pacing.late_max_s, 'blocks_late_over_1ms': pacing.late_1ms,
+              'tuner_latency': lat, 'answers': dict(counts), 'missing': tuner.missing,
+              'os': self.rt_os, 'cpu_s': out.cpu_s,
+              'loop_us_per_block': {'answers': 1e6 * self.cost[0] / per,
+                                    'plant_and_rf': 1e6 * self.cost[1] / per,
+                                    'publishing': 1e6 * self.cost[2] / per}}
         note = (f"real time x{rt['real_time_factor']:.4f}; lateness max "
-                f"{1e3 * late_max:.3f} ms, {late_1ms} blocks > 1 ms; tuner latency p50 "
-                f"{1e6 * lat['p50_s']:.0f} us, p99 {1e6 * lat['p99_s']:.0f} us, max "
+                f"{1e3 * pacing.late_max_s:.3f} ms, {pacing.late_1ms} blocks > 1 ms; tuner "
+                f"latency p50 {1e6 * lat['p50_s']:.0f} us, p99 {1e6 * lat['p99_s']:.0f} us, max "
                 f"{1e6 * lat['max_s']:.0f} us; {counts['late']} late, {counts['stale']} stale, "
                 f"{rt['missing']} missing answers")
-        log.info(f'{status}: {k_done}/{n} steps; {note}')
-        if bag is not None:
-            try:
-                feed.feed(k_done)
-            except NodeError as e:
-                status, reason, exit_code = 'failed', str(e), exit_code or 2
-            rejected = {'tuner': {kind: counts[kind] for kind in ('stale', 'future', 'bad_stamp')}}
-            exit_code = cav._close_bag(status, with_note(reason, note), stopped, exit_code, {
+        self.cav.log.info(f'{out.status}: {self.k}/{self.n} steps; {note}')
+        return rt, note
+
+    def close_bag(self, out: Outcome, rt: dict, note: str) -> None:
+        """The last samples into the bag, then the bag closed with the run's status, its
+        rejected answers and ``rt`` in its metadata (a failure there fails the run)."""
+        cav, counts = self.cav, self.tuner.counts
+        try:
+            self.feed.feed(self.k)
+        except cav.NodeError as e:
+            out.status, out.reason, out.exit_code = 'failed', str(e), out.exit_code or 2
+        rejected = {'tuner': {kind: counts[kind] for kind in ('stale', 'future', 'bad_stamp')}}
+        out.exit_code = cav._close_bag(
+            out.status, with_note(out.reason, note), out.stopped_at_s, out.exit_code, {
                 'rejected_answers': json.dumps(rejected), 'rejected_examples': '[]',
                 'rejected_echoes': '{}', 'real_time': json.dumps(rt, default=str)})
-        summary = {'steps_planned': n, 'steps': k_done, 'status': status, 'reason': reason,
-                   'stopped_at_s': stopped, 'wall_s': wall,
-                   'steps_per_s': k_done / wall if wall > 0 else 0.0,
-                   'controllers': list(cav.roles), 'tuner_rate_divider': div,
-                   'piezo_clip_count': loop.plant.clip_count, 'real_time': rt,
-                   'scenario': sc.name, 'seed': sc.run.seed, 'ts_s': ts,
+
+    def summary(self, out: Outcome, rt: dict) -> dict:
+        """The run summary (``cavity_run.json``)."""
+        cav, sc, k, wall = self.cav, self.cav.scenario, self.k, out.wall_s
+        summary = {'steps_planned': self.n, 'steps': k, 'status': out.status,
+                   'reason': out.reason, 'stopped_at_s': out.stopped_at_s, 'wall_s': wall,
+                   'steps_per_s': k / wall if wall > 0 else 0.0,
+                   'controllers': list(cav.roles), 'tuner_rate_divider': self.div,
+                   'piezo_clip_count': self.plant_loop.plant.clip_count, 'real_time': rt,
+                   'scenario': sc.name, 'seed': sc.run.seed, 'ts_s': self.ts,
                    'engine_mode': 'real-time'}
-        if bag is not None:
-            summary['bag'] = {'dir': own['bag'], 'steps': feed.steps,
-                              'message_counts': dict(bag.counts)}
-        if exit_code != 130:
+        if cav.bag is not None:
+            summary['bag'] = {'dir': cav.own['bag'], 'steps': self.feed.steps,
+                              'message_counts': dict(cav.bag.counts)}
+        return summary
+
+    def finish(self, out: Outcome, rt: dict, note: str) -> None:
+        """The bag closed, the final status published, the series and the summary written, the
+        node lingering for late subscribers (not after an interruption); the error on stderr."""
+        cav, own = self.cav, self.cav.own
+        if cav.bag is not None:
+            self.close_bag(out, rt, note)
+        summary = self.summary(out, rt)
+        if out.exit_code != 130:
             try:
-                cav.status(T.finished_text(status, with_note(reason, note)))
+                cav.status(cav.T.finished_text(out.status, with_note(out.reason, note)))
             except Exception:  # noqa: BLE001 - context already shut down
                 pass
         if own['out_dir']:
-            cav._write(own['out_dir'], ser.truncated(k_done), summary)
-        if exit_code != 130 and own['linger_s'] > 0:
-            waiter.linger(own['linger_s'])
-        waiter.close()
+            cav._write(own['out_dir'], self.ser.truncated(self.k), summary)
+        if out.exit_code != 130 and own['linger_s'] > 0:
+            self.waiter.linger(own['linger_s'])
+        self.waiter.close()
         cav.services.close()
-        if exit_code == 2:
-            print(f'error: {reason}', file=sys.stderr, flush=True)
-        return exit_code
+        if out.exit_code == 2:
+            print(f'error: {out.reason}', file=sys.stderr, flush=True)
