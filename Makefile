@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 DEMO_DURATION ?= 1.0
 DEMO_ENGINE ?= distributed
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo test test-loaded bench clean
 
 $(STAMP): setup.py package.xml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found (the ROS 2 Jazzy wheels need Python 3.11); set PYTHON=..."; exit 2; }
@@ -24,6 +24,11 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q test
+
+# the suite RUNS times in a row beside two busy-loop processes (a loaded 2-core CI machine)
+RUNS ?= 3
+test-loaded: $(STAMP)
+	bash test/loaded_suite.sh $(RUNS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/inprocess_rate.py
