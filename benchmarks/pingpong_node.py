@@ -3,8 +3,8 @@
 ``python -m benchmarks.pingpong_node --ros-args ...`` runs ``virtual_cavity.ros.cavity_node``'s
 lockstep unchanged and, in the same process and with the same controller processes, measures
 two baselines with the same message type (Vector3Stamped), QoS and waiting code as the
-lockstep, and no computation (the controllers echo ``/lockstep/<role>/ping`` on
-``/lockstep/<role>/pong``):
+lockstep, and no computation (the benchmark's controller nodes, ``benchmarks/echo_node.py``,
+echo ``/lockstep/<role>/ping`` on ``/lockstep/<role>/pong``):
 
 * pair:    a bare publish/echo round trip between two processes (cavity node <-> llrf_node);
 * pattern: the lockstep's message pattern without computation: both controllers pinged at once
@@ -14,9 +14,9 @@ The baselines run in blocks interleaved with the run (before it, between ``basel
 segments of it, after it: the lockstep master's pause hook, whose time the run's rate does not
 count), so that a drift of the machine's load affects both figures alike.  They are reported
 in ``cavity_run.json`` under ``baseline``.  Used by ``benchmarks/ros_lockstep.py`` (through
-``run_distributed(node_modules={'cavity': MODULE})``).
+``run_distributed(node_modules=NODE_MODULES)``: this node and the echoing controllers).
 
-Extra parameters (besides the cavity node's):
+Extra parameters (besides the cavity node's; declared by this node, :data:`PARAMETER_INFO`):
 
 ======================  =======  ============================================================
 baseline_round_trips    0        N > 0: N round trips of each baseline in all
@@ -28,39 +28,44 @@ from __future__ import annotations
 import sys
 import time
 
+from geometry_msgs.msg import Vector3Stamped
+
+from benchmarks.echo_node import ECHO_MODULES, PING_PONG
+from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.cavity_node import OWN_PARAMETERS, CavityNode, PlantSteps
-from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.ros.common_node import Waiter, run_main
 from virtual_cavity.ros.time_master import TimeMasterNode
+from virtual_cavity.sim.param_info import ParamInfo
+from virtual_cavity.wire.cdr import Vector3StampedCodec, decode_vector3_stamped
 
 #: ``python -m`` name of this node (for run_distributed's node_modules)
 MODULE = 'benchmarks.pingpong_node'
+#: run_distributed's node_modules of the benchmark: this cavity node, the echoing controllers
+NODE_MODULES = {'cavity': MODULE, **ECHO_MODULES}
+#: the descriptors of the baseline parameters
+PARAMETER_INFO = {
+    'baseline_round_trips': ParamInfo('round trips', 'ping/pong baseline of the benchmark '
+                                      '(0 = none)', 0.0, None),
+    'baseline_blocks': ParamInfo('1', 'run segments the baseline blocks interleave', 1.0, None),
+}
 
 
 class PingPongCavityNode(CavityNode):
     """The cavity node with the baselines' ping publishers and pong subscriptions."""
 
     OWN_PARAMETERS = {**OWN_PARAMETERS, 'baseline_round_trips': 0, 'baseline_blocks': 10}
+    PARAMETER_INFO = PARAMETER_INFO
 
     def __init__(self):
-        from geometry_msgs.msg import Vector3Stamped
-
-        from virtual_cavity.ros import qos as Q
-
         super().__init__()
-        own, T, NodeError = self.own, self.T, self.NodeError
-        if own['baseline_round_trips'] < 0:
-            raise NodeError(f"parameter 'baseline_round_trips' = "
-                            f"{own['baseline_round_trips']!r}: must be >= 0")
-        if own['baseline_blocks'] < 1:
-            raise NodeError(f"parameter 'baseline_blocks' = {own['baseline_blocks']!r}: "
-                            'must be >= 1')
-        if own['baseline_round_trips'] and 'llrf' not in self.roles:
-            raise NodeError('baseline_round_trips needs the llrf controller in controllers')
+        # the ranges (>= 0, >= 1) are checked by the descriptors (PARAMETER_INFO)
+        if self.own['baseline_round_trips'] and 'llrf' not in self.roles:
+            raise self.NodeError('baseline_round_trips needs the llrf controller in controllers')
         q = Q.sample_qos()
         n = self.node
-        self.ping_pubs = {r: n.create_publisher(Vector3Stamped, T.PING_PONG[r][0], q)
+        self.ping_pubs = {r: n.create_publisher(Vector3Stamped, PING_PONG[r][0], q)
                           for r in ('llrf', 'tuner')}
-        self.pong_subs = [n.create_subscription(Vector3Stamped, T.PING_PONG[r][1],
+        self.pong_subs = [n.create_subscription(Vector3Stamped, PING_PONG[r][1],
                                                 lambda m: None, q, raw=True)
                           for r in ('llrf', 'tuner')]
 
@@ -72,7 +77,7 @@ class PingPongCavityNode(CavityNode):
         T = self.T
         missing = []
         for role in self.roles_baseline():
-            ping, pong = T.PING_PONG[role]
+            ping, pong = PING_PONG[role]
             if self.ping_pubs[role].get_subscription_count() < 1:
                 missing.append(f'no subscriber on {ping} ({T.ROLES[role][2]})')
             if self.pong_subs[0 if role == 'llrf' else 1].get_publisher_count() < 1:
@@ -93,12 +98,9 @@ class PingPongCavityNode(CavityNode):
         role it is the lockstep's message pattern (the tuner at every rate_divider-th round
         trip) without the plant, the controllers and the analysis topics.
         """
-        from virtual_cavity.wire.cdr import Vector3StampedCodec, decode_vector3_stamped
-
         encode = Vector3StampedCodec('ping').encode
         if n <= 0:
             return {'round_trips': 0, 'seconds': 0.0}
-        T = self.T
         div = self.schedule.rate_divider
         # the tuner is pinged at the lockstep's tuner steps only (i % rate_divider == 0)
         sets = {}
@@ -128,7 +130,7 @@ class PingPongCavityNode(CavityNode):
                     break
                 now = time.monotonic()
                 if now > deadline:
-                    who = ', '.join(T.PING_PONG['llrf' if j == 0 else 'tuner'][1]
+                    who = ', '.join(PING_PONG['llrf' if j == 0 else 'tuner'][1]
                                     for j in sorted(pending))
                     raise self.NodeError(f'baseline: no pong on {who} within {timeout:g} s')
                 if now > t_resend:
@@ -215,8 +217,6 @@ usage: python -m benchmarks.pingpong_node --ros-args --params-file FILE
 
 
 def main(args=None) -> int:
-    from virtual_cavity.ros.common_node import run_main
-
     return run_main(_body, args)
 
 

@@ -1,7 +1,8 @@
 """Benchmark: the distributed lockstep rate (simulated steps per wall second), scenario 5.
 
 Starts cavity_node (the benchmark's, ``benchmarks/pingpong_node.py``: the production lockstep
-plus the baselines), llrf_node and tuner_node as separate processes (run_distributed) and, in
+plus the baselines), llrf_node and tuner_node (the benchmark's, ``benchmarks/echo_node.py``: the
+production nodes plus a ping echo) as separate processes (run_distributed) and, in
 the same run and the same processes, measures two baselines with the same message type
 (Vector3Stamped), QoS and waiting code as the lockstep, and no computation:
 
@@ -27,7 +28,10 @@ from virtual_cavity.launch.orchestrate import run_distributed
 
 #: the repository root: ``python -m benchmarks.pingpong_node`` is found from there
 ROOT = Path(__file__).resolve().parents[1]
-PINGPONG = 'benchmarks.pingpong_node'
+#: the benchmark's nodes (``benchmarks.pingpong_node.NODE_MODULES``, named here so that this
+#: script imports no ROS 2 module): the cavity node with the baselines, the echoing controllers
+NODE_MODULES = {'cavity': 'benchmarks.pingpong_node', 'llrf': 'benchmarks.llrf_echo_node',
+                'tuner': 'benchmarks.tuner_echo_node'}
 
 
 def node_env() -> dict:
@@ -56,7 +60,7 @@ def one(args, domain):
         res = run_distributed(sc, args.duration, out, domain_id=domain,
                               discovery_range=args.discovery_range, node_prefix=prefix,
                               node_overrides={'cavity': cavity}, env=node_env(),
-                              node_modules={'cavity': PINGPONG},
+                              node_modules=NODE_MODULES,
                               run_timeout_s=90.0 + 2e-3 * (n + 2 * args.baseline))
     ls = res.lockstep
     b = ls['baseline']

@@ -57,6 +57,15 @@ def live_parameters(sc) -> tuple[str, ...]:
     return gains + ('setpoint_v', 'setpoint_phase_deg')
 
 
+def make_node():
+    """The node (``virtual_cavity.ros.common_node.ControllerNode``), built from the parsed ROS
+    arguments and ready to :meth:`spin`."""
+    # local: rclpy only when the node runs (build() and --help work without ROS 2)
+    from virtual_cavity.ros.common_node import ControllerNode
+
+    return ControllerNode('llrf', NODE_NAME, build)
+
+
 def _body(argv):
     """llrf_node: RF field controller of the virtual cavity (ROS 2 node).
 
@@ -67,10 +76,7 @@ usage: llrf_node --ros-args --params-file FILE [-p name:=value ...]
   shared plant section (/**) of a scenario file; runtime: idle_timeout_s (10.0, exit when no
   sample for that long), start_timeout_s (0.0 = wait for the cavity node forever).
 """
-    # local: rclpy only when the node runs (build() and --help work without ROS 2)
-    from virtual_cavity.ros.common_node import ControllerNode
-
-    return ControllerNode('llrf', NODE_NAME, build).spin()
+    return make_node().spin()
 
 
 def main(args=None) -> int:

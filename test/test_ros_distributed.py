@@ -47,9 +47,12 @@ def _no_rejects(res):
 
 def test_distributed_bit_identical_to_inprocess(tmp_path):
     sc = load_scenario(5)
-    # the benchmark's cavity node (benchmarks/pingpong_node.py: the lockstep, paused for
-    # ping/pong round-trip baselines) gives the same bits
-    res, pids = _run(sc, 0.02, tmp_path, 41, node_modules={'cavity': 'benchmarks.pingpong_node'},
+    # the benchmark's nodes (benchmarks/pingpong_node.py: the lockstep, paused for ping/pong
+    # round-trip baselines; benchmarks/echo_node.py: the production controllers plus the echo)
+    # give the same bits
+    bench = {'cavity': 'benchmarks.pingpong_node', 'llrf': 'benchmarks.llrf_echo_node',
+             'tuner': 'benchmarks.tuner_echo_node'}
+    res, pids = _run(sc, 0.02, tmp_path, 41, node_modules=bench,
                      node_overrides={'cavity': {'baseline_round_trips': 220}},
                      env=H.env_with_repo())
     ref = run_inprocess(sc, 0.02)

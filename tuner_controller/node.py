@@ -54,6 +54,15 @@ def answers(sc):
     return lambda k: k % div == 0
 
 
+def make_node():
+    """The node (``virtual_cavity.ros.common_node.ControllerNode``), built from the parsed ROS
+    arguments and ready to :meth:`spin`."""
+    # local: rclpy only when the node runs (build() and --help work without ROS 2)
+    from virtual_cavity.ros.common_node import ControllerNode
+
+    return ControllerNode('tuner', NODE_NAME, build, answers)
+
+
 def _body(argv):
     """tuner_node: piezo tuner controller of the virtual cavity (ROS 2 node).
 
@@ -65,10 +74,7 @@ usage: tuner_node --ros-args --params-file FILE [-p name:=value ...]
   rate_divider, kp, ki, ...) and the shared plant section (/**) of a scenario file; runtime:
   idle_timeout_s (10.0), start_timeout_s (0.0 = wait for the cavity node forever).
 """
-    # local: rclpy only when the node runs (build() and --help work without ROS 2)
-    from virtual_cavity.ros.common_node import ControllerNode
-
-    return ControllerNode('tuner', NODE_NAME, build, answers).spin()
+    return make_node().spin()
 
 
 def main(args=None) -> int:

@@ -49,11 +49,8 @@ for x >= 1 after step 0 (re-publishing step 0 until then), for x >= k - recorder
 steps k % recorder_window == 0 (so that no subscriber queue of depth QOS_DEPTH ever overflows),
 and for x = all steps before it publishes ``finished``.
 
-The ``/lockstep/<role>/ping`` and ``/lockstep/<role>/pong`` topics are only for the round-trip
-baseline of the benchmark: the benchmark's cavity node (``benchmarks/pingpong_node.py``)
-publishes a ping, the node of that role publishes
-the bytes back unchanged on its pong topic (no computation).  A third-party controller need not
-implement them.
+(The benchmark's round-trip baselines use topics of their own, outside this contract:
+``benchmarks/echo_node.py``.)
 """
 from __future__ import annotations
 
@@ -83,11 +80,6 @@ RECORDER_ACK = '/recorder/ack'
 #: rclpy's parameter events (every accepted ``ros2 param set``): recorded by the time master
 PARAMETER_EVENTS = '/parameter_events'
 PARAMETER_EVENT_TYPE = 'rcl_interfaces/msg/ParameterEvent'
-#: baseline topics by role: (ping, pong)
-PING_PONG = {
-    'llrf': ('/lockstep/llrf/ping', '/lockstep/llrf/pong'),
-    'tuner': ('/lockstep/tuner/ping', '/lockstep/tuner/pong'),
-}
 
 #: frame_id of each sample topic
 FRAME_IDS = {
@@ -101,8 +93,6 @@ FRAME_IDS = {
     PIEZO_APPLIED: 'piezo_applied',
     RECORDER_ACK: 'recorder_ack',
 }
-for _ping, _pong in PING_PONG.values():
-    FRAME_IDS[_ping], FRAME_IDS[_pong] = 'ping', 'pong'
 
 
 #: message type of every topic (ROS type names)
@@ -122,8 +112,6 @@ TYPES = {
 for _events in EVENTS.values():
     TYPES[_events] = STRING_TYPE
 TYPES[PARAMETER_EVENTS] = PARAMETER_EVENT_TYPE
-for _ping, _pong in PING_PONG.values():
-    TYPES[_ping] = TYPES[_pong] = VECTOR3_STAMPED
 
 #: topics the cavity node publishes at every step (in this order: the controllers' inputs first)
 CAVITY_SAMPLE_TOPICS = (PROBE, DETUNING, FORWARD, REFLECTED, DETUNING_PARTS)

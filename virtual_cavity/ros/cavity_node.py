@@ -156,6 +156,9 @@ class CavityNode(TimeMasterNode):
 
     #: the node's own runtime parameters and their defaults (a subclass may add its own)
     OWN_PARAMETERS = OWN_PARAMETERS
+    #: {name: param_info.ParamInfo} of a subclass's own parameters (the descriptors of the
+    #: node's are param_info.CAVITY_RUNTIME)
+    PARAMETER_INFO: dict = {}
 
     def __init__(self):
         from geometry_msgs.msg import Vector3Stamped
@@ -248,7 +251,8 @@ class CavityNode(TimeMasterNode):
         from virtual_cavity.ros.master_services import MasterServices
         from virtual_cavity.ros.parameters import scenario_values
         self.services = MasterServices(n, NODE_NAME, {**scenario_values(sc, '/**'), **own},
-                                       OWN_PARAMETERS, self.bag, self.ts_ns, NodeError)
+                                       self.OWN_PARAMETERS, self.bag, self.ts_ns, NodeError,
+                                       own_info=self.PARAMETER_INFO)
 
     def _open_bag(self, own, sc):
         """The BagSink of ``own['bag']`` (NodeError naming the parameter when it cannot be)."""

@@ -11,21 +11,31 @@ applied (the live ones) or refused with the reason (:mod:`virtual_cavity.ros.par
 from __future__ import annotations
 
 import array
+import faulthandler
 import gc
+import json
 import sys
 import time
 from typing import Any
 from collections.abc import Callable, Mapping
 
 import rclpy
+from geometry_msgs.msg import Vector3Stamped
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerGuardCondition
+from std_msgs.msg import String
+from threadpoolctl import threadpool_limits
 
 from virtual_cavity.lockstep import topics as T
-
-from virtual_cavity.ros import qos as Q
 from virtual_cavity.lockstep.protocol import AnswerCache, ts_ns_of
+from virtual_cavity.ros import qos as Q
+from virtual_cavity.ros.parameters import SetGuard, declare_all, scenario_values
+from virtual_cavity.sim import param_info as PI
+from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
 from virtual_cavity.wire.cdr import Vector3StampedCodec, join_ns
 from virtual_cavity.wire.cdr import decode_vector3_stamped as decode_v3s
 
@@ -114,9 +124,6 @@ class Waiter:
     """
 
     def __init__(self, node: Node, subs):
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-        from rclpy.signals import SignalHandlerGuardCondition
-
         self.subs = list(subs)
         self.context = node.context
         self.sigint = SignalHandlerGuardCondition(context=self.context)
@@ -210,10 +217,6 @@ def own_node(node: Node) -> Node:
 def _single_threaded_blas() -> None:
     """One BLAS thread: the per-step linear algebra is tiny, and BLAS worker threads only
     compete with the other nodes' processes for the cores (the in-process engine does the same)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - threadpoolctl is a dependency
-        return
     threadpool_limits(limits=1, user_api='blas')
 
 
@@ -226,8 +229,6 @@ def run_main(factory: Callable[[list | None], int], args=None) -> int:
     participant leaves (seen here as a node spinning at 100 % CPU after its run); the watchdog
     then prints the stack and ends the process with exit code 1 after CLEANUP_TIMEOUT_S.
     """
-    import faulthandler
-
     argv = sys.argv if args is None else args
     if any(a in ('-h', '--help') for a in argv[1:]) and '--ros-args' not in argv[1:2]:
         print(factory.__doc__ or '')
@@ -263,8 +264,6 @@ def run_main(factory: Callable[[list | None], int], args=None) -> int:
 
 def scenario_of(node: Node, params: Mapping[str, Any], section: str):
     """The validated scenario from the node's non-runtime parameters (config errors -> NodeError)."""
-    from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
-
     try:
         return scenario_from_ros_params(dict(params), f'{node.get_name()} parameters', section)
     except ConfigError as e:
@@ -325,9 +324,6 @@ class ControllerNode:
         self.t_last = None
         self.t_start = time.monotonic()
 
-        from geometry_msgs.msg import Vector3Stamped
-        from std_msgs.msg import String
-
         q = Q.sample_qos()
         self.out_topic = out_topic
         self.frame_id = T.FRAME_IDS[out_topic]
@@ -336,14 +332,9 @@ class ControllerNode:
         self.encode = Vector3StampedCodec(self.frame_id).encode
         self.sample_sub = self.node.create_subscription(Vector3Stamped, in_topic,
                                                         self._on_sample, q, raw=True)
+        #: the subscriptions the sample loop waits on ([0] the samples) and their handlers
         self.hot = [self.sample_sub]
         self.handlers = [self._on_sample]
-        # the round-trip baseline of the benchmark (see topics.py): echo the bytes back
-        ping, pong = T.PING_PONG[role]
-        self.pong = self.node.create_publisher(Vector3Stamped, pong, q)
-        self.hot.append(self.node.create_subscription(Vector3Stamped, ping, self._on_ping, q,
-                                                      raw=True))
-        self.handlers.append(self._on_ping)
         self.node.create_subscription(String, T.STATUS, self._on_status, Q.status_qos())
         # events of the algorithm (``compute.events``: texts, e.g. the LLRF's quench detector)
         self.events = getattr(self.compute, 'events', None)
@@ -356,9 +347,6 @@ class ControllerNode:
 
     def _declare_parameters(self, own: Mapping[str, Any]) -> None:
         """Declare every parameter the node uses (descriptors) and guard ``ros2 param set``."""
-        from virtual_cavity.ros.parameters import SetGuard, declare_all, scenario_values
-        from virtual_cavity.sim import param_info as PI
-
         section = self.node_name
         self.values = scenario_values(self.scenario, section)
         values = dict(self.values)
@@ -388,7 +376,6 @@ class ControllerNode:
     def _on_set_live(self, params) -> str:
         """Validate a set of live parameters with the whole scenario; '' = accepted (applied
         before the next new sample), else the reason."""
-        from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
         current = all_parameters(self.node)
         for name in self.OWN:
             current.pop(name, None)
@@ -410,7 +397,6 @@ class ControllerNode:
         """The sets of ``parameter_schedule_file`` (JSON: [[k, {name: value}], ...])."""
         if not path:
             return []
-        import json
         where = f"parameter 'parameter_schedule_file' = {path!r}"
         try:
             doc = json.loads(open(path).read())
@@ -428,7 +414,6 @@ class ControllerNode:
     def _scheduled(self, k: int) -> None:
         """Set the scheduled parameters of step k (as ``ros2 param set`` would: validated,
         then applied from this step)."""
-        from rclpy.parameter import Parameter
         while self.schedule and self.schedule[0][0] <= k:
             _k, values = self.schedule.pop(0)
             params = [Parameter(n, value=float(v) if isinstance(self.values.get(n), float)
@@ -453,6 +438,24 @@ class ControllerNode:
                 f'(t = {k * self.ts_s:.9g} s)')
         self.events_pub.publish(self.String(data=text))
         self.node.get_logger().info(text)
+
+    # --- extra inputs --------------------------------------------------------------------
+
+    def add_input(self, topic: str, handler: Callable[[bytes], None]) -> None:
+        """Also wait on ``topic`` (Vector3Stamped, the samples' QoS) in the sample loop and
+        call ``handler`` with each message's serialized CDR bytes; a message counts as traffic
+        for ``idle_timeout_s`` as a sample does.  Call it before :meth:`spin`.
+
+        The node itself uses none: it is for a program that runs this node with another
+        input beside the lockstep (e.g. a benchmark's echo).
+        """
+        def counted(data: bytes) -> None:
+            self.n_in += 1
+            handler(data)
+
+        self.hot.append(self.node.create_subscription(Vector3Stamped, topic, counted,
+                                                      Q.sample_qos(), raw=True))
+        self.handlers.append(counted)
 
     # --- callbacks -----------------------------------------------------------------------
 
@@ -499,10 +502,6 @@ class ControllerNode:
         if self.bad_stamps <= 5:
             self.node.get_logger().warning(text)
 
-    def _on_ping(self, data: bytes) -> None:
-        self.n_in += 1
-        self.pong.publish(data)
-
     def _on_status(self, msg) -> None:
         if msg.data.startswith(T.STATUS_FINISHED_PREFIX):
             self.done = f'the cavity node reported: {msg.data}'
@@ -526,7 +525,7 @@ class ControllerNode:
     def spin(self, housekeeping_s: float = 0.2) -> int:
         """Answer samples until the end of the run.
 
-        The samples (and pings) are taken by a :class:`Waiter` on their subscriptions; every
+        The samples (and the inputs of :meth:`add_input`) are taken by a :class:`Waiter` on their subscriptions; every
         ``housekeeping_s`` the executor serves the rest of the node (status, /clock, parameter
         services) without blocking.  Both paths call the same callbacks.
         """

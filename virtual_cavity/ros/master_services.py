@@ -29,15 +29,17 @@ class MasterServices:
 
     def __init__(self, node, node_name: str, values: Mapping[str, Any], own_names,
                  bag=None, ts_ns: int = 0, error_cls=ValueError,
-                 period_s: float = IDLE_PERIOD_S, also_fixed=()):
+                 period_s: float = IDLE_PERIOD_S, also_fixed=(), own_info=None):
         """``values``: the parameters to declare (the node's runtime ones, ``own_names``,
         described by param_info's table of ``node_name``, and the shared ones); ``also_fixed``:
-        other declared parameters a set is refused for too."""
+        other declared parameters a set is refused for too; ``own_info``: {name: ParamInfo}
+        of own parameters that the table does not have (a subclass's, e.g. a benchmark's)."""
         own_names = set(own_names)
+        own_info = dict(own_info or {})
 
         def infos(name):
             if name in own_names:
-                return PI.info(node_name, name)
+                return own_info.get(name) or PI.info(node_name, name)
             return PI.info('/**', name)
 
         declare_all(node, values, infos, error_cls)

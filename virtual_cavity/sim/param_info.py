@@ -185,8 +185,6 @@ CAVITY_RUNTIME = {
     'real_time_factor': _n('1', 'pace simulated time to this x wall time (0 = flat out)'),
     'check_every': ParamInfo('steps', 'divergence check period', 1.0, None),
     'out_dir': _a('-', 'directory for series.npz and cavity_run.json'),
-    'baseline_round_trips': _n('round trips', 'ping/pong baseline of the benchmark (0 = none)'),
-    'baseline_blocks': ParamInfo('1', 'run segments the baseline blocks interleave', 1.0, None),
     'linger_s': _n('s', "stay up after 'finished' so that it reaches everyone"),
     'recorder': _a('-', 'a recorder_node takes part (acknowledgement handshake)'),
     'recorder_window': ParamInfo('steps', 'at most 2 x this many steps unacknowledged', 1.0, None),

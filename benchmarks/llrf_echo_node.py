@@ -1,0 +1,7 @@
+"""llrf_echo_node: the production llrf_node with the benchmark's ping echo (see echo_node.py)."""
+import sys
+
+from benchmarks.echo_node import main
+
+if __name__ == '__main__':
+    sys.exit(main('llrf'))
