@@ -35,67 +35,101 @@ CLAIMS = {
 }
 
 
-def verdicts(A) -> dict[str, dict[str, str]]:
-    """The verdict on every claim of :data:`CLAIMS` from the numbers ``A`` of ``analyse``."""
-    V: dict[str, dict[str, str]] = {}
-    rows, fills = A['rows'], A['fills']
+def _ms(x_s, none: str = 'not in 10 ms') -> str:
+    """A time [s] in ms with two decimals; ``none`` for NaN."""
+    return fmt(x_s * 1e3, '{:.2f}', none)
+
+
+def _real_amplifier(fills) -> dict[int, dict | None]:
+    """The fillings of scenarios 1 and 2 with the default plant's 3.8 kW amplifier, by scenario
+    (None when they were not run)."""
+    return {n: fills.get(f'fill_amp_s{n}') for n in (1, 2)}
+
+
+def _real_amplifier_text(fills) -> str:
+    """What the fillings with the 3.8 kW amplifier and with the matched drive limit reach (''
+    when they were not run)."""
     f1, f2 = fills['fill_s1'], fills['fill_s2']
-    ms = lambda x, none='not in 10 ms': fmt(x * 1e3, '{:.2f}', none)  # noqa: E731
-    real = {n: fills.get(f'fill_amp_s{n}') for n in (1, 2)}
+    real = _real_amplifier(fills)
     reall = {n: fills.get(f'fill_amplim_s{n}') for n in (1, 2)}
-    amp_txt = ('' if real[1] is None else
-               f" With the default plant's 3.8 kW amplifier (the ideal one asks "
-               f"{f1['forward_peak_w'] / 1e6:.2f} MW (PI) / {f2['forward_peak_w'] / 1e6:.2f} MW "
-               f"(ADRC) for this step, against 1.14 kW in CW) neither fills: after 10 ms "
-               f"|V| = {real[1]['v_final_mv']:.2f} MV (PI) / {real[2]['v_final_mv']:.2f} MV (ADRC), "
-               f"with the matched drive limit {reall[1]['v_final_mv']:.2f} / "
-               f"{reall[2]['v_final_mv']:.2f} MV: the +600 Hz pre-tuned cavity stays on the lower "
-               f"branch of its Lorentz-detuned resonance (docs/model.md \"RF amplifier\").")
-    # ---- P1a
+    if real[1] is None:
+        return ''
+    return (f" With the default plant's 3.8 kW amplifier (the ideal one asks "
+            f"{f1['forward_peak_w'] / 1e6:.2f} MW (PI) / {f2['forward_peak_w'] / 1e6:.2f} MW "
+            f"(ADRC) for this step, against 1.14 kW in CW) neither fills: after 10 ms "
+            f"|V| = {real[1]['v_final_mv']:.2f} MV (PI) / {real[2]['v_final_mv']:.2f} MV (ADRC), "
+            f"with the matched drive limit {reall[1]['v_final_mv']:.2f} / "
+            f"{reall[2]['v_final_mv']:.2f} MV: the +600 Hz pre-tuned cavity stays on the lower "
+            f"branch of its Lorentz-detuned resonance (docs/model.md \"RF amplifier\").")
+
+
+def _detuning_responses(rows) -> dict[str, float]:
+    """RMS of the microphonics response [Hz] of scenarios 1-5 (keys 's1' .. 's5')."""
+    return {k: rows[k]['resp_rms'] for k in ('s1', 's2', 's3', 's4', 's5')}
+
+
+def p1a_filling_amplitude(A) -> dict[str, str]:
+    """P1a: the amplitude error of the 10 ms step filling (PI and ADRC), with the ideal and the
+    3.8 kW amplifier."""
+    fills = A['fills']
+    f1, f2 = fills['fill_s1'], fills['fill_s2']
+    real = _real_amplifier(fills)
     amp_small = f1['amp_rms_after_3ms'] < 1e-3 and f2['amp_rms_after_3ms'] < 1e-3
     real_fills = real[1] is not None and min(real[1]['v_final_mv'], real[2]['v_final_mv']) > 8.91
-    V['P1a'] = _v(
+    return _v(
         ('depends on assumptions' if amp_small and real[1] is not None and not real_fills else
          'reproduced' if amp_small else 'not'),
         f"Step to 9 MV at t = 0 (10 ms), ideal amplifier: RMS amplitude error 3-10 ms "
         f"{f2['amp_rms_after_3ms']:.1e} (ADRC) / {f1['amp_rms_after_3ms']:.1e} (PI); the PI "
         f"overshoots {100 * f1['amp_overshoot']:.1f} % on the way (ADRC "
-        f"{100 * f2['amp_overshoot']:.1f} %)." + amp_txt,
+        f"{100 * f2['amp_overshoot']:.1f} %)." + _real_amplifier_text(fills),
         'reproduced when the RMS amplitude error from 3 to 10 ms is below 1e-3 for both; '
         '"depends on assumptions" when that holds only with the ideal amplifier',
         'an ideal amplifier (no power limit: the paper models none); the step set point; QL 2e7 '
         'and m 368 (B0)',
         'a real amplifier (3.8 kW): not reproduced, the field does not reach 9 MV; "negligible" '
         'read as including the overshoot: not for the PI (12.8 %)')
-    # ---- P1b
+
+
+def p1b_filling_speed(A) -> dict[str, str]:
+    """P1b: whether the ADRC fills faster than the PI (amplitude within 1e-3, phase within
+    1 deg), and the forward power it takes."""
+    fills = A['fills']
+    f1, f2 = fills['fill_s1'], fills['fill_s2']
+    real = _real_amplifier(fills)
     adrc_faster_amp = f2['amp_settle_1e-3_s'] < f1['amp_settle_1e-3_s'] or (
         math.isnan(f1['amp_settle_1e-3_s']) and not math.isnan(f2['amp_settle_1e-3_s']))
     p1, p2 = f1['phase_settle_1deg_s'], f2['phase_settle_1deg_s']
     adrc_faster_ph = (not math.isnan(p2)) and (math.isnan(p1) or p2 < p1)
     faster = adrc_faster_amp and adrc_faster_ph
-    V['P1b'] = _v(
+    return _v(
         ('depends on assumptions' if faster and real[1] is not None else
          'reproduced' if faster else 'not'),
-        f"ideal amplifier: amplitude within 1e-3 after {ms(f2['amp_settle_1e-3_s'])} ms (ADRC) vs "
-        f"{ms(f1['amp_settle_1e-3_s'])} ms (PI); phase within 1 deg after "
-        f"{ms(f2['phase_settle_1deg_s'])} ms (ADRC) vs "
-        f"{ms(f1['phase_settle_1deg_s'], 'more than 10')} ms (PI). The ADRC is faster because it "
+        f"ideal amplifier: amplitude within 1e-3 after {_ms(f2['amp_settle_1e-3_s'])} ms (ADRC) vs "
+        f"{_ms(f1['amp_settle_1e-3_s'])} ms (PI); phase within 1 deg after "
+        f"{_ms(f2['phase_settle_1deg_s'])} ms (ADRC) vs "
+        f"{_ms(f1['phase_settle_1deg_s'], 'more than 10')} ms (PI). The ADRC is faster because it "
         f"asks for more power at once: peak forward power {f2['forward_peak_w'] / 1e6:.2f} MW "
         f"against the PI's {f1['forward_peak_w'] / 1e6:.2f} MW, both unavailable from a CW "
         f"amplifier." + ('' if real[1] is None else
                          f" With 3.8 kW, amplitude within 1e-3: ADRC "
-                         f"{ms(real[2]['amp_settle_1e-3_s'], 'not in 10 ms')}, PI "
-                         f"{ms(real[1]['amp_settle_1e-3_s'], 'not in 10 ms')} (ms): neither is "
+                         f"{_ms(real[2]['amp_settle_1e-3_s'], 'not in 10 ms')}, PI "
+                         f"{_ms(real[1]['amp_settle_1e-3_s'], 'not in 10 ms')} (ms): neither is "
                          f"faster, the amplifier sets the pace."),
         'reproduced when the ADRC reaches 1e-3 in amplitude and 1 deg in phase before the PI; '
         '"depends on assumptions" when that holds only with the ideal amplifier',
         'an ideal amplifier (MW of forward power for 1 ms); the step set point',
         'any power limit of a real amplifier: the speed is then set by the amplifier, not the '
         'controller; a ramped set point (the CW start-up of the scenarios)')
-    # ---- P1c
+
+
+def p1c_final_phase(A) -> dict[str, str]:
+    """P1c: the ADRC's final phase error on the 1 s scenario run, beside the filling's."""
+    rows, fills = A['rows'], A['fills']
+    f1, f2 = fills['fill_s1'], fills['fill_s2']
     ph_adrc, ph_pi = rows['s2']['phase_rms'], rows['s1']['phase_rms']
     adrc_final = ph_adrc < 0.01
-    V['P1c'] = _v(
+    return _v(
         'reproduced' if adrc_final else 'not',
         f"measured on the 1 s scenario runs (0.1 s ramp, RMS over t >= "
         f"{rows['s2']['window'][0]:g} s with microphonics), not on the filling: ADRC "
@@ -109,7 +143,12 @@ def verdicts(A) -> dict[str, dict[str, str]]:
         '"final" read as the CW flat top after a ramped start-up (the paper\'s filling figure is '
         'not in our text); the microphonics reading (1.7 Hz RMS into modes 1-4, a 2 Hz line)',
         'reading "final" as the end of the 10 ms step filling: not reproduced (about 1 deg)')
-    # ---- P2
+
+
+def p2_tuner_and_filling(A) -> dict[str, str]:
+    """P2: how much closing the tuner loop changes the filling, under both pre-tune readings."""
+    fills = A['fills']
+    f1 = fills['fill_s1']
     dif = A['fill_diffs']
     d_adrc = max(dif['RF PI: tuner ADRC vs open']['phase_rel_diff'],
                  dif['RF ADRC: tuner ADRC vs open']['phase_rel_diff'])
@@ -127,7 +166,7 @@ def verdicts(A) -> dict[str, dict[str, str]]:
                f"the tuner loop is closed after the filling (as in the scenarios, where it cannot "
                f"affect it); with the ADRC tuner it holds.")
     both = small(d_pi) and small(d_adrc) and all(small(x) for x in alt)
-    V['P2'] = _v(
+    return _v(
         'reproduced' if both else 'depends on assumptions',
         f"filling traces with the tuner loop closed from t = 0 vs open (same RF controller), the "
         f"motor pre-tune for 9 MV (+600 Hz at zero field): ADRC tuner {100 * d_adrc:.0f} % of the "
@@ -142,14 +181,19 @@ def verdicts(A) -> dict[str, dict[str, str]]:
         '9 MV) and a tuner loop closed from t = 0 during the filling',
         'no pre-tune (see the other reading), or the tuner loop closed only at flat top (as the '
         'scenarios do: then it cannot affect the filling at all)')
-    # ---- P3a
-    det = {k: rows[k]['resp_rms'] for k in ('s1', 's2', 's3', 's4', 's5')}
+
+
+def p3a_best_detuning(A) -> dict[str, str]:
+    """P3a: whether the PI-tuner scenarios (1, 2, 5) give the lowest microphonics response and
+    overlap, with and without the 80 Hz line."""
+    rows = A['rows']
+    det = _detuning_responses(rows)
     best_pi = max(det['s1'], det['s2'], det['s5']) < min(det['s3'], det['s4'])
     spread = (max(det['s1'], det['s2'], det['s5']) - min(det['s1'], det['s2'], det['s5'])) / det['s2']
     nl = {k: rows[f'{k}_noline']['resp_rms'] for k in ('s1', 's2', 's5') if f'{k}_noline' in rows}
     nl_spread = ((max(nl.values()) - min(nl.values())) / nl['s2']) if len(nl) == 3 else math.nan
     line2 = rows['s2']['resp_line']
-    V['P3a'] = _v(
+    return _v(
         ('reproduced' if best_pi and spread < 0.1 else
          'depends on assumptions' if best_pi else 'not'),
         'RMS of the response to the microphonics (run minus its microphonics-free twin, t >= '
@@ -172,7 +216,10 @@ def verdicts(A) -> dict[str, dict[str, str]]:
         'a line amplitude well below the random part: they overlap (see the no-line runs); a '
         'different microphonics distribution can change the ranking only through the PI/ADRC '
         'gap, which is 2.4x here')
-    # ---- P3b
+
+
+def p3b_suppression(A) -> dict[str, str]:
+    """P3b: the PI tuner's suppression of the microphonics against open loop (the paper: 5x)."""
     sup = A['suppression']['s1']
     seeds = A['suppression_s1_seeds']
     pr = A['pred_suppression_s1']
@@ -181,7 +228,7 @@ def verdicts(A) -> dict[str, dict[str, str]]:
     others = {k: [r['suppression_total'] for r in A['alternatives']
                   if r['k'] == k and r['stable'] and not r['weights'].endswith('(the model)')]
               for k in (4.0, 8.0)}
-    V['P3b'] = _v(
+    return _v(
         'reproduced' if in_band else ('partly' if sup >= 3.5 else 'not'),
         f"suppression = RMS open loop / RMS closed loop of the microphonics response, same seed: "
         f"{sup:.2f} (seeds 1-3: {', '.join(f'{x:.2f}' for x in seeds)}); linear model "
@@ -199,10 +246,13 @@ def verdicts(A) -> dict[str, dict[str, str]]:
         'piezo static gain k = 4 Hz/V (calibrated to 350 Hz); the 2 Hz line',
         'a microphonics spectrum concentrated in the lowest modes (3.1x at k = 4 Hz/V, 4.3-4.4x '
         'with k = 8 Hz/V: partly); no reading reaches 5x')
-    # ---- P3c
+
+
+def p3c_bandwidth(A) -> dict[str, str]:
+    """P3c: the 350 Hz tuner PI bandwidth, used to calibrate the piezo gain."""
     bw = A['tuner_pi']
     C = A['sens']['curves']
-    V['P3c'] = _v(
+    return _v(
         'used for calibration',
         f"the piezo static gain k is calibrated so that the relative-order-one design loop crosses "
         f"over at 350 Hz (config k = 4 Hz/V gives {bw['design_crossover_hz']:.1f} Hz). Measured "
@@ -213,10 +263,14 @@ def verdicts(A) -> dict[str, dict[str, str]]:
         'a figure used to fix a parameter is never "reproduced"',
         '"bandwidth" read as the design loop\'s crossover',
         'another definition of bandwidth (the -3 dB rise of |S|: 169 Hz) would not fix k')
-    # ---- P4
+
+
+def p4_aff_line(A) -> dict[str, str]:
+    """P4: how much the AFF (scenario 5) lowers the 80 Hz line against the PI alone."""
+    rows = A['rows']
     l2, l5 = rows['s2']['resp_line'], rows['s5']['resp_line']
     red = db(l2 / l5) if l5 else math.inf
-    V['P4'] = _v(
+    return _v(
         'reproduced' if red >= 20 else ('partly' if red >= 6 else 'not'),
         f"80 Hz line amplitude of the microphonics response (lock-in over whole periods of t >= "
         f"{rows['s5']['window'][0]:g} s): scenario 2 (PI alone) {l2:.3f} Hz, scenario 5 (PI + AFF) "
@@ -227,14 +281,15 @@ def verdicts(A) -> dict[str, dict[str, str]]:
         'a stationary line of known frequency (80 Hz) added to the detuning; the AFF\'s path '
         'phase from the plant model',
         'a drifting line frequency or a wrong path phase (not tested here)')
-    # ---- P5
-    r3, r3n = rows['s3']['resp_rms'], rows['s3_nd']['resp_rms']
-    rb, rbn = rows['s3_best']['resp_rms'], rows['s3_best_nd']['resp_rms']
-    fu = A['adrc_first_unstable']
+
+
+def p5a_tuner_adrc_limited(A) -> dict[str, str]:
+    """P5a: whether the tuner ADRC with the paper's 50 Hz observer is poor against the PI."""
+    rows = A['rows']
+    det = _detuning_responses(rows)
+    r3 = rows['s3']['resp_rms']
     limited = r3 > 1.5 * min(det['s1'], det['s2'])
-    delay_matters = r3n < 0.8 * r3 or rbn < 0.8 * rb
-    good_nd = min(rbn, r3n) <= 1.1 * det['s2']
-    V['P5a'] = _v(
+    return _v(
         'reproduced' if limited else 'not',
         f"with the paper's 50 Hz observer the tuner ADRC is poor: {r3:.3f} Hz vs {det['s2']:.3f} "
         f"Hz for the PI (scenario 2), suppression {A['suppression']['s3']:.2f}x",
@@ -242,7 +297,19 @@ def verdicts(A) -> dict[str, dict[str, str]]:
         'kc = 2 pi 50 Hz (not given by the paper); b0 from the plant (the paper\'s B0 read as 1/b)',
         'a faster kc with a faster observer: the best tuning found (observer 200 Hz, kc 2 pi '
         '2000 Hz) comes within 5 % of the PI')
-    V['P5b'] = _v(
+
+
+def p5b_delay_limits_adrc(A) -> dict[str, str]:
+    """P5b: whether the 114 us delay is what limits the tuner ADRC (runs without it, the first
+    unstable observer pole)."""
+    rows = A['rows']
+    det = _detuning_responses(rows)
+    r3, r3n = rows['s3']['resp_rms'], rows['s3_nd']['resp_rms']
+    rb, rbn = rows['s3_best']['resp_rms'], rows['s3_best_nd']['resp_rms']
+    fu = A['adrc_first_unstable']
+    delay_matters = r3n < 0.8 * r3 or rbn < 0.8 * rb
+    good_nd = min(rbn, r3n) <= 1.1 * det['s2']
+    return _v(
         'reproduced' if delay_matters and good_nd else 'not reproduced',
         f"removing the delay changes little: {r3:.3f} -> {r3n:.3f} Hz (50 Hz observer), "
         f"{rows['s3_fo500']['resp_rms']:.3f} -> {rows['s3_fo500_nd']['resp_rms']:.3f} Hz (500 Hz), "
@@ -257,13 +324,18 @@ def verdicts(A) -> dict[str, dict[str, str]]:
         'at +-0.01 Hz/V); kc; the 11.4-sample delay exact',
         'a collocated piezo (all couplings positive) or a plant without the mode-3 '
         'anti-resonance might let a fast observer use the gain the delay takes; not found here')
-    # ---- P6
+
+
+def p6_unstable_combination(A) -> dict[str, str]:
+    """P6: whether an ADRC-tuner combination is unstable with the paper's parameters, and how
+    the raised-gain ones end."""
+    rows = A['rows']
     st = A['stability']
     s3s, s4s = rows['s3']['status'], rows['s4']['status']
     paper_unstable = s3s != 'completed' or s4s != 'completed' or not rows['s4']['linear']['stable']
     f3, f4, f4w, f4n = st['fast_s3'], st['fast_s4'], st['fast_s4_wide'], st['fast_s4_wide_nd']
     both = f3['status'] == f4['status']
-    V['P6'] = _v(
+    return _v(
         'reproduced' if paper_unstable else 'not',
         f"with the paper's parameters scenarios 3 and 4 are stable (linear spectral radius "
         f"{rows['s4']['linear']['spectral_radius']:.7f}; runs {s3s} / {s4s}, microphonics "
@@ -281,13 +353,18 @@ def verdicts(A) -> dict[str, dict[str, str]]:
         '"scenario 4" read as the PI/ADRC combination of its list',
         'another kc: the linear scan (Tuner ADRC) shows which (observer, kc) are unstable; with '
         'kc = 2 pi 50 Hz the first unstable observer is at 2000 Hz')
-    # ---- P7
+
+
+def p7_non_collocated(A) -> dict[str, str]:
+    """P7: whether the controllers still work with the non-collocated piezo, and the price in
+    margins."""
+    rows = A['rows']
     allok = all(rows[k]['status'] == 'completed' and rows[k]['linear']['stable']
                 for k in ('s1', 's2', 's3', 's4', 's5'))
     col = A['collocated']
     mod, clo = col['model (signed couplings)'], col['collocated (|KP|, all positive)']
     works = allok and A['suppression']['s3'] >= 2.0 and A['suppression']['s1'] >= 2.0
-    V['P7'] = _v(
+    return _v(
         ('reproduced' if works else 'stability only' if allok else 'not'),
         f"the model is non-collocated by construction (microphonics drive modes 1-4 with equal "
         f"force; the piezo couples with signs -, +, -, + and mostly through its quasi-static "
@@ -305,4 +382,26 @@ def verdicts(A) -> dict[str, dict[str, str]]:
         '(assumed alternating); equal-force microphonics',
         'a tuner ADRC tuning with >= 2x suppression (the best one found gives 2.4x) would make '
         'it "reproduced"')
-    return V
+
+
+def verdicts(A) -> dict[str, dict[str, str]]:
+    """The verdict on every claim of :data:`CLAIMS`, one function a claim.
+
+    Parameters
+    ----------
+    A : dict
+        The numbers of :func:`virtual_cavity.paper.results.analyse` (``rows``, ``fills``,
+        ``suppression``, ``sens``, ``stability``, ...).
+
+    Returns
+    -------
+    dict
+        ``{claim: verdict}`` in the order of :data:`CLAIMS`; each verdict as :func:`_v` makes it
+        (the verdict, why, the rule, the assumptions, what would change it).
+    """
+    return {'P1a': p1a_filling_amplitude(A), 'P1b': p1b_filling_speed(A),
+            'P1c': p1c_final_phase(A), 'P2': p2_tuner_and_filling(A),
+            'P3a': p3a_best_detuning(A), 'P3b': p3b_suppression(A), 'P3c': p3c_bandwidth(A),
+            'P4': p4_aff_line(A), 'P5a': p5a_tuner_adrc_limited(A),
+            'P5b': p5b_delay_limits_adrc(A), 'P6': p6_unstable_combination(A),
+            'P7': p7_non_collocated(A)}
