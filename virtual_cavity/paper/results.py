@@ -1,5 +1,11 @@
 """The numbers of the report: :func:`analyse` turns the run results into the measured figures,
 the linear predictions beside them and the verdicts.
+
+One function a group of numbers: :func:`engine_check` (runs on another engine against their
+in-process copies), :func:`run_rows` (per-run numbers and linear predictions),
+:func:`suppressions`, :func:`tuner_pi_numbers` (the tuner PI loop's linear analysis),
+:func:`measured_sensitivities` (from the injection runs), :func:`adrc_paper_loops`,
+:func:`fill_numbers` and :func:`fill_diffs` (the filling runs), :func:`stability_numbers`.
 """
 from __future__ import annotations
 
@@ -18,13 +24,70 @@ from virtual_cavity.paper.specs import (CHECK_SUFFIX, EXTRA_SEEDS, NO_DELAY, TWO
 from virtual_cavity.paper.verdicts import verdicts
 from virtual_cavity.sim.config import load_scenario
 
+#: the filling runs, in the order of the report (those that were run)
+FILL_KEYS = ('fill_s1', 'fill_s2', 'fill_s3', 'fill_s4', 'fill_s5', 'fill_ol_pi', 'fill_ol_adrc',
+             'fill_amp_s1', 'fill_amp_s2', 'fill_amplim_s1', 'fill_amplim_s2', 'fill_pt0_s1',
+             'fill_pt0_s2', 'fill_pt0_ol_pi', 'fill_pt0_ol_adrc')
+#: the filling comparisons of claim P2: (closed tuner loop, open tuner loop) by name
+FILL_DIFFS = {'RF PI: tuner PI vs open': ('fill_s1', 'fill_ol_pi'),
+              'RF PI: tuner ADRC vs open': ('fill_s4', 'fill_ol_pi'),
+              'RF ADRC: tuner PI vs open': ('fill_s2', 'fill_ol_adrc'),
+              'RF ADRC: tuner ADRC vs open': ('fill_s3', 'fill_ol_adrc'),
+              'RF ADRC: tuner PI + AFF vs open': ('fill_s5', 'fill_ol_adrc'),
+              'no pre-tune, RF PI: tuner PI vs open': ('fill_pt0_s1', 'fill_pt0_ol_pi'),
+              'no pre-tune, RF ADRC: tuner PI vs open': ('fill_pt0_s2', 'fill_pt0_ol_adrc')}
+
 
 def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
-    """The numbers of the report from the run results ``R`` (by key), the specs ``by_key``, the
-    ADRC scans with and without the delay and their best tunings."""
+    """The numbers of the report.
+
+    Parameters
+    ----------
+    R : dict
+        The run results by key (:func:`virtual_cavity.paper.runs.run_all`).
+    by_key : dict
+        The run specs by key.
+    scan_d, scan_nd : list of dict
+        The tuner-ADRC stability scans with and without the piezo delay.
+    best_d, best_nd : tuple
+        Their best tunings (observer [Hz], kc / 2 pi [Hz]).
+
+    Returns
+    -------
+    dict
+        The numbers by name (``rows``, ``suppression``, ``sens``, ``fills``, ``stability``,
+        ``verdicts``, ...), in the order the report's JSON lists them.
+    """
     A: dict[str, object] = {'best_adrc_delay': best_d, 'best_adrc_no_delay': best_nd,
                             'scan_delay': scan_d, 'scan_no_delay': scan_nd}
-    # runs made on another engine against their in-process copies
+    A['engine_check'] = engine_check(R)
+    R = {k: v for k, v in R.items() if not k.endswith(CHECK_SUFFIX)}
+    sc1 = load_scenario(1)
+    ts = sc1.plant.ts_s
+    A['rows'], A['W'] = run_rows(R, by_key, sc1.plant.microphonics.line_hz)
+    A.update(suppressions(A['rows']))
+    lp1 = la.tuner_loop(sc1)
+    design = la.tuner_loop(sc1, modes=False)
+    A.update(tuner_pi_numbers(sc1, lp1, design))
+    A.update(measured_sensitivities(R, A['W'], sc1, lp1, design))
+    A['adrc_paper'] = adrc_paper_loops()
+    A['adrc_first_unstable'] = {'delay': first_unstable(scan_d, 50),
+                                'no delay': first_unstable(scan_nd, 50)}
+    A['rf'] = {a: la.rf_loop(sc1, a).summary() for a in ('pi', 'adrc')}
+    A['fills'] = fill_numbers(R)
+    A['fill_diffs'] = fill_diffs(R)
+    A['stability'] = stability_numbers(R, by_key, ts)
+    # other readings (why 5x is not reached), non-collocation
+    A['alternatives'] = alternatives_table()
+    A['collocated'] = collocated_variant()
+    A['verdicts'] = verdicts(A)
+    return A
+
+
+def engine_check(R) -> dict[str, dict]:
+    """The runs made on another engine against their in-process copies (keys ending in
+    ``CHECK_SUFFIX``): identical detuning or the largest difference [Hz], and both wall times
+    [s]."""
     check = {}
     for k in R:
         if k.endswith(CHECK_SUFFIX):
@@ -34,12 +97,13 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
                 'engine': a['engine'], 'identical': bool(np.array_equal(arr(a), arr(b))),
                 'max_abs_diff_hz': float(np.max(np.abs(arr(a) - arr(b)))) if len(arr(a)) == len(arr(b)) else math.inf,
                 'wall_s': a['wall_s'], 'wall_inprocess_s': b['wall_s']}
-    A['engine_check'] = check
-    R = {k: v for k, v in R.items() if not k.endswith(CHECK_SUFFIX)}
-    sc1 = load_scenario(1)
-    ts = sc1.plant.ts_s
-    line_hz = sc1.plant.microphonics.line_hz
-    # ---- per-run numbers (raw and microphonics response) and linear predictions
+    return check
+
+
+def run_rows(R, by_key, line_hz: float) -> tuple[dict, dict]:
+    """Per scenario and open-loop run: the raw and microphonics-response numbers of its metrics
+    window (``line_hz``: the microphonics line [Hz]) and the linear prediction beside them;
+    returns ``(rows, W)``, W the window statistics by key."""
     W, rows = {}, {}
     for k, r in R.items():
         if r['kind'] not in ('main', 'open'):
@@ -56,79 +120,125 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
                'same_saturation': w['same_saturation'], 'window': w['window']}
         row['linear'] = linear_prediction(by_key[k], *w['window'])
         rows[k] = row
-    A['rows'], A['W'] = rows, W
+    return rows, W
 
-    def base_of(k):
-        if k.startswith('s1_seed'):
-            return 'ol_pi_seed' + k.split('_seed')[1]
-        return 'ol_adrc' if k.startswith(('s2', 's3', 's5')) else 'ol_pi'
+
+def open_loop_base(k: str) -> str:
+    """The tuner-open-loop run that run ``k`` is compared with (same RF controller and seed)."""
+    if k.startswith('s1_seed'):
+        return 'ol_pi_seed' + k.split('_seed')[1]
+    return 'ol_adrc' if k.startswith(('s2', 's3', 's5')) else 'ol_pi'
+
+
+def suppressions(rows) -> dict[str, object]:
+    """The suppression of every closed-loop run (RMS open loop / RMS closed loop, of the
+    microphonics response and of the raw detuning), scenario 1's over the seeds, and the linear
+    model's for scenario 1."""
     sup, sup_raw = {}, {}
     for k in rows:
         if k.startswith('ol'):
             continue
-        b = base_of(k)
+        b = open_loop_base(k)
         sup[k] = rows[b]['resp_rms'] / rows[k]['resp_rms']
         sup_raw[k] = rows[b]['raw_rms'] / rows[k]['raw_rms']
-    A['suppression'], A['suppression_raw'] = sup, sup_raw
-    A['suppression_s1_seeds'] = [sup['s1']] + [sup[f's1_seed{s}'] for s in EXTRA_SEEDS]
-    A['suppression_raw_s1_seeds'] = [sup_raw['s1']] + [sup_raw[f's1_seed{s}'] for s in EXTRA_SEEDS]
     lo, l1 = rows['ol_pi']['linear'], rows['s1']['linear']
-    A['pred_suppression_s1'] = {
-        'window': lo['window_total_rms_hz'] / l1['window_total_rms_hz'],
-        'stationary': lo['stationary_total_rms_hz'] / l1['stationary_total_rms_hz'],
-        'stationary_random': lo['stationary_random_rms_hz'] / l1['stationary_random_rms_hz']}
+    return {
+        'suppression': sup, 'suppression_raw': sup_raw,
+        'suppression_s1_seeds': [sup['s1']] + [sup[f's1_seed{s}'] for s in EXTRA_SEEDS],
+        'suppression_raw_s1_seeds': [sup_raw['s1']] + [sup_raw[f's1_seed{s}'] for s in EXTRA_SEEDS],
+        'pred_suppression_s1': {
+            'window': lo['window_total_rms_hz'] / l1['window_total_rms_hz'],
+            'stationary': lo['stationary_total_rms_hz'] / l1['stationary_total_rms_hz'],
+            'stationary_random': lo['stationary_random_rms_hz'] / l1['stationary_random_rms_hz']}}
 
-    # ---- tuner loop linear analysis (PI, delay)
-    lp1 = la.tuner_loop(sc1)
-    m1 = lp1.margins()
-    bw1 = lp1.bandwidths()
-    design = la.tuner_loop(sc1, modes=False)
-    A['tuner_pi'] = {'margins': m1, 'bandwidths': bw1, 'design_bandwidths': design.bandwidths(),
-                     'design_crossover_hz': design_crossover_of(sc1),
-                     'smoothed_crossover_linear_hz': la.crossings_hz(
-                         BAND_CENTRES, band_median(FINE_F, np.abs(lp1.loop_gain(FINE_F)),
-                                                   BAND_CENTRES), 1.0, 'down')}
+
+def tuner_pi_numbers(sc1, lp1, design) -> dict[str, object]:
+    """The tuner PI loop of scenario 1 (``lp1``, with the delay) and its design loop (``design``,
+    relative order one): margins, bandwidths, crossovers [Hz], the weakest pole near mode 3
+    (frequency [Hz], damping) and |S| at the driven modes."""
+    ts = sc1.plant.ts_s
+    out = {'tuner_pi': {
+        'margins': lp1.margins(), 'bandwidths': lp1.bandwidths(),
+        'design_bandwidths': design.bandwidths(), 'design_crossover_hz': design_crossover_of(sc1),
+        'smoothed_crossover_linear_hz': la.crossings_hz(
+            BAND_CENTRES, band_median(FINE_F, np.abs(lp1.loop_gain(FINE_F)), BAND_CENTRES), 1.0,
+            'down')}}
     ev = np.log(np.linalg.eigvals(np.asarray(lp1.closed.A)).astype(complex)) / ts
     near = ev[(ev.imag > TWO_PI * 150) & (ev.imag < TWO_PI * 200)]
     weakest = near[np.argmin(-near.real / np.abs(near))]
-    A['pi_weakest_pole'] = {'f_hz': float(weakest.imag / TWO_PI),
-                            'damping': float(-weakest.real / abs(weakest))}
+    out['pi_weakest_pole'] = {'f_hz': float(weakest.imag / TWO_PI),
+                              'damping': float(-weakest.real / abs(weakest))}
     fband = np.linspace(10.0, 300.0, 2901)
-    A['design_min_s_10_300'] = float(np.min(np.abs(design.sensitivity(fband))))
+    out['design_min_s_10_300'] = float(np.min(np.abs(design.sensitivity(fband))))
     fm_ = (41.7, 80.0, 93.7, 171.7, 193.5)
-    A['s_at_modes'] = {f: float(abs(lp1.sensitivity(np.array([f]))[0])) for f in fm_}
-    A['design_s_at_modes'] = {f: float(abs(design.sensitivity(np.array([f]))[0])) for f in fm_}
+    out['s_at_modes'] = {f: float(abs(lp1.sensitivity(np.array([f]))[0])) for f in fm_}
+    out['design_s_at_modes'] = {f: float(abs(design.sensitivity(np.array([f]))[0])) for f in fm_}
+    return out
 
-    # ---- measured sensitivities: response to the injection = injected run - the same run
+
+def sensitivity_curve(R, key_inj: str, key_run: str, loop, label: str, inj, i0: int,
+                      ts: float, fchk) -> dict[str, object]:
+    """The sensitivity measured by an injection run against the linear one of ``loop``.
+
+    Parameters
+    ----------
+    R : dict
+        The run results by key.
+    key_inj, key_run : str
+        The injected run and the same run without the injection.
+    loop : TunerLoop
+        The linear tuner loop of the run.
+    label : str
+        The curve's label.
+    inj : ndarray
+        The injected detuning [Hz] by step.
+    i0 : int
+        The first step of the window.
+    ts : float
+        Sample time [s].
+    fchk : ndarray
+        The check frequencies [Hz] (:data:`CHECK_F_HZ`; one array shared by the curves).
+
+    Returns
+    -------
+    dict
+        The measured H1 estimate, the linear curve, their -3 dB frequencies [Hz], the
+        differences at the check frequencies [dB] and over 1/3-octave bands (RMS [dB]).
+    """
+    y = R[key_inj]['det_full'] - R[key_run]['det_full']
+    f, h1, ratio = h1_sensitivity(inj[i0:], y[i0:], ts)
+    lin_fine = loop.sensitivity(FINE_F)
+    c = {'measured': (f, h1), 'ratio': ratio, 'linear': lin_fine, 'label': label,
+         'broadband_minus3db_measured_hz': broadband_minus3db_hz(f[1:], np.abs(h1[1:])),
+         'broadband_minus3db_linear_hz': broadband_minus3db_hz(FINE_F, np.abs(lin_fine)),
+         'check_f': fchk,
+         'check_db': 20 * np.log10(np.interp(fchk, f, np.abs(h1)) / np.abs(loop.sensitivity(fchk))),
+         'same_saturation': R[key_inj]['saturated_samples'] == R[key_run]['saturated_samples']}
+    # whole-band agreement 10 Hz .. 1 kHz in 1/3-octave medians
+    cen = BAND_CENTRES[(BAND_CENTRES >= 20) & (BAND_CENTRES <= 1000)]
+    ratio_db = 20 * np.log10(band_median(f[1:], np.abs(h1[1:]), cen)
+                             / band_median(FINE_F, np.abs(lin_fine), cen))
+    c['band_rms_db'] = float(np.sqrt(np.mean(ratio_db ** 2)))
+    return c
+
+
+def measured_sensitivities(R, W, sc1, lp1, design) -> dict[str, object]:
+    """The sensitivities measured by the injection runs (response to the injection = the
+    injected run - the same run) against the linear ones, the microphonics sensitivity and the
+    spectra of scenario 1 against open loop; and the open-loop check of the injection [Hz]."""
+    ts = sc1.plant.ts_s
     inj = R['inj_ol']['injection']
     i0 = int(math.ceil(R['inj_ol']['t0_window_s'] / ts - 1e-9))
-    A['injection_open_loop_check_hz'] = float(np.max(np.abs(
+    check_hz = float(np.max(np.abs(
         (R['inj_ol']['det_full'] - R['ol_pi']['det_full']) - inj)[i0:]))
-    curves = {}
+    runs = (('inj_s1', 's1', lp1, scenario_label(1), 'pi'),
+            ('inj_s3', 's3', la.tuner_loop(load_scenario(3)), scenario_label(3), 'adrc'),
+            ('inj_s5', 's5', la.tuner_loop(load_scenario(5)), scenario_label(5), 'aff'),
+            ('inj_s1_nd', 's1_nd', la.tuner_loop(sc1, delay_s=0.0), scenario_label(1, 'no delay'),
+             'pi_nd'))
     fchk = np.array(CHECK_F_HZ)
-
-    def meas(key_inj, key_run, loop, label, name):
-        y = R[key_inj]['det_full'] - R[key_run]['det_full']
-        f, h1, ratio = h1_sensitivity(inj[i0:], y[i0:], ts)
-        lin_fine = loop.sensitivity(FINE_F)
-        c = {'measured': (f, h1), 'ratio': ratio, 'linear': lin_fine, 'label': label,
-             'broadband_minus3db_measured_hz': broadband_minus3db_hz(f[1:], np.abs(h1[1:])),
-             'broadband_minus3db_linear_hz': broadband_minus3db_hz(FINE_F, np.abs(lin_fine)),
-             'check_f': fchk,
-             'check_db': 20 * np.log10(np.interp(fchk, f, np.abs(h1))
-                                       / np.abs(loop.sensitivity(fchk))),
-             'same_saturation': R[key_inj]['saturated_samples'] == R[key_run]['saturated_samples']}
-        # whole-band agreement 10 Hz .. 1 kHz in 1/3-octave medians
-        cen = BAND_CENTRES[(BAND_CENTRES >= 20) & (BAND_CENTRES <= 1000)]
-        ratio_db = 20 * np.log10(band_median(f[1:], np.abs(h1[1:]), cen)
-                                 / band_median(FINE_F, np.abs(lin_fine), cen))
-        c['band_rms_db'] = float(np.sqrt(np.mean(ratio_db ** 2)))
-        curves[name] = c
-    meas('inj_s1', 's1', lp1, scenario_label(1), 'pi')
-    meas('inj_s3', 's3', la.tuner_loop(load_scenario(3)), scenario_label(3), 'adrc')
-    meas('inj_s5', 's5', la.tuner_loop(load_scenario(5)), scenario_label(5), 'aff')
-    meas('inj_s1_nd', 's1_nd', la.tuner_loop(sc1, delay_s=0.0), scenario_label(1, 'no delay'),
-         'pi_nd')
+    curves = {name: sensitivity_curve(R, key_inj, key_run, loop, label, inj, i0, ts, fchk)
+              for key_inj, key_run, loop, label, name in runs}
     S = {'curves': curves, 'design': design.sensitivity(FINE_F)}
     xo = R['ol_pi']['det_full'] - R['ol_pi_q']['det_full']
     yc = R['s1']['det_full'] - R['s1_q']['det_full']
@@ -137,35 +247,37 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
     S['asd_open'] = W['ol_pi']['resp_spectrum']
     S['asd_closed'] = W['s1']['resp_spectrum']
     S['linear_on_welch'] = lp1.sensitivity(np.maximum(S['asd_open'][0], 1e-3))
-    A['sens'] = S
+    return {'injection_open_loop_check_hz': check_hz, 'sens': S}
 
-    # ---- ADRC tuner loops with the paper's parameters
-    A['adrc_paper'] = {}
+
+def adrc_paper_loops() -> dict[str, dict]:
+    """The tuner ADRC loop (scenario 3) with the paper's parameters, with and without the
+    delay: stable, stationary RMS [Hz], critical gain factor, phase margin [deg]."""
+    out = {}
     for name, ov in (('delay', None), ('no delay', NO_DELAY)):
         lp = la.tuner_loop(load_scenario(3, ov))
         mm = lp.margins()
-        A['adrc_paper'][name] = {'stable': lp.stable, 'rms': lp.stationary_rms_hz(),
-                                 'gain_factor': mm['critical_gain_factor'],
-                                 'phase_margin_deg': mm['phase_margin_deg']}
+        out[name] = {'stable': lp.stable, 'rms': lp.stationary_rms_hz(),
+                     'gain_factor': mm['critical_gain_factor'],
+                     'phase_margin_deg': mm['phase_margin_deg']}
+    return out
 
-    def first_unstable(scan, kc):
-        for r in scan:
-            if r['kc_hz'] == kc and not r['stable']:
-                return r['fo_hz'], r['growth_per_s']
-        return None, None
-    A['adrc_first_unstable'] = {'delay': first_unstable(scan_d, 50),
-                                'no delay': first_unstable(scan_nd, 50)}
 
-    # ---- RF loops
-    A['rf'] = {a: la.rf_loop(sc1, a).summary() for a in ('pi', 'adrc')}
+def first_unstable(scan, kc) -> tuple:
+    """The first unstable observer of the ADRC ``scan`` at ``kc`` / 2 pi [Hz]: (observer
+    [Hz], growth rate [1/s]), or (None, None)."""
+    for r in scan:
+        if r['kc_hz'] == kc and not r['stable']:
+            return r['fo_hz'], r['growth_per_s']
+    return None, None
 
-    # ---- filling
+
+def fill_numbers(R) -> dict[str, dict]:
+    """Every filling run of :data:`FILL_KEYS` that was run: settling times [s], overshoot, phase
+    and amplitude errors, the lowest detuning [Hz], piezo peak [V], final field [MV] and peak
+    forward power [W]."""
     fills = {}
-    fill_keys = [k for k in ('fill_s1', 'fill_s2', 'fill_s3', 'fill_s4', 'fill_s5', 'fill_ol_pi',
-                             'fill_ol_adrc', 'fill_amp_s1', 'fill_amp_s2', 'fill_amplim_s1',
-                             'fill_amplim_s2', 'fill_pt0_s1', 'fill_pt0_s2', 'fill_pt0_ol_pi',
-                             'fill_pt0_ol_adrc') if k in R]
-    for k in fill_keys:
+    for k in (k for k in FILL_KEYS if k in R):
         fl = R[k]['fill']
         t = fl['t_s']
         fills[k] = {
@@ -182,26 +294,28 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
             'v_final_mv': float(fl['v_abs'][-1] / 1e6),
             'forward_peak_w': float(R[k]['metrics'].get('forward_power_peak_w', math.nan)),
             'saturated_samples': R[k]['saturated_samples']}
+    return fills
 
-    def diff(a, b):
-        fa, fb = R[a]['fill'], R[b]['fill']
-        dph = fa['ph'] - fb['ph']
-        return {'amp_max_diff': float(np.max(np.abs(fa['amp'] - fb['amp']))),
-                'phase_rms_diff_deg': float(np.sqrt(np.mean(dph ** 2))),
-                'phase_rms_deg': float(np.sqrt(np.mean(fb['ph'] ** 2))),
-                'phase_rel_diff': float(np.sqrt(np.mean(dph ** 2))
-                                        / np.sqrt(np.mean(fb['ph'] ** 2)))}
-    A['fills'] = fills
-    A['fill_diffs'] = {'RF PI: tuner PI vs open': diff('fill_s1', 'fill_ol_pi'),
-                       'RF PI: tuner ADRC vs open': diff('fill_s4', 'fill_ol_pi'),
-                       'RF ADRC: tuner PI vs open': diff('fill_s2', 'fill_ol_adrc'),
-                       'RF ADRC: tuner ADRC vs open': diff('fill_s3', 'fill_ol_adrc'),
-                       'RF ADRC: tuner PI + AFF vs open': diff('fill_s5', 'fill_ol_adrc'),
-                       'no pre-tune, RF PI: tuner PI vs open': diff('fill_pt0_s1', 'fill_pt0_ol_pi'),
-                       'no pre-tune, RF ADRC: tuner PI vs open': diff('fill_pt0_s2',
-                                                                      'fill_pt0_ol_adrc')}
 
-    # ---- stability runs
+def fill_diff(R, a: str, b: str) -> dict[str, float]:
+    """How filling ``a`` differs from filling ``b``: the largest amplitude difference, the RMS
+    phase difference [deg], b's RMS phase error [deg] and their ratio."""
+    fa, fb = R[a]['fill'], R[b]['fill']
+    dph = fa['ph'] - fb['ph']
+    return {'amp_max_diff': float(np.max(np.abs(fa['amp'] - fb['amp']))),
+            'phase_rms_diff_deg': float(np.sqrt(np.mean(dph ** 2))),
+            'phase_rms_deg': float(np.sqrt(np.mean(fb['ph'] ** 2))),
+            'phase_rel_diff': float(np.sqrt(np.mean(dph ** 2)) / np.sqrt(np.mean(fb['ph'] ** 2)))}
+
+
+def fill_diffs(R) -> dict[str, dict]:
+    """The fillings with the tuner loop closed against open (:data:`FILL_DIFFS`)."""
+    return {name: fill_diff(R, a, b) for name, (a, b) in FILL_DIFFS.items()}
+
+
+def stability_numbers(R, by_key, ts: float) -> dict[str, dict]:
+    """The stability runs: how each ended, its detuning RMS by half and peak [Hz], piezo peak
+    [V], and the growth rate [1/s] of its linear loop (``ts``: sample time [s])."""
     stab = {}
     for k, r in R.items():
         if r['kind'] != 'stability':
@@ -214,10 +328,4 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
                    'piezo_peak': r['piezo_peak'], 'sim_s': r['sim_s'],
                    'linear_growth_per_s': (math.log(lp.spectral_radius) / ts
                                            if lp.spectral_radius >= 1 else 0.0)}
-    A['stability'] = stab
-
-    # ---- other readings (why 5x is not reached), non-collocation
-    A['alternatives'] = alternatives_table()
-    A['collocated'] = collocated_variant()
-    A['verdicts'] = verdicts(A)
-    return A
+    return stab
