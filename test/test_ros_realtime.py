@@ -25,10 +25,13 @@ pytest.importorskip('rclpy')
 
 from virtual_cavity.cli import main as vcav  # noqa: E402
 from virtual_cavity.launch.orchestrate import leftover_processes  # noqa: E402
-from virtual_cavity.storage.bag import bag_info  # noqa: E402
+from virtual_cavity.storage.bag import bag_info, read_raw_messages  # noqa: E402
 from virtual_cavity.lockstep import topics as T  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
+
+#: the sample period of the scenario realtime [ns]
+TS_NS = 10_000
 
 
 def _run(out, domain, *extra, duration='2'):
@@ -93,6 +96,11 @@ def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path
     pids = {}
     try:
         pids = _in_its_loop(p, out)
+        # the tuner is answering, and its answers have had time to move the piezo (enabled at
+        # 0.12 s; 16 MB of bag is about 0.23 s of the run)
+        assert H.wait_for_text(H.cavity_log(out), 'first tuner answer applied', proc=p), \
+            H.finish(p, 5)
+        assert H.wait_for_bag_bytes(out / 'bag', 16 << 20, proc=p), H.finish(p, 5)
         t_stop = time.time()
         os.kill(pids['tuner_node'], signal.SIGSTOP)
         _, err = H.finish(p, 60)
@@ -105,9 +113,15 @@ def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path
     st = bag_info(out / 'bag')['metadata']['run_status']
     assert st['status'] == 'failed' and 'tuner_node' in st['reason'], st
     ser = np.load(out / 'series.npz')
-    # the last command stayed in force: the piezo voltage is constant after the last answer
+    # the last command stayed in force: the piezo voltage is constant from the last applied
+    # answer on, and the plant ran on after it (during the reply timeout: 1 s of wall time, at
+    # least 1000 samples even at 0.01 x real time on a loaded machine)
     pv = ser['piezo_v']
-    assert len(pv) > 50000 and np.all(pv[-50000:] == pv[-1])
+    applied_ns = [t for _, _, t, _ in read_raw_messages(out / 'bag', [T.PIEZO_APPLIED])]
+    k_last = int(round(max(applied_ns) / TS_NS))
+    tail = pv[k_last + 1:]
+    assert len(tail) > 1000 and np.all(tail == pv[-1]), (len(pv), k_last)
+    assert not np.all(pv[:k_last] == pv[-1])          # the answers before it did move it
 
 
 def test_ctrl_c_stops_a_real_time_run_within_2_s_and_keeps_its_outputs(tmp_path):

@@ -344,6 +344,9 @@ class TunerLink:
         lat = now - sent_wall.pop(j, now)
         self.latency_s.append(lat)
         self.counts['applied'] += 1
+        if self.counts['applied'] == 1:
+            self.cav.log.info(f'first tuner answer applied at step k={k} (t={k * self.ts_s:.6g} s): '
+                              f'sample {j}, latency {1e3 * lat:.3g} ms')
         if self.last_published > j:
             self.counts['late'] += 1
         self.applied_j = j
