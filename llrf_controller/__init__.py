@@ -10,7 +10,9 @@ Modules: :mod:`.discrete_pi` (the Eq. 1 core, shared with the tuner loop), :mod:
 """
 from __future__ import annotations
 
-from virtual_cavity.model.params import LlrfParams, PlantParams
+from llrf_controller.params import LlrfParams
+
+from virtual_cavity.model.params import PlantParams
 
 from .adrc import RfAdrc
 from .discrete_pi import DiscretePI

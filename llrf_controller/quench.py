@@ -33,7 +33,8 @@ import math
 import numpy as np
 
 from virtual_cavity.model import cavity as cav
-from virtual_cavity.model.params import LlrfParams, PlantParams
+from llrf_controller.params import LlrfParams
+from virtual_cavity.model.params import PlantParams
 
 from . import kernels as kn
 

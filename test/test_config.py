@@ -3,7 +3,8 @@
 import pytest
 
 from virtual_cavity.sim.config import (ConfigError, load_scenario, scenario_from_ros_params, write_ros_params_file)
-from virtual_cavity.model.params import PlantParams, RunParams
+from virtual_cavity.model.params import PlantParams
+from virtual_cavity.sim.scenario import RunParams
 
 
 def test_dataclass_defaults_equal_the_packaged_plant_file():

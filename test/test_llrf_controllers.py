@@ -14,7 +14,7 @@ import llrf_controller
 from llrf_controller.adrc import RfAdrc, rf_eso_matrices
 from llrf_controller.discrete_pi import DiscretePI
 from llrf_controller.setpoint import Setpoint
-from virtual_cavity.model.params import LlrfParams
+from llrf_controller.params import LlrfParams
 
 TS_S = 1e-5
 W_HALF = math.pi * 1.3e9 / 2e7          # 204.2 rad/s, QL = 2e7

@@ -14,7 +14,7 @@ from scipy.signal import lfilter
 import tuner_controller
 from tuner_controller import TunerPlantInfo, feedforward_path
 from tuner_controller.adrc import PAPER_B_HZ_PER_S_V, TunerAdrc
-from virtual_cavity.model.params import TunerParams
+from tuner_controller.params import TunerParams
 
 TS_S = 1e-5
 K_HZ_PER_V = 4.0

@@ -18,7 +18,7 @@ from scipy.linalg import expm
 import tuner_controller
 from tuner_controller import TunerPlantInfo
 from tuner_controller.kalman import steady_state_gain
-from virtual_cavity.model.params import TunerParams
+from tuner_controller.params import TunerParams
 from virtual_cavity.sim.config import ConfigError, load_scenario
 
 TS = 1e-5

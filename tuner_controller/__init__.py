@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from virtual_cavity.model.params import TunerParams
+from tuner_controller.params import TunerParams
 
 from .adrc import TunerAdrc, resolve_b0
 from .aff import AdaptiveFeedforward, feedforward_path

@@ -33,7 +33,7 @@ from virtual_cavity.analysis.sweep_figures import cmd_sweep
 from virtual_cavity.launch.replay import add_parser as add_replay_parser
 from virtual_cavity.launch.replay import cmd_replay
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.model.params import Scenario
+from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.sim.config import ConfigError, load_scenario, parse_override, write_ros_params_file
 from virtual_cavity.sim.series import Series
 from virtual_cavity.wire.cdr import decode_vector3_stamped

@@ -49,7 +49,7 @@ from scipy.optimize import brentq
 from virtual_cavity.analysis import loop_analysis as la
 from virtual_cavity.model.cavity import constants
 from virtual_cavity.model.mechanics import Mechanics, piezo_hf_gain_hz_per_s_v
-from virtual_cavity.model.params import Scenario
+from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.sim.config import load_scenario
 
 #: the paper's figures used by the calibration

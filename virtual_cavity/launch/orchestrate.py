@@ -36,7 +36,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from virtual_cavity.sim.config import ros_value
 from virtual_cavity.sim.engine import RunResult
 from virtual_cavity.lockstep.protocol import n_steps
-from virtual_cavity.model.params import Scenario
+from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.sim.series import Series
 
 #: node of each role: (name, python module)

@@ -10,7 +10,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from virtual_cavity.model.params import Scenario
+from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import open_loop_variant
 

@@ -36,6 +36,7 @@ from typing import Any
 import yaml
 
 from virtual_cavity.model import params as P
+from virtual_cavity.sim.scenario import Scenario
 
 #: node sections a parameter file may contain
 NODE_SECTIONS = ('/**', 'cavity_node', 'llrf_node', 'tuner_node', 'recorder_node', 'player_node')
@@ -268,7 +269,7 @@ def _nonneg(src, key, x):
         raise ConfigError(src, key, f'must be >= 0, got {x!r}')
 
 
-def validate(sc: P.Scenario, src: str) -> None:
+def validate(sc: Scenario, src: str) -> None:
     """Check the physical sense of a complete scenario; raise ConfigError naming the key."""
     p = sc.plant
     _positive(src, 'ts_s', p.ts_s)
@@ -408,7 +409,7 @@ def validate(sc: P.Scenario, src: str) -> None:
 # scenarios
 
 
-def _apply_sections(sc: P.Scenario, sections: Mapping[str, Mapping[str, Any]], src: str) -> P.Scenario:
+def _apply_sections(sc: Scenario, sections: Mapping[str, Mapping[str, Any]], src: str) -> Scenario:
     shared = dict(sections.get('/**', {}))
     cavity = dict(sections.get('cavity_node', {}))
     for d in (shared, cavity):
@@ -449,7 +450,7 @@ def _apply_sections(sc: P.Scenario, sections: Mapping[str, Mapping[str, Any]], s
 
 def load_scenario(scenario: str | int | Path | None = None,
                   overrides: Mapping[str, Any] | None = None,
-                  plant_file: str | Path | None = None) -> P.Scenario:
+                  plant_file: str | Path | None = None) -> Scenario:
     """Load the plant file, then a scenario file, then ``overrides``; validate; return it.
 
     ``scenario`` is a number 1-5, a file name in ``config/`` or a path (None: plant only).
@@ -458,7 +459,7 @@ def load_scenario(scenario: str | int | Path | None = None,
     without a section prefix means ``/**``.
     """
     plant_path = Path(plant_file) if plant_file else config_dir() / 'plant.yaml'
-    sc = P.Scenario()
+    sc = Scenario()
     sc = _apply_sections(sc, read_param_file(plant_path), str(plant_path))
     sources = [str(plant_path)]
     src = str(plant_path)
@@ -496,7 +497,7 @@ def parse_override(text: str) -> tuple:
 
 
 def scenario_from_ros_params(params: Mapping[str, Any], source: str = '<ros parameters>',
-                             section: str = '/**') -> P.Scenario:
+                             section: str = '/**') -> Scenario:
     """Build a validated Scenario from the flattened parameters a node received.
 
     ``params`` are the dotted parameter names of one node (e.g. 'electrical.ql',
@@ -517,12 +518,12 @@ def scenario_from_ros_params(params: Mapping[str, Any], source: str = '<ros para
             k = sorted(own)[0]
             raise ConfigError(source, k, 'unknown parameter')
         sections[section] = _nest(own, source, section)
-    sc = _apply_sections(P.Scenario(), sections, source)
+    sc = _apply_sections(Scenario(), sections, source)
     validate(sc, source)
     return dataclasses.replace(sc, sources=[source])
 
 
-def to_sections(sc: P.Scenario) -> dict[str, dict[str, Any]]:
+def to_sections(sc: Scenario) -> dict[str, dict[str, Any]]:
     """The resolved scenario as a ROS 2 parameter-file mapping (all values explicit)."""
     plant = dataclasses.asdict(sc.plant)
     shared = dict(plant)
@@ -545,7 +546,7 @@ def _floats_explicit(d: Any) -> Any:
     return d
 
 
-def write_ros_params_file(sc: P.Scenario, path: str | Path) -> Path:
+def write_ros_params_file(sc: Scenario, path: str | Path) -> Path:
     """Write the resolved scenario as a parameter file that every node accepts."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

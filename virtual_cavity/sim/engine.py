@@ -24,7 +24,8 @@ from tuner_controller import TunerPlantInfo
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
 from virtual_cavity.model.microphonics import DisturbanceExhausted
-from virtual_cavity.model.params import PlantParams, Scenario
+from virtual_cavity.model.params import PlantParams
+from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.model.plant import Plant, b0_per_s
 from virtual_cavity.sim.blockloop import run_block
 from virtual_cavity.sim.progress import Progress

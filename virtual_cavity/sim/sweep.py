@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from virtual_cavity.model import params as P
+from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.sim import config as C
 from virtual_cavity.sim.config import ConfigError
 from virtual_cavity.sim.series import BLOCK_STEPS
@@ -142,7 +142,7 @@ class SweepSpec:
 # scenarios of the points
 
 
-def apply_overrides(sc: P.Scenario, overrides: dict[str, Any], src: str) -> P.Scenario:
+def apply_overrides(sc: Scenario, overrides: dict[str, Any], src: str) -> Scenario:
     """``sc`` with dotted overrides (as ``--set``: ``tuner_node.kp``, ``/**.run.seed``, a bare
     name meaning ``/**``), validated; a :class:`ConfigError` names ``src`` and the key."""
     sections: dict[str, dict[str, Any]] = {}
@@ -155,7 +155,7 @@ def apply_overrides(sc: P.Scenario, overrides: dict[str, Any], src: str) -> P.Sc
     return sc
 
 
-def value_of(sc: P.Scenario, name: str):
+def value_of(sc: Scenario, name: str):
     """The value of the dotted parameter ``name`` in ``sc`` (``tuner_node.kp`` -> sc.tuner.kp,
     ``/**.piezo.delay_s`` or ``piezo.delay_s`` -> sc.plant.piezo.delay_s); None if unknown."""
     sec, rest = C._split_section(name)
@@ -270,7 +270,7 @@ def spec_from_mapping(raw: Any, src: str = '<spec>') -> SweepSpec:
                      line_hz, params, maps, raw=raw)
 
 
-def _param(src: str, name: str, body: Any, base: P.Scenario, mode: str) -> ParamSpec:
+def _param(src: str, name: str, body: Any, base: Scenario, mode: str) -> ParamSpec:
     key = f'parameters.{name}'
     current = value_of(base, name)
     if current is None or dataclasses.is_dataclass(current):
@@ -375,10 +375,10 @@ class _WindowMetrics:
                 'piezo_peak_v': self.piezo_peak, 'steps': self.steps}
 
 
-_BASE_CACHE: dict[str, tuple[str, P.Scenario]] = {}
+_BASE_CACHE: dict[str, tuple[str, Scenario]] = {}
 
 
-def _base(raw: dict, src: str) -> P.Scenario:
+def _base(raw: dict, src: str) -> Scenario:
     key = json.dumps(raw, sort_keys=True, default=str)
     hit = _BASE_CACHE.get(src)
     if hit is None or hit[0] != key:

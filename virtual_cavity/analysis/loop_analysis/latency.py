@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 from virtual_cavity.analysis.loop_analysis.tuner import tuner_loop
-from virtual_cavity.model.params import Scenario
+from virtual_cavity.sim.scenario import Scenario
 
 
 def critical_delay_s(sc: Scenario, d_max_s: float = 0.05, rel_tol: float = 1e-3,

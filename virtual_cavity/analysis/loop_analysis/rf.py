@@ -13,7 +13,7 @@ from virtual_cavity.analysis.loop_analysis.frequency import default_grid, margin
 from virtual_cavity.analysis.loop_analysis.closing import close_loop, critical_gain_factor
 from virtual_cavity.model.cavity import constants
 from virtual_cavity.model.mechanics import zoh
-from virtual_cavity.model.params import Scenario
+from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.model.plant import b0_per_s as plant_b0
 
 # --------------------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from virtual_cavity.analysis.loop_analysis.frequency import (
 from virtual_cavity.analysis.loop_analysis.piezo_system import piezo_path, system_response
 from virtual_cavity.analysis.loop_analysis.resampling import delayed_command, held_rate
 from virtual_cavity.analysis.loop_analysis.tuner_law import feedback_law
-from virtual_cavity.model.params import Scenario
+from virtual_cavity.sim.scenario import Scenario
 
 # --------------------------------------------------------------------------------------------
 # the closed tuner loop

@@ -10,7 +10,8 @@ import numpy as np
 import tuner_controller
 from tuner_controller.adrc import TunerAdrc
 from tuner_controller.pi import TunerPi
-from virtual_cavity.model.params import PlantParams, TunerParams
+from virtual_cavity.model.params import PlantParams
+from tuner_controller.params import TunerParams
 from virtual_cavity.sim.engine import tuner_plant_info
 
 # --------------------------------------------------------------------------------------------
