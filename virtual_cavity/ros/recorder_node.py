@@ -482,173 +482,21 @@ class RecorderNode:
         return all(s.get_publisher_count() >= 1 for s in self.subs)
 
     def run(self) -> int:
-        from virtual_cavity.ros.common_node import Waiter
-
+        """Record until the run has finished (or a timeout, a signal); returns the exit code
+        (0, 2 when it failed, 130 when stopped by SIGINT/SIGTERM).  The loop is
+        :class:`RecorderLoop`; the extra-topics mode is :mod:`virtual_cavity.ros.extra_recorder`."""
         if self.extra is not None:
             return self.extra.run()
-
-        T, own, asm, log = self.T, self.own, self.asm, self.log
-        if own['nice']:
-            _renice(own['nice'])
-        if own['sched_idle']:
+        if self.own['nice']:
+            _renice(self.own['nice'])
+        if self.own['sched_idle']:
             _sched_idle()
         # SIGINT/SIGTERM only set a flag: the bag is never left half-written by an exception
         from rclpy.signals import uninstall_signal_handlers
         uninstall_signal_handlers()
         signal.signal(signal.SIGINT, self._on_signal)
         signal.signal(signal.SIGTERM, self._on_signal)
-
-        subs = self.subs
-        ns = len(subs)
-        waiter = Waiter(self.node, subs + [self.status_sub])
-        wait = waiter.wait
-        takes = [h.take_message for h in waiter.handles]
-        types = waiter.types
-        offer, update = asm.offer, asm.update
-        unpack = _STAMP.unpack_from
-        probe_j = self.topics.index(T.PROBE) if T.PROBE in self.topics else -1
-        ack_every = own['ack_every']
-        batch_s = own['batch_s']
-        acked = -1
-        written = 0
-        ready = False
-        seen_run = False         # a sample or a 'waiting'/'running' status was seen
-        finishing = False
-        status, reason = '', ''
-        undecodable = 0
-        t_start = t_last = time.monotonic()
-        n_in = 0
-        exit_code = 0
-        cpu0 = time.process_time()
-        sleep, monotonic = time.sleep, time.monotonic
-        step_now = lambda: asm.complete_steps  # noqa: E731
-        wait = self.services.waiting(wait, step_now)
-        sleep = self.services.serving(sleep, step_now)
-
-        def drain() -> int:
-            """Take every queued message of every subscription; returns the samples taken."""
-            nonlocal undecodable, seen_run, finishing, status, reason
-            got = 0
-            for i in range(ns):
-                tm, typ = takes[i], types[i]
-                while True:
-                    r = tm(typ, True)
-                    if r is None:
-                        break
-                    data = r[0]
-                    try:
-                        sec, nsec = unpack(data, 4)
-                    except struct.error:
-                        undecodable += 1
-                        continue
-                    got += 1
-                    t = sec * 1_000_000_000 + nsec
-                    if offer(i, t, data) and i == probe_j:
-                        asm.last_probe_ns = t
-            while True:                       # /cavity/status
-                r = takes[ns](types[ns], False)
-                if r is None:
-                    break
-                text = r[0].data
-                if text in (T.STATUS_WAITING, T.STATUS_RUNNING):
-                    seen_run = True
-                st, why = T.parse_finished(text)
-                if st and (seen_run or got):
-                    finishing, status, reason = True, st, why
-            return got
-
-        def write_ready(everything=False):
-            nonlocal written
-            idx, payloads, times = asm.pop_ready(everything)
-            if idx:
-                cids = self.cids
-                self.writer.write_many([cids[j] for j in idx], payloads, times)
-                written += len(idx)
-
-        try:
-            while not self.stop_signal:
-                # Messages are taken in batches: one pass over the queues every batch_s while
-                # they arrive (waking up per message would cost more than the message), a
-                # blocking wait when nothing came.
-                got = drain()
-                if got:
-                    n_in += got
-                    seen_run = True
-                    t_last = monotonic()
-                    c = update()
-                    if c - acked >= ack_every:
-                        write_ready()
-                        self._ack(c)
-                        acked = c
-                    if batch_s:
-                        sleep(batch_s)
-                    continue
-                # nothing queued: write what is complete, acknowledge, watch the timeouts
-                c = update()
-                write_ready()
-                if not ready:
-                    ready = self._ready()
-                    if ready:
-                        log.info('subscribed to every topic and matched with its publisher')
-                if ready and c != acked:
-                    self._ack(c)
-                    acked = c
-                now = monotonic()
-                if finishing and now - t_last >= own['drain_s']:
-                    break
-                if n_in:
-                    if own['idle_timeout_s'] and now - t_last > own['idle_timeout_s']:
-                        status = 'failed'
-                        reason = (f'recorder_node: no message for {own["idle_timeout_s"]:g} s '
-                                  '(idle_timeout_s): the time master is gone')
-                        exit_code = 2
-                        break
-                elif own['start_timeout_s'] and now - t_start > own['start_timeout_s']:
-                    status = 'failed'
-                    reason = (f'recorder_node: no message within {own["start_timeout_s"]:g} s '
-                              '(start_timeout_s)')
-                    exit_code = 2
-                    break
-                wait(min(own['drain_s'], 0.05) if finishing else 0.1)
-            if self.stop_signal:
-                exit_code = 130
-                status, reason = self._stopped_status()
-                # take what is already queued or in flight (published before the stop)
-                t_end = monotonic() + 0.3
-                while monotonic() < t_end and wait(0.05):
-                    drain()
-                drain()
-        except BaseException as e:  # noqa: BLE001 - the bag is finalised in every case
-            status, reason = 'failed', f'recorder_node: {type(e).__name__}: {e}'
-            exit_code = 2
-            log.error(reason)
-        finally:
-            try:
-                c = update()
-                write_ready()
-                write_ready(everything=True)
-                stopped = None
-                if status == 'unstable' and asm.last_probe_ns is not None:
-                    stopped = asm.last_probe_ns / 1e9
-                counts = {t: asm.counts[j] for j, t in enumerate(self.topics)}
-                self.writer_close(status or 'failed', reason, stopped, counts, c, undecodable)
-                if ready and exit_code == 0:
-                    try:
-                        self._ack(c)
-                    except Exception:  # noqa: BLE001 - context gone
-                        pass
-            finally:
-                waiter.close()
-                self.services.close()
-        log.info(f'bag {own["bag"]} closed: status {status or "failed"}'
-                 + (f' ({reason})' if reason else '')
-                 + f'; {written} messages, {asm.complete_steps} complete steps, '
-                 f'{sum(asm.repeated)} repeated dropped; '
-                 f'cpu {time.process_time() - cpu0:.2f} s in run()'
-                 + _thread_cpu())
-        if exit_code == 2:
-            print(f'error: {reason}', file=sys.stderr, flush=True)
-        return exit_code
+        return RecorderLoop(self).run()
 
     def _stopped_status(self) -> tuple[str, str]:
         f = self.own['abort_reason_file']
@@ -683,6 +531,208 @@ class RecorderNode:
                'recorder': NODE_NAME}
         w.write_metadata('run_status', rec)
         w.close()
+
+
+class RecorderLoop:
+    """The loop of a :class:`RecorderNode`: take the samples, write the complete steps,
+    acknowledge them, finish when the run has; the bag is finalised in every case.
+
+    Messages are taken in batches (:meth:`drain`): one pass over the queues every ``batch_s``
+    while they arrive (waking up per message would cost more than the message), a blocking wait
+    when nothing came (:meth:`idle`).  The run's end comes on ``/cavity/status`` ('finished
+    ...'), then ``drain_s`` without messages closes the bag; ``start_timeout_s`` without a first
+    message or ``idle_timeout_s`` without any fails it; SIGINT/SIGTERM stop it
+    (:meth:`stopped`).
+
+    Parameters
+    ----------
+    rec : RecorderNode
+        The node: its subscriptions, step assembler, bag writer and parameters.
+    """
+
+    def __init__(self, rec):
+        from virtual_cavity.ros.common_node import Waiter
+
+        self.rec = rec
+        T, asm = rec.T, rec.asm
+        self.waiter = Waiter(rec.node, rec.subs + [rec.status_sub])
+        self.takes = [h.take_message for h in self.waiter.handles]
+        self.types = self.waiter.types
+        self.ns = len(rec.subs)
+        self.probe_j = rec.topics.index(T.PROBE) if T.PROBE in rec.topics else -1
+        self.acked = -1
+        self.written = 0
+        self.ready = False
+        self.seen_run = False         # a sample or a 'waiting'/'running' status was seen
+        self.finishing = False
+        self.status, self.reason = '', ''
+        self.undecodable = 0
+        self.t_start = self.t_last = time.monotonic()
+        self.n_in = 0
+        self.exit_code = 0
+        self.cpu0 = time.process_time()
+        step_now = lambda: asm.complete_steps  # noqa: E731
+        self.wait = rec.services.waiting(self.waiter.wait, step_now)
+        self.sleep = rec.services.serving(time.sleep, step_now)
+
+    def run(self) -> int:
+        """Record, then finalise the bag; returns the exit code."""
+        rec = self.rec
+        try:
+            self.record()
+            if rec.stop_signal:
+                self.stopped()
+        except BaseException as e:  # noqa: BLE001 - the bag is finalised in every case
+            self.status, self.reason = 'failed', f'recorder_node: {type(e).__name__}: {e}'
+            self.exit_code = 2
+            rec.log.error(self.reason)
+        finally:
+            self.close()
+        asm = rec.asm
+        rec.log.info(f'bag {rec.own["bag"]} closed: status {self.status or "failed"}'
+                     + (f' ({self.reason})' if self.reason else '')
+                     + f'; {self.written} messages, {asm.complete_steps} complete steps, '
+                     f'{sum(asm.repeated)} repeated dropped; '
+                     f'cpu {time.process_time() - self.cpu0:.2f} s in run()'
+                     + _thread_cpu())
+        if self.exit_code == 2:
+            print(f'error: {self.reason}', file=sys.stderr, flush=True)
+        return self.exit_code
+
+    def record(self) -> None:
+        """Batches while messages come, :meth:`idle` when none did; until a stop signal, the
+        end of the run or a timeout."""
+        rec = self.rec
+        while not rec.stop_signal:
+            got = self.drain()
+            if got:
+                self.took(got)
+                continue
+            if self.idle():
+                break
+
+    def drain(self) -> int:
+        """Take every queued message of every subscription; returns the samples taken."""
+        asm, T = self.rec.asm, self.rec.T
+        takes, types, offer, unpack, probe_j = (self.takes, self.types, asm.offer,
+                                                _STAMP.unpack_from, self.probe_j)
+        got = 0
+        for i in range(self.ns):
+            tm, typ = takes[i], types[i]
+            while True:
+                r = tm(typ, True)
+                if r is None:
+                    break
+                data = r[0]
+                try:
+                    sec, nsec = unpack(data, 4)
+                except struct.error:
+                    self.undecodable += 1
+                    continue
+                got += 1
+                t = sec * 1_000_000_000 + nsec
+                if offer(i, t, data) and i == probe_j:
+                    asm.last_probe_ns = t
+        ns = self.ns
+        while True:                       # /cavity/status
+            r = takes[ns](types[ns], False)
+            if r is None:
+                break
+            text = r[0].data
+            if text in (T.STATUS_WAITING, T.STATUS_RUNNING):
+                self.seen_run = True
+            st, why = T.parse_finished(text)
+            if st and (self.seen_run or got):
+                self.finishing, self.status, self.reason = True, st, why
+        return got
+
+    def write_ready(self, everything: bool = False) -> None:
+        """Write the steps that are complete (``everything``: and the incomplete rest)."""
+        idx, payloads, times = self.rec.asm.pop_ready(everything)
+        if idx:
+            cids = self.rec.cids
+            self.rec.writer.write_many([cids[j] for j in idx], payloads, times)
+            self.written += len(idx)
+
+    def took(self, got: int) -> None:
+        """After a batch of ``got`` samples: write and acknowledge every ``ack_every`` complete
+        steps, then let the next batch queue for ``batch_s``."""
+        rec = self.rec
+        self.n_in += got
+        self.seen_run = True
+        self.t_last = time.monotonic()
+        c = rec.asm.update()
+        if c - self.acked >= rec.own['ack_every']:
+            self.write_ready()
+            rec._ack(c)
+            self.acked = c
+        if rec.own['batch_s']:
+            self.sleep(rec.own['batch_s'])
+
+    def idle(self) -> bool:
+        """Nothing queued: write what is complete, acknowledge, watch the end of the run and the
+        timeouts, then wait for messages; returns True when the recording ends."""
+        rec, own = self.rec, self.rec.own
+        c = rec.asm.update()
+        self.write_ready()
+        if not self.ready:
+            self.ready = rec._ready()
+            if self.ready:
+                rec.log.info('subscribed to every topic and matched with its publisher')
+        if self.ready and c != self.acked:
+            rec._ack(c)
+            self.acked = c
+        now = time.monotonic()
+        if self.finishing and now - self.t_last >= own['drain_s']:
+            return True
+        if self.n_in:
+            if own['idle_timeout_s'] and now - self.t_last > own['idle_timeout_s']:
+                self.status = 'failed'
+                self.reason = (f'recorder_node: no message for {own["idle_timeout_s"]:g} s '
+                               '(idle_timeout_s): the time master is gone')
+                self.exit_code = 2
+                return True
+        elif own['start_timeout_s'] and now - self.t_start > own['start_timeout_s']:
+            self.status = 'failed'
+            self.reason = (f'recorder_node: no message within {own["start_timeout_s"]:g} s '
+                           '(start_timeout_s)')
+            self.exit_code = 2
+            return True
+        self.wait(min(own['drain_s'], 0.05) if self.finishing else 0.1)
+        return False
+
+    def stopped(self) -> None:
+        """Stopped by SIGINT/SIGTERM: why, and what is already queued or in flight (published
+        before the stop) taken for 0.3 s at most."""
+        self.exit_code = 130
+        self.status, self.reason = self.rec._stopped_status()
+        t_end = time.monotonic() + 0.3
+        while time.monotonic() < t_end and self.wait(0.05):
+            self.drain()
+        self.drain()
+
+    def close(self) -> None:
+        """Everything taken written, the bag closed with the run's status and counts, the last
+        acknowledgement (after a clean run), the waiter and the services closed."""
+        rec, asm = self.rec, self.rec.asm
+        try:
+            c = asm.update()
+            self.write_ready()
+            self.write_ready(everything=True)
+            stopped = None
+            if self.status == 'unstable' and asm.last_probe_ns is not None:
+                stopped = asm.last_probe_ns / 1e9
+            counts = {t: asm.counts[j] for j, t in enumerate(rec.topics)}
+            rec.writer_close(self.status or 'failed', self.reason, stopped, counts, c,
+                             self.undecodable)
+            if self.ready and self.exit_code == 0:
+                try:
+                    rec._ack(c)
+                except Exception:  # noqa: BLE001 - context gone
+                    pass
+        finally:
+            self.waiter.close()
+            rec.services.close()
 
 
 # ------------------------------------------------------------------------------------------
