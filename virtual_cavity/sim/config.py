@@ -270,8 +270,22 @@ def _nonneg(src, key, x):
 
 
 def validate(sc: Scenario, src: str) -> None:
-    """Check the physical sense of a complete scenario; raise ConfigError naming the key."""
-    p = sc.plant
+    """Check the physical sense of a complete scenario; raise ConfigError naming the key.
+
+    The checks, in this order (the first one that fails is reported): the sample time and the
+    cavity, the mechanics (modes, piezo, microphonics), the amplifier, quench and beam, the RF
+    controller, the tuner controller, the run.
+    """
+    _validate_cavity(sc.plant, src)
+    _validate_mechanics(sc.plant, src)
+    _validate_amplifier_quench_beam(sc.plant, src)
+    _validate_llrf(sc, src)
+    _validate_tuner(sc, src)
+    _validate_run(sc, src)
+
+
+def _validate_cavity(p: P.PlantParams, src: str) -> None:
+    """The sample time and the cavity (``plant.electrical``)."""
     _positive(src, 'ts_s', p.ts_s)
     if p.ts_s > 1e-3:
         raise ConfigError(src, 'ts_s', f'{p.ts_s} s is too coarse for a 1.3 GHz cavity loop '
@@ -282,6 +296,10 @@ def validate(sc: Scenario, src: str) -> None:
     if e.ql >= e.q0:
         raise ConfigError(src, 'electrical.ql', f'loaded Q {e.ql:g} must be below Q0 {e.q0:g}')
     _nonneg(src, 'electrical.pretune_field_v', e.pretune_field_v)
+
+
+def _validate_mechanics(p: P.PlantParams, src: str) -> None:
+    """The mechanical modes, the piezo and the microphonics."""
     m = p.mechanics
     n = len(m.omega_n_rad_s)
     if n == 0:
@@ -322,6 +340,10 @@ def validate(sc: Scenario, src: str) -> None:
     if mic.enabled and mic.rms_hz > 0 and not any(w > 0 for w in m.microphonics_weight):
         raise ConfigError(src, 'mechanics.microphonics_weight',
                           'all zero: no mode to carry microphonics.rms_hz')
+
+
+def _validate_amplifier_quench_beam(p: P.PlantParams, src: str) -> None:
+    """The amplifier, the Q0 slope, the quench and the beam."""
     a = p.amplifier
     _nonneg(src, 'amplifier.bandwidth_hz', a.bandwidth_hz)
     _nonneg(src, 'amplifier.saturation', a.saturation)
@@ -346,6 +368,9 @@ def validate(sc: Scenario, src: str) -> None:
     if b.current_a > 0 and b.off_s and b.off_s <= b.on_s:
         raise ConfigError(src, 'beam.off_s', f'must be after beam.on_s ({b.on_s}) or 0 (never)')
 
+
+def _validate_llrf(sc: Scenario, src: str) -> None:
+    """The RF controller (``llrf_node``)."""
     ll = sc.llrf
     _nonneg(src, 'llrf_node.setpoint_v', ll.setpoint_v)
     _nonneg(src, 'llrf_node.setpoint_ramp_s', ll.setpoint_ramp_s)
@@ -363,6 +388,11 @@ def validate(sc: Scenario, src: str) -> None:
     _nonneg(src, 'llrf_node.quench_filter_s', ll.quench_filter_s)
     _nonneg(src, 'llrf_node.quench_min_field_rel', ll.quench_min_field_rel)
 
+
+def _validate_tuner(sc: Scenario, src: str) -> None:
+    """The tuner controller (``tuner_node``), with the tuner loop's Nyquist frequency and
+    the delay the delay-aware controllers can hold."""
+    p, z = sc.plant, sc.plant.piezo
     t = sc.tuner
     if t.rate_divider < 1:
         raise ConfigError(src, 'tuner_node.rate_divider', f'must be >= 1, got {t.rate_divider}')
@@ -396,6 +426,10 @@ def validate(sc: Scenario, src: str) -> None:
             raise ConfigError(src, 'piezo.static_hz_per_v', 'must be > 0 for tuner_node.algorithm '
                               "smith_pi and feedforward kalman (their plant model)")
 
+
+def _validate_run(sc: Scenario, src: str) -> None:
+    """The run section, and when the tuner loop closes."""
+    t = sc.tuner
     r = sc.run
     _positive(src, 'run.duration_s', r.duration_s)
     _nonneg(src, 'run.settle_s', r.settle_s)
