@@ -6,7 +6,8 @@ at ``t_k`` with the probe sample of ``t_k``; its drive acts over ``[t_k, t_k + T
 (docs/interfaces.md).
 
 Modules: :mod:`.discrete_pi` (the Eq. 1 core, shared with the tuner loop), :mod:`.pi` (I/Q PI),
-:mod:`.eso` (ESO gains, ZOH), :mod:`.adrc` (MIMO ADRC), :mod:`.setpoint` (set point and ramp).
+:mod:`.eso` (ESO gains, ZOH), :mod:`.adrc` (MIMO ADRC), :mod:`.base` (the compiled step both
+share), :mod:`.setpoint` (set point and ramp).
 """
 from __future__ import annotations
 

@@ -51,6 +51,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from . import kernels as kn
+from .base import RfControllerBase
 from .eso import eso_gains, zoh
 from .setpoint import Setpoint
 
@@ -81,7 +82,7 @@ def rf_eso_matrices(observer_pole_hz: float, b0_per_s: float) -> tuple[np.ndarra
     return a_o, b_o
 
 
-class RfAdrc:
+class RfAdrc(RfControllerBase):
     """MIMO ADRC (ESO + proportional law with disturbance cancellation) of the cavity field.
 
     Parameters
@@ -129,11 +130,7 @@ class RfAdrc:
         self.l1, self.l2 = eso_gains(observer_pole_hz)
         self.a_o, self.b_o = rf_eso_matrices(observer_pole_hz, self.b0_per_s)
         self.a_d, self.b_d = zoh(self.a_o, self.b_o, self.ts_s)
-        #: parameters and state of the compiled step (llrf_controller.kernels)
-        self.prm = np.zeros(kn.PRM_SIZE)
-        self.st = np.zeros(kn.ST_SIZE)
-        setpoint.pack_into(self.prm)
-        self.prm[kn.LIMIT] = self.drive_limit
+        self._arrays(setpoint, self.drive_limit)
         self.prm[kn.AD:kn.AD + 16] = self.a_d.ravel()
         self.prm[kn.BD:kn.BD + 16] = self.b_d.ravel()
         inv_b0 = 1.0 / self.b0_per_s
@@ -147,25 +144,3 @@ class RfAdrc:
     def x_hat(self) -> list:
         """``[y_hat_I, y_hat_Q, f_hat_I, f_hat_Q]`` after the last step [V, V, V/s, V/s]."""
         return [float(v) for v in self.st[kn.X_HAT:kn.X_HAT + 4]]
-
-    def reset(self) -> None:
-        """Zero the observer state and the remembered drive (empty cavity, no drive)."""
-        self.st[:] = 0.0
-
-    def step(self, t_s: float, probe_i_v: float, probe_q_v: float) -> tuple[float, float]:
-        """One sample: probe ``(I, Q)`` at ``t_s`` -> drive ``(I, Q)``.
-
-        Parameters
-        ----------
-        t_s : float
-            Time of the probe sample [s].
-        probe_i_v, probe_q_v : float
-            I and Q of the probe [V].
-
-        Returns
-        -------
-        drive_i, drive_q : float
-            I and Q of the drive over [t_s, t_s + Ts) [drive units].
-        """
-        return kn.llrf_step(kn.ADRC, self.prm, self.st, float(t_s), float(probe_i_v),
-                            float(probe_q_v))

@@ -19,15 +19,14 @@ integrators cannot wind up in amplitude, but the loop keeps correcting the phase
 """
 from __future__ import annotations
 
-import numpy as np
-
 from . import kernels as kn
+from .base import RfControllerBase
 from .setpoint import Setpoint
 
 __all__ = ['IqPiController']
 
 
-class IqPiController:
+class IqPiController(RfControllerBase):
     """Two decoupled discrete PI loops on the I and Q parts of the field error.
 
     Parameters
@@ -60,11 +59,7 @@ class IqPiController:
         self.setpoint = setpoint
         self.ts_s = float(ts_s)
         self.drive_limit = float(drive_limit)
-        #: parameters and state of the compiled step (llrf_controller.kernels)
-        self.prm = np.zeros(kn.PRM_SIZE)
-        self.st = np.zeros(kn.ST_SIZE)
-        setpoint.pack_into(self.prm)
-        self.prm[kn.LIMIT] = self.drive_limit
+        self._arrays(setpoint, self.drive_limit)
         self.prm[kn.PI_KP] = self.kp
         self.prm[kn.PI_KITS] = self.ki * self.ts_s
 
@@ -75,25 +70,3 @@ class IqPiController:
     def integrators(self) -> tuple[float, float]:
         """The integrator states (x_I, x_Q) [drive units]."""
         return float(self.st[kn.PI_XI]), float(self.st[kn.PI_XQ])
-
-    def reset(self) -> None:
-        """Zero both integrators."""
-        self.st[:] = 0.0
-
-    def step(self, t_s: float, probe_i_v: float, probe_q_v: float) -> tuple[float, float]:
-        """One sample: probe ``(I, Q)`` at ``t_s`` -> drive ``(I, Q)``.
-
-        Parameters
-        ----------
-        t_s : float
-            Time of the probe sample [s].
-        probe_i_v, probe_q_v : float
-            I and Q of the probe [V].
-
-        Returns
-        -------
-        drive_i, drive_q : float
-            I and Q of the drive over [t_s, t_s + Ts) [drive units].
-        """
-        return kn.llrf_step(kn.PI, self.prm, self.st, float(t_s), float(probe_i_v),
-                            float(probe_q_v))

@@ -37,7 +37,7 @@ from llrf_controller.eso import eso_gains, zoh
 
 from . import kernels as kn
 
-__all__ = ['TunerAdrc', 'resolve_b0', 'PAPER_B0', 'PAPER_B_HZ_PER_S_V']
+__all__ = ['TunerAdrc', 'EsoLawBase', 'resolve_b0', 'PAPER_B0', 'PAPER_B_HZ_PER_S_V']
 
 #: the paper's tuner "B0" [s^2 V / rad], read as 1/b with detuning in rad/s
 PAPER_B0 = 3.5714e-5
@@ -80,7 +80,46 @@ def resolve_b0(b0_source: str, plant_b_hf_hz_per_s_v: float, value_hz_per_s_v: f
     return float(b0)
 
 
-class TunerAdrc:
+class EsoLawBase:
+    """The ESO and the law that the tuner ADRC (:class:`TunerAdrc`) and the delayed-input
+    ADRC (:class:`~tuner_controller.dadrc.TunerDelayedAdrc`) share: the continuous ESO
+    ``(a_o, b_o)`` on ``[det_hat, f_hat]``, the law ``V = -(kc det_hat + f_hat) / b0`` and
+    the estimate ``x_hat`` in ``st``.  A subclass calls :meth:`_eso`, then discretises
+    (``a_d``) and binds its arrays.
+    """
+
+    def _eso(self, kc_rad_s: float, observer_pole_hz: float, b0_hz_per_s_v: float,
+             ts_s: float) -> None:
+        """Check ``b0`` and set the gains, the ESO matrices and the law's coefficients."""
+        if not b0_hz_per_s_v > 0.0:
+            raise ValueError(f'b0_hz_per_s_v must be > 0, got {b0_hz_per_s_v}')
+        self.kc_rad_s = float(kc_rad_s)
+        self.b0_hz_per_s_v = float(b0_hz_per_s_v)
+        self.ts_s = float(ts_s)
+        self.l1, self.l2 = eso_gains(observer_pole_hz)
+        self.a_o = np.array([[-self.l1, 1.0], [-self.l2, 0.0]])
+        self.b_o = np.array([[self.b0_hz_per_s_v, self.l1], [0.0, self.l2]])
+        self._k_det = self.kc_rad_s / self.b0_hz_per_s_v
+        self._k_f = 1.0 / self.b0_hz_per_s_v
+
+    @property
+    def x_hat(self) -> tuple:
+        """``(det_hat [Hz], f_hat [Hz/s])`` after the last update."""
+        return float(self.st[kn.X_HAT]), float(self.st[kn.X_HAT + 1])
+
+    def _law_through_observer(self, z: complex) -> tuple[complex, complex]:
+        """``K M`` at ``z``: ``M = (I - A_d / z)^-1``, ``K = [kc, 1] / b0`` (the law seen
+        through the observer's recursion, for the frequency responses)."""
+        # M = (I - A_d / z)^-1 of the 2x2, written out (no LAPACK: the same bits on every CPU)
+        (a00, a01), (a10, a11) = self.a_d / z
+        m00, m01, m10, m11 = 1.0 - a00, -a01, -a10, 1.0 - a11
+        det = m00 * m11 - m01 * m10
+        i00, i01, i10, i11 = m11 / det, -m01 / det, -m10 / det, m00 / det
+        k0, k1 = self._k_det, self._k_f
+        return k0 * i00 + k1 * i10, k0 * i01 + k1 * i11
+
+
+class TunerAdrc(EsoLawBase):
     """First-order ADRC feedback law of the tuner loop (two-phase step: ``update``, ``commit``).
 
     Parameters
@@ -109,17 +148,8 @@ class TunerAdrc:
 
     def __init__(self, kc_rad_s: float, observer_pole_hz: float, b0_hz_per_s_v: float,
                  ts_s: float) -> None:
-        if not b0_hz_per_s_v > 0.0:
-            raise ValueError(f'b0_hz_per_s_v must be > 0, got {b0_hz_per_s_v}')
-        self.kc_rad_s = float(kc_rad_s)
-        self.b0_hz_per_s_v = float(b0_hz_per_s_v)
-        self.ts_s = float(ts_s)
-        self.l1, self.l2 = eso_gains(observer_pole_hz)
-        self.a_o = np.array([[-self.l1, 1.0], [-self.l2, 0.0]])
-        self.b_o = np.array([[self.b0_hz_per_s_v, self.l1], [0.0, self.l2]])
+        self._eso(kc_rad_s, observer_pole_hz, b0_hz_per_s_v, ts_s)
         self.a_d, self.b_d = zoh(self.a_o, self.b_o, self.ts_s)
-        self._k_det = self.kc_rad_s / self.b0_hz_per_s_v
-        self._k_f = 1.0 / self.b0_hz_per_s_v
         self.st = None
         self.bind(np.zeros(kn.PRM_SIZE), np.zeros(kn.ST_SIZE))
 
@@ -135,11 +165,6 @@ class TunerAdrc:
         if self.st is not None:
             st[kn.X_HAT:kn.V_PREV + 1] = self.st[kn.X_HAT:kn.V_PREV + 1]
         self.prm, self.st = prm, st
-
-    @property
-    def x_hat(self) -> tuple:
-        """``(det_hat [Hz], f_hat [Hz/s])`` after the last update."""
-        return float(self.st[kn.X_HAT]), float(self.st[kn.X_HAT + 1])
 
     def reset(self) -> None:
         """Zero the ESO state and the remembered applied voltage."""
@@ -160,14 +185,7 @@ class TunerAdrc:
         ``c_y = -K M B_{d,y}`` and ``c_u = -K M B_{d,V} / z``, ``z = exp(j 2 pi f Ts)``.
         """
         z = cmath.exp(2j * math.pi * float(f_hz) * self.ts_s)
-        # M = (I - A_d / z)^-1 of the 2x2, written out (no LAPACK: the same bits on every CPU)
-        (a00, a01), (a10, a11) = self.a_d / z
-        m00, m01, m10, m11 = 1.0 - a00, -a01, -a10, 1.0 - a11
-        det = m00 * m11 - m01 * m10
-        i00, i01, i10, i11 = m11 / det, -m01 / det, -m10 / det, m00 / det
-        k0, k1 = self._k_det, self._k_f
-        km0 = k0 * i00 + k1 * i10
-        km1 = k0 * i01 + k1 * i11
+        km0, km1 = self._law_through_observer(z)
         c_y = -complex(km0 * self.b_d[0, 1] + km1 * self.b_d[1, 1])
         c_u = -complex(km0 * self.b_d[0, 0] + km1 * self.b_d[1, 0]) / z
         return (c_y, c_u)

@@ -32,15 +32,16 @@ import math
 
 import numpy as np
 
-from llrf_controller.eso import eso_gains, zoh
+from llrf_controller.eso import zoh
 
 from . import kernels as kn
-from .delaymodel import history_shift, split_delay, split_input_matrices
+from .adrc import EsoLawBase
+from .delaymodel import history_shift, push_applied, split_delay, split_input_matrices
 
 __all__ = ['TunerDelayedAdrc']
 
 
-class TunerDelayedAdrc:
+class TunerDelayedAdrc(EsoLawBase):
     """ADRC with the delayed-input ESO (two-phase step: ``update``, ``commit``).
 
     Parameters
@@ -61,16 +62,9 @@ class TunerDelayedAdrc:
 
     def __init__(self, kc_rad_s: float, observer_pole_hz: float, b0_hz_per_s_v: float,
                  ts_s: float, delay_s: float) -> None:
-        if not b0_hz_per_s_v > 0.0:
-            raise ValueError(f'b0_hz_per_s_v must be > 0, got {b0_hz_per_s_v}')
-        self.kc_rad_s = float(kc_rad_s)
-        self.b0_hz_per_s_v = float(b0_hz_per_s_v)
-        self.ts_s = float(ts_s)
+        self._eso(kc_rad_s, observer_pole_hz, b0_hz_per_s_v, ts_s)
         self.delay_s = float(delay_s)
         self.split = split_delay(self.delay_s, self.ts_s)
-        self.l1, self.l2 = eso_gains(observer_pole_hz)
-        self.a_o = np.array([[-self.l1, 1.0], [-self.l2, 0.0]])
-        self.b_o = np.array([[self.b0_hz_per_s_v, self.l1], [0.0, self.l2]])
         a_d, b_e, b_l = split_input_matrices(self.a_o, self.b_o, self.ts_s, self.split.frac)
         self.a_d = a_d
         #: columns [V, detuning]: the V column is that of V[k-1-d] (late part of the period)
@@ -78,8 +72,6 @@ class TunerDelayedAdrc:
         self.b_d[:, 1] = self._b_y()
         #: input column of V[k-2-d] (early part of the period)
         self.b_early = b_e[:, 0].copy()
-        self._k_det = self.kc_rad_s / self.b0_hz_per_s_v
-        self._k_f = 1.0 / self.b0_hz_per_s_v
         self.st = None
         self.bind(np.zeros(kn.PRM_SIZE), np.zeros(kn.ST_SIZE))
 
@@ -103,11 +95,6 @@ class TunerDelayedAdrc:
             st[kn.BUF:] = self.st[kn.BUF:]
         self.prm, self.st = prm, st
 
-    @property
-    def x_hat(self) -> tuple:
-        """``(det_hat [Hz], f_hat [Hz/s])`` after the last update."""
-        return float(self.st[kn.X_HAT]), float(self.st[kn.X_HAT + 1])
-
     def reset(self) -> None:
         """Zero the ESO state and the history of applied voltages."""
         self.st[kn.X_HAT:kn.X_HAT + 2] = 0.0
@@ -120,10 +107,7 @@ class TunerDelayedAdrc:
 
     def commit(self, v_applied: float, v_requested: float) -> None:
         """Append the applied voltage [V] to the history (the ESO's delayed input)."""
-        pos = int(self.st[kn.POS]) + 1
-        pos = 0 if pos == kn.NBUF else pos
-        self.st[kn.POS] = pos
-        self.st[kn.BUF + pos] = float(v_applied)
+        push_applied(self.st, v_applied)
 
     def frequency_response(self, f_hz: float) -> tuple[complex, complex]:
         """``(c_y, c_u)`` at ``f_hz``: ``V_fb = c_y * detuning + c_u * V_applied``.
@@ -132,13 +116,7 @@ class TunerDelayedAdrc:
         ``c_u = -K M (B_e z^(-2-d) + B_l z^(-1-d))``, ``z = exp(j 2 pi f Ts)``.
         """
         z = cmath.exp(2j * math.pi * float(f_hz) * self.ts_s)
-        (a00, a01), (a10, a11) = self.a_d / z
-        m00, m01, m10, m11 = 1.0 - a00, -a01, -a10, 1.0 - a11
-        det = m00 * m11 - m01 * m10
-        i00, i01, i10, i11 = m11 / det, -m01 / det, -m10 / det, m00 / det
-        k0, k1 = self._k_det, self._k_f
-        km0 = k0 * i00 + k1 * i10
-        km1 = k0 * i01 + k1 * i11
+        km0, km1 = self._law_through_observer(z)
         d = self.split.whole
         bu0 = self.b_early[0] * z ** (-2 - d) + self.b_d[0, 0] * z ** (-1 - d)
         bu1 = self.b_early[1] * z ** (-2 - d) + self.b_d[1, 0] * z ** (-1 - d)

@@ -22,7 +22,9 @@ from llrf_controller.eso import zoh
 
 from . import kernels as kn
 
-__all__ = ['DelaySplit', 'split_delay', 'FirstOrderModel', 'split_input_matrices']
+__all__ = ['DelaySplit', 'split_delay', 'FirstOrderModel', 'split_input_matrices',
+           'history_shift', 'delayed_model_rows', 'push_applied', 'move_model_history',
+           'reset_model_history']
 
 
 @dataclass(frozen=True)
@@ -178,3 +180,77 @@ def history_shift(n: int) -> tuple[np.ndarray, np.ndarray]:
     e = np.zeros((n, 1))
     e[0, 0] = 1.0
     return s, e
+
+
+def delayed_model_rows(model: FirstOrderModel, a: np.ndarray, b_u: np.ndarray, row: int) -> None:
+    """Write the delayed model output and the history into the state-space form of a law.
+
+    The state ``row`` is ``m_d`` (``m_d[k+1] = a m_d[k] + g_a u[k-d-1] + g_b u[k-d]``), the
+    states after it the register of the applied voltage ``h_j = u[k-j]``, ``j = 1 .. n``
+    (:func:`history_shift`, ``n`` up to the end of ``a``): the part of the ``lti`` forms of
+    the Smith predictor and the Kalman canceller that they share.
+
+    Parameters
+    ----------
+    model : FirstOrderModel
+        The plant model (its pole, delayed input gains and whole delay ``d``).
+    a : ndarray, shape (n_s, n_s)
+        The state matrix, written in place (rows ``row`` and below, from column ``row``).
+    b_u : ndarray, shape (n_s, 1)
+        The input vector of the applied voltage ``u_k``, added to in place.
+    row : int
+        Index of the ``m_d`` state; the register follows it.
+    """
+    d = model.split.whole
+    h0 = row + 1
+    a[row, row] = model.a
+    a[row, h0 + d] += model.g_a                 # u_{k-d-1} = h_{d+1}
+    if d >= 1:
+        a[row, h0 + d - 1] += model.g_b         # u_{k-d} = h_d
+    else:
+        b_u[row, 0] += model.g_b
+    shift, e1 = history_shift(a.shape[0] - h0)
+    a[h0:, h0:] = shift
+    b_u[h0:, :] += e1
+
+
+def push_applied(st: np.ndarray, v_applied: float) -> None:
+    """Append the applied voltage to the history of the state array ``st``
+    (:mod:`tuner_controller.kernels`: the ring buffer ``BUF`` and its index ``POS``).
+
+    Parameters
+    ----------
+    st : ndarray
+        The tuner loop's state array, changed in place.
+    v_applied : float
+        The voltage applied this sample [V].
+    """
+    pos = int(st[kn.POS]) + 1
+    pos = 0 if pos == kn.NBUF else pos
+    st[kn.POS] = pos
+    st[kn.BUF + pos] = float(v_applied)
+
+
+def move_model_history(old: np.ndarray, new: np.ndarray) -> None:
+    """Copy the model outputs (``M_U``, ``M_D``) and the history (``POS``, ``BUF``) from the
+    state array ``old`` into ``new`` (a law bound to other arrays keeps its state).
+
+    Parameters
+    ----------
+    old, new : ndarray
+        The state arrays (:mod:`tuner_controller.kernels`); ``new`` is written.
+    """
+    new[kn.POS:kn.M_D + 1] = old[kn.POS:kn.M_D + 1]
+    new[kn.BUF:] = old[kn.BUF:]
+
+
+def reset_model_history(st: np.ndarray) -> None:
+    """Zero the model outputs and the history of the state array ``st``.
+
+    Parameters
+    ----------
+    st : ndarray
+        The state array (:mod:`tuner_controller.kernels`), changed in place.
+    """
+    st[kn.POS:kn.M_D + 1] = 0.0
+    st[kn.BUF:] = 0.0

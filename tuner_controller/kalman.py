@@ -38,7 +38,8 @@ import math
 import numpy as np
 
 from . import kernels as kn
-from .delaymodel import FirstOrderModel, history_shift
+from .delaymodel import (FirstOrderModel, delayed_model_rows, move_model_history,
+                         reset_model_history)
 
 __all__ = ['KalmanCanceller', 'steady_state_gain']
 
@@ -169,8 +170,7 @@ class KalmanCanceller:
         self.model.bind(prm)
         if self.st is not None:
             st[kn.KX:kn.KX + 2] = self.st[kn.KX:kn.KX + 2]
-            st[kn.POS:kn.M_D + 1] = self.st[kn.POS:kn.M_D + 1]
-            st[kn.BUF:] = self.st[kn.BUF:]
+            move_model_history(self.st, st)
         self.prm, self.st = prm, st
 
     @property
@@ -181,8 +181,7 @@ class KalmanCanceller:
     def reset(self) -> None:
         """Zero the oscillator state, the model and the history."""
         self.st[kn.KX:kn.KX + 2] = 0.0
-        self.st[kn.POS:kn.M_D + 1] = 0.0
-        self.st[kn.BUF:] = 0.0
+        reset_model_history(self.st)
 
     def lti(self):
         """``(A, B_y, B_u, C, D_y)`` with ``v_ff = C s + D_y y``; state ``[x_{k-1}, m_d,
@@ -194,21 +193,13 @@ class KalmanCanceller:
         kcol = self.gain.reshape(2, 1)
         c_row = np.array([[1.0, 0.0]])
         f = (np.eye(2) - kcol @ c_row) @ self.r_mat          # x_k = F x_{k-1} + K y - K m_d
-        shift, e1 = history_shift(nh)
         a = np.zeros((n, n))
         b_y = np.zeros((n, 1))
         b_u = np.zeros((n, 1))
         a[:2, :2] = f
         a[:2, 2] = -kcol[:, 0]
         b_y[:2, 0] = kcol[:, 0]
-        a[2, 2] = m.a
-        a[2, 3 + d] += m.g_a
-        if d >= 1:
-            a[2, 3 + d - 1] += m.g_b
-        else:
-            b_u[2, 0] += m.g_b
-        a[3:, 3:] = shift
-        b_u[3:, :] += e1
+        delayed_model_rows(m, a, b_u, 2)
         o = self.out_row.reshape(1, 2)
         c = np.zeros((1, n))
         c[0, :2] = (o @ f)[0]

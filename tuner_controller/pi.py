@@ -24,10 +24,51 @@ from llrf_controller.discrete_pi import DiscretePI
 
 from . import kernels as kn
 
-__all__ = ['TunerPi']
+__all__ = ['TunerPi', 'PiLawBase']
 
 
-class TunerPi:
+class PiLawBase:
+    """The PI part of a tuner feedback law (:class:`TunerPi`, and the Smith predictor PI of
+    :mod:`tuner_controller.smith`): Eq. 1's gains in ``prm``, its integrator and last error
+    in ``st``.
+
+    Parameters
+    ----------
+    kp, ki, ts_s : float
+        Gains [V/Hz], [V/(Hz s)] and tuner period [s], as :class:`TunerPi`.
+    """
+
+    #: the compiled feedback kind (tuner_controller.kernels); set by the subclass
+    kind: int
+
+    def __init__(self, kp: float, ki: float, ts_s: float) -> None:
+        #: the Eq. 1 transfer function (analysis: frequency response); not stepped
+        self.pi = DiscretePI(kp, ki, ts_s)
+        self.ts_s = float(ts_s)
+        self.st = None
+        self.bind(np.zeros(kn.PRM_SIZE), np.zeros(kn.ST_SIZE))
+
+    def bind(self, prm, st) -> None:
+        """Write the kind and the gains into ``prm`` and keep the state in ``st`` (the current
+        state moves)."""
+        prm[kn.FB] = self.kind
+        prm[kn.PI_KP] = self.pi.kp
+        prm[kn.PI_KITS] = self.pi.kits
+        if self.st is not None:
+            st[kn.PI_X:kn.PI_E + 1] = self.st[kn.PI_X:kn.PI_E + 1]
+        self.prm, self.st = prm, st
+
+    @property
+    def integrator_v(self) -> float:
+        """The integrator state x [V]."""
+        return float(self.st[kn.PI_X])
+
+    def reset(self) -> None:
+        """Zero the integrator (and the remembered error)."""
+        self.st[kn.PI_X:kn.PI_E + 1] = 0.0
+
+
+class TunerPi(PiLawBase):
     """Discrete PI feedback law of the tuner loop (two-phase step: ``update`` then ``commit``).
 
     Parameters
@@ -46,31 +87,6 @@ class TunerPi:
     """
 
     kind = kn.PI
-
-    def __init__(self, kp: float, ki: float, ts_s: float) -> None:
-        #: the Eq. 1 transfer function (analysis: frequency response); not stepped
-        self.pi = DiscretePI(kp, ki, ts_s)
-        self.ts_s = float(ts_s)
-        self.bind(np.zeros(kn.PRM_SIZE), np.zeros(kn.ST_SIZE))
-
-    def bind(self, prm, st) -> None:
-        """Write the gains into ``prm`` and keep the state in ``st`` (the current state moves)."""
-        prm[kn.FB] = kn.PI
-        prm[kn.PI_KP] = self.pi.kp
-        prm[kn.PI_KITS] = self.pi.kits
-        if getattr(self, 'st', None) is not None:
-            st[kn.PI_X:kn.PI_E + 1] = self.st[kn.PI_X:kn.PI_E + 1]
-        self.prm, self.st = prm, st
-
-    @property
-    def integrator_v(self) -> float:
-        """The integrator state x [V]."""
-        return float(self.st[kn.PI_X])
-
-    def reset(self) -> None:
-        """Zero the integrator."""
-        self.st[kn.PI_X] = 0.0
-        self.st[kn.PI_E] = 0.0
 
     def update(self, detuning_hz: float) -> float:
         """Requested voltage [V] for the detuning sample ``detuning_hz`` [Hz] (state unchanged)."""

@@ -31,25 +31,21 @@ import math
 
 import numpy as np
 
-from llrf_controller.discrete_pi import DiscretePI
-
 from . import kernels as kn
-from .delaymodel import FirstOrderModel, history_shift
+from .delaymodel import (FirstOrderModel, delayed_model_rows, move_model_history,
+                         push_applied, reset_model_history)
+from .pi import PiLawBase
 
 __all__ = ['TunerSmithPi']
 
 
-class TunerSmithPi:
+class TunerSmithPi(PiLawBase):
     """Smith predictor PI (two-phase step: ``update``, ``commit``).
 
     Parameters
     ----------
-    kp : float
-        Proportional gain [V/Hz].
-    ki : float
-        Integral gain [V/(Hz s)].
-    ts_s : float
-        Tuner period [s].
+    kp, ki, ts_s : float
+        Gains [V/Hz], [V/(Hz s)] and tuner period [s], as :class:`~tuner_controller.pi.TunerPi`.
     model : FirstOrderModel
         The plant model with the assumed delay.
     """
@@ -57,35 +53,21 @@ class TunerSmithPi:
     kind = kn.SMITH_PI
 
     def __init__(self, kp: float, ki: float, ts_s: float, model: FirstOrderModel) -> None:
-        self.pi = DiscretePI(kp, ki, ts_s)
-        self.ts_s = float(ts_s)
         self.model = model
-        self.st = None
-        self.bind(np.zeros(kn.PRM_SIZE), np.zeros(kn.ST_SIZE))
+        super().__init__(kp, ki, ts_s)
 
     def bind(self, prm, st) -> None:
         """Write the gains and the model into ``prm``; keep the state in ``st`` (it moves)."""
-        prm[kn.FB] = kn.SMITH_PI
         prm[kn.HIST] = 1.0
-        prm[kn.PI_KP] = self.pi.kp
-        prm[kn.PI_KITS] = self.pi.kits
         self.model.bind(prm)
         if self.st is not None:
-            st[kn.PI_X:kn.PI_E + 1] = self.st[kn.PI_X:kn.PI_E + 1]
-            st[kn.POS:kn.M_D + 1] = self.st[kn.POS:kn.M_D + 1]
-            st[kn.BUF:] = self.st[kn.BUF:]
-        self.prm, self.st = prm, st
-
-    @property
-    def integrator_v(self) -> float:
-        """The integrator state x [V]."""
-        return float(self.st[kn.PI_X])
+            move_model_history(self.st, st)
+        super().bind(prm, st)
 
     def reset(self) -> None:
         """Zero the integrator, the model and the history."""
-        self.st[kn.PI_X:kn.PI_E + 1] = 0.0
-        self.st[kn.POS:kn.M_D + 1] = 0.0
-        self.st[kn.BUF:] = 0.0
+        super().reset()
+        reset_model_history(self.st)
 
     def update(self, detuning_hz: float) -> float:
         """Requested voltage [V] for the detuning sample [Hz]."""
@@ -94,10 +76,7 @@ class TunerSmithPi:
     def commit(self, v_applied: float, v_requested: float) -> None:
         """Integrate (conditionally), append the applied voltage, advance the model."""
         kn.pi_commit(self.prm, self.st, float(v_applied), float(v_requested))
-        pos = int(self.st[kn.POS]) + 1
-        pos = 0 if pos == kn.NBUF else pos
-        self.st[kn.POS] = pos
-        self.st[kn.BUF + pos] = float(v_applied)
+        push_applied(self.st, v_applied)
         kn.model_commit(self.prm, self.st)
 
     def frequency_response(self, f_hz: float) -> tuple[complex, complex]:
@@ -115,7 +94,6 @@ class TunerSmithPi:
         nh = d + 1
         n = 3 + nh
         kp, kits = self.pi.kp, self.pi.kits
-        shift, e1 = history_shift(nh)
         # e = -(y + m_u - m_d); V = kp e + x
         e_row = np.zeros((1, n))
         e_row[0, 1], e_row[0, 2] = -1.0, 1.0
@@ -127,14 +105,7 @@ class TunerSmithPi:
         b_y[0, 0] = -kits
         a[1, 1] = m.a
         b_u[1, 0] = m.b
-        a[2, 2] = m.a
-        a[2, 3 + d] += m.g_a                    # u_{k-d-1} = h_{d+1}
-        if d >= 1:
-            a[2, 3 + d - 1] += m.g_b            # u_{k-d} = h_d
-        else:
-            b_u[2, 0] += m.g_b
-        a[3:, 3:] = shift
-        b_u[3:, :] += e1
+        delayed_model_rows(m, a, b_u, 2)
         c = kp * e_row
         c[0, 0] += 1.0
         return a, b_y, b_u, c, -kp
