@@ -7,6 +7,7 @@ Every such test uses its own ROS_DOMAIN_ID with ROS_AUTOMATIC_DISCOVERY_RANGE=LO
 import os
 import re
 import signal
+import subprocess
 import threading
 import time
 from pathlib import Path
@@ -71,6 +72,26 @@ def finish(p, timeout):
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait(10)
+
+
+def terminate(p, grace_s: float = 15.0) -> None:
+    """Stop the process ``p`` (a Popen) if it still runs: SIGTERM, SIGKILL after ``grace_s``;
+    wait for it."""
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(10)
+
+
+def kill(p) -> None:
+    """SIGKILL the process ``p`` (a Popen) if it still runs, and wait for it (a test's
+    clean-up after its own checks)."""
+    if p.poll() is None:
+        p.kill()
+        p.wait(10)
 
 
 def wait_for_bag_bytes(bag_dir, n_bytes: int, timeout: float = 90.0, proc=None) -> bool:

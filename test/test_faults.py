@@ -368,12 +368,7 @@ def test_second_llrf_node_is_refused_at_start_naming_both(tmp_path):
         assert noticed < 5.0, noticed
         assert leftover_processes(started.values()) == [], started
     finally:
-        extra.send_signal(signal.SIGTERM)
-        try:
-            extra.wait(20)
-        except subprocess.TimeoutExpired:
-            extra.kill()
-            extra.wait(10)
+        H.terminate(extra, 20.0)
         H.stop(started.values())
 
 
@@ -490,9 +485,7 @@ def test_stray_answers_are_ignored_and_counted_a_nan_answer_fails_the_run(tmp_pa
         got = _end_rogue(rogue, report)
         assert leftover_processes(started.values()) == [], started
     finally:
-        if rogue.poll() is None:
-            rogue.kill()
-            rogue.wait(10)
+        H.kill(rogue)
         H.stop(started.values())
     sent = got['sent']
     msg = str(ei.value)
@@ -540,9 +533,7 @@ def test_out_of_range_piezo_clipped_and_counted_an_infinite_one_fails_vcav_run(t
         got = _end_rogue(rogue, report)
         assert leftover_processes(pids.values()) == [], pids
     finally:
-        if rogue.poll() is None:
-            rogue.kill()
-            rogue.wait(10)
+        H.kill(rogue)
         H.stop(pids.values())
     assert got['sent']['value'] == 16
     assert p.returncode == 4, err

@@ -6,8 +6,8 @@ services answer within 2 s while the lockstep runs.
 Each test with processes has its own ROS_DOMAIN_ID (111-115), discovery on LOCALHOST, and stops
 every process it started, by pid.
 """
+import contextlib
 import math
-import signal
 import subprocess
 import sys
 import time
@@ -26,19 +26,39 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config'
 
 
-def _start(module, args, domain, log):
-    return subprocess.Popen([sys.executable, '-m', module, '--ros-args'] + args,
-                            env=H.env(domain), stdout=log, stderr=subprocess.STDOUT)
+@contextlib.contextmanager
+def _serving(cmd, domain, log_path, node, ready_text=''):
+    """Start the node process ``cmd`` in ``domain``; once ``node``'s parameter services answer
+    (and ``ready_text`` is in its log), yield (the process, a ParamClient); at the end close
+    the client and stop the process, by pid."""
+    with open(log_path, 'w') as log:
+        p = subprocess.Popen(cmd, env=H.env(domain), stdout=log, stderr=subprocess.STDOUT)
+    pc = H.ParamClient(domain)
+    try:
+        assert pc.wait_ready(node, 30), H.read(log_path)
+        if ready_text:
+            assert H.wait_for_text(log_path, ready_text, 30, p), H.read(log_path)
+        yield p, pc
+    finally:
+        pc.close()
+        H.terminate(p)
+        assert leftover_processes([p.pid]) == []
 
 
-def _stop(p):
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(15)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
+def _refuses_every_set(pc, node, names, described, refused, built):
+    """The parameter services of a node whose parameters are all fixed (a time master, the
+    recorder): ``names`` listed, ``described`` described with its unit [s], the set
+    ``refused`` refused with the reason (``built``: what the node built from them).
+    Returns {call: seconds}."""
+    times = {}
+    r, times['list'] = pc.call(node, 'list_parameters', None, 0)
+    assert r is not None and set(names) <= set(r.result.names)
+    r, times['describe'] = pc.call(node, 'describe_parameters', [described])
+    assert r is not None and '[s]' in r.descriptors[0].description
+    r, times['set'] = pc.call(node, 'set_parameters', [refused])
+    assert r is not None and not r.results[0].successful
+    assert f'fixed for the run: {node[1:]} built its {built}' in r.results[0].reason
+    return times
 
 
 def _value(pv):
@@ -53,13 +73,10 @@ def test_tuner_node_two_file_form_declares_describes_and_guards(tmp_path):
     from rclpy.parameter import Parameter
 
     sc = load_scenario(5)
-    with open(tmp_path / 'tuner.log', 'w') as log:
-        p = _start('tuner_controller.node', ['--params-file', str(CONFIG / 'plant.yaml'),
-                                             '--params-file', str(CONFIG / 'scenario5.yaml')],
-                   111, log)
-    pc = H.ParamClient(111)
-    try:
-        assert pc.wait_ready('/tuner_node'), H.read(tmp_path / 'tuner.log')
+    cmd = [sys.executable, '-m', 'tuner_controller.node', '--ros-args',
+           '--params-file', str(CONFIG / 'plant.yaml'),
+           '--params-file', str(CONFIG / 'scenario5.yaml')]
+    with _serving(cmd, 111, tmp_path / 'tuner.log', '/tuner_node') as (p, pc):
         res, _ = pc.call('/tuner_node', 'list_parameters', None, 0)
         names = set(res.result.names)
         # every parameter the node uses: its section, the shared plant and run, its runtime
@@ -98,10 +115,6 @@ def test_tuner_node_two_file_form_declares_describes_and_guards(tmp_path):
         assert res.results[0].successful, res.results[0].reason
         res, _ = pc.call('/tuner_node', 'get_parameters', ['kp', 'ts_s'])
         assert [_value(v) for v in res.values] == [0.4, sc.plant.ts_s]
-    finally:
-        pc.close()
-        _stop(p)
-        assert leftover_processes([p.pid]) == []
 
 
 def test_idle_poller_serves_parameter_services_without_an_executor(monkeypatch):
@@ -290,29 +303,12 @@ def test_player_node_answers_its_parameter_services_while_it_plays(tmp_path):
     bag = write_series_bag(tmp_path / 'bag', sc, run_inprocess(sc, 0.05).series)
     cmd = player_node.command({'bag': str(bag), 'real_time_factor': 0.01,
                                'out_dir': str(tmp_path / 'play')})
-    with open(tmp_path / 'player.log', 'w') as log:
-        p = subprocess.Popen(cmd, env=H.env(116), stdout=log, stderr=subprocess.STDOUT)
-    pc = H.ParamClient(116)
-    times = {}
-    try:
-        assert pc.wait_ready('/player_node', 30), H.read(tmp_path / 'player.log')
-        assert H.wait_for_text(tmp_path / 'player.log', 'playing', 30), \
-            H.read(tmp_path / 'player.log')
-        r, times['list'] = pc.call('/player_node', 'list_parameters', None, 0)
-        assert r is not None and {'bag', 'real_time_factor'} <= set(r.result.names)
+    with _serving(cmd, 116, tmp_path / 'player.log', '/player_node', 'playing') as (p, pc):
+        times = _refuses_every_set(pc, '/player_node', ['bag', 'real_time_factor'], 'resend_s',
+                                   Parameter('real_time_factor', value=1.0), 'replay')
         r, times['get'] = pc.call('/player_node', 'get_parameters', ['real_time_factor'])
-        assert r is not None and _value(r.values[0]) == 0.01
-        r, times['describe'] = pc.call('/player_node', 'describe_parameters', ['resend_s'])
-        assert r is not None and '[s]' in r.descriptors[0].description
-        r, times['set'] = pc.call('/player_node', 'set_parameters',
-                                  [Parameter('real_time_factor', value=1.0)])
-        assert r is not None and not r.results[0].successful
-        assert 'fixed for the run: player_node built its replay' in r.results[0].reason
+        assert r is not None and _value(r.values[0]) == 0.01     # unchanged by the refused set
         assert p.poll() is None, 'the player finished before the queries: pace it slower'
-    finally:
-        pc.close()
-        _stop(p)
-        assert leftover_processes([p.pid]) == []
     print('player_node parameter services while it plays [s]:', times)
     assert all(t < 2.0 for t in times.values()), times
 
@@ -327,26 +323,9 @@ def test_recorder_node_answers_its_parameter_services_while_it_records(tmp_path)
     # end after SIGTERM and SIGKILL
     cmd = [sys.executable, '-m', 'virtual_cavity.ros.recorder_node', '--ros-args',
            '-p', f'bag:={tmp_path / "rec"}', '-p', 'ts_s:=1.0e-5', '-p', 'sched_idle:=false']
-    with open(tmp_path / 'recorder.log', 'w') as log:
-        p = subprocess.Popen(cmd, env=H.env(117), stdout=log, stderr=subprocess.STDOUT)
-    pc = H.ParamClient(117)
-    times = {}
-    try:
-        assert pc.wait_ready('/recorder_node', 30), H.read(tmp_path / 'recorder.log')
-        assert H.wait_for_text(tmp_path / 'recorder.log', 'recording', 30, p), \
-            H.read(tmp_path / 'recorder.log')
-        r, times['list'] = pc.call('/recorder_node', 'list_parameters', None, 0)
-        assert r is not None and {'bag', 'batch_s', 'ts_s'} <= set(r.result.names)
-        r, times['describe'] = pc.call('/recorder_node', 'describe_parameters', ['batch_s'])
-        assert r is not None and '[s]' in r.descriptors[0].description
-        r, times['set'] = pc.call('/recorder_node', 'set_parameters',
-                                  [Parameter('batch_s', value=0.5)])
-        assert r is not None and not r.results[0].successful
-        assert 'fixed for the run: recorder_node built its recording' in r.results[0].reason
+    with _serving(cmd, 117, tmp_path / 'recorder.log', '/recorder_node', 'recording') as (p, pc):
+        times = _refuses_every_set(pc, '/recorder_node', ['bag', 'batch_s', 'ts_s'], 'batch_s',
+                                   Parameter('batch_s', value=0.5), 'recording')
         assert p.poll() is None
-    finally:
-        pc.close()
-        _stop(p)
-        assert leftover_processes([p.pid]) == []
     print('recorder_node parameter services [s]:', times)
     assert all(t < 2.0 for t in times.values()), times

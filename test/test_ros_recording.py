@@ -258,9 +258,7 @@ def test_sigterm_on_vcav_run_distributed_finalises_the_bag(tmp_path):
         p.send_signal(signal.SIGTERM)
         text, _ = p.communicate(timeout=40)
     finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(10)
+        H.kill(p)
     assert p.returncode == 130, text
     assert 'interrupted' in text and 'Traceback' not in text
     info = bag_info(out / 'bag')                  # finalised: summary and metadata.yaml
