@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import os
 import struct
-from typing import Any, Union
+from typing import Any
 
 import yaml
 
 
-PathLike = Union[str, 'os.PathLike[str]']
+#: a path argument of the bag API: a str or an os.PathLike (pathlib.Path)
+PathLike = str | os.PathLike
 
 
 METADATA_VERSION = 9            # rosbag2_storage::BagMetadata::version in Jazzy

@@ -9,7 +9,7 @@ import os
 import struct
 import zlib
 from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import lz4.frame
 import numpy as np
@@ -38,7 +38,6 @@ from virtual_cavity.storage.chunkcore import (
 )
 from virtual_cavity.storage.layout import _CHUNK_HEAD, _MAGIC, _OP_CHUNK, _OP_FOOTER, _U64, BagError
 
-PathLike = Union[str, 'os.PathLike[str]']
 
 
 # --------------------------------------------------------------------------------------------

@@ -6,13 +6,12 @@ Part of the bag I/O; the public API is :mod:`virtual_cavity.storage.bag`.
 from __future__ import annotations
 
 import io
-import os
 import struct
 import time
 import zlib
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import yaml
 from mcap.data_stream import ReadDataStream
@@ -31,10 +30,8 @@ from virtual_cavity.storage.layout import (
     PROFILE,
     ROSBAG2_RECORD,
     STORAGE_IDENTIFIER,
-    BagError,
-)
+    BagError, PathLike)
 
-PathLike = Union[str, 'os.PathLike[str]']
 
 
 # --------------------------------------------------------------------------------------------

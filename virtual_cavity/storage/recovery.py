@@ -4,9 +4,8 @@ Part of the bag I/O; the public API is :mod:`virtual_cavity.storage.bag`.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import yaml
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
@@ -26,12 +25,10 @@ from virtual_cavity.storage.layout import (
     DEFAULT_QOS_PROFILES,
     METADATA_FILENAME,
     ROSBAG2_RECORD,
-    BagError,
-)
+    BagError, PathLike)
 from virtual_cavity.storage.reader import _load_metadata_yaml, _mcap_errors, _read_header, _strict_stream
 from virtual_cavity.storage.writer import BagWriter
 
-PathLike = Union[str, 'os.PathLike[str]']
 
 
 # --------------------------------------------------------------------------------------------

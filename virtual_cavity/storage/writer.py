@@ -11,7 +11,7 @@ import struct
 import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 from mcap.writer import LIBRARY_IDENTIFIER
@@ -33,11 +33,9 @@ from virtual_cavity.storage.layout import (
     STORAGE_IDENTIFIER,
     BagError,
     _dump_yaml,
-    _parse_qos,
-)
+    _parse_qos, PathLike)
 from virtual_cavity.storage.mcap_writer import _compression, _compressor, _McapChunkWriter, _UnbufferedFile
 
-PathLike = Union[str, 'os.PathLike[str]']
 
 
 def _time_array(values, what: str):
