@@ -1,8 +1,5 @@
-"""Typed parameters of the RF field controller, the LLRF node (SI units, unit in every name).
-
-Filled from the YAML files in ``config/`` by :mod:`virtual_cavity.sim.config`, which validates
-every value once, at the edge; code that receives one may trust it.
-"""
+"""Typed parameters of the RF field controller (SI units, unit in every name): the ``llrf_node``
+section of the files in ``config/``, validated once by :mod:`virtual_cavity.sim.config`."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -14,33 +14,17 @@ relative-order-one design model of the paper; the 20 modes are not in it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from llrf_controller.eso import zoh
+from virtual_cavity.model.mechanics import DelaySplit
 
 from . import kernels as kn
 
 __all__ = ['DelaySplit', 'split_delay', 'FirstOrderModel', 'split_input_matrices',
            'history_shift', 'delayed_model_rows', 'push_applied', 'move_model_history',
            'reset_model_history']
-
-
-@dataclass(frozen=True)
-class DelaySplit:
-    """``D = (whole + frac) Ts``.
-
-    Attributes
-    ----------
-    whole : int
-        Whole tuner periods of the delay.
-    frac : float
-        The fraction of a period left, 0 <= frac < 1.
-    """
-
-    whole: int
-    frac: float
 
 
 def split_delay(delay_s: float, ts_s: float) -> DelaySplit:
@@ -61,15 +45,11 @@ def split_delay(delay_s: float, ts_s: float) -> DelaySplit:
     """
     if not delay_s >= 0.0:
         raise ValueError(f'assumed delay must be >= 0 s, got {delay_s}')
-    n = delay_s / ts_s
-    whole = int(math.floor(n + 1e-9))
-    frac = n - whole
-    if frac < 1e-9:
-        frac = 0.0
-    if whole + 2 >= kn.NBUF:
-        raise ValueError(f'assumed delay {delay_s} s is {n:.1f} tuner periods; at most '
+    split = DelaySplit.of(delay_s, ts_s)
+    if split.whole + 2 >= kn.NBUF:
+        raise ValueError(f'assumed delay {delay_s} s is {delay_s / ts_s:.1f} tuner periods; at most '
                          f'{kn.NBUF - 3} are supported')
-    return DelaySplit(whole, float(frac))
+    return split
 
 
 def split_input_matrices(a_c: np.ndarray, b_c: np.ndarray, ts_s: float, frac: float):

@@ -1,8 +1,5 @@
-"""Typed parameters of the tuner controller, the tuner node (SI units, unit in every name).
-
-Filled from the YAML files in ``config/`` by :mod:`virtual_cavity.sim.config`, which validates
-every value once, at the edge; code that receives one may trust it.
-"""
+"""Typed parameters of the tuner controller (SI units, unit in every name): the ``tuner_node``
+section of the files in ``config/``, validated once by :mod:`virtual_cavity.sim.config`."""
 from __future__ import annotations
 
 from dataclasses import dataclass

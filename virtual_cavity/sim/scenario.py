@@ -1,8 +1,5 @@
-"""A whole scenario: the plant, both controllers and the run (SI units, unit in every name).
-
-Filled from the YAML files in ``config/`` by :mod:`virtual_cavity.sim.config`, which validates
-every value once, at the edge; code that receives one may trust it.
-"""
+"""A whole scenario: the plant, both controllers and the run, as :mod:`virtual_cavity.sim.config`
+builds it from the files in ``config/`` (validated once, at the edge: code may trust it)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
