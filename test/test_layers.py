@@ -3,7 +3,8 @@
 Layers from the bottom up (a module may import its own layer and the layers below it, at module
 level or inside a function):
 
-    virtual_cavity (version), virtual_cavity.jit, virtual_cavity.wire (CDR codec, stamps)
+    virtual_cavity (version), virtual_cavity.jit, virtual_cavity.threads (one BLAS thread),
+    virtual_cavity.wire (CDR codec, stamps)
     virtual_cavity.model        the physics
     llrf_controller, tuner_controller   the controllers (not their node modules)
     virtual_cavity.lockstep     the lockstep protocol and the topic contract
@@ -25,7 +26,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ('virtual_cavity', 'llrf_controller', 'tuner_controller')
 LAYERS = [
-    ('virtual_cavity', 'virtual_cavity.jit', 'virtual_cavity.wire'),
+    ('virtual_cavity', 'virtual_cavity.jit', 'virtual_cavity.threads', 'virtual_cavity.wire'),
     ('virtual_cavity.model',),
     ('llrf_controller', 'tuner_controller'),
     ('virtual_cavity.lockstep',),

@@ -636,14 +636,13 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
 def _latency_margins(sc, rt: dict) -> dict:
     """The linearised tuner loop with the run's measured tuner latency (p50, p99) added to
     the piezo delay (analysis.loop_analysis.latency_margins), at the tuner rate of the run."""
-    from threadpoolctl import threadpool_limits  # local: start-up
-
+    from virtual_cavity.threads import single_thread_blas  # local: start-up (threadpoolctl)
     from virtual_cavity.analysis.loop_analysis import latency_margins  # local: start-up (scipy)
     lat = rt['tuner_latency']
     sc_rt = dataclasses.replace(sc, tuner=dataclasses.replace(sc.tuner,
                                                               rate_divider=rt['rate_divider']))
     # small matrices: one BLAS thread (two threads on a loaded 2-core machine took 9x longer)
-    with threadpool_limits(limits=1, user_api='blas'):
+    with single_thread_blas():
         return latency_margins(sc_rt, {q: lat.get(f'{q}_s') for q in ('p50', 'p99')})
 
 

@@ -46,8 +46,8 @@ import sys
 import time
 from pathlib import Path
 
-from threadpoolctl import threadpool_limits
 
+from virtual_cavity.threads import single_thread_blas
 from virtual_cavity.paper.estimators import (BAND_CENTRES, CHECK_F_HZ, FINE_F, NPERSEG, band_median,
                                              broadband_minus3db_hz, fill_settling, h1_sensitivity,
                                              lockin, window_stats)
@@ -80,15 +80,7 @@ __all__ = [
     'build_specs', 'collocated_variant', 'execute', 'fill_settling', 'h1_sensitivity',
     'injection_signal', 'linear_prediction', 'load_spec', 'lockin', 'open_loop_variant',
     'report', 'run_all', 'run_paper', 'run_with_injection', 'scenario_label', 'twin_key',
-    'verdicts', 'window_stats', 'write_figures', 'add_arguments', 'run', 'main',
-    'single_thread_blas']
-
-
-def single_thread_blas():
-    """Single-threaded BLAS inside the ``with`` block: the linear analysis works on small
-    matrices (2x2 .. 90x90), where a multi-threaded BLAS only adds thread hand-offs (up to 100x
-    slower on a loaded 2-core machine).  The engine does the same for its runs."""
-    return threadpool_limits(limits=1, user_api='blas')
+    'verdicts', 'window_stats', 'write_figures', 'add_arguments', 'run', 'main']
 
 
 def run_paper(out_dir, engine: str = 'inprocess', duration_s: float = DEFAULT_DURATION_S,

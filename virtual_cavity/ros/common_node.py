@@ -28,8 +28,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerGuardCondition
 from std_msgs.msg import String
-from threadpoolctl import threadpool_limits
 
+from virtual_cavity.threads import single_thread_blas
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import AnswerCache, ts_ns_of
 from virtual_cavity.ros import qos as Q
@@ -214,12 +214,6 @@ def own_node(node: Node) -> Node:
     return node
 
 
-def _single_threaded_blas() -> None:
-    """One BLAS thread: the per-step linear algebra is tiny, and BLAS worker threads only
-    compete with the other nodes' processes for the cores (the in-process engine does the same)."""
-    threadpool_limits(limits=1, user_api='blas')
-
-
 def run_main(factory: Callable[[list | None], int], args=None) -> int:
     """Run a node's body with rclpy set up and torn down; map errors to exit codes.
 
@@ -233,7 +227,7 @@ def run_main(factory: Callable[[list | None], int], args=None) -> int:
     if any(a in ('-h', '--help') for a in argv[1:]) and '--ros-args' not in argv[1:2]:
         print(factory.__doc__ or '')
         return 0
-    _single_threaded_blas()
+    single_thread_blas()  # the per-step algebra is tiny: one BLAS thread
     rclpy.init(args=argv)
     code = EXIT_ERROR
     try:
