@@ -25,7 +25,9 @@ never calls it.
 from __future__ import annotations
 
 import gc
+import json
 import math
+import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 
@@ -439,7 +441,6 @@ class LockstepMaster:
     def bag_record(self) -> dict[str, str]:
         """What the bag's run status records of the answers (rejected, with examples; the
         echoes of samples published again)."""
-        import json
         return {'rejected_answers': json.dumps(self.tracker.counts),
                 'rejected_examples': json.dumps(self.tracker.examples, default=str),
                 'rejected_echoes': json.dumps(self.echoes)}
@@ -577,6 +578,5 @@ class LockstepMaster:
         if rec is not None:
             rec.close()
         if exit_code == 2:
-            import sys
             print(f'error: {reason}', file=sys.stderr, flush=True)
         return exit_code
