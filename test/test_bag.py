@@ -3,6 +3,7 @@ import math
 import os
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -846,6 +847,19 @@ def test_array_encoders_equal_the_scalar_encoders():
         cdr.encode_clock_array([0.5], [0])
     with pytest.raises(TypeError, match='real numbers'):
         cdr.encode_vector3_stamped_array([0], [0], 'f', [1j], 0.0, 0.0)
+
+
+def test_stamp_ns_reads_the_stamp_of_every_stamped_type():
+    """One stamp layout for the contract's types: the decoders' stamps, as integer ns."""
+    for sec, nsec, fid, x, y, z in V3S_CASES:
+        data = B.encode_vector3_stamped(sec, nsec, fid, x, y, z)
+        m = cdr.decode_vector3_stamped(data)
+        assert cdr.stamp_ns(data) == m.sec * 1_000_000_000 + m.nanosec
+    for sec, nsec in CLOCK_CASES:
+        s2, n2 = cdr.decode_clock(B.encode_clock(sec, nsec))
+        assert cdr.stamp_ns(B.encode_clock(sec, nsec)) == s2 * 1_000_000_000 + n2
+    with pytest.raises(struct.error):
+        cdr.stamp_ns(b'\x00\x01\x00\x00\x01')
 
 
 def _write_block_reference(sink, ser, k0):

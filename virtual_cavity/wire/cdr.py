@@ -8,7 +8,8 @@ rclpy).  :class:`Vector3StampedCodec` is the same encoder with its frame_id prep
 nodes' hot path); :func:`encode_vector3_stamped_array` / :func:`encode_clock_array` produce the
 same bytes for n messages at once, as the rows of a ``uint8`` numpy array (the input of
 :meth:`virtual_cavity.storage.bag.BagWriter.write_table`).  :func:`decode_vector3_stamped`
-returns a named tuple.  Stamps: integer nanoseconds <-> (sec, nanosec).
+returns a named tuple.  Stamps: integer nanoseconds <-> (sec, nanosec); :func:`stamp_ns` and
+:data:`STAMP_STRUCT` read the stamp of any message of the contract without decoding it.
 """
 from __future__ import annotations
 
@@ -32,6 +33,12 @@ _CLOCK_STRUCT = struct.Struct('<4siI')
 _HEAD_STRUCT = struct.Struct('<4xiII')  # sec, nanosec, frame_id length incl. NUL
 _XYZ_STRUCT = struct.Struct('<3d')
 _V3S_CACHE: dict[str, tuple[struct.Struct, bytes, int]] = {}
+#: the stamp of every stamped message of the contract (header.stamp of a Vector3Stamped, the
+#: clock of a Clock): int32 sec, uint32 nanosec at byte STAMP_OFFSET, right after the 4-byte
+#: encapsulation header; ``STAMP_STRUCT.unpack_from(data, STAMP_OFFSET)`` -> (sec, nanosec)
+#: reads it without decoding the message (the recorders' hot path; struct.error when too short)
+STAMP_STRUCT = struct.Struct('<iI')
+STAMP_OFFSET = 4
 
 
 def split_ns(t_ns: int) -> tuple[int, int]:
@@ -41,6 +48,13 @@ def split_ns(t_ns: int) -> tuple[int, int]:
 
 
 def join_ns(sec: int, nanosec: int) -> int:
+    return sec * NS_PER_S + nanosec
+
+
+def stamp_ns(data: bytes) -> int:
+    """The stamp [ns] of the CDR bytes of a stamped message or a Clock (struct.error when
+    they are too short to hold one)."""
+    sec, nanosec = STAMP_STRUCT.unpack_from(data, STAMP_OFFSET)
     return sec * NS_PER_S + nanosec
 
 
