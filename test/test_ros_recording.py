@@ -345,4 +345,22 @@ def test_recorder_threads_go_under_sched_idle():
             'ev.set(); print(before.count(os.SCHED_IDLE), after.count(os.SCHED_IDLE), len(after))')
     p = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
-    assert p.stdout.split() == ['0', '2', '2']
+    # every thread: the main one, the one started here, and the threads of what the module
+    # imports (the BLAS pool of numpy, ...)
+    before, after, n = map(int, p.stdout.split())
+    assert before == 0 and after == n >= 2
+
+
+def test_recorder_gives_up_after_its_start_and_idle_timeouts():
+    from types import SimpleNamespace
+
+    from virtual_cavity.ros.recorder_node import RecorderNode
+
+    rec = SimpleNamespace(own={'idle_timeout_s': 10.0, 'start_timeout_s': 0.0})
+    timed_out = RecorderNode._timed_out
+    assert timed_out(rec, 10.0, True) == '' and timed_out(rec, 1e9, False) == ''  # 0 = never
+    assert timed_out(rec, 10.5, True) == ('recorder_node: no message for 10 s (idle_timeout_s): '
+                                          'the time master is gone')
+    rec.own['start_timeout_s'] = 2.5
+    assert timed_out(rec, 2.5, False) == ''
+    assert timed_out(rec, 3.0, False) == 'recorder_node: no message within 2.5 s (start_timeout_s)'

@@ -1,5 +1,5 @@
 """The recorder's step assembler (pure logic: runs without rclpy)."""
-from virtual_cavity.ros.recorder_node import StepAssembler
+from virtual_cavity.lockstep.step_assembler import StepAssembler
 
 
 def test_step_assembler_orders_deduplicates_and_knows_complete_steps():

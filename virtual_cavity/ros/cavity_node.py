@@ -97,13 +97,32 @@ publisher), 130 after SIGINT/SIGTERM.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from pathlib import Path
 
+from geometry_msgs.msg import Vector3Stamped
+from rosgraph_msgs.msg import Clock
+
 from virtual_cavity.lockstep.master import LockstepMaster
-from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.lockstep.protocol import (LockstepError, Schedule, n_steps, parse_roles,
+                                              ts_ns_of)
+from virtual_cavity.model.mechanics import DelaySplit
+from virtual_cavity.ros import qos as Q
+from virtual_cavity.ros.common_node import Waiter, run_main, scenario_of
+from virtual_cavity.ros.master_services import MasterServices
+from virtual_cavity.ros.parameters import check_minimum, scenario_values
+from virtual_cavity.ros.realtime_loop import RealTimeRun
+from virtual_cavity.ros.recorder_node import RecorderSync
 from virtual_cavity.ros.time_master import TimeMasterNode
+from virtual_cavity.sim.config import ConfigError, load_scenario
+from virtual_cavity.sim.engine import (DivergenceCheck, clip_note, make_plant, quench_info,
+                                      with_note)
+from virtual_cavity.sim.recording import BagSink, BlockFeed, recording_topics
+from virtual_cavity.sim.series import Series
+from virtual_cavity.storage.bag import BagError
+from virtual_cavity.wire.cdr import Vector3StampedCodec
 
 NODE_NAME = 'cavity_node'
 
@@ -143,8 +162,6 @@ SERIES_FILE = 'series.npz'
 def piezo_lead_of(sc) -> int:
     """Whole samples of the scenario's piezo delay: how far the master may run ahead of the
     tuner's answers without changing the result (see lockstep.LateAnswers)."""
-    from virtual_cavity.model.mechanics import DelaySplit
-
     return DelaySplit.of(sc.plant.piezo.delay_s, sc.plant.ts_s).whole
 
 
@@ -161,13 +178,6 @@ class CavityNode(TimeMasterNode):
     PARAMETER_INFO: dict = {}
 
     def __init__(self):
-        from geometry_msgs.msg import Vector3Stamped
-        from rosgraph_msgs.msg import Clock
-
-        from virtual_cavity.lockstep.protocol import LockstepError, Schedule, parse_roles, ts_ns_of
-        from virtual_cavity.ros import qos as Q
-        from virtual_cavity.ros.common_node import scenario_of
-
         super().__init__(NODE_NAME, self.OWN_PARAMETERS)
         T, own = self.T, self.own
         NodeError = self.NodeError
@@ -178,16 +188,11 @@ class CavityNode(TimeMasterNode):
             self.ts_ns = ts_ns_of(sc.plant.ts_s)
         except LockstepError as e:
             raise NodeError(str(e)) from None
-        for name in ('reply_timeout_s', 'discovery_timeout_s'):
-            if not own[name] > 0:
-                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be > 0')
-        for name in ('resend_s', 'real_time_factor', 'linger_s', 'discovery_settle_s'):
-            if not (own[name] >= 0 and math.isfinite(own[name])):
-                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
-        if own['clock_every'] < 0:
-            raise NodeError(f"parameter 'clock_every' = {own['clock_every']!r}: must be >= 0")
-        if own['check_every'] < 1:
-            raise NodeError(f"parameter 'check_every' = {own['check_every']!r}: must be >= 1")
+        check_minimum(own, ('reply_timeout_s', 'discovery_timeout_s'), 0, NodeError, strict=True)
+        check_minimum(own, ('resend_s', 'real_time_factor', 'linger_s', 'discovery_settle_s'), 0,
+                      NodeError, finite=True)
+        check_minimum(own, ('clock_every',), 0, NodeError)
+        check_minimum(own, ('check_every',), 1, NodeError)
         lead = int(own['tuner_lead_steps'])
         ts_lead = piezo_lead_of(sc)
         if lead < -1 or lead > ts_lead:
@@ -201,30 +206,22 @@ class CavityNode(TimeMasterNode):
             raise NodeError(f"parameter 'tuner_batch_steps' = {batch}: must be 0 (auto) or 1 .. "
                             f'tuner_lead_steps + 1 = {self.lead + 1}, and divide check_every')
         self.batch = batch
-        if own['bag_block_steps'] < 1:
-            raise NodeError(f"parameter 'bag_block_steps' = {own['bag_block_steps']!r}: "
-                            'must be >= 1')
+        check_minimum(own, ('bag_block_steps',), 1, NodeError)
         if own['real_time']:
             if 'llrf' in self.roles:
                 raise NodeError("parameter 'controllers': the real-time mode runs the RF loop in "
                                 "this node (a 100 kHz loop cannot cross DDS): give [tuner] or none")
-            for name in ('rt_block_steps',):
-                if own[name] < 1:
-                    raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 1')
-            for name in ('monitor_every', 'rt_priority'):
-                if own[name] < 0:
-                    raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
+            check_minimum(own, ('rt_block_steps',), 1, NodeError)
+            check_minimum(own, ('monitor_every', 'rt_priority'), 0, NodeError)
             if not own['scenario_file']:
                 raise NodeError("parameter 'scenario_file' is required in the real-time mode: "
                                 "the run's parameter file (its llrf_node section configures the "
                                 'RF controller of this node)')
-            from virtual_cavity.sim.config import ConfigError, load_scenario
             try:
                 whole = load_scenario(own['scenario_file'])
             except ConfigError as e:
                 raise NodeError(f"parameter 'scenario_file': {e}") from None
             # the RF controller's parameters from the file; the plant and run as given here
-            import dataclasses
             self.scenario = sc = dataclasses.replace(sc, llrf=whole.llrf)
         self.bag = self._open_bag(own, sc) if own['bag'] else None
 
@@ -242,22 +239,17 @@ class CavityNode(TimeMasterNode):
         # recorder: true -> the recorder handshake (virtual_cavity.ros.recorder_node.RecorderSync)
         self.rec = None
         if own['recorder']:
-            from virtual_cavity.ros.recorder_node import RecorderSync
             self.rec = RecorderSync(n, own['recorder_window'], own['reply_timeout_s'],
                                     NodeError)
         # every parameter declared with its descriptor (a set is refused: the plant and the run
         # are built from them), the parameter services served from the waits of the lockstep,
         # other nodes' parameter changes and events recorded into the bag
-        from virtual_cavity.ros.master_services import MasterServices
-        from virtual_cavity.ros.parameters import scenario_values
         self.services = MasterServices(n, NODE_NAME, {**scenario_values(sc, '/**'), **own},
                                        self.OWN_PARAMETERS, self.bag, self.ts_ns, NodeError,
                                        own_info=self.PARAMETER_INFO)
 
     def _open_bag(self, own, sc):
         """The BagSink of ``own['bag']`` (NodeError naming the parameter when it cannot be)."""
-        from virtual_cavity.storage.bag import BagError
-        from virtual_cavity.sim.recording import BagSink, recording_topics
         prov = self.provenance_record()
         extra = ()
         if own['real_time']:
@@ -303,8 +295,6 @@ class CavityNode(TimeMasterNode):
     def make_master(self) -> LockstepMaster:
         """The lockstep master of this node: the LLRF awaited at every step, the tuner's
         answers as late as the piezo delay allows."""
-        from virtual_cavity.lockstep.protocol import Schedule
-
         own, T = self.own, self.T
         step_waiter = Waiter(self.node, self.reply_subs[:1])
         tuner_waiter = Waiter(self.node, self.reply_subs[1:])
@@ -330,7 +320,6 @@ class CavityNode(TimeMasterNode):
 
     def run(self) -> int:
         if self.own['real_time']:
-            from virtual_cavity.ros.realtime_loop import RealTimeRun
             return RealTimeRun(self).run()
         master = self.make_master()
         steps = PlantSteps(self, master)
@@ -350,11 +339,6 @@ class PlantSteps:
     """
 
     def __init__(self, cav: CavityNode, master: LockstepMaster):
-        from virtual_cavity.lockstep.protocol import n_steps
-        from virtual_cavity.sim.engine import DivergenceCheck, make_plant
-        from virtual_cavity.sim.series import Series
-        from virtual_cavity.wire.cdr import Vector3StampedCodec
-
         T, sc, own = cav.T, cav.scenario, cav.own
         self.cav, self.master = cav, master
         self.ts = ts = sc.plant.ts_s
@@ -393,7 +377,6 @@ class PlantSteps:
         master.apply_command = apply
         master.gives_commands = True
         if cav.bag is not None:
-            from virtual_cavity.sim.recording import BlockFeed
             master.feed = BlockFeed(cav.bag, ser, own['bag_block_steps'], cav.NodeError)
             master.bag, master.bag_dir = cav.bag, own['bag']
 
@@ -565,7 +548,6 @@ class PlantSteps:
 
     def finished_reason(self, reason: str) -> str:
         """The reason with the notes: clipped piezo commands, rejected answers."""
-        from virtual_cavity.sim.engine import clip_note, with_note
         clip = self.plant.clip_count
         notes = [clip_note(clip)] if clip else []
         rej = self.master.rejected_notes()
@@ -574,7 +556,6 @@ class PlantSteps:
         return with_note(reason, '; '.join(notes))
 
     def summary(self, summary: dict, k_done: int, wall_s: float) -> None:
-        from virtual_cavity.sim.engine import quench_info
         cav, sc = self.cav, self.cav.scenario
         summary.update({
             'steps_planned': self.n, 'controllers': list(cav.roles),
@@ -613,8 +594,6 @@ usage: cavity_node --ros-args --params-file FILE [-p name:=value ...]
 
 
 def main(args=None) -> int:
-    from virtual_cavity.ros.common_node import run_main
-
     return run_main(_body, args)
 
 

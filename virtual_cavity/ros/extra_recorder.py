@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import importlib
 import signal
-import struct
 import time
 from pathlib import Path
 
@@ -31,17 +30,17 @@ from std_msgs.msg import String
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.storage.bag import BagError, BagWriter, qos_profile_yaml
+from virtual_cavity.wire.cdr import STAMP_OFFSET, STAMP_STRUCT, stamp_ns
 
-#: header.stamp (sec, nanosec) right after the 4-byte CDR encapsulation header
-_STAMP = struct.Struct('<iI')
 #: queue depth of an extra topic's subscription
 DEPTH = 1000
 #: how often the ROS graph is looked at for extra topics not subscribed yet [s]
 DISCOVER_EVERY_S = 0.2
 
 
-def message_class(type_name: str):
-    """The Python class of a ROS 2 message type 'pkg/msg/Name' (ImportError if unknown)."""
+def message_class_of_type(type_name: str):
+    """The Python class of a ROS 2 message type 'pkg/msg/Name' (ImportError if unknown; the
+    class of a topic of the contract is ``virtual_cavity.ros.qos.message_class(topic)``)."""
     pkg, kind, name = type_name.split('/')
     return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
 
@@ -92,12 +91,12 @@ class ExtraRecording:
         self.clock_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
 
     def _writer_of(self, topic: str, stamped: bool):
-        write, counts, unpack = self.writer.write, self.counts, _STAMP.unpack_from
+        write, counts = self.writer.write, self.counts
+        stamp_end = STAMP_OFFSET + STAMP_STRUCT.size
 
         def on_message(data: bytes) -> None:
-            if stamped and len(data) >= 12:
-                sec, nsec = unpack(data, 4)
-                t = sec * 1_000_000_000 + nsec
+            if stamped and len(data) >= stamp_end:
+                t = stamp_ns(data)
             else:
                 t = self.clock_ns
             write(topic, data, t)
@@ -119,7 +118,7 @@ class ExtraRecording:
                 continue
             type_name = types[0]
             try:
-                cls = message_class(type_name)
+                cls = message_class_of_type(type_name)
             except (ImportError, AttributeError, ValueError):
                 self.log.warning(f'{topic}: message type {type_name} is not installed here; '
                                  'not recorded')

@@ -15,7 +15,13 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from rcl_interfaces.msg import ParameterEvent
+from rclpy.qos import qos_profile_parameter_events
+from rclpy.serialization import serialize_message
+from std_msgs.msg import String
+
 from virtual_cavity.lockstep import topics as T
+from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.parameters import SetGuard, declare_all
 from virtual_cavity.ros.service_poller import IdlePoller
 from virtual_cavity.sim import param_info as PI
@@ -54,11 +60,6 @@ class MasterServices:
         self.recorded = 0
         subs = []
         if bag is not None:
-            from rcl_interfaces.msg import ParameterEvent
-            from rclpy.qos import qos_profile_parameter_events
-            from std_msgs.msg import String
-
-            from virtual_cavity.ros import qos as Q
             subs.append((node.create_subscription(ParameterEvent, T.PARAMETER_EVENTS,
                                                   lambda m: None, qos_profile_parameter_events),
                          self._on_parameter_event))
@@ -129,7 +130,6 @@ class MasterServices:
     def _on_parameter_event(self, msg) -> None:
         if not msg.changed_parameters:      # declarations at start-up: not a change
             return
-        from rclpy.serialization import serialize_message
         self._write(T.PARAMETER_EVENTS, serialize_message(msg))
 
     def _recorder(self, topic: str) -> Callable[[bytes], None]:

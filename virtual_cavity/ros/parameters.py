@@ -21,6 +21,7 @@ from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from virtual_cavity.sim.config import to_sections
 from virtual_cavity.sim.param_info import ParamInfo
 
 #: an int range without a bound on that side
@@ -42,13 +43,24 @@ def flatten(d: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
 def scenario_values(sc, section: str) -> dict[str, Any]:
     """The parameters a node of ``section`` ('/**' for the cavity node, 'llrf_node',
     'tuner_node') uses, as {dotted name: value} of the resolved scenario ``sc``."""
-    from virtual_cavity.sim.config import to_sections
     sections = to_sections(sc)
     values = flatten(sections['/**']['ros__parameters'])
     values.pop('use_sim_time', None)          # rclpy's own parameter
     if section != '/**':
         values.update(flatten(sections[section]['ros__parameters']))
     return values
+
+
+def check_minimum(own: Mapping[str, Any], names, minimum: int, error_cls, *,
+                  strict: bool = False, finite: bool = False) -> None:
+    """Raise ``error_cls`` naming the first parameter of ``names`` (keys of the node's own
+    values ``own``) below ``minimum`` ('must be >= minimum'; ``strict``: also at it, 'must be >
+    minimum'; ``finite``: also an infinite value; NaN always)."""
+    for name in names:
+        v = own[name]
+        if not (v > minimum if strict else v >= minimum) or (finite and not math.isfinite(v)):
+            raise error_cls(f'parameter {name!r} = {v!r}: must be {">" if strict else ">="} '
+                            f'{minimum}')
 
 
 def descriptor(name: str, value: Any, pinfo: ParamInfo | None) -> ParameterDescriptor:

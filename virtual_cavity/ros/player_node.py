@@ -55,13 +55,21 @@ Exit code: 0 when the whole bag was played, 2 on an error (unreadable bag, no an
 """
 from __future__ import annotations
 
-import math
 import sys
 from collections.abc import Iterator
 
+from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.master import LockstepMaster
-from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.lockstep.protocol import LockstepError, Schedule, parse_roles, ts_ns_of
+from virtual_cavity.ros import qos as Q
+from virtual_cavity.ros.common_node import Waiter, run_main
+from virtual_cavity.ros.master_services import MasterServices
+from virtual_cavity.ros.parameters import check_minimum
+from virtual_cavity.ros.recorder_node import RecorderSync
 from virtual_cavity.ros.time_master import TimeMasterNode
+from virtual_cavity.sim.config import ros_value
+from virtual_cavity.sim.recording import RECORDED_TOPICS, BagSink, MessageFeed
+from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
 
 NODE_NAME = 'player_node'
 
@@ -89,9 +97,6 @@ RUN_FILE = 'player_run.json'
 def bag_ts_ns(path, info=None) -> int:
     """The sample period [ns] of a run recording: its provenance's ts_s, else the spacing of
     the first two /cavity/probe stamps (BagError when neither is there)."""
-    from virtual_cavity.lockstep import topics as T
-    from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
-    from virtual_cavity.lockstep.protocol import LockstepError, ts_ns_of
     info = info or bag_info(path)
     ts = info['metadata'].get('run_provenance', {}).get('ts_s')
     try:
@@ -109,7 +114,6 @@ def bag_ts_ns(path, info=None) -> int:
 
 def steps_of(path, topics) -> Iterator[tuple[int, dict[str, bytes]]]:
     """(log time, {topic: CDR bytes}) per log time, in time order (one step of a run)."""
-    from virtual_cavity.storage.bag import read_raw_messages
     cur_t, cur = None, {}
     for topic, _typ, t, raw in read_raw_messages(path, list(topics)):
         if t != cur_t:
@@ -125,11 +129,6 @@ class PlayerNode(TimeMasterNode):
     """The player.  Build with the parsed ROS arguments (after rclpy.init), then :meth:`run`."""
 
     def __init__(self):
-        from virtual_cavity.lockstep.protocol import LockstepError, Schedule, parse_roles
-        from virtual_cavity.ros import qos as Q
-        from virtual_cavity.sim.recording import RECORDED_TOPICS
-        from virtual_cavity.storage.bag import BagError, bag_info
-
         super().__init__(NODE_NAME, OWN_PARAMETERS)
         T, own, NodeError = self.T, self.own, self.NodeError
         if not own['bag']:
@@ -139,12 +138,8 @@ class PlayerNode(TimeMasterNode):
             self.schedule = Schedule(self.roles, int(own['tuner_rate_divider']))
         except LockstepError as e:
             raise NodeError(f'parameter into / tuner_rate_divider: {e}') from None
-        for name in ('reply_timeout_s', 'discovery_timeout_s'):
-            if not own[name] > 0:
-                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be > 0')
-        for name in ('resend_s', 'real_time_factor', 'linger_s'):
-            if not (own[name] >= 0 and math.isfinite(own[name])):
-                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
+        check_minimum(own, ('reply_timeout_s', 'discovery_timeout_s'), 0, NodeError, strict=True)
+        check_minimum(own, ('resend_s', 'real_time_factor', 'linger_s'), 0, NodeError, finite=True)
         try:
             info = bag_info(own['bag'])
             self.ts_ns = bag_ts_ns(own['bag'], info)
@@ -165,22 +160,16 @@ class PlayerNode(TimeMasterNode):
         self.reply_subscriptions()
         self.rec = None
         if own['recorder']:
-            from virtual_cavity.ros.recorder_node import RecorderSync
             self.rec = RecorderSync(n, own['recorder_window'], own['reply_timeout_s'], NodeError)
-        if own['bag_block_steps'] < 1:
-            raise NodeError(f"parameter 'bag_block_steps' = {own['bag_block_steps']!r}: "
-                            'must be >= 1')
+        check_minimum(own, ('bag_block_steps',), 1, NodeError)
         self.bag = self._open_bag() if own['record_bag'] else None
         # its parameters described, every set refused with the reason; the services answer from
         # the waits of the lockstep; parameter events of the controllers into its bag
-        from virtual_cavity.ros.master_services import MasterServices
         self.services = MasterServices(n, NODE_NAME, dict(own), OWN_PARAMETERS, self.bag,
                                        self.ts_ns, NodeError, also_fixed=self.rest)
 
     def _open_bag(self):
         """The BagSink of ``record_bag``: the topics published and the answers awaited."""
-        from virtual_cavity.sim.recording import RECORDED_TOPICS, BagSink
-        from virtual_cavity.storage.bag import BagError
         T, own = self.T, self.own
         prov = self.provenance_record()
         if prov is None:
@@ -212,7 +201,6 @@ class PlayerNode(TimeMasterNode):
         # a publication in the moment of SIGINT/SIGTERM raises (context shut down): interrupted
         master.interrupted = lambda e: not self.node.context.ok()
         if self.bag is not None:
-            from virtual_cavity.sim.recording import MessageFeed
             master.feed = MessageFeed(self.bag, own['bag_block_steps'], self.NodeError)
             master.bag, master.bag_dir, master.bag_key = self.bag, own['record_bag'], 'recording'
         steps = BagSteps(self, master, waiter)
@@ -247,7 +235,6 @@ class BagSteps:
                    + (f'; answers from {", ".join(p.roles)}' if p.roles else ''))
 
     def steps(self):
-        from virtual_cavity.storage.bag import BagError
         p = self.player
         ts_ns = p.ts_ns
         pubs = self.pubs
@@ -342,7 +329,6 @@ class BagSteps:
 
 def command(params, python: str = sys.executable) -> list[str]:
     """``python -m virtual_cavity.ros.player_node --ros-args -p name:=value ...``"""
-    from virtual_cavity.sim.config import ros_value
     cmd = [python, '-m', 'virtual_cavity.ros.player_node', '--ros-args']
     for k, v in params.items():
         cmd += ['-p', f'{k}:={ros_value(v)}']
@@ -366,8 +352,6 @@ usage: player_node --ros-args -p bag:=BAG [-p into:=[llrf]] [-p name:=value ...]
 
 
 def main(args=None) -> int:
-    from virtual_cavity.ros.common_node import run_main
-
     return run_main(_body, args)
 
 

@@ -69,15 +69,37 @@ error (bad parameters, bag directory not empty, idle timeout).
 """
 from __future__ import annotations
 
-import collections
+import glob
 import json
 import math
+import os
 import signal
 import struct
 import sys
 import time
 from pathlib import Path
-from collections.abc import Sequence
+
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.node import Node
+from rclpy.signals import uninstall_signal_handlers
+from std_msgs.msg import String
+
+from virtual_cavity import __version__
+from virtual_cavity.lockstep import topics as T
+from virtual_cavity.lockstep.protocol import LockstepError, parse_roles, ts_ns_of
+from virtual_cavity.lockstep.step_assembler import StepAssembler
+from virtual_cavity.ros import qos as Q
+from virtual_cavity.ros.common_node import (NodeError, Waiter, own_node, run_main,
+                                            take_own_parameters)
+from virtual_cavity.ros.extra_recorder import ExtraRecording
+from virtual_cavity.ros.master_services import MasterServices
+from virtual_cavity.ros.parameters import check_minimum
+from virtual_cavity.sim.config import ConfigError, load_scenario, ros_value
+from virtual_cavity.sim.recording import (RECORDED_TOPICS, add_status_topic, prepare_recording,
+                                          provenance)
+from virtual_cavity.storage.bag import BagError, BagWriter, qos_profile_yaml
+from virtual_cavity.wire.cdr import (STAMP_OFFSET, STAMP_STRUCT, Vector3StampedCodec,
+                                     decode_vector3_stamped, encode_string)
 
 NODE_NAME = 'recorder_node'
 
@@ -102,139 +124,6 @@ OWN_PARAMETERS = {
     'extra_ready_file': '',
 }
 
-_STAMP = struct.Struct('<iI')       # header.stamp (or Clock.clock) after the CDR encapsulation
-
-
-class StepAssembler:
-    """Collects the messages of a run and releases them step by step, in canonical order.
-
-    ``topics``: the recorded topics in the order of one step; ``periods[j]``: topic j has a
-    message at the steps k with ``k % periods[j] == 0``.  :meth:`offer` takes one message (its
-    stamp in ns) and drops a repeat (the same bytes with the stamp of the topic's last message,
-or of one of its messages not released yet);
-    a message stamped before the last one is kept, in stamp order; :attr:`complete_ns`
-    is the time bound below which every expected message has arrived; :meth:`pop_ready`
-    returns the messages of the complete steps, step by step in topic order.  No ROS here.
-    """
-
-    def __init__(self, topics: Sequence[str], periods: Sequence[int], ts_ns: int):
-        if len(topics) != len(periods):
-            raise ValueError('one period per topic')
-        if ts_ns <= 0:
-            raise ValueError('ts_ns must be > 0')
-        self.topics = list(topics)
-        self.ts_ns = int(ts_ns)
-        self.span = [int(p) * self.ts_ns for p in periods]   # ns covered by one message
-        n = len(self.topics)
-        self.last = [-1] * n                                 # last stamp per topic
-        self.covered = [0] * n                               # last + span, per topic
-        self.pending = [collections.deque() for _ in range(n)]
-        self.counts = [0] * n                                # accepted messages per topic
-        self.repeated = [0] * n                              # dropped (repeats)
-        self.last_data: list[bytes] = [b''] * n              # bytes of the last message
-        self.out_of_order = [0] * n                          # kept, stamped before the last
-        self.complete_ns = 0
-        self.emitted_ns = 0                                  # pop_ready released below this
-        self.last_probe_ns: int | None = None
-
-    @property
-    def complete_steps(self) -> int:
-        """Steps 0 .. n-1 are complete: n (= complete_ns / Ts)."""
-        return -(-self.complete_ns // self.ts_ns)
-
-    def offer(self, j: int, t: int, data: bytes) -> bool:
-        """Take message ``data`` of topic j stamped t [ns]; False if dropped (a repeat)."""
-        if t <= self.last[j]:
-            if (t == self.last[j] and data == self.last_data[j]) or self._pending(j, t, data):
-                self.repeated[j] += 1
-                return False
-            # a stray message (a faulty publisher's stamp): kept, in stamp order
-            self.out_of_order[j] += t < self.last[j]
-            self.counts[j] += 1
-            q = self.pending[j]
-            i = len(q)
-            while i and q[i - 1][0] > t:
-                i -= 1
-            q.insert(i, (t, data))
-            return True
-        self.last[j] = t
-        self.last_data[j] = data
-        self.counts[j] += 1
-        self.pending[j].append((t, data))
-        c = t + self.span[j]
-        if c > self.covered[j]:
-            self.covered[j] = c
-        return True
-
-    def _pending(self, j: int, t: int, data: bytes) -> bool:
-        """A message of topic j with stamp t and these bytes waits to be released (a sample
-        published again by a master that ran ahead of its answers)."""
-        q = self.pending[j]
-        for i in range(len(q) - 1, -1, -1):
-            ti, di = q[i]
-            if ti < t:
-                return False
-            if ti == t and di == data:
-                return True
-        return False
-
-    def update(self) -> int:
-        """Recompute :attr:`complete_ns` after offers; returns :attr:`complete_steps`."""
-        c = min(self.covered) if self.covered else 0
-        if c > self.complete_ns:
-            self.complete_ns = c
-        return self.complete_steps
-
-    def pop_ready(self, everything: bool = False) -> tuple[list[int], list[bytes], list[int]]:
-        """(topic indices, payloads, log times) of the complete steps not released yet.
-
-        Step by step, topics in order within a step.  A message whose stamp is off the step
-        grid (or that arrived after its step was released) comes out too, after them.
-        ``everything``: release all pending messages (end of the recording), sorted by
-        (stamp, topic order).
-        """
-        idx: list[int] = []
-        out: list[bytes] = []
-        times: list[int] = []
-        pend = self.pending
-        if everything:
-            items = sorted(((t, j, d) for j, q in enumerate(pend) for t, d in q),
-                           key=lambda x: (x[0], x[1]))
-            for q in pend:
-                q.clear()
-            for t, j, d in items:
-                idx.append(j)
-                out.append(d)
-                times.append(t)
-            self.emitted_ns = max(self.emitted_ns, self.complete_ns,
-                                  (items[-1][0] + 1) if items else 0)
-            return idx, out, times
-        end = self.complete_ns
-        if end <= self.emitted_ns:
-            return idx, out, times
-        ts = self.ts_ns
-        t = self.emitted_ns
-        nt = len(pend)
-        while t < end:
-            for j in range(nt):
-                q = pend[j]
-                while q and q[0][0] == t:
-                    d = q.popleft()[1]
-                    idx.append(j)
-                    out.append(d)
-                    times.append(t)
-            t += ts
-        for j in range(nt):     # off-grid or late messages below the bound
-            q = pend[j]
-            while q and q[0][0] < end:
-                tt, d = q.popleft()
-                idx.append(j)
-                out.append(d)
-                times.append(tt)
-        self.emitted_ns = end
-        return idx, out, times
-
-
 # ------------------------------------------------------------------------------------------
 # the time master's side of the recorder handshake (cavity_node, player_node)
 
@@ -248,12 +137,6 @@ class RecorderSync:
     """
 
     def __init__(self, node, window: int, timeout_s: float, error_cls=RuntimeError):
-        from geometry_msgs.msg import Vector3Stamped
-
-        from virtual_cavity.lockstep import topics as T
-        from virtual_cavity.ros import qos as Q
-        from virtual_cavity.ros.common_node import Waiter
-
         if not 1 <= int(window) <= T.QOS_DEPTH // 2:
             raise error_cls(f'parameter recorder_window = {window!r}: must be 1 .. '
                             f'{T.QOS_DEPTH // 2} (QOS_DEPTH / 2)')
@@ -270,7 +153,6 @@ class RecorderSync:
         self.wait_s = 0.0
 
     def poll(self) -> int:
-        from virtual_cavity.wire.cdr import decode_vector3_stamped
         take = self.waiter.take
         while True:
             d = take(0)
@@ -338,18 +220,6 @@ class RecorderNode:
     """The recorder.  Build with the parsed ROS arguments (after rclpy.init), then :meth:`run`."""
 
     def __init__(self):
-        from geometry_msgs.msg import Vector3Stamped  # noqa: F401
-        from rclpy.node import Node
-        from std_msgs.msg import String
-
-        from virtual_cavity.lockstep import topics as T
-
-        from virtual_cavity.ros import qos as Q
-        from virtual_cavity.storage.bag import BagError, BagWriter, qos_profile_yaml
-        from virtual_cavity.ros.common_node import NodeError, own_node, take_own_parameters
-        from virtual_cavity.wire.cdr import Vector3StampedCodec
-        from virtual_cavity.sim.recording import RECORDED_TOPICS
-
         self.T = T
         self.NodeError = NodeError
         self.node = own_node(Node(NODE_NAME, automatically_declare_parameters_from_overrides=True))
@@ -358,7 +228,6 @@ class RecorderNode:
         self.own = own
         # its parameters described, every set refused with the reason; the services answer from
         # the waits and the batch pauses of its loop (virtual_cavity.ros.master_services)
-        from virtual_cavity.ros.master_services import MasterServices
         self.services = MasterServices(self.node, NODE_NAME, dict(own), OWN_PARAMETERS,
                                        error_cls=NodeError, also_fixed=rest)
         # parameters the node does not know are ignored (e.g. a whole --params-file of a run)
@@ -367,7 +236,6 @@ class RecorderNode:
         #: the recording of foreign topics (extra_topics), or None: the contract's topics
         self.extra = None
         if any(own['extra_topics']):
-            from virtual_cavity.ros.extra_recorder import ExtraRecording
             self.extra = ExtraRecording(self.node, own['extra_topics'], own['bag'],
                                         own['engine'], own['drain_s'], NodeError,
                                         own['extra_ready_file'])
@@ -382,15 +250,10 @@ class RecorderNode:
         # canonical order of one step, whatever order the parameter lists them in
         rank = {t: i for i, t in enumerate(RECORDED_TOPICS)}
         self.topics = sorted(dict.fromkeys(topics), key=lambda t: rank.get(t, len(rank)))
-        for name in ('ack_every',):
-            if own[name] < 1:
-                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 1')
-        for name in ('clock_every', 'tuner_rate_divider'):
-            if own[name] < 0:
-                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
-        for name in ('batch_s', 'idle_timeout_s', 'start_timeout_s', 'drain_s', 'ts_s'):
-            if not (own[name] >= 0 and math.isfinite(own[name])):
-                raise NodeError(f'parameter {name!r} = {own[name]!r}: must be >= 0')
+        check_minimum(own, ('ack_every',), 1, NodeError)
+        check_minimum(own, ('clock_every', 'tuner_rate_divider'), 0, NodeError)
+        check_minimum(own, ('batch_s', 'idle_timeout_s', 'start_timeout_s', 'drain_s', 'ts_s'), 0,
+                      NodeError, finite=True)
 
         prov, div_from_params = self._provenance(own)
         self.provenance = prov
@@ -398,7 +261,6 @@ class RecorderNode:
         if not ts_s:
             raise NodeError('no sample period: give params_file, provenance_file (with ts_s) '
                             'or ts_s')
-        from virtual_cavity.lockstep.protocol import LockstepError, ts_ns_of
         try:
             self.ts_ns = ts_ns_of(ts_s)
         except LockstepError as e:
@@ -421,8 +283,6 @@ class RecorderNode:
         # every topic of the in-process bag, in its order (the channels are those of BagSink)
         self.cids = [self.writer.add_topic(t, T.TYPES[t], qos) for t in self.topics]
         # /cavity/status as a BagSink records it: 'running' first, 'finished ...' at the end
-        from virtual_cavity.sim.recording import add_status_topic
-        from virtual_cavity.wire.cdr import encode_string
         add_status_topic(self.writer)
         self.writer.write_metadata('run_provenance', prov)
         self.writer.write(T.STATUS, encode_string(T.STATUS_RUNNING), 0)
@@ -444,12 +304,9 @@ class RecorderNode:
 
     def _provenance(self, own) -> tuple[dict[str, str], int]:
         """(run_provenance record, tuner rate divider from params_file or 0)."""
-        from virtual_cavity import __version__
         prov: dict[str, str] = {}
         div = 0
         if own['params_file']:
-            from virtual_cavity.sim.config import ConfigError, load_scenario
-            from virtual_cavity.sim.recording import provenance
             try:
                 sc = load_scenario(own['params_file'])
             except ConfigError as e:
@@ -492,11 +349,22 @@ class RecorderNode:
         if self.own['sched_idle']:
             _sched_idle()
         # SIGINT/SIGTERM only set a flag: the bag is never left half-written by an exception
-        from rclpy.signals import uninstall_signal_handlers
         uninstall_signal_handlers()
         signal.signal(signal.SIGINT, self._on_signal)
         signal.signal(signal.SIGTERM, self._on_signal)
         return RecorderLoop(self).run()
+
+    def _timed_out(self, quiet_s: float, started: bool) -> str:
+        """Why the recorder gives up after ``quiet_s`` [s] without a message (idle_timeout_s
+        once messages came, start_timeout_s before the first; 0 = never), or ''."""
+        own = self.own
+        if started:
+            limit = own['idle_timeout_s']
+            why = f'no message for {limit:g} s (idle_timeout_s): the time master is gone'
+        else:
+            limit = own['start_timeout_s']
+            why = f'no message within {limit:g} s (start_timeout_s)'
+        return f'recorder_node: {why}' if limit and quiet_s > limit else ''
 
     def _stopped_status(self) -> tuple[str, str]:
         f = self.own['abort_reason_file']
@@ -515,7 +383,6 @@ class RecorderNode:
         w = self.writer
         if w.closed:
             return
-        from virtual_cavity.wire.cdr import encode_string
         T = self.T
         w.write(T.STATUS, encode_string(T.finished_text(status, reason)),
                 max(steps - 1, 0) * self.ts_ns)
@@ -551,8 +418,6 @@ class RecorderLoop:
     """
 
     def __init__(self, rec):
-        from virtual_cavity.ros.common_node import Waiter
-
         self.rec = rec
         T, asm = rec.T, rec.asm
         self.waiter = Waiter(rec.node, rec.subs + [rec.status_sub])
@@ -615,7 +480,7 @@ class RecorderLoop:
         """Take every queued message of every subscription; returns the samples taken."""
         asm, T = self.rec.asm, self.rec.T
         takes, types, offer, unpack, probe_j = (self.takes, self.types, asm.offer,
-                                                _STAMP.unpack_from, self.probe_j)
+                                                STAMP_STRUCT.unpack_from, self.probe_j)
         got = 0
         for i in range(self.ns):
             tm, typ = takes[i], types[i]
@@ -625,7 +490,7 @@ class RecorderLoop:
                     break
                 data = r[0]
                 try:
-                    sec, nsec = unpack(data, 4)
+                    sec, nsec = unpack(data, STAMP_OFFSET)
                 except struct.error:
                     self.undecodable += 1
                     continue
@@ -685,18 +550,9 @@ class RecorderLoop:
         now = time.monotonic()
         if self.finishing and now - self.t_last >= own['drain_s']:
             return True
-        if self.n_in:
-            if own['idle_timeout_s'] and now - self.t_last > own['idle_timeout_s']:
-                self.status = 'failed'
-                self.reason = (f'recorder_node: no message for {own["idle_timeout_s"]:g} s '
-                               '(idle_timeout_s): the time master is gone')
-                self.exit_code = 2
-                return True
-        elif own['start_timeout_s'] and now - self.t_start > own['start_timeout_s']:
-            self.status = 'failed'
-            self.reason = (f'recorder_node: no message within {own["start_timeout_s"]:g} s '
-                           '(start_timeout_s)')
-            self.exit_code = 2
+        late = rec._timed_out(now - (self.t_last if self.n_in else self.t_start), self.n_in > 0)
+        if late:
+            self.status, self.reason, self.exit_code = 'failed', late, 2
             return True
         self.wait(min(own['drain_s'], 0.05) if self.finishing else 0.1)
         return False
@@ -740,8 +596,6 @@ class RecorderLoop:
 
 def recorded_topics(roles, clock_every: int) -> list[str]:
     """The topics a run with the controller ``roles`` publishes (in the order of one step)."""
-    from virtual_cavity.lockstep import topics as T
-    from virtual_cavity.sim.recording import RECORDED_TOPICS
     out = []
     for t in RECORDED_TOPICS:
         if (t == T.DRIVE and 'llrf' not in roles) or (t == T.PIEZO and 'tuner' not in roles) \
@@ -795,8 +649,6 @@ def setup_for_run(sc, bag_dir, run_dir, master_params, engine: str = 'distribute
     """
     if env is not None:
         add_fastdds_profile(env, run_dir)
-    from virtual_cavity.lockstep.protocol import parse_roles
-    from virtual_cavity.sim.recording import prepare_recording
 
     bag_dir = Path(bag_dir)
     prov_file, abort = prepare_recording(sc, bag_dir, run_dir, engine, provenance)
@@ -818,7 +670,6 @@ def setup_for_run(sc, bag_dir, run_dir, master_params, engine: str = 'distribute
 
 def command(params, python: str = sys.executable) -> list[str]:
     """``python -m virtual_cavity.ros.recorder_node --ros-args -p name:=value ...``"""
-    from virtual_cavity.sim.config import ros_value
     cmd = [python, '-m', 'virtual_cavity.ros.recorder_node', '--ros-args']
     for k, v in params.items():
         cmd += ['-p', f'{k}:={ros_value(v)}']
@@ -827,8 +678,6 @@ def command(params, python: str = sys.executable) -> list[str]:
 
 def _renice(inc: int) -> None:
     """Add ``inc`` to the niceness of every thread of this process (Linux: per thread)."""
-    import glob
-    import os
     for f in glob.glob('/proc/self/task/*'):
         try:
             tid = int(f.rsplit('/', 1)[1])
@@ -841,8 +690,6 @@ def _renice(inc: int) -> None:
 def _sched_idle() -> None:
     """Put every thread of this process under SCHED_IDLE (Linux: per thread; threads made
     later inherit it).  Lowering the policy needs no privilege; elsewhere it is a no-op."""
-    import glob
-    import os
     if not hasattr(os, 'SCHED_IDLE'):
         return
     for f in glob.glob('/proc/self/task/*'):
@@ -854,8 +701,6 @@ def _sched_idle() -> None:
 
 def _thread_cpu() -> str:
     """' (main thread X s, DDS threads Y s)': CPU of this process by thread (Linux)."""
-    import glob
-    import os
     try:
         tick = os.sysconf('SC_CLK_TCK')
         main, other = 0.0, 0.0
@@ -897,8 +742,6 @@ usage: recorder_node --ros-args -p bag:=DIR [-p params_file:=FILE] [-p name:=val
 
 
 def main(args=None) -> int:
-    from virtual_cavity.ros.common_node import run_main
-
     return run_main(_body, args)
 
 

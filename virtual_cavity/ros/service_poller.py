@@ -14,6 +14,8 @@ from __future__ import annotations
 import time
 from collections.abc import Iterable
 
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
 #: the parameter services rclpy creates for every node (rclpy.parameter_service)
 PARAMETER_SERVICES = ('describe_parameters', 'get_parameters', 'get_parameter_types',
                       'list_parameters', 'set_parameters', 'set_parameters_atomically')
@@ -33,8 +35,6 @@ class IdlePoller:
     subscription and handler) when :meth:`poll` is called, at most every ``period_s``."""
 
     def __init__(self, node, subscriptions: Iterable[tuple] = (), period_s: float = 0.05):
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-
         self.services = parameter_services(node)
         if len(self.services) != len(PARAMETER_SERVICES):
             raise RuntimeError(f'{node.get_name()}: found {len(self.services)} of the '

@@ -21,6 +21,7 @@ from virtual_cavity.lockstep import topics as T
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.common_node import (NodeError, Waiter, missing_lockstep_peers, own_node,
                                             take_own_parameters)
+from virtual_cavity.storage.bag import BagError
 
 
 class TimeMasterNode:
@@ -148,7 +149,6 @@ class TimeMasterNode:
 
         After SIGINT/SIGTERM (exit code 130) the status is 'interrupted', or 'failed' with the
         text of ``abort_reason_file`` when the orchestrator wrote why it stopped the run."""
-        from virtual_cavity.storage.bag import BagError
         if exit_code == 130:
             abort = self.own['abort_reason_file']
             if abort and Path(abort).is_file():
