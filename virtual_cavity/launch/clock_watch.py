@@ -2,7 +2,7 @@
 
 The time master of a distributed run (the cavity node) or of a replay (the player node)
 publishes ``/clock`` every ``clock_every`` steps (docs/distributed.md).  :class:`ClockProgress`
-starts ``python -m virtual_cavity.launch.clock_watch`` in the environment of the run's nodes
+starts ``python -m virtual_cavity.ros.clock_watcher`` in the environment of the run's nodes
 (its domain id, discovery range, DDS profile, static peers: the very environment they have),
 which subscribes to ``/clock`` best effort with a depth of 1 (it never holds the publisher up,
 and a slow reader only drops samples) and prints the newest simulated time, in ns, at most
@@ -14,22 +14,19 @@ A recording without ``/clock`` is followed on ``/cavity/probe`` instead (its sta
 """
 from __future__ import annotations
 
-import argparse
-import os
 import signal
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Mapping
 from pathlib import Path
 
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim.progress import Progress
 
-MODULE = 'virtual_cavity.launch.clock_watch'
-#: node name of the watcher (a leading underscore hides it from ``ros2 node list``)
-NODE_NAME = '_vcav_progress'
+#: the watcher process (a ROS 2 node: rclpy is loaded there, not in the process that shows
+#: the progress)
+MODULE = 'virtual_cavity.ros.clock_watcher'
 
 
 class ClockProgress:
@@ -98,54 +95,3 @@ class ClockProgress:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _stamp_ns(msg, topic: str) -> int:
-    s = msg.clock if topic == T.CLOCK else msg.header.stamp
-    return s.sec * 1_000_000_000 + s.nanosec
-
-
-def main(argv: list[str] | None = None) -> int:
-    """The watcher process: print the newest stamp of ``--topic`` [ns], one line per poll."""
-    ap = argparse.ArgumentParser(prog=MODULE, description=__doc__.split('\n')[0])
-    ap.add_argument('--topic', default=T.CLOCK, choices=(T.CLOCK, T.PROBE))
-    ap.add_argument('--poll-s', type=float, default=0.5)
-    args = ap.parse_args(argv)
-
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    from virtual_cavity.ros.qos import message_class
-
-    rclpy.init(args=[])     # its default handlers: SIGINT / SIGTERM shut the context down
-    # no parameter services, no /rosout: the least discovery traffic beside the run
-    node = rclpy.create_node(NODE_NAME, start_parameter_services=False, enable_rosout=False)
-    latest = []
-    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                     reliability=ReliabilityPolicy.BEST_EFFORT,
-                     durability=DurabilityPolicy.VOLATILE)
-    node.create_subscription(message_class(args.topic), args.topic, latest.append, qos)
-    parent = os.getppid()
-    shown = None
-    try:
-        while rclpy.ok() and os.getppid() == parent:
-            rclpy.spin_once(node, timeout_sec=args.poll_s)
-            if latest:
-                t = _stamp_ns(latest[-1], args.topic)
-                latest.clear()
-                if t != shown:
-                    print(t, flush=True)
-                    shown = t
-                time.sleep(args.poll_s)     # at most one message a poll reaches Python
-    except (KeyboardInterrupt, ExternalShutdownException, BrokenPipeError):
-        pass
-    finally:
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
-
-
-if __name__ == '__main__':  # pragma: no cover
-    sys.exit(main())

@@ -33,11 +33,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
-from virtual_cavity.sim.config import ros_value
-from virtual_cavity.sim.engine import RunResult
+from virtual_cavity.launch.clock_watch import ClockProgress
+from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import n_steps
+from virtual_cavity.sim.config import ros_value, write_ros_params_file
+from virtual_cavity.sim.engine import RunResult
+from virtual_cavity.sim.recording import prepare_recording
 from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.sim.series import Series
+from virtual_cavity.storage.bag import BagError, bag_info
+from virtual_cavity.storage.merge import add_storage_file
 
 #: node of each role: (name, python module)
 NODES = {
@@ -287,8 +292,6 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         A node died, did not answer, or could not be discovered; the message names it (and
         shows the end of its log); ``.result`` holds the partial result when there is one.
     """
-    from virtual_cavity.sim.config import write_ros_params_file
-
     say = log or (lambda s: None)
     external = tuple(external)
     for r in external:
@@ -379,7 +382,6 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         if on_started is not None:
             on_started({NODES[r][0]: p.pid for r, p in procs.items()})
         if progress:
-            from virtual_cavity.launch.clock_watch import ClockProgress
             watch = ClockProgress(n, sc.plant.ts_s, f'scenario {sc.name}', penv, python=python,
                                   log_path=logs / 'progress.log',
                                   enabled=clock_every > 0)
@@ -520,7 +522,6 @@ def prepare_bag(sc: Scenario, bag_dir: Path, run_dir: Path, master_params: dict,
     run_provenance record to ``run_dir/provenance.json`` and add the ``bag``,
     ``provenance_file`` and ``abort_reason_file`` parameters to ``master_params``.  Returns the
     abort-reason file (where the orchestrator writes why it stops a failed run)."""
-    from virtual_cavity.sim.recording import prepare_recording
     prov_file, abort = prepare_recording(sc, bag_dir, run_dir, engine, provenance)
     master_params.update({'bag': str(bag_dir), 'provenance_file': str(prov_file),
                           'abort_reason_file': str(abort)})
@@ -569,7 +570,6 @@ def _start(role, params_file, overrides, python, env, logs, node_prefix, files,
 
 def _role_text(role: str, pid: int) -> str:
     """'llrf_node (pid N, the llrf controller answering on /llrf/drive)' and the like."""
-    from virtual_cavity.lockstep import topics as T
     if role in T.ROLES:
         what = f'the {role} controller answering on {T.ROLES[role][1]}'
     elif role == 'recorder':
@@ -638,8 +638,6 @@ def add_extra_topics(bag_dir: Path, extra_bag: Path) -> dict[str, object]:
     """Add the extra topics' storage file (``extra_bag``, the recorder's bag) to the run's bag
     ``bag_dir``; returns {topic: message count}, or {'error': why} when the recorder left no
     finalised bag (it is then kept where it is)."""
-    from virtual_cavity.storage.bag import BagError, bag_info
-    from virtual_cavity.storage.merge import add_storage_file
     try:
         topics = bag_info(extra_bag)['topics']
         add_storage_file(bag_dir, extra_bag)
@@ -650,7 +648,6 @@ def add_extra_topics(bag_dir: Path, extra_bag: Path) -> dict[str, object]:
 
 def bag_problem(bag_dir: str | Path) -> str:
     """'' when ``bag_dir`` is a finalised, readable bag; else what is wrong and what to do."""
-    from virtual_cavity.storage.bag import BagError, bag_info
     bag_dir = Path(bag_dir)
     if not bag_dir.exists():
         return f'no recording was written ({bag_dir} does not exist)'

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import struct
 import sys
 import tempfile
@@ -31,6 +32,16 @@ from pathlib import Path
 from collections.abc import Callable, Mapping
 
 from virtual_cavity.lockstep import topics as T
+from virtual_cavity.sim.config import (ConfigError, load_scenario, parse_override,
+                                      write_ros_params_file)
+from virtual_cavity.wire.cdr import STAMP_OFFSET, STAMP_STRUCT, decode_vector3_stamped
+
+# vcav imports this module at start-up (its parser, cmd_replay): the layers a replay runs on
+# are imported in the functions ('# local: start-up'; after `import virtual_cavity.cli`, 230 ms
+# of CPU, storage.bag adds about 270 ms (numba, mcap), sim.recording 320 ms, launch.orchestrate
+# 700 ms, sim.realtime 950 ms, launch.clock_watch 30 ms), and the player node's module (rclpy)
+# only when a replay runs: vcav's other commands, and the in-process replay of a real-time
+# recording, need no ROS 2 install
 
 ROLES_INTO = ('llrf', 'tuner')
 
@@ -61,9 +72,6 @@ class ReplayResult:
         return dataclasses.asdict(self)
 
 
-_STAMP = struct.Struct('<iI')
-
-
 def scan_bag(path) -> dict[str, object]:
     """Check a run recording completely and describe it (BagError if it is not one).
 
@@ -71,9 +79,9 @@ def scan_bag(path) -> dict[str, object]:
     topic, the sample period, the first step, and the period in steps of /tuner/piezo and
     /clock (the schedule of the replay).
     """
-    from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
-    from virtual_cavity.ros.player_node import bag_ts_ns
-    from virtual_cavity.sim.recording import RECORDED_TOPICS
+    from virtual_cavity.ros.player_node import bag_ts_ns  # local: rclpy when a replay runs
+    from virtual_cavity.sim.recording import RECORDED_TOPICS  # local: start-up
+    from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages  # local: start-up
 
     info = bag_info(path)
     if T.PROBE not in info['topics']:
@@ -88,7 +96,7 @@ def scan_bag(path) -> dict[str, object]:
     first: dict[str, list[int]] = {t: [] for t in topics}
     for topic, _typ, t, raw in read_raw_messages(path, topics):
         try:
-            sec, nsec = _STAMP.unpack_from(raw, 4)
+            sec, nsec = STAMP_STRUCT.unpack_from(raw, STAMP_OFFSET)
         except struct.error:
             raise BagError(f'{path}: message on {topic} at {t} ns is too short to be a '
                            f'{T.TYPES[topic]}') from None
@@ -115,8 +123,7 @@ def node_scenario(scan, params_file=None, overrides: Mapping[str, object] | None
                   work_dir=None):
     """The scenario of the node under test: ``params_file`` (a scenario number or file), or
     the recording's resolved parameters, with ``overrides``; ConfigError / BagError."""
-    from virtual_cavity.storage.bag import BagError
-    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.storage.bag import BagError  # local: start-up
 
     if params_file is not None:
         return load_scenario(params_file, dict(overrides) if overrides else None)
@@ -149,12 +156,12 @@ def run_replay(bag, into: str | None = None, params_file=None,
     Raises BagError / ConfigError (bad input, nothing started), ReplayError (a node failed;
     ``.result``), KeyboardInterrupt (after stopping every process; the bag is finalised).
     """
-    import shutil
-
+    # local: start-up (see the top of the module); rclpy (the player node) when a replay runs
     from virtual_cavity.launch import orchestrate as O
+    from virtual_cavity.launch.clock_watch import ClockProgress
     from virtual_cavity.ros import player_node
-    from virtual_cavity.sim.config import ConfigError, write_ros_params_file
-    from virtual_cavity.sim.recording import prepare_recording
+    from virtual_cavity.sim.recording import prepare_recording, provenance
+    from virtual_cavity.sim.recording import ts_ns as ts_ns_of
     from virtual_cavity.storage.bag import BagError, bag_info
 
     say = log or (lambda s: None)
@@ -171,7 +178,6 @@ def run_replay(bag, into: str | None = None, params_file=None,
     sc = None
     if into is not None or params_file is not None or overrides:
         sc = node_scenario(scan, params_file, overrides, run_dir)
-        from virtual_cavity.sim.recording import ts_ns as ts_ns_of
         if ts_ns_of(sc.plant.ts_s) != scan['ts_ns']:
             raise ConfigError(f'the parameters have ts_s = {sc.plant.ts_s:g} s, the recording '
                               f'{scan["ts_ns"] / 1e9:g} s')
@@ -180,7 +186,6 @@ def run_replay(bag, into: str | None = None, params_file=None,
     if sc is not None:
         params = write_ros_params_file(sc, run_dir / 'params.yaml')
         files['params'] = str(params)
-        from virtual_cavity.sim.recording import provenance
         prov = provenance(sc, 'replay')
     else:
         prov = dict(source_prov)
@@ -230,7 +235,6 @@ def run_replay(bag, into: str | None = None, params_file=None,
         if on_started is not None:
             on_started({p.name: p.pid for p in procs.values()})
         if progress:
-            from virtual_cavity.launch.clock_watch import ClockProgress
             watch = ClockProgress(n, scan['ts_ns'] / 1e9, f'replay of {Path(bag).name}', penv,
                                   first_step=scan['first_step'], python=python,
                                   topic=T.CLOCK if scan['clock_every'] else T.PROBE,
@@ -307,7 +311,7 @@ def _recorded_sets(bag, into: str, apply: bool, run_dir: Path, say) -> str:
     """The recording's parameter sets of the controller ``into`` as a schedule file for it
     (its path), when the replay runs it with the recorded parameters (``apply``); else ''
     (said when there are sets it will not apply)."""
-    from virtual_cavity.sim.recording import parameter_changes
+    from virtual_cavity.sim.recording import parameter_changes  # local: start-up
     sets = parameter_changes(bag).get(into, [])
     if not sets:
         return ''
@@ -326,8 +330,7 @@ def _recorded_sets(bag, into: str, apply: bool, run_dir: Path, say) -> str:
 def compare_topic(recorded, replayed, topic: str) -> dict[str, object]:
     """The messages of ``topic`` in two bags, stamp by stamp: counts, stamps in both, how
     many payloads are byte-identical, the largest difference of x, y, z."""
-    from virtual_cavity.storage.bag import read_raw_messages
-    from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
+    from virtual_cavity.storage.bag import read_raw_messages  # local: start-up
 
     a = {t: raw for _tp, _ty, t, raw in read_raw_messages(recorded, [topic])}
     b = {t: raw for _tp, _ty, t, raw in read_raw_messages(replayed, [topic])}
@@ -336,7 +339,7 @@ def compare_topic(recorded, replayed, topic: str) -> dict[str, object]:
     max_diff = 0.0
     for t in common:
         if a[t] != b[t]:
-            xa, xb = dec(a[t])[3:], dec(b[t])[3:]
+            xa, xb = decode_vector3_stamped(a[t])[3:], decode_vector3_stamped(b[t])[3:]
             max_diff = max(max_diff, max(abs(p - q) for p, q in zip(xa, xb)))
     return {'topic': topic, 'recorded': len(a), 'replayed': len(b), 'common_stamps': len(common),
             'identical': identical, 'all_identical': identical == len(a) == len(b),
@@ -381,7 +384,7 @@ def add_parser(sub) -> None:
 def _replay_realtime(args) -> int:
     """``vcav replay`` of a real-time recording: re-run it in-process with its recorded schedule
     of applied piezo commands and compare; exit 0 when bit-identical, 4 when not."""
-    from virtual_cavity.sim.realtime import replay_realtime
+    from virtual_cavity.sim.realtime import replay_realtime  # local: start-up
     out = Path(args.out or 'out/replay')
     out.mkdir(parents=True, exist_ok=True)
     ser, rec, differ = replay_realtime(args.bag)
@@ -397,15 +400,13 @@ def _replay_realtime(args) -> int:
 
 def _applied_count(bag) -> int:
     """Messages on /cavity/piezo_applied of a real-time recording."""
-    from virtual_cavity.lockstep import topics as T
-    from virtual_cavity.storage.bag import bag_info
+    from virtual_cavity.storage.bag import bag_info  # local: start-up
     return bag_info(bag)['topics'][T.PIEZO_APPLIED]['count']
 
 
 def cmd_replay(args) -> int:
     """``vcav replay``: exit 0 done, 2 bad input, 4 failed, 130 interrupted."""
-    from virtual_cavity.storage.bag import BagError
-    from virtual_cavity.sim.config import ConfigError, parse_override
+    from virtual_cavity.storage.bag import BagError, bag_info  # local: start-up
 
     try:
         overrides = {}
@@ -419,8 +420,6 @@ def cmd_replay(args) -> int:
         if args.into is None and (args.params or overrides):
             raise ConfigError('--params / --set configure the controller of --into; give '
                               '--into llrf or --into tuner')
-        from virtual_cavity.lockstep import topics as T
-        from virtual_cavity.storage.bag import bag_info
         if args.into is None and T.PIEZO_APPLIED in bag_info(args.bag)['topics']:
             return _replay_realtime(args)
         scan_bag(args.bag)      # bad input is reported before anything starts
@@ -429,6 +428,7 @@ def cmd_replay(args) -> int:
         return 2
     out = Path(args.out or 'out/replay')
 
+    # local: start-up
     from virtual_cavity.launch.orchestrate import Terminated, isolation, signals_stop_the_run
 
     say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
