@@ -1,11 +1,12 @@
 """Function-local imports only where they are needed, each with its reason.
 
-In the layers below the nodes (and the paper and the controller packages) an import inside a
-function is allowed only with a ``# local: <reason>`` comment on its line or on the comment
-lines just above its block of imports: an optional dependency (dask, pyarrow, a ROS 2 install),
-matplotlib's backend chosen only when a figure is drawn, the start-up time of the command line
-(the numba kernels), rclpy only when a node runs.  Every other import is at module level, where
-test_layers sees the layer it crosses.  (ros/, launch/ and lockstep/ are not covered yet.)
+In every module of the packages (virtual_cavity and its layers, the nodes, the orchestration,
+the paper, the command line, and the controller packages) an import inside a function is
+allowed only with a ``# local: <reason>`` comment on its line or on the comment lines just above
+its block of imports: an optional dependency (dask, pyarrow, a ROS 2 install), matplotlib's
+backend chosen only when a figure is drawn, the start-up time of the command line (the layers
+a command runs on, the numba kernels), rclpy only when a node or a replay runs.  Every other
+import is at module level, where test_layers sees the layer it crosses.
 """
 from __future__ import annotations
 
@@ -14,13 +15,11 @@ from pathlib import Path
 
 import pytest
 
+from test_layers import PACKAGES, modules
+
 ROOT = Path(__file__).resolve().parent.parent
-COVERED = ['virtual_cavity/model', 'virtual_cavity/analysis', 'virtual_cavity/sim',
-           'virtual_cavity/storage', 'virtual_cavity/wire', 'virtual_cavity/paper',
-           'llrf_controller', 'tuner_controller']
-FILES = sorted(str(p.relative_to(ROOT)) for d in COVERED for p in (ROOT / d).rglob('*.py')) + [
-    'virtual_cavity/__init__.py', 'virtual_cavity/jit.py', 'virtual_cavity/logconfig.py',
-    'virtual_cavity/cli.py']
+COVERED = ['virtual_cavity', 'llrf_controller', 'tuner_controller']
+FILES = sorted(str(p.relative_to(ROOT)) for d in COVERED for p in (ROOT / d).rglob('*.py'))
 
 
 def unexplained(source: str) -> list[int]:
@@ -60,6 +59,12 @@ def test_function_local_imports_give_their_reason(path):
     lines = src.splitlines()
     assert not bad, '\n'.join(f'{path}:{n}: {lines[n - 1].strip()} (move it to module level or '
                               f'say why it is local: "# local: <reason>")' for n in bad)
+
+
+def test_every_package_module_is_covered():
+    assert set(COVERED) == set(PACKAGES)
+    assert {str(p.relative_to(ROOT)) for p in modules().values()} == set(FILES)
+    assert 'virtual_cavity/ros/cavity_node.py' in FILES and 'virtual_cavity/cli.py' in FILES
 
 
 def test_the_check_sees_an_unexplained_local_import():
