@@ -52,6 +52,7 @@ from virtual_cavity.paper.estimators import (BAND_CENTRES, CHECK_F_HZ, FINE_F, N
                                              broadband_minus3db_hz, fill_settling, h1_sensitivity,
                                              lockin, window_stats)
 from virtual_cavity.paper.figures import write_figures
+from virtual_cavity.analysis.calibrate import PAPER_BANDWIDTH_HZ
 from virtual_cavity.paper.predictions import (adrc_scan, alternatives_table, best_adrc,
                                               collocated_variant, linear_prediction)
 from virtual_cavity.paper.report import jsonable, report
@@ -60,7 +61,7 @@ from virtual_cavity.paper.runs import execute, injection_signal, run_all, run_wi
 from virtual_cavity.paper.specs import (ADRC_FO_HZ, ADRC_KC_HZ, CHECK_SUFFIX, DEFAULT_DURATION_S,
                                         EXTRA_SEEDS, FAST_FO_HZ, FAST_KC_HZ, FILL_S, INJ_BAND_HZ,
                                         INJ_RMS_HZ, INJ_SEED, NO_DELAY, NO_LINE,
-                                        PAPER_BANDWIDTH_HZ, PAPER_SUPPRESSION, PRETUNE_ZERO, QUIET,
+                                        PAPER_SUPPRESSION, PRETUNE_ZERO, QUIET,
                                         REAL_AMP, REAL_AMP_LIMIT, STABILITY_S, RunSpec,
                                         adrc_overrides, build_specs, load_spec, scenario_label,
                                         twin_key)

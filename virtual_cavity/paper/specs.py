@@ -21,9 +21,8 @@ INJ_RMS_HZ = 2.0
 INJ_BAND_HZ = 2000.0
 INJ_SEED = 1001
 EXTRA_SEEDS = (2, 3)
-#: paper's figures
+#: paper's figures (its 350 Hz bandwidth: analysis.calibrate.PAPER_BANDWIDTH_HZ)
 PAPER_SUPPRESSION = 5.0
-PAPER_BANDWIDTH_HZ = 350.0
 #: ADRC grids of the linear scan
 ADRC_FO_HZ = (50, 100, 200, 300, 500, 700, 1000, 1500, 2000)
 ADRC_KC_HZ = (25, 50, 100, 200, 300, 500, 1000, 2000)
