@@ -1,6 +1,7 @@
 """The command line without ROS 2: ``vcav run --engine inprocess`` and ``vcav report`` work with
 rclpy and the ROS message packages made unimportable in the ``vcav`` process (a user of the
-in-process engine needs no ROS 2 install), and none of them is loaded."""
+in-process engine needs no ROS 2 install), and none of them is loaded; ``vcav replay`` refuses a
+bad recording before it needs ROS 2."""
 from __future__ import annotations
 
 import json
@@ -46,3 +47,12 @@ def test_inprocess_run_and_report_need_no_ros(tmp_path):
     rep = json.loads((tmp_path / 'report' / 'metrics.json').read_text())
     assert rep['metrics']['n_samples'] == 1000
 
+
+
+def test_a_bad_recording_is_refused_by_replay_before_it_needs_ros(tmp_path):
+    bad = tmp_path / 'notes.txt'
+    bad.write_text('not a recording\n')
+    r = _vcav('replay', str(bad), '--into', 'llrf', '--out', str(tmp_path / 'o'), '--quiet')
+    assert r.returncode == 2, r.stderr[-3000:]
+    assert r.stderr.startswith('vcav: error:') and str(bad) in r.stderr, r.stderr
+    assert 'Traceback' not in r.stderr and 'loaded ROS modules: []' in r.stdout

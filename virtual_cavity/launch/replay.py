@@ -79,8 +79,7 @@ def scan_bag(path) -> dict[str, object]:
     topic, the sample period, the first step, and the period in steps of /tuner/piezo and
     /clock (the schedule of the replay).
     """
-    from virtual_cavity.ros.player_node import bag_ts_ns  # local: rclpy when a replay runs
-    from virtual_cavity.sim.recording import RECORDED_TOPICS  # local: start-up
+    from virtual_cavity.sim.recording import RECORDED_TOPICS, bag_ts_ns  # local: start-up
     from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages  # local: start-up
 
     info = bag_info(path)

@@ -56,11 +56,9 @@ Exit code: 0 when the whole bag was played, 2 on an error (unreadable bag, no an
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator
 
-from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.master import LockstepMaster
-from virtual_cavity.lockstep.protocol import LockstepError, Schedule, parse_roles, ts_ns_of
+from virtual_cavity.lockstep.protocol import LockstepError, Schedule, parse_roles
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.common_node import Waiter, run_main
 from virtual_cavity.ros.master_services import MasterServices
@@ -68,8 +66,8 @@ from virtual_cavity.ros.parameters import check_minimum
 from virtual_cavity.ros.recorder_node import RecorderSync
 from virtual_cavity.ros.time_master import TimeMasterNode
 from virtual_cavity.sim.config import ros_value
-from virtual_cavity.sim.recording import RECORDED_TOPICS, BagSink, MessageFeed
-from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
+from virtual_cavity.sim.recording import RECORDED_TOPICS, BagSink, MessageFeed, bag_ts_ns, steps_of
+from virtual_cavity.storage.bag import BagError, bag_info
 
 NODE_NAME = 'player_node'
 
@@ -92,37 +90,6 @@ OWN_PARAMETERS = {
 }
 
 RUN_FILE = 'player_run.json'
-
-
-def bag_ts_ns(path, info=None) -> int:
-    """The sample period [ns] of a run recording: its provenance's ts_s, else the spacing of
-    the first two /cavity/probe stamps (BagError when neither is there)."""
-    info = info or bag_info(path)
-    ts = info['metadata'].get('run_provenance', {}).get('ts_s')
-    try:
-        return ts_ns_of(float(ts))
-    except (TypeError, ValueError, LockstepError):
-        pass
-    stamps = []
-    for _topic, _typ, t, _raw in read_raw_messages(path, [T.PROBE]):
-        stamps.append(t)
-        if len(stamps) == 2:
-            return stamps[1] - stamps[0]
-    raise BagError(f'{path}: cannot tell the sample period (no run_provenance ts_s and fewer '
-                   'than two /cavity/probe messages)')
-
-
-def steps_of(path, topics) -> Iterator[tuple[int, dict[str, bytes]]]:
-    """(log time, {topic: CDR bytes}) per log time, in time order (one step of a run)."""
-    cur_t, cur = None, {}
-    for topic, _typ, t, raw in read_raw_messages(path, list(topics)):
-        if t != cur_t:
-            if cur:
-                yield cur_t, cur
-            cur_t, cur = t, {}
-        cur[topic] = raw          # a repeated message of one topic and time: the last one
-    if cur:
-        yield cur_t, cur
 
 
 class PlayerNode(TimeMasterNode):

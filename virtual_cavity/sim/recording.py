@@ -20,6 +20,7 @@ import queue
 import re
 import shutil
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ import yaml
 
 from virtual_cavity import __version__
 from virtual_cavity.lockstep import topics as T
+from virtual_cavity.lockstep.protocol import LockstepError, ts_ns_of
 from virtual_cavity.sim.config import to_sections
 from virtual_cavity.sim.progress import Progress
 from virtual_cavity.sim.series import Series
@@ -68,6 +70,37 @@ def recording_topics(analysis: bool = True, roles=('llrf', 'tuner'),
 def ts_ns(ts_s: float) -> int:
     """The sample period in integer nanoseconds (stamps are k * ts_ns exactly)."""
     return int(round(ts_s * 1e9))
+
+
+def bag_ts_ns(path, info=None) -> int:
+    """The sample period [ns] of a run recording: its provenance's ts_s, else the spacing of
+    the first two /cavity/probe stamps (BagError when neither is there)."""
+    info = info or bag_info(path)
+    ts = info['metadata'].get('run_provenance', {}).get('ts_s')
+    try:
+        return ts_ns_of(float(ts))
+    except (TypeError, ValueError, LockstepError):
+        pass
+    stamps = []
+    for _topic, _typ, t, _raw in read_raw_messages(path, [T.PROBE]):
+        stamps.append(t)
+        if len(stamps) == 2:
+            return stamps[1] - stamps[0]
+    raise BagError(f'{path}: cannot tell the sample period (no run_provenance ts_s and fewer '
+                   'than two /cavity/probe messages)')
+
+
+def steps_of(path, topics) -> Iterator[tuple[int, dict[str, bytes]]]:
+    """(log time, {topic: CDR bytes}) per log time, in time order (one step of a run)."""
+    cur_t, cur = None, {}
+    for topic, _typ, t, raw in read_raw_messages(path, list(topics)):
+        if t != cur_t:
+            if cur:
+                yield cur_t, cur
+            cur_t, cur = t, {}
+        cur[topic] = raw          # a repeated message of one topic and time: the last one
+    if cur:
+        yield cur_t, cur
 
 
 def provenance(sc, engine: str) -> dict[str, str]:
