@@ -88,8 +88,8 @@ def test_vcav_help_is_installed():
 
 def test_long_run_path_streams_metrics_and_keeps_a_decimated_series(tmp_path, monkeypatch):
     """Above LONG_RUN_SAMPLES the series is decimated; the streamed metrics equal full ones."""
-    import virtual_cavity.cli as cli
-    monkeypatch.setattr(cli, 'LONG_RUN_SAMPLES', 10000)
+    from virtual_cavity.cli import run as cli_run
+    monkeypatch.setattr(cli_run, 'LONG_RUN_SAMPLES', 10000)
     out = tmp_path / 'long'
     rc = main(['run', '5', '--engine', 'inprocess', '--duration', '0.4', '--out', str(out), '--quiet', '--no-figures',
                '--no-bag'])

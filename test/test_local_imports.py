@@ -64,7 +64,7 @@ def test_function_local_imports_give_their_reason(path):
 def test_every_package_module_is_covered():
     assert set(COVERED) == set(PACKAGES)
     assert {str(p.relative_to(ROOT)) for p in modules().values()} == set(FILES)
-    assert 'virtual_cavity/ros/cavity_node.py' in FILES and 'virtual_cavity/cli.py' in FILES
+    assert 'virtual_cavity/ros/cavity_node.py' in FILES and 'virtual_cavity/cli/run.py' in FILES
 
 
 def test_the_check_sees_an_unexplained_local_import():

@@ -62,12 +62,12 @@ def test_long_run_spectrum_figure_uses_the_full_rate_spectrum(tmp_path, monkeypa
     at 10x their frequency)."""
     import numpy as np
 
-    from virtual_cavity import cli
     from virtual_cavity.analysis import figures, metrics as mx
+    from virtual_cavity.cli import run as cli_run
     from virtual_cavity.sim.config import load_scenario
     from virtual_cavity.sim.engine import run_inprocess
 
-    monkeypatch.setattr(cli, 'LONG_RUN_SAMPLES', 20_000)       # 0.2 s: this run is "long"
+    monkeypatch.setattr(cli_run, 'LONG_RUN_SAMPLES', 20_000)       # 0.2 s: this run is "long"
     seen = {}
     real = figures.run_figures
 
