@@ -183,3 +183,26 @@ def test_bad_files_give_a_clear_error_from_every_command(tmp_path, capsys):
     assert p.returncode == 2 and p.stderr.startswith('vcav: error:') \
         and 'Traceback' not in p.stderr, p.stderr
     assert 'not a ROS 2 bag' in p.stderr
+
+
+def test_bad_replay_options_are_a_clear_error(tmp_path, capsys):
+    """Each bad option of vcav replay: exit 2 and one line naming it (it was a TypeError
+    traceback, exit 1, for three of them)."""
+    from virtual_cavity.launch.availability import ros2_missing
+
+    good = tmp_path / 'good'
+    assert vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.005', '--out', str(good),
+                 '--no-figures', '--no-open-loop', '--quiet']) == 0
+    params = tmp_path / 'ts.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    ts_s: 2.0e-5\n')
+    cases = [(['--real-time-factor', '-1'], '--real-time-factor -1.0: must be >= 0'),
+             (['--domain', '999'], '--domain 999: must be 0..232'),
+             (['--set', 'kp=1e-6'], '--params / --set configure the controller of --into')]
+    if ros2_missing() is None:
+        cases.append((['--into', 'llrf', '--params', str(params)],
+                      f'{params}: ts_s: the parameters have 2e-05 s, the recording 1e-05 s'))
+    capsys.readouterr()
+    for extra, text in cases:
+        rc = vcav(['replay', str(good / 'bag'), '--out', str(tmp_path / 'r'), '--quiet', *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and f'vcav: error: {text}' in err and 'Traceback' not in err, (extra, err)

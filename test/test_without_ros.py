@@ -1,7 +1,8 @@
 """The command line without ROS 2: ``vcav run --engine inprocess`` and ``vcav report`` work with
 rclpy and the ROS message packages made unimportable in the ``vcav`` process (a user of the
 in-process engine needs no ROS 2 install), and none of them is loaded; ``vcav replay`` refuses a
-bad recording before it needs ROS 2."""
+bad recording before it needs ROS 2, and the commands that start nodes say that ROS 2 is
+missing."""
 from __future__ import annotations
 
 import json
@@ -56,3 +57,19 @@ def test_a_bad_recording_is_refused_by_replay_before_it_needs_ros(tmp_path):
     assert r.returncode == 2, r.stderr[-3000:]
     assert r.stderr.startswith('vcav: error:') and str(bad) in r.stderr, r.stderr
     assert 'Traceback' not in r.stderr and 'loaded ROS modules: []' in r.stdout
+
+
+def test_the_commands_that_start_nodes_say_ros_2_is_missing(tmp_path):
+    """--engine distributed and vcav replay of a good recording: exit 2, one line naming rclpy
+    and the install, before any node starts."""
+    r = _vcav('run', '5', '--engine', 'distributed', '--duration', '0.01', '--out',
+              str(tmp_path / 'd'), '--no-figures', '--quiet')
+    assert r.returncode == 2, r.stderr[-3000:]
+    assert r.stderr.startswith('vcav: error:') and 'rclpy' in r.stderr and ".[ros]" in r.stderr
+    assert 'Traceback' not in r.stderr and not (tmp_path / 'd' / 'distributed').exists()
+    good = tmp_path / 'good'
+    assert _vcav('run', '5', '--engine', 'inprocess', '--duration', '0.005', '--out', str(good),
+                 '--no-figures', '--no-open-loop', '--quiet').returncode == 0
+    r = _vcav('replay', str(good / 'bag'), '--into', 'llrf', '--out', str(tmp_path / 'r'),
+              '--quiet')
+    assert r.returncode == 2 and 'rclpy' in r.stderr and 'Traceback' not in r.stderr, r.stderr

@@ -12,6 +12,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from virtual_cavity.launch.availability import ros2_missing
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim.config import ConfigError, load_scenario, parse_override, write_ros_params_file
 from virtual_cavity.sim.series import Series
@@ -66,6 +67,11 @@ def cmd_run(args) -> int:
     if args.real_time and (args.engine != 'distributed' or 'llrf' in args.external):
         print('vcav: error: --real-time runs the distributed engine with the RF loop in the '
               'cavity node: no --engine inprocess, no --external llrf', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    why = ros2_missing() if args.engine == 'distributed' else None
+    if why:
+        print(f'vcav: error: --engine distributed starts ROS 2 nodes: {why}; '
+              '--engine inprocess runs without ROS 2', file=sys.stderr)
         return EXIT_BAD_INPUT
     if not (args.reply_timeout > 0 and math.isfinite(args.reply_timeout)):
         print(f'vcav: error: --reply-timeout {args.reply_timeout:g}: must be > 0 (seconds)',

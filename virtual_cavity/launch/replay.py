@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Callable, Mapping
 
+from virtual_cavity.launch.availability import ros2_missing
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim.config import (ConfigError, load_scenario, parse_override,
                                       write_ros_params_file)
@@ -165,7 +166,7 @@ def run_replay(bag, into: str | None = None, params_file=None,
 
     say = log or (lambda s: None)
     if into is not None and into not in ROLES_INTO:
-        raise ConfigError(f'--into {into!r}: must be one of {", ".join(ROLES_INTO)}')
+        raise ConfigError('vcav replay', '--into', f'{into!r}: must be one of {", ".join(ROLES_INTO)}')
     scan = scan_bag(bag)
     base = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix='vcav-replay-'))
     run_dir = base / 'replay'
@@ -178,7 +179,8 @@ def run_replay(bag, into: str | None = None, params_file=None,
     if into is not None or params_file is not None or overrides:
         sc = node_scenario(scan, params_file, overrides, run_dir)
         if ts_ns_of(sc.plant.ts_s) != scan['ts_ns']:
-            raise ConfigError(f'the parameters have ts_s = {sc.plant.ts_s:g} s, the recording '
+            raise ConfigError(str(params_file or bag), 'ts_s',
+                              f'the parameters have {sc.plant.ts_s:g} s, the recording '
                               f'{scan["ts_ns"] / 1e9:g} s')
     files = {'source': str(bag)}
     new_bag = base / 'bag'
@@ -403,6 +405,10 @@ def _applied_count(bag) -> int:
     return bag_info(bag)['topics'][T.PIEZO_APPLIED]['count']
 
 
+class UsageError(ValueError):
+    """An option of ``vcav replay`` that cannot be used as given (exit 2, the message printed)."""
+
+
 def cmd_replay(args) -> int:
     """``vcav replay``: exit 0 done, 2 bad input, 4 failed, 130 interrupted."""
     from virtual_cavity.storage.bag import BagError, bag_info  # local: start-up
@@ -413,16 +419,19 @@ def cmd_replay(args) -> int:
             k, v = parse_override(item)
             overrides[k] = v
         if args.real_time_factor < 0 or args.real_time_factor != args.real_time_factor:
-            raise ConfigError(f'--real-time-factor {args.real_time_factor}: must be >= 0')
+            raise UsageError(f'--real-time-factor {args.real_time_factor}: must be >= 0')
         if args.domain is not None and not 0 <= args.domain <= 232:
-            raise ConfigError(f'--domain {args.domain}: must be 0..232')
+            raise UsageError(f'--domain {args.domain}: must be 0..232')
         if args.into is None and (args.params or overrides):
-            raise ConfigError('--params / --set configure the controller of --into; give '
+            raise UsageError('--params / --set configure the controller of --into; give '
                               '--into llrf or --into tuner')
         if args.into is None and T.PIEZO_APPLIED in bag_info(args.bag)['topics']:
             return _replay_realtime(args)
         scan_bag(args.bag)      # bad input is reported before anything starts
-    except (BagError, ConfigError) as e:
+        why = ros2_missing()
+        if why:
+            raise UsageError(f'vcav replay plays the recording through ROS 2 nodes: {why}')
+    except (BagError, ConfigError, UsageError) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return 2
     out = Path(args.out or 'out/replay')

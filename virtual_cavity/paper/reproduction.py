@@ -53,6 +53,7 @@ from virtual_cavity.paper.estimators import (BAND_CENTRES, CHECK_F_HZ, FINE_F, N
                                              lockin, window_stats)
 from virtual_cavity.paper.figures import write_figures
 from virtual_cavity.analysis.calibrate import PAPER_BANDWIDTH_HZ
+from virtual_cavity.launch.availability import ros2_missing
 from virtual_cavity.paper.predictions import (adrc_scan, alternatives_table, best_adrc,
                                               collocated_variant, linear_prediction)
 from virtual_cavity.paper.report import jsonable, report
@@ -116,13 +117,10 @@ def _run_paper(out_dir, engine, duration_s, jobs, progress=False) -> dict[str, o
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if engine == 'distributed':
-        try:
-            # local: the distributed engine needs a ROS 2 install (optional)
-            from virtual_cavity.launch import orchestrate
-            getattr(orchestrate, 'run_distributed')
-        except (ImportError, AttributeError) as e:
+        why = ros2_missing()
+        if why:
             log.warning('vcav paper: the distributed engine is not available (%s); '
-                        'running in-process instead', e)
+                        'running in-process instead', why)
             engine = 'inprocess'
     jobs = jobs or min(2, os.cpu_count() or 1)
 

@@ -18,6 +18,7 @@ import numpy as np
 from scipy import signal
 
 from virtual_cavity.analysis import metrics as mx
+from virtual_cavity.launch.orchestrate import run_distributed
 from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.paper.specs import INJ_BAND_HZ, INJ_RMS_HZ, INJ_SEED, RunSpec, load_spec
 from virtual_cavity.sim.engine import RunResult, run_inprocess
@@ -47,13 +48,10 @@ def run_with_injection(sc: Scenario, duration_s: float, injection_hz: np.ndarray
 
 
 def _distributed(sc: Scenario, duration_s: float):
-    try:
-        from virtual_cavity.launch import orchestrate  # local: needs a ROS 2 install (optional)
-        fn = orchestrate.run_distributed
-    except (ImportError, AttributeError) as e:  # pragma: no cover - depends on the install
-        raise RuntimeError(f'the distributed engine is not available ({e})') from None
+    """A distributed run of ``sc`` in a temporary directory (:func:`run_paper` checked that ROS 2
+    is there)."""
     with tempfile.TemporaryDirectory(prefix='vcav_paper_') as tmp:
-        return fn(sc, duration_s, tmp)
+        return run_distributed(sc, duration_s, tmp)
 
 
 def execute(spec: RunSpec) -> dict[str, object]:
