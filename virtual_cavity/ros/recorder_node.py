@@ -86,7 +86,7 @@ from std_msgs.msg import String
 
 from virtual_cavity import __version__
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.lockstep.protocol import LockstepError, parse_roles, ts_ns_of
+from virtual_cavity.lockstep.protocol import LockstepError, ts_ns_of
 from virtual_cavity.lockstep.step_assembler import StepAssembler
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.common_node import (NodeError, Waiter, own_node, run_main,
@@ -94,9 +94,8 @@ from virtual_cavity.ros.common_node import (NodeError, Waiter, own_node, run_mai
 from virtual_cavity.ros.extra_recorder import ExtraRecording
 from virtual_cavity.ros.master_services import MasterServices
 from virtual_cavity.ros.parameters import check_minimum
-from virtual_cavity.sim.config import ConfigError, load_scenario, ros_value
-from virtual_cavity.sim.recording import (RECORDED_TOPICS, add_status_topic, prepare_recording,
-                                          provenance)
+from virtual_cavity.sim.config import ConfigError, load_scenario
+from virtual_cavity.sim.recording import (RECORDED_TOPICS, add_status_topic, provenance)
 from virtual_cavity.storage.bag import BagError, BagWriter, qos_profile_yaml
 from virtual_cavity.wire.cdr import (STAMP_OFFSET, STAMP_STRUCT, Vector3StampedCodec,
                                      decode_vector3_stamped, encode_string)
@@ -592,20 +591,9 @@ class RecorderLoop:
 
 
 # ------------------------------------------------------------------------------------------
-# how an orchestrator starts the recorder (run_distributed, vcav replay)
+# a recorder started by hand (docs/distributed.md, "Fast DDS profile")
 
-def recorded_topics(roles, clock_every: int) -> list[str]:
-    """The topics a run with the controller ``roles`` publishes (in the order of one step)."""
-    out = []
-    for t in RECORDED_TOPICS:
-        if (t == T.DRIVE and 'llrf' not in roles) or (t == T.PIEZO and 'tuner' not in roles) \
-                or (t == T.CLOCK and not clock_every):
-            continue
-        out.append(t)
-    return out
-
-
-#: Fast DDS profile of the processes of a recorded run: reliable writers send a heartbeat
+#: Fast DDS profile for the processes of a run recorded by this node: reliable writers send a heartbeat
 #: every 20 ms (Fast DDS default: 3 s).  A sample lost on the way to the recorder (a full
 #: shared-memory port queue or socket buffer while its receive thread waits for a CPU, seen on
 #: a loaded 2-core machine) is then repaired within tens of ms instead of 1-3 s, a stall that
@@ -622,60 +610,6 @@ FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
   </data_writer>
 </profiles>
 """
-PROFILE_ENV = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
-
-
-def add_fastdds_profile(env: dict[str, str], run_dir) -> str | None:
-    """Write FASTDDS_PROFILE to ``run_dir/fastdds_profiles.xml`` and point ``env`` at it,
-    unless ``env`` already names a profiles file (then that one is used as it is)."""
-    if any(env.get(k) for k in PROFILE_ENV):
-        return None
-    path = Path(run_dir) / 'fastdds_profiles.xml'
-    path.write_text(FASTDDS_PROFILE)
-    for k in PROFILE_ENV:
-        env[k] = str(path)
-    return str(path)
-
-
-def setup_for_run(sc, bag_dir, run_dir, master_params, engine: str = 'distributed',
-                  provenance: dict[str, str] | None = None,
-                  env: dict[str, str] | None = None) -> dict[str, object]:
-    """Parameters of the recorder of a run whose time master has ``master_params``.
-
-    Writes ``run_dir/provenance.json`` (the run_provenance record of ``sc``, or
-    ``provenance``) and removes an old ``bag_dir``; ``run_dir/abort_reason.txt`` is where the
-    orchestrator writes why it stops a failed run (removed here).  ``env`` (the environment of
-    every process of the run) gets the Fast DDS profile (:func:`add_fastdds_profile`).
-    """
-    if env is not None:
-        add_fastdds_profile(env, run_dir)
-
-    bag_dir = Path(bag_dir)
-    prov_file, abort = prepare_recording(sc, bag_dir, run_dir, engine, provenance)
-    roles = parse_roles(master_params.get('controllers', ['llrf', 'tuner']))
-    clock_every = int(master_params.get('clock_every', 100))
-    return {
-        'bag': str(bag_dir),
-        'topics': recorded_topics(roles, clock_every),
-        'tuner_rate_divider': int(master_params.get('tuner_rate_divider',
-                                                    sc.tuner.rate_divider if sc else 1)),
-        'clock_every': clock_every,
-        'provenance_file': str(prov_file),
-        'ts_s': float(sc.plant.ts_s) if sc is not None else 0.0,
-        'engine': engine,
-        'abort_reason_file': str(abort),
-        'idle_timeout_s': float(master_params.get('reply_timeout_s', 10.0)) + 10.0,
-    }
-
-
-def command(params, python: str = sys.executable) -> list[str]:
-    """``python -m virtual_cavity.ros.recorder_node --ros-args -p name:=value ...``"""
-    cmd = [python, '-m', 'virtual_cavity.ros.recorder_node', '--ros-args']
-    for k, v in params.items():
-        cmd += ['-p', f'{k}:={ros_value(v)}']
-    return cmd
-
-
 def _renice(inc: int) -> None:
     """Add ``inc`` to the niceness of every thread of this process (Linux: per thread)."""
     for f in glob.glob('/proc/self/task/*'):
