@@ -21,7 +21,6 @@ from collections.abc import Callable, Mapping
 
 import rclpy
 from geometry_msgs.msg import Vector3Stamped
-from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
@@ -36,7 +35,7 @@ from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.parameters import SetGuard, declare_all, scenario_values
 from virtual_cavity.sim import param_info as PI
 from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
-from virtual_cavity.wire.cdr import Vector3StampedCodec, join_ns
+from virtual_cavity.wire.cdr import Vector3StampedCodec
 from virtual_cavity.wire.cdr import decode_vector3_stamped as decode_v3s
 
 #: exit code of a node that stops on an error (bad parameters, timeout, lost peer)
@@ -99,18 +98,6 @@ def _coerce(name: str, v: Any, default: Any) -> Any:
         if isinstance(v, str):
             return [x.strip() for x in v.split(',') if x.strip()]
     raise NodeError(f'parameter {name!r}: expected {type(default).__name__}, got {v!r}')
-
-
-def stamp_to_ns(stamp) -> int:
-    return join_ns(stamp.sec, stamp.nanosec)
-
-
-def set_stamp(stamp, ns: int) -> None:
-    stamp.sec, stamp.nanosec = divmod(ns, 1_000_000_000)
-
-
-def steady_clock() -> Clock:
-    return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 class Waiter:
