@@ -160,11 +160,92 @@ def run_replay(bag, into: str | None = None, params_file=None,
     from virtual_cavity.launch import orchestrate as O
     from virtual_cavity.launch.clock_watch import ClockProgress
     from virtual_cavity.ros import player_node
-    from virtual_cavity.sim.recording import prepare_recording, provenance
-    from virtual_cavity.sim.recording import ts_ns as ts_ns_of
-    from virtual_cavity.storage.bag import BagError, bag_info
 
     say = log or (lambda s: None)
+    plan = _plan_replay(bag, into, params_file, overrides, out_dir, real_time_factor,
+                        domain_id, discovery_range, env, reply_timeout_s, discovery_timeout_s,
+                        run_timeout_s)
+    procs: dict[str, O._Proc] = {}
+    failure = ''
+    watch = None
+    t_start = time.monotonic()
+    try:
+        _start_replay_nodes(plan, procs, bag, into, params_file is None and not overrides,
+                            discovery_timeout_s, reply_timeout_s, python, say)
+        if on_started is not None:
+            on_started({p.name: p.pid for p in procs.values()})
+        if progress:
+            scan = plan.scan
+            watch = ClockProgress(plan.n, scan['ts_ns'] / 1e9, f'replay of {Path(bag).name}',
+                                  plan.penv, first_step=scan['first_step'], python=python,
+                                  topic=T.CLOCK if scan['clock_every'] else T.PROBE,
+                                  log_path=plan.logs / 'progress.log')
+        failure = _watch_player(procs, t_start + plan.run_timeout_s, plan.run_timeout_s,
+                                grace_s)
+    finally:
+        if watch is not None:
+            watch.close(O._steps_done(plan.run_dir / player_node.RUN_FILE))
+        if failure:
+            plan.abort_file.write_text(failure)
+        codes = {}
+        # the player last: it finalises the bag with why the replay stopped
+        for r in sorted(procs, key=lambda r: r == 'player'):
+            codes[r] = procs[r].stop(grace_s)
+    say('stopped ' + ', '.join(f'{procs[r].name} (exit {O._code(c)})' for r, c in codes.items()))
+    res = _replay_result(bag, into, plan, failure)
+    if res.status == 'failed':
+        raise ReplayError(res.reason or 'the replay failed', res)
+    return res
+
+
+@dataclass
+class _ReplayPlan:
+    """What a replay runs, decided before any process starts (:func:`_plan_replay`).
+
+    Attributes
+    ----------
+    scan : dict
+        The replayed recording (:func:`scan_bag`).
+    base, run_dir, logs, new_bag : Path
+        The output directory, the replay's files, its logs and the new recording.
+    files : dict
+        The files of the result by name (filled in as they are made).
+    penv : dict
+        The environment of the nodes.
+    play_p : dict
+        The player node's parameters.
+    abort_file : Path
+        Where the orchestrator writes why it stops the replay (the new bag's run status).
+    n : int
+        Steps of the recording.
+    run_timeout_s : float
+        Wall-clock bound of the replay [s].
+    """
+
+    scan: dict
+    base: Path
+    run_dir: Path
+    logs: Path
+    new_bag: Path
+    files: dict
+    penv: dict
+    play_p: dict
+    abort_file: Path
+    n: int
+    run_timeout_s: float
+
+
+def _plan_replay(bag, into, params_file, overrides, out_dir, real_time_factor, domain_id,
+                 discovery_range, env, reply_timeout_s, discovery_timeout_s,
+                 run_timeout_s) -> _ReplayPlan:
+    """Check the input (BagError / ConfigError before anything starts), make the replay's
+    directory, its parameters and provenance, and the player's parameters (the arguments are
+    :func:`run_replay`'s)."""
+    # local: start-up (see the top of the module)
+    from virtual_cavity.launch import orchestrate as O
+    from virtual_cavity.sim.recording import prepare_recording, provenance
+    from virtual_cavity.sim.recording import ts_ns as ts_ns_of
+
     if into is not None and into not in ROLES_INTO:
         raise ConfigError('vcav replay', '--into', f'{into!r}: must be one of {", ".join(ROLES_INTO)}')
     scan = scan_bag(bag)
@@ -211,74 +292,85 @@ def run_replay(bag, into: str | None = None, params_file=None,
         per_step = 2e-3 if real_time_factor <= 0 else max(2e-3, 2 * scan['ts_ns'] / 1e9
                                                           / real_time_factor)
         run_timeout_s = discovery_timeout_s + 60.0 + n * per_step
+    return _ReplayPlan(scan, base, run_dir, logs, new_bag, files, penv, play_p, abort_file, n,
+                       run_timeout_s)
 
-    procs: dict[str, O._Proc] = {}
+
+def _start_replay_nodes(plan: _ReplayPlan, procs: dict, bag, into, apply_sets: bool,
+                        discovery_timeout_s: float, reply_timeout_s: float, python: str,
+                        say) -> None:
+    """Start the controller replayed into (with the recording's parameter sets when
+    ``apply_sets``), then the player, into ``procs`` (by role; filled as they start, so that
+    the caller stops what did)."""
+    # local: start-up (see the top of the module); rclpy (the player node) when a replay runs
+    from virtual_cavity.launch import orchestrate as O
+    from virtual_cavity.ros import player_node
+
+    files, logs, penv = plan.files, plan.logs, plan.penv
+    if into:
+        ctrl_p = {'start_timeout_s': float(discovery_timeout_s + 30.0),
+                  'idle_timeout_s': float(reply_timeout_s + 10.0)}
+        sched = _recorded_sets(bag, into, apply_sets, plan.run_dir, say)
+        if sched:
+            ctrl_p['parameter_schedule_file'] = files['parameter_schedule'] = sched
+        name = O.NODES[into][0]
+        procs[into] = O._Proc(name, O.node_command(into, files['params'], ctrl_p, python),
+                              penv, logs / f'{name}.log')
+    procs['player'] = O._Proc('player_node', player_node.command(plan.play_p, python), penv,
+                              logs / 'player_node.log')
+    for r, p in procs.items():
+        files[f'log_{r}'] = str(p.log_path)
+    say(f'started {", ".join(f"{p.name} (pid {p.pid})" for p in procs.values())}; '
+        f'ROS_DOMAIN_ID={penv.get("ROS_DOMAIN_ID", "0 (default)")}')
+
+
+def _watch_player(procs: dict, deadline: float, run_timeout_s: float, grace_s: float) -> str:
+    """Wait for the player to finish (then for it to exit), watching the controller and the
+    ``deadline`` (monotonic [s]); returns why the replay failed ('' when it did not)."""
+    # local: start-up (see the top of the module)
+    from virtual_cavity.launch import orchestrate as O
+
+    player = procs['player']
     failure = ''
-    watch = None
-    t_start = time.monotonic()
-    try:
-        if into:
-            ctrl_p = {'start_timeout_s': float(discovery_timeout_s + 30.0),
-                      'idle_timeout_s': float(reply_timeout_s + 10.0)}
-            sched = _recorded_sets(bag, into, params_file is None and not overrides,
-                                   run_dir, say)
-            if sched:
-                ctrl_p['parameter_schedule_file'] = files['parameter_schedule'] = sched
-            name = O.NODES[into][0]
-            procs[into] = O._Proc(name, O.node_command(into, files['params'], ctrl_p, python),
-                                  penv, logs / f'{name}.log')
-        procs['player'] = O._Proc('player_node', player_node.command(play_p, python), penv,
-                                  logs / 'player_node.log')
+    while True:
+        rc = player.poll()
+        if rc is not None:
+            break
         for r, p in procs.items():
-            files[f'log_{r}'] = str(p.log_path)
-        say(f'started {", ".join(f"{p.name} (pid {p.pid})" for p in procs.values())}; '
-            f'ROS_DOMAIN_ID={penv.get("ROS_DOMAIN_ID", "0 (default)")}')
-        if on_started is not None:
-            on_started({p.name: p.pid for p in procs.values()})
-        if progress:
-            watch = ClockProgress(n, scan['ts_ns'] / 1e9, f'replay of {Path(bag).name}', penv,
-                                  first_step=scan['first_step'], python=python,
-                                  topic=T.CLOCK if scan['clock_every'] else T.PROBE,
-                                  log_path=logs / 'progress.log')
-        player = procs['player']
-        deadline = t_start + run_timeout_s
-        while True:
-            rc = player.poll()
-            if rc is not None:
+            if r != 'player' and p.poll() not in (None, 0):
+                failure = (f'{p.name} (pid {p.pid}) exited with code {O._code(p.poll())} '
+                           f'during the replay.\n  last lines of {p.log_path}:\n{p.tail()}')
                 break
-            for r, p in procs.items():
-                if r != 'player' and p.poll() not in (None, 0):
-                    failure = (f'{p.name} (pid {p.pid}) exited with code {O._code(p.poll())} '
-                               f'during the replay.\n  last lines of {p.log_path}:\n{p.tail()}')
-                    break
-            if failure:
-                break
-            if time.monotonic() > deadline:
-                failure = (f'the replay did not finish within {run_timeout_s:.0f} s; '
-                           f'player_node is stopped.\n  last lines of {player.log_path}:\n'
-                           f'{player.tail()}')
-                break
-            time.sleep(0.05)
-        if not failure:
-            if rc != 0:
-                failure = (f'player_node (pid {player.pid}) exited with code {O._code(rc)}: '
-                           f'{O._error_line(player)}\n  last lines of {player.log_path}:\n'
-                           f'{player.tail()}')
-            else:
-                O.wait_for_exit(procs, 'player', grace_s)
-    finally:
-        if watch is not None:
-            watch.close(O._steps_done(run_dir / player_node.RUN_FILE))
         if failure:
-            abort_file.write_text(failure)
-        codes = {}
-        # the player last: it finalises the bag with why the replay stopped
-        for r in sorted(procs, key=lambda r: r == 'player'):
-            codes[r] = procs[r].stop(grace_s)
-    say('stopped ' + ', '.join(f'{procs[r].name} (exit {O._code(c)})' for r, c in codes.items()))
-    files['logs'] = str(logs)
+            break
+        if time.monotonic() > deadline:
+            failure = (f'the replay did not finish within {run_timeout_s:.0f} s; '
+                       f'player_node is stopped.\n  last lines of {player.log_path}:\n'
+                       f'{player.tail()}')
+            break
+        time.sleep(0.05)
+    if not failure:
+        if rc != 0:
+            failure = (f'player_node (pid {player.pid}) exited with code {O._code(rc)}: '
+                       f'{O._error_line(player)}\n  last lines of {player.log_path}:\n'
+                       f'{player.tail()}')
+        else:
+            O.wait_for_exit(procs, 'player', grace_s)
+    return failure
+
+
+def _replay_result(bag, into, plan: _ReplayPlan, failure: str) -> ReplayResult:
+    """The result of the replay from the player's summary and the new recording (its status,
+    counts, and the answered topic against the recorded one), written to ``replay.json``;
+    raises ReplayError when the replay failed (``failure`` or an unreadable new bag)."""
+    # local: start-up (see the top of the module); rclpy (the player node) when a replay runs
+    from virtual_cavity.ros import player_node
+    from virtual_cavity.storage.bag import BagError, bag_info
+
+    files, new_bag = plan.files, plan.new_bag
+    files['logs'] = str(plan.logs)
     summary = {}
-    pf = run_dir / player_node.RUN_FILE
+    pf = plan.run_dir / player_node.RUN_FILE
     if pf.is_file():
         summary = json.loads(pf.read_text())
     counts: dict[str, int] = {}
@@ -300,11 +392,9 @@ def run_replay(bag, into: str | None = None, params_file=None,
                        bag=str(new_bag), source=str(bag), into=into,
                        steps=int(summary.get('steps', 0)), player=summary, counts=counts,
                        comparison=comparison, files=files)
-    (base / 'replay.json').write_text(json.dumps(res.to_json(), indent=1, default=str))
+    (plan.base / 'replay.json').write_text(json.dumps(res.to_json(), indent=1, default=str))
     if failure:
         raise ReplayError(failure, res)
-    if res.status == 'failed':
-        raise ReplayError(res.reason or 'the replay failed', res)
     return res
 
 
