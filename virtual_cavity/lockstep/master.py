@@ -30,6 +30,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
+from typing import NamedTuple
 
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import (ACCEPTED, DUPLICATE, STALE, LateAnswers, Pacer,
@@ -157,6 +158,33 @@ class StepSource:
     def final_line(self, summary: dict) -> str:
         """The log line of the end of the run."""
         return f'{summary.get("status")}'
+
+
+class RunEnd(NamedTuple):
+    """How a lockstep run ended (:meth:`LockstepMaster.run`, for its end).
+
+    Attributes
+    ----------
+    status : str
+        'completed', the plant's stop status or 'failed'.
+    reason : str
+        Why it did not complete ('' when it did).
+    stopped : float or None
+        Simulated time at which the step source stopped the run [s] (None: it did not).
+    k_done : int
+        Steps done.
+    exit_code : int
+        0, 2 (failed) or 130 (interrupted).
+    wall : float
+        Wall time of the steps [s] (without the pauses of a run that completed).
+    """
+
+    status: str
+    reason: str
+    stopped: float | None
+    k_done: int
+    exit_code: int
+    wall: float
 
 
 class LockstepMaster:
@@ -536,6 +564,17 @@ class LockstepMaster:
             exit_code = 130
             k_done = source.failed(k_done, True)
         gc.enable()
+        return self._finish(source, close_bag, summary,
+                            RunEnd(status, reason, stopped, k_done, exit_code, wall))
+
+    def _finish(self, source, close_bag, summary: dict[str, object], end: RunEnd) -> int:
+        """The end of a run (however it ended, ``end``): the rest of the series into the bag
+        and the bag closed, the summary completed and written, the recorder given the time to
+        take what was published after a failure, the final status, the linger, every channel
+        closed; returns the exit code."""
+        tracker, rec, feed, pacer = self.tracker, self.rec, self.feed, self.pacer
+        log, err = self.log, self.error_cls
+        status, reason, stopped, k_done, exit_code, wall = end
         finished = reason
         if feed is not None:
             try:
