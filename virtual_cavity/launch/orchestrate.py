@@ -293,7 +293,106 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         shows the end of its log); ``.result`` holds the partial result when there is one.
     """
     say = log or (lambda s: None)
-    external = tuple(external)
+    plan = _plan_distributed(scenario, duration_s, out_dir, tuple(external), domain_id,
+                             discovery_range, static_peers, env, reply_timeout_s,
+                             discovery_timeout_s, external_wait_s, real_time_factor, clock_every,
+                             run_timeout_s, node_overrides, record, real_time, record_extra)
+    sc, files = plan.sc, plan.files
+    procs: dict[str, _Proc] = {}
+    failure = ''
+    watch = None
+    t_start = time.monotonic()
+    try:
+        _start_nodes(plan, procs, python, node_prefix, node_modules, say)
+        if on_started is not None:
+            on_started({NODES[r][0]: p.pid for r, p in procs.items()})
+        if progress:
+            watch = ClockProgress(plan.n, sc.plant.ts_s, f'scenario {sc.name}', plan.penv,
+                                  python=python, log_path=plan.logs / 'progress.log',
+                                  enabled=clock_every > 0)
+        rc, dead, failure = _watch_time_master(procs, t_start + plan.run_timeout_s,
+                                               plan.run_timeout_s, reply_timeout_s, grace_s, say)
+        failure = failure or _failure_of(procs, rc, dead, grace_s)
+    finally:
+        if watch is not None:
+            watch.close(_steps_done(plan.run_dir / 'cavity_run.json'))
+        if failure and plan.abort_file is not None:  # why the run stops, for the bag's run_status
+            plan.abort_file.write_text(failure)
+        # every node at once (so that stopping takes the slowest node's time, not the sum:
+        # Ctrl-C ends a run within about a second), the recorder last: it takes what the
+        # others published before they stopped
+        codes = stop_processes(procs, grace_s)
+    say('stopped ' + ', '.join(f'{NODES[r][0]} (pid {procs[r].pid}, exit {_code(c)})'
+                               for r, c in codes.items()))
+    files['logs'] = str(plan.logs)
+    result = collect_result(sc, plan.run_dir, files)
+    if record:
+        failure = _check_recording(plan.base, result, files, failure, codes, procs, record_extra,
+                                   say)
+    return _final_result(result, failure, plan.run_dir, codes, procs, say)
+
+
+@dataclass
+class _DistributedPlan:
+    """What a distributed run starts, decided before any process does
+    (:func:`_plan_distributed`).
+
+    Attributes
+    ----------
+    external, roles : tuple of str
+        The controller roles awaited from outside, and every controller role of the run.
+    sc : Scenario
+        The scenario with the run's duration.
+    base, run_dir, logs : Path
+        The output directory, the distributed files and the logs.
+    params_file : Path
+        The ROS 2 parameter file of the nodes.
+    penv : dict
+        The environment of the nodes.
+    n : int
+        Steps of the run.
+    run_timeout_s : float
+        Wall-clock bound of the run [s].
+    overrides : dict
+        Extra parameters by role.
+    cavity_p, ctrl_p : dict
+        The parameters of the cavity node and of the controller nodes.
+    recorder_p : dict or None
+        The extra-topics recorder's parameters (None: none is started).
+    ready : Path or None
+        The file the extra-topics recorder writes once subscribed.
+    abort_file : Path or None
+        Where the orchestrator writes why it stops the run (the bag's run status).
+    files : dict
+        The files of the result by name (filled in as they are made).
+    """
+
+    external: tuple
+    roles: tuple
+    sc: Scenario
+    base: Path
+    run_dir: Path
+    logs: Path
+    params_file: Path
+    penv: dict
+    n: int
+    run_timeout_s: float
+    overrides: dict
+    cavity_p: dict
+    ctrl_p: dict
+    recorder_p: dict | None
+    ready: Path | None
+    abort_file: Path | None
+    files: dict
+
+
+def _plan_distributed(scenario, duration_s, out_dir, external, domain_id, discovery_range,
+                      static_peers, env, reply_timeout_s, discovery_timeout_s, external_wait_s,
+                      real_time_factor, clock_every, run_timeout_s, node_overrides, record,
+                      real_time, record_extra) -> _DistributedPlan:
+    """Check the roles (ValueError), make the run's directory and parameter file, the bag
+    (``record``) and the parameters of every node (the arguments are
+    :func:`run_distributed`'s)."""
     for r in external:
         if r not in CONTROLLER_ROLES:
             raise ValueError(f'external role {r!r}: must be one of {", ".join(CONTROLLER_ROLES)}')
@@ -332,78 +431,66 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     }
     cavity_p.update(overrides['cavity'])
     abort_file = None
-    extra_bag = base / EXTRA_BAG
     if record:
         # the time master writes the bag itself (docs/distributed.md, "Recording")
         abort_file = prepare_bag(sc, base / 'bag', run_dir, cavity_p)
     if record_extra and not record:
         raise ValueError('record_extra: the extra topics go into the run\'s bag (record=True)')
-    if record_extra:
-        # foreign topics: a recorder_node beside the time master, its storage file added to
-        # the run's bag when the run has ended (storage/merge.py)
-        if extra_bag.exists():
-            shutil.rmtree(extra_bag)
-        ready = run_dir / 'extra_recorder.ready'
-        ready.unlink(missing_ok=True)
-        recorder_p = {'bag': str(extra_bag), 'extra_topics': list(record_extra),
-                      'engine': 'distributed', 'drain_s': 0.3, 'extra_ready_file': str(ready)}
+    recorder_p, ready = _plan_extra_recorder(base, run_dir, record_extra)
     ctrl_p = {'start_timeout_s': float(disc + 30.0),
               'idle_timeout_s': float(reply_timeout_s + 10.0)}
     if real_time:
         ctrl_p['latest_only'] = True     # the newest sample only: no backlog, no old answers
-
-    procs: dict[str, _Proc] = {}
     files = {'params': str(params_file), 'series': str(run_dir / 'series.npz'),
              'run': str(run_dir / 'cavity_run.json')}
-    failure = ''
-    watch = None
-    t_start = time.monotonic()
-    try:
-        if record_extra:
-            procs['recorder'] = _start('recorder', params_file, recorder_p, python, penv, logs,
-                                       node_prefix, files)
-            # the run starts once the extra topics are subscribed (their first messages are
-            # not lost), or after EXTRA_WAIT_S when one of them has no publisher yet
-            if not _wait_for_file(ready, procs['recorder'], EXTRA_WAIT_S):
-                say(f'not every extra topic has a publisher after {EXTRA_WAIT_S:g} s: the run '
-                    'starts; they are recorded from when they appear')
-        for role in roles:
-            if role in external:
-                continue
-            p = dict(ctrl_p)
-            p.update(overrides[role])
-            procs[role] = _start(role, params_file, p, python, penv, logs, node_prefix, files,
-                                 node_modules)
-        procs['cavity'] = _start('cavity', params_file, cavity_p, python, penv, logs,
-                                 node_prefix, files, node_modules)
-        say(f'started {", ".join(f"{NODES[r][0]} (pid {p.pid})" for r, p in procs.items())}; '
-            f'ROS_DOMAIN_ID={penv.get("ROS_DOMAIN_ID", "0 (default)")}'
-            + (f'; waiting for external {", ".join(external)} controller(s)' if external else ''))
-        if on_started is not None:
-            on_started({NODES[r][0]: p.pid for r, p in procs.items()})
-        if progress:
-            watch = ClockProgress(n, sc.plant.ts_s, f'scenario {sc.name}', penv, python=python,
-                                  log_path=logs / 'progress.log',
-                                  enabled=clock_every > 0)
-        rc, dead, failure = _watch_time_master(procs, t_start + run_timeout_s, run_timeout_s,
-                                               reply_timeout_s, grace_s, say)
-        failure = failure or _failure_of(procs, rc, dead, grace_s)
-    finally:
-        if watch is not None:
-            watch.close(_steps_done(run_dir / 'cavity_run.json'))
-        if failure and abort_file is not None:     # why the run stops, for the bag's run_status
-            abort_file.write_text(failure)
-        # every node at once (so that stopping takes the slowest node's time, not the sum:
-        # Ctrl-C ends a run within about a second), the recorder last: it takes what the
-        # others published before they stopped
-        codes = stop_processes(procs, grace_s)
-    say('stopped ' + ', '.join(f'{NODES[r][0]} (pid {procs[r].pid}, exit {_code(c)})'
-                               for r, c in codes.items()))
-    files['logs'] = str(logs)
-    result = collect_result(sc, run_dir, files)
-    if record:
-        failure = _check_recording(base, result, files, failure, codes, procs, record_extra, say)
-    return _final_result(result, failure, run_dir, codes, procs, say)
+    return _DistributedPlan(external, roles, sc, base, run_dir, logs, params_file, penv, n,
+                            run_timeout_s, overrides, cavity_p, ctrl_p, recorder_p, ready,
+                            abort_file, files)
+
+
+def _plan_extra_recorder(base: Path, run_dir: Path, record_extra) -> tuple[dict | None, Path | None]:
+    """The parameters of the recorder of the foreign topics ``record_extra`` and the file it
+    writes once subscribed ((None, None) without such topics).  It records beside the time
+    master; its storage file is added to the run's bag when the run has ended
+    (storage/merge.py)."""
+    if not record_extra:
+        return None, None
+    extra_bag = base / EXTRA_BAG
+    if extra_bag.exists():
+        shutil.rmtree(extra_bag)
+    ready = run_dir / 'extra_recorder.ready'
+    ready.unlink(missing_ok=True)
+    return ({'bag': str(extra_bag), 'extra_topics': list(record_extra), 'engine': 'distributed',
+             'drain_s': 0.3, 'extra_ready_file': str(ready)}, ready)
+
+
+def _start_nodes(plan: _DistributedPlan, procs: dict, python: str, node_prefix, node_modules,
+                 say) -> None:
+    """Start the extra-topics recorder (and wait until it is subscribed), the controller
+    nodes not awaited from outside, then the cavity node, into ``procs`` (by role; filled as
+    they start, so that the caller stops what did)."""
+    params_file, penv, logs, files = plan.params_file, plan.penv, plan.logs, plan.files
+    if plan.recorder_p is not None:
+        procs['recorder'] = _start('recorder', params_file, plan.recorder_p, python, penv, logs,
+                                   node_prefix, files)
+        # the run starts once the extra topics are subscribed (their first messages are
+        # not lost), or after EXTRA_WAIT_S when one of them has no publisher yet
+        if not _wait_for_file(plan.ready, procs['recorder'], EXTRA_WAIT_S):
+            say(f'not every extra topic has a publisher after {EXTRA_WAIT_S:g} s: the run '
+                'starts; they are recorded from when they appear')
+    for role in plan.roles:
+        if role in plan.external:
+            continue
+        p = dict(plan.ctrl_p)
+        p.update(plan.overrides[role])
+        procs[role] = _start(role, params_file, p, python, penv, logs, node_prefix, files,
+                             node_modules)
+    procs['cavity'] = _start('cavity', params_file, plan.cavity_p, python, penv, logs,
+                             node_prefix, files, node_modules)
+    say(f'started {", ".join(f"{NODES[r][0]} (pid {p.pid})" for r, p in procs.items())}; '
+        f'ROS_DOMAIN_ID={penv.get("ROS_DOMAIN_ID", "0 (default)")}'
+        + (f'; waiting for external {", ".join(plan.external)} controller(s)'
+           if plan.external else ''))
 
 
 def _watch_time_master(procs: Mapping[str, _Proc], deadline: float, run_timeout_s: float,
