@@ -74,9 +74,11 @@ def test_a_replay_shows_its_progress_during_the_replay(run_dir, tmp_path, capsys
     out, _, _ = run_dir
     monkeypatch.setattr(progress, 'LOG_INTERVAL_S', 0.0)
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    # paced at 0.05 x real time: 3 s of wall time to follow
+    # paced at 0.02 x real time: 7.5 s of wall time to follow (the /clock watcher is a process
+    # of its own, best effort: on a loaded machine its start and discovery took over 3 s, and
+    # at 0.05 x it saw only the end)
     assert main(['replay', str(out / 'bag'), '--out', str(tmp_path / 'rep'), '--domain', '226',
-                 '--real-time-factor', '0.05']) == 0
+                 '--real-time-factor', '0.02']) == 0
     seen = _counts(capsys.readouterr().err, 'replay of bag')
     assert seen and all(total == STEPS for _, total in seen)
     assert any(0 < done < STEPS for done, _ in seen), seen
