@@ -23,6 +23,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -336,13 +337,27 @@ def test_malformed_input_is_a_clear_error_exit_2_never_a_traceback(recorded, tmp
 @pytest.mark.skipif(not hasattr(os, 'SCHED_IDLE'), reason='Linux only')
 def test_recorder_threads_go_under_sched_idle():
     # the recorder takes only the CPU time the lockstep leaves idle: every thread of its
-    # process (the DDS threads too) is put under SCHED_IDLE
-    code = ('import os, threading; from virtual_cavity.ros.recorder_node import _sched_idle; '
-            'ev = threading.Event(); t = threading.Thread(target=ev.wait); t.start(); '
-            'before = [os.sched_getscheduler(int(x)) for x in os.listdir("/proc/self/task")]; '
-            '_sched_idle(); '
-            'after = [os.sched_getscheduler(int(x)) for x in os.listdir("/proc/self/task")]; '
-            'ev.set(); print(before.count(os.SCHED_IDLE), after.count(os.SCHED_IDLE), len(after))')
+    # process (the DDS threads too) is put under SCHED_IDLE.  The child measures, then puts its
+    # threads back under SCHED_OTHER before it prints and exits: under SCHED_IDLE beside two
+    # busy processes its exit starved (a loaded suite run timed out after 60 s)
+    code = textwrap.dedent("""
+        import os, threading
+        from virtual_cavity.ros.recorder_node import _sched_idle
+        ev = threading.Event()
+        t = threading.Thread(target=ev.wait)
+        t.start()
+        tasks = lambda: [int(x) for x in os.listdir('/proc/self/task')]
+        before = [os.sched_getscheduler(x) for x in tasks()]
+        _sched_idle()
+        after = [os.sched_getscheduler(x) for x in tasks()]
+        for x in tasks():
+            try:
+                os.sched_setscheduler(x, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
+        ev.set()
+        print(before.count(os.SCHED_IDLE), after.count(os.SCHED_IDLE), len(after))
+    """)
     p = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
     # every thread: the main one, the one started here, and the threads of what the module
