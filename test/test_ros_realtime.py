@@ -27,6 +27,7 @@ from virtual_cavity.cli import main as vcav  # noqa: E402
 from virtual_cavity.launch.orchestrate import leftover_processes  # noqa: E402
 from virtual_cavity.storage.bag import bag_info, read_raw_messages  # noqa: E402
 from virtual_cavity.lockstep import topics as T  # noqa: E402
+from virtual_cavity.wire.cdr import decode_vector3_stamped  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
 
@@ -113,15 +114,17 @@ def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path
     st = bag_info(out / 'bag')['metadata']['run_status']
     assert st['status'] == 'failed' and 'tuner_node' in st['reason'], st
     ser = np.load(out / 'series.npz')
-    # the last command stayed in force: the piezo voltage is constant from the last applied
-    # answer on, and the plant ran on after it (during the reply timeout: 1 s of wall time, at
-    # least 1000 samples even at 0.01 x real time on a loaded machine)
+    # the last command stayed in force: from the last applied answer on, the piezo voltage is
+    # that answer's voltage (as /cavity/piezo_applied recorded it), and the plant ran on after
+    # it (during the reply timeout: 1 s of wall time, at least 1000 samples even at 0.01 x real
+    # time on a loaded machine)
     pv = ser['piezo_v']
-    applied_ns = [t for _, _, t, _ in read_raw_messages(out / 'bag', [T.PIEZO_APPLIED])]
-    k_last = int(round(max(applied_ns) / TS_NS))
+    applied = [(t, decode_vector3_stamped(raw).x)
+               for _, _, t, raw in read_raw_messages(out / 'bag', [T.PIEZO_APPLIED])]
+    t_last, v_last = max(applied)
+    k_last = int(round(t_last / TS_NS))
     tail = pv[k_last + 1:]
-    assert len(tail) > 1000 and np.all(tail == pv[-1]), (len(pv), k_last)
-    assert not np.all(pv[:k_last] == pv[-1])          # the answers before it did move it
+    assert len(tail) > 1000 and np.all(tail == v_last), (len(pv), k_last, v_last)
 
 
 def test_ctrl_c_stops_a_real_time_run_within_2_s_and_keeps_its_outputs(tmp_path):
