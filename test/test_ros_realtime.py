@@ -93,7 +93,9 @@ def test_real_time_run_keeps_real_time_and_its_bag_replays_bit_for_bit(tmp_path,
 
 def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path):
     out = tmp_path / 'rt'
-    p = _run(out, 211, '--reply-timeout', '1', duration='20')
+    # a reply timeout of 4 s: the tuner's first answer comes 0.24 s after the start here, but
+    # took over 1 s beside two busy processes (the run then failed before the SIGSTOP)
+    p = _run(out, 211, '--reply-timeout', '4', duration='20')
     pids = {}
     try:
         pids = _in_its_loop(p, out)
@@ -108,7 +110,7 @@ def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path
         t_end = time.time()
         assert p.returncode == 4, err
         assert 'tuner_node' in err and 'reply_timeout_s' in err and 'Traceback' not in err, err
-        assert t_end - t_stop < 1.0 + 10.0, t_end - t_stop
+        assert t_end - t_stop < 4.0 + 10.0, t_end - t_stop
     finally:
         H.stop(pids.values())
     st = bag_info(out / 'bag')['metadata']['run_status']
@@ -116,7 +118,7 @@ def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path
     ser = np.load(out / 'series.npz')
     # the last command stayed in force: from the last applied answer on, the piezo voltage is
     # that answer's voltage (as /cavity/piezo_applied recorded it), and the plant ran on after
-    # it (during the reply timeout: 1 s of wall time, at least 1000 samples even at 0.01 x real
+    # it (during the reply timeout: 4 s of wall time, at least 1000 samples even at 0.01 x real
     # time on a loaded machine)
     pv = ser['piezo_v']
     applied = [(t, decode_vector3_stamped(raw).x)
