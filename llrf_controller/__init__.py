@@ -5,9 +5,9 @@ Use :func:`make_controller`; the returned object has ``reset()`` and
 at ``t_k`` with the probe sample of ``t_k``; its drive acts over ``[t_k, t_k + Ts)``
 (docs/interfaces.md).
 
-Modules: :mod:`.discrete_pi` (the Eq. 1 core, shared with the tuner loop), :mod:`.pi` (I/Q PI),
-:mod:`.eso` (ESO gains, ZOH), :mod:`.adrc` (MIMO ADRC), :mod:`.base` (the compiled step both
-share), :mod:`.setpoint` (set point and ramp).
+Modules: :mod:`.pi` (I/Q PI), :mod:`.adrc` (MIMO ADRC), :mod:`.base` (the compiled step both
+share), :mod:`.setpoint` (set point and ramp); the Eq. 1 gains (:class:`DiscretePI`) and the
+ESO helpers are :mod:`virtual_cavity.control`, shared with the tuner loop.
 """
 from __future__ import annotations
 
@@ -15,8 +15,9 @@ from llrf_controller.params import LlrfParams
 
 from virtual_cavity.model.params import PlantParams
 
+from virtual_cavity.control.discrete_pi import DiscretePI
+
 from .adrc import RfAdrc
-from .discrete_pi import DiscretePI
 from .pi import IqPiController
 from . import quench
 from .setpoint import Setpoint

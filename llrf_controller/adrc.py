@@ -52,7 +52,7 @@ import numpy as np
 
 from . import kernels as kn
 from .base import RfControllerBase
-from .eso import eso_gains, zoh
+from virtual_cavity.control.eso import eso_gains, zoh
 from .setpoint import Setpoint
 
 __all__ = ['RfAdrc', 'rf_eso_matrices']

@@ -26,7 +26,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PHYSICS = [f'virtual_cavity/model/{m}.py' for m in
            ('cavity', 'mechanics', 'piezo', 'microphonics', 'amplifier', 'beam', 'plant', 'params')]
-CONTROLLERS = sorted(str(p.relative_to(ROOT)) for pkg in ('llrf_controller', 'tuner_controller')
+CONTROLLERS = sorted(str(p.relative_to(ROOT)) for pkg in ('llrf_controller', 'tuner_controller',
+                                                           'virtual_cavity/control')
                      for p in (ROOT / pkg).glob('*.py')
                      if p.name not in ('node.py', 'kernels.py', '__init__.py'))
 #: the methods of a controller class that are checked (the others are helpers)

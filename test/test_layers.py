@@ -6,6 +6,7 @@ level or inside a function):
     virtual_cavity (version), virtual_cavity.jit, virtual_cavity.threads (one BLAS thread),
     virtual_cavity.wire (CDR codec, stamps)
     virtual_cavity.model        the physics
+    virtual_cavity.control      what both controller packages use (the PI's gains, ESO helpers)
     llrf_controller, tuner_controller   the controllers (not their node modules)
     virtual_cavity.lockstep     the lockstep protocol and the topic contract
     virtual_cavity.storage      CDR, MCAP/rosbag2 I/O
@@ -28,6 +29,7 @@ PACKAGES = ('virtual_cavity', 'llrf_controller', 'tuner_controller')
 LAYERS = [
     ('virtual_cavity', 'virtual_cavity.jit', 'virtual_cavity.threads', 'virtual_cavity.wire'),
     ('virtual_cavity.model',),
+    ('virtual_cavity.control',),
     ('llrf_controller', 'tuner_controller'),
     ('virtual_cavity.lockstep',),
     ('virtual_cavity.storage',),
@@ -114,6 +116,23 @@ def test_every_import_goes_down_the_layers():
             if layer_of(target) > lm:
                 bad.append(f'{path.relative_to(ROOT)}:{line}: {mod} (layer {lm}) imports '
                            f'{target} (layer {layer_of(target)})')
+    assert not bad, '\n'.join(bad)
+
+
+def test_the_controller_packages_import_neither_each_other_nor_the_engines():
+    """What both controller packages use is below them (virtual_cavity.control); neither
+    imports its sibling, and a node module imports no engine (virtual_cavity.sim)."""
+    known = modules()
+    bad = []
+    for mod, path in known.items():
+        pkg = mod.split('.')[0]
+        if pkg not in ('llrf_controller', 'tuner_controller'):
+            continue
+        sibling = 'tuner_controller' if pkg == 'llrf_controller' else 'llrf_controller'
+        for name, line, _ in imports(path, mod):
+            target = own(name, known)
+            if target.split('.')[0] == sibling or target.startswith('virtual_cavity.sim.engine'):
+                bad.append(f'{path.relative_to(ROOT)}:{line}: {mod} imports {target}')
     assert not bad, '\n'.join(bad)
 
 

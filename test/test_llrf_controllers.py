@@ -12,7 +12,8 @@ from scipy.signal import freqz, lfilter
 
 import llrf_controller
 from llrf_controller.adrc import RfAdrc, rf_eso_matrices
-from llrf_controller.discrete_pi import DiscretePI
+from llrf_controller.pi import IqPiController
+from virtual_cavity.control.discrete_pi import DiscretePI
 from llrf_controller.setpoint import Setpoint
 from llrf_controller.params import LlrfParams
 
@@ -41,22 +42,27 @@ def simulate(ctrl, n, dist=0.0, dist_on=0, dw_rad_s=0.0, b0_plant=B0):
 
 
 # --------------------------------------------------------------------------- DiscretePI (Eq. 1)
-def test_discrete_pi_equals_eq1_lfilter():
+def test_iq_pi_equals_eq1_lfilter():
+    """The production RF PI (the compiled kernel) is Eq. 1 on each channel's error r - y."""
     kp, ki, ts = 2e-6, 5e-3, TS_S
     rng = np.random.default_rng(0)
-    e = rng.normal(scale=1e6, size=5000)
-    pi = DiscretePI(kp, ki, ts)
-    u = np.array([pi.step(float(x)) for x in e])
+    y = rng.normal(scale=1e6, size=(3000, 2))
+    ctrl = IqPiController(kp, ki, ts, Setpoint(SETPOINT_V, 30.0))
+    ctrl.reset()
+    u = np.array([ctrl.step(k * ts, float(yi), float(yq)) for k, (yi, yq) in enumerate(y)])
+    r = SETPOINT_V * np.exp(1j * math.radians(30.0))
     # g(z) = Kp + Ki Ts/(z - 1) = (Kp z + Ki Ts - Kp)/(z - 1), in powers of z^-1
-    ref = lfilter([kp, ki * ts - kp], [1.0, -1.0], e)
-    np.testing.assert_allclose(u, ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+    for ch, (rc, yc) in enumerate(((r.real, y[:, 0]), (r.imag, y[:, 1]))):
+        ref = lfilter([kp, ki * ts - kp], [1.0, -1.0], rc - yc)
+        np.testing.assert_allclose(u[:, ch], ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
 
 
-def test_discrete_pi_integrator_uses_past_errors_only():
-    pi = DiscretePI(kp=2.0, ki=10.0, ts_s=0.1)
-    assert pi.step(1.0) == 2.0          # x_0 = 0: no integral action yet at k = 0
-    assert pi.step(0.0) == 1.0          # x_1 = Ki Ts e_0
-    assert pi.step(0.0) == 1.0
+def test_iq_pi_integrator_uses_past_errors_only():
+    ctrl = IqPiController(kp=2.0, ki=10.0, ts_s=0.1, setpoint=Setpoint(1.0, 0.0))
+    ctrl.reset()
+    assert ctrl.step(0.0, 0.0, 0.0)[0] == 2.0     # x_0 = 0: no integral action yet at k = 0
+    assert ctrl.step(0.1, 1.0, 0.0)[0] == 1.0     # x_1 = Ki Ts e_0, e_1 = 0
+    assert ctrl.step(0.2, 1.0, 0.0)[0] == 1.0
 
 
 def test_discrete_pi_frequency_response_matches_freqz():
@@ -65,14 +71,19 @@ def test_discrete_pi_frequency_response_matches_freqz():
     _, h = freqz([0.55, 20.0 * 1e-4 - 0.55], [1.0, -1.0], worN=f, fs=1e4)
     np.testing.assert_allclose(pi.frequency_response(f), h, rtol=1e-12)
     assert pi.frequency_response(80.0) == pytest.approx(h[1], rel=1e-12)
+    b, a = pi.transfer_function()
+    np.testing.assert_allclose(freqz(b, a, worN=f, fs=1e4)[1], h, rtol=1e-12)
 
 
-def test_discrete_pi_clamped_does_not_wind_up():
-    pi = DiscretePI(kp=1.0, ki=100.0, ts_s=0.01)
-    for _ in range(100):
-        assert pi.step_clamped(5.0, -2.0, 2.0) == 2.0
-    assert pi.x == 0.0                  # saturated from the first sample: never integrated
-    assert pi.step_clamped(-1.0, -2.0, 2.0) == -1.0
+def test_iq_pi_clamped_does_not_wind_up():
+    """Saturated in amplitude from the first sample: the integrators never grow outward."""
+    ctrl = IqPiController(kp=1.0, ki=100.0, ts_s=0.01, setpoint=Setpoint(5.0, 0.0),
+                          drive_limit=2.0)
+    ctrl.reset()
+    for k in range(100):
+        assert ctrl.step(0.01 * k, 0.0, 0.0) == pytest.approx((2.0, 0.0), abs=1e-12)
+    assert ctrl.integrators == (0.0, 0.0)
+    assert ctrl.step(1.0, 6.0, 0.0)[0] == pytest.approx(-1.0)
 
 
 # --------------------------------------------------------------------------- set point

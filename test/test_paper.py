@@ -24,7 +24,7 @@ from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
 from virtual_cavity.model.mechanics import Mechanics, piezo_frequency_response
 from virtual_cavity.model.piezo import PiezoActuator
-from virtual_cavity.sim.engine import tuner_plant_info
+from tuner_controller import tuner_plant_info
 
 TS = 1e-5
 

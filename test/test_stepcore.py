@@ -24,7 +24,7 @@ from virtual_cavity.model import stepcore as core
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
 from virtual_cavity.model.plant import Plant, b0_per_s
-from virtual_cavity.sim.engine import tuner_plant_info
+from tuner_controller import tuner_plant_info
 from virtual_cavity.model.reference_plant import ReferencePlant
 from virtual_cavity.sim.series import FIELDS, Series
 

@@ -90,14 +90,15 @@ class _ClippedPiWithoutAntiWindup:
     """Reference for the windup test: Eq. 1 on -detuning, output clipped, always integrating."""
 
     def __init__(self, ts):
-        from llrf_controller.discrete_pi import DiscretePI
-        self.pi = DiscretePI(0.55, 20.0, ts)
+        self.kp, self.kits, self.x = 0.55, 20.0 * ts, 0.0
 
     def reset(self):
-        self.pi.reset()
+        self.x = 0.0
 
     def step(self, t, det):
-        return min(200.0, max(-200.0, self.pi.step(-det)))
+        u = self.kp * -det + self.x           # Eq. 1: u_k = kp e_k + x_k, x_k+1 = x_k + ki ts e_k
+        self.x += self.kits * -det
+        return min(200.0, max(-200.0, u))
 
 
 def test_tuner_pi_clips_at_v_max_without_windup():

@@ -12,8 +12,8 @@ Modules: :mod:`.pi` (the paper's Eq. 1 on Hz), :mod:`.adrc` (first-order ESO + l
 paper, for the actuator delay: :mod:`.dadrc` (ESO fed the delayed voltage, 'dadrc'),
 :mod:`.smith` (Smith predictor PI, 'smith_pi'), :mod:`.kalman` (Kalman narrowband canceller,
 feedforward 'kalman'), with the assumed delay and plant model of :mod:`.delaymodel`.  The PI core
-(:class:`llrf_controller.discrete_pi.DiscretePI`) and the ESO design helpers
-(:mod:`llrf_controller.eso`) are shared with the RF loop.
+(:class:`virtual_cavity.control.discrete_pi.DiscretePI`) and the ESO design helpers
+(:mod:`virtual_cavity.control.eso`) are shared with the RF loop.
 """
 from __future__ import annotations
 
@@ -25,6 +25,8 @@ from collections.abc import Callable
 import numpy as np
 
 from tuner_controller.params import TunerParams
+from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
+from virtual_cavity.model.params import PlantParams
 
 from .adrc import TunerAdrc, resolve_b0
 from .aff import AdaptiveFeedforward, feedforward_path
@@ -35,7 +37,7 @@ from .loop import OpenLoop, TunerController
 from .pi import TunerPi
 from .smith import TunerSmithPi
 
-__all__ = ['TunerPlantInfo', 'make_controller', 'TunerController', 'TunerPi', 'TunerAdrc',
+__all__ = ['TunerPlantInfo', 'tuner_plant_info', 'make_controller', 'TunerController', 'TunerPi', 'TunerAdrc',
            'TunerDelayedAdrc', 'TunerSmithPi', 'KalmanCanceller', 'OpenLoop',
            'AdaptiveFeedforward', 'feedforward_path', 'assumed_delay_s']
 
@@ -57,6 +59,17 @@ class TunerPlantInfo:
     #: smith_pi and of the Kalman canceller; 0: not known)
     static_hz_per_v: float = 0.0
     corner_hz: float = 0.0
+
+
+def tuner_plant_info(p: PlantParams, rate_divider: int = 1) -> TunerPlantInfo:
+    """What a model-based tuner controller knows of the plant ``p`` (its piezo path, from
+    :mod:`virtual_cavity.model.mechanics`); ``rate_divider`` (the tuner runs every N plant
+    samples) does not change it."""
+    return TunerPlantInfo(
+        b_hf_hz_per_s_v=piezo_hf_gain_hz_per_s_v(p.piezo),
+        path_response=lambda f: piezo_frequency_response(p.mechanics, p.piezo, f),
+        ts_plant_s=p.ts_s, delay_s=p.piezo.delay_s, static_hz_per_v=p.piezo.static_hz_per_v,
+        corner_hz=p.piezo.corner_hz)
 
 
 def assumed_delay_s(params: TunerParams, plant_info: TunerPlantInfo) -> float:

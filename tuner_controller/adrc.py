@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from llrf_controller.eso import eso_gains, zoh
+from virtual_cavity.control.eso import eso_gains, zoh
 
 from . import kernels as kn
 

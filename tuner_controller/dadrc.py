@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from llrf_controller.eso import zoh
+from virtual_cavity.control.eso import zoh
 
 from . import kernels as kn
 from .adrc import EsoLawBase

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from llrf_controller.eso import zoh
+from virtual_cavity.control.eso import zoh
 from virtual_cavity.model.mechanics import DelaySplit
 
 from . import kernels as kn

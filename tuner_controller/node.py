@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 
 import tuner_controller
-from virtual_cavity.sim.engine import tuner_plant_info
+from tuner_controller import tuner_plant_info
 
 NODE_NAME = 'tuner_node'
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from llrf_controller.discrete_pi import DiscretePI
+from virtual_cavity.control.discrete_pi import DiscretePI
 
 from . import kernels as kn
 

@@ -20,11 +20,9 @@ import numpy as np
 
 import llrf_controller
 import tuner_controller
-from tuner_controller import TunerPlantInfo
+from tuner_controller import tuner_plant_info
 from virtual_cavity.model import stepcore as core
-from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
 from virtual_cavity.model.microphonics import DisturbanceExhausted
-from virtual_cavity.model.params import PlantParams
 from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.model.plant import Plant, b0_per_s
 from virtual_cavity.sim.blockloop import run_block
@@ -52,15 +50,6 @@ class RunResult:
     spectrum: tuple | None = None
     #: the quench of the run (engine.quench_info: onset, drive off, detection time), or None
     quench: dict | None = None
-
-
-def tuner_plant_info(p: PlantParams, rate_divider: int = 1) -> TunerPlantInfo:
-    """What a model-based tuner controller knows of the plant."""
-    return TunerPlantInfo(
-        b_hf_hz_per_s_v=piezo_hf_gain_hz_per_s_v(p.piezo),
-        path_response=lambda f: piezo_frequency_response(p.mechanics, p.piezo, f),
-        ts_plant_s=p.ts_s, delay_s=p.piezo.delay_s, static_hz_per_v=p.piezo.static_hz_per_v,
-        corner_hz=p.piezo.corner_hz)
 
 
 def make_plant(sc: Scenario) -> Plant:

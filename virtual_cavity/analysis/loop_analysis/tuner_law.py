@@ -12,7 +12,7 @@ from tuner_controller.adrc import TunerAdrc
 from tuner_controller.pi import TunerPi
 from virtual_cavity.model.params import PlantParams
 from tuner_controller.params import TunerParams
-from virtual_cavity.sim.engine import tuner_plant_info
+from tuner_controller import tuner_plant_info
 
 # --------------------------------------------------------------------------------------------
 # the tuner's feedback law: detuning -> piezo voltage

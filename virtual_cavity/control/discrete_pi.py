@@ -1,4 +1,5 @@
-"""Discrete PI core of the paper's Eq. 1, shared by the RF (I/Q) and the tuner loops.
+"""The discrete PI of the paper's Eq. 1 (gains, transfer function), shared by the RF (I/Q) and the
+tuner loops.
 
 The paper's controller is the transfer function (error in, action out)
 
@@ -15,11 +16,10 @@ so that the integrator's contribution at sample ``k`` uses the errors up to ``k 
 ``1/(z - 1)`` form, a forward-Euler integrator) while the proportional part acts on ``e_k`` without
 delay.
 
-The arithmetic is split into :meth:`DiscretePI.output` (no state change) and
-:meth:`DiscretePI.integrate` so that a caller that limits the action can decide whether to
-integrate (clamping anti-windup); :meth:`DiscretePI.step` does both for the unlimited case.
-Every per-sample method works on python floats only (no numpy): this runs 1e5+ times per
-simulated second.
+This class holds the gains and gives the transfer function and the frequency response (the
+loop analysis, the Smith predictor's design); the loops themselves step in the compiled kernels
+(``llrf_controller/kernels.py``, ``tuner_controller/kernels.py``: ``kp`` and ``kits`` go into
+their parameter arrays), with their limits and anti-windup.
 """
 from __future__ import annotations
 
@@ -50,8 +50,7 @@ class DiscretePI:
     kits : float
         ``ki * ts_s``, the integrator increment per unit error and sample.
     x : float
-        Integrator state ``x_k`` [action unit]; public so that a vector anti-windup (the I/Q PI
-        with a magnitude limit) can apply a modified increment.
+        Integrator state ``x_k`` [action unit] (the start value of a kernel's integrator).
 
     Notes
     -----
@@ -62,8 +61,10 @@ class DiscretePI:
     Examples
     --------
     >>> pi = DiscretePI(kp=2.0, ki=10.0, ts_s=0.1)
-    >>> pi.step(1.0), pi.step(1.0), pi.step(0.0)
-    (2.0, 3.0, 2.0)
+    >>> pi.kits
+    1.0
+    >>> [float(c) for c in pi.transfer_function()[0]]
+    [2.0, -1.0]
     """
 
     __slots__ = ('kp', 'ki', 'ts_s', 'kits', 'x')
@@ -86,61 +87,6 @@ class DiscretePI:
             The integrator state (in the unit of the action).
         """
         self.x = float(x0)
-
-    def output(self, e: float) -> float:
-        """Action ``u_k = kp*e_k + x_k`` for the error ``e_k``; the state is not changed."""
-        return self.kp * e + self.x
-
-    def integrate(self, e: float) -> None:
-        """Advance the integrator with the error of this sample: ``x_{k+1} = x_k + ki*ts*e_k``."""
-        self.x += self.kits * e
-
-    def step(self, e: float) -> float:
-        """One unlimited sample: return ``u_k`` and advance the integrator with ``e_k``.
-
-        Parameters
-        ----------
-        e : float
-            Error of this sample.
-
-        Returns
-        -------
-        float
-            The action ``u_k = kp e_k + x_k``.
-        """
-        u = self.kp * e + self.x
-        self.x += self.kits * e
-        return u
-
-    def integrate_unless_limited(self, e: float, u_applied: float, u_requested: float) -> None:
-        """Clamping anti-windup: integrate ``e`` unless the action is limited in that direction.
-
-        Parameters
-        ----------
-        e : float
-            Error of this sample.
-        u_applied : float
-            Action actually output (after a limit).
-        u_requested : float
-            Action before the limit (``output(e)`` plus any feedforward).
-
-        Notes
-        -----
-        The integrator is frozen only when ``u_applied != u_requested`` and the increment
-        ``ki*ts*e`` has the sign of the excess ``u_requested - u_applied`` (conditional
-        integration); an increment that brings the action back inside the limits is applied.
-        """
-        d = self.kits * e
-        if u_applied != u_requested and d * (u_requested - u_applied) > 0.0:
-            return
-        self.x += d
-
-    def step_clamped(self, e: float, u_min: float, u_max: float) -> float:
-        """One sample with the action clipped to ``[u_min, u_max]`` and clamping anti-windup."""
-        u = self.kp * e + self.x
-        v = u_max if u > u_max else (u_min if u < u_min else u)
-        self.integrate_unless_limited(e, v, u)
-        return v
 
     # ----------------------------------------------------------------------------- analysis
     def transfer_function(self) -> tuple[np.ndarray, np.ndarray]:
