@@ -22,7 +22,6 @@ from collections.abc import Callable, Mapping
 import rclpy
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerGuardCondition
@@ -33,6 +32,7 @@ from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import AnswerCache, ts_ns_of
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.parameters import SetGuard, declare_all, scenario_values
+from virtual_cavity.ros.rclpy_private import wait_set
 from virtual_cavity.sim import param_info as PI
 from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
 from virtual_cavity.wire.cdr import Vector3StampedCodec
@@ -115,7 +115,7 @@ class Waiter:
         self.context = node.context
         self.sigint = SignalHandlerGuardCondition(context=self.context)
         self.sigint_handle = self.sigint.handle
-        self.ws = _rclpy.WaitSet(len(self.subs), 1, 0, 0, 0, 0, self.context.handle)
+        self.ws = wait_set(self.context, subscriptions=len(self.subs), guard_conditions=1)
         self.handles = [s.handle for s in self.subs]
         self.types = [s.msg_type for s in self.subs]
         self.raw = [bool(s.raw) for s in self.subs]

@@ -14,7 +14,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterable
 
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from virtual_cavity.ros.rclpy_private import wait_set
 
 #: the parameter services rclpy creates for every node (rclpy.parameter_service)
 PARAMETER_SERVICES = ('describe_parameters', 'get_parameters', 'get_parameter_types',
@@ -44,8 +44,8 @@ class IdlePoller:
         self.period_s = float(period_s)
         self.t_next = 0.0
         self.served = 0
-        self.ws = _rclpy.WaitSet(len(self.subs), 0, 0, 0, len(self.services), 0,
-                                 node.context.handle)
+        self.ws = wait_set(node.context, subscriptions=len(self.subs),
+                           services=len(self.services))
         self._entered = []
         for e in self.services + self.subs:
             e.handle.__enter__()
