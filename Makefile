@@ -1,4 +1,5 @@
-# virtual_cavity: `make demo` runs scenario 5 and prints its metrics; `make test` runs the tests.
+# virtual_cavity: `make demo` runs scenario 5 and prints its metrics; `make test` runs the tests
+# (`make test-fast`: the fast tier, docs/testing.md).
 # Both create the virtual environment .venv (Python 3.11, the version the ROS 2 Jazzy wheels
 # on PyPI are built for) and install the package with its ROS 2 wheels when it is missing.
 PYTHON ?= python3.11
@@ -8,7 +9,7 @@ STAMP  := $(VENV)/.installed
 DEMO_DURATION ?= 1.0
 DEMO_ENGINE ?= distributed
 
-.PHONY: venv demo test test-loaded bench clean
+.PHONY: venv demo test test-fast test-loaded bench clean
 
 $(STAMP): setup.py package.xml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found (the ROS 2 Jazzy wheels need Python 3.11); set PYTHON=..."; exit 2; }
@@ -24,6 +25,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q test
+
+# the fast tier (under 60 s on 2 cores): no ROS 2 node processes, no slow test (pytest.ini)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m 'not ros and not slow' test
 
 # the suite RUNS times in a row beside two busy-loop processes (a loaded 2-core CI machine)
 RUNS ?= 3
