@@ -9,20 +9,10 @@ of the sample it carries, or of the sample it answers, as an exact integer numbe
 nanoseconds ``t_k = k * Ts_ns``; ``header.frame_id`` names the signal.  SI units, float64
 fields, so values travel bit-exactly.
 
-=========================  =====================================================  =========
-topic                      content                                                 frame_id
-=========================  =====================================================  =========
-/cavity/probe              x = I, y = Q of the cavity voltage [V]                  probe
-/cavity/forward            x = I, y = Q of the forward wave [V]                    forward
-/cavity/reflected          x = I, y = Q of the reflected wave [V]                  reflected
-/cavity/detuning           x = measured total detuning [Hz]                        detuning
-/cavity/detuning_parts     x = Lorentz, y = microphonics, z = piezo part [Hz]      detuning_parts
-/llrf/drive                x = I, y = Q of the drive [drive units]; stamp = probe  drive
-/tuner/piezo               x = piezo voltage [V]; stamp = the detuning answered    piezo
-/clock                     rosgraph_msgs/msg/Clock (every ``clock_every`` steps)   -
-/cavity/status             std_msgs/msg/String, latched: 'waiting', 'running',     -
-                           'finished <status>[: <reason>]' (end: controllers exit)
-=========================  =====================================================  =========
+The table of every topic (type, content, frame_id, publisher) is :data:`DESCRIPTIONS` with
+:data:`TYPES` and :data:`FRAME_IDS` below, the one source of the copies in the documentation
+(``docs/distributed.md`` "Topic contract", written by ``python -m
+virtual_cavity.lockstep.topic_table --write``; test/test_topic_table.py checks that they match).
 
 Lockstep rules (the cavity node is the time master):
 
@@ -141,6 +131,39 @@ def parse_finished(text: str):
     status, _, reason = text[len(STATUS_FINISHED_PREFIX):].strip().partition(':')
     return (status.strip() or 'completed'), reason.strip()
 
+
+#: what each topic carries and who publishes it: {topic: (content, published by)}, the topic
+#: table of the documentation (virtual_cavity.lockstep.topic_table); every topic of TYPES has one
+DESCRIPTIONS = {
+    PROBE: ('x = I, y = Q of the cavity voltage [V] (input of the RF loop)',
+            'cavity_node, every step'),
+    FORWARD: ('x = I, y = Q of the forward wave [V]',
+              'cavity_node, every step (in bursts of `tuner_batch_steps`; not published when '
+              'nobody subscribes)'),
+    REFLECTED: ('x = I, y = Q of the reflected wave [V]', 'cavity_node, as `/cavity/forward`'),
+    DETUNING: ('x = measured total detuning [Hz] (input of the tuner loop)',
+               'cavity_node, every step (in bursts of `tuner_batch_steps`)'),
+    DETUNING_PARTS: ('x = Lorentz, y = microphonics, z = piezo contribution [Hz] (truth)',
+                     'cavity_node, as `/cavity/forward`'),
+    DRIVE: ('x = I, y = Q of the drive [drive units: line-side A]; stamp = the probe sample it '
+            'answers', 'llrf_node, one per probe sample'),
+    PIEZO: ('x = piezo voltage [V]; stamp = the detuning sample it answers',
+            'tuner_node, one per `rate_divider` samples'),
+    PIEZO_APPLIED: ('x = piezo voltage [V], y = the step answered, z = latency [s]; stamp = the '
+                    'step it acts from', 'cavity_node, real-time runs only (in the bag)'),
+    CLOCK: ('simulated time t_k', 'cavity_node, every `clock_every` steps'),
+    STATUS: ('`waiting`, `running`, `finished <status>[: <reason>]` (the status of metrics.json); '
+             'the controllers exit on `finished`', 'cavity_node (latched)'),
+    EVENTS['llrf']: ('`quench detected at t = ... s ...: drive switched off`; `parameters set: '
+                     'kp = ... (was ...); applied from step k=...`',
+                     'llrf_node (latched): its quench detector, an accepted `ros2 param set`'),
+    EVENTS['tuner']: ('`parameters set: kp = ... (was ...); applied from step k=...`',
+                      'tuner_node (latched): an accepted `ros2 param set`'),
+    RECORDER_ACK: ('x = n: every message of steps 0 .. n-1 is recorded; y = messages recorded; '
+                   'stamp = t_(n-1)', 'recorder_node (latched; docs/distributed.md "Recording")'),
+    PARAMETER_EVENTS: ("rclpy's parameter events: every accepted `ros2 param set`",
+                       'every node; in the bag: the accepted sets (recorded by the time master)'),
+}
 
 #: unit of the x, y, z of each sample topic (as the topic table of the README says)
 UNITS = {PROBE: 'V', FORWARD: 'V', REFLECTED: 'V', DETUNING: 'Hz', DETUNING_PARTS: 'Hz',
