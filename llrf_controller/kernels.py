@@ -13,7 +13,7 @@ import math
 
 from .drive_limit import limit_magnitude
 
-from virtual_cavity.model.stepcore import saturate
+from virtual_cavity.model.amplifier import amplifier_push
 
 from virtual_cavity.jit import kernel
 
@@ -206,28 +206,14 @@ def quench_check(prm, st, t_s, y_i, y_q):
 @kernel
 def amplifier_replica(prm, st, d_re, d_im):
     """What the amplifier applies of the drive (d_re, d_im) over this step, as the plant's
-    amplifier computes it (stepcore._amplifier, same operations): kept for the next step's
-    forward wave."""
-    lat = int(prm[QD_AMP_LAT])
-    if lat > 0:
-        h = int(st[QD_HEAD])
-        i = QD_FIFO + 2 * h
-        o_re = st[i]
-        o_im = st[i + 1]
-        st[i] = d_re
-        st[i + 1] = d_im
-        st[QD_HEAD] = 0.0 if h + 1 == lat else h + 1.0
-        d_re = o_re
-        d_im = o_im
-    a = prm[QD_AMP_ALPHA]
-    if a != 0.0:
-        st[QD_Y_RE] = a * st[QD_Y_RE] + (1.0 - a) * d_re
-        st[QD_Y_IM] = a * st[QD_Y_IM] + (1.0 - a) * d_im
-        d_re = st[QD_Y_RE]
-        d_im = st[QD_Y_IM]
-    d_re, d_im = saturate(d_re, d_im, prm[QD_AMP_SAT], prm[QD_AMP_RAPP])
-    st[QD_APP_RE] = d_re
-    st[QD_APP_IM] = d_im
+    amplifier computes it (the same kernel, :func:`virtual_cavity.model.amplifier.amplifier_push`,
+    on this replica's state): kept for the next step's forward wave."""
+    u_re, u_im, head = amplifier_push(st, QD_FIFO, int(prm[QD_AMP_LAT]), int(st[QD_HEAD]),
+                                      QD_Y_RE, prm[QD_AMP_ALPHA], prm[QD_AMP_SAT],
+                                      prm[QD_AMP_RAPP], d_re, d_im)
+    st[QD_HEAD] = head
+    st[QD_APP_RE] = u_re
+    st[QD_APP_IM] = u_im
 
 
 @kernel

@@ -33,6 +33,7 @@ import math
 import numpy as np
 
 from virtual_cavity.model import cavity as cav
+from virtual_cavity.model.amplifier import lowpass_alpha
 from llrf_controller.params import LlrfParams
 from virtual_cavity.model.params import PlantParams
 
@@ -87,8 +88,7 @@ def configure(ctrl, params: LlrfParams, plant: PlantParams | None) -> None:
     prm[kn.QD_ALPHA] = math.exp(-ts / params.quench_filter_s) if params.quench_filter_s > 0 else 0.0
     prm[kn.QD_VMIN2] = (params.quench_min_field_rel * params.setpoint_v) ** 2
     prm[kn.QD_INV_TS] = 1.0 / ts
-    prm[kn.QD_AMP_ALPHA] = (math.exp(-2 * math.pi * a.bandwidth_hz * ts)
-                            if a.bandwidth_hz > 0 else 0.0)
+    prm[kn.QD_AMP_ALPHA] = lowpass_alpha(a.bandwidth_hz, ts)
     prm[kn.QD_AMP_SAT] = cav.saturation_drive(a, c)
     prm[kn.QD_AMP_RAPP] = a.rapp_smoothness
     prm[kn.QD_AMP_LAT] = float(a.latency_samples)

@@ -59,8 +59,6 @@ def test_amplifier_output_is_its_am_am_curve(p_smooth):
                 else 3800.0 * math.tanh(x) ** 2)
         assert got == pytest.approx(want, rel=1e-12), x
         assert cmath.phase(s.forward) == pytest.approx(0.7, abs=1e-12)   # the phase is kept
-        ref = Amplifier(amp, p.ts_s, u_sat).push(u)                         # the dense reference
-        assert abs(ref - s.drive) <= 1e-15 * abs(ref)
     # 4 % power compression (0.18 dB) at the CW operating point (u = 0.368, 1.14 kW), p = 2
     if p_smooth == 2.0:
         x = 0.3679 / u_sat
@@ -76,6 +74,27 @@ def test_amplifier_latency_delays_the_drive_by_whole_samples():
         plant.step(0.1 * (k + 1), 0.0)
         seen.append(plant.sample().drive)
     assert seen == [0, 0, 0, 0.1, 0.2, 0.30000000000000004, 0.4, 0.5]
+
+
+def test_amplifier_is_delay_then_low_pass_then_rapp():
+    """The one amplifier kernel, run by Amplifier: a random drive through 2 samples of latency,
+    a 50 kHz first-order low pass (y_k = a y_k-1 + (1 - a) x_k-2, a = exp(-2 pi B Ts)) and the
+    Rapp curve (p = 2), against that recursion written here in complex arithmetic (1e-13)."""
+    ts, lat, bw, sat, p_smooth = 1e-5, 2, 5e4, 0.4, 2.0
+    amp = Amplifier(AmplifierParams(bandwidth_hz=bw, saturation=sat, rapp_smoothness=p_smooth,
+                                    latency_samples=lat), ts)
+    rng = np.random.default_rng(3)
+    x = rng.normal(scale=0.5, size=400) + 1j * rng.normal(scale=0.5, size=400)
+    got = np.array([amp.push(complex(v)) for v in x])
+    a = math.exp(-2 * math.pi * bw * ts)
+    y, want = 0j, []
+    for k in range(len(x)):
+        y = a * y + (1 - a) * (x[k - lat] if k >= lat else 0j)
+        want.append(y / (1 + (abs(y) / sat) ** (2 * p_smooth)) ** (1 / (2 * p_smooth)))
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)
+    assert got[:lat].tolist() == [0j] * lat
+    amp.reset()
+    assert amp.push(1.0 + 0j) == 0j                              # reset empties the FIFO
 
 
 def test_default_plant_has_the_documented_amplifier():

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from virtual_cavity.model import cavity as cav
+from virtual_cavity.model.amplifier import lowpass_alpha
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.model.mechanics import DelaySplit, mode_tables
 from virtual_cavity.model.microphonics import Microphonics
@@ -117,7 +118,7 @@ def build_model(p: PlantParams, seed: int = 1, recorded_microphonics=None):
     mf[core.BEAM_OFF] = b.off_s
     mf[core.BEAM_A] = b.current_a
     a = p.amplifier
-    mf[core.AMP_ALPHA] = math.exp(-2 * math.pi * a.bandwidth_hz * p.ts_s) if a.bandwidth_hz > 0 else 0.0
+    mf[core.AMP_ALPHA] = lowpass_alpha(a.bandwidth_hz, p.ts_s)
     mf[core.AMP_SAT] = cav.saturation_drive(p.amplifier, c)
     mf[core.AMP_RAPP] = a.rapp_smoothness
     e = p.electrical

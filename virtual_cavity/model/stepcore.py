@@ -38,6 +38,7 @@ import math
 import numpy as np
 
 from virtual_cavity.jit import kernel
+from virtual_cavity.model.amplifier import amplifier_push
 
 __all__ = ['sample_into', 'command_piezo', 'step_mechanics', 'step_rf', 'advance',
            'divergence_code']
@@ -255,41 +256,13 @@ def step_mechanics(mf, mi, sf, si, normals, row):
 
 
 @kernel
-def saturate(d_re, d_im, sat, p):
-    """The amplifier's AM/AM curve at the drive (d_re, d_im), phase kept: Rapp
-    ``|y| = |x| / (1 + (|x|/sat)^(2p))^(1/(2p))`` for p > 0, ``sat tanh(|x|/sat)`` for p = 0;
-    sat = 0: linear."""
-    if sat > 0.0 and (d_re != 0.0 or d_im != 0.0):
-        mag = math.hypot(d_re, d_im)
-        if p > 0.0:
-            g = 1.0 / (1.0 + (mag / sat) ** (2.0 * p)) ** (1.0 / (2.0 * p))
-        else:
-            g = sat * math.tanh(mag / sat) / mag
-        d_re *= g
-        d_im *= g
-    return d_re, d_im
-
-
-@kernel
 def _amplifier(mf, mi, sf, si, d_re, d_im):
-    """The drive that reaches the cavity over this step (latency, low pass, saturation)."""
-    lat = mi[AMP_LATENCY]
-    if lat > 0:
-        i = mi[OFF_FIFO] + 2 * si[FIFO_HEAD]
-        o_re = sf[i]
-        o_im = sf[i + 1]
-        sf[i] = d_re
-        sf[i + 1] = d_im
-        si[FIFO_HEAD] = 0 if si[FIFO_HEAD] + 1 == lat else si[FIFO_HEAD] + 1
-        d_re = o_re
-        d_im = o_im
-    a = mf[AMP_ALPHA]
-    if a != 0.0:
-        sf[AMP_Y_RE] = a * sf[AMP_Y_RE] + (1.0 - a) * d_re
-        sf[AMP_Y_IM] = a * sf[AMP_Y_IM] + (1.0 - a) * d_im
-        d_re = sf[AMP_Y_RE]
-        d_im = sf[AMP_Y_IM]
-    return saturate(d_re, d_im, mf[AMP_SAT], mf[AMP_RAPP])
+    """The drive that reaches the cavity over this step (latency, low pass, saturation:
+    :func:`virtual_cavity.model.amplifier.amplifier_push` on the plant's state)."""
+    u_re, u_im, si[FIFO_HEAD] = amplifier_push(sf, mi[OFF_FIFO], mi[AMP_LATENCY], si[FIFO_HEAD],
+                                               AMP_Y_RE, mf[AMP_ALPHA], mf[AMP_SAT],
+                                               mf[AMP_RAPP], d_re, d_im)
+    return u_re, u_im
 
 
 @kernel
