@@ -19,6 +19,9 @@
   <exec_depend>python3-tqdm</exec_depend>
   <!-- the compiled step core -->
   <exec_depend>python3-numba</exec_depend>
+  <!-- ros2 launch virtual_cavity virtual_cavity.launch.py (launch/, docs/launch.md) -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <!-- the config directory of a colcon install (sim/config.py) -->
   <exec_depend>ament_index_python</exec_depend>
   <!-- Runtime dependencies without a rosdep key (ros/rosdistro rosdep/python.yaml has none for

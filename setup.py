@@ -23,6 +23,8 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
+        # ros2 launch virtual_cavity virtual_cavity.launch.py (docs/launch.md)
+        ('share/' + package_name + '/launch', sorted(glob('launch/*.launch.py'))),
         # the Foxglove layout of a recorded run (README, "Recordings")
         ('share/' + package_name + '/foxglove', sorted(glob('docs/foxglove/*.json'))),
     ],

@@ -603,6 +603,97 @@ def _final_result(result, failure: str, run_dir: Path, codes, procs, say):
     return result
 
 
+@dataclass
+class LaunchedNode:
+    """One node of a run started by another launcher (``ros2 launch``,
+    ``launch/virtual_cavity.launch.py``).
+
+    Attributes
+    ----------
+    role : str
+        'cavity', 'llrf' or 'tuner'.
+    name : str
+        Its node name (``NODES``).
+    module : str
+        Its python module (``python -m <module>`` without an ament index).
+    executable : str
+        Its console script in ``lib/virtual_cavity`` (setup.py entry points).
+    params : dict
+        The parameters beyond the parameter file (a node-specific override of it).
+    """
+
+    role: str
+    name: str
+    module: str
+    executable: str
+    params: dict
+
+
+def plan_launch(scenario: Scenario, duration_s: float | None, out_dir: str | Path,
+                external: Iterable[str] = (), reply_timeout_s: float = 10.0,
+                ) -> tuple[_DistributedPlan, list[LaunchedNode]]:
+    """What ``ros2 launch virtual_cavity virtual_cavity.launch.py`` starts: the plan of
+    :func:`run_distributed` (the same parameter file, the same parameters of every node, the
+    bag written by the cavity node into ``<out_dir>/bag``) for the caller's environment (its
+    ROS_DOMAIN_ID), and the nodes to start, the cavity node last.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The validated scenario.
+    duration_s : float, optional
+        Simulated duration [s] (default ``scenario.run.duration_s``).
+    out_dir : path
+        Directory of the run (``<out_dir>/bag``, ``<out_dir>/distributed/``).
+    external : iterable of 'llrf' / 'tuner'
+        Roles left to the user's own nodes.
+    reply_timeout_s : float
+        The cavity node's wait for the answers of one step [s].
+
+    Returns
+    -------
+    (plan, nodes)
+        The plan (for :func:`launch_result`) and the nodes to start.
+    """
+    plan = _plan_distributed(scenario, duration_s, out_dir, tuple(external), domain_id=None,
+                             discovery_range=None, static_peers=None, env=None,
+                             reply_timeout_s=reply_timeout_s, discovery_timeout_s=30.0,
+                             external_wait_s=120.0, real_time_factor=0.0, clock_every=100,
+                             run_timeout_s=None, node_overrides=None, record=True,
+                             real_time=False, record_extra=())
+    nodes = []
+    for role in (*[r for r in plan.roles if r not in plan.external], 'cavity'):
+        params = dict(plan.cavity_p) if role == 'cavity' else dict(plan.ctrl_p)
+        if role != 'cavity':
+            params.update(plan.overrides[role])
+        name, module = NODES[role]
+        nodes.append(LaunchedNode(role, name, module, name, params))
+    return plan, nodes
+
+
+def launch_result(plan: _DistributedPlan, cavity_exit_code: int | None,
+                  say: Callable[[str], None] | None = None) -> DistributedRunResult:
+    """The result of a run of :func:`plan_launch` once its cavity node has exited with
+    ``cavity_exit_code``: the series it wrote, the bag checked (as :func:`run_distributed`).
+
+    Raises
+    ------
+    DistributedRunError
+        The cavity node failed or left no finalised recording (the message says why).
+    """
+    say = say or (lambda s: None)
+    failure = '' if cavity_exit_code == 0 else (
+        f'cavity_node exited with code {_code(cavity_exit_code)}; its log: the launch output')
+    result = collect_result(plan.sc, plan.run_dir, plan.files)
+
+    class _Launched:                  # what _check_recording names: the pid is launch's
+        pid = 'see ros2 launch'
+    failure = _check_recording(plan.base, result, plan.files, failure,
+                               {'cavity': cavity_exit_code}, {'cavity': _Launched}, (), say)
+    return _final_result(result, failure, plan.run_dir, {'cavity': cavity_exit_code},
+                         {'cavity': _Launched}, say)
+
+
 def prepare_bag(sc: Scenario, bag_dir: Path, run_dir: Path, master_params: dict,
                 engine: str = 'distributed', provenance: Mapping[str, str] | None = None) -> Path:
     """Set up the time master's recording into ``bag_dir``: remove an old one, write the
