@@ -6,7 +6,7 @@ at ``t_k`` with the probe sample of ``t_k``; its drive acts over ``[t_k, t_k + T
 (docs/interfaces.md).
 
 Modules: :mod:`.pi` (I/Q PI), :mod:`.adrc` (MIMO ADRC), :mod:`.base` (the compiled step both
-share), :mod:`.setpoint` (set point and ramp); the Eq. 1 gains (:class:`DiscretePI`) and the
+share), :mod:`.setpoint` (set point and ramp); Eq. 1's frequency response and the
 ESO helpers are :mod:`virtual_cavity.control`, shared with the tuner loop.
 """
 from __future__ import annotations
@@ -15,14 +15,12 @@ from llrf_controller.params import LlrfParams
 
 from virtual_cavity.model.params import PlantParams
 
-from virtual_cavity.control.discrete_pi import DiscretePI
-
 from .adrc import RfAdrc
 from .pi import IqPiController
 from . import quench
 from .setpoint import Setpoint
 
-__all__ = ['make_controller', 'IqPiController', 'RfAdrc', 'DiscretePI', 'Setpoint', 'quench']
+__all__ = ['make_controller', 'IqPiController', 'RfAdrc', 'Setpoint', 'quench']
 
 RfController = IqPiController | RfAdrc
 

@@ -1,6 +1,6 @@
 """I/Q PI field controller: the paper's Eq. 1, one loop for I and one for Q.
 
-Each channel is the discrete PI ``g(z) = Kp + Ki Ts / (z - 1)`` (:class:`DiscretePI`) acting on
+Each channel is the discrete PI ``g(z) = Kp + Ki Ts / (z - 1)`` (:mod:`virtual_cavity.control.eq1`) acting on
 the error ``e = r - y`` of that channel, ``r`` the set point (:class:`Setpoint`) and ``y`` the
 probe sample of the same instant:
 

@@ -13,7 +13,7 @@ from scipy.signal import freqz, lfilter
 import llrf_controller
 from llrf_controller.adrc import RfAdrc, rf_eso_matrices
 from llrf_controller.pi import IqPiController
-from virtual_cavity.control.discrete_pi import DiscretePI
+from virtual_cavity.control.eq1 import eq1_frequency_response
 from llrf_controller.setpoint import Setpoint
 from llrf_controller.params import LlrfParams
 
@@ -41,7 +41,7 @@ def simulate(ctrl, n, dist=0.0, dist_on=0, dw_rad_s=0.0, b0_plant=B0):
     return fields, drives
 
 
-# --------------------------------------------------------------------------- DiscretePI (Eq. 1)
+# --------------------------------------------------------------------------- the RF PI (Eq. 1)
 def test_iq_pi_equals_eq1_lfilter():
     """The production RF PI (the compiled kernel) is Eq. 1 on each channel's error r - y."""
     kp, ki, ts = 2e-6, 5e-3, TS_S
@@ -65,14 +65,13 @@ def test_iq_pi_integrator_uses_past_errors_only():
     assert ctrl.step(0.2, 1.0, 0.0)[0] == 1.0
 
 
-def test_discrete_pi_frequency_response_matches_freqz():
-    pi = DiscretePI(0.55, 20.0, 1e-4)
+def test_eq1_frequency_response_matches_freqz():
     f = np.array([1.0, 80.0, 350.0, 2000.0])
     _, h = freqz([0.55, 20.0 * 1e-4 - 0.55], [1.0, -1.0], worN=f, fs=1e4)
-    np.testing.assert_allclose(pi.frequency_response(f), h, rtol=1e-12)
-    assert pi.frequency_response(80.0) == pytest.approx(h[1], rel=1e-12)
-    b, a = pi.transfer_function()
-    np.testing.assert_allclose(freqz(b, a, worN=f, fs=1e4)[1], h, rtol=1e-12)
+    np.testing.assert_allclose(eq1_frequency_response(0.55, 20.0, 1e-4, f), h, rtol=1e-12)
+    assert eq1_frequency_response(0.55, 20.0, 1e-4, 80.0) == pytest.approx(h[1], rel=1e-12)
+    with pytest.raises(ValueError, match='ts_s'):
+        eq1_frequency_response(0.55, 20.0, 0.0, 80.0)
 
 
 def test_iq_pi_clamped_does_not_wind_up():

@@ -12,7 +12,7 @@ Modules: :mod:`.pi` (the paper's Eq. 1 on Hz), :mod:`.adrc` (first-order ESO + l
 paper, for the actuator delay: :mod:`.dadrc` (ESO fed the delayed voltage, 'dadrc'),
 :mod:`.smith` (Smith predictor PI, 'smith_pi'), :mod:`.kalman` (Kalman narrowband canceller,
 feedforward 'kalman'), with the assumed delay and plant model of :mod:`.delaymodel`.  The PI core
-(:class:`virtual_cavity.control.discrete_pi.DiscretePI`) and the ESO design helpers
+(:mod:`virtual_cavity.control.eq1`: its frequency response) and the ESO design helpers
 (:mod:`virtual_cavity.control.eso`) are shared with the RF loop.
 """
 from __future__ import annotations

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from virtual_cavity.control.discrete_pi import DiscretePI
+from virtual_cavity.control.eq1 import eq1_frequency_response
 
 from . import kernels as kn
 
@@ -42,9 +42,10 @@ class PiLawBase:
     kind: int
 
     def __init__(self, kp: float, ki: float, ts_s: float) -> None:
-        #: the Eq. 1 transfer function (analysis: frequency response); not stepped
-        self.pi = DiscretePI(kp, ki, ts_s)
-        self.ts_s = float(ts_s)
+        #: Eq. 1's gains [V/Hz], [V/(Hz s)] and the tuner period [s]
+        self.kp, self.ki, self.ts_s = float(kp), float(ki), float(ts_s)
+        #: ``ki * ts_s``, the integrator's increment per Hz of error
+        self.kits = self.ki * self.ts_s
         self.st = None
         self.bind(np.zeros(kn.PRM_SIZE), np.zeros(kn.ST_SIZE))
 
@@ -52,8 +53,8 @@ class PiLawBase:
         """Write the kind and the gains into ``prm`` and keep the state in ``st`` (the current
         state moves)."""
         prm[kn.FB] = self.kind
-        prm[kn.PI_KP] = self.pi.kp
-        prm[kn.PI_KITS] = self.pi.kits
+        prm[kn.PI_KP] = self.kp
+        prm[kn.PI_KITS] = self.kits
         if self.st is not None:
             st[kn.PI_X:kn.PI_E + 1] = self.st[kn.PI_X:kn.PI_E + 1]
         self.prm, self.st = prm, st
@@ -109,4 +110,4 @@ class TunerPi(PiLawBase):
 
         For the PI ``c_y = -g(exp(j 2 pi f Ts))`` and ``c_u = 0``.
         """
-        return (-complex(self.pi.frequency_response(float(f_hz))), 0j)
+        return (-complex(eq1_frequency_response(self.kp, self.ki, self.ts_s, float(f_hz))), 0j)

@@ -31,6 +31,8 @@ import math
 
 import numpy as np
 
+from virtual_cavity.control.eq1 import eq1_frequency_response
+
 from . import kernels as kn
 from .delaymodel import (FirstOrderModel, delayed_model_rows, move_model_history,
                          push_applied, reset_model_history)
@@ -82,7 +84,7 @@ class TunerSmithPi(PiLawBase):
     def frequency_response(self, f_hz: float) -> tuple[complex, complex]:
         """``(c_y, c_u) = (-g, -g (P_u - P_d))`` at ``f_hz`` (module notes)."""
         z = cmath.exp(2j * math.pi * float(f_hz) * self.ts_s)
-        g = complex(self.pi.frequency_response(float(f_hz)))
+        g = complex(eq1_frequency_response(self.kp, self.ki, self.ts_s, float(f_hz)))
         p_u, p_d = self.model.responses(z)
         return (-g, -g * (p_u - p_d))
 
@@ -93,7 +95,7 @@ class TunerSmithPi(PiLawBase):
         d = m.split.whole
         nh = d + 1
         n = 3 + nh
-        kp, kits = self.pi.kp, self.pi.kits
+        kp, kits = self.kp, self.kits
         # e = -(y + m_u - m_d); V = kp e + x
         e_row = np.zeros((1, n))
         e_row[0, 1], e_row[0, 2] = -1.0, 1.0

@@ -55,10 +55,10 @@ def feedback_law(tuner: TunerParams, p: PlantParams) -> ct.StateSpace:
     # V_fb = Cf s + Dy y
     if isinstance(fb, TunerPi):
         Af = np.array([[1.0]])
-        By = np.array([[-fb.pi.kits]])
+        By = np.array([[-fb.kits]])
         Bu = np.zeros((1, 1))
         Cf = np.array([[1.0]])
-        Dy = -fb.pi.kp
+        Dy = -fb.kp
     elif isinstance(fb, TunerAdrc):
         k = np.array([[fb.kc_rad_s / fb.b0_hz_per_s_v, 1.0 / fb.b0_hz_per_s_v]])
         ad, bd = fb.a_d, fb.b_d          # b_d columns: [V, detuning]
