@@ -64,6 +64,7 @@ def _mcap_file(bag_dir):
 # ------------------------------------------------------------------------------------------
 # Round trip
 # ------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_round_trip_with_mcap_reader_and_mcap_ros2_decoder(tmp_path):
     bag = tmp_path / 'run'
     written = _write_demo_bag(bag)
@@ -289,6 +290,7 @@ _KILL_SCRIPT = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow
 def test_killed_writer_keeps_every_written_chunk(tmp_path):
     bag = tmp_path / 'killed'
     env = dict(os.environ)
@@ -619,6 +621,7 @@ def _replay_with_mcap(ops, path, chunk_size, rosbag2_records, library):
     return f.getvalue()
 
 
+@pytest.mark.slow
 def test_every_write_path_writes_exactly_the_bytes_of_mcaps_writer(tmp_path):
     np = pytest.importorskip('numpy')
     ops = _ops_mixed(np.random.default_rng(3), 4096)
@@ -682,6 +685,7 @@ def io_bytes(b):
     return io.BytesIO(b)
 
 
+@pytest.mark.slow
 def test_fast_path_round_trip_statistics_message_indexes_and_recovery(tmp_path):
     np = pytest.importorskip('numpy')
     from mcap.reader import NonSeekingReader
@@ -891,6 +895,7 @@ def _write_block_reference(sink, ser, k0):
         sink.counts[topic] += len(probe)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('div, clock_every', [(1, 100), (3, 7), (2, 0)])
 def test_bag_sink_write_block_writes_the_bytes_of_one_write_per_message(tmp_path, div,
                                                                          clock_every):
@@ -924,6 +929,7 @@ def test_bag_sink_write_block_writes_the_bytes_of_one_write_per_message(tmp_path
     assert out['write_block'] == out['reference']
 
 
+@pytest.mark.slow
 def test_vcav_run_bag_options_compression_and_control_topics(tmp_path, capsys):
     """--bag-compression zstd --bag-topics control: a zstd-chunked bag of the control topics
     only, whose values are the run's own (bit for bit) and which `vcav report` reads (the
@@ -988,14 +994,8 @@ def test_a_second_storage_file_added_to_a_bag_reads_as_one_bag(tmp_path):
         add_storage_file(tmp_path / 'bag', tmp_path / 'z')
 
 
-def test_the_bag_records_cavity_status_as_the_time_master_publishes_it(tmp_path):
-    """/cavity/status (README contract) in the bag: 'running' at t = 0 before the first step's
-    messages, 'finished <status>[: <reason>]' (the run_status record's) at the last step, after
-    its messages; std_msgs/String encoded as rclpy does."""
-    from virtual_cavity.lockstep import topics as T
-    from virtual_cavity.sim.config import load_scenario
-    from virtual_cavity.sim.engine import run_inprocess
-    from virtual_cavity.sim.recording import BagSink
+def test_status_strings_are_encoded_as_rclpy_does():
+    """std_msgs/String (/cavity/status, the events) encoded as rclpy's serialize_message."""
     from virtual_cavity.wire.cdr import decode_string, encode_string
 
     serialization = pytest.importorskip('rclpy.serialization')
@@ -1003,6 +1003,18 @@ def test_the_bag_records_cavity_status_as_the_time_master_publishes_it(tmp_path)
     for text in ('running', 'finished unstable: |V| above 3 x the set point at t = 0.1 s', ''):
         assert encode_string(text) == bytes(serialization.serialize_message(String(data=text)))
         assert decode_string(encode_string(text)) == text
+
+
+@pytest.mark.slow
+def test_the_bag_records_cavity_status_as_the_time_master_publishes_it(tmp_path):
+    """/cavity/status (README contract) in the bag: 'running' at t = 0 before the first step's
+    messages, 'finished <status>[: <reason>]' (the run_status record's) at the last step, after
+    its messages."""
+    from virtual_cavity.lockstep import topics as T
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.sim.engine import run_inprocess
+    from virtual_cavity.sim.recording import BagSink
+    from virtual_cavity.wire.cdr import decode_string
 
     for name, over, want in (('ok', {}, 'finished completed'),
                              ('bad', {'llrf_node.kp': 1e-3}, 'finished unstable: ')):

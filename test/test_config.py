@@ -89,6 +89,7 @@ def test_scenario_from_flat_ros_parameters():
     assert 'cavity_node' in str(e.value) and 'electrical.ql' in str(e.value)
 
 
+@pytest.mark.slow
 def test_packaged_scenarios_by_number_or_name_and_the_hint_lists_what_is_accepted():
     assert load_scenario('scenario1').name == load_scenario(1).name == '1'
     assert load_scenario('scenario5.yaml').llrf == load_scenario(5).llrf

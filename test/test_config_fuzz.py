@@ -1,6 +1,7 @@
 """Property-based: random garbage and mutated valid files either load or raise ConfigError."""
 import random
 
+import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -23,6 +24,7 @@ def _load_or_config_error(path):
         assert e.key  # names a key
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(text=st.text(max_size=300))
 def test_random_text(tmp_path, text):
@@ -31,6 +33,7 @@ def test_random_text(tmp_path, text):
     _load_or_config_error(p)
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(doc=VALUES)
 def test_random_yaml_documents(tmp_path, doc):
@@ -46,6 +49,7 @@ def _paths(d, prefix=()):
     yield prefix
 
 
+@pytest.mark.slow
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 2 ** 32 - 1), value=VALUES, which=st.sampled_from([1, 2, 3, 4, 5, 'plant']),
        action=st.sampled_from(['replace', 'delete', 'add']))

@@ -18,6 +18,7 @@ def recorded(tmp_path_factory):
     return d / 'bag', res.series
 
 
+@pytest.mark.slow
 def test_replaying_a_run_into_the_same_controllers_is_bit_identical(recorded):
     bag, ser = recorded
     sc = load_scenario(1, {'microphonics.source': 'bag', 'microphonics.bag_path': str(bag)})
@@ -25,6 +26,7 @@ def test_replaying_a_run_into_the_same_controllers_is_bit_identical(recorded):
     assert again.equal(ser)
 
 
+@pytest.mark.slow
 def test_scenarios_1_and_5_face_the_identical_perturbation(recorded):
     bag, ser = recorded
     over = {'microphonics.source': 'bag', 'microphonics.bag_path': str(bag)}
@@ -35,6 +37,7 @@ def test_scenarios_1_and_5_face_the_identical_perturbation(recorded):
     assert not np.array_equal(s5.piezo_v, s1.piezo_v)   # different controllers, same disturbance
 
 
+@pytest.mark.slow
 def test_recording_too_short_or_missing_is_a_clear_error(recorded, tmp_path, capsys):
     bag, _ = recorded
     sc = load_scenario(1, {'microphonics.source': 'bag', 'microphonics.bag_path': str(bag)})

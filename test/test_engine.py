@@ -51,6 +51,7 @@ def test_open_loop_variant_keeps_the_seed_and_opens_the_tuner():
     assert np.all(res.series.piezo_v == 0.0)
 
 
+@pytest.mark.slow
 def test_cli_run_writes_outputs(tmp_path, capsys):
     out = tmp_path / 'run'
     rc = main(['run', '1', '--engine', 'inprocess', '--duration', '0.02', '--out', str(out), '--quiet'])
@@ -73,6 +74,7 @@ def test_cli_bad_input_exit_2_names_key(tmp_path, capsys):
     assert 'electrical.ql' in err and 'must be > 0' in err
 
 
+@pytest.mark.slow
 def test_cli_unstable_exit_3(tmp_path):
     rc = main(['run', '1', '--engine', 'inprocess', '--duration', '0.02', '--out', str(tmp_path), '--quiet',
                '--no-figures', '--no-open-loop', '--set', 'llrf_node.kp=1e-3'])
@@ -80,6 +82,7 @@ def test_cli_unstable_exit_3(tmp_path):
     assert json.loads((tmp_path / 'metrics.json').read_text())['status'] == 'unstable'
 
 
+@pytest.mark.slow
 def test_vcav_help_is_installed():
     r = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', '--help'],
                        capture_output=True, text=True, timeout=60)

@@ -16,6 +16,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from virtual_cavity.cli import main as vcav
 from virtual_cavity.lockstep import topics as T
@@ -40,6 +41,7 @@ def check_interrupted_outputs(out, sc, at_least):
     return doc
 
 
+@pytest.mark.slow
 def test_sigterm_on_an_inprocess_vcav_run_keeps_its_outputs(tmp_path):
     out = tmp_path / 'run'
     cmd = [sys.executable, '-m', 'virtual_cavity.cli', 'run', '5', '--engine', 'inprocess',
@@ -61,6 +63,7 @@ def test_sigterm_on_an_inprocess_vcav_run_keeps_its_outputs(tmp_path):
     assert doc['metrics']['n_samples'] == int(st['steps_recorded'])
 
 
+@pytest.mark.slow
 def test_clipped_piezo_count_reaches_metrics_and_the_inprocess_bag(tmp_path, capsys):
     out = tmp_path / 'clip'
     rc = vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.02', '--out', str(out),
@@ -137,6 +140,7 @@ def _bad_file(kind, d, good):
     return p
 
 
+@pytest.mark.slow
 def test_bad_files_give_a_clear_error_from_every_command(tmp_path, capsys):
     assert vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.01', '--out',
                  str(tmp_path / 'good'), '--no-figures', '--no-open-loop', '--quiet']) == 0
@@ -185,6 +189,7 @@ def test_bad_files_give_a_clear_error_from_every_command(tmp_path, capsys):
     assert 'not a ROS 2 bag' in p.stderr
 
 
+@pytest.mark.slow
 def test_bad_replay_options_are_a_clear_error(tmp_path, capsys):
     """Each bad option of vcav replay: exit 2 and one line naming it (it was a TypeError
     traceback, exit 1, for three of them)."""

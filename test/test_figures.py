@@ -63,6 +63,7 @@ def _check(fig, name: str, scenario_words=()):
         assert w in text, f'{name}: {w!r} not in its titles or legends'
 
 
+@pytest.mark.slow
 def test_run_figures(tmp_path, saved):
     from virtual_cavity.analysis.figures import run_figures
     from virtual_cavity.sim.config import load_scenario
@@ -91,6 +92,7 @@ def test_run_figures(tmp_path, saved):
     assert '80 Hz microphonics line' in _texts(saved['detuning_spectrum.png'])
 
 
+@pytest.mark.slow
 def test_rf_effects_figures(tmp_path, saved):
     from virtual_cavity.analysis import rf_effects as R
 
@@ -108,6 +110,7 @@ def test_rf_effects_figures(tmp_path, saved):
             assert frame.x0 - 1 <= box.x0 and box.x1 <= frame.x1 + 1
 
 
+@pytest.mark.slow
 def test_sweep_figures_name_the_units_and_the_scenario(tmp_path, saved):
     from virtual_cavity.analysis.sweep_figures import axis_label, write_figures
     from virtual_cavity.sim import sweep as S
@@ -132,6 +135,7 @@ def test_sweep_figures_name_the_units_and_the_scenario(tmp_path, saved):
     _check(saved['distribution.png'], 'distribution.png', ('scenario 1 (PI / PI)',))
 
 
+@pytest.mark.slow
 def test_paper_filling_figure_shows_the_whole_phase_error(tmp_path, saved):
     from virtual_cavity.paper.figures import fig_filling
     from virtual_cavity.paper.runs import run_all
@@ -148,6 +152,7 @@ def test_paper_filling_figure_shows_the_whole_phase_error(tmp_path, saved):
     assert peak > 10 and fig.axes[1].get_ylim()[1] >= peak
 
 
+@pytest.mark.slow
 def test_latency_histogram_shows_every_answer_on_log_axes(tmp_path, saved):
     from virtual_cavity.analysis.figures import latency_histogram
 
@@ -173,6 +178,7 @@ def _docs_json(name):
     return json.loads((Path(__file__).resolve().parent.parent / 'docs' / name).read_text())
 
 
+@pytest.mark.slow
 def test_tuner_study_figure_from_its_results(tmp_path, saved):
     from virtual_cavity.analysis.tuner_study import figure
 
@@ -190,6 +196,7 @@ def test_tuner_study_figure_from_its_results(tmp_path, saved):
     assert ax.get_ylim()[1] > d['meta']['open_loop_rms_hz']
 
 
+@pytest.mark.slow
 def test_noncollocated_figure_keeps_its_tick_labels(tmp_path):
     from PIL import Image
 

@@ -143,6 +143,7 @@ def test_the_scripts_constants_are_the_packages(layout, bag, first_messages):
     assert math.isfinite(run['forward_power_peak_w'])
 
 
+@pytest.mark.slow
 def test_setup_installs_the_layout(tmp_path):
     done = subprocess.run([sys.executable, 'setup.py', '-q', 'install_data', '-d', str(tmp_path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)

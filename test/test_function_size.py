@@ -11,6 +11,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ('virtual_cavity', 'llrf_controller', 'tuner_controller')
 MAX_LINES = 120
@@ -54,6 +56,7 @@ def package_files() -> list[Path]:
     return [p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob('*.py'))]
 
 
+@pytest.mark.slow
 def test_no_function_is_longer_than_the_limit():
     bad = []
     for p in package_files():
@@ -62,6 +65,7 @@ def test_no_function_is_longer_than_the_limit():
                      'allow-list one with its reason):\n' + '\n'.join(bad))
 
 
+@pytest.mark.slow
 def test_every_allowed_function_exists_and_is_still_long():
     long_ones = set()
     for p in package_files():

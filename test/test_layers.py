@@ -104,6 +104,7 @@ def own(name: str, known) -> str:
     return name
 
 
+@pytest.mark.slow
 def test_every_import_goes_down_the_layers():
     known = modules()
     bad = []
@@ -136,6 +137,7 @@ def test_the_controller_packages_import_neither_each_other_nor_the_engines():
     assert not bad, '\n'.join(bad)
 
 
+@pytest.mark.slow
 def test_no_import_cycles():
     known = modules()
     graph = {m: set() for m in known}
@@ -163,6 +165,7 @@ def test_no_import_cycles():
     assert not cycles, '\n'.join(' -> '.join(c) for c in cycles)
 
 
+@pytest.mark.slow
 def test_rclpy_only_in_the_node_and_launch_layers():
     known = modules()
     bad = []
@@ -189,6 +192,7 @@ print('imported', len(%r))
 '''
 
 
+@pytest.mark.slow
 def test_every_layer_below_the_nodes_imports_without_rclpy():
     known = modules()
     below = [m for m in known

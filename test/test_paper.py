@@ -86,6 +86,7 @@ def test_injection_loop_with_zero_injection_is_the_engine():
 # linear results quoted in the report
 
 
+@pytest.mark.slow
 def test_tuner_pi_loop_margins_and_the_mode3_anti_resonance():
     lp = la.tuner_loop(load_scenario(1))
     m = lp.margins()
@@ -122,6 +123,7 @@ def test_fast_tuner_adrc_is_unstable_fast_with_the_delay_slow_without():
     assert 0 < g_n < 30
 
 
+@pytest.mark.slow
 def test_rf_loop_margins():
     sc = load_scenario(1)
     pi, adrc = la.rf_loop(sc, 'pi').summary(), la.rf_loop(sc, 'adrc').summary()
@@ -154,6 +156,7 @@ def runs():
     return P.run_all(todo, 2), specs
 
 
+@pytest.mark.slow
 def test_p3b_pi_tuner_suppression_of_the_microphonics_is_2p5_not_5(runs):
     R, specs = runs
     ws = {k: P.window_stats(R, k, 80.0) for k in ('ol_pi', 's1')}
@@ -167,6 +170,7 @@ def test_p3b_pi_tuner_suppression_of_the_microphonics_is_2p5_not_5(runs):
     assert sup == pytest.approx(lo['window_total_rms_hz'] / l1['window_total_rms_hz'], rel=0.15)
 
 
+@pytest.mark.slow
 def test_start_up_closing_the_tuner_at_flat_top_leaves_no_transient(runs):
     R, _ = runs
     ws = P.window_stats(R, 's1', 80.0)
@@ -174,6 +178,7 @@ def test_start_up_closing_the_tuner_at_flat_top_leaves_no_transient(runs):
     assert ws['transient_rms'] < 0.15                # Hz, against 1.7 Hz of microphonics
 
 
+@pytest.mark.slow
 def test_p3c_measured_bandwidth_agrees_with_the_linear_model(runs):
     R, specs = runs
     inj = P.injection_signal(len(R['s1']['det_full']), TS)
@@ -190,6 +195,7 @@ def test_p3c_measured_bandwidth_agrees_with_the_linear_model(runs):
     assert np.max(np.abs(d_db)) < 0.5
 
 
+@pytest.mark.slow
 def test_p4_aff_reduces_the_80_hz_line_by_more_than_20_db(runs):
     R, _ = runs
     l2 = R['s2']['metrics']['line_amplitude_hz']
@@ -198,6 +204,7 @@ def test_p4_aff_reduces_the_80_hz_line_by_more_than_20_db(runs):
     assert l2 == pytest.approx(0.66, rel=0.1)         # |S(80 Hz)| x 2 Hz of the PI alone
 
 
+@pytest.mark.slow
 def test_p1_adrc_final_phase_error_below_0p01_deg_and_below_pi(runs):
     R, _ = runs
     ph_adrc = R['s2']['metrics']['phase_error_deg_rms']
@@ -205,6 +212,7 @@ def test_p1_adrc_final_phase_error_below_0p01_deg_and_below_pi(runs):
     assert ph_adrc < R['s5']['metrics']['phase_error_deg_rms'] * 1.5
 
 
+@pytest.mark.slow
 def test_p1_filling_adrc_settles_faster_amplitude_error_small(runs):
     R, _ = runs
     f1, f2 = R['fill_s1']['fill'], R['fill_s2']['fill']
@@ -217,6 +225,7 @@ def test_p1_filling_adrc_settles_faster_amplitude_error_small(runs):
         assert np.sqrt(np.mean(f['amp'][t >= 3e-3] ** 2)) < 1e-3
 
 
+@pytest.mark.slow
 def test_p2_adrc_tuner_leaves_the_filling_alone_pi_tuner_does_not(runs):
     R, _ = runs
 
@@ -227,6 +236,7 @@ def test_p2_adrc_tuner_leaves_the_filling_alone_pi_tuner_does_not(runs):
     assert rel('fill_s1', 'fill_ol_pi') > 0.3         # the PI tuner saturates at zero field
 
 
+@pytest.mark.slow
 def test_p6_fast_tuner_adrc_detected_unstable_without_piezo_limits(runs):
     R, _ = runs
     assert R['fast_s4_wide']['status'] == 'unstable'
@@ -236,6 +246,7 @@ def test_p6_fast_tuner_adrc_detected_unstable_without_piezo_limits(runs):
     assert R['fast_s4']['saturated_samples'] > 0.02 / TS * 0.5
 
 
+@pytest.mark.slow
 def test_p6_limit_cycle_is_unstable_with_both_rf_controllers(runs):
     """The raised-gain tuner ADRC with RF ADRC (scenario 3), at its +-200 V limits about half
     of the time, is reported unstable by the sliding-window saturation check, as with RF PI
@@ -245,6 +256,7 @@ def test_p6_limit_cycle_is_unstable_with_both_rf_controllers(runs):
     assert R['fast_s3']['stopped_at_s'] < 0.3
 
 
+@pytest.mark.slow
 def test_p1_with_the_default_amplifier_does_not_fill(runs):
     """The step filling asks 2.7 MW (PI) / 1.07 MW (ADRC) of an ideal amplifier; with the
     default plant's 3.8 kW one the forward power stays at or below 3.8 kW and the field far
@@ -257,6 +269,7 @@ def test_p1_with_the_default_amplifier_does_not_fill(runs):
     assert r['fill']['v_abs'][-1] < 0.6 * 9e6
 
 
+@pytest.mark.slow
 def test_vcav_paper_writes_the_report_and_figures(tmp_path, capsys):
     """End to end with very short runs (the numbers are meaningless at 50 ms, the pipeline is
     what is tested): report with the claims table P1-P7, the figures, small PNGs; a line per

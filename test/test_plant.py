@@ -27,6 +27,7 @@ def quiet_plant(detuning_hz=0.0, ts_s=1e-5) -> PlantParams:
     return dataclasses.replace(p, mechanics=mech, electrical=el, microphonics=mic, amplifier=amp)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('detuning_hz', [0.0, 25.0, -80.0])
 def test_open_loop_filling_matches_analytic(detuning_hz):
     p = quiet_plant(detuning_hz)
@@ -54,6 +55,7 @@ def test_open_loop_filling_matches_analytic(detuning_hz):
                                                       rel=1e-9)
 
 
+@pytest.mark.slow
 def test_forward_and_reflected_on_resonance():
     p = quiet_plant(0.0)
     plant = Plant(p)
@@ -112,6 +114,7 @@ def test_static_lfd_at_9mv_is_minus_sum_of_couplings_times_e2():
     assert Plant(p).pretune_hz == pytest.approx(-expected, rel=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('mode', [0, 1, 2, 3])
 def test_mode_rings_at_its_frequency_with_its_damping(mode):
     base = MechanicsParams()
@@ -162,6 +165,7 @@ def test_fractional_delay_is_exact():
     assert np.max(np.abs(np.array(out) - y)) < 1e-9
 
 
+@pytest.mark.slow
 def test_microphonics_rms_open_loop():
     """Open-loop random detuning has the configured RMS (long run, 4 modes at Ts = 1e-4 s)."""
     base = MechanicsParams()

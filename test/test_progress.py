@@ -11,6 +11,9 @@ import pytest
 from virtual_cavity.cli import main
 from virtual_cavity.sim import progress
 
+#: the tier (pytest.ini): these tests start ROS 2 node processes
+pytestmark = pytest.mark.ros
+
 DURATION = 0.15
 STEPS = 15_000
 

@@ -3,6 +3,8 @@ are what the commands write, and what they print as written; the printed summary
 import re
 from pathlib import Path
 
+import pytest
+
 from virtual_cavity.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -36,6 +38,7 @@ def _printed(text: str, out: Path) -> set[str]:
     return set(m.group(1).split(', '))
 
 
+@pytest.mark.slow
 def test_an_inprocess_run_writes_what_the_table_says(tmp_path, capsys):
     out = tmp_path / 'run'
     assert main(['run', '5', '--engine', 'inprocess', '--duration', '0.05', '--out', str(out),
@@ -63,6 +66,7 @@ def test_the_table_names_the_distributed_and_real_time_outputs():
     assert 'fastdds_profiles.xml' not in table       # the time master records: none written
 
 
+@pytest.mark.slow
 def test_a_report_writes_what_the_readme_says(tmp_path, capsys):
     run = tmp_path / 'run'
     assert main(['run', '1', '--engine', 'inprocess', '--duration', '0.05', '--out', str(run),
@@ -91,6 +95,7 @@ def _options(parser) -> set[str]:
     return out
 
 
+@pytest.mark.slow
 def test_every_vcav_command_of_the_readme_parses(monkeypatch):
     import pytest
 

@@ -13,6 +13,7 @@ from virtual_cavity.sim.realtime import HeldPiezoLoop, replay_schedule, run_with
 from virtual_cavity.sim.series import Series
 
 
+@pytest.mark.slow
 def test_the_tuners_own_answers_as_a_schedule_give_the_inprocess_run_bit_for_bit():
     # in-process, the tuner's answer of sample k acts from step k on: that schedule, replayed
     # through the held-piezo loop, must be the same run
@@ -87,6 +88,7 @@ def test_delayed_command_multiplies_the_response_by_z_to_the_minus_q():
     assert np.allclose(got, ss_response(sys, f) * z ** -4, rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_the_loop_analysis_predicts_the_latency_the_real_time_tuner_loop_can_take():
     """The scenario 'realtime' (tuner PI at 1 kHz): the linearised loop at the tuner's rate
     becomes unstable at a latency L_c; the in-process real-time loop with a constant latency
@@ -105,6 +107,7 @@ def test_the_loop_analysis_predicts_the_latency_the_real_time_tuner_loop_can_tak
     assert code != HEALTHY and len(ser) < 1200000, (code, len(ser))
 
 
+@pytest.mark.slow
 def test_the_delay_aware_tuner_of_realtime_dadrc_holds_latencies_that_break_the_pi():
     """config/scenario_realtime_dadrc.yaml: at 8 ms of latency (3.5 x the limit of the PI of
     'realtime') the linearised loop is stable and the in-process real-time loop stays bounded,

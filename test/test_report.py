@@ -16,6 +16,7 @@ def _run(tmp_path):
     return out
 
 
+@pytest.mark.slow
 def test_report_of_a_run_bag_names_what_it_writes_and_no_nan(tmp_path, capsys):
     out = _run(tmp_path)
     capsys.readouterr()
@@ -32,6 +33,7 @@ def test_report_of_a_run_bag_names_what_it_writes_and_no_nan(tmp_path, capsys):
     assert doc['metrics']['detuning_rms_hz'] == ran['metrics']['detuning_rms_hz']
 
 
+@pytest.mark.slow
 def test_report_of_a_bag_without_provenance(tmp_path, capsys):
     out = _run(tmp_path)
     ran = json.loads((out / 'metrics.json').read_text())
@@ -56,6 +58,7 @@ def test_report_of_a_bag_without_provenance(tmp_path, capsys):
     assert doc['metrics']['detuning_rms_hz'] == ran['metrics']['detuning_rms_hz']
 
 
+@pytest.mark.slow
 def test_long_run_spectrum_figure_uses_the_full_rate_spectrum(tmp_path, monkeypatch):
     """A long run keeps a decimated series; its spectrum figure must come from the streamed
     full-rate spectrum (a Welch of the decimated samples with the full-rate Ts puts the peaks
@@ -105,6 +108,7 @@ def test_external_roles_are_named_in_the_description():
     assert external_description('my run', ('tuner',)) == 'my run; external: tuner'
 
 
+@pytest.mark.slow
 def test_start_up_figure_covers_the_ramp_and_measures_against_the_set_point(tmp_path):
     import numpy as np
 
@@ -130,6 +134,7 @@ def test_start_up_figure_covers_the_ramp_and_measures_against_the_set_point(tmp_
     assert path.stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_peak_forward_power_is_in_the_metrics_of_every_run(tmp_path):
     import numpy as np
 
@@ -191,6 +196,7 @@ def test_distributed_runs_are_isolated_by_default():
         (101, None)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('env, domain, want', [
     ({}, None, 'isolated'),                         # own domain id, localhost discovery
     ({'ROS_DOMAIN_ID': '7'}, None, 'environment'),  # the shell's domain

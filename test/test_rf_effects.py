@@ -76,6 +76,7 @@ def test_amplifier_latency_delays_the_drive_by_whole_samples():
     assert seen == [0, 0, 0, 0.1, 0.2, 0.30000000000000004, 0.4, 0.5]
 
 
+@pytest.mark.slow
 def test_amplifier_is_delay_then_low_pass_then_rapp():
     """The one amplifier kernel, run by Amplifier: a random drive through 2 samples of latency,
     a 50 kHz first-order low pass (y_k = a y_k-1 + (1 - a) x_k-2, a = exp(-2 pi B Ts)) and the
@@ -109,6 +110,7 @@ def test_default_plant_has_the_documented_amplifier():
 
 # ---- beam loading ---------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize('detuning_hz', [0.0, 20.0])
 def test_beam_loading_against_r_l_i_b(detuning_hz):
     """Empty cavity, no drive, a 0.1 mA beam on crest switched on at t0: V(t) = V_b (1 - e^{a t})
@@ -196,6 +198,7 @@ def test_pi_rejects_the_beam_step_as_the_loop_analysis_predicts():
     assert abs(dev[-1]) < 1e-3 * peak                           # the integrator removes it
 
 
+@pytest.mark.slow
 def test_adrc_extended_state_sees_the_beam_and_rejects_it_faster():
     """The ADRC's f_hat steps by the beam forcing R_L w_half I_b (to 1 %): its extended state
     sees the beam as a disturbance; its field deviation has half the PI's integral (measured
@@ -257,6 +260,7 @@ def test_q_slope_wall_loss():
                                  rel=1e-9)
 
 
+@pytest.mark.slow
 def test_energy_balance_through_a_quench():
     """P_for - P_refl = P_wall + dW/dt at every sample through a quench (Q0 5e10 -> 1e7 in 1 ms,
     the stored energy going into the walls), with the Q0 in force over the step, to 1e-9 of the
@@ -302,6 +306,7 @@ def test_energy_balance_through_a_quench():
     assert e_wall / (w_off - w_end) == pytest.approx(2 / 3, rel=1e-3)
 
 
+@pytest.mark.slow
 def test_quench_is_detected_within_the_stated_time_and_reported():
     sc = load_scenario('scenario_quench')
     r = run_inprocess(sc)
@@ -339,6 +344,7 @@ def test_detector_forward_is_the_plants_forward_bit_for_bit():
         plant.step(complex(*d), tuner.step(s.t_s, s.detuning_hz))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('name', ['1', '2', '3', '4', '5', 'scenario_beam'])
 def test_no_false_trip(name):
     """No quench, no trip: the scenarios, the beam run and the paper's step filling (which asks

@@ -6,6 +6,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+#: the tier (pytest.ini): these tests start ROS 2 node processes
+pytestmark = pytest.mark.ros
+
 REPO = Path(__file__).resolve().parents[1]
 
 

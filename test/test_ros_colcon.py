@@ -8,6 +8,9 @@ from pathlib import Path
 
 import pytest
 
+#: the tier (pytest.ini): these tests start ROS 2 node processes
+pytestmark = pytest.mark.ros
+
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -13,6 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+#: the tier (pytest.ini): these tests start ROS 2 node processes
+pytestmark = pytest.mark.ros
+
 pytest.importorskip('rclpy')
 
 from virtual_cavity.sim.config import load_scenario, write_ros_params_file  # noqa: E402

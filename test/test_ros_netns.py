@@ -14,6 +14,9 @@ import uuid
 
 import pytest
 
+#: the tier (pytest.ini): these tests start ROS 2 node processes
+pytestmark = pytest.mark.ros
+
 pytest.importorskip('rclpy')
 
 from virtual_cavity.sim.config import load_scenario  # noqa: E402

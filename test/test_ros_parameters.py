@@ -15,6 +15,9 @@ from pathlib import Path
 
 import pytest
 
+#: the tier (pytest.ini): these tests start ROS 2 node processes
+pytestmark = pytest.mark.ros
+
 pytest.importorskip('rclpy')
 
 from virtual_cavity.sim.config import load_scenario  # noqa: E402

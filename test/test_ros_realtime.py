@@ -21,6 +21,9 @@ import time
 import numpy as np
 import pytest
 
+#: the tier (pytest.ini): these tests start ROS 2 node processes
+pytestmark = pytest.mark.ros
+
 pytest.importorskip('rclpy')
 
 from virtual_cavity.cli import main as vcav  # noqa: E402

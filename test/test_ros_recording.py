@@ -30,6 +30,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+#: the tier (pytest.ini): these tests start ROS 2 node processes
+pytestmark = pytest.mark.ros
+
 pytest.importorskip('rclpy')
 
 from virtual_cavity.lockstep import topics as T  # noqa: E402

@@ -74,6 +74,7 @@ def every_effect(sc):
 CASES = [(s, False) for s in (1, 2, 3, 4, 5)] + [(5, True), (3, True)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('scenario,effects', CASES)
 def test_compiled_core_agrees_with_the_dense_reference(scenario, effects):
     sc = load_scenario(scenario)
@@ -95,6 +96,7 @@ def test_compiled_core_agrees_with_the_dense_reference(scenario, effects):
         assert np.ptp(np.abs(ref.drive[2000:])) > 0.0
 
 
+@pytest.mark.slow
 def test_quench_and_q_slope_agree_with_the_dense_reference():
     """The field-dependent Q0 (Q-slope) and a quench (the decay rate computed every step, the
     LLRF's detector switching the drive off) against the dense reference, to 1e-12; the beam
@@ -205,6 +207,7 @@ def _cpu_flags() -> set:
     return set()
 
 
+@pytest.mark.slow
 def test_series_are_the_same_bits_under_two_blas_kernels():
     kernels = ['Nehalem', 'Haswell' if 'avx2' in _cpu_flags() else 'Sandybridge']
     if 'avx' not in _cpu_flags() and kernels[1] == 'Sandybridge':
@@ -222,6 +225,7 @@ def test_series_are_the_same_bits_under_two_blas_kernels():
     assert a['sha'] == b['sha']
 
 
+@pytest.mark.slow
 def test_mode_table_the_core_cannot_take_is_refused_by_vcav_run(tmp_path):
     n = 20
     damping = [0.004] * n

@@ -85,6 +85,7 @@ def _rows(out):
     return S.read_table(out / 'results.csv')
 
 
+@pytest.mark.slow
 def test_pool_and_dask_local_cluster_give_the_same_bits(tmp_path):
     pytest.importorskip('dask.distributed')
     s = spec(GRID)
@@ -119,6 +120,7 @@ def test_an_interrupted_sweep_resumes_where_it_stopped(tmp_path):
         S.run_sweep(other, out, workers=1, resume=True)
 
 
+@pytest.mark.slow
 def test_cli_sweep(tmp_path, capsys):
     bad = tmp_path / 'bad.yaml'
     bad.write_text(yaml.safe_dump(BASE | {'parameters': {'tuner_node.nope': {'values': [1]}}}))
@@ -177,6 +179,7 @@ def test_a_dead_worker_keeps_the_finished_points(monkeypatch, tmp_path):
         (tmp_path / 'fresh' / 'results.csv').read_bytes()
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_the_finished_points_and_resume_completes(tmp_path):
     import signal
     import subprocess

@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from test_layers import ROS_MODULES
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -35,6 +37,7 @@ def _vcav(*argv: str) -> subprocess.CompletedProcess:
                           timeout=300, cwd=ROOT)
 
 
+@pytest.mark.slow
 def test_inprocess_run_and_report_need_no_ros(tmp_path):
     out = tmp_path / 'run'
     r = _vcav('run', '5', '--engine', 'inprocess', '--duration', '0.01', '--out', str(out),
@@ -50,6 +53,7 @@ def test_inprocess_run_and_report_need_no_ros(tmp_path):
 
 
 
+@pytest.mark.slow
 def test_a_bad_recording_is_refused_by_replay_before_it_needs_ros(tmp_path):
     bad = tmp_path / 'notes.txt'
     bad.write_text('not a recording\n')
@@ -59,6 +63,7 @@ def test_a_bad_recording_is_refused_by_replay_before_it_needs_ros(tmp_path):
     assert 'Traceback' not in r.stderr and 'loaded ROS modules: []' in r.stdout
 
 
+@pytest.mark.slow
 def test_the_commands_that_start_nodes_say_ros_2_is_missing(tmp_path):
     """--engine distributed and vcav replay of a good recording: exit 2, one line naming rclpy
     and the install, before any node starts."""
