@@ -90,6 +90,32 @@
       dwell_s: 0.0                # time at or above it before the quench starts [s]
       time_s: 1.0e-3              # assumed: collapse time of Q0 [s]
       q0_quenched: 1.0e7          # assumed: Q0 with a normal-conducting zone
+    # The LLRF's front end: what the controllers measure (docs/model.md "Measurement chain").
+    # Defaults of the order of a modern CW LLRF system (sources in docs/model.md).
+    measurement:
+      ideal: false                # true: the controllers get the plant's truth (the paper's reading)
+      reference_field_v: 9.0e6    # the operating point the noise levels refer to [V]
+      # receiver noise, complex RMS per sample relative to the channel's level at the operating
+      # point: -150 dBc/Hz (probe) and -140 dBc/Hz (forward, reflected) over the 50 kHz band
+      # of the 100 kHz sampling: sqrt(1e-15 x 5e4) = 7.07e-6, sqrt(1e-14 x 5e4) = 2.24e-5
+      probe_noise_rel_rms: 7.07e-6
+      forward_noise_rel_rms: 2.24e-5
+      reflected_noise_rel_rms: 2.24e-5
+      adc_bits: 0                 # ADC resolution [bits] (0 = no quantisation)
+      adc_headroom: 1.5           # ADC full scale / the channel's level at the operating point
+      # assumed calibration errors of the directional couplers, uncorrected:
+      # forward_m = a F + b R, reflected_m = c F + d R (magnitude [1], phase [deg]);
+      # they bias the detuning estimate by about f_ext Im(a - 1 + b) = 1.7 Hz at the flat top
+      cal_a_mag: 1.02
+      cal_a_deg: 1.5
+      cal_b_mag: 0.05
+      cal_b_deg: 30.0
+      cal_c_mag: 0.05
+      cal_c_deg: -120.0
+      cal_d_mag: 0.97
+      cal_d_deg: -2.0
+      detuning_filter_hz: 1.0e4   # low pass of the detuning estimate [Hz] (0 = none): +16 us delay
+      min_field_v: 5.0e5          # below this measured field the estimates hold [V]
     run:
       seed: 1                     # microphonics seed
       duration_s: 1.0             # default duration of `vcav run` [s]

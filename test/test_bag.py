@@ -863,23 +863,32 @@ def test_stamp_ns_reads_the_stamp_of_every_stamped_type():
 
 
 def _write_block_reference(sink, ser, k0):
-    """BagSink.write_block as it was: one BagWriter.write per message."""
+    """BagSink.write_block as it was: one BagWriter.write per message (the contract topics
+    carry the measured signals, the truth topics the plant's)."""
     import virtual_cavity.lockstep.topics as T
     w, enc, d = sink.writer.write, B.encode_vector3_stamped, ser.data
-    probe, fwd, refl, drive = (d['probe'].tolist(), d['forward'].tolist(),
-                               d['reflected'].tolist(), d['drive'].tolist())
-    det, lor, mic, pz, pv = (d['detuning_hz'].tolist(), d['lorentz_hz'].tolist(),
-                             d['microphonics_hz'].tolist(), d['piezo_hz'].tolist(),
-                             d['piezo_v'].tolist())
+    probe, fwd, refl, drive = (d['probe_measured'].tolist(), d['forward_measured'].tolist(),
+                               d['reflected_measured'].tolist(), d['drive'].tolist())
+    tprobe, tfwd = d['probe'].tolist(), d['forward'].tolist()
+    det, hb, lor, mic, pz, pv = (d['detuning_estimate_hz'].tolist(),
+                                 d['half_bandwidth_estimate_hz'].tolist(),
+                                 d['lorentz_hz'].tolist(), d['microphonics_hz'].tolist(),
+                                 d['piezo_hz'].tolist(), d['piezo_v'].tolist())
+    truth = T.TRUTH_PROBE in sink.topics
     for i in range(len(probe)):
         k = k0 + i
         t = k * sink.dt_ns
         sec, nsec = divmod(t, 1_000_000_000)
         w(T.PROBE, enc(sec, nsec, 'probe', probe[i].real, probe[i].imag, 0.0), t)
-        w(T.DETUNING, enc(sec, nsec, 'detuning', det[i], 0.0, 0.0), t)
+        w(T.DETUNING, enc(sec, nsec, 'detuning', det[i], hb[i], 0.0), t)
         w(T.FORWARD, enc(sec, nsec, 'forward', fwd[i].real, fwd[i].imag, 0.0), t)
         w(T.REFLECTED, enc(sec, nsec, 'reflected', refl[i].real, refl[i].imag, 0.0), t)
         w(T.DETUNING_PARTS, enc(sec, nsec, 'detuning_parts', lor[i], mic[i], pz[i]), t)
+        if truth:
+            w(T.TRUTH_PROBE, enc(sec, nsec, 'truth_probe', tprobe[i].real, tprobe[i].imag,
+                                 0.0), t)
+            w(T.TRUTH_FORWARD, enc(sec, nsec, 'truth_forward', tfwd[i].real, tfwd[i].imag,
+                                   0.0), t)
         w(T.DRIVE, enc(sec, nsec, 'drive', drive[i].real, drive[i].imag, 0.0), t)
         if k % sink.div == 0:
             w(T.PIEZO, enc(sec, nsec, 'piezo', pv[i], 0.0, 0.0), t)
@@ -887,7 +896,8 @@ def _write_block_reference(sink, ser, k0):
         if sink.clock_every and k % sink.clock_every == 0:
             w(T.CLOCK, B.encode_clock(sec, nsec), t)
             sink.counts[T.CLOCK] += 1
-    for topic in (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE):
+    for topic in (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE) + \
+            ((T.TRUTH_PROBE, T.TRUTH_FORWARD) if truth else ()):
         sink.counts[topic] += len(probe)
 
 
@@ -905,7 +915,7 @@ def test_bag_sink_write_block_writes_the_bytes_of_one_write_per_message(tmp_path
     for key, v in ser.data.items():
         v[:] = rng.normal(size=n) * 1e3 if v.dtype.kind == 'f' else \
             rng.normal(size=n) + 1j * rng.normal(size=n)
-    ser.data['detuning_hz'][5] = -0.0
+    ser.data['detuning_estimate_hz'][5] = -0.0
     out = {}
     for how in ('reference', 'write_block'):
         sink = BagSink(tmp_path / how / 'run', sc, clock_every=clock_every)
@@ -945,9 +955,11 @@ def test_vcav_run_bag_options_compression_and_control_topics(tmp_path, capsys):
     assert chunks and {c.compression for c in chunks} == {'zstd'}
     assert all(c.compressed_size < c.uncompressed_size / 2 for c in chunks)
     ser, ref = series_from_bag(out / 'bag'), np.load(out / 'series.npz')
-    for key in ('probe', 'drive', 'detuning_hz', 'piezo_v'):
+    for key in ('probe_measured', 'drive', 'detuning_estimate_hz', 'piezo_v'):
         assert np.array_equal(ser.data[key], ref[key]), key
-    assert np.all(np.isnan(ser.forward)) and np.all(np.isnan(ser.lorentz_hz))
+    # no truth topics: the truth is unknown (NaN), not the measurement
+    assert np.all(np.isnan(ser.probe)) and np.all(np.isnan(ser.detuning_hz))
+    assert np.all(np.isnan(ser.forward_measured)) and np.all(np.isnan(ser.lorentz_hz))
     capsys.readouterr()
     assert vcav(['report', str(out / 'bag'), '--no-figures']) == 0
     doc = json.loads((out / 'report' / 'metrics.json').read_text())

@@ -20,9 +20,14 @@ def recorded(tmp_path_factory):
 
 def test_replaying_a_run_into_the_same_controllers_is_bit_identical(recorded):
     bag, ser = recorded
-    sc = load_scenario(1, {'microphonics.source': 'bag', 'microphonics.bag_path': str(bag)})
-    again = run_inprocess(sc, 0.15).series
+    over = {'microphonics.source': 'bag', 'microphonics.bag_path': str(bag)}
+    # the receivers' noise follows run.seed (it is not in the recording): the same seed
+    again = run_inprocess(load_scenario(1, {**over, 'run.seed': 11}), 0.15).series
     assert again.equal(ser)
+    # another seed: the same microphonics, other receiver noise
+    other = run_inprocess(load_scenario(1, over), 0.15).series
+    assert np.array_equal(other.microphonics_hz, ser.microphonics_hz)
+    assert not np.array_equal(other.probe_measured, ser.probe_measured)
 
 
 def test_scenarios_1_and_5_face_the_identical_perturbation(recorded):

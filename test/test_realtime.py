@@ -6,6 +6,8 @@ import pytest
 
 from virtual_cavity.analysis.loop_analysis import (critical_delay_s, delayed_command, held_rate,
                                                    ss_response, tuner_loop)
+from virtual_cavity.model.cavity import constants
+from virtual_cavity.model.measurement import calibration_bias_hz
 from virtual_cavity.model.stepcore import HEALTHY
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
@@ -117,6 +119,9 @@ def test_the_delay_aware_tuner_of_realtime_dadrc_holds_latencies_that_break_the_
     assert code == HEALTHY and len(ser) == 600000
     rms = float(np.sqrt(np.mean(ser.detuning_hz[300000:] ** 2)))
     line = sc.plant.microphonics.line_amplitude_hz if sc.plant.microphonics.enabled else 0.0
-    expect = float(np.hypot(loop.stationary_rms_hz(),
-                            loop.line_amplitude_hz(sc.plant.microphonics.line_hz, line) / np.sqrt(2)))
+    # the tuner holds the LLRF's estimate at zero: the truth sits at minus its calibration bias
+    bias = calibration_bias_hz(sc.plant.measurement, sc.plant.electrical,
+                               constants(sc.plant.electrical))
+    expect = float(np.sqrt(loop.stationary_rms_hz() ** 2 + bias ** 2 + loop.line_amplitude_hz(
+        sc.plant.microphonics.line_hz, line) ** 2 / 2))
     assert rms == pytest.approx(expect, rel=0.3), (rms, expect)

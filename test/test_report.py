@@ -52,8 +52,14 @@ def test_report_of_a_bag_without_provenance(tmp_path, capsys):
     assert 'scenario ? ()' not in cap.out and 'scenario unknown' in cap.out
     doc = json.loads((tmp_path / 'rep' / 'metrics.json').read_text())
     assert doc['status'] == 'unknown'
-    # scenario 1 uses the default set point and settle window: the same numbers
-    assert doc['metrics']['detuning_rms_hz'] == ran['metrics']['detuning_rms_hz']
+    # scenario 1 uses the default set point and settle window: the same numbers of the field
+    # (its truth is in the bag); the true detuning needs the static detuning of the provenance,
+    # so the report says it took the LLRF's estimate instead
+    assert doc['metrics']['amplitude_error_rel_rms'] == ran['metrics']['amplitude_error_rel_rms']
+    assert 'does not hold the truth of detuning_hz' in cap.err
+    assert doc['metrics']['detuning_rms_hz'] != ran['metrics']['detuning_rms_hz']
+    assert doc['metrics']['detuning_rms_hz'] == pytest.approx(ran['metrics']['detuning_rms_hz'],
+                                                              rel=0.5)
 
 
 def test_long_run_spectrum_figure_uses_the_full_rate_spectrum(tmp_path, monkeypatch):

@@ -44,11 +44,12 @@ def reference_run(sc, n: int) -> Series:
     piezo_v = 0.0
     for k in range(n):
         s = plant.sample()
-        di, dq = llrf.step(s.t_s, s.probe.real, s.probe.imag)
+        di, dq = llrf.step(s.t_s, s.probe_measured.real, s.probe_measured.imag)
         if k % div == 0:
-            piezo_v = tuner.step(s.t_s, s.detuning_hz)
+            piezo_v = tuner.step(s.t_s, s.detuning_estimate_hz)
         for f in ('t_s', 'probe', 'forward', 'reflected', 'detuning_hz', 'lorentz_hz',
-                  'microphonics_hz', 'piezo_hz'):
+                  'microphonics_hz', 'piezo_hz', 'probe_measured', 'forward_measured',
+                  'reflected_measured', 'detuning_estimate_hz', 'half_bandwidth_estimate_hz'):
             d[f][k] = getattr(s, f)
         d['drive'][k] = complex(di, dq)
         d['piezo_v'][k] = piezo_v

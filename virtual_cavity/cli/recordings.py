@@ -5,6 +5,8 @@ import math
 import sys
 from pathlib import Path
 
+from virtual_cavity.lockstep import topics as T
+
 from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.cli.exits import EXIT_BAD_INPUT, EXIT_OK
@@ -25,6 +27,11 @@ def cmd_report(args) -> int:
         return EXIT_BAD_INPUT
     prov = info['metadata'].get('run_provenance', {})
     st = info['metadata'].get('run_status', {})
+    ser, taken = ser.measured_where_no_truth()
+    if taken:
+        print(f'vcav report: {args.bag} does not hold the truth of {", ".join(taken)} (no '
+              f'{T.TRUTH_PROBE} or no run_provenance): their metrics are those of the measured '
+              'signals (receiver noise and calibration included)', file=sys.stderr)
     bag_path = Path(args.bag)
     out = Path(args.out) if args.out else (bag_path.parent if bag_path.is_dir() else bag_path.parent)
     out = out / 'report' if not args.out else out

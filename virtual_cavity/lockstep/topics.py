@@ -12,17 +12,29 @@ fields, so values travel bit-exactly.
 =========================  =====================================================  =========
 topic                      content                                                 frame_id
 =========================  =====================================================  =========
-/cavity/probe              x = I, y = Q of the cavity voltage [V]                  probe
-/cavity/forward            x = I, y = Q of the forward wave [V]                    forward
-/cavity/reflected          x = I, y = Q of the reflected wave [V]                  reflected
-/cavity/detuning           x = measured total detuning [Hz]                        detuning
+/cavity/probe              x = I, y = Q of the measured probe [V]                  probe
+/cavity/forward            x = I, y = Q of the measured forward wave [V]           forward
+/cavity/reflected          x = I, y = Q of the measured reflected wave [V]         reflected
+/cavity/detuning           x = the LLRF's detuning estimate, y = its half-         detuning
+                           bandwidth estimate [Hz] (y = 0 with an ideal chain)
 /cavity/detuning_parts     x = Lorentz, y = microphonics, z = piezo part [Hz]      detuning_parts
+                           (truth)
+/cavity/truth/probe        x = I, y = Q of the true cavity voltage [V]             truth_probe
+/cavity/truth/forward      x = I, y = Q of the true forward wave [V]               truth_forward
 /llrf/drive                x = I, y = Q of the drive [drive units]; stamp = probe  drive
 /tuner/piezo               x = piezo voltage [V]; stamp = the detuning answered    piezo
 /clock                     rosgraph_msgs/msg/Clock (every ``clock_every`` steps)   -
 /cavity/status             std_msgs/msg/String, latched: 'waiting', 'running',     -
                            'finished <status>[: <reason>]' (end: controllers exit)
 =========================  =====================================================  =========
+
+The probe, forward, reflected and detuning topics carry what the LLRF's front end measures
+(receiver noise, calibration errors, the detuning computed from probe and forward:
+:mod:`virtual_cavity.model.measurement`), as a real LLRF system gives its controllers; the
+plant's truth is on ``/cavity/truth/*`` (not published, nor recorded, with
+``measurement.ideal``, where the contract topics carry it): the true reflected wave is
+truth probe - truth forward, the true detuning ((offset + Lorentz) + microphonics) + piezo of
+``/cavity/detuning_parts`` and the static offset (the bag's ``static_detuning_hz``).
 
 Lockstep rules (the cavity node is the time master):
 
@@ -66,6 +78,9 @@ FORWARD = '/cavity/forward'
 REFLECTED = '/cavity/reflected'
 DETUNING = '/cavity/detuning'
 DETUNING_PARTS = '/cavity/detuning_parts'
+#: the plant's truth (for analysis; controllers get the measured topics above)
+TRUTH_PROBE = '/cavity/truth/probe'
+TRUTH_FORWARD = '/cavity/truth/forward'
 DRIVE = '/llrf/drive'
 PIEZO = '/tuner/piezo'
 CLOCK = '/clock'
@@ -88,6 +103,8 @@ FRAME_IDS = {
     REFLECTED: 'reflected',
     DETUNING: 'detuning',
     DETUNING_PARTS: 'detuning_parts',
+    TRUTH_PROBE: 'truth_probe',
+    TRUTH_FORWARD: 'truth_forward',
     DRIVE: 'drive',
     PIEZO: 'piezo',
     PIEZO_APPLIED: 'piezo_applied',
@@ -102,6 +119,8 @@ TYPES = {
     REFLECTED: VECTOR3_STAMPED,
     DETUNING: VECTOR3_STAMPED,
     DETUNING_PARTS: VECTOR3_STAMPED,
+    TRUTH_PROBE: VECTOR3_STAMPED,
+    TRUTH_FORWARD: VECTOR3_STAMPED,
     DRIVE: VECTOR3_STAMPED,
     PIEZO: VECTOR3_STAMPED,
     PIEZO_APPLIED: VECTOR3_STAMPED,
@@ -113,8 +132,10 @@ for _events in EVENTS.values():
     TYPES[_events] = STRING_TYPE
 TYPES[PARAMETER_EVENTS] = PARAMETER_EVENT_TYPE
 
-#: topics the cavity node publishes at every step (in this order: the controllers' inputs first)
-CAVITY_SAMPLE_TOPICS = (PROBE, DETUNING, FORWARD, REFLECTED, DETUNING_PARTS)
+#: topics the cavity node publishes at every step (in this order: the controllers' inputs first;
+#: the truth topics only when the measurement is not ideal)
+CAVITY_SAMPLE_TOPICS = (PROBE, DETUNING, FORWARD, REFLECTED, DETUNING_PARTS, TRUTH_PROBE,
+                        TRUTH_FORWARD)
 
 #: the controller roles of the lockstep: (input topic, reply topic, default node name)
 ROLES = {
@@ -144,7 +165,7 @@ def parse_finished(text: str):
 
 #: unit of the x, y, z of each sample topic (as the topic table of the README says)
 UNITS = {PROBE: 'V', FORWARD: 'V', REFLECTED: 'V', DETUNING: 'Hz', DETUNING_PARTS: 'Hz',
-         DRIVE: 'drive units', PIEZO: 'V'}
+         TRUTH_PROBE: 'V', TRUTH_FORWARD: 'V', DRIVE: 'drive units', PIEZO: 'V'}
 
 #: the default recorder window [steps]: at most 2 x this many steps unacknowledged (< QOS_DEPTH)
 RECORDER_WINDOW = 400

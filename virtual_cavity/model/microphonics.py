@@ -17,9 +17,8 @@ import math
 
 import numpy as np
 
+from virtual_cavity.model.noise import BLOCK_STEPS, NormalStream
 from virtual_cavity.model.params import MicrophonicsParams
-
-BLOCK_STEPS = 4096
 
 
 class DisturbanceExhausted(RuntimeError):
@@ -71,11 +70,9 @@ class Microphonics:
 
     def reset(self) -> None:
         """Back to the start of the seeded stream (and of the recording)."""
-        self._rng = np.random.Generator(np.random.PCG64(self.seed))
+        self._stream = NormalStream(self.seed, self.n_modes)
         self._block = None
         self._i = BLOCK_STEPS
-        self._buf = np.zeros((0, self.n_modes))
-        self._pos = 0
 
     @property
     def random_enabled(self) -> bool:
@@ -84,7 +81,8 @@ class Microphonics:
 
     def normals(self, n: int) -> np.ndarray:
         """The next ``n`` rows of unit normals (one column per microphonics mode) of the run's
-        stream: the same numbers however the rows are taken (a row at a time or in blocks).
+        stream: the same numbers however the rows are taken (a row at a time or in blocks;
+        :class:`virtual_cavity.model.noise.NormalStream`).
 
         Parameters
         ----------
@@ -96,12 +94,7 @@ class Microphonics:
         ndarray, shape (n, n_modes)
             Unit normals.
         """
-        rest = self._buf[self._pos:self._pos + n]
-        self._pos += len(rest)
-        if len(rest) == n:
-            return rest
-        fresh = self._rng.standard_normal((n - len(rest), self.n_modes))
-        return np.concatenate([rest, fresh]) if len(rest) else fresh
+        return self._stream.normals(n)
 
     def normal_row(self):
         """Where the next row of unit normals is (for a step at a time).
@@ -113,11 +106,7 @@ class Microphonics:
         row : int
             Its row in ``block``.
         """
-        if self._pos >= len(self._buf):
-            self._buf = self._rng.standard_normal((BLOCK_STEPS, self.n_modes))
-            self._pos = 0
-        self._pos += 1
-        return self._buf, self._pos - 1
+        return self._stream.normal_row()
 
     def next_input(self):
         """The random input of the next step.
@@ -131,7 +120,7 @@ class Microphonics:
         if not self.random_enabled:
             return None
         if self._i >= BLOCK_STEPS:
-            normals = self._rng.standard_normal((BLOCK_STEPS, self.n_modes))
+            normals = self._stream.normals(BLOCK_STEPS)
             self._block = self._map(normals) if self._map is not None else normals
             self._i = 0
         row = self._block[self._i]

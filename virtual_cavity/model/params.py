@@ -238,6 +238,64 @@ class QuenchParams:
 
 
 @dataclass
+class MeasurementParams:
+    """The LLRF's front end: how the controllers measure the cavity (docs/model.md,
+    "Measurement chain").
+
+    The receivers add white noise to the probe, forward and reflected signals (relative to the
+    channel's level at the nominal operating point: the field ``reference_field_v`` on
+    resonance), the forward and reflected couplers mix the two waves (forward_m = a F + b R,
+    reflected_m = c F + d R: the calibration errors), an optional ADC quantises every channel,
+    and the LLRF computes the detuning and the half bandwidth from the measured probe and
+    forward with the cavity equation, low-passed by ``detuning_filter_hz``.
+
+    Attributes
+    ----------
+    ideal : bool
+        True: the controllers get the plant's truth (no noise, no errors; the tuner gets the
+        true detuning): the paper's idealised reading.
+    reference_field_v : float
+        The field of the nominal operating point [V], to which the noise levels refer.
+    probe_noise_rel_rms : float
+        RMS of the probe receiver's complex noise per sample, relative to the probe's level
+        at the operating point [1] (-150 dBc/Hz over 50 kHz: 7.07e-6).
+    forward_noise_rel_rms, reflected_noise_rel_rms : float
+        The same for the forward and reflected receivers [1] (-140 dBc/Hz: 2.24e-5).
+    adc_bits : int
+        ADC resolution of every channel [bits] (0 = no quantisation); full scale
+        ``adc_headroom`` x the channel's level at the operating point.
+    adc_headroom : float
+        ADC full scale over the channel's level at the operating point [1].
+    cal_a_mag, cal_a_deg, cal_b_mag, cal_b_deg : float
+        Forward coupler: forward_m = a F + b R, a and b as magnitude [1] and phase [deg].
+    cal_c_mag, cal_c_deg, cal_d_mag, cal_d_deg : float
+        Reflected coupler: reflected_m = c F + d R.
+    detuning_filter_hz : float
+        Corner of the first-order low pass of the detuning and half-bandwidth estimates [Hz]
+        (0 = none).
+    min_field_v : float
+        Below this measured field [V] the estimates hold their last value (0 before).
+    """
+    ideal: bool = False
+    reference_field_v: float = 9.0e6
+    probe_noise_rel_rms: float = 7.07e-6
+    forward_noise_rel_rms: float = 2.24e-5
+    reflected_noise_rel_rms: float = 2.24e-5
+    adc_bits: int = 0
+    adc_headroom: float = 1.5
+    cal_a_mag: float = 1.02
+    cal_a_deg: float = 1.5
+    cal_b_mag: float = 0.05
+    cal_b_deg: float = 30.0
+    cal_c_mag: float = 0.05
+    cal_c_deg: float = -120.0
+    cal_d_mag: float = 0.97
+    cal_d_deg: float = -2.0
+    detuning_filter_hz: float = 1.0e4
+    min_field_v: float = 5.0e5
+
+
+@dataclass
 class PlantParams:
     """The plant: sample time and every part of the virtual cavity.
 
@@ -259,6 +317,8 @@ class PlantParams:
         The beam.
     quench : QuenchParams
         The quench model.
+    measurement : MeasurementParams
+        The LLRF's front end (what the controllers measure).
     """
     ts_s: float = 1e-5
     electrical: ElectricalParams = field(default_factory=ElectricalParams)
@@ -268,3 +328,4 @@ class PlantParams:
     amplifier: AmplifierParams = field(default_factory=AmplifierParams)
     beam: BeamParams = field(default_factory=BeamParams)
     quench: QuenchParams = field(default_factory=QuenchParams)
+    measurement: MeasurementParams = field(default_factory=MeasurementParams)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from virtual_cavity.model import cavity as cav
+from virtual_cavity.model import measurement as meas
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.model.mechanics import DelaySplit, mode_tables
 from virtual_cavity.model.microphonics import Microphonics
@@ -28,7 +29,9 @@ from virtual_cavity.model.params import PlantParams
 
 @dataclass(slots=True)
 class PlantSample:
-    """Signals at t_s = k * Ts.  Voltages are complex envelopes [V], detunings in Hz.
+    """Signals at t_s = k * Ts: the plant's truth and what the LLRF measures of it
+    (:mod:`virtual_cavity.model.measurement`).  Voltages are complex envelopes [V], detunings
+    in Hz.
 
     Attributes
     ----------
@@ -46,6 +49,13 @@ class PlantSample:
         Piezo command in effect (after clipping, before the delay) [V].
     drive : complex
         Drive that reached the cavity over the last step [drive units].
+    probe_measured, forward_measured, reflected_measured : complex
+        The probe, forward and reflected wave as the LLRF's receivers deliver them [V].
+    detuning_estimate_hz : float
+        The detuning the LLRF computes from the measured probe and forward [Hz] (what the
+        tuner gets).
+    half_bandwidth_estimate_hz : float
+        The half bandwidth it computes with it [Hz] (0 with ``measurement.ideal``).
     """
     k: int
     t_s: float
@@ -60,6 +70,11 @@ class PlantSample:
     piezo_v: float
     #: drive that reached the cavity over the last step (after the amplifier), drive units
     drive: complex
+    probe_measured: complex = 0j
+    forward_measured: complex = 0j
+    reflected_measured: complex = 0j
+    detuning_estimate_hz: float = 0.0
+    half_bandwidth_estimate_hz: float = 0.0
 
 
 def build_model(p: PlantParams, seed: int = 1, recorded_microphonics=None):
@@ -164,10 +179,7 @@ def build_model(p: PlantParams, seed: int = 1, recorded_microphonics=None):
     mi[core.DYN_Q0] = int(mf[core.QSLOPE] > 0 or mf[core.QUENCH_E2] > 0)
     mi[core.MI_SCALARS:] = mic_modes
     rec = micro.recorded if micro.recorded is not None else np.zeros(0)
-    e_pre = p.electrical.pretune_field_v * c.gradient_mv_m_per_v
-    #: the motor tuner cancels the static Lorentz detuning -sum(KL) E^2 at pretune_field_v
-    pretune_hz = math.fsum(kl) * e_pre ** 2
-    return mf, mi, np.ascontiguousarray(rec, dtype=float), micro, pretune_hz
+    return mf, mi, np.ascontiguousarray(rec, dtype=float), micro, pretune_hz(p)
 
 
 class Plant:
@@ -194,9 +206,12 @@ class Plant:
         self.mf, self.mi, self.rec, self.micro, self.pretune_hz = build_model(p, seed,
                                                                      recorded_microphonics)
         #: static detuning [Hz]: the motor pre-tune plus the configured offset
-        self.offset0_hz = self.pretune_hz + p.electrical.detuning_offset_hz
+        self.offset0_hz = static_detuning_hz(p, self.pretune_hz)
         self._out = np.zeros(10)
         self._no_normals = np.zeros((1, max(1, int(self.mi[core.N_MIC]))))
+        #: the LLRF's front end (its constants ``mm``, state ``ms`` and noise stream)
+        self.meas = meas.Measurement(p.measurement, p.electrical, self.consts, p.ts_s, seed)
+        self._mout = np.zeros(meas.OUT_SIZE)
         self.reset()
 
     def reset(self) -> None:
@@ -204,6 +219,7 @@ class Plant:
         self.sf, self.si = core.new_state(self.mi, self.offset0_hz)
         self.sf[core.W0_NOW] = self.mf[core.W0]
         self.micro.reset()
+        self.meas.reset()
         core.update_detuning(self.mf, self.mi, self.sf, self.si, self.rec)
 
     # ---- state ---------------------------------------------------------------------------
@@ -272,23 +288,49 @@ class Plant:
         """The latest piezo command given, after clipping [V]."""
         return float(self.sf[core.CMD_V])
 
+    def measured(self) -> np.ndarray:
+        """What the LLRF measures at t_k (:func:`virtual_cavity.model.measurement.measure_into`:
+        probe, forward, reflected re/im [V], detuning and half-bandwidth estimates [Hz]),
+        computed once per step however often it is asked (a view, valid until the next call).
+
+        Returns
+        -------
+        ndarray, shape (OUT_SIZE,)
+            The measurement of step k.
+        """
+        k = self.k
+        m = self.meas
+        core.sample_into(self.mf, self.sf, self._out)
+        if int(m.ms[meas.MEAS_K]) == k:
+            block, row = self._no_normals, 0
+        else:
+            block, row = m.normal_row()
+        meas.measure_into(m.mm, m.ms, k, self._out, block, row, self._mout)
+        return self._mout
+
     def sample(self) -> PlantSample:
-        """The signals at t_k.
+        """The signals at t_k: the truth and the measurement.
 
         Returns
         -------
         PlantSample
-            Probe, forward and reflected wave [V], detuning and its parts [Hz], piezo [V].
+            Probe, forward and reflected wave [V], detuning and its parts [Hz], piezo [V]; the
+            measured probe, forward, reflected [V] and the estimates [Hz].
         """
+        mo = self.measured()
         o = self._out
-        core.sample_into(self.mf, self.sf, o)
         k = self.k
         return PlantSample(k=k, t_s=k * self.ts_s, probe=complex(o[0], o[1]),
                            forward=complex(o[2], o[3]), reflected=complex(o[4], o[5]),
                            detuning_hz=float(o[6]), lorentz_hz=float(o[7]),
                            microphonics_hz=float(o[8]), piezo_hz=float(o[9]),
                            piezo_v=self.piezo_command_v,
-                           drive=complex(self.sf[core.U_RE], self.sf[core.U_IM]))
+                           drive=complex(self.sf[core.U_RE], self.sf[core.U_IM]),
+                           probe_measured=complex(mo[0], mo[1]),
+                           forward_measured=complex(mo[2], mo[3]),
+                           reflected_measured=complex(mo[4], mo[5]),
+                           detuning_estimate_hz=float(mo[6]),
+                           half_bandwidth_estimate_hz=float(mo[7]))
 
     # ---- stepping ------------------------------------------------------------------------
 
@@ -387,12 +429,66 @@ class Plant:
             return self.micro.normals(n)
         return self._no_normals
 
+    def measurement_normals(self, n: int) -> np.ndarray:
+        """The receivers' noise of the next ``n`` steps (for a block of steps).
+
+        Parameters
+        ----------
+        n : int
+            Steps.
+
+        Returns
+        -------
+        ndarray
+            (n, 6) unit normals; a (1, 6) zero block with ``measurement.ideal``.
+        """
+        return self.meas.normals(n)
+
     # ---- model knowledge handed to model-based controllers -------------------------------
 
     @property
     def b0_per_s(self) -> float:
         """The RF plant's B0 [V/s per drive unit]."""
         return self.consts.b0_per_s
+
+
+def pretune_hz(p: PlantParams) -> float:
+    """The motor pre-tune [Hz]: the static Lorentz detuning -sum(KL) E^2 that it cancels at
+    ``electrical.pretune_field_v`` (E the gradient there).
+
+    Parameters
+    ----------
+    p : PlantParams
+        The plant.
+
+    Returns
+    -------
+    float
+        sum(KL) E^2 [Hz].
+    """
+    c = cav.constants(p.electrical)
+    e_pre = p.electrical.pretune_field_v * c.gradient_mv_m_per_v
+    return math.fsum(np.asarray(p.mechanics.lorentz_hz_per_mv_m2, float)) * e_pre ** 2
+
+
+def static_detuning_hz(p: PlantParams, pretune: float | None = None) -> float:
+    """The static detuning of the plant [Hz]: the motor pre-tune plus
+    ``electrical.detuning_offset_hz`` (the offset of the detuning's sum of parts:
+    ((offset + Lorentz) + microphonics) + piezo).
+
+    Parameters
+    ----------
+    p : PlantParams
+        The plant.
+    pretune : float, optional
+        The pre-tune [Hz] when known (:func:`pretune_hz`).
+
+    Returns
+    -------
+    float
+        The offset [Hz].
+    """
+    return (pretune_hz(p) if pretune is None else pretune) + p.electrical.detuning_offset_hz
 
 
 def b0_per_s(p: PlantParams) -> float:

@@ -26,6 +26,7 @@ from virtual_cavity.model.microphonics import Microphonics
 from virtual_cavity.model.params import PlantParams
 from virtual_cavity.model.piezo import PiezoActuator
 from virtual_cavity.model.plant import PlantSample
+from virtual_cavity.model.reference_measurement import ReferenceMeasurement
 
 
 class ReferencePlant:
@@ -50,6 +51,7 @@ class ReferencePlant:
         #: static detuning set by the motor tuner [Hz]: cancels the static LFD at pretune_field_v
         self.pretune_hz = -self.mech.static_lorentz_hz(e_pre)
         self.offset_hz = self.pretune_hz + p.electrical.detuning_offset_hz
+        self.meas = ReferenceMeasurement(p.measurement, p.electrical, self.consts, p.ts_s, seed)
         self.reset()
 
     # ------------------------------------------------------------------------------------
@@ -61,6 +63,8 @@ class ReferencePlant:
         self.piezo.reset()
         self.amp.reset()
         self.micro.reset()
+        self.meas.reset()
+        self._measured = None
         self._drive = 0j
         self._mech_k = -1
         self._above_t = None
@@ -88,13 +92,19 @@ class ReferencePlant:
         return self.cavity.v
 
     def sample(self) -> PlantSample:
+        """The truth at t_k and its measurement (once per step)."""
         v = self.cavity.v
         fwd = self.cavity.forward(self._drive)
         lor, mic, pz = self._parts
+        if self._measured is None or self._measured[0] != self.k:
+            self._measured = (self.k, self.meas.measure(v, fwd, v - fwd, self._det))
+        pm, fm, rm, de, hb = self._measured[1]
         return PlantSample(k=self.k, t_s=self.k * self.ts_s, probe=v, forward=fwd,
                            reflected=v - fwd, detuning_hz=self._det, lorentz_hz=lor,
                            microphonics_hz=mic, piezo_hz=pz, piezo_v=self.piezo.command_v,
-                           drive=self._drive)
+                           drive=self._drive, probe_measured=pm, forward_measured=fm,
+                           reflected_measured=rm, detuning_estimate_hz=de,
+                           half_bandwidth_estimate_hz=hb)
 
     def step(self, drive: complex, piezo_v: float) -> None:
         """Apply ``drive`` (drive units) and the piezo command ``piezo_v`` [V] over one step."""

@@ -351,6 +351,10 @@ class PlantSteps:
         d = ser.data
         self.cols = (d['t_s'], d['probe'], d['forward'], d['reflected'], d['detuning_hz'],
                      d['lorentz_hz'], d['microphonics_hz'], d['piezo_hz'])
+        self.mcols = (d['probe_measured'], d['forward_measured'], d['reflected_measured'],
+                      d['detuning_estimate_hz'], d['half_bandwidth_estimate_hz'])
+        #: the truth topics are published only when the controllers do not get the truth
+        self.truth = not plant.meas.ideal
         self.drive_a, self.piezo_a = d['drive'], d['piezo_v']
         self.lead, self.batch = cav.lead, cav.batch
         self.has_llrf, self.has_tuner = 'llrf' in cav.roles, 'tuner' in cav.roles
@@ -362,7 +366,8 @@ class PlantSteps:
         self.clock_pub, self.clock_msg = cav.clock_pub, cav.clock_msg
         self.held: list[tuple] = []       # (publisher, bytes): the detuning samples held back
         self.held_an: list[tuple] = []    # and the analysis samples
-        self.listen = [True, True, True]  # forward, reflected, detuning_parts subscribed
+        # forward, reflected, detuning_parts, truth probe, truth forward subscribed
+        self.listen = [True, True, True, self.truth, self.truth]
         self.drive = 0j
         self.checking = False
         self.s = self.v = self.probe_b = self.det_b = None
@@ -409,19 +414,19 @@ class PlantSteps:
 
     def publish(self, k: int) -> None:
         plant, master = self.plant, self.master
-        p_probe, p_det, p_fwd, p_ref, p_parts = self.pubs
-        e_probe, e_det, e_fwd, e_ref, e_parts = self.encs
+        p_probe, p_det, p_fwd, p_ref, p_parts, p_tp, p_tf = self.pubs
+        e_probe, e_det, e_fwd, e_ref, e_parts, e_tp, e_tf = self.encs
         sec, nsec = divmod(k * self.ts_ns, 1_000_000_000)
-        # the RF loop's input first: the LLRF computes while the rest is done
-        v = plant.probe
-        probe_b = e_probe(sec, nsec, v.real, v.imag, 0.0)
+        # the RF loop's input first (the measured probe): the LLRF computes while the rest is
+        # done
+        mo = plant.measured()
+        probe_b = e_probe(sec, nsec, float(mo[0]), float(mo[1]), 0.0)
         p_probe.publish(probe_b)
         s = plant.sample()
-        det = s.detuning_hz
-        det_b = e_det(sec, nsec, det, 0.0, 0.0)
+        # the tuner's input: the LLRF's estimates
+        det_b = e_det(sec, nsec, s.detuning_estimate_hz, s.half_bandwidth_estimate_hz, 0.0)
         master.published_late(k, det_b if self.has_tuner and k % self.div == 0 else None)
-        f = s.forward
-        r = s.reflected
+        v = s.probe
         self.s, self.v, self.probe_b, self.det_b = s, v, probe_b, det_b
         if k == 0:
             self.first = (s, probe_b, det_b)
@@ -430,14 +435,19 @@ class PlantSteps:
         # subscribes to is not published (looked up every check_every steps)
         self.held.append((p_det, det_b))
         held_an = self.held_an
-        listen_fwd, listen_ref, listen_parts = self.listen
+        listen_fwd, listen_ref, listen_parts, listen_tp, listen_tf = self.listen
+        fm, rm = s.forward_measured, s.reflected_measured
         if listen_fwd:
-            held_an.append((p_fwd, e_fwd(sec, nsec, f.real, f.imag, 0.0)))
+            held_an.append((p_fwd, e_fwd(sec, nsec, fm.real, fm.imag, 0.0)))
         if listen_ref:
-            held_an.append((p_ref, e_ref(sec, nsec, r.real, r.imag, 0.0)))
+            held_an.append((p_ref, e_ref(sec, nsec, rm.real, rm.imag, 0.0)))
         if listen_parts:
             held_an.append((p_parts, e_parts(sec, nsec, s.lorentz_hz,
                                              s.microphonics_hz, s.piezo_hz)))
+        if listen_tp:
+            held_an.append((p_tp, e_tp(sec, nsec, v.real, v.imag, 0.0)))
+        if listen_tf:
+            held_an.append((p_tf, e_tf(sec, nsec, s.forward.real, s.forward.imag, 0.0)))
         batch = self.batch
         if batch == 1 or k == 0 or (k + 1) % batch == 0:
             self.flush()
@@ -450,18 +460,26 @@ class PlantSteps:
         t_a, pr, fw, rf, det_a, lor_a, mic_a, pz_a = self.cols
         t_a[k] = s.t_s
         pr[k] = v
-        fw[k] = f
-        rf[k] = r
-        det_a[k] = det
+        fw[k] = s.forward
+        rf[k] = s.reflected
+        det_a[k] = s.detuning_hz
         lor_a[k] = s.lorentz_hz
         mic_a[k] = s.microphonics_hz
         pz_a[k] = s.piezo_hz
+        pm_a, fm_a, rm_a, de_a, hb_a = self.mcols
+        pm_a[k] = s.probe_measured
+        fm_a[k] = fm
+        rm_a[k] = rm
+        de_a[k] = s.detuning_estimate_hz
+        hb_a[k] = s.half_bandwidth_estimate_hz
         # the tuner's answers that came (not awaited: the piezo delay lets them be late)
         if self.has_tuner:
             master.poll_late(k)
         self.checking = checking = k % self.check_every == 0
         if checking:
-            self.listen = [p.get_subscription_count() > 0 for p in (p_fwd, p_ref, p_parts)]
+            truth = self.truth
+            self.listen = [p.get_subscription_count() > 0 for p in (p_fwd, p_ref, p_parts)] + [
+                truth and p.get_subscription_count() > 0 for p in (p_tp, p_tf)]
         else:
             # the mechanics of this step need the piezo commands up to k - lead only:
             # computed while the LLRF controller works
@@ -477,13 +495,17 @@ class PlantSteps:
         cav = self.cav
         T = cav.T
         s, probe_b, det_b = self.first
-        probe, det, fwd, ref, parts = self.pubs
+        probe, det, fwd, ref, parts, t_probe, t_fwd = self.pubs
         probe.publish(probe_b)
         det.publish(det_b)
-        for pub, t, (x, y, z) in ((fwd, T.FORWARD, (s.forward.real, s.forward.imag, 0.0)),
-                                  (ref, T.REFLECTED, (s.reflected.real, s.reflected.imag, 0.0)),
-                                  (parts, T.DETUNING_PARTS,
-                                   (s.lorentz_hz, s.microphonics_hz, s.piezo_hz))):
+        fm, rm = s.forward_measured, s.reflected_measured
+        again = [(fwd, T.FORWARD, (fm.real, fm.imag, 0.0)),
+                 (ref, T.REFLECTED, (rm.real, rm.imag, 0.0)),
+                 (parts, T.DETUNING_PARTS, (s.lorentz_hz, s.microphonics_hz, s.piezo_hz))]
+        if self.truth:
+            again += [(t_probe, T.TRUTH_PROBE, (s.probe.real, s.probe.imag, 0.0)),
+                      (t_fwd, T.TRUTH_FORWARD, (s.forward.real, s.forward.imag, 0.0))]
+        for pub, t, (x, y, z) in again:
             m = cav.msgs[t]
             m.header.stamp.sec = m.header.stamp.nanosec = 0
             m.vector.x, m.vector.y, m.vector.z = x, y, z

@@ -358,13 +358,15 @@ class TunerLink:
         for old in [s for s in sent_wall if s < j]:
             del sent_wall[old]
 
-    def publish_samples(self, k: int, k_end: int, detuning_hz) -> None:
-        """Publish the tuner's samples among steps ``k`` .. ``k_end - 1`` (``detuning_hz``:
-        the run's detuning [Hz] by step) and note when each went out."""
+    def publish_samples(self, k: int, k_end: int, detuning_hz, half_bandwidth_hz) -> None:
+        """Publish the tuner's samples among steps ``k`` .. ``k_end - 1`` (``detuning_hz``,
+        ``half_bandwidth_hz``: the LLRF's estimates [Hz] by step, x and y of the message) and
+        note when each went out."""
         counts, ts_ns, div = self.counts, self.ts_ns, self.div
         for j in range(k + (-k) % div, k_end, div):
             sec, nsec = divmod(j * ts_ns, 1_000_000_000)
-            self.publish(self.encode(sec, nsec, float(detuning_hz[j]), 0.0, 0.0))
+            self.publish(self.encode(sec, nsec, float(detuning_hz[j]),
+                                     float(half_bandwidth_hz[j]), 0.0))
             self.sent_wall[j] = time.monotonic()
             self.last_published = j
             counts['published'] += 1
@@ -413,7 +415,9 @@ class LiveView:
             j = k_end - 1
             sec, nsec = divmod(j * ts_ns, 1_000_000_000)
             (p_probe, e_probe), (p_fwd, e_fwd), (p_ref, e_ref), (p_parts, e_parts) = self.monitors
-            v, f, r = d['probe'][j], d['forward'][j], d['reflected'][j]
+            # the contract's probe, forward, reflected: as measured
+            v, f, r = (d['probe_measured'][j], d['forward_measured'][j],
+                       d['reflected_measured'][j])
             p_probe.publish(e_probe(sec, nsec, v.real, v.imag, 0.0))
             p_fwd.publish(e_fwd(sec, nsec, f.real, f.imag, 0.0))
             p_ref.publish(e_ref(sec, nsec, r.real, r.imag, 0.0))
@@ -525,7 +529,8 @@ class RealTimeRun:
         tuner, live, pacing, feed = self.tuner, self.live, self.pacing, self.feed
         advance, has_tuner, cost = self.plant_loop.advance, self.has_tuner, self.cost
         n, B, ts, d = self.n, self.block_steps, self.ts, self.ser.data
-        detuning_hz = d['detuning_hz']
+        # what the tuner gets: the LLRF's estimates (the truth stays in the series)
+        detuning_hz, half_bw_hz = d['detuning_estimate_hz'], d['half_bandwidth_estimate_hz']
         perf = time.perf_counter
         k = block = 0
         try:
@@ -542,7 +547,7 @@ class RealTimeRun:
                                      tuner.hold)
                 pc2 = perf()
                 if has_tuner:                # the tuner's samples of the block, then the live view
-                    tuner.publish_samples(k, k + done, detuning_hz)
+                    tuner.publish_samples(k, k + done, detuning_hz, half_bw_hz)
                 live.publish(k, k + done, d)
                 pc3 = perf()
                 cost[0] += pc1 - pc0

@@ -3,11 +3,13 @@ controllers in one call (numba, no fastmath, cached).
 
 Step k of :func:`run_block` is the order every engine follows (docs/model.md, "Step order"):
 
-1. the plant's sample at t_k (:func:`virtual_cavity.model.stepcore.sample_into`);
-2. the LLRF controller answers the probe (:func:`llrf_controller.kernels.llrf_step`);
-3. every ``rate_divider`` steps the tuner answers the detuning
+1. the plant's sample at t_k (:func:`virtual_cavity.model.stepcore.sample_into`) and what the
+   LLRF measures of it (:func:`virtual_cavity.model.measurement.measure_into`);
+2. the LLRF controller answers the measured probe (:func:`llrf_controller.kernels.llrf_step`);
+3. every ``rate_divider`` steps the tuner answers the detuning estimate
    (:func:`tuner_controller.kernels.tuner_step`); its last answer is held in between;
-4. the sample, the drive and the piezo command in force are written to the block's series;
+4. the sample (truth and measurement), the drive and the piezo command in force are written to
+   the block's series;
 5. every ``check_every`` steps the divergence check (:func:`stepcore.divergence_code`): a
    non-zero code ends the block after this sample;
 6. the optional detuning injection of sample k + 1 is put into the plant's static offset;
@@ -22,6 +24,7 @@ import numpy as np
 from llrf_controller.kernels import llrf_step
 from tuner_controller.kernels import tuner_step
 
+from virtual_cavity.model import measurement as meas
 from virtual_cavity.model import stepcore as core
 
 from virtual_cavity.jit import kernel
@@ -31,11 +34,16 @@ HOLD_PIEZO_V = 0
 
 
 @kernel
-def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
+def run_block(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, offset0,
               llrf_kind, lp, ls, tp, tst, rate_divider, tuner_external, hold, cp, cs,
-              t_a, probe, fwd, refl, drive, det_a, lor_a, mic_a, pz_a, pv_a, n):
+              t_a, probe, fwd, refl, drive, det_a, lor_a, mic_a, pz_a, pv_a,
+              probe_m, fwd_m, refl_m, det_est, hb_est, n):
     """Run ``n`` steps from the plant's step k0 = si[K] into the block arrays (index 0..n-1).
 
+    ``mm``, ``ms``, ``mnoise``: the front end's constants, state and the block's receiver noise
+    (:class:`virtual_cavity.model.measurement.Measurement`); ``probe_m`` .. ``det_est``: the
+    measured probe, forward, reflected, the detuning and the half-bandwidth estimate of each
+    sample.
     ``inj`` (empty, or one value per sample of the run): the detuning injection [Hz] added to
     ``offset0``; ``n_total``: the run's number of steps.  Returns ``(done, code)``: the samples
     written and the divergence code (stepcore.HEALTHY when the block ran through), or a negative
@@ -44,6 +52,8 @@ def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
     real-time mode applies a tuner node's answers between blocks).
     """
     out = np.empty(10)
+    mo = np.empty(meas.OUT_SIZE)
+    m_row = 0 if mnoise.shape[0] == 1 else 1     # the ideal chain's (1, 6) block: row 0
     ts = mf[core.TS]
     check_every = int(cp[core.CP_EVERY])
     has_inj = inj.shape[0] > 0
@@ -54,9 +64,10 @@ def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
         k = si[core.K]
         t = k * ts
         core.sample_into(mf, sf, out)
-        d_i, d_q = llrf_step(llrf_kind, lp, ls, t, out[0], out[1])
+        meas.measure_into(mm, ms, k, out, mnoise, i * m_row, mo)
+        d_i, d_q = llrf_step(llrf_kind, lp, ls, t, mo[0], mo[1])
         if c_div == 0 and tuner_external == 0:
-            hold[HOLD_PIEZO_V] = tuner_step(tp, tst, t, out[6])
+            hold[HOLD_PIEZO_V] = tuner_step(tp, tst, t, mo[6])
         c_div = 0 if c_div + 1 == rate_divider else c_div + 1
         piezo_v = hold[HOLD_PIEZO_V]
         t_a[i] = t
@@ -69,6 +80,11 @@ def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
         mic_a[i] = out[8]
         pz_a[i] = out[9]
         pv_a[i] = piezo_v
+        probe_m[i] = complex(mo[0], mo[1])
+        fwd_m[i] = complex(mo[2], mo[3])
+        refl_m[i] = complex(mo[4], mo[5])
+        det_est[i] = mo[6]
+        hb_est[i] = mo[7]
         checking = c_chk == 0
         c_chk = 0 if c_chk + 1 == check_every else c_chk + 1
         if checking:

@@ -36,6 +36,7 @@ from typing import Any
 import yaml
 
 from virtual_cavity.model import params as P
+from virtual_cavity.sim.param_info import SHARED as PARAM_INFO
 from virtual_cavity.sim.scenario import Scenario
 
 #: node sections a parameter file may contain
@@ -273,12 +274,13 @@ def validate(sc: Scenario, src: str) -> None:
     """Check the physical sense of a complete scenario; raise ConfigError naming the key.
 
     The checks, in this order (the first one that fails is reported): the sample time and the
-    cavity, the mechanics (modes, piezo, microphonics), the amplifier, quench and beam, the RF
-    controller, the tuner controller, the run.
+    cavity, the mechanics (modes, piezo, microphonics), the amplifier, quench and beam, the
+    measurement chain, the RF controller, the tuner controller, the run.
     """
     _validate_cavity(sc.plant, src)
     _validate_mechanics(sc.plant, src)
     _validate_amplifier_quench_beam(sc.plant, src)
+    _validate_measurement(sc.plant, src)
     _validate_llrf(sc, src)
     _validate_tuner(sc, src)
     _validate_run(sc, src)
@@ -367,6 +369,24 @@ def _validate_amplifier_quench_beam(p: P.PlantParams, src: str) -> None:
     _nonneg(src, 'beam.on_s', b.on_s)
     if b.current_a > 0 and b.off_s and b.off_s <= b.on_s:
         raise ConfigError(src, 'beam.off_s', f'must be after beam.on_s ({b.on_s}) or 0 (never)')
+
+
+def _validate_measurement(p: P.PlantParams, src: str) -> None:
+    """The LLRF's front end: every value within its range (sim.param_info)."""
+    m = p.measurement
+    for name in ('reference_field_v', 'probe_noise_rel_rms', 'forward_noise_rel_rms',
+                 'reflected_noise_rel_rms', 'adc_bits', 'adc_headroom', 'cal_a_mag',
+                 'cal_a_deg', 'cal_b_mag', 'cal_b_deg', 'cal_c_mag', 'cal_c_deg', 'cal_d_mag',
+                 'cal_d_deg', 'detuning_filter_hz', 'min_field_v'):
+        key = f'measurement.{name}'
+        info, x = PARAM_INFO[key], getattr(m, name)
+        if not info.lo <= x <= info.hi:
+            raise ConfigError(src, key, f'= {x}: expected {info.unit} in {info.lo:g} .. '
+                              f'{info.hi:g}')
+    if m.detuning_filter_hz >= 0.5 / p.ts_s:
+        raise ConfigError(src, 'measurement.detuning_filter_hz',
+                          f'= {m.detuning_filter_hz}: must be below the Nyquist frequency '
+                          f'{0.5 / p.ts_s:g} Hz')
 
 
 def _validate_llrf(sc: Scenario, src: str) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 import llrf_controller
 import tuner_controller
 from tuner_controller import TunerPlantInfo
+from virtual_cavity.model import measurement as meas
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
 from virtual_cavity.model.microphonics import DisturbanceExhausted
@@ -289,7 +290,9 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
 def _block_arrays(blk: Series):
     d = blk.data
     return (d['t_s'], d['probe'], d['forward'], d['reflected'], d['drive'], d['detuning_hz'],
-            d['lorentz_hz'], d['microphonics_hz'], d['piezo_hz'], d['piezo_v'])
+            d['lorentz_hz'], d['microphonics_hz'], d['piezo_hz'], d['piezo_v'],
+            d['probe_measured'], d['forward_measured'], d['reflected_measured'],
+            d['detuning_estimate_hz'], d['half_bandwidth_estimate_hz'])
 
 
 def _compiled_block(plant, llrf, tuner, sc, check, inj, n):
@@ -299,9 +302,11 @@ def _compiled_block(plant, llrf, tuner, sc, check, inj, n):
     div = sc.tuner.rate_divider
 
     def step_block(blk, m):
+        me = plant.meas
         return run_block(plant.mf, plant.mi, plant.sf, plant.si, plant.rec, plant.normals(m),
-                         inj, n, offset0, llrf.kind, llrf.prm, llrf.st, tuner.prm, tuner.st,
-                         div, 0, hold, check.cp, check.cs, *_block_arrays(blk), m)
+                         me.mm, me.ms, plant.measurement_normals(m), inj, n, offset0,
+                         llrf.kind, llrf.prm, llrf.st, tuner.prm, tuner.st, div, 0, hold,
+                         check.cp, check.cs, *_block_arrays(blk), m)
     return step_block
 
 
@@ -309,8 +314,9 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
     """The same loop as :func:`virtual_cavity.sim.blockloop.run_block`, with controllers called
     from Python each step (a controller of the user's own) around the compiled plant."""
     mf, mi, sf, si, rec = plant.mf, plant.mi, plant.sf, plant.si, plant.rec
+    mm, ms = plant.meas.mm, plant.meas.ms
     ts = plant.ts_s
-    sample_into, advance = core.sample_into, core.advance
+    sample_into, advance, measure_into = core.sample_into, core.advance, meas.measure_into
     llrf_step, tuner_step = llrf.step, tuner.step
     offset0 = plant.offset_hz
     div = sc.tuner.rate_divider
@@ -318,12 +324,16 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
     cp, cs = check.cp, check.cs
     has_inj = len(inj) > 0
     out = np.empty(10)
+    mo = np.empty(meas.OUT_SIZE)
     held_v = 0.0          # the tuner's last answer, held from block to block [V]
 
     def step_block(blk, m):
         nonlocal held_v
-        t_a, pr, fw, rf, dr, det_a, lor_a, mic_a, pz_a, pv_a = _block_arrays(blk)
+        (t_a, pr, fw, rf, dr, det_a, lor_a, mic_a, pz_a, pv_a,
+         pm, fm, rm, de, hb) = _block_arrays(blk)
         normals = plant.normals(m)
+        mnoise = plant.measurement_normals(m)
+        m_row = 0 if mnoise.shape[0] == 1 else 1
         piezo_v = held_v
         i = 0
         try:
@@ -331,11 +341,12 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
                 k = int(si[core.K])
                 t = k * ts
                 sample_into(mf, sf, out)
+                measure_into(mm, ms, k, out, mnoise, i * m_row, mo)
                 p_i, p_q, det = float(out[0]), float(out[1]), float(out[6])
-                d_i, d_q = llrf_step(t, p_i, p_q)
+                d_i, d_q = llrf_step(t, float(mo[0]), float(mo[1]))
                 d_i, d_q = float(d_i), float(d_q)
                 if k % div == 0:
-                    piezo_v = float(tuner_step(t, det))
+                    piezo_v = float(tuner_step(t, float(mo[6])))
                 t_a[i] = t
                 pr[i] = complex(p_i, p_q)
                 fw[i] = complex(out[2], out[3])
@@ -346,6 +357,11 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
                 mic_a[i] = out[8]
                 pz_a[i] = out[9]
                 pv_a[i] = piezo_v
+                pm[i] = complex(mo[0], mo[1])
+                fm[i] = complex(mo[2], mo[3])
+                rm[i] = complex(mo[4], mo[5])
+                de[i] = mo[6]
+                hb[i] = mo[7]
                 if k % check_every == 0:
                     code = core.divergence_code(cp, cs, p_i, p_q, det, d_i, d_q, si[core.AT_LIMIT],
                                                 sf[core.DRIVE_OFF_T])

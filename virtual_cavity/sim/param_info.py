@@ -106,6 +106,33 @@ SHARED = {
     'quench.dwell_s': _n('s', 'time at or above the quench gradient before the quench'),
     'quench.time_s': _n('s', 'collapse time of Q0'),
     'quench.q0_quenched': _p('1', 'Q0 of the quenched cavity (not above q0)'),
+    'measurement.ideal': _a('-', 'true: the controllers get the plant\'s truth (no receivers, '
+                            'no estimator)'),
+    'measurement.reference_field_v': ParamInfo('V', 'the field of the operating point the noise '
+                                               'levels refer to', 1e5, 1e8),
+    'measurement.probe_noise_rel_rms': ParamInfo('1', 'probe receiver noise, complex RMS per '
+                                                 'sample relative to the probe level', 0.0, 0.1),
+    'measurement.forward_noise_rel_rms': ParamInfo('1', 'forward receiver noise (relative RMS)',
+                                                   0.0, 0.1),
+    'measurement.reflected_noise_rel_rms': ParamInfo('1', 'reflected receiver noise (relative '
+                                                     'RMS)', 0.0, 0.1),
+    'measurement.adc_bits': ParamInfo('bits', 'ADC resolution (0 = none)', 0, 32),
+    'measurement.adc_headroom': ParamInfo('1', 'ADC full scale over the operating level', 1.0,
+                                          10.0),
+    'measurement.cal_a_mag': ParamInfo('1', 'forward coupler: gain a of F (forward_m = a F + '
+                                       'b R)', 0.5, 2.0),
+    'measurement.cal_a_deg': ParamInfo('deg', 'phase of a', -180.0, 180.0),
+    'measurement.cal_b_mag': ParamInfo('1', 'forward coupler: leak b of R', 0.0, 0.5),
+    'measurement.cal_b_deg': ParamInfo('deg', 'phase of b', -180.0, 180.0),
+    'measurement.cal_c_mag': ParamInfo('1', 'reflected coupler: leak c of F (reflected_m = c F '
+                                       '+ d R)', 0.0, 0.5),
+    'measurement.cal_c_deg': ParamInfo('deg', 'phase of c', -180.0, 180.0),
+    'measurement.cal_d_mag': ParamInfo('1', 'reflected coupler: gain d of R', 0.5, 2.0),
+    'measurement.cal_d_deg': ParamInfo('deg', 'phase of d', -180.0, 180.0),
+    'measurement.detuning_filter_hz': ParamInfo('Hz', 'low pass of the detuning and half-'
+                                                'bandwidth estimates (0 = none)', 0.0, 5e4),
+    'measurement.min_field_v': ParamInfo('V', 'below this measured field the estimates hold',
+                                         0.0, 1e8),
     'run.seed': _a('-', 'seed of the microphonics'),
     'run.duration_s': _p('s', 'simulated duration of the run'),
     'run.settle_s': _n('s', 'start of the metrics window'),

@@ -64,7 +64,9 @@ class HeldPiezoLoop:
         returns ``(done, code)`` as :func:`run_block` (code != stepcore.HEALTHY: stop)."""
         p, lc, tc = self.plant, self.llrf, self.tuner
         self._hold[HOLD_PIEZO_V] = piezo_v
-        return run_block(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), self._inj, self.n_total,
+        me = p.meas
+        return run_block(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), me.mm, me.ms,
+                         p.measurement_normals(m), self._inj, self.n_total,
                          self._offset0, lc.kind, lc.prm, lc.st, tc.prm, tc.st,
                          self.sc.tuner.rate_divider, 1, self._hold, self.check.cp,
                          self.check.cs, *_block_arrays(out), m)
@@ -130,8 +132,8 @@ def run_with_latency(sc, duration_s: float, latency_s: float) -> tuple[Series, i
         if done < m:
             return ser.truncated(k), code
         if k == sample + 1:
-            pending.append((sample + lat, float(tuner.step(sample * ts,
-                                                           float(ser.detuning_hz[sample])))))
+            det = float(ser.detuning_estimate_hz[sample])      # what the tuner node gets
+            pending.append((sample + lat, float(tuner.step(sample * ts, det))))
             sample += div
         while pending and pending[0][0] <= k:
             v = pending.pop(0)[1]

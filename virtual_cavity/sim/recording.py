@@ -29,9 +29,10 @@ import yaml
 from virtual_cavity import __version__
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import LockstepError, ts_ns_of
+from virtual_cavity.model.plant import static_detuning_hz
 from virtual_cavity.sim.config import to_sections
 from virtual_cavity.sim.progress import Progress
-from virtual_cavity.sim.series import Series
+from virtual_cavity.sim.series import MEASURED_OF, Series
 from virtual_cavity.storage.bag import (
     BagError,
     BagWriter,
@@ -46,10 +47,21 @@ from virtual_cavity.wire.cdr import vector3_stamped_layout as v3
 #: default /clock period in steps (as the cavity node's clock_every)
 CLOCK_EVERY = 100
 #: topics recorded, in the order of one step
-RECORDED_TOPICS = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE,
-                   T.PIEZO, T.CLOCK)
+RECORDED_TOPICS = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS,
+                   T.TRUTH_PROBE, T.TRUTH_FORWARD, T.DRIVE, T.PIEZO, T.CLOCK)
 #: the topics for analysis only (no controller reads them): a recording may leave them out
-ANALYSIS_TOPICS = (T.FORWARD, T.REFLECTED, T.DETUNING_PARTS)
+ANALYSIS_TOPICS = (T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.TRUTH_PROBE, T.TRUTH_FORWARD)
+#: the plant's truth beside the measured contract topics (not recorded with an ideal chain,
+#: whose contract topics carry the truth)
+TRUTH_TOPICS = (T.TRUTH_PROBE, T.TRUTH_FORWARD)
+#: the run_provenance key of the static detuning [Hz] (repr of the float): the true detuning
+#: of a recording with a measurement chain is ((offset + Lorentz) + microphonics) + piezo
+STATIC_DETUNING_KEY = 'static_detuning_hz'
+
+
+def ideal_measurement(sc) -> bool:
+    """True when the run's controllers get the truth (``measurement.ideal``, or no scenario)."""
+    return sc is None or bool(sc.plant.measurement.ideal)
 
 
 def recording_topics(analysis: bool = True, roles=('llrf', 'tuner'),
@@ -111,13 +123,16 @@ def provenance(sc, engine: str) -> dict[str, str]:
         p = Path(src)
         if p.is_file():
             files[str(p)] = p.read_text()
-    return {
+    prov = {
         'package': 'virtual_cavity', 'version': __version__, 'engine': engine,
         'scenario': sc.name, 'description': sc.description, 'seed': str(sc.run.seed),
         'ts_s': repr(sc.plant.ts_s),
         'scenario_files': json.dumps(files),
         'resolved_parameters': yaml.safe_dump(to_sections(sc), sort_keys=False),
     }
+    if not ideal_measurement(sc):
+        prov[STATIC_DETUNING_KEY] = repr(static_detuning_hz(sc.plant))
+    return prov
 
 
 def add_status_topic(writer) -> None:
@@ -180,6 +195,8 @@ class BagSink:
         if bad or T.PROBE not in wanted:
             raise BagError(f'{bag_dir}: recorded topics {list(wanted)}: must be among '
                            f'{", ".join(RECORDED_TOPICS)}, with {T.PROBE}')
+        if sc is not None and ideal_measurement(sc):
+            wanted = tuple(t for t in wanted if t not in TRUTH_TOPICS)
         self.topics = tuple(t for t in RECORDED_TOPICS if t in wanted)
         name = sc.name if sc is not None else (provenance_record or {}).get('scenario', '')
         self.writer = BagWriter(bag_dir, metadata={'scenario': name, 'engine': engine},
@@ -261,25 +278,29 @@ class BagSink:
         for t in topics:
             c[t] += 1
 
-    #: the float64 rows of a block's table, in this order (see _columns)
-    _ROWS = ('probe_i', 'probe_q', 'detuning', 'forward_i', 'forward_q', 'reflected_i',
-             'reflected_q', 'lorentz', 'microphonics', 'piezo_hz', 'drive_i', 'drive_q',
-             'piezo_v')
+    #: the float64 rows of a block's table, in this order (see _columns): (name, series
+    #: field, part); the contract topics carry the measurement, the truth topics the truth
+    _ROWS = (('probe_i', 'probe_measured', 'real'), ('probe_q', 'probe_measured', 'imag'),
+             ('detuning', 'detuning_estimate_hz', None),
+             ('half_bandwidth', 'half_bandwidth_estimate_hz', None),
+             ('forward_i', 'forward_measured', 'real'), ('forward_q', 'forward_measured', 'imag'),
+             ('reflected_i', 'reflected_measured', 'real'),
+             ('reflected_q', 'reflected_measured', 'imag'),
+             ('lorentz', 'lorentz_hz', None), ('microphonics', 'microphonics_hz', None),
+             ('piezo_hz', 'piezo_hz', None),
+             ('truth_probe_i', 'probe', 'real'), ('truth_probe_q', 'probe', 'imag'),
+             ('truth_forward_i', 'forward', 'real'), ('truth_forward_q', 'forward', 'imag'),
+             ('drive_i', 'drive', 'real'), ('drive_q', 'drive', 'imag'),
+             ('piezo_v', 'piezo_v', None))
 
     def _table(self, ser: Series, k0: int):
-        """(values (13, n), stamps [ns], /tuner/piezo rows, /clock rows) of a block, or None."""
+        """(values (rows, n), stamps [ns], /tuner/piezo rows, /clock rows) of a block, or None."""
         d = ser.data
         n = len(d['probe'])
         if n == 0:
             return None
         vals = np.empty((len(self._ROWS), n))
-        for i, (field, part) in enumerate((('probe', 'real'), ('probe', 'imag'),
-                                           ('detuning_hz', None), ('forward', 'real'),
-                                           ('forward', 'imag'), ('reflected', 'real'),
-                                           ('reflected', 'imag'), ('lorentz_hz', None),
-                                           ('microphonics_hz', None), ('piezo_hz', None),
-                                           ('drive', 'real'), ('drive', 'imag'),
-                                           ('piezo_v', None))):
+        for i, (_name, field, part) in enumerate(self._ROWS):
             a = d[field]
             vals[i] = a if part is None else getattr(a, part)
         k = np.arange(k0, k0 + n, dtype=np.int64)
@@ -289,14 +310,18 @@ class BagSink:
 
     def _columns(self, piezo, clock):
         """The columns of :meth:`BagWriter.write_stamped_table` for a block's table."""
-        row = {name: i for i, name in enumerate(self._ROWS)}
+        row = {r[0]: i for i, r in enumerate(self._ROWS)}
         columns = [
             (T.PROBE, v3('probe'), (row['probe_i'], row['probe_q'], -1), None),
-            (T.DETUNING, v3('detuning'), (row['detuning'], -1, -1), None),
+            (T.DETUNING, v3('detuning'), (row['detuning'], row['half_bandwidth'], -1), None),
             (T.FORWARD, v3('forward'), (row['forward_i'], row['forward_q'], -1), None),
             (T.REFLECTED, v3('reflected'), (row['reflected_i'], row['reflected_q'], -1), None),
             (T.DETUNING_PARTS, v3('detuning_parts'),
              (row['lorentz'], row['microphonics'], row['piezo_hz']), None),
+            (T.TRUTH_PROBE, v3('truth_probe'), (row['truth_probe_i'], row['truth_probe_q'], -1),
+             None),
+            (T.TRUTH_FORWARD, v3('truth_forward'),
+             (row['truth_forward_i'], row['truth_forward_q'], -1), None),
             (T.DRIVE, v3('drive'), (row['drive_i'], row['drive_q'], -1), None),
             (T.PIEZO, v3('piezo'), (row['piezo_v'], -1, -1), piezo),
             (T.CLOCK, clock_layout(), (), clock),
@@ -470,6 +495,19 @@ def recorded_microphonics(bag_path: str, ts_s: float) -> np.ndarray:
     return ser.microphonics_hz.copy()
 
 
+def _static_detuning(path, prov: dict) -> float:
+    """The static detuning [Hz] of a recording with a measurement chain (its provenance;
+    NaN, the true detuning unknown, for a recording without any run_provenance)."""
+    if not prov:
+        return math.nan
+    try:
+        return float(prov[STATIC_DETUNING_KEY])
+    except (KeyError, ValueError):
+        raise BagError(f'{path}: the recording has {T.TRUTH_PROBE} but no '
+                       f'{STATIC_DETUNING_KEY} in its run_provenance: the true detuning '
+                       'cannot be formed') from None
+
+
 def series_from_bag(path, progress: bool = False) -> Series:
     """Rebuild the series of a run from its bag: one row per /cavity/probe sample.
 
@@ -486,6 +524,9 @@ def series_from_bag(path, progress: bool = False) -> Series:
         ts = None
     real_time = T.PIEZO_APPLIED in info['topics']
     rows: dict[str, dict[int, tuple]] = {t: {} for t in RECORDED_TOPICS if t != T.CLOCK}
+    for t in TRUTH_TOPICS:          # recorded only with a measurement chain
+        if t not in info['topics']:
+            del rows[t]
     if real_time:
         # a real-time recording: /tuner/piezo holds the answers as they came; the piezo
         # command in force is that of the applications (virtual_cavity.ros.realtime_loop)
@@ -513,27 +554,52 @@ def series_from_bag(path, progress: bool = False) -> Series:
     ser = Series.empty(n, ts)
     d = ser.data
     d['t_s'][:] = np.array(stamps, dtype=np.int64) / 1e9
+    truth = bool(rows.get(T.TRUTH_PROBE))
+    offset = _static_detuning(path, prov) if truth else 0.0
     last_pv = 0.0
+    nan2 = (math.nan, math.nan, math.nan)
     bar = Progress(n, f'building the series of {path}', 'row', enabled=progress)
     for i, s in enumerate(stamps):
         if i % every == 0:
             bar.update_to(i)
         x, y, _ = rows[T.PROBE][s]
-        d['probe'][i] = complex(x, y)
-        for topic, key in ((T.FORWARD, 'forward'), (T.REFLECTED, 'reflected'), (T.DRIVE, 'drive')):
+        d['probe_measured'][i] = complex(x, y)
+        for topic, key in ((T.FORWARD, 'forward_measured'), (T.REFLECTED, 'reflected_measured'),
+                           (T.DRIVE, 'drive')):
             r = rows[topic].get(s)
             d[key][i] = complex(r[0], r[1]) if r else complex(math.nan, math.nan)
         r = rows[T.DETUNING].get(s)
-        d['detuning_hz'][i] = r[0] if r else math.nan
+        d['detuning_estimate_hz'][i], d['half_bandwidth_estimate_hz'][i] = (
+            (r[0], r[1]) if r else (math.nan, math.nan))
         r = rows[T.DETUNING_PARTS].get(s)
         if r:
             d['lorentz_hz'][i], d['microphonics_hz'][i], d['piezo_hz'][i] = r
         else:       # not recorded (a recording without the analysis topics)
             d['lorentz_hz'][i] = d['microphonics_hz'][i] = d['piezo_hz'][i] = math.nan
+        if truth:
+            v = rows[T.TRUTH_PROBE].get(s, nan2)
+            f = rows[T.TRUTH_FORWARD].get(s, nan2)
+            d['probe'][i] = complex(v[0], v[1])
+            d['forward'][i] = complex(f[0], f[1])
+            # as the plant forms them (stepcore.sample_into, update_detuning)
+            d['reflected'][i] = complex(v[0] - f[0], v[1] - f[1])
+            lor, mic, pz = r if r else nan2
+            d['detuning_hz'][i] = offset + lor + mic + pz
         r = rows[T.PIEZO_APPLIED if real_time else T.PIEZO].get(s)
         if r:
             last_pv = r[0]
         d['piezo_v'][i] = last_pv
+    if not truth:
+        if STATIC_DETUNING_KEY in prov:
+            # a measurement chain without its truth topics recorded (--bag-topics control):
+            # the truth is unknown, not the measurement
+            for key in MEASURED_OF:
+                d[key][:] = math.nan
+        else:
+            # an ideal chain (or a recording of an older version): the contract topics are
+            # the truth
+            for key, measured in MEASURED_OF.items():
+                d[key][:] = d[measured]
     bar.update_to(n)
     bar.close()
     return ser

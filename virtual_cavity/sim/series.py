@@ -6,6 +6,11 @@ Fields (arrays of equal length n, sample k at t_s[k] = k Ts):
   [t_k, t_k+1); ``piezo_v``: the tuner command in effect over that step [V];
 - ``detuning_hz`` total, and its parts ``lorentz_hz``, ``microphonics_hz`` (random + line),
   ``piezo_hz`` [Hz], at t_k.
+
+These are the plant's truth.  What the LLRF measured of sample k (what the controllers got,
+:mod:`virtual_cavity.model.measurement`): ``probe_measured``, ``forward_measured``,
+``reflected_measured`` [V], ``detuning_estimate_hz`` (the tuner's input) and
+``half_bandwidth_estimate_hz`` [Hz] (with ``measurement.ideal`` the truth, and 0).
 """
 from __future__ import annotations
 
@@ -14,8 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-COMPLEX_FIELDS = ('probe', 'forward', 'reflected', 'drive')
-REAL_FIELDS = ('t_s', 'detuning_hz', 'lorentz_hz', 'microphonics_hz', 'piezo_hz', 'piezo_v')
+COMPLEX_FIELDS = ('probe', 'forward', 'reflected', 'drive', 'probe_measured',
+                  'forward_measured', 'reflected_measured')
+REAL_FIELDS = ('t_s', 'detuning_hz', 'lorentz_hz', 'microphonics_hz', 'piezo_hz', 'piezo_v',
+               'detuning_estimate_hz', 'half_bandwidth_estimate_hz')
+#: the measurement of each truth field (what the controllers got)
+MEASURED_OF = {'probe': 'probe_measured', 'forward': 'forward_measured',
+               'reflected': 'reflected_measured', 'detuning_hz': 'detuning_estimate_hz'}
 FIELDS = REAL_FIELDS + COMPLEX_FIELDS
 #: block size of the in-process engine's streaming (``engine.run_inprocess(block_steps=...)``):
 #: :func:`compute` feeds a series in blocks of this size, so that every path to the metrics (a
@@ -61,7 +71,23 @@ class Series:
     @classmethod
     def load(cls, path) -> Series:
         with np.load(path) as z:
-            return cls(float(z['ts_s']), {k: z[k] for k in FIELDS})
+            n = len(z['t_s'])
+            # a file of an older version has no measurement: NaN (not the truth)
+            return cls(float(z['ts_s']), {k: z[k] if k in z else
+                                          np.full(n, np.nan, complex if k in COMPLEX_FIELDS
+                                                  else float) for k in FIELDS})
+
+    def measured_where_no_truth(self) -> tuple[Series, list[str]]:
+        """(a copy whose truth fields that hold no finite value take the measured ones, the
+        names of the fields so taken): the analysis of a recording without its truth (the
+        metrics of those fields are then of the measured signals, noise and calibration
+        errors included)."""
+        d, taken = dict(self.data), []
+        for key, measured in MEASURED_OF.items():
+            if not np.isfinite(d[key]).any() and np.isfinite(d[measured]).any():
+                d[key] = d[measured].copy()
+                taken.append(key)
+        return Series(self.ts_s, d), taken
 
     def equal(self, other: Series) -> bool:
         """Bit-identical (same length, same bytes in every field)."""

@@ -37,8 +37,15 @@ def critical_gain_factor(plant: ct.StateSpace, ctrl: ct.StateSpace, k_max: float
 
 
 def close_loop(plant: ct.StateSpace, ctrl: ct.StateSpace) -> ct.StateSpace:
-    """Closed loop of ``y = P [V; n] + d``, ``V = C_eq y``; inputs [d, n], outputs [y, V]."""
-    ap, bp, cp = np.asarray(plant.A), np.asarray(plant.B), np.asarray(plant.C)
+    """Closed loop of ``y = P [V; n] + d``, ``V = C_eq y``; inputs [d, n], outputs [y, V].
+
+    A plant with two outputs (:func:`~virtual_cavity.analysis.loop_analysis.estimator.
+    with_estimate`: the truth and the estimate the controller gets) is closed on its last
+    output; ``d`` is then added to that measurement, and the closed loop's output ``y`` is
+    the true detuning (output 0)."""
+    ap, bp, cp_all = np.asarray(plant.A), np.asarray(plant.B), np.asarray(plant.C)
+    cp = cp_all[-1:]                # what the controller reads
+    measured = cp_all.shape[0] > 1
     ac, bc, cc, dc = (np.asarray(ctrl.A), np.asarray(ctrl.B), np.asarray(ctrl.C),
                       float(np.asarray(ctrl.D)[0, 0]))
     bv, bn = bp[:, :1], bp[:, 1:]
@@ -53,11 +60,11 @@ def close_loop(plant: ct.StateSpace, ctrl: ct.StateSpace) -> ct.StateSpace:
     B[nx:, 0] = bc[:, 0]
     B[:nx, 1:] = bn
     C = np.zeros((2, nx + nc))
-    C[0, :nx] = cp[0]
+    C[0, :nx] = cp_all[0]
     C[1, :nx] = dc * cp[0]
     C[1, nx:] = cc[0]
     D = np.zeros((2, 1 + nn))
-    D[0, 0] = 1.0
+    D[0, 0] = 0.0 if measured else 1.0
     D[1, 0] = dc
     return ct.ss(A, B, C, D, plant.dt, inputs=['d'] + list(plant.input_labels[1:]),
                  outputs=['detuning_hz', 'piezo_v'])

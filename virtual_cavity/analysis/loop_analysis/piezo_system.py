@@ -12,7 +12,9 @@ import control as ct
 import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
+from virtual_cavity.analysis.loop_analysis.estimator import with_estimate
 from virtual_cavity.analysis.loop_analysis.frequency import ss_response
+from virtual_cavity.model.measurement import estimator_response
 from virtual_cavity.model.mechanics import DelaySplit, Mechanics, mode_matrices, zoh
 from virtual_cavity.model.params import MechanicsParams, PiezoParams, PlantParams
 
@@ -21,7 +23,7 @@ from virtual_cavity.model.params import MechanicsParams, PiezoParams, PlantParam
 
 
 def piezo_path(p: PlantParams, delay_s: float | None = None, modes: bool = True,
-               noise: bool = True) -> ct.StateSpace:
+               noise: bool = True, measured: bool = False) -> ct.StateSpace:
     """Discrete state space (``dt = Ts``) of the piezo path, as sampled by the simulator.
 
     Inputs ``[piezo_v, noise_0, ...]`` (the piezo command of step k and, with ``noise``, one unit
@@ -30,6 +32,9 @@ def piezo_path(p: PlantParams, delay_s: float | None = None, modes: bool = True,
     ``[t_k, t_k+1)``).  ``delay_s`` overrides ``p.piezo.delay_s``; ``modes=False`` keeps only
     the quasi-static path (the relative-order-one design model).  The optional actuator lag is
     the discrete first-order filter of :class:`virtual_cavity.model.piezo.PiezoActuator`.
+    ``measured``: a second output, the LLRF's detuning estimate of ``p.measurement``
+    (:func:`~virtual_cavity.analysis.loop_analysis.estimator.with_estimate`; none for an
+    ideal front end).
     """
     ts = p.ts_s
     pz = p.piezo if delay_s is None else dataclasses.replace(p.piezo, delay_s=float(delay_s))
@@ -90,9 +95,12 @@ def piezo_path(p: PlantParams, delay_s: float | None = None, modes: bool = True,
             B = np.hstack([Bv] + cols)
     D = np.zeros((1, B.shape[1]))
     sys = ct.ss(A, B, C, D, ts, inputs=inputs, outputs=['detuning_hz'])
+    estimated = measured and not p.measurement.ideal
+    if estimated:
+        sys = with_estimate(sys, p.measurement)
     if len(_PATH_CORES) >= 256:
         _PATH_CORES.pop(next(iter(_PATH_CORES)))
-    _PATH_CORES[id(sys)] = (sys, core)
+    _PATH_CORES[id(sys)] = (sys, core, p.measurement if estimated else None)
     return sys
 
 
@@ -187,10 +195,16 @@ _PATH_CORES: dict[int, tuple] = {}
 
 
 def system_response(sys: ct.StateSpace, f_hz, inp: int = 0, out: int = 0) -> np.ndarray:
-    """Frequency response of ``sys``; the exact fast form for a :func:`piezo_path` system."""
+    """Frequency response of ``sys``; the exact fast form for a :func:`piezo_path` system
+    (with its estimate, output 1, when built with ``measurement``)."""
     hit = _PATH_CORES.get(id(sys))
-    if hit is not None and hit[0] is sys and inp == 0 and out == 0:
-        return hit[1].response(np.atleast_1d(np.asarray(f_hz, float)))
+    if hit is not None and hit[0] is sys and inp == 0 and out in (0, 1):
+        f = np.atleast_1d(np.asarray(f_hz, float))
+        r = hit[1].response(f)
+        if out == 0:
+            return r
+        if hit[2] is not None:
+            return r * estimator_response(hit[2], hit[1].ts, f)
     return ss_response(sys, f_hz, inp, out)
 
 

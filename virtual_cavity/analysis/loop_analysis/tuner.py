@@ -41,8 +41,10 @@ class TunerLoop:
 
     # ---- frequency domain ----------------------------------------------------------------
     def loop_gain(self, f_hz) -> np.ndarray:
-        """``L = -C_eq P`` at ``f_hz`` [Hz] (loop broken at the detuning measurement)."""
-        return -ss_response(self.controller, f_hz) * system_response(self.plant, f_hz)
+        """``L = -C_eq P`` at ``f_hz`` [Hz] (loop broken at the detuning measurement: ``P`` to
+        the plant's last output, the estimate the tuner gets)."""
+        fb = self.plant.noutputs - 1
+        return -ss_response(self.controller, f_hz) * system_response(self.plant, f_hz, out=fb)
 
     def sensitivity(self, f_hz) -> np.ndarray:
         """``S = 1 / (1 + L)``: additive detuning disturbance -> closed-loop detuning."""
@@ -148,7 +150,10 @@ def tuner_loop(sc: Scenario, delay_s: float | None = None, modes: bool = True,
     sampled every ``rate_divider`` steps sees the piezo path through :func:`held_rate` (its
     command held over its period), so the loop is exact at the tuner's own rate.  ``plant``
     (from :func:`piezo_path` of the same plant parameters and delay, at the tuner's rate) may
-    be passed to avoid rebuilding it when only the controller changes.
+    be passed to avoid rebuilding it when only the controller changes.  The loop closes on the
+    LLRF's detuning estimate of ``p.measurement`` (its sample and low-pass delay included,
+    :mod:`~virtual_cavity.analysis.loop_analysis.estimator`), as in the simulator; the
+    statistics are of the true detuning.
     """
     p = sc.plant
     if plant is None:
@@ -158,7 +163,7 @@ def tuner_loop(sc: Scenario, delay_s: float | None = None, modes: bool = True,
         # smaller than the same delay at Ts), the rest inside the sampled piezo path
         q = int(math.floor(total / (div * p.ts_s) + 1e-9)) if div > 1 else 0
         plant = delayed_command(held_rate(piezo_path(p, total - q * div * p.ts_s, modes=modes,
-                                                     noise=modes), div), q)
+                                                     noise=modes, measured=True), div), q)
     ctrl = feedback_law(sc.tuner, p)
     if not math.isclose(plant.dt, ctrl.dt, rel_tol=1e-12):
         raise ValueError(f'tuner_loop: the plant is sampled every {plant.dt:g} s, the tuner '
