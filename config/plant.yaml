@@ -105,7 +105,7 @@
       adc_headroom: 1.5           # ADC full scale / the channel's level at the operating point
       # assumed calibration errors of the directional couplers, uncorrected:
       # forward_m = a F + b R, reflected_m = c F + d R (magnitude [1], phase [deg]);
-      # they bias the detuning estimate by about f_ext Im(a - 1 + b) = 1.7 Hz at the flat top
+      # they bias the detuning estimate by about -f_half (Im a + Im b) = -1.7 Hz at the flat top
       cal_a_mag: 1.02
       cal_a_deg: 1.5
       cal_b_mag: 0.05
@@ -114,10 +114,10 @@
       cal_c_deg: -120.0
       cal_d_mag: 0.97
       cal_d_deg: -2.0
-      detuning_filter_hz: 1.0e4   # low pass of the detuning estimate [Hz] (0 = none): +16 us delay
+      detuning_filter_hz: 1.0e4   # low pass of the detuning estimate [Hz] (0 = none): 11.5 us delay
       min_field_v: 5.0e5          # below this measured field the estimates hold [V]
     run:
-      seed: 1                     # microphonics seed
+      seed: 1                     # seed of the microphonics and of the receivers' noise
       duration_s: 1.0             # default duration of `vcav run` [s]
       settle_s: 0.3               # metrics window starts here [s] (after the 0.1 s ramp)
       divergence_field_factor: 3.0

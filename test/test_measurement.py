@@ -230,3 +230,12 @@ def test_tuner_loop_analysis_closes_on_the_estimate():
     print(f'phase margin: ideal {pm_i:.3f} deg, with the estimate {pm_m:.3f} deg, estimator '
           f'lag at {fc:.1f} Hz {lag:.3f} deg')
     assert 0 < pm_i - pm_m < 1.5 * lag + 0.05
+
+
+def test_published_field_stability_rule_on_cases_built_to_fail_it():
+    from virtual_cavity.analysis.measurement_study import PUBLISHED, meets_published
+    a, p = PUBLISHED['amplitude_rel_rms'], PUBLISHED['phase_deg_rms']
+    assert meets_published({'amplitude_rel_rms': a, 'phase_deg_rms': p})
+    assert not meets_published({'amplitude_rel_rms': a * 1.01, 'phase_deg_rms': p / 10})
+    assert not meets_published({'amplitude_rel_rms': a / 10, 'phase_deg_rms': p * 1.01})
+    assert not meets_published({'amplitude_rel_rms': math.nan, 'phase_deg_rms': 0.0})
