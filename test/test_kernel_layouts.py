@@ -93,3 +93,21 @@ def test_layout_is_contiguous_and_complete(key):
         f'{sorted(set(declared) - set(placed))}')
     for name in TAIL.get(key, []):
         assert getattr(mod, name) == end
+
+
+def test_every_module_with_kernels_keys_the_cache():
+    """virtual_cavity.jit keys the kernels' disk cache on the sources of KERNEL_MODULES: every
+    module with an ``@kernel`` function must be there (a kernel inlined into another module's
+    would otherwise keep running its old compiled code after its source changed)."""
+    from virtual_cavity import jit
+
+    with_kernels = set()
+    for pkg in ('virtual_cavity', 'llrf_controller', 'tuner_controller'):
+        for path in (ROOT / pkg).rglob('*.py'):
+            tree = ast.parse(path.read_text())
+            if any(isinstance(n, ast.FunctionDef) and any(getattr(d, 'id', '') == 'kernel'
+                                                          for d in n.decorator_list)
+                   for n in ast.walk(tree)):
+                with_kernels.add(str(path.relative_to(ROOT)))
+    missing = sorted(with_kernels - set(jit.KERNEL_MODULES))
+    assert not missing, f'modules with @kernel not in virtual_cavity/jit.py KERNEL_MODULES: {missing}'

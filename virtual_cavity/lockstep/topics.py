@@ -14,6 +14,14 @@ The table of every topic (type, content, frame_id, publisher) is :data:`DESCRIPT
 (``docs/distributed.md`` "Topic contract", written by ``python -m
 virtual_cavity.lockstep.topic_table --write``; test/test_topic_table.py checks that they match).
 
+The probe, forward, reflected and detuning topics carry what the LLRF's front end measures
+(receiver noise, calibration errors, the detuning computed from probe and forward:
+:mod:`virtual_cavity.model.measurement`), as a real LLRF system gives its controllers; the
+plant's truth is on ``/cavity/truth/*`` (not published, nor recorded, with
+``measurement.ideal``, where the contract topics carry it): the true reflected wave is
+truth probe - truth forward, the true detuning ((offset + Lorentz) + microphonics) + piezo of
+``/cavity/detuning_parts`` and the static offset (the bag's ``static_detuning_hz``).
+
 Lockstep rules (the cavity node is the time master):
 
 * at step k the cavity node publishes every sample topic stamped t_k, then waits until the
@@ -56,6 +64,9 @@ FORWARD = '/cavity/forward'
 REFLECTED = '/cavity/reflected'
 DETUNING = '/cavity/detuning'
 DETUNING_PARTS = '/cavity/detuning_parts'
+#: the plant's truth (for analysis; controllers get the measured topics above)
+TRUTH_PROBE = '/cavity/truth/probe'
+TRUTH_FORWARD = '/cavity/truth/forward'
 DRIVE = '/llrf/drive'
 PIEZO = '/tuner/piezo'
 CLOCK = '/clock'
@@ -78,6 +89,8 @@ FRAME_IDS = {
     REFLECTED: 'reflected',
     DETUNING: 'detuning',
     DETUNING_PARTS: 'detuning_parts',
+    TRUTH_PROBE: 'truth_probe',
+    TRUTH_FORWARD: 'truth_forward',
     DRIVE: 'drive',
     PIEZO: 'piezo',
     PIEZO_APPLIED: 'piezo_applied',
@@ -92,6 +105,8 @@ TYPES = {
     REFLECTED: VECTOR3_STAMPED,
     DETUNING: VECTOR3_STAMPED,
     DETUNING_PARTS: VECTOR3_STAMPED,
+    TRUTH_PROBE: VECTOR3_STAMPED,
+    TRUTH_FORWARD: VECTOR3_STAMPED,
     DRIVE: VECTOR3_STAMPED,
     PIEZO: VECTOR3_STAMPED,
     PIEZO_APPLIED: VECTOR3_STAMPED,
@@ -103,8 +118,10 @@ for _events in EVENTS.values():
     TYPES[_events] = STRING_TYPE
 TYPES[PARAMETER_EVENTS] = PARAMETER_EVENT_TYPE
 
-#: topics the cavity node publishes at every step (in this order: the controllers' inputs first)
-CAVITY_SAMPLE_TOPICS = (PROBE, DETUNING, FORWARD, REFLECTED, DETUNING_PARTS)
+#: topics the cavity node publishes at every step (in this order: the controllers' inputs first;
+#: the truth topics only when the measurement is not ideal)
+CAVITY_SAMPLE_TOPICS = (PROBE, DETUNING, FORWARD, REFLECTED, DETUNING_PARTS, TRUTH_PROBE,
+                        TRUTH_FORWARD)
 
 #: the controller roles of the lockstep: (input topic, reply topic, default node name)
 ROLES = {
@@ -135,16 +152,27 @@ def parse_finished(text: str):
 #: what each topic carries and who publishes it: {topic: (content, published by)}, the topic
 #: table of the documentation (virtual_cavity.lockstep.topic_table); every topic of TYPES has one
 DESCRIPTIONS = {
-    PROBE: ('x = I, y = Q of the cavity voltage [V] (input of the RF loop)',
+    PROBE: ('x = I, y = Q of the cavity voltage as the probe receiver measures it [V] (noise; '
+            'the truth with `measurement.ideal: true`); the input of the RF loop',
             'cavity_node, every step'),
-    FORWARD: ('x = I, y = Q of the forward wave [V]',
+    FORWARD: ('x = I, y = Q of the forward wave [V], measured (coupler calibration errors, '
+              'noise)',
               'cavity_node, every step (in bursts of `tuner_batch_steps`; not published when '
               'nobody subscribes)'),
-    REFLECTED: ('x = I, y = Q of the reflected wave [V]', 'cavity_node, as `/cavity/forward`'),
-    DETUNING: ('x = measured total detuning [Hz] (input of the tuner loop)',
+    REFLECTED: ('x = I, y = Q of the reflected wave [V], measured (as `/cavity/forward`)',
+                'cavity_node, as `/cavity/forward`'),
+    DETUNING: ("x = the LLRF's detuning estimate [Hz], y = its half-bandwidth estimate [Hz] "
+               '(from the measured probe and forward; y = 0 with an ideal chain; docs/model.md '
+               '"Measurement chain"); the input of the tuner loop',
                'cavity_node, every step (in bursts of `tuner_batch_steps`)'),
     DETUNING_PARTS: ('x = Lorentz, y = microphonics, z = piezo contribution [Hz] (truth)',
                      'cavity_node, as `/cavity/forward`'),
+    TRUTH_PROBE: ('x = I, y = Q of the true cavity voltage [V], for analysis',
+                  'cavity_node, every step when subscribed (the recorder); not with '
+                  '`measurement.ideal: true`'),
+    TRUTH_FORWARD: ('x = I, y = Q of the true forward wave [V], for analysis (true reflected = '
+                    'truth probe - truth forward; true detuning = `static_detuning_hz` of the '
+                    'provenance + the parts)', 'cavity_node, as `/cavity/truth/probe`'),
     DRIVE: ('x = I, y = Q of the drive [drive units: line-side A]; stamp = the probe sample it '
             'answers', 'llrf_node, one per probe sample'),
     PIEZO: ('x = piezo voltage [V]; stamp = the detuning sample it answers',
@@ -167,7 +195,7 @@ DESCRIPTIONS = {
 
 #: unit of the x, y, z of each sample topic (as the topic table of the README says)
 UNITS = {PROBE: 'V', FORWARD: 'V', REFLECTED: 'V', DETUNING: 'Hz', DETUNING_PARTS: 'Hz',
-         DRIVE: 'drive units', PIEZO: 'V'}
+         TRUTH_PROBE: 'V', TRUTH_FORWARD: 'V', DRIVE: 'drive units', PIEZO: 'V'}
 
 #: the default recorder window [steps]: at most 2 x this many steps unacknowledged (< QOS_DEPTH)
 RECORDER_WINDOW = 400
