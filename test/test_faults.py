@@ -55,7 +55,8 @@ from test_faults_inprocess import check_interrupted_outputs  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TS_NS = 10_000
-PER_STEP = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE, T.PIEZO)
+PER_STEP = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.TRUTH_PROBE,
+            T.TRUTH_FORWARD, T.DRIVE, T.PIEZO)
 #: measured detection times, for the report (printed at the end of the module)
 MEASURED = {}
 

@@ -138,8 +138,15 @@ def test_the_scripts_constants_are_the_packages(layout, bag, first_messages):
     peak = max(m.vector.x ** 2 + m.vector.y ** 2
                for _t, _ty, _ns, m in read_messages(bag / 'bag', ['/cavity/forward']))
     run = json.loads((bag / 'metrics.json').read_text())['metrics']
+    # the topic carries the forward wave as measured (the couplers' calibration errors): its
+    # peak power is that of the series' forward_measured; the run's metric is of the truth
+    import numpy as np
+    measured = np.load(bag / 'series.npz')['forward_measured']
+    assert peak * _constant(layout, 'W_PER_V2') == pytest.approx(
+        float(np.max(np.abs(measured) ** 2)) * forward_w_per_v2(load_scenario('5').plant),
+        rel=1e-12)
     assert peak * _constant(layout, 'W_PER_V2') == pytest.approx(run['forward_power_peak_w'],
-                                                                  rel=1e-12)
+                                                                  rel=0.1)
     assert math.isfinite(run['forward_power_peak_w'])
 
 

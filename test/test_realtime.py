@@ -68,6 +68,12 @@ def test_bad_schedules_are_refused():
 
 # ---- the tuner loop at the tuner's own rate, with a latency --------------------------------
 
+def _bias_hz(sc) -> float:
+    """The detuning estimate's calibration bias [Hz] of ``sc`` (0 for an ideal front end)."""
+    return calibration_bias_hz(sc.plant.measurement, sc.plant.electrical,
+                               constants(sc.plant.electrical))
+
+
 def test_held_rate_of_a_first_order_system_is_its_exact_sampled_form():
     a, b, bw, n = 0.97, 0.5, 0.2, 7
     sys = ct.ss([[a]], [[b, bw]], [[1.0]], [[0.0, 0.0]], 1e-5)
@@ -101,7 +107,9 @@ def test_the_loop_analysis_predicts_the_latency_the_real_time_tuner_loop_can_tak
     ser, code = run_with_latency(sc, 12.0, 0.7 * lat_c)
     assert code == HEALTHY and len(ser) == 1200000
     rms = float(np.sqrt(np.mean(ser.detuning_hz[600000:] ** 2)))
-    expect = tuner_loop(sc, delay_s=pz + 0.7 * lat_c).stationary_rms_hz()
+    # the random part and the estimate's calibration bias (the tuner holds the estimate at 0)
+    expect = float(np.hypot(tuner_loop(sc, delay_s=pz + 0.7 * lat_c).stationary_rms_hz(),
+                            _bias_hz(sc)))
     assert rms == pytest.approx(expect, rel=0.3), (rms, expect)
     ser, code = run_with_latency(sc, 12.0, 1.3 * lat_c)
     assert code != HEALTHY and len(ser) < 1200000, (code, len(ser))
@@ -120,8 +128,6 @@ def test_the_delay_aware_tuner_of_realtime_dadrc_holds_latencies_that_break_the_
     rms = float(np.sqrt(np.mean(ser.detuning_hz[300000:] ** 2)))
     line = sc.plant.microphonics.line_amplitude_hz if sc.plant.microphonics.enabled else 0.0
     # the tuner holds the LLRF's estimate at zero: the truth sits at minus its calibration bias
-    bias = calibration_bias_hz(sc.plant.measurement, sc.plant.electrical,
-                               constants(sc.plant.electrical))
-    expect = float(np.sqrt(loop.stationary_rms_hz() ** 2 + bias ** 2 + loop.line_amplitude_hz(
-        sc.plant.microphonics.line_hz, line) ** 2 / 2))
+    expect = float(np.sqrt(loop.stationary_rms_hz() ** 2 + _bias_hz(sc) ** 2
+                           + loop.line_amplitude_hz(sc.plant.microphonics.line_hz, line) ** 2 / 2))
     assert rms == pytest.approx(expect, rel=0.3), (rms, expect)

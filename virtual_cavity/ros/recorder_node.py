@@ -95,7 +95,8 @@ from virtual_cavity.ros.extra_recorder import ExtraRecording
 from virtual_cavity.ros.master_services import MasterServices
 from virtual_cavity.ros.parameters import check_minimum
 from virtual_cavity.sim.config import ConfigError, load_scenario
-from virtual_cavity.sim.recording import (RECORDED_TOPICS, add_status_topic, provenance)
+from virtual_cavity.sim.recording import (RECORDED_TOPICS, STATIC_DETUNING_KEY, TRUTH_TOPICS,
+                                          add_status_topic, provenance)
 from virtual_cavity.storage.bag import BagError, BagWriter, qos_profile_yaml
 from virtual_cavity.wire.cdr import (STAMP_OFFSET, STAMP_STRUCT, Vector3StampedCodec,
                                      decode_vector3_stamped, encode_string)
@@ -256,6 +257,10 @@ class RecorderNode:
 
         prov, div_from_params = self._provenance(own)
         self.provenance = prov
+        if STATIC_DETUNING_KEY not in prov:
+            # an ideal front end (or a run without provenance): the cavity node publishes no
+            # truth topics, the contract topics are the truth
+            self.topics = [t for t in self.topics if t not in TRUTH_TOPICS]
         ts_s = own['ts_s'] or _float(prov.get('ts_s'))
         if not ts_s:
             raise NodeError('no sample period: give params_file, provenance_file (with ts_s) '
