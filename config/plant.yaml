@@ -99,3 +99,15 @@
       # the piezo at a voltage limit on more than this much time within the last 3x this
       # (a sliding window) = unstable (a limit cycle) [s]
       saturation_limit_s: 0.02
+      # the verdict of a completed run over its metrics window (docs/model.md "Run status"):
+      # the piezo command on a rail, or the amplifier compressed by more than
+      # compression_limit_db, on more than saturation_fraction of the window = saturated [1];
+      # 1 dB: the usual "P1dB" compression point of an amplifier (the default 3.8 kW SSA at the
+      # 1.14 kW of 9 MV is compressed by 0.18 dB)
+      saturation_fraction: 0.05
+      compression_limit_db: 1.0
+      # detuning RMS above this x the open-loop twin's (same seed, tuner loop open) = limit_cycle
+      limit_cycle_factor: 3.0
+      # a real-time run that left more than this fraction of the tuner's samples unanswered =
+      # degraded [1]
+      unanswered_fraction: 0.05

@@ -548,7 +548,7 @@ def test_out_of_range_piezo_clipped_and_counted_an_infinite_one_fails_vcav_run(t
         list(range(100, 110)) + list(range(300, 305))
     st = bag_info(out / 'bag')['metadata']['run_status']
     assert st['status'] == 'failed'
-    assert 'piezo command clipped to its voltage limits on 15 steps' in st['reason'], st
+    assert 'piezo command at or beyond its voltage limits on 15 steps' in st['reason'], st
 
 
 # ------------------------------------------------------------------------------------------

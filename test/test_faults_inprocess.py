@@ -73,7 +73,7 @@ def test_clipped_piezo_count_reaches_metrics_and_the_inprocess_bag(tmp_path, cap
     n = doc['piezo_clip_count']
     assert n > 0
     st = bag_info(out / 'bag')['metadata']['run_status']
-    assert f'piezo command clipped to its voltage limits on {n} steps' in st['reason'], st
+    assert f'piezo command at or beyond its voltage limits on {n} steps' in st['reason'], st
 
 
 # ------------------------------------------------------------------------------------------

@@ -2,7 +2,8 @@
 
 - ``map_<x>__<y>.png`` for every pair of ``maps``: the points in the (x, y) plane coloured by
   ``detuning_rms_hz`` (log colour scale; with more than one point per cell, e.g. over seeds,
-  the cell shows their median), unstable points as red crosses, failed or invalid ones grey,
+  the cell shows their median), unstable points (``unstable``, ``saturated``, ``limit_cycle``:
+  :mod:`virtual_cavity.sim.verdict`) as red crosses, failed or invalid ones grey,
   and the base scenario's operating point (for the paper's scenarios: the paper's) as a star;
 - ``distribution.png``: the distribution of ``detuning_rms_hz`` over the stable points (over
   the seeds when a seed is swept), with the base scenario's value of every other parameter.
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from virtual_cavity.sim import sweep as S
+from virtual_cavity.sim.verdict import UNSTABLE_STATUSES
 from virtual_cavity.sim.config import ConfigError, load_scenario
 
 __all__ = ['write_figures', 'add_parser', 'cmd_sweep']
@@ -97,9 +99,10 @@ def write_figures(spec: S.SweepSpec, rows: list[dict], out: str | Path) -> list[
                             edgecolors='none')
             fig.colorbar(sc, ax=ax, label='detuning RMS [Hz]' + (
                 ' (median over the other parameters)' if len(cells) < int(stable.sum()) else ''))
-        bad = ~stable & np.array([s == 'unstable' for s in status])
+        bad = ~stable & np.array([s in UNSTABLE_STATUSES for s in status])
         if bad.any():
-            ax.scatter(xv[bad], yv[bad], marker='x', color='red', s=50, label='unstable')
+            ax.scatter(xv[bad], yv[bad], marker='x', color='red', s=50,
+                       label='unstable / saturated / limit cycle')
         other = ~stable & ~bad
         if other.any():
             ax.scatter(xv[other], yv[other], marker='o', facecolors='none', edgecolors='grey',
@@ -152,7 +155,8 @@ def write_figures(spec: S.SweepSpec, rows: list[dict], out: str | Path) -> list[
 _HELP = """\
 Run a grid or a random sample of short closed-loop runs (virtual_cavity/sim/sweep.py describes
 the spec file) and write DIR/results.csv (one row per point: its parameters, status, stable,
-detuning_rms_hz, detuning_peak_hz, line_amplitude_hz, piezo_peak_v, steps, reason),
+detuning_rms_hz, detuning_peak_hz, line_amplitude_hz, piezo_peak_v, steps,
+open_loop_detuning_rms_hz, piezo_at_limit_fraction, amplifier_compressed_fraction, reason),
 DIR/points.jsonl (what --resume keeps), DIR/sweep.json (counts, run-steps/s) and the figures
 (stability maps, distribution).  Exit status: 0 every point ran (unstable points included),
 2 bad spec, 130 interrupted (the finished points are kept: --resume continues).

@@ -52,7 +52,8 @@ outputs of `vcav run` in --out DIR:
   filling.png, detuning_time.png, detuning_spectrum.png   (unless --no-figures)
   tuner_latency.png                                        (--real-time)
 
-exit status: 0 completed, 2 bad input, 3 unstable closed loop, 4 failed run, 130 interrupted
+exit status: 0 completed (or quench), 2 bad input, 3 unstable, saturated, limit_cycle or
+  degraded (docs/model.md "Run status"), 4 failed run, 130 interrupted
 """
 
 
@@ -84,6 +85,10 @@ def _parser() -> argparse.ArgumentParser:
                    help='distributed engine, real-time mode: the plant and the RF loop in the '
                         'cavity node at wall-clock pace, the tuner node over ROS 2 with its real '
                         'latency (README "Real-time mode"; try the scenario realtime)')
+    r.add_argument('--accept-degraded', action='store_true',
+                   help='exit 0 for a run of status degraded (a real-time run whose tuner loop '
+                        'is worse than open loop, too late, or left answers missing); the status '
+                        'still says degraded')
     r.add_argument('--real-time-factor', type=float, default=0.0, metavar='X',
                    help='distributed engine: pace simulated time to X times wall time '
                         '(0 = as fast as possible)')

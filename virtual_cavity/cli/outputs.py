@@ -9,14 +9,19 @@ from pathlib import Path
 
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.wire.cdr import decode_vector3_stamped
+from virtual_cavity.sim.verdict import UNSTABLE_STATUSES, judge, window_counts
 from virtual_cavity.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNSTABLE
+
+#: statuses of a run that ran to its end or was stopped by the plant's checks (its metrics,
+#: figures and tuner-loop analysis are written)
+RAN = ('completed', 'quench') + UNSTABLE_STATUSES
 
 
 def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
            open_loop_spectrum=None,
            save_series: bool = True, metrics=None, startup_s: float | None = None,
            extra_files: tuple = ('params.yaml',), external: tuple = (),
-           cpu_s: float | None = None) -> int:
+           cpu_s: float | None = None, accept_degraded: bool = False) -> int:
     """Write series, metrics.json and figures of a run result; print a summary; exit code.
 
     ``metrics``: precomputed (streamed) metrics; else they are computed from the series.
@@ -24,6 +29,10 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     not known (a report from a recording).  ``extra_files``: the other files the command wrote
     into ``out`` (named in the list of outputs).  ``cpu_s``: the CPU time of this process
     over the run [core-s], every thread (the in-process engine's run, twin and bag writer).
+
+    The status is judged by the rule of :mod:`virtual_cavity.sim.verdict` (a completed run may
+    become ``saturated``, ``limit_cycle`` or, real-time, ``degraded``; ``res`` gets the verdict);
+    ``accept_degraded``: a ``degraded`` run exits 0.
     """
     # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.analysis import metrics as mx
@@ -37,6 +46,9 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
                        sc.plant.microphonics.line_hz if sc.plant.microphonics.enabled else 0.0,
                        open_loop=open_loop, forward_w_per_v2=mx.forward_w_per_v2(sc.plant))
     m = mx.with_quench(m, getattr(res, 'quench', None))
+    if 'piezo_at_limit_fraction' not in m:
+        # (a streamed in-process run counted them as it ran)
+        m = {**m, **window_counts(res.series, sc)}
     doc = {
         'scenario': sc.name, 'description': sc.description, 'engine': res.engine,
         'status': res.status, 'reason': res.reason, 'stopped_at_s': res.stopped_at_s,
@@ -58,9 +70,10 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
     }
     # the loop analysis with the measured latency, for a run whose tuner loop ran to its end
     # (not for one stopped by a fault or Ctrl-C: it would only delay the end)
-    if doc['real_time'] and doc['real_time'].get('tuner_latency') and res.status in (
-            'completed', 'unstable', 'quench'):
+    if doc['real_time'] and doc['real_time'].get('tuner_latency') and res.status in RAN:
         doc['real_time'] = dict(doc['real_time'], tuner_loop=_latency_margins(sc, doc['real_time']))
+    res.status, res.reason = judge(res.status, res.reason, m, sc.run, doc['real_time'])
+    doc['status'], doc['reason'] = res.status, res.reason
     (out / 'metrics.json').write_text(json.dumps(doc, indent=2, default=_json_default) + '\n')
     if figures and len(res.series) > 1:
         # local: start-up of vcav (the layers of a command load when it runs)
@@ -76,8 +89,19 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         + (['filling.png', 'detuning_time.png', 'detuning_spectrum.png']
            if figures and len(res.series) > 1 else []) + (['tuner_latency.png'] if latency_png else [])
     print(f'outputs in {out}/ ({", ".join(names)})')
-    return {'completed': EXIT_OK, 'unstable': EXIT_UNSTABLE, 'quench': EXIT_OK,
-            'interrupted': EXIT_INTERRUPTED}.get(res.status, EXIT_FAILED)
+    return exit_code(res.status, accept_degraded)
+
+
+def exit_code(status: str, accept_degraded: bool = False) -> int:
+    """The exit status of a run of ``status``: 0 completed or quench (and degraded with
+    ``accept_degraded``), 3 unstable, saturated, limit_cycle, degraded, 130 interrupted, 4
+    failed (or anything else)."""
+    if status == 'degraded' and accept_degraded:
+        return EXIT_OK
+    if status in UNSTABLE_STATUSES:
+        return EXIT_UNSTABLE
+    return {'completed': EXIT_OK, 'quench': EXIT_OK,
+            'interrupted': EXIT_INTERRUPTED}.get(status, EXIT_FAILED)
 
 
 def _latency_margins(sc, rt: dict) -> dict:
@@ -123,7 +147,8 @@ def summary(doc, startup_s: float | None = None) -> str:
     rt = doc.get('real_time')
     if rt:
         lat = rt['tuner_latency']
-        lines.append(f"  real-time mode: x{rt['real_time_factor']:.4f} real time; plant lateness "
+        lines.append(f"  real-time mode: real-time factor of the plant x{rt['real_time_factor']:.4f} "
+                     f"(simulated / the plant loop's wall time); plant lateness "
                      f"max {1e3 * rt['lateness_max_s']:.2f} ms, {rt['blocks_late_over_1ms']} "
                      f"blocks > 1 ms; tuner latency p50 {us(lat['p50_s'])}, p99 "
                      f"{us(lat['p99_s'])}, max {us(lat['max_s'])}; "
@@ -146,6 +171,11 @@ def summary(doc, startup_s: float | None = None) -> str:
     wall = doc['wall_time_s']
     if wall is None or not math.isfinite(wall):
         lines.append(f"  simulated {g('duration_s')} s (from the recording)")
+    elif rt:
+        # one real-time factor, the plant's (above); the command's wall time apart
+        lines.append(f"  simulated {g('duration_s')} s; wall time of the command {wall:.2f} s "
+                     f"(the nodes' start and end, the open-loop twin, the recording)"
+                     + (f"; start-up before it {startup_s:.2f} s" if startup_s is not None else ''))
     else:
         lines.append(f"  simulated {g('duration_s')} s in {wall:.2f} s wall "
                      f"({doc['simulated_s_per_wall_s']:.3g} x real time"

@@ -17,7 +17,7 @@ from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim.config import ConfigError, load_scenario, parse_override, write_ros_params_file
 from virtual_cavity.sim.series import Series
 from virtual_cavity.cli.exits import EXIT_BAD_INPUT, EXIT_INTERRUPTED, INTERRUPTED_REASON
-from virtual_cavity.cli.outputs import finish
+from virtual_cavity.cli.outputs import RAN, finish
 
 
 def _load(args):
@@ -123,7 +123,7 @@ def cmd_run(args) -> int:
     wall = time.perf_counter() - t0
     cpu_s = time.process_time() - cpu0
     open_loop = open_loop_spectrum = None
-    done = res.status in ('completed', 'unstable', 'quench')
+    done = res.status in RAN
     interrupted = False
     if twin and done and ol is None:
         # local: start-up of vcav (the layers of a command load when it runs)
@@ -146,7 +146,8 @@ def cmd_run(args) -> int:
     try:
         code = finish(sc, res, out, wall, open_loop, figures=not args.no_figures and done,
                       open_loop_spectrum=open_loop_spectrum,
-                      metrics=metrics, startup_s=startup_s, external=external, cpu_s=cpu_s)
+                      metrics=metrics, startup_s=startup_s, external=external, cpu_s=cpu_s,
+                      accept_degraded=args.accept_degraded)
     except KeyboardInterrupt:       # a second Ctrl-C while the outputs are written
         return EXIT_INTERRUPTED
     return EXIT_INTERRUPTED if interrupted else code
@@ -238,6 +239,7 @@ def _run_streamed(sc, duration, extra_sinks=(), progress: bool = False, stop=Non
     from virtual_cavity.analysis.metrics import forward_w_per_v2
     from virtual_cavity.analysis.streaming import DecimatedSeries, StreamingMetrics
     from virtual_cavity.sim.engine import run_inprocess
+    from virtual_cavity.sim.verdict import WindowCounts
 
     n = int(round(duration / sc.plant.ts_s))
     mic = sc.plant.microphonics
@@ -245,7 +247,8 @@ def _run_streamed(sc, duration, extra_sinks=(), progress: bool = False, stop=Non
                            sc.run.settle_s, mic.line_hz if mic.enabled else 0.0, expected_n=n,
                            forward_w_per_v2=forward_w_per_v2(sc.plant))
     dec = DecimatedSeries(sc.plant.ts_s) if n > LONG_RUN_SAMPLES else None
-    sinks = [acc] + ([dec] if dec is not None else []) + list(extra_sinks)
+    counts = WindowCounts(sc, expected_n=n)
+    sinks = [acc, counts] + ([dec] if dec is not None else []) + list(extra_sinks)
     res = run_inprocess(sc, duration, progress=progress, sinks=sinks, keep_series=dec is None,
                         stop=stop)
     if res.status == 'interrupted':
@@ -254,7 +257,7 @@ def _run_streamed(sc, duration, extra_sinks=(), progress: bool = False, stop=Non
         res.series = dec.series()
         res.decimated = True
         res.spectrum = acc.spectrum()
-    return res, acc.result()
+    return res, {**acc.result(), **counts.result()}
 
 
 def _bag_options(args) -> dict:
@@ -325,6 +328,9 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
         if pool is not None:
             pool.shutdown(wait=True)
         restore()
+    if main:
+        # the verdict (saturated, limit_cycle) before the bag is closed with it
+        res.status, res.reason = _judged(sc, res, metrics, ol)
     if bag_sink:
         # local: start-up of vcav (the layers of a command load when it runs)
         from virtual_cavity.sim.engine import clip_note, with_note
@@ -334,3 +340,14 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
         print('vcav: interrupted' + (f'; the recording in {out / "bag"} is finalised'
                                      if bag_sink else ''), file=sys.stderr)
     return res, metrics, ol
+
+
+def _judged(sc, res, metrics: dict, ol) -> tuple[str, str]:
+    """The status and reason of an in-process run under the rule (virtual_cavity.sim.verdict),
+    against its open-loop twin ``ol`` ((result, metrics) or None) when that ran to its end."""
+    # local: start-up of vcav (the layers of a command load when it runs)
+    from virtual_cavity.analysis.metrics import with_open_loop
+    from virtual_cavity.sim.verdict import judge
+    if ol is not None and ol[0].status != 'interrupted':
+        metrics = with_open_loop(metrics, ol[1])
+    return judge(res.status, res.reason, metrics, sc.run)

@@ -548,7 +548,7 @@ class PlantSteps:
 
     def finished_reason(self, reason: str) -> str:
         """The reason with the notes: clipped piezo commands, rejected answers."""
-        clip = self.plant.clip_count
+        clip = self.plant.at_limit_count
         notes = [clip_note(clip)] if clip else []
         rej = self.master.rejected_notes()
         if rej:
@@ -560,7 +560,7 @@ class PlantSteps:
         summary.update({
             'steps_planned': self.n, 'controllers': list(cav.roles),
             'tuner_rate_divider': self.div,
-            'piezo_clip_count': self.plant.clip_count, 'quench': quench_info(self.plant),
+            'piezo_clip_count': self.plant.at_limit_count, 'quench': quench_info(self.plant),
             'scenario': sc.name, 'seed': sc.run.seed, 'ts_s': self.ts,
         })
 

@@ -612,7 +612,7 @@ class RealTimeRun:
                    'reason': out.reason, 'stopped_at_s': out.stopped_at_s, 'wall_s': wall,
                    'steps_per_s': k / wall if wall > 0 else 0.0,
                    'controllers': list(cav.roles), 'tuner_rate_divider': self.div,
-                   'piezo_clip_count': self.plant_loop.plant.clip_count, 'real_time': rt,
+                   'piezo_clip_count': self.plant_loop.plant.at_limit_count, 'real_time': rt,
                    'scenario': sc.name, 'seed': sc.run.seed, 'ts_s': self.ts,
                    'engine_mode': 'real-time'}
         if cav.bag is not None:

@@ -436,6 +436,12 @@ def _validate_run(sc: Scenario, src: str) -> None:
     _positive(src, 'run.divergence_field_factor', r.divergence_field_factor)
     _positive(src, 'run.divergence_detuning_hz', r.divergence_detuning_hz)
     _nonneg(src, 'run.saturation_limit_s', r.saturation_limit_s)
+    for key in ('saturation_fraction', 'unanswered_fraction'):
+        x = getattr(r, key)
+        if not 0 <= x <= 1:
+            raise ConfigError(src, f'run.{key}', f'must be a fraction in [0, 1], got {x!r}')
+    _positive(src, 'run.compression_limit_db', r.compression_limit_db)
+    _positive(src, 'run.limit_cycle_factor', r.limit_cycle_factor)
     _nonneg(src, 'tuner_node.enable_s', t.enable_s)
 
 

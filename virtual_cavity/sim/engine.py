@@ -44,6 +44,9 @@ class RunResult:
     #: time at which the run stopped early [s] (unstable), else None
     stopped_at_s: float | None = None
     engine: str = 'inprocess'
+    #: piezo commands on a voltage rail (at or beyond a limit: the piezo model's
+    #: ``at_limit_count``; a tuner that clips its own output to the limits gives commands at
+    #: them, which the plant need not clip)
     piezo_clip_count: int = 0
     #: True when ``series`` keeps only the filling at full rate and every 10th sample after
     decimated: bool = False
@@ -282,7 +285,7 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
     finally:
         bar.close()
     ser = whole.truncated(k0) if keep_series else Series.empty(0, ts)
-    return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.clip_count,
+    return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.at_limit_count,
                      quench=quench_info(plant))
 
 
@@ -366,8 +369,9 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
 
 
 def clip_note(clip_count: int) -> str:
-    """What a run's status reason adds about clipped piezo commands ('' when none were)."""
-    return (f'piezo command clipped to its voltage limits on {clip_count} steps'
+    """What a run's status reason adds about piezo commands on a rail ('' when none were):
+    ``clip_count`` commands at or beyond the voltage limits (those beyond clipped to them)."""
+    return (f'piezo command at or beyond its voltage limits on {clip_count} steps'
             if clip_count else '')
 
 

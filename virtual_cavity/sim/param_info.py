@@ -114,6 +114,12 @@ SHARED = {
     'run.divergence_detuning_hz': _p('Hz', '|detuning| above this stops the run as unstable'),
     'run.saturation_limit_s': _n('s', 'piezo at its limits for longer (in 3 x this) is unstable '
                                  '(0 = off)'),
+    'run.saturation_fraction': ParamInfo('1', 'piezo on a rail or amplifier compressed on more '
+                                         'of the metrics window is saturated', 0.0, 1.0),
+    'run.compression_limit_db': _p('dB', 'amplifier gain compression counted as compressed'),
+    'run.limit_cycle_factor': _p('1', 'detuning RMS above this x the open loop is a limit cycle'),
+    'run.unanswered_fraction': ParamInfo('1', 'real-time: more tuner samples unanswered is '
+                                         'degraded', 0.0, 1.0),
     'scenario.name': _a('-', 'scenario name'),
     'scenario.description': _a('-', 'scenario description'),
 }

@@ -29,6 +29,18 @@ class RunParams:
     saturation_limit_s : float
         The piezo command at its voltage limits on more than this much time [s] within the last 3 x
         this (a sliding window) is reported as unstable, a limit cycle (0 = off).
+    saturation_fraction : float
+        A completed run whose piezo command is on a voltage rail, or whose amplifier is
+        compressed beyond compression_limit_db, on more than this fraction of the metrics
+        window [1] is ``saturated`` (:mod:`virtual_cavity.sim.verdict`).
+    compression_limit_db : float
+        Gain compression of the amplifier [dB] counted as "in compression".
+    limit_cycle_factor : float
+        A completed run whose detuning RMS is more than this many times the open-loop twin's
+        [1] is ``limit_cycle``.
+    unanswered_fraction : float
+        A real-time run that left more than this fraction of the tuner's samples unanswered
+        [1] is ``degraded``.
     """
     seed: int = 1
     duration_s: float = 1.0
@@ -36,6 +48,10 @@ class RunParams:
     divergence_field_factor: float = 3.0
     divergence_detuning_hz: float = 1.0e5
     saturation_limit_s: float = 0.02
+    saturation_fraction: float = 0.05
+    compression_limit_db: float = 1.0
+    limit_cycle_factor: float = 3.0
+    unanswered_fraction: float = 0.05
 
 
 @dataclass

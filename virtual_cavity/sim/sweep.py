@@ -21,11 +21,16 @@ Spec file (YAML)::
 Every point is ``run_inprocess`` of the base scenario with ``set`` and the point's values
 (validated as a scenario file is: a bad value makes the point a row with status ``invalid``).
 A row holds the point's parameters as columns and: ``status`` (``completed``, ``unstable``
-with the engine's reason, ``failed`` with the exception, ``invalid``), ``stable`` (completed
-and finite), ``detuning_rms_hz`` (about zero), ``detuning_peak_hz``, ``line_amplitude_hz``
-(lock-in at ``line_hz`` over the window), ``piezo_peak_v`` over ``t >= settle_s``, ``steps``
-(samples run), ``reason``.  The metrics are summed in the engine's blocks in a fixed order,
-so a point gives the same bits wherever it runs (one process, a pool, a Dask cluster).
+with the engine's reason, ``saturated`` / ``limit_cycle`` by the rule of
+:mod:`virtual_cavity.sim.verdict`, ``failed`` with the exception, ``invalid``), ``stable``
+(completed and finite), ``detuning_rms_hz`` (about zero), ``detuning_peak_hz``,
+``line_amplitude_hz`` (lock-in at ``line_hz`` over the window), ``piezo_peak_v`` over
+``t >= settle_s``, ``steps`` (samples run), ``open_loop_detuning_rms_hz`` (the same point with
+the tuner loop open: run once per process for every distinct plant, RF controller and run
+section, the tuner's parameters apart, which an open loop does not use),
+``piezo_at_limit_fraction`` and ``amplifier_compressed_fraction`` (of the window), ``reason``.
+The metrics are summed in the engine's blocks in a fixed order, so a point gives the same
+bits wherever it runs (one process, a pool, a Dask cluster).
 
 Output directory: ``spec.yaml`` (the spec as read), ``points.jsonl`` (one line per finished
 point, appended as it finishes: what ``--resume`` keeps), ``results.csv`` (every row, by
@@ -58,6 +63,7 @@ from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.sim import config as C
 from virtual_cavity.sim.config import ConfigError
 from virtual_cavity.sim.series import BLOCK_STEPS
+from virtual_cavity.sim.verdict import WindowCounts, judge
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +74,8 @@ SPEC_KEYS = ('scenario', 'set', 'duration_s', 'settle_s', 'mode', 'samples', 'se
              'parameters', 'maps')
 PARAM_KEYS = ('values', 'range', 'num', 'scale')
 #: the metric columns of a row, after the parameters and status
-METRICS = ('detuning_rms_hz', 'detuning_peak_hz', 'line_amplitude_hz', 'piezo_peak_v', 'steps')
+METRICS = ('detuning_rms_hz', 'detuning_peak_hz', 'line_amplitude_hz', 'piezo_peak_v', 'steps',
+           'open_loop_detuning_rms_hz', 'piezo_at_limit_fraction', 'amplifier_compressed_fraction')
 STATUS_COLUMNS = ('status', 'stable')
 
 
@@ -376,6 +383,26 @@ class _WindowMetrics:
 
 
 _BASE_CACHE: dict[str, tuple[str, Scenario]] = {}
+#: the open loop's detuning RMS [Hz] of a point, by its plant, RF controller and run sections
+#: and the window (the tuner's parameters are not used with the loop open)
+_OPEN_LOOP_CACHE: dict[str, float] = {}
+
+
+def _open_loop_rms(sc: Scenario, duration: float, settle: float, line_hz: float) -> float:
+    """The detuning RMS [Hz] over the window of ``sc`` with the tuner loop open (cached)."""
+    # local: the engine (numba kernels) only when a point runs
+    from virtual_cavity.sim.engine import open_loop_variant, run_inprocess
+    key = json.dumps([dataclasses.asdict(sc.plant), dataclasses.asdict(sc.llrf),
+                      dataclasses.asdict(sc.run), duration, settle], sort_keys=True, default=str)
+    if key not in _OPEN_LOOP_CACHE:
+        if len(_OPEN_LOOP_CACHE) > 64:
+            _OPEN_LOOP_CACHE.clear()
+        sink = _WindowMetrics(sc.plant.ts_s, settle, line_hz)
+        res = run_inprocess(open_loop_variant(sc), duration_s=duration, sinks=[sink],
+                            keep_series=False, block_steps=BLOCK_STEPS)
+        _OPEN_LOOP_CACHE[key] = (sink.result()['detuning_rms_hz'] if res.status == 'completed'
+                                 else math.nan)
+    return _OPEN_LOOP_CACHE[key]
 
 
 def _base(raw: dict, src: str) -> Scenario:
@@ -406,13 +433,18 @@ def run_point(raw: dict, src: str, index: int, values: dict[str, Any]) -> dict[s
         return row | {'status': 'invalid', 'stable': False, 'reason': f'{e.key}: {e.message}'} \
             | {m: math.nan for m in METRICS}
     sink = _WindowMetrics(sc.plant.ts_s, settle, line_hz)
+    counts = WindowCounts(sc, expected_n=int(round(duration / sc.plant.ts_s)), settle_s=settle)
+    ol_rms = math.nan
     try:
-        res = run_inprocess(sc, duration_s=duration, sinks=[sink], keep_series=False,
+        res = run_inprocess(sc, duration_s=duration, sinks=[sink, counts], keep_series=False,
                             block_steps=BLOCK_STEPS)
         status, reason = res.status, res.reason
+        if sc.tuner.algorithm != 'none':        # (every such row has the reference)
+            ol_rms = _open_loop_rms(sc, duration, settle, line_hz)
     except Exception as e:  # noqa: BLE001 - a failing point is a row, not a crash of the sweep
         status, reason = 'failed', f'{type(e).__name__}: {e}'
-    m = sink.result()
+    m = sink.result() | {'open_loop_detuning_rms_hz': ol_rms} | counts.result()
+    status, reason = judge(status, reason, m, sc.run)
     stable = status == 'completed' and all(
         math.isfinite(m[k]) for k in ('detuning_rms_hz', 'detuning_peak_hz'))
     return row | {'status': status, 'stable': stable, 'reason': reason} | m
