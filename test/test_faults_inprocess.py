@@ -66,7 +66,7 @@ def test_clipped_piezo_count_reaches_metrics_and_the_inprocess_bag(tmp_path, cap
     rc = vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.02', '--out', str(out),
                '--no-figures', '--no-open-loop', '--quiet', '--set', 'tuner_node.enable_s=0',
                '--set', 'piezo.v_max=0.5', '--set', 'piezo.v_min=-0.5',
-               '--set', 'run.saturation_limit_s=0'])
+               '--set', 'run.saturation_limit_s=0', '--set', 'run.saturation_fraction=1'])
     capsys.readouterr()
     doc = json.loads((out / 'metrics.json').read_text())
     assert rc == 0 and doc['status'] == 'completed'

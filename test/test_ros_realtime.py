@@ -36,9 +36,11 @@ TS_NS = 10_000
 
 
 def _run(out, domain, *extra, duration='2'):
+    # --accept-degraded: on a loaded machine the tuner's p99 latency may pass the loop's limit
+    # (status degraded, judged by the rule: the first test checks it against the figures)
     cmd = [sys.executable, '-m', 'virtual_cavity.cli', 'run', 'realtime', '--real-time',
            '--duration', duration, '--out', str(out), '--no-open-loop', '--no-figures',
-           '--quiet', *extra]
+           '--quiet', '--accept-degraded', *extra]
     return subprocess.Popen(cmd, env=H.env(domain), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
 
@@ -78,6 +80,11 @@ def test_real_time_run_keeps_real_time_and_its_bag_replays_bit_for_bit(tmp_path,
     tl = json.loads((out / 'metrics.json').read_text())['real_time']['tuner_loop']
     assert tl['p50']['stable'] is True and tl['p50']['phase_margin_deg'] > 0, tl
     assert tl['latency_limit_s'] > lat['p50_s'], tl
+    # the run's status under the rule: degraded exactly when its figures say so
+    doc = json.loads((out / 'metrics.json').read_text())
+    late = lat['p99_s'] > tl['latency_limit_s']
+    unanswered = rt['missing'] > 0.05 * rt['answers']['published']
+    assert doc['status'] == ('degraded' if late or unanswered else 'completed'), doc['reason']
     info = bag_info(out / 'bag')
     assert info['topics'][T.PIEZO_APPLIED]['count'] == rt['answers']['applied']
     assert info['topics'][T.PIEZO]['count'] == rt['answers']['answers']

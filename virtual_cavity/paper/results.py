@@ -23,6 +23,7 @@ from virtual_cavity.paper.specs import (CHECK_SUFFIX, EXTRA_SEEDS, NO_DELAY, TWO
                                         scenario_label)
 from virtual_cavity.paper.verdicts import verdicts
 from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.sim.verdict import judge
 
 #: the filling runs, in the order of the report (those that were run)
 FILL_KEYS = ('fill_s1', 'fill_s2', 'fill_s3', 'fill_s4', 'fill_s5', 'fill_ol_pi', 'fill_ol_adrc',
@@ -62,6 +63,7 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
                             'scan_delay': scan_d, 'scan_no_delay': scan_nd}
     A['engine_check'] = engine_check(R)
     R = {k: v for k, v in R.items() if not k.endswith(CHECK_SUFFIX)}
+    judge_limit_cycles(R, by_key)
     sc1 = load_scenario(1)
     ts = sc1.plant.ts_s
     A['rows'], A['W'] = run_rows(R, by_key, sc1.plant.microphonics.line_hz)
@@ -121,6 +123,20 @@ def run_rows(R, by_key, line_hz: float) -> tuple[dict, dict]:
         row['linear'] = linear_prediction(by_key[k], *w['window'])
         rows[k] = row
     return rows, W
+
+
+def judge_limit_cycles(R, by_key) -> None:
+    """The rule's limit-cycle verdict (:func:`virtual_cavity.sim.verdict.judge`) of every
+    closed-loop run of ``R`` (kind ``main``) against its tuner-open-loop run
+    (:func:`open_loop_base`), in place: a completed run whose detuning RMS is more than
+    ``run.limit_cycle_factor`` x the open loop's becomes ``limit_cycle`` (``execute`` judged the
+    saturation already)."""
+    for k, r in R.items():
+        ol = R.get(open_loop_base(k))
+        if r['kind'] != 'main' or ol is None:
+            continue
+        m = {**r['metrics'], 'open_loop_detuning_rms_hz': ol['metrics'].get('detuning_rms_hz')}
+        r['status'], r['reason'] = judge(r['status'], r['reason'], m, load_spec(by_key[k]).run)
 
 
 def open_loop_base(k: str) -> str:

@@ -1,7 +1,7 @@
 """Running the specs: the injection signal, one run (:func:`execute`) and the process pool.
 
-:func:`execute` returns a compact, picklable result of one run (its metrics and the arrays
-the report needs); :func:`run_all` runs a list of specs, the in-process ones on a pool of
+:func:`execute` returns a compact, picklable result of one run (its metrics, its status
+under the rule of :mod:`virtual_cavity.sim.verdict` and the arrays the report needs); :func:`run_all` runs a list of specs, the in-process ones on a pool of
 worker processes.
 """
 from __future__ import annotations
@@ -23,6 +23,7 @@ from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.paper.specs import INJ_BAND_HZ, INJ_RMS_HZ, INJ_SEED, RunSpec, load_spec
 from virtual_cavity.sim.engine import RunResult, run_inprocess
 from virtual_cavity.sim.progress import Progress
+from virtual_cavity.sim.verdict import judge, window_counts
 
 log = logging.getLogger(__name__)
 
@@ -74,9 +75,13 @@ def execute(spec: RunSpec) -> dict[str, object]:
     line_hz = sc.plant.microphonics.line_hz if sc.plant.microphonics.enabled else 0.0
     m = mx.compute(ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg, sc.run.settle_s, line_hz,
                    forward_w_per_v2=mx.forward_w_per_v2(sc.plant))
+    m = {**m, **window_counts(ser, sc)}
+    # the status under the rule of every command (the limit cycle, against the open-loop run,
+    # when all have run: virtual_cavity.paper.results.judge_limit_cycles)
+    status, reason = judge(res.status, res.reason, m, sc.run)
     out: dict[str, object] = {
-        'key': spec.key, 'label': spec.label, 'kind': spec.kind, 'status': res.status,
-        'reason': res.reason, 'stopped_at_s': res.stopped_at_s, 'clips': res.piezo_clip_count,
+        'key': spec.key, 'label': spec.label, 'kind': spec.kind, 'status': status,
+        'reason': reason, 'stopped_at_s': res.stopped_at_s, 'clips': res.piezo_clip_count,
         'wall_s': wall, 'sim_s': len(ser) * ts, 'ts_s': ts, 'metrics': m,
         'engine': getattr(res, 'engine', spec.engine) if spec.kind != 'inject' else 'inprocess',
         'seed': sc.run.seed}
