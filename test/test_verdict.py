@@ -201,3 +201,22 @@ def test_real_time_judgement_on_synthetic_figures(rt, m, found):
     assert status == ('degraded' if found else 'completed') and found in reason
     assert exit_code(status) == (3 if found else 0)
     assert exit_code(status, accept_degraded=True) == 0
+
+
+def test_the_summary_of_a_real_time_run_prints_one_real_time_factor_and_the_wall_time_apart():
+    from virtual_cavity.cli.outputs import summary
+    rt = _rt() | {'real_time_factor': 0.9394, 'lateness_max_s': 0.36,
+                  'blocks_late_over_1ms': 12, 'answers': {'published': 1000, 'late': 3}}
+    rt['tuner_latency'] |= {'p50_s': 5e-4, 'max_s': 2e-3}
+    doc = {'scenario': 'realtime', 'description': 'd', 'engine': 'distributed',
+           'status': 'completed', 'reason': '', 'wall_time_s': 17.27,
+           'simulated_s_per_wall_s': 5 / 17.27, 'real_time': rt,
+           'metrics': {'duration_s': 5.0, 'settle_s': 0.3}}
+    text = summary(doc, startup_s=4.71)
+    # one real-time factor, the plant's, labelled; the command's wall time labelled, no ratio
+    assert text.count('x real time') == 0 and text.count('real-time factor') == 1
+    assert 'real-time factor of the plant x0.9394' in text
+    assert 'wall time of the command 17.27 s' in text and f'{5 / 17.27:.3g}' not in text
+    # a run that is not real-time: simulated / wall time, once
+    plain = summary(doc | {'real_time': None}, startup_s=None)
+    assert plain.count('x real time') == 1 and 'real-time factor' not in plain

@@ -167,7 +167,9 @@ def summary(doc, startup_s: float | None = None) -> str:
                         f"{r['phase_margin_deg']:.1f} deg, gain margin {r['gain_margin_db']:.1f} dB")
             lines.append(f"  tuner loop with the measured latency added to the piezo delay "
                          f"(linearised): {'; '.join(at(q) for q in ('p50', 'p99'))}; "
-                         f"unstable from a latency of {1e3 * tl['latency_limit_s']:.3g} ms")
+                         + (f"unstable from a latency of {1e3 * tl['latency_limit_s']:.3g} ms"
+                            if math.isfinite(tl['latency_limit_s']) else
+                            'no latency limit (stable at every latency analysed)'))
     wall = doc['wall_time_s']
     if wall is None or not math.isfinite(wall):
         lines.append(f"  simulated {g('duration_s')} s (from the recording)")

@@ -1,8 +1,8 @@
 """Running the specs: the injection signal, one run (:func:`execute`) and the process pool.
 
 :func:`execute` returns a compact, picklable result of one run (its metrics, its status
-under the rule of :mod:`virtual_cavity.sim.verdict` and the arrays the report needs); :func:`run_all` runs a list of specs, the in-process ones on a pool of
-worker processes.
+under the rule of :mod:`virtual_cavity.sim.verdict` and the arrays the report needs);
+:func:`run_all` runs a list of specs, the in-process ones on a pool of worker processes.
 """
 from __future__ import annotations
 

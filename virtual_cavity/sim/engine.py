@@ -119,6 +119,13 @@ class DivergenceCheck:
     at its limit half of the time after about 40 ms (before: never, when it left the limit once
     in a 1 ms period), a start-up transient at the limit for less than 20 ms never.  ``plant``
     None: no saturation check.
+
+    The check goes on after a run that it let finish: :func:`virtual_cavity.sim.verdict.judge`
+    counts the same samples (the piezo command at or beyond a limit, the piezo model's
+    ``at_limit_count``) over the whole metrics window and calls the run ``saturated`` when they
+    are more than ``run.saturation_fraction`` (5 %) of it: a limit cycle on the rails for less
+    than a third of every 60 ms (issue 22's tuner PI at kp 0.25, ki 3000: 20 % of the window)
+    passes the sliding window and is caught there.
     """
 
     def __init__(self, sc: Scenario, check_every: int = 100, plant=None):
