@@ -255,6 +255,10 @@ def test_p1_with_the_default_amplifier_does_not_fill(runs):
     r = R['fill_amp_s2']
     assert r['metrics']['forward_power_peak_w'] <= 3800.0 * (1 + 1e-9)
     assert r['fill']['v_abs'][-1] < 0.6 * 9e6
+    # the paper's runs are judged by the rule of every run: an amplifier held in compression
+    assert r['status'] == 'saturated' and 'amplifier compressed' in r['reason'], r['reason']
+    assert r['metrics']['amplifier_compressed_fraction'] > 0.05
+    assert R['fill_s1']['status'] == 'completed'        # an ideal amplifier is never compressed
 
 
 def test_vcav_paper_writes_the_report_and_figures(tmp_path, capsys):

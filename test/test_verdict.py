@@ -220,3 +220,20 @@ def test_the_summary_of_a_real_time_run_prints_one_real_time_factor_and_the_wall
     # a run that is not real-time: simulated / wall time, once
     plain = summary(doc | {'real_time': None}, startup_s=None)
     assert plain.count('x real time') == 1 and 'real-time factor' not in plain
+
+
+def test_the_paper_judges_its_closed_loop_runs_against_their_open_loop_runs():
+    from virtual_cavity.paper import reproduction as P
+    from virtual_cavity.paper.results import judge_limit_cycles
+    by_key = {s.key: s for s in P.build_specs(0.05, (200.0, 2000.0), (200.0, 2000.0))}
+
+    def run(kind, rms):
+        return {'kind': kind, 'status': 'completed', 'reason': '',
+                'metrics': {'detuning_rms_hz': rms}}
+    R = {'ol_pi': run('open', 2.0), 'ol_adrc': run('open', 1.0), 's1': run('main', 6.5),
+         's2': run('main', 2.9), 's1_nd': run('main', 5.9), 'fill_s1': run('fill', 100.0)}
+    judge_limit_cycles(R, by_key)
+    # s1 and s1_nd against ol_pi (2 Hz), s2 against ol_adrc (1 Hz); the filling is not judged
+    assert [R[k]['status'] for k in ('s1', 's2', 's1_nd', 'fill_s1', 'ol_pi')] == [
+        'limit_cycle', 'completed', 'completed', 'completed', 'completed']
+    assert "3.25 x the open loop's 2 Hz" in R['s1']['reason']

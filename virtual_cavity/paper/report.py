@@ -117,7 +117,9 @@ def scan_rows(scan) -> str:
 def stability_rows(stab) -> str:
     out = []
     for s in stab.values():
-        stt = s['status'] + (f" at {s['stopped_at_s']:.4f} s ({s['reason']})" if s['reason'] else '')
+        # (stopped by the engine: when; judged after its end by the run status rule: why)
+        at = f" at {s['stopped_at_s']:.4f} s" if s['stopped_at_s'] is not None else ''
+        stt = s['status'] + (f"{at} ({s['reason']})" if s['reason'] else '')
         out.append(
             f"| {s['label']} | {stt} | {s['linear_growth_per_s']:.1f} | "
             f"{fmt(s['rms_first_half'], '{:.3g}')} / {fmt(s['rms_second_half'], '{:.3g}')} | "

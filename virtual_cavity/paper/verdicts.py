@@ -345,7 +345,8 @@ def p6_unstable_combination(A) -> dict[str, str]:
         f"{f4['linear_growth_per_s']:.0f} /s with the delay and {f4n['linear_growth_per_s']:.0f} /s "
         f"without; without piezo limits the engine stops it as '{f4w['status']}'; with the "
         f"+-200 V limits the clipping bounds it to a limit cycle, which the saturation check "
-        f"(more than 20 ms at a limit within a sliding 60 ms) reports as '{f4['status']}' (RF PI, "
+        f"(more than 20 ms at a limit within a sliding 60 ms, or after the run more than "
+        f"run.saturation_fraction of the metrics window) reports as '{f4['status']}' (RF PI, "
         f"{f4['saturated']} samples at the limit) and '{f3['status']}' (RF ADRC, "
         f"{f3['saturated']} samples)" + ('' if both else ': the two differ (!)'),
         'reproduced only for an unstable run or linear loop with the paper\'s parameters',
