@@ -73,11 +73,11 @@ def test_the_limit_cycle_on_the_rails_is_saturated_exit_3_in_metrics_and_bag(tmp
 
 
 def test_a_limit_cycle_off_the_rails_is_limit_cycle_exit_3(tmp_path, capsys):
-    # the paper's kp 0.55 V/Hz with ki 3000 V/(Hz s) (a point of examples/sweep_tuner_pi.yaml):
-    # the loop oscillates at ~10 x the open loop's RMS without reaching the +-200 V rails
+    # kp 0.97 V/Hz with ki 3000 V/(Hz s) (about a point of examples/sweep_tuner_pi.yaml): the
+    # loop oscillates at ~16 x the open loop's RMS without reaching the +-200 V rails
     out = tmp_path / 'lc'
     rc = vcav(['run', '1', '--engine', 'inprocess', '--duration', '0.6', '--out', str(out),
-               '--no-figures', '--no-bag', '--quiet', '--set', 'tuner_node.kp=0.55',
+               '--no-figures', '--no-bag', '--quiet', '--set', 'tuner_node.kp=0.97',
                '--set', 'tuner_node.ki=3000'])
     capsys.readouterr()
     doc = json.loads((out / 'metrics.json').read_text())
@@ -148,7 +148,9 @@ def test_a_healthy_scenario_stays_completed(tmp_path, capsys):
 
 def test_the_sweep_marks_the_limit_cycle_unstable():
     # the points of examples/sweep_tuner_pi.yaml at ki 3000 with kp 0.18 and 0.31 (seed 1),
-    # and the paper's operating point kp 0.55, ki 20 beside them
+    # and the paper's operating point kp 0.55, ki 20 beside them: with the measurement chain
+    # kp 0.18 is held on a rail long enough for the engine's check (unstable), kp 0.31 passes it
+    # and is judged saturated after the run (19 % of the window on a rail)
     s = S.load_spec(EXAMPLES / 'sweep_tuner_pi.yaml')
     pts = S.points(s)
     picked = [(i, p) for i, p in enumerate(pts)
@@ -160,9 +162,15 @@ def test_the_sweep_marks_the_limit_cycle_unstable():
                                             '/**.run.seed': 1})
     assert good['status'] == 'completed' and good['stable'], good
     for bad in rows:
-        assert bad['status'] in ('saturated', 'limit_cycle') and not bad['stable'], bad
-        assert bad['open_loop_detuning_rms_hz'] == good['open_loop_detuning_rms_hz'] > 0
-        assert bad['detuning_rms_hz'] > 3 * bad['open_loop_detuning_rms_hz'], bad
+        assert bad['status'] in ('unstable', 'saturated', 'limit_cycle'), bad
+        assert not bad['stable'] and bad['open_loop_detuning_rms_hz'] == good[
+            'open_loop_detuning_rms_hz'] > 0
+    judged = [r for r in rows if r['status'] != 'unstable']
+    assert judged, rows
+    for bad in judged:
+        # the two findings, from the row's own figures
+        assert bad['piezo_at_limit_fraction'] > 0.05 or bad['detuning_rms_hz'] > 3 * bad[
+            'open_loop_detuning_rms_hz'], bad
 
 
 @pytest.mark.parametrize('m,status', [
