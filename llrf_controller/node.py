@@ -14,6 +14,7 @@ import sys
 
 import llrf_controller
 from virtual_cavity.model.plant import b0_per_s
+from virtual_cavity.paramspec import live_used
 
 NODE_NAME = 'llrf_node'
 
@@ -52,9 +53,7 @@ def build(sc):
 
 def live_parameters(sc) -> tuple[str, ...]:
     """The parameters ``ros2 param set`` changes during a run for this node's algorithm."""
-    gains = ('kp', 'ki') if sc.llrf.algorithm == 'pi' else ('observer_pole_hz', 'adrc_kp_rad_s',
-                                                            'b0_per_s')
-    return gains + ('setpoint_v', 'setpoint_phase_deg')
+    return live_used(sc.llrf)      # declared with the fields (llrf_controller.params)
 
 
 def make_node():

@@ -12,6 +12,7 @@ from __future__ import annotations
 import sys
 
 import tuner_controller
+from virtual_cavity.paramspec import live_used
 from virtual_cavity.sim.engine import tuner_plant_info
 
 NODE_NAME = 'tuner_node'
@@ -41,12 +42,7 @@ def build(sc):
 
 def live_parameters(sc) -> tuple[str, ...]:
     """The parameters ``ros2 param set`` changes during a run for this node's algorithm."""
-    t = sc.tuner
-    live = {'pi': ('kp', 'ki'), 'smith_pi': ('kp', 'ki'),
-            'adrc': ('observer_pole_hz', 'adrc_kc_rad_s'),
-            'dadrc': ('observer_pole_hz', 'adrc_kc_rad_s')}.get(t.algorithm, ())
-    live += {'aff': ('aff_gain',), 'kalman': ('kalman_q_ratio',)}.get(t.feedforward, ())
-    return live
+    return live_used(sc.tuner)     # declared with the fields (tuner_controller.params)
 
 
 def answers(sc):

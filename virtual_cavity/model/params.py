@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
+
+from virtual_cavity.paramspec import param, when
 
 # The 4 modes listed in the paper (Table 2) followed by 16 modes that the paper does not list.
 # omega_n is read as rad/s (see docs/model.md, "Mechanical modes").  The 16 unlisted modes are
@@ -68,16 +71,21 @@ class ElectricalParams:
         Medium-field Q-slope [MV/m]: 1/Q0(E) = (1/q0) (1 + (E / q0_slope_field_mv_m)^2) (q0 is the
         low-field value; 0 = no Q-slope).
     """
-    f_rf_hz: float = 1.3e9
-    q0: float = 5.0e10
-    ql: float = 2.0e7
-    r_over_q_ohm: float = 900.0
-    r_over_q_convention: str = 'linac'
-    length_m: float = 1.038
-    coupler_ratio: float = 368.0
-    detuning_offset_hz: float = 0.0
-    pretune_field_v: float = 9.0e6
-    q0_slope_field_mv_m: float = 0.0
+    f_rf_hz: float = param(1.3e9, 'Hz', 1e7, 1e11, 'RF frequency')
+    q0: float = param(5.0e10, '1', 1e5, 1e12, 'unloaded quality factor Q0 (low field)')
+    ql: float = param(2.0e7, '1', 1e5, 1e9, 'loaded quality factor QL (below Q0)')
+    r_over_q_ohm: float = param(900.0, 'Ohm', 1.0, 1e4, 'R/Q of the accelerating mode')
+    r_over_q_convention: Literal['linac', 'circuit'] = param(
+        'linac', '-', text="convention of R/Q: 'linac' (V^2/(w W)) or 'circuit' (V^2/(2 w W))")
+    length_m: float = param(1.038, 'm', 0.01, 10.0, 'active length for the gradient E = |V| / '
+                            'length')
+    coupler_ratio: float = param(368.0, '1', 1.0, 1e5, 'coupler transformation ratio m (B0 = '
+                                 'R_L w_half / m)')
+    detuning_offset_hz: float = param(0.0, 'Hz', -1e5, 1e5, 'static detuning of the motor tuner')
+    pretune_field_v: float = param(9.0e6, 'V', 0.0, 1e8, 'field whose static Lorentz detuning '
+                                   'the motor tuner cancels (0 = no pre-tune)')
+    q0_slope_field_mv_m: float = param(0.0, 'MV/m', 1.0, 1e3, 'Q-slope field: 1/Q0(E) = (1/q0)'
+                                       '(1 + (E/this)^2) (0 = none)', off=0.0)
 
 
 @dataclass
@@ -98,11 +106,18 @@ class MechanicsParams:
         Relative weight of the microphonics force on each mode (the total is scaled to
         microphonics.rms_hz).  Default: the paper's 4 "main" modes only, equal force.
     """
-    omega_n_rad_s: list[float] = field(default_factory=lambda: list(DEFAULT_OMEGA_RAD_S))
-    damping_ratio: list[float] = field(default_factory=lambda: _PAPER_ZETA + _EXTRA_ZETA)
-    lorentz_hz_per_mv_m2: list[float] = field(default_factory=lambda: _PAPER_KL + _EXTRA_KL)
-    piezo_hz_per_v: list[float] = field(default_factory=lambda: _PAPER_KP + _EXTRA_KP)
-    microphonics_weight: list[float] = field(default_factory=lambda: [1.0] * 4 + [0.0] * 16)
+    omega_n_rad_s: list[float] = param(lambda: list(DEFAULT_OMEGA_RAD_S), 'rad/s', 1.0, 1e6,
+                                       'natural angular frequency of each mechanical mode '
+                                       '(omega * ts_s < 0.5)')
+    damping_ratio: list[float] = param(lambda: _PAPER_ZETA + _EXTRA_ZETA, '1', 1e-6, 0.99,
+                                       'damping ratio of each mode (underdamped)')
+    lorentz_hz_per_mv_m2: list[float] = param(lambda: _PAPER_KL + _EXTRA_KL, 'Hz/(MV/m)^2',
+                                              -100.0, 100.0, 'Lorentz-force coupling of each '
+                                              'mode')
+    piezo_hz_per_v: list[float] = param(lambda: _PAPER_KP + _EXTRA_KP, 'Hz/V', -1e3, 1e3,
+                                        'piezo coupling of each mode')
+    microphonics_weight: list[float] = param(lambda: [1.0] * 4 + [0.0] * 16, '1', 0.0, 1e3,
+                                             'relative microphonics force on each mode')
 
 
 @dataclass
@@ -125,12 +140,15 @@ class PiezoParams:
     corner_hz : float
         Corner frequency of the quasi-static path [Hz].
     """
-    delay_s: float = 114e-6
-    lag_s: float = 0.0
-    v_min: float = -200.0
-    v_max: float = 200.0
-    static_hz_per_v: float = 4.0
-    corner_hz: float = 177.3
+    delay_s: float = param(114e-6, 's', 0.0, 0.01, 'transport delay of the piezo actuator')
+    lag_s: float = param(0.0, 's', 0.0, 0.1, 'first-order lag of the actuator (0 = none)')
+    v_min: float = param(-200.0, 'V', -1e9, 1e9, 'lower voltage limit of the piezo (-1e9: none)')
+    v_max: float = param(200.0, 'V', -1e9, 1e9, 'upper voltage limit of the piezo (above v_min; '
+                         '1e9: none)')
+    static_hz_per_v: float = param(4.0, 'Hz/V', 0.0, 1e3, 'quasi-static piezo path gain (0 = '
+                                   'none)')
+    corner_hz: float = param(177.3, 'Hz', 0.01, 1e5, 'corner of the quasi-static piezo path '
+                             '(0: only without a gain)', off=0.0)
 
 
 @dataclass
@@ -156,13 +174,15 @@ class MicrophonicsParams:
     line_phase_deg : float
         Phase of the line at t = 0 [deg].
     """
-    enabled: bool = True
-    source: str = 'model'
-    bag_path: str = ''
-    rms_hz: float = 1.7
-    line_hz: float = 80.0
-    line_amplitude_hz: float = 2.0
-    line_phase_deg: float = 0.0
+    enabled: bool = param(True, '-', text='microphonics on')
+    source: Literal['model', 'bag'] = param('model', '-', text="'model' (seeded noise and line) "
+                                            "or 'bag' (replay a recorded run)")
+    bag_path: str = param('', '-', text="recording replayed when source is 'bag'",
+                          used=when(source='bag'))
+    rms_hz: float = param(1.7, 'Hz', 0.0, 1e3, 'RMS of the random open-loop detuning')
+    line_hz: float = param(80.0, 'Hz', 0.0, 1e4, 'frequency of the sinusoidal line')
+    line_amplitude_hz: float = param(2.0, 'Hz', 0.0, 1e3, 'amplitude of the line (0 = none)')
+    line_phase_deg: float = param(0.0, 'deg', -360.0, 360.0, 'phase of the line')
 
 
 @dataclass
@@ -187,11 +207,16 @@ class AmplifierParams:
     latency_samples : int
         Loop latency: whole samples between the controller's answer and its effect.
     """
-    bandwidth_hz: float = 1.0e6
-    saturation_power_w: float = 3800.0
-    saturation: float = 0.0
-    rapp_smoothness: float = 2.0
-    latency_samples: int = 1
+    bandwidth_hz: float = param(1.0e6, 'Hz', 1e3, 1e9, 'first-order bandwidth of the amplifier '
+                                '(0 = ideal)', off=0.0)
+    saturation_power_w: float = param(3800.0, 'W', 1.0, 1e7, 'saturated forward power (0 = use '
+                                      'saturation)', off=0.0)
+    saturation: float = param(0.0, 'drive units', 1e-3, 1e3, 'drive magnitude of saturation (0 '
+                              '= none)', off=0.0)
+    rapp_smoothness: float = param(2.0, '1', 0.1, 100.0, 'Rapp AM/AM smoothness p (0 = tanh '
+                                   'curve)', off=0.0)
+    latency_samples: int = param(1, 'samples', 0, 1000, 'loop latency between the answer and '
+                                 'its effect')
 
 
 @dataclass
@@ -209,10 +234,11 @@ class BeamParams:
     phase_deg : float
         Beam phase relative to the cavity field [deg] (180 = on crest, decelerating the field).
     """
-    current_a: float = 0.0
-    on_s: float = 0.0
-    off_s: float = 0.0
-    phase_deg: float = 180.0
+    current_a: float = param(0.0, 'A', 0.0, 1.0, 'beam current (0 = no beam)')
+    on_s: float = param(0.0, 's', 0.0, 1e6, 'beam on at this time')
+    off_s: float = param(0.0, 's', 0.0, 1e6, 'beam off at this time (0 = never)')
+    phase_deg: float = param(180.0, 'deg', -360.0, 360.0, 'beam phase relative to the field (180 '
+                             '= on crest)')
 
 
 @dataclass
@@ -231,10 +257,12 @@ class QuenchParams:
     q0_quenched : float
         Q0 of the quenched cavity (a normal-conducting zone) [1].
     """
-    field_mv_m: float = 0.0
-    dwell_s: float = 0.0
-    time_s: float = 1.0e-3
-    q0_quenched: float = 1.0e7
+    field_mv_m: float = param(0.0, 'MV/m', 0.1, 100.0, 'quench gradient (0 = no quench)',
+                              off=0.0)
+    dwell_s: float = param(0.0, 's', 0.0, 1e6, 'time at or above the quench gradient before the '
+                           'quench')
+    time_s: float = param(1.0e-3, 's', 0.0, 10.0, 'collapse time of Q0')
+    q0_quenched: float = param(1.0e7, '1', 1e3, 1e12, 'Q0 of the quenched cavity (not above q0)')
 
 
 @dataclass
@@ -260,7 +288,7 @@ class PlantParams:
     quench : QuenchParams
         The quench model.
     """
-    ts_s: float = 1e-5
+    ts_s: float = param(1e-5, 's', 1e-8, 1e-3, 'RF sample period of the plant and the RF loop')
     electrical: ElectricalParams = field(default_factory=ElectricalParams)
     mechanics: MechanicsParams = field(default_factory=MechanicsParams)
     piezo: PiezoParams = field(default_factory=PiezoParams)

@@ -29,40 +29,67 @@ import dataclasses
 import math
 import sys
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from llrf_controller.params import LlrfParams
+from tuner_controller.params import TunerParams
+from virtual_cavity import paramspec as PS
 from virtual_cavity.model import params as P
-from virtual_cavity.sim.scenario import Scenario
+from virtual_cavity.sim.scenario import RunParams, Scenario
 
 #: node sections a parameter file may contain
 NODE_SECTIONS = ('/**', 'cavity_node', 'llrf_node', 'tuner_node', 'recorder_node', 'player_node')
 #: keys every ROS node accepts and we ignore
 _ROS_KEYS = {'use_sim_time', 'start_type_description_service', 'qos_overrides'}
+#: ConfigError without a value
+_NO_VALUE = object()
 
-#: allowed values of the string choices, by (dataclass, field)
-CHOICES = {
-    ('ElectricalParams', 'r_over_q_convention'): ('linac', 'circuit'),
-    ('MicrophonicsParams', 'source'): ('model', 'bag'),
-    ('LlrfParams', 'algorithm'): ('pi', 'adrc'),
-    ('LlrfParams', 'setpoint_ramp_shape'): ('cosine', 'linear'),
-    ('TunerParams', 'algorithm'): ('pi', 'adrc', 'none', 'dadrc', 'smith_pi'),
-    ('TunerParams', 'feedforward'): ('aff', 'none', 'kalman'),
-    ('TunerParams', 'delay_source'): ('plant', 'value'),
-    ('TunerParams', 'b0_source'): ('plant', 'paper', 'value'),
-}
 
 
 class ConfigError(ValueError):
-    """A configuration value is missing, unknown, of the wrong type or non-physical."""
+    """A configuration value is missing, unknown, of the wrong type or non-physical.
 
-    def __init__(self, source: str, key: str, message: str):
+    ``str()`` is ``'SOURCE: KEY: MESSAGE'``, or with the offending ``value`` ``'SOURCE: KEY =
+    VALUE: MESSAGE'`` (``config/s.yaml: /**.piezo.delay_s = 114: expected seconds in 0 ..
+    0.01``).
+    """
+
+    def __init__(self, source: str, key: str, message: str, value: Any = _NO_VALUE):
         key = str(key) if str(key).strip() else repr(str(key))  # an empty key is shown as ''
-        self.source, self.key, self.message = source, key, message
-        super().__init__(f'{source}: {key}: {message}')
+        self.source, self.key, self.message, self.value = source, key, message, value
+        shown = key if value is _NO_VALUE else f'{key} = {_show(value)}'
+        super().__init__(f'{source}: {shown}: {message}')
+
+
+def _show(v: Any) -> str:
+    if isinstance(v, (list, tuple)):
+        return '[' + ', '.join(_show(x) for x in v) + ']'
+    if isinstance(v, (int, float)):
+        return PS.num(v)
+    return repr(v)
+
+
+def _choices_table() -> dict[tuple[str, str], tuple]:
+    """{(dataclass name, field): allowed values} of every ``Literal`` field of a scenario."""
+    out = {}
+    for cls in (P.PlantParams, *(c for _, c in _SECTION_CLASSES)):
+        for _name, owner, f in PS.walk(cls):
+            allowed = PS.choices(owner, f.name)
+            if allowed:
+                out[(owner.__name__, f.name)] = allowed
+    return out
+
+
+#: the dataclass of each controller section and of the run ('/**.run')
+_SECTION_CLASSES = (('llrf_node', LlrfParams), ('tuner_node', TunerParams), ('/**.run', RunParams))
+
+#: allowed values of the string choices, by (dataclass, field): derived from the ``Literal``
+#: annotations of the parameter classes (virtual_cavity.paramspec)
+CHOICES = _choices_table()
 
 
 def config_dir() -> Path:
@@ -175,6 +202,13 @@ def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
 
 def _convert(value: Any, typ: Any, src: str, key: str) -> Any:
     origin = typing.get_origin(typ)
+    if origin is typing.Literal:
+        allowed = typing.get_args(typ)
+        val = _convert(value, type(allowed[0]), src, key)
+        if val not in allowed:
+            raise ConfigError(src, key, f'{val!r} is not allowed (allowed: '
+                              f'{", ".join(map(str, allowed))})')
+        return val
     if typ is bool:
         if isinstance(value, bool):
             return value
@@ -189,11 +223,11 @@ def _convert(value: Any, typ: Any, src: str, key: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             if isinstance(value, str):
                 try:  # YAML 1.1 reads 1e-5 (no dot) as a string
-                    return _finite(float(value), src, key)
+                    return float(value)    # finite and in range: check_value
                 except ValueError:
                     pass
             raise ConfigError(src, key, f'expected a number, got {value!r}')
-        return _finite(float(value), src, key)
+        return float(value)
     if typ is str:
         if not isinstance(value, str):
             raise ConfigError(src, key, f'expected a string, got {value!r}')
@@ -204,12 +238,6 @@ def _convert(value: Any, typ: Any, src: str, key: str) -> Any:
             raise ConfigError(src, key, f'expected a list, got {value!r}')
         return [_convert(v, inner, src, f'{key}[{i}]') for i, v in enumerate(value)]
     raise TypeError(f'unsupported field type {typ!r} for {key}')
-
-
-def _finite(x: float, src: str, key: str) -> float:
-    if not math.isfinite(x):
-        raise ConfigError(src, key, f'must be finite, got {x!r}')
-    return x
 
 
 def build(cls: type, mapping: Mapping[str, Any], src: str, prefix: str) -> Any:
@@ -229,11 +257,24 @@ def build(cls: type, mapping: Mapping[str, Any], src: str, prefix: str) -> Any:
             kwargs[k] = build(typ, v, src, key)
         else:
             val = _convert(v, typ, src, key)
-            allowed = CHOICES.get((cls.__name__, k))
-            if allowed and val not in allowed:
-                raise ConfigError(src, key, f'{val!r} is not allowed (allowed: {", ".join(allowed)})')
+            check_value(src, key, val, fields[k].metadata.get(PS.KEY), typ)
             kwargs[k] = val
     return cls(**kwargs)
+
+
+def check_value(src: str, key: str, value: Any, spec: PS.Spec | None, typ: Any = float) -> None:
+    """Raise a :class:`ConfigError` naming ``src``, ``key``, the value, the unit and the range
+    when ``value`` (every element of a list) is outside the declared range ``spec``."""
+    if spec is None or (spec.lo is None and spec.hi is None):
+        for i, x in enumerate(value if isinstance(value, (list, tuple)) else [value]):
+            if isinstance(x, float) and not math.isfinite(x):
+                raise ConfigError(src, key if x is value else f'{key}[{i}]', 'must be finite', x)
+        return
+    integer = typ is int or (typing.get_origin(typ) is list and typing.get_args(typ) == (int,))
+    items = list(enumerate(value)) if isinstance(value, (list, tuple)) else [(None, value)]
+    for i, x in items:
+        if not spec.admits(x):
+            raise ConfigError(src, key if i is None else f'{key}[{i}]', spec.expected(integer), x)
 
 
 def _update(obj: Any, mapping: Mapping[str, Any], src: str, prefix: str) -> Any:
@@ -259,184 +300,154 @@ def _update(obj: Any, mapping: Mapping[str, Any], src: str, prefix: str) -> Any:
 # physical validation
 
 
-def _positive(src, key, x):
-    if not x > 0:
-        raise ConfigError(src, key, f'must be > 0, got {x!r}')
-
-
-def _nonneg(src, key, x):
-    if not x >= 0:
-        raise ConfigError(src, key, f'must be >= 0, got {x!r}')
+def scenario_fields(sc: Scenario):
+    """(dotted key as in the files, owning dataclass instance, field) of every parameter of
+    ``sc``: ``/**.piezo.delay_s``, ``/**.run.seed``, ``llrf_node.kp``, ``tuner_node.kp``."""
+    roots = (('/**.', sc.plant), ('/**.run.', sc.run), ('llrf_node.', sc.llrf),
+             ('tuner_node.', sc.tuner))
+    for prefix, root in roots:
+        for name, owner, f in PS.walk(type(root)):
+            obj = root
+            for part in name.split('.')[:-1]:
+                obj = getattr(obj, part)
+            yield prefix + name, obj, f
 
 
 def validate(sc: Scenario, src: str) -> None:
     """Check the physical sense of a complete scenario; raise ConfigError naming the key.
 
-    The checks, in this order (the first one that fails is reported): the sample time and the
-    cavity, the mechanics (modes, piezo, microphonics), the amplifier, quench and beam, the RF
-    controller, the tuner controller, the run.
+    First every value against its declared unit and range (the ``param`` declarations of the
+    parameter classes; a value read from a file was checked as it was read, with its file),
+    then the conditions between values, in this order: the sample time and the cavity, the
+    mechanics (modes, piezo, microphonics), the amplifier, quench and beam, the RF controller,
+    the tuner controller, the run.
     """
+    hints: dict[type, dict] = {}
+    for key, obj, f in scenario_fields(sc):
+        typ = hints.setdefault(type(obj), typing.get_type_hints(type(obj)))[f.name]
+        check_value(src, key, getattr(obj, f.name), f.metadata.get(PS.KEY), typ)
     _validate_cavity(sc.plant, src)
     _validate_mechanics(sc.plant, src)
     _validate_amplifier_quench_beam(sc.plant, src)
-    _validate_llrf(sc, src)
-    _validate_tuner(sc, src)
-    _validate_run(sc, src)
+    _validate_controllers(sc, src)
+    _validate_delay(sc, src)
+    r = sc.run
+    if int(round(r.duration_s / sc.plant.ts_s)) < 1:
+        raise ConfigError(src, '/**.run.duration_s', f'shorter than one sample (ts_s = '
+                          f'{PS.num(sc.plant.ts_s)} s)', r.duration_s)
 
 
 def _validate_cavity(p: P.PlantParams, src: str) -> None:
-    """The sample time and the cavity (``plant.electrical``)."""
-    _positive(src, 'ts_s', p.ts_s)
-    if p.ts_s > 1e-3:
-        raise ConfigError(src, 'ts_s', f'{p.ts_s} s is too coarse for a 1.3 GHz cavity loop '
-                          '(use <= 1e-3 s; the paper uses 1e-5 s)')
+    """The cavity: QL below Q0."""
     e = p.electrical
-    for name in ('f_rf_hz', 'q0', 'ql', 'r_over_q_ohm', 'length_m', 'coupler_ratio'):
-        _positive(src, f'electrical.{name}', getattr(e, name))
     if e.ql >= e.q0:
-        raise ConfigError(src, 'electrical.ql', f'loaded Q {e.ql:g} must be below Q0 {e.q0:g}')
-    _nonneg(src, 'electrical.pretune_field_v', e.pretune_field_v)
+        raise ConfigError(src, '/**.electrical.ql', f'loaded Q {e.ql:g} must be below Q0 {e.q0:g}')
 
 
 def _validate_mechanics(p: P.PlantParams, src: str) -> None:
-    """The mechanical modes, the piezo and the microphonics."""
+    """The mechanical modes (one entry per mode, below Nyquist), the piezo and the
+    microphonics."""
     m = p.mechanics
     n = len(m.omega_n_rad_s)
     if n == 0:
-        raise ConfigError(src, 'mechanics.omega_n_rad_s', 'needs at least one mode')
+        raise ConfigError(src, '/**.mechanics.omega_n_rad_s', 'needs at least one mode')
     for name in ('damping_ratio', 'lorentz_hz_per_mv_m2', 'piezo_hz_per_v', 'microphonics_weight'):
         if len(getattr(m, name)) != n:
-            raise ConfigError(src, f'mechanics.{name}', f'has {len(getattr(m, name))} entries, '
+            raise ConfigError(src, f'/**.mechanics.{name}', f'has {len(getattr(m, name))} entries, '
                               f'mechanics.omega_n_rad_s has {n}: one per mode')
     for i, w in enumerate(m.omega_n_rad_s):
-        _positive(src, f'mechanics.omega_n_rad_s[{i}]', w)
         if w * p.ts_s > 0.5:
-            raise ConfigError(src, f'mechanics.omega_n_rad_s[{i}]', f'{w} rad/s is too fast for '
-                              f'ts_s = {p.ts_s} (omega * ts must be < 0.5)')
-    for i, z in enumerate(m.damping_ratio):
-        if not 0 < z < 1:
-            raise ConfigError(src, f'mechanics.damping_ratio[{i}]',
-                              f'must be in (0, 1) (an underdamped mode), got {z}')
-    for i, w in enumerate(m.microphonics_weight):
-        _nonneg(src, f'mechanics.microphonics_weight[{i}]', w)
+            raise ConfigError(src, f'/**.mechanics.omega_n_rad_s[{i}]', f'{w} rad/s is too fast '
+                              f'for ts_s = {p.ts_s} (omega * ts must be < 0.5)')
     z = p.piezo
-    _nonneg(src, 'piezo.delay_s', z.delay_s)
-    _nonneg(src, 'piezo.lag_s', z.lag_s)
     if not z.v_min < z.v_max:
-        raise ConfigError(src, 'piezo.v_max', f'must be above piezo.v_min ({z.v_min}), got {z.v_max}')
-    _nonneg(src, 'piezo.static_hz_per_v', z.static_hz_per_v)
-    if z.static_hz_per_v > 0:
-        _positive(src, 'piezo.corner_hz', z.corner_hz)
+        raise ConfigError(src, '/**.piezo.v_max', f'must be above piezo.v_min ({z.v_min})', z.v_max)
+    if z.static_hz_per_v > 0 and not z.corner_hz > 0:
+        raise ConfigError(src, '/**.piezo.corner_hz', 'must be > 0 with a quasi-static path '
+                          '(piezo.static_hz_per_v > 0)', z.corner_hz)
     mic = p.microphonics
-    _nonneg(src, 'microphonics.rms_hz', mic.rms_hz)
-    _nonneg(src, 'microphonics.line_hz', mic.line_hz)
-    _nonneg(src, 'microphonics.line_amplitude_hz', mic.line_amplitude_hz)
     if mic.enabled and mic.source == 'bag':
         if not mic.bag_path:
-            raise ConfigError(src, 'microphonics.bag_path', "needed when microphonics.source is 'bag'")
-        bp = Path(mic.bag_path)
-        if not bp.exists():
-            raise ConfigError(src, 'microphonics.bag_path', f'no such bag: {mic.bag_path}')
+            raise ConfigError(src, '/**.microphonics.bag_path',
+                              "needed when microphonics.source is 'bag'")
+        if not Path(mic.bag_path).exists():
+            raise ConfigError(src, '/**.microphonics.bag_path', f'no such bag: {mic.bag_path}')
     if mic.enabled and mic.rms_hz > 0 and not any(w > 0 for w in m.microphonics_weight):
-        raise ConfigError(src, 'mechanics.microphonics_weight',
+        raise ConfigError(src, '/**.mechanics.microphonics_weight',
                           'all zero: no mode to carry microphonics.rms_hz')
 
 
 def _validate_amplifier_quench_beam(p: P.PlantParams, src: str) -> None:
-    """The amplifier, the Q0 slope, the quench and the beam."""
+    """The amplifier's saturation given once, a quench that lowers Q0, the beam's times."""
     a = p.amplifier
-    _nonneg(src, 'amplifier.bandwidth_hz', a.bandwidth_hz)
-    _nonneg(src, 'amplifier.saturation', a.saturation)
-    _nonneg(src, 'amplifier.saturation_power_w', a.saturation_power_w)
     if a.saturation_power_w > 0 and a.saturation > 0:
-        raise ConfigError(src, 'amplifier.saturation', 'give the saturation as a power '
+        raise ConfigError(src, '/**.amplifier.saturation', 'give the saturation as a power '
                           '(amplifier.saturation_power_w) or in drive units, not both')
-    _nonneg(src, 'amplifier.rapp_smoothness', a.rapp_smoothness)
-    _nonneg(src, 'amplifier.latency_samples', a.latency_samples)
-    _nonneg(src, 'electrical.q0_slope_field_mv_m', p.electrical.q0_slope_field_mv_m)
     qp = p.quench
-    _nonneg(src, 'quench.field_mv_m', qp.field_mv_m)
-    _nonneg(src, 'quench.dwell_s', qp.dwell_s)
-    _nonneg(src, 'quench.time_s', qp.time_s)
-    _positive(src, 'quench.q0_quenched', qp.q0_quenched)
     if qp.q0_quenched > p.electrical.q0:
-        raise ConfigError(src, 'quench.q0_quenched', f'must not exceed electrical.q0 '
-                          f'({p.electrical.q0:g}): a quench lowers Q0')
+        raise ConfigError(src, '/**.quench.q0_quenched', f'must not exceed electrical.q0 '
+                          f'({p.electrical.q0:g}): a quench lowers Q0', qp.q0_quenched)
     b = p.beam
-    _nonneg(src, 'beam.current_a', b.current_a)
-    _nonneg(src, 'beam.on_s', b.on_s)
     if b.current_a > 0 and b.off_s and b.off_s <= b.on_s:
-        raise ConfigError(src, 'beam.off_s', f'must be after beam.on_s ({b.on_s}) or 0 (never)')
+        raise ConfigError(src, '/**.beam.off_s', f'must be after beam.on_s ({b.on_s}) or 0 '
+                          '(never)', b.off_s)
 
 
-def _validate_llrf(sc: Scenario, src: str) -> None:
-    """The RF controller (``llrf_node``)."""
+def _validate_controllers(sc: Scenario, src: str) -> None:
+    """The RF controller's gain matrix, the tuner's b0, limits and line (below the tuner loop's
+    Nyquist frequency)."""
     ll = sc.llrf
-    _nonneg(src, 'llrf_node.setpoint_v', ll.setpoint_v)
-    _nonneg(src, 'llrf_node.setpoint_ramp_s', ll.setpoint_ramp_s)
-    _nonneg(src, 'llrf_node.kp', ll.kp)
-    _nonneg(src, 'llrf_node.ki', ll.ki)
-    _positive(src, 'llrf_node.observer_pole_hz', ll.observer_pole_hz)
     if len(ll.adrc_kp_rad_s) != 4:
         raise ConfigError(src, 'llrf_node.adrc_kp_rad_s',
                           f'expected 4 numbers (2x2 row-major), got {len(ll.adrc_kp_rad_s)}')
-    _nonneg(src, 'llrf_node.b0_per_s', ll.b0_per_s)
-    _nonneg(src, 'llrf_node.drive_limit', ll.drive_limit)
-    if not 0.0 < ll.quench_ql_ratio < 1.0:
-        raise ConfigError(src, 'llrf_node.quench_ql_ratio',
-                          f'must be in (0, 1) (a fraction of the nominal QL), got {ll.quench_ql_ratio}')
-    _nonneg(src, 'llrf_node.quench_filter_s', ll.quench_filter_s)
-    _nonneg(src, 'llrf_node.quench_min_field_rel', ll.quench_min_field_rel)
-
-
-def _validate_tuner(sc: Scenario, src: str) -> None:
-    """The tuner controller (``tuner_node``), with the tuner loop's Nyquist frequency and
-    the delay the delay-aware controllers can hold."""
-    p, z = sc.plant, sc.plant.piezo
     t = sc.tuner
-    if t.rate_divider < 1:
-        raise ConfigError(src, 'tuner_node.rate_divider', f'must be >= 1, got {t.rate_divider}')
-    _nonneg(src, 'tuner_node.kp', t.kp)
-    _nonneg(src, 'tuner_node.ki', t.ki)
-    _positive(src, 'tuner_node.observer_pole_hz', t.observer_pole_hz)
-    _nonneg(src, 'tuner_node.adrc_kc_rad_s', t.adrc_kc_rad_s)
-    if t.b0_source == 'value':
-        _positive(src, 'tuner_node.b0_value_hz_per_s_v', t.b0_value_hz_per_s_v)
-    _positive(src, 'tuner_node.aff_line_hz', t.aff_line_hz)
-    _nonneg(src, 'tuner_node.aff_gain', t.aff_gain)
+    if t.b0_source == 'value' and not t.b0_value_hz_per_s_v > 0:
+        raise ConfigError(src, 'tuner_node.b0_value_hz_per_s_v', "must be > 0 with b0_source "
+                          "'value'", t.b0_value_hz_per_s_v)
     if not t.v_min < t.v_max:
-        raise ConfigError(src, 'tuner_node.v_max', f'must be above v_min ({t.v_min}), got {t.v_max}')
-    tuner_ts = t.rate_divider * p.ts_s
+        raise ConfigError(src, 'tuner_node.v_max', f'must be above v_min ({t.v_min})', t.v_max)
+    tuner_ts = t.rate_divider * sc.plant.ts_s
     if t.aff_line_hz * tuner_ts >= 0.5:
         raise ConfigError(src, 'tuner_node.aff_line_hz', f'{t.aff_line_hz} Hz is above the '
                           f'Nyquist frequency of the tuner loop ({0.5 / tuner_ts:g} Hz)')
 
-    _nonneg(src, 'tuner_node.delay_value_s', t.delay_value_s)
-    _positive(src, 'tuner_node.kalman_q_ratio', t.kalman_q_ratio)
+
+def _validate_delay(sc: Scenario, src: str) -> None:
+    """The delay the delay-aware tuner controllers can hold, and their plant model."""
+    z, t = sc.plant.piezo, sc.tuner
+    tuner_ts = t.rate_divider * sc.plant.ts_s
     if t.algorithm in ('dadrc', 'smith_pi') or t.feedforward == 'kalman':
         # local: the compiled kernels (numba) only for these algorithms: the CLI reads the
         # configuration at start-up without them
         from tuner_controller.kernels import NBUF
-        key = 'piezo.delay_s' if t.delay_source == 'plant' else 'tuner_node.delay_value_s'
+        key = '/**.piezo.delay_s' if t.delay_source == 'plant' else 'tuner_node.delay_value_s'
         assumed = z.delay_s if t.delay_source == 'plant' else t.delay_value_s
         if assumed / tuner_ts + 2 >= NBUF - 1e-9:
             raise ConfigError(src, key, f'{assumed} s is {assumed / tuner_ts:.1f} tuner periods: '
                               f'the delay-aware tuner controllers hold at most {NBUF - 3}')
         if (t.algorithm == 'smith_pi' or t.feedforward == 'kalman') and not z.static_hz_per_v > 0:
-            raise ConfigError(src, 'piezo.static_hz_per_v', 'must be > 0 for tuner_node.algorithm '
-                              "smith_pi and feedforward kalman (their plant model)")
+            raise ConfigError(src, '/**.piezo.static_hz_per_v', 'must be > 0 for '
+                              'tuner_node.algorithm smith_pi and feedforward kalman (their plant '
+                              'model)')
 
 
-def _validate_run(sc: Scenario, src: str) -> None:
-    """The run section, and when the tuner loop closes."""
-    t = sc.tuner
-    r = sc.run
-    _positive(src, 'run.duration_s', r.duration_s)
-    _nonneg(src, 'run.settle_s', r.settle_s)
-    _positive(src, 'run.divergence_field_factor', r.divergence_field_factor)
-    _positive(src, 'run.divergence_detuning_hz', r.divergence_detuning_hz)
-    _nonneg(src, 'run.saturation_limit_s', r.saturation_limit_s)
-    _nonneg(src, 'tuner_node.enable_s', t.enable_s)
+def unused_parameters(sc: Scenario, keys) -> list[tuple[str, str]]:
+    """(key, why) of every parameter of ``keys`` (dotted, as in ``--set``: ``llrf_node.kp``,
+    ``/**.piezo.delay_s``, ``run.seed``) that the scenario's choices do not use (``kp`` on an
+    ADRC loop): a value given for it changes nothing."""
+    by_key = {k: (obj, f) for k, obj, f in scenario_fields(sc)}
+    out = []
+    for key in keys:
+        full = full_key(key)
+        hit = by_key.get(full)
+        if hit is None or PS.is_used(hit[0], hit[1].name):
+            continue
+        obj, f = hit
+        conds = sorted({k for alt in f.metadata[PS.KEY].used for k in alt})
+        here = ', '.join(f'{k} {PS.num(getattr(obj, k)) if not isinstance(getattr(obj, k), str) else getattr(obj, k)}'
+                         for k in conds)
+        out.append((full, f'has no effect: used with {PS.used_text(obj, f.name)} (here: {here})'))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -484,35 +495,83 @@ def _apply_sections(sc: Scenario, sections: Mapping[str, Mapping[str, Any]], src
 
 def load_scenario(scenario: str | int | Path | None = None,
                   overrides: Mapping[str, Any] | None = None,
-                  plant_file: str | Path | None = None) -> Scenario:
+                  plant_file: str | Path | None = None, *,
+                  labels: Mapping[str, str] | None = None,
+                  warn: Callable[[str], None] | None = None, strict: bool = False) -> Scenario:
     """Load the plant file, then a scenario file, then ``overrides``; validate; return it.
 
     ``scenario`` is a number 1-5, a file name in ``config/`` or a path (None: plant only).
     ``overrides`` maps dotted names to values, each prefixed by its section, e.g.
     ``{'llrf_node.kp': 1e-6, '/**.run.seed': 3, '/**.electrical.ql': 3e7}``; a bare name
-    without a section prefix means ``/**``.
+    without a section prefix means ``/**``.  ``labels`` names where an override came from in
+    an error ({key: '--set llrf_node.kp=1e-6'}; default '<overrides>').
+
+    A parameter given by the scenario file or an override that the scenario's choices do not
+    use (``llrf_node.kp`` on an ADRC loop, :func:`unused_parameters`) is said to ``warn`` (one
+    line naming the source and the key), or is a :class:`ConfigError` with ``strict``.
     """
     plant_path = Path(plant_file) if plant_file else config_dir() / 'plant.yaml'
     sc = Scenario()
     sc = _apply_sections(sc, read_param_file(plant_path), str(plant_path))
     sources = [str(plant_path)]
     src = str(plant_path)
+    given: dict[str, str] = {}          # {key given: its source} (for unused_parameters)
     if scenario is not None:
         path = scenario_path(scenario)
         src = str(path)
-        sc = _apply_sections(sc, read_param_file(path), src)
+        sections = read_param_file(path)
+        sc = _apply_sections(sc, sections, src)
+        given.update(dict.fromkeys(_given_keys(sections), src))
         sources.append(src)
     if overrides:
-        sections: dict[str, dict[str, Any]] = {}
+        labels = labels or {}
+        groups: dict[str, dict[str, Any]] = {}
         for k, v in overrides.items():
-            sec, rest = _split_section(str(k))
-            sections.setdefault(sec, {})[rest] = v
-        nested = {s: _nest(d, '<overrides>', s) for s, d in sections.items()}
-        sc = _apply_sections(sc, nested, '<overrides>')
+            groups.setdefault(labels.get(k, '<overrides>'), {})[k] = v
+            given[full_key(k)] = labels.get(k, '<overrides>')
+        for label, group in groups.items():
+            sc = _apply_sections(sc, _override_sections(group, label), label)
         sources.append('<overrides>')
-        src = f'{src} + overrides'
+        src = f'{src} + ' + (', '.join(groups) if labels else 'overrides')
     validate(sc, src)
+    if warn is not None or strict:
+        for key, why in unused_parameters(sc, given):
+            origin = given[key]
+            if strict:
+                raise ConfigError(origin, key, why + ' (refused with --strict)')
+            warn(f'{origin}: {key} {why}')
     return dataclasses.replace(sc, sources=sources)
+
+
+def _override_sections(overrides: Mapping[str, Any], src: str) -> dict[str, dict[str, Any]]:
+    """Dotted overrides -> {section: nested mapping}."""
+    sections: dict[str, dict[str, Any]] = {}
+    for k, v in overrides.items():
+        sec, rest = _split_section(str(k))
+        sections.setdefault(sec, {})[rest] = v
+    return {s: _nest(d, src, s) for s, d in sections.items()}
+
+
+def _given_keys(sections: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The dotted keys (``llrf_node.kp``, ``/**.piezo.delay_s``) a parameter file gives."""
+    out = []
+
+    def leaves(d, prefix):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                leaves(v, f'{prefix}{k}.')
+            elif k not in _ROS_KEYS:
+                out.append(f'{prefix}{k}')
+    for sec, body in sections.items():
+        leaves(body, f'{"/**" if sec == "cavity_node" else sec}.')
+    return out
+
+
+def full_key(key: str) -> str:
+    """A dotted name as ``--set`` takes it (``run.seed``, ``cavity_node.ts_s``) in the form of
+    the errors: ``/**.run.seed``, ``/**.ts_s``, ``llrf_node.kp``."""
+    sec, rest = _split_section(str(key))
+    return f'{"/**" if sec == "cavity_node" else sec}.{rest}'
 
 
 def _split_section(key: str):

@@ -6,15 +6,27 @@ Keys are the dotted parameter names as a node sees them: the shared plant and ru
 (``electrical.ql``, ``run.seed``, ...), the controllers' own (``llrf_node`` / ``tuner_node``
 sections: ``kp``, ...) and the nodes' runtime parameters (``reply_timeout_s``, ...).
 
-Ranges follow the checks of :func:`virtual_cavity.sim.config.validate` (``lo``/``hi`` inclusive,
-None = unbounded; ``lo_open`` marks a bound the value must exceed, e.g. > 0).  A parameter is
-``live`` when a node applies a new value during a run (the controllers' gains and set point, at
-the next step boundary, recorded); every other parameter shaped what the node built at start
-and a change is refused with the reason.
+The tables of the scenario parameters (:data:`SHARED`, :data:`LLRF`, :data:`TUNER`) are
+generated from the declarations of the parameter classes (:func:`virtual_cavity.paramspec.param`
+next to each field: unit, range, meaning, liveness), which the validation of
+:mod:`virtual_cavity.sim.config` uses as well; ``docs/parameters.md`` is :func:`markdown`
+(``python -m virtual_cavity.sim.param_info > docs/parameters.md``, a test compares).  The tables
+of the nodes' runtime parameters are written here (``lo``/``hi`` inclusive, None = unbounded;
+``lo_open`` marks a bound the value must exceed, e.g. > 0).  A parameter is ``live`` when a node
+applies a new value during a run (the controllers' gains and set point, at the next step
+boundary, recorded); every other parameter shaped what the node built at start and a change is
+refused with the reason.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+
+from llrf_controller.params import LlrfParams
+from tuner_controller.params import TunerParams
+from virtual_cavity import paramspec as PS
+from virtual_cavity.model.params import PlantParams
+from virtual_cavity.sim.scenario import RunParams, Scenario
 
 
 @dataclass(frozen=True)
@@ -30,9 +42,13 @@ class ParamInfo:
     hi_open: bool = False
     #: a node applies a change during a run
     live: bool = False
+    #: the range as the validation states it (a declared parameter: '0 or 1e3 .. 1e9')
+    range: str = ''
 
     def range_text(self) -> str:
         """'> 0', '0 .. 1 (exclusive)', '>= 0', '' (no bound)."""
+        if self.range:
+            return self.range
         if self.lo is None and self.hi is None:
             return ''
         if self.hi is None:
@@ -56,113 +72,36 @@ def _a(unit, text, live=False):            # any value
     return ParamInfo(unit, text, live=live)
 
 
+def _from_spec(spec: PS.Spec) -> ParamInfo:
+    lo, hi = spec.hull()
+    return ParamInfo(spec.unit, spec.text, lo, hi, live=spec.live, range=spec.range_text())
+
+
+def _table(cls: type, prefix: str = '') -> dict[str, ParamInfo]:
+    """{dotted name: ParamInfo} of every declared parameter of ``cls``."""
+    out = {}
+    for name, _owner, f in PS.walk(cls):
+        spec = f.metadata.get(PS.KEY)
+        if spec is None:
+            raise TypeError(f'{cls.__name__}.{name} is not declared with paramspec.param')
+        out[prefix + name] = _from_spec(spec)
+    return out
+
+
+def _scenario_meta() -> dict[str, ParamInfo]:
+    """'scenario.name', 'scenario.description' (fields of Scenario)."""
+    return {f'scenario.{f.name}': _from_spec(f.metadata[PS.KEY])
+            for f in dataclasses.fields(Scenario) if f.name in ('name', 'description')}
+
+
 #: the shared section ('/**'): plant, run, scenario
-SHARED = {
-    'ts_s': ParamInfo('s', 'RF sample period of the plant and the RF loop', 0.0, 1e-3,
-                      lo_open=True),
-    'electrical.f_rf_hz': _p('Hz', 'RF frequency'),
-    'electrical.q0': _p('1', 'unloaded quality factor Q0 (low field)'),
-    'electrical.ql': _p('1', 'loaded quality factor QL (below Q0)'),
-    'electrical.r_over_q_ohm': _p('Ohm', 'R/Q of the accelerating mode'),
-    'electrical.r_over_q_convention': _a('-', "convention of R/Q: 'linac' (V^2/(w W)) or "
-                                         "'circuit' (V^2/(2 w W))"),
-    'electrical.length_m': _p('m', 'active length for the gradient E = |V| / length'),
-    'electrical.coupler_ratio': _p('1', 'coupler transformation ratio m (B0 = R_L w_half / m)'),
-    'electrical.detuning_offset_hz': _a('Hz', 'static detuning of the motor tuner'),
-    'electrical.pretune_field_v': _n('V', 'field whose static Lorentz detuning the motor tuner '
-                                     'cancels (0 = no pre-tune)'),
-    'electrical.q0_slope_field_mv_m': _n('MV/m', 'Q-slope field: 1/Q0(E) = (1/q0)(1 + (E/this)^2) '
-                                         '(0 = none)'),
-    'mechanics.omega_n_rad_s': _a('rad/s', 'natural angular frequency of each mechanical mode '
-                                  '(> 0, omega * ts_s < 0.5)'),
-    'mechanics.damping_ratio': _a('1', 'damping ratio of each mode, in (0, 1)'),
-    'mechanics.lorentz_hz_per_mv_m2': _a('Hz/(MV/m)^2', 'Lorentz-force coupling of each mode'),
-    'mechanics.piezo_hz_per_v': _a('Hz/V', 'piezo coupling of each mode'),
-    'mechanics.microphonics_weight': _a('1', 'relative microphonics force on each mode (>= 0)'),
-    'piezo.delay_s': _n('s', 'transport delay of the piezo actuator'),
-    'piezo.lag_s': _n('s', 'first-order lag of the actuator (0 = none)'),
-    'piezo.v_min': _a('V', 'lower voltage limit of the piezo'),
-    'piezo.v_max': _a('V', 'upper voltage limit of the piezo (above v_min)'),
-    'piezo.static_hz_per_v': _n('Hz/V', 'quasi-static piezo path gain (0 = none)'),
-    'piezo.corner_hz': _n('Hz', 'corner of the quasi-static piezo path (> 0 with a gain)'),
-    'microphonics.enabled': _a('-', 'microphonics on'),
-    'microphonics.source': _a('-', "'model' (seeded noise and line) or 'bag' (replay a recorded "
-                              'run)'),
-    'microphonics.bag_path': _a('-', "recording replayed when source is 'bag'"),
-    'microphonics.rms_hz': _n('Hz', 'RMS of the random open-loop detuning'),
-    'microphonics.line_hz': _n('Hz', 'frequency of the sinusoidal line'),
-    'microphonics.line_amplitude_hz': _n('Hz', 'amplitude of the line (0 = none)'),
-    'microphonics.line_phase_deg': _a('deg', 'phase of the line'),
-    'amplifier.bandwidth_hz': _n('Hz', 'first-order bandwidth of the amplifier (0 = ideal)'),
-    'amplifier.saturation_power_w': _n('W', 'saturated forward power (0 = use saturation)'),
-    'amplifier.saturation': _n('drive units', 'drive magnitude of saturation (0 = none)'),
-    'amplifier.rapp_smoothness': _n('1', 'Rapp AM/AM smoothness p (0 = tanh curve)'),
-    'amplifier.latency_samples': _n('samples', 'loop latency between the answer and its effect'),
-    'beam.current_a': _n('A', 'beam current (0 = no beam)'),
-    'beam.on_s': _n('s', 'beam on at this time'),
-    'beam.off_s': _n('s', 'beam off at this time (0 = never)'),
-    'beam.phase_deg': _a('deg', 'beam phase relative to the field (180 = on crest)'),
-    'quench.field_mv_m': _n('MV/m', 'quench gradient (0 = no quench)'),
-    'quench.dwell_s': _n('s', 'time at or above the quench gradient before the quench'),
-    'quench.time_s': _n('s', 'collapse time of Q0'),
-    'quench.q0_quenched': _p('1', 'Q0 of the quenched cavity (not above q0)'),
-    'run.seed': _a('-', 'seed of the microphonics'),
-    'run.duration_s': _p('s', 'simulated duration of the run'),
-    'run.settle_s': _n('s', 'start of the metrics window'),
-    'run.divergence_field_factor': _p('1', '|V| above this x the set point stops the run as '
-                                      'unstable'),
-    'run.divergence_detuning_hz': _p('Hz', '|detuning| above this stops the run as unstable'),
-    'run.saturation_limit_s': _n('s', 'piezo at its limits for longer (in 3 x this) is unstable '
-                                 '(0 = off)'),
-    'scenario.name': _a('-', 'scenario name'),
-    'scenario.description': _a('-', 'scenario description'),
-}
+SHARED = {**_table(PlantParams), **_table(RunParams, 'run.'), **_scenario_meta()}
 
 #: the llrf_node section (LlrfParams)
-LLRF = {
-    'algorithm': _a('-', "RF controller: 'pi' or 'adrc'"),
-    'setpoint_v': _n('V', 'field set point (amplitude)', live=True),
-    'setpoint_phase_deg': _a('deg', 'set point phase', live=True),
-    'setpoint_ramp_s': _n('s', 'set point ramp from 0 (0 = step)'),
-    'setpoint_ramp_shape': _a('-', "'cosine' or 'linear' ramp"),
-    'kp': _n('drive units/V', 'PI proportional gain (Eq. 1)', live=True),
-    'ki': _n('drive units/(V s)', 'PI integral gain (Eq. 1)', live=True),
-    'observer_pole_hz': _p('Hz', 'ADRC observer bandwidth (all four poles)', live=True),
-    'adrc_kp_rad_s': _a('rad/s', 'ADRC gain matrix Kp, row-major [k11, k12, k21, k22]',
-                        live=True),
-    'b0_per_s': _n('V/s per drive unit', 'ADRC B0 (0 = from the plant)', live=True),
-    'drive_limit': _n('drive units', 'drive magnitude limit (0 = none)'),
-    'quench_detector': _a('-', 'quench detector on (switches the drive off)'),
-    'quench_ql_ratio': ParamInfo('1', 'quench detector trips below this x the nominal QL',
-                                 0.0, 1.0, lo_open=True, hi_open=True),
-    'quench_filter_s': _n('s', 'time constant of the quench estimate'),
-    'quench_min_field_rel': _n('1', 'quench estimate only above this fraction of the set point'),
-}
+LLRF = _table(LlrfParams)
 
 #: the tuner_node section (TunerParams)
-TUNER = {
-    'algorithm': _a('-', "tuner feedback: 'pi', 'adrc', 'none', 'dadrc' or 'smith_pi'"),
-    'feedforward': _a('-', "feedforward: 'aff' (LMS), 'kalman' or 'none'"),
-    'rate_divider': ParamInfo('RF samples', 'the tuner runs every N RF samples', 1.0, None),
-    'enable_s': _n('s', 'the tuner loop closes at this time (0 V before)'),
-    'kp': _n('V/Hz', 'PI proportional gain', live=True),
-    'ki': _n('V/(Hz s)', 'PI integral gain', live=True),
-    'observer_pole_hz': _p('Hz', 'ADRC observer bandwidth', live=True),
-    'adrc_kc_rad_s': _n('rad/s', 'ADRC closed-loop bandwidth', live=True),
-    'b0_source': _a('-', "ADRC b0: 'plant', 'paper' or 'value'"),
-    'b0_value_hz_per_s_v': _n('Hz/(s V)', "ADRC b0 when b0_source is 'value' (> 0 then)"),
-    'aff_line_hz': _p('Hz', 'line frequency of the feedforward (below the tuner Nyquist)'),
-    'aff_gain': _n('1', 'adaptation gain of the LMS feedforward', live=True),
-    'aff_path_auto': _a('-', 'derive the feedforward path from the plant model'),
-    'aff_path_phase_deg': _a('deg', 'feedforward path phase (aff_path_auto false)'),
-    'aff_path_gain_hz_per_v': _p('Hz/V', 'feedforward path gain (aff_path_auto false)'),
-    'v_min': _a('V', 'lower output limit'),
-    'v_max': _a('V', 'upper output limit (above v_min)'),
-    'delay_source': _a('-', "delay assumed by dadrc, smith_pi, kalman: 'plant' or 'value'"),
-    'delay_value_s': _n('s', "assumed delay when delay_source is 'value'"),
-    'kalman_q_ratio': _p('1', 'Kalman canceller: process over measurement noise per period',
-                         live=True),
-}
+TUNER = _table(TunerParams)
 
 #: the runtime parameters of the controller nodes (common_node.ControllerNode.OWN)
 CONTROLLER_RUNTIME = {
@@ -264,3 +203,69 @@ def info(section: str, name: str) -> ParamInfo | None:
 def live_names(section: str) -> tuple[str, ...]:
     """The parameters of ``section`` a node applies during a run."""
     return tuple(k for k, v in SECTIONS.get(section, {}).items() if v.live)
+
+
+def _default_text(f: dataclasses.Field) -> str:
+    if f.default_factory is not dataclasses.MISSING:
+        v = f.default_factory()
+        return f'{len(v)} values' if len(v) > 4 else '[' + ', '.join(PS.num(x) for x in v) + ']'
+    v = f.default
+    if isinstance(v, str):
+        return v or "''"
+    return PS.num(v)
+
+
+def _rows(cls: type, prefix: str) -> list[str]:
+    rows = []
+    for name, owner, f in PS.walk(cls):
+        spec: PS.Spec = f.metadata[PS.KEY]
+        allowed = PS.choices(owner, f.name)
+        rng = ', '.join(allowed) if allowed else spec.range_text()
+        unit = '' if spec.unit == '-' else spec.unit
+        used = '; '.join(', '.join(f'{k} {" or ".join(PS.num(x) if not isinstance(x, str) else x for x in vals)}'
+                                   for k, vals in alt.items()) for alt in spec.used)
+        rows.append(f'| `{prefix}{name}` | {_default_text(f)} | {unit} | {rng} | '
+                    f'{"yes" if spec.live else ""} | {used} | {spec.text.replace("|", "&#124;")} |')
+    return rows
+
+
+def markdown() -> str:
+    """``docs/parameters.md``: every scenario parameter with its default, unit, allowed range or
+    choices, liveness, where it is used and its meaning (generated from the declarations)."""
+    head = ('| key | default | unit | allowed | live | used with | meaning |\n'
+            '|---|---|---|---|---|---|---|')
+    parts = [
+        '# Parameters',
+        '',
+        '<!-- generated by `python -m virtual_cavity.sim.param_info > docs/parameters.md` from the',
+        '     declarations of the parameter classes (virtual_cavity.paramspec.param);',
+        '     test/test_param_spec.py checks that this file is what it generates -->',
+        '',
+        'Every parameter of a scenario, as the files in `config/` and `--set` name it.  A value',
+        'outside its range is refused before anything runs (exit 2, one line naming the file, the',
+        'key, the unit and the range: `config/s.yaml: /**.piezo.delay_s = 114: expected seconds in',
+        '0 .. 0.01`).  "0 or a .. b": 0 means off, none or derived (the meaning says which).',
+        'The ranges are physical plausibility (a TESLA-like SRF cavity and its controllers, with',
+        'room for mistuning), not stability: a gain in range may still make the loop unstable,',
+        'which the run then reports.  A voltage limit of +-1e9 V stands for "no limit" (the',
+        "paper's linear runs).  Conditions between parameters (v_min < v_max, QL < Q0, a mode below",
+        'the Nyquist frequency, a delay the delay-aware tuners can hold) are checked as well.',
+        '"live": `ros2 param set` applies it during a run (docs/distributed.md).  "used with": the',
+        'choices of its section under which it has an effect; a parameter given otherwise (in a',
+        'scenario file or by `--set`) draws a warning naming it (`vcav run --strict`: an error).',
+        '',
+        '## Shared (`/**`): the plant and the run',
+        '', head, *_rows(PlantParams, '/**.'), *_rows(RunParams, '/**.run.'),
+        '',
+        '## `llrf_node`: the RF controller',
+        '', head, *_rows(LlrfParams, 'llrf_node.'),
+        '',
+        '## `tuner_node`: the tuner controller',
+        '', head, *_rows(TunerParams, 'tuner_node.'),
+        '',
+    ]
+    return '\n'.join(parts)
+
+
+if __name__ == '__main__':
+    print(markdown(), end='')

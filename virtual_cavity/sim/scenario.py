@@ -7,6 +7,11 @@ from dataclasses import dataclass, field
 from llrf_controller.params import LlrfParams
 from tuner_controller.params import TunerParams
 from virtual_cavity.model.params import PlantParams
+from virtual_cavity.paramspec import param
+
+#: the largest seed (numpy's SeedSequence takes any non-negative integer; a ROS 2 integer
+#: parameter holds this)
+SEED_MAX = 2 ** 32 - 1
 
 
 @dataclass
@@ -30,12 +35,16 @@ class RunParams:
         The piezo command at its voltage limits on more than this much time [s] within the last 3 x
         this (a sliding window) is reported as unstable, a limit cycle (0 = off).
     """
-    seed: int = 1
-    duration_s: float = 1.0
-    settle_s: float = 0.3
-    divergence_field_factor: float = 3.0
-    divergence_detuning_hz: float = 1.0e5
-    saturation_limit_s: float = 0.02
+    seed: int = param(1, '-', 0, SEED_MAX, 'seed of the microphonics')
+    duration_s: float = param(1.0, 's', 1e-6, 1e6, 'simulated duration of the run (at least one '
+                              'sample)')
+    settle_s: float = param(0.3, 's', 0.0, 1e6, 'start of the metrics window')
+    divergence_field_factor: float = param(3.0, '1', 1.01, 1e3, '|V| above this x the set point '
+                                           'stops the run as unstable')
+    divergence_detuning_hz: float = param(1.0e5, 'Hz', 1.0, 1e7, '|detuning| above this stops '
+                                          'the run as unstable')
+    saturation_limit_s: float = param(0.02, 's', 0.0, 1e3, 'piezo at its limits for longer (in 3 '
+                                      'x this) is unstable (0 = off)')
 
 
 @dataclass
@@ -59,8 +68,8 @@ class Scenario:
     sources : list[str]
         The files this scenario was read from (provenance).
     """
-    name: str = 'custom'
-    description: str = ''
+    name: str = param('custom', '-', text='scenario name')
+    description: str = param('', '-', text='scenario description')
     plant: PlantParams = field(default_factory=PlantParams)
     llrf: LlrfParams = field(default_factory=LlrfParams)
     tuner: TunerParams = field(default_factory=TunerParams)
