@@ -70,7 +70,7 @@ def test_cli_bad_input_exit_2_names_key(tmp_path, capsys):
                'electrical.ql=-5'])
     assert rc == 2
     err = capsys.readouterr().err
-    assert 'electrical.ql' in err and 'must be > 0' in err
+    assert 'electrical.ql = -5: expected a number in 1e5 .. 1e9' in err
 
 
 def test_cli_unstable_exit_3(tmp_path):

@@ -17,6 +17,8 @@ import pytest
 
 pytest.importorskip('rclpy')
 
+from tuner_controller.params import TunerParams  # noqa: E402
+from virtual_cavity.paramspec import spec_of  # noqa: E402
 from virtual_cavity.sim.config import load_scenario  # noqa: E402
 from virtual_cavity.launch.orchestrate import leftover_processes  # noqa: E402
 
@@ -94,7 +96,9 @@ def test_tuner_node_two_file_form_declares_describes_and_guards(tmp_path):
         d_kp, d_div, d_ts = res.descriptors
         assert '[V/Hz]' in d_kp.description and d_kp.type == ParameterType.PARAMETER_DOUBLE
         r = d_kp.floating_point_range[0]
-        assert r.from_value == 0.0 and math.isinf(r.to_value)
+        kp_spec = spec_of(TunerParams, 'kp')            # the declared range (paramspec)
+        assert (r.from_value, r.to_value) == (kp_spec.lo, kp_spec.hi) == (0.0, 100.0)
+        assert '0 .. 100' in d_kp.additional_constraints
         assert 'applied at the next step' in d_kp.additional_constraints
         assert d_div.integer_range[0].from_value == 1
         assert d_ts.floating_point_range[0].to_value == 1e-3 and '[s]' in d_ts.description

@@ -1,7 +1,8 @@
 """``vcav``: the command line of virtual_cavity.
 
     vcav run SCENARIO [--duration S] [--out DIR] [--engine inprocess|distributed] [--seed N]
-                      [--set KEY=VALUE ...] [--no-open-loop] [--no-figures] [--no-bag] [--quiet]
+                      [--set KEY=VALUE ...] [--strict] [--no-open-loop] [--no-figures] [--no-bag]
+                      [--quiet]
     vcav report BAG [--out DIR]          metrics and figures recomputed from a recording alone
     vcav bag info BAG                    topics, types, counts, duration, run status
     vcav bag recover BAG --out DIR       rewrite a truncated recording as a valid bag
@@ -95,6 +96,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='override a parameter, e.g. --set llrf_node.kp=1e-6 '
                         '--set electrical.ql=3e7 (repeatable; bare keys are plant/run keys)')
+    r.add_argument('--strict', action='store_true',
+                   help='a parameter that the scenario\'s algorithm does not use (e.g. '
+                        'llrf_node.kp on an ADRC loop) is an error (exit 2), not a warning')
     r.add_argument('--no-open-loop', action='store_true',
                    help='skip the tuner-open-loop companion run (no suppression factor)')
     r.add_argument('--no-figures', action='store_true', help='do not write figures')

@@ -21,14 +21,26 @@ from virtual_cavity.cli.outputs import finish
 
 
 def _load(args):
-    """The scenario of ``vcav run`` with its ``--set`` and ``--seed`` overrides."""
-    overrides = {}
+    """The scenario of ``vcav run`` with its ``--set``, ``--seed`` and ``--duration`` overrides,
+    validated as the files are (an error names the option); a parameter that the scenario's
+    choices do not use is a warning on stderr (an error with ``--strict``)."""
+    overrides, labels = {}, {}
     for item in args.set:
         k, v = parse_override(item)
         overrides[k] = v
-    if args.seed is not None:
-        overrides['run.seed'] = args.seed
-    return load_scenario(args.scenario, overrides or None)
+        labels[k] = f'--set {item}'
+    for option, key, value in (('--seed', 'run.seed', args.seed),
+                               ('--duration', 'run.duration_s', args.duration)):
+        if value is not None:
+            overrides[key] = value
+            labels[key] = f'{option} {value:g}' if isinstance(value, float) else f'{option} {value}'
+    return load_scenario(args.scenario, overrides or None, labels=labels, warn=warn_line,
+                         strict=getattr(args, 'strict', False))
+
+
+def warn_line(text: str) -> None:
+    """One warning line on stderr: 'vcav: warning: TEXT'."""
+    print(f'vcav: warning: {text}', file=sys.stderr)
 
 
 def cmd_run(args) -> int:

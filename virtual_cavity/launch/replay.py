@@ -33,7 +33,7 @@ from collections.abc import Callable, Mapping
 
 from virtual_cavity.launch.availability import ros2_missing
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.sim.config import (ConfigError, load_scenario, parse_override,
+from virtual_cavity.sim.config import (ConfigError, check_overrides, load_scenario, parse_override,
                                       write_ros_params_file)
 from virtual_cavity.wire.cdr import STAMP_OFFSET, STAMP_STRUCT, decode_vector3_stamped
 
@@ -504,10 +504,12 @@ def cmd_replay(args) -> int:
     from virtual_cavity.storage.bag import BagError, bag_info  # local: start-up
 
     try:
-        overrides = {}
+        overrides, labels = {}, {}
         for item in args.set:
             k, v = parse_override(item)
             overrides[k] = v
+            labels[k] = f'--set {item}'
+        check_overrides(overrides, labels)      # each value's unit and range, named by its --set
         if args.real_time_factor < 0 or args.real_time_factor != args.real_time_factor:
             raise UsageError(f'--real-time-factor {args.real_time_factor}: must be >= 0')
         if args.domain is not None and not 0 <= args.domain <= 232:

@@ -543,6 +543,22 @@ def load_scenario(scenario: str | int | Path | None = None,
     return dataclasses.replace(sc, sources=sources)
 
 
+def check_overrides(overrides: Mapping[str, Any], labels: Mapping[str, str] | None = None) -> None:
+    """Check the type and the declared range of each override on its own (no scenario needed:
+    before a recording's parameters are read); a :class:`ConfigError` names its label
+    (``--set KEY=VALUE``).  Unknown keys and conditions between values are left to
+    :func:`load_scenario`."""
+    by_key = {k: (obj, f) for k, obj, f in scenario_fields(Scenario())}
+    for k, v in overrides.items():
+        hit = by_key.get(full_key(k))
+        if hit is None:
+            continue
+        obj, f = hit
+        typ = typing.get_type_hints(type(obj))[f.name]
+        src = (labels or {}).get(k, '<overrides>')
+        check_value(src, full_key(k), _convert(v, typ, src, full_key(k)), f.metadata.get(PS.KEY), typ)
+
+
 def _override_sections(overrides: Mapping[str, Any], src: str) -> dict[str, dict[str, Any]]:
     """Dotted overrides -> {section: nested mapping}."""
     sections: dict[str, dict[str, Any]] = {}
