@@ -258,3 +258,55 @@ def test_vcav_run_refuses_the_114_s_delay_before_anything_starts(tmp_path):
     assert r.stderr.splitlines() == ['vcav: error: --set piezo.delay_s=114: /**.piezo.delay_s = '
                                      '114: expected seconds in 0 .. 0.01']
     assert not out.exists()
+
+
+def test_a_resolved_parameter_file_lists_every_parameter_without_a_warning(tmp_path):
+    """params.yaml of a run lists every parameter (llrf_node.kp of an ADRC loop included):
+    re-running it warns of nothing, even with --strict; a hand-written file does warn."""
+    sc = load_scenario(5)
+    f = C.write_ros_params_file(sc, tmp_path / 'params.yaml')
+    warnings = []
+    again = load_scenario(f, warn=warnings.append, strict=False)
+    assert warnings == [] and again.llrf.algorithm == 'adrc'
+    load_scenario(f, strict=True)
+    g = tmp_path / 'mine.yaml'          # the same without one key: written by hand
+    g.write_text(f.read_text().replace('    setpoint_v: 9000000.0\n', '', 1))
+    assert g.read_text() != f.read_text()
+    load_scenario(g, warn=warnings.append)
+    assert any(w.startswith(f'{g}: llrf_node.kp has no effect') for w in warnings), warnings
+
+
+@pytest.mark.parametrize('argv,line', [
+    (['--duration', '-1'], '--duration -1: /**.run.duration_s = -1: expected seconds in 1e-6 .. 1e6'),
+    (['--duration', '0'], '--duration 0: /**.run.duration_s = 0: expected seconds in 1e-6 .. 1e6'),
+    (['--duration', 'nan'], '--duration nan: /**.run.duration_s = nan: expected seconds in 1e-6 '
+                            '.. 1e6'),
+    (['--jobs', '0'], '--jobs 0: expected a whole number >= 1 (worker processes)'),
+])
+def test_vcav_paper_refuses_a_bad_duration_before_anything_runs(argv, line, tmp_path, capsys):
+    from virtual_cavity import cli
+
+    out = tmp_path / 'paper'
+    assert cli.main(['paper', '--out', str(out), *argv]) == 2
+    assert capsys.readouterr().err.splitlines() == [f'vcav: error: {line}']
+    assert not out.exists()
+
+
+def test_vcav_replay_names_an_override_the_node_does_not_use(tmp_path, capsys, monkeypatch):
+    """Scenario 5's RF loop is ADRC: a replay into llrf with --set llrf_node.kp warns (the
+    recording's resolved parameters do not), before anything starts."""
+    from virtual_cavity import cli
+    from virtual_cavity.launch import replay
+
+    run = tmp_path / 'run'
+    assert cli.main(['run', '5', '--engine', 'inprocess', '--duration', '0.002', '--out', str(run),
+                     '--no-figures', '--no-open-loop', '--quiet']) in (0, 3)
+    capsys.readouterr()
+    monkeypatch.setattr(replay, 'ros2_missing', lambda: 'ROS 2 left out by the test')
+    assert cli.main(['replay', str(run / 'bag'), '--into', 'llrf', '--set', 'llrf_node.kp=1e-6',
+                     '--set', 'llrf_node.observer_pole_hz=2000', '--out', str(tmp_path / 'r')]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == ['vcav: warning: --set llrf_node.kp=1e-6: llrf_node.kp has no effect: used with '
+                   'algorithm pi (here: algorithm adrc)',
+                   'vcav: error: vcav replay plays the recording through ROS 2 nodes: ROS 2 left '
+                   'out by the test']

@@ -46,6 +46,46 @@ def test_bad_specs_are_refused_naming_the_key(raw, key):
     assert e.value.source == 'my_spec.yaml' and e.value.key == key
 
 
+@pytest.mark.parametrize('extra,line', [
+    ({'duration_s': -1}, 'my_spec.yaml: duration_s = -1: expected seconds in 1e-6 .. 1e6'),
+    ({'duration_s': 0}, 'my_spec.yaml: duration_s = 0: expected seconds in 1e-6 .. 1e6'),
+    ({'duration_s': float('nan')}, 'my_spec.yaml: duration_s = nan: expected seconds in 1e-6 .. '
+                                   '1e6'),
+    ({'duration_s': 2e-6}, 'my_spec.yaml: duration_s = 2e-6: shorter than one sample (ts_s = '
+                           '1e-05 s)'),
+    ({'mode': 'random', 'samples': 1, 'seed': -5}, 'my_spec.yaml: seed = -5: expected a whole '
+                                                   'number in 0 .. 4294967295'),
+    ({'set': {'piezo.delay_s': 114}}, 'my_spec.yaml: set: /**.piezo.delay_s = 114: expected '
+                                      'seconds in 0 .. 0.01'),
+    ({'set': {'llrf_node.setpoint_v': 9}}, 'my_spec.yaml: set: llrf_node.setpoint_v = 9: expected '
+                                           'volts in 1e5 .. 1e8'),
+    ({'parameters': {'piezo.delay_s': {'range': [0.0, 114.0], 'num': 2}}},
+     'my_spec.yaml: parameters.piezo.delay_s = 114: expected seconds in 0 .. 0.01'),
+])
+def test_the_spec_numbers_are_a_runs_unit_and_range_in_one_line(extra, line):
+    """The issue's bad numbers in a sweep spec: the declared unit and range of the scenario
+    parameter they stand for (the spec's duration_s is a run's run.duration_s)."""
+    raw = BASE | {'parameters': {'tuner_node.kp': {'values': [0.25]}}} | extra
+    with pytest.raises(ConfigError) as e:
+        S.spec_from_mapping(raw, 'my_spec.yaml')
+    assert str(e.value) == line
+
+
+def test_vcav_sweep_refuses_a_bad_spec_with_exit_2_and_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    p = tmp_path / 's.yaml'
+    p.write_text('scenario: 1\nmode: random\nsamples: 1\nseed: -5\n'
+                 'parameters:\n  tuner_node.kp: {values: [0.25]}\n')
+    r = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', 'sweep', str(p), '--out',
+                        str(tmp_path / 'out')], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.splitlines() == [f'vcav: error: {p}: seed = -5: expected a whole number in '
+                                     '0 .. 4294967295']
+    assert not (tmp_path / 'out').exists()
+
+
 def test_grid_and_random_points():
     s = spec(GRID)
     assert S.points(s) == [{'tuner_node.kp': kp, 'tuner_node.ki': ki}

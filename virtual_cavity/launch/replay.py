@@ -120,13 +120,15 @@ def scan_bag(path) -> dict[str, object]:
 
 
 def node_scenario(scan, params_file=None, overrides: Mapping[str, object] | None = None,
-                  work_dir=None):
+                  work_dir=None, **report):
     """The scenario of the node under test: ``params_file`` (a scenario number or file), or
-    the recording's resolved parameters, with ``overrides``; ConfigError / BagError."""
+    the recording's resolved parameters, with ``overrides``; ConfigError / BagError.
+    ``report``: ``labels`` and ``warn`` of :func:`~virtual_cavity.sim.config.load_scenario`
+    (an override the node's algorithm does not use is said)."""
     from virtual_cavity.storage.bag import BagError  # local: start-up
 
     if params_file is not None:
-        return load_scenario(params_file, dict(overrides) if overrides else None)
+        return load_scenario(params_file, dict(overrides) if overrides else None, **report)
     prov = scan['info']['metadata'].get('run_provenance', {})
     text = prov.get('resolved_parameters')
     if not text:
@@ -136,7 +138,7 @@ def node_scenario(scan, params_file=None, overrides: Mapping[str, object] | None
     d.mkdir(parents=True, exist_ok=True)
     f = d / 'params_from_bag.yaml'
     f.write_text(text)
-    return load_scenario(f, dict(overrides) if overrides else None)
+    return load_scenario(f, dict(overrides) if overrides else None, **report)
 
 
 def run_replay(bag, into: str | None = None, params_file=None,
@@ -519,7 +521,11 @@ def cmd_replay(args) -> int:
                               '--into llrf or --into tuner')
         if args.into is None and T.PIEZO_APPLIED in bag_info(args.bag)['topics']:
             return _replay_realtime(args)
-        scan_bag(args.bag)      # bad input is reported before anything starts
+        scan = scan_bag(args.bag)      # bad input is reported before anything starts
+        if args.into is not None:       # and an override that the node does not use is said
+            with tempfile.TemporaryDirectory(prefix='vcav-replay-') as tmp:
+                node_scenario(scan, args.params, overrides, tmp, labels=labels,
+                              warn=lambda s: print(f'vcav: warning: {s}', file=sys.stderr))
         why = ros2_missing()
         if why:
             raise UsageError(f'vcav replay plays the recording through ROS 2 nodes: {why}')

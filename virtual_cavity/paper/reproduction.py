@@ -172,8 +172,29 @@ def add_arguments(ap) -> None:
                     help='no progress display and no line per run (warnings only)')
 
 
+def check_arguments(args) -> str:
+    """'' when the options of ``vcav paper`` are valid, else the one line that says why
+    (``--duration`` is a run's duration: its unit and range, as ``vcav run`` says it)."""
+    # local: the configuration only for the check (the parser of vcav is built without it)
+    from virtual_cavity.sim.config import ConfigError, load_scenario
+
+    try:
+        load_scenario(1, {'run.duration_s': args.duration},
+                      labels={'run.duration_s': f'--duration {args.duration:g}'})
+    except ConfigError as e:
+        return str(e)
+    if args.jobs is not None and args.jobs < 1:
+        return f'--jobs {args.jobs}: expected a whole number >= 1 (worker processes)'
+    return ''
+
+
 def run(args) -> int:
-    """``vcav paper`` with parsed arguments (:func:`add_arguments`)."""
+    """``vcav paper`` with parsed arguments (:func:`add_arguments`); exit 2 for a bad option,
+    before anything runs."""
+    why = check_arguments(args)
+    if why:
+        print(f'vcav: error: {why}', file=sys.stderr)
+        return 2
     run_paper(args.out, args.engine, args.duration, args.jobs,
               progress=not getattr(args, 'quiet', False))
     print(f'report: {Path(args.out) / "reproduction.md"}')

@@ -508,7 +508,8 @@ def load_scenario(scenario: str | int | Path | None = None,
 
     A parameter given by the scenario file or an override that the scenario's choices do not
     use (``llrf_node.kp`` on an ADRC loop, :func:`unused_parameters`) is said to ``warn`` (one
-    line naming the source and the key), or is a :class:`ConfigError` with ``strict``.
+    line naming the source and the key), or is a :class:`ConfigError` with ``strict``; a
+    resolved file (every parameter listed, :func:`write_ros_params_file`) gives no key so.
     """
     plant_path = Path(plant_file) if plant_file else config_dir() / 'plant.yaml'
     sc = Scenario()
@@ -521,7 +522,11 @@ def load_scenario(scenario: str | int | Path | None = None,
         src = str(path)
         sections = read_param_file(path)
         sc = _apply_sections(sc, sections, src)
-        given.update(dict.fromkeys(_given_keys(sections), src))
+        keys = _given_keys(sections)
+        if not {k for k, _o, _f in scenario_fields(sc)} <= set(keys):
+            # a resolved file (every parameter listed, as write_ros_params_file writes it)
+            # gives no key for the warning: it did not choose them
+            given.update(dict.fromkeys(keys, src))
         sources.append(src)
     if overrides:
         labels = labels or {}
@@ -548,15 +553,33 @@ def check_overrides(overrides: Mapping[str, Any], labels: Mapping[str, str] | No
     before a recording's parameters are read); a :class:`ConfigError` names its label
     (``--set KEY=VALUE``).  Unknown keys and conditions between values are left to
     :func:`load_scenario`."""
-    by_key = {k: (obj, f) for k, obj, f in scenario_fields(Scenario())}
     for k, v in overrides.items():
-        hit = by_key.get(full_key(k))
-        if hit is None:
-            continue
-        obj, f = hit
-        typ = typing.get_type_hints(type(obj))[f.name]
-        src = (labels or {}).get(k, '<overrides>')
-        check_value(src, full_key(k), _convert(v, typ, src, full_key(k)), f.metadata.get(PS.KEY), typ)
+        if _declared(k) is not None:
+            check_like((labels or {}).get(k, '<overrides>'), full_key(k), v, k)
+
+
+def _declared(key: str):
+    """(owning dataclass, field) of the scenario parameter ``key`` (as ``--set`` names it),
+    None when there is none."""
+    for k, obj, f in scenario_fields(Scenario()):
+        if k == full_key(key):
+            return type(obj), f
+    return None
+
+
+def check_like(src: str, key: str, value: Any, like: str) -> Any:
+    """``value``, given as ``key`` of ``src``, converted and checked as the scenario parameter
+    ``like`` (named as for ``--set``: ``run.duration_s``) is: the same type, unit and range
+    (a sweep's ``duration_s`` is a run's).  Returns the converted value; a
+    :class:`ConfigError` names ``src``, ``key``, the value, the unit and the range."""
+    hit = _declared(like)
+    if hit is None:
+        raise KeyError(f'{like} is not a declared scenario parameter')
+    cls, f = hit
+    typ = typing.get_type_hints(cls)[f.name]
+    val = _convert(value, typ, src, key)
+    check_value(src, key, val, f.metadata.get(PS.KEY), typ)
+    return val
 
 
 def _override_sections(overrides: Mapping[str, Any], src: str) -> dict[str, dict[str, Any]]:

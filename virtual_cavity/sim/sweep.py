@@ -183,7 +183,8 @@ def _err(src, key, msg):
     return ConfigError(src, key, msg)
 
 
-def _number(src, key, v, positive=False, nonneg=False):
+def _number(src, key, v):
+    """``v`` as a finite float (an end of a swept range)."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         try:
             v = float(v)
@@ -192,10 +193,6 @@ def _number(src, key, v, positive=False, nonneg=False):
     v = float(v)
     if not math.isfinite(v):
         raise _err(src, key, f'must be finite, got {v!r}')
-    if positive and not v > 0:
-        raise _err(src, key, f'must be > 0, got {v!r}')
-    if nonneg and not v >= 0:
-        raise _err(src, key, f'must be >= 0, got {v!r}')
     return v
 
 
@@ -228,10 +225,17 @@ def spec_from_mapping(raw: Any, src: str = '<spec>') -> SweepSpec:
         base = C.load_scenario(scenario)
         base = apply_overrides(base, fixed, f'{src}: set')
     except ConfigError as e:
-        raise _err(src, 'set' if e.source.endswith('set') else 'scenario',
-                   f'{e.key}: {e.message}') from None
-    duration = _number(src, 'duration_s', raw.get('duration_s', 0.3), positive=True)
-    settle = _number(src, 'settle_s', raw.get('settle_s', min(0.1, duration / 2)), nonneg=True)
+        where = 'set' if e.source.endswith('set') else 'scenario'
+        raise ConfigError(src, where if e.key == where else f'{where}: {e.key}', e.message,
+                          e.value) from None
+    # the spec's own numbers are a run's: the same unit and range ('duration_s = 0: expected
+    # seconds in 1e-6 .. 1e6')
+    duration = C.check_like(src, 'duration_s', raw.get('duration_s', 0.3), 'run.duration_s')
+    if int(round(duration / base.plant.ts_s)) < 1:
+        raise ConfigError(src, 'duration_s', f'shorter than one sample (ts_s = '
+                          f'{base.plant.ts_s:g} s)', duration)
+    settle = C.check_like(src, 'settle_s', raw.get('settle_s', min(0.1, duration / 2)),
+                          'run.settle_s')
     if settle >= duration:
         raise _err(src, 'settle_s', f'{settle} s leaves no metrics window in duration_s = '
                    f'{duration} s')
@@ -242,11 +246,9 @@ def spec_from_mapping(raw: Any, src: str = '<spec>') -> SweepSpec:
     if mode == 'random':
         if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
             raise _err(src, 'samples', f'a random sweep needs a whole number >= 1, got {samples!r}')
-    seed = raw.get('seed', 0)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise _err(src, 'seed', f'expected a whole number, got {seed!r}')
-    line_hz = _number(src, 'line_hz', raw.get('line_hz', base.plant.microphonics.line_hz),
-                      nonneg=True)
+    seed = C.check_like(src, 'seed', raw.get('seed', 0), 'run.seed')
+    line_hz = C.check_like(src, 'line_hz', raw.get('line_hz', base.plant.microphonics.line_hz),
+                           'microphonics.line_hz')
     prm = raw.get('parameters')
     if not isinstance(prm, dict) or not prm:
         raise _err(src, 'parameters', 'expected a non-empty mapping of parameter: {values: [...]}'
@@ -319,7 +321,7 @@ def _param(src: str, name: str, body: Any, base: Scenario, mode: str) -> ParamSp
         try:
             apply_overrides(base, {name: v}, src)
         except ConfigError as e:
-            raise _err(src, key, f'{v!r}: {e.message}') from None
+            raise ConfigError(src, key, e.message, v) from None
     return ps
 
 
