@@ -310,3 +310,24 @@ def test_vcav_replay_names_an_override_the_node_does_not_use(tmp_path, capsys, m
                    'algorithm pi (here: algorithm adrc)',
                    'vcav: error: vcav replay plays the recording through ROS 2 nodes: ROS 2 left '
                    'out by the test']
+
+
+def test_the_measurement_chain_is_declared_and_its_filter_below_nyquist():
+    """The front end's 17 parameters are declarations like every other (range, unit, use); the
+    one condition between values left is the estimator's low pass below the Nyquist
+    frequency."""
+    keys = [k for k, *_ in declared() if k.startswith('/**.measurement.')]
+    assert len(keys) == 17
+    with pytest.raises(ConfigError) as e:
+        load_scenario(1, {'measurement.cal_b_mag': 0.7}, labels={'measurement.cal_b_mag':
+                                                                  '--set measurement.cal_b_mag=0.7'})
+    assert str(e.value) == ('--set measurement.cal_b_mag=0.7: /**.measurement.cal_b_mag = 0.7: '
+                            'expected a number in 0 .. 0.5')
+    slow = {'ts_s': 1e-4, 'mechanics.omega_n_rad_s': [100.0] * 20}      # Nyquist 5 kHz
+    with pytest.raises(ConfigError) as e:
+        load_scenario(1, slow)
+    assert e.value.key == '/**.measurement.detuning_filter_hz' and '5000 Hz' in e.value.message
+    load_scenario(1, slow | {'measurement.detuning_filter_hz': 4000.0})
+    sc = load_scenario(1, {'measurement.ideal': True})
+    assert [k for k, _ in C.unused_parameters(sc, ['measurement.cal_a_mag', 'measurement.ideal'])] \
+        == ['/**.measurement.cal_a_mag']

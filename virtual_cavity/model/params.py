@@ -265,6 +265,80 @@ class QuenchParams:
     q0_quenched: float = param(1.0e7, '1', 1e3, 1e12, 'Q0 of the quenched cavity (not above q0)')
 
 
+#: the measurement chain's parameters act unless it is ideal
+MEASURED = when(ideal=False)
+
+
+@dataclass
+class MeasurementParams:
+    """The LLRF's front end: how the controllers measure the cavity (docs/model.md,
+    "Measurement chain").
+
+    The receivers add white noise to the probe, forward and reflected signals (relative to the
+    channel's level at the nominal operating point: the field ``reference_field_v`` on
+    resonance), the forward and reflected couplers mix the two waves (forward_m = a F + b R,
+    reflected_m = c F + d R: the calibration errors), an optional ADC quantises every channel,
+    and the LLRF computes the detuning and the half bandwidth from the measured probe and
+    forward with the cavity equation, low-passed by ``detuning_filter_hz``.
+
+    Attributes
+    ----------
+    ideal : bool
+        True: the controllers get the plant's truth (no noise, no errors; the tuner gets the
+        true detuning): the paper's idealised reading.
+    reference_field_v : float
+        The field of the nominal operating point [V], to which the noise levels refer.
+    probe_noise_rel_rms : float
+        RMS of the probe receiver's complex noise per sample, relative to the probe's level
+        at the operating point [1] (-150 dBc/Hz over 50 kHz: 7.07e-6).
+    forward_noise_rel_rms, reflected_noise_rel_rms : float
+        The same for the forward and reflected receivers [1] (-140 dBc/Hz: 2.24e-5).
+    adc_bits : int
+        ADC resolution of every channel [bits] (0 = no quantisation); full scale
+        ``adc_headroom`` x the channel's level at the operating point.
+    adc_headroom : float
+        ADC full scale over the channel's level at the operating point [1].
+    cal_a_mag, cal_a_deg, cal_b_mag, cal_b_deg : float
+        Forward coupler: forward_m = a F + b R, a and b as magnitude [1] and phase [deg].
+    cal_c_mag, cal_c_deg, cal_d_mag, cal_d_deg : float
+        Reflected coupler: reflected_m = c F + d R.
+    detuning_filter_hz : float
+        Corner of the first-order low pass of the detuning and half-bandwidth estimates [Hz]
+        (0 = none).
+    min_field_v : float
+        Below this measured field [V] the estimates hold their last value (0 before).
+    """
+    ideal: bool = param(False, '-', text="true: the controllers get the plant's truth (no "
+                        "receivers, no estimator)")
+    reference_field_v: float = param(9.0e6, 'V', 1e5, 1e8, 'the field of the operating point '
+                                     'the noise levels refer to', used=MEASURED)
+    probe_noise_rel_rms: float = param(7.07e-6, '1', 0.0, 0.1, 'probe receiver noise, complex '
+                                       'RMS per sample relative to the probe level',
+                                       used=MEASURED)
+    forward_noise_rel_rms: float = param(2.24e-5, '1', 0.0, 0.1, 'forward receiver noise '
+                                         '(relative RMS)', used=MEASURED)
+    reflected_noise_rel_rms: float = param(2.24e-5, '1', 0.0, 0.1, 'reflected receiver noise '
+                                           '(relative RMS)', used=MEASURED)
+    adc_bits: int = param(0, 'bits', 0, 32, 'ADC resolution (0 = none)', used=MEASURED)
+    adc_headroom: float = param(1.5, '1', 1.0, 10.0, 'ADC full scale over the operating level',
+                                used=MEASURED)
+    cal_a_mag: float = param(1.02, '1', 0.5, 2.0, 'forward coupler: gain a of F (forward_m = a '
+                             'F + b R)', used=MEASURED)
+    cal_a_deg: float = param(1.5, 'deg', -180.0, 180.0, 'phase of a', used=MEASURED)
+    cal_b_mag: float = param(0.05, '1', 0.0, 0.5, 'forward coupler: leak b of R', used=MEASURED)
+    cal_b_deg: float = param(30.0, 'deg', -180.0, 180.0, 'phase of b', used=MEASURED)
+    cal_c_mag: float = param(0.05, '1', 0.0, 0.5, 'reflected coupler: leak c of F (reflected_m '
+                             '= c F + d R)', used=MEASURED)
+    cal_c_deg: float = param(-120.0, 'deg', -180.0, 180.0, 'phase of c', used=MEASURED)
+    cal_d_mag: float = param(0.97, '1', 0.5, 2.0, 'reflected coupler: gain d of R', used=MEASURED)
+    cal_d_deg: float = param(-2.0, 'deg', -180.0, 180.0, 'phase of d', used=MEASURED)
+    detuning_filter_hz: float = param(1.0e4, 'Hz', 0.0, 5e4, 'low pass of the detuning and '
+                                      'half-bandwidth estimates (0 = none; below the Nyquist '
+                                      'frequency)', used=MEASURED)
+    min_field_v: float = param(5.0e5, 'V', 0.0, 1e8, 'below this measured field the estimates '
+                               'hold', used=MEASURED)
+
+
 @dataclass
 class PlantParams:
     """The plant: sample time and every part of the virtual cavity.
@@ -287,6 +361,8 @@ class PlantParams:
         The beam.
     quench : QuenchParams
         The quench model.
+    measurement : MeasurementParams
+        The LLRF's front end (what the controllers measure).
     """
     ts_s: float = param(1e-5, 's', 1e-8, 1e-3, 'RF sample period of the plant and the RF loop')
     electrical: ElectricalParams = field(default_factory=ElectricalParams)
@@ -296,3 +372,4 @@ class PlantParams:
     amplifier: AmplifierParams = field(default_factory=AmplifierParams)
     beam: BeamParams = field(default_factory=BeamParams)
     quench: QuenchParams = field(default_factory=QuenchParams)
+    measurement: MeasurementParams = field(default_factory=MeasurementParams)

@@ -319,8 +319,8 @@ def validate(sc: Scenario, src: str) -> None:
     First every value against its declared unit and range (the ``param`` declarations of the
     parameter classes; a value read from a file was checked as it was read, with its file),
     then the conditions between values, in this order: the sample time and the cavity, the
-    mechanics (modes, piezo, microphonics), the amplifier, quench and beam, the RF controller,
-    the tuner controller, the run.
+    mechanics (modes, piezo, microphonics), the amplifier, quench and beam, the measurement
+    chain, the RF controller, the tuner controller, the run.
     """
     hints: dict[type, dict] = {}
     for key, obj, f in scenario_fields(sc):
@@ -329,6 +329,7 @@ def validate(sc: Scenario, src: str) -> None:
     _validate_cavity(sc.plant, src)
     _validate_mechanics(sc.plant, src)
     _validate_amplifier_quench_beam(sc.plant, src)
+    _validate_measurement(sc.plant, src)
     _validate_controllers(sc, src)
     _validate_delay(sc, src)
     r = sc.run
@@ -391,6 +392,15 @@ def _validate_amplifier_quench_beam(p: P.PlantParams, src: str) -> None:
     if b.current_a > 0 and b.off_s and b.off_s <= b.on_s:
         raise ConfigError(src, '/**.beam.off_s', f'must be after beam.on_s ({b.on_s}) or 0 '
                           '(never)', b.off_s)
+
+
+def _validate_measurement(p: P.PlantParams, src: str) -> None:
+    """The LLRF's front end: its estimator's low pass below the Nyquist frequency (each value's
+    range is its declaration's)."""
+    m = p.measurement
+    if m.detuning_filter_hz >= 0.5 / p.ts_s:
+        raise ConfigError(src, '/**.measurement.detuning_filter_hz', f'must be below the Nyquist '
+                          f'frequency {PS.num(0.5 / p.ts_s)} Hz', m.detuning_filter_hz)
 
 
 def _validate_controllers(sc: Scenario, src: str) -> None:

@@ -21,7 +21,7 @@ class RunParams:
     Attributes
     ----------
     seed : int
-        Seed of the microphonics (and of everything random in a run).
+        Seed of the microphonics and of the receivers' noise (of everything random in a run).
     duration_s : float
         Default duration of `vcav run` [s].
     settle_s : float
@@ -35,7 +35,8 @@ class RunParams:
         The piezo command at its voltage limits on more than this much time [s] within the last 3 x
         this (a sliding window) is reported as unstable, a limit cycle (0 = off).
     """
-    seed: int = param(1, '-', 0, SEED_MAX, 'seed of the microphonics')
+    seed: int = param(1, '-', 0, SEED_MAX, "seed of the microphonics and of the "
+                    "receivers' noise")
     duration_s: float = param(1.0, 's', 1e-6, 1e6, 'simulated duration of the run (at least one '
                               'sample)')
     settle_s: float = param(0.3, 's', 0.0, 1e6, 'start of the metrics window')
