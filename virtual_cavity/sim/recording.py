@@ -22,6 +22,7 @@ import shutil
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import yaml
@@ -32,6 +33,7 @@ from virtual_cavity.lockstep.protocol import LockstepError, ts_ns_of
 from virtual_cavity.sim.config import to_sections
 from virtual_cavity.sim.progress import Progress
 from virtual_cavity.sim.series import Series
+from virtual_cavity.storage.columns import read_vector3_columns
 from virtual_cavity.storage.bag import (
     BagError,
     BagWriter,
@@ -470,7 +472,104 @@ def recorded_microphonics(bag_path: str, ts_s: float) -> np.ndarray:
     return ser.microphonics_hz.copy()
 
 
-def series_from_bag(path, progress: bool = False) -> Series:
+class SeriesTopic(NamedTuple):
+    """Where the vector of a Vector3Stamped topic goes in a run's series (one table entry).
+
+    ``complex``: the complex field x + i y; ``x``, ``y``, ``z``: real fields; ``held``: a
+    sample without a message of this topic keeps the value of the last one (0.0 before the
+    first: a command the plant holds), else NaN (not recorded).
+    """
+    topic: str
+    complex: str | None = None
+    x: str | None = None
+    y: str | None = None
+    z: str | None = None
+    held: bool = False
+
+
+#: the series fields a run recording holds, by topic (read by :func:`series_from_bag`); a
+#: new per-step Vector3Stamped topic is one more entry.  /cavity/probe gives the rows.
+SERIES_TOPICS = (
+    SeriesTopic(T.PROBE, complex='probe'),
+    SeriesTopic(T.DETUNING, x='detuning_hz'),
+    SeriesTopic(T.FORWARD, complex='forward'),
+    SeriesTopic(T.REFLECTED, complex='reflected'),
+    SeriesTopic(T.DETUNING_PARTS, x='lorentz_hz', y='microphonics_hz', z='piezo_hz'),
+    SeriesTopic(T.DRIVE, complex='drive'),
+    SeriesTopic(T.PIEZO, x='piezo_v', held=True),
+)
+
+
+def _last_per_stamp(stamps: np.ndarray):
+    """(the distinct stamps, sorted; the index of the last message of each) of a topic."""
+    rev = stamps[::-1]
+    uniq, first_in_rev = np.unique(rev, return_index=True)
+    return uniq, len(stamps) - 1 - first_in_rev
+
+
+def _fill_fields(d, entry: SeriesTopic, cols, stamps: np.ndarray) -> None:
+    """Set the series fields of one table entry from its topic's columns at the rows
+    ``stamps`` (the last message of a stamp wins, as a dict keyed by stamp)."""
+    uniq, last = _last_per_stamp(cols.stamp_ns)
+    pos = np.searchsorted(uniq, stamps)
+    found = pos < len(uniq)
+    found[found] = uniq[pos[found]] == stamps[found]
+    src = np.where(found, last[np.minimum(pos, max(len(last) - 1, 0))], -1) if len(last) \
+        else np.full(len(stamps), -1)
+    if entry.held and len(src):       # each row: the message of the last row that had one
+        row = np.maximum.accumulate(np.where(found, np.arange(len(src)), -1))
+        src = np.where(row >= 0, src[row], -1)
+    for field, comp in ((entry.x, cols.x), (entry.y, cols.y), (entry.z, cols.z),
+                        (entry.complex, None)):
+        if field is None:
+            continue
+        parts = ((d[field].real, cols.x), (d[field].imag, cols.y)) if comp is None \
+            else ((d[field], comp),)
+        for target, values in parts:
+            target[:] = 0.0 if entry.held else math.nan
+            hit = src >= 0
+            target[hit] = values[src[hit]]
+
+
+def series_from_bag(path, progress: bool = False, compiled: bool = True) -> Series:
+    """Rebuild the series of a run from its bag: one row per /cavity/probe sample.
+
+    The fields are those of :data:`SERIES_TOPICS`, read as columns by the compiled reader
+    (:func:`virtual_cavity.storage.columns.read_vector3_columns`; ``compiled`` False: the
+    general path, mcap and a Python object per message).  /tuner/piezo (sent every
+    rate_divider samples) is held between its samples, as the plant holds it; in a real-time
+    recording the held piezo command is /cavity/piezo_applied's.  Raises :class:`BagError` for
+    anything that is not a readable run bag.  ``progress``: show the messages read.  The result
+    is bit for bit that of :func:`series_from_bag_general` (the tests' oracle).
+    """
+    info = bag_info(path)
+    prov = info['metadata'].get('run_provenance', {})
+    try:
+        ts = float(prov['ts_s'])
+    except (KeyError, ValueError):
+        ts = None
+    real_time = T.PIEZO_APPLIED in info['topics']
+    table = [e._replace(topic=T.PIEZO_APPLIED) if real_time and e.topic == T.PIEZO else e
+             for e in SERIES_TOPICS]
+    topics = [e.topic for e in table]
+    total = sum(info['topics'].get(t, {}).get('count', 0) for t in topics)
+    with Progress(total, f'reading {path}', 'message', enabled=progress) as bar:
+        cols = read_vector3_columns(path, topics, compiled=compiled, progress=bar.update)
+        bar.update_to(total)
+    stamps = np.unique(cols[T.PROBE].stamp_ns)
+    if not len(stamps):
+        raise BagError(f'{path}: no /cavity/probe messages: not a run recording')
+    n = len(stamps)
+    if ts is None:
+        ts = (int(stamps[1]) - int(stamps[0])) / 1e9 if n > 1 else 1e-5
+    ser = Series.empty(n, ts)
+    ser.data['t_s'][:] = stamps / 1e9
+    for entry in table:
+        _fill_fields(ser.data, entry, cols[entry.topic], stamps)
+    return ser
+
+
+def series_from_bag_general(path, progress: bool = False) -> Series:
     """Rebuild the series of a run from its bag: one row per /cavity/probe sample.
 
     /tuner/piezo (sent every rate_divider samples) is held between its samples, as the plant

@@ -40,6 +40,16 @@ _MSG_INDEX_HEAD = struct.Struct('<BQHI')  # MessageIndex record before its entri
 _U64 = struct.Struct('<Q')
 
 
+#: libyaml's safe loader where PyYAML has it (the metadata.yaml of a long bag: 0.25 s in the
+#: pure-Python loader, a few ms in libyaml's), else PyYAML's own; the same documents result
+_YAML_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
+
+def load_yaml(text: str):
+    """``yaml.safe_load`` of ``text``, through libyaml where it is there."""
+    return yaml.load(text, Loader=_YAML_LOADER)  # noqa: S506 - a safe loader
+
+
 class BagError(ValueError):
     """A bag cannot be written or read: the message names the path and the reason."""
 

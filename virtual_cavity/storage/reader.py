@@ -30,7 +30,7 @@ from virtual_cavity.storage.layout import (
     PROFILE,
     ROSBAG2_RECORD,
     STORAGE_IDENTIFIER,
-    BagError, PathLike)
+    BagError, PathLike, load_yaml)
 
 
 
@@ -47,7 +47,7 @@ class _Bag:
 
 def _load_metadata_yaml(f: Path) -> dict[str, Any]:
     try:
-        doc = yaml.safe_load(f.read_text(encoding='utf-8'))
+        doc = load_yaml(f.read_text(encoding='utf-8'))
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         raise BagError(f'cannot read {f}: {e}') from None
     info = doc.get('rosbag2_bagfile_information') if isinstance(doc, dict) else None
@@ -228,7 +228,7 @@ def bag_info(path: PathLike) -> dict[str, Any]:
         for m in metas:
             if m.name == ROSBAG2_RECORD:
                 try:
-                    node = yaml.safe_load(m.metadata.get('serialized_metadata', '')) or {}
+                    node = load_yaml(m.metadata.get('serialized_metadata', '')) or {}
                 except yaml.YAMLError:
                     node = {}
                 if isinstance(node, dict):
