@@ -8,7 +8,6 @@ import math
 from pathlib import Path
 
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.wire.cdr import decode_vector3_stamped
 from virtual_cavity.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNSTABLE
 
 
@@ -97,9 +96,8 @@ def _latency_figure(sc, doc, out: Path) -> bool:
     """tuner_latency.png of a recorded real-time run (the latencies of /cavity/piezo_applied)."""
     # local: start-up of vcav (the layers of a command load when it runs)
     from virtual_cavity.analysis.figures import latency_histogram
-    from virtual_cavity.storage.bag import read_raw_messages
-    lat = [decode_vector3_stamped(raw).z
-           for _t, _ty, _ns, raw in read_raw_messages(doc['bag'], [T.PIEZO_APPLIED])]
+    from virtual_cavity.storage.columns import read_vector3_columns
+    lat = read_vector3_columns(doc['bag'], [T.PIEZO_APPLIED])[T.PIEZO_APPLIED].z.tolist()
     rate = 1.0 / (sc.plant.ts_s * doc['real_time']['rate_divider'])
     latency_histogram(lat, out / 'tuner_latency.png', rate,
                       f'scenario {sc.name} ({sc.description}), real-time mode: the tuner node '

@@ -478,7 +478,7 @@ def _replay_realtime(args) -> int:
     from virtual_cavity.sim.realtime import replay_realtime  # local: start-up
     out = Path(args.out or 'out/replay')
     out.mkdir(parents=True, exist_ok=True)
-    ser, rec, differ = replay_realtime(args.bag)
+    ser, rec, differ = replay_realtime(args.bag, progress=not args.quiet)
     ser.save(out / 'series.npz')
     print(f'vcav replay: {args.bag} is a real-time recording: re-ran {len(ser)} steps in-process '
           f'with its {_applied_count(args.bag)} recorded piezo applications -> {out / "series.npz"}')

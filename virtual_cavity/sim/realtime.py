@@ -26,8 +26,9 @@ from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import DivergenceCheck, _block_arrays, compiled_controllers, make_objects
 from virtual_cavity.sim.recording import series_from_bag, ts_ns
 from virtual_cavity.sim.series import Series
-from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
-from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
+from virtual_cavity.sim.progress import Progress
+from virtual_cavity.storage.bag import BagError, bag_info
+from virtual_cavity.storage.columns import read_vector3_columns
 
 
 class HeldPiezoLoop:
@@ -70,13 +71,14 @@ class HeldPiezoLoop:
                          self.check.cs, *_block_arrays(out), m)
 
 
-def replay_schedule(sc, n: int, applied_steps, applied_v) -> tuple[Series, int]:
+def replay_schedule(sc, n: int, applied_steps, applied_v, progress=None) -> tuple[Series, int]:
     """Re-run ``n`` steps of scenario ``sc`` with the piezo command ``applied_v[i]`` [V] in force
     from step ``applied_steps[i]`` on (0 V before the first); returns ``(series, code)``.
 
     The steps must increase.  With the same scenario, seed and RF controller this is the
     series of the real-time run that recorded the schedule, bit for bit (the block lengths do
-    not change a step's arithmetic).
+    not change a step's arithmetic).  ``progress``: called with the steps done so far (about
+    every 10 000 steps).
     """
     steps = np.asarray(applied_steps, dtype=np.int64)
     vals = np.asarray(applied_v, dtype=float)
@@ -86,7 +88,7 @@ def replay_schedule(sc, n: int, applied_steps, applied_v) -> tuple[Series, int]:
     ser = Series.empty(n, sc.plant.ts_s)
     edges = [int(s) for s in steps if s < n] + [n]
     k, v, i = 0, 0.0, 0
-    code = 0
+    code = shown = 0
     for edge in edges:
         while k < edge:
             m = edge - k
@@ -95,6 +97,9 @@ def replay_schedule(sc, n: int, applied_steps, applied_v) -> tuple[Series, int]:
             k += done
             if done < m:
                 return ser.truncated(k), code
+        if progress is not None and k - shown >= 10_000:
+            progress(k)
+            shown = k
         if i < len(vals) and edge < n:
             v = float(vals[i])
             i += 1
@@ -138,12 +143,13 @@ def run_with_latency(sc, duration_s: float, latency_s: float) -> tuple[Series, i
     return ser, code
 
 
-def replay_realtime(bag_path):
+def replay_realtime(bag_path, progress: bool = False):
     """Re-run a real-time recording in-process with its recorded schedule of applied piezo
     commands: ``(replayed series, recorded series, [fields that differ])``.  The plant and the
     RF controller are those of the recorded resolved parameters; the only nondeterminism of a
     real-time run (when the tuner's answers arrived) is in the schedule, so the list is empty.
-    BagError for a bag that is not a real-time recording."""
+    BagError for a bag that is not a real-time recording.  ``progress``: show the messages
+    read and the steps re-run (``sim.progress``)."""
 
 
     info = bag_info(bag_path)
@@ -160,12 +166,12 @@ def replay_realtime(bag_path):
         except ConfigError as e:
             raise BagError(f'{bag_path}: recorded parameters: {e}') from None
     dt = ts_ns(sc.plant.ts_s)
-    steps, vals = [], []
-    for _topic, _typ, t_ns, raw in read_raw_messages(bag_path, [T.PIEZO_APPLIED]):
-        steps.append(t_ns // dt)
-        vals.append(dec(raw).x)
-    rec = series_from_bag(bag_path)
-    ser, _code = replay_schedule(sc, len(rec), steps, vals)
+    applied = read_vector3_columns(bag_path, [T.PIEZO_APPLIED])[T.PIEZO_APPLIED]
+    steps, vals = applied.log_ns // dt, applied.x
+    rec = series_from_bag(bag_path, progress=progress)
+    with Progress(len(rec), f're-running {bag_path}', 'step', enabled=progress) as bar:
+        ser, _code = replay_schedule(sc, len(rec), steps, vals, progress=bar.update_to)
+        bar.update_to(len(rec))
     differ = [f for f in rec.data if f != 't_s' and not np.array_equal(
         ser.data[f][:len(rec)], rec.data[f], equal_nan=True)]
     if len(ser) != len(rec):
