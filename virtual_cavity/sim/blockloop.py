@@ -82,3 +82,40 @@ def run_block(mf, mi, sf, si, rec, normals, inj, n_total, offset0,
         if code != core.OK:
             return i + 1, -code
     return n, core.HEALTHY
+
+
+@kernel
+def run_schedule(mf, mi, sf, si, rec, normals, inj, n_total, offset0, llrf_kind, lp, ls, tp,
+                 tst, rate_divider, hold, cp, cs, t_a, probe, fwd, refl, drive, det_a, lor_a,
+                 mic_a, pz_a, pv_a, n, edges, values, e):
+    """:func:`run_block` (``tuner_external``) for ``n`` steps with a schedule of piezo commands:
+    ``values[i]`` [V] in force from step ``edges[i]`` on (increasing), the piezo command before
+    the first edge of the block ``hold[HOLD_PIEZO_V]``; ``e``: the first edge not applied yet.
+
+    Each step has the arithmetic of :func:`run_block` with the command in force set between
+    its calls (a schedule of many edges without a Python call per edge: the replay of a
+    real-time recording).  Returns ``(done, code, e)``: as :func:`run_block`, and the next
+    edge; a code other than stepcore.HEALTHY ends the block.
+    """
+    done = 0
+    code = core.HEALTHY
+    m_edges = edges.shape[0]
+    random = normals.shape[0] > 1
+    while done < n:
+        k = si[core.K]
+        while e < m_edges and edges[e] <= k:
+            hold[HOLD_PIEZO_V] = values[e]
+            e += 1
+        m = n - done
+        if e < m_edges and edges[e] - k < m:
+            m = edges[e] - k
+        rows = normals[done:] if random else normals
+        got, code = run_block(mf, mi, sf, si, rec, rows, inj, n_total, offset0, llrf_kind,
+                              lp, ls, tp, tst, rate_divider, 1, hold, cp, cs, t_a[done:],
+                              probe[done:], fwd[done:], refl[done:], drive[done:],
+                              det_a[done:], lor_a[done:], mic_a[done:], pz_a[done:],
+                              pv_a[done:], m)
+        done += got
+        if code != core.HEALTHY:
+            break
+    return done, code, e

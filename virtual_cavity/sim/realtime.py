@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block
+from virtual_cavity.model.stepcore import HEALTHY
+from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block, run_schedule
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import DivergenceCheck, _block_arrays, compiled_controllers, make_objects
 from virtual_cavity.sim.recording import series_from_bag, ts_ns
@@ -29,6 +30,10 @@ from virtual_cavity.sim.series import Series
 from virtual_cavity.sim.progress import Progress
 from virtual_cavity.storage.bag import BagError, bag_info
 from virtual_cavity.storage.columns import read_vector3_columns
+
+
+#: steps of one compiled call of :func:`replay_schedule` (its progress is shown between them)
+SCHEDULE_BLOCK_STEPS = 20_000
 
 
 class HeldPiezoLoop:
@@ -60,6 +65,18 @@ class HeldPiezoLoop:
         """The next step of the plant."""
         return self.plant.k
 
+    def advance_schedule(self, out: Series, m: int, edges: np.ndarray, values: np.ndarray,
+                         e: int) -> tuple[int, int, int]:
+        """m steps into ``out`` with the piezo command ``values[i]`` [V] in force from step
+        ``edges[i]`` on (int64, increasing; the command before: the last one in force), the
+        edges from ``e`` on not applied yet; returns ``(done, code, next e)``
+        (:func:`virtual_cavity.sim.blockloop.run_schedule`, one compiled call)."""
+        p, lc, tc = self.plant, self.llrf, self.tuner
+        return run_schedule(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), self._inj,
+                            self.n_total, self._offset0, lc.kind, lc.prm, lc.st, tc.prm, tc.st,
+                            self.sc.tuner.rate_divider, self._hold, self.check.cp,
+                            self.check.cs, *_block_arrays(out), m, edges, values, e)
+
     def advance(self, out: Series, m: int, piezo_v: float) -> tuple[int, int]:
         """m steps with the piezo command ``piezo_v`` [V] into ``out`` (m samples or more);
         returns ``(done, code)`` as :func:`run_block` (code != stepcore.HEALTHY: stop)."""
@@ -77,32 +94,26 @@ def replay_schedule(sc, n: int, applied_steps, applied_v, progress=None) -> tupl
 
     The steps must increase.  With the same scenario, seed and RF controller this is the
     series of the real-time run that recorded the schedule, bit for bit (the block lengths do
-    not change a step's arithmetic).  ``progress``: called with the steps done so far (about
-    every 10 000 steps).
+    not change a step's arithmetic).  ``progress``: called with the steps done so far (every
+    ``SCHEDULE_BLOCK_STEPS``).  A divergence or a refused step ends the series after its
+    sample, as it ends the real-time run.
     """
-    steps = np.asarray(applied_steps, dtype=np.int64)
-    vals = np.asarray(applied_v, dtype=float)
+    steps = np.ascontiguousarray(applied_steps, dtype=np.int64)
+    vals = np.ascontiguousarray(applied_v, dtype=float)
     if len(steps) != len(vals) or np.any(np.diff(steps) <= 0) or (len(steps) and steps[0] < 0):
         raise ValueError('applied_steps must increase from 0 on, one value per step')
     loop = HeldPiezoLoop(sc, n)
     ser = Series.empty(n, sc.plant.ts_s)
-    edges = [int(s) for s in steps if s < n] + [n]
-    k, v, i = 0, 0.0, 0
-    code = shown = 0
-    for edge in edges:
-        while k < edge:
-            m = edge - k
-            view = Series(ser.ts_s, {f: a[k:k + m] for f, a in ser.data.items()})
-            done, code = loop.advance(view, m, v)
-            k += done
-            if done < m:
-                return ser.truncated(k), code
-        if progress is not None and k - shown >= 10_000:
+    k, e, code = 0, 0, 0
+    while k < n:
+        m = min(SCHEDULE_BLOCK_STEPS, n - k)
+        view = Series(ser.ts_s, {f: a[k:k + m] for f, a in ser.data.items()})
+        done, code, e = loop.advance_schedule(view, m, steps, vals, e)
+        k += done
+        if code != HEALTHY:
+            return ser.truncated(k), code
+        if progress is not None:
             progress(k)
-            shown = k
-        if i < len(vals) and edge < n:
-            v = float(vals[i])
-            i += 1
     return ser, code
 
 

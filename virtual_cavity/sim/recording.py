@@ -500,8 +500,20 @@ SERIES_TOPICS = (
 )
 
 
+def _increasing(a: np.ndarray) -> bool:
+    """``a`` increases strictly (a recording's stamps, written step by step)."""
+    return len(a) < 2 or bool(np.all(a[1:] > a[:-1]))
+
+
+def _distinct(stamps: np.ndarray) -> np.ndarray:
+    """The distinct stamps, sorted (``np.unique``; without its sort when they increase)."""
+    return stamps if _increasing(stamps) else np.unique(stamps)
+
+
 def _last_per_stamp(stamps: np.ndarray):
     """(the distinct stamps, sorted; the index of the last message of each) of a topic."""
+    if _increasing(stamps):
+        return stamps, np.arange(len(stamps))
     rev = stamps[::-1]
     uniq, first_in_rev = np.unique(rev, return_index=True)
     return uniq, len(stamps) - 1 - first_in_rev
@@ -510,6 +522,14 @@ def _last_per_stamp(stamps: np.ndarray):
 def _fill_fields(d, entry: SeriesTopic, cols, stamps: np.ndarray) -> None:
     """Set the series fields of one table entry from its topic's columns at the rows
     ``stamps`` (the last message of a stamp wins, as a dict keyed by stamp)."""
+    if np.array_equal(cols.stamp_ns, stamps):      # a message at every row: copies
+        for field, values in ((entry.x, cols.x), (entry.y, cols.y), (entry.z, cols.z)):
+            if field is not None:
+                d[field][:] = values
+        if entry.complex is not None:
+            d[entry.complex].real[:] = cols.x
+            d[entry.complex].imag[:] = cols.y
+        return
     uniq, last = _last_per_stamp(cols.stamp_ns)
     pos = np.searchsorted(uniq, stamps)
     found = pos < len(uniq)
@@ -556,7 +576,7 @@ def series_from_bag(path, progress: bool = False, compiled: bool = True) -> Seri
     with Progress(total, f'reading {path}', 'message', enabled=progress) as bar:
         cols = read_vector3_columns(path, topics, compiled=compiled, progress=bar.update)
         bar.update_to(total)
-    stamps = np.unique(cols[T.PROBE].stamp_ns)
+    stamps = _distinct(cols[T.PROBE].stamp_ns)
     if not len(stamps):
         raise BagError(f'{path}: no /cavity/probe messages: not a run recording')
     n = len(stamps)

@@ -30,37 +30,26 @@ SCAN_IRREGULAR = 1
 
 
 @kernel
+def _byte(buf, pos, b):
+    """``buf[pos + b]`` as uint64, indexed without numba's negative-index wrap-around (which
+    keeps LLVM from merging the byte loads of :func:`get_u64` into one load: 3x slower)."""
+    return np.uint64(buf[np.uint64(pos) + np.uint64(b)])
+
+
+@kernel
 def get_u64(buf, pos):
     """The uint64 at ``buf[pos:pos + 8]``, little-endian."""
-    v = np.uint64(0)
-    for b in range(7, -1, -1):
-        v = (v << np.uint64(8)) | np.uint64(buf[pos + b])
-    return v
+    return (_byte(buf, pos, 0) | (_byte(buf, pos, 1) << np.uint64(8))
+            | (_byte(buf, pos, 2) << np.uint64(16)) | (_byte(buf, pos, 3) << np.uint64(24))
+            | (_byte(buf, pos, 4) << np.uint64(32)) | (_byte(buf, pos, 5) << np.uint64(40))
+            | (_byte(buf, pos, 6) << np.uint64(48)) | (_byte(buf, pos, 7) << np.uint64(56)))
 
 
 @kernel
 def get_u32(buf, pos):
     """The uint32 at ``buf[pos:pos + 4]``, little-endian (as int64)."""
-    return (np.int64(buf[pos]) | (np.int64(buf[pos + 1]) << 8) | (np.int64(buf[pos + 2]) << 16)
-            | (np.int64(buf[pos + 3]) << 24))
-
-
-@kernel
-def _same_frame(buf, start, length, frames, frame_len, s):
-    """The frame_id ``buf[start:start + length]`` is slot ``s``'s (kept at its first message)."""
-    if frame_len[s] < 0:
-        if length > frames.shape[1]:
-            return False
-        for b in range(length):
-            frames[s, b] = buf[start + b]
-        frame_len[s] = length
-        return True
-    if frame_len[s] != length:
-        return False
-    for b in range(length):
-        if frames[s, b] != buf[start + b]:
-            return False
-    return True
+    return np.int64(_byte(buf, pos, 0) | (_byte(buf, pos, 1) << np.uint64(8))
+                    | (_byte(buf, pos, 2) << np.uint64(16)) | (_byte(buf, pos, 3) << np.uint64(24)))
 
 
 @kernel
@@ -70,7 +59,7 @@ def scan_vector3_chunk(buf, slot_of_cid, base, cap, fill, frames, frame_len, log
 
     ``slot_of_cid[cid]``: the column slot of channel ``cid`` (-1: not wanted); slot ``s``
     owns rows ``base[s] .. base[s] + cap[s] - 1`` of ``log_ns``, ``stamp_ns`` (int64) and
-    ``xyz`` (float64, (rows, 3)), of which ``fill[s]`` are filled (updated here, in record
+    ``xyz`` (float64, (3, rows): x, y, z), of which ``fill[s]`` are filled (updated here, in record
     order).  ``frames[s, :frame_len[s]]``: the frame_id of slot ``s`` (``frame_len[s]`` -1:
     none yet; set by its first message).  Returns ``(status, messages decoded)``: status
     SCAN_OK, or SCAN_IRREGULAR (see the module doc; the columns are then partial).
@@ -100,9 +89,21 @@ def scan_vector3_chunk(buf, slot_of_cid, base, cap, fill, frames, frame_len, log
                 strlen = get_u32(buf, d + 12)
                 end = 16 + strlen
                 off = 4 + ((end - 4) + 7) // 8 * 8
-                if off + 24 > m or not _same_frame(buf, d + 16, max(strlen - 1, 0), frames,
-                                                   frame_len, s):
+                if off + 24 > m:
                     return SCAN_IRREGULAR, got
+                flen = max(strlen - 1, 0)       # the frame_id without its NUL
+                if frame_len[s] < 0:                 # the first message of the slot
+                    if flen > frames.shape[1]:
+                        return SCAN_IRREGULAR, got
+                    for b in range(flen):
+                        frames[s, b] = buf[d + 16 + b]
+                    frame_len[s] = flen
+                elif frame_len[s] != flen:
+                    return SCAN_IRREGULAR, got
+                else:
+                    for b in range(flen):
+                        if frames[s, b] != buf[d + 16 + b]:
+                            return SCAN_IRREGULAR, got
                 i = fill[s]
                 if i >= cap[s]:
                     return SCAN_IRREGULAR, got
@@ -114,7 +115,7 @@ def scan_vector3_chunk(buf, slot_of_cid, base, cap, fill, frames, frame_len, log
                 stamp_ns[k] = sec * 1_000_000_000 + get_u32(buf, d + 8)
                 for f in range(3):
                     cell[0] = get_u64(buf, d + off + 8 * f)
-                    xyz[k, f] = val[0]
+                    xyz[f, k] = val[0]
                 fill[s] = i + 1
                 got += 1
         pos += 9 + size

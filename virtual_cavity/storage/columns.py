@@ -79,7 +79,7 @@ def _general_file(path: Path, topics: list[str], out: dict[str, dict], progress)
         o = out[topic]
         o['log_ns'].append(np.array(log, dtype=np.int64))
         o['stamp_ns'].append(np.array(stamp, dtype=np.int64))
-        o['xyz'].append(np.array(xyz, dtype=np.float64).reshape(-1, 3))
+        o['xyz'].append(np.array(xyz, dtype=np.float64).reshape(-1, 3).T)
         if o['frame_id'] is None and topic in frames:
             o['frame_id'] = frames[topic]
 
@@ -113,6 +113,20 @@ def _chunk_bytes(mm, ci, size: int) -> np.ndarray:
     if len(raw) != usize:
         raise _Irregular
     return np.frombuffer(raw, dtype=np.uint8)
+
+
+def _map(f, whole: bool):
+    """The open file ``f`` mapped read-only; ``whole`` (most of it is read): its pages read in
+    at once where the system can (MAP_POPULATE: else a fault per 4 KiB page, about as long as
+    the decoding)."""
+    populate = getattr(mmap, 'MAP_POPULATE', 0)
+    if whole and populate and hasattr(mmap, 'MAP_SHARED'):
+        try:
+            return mmap.mmap(f.fileno(), 0, flags=mmap.MAP_SHARED | populate,
+                             prot=mmap.PROT_READ)
+        except OSError:
+            pass
+    return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
 
 
 def _plan(summary, topics: list[str]):
@@ -151,13 +165,15 @@ def _compiled_file(path: Path, topics: list[str], out: dict[str, dict], progress
     rows = int(cap.sum())
     log_ns = np.empty(rows, dtype=np.int64)
     stamp_ns = np.empty(rows, dtype=np.int64)
-    xyz = np.empty((rows, 3), dtype=np.float64)
+    xyz = np.empty((3, rows), dtype=np.float64)
     fill = np.zeros(len(topics), dtype=np.int64)
     frames = np.zeros((len(topics), FRAME_MAX), dtype=np.uint8)
     frame_len = np.full(len(topics), -1, dtype=np.int64)
     with open(path, 'rb') as f:
         size = path.stat().st_size
-        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b''
+        covered = sum(ci.chunk_length for ci in chunks)
+        mapped = bool(chunks) and size > 0
+        mm = _map(f, 2 * covered >= size) if mapped else b''
         try:
             for ci in chunks:
                 buf = _chunk_bytes(mm, ci, size)
@@ -169,7 +185,7 @@ def _compiled_file(path: Path, topics: list[str], out: dict[str, dict], progress
                 if progress is not None:
                     progress(got)
         finally:
-            if size:
+            if mapped:
                 mm.close()
     if not np.array_equal(fill, cap):
         raise _Irregular
@@ -187,9 +203,16 @@ def _compiled_file(path: Path, topics: list[str], out: dict[str, dict], progress
         o = out[topic]
         o['log_ns'].append(t[order])
         o['stamp_ns'].append(stamp_ns[sl][order])
-        o['xyz'].append(xyz[sl][order])
+        o['xyz'].append(xyz[:, sl][:, order])
         if o['frame_id'] is None and names[s] is not None:
             o['frame_id'] = names[s]
+
+
+def _joined(parts: list, empty: np.ndarray) -> np.ndarray:
+    """The parts (one per storage file) end to end along their last axis (no copy of one)."""
+    if not parts:
+        return empty
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
 
 
 def read_vector3_columns(path: PathLike, topics: Sequence[str], compiled: bool = True,
@@ -229,10 +252,10 @@ def read_vector3_columns(path: PathLike, topics: Sequence[str], compiled: bool =
                 out[t]['frame_id'] = part[t]['frame_id']
     result = {}
     for t, o in out.items():
-        xyz = np.concatenate(o['xyz']) if o['xyz'] else np.empty((0, 3))
+        xyz = _joined(o['xyz'], np.empty((3, 0)))
         result[t] = Vector3Columns(
-            np.concatenate(o['log_ns']) if o['log_ns'] else np.empty(0, dtype=np.int64),
-            np.concatenate(o['stamp_ns']) if o['stamp_ns'] else np.empty(0, dtype=np.int64),
-            np.ascontiguousarray(xyz[:, 0]), np.ascontiguousarray(xyz[:, 1]),
-            np.ascontiguousarray(xyz[:, 2]), o['frame_id'] or '')
+            _joined(o['log_ns'], np.empty(0, dtype=np.int64)),
+            _joined(o['stamp_ns'], np.empty(0, dtype=np.int64)),
+            np.ascontiguousarray(xyz[0]), np.ascontiguousarray(xyz[1]),
+            np.ascontiguousarray(xyz[2]), o['frame_id'] or '')
     return result

@@ -17,7 +17,8 @@ import yaml
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader, make_reader
-from mcap.records import Header
+from mcap.records import Header, Metadata
+from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 
 from virtual_cavity.storage.layout import (
@@ -30,6 +31,7 @@ from virtual_cavity.storage.layout import (
     PROFILE,
     ROSBAG2_RECORD,
     STORAGE_IDENTIFIER,
+    _U64,
     BagError, PathLike, load_yaml)
 
 
@@ -153,13 +155,55 @@ def _validate_mcap(path: Path):
                 raise BagError(f'{path} is truncated (no footer/summary: the recording was '
                                'interrupted); recover it with `vcav bag recover BAG --out DIR` '
                                '(virtual_cavity.storage.bag.recover_bag())')
-            f.seek(0)
-            summary = SeekingReader(f, record_size_limit=size).get_summary()
+            summary = _summary(f, size, _U64.unpack_from(tail, 9)[0])
     except BagError:
         raise
     except _mcap_errors() as e:
         raise BagError(f'{path}: corrupt MCAP summary: {type(e).__name__}: {e}') from None
     return header, summary
+
+
+#: parsed MCAP summaries by the exact bytes they were parsed from (the summary section to the
+#: end of the file): a command that reads one bag in several steps (bag_info, then the
+#: messages) parses its summary once, and a file whose summary changed is parsed again
+_SUMMARIES: dict[bytes, Any] = {}
+#: summaries kept (the oldest goes first)
+SUMMARY_CACHE_ENTRIES = 8
+
+
+def _summary(f, size: int, summary_start: int):
+    """The summary of the open MCAP file ``f`` of ``size`` bytes (mcap's SeekingReader, or the
+    same object parsed before from the same bytes)."""
+    key = None
+    if 0 < summary_start < size:
+        f.seek(summary_start)
+        key = f.read(size - summary_start)
+        hit = _SUMMARIES.get(key)
+        if hit is not None:
+            return hit
+    f.seek(0)
+    summary = SeekingReader(f, record_size_limit=size).get_summary()
+    if key is not None and summary is not None:
+        while len(_SUMMARIES) >= SUMMARY_CACHE_ENTRIES:
+            del _SUMMARIES[next(iter(_SUMMARIES))]
+        _SUMMARIES[key] = summary
+    return summary
+
+
+def _metadata_records(f, summary) -> list:
+    """The Metadata records of the open MCAP file ``f`` (as mcap's
+    ``SeekingReader.iter_metadata``, with the summary already read)."""
+    if summary is None:
+        f.seek(0)
+        return list(SeekingReader(f).iter_metadata())
+    out = []
+    for index in summary.metadata_indexes:
+        f.seek(index.offset)
+        record = next(StreamReader(f, skip_magic=True).records)
+        if not isinstance(record, Metadata):
+            raise McapError(f'expected a metadata record, got {type(record)}')
+        out.append(record)
+    return out
 
 
 def _scan_statistics(path: Path):
@@ -211,7 +255,7 @@ def bag_info(path: PathLike) -> dict[str, Any]:
                 counts, n = dict(st.channel_message_counts), st.message_count
                 t0, t1 = (st.message_start_time, st.message_end_time) if n else (None, None)
             with open(p, 'rb') as f:
-                metas = list(SeekingReader(f).iter_metadata())
+                metas = _metadata_records(f, summary)
         except _mcap_errors() as e:
             raise BagError(f'{p}: cannot read MCAP: {type(e).__name__}: {e}') from None
         for cid in sorted(channels):
