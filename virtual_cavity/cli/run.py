@@ -297,10 +297,11 @@ def _run_inprocess_streamed(sc, duration, out: Path, bag: bool, progress: bool,
             shutil.rmtree(out / 'bag')
         try:
             # local: start-up of vcav (the layers of a command load when it runs)
-            from virtual_cavity.sim.recording import recording_topics
+            from virtual_cavity.sim.recording import RUN_CHUNK_SIZE, recording_topics
             opts = bag_options or {}
             bag_sink = BagSink(out / 'bag', sc, 'inprocess', compression=opts.get('compression'),
-                               topics=recording_topics(opts.get('analysis', True)))
+                               topics=recording_topics(opts.get('analysis', True)),
+                               chunk_size=RUN_CHUNK_SIZE, direct_io=True)
         except BaseException:
             restore()
             raise

@@ -35,6 +35,7 @@ from virtual_cavity.sim.progress import Progress
 from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.columns import read_vector3_columns
 from virtual_cavity.storage.bag import (
+    DEFAULT_CHUNK_SIZE,
     BagError,
     BagWriter,
     bag_info,
@@ -128,6 +129,10 @@ def add_status_topic(writer) -> None:
                      qos_profile_yaml(depth=1, durability='transient_local'))
 
 
+#: the chunk size [bytes] of a run recorded in-process: 4 MiB (about 60 ms of a 100 kHz run)
+#: instead of the 256 KiB of a node's recording, which ends a chunk every 4 ms of such a run;
+#: a chunk costs about 90 us of the writer's Python beside its bytes (0.24 us per step)
+RUN_CHUNK_SIZE = 4 << 20
 #: blocks a background BagSink holds before write_block waits for the writer (bounded memory)
 QUEUE_BLOCKS = 4
 
@@ -164,7 +169,8 @@ class BagSink:
                  background: bool = True, compression: str | None = None,
                  topics=None, rate_divider: int | None = None,
                  provenance_record: dict[str, str] | None = None, extra_topics=(),
-                 ts_s: float | None = None):
+                 ts_s: float | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 direct_io: bool = False):
         """``topics``: the recorded topics (default RECORDED_TOPICS; see
         :func:`recording_topics`), /cavity/probe always among them; ``compression``: chunk
         compression (None, 'zstd', 'lz4'); ``rate_divider``: the tuner's (default the
@@ -172,7 +178,9 @@ class BagSink:
         ``sc``); ``extra_topics``: ``(name, type)`` of topics written message by message with
         :meth:`write_message` (after the table topics).  ``sc`` may be None (a recording of
         recorded messages, :meth:`write_messages`: a replay) when ``provenance_record``,
-        ``rate_divider`` and ``ts_s`` [s] are given."""
+        ``rate_divider`` and ``ts_s`` [s] are given.  ``chunk_size`` [bytes]: the MCAP chunks'
+        (:data:`RUN_CHUNK_SIZE` for a run in-process at many times real time); ``direct_io``:
+        the file written around the page cache (:class:`BagWriter`)."""
         self.sc = sc
         self.div = sc.tuner.rate_divider if rate_divider is None else int(rate_divider)
         self.clock_every = clock_every
@@ -185,7 +193,8 @@ class BagSink:
         self.topics = tuple(t for t in RECORDED_TOPICS if t in wanted)
         name = sc.name if sc is not None else (provenance_record or {}).get('scenario', '')
         self.writer = BagWriter(bag_dir, metadata={'scenario': name, 'engine': engine},
-                                compression=compression)
+                                compression=compression, chunk_size=chunk_size,
+                                direct_io=direct_io)
         qos = qos_profile_yaml(depth=T.QOS_DEPTH)
         for topic in self.topics:
             self.writer.add_topic(topic, T.TYPES[topic], qos)

@@ -26,12 +26,57 @@ INDEX_FIELDS = 3
 
 
 @kernel
+def _at(pos, b):
+    """The index ``pos + b`` as uint64: numba then does not test it for a negative index
+    (the wrap-around test keeps LLVM from merging the byte stores of :func:`put_u64` into one
+    store and from vectorising :func:`put_bytes`: the encoding was 5x slower with it)."""
+    return np.uint64(pos) + np.uint64(b)
+
+
+@kernel
 def put_u64(buf, pos, value):
     """Store ``value`` (uint64) at ``buf[pos:pos + 8]``, little-endian."""
     v = np.uint64(value)
-    for b in range(8):
-        buf[pos + b] = np.uint8(v & np.uint64(0xFF))
-        v = v >> np.uint64(8)
+    m = np.uint64(0xFF)
+    buf[_at(pos, 0)] = np.uint8(v & m)
+    buf[_at(pos, 1)] = np.uint8((v >> np.uint64(8)) & m)
+    buf[_at(pos, 2)] = np.uint8((v >> np.uint64(16)) & m)
+    buf[_at(pos, 3)] = np.uint8((v >> np.uint64(24)) & m)
+    buf[_at(pos, 4)] = np.uint8((v >> np.uint64(32)) & m)
+    buf[_at(pos, 5)] = np.uint8((v >> np.uint64(40)) & m)
+    buf[_at(pos, 6)] = np.uint8((v >> np.uint64(48)) & m)
+    buf[_at(pos, 7)] = np.uint8((v >> np.uint64(56)) & m)
+
+
+@kernel
+def put_u32(buf, pos, value):
+    """Store the low 32 bits of ``value`` (uint64) at ``buf[pos:pos + 4]``, little-endian."""
+    v = np.uint64(value)
+    m = np.uint64(0xFF)
+    buf[_at(pos, 0)] = np.uint8(v & m)
+    buf[_at(pos, 1)] = np.uint8((v >> np.uint64(8)) & m)
+    buf[_at(pos, 2)] = np.uint8((v >> np.uint64(16)) & m)
+    buf[_at(pos, 3)] = np.uint8((v >> np.uint64(24)) & m)
+
+
+@kernel
+def put_bytes(buf, pos, src, start, count):
+    """``buf[pos:pos + count] = src[start:start + count]`` (uint8 arrays)."""
+    for b in range(np.uint64(count)):
+        buf[_at(pos, b)] = src[_at(start, b)]
+
+
+@kernel
+def put_head(buf, pos, cid, size, log_time, publish_time):
+    """The head of a Message record (opcode 5, record length, channel ``cid``, sequence 0, log
+    and publish time) of ``size`` data bytes at ``buf[pos:pos + MSG_HEAD_BYTES]``."""
+    buf[_at(pos, 0)] = 5
+    put_u64(buf, pos + 1, MSG_HEAD_BYTES - 9 + size)
+    buf[_at(pos, 9)] = np.uint8(cid & 0xFF)
+    buf[_at(pos, 10)] = np.uint8((cid >> 8) & 0xFF)
+    put_u32(buf, pos + 11, 0)
+    put_u64(buf, pos + 15, log_time)
+    put_u64(buf, pos + 23, publish_time)
 
 
 @kernel
@@ -49,22 +94,14 @@ def lay_rows(buf, fill, limit, flat, col_base, col_width, col_cid, row_of, log_n
     """
     n = log_ns.shape[0]
     m = col_cid.shape[0]
-    head = np.zeros(MSG_HEAD_BYTES, dtype=np.uint8)    # opcode 5, sequence 0
-    head[0] = 5
     while r < n:
-        put_u64(head, 15, log_ns[r])
-        put_u64(head, 23, pub_ns[r])
         while j < m:
             p = row_of[j, r]
             if p >= 0:
                 w = col_width[j]
                 cid = col_cid[j]
-                put_u64(head, 1, MSG_HEAD_BYTES - 9 + w)
-                head[9] = np.uint8(cid & 0xFF)
-                head[10] = np.uint8((cid >> 8) & 0xFF)
-                buf[fill:fill + MSG_HEAD_BYTES] = head
-                src = col_base[j] + p * w
-                buf[fill + MSG_HEAD_BYTES:fill + MSG_HEAD_BYTES + w] = flat[src:src + w]
+                put_head(buf, fill, cid, w, log_ns[r], pub_ns[r])
+                put_bytes(buf, fill + MSG_HEAD_BYTES, flat, col_base[j] + p * w, w)
                 index[n_index, 0] = cid
                 index[n_index, 1] = log_ns[r]
                 index[n_index, 2] = fill
@@ -150,33 +187,26 @@ def lay_template_rows(buf, fill, limit, tpl, tpl_base, tpl_width, col_cid, stamp
     """
     n = log_ns.shape[0]
     m = col_cid.shape[0]
-    head = np.zeros(MSG_HEAD_BYTES, dtype=np.uint8)
-    head[0] = 5
     cell = np.empty(1, dtype=np.float64)
     bits = cell.view(np.uint64)
     while r < n:
         t = np.uint64(log_ns[r])
+        pub = np.uint64(pub_ns[r])
         sec = np.uint64(t // np.uint64(1_000_000_000))
         nsec = np.uint64(t % np.uint64(1_000_000_000))
-        put_u64(head, 15, t)
-        put_u64(head, 23, pub_ns[r])
         while j < m:
             if present[j, r]:
                 w = tpl_width[j]
                 cid = col_cid[j]
-                put_u64(head, 1, MSG_HEAD_BYTES - 9 + w)
-                head[9] = np.uint8(cid & 0xFF)
-                head[10] = np.uint8((cid >> 8) & 0xFF)
-                buf[fill:fill + MSG_HEAD_BYTES] = head
+                put_head(buf, fill, cid, w, t, pub)
                 dst = fill + MSG_HEAD_BYTES
-                src = tpl_base[j]
-                buf[dst:dst + w] = tpl[src:src + w]
-                for s in range(2):
-                    o = stamp_off[j, s]
-                    if o >= 0:
-                        v = sec if s == 0 else nsec
-                        for b in range(4):
-                            buf[dst + o + b] = np.uint8((v >> np.uint64(8 * b)) & np.uint64(0xFF))
+                put_bytes(buf, dst, tpl, tpl_base[j], w)
+                o = stamp_off[j, 0]
+                if o >= 0:
+                    put_u32(buf, dst + o, sec)
+                o = stamp_off[j, 1]
+                if o >= 0:
+                    put_u32(buf, dst + o, nsec)
                 for f in range(3):
                     o = field_off[j, f]
                     k = field_src[j, f]

@@ -69,11 +69,20 @@ class _UnbufferedFile:
         self._behind = WRITE_BEHIND_BYTES if hasattr(os, 'posix_fadvise') else None
 
     def write(self, data) -> int:
-        view = memoryview(data)
-        total = len(view)
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
+        return self.writev((data,))
+
+    def writev(self, parts) -> int:
+        """Write the buffers ``parts`` one after the other (one system call, no joined copy)."""
+        views = [memoryview(p).cast('B') for p in parts]
+        views = [v for v in views if len(v)]
+        total = sum(len(v) for v in views)
+        while views:
+            n = os.writev(self._fd, views) if len(views) > 1 else os.write(self._fd, views[0])
+            while views and n >= len(views[0]):
+                n -= len(views[0])
+                views.pop(0)
+            if views:
+                views[0] = views[0][n:]
         self._pos += total
         if self._behind is not None and self._pos >= self._behind:
             step = WRITE_BEHIND_BYTES
@@ -315,7 +324,7 @@ class _McapChunkWriter:
             compressed_size=len(compressed), uncompressed_size=len(data)))
         self._t_min = tmin if self._t_min is None else min(tmin, self._t_min)
         self._t_max = tmax if self._t_max is None else max(tmax, self._t_max)
-        self._sink.write(b''.join((head, compressed, out[:size])))
+        self._sink.writev((head, compressed, out[:size]))
         self._new_chunk()
 
     # -- state --------------------------------------------------------------------------------

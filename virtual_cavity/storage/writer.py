@@ -34,6 +34,7 @@ from virtual_cavity.storage.layout import (
     BagError,
     _dump_yaml,
     _parse_qos, PathLike)
+from virtual_cavity.storage.directio import open_direct
 from virtual_cavity.storage.mcap_writer import _compression, _compressor, _McapChunkWriter, _UnbufferedFile
 
 
@@ -70,10 +71,15 @@ class BagWriter:
     messages in numpy arrays (rows in order, a row's topics in order), without a Python loop
     per message.  All three are thread-safe (one lock) and produce the same bytes for the same
     messages: the MCAP records of mcap-python's Writer (see :class:`_McapChunkWriter`).
+
+    ``direct_io``: write the file around the page cache (O_DIRECT from aligned buffers, in a
+    thread: :mod:`virtual_cavity.storage.directio`), where the file system allows it; a killed
+    process then loses up to 8 MiB of its last chunks (:meth:`flush` writes them out).
     """
 
     def __init__(self, dir_path: PathLike, *, metadata: Mapping[str, Any] | None = None,
-                 chunk_size: int = DEFAULT_CHUNK_SIZE, compression: str | None = None):
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, compression: str | None = None,
+                 direct_io: bool = False):
 
         self._dir = Path(dir_path)
         if self._dir.exists():
@@ -94,7 +100,8 @@ class BagWriter:
         try:
             self._dir.mkdir(parents=True, exist_ok=True)
             self._file_name = f'{self._dir.name}_0.mcap'
-            self._sink = _UnbufferedFile(self._dir / self._file_name)
+            path = self._dir / self._file_name
+            self._sink = (open_direct(path) if direct_io else None) or _UnbufferedFile(path)
         except OSError as e:
             raise BagError(f'cannot create bag {self._dir}: {e}') from None
         try:
@@ -435,6 +442,7 @@ class BagWriter:
         self._check_open()
         with self._lock:
             self._mcap.finalize_chunk()
+            self._sink.flush()
 
     def close(self) -> None:
         """Finalise the MCAP file and write ``metadata.yaml``.  Idempotent."""
