@@ -71,8 +71,9 @@ class HeldPiezoLoop:
         ``edges[i]`` on (int64, increasing; the command before: the last one in force), the
         edges from ``e`` on not applied yet; returns ``(done, code, next e)``
         (:func:`virtual_cavity.sim.blockloop.run_schedule`, one compiled call)."""
-        p, lc, tc = self.plant, self.llrf, self.tuner
-        return run_schedule(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), self._inj,
+        p, lc, tc, me = self.plant, self.llrf, self.tuner, self.plant.meas
+        return run_schedule(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), me.mm, me.ms,
+                            p.measurement_normals(m), self._inj,
                             self.n_total, self._offset0, lc.kind, lc.prm, lc.st, tc.prm, tc.st,
                             self.sc.tuner.rate_divider, self._hold, self.check.cp,
                             self.check.cs, *_block_arrays(out), m, edges, values, e)
@@ -82,7 +83,9 @@ class HeldPiezoLoop:
         returns ``(done, code)`` as :func:`run_block` (code != stepcore.HEALTHY: stop)."""
         p, lc, tc = self.plant, self.llrf, self.tuner
         self._hold[HOLD_PIEZO_V] = piezo_v
-        return run_block(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), self._inj, self.n_total,
+        me = p.meas
+        return run_block(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), me.mm, me.ms,
+                         p.measurement_normals(m), self._inj, self.n_total,
                          self._offset0, lc.kind, lc.prm, lc.st, tc.prm, tc.st,
                          self.sc.tuner.rate_divider, 1, self._hold, self.check.cp,
                          self.check.cs, *_block_arrays(out), m)
@@ -146,8 +149,8 @@ def run_with_latency(sc, duration_s: float, latency_s: float) -> tuple[Series, i
         if done < m:
             return ser.truncated(k), code
         if k == sample + 1:
-            pending.append((sample + lat, float(tuner.step(sample * ts,
-                                                           float(ser.detuning_hz[sample])))))
+            det = float(ser.detuning_estimate_hz[sample])      # what the tuner node gets
+            pending.append((sample + lat, float(tuner.step(sample * ts, det))))
             sample += div
         while pending and pending[0][0] <= k:
             v = pending.pop(0)[1]
