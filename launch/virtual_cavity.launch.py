@@ -9,7 +9,8 @@ distributed`` does: the plan comes from ``virtual_cavity.launch.orchestrate.plan
 (no second copy of how parameters are resolved).  The run is written to ``<out>``: the bag in
 ``<out>/bag``, ``metrics.json``, ``series.npz``, ``params.yaml`` and the figures, as ``vcav
 run`` writes them (without the tuner-open-loop companion run).  ``ros2 launch`` exits 0 when the
-run has ended (completed, unstable or quench, as metrics.json says) and 1 when it failed.
+run has ended (completed, quench, or one of the unstable statuses: unstable, saturated,
+limit_cycle, degraded, as metrics.json says) and 1 when it failed.
 
 Arguments: ``scenario`` (1-5, a name or a YAML path; default 5), ``duration_s`` (simulated
 seconds; default: the scenario's), ``out`` (default ``out/launch``), ``external`` (comma-separated
@@ -97,7 +98,7 @@ def _nodes(context):
 
     def finish(event, ctx):
         # local: the outputs are vcav run's (analysis loads only at the end)
-        from virtual_cavity.cli.exits import EXIT_OK
+        from virtual_cavity.cli.exits import EXIT_OK, EXIT_UNSTABLE
         from virtual_cavity.cli.outputs import finish as write_outputs
         from virtual_cavity.launch.orchestrate import DistributedRunError, launch_result
         code = event.returncode
@@ -109,7 +110,7 @@ def _nodes(context):
             res = e.result
         status = write_outputs(sc, res, plan.base, time.perf_counter() - t0, None,
                                figures=figures and res.status != 'failed')
-        if status != EXIT_OK and res.status not in ('unstable', 'quench'):
+        if status not in (EXIT_OK, EXIT_UNSTABLE):      # ran to its end: exit 0 (metrics.json)
             raise RuntimeError(f'the run failed: {res.status}: {res.reason}')
         return [EmitEvent(event=Shutdown(reason=f'run {res.status}'))]
 

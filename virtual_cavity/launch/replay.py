@@ -33,7 +33,7 @@ from collections.abc import Callable, Mapping
 
 from virtual_cavity.launch.availability import ros2_missing
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.sim.config import (ConfigError, load_scenario, parse_override,
+from virtual_cavity.sim.config import (ConfigError, check_overrides, load_scenario, parse_override,
                                       write_ros_params_file)
 from virtual_cavity.wire.cdr import STAMP_OFFSET, STAMP_STRUCT, decode_vector3_stamped
 
@@ -120,13 +120,15 @@ def scan_bag(path) -> dict[str, object]:
 
 
 def node_scenario(scan, params_file=None, overrides: Mapping[str, object] | None = None,
-                  work_dir=None):
+                  work_dir=None, **report):
     """The scenario of the node under test: ``params_file`` (a scenario number or file), or
-    the recording's resolved parameters, with ``overrides``; ConfigError / BagError."""
+    the recording's resolved parameters, with ``overrides``; ConfigError / BagError.
+    ``report``: ``labels`` and ``warn`` of :func:`~virtual_cavity.sim.config.load_scenario`
+    (an override the node's algorithm does not use is said)."""
     from virtual_cavity.storage.bag import BagError  # local: start-up
 
     if params_file is not None:
-        return load_scenario(params_file, dict(overrides) if overrides else None)
+        return load_scenario(params_file, dict(overrides) if overrides else None, **report)
     prov = scan['info']['metadata'].get('run_provenance', {})
     text = prov.get('resolved_parameters')
     if not text:
@@ -136,7 +138,7 @@ def node_scenario(scan, params_file=None, overrides: Mapping[str, object] | None
     d.mkdir(parents=True, exist_ok=True)
     f = d / 'params_from_bag.yaml'
     f.write_text(text)
-    return load_scenario(f, dict(overrides) if overrides else None)
+    return load_scenario(f, dict(overrides) if overrides else None, **report)
 
 
 def run_replay(bag, into: str | None = None, params_file=None,
@@ -478,7 +480,7 @@ def _replay_realtime(args) -> int:
     from virtual_cavity.sim.realtime import replay_realtime  # local: start-up
     out = Path(args.out or 'out/replay')
     out.mkdir(parents=True, exist_ok=True)
-    ser, rec, differ = replay_realtime(args.bag)
+    ser, rec, differ = replay_realtime(args.bag, progress=not args.quiet)
     ser.save(out / 'series.npz')
     print(f'vcav replay: {args.bag} is a real-time recording: re-ran {len(ser)} steps in-process '
           f'with its {_applied_count(args.bag)} recorded piezo applications -> {out / "series.npz"}')
@@ -504,10 +506,12 @@ def cmd_replay(args) -> int:
     from virtual_cavity.storage.bag import BagError, bag_info  # local: start-up
 
     try:
-        overrides = {}
+        overrides, labels = {}, {}
         for item in args.set:
             k, v = parse_override(item)
             overrides[k] = v
+            labels[k] = f'--set {item}'
+        check_overrides(overrides, labels)      # each value's unit and range, named by its --set
         if args.real_time_factor < 0 or args.real_time_factor != args.real_time_factor:
             raise UsageError(f'--real-time-factor {args.real_time_factor}: must be >= 0')
         if args.domain is not None and not 0 <= args.domain <= 232:
@@ -517,7 +521,11 @@ def cmd_replay(args) -> int:
                               '--into llrf or --into tuner')
         if args.into is None and T.PIEZO_APPLIED in bag_info(args.bag)['topics']:
             return _replay_realtime(args)
-        scan_bag(args.bag)      # bad input is reported before anything starts
+        scan = scan_bag(args.bag)      # bad input is reported before anything starts
+        if args.into is not None:       # and an override that the node does not use is said
+            with tempfile.TemporaryDirectory(prefix='vcav-replay-') as tmp:
+                node_scenario(scan, args.params, overrides, tmp, labels=labels,
+                              warn=lambda s: print(f'vcav: warning: {s}', file=sys.stderr))
         why = ros2_missing()
         if why:
             raise UsageError(f'vcav replay plays the recording through ROS 2 nodes: {why}')

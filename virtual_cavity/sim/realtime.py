@@ -21,13 +21,19 @@ from pathlib import Path
 import numpy as np
 
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block
+from virtual_cavity.model.stepcore import HEALTHY
+from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block, run_schedule
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import DivergenceCheck, _block_arrays, compiled_controllers, make_objects
 from virtual_cavity.sim.recording import series_from_bag, ts_ns
 from virtual_cavity.sim.series import Series
-from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
-from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
+from virtual_cavity.sim.progress import Progress
+from virtual_cavity.storage.bag import BagError, bag_info
+from virtual_cavity.storage.columns import read_vector3_columns
+
+
+#: steps of one compiled call of :func:`replay_schedule` (its progress is shown between them)
+SCHEDULE_BLOCK_STEPS = 20_000
 
 
 class HeldPiezoLoop:
@@ -59,6 +65,19 @@ class HeldPiezoLoop:
         """The next step of the plant."""
         return self.plant.k
 
+    def advance_schedule(self, out: Series, m: int, edges: np.ndarray, values: np.ndarray,
+                         e: int) -> tuple[int, int, int]:
+        """m steps into ``out`` with the piezo command ``values[i]`` [V] in force from step
+        ``edges[i]`` on (int64, increasing; the command before: the last one in force), the
+        edges from ``e`` on not applied yet; returns ``(done, code, next e)``
+        (:func:`virtual_cavity.sim.blockloop.run_schedule`, one compiled call)."""
+        p, lc, tc, me = self.plant, self.llrf, self.tuner, self.plant.meas
+        return run_schedule(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), me.mm, me.ms,
+                            p.measurement_normals(m), self._inj,
+                            self.n_total, self._offset0, lc.kind, lc.prm, lc.st, tc.prm, tc.st,
+                            self.sc.tuner.rate_divider, self._hold, self.check.cp,
+                            self.check.cs, *_block_arrays(out), m, edges, values, e)
+
     def advance(self, out: Series, m: int, piezo_v: float) -> tuple[int, int]:
         """m steps with the piezo command ``piezo_v`` [V] into ``out`` (m samples or more);
         returns ``(done, code)`` as :func:`run_block` (code != stepcore.HEALTHY: stop)."""
@@ -72,34 +91,32 @@ class HeldPiezoLoop:
                          self.check.cs, *_block_arrays(out), m)
 
 
-def replay_schedule(sc, n: int, applied_steps, applied_v) -> tuple[Series, int]:
+def replay_schedule(sc, n: int, applied_steps, applied_v, progress=None) -> tuple[Series, int]:
     """Re-run ``n`` steps of scenario ``sc`` with the piezo command ``applied_v[i]`` [V] in force
     from step ``applied_steps[i]`` on (0 V before the first); returns ``(series, code)``.
 
     The steps must increase.  With the same scenario, seed and RF controller this is the
     series of the real-time run that recorded the schedule, bit for bit (the block lengths do
-    not change a step's arithmetic).
+    not change a step's arithmetic).  ``progress``: called with the steps done so far (every
+    ``SCHEDULE_BLOCK_STEPS``).  A divergence or a refused step ends the series after its
+    sample, as it ends the real-time run.
     """
-    steps = np.asarray(applied_steps, dtype=np.int64)
-    vals = np.asarray(applied_v, dtype=float)
+    steps = np.ascontiguousarray(applied_steps, dtype=np.int64)
+    vals = np.ascontiguousarray(applied_v, dtype=float)
     if len(steps) != len(vals) or np.any(np.diff(steps) <= 0) or (len(steps) and steps[0] < 0):
         raise ValueError('applied_steps must increase from 0 on, one value per step')
     loop = HeldPiezoLoop(sc, n)
     ser = Series.empty(n, sc.plant.ts_s)
-    edges = [int(s) for s in steps if s < n] + [n]
-    k, v, i = 0, 0.0, 0
-    code = 0
-    for edge in edges:
-        while k < edge:
-            m = edge - k
-            view = Series(ser.ts_s, {f: a[k:k + m] for f, a in ser.data.items()})
-            done, code = loop.advance(view, m, v)
-            k += done
-            if done < m:
-                return ser.truncated(k), code
-        if i < len(vals) and edge < n:
-            v = float(vals[i])
-            i += 1
+    k, e, code = 0, 0, 0
+    while k < n:
+        m = min(SCHEDULE_BLOCK_STEPS, n - k)
+        view = Series(ser.ts_s, {f: a[k:k + m] for f, a in ser.data.items()})
+        done, code, e = loop.advance_schedule(view, m, steps, vals, e)
+        k += done
+        if code != HEALTHY:
+            return ser.truncated(k), code
+        if progress is not None:
+            progress(k)
     return ser, code
 
 
@@ -140,12 +157,13 @@ def run_with_latency(sc, duration_s: float, latency_s: float) -> tuple[Series, i
     return ser, code
 
 
-def replay_realtime(bag_path):
+def replay_realtime(bag_path, progress: bool = False):
     """Re-run a real-time recording in-process with its recorded schedule of applied piezo
     commands: ``(replayed series, recorded series, [fields that differ])``.  The plant and the
     RF controller are those of the recorded resolved parameters; the only nondeterminism of a
     real-time run (when the tuner's answers arrived) is in the schedule, so the list is empty.
-    BagError for a bag that is not a real-time recording."""
+    BagError for a bag that is not a real-time recording.  ``progress``: show the messages
+    read and the steps re-run (``sim.progress``)."""
 
 
     info = bag_info(bag_path)
@@ -162,12 +180,12 @@ def replay_realtime(bag_path):
         except ConfigError as e:
             raise BagError(f'{bag_path}: recorded parameters: {e}') from None
     dt = ts_ns(sc.plant.ts_s)
-    steps, vals = [], []
-    for _topic, _typ, t_ns, raw in read_raw_messages(bag_path, [T.PIEZO_APPLIED]):
-        steps.append(t_ns // dt)
-        vals.append(dec(raw).x)
-    rec = series_from_bag(bag_path)
-    ser, _code = replay_schedule(sc, len(rec), steps, vals)
+    applied = read_vector3_columns(bag_path, [T.PIEZO_APPLIED])[T.PIEZO_APPLIED]
+    steps, vals = applied.log_ns // dt, applied.x
+    rec = series_from_bag(bag_path, progress=progress)
+    with Progress(len(rec), f're-running {bag_path}', 'step', enabled=progress) as bar:
+        ser, _code = replay_schedule(sc, len(rec), steps, vals, progress=bar.update_to)
+        bar.update_to(len(rec))
     differ = [f for f in rec.data if f != 't_s' and not np.array_equal(
         ser.data[f][:len(rec)], rec.data[f], equal_nan=True)]
     if len(ser) != len(rec):
