@@ -24,7 +24,7 @@ import tempfile
 from pathlib import Path
 
 from virtual_cavity.sim.config import load_scenario
-from virtual_cavity.launch.orchestrate import run_distributed
+from virtual_cavity.orchestration.orchestrate import run_distributed
 
 #: the repository root: ``python -m benchmarks.pingpong_node`` is found from there
 ROOT = Path(__file__).resolve().parents[1]

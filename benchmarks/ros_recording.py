@@ -25,7 +25,7 @@ from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim.recording import RECORDED_TOPICS
 from virtual_cavity.storage.bag import bag_info
 from virtual_cavity.sim.config import load_scenario
-from virtual_cavity.launch.orchestrate import run_distributed
+from virtual_cavity.orchestration.orchestrate import run_distributed
 
 
 def one(args, variant, domain: int):

@@ -5,7 +5,7 @@
 
 It starts ``llrf_node``, ``tuner_node`` and ``cavity_node`` (the time master, which records the
 bag) with the scenario's resolved parameters, exactly as ``vcav run SCENARIO --engine
-distributed`` does: the plan comes from ``virtual_cavity.launch.orchestrate.plan_launch``
+distributed`` does: the plan comes from ``virtual_cavity.orchestration.orchestrate.plan_launch``
 (no second copy of how parameters are resolved).  The run is written to ``<out>``: the bag in
 ``<out>/bag``, ``metrics.json``, ``series.npz``, ``params.yaml`` and the figures, as ``vcav
 run`` writes them (without the tuner-open-loop companion run).  ``ros2 launch`` exits 0 when the
@@ -40,11 +40,11 @@ def resolve(values: dict[str, str]):
     """Launch arguments (strings) -> ``(scenario, plan, nodes)``.
 
     ``scenario`` is the loaded scenario with the run's duration, ``plan`` and ``nodes`` are
-    :func:`virtual_cavity.launch.orchestrate.plan_launch`'s.  Raises ConfigError (bad
+    :func:`virtual_cavity.orchestration.orchestrate.plan_launch`'s.  Raises ConfigError (bad
     scenario) or ValueError (bad argument) with a message naming the argument.
     """
     # local: the launch file is read by ros2 launch before it runs (no package import at parse)
-    from virtual_cavity.launch.orchestrate import plan_launch
+    from virtual_cavity.orchestration.orchestrate import plan_launch
     from virtual_cavity.sim.config import load_scenario, write_ros_params_file
 
     sc = load_scenario(values.get('scenario') or ARGUMENTS['scenario'][0])
@@ -100,7 +100,7 @@ def _nodes(context):
         # local: the outputs are vcav run's (analysis loads only at the end)
         from virtual_cavity.cli.exits import EXIT_OK, EXIT_UNSTABLE
         from virtual_cavity.cli.outputs import finish as write_outputs
-        from virtual_cavity.launch.orchestrate import DistributedRunError, launch_result
+        from virtual_cavity.orchestration.orchestrate import DistributedRunError, launch_result
         code = event.returncode
         try:
             res = launch_result(plan, code, say=print)

@@ -12,7 +12,7 @@ import threading
 import time
 from pathlib import Path
 
-from virtual_cavity.launch.orchestrate import leftover_processes, ros_env
+from virtual_cavity.orchestration.orchestrate import leftover_processes, ros_env
 
 #: run_distributed keyword arguments of the tests: local discovery and bounded waits
 RUN = dict(discovery_range='LOCALHOST', run_timeout_s=120.0, discovery_timeout_s=30.0)

@@ -49,7 +49,7 @@ from virtual_cavity.ros.cavity_node import piezo_lead_of  # noqa: E402
 from virtual_cavity.cli import main as vcav  # noqa: E402
 from virtual_cavity.sim.config import load_scenario, write_ros_params_file  # noqa: E402
 from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
-from virtual_cavity.launch.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
+from virtual_cavity.orchestration.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
                                         node_command, ros_env, run_distributed)
 from virtual_cavity.sim.recording import series_from_bag  # noqa: E402
 
@@ -277,7 +277,7 @@ def test_killed_cavity_node_fails_vcav_run_the_others_are_stopped_the_bag_recove
 ORCHESTRATOR = textwrap.dedent('''
     import json, sys
     from virtual_cavity.sim.config import load_scenario
-    from virtual_cavity.launch.orchestrate import run_distributed
+    from virtual_cavity.orchestration.orchestrate import run_distributed
     out, domain, idle = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
     over = {r: {'idle_timeout_s': idle} for r in ('llrf', 'tuner')}
     run_distributed(load_scenario(5), 5.0, out, domain_id=domain, discovery_range='LOCALHOST',

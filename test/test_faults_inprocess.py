@@ -193,7 +193,7 @@ def test_bad_files_give_a_clear_error_from_every_command(tmp_path, capsys):
 def test_bad_replay_options_are_a_clear_error(tmp_path, capsys):
     """Each bad option of vcav replay: exit 2 and one line naming it (it was a TypeError
     traceback, exit 1, for three of them)."""
-    from virtual_cavity.launch.availability import ros2_missing
+    from virtual_cavity.orchestration.availability import ros2_missing
 
     good = tmp_path / 'good'
     assert vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.005', '--out', str(good),

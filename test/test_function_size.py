@@ -18,7 +18,7 @@ PACKAGES = ('virtual_cavity', 'llrf_controller', 'tuner_controller')
 MAX_LINES = 120
 #: {'path:qualified name': why it may be longer than MAX_LINES}
 ALLOWED: dict[str, str] = {
-    'virtual_cavity/launch/orchestrate.py:run_distributed':
+    'virtual_cavity/orchestration/orchestrate.py:run_distributed':
         'the public entry point of a distributed run: its signature (22 parameters, one a line) '
         'and their numpydoc are 99 of its lines; its code is 29 (the plan, the start of the '
         'nodes, the watch and the result are functions of their own)',

@@ -13,7 +13,7 @@ level or inside a function):
     virtual_cavity.sim          configuration, engines, series (and series <-> bag)
     virtual_cavity.analysis     metrics, loop analysis, calibration, figures
     virtual_cavity.ros, llrf_controller.node, tuner_controller.node   the ROS 2 nodes
-    virtual_cavity.launch       process orchestration
+    virtual_cavity.orchestration  process orchestration (a run or a replay as processes)
     virtual_cavity.paper        the reproduction
     virtual_cavity.cli          the command line
 """
@@ -36,13 +36,13 @@ LAYERS = [
     ('virtual_cavity.sim',),
     ('virtual_cavity.analysis',),
     ('virtual_cavity.ros', 'llrf_controller.node', 'tuner_controller.node'),
-    ('virtual_cavity.launch',),
+    ('virtual_cavity.orchestration',),
     ('virtual_cavity.paper',),
     ('virtual_cavity.cli',),
 ]
 #: the layers whose modules may import rclpy and the ROS message packages
 ROS_LAYERS = ('virtual_cavity.ros', 'llrf_controller.node', 'tuner_controller.node',
-              'virtual_cavity.launch')
+              'virtual_cavity.orchestration')
 ROS_MODULES = ('rclpy', 'rosgraph_msgs', 'geometry_msgs', 'std_msgs', 'builtin_interfaces',
                'rosidl_runtime_py', 'rosbag2_py')
 

@@ -302,7 +302,7 @@ def test_vcav_replay_names_an_override_the_node_does_not_use(tmp_path, capsys, m
     """Scenario 5's RF loop is ADRC: a replay into llrf with --set llrf_node.kp warns (the
     recording's resolved parameters do not), before anything starts."""
     from virtual_cavity import cli
-    from virtual_cavity.launch import replay
+    from virtual_cavity.cli import replay
 
     run = tmp_path / 'run'
     assert cli.main(['run', '5', '--engine', 'inprocess', '--duration', '0.002', '--out', str(run),

@@ -1,5 +1,5 @@
 """Progress of long work (virtual_cavity.sim.progress): the distributed `vcav run` and `vcav
-replay` (followed on /clock by virtual_cavity.launch.clock_watch), `vcav report` and `vcav
+replay` (followed on /clock by virtual_cavity.orchestration.clock_watch), `vcav report` and `vcav
 paper`; in a log a line every LOG_INTERVAL_S (0 here: at every update), none with --quiet.
 
 The ROS tests use ROS_DOMAIN_ID 226-227 with discovery on LOCALHOST.

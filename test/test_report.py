@@ -190,7 +190,7 @@ def test_progress_is_a_line_every_few_seconds_in_a_log(monkeypatch, caplog, caps
 
 
 def test_distributed_runs_are_isolated_by_default():
-    from virtual_cavity.launch.orchestrate import isolation
+    from virtual_cavity.orchestration.orchestrate import isolation
 
     dom, rng, note = isolation((), None, env={}, pid=4237)
     assert (dom, rng) == (137, 'LOCALHOST') and 'ROS_DOMAIN_ID=137' in note
@@ -209,7 +209,7 @@ def test_distributed_runs_are_isolated_by_default():
     ({'ROS_DOMAIN_ID': '7'}, 42, 'option'),         # --domain
 ])
 def test_vcav_replay_is_isolated_like_vcav_run(tmp_path, capsys, monkeypatch, env, domain, want):
-    import virtual_cavity.launch.replay as R
+    import virtual_cavity.cli.replay as R          # where vcav replay calls run_replay
     from virtual_cavity.sim.config import load_scenario
     from virtual_cavity.sim.engine import run_inprocess
     from virtual_cavity.sim.recording import write_series_bag

@@ -20,7 +20,7 @@ pytest.importorskip('rclpy')
 
 from virtual_cavity.sim.config import load_scenario, write_ros_params_file  # noqa: E402
 from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
-from virtual_cavity.launch.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
+from virtual_cavity.orchestration.orchestrate import (DistributedRunError, leftover_processes,  # noqa: E402
                                         node_command, ros_env, run_distributed)
 
 import ros_helpers as H  # noqa: E402

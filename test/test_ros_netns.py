@@ -21,7 +21,7 @@ pytest.importorskip('rclpy')
 
 from virtual_cavity.sim.config import load_scenario  # noqa: E402
 from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
-from virtual_cavity.launch.orchestrate import leftover_processes, ros_env, run_distributed  # noqa: E402
+from virtual_cavity.orchestration.orchestrate import leftover_processes, ros_env, run_distributed  # noqa: E402
 
 
 def _ip(*args, check=True):

@@ -23,7 +23,7 @@ pytest.importorskip('rclpy')
 from tuner_controller.params import TunerParams  # noqa: E402
 from virtual_cavity.paramspec import spec_of  # noqa: E402
 from virtual_cavity.sim.config import load_scenario  # noqa: E402
-from virtual_cavity.launch.orchestrate import leftover_processes  # noqa: E402
+from virtual_cavity.orchestration.orchestrate import leftover_processes  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
 
@@ -201,7 +201,7 @@ def test_parameter_services_answer_during_a_run_and_a_set_gain_is_applied_and_re
 
     import llrf_controller
     from llrf_controller import kernels as kn
-    from virtual_cavity.launch.orchestrate import run_distributed
+    from virtual_cavity.orchestration.orchestrate import run_distributed
     from virtual_cavity.lockstep import topics as T
     from virtual_cavity.model.plant import b0_per_s
     from virtual_cavity.sim.engine import run_inprocess
@@ -283,7 +283,7 @@ def test_parameter_services_answer_during_a_run_and_a_set_gain_is_applied_and_re
     assert np.array_equal(drive, ser.drive)
     # a replay knows: vcav replay --into llrf applies the recorded set at its step, and the
     # re-evaluated controller answers the recorded drive byte for byte
-    from virtual_cavity.launch.replay import run_replay
+    from virtual_cavity.orchestration.replay import run_replay
     from virtual_cavity.sim.recording import parameter_changes
     assert parameter_changes(bag) == {'llrf': [(k_apply, {'kp': kp2})]}
     pids2 = {}

@@ -27,7 +27,7 @@ pytestmark = pytest.mark.ros
 pytest.importorskip('rclpy')
 
 from virtual_cavity.cli import main as vcav  # noqa: E402
-from virtual_cavity.launch.orchestrate import leftover_processes  # noqa: E402
+from virtual_cavity.orchestration.orchestrate import leftover_processes  # noqa: E402
 from virtual_cavity.storage.bag import bag_info, read_raw_messages  # noqa: E402
 from virtual_cavity.lockstep import topics as T  # noqa: E402
 from virtual_cavity.wire.cdr import decode_vector3_stamped  # noqa: E402

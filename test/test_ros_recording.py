@@ -40,9 +40,9 @@ from virtual_cavity.storage.bag import bag_info, read_raw_messages  # noqa: E402
 from virtual_cavity.ros.cavity_node import piezo_lead_of  # noqa: E402
 from virtual_cavity.sim.config import load_scenario  # noqa: E402
 from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
-from virtual_cavity.launch.orchestrate import leftover_processes, run_distributed  # noqa: E402
+from virtual_cavity.orchestration.orchestrate import leftover_processes, run_distributed  # noqa: E402
 from virtual_cavity.sim.recording import BagSink  # noqa: E402
-from virtual_cavity.launch.replay import run_replay  # noqa: E402
+from virtual_cavity.orchestration.replay import run_replay  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
 

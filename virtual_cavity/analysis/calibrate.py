@@ -36,12 +36,8 @@ reported (exit status 1 with ``--check``).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import brentq
@@ -237,32 +233,3 @@ def format_report(res: dict[str, dict[str, object]]) -> str:
         f"6. QL: not calibrated ({res['ql']['target']}); config {res['ql']['config_ql']:g}",
     ]
     return '\n'.join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog='vcav calibrate', description=__doc__.split('\n')[0])
-    add_arguments(ap)
-    return run(ap.parse_args(argv))
-
-
-def add_arguments(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument('--scenario', default='1', help='scenario whose plant and PI gains are used '
-                    '(default 1: the packaged plant.yaml, the paper\'s PI gains)')
-    ap.add_argument('--json', default=None, metavar='FILE', help='also write the results as JSON')
-    ap.add_argument('--check', action='store_true',
-                    help='exit status 1 if a configured value differs from its calibration')
-
-
-def run(args) -> int:
-    res = calibrate(load_scenario(args.scenario))
-    print(format_report(res))
-    if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=2, default=float) + '\n')
-    bad = [k for k, v in res.items() if not v['ok']]
-    if bad:
-        print('differs from its calibration: ' + ', '.join(bad))
-    return 1 if (args.check and bad) else 0
-
-
-if __name__ == '__main__':  # pragma: no cover
-    sys.exit(main())

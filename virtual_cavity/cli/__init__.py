@@ -1,4 +1,5 @@
-"""``vcav``: the command line of virtual_cavity.
+"""``vcav``: the command line of virtual_cavity; every command's parser and body is in this
+package (the layers they run on are imported when a command runs).
 
     vcav run SCENARIO [--duration S] [--out DIR] [--engine inprocess|distributed] [--seed N]
                       [--set KEY=VALUE ...] [--strict] [--no-open-loop] [--no-figures] [--no-bag]
@@ -8,9 +9,22 @@
     vcav bag recover BAG --out DIR       rewrite a truncated recording as a valid bag
     vcav replay BAG [--into llrf|tuner] [--params FILE] [--set K=V ...] [--out DIR]
                     [--real-time-factor X]  play a recording back (into a live controller)
+    vcav sweep SPEC --out DIR [--workers N] [--scheduler ADDR] [--resume]   parameter sweeps
+    vcav paper [--out DIR] [--engine E] [--duration S]   the reproduction of the paper
+    vcav calibrate [--scenario N] [--json FILE] [--check]   the paper's open parameters
 
-Exit status: 0 completed (or ended by a detected quench), 2 bad input (configuration or file), 3 unstable closed loop,
-4 failed run, 130 interrupted (Ctrl-C / SIGTERM; the recording is finalised).
+Modules: :mod:`.run` (``vcav run``), :mod:`.outputs` (what a run writes and prints),
+:mod:`.recordings` (``vcav report``, ``vcav bag``), :mod:`.replay`, :mod:`.sweep`,
+:mod:`.paper`, :mod:`.calibrate`, :mod:`.exits` (the exit status).
+
+The studies that regenerate the documentation's reports are library entry points, not
+commands: ``python -m virtual_cavity.analysis.rf_effects``, ``.tuner_study``,
+``.noncollocated`` and ``.measurement_study`` (``--help`` each; docs/model.md says which report
+each writes).
+
+Exit status: 0 completed (or ended by a detected quench), 2 bad input (configuration or file),
+3 unstable, saturated, limit_cycle or degraded (docs/model.md "Run status"), 4 failed run, 130
+interrupted (Ctrl-C / SIGTERM; the recording is finalised).
 """
 from __future__ import annotations
 
@@ -19,18 +33,15 @@ import argparse
 from virtual_cavity import logconfig
 # what the parser needs is loaded at start-up (light: no numba, scipy, mcap or matplotlib);
 # the layers a command runs on are imported in its function ('# local: start-up')
-from virtual_cavity.analysis.sweep_figures import add_parser as add_sweep_parser
-from virtual_cavity.analysis.sweep_figures import cmd_sweep
+from virtual_cavity.cli import calibrate as calibrate_cmd
+from virtual_cavity.cli import paper as paper_cmd
+from virtual_cavity.cli import replay as replay_cmd
+from virtual_cavity.cli import sweep as sweep_cmd
 from virtual_cavity.cli.exits import (EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK,
                                       EXIT_UNSTABLE)
 from virtual_cavity.cli.recordings import cmd_bag, cmd_report
 from virtual_cavity.cli.run import cmd_run, external_description
-from virtual_cavity.launch.replay import add_parser as add_replay_parser
-from virtual_cavity.launch.replay import cmd_replay
 
-#: the commands' modules: run.py (vcav run), outputs.py (what a run writes and prints),
-#: recordings.py (vcav report, vcav bag), exits.py (exit status); replay, sweep, paper and
-#: calibrate live with what they run (launch/replay.py, analysis/, paper/)
 __all__ = ['main', 'external_description', 'EXIT_OK', 'EXIT_BAD_INPUT', 'EXIT_UNSTABLE',
            'EXIT_FAILED', 'EXIT_INTERRUPTED']
 
@@ -133,25 +144,10 @@ def _parser() -> argparse.ArgumentParser:
                                          'valid bag with every complete chunk')
     br.add_argument('bag')
     br.add_argument('--out', required=True, metavar='DIR', help='new bag directory')
-    add_replay_parser(sub)
-    add_sweep_parser(sub)
-    pa = sub.add_parser('paper', help='reproduce the paper: scenarios 1-5, its figures and the '
-                                      'claims P1-P7 (DIR/reproduction.md)')
-    pa.add_argument('--out', default='out/paper', metavar='DIR', help='output directory')
-    pa.add_argument('--engine', choices=('inprocess', 'distributed'), default='inprocess',
-                    help='engine of the scenario and filling runs')
-    pa.add_argument('--duration', type=float, default=1.0, metavar='S',
-                    help='simulated duration of each scenario run (default 1)')
-    pa.add_argument('--jobs', type=int, default=None, metavar='N',
-                    help='worker processes (default: CPUs, at most 2)')
-    pa.add_argument('--quiet', action='store_true',
-                    help='no progress display and no line per run (warnings only)')
-    ca = sub.add_parser('calibrate', help='calibrate the paper\'s open parameters and compare '
-                                          'with config/plant.yaml')
-    ca.add_argument('--scenario', default='1', help='scenario whose plant and PI gains are used')
-    ca.add_argument('--json', default=None, metavar='FILE', help='also write the results as JSON')
-    ca.add_argument('--check', action='store_true',
-                    help='exit status 1 if a configured value differs from its calibration')
+    replay_cmd.add_parser(sub)
+    sweep_cmd.add_parser(sub)
+    paper_cmd.add_parser(sub)
+    calibrate_cmd.add_parser(sub)
     return p
 
 
@@ -169,15 +165,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == 'bag':
         return cmd_bag(args)
     if args.command == 'replay':
-        return cmd_replay(args)
+        return replay_cmd.cmd_replay(args)
     if args.command == 'paper':
-        # local: start-up of vcav (the layers of a command load when it runs)
-        from virtual_cavity.paper import reproduction as paper
-        return paper.run(args)
+        return paper_cmd.cmd_paper(args)
     if args.command == 'calibrate':
-        # local: start-up of vcav (the layers of a command load when it runs)
-        from virtual_cavity.analysis import calibrate
-        return calibrate.run(args)
+        return calibrate_cmd.cmd_calibrate(args)
     if args.command == 'sweep':
-        return cmd_sweep(args)
+        return sweep_cmd.cmd_sweep(args)
     return EXIT_BAD_INPUT

@@ -12,7 +12,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from virtual_cavity.launch.availability import ros2_missing
+from virtual_cavity.orchestration.availability import ros2_missing
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim.config import ConfigError, load_scenario, parse_override, write_ros_params_file
 from virtual_cavity.sim.series import Series
@@ -192,7 +192,7 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
     'failed'; no samples when the cavity node left none) is returned so that metrics.json
     says so."""
     # local: start-up of vcav (the layers of a command load when it runs)
-    from virtual_cavity.launch.orchestrate import (SUBDIR, DistributedRunError, Terminated, bag_problem,
+    from virtual_cavity.orchestration.orchestrate import (SUBDIR, DistributedRunError, Terminated, bag_problem,
                                                    collect_result, isolation, run_distributed,
                                                    signals_stop_the_run)
 

@@ -25,7 +25,7 @@ are shown beside the measurements.
 
 The in-process runs go to a pool of ``--jobs`` worker processes (default: the number of CPUs,
 at most 2).  With ``--engine distributed`` the scenario and filling runs go through
-``virtual_cavity.launch.orchestrate.run_distributed`` one after the other; the injection runs use an
+``virtual_cavity.orchestration.orchestrate.run_distributed`` one after the other; the injection runs use an
 in-process loop in any case (they add a signal inside the plant step, which only the in-process
 loop can).
 
@@ -33,16 +33,14 @@ The package holds, one concept a module: :mod:`.specs` (what to run), :mod:`.run
 the process pool), :mod:`.estimators` (sensitivity, settling, lock-in, window statistics),
 :mod:`.predictions` (the linear analysis beside the runs), :mod:`.results` (the numbers of the
 report), :mod:`.verdicts` (claims P1-P7), :mod:`.figures` and :mod:`.report` (the report from
-``templates/report.md``).  This module runs the whole pipeline and is the command line; it
-re-exports the names other code uses.
+``templates/report.md``).  This module runs the whole pipeline (:func:`run_paper`; the command:
+``vcav paper``, :mod:`virtual_cavity.cli.paper`); it re-exports the names other code uses.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -53,7 +51,7 @@ from virtual_cavity.paper.estimators import (BAND_CENTRES, CHECK_F_HZ, FINE_F, N
                                              lockin, window_stats)
 from virtual_cavity.paper.figures import write_figures
 from virtual_cavity.analysis.calibrate import PAPER_BANDWIDTH_HZ
-from virtual_cavity.launch.availability import ros2_missing
+from virtual_cavity.orchestration.availability import ros2_missing
 from virtual_cavity.paper.predictions import (adrc_scan, alternatives_table, best_adrc,
                                               collocated_variant, linear_prediction)
 from virtual_cavity.paper.report import jsonable, report
@@ -67,7 +65,6 @@ from virtual_cavity.paper.specs import (ADRC_FO_HZ, ADRC_KC_HZ, CHECK_SUFFIX, DE
                                         adrc_overrides, build_specs, load_spec, scenario_label,
                                         twin_key)
 from virtual_cavity.paper.verdicts import CLAIMS, verdicts
-from virtual_cavity import logconfig
 from virtual_cavity.sim.engine import open_loop_variant
 
 log = logging.getLogger(__name__)
@@ -82,7 +79,7 @@ __all__ = [
     'build_specs', 'collocated_variant', 'execute', 'fill_settling', 'h1_sensitivity',
     'injection_signal', 'linear_prediction', 'load_spec', 'lockin', 'open_loop_variant',
     'report', 'run_all', 'run_paper', 'run_with_injection', 'scenario_label', 'twin_key',
-    'verdicts', 'window_stats', 'write_figures', 'add_arguments', 'run', 'main']
+    'verdicts', 'window_stats', 'write_figures']
 
 
 def run_paper(out_dir, engine: str = 'inprocess', duration_s: float = DEFAULT_DURATION_S,
@@ -152,62 +149,3 @@ def _run_paper(out_dir, engine, duration_s, jobs, progress=False) -> dict[str, o
     (out / 'reproduction.json').write_text(json.dumps(jsonable(summary), indent=1) + '\n')
     log.info('analysis %.1f s; total %.1f s wall', time.perf_counter() - t0, wall_total)
     return A
-
-
-# --------------------------------------------------------------------------------------------
-# command line
-
-
-def add_arguments(ap) -> None:
-    """The options of ``vcav paper`` on the argparse parser ``ap``."""
-    ap.add_argument('--out', default='out/paper', metavar='DIR',
-                    help='output directory (default out/paper)')
-    ap.add_argument('--engine', choices=('inprocess', 'distributed'), default='inprocess',
-                    help='engine of the scenario and filling runs (injection runs: in-process)')
-    ap.add_argument('--duration', type=float, default=DEFAULT_DURATION_S, metavar='S',
-                    help=f'simulated duration of each scenario run (default {DEFAULT_DURATION_S:g})')
-    ap.add_argument('--jobs', type=int, default=None, metavar='N',
-                    help='worker processes for the in-process runs (default: CPUs, at most 2)')
-    ap.add_argument('--quiet', action='store_true',
-                    help='no progress display and no line per run (warnings only)')
-
-
-def check_arguments(args) -> str:
-    """'' when the options of ``vcav paper`` are valid, else the one line that says why
-    (``--duration`` is a run's duration: its unit and range, as ``vcav run`` says it)."""
-    # local: the configuration only for the check (the parser of vcav is built without it)
-    from virtual_cavity.sim.config import ConfigError, load_scenario
-
-    try:
-        load_scenario(1, {'run.duration_s': args.duration},
-                      labels={'run.duration_s': f'--duration {args.duration:g}'})
-    except ConfigError as e:
-        return str(e)
-    if args.jobs is not None and args.jobs < 1:
-        return f'--jobs {args.jobs}: expected a whole number >= 1 (worker processes)'
-    return ''
-
-
-def run(args) -> int:
-    """``vcav paper`` with parsed arguments (:func:`add_arguments`); exit 2 for a bad option,
-    before anything runs."""
-    why = check_arguments(args)
-    if why:
-        print(f'vcav: error: {why}', file=sys.stderr)
-        return 2
-    run_paper(args.out, args.engine, args.duration, args.jobs,
-              progress=not getattr(args, 'quiet', False))
-    print(f'report: {Path(args.out) / "reproduction.md"}')
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog='vcav paper', description=__doc__.split('\n')[0])
-    add_arguments(ap)
-    args = ap.parse_args(argv)
-    logconfig.configure(quiet=args.quiet)
-    return run(args)
-
-
-if __name__ == '__main__':  # pragma: no cover
-    sys.exit(main())

@@ -18,7 +18,7 @@ import numpy as np
 from scipy import signal
 
 from virtual_cavity.analysis import metrics as mx
-from virtual_cavity.launch.orchestrate import run_distributed
+from virtual_cavity.orchestration.orchestrate import run_distributed
 from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.paper.specs import INJ_BAND_HZ, INJ_RMS_HZ, INJ_SEED, RunSpec, load_spec
 from virtual_cavity.sim.engine import RunResult, run_inprocess

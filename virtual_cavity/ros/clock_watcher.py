@@ -1,4 +1,4 @@
-"""The ``/clock`` watcher process of :class:`virtual_cavity.launch.clock_watch.ClockProgress`.
+"""The ``/clock`` watcher process of :class:`virtual_cavity.orchestration.clock_watch.ClockProgress`.
 
 ``python -m virtual_cavity.ros.clock_watcher --topic /clock --poll-s 0.5`` subscribes to
 ``/clock`` (or ``/cavity/probe``) best effort with a depth of 1 (it never holds the publisher

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
-from virtual_cavity.launch.clock_watch import ClockProgress
+from virtual_cavity.orchestration.clock_watch import ClockProgress
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.sim.config import ros_value, write_ros_params_file
@@ -271,7 +271,7 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
         plant and the RF controller at wall-clock pace; only the tuner node is started (or
         awaited, ``external=('tuner',)``) and answers over ROS 2 with its real latency.
     progress : bool
-        Show the run's progress, followed on ``/clock`` (``virtual_cavity.launch.clock_watch``):
+        Show the run's progress, followed on ``/clock`` (``virtual_cavity.orchestration.clock_watch``):
         a bar on a terminal, a line every few seconds in a log (stderr).
     record : bool
         Also start a ``recorder_node`` that records every topic into ``<out_dir>/bag``

@@ -31,16 +31,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Callable, Mapping
 
-from virtual_cavity.launch.availability import ros2_missing
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.sim.config import (ConfigError, check_overrides, load_scenario, parse_override,
-                                      write_ros_params_file)
+from virtual_cavity.sim.config import (ConfigError, load_scenario, write_ros_params_file)
 from virtual_cavity.wire.cdr import STAMP_OFFSET, STAMP_STRUCT, decode_vector3_stamped
 
-# vcav imports this module at start-up (its parser, cmd_replay): the layers a replay runs on
+# vcav imports this module at start-up (cli/replay.py, the parser): the layers a replay runs on
 # are imported in the functions ('# local: start-up'; after `import virtual_cavity.cli`, 230 ms
-# of CPU, storage.bag adds about 270 ms (numba, mcap), sim.recording 320 ms, launch.orchestrate
-# 700 ms, sim.realtime 950 ms, launch.clock_watch 30 ms), and the player node's module (rclpy)
+# of CPU, storage.bag adds about 270 ms (numba, mcap), sim.recording 320 ms, orchestration.orchestrate
+# 700 ms, sim.realtime 950 ms, orchestration.clock_watch 30 ms), and the player node's module (rclpy)
 # only when a replay runs: vcav's other commands, and the in-process replay of a real-time
 # recording, need no ROS 2 install
 
@@ -153,14 +151,14 @@ def run_replay(bag, into: str | None = None, params_file=None,
     """Replay recording ``bag`` (into the controller ``into``) and record it in ``OUT/bag``.
 
     ``progress``: show the replay's progress, followed on the replayed ``/clock`` (on
-    ``/cavity/probe`` when the recording has none; ``virtual_cavity.launch.clock_watch``).
+    ``/cavity/probe`` when the recording has none; ``virtual_cavity.orchestration.clock_watch``).
 
     Raises BagError / ConfigError (bad input, nothing started), ReplayError (a node failed;
     ``.result``), KeyboardInterrupt (after stopping every process; the bag is finalised).
     """
     # local: start-up (see the top of the module); rclpy (the player node) when a replay runs
-    from virtual_cavity.launch import orchestrate as O
-    from virtual_cavity.launch.clock_watch import ClockProgress
+    from virtual_cavity.orchestration import orchestrate as O
+    from virtual_cavity.orchestration.clock_watch import ClockProgress
     from virtual_cavity.ros import player_node
 
     say = log or (lambda s: None)
@@ -244,7 +242,7 @@ def _plan_replay(bag, into, params_file, overrides, out_dir, real_time_factor, d
     directory, its parameters and provenance, and the player's parameters (the arguments are
     :func:`run_replay`'s)."""
     # local: start-up (see the top of the module)
-    from virtual_cavity.launch import orchestrate as O
+    from virtual_cavity.orchestration import orchestrate as O
     from virtual_cavity.sim.recording import prepare_recording, provenance
     from virtual_cavity.sim.recording import ts_ns as ts_ns_of
 
@@ -305,7 +303,7 @@ def _start_replay_nodes(plan: _ReplayPlan, procs: dict, bag, into, apply_sets: b
     ``apply_sets``), then the player, into ``procs`` (by role; filled as they start, so that
     the caller stops what did)."""
     # local: start-up (see the top of the module); rclpy (the player node) when a replay runs
-    from virtual_cavity.launch import orchestrate as O
+    from virtual_cavity.orchestration import orchestrate as O
     from virtual_cavity.ros import player_node
 
     files, logs, penv = plan.files, plan.logs, plan.penv
@@ -330,7 +328,7 @@ def _watch_player(procs: dict, deadline: float, run_timeout_s: float, grace_s: f
     """Wait for the player to finish (then for it to exit), watching the controller and the
     ``deadline`` (monotonic [s]); returns why the replay failed ('' when it did not)."""
     # local: start-up (see the top of the module)
-    from virtual_cavity.launch import orchestrate as O
+    from virtual_cavity.orchestration import orchestrate as O
 
     player = procs['player']
     failure = ''
@@ -437,141 +435,3 @@ def compare_topic(recorded, replayed, topic: str) -> dict[str, object]:
     return {'topic': topic, 'recorded': len(a), 'replayed': len(b), 'common_stamps': len(common),
             'identical': identical, 'all_identical': identical == len(a) == len(b),
             'max_abs_difference': max_diff}
-
-
-# --------------------------------------------------------------------------------------------
-# command line (vcav replay)
-
-def add_parser(sub) -> None:
-    """The ``vcav replay`` sub-command on the argparse sub-parsers ``sub``."""
-    p = sub.add_parser(
-        'replay', help='play a recording back (into a live controller) and record it anew',
-        description='Play a recording back onto the topics of the contract, with its recorded '
-                    'stamps and /clock, as fast as possible (or paced), and record it into '
-                    'OUT/bag.  --into llrf|tuner starts that controller (parameters: --params '
-                    'FILE, else those of the recording, and --set) and feeds it the recorded '
-                    'inputs instead of publishing its recorded answers (open-loop '
-                    're-evaluation); the new bag holds its answers.')
-    p.add_argument('bag', help='the recording (bag directory or .mcap file)')
-    p.add_argument('--into', choices=ROLES_INTO, default=None,
-                   help='controller to feed with the recorded inputs (its answers are recorded)')
-    p.add_argument('--params', default=None, metavar='FILE',
-                   help='scenario number or parameter file of that controller (default: the '
-                        'resolved parameters recorded in the bag)')
-    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
-                   help='override a parameter, e.g. --set llrf_node.kp=1e-6 (repeatable)')
-    p.add_argument('--out', default=None, metavar='DIR',
-                   help='output directory: DIR/bag, DIR/replay/, DIR/replay.json '
-                        '(default: out/replay)')
-    p.add_argument('--real-time-factor', type=float, default=0.0, metavar='X',
-                   help='pace simulated time to X times wall time (default 0: as fast as '
-                        'possible)')
-    p.add_argument('--domain', type=int, default=None, metavar='ID',
-                   help='ROS_DOMAIN_ID of the replay (default: ROS_DOMAIN_ID when set, '
-                        'without one an own domain id with localhost discovery, printed)')
-    p.add_argument('--quiet', action='store_true',
-                   help='no progress display (a bar on a terminal, a line every 5 s in a log) '
-                        'and no progress lines')
-
-
-def _replay_realtime(args) -> int:
-    """``vcav replay`` of a real-time recording: re-run it in-process with its recorded schedule
-    of applied piezo commands and compare; exit 0 when bit-identical, 4 when not."""
-    from virtual_cavity.sim.realtime import replay_realtime  # local: start-up
-    out = Path(args.out or 'out/replay')
-    out.mkdir(parents=True, exist_ok=True)
-    ser, rec, differ = replay_realtime(args.bag, progress=not args.quiet)
-    ser.save(out / 'series.npz')
-    print(f'vcav replay: {args.bag} is a real-time recording: re-ran {len(ser)} steps in-process '
-          f'with its {_applied_count(args.bag)} recorded piezo applications -> {out / "series.npz"}')
-    if differ:
-        print(f'vcav replay: differs from the recording in: {", ".join(differ)}', file=sys.stderr)
-        return 4
-    print('vcav replay: bit-identical to the recorded series (every field)')
-    return 0
-
-
-def _applied_count(bag) -> int:
-    """Messages on /cavity/piezo_applied of a real-time recording."""
-    from virtual_cavity.storage.bag import bag_info  # local: start-up
-    return bag_info(bag)['topics'][T.PIEZO_APPLIED]['count']
-
-
-class UsageError(ValueError):
-    """An option of ``vcav replay`` that cannot be used as given (exit 2, the message printed)."""
-
-
-def cmd_replay(args) -> int:
-    """``vcav replay``: exit 0 done, 2 bad input, 4 failed, 130 interrupted."""
-    from virtual_cavity.storage.bag import BagError, bag_info  # local: start-up
-
-    try:
-        overrides, labels = {}, {}
-        for item in args.set:
-            k, v = parse_override(item)
-            overrides[k] = v
-            labels[k] = f'--set {item}'
-        check_overrides(overrides, labels)      # each value's unit and range, named by its --set
-        if args.real_time_factor < 0 or args.real_time_factor != args.real_time_factor:
-            raise UsageError(f'--real-time-factor {args.real_time_factor}: must be >= 0')
-        if args.domain is not None and not 0 <= args.domain <= 232:
-            raise UsageError(f'--domain {args.domain}: must be 0..232')
-        if args.into is None and (args.params or overrides):
-            raise UsageError('--params / --set configure the controller of --into; give '
-                              '--into llrf or --into tuner')
-        if args.into is None and T.PIEZO_APPLIED in bag_info(args.bag)['topics']:
-            return _replay_realtime(args)
-        scan = scan_bag(args.bag)      # bad input is reported before anything starts
-        if args.into is not None:       # and an override that the node does not use is said
-            with tempfile.TemporaryDirectory(prefix='vcav-replay-') as tmp:
-                node_scenario(scan, args.params, overrides, tmp, labels=labels,
-                              warn=lambda s: print(f'vcav: warning: {s}', file=sys.stderr))
-        why = ros2_missing()
-        if why:
-            raise UsageError(f'vcav replay plays the recording through ROS 2 nodes: {why}')
-    except (BagError, ConfigError, UsageError) as e:
-        print(f'vcav: error: {e}', file=sys.stderr)
-        return 2
-    out = Path(args.out or 'out/replay')
-
-    # local: start-up
-    from virtual_cavity.launch.orchestrate import Terminated, isolation, signals_stop_the_run
-
-    say = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
-    # isolated as vcav run: an own domain id with localhost discovery unless ROS_DOMAIN_ID or
-    # --domain says otherwise
-    domain_id, discovery_range, note = isolation((), args.domain)
-    print(f'vcav: {note}', file=sys.stderr)
-    try:
-        with signals_stop_the_run():
-            res = run_replay(args.bag, args.into, args.params, overrides, out,
-                             real_time_factor=args.real_time_factor, domain_id=domain_id,
-                             discovery_range=discovery_range, log=say, progress=not args.quiet)
-    except (BagError, ConfigError) as e:
-        print(f'vcav: error: {e}', file=sys.stderr)
-        return 2
-    except ReplayError as e:
-        print(f'vcav: error: replay failed: {e}', file=sys.stderr)
-        if e.result is not None and Path(e.result.bag).is_dir():
-            print(f'vcav: the new recording {e.result.bag} is finalised (status failed)',
-                  file=sys.stderr)
-        return 4
-    except (KeyboardInterrupt, Terminated):
-        print(f'vcav: interrupted; every node is stopped and {out / "bag"} is finalised',
-              file=sys.stderr)
-        return 130
-    p = res.player
-    print(f'replayed {res.steps} steps of {res.source} in {p.get("wall_s", 0.0):.2f} s '
-          f'({p.get("steps_per_s", 0.0):.0f} steps/s)'
-          + (f' into {res.into}' if res.into else '') + f': {res.status}'
-          + (f' - {res.reason}' if res.reason else ''))
-    c = res.comparison
-    if c:
-        print(f'  {c["topic"]}: {c["replayed"]} answers, {c["identical"]} of {c["recorded"]} '
-              f'recorded messages byte-identical'
-              + ('' if c['all_identical'] else
-                 f' (largest difference {c["max_abs_difference"]:.6g} '
-                 f'{T.UNITS.get(c["topic"], "")})'.replace(' )', ')')))
-    print(f'  new recording: {res.bag} ({sum(res.counts.values())} messages); '
-          f'summary: {out / "replay.json"}')
-    return 0 if res.status == 'completed' else 4
