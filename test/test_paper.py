@@ -20,7 +20,6 @@ import tuner_controller
 from virtual_cavity.analysis import loop_analysis as la
 from virtual_cavity.paper import report
 from virtual_cavity.paper import reproduction as P
-from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
 from virtual_cavity.model.mechanics import Mechanics, piezo_frequency_response
 from virtual_cavity.model.piezo import PiezoActuator
@@ -34,7 +33,7 @@ TS = 1e-5
 
 
 def test_piezo_path_state_space_equals_the_simulated_mechanics():
-    p = load_scenario(1).plant
+    p = P.paper_scenario(1).plant
     mech = Mechanics(p.mechanics, p.piezo, p.ts_s, 0.0)
     act = PiezoActuator(p.piezo, p.ts_s)
     v = np.random.default_rng(0).standard_normal(4000) * 10.0
@@ -47,7 +46,7 @@ def test_piezo_path_state_space_equals_the_simulated_mechanics():
 
 
 def test_piezo_path_response_fast_form_generic_form_and_continuous_agree():
-    p = load_scenario(1).plant
+    p = P.paper_scenario(1).plant
     sys = la.piezo_path(p, noise=False)
     f = np.array([3.0, 41.7, 80.0, 171.0, 350.0, 999.0])
     fast = la.system_response(sys, f)
@@ -61,7 +60,7 @@ def test_piezo_path_response_fast_form_generic_form_and_continuous_agree():
 @pytest.mark.parametrize('scenario', [1, 3, 5])
 def test_feedback_law_state_space_equals_the_controller_objects(scenario):
     """PI, ADRC (ESO with the applied voltage as input) and PI + AFF (LMS as an LTI resonator)."""
-    sc = load_scenario(scenario, {'tuner_node.enable_s': 0.0})   # the loop closed from t = 0
+    sc = P.paper_scenario(scenario, {'tuner_node.enable_s': 0.0})   # the loop closed from t = 0
     ctrl = tuner_controller.make_controller(sc.tuner, TS, tuner_plant_info(sc.plant))
     y = np.random.default_rng(1).standard_normal(3000) * 2.0    # small: no output limit
     v_obj = np.array([ctrl.step(k * TS, y[k]) for k in range(len(y))])
@@ -71,11 +70,11 @@ def test_feedback_law_state_space_equals_the_controller_objects(scenario):
 
 
 def test_open_loop_stationary_microphonics_rms_is_the_papers_1p7_hz():
-    assert la.open_loop_rms_hz(load_scenario(1).plant) == pytest.approx(1.7, rel=1e-9)
+    assert la.open_loop_rms_hz(P.paper_scenario(1).plant) == pytest.approx(1.7, rel=1e-9)
 
 
 def test_injection_loop_with_zero_injection_is_the_engine():
-    sc = load_scenario(1)
+    sc = P.paper_scenario(1)
     n = 1500
     a = P.run_with_injection(sc, n * TS, np.zeros(n)).series
     b = run_inprocess(sc, n * TS).series
@@ -87,7 +86,7 @@ def test_injection_loop_with_zero_injection_is_the_engine():
 
 
 def test_tuner_pi_loop_margins_and_the_mode3_anti_resonance():
-    lp = la.tuner_loop(load_scenario(1))
+    lp = la.tuner_loop(P.paper_scenario(1))
     m = lp.margins()
     assert lp.stable
     assert m['gain_margin_db_scan'] == pytest.approx(5.65, abs=0.1)
@@ -99,7 +98,7 @@ def test_tuner_pi_loop_margins_and_the_mode3_anti_resonance():
 
 
 def test_tuner_pi_stationary_suppression_is_about_2_not_5():
-    sc = load_scenario(1)
+    sc = P.paper_scenario(1)
     lp, lo = la.tuner_loop(sc), la.tuner_loop(P.open_loop_variant(sc))
     line = lp.line_amplitude_hz(80.0, 2.0)
     closed = math.hypot(lp.stationary_rms_hz(), line / math.sqrt(2))
@@ -108,22 +107,22 @@ def test_tuner_pi_stationary_suppression_is_about_2_not_5():
 
 
 def test_tuner_adrc_paper_parameters_stable_and_delay_barely_matters():
-    with_d = la.tuner_loop(load_scenario(3))
-    no_d = la.tuner_loop(load_scenario(3, P.NO_DELAY))
+    with_d = la.tuner_loop(P.paper_scenario(3))
+    no_d = la.tuner_loop(P.paper_scenario(3, P.NO_DELAY))
     assert with_d.stable and no_d.stable
     assert no_d.stationary_rms_hz() == pytest.approx(with_d.stationary_rms_hz(), rel=0.03)
 
 
 def test_fast_tuner_adrc_is_unstable_fast_with_the_delay_slow_without():
     fast = P.adrc_overrides(P.FAST_FO_HZ, P.FAST_KC_HZ)
-    g_d = math.log(la.tuner_loop(load_scenario(4, fast)).spectral_radius) / TS
-    g_n = math.log(la.tuner_loop(load_scenario(4, {**fast, **P.NO_DELAY})).spectral_radius) / TS
+    g_d = math.log(la.tuner_loop(P.paper_scenario(4, fast)).spectral_radius) / TS
+    g_n = math.log(la.tuner_loop(P.paper_scenario(4, {**fast, **P.NO_DELAY})).spectral_radius) / TS
     assert g_d == pytest.approx(1442, rel=0.05)
     assert 0 < g_n < 30
 
 
 def test_rf_loop_margins():
-    sc = load_scenario(1)
+    sc = P.paper_scenario(1)
     pi, adrc = la.rf_loop(sc, 'pi').summary(), la.rf_loop(sc, 'adrc').summary()
     assert pi['gain_margin_db_scan'] == pytest.approx(26.1, abs=0.3)
     assert pi['phase_margin_deg'] == pytest.approx(74.3, abs=0.5)
@@ -133,7 +132,7 @@ def test_rf_loop_margins():
 
 
 def test_aff_equivalent_is_a_notch_of_the_sensitivity_at_80_hz():
-    lp = la.tuner_loop(load_scenario(5))
+    lp = la.tuner_loop(P.paper_scenario(5))
     assert lp.stable
     assert abs(lp.sensitivity(np.array([80.0]))[0]) < 1e-6
     assert abs(lp.sensitivity(np.array([60.0]))[0]) > 0.2
@@ -180,7 +179,7 @@ def test_p3c_measured_bandwidth_agrees_with_the_linear_model(runs):
     y = R['inj_s1']['det_full'] - R['s1']['det_full']
     i0 = int(round(0.3 / TS))
     f, h1, _ = P.h1_sensitivity(inj[i0:], y[i0:], TS)
-    lp = la.tuner_loop(load_scenario(1))
+    lp = la.tuner_loop(P.paper_scenario(1))
     meas = P.broadband_minus3db_hz(f[1:], np.abs(h1[1:]))
     lin = P.broadband_minus3db_hz(P.FINE_F, np.abs(lp.sensitivity(P.FINE_F)))
     assert meas == pytest.approx(lin, rel=0.1)

@@ -284,7 +284,7 @@ def test_loop_analysis_state_space_is_the_controller(tuner):
 @pytest.mark.parametrize('tuner', [dict(algorithm='dadrc'), dict(algorithm='smith_pi',
                                                                    feedforward='kalman')])
 def test_the_tuner_node_answers_as_the_in_process_engine(tuner):
-    """tuner_node's compute (the node adapter, no ROS needed to build it) fed the detuning of an
+    """tuner_node's compute (the node adapter, no ROS needed to build it) fed the detuning estimate of an
     in-process run answers that run's piezo commands bit for bit."""
     from tuner_controller import node
     from virtual_cavity.sim.engine import run_inprocess
@@ -294,6 +294,6 @@ def test_the_tuner_node_answers_as_the_in_process_engine(tuner):
     ser = run_inprocess(sc, duration_s=0.02).series
     compute = node.build(sc)
     got = np.array([compute(k, float(x), 0.0, 0.0)[0]
-                    for k, x in enumerate(ser.data['detuning_hz'])])
+                    for k, x in enumerate(ser.data['detuning_estimate_hz'])])
     assert np.array_equal(got, ser.data['piezo_v'])
     assert np.max(np.abs(got)) > 0.0

@@ -10,14 +10,14 @@ import math
 from virtual_cavity.analysis import loop_analysis as la
 from virtual_cavity.analysis.calibrate import design_crossover_of
 from virtual_cavity.model.mechanics import Mechanics
-from virtual_cavity.paper.specs import ADRC_FO_HZ, ADRC_KC_HZ, NO_DELAY, TWO_PI, RunSpec, load_spec
-from virtual_cavity.sim.config import load_scenario
+from virtual_cavity.paper.specs import (ADRC_FO_HZ, ADRC_KC_HZ, NO_DELAY, TWO_PI, RunSpec, load_spec,
+                                        paper_scenario)
 from virtual_cavity.sim.engine import open_loop_variant
 
 
 def adrc_scan(delay: bool) -> list[dict[str, object]]:
     """Linear stability and predicted RMS of the tuner ADRC over (observer pole, kc) grids."""
-    base = load_scenario(3, None if delay else NO_DELAY)
+    base = paper_scenario(3, None if delay else NO_DELAY)
     plant = la.piezo_path(base.plant)
     rows = []
     for fo in ADRC_FO_HZ:
@@ -61,7 +61,7 @@ def linear_prediction(spec: RunSpec, t0_s: float, t1_s: float) -> dict[str, floa
 
 def alternatives_table() -> list[dict[str, object]]:
     """Predicted PI-tuner suppression under other readings of the open points (linear model)."""
-    sc = load_scenario(1)
+    sc = paper_scenario(1)
     p = sc.plant
     mech = Mechanics(p.mechanics, p.piezo, p.ts_s, 1.7)
     eq_rms = [float(1 / math.sqrt(v)) for v in mech.var_unit[:4]] + [0.0] * 16
@@ -77,7 +77,7 @@ def alternatives_table() -> list[dict[str, object]]:
             ov = {'piezo.static_hz_per_v': k, 'piezo.corner_hz': b / (TWO_PI * k)}
             if w is not None:
                 ov['mechanics.microphonics_weight'] = w
-            s = load_scenario(1, ov)
+            s = paper_scenario(1, ov)
             lp = la.tuner_loop(s)
             lo = la.tuner_loop(open_loop_variant(s))
             mic = s.plant.microphonics
@@ -99,8 +99,8 @@ def collocated_variant() -> dict[str, dict[str, float]]:
     for name, ov in (('model (signed couplings)', {}),
                      ('collocated (|KP|, all positive)',
                       {'mechanics.piezo_hz_per_v':
-                       [abs(x) for x in load_scenario(1).plant.mechanics.piezo_hz_per_v]})):
-        lp = la.tuner_loop(load_scenario(1, ov or None))
+                       [abs(x) for x in paper_scenario(1).plant.mechanics.piezo_hz_per_v]})):
+        lp = la.tuner_loop(paper_scenario(1, ov or None))
         m = lp.margins()
         out[name] = {'gain_margin_db': m['gain_margin_db_scan'],
                      'phase_margin_deg': m['phase_margin_deg'],

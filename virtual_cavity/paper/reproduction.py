@@ -62,9 +62,10 @@ from virtual_cavity.paper.runs import execute, injection_signal, run_all, run_wi
 from virtual_cavity.paper.specs import (ADRC_FO_HZ, ADRC_KC_HZ, CHECK_SUFFIX, DEFAULT_DURATION_S,
                                         EXTRA_SEEDS, FAST_FO_HZ, FAST_KC_HZ, FILL_S, INJ_BAND_HZ,
                                         INJ_RMS_HZ, INJ_SEED, NO_DELAY, NO_LINE,
-                                        PAPER_SUPPRESSION, PRETUNE_ZERO, QUIET,
+                                        PAPER_READING, PAPER_SUPPRESSION, PRETUNE_ZERO, QUIET,
                                         REAL_AMP, REAL_AMP_LIMIT, STABILITY_S, RunSpec,
-                                        adrc_overrides, build_specs, load_spec, scenario_label,
+                                        adrc_overrides, build_specs, load_spec, paper_scenario,
+                                        scenario_label,
                                         twin_key)
 from virtual_cavity.paper.verdicts import CLAIMS, verdicts
 from virtual_cavity import logconfig
@@ -76,9 +77,9 @@ __all__ = [
     'ADRC_FO_HZ', 'ADRC_KC_HZ', 'BAND_CENTRES', 'CHECK_F_HZ', 'CHECK_SUFFIX', 'CLAIMS',
     'DEFAULT_DURATION_S', 'EXTRA_SEEDS', 'FAST_FO_HZ', 'FAST_KC_HZ', 'FILL_S', 'FINE_F',
     'INJ_BAND_HZ', 'INJ_RMS_HZ', 'INJ_SEED', 'NO_DELAY', 'NO_LINE', 'NPERSEG',
-    'PAPER_BANDWIDTH_HZ', 'PAPER_SUPPRESSION', 'PRETUNE_ZERO', 'QUIET', 'REAL_AMP',
+    'PAPER_BANDWIDTH_HZ', 'PAPER_READING', 'PAPER_SUPPRESSION', 'PRETUNE_ZERO', 'QUIET', 'REAL_AMP',
     'REAL_AMP_LIMIT', 'STABILITY_S', 'RunSpec', 'adrc_overrides', 'adrc_scan',
-    'alternatives_table', 'analyse', 'band_median', 'best_adrc', 'broadband_minus3db_hz',
+    'alternatives_table', 'analyse', 'paper_scenario', 'band_median', 'best_adrc', 'broadband_minus3db_hz',
     'build_specs', 'collocated_variant', 'execute', 'fill_settling', 'h1_sensitivity',
     'injection_signal', 'linear_prediction', 'load_spec', 'lockin', 'open_loop_variant',
     'report', 'run_all', 'run_paper', 'run_with_injection', 'scenario_label', 'twin_key',

@@ -20,9 +20,9 @@ from virtual_cavity.paper.estimators import (BAND_CENTRES, CHECK_F_HZ, FINE_F, b
                                              window_stats)
 from virtual_cavity.paper.predictions import alternatives_table, collocated_variant, linear_prediction
 from virtual_cavity.paper.specs import (CHECK_SUFFIX, EXTRA_SEEDS, NO_DELAY, TWO_PI, load_spec,
+                                        paper_scenario,
                                         scenario_label)
 from virtual_cavity.paper.verdicts import verdicts
-from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.verdict import judge
 
 #: the filling runs, in the order of the report (those that were run)
@@ -64,7 +64,7 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
     A['engine_check'] = engine_check(R)
     R = {k: v for k, v in R.items() if not k.endswith(CHECK_SUFFIX)}
     judge_limit_cycles(R, by_key)
-    sc1 = load_scenario(1)
+    sc1 = paper_scenario(1)
     ts = sc1.plant.ts_s
     A['rows'], A['W'] = run_rows(R, by_key, sc1.plant.microphonics.line_hz)
     A.update(suppressions(A['rows']))
@@ -248,8 +248,8 @@ def measured_sensitivities(R, W, sc1, lp1, design) -> dict[str, object]:
     check_hz = float(np.max(np.abs(
         (R['inj_ol']['det_full'] - R['ol_pi']['det_full']) - inj)[i0:]))
     runs = (('inj_s1', 's1', lp1, scenario_label(1), 'pi'),
-            ('inj_s3', 's3', la.tuner_loop(load_scenario(3)), scenario_label(3), 'adrc'),
-            ('inj_s5', 's5', la.tuner_loop(load_scenario(5)), scenario_label(5), 'aff'),
+            ('inj_s3', 's3', la.tuner_loop(paper_scenario(3)), scenario_label(3), 'adrc'),
+            ('inj_s5', 's5', la.tuner_loop(paper_scenario(5)), scenario_label(5), 'aff'),
             ('inj_s1_nd', 's1_nd', la.tuner_loop(sc1, delay_s=0.0), scenario_label(1, 'no delay'),
              'pi_nd'))
     fchk = np.array(CHECK_F_HZ)
@@ -271,7 +271,7 @@ def adrc_paper_loops() -> dict[str, dict]:
     delay: stable, stationary RMS [Hz], critical gain factor, phase margin [deg]."""
     out = {}
     for name, ov in (('delay', None), ('no delay', NO_DELAY)):
-        lp = la.tuner_loop(load_scenario(3, ov))
+        lp = la.tuner_loop(paper_scenario(3, ov))
         mm = lp.margins()
         out[name] = {'stable': lp.stable, 'rms': lp.stationary_rms_hz(),
                      'gain_factor': mm['critical_gain_factor'],

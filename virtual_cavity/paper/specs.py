@@ -29,6 +29,10 @@ ADRC_KC_HZ = (25, 50, 100, 200, 300, 500, 1000, 2000)
 #: the tuner ADRC combination used to show a clear instability (claim P6)
 FAST_FO_HZ, FAST_KC_HZ = 2000.0, 2000.0
 NO_DELAY = {'piezo.delay_s': 0.0}
+#: the paper's reading of what the controllers see: the plant's truth (its idealised
+#: measurement; docs/model.md "Measurement chain").  The reproduction is of this reading; the
+#: issue "A reproduction a referee would accept" redoes it on the default measurement chain
+PAPER_READING = {'measurement.ideal': True}
 #: the default plant's amplifier (plant.yaml: a 3.8 kW CW solid-state amplifier), which the
 #: paper's scenario files replace by an ideal one: claim P1 is also read with it
 REAL_AMP = {'amplifier.saturation_power_w': 3800.0, 'amplifier.latency_samples': 1,
@@ -188,6 +192,11 @@ def build_specs(duration_s: float, best_delay: tuple[float, float],
     return specs
 
 
+def paper_scenario(name, overrides: dict | None = None) -> Scenario:
+    """Scenario ``name`` as the paper reads it: :data:`PAPER_READING` under ``overrides``."""
+    return load_scenario(name, {**PAPER_READING, **(overrides or {})})
+
+
 def load_spec(spec: RunSpec) -> Scenario:
-    sc = load_scenario(spec.scenario, dict(spec.overrides) or None)
+    sc = paper_scenario(spec.scenario, dict(spec.overrides))
     return open_loop_variant(sc) if spec.open_loop else sc
