@@ -45,7 +45,8 @@ import ros_helpers as H  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DURATION = 0.02          # 2000 steps
-PER_STEP = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE)
+PER_STEP = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.TRUTH_PROBE,
+            T.TRUTH_FORWARD, T.DRIVE)
 
 
 def _by_topic(path):
@@ -135,10 +136,13 @@ def test_both_bags_decode_with_mcap_ros2_to_the_published_values(recorded):
     assert recorded['res'].series.equal(ser)
     n = len(ser)
     ts_ns = 10_000
-    fields = {T.PROBE: (ser.probe.real, ser.probe.imag, 0 * ser.t_s),
-              T.FORWARD: (ser.forward.real, ser.forward.imag, 0 * ser.t_s),
-              T.REFLECTED: (ser.reflected.real, ser.reflected.imag, 0 * ser.t_s),
-              T.DETUNING: (ser.detuning_hz, 0 * ser.t_s, 0 * ser.t_s),
+    pm, fm, rm = ser.probe_measured, ser.forward_measured, ser.reflected_measured
+    fields = {T.PROBE: (pm.real, pm.imag, 0 * ser.t_s),
+              T.FORWARD: (fm.real, fm.imag, 0 * ser.t_s),
+              T.REFLECTED: (rm.real, rm.imag, 0 * ser.t_s),
+              T.DETUNING: (ser.detuning_estimate_hz, ser.half_bandwidth_estimate_hz, 0 * ser.t_s),
+              T.TRUTH_PROBE: (ser.probe.real, ser.probe.imag, 0 * ser.t_s),
+              T.TRUTH_FORWARD: (ser.forward.real, ser.forward.imag, 0 * ser.t_s),
               T.DETUNING_PARTS: (ser.lorentz_hz, ser.microphonics_hz, ser.piezo_hz),
               T.DRIVE: (ser.drive.real, ser.drive.imag, 0 * ser.t_s),
               T.PIEZO: (ser.piezo_v, 0 * ser.t_s, 0 * ser.t_s)}
