@@ -71,8 +71,11 @@ def test_distributed_bit_identical_to_inprocess(tmp_path):
 def test_multi_rate_tuner_bit_identical_and_real_time_pacing(tmp_path):
     # the tuner loop closes at once (enable_s 0) and without the motor pre-tune (whose +600 Hz
     # at zero field would hold the piezo at its limit), so that the piezo moves in this short run
+    # (and the truth fed to the tuner: the LLRF's estimate holds below 0.5 MV, which the 0.1 s
+    # ramp reaches only after this run)
     sc = load_scenario(5, {'tuner_node.rate_divider': 4, 'tuner_node.enable_s': 0.0,
-                           '/**.run.seed': 7, 'electrical.pretune_field_v': 0.0})
+                           '/**.run.seed': 7, 'electrical.pretune_field_v': 0.0,
+                           'measurement.ideal': True})
     # paced at 0.005 x real time (2 ms of wall per step, several times the lockstep's own
     # step time): 0.005 s simulated take >= 1 s of wall time
     res, _ = _run(sc, 0.005, tmp_path, 42, real_time_factor=0.005)
@@ -202,8 +205,10 @@ def test_tuner_answers_taken_late_or_at_every_step_give_the_same_bits(tmp_path):
     # the plant runs up to tuner_lead_steps ahead of the tuner's answers (the piezo delay is
     # 11.4 samples): the series must be the in-process engine's whatever the lead and the
     # burst size, multi-rate and with the piezo moving from the first step
+    # (the truth fed to the tuner: the LLRF's estimate holds below 0.5 MV, reached after 0.024 s)
     sc = load_scenario(5, {'tuner_node.rate_divider': 3, 'tuner_node.enable_s': 0.0,
-                           'electrical.pretune_field_v': 0.0, '/**.run.seed': 5})
+                           'electrical.pretune_field_v': 0.0, '/**.run.seed': 5,
+                           'measurement.ideal': True})
     ref = run_inprocess(sc, 0.01).series
     assert np.count_nonzero(np.diff(ref.piezo_v)) > 100
     for i, (lead, batch) in enumerate(((0, 1), (3, 2))):
