@@ -16,49 +16,58 @@ count), so that a drift of the machine's load affects both figures alike.  They 
 in ``cavity_run.json`` under ``baseline``.  Used by ``benchmarks/ros_lockstep.py`` (through
 ``run_distributed(node_modules=NODE_MODULES)``: this node and the echoing controllers).
 
-Extra parameters (besides the cavity node's; declared by this node, :data:`PARAMETER_INFO`):
-
-======================  =======  ============================================================
-baseline_round_trips    0        N > 0: N round trips of each baseline in all
-baseline_blocks         10       number of run segments the baseline blocks interleave
-======================  =======  ============================================================
+Extra parameters (besides the cavity node's; declared by :class:`PingPongParams`):
+``baseline_round_trips`` (N > 0: N round trips of each baseline in all) and ``baseline_blocks``
+(number of run segments the baseline blocks interleave).
 """
 from __future__ import annotations
 
 import sys
 import time
+from dataclasses import dataclass
 
 from geometry_msgs.msg import Vector3Stamped
 
 from benchmarks.echo_node import ECHO_MODULES, PING_PONG
+from virtual_cavity.paramspec import param
 from virtual_cavity.ros import qos as Q
-from virtual_cavity.ros.cavity_node import OWN_PARAMETERS, CavityNode, PlantSteps
+from virtual_cavity.ros.cavity_node import CavityNode, PlantSteps
 from virtual_cavity.ros.common_node import Waiter, run_main
 from virtual_cavity.ros.time_master import TimeMasterNode
-from virtual_cavity.sim.param_info import ParamInfo
+from virtual_cavity.sim.node_params import CavityNodeParams
 from virtual_cavity.wire.cdr import Vector3StampedCodec, decode_vector3_stamped
 
 #: ``python -m`` name of this node (for run_distributed's node_modules)
 MODULE = 'benchmarks.pingpong_node'
 #: run_distributed's node_modules of the benchmark: this cavity node, the echoing controllers
 NODE_MODULES = {'cavity': MODULE, **ECHO_MODULES}
-#: the descriptors of the baseline parameters
-PARAMETER_INFO = {
-    'baseline_round_trips': ParamInfo('round trips', 'ping/pong baseline of the benchmark '
-                                      '(0 = none)', 0.0, None),
-    'baseline_blocks': ParamInfo('1', 'run segments the baseline blocks interleave', 1.0, None),
-}
+
+
+@dataclass
+class PingPongParams(CavityNodeParams):
+    """The cavity node's runtime parameters and the baselines'.
+
+    Attributes
+    ----------
+    baseline_round_trips : int
+        N > 0: N round trips of each baseline in all (0 = none).
+    baseline_blocks : int
+        Number of run segments the baseline blocks interleave.
+    """
+    baseline_round_trips: int = param(0, 'round trips', 0, 10 ** 9, 'ping/pong baseline of the '
+                                      'benchmark (0 = none)')
+    baseline_blocks: int = param(10, '1', 1, 10 ** 6, 'run segments the baseline blocks '
+                                 'interleave')
 
 
 class PingPongCavityNode(CavityNode):
     """The cavity node with the baselines' ping publishers and pong subscriptions."""
 
-    OWN_PARAMETERS = {**OWN_PARAMETERS, 'baseline_round_trips': 0, 'baseline_blocks': 10}
-    PARAMETER_INFO = PARAMETER_INFO
+    PARAMS = PingPongParams
 
     def __init__(self):
         super().__init__()
-        # the ranges (>= 0, >= 1) are checked by the descriptors (PARAMETER_INFO)
+        # the ranges are checked by the cavity node (PingPongParams)
         if self.own['baseline_round_trips'] and 'llrf' not in self.roles:
             raise self.NodeError('baseline_round_trips needs the llrf controller in controllers')
         q = Q.sample_qos()

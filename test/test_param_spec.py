@@ -331,3 +331,66 @@ def test_the_measurement_chain_is_declared_and_its_filter_below_nyquist():
     sc = load_scenario(1, {'measurement.ideal': True})
     assert [k for k, _ in C.unused_parameters(sc, ['measurement.cal_a_mag', 'measurement.ideal'])] \
         == ['/**.measurement.cal_a_mag']
+
+
+RUNTIME = [('controller', 'ControllerNodeParams'), ('cavity_node', 'CavityNodeParams'),
+           ('player_node', 'PlayerNodeParams'), ('recorder_node', 'RecorderNodeParams')]
+
+
+@pytest.mark.parametrize('section,name', RUNTIME)
+def test_the_nodes_runtime_parameters_are_declared_once(section, name):
+    """The nodes' defaults, param_info's descriptors and docs/parameters.md are the
+    declarations of virtual_cavity.sim.node_params: every number with a range, nothing
+    written twice."""
+    from virtual_cavity.sim import node_params as NP
+
+    cls = getattr(NP, name)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        spec = f.metadata[PS.KEY]
+        if hints[f.name] in (int, float):
+            assert spec.lo is not None and spec.hi is not None, (name, f.name)
+        pi = PI.info(section, f.name)
+        assert (pi.unit, pi.text, pi.range_text(), (pi.lo, pi.hi)) == (
+            spec.unit, spec.text, spec.range_text(), spec.hull()), f.name
+        assert not spec.live
+        assert spec.admits(PS.defaults(cls)[f.name]), f.name
+        assert f'| `{f.name}` |' in PI.markdown()
+
+
+def test_the_nodes_take_their_defaults_from_the_declarations():
+    pytest.importorskip('rclpy')
+    from virtual_cavity.ros import cavity_node, common_node, player_node, recorder_node
+    from virtual_cavity.sim import node_params as NP
+
+    assert cavity_node.OWN_PARAMETERS == PS.defaults(NP.CavityNodeParams)
+    assert cavity_node.CavityNode.PARAMS is NP.CavityNodeParams
+    assert player_node.OWN_PARAMETERS == PS.defaults(NP.PlayerNodeParams)
+    assert recorder_node.OWN_PARAMETERS == PS.defaults(NP.RecorderNodeParams)
+    assert common_node.ControllerNode.OWN == PS.defaults(NP.ControllerNodeParams)
+    # what the nodes had by hand before (an independent statement of a few)
+    assert cavity_node.OWN_PARAMETERS['controllers'] == ['llrf', 'tuner']
+    assert (cavity_node.OWN_PARAMETERS['reply_timeout_s'], cavity_node.OWN_PARAMETERS[
+        'bag_block_steps'], recorder_node.OWN_PARAMETERS['engine']) == (10.0, 2048, 'distributed')
+
+
+def test_a_runtime_value_out_of_range_is_named_with_unit_and_range():
+    """What check_minimum did by hand (> 0, >= 0, finite, >= 1), from the declarations."""
+    from virtual_cavity.sim import node_params as NP
+
+    c = NP.CavityNodeParams
+    ok = PS.defaults(c)
+    assert PS.outside(c, ok) == '' and PS.outside(c, {}) == ''
+    assert PS.outside(c, ok | {'reply_timeout_s': 0.0}) == (
+        "parameter 'reply_timeout_s' = 0.0: expected seconds in 0.001 .. 1e6")
+    assert PS.outside(c, ok | {'linger_s': math.inf}) == (
+        "parameter 'linger_s' = inf: expected seconds in 0 .. 1e6")
+    assert PS.outside(c, ok | {'resend_s': math.nan}).startswith("parameter 'resend_s' = nan")
+    assert PS.outside(c, ok | {'check_every': 0}) == (
+        "parameter 'check_every' = 0: expected a whole number in 1 .. 1000000000 steps")
+    assert PS.outside(c, ok | {'tuner_lead_steps': -2}).startswith("parameter 'tuner_lead_steps'")
+    assert PS.outside(c, ok | {'tuner_lead_steps': -1}) == ''
+    r = NP.RecorderNodeParams
+    assert PS.outside(r, {'ts_s': 0.0}) == ''                      # 0: from the files
+    assert PS.outside(r, {'ts_s': 1.0}) == ("parameter 'ts_s' = 1.0: expected seconds in 0 or "
+                                            "1e-8 .. 0.001")

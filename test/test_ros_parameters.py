@@ -7,7 +7,6 @@ Each test with processes has its own ROS_DOMAIN_ID (111-115), discovery on LOCAL
 every process it started, by pid.
 """
 import contextlib
-import math
 import subprocess
 import sys
 import time
@@ -333,20 +332,3 @@ def test_recorder_node_answers_its_parameter_services_while_it_records(tmp_path)
         assert p.poll() is None
     print('recorder_node parameter services [s]:', times)
     assert all(t < 2.0 for t in times.values()), times
-
-
-def test_check_minimum_names_the_first_parameter_out_of_range():
-    from virtual_cavity.ros.parameters import check_minimum
-
-    own = {'a': 1, 'b': 0, 'c': 0.0, 'inf': math.inf, 'nan': math.nan}
-    check_minimum(own, ('a', 'b'), 0, ValueError)                 # >= 0 holds
-    check_minimum(own, ('a', 'inf'), 0, ValueError, strict=True)  # inf > 0 holds
-    with pytest.raises(ValueError, match=r"^parameter 'b' = 0: must be >= 1$"):
-        check_minimum(own, ('a', 'b', 'c'), 1, ValueError)
-    with pytest.raises(ValueError, match=r"^parameter 'c' = 0.0: must be > 0$"):
-        check_minimum(own, ('a', 'c'), 0, ValueError, strict=True)
-    with pytest.raises(ValueError, match=r"^parameter 'inf' = inf: must be >= 0$"):
-        check_minimum(own, ('c', 'inf'), 0, ValueError, finite=True)
-    for flags in ({}, {'strict': True}, {'finite': True}):
-        with pytest.raises(ValueError, match="'nan' = nan"):
-            check_minimum(own, ('nan',), 0, ValueError, **flags)

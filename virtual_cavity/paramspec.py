@@ -18,9 +18,11 @@ Everything else is derived from these declarations: the validation of a value
 (:mod:`virtual_cavity.sim.config`), the table of units and ranges
 (:mod:`virtual_cavity.sim.param_info`, hence the ROS 2 parameter descriptors), the live
 parameters of a controller node, the warning for a parameter that the chosen algorithm does not
-use, and the generated table ``docs/parameters.md``.  Conditions between fields (``v_min <
-v_max``, a delay the history can hold) stay small explicit checks in
-:func:`virtual_cavity.sim.config.validate`.
+use, and the generated table ``docs/parameters.md``.  The nodes' own runtime parameters
+(:mod:`virtual_cavity.sim.node_params`) are declared so too: their defaults
+(:func:`defaults`) and the check of a value (:func:`outside`) come from the declaration.
+Conditions between fields (``v_min < v_max``, a delay the history can hold) stay small
+explicit checks in :func:`virtual_cavity.sim.config.validate`.
 
 This module imports nothing of the package: every layer may declare parameters with it.
 """
@@ -201,3 +203,23 @@ def live_used(obj: Any) -> tuple[str, ...]:
     run."""
     return tuple(n for n in live_fields(type(obj)) if is_used(obj, n))
 
+
+
+def defaults(cls: type) -> dict[str, Any]:
+    """{field: default} of the dataclass ``cls`` (a default factory called): a node's own
+    parameters with their defaults."""
+    return {f.name: f.default_factory() if f.default_factory is not dataclasses.MISSING
+            else f.default for f in dataclasses.fields(cls)}
+
+
+def outside(cls: type, values: Mapping[str, Any]) -> str:
+    """'' when every value of ``values`` (field: value) that ``cls`` declares is within its
+    range, else the first one out of it: "parameter 'reply_timeout_s' = 0.0: expected seconds
+    in 0.001 .. 1e6"."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        s = f.metadata.get(KEY)
+        if s is None or f.name not in values or s.admits(values[f.name]):
+            continue
+        return f'parameter {f.name!r} = {values[f.name]!r}: {s.expected(hints[f.name] is int)}'
+    return ''

@@ -23,60 +23,8 @@ within ``reply_timeout_s`` stops it with status ``failed`` naming the node and t
 counting the echoes of samples it published again, ``rejected_echoes`` in the summary).
 
 Runtime parameters (own; everything else is the scenario, validated by virtual_cavity.sim.config):
-
-=======================  ==========  =========================================================
-name                     default     meaning
-=======================  ==========  =========================================================
-controllers              [llrf,      roles whose answers are awaited ('none' or [] = open loop:
-                         tuner]      drive 0, piezo 0)
-tuner_rate_divider       1           the tuner answers every Nth sample (= tuner_node's
-                                     rate_divider; the orchestrator sets it)
-reply_timeout_s          10.0        wall-clock wait for the answers of one step, then stop
-                                     with an error naming the node and topic (exit 2)
-discovery_timeout_s      30.0        wall-clock wait for the controllers' endpoints
-discovery_settle_s       0.5         then watch this long for a second publisher on a reply
-                                     topic (two controllers of a role: the run is refused)
-resend_s                 0.5         re-publish the current sample (same stamp) when no answer
-                                     came for this long (start-up races); 0 = never
-clock_every              100         publish /clock every N steps (0 = never)
-real_time_factor         0.0         0 = as fast as possible; r > 0 paces t_sim = r * t_wall
-check_every              100         divergence check period [steps], as the in-process engine
-out_dir                  ''          where to write series.npz and cavity_run.json at the end
-linger_s                 0.3         keep the node up after 'finished' so it reaches everyone
-recorder                 false       a recorder_node takes part: wait for its /recorder/ack
-                                     before step 0, after step 0, every recorder_window steps
-                                     and before 'finished' (see virtual_cavity.ros.recorder_node)
-recorder_window          400         at most 2 x this many steps unacknowledged (< QOS_DEPTH)
-tuner_lead_steps         -1          steps the plant may run ahead of the tuner's answers: -1 =
-                                     the piezo delay in whole samples, 0 = wait at every step
-tuner_batch_steps        0           detuning and analysis samples in bursts of N steps (0 =
-                                     min(4, lead // 2), at least 1; must divide check_every)
-bag                      ''          record the run into this rosbag2 (MCAP) directory (must
-                                     not exist or be empty): every sample published, every
-                                     answer applied, /clock, the provenance and the run status
-                                     (see "Recording" below)
-bag_compression          ''          chunk compression of the bag: '' (none), 'zstd', 'lz4'
-bag_analysis_topics      true        false: leave /cavity/forward, /cavity/reflected and
-                                     /cavity/detuning_parts out of the bag
-bag_block_steps          2048        hand the steps to the bag writer in blocks of N
-provenance_file          ''          JSON object: the bag's run_provenance record (default:
-                                     built from the scenario)
-abort_reason_file        ''          on SIGINT/SIGTERM: if this file exists, the bag's status
-                                     is 'failed' with its text as the reason (the orchestrator
-                                     writes why it stops a run), else 'interrupted'
-real_time                false       true: the real-time mode (virtual_cavity.ros.realtime_loop):
-                                     the plant and the RF controller here at wall-clock pace,
-                                     only the tuner over ROS 2 (controllers: [tuner] or none)
-rt_block_steps           10          real-time mode: steps per block (10 = 100 us)
-monitor_every            100         real-time mode: probe, forward, reflected, detuning parts
-                                     published every N steps (the live view; 0 = never)
-rt_priority              10          real-time mode: SCHED_FIFO priority of the loop (0 = do
-                                     not ask); what was in force is reported
-rt_mlock                 true        real-time mode: mlockall (reported)
-scenario_file            ''          real-time mode: the run's parameter file, whose llrf_node
-                                     section configures the RF controller run here (a node
-                                     gets only its own and the shared section)
-=======================  ==========  =========================================================
+:class:`virtual_cavity.sim.node_params.CavityNodeParams` declares each with its default, unit,
+range and meaning (docs/parameters.md lists them); a value out of its range is refused at start.
 
 Recording (``bag``): the time master writes the bag itself, so that no fourth process reads
 every message.  The steps go to a :class:`virtual_cavity.sim.recording.BagSink` -- the writer
@@ -108,14 +56,17 @@ from rosgraph_msgs.msg import Clock
 from virtual_cavity.lockstep.master import LockstepMaster
 from virtual_cavity.lockstep.protocol import (LockstepError, Schedule, n_steps, parse_roles,
                                               ts_ns_of)
+from virtual_cavity import paramspec as PS
 from virtual_cavity.model.mechanics import DelaySplit
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.common_node import Waiter, run_main, scenario_of
 from virtual_cavity.ros.master_services import MasterServices
-from virtual_cavity.ros.parameters import check_minimum, scenario_values
+from virtual_cavity.ros.parameters import scenario_values
 from virtual_cavity.ros.realtime_loop import RealTimeRun
 from virtual_cavity.ros.recorder_node import RecorderSync
 from virtual_cavity.ros.time_master import TimeMasterNode
+from virtual_cavity.sim import node_params as NP
+from virtual_cavity.sim import param_info as PI
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import (DivergenceCheck, clip_note, make_plant, quench_info,
                                       with_note)
@@ -126,35 +77,8 @@ from virtual_cavity.wire.cdr import Vector3StampedCodec
 
 NODE_NAME = 'cavity_node'
 
-OWN_PARAMETERS = {
-    'controllers': ['llrf', 'tuner'],
-    'tuner_rate_divider': 1,
-    'reply_timeout_s': 10.0,
-    'discovery_timeout_s': 30.0,
-    'discovery_settle_s': 0.5,
-    'resend_s': 0.5,
-    'clock_every': 100,
-    'real_time_factor': 0.0,
-    'check_every': 100,
-    'out_dir': '',
-    'linger_s': 0.3,
-    'recorder': False,
-    'recorder_window': 400,
-    'tuner_lead_steps': -1,
-    'tuner_batch_steps': 0,
-    'bag': '',
-    'bag_compression': '',
-    'bag_analysis_topics': True,
-    'bag_block_steps': 2048,
-    'provenance_file': '',
-    'abort_reason_file': '',
-    'real_time': False,
-    'rt_block_steps': 10,
-    'monitor_every': 100,
-    'rt_priority': 10,
-    'rt_mlock': True,
-    'scenario_file': '',
-}
+#: the node's own runtime parameters and their defaults (their declaration: CavityNodeParams)
+OWN_PARAMETERS = PS.defaults(NP.CavityNodeParams)
 
 SERIES_FILE = 'series.npz'
 
@@ -171,16 +95,16 @@ RUN_FILE = 'cavity_run.json'
 class CavityNode(TimeMasterNode):
     """The time master.  Build with the parsed ROS arguments, then :meth:`run`."""
 
-    #: the node's own runtime parameters and their defaults (a subclass may add its own)
-    OWN_PARAMETERS = OWN_PARAMETERS
-    #: {name: param_info.ParamInfo} of a subclass's own parameters (the descriptors of the
-    #: node's are param_info.CAVITY_RUNTIME)
-    PARAMETER_INFO: dict = {}
+    #: the declaration of the node's own runtime parameters (a subclass may extend it)
+    PARAMS: type = NP.CavityNodeParams
 
     def __init__(self):
-        super().__init__(NODE_NAME, self.OWN_PARAMETERS)
+        super().__init__(NODE_NAME, PS.defaults(self.PARAMS))
         T, own = self.T, self.own
         NodeError = self.NodeError
+        why = PS.outside(self.PARAMS, own)
+        if why:
+            raise NodeError(why)
         self.scenario = sc = scenario_of(self.node, self.rest, '/**')
         try:
             self.roles = parse_roles(own['controllers'])
@@ -188,11 +112,6 @@ class CavityNode(TimeMasterNode):
             self.ts_ns = ts_ns_of(sc.plant.ts_s)
         except LockstepError as e:
             raise NodeError(str(e)) from None
-        check_minimum(own, ('reply_timeout_s', 'discovery_timeout_s'), 0, NodeError, strict=True)
-        check_minimum(own, ('resend_s', 'real_time_factor', 'linger_s', 'discovery_settle_s'), 0,
-                      NodeError, finite=True)
-        check_minimum(own, ('clock_every',), 0, NodeError)
-        check_minimum(own, ('check_every',), 1, NodeError)
         lead = int(own['tuner_lead_steps'])
         ts_lead = piezo_lead_of(sc)
         if lead < -1 or lead > ts_lead:
@@ -206,13 +125,10 @@ class CavityNode(TimeMasterNode):
             raise NodeError(f"parameter 'tuner_batch_steps' = {batch}: must be 0 (auto) or 1 .. "
                             f'tuner_lead_steps + 1 = {self.lead + 1}, and divide check_every')
         self.batch = batch
-        check_minimum(own, ('bag_block_steps',), 1, NodeError)
         if own['real_time']:
             if 'llrf' in self.roles:
                 raise NodeError("parameter 'controllers': the real-time mode runs the RF loop in "
                                 "this node (a 100 kHz loop cannot cross DDS): give [tuner] or none")
-            check_minimum(own, ('rt_block_steps',), 1, NodeError)
-            check_minimum(own, ('monitor_every', 'rt_priority'), 0, NodeError)
             if not own['scenario_file']:
                 raise NodeError("parameter 'scenario_file' is required in the real-time mode: "
                                 "the run's parameter file (its llrf_node section configures the "
@@ -245,8 +161,8 @@ class CavityNode(TimeMasterNode):
         # are built from them), the parameter services served from the waits of the lockstep,
         # other nodes' parameter changes and events recorded into the bag
         self.services = MasterServices(n, NODE_NAME, {**scenario_values(sc, '/**'), **own},
-                                       self.OWN_PARAMETERS, self.bag, self.ts_ns, NodeError,
-                                       own_info=self.PARAMETER_INFO)
+                                       own, self.bag, self.ts_ns, NodeError,
+                                       own_info=PI.table(self.PARAMS))
 
     def _open_bag(self, own, sc):
         """The BagSink of ``own['bag']`` (NodeError naming the parameter when it cannot be)."""

@@ -28,11 +28,13 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerGuardCondition
 from std_msgs.msg import String
 
+from virtual_cavity import paramspec as PS
 from virtual_cavity.threads import single_thread_blas
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import AnswerCache, ts_ns_of
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.parameters import SetGuard, declare_all, scenario_values
+from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim import param_info as PI
 from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
 from virtual_cavity.wire.cdr import Vector3StampedCodec
@@ -265,8 +267,9 @@ class ControllerNode:
     (before it; 0 = wait forever).
     """
 
-    OWN = {'idle_timeout_s': 10.0, 'start_timeout_s': 0.0, 'latest_only': False,
-           'parameter_schedule_file': ''}
+    #: the node's own runtime parameters and their defaults (their declaration:
+    #: virtual_cavity.sim.node_params.ControllerNodeParams)
+    OWN = PS.defaults(NP.ControllerNodeParams)
 
     def __init__(self, role: str, node_name: str,
                  build: Callable[[Any], Callable[[int, float, float, float], tuple[float, float, float]]],
@@ -275,6 +278,9 @@ class ControllerNode:
         in_topic, out_topic, _ = T.ROLES[role]
         self.node = own_node(Node(node_name, automatically_declare_parameters_from_overrides=True))
         own, rest = take_own_parameters(self.node, self.OWN)
+        why = PS.outside(NP.ControllerNodeParams, own)
+        if why:
+            raise NodeError(why)
         self.idle_timeout_s = own['idle_timeout_s']
         self.start_timeout_s = own['start_timeout_s']
         #: answer only the newest of the samples that have queued up (the real-time mode: an

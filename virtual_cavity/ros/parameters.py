@@ -51,18 +51,6 @@ def scenario_values(sc, section: str) -> dict[str, Any]:
     return values
 
 
-def check_minimum(own: Mapping[str, Any], names, minimum: int, error_cls, *,
-                  strict: bool = False, finite: bool = False) -> None:
-    """Raise ``error_cls`` naming the first parameter of ``names`` (keys of the node's own
-    values ``own``) below ``minimum`` ('must be >= minimum'; ``strict``: also at it, 'must be >
-    minimum'; ``finite``: also an infinite value; NaN always)."""
-    for name in names:
-        v = own[name]
-        if not (v > minimum if strict else v >= minimum) or (finite and not math.isfinite(v)):
-            raise error_cls(f'parameter {name!r} = {v!r}: must be {">" if strict else ">="} '
-                            f'{minimum}')
-
-
 def descriptor(name: str, value: Any, pinfo: ParamInfo | None) -> ParameterDescriptor:
     """The descriptor of parameter ``name`` whose value is ``value``."""
     d = ParameterDescriptor(name=name)

@@ -15,35 +15,9 @@ only with a recorder (``recorder: true``).  The loop is the cavity node's
 (:class:`BagSteps`).  It publishes 'waiting', 'running' and
 'finished <status>[: <reason>]' on ``/cavity/status``, so controllers and a recorder end with it.
 
-Parameters:
-
-======================  ==========  ==========================================================
-name                    default     meaning
-======================  ==========  ==========================================================
-bag                     (required)  the recording to play (bag directory or .mcap file)
-into                    []          controller roles that answer (llrf, tuner); their
-                                    recorded answers are not published
-tuner_rate_divider      1           the tuner (into: tuner) answers every Nth sample
-reply_timeout_s         10.0        wall-clock wait for an answer, then stop (exit 2)
-discovery_timeout_s     30.0        wall-clock wait for the answering nodes and the recorder
-resend_s                0.5         re-publish the current input after this long without an
-                                    answer (0 = never)
-real_time_factor        0.0         0 = as fast as possible; r > 0: t_sim = r x t_wall
-recorder                false       wait for a recorder_node's acknowledgements (as the cavity
-                                    node does), so that it records every step
-recorder_window         400         see cavity_node
-linger_s                0.3         stay up after 'finished' so that it reaches everyone
-out_dir                 ''          write player_run.json (summary) here
-record_bag              ''          record the replay into this rosbag2 (MCAP) directory (must
-                                    not exist or be empty): every message it publishes and
-                                    every answer it accepts, as they are, step by step in the
-                                    order of one step, with the provenance and the run status
-bag_block_steps         2048        hand the steps to the bag writer in blocks of N
-provenance_file         ''          JSON object: the new bag's run_provenance record (default:
-                                    that of the played bag)
-abort_reason_file       ''          on SIGINT/SIGTERM: if this file exists, the bag's status is
-                                    'failed' with its text as the reason, else 'interrupted'
-======================  ==========  ==========================================================
+Parameters: :class:`virtual_cavity.sim.node_params.PlayerNodeParams` declares each with its
+default, unit, range and meaning (docs/parameters.md lists them); a value out of its range is
+refused at start.  ``bag`` is required.
 
 Recording (``record_bag``): the player writes the bag itself, through the cavity node's path
 (:class:`virtual_cavity.sim.recording.BagSink`, a writer thread): a step goes in once every
@@ -57,37 +31,23 @@ from __future__ import annotations
 
 import sys
 
+from virtual_cavity import paramspec as PS
 from virtual_cavity.lockstep.master import LockstepMaster
 from virtual_cavity.lockstep.protocol import LockstepError, Schedule, parse_roles
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.common_node import Waiter, run_main
 from virtual_cavity.ros.master_services import MasterServices
-from virtual_cavity.ros.parameters import check_minimum
 from virtual_cavity.ros.recorder_node import RecorderSync
 from virtual_cavity.ros.time_master import TimeMasterNode
+from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim.config import ros_value
 from virtual_cavity.sim.recording import RECORDED_TOPICS, BagSink, MessageFeed, bag_ts_ns, steps_of
 from virtual_cavity.storage.bag import BagError, bag_info
 
 NODE_NAME = 'player_node'
 
-OWN_PARAMETERS = {
-    'bag': '',
-    'into': [''],
-    'tuner_rate_divider': 1,
-    'reply_timeout_s': 10.0,
-    'discovery_timeout_s': 30.0,
-    'resend_s': 0.5,
-    'real_time_factor': 0.0,
-    'recorder': False,
-    'recorder_window': 400,
-    'linger_s': 0.3,
-    'out_dir': '',
-    'record_bag': '',
-    'bag_block_steps': 2048,
-    'provenance_file': '',
-    'abort_reason_file': '',
-}
+#: the node's own parameters and their defaults (their declaration: PlayerNodeParams)
+OWN_PARAMETERS = PS.defaults(NP.PlayerNodeParams)
 
 RUN_FILE = 'player_run.json'
 
@@ -98,6 +58,9 @@ class PlayerNode(TimeMasterNode):
     def __init__(self):
         super().__init__(NODE_NAME, OWN_PARAMETERS)
         T, own, NodeError = self.T, self.own, self.NodeError
+        why = PS.outside(NP.PlayerNodeParams, own)
+        if why:
+            raise NodeError(why)
         if not own['bag']:
             raise NodeError("parameter 'bag' (the recording to play) is required")
         try:
@@ -105,8 +68,6 @@ class PlayerNode(TimeMasterNode):
             self.schedule = Schedule(self.roles, int(own['tuner_rate_divider']))
         except LockstepError as e:
             raise NodeError(f'parameter into / tuner_rate_divider: {e}') from None
-        check_minimum(own, ('reply_timeout_s', 'discovery_timeout_s'), 0, NodeError, strict=True)
-        check_minimum(own, ('resend_s', 'real_time_factor', 'linger_s'), 0, NodeError, finite=True)
         try:
             info = bag_info(own['bag'])
             self.ts_ns = bag_ts_ns(own['bag'], info)
@@ -128,7 +89,6 @@ class PlayerNode(TimeMasterNode):
         self.rec = None
         if own['recorder']:
             self.rec = RecorderSync(n, own['recorder_window'], own['reply_timeout_s'], NodeError)
-        check_minimum(own, ('bag_block_steps',), 1, NodeError)
         self.bag = self._open_bag() if own['record_bag'] else None
         # its parameters described, every set refused with the reason; the services answer from
         # the waits of the lockstep; parameter events of the controllers into its bag

@@ -26,43 +26,9 @@ orchestrator wrote one before stopping the run), or 'failed' after ``idle_timeou
 message.  The bag is finalised (summary, statistics, metadata.yaml) in every case; if the
 recorder is killed (SIGKILL), every chunk written before survives (``vcav bag recover``).
 
-Parameters:
-
-======================  ==========  ==========================================================
-name                    default     meaning
-======================  ==========  ==========================================================
-bag                     (required)  bag directory to create (must not exist or be empty)
-topics                  all         topics to record (default: recording.RECORDED_TOPICS)
-tuner_rate_divider      0           /tuner/piezo every N steps (0: from params_file, else 1)
-clock_every             100         /clock every N steps (0 = no /clock expected)
-params_file             ''          resolved parameter file of the run (Ts, provenance)
-provenance_file         ''          JSON object: the run_provenance record (wins over the
-                                    one built from params_file)
-ts_s                    0.0         sample period when neither file gives it
-engine                  distributed engine name in the bag's custom_data and provenance
-abort_reason_file       ''          on SIGTERM: if this file exists, status 'failed' with its
-                                    text as the reason
-ack_every               200         acknowledge every N complete steps (and whenever idle)
-batch_s                 0.01        while messages arrive, take them every batch_s [s] (0 = as
-                                    they come); nothing queued = idle: write and acknowledge
-idle_timeout_s          10.0        finalise as 'failed' and exit when no message came for this
-                                    long after the first one (0 = never)
-start_timeout_s         0.0         ... before the first one (0 = wait forever)
-drain_s                 0.1         after 'finished': keep taking messages until idle this long
-nice                    0           raise the niceness of every thread of the recorder by this
-                                    much (Linux; the recorder is not on the lockstep's critical
-                                    path, the acknowledgement window lets it lag)
-sched_idle              true        run every thread of the recorder under SCHED_IDLE (Linux):
-                                    it takes only CPU time the lockstep leaves idle, and while
-                                    it waits its turn the samples queue up, so a burst costs
-                                    the publishers one wake-up instead of one per message
-extra_topics            []          record these foreign topics instead (topics the time master
-                                    does not see, e.g. a foreign controller's diagnostics;
-                                    virtual_cavity.ros.extra_recorder), until drain_s after
-                                    'finished' or SIGINT/SIGTERM
-extra_ready_file        ''          with extra_topics: written once every one of them is
-                                    subscribed and matched with a publisher
-======================  ==========  ==========================================================
+Parameters: :class:`virtual_cavity.sim.node_params.RecorderNodeParams` declares each with its
+default, unit, range and meaning (docs/parameters.md lists them); a value out of its range is
+refused at start.  ``bag`` is required.
 
 Exit code: 0 after a recorded run ('finished' received), 130 after SIGINT/SIGTERM, 2 on an
 error (bad parameters, bag directory not empty, idle timeout).
@@ -85,6 +51,7 @@ from rclpy.signals import uninstall_signal_handlers
 from std_msgs.msg import String
 
 from virtual_cavity import __version__
+from virtual_cavity import paramspec as PS
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import LockstepError, ts_ns_of
 from virtual_cavity.lockstep.step_assembler import StepAssembler
@@ -93,7 +60,7 @@ from virtual_cavity.ros.common_node import (NodeError, Waiter, own_node, run_mai
                                             take_own_parameters)
 from virtual_cavity.ros.extra_recorder import ExtraRecording
 from virtual_cavity.ros.master_services import MasterServices
-from virtual_cavity.ros.parameters import check_minimum
+from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.recording import (RECORDED_TOPICS, add_status_topic, provenance)
 from virtual_cavity.storage.bag import BagError, BagWriter, qos_profile_yaml
@@ -102,26 +69,8 @@ from virtual_cavity.wire.cdr import (STAMP_OFFSET, STAMP_STRUCT, Vector3StampedC
 
 NODE_NAME = 'recorder_node'
 
-OWN_PARAMETERS = {
-    'bag': '',
-    'topics': ['all'],
-    'tuner_rate_divider': 0,
-    'clock_every': 100,
-    'params_file': '',
-    'provenance_file': '',
-    'ts_s': 0.0,
-    'engine': 'distributed',
-    'abort_reason_file': '',
-    'ack_every': 200,
-    'batch_s': 0.01,
-    'idle_timeout_s': 10.0,
-    'start_timeout_s': 0.0,
-    'drain_s': 0.1,
-    'nice': 0,
-    'sched_idle': True,
-    'extra_topics': [''],
-    'extra_ready_file': '',
-}
+#: the node's own parameters and their defaults (their declaration: RecorderNodeParams)
+OWN_PARAMETERS = PS.defaults(NP.RecorderNodeParams)
 
 # ------------------------------------------------------------------------------------------
 # the time master's side of the recorder handshake (cavity_node, player_node)
@@ -225,6 +174,9 @@ class RecorderNode:
         self.log = self.node.get_logger()
         own, rest = take_own_parameters(self.node, OWN_PARAMETERS)
         self.own = own
+        why = PS.outside(NP.RecorderNodeParams, own)
+        if why:
+            raise NodeError(why)
         # its parameters described, every set refused with the reason; the services answer from
         # the waits and the batch pauses of its loop (virtual_cavity.ros.master_services)
         self.services = MasterServices(self.node, NODE_NAME, dict(own), OWN_PARAMETERS,
@@ -249,10 +201,6 @@ class RecorderNode:
         # canonical order of one step, whatever order the parameter lists them in
         rank = {t: i for i, t in enumerate(RECORDED_TOPICS)}
         self.topics = sorted(dict.fromkeys(topics), key=lambda t: rank.get(t, len(rank)))
-        check_minimum(own, ('ack_every',), 1, NodeError)
-        check_minimum(own, ('clock_every', 'tuner_rate_divider'), 0, NodeError)
-        check_minimum(own, ('batch_s', 'idle_timeout_s', 'start_timeout_s', 'drain_s', 'ts_s'), 0,
-                      NodeError, finite=True)
 
         prov, div_from_params = self._provenance(own)
         self.provenance = prov
