@@ -271,7 +271,7 @@ def test_parameter_services_answer_during_a_run_and_a_set_gain_is_applied_and_re
     ctrl = llrf_controller.make_controller(sc.llrf, sc.plant.ts_s, b0_per_s(sc.plant),
                                            plant=sc.plant)
     drive = np.empty(len(ser.drive), dtype=complex)
-    for k, v in enumerate(ser.probe):
+    for k, v in enumerate(ser.probe_measured):     # what the controller received
         if k == k_apply:
             ctrl.prm[kn.PI_KP] = kp2
         di, dq = ctrl.step(k * sc.plant.ts_s, v.real, v.imag)
