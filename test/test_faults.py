@@ -55,7 +55,8 @@ from test_faults_inprocess import check_interrupted_outputs  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TS_NS = 10_000
-PER_STEP = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE, T.PIEZO)
+PER_STEP = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.TRUTH_PROBE,
+            T.TRUTH_FORWARD, T.DRIVE, T.PIEZO)
 #: measured detection times, for the report (printed at the end of the module)
 MEASURED = {}
 
@@ -548,7 +549,7 @@ def test_out_of_range_piezo_clipped_and_counted_an_infinite_one_fails_vcav_run(t
         list(range(100, 110)) + list(range(300, 305))
     st = bag_info(out / 'bag')['metadata']['run_status']
     assert st['status'] == 'failed'
-    assert 'piezo command clipped to its voltage limits on 15 steps' in st['reason'], st
+    assert 'piezo command at or beyond its voltage limits on 15 steps' in st['reason'], st
 
 
 # ------------------------------------------------------------------------------------------

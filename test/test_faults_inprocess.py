@@ -66,14 +66,14 @@ def test_clipped_piezo_count_reaches_metrics_and_the_inprocess_bag(tmp_path, cap
     rc = vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.02', '--out', str(out),
                '--no-figures', '--no-open-loop', '--quiet', '--set', 'tuner_node.enable_s=0',
                '--set', 'piezo.v_max=0.5', '--set', 'piezo.v_min=-0.5',
-               '--set', 'run.saturation_limit_s=0'])
+               '--set', 'run.saturation_limit_s=0', '--set', 'run.saturation_fraction=1'])
     capsys.readouterr()
     doc = json.loads((out / 'metrics.json').read_text())
     assert rc == 0 and doc['status'] == 'completed'
     n = doc['piezo_clip_count']
     assert n > 0
     st = bag_info(out / 'bag')['metadata']['run_status']
-    assert f'piezo command clipped to its voltage limits on {n} steps' in st['reason'], st
+    assert f'piezo command at or beyond its voltage limits on {n} steps' in st['reason'], st
 
 
 # ------------------------------------------------------------------------------------------

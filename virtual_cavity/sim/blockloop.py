@@ -98,3 +98,44 @@ def run_block(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, offset
         if code != core.OK:
             return i + 1, -code
     return n, core.HEALTHY
+
+
+@kernel
+def run_schedule(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, offset0, llrf_kind,
+                 lp, ls, tp, tst, rate_divider, hold, cp, cs, t_a, probe, fwd, refl, drive,
+                 det_a, lor_a, mic_a, pz_a, pv_a, probe_m, fwd_m, refl_m, det_est, hb_est, n,
+                 edges, values, e):
+    """:func:`run_block` (``tuner_external``) for ``n`` steps with a schedule of piezo commands:
+    ``values[i]`` [V] in force from step ``edges[i]`` on (increasing), the piezo command before
+    the first edge of the block ``hold[HOLD_PIEZO_V]``; ``e``: the first edge not applied yet.
+
+    Each step has the arithmetic of :func:`run_block` with the command in force set between
+    its calls (a schedule of many edges without a Python call per edge: the replay of a
+    real-time recording).  Returns ``(done, code, e)``: as :func:`run_block`, and the next
+    edge; a code other than stepcore.HEALTHY ends the block.
+    """
+    done = 0
+    code = core.HEALTHY
+    m_edges = edges.shape[0]
+    per_step = normals.shape[0] > 1             # else the (1, modes) block of no random part
+    noise_per_step = mnoise.shape[0] > 1        # else the ideal chain's (1, 6) block
+    while done < n:
+        k = si[core.K]
+        while e < m_edges and edges[e] <= k:
+            hold[HOLD_PIEZO_V] = values[e]
+            e += 1
+        m = n - done
+        if e < m_edges and edges[e] - k < m:
+            m = edges[e] - k
+        rows = normals[done:] if per_step else normals
+        noise = mnoise[done:] if noise_per_step else mnoise
+        got, code = run_block(mf, mi, sf, si, rec, rows, mm, ms, noise, inj, n_total, offset0,
+                              llrf_kind, lp, ls, tp, tst, rate_divider, 1, hold, cp, cs,
+                              t_a[done:], probe[done:], fwd[done:], refl[done:], drive[done:],
+                              det_a[done:], lor_a[done:], mic_a[done:], pz_a[done:],
+                              pv_a[done:], probe_m[done:], fwd_m[done:], refl_m[done:],
+                              det_est[done:], hb_est[done:], m)
+        done += got
+        if code != core.HEALTHY:
+            break
+    return done, code, e

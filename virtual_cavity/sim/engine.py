@@ -45,6 +45,9 @@ class RunResult:
     #: time at which the run stopped early [s] (unstable), else None
     stopped_at_s: float | None = None
     engine: str = 'inprocess'
+    #: piezo commands on a voltage rail (at or beyond a limit: the piezo model's
+    #: ``at_limit_count``; a tuner that clips its own output to the limits gives commands at
+    #: them, which the plant need not clip)
     piezo_clip_count: int = 0
     #: True when ``series`` keeps only the filling at full rate and every 10th sample after
     decimated: bool = False
@@ -117,6 +120,13 @@ class DivergenceCheck:
     at its limit half of the time after about 40 ms (before: never, when it left the limit once
     in a 1 ms period), a start-up transient at the limit for less than 20 ms never.  ``plant``
     None: no saturation check.
+
+    The check goes on after a run that it let finish: :func:`virtual_cavity.sim.verdict.judge`
+    counts the same samples (the piezo command at or beyond a limit, the piezo model's
+    ``at_limit_count``) over the whole metrics window and calls the run ``saturated`` when they
+    are more than ``run.saturation_fraction`` (5 %) of it: a limit cycle on the rails for less
+    than a third of every 60 ms (issue 22's tuner PI at kp 0.25, ki 3000: 20 % of the window)
+    passes the sliding window and is caught there.
     """
 
     def __init__(self, sc: Scenario, check_every: int = 100, plant=None):
@@ -283,7 +293,7 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
     finally:
         bar.close()
     ser = whole.truncated(k0) if keep_series else Series.empty(0, ts)
-    return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.clip_count,
+    return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.at_limit_count,
                      quench=quench_info(plant))
 
 
@@ -382,8 +392,9 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
 
 
 def clip_note(clip_count: int) -> str:
-    """What a run's status reason adds about clipped piezo commands ('' when none were)."""
-    return (f'piezo command clipped to its voltage limits on {clip_count} steps'
+    """What a run's status reason adds about piezo commands on a rail ('' when none were):
+    ``clip_count`` commands at or beyond the voltage limits (those beyond clipped to them)."""
+    return (f'piezo command at or beyond its voltage limits on {clip_count} steps'
             if clip_count else '')
 
 

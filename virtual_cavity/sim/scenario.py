@@ -34,6 +34,18 @@ class RunParams:
     saturation_limit_s : float
         The piezo command at its voltage limits on more than this much time [s] within the last 3 x
         this (a sliding window) is reported as unstable, a limit cycle (0 = off).
+    saturation_fraction : float
+        A completed run whose piezo command is on a voltage rail, or whose amplifier is
+        compressed beyond compression_limit_db, on more than this fraction of the metrics
+        window [1] is ``saturated`` (:mod:`virtual_cavity.sim.verdict`).
+    compression_limit_db : float
+        Gain compression of the amplifier [dB] counted as "in compression".
+    limit_cycle_factor : float
+        A completed run whose detuning RMS is more than this many times the open-loop twin's
+        [1] is ``limit_cycle``.
+    unanswered_fraction : float
+        A real-time run that left more than this fraction of the tuner's samples unanswered
+        [1] is ``degraded``.
     """
     seed: int = param(1, '-', 0, SEED_MAX, "seed of the microphonics and of the "
                     "receivers' noise")
@@ -46,6 +58,14 @@ class RunParams:
                                           'the run as unstable')
     saturation_limit_s: float = param(0.02, 's', 0.0, 1e3, 'piezo at its limits for longer (in 3 '
                                       'x this) is unstable (0 = off)')
+    saturation_fraction: float = param(0.05, '1', 0.0, 1.0, 'piezo on a rail or amplifier in '
+                                       'compression on more of the window: saturated')
+    compression_limit_db: float = param(1.0, 'dB', 0.01, 20.0, 'amplifier gain compression '
+                                        'counted as in compression')
+    limit_cycle_factor: float = param(3.0, '1', 1.0, 1e3, 'detuning RMS above this x the '
+                                      'open-loop twin: limit_cycle')
+    unanswered_fraction: float = param(0.05, '1', 0.0, 1.0, 'tuner samples left unanswered '
+                                       'above this (real time): degraded')
 
 
 @dataclass
