@@ -205,7 +205,7 @@ def test_tuner_answers_taken_late_or_at_every_step_give_the_same_bits(tmp_path):
     # the plant runs up to tuner_lead_steps ahead of the tuner's answers (the piezo delay is
     # 11.4 samples): the series must be the in-process engine's whatever the lead and the
     # burst size, multi-rate and with the piezo moving from the first step
-    # (the truth fed to the tuner: the LLRF's estimate holds below 0.5 MV, reached after 0.024 s)
+    # (the truth fed to the tuner: the LLRF's estimate holds below 0.5 MV, reached after 0.015 s)
     sc = load_scenario(5, {'tuner_node.rate_divider': 3, 'tuner_node.enable_s': 0.0,
                            'electrical.pretune_field_v': 0.0, '/**.run.seed': 5,
                            'measurement.ideal': True})
