@@ -38,11 +38,14 @@ def _run(sc, duration, tmp_path, domain, **kw):
 
 
 def _no_rejects(res):
-    """No answer was rejected, except the echo of a repeated start-up sample (stale, step 0)."""
-    rej = res.lockstep['rejected']
-    bad = sum(n for c in rej.values() for kind, n in c.items() if kind != 'stale')
-    stale_ok = all(e[1] != 'stale' or e[2] == 0 for e in res.lockstep['rejected_examples'])
-    return bad == 0 and stale_ok
+    """No answer was rejected, except the echoes of a sample published again at start-up
+    (step 0: stale or, when the echo comes before the plant moved on, duplicate; the cavity
+    node counts them in rejected_echoes)."""
+    rej, echoes = res.lockstep['rejected'], res.lockstep.get('rejected_echoes', {})
+    bad = sum(n - echoes.get(role, {}).get(kind, 0)
+              for role, c in rej.items() for kind, n in c.items())
+    at_start = all(e[2] == 0 for e in res.lockstep['rejected_examples'])
+    return bad == 0 and at_start
 
 
 def test_distributed_bit_identical_to_inprocess(tmp_path):
