@@ -125,7 +125,7 @@ class DivergenceCheck:
     counts the same samples (the piezo command at or beyond a limit, the piezo model's
     ``at_limit_count``) over the whole metrics window and calls the run ``saturated`` when they
     are more than ``run.saturation_fraction`` (5 %) of it: a limit cycle on the rails for less
-    than a third of every 60 ms (issue 22's tuner PI at kp 0.25, ki 3000: 20 % of the window)
+    than a third of every 60 ms (issue 22's tuner PI at kp 0.25, ki 3000: 28 % of the window)
     passes the sliding window and is caught there.
     """
 
