@@ -22,6 +22,7 @@ import shutil
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import yaml
@@ -33,7 +34,9 @@ from virtual_cavity.model.plant import static_detuning_hz
 from virtual_cavity.sim.config import to_sections
 from virtual_cavity.sim.progress import Progress
 from virtual_cavity.sim.series import MEASURED_OF, Series
+from virtual_cavity.storage.columns import read_vector3_columns
 from virtual_cavity.storage.bag import (
+    DEFAULT_CHUNK_SIZE,
     BagError,
     BagWriter,
     bag_info,
@@ -141,6 +144,10 @@ def add_status_topic(writer) -> None:
                      qos_profile_yaml(depth=1, durability='transient_local'))
 
 
+#: the chunk size [bytes] of a run recorded in-process: 4 MiB (about 60 ms of a 100 kHz run)
+#: instead of the 256 KiB of a node's recording, which ends a chunk every 4 ms of such a run;
+#: a chunk costs about 90 us of the writer's Python beside its bytes (0.24 us per step)
+RUN_CHUNK_SIZE = 4 << 20
 #: blocks a background BagSink holds before write_block waits for the writer (bounded memory)
 QUEUE_BLOCKS = 4
 
@@ -177,7 +184,8 @@ class BagSink:
                  background: bool = True, compression: str | None = None,
                  topics=None, rate_divider: int | None = None,
                  provenance_record: dict[str, str] | None = None, extra_topics=(),
-                 ts_s: float | None = None):
+                 ts_s: float | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 direct_io: bool = False):
         """``topics``: the recorded topics (default RECORDED_TOPICS; see
         :func:`recording_topics`), /cavity/probe always among them; ``compression``: chunk
         compression (None, 'zstd', 'lz4'); ``rate_divider``: the tuner's (default the
@@ -185,7 +193,9 @@ class BagSink:
         ``sc``); ``extra_topics``: ``(name, type)`` of topics written message by message with
         :meth:`write_message` (after the table topics).  ``sc`` may be None (a recording of
         recorded messages, :meth:`write_messages`: a replay) when ``provenance_record``,
-        ``rate_divider`` and ``ts_s`` [s] are given."""
+        ``rate_divider`` and ``ts_s`` [s] are given.  ``chunk_size`` [bytes]: the MCAP chunks'
+        (:data:`RUN_CHUNK_SIZE` for a run in-process at many times real time); ``direct_io``:
+        the file written around the page cache (:class:`BagWriter`)."""
         self.sc = sc
         self.div = sc.tuner.rate_divider if rate_divider is None else int(rate_divider)
         self.clock_every = clock_every
@@ -200,7 +210,8 @@ class BagSink:
         self.topics = tuple(t for t in RECORDED_TOPICS if t in wanted)
         name = sc.name if sc is not None else (provenance_record or {}).get('scenario', '')
         self.writer = BagWriter(bag_dir, metadata={'scenario': name, 'engine': engine},
-                                compression=compression)
+                                compression=compression, chunk_size=chunk_size,
+                                direct_io=direct_io)
         qos = qos_profile_yaml(depth=T.QOS_DEPTH)
         for topic in self.topics:
             self.writer.add_topic(topic, T.TYPES[topic], qos)
@@ -508,7 +519,146 @@ def _static_detuning(path, prov: dict) -> float:
                        'cannot be formed') from None
 
 
-def series_from_bag(path, progress: bool = False) -> Series:
+class SeriesTopic(NamedTuple):
+    """Where the vector of a Vector3Stamped topic goes in a run's series (one table entry).
+
+    ``complex``: the complex field x + i y; ``x``, ``y``, ``z``: real fields; ``held``: a
+    sample without a message of this topic keeps the value of the last one (0.0 before the
+    first: a command the plant holds), else NaN (not recorded).
+    """
+    topic: str
+    complex: str | None = None
+    x: str | None = None
+    y: str | None = None
+    z: str | None = None
+    held: bool = False
+
+
+#: the series fields a run recording holds, by topic (read by :func:`series_from_bag`); a
+#: new per-step Vector3Stamped topic is one more entry.  /cavity/probe gives the rows.  The
+#: contract topics carry the measurement; the truth (probe, forward) is on the truth topics
+#: where the chain is not ideal, and the rest of it is formed from them (:func:`_truth`).
+SERIES_TOPICS = (
+    SeriesTopic(T.PROBE, complex='probe_measured'),
+    SeriesTopic(T.DETUNING, x='detuning_estimate_hz', y='half_bandwidth_estimate_hz'),
+    SeriesTopic(T.FORWARD, complex='forward_measured'),
+    SeriesTopic(T.REFLECTED, complex='reflected_measured'),
+    SeriesTopic(T.DETUNING_PARTS, x='lorentz_hz', y='microphonics_hz', z='piezo_hz'),
+    SeriesTopic(T.TRUTH_PROBE, complex='probe'),
+    SeriesTopic(T.TRUTH_FORWARD, complex='forward'),
+    SeriesTopic(T.DRIVE, complex='drive'),
+    SeriesTopic(T.PIEZO, x='piezo_v', held=True),
+)
+
+
+def _increasing(a: np.ndarray) -> bool:
+    """``a`` increases strictly (a recording's stamps, written step by step)."""
+    return len(a) < 2 or bool(np.all(a[1:] > a[:-1]))
+
+
+def _distinct(stamps: np.ndarray) -> np.ndarray:
+    """The distinct stamps, sorted (``np.unique``; without its sort when they increase)."""
+    return stamps if _increasing(stamps) else np.unique(stamps)
+
+
+def _last_per_stamp(stamps: np.ndarray):
+    """(the distinct stamps, sorted; the index of the last message of each) of a topic."""
+    if _increasing(stamps):
+        return stamps, np.arange(len(stamps))
+    rev = stamps[::-1]
+    uniq, first_in_rev = np.unique(rev, return_index=True)
+    return uniq, len(stamps) - 1 - first_in_rev
+
+
+def _fill_fields(d, entry: SeriesTopic, cols, stamps: np.ndarray) -> None:
+    """Set the series fields of one table entry from its topic's columns at the rows
+    ``stamps`` (the last message of a stamp wins, as a dict keyed by stamp)."""
+    if np.array_equal(cols.stamp_ns, stamps):      # a message at every row: copies
+        for field, values in ((entry.x, cols.x), (entry.y, cols.y), (entry.z, cols.z)):
+            if field is not None:
+                d[field][:] = values
+        if entry.complex is not None:
+            d[entry.complex].real[:] = cols.x
+            d[entry.complex].imag[:] = cols.y
+        return
+    uniq, last = _last_per_stamp(cols.stamp_ns)
+    pos = np.searchsorted(uniq, stamps)
+    found = pos < len(uniq)
+    found[found] = uniq[pos[found]] == stamps[found]
+    src = np.where(found, last[np.minimum(pos, max(len(last) - 1, 0))], -1) if len(last) \
+        else np.full(len(stamps), -1)
+    if entry.held and len(src):       # each row: the message of the last row that had one
+        row = np.maximum.accumulate(np.where(found, np.arange(len(src)), -1))
+        src = np.where(row >= 0, src[row], -1)
+    for field, comp in ((entry.x, cols.x), (entry.y, cols.y), (entry.z, cols.z),
+                        (entry.complex, None)):
+        if field is None:
+            continue
+        parts = ((d[field].real, cols.x), (d[field].imag, cols.y)) if comp is None \
+            else ((d[field], comp),)
+        for target, values in parts:
+            target[:] = 0.0 if entry.held else math.nan
+            hit = src >= 0
+            target[hit] = values[src[hit]]
+
+
+def series_from_bag(path, progress: bool = False, compiled: bool = True) -> Series:
+    """Rebuild the series of a run from its bag: one row per /cavity/probe sample.
+
+    The fields are those of :data:`SERIES_TOPICS`, read as columns by the compiled reader
+    (:func:`virtual_cavity.storage.columns.read_vector3_columns`; ``compiled`` False: the
+    general path, mcap and a Python object per message).  /tuner/piezo (sent every
+    rate_divider samples) is held between its samples, as the plant holds it; in a real-time
+    recording the held piezo command is /cavity/piezo_applied's.  Raises :class:`BagError` for
+    anything that is not a readable run bag.  ``progress``: show the messages read.  The result
+    is bit for bit that of :func:`series_from_bag_general` (the tests' oracle).
+    """
+    info = bag_info(path)
+    prov = info['metadata'].get('run_provenance', {})
+    try:
+        ts = float(prov['ts_s'])
+    except (KeyError, ValueError):
+        ts = None
+    real_time = T.PIEZO_APPLIED in info['topics']
+    table = [e._replace(topic=T.PIEZO_APPLIED) if real_time and e.topic == T.PIEZO else e
+             for e in SERIES_TOPICS]
+    topics = [e.topic for e in table]
+    total = sum(info['topics'].get(t, {}).get('count', 0) for t in topics)
+    with Progress(total, f'reading {path}', 'message', enabled=progress) as bar:
+        cols = read_vector3_columns(path, topics, compiled=compiled, progress=bar.update)
+        bar.update_to(total)
+    stamps = _distinct(cols[T.PROBE].stamp_ns)
+    if not len(stamps):
+        raise BagError(f'{path}: no /cavity/probe messages: not a run recording')
+    n = len(stamps)
+    if ts is None:
+        ts = (int(stamps[1]) - int(stamps[0])) / 1e9 if n > 1 else 1e-5
+    ser = Series.empty(n, ts)
+    ser.data['t_s'][:] = stamps / 1e9
+    for entry in table:
+        _fill_fields(ser.data, entry, cols[entry.topic], stamps)
+    _truth(path, ser.data, prov, len(cols[T.TRUTH_PROBE].stamp_ns) > 0)
+    return ser
+
+
+def _truth(path, d, prov: dict, truth: bool) -> None:
+    """The truth fields of a series read from a recording (as :func:`series_from_bag_general`
+    forms them): with truth topics, the reflected wave and the detuning as the plant forms
+    them (``stepcore.sample_into``, ``update_detuning``); without, the measured fields where
+    the chain was ideal (they are the truth), NaN where it was not (the truth unknown)."""
+    if truth:
+        offset = _static_detuning(path, prov)
+        d['reflected'][:] = d['probe'] - d['forward']     # part by part, as complex(a - b, ...)
+        d['detuning_hz'][:] = offset + d['lorentz_hz'] + d['microphonics_hz'] + d['piezo_hz']
+    elif STATIC_DETUNING_KEY in prov:
+        for key in MEASURED_OF:
+            d[key][:] = math.nan
+    else:
+        for key, measured in MEASURED_OF.items():
+            d[key][:] = d[measured]
+
+
+def series_from_bag_general(path, progress: bool = False) -> Series:
     """Rebuild the series of a run from its bag: one row per /cavity/probe sample.
 
     /tuner/piezo (sent every rate_divider samples) is held between its samples, as the plant
