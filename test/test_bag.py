@@ -109,6 +109,7 @@ def test_round_trip_with_mcap_reader_and_mcap_ros2_decoder(tmp_path):
     assert len(list(B.read_raw_messages(bag))) == 2 * len(written)
 
 
+@pytest.mark.slow
 def test_metadata_yaml_equals_mcap_summary_statistics(tmp_path):
     bag = tmp_path / 'stats'
     _write_demo_bag(bag, n=1234, chunk_size=8192)
@@ -225,6 +226,7 @@ def _chunk_indexes(mcap_path):
                       key=lambda c: c.chunk_start_offset)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('cut', ['mid_chunk', 'chunk_boundary', 'in_summary'])
 def test_truncated_file_raises_and_recover_keeps_complete_chunks(tmp_path, cut):
     bag = tmp_path / 'full'

@@ -89,6 +89,7 @@ def test_vcav_help_is_installed():
     assert r.returncode == 0 and 'scenario' in r.stdout and 'exit status' in r.stdout
 
 
+@pytest.mark.slow
 def test_long_run_path_streams_metrics_and_keeps_a_decimated_series(tmp_path, monkeypatch):
     """Above LONG_RUN_SAMPLES the series is decimated; the streamed metrics equal full ones."""
     from virtual_cavity.cli import run as cli_run
@@ -129,6 +130,7 @@ def _saturation_steps(pattern):
     return None
 
 
+@pytest.mark.slow
 def test_saturation_rule_is_a_sliding_window():
     """More than 20 ms worth of steps (2000) at a piezo limit within the last 60 ms: a piezo held
     at its limit is caught after 20 ms, a limit cycle at the limit 49 % of the time (periods of

@@ -93,6 +93,7 @@ def test_the_layout_is_a_foxglove_layout(layout):
             assert p['label'], pid
 
 
+@pytest.mark.slow
 def test_every_topic_and_field_of_the_layout_is_in_a_recorded_bag(layout, bag, first_messages):
     scripts = _scripts(layout)
     for output, (inputs, _fields, read) in scripts.items():
@@ -123,6 +124,7 @@ def test_every_topic_and_field_of_the_layout_is_in_a_recorded_bag(layout, bag, f
             '/studio_script/vcav_field', '/studio_script/vcav_power'} <= plotted
 
 
+@pytest.mark.slow
 def test_the_scripts_constants_are_the_packages(layout, bag, first_messages):
     from virtual_cavity.analysis.metrics import forward_w_per_v2
     from virtual_cavity.sim.config import load_scenario

@@ -104,7 +104,10 @@ def test_every_module_with_kernels_keys_the_cache():
     with_kernels = set()
     for pkg in ('virtual_cavity', 'llrf_controller', 'tuner_controller'):
         for path in (ROOT / pkg).rglob('*.py'):
-            tree = ast.parse(path.read_text())
+            text = path.read_text()
+            if '@kernel' not in text:
+                continue
+            tree = ast.parse(text)
             if any(isinstance(n, ast.FunctionDef) and any(getattr(d, 'id', '') == 'kernel'
                                                           for d in n.decorator_list)
                    for n in ast.walk(tree)):

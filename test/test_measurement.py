@@ -50,6 +50,7 @@ def gated_truth(ser, min_field_v):
     return x
 
 
+@pytest.mark.slow
 def test_ideal_chain_feeds_the_truth_bit_for_bit():
     ser = run_inprocess(scenario(5, ideal=True), 0.05).series
     for truth, meas in (('probe', 'probe_measured'), ('forward', 'forward_measured'),
@@ -61,6 +62,7 @@ def test_ideal_chain_feeds_the_truth_bit_for_bit():
     assert not np.array_equal(noisy.probe, noisy.probe_measured)
 
 
+@pytest.mark.slow
 def test_noise_free_estimator_recovers_the_detuning_to_1e9_hz():
     sc = scenario(1, detuning_filter_hz=0.0, **CLEAN)
     ser = run_inprocess(sc, 0.15).series
@@ -193,6 +195,7 @@ def test_estimator_response_is_a_sample_and_the_low_pass():
     assert np.all(M.estimator_response(dataclasses.replace(mp, ideal=True), 1e-5, f) == 1)
 
 
+@pytest.mark.slow
 def test_calibration_bias_formula_matches_the_run_and_the_tuner_holds_the_truth_at_minus_it():
     """calibration_bias_hz (the operating point on resonance) against the bias a noise-free
     run shows, and scenario 5's tuner, which drives the estimate to zero, leaving the truth's

@@ -32,6 +32,7 @@ TS = 1e-5
 # the linear model is the simulator's model
 
 
+@pytest.mark.slow
 def test_piezo_path_state_space_equals_the_simulated_mechanics():
     p = P.paper_scenario(1).plant
     mech = Mechanics(p.mechanics, p.piezo, p.ts_s, 0.0)
@@ -57,6 +58,7 @@ def test_piezo_path_response_fast_form_generic_form_and_continuous_agree():
     assert np.max(np.abs(fast - cont) / np.abs(cont)) < 1e-3      # ZOH aliasing neglected
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('scenario', [1, 3, 5])
 def test_feedback_law_state_space_equals_the_controller_objects(scenario):
     """PI, ADRC (ESO with the applied voltage as input) and PI + AFF (LMS as an LTI resonator)."""
@@ -107,6 +109,7 @@ def test_tuner_pi_stationary_suppression_is_about_2_not_5():
     assert opened / closed == pytest.approx(2.23, abs=0.05)
 
 
+@pytest.mark.slow
 def test_tuner_adrc_paper_parameters_stable_and_delay_barely_matters():
     with_d = la.tuner_loop(P.paper_scenario(3))
     no_d = la.tuner_loop(P.paper_scenario(3, P.NO_DELAY))
@@ -114,6 +117,7 @@ def test_tuner_adrc_paper_parameters_stable_and_delay_barely_matters():
     assert no_d.stationary_rms_hz() == pytest.approx(with_d.stationary_rms_hz(), rel=0.03)
 
 
+@pytest.mark.slow
 def test_fast_tuner_adrc_is_unstable_fast_with_the_delay_slow_without():
     fast = P.adrc_overrides(P.FAST_FO_HZ, P.FAST_KC_HZ)
     g_d = math.log(la.tuner_loop(P.paper_scenario(4, fast)).spectral_radius) / TS

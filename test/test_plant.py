@@ -70,6 +70,7 @@ def test_forward_and_reflected_on_resonance():
     assert s.reflected == pytest.approx(s.probe - s.forward)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('detuning_hz,beam_a', [(0.0, 0.0), (40.0, 0.0), (0.0, 1e-4),
                                                 (-25.0, 2e-4)])
 def test_energy_balance_with_finite_q0(detuning_hz, beam_a):
@@ -189,6 +190,7 @@ def test_microphonics_rms_open_loop():
     assert np.mean(np.abs(x) < 5.1) > 0.99
 
 
+@pytest.mark.slow
 def test_same_seed_same_series_different_seed_different():
     p = load_scenario(1).plant
 

@@ -32,6 +32,7 @@ def test_the_tuners_own_answers_as_a_schedule_give_the_inprocess_run_bit_for_bit
     assert not np.array_equal(late.probe, ref.probe)
 
 
+@pytest.mark.slow
 def test_block_lengths_do_not_change_the_arithmetic():
     # the live loop: blocks of 7 steps, the newest command applied at a block's start; the
     # replay of that effective schedule in one pass is the same run, bit for bit

@@ -162,6 +162,7 @@ def test_peak_forward_power_is_in_the_metrics_of_every_run(tmp_path):
     assert again == doc['metrics']['forward_power_peak_w'] and np.isfinite(again)
 
 
+@pytest.mark.slow
 def test_progress_is_a_line_every_few_seconds_in_a_log(monkeypatch, caplog, capsys):
     import logging
 

@@ -98,6 +98,7 @@ def test_amplifier_is_delay_then_low_pass_then_rapp():
     assert amp.push(1.0 + 0j) == 0j                              # reset empties the FIFO
 
 
+@pytest.mark.slow
 def test_default_plant_has_the_documented_amplifier():
     a = PlantParams().amplifier
     assert (a.saturation_power_w, a.rapp_smoothness, a.latency_samples, a.bandwidth_hz) == \
@@ -167,6 +168,7 @@ def _beam_loop(algorithm: str, n: int = 6000):
     return dev, (f_hat if algorithm == 'adrc' else None), D, c, sc
 
 
+@pytest.mark.slow
 def test_pi_rejects_the_beam_step_as_the_loop_analysis_predicts():
     """PI, on resonance, ideal amplifier: the field deviation x_k = V_k - r after the beam step
     D = R_L w_half I_b (from step 0 of ``dev``) against (a) the exact discrete closed loop in

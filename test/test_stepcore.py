@@ -134,6 +134,7 @@ class Wrapped:
         return self.ctrl.step(*args)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('scenario,effects', [(5, False), (3, True)])
 def test_python_controller_path_gives_the_compiled_bits(scenario, effects):
     from virtual_cavity.sim.engine import make_objects

@@ -25,6 +25,7 @@ GRID = {'tuner_node.kp': {'values': [0.3, 60.0]}, 'tuner_node.ki': {'range': [5.
                                                                      'scale': 'log'}}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('raw,key', [
     (BASE | {'parameters': {'tuner_node.kp': {'values': [1]}}, 'bogus': 1}, 'bogus'),
     (BASE | {'parameters': {'tuner_node.kq': {'values': [1.0]}}}, 'parameters.tuner_node.kq'),
@@ -46,6 +47,7 @@ def test_bad_specs_are_refused_naming_the_key(raw, key):
     assert e.value.source == 'my_spec.yaml' and e.value.key == key
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('extra,line', [
     ({'duration_s': -1}, 'my_spec.yaml: duration_s = -1: expected seconds in 1e-6 .. 1e6'),
     ({'duration_s': 0}, 'my_spec.yaml: duration_s = 0: expected seconds in 1e-6 .. 1e6'),
@@ -71,6 +73,7 @@ def test_the_spec_numbers_are_a_runs_unit_and_range_in_one_line(extra, line):
     assert str(e.value) == line
 
 
+@pytest.mark.slow
 def test_vcav_sweep_refuses_a_bad_spec_with_exit_2_and_one_line(tmp_path):
     import subprocess
     import sys
@@ -86,6 +89,7 @@ def test_vcav_sweep_refuses_a_bad_spec_with_exit_2_and_one_line(tmp_path):
     assert not (tmp_path / 'out').exists()
 
 
+@pytest.mark.slow
 def test_grid_and_random_points():
     s = spec(GRID)
     assert S.points(s) == [{'tuner_node.kp': kp, 'tuner_node.ki': ki}
@@ -100,6 +104,7 @@ def test_grid_and_random_points():
     assert all(type(p['/**.run.seed']) is int for p in pts)
 
 
+@pytest.mark.slow
 def test_rows_against_the_engine_series_and_the_unstable_point_is_a_row():
     s = spec(GRID)
     rows = [S.run_point(s.raw, s.source, i, p) for i, p in enumerate(S.points(s))]
@@ -140,6 +145,7 @@ def test_pool_and_dask_local_cluster_give_the_same_bits(tmp_path):
     assert json.loads((tmp_path / 'dask' / 'sweep.json').read_text())['finished'] is True
 
 
+@pytest.mark.slow
 def test_an_interrupted_sweep_resumes_where_it_stopped(tmp_path):
     s = spec(GRID)
     out = tmp_path / 's'
@@ -176,6 +182,7 @@ def test_cli_sweep(tmp_path, capsys):
     assert {r['status'] for r in rows} == {'completed', 'unstable'}
 
 
+@pytest.mark.slow
 def test_a_failing_point_is_a_row(monkeypatch, tmp_path):
     from virtual_cavity.sim import engine
 
@@ -195,6 +202,7 @@ def test_a_failing_point_is_a_row(monkeypatch, tmp_path):
     assert all(r['reason'] == 'FloatingPointError: boom' and not r['stable'] for r in bad)
 
 
+@pytest.mark.slow
 def test_a_dead_worker_keeps_the_finished_points(monkeypatch, tmp_path):
     import os
 
@@ -257,6 +265,7 @@ def test_ctrl_c_keeps_the_finished_points_and_resume_completes(tmp_path):
     assert all(rows[r['point']] == r for r in kept)
 
 
+@pytest.mark.slow
 def test_parquet_table_is_the_csv_table(tmp_path):
     pq = pytest.importorskip('pyarrow.parquet')
     s = spec(GRID)

@@ -3,6 +3,7 @@ oracles (rclpy.serialization, rclpy.time: the CDR and stamp tests of test_bag an
 test_ros_lockstep) are not skipped where rclpy is installed."""
 import ast
 import configparser
+import functools
 import importlib
 import importlib.util
 from pathlib import Path
@@ -18,6 +19,13 @@ def test_markers_are_registered():
     names = {line.split(':')[0].strip() for line in cfg['pytest']['markers'].splitlines()
              if line.strip()}
     assert {'ros', 'slow'} <= names
+
+
+@functools.cache
+def _test_modules() -> tuple[tuple[str, ast.Module], ...]:
+    """Every test module's name and syntax tree (parsed once for the checks below)."""
+    return tuple((p.name, ast.parse(p.read_text()))
+                 for p in sorted((ROOT / 'test').glob('test_*.py')))
 
 
 def _marks(decorators) -> set[str]:
@@ -36,8 +44,7 @@ def _oracles() -> dict[str, tuple[set[str], set[str]]]:
     their own body (rclpy.serialization, rclpy.time: the oracle of a codec), as {node id: (the modules
     they importorskip, their marks and their module's)}."""
     out = {}
-    for path in sorted((ROOT / 'test').glob('test_*.py')):
-        tree = ast.parse(path.read_text())
+    for name, tree in _test_modules():
         module_marks = {m for node in tree.body if isinstance(node, ast.Assign)
                         and any(getattr(t, 'id', '') == 'pytestmark' for t in node.targets)
                         for m in _marks([node.value])}
@@ -49,7 +56,7 @@ def _oracles() -> dict[str, tuple[set[str], set[str]]]:
                      and c.func.attr == 'importorskip' and c.args
                      and isinstance(c.args[0], ast.Constant)}
             if any(n.startswith('rclpy.') for n in names):     # an rclpy function as the oracle
-                out[f'test/{path.name}::{node.name}'] = (
+                out[f'test/{name}::{node.name}'] = (
                     names, _marks(node.decorator_list) | module_marks)
     return out
 
@@ -82,8 +89,7 @@ def test_modules_that_need_rclpy_as_a_whole_are_marked_ros():
     """A test module that skips as a whole without rclpy (a module-level
     ``pytest.importorskip('rclpy')``) starts nodes: its ``pytestmark`` has ``ros``."""
     bad = []
-    for path in sorted((ROOT / 'test').glob('test_*.py')):
-        tree = ast.parse(path.read_text())
+    for name, tree in _test_modules():
         needs = any(isinstance(n, (ast.Expr, ast.Assign)) and isinstance(n.value, ast.Call)
                     and getattr(n.value.func, 'attr', '') == 'importorskip'
                     and n.value.args and getattr(n.value.args[0], 'value', '') == 'rclpy'
@@ -92,5 +98,5 @@ def test_modules_that_need_rclpy_as_a_whole_are_marked_ros():
                  and any(getattr(t, 'id', '') == 'pytestmark' for t in n.targets)
                  for m in _marks([n.value])}
         if needs and 'ros' not in marks:
-            bad.append(path.name)
+            bad.append(name)
     assert not bad, f'modules without pytestmark = pytest.mark.ros: {bad}'

@@ -241,6 +241,7 @@ def test_aff_with_wrong_path_phase_diverges(phase_deg):
     assert math.hypot(ctrl.feedforward.a1, ctrl.feedforward.a2) <= 200.0 + 1e-9  # clamped
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('algorithm', ['pi', 'adrc'])
 def test_aff_with_feedback_cancels_line_with_rate_divider(algorithm):
     # plant at 10 us, tuner every 10 samples (100 us): the path seen by the AFF is closed-loop

@@ -251,6 +251,7 @@ def test_kalman_cancels_the_line_on_its_own_model():
 
 
 # --------------------------------------------------------------------------- configuration
+@pytest.mark.slow
 def test_config_refuses_a_delay_beyond_the_history():
     with pytest.raises(ConfigError) as e:
         load_scenario(1, {'tuner_node.algorithm': 'dadrc', 'tuner_node.delay_source': 'value',
