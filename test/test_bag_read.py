@@ -123,7 +123,9 @@ def test_a_second_storage_file_and_a_real_time_recording(tmp_path, compiled_only
             w.write(T.DETUNING, encode_vector3_stamped(0, k * dt, 'detuning', -k, 0, 0), k * dt)
     add_storage_file(tmp_path / 'bag', tmp_path / 'x')
     ser = _assert_same_series(tmp_path / 'bag')
-    assert ser.detuning_hz[3] == -3 and ser.detuning_hz[10] == -10
+    # /cavity/detuning carries the estimate (the truth is formed from the parts)
+    assert ser.detuning_estimate_hz[3] == -3 and ser.detuning_estimate_hz[10] == -10
+    assert ser.half_bandwidth_estimate_hz[3] == 0.0
     assert ser.piezo_v[39] == 0.5 and ser.piezo_v[40] == 2.0 and ser.piezo_v[97] == 3.0
 
 

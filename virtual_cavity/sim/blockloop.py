@@ -51,6 +51,23 @@ def run_block(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, offset
     stepped here; the piezo command in force is ``hold[HOLD_PIEZO_V]``, set by the caller (the
     real-time mode applies a tuner node's answers between blocks).
     """
+    return run_packed(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, offset0,
+                      (llrf_kind, lp, ls), (tp, tst), rate_divider, tuner_external, hold, cp,
+                      cs, (t_a, probe, fwd, refl, drive, det_a, lor_a, mic_a, pz_a, pv_a,
+                           probe_m, fwd_m, refl_m, det_est, hb_est), n)
+
+
+@kernel
+def run_packed(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, offset0, llrf,
+               tuner, rate_divider, tuner_external, hold, cp, cs, arrays, n):
+    """:func:`run_block` with the controllers' arguments and the block arrays in tuples
+    (``llrf`` = (kind, parameters, state), ``tuner`` = (parameters, state), ``arrays`` = the
+    15 block arrays in run_block's order): a kernel calls this one (Python compiles a call of
+    more than 30 arguments as ``f(*args)``, which numba cannot inline)."""
+    llrf_kind, lp, ls = llrf
+    tp, tst = tuner
+    (t_a, probe, fwd, refl, drive, det_a, lor_a, mic_a, pz_a, pv_a,
+     probe_m, fwd_m, refl_m, det_est, hb_est) = arrays
     out = np.empty(10)
     mo = np.empty(meas.OUT_SIZE)
     m_row = 0 if mnoise.shape[0] == 1 else 1     # the ideal chain's (1, 6) block: row 0
@@ -129,12 +146,13 @@ def run_schedule(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, off
             m = edges[e] - k
         rows = normals[done:] if per_step else normals
         noise = mnoise[done:] if noise_per_step else mnoise
-        got, code = run_block(mf, mi, sf, si, rec, rows, mm, ms, noise, inj, n_total, offset0,
-                              llrf_kind, lp, ls, tp, tst, rate_divider, 1, hold, cp, cs,
-                              t_a[done:], probe[done:], fwd[done:], refl[done:], drive[done:],
-                              det_a[done:], lor_a[done:], mic_a[done:], pz_a[done:],
-                              pv_a[done:], probe_m[done:], fwd_m[done:], refl_m[done:],
-                              det_est[done:], hb_est[done:], m)
+        got, code = run_packed(mf, mi, sf, si, rec, rows, mm, ms, noise, inj, n_total,
+                               offset0, (llrf_kind, lp, ls), (tp, tst), rate_divider, 1, hold,
+                               cp, cs, (t_a[done:], probe[done:], fwd[done:], refl[done:],
+                                        drive[done:], det_a[done:], lor_a[done:],
+                                        mic_a[done:], pz_a[done:], pv_a[done:],
+                                        probe_m[done:], fwd_m[done:], refl_m[done:],
+                                        det_est[done:], hb_est[done:]), m)
         done += got
         if code != core.HEALTHY:
             break

@@ -51,7 +51,8 @@ class DirectFile:
     ``fd``: the file opened for ordinary writes (the unaligned tail at :meth:`flush` and
     :meth:`close`, fsync); ``dfd``: the same file opened with O_DIRECT.  A write the file
     system refuses with EINVAL (no O_DIRECT for this file after all) is done through ``fd``
-    and so is every later one.  An error of the writing thread is raised by the next call.
+    and so is every later one.  An error of the writing thread is raised by every call after
+    it (:meth:`close` still closes the file).
     """
 
     def __init__(self, fd: int, dfd: int):
@@ -110,8 +111,8 @@ class DirectFile:
         try:
             if self._error is None:
                 self.flush()
-            if sync and self._error is None:
-                os.fsync(self._fd)
+                if sync:
+                    os.fsync(self._fd)
         finally:
             with self._wake:
                 self._todo.append(None)
@@ -120,8 +121,7 @@ class DirectFile:
             os.close(self._dfd)
             os.close(self._fd)
             self._fd = self._dfd = -1
-            for b in self._bufs:
-                b.close()
+            self._bufs = []         # freed with the last view of them (an error's traceback)
         self._check()
 
     def _hand_over(self, n: int) -> None:
@@ -145,9 +145,9 @@ class DirectFile:
             sem.release()
 
     def _check(self) -> None:
+        """Raise the error of the writing thread (every call after it: bytes were lost)."""
         if self._error is not None:
-            err, self._error = self._error, None
-            raise err
+            raise self._error
 
     # -- the writing thread -------------------------------------------------------------------
     def _run(self) -> None:
