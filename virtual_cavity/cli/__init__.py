@@ -1,7 +1,8 @@
 """``vcav``: the command line of virtual_cavity.
 
     vcav run SCENARIO [--duration S] [--out DIR] [--engine inprocess|distributed] [--seed N]
-                      [--set KEY=VALUE ...] [--no-open-loop] [--no-figures] [--no-bag] [--quiet]
+                      [--set KEY=VALUE ...] [--strict] [--no-open-loop] [--no-figures] [--no-bag]
+                      [--quiet]
     vcav report BAG [--out DIR]          metrics and figures recomputed from a recording alone
     vcav bag info BAG                    topics, types, counts, duration, run status
     vcav bag recover BAG --out DIR       rewrite a truncated recording as a valid bag
@@ -52,7 +53,8 @@ outputs of `vcav run` in --out DIR:
   filling.png, detuning_time.png, detuning_spectrum.png   (unless --no-figures)
   tuner_latency.png                                        (--real-time)
 
-exit status: 0 completed, 2 bad input, 3 unstable closed loop, 4 failed run, 130 interrupted
+exit status: 0 completed (or quench), 2 bad input, 3 unstable, saturated, limit_cycle or
+  degraded (docs/model.md "Run status"), 4 failed run, 130 interrupted
 """
 
 
@@ -84,6 +86,10 @@ def _parser() -> argparse.ArgumentParser:
                    help='distributed engine, real-time mode: the plant and the RF loop in the '
                         'cavity node at wall-clock pace, the tuner node over ROS 2 with its real '
                         'latency (README "Real-time mode"; try the scenario realtime)')
+    r.add_argument('--accept-degraded', action='store_true',
+                   help='exit 0 for a run of status degraded (a real-time run whose tuner loop '
+                        'is worse than open loop, too late, or left answers missing); the status '
+                        'still says degraded')
     r.add_argument('--real-time-factor', type=float, default=0.0, metavar='X',
                    help='distributed engine: pace simulated time to X times wall time '
                         '(0 = as fast as possible)')
@@ -95,6 +101,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='override a parameter, e.g. --set llrf_node.kp=1e-6 '
                         '--set electrical.ql=3e7 (repeatable; bare keys are plant/run keys)')
+    r.add_argument('--strict', action='store_true',
+                   help='a parameter that the scenario\'s algorithm does not use (e.g. '
+                        'llrf_node.kp on an ADRC loop) is an error (exit 2), not a warning')
     r.add_argument('--no-open-loop', action='store_true',
                    help='skip the tuner-open-loop companion run (no suppression factor)')
     r.add_argument('--no-figures', action='store_true', help='do not write figures')
