@@ -139,7 +139,9 @@ def main():
           f'foreground), us per step (zlib {zlib.ZLIB_RUNTIME_VERSION}):')
     cases = (('256 KiB chunks, page cache (a node)', B.DEFAULT_CHUNK_SIZE, False),
              (f'{RUN_CHUNK_SIZE >> 20} MiB chunks, O_DIRECT (vcav run)', RUN_CHUNK_SIZE, True))
+    head = Series(ser.ts_s, {f: a[:20_000] for f, a in ser.data.items()})
     for label, size, direct in cases:
+        writer_parts(head, base / f'warm_{size}_{direct}', size, direct)  # kernels loaded
         parts = writer_parts(ser, base / f'w_{size}_{direct}', size, direct)
         print(f'  {label}: {parts.pop("total"):.2f} us per step (issue 26: <= 1)')
         for k, v in sorted(parts.items(), key=lambda kv: -kv[1]):

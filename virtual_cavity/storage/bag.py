@@ -32,6 +32,10 @@ plugin in ROS 2 Jazzy.  What was checked against rosbag2 (branch ``jazzy``):
 The MCAP file is written chunked (``chunk_size`` bytes, default 256 KiB) through an unbuffered
 file: each chunk reaches the kernel as soon as it is complete, so killing the process loses only
 the chunk being filled.  :func:`recover_bag` rewrites such a truncated file as a valid bag.
+``BagWriter(direct_io=True)`` (``vcav run``'s recording, 4 MiB chunks) writes around the page
+cache instead (:mod:`~virtual_cavity.storage.directio`: O_DIRECT from aligned buffers, by a
+thread; a killed process also loses the up to 8 MiB in its buffers).  The compiled reader of
+the per-step topics is :mod:`~virtual_cavity.storage.columns`.
 
 The file is byte for byte what mcap-python's ``Writer`` (1.6.0) writes for the same calls
 (chunk CRCs on, summary with statistics, chunk/metadata indexes and summary offsets, message
