@@ -6,7 +6,7 @@
    topics, and ``series_from_bag``), the general path (mcap + a Python object per message, on
    the first ``--general-messages`` messages), mcap's reader alone over every message (no
    decoding: the floor of the format in Python), in messages/s and MB/s, against the writer
-   (``BagSink.write_block`` of the same series, in the foreground);
+   (``BagSink.write_block`` of the same series as ``vcav run`` records, in the foreground);
 3. ``vcav replay`` of a real-time recording of D s: the same bag with /cavity/piezo_applied
    (the tuner's answers at their own steps, latency 0) in a second storage file, which is how
    ``vcav replay`` recognises a real-time recording; it re-runs it in-process.
@@ -24,7 +24,8 @@ from pathlib import Path
 from mcap.reader import make_reader
 
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.sim.recording import BagSink, SERIES_TOPICS, series_from_bag
+from virtual_cavity.sim.recording import RUN_CHUNK_SIZE, BagSink, SERIES_TOPICS, series_from_bag
+from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import VECTOR3_STAMPED, BagWriter, bag_info, read_raw_messages
 from virtual_cavity.storage.columns import read_vector3_columns
 from virtual_cavity.storage.merge import add_storage_file
@@ -91,6 +92,7 @@ def main():
     tmp = tempfile.TemporaryDirectory(dir=args.out)
     base = Path(tmp.name)
     d = f'{args.duration:g}'
+    print(f'load average {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} cores')
     run_s = command('run', '5', '--engine', 'inprocess', '--duration', d, '--out',
                     str(base / 'run'), '--quiet')
     bag = base / 'run' / 'bag'
@@ -112,17 +114,24 @@ def main():
     line(f'general path (mcap + decode, first {k})', k, mb * k / n_all, s)
     k, s = timed(lambda: mcap_alone(bag))
     line("mcap's reader alone, every message", k, mb, s)
-    sink = BagSink(base / 'rewritten', None, background=False, rate_divider=_rate_divider(info),
-                   provenance_record={}, ts_s=ser.ts_s)
-    _, s = timed(lambda: sink.write_block(ser, 0))
-    sink.close('completed')
+    def sink(where):
+        return BagSink(where, None, background=False, rate_divider=_rate_divider(info),
+                       provenance_record={}, ts_s=ser.ts_s, chunk_size=RUN_CHUNK_SIZE,
+                       direct_io=True)
+    warm = sink(base / 'warm')                          # the encoder loaded from its cache
+    warm.write_block(Series(ser.ts_s, {f: a[:1000] for f, a in ser.data.items()}), 0)
+    warm.close('completed')
+    out = sink(base / 'rewritten')
+    _, s = timed(lambda: (out.write_block(ser, 0), out.close('completed')))
     w_n = bag_info(base / 'rewritten')['message_count']
     w_mb = bag_info(base / 'rewritten')['bag_size'] / 1e6
-    line('writer: BagSink.write_block (foreground)', w_n, w_mb, s)
-    print(f'  writer CPU per step: {s / len(ser) * 1e6:.2f} us (foreground, this thread)')
+    line('writer: BagSink as vcav run (foreground)', w_n, w_mb, s)
+    print(f'  writer wall per step: {s / len(ser) * 1e6:.2f} us (foreground, close and fsync '
+          f'included)')
     rt = real_time_copy(bag, base / 'rt' / 'bag')
     replay_s = command('replay', str(rt), '--out', str(base / 'replay'), '--quiet')
     print(f'vcav replay of a {d} s real-time recording: {replay_s:.1f} s wall')
+    print(f'load average {os.getloadavg()[0]:.1f} (1 min)')
 
 
 def _rate_divider(info) -> int:
