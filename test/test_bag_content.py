@@ -90,6 +90,7 @@ def _messages(bag: Path):
                 for _s, ch, m in make_reader(f).iter_messages(log_time_order=False)]
 
 
+@pytest.mark.slow
 def test_the_run_recording_keeps_every_message_whatever_its_chunks(tmp_path):
     ser = _series(20_000)
     _sink(tmp_path / 'run' / 'bag', ser, chunk_size=RUN_CHUNK_SIZE, direct_io=True)
@@ -105,6 +106,7 @@ def test_the_run_recording_keeps_every_message_whatever_its_chunks(tmp_path):
         assert got == ref, name
 
 
+@pytest.mark.slow
 def test_rosbags_reads_the_run_recording(tmp_path):
     ser = _series(3_000, seed=5)
     bag = tmp_path / 'run' / 'bag'
