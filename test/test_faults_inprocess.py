@@ -142,7 +142,8 @@ def _bad_file(kind, d, good):
 
 @pytest.mark.slow
 def test_bad_files_give_a_clear_error_from_every_command(tmp_path, capsys):
-    assert vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.01', '--out',
+    # 0.15 s: several of vcav run's 4 MiB chunks, so that half of the file holds complete ones
+    assert vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.15', '--out',
                  str(tmp_path / 'good'), '--no-figures', '--no-open-loop', '--quiet']) == 0
     good = tmp_path / 'good' / 'bag'
     d = tmp_path / 'inputs'
