@@ -6,10 +6,12 @@ import pytest
 
 from virtual_cavity.analysis.loop_analysis import (critical_delay_s, delayed_command, held_rate,
                                                    ss_response, tuner_loop)
-from virtual_cavity.model.stepcore import HEALTHY
+from virtual_cavity.model.stepcore import HEALTHY, RANDOM_ON
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
-from virtual_cavity.sim.realtime import HeldPiezoLoop, replay_schedule, run_with_latency
+from virtual_cavity.sim.realtime import (MISSING_CAUSES, NORMALS_CHUNK, HeldPiezoLoop,
+                                         SampleLedger, lateness_summary, replay_schedule,
+                                         run_with_latency)
 from virtual_cavity.sim.series import Series
 
 
@@ -120,3 +122,76 @@ def test_the_delay_aware_tuner_of_realtime_dadrc_holds_latencies_that_break_the_
     expect = float(np.hypot(loop.stationary_rms_hz(),
                             loop.line_amplitude_hz(sc.plant.microphonics.line_hz, line) / np.sqrt(2)))
     assert rms == pytest.approx(expect, rel=0.3), (rms, expect)
+
+
+def test_advance_at_the_run_series_gives_the_blocks_of_advance_bit_for_bit():
+    # the real-time loop cuts its block views itself and draws the normals ahead in chunks;
+    # scenario 5 has random microphonics on, so a changed normal stream would show
+    sc = load_scenario(5)
+    n = 2 * NORMALS_CHUNK + 37          # past two refills of the normals, odd block end
+    a, b = HeldPiezoLoop(sc, n), HeldPiezoLoop(sc, n)
+    assert a.plant.mi[RANDOM_ON]
+    sa, sb = Series.empty(n, sc.plant.ts_s), Series.empty(n, sc.plant.ts_s)
+    k = 0
+    while k < n:
+        m = min(10, n - k)
+        v = 0.01 * (k // 100)
+        done_a, _ = a.advance_at(sa, k, m, v)
+        done_b, _ = b.advance(Series(sb.ts_s, {f: x[k:k + m] for f, x in sb.data.items()}), m, v)
+        assert done_a == done_b == m
+        k += m
+    assert sa.equal(sb)
+
+
+def _ledger_case():
+    """Sample steps of div 100: what happened to each (published in which block, an earlier
+    one unanswered then), built so that each cause of a missing sample occurs once."""
+    led = SampleLedger(8, 100)
+    led.published(0, 0, False)        # s0: answered (applied)
+    led.answered(0)
+    led.published(100, 10, False)     # s1: nothing unanswered before it, skipped: dds
+    led.published(200, 20, True)      # s2: answered, then superseded in the same block
+    led.published(300, 30, True)      # s3: s2 unanswered when it went out, skipped: tuner_busy
+    led.published(400, 40, True)      # s4 and s5 in one block (the plant caught up): s4
+    led.published(500, 40, True)      # plant_late, s5 answered
+    led.superseded(200)
+    led.answered(500)
+    led.published(600, 60, False)     # s6: no later answer: run_end
+    return led                        # s7 never published: not missing
+
+
+def test_missing_by_cause_sorts_each_unanswered_sample():
+    causes = _ledger_case().causes()
+    assert causes == {'plant_late': 1, 'tuner_busy': 1, 'dds': 1, 'superseded': 1, 'run_end': 1}
+    assert set(causes) == set(MISSING_CAUSES)
+    # published 7, answered 2 (s0, s5): the run's missing (published - applied - stale) is 5
+    assert sum(causes.values()) == 7 - 2
+
+
+def test_a_stale_answer_is_not_missing_and_a_superseded_one_answered_later_is_not_either():
+    led = SampleLedger(3, 10)
+    for j in (0, 10, 20):
+        led.published(j, j, j > 0)
+    led.answered(20)
+    led.answered(0)                   # came after the newer one: stale, not missing
+    led.superseded(10)
+    led.answered(10)                  # a stale answer of it came later still
+    assert sum(led.causes().values()) == 0
+
+
+def test_lateness_summary_percentiles_and_histogram():
+    rng = np.random.default_rng(3)
+    late = rng.exponential(20e-6, 100_000)
+    late[:7] = [1.5e-3, 2e-3, 3e-3, 0.5, 2.0, 1e-3 + 1e-9, 0.0]
+    s = lateness_summary(late)
+    assert s['blocks'] == len(late)
+    assert s['over_1ms'] == 6
+    assert s['max_s'] == 2.0
+    assert s['p50_s'] == pytest.approx(np.median(late))
+    assert s['p99_s'] == pytest.approx(np.percentile(late, 99))
+    assert sum(s['hist_counts']) == len(late)
+    edges = np.asarray(s['hist_edges_us'])
+    over = np.searchsorted(edges, 1000.0)          # 1 ms is an edge of the bins
+    assert edges[over] == pytest.approx(1000.0)
+    assert sum(s['hist_counts'][over:]) == 6
+    assert lateness_summary([])['blocks'] == 0

@@ -1,4 +1,4 @@
-"""One BLAS thread for the small matrices of this package.
+"""One BLAS thread for the small matrices of this package; the CPUs of a real-time run.
 
 The linear algebra here works on small matrices (2x2 to about 90x90: the discretisation, the
 loop analysis, the per-step algebra of the nodes).  A multi-threaded BLAS only adds thread
@@ -7,6 +7,9 @@ hand-offs there and competes with the other processes of a run for the cores: on
 predictions up to 100x.
 """
 from __future__ import annotations
+
+import os
+import threading
 
 from threadpoolctl import threadpool_limits
 
@@ -21,3 +24,74 @@ def single_thread_blas() -> threadpool_limits:
         limits at the end of the block; otherwise the limit stays for the process.
     """
     return threadpool_limits(limits=1, user_api='blas')
+
+
+def realtime_cpu() -> int | None:
+    """The CPU the real-time loop of a run owns: the highest of this process's affinity, or None
+    on a single CPU (nothing to pin).
+
+    Every process of a real-time run asks the same question and gets the same answer (they
+    start with the same affinity), so the cavity node's loop pins itself there and the other
+    processes and threads of the run keep off it (:func:`keep_off_realtime_cpu`).
+    """
+    cpus = sorted(os.sched_getaffinity(0))
+    return cpus[-1] if len(cpus) > 1 else None
+
+
+def _task_ids() -> list[int]:
+    """The thread ids of this process (Linux /proc/self/task)."""
+    try:
+        return [int(t) for t in os.listdir('/proc/self/task')]
+    except OSError:
+        return [threading.get_native_id()]
+
+
+def keep_off_realtime_cpu(also_threads: bool = True) -> str:
+    """This process (every thread of it with ``also_threads``) on every CPU but
+    :func:`realtime_cpu`; returns what was done ('cpus [0]', or why not)."""
+    rt = realtime_cpu()
+    if rt is None:
+        return 'off (one CPU)'
+    rest = set(os.sched_getaffinity(0)) - {rt}
+    refused = []
+    for tid in (_task_ids() if also_threads else [0]):
+        try:
+            os.sched_setaffinity(tid, rest)
+        except OSError as e:
+            refused.append(f'{tid}: {e.strerror}')
+    return f'cpus {sorted(rest)}' + (f' (refused: {"; ".join(refused)})' if refused else '')
+
+
+def pin_realtime_thread() -> str:
+    """The calling thread alone on :func:`realtime_cpu`, every other thread of the process
+    (DDS, the bag writer, the executor's) on the other CPUs; returns what is in force
+    ('loop on cpu 1, 9 other threads on cpus [0]', or why not).  Threads started later
+    inherit the affinity of the thread that starts them."""
+    rt = realtime_cpu()
+    if rt is None:
+        return 'off (one CPU)'
+    me = threading.get_native_id()
+    rest = set(os.sched_getaffinity(0)) - {rt}
+    try:
+        os.sched_setaffinity(0, {rt})
+    except OSError as e:
+        return f'off ({e.strerror})'
+    others, refused = 0, []
+    for tid in _task_ids():
+        if tid == me:
+            continue
+        try:
+            os.sched_setaffinity(tid, rest)
+            others += 1
+        except OSError as e:
+            refused.append(f'{tid}: {e.strerror}')
+    return (f'loop on cpu {rt}, {others} other threads on cpus {sorted(rest)}'
+            + (f' (refused: {"; ".join(refused)})' if refused else ''))
+
+
+def unpin_thread(cpus) -> None:
+    """The calling thread back on ``cpus`` (its affinity before :func:`pin_realtime_thread`)."""
+    try:
+        os.sched_setaffinity(0, cpus)
+    except OSError:
+        pass

@@ -243,3 +243,32 @@ def _save(fig, path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def lateness_histogram(lateness: dict, path, block_s: float, title: str = '') -> Path:
+    """Histogram of how late the blocks of a real-time run started against their due times
+    (``lateness``: metrics.json ``real_time.lateness``, its log-binned histogram [us]), on
+    log-log axes, with p50 / p99 / max and the 1 ms line (a block later than that is counted
+    in ``blocks_late_over_1ms``) and the block length as references."""
+    edges = np.asarray(lateness['hist_edges_us'], dtype=float)
+    counts = np.asarray(lateness['hist_counts'], dtype=float)
+    title = textwrap.fill(title, 95)
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    left = np.maximum(edges[:-1], 0.5)             # the [0, 1 us) bin drawn from 0.5 us
+    ax.bar(left, counts, width=edges[1:] - left, align='edge', color='tab:blue')
+    for key, style, name in (('p50_s', '-', 'p50'), ('p99_s', '--', 'p99'),
+                             ('max_s', ':', 'max')):
+        v = lateness.get(key)
+        if v is not None and np.isfinite(v):
+            ax.axvline(max(1e6 * v, 0.5), color='k', ls=style, lw=1, label=f'{name} {1e6 * v:.0f} us')
+    ax.axvline(1e3, color='tab:red', lw=1, label='1 ms')
+    ax.axvline(1e6 * block_s, color='tab:green', lw=1, label=f'block {1e6 * block_s:.0f} us')
+    ax.set_title((title + '\n' if title else '') + f"{lateness['blocks']} blocks, "
+                 f"{lateness['over_1ms']} more than 1 ms late", fontsize=9)
+    ax.set_xscale('log')
+    ax.set_yscale('log')
+    ax.set_xlabel('block lateness: due time -> start of the block [us]')
+    ax.set_ylabel('blocks')
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)

@@ -74,7 +74,8 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         + (['distributed/'] if res.engine == 'distributed' and (out / 'distributed').is_dir()
            else []) \
         + (['filling.png', 'detuning_time.png', 'detuning_spectrum.png']
-           if figures and len(res.series) > 1 else []) + (['tuner_latency.png'] if latency_png else [])
+           if figures and len(res.series) > 1 else []) \
+        + (['tuner_latency.png', 'block_lateness.png'] if latency_png else [])
     print(f'outputs in {out}/ ({", ".join(names)})')
     return {'completed': EXIT_OK, 'unstable': EXIT_UNSTABLE, 'quench': EXIT_OK,
             'interrupted': EXIT_INTERRUPTED}.get(res.status, EXIT_FAILED)
@@ -96,15 +97,19 @@ def _latency_margins(sc, rt: dict) -> dict:
 def _latency_figure(sc, doc, out: Path) -> bool:
     """tuner_latency.png of a recorded real-time run (the latencies of /cavity/piezo_applied)."""
     # local: start-up of vcav (the layers of a command load when it runs)
-    from virtual_cavity.analysis.figures import latency_histogram
+    from virtual_cavity.analysis.figures import lateness_histogram, latency_histogram
     from virtual_cavity.storage.bag import read_raw_messages
     lat = [decode_vector3_stamped(raw).z
            for _t, _ty, _ns, raw in read_raw_messages(doc['bag'], [T.PIEZO_APPLIED])]
-    rate = 1.0 / (sc.plant.ts_s * doc['real_time']['rate_divider'])
-    latency_histogram(lat, out / 'tuner_latency.png', rate,
-                      f'scenario {sc.name} ({sc.description}), real-time mode: the tuner node '
-                      f'at {rate / 1e3:g} kHz over ROS 2' if sc.description else
-                      f'scenario {sc.name}, real-time mode')
+    rt = doc['real_time']
+    rate = 1.0 / (sc.plant.ts_s * rt['rate_divider'])
+    title = (f'scenario {sc.name} ({sc.description}), real-time mode: the tuner node '
+             f'at {rate / 1e3:g} kHz over ROS 2' if sc.description else
+             f'scenario {sc.name}, real-time mode')
+    latency_histogram(lat, out / 'tuner_latency.png', rate, title)
+    if rt.get('lateness'):
+        lateness_histogram(rt['lateness'], out / 'block_lateness.png',
+                           sc.plant.ts_s * rt['block_steps'], title)
     return True
 
 
@@ -127,7 +132,14 @@ def summary(doc, startup_s: float | None = None) -> str:
                      f"max {1e3 * rt['lateness_max_s']:.2f} ms, {rt['blocks_late_over_1ms']} "
                      f"blocks > 1 ms; tuner latency p50 {us(lat['p50_s'])}, p99 "
                      f"{us(lat['p99_s'])}, max {us(lat['max_s'])}; "
-                     f"{rt['answers']['late']} late, {rt['missing']} missing answers")
+                     f"{rt['answers']['late']} late, {rt['missing']} missing answers"
+                     + (' (' + ', '.join(f'{v} {k}' for k, v in rt['missing_by_cause'].items()
+                                         if v) + ')' if rt.get('missing_by_cause')
+                        and rt['missing'] else ''))
+        if rt.get('lateness'):
+            la = rt['lateness']
+            lines.append(f"  block lateness p50 {us(la['p50_s'])}, p99 {us(la['p99_s'])}, "
+                         f"p99.99 {us(la['p9999_s'])}; loop on {rt['os'].get('cpu', '?')}")
         tl = rt.get('tuner_loop')
         if tl:
             def at(q):

@@ -119,7 +119,7 @@ from virtual_cavity.ros.time_master import TimeMasterNode
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import (DivergenceCheck, clip_note, make_plant, quench_info,
                                       with_note)
-from virtual_cavity.sim.recording import BagSink, BlockFeed, recording_topics
+from virtual_cavity.sim.recording import QUEUE_BLOCKS, BagSink, BlockFeed, recording_topics
 from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import BagError
 from virtual_cavity.wire.cdr import Vector3StampedCodec
@@ -267,7 +267,8 @@ class CavityNode(TimeMasterNode):
                            clock_every=int(own['clock_every']),
                            compression=own['bag_compression'] or None, topics=topics,
                            rate_divider=self.schedule.rate_divider, provenance_record=prov,
-                           extra_topics=extra)
+                           extra_topics=extra, queue_blocks=0 if own['real_time'] else
+                           QUEUE_BLOCKS)
         except BagError as e:
             raise self.NodeError(f"parameter 'bag' = {own['bag']!r}: {e}") from None
 

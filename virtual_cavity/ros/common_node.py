@@ -28,7 +28,7 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerGuardCondition
 from std_msgs.msg import String
 
-from virtual_cavity.threads import single_thread_blas
+from virtual_cavity.threads import keep_off_realtime_cpu, single_thread_blas
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import AnswerCache, ts_ns_of
 from virtual_cavity.ros import qos as Q
@@ -518,6 +518,8 @@ class ControllerNode:
         t_house = 0.0
         cpu0 = time.process_time()
         gc.disable()   # the sample path makes no reference cycles; no collector pauses
+        if self.latest_only:   # a real-time run: the cavity node's loop owns its CPU
+            self.node.get_logger().info(f'real-time run: this node on {keep_off_realtime_cpu()}')
         try:
             latest_only = self.latest_only
             while not self.done:

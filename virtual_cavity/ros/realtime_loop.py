@@ -51,9 +51,10 @@ from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.ros.common_node import Waiter
 from virtual_cavity.sim.engine import compile_kernels, with_note
-from virtual_cavity.sim.realtime import HeldPiezoLoop
+from virtual_cavity.sim.realtime import HeldPiezoLoop, SampleLedger, lateness_summary
 from virtual_cavity.sim.recording import BlockFeed
 from virtual_cavity.sim.series import Series
+from virtual_cavity.threads import pin_realtime_thread, unpin_thread
 from virtual_cavity.wire.cdr import Vector3StampedCodec
 from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
@@ -115,10 +116,13 @@ def realtime_os(priority: int, lock_memory: bool) -> Iterator[dict[str, str]]:
     """The operating system set for the loop inside the ``with`` block, and set back after it.
 
     Inside: SCHED_FIFO and mlockall where Linux allows them (:func:`try_realtime_os`), a timer
-    slack of 1 ns (:func:`tight_timers`) and a GIL switch interval of 100 us (a thread that wants
-    the GIL, this loop after its sleep, gets it within 100 us, not 5 ms, from the bag writer
-    thread).  After: the garbage collector enabled (the loop disables it), the scheduling and
-    the memory lock undone, the switch interval restored.
+    slack of 1 ns (:func:`tight_timers`), this thread alone on the last CPU and the process's
+    other threads (DDS, the bag writer) on the others (:func:`pin_realtime_thread`), the
+    start-up's objects frozen out of the garbage collector (``gc.freeze``) and a GIL switch
+    interval of 100 us (a thread that wants the GIL, this loop after its sleep, gets it within
+    100 us, not 5 ms, from the bag writer thread).  After: the garbage collector enabled and
+    unfrozen (the loop disables it), the CPU affinity, the scheduling and the memory lock
+    undone, the switch interval restored.
 
     Parameters
     ----------
@@ -134,14 +138,20 @@ def realtime_os(priority: int, lock_memory: bool) -> Iterator[dict[str, str]]:
     """
     state: dict[str, str] = {}
     switch0 = None
+    cpus0 = os.sched_getaffinity(0)
     try:
         state.update(try_realtime_os(priority, lock_memory))
         state['timer_slack'] = tight_timers()
+        state['cpu'] = pin_realtime_thread()
         switch0 = sys.getswitchinterval()
         sys.setswitchinterval(1e-4)
+        gc.collect()
+        gc.freeze()          # the objects of the start-up: never scanned again
         yield state
     finally:
+        gc.unfreeze()
         gc.enable()
+        unpin_thread(cpus0)
         undo_realtime_os(state)
         if switch0 is not None:
             sys.setswitchinterval(switch0)
@@ -210,11 +220,14 @@ class Pacing:
         Blocks that started more than 1 ms late.
     """
 
-    def __init__(self, ts_s: float):
+    def __init__(self, ts_s: float, n_blocks: int = 0):
         self.ts_s = ts_s
         self.t0 = time.monotonic()
         self.late_max_s = 0.0
         self.late_1ms = 0
+        #: the lateness of each block [s] (the first ``blocks`` of them are measured)
+        self.late_s = np.zeros(max(1, int(n_blocks)), dtype=np.float32)
+        self.blocks = 0
 
     def start(self) -> float:
         """Step 0 is due 10 ms from now; returns its monotonic time [s]."""
@@ -230,6 +243,10 @@ class Pacing:
             time.sleep(due - now)
             now = time.monotonic()
         lateness = now - due
+        b = self.blocks
+        if b < len(self.late_s):
+            self.late_s[b] = lateness
+            self.blocks = b + 1
         if lateness > self.late_max_s:
             self.late_max_s = lateness
         if lateness > 1e-3:
@@ -275,7 +292,7 @@ class TunerLink:
     """
 
     def __init__(self, cav, take: Callable, publish: Callable, encode: Callable, div: int,
-                 timeout_s: float):
+                 timeout_s: float, n_steps: int = 0):
         self.cav, self.take, self.publish, self.encode = cav, take, publish, encode
         self.bag, self.ts_ns, self.ts_s, self.T = cav.bag, cav.ts_ns, cav.scenario.plant.ts_s, cav.T
         self.div, self.timeout_s = div, timeout_s
@@ -290,6 +307,11 @@ class TunerLink:
         self.hold = 0.0
         self.applied_j = -1
         self.t_last_answer = 0.0
+        #: the answers and applications for the bag, handed over with the samples (the loop
+        #: never takes the bag writer's lock: a block table being written holds it for ms)
+        self.bag_out: tuple[list, list, list] = ([], [], [])
+        self.ledger = SampleLedger(-(-int(n_steps) // div), div)
+        self.block = 0                         # the loop's block now (the ledger's clock)
 
     def start(self, t0: float) -> None:
         """The wait for the first answer counts from ``t0`` (monotonic, [s])."""
@@ -304,7 +326,7 @@ class TunerLink:
                 return
             counts['answers'] += 1
             if bag is not None:
-                bag.write_message(self.T.PIEZO, bytes(raw), k_now * ts_ns)
+                self.to_bag(self.T.PIEZO, bytes(raw), k_now * ts_ns)
             sec, nsec, _f, x, _y, _z = dec(raw)
             j, rem = divmod(sec * 1_000_000_000 + nsec, ts_ns)
             if rem or j % div:
@@ -315,11 +337,14 @@ class TunerLink:
                 continue
             if j <= self.newest_j:
                 counts['stale'] += 1
+                self.ledger.answered(j)
                 continue
             if not math.isfinite(x):
                 raise self.cav.NodeError(self.cav._non_finite('tuner', j, x))
             self.newest_j = j
             self.t_last_answer = time.monotonic()
+            if self.pending is not None:
+                self.ledger.superseded(self.pending[0])
             self.pending = (j, x)
 
     def take_and_apply(self, k: int, now: float) -> None:
@@ -344,6 +369,7 @@ class TunerLink:
         lat = now - sent_wall.pop(j, now)
         self.latency_s.append(lat)
         self.counts['applied'] += 1
+        self.ledger.answered(j)
         if self.counts['applied'] == 1:
             self.cav.log.info(f'first tuner answer applied at step k={k} (t={k * self.ts_s:.6g} s): '
                               f'sample {j}, latency {1e3 * lat:.3g} ms')
@@ -352,20 +378,34 @@ class TunerLink:
         self.applied_j = j
         if self.bag is not None:
             sec, nsec = divmod(k * self.ts_ns, 1_000_000_000)
-            self.bag.write_message(self.T.PIEZO_APPLIED,
-                                   self.encode_applied(sec, nsec, v, float(j), lat),
-                                   k * self.ts_ns)
+            self.to_bag(self.T.PIEZO_APPLIED, self.encode_applied(sec, nsec, v, float(j), lat),
+                        k * self.ts_ns)
         for old in [s for s in sent_wall if s < j]:
             del sent_wall[old]
+
+    def to_bag(self, topic: str, cdr: bytes, log_time_ns: int) -> None:
+        """Hold a message for the bag (written by :meth:`flush_bag`)."""
+        topics, payloads, times = self.bag_out
+        topics.append(topic)
+        payloads.append(cdr)
+        times.append(log_time_ns)
+
+    def flush_bag(self) -> None:
+        """Hand the held messages to the bag's writer thread (queued, no wait)."""
+        if self.bag is not None and self.bag_out[0]:
+            self.bag.write_messages(*self.bag_out)
+            self.bag_out = ([], [], [])
 
     def publish_samples(self, k: int, k_end: int, detuning_hz) -> None:
         """Publish the tuner's samples among steps ``k`` .. ``k_end - 1`` (``detuning_hz``:
         the run's detuning [Hz] by step) and note when each went out."""
         counts, ts_ns, div = self.counts, self.ts_ns, self.div
+        ledger, block = self.ledger, self.block
         for j in range(k + (-k) % div, k_end, div):
             sec, nsec = divmod(j * ts_ns, 1_000_000_000)
             self.publish(self.encode(sec, nsec, float(detuning_hz[j]), 0.0, 0.0))
             self.sent_wall[j] = time.monotonic()
+            ledger.published(j, block, self.newest_j < self.last_published)
             self.last_published = j
             counts['published'] += 1
 
@@ -464,13 +504,14 @@ class RealTimeRun:
         pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS]
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
         self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
-                               float(own['reply_timeout_s']))
+                               float(own['reply_timeout_s']), self.n)
         self.live = LiveView((cav.clock_pub, cav.clock_msg),
                              tuple((pubs[i], enc[i]) for i in (0, 2, 3, 4)),
                              int(own['clock_every']), int(own['monitor_every']), cav.ts_ns)
         self.feed = (None if cav.bag is None else
-                     BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError))
-        self.pacing = Pacing(self.ts)
+                     BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError,
+                                    views=True))
+        self.pacing = Pacing(self.ts, -(-self.n // self.block_steps))
         self.cost = [0.0, 0.0, 0.0]      # wall time in: answers, plant + RF loop, publishing [s]
         self.k = self.blocks = 0
         self.rt_os: dict[str, str] = {}
@@ -523,8 +564,9 @@ class RealTimeRun:
         the bag fed.  Ends after the last step or when the plant stops (``out`` says why)."""
         services, poller = self.cav.services, self.cav.services.poller
         tuner, live, pacing, feed = self.tuner, self.live, self.pacing, self.feed
-        advance, has_tuner, cost = self.plant_loop.advance, self.has_tuner, self.cost
-        n, B, ts, d = self.n, self.block_steps, self.ts, self.ser.data
+        advance, has_tuner, cost = self.plant_loop.advance_at, self.has_tuner, self.cost
+        ser = self.ser
+        n, B, d = self.n, self.block_steps, self.ser.data
         detuning_hz = d['detuning_hz']
         perf = time.perf_counter
         k = block = 0
@@ -538,10 +580,10 @@ class RealTimeRun:
                     tuner.take_and_apply(k, now)
                 m = min(B, n - k)
                 pc1 = perf()
-                done, code = advance(Series(ts, {f: a[k:k + m] for f, a in d.items()}), m,
-                                     tuner.hold)
+                done, code = advance(ser, k, m, tuner.hold)
                 pc2 = perf()
                 if has_tuner:                # the tuner's samples of the block, then the live view
+                    tuner.block = block
                     tuner.publish_samples(k, k + done, detuning_hz)
                 live.publish(k, k + done, d)
                 pc3 = perf()
@@ -555,6 +597,7 @@ class RealTimeRun:
                     break
                 if feed is not None and feed.due(k):
                     feed.feed(k)
+                    tuner.flush_bag()
         finally:
             self.k, self.blocks = k, block
 
@@ -579,6 +622,8 @@ class RealTimeRun:
               'real_time_factor': (self.k * self.ts / wall) if wall > 0 else 0.0,
               'lateness_max_s': pacing.late_max_s, 'blocks_late_over_1ms': pacing.late_1ms,
               'tuner_latency': lat, 'answers': dict(counts), 'missing': tuner.missing,
+              'missing_by_cause': tuner.ledger.causes(),
+              'lateness': lateness_summary(pacing.late_s[:pacing.blocks]),
               'os': self.rt_os, 'cpu_s': out.cpu_s,
               'loop_us_per_block': {'answers': 1e6 * self.cost[0] / per,
                                     'plant_and_rf': 1e6 * self.cost[1] / per,
@@ -597,6 +642,7 @@ class RealTimeRun:
         cav, counts = self.cav, self.tuner.counts
         try:
             self.feed.feed(self.k)
+            self.tuner.flush_bag()
         except cav.NodeError as e:
             out.status, out.reason, out.exit_code = 'failed', str(e), out.exit_code or 2
         rejected = {'tuner': {kind: counts[kind] for kind in ('stale', 'future', 'bad_stamp')}}

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from virtual_cavity.lockstep import topics as T
+from virtual_cavity.model import stepcore as core
 from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import DivergenceCheck, _block_arrays, compiled_controllers, make_objects
@@ -28,6 +29,10 @@ from virtual_cavity.sim.recording import series_from_bag, ts_ns
 from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import BagError, bag_info, read_raw_messages
 from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
+
+
+#: steps of microphonics normals a HeldPiezoLoop draws at a time
+NORMALS_CHUNK = 1000
 
 
 class HeldPiezoLoop:
@@ -53,6 +58,24 @@ class HeldPiezoLoop:
         self._hold = np.zeros(1)
         self._inj = np.zeros(0)
         self._offset0 = plant.offset_hz
+        self._nbuf = plant.normals(0)     # microphonics normals drawn ahead (see _normals)
+        self._npos = 0
+        self._arrays = None               # the run series' arrays of advance_at
+
+    def _normals(self, m: int):
+        """The normals of the next ``m`` steps, drawn :data:`NORMALS_CHUNK` steps at a time
+        (a draw of 10 rows costs about as much as one of 1000: 6-17 us here; the stream is
+        the same however the rows are taken, :meth:`Microphonics.normals`)."""
+        p = self.plant
+        if not p.mi[core.RANDOM_ON]:
+            return p.normals(m)
+        if self._npos + m > len(self._nbuf):
+            rest = self._nbuf[self._npos:]
+            self._nbuf = np.concatenate([rest, p.normals(max(m, NORMALS_CHUNK))])
+            self._npos = 0
+        out = self._nbuf[self._npos:self._npos + m]
+        self._npos += m
+        return out
 
     @property
     def k(self) -> int:
@@ -62,12 +85,130 @@ class HeldPiezoLoop:
     def advance(self, out: Series, m: int, piezo_v: float) -> tuple[int, int]:
         """m steps with the piezo command ``piezo_v`` [V] into ``out`` (m samples or more);
         returns ``(done, code)`` as :func:`run_block` (code != stepcore.HEALTHY: stop)."""
+        return self._run(_block_arrays(out), m, piezo_v)
+
+    def _run(self, arrays, m: int, piezo_v: float) -> tuple[int, int]:
         p, lc, tc = self.plant, self.llrf, self.tuner
         self._hold[HOLD_PIEZO_V] = piezo_v
-        return run_block(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), self._inj, self.n_total,
-                         self._offset0, lc.kind, lc.prm, lc.st, tc.prm, tc.st,
+        return run_block(p.mf, p.mi, p.sf, p.si, p.rec, self._normals(m), self._inj,
+                         self.n_total, self._offset0, lc.kind, lc.prm, lc.st, tc.prm, tc.st,
                          self.sc.tuner.rate_divider, 1, self._hold, self.check.cp,
-                         self.check.cs, *_block_arrays(out), m)
+                         self.check.cs, *arrays, m)
+
+    def advance_at(self, ser: Series, k: int, m: int, piezo_v: float) -> tuple[int, int]:
+        """As :meth:`advance` into steps ``k .. k + m - 1`` of the run's series ``ser`` (the
+        same one at every call: its arrays are taken once, the block's views cut here)."""
+        if self._arrays is None:
+            self._arrays = _block_arrays(ser)
+        return self._run([a[k:k + m] for a in self._arrays], m, piezo_v)
+
+
+#: the bin edges of the block lateness histogram [us]: 0, then 1 us .. 10 s, 10 bins a decade
+LATENESS_EDGES_US = np.concatenate([[0.0], np.geomspace(1.0, 1e7, 71)])
+
+
+def lateness_summary(late_s) -> dict:
+    """The lateness of a real-time run's blocks against their due times [s]: p50, p99, p99.99,
+    max and mean [s], the blocks more than 1 ms late, and a histogram on
+    :data:`LATENESS_EDGES_US` (``hist_edges_us``, ``hist_counts``: the last bin takes all
+    beyond) for the figure (:func:`virtual_cavity.analysis.figures.lateness_histogram`)."""
+    a = np.asarray(late_s, dtype=float)
+    if not len(a):
+        nan = float('nan')
+        return {'blocks': 0, 'p50_s': nan, 'p99_s': nan, 'p9999_s': nan, 'max_s': nan,
+                'mean_s': nan, 'over_1ms': 0, 'hist_edges_us': LATENESS_EDGES_US.tolist(),
+                'hist_counts': [0] * (len(LATENESS_EDGES_US) - 1)}
+    q = np.percentile(a, [50, 99, 99.99])
+    us = np.clip(1e6 * a, 0.0, LATENESS_EDGES_US[-1] * 0.999)
+    counts, _ = np.histogram(us, bins=LATENESS_EDGES_US)
+    return {'blocks': int(len(a)), 'p50_s': float(q[0]), 'p99_s': float(q[1]),
+            'p9999_s': float(q[2]), 'max_s': float(a.max()), 'mean_s': float(a.mean()),
+            'over_1ms': int(np.count_nonzero(a > 1e-3)),
+            'hist_edges_us': LATENESS_EDGES_US.tolist(), 'hist_counts': counts.tolist()}
+
+
+#: why a tuner sample published by the real-time loop was never answered (SampleLedger.causes)
+MISSING_CAUSES = ('plant_late', 'tuner_busy', 'dds', 'superseded', 'run_end')
+
+
+class SampleLedger:
+    """What became of each tuner sample of a real-time run, and why the unanswered ones were.
+
+    The real-time loop notes each sample it publishes (:meth:`published`: in which block,
+    whether an earlier sample was still unanswered) and each answer it takes
+    (:meth:`answered`: applied or stale; :meth:`superseded`: an answer overtaken by a newer one
+    before it could be applied).  :meth:`causes` sorts the samples never applied nor answered
+    stale (the run's ``missing``) by cause, in this order of precedence:
+
+    ``superseded``
+        its answer came, but a newer answer came in the same block (only the newest is applied);
+    ``run_end``
+        no later sample was answered either (in flight when the run ended, or the tuner stopped);
+    ``plant_late``
+        the next tuner sample went out in the same block: the plant was late and caught up,
+        so the tuner (which answers only the newest queued sample) saw both at once;
+    ``tuner_busy``
+        an earlier sample was still unanswered when it went out: the tuner was computing, and
+        took a newer sample when it was free;
+    ``dds``
+        it went out on time with nothing unanswered before it, yet neither it nor its answer
+        came back before a later one: lost or delayed in transport (or the tuner node did
+        something else then, e.g. its housekeeping; the cavity node cannot tell these apart).
+
+    Parameters
+    ----------
+    n_samples : int
+        The tuner samples of the run (``ceil(steps / rate_divider)``).
+    div : int
+        The tuner's rate divider [steps]: sample ``i`` is step ``i * div``.
+    """
+
+    def __init__(self, n_samples: int, div: int):
+        self.div = int(div)
+        n = max(1, int(n_samples))
+        self.block = np.full(n, -1, dtype=np.int64)     # the block it went out in (-1: not)
+        self.outstanding = np.zeros(n, dtype=bool)      # an earlier one was unanswered then
+        self.state = np.zeros(n, dtype=np.int8)         # 0 none, 1 applied/stale, 2 superseded
+        self.newest_answered = -1                       # sample index
+
+    def published(self, j: int, block: int, outstanding: bool) -> None:
+        """Sample of step ``j`` went out in block ``block``; ``outstanding``: an earlier
+        sample had no answer yet."""
+        i = j // self.div
+        if i < len(self.block):
+            self.block[i] = block
+            self.outstanding[i] = outstanding
+
+    def answered(self, j: int) -> None:
+        """The answer to the sample of step ``j`` was applied or came stale."""
+        i = j // self.div
+        if i < len(self.state):
+            self.state[i] = 1
+            self.newest_answered = max(self.newest_answered, i)
+
+    def superseded(self, j: int) -> None:
+        """The answer to the sample of step ``j`` came, but a newer one in the same block."""
+        i = j // self.div
+        if i < len(self.state) and self.state[i] == 0:
+            self.state[i] = 2
+            self.newest_answered = max(self.newest_answered, i)
+
+    def causes(self) -> dict[str, int]:
+        """The unanswered published samples by cause (:data:`MISSING_CAUSES`)."""
+        pub = self.block >= 0
+        miss = pub & (self.state != 1)
+        sup = miss & (self.state == 2)
+        rest = miss & ~sup
+        idx = np.arange(len(self.block))
+        end = rest & (idx > self.newest_answered)
+        rest &= ~end
+        nxt = np.append(self.block[1:], -2)
+        late = rest & (nxt == self.block)
+        rest &= ~late
+        busy = rest & self.outstanding
+        return {'plant_late': int(late.sum()), 'tuner_busy': int(busy.sum()),
+                'dds': int((rest & ~busy).sum()), 'superseded': int(sup.sum()),
+                'run_end': int(end.sum())}
 
 
 def replay_schedule(sc, n: int, applied_steps, applied_v) -> tuple[Series, int]:

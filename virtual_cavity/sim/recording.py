@@ -162,7 +162,7 @@ class BagSink:
                  background: bool = True, compression: str | None = None,
                  topics=None, rate_divider: int | None = None,
                  provenance_record: dict[str, str] | None = None, extra_topics=(),
-                 ts_s: float | None = None):
+                 ts_s: float | None = None, queue_blocks: int = QUEUE_BLOCKS):
         """``topics``: the recorded topics (default RECORDED_TOPICS; see
         :func:`recording_topics`), /cavity/probe always among them; ``compression``: chunk
         compression (None, 'zstd', 'lz4'); ``rate_divider``: the tuner's (default the
@@ -170,7 +170,9 @@ class BagSink:
         ``sc``); ``extra_topics``: ``(name, type)`` of topics written message by message with
         :meth:`write_message` (after the table topics).  ``sc`` may be None (a recording of
         recorded messages, :meth:`write_messages`: a replay) when ``provenance_record``,
-        ``rate_divider`` and ``ts_s`` [s] are given."""
+        ``rate_divider`` and ``ts_s`` [s] are given; ``queue_blocks``: the blocks that may wait
+        for the writer thread (0: any number, for :meth:`write_block_view`, whose blocks hold
+        no copy: the real-time loop, which must never wait for the writer)."""
         self.sc = sc
         self.div = sc.tuner.rate_divider if rate_divider is None else int(rate_divider)
         self.clock_every = clock_every
@@ -199,7 +201,7 @@ class BagSink:
         self._queue = None
         self._error: BaseException | None = None
         if background:
-            self._queue = queue.Queue(maxsize=QUEUE_BLOCKS)
+            self._queue = queue.Queue(maxsize=max(0, int(queue_blocks)))
             self._thread = threading.Thread(target=self._drain, name='bag-writer', daemon=True)
             self._thread.start()
 
@@ -241,6 +243,22 @@ class BagSink:
             return
         self._raise_writer_error()
         self._queue.put((self._write_table, table))
+
+    def write_block_view(self, ser: Series, k0: int) -> None:
+        """As :meth:`write_block`, but ``ser``'s arrays are views whose values stay unchanged
+        until :meth:`close` (the steps of a preallocated run series that are final): the
+        table is built in the writer thread, the caller only queues the views (the real-time
+        loop: a few microseconds, no copy, no wait with ``queue_blocks`` 0)."""
+        if self._queue is None:
+            self.write_block(ser, k0)
+            return
+        self._raise_writer_error()
+        self._queue.put((self._write_view, (ser, k0)))
+
+    def _write_view(self, ser: Series, k0: int) -> None:
+        table = self._table(ser, k0)
+        if table is not None:
+            self._write_table(*table)
 
     def write_messages(self, topics, payloads, log_times_ns) -> None:
         """Write serialised messages of the recorded topics as they are (``topics[i]``,
@@ -360,8 +378,10 @@ class BlockFeed:
     """Hands the steps of a series filled step by step (a node's run) to a :class:`BagSink`,
     in blocks of ``block_steps``; a BagError comes out as ``error_cls('recording: ...')``."""
 
-    def __init__(self, sink: BagSink, ser: Series, block_steps: int, error_cls=BagError):
+    def __init__(self, sink: BagSink, ser: Series, block_steps: int, error_cls=BagError,
+                 views: bool = False):
         self.sink, self.ser, self.block_steps, self.error_cls = sink, ser, int(block_steps), error_cls
+        self.views = bool(views)
         #: steps handed to the sink (0 .. steps - 1)
         self.steps = 0
 
@@ -370,13 +390,14 @@ class BlockFeed:
         return k - self.steps >= self.block_steps
 
     def feed(self, upto: int) -> None:
-        """Hand the steps ``steps .. upto - 1`` (their values final) to the sink."""
+        """Hand the steps ``steps .. upto - 1`` (their values final) to the sink (as views,
+        when ``views`` was set: the series is not written again before the sink closes)."""
         if upto <= self.steps:
             return
         k0 = self.steps
+        write = self.sink.write_block_view if self.views else self.sink.write_block
         try:
-            self.sink.write_block(Series(self.ser.ts_s, {f: a[k0:upto] for f, a in
-                                                         self.ser.data.items()}), k0)
+            write(Series(self.ser.ts_s, {f: a[k0:upto] for f, a in self.ser.data.items()}), k0)
         except BagError as e:
             raise self.error_cls(f'recording: {e}') from None
         self.steps = upto
