@@ -9,9 +9,9 @@ from virtual_cavity.analysis.loop_analysis import (critical_delay_s, delayed_com
 from virtual_cavity.model.stepcore import HEALTHY, RANDOM_ON
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
-from virtual_cavity.sim.realtime import (MISSING_CAUSES, NORMALS_CHUNK, HeldPiezoLoop,
-                                         SampleLedger, lateness_summary, replay_schedule,
-                                         run_with_latency)
+from virtual_cavity.sim.realtime import (CATCH_UP_BLOCKS, MISSING_CAUSES, NORMALS_CHUNK,
+                                         HeldPiezoLoop, Pacing, SampleLedger, lateness_summary,
+                                         replay_schedule, run_with_latency)
 from virtual_cavity.sim.series import Series
 
 
@@ -195,3 +195,63 @@ def test_lateness_summary_percentiles_and_histogram():
     assert edges[over] == pytest.approx(1000.0)
     assert sum(s['hist_counts'][over:]) == 6
     assert lateness_summary([])['blocks'] == 0
+
+
+def test_pacing_computes_the_blocks_due_at_once_up_to_its_limit():
+    ts, B = 1e-5, 10
+    p = Pacing(ts, 1000, B)
+    p.t0 = 100.0
+    k = 500
+    due = p.t0 + k * ts
+    assert p.steps_due(k, due) == B                     # on time: one block
+    assert p.steps_due(k, due - 1e-6) == B              # (early: never, but one block)
+    assert p.steps_due(k, due + 9.5 * ts) == B          # the next block not due yet
+    assert p.steps_due(k, due + 25.5 * ts) == 3 * B     # two more due: three at once
+    assert p.steps_due(k, due + 1.0) == CATCH_UP_BLOCKS * B
+
+
+def test_pacing_records_each_block_of_a_call_at_its_share_of_the_call():
+    ts, B = 1e-5, 10
+    p = Pacing(ts, 10, B)
+    p.t0 = 0.0
+    t_start = 25 * ts + 1e-3                    # block 0 due at 0: 1.25 ms late
+    p.record(0, 3 * B, t_start, t_start + 30e-6)
+    assert p.blocks == 3 and p.calls == 1
+    expect = [t_start + i * 10e-6 - i * B * ts for i in range(3)]   # 1250, 1160, 1070 us
+    assert np.allclose(p.late_s[:3], expect, atol=1e-7)
+    assert p.late_1ms == 3 and p.late_max_s == pytest.approx(expect[0])
+    p.record(30, 5, 30 * ts + 2e-6, 30 * ts + 9e-6)   # a last short block, on time
+    assert p.blocks == 4 and p.late_1ms == 3 and p.late_s[3] == pytest.approx(2e-6, abs=1e-7)
+
+
+def _blocks_over_1ms_after_a_stall(stall_s, cost_s, merge):
+    """Blocks more than 1 ms late after the machine stalled the loop for ``stall_s`` at step 0,
+    with a call of m steps costing ``cost_s(m)``: a simulated clock, the Pacing's arithmetic."""
+    ts, B = 1e-5, 10
+    p = Pacing(ts, 10_000, B)
+    p.t0, now, k = 0.0, stall_s, 0
+    while k < 10_000 * B and (k == 0 or p.late_s[p.blocks - 1] > 0):
+        now = max(now, p.t0 + k * ts)
+        m = p.steps_due(k, now) if merge else B
+        p.record(k, m, now, now + cost_s(m))
+        now += cost_s(m)
+        k += m
+    return p.late_1ms
+
+
+def test_a_late_loop_catches_up_as_a_periodic_loop_does_not_a_block_at_a_time():
+    # the loop's cost on a quiet machine: 29 us a call (the call of the compiled block, the
+    # answers), 0.73 us a step of the plant and 1 us a step of publishing (six messages of
+    # 17 us every 100 steps): 46 us a 10-step block.  After a 5 ms stall a loop of one call
+    # per block gains 54 us a block: (5 - 1) ms / 54 us = 74 blocks more than 1 ms late; a
+    # periodic loop that wakes at once for every missed deadline (the machine's floor, 1 us a
+    # wake-up) has (5 - 1) ms / 99 us = 40; catching up 10 blocks a call (202 us a 1 ms)
+    # comes within 30 % of the floor
+    def cost(m):
+        return 29e-6 + 1.73e-6 * m
+    one_by_one = _blocks_over_1ms_after_a_stall(5e-3, cost, merge=False)
+    merged = _blocks_over_1ms_after_a_stall(5e-3, cost, merge=True)
+    floor = _blocks_over_1ms_after_a_stall(5e-3, lambda m: 1e-6, merge=False)
+    assert one_by_one == pytest.approx(4e-3 / 54e-6, abs=2)
+    assert floor == pytest.approx(4e-3 / 99e-6, abs=1)
+    assert floor <= merged <= 1.3 * floor

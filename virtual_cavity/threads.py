@@ -1,4 +1,5 @@
-"""One BLAS thread for the small matrices of this package; the CPUs of a real-time run.
+"""One BLAS thread for the small matrices of this package; the CPUs and the scheduling of a
+real-time run.
 
 The linear algebra here works on small matrices (2x2 to about 90x90: the discretisation, the
 loop analysis, the per-step algebra of the nodes).  A multi-threaded BLAS only adds thread
@@ -24,6 +25,11 @@ def single_thread_blas() -> threadpool_limits:
         limits at the end of the block; otherwise the limit stays for the process.
     """
     return threadpool_limits(limits=1, user_api='blas')
+
+
+#: SCHED_FIFO priority of the real-time loop (cavity_node ``rt_priority``); the threads that
+#: serve it (its process's DDS threads, the tuner node) run at one below it
+RT_PRIORITY = 10
 
 
 def realtime_cpu() -> int | None:
@@ -95,3 +101,36 @@ def unpin_thread(cpus) -> None:
         os.sched_setaffinity(0, cpus)
     except OSError:
         pass
+
+
+def fifo_threads(priority: int, skip_self: bool = True) -> str:
+    """Every thread of this process (but the calling one with ``skip_self``) under SCHED_FIFO
+    ``priority``, so that no ordinary process on their CPU delays them (DDS's receive and event
+    threads, a node's sample loop); returns what is in force ('8 threads SCHED_FIFO 9', or why
+    not).  Threads started later inherit the policy of the thread that starts them."""
+    if priority <= 0:
+        return 'off (priority 0)'
+    me = threading.get_native_id()
+    done, refused = 0, []
+    for tid in _task_ids():
+        if skip_self and tid == me:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            done += 1
+        except OSError as e:
+            refused.append(f'{tid}: {e.strerror}')
+    return (f'{done} threads SCHED_FIFO {priority}'
+            + (f' (refused: {"; ".join(refused[:3])})' if refused else ''))
+
+
+def other_threads_normal() -> None:
+    """The threads of this process other than the calling one back under SCHED_OTHER (after
+    :func:`fifo_threads`)."""
+    me = threading.get_native_id()
+    for tid in _task_ids():
+        if tid != me:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass

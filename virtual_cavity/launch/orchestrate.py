@@ -43,6 +43,7 @@ from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import BagError, bag_info
 from virtual_cavity.storage.merge import add_storage_file
+from virtual_cavity.threads import RT_PRIORITY
 
 #: node of each role: (name, python module)
 NODES = {
@@ -441,6 +442,9 @@ def _plan_distributed(scenario, duration_s, out_dir, external, domain_id, discov
               'idle_timeout_s': float(reply_timeout_s + 10.0)}
     if real_time:
         ctrl_p['latest_only'] = True     # the newest sample only: no backlog, no old answers
+        # under SCHED_FIFO one below the cavity node's loop: on a loaded machine an ordinary
+        # process beside it would delay its answers by its time slices
+        ctrl_p['rt_priority'] = max(0, int(cavity_p.get('rt_priority', RT_PRIORITY)) - 1)
     files = {'params': str(params_file), 'series': str(run_dir / 'series.npz'),
              'run': str(run_dir / 'cavity_run.json')}
     return _DistributedPlan(external, roles, sc, base, run_dir, logs, params_file, penv, n,

@@ -83,7 +83,9 @@ every message.  The steps go to a :class:`virtual_cavity.sim.recording.BagSink` 
 of the in-process engine, so both engines' bags hold the same messages in the same order, byte
 for byte -- in blocks of ``bag_block_steps`` once every value of a step is final (its drive
 received, the piezo command of the step given); a writer thread encodes them (compiled) and
-writes the chunks, beside the lockstep.  An answer is recorded as applied: the value and stamp
+writes the chunks, beside the lockstep (in the real-time mode a process of its own,
+:class:`virtual_cavity.sim.bag_process.BagProcess`, reading the run's series from shared
+memory: a writer thread would make the loop wait for the GIL).  An answer is recorded as applied: the value and stamp
 the plant used, in the contract's encoding (frame_id 'drive' / 'piezo').  Answers that never
 reached the plant (stray, stale, future or repeated stamps) are counted, with the first
 examples, in the bag's ``run_status`` record (``rejected_answers``): on their topic they would
@@ -116,12 +118,14 @@ from virtual_cavity.ros.parameters import check_minimum, scenario_values
 from virtual_cavity.ros.realtime_loop import RealTimeRun
 from virtual_cavity.ros.recorder_node import RecorderSync
 from virtual_cavity.ros.time_master import TimeMasterNode
+from virtual_cavity.sim.bag_process import BagProcess
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import (DivergenceCheck, clip_note, make_plant, quench_info,
                                       with_note)
 from virtual_cavity.sim.recording import QUEUE_BLOCKS, BagSink, BlockFeed, recording_topics
 from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import BagError
+from virtual_cavity.threads import RT_PRIORITY
 from virtual_cavity.wire.cdr import Vector3StampedCodec
 
 NODE_NAME = 'cavity_node'
@@ -151,7 +155,7 @@ OWN_PARAMETERS = {
     'real_time': False,
     'rt_block_steps': 10,
     'monitor_every': 100,
-    'rt_priority': 10,
+    'rt_priority': RT_PRIORITY,
     'rt_mlock': True,
     'scenario_file': '',
 }
@@ -262,13 +266,15 @@ class CavityNode(TimeMasterNode):
         else:
             topics = recording_topics(bool(own['bag_analysis_topics']), self.roles,
                                       int(own['clock_every']))
+        kwargs = dict(clock_every=int(own['clock_every']),
+                      compression=own['bag_compression'] or None, topics=topics,
+                      rate_divider=self.schedule.rate_divider, provenance_record=prov,
+                      extra_topics=extra)
         try:
-            return BagSink(own['bag'], sc, 'real-time' if own['real_time'] else 'distributed',
-                           clock_every=int(own['clock_every']),
-                           compression=own['bag_compression'] or None, topics=topics,
-                           rate_divider=self.schedule.rate_divider, provenance_record=prov,
-                           extra_topics=extra, queue_blocks=0 if own['real_time'] else
-                           QUEUE_BLOCKS)
+            if own['real_time']:     # a process of its own: the loop never waits for its GIL
+                return BagProcess(n_steps(sc.run.duration_s, sc.plant.ts_s), own['bag'], sc,
+                                  engine='real-time', **kwargs)
+            return BagSink(own['bag'], sc, 'distributed', queue_blocks=QUEUE_BLOCKS, **kwargs)
         except BagError as e:
             raise self.NodeError(f"parameter 'bag' = {own['bag']!r}: {e}") from None
 

@@ -28,7 +28,7 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerGuardCondition
 from std_msgs.msg import String
 
-from virtual_cavity.threads import keep_off_realtime_cpu, single_thread_blas
+from virtual_cavity.threads import fifo_threads, keep_off_realtime_cpu, single_thread_blas
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import AnswerCache, ts_ns_of
 from virtual_cavity.ros import qos as Q
@@ -266,7 +266,7 @@ class ControllerNode:
     """
 
     OWN = {'idle_timeout_s': 10.0, 'start_timeout_s': 0.0, 'latest_only': False,
-           'parameter_schedule_file': ''}
+           'parameter_schedule_file': '', 'rt_priority': 0}
 
     def __init__(self, role: str, node_name: str,
                  build: Callable[[Any], Callable[[int, float, float, float], tuple[float, float, float]]],
@@ -280,6 +280,9 @@ class ControllerNode:
         #: answer only the newest of the samples that have queued up (the real-time mode: an
         #: old sample's answer would only be overtaken); the others are counted as skipped
         self.latest_only = bool(own['latest_only'])
+        #: SCHED_FIFO priority of every thread of the node during :meth:`spin` (0: not asked;
+        #: the real-time mode: one below the cavity node's loop, on the other CPU)
+        self.rt_priority = int(own['rt_priority'])
         self.skipped = 0
         self.scenario = scenario_of(self.node, rest, node_name)
         self.ts_s = self.scenario.plant.ts_s
@@ -520,6 +523,9 @@ class ControllerNode:
         gc.disable()   # the sample path makes no reference cycles; no collector pauses
         if self.latest_only:   # a real-time run: the cavity node's loop owns its CPU
             self.node.get_logger().info(f'real-time run: this node on {keep_off_realtime_cpu()}')
+        if self.rt_priority > 0:   # its DDS threads too: an ordinary process delays none
+            self.node.get_logger().info(
+                f'scheduling: {fifo_threads(self.rt_priority, skip_self=False)}')
         try:
             latest_only = self.latest_only
             while not self.done:

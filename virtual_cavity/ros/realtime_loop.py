@@ -51,11 +51,13 @@ from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.ros.common_node import Waiter
 from virtual_cavity.sim.engine import compile_kernels, with_note
-from virtual_cavity.sim.realtime import HeldPiezoLoop, SampleLedger, lateness_summary
+from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
 from virtual_cavity.sim.recording import BlockFeed
 from virtual_cavity.sim.series import Series
-from virtual_cavity.threads import pin_realtime_thread, unpin_thread
-from virtual_cavity.wire.cdr import Vector3StampedCodec
+from virtual_cavity.storage.bag import BagError
+from virtual_cavity.threads import (fifo_threads, other_threads_normal, pin_realtime_thread,
+                                    unpin_thread)
+from virtual_cavity.wire.cdr import Vector3StampedCodec, encode_clock
 from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
 
@@ -117,7 +119,9 @@ def realtime_os(priority: int, lock_memory: bool) -> Iterator[dict[str, str]]:
 
     Inside: SCHED_FIFO and mlockall where Linux allows them (:func:`try_realtime_os`), a timer
     slack of 1 ns (:func:`tight_timers`), this thread alone on the last CPU and the process's
-    other threads (DDS, the bag writer) on the others (:func:`pin_realtime_thread`), the
+    other threads (DDS's) on the others (:func:`pin_realtime_thread`) under SCHED_FIFO one
+    priority below (:func:`fifo_threads`: a DDS thread descheduled by an ordinary process
+    would hold back the answers it receives and the locks the loop's publications take), the
     start-up's objects frozen out of the garbage collector (``gc.freeze``) and a GIL switch
     interval of 100 us (a thread that wants the GIL, this loop after its sleep, gets it within
     100 us, not 5 ms, from the bag writer thread).  After: the garbage collector enabled and
@@ -143,6 +147,7 @@ def realtime_os(priority: int, lock_memory: bool) -> Iterator[dict[str, str]]:
         state.update(try_realtime_os(priority, lock_memory))
         state['timer_slack'] = tight_timers()
         state['cpu'] = pin_realtime_thread()
+        state['other_threads'] = fifo_threads(priority - 1)
         switch0 = sys.getswitchinterval()
         sys.setswitchinterval(1e-4)
         gc.collect()
@@ -151,6 +156,8 @@ def realtime_os(priority: int, lock_memory: bool) -> Iterator[dict[str, str]]:
     finally:
         gc.unfreeze()
         gc.enable()
+        if state.get('other_threads', '').endswith(f'SCHED_FIFO {priority - 1}'):
+            other_threads_normal()
         unpin_thread(cpus0)
         undo_realtime_os(state)
         if switch0 is not None:
@@ -199,59 +206,6 @@ class Outcome:
         """Record a failure (``exit_code`` 2) or an interruption (130) after ``wall_s`` [s]."""
         self.status, self.reason, self.exit_code = 'failed', reason, exit_code
         self.wall_s, self.cpu_s = wall_s, 0.0
-
-
-class Pacing:
-    """The plant against the wall clock: block k0 is computed when the monotonic clock reaches
-    t0 + k0 Ts (a sleep), never ahead; how late each block started is measured.
-
-    Parameters
-    ----------
-    ts_s : float
-        Sample time of the plant [s].
-
-    Attributes
-    ----------
-    t0 : float
-        Monotonic time of step 0 [s].
-    late_max_s : float
-        The largest lateness of a block against its due time [s].
-    late_1ms : int
-        Blocks that started more than 1 ms late.
-    """
-
-    def __init__(self, ts_s: float, n_blocks: int = 0):
-        self.ts_s = ts_s
-        self.t0 = time.monotonic()
-        self.late_max_s = 0.0
-        self.late_1ms = 0
-        #: the lateness of each block [s] (the first ``blocks`` of them are measured)
-        self.late_s = np.zeros(max(1, int(n_blocks)), dtype=np.float32)
-        self.blocks = 0
-
-    def start(self) -> float:
-        """Step 0 is due 10 ms from now; returns its monotonic time [s]."""
-        self.t0 = time.monotonic() + 0.01
-        return self.t0
-
-    def wait_for(self, k: int) -> float:
-        """Sleep until step ``k`` is due (at once when it is late); returns the monotonic time
-        [s] at which it starts."""
-        due = self.t0 + k * self.ts_s
-        now = time.monotonic()
-        if now < due:                # wait for the wall clock (answers queue meanwhile)
-            time.sleep(due - now)
-            now = time.monotonic()
-        lateness = now - due
-        b = self.blocks
-        if b < len(self.late_s):
-            self.late_s[b] = lateness
-            self.blocks = b + 1
-        if lateness > self.late_max_s:
-            self.late_max_s = lateness
-        if lateness > 1e-3:
-            self.late_1ms += 1
-        return now
 
 
 class TunerLink:
@@ -422,10 +376,10 @@ class LiveView:
 
     Parameters
     ----------
-    clock : tuple
-        ``(publisher, message)`` of ``/clock``.
+    clock : callable
+        ``send(bytes)``: publishes a serialised ``/clock`` message.
     monitors : tuple
-        ``(publisher, encode)`` of the probe, forward, reflected and detuning-parts topics.
+        ``(send, encode)`` of the probe, forward, reflected and detuning-parts topics.
     clock_every : int
         Steps between ``/clock`` messages (0: none).
     monitor_every : int
@@ -434,31 +388,29 @@ class LiveView:
         Sample time [ns].
     """
 
-    def __init__(self, clock: tuple, monitors: tuple, clock_every: int, monitor_every: int,
+    def __init__(self, clock: Callable, monitors: tuple, clock_every: int, monitor_every: int,
                  ts_ns: int):
-        self.clock_pub, self.clock_msg = clock
+        self.clock_send = clock
         self.monitors = monitors
         self.clock_every, self.mon, self.ts_ns = clock_every, monitor_every, ts_ns
 
     def publish(self, k: int, k_end: int, d: dict) -> None:
         """The live view of the block of steps ``k`` .. ``k_end - 1`` (``d``: the run's series
         data by field)."""
-        ts_ns, every, msg = self.ts_ns, self.clock_every, self.clock_msg
+        ts_ns, every, send = self.ts_ns, self.clock_every, self.clock_send
         for j in range(k + (-k) % every if every else k_end, k_end, every or 1):
-            sec, nsec = divmod(j * ts_ns, 1_000_000_000)
-            msg.clock.sec, msg.clock.nanosec = sec, nsec
-            self.clock_pub.publish(msg)
+            send(encode_clock(*divmod(j * ts_ns, 1_000_000_000)))
         mon = self.mon
         if mon and k_end // mon > k // mon:
             j = k_end - 1
             sec, nsec = divmod(j * ts_ns, 1_000_000_000)
             (p_probe, e_probe), (p_fwd, e_fwd), (p_ref, e_ref), (p_parts, e_parts) = self.monitors
             v, f, r = d['probe'][j], d['forward'][j], d['reflected'][j]
-            p_probe.publish(e_probe(sec, nsec, v.real, v.imag, 0.0))
-            p_fwd.publish(e_fwd(sec, nsec, f.real, f.imag, 0.0))
-            p_ref.publish(e_ref(sec, nsec, r.real, r.imag, 0.0))
-            p_parts.publish(e_parts(sec, nsec, float(d['lorentz_hz'][j]),
-                                    float(d['microphonics_hz'][j]), float(d['piezo_hz'][j])))
+            p_probe(e_probe(sec, nsec, v.real, v.imag, 0.0))
+            p_fwd(e_fwd(sec, nsec, f.real, f.imag, 0.0))
+            p_ref(e_ref(sec, nsec, r.real, r.imag, 0.0))
+            p_parts(e_parts(sec, nsec, float(d['lorentz_hz'][j]),
+                            float(d['microphonics_hz'][j]), float(d['piezo_hz'][j])))
 
 
 class RealTimeRun:
@@ -499,19 +451,26 @@ class RealTimeRun:
         self.block_steps = int(own['rt_block_steps'])
         self.t_compile = compile_kernels()
         self.plant_loop = HeldPiezoLoop(sc, self.n)
-        self.ser = Series.empty(self.n, self.ts)
+        if cav.bag is not None:          # the bag writer process reads the series as it goes
+            try:
+                cav.bag.wait_ready()
+            except BagError as e:
+                raise cav.NodeError(f"parameter 'bag' = {own['bag']!r}: {e}") from None
+            self.ser = cav.bag.series
+        else:
+            self.ser = Series.empty(self.n, self.ts)
         self.waiter = Waiter(cav.node, cav.reply_subs[1:])
-        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS]
+        send = [cav.pubs[t].publish for t in T.CAVITY_SAMPLE_TOPICS]   # serialised bytes
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
-        self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
+        self.tuner = TunerLink(cav, self.waiter.take, send[1], enc[1], self.div,
                                float(own['reply_timeout_s']), self.n)
-        self.live = LiveView((cav.clock_pub, cav.clock_msg),
-                             tuple((pubs[i], enc[i]) for i in (0, 2, 3, 4)),
+        self.live = LiveView(cav.clock_pub.publish,
+                             tuple((send[i], enc[i]) for i in (0, 2, 3, 4)),
                              int(own['clock_every']), int(own['monitor_every']), cav.ts_ns)
         self.feed = (None if cav.bag is None else
                      BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError,
                                     views=True))
-        self.pacing = Pacing(self.ts, -(-self.n // self.block_steps))
+        self.pacing = Pacing(self.ts, -(-self.n // self.block_steps), self.block_steps)
         self.cost = [0.0, 0.0, 0.0]      # wall time in: answers, plant + RF loop, publishing [s]
         self.k = self.blocks = 0
         self.rt_os: dict[str, str] = {}
@@ -566,7 +525,7 @@ class RealTimeRun:
         tuner, live, pacing, feed = self.tuner, self.live, self.pacing, self.feed
         advance, has_tuner, cost = self.plant_loop.advance_at, self.has_tuner, self.cost
         ser = self.ser
-        n, B, d = self.n, self.block_steps, self.ser.data
+        n, d = self.n, self.ser.data
         detuning_hz = d['detuning_hz']
         perf = time.perf_counter
         k = block = 0
@@ -578,10 +537,11 @@ class RealTimeRun:
                     services.idle(k, now)
                 if has_tuner:
                     tuner.take_and_apply(k, now)
-                m = min(B, n - k)
+                m = min(pacing.steps_due(k, now), n - k)
                 pc1 = perf()
                 done, code = advance(ser, k, m, tuner.hold)
                 pc2 = perf()
+                pacing.record(k, done, now, now + (pc2 - pc0))
                 if has_tuner:                # the tuner's samples of the block, then the live view
                     tuner.block = block
                     tuner.publish_samples(k, k + done, detuning_hz)
@@ -616,7 +576,8 @@ class RealTimeRun:
         """What the run achieved (``cavity_run.json``'s ``real_time``) and its one-line note:
         the real-time factor, the lateness, the tuner latency and answers, the OS settings
         and the loop's cost per block [us]."""
-        tuner, pacing, wall, per = self.tuner, self.pacing, out.wall_s, max(1, self.blocks)
+        tuner, pacing, wall = self.tuner, self.pacing, out.wall_s
+        per = max(1, pacing.blocks)
         counts, lat = tuner.counts, latency_stats(tuner.latency_s)
         rt = {'block_steps': self.block_steps, 'rate_divider': self.div, 'wall_s': wall,
               'real_time_factor': (self.k * self.ts / wall) if wall > 0 else 0.0,
@@ -624,7 +585,7 @@ class RealTimeRun:
               'tuner_latency': lat, 'answers': dict(counts), 'missing': tuner.missing,
               'missing_by_cause': tuner.ledger.causes(),
               'lateness': lateness_summary(pacing.late_s[:pacing.blocks]),
-              'os': self.rt_os, 'cpu_s': out.cpu_s,
+              'os': self.rt_os, 'cpu_s': out.cpu_s, 'calls': pacing.calls,
               'loop_us_per_block': {'answers': 1e6 * self.cost[0] / per,
                                     'plant_and_rf': 1e6 * self.cost[1] / per,
                                     'publishing': 1e6 * self.cost[2] / per}}

@@ -171,6 +171,8 @@ CONTROLLER_RUNTIME = {
     'latest_only': _a('-', 'answer only the newest queued sample (the real-time mode)'),
     'parameter_schedule_file': _a('-', 'JSON [[k, {name: value}], ...]: live parameters set '
                                   'from step k (a replay of a recording with sets)'),
+    'rt_priority': _n('1', 'SCHED_FIFO priority of every thread of the node (0 = not asked; '
+                      'the real-time mode: one below the cavity loop)'),
 }
 
 #: the runtime parameters of the cavity node (cavity_node.OWN_PARAMETERS; its docstring)

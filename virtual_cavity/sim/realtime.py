@@ -16,6 +16,7 @@ is taken from the schedule instead of being computed in the loop.
 from __future__ import annotations
 
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -101,6 +102,95 @@ class HeldPiezoLoop:
         if self._arrays is None:
             self._arrays = _block_arrays(ser)
         return self._run([a[k:k + m] for a in self._arrays], m, piezo_v)
+
+
+#: blocks a late loop computes in one call at most (it catches up so; answers are taken between)
+CATCH_UP_BLOCKS = 10
+
+
+class Pacing:
+    """The plant against the wall clock: block k0 is computed when the monotonic clock reaches
+    t0 + k0 Ts (a sleep), never ahead; how late each block started is measured.
+
+    A loop that is late computes every block due by then, up to :data:`CATCH_UP_BLOCKS`, in
+    one call (:meth:`steps_due`): after a stall of the machine it catches up at the speed of
+    the arithmetic instead of paying the cost of a call per block.  The lateness is kept per
+    block of ``block_steps`` all the same (:meth:`record`), as a periodic loop that wakes at
+    once for each missed deadline measures it.
+
+    Parameters
+    ----------
+    ts_s : float
+        Sample time of the plant [s].
+    n_blocks : int
+        Blocks of the run (the size of :attr:`late_s`).
+    block_steps : int
+        Steps per block.
+
+    Attributes
+    ----------
+    t0 : float
+        Monotonic time of step 0 [s].
+    late_max_s : float
+        The largest lateness of a block against its due time [s].
+    late_1ms : int
+        Blocks that started more than 1 ms late.
+    late_s : numpy.ndarray
+        The lateness of each block [s] (the first :attr:`blocks` are measured).
+    calls : int
+        Calls of the loop (fewer than blocks when it caught up).
+    """
+
+    def __init__(self, ts_s: float, n_blocks: int = 0, block_steps: int = 1):
+        self.ts_s = ts_s
+        self.block_steps = max(1, int(block_steps))
+        self.t0 = time.monotonic()
+        self.late_max_s = 0.0
+        self.late_1ms = 0
+        self.late_s = np.zeros(max(1, int(n_blocks)), dtype=np.float32)
+        self.blocks = 0
+        self.calls = 0
+
+    def start(self) -> float:
+        """Step 0 is due 10 ms from now; returns its monotonic time [s]."""
+        self.t0 = time.monotonic() + 0.01
+        return self.t0
+
+    def wait_for(self, k: int) -> float:
+        """Sleep until step ``k`` is due (at once when it is late); returns the monotonic time
+        [s] at which it starts."""
+        due = self.t0 + k * self.ts_s
+        now = time.monotonic()
+        if now < due:                # wait for the wall clock (answers queue meanwhile)
+            time.sleep(due - now)
+            now = time.monotonic()
+        return now
+
+    def steps_due(self, k: int, now: float) -> int:
+        """The steps to compute from step ``k`` at monotonic time ``now`` [s]: one block, or
+        every block due by then (at most :data:`CATCH_UP_BLOCKS`)."""
+        B = self.block_steps
+        behind = int((now - self.t0) / self.ts_s) - k      # steps due after step k
+        return B * min(CATCH_UP_BLOCKS, 1 + max(0, behind) // B)
+
+    def record(self, k: int, m: int, t_start: float, t_end: float) -> None:
+        """The blocks of steps ``k .. k + m - 1`` were computed from ``t_start`` to ``t_end``
+        (monotonic [s]): block i of them is taken to start at its share of that time."""
+        B, ts, t0 = self.block_steps, self.ts_s, self.t0
+        nb = -(-m // B)
+        span = (t_end - t_start) / nb
+        late_s, b = self.late_s, self.blocks
+        for i in range(nb):
+            lateness = t_start + i * span - (t0 + (k + i * B) * ts)
+            if b < len(late_s):
+                late_s[b] = lateness
+                b += 1
+            if lateness > self.late_max_s:
+                self.late_max_s = lateness
+            if lateness > 1e-3:
+                self.late_1ms += 1
+        self.blocks = b
+        self.calls += 1
 
 
 #: the bin edges of the block lateness histogram [us]: 0, then 1 us .. 10 s, 10 bins a decade
