@@ -12,6 +12,7 @@ from __future__ import annotations
 import sys
 
 import tuner_controller
+from tuner_controller.kernels import tuner_step
 from virtual_cavity.sim.engine import tuner_plant_info
 
 NODE_NAME = 'tuner_node'
@@ -24,6 +25,9 @@ def build(sc):
     ctrl = tuner_controller.make_controller(sc.tuner, p.ts_s * div, tuner_plant_info(p, div))
     ts_s = p.ts_s
     step = ctrl.step
+    # the compiled step loaded now, on copies of the parameters and the state: at the first
+    # sample it took 0.35 s, while a real-time run's samples queued unanswered
+    tuner_step(ctrl.prm.copy(), ctrl.st.copy(), 0.0, 0.0)
 
     def compute(k, x, y, z):
         return float(step(k * ts_s, x)), 0.0, 0.0

@@ -12,6 +12,18 @@ from virtual_cavity.wire.cdr import decode_vector3_stamped
 from virtual_cavity.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNSTABLE
 
 
+def scheduling_text(os_state: dict) -> str:
+    """What a real-time run pinned and asked for, and what Linux refused (``real_time.os``)."""
+    parts = [f"loop: SCHED_FIFO {os_state.get('sched_fifo', '?')}", os_state.get('cpu', '?'),
+             f"mlockall {os_state.get('mlockall', '?')}",
+             f"timer slack {os_state.get('timer_slack', '?')}"]
+    for key, name in (('other_threads', "the cavity node's other threads"),
+                      ('tuner_node', 'tuner node'), ('bag_writer', 'bag writer')):
+        if os_state.get(key):
+            parts.append(f'{name}: {os_state[key]}')
+    return '; '.join(parts)
+
+
 def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
            open_loop_spectrum=None,
            save_series: bool = True, metrics=None, startup_s: float | None = None,
@@ -139,7 +151,8 @@ def summary(doc, startup_s: float | None = None) -> str:
         if rt.get('lateness'):
             la = rt['lateness']
             lines.append(f"  block lateness p50 {us(la['p50_s'])}, p99 {us(la['p99_s'])}, "
-                         f"p99.99 {us(la['p9999_s'])}; loop on {rt['os'].get('cpu', '?')}")
+                         f"p99.99 {us(la['p9999_s'])}")
+        lines.append('  scheduling: ' + scheduling_text(rt.get('os') or {}))
         tl = rt.get('tuner_loop')
         if tl:
             def at(q):

@@ -183,6 +183,10 @@ def isolation(external=(), domain: int | None = None, env=None, pid: int | None 
                       + ' (set ROS_DOMAIN_ID or --domain to choose)')
 
 
+#: the DDS transports of a real-time run's nodes (Fast DDS's environment variable and value)
+RT_TRANSPORTS_ENV, RT_TRANSPORTS = 'FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4'
+
+
 def ros_env(domain_id: int | None = None, discovery_range: str | None = None,
             static_peers: Iterable[str] | None = None,
             base: Mapping[str, str] | None = None) -> dict[str, str]:
@@ -411,6 +415,11 @@ def _plan_distributed(scenario, duration_s, out_dir, external, domain_id, discov
         (run_dir / stale).unlink(missing_ok=True)
     params_file = write_ros_params_file(sc, run_dir / 'params.yaml')
     penv = ros_env(domain_id, discovery_range, static_peers, env)
+    if real_time:
+        # Fast DDS's shared-memory transport made the loop's publications wait 1.4-5.4 ms
+        # (in steps of 1 ms: a lock of the segment's port held by a descheduled peer) about
+        # every 100 ms at load 8; over UDP on the loopback they did not (unless set otherwise)
+        penv.setdefault(RT_TRANSPORTS_ENV, RT_TRANSPORTS)
     n = n_steps(duration, sc.plant.ts_s)
     disc = max(discovery_timeout_s, external_wait_s) if external else discovery_timeout_s
     if run_timeout_s is None:
@@ -692,6 +701,21 @@ def _error_line(p: _Proc) -> str:
     return lines[-1] if lines else '(empty log)'
 
 
+def node_scheduling(log: Path) -> str:
+    """Where and how a controller node of a real-time run ran, from its log ('on cpus [0];
+    17 threads SCHED_FIFO 9'), or '' when the log does not say."""
+    try:
+        text = log.read_text(errors='replace')
+    except OSError:
+        return ''
+    parts = []
+    for key in ('real-time run: this node on ', 'scheduling: '):
+        i = text.find(key)
+        if i >= 0:
+            parts.append(text[i + len(key):].split('\n', 1)[0].strip())
+    return '; '.join(parts)
+
+
 def collect_result(sc: Scenario, run_dir: Path,
                    files: dict[str, str]) -> DistributedRunResult | None:
     """The result a cavity node left in ``run_dir`` (series.npz, cavity_run.json), or None."""
@@ -699,6 +723,10 @@ def collect_result(sc: Scenario, run_dir: Path,
     if not (run_json.is_file() and series.is_file()):
         return None
     summary = json.loads(run_json.read_text())
+    if isinstance(summary.get('real_time'), dict):
+        where = node_scheduling(run_dir / 'logs' / 'tuner_node.log')
+        if where:
+            summary['real_time'].setdefault('os', {})['tuner_node'] = where
     ser = Series.load(series)
     return DistributedRunResult(
         scenario=sc, series=ser, status=summary.get('status', 'failed'),

@@ -239,7 +239,7 @@ class CavityNode(TimeMasterNode):
             self.msgs[t] = m
         self.clock_pub = n.create_publisher(Clock, T.CLOCK, Q.clock_qos())
         self.clock_msg = Clock()
-        self.reply_subscriptions()
+        self.reply_subscriptions(Q.realtime_reader_qos() if own['real_time'] else None)
         # recorder: true -> the recorder handshake (virtual_cavity.ros.recorder_node.RecorderSync)
         self.rec = None
         if own['recorder']:

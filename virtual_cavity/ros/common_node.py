@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import array
 import faulthandler
+import functools
 import gc
 import json
 import sys
@@ -33,6 +34,7 @@ from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import AnswerCache, ts_ns_of
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.parameters import SetGuard, declare_all, scenario_values
+from virtual_cavity.ros.service_poller import IdlePoller
 from virtual_cavity.sim import param_info as PI
 from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
 from virtual_cavity.wire.cdr import Vector3StampedCodec
@@ -314,12 +316,14 @@ class ControllerNode:
         self.pub = self.node.create_publisher(Vector3Stamped, out_topic, q)
         self.publish = self.pub.publish
         self.encode = Vector3StampedCodec(self.frame_id).encode
-        self.sample_sub = self.node.create_subscription(Vector3Stamped, in_topic,
-                                                        self._on_sample, q, raw=True)
+        self.sample_sub = self.node.create_subscription(
+            Vector3Stamped, in_topic, self._on_sample,
+            Q.realtime_reader_qos() if self.latest_only else q, raw=True)
         #: the subscriptions the sample loop waits on ([0] the samples) and their handlers
         self.hot = [self.sample_sub]
         self.handlers = [self._on_sample]
-        self.node.create_subscription(String, T.STATUS, self._on_status, Q.status_qos())
+        self.status_sub = self.node.create_subscription(String, T.STATUS, self._on_status,
+                                                        Q.status_qos())
         # events of the algorithm (``compute.events``: texts, e.g. the LLRF's quench detector)
         self.events = getattr(self.compute, 'events', None)
         self.events_pub = self.node.create_publisher(String, T.EVENTS[role], Q.status_qos())
@@ -511,11 +515,15 @@ class ControllerNode:
 
         The samples (and the inputs of :meth:`add_input`) are taken by a :class:`Waiter` on their subscriptions; every
         ``housekeeping_s`` the executor serves the rest of the node (status, /clock, parameter
-        services) without blocking.  Both paths call the same callbacks.
+        services) without blocking.  Both paths call the same callbacks.  With ``latest_only``
+        (the real-time mode) an :class:`~virtual_cavity.ros.service_poller.IdlePoller` serves
+        the status and the parameter services instead: four ``spin_once`` of the executor took
+        1.6 ms every 0.2 s here, during which the samples of a 1 kHz tuner went unanswered.
         """
         ex = SingleThreadedExecutor()
         ex.add_node(self.node)
         waiter = Waiter(self.node, self.hot)
+        house = self._housekeeping(ex)
         handlers = self.handlers
         take, wait = waiter.take, waiter.wait
         t_house = 0.0
@@ -543,8 +551,7 @@ class ControllerNode:
                 now = time.monotonic()
                 if now >= t_house:
                     t_house = now + housekeeping_s
-                    for _ in range(4):   # status, /clock (depth 1), parameter services
-                        ex.spin_once(timeout_sec=0)
+                    house()
                     self._watch()
         except (KeyboardInterrupt, ExternalShutdownException):
             self.done = self.done or 'interrupted'
@@ -558,6 +565,20 @@ class ControllerNode:
                 + (f', {self.skipped} skipped (latest_only)' if self.latest_only else '')
                 + f'; cpu {time.process_time() - cpu0:.2f} s')
             waiter.close()
+            getattr(house, 'close', lambda: None)()
             ex.remove_node(self.node)
             ex.shutdown(0)
         return 0
+
+    def _housekeeping(self, ex) -> Callable[[], None]:
+        """What serves the rest of the node now and then in :meth:`spin` (see there)."""
+        if self.latest_only:
+            poller = IdlePoller(self.node, [(self.status_sub, self._on_status)])
+            house = functools.partial(poller.poll, force=True)
+            house.close = poller.close
+            return house
+
+        def spin_four() -> None:
+            for _ in range(4):   # status, /clock (depth 1), parameter services
+                ex.spin_once(timeout_sec=0)
+        return spin_four

@@ -17,6 +17,21 @@ def sample_qos():
                       durability=DurabilityPolicy.VOLATILE)
 
 
+def realtime_reader_qos():
+    """QoS of the readers on the real-time mode's path (the tuner node's samples with
+    ``latest_only``, the cavity node's answers): best effort, keep-last QOS_DEPTH, volatile.
+
+    A best-effort reader matches the contract's reliable writers and takes what arrives,
+    without waiting for a repair: with reliable readers a real-time run's tuner got no sample
+    for 0.52 s after its first answer (which took 0.35 s while the samples queued), and then
+    none for 2-3 ms now and then; a lost sample is only a missing answer there, which the
+    run counts (``real_time.missing_by_cause``).
+    """
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QOS_DEPTH,
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
 def clock_qos():
     """QoS of /clock: as the sample topics (rclpy's own /clock subscription is best effort or
     reliable depending on the version; a reliable publisher serves both)."""

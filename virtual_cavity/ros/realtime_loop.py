@@ -496,6 +496,8 @@ class RealTimeRun:
         try:
             self.discover()
             with realtime_os(int(own['rt_priority']), bool(own['rt_mlock'])) as self.rt_os:
+                if cav.bag is not None:
+                    self.rt_os['bag_writer'] = cav.bag.where
                 cav.log.info(f'real-time scheduling: {self.rt_os}')
                 cav.status(cav.T.STATUS_RUNNING)
                 gc.disable()

@@ -39,10 +39,10 @@ class TimeMasterNode:
         #: the controller roles that take part (set by the node)
         self.roles: tuple[str, ...] = ()
 
-    def reply_subscriptions(self) -> list:
-        """Raw subscriptions to the reply topics ([0] llrf, [1] tuner); their callbacks are
-        unused: the lockstep takes the messages itself."""
-        q = Q.sample_qos()
+    def reply_subscriptions(self, qos=None) -> list:
+        """Raw subscriptions to the reply topics ([0] llrf, [1] tuner) with ``qos`` (default
+        the samples'); their callbacks are unused: the lockstep takes the messages itself."""
+        q = Q.sample_qos() if qos is None else qos
         self.reply_subs = [self.node.create_subscription(Vector3Stamped, T.ROLES[r][1],
                                                          lambda m: None, q, raw=True)
                            for r in ('llrf', 'tuner')]

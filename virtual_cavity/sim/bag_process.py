@@ -127,6 +127,9 @@ class BagProcess:
         self._fd = self.proc.stdin.fileno()
         self._ready = False
         self.pipe_bytes = 0
+        #: how the child runs ('a process of its own, nice -5, on cpus [0]'), once ready
+        self.where = ''
+
         try:
             self._send_now(list(sys.path))
             self._send_now((self._path, self.n, sc.plant.ts_s, str(bag_dir), sc, sink_kwargs))
@@ -148,6 +151,7 @@ class BagProcess:
             self.proc.wait(10)
             raise BagError(reply[1])
         self._ready = True
+        self.where = reply[1]
         self.pipe_bytes = _grow_pipe(self._fd)
         os.set_blocking(self._fd, False)
 
@@ -248,7 +252,7 @@ def _grow_pipe(fd: int) -> int:
 WRITER_NICE = -5
 
 
-def _child_setup() -> None:
+def _child_setup() -> str:
     """The child's signals and CPU: SIGINT/SIGTERM ignored, off the loop's CPU, nice
     :data:`WRITER_NICE` where allowed.  The writer needs about 0.3 s of CPU per second of a run
     at 100 kHz here: beside other processes at the normal priority it fell behind the run (36 000
@@ -258,16 +262,17 @@ def _child_setup() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         os.setpriority(os.PRIO_PROCESS, 0, WRITER_NICE)
-    except OSError:
-        pass
-    keep_off_realtime_cpu()
+        nice = f'nice {WRITER_NICE}'
+    except OSError as e:
+        nice = f'nice {os.getpriority(os.PRIO_PROCESS, 0)} ({WRITER_NICE} refused: {e.strerror})'
+    return f'a process of its own, {nice}, on {keep_off_realtime_cpu()}'
     single_thread_blas()
 
 
 def child_main() -> None:
     """The child: open the sink, write what comes over stdin, reply on stdout; it exits
     (``os._exit``) right after its last reply."""
-    _child_setup()
+    where = _child_setup()
     inp, out = sys.stdin.buffer, sys.stdout.buffer
 
     def reply(obj) -> None:
@@ -282,7 +287,7 @@ def child_main() -> None:
         reply(('error', str(e)))
         return
     _warm_up(sc, kwargs)
-    reply(('ready',))
+    reply(('ready', where))
     error = ''
     while True:
         try:
