@@ -62,9 +62,10 @@ from virtual_cavity.paper.runs import execute, injection_signal, run_all, run_wi
 from virtual_cavity.paper.specs import (ADRC_FO_HZ, ADRC_KC_HZ, CHECK_SUFFIX, DEFAULT_DURATION_S,
                                         EXTRA_SEEDS, FAST_FO_HZ, FAST_KC_HZ, FILL_S, INJ_BAND_HZ,
                                         INJ_RMS_HZ, INJ_SEED, NO_DELAY, NO_LINE,
-                                        PAPER_SUPPRESSION, PRETUNE_ZERO, QUIET,
+                                        PAPER_READING, PAPER_SUPPRESSION, PRETUNE_ZERO, QUIET,
                                         REAL_AMP, REAL_AMP_LIMIT, STABILITY_S, RunSpec,
-                                        adrc_overrides, build_specs, load_spec, scenario_label,
+                                        adrc_overrides, build_specs, load_spec, paper_scenario,
+                                        scenario_label,
                                         twin_key)
 from virtual_cavity.paper.verdicts import CLAIMS, verdicts
 from virtual_cavity import logconfig
@@ -76,9 +77,9 @@ __all__ = [
     'ADRC_FO_HZ', 'ADRC_KC_HZ', 'BAND_CENTRES', 'CHECK_F_HZ', 'CHECK_SUFFIX', 'CLAIMS',
     'DEFAULT_DURATION_S', 'EXTRA_SEEDS', 'FAST_FO_HZ', 'FAST_KC_HZ', 'FILL_S', 'FINE_F',
     'INJ_BAND_HZ', 'INJ_RMS_HZ', 'INJ_SEED', 'NO_DELAY', 'NO_LINE', 'NPERSEG',
-    'PAPER_BANDWIDTH_HZ', 'PAPER_SUPPRESSION', 'PRETUNE_ZERO', 'QUIET', 'REAL_AMP',
+    'PAPER_BANDWIDTH_HZ', 'PAPER_READING', 'PAPER_SUPPRESSION', 'PRETUNE_ZERO', 'QUIET', 'REAL_AMP',
     'REAL_AMP_LIMIT', 'STABILITY_S', 'RunSpec', 'adrc_overrides', 'adrc_scan',
-    'alternatives_table', 'analyse', 'band_median', 'best_adrc', 'broadband_minus3db_hz',
+    'alternatives_table', 'analyse', 'paper_scenario', 'band_median', 'best_adrc', 'broadband_minus3db_hz',
     'build_specs', 'collocated_variant', 'execute', 'fill_settling', 'h1_sensitivity',
     'injection_signal', 'linear_prediction', 'load_spec', 'lockin', 'open_loop_variant',
     'report', 'run_all', 'run_paper', 'run_with_injection', 'scenario_label', 'twin_key',
@@ -172,8 +173,29 @@ def add_arguments(ap) -> None:
                     help='no progress display and no line per run (warnings only)')
 
 
+def check_arguments(args) -> str:
+    """'' when the options of ``vcav paper`` are valid, else the one line that says why
+    (``--duration`` is a run's duration: its unit and range, as ``vcav run`` says it)."""
+    # local: the configuration only for the check (the parser of vcav is built without it)
+    from virtual_cavity.sim.config import ConfigError, load_scenario
+
+    try:
+        load_scenario(1, {'run.duration_s': args.duration},
+                      labels={'run.duration_s': f'--duration {args.duration:g}'})
+    except ConfigError as e:
+        return str(e)
+    if args.jobs is not None and args.jobs < 1:
+        return f'--jobs {args.jobs}: expected a whole number >= 1 (worker processes)'
+    return ''
+
+
 def run(args) -> int:
-    """``vcav paper`` with parsed arguments (:func:`add_arguments`)."""
+    """``vcav paper`` with parsed arguments (:func:`add_arguments`); exit 2 for a bad option,
+    before anything runs."""
+    why = check_arguments(args)
+    if why:
+        print(f'vcav: error: {why}', file=sys.stderr)
+        return 2
     run_paper(args.out, args.engine, args.duration, args.jobs,
               progress=not getattr(args, 'quiet', False))
     print(f'report: {Path(args.out) / "reproduction.md"}')

@@ -345,19 +345,21 @@ class TunerLink:
         times.append(log_time_ns)
 
     def flush_bag(self) -> None:
-        """Hand the held messages to the bag's writer thread (queued, no wait)."""
+        """Hand the held messages to the bag's writer (queued, no wait)."""
         if self.bag is not None and self.bag_out[0]:
             self.bag.write_messages(*self.bag_out)
             self.bag_out = ([], [], [])
 
-    def publish_samples(self, k: int, k_end: int, detuning_hz) -> None:
-        """Publish the tuner's samples among steps ``k`` .. ``k_end - 1`` (``detuning_hz``:
-        the run's detuning [Hz] by step) and note when each went out."""
+    def publish_samples(self, k: int, k_end: int, detuning_hz, half_bandwidth_hz) -> None:
+        """Publish the tuner's samples among steps ``k`` .. ``k_end - 1`` (``detuning_hz``,
+        ``half_bandwidth_hz``: the LLRF's estimates [Hz] by step, x and y of the message) and
+        note when each went out."""
         counts, ts_ns, div = self.counts, self.ts_ns, self.div
         ledger, block = self.ledger, self.block
         for j in range(k + (-k) % div, k_end, div):
             sec, nsec = divmod(j * ts_ns, 1_000_000_000)
-            self.publish(self.encode(sec, nsec, float(detuning_hz[j]), 0.0, 0.0))
+            self.publish(self.encode(sec, nsec, float(detuning_hz[j]),
+                                     float(half_bandwidth_hz[j]), 0.0))
             self.sent_wall[j] = time.monotonic()
             ledger.published(j, block, self.newest_j < self.last_published)
             self.last_published = j
@@ -405,7 +407,9 @@ class LiveView:
             j = k_end - 1
             sec, nsec = divmod(j * ts_ns, 1_000_000_000)
             (p_probe, e_probe), (p_fwd, e_fwd), (p_ref, e_ref), (p_parts, e_parts) = self.monitors
-            v, f, r = d['probe'][j], d['forward'][j], d['reflected'][j]
+            # the contract's probe, forward, reflected: as measured
+            v, f, r = (d['probe_measured'][j], d['forward_measured'][j],
+                       d['reflected_measured'][j])
             p_probe(e_probe(sec, nsec, v.real, v.imag, 0.0))
             p_fwd(e_fwd(sec, nsec, f.real, f.imag, 0.0))
             p_ref(e_ref(sec, nsec, r.real, r.imag, 0.0))
@@ -528,7 +532,8 @@ class RealTimeRun:
         advance, has_tuner, cost = self.plant_loop.advance_at, self.has_tuner, self.cost
         ser = self.ser
         n, d = self.n, self.ser.data
-        detuning_hz = d['detuning_hz']
+        # what the tuner gets: the LLRF's estimates (the truth stays in the series)
+        detuning_hz, half_bw_hz = d['detuning_estimate_hz'], d['half_bandwidth_estimate_hz']
         perf = time.perf_counter
         k = block = 0
         try:
@@ -546,7 +551,7 @@ class RealTimeRun:
                 pacing.record(k, done, now, now + (pc2 - pc0))
                 if has_tuner:                # the tuner's samples of the block, then the live view
                     tuner.block = block
-                    tuner.publish_samples(k, k + done, detuning_hz)
+                    tuner.publish_samples(k, k + done, detuning_hz, half_bw_hz)
                 live.publish(k, k + done, d)
                 pc3 = perf()
                 cost[0] += pc1 - pc0
@@ -621,7 +626,7 @@ class RealTimeRun:
                    'reason': out.reason, 'stopped_at_s': out.stopped_at_s, 'wall_s': wall,
                    'steps_per_s': k / wall if wall > 0 else 0.0,
                    'controllers': list(cav.roles), 'tuner_rate_divider': self.div,
-                   'piezo_clip_count': self.plant_loop.plant.clip_count, 'real_time': rt,
+                   'piezo_clip_count': self.plant_loop.plant.at_limit_count, 'real_time': rt,
                    'scenario': sc.name, 'seed': sc.run.seed, 'ts_s': self.ts,
                    'engine_mode': 'real-time'}
         if cav.bag is not None:

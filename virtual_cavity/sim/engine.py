@@ -21,6 +21,7 @@ import numpy as np
 import llrf_controller
 import tuner_controller
 from tuner_controller import TunerPlantInfo
+from virtual_cavity.model import measurement as meas
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
 from virtual_cavity.model.microphonics import DisturbanceExhausted
@@ -44,6 +45,9 @@ class RunResult:
     #: time at which the run stopped early [s] (unstable), else None
     stopped_at_s: float | None = None
     engine: str = 'inprocess'
+    #: piezo commands on a voltage rail (at or beyond a limit: the piezo model's
+    #: ``at_limit_count``; a tuner that clips its own output to the limits gives commands at
+    #: them, which the plant need not clip)
     piezo_clip_count: int = 0
     #: True when ``series`` keeps only the filling at full rate and every 10th sample after
     decimated: bool = False
@@ -116,6 +120,13 @@ class DivergenceCheck:
     at its limit half of the time after about 40 ms (before: never, when it left the limit once
     in a 1 ms period), a start-up transient at the limit for less than 20 ms never.  ``plant``
     None: no saturation check.
+
+    The check goes on after a run that it let finish: :func:`virtual_cavity.sim.verdict.judge`
+    counts the same samples (the piezo command at or beyond a limit, the piezo model's
+    ``at_limit_count``) over the whole metrics window and calls the run ``saturated`` when they
+    are more than ``run.saturation_fraction`` (5 %) of it: a limit cycle on the rails for less
+    than a third of every 60 ms (issue 22's tuner PI at kp 0.25, ki 3000: 20 % of the window)
+    passes the sliding window and is caught there.
     """
 
     def __init__(self, sc: Scenario, check_every: int = 100, plant=None):
@@ -282,14 +293,16 @@ def run_inprocess(sc: Scenario, duration_s: float | None = None, progress: bool 
     finally:
         bar.close()
     ser = whole.truncated(k0) if keep_series else Series.empty(0, ts)
-    return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.clip_count,
+    return RunResult(sc, ser, status, reason, stopped, piezo_clip_count=plant.at_limit_count,
                      quench=quench_info(plant))
 
 
 def _block_arrays(blk: Series):
     d = blk.data
     return (d['t_s'], d['probe'], d['forward'], d['reflected'], d['drive'], d['detuning_hz'],
-            d['lorentz_hz'], d['microphonics_hz'], d['piezo_hz'], d['piezo_v'])
+            d['lorentz_hz'], d['microphonics_hz'], d['piezo_hz'], d['piezo_v'],
+            d['probe_measured'], d['forward_measured'], d['reflected_measured'],
+            d['detuning_estimate_hz'], d['half_bandwidth_estimate_hz'])
 
 
 def _compiled_block(plant, llrf, tuner, sc, check, inj, n):
@@ -299,9 +312,11 @@ def _compiled_block(plant, llrf, tuner, sc, check, inj, n):
     div = sc.tuner.rate_divider
 
     def step_block(blk, m):
+        me = plant.meas
         return run_block(plant.mf, plant.mi, plant.sf, plant.si, plant.rec, plant.normals(m),
-                         inj, n, offset0, llrf.kind, llrf.prm, llrf.st, tuner.prm, tuner.st,
-                         div, 0, hold, check.cp, check.cs, *_block_arrays(blk), m)
+                         me.mm, me.ms, plant.measurement_normals(m), inj, n, offset0,
+                         llrf.kind, llrf.prm, llrf.st, tuner.prm, tuner.st, div, 0, hold,
+                         check.cp, check.cs, *_block_arrays(blk), m)
     return step_block
 
 
@@ -309,8 +324,9 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
     """The same loop as :func:`virtual_cavity.sim.blockloop.run_block`, with controllers called
     from Python each step (a controller of the user's own) around the compiled plant."""
     mf, mi, sf, si, rec = plant.mf, plant.mi, plant.sf, plant.si, plant.rec
+    mm, ms = plant.meas.mm, plant.meas.ms
     ts = plant.ts_s
-    sample_into, advance = core.sample_into, core.advance
+    sample_into, advance, measure_into = core.sample_into, core.advance, meas.measure_into
     llrf_step, tuner_step = llrf.step, tuner.step
     offset0 = plant.offset_hz
     div = sc.tuner.rate_divider
@@ -318,12 +334,16 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
     cp, cs = check.cp, check.cs
     has_inj = len(inj) > 0
     out = np.empty(10)
+    mo = np.empty(meas.OUT_SIZE)
     held_v = 0.0          # the tuner's last answer, held from block to block [V]
 
     def step_block(blk, m):
         nonlocal held_v
-        t_a, pr, fw, rf, dr, det_a, lor_a, mic_a, pz_a, pv_a = _block_arrays(blk)
+        (t_a, pr, fw, rf, dr, det_a, lor_a, mic_a, pz_a, pv_a,
+         pm, fm, rm, de, hb) = _block_arrays(blk)
         normals = plant.normals(m)
+        mnoise = plant.measurement_normals(m)
+        m_row = 0 if mnoise.shape[0] == 1 else 1
         piezo_v = held_v
         i = 0
         try:
@@ -331,11 +351,12 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
                 k = int(si[core.K])
                 t = k * ts
                 sample_into(mf, sf, out)
+                measure_into(mm, ms, k, out, mnoise, i * m_row, mo)
                 p_i, p_q, det = float(out[0]), float(out[1]), float(out[6])
-                d_i, d_q = llrf_step(t, p_i, p_q)
+                d_i, d_q = llrf_step(t, float(mo[0]), float(mo[1]))
                 d_i, d_q = float(d_i), float(d_q)
                 if k % div == 0:
-                    piezo_v = float(tuner_step(t, det))
+                    piezo_v = float(tuner_step(t, float(mo[6])))
                 t_a[i] = t
                 pr[i] = complex(p_i, p_q)
                 fw[i] = complex(out[2], out[3])
@@ -346,6 +367,11 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
                 mic_a[i] = out[8]
                 pz_a[i] = out[9]
                 pv_a[i] = piezo_v
+                pm[i] = complex(mo[0], mo[1])
+                fm[i] = complex(mo[2], mo[3])
+                rm[i] = complex(mo[4], mo[5])
+                de[i] = mo[6]
+                hb[i] = mo[7]
                 if k % check_every == 0:
                     code = core.divergence_code(cp, cs, p_i, p_q, det, d_i, d_q, si[core.AT_LIMIT],
                                                 sf[core.DRIVE_OFF_T])
@@ -366,8 +392,9 @@ def _python_block(plant, llrf, tuner, sc, check, inj, n):
 
 
 def clip_note(clip_count: int) -> str:
-    """What a run's status reason adds about clipped piezo commands ('' when none were)."""
-    return (f'piezo command clipped to its voltage limits on {clip_count} steps'
+    """What a run's status reason adds about piezo commands on a rail ('' when none were):
+    ``clip_count`` commands at or beyond the voltage limits (those beyond clipped to them)."""
+    return (f'piezo command at or beyond its voltage limits on {clip_count} steps'
             if clip_count else '')
 
 

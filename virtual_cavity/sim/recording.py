@@ -22,6 +22,7 @@ import shutil
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import yaml
@@ -29,10 +30,13 @@ import yaml
 from virtual_cavity import __version__
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import LockstepError, ts_ns_of
+from virtual_cavity.model.plant import static_detuning_hz
 from virtual_cavity.sim.config import to_sections
 from virtual_cavity.sim.progress import Progress
-from virtual_cavity.sim.series import Series
+from virtual_cavity.sim.series import MEASURED_OF, Series
+from virtual_cavity.storage.columns import read_vector3_columns
 from virtual_cavity.storage.bag import (
+    DEFAULT_CHUNK_SIZE,
     BagError,
     BagWriter,
     bag_info,
@@ -46,10 +50,21 @@ from virtual_cavity.wire.cdr import vector3_stamped_layout as v3
 #: default /clock period in steps (as the cavity node's clock_every)
 CLOCK_EVERY = 100
 #: topics recorded, in the order of one step
-RECORDED_TOPICS = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.DRIVE,
-                   T.PIEZO, T.CLOCK)
+RECORDED_TOPICS = (T.PROBE, T.DETUNING, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS,
+                   T.TRUTH_PROBE, T.TRUTH_FORWARD, T.DRIVE, T.PIEZO, T.CLOCK)
 #: the topics for analysis only (no controller reads them): a recording may leave them out
-ANALYSIS_TOPICS = (T.FORWARD, T.REFLECTED, T.DETUNING_PARTS)
+ANALYSIS_TOPICS = (T.FORWARD, T.REFLECTED, T.DETUNING_PARTS, T.TRUTH_PROBE, T.TRUTH_FORWARD)
+#: the plant's truth beside the measured contract topics (not recorded with an ideal chain,
+#: whose contract topics carry the truth)
+TRUTH_TOPICS = (T.TRUTH_PROBE, T.TRUTH_FORWARD)
+#: the run_provenance key of the static detuning [Hz] (repr of the float): the true detuning
+#: of a recording with a measurement chain is ((offset + Lorentz) + microphonics) + piezo
+STATIC_DETUNING_KEY = 'static_detuning_hz'
+
+
+def ideal_measurement(sc) -> bool:
+    """True when the run's controllers get the truth (``measurement.ideal``, or no scenario)."""
+    return sc is None or bool(sc.plant.measurement.ideal)
 
 
 def recording_topics(analysis: bool = True, roles=('llrf', 'tuner'),
@@ -111,13 +126,16 @@ def provenance(sc, engine: str) -> dict[str, str]:
         p = Path(src)
         if p.is_file():
             files[str(p)] = p.read_text()
-    return {
+    prov = {
         'package': 'virtual_cavity', 'version': __version__, 'engine': engine,
         'scenario': sc.name, 'description': sc.description, 'seed': str(sc.run.seed),
         'ts_s': repr(sc.plant.ts_s),
         'scenario_files': json.dumps(files),
         'resolved_parameters': yaml.safe_dump(to_sections(sc), sort_keys=False),
     }
+    if not ideal_measurement(sc):
+        prov[STATIC_DETUNING_KEY] = repr(static_detuning_hz(sc.plant))
+    return prov
 
 
 def add_status_topic(writer) -> None:
@@ -126,6 +144,10 @@ def add_status_topic(writer) -> None:
                      qos_profile_yaml(depth=1, durability='transient_local'))
 
 
+#: the chunk size [bytes] of a run recorded in-process: 4 MiB (about 60 ms of a 100 kHz run)
+#: instead of the 256 KiB of a node's recording, which ends a chunk every 4 ms of such a run;
+#: a chunk costs about 90 us of the writer's Python beside its bytes (0.24 us per step)
+RUN_CHUNK_SIZE = 4 << 20
 #: blocks a background BagSink holds before write_block waits for the writer (bounded memory)
 QUEUE_BLOCKS = 4
 
@@ -162,7 +184,8 @@ class BagSink:
                  background: bool = True, compression: str | None = None,
                  topics=None, rate_divider: int | None = None,
                  provenance_record: dict[str, str] | None = None, extra_topics=(),
-                 ts_s: float | None = None, queue_blocks: int = QUEUE_BLOCKS):
+                 ts_s: float | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 direct_io: bool = False, queue_blocks: int = QUEUE_BLOCKS):
         """``topics``: the recorded topics (default RECORDED_TOPICS; see
         :func:`recording_topics`), /cavity/probe always among them; ``compression``: chunk
         compression (None, 'zstd', 'lz4'); ``rate_divider``: the tuner's (default the
@@ -170,9 +193,11 @@ class BagSink:
         ``sc``); ``extra_topics``: ``(name, type)`` of topics written message by message with
         :meth:`write_message` (after the table topics).  ``sc`` may be None (a recording of
         recorded messages, :meth:`write_messages`: a replay) when ``provenance_record``,
-        ``rate_divider`` and ``ts_s`` [s] are given; ``queue_blocks``: the blocks that may wait
-        for the writer thread (0: any number, for :meth:`write_block_view`, whose blocks hold
-        no copy: the real-time loop, which must never wait for the writer)."""
+        ``rate_divider`` and ``ts_s`` [s] are given.  ``chunk_size`` [bytes]: the MCAP chunks'
+        (:data:`RUN_CHUNK_SIZE` for a run in-process at many times real time); ``direct_io``:
+        the file written around the page cache (:class:`BagWriter`); ``queue_blocks``: the
+        blocks that may wait for the writer thread (0: any number, for
+        :meth:`write_block_view`, whose blocks hold no copy)."""
         self.sc = sc
         self.div = sc.tuner.rate_divider if rate_divider is None else int(rate_divider)
         self.clock_every = clock_every
@@ -182,10 +207,13 @@ class BagSink:
         if bad or T.PROBE not in wanted:
             raise BagError(f'{bag_dir}: recorded topics {list(wanted)}: must be among '
                            f'{", ".join(RECORDED_TOPICS)}, with {T.PROBE}')
+        if sc is not None and ideal_measurement(sc):
+            wanted = tuple(t for t in wanted if t not in TRUTH_TOPICS)
         self.topics = tuple(t for t in RECORDED_TOPICS if t in wanted)
         name = sc.name if sc is not None else (provenance_record or {}).get('scenario', '')
         self.writer = BagWriter(bag_dir, metadata={'scenario': name, 'engine': engine},
-                                compression=compression)
+                                compression=compression, chunk_size=chunk_size,
+                                direct_io=direct_io)
         qos = qos_profile_yaml(depth=T.QOS_DEPTH)
         for topic in self.topics:
             self.writer.add_topic(topic, T.TYPES[topic], qos)
@@ -279,25 +307,29 @@ class BagSink:
         for t in topics:
             c[t] += 1
 
-    #: the float64 rows of a block's table, in this order (see _columns)
-    _ROWS = ('probe_i', 'probe_q', 'detuning', 'forward_i', 'forward_q', 'reflected_i',
-             'reflected_q', 'lorentz', 'microphonics', 'piezo_hz', 'drive_i', 'drive_q',
-             'piezo_v')
+    #: the float64 rows of a block's table, in this order (see _columns): (name, series
+    #: field, part); the contract topics carry the measurement, the truth topics the truth
+    _ROWS = (('probe_i', 'probe_measured', 'real'), ('probe_q', 'probe_measured', 'imag'),
+             ('detuning', 'detuning_estimate_hz', None),
+             ('half_bandwidth', 'half_bandwidth_estimate_hz', None),
+             ('forward_i', 'forward_measured', 'real'), ('forward_q', 'forward_measured', 'imag'),
+             ('reflected_i', 'reflected_measured', 'real'),
+             ('reflected_q', 'reflected_measured', 'imag'),
+             ('lorentz', 'lorentz_hz', None), ('microphonics', 'microphonics_hz', None),
+             ('piezo_hz', 'piezo_hz', None),
+             ('truth_probe_i', 'probe', 'real'), ('truth_probe_q', 'probe', 'imag'),
+             ('truth_forward_i', 'forward', 'real'), ('truth_forward_q', 'forward', 'imag'),
+             ('drive_i', 'drive', 'real'), ('drive_q', 'drive', 'imag'),
+             ('piezo_v', 'piezo_v', None))
 
     def _table(self, ser: Series, k0: int):
-        """(values (13, n), stamps [ns], /tuner/piezo rows, /clock rows) of a block, or None."""
+        """(values (rows, n), stamps [ns], /tuner/piezo rows, /clock rows) of a block, or None."""
         d = ser.data
         n = len(d['probe'])
         if n == 0:
             return None
         vals = np.empty((len(self._ROWS), n))
-        for i, (field, part) in enumerate((('probe', 'real'), ('probe', 'imag'),
-                                           ('detuning_hz', None), ('forward', 'real'),
-                                           ('forward', 'imag'), ('reflected', 'real'),
-                                           ('reflected', 'imag'), ('lorentz_hz', None),
-                                           ('microphonics_hz', None), ('piezo_hz', None),
-                                           ('drive', 'real'), ('drive', 'imag'),
-                                           ('piezo_v', None))):
+        for i, (_name, field, part) in enumerate(self._ROWS):
             a = d[field]
             vals[i] = a if part is None else getattr(a, part)
         k = np.arange(k0, k0 + n, dtype=np.int64)
@@ -307,14 +339,18 @@ class BagSink:
 
     def _columns(self, piezo, clock):
         """The columns of :meth:`BagWriter.write_stamped_table` for a block's table."""
-        row = {name: i for i, name in enumerate(self._ROWS)}
+        row = {r[0]: i for i, r in enumerate(self._ROWS)}
         columns = [
             (T.PROBE, v3('probe'), (row['probe_i'], row['probe_q'], -1), None),
-            (T.DETUNING, v3('detuning'), (row['detuning'], -1, -1), None),
+            (T.DETUNING, v3('detuning'), (row['detuning'], row['half_bandwidth'], -1), None),
             (T.FORWARD, v3('forward'), (row['forward_i'], row['forward_q'], -1), None),
             (T.REFLECTED, v3('reflected'), (row['reflected_i'], row['reflected_q'], -1), None),
             (T.DETUNING_PARTS, v3('detuning_parts'),
              (row['lorentz'], row['microphonics'], row['piezo_hz']), None),
+            (T.TRUTH_PROBE, v3('truth_probe'), (row['truth_probe_i'], row['truth_probe_q'], -1),
+             None),
+            (T.TRUTH_FORWARD, v3('truth_forward'),
+             (row['truth_forward_i'], row['truth_forward_q'], -1), None),
             (T.DRIVE, v3('drive'), (row['drive_i'], row['drive_q'], -1), None),
             (T.PIEZO, v3('piezo'), (row['piezo_v'], -1, -1), piezo),
             (T.CLOCK, clock_layout(), (), clock),
@@ -491,7 +527,159 @@ def recorded_microphonics(bag_path: str, ts_s: float) -> np.ndarray:
     return ser.microphonics_hz.copy()
 
 
-def series_from_bag(path, progress: bool = False) -> Series:
+def _static_detuning(path, prov: dict) -> float:
+    """The static detuning [Hz] of a recording with a measurement chain (its provenance;
+    NaN, the true detuning unknown, for a recording without any run_provenance)."""
+    if not prov:
+        return math.nan
+    try:
+        return float(prov[STATIC_DETUNING_KEY])
+    except (KeyError, ValueError):
+        raise BagError(f'{path}: the recording has {T.TRUTH_PROBE} but no '
+                       f'{STATIC_DETUNING_KEY} in its run_provenance: the true detuning '
+                       'cannot be formed') from None
+
+
+class SeriesTopic(NamedTuple):
+    """Where the vector of a Vector3Stamped topic goes in a run's series (one table entry).
+
+    ``complex``: the complex field x + i y; ``x``, ``y``, ``z``: real fields; ``held``: a
+    sample without a message of this topic keeps the value of the last one (0.0 before the
+    first: a command the plant holds), else NaN (not recorded).
+    """
+    topic: str
+    complex: str | None = None
+    x: str | None = None
+    y: str | None = None
+    z: str | None = None
+    held: bool = False
+
+
+#: the series fields a run recording holds, by topic (read by :func:`series_from_bag`); a
+#: new per-step Vector3Stamped topic is one more entry.  /cavity/probe gives the rows.  The
+#: contract topics carry the measurement; the truth (probe, forward) is on the truth topics
+#: where the chain is not ideal, and the rest of it is formed from them (:func:`_truth`).
+SERIES_TOPICS = (
+    SeriesTopic(T.PROBE, complex='probe_measured'),
+    SeriesTopic(T.DETUNING, x='detuning_estimate_hz', y='half_bandwidth_estimate_hz'),
+    SeriesTopic(T.FORWARD, complex='forward_measured'),
+    SeriesTopic(T.REFLECTED, complex='reflected_measured'),
+    SeriesTopic(T.DETUNING_PARTS, x='lorentz_hz', y='microphonics_hz', z='piezo_hz'),
+    SeriesTopic(T.TRUTH_PROBE, complex='probe'),
+    SeriesTopic(T.TRUTH_FORWARD, complex='forward'),
+    SeriesTopic(T.DRIVE, complex='drive'),
+    SeriesTopic(T.PIEZO, x='piezo_v', held=True),
+)
+
+
+def _increasing(a: np.ndarray) -> bool:
+    """``a`` increases strictly (a recording's stamps, written step by step)."""
+    return len(a) < 2 or bool(np.all(a[1:] > a[:-1]))
+
+
+def _distinct(stamps: np.ndarray) -> np.ndarray:
+    """The distinct stamps, sorted (``np.unique``; without its sort when they increase)."""
+    return stamps if _increasing(stamps) else np.unique(stamps)
+
+
+def _last_per_stamp(stamps: np.ndarray):
+    """(the distinct stamps, sorted; the index of the last message of each) of a topic."""
+    if _increasing(stamps):
+        return stamps, np.arange(len(stamps))
+    rev = stamps[::-1]
+    uniq, first_in_rev = np.unique(rev, return_index=True)
+    return uniq, len(stamps) - 1 - first_in_rev
+
+
+def _fill_fields(d, entry: SeriesTopic, cols, stamps: np.ndarray) -> None:
+    """Set the series fields of one table entry from its topic's columns at the rows
+    ``stamps`` (the last message of a stamp wins, as a dict keyed by stamp)."""
+    if np.array_equal(cols.stamp_ns, stamps):      # a message at every row: copies
+        for field, values in ((entry.x, cols.x), (entry.y, cols.y), (entry.z, cols.z)):
+            if field is not None:
+                d[field][:] = values
+        if entry.complex is not None:
+            d[entry.complex].real[:] = cols.x
+            d[entry.complex].imag[:] = cols.y
+        return
+    uniq, last = _last_per_stamp(cols.stamp_ns)
+    pos = np.searchsorted(uniq, stamps)
+    found = pos < len(uniq)
+    found[found] = uniq[pos[found]] == stamps[found]
+    src = np.where(found, last[np.minimum(pos, max(len(last) - 1, 0))], -1) if len(last) \
+        else np.full(len(stamps), -1)
+    if entry.held and len(src):       # each row: the message of the last row that had one
+        row = np.maximum.accumulate(np.where(found, np.arange(len(src)), -1))
+        src = np.where(row >= 0, src[row], -1)
+    for field, comp in ((entry.x, cols.x), (entry.y, cols.y), (entry.z, cols.z),
+                        (entry.complex, None)):
+        if field is None:
+            continue
+        parts = ((d[field].real, cols.x), (d[field].imag, cols.y)) if comp is None \
+            else ((d[field], comp),)
+        for target, values in parts:
+            target[:] = 0.0 if entry.held else math.nan
+            hit = src >= 0
+            target[hit] = values[src[hit]]
+
+
+def series_from_bag(path, progress: bool = False, compiled: bool = True) -> Series:
+    """Rebuild the series of a run from its bag: one row per /cavity/probe sample.
+
+    The fields are those of :data:`SERIES_TOPICS`, read as columns by the compiled reader
+    (:func:`virtual_cavity.storage.columns.read_vector3_columns`; ``compiled`` False: the
+    general path, mcap and a Python object per message).  /tuner/piezo (sent every
+    rate_divider samples) is held between its samples, as the plant holds it; in a real-time
+    recording the held piezo command is /cavity/piezo_applied's.  Raises :class:`BagError` for
+    anything that is not a readable run bag.  ``progress``: show the messages read.  The result
+    is bit for bit that of :func:`series_from_bag_general` (the tests' oracle).
+    """
+    info = bag_info(path)
+    prov = info['metadata'].get('run_provenance', {})
+    try:
+        ts = float(prov['ts_s'])
+    except (KeyError, ValueError):
+        ts = None
+    real_time = T.PIEZO_APPLIED in info['topics']
+    table = [e._replace(topic=T.PIEZO_APPLIED) if real_time and e.topic == T.PIEZO else e
+             for e in SERIES_TOPICS]
+    topics = [e.topic for e in table]
+    total = sum(info['topics'].get(t, {}).get('count', 0) for t in topics)
+    with Progress(total, f'reading {path}', 'message', enabled=progress) as bar:
+        cols = read_vector3_columns(path, topics, compiled=compiled, progress=bar.update)
+        bar.update_to(total)
+    stamps = _distinct(cols[T.PROBE].stamp_ns)
+    if not len(stamps):
+        raise BagError(f'{path}: no /cavity/probe messages: not a run recording')
+    n = len(stamps)
+    if ts is None:
+        ts = (int(stamps[1]) - int(stamps[0])) / 1e9 if n > 1 else 1e-5
+    ser = Series.empty(n, ts)
+    ser.data['t_s'][:] = stamps / 1e9
+    for entry in table:
+        _fill_fields(ser.data, entry, cols[entry.topic], stamps)
+    _truth(path, ser.data, prov, len(cols[T.TRUTH_PROBE].stamp_ns) > 0)
+    return ser
+
+
+def _truth(path, d, prov: dict, truth: bool) -> None:
+    """The truth fields of a series read from a recording (as :func:`series_from_bag_general`
+    forms them): with truth topics, the reflected wave and the detuning as the plant forms
+    them (``stepcore.sample_into``, ``update_detuning``); without, the measured fields where
+    the chain was ideal (they are the truth), NaN where it was not (the truth unknown)."""
+    if truth:
+        offset = _static_detuning(path, prov)
+        d['reflected'][:] = d['probe'] - d['forward']     # part by part, as complex(a - b, ...)
+        d['detuning_hz'][:] = offset + d['lorentz_hz'] + d['microphonics_hz'] + d['piezo_hz']
+    elif STATIC_DETUNING_KEY in prov:
+        for key in MEASURED_OF:
+            d[key][:] = math.nan
+    else:
+        for key, measured in MEASURED_OF.items():
+            d[key][:] = d[measured]
+
+
+def series_from_bag_general(path, progress: bool = False) -> Series:
     """Rebuild the series of a run from its bag: one row per /cavity/probe sample.
 
     /tuner/piezo (sent every rate_divider samples) is held between its samples, as the plant
@@ -507,6 +695,9 @@ def series_from_bag(path, progress: bool = False) -> Series:
         ts = None
     real_time = T.PIEZO_APPLIED in info['topics']
     rows: dict[str, dict[int, tuple]] = {t: {} for t in RECORDED_TOPICS if t != T.CLOCK}
+    for t in TRUTH_TOPICS:          # recorded only with a measurement chain
+        if t not in info['topics']:
+            del rows[t]
     if real_time:
         # a real-time recording: /tuner/piezo holds the answers as they came; the piezo
         # command in force is that of the applications (virtual_cavity.ros.realtime_loop)
@@ -534,27 +725,52 @@ def series_from_bag(path, progress: bool = False) -> Series:
     ser = Series.empty(n, ts)
     d = ser.data
     d['t_s'][:] = np.array(stamps, dtype=np.int64) / 1e9
+    truth = bool(rows.get(T.TRUTH_PROBE))
+    offset = _static_detuning(path, prov) if truth else 0.0
     last_pv = 0.0
+    nan2 = (math.nan, math.nan, math.nan)
     bar = Progress(n, f'building the series of {path}', 'row', enabled=progress)
     for i, s in enumerate(stamps):
         if i % every == 0:
             bar.update_to(i)
         x, y, _ = rows[T.PROBE][s]
-        d['probe'][i] = complex(x, y)
-        for topic, key in ((T.FORWARD, 'forward'), (T.REFLECTED, 'reflected'), (T.DRIVE, 'drive')):
+        d['probe_measured'][i] = complex(x, y)
+        for topic, key in ((T.FORWARD, 'forward_measured'), (T.REFLECTED, 'reflected_measured'),
+                           (T.DRIVE, 'drive')):
             r = rows[topic].get(s)
             d[key][i] = complex(r[0], r[1]) if r else complex(math.nan, math.nan)
         r = rows[T.DETUNING].get(s)
-        d['detuning_hz'][i] = r[0] if r else math.nan
+        d['detuning_estimate_hz'][i], d['half_bandwidth_estimate_hz'][i] = (
+            (r[0], r[1]) if r else (math.nan, math.nan))
         r = rows[T.DETUNING_PARTS].get(s)
         if r:
             d['lorentz_hz'][i], d['microphonics_hz'][i], d['piezo_hz'][i] = r
         else:       # not recorded (a recording without the analysis topics)
             d['lorentz_hz'][i] = d['microphonics_hz'][i] = d['piezo_hz'][i] = math.nan
+        if truth:
+            v = rows[T.TRUTH_PROBE].get(s, nan2)
+            f = rows[T.TRUTH_FORWARD].get(s, nan2)
+            d['probe'][i] = complex(v[0], v[1])
+            d['forward'][i] = complex(f[0], f[1])
+            # as the plant forms them (stepcore.sample_into, update_detuning)
+            d['reflected'][i] = complex(v[0] - f[0], v[1] - f[1])
+            lor, mic, pz = r if r else nan2
+            d['detuning_hz'][i] = offset + lor + mic + pz
         r = rows[T.PIEZO_APPLIED if real_time else T.PIEZO].get(s)
         if r:
             last_pv = r[0]
         d['piezo_v'][i] = last_pv
+    if not truth:
+        if STATIC_DETUNING_KEY in prov:
+            # a measurement chain without its truth topics recorded (--bag-topics control):
+            # the truth is unknown, not the measurement
+            for key in MEASURED_OF:
+                d[key][:] = math.nan
+        else:
+            # an ideal chain (or a recording of an older version): the contract topics are
+            # the truth
+            for key, measured in MEASURED_OF.items():
+                d[key][:] = d[measured]
     bar.update_to(n)
     bar.close()
     return ser
