@@ -50,6 +50,7 @@ import numpy as np
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.ros.rt_publish import PublishQueue
 from virtual_cavity.sim.engine import compile_kernels, with_note
 from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
 from virtual_cavity.sim.recording import BlockFeed
@@ -464,11 +465,16 @@ class RealTimeRun:
         else:
             self.ser = Series.empty(self.n, self.ts)
         self.waiter = Waiter(cav.node, cav.reply_subs[1:])
-        send = [cav.pubs[t].publish for t in T.CAVITY_SAMPLE_TOPICS]   # serialised bytes
+        # the publications, serialised: the tuner's samples at once from this thread (through
+        # the queue their latency's p99 doubled: 1.9-2.4 ms against 1.0-1.1 ms at load 4), the
+        # live view handed to a thread without the GIL on the other CPU (rt_publish)
+        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS] + [cav.clock_pub]
+        self.sender = PublishQueue(pubs, max(0, int(own['rt_priority']) - 2))
+        send = [self.sender.sender(i) for i in range(len(pubs))]
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
-        self.tuner = TunerLink(cav, self.waiter.take, send[1], enc[1], self.div,
+        self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
                                float(own['reply_timeout_s']), self.n)
-        self.live = LiveView(cav.clock_pub.publish,
+        self.live = LiveView(send[-1],
                              tuple((send[i], enc[i]) for i in (0, 2, 3, 4)),
                              int(own['clock_every']), int(own['monitor_every']), cav.ts_ns)
         self.feed = (None if cav.bag is None else
@@ -502,6 +508,7 @@ class RealTimeRun:
             with realtime_os(int(own['rt_priority']), bool(own['rt_mlock'])) as self.rt_os:
                 if cav.bag is not None:
                     self.rt_os['bag_writer'] = cav.bag.where
+                self.rt_os['publishing'] = self.sender.pin()   # back on the loop's CPU
                 cav.log.info(f'real-time scheduling: {self.rt_os}')
                 cav.status(cav.T.STATUS_RUNNING)
                 gc.disable()
@@ -509,6 +516,7 @@ class RealTimeRun:
                 self.tuner.start(self.pacing.start())
                 self.loop(out)
                 out.wall_s = time.monotonic() - self.pacing.t0
+                self.sender.close()
                 out.cpu_s = time.process_time() - cpu0
         except cav.NodeError as e:
             out.failed(str(e), 2, time.monotonic() - self.pacing.t0)
@@ -534,7 +542,7 @@ class RealTimeRun:
         n, d = self.n, self.ser.data
         # what the tuner gets: the LLRF's estimates (the truth stays in the series)
         detuning_hz, half_bw_hz = d['detuning_estimate_hz'], d['half_bandwidth_estimate_hz']
-        perf = time.perf_counter
+        perf, flush = time.perf_counter, self.sender.flush
         k = block = 0
         try:
             while k < n:
@@ -553,6 +561,7 @@ class RealTimeRun:
                     tuner.block = block
                     tuner.publish_samples(k, k + done, detuning_hz, half_bw_hz)
                 live.publish(k, k + done, d)
+                flush()
                 pc3 = perf()
                 cost[0] += pc1 - pc0
                 cost[1] += pc2 - pc1
@@ -593,6 +602,7 @@ class RealTimeRun:
               'missing_by_cause': tuner.ledger.causes(),
               'lateness': lateness_summary(pacing.late_s[:pacing.blocks]),
               'os': self.rt_os, 'cpu_s': out.cpu_s, 'calls': pacing.calls,
+              'publications': self.sender.counts,
               'loop_us_per_block': {'answers': 1e6 * self.cost[0] / per,
                                     'plant_and_rf': 1e6 * self.cost[1] / per,
                                     'publishing': 1e6 * self.cost[2] / per}}
@@ -638,6 +648,7 @@ class RealTimeRun:
         """The bag closed, the final status published, the series and the summary written, the
         node lingering for late subscribers (not after an interruption); the error on stderr."""
         cav, own = self.cav, self.cav.own
+        self.sender.close()          # (done after the loop unless it failed or was stopped)
         if cav.bag is not None:
             self.close_bag(out, rt, note)
         summary = self.summary(out, rt)

@@ -1,0 +1,274 @@
+"""The real-time loop's publications, from a thread that never takes the GIL.
+
+One DDS write costs the loop 12-35 us here (``rcl_publish_serialized_message``, more through
+rclpy), and the loop publishes 6 messages a millisecond with the tuner at 1 kHz (a tuner
+sample, /clock, the four monitor topics) and 15 at 10 kHz: 20-48 us of every 100 us block.
+So the loop puts the serialised bytes of the live view into a queue (the ``send`` of
+:meth:`PublishQueue.sender`, a compiled copy: 2-4 us), and a thread of its own writes them to
+DDS (the tuner's samples, whose latency counts, the loop publishes itself):
+
+* the thread runs one compiled function (:func:`publish_loop`, numba ``nogil``) from its start
+  to its end: it never takes the GIL, so the loop never waits for it (a Python thread that
+  publishes takes the GIL several times a message, and made the tuner's latency 5x worse);
+* it calls ``rcl_publish_serialized_message`` of ``librcl`` itself, through its address;
+* it sleeps on an eventfd that the loop signals once per block with messages;
+* it runs off the loop's CPU under SCHED_FIFO two priorities below the loop, one below the
+  tuner node and the DDS threads beside it.  (On the loop's CPU, publishing while the loop
+  slept, it fell behind: with the measurement chain the loop takes 85 us of each 100 us block
+  at load 5, and the queue overflowed: 21 101 of 30 000 messages dropped in 5 s.)
+
+The queue holds :data:`SLOTS` messages of at most :data:`SLOT_BYTES` bytes; a message that
+finds it full (the thread stalled for seconds) is counted (``dropped``), never waited for.
+Where ``librcl`` or the eventfd is not available, :class:`PublishQueue` publishes through
+rclpy at once, in the loop (``mode`` says which).
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import threading
+
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from virtual_cavity.jit import kernel
+from virtual_cavity.threads import realtime_cpu
+
+#: messages the queue holds
+SLOTS = 4096
+#: the largest message [bytes] (a Vector3Stamped of the contract is about 60)
+SLOT_BYTES = 256
+#: words of the control array: the next slot to fill, the next to publish, stop, published,
+#: failed publications, messages dropped (queue full or too long)
+HEAD, TAIL, STOP, SENT, FAILED, DROPPED = range(6)
+#: rcl_serialized_message_t: buffer, buffer_length, buffer_capacity, allocator (5 pointers)
+MSG_WORDS = 8
+
+
+@intrinsic
+def _call3(typingctx, fn, a, b, c):
+    """``fn(a, b, c)``: the C function at address ``fn`` with three pointer-sized integer
+    arguments, its ``int`` result (``rcl_publish_serialized_message``)."""
+    sig = types.int64(types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        i64 = ir.IntType(64)
+        fnty = ir.FunctionType(ir.IntType(32), [i64, i64, i64])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        return builder.sext(builder.call(f, list(args[1:])), i64)
+    return sig, codegen
+
+
+@intrinsic
+def _call3_ssize(typingctx, fn, a, b, c):
+    """``fn(a, b, c)`` as :func:`_call3`, with a pointer-sized result (``read``)."""
+    sig = types.int64(types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        i64 = ir.IntType(64)
+        fnty = ir.FunctionType(i64, [i64, i64, i64])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        return builder.call(f, list(args[1:]))
+    return sig, codegen
+
+
+@intrinsic
+def _load_acquire(typingctx, arr, i):
+    """``arr[i]`` (int64) read with acquire ordering (what the other thread wrote before)."""
+    sig = types.int64(arr, i)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
+        return builder.load_atomic(ptr, 'acquire', 8)
+    return sig, codegen
+
+
+@intrinsic
+def _store_release(typingctx, arr, i, v):
+    """``arr[i] = v`` (int64) written with release ordering (after the writes before it)."""
+    sig = types.void(arr, i, v)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
+        builder.store_atomic(args[2], ptr, 'release', 8)
+        return context.get_dummy_value()
+    return sig, codegen
+
+
+@kernel
+def enqueue(hdr, data, ctl, pub, msg):
+    """Put the message ``msg`` (uint8) for publisher ``pub`` (an index of the publishers) into
+    the queue; 1, or 0 when it does not fit (counted in ``ctl[DROPPED]``)."""
+    head = ctl[HEAD]
+    n = msg.shape[0]
+    if head - _load_acquire(ctl, TAIL) >= hdr.shape[0] or n > data.shape[1]:
+        ctl[DROPPED] += 1
+        return 0
+    slot = head % hdr.shape[0]
+    hdr[slot, 0] = pub
+    hdr[slot, 1] = n
+    data[slot, :n] = msg
+    _store_release(ctl, HEAD, head + 1)
+    return 1
+
+
+@kernel
+def publish_loop(hdr, data_addr, ctl, pubs, msg, msg_addr, publish_fn, read_fn, efd,
+                 scratch_addr):
+    """The publishing thread: publish the queued messages in order (``publish_fn`` =
+    ``rcl_publish_serialized_message``, ``pubs``: the rcl publishers' addresses, ``msg``: the
+    rcl_serialized_message_t at ``msg_addr``), sleep on the eventfd ``efd`` (``read_fn`` =
+    libc ``read``) when the queue is empty, return once ``ctl[STOP]`` is set and the queue
+    is empty."""
+    slots = hdr.shape[0]
+    stride = SLOT_BYTES
+    while True:
+        tail = ctl[TAIL]
+        if tail == _load_acquire(ctl, HEAD):
+            if _load_acquire(ctl, STOP) != 0:
+                return
+            _call3_ssize(read_fn, efd, scratch_addr, 8)
+            continue
+        slot = tail % slots
+        msg[0] = data_addr + slot * stride
+        msg[1] = hdr[slot, 1]
+        msg[2] = stride
+        if _call3(publish_fn, pubs[hdr[slot, 0]], msg_addr, 0) == 0:
+            ctl[SENT] += 1
+        else:
+            ctl[FAILED] += 1
+        _store_release(ctl, TAIL, tail + 1)
+
+
+def _symbols():
+    """(address of rcl_publish_serialized_message, address of libc read), or None."""
+    try:
+        rcl = ctypes.CDLL('librcl.so')
+        libc = ctypes.CDLL(None)
+        return (ctypes.cast(rcl.rcl_publish_serialized_message, ctypes.c_void_p).value,
+                ctypes.cast(libc.read, ctypes.c_void_p).value)
+    except (OSError, AttributeError):
+        return None
+
+
+class PublishQueue:
+    """Publishes the serialised messages the real-time loop hands over, in order, from a
+    thread that never takes the GIL (module docstring).
+
+    Parameters
+    ----------
+    publishers : sequence
+        The rclpy publishers (``send`` takes an index of this sequence).
+    priority : int
+        SCHED_FIFO priority of the thread (two below the loop; 0: not asked).
+
+    Attributes
+    ----------
+    mode : str
+        How it publishes and where it runs (for the run's ``real_time.os``).
+    """
+
+    def __init__(self, publishers, priority: int):
+        self.publishers = list(publishers)
+        self.priority = int(priority)
+        self.hdr = np.zeros((SLOTS, 2), dtype=np.int64)
+        self.data = np.zeros((SLOTS, SLOT_BYTES), dtype=np.uint8)
+        self.ctl = np.zeros(8, dtype=np.int64)
+        self.thread = None
+        self.efd = -1
+        rt = realtime_cpu()              # asked now: the loop's thread is pinned later
+        self.cpus = None if rt is None else set(os.sched_getaffinity(0)) - {rt}
+        syms = _symbols() if hasattr(os, 'eventfd') else None
+        if syms is None:
+            self.mode = 'rclpy publish in the loop (librcl or eventfd not available)'
+            return
+        self.efd = os.eventfd(0, 0)
+        self.pubs = np.array([p.handle.pointer for p in self.publishers], dtype=np.int64)
+        self.msg = np.zeros(MSG_WORDS, dtype=np.int64)
+        self.scratch = np.zeros(1, dtype=np.int64)
+        self.mode = 'starting'
+        self._started = threading.Event()
+        self.thread = threading.Thread(target=self._run, args=syms, name='rt-publish',
+                                       daemon=True)
+        self.thread.start()
+        self._started.wait(30.0)
+        self.pin()
+
+    def pin(self) -> str:
+        """The thread off the loop's CPU under SCHED_FIFO ``priority`` where Linux allows it
+        (again after the loop has set the process's other threads); returns :attr:`mode`."""
+        if self.thread is None:
+            return self.mode
+        where = 'on every CPU (one CPU)'
+        if self.cpus is not None:
+            try:
+                os.sched_setaffinity(self.tid, self.cpus)
+                where = f'on cpus {sorted(self.cpus)}'
+            except OSError as e:
+                where = f'not pinned ({e.strerror})'
+        sched = 'SCHED_OTHER'
+        if self.priority > 0:
+            try:
+                os.sched_setscheduler(self.tid, os.SCHED_FIFO, os.sched_param(self.priority))
+                sched = f'SCHED_FIFO {self.priority}'
+            except OSError as e:
+                sched = f'SCHED_OTHER (SCHED_FIFO refused: {e.strerror})'
+        self.mode = f'a thread without the GIL, {sched}, {where}'
+        return self.mode
+
+    def _run(self, publish_fn: int, read_fn: int) -> None:
+        self.tid = threading.get_native_id()
+        # both kernels loaded now, not at the first message: a queue message of no bytes,
+        # a loop told to stop
+        enqueue(self.hdr, self.data, self.ctl, 0, np.zeros(0, np.uint8))
+        self.ctl[:] = 0
+        stop = np.zeros_like(self.ctl)
+        stop[STOP] = 1
+        publish_loop(self.hdr, self.data.ctypes.data, stop, self.pubs, self.msg,
+                     self.msg.ctypes.data, publish_fn, read_fn, self.efd,
+                     self.scratch.ctypes.data)
+        self._started.set()
+        publish_loop(self.hdr, self.data.ctypes.data, self.ctl, self.pubs, self.msg,
+                     self.msg.ctypes.data, publish_fn, read_fn, self.efd,
+                     self.scratch.ctypes.data)
+
+    def sender(self, index: int):
+        """``send(data)``: queue the CDR bytes ``data`` for publisher ``index``."""
+        if self.thread is None:
+            return self.publishers[index].publish
+        hdr, data, ctl = self.hdr, self.data, self.ctl
+        frombuffer, u8 = np.frombuffer, np.uint8
+
+        def send(msg: bytes) -> None:
+            enqueue(hdr, data, ctl, index, frombuffer(msg, u8))
+        return send
+
+    def flush(self) -> None:
+        """Wake the thread for what was queued (once per block, after its messages)."""
+        if self.thread is not None and self.ctl[HEAD] != self.ctl[TAIL]:
+            os.eventfd_write(self.efd, 1)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages published, failed and dropped so far."""
+        c = self.ctl
+        return {'published': int(c[SENT]), 'failed': int(c[FAILED]), 'dropped': int(c[DROPPED])}
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Publish what is queued, then end the thread (before the publishers are destroyed)."""
+        if self.thread is None:
+            return
+        if self.thread.is_alive():
+            self.ctl[STOP] = 1
+            os.eventfd_write(self.efd, 1)
+            self.thread.join(timeout_s)
+        if not self.thread.is_alive() and self.efd >= 0:
+            os.close(self.efd)
+            self.efd = -1
