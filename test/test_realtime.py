@@ -8,10 +8,12 @@ from virtual_cavity.analysis.loop_analysis import (critical_delay_s, delayed_com
                                                    ss_response, tuner_loop)
 from virtual_cavity.model.cavity import constants
 from virtual_cavity.model.measurement import calibration_bias_hz
-from virtual_cavity.model.stepcore import HEALTHY
+from virtual_cavity.model.stepcore import HEALTHY, RANDOM_ON
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import run_inprocess
-from virtual_cavity.sim.realtime import HeldPiezoLoop, replay_schedule, run_with_latency
+from virtual_cavity.sim.realtime import (CATCH_UP_BLOCKS, MISSING_CAUSES, NORMALS_CHUNK,
+                                         HeldPiezoLoop, Pacing, SampleLedger, lateness_summary,
+                                         replay_schedule, run_with_latency)
 from virtual_cavity.sim.series import Series
 
 
@@ -135,3 +137,136 @@ def test_the_delay_aware_tuner_of_realtime_dadrc_holds_latencies_that_break_the_
     expect = float(np.sqrt(loop.stationary_rms_hz() ** 2 + _bias_hz(sc) ** 2
                            + loop.line_amplitude_hz(sc.plant.microphonics.line_hz, line) ** 2 / 2))
     assert rms == pytest.approx(expect, rel=0.3), (rms, expect)
+
+
+def test_advance_at_the_run_series_gives_the_blocks_of_advance_bit_for_bit():
+    # the real-time loop cuts its block views itself and draws the normals ahead in chunks;
+    # scenario 5 has random microphonics on, so a changed normal stream would show
+    sc = load_scenario(5)
+    n = 2 * NORMALS_CHUNK + 37          # past two refills of the normals, odd block end
+    a, b = HeldPiezoLoop(sc, n), HeldPiezoLoop(sc, n)
+    assert a.plant.mi[RANDOM_ON]
+    sa, sb = Series.empty(n, sc.plant.ts_s), Series.empty(n, sc.plant.ts_s)
+    k = 0
+    while k < n:
+        m = min(10, n - k)
+        v = 0.01 * (k // 100)
+        done_a, _ = a.advance_at(sa, k, m, v)
+        done_b, _ = b.advance(Series(sb.ts_s, {f: x[k:k + m] for f, x in sb.data.items()}), m, v)
+        assert done_a == done_b == m
+        k += m
+    assert sa.equal(sb)
+
+
+def _ledger_case():
+    """Sample steps of div 100: what happened to each (published in which block, an earlier
+    one unanswered then), built so that each cause of a missing sample occurs once."""
+    led = SampleLedger(8, 100)
+    led.published(0, 0, False)        # s0: answered (applied)
+    led.answered(0)
+    led.published(100, 10, False)     # s1: nothing unanswered before it, skipped: dds
+    led.published(200, 20, True)      # s2: answered, then superseded in the same block
+    led.published(300, 30, True)      # s3: s2 unanswered when it went out, skipped: tuner_busy
+    led.published(400, 40, True)      # s4 and s5 in one block (the plant caught up): s4
+    led.published(500, 40, True)      # plant_late, s5 answered
+    led.superseded(200)
+    led.answered(500)
+    led.published(600, 60, False)     # s6: no later answer: run_end
+    return led                        # s7 never published: not missing
+
+
+def test_missing_by_cause_sorts_each_unanswered_sample():
+    causes = _ledger_case().causes()
+    assert causes == {'plant_late': 1, 'tuner_busy': 1, 'dds': 1, 'superseded': 1, 'run_end': 1}
+    assert set(causes) == set(MISSING_CAUSES)
+    # published 7, answered 2 (s0, s5): the run's missing (published - applied - stale) is 5
+    assert sum(causes.values()) == 7 - 2
+
+
+def test_a_stale_answer_is_not_missing_and_a_superseded_one_answered_later_is_not_either():
+    led = SampleLedger(3, 10)
+    for j in (0, 10, 20):
+        led.published(j, j, j > 0)
+    led.answered(20)
+    led.answered(0)                   # came after the newer one: stale, not missing
+    led.superseded(10)
+    led.answered(10)                  # a stale answer of it came later still
+    assert sum(led.causes().values()) == 0
+
+
+def test_lateness_summary_percentiles_and_histogram():
+    rng = np.random.default_rng(3)
+    late = rng.exponential(20e-6, 100_000)
+    late[:7] = [1.5e-3, 2e-3, 3e-3, 0.5, 2.0, 1e-3 + 1e-9, 0.0]
+    s = lateness_summary(late)
+    assert s['blocks'] == len(late)
+    assert s['over_1ms'] == 6
+    assert s['max_s'] == 2.0
+    assert s['p50_s'] == pytest.approx(np.median(late))
+    assert s['p99_s'] == pytest.approx(np.percentile(late, 99))
+    assert sum(s['hist_counts']) == len(late)
+    edges = np.asarray(s['hist_edges_us'])
+    over = np.searchsorted(edges, 1000.0)          # 1 ms is an edge of the bins
+    assert edges[over] == pytest.approx(1000.0)
+    assert sum(s['hist_counts'][over:]) == 6
+    assert lateness_summary([])['blocks'] == 0
+
+
+def test_pacing_computes_the_blocks_due_at_once_up_to_its_limit():
+    ts, B = 1e-5, 10
+    p = Pacing(ts, 1000, B)
+    p.t0 = 100.0
+    k = 500
+    due = p.t0 + k * ts
+    assert p.steps_due(k, due) == B                     # on time: one block
+    assert p.steps_due(k, due - 1e-6) == B              # (early: never, but one block)
+    assert p.steps_due(k, due + 9.5 * ts) == B          # the next block not due yet
+    assert p.steps_due(k, due + 25.5 * ts) == 3 * B     # two more due: three at once
+    assert p.steps_due(k, due + 1.0) == CATCH_UP_BLOCKS * B
+
+
+def test_pacing_records_each_block_of_a_call_at_its_share_of_the_call():
+    ts, B = 1e-5, 10
+    p = Pacing(ts, 10, B)
+    p.t0 = 0.0
+    t_start = 25 * ts + 1e-3                    # block 0 due at 0: 1.25 ms late
+    p.record(0, 3 * B, t_start, t_start + 30e-6)
+    assert p.blocks == 3 and p.calls == 1
+    expect = [t_start + i * 10e-6 - i * B * ts for i in range(3)]   # 1250, 1160, 1070 us
+    assert np.allclose(p.late_s[:3], expect, atol=1e-7)
+    assert p.late_1ms == 3 and p.late_max_s == pytest.approx(expect[0])
+    p.record(30, 5, 30 * ts + 2e-6, 30 * ts + 9e-6)   # a last short block, on time
+    assert p.blocks == 4 and p.late_1ms == 3 and p.late_s[3] == pytest.approx(2e-6, abs=1e-7)
+
+
+def _blocks_over_1ms_after_a_stall(stall_s, cost_s, merge):
+    """Blocks more than 1 ms late after the machine stalled the loop for ``stall_s`` at step 0,
+    with a call of m steps costing ``cost_s(m)``: a simulated clock, the Pacing's arithmetic."""
+    ts, B = 1e-5, 10
+    p = Pacing(ts, 10_000, B)
+    p.t0, now, k = 0.0, stall_s, 0
+    while k < 10_000 * B and (k == 0 or p.late_s[p.blocks - 1] > 0):
+        now = max(now, p.t0 + k * ts)
+        m = p.steps_due(k, now) if merge else B
+        p.record(k, m, now, now + cost_s(m))
+        now += cost_s(m)
+        k += m
+    return p.late_1ms
+
+
+def test_a_late_loop_catches_up_as_a_periodic_loop_does_not_a_block_at_a_time():
+    # the loop's cost on a quiet machine: 29 us a call (the call of the compiled block, the
+    # answers), 0.73 us a step of the plant and 1 us a step of publishing (six messages of
+    # 17 us every 100 steps): 46 us a 10-step block.  After a 5 ms stall a loop of one call
+    # per block gains 54 us a block: (5 - 1) ms / 54 us = 74 blocks more than 1 ms late; a
+    # periodic loop that wakes at once for every missed deadline (the machine's floor, 1 us a
+    # wake-up) has (5 - 1) ms / 99 us = 40; catching up 10 blocks a call (202 us a 1 ms)
+    # comes within 30 % of the floor
+    def cost(m):
+        return 29e-6 + 1.73e-6 * m
+    one_by_one = _blocks_over_1ms_after_a_stall(5e-3, cost, merge=False)
+    merged = _blocks_over_1ms_after_a_stall(5e-3, cost, merge=True)
+    floor = _blocks_over_1ms_after_a_stall(5e-3, lambda m: 1e-6, merge=False)
+    assert one_by_one == pytest.approx(4e-3 / 54e-6, abs=2)
+    assert floor == pytest.approx(4e-3 / 99e-6, abs=1)
+    assert floor <= merged <= 1.3 * floor

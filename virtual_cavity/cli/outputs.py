@@ -16,6 +16,18 @@ from virtual_cavity.cli.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXI
 RAN = ('completed', 'quench') + UNSTABLE_STATUSES
 
 
+def scheduling_text(os_state: dict) -> str:
+    """What a real-time run pinned and asked for, and what Linux refused (``real_time.os``)."""
+    parts = [f"loop: SCHED_FIFO {os_state.get('sched_fifo', '?')}", os_state.get('cpu', '?'),
+             f"mlockall {os_state.get('mlockall', '?')}",
+             f"timer slack {os_state.get('timer_slack', '?')}"]
+    for key, name in (('other_threads', "the cavity node's other threads"),
+                      ('tuner_node', 'tuner node'), ('bag_writer', 'bag writer')):
+        if os_state.get(key):
+            parts.append(f'{name}: {os_state[key]}')
+    return '; '.join(parts)
+
+
 def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = True,
            open_loop_spectrum=None,
            save_series: bool = True, metrics=None, startup_s: float | None = None,
@@ -86,7 +98,8 @@ def finish(sc, res, out: Path, wall_s: float, open_loop=None, figures: bool = Tr
         + (['distributed/'] if res.engine == 'distributed' and (out / 'distributed').is_dir()
            else []) \
         + (['filling.png', 'detuning_time.png', 'detuning_spectrum.png']
-           if figures and len(res.series) > 1 else []) + (['tuner_latency.png'] if latency_png else [])
+           if figures and len(res.series) > 1 else []) \
+        + (['tuner_latency.png', 'block_lateness.png'] if latency_png else [])
     print(f'outputs in {out}/ ({", ".join(names)})')
     return exit_code(res.status, accept_degraded)
 
@@ -119,14 +132,18 @@ def _latency_margins(sc, rt: dict) -> dict:
 def _latency_figure(sc, doc, out: Path) -> bool:
     """tuner_latency.png of a recorded real-time run (the latencies of /cavity/piezo_applied)."""
     # local: start-up of vcav (the layers of a command load when it runs)
-    from virtual_cavity.analysis.figures import latency_histogram
+    from virtual_cavity.analysis.figures import lateness_histogram, latency_histogram
     from virtual_cavity.storage.columns import read_vector3_columns
     lat = read_vector3_columns(doc['bag'], [T.PIEZO_APPLIED])[T.PIEZO_APPLIED].z.tolist()
-    rate = 1.0 / (sc.plant.ts_s * doc['real_time']['rate_divider'])
-    latency_histogram(lat, out / 'tuner_latency.png', rate,
-                      f'scenario {sc.name} ({sc.description}), real-time mode: the tuner node '
-                      f'at {rate / 1e3:g} kHz over ROS 2' if sc.description else
-                      f'scenario {sc.name}, real-time mode')
+    rt = doc['real_time']
+    rate = 1.0 / (sc.plant.ts_s * rt['rate_divider'])
+    title = (f'scenario {sc.name} ({sc.description}), real-time mode: the tuner node '
+             f'at {rate / 1e3:g} kHz over ROS 2' if sc.description else
+             f'scenario {sc.name}, real-time mode')
+    latency_histogram(lat, out / 'tuner_latency.png', rate, title)
+    if rt.get('lateness'):
+        lateness_histogram(rt['lateness'], out / 'block_lateness.png',
+                           sc.plant.ts_s * rt['block_steps'], title)
     return True
 
 
@@ -150,7 +167,15 @@ def summary(doc, startup_s: float | None = None) -> str:
                      f"max {1e3 * rt['lateness_max_s']:.2f} ms, {rt['blocks_late_over_1ms']} "
                      f"blocks > 1 ms; tuner latency p50 {us(lat['p50_s'])}, p99 "
                      f"{us(lat['p99_s'])}, max {us(lat['max_s'])}; "
-                     f"{rt['answers']['late']} late, {rt['missing']} missing answers")
+                     f"{rt['answers']['late']} late, {rt['missing']} missing answers"
+                     + (' (' + ', '.join(f'{v} {k}' for k, v in rt['missing_by_cause'].items()
+                                         if v) + ')' if rt.get('missing_by_cause')
+                        and rt['missing'] else ''))
+        if rt.get('lateness'):
+            la = rt['lateness']
+            lines.append(f"  block lateness p50 {us(la['p50_s'])}, p99 {us(la['p99_s'])}, "
+                         f"p99.99 {us(la['p9999_s'])}")
+        lines.append('  scheduling: ' + scheduling_text(rt.get('os') or {}))
         tl = rt.get('tuner_loop')
         if tl:
             def at(q):

@@ -50,11 +50,15 @@ import numpy as np
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.ros.rt_publish import PublishQueue
 from virtual_cavity.sim.engine import compile_kernels, with_note
-from virtual_cavity.sim.realtime import HeldPiezoLoop
+from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
 from virtual_cavity.sim.recording import BlockFeed
 from virtual_cavity.sim.series import Series
-from virtual_cavity.wire.cdr import Vector3StampedCodec
+from virtual_cavity.storage.bag import BagError
+from virtual_cavity.threads import (fifo_threads, other_threads_normal, pin_realtime_thread,
+                                    unpin_thread)
+from virtual_cavity.wire.cdr import Vector3StampedCodec, encode_clock
 from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
 
@@ -115,10 +119,15 @@ def realtime_os(priority: int, lock_memory: bool) -> Iterator[dict[str, str]]:
     """The operating system set for the loop inside the ``with`` block, and set back after it.
 
     Inside: SCHED_FIFO and mlockall where Linux allows them (:func:`try_realtime_os`), a timer
-    slack of 1 ns (:func:`tight_timers`) and a GIL switch interval of 100 us (a thread that wants
-    the GIL, this loop after its sleep, gets it within 100 us, not 5 ms, from the bag writer
-    thread).  After: the garbage collector enabled (the loop disables it), the scheduling and
-    the memory lock undone, the switch interval restored.
+    slack of 1 ns (:func:`tight_timers`), this thread alone on the last CPU and the process's
+    other threads (DDS's) on the others (:func:`pin_realtime_thread`) under SCHED_FIFO one
+    priority below (:func:`fifo_threads`: a DDS thread descheduled by an ordinary process
+    would hold back the answers it receives and the locks the loop's publications take), the
+    start-up's objects frozen out of the garbage collector (``gc.freeze``) and a GIL switch
+    interval of 100 us (a thread that wants the GIL, this loop after its sleep, gets it within
+    100 us, not 5 ms, from the bag writer thread).  After: the garbage collector enabled and
+    unfrozen (the loop disables it), the CPU affinity, the scheduling and the memory lock
+    undone, the switch interval restored.
 
     Parameters
     ----------
@@ -134,14 +143,23 @@ def realtime_os(priority: int, lock_memory: bool) -> Iterator[dict[str, str]]:
     """
     state: dict[str, str] = {}
     switch0 = None
+    cpus0 = os.sched_getaffinity(0)
     try:
         state.update(try_realtime_os(priority, lock_memory))
         state['timer_slack'] = tight_timers()
+        state['cpu'] = pin_realtime_thread()
+        state['other_threads'] = fifo_threads(priority - 1)
         switch0 = sys.getswitchinterval()
         sys.setswitchinterval(1e-4)
+        gc.collect()
+        gc.freeze()          # the objects of the start-up: never scanned again
         yield state
     finally:
+        gc.unfreeze()
         gc.enable()
+        if state.get('other_threads', '').endswith(f'SCHED_FIFO {priority - 1}'):
+            other_threads_normal()
+        unpin_thread(cpus0)
         undo_realtime_os(state)
         if switch0 is not None:
             sys.setswitchinterval(switch0)
@@ -191,52 +209,6 @@ class Outcome:
         self.wall_s, self.cpu_s = wall_s, 0.0
 
 
-class Pacing:
-    """The plant against the wall clock: block k0 is computed when the monotonic clock reaches
-    t0 + k0 Ts (a sleep), never ahead; how late each block started is measured.
-
-    Parameters
-    ----------
-    ts_s : float
-        Sample time of the plant [s].
-
-    Attributes
-    ----------
-    t0 : float
-        Monotonic time of step 0 [s].
-    late_max_s : float
-        The largest lateness of a block against its due time [s].
-    late_1ms : int
-        Blocks that started more than 1 ms late.
-    """
-
-    def __init__(self, ts_s: float):
-        self.ts_s = ts_s
-        self.t0 = time.monotonic()
-        self.late_max_s = 0.0
-        self.late_1ms = 0
-
-    def start(self) -> float:
-        """Step 0 is due 10 ms from now; returns its monotonic time [s]."""
-        self.t0 = time.monotonic() + 0.01
-        return self.t0
-
-    def wait_for(self, k: int) -> float:
-        """Sleep until step ``k`` is due (at once when it is late); returns the monotonic time
-        [s] at which it starts."""
-        due = self.t0 + k * self.ts_s
-        now = time.monotonic()
-        if now < due:                # wait for the wall clock (answers queue meanwhile)
-            time.sleep(due - now)
-            now = time.monotonic()
-        lateness = now - due
-        if lateness > self.late_max_s:
-            self.late_max_s = lateness
-        if lateness > 1e-3:
-            self.late_1ms += 1
-        return now
-
-
 class TunerLink:
     """The tuner loop across ROS 2: the samples out, the answers in, the newest one applied.
 
@@ -275,7 +247,7 @@ class TunerLink:
     """
 
     def __init__(self, cav, take: Callable, publish: Callable, encode: Callable, div: int,
-                 timeout_s: float):
+                 timeout_s: float, n_steps: int = 0):
         self.cav, self.take, self.publish, self.encode = cav, take, publish, encode
         self.bag, self.ts_ns, self.ts_s, self.T = cav.bag, cav.ts_ns, cav.scenario.plant.ts_s, cav.T
         self.div, self.timeout_s = div, timeout_s
@@ -290,6 +262,11 @@ class TunerLink:
         self.hold = 0.0
         self.applied_j = -1
         self.t_last_answer = 0.0
+        #: the answers and applications for the bag, handed over with the samples (the loop
+        #: never takes the bag writer's lock: a block table being written holds it for ms)
+        self.bag_out: tuple[list, list, list] = ([], [], [])
+        self.ledger = SampleLedger(-(-int(n_steps) // div), div)
+        self.block = 0                         # the loop's block now (the ledger's clock)
 
     def start(self, t0: float) -> None:
         """The wait for the first answer counts from ``t0`` (monotonic, [s])."""
@@ -304,7 +281,7 @@ class TunerLink:
                 return
             counts['answers'] += 1
             if bag is not None:
-                bag.write_message(self.T.PIEZO, bytes(raw), k_now * ts_ns)
+                self.to_bag(self.T.PIEZO, bytes(raw), k_now * ts_ns)
             sec, nsec, _f, x, _y, _z = dec(raw)
             j, rem = divmod(sec * 1_000_000_000 + nsec, ts_ns)
             if rem or j % div:
@@ -315,11 +292,14 @@ class TunerLink:
                 continue
             if j <= self.newest_j:
                 counts['stale'] += 1
+                self.ledger.answered(j)
                 continue
             if not math.isfinite(x):
                 raise self.cav.NodeError(self.cav._non_finite('tuner', j, x))
             self.newest_j = j
             self.t_last_answer = time.monotonic()
+            if self.pending is not None:
+                self.ledger.superseded(self.pending[0])
             self.pending = (j, x)
 
     def take_and_apply(self, k: int, now: float) -> None:
@@ -344,6 +324,7 @@ class TunerLink:
         lat = now - sent_wall.pop(j, now)
         self.latency_s.append(lat)
         self.counts['applied'] += 1
+        self.ledger.answered(j)
         if self.counts['applied'] == 1:
             self.cav.log.info(f'first tuner answer applied at step k={k} (t={k * self.ts_s:.6g} s): '
                               f'sample {j}, latency {1e3 * lat:.3g} ms')
@@ -352,22 +333,36 @@ class TunerLink:
         self.applied_j = j
         if self.bag is not None:
             sec, nsec = divmod(k * self.ts_ns, 1_000_000_000)
-            self.bag.write_message(self.T.PIEZO_APPLIED,
-                                   self.encode_applied(sec, nsec, v, float(j), lat),
-                                   k * self.ts_ns)
+            self.to_bag(self.T.PIEZO_APPLIED, self.encode_applied(sec, nsec, v, float(j), lat),
+                        k * self.ts_ns)
         for old in [s for s in sent_wall if s < j]:
             del sent_wall[old]
+
+    def to_bag(self, topic: str, cdr: bytes, log_time_ns: int) -> None:
+        """Hold a message for the bag (written by :meth:`flush_bag`)."""
+        topics, payloads, times = self.bag_out
+        topics.append(topic)
+        payloads.append(cdr)
+        times.append(log_time_ns)
+
+    def flush_bag(self) -> None:
+        """Hand the held messages to the bag's writer (queued, no wait)."""
+        if self.bag is not None and self.bag_out[0]:
+            self.bag.write_messages(*self.bag_out)
+            self.bag_out = ([], [], [])
 
     def publish_samples(self, k: int, k_end: int, detuning_hz, half_bandwidth_hz) -> None:
         """Publish the tuner's samples among steps ``k`` .. ``k_end - 1`` (``detuning_hz``,
         ``half_bandwidth_hz``: the LLRF's estimates [Hz] by step, x and y of the message) and
         note when each went out."""
         counts, ts_ns, div = self.counts, self.ts_ns, self.div
+        ledger, block = self.ledger, self.block
         for j in range(k + (-k) % div, k_end, div):
             sec, nsec = divmod(j * ts_ns, 1_000_000_000)
             self.publish(self.encode(sec, nsec, float(detuning_hz[j]),
                                      float(half_bandwidth_hz[j]), 0.0))
             self.sent_wall[j] = time.monotonic()
+            ledger.published(j, block, self.newest_j < self.last_published)
             self.last_published = j
             counts['published'] += 1
 
@@ -384,10 +379,10 @@ class LiveView:
 
     Parameters
     ----------
-    clock : tuple
-        ``(publisher, message)`` of ``/clock``.
+    clock : callable
+        ``send(bytes)``: publishes a serialised ``/clock`` message.
     monitors : tuple
-        ``(publisher, encode)`` of the probe, forward, reflected and detuning-parts topics.
+        ``(send, encode)`` of the probe, forward, reflected and detuning-parts topics.
     clock_every : int
         Steps between ``/clock`` messages (0: none).
     monitor_every : int
@@ -396,20 +391,18 @@ class LiveView:
         Sample time [ns].
     """
 
-    def __init__(self, clock: tuple, monitors: tuple, clock_every: int, monitor_every: int,
+    def __init__(self, clock: Callable, monitors: tuple, clock_every: int, monitor_every: int,
                  ts_ns: int):
-        self.clock_pub, self.clock_msg = clock
+        self.clock_send = clock
         self.monitors = monitors
         self.clock_every, self.mon, self.ts_ns = clock_every, monitor_every, ts_ns
 
     def publish(self, k: int, k_end: int, d: dict) -> None:
         """The live view of the block of steps ``k`` .. ``k_end - 1`` (``d``: the run's series
         data by field)."""
-        ts_ns, every, msg = self.ts_ns, self.clock_every, self.clock_msg
+        ts_ns, every, send = self.ts_ns, self.clock_every, self.clock_send
         for j in range(k + (-k) % every if every else k_end, k_end, every or 1):
-            sec, nsec = divmod(j * ts_ns, 1_000_000_000)
-            msg.clock.sec, msg.clock.nanosec = sec, nsec
-            self.clock_pub.publish(msg)
+            send(encode_clock(*divmod(j * ts_ns, 1_000_000_000)))
         mon = self.mon
         if mon and k_end // mon > k // mon:
             j = k_end - 1
@@ -418,11 +411,11 @@ class LiveView:
             # the contract's probe, forward, reflected: as measured
             v, f, r = (d['probe_measured'][j], d['forward_measured'][j],
                        d['reflected_measured'][j])
-            p_probe.publish(e_probe(sec, nsec, v.real, v.imag, 0.0))
-            p_fwd.publish(e_fwd(sec, nsec, f.real, f.imag, 0.0))
-            p_ref.publish(e_ref(sec, nsec, r.real, r.imag, 0.0))
-            p_parts.publish(e_parts(sec, nsec, float(d['lorentz_hz'][j]),
-                                    float(d['microphonics_hz'][j]), float(d['piezo_hz'][j])))
+            p_probe(e_probe(sec, nsec, v.real, v.imag, 0.0))
+            p_fwd(e_fwd(sec, nsec, f.real, f.imag, 0.0))
+            p_ref(e_ref(sec, nsec, r.real, r.imag, 0.0))
+            p_parts(e_parts(sec, nsec, float(d['lorentz_hz'][j]),
+                            float(d['microphonics_hz'][j]), float(d['piezo_hz'][j])))
 
 
 class RealTimeRun:
@@ -463,18 +456,31 @@ class RealTimeRun:
         self.block_steps = int(own['rt_block_steps'])
         self.t_compile = compile_kernels()
         self.plant_loop = HeldPiezoLoop(sc, self.n)
-        self.ser = Series.empty(self.n, self.ts)
+        if cav.bag is not None:          # the bag writer process reads the series as it goes
+            try:
+                cav.bag.wait_ready()
+            except BagError as e:
+                raise cav.NodeError(f"parameter 'bag' = {own['bag']!r}: {e}") from None
+            self.ser = cav.bag.series
+        else:
+            self.ser = Series.empty(self.n, self.ts)
         self.waiter = Waiter(cav.node, cav.reply_subs[1:])
-        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS]
+        # the publications, serialised: the tuner's samples at once from this thread (through
+        # the queue their latency's p99 doubled: 1.9-2.4 ms against 1.0-1.1 ms at load 4), the
+        # live view handed to a thread without the GIL on the other CPU (rt_publish)
+        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS] + [cav.clock_pub]
+        self.sender = PublishQueue(pubs, max(0, int(own['rt_priority']) - 2))
+        send = [self.sender.sender(i) for i in range(len(pubs))]
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
         self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
-                               float(own['reply_timeout_s']))
-        self.live = LiveView((cav.clock_pub, cav.clock_msg),
-                             tuple((pubs[i], enc[i]) for i in (0, 2, 3, 4)),
+                               float(own['reply_timeout_s']), self.n)
+        self.live = LiveView(send[-1],
+                             tuple((send[i], enc[i]) for i in (0, 2, 3, 4)),
                              int(own['clock_every']), int(own['monitor_every']), cav.ts_ns)
         self.feed = (None if cav.bag is None else
-                     BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError))
-        self.pacing = Pacing(self.ts)
+                     BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError,
+                                    views=True))
+        self.pacing = Pacing(self.ts, -(-self.n // self.block_steps), self.block_steps)
         self.cost = [0.0, 0.0, 0.0]      # wall time in: answers, plant + RF loop, publishing [s]
         self.k = self.blocks = 0
         self.rt_os: dict[str, str] = {}
@@ -500,6 +506,9 @@ class RealTimeRun:
         try:
             self.discover()
             with realtime_os(int(own['rt_priority']), bool(own['rt_mlock'])) as self.rt_os:
+                if cav.bag is not None:
+                    self.rt_os['bag_writer'] = cav.bag.where
+                self.rt_os['publishing'] = self.sender.pin()   # back on the loop's CPU
                 cav.log.info(f'real-time scheduling: {self.rt_os}')
                 cav.status(cav.T.STATUS_RUNNING)
                 gc.disable()
@@ -507,6 +516,7 @@ class RealTimeRun:
                 self.tuner.start(self.pacing.start())
                 self.loop(out)
                 out.wall_s = time.monotonic() - self.pacing.t0
+                self.sender.close()
                 out.cpu_s = time.process_time() - cpu0
         except cav.NodeError as e:
             out.failed(str(e), 2, time.monotonic() - self.pacing.t0)
@@ -527,11 +537,12 @@ class RealTimeRun:
         the bag fed.  Ends after the last step or when the plant stops (``out`` says why)."""
         services, poller = self.cav.services, self.cav.services.poller
         tuner, live, pacing, feed = self.tuner, self.live, self.pacing, self.feed
-        advance, has_tuner, cost = self.plant_loop.advance, self.has_tuner, self.cost
-        n, B, ts, d = self.n, self.block_steps, self.ts, self.ser.data
+        advance, has_tuner, cost = self.plant_loop.advance_at, self.has_tuner, self.cost
+        ser = self.ser
+        n, d = self.n, self.ser.data
         # what the tuner gets: the LLRF's estimates (the truth stays in the series)
         detuning_hz, half_bw_hz = d['detuning_estimate_hz'], d['half_bandwidth_estimate_hz']
-        perf = time.perf_counter
+        perf, flush = time.perf_counter, self.sender.flush
         k = block = 0
         try:
             while k < n:
@@ -541,14 +552,16 @@ class RealTimeRun:
                     services.idle(k, now)
                 if has_tuner:
                     tuner.take_and_apply(k, now)
-                m = min(B, n - k)
+                m = min(pacing.steps_due(k, now), n - k)
                 pc1 = perf()
-                done, code = advance(Series(ts, {f: a[k:k + m] for f, a in d.items()}), m,
-                                     tuner.hold)
+                done, code = advance(ser, k, m, tuner.hold)
                 pc2 = perf()
+                pacing.record(k, done, now, now + (pc2 - pc0))
                 if has_tuner:                # the tuner's samples of the block, then the live view
+                    tuner.block = block
                     tuner.publish_samples(k, k + done, detuning_hz, half_bw_hz)
                 live.publish(k, k + done, d)
+                flush()
                 pc3 = perf()
                 cost[0] += pc1 - pc0
                 cost[1] += pc2 - pc1
@@ -560,6 +573,7 @@ class RealTimeRun:
                     break
                 if feed is not None and feed.due(k):
                     feed.feed(k)
+                    tuner.flush_bag()
         finally:
             self.k, self.blocks = k, block
 
@@ -578,13 +592,17 @@ class RealTimeRun:
         """What the run achieved (``cavity_run.json``'s ``real_time``) and its one-line note:
         the real-time factor, the lateness, the tuner latency and answers, the OS settings
         and the loop's cost per block [us]."""
-        tuner, pacing, wall, per = self.tuner, self.pacing, out.wall_s, max(1, self.blocks)
+        tuner, pacing, wall = self.tuner, self.pacing, out.wall_s
+        per = max(1, pacing.blocks)
         counts, lat = tuner.counts, latency_stats(tuner.latency_s)
         rt = {'block_steps': self.block_steps, 'rate_divider': self.div, 'wall_s': wall,
               'real_time_factor': (self.k * self.ts / wall) if wall > 0 else 0.0,
               'lateness_max_s': pacing.late_max_s, 'blocks_late_over_1ms': pacing.late_1ms,
               'tuner_latency': lat, 'answers': dict(counts), 'missing': tuner.missing,
-              'os': self.rt_os, 'cpu_s': out.cpu_s,
+              'missing_by_cause': tuner.ledger.causes(),
+              'lateness': lateness_summary(pacing.late_s[:pacing.blocks]),
+              'os': self.rt_os, 'cpu_s': out.cpu_s, 'calls': pacing.calls,
+              'publications': self.sender.counts,
               'loop_us_per_block': {'answers': 1e6 * self.cost[0] / per,
                                     'plant_and_rf': 1e6 * self.cost[1] / per,
                                     'publishing': 1e6 * self.cost[2] / per}}
@@ -602,6 +620,7 @@ class RealTimeRun:
         cav, counts = self.cav, self.tuner.counts
         try:
             self.feed.feed(self.k)
+            self.tuner.flush_bag()
         except cav.NodeError as e:
             out.status, out.reason, out.exit_code = 'failed', str(e), out.exit_code or 2
         rejected = {'tuner': {kind: counts[kind] for kind in ('stale', 'future', 'bad_stamp')}}
@@ -629,6 +648,7 @@ class RealTimeRun:
         """The bag closed, the final status published, the series and the summary written, the
         node lingering for late subscribers (not after an interruption); the error on stderr."""
         cav, own = self.cav, self.cav.own
+        self.sender.close()          # (done after the loop unless it failed or was stopped)
         if cav.bag is not None:
             self.close_bag(out, rt, note)
         summary = self.summary(out, rt)

@@ -117,6 +117,8 @@ def run_packed(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, offse
     return n, core.HEALTHY
 
 
+
+
 @kernel
 def run_schedule(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, offset0, llrf_kind,
                  lp, ls, tp, tst, rate_divider, hold, cp, cs, t_a, probe, fwd, refl, drive,

@@ -53,6 +53,9 @@ class ControllerNodeParams:
     parameter_schedule_file : str
         JSON ``[[k, {name: value}], ...]``: live parameters set from step k (a replay of a
         recording with sets).
+    rt_priority : int
+        SCHED_FIFO priority of every thread of the node (0 = not asked; the real-time mode:
+        one below the cavity loop).
     """
     idle_timeout_s: float = _wait(10.0, 'exit when no sample came for this long (0 = never)')
     start_timeout_s: float = _wait(0.0, 'exit when no first sample within this (0 = wait '
@@ -60,6 +63,8 @@ class ControllerNodeParams:
     latest_only: bool = _text(False, 'answer only the newest queued sample (the real-time mode)')
     parameter_schedule_file: str = _text('', 'JSON [[k, {name: value}], ...]: live parameters '
                                          'set from step k (a replay of a recording with sets)')
+    rt_priority: int = param(0, '1', 0, 99, 'SCHED_FIFO priority of every thread of the node '
+                             '(0 = not asked; the real-time mode: one below the cavity loop)')
 
 
 @dataclass

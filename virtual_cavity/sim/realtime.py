@@ -16,12 +16,13 @@ is taken from the schedule instead of being computed in the loop.
 from __future__ import annotations
 
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
 from virtual_cavity.lockstep import topics as T
-from virtual_cavity.model.stepcore import HEALTHY
+from virtual_cavity.model import stepcore as core
 from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block, run_schedule
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import DivergenceCheck, _block_arrays, compiled_controllers, make_objects
@@ -34,6 +35,33 @@ from virtual_cavity.storage.columns import read_vector3_columns
 
 #: steps of one compiled call of :func:`replay_schedule` (its progress is shown between them)
 SCHEDULE_BLOCK_STEPS = 20_000
+
+
+#: steps of microphonics normals a HeldPiezoLoop draws at a time
+NORMALS_CHUNK = 1000
+
+
+class _Ahead:
+    """The rows of a stream of unit normals (``draw(n)``: the next n rows), drawn
+    :data:`NORMALS_CHUNK` steps at a time when ``on`` (a draw of 10 rows costs about as much
+    as one of 1000: 6-17 us here; the stream is the same however the rows are taken,
+    :class:`virtual_cavity.model.noise.NormalStream`); off: ``draw`` itself (its fixed block)."""
+
+    def __init__(self, draw, on: bool):
+        self.draw, self.on = draw, on
+        self.buf = draw(0)
+        self.pos = 0
+
+    def __call__(self, m: int):
+        if not self.on:
+            return self.draw(m)
+        if self.pos + m > len(self.buf):
+            rest = self.buf[self.pos:]
+            self.buf = np.concatenate([rest, self.draw(max(m, NORMALS_CHUNK))])
+            self.pos = 0
+        out = self.buf[self.pos:self.pos + m]
+        self.pos += m
+        return out
 
 
 class HeldPiezoLoop:
@@ -59,6 +87,10 @@ class HeldPiezoLoop:
         self._hold = np.zeros(1)
         self._inj = np.zeros(0)
         self._offset0 = plant.offset_hz
+        # the microphonics normals and the receivers' noise, drawn ahead (see _Ahead)
+        self._normals = _Ahead(plant.normals, bool(plant.mi[core.RANDOM_ON]))
+        self._meas_normals = _Ahead(plant.measurement_normals, not plant.meas.ideal)
+        self._arrays = None               # the run series' arrays of advance_at
 
     @property
     def k(self) -> int:
@@ -72,8 +104,8 @@ class HeldPiezoLoop:
         edges from ``e`` on not applied yet; returns ``(done, code, next e)``
         (:func:`virtual_cavity.sim.blockloop.run_schedule`, one compiled call)."""
         p, lc, tc, me = self.plant, self.llrf, self.tuner, self.plant.meas
-        return run_schedule(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), me.mm, me.ms,
-                            p.measurement_normals(m), self._inj,
+        return run_schedule(p.mf, p.mi, p.sf, p.si, p.rec, self._normals(m), me.mm, me.ms,
+                            self._meas_normals(m), self._inj,
                             self.n_total, self._offset0, lc.kind, lc.prm, lc.st, tc.prm, tc.st,
                             self.sc.tuner.rate_divider, self._hold, self.check.cp,
                             self.check.cs, *_block_arrays(out), m, edges, values, e)
@@ -81,14 +113,221 @@ class HeldPiezoLoop:
     def advance(self, out: Series, m: int, piezo_v: float) -> tuple[int, int]:
         """m steps with the piezo command ``piezo_v`` [V] into ``out`` (m samples or more);
         returns ``(done, code)`` as :func:`run_block` (code != stepcore.HEALTHY: stop)."""
+        return self._run(_block_arrays(out), m, piezo_v)
+
+    def _run(self, arrays, m: int, piezo_v: float) -> tuple[int, int]:
         p, lc, tc = self.plant, self.llrf, self.tuner
         self._hold[HOLD_PIEZO_V] = piezo_v
         me = p.meas
-        return run_block(p.mf, p.mi, p.sf, p.si, p.rec, p.normals(m), me.mm, me.ms,
-                         p.measurement_normals(m), self._inj, self.n_total,
+        return run_block(p.mf, p.mi, p.sf, p.si, p.rec, self._normals(m), me.mm, me.ms,
+                         self._meas_normals(m), self._inj, self.n_total,
                          self._offset0, lc.kind, lc.prm, lc.st, tc.prm, tc.st,
                          self.sc.tuner.rate_divider, 1, self._hold, self.check.cp,
-                         self.check.cs, *_block_arrays(out), m)
+                         self.check.cs, *arrays, m)
+
+    def advance_at(self, ser: Series, k: int, m: int, piezo_v: float) -> tuple[int, int]:
+        """As :meth:`advance` into steps ``k .. k + m - 1`` of the run's series ``ser`` (the
+        same one at every call: its arrays are taken once, the block's views cut here)."""
+        if self._arrays is None:
+            self._arrays = _block_arrays(ser)
+        return self._run([a[k:k + m] for a in self._arrays], m, piezo_v)
+
+
+#: blocks a late loop computes in one call at most (it catches up so; answers are taken between)
+CATCH_UP_BLOCKS = 10
+
+
+class Pacing:
+    """The plant against the wall clock: block k0 is computed when the monotonic clock reaches
+    t0 + k0 Ts (a sleep), never ahead; how late each block started is measured.
+
+    A loop that is late computes every block due by then, up to :data:`CATCH_UP_BLOCKS`, in
+    one call (:meth:`steps_due`): after a stall of the machine it catches up at the speed of
+    the arithmetic instead of paying the cost of a call per block.  The lateness is kept per
+    block of ``block_steps`` all the same (:meth:`record`), as a periodic loop that wakes at
+    once for each missed deadline measures it.
+
+    Parameters
+    ----------
+    ts_s : float
+        Sample time of the plant [s].
+    n_blocks : int
+        Blocks of the run (the size of :attr:`late_s`).
+    block_steps : int
+        Steps per block.
+
+    Attributes
+    ----------
+    t0 : float
+        Monotonic time of step 0 [s].
+    late_max_s : float
+        The largest lateness of a block against its due time [s].
+    late_1ms : int
+        Blocks that started more than 1 ms late.
+    late_s : numpy.ndarray
+        The lateness of each block [s] (the first :attr:`blocks` are measured).
+    calls : int
+        Calls of the loop (fewer than blocks when it caught up).
+    """
+
+    def __init__(self, ts_s: float, n_blocks: int = 0, block_steps: int = 1):
+        self.ts_s = ts_s
+        self.block_steps = max(1, int(block_steps))
+        self.t0 = time.monotonic()
+        self.late_max_s = 0.0
+        self.late_1ms = 0
+        self.late_s = np.zeros(max(1, int(n_blocks)), dtype=np.float32)
+        self.blocks = 0
+        self.calls = 0
+
+    def start(self) -> float:
+        """Step 0 is due 10 ms from now; returns its monotonic time [s]."""
+        self.t0 = time.monotonic() + 0.01
+        return self.t0
+
+    def wait_for(self, k: int) -> float:
+        """Sleep until step ``k`` is due (at once when it is late); returns the monotonic time
+        [s] at which it starts."""
+        due = self.t0 + k * self.ts_s
+        now = time.monotonic()
+        if now < due:                # wait for the wall clock (answers queue meanwhile)
+            time.sleep(due - now)
+            now = time.monotonic()
+        return now
+
+    def steps_due(self, k: int, now: float) -> int:
+        """The steps to compute from step ``k`` at monotonic time ``now`` [s]: one block, or
+        every block due by then (at most :data:`CATCH_UP_BLOCKS`)."""
+        B = self.block_steps
+        behind = int((now - self.t0) / self.ts_s) - k      # steps due after step k
+        return B * min(CATCH_UP_BLOCKS, 1 + max(0, behind) // B)
+
+    def record(self, k: int, m: int, t_start: float, t_end: float) -> None:
+        """The blocks of steps ``k .. k + m - 1`` were computed from ``t_start`` to ``t_end``
+        (monotonic [s]): block i of them is taken to start at its share of that time."""
+        B, ts, t0 = self.block_steps, self.ts_s, self.t0
+        nb = -(-m // B)
+        span = (t_end - t_start) / nb
+        late_s, b = self.late_s, self.blocks
+        for i in range(nb):
+            lateness = t_start + i * span - (t0 + (k + i * B) * ts)
+            if b < len(late_s):
+                late_s[b] = lateness
+                b += 1
+            if lateness > self.late_max_s:
+                self.late_max_s = lateness
+            if lateness > 1e-3:
+                self.late_1ms += 1
+        self.blocks = b
+        self.calls += 1
+
+
+#: the bin edges of the block lateness histogram [us]: 0, then 1 us .. 10 s, 10 bins a decade
+LATENESS_EDGES_US = np.concatenate([[0.0], np.geomspace(1.0, 1e7, 71)])
+
+
+def lateness_summary(late_s) -> dict:
+    """The lateness of a real-time run's blocks against their due times [s]: p50, p99, p99.99,
+    max and mean [s], the blocks more than 1 ms late, and a histogram on
+    :data:`LATENESS_EDGES_US` (``hist_edges_us``, ``hist_counts``: the last bin takes all
+    beyond) for the figure (:func:`virtual_cavity.analysis.figures.lateness_histogram`)."""
+    a = np.asarray(late_s, dtype=float)
+    if not len(a):
+        nan = float('nan')
+        return {'blocks': 0, 'p50_s': nan, 'p99_s': nan, 'p9999_s': nan, 'max_s': nan,
+                'mean_s': nan, 'over_1ms': 0, 'hist_edges_us': LATENESS_EDGES_US.tolist(),
+                'hist_counts': [0] * (len(LATENESS_EDGES_US) - 1)}
+    q = np.percentile(a, [50, 99, 99.99])
+    us = np.clip(1e6 * a, 0.0, LATENESS_EDGES_US[-1] * 0.999)
+    counts, _ = np.histogram(us, bins=LATENESS_EDGES_US)
+    return {'blocks': int(len(a)), 'p50_s': float(q[0]), 'p99_s': float(q[1]),
+            'p9999_s': float(q[2]), 'max_s': float(a.max()), 'mean_s': float(a.mean()),
+            'over_1ms': int(np.count_nonzero(a > 1e-3)),
+            'hist_edges_us': LATENESS_EDGES_US.tolist(), 'hist_counts': counts.tolist()}
+
+
+#: why a tuner sample published by the real-time loop was never answered (SampleLedger.causes)
+MISSING_CAUSES = ('plant_late', 'tuner_busy', 'dds', 'superseded', 'run_end')
+
+
+class SampleLedger:
+    """What became of each tuner sample of a real-time run, and why the unanswered ones were.
+
+    The real-time loop notes each sample it publishes (:meth:`published`: in which block,
+    whether an earlier sample was still unanswered) and each answer it takes
+    (:meth:`answered`: applied or stale; :meth:`superseded`: an answer overtaken by a newer one
+    before it could be applied).  :meth:`causes` sorts the samples never applied nor answered
+    stale (the run's ``missing``) by cause, in this order of precedence:
+
+    ``superseded``
+        its answer came, but a newer answer came in the same block (only the newest is applied);
+    ``run_end``
+        no later sample was answered either (in flight when the run ended, or the tuner stopped);
+    ``plant_late``
+        the next tuner sample went out in the same block: the plant was late and caught up,
+        so the tuner (which answers only the newest queued sample) saw both at once;
+    ``tuner_busy``
+        an earlier sample was still unanswered when it went out: the tuner was computing, and
+        took a newer sample when it was free;
+    ``dds``
+        it went out on time with nothing unanswered before it, yet neither it nor its answer
+        came back before a later one: lost or delayed in transport (or the tuner node did
+        something else then, e.g. its housekeeping; the cavity node cannot tell these apart).
+
+    Parameters
+    ----------
+    n_samples : int
+        The tuner samples of the run (``ceil(steps / rate_divider)``).
+    div : int
+        The tuner's rate divider [steps]: sample ``i`` is step ``i * div``.
+    """
+
+    def __init__(self, n_samples: int, div: int):
+        self.div = int(div)
+        n = max(1, int(n_samples))
+        self.block = np.full(n, -1, dtype=np.int64)     # the block it went out in (-1: not)
+        self.outstanding = np.zeros(n, dtype=bool)      # an earlier one was unanswered then
+        self.state = np.zeros(n, dtype=np.int8)         # 0 none, 1 applied/stale, 2 superseded
+        self.newest_answered = -1                       # sample index
+
+    def published(self, j: int, block: int, outstanding: bool) -> None:
+        """Sample of step ``j`` went out in block ``block``; ``outstanding``: an earlier
+        sample had no answer yet."""
+        i = j // self.div
+        if i < len(self.block):
+            self.block[i] = block
+            self.outstanding[i] = outstanding
+
+    def answered(self, j: int) -> None:
+        """The answer to the sample of step ``j`` was applied or came stale."""
+        i = j // self.div
+        if i < len(self.state):
+            self.state[i] = 1
+            self.newest_answered = max(self.newest_answered, i)
+
+    def superseded(self, j: int) -> None:
+        """The answer to the sample of step ``j`` came, but a newer one in the same block."""
+        i = j // self.div
+        if i < len(self.state) and self.state[i] == 0:
+            self.state[i] = 2
+            self.newest_answered = max(self.newest_answered, i)
+
+    def causes(self) -> dict[str, int]:
+        """The unanswered published samples by cause (:data:`MISSING_CAUSES`)."""
+        pub = self.block >= 0
+        miss = pub & (self.state != 1)
+        sup = miss & (self.state == 2)
+        rest = miss & ~sup
+        idx = np.arange(len(self.block))
+        end = rest & (idx > self.newest_answered)
+        rest &= ~end
+        nxt = np.append(self.block[1:], -2)
+        late = rest & (nxt == self.block)
+        rest &= ~late
+        busy = rest & self.outstanding
+        return {'plant_late': int(late.sum()), 'tuner_busy': int(busy.sum()),
+                'dds': int((rest & ~busy).sum()), 'superseded': int(sup.sum()),
+                'run_end': int(end.sum())}
 
 
 def replay_schedule(sc, n: int, applied_steps, applied_v, progress=None) -> tuple[Series, int]:
@@ -113,7 +352,7 @@ def replay_schedule(sc, n: int, applied_steps, applied_v, progress=None) -> tupl
         view = Series(ser.ts_s, {f: a[k:k + m] for f, a in ser.data.items()})
         done, code, e = loop.advance_schedule(view, m, steps, vals, e)
         k += done
-        if code != HEALTHY:
+        if code != core.HEALTHY:
             return ser.truncated(k), code
         if progress is not None:
             progress(k)
