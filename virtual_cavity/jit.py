@@ -25,7 +25,8 @@ KERNEL_MODULES = ('virtual_cavity/jit.py', 'virtual_cavity/model/stepcore.py',
                   'virtual_cavity/storage/chunkcore.py', 'virtual_cavity/storage/chunkread.py',
                   'virtual_cavity/sim/blockloop.py', 'virtual_cavity/model/discretise.py',
                   'llrf_controller/drive_limit.py',
-                  'llrf_controller/kernels.py', 'tuner_controller/kernels.py')
+                  'llrf_controller/kernels.py', 'tuner_controller/kernels.py',
+                  'virtual_cavity/ros/rt_publish.py')
 
 
 def _source_hash() -> str:
