@@ -102,7 +102,8 @@ def test_a_report_shows_the_messages_read(run_dir, tmp_path, capsys, monkeypatch
     total = sum(v['count'] for t, v in bag_info(out / 'bag')['topics'].items()
                 if t not in ('/clock', '/cavity/status'))
     assert read and read[-1] == (total, total) and len(read) >= 2
-    assert _counts(err, f'building the series of {out / "bag"}')[-1] == (STEPS, STEPS)
+    # the compiled reader builds the series with numpy in one pass: no row-by-row phase
+    assert not _counts(err, f'building the series of {out / "bag"}')
     assert main(['report', str(out / 'bag'), '--out', str(tmp_path / 'q'), '--no-figures',
                  '--quiet']) == 0
     assert 'reading' not in capsys.readouterr().err
