@@ -256,7 +256,8 @@ def test_quench_in_a_distributed_run_is_detected_published_and_reported(tmp_path
     spinner.start()
     try:
         sc = load_scenario('quench')
-        res, _pids = _run(sc, 0.45, tmp_path, domain)
+        # 45 000 steps: more than the 120 s of the other runs on a loaded 2-core machine
+        res, _pids = _run(sc, 0.45, tmp_path, domain, run_timeout_s=300.0)
     finally:
         stop.set()
         spinner.join(10)
