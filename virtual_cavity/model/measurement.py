@@ -184,6 +184,11 @@ def _polar(mag: float, deg: float) -> complex:
     return complex(mag * math.cos(math.radians(deg)), mag * math.sin(math.radians(deg)))
 
 
+def _w_ext_rad_s(e: ElectricalParams, c: CavityConstants) -> float:
+    """The external coupling rate w_RF / (2 Q_ext) [rad/s] (the forward wave's gain is twice it)."""
+    return 2.0 * math.pi * e.f_rf_hz / (2.0 * c.q_ext)
+
+
 def levels_v(p: MeasurementParams, c: CavityConstants, w_ext_rad_s: float) -> tuple:
     """The probe, forward and reflected levels at the operating point [V]: the field
     ``reference_field_v`` on resonance, its forward wave V0 w_half / (2 w_ext) and the
@@ -213,7 +218,7 @@ def build_constants(p: MeasurementParams, e: ElectricalParams, c: CavityConstant
     ndarray of float
         ``mm``.
     """
-    w_ext = 2.0 * math.pi * e.f_rf_hz / (2.0 * c.q_ext)
+    w_ext = _w_ext_rad_s(e, c)
     mm = np.zeros(MM_SIZE)
     mm[IDEAL] = 1.0 if p.ideal else 0.0
     mm[TS] = ts_s
@@ -292,7 +297,7 @@ def calibration_bias_hz(p: MeasurementParams, e: ElectricalParams, c: CavityCons
     """
     if p.ideal:
         return 0.0
-    w_ext = 2.0 * math.pi * e.f_rf_hz / (2.0 * c.q_ext)
+    w_ext = _w_ext_rad_s(e, c)
     v0, fwd, _ = levels_v(p, c, w_ext)
     a, b = _polar(p.cal_a_mag, p.cal_a_deg), _polar(p.cal_b_mag, p.cal_b_deg)
     rate = -2.0 * w_ext * ((a - 1.0) * fwd + b * (v0 - fwd)) / v0
