@@ -14,6 +14,7 @@ from virtual_cavity.sim.engine import run_inprocess
 from virtual_cavity.sim.realtime import (CATCH_UP_BLOCKS, MISSING_CAUSES, NORMALS_CHUNK,
                                          HeldPiezoLoop, Pacing, SampleLedger, lateness_summary,
                                          replay_schedule, run_with_latency)
+from virtual_cavity.sim.rtblock import BlockCall
 from virtual_cavity.sim.series import Series
 
 
@@ -266,3 +267,26 @@ def test_a_late_loop_catches_up_as_a_periodic_loop_does_not_a_block_at_a_time():
     assert one_by_one == pytest.approx(4e-3 / 54e-6, abs=2)
     assert floor == pytest.approx(4e-3 / 99e-6, abs=1)
     assert floor <= merged <= 1.3 * floor
+
+
+@pytest.mark.parametrize('overrides', [{}, {'measurement.ideal': True}])
+def test_the_block_in_one_call_of_one_argument_gives_advance_at_bit_for_bit(overrides):
+    # rt_block rebuilds run_block's arrays from a table of addresses; blocks of 1-119 steps,
+    # past refills of both streams of normals (scenario 5: random microphonics; the receivers'
+    # noise on, or the ideal chain's fixed block)
+    sc = load_scenario(5, overrides)
+    n = 2 * NORMALS_CHUNK + 537
+    a, b = HeldPiezoLoop(sc, n), HeldPiezoLoop(sc, n)
+    assert a.plant.mi[RANDOM_ON] and a.plant.meas.ideal == bool(overrides)
+    sa, sb = Series.empty(n, sc.plant.ts_s), Series.empty(n, sc.plant.ts_s)
+    call = BlockCall(b, sb)
+    rng = np.random.default_rng(1)
+    k = 0
+    while k < n:
+        m = min(int(rng.integers(1, 120)), n - k)
+        v = 0.01 * (k // 100)
+        assert a.advance_at(sa, k, m, v) == call(k, m, v)
+        k += m
+    assert sa.equal(sb)
+    with pytest.raises(ValueError, match='outside'):
+        call(n - 5, 10, 0.0)

@@ -22,7 +22,8 @@ _ROOT = Path(__file__).resolve().parent.parent
 #: every module with @kernel functions (their callers' caches depend on them)
 KERNEL_MODULES = ('virtual_cavity/jit.py', 'virtual_cavity/model/stepcore.py',
                   'virtual_cavity/storage/chunkcore.py', 'virtual_cavity/storage/chunkread.py',
-                  'virtual_cavity/sim/blockloop.py', 'virtual_cavity/model/discretise.py',
+                  'virtual_cavity/sim/blockloop.py', 'virtual_cavity/sim/rtblock.py',
+                  'virtual_cavity/model/discretise.py',
                   'llrf_controller/drive_limit.py',
                   'llrf_controller/kernels.py', 'tuner_controller/kernels.py')
 

@@ -54,6 +54,7 @@ from virtual_cavity.ros.rt_publish import PublishQueue
 from virtual_cavity.sim.engine import compile_kernels, with_note
 from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
 from virtual_cavity.sim.recording import BlockFeed
+from virtual_cavity.sim.rtblock import BlockCall
 from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import BagError
 from virtual_cavity.threads import (fifo_threads, other_threads_normal, pin_realtime_thread,
@@ -464,6 +465,8 @@ class RealTimeRun:
             self.ser = cav.bag.series
         else:
             self.ser = Series.empty(self.n, self.ts)
+        # the block in one compiled call of one argument (rtblock: 19 against 34 us a block)
+        self.block_call = BlockCall(self.plant_loop, self.ser)
         self.waiter = Waiter(cav.node, cav.reply_subs[1:])
         # the publications, serialised: the tuner's samples at once from this thread (through
         # the queue their latency's p99 doubled: 1.9-2.4 ms against 1.0-1.1 ms at load 4), the
@@ -537,8 +540,7 @@ class RealTimeRun:
         the bag fed.  Ends after the last step or when the plant stops (``out`` says why)."""
         services, poller = self.cav.services, self.cav.services.poller
         tuner, live, pacing, feed = self.tuner, self.live, self.pacing, self.feed
-        advance, has_tuner, cost = self.plant_loop.advance_at, self.has_tuner, self.cost
-        ser = self.ser
+        advance, has_tuner, cost = self.block_call, self.has_tuner, self.cost
         n, d = self.n, self.ser.data
         # what the tuner gets: the LLRF's estimates (the truth stays in the series)
         detuning_hz, half_bw_hz = d['detuning_estimate_hz'], d['half_bandwidth_estimate_hz']
@@ -554,7 +556,7 @@ class RealTimeRun:
                     tuner.take_and_apply(k, now)
                 m = min(pacing.steps_due(k, now), n - k)
                 pc1 = perf()
-                done, code = advance(ser, k, m, tuner.hold)
+                done, code = advance(k, m, tuner.hold)
                 pc2 = perf()
                 pacing.record(k, done, now, now + (pc2 - pc0))
                 if has_tuner:                # the tuner's samples of the block, then the live view
@@ -598,6 +600,7 @@ class RealTimeRun:
         rt = {'block_steps': self.block_steps, 'rate_divider': self.div, 'wall_s': wall,
               'real_time_factor': (self.k * self.ts / wall) if wall > 0 else 0.0,
               'lateness_max_s': pacing.late_max_s, 'blocks_late_over_1ms': pacing.late_1ms,
+              'lateness_max_at_s': pacing.late_max_step * self.ts,
               'tuner_latency': lat, 'answers': dict(counts), 'missing': tuner.missing,
               'missing_by_cause': tuner.ledger.causes(),
               'lateness': lateness_summary(pacing.late_s[:pacing.blocks]),

@@ -225,9 +225,10 @@ class PublishQueue:
 
     def _run(self, publish_fn: int, read_fn: int) -> None:
         self.tid = threading.get_native_id()
-        # both kernels loaded now, not at the first message: a queue message of no bytes,
-        # a loop told to stop
-        enqueue(self.hdr, self.data, self.ctl, 0, np.zeros(0, np.uint8))
+        # both kernels loaded now, not at the first message: a queue message of no bytes (read
+        # only, as the loop's np.frombuffer of bytes: another type would compile again, 12 ms
+        # at the run's first block), a loop told to stop
+        enqueue(self.hdr, self.data, self.ctl, 0, np.frombuffer(b'', np.uint8))
         self.ctl[:] = 0
         stop = np.zeros_like(self.ctl)
         stop[STOP] = 1

@@ -100,8 +100,9 @@ def run_block(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, offset
     return n, core.HEALTHY
 
 
-#: run_block called, not inlined: its 36 arguments reach numba as *args (jit.outlined)
-_run_block = outlined(run_block)
+#: run_block called, not inlined, for the kernels that call it with its 41 arguments: they
+#: reach numba as *args (jit.outlined)
+run_block_called = outlined(run_block)
 
 
 @kernel
@@ -133,7 +134,7 @@ def run_schedule(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total, off
             m = edges[e] - k
         rows = normals[done:] if per_step else normals
         noise = mnoise[done:] if noise_per_step else mnoise
-        got, code = _run_block(mf, mi, sf, si, rec, rows, mm, ms, noise, inj, n_total, offset0,
+        got, code = run_block_called(mf, mi, sf, si, rec, rows, mm, ms, noise, inj, n_total, offset0,
                               llrf_kind, lp, ls, tp, tst, rate_divider, 1, hold, cp, cs,
                               t_a[done:], probe[done:], fwd[done:], refl[done:], drive[done:],
                               det_a[done:], lor_a[done:], mic_a[done:], pz_a[done:],

@@ -49,19 +49,34 @@ class _Ahead:
 
     def __init__(self, draw, on: bool):
         self.draw, self.on = draw, on
-        self.buf = draw(0)
+        self.buf = draw(0 if on else 1)
         self.pos = 0
+        self._base = self.buf.ctypes.data     # (an attribute that costs 3 us: taken once)
 
     def __call__(self, m: int):
         if not self.on:
             return self.draw(m)
-        if self.pos + m > len(self.buf):
-            rest = self.buf[self.pos:]
-            self.buf = np.concatenate([rest, self.draw(max(m, NORMALS_CHUNK))])
-            self.pos = 0
+        self._refill(m)
         out = self.buf[self.pos:self.pos + m]
         self.pos += m
         return out
+
+    def _refill(self, m: int) -> None:
+        if self.pos + m > len(self.buf):
+            rest = self.buf[self.pos:]
+            self.buf = np.ascontiguousarray(np.concatenate([rest, self.draw(max(m, NORMALS_CHUNK))]))
+            self.pos = 0
+            self._base = self.buf.ctypes.data
+
+    def take(self, m: int) -> tuple[int, int, int]:
+        """As a call, for :class:`~virtual_cavity.sim.rtblock.BlockCall`: the rows' address,
+        rows and columns (off: the fixed block of the draw)."""
+        if not self.on:
+            return self._base, self.buf.shape[0], self.buf.shape[1]
+        self._refill(m)
+        addr = self._base + self.pos * self.buf.strides[0]
+        self.pos += m
+        return addr, m, self.buf.shape[1]
 
 
 class HeldPiezoLoop:
@@ -162,6 +177,8 @@ class Pacing:
         Monotonic time of step 0 [s].
     late_max_s : float
         The largest lateness of a block against its due time [s].
+    late_max_step : int
+        The first step of that block.
     late_1ms : int
         Blocks that started more than 1 ms late.
     late_s : numpy.ndarray
@@ -175,6 +192,7 @@ class Pacing:
         self.block_steps = max(1, int(block_steps))
         self.t0 = time.monotonic()
         self.late_max_s = 0.0
+        self.late_max_step = 0            # the first step of the latest block
         self.late_1ms = 0
         self.late_s = np.zeros(max(1, int(n_blocks)), dtype=np.float32)
         self.blocks = 0
@@ -216,6 +234,7 @@ class Pacing:
                 b += 1
             if lateness > self.late_max_s:
                 self.late_max_s = lateness
+                self.late_max_step = k + i * B
             if lateness > 1e-3:
                 self.late_1ms += 1
         self.blocks = b
