@@ -39,13 +39,16 @@ import gc
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
+from rclpy import signals as rclpy_signals
 
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.model import stepcore as core
@@ -101,17 +104,13 @@ def tight_timers() -> str:
 
 
 def undo_realtime_os(state: dict[str, str]) -> None:
-    """Back to SCHED_OTHER and no memory lock, where :func:`try_realtime_os` put them in force
-    (``state`` is what it returned)."""
+    """Back to SCHED_OTHER where :func:`try_realtime_os` put it in force (``state`` is what it
+    returned).  The memory lock stays until the process ends: munlockall took 0.32 s after a
+    run here (the run's series is locked), when a Ctrl-C is to stop every node within 2 s."""
     if state.get('sched_fifo', '').startswith('on'):
         try:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         except OSError:
-            pass
-    if state.get('mlockall') == 'on':
-        try:
-            ctypes.CDLL(None).munlockall()
-        except (OSError, AttributeError):
             pass
 
 
@@ -126,9 +125,9 @@ def realtime_os(priority: int, lock_memory: bool) -> Iterator[dict[str, str]]:
     would hold back the answers it receives and the locks the loop's publications take), the
     start-up's objects frozen out of the garbage collector (``gc.freeze``) and a GIL switch
     interval of 100 us (a thread that wants the GIL, this loop after its sleep, gets it within
-    100 us, not 5 ms, from the bag writer thread).  After: the garbage collector enabled and
-    unfrozen (the loop disables it), the CPU affinity, the scheduling and the memory lock
-    undone, the switch interval restored.
+    100 us, not 5 ms).  After: the garbage collector enabled and unfrozen (the loop disables
+    it), the CPU affinity and the scheduling undone (the memory lock kept:
+    :func:`undo_realtime_os`), the switch interval restored.
 
     Parameters
     ----------
@@ -164,6 +163,33 @@ def realtime_os(priority: int, lock_memory: bool) -> Iterator[dict[str, str]]:
         undo_realtime_os(state)
         if switch0 is not None:
             sys.setswitchinterval(switch0)
+
+
+@contextmanager
+def stop_signals() -> Iterator[list]:
+    """SIGINT and SIGTERM noted in the yielded list (the loop looks at it at every block)
+    instead of rclpy's handlers inside the ``with`` block, rclpy's again after it.
+
+    rclpy's handler shuts the context down from a thread of its own, and the loop learned of
+    it when a publication failed: 0.84 s after the SIGINT at load 4 here (Ctrl-C is to stop
+    every node within 2 s).  A Python handler runs in the loop's thread at once; the context
+    stays up, so the final status still goes out.  Outside the main thread nothing changes
+    (the list stays empty).
+    """
+    got: list = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    options = rclpy_signals.get_current_signal_handlers_options()
+    rclpy_signals.uninstall_signal_handlers()
+    old = {s: signal.signal(s, lambda signum, _frame: got.append(signum))
+           for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield got
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        rclpy_signals.install_signal_handlers(options)
 
 
 def latency_stats(latency_s) -> dict[str, float]:
@@ -487,6 +513,7 @@ class RealTimeRun:
         self.cost = [0.0, 0.0, 0.0]      # wall time in: answers, plant + RF loop, publishing [s]
         self.k = self.blocks = 0
         self.rt_os: dict[str, str] = {}
+        self.signals: list = []          # SIGINT/SIGTERM during the loop (stop_signals)
 
     def discover(self) -> None:
         """Wait for the controllers' endpoints (status ``waiting``) and say what will run."""
@@ -517,7 +544,8 @@ class RealTimeRun:
                 gc.disable()
                 cpu0 = time.process_time()
                 self.tuner.start(self.pacing.start())
-                self.loop(out)
+                with stop_signals() as self.signals:
+                    self.loop(out)
                 out.wall_s = time.monotonic() - self.pacing.t0
                 self.sender.close()
                 out.cpu_s = time.process_time() - cpu0
@@ -545,10 +573,13 @@ class RealTimeRun:
         # what the tuner gets: the LLRF's estimates (the truth stays in the series)
         detuning_hz, half_bw_hz = d['detuning_estimate_hz'], d['half_bandwidth_estimate_hz']
         perf, flush = time.perf_counter, self.sender.flush
+        signals = self.signals
         k = block = 0
         try:
             while k < n:
                 now = pacing.wait_for(k)
+                if signals:                  # SIGINT/SIGTERM (stop_signals)
+                    raise KeyboardInterrupt
                 pc0 = perf()
                 if now >= poller.t_next:     # the parameter services, every 50 ms at most
                     services.idle(k, now)
