@@ -23,6 +23,8 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
+        # ros2 launch virtual_cavity virtual_cavity.launch.py (docs/launch.md)
+        ('share/' + package_name + '/launch', sorted(glob('launch/*.launch.py'))),
         # the Foxglove layout of a recorded run (README, "Recordings")
         ('share/' + package_name + '/foxglove', sorted(glob('docs/foxglove/*.json'))),
     ],
@@ -44,7 +46,9 @@ setup(
     extras_require={
         'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
         'test': ['pytest>=7', 'hypothesis>=6', 'ruff>=0.6', 'colcon-core', 'colcon-ros',
-                 'colcon-python-setup-py', 'dask[distributed]>=2024.1', 'pyarrow>=14'],
+                 'colcon-python-setup-py', 'dask[distributed]>=2024.1', 'pyarrow>=14',
+                 # test_bag_content: another reader of the bags
+                 'rosbags>=0.10'],
         # vcav sweep --scheduler (a Dask cluster or LocalCluster)
         'sweep': ['dask[distributed]>=2024.1', 'pyarrow>=14'],
     },

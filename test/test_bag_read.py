@@ -67,6 +67,7 @@ def compiled_only(monkeypatch):
     monkeypatch.setattr(C, '_general_file', refuse)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('compression', [None, 'zstd', 'lz4'])
 def test_compiled_series_equals_the_general_path_bit_for_bit(tmp_path, compression, monkeypatch):
     _record(tmp_path / 'bag', compression=compression, k0=11)
@@ -86,6 +87,7 @@ def test_compiled_series_equals_the_general_path_bit_for_bit(tmp_path, compressi
     assert np.array_equal(_bits(fast.piezo_v[1:]), _bits(src.piezo_v[1 + (i - 1) // 3 * 3]))
 
 
+@pytest.mark.slow
 def test_columns_equal_mcap_ros2_decoding(tmp_path, compiled_only):
     """The columns against mcap's reader and mcap_ros2's decoder (independent of wire.cdr)."""
     _record(tmp_path / 'bag', n=1500, compression='zstd')
@@ -104,6 +106,7 @@ def test_columns_equal_mcap_ros2_decoding(tmp_path, compiled_only):
         assert c.frame_id == ref[0][5]
 
 
+@pytest.mark.slow
 def test_a_second_storage_file_and_a_real_time_recording(tmp_path, compiled_only):
     """Two files (the second one's /cavity/detuning replaces the first's at its stamps, as the
     general path's last message wins) and /cavity/piezo_applied (held piezo of a real-time
@@ -123,10 +126,13 @@ def test_a_second_storage_file_and_a_real_time_recording(tmp_path, compiled_only
             w.write(T.DETUNING, encode_vector3_stamped(0, k * dt, 'detuning', -k, 0, 0), k * dt)
     add_storage_file(tmp_path / 'bag', tmp_path / 'x')
     ser = _assert_same_series(tmp_path / 'bag')
-    assert ser.detuning_hz[3] == -3 and ser.detuning_hz[10] == -10
+    # /cavity/detuning carries the estimate (the truth is formed from the parts)
+    assert ser.detuning_estimate_hz[3] == -3 and ser.detuning_estimate_hz[10] == -10
+    assert ser.half_bandwidth_estimate_hz[3] == 0.0
     assert ser.piezo_v[39] == 0.5 and ser.piezo_v[40] == 2.0 and ser.piezo_v[97] == 3.0
 
 
+@pytest.mark.slow
 def test_a_recovered_bag(tmp_path, compiled_only):
     _record(tmp_path / 'bag', n=4000)
     mcap = tmp_path / 'bag' / 'bag_0.mcap'

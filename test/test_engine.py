@@ -51,6 +51,7 @@ def test_open_loop_variant_keeps_the_seed_and_opens_the_tuner():
     assert np.all(res.series.piezo_v == 0.0)
 
 
+@pytest.mark.slow
 def test_cli_run_writes_outputs(tmp_path, capsys):
     out = tmp_path / 'run'
     rc = main(['run', '1', '--engine', 'inprocess', '--duration', '0.02', '--out', str(out), '--quiet'])
@@ -73,6 +74,7 @@ def test_cli_bad_input_exit_2_names_key(tmp_path, capsys):
     assert 'electrical.ql = -5: expected a number in 1e5 .. 1e9' in err
 
 
+@pytest.mark.slow
 def test_cli_unstable_exit_3(tmp_path):
     rc = main(['run', '1', '--engine', 'inprocess', '--duration', '0.02', '--out', str(tmp_path), '--quiet',
                '--no-figures', '--no-open-loop', '--set', 'llrf_node.kp=1e-3'])
@@ -80,12 +82,14 @@ def test_cli_unstable_exit_3(tmp_path):
     assert json.loads((tmp_path / 'metrics.json').read_text())['status'] == 'unstable'
 
 
+@pytest.mark.slow
 def test_vcav_help_is_installed():
     r = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', '--help'],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and 'scenario' in r.stdout and 'exit status' in r.stdout
 
 
+@pytest.mark.slow
 def test_long_run_path_streams_metrics_and_keeps_a_decimated_series(tmp_path, monkeypatch):
     """Above LONG_RUN_SAMPLES the series is decimated; the streamed metrics equal full ones."""
     from virtual_cavity.cli import run as cli_run
@@ -126,6 +130,7 @@ def _saturation_steps(pattern):
     return None
 
 
+@pytest.mark.slow
 def test_saturation_rule_is_a_sliding_window():
     """More than 20 ms worth of steps (2000) at a piezo limit within the last 60 ms: a piezo held
     at its limit is caught after 20 ms, a limit cycle at the limit 49 % of the time (periods of

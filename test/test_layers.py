@@ -6,13 +6,14 @@ level or inside a function):
     virtual_cavity (version), virtual_cavity.jit, virtual_cavity.threads (one BLAS thread),
     virtual_cavity.wire (CDR codec, stamps)
     virtual_cavity.model        the physics
+    virtual_cavity.control      what both controller packages use (the PI's gains, ESO helpers)
     llrf_controller, tuner_controller   the controllers (not their node modules)
     virtual_cavity.lockstep     the lockstep protocol and the topic contract
     virtual_cavity.storage      CDR, MCAP/rosbag2 I/O
     virtual_cavity.sim          configuration, engines, series (and series <-> bag)
     virtual_cavity.analysis     metrics, loop analysis, calibration, figures
     virtual_cavity.ros, llrf_controller.node, tuner_controller.node   the ROS 2 nodes
-    virtual_cavity.launch       process orchestration
+    virtual_cavity.orchestration  process orchestration (a run or a replay as processes)
     virtual_cavity.paper        the reproduction
     virtual_cavity.cli          the command line
 """
@@ -28,19 +29,20 @@ PACKAGES = ('virtual_cavity', 'llrf_controller', 'tuner_controller')
 LAYERS = [
     ('virtual_cavity', 'virtual_cavity.jit', 'virtual_cavity.threads', 'virtual_cavity.wire'),
     ('virtual_cavity.model',),
+    ('virtual_cavity.control',),
     ('llrf_controller', 'tuner_controller'),
     ('virtual_cavity.lockstep',),
     ('virtual_cavity.storage',),
     ('virtual_cavity.sim',),
     ('virtual_cavity.analysis',),
     ('virtual_cavity.ros', 'llrf_controller.node', 'tuner_controller.node'),
-    ('virtual_cavity.launch',),
+    ('virtual_cavity.orchestration',),
     ('virtual_cavity.paper',),
     ('virtual_cavity.cli',),
 ]
 #: the layers whose modules may import rclpy and the ROS message packages
 ROS_LAYERS = ('virtual_cavity.ros', 'llrf_controller.node', 'tuner_controller.node',
-              'virtual_cavity.launch')
+              'virtual_cavity.orchestration')
 ROS_MODULES = ('rclpy', 'rosgraph_msgs', 'geometry_msgs', 'std_msgs', 'builtin_interfaces',
                'rosidl_runtime_py', 'rosbag2_py')
 
@@ -102,6 +104,7 @@ def own(name: str, known) -> str:
     return name
 
 
+@pytest.mark.slow
 def test_every_import_goes_down_the_layers():
     known = modules()
     bad = []
@@ -117,6 +120,24 @@ def test_every_import_goes_down_the_layers():
     assert not bad, '\n'.join(bad)
 
 
+def test_the_controller_packages_import_neither_each_other_nor_the_engines():
+    """What both controller packages use is below them (virtual_cavity.control); neither
+    imports its sibling, and a node module imports no engine (virtual_cavity.sim)."""
+    known = modules()
+    bad = []
+    for mod, path in known.items():
+        pkg = mod.split('.')[0]
+        if pkg not in ('llrf_controller', 'tuner_controller'):
+            continue
+        sibling = 'tuner_controller' if pkg == 'llrf_controller' else 'llrf_controller'
+        for name, line, _ in imports(path, mod):
+            target = own(name, known)
+            if target.split('.')[0] == sibling or target.startswith('virtual_cavity.sim.engine'):
+                bad.append(f'{path.relative_to(ROOT)}:{line}: {mod} imports {target}')
+    assert not bad, '\n'.join(bad)
+
+
+@pytest.mark.slow
 def test_no_import_cycles():
     known = modules()
     graph = {m: set() for m in known}
@@ -144,6 +165,7 @@ def test_no_import_cycles():
     assert not cycles, '\n'.join(' -> '.join(c) for c in cycles)
 
 
+@pytest.mark.slow
 def test_rclpy_only_in_the_node_and_launch_layers():
     known = modules()
     bad = []
@@ -170,6 +192,7 @@ print('imported', len(%r))
 '''
 
 
+@pytest.mark.slow
 def test_every_layer_below_the_nodes_imports_without_rclpy():
     known = modules()
     below = [m for m in known

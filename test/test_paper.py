@@ -23,7 +23,7 @@ from virtual_cavity.paper import reproduction as P
 from virtual_cavity.sim.engine import run_inprocess
 from virtual_cavity.model.mechanics import Mechanics, piezo_frequency_response
 from virtual_cavity.model.piezo import PiezoActuator
-from virtual_cavity.sim.engine import tuner_plant_info
+from tuner_controller import tuner_plant_info
 
 TS = 1e-5
 
@@ -32,6 +32,7 @@ TS = 1e-5
 # the linear model is the simulator's model
 
 
+@pytest.mark.slow
 def test_piezo_path_state_space_equals_the_simulated_mechanics():
     p = P.paper_scenario(1).plant
     mech = Mechanics(p.mechanics, p.piezo, p.ts_s, 0.0)
@@ -57,6 +58,7 @@ def test_piezo_path_response_fast_form_generic_form_and_continuous_agree():
     assert np.max(np.abs(fast - cont) / np.abs(cont)) < 1e-3      # ZOH aliasing neglected
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('scenario', [1, 3, 5])
 def test_feedback_law_state_space_equals_the_controller_objects(scenario):
     """PI, ADRC (ESO with the applied voltage as input) and PI + AFF (LMS as an LTI resonator)."""
@@ -85,6 +87,7 @@ def test_injection_loop_with_zero_injection_is_the_engine():
 # linear results quoted in the report
 
 
+@pytest.mark.slow
 def test_tuner_pi_loop_margins_and_the_mode3_anti_resonance():
     lp = la.tuner_loop(P.paper_scenario(1))
     m = lp.margins()
@@ -106,6 +109,7 @@ def test_tuner_pi_stationary_suppression_is_about_2_not_5():
     assert opened / closed == pytest.approx(2.23, abs=0.05)
 
 
+@pytest.mark.slow
 def test_tuner_adrc_paper_parameters_stable_and_delay_barely_matters():
     with_d = la.tuner_loop(P.paper_scenario(3))
     no_d = la.tuner_loop(P.paper_scenario(3, P.NO_DELAY))
@@ -113,6 +117,7 @@ def test_tuner_adrc_paper_parameters_stable_and_delay_barely_matters():
     assert no_d.stationary_rms_hz() == pytest.approx(with_d.stationary_rms_hz(), rel=0.03)
 
 
+@pytest.mark.slow
 def test_fast_tuner_adrc_is_unstable_fast_with_the_delay_slow_without():
     fast = P.adrc_overrides(P.FAST_FO_HZ, P.FAST_KC_HZ)
     g_d = math.log(la.tuner_loop(P.paper_scenario(4, fast)).spectral_radius) / TS
@@ -121,6 +126,7 @@ def test_fast_tuner_adrc_is_unstable_fast_with_the_delay_slow_without():
     assert 0 < g_n < 30
 
 
+@pytest.mark.slow
 def test_rf_loop_margins():
     sc = P.paper_scenario(1)
     pi, adrc = la.rf_loop(sc, 'pi').summary(), la.rf_loop(sc, 'adrc').summary()
@@ -153,6 +159,7 @@ def runs():
     return P.run_all(todo, 2), specs
 
 
+@pytest.mark.slow
 def test_p3b_pi_tuner_suppression_of_the_microphonics_is_2p5_not_5(runs):
     R, specs = runs
     ws = {k: P.window_stats(R, k, 80.0) for k in ('ol_pi', 's1')}
@@ -166,6 +173,7 @@ def test_p3b_pi_tuner_suppression_of_the_microphonics_is_2p5_not_5(runs):
     assert sup == pytest.approx(lo['window_total_rms_hz'] / l1['window_total_rms_hz'], rel=0.15)
 
 
+@pytest.mark.slow
 def test_start_up_closing_the_tuner_at_flat_top_leaves_no_transient(runs):
     R, _ = runs
     ws = P.window_stats(R, 's1', 80.0)
@@ -173,6 +181,7 @@ def test_start_up_closing_the_tuner_at_flat_top_leaves_no_transient(runs):
     assert ws['transient_rms'] < 0.15                # Hz, against 1.7 Hz of microphonics
 
 
+@pytest.mark.slow
 def test_p3c_measured_bandwidth_agrees_with_the_linear_model(runs):
     R, specs = runs
     inj = P.injection_signal(len(R['s1']['det_full']), TS)
@@ -189,6 +198,7 @@ def test_p3c_measured_bandwidth_agrees_with_the_linear_model(runs):
     assert np.max(np.abs(d_db)) < 0.5
 
 
+@pytest.mark.slow
 def test_p4_aff_reduces_the_80_hz_line_by_more_than_20_db(runs):
     R, _ = runs
     l2 = R['s2']['metrics']['line_amplitude_hz']
@@ -197,6 +207,7 @@ def test_p4_aff_reduces_the_80_hz_line_by_more_than_20_db(runs):
     assert l2 == pytest.approx(0.66, rel=0.1)         # |S(80 Hz)| x 2 Hz of the PI alone
 
 
+@pytest.mark.slow
 def test_p1_adrc_final_phase_error_below_0p01_deg_and_below_pi(runs):
     R, _ = runs
     ph_adrc = R['s2']['metrics']['phase_error_deg_rms']
@@ -204,6 +215,7 @@ def test_p1_adrc_final_phase_error_below_0p01_deg_and_below_pi(runs):
     assert ph_adrc < R['s5']['metrics']['phase_error_deg_rms'] * 1.5
 
 
+@pytest.mark.slow
 def test_p1_filling_adrc_settles_faster_amplitude_error_small(runs):
     R, _ = runs
     f1, f2 = R['fill_s1']['fill'], R['fill_s2']['fill']
@@ -216,6 +228,7 @@ def test_p1_filling_adrc_settles_faster_amplitude_error_small(runs):
         assert np.sqrt(np.mean(f['amp'][t >= 3e-3] ** 2)) < 1e-3
 
 
+@pytest.mark.slow
 def test_p2_adrc_tuner_leaves_the_filling_alone_pi_tuner_does_not(runs):
     R, _ = runs
 
@@ -226,6 +239,7 @@ def test_p2_adrc_tuner_leaves_the_filling_alone_pi_tuner_does_not(runs):
     assert rel('fill_s1', 'fill_ol_pi') > 0.3         # the PI tuner saturates at zero field
 
 
+@pytest.mark.slow
 def test_p6_fast_tuner_adrc_detected_unstable_without_piezo_limits(runs):
     R, _ = runs
     assert R['fast_s4_wide']['status'] == 'unstable'
@@ -235,6 +249,7 @@ def test_p6_fast_tuner_adrc_detected_unstable_without_piezo_limits(runs):
     assert R['fast_s4']['saturated_samples'] > 0.02 / TS * 0.5
 
 
+@pytest.mark.slow
 def test_p6_limit_cycle_is_unstable_with_both_rf_controllers(runs):
     """The raised-gain tuner ADRC with RF ADRC (scenario 3), at its +-200 V limits about half
     of the time, is reported unstable by the sliding-window saturation check, as with RF PI
@@ -244,6 +259,7 @@ def test_p6_limit_cycle_is_unstable_with_both_rf_controllers(runs):
     assert R['fast_s3']['stopped_at_s'] < 0.3
 
 
+@pytest.mark.slow
 def test_p1_with_the_default_amplifier_does_not_fill(runs):
     """The step filling asks 2.7 MW (PI) / 1.07 MW (ADRC) of an ideal amplifier; with the
     default plant's 3.8 kW one the forward power stays at or below 3.8 kW and the field far
@@ -260,6 +276,7 @@ def test_p1_with_the_default_amplifier_does_not_fill(runs):
     assert R['fill_s1']['status'] == 'completed'        # an ideal amplifier is never compressed
 
 
+@pytest.mark.slow
 def test_vcav_paper_writes_the_report_and_figures(tmp_path, capsys):
     """End to end with very short runs (the numbers are meaningless at 50 ms, the pipeline is
     what is tested): report with the claims table P1-P7, the figures, small PNGs; a line per

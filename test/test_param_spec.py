@@ -80,6 +80,7 @@ def test_just_outside_the_range_is_refused_the_bounds_and_default_are_admitted(k
 SHIPPED = sorted((ROOT / 'config').glob('scenario*.yaml'))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('path', SHIPPED, ids=[p.name for p in SHIPPED])
 def test_every_shipped_scenario_loads_without_a_warning(path):
     warnings = []
@@ -88,6 +89,7 @@ def test_every_shipped_scenario_loads_without_a_warning(path):
     load_scenario(path, strict=True)
 
 
+@pytest.mark.slow
 def test_the_shipped_sweep_spec_loads_and_ordinary_mistuning_runs():
     from virtual_cavity.sim.sweep import load_spec
 
@@ -143,6 +145,7 @@ def test_vcav_run_checks_duration_and_seed_with_the_scenario(kw, line):
     assert str(e.value) == line
 
 
+@pytest.mark.slow
 def test_a_parameter_the_algorithm_does_not_use_is_a_warning_naming_it(capsys):
     from virtual_cavity.cli.run import _load
 
@@ -245,6 +248,7 @@ def test_check_overrides_names_the_option_before_a_scenario_is_read():
                             'in 1e5 .. 1e8')
 
 
+@pytest.mark.slow
 def test_vcav_run_refuses_the_114_s_delay_before_anything_starts(tmp_path):
     """The command line itself (distributed engine, the default): exit 2, one line, no output."""
     import subprocess
@@ -260,6 +264,7 @@ def test_vcav_run_refuses_the_114_s_delay_before_anything_starts(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_a_resolved_parameter_file_lists_every_parameter_without_a_warning(tmp_path):
     """params.yaml of a run lists every parameter (llrf_node.kp of an ADRC loop included):
     re-running it warns of nothing, even with --strict; a hand-written file does warn."""
@@ -276,6 +281,7 @@ def test_a_resolved_parameter_file_lists_every_parameter_without_a_warning(tmp_p
     assert any(w.startswith(f'{g}: llrf_node.kp has no effect') for w in warnings), warnings
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('argv,line', [
     (['--duration', '-1'], '--duration -1: /**.run.duration_s = -1: expected seconds in 1e-6 .. 1e6'),
     (['--duration', '0'], '--duration 0: /**.run.duration_s = 0: expected seconds in 1e-6 .. 1e6'),
@@ -292,11 +298,12 @@ def test_vcav_paper_refuses_a_bad_duration_before_anything_runs(argv, line, tmp_
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_vcav_replay_names_an_override_the_node_does_not_use(tmp_path, capsys, monkeypatch):
     """Scenario 5's RF loop is ADRC: a replay into llrf with --set llrf_node.kp warns (the
     recording's resolved parameters do not), before anything starts."""
     from virtual_cavity import cli
-    from virtual_cavity.launch import replay
+    from virtual_cavity.cli import replay
 
     run = tmp_path / 'run'
     assert cli.main(['run', '5', '--engine', 'inprocess', '--duration', '0.002', '--out', str(run),
@@ -312,6 +319,7 @@ def test_vcav_replay_names_an_override_the_node_does_not_use(tmp_path, capsys, m
                    'out by the test']
 
 
+@pytest.mark.slow
 def test_the_measurement_chain_is_declared_and_its_filter_below_nyquist():
     """The front end's 17 parameters are declarations like every other (range, unit, use); the
     one condition between values left is the estimator's low pass below the Nyquist
@@ -331,3 +339,67 @@ def test_the_measurement_chain_is_declared_and_its_filter_below_nyquist():
     sc = load_scenario(1, {'measurement.ideal': True})
     assert [k for k, _ in C.unused_parameters(sc, ['measurement.cal_a_mag', 'measurement.ideal'])] \
         == ['/**.measurement.cal_a_mag']
+
+
+RUNTIME = [('controller', 'ControllerNodeParams'), ('cavity_node', 'CavityNodeParams'),
+           ('player_node', 'PlayerNodeParams'), ('recorder_node', 'RecorderNodeParams')]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('section,name', RUNTIME)
+def test_the_nodes_runtime_parameters_are_declared_once(section, name):
+    """The nodes' defaults, param_info's descriptors and docs/parameters.md are the
+    declarations of virtual_cavity.sim.node_params: every number with a range, nothing
+    written twice."""
+    from virtual_cavity.sim import node_params as NP
+
+    cls = getattr(NP, name)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        spec = f.metadata[PS.KEY]
+        if hints[f.name] in (int, float):
+            assert spec.lo is not None and spec.hi is not None, (name, f.name)
+        pi = PI.info(section, f.name)
+        assert (pi.unit, pi.text, pi.range_text(), (pi.lo, pi.hi)) == (
+            spec.unit, spec.text, spec.range_text(), spec.hull()), f.name
+        assert not spec.live
+        assert spec.admits(PS.defaults(cls)[f.name]), f.name
+        assert f'| `{f.name}` |' in PI.markdown()
+
+
+def test_the_nodes_take_their_defaults_from_the_declarations():
+    pytest.importorskip('rclpy')
+    from virtual_cavity.ros import cavity_node, common_node, player_node, recorder_node
+    from virtual_cavity.sim import node_params as NP
+
+    assert cavity_node.OWN_PARAMETERS == PS.defaults(NP.CavityNodeParams)
+    assert cavity_node.CavityNode.PARAMS is NP.CavityNodeParams
+    assert player_node.OWN_PARAMETERS == PS.defaults(NP.PlayerNodeParams)
+    assert recorder_node.OWN_PARAMETERS == PS.defaults(NP.RecorderNodeParams)
+    assert common_node.ControllerNode.OWN == PS.defaults(NP.ControllerNodeParams)
+    # what the nodes had by hand before (an independent statement of a few)
+    assert cavity_node.OWN_PARAMETERS['controllers'] == ['llrf', 'tuner']
+    assert (cavity_node.OWN_PARAMETERS['reply_timeout_s'], cavity_node.OWN_PARAMETERS[
+        'bag_block_steps'], recorder_node.OWN_PARAMETERS['engine']) == (10.0, 2048, 'distributed')
+
+
+def test_a_runtime_value_out_of_range_is_named_with_unit_and_range():
+    """What check_minimum did by hand (> 0, >= 0, finite, >= 1), from the declarations."""
+    from virtual_cavity.sim import node_params as NP
+
+    c = NP.CavityNodeParams
+    ok = PS.defaults(c)
+    assert PS.outside(c, ok) == '' and PS.outside(c, {}) == ''
+    assert PS.outside(c, ok | {'reply_timeout_s': 0.0}) == (
+        "parameter 'reply_timeout_s' = 0.0: expected seconds in 0.001 .. 1e6")
+    assert PS.outside(c, ok | {'linger_s': math.inf}) == (
+        "parameter 'linger_s' = inf: expected seconds in 0 .. 1e6")
+    assert PS.outside(c, ok | {'resend_s': math.nan}).startswith("parameter 'resend_s' = nan")
+    assert PS.outside(c, ok | {'check_every': 0}) == (
+        "parameter 'check_every' = 0: expected a whole number in 1 .. 1000000000 steps")
+    assert PS.outside(c, ok | {'tuner_lead_steps': -2}).startswith("parameter 'tuner_lead_steps'")
+    assert PS.outside(c, ok | {'tuner_lead_steps': -1}) == ''
+    r = NP.RecorderNodeParams
+    assert PS.outside(r, {'ts_s': 0.0}) == ''                      # 0: from the files
+    assert PS.outside(r, {'ts_s': 1.0}) == ("parameter 'ts_s' = 1.0: expected seconds in 0 or "
+                                            "1e-8 .. 0.001")

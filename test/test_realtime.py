@@ -18,6 +18,7 @@ from virtual_cavity.sim.rtblock import BlockCall
 from virtual_cavity.sim.series import Series
 
 
+@pytest.mark.slow
 def test_the_tuners_own_answers_as_a_schedule_give_the_inprocess_run_bit_for_bit():
     # in-process, the tuner's answer of sample k acts from step k on: that schedule, replayed
     # through the held-piezo loop, must be the same run
@@ -34,6 +35,7 @@ def test_the_tuners_own_answers_as_a_schedule_give_the_inprocess_run_bit_for_bit
     assert not np.array_equal(late.probe, ref.probe)
 
 
+@pytest.mark.slow
 def test_block_lengths_do_not_change_the_arithmetic():
     # the live loop: blocks of 7 steps, the newest command applied at a block's start; the
     # replay of that effective schedule in one pass is the same run, bit for bit
@@ -98,6 +100,7 @@ def test_delayed_command_multiplies_the_response_by_z_to_the_minus_q():
     assert np.allclose(got, ss_response(sys, f) * z ** -4, rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_the_loop_analysis_predicts_the_latency_the_real_time_tuner_loop_can_take():
     """The scenario 'realtime' (tuner PI at 1 kHz): the linearised loop at the tuner's rate
     becomes unstable at a latency L_c; the in-process real-time loop with a constant latency
@@ -118,6 +121,7 @@ def test_the_loop_analysis_predicts_the_latency_the_real_time_tuner_loop_can_tak
     assert code != HEALTHY and len(ser) < 1200000, (code, len(ser))
 
 
+@pytest.mark.slow
 def test_the_delay_aware_tuner_of_realtime_dadrc_holds_latencies_that_break_the_pi():
     """config/scenario_realtime_dadrc.yaml: at 8 ms of latency (3.5 x the limit of the PI of
     'realtime') the linearised loop is stable and the in-process real-time loop stays bounded,

@@ -59,8 +59,6 @@ def test_amplifier_output_is_its_am_am_curve(p_smooth):
                 else 3800.0 * math.tanh(x) ** 2)
         assert got == pytest.approx(want, rel=1e-12), x
         assert cmath.phase(s.forward) == pytest.approx(0.7, abs=1e-12)   # the phase is kept
-        ref = Amplifier(amp, p.ts_s, u_sat).push(u)                         # the dense reference
-        assert abs(ref - s.drive) <= 1e-15 * abs(ref)
     # 4 % power compression (0.18 dB) at the CW operating point (u = 0.368, 1.14 kW), p = 2
     if p_smooth == 2.0:
         x = 0.3679 / u_sat
@@ -78,6 +76,29 @@ def test_amplifier_latency_delays_the_drive_by_whole_samples():
     assert seen == [0, 0, 0, 0.1, 0.2, 0.30000000000000004, 0.4, 0.5]
 
 
+@pytest.mark.slow
+def test_amplifier_is_delay_then_low_pass_then_rapp():
+    """The one amplifier kernel, run by Amplifier: a random drive through 2 samples of latency,
+    a 50 kHz first-order low pass (y_k = a y_k-1 + (1 - a) x_k-2, a = exp(-2 pi B Ts)) and the
+    Rapp curve (p = 2), against that recursion written here in complex arithmetic (1e-13)."""
+    ts, lat, bw, sat, p_smooth = 1e-5, 2, 5e4, 0.4, 2.0
+    amp = Amplifier(AmplifierParams(bandwidth_hz=bw, saturation=sat, rapp_smoothness=p_smooth,
+                                    latency_samples=lat), ts)
+    rng = np.random.default_rng(3)
+    x = rng.normal(scale=0.5, size=400) + 1j * rng.normal(scale=0.5, size=400)
+    got = np.array([amp.push(complex(v)) for v in x])
+    a = math.exp(-2 * math.pi * bw * ts)
+    y, want = 0j, []
+    for k in range(len(x)):
+        y = a * y + (1 - a) * (x[k - lat] if k >= lat else 0j)
+        want.append(y / (1 + (abs(y) / sat) ** (2 * p_smooth)) ** (1 / (2 * p_smooth)))
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)
+    assert got[:lat].tolist() == [0j] * lat
+    amp.reset()
+    assert amp.push(1.0 + 0j) == 0j                              # reset empties the FIFO
+
+
+@pytest.mark.slow
 def test_default_plant_has_the_documented_amplifier():
     a = PlantParams().amplifier
     assert (a.saturation_power_w, a.rapp_smoothness, a.latency_samples, a.bandwidth_hz) == \
@@ -90,6 +111,7 @@ def test_default_plant_has_the_documented_amplifier():
 
 # ---- beam loading ---------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize('detuning_hz', [0.0, 20.0])
 def test_beam_loading_against_r_l_i_b(detuning_hz):
     """Empty cavity, no drive, a 0.1 mA beam on crest switched on at t0: V(t) = V_b (1 - e^{a t})
@@ -146,6 +168,7 @@ def _beam_loop(algorithm: str, n: int = 6000):
     return dev, (f_hat if algorithm == 'adrc' else None), D, c, sc
 
 
+@pytest.mark.slow
 def test_pi_rejects_the_beam_step_as_the_loop_analysis_predicts():
     """PI, on resonance, ideal amplifier: the field deviation x_k = V_k - r after the beam step
     D = R_L w_half I_b (from step 0 of ``dev``) against (a) the exact discrete closed loop in
@@ -177,6 +200,7 @@ def test_pi_rejects_the_beam_step_as_the_loop_analysis_predicts():
     assert abs(dev[-1]) < 1e-3 * peak                           # the integrator removes it
 
 
+@pytest.mark.slow
 def test_adrc_extended_state_sees_the_beam_and_rejects_it_faster():
     """The ADRC's f_hat steps by the beam forcing R_L w_half I_b (to 1 %): its extended state
     sees the beam as a disturbance; its field deviation has half the PI's integral (measured
@@ -238,6 +262,7 @@ def test_q_slope_wall_loss():
                                  rel=1e-9)
 
 
+@pytest.mark.slow
 def test_energy_balance_through_a_quench():
     """P_for - P_refl = P_wall + dW/dt at every sample through a quench (Q0 5e10 -> 1e7 in 1 ms,
     the stored energy going into the walls), with the Q0 in force over the step, to 1e-9 of the
@@ -283,6 +308,7 @@ def test_energy_balance_through_a_quench():
     assert e_wall / (w_off - w_end) == pytest.approx(2 / 3, rel=1e-3)
 
 
+@pytest.mark.slow
 def test_quench_is_detected_within_the_stated_time_and_reported():
     sc = load_scenario('scenario_quench')
     r = run_inprocess(sc)
@@ -320,6 +346,7 @@ def test_detector_forward_is_the_plants_forward_bit_for_bit():
         plant.step(complex(*d), tuner.step(s.t_s, s.detuning_hz))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('name', ['1', '2', '3', '4', '5', 'scenario_beam'])
 def test_no_false_trip(name):
     """No quench, no trip: the scenarios, the beam run and the paper's step filling (which asks

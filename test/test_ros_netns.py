@@ -14,11 +14,14 @@ import uuid
 
 import pytest
 
+#: the tier (pytest.ini): these tests start ROS 2 node processes
+pytestmark = pytest.mark.ros
+
 pytest.importorskip('rclpy')
 
 from virtual_cavity.sim.config import load_scenario  # noqa: E402
 from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
-from virtual_cavity.launch.orchestrate import leftover_processes, ros_env, run_distributed  # noqa: E402
+from virtual_cavity.orchestration.orchestrate import leftover_processes, ros_env, run_distributed  # noqa: E402
 
 
 def _ip(*args, check=True):

@@ -36,6 +36,7 @@ def _rms(ser, sc) -> float:
     return float(np.sqrt(np.mean(ser.detuning_hz[_window(ser, sc)] ** 2)))
 
 
+@pytest.mark.slow
 def test_the_limit_cycle_on_the_rails_is_saturated_exit_3_in_metrics_and_bag(tmp_path, capsys):
     out = tmp_path / 'lc'
     rc = vcav(['run', '1', '--engine', 'inprocess', '--duration', '0.5', '--out', str(out),
@@ -72,6 +73,7 @@ def test_the_limit_cycle_on_the_rails_is_saturated_exit_3_in_metrics_and_bag(tmp
     assert rep['metrics']['piezo_at_limit_fraction'] == pytest.approx(frac)
 
 
+@pytest.mark.slow
 def test_a_limit_cycle_off_the_rails_is_limit_cycle_exit_3(tmp_path, capsys):
     # kp 0.97 V/Hz with ki 3000 V/(Hz s) (about a point of examples/sweep_tuner_pi.yaml): the
     # loop oscillates at ~16 x the open loop's RMS without reaching the +-200 V rails
@@ -109,6 +111,7 @@ def test_a_limit_cycle_with_the_rails_far_away_is_limit_cycle_not_saturated():
     assert exit_code(status) == 3
 
 
+@pytest.mark.slow
 def test_an_amplifier_driven_into_compression_is_saturated_and_the_default_beam_run_is_not():
     # beam scenario with a 1.2 kW amplifier: its 1.14 kW at 9 MV is beyond the 1 dB point
     for p_sat, want in ((1200.0, 'saturated'), (3800.0, 'completed')):
@@ -119,7 +122,7 @@ def test_an_amplifier_driven_into_compression_is_saturated_and_the_default_beam_
         # the amplifier model itself
         sat = saturation_drive(sc.plant.amplifier, constants(sc.plant.electrical))
         d = res.series.drive[_window(res.series, sc)]
-        gain = np.array([abs(saturate(x, sat, 2.0)) / abs(x) for x in d])
+        gain = np.array([abs(complex(*saturate(x.real, x.imag, sat, 2.0))) / abs(x) for x in d])
         assert m['amplifier_compressed_fraction'] == pytest.approx(
             np.mean(-20 * np.log10(gain) > 1.0))
         assert judge(res.status, '', m, sc.run)[0] == want, m
@@ -128,13 +131,14 @@ def test_an_amplifier_driven_into_compression_is_saturated_and_the_default_beam_
 def test_compression_db_is_the_amplifier_curve():
     x = np.array([0.01, 0.3, 1.0, 2.5])
     for p in (2.0, 0.0):
-        want = [-20 * math.log10(abs(saturate(complex(v), 1.0, p)) / v) for v in x]
+        want = [-20 * math.log10(abs(complex(*saturate(float(v), 0.0, 1.0, p))) / v) for v in x]
         assert compression_db(x, 1.0, p) == pytest.approx(want, rel=1e-12)
     assert np.all(compression_db(x, 0.0, 2.0) == 0.0)
     # Rapp p = 2 at |x| = sat: (10 / 2) log10(2) = 1.505 dB
     assert compression_db(np.array([1.0]), 1.0, 2.0)[0] == pytest.approx(5 * math.log10(2))
 
 
+@pytest.mark.slow
 def test_a_healthy_scenario_stays_completed(tmp_path, capsys):
     out = tmp_path / 's5'
     rc = vcav(['run', '5', '--engine', 'inprocess', '--duration', '0.5', '--out', str(out),
@@ -146,6 +150,7 @@ def test_a_healthy_scenario_stays_completed(tmp_path, capsys):
     assert m['piezo_at_limit_fraction'] == 0.0 and m['suppression_factor'] > 1
 
 
+@pytest.mark.slow
 def test_the_sweep_marks_the_limit_cycle_unstable():
     # the points of examples/sweep_tuner_pi.yaml at ki 3000 with kp 0.18 and 0.31 (seed 1),
     # and the paper's operating point kp 0.55, ki 20 beside them: with the measurement chain
@@ -230,6 +235,7 @@ def test_the_summary_of_a_real_time_run_prints_one_real_time_factor_and_the_wall
     assert plain.count('x real time') == 1 and 'real-time factor' not in plain
 
 
+@pytest.mark.slow
 def test_the_paper_judges_its_closed_loop_runs_against_their_open_loop_runs():
     from virtual_cavity.paper import reproduction as P
     from virtual_cavity.paper.results import judge_limit_cycles

@@ -12,9 +12,9 @@ from __future__ import annotations
 import sys
 
 import tuner_controller
+from tuner_controller import tuner_plant_info
 from tuner_controller.kernels import tuner_step
 from virtual_cavity.paramspec import live_used
-from virtual_cavity.sim.engine import tuner_plant_info
 
 NODE_NAME = 'tuner_node'
 

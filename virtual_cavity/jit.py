@@ -21,11 +21,13 @@ import numba
 _ROOT = Path(__file__).resolve().parent.parent
 #: every module with @kernel functions (their callers' caches depend on them)
 KERNEL_MODULES = ('virtual_cavity/jit.py', 'virtual_cavity/model/stepcore.py',
+                  'virtual_cavity/model/amplifier.py', 'virtual_cavity/model/measurement.py',
                   'virtual_cavity/storage/chunkcore.py', 'virtual_cavity/storage/chunkread.py',
                   'virtual_cavity/sim/blockloop.py', 'virtual_cavity/sim/rtblock.py',
                   'virtual_cavity/model/discretise.py',
                   'llrf_controller/drive_limit.py',
-                  'llrf_controller/kernels.py', 'tuner_controller/kernels.py')
+                  'llrf_controller/kernels.py', 'tuner_controller/kernels.py',
+                  'virtual_cavity/ros/rt_publish.py')
 
 
 def _source_hash() -> str:
@@ -61,12 +63,3 @@ def kernel(fn):
     """
     return numba.njit(cache=True, fastmath=False, nogil=True, inline='always',
                       error_model='numpy')(fn)
-
-
-def outlined(fn):
-    """``fn`` (a :func:`kernel`) compiled again as a called function, not inlined, for call
-    sites of more than 30 arguments: CPython 3.11 passes those as ``*args``
-    (``CALL_FUNCTION_EX``), which numba's inlining refuses ('Calling a closure with *args is
-    unsupported').  The arithmetic is the same (no fastmath either way); a call costs about
-    50 ns."""
-    return numba.njit(cache=True, fastmath=False, nogil=True, error_model='numpy')(fn.py_func)

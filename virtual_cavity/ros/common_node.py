@@ -23,17 +23,19 @@ from collections.abc import Callable, Mapping
 import rclpy
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerGuardCondition
 from std_msgs.msg import String
 
+from virtual_cavity import paramspec as PS
 from virtual_cavity.threads import fifo_threads, keep_off_realtime_cpu, single_thread_blas
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import AnswerCache, ts_ns_of
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.parameters import SetGuard, declare_all, scenario_values
+from virtual_cavity.ros.rclpy_private import wait_set
+from virtual_cavity.sim import node_params as NP
 from virtual_cavity.ros.service_poller import IdlePoller
 from virtual_cavity.sim import param_info as PI
 from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
@@ -117,7 +119,7 @@ class Waiter:
         self.context = node.context
         self.sigint = SignalHandlerGuardCondition(context=self.context)
         self.sigint_handle = self.sigint.handle
-        self.ws = _rclpy.WaitSet(len(self.subs), 1, 0, 0, 0, 0, self.context.handle)
+        self.ws = wait_set(self.context, subscriptions=len(self.subs), guard_conditions=1)
         self.handles = [s.handle for s in self.subs]
         self.types = [s.msg_type for s in self.subs]
         self.raw = [bool(s.raw) for s in self.subs]
@@ -267,8 +269,9 @@ class ControllerNode:
     (before it; 0 = wait forever).
     """
 
-    OWN = {'idle_timeout_s': 10.0, 'start_timeout_s': 0.0, 'latest_only': False,
-           'parameter_schedule_file': '', 'rt_priority': 0}
+    #: the node's own runtime parameters and their defaults (their declaration:
+    #: virtual_cavity.sim.node_params.ControllerNodeParams)
+    OWN = PS.defaults(NP.ControllerNodeParams)
 
     def __init__(self, role: str, node_name: str,
                  build: Callable[[Any], Callable[[int, float, float, float], tuple[float, float, float]]],
@@ -277,6 +280,9 @@ class ControllerNode:
         in_topic, out_topic, _ = T.ROLES[role]
         self.node = own_node(Node(node_name, automatically_declare_parameters_from_overrides=True))
         own, rest = take_own_parameters(self.node, self.OWN)
+        why = PS.outside(NP.ControllerNodeParams, own)
+        if why:
+            raise NodeError(why)
         self.idle_timeout_s = own['idle_timeout_s']
         self.start_timeout_s = own['start_timeout_s']
         #: answer only the newest of the samples that have queued up (the real-time mode: an

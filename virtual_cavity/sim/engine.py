@@ -20,12 +20,10 @@ import numpy as np
 
 import llrf_controller
 import tuner_controller
-from tuner_controller import TunerPlantInfo
+from tuner_controller import tuner_plant_info
 from virtual_cavity.model import measurement as meas
 from virtual_cavity.model import stepcore as core
-from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
 from virtual_cavity.model.microphonics import DisturbanceExhausted
-from virtual_cavity.model.params import PlantParams
 from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.model.plant import Plant, b0_per_s
 from virtual_cavity.sim.blockloop import run_block
@@ -56,15 +54,6 @@ class RunResult:
     spectrum: tuple | None = None
     #: the quench of the run (engine.quench_info: onset, drive off, detection time), or None
     quench: dict | None = None
-
-
-def tuner_plant_info(p: PlantParams, rate_divider: int = 1) -> TunerPlantInfo:
-    """What a model-based tuner controller knows of the plant."""
-    return TunerPlantInfo(
-        b_hf_hz_per_s_v=piezo_hf_gain_hz_per_s_v(p.piezo),
-        path_response=lambda f: piezo_frequency_response(p.mechanics, p.piezo, f),
-        ts_plant_s=p.ts_s, delay_s=p.piezo.delay_s, static_hz_per_v=p.piezo.static_hz_per_v,
-        corner_hz=p.piezo.corner_hz)
 
 
 def make_plant(sc: Scenario) -> Plant:
@@ -125,7 +114,7 @@ class DivergenceCheck:
     counts the same samples (the piezo command at or beyond a limit, the piezo model's
     ``at_limit_count``) over the whole metrics window and calls the run ``saturated`` when they
     are more than ``run.saturation_fraction`` (5 %) of it: a limit cycle on the rails for less
-    than a third of every 60 ms (issue 22's tuner PI at kp 0.25, ki 3000: 20 % of the window)
+    than a third of every 60 ms (issue 22's tuner PI at kp 0.25, ki 3000: 28 % of the window)
     passes the sliding window and is caught there.
     """
 

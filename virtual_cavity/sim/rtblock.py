@@ -7,8 +7,8 @@ as ten steps of the plant with the measurement chain.  :class:`BlockCall` gives 
 arrays through a table of their addresses and lengths (``desc``, int64), built once for the run:
 a block is then a ctypes call of the compiled :func:`rt_block` (a numba ``cfunc``) with the
 table's address, which rebuilds the arrays (``numba.carray``, no copy), cuts the block's views
-of the run's series at step k and calls ``run_block`` (``blockloop.run_block_called``: 41
-arguments cannot be inlined, :func:`virtual_cavity.jit.outlined`).  The arithmetic is
+of the run's series at step k and calls ``run_block`` (as ``blockloop.run_packed``, its
+arguments in tuples: a call of 41 cannot be inlined).  The arithmetic is
 ``run_block``'s, so the series are the same bit for bit (test_realtime).  The arrays must stay
 where they are for the run (none of them is replaced during one).
 """
@@ -21,7 +21,7 @@ from llvmlite import ir
 from numba import carray, cfunc, types
 from numba.extending import intrinsic
 
-from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block_called
+from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_packed
 
 #: the 1-D arrays of run_block before its block outputs, in its order (address, length each)
 FIXED = ('mf', 'mi', 'sf', 'si', 'rec', 'mm', 'ms', 'inj', 'lp', 'ls', 'tp', 'tst', 'hold',
@@ -86,19 +86,19 @@ def rt_block(desc_ptr):
     k = d[K]
     m = d[M]
     o = OUT
-    done, code = run_block_called(
+    done, code = run_packed(
         mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total,
-        carray(_ptr(d[OFFSET0]), (1,), f8)[0], d[LLRF_KIND], lp, ls, tp, tst, d[RATE_DIVIDER],
-        1, hold, cp, cs,
-        carray(_ptr(d[o] + 8 * k), (m,), f8), carray(_ptr(d[o + 1] + 16 * k), (m,), c16),
-        carray(_ptr(d[o + 2] + 16 * k), (m,), c16), carray(_ptr(d[o + 3] + 16 * k), (m,), c16),
-        carray(_ptr(d[o + 4] + 16 * k), (m,), c16), carray(_ptr(d[o + 5] + 8 * k), (m,), f8),
-        carray(_ptr(d[o + 6] + 8 * k), (m,), f8), carray(_ptr(d[o + 7] + 8 * k), (m,), f8),
-        carray(_ptr(d[o + 8] + 8 * k), (m,), f8), carray(_ptr(d[o + 9] + 8 * k), (m,), f8),
-        carray(_ptr(d[o + 10] + 16 * k), (m,), c16),
-        carray(_ptr(d[o + 11] + 16 * k), (m,), c16),
-        carray(_ptr(d[o + 12] + 16 * k), (m,), c16),
-        carray(_ptr(d[o + 13] + 8 * k), (m,), f8), carray(_ptr(d[o + 14] + 8 * k), (m,), f8),
+        carray(_ptr(d[OFFSET0]), (1,), f8)[0], (d[LLRF_KIND], lp, ls), (tp, tst),
+        d[RATE_DIVIDER], 1, hold, cp, cs,
+        (carray(_ptr(d[o] + 8 * k), (m,), f8), carray(_ptr(d[o + 1] + 16 * k), (m,), c16),
+         carray(_ptr(d[o + 2] + 16 * k), (m,), c16), carray(_ptr(d[o + 3] + 16 * k), (m,), c16),
+         carray(_ptr(d[o + 4] + 16 * k), (m,), c16), carray(_ptr(d[o + 5] + 8 * k), (m,), f8),
+         carray(_ptr(d[o + 6] + 8 * k), (m,), f8), carray(_ptr(d[o + 7] + 8 * k), (m,), f8),
+         carray(_ptr(d[o + 8] + 8 * k), (m,), f8), carray(_ptr(d[o + 9] + 8 * k), (m,), f8),
+         carray(_ptr(d[o + 10] + 16 * k), (m,), c16),
+         carray(_ptr(d[o + 11] + 16 * k), (m,), c16),
+         carray(_ptr(d[o + 12] + 16 * k), (m,), c16),
+         carray(_ptr(d[o + 13] + 8 * k), (m,), f8), carray(_ptr(d[o + 14] + 8 * k), (m,), f8)),
         m)
     d[DONE] = done
     d[CODE] = code
