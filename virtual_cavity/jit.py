@@ -23,7 +23,8 @@ _ROOT = Path(__file__).resolve().parent.parent
 KERNEL_MODULES = ('virtual_cavity/jit.py', 'virtual_cavity/model/stepcore.py',
                   'virtual_cavity/model/amplifier.py', 'virtual_cavity/model/measurement.py',
                   'virtual_cavity/storage/chunkcore.py', 'virtual_cavity/storage/chunkread.py',
-                  'virtual_cavity/sim/blockloop.py', 'virtual_cavity/model/discretise.py',
+                  'virtual_cavity/sim/blockloop.py', 'virtual_cavity/sim/rtblock.py',
+                  'virtual_cavity/model/discretise.py',
                   'llrf_controller/drive_limit.py',
                   'llrf_controller/kernels.py', 'tuner_controller/kernels.py',
                   'virtual_cavity/ros/rt_publish.py')
