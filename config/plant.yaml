@@ -69,8 +69,10 @@
       line_phase_deg: 0.0
     # assumed: a CW solid-state amplifier (docs/model.md "RF amplifier"): 3.8 kW saturated
     # output, the rating of the LCLS-II SSAs that drive one 9-cell TESLA cavity each in CW
-    # (3.3x the 1.14 kW needed at 9 MV here); Rapp AM/AM curve (smoothness 2: 4 % power
-    # compression, 0.18 dB, at 1.14 kW); bandwidth of a few MHz (acts within one 10 us sample); one sample of loop
+    # (3.4x the 1.13 kW needed at 9 MV here); Rapp AM/AM curve (smoothness 2: 4.5 % power
+    # compression, 0.20 dB, output-referred at 1.13 kW); bandwidth of a few MHz (its low pass
+    # settles within one 10 us sample; its end-of-step value is applied over the step, a lead of
+    # half a sample at kHz bandwidths: docs/model.md "RF amplifier"); one sample of loop
     # latency (a digital controller clocked at Ts answers the sample of t_k from t_k+1; the
     # ADC-FPGA-DAC chain of a MicroTCA.4 LLRF takes about 1 us, within it).  The paper's
     # reading (ideal amplifier) is what `vcav paper` runs.
@@ -129,7 +131,7 @@
       # the piezo command on a rail, or the amplifier compressed by more than
       # compression_limit_db, on more than saturation_fraction of the window = saturated [1];
       # 1 dB: the usual "P1dB" compression point of an amplifier (the default 3.8 kW SSA at the
-      # 1.14 kW of 9 MV is compressed by 0.18 dB)
+      # 1.13 kW of 9 MV is compressed by 0.20 dB)
       saturation_fraction: 0.05
       compression_limit_db: 1.0
       # detuning RMS above this x the open-loop twin's (same seed, tuner loop open) = limit_cycle

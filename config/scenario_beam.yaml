@@ -13,9 +13,9 @@
     beam:
       # assumed: 0.1 mA DC, the design average current of LCLS-II, a CW linac of 9-cell TESLA
       # cavities at 1.3 GHz; the RF component is 2 x 0.1 mA (short bunches).  On crest
-      # (180 deg: the beam takes energy from the field): beam power 0.9 kW at 9 MV, the
-      # beam-induced voltage R_L I_b = 1.8 MV (20 % of the field), the forward power in steady
-      # state 1.14 -> 1.62 kW (docs/model.md "Beam loading")
+      # (180 deg: the beam is accelerated, it takes energy from the field): beam power 0.9 kW at
+      # 9 MV, the beam-induced voltage R_L I_b = 1.8 MV (20 % of the field), the forward power in
+      # steady state 1.13 -> 1.62 kW (docs/model.md "Beam loading")
       current_a: 1.0e-4
       phase_deg: 180.0
       on_s: 0.4

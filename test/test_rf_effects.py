@@ -59,7 +59,8 @@ def test_amplifier_output_is_its_am_am_curve(p_smooth):
                 else 3800.0 * math.tanh(x) ** 2)
         assert got == pytest.approx(want, rel=1e-12), x
         assert cmath.phase(s.forward) == pytest.approx(0.7, abs=1e-12)   # the phase is kept
-    # 4 % power compression (0.18 dB) at the CW operating point (u = 0.368, 1.14 kW), p = 2
+    # input-referred at the drive u = 0.368 of the CW operating point (1.13 kW), p = 2: 4.1 %
+    # power compression (0.18 dB); output-referred (0.368 out): 4.5 %, test_doc_numbers.py
     if p_smooth == 2.0:
         x = 0.3679 / u_sat
         assert 1.0 / (1.0 + x ** 4) ** 0.5 == pytest.approx(0.959, abs=0.002)

@@ -113,7 +113,7 @@ def test_a_limit_cycle_with_the_rails_far_away_is_limit_cycle_not_saturated():
 
 @pytest.mark.slow
 def test_an_amplifier_driven_into_compression_is_saturated_and_the_default_beam_run_is_not():
-    # beam scenario with a 1.2 kW amplifier: its 1.14 kW at 9 MV is beyond the 1 dB point
+    # beam scenario with a 1.2 kW amplifier: its 1.13 kW at 9 MV is beyond the 1 dB point
     for p_sat, want in ((1200.0, 'saturated'), (3800.0, 'completed')):
         sc = load_scenario('beam', {'amplifier.saturation_power_w': p_sat})
         res = run_inprocess(sc, 0.4)
