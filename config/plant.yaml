@@ -13,7 +13,8 @@
       f_rf_hz: 1.3e9              # paper
       q0: 5.0e10                  # paper (QL << Q0; the coupler: beta = Q0/Q_ext = 2499, wall loss 1.8 W at 9 MV)
       # assumed: loaded Q of a CW TESLA cavity (DESY/HZB CW literature: 1e7 .. 4e7 and above);
-      # f_half = f_rf / (2 QL) = 32.5 Hz, w_half = 204 rad/s
+      # f_half = f_rf / (2 QL) = 32.5 Hz, w_half = 204 rad/s; 5x below the beam-matched QL of
+      # the beam scenario (docs/model.md "Choice of QL and m")
       ql: 2.0e7
       r_over_q_ohm: 900.0         # paper (TESLA: 1036 linac / 518 circuit; 900 is kept)
       r_over_q_convention: linac  # assumed: 900 is nearer the linac value 1036 than 518
@@ -86,7 +87,7 @@
       current_a: 0.0              # DC beam current [A] (0 = no beam)
       on_s: 0.0
       off_s: 0.0
-      phase_deg: 180.0
+      phase_deg: 180.0            # on crest: the beam is accelerated (takes power from the field)
     quench:
       field_mv_m: 0.0             # quench gradient [MV/m] (0 = no quench)
       dwell_s: 0.0                # time at or above it before the quench starts [s]

@@ -156,3 +156,45 @@ def test_rapp_compression_at_the_operating_point_is_output_referred(beam_sc, op)
                                                  f'{drive_for(y1):.3f}', f'{y1:.3f}')
     for rel in CHECKED:
         assert '0.18 dB' not in _text(rel), rel
+
+
+def test_beam_on_crest_is_accelerated(beam_sc, op):
+    """At 180 deg the RF beam current opposes the field: the beam takes P_beam = V I_b0 > 0,
+    the power the forward wave supplies beyond the wall loss (P_for - P_refl = P_wall +
+    P_beam); at 0 deg the beam gives that power to the field."""
+    b = beam_sc.plant.beam
+    assert b.phase_deg == 180.0
+    p1 = op['p1']
+    assert p1['beam'] == pytest.approx(op['v'] * b.current_a, rel=1e-12)
+    assert p1['beam'] > 0
+    assert p1['forward'] - p1['reflected'] == pytest.approx(p1['wall'] + p1['beam'], rel=1e-9)
+    ib0 = Beam(dataclasses.replace(b, phase_deg=0.0)).current(0.5)
+    _, p_dec = _operating_point(beam_sc.plant, op['v'], ib0)
+    assert p_dec['beam'] == pytest.approx(-p1['beam'], rel=1e-12)
+    assert _quoted('docs/model.md', r'V I_b0` = \+(\d+) W from the field at 9 MV and 0\.1 mA') \
+        == (f"{p1['beam']:.0f}",)
+    assert _quoted('config/scenario_beam.yaml', r'beam power (\d\.\d) kW at 9 MV') == (
+        f"{p1['beam'] / 1e3:.1f}",)
+    assert '(180 = on crest, accelerated)' in _text('docs/parameters.md')
+    for rel in CHECKED:
+        assert not re.search(r'on crest, decelerating', _text(rel)), rel
+
+
+def test_ql_is_five_times_below_the_beam_matched_ql(beam_sc, op):
+    """The QL at which the beam scenario's beam reflects nothing: Q_ext = V^2 / ((R/Q)
+    (P_wall + P_beam)); checked by the reflected wave of the steady state with that QL."""
+    p, v = beam_sc.plant, op['v']
+    rq = cav.constants(p.electrical).r_over_q_linac_ohm
+    q_ext = v ** 2 / (rq * (op['p1']['wall'] + op['p1']['beam']))
+    ql_matched = 1.0 / (1.0 / q_ext + 1.0 / p.electrical.q0)
+    matched = dataclasses.replace(p, electrical=dataclasses.replace(p.electrical, ql=ql_matched))
+    _, pw = _operating_point(matched, v, op['ib'])
+    assert pw['reflected'] <= 1e-9 * pw['forward']
+    no_wall = v / (rq * p.beam.current_a)
+    assert _quoted('docs/model.md', r'It is (\d)x below the beam-matched QL of the `beam` '
+                   r'scenario') == (f'{ql_matched / p.electrical.ql:.0f}',)
+    got = _quoted('docs/model.md', r'`QL = 1 / \(1/Q_ext \+ 1/Q0\) = ([\d.]+e\d+)` '
+                  r'\(`V / \(\(R/Q\) I_b0\)` = ([\d.]*e\d+) without the wall loss\)')
+    assert (float(got[0]), float(got[1])) == (float(f'{ql_matched:.2e}'), float(f'{no_wall:.0e}'))
+    assert _quoted('docs/model.md', r'of the (\d+) W of forward power (\d+) W are reflected') == (
+        f"{op['p1']['forward']:.0f}", f"{op['p1']['reflected']:.0f}")

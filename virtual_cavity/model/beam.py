@@ -1,7 +1,8 @@
 """Beam current as a disturbance: a DC current switched on at on_s and off at off_s.
 
 The RF component that loads the cavity is 2 x the DC current (short bunches), at phase_deg
-relative to the field's reference (180 deg: on crest, decelerating the field).
+relative to the field's reference (180 deg: on crest, the current opposing the field: the beam
+is accelerated and takes the power ``-Re(V conj(I_b)) / 2`` from the field).
 """
 from __future__ import annotations
 

@@ -232,13 +232,14 @@ class BeamParams:
     off_s : float
         Time the beam is switched off [s] (0 = never).
     phase_deg : float
-        Beam phase relative to the cavity field [deg] (180 = on crest, decelerating the field).
+        Beam phase relative to the cavity field [deg] (180 = on crest: the RF current opposes
+        the field, the beam is accelerated and takes power from it; 0 decelerates the beam).
     """
     current_a: float = param(0.0, 'A', 0.0, 1.0, 'beam current (0 = no beam)')
     on_s: float = param(0.0, 's', 0.0, 1e6, 'beam on at this time')
     off_s: float = param(0.0, 's', 0.0, 1e6, 'beam off at this time (0 = never)')
     phase_deg: float = param(180.0, 'deg', -360.0, 360.0, 'beam phase relative to the field (180 '
-                             '= on crest)')
+                             '= on crest, accelerated)')
 
 
 @dataclass
