@@ -198,3 +198,27 @@ def test_ql_is_five_times_below_the_beam_matched_ql(beam_sc, op):
     assert (float(got[0]), float(got[1])) == (float(f'{ql_matched:.2e}'), float(f'{no_wall:.0e}'))
     assert _quoted('docs/model.md', r'of the (\d+) W of forward power (\d+) W are reflected') == (
         f"{op['p1']['forward']:.0f}", f"{op['p1']['reflected']:.0f}")
+
+
+def test_amplifier_low_pass_leads_the_continuous_filter_by_half_a_sample():
+    """The area between 1 and the step response is the low pass's delay: 1 / (2 pi B) for the
+    continuous filter, Ts a / (1 - a) for the amplifier, whose end-of-step value is applied over
+    the step.  Their difference is the lead the docs quote, about half a sample at kHz
+    bandwidths; at 1 MHz (a = 5e-28) the whole 0.16 us of the filter."""
+    ts = 1e-5
+    leads = {}
+    for bw in (1e3, 1e4, 1e6):
+        amp = Amplifier(AmplifierParams(bandwidth_hz=bw, saturation_power_w=0.0, saturation=0.0,
+                                        latency_samples=0), ts)
+        out = np.array([amp.push(1.0 + 0j).real for _ in range(2000)])
+        lag_model = ts * float(np.sum(1.0 - out))
+        lag_cont = 1.0 / (2 * math.pi * bw)
+        a = math.exp(-2 * math.pi * bw * ts)
+        assert lag_model == pytest.approx(ts * a / (1 - a), rel=1e-9, abs=1e-30)
+        leads[bw] = (lag_cont - lag_model) / ts
+    assert _quoted('docs/model.md', r'half a sample \((\d\.\d\d) Ts at 1 kHz, (\d\.\d\d) Ts at '
+                   r'10 kHz\); at the default 1 MHz \(`a` = (\d)e-(\d+)\) it drops the filter\'s '
+                   r'whole (\d\.\d\d) us delay') == (
+        f'{leads[1e3]:.2f}', f'{leads[1e4]:.2f}',
+        *f'{math.exp(-2 * math.pi * 1e6 * ts):.0e}'.split('e-'), f'{leads[1e6] * ts * 1e6:.2f}')
+    assert 0.4 < leads[1e4] < leads[1e3] < 0.5

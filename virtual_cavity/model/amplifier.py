@@ -1,12 +1,18 @@
 """RF amplifier between the LLRF controller and the cavity: latency, bandwidth, saturation.
 
 latency_samples whole samples of pure delay (a FIFO), then an optional first-order low pass of
-bandwidth_hz (exact ZOH, the updated output is what drives the cavity over the step) and an
-optional soft saturation that keeps the phase: the Rapp curve
+bandwidth_hz and an optional soft saturation that keeps the phase: the Rapp curve
 |y| = |x| / (1 + (|x|/sat)^(2p))^(1/(2p)) (p = rapp_smoothness > 0; the AM/AM model of solid-state
 amplifiers) or |y| = sat tanh(|x| / sat) (p = 0).  ``sat`` is the drive whose forward wave
 carries saturation_power_w (virtual_cavity.model.cavity.saturation_drive), the output power's
 asymptote.
+
+The low pass's state follows the zero-order-hold recursion ``y_k+1 = a y_k + (1 - a) x_k``,
+``a = exp(-2 pi B Ts)`` (exact at the end of the step for a held input), and that end-of-step
+value drives the cavity over the whole step: not an exact zero-order hold of the continuous
+filter, whose output rises over the step.  It leads the continuous low pass by
+``1 / (2 pi B) - a Ts / (1 - a)``, half a sample at kHz bandwidths; at the default 1 MHz
+(a = 5e-28) only the filter's 0.16 us delay is dropped (docs/model.md "RF amplifier").
 
 This is the one amplifier: the compiled kernels :func:`saturate` and :func:`amplifier_push`
 are what the plant's step (stepcore) and the LLRF quench detector's replica of the amplifier

@@ -195,7 +195,9 @@ class AmplifierParams:
     Attributes
     ----------
     bandwidth_hz : float
-        First-order bandwidth (-3 dB) [Hz]; 0 = ideal.
+        First-order bandwidth (-3 dB) [Hz]; 0 = ideal.  The low pass's end-of-step value is
+        applied over the whole step (half a sample ahead of the continuous filter at kHz
+        bandwidths; docs/model.md "RF amplifier").
     saturation_power_w : float
         Saturated output power [W] of the forward wave (the asymptote of the AM/AM curve); sets the
         drive magnitude of saturation from the coupler (0 = use ``saturation``).
