@@ -16,8 +16,10 @@
       # assumed: medium-field Q-slope, Q0 halved at 20 MV/m (4.2e10 at the 8.7 MV/m flat top)
       q0_slope_field_mv_m: 20.0
     quench:
-      field_mv_m: 8.5             # below the 8.67 MV/m of 9 MV: crossed at t = 0.091 s
-      dwell_s: 0.3                # the quench starts 0.3 s later (a heating defect), t = 0.391 s
+      # below the 8.67 MV/m of 9 MV: the set point's ramp crosses it at t = 0.091 s, the field
+      # (its drive held at llrf_node.drive_limit on the ramp) at t = 0.143 s, as run
+      field_mv_m: 8.5
+      dwell_s: 0.3                # the quench starts 0.3 s later (a heating defect), t = 0.443 s
       time_s: 1.0e-3              # Q0 collapses to q0_quenched within 1 ms
       q0_quenched: 1.0e7
     run:

@@ -222,3 +222,90 @@ def test_amplifier_low_pass_leads_the_continuous_filter_by_half_a_sample():
         f'{leads[1e3]:.2f}', f'{leads[1e4]:.2f}',
         *f'{math.exp(-2 * math.pi * 1e6 * ts):.0e}'.split('e-'), f'{leads[1e6] * ts * 1e6:.2f}')
     assert 0.4 < leads[1e4] < leads[1e3] < 0.5
+
+
+@pytest.mark.slow
+def test_quench_scenario_times_as_run():
+    """scenario_quench in-process: the field's crossing of quench.field_mv_m, the onset a dwell
+    later, the drive off; the set point's own crossing on its ramp, with the drive at its limit
+    there; and docs/rf_effects/rf_effects.json of the same run."""
+    sc = load_scenario('scenario_quench')
+    r = run_inprocess(sc)
+    assert r.status == 'quench', r.reason
+    p, q = sc.plant, r.quench
+    ser = r.series
+    e_mv_m = np.abs(ser.probe) / p.electrical.length_m / 1e6
+    k = int(np.argmax(e_mv_m >= p.quench.field_mv_m))
+    t_cross = float(ser.t_s[k])
+    assert q['onset_s'] == pytest.approx(t_cross + p.quench.dwell_s, abs=0.5 * p.ts_s)
+    sp = Setpoint(sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg, sc.llrf.setpoint_ramp_s,
+                  sc.llrf.setpoint_ramp_shape)
+    t_grid = ser.t_s[:k + 1]
+    r_mv_m = np.array([math.hypot(*sp(t)) for t in t_grid]) / p.electrical.length_m / 1e6
+    k_sp = int(np.argmax(r_mv_m >= p.quench.field_mv_m))
+    t_sp = float(t_grid[k_sp])
+    assert abs(ser.drive[k_sp]) == pytest.approx(sc.llrf.drive_limit, rel=1e-9)
+    flat_mv_m = sc.llrf.setpoint_v / p.electrical.length_m / 1e6
+    assert _quoted('config/scenario_quench.yaml', r'below the (\d\.\d\d) MV/m of 9 MV: the set '
+                   r"point's ramp crosses it at t = (\d\.\d+) s, the field \(its drive held at "
+                   r'llrf_node\.drive_limit on the ramp\) at t = (\d\.\d+) s, as run') == (
+        f'{flat_mv_m:.2f}', f'{t_sp:.3f}', f'{t_cross:.3f}')
+    assert _quoted('config/scenario_quench.yaml', r'0\.3 s later \(a heating defect\), '
+                   r't = (\d\.\d+) s') == (f"{q['onset_s']:.3f}",)
+    assert _quoted('docs/model.md', r'the field crosses ([\d.]+) MV/m at (\d\.\d+) s \(the set '
+                   r"point's ramp at (\d\.\d+) s: the drive is held at `drive_limit` on the "
+                   r'ramp\), onset at (\d\.\d+) s \(0\.3 s later\), drive off at (\d\.\d+) s: '
+                   r'\*\*detected (\d+) us after the onset') == (
+        f'{p.quench.field_mv_m:g}', f'{t_cross:.3f}', f'{t_sp:.3f}', f"{q['onset_s']:.3f}",
+        f"{q['drive_off_s']:.5f}", f"{q['detection_time_s'] * 1e6:.0f}")
+    rf = json.loads((ROOT / 'docs/rf_effects/rf_effects.json').read_text())['quench']
+    assert rf['onset_s'] == pytest.approx(q['onset_s'], abs=1e-12)
+    assert rf['drive_off_s'] == pytest.approx(q['drive_off_s'], abs=1e-12)
+
+
+def _beam_rows() -> dict:
+    """docs/model.md's beam scenario table: {controller: (on, off, rms) cells}."""
+    rows = {}
+    for alg in ('ADRC', 'PI'):
+        rows[alg.lower()] = _quoted('docs/model.md', rf'\| {alg} \| ([^|]+) \| ([^|]+) \| ([^|]+) \|')
+    return rows
+
+
+def _peaks(cell: str) -> tuple[float, float, float]:
+    m = re.fullmatch(r'([\d.e-]+) / ([\d.]+) deg, ([\d.]+) ms', cell.strip())
+    assert m, cell
+    return float(m[1]), float(m[2]), float(m[3])
+
+
+def test_beam_table_is_rf_effects_json():
+    """The peaks, recovery times and forward powers of docs/model.md "Beam loading" are those
+    of docs/rf_effects/rf_effects.json (python -m virtual_cavity.analysis.rf_effects)."""
+    rf = json.loads((ROOT / 'docs/rf_effects/rf_effects.json').read_text())['beam']
+    for alg, (on, off, _) in _beam_rows().items():
+        for cell, got in ((on, rf[alg]['on']), (off, rf[alg]['off'])):
+            assert _peaks(cell) == (float(f"{got['amplitude_peak']:.1e}"),
+                                    round(got['phase_peak_deg'], 3),
+                                    round(got['back_within_1e-4_s'] * 1e3, 2)), (alg, cell)
+    fw = {alg: rf[alg]['forward_w'] for alg in ('adrc', 'pi')}
+    for key in ('before', 'with beam'):
+        assert f"{fw['adrc'][key]:.0f}" == f"{fw['pi'][key]:.0f}", key
+    assert _quoted('docs/model.md', r'Forward power (\d+) W before, (\d+) W with the beam, (\d+) W '
+                   r'\(ADRC\) / (\d+) W \(PI\) after') == (
+        f"{fw['adrc']['before']:.0f}", f"{fw['adrc']['with beam']:.0f}",
+        f"{fw['adrc']['after']:.0f}", f"{fw['pi']['after']:.0f}")
+    assert _quoted('docs/model.md', r'The ADRC\'s extended state steps by (\d\.\d\d) x the beam '
+                   r'forcing') == (f"{rf['adrc']['f_hat_step_per_forcing'][0]:.2f}",)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('alg', ['adrc', 'pi'])
+def test_beam_table_rms_as_run(alg):
+    """The amplitude / phase RMS column (t >= run.settle_s) of the beam table, from a run."""
+    sc = load_scenario('scenario_beam', {'llrf_node.algorithm': alg})
+    r = run_inprocess(sc)
+    assert r.status == 'completed'
+    m = mx.compute(r.series, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg, sc.run.settle_s)
+    rms = _beam_rows()[alg][2].strip()
+    a, ph = re.fullmatch(r'([\d.e-]+) / ([\d.]+) deg', rms).groups()
+    assert float(a) == float(f"{m['amplitude_error_rel_rms']:.1e}")
+    assert ph == f"{m['phase_error_deg_rms']:.4f}"
