@@ -1,0 +1,69 @@
+"""The one tuning rule (virtual_cavity.analysis.tuning): the margins it admits, the interior
+optimum it finds on known bowls, and the paper's own tuner PI as the gain-margin floor."""
+import math
+
+import pytest
+
+from virtual_cavity.analysis import tuning as tu
+
+
+def bowl(x0, y0, ok=lambda p: True):
+    """A score with its minimum at (x0, y0) in log coordinates; admissible where ``ok``."""
+    def evaluate(p):
+        s = math.log(p['x'] / x0) ** 2 + math.log(p['y'] / y0) ** 2
+        return {'admissible': ok(p), 'score': s}
+    return evaluate
+
+
+def test_admits_both_margins_and_refuses_nan():
+    assert tu.admits({'gain_margin_db_scan': 5.65, 'phase_margin_deg': 30.0}) == (True, '')
+    ok, why = tu.admits({'gain_margin_db_scan': 5.6, 'phase_margin_deg': 60.0})
+    assert not ok and 'gain margin 5.60 dB' in why
+    ok, why = tu.admits({'gain_margin_db_scan': 9.0, 'phase_margin_deg': 29.9})
+    assert not ok and 'phase margin 29.9' in why
+    assert not tu.admits({'gain_margin_db_scan': math.nan, 'phase_margin_deg': 45.0})[0]
+    assert not tu.admits({})[0]
+
+
+def test_an_edge_optimum_extends_the_grid_until_interior():
+    r = tu.tune(bowl(7.0, 300.0), {'x': [1, 2, 4], 'y': [10, 20, 40]}, max_extensions=10)
+    # geometric steps x 2: x grows to 16 (best 8, nearest 7 in log), y to 640 (best 320)
+    assert r.best == {'x': 8.0, 'y': 320.0}
+    assert r.interior and r.at_bound == []
+    assert r.axes['x'] == [1, 2, 4, 8, 16] and r.axes['y'][-1] == 640
+    assert r.extensions == 6
+
+
+def test_an_interior_optimum_is_not_extended():
+    r = tu.tune(bowl(2.0, 20.0), {'x': [1, 2, 4], 'y': [10, 20, 40]})
+    assert r.best == {'x': 2.0, 'y': 20.0} and r.extensions == 0 and len(r.rows) == 9
+
+
+def test_low_edge_extends_downwards_and_a_bound_stops_it():
+    r = tu.tune(bowl(0.3, 20.0), {'x': [1, 2, 4], 'y': [10, 20, 40]},
+                bounds={'x': (0.5, 100.0)})
+    assert r.axes['x'][0] == 0.5 and r.best['x'] == 0.5
+    assert r.at_bound == ['x'] and not r.interior
+
+
+def test_inadmissible_points_are_never_chosen():
+    r = tu.tune(bowl(4.0, 20.0, ok=lambda p: p['x'] <= 2), {'x': [1, 2, 4], 'y': [10, 20, 40]})
+    assert r.best == {'x': 2.0, 'y': 20.0}
+    none = tu.tune(bowl(4.0, 20.0, ok=lambda p: False), {'x': [1, 2], 'y': [1, 2]})
+    assert none.best is None and not none.interior
+
+
+def test_max_extensions_leaves_the_axis_at_its_edge():
+    r = tu.tune(bowl(1e6, 20.0), {'x': [1, 2, 4], 'y': [10, 20, 40]}, max_extensions=2)
+    assert r.best['x'] == 16.0 and r.at_bound == ['x'] and r.extensions == 2
+
+
+@pytest.mark.slow
+def test_the_paper_tuner_pi_sets_the_gain_margin_floor():
+    from virtual_cavity.analysis import loop_analysis as la
+    from virtual_cavity.paper.specs import paper_scenario
+    from virtual_cavity.sim.config import load_scenario
+    ideal = la.tuner_loop(paper_scenario(1)).margins()
+    assert abs(ideal['gain_margin_db_scan'] - tu.MIN_GAIN_MARGIN_DB) < 0.01
+    chain = la.tuner_loop(load_scenario(1)).margins()
+    assert tu.admits(chain)[0], chain

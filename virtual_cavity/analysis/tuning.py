@@ -1,0 +1,139 @@
+"""One tuning rule for every controller of the reproduction and the studies.
+
+A point of a controller's gain grid is *admissible* when its linearised loop is stable with a
+gain margin of at least :data:`MIN_GAIN_MARGIN_DB` and a phase margin of at least
+:data:`MIN_PHASE_MARGIN_DEG` (:func:`admits`); the tuned point is the admissible point of least
+score (a predicted or measured detuning RMS [Hz]), and it must be *interior*: a best point on
+the edge of an axis extends that axis by one geometric step and the search goes on
+(:func:`tune`), until the best point is interior or the axis reaches a bound of its parameter
+(said in the result: ``at_bound``).
+
+The gain margin is that of the paper's own tuner PI (scenario 1, 5.65 dB without and 5.73 dB
+with the measurement chain; ``test_tuning`` computes it), so the paper's PI is admissible and
+no controller is held to more than it; 30 deg of phase margin is the usual floor of a loop that
+must not ring.  The margins are those of :meth:`TunerLoop.margins
+<virtual_cavity.analysis.loop_analysis.tuner.TunerLoop.margins>`: the gain margin from the
+critical gain factor (bisection on the closed loop's spectral radius, no phase crossover to
+find on a grid), the phase margin from the exact frequency response (python-control).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+#: least gain margin of a tuned loop [dB]: the paper's tuner PI's own (scenario 1)
+MIN_GAIN_MARGIN_DB = 5.65
+#: least phase margin of a tuned loop [deg]
+MIN_PHASE_MARGIN_DEG = 30.0
+#: at most this many extensions of one axis before the search gives up on an interior point
+MAX_EXTENSIONS = 6
+
+
+def admits(margins: Mapping[str, float], min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
+           min_phase_margin_deg: float = MIN_PHASE_MARGIN_DEG) -> tuple[bool, str]:
+    """Whether a loop with ``margins`` (keys ``gain_margin_db_scan`` [dB], ``phase_margin_deg``
+    [deg], as :meth:`TunerLoop.margins` gives them) passes the rule; and why not ('' when it
+    does).  A NaN margin fails."""
+    gm = float(margins.get('gain_margin_db_scan', math.nan))
+    pm = float(margins.get('phase_margin_deg', math.nan))
+    if not gm >= min_gain_margin_db:
+        return False, f'gain margin {gm:.2f} dB < {min_gain_margin_db:g} dB'
+    if not pm >= min_phase_margin_deg:
+        return False, f'phase margin {pm:.1f} deg < {min_phase_margin_deg:g} deg'
+    return True, ''
+
+
+@dataclass
+class TuningResult:
+    """The outcome of :func:`tune`: the best admissible point (None when none is), its row,
+    every evaluated row, the final axes and the axes whose best value sits on a bound."""
+    best: dict[str, float] | None
+    best_row: dict[str, object] | None
+    rows: list[dict[str, object]]
+    axes: dict[str, list[float]]
+    at_bound: list[str] = field(default_factory=list)
+    extensions: int = 0
+
+    @property
+    def interior(self) -> bool:
+        """The best point is inside its grid on every axis."""
+        return self.best is not None and not self.at_bound
+
+
+def _extend(values: list[float], side: int, bound: tuple[float, float]) -> float | None:
+    """One geometric step beyond the low (``side`` 0) or high (-1) end of ``values`` (the
+    ratio of the two end values), clipped to ``bound``; None when that end is the bound."""
+    lo, hi = bound
+    if side == 0:
+        v = values[0] * values[0] / values[1] if values[0] > 0 else values[0] - (values[1] - values[0])
+        v = max(v, lo)
+        return None if v >= values[0] else v
+    v = values[-1] * values[-1] / values[-2] if values[-2] > 0 else values[-1] + (values[-1] - values[-2])
+    v = min(v, hi)
+    return None if v <= values[-1] else v
+
+
+def tune(evaluate: Callable[[dict[str, float]], dict[str, object]],
+         axes: Mapping[str, Sequence[float]],
+         bounds: Mapping[str, tuple[float, float]] | None = None,
+         max_extensions: int = MAX_EXTENSIONS) -> TuningResult:
+    """The interior optimum of ``evaluate`` over the grid ``axes``.
+
+    Parameters
+    ----------
+    evaluate : callable
+        ``evaluate(point) -> row``: ``point`` maps each axis name to a value; ``row`` holds at
+        least ``admissible`` (bool) and ``score`` (lower is better; used when admissible).
+    axes : mapping
+        Axis name -> increasing grid values (at least two).
+    bounds : mapping, optional
+        Axis name -> (low, high): an axis is never extended beyond them (default: (0, inf)).
+    max_extensions : int
+        Most extensions in all (each adds one value at one end of one axis).
+
+    Returns
+    -------
+    TuningResult
+        ``best`` None when no point is admissible; ``at_bound`` lists the axes whose best value
+        is an end of its grid that could not be extended.
+    """
+    ax = {k: sorted(float(v) for v in vs) for k, vs in axes.items()}
+    if any(len(v) < 2 for v in ax.values()):
+        raise ValueError('tune: every axis needs at least two values')
+    bd = {k: (bounds or {}).get(k, (0.0, math.inf)) for k in ax}
+    names = list(ax)
+    done: dict[tuple[float, ...], dict[str, object]] = {}
+    ext = 0
+    while True:
+        for key in _points(ax, names):
+            if key not in done:
+                point = dict(zip(names, key))
+                done[key] = {**point, **evaluate(point)}
+        ok = [r for r in done.values() if r.get('admissible') and all(
+            r[n] in ax[n] for n in names)]
+        if not ok:
+            return TuningResult(None, None, list(done.values()), ax, [], ext)
+        best = min(ok, key=lambda r: r['score'])
+        edges = [(n, 0 if best[n] == ax[n][0] else -1) for n in names
+                 if best[n] in (ax[n][0], ax[n][-1])]
+        grown, stuck = False, []
+        for n, side in edges:
+            v = _extend(ax[n], side, bd[n]) if ext < max_extensions else None
+            if v is None:
+                stuck.append(n)
+                continue
+            ax[n] = sorted(ax[n] + [v])
+            ext += 1
+            grown = True
+        if not grown:
+            return TuningResult({n: float(best[n]) for n in names}, best, list(done.values()),
+                                ax, stuck, ext)
+
+
+def _points(ax: Mapping[str, list[float]], names: list[str]):
+    """Every grid point of ``ax`` as a tuple in the order of ``names``."""
+    keys: list[tuple[float, ...]] = [()]
+    for n in names:
+        keys = [k + (v,) for k in keys for v in ax[n]]
+    return keys
