@@ -67,3 +67,18 @@ def test_the_paper_tuner_pi_sets_the_gain_margin_floor():
     assert abs(ideal['gain_margin_db_scan'] - tu.MIN_GAIN_MARGIN_DB) < 0.01
     chain = la.tuner_loop(load_scenario(1)).margins()
     assert tu.admits(chain)[0], chain
+
+
+def test_check_is_called_only_until_the_best_admissible_point():
+    seen = []
+
+    def evaluate(p):
+        return {'score': abs(p['x'] - 3.0) + abs(p['y'] - 3.0)}
+
+    def check(row):
+        seen.append((row['x'], row['y']))
+        return {'admissible': row['x'] <= 2}
+    r = tu.tune(evaluate, {'x': [1, 2, 3, 4, 5], 'y': [1, 2, 3, 4, 5]}, check=check)
+    # the best admissible is (2, 3); only the points that scored better or equal were checked
+    assert r.best == {'x': 2.0, 'y': 3.0}
+    assert (3.0, 3.0) in seen and (1.0, 1.0) not in seen and len(seen) <= 6

@@ -77,20 +77,26 @@ def _extend(values: list[float], side: int, bound: tuple[float, float]) -> float
 def tune(evaluate: Callable[[dict[str, float]], dict[str, object]],
          axes: Mapping[str, Sequence[float]],
          bounds: Mapping[str, tuple[float, float]] | None = None,
-         max_extensions: int = MAX_EXTENSIONS) -> TuningResult:
+         max_extensions: int = MAX_EXTENSIONS,
+         check: Callable[[dict[str, object]], dict[str, object]] | None = None) -> TuningResult:
     """The interior optimum of ``evaluate`` over the grid ``axes``.
 
     Parameters
     ----------
     evaluate : callable
         ``evaluate(point) -> row``: ``point`` maps each axis name to a value; ``row`` holds at
-        least ``admissible`` (bool) and ``score`` (lower is better; used when admissible).
+        least ``score`` (lower is better; NaN: unusable) and ``admissible`` (bool), or leaves
+        ``admissible`` to ``check``.
     axes : mapping
         Axis name -> increasing grid values (at least two).
     bounds : mapping, optional
         Axis name -> (low, high): an axis is never extended beyond them (default: (0, inf)).
     max_extensions : int
         Most extensions in all (each adds one value at one end of one axis).
+    check : callable, optional
+        ``check(row) -> extra``: the costly part of a row (margins), called only on rows without
+        ``admissible``, in the order of their score, until the best admissible one is found;
+        ``extra`` holds ``admissible`` and is merged into the row.
 
     Returns
     -------
@@ -110,11 +116,9 @@ def tune(evaluate: Callable[[dict[str, float]], dict[str, object]],
             if key not in done:
                 point = dict(zip(names, key))
                 done[key] = {**point, **evaluate(point)}
-        ok = [r for r in done.values() if r.get('admissible') and all(
-            r[n] in ax[n] for n in names)]
-        if not ok:
+        best = _best(done.values(), ax, names, check)
+        if best is None:
             return TuningResult(None, None, list(done.values()), ax, [], ext)
-        best = min(ok, key=lambda r: r['score'])
         edges = [(n, 0 if best[n] == ax[n][0] else -1) for n in names
                  if best[n] in (ax[n][0], ax[n][-1])]
         grown, stuck = False, []
@@ -129,6 +133,21 @@ def tune(evaluate: Callable[[dict[str, float]], dict[str, object]],
         if not grown:
             return TuningResult({n: float(best[n]) for n in names}, best, list(done.values()),
                                 ax, stuck, ext)
+
+
+def _best(rows, ax, names, check):
+    """The admissible row of least score on the grid ``ax`` (None when there is none),
+    completing rows with ``check`` in the order of their score."""
+    on = [r for r in rows if all(r[n] in ax[n] for n in names)
+          and not math.isnan(float(r.get('score', math.nan)))]
+    for r in sorted(on, key=lambda r: r['score']):
+        if 'admissible' not in r:
+            if check is None:
+                raise ValueError('tune: a row without admissible and no check')
+            r.update(check(r))
+        if r['admissible']:
+            return r
+    return None
 
 
 def _points(ax: Mapping[str, list[float]], names: list[str]):
