@@ -2,6 +2,7 @@
 title naming the scenario and its controllers, legends, no curve outside its axes (nothing
 clipped), spectra on log axes, set points drawn.  Each figure function is called on a short run
 and the figures are inspected as they are saved."""
+import dataclasses
 import re
 from pathlib import Path
 
@@ -141,15 +142,25 @@ def test_paper_filling_figure_shows_the_whole_phase_error(tmp_path, saved):
     from virtual_cavity.paper.runs import run_all
     from virtual_cavity.paper.specs import build_specs
 
-    specs = [s for s in build_specs(0.05, (200.0, 2000.0), (200.0, 2000.0))
-             if s.key in ('fill_s1', 'fill_s2', 'fill_ol_pi', 'fill_ol_adrc')]
+    specs = [s for s in build_specs(0.05, (200.0, 2000.0), (200.0, 2000.0),
+                                    rf_matched_kp_rad_s=1941.0)
+             if s.key in ('fill_s1', 'fill_s2', 'fill_s3', 'fill_ol_pi', 'fill_ol_adrc',
+                          'start_s1', 'start_s2')]
+    specs = [dataclasses.replace(s, duration_s=0.03) if s.kind == 'start' else s for s in specs]
     R = run_all(specs, 1)
     fig_filling(R, tmp_path / 'filling.png')
     fig = saved['filling.png']
-    _check(fig, 'paper filling.png', ('scenario 1', 'scenario 2', 'set point 9 MV'))
-    # the first millisecond's error (tens of degrees) is inside the axes (it was clipped)
-    peak = max(np.nanmax(np.abs(R[k]['fill']['ph'])) for k in R)
-    assert peak > 10 and fig.axes[1].get_ylim()[1] >= peak
+    _check(fig, 'paper filling.png', ('scenario 1', 'scenario 2', 'scenario 3', 'set point 9 MV',
+                                      'real start-up'))
+    # linear phase axes (a symmetric log axis hid the tuner's effect); the whole-run panel
+    # holds the first millisecond's error (tens of degrees), the tail panel starts after it
+    fills = [R[k]['fill'] for k in R if k.startswith('fill')]
+    peak = max(np.nanmax(np.abs(f['ph'])) for f in fills)
+    whole, tail = fig.axes[2], fig.axes[4]
+    assert whole.get_yscale() == tail.get_yscale() == 'linear'
+    assert peak > 10 and whole.get_ylim()[1] >= np.nanmax([np.max(f['ph']) for f in fills])
+    late = max(np.nanmax(np.abs(f['ph'][f['t_s'] >= 0.1 * f['t_s'][-1]])) for f in fills)
+    assert max(abs(x) for x in tail.get_ylim()) < 2 * late + 1e-9
 
 
 @pytest.mark.slow

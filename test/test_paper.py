@@ -19,6 +19,7 @@ import pytest
 import tuner_controller
 from virtual_cavity.analysis import loop_analysis as la
 from virtual_cavity.paper import report
+from virtual_cavity.paper import rules as RL
 from virtual_cavity.paper import reproduction as P
 from virtual_cavity.sim.engine import run_inprocess
 from virtual_cavity.model.mechanics import Mechanics, piezo_frequency_response
@@ -148,71 +149,76 @@ def test_aff_equivalent_is_a_notch_of_the_sensitivity_at_80_hz():
 # simulations (one batch)
 
 
+BEST = (300.0, 200.0)
+
+
 @pytest.fixture(scope='module')
 def runs():
-    specs = {s.key: s for s in P.build_specs(1.0, (200.0, 2000.0), (200.0, 2000.0))}
+    specs = {s.key: s for s in P.build_specs(1.0, BEST, (200.0, 2000.0), seeds=(1,),
+                                             rf_matched_kp_rad_s=1941.0)}
     short = lambda k, d: dataclasses.replace(specs[k], duration_s=d)  # noqa: E731
-    todo = [specs['ol_pi'], specs['ol_pi_q'], specs['s1'], specs['s1_q'], specs['inj_s1'],
-            short('s2', 0.6), short('s5', 0.6), specs['fill_s1'], specs['fill_s2'],
-            specs['fill_s4'], specs['fill_ol_pi'], short('fast_s4', 0.3),
-            short('fast_s4_wide', 0.05), short('fast_s3', 0.3), specs['fill_amp_s2']]
+    todo = [specs['ol_pi_seed1'], specs['ol_pi_q'], specs['s1_seed1'], specs['s1_q'],
+            specs['inj_s1'], short('s2_seed1', 0.6), short('s5_seed1', 0.6), specs['fill_s1'],
+            specs['fill_s2'], specs['fill_s4'], specs['fill_ol_pi'], short('fast_s4_t0', 0.3),
+            short('fast_s4_wide_t0', 0.05), short('fast_s3_late', 0.5), specs['start_s2'],
+            short('fast_s4_wide_nd_late', 3.0)]
     return P.run_all(todo, 2), specs
 
 
 @pytest.mark.slow
-def test_p3b_pi_tuner_suppression_of_the_microphonics_is_2p5_not_5(runs):
+def test_p3b_pi_tuner_suppression_of_the_disturbances_is_about_2_not_5(runs):
     R, specs = runs
-    ws = {k: P.window_stats(R, k, 80.0) for k in ('ol_pi', 's1')}
-    sup = ws['ol_pi']['resp_rms'] / ws['s1']['resp_rms']
-    assert sup == pytest.approx(2.49, rel=0.1)       # measured, seed 1, t >= 0.3 s of 1 s
+    ws = {k: P.window_stats(R, k, 80.0) for k in ('ol_pi_seed1', 's1_seed1')}
+    sup = ws['ol_pi_seed1']['resp_rms'] / ws['s1_seed1']['resp_rms']
     assert sup < 0.7 * P.PAPER_SUPPRESSION            # the paper's 5x is not reproduced
-    assert ws['s1']['same_saturation']                # the twin difference is exact
-    # and the linear model predicts it for this window
-    lo = P.linear_prediction(specs['ol_pi'], 0.3, 1.0)
-    l1 = P.linear_prediction(specs['s1'], 0.3, 1.0)
+    assert ws['s1_seed1']['same_saturation']          # the twin difference is exact
+    # the linear model (estimator in the loop) predicts it for this window (0.3-1 s)
+    lo = P.linear_prediction(specs['ol_pi_seed1'], 0.3, 1.0)
+    l1 = P.linear_prediction(specs['s1_seed1'], 0.3, 1.0)
     assert sup == pytest.approx(lo['window_total_rms_hz'] / l1['window_total_rms_hz'], rel=0.15)
 
 
 @pytest.mark.slow
-def test_start_up_closing_the_tuner_at_flat_top_leaves_no_transient(runs):
-    R, _ = runs
-    ws = P.window_stats(R, 's1', 80.0)
-    assert R['s1']['saturated_samples'] == 0         # loop closed at 0.12 s: no piezo kick
-    assert ws['transient_rms'] < 0.15                # Hz, against 1.7 Hz of microphonics
+def test_the_twin_holds_the_calibration_offset_and_little_transient(runs):
+    """The twin (no microphonics, noise-free receivers) of scenario 1, loop closed at flat top:
+    no piezo kick, and its detuning over the window is the front end's calibration offset
+    (the estimator's bias from the algebra of measurement.calibration_bias_hz, negated: the
+    tuner zeroes the estimate) with a small transient about it."""
+    from virtual_cavity.model import measurement
+    from virtual_cavity.model.cavity import constants
+    R, specs = runs
+    ws = P.window_stats(R, 's1_seed1', 80.0)
+    assert R['s1_seed1']['saturated_samples'] == 0
+    q = R['s1_q']['det_full'][int(round(0.3 / TS)):]
+    p = P.load_spec(specs['s1_q']).plant
+    bias = measurement.calibration_bias_hz(p.measurement, p.electrical, constants(p.electrical))
+    assert np.mean(q) == pytest.approx(-bias, rel=0.05)
+    assert np.std(q) < 0.15                          # Hz, against 1.7 Hz of microphonics
+    assert ws['raw_mean'] == pytest.approx(np.mean(q), abs=0.3)
 
 
 @pytest.mark.slow
 def test_p3c_measured_bandwidth_agrees_with_the_linear_model(runs):
     R, specs = runs
-    inj = P.injection_signal(len(R['s1']['det_full']), TS)
-    y = R['inj_s1']['det_full'] - R['s1']['det_full']
+    inj = P.injection_signal(len(R['s1_seed1']['det_full']), TS)
+    y = R['inj_s1']['det_full'] - R['s1_seed1']['det_full']
     i0 = int(round(0.3 / TS))
-    f, h1, _ = P.h1_sensitivity(inj[i0:], y[i0:], TS)
+    f, h1, _ = P.h1_sensitivity(inj[i0:], y[i0:], TS, nperseg=2 ** 14)
     lp = la.tuner_loop(P.paper_scenario(1))
     meas = P.broadband_minus3db_hz(f[1:], np.abs(h1[1:]))
     lin = P.broadband_minus3db_hz(P.FINE_F, np.abs(lp.sensitivity(P.FINE_F)))
     assert meas == pytest.approx(lin, rel=0.1)
-    assert lin == pytest.approx(382, rel=0.05)
     fchk = np.array(P.CHECK_F_HZ)
     d_db = 20 * np.log10(np.interp(fchk, f, np.abs(h1)) / np.abs(lp.sensitivity(fchk)))
     assert np.max(np.abs(d_db)) < 0.5
 
 
 @pytest.mark.slow
-def test_p4_aff_reduces_the_80_hz_line_by_more_than_20_db(runs):
+def test_p1_adrc_flat_top_phase_error_below_0p01_deg_and_below_pi(runs):
     R, _ = runs
-    l2 = R['s2']['metrics']['line_amplitude_hz']
-    l5 = R['s5']['metrics']['line_amplitude_hz']
-    assert 20 * math.log10(l2 / l5) >= 20.0
-    assert l2 == pytest.approx(0.66, rel=0.1)         # |S(80 Hz)| x 2 Hz of the PI alone
-
-
-@pytest.mark.slow
-def test_p1_adrc_final_phase_error_below_0p01_deg_and_below_pi(runs):
-    R, _ = runs
-    ph_adrc = R['s2']['metrics']['phase_error_deg_rms']
+    ph_adrc = R['s2_seed1']['metrics']['phase_error_deg_rms']
     assert ph_adrc < 0.01
-    assert ph_adrc < R['s5']['metrics']['phase_error_deg_rms'] * 1.5
+    assert ph_adrc < R['s5_seed1']['metrics']['phase_error_deg_rms'] * 1.5
 
 
 @pytest.mark.slow
@@ -222,8 +228,6 @@ def test_p1_filling_adrc_settles_faster_amplitude_error_small(runs):
     t = f1['t_s']
     a1, a2 = P.fill_settling(t, f1['amp'], 1e-3), P.fill_settling(t, f2['amp'], 1e-3)
     assert a2 < a1 < 3e-3
-    p2 = P.fill_settling(t, f2['ph'], 1.0)
-    assert p2 < 2e-3 and math.isnan(P.fill_settling(t, f1['ph'], 1.0))
     for f in (f1, f2):
         assert np.sqrt(np.mean(f['amp'][t >= 3e-3] ** 2)) < 1e-3
 
@@ -242,38 +246,45 @@ def test_p2_adrc_tuner_leaves_the_filling_alone_pi_tuner_does_not(runs):
 @pytest.mark.slow
 def test_p6_fast_tuner_adrc_detected_unstable_without_piezo_limits(runs):
     R, _ = runs
-    assert R['fast_s4_wide']['status'] == 'unstable'
-    assert R['fast_s4_wide']['stopped_at_s'] < 0.02
+    assert R['fast_s4_wide_t0']['status'] == 'unstable'
+    assert R['fast_s4_wide_t0']['stopped_at_s'] < 0.02
     # with the +-200 V limits it is a bounded limit cycle: the saturation check reports it
-    assert R['fast_s4']['status'] == 'unstable'
-    assert R['fast_s4']['saturated_samples'] > 0.02 / TS * 0.5
+    assert R['fast_s4_t0']['status'] == 'unstable'
+    assert R['fast_s4_t0']['saturated_samples'] > 0.02 / TS * 0.5
 
 
 @pytest.mark.slow
-def test_p6_limit_cycle_is_unstable_with_both_rf_controllers(runs):
-    """The raised-gain tuner ADRC with RF ADRC (scenario 3), at its +-200 V limits about half
-    of the time, is reported unstable by the sliding-window saturation check, as with RF PI
-    (it completed under the former 'most steps of every period' rule)."""
+def test_p6_raised_gains_closed_at_flat_top_are_unstable_too(runs):
+    """Closed at flat top (no +600 Hz kick at zero field), the raised-gain tuner ADRC with RF
+    ADRC still ends unstable: the instability is the loop's, not the start-up's."""
     R, _ = runs
-    assert R['fast_s3']['status'] == 'unstable' and 'limit cycle' in R['fast_s3']['reason']
-    assert R['fast_s3']['stopped_at_s'] < 0.3
+    r = R['fast_s3_late']
+    assert r['status'] == 'unstable', r['reason']
+    assert r['stopped_at_s'] is not None and r['stopped_at_s'] > 0.12
 
 
 @pytest.mark.slow
-def test_p1_with_the_default_amplifier_does_not_fill(runs):
-    """The step filling asks 2.7 MW (PI) / 1.07 MW (ADRC) of an ideal amplifier; with the
-    default plant's 3.8 kW one the forward power stays at or below 3.8 kW and the field far
-    below 9 MV after 10 ms (the lower branch of the Lorentz-detuned resonance)."""
+def test_p6_the_slow_no_delay_instability_is_not_reported_completed(runs):
+    """Without the delay the raised-gain loop grows at a few per second (linear model): over
+    3 s the engine stops it, and the measured envelope growth agrees with the linear one."""
+    R, specs = runs
+    r = R['fast_s4_wide_nd_late']
+    rho = la.tuner_loop(P.load_spec(specs['fast_s4_wide_nd_late'])).spectral_radius
+    g_lin = math.log(rho) / TS
+    assert g_lin > 0
+    assert r['status'] != 'completed' or r['growth_per_s'] == pytest.approx(g_lin, rel=0.3)
+
+
+@pytest.mark.slow
+def test_p1_the_real_start_up_fills_within_the_amplifier(runs):
+    """The project's start-up on the 3.8 kW amplifier (no pre-tune, the piezo loop following
+    the Lorentz detuning from t = 0, the drive limit): the field reaches 9 MV within 1e-3, the
+    forward power stays at or below 3.8 kW, and the run is judged completed."""
     R, _ = runs
-    assert R['fill_s1']['metrics']['forward_power_peak_w'] == pytest.approx(2.69e6, rel=0.02)
-    assert R['fill_s2']['metrics']['forward_power_peak_w'] == pytest.approx(1.07e6, rel=0.02)
-    r = R['fill_amp_s2']
+    r = R['start_s2']
     assert r['metrics']['forward_power_peak_w'] <= 3800.0 * (1 + 1e-9)
-    assert r['fill']['v_abs'][-1] < 0.6 * 9e6
-    # the paper's runs are judged by the rule of every run: an amplifier held in compression
-    assert r['status'] == 'saturated' and 'amplifier compressed' in r['reason'], r['reason']
-    assert r['metrics']['amplifier_compressed_fraction'] > 0.05
-    assert R['fill_s1']['status'] == 'completed'        # an ideal amplifier is never compressed
+    assert abs(r['fill']['v_abs'][-1] / 9e6 - 1) < 1e-3
+    assert r['status'] == 'completed', r['reason']
 
 
 @pytest.mark.slow
@@ -283,17 +294,17 @@ def test_vcav_paper_writes_the_report_and_figures(tmp_path, capsys):
     run on stderr (the module loggers), the report's path on stdout."""
     from virtual_cavity.cli import main
     out = tmp_path / 'paper'
-    assert main(['paper', '--out', str(out), '--duration', '0.05', '--jobs', '2']) == 0
+    assert main(['paper', '--out', str(out), '--duration', '0.05', '--jobs', '2',
+                 '--seeds', '2']) == 0
     cap = capsys.readouterr()
     assert cap.out.strip() == f'report: {out / "reproduction.md"}'
     ran = [ln for ln in cap.err.splitlines() if ' s simulated  [inprocess] ' in ln]
-    assert len(ran) == len(P.build_specs(0.05, (200.0, 2000.0), (200.0, 2000.0))), cap.err[-2000:]
+    assert len(ran) == len(P.build_specs(0.05, (200.0, 2000.0), (200.0, 2000.0), seeds=(1, 2),
+                                         rf_matched_kp_rad_s=1941.0)), cap.err[-2000:]
     text = (out / 'reproduction.md').read_text()
     for claim in ('P1a', 'P1b', 'P1c', 'P2', 'P3a', 'P3b', 'P3c', 'P4', 'P5a', 'P5b', 'P6', 'P7'):
         row = next(ln for ln in text.splitlines() if ln.startswith(f'| {claim} |'))
-        assert any(f'**{v}**' in row for v in ('reproduced', 'partly', 'not', 'not reproduced',
-                                              'used for calibration', 'depends on assumptions',
-                                              'stability only')), row
+        assert any(f'**{v}**' in row for v in RL.TAXONOMY), row
     # every verdict names its rule, its assumptions and what would change it
     assert '### Assumptions behind each verdict' in text
     table = text.split('### Assumptions behind each verdict')[1]

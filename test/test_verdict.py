@@ -244,10 +244,14 @@ def test_the_paper_judges_its_closed_loop_runs_against_their_open_loop_runs():
     def run(kind, rms):
         return {'kind': kind, 'status': 'completed', 'reason': '',
                 'metrics': {'detuning_rms_hz': rms}}
-    R = {'ol_pi': run('open', 2.0), 'ol_adrc': run('open', 1.0), 's1': run('main', 6.5),
-         's2': run('main', 2.9), 's1_nd': run('main', 5.9), 'fill_s1': run('fill', 100.0)}
+    R = {'ol_pi_seed1': run('open', 2.0), 'ol_adrc_seed1': run('open', 1.0),
+         's1_seed1': run('main', 6.5), 's2_seed1': run('main', 2.9),
+         's1_nd_seed1': run('main', 5.9), 'fill_s1': run('fill', 100.0),
+         'ol_pi_seed2': run('open', 3.0), 's1_seed2': run('main', 6.5)}
     judge_limit_cycles(R, by_key)
-    # s1 and s1_nd against ol_pi (2 Hz), s2 against ol_adrc (1 Hz); the filling is not judged
-    assert [R[k]['status'] for k in ('s1', 's2', 's1_nd', 'fill_s1', 'ol_pi')] == [
-        'limit_cycle', 'completed', 'completed', 'completed', 'completed']
-    assert "3.25 x the open loop's 2 Hz" in R['s1']['reason']
+    # s1 and s1_nd against ol_pi (2 Hz), s2 against ol_adrc (1 Hz), each of its own seed (seed
+    # 2's open loop 3 Hz: 6.5 Hz is within 3x); the filling is not judged
+    assert [R[k]['status'] for k in ('s1_seed1', 's2_seed1', 's1_nd_seed1', 'fill_s1',
+                                     'ol_pi_seed1', 's1_seed2')] == [
+        'limit_cycle', 'completed', 'completed', 'completed', 'completed', 'completed']
+    assert "3.25 x the open loop's 2 Hz" in R['s1_seed1']['reason']

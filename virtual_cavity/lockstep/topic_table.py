@@ -12,6 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from virtual_cavity import docblock
 from virtual_cavity.lockstep import topics as T
 
 BEGIN = '<!-- topic table: generated from virtual_cavity/lockstep/topics.py; do not edit -->'
@@ -41,30 +42,18 @@ def markdown() -> str:
 
 def block() -> str:
     """The table with its begin and end lines, as it stands in a copy."""
-    return f'{BEGIN}\n{markdown()}\n{END}'
+    return docblock.wrap(BEGIN, markdown(), END)
 
 
 def current(text: str) -> str | None:
     """The block of ``text`` between BEGIN and END (both included), None when it has none."""
-    i = text.find(BEGIN)
-    j = text.find(END, i + 1)
-    if i < 0 or j < 0:
-        return None
-    return text[i:j + len(END)]
+    return docblock.current(text, BEGIN, END)
 
 
 def rewrite(path: str | Path) -> bool:
     """Put the generated block into the file ``path`` (in the place of its old block); True
     when the file changed.  ValueError when it has no block."""
-    path = Path(path)
-    text = path.read_text()
-    old = current(text)
-    if old is None:
-        raise ValueError(f'{path}: no topic table block (the lines {BEGIN!r} ... {END!r})')
-    new = text.replace(old, block())
-    if new != text:
-        path.write_text(new)
-    return new != text
+    return docblock.rewrite(path, BEGIN, END, block(), 'topic table')
 
 
 def main(argv: list[str] | None = None) -> int:

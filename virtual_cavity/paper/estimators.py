@@ -14,7 +14,7 @@ from virtual_cavity.analysis import metrics as mx
 from virtual_cavity.paper.specs import TWO_PI, twin_key
 
 #: Welch segment length [samples] of the spectra and the sensitivity estimates
-NPERSEG = 2 ** 14
+NPERSEG = 2 ** 16
 
 
 def h1_sensitivity(x_open: np.ndarray, y_closed: np.ndarray, ts_s: float,
@@ -81,11 +81,13 @@ def lockin(x: np.ndarray, ts_s: float, f_hz: float) -> float:
 
 
 def window_stats(R: dict[str, dict], key: str, line_hz: float) -> dict[str, object]:
-    """Raw and microphonics-only figures of a run over its window (t >= settle).
+    """Raw and disturbance-response figures of a run over its window (t >= settle).
 
-    The microphonics response is the run minus its microphonics-free twin (same scenario and
-    overrides): the model is linear and the two runs clip the piezo on the same samples (checked),
-    so the difference is exactly the closed loop's response to the microphonics from rest.
+    The response is the run minus its twin (same scenario and overrides, no microphonics,
+    noise-free receivers: :data:`~virtual_cavity.paper.specs.QUIET`): the twin holds the
+    start-up transient and the deterministic offsets (the calibration bias), the difference the
+    closed loop's response to the microphonics and the front end's noise; the two runs clip the
+    piezo on the same samples (checked), so the difference is that of a linear loop.
     """
     r = R[key]
     ts = r['ts_s']
@@ -100,7 +102,8 @@ def window_stats(R: dict[str, dict], key: str, line_hz: float) -> dict[str, obje
     k = f <= 3000
     t = np.arange(len(det)) * ts
     dec = 5
-    return {'raw_rms': float(np.sqrt(np.mean(w ** 2))),
+    return {'raw_rms': float(np.sqrt(np.mean(w ** 2))), 'raw_mean': float(np.mean(w)),
+            'raw_sd': float(np.std(w)),
             'resp_rms': float(np.sqrt(np.mean(wr ** 2))),
             'transient_rms': float(np.sqrt(np.mean(wq ** 2))),
             'raw_line': lockin(w, ts, line_hz), 'resp_line': lockin(wr, ts, line_hz),

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from virtual_cavity.paper.estimators import FINE_F
-from virtual_cavity.paper.specs import scenario_label
+from virtual_cavity.paper.specs import config_of, scenario_label, seed_key
 
 TIME_FIG_SPAN_S = 0.2
 #: line styles of the spectra (runs that coincide stay visible)
@@ -23,51 +23,76 @@ def _plt():
     return plt
 
 
-def fig_filling(R: dict[str, dict], path: Path) -> None:
-    plt = _plt()
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True)
-    curves = [('fill_s1', scenario_label(1), 'C0', '-'), ('fill_s2', scenario_label(2), 'C1', '-'),
-              ('fill_ol_pi', 'RF PI, tuner open loop', 'C0', ':'),
-              ('fill_ol_adrc', 'RF ADRC, tuner open loop', 'C1', ':')]
-    for key, lab, col, ls in curves:
+#: the traces of the filling figure: (run, colour, line style)
+FILL_CURVES = (('fill_s1', 'C0', '-'), ('fill_s2', 'C1', '-'), ('fill_s2_xo', 'C1', '--'),
+               ('fill_s3', 'C2', '-'), ('fill_s4', 'C3', '-'), ('fill_ol_pi', 'C0', ':'),
+               ('fill_ol_adrc', 'C1', ':'))
+START_CURVES = (('start_s1', 'C0', '-'), ('start_s2', 'C1', '-'), ('start_s2_xo', 'C1', '--'),
+                ('start_s3', 'C2', '-'), ('start_s4', 'C3', '-'))
+#: the zoomed phase panel starts here [s of the run's length]: after the step's first ms
+ZOOM_FROM = 0.1
+
+
+def _fill_column(axs, R, curves, title):
+    """|V|, the phase error on a linear axis, and the same after the first tenth of the run
+    (where the tuner's effect is), for the runs of ``curves`` that ran."""
+    for key, col, ls in curves:
+        if key not in R:
+            continue
         fl = R[key]['fill']
         t = fl['t_s'] * 1e3
-        a1.plot(t, fl['v_abs'] / 1e6, color=col, ls=ls, lw=1.2, label=lab)
-        a2.plot(t, fl['ph'], color=col, ls=ls, lw=1.0, label=lab)
-    a1.axhline(9.0, color='k', lw=0.5, label='set point 9 MV')
-    a1.set_ylabel('|V| [MV]')
-    a1.set_title('Cavity filling, step set point 9 MV at t = 0 (Lorentz force on)')
-    a1.legend(fontsize=8, loc='lower right')
-    a1.grid(alpha=0.3)
-    a2.axhline(0.0, color='k', lw=0.5)
-    a2.set_ylabel('phase error [deg]\n(symmetric log axis)')
-    a2.set_xlabel('time [ms]')
-    # the whole error: linear within +-1 deg, logarithmic beyond (the first 1 ms reaches tens
-    # of degrees, the settled error is below 0.1 deg)
-    a2.set_yscale('symlog', linthresh=1.0)
-    a2.set_title('phase error against the 0 deg set point', fontsize=9)
-    a2.grid(alpha=0.3, which='both')
+        axs[0].plot(t, fl['v_abs'] / 1e6, color=col, ls=ls, lw=1.1, label=R[key]['label'])
+        axs[1].plot(t, fl['ph'], color=col, ls=ls, lw=0.9)
+        late = fl['t_s'] >= ZOOM_FROM * fl['t_s'][-1]
+        axs[2].plot(t[late], fl['ph'][late], color=col, ls=ls, lw=0.9)
+    axs[0].axhline(9.0, color='k', lw=0.5, label='set point 9 MV')
+    axs[0].set_ylabel('|V| [MV]')
+    axs[0].set_title(title, fontsize=9)
+    axs[0].legend(fontsize=6, loc='lower right')
+    axs[1].set_ylabel('phase error [deg]')
+    axs[1].set_title('phase error, whole run (linear axis)', fontsize=8)
+    axs[2].set_ylabel('phase error [deg]')
+    axs[2].set_title(f'phase error after the first {100 * ZOOM_FROM:g} % of the run', fontsize=8)
+    axs[2].set_xlabel('time [ms]')
+    for ax in axs:
+        ax.grid(alpha=0.3)
+    for ax in axs[1:]:
+        ax.axhline(0.0, color='k', lw=0.5)
+
+
+def fig_filling(R: dict[str, dict], path: Path) -> None:
+    """The step filling (ideal amplifier, 10 ms) and the real start-up (3.8 kW, 0.3 s): field,
+    phase error and its tail, every RF/tuner combination that ran."""
+    plt = _plt()
+    fig, axs = plt.subplots(3, 2, figsize=(12, 9))
+    _fill_column(axs[:, 0], R, FILL_CURVES, 'Step set point 9 MV at t = 0, ideal amplifier, '
+                 'tuner closed from t = 0')
+    _fill_column(axs[:, 1], R, START_CURVES, 'Real start-up: 3.8 kW amplifier, drive limit, no '
+                 'pre-tune, 0.1 s ramp, piezo loop from t = 0')
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
 
 
 def fig_detuning_time(R: dict[str, dict], W: dict[str, dict], path: Path) -> None:
+    """The response (run minus twin) of seed 1 over the first part of the window, and the
+    twins (the start-up transient alone)."""
     plt = _plt()
     fig, axs = plt.subplots(3, 1, figsize=(8, 8.5), sharex=True)
-    groups = [(['ol_pi', 's1', 's2', 's5'], 'response to the microphonics, PI in the tuner loop '
-               '(scenarios 1, 2, 5)', 'resp'),
-              (['ol_pi', 's3', 's4'], 'response to the microphonics, ADRC in the tuner loop '
-               '(scenarios 3, 4)', 'resp'),
-              (['ol_pi', 's1', 's3'], 'start-up transient alone (the same runs without '
-               'microphonics)', 'quiet')]
-    for ax, (keys, title, what) in zip(axs, groups):
-        for i, k in enumerate(keys):
+    groups = [(['ol_pi', 's1', 's2', 's5'], 'response, PI in the tuner loop (scenarios 1, 2, 5)',
+               'resp'),
+              (['ol_pi', 's3', 's4', 's3_best'], 'response, ADRC in the tuner loop (scenarios 3, '
+               '4, the tuned ADRC)', 'resp'),
+              (['ol_pi', 's1', 's3'], 'start-up transient alone (the twins: no microphonics, '
+               'noise-free receivers)', 'quiet')]
+    for ax, (cfgs, title, what) in zip(axs, groups):
+        for i, c in enumerate(cfgs):
+            k = seed_key(c, 1)
             w = W[k]
             t, d = w['t_dec'], w['resp_dec'] if what == 'resp' else w['quiet_dec']
             sel = t <= t[0] + TIME_FIG_SPAN_S
             t, d = t[sel], d[sel]
-            lab = R[k]['label'] + (', no microphonics' if what == 'quiet' else '')
+            lab = R[k]['label'].rsplit(', seed', 1)[0] + (', twin' if what == 'quiet' else '')
             ax.plot(t, d, lw=0.8 if i == 0 else 0.6, color='0.6' if i == 0 else f'C{i - 1}',
                     label=lab)
         ax.set_ylabel('detuning [Hz]')
@@ -77,28 +102,45 @@ def fig_detuning_time(R: dict[str, dict], W: dict[str, dict], path: Path) -> Non
         ax.set_ylim(lo, hi + 0.5 * (hi - lo))
         ax.legend(fontsize=6.5, loc='upper right', ncol=2)
     axs[2].set_xlabel('time [s]')
-    fig.suptitle(f'Microphonics control in the time domain (114 us piezo delay; the first '
+    fig.suptitle(f'Detuning in the time domain, seed 1 (114 us piezo delay; the first '
                  f'{TIME_FIG_SPAN_S:g} s of the metrics window)', fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
 
 
-def fig_spectra(R: dict[str, dict], W: dict[str, dict], keys: Sequence[str], path: Path,
-                title: str) -> None:
+def mean_asd(W: dict[str, dict], cfg: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """The response's amplitude spectral density of configuration ``cfg``, power-averaged over
+    its seeds: (f [Hz], ASD [Hz/sqrt(Hz)], the number of seeds)."""
+    keys = [k for k in W if config_of(k) == cfg]
+    f = W[keys[0]]['resp_spectrum'][0]
+    p = np.mean([W[k]['resp_spectrum'][1] ** 2 for k in keys], axis=0)
+    return f, np.sqrt(p), len(keys)
+
+
+def fig_spectra(R: dict[str, dict], W: dict[str, dict], panels: Sequence[Sequence[str]],
+                path: Path, title: str) -> None:
+    """The response spectra (mean over seeds) of the configurations, one panel a group, each
+    beside the open loop, 2 Hz to 2 kHz on log axes."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(10, 4.5))
-    for i, k in enumerate(keys):
-        f, a = W[k]['resp_spectrum']
-        sel = (f > 0) & (f <= 500)
-        ax.semilogy(f[sel], a[sel], lw=1.4 if i == 0 else 1.0, ls=SPEC_STYLES[i % len(SPEC_STYLES)],
-                    color='0.5' if i == 0 else f'C{i - 1}', label=R[k]['label'])
-    ax.set_xlabel('frequency [Hz]')
-    ax.set_ylabel('detuning ASD [Hz/sqrt(Hz)]')
-    ax.set_title(title + '\n(response to the microphonics: run minus its microphonics-free twin)',
-                 fontsize=9)
-    ax.grid(True, which='both', alpha=0.3)
-    ax.legend(fontsize=6.5, loc='upper left', bbox_to_anchor=(1.01, 1.0))
+    fig, axs = plt.subplots(len(panels), 1, figsize=(10, 3.6 * len(panels)), squeeze=False)
+    for ax, cfgs in zip(axs[:, 0], panels):
+        for i, c in enumerate(cfgs):
+            f, a, n = mean_asd(W, c)
+            sel = (f >= 2) & (f <= 2000)
+            lab = R[seed_key(c, 1)]['label'].rsplit(', seed', 1)[0] + f' ({n} seeds)'
+            ax.loglog(f[sel], a[sel], lw=1.3 if i == 0 else 0.9,
+                      ls=SPEC_STYLES[i % len(SPEC_STYLES)],
+                      color='0.5' if i == 0 else f'C{i - 1}', label=lab)
+        for fmode in (41.7, 93.7, 171.7, 193.5):
+            ax.axvline(fmode, color='0.85', lw=0.5)
+        ax.set_ylabel('detuning ASD [Hz/sqrt(Hz)]')
+        ax.grid(True, which='both', alpha=0.3)
+        ax.legend(fontsize=6.5, loc='lower left')
+    axs[-1, 0].set_xlabel('frequency [Hz]')
+    fres = W[next(iter(W))]['resp_spectrum'][0][1]
+    axs[0, 0].set_title(f'{title}\n(response: run minus its twin; Welch, {fres:.2f} Hz '
+                        f'resolution, power mean over the seeds)', fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
@@ -164,9 +206,10 @@ def write_figures(R, A, out: Path) -> None:
     W = A['W']
     fig_filling(R, out / 'filling.png')
     fig_detuning_time(R, W, out / 'detuning_time.png')
-    fig_spectra(R, W, ['ol_pi', 's1', 's2', 's3', 's4', 's5'], out / 'detuning_spectra_delay.png',
-                'Microphonics control in the frequency domain (114 us piezo delay)')
-    fig_spectra(R, W, ['ol_pi', 's1_nd', 's2_nd', 's3_nd', 's4_nd', 's5_nd', 's3_fo500_nd',
-                       's3_best_nd'], out / 'detuning_spectra_no_delay.png',
-                'Microphonics control in the frequency domain without tuner time delay')
+    fig_spectra(R, W, [['ol_pi', 's1', 's2', 's5'], ['ol_pi', 's3', 's4', 's3_best']],
+                out / 'detuning_spectra_delay.png',
+                'Disturbance control in the frequency domain (114 us piezo delay)')
+    fig_spectra(R, W, [['ol_pi', 's1', 's1_nd'], ['ol_pi', 's3', 's3_nd', 's3_best_nd']],
+                out / 'detuning_spectra_no_delay.png',
+                'Disturbance control in the frequency domain without the piezo delay')
     fig_sensitivity(A['sens'], out / 'sensitivity.png')

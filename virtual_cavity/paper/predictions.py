@@ -1,46 +1,117 @@
 """The linear predictions beside the simulations (:mod:`virtual_cavity.analysis.loop_analysis`):
-the tuner-ADRC stability scan, the linear RMS of a run, the suppression under other readings
+the tunings (tuner ADRC by the one rule of :mod:`virtual_cavity.analysis.tuning`, the RF ADRC at
+the RF PI's crossover), the linear RMS of a run, the suppression under other readings
 of the paper's open points and the collocated variant of the PI tuner loop.
 """
 from __future__ import annotations
 
+import concurrent.futures as cf
 import dataclasses
 import math
+import multiprocessing
+
+import numpy as np
+
+from scipy import optimize
 
 from virtual_cavity.analysis import loop_analysis as la
+from virtual_cavity.analysis import tuning
 from virtual_cavity.analysis.calibrate import design_crossover_of
 from virtual_cavity.model.mechanics import Mechanics
-from virtual_cavity.paper.specs import (ADRC_FO_HZ, ADRC_KC_HZ, NO_DELAY, TWO_PI, RunSpec, load_spec,
-                                        paper_scenario)
+from virtual_cavity.paper.specs import (ADRC_BOUNDS_HZ, ADRC_FO_HZ, ADRC_KC_HZ, NO_DELAY, TWO_PI,
+                                        RunSpec, load_spec, paper_scenario, rf_adrc_overrides)
 from virtual_cavity.sim.engine import open_loop_variant
 
 
-def adrc_scan(delay: bool) -> list[dict[str, object]]:
-    """Linear stability and predicted RMS of the tuner ADRC over (observer pole, kc) grids."""
+def _adrc_evaluator(delay: bool):
+    """(evaluate, check) of the tuner ADRC of scenario 3 at a point (``fo_hz``, ``kc_hz``):
+    evaluate gives the spectral radius, the growth rate [1/s] of an unstable loop and the
+    stationary RMS [Hz] (random + the line, the score) of a stable one; check its margins and
+    whether the rule of :mod:`virtual_cavity.analysis.tuning` admits it."""
     base = paper_scenario(3, None if delay else NO_DELAY)
-    plant = la.piezo_path(base.plant)
-    rows = []
-    for fo in ADRC_FO_HZ:
-        for kc in ADRC_KC_HZ:
-            tu = dataclasses.replace(base.tuner, observer_pole_hz=float(fo),
-                                     adrc_kc_rad_s=float(TWO_PI * kc))
-            lp = la.tuner_loop(dataclasses.replace(base, tuner=tu), plant=plant)
-            rho = lp.spectral_radius
-            row = {'fo_hz': fo, 'kc_hz': kc, 'stable': rho < 1.0,
-                   'growth_per_s': math.log(rho) / base.plant.ts_s if rho >= 1.0 else 0.0}
-            if rho < 1.0:
-                row['rms_hz'] = lp.stationary_rms_hz()
-                row['line_hz'] = lp.line_amplitude_hz(base.plant.microphonics.line_hz,
-                                                      base.plant.microphonics.line_amplitude_hz)
-                row['gain_factor'] = la.critical_gain_factor(lp.plant, lp.controller)
-            rows.append(row)
-    return rows
+    plant = la.piezo_path(base.plant, base.plant.piezo.delay_s, measured=True)
+    mic = base.plant.microphonics
+    loops = {}
+
+    def loop(p):
+        tu = dataclasses.replace(base.tuner, observer_pole_hz=float(p['fo_hz']),
+                                 adrc_kc_rad_s=float(TWO_PI * p['kc_hz']))
+        return la.tuner_loop(dataclasses.replace(base, tuner=tu), plant=plant)
+
+    def evaluate(p):
+        lp = loops[(p['fo_hz'], p['kc_hz'])] = loop(p)
+        rho = lp.spectral_radius
+        row = {'stable': rho < 1.0, 'spectral_radius': rho,
+               'growth_per_s': math.log(rho) / base.plant.ts_s if rho >= 1.0 else 0.0}
+        if rho >= 1.0:
+            return {**row, 'score': math.nan, 'admissible': False, 'why': 'unstable'}
+        line = lp.line_amplitude_hz(mic.line_hz, mic.line_amplitude_hz)
+        rms = math.hypot(lp.stationary_rms_hz(), line / math.sqrt(2))
+        return {**row, 'rms_hz': rms, 'line_hz': line, 'score': rms}
+
+    def check(row):
+        m = loops[(row['fo_hz'], row['kc_hz'])].margins()
+        ok, why = tuning.admits(m)
+        return {'admissible': ok, 'why': why, 'gain_margin_db': m['gain_margin_db_scan'],
+                'phase_margin_deg': m['phase_margin_deg']}
+    return evaluate, check
 
 
-def best_adrc(rows: list[dict[str, object]], min_gain_factor: float = 2.0) -> tuple[float, float]:
-    ok = [r for r in rows if r['stable'] and r.get('gain_factor', 0) >= min_gain_factor]
-    r = min(ok, key=lambda r: r['rms_hz'])
-    return float(r['fo_hz']), float(r['kc_hz'])
+def adrc_tuning(delay: bool) -> dict[str, object]:
+    """The tuner ADRC tuned by the rule of :mod:`virtual_cavity.analysis.tuning` on the linear
+    model (no realisation: no seed both tunes and scores): the grid (extended at an edge), the
+    tuned point, whether it is interior, and the paper's own point (observer 50 Hz, kc 2 pi 50)."""
+    evaluate, check = _adrc_evaluator(delay)
+    res = tuning.tune(evaluate, {'fo_hz': ADRC_FO_HZ, 'kc_hz': ADRC_KC_HZ},
+                      bounds=ADRC_BOUNDS_HZ, check=check)
+    paper = {'fo_hz': 50.0, 'kc_hz': 50.0}
+    paper.update(evaluate(paper))
+    paper.update(check(paper))
+    return {'best': res.best, 'best_row': res.best_row, 'interior': res.interior,
+            'at_bound': res.at_bound, 'extensions': res.extensions, 'axes': res.axes,
+            'rows': sorted(res.rows, key=lambda r: (r['fo_hz'], r['kc_hz'])), 'paper': paper}
+
+
+def rf_adrc_matched_kp() -> dict[str, float]:
+    """The RF ADRC gain kp [rad/s] (Kp = diag(kp, kp)) at which its loop crosses over where the
+    RF PI's does (scenario 2 vs scenario 1, the exact discrete loops; scipy's brentq), and both
+    crossovers [Hz] at the paper's gains."""
+    sc1, sc2 = paper_scenario(1), paper_scenario(2)
+    # the crossovers lie between 1 and 3 kHz: a log grid over 100 Hz - 20 kHz resolves them
+    f = np.geomspace(100.0, 20000.0, 2000)
+
+    def crossover(sc, algorithm):
+        lp = la.rf_loop(sc, algorithm)
+        return la.margins_from_response(f, lp.loop_gain(f))['gain_crossover_hz']
+    pi_hz = crossover(sc1, 'pi')
+    paper_hz = crossover(sc2, 'adrc')
+    k0 = sc2.llrf.adrc_kp_rad_s[0]
+
+    def gap(k):
+        sc = paper_scenario(2, rf_adrc_overrides(k))
+        return crossover(sc, 'adrc') - pi_hz
+    k = optimize.brentq(gap, 0.2 * k0, k0 * 1.0, xtol=0.1)
+    return {'kp_rad_s': float(k), 'paper_kp_rad_s': float(k0), 'pi_crossover_hz': pi_hz,
+            'paper_adrc_crossover_hz': paper_hz,
+            'matched_crossover_hz': pi_hz + gap(k)}
+
+
+def _tuning(name: str) -> dict[str, object]:
+    """One tuning of :func:`tunings` by name (a task of the process pool)."""
+    if name == 'rf_adrc_matched':
+        return rf_adrc_matched_kp()
+    return adrc_tuning(name == 'adrc_delay')
+
+
+def tunings(jobs: int = 1) -> dict[str, object]:
+    """Every tuning of the reproduction: the tuner ADRC with and without the delay, the RF ADRC
+    at the RF PI's crossover; on ``jobs`` worker processes (fresh interpreters) when above 1."""
+    names = ('adrc_delay', 'adrc_no_delay', 'rf_adrc_matched')
+    if jobs <= 1:
+        return {n: _tuning(n) for n in names}
+    ctx = multiprocessing.get_context('spawn')
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
+        return dict(zip(names, ex.map(_tuning, names)))
 
 
 def linear_prediction(spec: RunSpec, t0_s: float, t1_s: float) -> dict[str, float]:

@@ -12,18 +12,22 @@ from string import Template
 
 import numpy as np
 
+from virtual_cavity.analysis import tuning
 from virtual_cavity.paper.formatting import fmt
-from virtual_cavity.paper.specs import ADRC_FO_HZ, ADRC_KC_HZ, INJ_SEED
+from virtual_cavity.paper.rules import TAXONOMY
+from virtual_cavity.paper.specs import INJ_SEED, SETTLE_S, config_of
 from virtual_cavity.paper.verdicts import CLAIMS
 
-#: the runs of the scenario table, in order
-SCENARIO_ROWS = ('ol_pi', 'ol_adrc', 's1', 's2', 's3', 's4', 's5', 's1_nd', 's2_nd', 's3_nd',
-                 's4_nd', 's5_nd', 's3_fo500', 's3_fo500_nd', 's3_best', 's3_best_nd',
-                 's1_noline', 's2_noline', 's5_noline', 'ol_pi_seed2', 's1_seed2',
-                 'ol_pi_seed3', 's1_seed3')
+#: the configurations of the scenario table, in order
+SCENARIO_ROWS = ('ol_pi', 'ol_adrc', 's1', 's2', 's3', 's4', 's5', 's1_nd', 's3_nd', 's3_best',
+                 's3_best_nd', 'ol_pi_noline', 'ol_adrc_noline', 's1_noline', 's2_noline',
+                 's5_noline')
+#: the wall time of ``vcav paper`` before the reproduction was redone on the measurement chain
+#: (21ef926's docs/reproduction/reproduction.json: 67 runs of 1 s, seeds 1-3, the paper's
+#: idealised measurement): runs, total [s]
+BEFORE_WALL_S = (11.1, 21.0)
 #: the frequencies [Hz] of the |S| table of "Why not 5x" (the driven modes and the line)
 MODE_F_HZ = (41.7, 80.0, 93.7, 171.7, 193.5)
-NOT_IN_10_MS = 'not in 10 ms'
 
 
 def template(name: str) -> Template:
@@ -45,7 +49,7 @@ def _joined(xs, spec: str, sep: str = ', ') -> str:
 
 
 def _ms(x_s: float) -> str:
-    return fmt(x_s * 1e3, '{:.2f}', NOT_IN_10_MS)
+    return fmt(x_s * 1e3, '{:.2f}', 'not within the run')
 
 
 def claims_rows(V) -> str:
@@ -55,7 +59,18 @@ def claims_rows(V) -> str:
 
 def assumption_rows(V) -> str:
     return _lines(f"| {k} | {V[k]['verdict']} | {V[k]['rule']} | {V[k]['assumptions']} | "
-                  f"{V[k]['changes']} |" for k in CLAIMS)
+                  f"{V[k]['would_change_it']} |" for k in CLAIMS)
+
+
+def taxonomy_text() -> str:
+    return '; '.join(f'*{k}* ({v})' for k, v in TAXONOMY.items()) + '.'
+
+
+def ms(stat, spec: str = '{:.3f}') -> str:
+    """A figure over seeds as ``mean +- sd``; n/a when absent."""
+    if not stat:
+        return 'n/a'
+    return f"{fmt(stat['mean'], spec)} +- {fmt(stat['sd'], spec)}"
 
 
 def scenario_rows(A) -> str:
@@ -63,16 +78,15 @@ def scenario_rows(A) -> str:
     for k in SCENARIO_ROWS:
         r = A['rows'][k]
         lin = r['linear']
-        sp, spr = A['suppression'].get(k), A['suppression_raw'].get(k)
         flag = '' if r['same_saturation'] else ' (!)'
         out.append(
-            f"| {r['label']} | {r['status']} | {r['resp_rms']:.3f} | "
-            f"{fmt(lin.get('window_total_rms_hz'), '{:.3f}')} / "
-            f"{fmt(lin.get('stationary_total_rms_hz'), '{:.3f}')} | {fmt(sp, '{:.2f}')} "
-            f"({fmt(spr, '{:.2f}')}) | {r['raw_rms']:.3f} / {r['transient_rms']:.3f}{flag} | "
-            f"{fmt(r['resp_line'], '{:.3g}')} ({fmt(lin.get('line_amplitude_hz'), '{:.3g}')}) | "
-            f"{fmt(r['phase_rms'], '{:.4f}')} | {fmt(r['amp_rms'], '{:.1e}')} | "
-            f"{fmt(r['piezo_peak'], '{:.2f}')} |")
+            f"| {r['label']} | {r['status']} | {r['seeds']} | {ms(r['resp_rms'])} | "
+            f"{fmt(lin.get('stationary_total_rms_hz'), '{:.3f}')} | "
+            f"{ms(A['suppression'].get(k), '{:.2f}')} | {ms(r['raw_mean'], '{:+.2f}')} | "
+            f"{ms(r['raw_sd'])} | {ms(r['transient_rms'])}{flag} | "
+            f"{ms(r['resp_line'], '{:.3g}')} ({fmt(lin.get('line_amplitude_hz'), '{:.3g}')}) | "
+            f"{ms(r['phase_rms'], '{:.4f}')} | {ms(r['amp_rms'], '{:.1e}')} | "
+            f"{fmt(max(r['per_seed']['piezo_peak']), '{:.2f}')} |")
     return _lines(out)
 
 
@@ -105,13 +119,44 @@ def alternatives_rows(alts) -> str:
     return _lines(out)
 
 
-def scan_rows(scan) -> str:
-    out = []
-    for fo in ADRC_FO_HZ:
-        cells = [f"{r['rms_hz']:.3f} / {r['line_hz']:.2f}" if r['stable']
-                 else f"U {r['growth_per_s']:.2g}" for r in scan if r['fo_hz'] == fo]
-        out.append(f'| {fo:g} | ' + ' | '.join(cells) + ' |')
-    return _lines(out)
+def scan_cell(r) -> str:
+    """One point of a tuning scan: RMS / line [Hz] and the margins when they were computed
+    (``*`` the tuned point, ``x`` refused by the margin rule), ``U g`` unstable, growing g /s."""
+    if r is None:
+        return ''
+    if not r['stable']:
+        return f"U {r['growth_per_s']:.2g}"
+    cell = f"{r['rms_hz']:.3f} / {r['line_hz']:.2f}"
+    if 'admissible' in r:
+        cell += (f" ({r['gain_margin_db']:.1f} dB, {r['phase_margin_deg']:.0f} deg"
+                 f"{'' if r['admissible'] else ' x'})")
+    return cell
+
+
+def scan_table(t) -> str:
+    """The scan of one tuning: rows fo, columns kc / 2 pi (the grid as extended)."""
+    kcs, fos = t['axes']['kc_hz'], t['axes']['fo_hz']
+    by = {(r['fo_hz'], r['kc_hz']): r for r in t['rows']}
+    best = (t['best']['fo_hz'], t['best']['kc_hz']) if t['best'] else None
+    head = '| fo \\ kc | ' + ' | '.join(f'{k:g}' for k in kcs) + ' |\n|---|' + '---|' * len(kcs)
+    body = []
+    for fo in fos:
+        cells = [('**' + scan_cell(by.get((fo, kc))) + '** *' if (fo, kc) == best
+                  else scan_cell(by.get((fo, kc)))) for kc in kcs]
+        body.append(f'| {fo:g} | ' + ' | '.join(cells) + ' |')
+    return head + '\n' + _lines(body)
+
+
+def tuning_text(t, label: str) -> str:
+    b, row = t['best'], t['best_row']
+    if b is None:
+        return f'{label}: no admissible point.'
+    where = 'interior' if t['interior'] else f"on the bound of {', '.join(t['at_bound'])}"
+    return (f"{label}: observer {b['fo_hz']:g} Hz, kc 2 pi {b['kc_hz']:g} Hz ({where}; "
+            f"{t['extensions']} grid extension(s)), predicted {row['rms_hz']:.3f} Hz, gain margin "
+            f"{row['gain_margin_db']:.2f} dB, phase margin {row['phase_margin_deg']:.1f} deg; "
+            f"the paper's point (50 / 50 Hz): {t['paper']['rms_hz']:.3f} Hz, "
+            f"{t['paper']['gain_margin_db']:.1f} dB, {t['paper']['phase_margin_deg']:.0f} deg.")
 
 
 def stability_rows(stab) -> str:
@@ -121,7 +166,8 @@ def stability_rows(stab) -> str:
         at = f" at {s['stopped_at_s']:.4f} s" if s['stopped_at_s'] is not None else ''
         stt = s['status'] + (f"{at} ({s['reason']})" if s['reason'] else '')
         out.append(
-            f"| {s['label']} | {stt} | {s['linear_growth_per_s']:.1f} | "
+            f"| {s['label']} | {stt} | {s['sim_s']:.3f} | {s['linear_growth_per_s']:.1f} | "
+            f"{fmt(s['growth_per_s'], '{:.1f}')} | "
             f"{fmt(s['rms_first_half'], '{:.3g}')} / {fmt(s['rms_second_half'], '{:.3g}')} | "
             f"{fmt(s['det_peak'], '{:.3g}')} | {fmt(s['piezo_peak'], '{:.3g}')} | "
             f"{s['saturated']} |")
@@ -133,8 +179,9 @@ def fill_rows(R, fills) -> str:
         f"| {R[k]['label']} | {_ms(f['amp_settle_1e-2_s'])} / {_ms(f['amp_settle_1e-3_s'])} | "
         f"{100 * f['amp_overshoot']:.1f} % | "
         f"{_ms(f['phase_settle_1deg_s'])} / {_ms(f['phase_settle_0.1deg_s'])} | "
-        f"{f['phase_peak_after_2ms_deg']:.2f} | {f['amp_rms_after_3ms']:.1e} | "
-        f"{f['det_min_hz']:.0f} | {f['piezo_peak_v']:.0f} |" for k, f in fills.items())
+        f"{f['amp_rms_last_half']:.1e} | {f['phase_rms_last_half_deg']:.3f} | "
+        f"{f['det_min_hz']:.0f} | {f['piezo_peak_v']:.0f} | {f['forward_peak_w'] / 1e3:.4g} | "
+        f"{f['v_final_mv']:.3f} |" for k, f in fills.items())
 
 
 def fill_diff_rows(diffs) -> str:
@@ -154,8 +201,15 @@ def engines_section(R, check) -> str:
 
 
 def timing_rows(R, per_run) -> str:
-    return _lines(f"| {R[k]['label']} | {w:.2f} | {s_:.3g} |"
-                  for k, (w, s_) in sorted(per_run.items(), key=lambda kv: -kv[1][0]))
+    """The wall and simulated time by configuration (its seeds summed), longest first."""
+    by: dict[str, list] = {}
+    for k, (w, s_) in per_run.items():
+        c = by.setdefault(config_of(k), [R[k]['label'].rsplit(', seed', 1)[0], 0, 0.0, 0.0])
+        c[1] += 1
+        c[2] += w
+        c[3] += s_
+    return _lines(f"| {lab} | {n} | {w:.2f} | {s_:.3g} |"
+                  for lab, n, w, s_ in sorted(by.values(), key=lambda c: -c[2]))
 
 
 def fields(R, A, engine: str, duration_s: float) -> dict[str, str]:
@@ -168,16 +222,22 @@ def fields(R, A, engine: str, duration_s: float) -> dict[str, str]:
     alts = A['alternatives']
     first_weights = alts[0]['weights'] if alts else None
     ap = A['adrc_paper']
-    bd, bn = A['best_adrc_delay'], A['best_adrc_no_delay']
+    tun = A['tuning']
+    xo = tun['rf_adrc_matched']
     rp, ra = A['rf']['pi'], A['rf']['adrc']
     T = A['timing']
     check_f = C['pi']['check_f']
     return {
         # header
         'engine': engine, 'duration': f'{duration_s:g}', 't0w': f"{rows['s1']['window'][0]:g}",
-        's1_transient_rms': f"{A['W']['s1']['transient_rms']:.3f}",
+        'settle_s': f'{SETTLE_S:g}', 'seeds': ', '.join(str(x) for x in A['seeds']),
+        'n_seeds': f"{len(A['seeds'])}",
+        's1_transient_rms': ms(rows['s1']['transient_rms']),
+        's1_bias_hz': ms(rows['s1']['raw_mean'], '{:+.2f}'),
         's1_saturated': f"{rows['s1']['saturated']}",
+        'min_gm_db': f'{tuning.MIN_GAIN_MARGIN_DB:g}', 'min_pm_deg': f'{tuning.MIN_PHASE_MARGIN_DEG:g}',
         'claims_rows': claims_rows(V), 'assumption_rows': assumption_rows(V),
+        'taxonomy': taxonomy_text(),
         # scenarios
         'scenario_rows': scenario_rows(A), 'saturation_note': saturation_note(rows),
         # bandwidth and sensitivity
@@ -215,15 +275,13 @@ def fields(R, A, engine: str, duration_s: float) -> dict[str, str]:
         'adrc_gain_factor_no_delay': f"{ap['no delay']['gain_factor']:.1f}",
         'adrc_rms_delay': f"{ap['delay']['rms']:.3f}",
         'adrc_rms_no_delay': f"{ap['no delay']['rms']:.3f}",
-        'kc_header': ' | '.join(f'{k:g}' for k in ADRC_KC_HZ),
-        'kc_rule': '---|' * len(ADRC_KC_HZ),
-        'scan_delay_rows': scan_rows(A['scan_delay']),
-        'scan_no_delay_rows': scan_rows(A['scan_no_delay']),
-        'best_fo_delay': f'{bd[0]:g}', 'best_kc_delay': f'{bd[1]:g}',
-        'best_fo_no_delay': f'{bn[0]:g}', 'best_kc_no_delay': f'{bn[1]:g}',
-        'best_rms_delay': f"{rows['s3_best']['resp_rms']:.3f}",
-        'best_rms_no_delay': f"{rows['s3_best_nd']['resp_rms']:.3f}",
-        's2_rms': f"{rows['s2']['resp_rms']:.3f}",
+        'scan_delay_table': scan_table(tun['adrc_delay']),
+        'scan_no_delay_table': scan_table(tun['adrc_no_delay']),
+        'tuned_delay': tuning_text(tun['adrc_delay'], 'with the delay'),
+        'tuned_no_delay': tuning_text(tun['adrc_no_delay'], 'without the delay'),
+        'best_rms_delay': ms(rows['s3_best']['resp_rms']),
+        'best_rms_no_delay': ms(rows['s3_best_nd']['resp_rms']),
+        's2_rms': ms(rows['s2']['resp_rms']),
         'stability_rows': stability_rows(A['stability']),
         # RF loop
         'rf_pi_gm_db': f"{rp['gain_margin_db_scan']:.1f}",
@@ -240,13 +298,16 @@ def fields(R, A, engine: str, duration_s: float) -> dict[str, str]:
         'rf_adrc_radius': f"{ra['spectral_radius']:.4f}",
         'rf_pi_wn_rad_s': f"{rp['continuous_wn_rad_s']:.0f}",
         'rf_pi_damping': f"{rp['continuous_damping']:.3f}",
+        'rf_xo_kp': f"{xo['kp_rad_s']:.0f}", 'rf_xo_hz': f"{xo['matched_crossover_hz']:.0f}",
         # filling, engines, timing
         'fill_rows': fill_rows(R, A['fills']), 'fill_diff_rows': fill_diff_rows(A['fill_diffs']),
         'engines_section': engines_section(R, A['engine_check']),
         'n_runs': f"{len(T['per_run'])}",
         'simulated_s': f"{sum(v[1] for v in T['per_run'].values()):.1f}",
         'jobs': f"{T['jobs']}", 'runs_wall_s': f"{T['runs_wall_s']:.1f}",
+        'tuning_wall_s': f"{T['tuning_wall_s']:.1f}",
         'total_wall_s': f"{T['total_wall_s']:.1f}",
+        'before_runs_wall_s': f'{BEFORE_WALL_S[0]:g}', 'before_total_wall_s': f'{BEFORE_WALL_S[1]:g}',
         'timing_rows': timing_rows(R, T['per_run']),
     }
 

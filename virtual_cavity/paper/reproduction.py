@@ -52,19 +52,18 @@ from virtual_cavity.paper.estimators import (BAND_CENTRES, CHECK_F_HZ, FINE_F, N
 from virtual_cavity.paper.figures import write_figures
 from virtual_cavity.analysis.calibrate import PAPER_BANDWIDTH_HZ
 from virtual_cavity.orchestration.availability import ros2_missing
-from virtual_cavity.paper.predictions import (adrc_scan, alternatives_table, best_adrc,
-                                              collocated_variant, linear_prediction)
+from virtual_cavity.paper.predictions import (alternatives_table, collocated_variant,
+                                              linear_prediction, tunings)
 from virtual_cavity.paper.report import jsonable, report
 from virtual_cavity.paper.results import analyse
 from virtual_cavity.paper.runs import execute, injection_signal, run_all, run_with_injection
 from virtual_cavity.paper.specs import (ADRC_FO_HZ, ADRC_KC_HZ, CHECK_SUFFIX, DEFAULT_DURATION_S,
-                                        EXTRA_SEEDS, FAST_FO_HZ, FAST_KC_HZ, FILL_S, INJ_BAND_HZ,
-                                        INJ_RMS_HZ, INJ_SEED, NO_DELAY, NO_LINE,
-                                        PAPER_READING, PAPER_SUPPRESSION, PRETUNE_ZERO, QUIET,
-                                        REAL_AMP, REAL_AMP_LIMIT, STABILITY_S, RunSpec,
+                                        FAST_FO_HZ, FAST_KC_HZ, FILL_S, IDEAL_MEASUREMENT,
+                                        INJ_BAND_HZ, INJ_RMS_HZ, INJ_SEED, NO_DELAY, NO_LINE,
+                                        PAPER_SUPPRESSION, PRETUNE_ZERO, QUIET, REAL_AMP,
+                                        REAL_AMP_LIMIT, REAL_START, SEEDS, STABILITY_S, RunSpec,
                                         adrc_overrides, build_specs, load_spec, paper_scenario,
-                                        scenario_label,
-                                        twin_key)
+                                        scenario_label, seed_key, twin_key)
 from virtual_cavity.paper.verdicts import CLAIMS, verdicts
 from virtual_cavity.sim.engine import open_loop_variant
 
@@ -72,19 +71,20 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     'ADRC_FO_HZ', 'ADRC_KC_HZ', 'BAND_CENTRES', 'CHECK_F_HZ', 'CHECK_SUFFIX', 'CLAIMS',
-    'DEFAULT_DURATION_S', 'EXTRA_SEEDS', 'FAST_FO_HZ', 'FAST_KC_HZ', 'FILL_S', 'FINE_F',
+    'DEFAULT_DURATION_S', 'FAST_FO_HZ', 'FAST_KC_HZ', 'FILL_S', 'FINE_F', 'IDEAL_MEASUREMENT',
     'INJ_BAND_HZ', 'INJ_RMS_HZ', 'INJ_SEED', 'NO_DELAY', 'NO_LINE', 'NPERSEG',
-    'PAPER_BANDWIDTH_HZ', 'PAPER_READING', 'PAPER_SUPPRESSION', 'PRETUNE_ZERO', 'QUIET', 'REAL_AMP',
-    'REAL_AMP_LIMIT', 'STABILITY_S', 'RunSpec', 'adrc_overrides', 'adrc_scan',
-    'alternatives_table', 'analyse', 'paper_scenario', 'band_median', 'best_adrc', 'broadband_minus3db_hz',
+    'PAPER_BANDWIDTH_HZ', 'PAPER_SUPPRESSION', 'PRETUNE_ZERO', 'QUIET', 'REAL_AMP',
+    'REAL_AMP_LIMIT', 'REAL_START', 'SEEDS', 'STABILITY_S', 'RunSpec', 'adrc_overrides',
+    'alternatives_table', 'analyse', 'paper_scenario', 'band_median', 'broadband_minus3db_hz',
     'build_specs', 'collocated_variant', 'execute', 'fill_settling', 'h1_sensitivity',
     'injection_signal', 'linear_prediction', 'load_spec', 'lockin', 'open_loop_variant',
-    'report', 'run_all', 'run_paper', 'run_with_injection', 'scenario_label', 'twin_key',
-    'verdicts', 'window_stats', 'write_figures']
+    'report', 'run_all', 'run_paper', 'run_with_injection', 'scenario_label', 'seed_key',
+    'tunings', 'twin_key', 'verdicts', 'window_stats', 'write_figures']
 
 
 def run_paper(out_dir, engine: str = 'inprocess', duration_s: float = DEFAULT_DURATION_S,
-              jobs: int | None = None, progress: bool = False) -> dict[str, object]:
+              jobs: int | None = None, progress: bool = False,
+              seeds=SEEDS) -> dict[str, object]:
     """Run everything, write ``out_dir/reproduction.md`` and the figures; return the numbers.
 
     Parameters
@@ -99,6 +99,8 @@ def run_paper(out_dir, engine: str = 'inprocess', duration_s: float = DEFAULT_DU
         Worker processes of the in-process runs (default: the CPUs, at most 2).
     progress : bool
         Show the runs done (a bar on a terminal, a line every few seconds in a log).
+    seeds : sequence of int
+        The seeds every scenario configuration runs on (default :data:`SEEDS`, 1-10).
 
     Returns
     -------
@@ -107,10 +109,10 @@ def run_paper(out_dir, engine: str = 'inprocess', duration_s: float = DEFAULT_DU
         ``'timing'``).
     """
     with single_thread_blas():
-        return _run_paper(out_dir, engine, duration_s, jobs, progress)
+        return _run_paper(out_dir, engine, duration_s, jobs, progress, tuple(seeds))
 
 
-def _run_paper(out_dir, engine, duration_s, jobs, progress=False) -> dict[str, object]:
+def _run_paper(out_dir, engine, duration_s, jobs, progress, seeds) -> dict[str, object]:
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -122,14 +124,19 @@ def _run_paper(out_dir, engine, duration_s, jobs, progress=False) -> dict[str, o
             engine = 'inprocess'
     jobs = jobs or min(2, os.cpu_count() or 1)
 
-    log.info('linear analysis: tuner ADRC stability scan (with and without the delay) ...')
+    log.info('tunings (linear model): tuner ADRC with and without the delay, RF ADRC at the '
+             'RF PI\'s crossover ...')
     t0 = time.perf_counter()
-    scan_d, scan_nd = adrc_scan(True), adrc_scan(False)
-    best_d, best_nd = best_adrc(scan_d), best_adrc(scan_nd)
-    log.info('  %.1f s: best ADRC with delay observer %g Hz, kc 2 pi %g Hz; without delay %g Hz, '
-             '%g Hz', time.perf_counter() - t0, best_d[0], best_d[1], best_nd[0], best_nd[1])
+    tun = tunings(jobs)
+    wall_tuning = time.perf_counter() - t0
+    best_d = tuple(tun['adrc_delay']['best'].values())
+    best_nd = tuple(tun['adrc_no_delay']['best'].values())
+    log.info('  %.1f s: tuner ADRC with delay observer %g Hz, kc 2 pi %g Hz; without delay %g Hz, '
+             '%g Hz; RF ADRC kp %.0f rad/s', wall_tuning, best_d[0], best_d[1], best_nd[0],
+             best_nd[1], tun['rf_adrc_matched']['kp_rad_s'])
 
-    specs = build_specs(duration_s, best_d, best_nd, engine)
+    specs = build_specs(duration_s, best_d, best_nd, engine, seeds,
+                        tun['rf_adrc_matched']['kp_rad_s'])
     log.info('%d runs (%.1f simulated s), %d worker(s), engine %s:', len(specs),
              sum(s.duration_s for s in specs), jobs, engine)
     t0 = time.perf_counter()
@@ -139,10 +146,11 @@ def _run_paper(out_dir, engine, duration_s, jobs, progress=False) -> dict[str, o
 
     log.info('analysis and figures ...')
     t0 = time.perf_counter()
-    A = analyse(R, by_key, scan_d, scan_nd, best_d, best_nd)
+    A = analyse(R, by_key, tun)
     write_figures(R, A, out)
     wall_total = time.perf_counter() - t_start
-    A['timing'] = {'runs_wall_s': wall_runs, 'total_wall_s': wall_total, 'jobs': jobs,
+    A['timing'] = {'runs_wall_s': wall_runs, 'tuning_wall_s': wall_tuning,
+                   'total_wall_s': wall_total, 'jobs': jobs,
                    'engine': engine,
                    'per_run': {k: (R[k]['wall_s'], R[k]['sim_s']) for k in R}}
     (out / 'reproduction.md').write_text(report(R, A, engine, duration_s))

@@ -19,16 +19,16 @@ from virtual_cavity.paper.estimators import (BAND_CENTRES, CHECK_F_HZ, FINE_F, b
                                              broadband_minus3db_hz, fill_settling, h1_sensitivity,
                                              window_stats)
 from virtual_cavity.paper.predictions import alternatives_table, collocated_variant, linear_prediction
-from virtual_cavity.paper.specs import (CHECK_SUFFIX, EXTRA_SEEDS, NO_DELAY, TWO_PI, load_spec,
-                                        paper_scenario,
-                                        scenario_label)
+from virtual_cavity.paper.specs import (CHECK_SUFFIX, NO_DELAY, TWO_PI, config_of, load_spec,
+                                        paper_scenario, scenario_label, seed_key)
+from virtual_cavity.paper.stats import over_seeds
 from virtual_cavity.paper.verdicts import verdicts
 from virtual_cavity.sim.verdict import judge
 
-#: the filling runs, in the order of the report (those that were run)
-FILL_KEYS = ('fill_s1', 'fill_s2', 'fill_s3', 'fill_s4', 'fill_s5', 'fill_ol_pi', 'fill_ol_adrc',
-             'fill_amp_s1', 'fill_amp_s2', 'fill_amplim_s1', 'fill_amplim_s2', 'fill_pt0_s1',
-             'fill_pt0_s2', 'fill_pt0_ol_pi', 'fill_pt0_ol_adrc')
+#: the filling and start-up runs, in the order of the report (those that were run)
+FILL_KEYS = ('fill_s1', 'fill_s2', 'fill_s2_xo', 'fill_s3', 'fill_s4', 'fill_s5', 'fill_ol_pi',
+             'fill_ol_adrc', 'fill_pt0_s1', 'fill_pt0_s2', 'fill_pt0_s3', 'fill_pt0_ol_pi',
+             'fill_pt0_ol_adrc', 'start_s1', 'start_s2', 'start_s2_xo', 'start_s3', 'start_s4')
 #: the filling comparisons of claim P2: (closed tuner loop, open tuner loop) by name
 FILL_DIFFS = {'RF PI: tuner PI vs open': ('fill_s1', 'fill_ol_pi'),
               'RF PI: tuner ADRC vs open': ('fill_s4', 'fill_ol_pi'),
@@ -36,10 +36,18 @@ FILL_DIFFS = {'RF PI: tuner PI vs open': ('fill_s1', 'fill_ol_pi'),
               'RF ADRC: tuner ADRC vs open': ('fill_s3', 'fill_ol_adrc'),
               'RF ADRC: tuner PI + AFF vs open': ('fill_s5', 'fill_ol_adrc'),
               'no pre-tune, RF PI: tuner PI vs open': ('fill_pt0_s1', 'fill_pt0_ol_pi'),
-              'no pre-tune, RF ADRC: tuner PI vs open': ('fill_pt0_s2', 'fill_pt0_ol_adrc')}
+              'no pre-tune, RF ADRC: tuner PI vs open': ('fill_pt0_s2', 'fill_pt0_ol_adrc'),
+              'no pre-tune, RF ADRC: tuner ADRC vs open': ('fill_pt0_s3', 'fill_pt0_ol_adrc')}
+#: the open-loop configuration each closed-loop configuration is compared with (same RF
+#: controller, same line reading; same seed)
+OPEN_LOOP_OF = {'s1': 'ol_pi', 's4': 'ol_pi', 's1_nd': 'ol_pi', 's1_noline': 'ol_pi_noline',
+                's2_noline': 'ol_adrc_noline', 's5_noline': 'ol_adrc_noline'}
+#: the per-seed figures of a configuration's row (window statistics and metrics)
+SEED_FIGURES = ('resp_rms', 'raw_rms', 'raw_mean', 'raw_sd', 'transient_rms', 'resp_line',
+                'raw_line', 'phase_rms', 'amp_rms', 'piezo_peak')
 
 
-def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
+def analyse(R, by_key, tuning: dict) -> dict[str, object]:
     """The numbers of the report.
 
     Parameters
@@ -48,37 +56,34 @@ def analyse(R, by_key, scan_d, scan_nd, best_d, best_nd) -> dict[str, object]:
         The run results by key (:func:`virtual_cavity.paper.runs.run_all`).
     by_key : dict
         The run specs by key.
-    scan_d, scan_nd : list of dict
-        The tuner-ADRC stability scans with and without the piezo delay.
-    best_d, best_nd : tuple
-        Their best tunings (observer [Hz], kc / 2 pi [Hz]).
+    tuning : dict
+        The tunings (:func:`virtual_cavity.paper.predictions.tunings`): the tuner ADRC scans
+        with and without the delay, their tuned points, the RF ADRC at the PI's crossover.
 
     Returns
     -------
     dict
-        The numbers by name (``rows``, ``suppression``, ``sens``, ``fills``, ``stability``,
-        ``verdicts``, ...), in the order the report's JSON lists them.
+        The numbers by name (``seeds``, ``rows``, ``suppression``, ``sens``, ``fills``,
+        ``stability``, ``verdicts``, ...), in the order the report's JSON lists them.
     """
-    A: dict[str, object] = {'best_adrc_delay': best_d, 'best_adrc_no_delay': best_nd,
-                            'scan_delay': scan_d, 'scan_no_delay': scan_nd}
+    A: dict[str, object] = {'tuning': tuning}
     A['engine_check'] = engine_check(R)
     R = {k: v for k, v in R.items() if not k.endswith(CHECK_SUFFIX)}
     judge_limit_cycles(R, by_key)
+    A['seeds'] = sorted({sp.seed for sp in by_key.values()
+                         if sp.seed is not None and sp.kind in ('main', 'open')})
     sc1 = paper_scenario(1)
-    ts = sc1.plant.ts_s
-    A['rows'], A['W'] = run_rows(R, by_key, sc1.plant.microphonics.line_hz)
+    A['rows'], A['W'] = run_rows(R, by_key, A['seeds'], sc1.plant.microphonics.line_hz)
     A.update(suppressions(A['rows']))
     lp1 = la.tuner_loop(sc1)
     design = la.tuner_loop(sc1, modes=False)
     A.update(tuner_pi_numbers(sc1, lp1, design))
     A.update(measured_sensitivities(R, A['W'], sc1, lp1, design))
     A['adrc_paper'] = adrc_paper_loops()
-    A['adrc_first_unstable'] = {'delay': first_unstable(scan_d, 50),
-                                'no delay': first_unstable(scan_nd, 50)}
     A['rf'] = {a: la.rf_loop(sc1, a).summary() for a in ('pi', 'adrc')}
     A['fills'] = fill_numbers(R)
     A['fill_diffs'] = fill_diffs(R)
-    A['stability'] = stability_numbers(R, by_key, ts)
+    A['stability'] = stability_numbers(R, by_key, sc1.plant.ts_s)
     # other readings (why 5x is not reached), non-collocation
     A['alternatives'] = alternatives_table()
     A['collocated'] = collocated_variant()
@@ -102,26 +107,40 @@ def engine_check(R) -> dict[str, dict]:
     return check
 
 
-def run_rows(R, by_key, line_hz: float) -> tuple[dict, dict]:
-    """Per scenario and open-loop run: the raw and microphonics-response numbers of its metrics
-    window (``line_hz``: the microphonics line [Hz]) and the linear prediction beside them;
-    returns ``(rows, W)``, W the window statistics by key."""
+def run_rows(R, by_key, seeds, line_hz: float) -> tuple[dict, dict]:
+    """Per configuration (scenario and open-loop runs repeated on ``seeds``): every figure by
+    seed (``per_seed``), its mean +- sd over the seeds, the statuses, and the linear prediction
+    beside them (seed-independent); returns ``(rows, W)``, W the window statistics by run key
+    (``line_hz``: the microphonics line [Hz])."""
     W, rows = {}, {}
+    configs = []
     for k, r in R.items():
-        if r['kind'] not in ('main', 'open'):
-            continue
-        W[k] = window_stats(R, k, line_hz)
-        m = r['metrics']
-        w = W[k]
-        row = {'label': r['label'], 'status': r['status'], 'raw_rms': w['raw_rms'],
-               'resp_rms': w['resp_rms'], 'transient_rms': w['transient_rms'],
-               'raw_line': w['raw_line'], 'resp_line': w['resp_line'],
-               'phase_rms': m.get('phase_error_deg_rms'),
-               'amp_rms': m.get('amplitude_error_rel_rms'),
-               'piezo_peak': m.get('piezo_v_peak'), 'saturated': w['saturated_samples'],
-               'same_saturation': w['same_saturation'], 'window': w['window']}
-        row['linear'] = linear_prediction(by_key[k], *w['window'])
-        rows[k] = row
+        if r['kind'] in ('main', 'open') and config_of(k) not in configs:
+            configs.append(config_of(k))
+    for cfg in configs:
+        keys = [seed_key(cfg, sd) for sd in seeds if seed_key(cfg, sd) in R]
+        per = {f: [] for f in SEED_FIGURES}
+        for k in keys:
+            W[k] = w = window_stats(R, k, line_hz)
+            m = R[k]['metrics']
+            vals = {**{f: w[f] for f in ('resp_rms', 'raw_rms', 'raw_mean', 'raw_sd',
+                                         'transient_rms', 'resp_line', 'raw_line')},
+                    'phase_rms': m.get('phase_error_deg_rms', math.nan),
+                    'amp_rms': m.get('amplitude_error_rel_rms', math.nan),
+                    'piezo_peak': m.get('piezo_v_peak', math.nan)}
+            for f in SEED_FIGURES:
+                per[f].append(float(vals[f]))
+        first = R[keys[0]]
+        statuses = [R[k]['status'] for k in keys]
+        rows[cfg] = {'label': first['label'].rsplit(', seed', 1)[0], 'seeds': len(keys),
+                     'statuses': statuses,
+                     'status': statuses[0] if len(set(statuses)) == 1 else
+                     ', '.join(f'{statuses.count(s)} {s}' for s in sorted(set(statuses))),
+                     'per_seed': per, **{f: over_seeds(per[f]) for f in SEED_FIGURES},
+                     'saturated': int(sum(W[k]['saturated_samples'] for k in keys)),
+                     'same_saturation': all(W[k]['same_saturation'] for k in keys),
+                     'window': W[keys[0]]['window']}
+        rows[cfg]['linear'] = linear_prediction(by_key[keys[0]], *W[keys[0]]['window'])
     return rows, W
 
 
@@ -139,29 +158,37 @@ def judge_limit_cycles(R, by_key) -> None:
         r['status'], r['reason'] = judge(r['status'], r['reason'], m, load_spec(by_key[k]).run)
 
 
+def open_loop_config(cfg: str) -> str:
+    """The tuner-open-loop configuration configuration ``cfg`` is compared with."""
+    if cfg in OPEN_LOOP_OF:
+        return OPEN_LOOP_OF[cfg]
+    return 'ol_adrc' if cfg.startswith(('s2', 's3', 's5')) else 'ol_pi'
+
+
 def open_loop_base(k: str) -> str:
-    """The tuner-open-loop run that run ``k`` is compared with (same RF controller and seed)."""
-    if k.startswith('s1_seed'):
-        return 'ol_pi_seed' + k.split('_seed')[1]
-    return 'ol_adrc' if k.startswith(('s2', 's3', 's5')) else 'ol_pi'
+    """The tuner-open-loop run that run ``k`` is compared with (same RF controller, line
+    reading and seed)."""
+    cfg = config_of(k)
+    ol = open_loop_config(cfg)
+    return ol + k[len(cfg):]
 
 
 def suppressions(rows) -> dict[str, object]:
-    """The suppression of every closed-loop run (RMS open loop / RMS closed loop, of the
-    microphonics response and of the raw detuning), scenario 1's over the seeds, and the linear
-    model's for scenario 1."""
-    sup, sup_raw = {}, {}
-    for k in rows:
+    """The suppression of every closed-loop configuration: by seed the RMS of its open loop's
+    response / its own (and of the raw detuning's standard deviation), mean +- sd over the seeds;
+    and the linear model's for scenario 1."""
+    sup, sup_raw, per = {}, {}, {}
+    for k, r in rows.items():
         if k.startswith('ol'):
             continue
-        b = open_loop_base(k)
-        sup[k] = rows[b]['resp_rms'] / rows[k]['resp_rms']
-        sup_raw[k] = rows[b]['raw_rms'] / rows[k]['raw_rms']
+        o = rows[open_loop_config(k)]['per_seed']
+        x = [a / b for a, b in zip(o['resp_rms'], r['per_seed']['resp_rms'])]
+        xr = [a / b for a, b in zip(o['raw_sd'], r['per_seed']['raw_sd'])]
+        per[k] = x
+        sup[k], sup_raw[k] = over_seeds(x), over_seeds(xr)
     lo, l1 = rows['ol_pi']['linear'], rows['s1']['linear']
     return {
-        'suppression': sup, 'suppression_raw': sup_raw,
-        'suppression_s1_seeds': [sup['s1']] + [sup[f's1_seed{s}'] for s in EXTRA_SEEDS],
-        'suppression_raw_s1_seeds': [sup_raw['s1']] + [sup_raw[f's1_seed{s}'] for s in EXTRA_SEEDS],
+        'suppression': sup, 'suppression_raw': sup_raw, 'suppression_per_seed': per,
         'pred_suppression_s1': {
             'window': lo['window_total_rms_hz'] / l1['window_total_rms_hz'],
             'stationary': lo['stationary_total_rms_hz'] / l1['stationary_total_rms_hz'],
@@ -246,22 +273,23 @@ def measured_sensitivities(R, W, sc1, lp1, design) -> dict[str, object]:
     inj = R['inj_ol']['injection']
     i0 = int(math.ceil(R['inj_ol']['t0_window_s'] / ts - 1e-9))
     check_hz = float(np.max(np.abs(
-        (R['inj_ol']['det_full'] - R['ol_pi']['det_full']) - inj)[i0:]))
-    runs = (('inj_s1', 's1', lp1, scenario_label(1), 'pi'),
-            ('inj_s3', 's3', la.tuner_loop(paper_scenario(3)), scenario_label(3), 'adrc'),
-            ('inj_s5', 's5', la.tuner_loop(paper_scenario(5)), scenario_label(5), 'aff'),
-            ('inj_s1_nd', 's1_nd', la.tuner_loop(sc1, delay_s=0.0), scenario_label(1, 'no delay'),
+        (R['inj_ol']['det_full'] - R['ol_pi_seed1']['det_full']) - inj)[i0:]))
+    runs = (('inj_s1', 's1_seed1', lp1, scenario_label(1), 'pi'),
+            ('inj_s3', 's3_seed1', la.tuner_loop(paper_scenario(3)), scenario_label(3), 'adrc'),
+            ('inj_s5', 's5_seed1', la.tuner_loop(paper_scenario(5)), scenario_label(5), 'aff'),
+            ('inj_s1_nd', 's1_nd_seed1', la.tuner_loop(sc1, delay_s=0.0),
+             scenario_label(1, 'no delay'),
              'pi_nd'))
     fchk = np.array(CHECK_F_HZ)
     curves = {name: sensitivity_curve(R, key_inj, key_run, loop, label, inj, i0, ts, fchk)
               for key_inj, key_run, loop, label, name in runs}
     S = {'curves': curves, 'design': design.sensitivity(FINE_F)}
-    xo = R['ol_pi']['det_full'] - R['ol_pi_q']['det_full']
-    yc = R['s1']['det_full'] - R['s1_q']['det_full']
+    xo = R['ol_pi_seed1']['det_full'] - R['ol_pi_q']['det_full']
+    yc = R['s1_seed1']['det_full'] - R['s1_q']['det_full']
     fm, hm, _ = h1_sensitivity(xo[i0:], yc[i0:], ts)
     S['mic'] = (fm, hm)
-    S['asd_open'] = W['ol_pi']['resp_spectrum']
-    S['asd_closed'] = W['s1']['resp_spectrum']
+    S['asd_open'] = W['ol_pi_seed1']['resp_spectrum']
+    S['asd_closed'] = W['s1_seed1']['resp_spectrum']
     S['linear_on_welch'] = lp1.sensitivity(np.maximum(S['asd_open'][0], 1e-3))
     return {'injection_open_loop_check_hz': check_hz, 'sens': S}
 
@@ -304,6 +332,10 @@ def fill_numbers(R) -> dict[str, dict]:
             'amp_overshoot': float(np.max(fl['amp'])),
             'phase_peak_after_2ms_deg': float(np.max(np.abs(fl['ph'][t >= 2e-3]))),
             'amp_rms_after_3ms': float(np.sqrt(np.mean(fl['amp'][t >= 3e-3] ** 2))),
+            'amp_rms_last_2ms': float(np.sqrt(np.mean(fl['amp'][t >= t[-1] - 2e-3] ** 2))),
+            'amp_rms_last_half': float(np.sqrt(np.mean(fl['amp'][t >= t[-1] / 2] ** 2))),
+            'phase_rms_last_half_deg': float(np.sqrt(np.mean(fl['ph'][t >= t[-1] / 2] ** 2))),
+            'end_s': float(t[-1]),
             'phase_rms_last_2ms_deg': float(np.sqrt(np.mean(fl['ph'][t >= t[-1] - 2e-3] ** 2))),
             'det_min_hz': float(np.min(fl['det'])),
             'piezo_peak_v': float(np.max(np.abs(fl['piezo_v']))),
@@ -330,18 +362,22 @@ def fill_diffs(R) -> dict[str, dict]:
 
 
 def stability_numbers(R, by_key, ts: float) -> dict[str, dict]:
-    """The stability runs: how each ended, its detuning RMS by half and peak [Hz], piezo peak
-    [V], and the growth rate [1/s] of its linear loop (``ts``: sample time [s])."""
+    """The stability runs: how each ended and when [s], its detuning RMS by half and peak [Hz],
+    piezo peak [V], the envelope's measured growth rate [1/s] and that of its linear loop
+    (``ts``: sample time [s])."""
     stab = {}
     for k, r in R.items():
         if r['kind'] != 'stability':
             continue
-        lp = la.tuner_loop(load_spec(by_key[k]))
+        sc = load_spec(by_key[k])
+        lp = la.tuner_loop(sc)
         stab[k] = {'label': r['label'], 'status': r['status'], 'reason': r['reason'],
                    'stopped_at_s': r['stopped_at_s'], 'saturated': r['saturated_samples'],
                    'rms_first_half': r['det_rms_first_half'],
                    'rms_second_half': r['det_rms_second_half'], 'det_peak': r['det_peak'],
                    'piezo_peak': r['piezo_peak'], 'sim_s': r['sim_s'],
+                   'enable_s': sc.tuner.enable_s, 'growth_per_s': r['growth_per_s'],
+                   'spectral_radius': lp.spectral_radius,
                    'linear_growth_per_s': (math.log(lp.spectral_radius) / ts
                                            if lp.spectral_radius >= 1 else 0.0)}
     return stab

@@ -96,19 +96,45 @@ def execute(spec: RunSpec) -> dict[str, object]:
         out['det_full'] = det.copy()
         if inj is not None:
             out['injection'] = inj[:len(det)].copy()
-    if spec.kind == 'fill':
+    if spec.kind in ('fill', 'start'):
         amp, ph = mx.field_errors(ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg)
         out['fill'] = {'t_s': t.copy(), 'v_abs': np.abs(ser.probe), 'amp': amp, 'ph': ph,
-                       'det': det.copy(), 'piezo_v': ser.piezo_v.copy()}
+                       'det': det.copy(), 'piezo_v': ser.piezo_v.copy(),
+                       'forward_w': np.abs(ser.forward) ** 2 * mx.forward_w_per_v2(sc.plant)}
     if spec.kind == 'stability':
-        late = det[t >= min(0.1, 0.5 * t[-1])] if len(t) else det
-        n_half = len(late) // 2
-        rms = lambda x: float(np.sqrt(np.mean(x ** 2))) if len(x) else math.nan  # noqa: E731
-        out['det_rms_first_half'] = rms(late[:n_half])
-        out['det_rms_second_half'] = rms(late[n_half:])
-        out['det_peak'] = float(np.max(np.abs(late))) if len(late) else math.nan
-        out['piezo_peak'] = float(np.max(np.abs(ser.piezo_v))) if len(det) else math.nan
+        out.update(stability_figures(t, det, ser.piezo_v, sc.tuner.enable_s))
     return out
+
+
+def envelope_growth_per_s(t_s: np.ndarray, det_hz: np.ndarray, t0_s: float,
+                          window_s: float = 0.05) -> float:
+    """The growth rate [1/s] of the detuning's envelope from ``t0_s`` on: the least-squares
+    slope of log(RMS) over consecutive windows of ``window_s`` (NaN with fewer than three)."""
+    ts = t_s[1] - t_s[0] if len(t_s) > 1 else math.nan
+    i0 = int(np.searchsorted(t_s, t0_s))
+    n = int(round(window_s / ts)) if ts > 0 else 0
+    k = (len(det_hz) - i0) // n if n else 0
+    if k < 3:
+        return math.nan
+    seg = det_hz[i0:i0 + k * n].reshape(k, n)
+    rms = np.sqrt(np.mean((seg - seg.mean(axis=1, keepdims=True)) ** 2, axis=1))
+    ok = rms > 0
+    if np.count_nonzero(ok) < 3:
+        return math.nan
+    tc = t_s[i0] + (np.arange(k) + 0.5) * window_s
+    return float(np.polyfit(tc[ok], np.log(rms[ok]), 1)[0])
+
+
+def stability_figures(t, det, piezo_v, enable_s: float) -> dict[str, float]:
+    """How a stability run went after its tuner closed at ``enable_s`` [s]: the detuning RMS of
+    each half, its peak [Hz], the piezo's peak [V] and the envelope's growth rate [1/s]."""
+    late = det[t >= enable_s] if len(t) else det
+    n_half = len(late) // 2
+    rms = lambda x: float(np.sqrt(np.mean(x ** 2))) if len(x) else math.nan  # noqa: E731
+    return {'det_rms_first_half': rms(late[:n_half]), 'det_rms_second_half': rms(late[n_half:]),
+            'det_peak': float(np.max(np.abs(late))) if len(late) else math.nan,
+            'piezo_peak': float(np.max(np.abs(piezo_v))) if len(det) else math.nan,
+            'growth_per_s': envelope_growth_per_s(t, det, enable_s)}
 
 
 def run_all(specs: Sequence[RunSpec], jobs: int, progress: bool = False) -> dict[str, dict]:

@@ -14,25 +14,35 @@ from virtual_cavity.sim.scenario import Scenario
 from virtual_cavity.sim.config import load_scenario
 from virtual_cavity.sim.engine import open_loop_variant
 
-DEFAULT_DURATION_S = 1.0
+DEFAULT_DURATION_S = 10.0
+#: the seeds every scenario run is repeated on (microphonics and receivers' noise); the ADRC
+#: tunings come from the linear model, which uses no realisation, so no seed both tunes and
+#: scores
+SEEDS = tuple(range(1, 11))
+#: the metrics window starts here [s]: three decay times of mode 1 (1.5 s amplitude decay, so
+#: the microphonics variance is within 2 % of stationary: 1 - exp(-2 x 3 / 1.5) = 0.98)
+SETTLE_S = 3.0
 FILL_S = 0.01
-STABILITY_S = 0.3
+#: the real start-up (ramp 0.1 s, drive limit) is judged at this time [s]
+START_S = 0.3
+STABILITY_S = 3.0
 INJ_RMS_HZ = 2.0
 INJ_BAND_HZ = 2000.0
 INJ_SEED = 1001
-EXTRA_SEEDS = (2, 3)
 #: paper's figures (its 350 Hz bandwidth: analysis.calibrate.PAPER_BANDWIDTH_HZ)
 PAPER_SUPPRESSION = 5.0
-#: ADRC grids of the linear scan
+#: ADRC grids of the linear scan (extended at an edge optimum: analysis.tuning)
 ADRC_FO_HZ = (50, 100, 200, 300, 500, 700, 1000, 1500, 2000)
 ADRC_KC_HZ = (25, 50, 100, 200, 300, 500, 1000, 2000)
+#: the parameter bounds an edge extension stops at [Hz] (observer pole, kc / 2 pi)
+ADRC_BOUNDS_HZ = {'fo_hz': (5.0, 20000.0), 'kc_hz': (5.0, 20000.0)}
 #: the tuner ADRC combination used to show a clear instability (claim P6)
 FAST_FO_HZ, FAST_KC_HZ = 2000.0, 2000.0
 NO_DELAY = {'piezo.delay_s': 0.0}
-#: the paper's reading of what the controllers see: the plant's truth (its idealised
-#: measurement; docs/model.md "Measurement chain").  The reproduction is of this reading; the
-#: issue "A reproduction a referee would accept" redoes it on the default measurement chain
-PAPER_READING = {'measurement.ideal': True}
+#: the paper's idealised reading of what the controllers see (the plant's truth): no longer
+#: used by the reproduction, which runs on the default measurement chain (docs/model.md
+#: "Measurement chain"); kept for comparisons
+IDEAL_MEASUREMENT = {'measurement.ideal': True}
 #: the default plant's amplifier (plant.yaml: a 3.8 kW CW solid-state amplifier), which the
 #: paper's scenario files replace by an ideal one: claim P1 is also read with it
 REAL_AMP = {'amplifier.saturation_power_w': 3800.0, 'amplifier.latency_samples': 1,
@@ -41,8 +51,16 @@ REAL_AMP = {'amplifier.saturation_power_w': 3800.0, 'amplifier.latency_samples':
 REAL_AMP_LIMIT = {**REAL_AMP, 'llrf_node.drive_limit': 0.8114}
 #: P2's other reading: the motor tuner sets the resonance at zero field (no +600 Hz pre-tune)
 PRETUNE_ZERO = {'electrical.pretune_field_v': 0.0}
+#: the project's working start-up with a real amplifier (docs/model.md "Start-up with a real
+#: amplifier"): no pre-tune, the piezo loop closed from t = 0 following the Lorentz detuning up
+#: the 0.1 s ramp, the drive limited to the amplifier's range
+REAL_START = {**REAL_AMP_LIMIT, **PRETUNE_ZERO, 'tuner_node.enable_s': 0.0}
 #: P3a's other reading: no 80 Hz line
 NO_LINE = {'microphonics.line_amplitude_hz': 0.0}
+#: the twin of a run: no microphonics and noise-free receivers (seed-independent), so run -
+#: twin is the response to the disturbances (microphonics and the front end's noise)
+QUIET = {'microphonics.enabled': False, 'measurement.probe_noise_rel_rms': 0.0,
+         'measurement.forward_noise_rel_rms': 0.0, 'measurement.reflected_noise_rel_rms': 0.0}
 TWO_PI = 2 * math.pi
 CTRL = {'1': ('PI', 'PI'), '2': ('ADRC', 'PI'), '3': ('ADRC', 'ADRC'), '4': ('PI', 'ADRC'),
         '5': ('ADRC', 'PI + AFF')}
@@ -50,19 +68,20 @@ CTRL = {'1': ('PI', 'PI'), '2': ('ADRC', 'PI'), '3': ('ADRC', 'ADRC'), '4': ('PI
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One run of the reproduction: a scenario, its overrides, duration [s] and role."""
+    """One run of the reproduction: a scenario, its overrides, duration [s] and role.
+
+    ``config`` names the configuration a run repeats on several seeds (its row of the report;
+    ``key`` = ``config`` + ``_seed<n>``); ``seed`` None: the scenario's own seed (one run)."""
     key: str
     scenario: int
     overrides: tuple[tuple[str, object], ...]
     duration_s: float
-    kind: str               # 'main' | 'open' | 'quiet' | 'fill' | 'inject' | 'stability'
+    kind: str               # 'main' | 'open' | 'quiet' | 'fill' | 'start' | 'inject' | 'stability'
     label: str
     open_loop: bool = False
     engine: str = 'inprocess'
-
-
-def _ov(**kw) -> tuple[tuple[str, object], ...]:
-    return tuple(sorted(kw.items()))
+    config: str = ''
+    seed: int | None = None
 
 
 def _ovd(d: dict[str, object]) -> tuple[tuple[str, object], ...]:
@@ -79,122 +98,200 @@ def adrc_overrides(fo_hz: float, kc_hz: float) -> dict[str, object]:
             'tuner_node.adrc_kc_rad_s': float(TWO_PI * kc_hz)}
 
 
-QUIET = {'microphonics.enabled': False}
+def rf_adrc_overrides(kp_rad_s: float) -> dict[str, object]:
+    """The RF ADRC's gain matrix Kp = diag(kp_rad_s, kp_rad_s) [rad/s] (the paper's 2 pi x
+    1 kHz by default)."""
+    return {'llrf_node.adrc_kp_rad_s': [float(kp_rad_s), 0.0, 0.0, float(kp_rad_s)]}
+
+
 #: key suffix of the in-process copy of a run made on another engine
 CHECK_SUFFIX = '_inprocess'
+#: the configurations whose twin is another one's (the twin has no microphonics, so the line
+#: or its absence changes nothing)
+_SAME_TWIN = '_noline'
+
+
+def seed_key(config: str, seed: int) -> str:
+    """The key of ``config``'s run on ``seed``."""
+    return f'{config}_seed{seed}'
+
+
+def config_of(key: str) -> str:
+    """The configuration of a run key (the key without its ``_seed<n>``)."""
+    return key.split('_seed')[0]
 
 
 def twin_key(key: str) -> str:
-    """The microphonics-free twin of a run (seed-independent: the seed only drives the
-    microphonics)."""
-    base = key.split('_seed')[0]
-    return base + '_q'
+    """The twin of a run: no microphonics, noise-free receivers, seed-independent (so one twin
+    serves every seed, and a no-line run shares its line run's)."""
+    return config_of(key).replace(_SAME_TWIN, '') + '_q'
+
+
+def settle_for(duration_s: float) -> float:
+    """The metrics window's start [s]: :data:`SETTLE_S`, or 30 % of a run shorter than twice
+    that (the short runs of the tests)."""
+    return SETTLE_S if duration_s >= 2 * SETTLE_S else 0.3 * duration_s
+
+
+def _seeded(bd: tuple[float, float], bn: tuple[float, float]) -> list[tuple]:
+    """The seeded configurations: (config, scenario, overrides, kind, label, open loop); ``bd``,
+    ``bn``: the tuned tuner ADRC with and without the delay (observer, kc / 2 pi [Hz])."""
+    rows = [('ol_pi', 1, {}, 'open', 'tuner open loop (RF PI)', True),
+            ('ol_adrc', 2, {}, 'open', 'tuner open loop (RF ADRC)', True)]
+    rows += [(f's{n}', n, {}, 'main', scenario_label(n), False) for n in range(1, 6)]
+    rows += [('s1_nd', 1, NO_DELAY, 'main', scenario_label(1, 'no delay'), False),
+             ('s3_nd', 3, NO_DELAY, 'main', scenario_label(3, 'no delay'), False),
+             ('s3_best', 3, adrc_overrides(*bd), 'main',
+              scenario_label(3, f'tuned ADRC (observer {bd[0]:g} Hz, kc 2 pi {bd[1]:g} Hz)'),
+              False),
+             ('s3_best_nd', 3, {**adrc_overrides(*bn), **NO_DELAY}, 'main',
+              scenario_label(3, f'tuned ADRC, no delay (observer {bn[0]:g} Hz, kc 2 pi '
+                                f'{bn[1]:g} Hz)'), False)]
+    rows += [(f's{n}_noline', n, NO_LINE, 'main', scenario_label(n, 'no 80 Hz line'), False)
+             for n in (1, 2, 5)]
+    rows += [('ol_pi_noline', 1, NO_LINE, 'open', 'tuner open loop (RF PI), no 80 Hz line', True),
+             ('ol_adrc_noline', 2, NO_LINE, 'open', 'tuner open loop (RF ADRC), no 80 Hz line',
+              True)]
+    return rows
 
 
 def build_specs(duration_s: float, best_delay: tuple[float, float],
-                best_nodelay: tuple[float, float], engine: str = 'inprocess') -> list[RunSpec]:
-    d = duration_s
-    specs: list[RunSpec] = []
+                best_nodelay: tuple[float, float], engine: str = 'inprocess',
+                seeds=SEEDS, rf_matched_kp_rad_s: float | None = None) -> list[RunSpec]:
+    """Every run of the reproduction.
 
-    def add(spec: RunSpec, twin: bool = False):
-        specs.append(spec)
-        if twin and '_seed' not in spec.key:
-            ov = dict(spec.overrides)
-            ov.update(QUIET)
-            specs.append(dataclasses.replace(
-                spec, key=twin_key(spec.key), overrides=_ovd(ov), kind='quiet',
-                label=spec.label + ', no microphonics'))
-    # open-loop baselines (the delay is irrelevant with the tuner open)
-    add(RunSpec('ol_pi', 1, (), d, 'open', 'tuner open loop (RF PI)', open_loop=True), twin=True)
-    add(RunSpec('ol_adrc', 2, (), d, 'open', 'tuner open loop (RF ADRC)', open_loop=True), twin=True)
-    for n in range(1, 6):
-        add(RunSpec(f's{n}', n, (), d, 'main', scenario_label(n)), twin=True)
-        add(RunSpec(f's{n}_nd', n, _ovd(NO_DELAY), d, 'main', scenario_label(n, 'no delay')), twin=True)
-    # tuner ADRC variants (claim P5): raised observer poles, and the best tuning found
-    add(RunSpec('s3_fo500', 3, _ovd(adrc_overrides(500, 50)), d, 'main',
-                scenario_label(3, 'observer 500 Hz')), twin=True)
-    add(RunSpec('s3_fo500_nd', 3, _ovd({**adrc_overrides(500, 50), **NO_DELAY}), d, 'main',
-                scenario_label(3, 'observer 500 Hz, no delay')), twin=True)
-    add(RunSpec('s3_best', 3, _ovd(adrc_overrides(*best_delay)), d, 'main',
-                scenario_label(3, f'best ADRC (observer {best_delay[0]:g} Hz, '
-                                  f'kc 2 pi {best_delay[1]:g} Hz)')), twin=True)
-    add(RunSpec('s3_best_nd', 3, _ovd({**adrc_overrides(*best_nodelay), **NO_DELAY}), d, 'main',
-                scenario_label(3, f'best ADRC, no delay (observer {best_nodelay[0]:g} Hz, '
-                                  f'kc 2 pi {best_nodelay[1]:g} Hz)')), twin=True)
-    # P3a under another reading of the open points: without the 80 Hz line
-    for n in (1, 2, 5):
-        add(RunSpec(f's{n}_noline', n, _ovd(NO_LINE), d, 'main',
-                    scenario_label(n, 'no 80 Hz line')), twin=True)
-    # seeds (spread of the measured suppression); their twins are those of seed 1
-    for sd in EXTRA_SEEDS:
-        add(RunSpec(f'ol_pi_seed{sd}', 1, _ov(**{'run.seed': sd}), d, 'open',
-                    f'tuner open loop (RF PI), seed {sd}', open_loop=True))
-        add(RunSpec(f's1_seed{sd}', 1, _ov(**{'run.seed': sd}), d, 'main',
-                    scenario_label(1, f'seed {sd}')))
-    # filling: step set point
-    # the tuner loop closed from t = 0 (not at flat top as in the scenarios): claim P2 asks how
-    # the tuner loop affects the filling
-    step = {'llrf_node.setpoint_ramp_s': 0.0, 'tuner_node.enable_s': 0.0}
-    for n in range(1, 6):
-        add(RunSpec(f'fill_s{n}', n, _ovd(step), FILL_S, 'fill', scenario_label(n, 'step')))
-    add(RunSpec('fill_ol_pi', 1, _ovd(step), FILL_S, 'fill', 'RF PI, tuner open, step',
-                open_loop=True))
-    add(RunSpec('fill_ol_adrc', 2, _ovd(step), FILL_S, 'fill', 'RF ADRC, tuner open, step',
-                open_loop=True))
-    # P1 with the default plant's 3.8 kW amplifier (without and with the matched drive limit)
-    for n in (1, 2):
-        add(RunSpec(f'fill_amp_s{n}', n, _ovd({**step, **REAL_AMP}), FILL_S, 'fill',
-                    scenario_label(n, 'step, 3.8 kW amplifier')))
-        add(RunSpec(f'fill_amplim_s{n}', n, _ovd({**step, **REAL_AMP_LIMIT}), FILL_S, 'fill',
-                    scenario_label(n, 'step, 3.8 kW amplifier, drive limit')))
-    # P2 under the other reading: no motor pre-tune (resonance at zero field)
-    for n in (1, 2):
-        add(RunSpec(f'fill_pt0_s{n}', n, _ovd({**step, **PRETUNE_ZERO}), FILL_S, 'fill',
-                    scenario_label(n, 'step, no pre-tune')))
-    add(RunSpec('fill_pt0_ol_pi', 1, _ovd({**step, **PRETUNE_ZERO}), FILL_S, 'fill',
-                'RF PI, tuner open, step, no pre-tune', open_loop=True))
-    add(RunSpec('fill_pt0_ol_adrc', 2, _ovd({**step, **PRETUNE_ZERO}), FILL_S, 'fill',
-                'RF ADRC, tuner open, step, no pre-tune', open_loop=True))
-    # injection (measured sensitivity): always in-process; the response to the injection is
-    # the injected run minus the same run without it (s1, s3, s5, s1_nd)
-    add(RunSpec('inj_ol', 1, (), d, 'inject', 'injection, tuner open loop', open_loop=True))
-    add(RunSpec('inj_s1', 1, (), d, 'inject', 'injection, ' + scenario_label(1)))
-    add(RunSpec('inj_s3', 3, (), d, 'inject', 'injection, ' + scenario_label(3)))
-    add(RunSpec('inj_s5', 5, (), d, 'inject', 'injection, ' + scenario_label(5)))
-    add(RunSpec('inj_s1_nd', 1, _ovd(NO_DELAY), d, 'inject',
-                'injection, ' + scenario_label(1, 'no delay')))
-    # instability (claim P6): fast tuner ADRC, both RF controllers; nominal and removed limits
-    fast = {**adrc_overrides(FAST_FO_HZ, FAST_KC_HZ), 'tuner_node.enable_s': 0.0}
-    wide = {'piezo.v_min': -1e9, 'piezo.v_max': 1e9, 'tuner_node.v_min': -1e9,
-            'tuner_node.v_max': 1e9}
-    st = min(STABILITY_S, d)
-    for n in (4, 3):
-        add(RunSpec(f'fast_s{n}', n, _ovd(fast), st, 'stability',
-                    scenario_label(n, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz')))
-        add(RunSpec(f'fast_s{n}_wide', n, _ovd({**fast, **wide}), st, 'stability',
-                    scenario_label(n, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz, no piezo limits')))
-    add(RunSpec('fast_s4_wide_nd', 4, _ovd({**fast, **wide, **NO_DELAY}), st, 'stability',
-                scenario_label(4, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz, no piezo limits, '
-                                  'no delay')))
+    Parameters
+    ----------
+    duration_s : float
+        Simulated duration of each scenario run [s].
+    best_delay, best_nodelay : tuple
+        The tuned tuner ADRC (observer [Hz], kc / 2 pi [Hz]) with and without the delay.
+    engine : str
+        Engine of the scenario (seed 1) and filling runs; the rest runs in-process.
+    seeds : sequence of int
+        The seeds of the scenario runs.
+    rf_matched_kp_rad_s : float, optional
+        The RF ADRC gain whose crossover is the RF PI's (claim P1b's matched comparison);
+        None: no matched runs.
+    """
+    d = duration_s
+    win = {'run.settle_s': settle_for(d)}
+    specs: list[RunSpec] = []
+    twins = set()
+    for cfg, n, ov, kind, label, ol in _seeded(best_delay, best_nodelay):
+        for sd in seeds:
+            specs.append(RunSpec(seed_key(cfg, sd), n, _ovd({**ov, **win, 'run.seed': sd}), d,
+                                 kind, f'{label}, seed {sd}', open_loop=ol, config=cfg, seed=sd))
+        tk = twin_key(cfg)
+        if tk not in twins:
+            twins.add(tk)
+            base = {k: v for k, v in ov.items() if k not in NO_LINE}
+            specs.append(RunSpec(tk, n, _ovd({**base, **win, **QUIET}), d, 'quiet',
+                                 label + ', twin (no microphonics, noise-free receivers)',
+                                 open_loop=ol, config=tk))
+    specs += _fill_specs(rf_matched_kp_rad_s)
+    specs += _injection_specs(d, win)
+    specs += _stability_specs(min(STABILITY_S, d))
     if engine != 'inprocess':
-        # the paper's scenario and filling runs on the requested engine; each also in-process,
-        # to check the engines agree (bit-identical); every auxiliary run in-process
-        chosen = {f's{n}' for n in range(1, 6)} | {f's{n}_nd' for n in range(1, 6)} | {
-            sp.key for sp in specs if sp.kind == 'fill'}
-        out = []
-        for sp in specs:
-            if sp.key in chosen:
-                out.append(dataclasses.replace(sp, engine=engine))
-                out.append(dataclasses.replace(sp, key=sp.key + CHECK_SUFFIX))
-            else:
-                out.append(sp)
-        specs = out
+        specs = _on_engine(specs, engine, seeds[0])
     return specs
 
 
+def _fill_specs(matched: float | None) -> list[RunSpec]:
+    """The step fillings (claims P1, P2: 10 ms, the tuner closed from t = 0) and the real
+    start-up (:data:`REAL_START`, 0.3 s)."""
+    step = {'llrf_node.setpoint_ramp_s': 0.0, 'tuner_node.enable_s': 0.0}
+    out = []
+
+    def add(key, n, ov, label, open_loop=False, kind='fill', dur=FILL_S):
+        out.append(RunSpec(key, n, _ovd(ov), dur, kind, label, open_loop=open_loop, config=key))
+    for n in range(1, 6):
+        add(f'fill_s{n}', n, step, scenario_label(n, 'step'))
+    add('fill_ol_pi', 1, step, 'RF PI, tuner open, step', True)
+    add('fill_ol_adrc', 2, step, 'RF ADRC, tuner open, step', True)
+    # P2 under the other reading: no motor pre-tune (resonance at zero field)
+    for n in (1, 2, 3):
+        add(f'fill_pt0_s{n}', n, {**step, **PRETUNE_ZERO}, scenario_label(n, 'step, no pre-tune'))
+    add('fill_pt0_ol_pi', 1, {**step, **PRETUNE_ZERO}, 'RF PI, tuner open, step, no pre-tune', True)
+    add('fill_pt0_ol_adrc', 2, {**step, **PRETUNE_ZERO},
+        'RF ADRC, tuner open, step, no pre-tune', True)
+    # P1 with the real start-up (3.8 kW amplifier, no pre-tune, piezo following, drive limit)
+    for n in (1, 2, 3, 4):
+        add(f'start_s{n}', n, REAL_START, scenario_label(n, 'real start-up'), kind='start',
+            dur=START_S)
+    if matched is not None:
+        m = rf_adrc_overrides(matched)
+        add('fill_s2_xo', 2, {**step, **m},
+            scenario_label(2, f'step, RF ADRC at the PI\'s crossover (kp {matched:.0f} rad/s)'))
+        add('start_s2_xo', 2, {**REAL_START, **m},
+            scenario_label(2, 'real start-up, RF ADRC at the PI\'s crossover'), kind='start',
+            dur=START_S)
+    return out
+
+
+def _injection_specs(d: float, win: dict) -> list[RunSpec]:
+    """The injection runs (always in-process, seed 1): the response to the injection is the
+    injected run minus the same run without it (s1, s3, s5, s1_nd and the open loop)."""
+    base = {'ol_pi': (1, {}, True), 's1': (1, {}, False), 's3': (3, {}, False),
+            's5': (5, {}, False), 's1_nd': (1, NO_DELAY, False)}
+    out = []
+    for cfg, (n, ov, ol) in base.items():
+        key = 'inj_ol' if cfg == 'ol_pi' else f'inj_{cfg}'
+        lab = 'tuner open loop' if ol else scenario_label(n, 'no delay' if ov else '')
+        out.append(RunSpec(key, n, _ovd({**ov, **win, 'run.seed': 1}), d, 'inject',
+                           'injection, ' + lab.rstrip(', '), open_loop=ol, config=key, seed=1))
+    return out
+
+
+def _stability_specs(st: float) -> list[RunSpec]:
+    """Claim P6: the fast tuner ADRC with both RF controllers, closed at t = 0 (on the +600 Hz
+    pre-tune) and after the filling (0.12 s, at flat top), with the nominal and with removed
+    piezo limits; and the control runs, the same with the paper's ADRC gains."""
+    fast = adrc_overrides(FAST_FO_HZ, FAST_KC_HZ)
+    wide = {'piezo.v_min': -1e9, 'piezo.v_max': 1e9, 'tuner_node.v_min': -1e9,
+            'tuner_node.v_max': 1e9}
+    out = []
+    for n in (4, 3):
+        for when, en in (('t0', {'tuner_node.enable_s': 0.0}), ('late', {})):
+            at = 'closed at t = 0' if when == 't0' else 'closed at flat top'
+            for name, ov, lab in (
+                    (f'fast_s{n}_{when}', fast, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz, {at}'),
+                    (f'ctrl_s{n}_{when}', {}, f"the paper's ADRC, {at}")):
+                out.append(RunSpec(name, n, _ovd({**ov, **en}), st, 'stability',
+                                   scenario_label(n, lab), config=name))
+    for when, en in (('t0', {'tuner_node.enable_s': 0.0}), ('late', {})):
+        at = 'closed at t = 0' if when == 't0' else 'closed at flat top'
+        out.append(RunSpec(f'fast_s4_wide_{when}', 4, _ovd({**fast, **wide, **en}), st,
+                           'stability', scenario_label(
+                               4, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz, no piezo limits, {at}'),
+                           config=f'fast_s4_wide_{when}'))
+    out.append(RunSpec('fast_s4_wide_nd_late', 4, _ovd({**fast, **wide, **NO_DELAY}), st,
+                       'stability', scenario_label(
+                           4, f'ADRC {FAST_FO_HZ:g}/{FAST_KC_HZ:g} Hz, no piezo limits, '
+                              'no delay, closed at flat top'), config='fast_s4_wide_nd_late'))
+    return out
+
+
+def _on_engine(specs: list[RunSpec], engine: str, seed: int) -> list[RunSpec]:
+    """The paper's scenario runs of ``seed`` and the fillings on ``engine``, each also
+    in-process (key + :data:`CHECK_SUFFIX`) to check the engines agree bit for bit; every
+    other run in-process."""
+    chosen = {seed_key(f's{n}', seed) for n in range(1, 6)} | {
+        sp.key for sp in specs if sp.kind == 'fill'}
+    out = []
+    for sp in specs:
+        if sp.key in chosen:
+            out.append(dataclasses.replace(sp, engine=engine))
+            out.append(dataclasses.replace(sp, key=sp.key + CHECK_SUFFIX))
+        else:
+            out.append(sp)
+    return out
+
+
 def paper_scenario(name, overrides: dict | None = None) -> Scenario:
-    """Scenario ``name`` as the paper reads it: :data:`PAPER_READING` under ``overrides``."""
-    return load_scenario(name, {**PAPER_READING, **(overrides or {})})
+    """Scenario ``name`` of the reproduction (the default measurement chain) under
+    ``overrides``."""
+    return load_scenario(name, dict(overrides or {}))
 
 
 def load_spec(spec: RunSpec) -> Scenario:

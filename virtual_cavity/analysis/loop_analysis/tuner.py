@@ -141,6 +141,27 @@ class TunerLoop:
         return float(abs(self.sensitivity(np.array([line_hz]))[0]) * amplitude_hz)
 
 
+#: the piezo paths built so far, by (plant parameters, rate divider, delay, modes): the paths
+#: take most of a loop's construction and many loops share one (other controllers, open loop)
+_PATHS: dict[tuple, ct.StateSpace] = {}
+_PATHS_MAX = 64
+
+
+def tuner_plant(p, div: int, total_s: float, modes: bool = True) -> ct.StateSpace:
+    """The piezo path a tuner sampled every ``div`` steps sees through a whole transport delay
+    of ``total_s`` [s]: whole tuner periods of the delay as a delay line at the tuner's rate
+    (exact, and far smaller than the same delay at Ts), the rest inside the sampled path; the
+    estimator of ``p.measurement`` included.  Built once per (``repr(p)``, div, delay, modes)."""
+    key = (repr(p), int(div), float(total_s), bool(modes))
+    if key not in _PATHS:
+        if len(_PATHS) >= _PATHS_MAX:
+            _PATHS.pop(next(iter(_PATHS)))
+        q = int(math.floor(total_s / (div * p.ts_s) + 1e-9)) if div > 1 else 0
+        _PATHS[key] = delayed_command(held_rate(piezo_path(
+            p, total_s - q * div * p.ts_s, modes=modes, noise=modes, measured=True), div), q)
+    return _PATHS[key]
+
+
 def tuner_loop(sc: Scenario, delay_s: float | None = None, modes: bool = True,
                plant: ct.StateSpace | None = None) -> TunerLoop:
     """The linearised tuner loop of a scenario (its plant and its tuner controller).
@@ -157,13 +178,8 @@ def tuner_loop(sc: Scenario, delay_s: float | None = None, modes: bool = True,
     """
     p = sc.plant
     if plant is None:
-        div = sc.tuner.rate_divider
         total = p.piezo.delay_s if delay_s is None else float(delay_s)
-        # whole tuner periods of the delay as a delay line at the tuner's rate (exact, and far
-        # smaller than the same delay at Ts), the rest inside the sampled piezo path
-        q = int(math.floor(total / (div * p.ts_s) + 1e-9)) if div > 1 else 0
-        plant = delayed_command(held_rate(piezo_path(p, total - q * div * p.ts_s, modes=modes,
-                                                     noise=modes, measured=True), div), q)
+        plant = tuner_plant(p, sc.tuner.rate_divider, total, modes)
     ctrl = feedback_law(sc.tuner, p)
     if not math.isclose(plant.dt, ctrl.dt, rel_tol=1e-12):
         raise ValueError(f'tuner_loop: the plant is sampled every {plant.dt:g} s, the tuner '

@@ -1,0 +1,36 @@
+"""A generated block of a documentation file: the text between a begin and an end line, which a
+generator rewrites and a test compares (:func:`current`, :func:`rewrite`).  The topic table
+(:mod:`virtual_cavity.lockstep.topic_table`) and the README's verdicts of the reproduction
+(:mod:`virtual_cavity.paper.summary_table`) are such blocks."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def wrap(begin: str, body: str, end: str) -> str:
+    """``body`` with its begin and end lines, as it stands in a copy."""
+    return f'{begin}\n{body}\n{end}'
+
+
+def current(text: str, begin: str, end: str) -> str | None:
+    """The block of ``text`` between ``begin`` and ``end`` (both included), None when it has
+    none."""
+    i = text.find(begin)
+    j = text.find(end, i + 1)
+    if i < 0 or j < 0:
+        return None
+    return text[i:j + len(end)]
+
+
+def rewrite(path: str | Path, begin: str, end: str, block: str, what: str) -> bool:
+    """Put ``block`` into the file ``path`` in the place of its old block; True when the file
+    changed.  ValueError naming the file and ``what`` the block is when it has none."""
+    path = Path(path)
+    text = path.read_text()
+    old = current(text, begin, end)
+    if old is None:
+        raise ValueError(f'{path}: no {what} block (the lines {begin!r} ... {end!r})')
+    new = text.replace(old, block)
+    if new != text:
+        path.write_text(new)
+    return new != text
