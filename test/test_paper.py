@@ -88,21 +88,34 @@ def test_injection_loop_with_zero_injection_is_the_engine():
 # linear results quoted in the report
 
 
+def ideal(n, overrides=None):
+    """Scenario ``n`` with the controllers fed the plant's truth (the paper's reading): the
+    linear figures of the model's mechanics, without the estimator's delay."""
+    return P.paper_scenario(n, {**P.IDEAL_MEASUREMENT, **(overrides or {})})
+
+
 @pytest.mark.slow
 def test_tuner_pi_loop_margins_and_the_mode3_anti_resonance():
-    lp = la.tuner_loop(P.paper_scenario(1))
+    lp = la.tuner_loop(ideal(1))
     m = lp.margins()
     assert lp.stable
     assert m['gain_margin_db_scan'] == pytest.approx(5.65, abs=0.1)
     assert m['phase_crossover_hz'] == pytest.approx(170.7, abs=1.0)      # mode 3 (171.7 Hz)
     assert m['max_sensitivity_db'] == pytest.approx(6.84, abs=0.2)
+    assert m['max_sensitivity_hz'] == pytest.approx(170.7, abs=1.0)
+    # the estimator's 21.5 us (sample + low pass) take phase at the 930 Hz crossover: |S| peaks
+    # there on the measurement chain, the gain margin (set at mode 3) barely moves
+    mc = la.tuner_loop(P.paper_scenario(1)).margins()
+    assert mc['phase_margin_deg'] < m['phase_margin_deg'] - 5
+    assert mc['max_sensitivity_hz'] == pytest.approx(mc['gain_crossover_hz'], rel=0.05)
+    assert mc['gain_margin_db_scan'] == pytest.approx(m['gain_margin_db_scan'], abs=0.2)
     # |S| at the four driven modes: no 5x anywhere in the microphonics band
     s = np.abs(lp.sensitivity(np.array([41.7, 93.7, 171.7, 193.5])))
     assert np.all(s > 0.2) and np.all(s < 0.35)
 
 
 def test_tuner_pi_stationary_suppression_is_about_2_not_5():
-    sc = P.paper_scenario(1)
+    sc = ideal(1)
     lp, lo = la.tuner_loop(sc), la.tuner_loop(P.open_loop_variant(sc))
     line = lp.line_amplitude_hz(80.0, 2.0)
     closed = math.hypot(lp.stationary_rms_hz(), line / math.sqrt(2))
@@ -112,8 +125,8 @@ def test_tuner_pi_stationary_suppression_is_about_2_not_5():
 
 @pytest.mark.slow
 def test_tuner_adrc_paper_parameters_stable_and_delay_barely_matters():
-    with_d = la.tuner_loop(P.paper_scenario(3))
-    no_d = la.tuner_loop(P.paper_scenario(3, P.NO_DELAY))
+    with_d = la.tuner_loop(ideal(3))
+    no_d = la.tuner_loop(ideal(3, P.NO_DELAY))
     assert with_d.stable and no_d.stable
     assert no_d.stationary_rms_hz() == pytest.approx(with_d.stationary_rms_hz(), rel=0.03)
 
@@ -121,10 +134,13 @@ def test_tuner_adrc_paper_parameters_stable_and_delay_barely_matters():
 @pytest.mark.slow
 def test_fast_tuner_adrc_is_unstable_fast_with_the_delay_slow_without():
     fast = P.adrc_overrides(P.FAST_FO_HZ, P.FAST_KC_HZ)
-    g_d = math.log(la.tuner_loop(P.paper_scenario(4, fast)).spectral_radius) / TS
-    g_n = math.log(la.tuner_loop(P.paper_scenario(4, {**fast, **P.NO_DELAY})).spectral_radius) / TS
+    g_d = math.log(la.tuner_loop(ideal(4, fast)).spectral_radius) / TS
+    g_n = math.log(la.tuner_loop(ideal(4, {**fast, **P.NO_DELAY})).spectral_radius) / TS
     assert g_d == pytest.approx(1442, rel=0.05)
     assert 0 < g_n < 30
+    # the estimator's delay adds to the piezo's: faster still on the measurement chain
+    g_c = math.log(la.tuner_loop(P.paper_scenario(4, fast)).spectral_radius) / TS
+    assert g_c > 1.2 * g_d
 
 
 @pytest.mark.slow
@@ -139,7 +155,7 @@ def test_rf_loop_margins():
 
 
 def test_aff_equivalent_is_a_notch_of_the_sensitivity_at_80_hz():
-    lp = la.tuner_loop(P.paper_scenario(5))
+    lp = la.tuner_loop(ideal(5))
     assert lp.stable
     assert abs(lp.sensitivity(np.array([80.0]))[0]) < 1e-6
     assert abs(lp.sensitivity(np.array([60.0]))[0]) > 0.2

@@ -202,6 +202,9 @@ def _rt(p99_s=2e-4, limit_s=1e-3, missing=0, published=1000):
 @pytest.mark.parametrize('rt,m,found', [
     (_rt(), {'suppression_factor': 1.5}, ''),
     (_rt(), {'suppression_factor': 0.74}, 'worse than its open loop'),
+    # a calibration offset makes the RMS worse, the fluctuation is suppressed: not degraded
+    (_rt(), {'suppression_factor': 0.89, 'suppression_factor_sd': 1.3}, ''),
+    (_rt(), {'suppression_factor': 1.2, 'suppression_factor_sd': 0.9}, 'fluctuation x0.9'),
     (_rt(p99_s=1.2e-3), {}, 'beyond the 1000 us'),
     (_rt(missing=51), {}, '51 of the 1000 tuner samples'),
     (_rt(missing=50), {}, ''),
@@ -214,6 +217,18 @@ def test_real_time_judgement_on_synthetic_figures(rt, m, found):
     assert status == ('degraded' if found else 'completed') and found in reason
     assert exit_code(status) == (3 if found else 0)
     assert exit_code(status, accept_degraded=True) == 0
+
+
+def test_the_standard_deviation_comes_from_the_rms_and_the_mean():
+    from virtual_cavity.analysis.metrics import with_open_loop
+    out = with_open_loop({'detuning_rms_hz': 2.0, 'detuning_mean_hz': 1.6},
+                         {'detuning_rms_hz': 1.5, 'detuning_mean_hz': 0.0})
+    assert out['detuning_sd_hz'] == pytest.approx(1.2)           # sqrt(4 - 2.56)
+    assert out['suppression_factor'] == pytest.approx(0.75)
+    assert out['suppression_factor_sd'] == pytest.approx(1.25)
+    x = np.random.default_rng(3).standard_normal(10000) + 1.7
+    m = {'detuning_rms_hz': float(np.sqrt(np.mean(x ** 2))), 'detuning_mean_hz': float(x.mean())}
+    assert with_open_loop(m, m)['detuning_sd_hz'] == pytest.approx(float(np.std(x)), rel=1e-9)
 
 
 def test_the_summary_of_a_real_time_run_prints_one_real_time_factor_and_the_wall_time_apart():

@@ -13,7 +13,10 @@ Definitions (all written to ``metrics.json`` with these names):
   window (lock-in).
 - ``spectrum``: Welch amplitude spectral density of the detuning [Hz/sqrt(Hz)],
   scipy.signal.welch, Hann window, nperseg = min(2^14, window length).
-- ``suppression_factor``: detuning_rms of the open-loop run (same seed) / detuning_rms.
+- ``suppression_factor``: detuning_rms of the open-loop run (same seed) / detuning_rms;
+  ``suppression_factor_sd`` the same of the detuning's standard deviation about its mean
+  (``detuning_sd_hz``): what the loop does to the fluctuation, without the constant offset a
+  calibration error of the front end leaves (the same for any controller fed the estimate).
 - ``quench_onset_s``, ``quench_drive_off_s``, ``quench_detection_time_s``: a run with a quench
   (:func:`with_quench`).
 """
@@ -73,9 +76,20 @@ def with_open_loop(out: dict[str, float], ol: dict[str, float]) -> dict[str, flo
     out['open_loop_detuning_rms_hz'] = ol['detuning_rms_hz']
     out['suppression_factor'] = (ol['detuning_rms_hz'] / out['detuning_rms_hz']
                                  if out['detuning_rms_hz'] else math.inf)
+    if 'detuning_mean_hz' in out and 'detuning_mean_hz' in ol:
+        sd, sd_ol = detuning_sd_hz(out), detuning_sd_hz(ol)
+        out['detuning_sd_hz'] = sd
+        out['open_loop_detuning_sd_hz'] = sd_ol
+        out['suppression_factor_sd'] = sd_ol / sd if sd else math.inf
     if 'line_amplitude_hz' in ol:
         out['open_loop_line_amplitude_hz'] = ol['line_amplitude_hz']
     return out
+
+
+def detuning_sd_hz(m: dict[str, float]) -> float:
+    """The detuning's standard deviation about its mean over the window [Hz], from its RMS and
+    mean (``sqrt(rms^2 - mean^2)``, 0 when rounding makes that negative)."""
+    return math.sqrt(max(m['detuning_rms_hz'] ** 2 - m['detuning_mean_hz'] ** 2, 0.0))
 
 
 def with_quench(out: dict[str, float], quench: dict | None) -> dict[str, float]:

@@ -96,17 +96,26 @@ def rf_adrc_matched_kp() -> dict[str, float]:
             'matched_crossover_hz': pi_hz + gap(k)}
 
 
-def _tuning(name: str) -> dict[str, object]:
-    """One tuning of :func:`tunings` by name (a task of the process pool)."""
+#: the linear tasks that need no run: the tunings, and the analyses of other readings
+LINEAR_TASKS = ('adrc_delay', 'adrc_no_delay', 'rf_adrc_matched', 'alternatives', 'collocated')
+
+
+def _tuning(name: str):
+    """One task of :data:`LINEAR_TASKS` by name (a task of the process pool)."""
     if name == 'rf_adrc_matched':
         return rf_adrc_matched_kp()
+    if name == 'alternatives':
+        return alternatives_table()
+    if name == 'collocated':
+        return collocated_variant()
     return adrc_tuning(name == 'adrc_delay')
 
 
 def tunings(jobs: int = 1) -> dict[str, object]:
-    """Every tuning of the reproduction: the tuner ADRC with and without the delay, the RF ADRC
-    at the RF PI's crossover; on ``jobs`` worker processes (fresh interpreters) when above 1."""
-    names = ('adrc_delay', 'adrc_no_delay', 'rf_adrc_matched')
+    """Every tuning of the reproduction (the tuner ADRC with and without the delay, the RF ADRC
+    at the RF PI's crossover) and the linear analyses that need no run (``alternatives``,
+    ``collocated``); on ``jobs`` worker processes (fresh interpreters) when above 1."""
+    names = LINEAR_TASKS
     if jobs <= 1:
         return {n: _tuning(n) for n in names}
     ctx = multiprocessing.get_context('spawn')

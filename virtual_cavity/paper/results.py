@@ -58,7 +58,8 @@ def analyse(R, by_key, tuning: dict) -> dict[str, object]:
         The run specs by key.
     tuning : dict
         The tunings (:func:`virtual_cavity.paper.predictions.tunings`): the tuner ADRC scans
-        with and without the delay, their tuned points, the RF ADRC at the PI's crossover.
+        with and without the delay, their tuned points, the RF ADRC at the PI's crossover; and
+        the analyses ``alternatives`` and ``collocated`` when they were made there.
 
     Returns
     -------
@@ -66,7 +67,8 @@ def analyse(R, by_key, tuning: dict) -> dict[str, object]:
         The numbers by name (``seeds``, ``rows``, ``suppression``, ``sens``, ``fills``,
         ``stability``, ``verdicts``, ...), in the order the report's JSON lists them.
     """
-    A: dict[str, object] = {'tuning': tuning}
+    A: dict[str, object] = {'tuning': {k: v for k, v in tuning.items()
+                                       if k not in ('alternatives', 'collocated')}}
     A['engine_check'] = engine_check(R)
     R = {k: v for k, v in R.items() if not k.endswith(CHECK_SUFFIX)}
     judge_limit_cycles(R, by_key)
@@ -85,8 +87,8 @@ def analyse(R, by_key, tuning: dict) -> dict[str, object]:
     A['fill_diffs'] = fill_diffs(R)
     A['stability'] = stability_numbers(R, by_key, sc1.plant.ts_s)
     # other readings (why 5x is not reached), non-collocation
-    A['alternatives'] = alternatives_table()
-    A['collocated'] = collocated_variant()
+    A['alternatives'] = tuning.get('alternatives') or alternatives_table()
+    A['collocated'] = tuning.get('collocated') or collocated_variant()
     A['verdicts'] = verdicts(A)
     return A
 

@@ -23,8 +23,11 @@ SEEDS = tuple(range(1, 11))
 #: the microphonics variance is within 2 % of stationary: 1 - exp(-2 x 3 / 1.5) = 0.98)
 SETTLE_S = 3.0
 FILL_S = 0.01
-#: the real start-up (ramp 0.1 s, drive limit) is judged at this time [s]
+#: the real start-up (ramp 0.1 s, drive limit) runs this long [s]; its metrics window (and the
+#: status rule's) starts after the ramp, at START_SETTLE_S: on the ramp the drive is at its limit
+#: by design, the amplifier compressed
 START_S = 0.3
+START_SETTLE_S = 0.2
 STABILITY_S = 3.0
 INJ_RMS_HZ = 2.0
 INJ_BAND_HZ = 2000.0
@@ -216,14 +219,15 @@ def _fill_specs(matched: float | None) -> list[RunSpec]:
     add('fill_pt0_ol_adrc', 2, {**step, **PRETUNE_ZERO},
         'RF ADRC, tuner open, step, no pre-tune', True)
     # P1 with the real start-up (3.8 kW amplifier, no pre-tune, piezo following, drive limit)
+    start = {**REAL_START, 'run.settle_s': START_SETTLE_S}
     for n in (1, 2, 3, 4):
-        add(f'start_s{n}', n, REAL_START, scenario_label(n, 'real start-up'), kind='start',
+        add(f'start_s{n}', n, start, scenario_label(n, 'real start-up'), kind='start',
             dur=START_S)
     if matched is not None:
         m = rf_adrc_overrides(matched)
         add('fill_s2_xo', 2, {**step, **m},
             scenario_label(2, f'step, RF ADRC at the PI\'s crossover (kp {matched:.0f} rad/s)'))
-        add('start_s2_xo', 2, {**REAL_START, **m},
+        add('start_s2_xo', 2, {**start, **m},
             scenario_label(2, 'real start-up, RF ADRC at the PI\'s crossover'), kind='start',
             dur=START_S)
     return out

@@ -18,7 +18,8 @@ window (t >= ``run.settle_s``), from the series alone (a recording gives the sam
 - ``limit_cycle``: the detuning RMS more than ``run.limit_cycle_factor`` (3) x the RMS of the
   open-loop twin (same scenario and seed, tuner loop open); judged only when the twin ran;
 - ``degraded`` (a real-time run only, :func:`real_time_problems`): the tuner loop worse than its
-  open loop (suppression factor < 1), the p99 tuner latency beyond the latency at which the
+  open loop (the detuning's standard deviation above the open loop's: a constant offset from the
+  front end's calibration is reported, ``detuning_mean_hz``, but is not the loop's doing), the p99 tuner latency beyond the latency at which the
   linearised tuner loop becomes unstable, or more than ``run.unanswered_fraction`` (5 %) of the
   tuner's samples left unanswered.
 
@@ -167,16 +168,19 @@ def real_time_problems(rt: dict | None, m: dict, run) -> list[str]:
         ``tuner_loop`` (``latency_limit_s`` [s], the latency at which the linearised tuner loop
         becomes unstable), ``missing`` and ``answers['published']`` (tuner samples).
     m : dict
-        The run's metrics (``suppression_factor`` [1], against the open-loop twin).
+        The run's metrics (``suppression_factor_sd`` [1], of the detuning's standard deviation
+        against the open-loop twin's, or ``suppression_factor`` of the RMS when the former is
+        absent): a constant offset the front end's calibration leaves is not the loop's doing.
     run : RunParams
         ``unanswered_fraction`` [1].
     """
     if not rt:
         return []
     out = []
-    sup = m.get('suppression_factor')
+    sup = m.get('suppression_factor_sd', m.get('suppression_factor'))
     if _finite(sup) and sup < 1.0:
-        out.append(f'the tuner loop does worse than its open loop (suppression x{sup:.3g})')
+        out.append(f'the tuner loop does worse than its open loop (suppression of the '
+                   f'fluctuation x{sup:.3g})')
     p99 = (rt.get('tuner_latency') or {}).get('p99_s')
     limit = (rt.get('tuner_loop') or {}).get('latency_limit_s')
     if _finite(p99) and _finite(limit) and p99 > limit:
