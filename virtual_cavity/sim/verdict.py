@@ -19,8 +19,8 @@ window (t >= ``run.settle_s``), from the series alone (a recording gives the sam
   open-loop twin (same scenario and seed, tuner loop open); judged only when the twin ran;
 - ``degraded`` (a real-time run only, :func:`real_time_problems`): the tuner loop worse than its
   open loop (the detuning's standard deviation above the open loop's: a constant offset from the
-  front end's calibration is reported, ``detuning_mean_hz``, but is not the loop's doing), the p99 tuner latency beyond the latency at which the
-  linearised tuner loop becomes unstable, or more than ``run.unanswered_fraction`` (5 %) of the
+  front end's calibration is reported, ``detuning_mean_hz``, but is not the loop's doing), the
+  p99 tuner latency beyond the latency at which the linearised tuner loop becomes unstable, or more than ``run.unanswered_fraction`` (5 %) of the
   tuner's samples left unanswered.
 
 ``saturated``, ``limit_cycle`` and ``degraded`` exit with 3 as ``unstable`` does
