@@ -20,8 +20,8 @@ window (t >= ``run.settle_s``), from the series alone (a recording gives the sam
 - ``degraded`` (a real-time run only, :func:`real_time_problems`): the tuner loop worse than its
   open loop (the detuning's standard deviation above the open loop's: a constant offset from the
   front end's calibration is reported, ``detuning_mean_hz``, but is not the loop's doing), the
-  p99 tuner latency beyond the latency at which the linearised tuner loop becomes unstable, or more than ``run.unanswered_fraction`` (5 %) of the
-  tuner's samples left unanswered.
+  p99 tuner latency beyond the latency at which the linearised tuner loop becomes unstable, or
+  more than ``run.unanswered_fraction`` (5 %) of the tuner's samples left unanswered.
 
 ``saturated``, ``limit_cycle`` and ``degraded`` exit with 3 as ``unstable`` does
 (``vcav run --accept-degraded``: 0 for ``degraded``).  The amplifier's compression is that of its
