@@ -12,6 +12,7 @@ Each test uses its own ROS_DOMAIN_ID (210-219), discovery on LOCALHOST, bounds i
 stops every process it started by pid.
 """
 import json
+import math
 import os
 import signal
 import subprocess
@@ -87,7 +88,9 @@ def test_real_time_run_keeps_real_time_and_its_bag_replays_bit_for_bit(tmp_path,
     doc = json.loads((out / 'metrics.json').read_text())
     late = lat['p99_s'] > tl['latency_limit_s']
     unanswered = rt['missing'] > 0.05 * rt['answers']['published']
-    assert doc['status'] == ('degraded' if late or unanswered else 'completed'), doc['reason']
+    worse = doc['metrics'].get('suppression_factor_sd', math.inf) < 1.0
+    assert doc['status'] == ('degraded' if late or unanswered or worse else 'completed'), \
+        doc['reason']
     info = bag_info(out / 'bag')
     assert info['topics'][T.PIEZO_APPLIED]['count'] == rt['answers']['applied']
     assert info['topics'][T.PIEZO]['count'] == rt['answers']['answers']
