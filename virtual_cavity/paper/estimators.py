@@ -4,6 +4,7 @@ against its microphonics-free twin.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -67,17 +68,39 @@ def fill_settling(t: np.ndarray, x: np.ndarray, tol: float) -> float:
 
 
 
+@functools.lru_cache(maxsize=8)
+def _lockin_basis(n: int, ts_s: float, f_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of 2 pi f t over n samples (shared by the runs of one window length)."""
+    t = np.arange(n) * ts_s
+    return np.cos(TWO_PI * f_hz * t), np.sin(TWO_PI * f_hz * t)
+
+
 def lockin(x: np.ndarray, ts_s: float, f_hz: float) -> float:
     """Amplitude of the f_hz component of x by projection over the whole periods it holds."""
     per = 1.0 / (f_hz * ts_s)
     n = int(round(math.floor(len(x) / per) * per))
     if n < per:
         return math.nan
-    t = np.arange(n) * ts_s
+    cos, sin = _lockin_basis(n, float(ts_s), float(f_hz))
     xs = x[:n]
-    c = 2.0 / n * np.dot(xs, np.cos(TWO_PI * f_hz * t))
-    sn = 2.0 / n * np.dot(xs, np.sin(TWO_PI * f_hz * t))
+    c = 2.0 / n * np.dot(xs, cos)
+    sn = 2.0 / n * np.dot(xs, sin)
     return float(math.hypot(c, sn))
+
+
+def _twin_figures(q: dict, i0: int, n: int) -> dict[str, object]:
+    """The twin's part of :func:`window_stats` (its window, spectrum peak, decimated trace),
+    kept in the twin's result ``q`` under ``'_window'`` (one twin serves every seed)."""
+    key = (i0, n)
+    memo = q.setdefault('_window', {})
+    if key not in memo:
+        ts = q['ts_s']
+        qd = q['det_full'][:n]
+        fq, aq = mx.spectrum(qd[i0:], ts, NPERSEG)
+        memo[key] = {'qd': qd, 'transient_rms': float(np.sqrt(np.mean(qd[i0:] ** 2))),
+                     'transient_peak_hz': float(fq[1:][np.argmax(aq[1:])]) if len(fq) > 1
+                     else math.nan}
+    return memo[key]
 
 
 def window_stats(R: dict[str, dict], key: str, line_hz: float) -> dict[str, object]:
@@ -94,21 +117,21 @@ def window_stats(R: dict[str, dict], key: str, line_hz: float) -> dict[str, obje
     det = r['det_full']
     i0 = int(math.ceil(r['t0_window_s'] / ts - 1e-9))
     q = R[twin_key(key)]
-    qd = q['det_full'][:len(det)]
+    tw = _twin_figures(q, i0, len(det))
+    qd = tw['qd']
     resp = det - qd
-    w, wq, wr = det[i0:], qd[i0:], resp[i0:]
+    w, wr = det[i0:], resp[i0:]
     f, a = mx.spectrum(wr, ts, NPERSEG)
-    fq, aq = mx.spectrum(wq, ts, NPERSEG)
     k = f <= 3000
     t = np.arange(len(det)) * ts
     dec = 5
     return {'raw_rms': float(np.sqrt(np.mean(w ** 2))), 'raw_mean': float(np.mean(w)),
             'raw_sd': float(np.std(w)),
             'resp_rms': float(np.sqrt(np.mean(wr ** 2))),
-            'transient_rms': float(np.sqrt(np.mean(wq ** 2))),
+            'transient_rms': tw['transient_rms'],
             'raw_line': lockin(w, ts, line_hz), 'resp_line': lockin(wr, ts, line_hz),
             'resp_spectrum': (f[k], a[k]),
             't_dec': t[i0::dec], 'resp_dec': resp[i0::dec], 'quiet_dec': qd[i0::dec],
             'same_saturation': r['saturated_samples'] == q['saturated_samples'],
-            'transient_peak_hz': float(fq[1:][np.argmax(aq[1:])]) if len(fq) > 1 else math.nan,
+            'transient_peak_hz': tw['transient_peak_hz'],
             'saturated_samples': r['saturated_samples'], 'window': (i0 * ts, len(det) * ts)}
