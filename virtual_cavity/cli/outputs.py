@@ -216,6 +216,11 @@ def summary(doc, startup_s: float | None = None) -> str:
                  f"line {g('line_amplitude_hz')} Hz"
                  + (f"; open loop RMS {g('open_loop_detuning_rms_hz')} Hz, suppression "
                     f"x{g('suppression_factor', '{:.3g}')}" if 'suppression_factor' in m else ''))
+    if 'suppression_factor_sd' in m:
+        lines.append(f"  about its mean {g('detuning_mean_hz', '{:+.3g}')} Hz (the front end's "
+                     f"calibration offset): SD {g('detuning_sd_hz')} Hz, open loop "
+                     f"{g('open_loop_detuning_sd_hz')} Hz, suppression of the fluctuation "
+                     f"x{g('suppression_factor_sd', '{:.3g}')}")
     return '\n'.join(lines)
 
 
