@@ -15,7 +15,7 @@ $(STAMP): setup.py package.xml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "make: $(PYTHON) not found (the ROS 2 Jazzy wheels need Python 3.11); set PYTHON=..."; exit 2; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[ros,test]'
+	$(BIN)/python -m pip install --quiet -e '.[ros,test,docs]'
 	touch $(STAMP)
 
 venv: $(STAMP)

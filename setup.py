@@ -49,6 +49,8 @@ setup(
                  'colcon-python-setup-py', 'dask[distributed]>=2024.1', 'pyarrow>=14',
                  # test_bag_content: another reader of the bags
                  'rosbags>=0.10'],
+        # the documentation site: mkdocs.yml, test/test_docs_site.py (mkdocs build --strict)
+        'docs': ['mkdocs>=1.6', 'mkdocstrings[python]>=0.26'],
         # vcav sweep --scheduler (a Dask cluster or LocalCluster)
         'sweep': ['dask[distributed]>=2024.1', 'pyarrow>=14'],
     },

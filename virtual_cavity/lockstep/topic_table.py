@@ -1,6 +1,6 @@
 """The topic table of the documentation, generated from :mod:`virtual_cavity.lockstep.topics`.
 
-``README.md`` and ``docs/distributed.md`` hold the table between the lines :data:`BEGIN` and :data:`END`;
+``docs/distributed.md`` holds the table between the lines :data:`BEGIN` and :data:`END`;
 ``python -m virtual_cavity.lockstep.topic_table --write [FILE ...]`` rewrites it there from
 ``topics.TYPES``, ``topics.FRAME_IDS`` and ``topics.DESCRIPTIONS`` (a topic added to ``TYPES``
 appears in it; without a description it says so); test/test_topic_table.py checks that every copy
@@ -18,7 +18,7 @@ from virtual_cavity.lockstep import topics as T
 BEGIN = '<!-- topic table: generated from virtual_cavity/lockstep/topics.py; do not edit -->'
 END = '<!-- end of the topic table -->'
 #: the files that hold a copy of the table (relative to the repository root)
-COPIES = ('README.md', 'docs/distributed.md')
+COPIES = ('docs/distributed.md',)
 _UNDESCRIBED = ('(not described: add it to topics.DESCRIPTIONS)', '?')
 
 
