@@ -1,5 +1,6 @@
-"""README's outputs table ("What the outputs mean") and the outputs paragraphs of `vcav report`
-are what the commands write, and what they print as written; the printed summary has no 'nan'."""
+"""The outputs table of docs/running.md ("What the outputs mean") and the outputs paragraphs of
+`vcav report` are what the commands write, and what they print as written; the printed summary
+has no 'nan'.  Every `vcav` command line of the README and of the pages moved out of it parses."""
 import re
 from pathlib import Path
 
@@ -8,11 +9,14 @@ import pytest
 from virtual_cavity.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
+#: the README and the pages its sections moved to (the commands and options they name)
+PAGES = ['README.md', 'docs/index.md', 'docs/running.md', 'docs/realtime.md', 'docs/nodes.md',
+         'docs/configuration.md', 'docs/testing.md']
 FIGURES = {'filling.png', 'detuning_time.png', 'detuning_spectrum.png'}
 
 
 def _section(title: str) -> str:
-    text = (ROOT / 'README.md').read_text()
+    text = (ROOT / 'docs' / 'running.md').read_text()
     start = text.index(title)
     return text[start:text.index('\n## ', start)]
 
@@ -67,7 +71,7 @@ def test_the_table_names_the_distributed_and_real_time_outputs():
 
 
 @pytest.mark.slow
-def test_a_report_writes_what_the_readme_says(tmp_path, capsys):
+def test_a_report_writes_what_the_docs_say(tmp_path, capsys):
     run = tmp_path / 'run'
     assert main(['run', '1', '--engine', 'inprocess', '--duration', '0.05', '--out', str(run),
                  '--quiet', '--no-open-loop', '--no-figures']) == 0
@@ -96,13 +100,13 @@ def _options(parser) -> set[str]:
 
 
 @pytest.mark.slow
-def test_every_vcav_command_of_the_readme_parses(monkeypatch):
+def test_every_vcav_command_of_the_docs_parses(monkeypatch):
     import pytest
 
     from virtual_cavity.cli import _parser
     from virtual_cavity.sim.config import load_scenario
 
-    text = (ROOT / 'README.md').read_text()
+    text = '\n'.join((ROOT / page).read_text() for page in PAGES)
     commands = re.findall(r'^    \.venv/bin/vcav (.*?)(?:\s+#.*)?$', text, re.M)
     assert len(commands) > 15
     for cmd in commands:
@@ -112,13 +116,13 @@ def test_every_vcav_command_of_the_readme_parses(monkeypatch):
         try:
             args = _parser().parse_args(argv)
         except SystemExit:
-            pytest.fail(f'README: `vcav {cmd}` is not a valid command line')
+            pytest.fail(f'{PAGES}: `vcav {cmd}` is not a valid command line')
         if args.command == 'run' and not args.scenario.endswith('.yaml'):
             load_scenario(args.scenario)             # a scenario that exists
-    # every --option the README names is one of vcav's (or of the tools it names beside it)
+    # every --option these pages name is one of vcav's (or of the tools it names beside it)
     others = {'--params-file', '--ros-args',          # ROS 2 nodes
               '--nthreads', '--nworkers',             # dask worker
               '--tuner-lead', '--tuner-batch',        # benchmarks/ros_lockstep.py
               '--no-lost-messages'}                   # ros2 topic echo
     unknown = set(re.findall(r'(?<![\w-])--[a-z][a-z0-9-]*', text)) - _options(_parser()) - others
-    assert not unknown, f'README names options vcav does not have: {sorted(unknown)}'
+    assert not unknown, f'{PAGES} name options vcav does not have: {sorted(unknown)}'

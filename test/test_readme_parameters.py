@@ -1,4 +1,5 @@
-"""The README's parameter table gives the defaults the configuration really has."""
+"""The parameter table of docs/configuration.md (moved from the README) gives the defaults the
+configuration really has."""
 import math
 import re
 from pathlib import Path
@@ -12,9 +13,10 @@ SECTIONS = {'/**': 'plant', 'llrf_node': 'llrf', 'tuner_node': 'tuner'}
 
 
 def table_rows():
-    text = (ROOT / 'README.md').read_text()
+    text = (ROOT / 'docs' / 'configuration.md').read_text()
     block = text[text.index('## Parameters'):]
-    block = block[:block.index('\n## ', 5)]
+    end = block.find('\n## ', 5)
+    block = block if end < 0 else block[:end]
     rows = []
     for line in block.splitlines():
         cells = [c.strip() for c in line.strip().strip('|').split('|')]
@@ -76,7 +78,7 @@ def check(sc, key: str, shown: str):
 
 
 @pytest.mark.parametrize('keys_cell,defaults', [(r[0], r[1]) for r in table_rows()])
-def test_readme_default_matches_the_configuration(keys_cell, defaults):
+def test_the_documented_default_matches_the_configuration(keys_cell, defaults):
     sc = load_scenario(None)
     keys = expand(keys_cell)
     shown = [d.strip() for d in defaults.split(',')]

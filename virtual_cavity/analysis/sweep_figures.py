@@ -27,7 +27,7 @@ def _safe(name: str) -> str:
     return ''.join(c if c.isalnum() or c in '._-' else '_' for c in name.replace('/**.', ''))
 
 
-#: units of parameters whose name does not end in one (README, parameter table)
+#: units of parameters whose name does not end in one (docs/configuration.md, parameter table)
 _UNITS = {'tuner_node.kp': 'V/Hz', 'tuner_node.ki': 'V/(Hz s)',
           'tuner_node.adrc_kc_rad_s': 'rad/s', 'tuner_node.observer_pole_hz': 'Hz'}
 #: the unit of a name ending in _<suffix> (SI, the configuration's convention)

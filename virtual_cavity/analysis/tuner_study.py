@@ -65,7 +65,7 @@ PAPER_POINT = {'pi': {'tuner_node.kp': 0.55, 'tuner_node.ki': 20.0},
                'adrc': {'tuner_node.observer_pole_hz': 50.0, 'tuner_node.adrc_kc_rad_s': 314.16},
                'pi_aff': {'tuner_node.kp': 0.55, 'tuner_node.ki': 20.0}}
 #: 254 us: the 114 us piezo delay plus the real-time mode's measured ROS 2 tuner latency
-#: (p50 112-139 us at 10 kHz, README "Real-time mode"; its p99 of milliseconds is not modelled)
+#: (p50 112-139 us at 10 kHz, docs/realtime.md; its p99 of milliseconds is not modelled)
 REALTIME_US = 254
 DELAYS_US = (0, 50, 114, 200, REALTIME_US, 300, 400, 500)
 
@@ -267,8 +267,8 @@ def write_report(results: dict, delays_us, out: Path, meta: dict) -> Path:
                      + (f'{pi["detuning_rms_hz"] / ranked[0][0]:.2f}x' if pi else '-') + ' |')
     if REALTIME_US in delays_us:
         lines += ['', f'{REALTIME_US} us is the 114 us piezo delay plus the median ROS 2 tuner '
-                  'latency measured in the real-time mode (112-139 us at 10 kHz, README '
-                  '"Real-time mode"), as a fixed delay; the measured latency jitters (p99 of '
+                  'latency measured in the real-time mode (112-139 us at 10 kHz, '
+                  'docs/realtime.md), as a fixed delay; the measured latency jitters (p99 of '
                   'milliseconds), which this constant delay does not represent.']
     lines += ['', '![RMS against delay](rms_vs_delay.png)', '']
     path = out / 'tuner_study.md'

@@ -49,7 +49,7 @@ _EPILOG = """\
 scenarios (config/scenarioN.yaml, RF loop / tuner loop):
   1  PI / PI        2  ADRC / PI        3  ADRC / ADRC        4  PI / ADRC
   5  ADRC / PI + adaptive feedforward (80 Hz)
-  beam, quench, realtime   (config/scenario_<name>.yaml: README, "Running scenarios")
+  beam, quench, realtime   (config/scenario_<name>.yaml: docs/running.md)
 
 outputs of `vcav run` in --out DIR:
   metrics.json     status and metrics (field errors, settling, detuning RMS/peak, 80 Hz line,
@@ -89,14 +89,14 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument('--external', action='append', default=[], choices=('llrf', 'tuner'),
                    metavar='ROLE', help='distributed engine: do not start this controller '
                    '(llrf or tuner) and wait for an external node that speaks the topic '
-                   'contract (README); repeatable')
+                   'contract (docs/distributed.md); repeatable')
     r.add_argument('--domain', type=int, default=None, metavar='N',
                    help='distributed engine: ROS_DOMAIN_ID of the run (default: the environment\'s; '
                    'without one, an own domain id with localhost discovery, printed)')
     r.add_argument('--real-time', action='store_true',
                    help='distributed engine, real-time mode: the plant and the RF loop in the '
                         'cavity node at wall-clock pace, the tuner node over ROS 2 with its real '
-                        'latency (README "Real-time mode"; try the scenario realtime)')
+                        'latency (docs/realtime.md; try the scenario realtime)')
     r.add_argument('--accept-degraded', action='store_true',
                    help='exit 0 for a run of status degraded (a real-time run whose tuner loop '
                         'is worse than open loop, too late, or left answers missing); the status '
@@ -121,14 +121,14 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument('--no-bag', action='store_true', help='do not record DIR/bag/')
     r.add_argument('--bag-compression', choices=('none', 'zstd', 'lz4'), default='none',
                    help='chunk compression of DIR/bag/ (default none; zstd: about 3x smaller, '
-                        'README "Recording")')
+                        'docs/running.md, "Recorder and replay")')
     r.add_argument('--bag-topics', choices=('all', 'control'), default='all',
                    help='all (default): every topic; control: leave out the analysis topics '
                         '/cavity/forward, /cavity/reflected, /cavity/detuning_parts')
     r.add_argument('--record-extra', nargs='+', default=[], metavar='TOPIC',
                    help='distributed engine: also record these topics of other nodes (e.g. a '
                         'foreign controller\'s diagnostics) into the bag, as a second storage '
-                        'file (recorder_node; README, "Recording")')
+                        'file (recorder_node; docs/running.md, "Recorder and replay")')
     r.add_argument('--quiet', action='store_true', help='no progress display')
     rp = sub.add_parser('report', help='recompute metrics and figures from a recording alone')
     rp.add_argument('bag', help='bag directory (or .mcap file) written by vcav run')

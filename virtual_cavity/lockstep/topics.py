@@ -193,7 +193,7 @@ DESCRIPTIONS = {
                        'every node; in the bag: the accepted sets (recorded by the time master)'),
 }
 
-#: unit of the x, y, z of each sample topic (as the topic table of the README says)
+#: unit of the x, y, z of each sample topic (as the topic table of docs/distributed.md says)
 UNITS = {PROBE: 'V', FORWARD: 'V', REFLECTED: 'V', DETUNING: 'Hz', DETUNING_PARTS: 'Hz',
          TRUTH_PROBE: 'V', TRUTH_FORWARD: 'V', DRIVE: 'drive units', PIEZO: 'V'}
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 
-#: how to get the ROS 2 Jazzy wheels into this environment (README, "Install")
+#: how to get the ROS 2 Jazzy wheels into this environment (README, "Install"; docs/index.md)
 INSTALL_HINT = "pip install -e '.[ros]' (the ros-jazzy-* wheels, Python 3.11)"
 
 
