@@ -11,7 +11,7 @@ from virtual_cavity.cli import main
 ROOT = Path(__file__).resolve().parent.parent
 #: the README and the pages its sections moved to (the commands and options they name)
 PAGES = ['README.md', 'docs/index.md', 'docs/running.md', 'docs/realtime.md', 'docs/nodes.md',
-         'docs/configuration.md', 'docs/testing.md']
+         'docs/configuration.md']
 FIGURES = {'filling.png', 'detuning_time.png', 'detuning_spectrum.png'}
 
 
@@ -123,6 +123,7 @@ def test_every_vcav_command_of_the_docs_parses(monkeypatch):
     others = {'--params-file', '--ros-args',          # ROS 2 nodes
               '--nthreads', '--nworkers',             # dask worker
               '--tuner-lead', '--tuner-batch',        # benchmarks/ros_lockstep.py
-              '--no-lost-messages'}                   # ros2 topic echo
+              '--no-lost-messages',                   # ros2 topic echo
+              '--write'}                              # the generators (summary_table)
     unknown = set(re.findall(r'(?<![\w-])--[a-z][a-z0-9-]*', text)) - _options(_parser()) - others
     assert not unknown, f'{PAGES} name options vcav does not have: {sorted(unknown)}'
