@@ -24,7 +24,7 @@ the in-process engine and the bad files are in ``test_faults_inprocess.py`` (no 
 
 Every ROS test uses its own ROS_DOMAIN_ID (150-199), discovery on LOCALHOST, bounds its wall
 time, stops every process it started by pid and checks by pid that none is left.  The measured
-detection times are printed (``pytest -s``) and in the README table.
+detection times are printed (``pytest -s``) and in the table of docs/running.md.
 """
 import json
 import os
