@@ -1021,7 +1021,7 @@ def test_status_strings_are_encoded_as_rclpy_does():
 
 @pytest.mark.slow
 def test_the_bag_records_cavity_status_as_the_time_master_publishes_it(tmp_path):
-    """/cavity/status (README contract) in the bag: 'running' at t = 0 before the first step's
+    """/cavity/status (the topic contract, docs/distributed.md) in the bag: 'running' at t = 0 before the first step's
     messages, 'finished <status>[: <reason>]' (the run_status record's) at the last step, after
     its messages."""
     from virtual_cavity.lockstep import topics as T

@@ -158,7 +158,7 @@ def test_a_parameter_the_algorithm_does_not_use_is_a_warning_naming_it(capsys):
         _load(_args(set=['llrf_node.kp=1e-6'], strict=True))
     assert e.value.key == 'llrf_node.kp' and '--strict' in str(e.value)
     _load(_args(scenario='1', set=['llrf_node.kp=1e-6'], strict=True))    # PI: used
-    # the README's example changes a parameter scenario 5 uses
+    # the example of docs/running.md changes a parameter scenario 5 uses
     _load(_args(set=['llrf_node.observer_pole_hz=2000'], seed=3, strict=True))
 
 
