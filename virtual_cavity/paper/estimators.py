@@ -98,6 +98,7 @@ def _twin_figures(q: dict, i0: int, n: int) -> dict[str, object]:
         qd = q['det_full'][:n]
         fq, aq = mx.spectrum(qd[i0:], ts, NPERSEG)
         memo[key] = {'qd': qd, 'transient_rms': float(np.sqrt(np.mean(qd[i0:] ** 2))),
+                     'transient_sd': float(np.std(qd[i0:])),
                      'transient_peak_hz': float(fq[1:][np.argmax(aq[1:])]) if len(fq) > 1
                      else math.nan}
     return memo[key]
@@ -128,7 +129,7 @@ def window_stats(R: dict[str, dict], key: str, line_hz: float) -> dict[str, obje
     return {'raw_rms': float(np.sqrt(np.mean(w ** 2))), 'raw_mean': float(np.mean(w)),
             'raw_sd': float(np.std(w)),
             'resp_rms': float(np.sqrt(np.mean(wr ** 2))),
-            'transient_rms': tw['transient_rms'],
+            'transient_rms': tw['transient_rms'], 'transient_sd': tw['transient_sd'],
             'raw_line': lockin(w, ts, line_hz), 'resp_line': lockin(wr, ts, line_hz),
             'resp_spectrum': (f[k], a[k]),
             't_dec': t[i0::dec], 'resp_dec': resp[i0::dec], 'quiet_dec': qd[i0::dec],

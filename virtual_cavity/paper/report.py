@@ -70,7 +70,7 @@ def ms(stat, spec: str = '{:.3f}') -> str:
     """A figure over seeds as ``mean +- sd``; n/a when absent."""
     if not stat:
         return 'n/a'
-    return f"{fmt(stat['mean'], spec)} +- {fmt(stat['sd'], spec)}"
+    return f"{fmt(stat['mean'], spec)} +- {fmt(stat['sd'], spec.replace('+', ''))}"
 
 
 def scenario_rows(A) -> str:
@@ -83,7 +83,7 @@ def scenario_rows(A) -> str:
             f"| {r['label']} | {r['status']} | {r['seeds']} | {ms(r['resp_rms'])} | "
             f"{fmt(lin.get('stationary_total_rms_hz'), '{:.3f}')} | "
             f"{ms(A['suppression'].get(k), '{:.2f}')} | {ms(r['raw_mean'], '{:+.2f}')} | "
-            f"{ms(r['raw_sd'])} | {ms(r['transient_rms'])}{flag} | "
+            f"{ms(r['raw_sd'])} | {ms(r['transient_sd'])}{flag} | "
             f"{ms(r['resp_line'], '{:.3g}')} ({fmt(lin.get('line_amplitude_hz'), '{:.3g}')}) | "
             f"{ms(r['phase_rms'], '{:.4f}')} | {ms(r['amp_rms'], '{:.1e}')} | "
             f"{fmt(max(r['per_seed']['piezo_peak']), '{:.2f}')} |")
@@ -232,7 +232,7 @@ def fields(R, A, engine: str, duration_s: float) -> dict[str, str]:
         'engine': engine, 'duration': f'{duration_s:g}', 't0w': f"{rows['s1']['window'][0]:g}",
         'settle_s': f'{SETTLE_S:g}', 'seeds': ', '.join(str(x) for x in A['seeds']),
         'n_seeds': f"{len(A['seeds'])}",
-        's1_transient_rms': ms(rows['s1']['transient_rms']),
+        's1_transient_sd': ms(rows['s1']['transient_sd']),
         's1_bias_hz': ms(rows['s1']['raw_mean'], '{:+.2f}'),
         's1_saturated': f"{rows['s1']['saturated']}",
         'min_gm_db': f'{tuning.MIN_GAIN_MARGIN_DB:g}', 'min_pm_deg': f'{tuning.MIN_PHASE_MARGIN_DEG:g}',

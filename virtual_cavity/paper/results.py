@@ -43,7 +43,8 @@ FILL_DIFFS = {'RF PI: tuner PI vs open': ('fill_s1', 'fill_ol_pi'),
 OPEN_LOOP_OF = {'s1': 'ol_pi', 's4': 'ol_pi', 's1_nd': 'ol_pi', 's1_noline': 'ol_pi_noline',
                 's2_noline': 'ol_adrc_noline', 's5_noline': 'ol_adrc_noline'}
 #: the per-seed figures of a configuration's row (window statistics and metrics)
-SEED_FIGURES = ('resp_rms', 'raw_rms', 'raw_mean', 'raw_sd', 'transient_rms', 'resp_line',
+SEED_FIGURES = ('resp_rms', 'raw_rms', 'raw_mean', 'raw_sd', 'transient_rms', 'transient_sd',
+                'resp_line',
                 'raw_line', 'phase_rms', 'amp_rms', 'piezo_peak')
 
 
@@ -126,7 +127,8 @@ def run_rows(R, by_key, seeds, line_hz: float) -> tuple[dict, dict]:
             W[k] = w = window_stats(R, k, line_hz)
             m = R[k]['metrics']
             vals = {**{f: w[f] for f in ('resp_rms', 'raw_rms', 'raw_mean', 'raw_sd',
-                                         'transient_rms', 'resp_line', 'raw_line')},
+                                         'transient_rms', 'transient_sd', 'resp_line',
+                                         'raw_line')},
                     'phase_rms': m.get('phase_error_deg_rms', math.nan),
                     'amp_rms': m.get('amplitude_error_rel_rms', math.nan),
                     'piezo_peak': m.get('piezo_v_peak', math.nan)}
