@@ -3,8 +3,12 @@
 
 Standalone rclpy: it imports nothing from the virtual_cavity package.  It replaces ``llrf_node``:
 
-    vcav run 5 --external llrf ...          # starts everything but the LLRF node, then waits
-    python examples/external_llrf_controller.py --ros-args -p setpoint_v:=9.0e6
+    .venv/bin/vcav run 5 --external llrf ...          # starts everything but the LLRF node, then waits
+    .venv/bin/python examples/external_llrf_controller.py --ros-args -p setpoint_v:=9.0e6
+
+Run it with a Python that has rclpy: the project's ``.venv/bin/python`` (its ROS 2 wheels), or
+``python3`` of a sourced ROS 2 Jazzy install; a plain ``python`` without rclpy fails on
+``import rclpy``.
 
 The contract (see docs/distributed.md):
   in:  /cavity/probe  geometry_msgs/msg/Vector3Stamped   x = I, y = Q of the cavity voltage [V]
@@ -17,13 +21,17 @@ One answer per probe sample, stamp echoed; a probe sample that arrives again wit
 drive, without stepping the controller again.
 
 The controller is a plain discrete PI on I and Q (u = kp e + x, x += ki Ts e) towards a set
-point of magnitude ``setpoint_v`` at phase 0, with Ts taken from the stamps.
+point of magnitude ``setpoint_v`` at phase 0, with Ts taken from the stamps.  The set point
+rises from 0 over ``setpoint_ramp_s`` (default 0.1 s, a raised cosine, as the scenarios'
+start-up: ``llrf_controller.setpoint``), so the start-up asks no more forward power than the
+scenarios' does; ``setpoint_ramp_s:=0.0`` is a step.
 
 Diagnostics (not part of the contract; the cavity node does not see them): every
 ``diagnostics_every`` samples (0 = never) its integrator state on
 /external_llrf/integrator (Vector3Stamped, stamp = the sample's, x = I, y = Q [drive units]).
 Record them with the run: ``vcav run 5 --external llrf --record-extra /external_llrf/integrator``.
 """
+import math
 import sys
 
 import rclpy
@@ -47,6 +55,9 @@ class ExternalPi(Node):
         self.setpoint_v = float(self.declare_parameter('setpoint_v', 9.0e6).value)
         self.kp = float(self.declare_parameter('kp', 1.0e-5).value)
         self.ki = float(self.declare_parameter('ki', 0.05).value)
+        #: raised-cosine ramp of the set point from 0 [s], from the first probe sample (0 = step)
+        self.setpoint_ramp_s = float(self.declare_parameter('setpoint_ramp_s', 0.1).value)
+        self.t0_stamp = None     # (sec, nanosec) of the first probe sample
         #: exit when no probe sample came for this long after the first one [s]
         self.idle_timeout_s = float(self.declare_parameter('idle_timeout_s', 10.0).value)
         self.diagnostics_every = int(self.declare_parameter('diagnostics_every', 10).value)
@@ -67,7 +78,8 @@ class ExternalPi(Node):
         self.diag = Vector3Stamped()
         self.diag.header.frame_id = 'integrator'
         self.get_logger().info(f'external PI ready: set point {self.setpoint_v:g} V, '
-                               f'kp {self.kp:g}, ki {self.ki:g}')
+                               f'kp {self.kp:g}, ki {self.ki:g}, ramp '
+                               f'{self.setpoint_ramp_s:g} s')
 
     def on_probe(self, msg: Vector3Stamped) -> None:
         self.t_last = _now()
@@ -79,7 +91,10 @@ class ExternalPi(Node):
         if self.last_stamp is not None and self.ts_s is None:
             self.ts_s = ((stamp[0] - self.last_stamp[0]) * 1e9
                          + stamp[1] - self.last_stamp[1]) * 1e-9
-        e_i = self.setpoint_v - msg.vector.x
+        if self.t0_stamp is None:
+            self.t0_stamp = stamp
+        t_s = (stamp[0] - self.t0_stamp[0]) + (stamp[1] - self.t0_stamp[1]) * 1e-9
+        e_i = self.setpoint_v * ramp_fraction(t_s, self.setpoint_ramp_s) - msg.vector.x
         e_q = 0.0 - msg.vector.y
         u_i = self.kp * e_i + self.xi
         u_q = self.kp * e_q + self.xq
@@ -103,6 +118,15 @@ class ExternalPi(Node):
     def on_status(self, msg: String) -> None:
         if msg.data.startswith('finished'):
             self.finished = msg.data
+
+
+def ramp_fraction(t_s: float, ramp_s: float) -> float:
+    """The set point's fraction at ``t_s`` [s] of a raised-cosine ramp of ``ramp_s`` [s]."""
+    if t_s <= 0.0:
+        return 0.0 if ramp_s > 0.0 else 1.0
+    if t_s >= ramp_s:
+        return 1.0
+    return 0.5 * (1.0 - math.cos(math.pi * t_s / ramp_s))
 
 
 def _now() -> float:

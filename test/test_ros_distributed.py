@@ -149,7 +149,9 @@ def test_help_of_each_node():
 def test_external_example_controls_the_field(tmp_path):
     sc = load_scenario(5)
     env = ros_env(45, 'LOCALHOST')
-    ext = subprocess.Popen([sys.executable, str(EXAMPLE), '--ros-args', '-p', 'setpoint_v:=3.0e6'],
+    # a step (no ramp): the 0.02 s run checks the PI's settling
+    ext = subprocess.Popen([sys.executable, str(EXAMPLE), '--ros-args', '-p', 'setpoint_v:=3.0e6',
+                            '-p', 'setpoint_ramp_s:=0.0'],
                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         res, pids = _run(sc, 0.02, tmp_path, 45, external=('llrf',), external_wait_s=60.0)
