@@ -248,6 +248,16 @@ def test_replay_into_another_controller_cli(recorded, tmp_path):
     assert a[T.DRIVE] != b[T.DRIVE]
     prov = bag_info(out / 'bag')['metadata']['run_provenance']
     assert 'algorithm: pi' in prov['resolved_parameters']
+    # vcav report labels the replay with the controller that ran in it, not the source's
+    src_desc = bag_info(recorded['dist'])['metadata']['run_provenance']['description']
+    rep = out / 'rep'
+    r = subprocess.run([sys.executable, '-m', 'virtual_cavity.cli', 'report', str(out / 'bag'),
+                        '--out', str(rep), '--no-figures', '--quiet'],
+                       env=H.env(102), capture_output=True, text=True, timeout=90)
+    assert r.returncode == 0, r.stdout + r.stderr
+    desc = json.loads((rep / 'metrics.json').read_text())['description']
+    assert desc.startswith('RF PI replayed open loop') and src_desc in desc, desc
+    assert 'open-loop replay into the llrf controller' in r.stderr
 
 
 def test_sigterm_on_vcav_run_distributed_finalises_the_bag(tmp_path):

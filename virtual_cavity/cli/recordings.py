@@ -45,6 +45,8 @@ def cmd_report(args) -> int:
         except ConfigError as e:
             print(f'vcav: error: parameters recorded in {args.bag}: {e}', file=sys.stderr)
             return EXIT_BAD_INPUT
+    if sc is not None and prov.get('engine') == 'replay':
+        sc = _replay_label(args.bag, sc, prov)
     if sc is None:
         sc = Scenario(name='unknown', description='no run_provenance record in the recording: '
                       'the default set point and metrics window')
@@ -60,6 +62,26 @@ def cmd_report(args) -> int:
                 extra_files=('params_from_bag.yaml',) if prov.get('resolved_parameters') else ())
     # the report itself succeeded: a run of unknown status is not a failed report
     return EXIT_OK if status is None else rc
+
+
+def _replay_label(bag, sc, prov):
+    """The scenario of a replay's recording labelled with the controller that ran in the
+    replay (a recording of an older replay holds the source's description), and the note that an
+    open-loop replay's field metrics are the recorded field's."""
+    import dataclasses
+    from virtual_cavity.orchestration.replay import replay_description  # local: start-up
+
+    into = prov.get('replay_into', 'none')
+    into = None if into in ('', 'none') else into
+    if 'replay' not in sc.description:
+        src = {'scenario': prov.get('replay_source_scenario', '?')}
+        sc = dataclasses.replace(sc, description=replay_description(sc, into, src))
+    if into is not None:
+        print(f'vcav report: {bag} is an open-loop replay into the {into} controller: its answers '
+              'did not act on the cavity, so the field, detuning and power metrics are those of '
+              'the recorded signals (replay.json compares the answers with the recorded ones)',
+              file=sys.stderr)
+    return sc
 
 
 def cmd_bag(args) -> int:

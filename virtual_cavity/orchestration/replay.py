@@ -139,6 +139,20 @@ def node_scenario(scan, params_file=None, overrides: Mapping[str, object] | None
     return load_scenario(f, dict(overrides) if overrides else None, **report)
 
 
+def replay_description(sc, into: str | None, source_prov: Mapping[str, str]) -> str:
+    """The description of a replay's recording: the controller replayed ``into`` (its
+    algorithm in ``sc``), open loop on the recorded signals of the source scenario, or the
+    recorded answers played back (``into`` None)."""
+    src = f"scenario {source_prov.get('scenario', '?')}"
+    if source_prov.get('description'):
+        src += f": {source_prov['description']}"
+    if into is None:
+        return f'replay of the recording ({src}), the recorded answers'
+    role, alg = (('RF', sc.llrf.algorithm) if into == 'llrf' else ('tuner', sc.tuner.algorithm))
+    return (f'{role} {alg.upper()} replayed open loop on the recording ({src}); the field is '
+            'the recorded one')
+
+
 def run_replay(bag, into: str | None = None, params_file=None,
                overrides: Mapping[str, object] | None = None, out_dir=None, *,
                real_time_factor: float = 0.0, domain_id: int | None = None,
@@ -259,6 +273,8 @@ def _plan_replay(bag, into, params_file, overrides, out_dir, real_time_factor, d
     sc = None
     if into is not None or params_file is not None or overrides:
         sc = node_scenario(scan, params_file, overrides, run_dir)
+        # the replay's recording names the controller that ran in it (vcav report's label)
+        sc = dataclasses.replace(sc, description=replay_description(sc, into, source_prov))
         if ts_ns_of(sc.plant.ts_s) != scan['ts_ns']:
             raise ConfigError(str(params_file or bag), 'ts_s',
                               f'the parameters have {sc.plant.ts_s:g} s, the recording '
@@ -272,6 +288,7 @@ def _plan_replay(bag, into, params_file, overrides, out_dir, real_time_factor, d
     else:
         prov = dict(source_prov)
         prov['engine'] = 'replay'
+        prov['description'] = replay_description(None, None, source_prov)
     prov.update({'replay_source': str(Path(bag).resolve()), 'replay_into': into or 'none',
                  'replay_source_engine': source_prov.get('engine', ''),
                  'replay_source_scenario': source_prov.get('scenario', '')})
