@@ -109,6 +109,16 @@ def test_tuner_node_two_file_form_declares_describes_and_guards(tmp_path):
         res, _ = pc.call('/tuner_node', 'set_parameters', [Parameter('ts_s', value=2e-5)])
         assert not res.results[0].successful
         assert 'ts_s is fixed for the run' in res.results[0].reason
+        # ros2 param set ... ts_s 2e-5 sends a string (YAML): taken as the double, then refused
+        # for what it is (fixed), not for its type
+        res, _ = pc.call('/tuner_node', 'set_parameters',
+                         [Parameter('ts_s', Parameter.Type.STRING, '2e-5')])
+        assert not res.results[0].successful
+        assert 'ts_s is fixed for the run' in res.results[0].reason, res.results[0].reason
+        # a string that is no number: rclpy's type check refuses it
+        res, _ = pc.call('/tuner_node', 'set_parameters',
+                         [Parameter('kp', Parameter.Type.STRING, 'fast')])
+        assert not res.results[0].successful and 'type' in res.results[0].reason
         # a gain of another algorithm (ADRC's observer on a PI tuner): refused, it would do nothing
         res, _ = pc.call('/tuner_node', 'set_parameters',
                          [Parameter('observer_pole_hz', value=80.0)])
@@ -121,6 +131,11 @@ def test_tuner_node_two_file_form_declares_describes_and_guards(tmp_path):
         assert res.results[0].successful, res.results[0].reason
         res, _ = pc.call('/tuner_node', 'get_parameters', ['kp', 'ts_s'])
         assert [_value(v) for v in res.values] == [0.4, sc.plant.ts_s]
+        res, _ = pc.call('/tuner_node', 'set_parameters',
+                         [Parameter('kp', Parameter.Type.STRING, '3e-1')])
+        assert res.results[0].successful, res.results[0].reason
+        res, _ = pc.call('/tuner_node', 'get_parameters', ['kp'])
+        assert _value(res.values[0]) == 0.3
 
 
 def test_idle_poller_serves_parameter_services_without_an_executor(monkeypatch):

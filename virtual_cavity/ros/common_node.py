@@ -205,6 +205,13 @@ def own_node(node: Node) -> Node:
     return node
 
 
+#: the end of every node's --help: ros2cli's number parsing (a YAML 1.1 float needs a dot)
+PARAM_SET_HELP = (
+    'ros2 param set: ros2cli reads the value as YAML, where 1e-6 is a string; write 1.0e-6\n'
+    'for a double (the node takes a string that reads as a number for a double parameter,\n'
+    'with a warning; rclpy itself would refuse it: "Wrong parameter type")')
+
+
 def run_main(factory: Callable[[list | None], int], args=None) -> int:
     """Run a node's body with rclpy set up and torn down; map errors to exit codes.
 
@@ -217,6 +224,7 @@ def run_main(factory: Callable[[list | None], int], args=None) -> int:
     argv = sys.argv if args is None else args
     if any(a in ('-h', '--help') for a in argv[1:]) and '--ros-args' not in argv[1:2]:
         print(factory.__doc__ or '')
+        print(PARAM_SET_HELP)
         return 0
     single_thread_blas()  # the per-step algebra is tiny: one BLAS thread
     rclpy.init(args=argv)

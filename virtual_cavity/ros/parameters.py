@@ -102,6 +102,46 @@ def declare_all(node: Node, values: Mapping[str, Any],
                                    ignore_override=True)
         except (InvalidParameterValueException, ParameterException, TypeError) as e:
             raise error_cls(f'parameter {name!r} = {value!r}: {e}') from None
+    if not getattr(node, '_vcav_numeric_strings', False):
+        node.add_pre_set_parameters_callback(NumericStrings(node))
+        node._vcav_numeric_strings = True
+
+
+#: the note on a number ros2cli sent as a string (its YAML parser reads 1e-6 as a string)
+YAML_FLOAT_NOTE = 'write 1.0e-6 (YAML reads 1e-6 as a string)'
+
+
+class NumericStrings:
+    """The pre-set-parameters callback of a node: a string that reads as a number, set on a
+    double parameter, becomes that double (with a warning).
+
+    ``ros2 param set /cavity_node ts_s 1e-6`` sends the string '1e-6' (YAML 1.1 reads a float
+    only with a dot: 1.0e-6), and rclpy refuses a type mismatch before the on-set callbacks
+    (``SetGuard``) see it ("Wrong parameter type, expected 'Type.DOUBLE' got
+    'Type.STRING'"); this callback, which rclpy calls before that check, gives the set the
+    type it meant, so that ``SetGuard`` then accepts or refuses it on its merits.  Any other
+    string on a double parameter is left for rclpy to refuse.
+    """
+
+    def __init__(self, node: Node):
+        self.node = node
+
+    def __call__(self, params: list) -> list:
+        out = []
+        for p in params:
+            if (p.type_ == Parameter.Type.STRING and self.node.has_parameter(p.name)
+                    and self.node.get_parameter(p.name).type_ == Parameter.Type.DOUBLE):
+                try:
+                    v = float(p.value)
+                except ValueError:
+                    out.append(p)
+                    continue
+                self.node.get_logger().warning(
+                    f'{p.name}: the string {p.value!r} taken as the double {v!r}; '
+                    f'{YAML_FLOAT_NOTE}')
+                p = Parameter(p.name, Parameter.Type.DOUBLE, v)
+            out.append(p)
+        return out
 
 
 #: what a node builds from its parameters at start (for the reason of a refused set)
