@@ -1,6 +1,7 @@
 """``vcav report`` (metrics and figures of a recording alone) and ``vcav bag info|recover``."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -68,7 +69,6 @@ def _replay_label(bag, sc, prov):
     """The scenario of a replay's recording labelled with the controller that ran in the
     replay (a recording of an older replay holds the source's description), and the note that an
     open-loop replay's field metrics are the recorded field's."""
-    import dataclasses
     from virtual_cavity.orchestration.replay import replay_description  # local: start-up
 
     into = prov.get('replay_into', 'none')
