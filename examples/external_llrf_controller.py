@@ -94,13 +94,10 @@ class ExternalPi(Node):
         if self.t0_stamp is None:
             self.t0_stamp = stamp
         t_s = (stamp[0] - self.t0_stamp[0]) + (stamp[1] - self.t0_stamp[1]) * 1e-9
-        e_i = self.setpoint_v * ramp_fraction(t_s, self.setpoint_ramp_s) - msg.vector.x
-        e_q = 0.0 - msg.vector.y
-        u_i = self.kp * e_i + self.xi
-        u_q = self.kp * e_q + self.xq
         ts = self.ts_s if self.ts_s is not None else 1e-5
-        self.xi += self.ki * ts * e_i
-        self.xq += self.ki * ts * e_q
+        (u_i, u_q), (self.xi, self.xq) = pi_law(
+            self.setpoint_v * ramp_fraction(t_s, self.setpoint_ramp_s), msg.vector.x,
+            msg.vector.y, (self.xi, self.xq), self.kp, self.ki, ts)
         self.last_stamp, self.last_drive = stamp, (u_i, u_q)
         self.send(msg, u_i, u_q)
         if self.diagnostics_every and self.answered % self.diagnostics_every == 0:
@@ -118,6 +115,14 @@ class ExternalPi(Node):
     def on_status(self, msg: String) -> None:
         if msg.data.startswith('finished'):
             self.finished = msg.data
+
+
+def pi_law(r_i: float, y_i: float, y_q: float, x: tuple[float, float], kp: float, ki: float,
+           ts_s: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """One step of the I/Q PI towards (r_i, 0): ``(drive (u_i, u_q), new integrator)``."""
+    e_i, e_q = r_i - y_i, 0.0 - y_q
+    u = (kp * e_i + x[0], kp * e_q + x[1])
+    return u, (x[0] + ki * ts_s * e_i, x[1] + ki * ts_s * e_q)
 
 
 def ramp_fraction(t_s: float, ramp_s: float) -> float:

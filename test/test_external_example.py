@@ -35,3 +35,40 @@ def test_default_ramp_is_scenario_5s():
     assert "declare_parameter('setpoint_ramp_s', 0.1)" in text
     sc = load_scenario(5)
     assert sc.llrf.setpoint_ramp_s == 0.1 and sc.llrf.setpoint_ramp_shape == 'cosine'
+
+
+class _ExampleLaw:
+    """The example's control law (its pi_law and ramp_fraction, its default gains) behind the
+    in-process controller interface (docs/interfaces.md)."""
+
+    def __init__(self, ex, ramp_s):
+        self.ex, self.ramp_s = ex, ramp_s
+        self.reset()
+
+    def reset(self):
+        self.x = (0.0, 0.0)
+
+    def step(self, t_s, y_i, y_q):
+        u, self.x = self.ex.pi_law(9.0e6 * self.ex.ramp_fraction(t_s, self.ramp_s), y_i, y_q,
+                                   self.x, 1.0e-5, 0.05, 1.0e-5)
+        return u
+
+
+def test_ramped_start_up_asks_the_scenarios_forward_power(example):
+    # a step to 9 MV asks about 67 MW of forward power; the scenarios' 0.1 s raised cosine
+    # about 58 kW: the example's ramp stays within 5 % of scenario 5's own start-up peak
+    from virtual_cavity.analysis import metrics as mx
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.sim.engine import run_inprocess
+    sc = load_scenario(5)
+    f = mx.forward_w_per_v2(sc.plant)
+
+    def peak(res):
+        return f * float(np.max(np.abs(res.series.forward))) ** 2
+
+    ref = peak(run_inprocess(sc, 0.15))
+    ramped = run_inprocess(sc, 0.15, llrf=_ExampleLaw(example, 0.1))
+    step = run_inprocess(sc, 0.15, llrf=_ExampleLaw(example, 0.0))
+    assert abs(peak(ramped) / ref - 1.0) < 0.05, (peak(ramped), ref)
+    assert peak(step) > 100 * ref
+    assert abs(abs(ramped.series.probe[-1]) / 9.0e6 - 1.0) < 1e-3
