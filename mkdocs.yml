@@ -43,7 +43,17 @@ nav:
       - Non-collocated piezo: noncollocated/noncollocated.md
       - Measurement chain: measurement/measurement.md
   - API reference:
-      - virtual_cavity.model.cavity: api/cavity.md
-      - virtual_cavity.sim.engine: api/engine.md
+      - virtual_cavity: api/virtual_cavity.md
+      - virtual_cavity.model: api/virtual_cavity.model.md
+      - virtual_cavity.sim: api/virtual_cavity.sim.md
+      - virtual_cavity.control: api/virtual_cavity.control.md
       - llrf_controller: api/llrf_controller.md
       - tuner_controller: api/tuner_controller.md
+      - virtual_cavity.analysis: api/virtual_cavity.analysis.md
+      - virtual_cavity.storage: api/virtual_cavity.storage.md
+      - virtual_cavity.lockstep: api/virtual_cavity.lockstep.md
+      - virtual_cavity.orchestration: api/virtual_cavity.orchestration.md
+      - virtual_cavity.ros: api/virtual_cavity.ros.md
+      - virtual_cavity.wire: api/virtual_cavity.wire.md
+      - virtual_cavity.paper: api/virtual_cavity.paper.md
+      - virtual_cavity.cli: api/virtual_cavity.cli.md

@@ -24,5 +24,24 @@ def test_the_site_builds_strict(tmp_path):
     # the README's front door points at pages that are in the site
     for page in ('running', 'realtime', 'nodes', 'configuration', 'testing', 'layout'):
         assert (out / page / 'index.html').is_file(), page
-    api = (out / 'api' / 'engine' / 'index.html').read_text()
+    api = (out / 'api' / 'virtual_cavity.sim' / 'index.html').read_text()
     assert 'id="virtual_cavity.sim.engine.run_inprocess"' in api
+    ctl = (out / 'api' / 'llrf_controller' / 'index.html').read_text()
+    assert 'id="llrf_controller.adrc.RfAdrc"' in ctl
+
+
+def test_the_api_pages_are_the_generated_ones_and_hold_every_module():
+    from virtual_cavity import api_pages as AP
+    listed = set()
+    for pkg in AP.PACKAGES:
+        assert AP.page_path(pkg).read_text() == AP.page(pkg), (
+            f'{AP.page_path(pkg)}: regenerate: python -m virtual_cavity.api_pages --write')
+        listed |= set(AP.modules(pkg))
+    on_disk = set()
+    for top in ('virtual_cavity', 'llrf_controller', 'tuner_controller'):
+        for f in (ROOT / top).rglob('*.py'):
+            parts = f.relative_to(ROOT).with_suffix('').parts
+            if any(x.startswith('_') and x != '__init__' for x in parts):
+                continue
+            on_disk.add('.'.join(parts[:-1] if parts[-1] == '__init__' else parts))
+    assert on_disk == listed, sorted(on_disk ^ listed)

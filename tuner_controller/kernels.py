@@ -78,7 +78,7 @@ ST_SIZE = BUF + NBUF
 
 @kernel
 def hist(st, j):
-    """The applied voltage V[k-1-j] [V] at the update of sample k (0 <= j < NBUF)."""
+    """The applied voltage ``V[k-1-j]`` [V] at the update of sample k (0 <= j < NBUF)."""
     i = int(st[POS]) - j
     if i < 0:
         i += NBUF
