@@ -307,6 +307,8 @@ def fields(R, A, engine: str, duration_s: float) -> dict[str, str]:
         'jobs': f"{T['jobs']}", 'runs_wall_s': f"{T['runs_wall_s']:.1f}",
         'tuning_wall_s': f"{T['tuning_wall_s']:.1f}",
         'total_wall_s': f"{T['total_wall_s']:.1f}",
+        'load': (f"{T['load_average_start']:.1f} at the start, {T['load_average_end']:.1f} at the "
+                 f"end, on {T['cpus']} CPUs") if 'cpus' in T else 'not recorded',
         'before_runs_wall_s': f'{BEFORE_WALL_S[0]:g}', 'before_total_wall_s': f'{BEFORE_WALL_S[1]:g}',
         'timing_rows': timing_rows(R, T['per_run']),
     }

@@ -114,6 +114,7 @@ def run_paper(out_dir, engine: str = 'inprocess', duration_s: float = DEFAULT_DU
 
 def _run_paper(out_dir, engine, duration_s, jobs, progress, seeds) -> dict[str, object]:
     t_start = time.perf_counter()
+    load_start = os.getloadavg()[0]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if engine == 'distributed':
@@ -150,7 +151,8 @@ def _run_paper(out_dir, engine, duration_s, jobs, progress, seeds) -> dict[str, 
     write_figures(R, A, out)
     wall_total = time.perf_counter() - t_start
     A['timing'] = {'runs_wall_s': wall_runs, 'tuning_wall_s': wall_tuning,
-                   'total_wall_s': wall_total, 'jobs': jobs,
+                   'total_wall_s': wall_total, 'jobs': jobs, 'cpus': os.cpu_count(),
+                   'load_average_start': load_start, 'load_average_end': os.getloadavg()[0],
                    'engine': engine,
                    'per_run': {k: (R[k]['wall_s'], R[k]['sim_s']) for k in R}}
     (out / 'reproduction.md').write_text(report(R, A, engine, duration_s))
