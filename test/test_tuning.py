@@ -67,3 +67,38 @@ def test_the_paper_tuner_pi_sets_the_gain_margin_floor():
     assert abs(ideal['gain_margin_db_scan'] - tu.MIN_GAIN_MARGIN_DB) < 0.01
     chain = la.tuner_loop(load_scenario(1)).margins()
     assert tu.admits(chain)[0], chain
+
+
+# ---- figures over seeds -----------------------------------------------------------------------
+
+def test_mean_sd_is_the_sample_mean_and_standard_deviation():
+    import statistics
+    v = [2.1, 1.9, 2.4, 2.0, 1.7]
+    m, s = tu.mean_sd(v)
+    assert m == pytest.approx(statistics.fmean(v), rel=1e-15)
+    assert s == pytest.approx(statistics.stdev(v), rel=1e-12)     # n - 1, not n
+    assert math.isnan(tu.mean_sd([1.0])[1]) and all(math.isnan(x) for x in tu.mean_sd([]))
+
+
+@pytest.mark.parametrize('shift', [0.0, 0.02, 0.3])
+def test_paired_difference_is_students_interval_and_the_paired_t_test(shift):
+    import numpy as np
+    from scipy import stats
+    rng = np.random.default_rng(7)
+    b = 2.0 + 0.3 * rng.standard_normal(10)             # seed-to-seed spread, shared
+    a = b + shift + 0.05 * rng.standard_normal(10)      # the paired difference's own noise
+    d = tu.paired_difference(a, b)
+    lo, hi = stats.t.interval(0.95, 9, loc=np.mean(a - b), scale=stats.sem(a - b))
+    assert d.n == 10 and d.mean == pytest.approx(np.mean(a - b), rel=1e-12)
+    assert (d.low, d.high) == (pytest.approx(lo, rel=1e-12), pytest.approx(hi, rel=1e-12))
+    # zero outside the interval exactly when the paired t test rejects at 5 %
+    assert d.resolved == (stats.ttest_rel(a, b).pvalue < 0.05)
+    assert d.resolved == (shift > 0.1)                  # 0.05 / sqrt(10) noise: 0.02 unresolved
+    assert d.as_dict()['resolved'] == d.resolved and 'Hz' in d.text()
+
+
+def test_paired_difference_needs_pairs():
+    with pytest.raises(ValueError, match='same seeds'):
+        tu.paired_difference([1.0, 2.0, 3.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match='at least 2'):
+        tu.paired_difference([1.0], [2.0])

@@ -1,206 +1,419 @@
-"""The tuner-controller comparison: every tuner controller on the same recorded disturbance, each
-tuned by a sweep, with actuator delays from 0 to 500 us.
+"""The tuner-controller comparison: every tuner controller tuned by one rule, scored on seeds it
+was not tuned on, against the actuator delay.
 
     .venv/bin/python -m virtual_cavity.analysis.tuner_study --out docs/tuner_study
 
-1. The disturbance: scenario 1 is run in-process (seed 1) and recorded into a bag
-   (``WORK/disturbance_bag``); every run of the study replays its microphonics part
-   (``microphonics.source: bag``), so every controller faces the identical perturbation.
-2. For every controller a grid of its gains (:data:`FAMILIES`) times the delays is one
-   ``vcav sweep`` (:func:`virtual_cavity.sim.sweep.run_sweep`, ``WORK/<family>/results.csv``);
-   the plant's ``piezo.delay_s`` is swept and the delay-aware controllers assume the plant's
-   delay (``delay_source: plant``).  Each run is the scenario's CW start-up (ramp, tuner closed
-   at 0.12 s) and the metrics window t >= 0.3 s, as ``vcav run`` and ``vcav paper``.
-3. Per controller and delay the stable point of least detuning RMS is the tuned result; the
-   paper's own gains (PI 0.55 V/Hz, 20 V/(Hz s); ADRC observer 50 Hz, kc 2 pi 50 Hz) are in
-   the grids and reported too.
+1. The plant: scenario 1 (RF PI, the CW start-up: ramp, tuner closed at 0.12 s, metrics over
+   t >= 0.3 s) on the default measurement chain of ``config/plant.yaml`` (the tuner gets the
+   LLRF's detuning estimate, ``measurement.ideal: false``), with the piezo's ``delay_s`` set to
+   each delay of ``--delays-us``; the delay-aware controllers assume the plant's delay
+   (``delay_source: plant``).
+2. Tuning (:mod:`virtual_cavity.analysis.tuning`, the rule of the paper's reproduction too): a
+   grid point is admissible when its linearised tuner loop (``loop_analysis.tuner_loop``: the
+   20 modes, the fractional delay, the estimator's delay) has a gain margin of at least 5.65 dB
+   and a phase margin of at least 30 deg, and its runs on the training seeds
+   (:data:`~virtual_cavity.analysis.seeded.TRAINING_SEEDS`, 10 s each) are stable; the tuned
+   point is the admissible one of least mean detuning RMS over them, interior: a best point on
+   the edge of an axis extends that axis one geometric step and the search goes on
+   (``tuning.tune``; :data:`FAMILIES` holds the starting grids, :data:`BOUNDS` the limits).
+3. Scoring: the tuned point and the paper's gains (PI 0.55 V/Hz, 20 V/(Hz s); ADRC observer
+   50 Hz, kc 2 pi 50 Hz; PI + LMS at the PI's) run on the 10 scoring seeds 1..10 (10 s each;
+   the microphonics of a seed are the same for every controller, so the differences are
+   paired); every figure is the mean +- standard deviation over them, every compared
+   difference (the best controller against the next, against the paper's PI; each tuned
+   controller against the paper's gains) the mean of the per-seed differences with its 95 %
+   confidence interval (``tuning.paired_difference``).
 
-Writes ``OUT/tuner_study.md`` (the table, the best controller per delay and by how much),
-``OUT/tuner_study.json`` and ``OUT/rms_vs_delay.png``.
+Cost (measured on the machine of the docs, 2 shared cores): a 10 s run takes 2-3 s, a point's
+margins 1.5-2 s, a tuning 10-20 points.  The delays are therefore 114, 254 and 500 us (the 0 us
+and the 50, 200, 300, 400 us of the earlier 1 s study are left out: with 10 s runs on seeds
+they would have made the study about an hour), and the Kalman canceller's ``kalman_q_ratio``
+is not tuned (fixed at 1e-7 for both Kalman families: a third axis triples a tuning's points).
+The report states the study's wall time.  A finished tuning is kept in ``WORK/tasks`` and
+reused by a run with the same settings.
+
+Writes ``OUT/tuner_study.md``, ``OUT/tuner_study.json`` and ``OUT/rms_vs_delay.png``.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import time
 from pathlib import Path
 
-from virtual_cavity import logconfig
-from virtual_cavity.analysis.loop_analysis import critical_gain_factor, tuner_loop
-from virtual_cavity.lockstep import topics as T
-from virtual_cavity.sim import sweep as S
-from virtual_cavity.sim.config import ConfigError, load_scenario
-from virtual_cavity.sim.engine import run_inprocess
-from virtual_cavity.sim.recording import BagSink
+from virtual_cavity.analysis import seeded as SD
+from virtual_cavity.analysis import tuning as tu
+from virtual_cavity.sim.config import load_scenario
 
-#: the 80 Hz line is in the disturbance; PI 0.55/20 and ADRC 50/50 Hz are the paper's
 TWO_PI = 2.0 * math.pi
-PI_GRID = {'tuner_node.kp': {'values': [0.2, 0.35, 0.55, 0.8, 1.2, 2.0, 3.0]},
-           'tuner_node.ki': {'values': [5.0, 20.0, 80.0, 300.0, 1000.0, 3000.0]}}
-ADRC_GRID = {'tuner_node.observer_pole_hz': {'values': [50.0, 100.0, 200.0, 300.0, 500.0, 700.0,
-                                                        1000.0]},
-             'tuner_node.adrc_kc_rad_s': {'values': [314.16, TWO_PI * 300, TWO_PI * 1000,
-                                                     TWO_PI * 2000, TWO_PI * 4000]}}
-#: a tuned point must keep this critical gain factor (3 dB gain margin) in the linearised loop
-MIN_GAIN_FACTOR = math.sqrt(2.0)
+DELAY = '/**.piezo.delay_s'
+KP, KI = 'tuner_node.kp', 'tuner_node.ki'
+FO, KC = 'tuner_node.observer_pole_hz', 'tuner_node.adrc_kc_rad_s'
+#: the starting grids (three values an axis, so that an interior point exists; the PI's holds
+#: the paper's gains, which lie next to the gain-margin bound)
+PI_AXES = {KP: [0.35, 0.45, 0.55], KI: [5.0, 20.0, 80.0]}
+ADRC_AXES = {FO: [300.0, 1000.0, 3000.0], KC: [TWO_PI * 15, TWO_PI * 50, TWO_PI * 150]}
+#: the limits an axis is never extended beyond (the tuner's parameter ranges, the observer
+#: below the 50 kHz Nyquist frequency of the 100 kHz tuner)
+BOUNDS = {KP: (0.01, 100.0), KI: (0.1, 1e5), FO: (1.0, 2e4), KC: (TWO_PI * 1.0, TWO_PI * 2e4)}
+#: a grid without an admissible point moves down by its own span (every axis: lower gains and a
+#: slower observer are the safe side of the margins) at most this many times
+MAX_RETREATS = 3
+#: the Kalman canceller's process/measurement noise ratio (not tuned: module notes)
+KALMAN_Q = 1e-7
 FAMILIES = {
-    'pi': ('PI', {'tuner_node.algorithm': 'pi'}, PI_GRID),
-    'adrc': ('ADRC', {'tuner_node.algorithm': 'adrc'}, ADRC_GRID),
-    'dadrc': ('delayed-input ADRC', {'tuner_node.algorithm': 'dadrc'}, ADRC_GRID),
-    'smith_pi': ('Smith predictor PI', {'tuner_node.algorithm': 'smith_pi'}, PI_GRID),
+    'pi': ('PI', {'tuner_node.algorithm': 'pi'}, PI_AXES),
+    'adrc': ('ADRC', {'tuner_node.algorithm': 'adrc'}, ADRC_AXES),
+    'dadrc': ('delayed-input ADRC', {'tuner_node.algorithm': 'dadrc'}, ADRC_AXES),
+    'smith_pi': ('Smith predictor PI', {'tuner_node.algorithm': 'smith_pi'}, PI_AXES),
     'pi_aff': ('PI + LMS feedforward', {'tuner_node.algorithm': 'pi',
-                                        'tuner_node.feedforward': 'aff'}, PI_GRID),
+                                        'tuner_node.feedforward': 'aff'}, PI_AXES),
     'pi_kalman': ('PI + Kalman canceller', {'tuner_node.algorithm': 'pi',
-                                            'tuner_node.feedforward': 'kalman'},
-                  {'tuner_node.kp': {'values': [0.35, 0.55, 0.8, 1.2, 2.0]},
-                   'tuner_node.ki': {'values': [20.0, 80.0, 300.0]},
-                   'tuner_node.kalman_q_ratio': {'values': [1e-8, 1e-7, 1e-6]}}),
+                                            'tuner_node.feedforward': 'kalman',
+                                            'tuner_node.kalman_q_ratio': KALMAN_Q}, PI_AXES),
     'smith_kalman': ('Smith predictor PI + Kalman canceller',
                      {'tuner_node.algorithm': 'smith_pi', 'tuner_node.feedforward': 'kalman',
-                      'tuner_node.kalman_q_ratio': 1e-7}, PI_GRID),
+                      'tuner_node.kalman_q_ratio': KALMAN_Q}, PI_AXES),
 }
 #: the paper's operating point of a family, if it has one
-PAPER_POINT = {'pi': {'tuner_node.kp': 0.55, 'tuner_node.ki': 20.0},
-               'adrc': {'tuner_node.observer_pole_hz': 50.0, 'tuner_node.adrc_kc_rad_s': 314.16},
-               'pi_aff': {'tuner_node.kp': 0.55, 'tuner_node.ki': 20.0}}
+PAPER_POINT = {'pi': {KP: 0.55, KI: 20.0},
+               'adrc': {FO: 50.0, KC: 314.16},
+               'pi_aff': {KP: 0.55, KI: 20.0}}
 #: 254 us: the 114 us piezo delay plus the real-time mode's measured ROS 2 tuner latency
 #: (p50 112-139 us at 10 kHz, README "Real-time mode"; its p99 of milliseconds is not modelled)
 REALTIME_US = 254
-DELAYS_US = (0, 50, 114, 200, REALTIME_US, 300, 400, 500)
+DELAYS_US = (114, REALTIME_US, 500)
 
 
-def record_disturbance(work: Path, duration_s: float) -> Path:
-    """Scenario 1 (seed 1) in-process, recorded: the bag whose microphonics every run replays."""
-
-    bag = work / 'disturbance_bag'
-    if (bag / 'metadata.yaml').is_file():
-        return bag
-    sc = load_scenario(1)
-    sink = BagSink(bag, sc, topics=(T.PROBE, T.DETUNING_PARTS))
-    status = 'failed'
-    try:
-        status = run_inprocess(sc, duration_s=duration_s + 0.01, sinks=[sink],
-                               keep_series=False).status
-    finally:
-        sink.close(status)
-    return bag
+def settings(args) -> dict:
+    """What a tuning depends on (its cache key too)."""
+    return {'training_seeds': list(args.training_seeds), 'scoring_seeds': list(args.scoring_seeds),
+            'duration_s': args.duration, 'settle_s': SD.SETTLE_S,
+            'min_gain_margin_db': tu.MIN_GAIN_MARGIN_DB,
+            'min_phase_margin_deg': tu.MIN_PHASE_MARGIN_DEG,
+            'max_extensions': tu.MAX_EXTENSIONS}
 
 
-def family_spec(name: str, bag: Path, duration_s: float, delays_us) -> S.SweepSpec:
-    label, fixed, grid = FAMILIES[name]
-    raw = {'scenario': 1,
-           'set': {'/**.microphonics.source': 'bag', '/**.microphonics.bag_path': str(bag),
-                   **fixed},
-           'duration_s': duration_s, 'settle_s': 0.3,
-           'parameters': {**grid, '/**.piezo.delay_s': {'values': [d * 1e-6 for d in delays_us]}},
-           'maps': [[list(grid)[0], list(grid)[1]]]}
-    return S.spec_from_mapping(raw, f'tuner study: {label}')
+def base_scenario(delay_us: float):
+    """Scenario 1 with the piezo delay ``delay_us`` [us]."""
+    return SD.with_overrides(load_scenario(1), {DELAY: delay_us * 1e-6}, 'tuner study')
 
 
-def linear_margin(spec: S.SweepSpec, row: dict) -> float:
-    """The critical gain factor of the linearised tuner loop of a point (loop_analysis: the
-    exact discrete loop, 20 modes and the fractional delay; 0 when unstable)."""
+def tune_family(evaluate, axes: dict, bounds: dict) -> tuple[tu.TuningResult, int, list[dict]]:
+    """``tuning.tune`` from ``axes``; while no point is admissible, again from the grid one span
+    lower (:data:`MAX_RETREATS`).  (The result, the retreats, every point evaluated.)"""
+    seen: dict[tuple, dict] = {}
 
-    base = S.apply_overrides(load_scenario(spec.scenario), spec.fixed, spec.source)
-    sc = S.apply_overrides(base, {k: row[k] for k in spec.names}, spec.source)
-    loop = tuner_loop(sc)
-    if not loop.stable:
-        return 0.0
-    return critical_gain_factor(loop.plant, loop.controller, k_max=64.0, rel_tol=1e-3)
+    def once(point):
+        key = tuple(round(math.log(v), 9) for v in point.values())
+        if key not in seen:
+            seen[key] = {**point, **evaluate(point)}
+        return {k: v for k, v in seen[key].items() if k not in point}
+
+    for k in range(MAX_RETREATS + 1):
+        res = tu.tune(once, axes, bounds)
+        if res.best is not None or k == MAX_RETREATS:
+            break
+        axes = {n: [v * vs[0] / vs[-1] for v in vs] for n, vs in axes.items()}
+        if any(vs[0] < bounds[n][0] for n, vs in axes.items()):
+            break
+    return res, k, list(seen.values())
 
 
-def best_rows(rows: list[dict], delays_us, spec: S.SweepSpec | None = None,
-              min_gain_factor: float = MIN_GAIN_FACTOR) -> dict[int, dict | None]:
-    """Per delay the completed point of least RMS whose linearised loop is stable with
-    ``min_gain_factor`` (``spec`` None: the run's verdict alone).  A run of 1 s cannot see a
-    slow instability (growth of a few per second from a tiny start), the linear loop can."""
-    out = {}
-    for d in delays_us:
-        cand = sorted((r for r in rows if r['stable']
-                       and abs(r['/**.piezo.delay_s'] - d * 1e-6) < 1e-12
-                       and math.isfinite(r['detuning_rms_hz'])),
-                      key=lambda r: r['detuning_rms_hz'])
-        out[d] = None
-        for r in cand:
-            if spec is None:
-                out[d] = r
-                break
-            g = linear_margin(spec, r)
-            if g >= min_gain_factor:
-                out[d] = r | {'critical_gain_factor': g}
-                break
+def family_task(name: str, delay_us: int, cfg: dict) -> dict:
+    """Tune family ``name`` at ``delay_us`` on the training seeds, then score the tuned point
+    and the paper's on the scoring seeds (one process; module notes)."""
+    t0 = time.perf_counter()
+    label, fixed, axes = FAMILIES[name]
+    base = base_scenario(delay_us)
+    ol = cfg['open_loop']
+    ev = SD.evaluator(base, fixed, cfg['training_seeds'], cfg['duration_s'], cfg['settle_s'], ol)
+    res, retreats, rows = tune_family(ev, axes, {k: BOUNDS[k] for k in axes})
+    out = {'name': name, 'delay_us': delay_us,
+           'tuning': {'best': res.best, 'interior': res.interior, 'at_bound': res.at_bound,
+                      'extensions': res.extensions, 'retreats': retreats, 'axes': res.axes,
+                      'points': len(rows), 'best_row': res.best_row, 'rows': rows},
+           'tuned': None, 'paper': None}
+    if res.best is not None:
+        sc = SD.with_overrides(base, {**fixed, **res.best})
+        out['tuned'] = SD.run_seeds(sc, cfg['scoring_seeds'], cfg['duration_s'], cfg['settle_s'],
+                                    ol)
+    if name in PAPER_POINT:
+        sc = SD.with_overrides(base, {**fixed, **PAPER_POINT[name]})
+        out['paper'] = {'point': PAPER_POINT[name], 'margins': SD.admissibility(sc),
+                        'runs': SD.run_seeds(sc, cfg['scoring_seeds'], cfg['duration_s'],
+                                             cfg['settle_s'], ol)}
+    out['wall_s'] = time.perf_counter() - t0
     return out
 
 
-def paper_rows(name: str, rows: list[dict], delays_us) -> dict[int, dict | None]:
-    pp = PAPER_POINT.get(name)
-    out = {}
-    for d in delays_us:
-        hit = None
-        if pp:
-            for r in rows:
-                if abs(r['/**.piezo.delay_s'] - d * 1e-6) < 1e-12 and all(
-                        abs(r[k] - v) <= 1e-9 * abs(v) for k, v in pp.items()):
-                    hit = r
-        out[d] = hit
+# --------------------------------------------------------------------------------------------
+# figures over the scoring seeds
+
+
+def summary(runs: list[dict] | None) -> dict | None:
+    """Mean and sd over the seeds of RMS, peak, line and mean; ``stable`` the count of stable
+    runs (the figures only when every run is stable); None without runs."""
+    if not runs:
+        return None
+    n_ok = sum(bool(r['stable']) for r in runs)
+    out = {'runs': len(runs), 'stable': n_ok,
+           'statuses': sorted({r['status'] for r in runs if not r['stable']})}
+    if n_ok == len(runs):
+        for k in ('detuning_rms_hz', 'detuning_peak_hz', 'line_amplitude_hz', 'detuning_mean_hz'):
+            out[k] = tu.mean_sd([r[k] for r in runs])
     return out
 
 
-def _gains(name: str, r: dict) -> str:
-    """The gains of a row; a value at the end of its grid is marked with '(edge)'."""
-    _, _, grid = FAMILIES[name]
+def rms_of(runs: list[dict]) -> list[float]:
+    """The scoring runs' detuning RMS [Hz], in seed order."""
+    return [r['detuning_rms_hz'] for r in sorted(runs, key=lambda r: r['seed'])]
+
+
+def compare(results: dict, delays) -> dict:
+    """Per delay: the tuned controllers ranked by mean RMS (every scoring run stable), the best
+    against the next and against the paper's PI, each tuned controller against its paper
+    gains: paired differences over the scoring seeds (``other - best``: positive = the best is
+    better)."""
+    out = {}
+    for d in delays:
+        cand = [(results[n][d]['summary']['detuning_rms_hz'][0], n) for n in results
+                if results[n][d]['summary'] and 'detuning_rms_hz' in results[n][d]['summary']]
+        ranked = [n for _, n in sorted(cand)]
+        row: dict = {'ranking': ranked}
+        if ranked:
+            best = rms_of(results[ranked[0]][d]['tuned'])
+            if len(ranked) > 1:
+                row['next_minus_best'] = tu.paired_difference(
+                    rms_of(results[ranked[1]][d]['tuned']), best)
+            pp = results.get('pi', {}).get(d, {}).get('paper_summary')
+            if pp and 'detuning_rms_hz' in pp:
+                row['paper_pi_minus_best'] = tu.paired_difference(
+                    rms_of(results['pi'][d]['paper']['runs']), best)
+        row['paper_minus_tuned'] = {}
+        for n in results:
+            x = results[n][d]
+            ps, ts = x.get('paper_summary'), x['summary']
+            if ps and ts and 'detuning_rms_hz' in ps and 'detuning_rms_hz' in ts:
+                row['paper_minus_tuned'][n] = tu.paired_difference(
+                    rms_of(x['paper']['runs']), rms_of(x['tuned']))
+        out[d] = row
+    return out
+
+
+def collect(tasks: list[dict]) -> dict:
+    """name -> delay -> the task's result with its ``summary`` and ``paper_summary``."""
+    out: dict = {}
+    for t in tasks:
+        out.setdefault(t['name'], {})[t['delay_us']] = t | {
+            'summary': summary(t['tuned']),
+            'paper_summary': summary(t['paper']['runs']) if t['paper'] else None}
+    return {n: out[n] for n in FAMILIES if n in out}
+
+
+# --------------------------------------------------------------------------------------------
+# the report
+
+
+def _ms(x, digits: int = 3) -> str:
+    """``'0.123 +- 0.004'`` of a (mean, sd)."""
+    return f'{x[0]:.{digits}f} +- {x[1]:.{digits}f}'
+
+
+def _cell(s: dict | None, key: str = 'detuning_rms_hz') -> str:
+    if s is None:
+        return 'no admissible point'
+    if key not in s:
+        return f'{s["stable"]} of {s["runs"]} stable ({", ".join(s["statuses"])})'
+    return _ms(s[key])
+
+
+def gains_text(point: dict | None) -> str:
+    """The gains of a point, short ('kp 0.4, ki 160'; 'fo 1000 Hz, kc 2pi 50 Hz')."""
+    if not point:
+        return '-'
     parts = []
-    for k in grid:
-        v = r[k]
-        vals = grid[k]['values']
-        edge = ' (edge)' if len(vals) > 2 and v in (max(vals), min(vals)) else ''
+    for k, v in point.items():
         short = k.split('.')[-1]
         if short == 'adrc_kc_rad_s':
-            parts.append(f'kc 2pi {v / TWO_PI:.0f} Hz')
+            parts.append(f'kc 2pi {v / TWO_PI:.3g} Hz')
         elif short == 'observer_pole_hz':
-            parts.append(f'fo {v:g} Hz')
-        elif short == 'kalman_q_ratio':
-            parts.append(f'q {v:g}')
+            parts.append(f'fo {v:.4g} Hz')
         else:
-            parts.append(f'{short} {v:g}')
-        parts[-1] += edge
+            parts.append(f'{short} {v:.4g}')
     return ', '.join(parts)
 
 
-def figure(results: dict, delays_us, path: Path, open_loop_rms_hz: float | None = None,
-           duration_s: float = 1.0) -> None:
-    """Detuning RMS against the piezo delay of every tuner controller (tuned at each delay, and
-    the paper's PI and ADRC gains), the open loop as reference; legend beside the axes."""
+def _tuning_cell(x: dict) -> str:
+    t = x['tuning']
+    if t['best'] is None:
+        return f'none admissible ({t["points"]} points)'
+    br = t['best_row']
+    where = 'interior' if t['interior'] else f'at the bound of {", ".join(t["at_bound"])}'
+    if t.get('retreats'):
+        where += f', grid moved down {t["retreats"]} x'
+    return (f'{gains_text(t["best"])} ({br["gain_margin_db"]:.2f} dB, '
+            f'{br["phase_margin_deg"]:.0f} deg; {where}; {t["points"]} points)')
+
+
+def _diff(pd: tu.PairedDifference | None, names: str) -> str:
+    if pd is None:
+        return '-'
+    verdict = '' if pd.resolved else ' **inside the interval**'
+    return f'{names}: {pd.text()}{verdict}'
+
+
+def report_lines(results: dict, comp: dict, delays, meta: dict) -> list[str]:
+    """The Markdown report (module docstring: the method)."""
+    lines = ['# Tuner controllers against the actuator delay', '',
+             'Generated by `.venv/bin/python -m virtual_cavity.analysis.tuner_study --out '
+             'docs/tuner_study` (module docstring: the method and the cost).  Scenario 1 (RF PI; '
+             'tuner closed at 0.12 s), the default measurement chain (the tuner gets the LLRF\'s '
+             'detuning estimate), the piezo delay as in the column.  Tuned by the rule of '
+             '`analysis/tuning.py` (gain margin >= '
+             f'{tu.MIN_GAIN_MARGIN_DB:g} dB, phase margin >= {tu.MIN_PHASE_MARGIN_DEG:g} deg on the '
+             'linearised loop, stable runs, the interior optimum of the mean detuning RMS) on '
+             f'the training seeds {", ".join(map(str, meta["training_seeds"]))}; scored on the '
+             f'{len(meta["scoring_seeds"])} seeds {meta["scoring_seeds"][0]}..'
+             f'{meta["scoring_seeds"][-1]}, {meta["duration_s"]:g} s runs, metrics over '
+             f't >= {meta["settle_s"]:g} s.  Wall time of this study: {meta["wall_s"] / 60:.1f} '
+             f'min for {meta["runs"]} runs of {meta["duration_s"]:g} s and {meta["margins"]} '
+             f'linearised loops on {meta["workers"]} worker processes'
+             + (f' ({meta["reused"]} of {meta["tasks"]} tunings kept from an earlier run)'
+                if meta['reused'] else '') + '.', '',
+             f'Open loop (tuner off), the same scoring seeds: {_ms(meta["open_loop_rms_hz"])} Hz.  '
+             'Every closed loop\'s detuning has a mean of '
+             f'{meta["mean_range_hz"][0]:+.2f} .. {meta["mean_range_hz"][1]:+.2f} Hz over the '
+             'window: the calibration errors of the forward coupler bias the LLRF\'s detuning '
+             'estimate (`measurement.calibration_bias_hz`, -1.72 Hz with the defaults) and a '
+             'tuner that drives the estimate to zero leaves the true detuning at minus it; the '
+             'RMS below is about zero, so that bias is in every closed-loop figure.', '',
+             '## Detuning RMS [Hz], mean +- sd over the scoring seeds', '']
+    head = '| controller | ' + ' | '.join(f'{d} us' for d in delays) + ' |'
+    lines += [head, '|' + '---|' * (len(delays) + 1)]
+    for n, r in results.items():
+        lines.append(f'| {FAMILIES[n][0]} (tuned) | '
+                     + ' | '.join(_cell(r[d]['summary']) for d in delays) + ' |')
+    for n, r in results.items():
+        if n in PAPER_POINT:
+            lines.append(f'| {FAMILIES[n][0]}, the paper\'s gains | '
+                         + ' | '.join(_cell(r[d]['paper_summary']) for d in delays) + ' |')
+    lines += ['', 'Peak detuning [Hz] / 80 Hz line amplitude [Hz] of the tuned controllers, '
+              'mean +- sd:', '', head, '|' + '---|' * (len(delays) + 1)]
+    for n, r in results.items():
+        lines.append(f'| {FAMILIES[n][0]} | ' + ' | '.join(
+            _cell(r[d]['summary'], 'detuning_peak_hz').split(' (')[0]
+            + (' / ' + _ms(r[d]['summary']['line_amplitude_hz'])
+               if r[d]['summary'] and 'line_amplitude_hz' in r[d]['summary'] else '')
+            for d in delays) + ' |')
+    lines += ['', '## The tuned gains', '',
+              'The tuned point, its gain and phase margins, whether it is interior to its '
+              '(extended) grid, and how many points the tuning evaluated.', '',
+              head, '|' + '---|' * (len(delays) + 1)]
+    for n, r in results.items():
+        lines.append(f'| {FAMILIES[n][0]} | ' + ' | '.join(_tuning_cell(r[d]) for d in delays)
+                     + ' |')
+    lines += paper_margin_lines(results, delays)
+    lines += comparison_lines(results, comp, delays)
+    if REALTIME_US in delays:
+        lines += ['', f'{REALTIME_US} us is the 114 us piezo delay plus the median ROS 2 tuner '
+                  'latency measured in the real-time mode (112-139 us at 10 kHz, README '
+                  '"Real-time mode"), as a fixed delay; the measured latency jitters (p99 of '
+                  'milliseconds), which this constant delay does not represent.']
+    return lines + ['', '![RMS against delay](rms_vs_delay.png)', '']
+
+
+def paper_margin_lines(results: dict, delays) -> list[str]:
+    """The margins of the paper's gains under the rule."""
+    lines = ['', 'The paper\'s gains under the rule (gain margin / phase margin of the '
+             'linearised loop):', '']
+    for n in PAPER_POINT:
+        if n not in results:
+            continue
+        cells = []
+        for d in delays:
+            m = results[n][d]['paper']['margins']
+            cells.append(f'{d} us: {m["gain_margin_db"]:.2f} dB / {m["phase_margin_deg"]:.1f} deg'
+                         + (' (admissible)' if m['admissible'] else f' ({m["reason"]})'))
+        lines.append(f'- {FAMILIES[n][0]} ({gains_text(PAPER_POINT[n])}): ' + '; '.join(cells))
+    return lines
+
+
+def comparison_lines(results: dict, comp: dict, delays) -> list[str]:
+    """The ranking per delay with the confidence intervals of its differences."""
+    lines = ['', '## The best controller per delay, and its differences', '',
+             'Differences of the detuning RMS over the scoring seeds, paired by seed: the mean '
+             'of the per-seed differences +- the half width of its 95 % confidence interval '
+             '(Student\'s t, 9 degrees of freedom).  "**inside the interval**": zero lies in '
+             'it, so the ranking of that pair is not resolved by these seeds.', '',
+             '| delay | best (RMS [Hz]) | next best | next - best | paper\'s PI - best |',
+             '|---|---|---|---|---|']
+    for d in delays:
+        c = comp[d]
+        if not c['ranking']:
+            lines.append(f'| {d} us | no controller stable on every seed | - | - | - |')
+            continue
+        b = c['ranking'][0]
+        nxt = c['ranking'][1] if len(c['ranking']) > 1 else None
+        bs = results[b][d]['summary']['detuning_rms_hz']
+        lines.append(f'| {d} us | {FAMILIES[b][0]} ({_ms(bs)}) | '
+                     + (FAMILIES[nxt][0] if nxt else '-') + ' | '
+                     + _diff(c.get('next_minus_best'), 'next - best').split(': ', 1)[-1] + ' | '
+                     + _diff(c.get('paper_pi_minus_best'), 'x').split(': ', 1)[-1] + ' |')
+    lines += ['', 'Each tuned controller against the paper\'s gains of its family (paper - tuned; '
+              'positive: the tuned point is better):', '']
+    for n in PAPER_POINT:
+        if n in results:
+            lines.append(f'- {FAMILIES[n][0]}: ' + '; '.join(
+                f'{d} us ' + (comp[d]['paper_minus_tuned'][n].text()
+                              + ('' if comp[d]['paper_minus_tuned'][n].resolved
+                                 else ' (**inside the interval**)')
+                              if n in comp[d]['paper_minus_tuned'] else 'n/a (a run unstable)')
+                for d in delays))
+    return lines
+
+
+def figure(results: dict, delays, path: Path, open_loop_rms_hz=None, duration_s: float = 10.0,
+           seeds: int = 10) -> None:
+    """Detuning RMS (mean +- sd over the scoring seeds) against the piezo delay of every tuned
+    controller and of the paper's PI and ADRC gains, the open loop as reference; legend beside
+    the axes."""
     # local: matplotlib (Agg backend) only when a figure is drawn
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(10, 4.8))
-    for name, res in results.items():
-        xs = [d for d in delays_us if res['best'][d]]
-        ax.plot(xs, [res['best'][d]['detuning_rms_hz'] for d in xs], 'o-',
-                label=f'{res["label"]} (tuned)')
-    for name, res in results.items():
-        xs = [d for d in delays_us if res['paper'][d] and res['paper'][d]['stable']]
-        if xs and name in ('pi', 'adrc'):
-            ax.plot(xs, [res['paper'][d]['detuning_rms_hz'] for d in xs], 'x--', color='grey'
-                    if name == 'pi' else 'black', label=f'{res["label"]}, the paper\'s gains')
-    if open_loop_rms_hz is not None and math.isfinite(open_loop_rms_hz):
-        ax.axhline(open_loop_rms_hz, color='0.4', lw=1.0, ls='-.',
-                   label=f'tuner open loop {open_loop_rms_hz:.2f} Hz')
+    for i, (n, r) in enumerate(results.items()):
+        xs = [d for d in delays if r[d]['summary'] and 'detuning_rms_hz' in r[d]['summary']]
+        dx = (i - len(results) / 2) * 2.0          # side by side, so that the bars show
+        ax.errorbar([d + dx for d in xs], [r[d]['summary']['detuning_rms_hz'][0] for d in xs],
+                    [r[d]['summary']['detuning_rms_hz'][1] for d in xs], fmt='o-', capsize=2,
+                    label=f'{FAMILIES[n][0]} (tuned)')
+    for n, color in (('pi', 'grey'), ('adrc', 'black')):
+        r = results.get(n)
+        xs = [d for d in delays if r and r[d]['paper_summary']
+              and 'detuning_rms_hz' in r[d]['paper_summary']]
+        if xs:
+            ax.errorbar(xs, [r[d]['paper_summary']['detuning_rms_hz'][0] for d in xs],
+                        [r[d]['paper_summary']['detuning_rms_hz'][1] for d in xs], fmt='x--',
+                        color=color, capsize=2, label=f'{FAMILIES[n][0]}, the paper\'s gains')
+    if open_loop_rms_hz is not None and math.isfinite(open_loop_rms_hz[0]):
+        ax.axhline(open_loop_rms_hz[0], color='0.4', lw=1.0, ls='-.',
+                   label=f'tuner open loop {open_loop_rms_hz[0]:.2f} Hz')
     ax.axvline(114, color='k', lw=0.6, ls=':', label='114 us: the paper\'s piezo delay')
     ax.axvline(REALTIME_US, color='tab:red', lw=0.6, ls=':',
                label=f'{REALTIME_US} us: 114 us + the median ROS 2 tuner latency')
     top = ax.get_ylim()[1]
-    if open_loop_rms_hz is not None and math.isfinite(open_loop_rms_hz):
-        top = max(top, 1.08 * open_loop_rms_hz)        # the reference inside the axes
+    if open_loop_rms_hz is not None and math.isfinite(open_loop_rms_hz[0]):
+        top = max(top, 1.08 * open_loop_rms_hz[0])        # the reference inside the axes
     ax.set_ylim(0.0, top)
     ax.set_xlabel('piezo transport delay [us]')
-    ax.set_ylabel('detuning RMS, t >= 0.3 s [Hz]')
-    ax.set_title('scenario 1 (RF PI), tuner controllers on the same recorded microphonics, '
-                 f'{duration_s:g} s runs', fontsize=10)
+    ax.set_ylabel('detuning RMS, t >= 0.3 s [Hz]\nmean +- sd over the scoring seeds')
+    ax.set_title('scenario 1 (RF PI), measurement chain: tuner controllers tuned by one rule, '
+                 f'{seeds} scoring seeds of {duration_s:g} s', fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc='upper left', bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
@@ -208,122 +421,116 @@ def figure(results: dict, delays_us, path: Path, open_loop_rms_hz: float | None 
     plt.close(fig)
 
 
-def write_report(results: dict, delays_us, out: Path, meta: dict) -> Path:
-    lines = ['# Tuner controllers against the actuator delay', '',
-             'Generated by `.venv/bin/python -m virtual_cavity.analysis.tuner_study --out '
-             'docs/tuner_study` (module docstring: the method).  Every run replays the '
-             'microphonics of one recorded run of scenario 1 (seed 1; 1.7 Hz RMS random part and '
-             'the 2 Hz line at 80 Hz; open-loop detuning RMS over the window: '
-             f'{meta["open_loop_rms_hz"]:.3f} Hz); RF loop PI; tuner closed at 0.12 s; metrics '
-             f'over t >= 0.3 s of {meta["duration_s"]:g} s.  {meta["runs"]} runs, '
-             + (f'{meta["new_runs"]} of them run now in {meta["wall_s"]:.0f} s with their linear '
-                f'checks ({meta["run_steps_per_s"] / 1e6:.2f} M run-steps/s).'
-                if meta['new_runs'] else 'all kept from an earlier run of the same grids.'), '',
-             '**Tuned**: the grid point of least detuning RMS at that delay (grids in '
-             '`FAMILIES`) among those whose run completed (no divergence, no limit cycle at the '
-             'piezo limits) and whose linearised tuner loop (`loop_analysis.tuner_loop`: 20 '
-             'modes, the fractional delay) is stable with a critical gain factor of at least '
-             f'{MIN_GAIN_FACTOR:.3g} (3 dB gain margin; the paper\'s PI has 5.7 dB): a run of 1 s does not show a slow '
-             'instability, and the best RMS of a grid sits next to its stability edge.  '
-             '"(edge)" marks a gain at the end of its grid.  Cells: RMS [Hz] / peak [Hz] / '
-             '80 Hz line [Hz].', '']
-    head = '| controller | ' + ' | '.join(f'{d} us' for d in delays_us) + ' |'
-    lines += [head, '|' + '---|' * (len(delays_us) + 1)]
-    for name, res in results.items():
-        cells = []
-        for d in delays_us:
-            r = res['best'][d]
-            cells.append('no stable point with the margin' if r is None else
-                         f'{r["detuning_rms_hz"]:.3f} / {r["detuning_peak_hz"]:.2f} / '
-                         f'{r["line_amplitude_hz"]:.3f}')
-        lines.append(f'| {res["label"]} (tuned) | ' + ' | '.join(cells) + ' |')
-    for name, res in results.items():
-        if name not in PAPER_POINT:
-            continue
-        cells = []
-        for d in delays_us:
-            r = res['paper'][d]
-            cells.append('n/a' if r is None else (
-                f'{r["detuning_rms_hz"]:.3f} / {r["detuning_peak_hz"]:.2f} / '
-                f'{r["line_amplitude_hz"]:.3f}' if r['stable'] else r['status']))
-        lines.append(f'| {res["label"]}, the paper\'s gains | ' + ' | '.join(cells) + ' |')
-    lines += ['', 'The tuned gains:', '', head, '|' + '---|' * (len(delays_us) + 1)]
-    for name, res in results.items():
-        lines.append(f'| {res["label"]} | ' + ' | '.join(
-            '-' if res['best'][d] is None else _gains(name, res['best'][d]) for d in delays_us)
-            + ' |')
-    lines += ['', '## Best controller per delay', '',
-              '| delay | best | RMS [Hz] | next best | by | against the tuned PI |',
-              '|---|---|---|---|---|---|']
-    for d in delays_us:
-        ranked = sorted(((res['best'][d]['detuning_rms_hz'], res['label'])
-                         for res in results.values() if res['best'][d]), key=lambda x: x[0])
-        if not ranked:
-            continue
-        pi = results['pi']['best'][d]
-        nxt = ranked[1] if len(ranked) > 1 else (math.nan, '-')
-        lines.append(f'| {d} us | {ranked[0][1]} | {ranked[0][0]:.3f} | {nxt[1]} ({nxt[0]:.3f}) '
-                     f'| {nxt[0] / ranked[0][0]:.2f}x | '
-                     + (f'{pi["detuning_rms_hz"] / ranked[0][0]:.2f}x' if pi else '-') + ' |')
-    if REALTIME_US in delays_us:
-        lines += ['', f'{REALTIME_US} us is the 114 us piezo delay plus the median ROS 2 tuner '
-                  'latency measured in the real-time mode (112-139 us at 10 kHz, README '
-                  '"Real-time mode"), as a fixed delay; the measured latency jitters (p99 of '
-                  'milliseconds), which this constant delay does not represent.']
-    lines += ['', '![RMS against delay](rms_vs_delay.png)', '']
-    path = out / 'tuner_study.md'
-    path.write_text('\n'.join(lines) + '\n')
-    return path
+# --------------------------------------------------------------------------------------------
+# the study
+
+
+def _key(name: str, delay_us: int, cfg: dict) -> str:
+    """The cache key of a tuning: its family, delay and settings."""
+    label, fixed, axes = FAMILIES[name]
+    raw = json.dumps([name, delay_us, fixed, axes, {k: BOUNDS[k] for k in axes}, MAX_RETREATS,
+                      PAPER_POINT.get(name), {k: v for k, v in cfg.items() if k != 'open_loop'}],
+                     sort_keys=True, default=str)
+    return hashlib.sha256(raw.encode()).hexdigest()[:16]
+
+
+def run_tasks(names, delays, cfg: dict, work: Path, workers: int) -> tuple[list[dict], int]:
+    """Every (family, delay) tuning, those of the cache kept; (results, how many kept)."""
+    cache = work / 'tasks'
+    cache.mkdir(parents=True, exist_ok=True)
+    kept, todo = [], []
+    for n in names:
+        for d in delays:
+            f = cache / f'{n}_{d}us.json'
+            hit = json.loads(f.read_text()) if f.is_file() else None
+            if hit and hit.get('key') == _key(n, d, cfg):
+                kept.append(hit['result'])
+            else:
+                todo.append((n, d, cfg))
+
+    def done(r):
+        (cache / f'{r["name"]}_{r["delay_us"]}us.json').write_text(json.dumps(
+            {'key': _key(r['name'], r['delay_us'], cfg), 'result': r}, default=float))
+        s = summary(r['tuned'])
+        print(f'{FAMILIES[r["name"]][0]} at {r["delay_us"]} us: {gains_text(r["tuning"]["best"])}'
+              f' -> {_cell(s)} Hz ({r["tuning"]["points"]} points, {r["wall_s"]:.0f} s)',
+              flush=True)
+    new = SD.parallel(family_task, todo, workers, done)
+    return kept + new, len(kept)
+
+
+def meta_of(tasks: list[dict], cfg: dict, wall: float, workers: int, reused: int) -> dict:
+    """The report's header figures: the study's cost and the open loop."""
+    runs = sum(len(t['tuned'] or []) + len(t['paper']['runs'] if t['paper'] else [])
+               + sum(len(r.get('train_rms_hz', [])) for r in t['tuning']['rows']) for t in tasks)
+    margins = sum(sum('gain_margin_db' in r for r in t['tuning']['rows']) + bool(t['paper'])
+                  for t in tasks)
+    means = [r['detuning_mean_hz'] for t in tasks for r in (t['tuned'] or []) if r['stable']]
+    ol = [cfg['open_loop'][s] for s in cfg['scoring_seeds']]
+    return {k: v for k, v in cfg.items() if k != 'open_loop'} | {
+        'wall_s': wall, 'workers': workers, 'runs': runs + len(cfg['open_loop']),
+        'margins': margins, 'tasks': len(tasks), 'reused': reused,
+        'open_loop_rms_hz': tu.mean_sd(ol),
+        'mean_range_hz': [min(means), max(means)] if means else [math.nan, math.nan]}
+
+
+def _jsonable(results: dict, comp: dict, delays) -> dict:
+    res = {n: {'label': FAMILIES[n][0], 'fixed': FAMILIES[n][1], 'by_delay': {
+        str(d): {k: r[d][k] for k in ('tuning', 'tuned', 'paper', 'summary', 'paper_summary',
+                                      'wall_s')} for d in delays}} for n, r in results.items()}
+    cmp = {str(d): {'ranking': c['ranking'],
+                    **{k: c[k].as_dict() for k in ('next_minus_best', 'paper_pi_minus_best')
+                       if k in c},
+                    'paper_minus_tuned': {n: p.as_dict()
+                                          for n, p in c['paper_minus_tuned'].items()}}
+           for d, c in comp.items()}
+    return {'results': res, 'comparisons': cmp}
+
+
+def tuned_point(study: dict, name: str, delay_us: int) -> dict | None:
+    """The tuned gains of family ``name`` at ``delay_us`` from ``tuner_study.json`` (its parsed
+    dict), or None."""
+    r = study.get('results', {}).get(name, {}).get('by_delay', {}).get(str(delay_us))
+    return r['tuning']['best'] if r and r['tuning']['best'] else None
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--out', default='docs/tuner_study', help='report directory')
-    ap.add_argument('--work', default='out/tuner_study', help='bag and sweep tables')
-    ap.add_argument('--duration', type=float, default=1.0, help='simulated s per run')
+    ap.add_argument('--work', default='out/tuner_study', help='the kept tunings')
+    ap.add_argument('--duration', type=float, default=SD.DURATION_S, help='simulated s per run')
     ap.add_argument('--workers', type=int, default=2)
-    ap.add_argument('--scheduler', default=None, help='a Dask scheduler address or "local"')
     ap.add_argument('--families', default=','.join(FAMILIES))
     ap.add_argument('--delays-us', default=','.join(str(d) for d in DELAYS_US))
+    ap.add_argument('--training-seeds', default=','.join(map(str, SD.TRAINING_SEEDS)))
+    ap.add_argument('--scoring-seeds', default=','.join(map(str, SD.SCORING_SEEDS)))
     args = ap.parse_args(argv)
-    logconfig.configure()            # the sweeps' start lines, as before
+    args.training_seeds = [int(x) for x in args.training_seeds.split(',')]
+    args.scoring_seeds = [int(x) for x in args.scoring_seeds.split(',')]
+    if set(args.training_seeds) & set(args.scoring_seeds):
+        ap.error('the training and the scoring seeds must differ')
     out, work = Path(args.out), Path(args.work)
     out.mkdir(parents=True, exist_ok=True)
-    work.mkdir(parents=True, exist_ok=True)
     delays = [int(x) for x in args.delays_us.split(',')]
-    bag = record_disturbance(work, args.duration)
+    names = args.families.split(',')
     t0 = time.perf_counter()
-    results, runs, steps, new_runs = {}, 0, 0, 0
-    for name in args.families.split(','):
-        spec = family_spec(name, bag, args.duration, delays)
-        try:        # keep the points of an earlier run of the same grid
-            s = S.run_sweep(spec, work / name, workers=args.workers, scheduler=args.scheduler,
-                            resume=True)
-        except ConfigError:                    # the grid changed: afresh
-            s = S.run_sweep(spec, work / name, workers=args.workers, scheduler=args.scheduler)
-        rows = S.read_table(work / name / 'results.csv')
-        runs += len(rows)
-        new_runs += s['new_points']
-        steps += s['new_run_steps']
-        results[name] = {'label': FAMILIES[name][0], 'best': best_rows(rows, delays, spec),
-                         'paper': paper_rows(name, rows, delays)}
-        print(f'{FAMILIES[name][0]}: ' + ', '.join(
-            f'{d} us {r["detuning_rms_hz"]:.3f}' if r else f'{d} us -'
-            for d, r in results[name]['best'].items()))
+    cfg = settings(args)
+    cfg['open_loop'] = SD.open_loop_rms(base_scenario(delays[0]),
+                                        args.training_seeds + args.scoring_seeds, args.duration)
+    tasks, reused = run_tasks(names, delays, cfg, work, args.workers)
     wall = time.perf_counter() - t0
-    ol = S.run_point(family_spec('pi', bag, args.duration, [114]).raw, 'tuner study: open loop',
-                     0, {'tuner_node.algorithm': 'none'})
-    meta = {'duration_s': args.duration, 'runs': runs, 'new_runs': new_runs, 'wall_s': wall,
-            'run_steps_per_s': steps / wall if wall > 0 else math.nan,
-            'open_loop_rms_hz': ol['detuning_rms_hz'], 'delays_us': delays}
-    figure(results, delays, out / 'rms_vs_delay.png', meta['open_loop_rms_hz'], args.duration)
-    write_report(results, delays, out, meta)
-    (out / 'tuner_study.json').write_text(json.dumps({'meta': meta, 'results': {
-        n: {'label': r['label'], 'best': {str(d): r['best'][d] for d in delays},
-            'paper': {str(d): r['paper'][d] for d in delays}} for n, r in results.items()}},
-        indent=1, default=str))
-    print(f'wrote {out / "tuner_study.md"}, {out / "rms_vs_delay.png"} ({runs} runs, {wall:.0f} s)')
+    results = collect(tasks)
+    comp = compare(results, delays)
+    meta = meta_of(tasks, cfg, wall, args.workers, reused) | {'delays_us': delays}
+    figure(results, delays, out / 'rms_vs_delay.png', meta['open_loop_rms_hz'], args.duration,
+           len(args.scoring_seeds))
+    (out / 'tuner_study.md').write_text('\n'.join(report_lines(results, comp, delays, meta))
+                                        + '\n')
+    (out / 'tuner_study.json').write_text(json.dumps({'meta': meta, **_jsonable(
+        results, comp, delays)}, indent=1, default=float))
+    print(f'wrote {out / "tuner_study.md"}, {out / "rms_vs_delay.png"} '
+          f'({meta["runs"]} runs, {wall:.0f} s)')
     return 0
 
 

@@ -15,6 +15,12 @@ must not ring.  The margins are those of :meth:`TunerLoop.margins
 <virtual_cavity.analysis.loop_analysis.tuner.TunerLoop.margins>`: the gain margin from the
 critical gain factor (bisection on the closed loop's spectral radius, no phase crossover to
 find on a grid), the phase margin from the exact frequency response (python-control).
+
+A tuned point is scored on seeds other than those it was tuned on; :func:`mean_sd` gives a
+figure over the scoring seeds (mean and standard deviation), :func:`paired_difference` the
+difference of two controllers on the same seeds with its confidence interval (Student's t of
+the per-seed differences), and says whether that interval holds zero (a ranking that rests on
+it is not resolved by these seeds).
 """
 from __future__ import annotations
 
@@ -22,12 +28,17 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
+from scipy import stats
+
 #: least gain margin of a tuned loop [dB]: the paper's tuner PI's own (scenario 1)
 MIN_GAIN_MARGIN_DB = 5.65
 #: least phase margin of a tuned loop [deg]
 MIN_PHASE_MARGIN_DEG = 30.0
 #: at most this many extensions of one axis before the search gives up on an interior point
 MAX_EXTENSIONS = 6
+#: the confidence of the interval of a compared difference
+CONFIDENCE = 0.95
 
 
 def admits(margins: Mapping[str, float], min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
@@ -137,3 +148,63 @@ def _points(ax: Mapping[str, list[float]], names: list[str]):
     for n in names:
         keys = [k + (v,) for k in keys for v in ax[n]]
     return keys
+
+
+# --------------------------------------------------------------------------------------------
+# figures over seeds
+
+
+def mean_sd(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (n - 1) of ``values``; (NaN, NaN) for none, the sd
+    NaN for one value."""
+    v = np.asarray(values, float)
+    if v.size == 0:
+        return math.nan, math.nan
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else math.nan
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """``a - b`` over the same seeds: the mean of the per-seed differences, their sd, and the
+    interval ``mean +- t(1 - (1 - confidence) / 2, n - 1) sd / sqrt(n)``."""
+    n: int
+    mean: float
+    sd: float
+    half_width: float
+    confidence: float = CONFIDENCE
+
+    @property
+    def low(self) -> float:
+        return self.mean - self.half_width
+
+    @property
+    def high(self) -> float:
+        return self.mean + self.half_width
+
+    @property
+    def resolved(self) -> bool:
+        """The interval excludes zero (the sign of the difference is resolved)."""
+        return bool(self.low > 0.0 or self.high < 0.0)
+
+    def text(self, unit: str = 'Hz', digits: int = 3) -> str:
+        """``'+0.123 +- 0.045 Hz'`` (the half width of the interval)."""
+        return f'{self.mean:+.{digits}f} +- {self.half_width:.{digits}f} {unit}'
+
+    def as_dict(self) -> dict[str, float]:
+        return {'n': self.n, 'mean': self.mean, 'sd': self.sd, 'half_width': self.half_width,
+                'low': self.low, 'high': self.high, 'confidence': self.confidence,
+                'resolved': self.resolved}
+
+
+def paired_difference(a: Sequence[float], b: Sequence[float],
+                      confidence: float = CONFIDENCE) -> PairedDifference:
+    """``a - b`` seed by seed (``a[i]`` and ``b[i]`` of the same seed) with its confidence
+    interval (Student's t, ``n - 1`` degrees of freedom; at least two seeds)."""
+    if len(a) != len(b) or len(a) < 2:
+        raise ValueError(f'paired_difference: two sequences of the same seeds, at least 2 '
+                         f'(got {len(a)} and {len(b)})')
+    d = np.asarray(a, float) - np.asarray(b, float)
+    sd = float(d.std(ddof=1))
+    t = float(stats.t.ppf(0.5 + confidence / 2.0, d.size - 1))
+    return PairedDifference(int(d.size), float(d.mean()), sd, t * sd / math.sqrt(d.size),
+                            confidence)
