@@ -1,6 +1,6 @@
 """The non-collocated study: the zeros of the piezo path for sign patterns of the modal piezo
 couplings and for a mode the piezo barely reaches, and where each tuner controller loses
-stability or performance, checked by a sweep.
+stability or performance.
 
     .venv/bin/python -m virtual_cavity.analysis.noncollocated --out docs/noncollocated
 
@@ -18,11 +18,26 @@ axis (non-minimum phase); *interlaced* (the collocated signature) means that the
 the zeros alternate along the axis, which they do when every modal coupling has the sign of the
 quasi-static path.
 
-For each tuner controller, with its gains tuned at 114 us by the comparison study
-(``docs/tuner_study/tuner_study.json``; the paper's PI as it is): the linearised loop
-(``loop_analysis.tuner_loop``: stable or not, the critical gain factor) and a sweep over the
-patterns on the recorded disturbance of the comparison study (detuning RMS, status).  Writes
-``OUT/noncollocated.md``, ``OUT/noncollocated.json`` and ``OUT/noncollocated.png``.
+The controllers: the paper's PI and every family of the comparison study with its gains tuned
+there at 114 us (``docs/tuner_study/tuner_study.json``: the rule of ``analysis/tuning.py``,
+tuned on the training seeds); they are not tuned again per pattern (the patterns are the plant
+the tuning did not know).  For each controller and pattern, on the default measurement chain
+of ``config/plant.yaml``:
+
+- the linearised loop (``loop_analysis.tuner_loop``): stable or not, its gain and phase margins
+  and whether they pass the tuning rule (>= 5.65 dB, >= 30 deg), for all 51 patterns;
+- runs of 10 s on the 10 scoring seeds 1..10 (the tuning's training seeds excluded) for the
+  patterns of :func:`run_patterns` (the model's, all couplings of the quasi-static sign, all
+  opposite, and mode 3 at 0.3, 0.1, 0): the detuning RMS as mean +- sd over the seeds, and
+  each pattern's difference to the model's pattern, paired by seed, with its 95 % confidence
+  interval.  A linearly unstable loop is not run.
+
+Cost (2 shared cores): a 10 s run 2-3 s, a loop's margins 1-2 s.  Runs of every one of the 51
+patterns would be 4080 runs (about 3 h), so the runs cover the 6 patterns above (480 runs) and
+the 3 x / 10 x and the other sign patterns are judged on the linearised loop alone (it is exact
+for the loop's stability; a run adds the piezo limits).  The report states the wall time.
+
+Writes ``OUT/noncollocated.md``, ``OUT/noncollocated.json`` and ``OUT/noncollocated.png``.
 """
 from __future__ import annotations
 
@@ -36,9 +51,9 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import eig
 
+from virtual_cavity.analysis import seeded as SD
 from virtual_cavity.analysis import tuner_study as TS
-from virtual_cavity.analysis.loop_analysis import critical_gain_factor, tuner_loop
-from virtual_cavity.sim import sweep as S
+from virtual_cavity.analysis import tuning as tu
 from virtual_cavity.sim.config import load_scenario
 
 MODES = 4
@@ -106,66 +121,95 @@ def describe_zeros(zs: list[complex], sc) -> dict:
             'interlaced': 'pp' not in modal and 'zz' not in modal}
 
 
+
+
 def controllers(study_json: Path) -> dict[str, dict]:
-    """name -> {'label', 'set': the overrides of the controller}."""
-    data = json.loads(study_json.read_text())['results'] if study_json.is_file() else {}
+    """name -> {'label', 'set': the overrides of the controller}: the paper's PI and every
+    family tuned at 114 us by the comparison study."""
+    data = json.loads(study_json.read_text()) if study_json.is_file() else {}
     out = {'pi_paper': {'label': 'PI, the paper\'s gains', 'set': {
         'tuner_node.algorithm': 'pi', 'tuner_node.kp': 0.55, 'tuner_node.ki': 20.0}}}
-    for name, (label, fixed, grid) in TS.FAMILIES.items():
-        best = data.get(name, {}).get('best', {}).get('114')
-        if not best:
-            continue
-        gains = {k: best[k] for k in grid}
-        out[name] = {'label': f'{label} (tuned at 114 us)', 'set': {**fixed, **gains}}
+    for name, (label, fixed, _) in TS.FAMILIES.items():
+        best = TS.tuned_point(data, name, 114)
+        if best:
+            out[name] = {'label': f'{label} (tuned at 114 us)', 'set': {**fixed, **best}}
     return out
+
+
+def run_patterns(pats) -> list[int]:
+    """The indices of the patterns that are run on the seeds (module notes)."""
+    labels = [p[0] for p in pats]
+    own = own_label(pats)
+    want = [own, '+' * MODES, '-' * MODES] + [f'{own}, mode 3 x {r:g}' for r in REACH]
+    return [labels.index(w) for w in want if w in labels]
+
+
+def own_label(pats) -> str:
+    """The model's own signs of modes 1-4 ('-+-+'): those of the mode-3 patterns (the last)."""
+    return pats[-1][0].split(',')[0]
+
+
+def scenario_of(base, ctrl_set: dict, kp: list[float]):
+    """``base`` with a controller's overrides and the couplings ``kp``."""
+    return SD.with_overrides(base, {**ctrl_set, PARAM: kp}, 'non-collocated')
+
+
+def linear_task(i: int, kp: list[float], ctrls: dict) -> dict:
+    """Pattern ``i``: every controller's linearised loop under the rule."""
+    base = load_scenario(1)
+    out = {}
+    for n, c in ctrls.items():
+        m = SD.admissibility(scenario_of(base, c['set'], kp))
+        loop = SD.linear_loop(scenario_of(base, c['set'], kp))
+        out[n] = m | {'stable': bool(loop.stable), 'spectral_radius': loop.spectral_radius}
+    return {'pattern': i, 'cells': out}
+
+
+def run_task(name: str, i: int, ctrl_set: dict, kp: list[float], cfg: dict) -> dict:
+    """Controller ``name`` on pattern ``i``: its runs on the scoring seeds."""
+    sc = scenario_of(load_scenario(1), ctrl_set, kp)
+    return {'name': name, 'pattern': i,
+            'runs': SD.run_seeds(sc, cfg['seeds'], cfg['duration_s'], SD.SETTLE_S,
+                                 cfg['open_loop'])}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--out', default='docs/noncollocated')
-    ap.add_argument('--work', default='out/noncollocated')
     ap.add_argument('--study', default='docs/tuner_study/tuner_study.json')
-    ap.add_argument('--duration', type=float, default=1.0)
+    ap.add_argument('--duration', type=float, default=SD.DURATION_S)
+    ap.add_argument('--seeds', default=','.join(map(str, SD.SCORING_SEEDS)))
     ap.add_argument('--workers', type=int, default=2)
-    ap.add_argument('--scheduler', default=None)
     args = ap.parse_args(argv)
-    out, work = Path(args.out), Path(args.work)
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    work.mkdir(parents=True, exist_ok=True)
-    bag = TS.record_disturbance(Path('out/tuner_study'), args.duration)
+    t0 = time.perf_counter()
     base = load_scenario(1)
     pats = patterns(list(base.plant.mechanics.piezo_hz_per_v))
     zinfo = [describe_zeros(path_zeros(base, kp), base) for _, kp in pats]
     ctrls = controllers(Path(args.study))
-    t0 = time.perf_counter()
-    cells: dict[str, list[dict]] = {}
-    for name, c in ctrls.items():
-        raw = {'scenario': 1, 'set': {'/**.microphonics.source': 'bag',
-                                      '/**.microphonics.bag_path': str(bag), **c['set']},
-               'duration_s': args.duration, 'settle_s': 0.3,
-               'parameters': {PARAM: {'values': [kp for _, kp in pats]}}, 'maps': []}
-        spec = S.spec_from_mapping(raw, f'non-collocated: {c["label"]}')
-        S.run_sweep(spec, work / name, workers=args.workers, scheduler=args.scheduler)
-        rows = {int(r['point']): r for r in S.read_table(work / name / 'results.csv')}
-        res = []
-        for i, (label, kp) in enumerate(pats):
-            r = rows[i]
-            sc = S.apply_overrides(base, {'/**.microphonics.source': 'bag',
-                                          '/**.microphonics.bag_path': str(bag),
-                                          **c['set'], PARAM: kp}, 'non-collocated')
-            loop = tuner_loop(sc)
-            g = (critical_gain_factor(loop.plant, loop.controller, k_max=64.0, rel_tol=1e-3)
-                 if loop.stable else 0.0)
-            res.append({'status': r['status'], 'rms_hz': r['detuning_rms_hz'],
-                        'linear_stable': bool(loop.stable), 'gain_factor': g,
-                        'spectral_radius': loop.spectral_radius})
-        cells[name] = res
-        print(f'{c["label"]}: ' + ' '.join(
-            ('U' if x['status'] != 'completed' else ('u' if not x['linear_stable'] else
-                                                    f'{x["rms_hz"]:.2f}')) for x in res))
+    seeds = [int(x) for x in args.seeds.split(',')]
+    cfg = {'seeds': seeds, 'duration_s': args.duration,
+           'open_loop': SD.open_loop_rms(base, seeds, args.duration)}
+    lin = SD.parallel(linear_task, [(i, kp, ctrls) for i, (_, kp) in enumerate(pats)],
+                      args.workers)
+    linear = {n: [lin[i]['cells'][n] for i in range(len(pats))] for n in ctrls}
+    todo = [(n, i, ctrls[n]['set'], pats[i][1], cfg) for n in ctrls for i in run_patterns(pats)
+            if linear[n][i]['stable']]
+    done = SD.parallel(run_task, todo, args.workers, lambda r: print(
+        f'{ctrls[r["name"]]["label"]}, {pats[r["pattern"]][0]}: '
+        f'{_runs_cell(summary(r["runs"]))}', flush=True))
+    runs = {n: {} for n in ctrls}
+    for r in done:
+        runs[r['name']][r['pattern']] = r['runs']
     wall = time.perf_counter() - t0
-    write_report(out, pats, zinfo, ctrls, cells, wall)
+    meta = {'seeds': seeds, 'duration_s': args.duration, 'wall_s': wall,
+            'workers': args.workers, 'runs': len(done) * len(seeds) + len(seeds),
+            'loops': len(pats) * len(ctrls),
+            'open_loop_rms_hz': tu.mean_sd([cfg['open_loop'][s] for s in seeds])}
+    write_report(out, pats, zinfo, ctrls, linear, runs, meta)
+    print(f'wrote {out / "noncollocated.md"} ({meta["runs"]} runs, {wall:.0f} s)')
     return 0
 
 
@@ -176,27 +220,72 @@ def scale_of(label: str) -> float:
     return 1.0
 
 
-def _cell(x: dict) -> str:
-    if x['status'] != 'completed':
-        return f'**unstable** (run: {x["status"]})'
-    if not x['linear_stable']:
-        return f'{x["rms_hz"]:.3f}, **linear loop unstable** (rho {x["spectral_radius"]:.6f})'
-    gm = 20 * math.log10(x['gain_factor']) if x['gain_factor'] > 0 else -math.inf
-    return f'{x["rms_hz"]:.3f} ({gm:.1f} dB)'
+def summary(runs: list[dict] | None) -> dict | None:
+    """Mean +- sd of the detuning RMS over the seeds (every run stable), the stable count."""
+    if not runs:
+        return None
+    ok = [r for r in runs if r['stable']]
+    out = {'runs': len(runs), 'stable': len(ok),
+           'statuses': sorted({r['status'] for r in runs if not r['stable']})}
+    if len(ok) == len(runs):
+        out['detuning_rms_hz'] = tu.mean_sd([r['detuning_rms_hz'] for r in runs])
+    return out
 
 
-def write_report(out: Path, pats, zinfo, ctrls, cells, wall) -> None:
+def _runs_cell(s: dict | None) -> str:
+    if s is None:
+        return 'not run (linear loop unstable)'
+    if 'detuning_rms_hz' not in s:
+        return f'{s["stable"]} of {s["runs"]} stable ({", ".join(s["statuses"])})'
+    return f'{s["detuning_rms_hz"][0]:.3f} +- {s["detuning_rms_hz"][1]:.3f}'
+
+
+def _linear_cell(x: dict) -> str:
+    if not x['stable']:
+        return f'**unstable** (rho {x["spectral_radius"]:.6f})'
+    pm = '' if math.isnan(x['phase_margin_deg']) else f' / {x["phase_margin_deg"]:.0f} deg'
+    return f'{x["gain_margin_db"]:.1f} dB{pm}' + ('' if x['admissible'] else ' (below the rule)')
+
+
+def rms_of(runs: list[dict]) -> list[float]:
+    """The detuning RMS of the runs [Hz], in seed order."""
+    return [r['detuning_rms_hz'] for r in sorted(runs, key=lambda r: r['seed'])]
+
+
+def differences(pats, runs: dict) -> dict:
+    """name -> pattern index -> (that pattern - the model's) paired over the seeds."""
+    own = [p[0] for p in pats].index(own_label(pats))
+    out: dict = {}
+    for n, by in runs.items():
+        ref = summary(by.get(own))
+        out[n] = {}
+        for i, rs in by.items():
+            s = summary(rs)
+            if i != own and ref and s and 'detuning_rms_hz' in ref and 'detuning_rms_hz' in s:
+                out[n][i] = tu.paired_difference(rms_of(rs), rms_of(by[own]))
+    return out
+
+
+def write_report(out: Path, pats, zinfo, ctrls, linear, runs, meta) -> None:
     names = list(ctrls)
     lines = ['# The non-collocated piezo: sign patterns of the modal couplings', '',
              'Generated by `.venv/bin/python -m virtual_cavity.analysis.noncollocated --out '
-             'docs/noncollocated` (module docstring: the method).  Same recorded disturbance as '
-             '`docs/tuner_study/`, 1 s runs, detuning RMS over t >= 0.3 s; in brackets the gain '
-             'margin of the linearised loop (20 log10 of the critical gain factor).  Signs: '
-             'of the piezo couplings of modes 1-4 (41.7, 93.7, 171.7, 193.5 Hz; the quasi-static '
-             'path is +); the model is "-+-+".  Zeros: the path\'s zeros below 260 Hz '
+             'docs/noncollocated` (module docstring: the method and the cost).  Scenario 1, the '
+             'default measurement chain; the controllers: the paper\'s PI and every family tuned '
+             'at 114 us by `docs/tuner_study/` (the rule of `analysis/tuning.py`).  Signs: of '
+             'the piezo couplings of modes 1-4 (41.7, 93.7, 171.7, 193.5 Hz; the quasi-static '
+             f'path is +); the model is "{own_label(pats)}".  Zeros: the path\'s zeros below 260 Hz '
              '(frequency [Hz]), "RHP" the number right of the imaginary axis (non-minimum phase), '
              '"order" the sequence of zeros (z) and the four modal poles (p) by frequency.  '
-             f'{len(pats) * len(names)} runs and linear loops in {wall:.0f} s.', '']
+             f'{meta["loops"]} linearised loops, {meta["runs"]} runs of {meta["duration_s"]:g} s '
+             f'on the seeds {meta["seeds"][0]}..{meta["seeds"][-1]} ({len(meta["seeds"])}); '
+             f'wall time {meta["wall_s"] / 60:.1f} min on {meta["workers"]} worker processes.  '
+             f'Open loop over the same seeds: {meta["open_loop_rms_hz"][0]:.3f} +- '
+             f'{meta["open_loop_rms_hz"][1]:.3f} Hz.', '',
+             '## The linearised loop per pattern', '',
+             'Gain margin [dB] / phase margin [deg] of the linearised loop (the phase margin is '
+             'not computed when the gain margin already fails the rule); "(below the rule)": '
+             'stable, but short of 5.65 dB or 30 deg.', '']
     lines.append('| pattern | zeros [Hz] | RHP | order | ' + ' | '.join(
         ctrls[n]['label'] for n in names) + ' |')
     lines.append('|' + '---|' * (4 + len(names)))
@@ -204,78 +293,102 @@ def write_report(out: Path, pats, zinfo, ctrls, cells, wall) -> None:
         z = zinfo[i]
         lines.append(f'| {label} | {", ".join(f"{f:g}" for f in z["zeros_hz"])} | '
                      f'{z["rhp_zeros"]} | {z["sequence"]} | '
-                     + ' | '.join(_cell(cells[n][i]) for n in names) + ' |')
-    # summary per controller
-    lines += ['', '## Where each controller loses stability or performance', '',
-              'Stable: the run completed and the linearised loop is stable.  Per coupling '
-              'magnitude, the sign patterns (of 16) with which the controller stays stable; RMS '
-              'over the stable patterns of the configured magnitude (x 1), worst and best; the '
-              'model\'s own pattern and the weakly reached mode 3.', '',
-              '| controller | stable x 1 | stable x 3 | stable x 10 | RMS x 1: worst / best '
-              '[Hz] | model (-+-+) | mode 3 x 0.3 / 0.1 / 0 |', '|---|---|---|---|---|---|---|']
+                     + ' | '.join(_linear_cell(linear[n][i]) for n in names) + ' |')
+    lines += run_lines(pats, ctrls, runs) + summary_lines(pats, zinfo, ctrls, linear)
+    (out / 'noncollocated.md').write_text('\n'.join(lines) + '\n')
+    diffs = differences(pats, runs)
+    (out / 'noncollocated.json').write_text(json.dumps({
+        'meta': meta,
+        'patterns': [{'label': p[0], 'couplings_hz_per_v': p[1][:MODES], **zinfo[i]}
+                     for i, p in enumerate(pats)],
+        'controllers': {n: {'label': ctrls[n]['label'], 'set': ctrls[n]['set'],
+                            'cells': linear[n],
+                            'runs': {pats[i][0]: rs for i, rs in runs[n].items()},
+                            'minus_model': {pats[i][0]: d.as_dict()
+                                            for i, d in diffs[n].items()}}
+                        for n in names}}, indent=1, default=float))
+    figure([p[0] for p in pats], [ctrls[n]['label'] for n in names],
+           [linear[n] for n in names], out / 'noncollocated.png')
+
+
+def run_lines(pats, ctrls, runs) -> list[str]:
+    """The runs on the seeds: RMS per pattern, and the difference to the model's pattern."""
+    idx = sorted({i for by in runs.values() for i in by})
+    diffs = differences(pats, runs)
+    lines = ['', '## Runs on the seeds', '',
+             'Detuning RMS [Hz] over t >= 0.3 s, mean +- sd over the seeds; below it, that '
+             f'pattern minus the model\'s ({own_label(pats)}), paired by seed, +- the half width of its 95 % '
+             'confidence interval ("**inside the interval**": zero lies in it, the difference '
+             'is not resolved by these seeds).', '',
+             '| controller | ' + ' | '.join(pats[i][0] for i in idx) + ' |',
+             '|' + '---|' * (len(idx) + 1)]
+    for n in ctrls:
+        cells = []
+        for i in idx:
+            c = _runs_cell(summary(runs[n].get(i)))
+            d = diffs[n].get(i)
+            if d is not None:
+                c += f'<br>{d.text()}' + ('' if d.resolved else ' **inside the interval**')
+            cells.append(c)
+        lines.append(f'| {ctrls[n]["label"]} | ' + ' | '.join(cells) + ' |')
+    return lines
+
+
+def summary_lines(pats, zinfo, ctrls, linear) -> list[str]:
+    """Per controller: the patterns (of 16 per magnitude) with a stable linearised loop and
+    those that pass the rule; across controllers: stability against minimum phase."""
+    lines = ['', '## Where each controller loses stability', '',
+             'Per coupling magnitude, the sign patterns (of 16) with which the controller\'s '
+             'linearised loop is stable, and (after the slash) those whose margins pass the '
+             'tuning rule; the weakly reached mode 3.', '',
+             '| controller | x 1 | x 3 | x 10 | mode 3 x 0.3 / 0.1 / 0 |', '|---|---|---|---|---|']
     idx = {p[0]: i for i, p in enumerate(pats)}
-
-    def ok(x):
-        return x['status'] == 'completed' and x['linear_stable']
-
-    for n in names:
-        xs = cells[n]
-        by_scale = {}
+    for n in ctrls:
+        xs = linear[n]
+        cells = []
         for scale in SCALES:
             suffix = '' if scale == 1.0 else f' x {scale:g}'
-            good = [lab[:MODES] for lab, i in idx.items() if lab.endswith(suffix)
-                    and len(lab) == MODES + len(suffix) and ok(xs[i])]
-            by_scale[scale] = good
-        ones = [(xs[idx[lab]]['rms_hz'], lab) for lab in by_scale[1.0]]
-        worst, best = (max(ones), min(ones)) if ones else ((math.nan, '-'), (math.nan, '-'))
-
-        def show(g):
-            return f'{len(g)}' if len(g) in (0, 16) else f'{len(g)}: {", ".join(g)}'
-
-        reach = ' / '.join(_cell(xs[idx[f'-+-+, mode 3 x {r:g}']]).split(' (')[0] for r in REACH)
-        lines.append(f'| {ctrls[n]["label"]} | {show(by_scale[1.0])} | {show(by_scale[3.0])} | '
-                     f'{show(by_scale[10.0])} | {worst[0]:.3f} ({worst[1]}) / {best[0]:.3f} '
-                     f'({best[1]}) | {_cell(xs[idx["-+-+"]])} | {reach} |')
-    every = [all(ok(cells[n][i]) for n in names) for i in range(len(pats))]
-    none = [not any(ok(cells[n][i]) for n in names) for i in range(len(pats))]
+            ii = [i for lab, i in idx.items() if lab.endswith(suffix)
+                  and len(lab) == MODES + len(suffix)]
+            cells.append(f'{sum(xs[i]["stable"] for i in ii)} / '
+                         f'{sum(xs[i]["admissible"] for i in ii)}')
+        reach = ' / '.join(_linear_cell(xs[idx[f'{own_label(pats)}, mode 3 x {r:g}']])
+                           for r in REACH)
+        lines.append(f'| {ctrls[n]["label"]} | ' + ' | '.join(cells) + f' | {reach} |')
+    every = [all(linear[n][i]['stable'] for n in ctrls) for i in range(len(pats))]
+    none = [not any(linear[n][i]['stable'] for n in ctrls) for i in range(len(pats))]
     mp = [zinfo[i]['rhp_zeros'] == 0 for i in range(len(pats))]
     strong = [i for i in range(len(pats)) if scale_of(pats[i][0]) > 1.0]
     follow = [i for i in strong if (every[i] and mp[i]) or (none[i] and not mp[i])]
     exceptions = [pats[i][0] for i in strong if i not in follow]
-    lines += ['', f'Every controller stable: {sum(every)} of {len(pats)} patterns; none stable: '
-              f'{sum(none)}; mixed: {len(pats) - sum(every) - sum(none)}.  Minimum phase (no zero '
-              f'right of the imaginary axis below 260 Hz): {sum(mp)} patterns.  With the '
-              'couplings at 3 x and 10 x, stable (for every controller) = minimum phase for '
-              f'{len(follow)} of {len(strong)} patterns'
-              + (f'; the exceptions, stable with a non-minimum-phase zero: '
-                 f'{", ".join(exceptions)}' if exceptions else '') + '.', '',
-              '![RMS per pattern](noncollocated.png)', '']
-    (out / 'noncollocated.md').write_text('\n'.join(lines) + '\n')
-    (out / 'noncollocated.json').write_text(json.dumps({
-        'patterns': [{'label': p[0], 'couplings_hz_per_v': p[1][:MODES], **zinfo[i]}
-                     for i, p in enumerate(pats)],
-        'controllers': {n: {'label': ctrls[n]['label'], 'set': ctrls[n]['set'],
-                            'cells': cells[n]} for n in names}}, indent=1, default=str))
-    figure([p[0] for p in pats], [ctrls[n]['label'] for n in names],
-           [cells[n] for n in names], out / 'noncollocated.png')
+    return lines + [
+        '', f'Every controller\'s linearised loop stable: {sum(every)} of {len(pats)} patterns; '
+        f'none stable: {sum(none)}; mixed: {len(pats) - sum(every) - sum(none)}.  Minimum phase '
+        f'(no zero right of the imaginary axis below 260 Hz): {sum(mp)} patterns.  With the '
+        'couplings at 3 x and 10 x, stable (for every controller) = minimum phase for '
+        f'{len(follow)} of {len(strong)} patterns'
+        + (f'; the exceptions: {", ".join(exceptions)}' if exceptions else '') + '.', '',
+        '![gain margin per pattern](noncollocated.png)', '']
 
 
 def figure(pattern_labels, controller_labels, cells, path) -> None:
-    """The detuning RMS of every controller (rows) on every coupling pattern (columns), 'U'
-    where the run or the linearised loop is unstable; the whole tick labels inside the PNG."""
+    """The linearised loop's gain margin [dB] of every controller (rows) on every coupling
+    pattern (columns), 'U' where it is unstable, '*' where its margins fail the tuning rule;
+    the whole tick labels inside the PNG."""
     # local: matplotlib (Agg backend) only when a figure is drawn
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(12, 6))
-    grid = np.array([[c['rms_hz'] if c['status'] == 'completed' and c['linear_stable']
-                      else np.nan for c in row] for row in cells])
+    grid = np.array([[c['gain_margin_db'] if c['stable'] else np.nan for c in row]
+                     for row in cells])
     im = ax.imshow(grid, aspect='auto', cmap='viridis', interpolation='nearest')
     for j, row in enumerate(cells):
         for i, c in enumerate(row):
-            if not (c['status'] == 'completed' and c['linear_stable']):
-                ax.text(i, j, 'U', ha='center', va='center', color='red', fontsize=9,
+            mark = 'U' if not c['stable'] else ('' if c['admissible'] else '*')
+            if mark:
+                ax.text(i, j, mark, ha='center', va='center', color='red', fontsize=9,
                         fontweight='bold')
     ax.set_xticks(range(len(pattern_labels)))
     ax.set_xticklabels(pattern_labels, rotation=70, fontsize=7)
@@ -283,9 +396,11 @@ def figure(pattern_labels, controller_labels, cells, path) -> None:
     ax.set_yticklabels(controller_labels, fontsize=7)
     ax.set_xlabel('signs of the piezo couplings of modes 1-4 (x 3, x 10: their magnitude '
                   'times 3, 10; mode 3 x f: mode 3 weakly reached)', fontsize=8)
-    fig.colorbar(im, ax=ax, label='detuning RMS [Hz] (U: unstable, run or linear loop)')
-    ax.set_title('scenario 1 (RF PI): tuner controllers (tuned at 114 us; the paper\'s PI) over the '
-                 'sign patterns of the modal piezo couplings', fontsize=10)
+    fig.colorbar(im, ax=ax, label='gain margin of the linearised loop [dB] '
+                 '(U: unstable, *: below the tuning rule)')
+    ax.set_title('scenario 1 (RF PI), measurement chain: tuner controllers (tuned at 114 us; '
+                 'the paper\'s PI) over the sign patterns of the modal piezo couplings',
+                 fontsize=10)
     fig.savefig(path, dpi=110, bbox_inches='tight')
     plt.close(fig)
 

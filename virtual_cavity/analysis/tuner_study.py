@@ -58,8 +58,9 @@ ADRC_AXES = {FO: [300.0, 1000.0, 3000.0], KC: [TWO_PI * 15, TWO_PI * 50, TWO_PI 
 #: the limits an axis is never extended beyond (the tuner's parameter ranges, the observer
 #: below the 50 kHz Nyquist frequency of the 100 kHz tuner)
 BOUNDS = {KP: (0.01, 100.0), KI: (0.1, 1e5), FO: (1.0, 2e4), KC: (TWO_PI * 1.0, TWO_PI * 2e4)}
-#: a grid without an admissible point moves down by its own span (every axis: lower gains and a
-#: slower observer are the safe side of the margins) at most this many times
+#: a grid without an admissible point moves down by its own span (every axis that stays within
+#: its bound: lower gains and a slower observer are the safe side of the margins) at most this
+#: many times
 MAX_RETREATS = 3
 #: the Kalman canceller's process/measurement noise ratio (not tuned: module notes)
 KALMAN_Q = 1e-7
@@ -116,9 +117,11 @@ def tune_family(evaluate, axes: dict, bounds: dict) -> tuple[tu.TuningResult, in
         res = tu.tune(once, axes, bounds)
         if res.best is not None or k == MAX_RETREATS:
             break
-        axes = {n: [v * vs[0] / vs[-1] for v in vs] for n, vs in axes.items()}
-        if any(vs[0] < bounds[n][0] for n, vs in axes.items()):
+        lower = {n: [v * vs[0] / vs[-1] for v in vs] for n, vs in axes.items()}
+        lower = {n: vs if vs[0] >= bounds[n][0] else axes[n] for n, vs in lower.items()}
+        if lower == axes:                   # every axis at its bound
             break
+        axes = lower
     return res, k, list(seen.values())
 
 
@@ -282,7 +285,10 @@ def report_lines(results: dict, comp: dict, delays, meta: dict) -> list[str]:
              f'min for {meta["runs"]} runs of {meta["duration_s"]:g} s and {meta["margins"]} '
              f'linearised loops on {meta["workers"]} worker processes'
              + (f' ({meta["reused"]} of {meta["tasks"]} tunings kept from an earlier run)'
-                if meta['reused'] else '') + '.', '',
+                if meta['reused'] else '') + f'; the {meta["tasks"]} tunings with their scoring '
+             f'took {meta["task_wall_s"] / 60:.1f} min of worker time in all (a run from scratch: '
+             f'about {meta["task_wall_s"] / 60 / meta["workers"]:.0f} min on {meta["workers"]} '
+             'workers, on this machine under its load of the time).', '',
              f'Open loop (tuner off), the same scoring seeds: {_ms(meta["open_loop_rms_hz"])} Hz.  '
              'Every closed loop\'s detuning has a mean of '
              f'{meta["mean_range_hz"][0]:+.2f} .. {meta["mean_range_hz"][1]:+.2f} Hz over the '
@@ -334,6 +340,8 @@ def paper_margin_lines(results: dict, delays) -> list[str]:
             continue
         cells = []
         for d in delays:
+            if not results[n][d]['paper']:
+                continue
             m = results[n][d]['paper']['margins']
             cells.append(f'{d} us: {m["gain_margin_db"]:.2f} dB / {m["phase_margin_deg"]:.1f} deg'
                          + (' (admissible)' if m['admissible'] else f' ({m["reason"]})'))
@@ -470,6 +478,7 @@ def meta_of(tasks: list[dict], cfg: dict, wall: float, workers: int, reused: int
     return {k: v for k, v in cfg.items() if k != 'open_loop'} | {
         'wall_s': wall, 'workers': workers, 'runs': runs + len(cfg['open_loop']),
         'margins': margins, 'tasks': len(tasks), 'reused': reused,
+        'task_wall_s': sum(t['wall_s'] for t in tasks),
         'open_loop_rms_hz': tu.mean_sd(ol),
         'mean_range_hz': [min(means), max(means)] if means else [math.nan, math.nan]}
 
