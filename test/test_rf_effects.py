@@ -384,3 +384,55 @@ def test_vcav_run_reports_the_quench(tmp_path):
     assert 0 < m['quench_detection_time_s'] <= DETECTION_BOUND_S
     assert m['quench_drive_off_s'] == pytest.approx(m['quench_onset_s'] + m['quench_detection_time_s'])
     assert m['forward_power_peak_w'] <= 3800.0 * (1 + 1e-9)
+
+
+# ---- the study's figures of merit over the seeds (analysis.rf_effects) ------------------------
+
+@pytest.mark.slow
+def test_the_streamed_beam_numbers_are_those_of_the_whole_series():
+    """rf_effects.beam_seed keeps only the start of its 10 s runs: its numbers against the same
+    run's whole series (0.8 s: the beam on at 0.4 s and off at 0.7 s)."""
+    from virtual_cavity.analysis import metrics as mx
+    from virtual_cavity.analysis import rf_effects as R
+    row = R.beam_seed('pi', 3, 0.8)
+    sc = load_scenario('scenario_beam', {'llrf_node.algorithm': 'pi', '/**.run.seed': 3})
+    ser = run_inprocess(sc, 0.8).series
+    fw = R.forward_w_per_v2(sc)
+    want = R.window_numbers(ser, sc, fw)
+    for k in ('on', 'off'):
+        for q, v in want[k].items():
+            assert row[f'{k}.{q}'] == pytest.approx(v, rel=1e-12), (k, q)
+    assert row['forward_w.with beam'] == pytest.approx(want['forward_w']['with beam'], rel=1e-12)
+    assert row['forward_w.after'] == pytest.approx(
+        np.mean(fw * np.abs(ser.forward[-R.AVERAGE_SAMPLES:]) ** 2), rel=1e-12)
+    amp, ph = mx.field_errors(ser, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg)
+    w = ser.t_s >= 0.3 - 1e-12
+    assert row['rms.amplitude'] == pytest.approx(np.sqrt(np.mean(amp[w] ** 2)), rel=1e-9)
+    assert row['rms.phase_deg'] == pytest.approx(np.sqrt(np.mean(ph[w] ** 2)), rel=1e-9)
+    assert row['status'] == 'completed' and 0 < row['on.amplitude_peak'] < 1e-2
+
+
+def test_the_beam_figures_over_seeds_pair_pi_and_adrc_by_seed():
+    from virtual_cavity.analysis import rf_effects as R
+    from virtual_cavity.analysis import tuning as tu
+    rng = np.random.default_rng(2)
+    rows = []
+    for alg, shift in (('adrc', 0.0), ('pi', 0.5e-3)):
+        for s in range(1, 11):
+            rows.append({'alg': alg, 'seed': 11 - s if alg == 'pi' else s, 'status': 'completed',
+                         **{k: 3e-3 + shift + 1e-5 * rng.standard_normal()
+                            for k, *_ in R.BEAM_FIGURES}})
+    rows += [{'alg': 'quench', 'seed': s, 'status': 'quench', 'onset_s': 0.44,
+              'detection_time_s': 560e-6} for s in range(1, 11)]
+    fig = R.seed_figures(rows)
+    key = 'on.amplitude_peak'
+    by = {a: [r[key] for r in sorted((r for r in rows if r['alg'] == a), key=lambda r: r['seed'])]
+          for a in ('adrc', 'pi')}
+    assert fig['beam'][key]['pi_minus_adrc'] == tu.paired_difference(by['pi'], by['adrc'])
+    assert fig['beam'][key]['pi'] == pytest.approx(tu.mean_sd(by['pi']))
+    assert fig['quench']['detection_time_s'][0] == pytest.approx(560e-6)
+    text = '\n'.join(R.report_lines(fig, {'pi': {'gain_margin_db': 26.1, 'phase_margin_deg': 74.3,
+                                                 'admissible': True, 'reason': ''}},
+                                    {'runs': 33, 'seeds': list(range(1, 11)), 'duration_s': 10.0,
+                                     'wall_s': 240.0, 'workers': 2, 'f_hat_step': [1.19, -0.02]}))
+    assert 'wall time 4.0 min' in text and 'RF PI 26.10 dB / 74.3 deg (passes)' in text

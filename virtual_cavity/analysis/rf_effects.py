@@ -327,7 +327,7 @@ BEAM_FIGURES = (('on.amplitude_peak', 'beam on: amplitude peak', 1e3, '1e-3'),
                 ('off.back_within_1e-4_s', 'beam off: back within 1e-4', 1e3, 'ms'),
                 ('forward_w.before', 'forward power before the beam', 1.0, 'W'),
                 ('forward_w.with beam', 'forward power with the beam', 1.0, 'W'),
-                ('forward_w.after', 'forward power at the end (10 s)', 1.0, 'W'),
+                ('forward_w.after', 'forward power at the end of the run', 1.0, 'W'),
                 ('rms.amplitude', 'amplitude error RMS, t >= 0.3 s', 1e6, '1e-6'),
                 ('rms.phase_deg', 'phase error RMS, t >= 0.3 s', 1e3, 'mdeg'))
 

@@ -306,14 +306,17 @@ def report_lines(results: dict, comp: dict, delays, meta: dict) -> list[str]:
         if n in PAPER_POINT:
             lines.append(f'| {FAMILIES[n][0]}, the paper\'s gains | '
                          + ' | '.join(_cell(r[d]['paper_summary']) for d in delays) + ' |')
-    lines += ['', 'Peak detuning [Hz] / 80 Hz line amplitude [Hz] of the tuned controllers, '
-              'mean +- sd:', '', head, '|' + '---|' * (len(delays) + 1)]
+    lines += ['', 'Peak detuning [Hz] / 80 Hz line amplitude [Hz] / mean detuning [Hz] of the '
+              'tuned controllers, mean +- sd over the seeds (a tuned point with a slow '
+              'integrator leaves part of the estimate\'s bias uncorrected within the 10 s, which '
+              'lowers its mean and so its RMS about zero: the tuning sees the window it is '
+              'given):', '', head, '|' + '---|' * (len(delays) + 1)]
     for n, r in results.items():
         lines.append(f'| {FAMILIES[n][0]} | ' + ' | '.join(
-            _cell(r[d]['summary'], 'detuning_peak_hz').split(' (')[0]
-            + (' / ' + _ms(r[d]['summary']['line_amplitude_hz'])
-               if r[d]['summary'] and 'line_amplitude_hz' in r[d]['summary'] else '')
-            for d in delays) + ' |')
+            ' / '.join(_cell(r[d]['summary'], k).split(' (')[0]
+                       for k in ('detuning_peak_hz', 'line_amplitude_hz', 'detuning_mean_hz'))
+            if r[d]['summary'] and 'detuning_peak_hz' in r[d]['summary']
+            else _cell(r[d]['summary']) for d in delays) + ' |')
     lines += ['', '## The tuned gains', '',
               'The tuned point, its gain and phase margins, whether it is interior to its '
               '(extended) grid, and how many points the tuning evaluated.', '',
