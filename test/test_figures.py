@@ -180,20 +180,20 @@ def _docs_json(name):
 
 @pytest.mark.slow
 def test_tuner_study_figure_from_its_results(tmp_path, saved):
-    from virtual_cavity.analysis.tuner_study import figure
+    from virtual_cavity.analysis.tuner_study import figure, results_from_json
 
     d = _docs_json('tuner_study/tuner_study.json')
-    res = {n: {'label': r['label'], 'best': {int(k): v for k, v in r['best'].items()},
-               'paper': {int(k): v for k, v in r['paper'].items()}}
-           for n, r in d['results'].items()}
-    figure(res, d['meta']['delays_us'], tmp_path / 'rms_vs_delay.png',
-           d['meta']['open_loop_rms_hz'], d['meta']['duration_s'])
+    res = results_from_json(d)
+    ol = d['meta']['open_loop_rms_hz']
+    figure(res, d['meta']['delays_us'], tmp_path / 'rms_vs_delay.png', ol,
+           d['meta']['duration_s'], len(d['meta']['scoring_seeds']))
     fig = saved['rms_vs_delay.png']
-    _check(fig, 'rms_vs_delay.png', ('scenario 1', 'tuner open loop 1.90 Hz', '114 us'))
+    _check(fig, 'rms_vs_delay.png', ('scenario 1', f'tuner open loop {ol[0]:.2f} Hz', '114 us',
+                                     'mean +- sd over the scoring seeds'))
     ax = fig.axes[0]
     fig.canvas.draw()         # the legend beside the axes, not over the curves
     assert ax.get_legend().get_window_extent().x0 >= ax.get_window_extent().x1
-    assert ax.get_ylim()[1] > d['meta']['open_loop_rms_hz']
+    assert ax.get_ylim()[1] > ol[0]
 
 
 @pytest.mark.slow

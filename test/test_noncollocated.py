@@ -25,7 +25,7 @@ def test_the_patterns_and_the_ones_that_are_run(pats):
     own = ''.join('+' if x > 0 else '-' for x in base[:NC.MODES])
     assert NC.own_label(pats) == own == '-+-+'
     labels = [pats[i][0] for i in NC.run_patterns(pats)]
-    assert labels == [own, '++++', '----'] + [f'{own}, mode 3 x {r:g}' for r in NC.REACH]
+    assert labels == [own, '++++', '----', f'{own}, mode 3 x 0']
     model = dict(pats)[own]
     assert model == pytest.approx(list(base))                   # the model's own couplings
     assert dict(pats)[f'{own}, mode 3 x 0'][2] == 0.0

@@ -28,14 +28,15 @@ of ``config/plant.yaml``:
   and whether they pass the tuning rule (>= 5.65 dB, >= 30 deg), for all 51 patterns;
 - runs of 10 s on the 10 scoring seeds 1..10 (the tuning's training seeds excluded) for the
   patterns of :func:`run_patterns` (the model's, all couplings of the quasi-static sign, all
-  opposite, and mode 3 at 0.3, 0.1, 0): the detuning RMS as mean +- sd over the seeds, and
+  opposite, and mode 3 not reached at all): the detuning RMS as mean +- sd over the seeds, and
   each pattern's difference to the model's pattern, paired by seed, with its 95 % confidence
   interval.  A linearly unstable loop is not run.
 
-Cost (2 shared cores): a 10 s run 2-3 s, a loop's margins 1-2 s.  Runs of every one of the 51
-patterns would be 4080 runs (about 3 h), so the runs cover the 6 patterns above (480 runs) and
-the 3 x / 10 x and the other sign patterns are judged on the linearised loop alone (it is exact
-for the loop's stability; a run adds the piezo limits).  The report states the wall time.
+Cost (2 cores shared with other work): a 10 s run 2-4 s, a loop's margins 1-3 s.  Runs of every
+one of the 51 patterns would be 4080 runs (3-4 h), so the runs cover the 4 patterns above (320
+runs: with the 408 linearised loops about 20 min) and the 3 x / 10 x, the other sign patterns
+and mode 3 at 0.3 and 0.1 are judged on the linearised loop alone (it is exact for the loop's
+stability; a run adds the piezo limits).  The report states the wall time.
 
 Writes ``OUT/noncollocated.md``, ``OUT/noncollocated.json`` and ``OUT/noncollocated.png``.
 """
@@ -140,7 +141,7 @@ def run_patterns(pats) -> list[int]:
     """The indices of the patterns that are run on the seeds (module notes)."""
     labels = [p[0] for p in pats]
     own = own_label(pats)
-    want = [own, '+' * MODES, '-' * MODES] + [f'{own}, mode 3 x {r:g}' for r in REACH]
+    want = [own, '+' * MODES, '-' * MODES, f'{own}, mode 3 x 0']
     return [labels.index(w) for w in want if w in labels]
 
 

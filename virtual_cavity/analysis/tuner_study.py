@@ -499,6 +499,12 @@ def _jsonable(results: dict, comp: dict, delays) -> dict:
     return {'results': res, 'comparisons': cmp}
 
 
+def results_from_json(study: dict) -> dict:
+    """name -> delay [us] -> result (as :func:`collect` gives it) from ``tuner_study.json``."""
+    return {n: {int(d): x for d, x in r['by_delay'].items()}
+            for n, r in study.get('results', {}).items()}
+
+
 def tuned_point(study: dict, name: str, delay_us: int) -> dict | None:
     """The tuned gains of family ``name`` at ``delay_us`` from ``tuner_study.json`` (its parsed
     dict), or None."""
