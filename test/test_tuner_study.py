@@ -102,7 +102,7 @@ def test_the_ranking_and_its_intervals():
             'reused': 0, 'tasks': 3, 'task_wall_s': 900.0, 'open_loop_rms_hz': (2.2, 0.1),
             'mean_range_hz': [1.71, 1.73]}
     text = '\n'.join(TS.report_lines(res, TS.compare(res, [114]), [114], meta))
-    assert 'Wall time of this study: 10.0 min' in text
+    assert 'a run from scratch about 8 min on 2 worker processes' in text and 'this run took 10.0 min' in text
     assert f'PI + Kalman canceller ({kal.mean():.3f} +- {kal.std(ddof=1):.3f})' in text
     assert want.text() in text
     # a ranking that rests on a difference inside its interval says so

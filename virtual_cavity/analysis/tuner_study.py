@@ -24,13 +24,18 @@ was not tuned on, against the actuator delay.
    controller against the paper's gains) the mean of the per-seed differences with its 95 %
    confidence interval (``tuning.paired_difference``).
 
-Cost (measured on the machine of the docs, 2 shared cores): a 10 s run takes 2-3 s, a point's
-margins 1.5-2 s, a tuning 10-20 points.  The delays are therefore 114, 254 and 500 us (the 0 us
-and the 50, 200, 300, 400 us of the earlier 1 s study are left out: with 10 s runs on seeds
-they would have made the study about an hour), and the Kalman canceller's ``kalman_q_ratio``
-is not tuned (fixed at 1e-7 for both Kalman families: a third axis triples a tuning's points).
-The report states the study's wall time.  A finished tuning is kept in ``WORK/tasks`` and
-reused by a run with the same settings.
+Cost, on the machine of the docs (2 cores shared with other work): a 10 s run took 1.9-2.3 s
+at a load of 2.5 and 5-8 s at a load of 5-7, a point's margins 1-3 s, a tuning 12-30 points
+(15-30 runs of 10 s with its scoring).  Sized from the first figures (about 20 min for 3
+delays), the study took 51.6 min at a load of 5-7 with 114, 254 and 500 us: 103 min of worker
+time, 44 of them at 500 us.  The default delays are therefore 114 us (the paper's) and 254 us
+(with the real-time mode's latency): 60 min of worker time, about 30 min on 2 workers at that
+load, 12 min at the first speed; ``--delays-us 114,254,500`` adds 500 us.  Left out for the
+same reason: the 0, 50, 200, 300 and 400 us of the earlier 1 s study, and a tuned
+``kalman_q_ratio`` (fixed at 1e-7 for both Kalman families: a third axis triples a tuning's
+points).  The report states its run's wall time and the worker time of its tunings.  A
+finished tuning is kept in ``WORK/tasks`` and reused by a run with the same settings (the open
+loop in ``WORK/open_loop.json``).
 
 Writes ``OUT/tuner_study.md``, ``OUT/tuner_study.json`` and ``OUT/rms_vs_delay.png``.
 """
@@ -85,7 +90,8 @@ PAPER_POINT = {'pi': {KP: 0.55, KI: 20.0},
 #: 254 us: the 114 us piezo delay plus the real-time mode's measured ROS 2 tuner latency
 #: (p50 112-139 us at 10 kHz, README "Real-time mode"; its p99 of milliseconds is not modelled)
 REALTIME_US = 254
-DELAYS_US = (114, REALTIME_US, 500)
+#: the delays of the report (module notes: 500 us with ``--delays-us 114,254,500``)
+DELAYS_US = (114, REALTIME_US)
 
 
 def settings(args) -> dict:
@@ -281,14 +287,15 @@ def report_lines(results: dict, comp: dict, delays, meta: dict) -> list[str]:
              f'the training seeds {", ".join(map(str, meta["training_seeds"]))}; scored on the '
              f'{len(meta["scoring_seeds"])} seeds {meta["scoring_seeds"][0]}..'
              f'{meta["scoring_seeds"][-1]}, {meta["duration_s"]:g} s runs, metrics over '
-             f't >= {meta["settle_s"]:g} s.  Wall time of this study: {meta["wall_s"] / 60:.1f} '
-             f'min for {meta["runs"]} runs of {meta["duration_s"]:g} s and {meta["margins"]} '
-             f'linearised loops on {meta["workers"]} worker processes'
-             + (f' ({meta["reused"]} of {meta["tasks"]} tunings kept from an earlier run)'
-                if meta['reused'] else '') + f'; the {meta["tasks"]} tunings with their scoring '
-             f'took {meta["task_wall_s"] / 60:.1f} min of worker time in all (a run from scratch: '
-             f'about {meta["task_wall_s"] / 60 / meta["workers"]:.0f} min on {meta["workers"]} '
-             'workers, on this machine under its load of the time).', '',
+             f't >= {meta["settle_s"]:g} s.  Cost: {meta["runs"]} runs of '
+             f'{meta["duration_s"]:g} s and {meta["margins"]} linearised loops; the '
+             f'{meta["tasks"]} tunings with their scoring took {meta["task_wall_s"] / 60:.1f} min '
+             f'of worker time, a run from scratch about '
+             f'{meta["task_wall_s"] / 60 / meta["workers"]:.0f} min on {meta["workers"]} worker '
+             'processes at the load they ran at (module docstring: the measured wall times)'
+             + (f'; this report\'s run took {meta["wall_s"] / 60:.1f} min, {meta["reused"]} of '
+                f'the {meta["tasks"]} tunings kept from an earlier run' if meta['reused']
+                else f'; this run took {meta["wall_s"] / 60:.1f} min') + '.', '',
              f'Open loop (tuner off), the same scoring seeds: {_ms(meta["open_loop_rms_hz"])} Hz.  '
              'Every closed loop\'s detuning has a mean of '
              f'{meta["mean_range_hz"][0]:+.2f} .. {meta["mean_range_hz"][1]:+.2f} Hz over the '
@@ -324,6 +331,7 @@ def report_lines(results: dict, comp: dict, delays, meta: dict) -> list[str]:
     for n, r in results.items():
         lines.append(f'| {FAMILIES[n][0]} | ' + ' | '.join(_tuning_cell(r[d]) for d in delays)
                      + ' |')
+    lines += ['', at_bound_line(results, delays)]
     lines += paper_margin_lines(results, delays)
     lines += comparison_lines(results, comp, delays)
     if REALTIME_US in delays:
@@ -346,10 +354,35 @@ def paper_margin_lines(results: dict, delays) -> list[str]:
             if not results[n][d]['paper']:
                 continue
             m = results[n][d]['paper']['margins']
-            cells.append(f'{d} us: {m["gain_margin_db"]:.2f} dB / {m["phase_margin_deg"]:.1f} deg'
+            if math.isnan(m['gain_margin_db']):
+                cells.append(f'{d} us: {m["reason"]}')
+                continue
+            pm = ('' if math.isnan(m['phase_margin_deg'])
+                  else f' / {m["phase_margin_deg"]:.1f} deg')
+            cells.append(f'{d} us: {m["gain_margin_db"]:.2f} dB{pm}'
                          + (' (admissible)' if m['admissible'] else f' ({m["reason"]})'))
         lines.append(f'- {FAMILIES[n][0]} ({gains_text(PAPER_POINT[n])}): ' + '; '.join(cells))
     return lines
+
+
+def _paper_pi_cell(results: dict, c: dict, d: int) -> str:
+    """The paper's PI against the best: the paired difference, or why there is none."""
+    if 'paper_pi_minus_best' in c:
+        return _diff(c['paper_pi_minus_best'], 'x').split(': ', 1)[-1]
+    ps = results.get('pi', {}).get(d, {}).get('paper_summary')
+    return '-' if not ps else f'the paper\'s PI: {_cell(ps)}'
+
+
+def at_bound_line(results: dict, delays) -> str:
+    """How many tuned points lie at a bound of their grid, and which axes."""
+    hits = [(n, d, a) for n, r in results.items() for d in delays if r[d]['tuning']['best']
+            for a in r[d]['tuning']['at_bound']]
+    total = sum(1 for r in results.values() for d in delays if r[d]['tuning']['best'])
+    points = {(n, d) for n, d, _ in hits}
+    axes = sorted({a.split('.')[-1] for _, _, a in hits})
+    return (f'{len(points)} of the {total} tuned points lie at a bound of an axis'
+            + (f' ({", ".join(axes)}): not interior, the least score is at the bound of the '
+               'axis (`BOUNDS`)' if points else '') + '.')
 
 
 def comparison_lines(results: dict, comp: dict, delays) -> list[str]:
@@ -372,7 +405,7 @@ def comparison_lines(results: dict, comp: dict, delays) -> list[str]:
         lines.append(f'| {d} us | {FAMILIES[b][0]} ({_ms(bs)}) | '
                      + (FAMILIES[nxt][0] if nxt else '-') + ' | '
                      + _diff(c.get('next_minus_best'), 'next - best').split(': ', 1)[-1] + ' | '
-                     + _diff(c.get('paper_pi_minus_best'), 'x').split(': ', 1)[-1] + ' |')
+                     + _paper_pi_cell(results, c, d) + ' |')
     lines += ['', 'Each tuned controller against the paper\'s gains of its family (paper - tuned; '
               'positive: the tuned point is better):', '']
     for n in PAPER_POINT:
@@ -470,6 +503,19 @@ def run_tasks(names, delays, cfg: dict, work: Path, workers: int) -> tuple[list[
     return kept + new, len(kept)
 
 
+def open_loop(work: Path, seeds: list[int], duration_s: float) -> dict[int, float]:
+    """seed -> the open loop's detuning RMS [Hz] (kept in ``WORK/open_loop.json``)."""
+    f = work / 'open_loop.json'
+    key = [seeds, duration_s, SD.SETTLE_S]
+    hit = json.loads(f.read_text()) if f.is_file() else None
+    if hit and hit['key'] == key:
+        return {int(k): v for k, v in hit['rms_hz'].items()}
+    ol = SD.open_loop_rms(base_scenario(0), seeds, duration_s)
+    work.mkdir(parents=True, exist_ok=True)
+    f.write_text(json.dumps({'key': key, 'rms_hz': ol}))
+    return ol
+
+
 def meta_of(tasks: list[dict], cfg: dict, wall: float, workers: int, reused: int) -> dict:
     """The report's header figures: the study's cost and the open loop."""
     runs = sum(len(t['tuned'] or []) + len(t['paper']['runs'] if t['paper'] else [])
@@ -534,8 +580,7 @@ def main(argv=None) -> int:
     names = args.families.split(',')
     t0 = time.perf_counter()
     cfg = settings(args)
-    cfg['open_loop'] = SD.open_loop_rms(base_scenario(delays[0]),
-                                        args.training_seeds + args.scoring_seeds, args.duration)
+    cfg['open_loop'] = open_loop(work, args.training_seeds + args.scoring_seeds, args.duration)
     tasks, reused = run_tasks(names, delays, cfg, work, args.workers)
     wall = time.perf_counter() - t0
     results = collect(tasks)
