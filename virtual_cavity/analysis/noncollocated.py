@@ -174,16 +174,38 @@ def run_task(name: str, i: int, ctrl_set: dict, kp: list[float], cfg: dict) -> d
                                  cfg['open_loop'])}
 
 
+def report_from_json(out: Path) -> None:
+    """Rewrite the report and the figure of ``OUT/noncollocated.json`` (no run)."""
+    d = json.loads((out / 'noncollocated.json').read_text())
+    base = load_scenario(1)
+    pats = patterns(list(base.plant.mechanics.piezo_hz_per_v))
+    labels = [p[0] for p in pats]
+    if labels != [p['label'] for p in d['patterns']]:
+        raise ValueError(f'{out / "noncollocated.json"}: its patterns are not the module\'s')
+    keys = ('zeros_hz', 'zero_damping', 'rhp_zeros', 'sequence', 'interlaced')
+    zinfo = [{k: p[k] for k in keys} for p in d['patterns']]
+    c = d['controllers']
+    ctrls = {n: {'label': x['label'], 'set': x['set']} for n, x in c.items()}
+    linear = {n: x['cells'] for n, x in c.items()}
+    runs = {n: {labels.index(k): v for k, v in x['runs'].items()} for n, x in c.items()}
+    write_report(out, pats, zinfo, ctrls, linear, runs, d['meta'])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--out', default='docs/noncollocated')
+    ap.add_argument('--report-only', action='store_true',
+                    help='rewrite the report and figure of OUT/noncollocated.json, no run')
     ap.add_argument('--study', default='docs/tuner_study/tuner_study.json')
     ap.add_argument('--duration', type=float, default=SD.DURATION_S)
     ap.add_argument('--seeds', default=','.join(map(str, SD.SCORING_SEEDS)))
     ap.add_argument('--workers', type=int, default=2)
     args = ap.parse_args(argv)
     out = Path(args.out)
+    if args.report_only:
+        report_from_json(out)
+        return 0
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     base = load_scenario(1)
@@ -341,9 +363,12 @@ def summary_lines(pats, zinfo, ctrls, linear) -> list[str]:
     lines = ['', '## Where each controller loses stability', '',
              'Per coupling magnitude, the sign patterns (of 16) with which the controller\'s '
              'linearised loop is stable, and (after the slash) those whose margins pass the '
-             'tuning rule; the weakly reached mode 3.', '',
-             '| controller | x 1 | x 3 | x 10 | mode 3 x 0.3 / 0.1 / 0 |', '|---|---|---|---|---|']
+             'tuning rule; of the 32 patterns at 3 x and 10 x, those on which the loop is stable '
+             'exactly when the path is minimum phase; the weakly reached mode 3.', '',
+             '| controller | x 1 | x 3 | x 10 | stable = minimum phase (x 3, x 10) | '
+             'mode 3 x 0.3; 0.1; 0 |', '|---|---|---|---|---|---|']
     idx = {p[0]: i for i, p in enumerate(pats)}
+    strong = [i for i in range(len(pats)) if scale_of(pats[i][0]) > 1.0]
     for n in ctrls:
         xs = linear[n]
         cells = []
@@ -353,22 +378,18 @@ def summary_lines(pats, zinfo, ctrls, linear) -> list[str]:
                   and len(lab) == MODES + len(suffix)]
             cells.append(f'{sum(xs[i]["stable"] for i in ii)} / '
                          f'{sum(xs[i]["admissible"] for i in ii)}')
-        reach = ' / '.join(_linear_cell(xs[idx[f'{own_label(pats)}, mode 3 x {r:g}']])
-                           for r in REACH)
-        lines.append(f'| {ctrls[n]["label"]} | ' + ' | '.join(cells) + f' | {reach} |')
+        reach = '; '.join(_linear_cell(xs[idx[f'{own_label(pats)}, mode 3 x {r:g}']])
+                          for r in REACH)
+        agree = sum(xs[i]['stable'] == (zinfo[i]['rhp_zeros'] == 0) for i in strong)
+        lines.append(f'| {ctrls[n]["label"]} | ' + ' | '.join(cells)
+                     + f' | {agree} of {len(strong)} | {reach} |')
     every = [all(linear[n][i]['stable'] for n in ctrls) for i in range(len(pats))]
     none = [not any(linear[n][i]['stable'] for n in ctrls) for i in range(len(pats))]
     mp = [zinfo[i]['rhp_zeros'] == 0 for i in range(len(pats))]
-    strong = [i for i in range(len(pats)) if scale_of(pats[i][0]) > 1.0]
-    follow = [i for i in strong if (every[i] and mp[i]) or (none[i] and not mp[i])]
-    exceptions = [pats[i][0] for i in strong if i not in follow]
     return lines + [
         '', f'Every controller\'s linearised loop stable: {sum(every)} of {len(pats)} patterns; '
         f'none stable: {sum(none)}; mixed: {len(pats) - sum(every) - sum(none)}.  Minimum phase '
-        f'(no zero right of the imaginary axis below 260 Hz): {sum(mp)} patterns.  With the '
-        'couplings at 3 x and 10 x, stable (for every controller) = minimum phase for '
-        f'{len(follow)} of {len(strong)} patterns'
-        + (f'; the exceptions: {", ".join(exceptions)}' if exceptions else '') + '.', '',
+        f'(no zero right of the imaginary axis below 260 Hz): {sum(mp)} patterns.', '',
         '![gain margin per pattern](noncollocated.png)', '']
 
 
@@ -400,7 +421,7 @@ def figure(pattern_labels, controller_labels, cells, path) -> None:
     fig.colorbar(im, ax=ax, label='gain margin of the linearised loop [dB] '
                  '(U: unstable, *: below the tuning rule)')
     ax.set_title('scenario 1 (RF PI), measurement chain: tuner controllers (tuned at 114 us; '
-                 'the paper\'s PI) over the sign patterns of the modal piezo couplings',
+                 'the paper\'s PI)\nover the sign patterns of the modal piezo couplings',
                  fontsize=10)
     fig.savefig(path, dpi=110, bbox_inches='tight')
     plt.close(fig)
