@@ -189,7 +189,8 @@ def test_tuner_study_figure_from_its_results(tmp_path, saved):
            d['meta']['duration_s'], len(d['meta']['scoring_seeds']))
     fig = saved['rms_vs_delay.png']
     _check(fig, 'rms_vs_delay.png', ('scenario 1', f'tuner open loop {ol[0]:.2f} Hz', '114 us',
-                                     'mean +- sd over the scoring seeds'))
+                                     f"{len(d['meta']['scoring_seeds'])} scoring seeds"))
+    assert 'mean +- sd over the scoring seeds' in fig.axes[0].get_ylabel()
     ax = fig.axes[0]
     fig.canvas.draw()         # the legend beside the axes, not over the curves
     assert ax.get_legend().get_window_extent().x0 >= ax.get_window_extent().x1
