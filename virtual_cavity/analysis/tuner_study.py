@@ -88,7 +88,7 @@ PAPER_POINT = {'pi': {KP: 0.55, KI: 20.0},
                'adrc': {FO: 50.0, KC: 314.16},
                'pi_aff': {KP: 0.55, KI: 20.0}}
 #: 254 us: the 114 us piezo delay plus the real-time mode's measured ROS 2 tuner latency
-#: (p50 112-139 us at 10 kHz, README "Real-time mode"; its p99 of milliseconds is not modelled)
+#: (p50 112-139 us at 10 kHz, docs/realtime.md; its p99 of milliseconds is not modelled)
 REALTIME_US = 254
 #: the delays of the report (module notes: 500 us with ``--delays-us 114,254,500``)
 DELAYS_US = (114, REALTIME_US)
@@ -336,8 +336,8 @@ def report_lines(results: dict, comp: dict, delays, meta: dict) -> list[str]:
     lines += comparison_lines(results, comp, delays)
     if REALTIME_US in delays:
         lines += ['', f'{REALTIME_US} us is the 114 us piezo delay plus the median ROS 2 tuner '
-                  'latency measured in the real-time mode (112-139 us at 10 kHz, README '
-                  '"Real-time mode"), as a fixed delay; the measured latency jitters (p99 of '
+                  'latency measured in the real-time mode (112-139 us at 10 kHz, '
+                  'docs/realtime.md), as a fixed delay; the measured latency jitters (p99 of '
                   'milliseconds), which this constant delay does not represent.']
     return lines + ['', '![RMS against delay](rms_vs_delay.png)', '']
 

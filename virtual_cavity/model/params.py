@@ -195,7 +195,9 @@ class AmplifierParams:
     Attributes
     ----------
     bandwidth_hz : float
-        First-order bandwidth (-3 dB) [Hz]; 0 = ideal.
+        First-order bandwidth (-3 dB) [Hz]; 0 = ideal.  The low pass's end-of-step value is
+        applied over the whole step (half a sample ahead of the continuous filter at kHz
+        bandwidths; docs/model.md "RF amplifier").
     saturation_power_w : float
         Saturated output power [W] of the forward wave (the asymptote of the AM/AM curve); sets the
         drive magnitude of saturation from the coupler (0 = use ``saturation``).
@@ -232,13 +234,14 @@ class BeamParams:
     off_s : float
         Time the beam is switched off [s] (0 = never).
     phase_deg : float
-        Beam phase relative to the cavity field [deg] (180 = on crest, decelerating the field).
+        Beam phase relative to the cavity field [deg] (180 = on crest: the RF current opposes
+        the field, the beam is accelerated and takes power from it; 0 decelerates the beam).
     """
     current_a: float = param(0.0, 'A', 0.0, 1.0, 'beam current (0 = no beam)')
     on_s: float = param(0.0, 's', 0.0, 1e6, 'beam on at this time')
     off_s: float = param(0.0, 's', 0.0, 1e6, 'beam off at this time (0 = never)')
     phase_deg: float = param(180.0, 'deg', -360.0, 360.0, 'beam phase relative to the field (180 '
-                             '= on crest)')
+                             '= on crest, accelerated)')
 
 
 @dataclass
