@@ -21,8 +21,6 @@ detuning estimate).
 from __future__ import annotations
 
 import concurrent.futures as cf
-import dataclasses
-import json
 import math
 import multiprocessing as mp
 import signal
@@ -119,21 +117,10 @@ def open_loop_rms(sc: Scenario, seeds: Iterable[int], duration_s: float = DURATI
 # --------------------------------------------------------------------------------------------
 # the linearised loop
 
-_PLANTS: dict[str, object] = {}
-
-
 def linear_loop(sc: Scenario):
-    """The linearised tuner loop of ``sc`` (``loop_analysis.tuner_loop``); the piezo path of a
-    plant is built once per process."""
-    key = json.dumps([dataclasses.asdict(sc.plant), sc.tuner.rate_divider], sort_keys=True,
-                     default=str)
-    plant = _PLANTS.get(key)
-    loop = tuner_loop(sc, plant=plant)
-    if plant is None:
-        if len(_PLANTS) > 32:
-            _PLANTS.clear()
-        _PLANTS[key] = loop.plant
-    return loop
+    """The linearised tuner loop of ``sc`` (``loop_analysis.tuner_loop``; its piezo path is
+    built once per process and plant: ``loop_analysis.tuner.tuner_plant``)."""
+    return tuner_loop(sc)
 
 
 def loop_margins(sc: Scenario, min_gain_margin_db: float | None = None) -> dict[str, float]:
