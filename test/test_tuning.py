@@ -61,9 +61,9 @@ def test_max_extensions_leaves_the_axis_at_its_edge():
 @pytest.mark.slow
 def test_the_paper_tuner_pi_sets_the_gain_margin_floor():
     from virtual_cavity.analysis import loop_analysis as la
-    from virtual_cavity.paper.specs import paper_scenario
+    from virtual_cavity.paper.specs import IDEAL_MEASUREMENT
     from virtual_cavity.sim.config import load_scenario
-    ideal = la.tuner_loop(paper_scenario(1)).margins()
+    ideal = la.tuner_loop(load_scenario(1, IDEAL_MEASUREMENT)).margins()
     assert abs(ideal['gain_margin_db_scan'] - tu.MIN_GAIN_MARGIN_DB) < 0.01
     chain = la.tuner_loop(load_scenario(1)).margins()
     assert tu.admits(chain)[0], chain
