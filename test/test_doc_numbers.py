@@ -259,7 +259,7 @@ def test_quench_scenario_times_as_run():
                    r'\*\*detected (\d+) us after the onset') == (
         f'{p.quench.field_mv_m:g}', f'{t_cross:.3f}', f'{t_sp:.3f}', f"{q['onset_s']:.3f}",
         f"{q['drive_off_s']:.5f}", f"{q['detection_time_s'] * 1e6:.0f}")
-    rf = json.loads((ROOT / 'docs/rf_effects/rf_effects.json').read_text())['quench']
+    rf = json.loads((ROOT / 'docs/rf_effects/rf_effects.json').read_text())['figure_runs']['quench']
     assert rf['onset_s'] == pytest.approx(q['onset_s'], abs=1e-12)
     assert rf['drive_off_s'] == pytest.approx(q['drive_off_s'], abs=1e-12)
 
@@ -272,41 +272,53 @@ def _beam_rows() -> dict:
     return rows
 
 
+def _pm(text: str) -> float:
+    """The mean of a ``mean +- sd`` cell part."""
+    return float(text.split('+-')[0])
+
+
 def _peaks(cell: str) -> tuple[float, float, float]:
-    m = re.fullmatch(r'([\d.e-]+) / ([\d.]+) deg, ([\d.]+) ms', cell.strip())
+    """(amplitude peak, phase peak [deg], recovery [ms]) means of a cell
+    ``A +- a / P +- p deg, T +- t ms``."""
+    m = re.fullmatch(r'(.+) / (.+) deg, (.+) ms', cell.strip())
     assert m, cell
-    return float(m[1]), float(m[2]), float(m[3])
+    return _pm(m.group(1)), _pm(m.group(2)), _pm(m.group(3))
+
+
+def _seed_mean(rows, alg: str, key: str) -> float:
+    return float(np.mean([r[key] for r in rows if r['alg'] == alg]))
 
 
 def test_beam_table_is_rf_effects_json():
-    """The peaks, recovery times and forward powers of docs/model.md "Beam loading" are those
-    of docs/rf_effects/rf_effects.json (python -m virtual_cavity.analysis.rf_effects)."""
-    rf = json.loads((ROOT / 'docs/rf_effects/rf_effects.json').read_text())['beam']
+    """The peaks and recovery times of docs/model.md "Beam loading" (means over the seeds) are
+    those of docs/rf_effects/rf_effects.json (python -m virtual_cavity.analysis.rf_effects), to
+    the digits the table shows; its forward powers are those of the seed-1 figure run."""
+    doc = json.loads((ROOT / 'docs/rf_effects/rf_effects.json').read_text())
+    rows = doc['seeds']['rows']
     for alg, (on, off, _) in _beam_rows().items():
-        for cell, got in ((on, rf[alg]['on']), (off, rf[alg]['off'])):
-            assert _peaks(cell) == (float(f"{got['amplitude_peak']:.1e}"),
-                                    round(got['phase_peak_deg'], 3),
-                                    round(got['back_within_1e-4_s'] * 1e3, 2)), (alg, cell)
-    fw = {alg: rf[alg]['forward_w'] for alg in ('adrc', 'pi')}
-    for key in ('before', 'with beam'):
-        assert f"{fw['adrc'][key]:.0f}" == f"{fw['pi'][key]:.0f}", key
-    assert _quoted('docs/model.md', r'Forward power (\d+) W before, (\d+) W with the beam, (\d+) W '
-                   r'\(ADRC\) / (\d+) W \(PI\) after') == (
-        f"{fw['adrc']['before']:.0f}", f"{fw['adrc']['with beam']:.0f}",
-        f"{fw['adrc']['after']:.0f}", f"{fw['pi']['after']:.0f}")
+        for cell, edge in ((on, 'on'), (off, 'off')):
+            amp, ph, back_ms = _peaks(cell)
+            assert amp == pytest.approx(_seed_mean(rows, alg, f'{edge}.amplitude_peak'), rel=2e-4)
+            assert ph == pytest.approx(_seed_mean(rows, alg, f'{edge}.phase_peak_deg'), abs=6e-4)
+            assert back_ms == pytest.approx(
+                1e3 * _seed_mean(rows, alg, f'{edge}.back_within_1e-4_s'), abs=6e-4)
+    rf = doc['figure_runs']['beam']
+    quoted = _quoted('docs/model.md', r'Forward power (\d+) W\s+before, (\d+) W with the beam, '
+                     r'(\d+) W at the end of the run \(both controllers')
+    for text, key in zip(quoted, ('before', 'with beam', 'after')):
+        for alg in ('adrc', 'pi'):
+            assert float(text) == pytest.approx(_seed_mean(rows, alg, f'forward_w.{key}'), abs=1.0)
     assert _quoted('docs/model.md', r'The ADRC\'s extended state steps by (\d\.\d\d) x the beam '
                    r'forcing') == (f"{rf['adrc']['f_hat_step_per_forcing'][0]:.2f}",)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize('alg', ['adrc', 'pi'])
-def test_beam_table_rms_as_run(alg):
-    """The amplitude / phase RMS column (t >= run.settle_s) of the beam table, from a run."""
-    sc = load_scenario('scenario_beam', {'llrf_node.algorithm': alg})
-    r = run_inprocess(sc)
-    assert r.status == 'completed'
-    m = mx.compute(r.series, sc.llrf.setpoint_v, sc.llrf.setpoint_phase_deg, sc.run.settle_s)
+def test_beam_table_rms_is_rf_effects_json(alg):
+    """The amplitude / phase RMS column (t >= run.settle_s) of the beam table: the means over
+    the seeds of docs/rf_effects/rf_effects.json, to the digits shown."""
+    rows = json.loads((ROOT / 'docs/rf_effects/rf_effects.json').read_text())['seeds']['rows']
     rms = _beam_rows()[alg][2].strip()
-    a, ph = re.fullmatch(r'([\d.e-]+) / ([\d.]+) deg', rms).groups()
-    assert float(a) == float(f"{m['amplitude_error_rel_rms']:.1e}")
-    assert ph == f"{m['phase_error_deg_rms']:.4f}"
+    a, ph = re.fullmatch(r'([\d.e-]+) / (.+) deg', rms).groups()
+    assert float(a) == pytest.approx(_seed_mean(rows, alg, 'rms.amplitude'), rel=3e-3)
+    assert _pm(ph) == pytest.approx(_seed_mean(rows, alg, 'rms.phase_deg'), abs=6e-5)
