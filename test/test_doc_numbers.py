@@ -28,7 +28,6 @@ import pytest
 from scipy.optimize import brentq
 
 from llrf_controller.setpoint import Setpoint
-from virtual_cavity.analysis import metrics as mx
 from virtual_cavity.model import cavity as cav
 from virtual_cavity.model.amplifier import Amplifier, saturate
 from virtual_cavity.model.beam import Beam
