@@ -26,7 +26,9 @@ def _stop(ext) -> None:
 
 def test_vcav_run_external_llrf_with_the_example_controller(tmp_path):
     env = dict(os.environ, ROS_DOMAIN_ID='61', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    ext = subprocess.Popen([sys.executable, str(REPO / 'examples' / 'external_llrf_controller.py')],
+    # a step (setpoint_ramp_s 0): the 20 ms run checks the example's PI holds the field
+    ext = subprocess.Popen([sys.executable, str(REPO / 'examples' / 'external_llrf_controller.py'),
+                            '--ros-args', '-p', 'setpoint_ramp_s:=0.0'],
                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         out = tmp_path / 'run'
