@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 from virtual_cavity.paper import rules as RL
-from virtual_cavity.paper.stats import mean_interval, over_seeds, paired_difference, side
+from virtual_cavity.paper.rules import side
+from virtual_cavity.paper.stats import mean_interval, over_seeds, paired_difference
 from virtual_cavity.paper.verdicts import CLAIMS, render
 
 DOC = Path(__file__).resolve().parent.parent / 'docs' / 'reproduction'

@@ -223,7 +223,13 @@ def paired_difference(a: Sequence[float], b: Sequence[float],
         raise ValueError(f'paired_difference: two sequences of the same seeds, at least 2 '
                          f'(got {len(a)} and {len(b)})')
     d = np.asarray(a, float) - np.asarray(b, float)
-    sd = float(d.std(ddof=1))
-    t = float(stats.t.ppf(0.5 + confidence / 2.0, d.size - 1))
-    return PairedDifference(int(d.size), float(d.mean()), sd, t * sd / math.sqrt(d.size),
-                            confidence)
+    return PairedDifference(int(d.size), float(d.mean()), float(d.std(ddof=1)),
+                            t_half_width(d, confidence), confidence)
+
+
+def t_half_width(values: Sequence[float], confidence: float = CONFIDENCE) -> float:
+    """The half width of the ``confidence`` interval of the mean of ``values`` (at least
+    two): ``t(1 - (1 - confidence) / 2, n - 1) sd / sqrt(n)``, Student's t, sd with n - 1."""
+    v = np.asarray(values, float)
+    t = float(stats.t.ppf(0.5 + confidence / 2.0, v.size - 1))
+    return t * float(v.std(ddof=1)) / math.sqrt(v.size)

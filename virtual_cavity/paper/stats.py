@@ -4,8 +4,9 @@ paired difference with its 95 % confidence interval (Student's t over the seeds)
 A figure over seeds is a dict ``{'mean', 'sd', 'n'}`` (:func:`over_seeds`); a difference is
 ``{'mean', 'lo', 'hi', 'n'}`` (:func:`paired_difference`), the interval of the mean of the
 per-seed differences ``a_i - b_i`` (same seed: the same microphonics and noise, so the pairing
-removes the realisation's share of the spread).  :func:`side` says on which side of zero the
-interval lies; a verdict that rests on an interval containing zero says so.
+removes the realisation's share of the spread).  The half width is
+:func:`virtual_cavity.analysis.tuning.t_half_width`, the studies' formula; where an interval
+lies against a threshold is :func:`virtual_cavity.paper.rules.side`.
 """
 from __future__ import annotations
 
@@ -13,10 +14,10 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import stats as st
+from virtual_cavity.analysis.tuning import CONFIDENCE, t_half_width
 
-#: the confidence level of every interval
-LEVEL = 0.95
+#: the confidence level of every interval (the tuning rule's: analysis.tuning.CONFIDENCE)
+LEVEL = CONFIDENCE
 
 
 def over_seeds(xs: Sequence[float]) -> dict[str, float]:
@@ -37,7 +38,7 @@ def mean_interval(xs: Sequence[float], level: float = LEVEL) -> dict[str, float]
     m = float(np.mean(a)) if n else math.nan
     if n < 2:
         return {'mean': m, 'lo': math.nan, 'hi': math.nan, 'n': n}
-    h = float(st.t.ppf(0.5 + level / 2, n - 1) * np.std(a, ddof=1) / math.sqrt(n))
+    h = t_half_width(a, level)
     return {'mean': m, 'lo': m - h, 'hi': m + h, 'n': n}
 
 
@@ -49,12 +50,3 @@ def paired_difference(a: Sequence[float], b: Sequence[float],
         raise ValueError(f'paired_difference: {a.size} values against {b.size}')
     return mean_interval(a - b, level)
 
-
-def side(ci: dict[str, float]) -> str:
-    """'above' when the interval lies above zero, 'below' when below, 'inside' when it contains
-    zero (or is NaN)."""
-    if ci['lo'] > 0:
-        return 'above'
-    if ci['hi'] < 0:
-        return 'below'
-    return 'inside'
