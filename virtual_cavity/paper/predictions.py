@@ -5,10 +5,8 @@ of the paper's open points and the collocated variant of the PI tuner loop.
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import math
-import multiprocessing
 
 import numpy as np
 
@@ -18,6 +16,7 @@ from virtual_cavity.analysis import loop_analysis as la
 from virtual_cavity.analysis import tuning
 from virtual_cavity.analysis.calibrate import design_crossover_of
 from virtual_cavity.model.mechanics import Mechanics
+from virtual_cavity.paper.runs import spawn_pool
 from virtual_cavity.paper.specs import (ADRC_BOUNDS_HZ, ADRC_FO_HZ, ADRC_KC_HZ, NO_DELAY, TWO_PI,
                                         RunSpec, load_spec, paper_scenario, rf_adrc_overrides)
 from virtual_cavity.sim.engine import open_loop_variant
@@ -118,8 +117,7 @@ def tunings(jobs: int = 1) -> dict[str, object]:
     names = LINEAR_TASKS
     if jobs <= 1:
         return {n: _tuning(n) for n in names}
-    ctx = multiprocessing.get_context('spawn')
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
+    with spawn_pool(jobs) as ex:
         return dict(zip(names, ex.map(_tuning, names)))
 
 

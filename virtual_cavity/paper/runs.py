@@ -137,6 +137,12 @@ def stability_figures(t, det, piezo_v, enable_s: float) -> dict[str, float]:
             'growth_per_s': envelope_growth_per_s(t, det, enable_s)}
 
 
+def spawn_pool(jobs: int) -> cf.ProcessPoolExecutor:
+    """A pool of ``jobs`` worker processes, each a fresh interpreter (spawned: no state shared
+    with the parent's numpy/BLAS threads); the paper's runs and its tunings use it."""
+    return cf.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context('spawn'))
+
+
 def run_all(specs: Sequence[RunSpec], jobs: int, progress: bool = False) -> dict[str, dict]:
     """Run every spec (in-process ones in a process pool of ``jobs`` workers, distributed ones
     one by one); a line per run (INFO, or above the bar on a terminal); ``progress``: the runs
@@ -160,9 +166,7 @@ def run_all(specs: Sequence[RunSpec], jobs: int, progress: bool = False) -> dict
     # longest first keeps both workers busy to the end
     pool_specs.sort(key=lambda s: -s.duration_s)
     if jobs > 1 and len(pool_specs) > 1:
-        # fresh interpreters (no state shared with the parent's numpy/BLAS threads)
-        ctx = multiprocessing.get_context('spawn')
-        with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
+        with spawn_pool(jobs) as ex:
             futs = [ex.submit(execute, s) for s in pool_specs]
             for fut in cf.as_completed(futs):
                 done(fut.result())
