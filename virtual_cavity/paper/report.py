@@ -13,7 +13,7 @@ from string import Template
 import numpy as np
 
 from virtual_cavity.analysis import tuning
-from virtual_cavity.paper.formatting import fmt
+from virtual_cavity.paper.formatting import fmt, mean_sd
 from virtual_cavity.paper.rules import TAXONOMY
 from virtual_cavity.paper.specs import INJ_SEED, SETTLE_S, config_of
 from virtual_cavity.paper.verdicts import CLAIMS
@@ -70,7 +70,8 @@ def ms(stat, spec: str = '{:.3f}') -> str:
     """A figure over seeds as ``mean +- sd``; n/a when absent."""
     if not stat:
         return 'n/a'
-    return f"{fmt(stat['mean'], spec)} +- {fmt(stat['sd'], spec.replace('+', ''))}"
+    sd_spec = spec.replace('+', '')     # a signed mean, an unsigned sd
+    return mean_sd(stat, lambda x: fmt(x, spec), lambda x: fmt(x, sd_spec))
 
 
 def scenario_rows(A) -> str:

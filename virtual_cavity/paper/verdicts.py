@@ -11,6 +11,7 @@ import string
 from collections.abc import Mapping
 
 from virtual_cavity.paper import rules as RL
+from virtual_cavity.paper.formatting import mean_sd
 from virtual_cavity.paper.specs import FAST_FO_HZ, FAST_KC_HZ, PAPER_SUPPRESSION, START_S
 from virtual_cavity.paper.stats import mean_interval, over_seeds, paired_difference
 
@@ -42,8 +43,7 @@ class _Figures(string.Formatter):
                     f"[{self.format_field(value['lo'], format_spec)}, "
                     f"{self.format_field(value['hi'], format_spec)}]")
         if isinstance(value, Mapping) and 'sd' in value:
-            return (f"{self.format_field(value['mean'], format_spec)} +- "
-                    f"{self.format_field(value['sd'], format_spec)}")
+            return mean_sd(value, lambda x: self.format_field(x, format_spec))
         if isinstance(value, bool):
             return 'yes' if value else 'no'
         if value is None or (isinstance(value, (float, str)) and str(value) in ('nan', 'None')):
