@@ -7,10 +7,11 @@ them.  The pages are read statically (griffe), so the ROS 2 adapters need no rcl
 """
 from __future__ import annotations
 
-import argparse
 import pkgutil
 import sys
 from pathlib import Path
+
+from virtual_cavity import docblock
 
 ROOT = Path(__file__).resolve().parents[1]
 API_DIR = ROOT / 'docs' / 'api'
@@ -61,22 +62,23 @@ def page_path(package: str) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     """``--write``: rewrite the pages (and remove pages of packages no longer listed)."""
-    p = argparse.ArgumentParser(prog='python -m virtual_cavity.api_pages',
-                                description=__doc__.splitlines()[0])
-    p.add_argument('--write', action='store_true', help=f'rewrite the pages in {API_DIR}')
-    args = p.parse_args(argv)
-    if not args.write:
-        for pkg in PACKAGES:
-            print(page_path(pkg).relative_to(ROOT), len(modules(pkg)), 'modules')
-        return 0
+    return docblock.show_or_write(argv, 'python -m virtual_cavity.api_pages',
+                                  __doc__.splitlines()[0], f'rewrite the pages in {API_DIR}',
+                                  _show, _write)
+
+
+def _show() -> None:
+    for pkg in PACKAGES:
+        print(page_path(pkg).relative_to(ROOT), len(modules(pkg)), 'modules')
+
+
+def _write() -> None:
     API_DIR.mkdir(parents=True, exist_ok=True)
     for old in API_DIR.glob('*.md'):
         if old.stem not in PACKAGES:
             old.unlink()
     for pkg in PACKAGES:
         page_path(pkg).write_text(page(pkg))
-    return 0
-
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -1,9 +1,12 @@
 """A generated block of a documentation file: the text between a begin and an end line, which a
 generator rewrites and a test compares (:func:`current`, :func:`rewrite`).  The topic table
 (:mod:`virtual_cavity.lockstep.topic_table`) and the README's verdicts of the reproduction
-(:mod:`virtual_cavity.paper.summary_table`) are such blocks."""
+(:mod:`virtual_cavity.paper.summary_table`) are such blocks; :func:`show_or_write` is the command
+line of a generator (the API pages' too, :mod:`virtual_cavity.api_pages`)."""
 from __future__ import annotations
 
+import argparse
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 
@@ -34,3 +37,14 @@ def rewrite(path: str | Path, begin: str, end: str, block: str, what: str) -> bo
     if new != text:
         path.write_text(new)
     return new != text
+
+
+def show_or_write(argv: Sequence[str] | None, prog: str, description: str, write_help: str,
+                  show: Callable[[], None], write: Callable[[], None]) -> int:
+    """The command line of a generator: ``show()`` (print what it generates) without arguments,
+    ``write()`` (rewrite its files) with ``--write``; returns the exit code (0)."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument('--write', action='store_true', help=write_help)
+    args = p.parse_args(argv)
+    (write if args.write else show)()
+    return 0

@@ -7,7 +7,6 @@
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -42,17 +41,14 @@ def current(text: str) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     """Print the table, or ``--write`` it into the README."""
-    p = argparse.ArgumentParser(prog='python -m virtual_cavity.paper.summary_table',
-                                description=__doc__.splitlines()[0])
-    p.add_argument('--write', action='store_true', help=f'rewrite the table in {COPY.name}')
-    args = p.parse_args(argv)
-    if not args.write:
-        print(block())
-        return 0
+    return docblock.show_or_write(argv, 'python -m virtual_cavity.paper.summary_table',
+                                  __doc__.splitlines()[0], f'rewrite the table in {COPY.name}',
+                                  lambda: print(block()), _write)
+
+
+def _write() -> None:
     changed = docblock.rewrite(COPY, BEGIN, END, block(), 'verdicts table')
     print(f'{COPY}: {"rewritten" if changed else "unchanged"}', file=sys.stderr)
-    return 0
-
 
 if __name__ == '__main__':
     sys.exit(main())
