@@ -23,7 +23,7 @@ from geometry_msgs.msg import Vector3Stamped
 import llrf_controller.node
 import tuner_controller.node
 from virtual_cavity.ros import qos as Q
-from virtual_cavity.ros.common_node import run_main
+from virtual_cavity.ros.node_process import run_main
 
 #: the production node module of each role
 PRODUCTION = {'llrf': llrf_controller.node, 'tuner': tuner_controller.node}

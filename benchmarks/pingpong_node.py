@@ -1,6 +1,6 @@
 """The benchmark's cavity node: the lockstep run with bare ping/pong round-trip baselines.
 
-``python -m benchmarks.pingpong_node --ros-args ...`` runs ``virtual_cavity.ros.cavity_node``'s
+``python -m benchmarks.pingpong_node --ros-args ...`` runs ``virtual_cavity.ros.cavity_master``'s
 lockstep unchanged and, in the same process and with the same controller processes, measures
 two baselines with the same message type (Vector3Stamped), QoS and waiting code as the
 lockstep, and no computation (the benchmark's controller nodes, ``benchmarks/echo_node.py``,
@@ -31,8 +31,9 @@ from geometry_msgs.msg import Vector3Stamped
 from benchmarks.echo_node import ECHO_MODULES, PING_PONG
 from virtual_cavity.paramspec import param
 from virtual_cavity.ros import qos as Q
-from virtual_cavity.ros.cavity_node import CavityNode, PlantSteps
-from virtual_cavity.ros.common_node import Waiter, run_main
+from virtual_cavity.ros.cavity_master import CavityNode, PlantSteps
+from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.ros.node_process import run_main
 from virtual_cavity.ros.time_master import TimeMasterNode
 from virtual_cavity.sim.node_params import CavityNodeParams
 from virtual_cavity.wire.cdr import Vector3StampedCodec, decode_vector3_stamped

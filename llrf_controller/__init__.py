@@ -11,18 +11,44 @@ ESO helpers are :mod:`virtual_cavity.control`, shared with the tuner loop.
 """
 from __future__ import annotations
 
+import importlib
+from typing import TYPE_CHECKING
+
 from llrf_controller.params import LlrfParams
 
 from virtual_cavity.model.params import PlantParams
 
-from .adrc import RfAdrc
-from .pi import IqPiController
-from . import quench
-from .setpoint import Setpoint
+if TYPE_CHECKING:   # at run time loaded on first use (__getattr__)
+    from .adrc import RfAdrc
+    from .pi import IqPiController
+    from . import quench
+    from .setpoint import Setpoint
+
+    RfController = IqPiController | RfAdrc
 
 __all__ = ['make_controller', 'IqPiController', 'RfAdrc', 'Setpoint', 'quench']
 
-RfController = IqPiController | RfAdrc
+#: the names of the package loaded on first use, from their submodule: importing the package
+#: (as ``python -m llrf_controller.node`` does) loads no numba kernel and no scipy, so the
+#: node is in the ROS graph before they load (docs/nodes.md)
+_LAZY = {'IqPiController': 'pi', 'RfAdrc': 'adrc', 'Setpoint': 'setpoint', 'quench': None}
+
+
+def __getattr__(name: str):
+    """A name of :data:`_LAZY` (or ``RfController``), imported from its submodule now."""
+    if name == 'RfController':
+        return __getattr__('IqPiController') | __getattr__('RfAdrc')
+    if name not in _LAZY:
+        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
+    sub = _LAZY[name]
+    module = importlib.import_module(f'{__name__}.{sub or name}')
+    value = module if sub is None else getattr(module, name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
 
 
 def make_controller(params: LlrfParams, ts_s: float, b0_per_s: float,
@@ -54,6 +80,12 @@ def make_controller(params: LlrfParams, ts_s: float, b0_per_s: float,
     ValueError
         Unknown algorithm, non-positive ``ts_s`` or (ADRC) no positive ``B0``.
     """
+    # local: the controllers' numba kernels load when a controller is built (see _LAZY)
+    from . import quench
+    from .adrc import RfAdrc
+    from .pi import IqPiController
+    from .setpoint import Setpoint
+
     if not ts_s > 0.0:
         raise ValueError(f'ts_s must be > 0, got {ts_s}')
     setpoint = Setpoint(params.setpoint_v, params.setpoint_phase_deg, params.setpoint_ramp_s,

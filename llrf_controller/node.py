@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import sys
 
-import llrf_controller
-from virtual_cavity.model.plant import b0_per_s
 from virtual_cavity.paramspec import live_used
 
 NODE_NAME = 'llrf_node'
@@ -21,6 +19,11 @@ NODE_NAME = 'llrf_node'
 
 def build(sc):
     """compute(k, probe_i, probe_q, _) -> (drive_i, drive_q, 0.0), as the in-process engine."""
+    # local: the controllers, their numba kernels and scipy load after the rclpy node is in
+    # the ROS graph (virtual_cavity.ros.node_process; docs/nodes.md)
+    import llrf_controller
+    from virtual_cavity.model.plant import b0_per_s
+
     p = sc.plant
     ctrl = llrf_controller.make_controller(sc.llrf, p.ts_s, b0_per_s(p), plant=p)
     ts_s = p.ts_s
@@ -58,11 +61,16 @@ def live_parameters(sc) -> tuple[str, ...]:
 
 def make_node():
     """The node (``virtual_cavity.ros.common_node.ControllerNode``), built from the parsed ROS
-    arguments and ready to :meth:`spin`."""
+    arguments and ready to :meth:`spin`.  Its rclpy node is created first, and is in the ROS
+    graph while the rest loads (``virtual_cavity.ros.node_process.early_node``)."""
     # local: rclpy only when the node runs (build() and --help work without ROS 2)
+    from virtual_cavity.ros.node_process import early_node
+
+    node = early_node(NODE_NAME)
+    # local: the node's machinery after its rclpy node is in the graph (docs/nodes.md)
     from virtual_cavity.ros.common_node import ControllerNode
 
-    return ControllerNode('llrf', NODE_NAME, build)
+    return ControllerNode('llrf', NODE_NAME, build, node=node)
 
 
 def _body(argv):
@@ -80,7 +88,7 @@ usage: llrf_node --ros-args --params-file FILE [-p name:=value ...]
 
 def main(args=None) -> int:
     # local: rclpy only when the node runs (build() and --help work without ROS 2)
-    from virtual_cavity.ros.common_node import run_main
+    from virtual_cavity.ros.node_process import run_main
 
     return run_main(_body, args)
 

@@ -45,7 +45,7 @@ pytest.importorskip('rclpy')
 
 from virtual_cavity.lockstep import topics as T  # noqa: E402
 from virtual_cavity.storage.bag import bag_info, read_raw_messages  # noqa: E402
-from virtual_cavity.ros.cavity_node import piezo_lead_of  # noqa: E402
+from virtual_cavity.ros.cavity_master import piezo_lead_of  # noqa: E402
 from virtual_cavity.cli import main as vcav  # noqa: E402
 from virtual_cavity.sim.config import load_scenario, write_ros_params_file  # noqa: E402
 from virtual_cavity.sim.engine import run_inprocess  # noqa: E402

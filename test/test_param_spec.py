@@ -369,17 +369,20 @@ def test_the_nodes_runtime_parameters_are_declared_once(section, name):
 
 def test_the_nodes_take_their_defaults_from_the_declarations():
     pytest.importorskip('rclpy')
-    from virtual_cavity.ros import cavity_node, common_node, player_node, recorder_node
+    from virtual_cavity.ros import (cavity_master, cavity_node, common_node, player_node,
+                                    recorder_node)
     from virtual_cavity.sim import node_params as NP
 
-    assert cavity_node.OWN_PARAMETERS == PS.defaults(NP.CavityNodeParams)
-    assert cavity_node.CavityNode.PARAMS is NP.CavityNodeParams
+    assert cavity_node.NODE_NAME == cavity_master.NODE_NAME == 'cavity_node'
+
+    assert cavity_master.OWN_PARAMETERS == PS.defaults(NP.CavityNodeParams)
+    assert cavity_master.CavityNode.PARAMS is NP.CavityNodeParams
     assert player_node.OWN_PARAMETERS == PS.defaults(NP.PlayerNodeParams)
     assert recorder_node.OWN_PARAMETERS == PS.defaults(NP.RecorderNodeParams)
     assert common_node.ControllerNode.OWN == PS.defaults(NP.ControllerNodeParams)
     # what the nodes had by hand before (an independent statement of a few)
-    assert cavity_node.OWN_PARAMETERS['controllers'] == ['llrf', 'tuner']
-    assert (cavity_node.OWN_PARAMETERS['reply_timeout_s'], cavity_node.OWN_PARAMETERS[
+    assert cavity_master.OWN_PARAMETERS['controllers'] == ['llrf', 'tuner']
+    assert (cavity_master.OWN_PARAMETERS['reply_timeout_s'], cavity_master.OWN_PARAMETERS[
         'bag_block_steps'], recorder_node.OWN_PARAMETERS['engine']) == (10.0, 2048, 'distributed')
 
 

@@ -37,7 +37,7 @@ pytest.importorskip('rclpy')
 
 from virtual_cavity.lockstep import topics as T  # noqa: E402
 from virtual_cavity.storage.bag import bag_info, read_raw_messages  # noqa: E402
-from virtual_cavity.ros.cavity_node import piezo_lead_of  # noqa: E402
+from virtual_cavity.ros.cavity_master import piezo_lead_of  # noqa: E402
 from virtual_cavity.sim.config import load_scenario  # noqa: E402
 from virtual_cavity.sim.engine import run_inprocess  # noqa: E402
 from virtual_cavity.orchestration.orchestrate import leftover_processes, run_distributed  # noqa: E402

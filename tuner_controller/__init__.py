@@ -18,28 +18,49 @@ feedforward 'kalman'), with the assumed delay and plant model of :mod:`.delaymod
 from __future__ import annotations
 
 import cmath
+import importlib
 import math
 from dataclasses import dataclass
 from collections.abc import Callable
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from tuner_controller.params import TunerParams
-from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
 from virtual_cavity.model.params import PlantParams
 
-from .adrc import TunerAdrc, resolve_b0
-from .aff import AdaptiveFeedforward, feedforward_path
-from .dadrc import TunerDelayedAdrc
-from .delaymodel import FirstOrderModel
-from .kalman import KalmanCanceller
-from .loop import OpenLoop, TunerController
-from .pi import TunerPi
-from .smith import TunerSmithPi
+if TYPE_CHECKING:   # at run time loaded on first use (__getattr__)
+    import numpy as np
+
+    from .aff import AdaptiveFeedforward, feedforward_path
+    from .adrc import TunerAdrc
+    from .dadrc import TunerDelayedAdrc
+    from .kalman import KalmanCanceller
+    from .loop import OpenLoop, TunerController
+    from .pi import TunerPi
+    from .smith import TunerSmithPi
 
 __all__ = ['TunerPlantInfo', 'tuner_plant_info', 'make_controller', 'TunerController', 'TunerPi', 'TunerAdrc',
            'TunerDelayedAdrc', 'TunerSmithPi', 'KalmanCanceller', 'OpenLoop',
            'AdaptiveFeedforward', 'feedforward_path', 'assumed_delay_s']
+
+#: the names of the package loaded on first use, from their submodule: importing the package
+#: (as ``python -m tuner_controller.node`` does) loads no numba kernel and no scipy, so the
+#: node is in the ROS graph before they load (docs/nodes.md)
+_LAZY = {'TunerController': 'loop', 'OpenLoop': 'loop', 'TunerPi': 'pi', 'TunerAdrc': 'adrc',
+         'TunerDelayedAdrc': 'dadrc', 'TunerSmithPi': 'smith', 'KalmanCanceller': 'kalman',
+         'AdaptiveFeedforward': 'aff', 'feedforward_path': 'aff'}
+
+
+def __getattr__(name: str):
+    """A name of :data:`_LAZY`, imported from its submodule now."""
+    if name not in _LAZY:
+        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
+    value = getattr(importlib.import_module(f'{__name__}.{_LAZY[name]}'), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
 
 
 @dataclass
@@ -65,6 +86,9 @@ def tuner_plant_info(p: PlantParams, rate_divider: int = 1) -> TunerPlantInfo:
     """What a model-based tuner controller knows of the plant ``p`` (its piezo path, from
     :mod:`virtual_cavity.model.mechanics`); ``rate_divider`` (the tuner runs every N plant
     samples) does not change it."""
+    # local: scipy (the mechanics) loads when a controller is built (see _LAZY)
+    from virtual_cavity.model.mechanics import piezo_frequency_response, piezo_hf_gain_hz_per_s_v
+
     return TunerPlantInfo(
         b_hf_hz_per_s_v=piezo_hf_gain_hz_per_s_v(p.piezo),
         path_response=lambda f: piezo_frequency_response(p.mechanics, p.piezo, f),
@@ -116,6 +140,16 @@ def make_controller(params: TunerParams, ts_s: float, plant_info: TunerPlantInfo
         Unknown algorithm or feedforward, ``ts_s`` not a positive multiple of
         ``plant_info.ts_plant_s``, non-positive ADRC ``b0`` or AFF path gain.
     """
+    # local: the controllers' numba kernels load when a controller is built (see _LAZY)
+    from .adrc import TunerAdrc, resolve_b0
+    from .aff import AdaptiveFeedforward, feedforward_path
+    from .dadrc import TunerDelayedAdrc
+    from .delaymodel import FirstOrderModel
+    from .kalman import KalmanCanceller
+    from .loop import OpenLoop, TunerController
+    from .pi import TunerPi
+    from .smith import TunerSmithPi
+
     if not ts_s > 0.0:
         raise ValueError(f'ts_s must be > 0, got {ts_s}')
     ts_plant = plant_info.ts_plant_s

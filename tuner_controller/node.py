@@ -13,7 +13,6 @@ import sys
 
 import tuner_controller
 from tuner_controller import tuner_plant_info
-from tuner_controller.kernels import tuner_step
 from virtual_cavity.paramspec import live_used
 
 NODE_NAME = 'tuner_node'
@@ -21,6 +20,10 @@ NODE_NAME = 'tuner_node'
 
 def build(sc):
     """compute(k, detuning_hz, _, _) -> (piezo_v, 0.0, 0.0), as the in-process engine."""
+    # local: the numba kernels load after the rclpy node is in the ROS graph
+    # (virtual_cavity.ros.node_process; docs/nodes.md)
+    from tuner_controller.kernels import tuner_step
+
     p = sc.plant
     div = sc.tuner.rate_divider
     ctrl = tuner_controller.make_controller(sc.tuner, p.ts_s * div, tuner_plant_info(p, div))
@@ -56,11 +59,16 @@ def answers(sc):
 
 def make_node():
     """The node (``virtual_cavity.ros.common_node.ControllerNode``), built from the parsed ROS
-    arguments and ready to :meth:`spin`."""
+    arguments and ready to :meth:`spin`.  Its rclpy node is created first, and is in the ROS
+    graph while the rest loads (``virtual_cavity.ros.node_process.early_node``)."""
     # local: rclpy only when the node runs (build() and --help work without ROS 2)
+    from virtual_cavity.ros.node_process import early_node
+
+    node = early_node(NODE_NAME)
+    # local: the node's machinery after its rclpy node is in the graph (docs/nodes.md)
     from virtual_cavity.ros.common_node import ControllerNode
 
-    return ControllerNode('tuner', NODE_NAME, build, answers)
+    return ControllerNode('tuner', NODE_NAME, build, answers, node=node)
 
 
 def _body(argv):
@@ -79,7 +87,7 @@ usage: tuner_node --ros-args --params-file FILE [-p name:=value ...]
 
 def main(args=None) -> int:
     # local: rclpy only when the node runs (build() and --help work without ROS 2)
-    from virtual_cavity.ros.common_node import run_main
+    from virtual_cavity.ros.node_process import run_main
 
     return run_main(_body, args)
 

@@ -1,4 +1,6 @@
-"""cavity_node: the plant as a ROS 2 node, and the time master of the lockstep.
+"""cavity_node: the plant as a ROS 2 node, and the time master of the lockstep (the process
+starts in :mod:`virtual_cavity.ros.cavity_node`, which creates the rclpy node before it imports
+this module).
 
 At step k (t_k = k * Ts, stamped as the exact integer k * Ts_ns nanoseconds) it publishes the
 plant's samples (``/cavity/probe`` first, then ``/cavity/detuning``, ``/cavity/forward``,
@@ -49,7 +51,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 from pathlib import Path
 
 from geometry_msgs.msg import Vector3Stamped
@@ -61,8 +62,9 @@ from virtual_cavity.lockstep.protocol import (LockstepError, Schedule, n_steps, 
 from virtual_cavity import paramspec as PS
 from virtual_cavity.model.mechanics import DelaySplit
 from virtual_cavity.ros import qos as Q
-from virtual_cavity.ros.common_node import Waiter, run_main, scenario_of
+from virtual_cavity.ros.common_node import Waiter, scenario_of
 from virtual_cavity.ros.master_services import MasterServices
+from virtual_cavity.ros.node_process import serve_parameters
 from virtual_cavity.ros.parameters import scenario_values
 from virtual_cavity.ros.realtime_loop import RealTimeRun
 from virtual_cavity.ros.recorder_node import RecorderSync
@@ -101,8 +103,9 @@ class CavityNode(TimeMasterNode):
     #: the declaration of the node's own runtime parameters (a subclass may extend it)
     PARAMS: type = NP.CavityNodeParams
 
-    def __init__(self):
-        super().__init__(NODE_NAME, PS.defaults(self.PARAMS))
+    def __init__(self, node=None):
+        """``node``: the rclpy node made by ``node_process.early_node`` (None: made here)."""
+        super().__init__(NODE_NAME, PS.defaults(self.PARAMS), node)
         T, own = self.T, self.own
         NodeError = self.NodeError
         why = PS.outside(self.PARAMS, own)
@@ -163,6 +166,8 @@ class CavityNode(TimeMasterNode):
         # every parameter declared with its descriptor (a set is refused: the plant and the run
         # are built from them), the parameter services served from the waits of the lockstep,
         # other nodes' parameter changes and events recorded into the bag
+        if node is not None:   # the services MasterServices serves (created by rclpy otherwise)
+            serve_parameters(n)
         self.services = MasterServices(n, NODE_NAME, {**scenario_values(sc, '/**'), **own},
                                        own, self.bag, self.ts_ns, NodeError,
                                        own_info=PI.table(self.PARAMS))
@@ -518,28 +523,3 @@ class PlantSteps:
                 f'{summary["wall_s"]:.3f} s ({summary["steps_per_s"]:.0f} steps/s); '
                 f'{self.master.tracker.rejected_total()} answers rejected'
                 + (f'; {pacer.overruns} pacing overruns' if pacer.enabled else ''))
-
-
-def _body(argv):
-    """cavity_node: the virtual cavity (plant) and lockstep time master (ROS 2 node).
-
-usage: cavity_node --ros-args --params-file FILE [-p name:=value ...]
-
-  publishes /cavity/probe, /cavity/forward, /cavity/reflected, /cavity/detuning,
-  /cavity/detuning_parts (Vector3Stamped, stamp t_k = k Ts), /clock, /cavity/status;
-  waits at every step for /llrf/drive (and /tuner/piezo every tuner_rate_divider steps)
-  stamped t_k, then advances the plant.
-  parameters: the shared section (/**) of a scenario file (plant, run.duration_s, run.seed)
-  and runtime ones: controllers, tuner_rate_divider, reply_timeout_s, discovery_timeout_s,
-  resend_s, clock_every, real_time_factor, check_every, out_dir,
-  linger_s (see the module docstring of virtual_cavity.ros.cavity_node).
-"""
-    return CavityNode().run()
-
-
-def main(args=None) -> int:
-    return run_main(_body, args)
-
-
-if __name__ == '__main__':
-    sys.exit(main())

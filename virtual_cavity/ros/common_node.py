@@ -11,16 +11,13 @@ applied (the live ones) or refused with the reason (:mod:`virtual_cavity.ros.par
 from __future__ import annotations
 
 import array
-import faulthandler
 import functools
 import gc
 import json
-import sys
 import time
 from typing import Any
 from collections.abc import Callable, Mapping
 
-import rclpy
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -29,10 +26,11 @@ from rclpy.signals import SignalHandlerGuardCondition
 from std_msgs.msg import String
 
 from virtual_cavity import paramspec as PS
-from virtual_cavity.threads import fifo_threads, keep_off_realtime_cpu, single_thread_blas
+from virtual_cavity.threads import fifo_threads, keep_off_realtime_cpu
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import AnswerCache, ts_ns_of
 from virtual_cavity.ros import qos as Q
+from virtual_cavity.ros.node_process import NodeError, after_imports, own_node, serve_parameters
 from virtual_cavity.ros.parameters import SetGuard, declare_all, scenario_values
 from virtual_cavity.ros.rclpy_private import wait_set
 from virtual_cavity.sim import node_params as NP
@@ -41,14 +39,6 @@ from virtual_cavity.sim import param_info as PI
 from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
 from virtual_cavity.wire.cdr import Vector3StampedCodec
 from virtual_cavity.wire.cdr import decode_vector3_stamped as decode_v3s
-
-#: exit code of a node that stops on an error (bad parameters, timeout, lost peer)
-EXIT_ERROR = 2
-
-
-class NodeError(RuntimeError):
-    """A node cannot go on; the message says why (printed, exit code EXIT_ERROR)."""
-
 
 def plain(value: Any) -> Any:
     """ROS parameter value -> plain python (arrays become lists)."""
@@ -180,12 +170,6 @@ class Waiter:
         return []
 
 
-#: nodes to destroy when the process ends (see run_main)
-_OWNED_NODES: list = []
-#: the DDS teardown of a process must end within this time, else the process exits (code 1)
-CLEANUP_TIMEOUT_S = 5.0
-
-
 def missing_lockstep_peers(roles, pubs, reply_subs) -> list:
     """What a time master still misses of its controllers: for each role a subscriber on its
     input topic and a publisher on its reply topic (``reply_subs[0]`` llrf, ``[1]`` tuner)."""
@@ -197,62 +181,6 @@ def missing_lockstep_peers(roles, pubs, reply_subs) -> list:
         if reply_subs[0 if role == 'llrf' else 1].get_publisher_count() < 1:
             missing.append(f'no publisher on {out_topic} ({node_name})')
     return missing
-
-
-def own_node(node: Node) -> Node:
-    """Register ``node`` to be destroyed by :func:`run_main` at the end of the process."""
-    _OWNED_NODES.append(node)
-    return node
-
-
-#: the end of every node's --help: ros2cli's number parsing (a YAML 1.1 float needs a dot)
-PARAM_SET_HELP = (
-    'ros2 param set: ros2cli reads the value as YAML, where 1e-6 is a string; write 1.0e-6\n'
-    'for a double (the node takes a string that reads as a number for a double parameter,\n'
-    'with a warning; rclpy itself would refuse it: "Wrong parameter type")')
-
-
-def run_main(factory: Callable[[list | None], int], args=None) -> int:
-    """Run a node's body with rclpy set up and torn down; map errors to exit codes.
-
-    The teardown (destroying the nodes, shutting rclpy down) runs under a C-level watchdog
-    (``faulthandler``, independent of the GIL): Fast DDS 2.14 can livelock in
-    ``DomainParticipant::set_listener`` while destroying a participant at the moment a remote
-    participant leaves (seen here as a node spinning at 100 % CPU after its run); the watchdog
-    then prints the stack and ends the process with exit code 1 after CLEANUP_TIMEOUT_S.
-    """
-    argv = sys.argv if args is None else args
-    if any(a in ('-h', '--help') for a in argv[1:]) and '--ros-args' not in argv[1:2]:
-        print(factory.__doc__ or '')
-        print(PARAM_SET_HELP)
-        return 0
-    single_thread_blas()  # the per-step algebra is tiny: one BLAS thread
-    rclpy.init(args=argv)
-    code = EXIT_ERROR
-    try:
-        code = factory(argv)
-    except NodeError as e:
-        print(f'error: {e}', file=sys.stderr, flush=True)
-        code = EXIT_ERROR
-    except (KeyboardInterrupt, ExternalShutdownException):
-        code = 130
-    finally:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        faulthandler.dump_traceback_later(CLEANUP_TIMEOUT_S, exit=True)
-        try:
-            while _OWNED_NODES:
-                try:
-                    _OWNED_NODES.pop().destroy_node()
-                except Exception:  # noqa: BLE001 - context already shut down by a signal
-                    pass
-            try:
-                rclpy.try_shutdown()
-            except Exception:  # noqa: BLE001 - already shut down by a signal
-                pass
-        finally:
-            faulthandler.cancel_dump_traceback_later()
-    return code
 
 
 def scenario_of(node: Node, params: Mapping[str, Any], section: str):
@@ -275,6 +203,12 @@ class ControllerNode:
     ``/cavity/status``, or when
     no sample arrived for ``idle_timeout_s`` (after the first one) or ``start_timeout_s``
     (before it; 0 = wait forever).
+
+    ``node``: an rclpy node made by :func:`virtual_cavity.ros.node_process.early_node` before
+    the controller package was imported (the node is then in the ROS graph while ``build``
+    loads the kernels); its parameter services start at the end of ``__init__``, after its
+    parameters are declared and its subscriptions and publishers exist.  Without it, the node
+    is created here.
     """
 
     #: the node's own runtime parameters and their defaults (their declaration:
@@ -283,10 +217,14 @@ class ControllerNode:
 
     def __init__(self, role: str, node_name: str,
                  build: Callable[[Any], Callable[[int, float, float, float], tuple[float, float, float]]],
-                 answers: Callable[[Any], Callable[[int], bool]] | None = None):
+                 answers: Callable[[Any], Callable[[int], bool]] | None = None,
+                 node: Node | None = None):
         self.role = role
         in_topic, out_topic, _ = T.ROLES[role]
-        self.node = own_node(Node(node_name, automatically_declare_parameters_from_overrides=True))
+        #: the rclpy node: ``node`` when given (made by node_process.early_node before the
+        #: imports, its parameter services started here once every parameter is declared)
+        self.node = node if node is not None else own_node(
+            Node(node_name, automatically_declare_parameters_from_overrides=True))
         own, rest = take_own_parameters(self.node, self.OWN)
         why = PS.outside(NP.ControllerNodeParams, own)
         if why:
@@ -307,6 +245,7 @@ class ControllerNode:
         except ValueError as e:
             raise NodeError(str(e)) from None
         self.compute = build(self.scenario)
+        after_imports()        # build() loaded the kernels, numpy and scipy: one BLAS thread
         self.answers = answers(self.scenario) if answers is not None else None
         self.node_name = node_name
         #: (scenario, {name: (old, new)}) of an accepted ``ros2 param set``, applied before the
@@ -342,6 +281,8 @@ class ControllerNode:
         self.events = getattr(self.compute, 'events', None)
         self.events_pub = self.node.create_publisher(String, T.EVENTS[role], Q.status_qos())
         self.String = String
+        if node is not None:   # every parameter declared: ros2 param may ask from now on
+            serve_parameters(self.node)
         self.node.get_logger().info(
             f'{role} controller ready: {in_topic} -> {out_topic}, scenario {self.scenario.name!r}')
 

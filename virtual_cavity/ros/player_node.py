@@ -35,7 +35,8 @@ from virtual_cavity import paramspec as PS
 from virtual_cavity.lockstep.master import LockstepMaster
 from virtual_cavity.lockstep.protocol import LockstepError, Schedule, parse_roles
 from virtual_cavity.ros import qos as Q
-from virtual_cavity.ros.common_node import Waiter, run_main
+from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.ros.node_process import run_main
 from virtual_cavity.ros.master_services import MasterServices
 from virtual_cavity.ros.recorder_node import RecorderSync
 from virtual_cavity.ros.time_master import TimeMasterNode

@@ -446,7 +446,7 @@ class LiveView:
 
 
 class RealTimeRun:
-    """The real-time loop of a :class:`virtual_cavity.ros.cavity_node.CavityNode` (its node,
+    """The real-time loop of a :class:`virtual_cavity.ros.cavity_master.CavityNode` (its node,
     publishers, tuner subscription, parameters and bag).
 
     :meth:`run` prepares the loop (:meth:`prepare`), runs it guarded against failures and

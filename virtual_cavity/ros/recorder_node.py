@@ -56,10 +56,10 @@ from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.protocol import LockstepError, ts_ns_of
 from virtual_cavity.lockstep.step_assembler import StepAssembler
 from virtual_cavity.ros import qos as Q
-from virtual_cavity.ros.common_node import (NodeError, Waiter, own_node, run_main,
-                                            take_own_parameters)
+from virtual_cavity.ros.common_node import NodeError, Waiter, own_node, take_own_parameters
 from virtual_cavity.ros.extra_recorder import ExtraRecording
 from virtual_cavity.ros.master_services import MasterServices
+from virtual_cavity.ros.node_process import run_main
 from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.recording import (RECORDED_TOPICS, STATIC_DETUNING_KEY, TRUTH_TOPICS,

@@ -29,9 +29,11 @@ class TimeMasterNode:
 
     NodeError = NodeError
 
-    def __init__(self, name: str, defaults):
+    def __init__(self, name: str, defaults, node: Node | None = None):
         self.T = T
-        self.node = own_node(Node(name, automatically_declare_parameters_from_overrides=True))
+        #: ``node``: made by ``node_process.early_node`` before the heavy imports (None: here)
+        self.node = node if node is not None else own_node(
+            Node(name, automatically_declare_parameters_from_overrides=True))
         self.log = self.node.get_logger()
         self.own, self.rest = take_own_parameters(self.node, defaults)
         self.status_pub = self.node.create_publisher(String, T.STATUS, Q.status_qos())
