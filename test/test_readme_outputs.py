@@ -126,6 +126,7 @@ def test_every_vcav_command_of_the_docs_parses(monkeypatch):
               '--no-lost-messages',                   # ros2 topic echo
               '--no-daemon', '--spin-time',           # ros2 node list
               '--delays-us',                          # python -m ...analysis.tuner_study
+              '--trees', '--kinds', '--rounds',       # benchmarks/node_discovery_time.py
               '--write'}                              # the generators (summary_table)
     unknown = set(re.findall(r'(?<![\w-])--[a-z][a-z0-9-]*', text)) - _options(_parser()) - others
     assert not unknown, f'{PAGES} name options vcav does not have: {sorted(unknown)}'
