@@ -195,7 +195,7 @@ def test_tuner_study_figure_from_its_results(tmp_path, saved):
 
     d = _docs_json('tuner_study/tuner_study.json')
     res = results_from_json(d)
-    ol = d['meta']['open_loop_rms_hz']
+    ol = d['meta']['open_loop_sd_hz']
     figure(res, d['meta']['delays_us'], tmp_path / 'rms_vs_delay.png', ol,
            d['meta']['duration_s'], len(d['meta']['scoring_seeds']))
     fig = saved['rms_vs_delay.png']

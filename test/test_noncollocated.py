@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from virtual_cavity.analysis import seeded as SD
 from virtual_cavity.analysis import noncollocated as NC
 from virtual_cavity.analysis import tuner_study as TS
 from virtual_cavity.analysis import tuning as tu
@@ -78,10 +79,11 @@ def test_differences_to_the_models_pattern_are_paired_by_seed(pats):
     b = a - 0.05 + 0.01 * rng.standard_normal(10)
 
     def runs(v):
-        rows = [{'seed': s, 'stable': True, 'status': 'completed', 'detuning_rms_hz': x}
-                for s, x in zip(range(1, 11), v)]
+        rows = [{'seed': s, 'stable': True, 'status': 'completed', 'detuning_sd_hz': x,
+                 'detuning_rms_hz': float(np.hypot(x, 1.72))} for s, x in zip(range(1, 11), v)]
         return rows[::-1]                                         # any order: paired by seed
     d = NC.differences(pats, {'pi': {own: runs(a), other: runs(b)}})['pi'][other]
     assert d == tu.paired_difference(b, a) and d.resolved and d.mean < 0
     s = NC.summary(runs(a))
-    assert s['detuning_rms_hz'] == pytest.approx(tu.mean_sd(a))
+    assert s[SD.SCORE] == pytest.approx(tu.mean_sd(a))
+    assert s['detuning_rms_hz'] == pytest.approx(tu.mean_sd(np.hypot(a, 1.72)))

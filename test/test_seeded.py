@@ -30,6 +30,8 @@ def test_a_runs_row_is_its_series_over_the_window():
     assert row['status'] == 'completed' and row['stable'] and row['seed'] == 7
     assert row['detuning_rms_hz'] == pytest.approx(math.sqrt(np.mean(det ** 2)), rel=1e-9)
     assert row['detuning_mean_hz'] == pytest.approx(np.mean(det), rel=1e-9)
+    assert row[SD.SCORE] == pytest.approx(np.std(det), rel=1e-7)     # the score: sd, not RMS
+    assert abs(np.mean(det)) > 0.2 * np.std(det)                   # and here they differ
     assert row['detuning_peak_hz'] == pytest.approx(np.max(np.abs(det)), rel=1e-12)
     again = SD.run_seed(sc, 7, DURATION_S, SETTLE_S)
     other = SD.run_seed(sc, 8, DURATION_S, SETTLE_S)
@@ -75,9 +77,12 @@ def test_the_evaluator_runs_only_admissible_points_and_scores_their_mean():
     bad = ev({'tuner_node.kp': 0.8, 'tuner_node.ki': 20.0})
     assert not bad['admissible'] and 'train_rms_hz' not in bad and math.isnan(bad['score'])
     good = ev({'tuner_node.kp': 0.55, 'tuner_node.ki': 20.0})
-    rms = [SD.run_seed(base, s, DURATION_S, SETTLE_S)['detuning_rms_hz'] for s in (101, 102)]
-    assert good['admissible'] and good['train_rms_hz'] == rms
-    assert good['score'] == pytest.approx(np.mean(rms), rel=1e-15)
+    rows = [SD.run_seed(base, s, DURATION_S, SETTLE_S) for s in (101, 102)]
+    rms = [r['detuning_rms_hz'] for r in rows]
+    sds = [r[SD.SCORE] for r in rows]
+    assert good['admissible'] and good['train_rms_hz'] == rms and good['train_sd_hz'] == sds
+    assert good['score'] == pytest.approx(np.mean(sds), rel=1e-15)
+    assert abs(good['score'] - np.mean(rms)) > 0.01             # the RMS would score otherwise
     invalid = ev({'tuner_node.kp': -1.0, 'tuner_node.ki': 20.0})
     assert not invalid['admissible'] and 'kp' in invalid['reason']
 

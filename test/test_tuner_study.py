@@ -58,20 +58,26 @@ def test_a_real_tuning_chooses_an_admissible_interior_point(tmp_path):
     best_rows = [x for x in t['rows'] if x['admissible']]
     assert t['best_row']['score'] == min(x['score'] for x in best_rows)
     s = TS.summary(r['tuned'])
-    assert s['detuning_rms_hz'][0] == pytest.approx(
-        np.mean([x['detuning_rms_hz'] for x in r['tuned']]), rel=1e-15)
+    for k in (SD.SCORE, 'detuning_rms_hz'):
+        assert s[k][0] == pytest.approx(np.mean([x[k] for x in r['tuned']]), rel=1e-15)
+    assert SD.SCORE == 'detuning_sd_hz' and s[SD.SCORE][0] < s['detuning_rms_hz'][0]
     assert [x['seed'] for x in r['tuned']] == [1, 2]
     assert r['paper']['margins']['admissible']              # the paper's PI: 5.73 dB
 
 
-def _task(name, delay, rms, paper=None):
-    runs = [{'seed': s + 1, 'stable': True, 'status': 'completed', 'detuning_rms_hz': v,
-             'detuning_peak_hz': 3 * v, 'line_amplitude_hz': 0.1, 'detuning_mean_hz': 1.72}
-            for s, v in enumerate(rms)]
+def _row(seed, sd):
+    # the study scores the standard deviation; the RMS about zero holds the 1.72 Hz mean too
+    return {'seed': seed, 'stable': True, 'status': 'completed', 'detuning_sd_hz': sd,
+            'detuning_rms_hz': float(np.hypot(sd, 1.72)), 'detuning_peak_hz': 3 * sd,
+            'line_amplitude_hz': 0.1, 'detuning_mean_hz': 1.72}
+
+
+def _task(name, delay, sd, paper=None):
+    runs = [_row(s + 1, v) for s, v in enumerate(sd)]
     prow = None if paper is None else {
         'point': {}, 'margins': {'admissible': True, 'gain_margin_db': 5.7,
                                  'phase_margin_deg': 32.0, 'reason': ''},
-        'runs': [dict(x, detuning_rms_hz=v) for x, v in zip(runs, paper)]}
+        'runs': [_row(x['seed'], v) for x, v in zip(runs, paper)]}
     return {'name': name, 'delay_us': delay, 'wall_s': 1.0, 'tuned': runs, 'paper': prow,
             'tuning': {'best': {'tuner_node.kp': 0.5}, 'interior': True, 'at_bound': [],
                        'extensions': 0, 'retreats': 0, 'axes': {}, 'points': 9, 'rows': [],
@@ -99,7 +105,8 @@ def test_the_ranking_and_its_intervals():
     assert not pi_adrc.resolved                             # the pair the report must flag
     meta = {'training_seeds': [101, 102], 'scoring_seeds': list(range(1, 11)), 'duration_s': 10.0,
             'settle_s': 0.3, 'wall_s': 600.0, 'workers': 2, 'runs': 100, 'margins': 20,
-            'reused': 0, 'tasks': 3, 'task_wall_s': 900.0, 'open_loop_rms_hz': (2.2, 0.1),
+            'reused': 0, 'tasks': 3, 'task_wall_s': 900.0, 'open_loop_rms_hz': (2.9, 0.1),
+            'open_loop_sd_hz': (2.2, 0.1),
             'mean_range_hz': [1.71, 1.73]}
     text = '\n'.join(TS.report_lines(res, TS.compare(res, [114]), [114], meta))
     assert 'a run from scratch about 8 min on 2 worker processes' in text and 'this run took 10.0 min' in text

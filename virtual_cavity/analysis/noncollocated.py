@@ -28,7 +28,8 @@ of ``config/plant.yaml``:
   and whether they pass the tuning rule (>= 5.65 dB, >= 30 deg), for all 51 patterns;
 - runs of 10 s on the 10 scoring seeds 1..10 (the tuning's training seeds excluded) for the
   patterns of :func:`run_patterns` (the model's, all couplings of the quasi-static sign, all
-  opposite, and mode 3 not reached at all): the detuning RMS as mean +- sd over the seeds, and
+  opposite, and mode 3 not reached at all): the detuning's standard deviation (``seeded.SCORE``:
+  the estimate's calibration offset is no controller's merit) as mean +- sd over the seeds, and
   each pattern's difference to the model's pattern, paired by seed, with its 95 % confidence
   interval.  A linearly unstable loop is not run.
 
@@ -213,8 +214,9 @@ def main(argv=None) -> int:
     zinfo = [describe_zeros(path_zeros(base, kp), base) for _, kp in pats]
     ctrls = controllers(Path(args.study))
     seeds = [int(x) for x in args.seeds.split(',')]
+    ol = SD.open_loop_rows(base, seeds, args.duration)
     cfg = {'seeds': seeds, 'duration_s': args.duration,
-           'open_loop': SD.open_loop_rms(base, seeds, args.duration)}
+           'open_loop': {k: r['detuning_rms_hz'] for k, r in ol.items()}}
     lin = SD.parallel(linear_task, [(i, kp, ctrls) for i, (_, kp) in enumerate(pats)],
                       args.workers)
     linear = {n: [lin[i]['cells'][n] for i in range(len(pats))] for n in ctrls}
@@ -230,7 +232,8 @@ def main(argv=None) -> int:
     meta = {'seeds': seeds, 'duration_s': args.duration, 'wall_s': wall,
             'workers': args.workers, 'runs': len(done) * len(seeds) + len(seeds),
             'loops': len(pats) * len(ctrls),
-            'open_loop_rms_hz': tu.mean_sd([cfg['open_loop'][s] for s in seeds])}
+            'open_loop_rms_hz': tu.mean_sd([cfg['open_loop'][s] for s in seeds]),
+            'open_loop_sd_hz': tu.mean_sd([ol[s][SD.SCORE] for s in seeds])}
     write_report(out, pats, zinfo, ctrls, linear, runs, meta)
     print(f'wrote {out / "noncollocated.md"} ({meta["runs"]} runs, {wall:.0f} s)')
     return 0
@@ -244,23 +247,25 @@ def scale_of(label: str) -> float:
 
 
 def summary(runs: list[dict] | None) -> dict | None:
-    """Mean +- sd of the detuning RMS over the seeds (every run stable), the stable count."""
+    """Mean +- sd of ``seeded.SCORE`` (the detuning's standard deviation) and of the RMS over
+    the seeds (every run stable), the stable count."""
     if not runs:
         return None
     ok = [r for r in runs if r['stable']]
     out = {'runs': len(runs), 'stable': len(ok),
            'statuses': sorted({r['status'] for r in runs if not r['stable']})}
     if len(ok) == len(runs):
-        out['detuning_rms_hz'] = tu.mean_sd([r['detuning_rms_hz'] for r in runs])
+        for k in (SD.SCORE, 'detuning_rms_hz'):
+            out[k] = tu.mean_sd([r[k] for r in runs])
     return out
 
 
 def _runs_cell(s: dict | None) -> str:
     if s is None:
         return 'not run (linear loop unstable)'
-    if 'detuning_rms_hz' not in s:
+    if SD.SCORE not in s:
         return f'{s["stable"]} of {s["runs"]} stable ({", ".join(s["statuses"])})'
-    return f'{s["detuning_rms_hz"][0]:.3f} +- {s["detuning_rms_hz"][1]:.3f}'
+    return f'{s[SD.SCORE][0]:.3f} +- {s[SD.SCORE][1]:.3f}'
 
 
 def _linear_cell(x: dict) -> str:
@@ -270,9 +275,9 @@ def _linear_cell(x: dict) -> str:
     return f'{x["gain_margin_db"]:.1f} dB{pm}' + ('' if x['admissible'] else ' (below the rule)')
 
 
-def rms_of(runs: list[dict]) -> list[float]:
-    """The detuning RMS of the runs [Hz], in seed order."""
-    return [r['detuning_rms_hz'] for r in sorted(runs, key=lambda r: r['seed'])]
+def score_of(runs: list[dict]) -> list[float]:
+    """``seeded.SCORE`` of the runs [Hz], in seed order."""
+    return [r[SD.SCORE] for r in sorted(runs, key=lambda r: r['seed'])]
 
 
 def differences(pats, runs: dict) -> dict:
@@ -284,8 +289,8 @@ def differences(pats, runs: dict) -> dict:
         out[n] = {}
         for i, rs in by.items():
             s = summary(rs)
-            if i != own and ref and s and 'detuning_rms_hz' in ref and 'detuning_rms_hz' in s:
-                out[n][i] = tu.paired_difference(rms_of(rs), rms_of(by[own]))
+            if i != own and ref and s and SD.SCORE in ref and SD.SCORE in s:
+                out[n][i] = tu.paired_difference(score_of(rs), score_of(by[own]))
     return out
 
 
@@ -303,8 +308,9 @@ def write_report(out: Path, pats, zinfo, ctrls, linear, runs, meta) -> None:
              f'{meta["loops"]} linearised loops, {meta["runs"]} runs of {meta["duration_s"]:g} s '
              f'on the seeds {meta["seeds"][0]}..{meta["seeds"][-1]} ({len(meta["seeds"])}); '
              f'wall time {meta["wall_s"] / 60:.1f} min on {meta["workers"]} worker processes.  '
-             f'Open loop over the same seeds: {meta["open_loop_rms_hz"][0]:.3f} +- '
-             f'{meta["open_loop_rms_hz"][1]:.3f} Hz.', '',
+             'Open loop over the same seeds: standard deviation '
+             f'{meta["open_loop_sd_hz"][0]:.3f} +- {meta["open_loop_sd_hz"][1]:.3f} Hz (RMS '
+             f'{meta["open_loop_rms_hz"][0]:.3f} +- {meta["open_loop_rms_hz"][1]:.3f} Hz).', '',
              '## The linearised loop per pattern', '',
              'Gain margin [dB] / phase margin [deg] of the linearised loop (the phase margin is '
              'not computed when the gain margin already fails the rule); "(below the rule)": '
@@ -335,11 +341,14 @@ def write_report(out: Path, pats, zinfo, ctrls, linear, runs, meta) -> None:
 
 
 def run_lines(pats, ctrls, runs) -> list[str]:
-    """The runs on the seeds: RMS per pattern, and the difference to the model's pattern."""
+    """The runs on the seeds: the detuning's standard deviation per pattern, and the difference
+    to the model's pattern."""
     idx = sorted({i for by in runs.values() for i in by})
     diffs = differences(pats, runs)
     lines = ['', '## Runs on the seeds', '',
-             'Detuning RMS [Hz] over t >= 0.3 s, mean +- sd over the seeds; below it, that '
+             'Detuning standard deviation [Hz] over t >= 0.3 s (about its mean: the estimate\'s '
+             'calibration offset is the same for every controller), mean +- sd over the seeds; '
+             'below it, that '
              f'pattern minus the model\'s ({own_label(pats)}), paired by seed, +- the half width of its 95 % '
              'confidence interval ("**inside the interval**": zero lies in it, the difference '
              'is not resolved by these seeds).', '',

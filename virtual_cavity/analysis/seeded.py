@@ -13,7 +13,15 @@ A run's row (:func:`run_seed`): ``seed``, ``status``/``reason`` (the engine's, t
 :func:`virtual_cavity.sim.verdict.judge` with the open-loop twin of the same seed when it is
 given: ``limit_cycle``, ``saturated``), ``stable`` (completed and finite), ``detuning_rms_hz``
 (about zero), ``detuning_mean_hz``, ``detuning_peak_hz``, ``line_amplitude_hz`` (lock-in at the
-plant's line), ``piezo_peak_v``, ``wall_s``.  The runs use the scenario's measurement chain
+plant's line), ``detuning_sd_hz`` (the standard deviation about that mean: :data:`SCORE`),
+``piezo_peak_v``, ``wall_s``.
+
+The studies tune and compare the detuning's standard deviation, not its RMS about zero: the
+estimate the tuner closes on carries the front end's calibration bias (+1.72 Hz of true
+detuning at the operating point, docs/model.md "Measurement chain"), the same for every
+controller fed the estimate; an RMS score rewards a controller for the part of that offset a
+slow integrator leaves uncorrected within the run (ki driven to its bound), which is no
+property of the controller.  The mean stays reported beside it.  The runs use the scenario's measurement chain
 (``config/plant.yaml``: the default front end, ``measurement.ideal: false``), and so does the
 linearised loop (:func:`virtual_cavity.analysis.loop_analysis.tuner_loop` closes on the LLRF's
 detuning estimate).
@@ -47,6 +55,8 @@ DURATION_S = 10.0
 #: the metrics window starts here [s] (the scenarios' CW start-up is over)
 SETTLE_S = 0.3
 SEED = '/**.run.seed'
+#: the figure a point is tuned on and controllers are compared by [Hz] (module docstring)
+SCORE = 'detuning_sd_hz'
 
 
 class _Window(S._WindowMetrics):
@@ -63,8 +73,10 @@ class _Window(S._WindowMetrics):
         super().write_block(blk, k0)
 
     def result(self) -> dict[str, float]:
-        return super().result() | {
-            'detuning_mean_hz': self.total / self.count if self.count else math.nan}
+        m = super().result()
+        mean = self.total / self.count if self.count else math.nan
+        sd = math.sqrt(max(m['detuning_rms_hz'] ** 2 - mean ** 2, 0.0))
+        return m | {'detuning_mean_hz': mean, 'detuning_sd_hz': sd}
 
 
 def with_overrides(sc: Scenario, overrides: Mapping[str, object], src: str = 'study') -> Scenario:
@@ -92,8 +104,8 @@ def run_seed(sc: Scenario, seed: int, duration_s: float = DURATION_S,
     status, reason = judge(status, reason, m, sc.run)
     stable = status == 'completed' and all(
         math.isfinite(m[k]) for k in ('detuning_rms_hz', 'detuning_peak_hz'))
-    keep = ('detuning_rms_hz', 'detuning_mean_hz', 'detuning_peak_hz', 'line_amplitude_hz',
-            'piezo_peak_v')
+    keep = ('detuning_rms_hz', 'detuning_mean_hz', 'detuning_sd_hz', 'detuning_peak_hz',
+            'line_amplitude_hz', 'piezo_peak_v')
     return {'seed': int(seed), 'status': status, 'reason': reason, 'stable': stable,
             **{k: float(m[k]) for k in keep}, 'wall_s': time.perf_counter() - t0}
 
@@ -107,10 +119,20 @@ def run_seeds(sc: Scenario, seeds: Iterable[int], duration_s: float = DURATION_S
 
 
 def open_loop_rms(sc: Scenario, seeds: Iterable[int], duration_s: float = DURATION_S,
-                  settle_s: float = SETTLE_S) -> dict[int, float]:
-    """seed -> the detuning RMS [Hz] of ``sc`` with the tuner loop open (NaN if it failed)."""
+                  settle_s: float = SETTLE_S, key: str = 'detuning_rms_hz') -> dict[int, float]:
+    """seed -> the detuning RMS [Hz] (or the row's ``key``, e.g. :data:`SCORE`) of ``sc`` with
+    the tuner loop open (NaN if it failed)."""
+    return {s: r[key] for s, r in open_loop_rows(sc, seeds, duration_s, settle_s).items()}
+
+
+def open_loop_rows(sc: Scenario, seeds: Iterable[int], duration_s: float = DURATION_S,
+                   settle_s: float = SETTLE_S) -> dict[int, dict[str, float]]:
+    """seed -> ``{'detuning_rms_hz', 'detuning_sd_hz'}`` [Hz] of ``sc`` with the tuner loop
+    open (NaN if the run failed): the RMS feeds the status rule's open-loop reference, the
+    standard deviation the studies' comparisons."""
     ol = with_overrides(sc, {'tuner_node.algorithm': 'none', 'tuner_node.feedforward': 'none'})
-    return {int(r['seed']): r['detuning_rms_hz'] if r['status'] == 'completed' else math.nan
+    keys = ('detuning_rms_hz', SCORE)
+    return {int(r['seed']): {k: r[k] if r['status'] == 'completed' else math.nan for k in keys}
             for r in run_seeds(ol, seeds, duration_s, settle_s)}
 
 
@@ -163,7 +185,7 @@ def evaluator(base: Scenario, fixed: Mapping[str, object], seeds: Sequence[int] 
     """``evaluate(point)`` for :func:`virtual_cavity.analysis.tuning.tune`: ``base`` with
     ``fixed`` and the point's gains; admissible when its linearised loop passes the rule and
     its runs on ``seeds`` are stable (the runs only for a point the rule admits); ``score`` the
-    mean detuning RMS [Hz] over those runs, ``train_rms_hz`` each."""
+    mean :data:`SCORE` [Hz] over those runs, ``train_sd_hz`` each (``train_rms_hz`` beside)."""
     def evaluate(point: dict[str, float]) -> dict:
         try:
             sc = with_overrides(base, {**fixed, **point}, 'tuning point')
@@ -174,11 +196,12 @@ def evaluator(base: Scenario, fixed: Mapping[str, object], seeds: Sequence[int] 
             return row
         runs = run_seeds(sc, seeds, duration_s, settle_s, open_loop)
         row['train_rms_hz'] = [r['detuning_rms_hz'] for r in runs]
+        row['train_sd_hz'] = [r[SCORE] for r in runs]
         bad = [r for r in runs if not r['stable']]
         if bad:
             return row | {'admissible': False,
                           'reason': f'seed {bad[0]["seed"]}: {bad[0]["status"]}'}
-        return row | {'score': float(np.mean(row['train_rms_hz']))}
+        return row | {'score': float(np.mean(row['train_sd_hz']))}
     return evaluate
 
 

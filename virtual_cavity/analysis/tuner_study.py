@@ -13,7 +13,8 @@ was not tuned on, against the actuator delay.
    20 modes, the fractional delay, the estimator's delay) has a gain margin of at least 5.65 dB
    and a phase margin of at least 30 deg, and its runs on the training seeds
    (:data:`~virtual_cavity.analysis.seeded.TRAINING_SEEDS`, 10 s each) are stable; the tuned
-   point is the admissible one of least mean detuning RMS over them, interior: a best point on
+   point is the admissible one of least mean detuning standard deviation over them
+   (``seeded.SCORE``: the calibration bias of the estimate is no controller's merit), interior: a best point on
    the edge of an axis extends that axis one geometric step and the search goes on
    (``tuning.tune``; :data:`FAMILIES` holds the starting grids, :data:`BOUNDS` the limits).
 3. Scoring: the tuned point and the paper's gains (PI 0.55 V/Hz, 20 V/(Hz s); ADRC observer
@@ -100,7 +101,7 @@ def settings(args) -> dict:
             'duration_s': args.duration, 'settle_s': SD.SETTLE_S,
             'min_gain_margin_db': tu.MIN_GAIN_MARGIN_DB,
             'min_phase_margin_deg': tu.MIN_PHASE_MARGIN_DEG,
-            'max_extensions': tu.MAX_EXTENSIONS}
+            'max_extensions': tu.MAX_EXTENSIONS, 'score': SD.SCORE}
 
 
 def base_scenario(delay_us: float):
@@ -163,51 +164,54 @@ def family_task(name: str, delay_us: int, cfg: dict) -> dict:
 
 
 def summary(runs: list[dict] | None) -> dict | None:
-    """Mean and sd over the seeds of RMS, peak, line and mean; ``stable`` the count of stable
-    runs (the figures only when every run is stable); None without runs."""
+    """Mean and sd over the seeds of the detuning's standard deviation, RMS, peak, line and
+    mean; ``stable`` the count of stable runs (the figures only when every run is stable); None
+    without runs."""
     if not runs:
         return None
     n_ok = sum(bool(r['stable']) for r in runs)
     out = {'runs': len(runs), 'stable': n_ok,
            'statuses': sorted({r['status'] for r in runs if not r['stable']})}
     if n_ok == len(runs):
-        for k in ('detuning_rms_hz', 'detuning_peak_hz', 'line_amplitude_hz', 'detuning_mean_hz'):
+        for k in (SD.SCORE, 'detuning_rms_hz', 'detuning_peak_hz', 'line_amplitude_hz',
+                  'detuning_mean_hz'):
             out[k] = tu.mean_sd([r[k] for r in runs])
     return out
 
 
-def rms_of(runs: list[dict]) -> list[float]:
-    """The scoring runs' detuning RMS [Hz], in seed order."""
-    return [r['detuning_rms_hz'] for r in sorted(runs, key=lambda r: r['seed'])]
+def score_of(runs: list[dict]) -> list[float]:
+    """The scoring runs' ``seeded.SCORE`` (the detuning's standard deviation [Hz]), in seed
+    order."""
+    return [r[SD.SCORE] for r in sorted(runs, key=lambda r: r['seed'])]
 
 
 def compare(results: dict, delays) -> dict:
-    """Per delay: the tuned controllers ranked by mean RMS (every scoring run stable), the best
+    """Per delay: the tuned controllers ranked by mean ``seeded.SCORE`` (every scoring run stable), the best
     against the next and against the paper's PI, each tuned controller against its paper
     gains: paired differences over the scoring seeds (``other - best``: positive = the best is
     better)."""
     out = {}
     for d in delays:
-        cand = [(results[n][d]['summary']['detuning_rms_hz'][0], n) for n in results
-                if results[n][d]['summary'] and 'detuning_rms_hz' in results[n][d]['summary']]
+        cand = [(results[n][d]['summary'][SD.SCORE][0], n) for n in results
+                if results[n][d]['summary'] and SD.SCORE in results[n][d]['summary']]
         ranked = [n for _, n in sorted(cand)]
         row: dict = {'ranking': ranked}
         if ranked:
-            best = rms_of(results[ranked[0]][d]['tuned'])
+            best = score_of(results[ranked[0]][d]['tuned'])
             if len(ranked) > 1:
                 row['next_minus_best'] = tu.paired_difference(
-                    rms_of(results[ranked[1]][d]['tuned']), best)
+                    score_of(results[ranked[1]][d]['tuned']), best)
             pp = results.get('pi', {}).get(d, {}).get('paper_summary')
-            if pp and 'detuning_rms_hz' in pp:
+            if pp and SD.SCORE in pp:
                 row['paper_pi_minus_best'] = tu.paired_difference(
-                    rms_of(results['pi'][d]['paper']['runs']), best)
+                    score_of(results['pi'][d]['paper']['runs']), best)
         row['paper_minus_tuned'] = {}
         for n in results:
             x = results[n][d]
             ps, ts = x.get('paper_summary'), x['summary']
-            if ps and ts and 'detuning_rms_hz' in ps and 'detuning_rms_hz' in ts:
+            if ps and ts and SD.SCORE in ps and SD.SCORE in ts:
                 row['paper_minus_tuned'][n] = tu.paired_difference(
-                    rms_of(x['paper']['runs']), rms_of(x['tuned']))
+                    score_of(x['paper']['runs']), score_of(x['tuned']))
         out[d] = row
     return out
 
@@ -231,7 +235,7 @@ def _ms(x, digits: int = 3) -> str:
     return f'{x[0]:.{digits}f} +- {x[1]:.{digits}f}'
 
 
-def _cell(s: dict | None, key: str = 'detuning_rms_hz') -> str:
+def _cell(s: dict | None, key: str = SD.SCORE) -> str:
     if s is None:
         return 'no admissible point'
     if key not in s:
@@ -283,7 +287,8 @@ def report_lines(results: dict, comp: dict, delays, meta: dict) -> list[str]:
              'detuning estimate), the piezo delay as in the column.  Tuned by the rule of '
              '`analysis/tuning.py` (gain margin >= '
              f'{tu.MIN_GAIN_MARGIN_DB:g} dB, phase margin >= {tu.MIN_PHASE_MARGIN_DEG:g} deg on the '
-             'linearised loop, stable runs, the interior optimum of the mean detuning RMS) on '
+             'linearised loop, stable runs, the interior optimum of the mean detuning standard '
+             'deviation) on '
              f'the training seeds {", ".join(map(str, meta["training_seeds"]))}; scored on the '
              f'{len(meta["scoring_seeds"])} seeds {meta["scoring_seeds"][0]}..'
              f'{meta["scoring_seeds"][-1]}, {meta["duration_s"]:g} s runs, metrics over '
@@ -296,14 +301,17 @@ def report_lines(results: dict, comp: dict, delays, meta: dict) -> list[str]:
              + (f'; this report\'s run took {meta["wall_s"] / 60:.1f} min, {meta["reused"]} of '
                 f'the {meta["tasks"]} tunings kept from an earlier run' if meta['reused']
                 else f'; this run took {meta["wall_s"] / 60:.1f} min') + '.', '',
-             f'Open loop (tuner off), the same scoring seeds: {_ms(meta["open_loop_rms_hz"])} Hz.  '
+             'Open loop (tuner off), the same scoring seeds: standard deviation '
+             f'{_ms(meta["open_loop_sd_hz"])} Hz, RMS {_ms(meta["open_loop_rms_hz"])} Hz.  '
              'Every closed loop\'s detuning has a mean of '
              f'{meta["mean_range_hz"][0]:+.2f} .. {meta["mean_range_hz"][1]:+.2f} Hz over the '
              'window: the calibration errors of the forward coupler bias the LLRF\'s detuning '
              'estimate (`measurement.calibration_bias_hz`, -1.72 Hz with the defaults) and a '
-             'tuner that drives the estimate to zero leaves the true detuning at minus it; the '
-             'RMS below is about zero, so that bias is in every closed-loop figure.', '',
-             '## Detuning RMS [Hz], mean +- sd over the scoring seeds', '']
+             'tuner that drives the estimate to zero leaves the true detuning at minus it.  '
+             'That offset is the same for every controller fed the estimate, so the tuning and '
+             'the comparisons use the detuning\'s standard deviation about its mean over the '
+             'window (the mean is in the second table, the RMS about zero in the JSON).', '',
+             '## Detuning standard deviation [Hz], mean +- sd over the scoring seeds', '']
     head = '| controller | ' + ' | '.join(f'{d} us' for d in delays) + ' |'
     lines += [head, '|' + '---|' * (len(delays) + 1)]
     for n, r in results.items():
@@ -314,10 +322,9 @@ def report_lines(results: dict, comp: dict, delays, meta: dict) -> list[str]:
             lines.append(f'| {FAMILIES[n][0]}, the paper\'s gains | '
                          + ' | '.join(_cell(r[d]['paper_summary']) for d in delays) + ' |')
     lines += ['', 'Peak detuning [Hz] / 80 Hz line amplitude [Hz] / mean detuning [Hz] of the '
-              'tuned controllers, mean +- sd over the seeds (a tuned point with a slow '
-              'integrator leaves part of the estimate\'s bias uncorrected within the 10 s, which '
-              'lowers its mean and so its RMS about zero: the tuning sees the window it is '
-              'given):', '', head, '|' + '---|' * (len(delays) + 1)]
+              'tuned controllers, mean +- sd over the seeds (a slow integrator leaves part of the '
+              'estimate\'s bias uncorrected within the 10 s, which lowers the mean):', '', head,
+              '|' + '---|' * (len(delays) + 1)]
     for n, r in results.items():
         lines.append(f'| {FAMILIES[n][0]} | ' + ' | '.join(
             ' / '.join(_cell(r[d]['summary'], k).split(' (')[0]
@@ -339,7 +346,7 @@ def report_lines(results: dict, comp: dict, delays, meta: dict) -> list[str]:
                   'latency measured in the real-time mode (112-139 us at 10 kHz, '
                   'docs/realtime.md), as a fixed delay; the measured latency jitters (p99 of '
                   'milliseconds), which this constant delay does not represent.']
-    return lines + ['', '![RMS against delay](rms_vs_delay.png)', '']
+    return lines + ['', '![standard deviation against delay](rms_vs_delay.png)', '']
 
 
 def paper_margin_lines(results: dict, delays) -> list[str]:
@@ -388,11 +395,12 @@ def at_bound_line(results: dict, delays) -> str:
 def comparison_lines(results: dict, comp: dict, delays) -> list[str]:
     """The ranking per delay with the confidence intervals of its differences."""
     lines = ['', '## The best controller per delay, and its differences', '',
-             'Differences of the detuning RMS over the scoring seeds, paired by seed: the mean '
+             'Differences of the detuning standard deviation over the scoring seeds, paired by '
+             'seed: the mean '
              'of the per-seed differences +- the half width of its 95 % confidence interval '
              '(Student\'s t, 9 degrees of freedom).  "**inside the interval**": zero lies in '
              'it, so the ranking of that pair is not resolved by these seeds.', '',
-             '| delay | best (RMS [Hz]) | next best | next - best | paper\'s PI - best |',
+             '| delay | best (sd [Hz]) | next best | next - best | paper\'s PI - best |',
              '|---|---|---|---|---|']
     for d in delays:
         c = comp[d]
@@ -401,7 +409,7 @@ def comparison_lines(results: dict, comp: dict, delays) -> list[str]:
             continue
         b = c['ranking'][0]
         nxt = c['ranking'][1] if len(c['ranking']) > 1 else None
-        bs = results[b][d]['summary']['detuning_rms_hz']
+        bs = results[b][d]['summary'][SD.SCORE]
         lines.append(f'| {d} us | {FAMILIES[b][0]} ({_ms(bs)}) | '
                      + (FAMILIES[nxt][0] if nxt else '-') + ' | '
                      + _diff(c.get('next_minus_best'), 'next - best').split(': ', 1)[-1] + ' | '
@@ -419,9 +427,9 @@ def comparison_lines(results: dict, comp: dict, delays) -> list[str]:
     return lines
 
 
-def figure(results: dict, delays, path: Path, open_loop_rms_hz=None, duration_s: float = 10.0,
+def figure(results: dict, delays, path: Path, open_loop_sd_hz=None, duration_s: float = 10.0,
            seeds: int = 10) -> None:
-    """Detuning RMS (mean +- sd over the scoring seeds) against the piezo delay of every tuned
+    """Detuning standard deviation (mean +- sd over the scoring seeds) against the piezo delay of every tuned
     controller and of the paper's PI and ADRC gains, the open loop as reference; legend beside
     the axes."""
     # local: matplotlib (Agg backend) only when a figure is drawn
@@ -431,31 +439,31 @@ def figure(results: dict, delays, path: Path, open_loop_rms_hz=None, duration_s:
 
     fig, ax = plt.subplots(figsize=(10, 4.8))
     for i, (n, r) in enumerate(results.items()):
-        xs = [d for d in delays if r[d]['summary'] and 'detuning_rms_hz' in r[d]['summary']]
+        xs = [d for d in delays if r[d]['summary'] and SD.SCORE in r[d]['summary']]
         dx = (i - len(results) / 2) * 2.0          # side by side, so that the bars show
-        ax.errorbar([d + dx for d in xs], [r[d]['summary']['detuning_rms_hz'][0] for d in xs],
-                    [r[d]['summary']['detuning_rms_hz'][1] for d in xs], fmt='o-', capsize=2,
+        ax.errorbar([d + dx for d in xs], [r[d]['summary'][SD.SCORE][0] for d in xs],
+                    [r[d]['summary'][SD.SCORE][1] for d in xs], fmt='o-', capsize=2,
                     label=f'{FAMILIES[n][0]} (tuned)')
     for n, color in (('pi', 'grey'), ('adrc', 'black')):
         r = results.get(n)
         xs = [d for d in delays if r and r[d]['paper_summary']
-              and 'detuning_rms_hz' in r[d]['paper_summary']]
+              and SD.SCORE in r[d]['paper_summary']]
         if xs:
-            ax.errorbar(xs, [r[d]['paper_summary']['detuning_rms_hz'][0] for d in xs],
-                        [r[d]['paper_summary']['detuning_rms_hz'][1] for d in xs], fmt='x--',
+            ax.errorbar(xs, [r[d]['paper_summary'][SD.SCORE][0] for d in xs],
+                        [r[d]['paper_summary'][SD.SCORE][1] for d in xs], fmt='x--',
                         color=color, capsize=2, label=f'{FAMILIES[n][0]}, the paper\'s gains')
-    if open_loop_rms_hz is not None and math.isfinite(open_loop_rms_hz[0]):
-        ax.axhline(open_loop_rms_hz[0], color='0.4', lw=1.0, ls='-.',
-                   label=f'tuner open loop {open_loop_rms_hz[0]:.2f} Hz')
+    if open_loop_sd_hz is not None and math.isfinite(open_loop_sd_hz[0]):
+        ax.axhline(open_loop_sd_hz[0], color='0.4', lw=1.0, ls='-.',
+                   label=f'tuner open loop {open_loop_sd_hz[0]:.2f} Hz')
     ax.axvline(114, color='k', lw=0.6, ls=':', label='114 us: the paper\'s piezo delay')
     ax.axvline(REALTIME_US, color='tab:red', lw=0.6, ls=':',
                label=f'{REALTIME_US} us: 114 us + the median ROS 2 tuner latency')
     top = ax.get_ylim()[1]
-    if open_loop_rms_hz is not None and math.isfinite(open_loop_rms_hz[0]):
-        top = max(top, 1.08 * open_loop_rms_hz[0])        # the reference inside the axes
+    if open_loop_sd_hz is not None and math.isfinite(open_loop_sd_hz[0]):
+        top = max(top, 1.08 * open_loop_sd_hz[0])        # the reference inside the axes
     ax.set_ylim(0.0, top)
     ax.set_xlabel('piezo transport delay [us]')
-    ax.set_ylabel('detuning RMS, t >= 0.3 s [Hz]\nmean +- sd over the scoring seeds')
+    ax.set_ylabel('detuning standard deviation, t >= 0.3 s [Hz]\nmean +- sd over the scoring seeds')
     ax.set_title('scenario 1 (RF PI), measurement chain: tuner controllers tuned by one rule, '
                  f'{seeds} scoring seeds of {duration_s:g} s', fontsize=10)
     ax.grid(alpha=0.3)
@@ -473,7 +481,8 @@ def _key(name: str, delay_us: int, cfg: dict) -> str:
     """The cache key of a tuning: its family, delay and settings."""
     label, fixed, axes = FAMILIES[name]
     raw = json.dumps([name, delay_us, fixed, axes, {k: BOUNDS[k] for k in axes}, MAX_RETREATS,
-                      PAPER_POINT.get(name), {k: v for k, v in cfg.items() if k != 'open_loop'}],
+                      PAPER_POINT.get(name), {k: v for k, v in cfg.items()
+                                              if k not in ('open_loop', 'open_loop_rows')}],
                      sort_keys=True, default=str)
     return hashlib.sha256(raw.encode()).hexdigest()[:16]
 
@@ -503,16 +512,17 @@ def run_tasks(names, delays, cfg: dict, work: Path, workers: int) -> tuple[list[
     return kept + new, len(kept)
 
 
-def open_loop(work: Path, seeds: list[int], duration_s: float) -> dict[int, float]:
-    """seed -> the open loop's detuning RMS [Hz] (kept in ``WORK/open_loop.json``)."""
+def open_loop(work: Path, seeds: list[int], duration_s: float) -> dict[int, dict[str, float]]:
+    """seed -> the open loop's detuning RMS and standard deviation [Hz]
+    (``seeded.open_loop_rows``; kept in ``WORK/open_loop.json``)."""
     f = work / 'open_loop.json'
-    key = [seeds, duration_s, SD.SETTLE_S]
+    key = [seeds, duration_s, SD.SETTLE_S, SD.SCORE]
     hit = json.loads(f.read_text()) if f.is_file() else None
     if hit and hit['key'] == key:
-        return {int(k): v for k, v in hit['rms_hz'].items()}
-    ol = SD.open_loop_rms(base_scenario(0), seeds, duration_s)
+        return {int(k): v for k, v in hit['rows'].items()}
+    ol = SD.open_loop_rows(base_scenario(0), seeds, duration_s)
     work.mkdir(parents=True, exist_ok=True)
-    f.write_text(json.dumps({'key': key, 'rms_hz': ol}))
+    f.write_text(json.dumps({'key': key, 'rows': ol}))
     return ol
 
 
@@ -523,12 +533,13 @@ def meta_of(tasks: list[dict], cfg: dict, wall: float, workers: int, reused: int
     margins = sum(sum('gain_margin_db' in r for r in t['tuning']['rows']) + bool(t['paper'])
                   for t in tasks)
     means = [r['detuning_mean_hz'] for t in tasks for r in (t['tuned'] or []) if r['stable']]
-    ol = [cfg['open_loop'][s] for s in cfg['scoring_seeds']]
-    return {k: v for k, v in cfg.items() if k != 'open_loop'} | {
+    ol = [cfg['open_loop_rows'][s] for s in cfg['scoring_seeds']]
+    return {k: v for k, v in cfg.items() if k not in ('open_loop', 'open_loop_rows')} | {
         'wall_s': wall, 'workers': workers, 'runs': runs + len(cfg['open_loop']),
         'margins': margins, 'tasks': len(tasks), 'reused': reused,
         'task_wall_s': sum(t['wall_s'] for t in tasks),
-        'open_loop_rms_hz': tu.mean_sd(ol),
+        'open_loop_rms_hz': tu.mean_sd([r['detuning_rms_hz'] for r in ol]),
+        'open_loop_sd_hz': tu.mean_sd([r[SD.SCORE] for r in ol]),
         'mean_range_hz': [min(means), max(means)] if means else [math.nan, math.nan]}
 
 
@@ -580,13 +591,15 @@ def main(argv=None) -> int:
     names = args.families.split(',')
     t0 = time.perf_counter()
     cfg = settings(args)
-    cfg['open_loop'] = open_loop(work, args.training_seeds + args.scoring_seeds, args.duration)
+    cfg['open_loop_rows'] = open_loop(work, args.training_seeds + args.scoring_seeds,
+                                      args.duration)
+    cfg['open_loop'] = {k: r['detuning_rms_hz'] for k, r in cfg['open_loop_rows'].items()}
     tasks, reused = run_tasks(names, delays, cfg, work, args.workers)
     wall = time.perf_counter() - t0
     results = collect(tasks)
     comp = compare(results, delays)
     meta = meta_of(tasks, cfg, wall, args.workers, reused) | {'delays_us': delays}
-    figure(results, delays, out / 'rms_vs_delay.png', meta['open_loop_rms_hz'], args.duration,
+    figure(results, delays, out / 'rms_vs_delay.png', meta['open_loop_sd_hz'], args.duration,
            len(args.scoring_seeds))
     (out / 'tuner_study.md').write_text('\n'.join(report_lines(results, comp, delays, meta))
                                         + '\n')
