@@ -5,10 +5,9 @@ of the paper's open points and the collocated variant of the PI tuner loop.
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import math
-import multiprocessing
+from collections.abc import Callable
 
 import numpy as np
 
@@ -18,6 +17,7 @@ from virtual_cavity.analysis import loop_analysis as la
 from virtual_cavity.analysis import tuning
 from virtual_cavity.analysis.calibrate import design_crossover_of
 from virtual_cavity.model.mechanics import Mechanics
+from virtual_cavity.paper.pool import TaskQueue
 from virtual_cavity.paper.specs import (ADRC_BOUNDS_HZ, ADRC_FO_HZ, ADRC_KC_HZ, NO_DELAY, TWO_PI,
                                         RunSpec, load_spec, paper_scenario, rf_adrc_overrides)
 from virtual_cavity.sim.engine import open_loop_variant
@@ -111,16 +111,30 @@ def _tuning(name: str):
     return adrc_tuning(name == 'adrc_delay')
 
 
+def queue_tunings(q: TaskQueue, done: Callable[[dict], None]) -> None:
+    """Queue every task of :data:`LINEAR_TASKS` on ``q``, ahead of any run; ``done(results)``
+    (by name) runs once all have ended."""
+    got: dict[str, object] = {}
+
+    def one(name):
+        def end(result):
+            got[name] = result
+            if len(got) == len(LINEAR_TASKS):
+                done({n: got[n] for n in LINEAR_TASKS})
+        return end
+    for n in LINEAR_TASKS:
+        q.add(math.inf, _tuning, n, one(n))
+
+
 def tunings(jobs: int = 1) -> dict[str, object]:
     """Every tuning of the reproduction (the tuner ADRC with and without the delay, the RF ADRC
     at the RF PI's crossover) and the linear analyses that need no run (``alternatives``,
     ``collocated``); on ``jobs`` worker processes (fresh interpreters) when above 1."""
-    names = LINEAR_TASKS
-    if jobs <= 1:
-        return {n: _tuning(n) for n in names}
-    ctx = multiprocessing.get_context('spawn')
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
-        return dict(zip(names, ex.map(_tuning, names)))
+    out: dict[str, object] = {}
+    q = TaskQueue(jobs)
+    queue_tunings(q, out.update)
+    q.run()
+    return out
 
 
 def linear_prediction(spec: RunSpec, t0_s: float, t1_s: float) -> dict[str, float]:

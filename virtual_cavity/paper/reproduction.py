@@ -23,11 +23,13 @@ the command line unless ``--quiet``).  The linear loop
 analysis (:mod:`virtual_cavity.analysis.loop_analysis`) runs next to the simulations and its predictions
 are shown beside the measurements.
 
-The in-process runs go to a pool of ``--jobs`` worker processes (default: the number of CPUs,
-at most 2).  With ``--engine distributed`` the scenario and filling runs go through
-``virtual_cavity.orchestration.orchestrate.run_distributed`` one after the other; the injection runs use an
-in-process loop in any case (they add a signal inside the plant step, which only the in-process
-loop can).
+The tunings and the in-process runs go to one pool of ``--jobs`` worker processes (default:
+the number of CPUs, at most 2; :mod:`.pool`): the runs that need no tuning start beside the
+tunings, the tuned ones when their tuning is known.  With ``--engine distributed`` the
+scenario and filling runs go through
+``virtual_cavity.orchestration.orchestrate.run_distributed`` one after the other; the injection
+runs use an in-process loop in any case (they add a signal inside the plant step, which only
+the in-process loop can).
 
 The package holds, one concept a module: :mod:`.specs` (what to run), :mod:`.runs` (running it,
 the process pool), :mod:`.estimators` (sensitivity, settling, lock-in, window statistics),
@@ -52,18 +54,20 @@ from virtual_cavity.paper.estimators import (BAND_CENTRES, CHECK_F_HZ, FINE_F, N
 from virtual_cavity.paper.figures import write_figures
 from virtual_cavity.analysis.calibrate import PAPER_BANDWIDTH_HZ
 from virtual_cavity.orchestration.availability import ros2_missing
+from virtual_cavity.paper.pool import TaskQueue
 from virtual_cavity.paper.predictions import (alternatives_table, collocated_variant,
-                                              linear_prediction, tunings)
+                                              linear_prediction, queue_tunings, tunings)
 from virtual_cavity.paper.report import jsonable, report
 from virtual_cavity.paper.results import analyse
-from virtual_cavity.paper.runs import execute, injection_signal, run_all, run_with_injection
+from virtual_cavity.paper.runs import (RunLog, execute, injection_signal, run_all,
+                                       run_with_injection)
 from virtual_cavity.paper.specs import (ADRC_FO_HZ, ADRC_KC_HZ, CHECK_SUFFIX, DEFAULT_DURATION_S,
                                         FAST_FO_HZ, FAST_KC_HZ, FILL_S, IDEAL_MEASUREMENT,
                                         INJ_BAND_HZ, INJ_RMS_HZ, INJ_SEED, NO_DELAY, NO_LINE,
                                         PAPER_SUPPRESSION, PRETUNE_ZERO, QUIET, REAL_AMP,
                                         REAL_AMP_LIMIT, REAL_START, SEEDS, STABILITY_S, RunSpec,
                                         adrc_overrides, build_specs, load_spec, paper_scenario,
-                                        scenario_label, seed_key, twin_key)
+                                        runs_after_tuning, scenario_label, seed_key, twin_key)
 from virtual_cavity.paper.verdicts import CLAIMS, verdicts
 from virtual_cavity.sim.engine import open_loop_variant
 
@@ -125,24 +129,8 @@ def _run_paper(out_dir, engine, duration_s, jobs, progress, seeds) -> dict[str, 
             engine = 'inprocess'
     jobs = jobs or min(2, os.cpu_count() or 1)
 
-    log.info('tunings (linear model): tuner ADRC with and without the delay, RF ADRC at the '
-             'RF PI\'s crossover ...')
-    t0 = time.perf_counter()
-    tun = tunings(jobs)
-    wall_tuning = time.perf_counter() - t0
-    best_d = tuple(tun['adrc_delay']['best'].values())
-    best_nd = tuple(tun['adrc_no_delay']['best'].values())
-    log.info('  %.1f s: tuner ADRC with delay observer %g Hz, kc 2 pi %g Hz; without delay %g Hz, '
-             '%g Hz; RF ADRC kp %.0f rad/s', wall_tuning, best_d[0], best_d[1], best_nd[0],
-             best_nd[1], tun['rf_adrc_matched']['kp_rad_s'])
-
-    specs = build_specs(duration_s, best_d, best_nd, engine, seeds,
-                        tun['rf_adrc_matched']['kp_rad_s'])
-    log.info('%d runs (%.1f simulated s), %d worker(s), engine %s:', len(specs),
-             sum(s.duration_s for s in specs), jobs, engine)
-    t0 = time.perf_counter()
-    R = run_all(specs, jobs, progress)
-    wall_runs = time.perf_counter() - t0
+    R, specs, tun, wall_tuning = _tunings_and_runs(duration_s, engine, seeds, jobs, progress)
+    wall_runs = time.perf_counter() - t_start
     by_key = {s.key: s for s in specs}
 
     log.info('analysis and figures ...')
@@ -160,3 +148,33 @@ def _run_paper(out_dir, engine, duration_s, jobs, progress, seeds) -> dict[str, 
     (out / 'reproduction.json').write_text(json.dumps(jsonable(summary), indent=1) + '\n')
     log.info('analysis %.1f s; total %.1f s wall', time.perf_counter() - t0, wall_total)
     return A
+
+
+def _tunings_and_runs(duration_s, engine, seeds, jobs, progress):
+    """The tunings and the runs on one :class:`~virtual_cavity.paper.pool.TaskQueue`: the
+    tunings first, the runs that need none beside them, the others (the tuned ADRC, the RF ADRC
+    at the PI's crossover) queued when the tunings end.  Returns (results by key, every spec,
+    the tunings, the wall time until the tunings ended [s])."""
+    log.info('tunings (linear model: tuner ADRC with and without the delay, RF ADRC at the RF '
+             'PI\'s crossover) on the pool beside the runs that need none ...')
+    t0 = time.perf_counter()
+    first = build_specs(duration_s, None, None, engine, seeds, None)
+    n_runs = len(build_specs(duration_s, (1.0, 1.0), (1.0, 1.0), engine, seeds, 1.0))
+    rec = RunLog(n_runs, progress)
+    q = TaskQueue(jobs)
+    here = rec.queue(q, first)
+    got: dict[str, object] = {}
+
+    def tuned(tun: dict) -> None:
+        got['tun'], got['tuning_wall_s'] = tun, time.perf_counter() - t0
+        bd, bn = (tuple(tun[k]['best'].values()) for k in ('adrc_delay', 'adrc_no_delay'))
+        kp = tun['rf_adrc_matched']['kp_rad_s']
+        log.info('  %.1f s: tuner ADRC with delay observer %g Hz, kc 2 pi %g Hz; without delay '
+                 '%g Hz, %g Hz; RF ADRC kp %.0f rad/s', got['tuning_wall_s'], *bd, *bn, kp)
+        got['specs'] = build_specs(duration_s, bd, bn, engine, seeds, kp)
+        here.extend(rec.queue(q, runs_after_tuning(got['specs'], first)))
+    queue_tunings(q, tuned)
+    log.info('%d runs, %d worker(s), engine %s:', n_runs, jobs, engine)
+    q.run()
+    rec.run_here(here)
+    return rec.results, got['specs'], got['tun'], got['tuning_wall_s']

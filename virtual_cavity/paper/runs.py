@@ -6,10 +6,8 @@ under the rule of :mod:`virtual_cavity.sim.verdict` and the arrays the report ne
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
 import logging
 import math
-import multiprocessing
 import tempfile
 import time
 from collections.abc import Sequence
@@ -20,6 +18,7 @@ from scipy import signal
 from virtual_cavity.analysis import metrics as mx
 from virtual_cavity.orchestration.orchestrate import run_distributed
 from virtual_cavity.sim.scenario import Scenario
+from virtual_cavity.paper.pool import TaskQueue
 from virtual_cavity.paper.specs import INJ_BAND_HZ, INJ_RMS_HZ, INJ_SEED, RunSpec, load_spec
 from virtual_cavity.sim.engine import RunResult, run_inprocess
 from virtual_cavity.sim.progress import Progress
@@ -137,40 +136,49 @@ def stability_figures(t, det, piezo_v, enable_s: float) -> dict[str, float]:
             'growth_per_s': envelope_growth_per_s(t, det, enable_s)}
 
 
-def run_all(specs: Sequence[RunSpec], jobs: int, progress: bool = False) -> dict[str, dict]:
-    """Run every spec (in-process ones in a process pool of ``jobs`` workers, distributed ones
-    one by one); a line per run (INFO, or above the bar on a terminal); ``progress``: the runs
-    done (``sim.progress``: a bar on a terminal, a line in a log).  Returns the results by key."""
-    results: dict[str, dict] = {}
-    bar = Progress(len(specs), 'vcav paper', unit='run', enabled=progress)
+class RunLog:
+    """The results of runs by key as they end: a line per run (INFO, or above the bar on a
+    terminal) and the progress of ``total`` runs (``sim.progress``)."""
 
-    def done(r):
-        results[r['key']] = r
+    def __init__(self, total: int, progress: bool = False):
+        self.results: dict[str, dict] = {}
+        self.bar = Progress(total, 'vcav paper', unit='run', enabled=progress)
+
+    def done(self, r: dict) -> None:
+        self.results[r['key']] = r
         extra = f" - {r['reason']}" if r['reason'] else ''
         line = (f"  {r['wall_s']:6.2f} s wall  {r['sim_s']:.3g} s simulated  [{r['engine']}] "
                 f"{r['label']}: {r['status']}{extra}")
-        if bar.on_terminal:
-            bar.write(line)
+        if self.bar.on_terminal:
+            self.bar.write(line)
         else:
             log.info('%s', line)
-        bar.update(1)
+        self.bar.update(1)
 
-    pool_specs = [s for s in specs if s.engine == 'inprocess' or s.kind == 'inject']
-    seq_specs = [s for s in specs if s not in pool_specs]
-    # longest first keeps both workers busy to the end
-    pool_specs.sort(key=lambda s: -s.duration_s)
-    if jobs > 1 and len(pool_specs) > 1:
-        # fresh interpreters (no state shared with the parent's numpy/BLAS threads)
-        ctx = multiprocessing.get_context('spawn')
-        with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
-            futs = [ex.submit(execute, s) for s in pool_specs]
-            for fut in cf.as_completed(futs):
-                done(fut.result())
-    else:
-        for s in pool_specs:
-            done(execute(s))
-    for s in seq_specs:
-        done(execute(s))
-    bar.close()
-    return results
+    def queue(self, q: TaskQueue, specs: Sequence[RunSpec]) -> list[RunSpec]:
+        """Queue the specs the pool runs (in-process runs and injections; the longest first keeps
+        both workers busy to the end); return the others (distributed runs, one by one here)."""
+        here = []
+        for s in specs:
+            if s.engine == 'inprocess' or s.kind == 'inject':
+                q.add(s.duration_s, execute, s, self.done)
+            else:
+                here.append(s)
+        return here
 
+    def run_here(self, specs: Sequence[RunSpec]) -> None:
+        for s in specs:
+            self.done(execute(s))
+        self.bar.close()
+
+
+def run_all(specs: Sequence[RunSpec], jobs: int, progress: bool = False) -> dict[str, dict]:
+    """Run every spec (in-process ones on a pool of ``jobs`` worker processes,
+    :class:`~virtual_cavity.paper.pool.TaskQueue`; distributed ones one by one); a line per run;
+    ``progress``: the runs done.  Returns the results by key."""
+    rec = RunLog(len(specs), progress)
+    q = TaskQueue(jobs)
+    here = rec.queue(q, specs)
+    q.run()
+    rec.run_here(here)
+    return rec.results

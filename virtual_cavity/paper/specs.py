@@ -136,20 +136,23 @@ def settle_for(duration_s: float) -> float:
     return SETTLE_S if duration_s >= 2 * SETTLE_S else 0.3 * duration_s
 
 
-def _seeded(bd: tuple[float, float], bn: tuple[float, float]) -> list[tuple]:
+def _seeded(bd: tuple[float, float] | None, bn: tuple[float, float] | None) -> list[tuple]:
     """The seeded configurations: (config, scenario, overrides, kind, label, open loop); ``bd``,
-    ``bn``: the tuned tuner ADRC with and without the delay (observer, kc / 2 pi [Hz])."""
+    ``bn``: the tuned tuner ADRC with and without the delay (observer, kc / 2 pi [Hz]; None:
+    not known yet, its configuration left out)."""
     rows = [('ol_pi', 1, {}, 'open', 'tuner open loop (RF PI)', True),
             ('ol_adrc', 2, {}, 'open', 'tuner open loop (RF ADRC)', True)]
     rows += [(f's{n}', n, {}, 'main', scenario_label(n), False) for n in range(1, 6)]
     rows += [('s1_nd', 1, NO_DELAY, 'main', scenario_label(1, 'no delay'), False),
-             ('s3_nd', 3, NO_DELAY, 'main', scenario_label(3, 'no delay'), False),
-             ('s3_best', 3, adrc_overrides(*bd), 'main',
-              scenario_label(3, f'tuned ADRC (observer {bd[0]:g} Hz, kc 2 pi {bd[1]:g} Hz)'),
-              False),
-             ('s3_best_nd', 3, {**adrc_overrides(*bn), **NO_DELAY}, 'main',
-              scenario_label(3, f'tuned ADRC, no delay (observer {bn[0]:g} Hz, kc 2 pi '
-                                f'{bn[1]:g} Hz)'), False)]
+             ('s3_nd', 3, NO_DELAY, 'main', scenario_label(3, 'no delay'), False)]
+    if bd is not None:
+        rows.append(('s3_best', 3, adrc_overrides(*bd), 'main',
+                     scenario_label(3, f'tuned ADRC (observer {bd[0]:g} Hz, kc 2 pi {bd[1]:g} '
+                                       'Hz)'), False))
+    if bn is not None:
+        rows.append(('s3_best_nd', 3, {**adrc_overrides(*bn), **NO_DELAY}, 'main',
+                     scenario_label(3, f'tuned ADRC, no delay (observer {bn[0]:g} Hz, kc 2 pi '
+                                       f'{bn[1]:g} Hz)'), False))
     rows += [(f's{n}_noline', n, NO_LINE, 'main', scenario_label(n, 'no 80 Hz line'), False)
              for n in (1, 2, 5)]
     rows += [('ol_pi_noline', 1, NO_LINE, 'open', 'tuner open loop (RF PI), no 80 Hz line', True),
@@ -158,8 +161,8 @@ def _seeded(bd: tuple[float, float], bn: tuple[float, float]) -> list[tuple]:
     return rows
 
 
-def build_specs(duration_s: float, best_delay: tuple[float, float],
-                best_nodelay: tuple[float, float], engine: str = 'inprocess',
+def build_specs(duration_s: float, best_delay: tuple[float, float] | None,
+                best_nodelay: tuple[float, float] | None, engine: str = 'inprocess',
                 seeds=SEEDS, rf_matched_kp_rad_s: float | None = None) -> list[RunSpec]:
     """Every run of the reproduction.
 
@@ -167,8 +170,9 @@ def build_specs(duration_s: float, best_delay: tuple[float, float],
     ----------
     duration_s : float
         Simulated duration of each scenario run [s].
-    best_delay, best_nodelay : tuple
-        The tuned tuner ADRC (observer [Hz], kc / 2 pi [Hz]) with and without the delay.
+    best_delay, best_nodelay : tuple or None
+        The tuned tuner ADRC (observer [Hz], kc / 2 pi [Hz]) with and without the delay; None:
+        its runs are left out (the runs that need no tuning, :func:`runs_after_tuning`).
     engine : str
         Engine of the scenario (seed 1) and filling runs; the rest runs in-process.
     seeds : sequence of int
@@ -198,6 +202,14 @@ def build_specs(duration_s: float, best_delay: tuple[float, float],
     if engine != 'inprocess':
         specs = _on_engine(specs, engine, seeds[0])
     return specs
+
+
+def runs_after_tuning(specs: list[RunSpec], first: list[RunSpec]) -> list[RunSpec]:
+    """The specs of ``specs`` (with the tunings) that ``first`` (without them:
+    ``build_specs(d, None, None, ..., rf_matched_kp_rad_s=None)``) does not hold: the runs that
+    wait for a tuning."""
+    keys = {s.key for s in first}
+    return [s for s in specs if s.key not in keys]
 
 
 def _fill_specs(matched: float | None) -> list[RunSpec]:
