@@ -13,7 +13,8 @@ fails:
 - the amplifier's low pass, whose end-of-step value is applied over the whole step, leads the
   continuous filter by about half a sample at kHz bandwidths;
 - the quench scenario's crossing, onset and drive-off times, as run;
-- the beam scenario's table in docs/model.md against docs/rf_effects/rf_effects.json and a run.
+- the beam scenario's table in docs/model.md against docs/rf_effects/rf_effects.json and a run;
+- the tuner study's summary in docs/running.md against docs/tuner_study/tuner_study.json.
 """
 from __future__ import annotations
 
@@ -321,3 +322,37 @@ def test_beam_table_rms_is_rf_effects_json(alg):
     a, ph = re.fullmatch(r'([\d.e-]+) / (.+) deg', rms).groups()
     assert float(a) == pytest.approx(_seed_mean(rows, alg, 'rms.amplitude'), rel=3e-3)
     assert _pm(ph) == pytest.approx(_seed_mean(rows, alg, 'rms.phase_deg'), abs=6e-5)
+
+
+def test_the_tuner_study_summary_quotes_its_json():
+    """docs/running.md's summary of the tuner study: the open loop, the best controller per delay
+    with its figure, the next one's and the paper's PI's paired differences, the tuned points at
+    a bound (the study's own JSON, which scores the standard deviation)."""
+    d = json.loads((ROOT / 'docs' / 'tuner_study' / 'tuner_study.json').read_text())
+    assert d['meta']['score'] == 'detuning_sd_hz'
+    res, comp = d['results'], d['comparisons']
+    ms = lambda x: (f'{x[0]:.3f}', f'{x[1]:.3f}')                      # noqa: E731
+    dm = lambda x: (f'{x["mean"]:+.3f}', f'{x["half_width"]:.3f}')     # noqa: E731
+    assert _quoted('docs/running.md', r'\(open loop (\d\.\d+) \+- (\d\.\d+) Hz\)') == ms(
+        d['meta']['open_loop_sd_hz'])
+    best = {dl: comp[dl]['ranking'][0] for dl in ('114', '254')}
+    assert (best['114'], best['254']) == ('pi_aff', 'smith_kalman')
+    sd = lambda n, dl: res[n]['by_delay'][dl]['summary']['detuning_sd_hz']  # noqa: E731
+    assert _quoted('docs/running.md', r'at 114 us PI \+ LMS is best \((\d\.\d+) \+- (\d\.\d+) '
+                   r'Hz\)') == ms(sd('pi_aff', '114'))
+    assert comp['114']['ranking'][1] == 'smith_kalman'
+    assert _quoted('docs/running.md', r'Smith PI \+ Kalman next by ([+-]\d\.\d+) \+- (\d\.\d+) '
+                   r'Hz') == dm(comp['114']['next_minus_best'])
+    p = comp['114']['paper_pi_minus_best']
+    assert _quoted('docs/running.md', r"the paper's PI (\d\.\d+) \+- (\d\.\d+) Hz worse") == (
+        f'{p["mean"]:.3f}', f'{p["half_width"]:.3f}')
+    assert _quoted('docs/running.md', r'Smith PI \+ Kalman leads \((\d\.\d+) \+- (\d\.\d+) '
+                   r'Hz;') == ms(sd('smith_kalman', '254'))
+    assert comp['254']['ranking'][1] == 'pi_aff'
+    assert _quoted('docs/running.md', r'PI \+ LMS next by ([+-]\d\.\d+) \+- (\d\.\d+) Hz\)') == \
+        dm(comp['254']['next_minus_best'])
+    assert 'paper_pi_minus_best' not in comp['254']           # "the paper's PI is unstable"
+    bound = sum(bool(res[n]['by_delay'][dl]['tuning']['at_bound'])
+                for n in res for dl in ('114', '254'))
+    assert _quoted('docs/running.md', r'(\d+) of the 14 tuned points lie at a bound') == (
+        str(bound),)
