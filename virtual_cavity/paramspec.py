@@ -29,6 +29,7 @@ This module imports nothing of the package: every layer may declare parameters w
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import typing
 from collections.abc import Mapping
@@ -153,9 +154,17 @@ def spec_of(cls: type, name: str) -> Spec | None:
     return None
 
 
+@functools.cache
+def type_hints(cls: type) -> dict[str, Any]:
+    """``typing.get_type_hints`` of a parameter dataclass, evaluated once per class (it
+    evaluates every string annotation on each call: about half the time of a
+    :func:`virtual_cavity.sim.config.load_scenario` before).  The mapping is shared: read it, never change it."""
+    return typing.get_type_hints(cls)
+
+
 def choices(cls: type, name: str) -> tuple | None:
     """The allowed values of field ``name`` (its ``Literal[...]`` annotation), else None."""
-    typ = typing.get_type_hints(cls).get(name)
+    typ = type_hints(cls).get(name)
     if typing.get_origin(typ) is typing.Literal:
         return typing.get_args(typ)
     return None
@@ -181,7 +190,7 @@ def used_text(obj: Any, name: str) -> str:
 def walk(cls: type, prefix: str = '') -> list[tuple[str, type, dataclasses.Field]]:
     """(dotted name, owning dataclass, field) of every leaf field of ``cls``, nested dataclasses
     followed (``electrical.ql``), in declaration order."""
-    hints = typing.get_type_hints(cls)
+    hints = type_hints(cls)
     out = []
     for f in dataclasses.fields(cls):
         typ = hints[f.name]
@@ -216,7 +225,7 @@ def outside(cls: type, values: Mapping[str, Any]) -> str:
     """'' when every value of ``values`` (field: value) that ``cls`` declares is within its
     range, else the first one out of it: "parameter 'reply_timeout_s' = 0.0: expected seconds
     in 0.001 .. 1e6"."""
-    hints = typing.get_type_hints(cls)
+    hints = type_hints(cls)
     for f in dataclasses.fields(cls):
         s = f.metadata.get(KEY)
         if s is None or f.name not in values or s.admits(values[f.name]):

@@ -40,6 +40,7 @@ from tuner_controller.params import TunerParams
 from virtual_cavity import paramspec as PS
 from virtual_cavity.model import params as P
 from virtual_cavity.sim.scenario import RunParams, Scenario
+from virtual_cavity.storage.layout import load_yaml
 
 #: node sections a parameter file may contain
 NODE_SECTIONS = ('/**', 'cavity_node', 'llrf_node', 'tuner_node', 'recorder_node', 'player_node')
@@ -146,7 +147,7 @@ def read_param_file(path: str | Path) -> dict[str, dict[str, Any]]:
     except OSError as e:
         raise ConfigError(src, '<file>', f'cannot read: {e.strerror or e}') from None
     try:
-        doc = yaml.safe_load(text)
+        doc = load_yaml(text)
     except yaml.YAMLError as e:
         raise ConfigError(src, '<file>', f'not valid YAML: {e}') from None
     if doc is None:
@@ -242,7 +243,7 @@ def _convert(value: Any, typ: Any, src: str, key: str) -> Any:
 
 def build(cls: type, mapping: Mapping[str, Any], src: str, prefix: str) -> Any:
     """Build dataclass ``cls`` from ``mapping`` over its defaults; reject unknown keys."""
-    hints = typing.get_type_hints(cls)
+    hints = PS.type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     kwargs: dict[str, Any] = {}
     for k, v in mapping.items():
@@ -281,7 +282,7 @@ def _update(obj: Any, mapping: Mapping[str, Any], src: str, prefix: str) -> Any:
     """Return a copy of dataclass ``obj`` with ``mapping`` applied (recursively)."""
     cls = type(obj)
     fields = {f.name for f in dataclasses.fields(cls)}
-    hints = typing.get_type_hints(cls)
+    hints = PS.type_hints(cls)
     changes: dict[str, Any] = {}
     for k, v in mapping.items():
         key = f'{prefix}.{k}' if prefix else str(k)
@@ -322,9 +323,8 @@ def validate(sc: Scenario, src: str) -> None:
     mechanics (modes, piezo, microphonics), the amplifier, quench and beam, the measurement
     chain, the RF controller, the tuner controller, the run.
     """
-    hints: dict[type, dict] = {}
     for key, obj, f in scenario_fields(sc):
-        typ = hints.setdefault(type(obj), typing.get_type_hints(type(obj)))[f.name]
+        typ = PS.type_hints(type(obj))[f.name]
         check_value(src, key, getattr(obj, f.name), f.metadata.get(PS.KEY), typ)
     _validate_cavity(sc.plant, src)
     _validate_mechanics(sc.plant, src)
@@ -586,7 +586,7 @@ def check_like(src: str, key: str, value: Any, like: str) -> Any:
     if hit is None:
         raise KeyError(f'{like} is not a declared scenario parameter')
     cls, f = hit
-    typ = typing.get_type_hints(cls)[f.name]
+    typ = PS.type_hints(cls)[f.name]
     val = _convert(value, typ, src, key)
     check_value(src, key, val, f.metadata.get(PS.KEY), typ)
     return val
