@@ -45,7 +45,9 @@ setup(
     ],
     extras_require={
         'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
-        'test': ['pytest>=7', 'hypothesis>=6', 'ruff>=0.6', 'colcon-core', 'colcon-ros',
+        # pytest-xdist: `make test` runs the suite on 2 workers (docs/testing.md)
+        'test': ['pytest>=7', 'pytest-xdist>=3.5', 'hypothesis>=6', 'ruff>=0.6', 'colcon-core',
+                 'colcon-ros',
                  'colcon-python-setup-py', 'dask[distributed]>=2024.1', 'pyarrow>=14',
                  # test_bag_content: another reader of the bags
                  'rosbags>=0.10'],

@@ -403,13 +403,33 @@ def compile_kernels() -> float:
     use; returns the seconds it took.  The first run after an install or a change of the
     kernel sources compiles; later runs load the cache (virtual_cavity.jit)."""
 
+    return compile_block_loop() + compile_step_functions()
+
+
+def compile_block_loop() -> float:
+    """The in-process block loop (run_block) of :func:`compile_kernels`; returns the seconds it
+    took."""
+
     t0 = time.perf_counter()
-    sc = Scenario()
-    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration_s=2e-4))
-    run_inprocess(sc)                           # the block loop
-    plant, llrf, tuner = make_objects(sc)       # the per-step functions (the nodes)
+    run_inprocess(_warm_up_scenario())
+    return time.perf_counter() - t0
+
+
+def compile_step_functions() -> float:
+    """The per-step functions (the nodes') of :func:`compile_kernels`; returns the seconds it
+    took."""
+
+    t0 = time.perf_counter()
+    sc = _warm_up_scenario()
+    plant, llrf, tuner = make_objects(sc)
     s = plant.sample()
     d = llrf.step(s.t_s, s.probe.real, s.probe.imag)
     plant.step(complex(*d), tuner.step(s.t_s, s.detuning_hz))
     DivergenceCheck(sc, 100, plant)(s.probe, s.detuning_hz, complex(*d))
     return time.perf_counter() - t0
+
+
+def _warm_up_scenario() -> Scenario:
+    """The default scenario, 20 steps long (the compiles of compile_kernels)."""
+    sc = Scenario()
+    return dataclasses.replace(sc, run=dataclasses.replace(sc.run, duration_s=2e-4))
