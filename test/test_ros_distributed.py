@@ -255,17 +255,23 @@ def test_quench_in_a_distributed_run_is_detected_published_and_reported(tmp_path
                                                for _ in iter(stop.is_set, True)], daemon=True)
     spinner.start()
     try:
-        sc = load_scenario('quench')
-        # 45 000 steps: more than the 120 s of the other runs on a loaded 2-core machine
-        res, _pids = _run(sc, 0.45, tmp_path, domain, run_timeout_s=300.0)
+        # the quench scenario with its quench early: at 5 MV/m (crossed on the ramp at
+        # 0.055 s) after 5 ms, drive off at 0.0606 s: 6 100 steps (the scenario's own, 0.44 s
+        # and 44 400 steps, took 72 s of a loaded suite run)
+        sc = load_scenario('quench', {'quench.field_mv_m': 5.0, 'quench.dwell_s': 0.005})
+        res, _pids = _run(sc, 0.1, tmp_path, domain)
     finally:
         stop.set()
         spinner.join(10)
         ex.shutdown(0)
         node.destroy_node()
         rclpy.shutdown(context=ctx)
-    ref = run_inprocess(sc, 0.45)
+    ref = run_inprocess(sc, 0.1)
     assert ref.status == 'quench' and res.status == 'quench', (res.status, res.reason)
     n = len(res.series)
-    assert n > 44000 and ref.series.truncated(n).equal(res.series)
-    assert len(got) == 1 and got[0].startswith('quench detected at t = 0.44'), got
+    # stopped at the quench, well before the 10 000 steps asked for
+    assert 6000 < n < 7000 and ref.series.truncated(n).equal(res.series)
+    # the LLRF node's detection time is the in-process run's drive-off time
+    t_off = ref.quench['drive_off_s']
+    assert 0.06 < t_off < 0.061
+    assert len(got) == 1 and got[0].startswith(f'quench detected at t = {t_off:.6f} s'), got

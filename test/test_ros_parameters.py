@@ -206,7 +206,10 @@ def test_parameter_services_answer_during_a_run_and_a_set_gain_is_applied_and_re
     from virtual_cavity.sim.engine import run_inprocess
     from virtual_cavity.storage.bag import read_raw_messages
 
-    domain, duration, kp2 = 113, 0.2, 1.0e-6
+    # 10 000 steps: the queries (about 1 s at load 6, from the start of the lockstep) end long
+    # before the run (26 s at load 6, 4 s at 2 500 steps/s); 20 000 took 121 s of a loaded suite
+    # run with the replay
+    domain, duration, kp2 = 113, 0.1, 1.0e-6
     sc = load_scenario(1)
     assert sc.llrf.algorithm == 'pi' and sc.llrf.kp != kp2
     out = tmp_path / 'run'
