@@ -10,7 +10,7 @@ DEMO_DURATION ?= 1.0
 DEMO_ENGINE ?= distributed
 # pytest-xdist workers of `make test` / `make test-fast` (docs/testing.md; TEST_JOBS=0: one process)
 TEST_JOBS ?= 2
-XDIST  := $(if $(filter 0,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadgroup)
+XDIST  := $(if $(filter 0,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile)
 
 .PHONY: venv demo test test-fast test-loaded bench clean
 
@@ -36,7 +36,7 @@ test-fast: $(STAMP)
 # the suite RUNS times in a row beside two busy-loop processes (a loaded 2-core CI machine)
 RUNS ?= 3
 test-loaded: $(STAMP)
-	bash test/loaded_suite.sh $(RUNS)
+	PYTEST_XDIST='$(XDIST)' bash test/loaded_suite.sh $(RUNS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/inprocess_rate.py

@@ -14,13 +14,12 @@ once may lose one).  The small kernels both need (the plant's discretisation) ha
 signature each; numba writes every cache file whole (a temporary file, renamed), so two saves of
 the same signature leave one valid entry.
 
-With xdist, every test marked ``ros`` (it starts ROS 2 node processes) is put in one
-``xdist_group`` (``--dist loadgroup``): the node tests run one after the other on one worker, as
-in a serial run, while the other worker runs the rest; the tests of one other module stay on one
-worker (its module fixtures run once).
+With xdist (``--dist loadfile``) the tests of a module run on one worker, one after the other
+(its module fixtures run once); two modules run at the same time, two ROS 2 ones too: each
+module's tests use ROS_DOMAIN_IDs of their own (listed in its docstring), no two modules the
+same.  The longest modules are handed out first (``_LONGEST_FIRST``).
 """
 import fcntl
-import os
 import tempfile
 from pathlib import Path
 
@@ -83,12 +82,24 @@ def pytest_sessionstart(session):
                 fcntl.flock(f, fcntl.LOCK_UN)
 
 
+#: the modules that took longest (a suite run at load 4-7, 2026-12-23; 50-190 s each), longest
+#: first: under xdist the modules are handed out in this order, then the others in the order
+#: collected, so that no long module is left for the end of the run
+_LONGEST_FIRST = ('test_ros_distributed.py', 'test_faults.py', 'test_ros_recording.py',
+                  'test_stepcore.py', 'test_progress.py', 'test_ros_parameters.py',
+                  'test_realtime.py', 'test_ros_realtime.py', 'test_paper.py', 'test_sweep.py',
+                  'test_config_fuzz.py', 'test_without_ros.py', 'test_ros_colcon.py',
+                  'test_ros_cli.py')
+
+
+def pytest_configure(config):
+    if _is_xdist_controller(config):
+        config.option.loadscopereorder = False   # the order of pytest_collection_modifyitems
+
+
 def pytest_collection_modifyitems(session, config, items):
-    if not config.pluginmanager.hasplugin('xdist'):
+    if not hasattr(config, 'workerinput'):
         return
-    for item in items:
-        if item.get_closest_marker('ros'):
-            group = 'ros'
-        else:
-            group = os.path.relpath(str(item.path), str(config.rootpath))
-        item.add_marker(pytest.mark.xdist_group(group))
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    order = {id(item): i for i, item in enumerate(items)}
+    items.sort(key=lambda item: (rank.get(item.path.name, len(rank)), order[id(item)]))
