@@ -8,7 +8,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO_DURATION ?= 1.0
 DEMO_ENGINE ?= distributed
-# pytest-xdist workers of `make test` / `make test-fast` (docs/testing.md; TEST_JOBS=0: one process)
+# pytest-xdist workers of `make test` (docs/testing.md; TEST_JOBS=0: one process)
 TEST_JOBS ?= 2
 XDIST  := $(if $(filter 0,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile)
 
@@ -29,9 +29,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(XDIST) test
 
-# the fast tier (under 60 s on 2 cores): no ROS 2 node processes, no slow test (pytest.ini)
+# the fast tier (under 60 s on 2 cores): no ROS 2 node processes, no slow test (pytest.ini);
+# in one process (on 2 workers it took longer: each worker collects the suite)
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q $(XDIST) -m 'not ros and not slow' test
+	$(BIN)/python -m pytest -q -m 'not ros and not slow' test
 
 # the suite RUNS times in a row beside two busy-loop processes (a loaded 2-core CI machine)
 RUNS ?= 3

@@ -23,8 +23,6 @@ import fcntl
 import tempfile
 from pathlib import Path
 
-import pytest
-
 
 def _compile_block_loop():
     from virtual_cavity.sim.engine import compile_block_loop
