@@ -1,6 +1,6 @@
 """The topic table of the documentation, generated from :mod:`virtual_cavity.lockstep.topics`.
 
-``README.md`` and ``docs/distributed.md`` hold the table between the lines :data:`BEGIN` and :data:`END`;
+``docs/distributed.md`` holds the table between the lines :data:`BEGIN` and :data:`END`;
 ``python -m virtual_cavity.lockstep.topic_table --write [FILE ...]`` rewrites it there from
 ``topics.TYPES``, ``topics.FRAME_IDS`` and ``topics.DESCRIPTIONS`` (a topic added to ``TYPES``
 appears in it; without a description it says so); test/test_topic_table.py checks that every copy
@@ -12,12 +12,13 @@ import argparse
 import sys
 from pathlib import Path
 
+from virtual_cavity import docblock
 from virtual_cavity.lockstep import topics as T
 
 BEGIN = '<!-- topic table: generated from virtual_cavity/lockstep/topics.py; do not edit -->'
 END = '<!-- end of the topic table -->'
 #: the files that hold a copy of the table (relative to the repository root)
-COPIES = ('README.md', 'docs/distributed.md')
+COPIES = ('docs/distributed.md',)
 _UNDESCRIBED = ('(not described: add it to topics.DESCRIPTIONS)', '?')
 
 
@@ -41,30 +42,18 @@ def markdown() -> str:
 
 def block() -> str:
     """The table with its begin and end lines, as it stands in a copy."""
-    return f'{BEGIN}\n{markdown()}\n{END}'
+    return docblock.wrap(BEGIN, markdown(), END)
 
 
 def current(text: str) -> str | None:
     """The block of ``text`` between BEGIN and END (both included), None when it has none."""
-    i = text.find(BEGIN)
-    j = text.find(END, i + 1)
-    if i < 0 or j < 0:
-        return None
-    return text[i:j + len(END)]
+    return docblock.current(text, BEGIN, END)
 
 
 def rewrite(path: str | Path) -> bool:
     """Put the generated block into the file ``path`` (in the place of its old block); True
     when the file changed.  ValueError when it has no block."""
-    path = Path(path)
-    text = path.read_text()
-    old = current(text)
-    if old is None:
-        raise ValueError(f'{path}: no topic table block (the lines {BEGIN!r} ... {END!r})')
-    new = text.replace(old, block())
-    if new != text:
-        path.write_text(new)
-    return new != text
+    return docblock.rewrite(path, BEGIN, END, block(), 'topic table')
 
 
 def main(argv: list[str] | None = None) -> int:
