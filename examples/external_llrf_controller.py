@@ -3,8 +3,12 @@
 
 Standalone rclpy: it imports nothing from the virtual_cavity package.  It replaces ``llrf_node``:
 
-    vcav run 5 --external llrf ...          # starts everything but the LLRF node, then waits
-    python examples/external_llrf_controller.py --ros-args -p setpoint_v:=9.0e6
+    .venv/bin/vcav run 5 --external llrf ...          # starts everything but the LLRF node, then waits
+    .venv/bin/python examples/external_llrf_controller.py --ros-args -p setpoint_v:=9.0e6
+
+Run it with a Python that has rclpy: the project's ``.venv/bin/python`` (its ROS 2 wheels), or
+``python3`` of a sourced ROS 2 Jazzy install; a plain ``python`` without rclpy fails on
+``import rclpy``.
 
 The contract (see docs/distributed.md):
   in:  /cavity/probe  geometry_msgs/msg/Vector3Stamped   x = I, y = Q of the cavity voltage [V]
@@ -17,13 +21,17 @@ One answer per probe sample, stamp echoed; a probe sample that arrives again wit
 drive, without stepping the controller again.
 
 The controller is a plain discrete PI on I and Q (u = kp e + x, x += ki Ts e) towards a set
-point of magnitude ``setpoint_v`` at phase 0, with Ts taken from the stamps.
+point of magnitude ``setpoint_v`` at phase 0, with Ts taken from the stamps.  The set point
+rises from 0 over ``setpoint_ramp_s`` (default 0.1 s, a raised cosine, as the scenarios'
+start-up: ``llrf_controller.setpoint``), so the start-up asks no more forward power than the
+scenarios' does; ``setpoint_ramp_s:=0.0`` is a step.
 
 Diagnostics (not part of the contract; the cavity node does not see them): every
 ``diagnostics_every`` samples (0 = never) its integrator state on
 /external_llrf/integrator (Vector3Stamped, stamp = the sample's, x = I, y = Q [drive units]).
 Record them with the run: ``vcav run 5 --external llrf --record-extra /external_llrf/integrator``.
 """
+import math
 import sys
 
 import rclpy
@@ -47,6 +55,9 @@ class ExternalPi(Node):
         self.setpoint_v = float(self.declare_parameter('setpoint_v', 9.0e6).value)
         self.kp = float(self.declare_parameter('kp', 1.0e-5).value)
         self.ki = float(self.declare_parameter('ki', 0.05).value)
+        #: raised-cosine ramp of the set point from 0 [s], from the first probe sample (0 = step)
+        self.setpoint_ramp_s = float(self.declare_parameter('setpoint_ramp_s', 0.1).value)
+        self.t0_stamp = None     # (sec, nanosec) of the first probe sample
         #: exit when no probe sample came for this long after the first one [s]
         self.idle_timeout_s = float(self.declare_parameter('idle_timeout_s', 10.0).value)
         self.diagnostics_every = int(self.declare_parameter('diagnostics_every', 10).value)
@@ -67,7 +78,8 @@ class ExternalPi(Node):
         self.diag = Vector3Stamped()
         self.diag.header.frame_id = 'integrator'
         self.get_logger().info(f'external PI ready: set point {self.setpoint_v:g} V, '
-                               f'kp {self.kp:g}, ki {self.ki:g}')
+                               f'kp {self.kp:g}, ki {self.ki:g}, ramp '
+                               f'{self.setpoint_ramp_s:g} s')
 
     def on_probe(self, msg: Vector3Stamped) -> None:
         self.t_last = _now()
@@ -79,13 +91,13 @@ class ExternalPi(Node):
         if self.last_stamp is not None and self.ts_s is None:
             self.ts_s = ((stamp[0] - self.last_stamp[0]) * 1e9
                          + stamp[1] - self.last_stamp[1]) * 1e-9
-        e_i = self.setpoint_v - msg.vector.x
-        e_q = 0.0 - msg.vector.y
-        u_i = self.kp * e_i + self.xi
-        u_q = self.kp * e_q + self.xq
+        if self.t0_stamp is None:
+            self.t0_stamp = stamp
+        t_s = (stamp[0] - self.t0_stamp[0]) + (stamp[1] - self.t0_stamp[1]) * 1e-9
         ts = self.ts_s if self.ts_s is not None else 1e-5
-        self.xi += self.ki * ts * e_i
-        self.xq += self.ki * ts * e_q
+        (u_i, u_q), (self.xi, self.xq) = pi_law(
+            self.setpoint_v * ramp_fraction(t_s, self.setpoint_ramp_s), msg.vector.x,
+            msg.vector.y, (self.xi, self.xq), self.kp, self.ki, ts)
         self.last_stamp, self.last_drive = stamp, (u_i, u_q)
         self.send(msg, u_i, u_q)
         if self.diagnostics_every and self.answered % self.diagnostics_every == 0:
@@ -103,6 +115,23 @@ class ExternalPi(Node):
     def on_status(self, msg: String) -> None:
         if msg.data.startswith('finished'):
             self.finished = msg.data
+
+
+def pi_law(r_i: float, y_i: float, y_q: float, x: tuple[float, float], kp: float, ki: float,
+           ts_s: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """One step of the I/Q PI towards (r_i, 0): ``(drive (u_i, u_q), new integrator)``."""
+    e_i, e_q = r_i - y_i, 0.0 - y_q
+    u = (kp * e_i + x[0], kp * e_q + x[1])
+    return u, (x[0] + ki * ts_s * e_i, x[1] + ki * ts_s * e_q)
+
+
+def ramp_fraction(t_s: float, ramp_s: float) -> float:
+    """The set point's fraction at ``t_s`` [s] of a raised-cosine ramp of ``ramp_s`` [s]."""
+    if t_s <= 0.0:
+        return 0.0 if ramp_s > 0.0 else 1.0
+    if t_s >= ramp_s:
+        return 1.0
+    return 0.5 * (1.0 - math.cos(math.pi * t_s / ramp_s))
 
 
 def _now() -> float:
