@@ -1,5 +1,7 @@
 """A number sent as a string (``ros2 param set NODE ts_s 1e-6``: YAML reads 1e-6 as a string)
-on a double parameter: the nodes' pre-set callback (``NumericStrings``) makes it the double."""
+on a double parameter: the nodes' pre-set callback (``NumericStrings``) makes it the double.
+
+The node lives in ROS_DOMAIN_ID 118 (its own: test_domain_ids), discovery on LOCALHOST."""
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
@@ -9,7 +11,7 @@ pytestmark = pytest.mark.ros
 
 @pytest.fixture
 def node(monkeypatch):
-    monkeypatch.setenv('ROS_DOMAIN_ID', '117')
+    monkeypatch.setenv('ROS_DOMAIN_ID', '118')
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     from rclpy.node import Node
     from virtual_cavity.ros.parameters import declare_all
