@@ -5,8 +5,10 @@ collected, so that three nodes started together do not each compile, and no test
 first compile inside its timeouts.  Three compiles take a cold cache's minutes (measured on the
 shared 2-core machine at load 4-6: about 65 s of CPU for the block loop ``run_block``, 70 s for
 the real-time loop's one-argument block, ``virtual_cavity.sim.rtblock``, compiled when it is
-imported, 20 s for the per-step functions of the nodes).  Under pytest-xdist (``make test``:
-``-n 2``) one worker compiles the block loop while the other compiles the other two, at
+imported, 20 s for the per-step functions of the nodes; the bag's kernels, about 10 s, are
+compiled here too, not by the first cavity node that records).  Under pytest-xdist (``make
+test``: ``-n 2``) one worker compiles the block loop and the bag's while the other compiles the
+other two, at
 the same time, each task under its own lock file, then load the other's from the cache, so
 that no two workers compile one of them at once (numba's cache index of a function is rewritten
 whole by each process that saves to it: two processes saving two signatures of one function at
@@ -40,13 +42,28 @@ def _compile_step_functions():
     compile_step_functions()
 
 
-#: the warm-up tasks (virtual_cavity.sim.engine.compile_kernels and the real-time block) in the
-#: order of one process; xdist worker k starts with the k-th and takes them in turn from there
-_TASKS = {'block_loop': _compile_block_loop, 'rt_block': _compile_rt_block,
-          'step_functions': _compile_step_functions}
+def _compile_bag_kernels():
+    """The bag writer's and reader's kernels (virtual_cavity.storage.chunkcore, chunkread): a
+    cavity node that records compiles them otherwise, inside a test's timeouts (a first run
+    from a cold cache: about 10 s of a test that kills a node and waits 12 s for the end)."""
+    from virtual_cavity.sim.config import Scenario
+    from virtual_cavity.sim.recording import series_from_bag, write_series_bag
+    from virtual_cavity.sim.series import Series
+
+    sc = Scenario()
+    with tempfile.TemporaryDirectory(prefix='vcav-warmup-bag-') as d:
+        write_series_bag(Path(d) / 'bag', sc, Series.empty(20, sc.plant.ts_s))
+        series_from_bag(Path(d) / 'bag')
+
+
+#: the warm-up tasks (virtual_cavity.sim.engine.compile_kernels, the real-time block and the
+#: bag's kernels) in the order of one process and of xdist worker 0 (gw0)
+_TASKS = {'block_loop': _compile_block_loop, 'bag': _compile_bag_kernels,
+          'rt_block': _compile_rt_block, 'step_functions': _compile_step_functions}
 #: the order of worker 1 (gw1): the real-time block, then the per-step functions while worker 0
-#: compiles the block loop (about as long as both); the block loop last, from the cache
-_ORDER_GW1 = ('rt_block', 'step_functions', 'block_loop')
+#: compiles the block loop and the bag's kernels (about as long as both); then, from the cache,
+#: the others
+_ORDER_GW1 = ('rt_block', 'step_functions', 'bag', 'block_loop')
 
 
 def _is_xdist_controller(config) -> bool:
