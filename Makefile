@@ -27,7 +27,7 @@ demo: $(STAMP)
 	$(BIN)/vcav run 5 --engine $(DEMO_ENGINE) --duration $(DEMO_DURATION) --out out/demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q $(XDIST) test
+	$(BIN)/python -m pytest -q --durations=25 $(XDIST) test
 
 # the fast tier (under 60 s on 2 cores): no ROS 2 node processes, no slow test (pytest.ini);
 # in one process (on 2 workers it took longer: each worker collects the suite)
