@@ -84,7 +84,7 @@ TUNER = table(TunerParams)
 #: the runtime parameters of the controller nodes (common_node.ControllerNode)
 CONTROLLER_RUNTIME = table(NP.ControllerNodeParams)
 
-#: the runtime parameters of the cavity node (cavity_node.CavityNode)
+#: the runtime parameters of the cavity node (cavity_master.CavityNode)
 CAVITY_RUNTIME = table(NP.CavityNodeParams)
 
 #: the runtime parameters of the player node (player_node.PlayerNode)
