@@ -42,6 +42,8 @@ setup(
         'tqdm>=4.60',
         'threadpoolctl>=3',
         'numba>=0.60',
+        # the bags' chunk CRC (virtual_cavity/storage/crc.py): 9x zlib's here, the same values
+        'zlib-ng>=0.5',
     ],
     extras_require={
         'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],

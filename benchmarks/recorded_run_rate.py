@@ -31,7 +31,7 @@ from vcav_run_rate import disk_rate_mb_s
 from virtual_cavity.sim.recording import RUN_CHUNK_SIZE, BagSink
 from virtual_cavity.sim.series import Series
 from virtual_cavity.storage import bag as B
-from virtual_cavity.storage import directio, mcap_writer
+from virtual_cavity.storage import crc, directio, mcap_writer
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -92,7 +92,7 @@ def writer_parts(ser: Series, where: Path, chunk_size: int, direct_io: bool) -> 
     parts = Parts()
     parts.wrap(mcap_writer, 'lay_template_rows', 'encoding (lay_template_rows)')
     parts.wrap(mcap_writer, 'lay_message_indexes', 'message indexes')
-    parts.wrap(mcap_writer.zlib, 'crc32', 'chunk CRC (zlib.crc32)')
+    parts.wrap(mcap_writer, 'crc32', 'chunk CRC')
     parts.wrap(mcap_writer._UnbufferedFile, 'writev', 'file writes (page cache)')
     parts.wrap(directio.DirectFile, 'writev', 'file writes (O_DIRECT: copy to the buffers)')
     try:
@@ -140,13 +140,19 @@ def main():
     cases = (('256 KiB chunks, page cache (a node)', B.DEFAULT_CHUNK_SIZE, False),
              (f'{RUN_CHUNK_SIZE >> 20} MiB chunks, O_DIRECT (vcav run)', RUN_CHUNK_SIZE, True))
     head = Series(ser.ts_s, {f: a[:20_000] for f, a in ser.data.items()})
+    impls = {crc.SOURCE: crc.crc32, 'zlib': zlib.crc32}     # the chunk CRC's, paired
     for label, size, direct in cases:
         writer_parts(head, base / f'warm_{size}_{direct}', size, direct)  # kernels loaded
-        parts = writer_parts(ser, base / f'w_{size}_{direct}', size, direct)
-        print(f'  {label}: {parts.pop("total"):.2f} us per step (issue 26: <= 1)')
-        for k, v in sorted(parts.items(), key=lambda kv: -kv[1]):
-            if v > 0.005 or k.startswith('rest'):
-                print(f'      {k:<46} {v:6.3f}')
+        for name, fn in impls.items():
+            mcap_writer.crc32 = fn
+            try:
+                parts = writer_parts(ser, base / f'w_{size}_{direct}_{name}', size, direct)
+            finally:
+                mcap_writer.crc32 = crc.crc32
+            print(f'  {label}, CRC by {name}: {parts.pop("total"):.2f} us per step (issue 26: <= 1)')
+            for k, v in sorted(parts.items(), key=lambda kv: -kv[1]):
+                if v > 0.005 or k.startswith('rest'):
+                    print(f'      {k:<46} {v:6.3f}')
     print(f'load average {os.getloadavg()[0]:.1f} (1 min)')
 
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import struct
-import zlib
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +35,7 @@ from virtual_cavity.storage.chunkcore import (
     lay_rows,
     lay_template_rows,
 )
+from virtual_cavity.storage.crc import crc32
 from virtual_cavity.storage.layout import _CHUNK_HEAD, _MAGIC, _OP_CHUNK, _OP_FOOTER, _U64, BagError
 
 
@@ -307,7 +307,7 @@ class _McapChunkWriter:
         comp = self._compression_raw
         start = self._sink.tell()
         head = (_CHUNK_HEAD.pack(_OP_CHUNK, 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + len(compressed),
-                                 tmin, tmax, len(data), zlib.crc32(data), len(comp))
+                                 tmin, tmax, len(data), crc32(data), len(comp))
                 + comp + _U64.pack(len(compressed)))
         chunk_length = len(head) + len(compressed)
         index_start = start + chunk_length
@@ -385,8 +385,8 @@ class _McapChunkWriter:
         for g in groups:
             g.write(sb)
         summary = sb.end()
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack('<BQQQ', _OP_FOOTER, 8 + 8 + 4,
+        crc = crc32(summary)
+        crc = crc32(struct.pack('<BQQQ', _OP_FOOTER, 8 + 8 + 4,
                                      summary_start if summary else 0, summary_offset_start), crc)
         self._sink.write(summary)
         self._sink.write(self._record_bytes(Footer(
