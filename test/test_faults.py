@@ -207,8 +207,11 @@ def test_hung_tuner_is_named_by_the_cavity_node_and_the_bag_is_finalised(tmp_pat
             # UDP only: with the shared-memory transport this test failed about 3 times in 20
             # loaded runs naming llrf_node instead (probably: the tuner stopped while it held
             # the lock of a shared-memory port, which stalls the messages of the others)
+            # a reply timeout of 3 s: with 1 s a loaded machine (2 test workers beside other jobs,
+            # load 8) once held the LLRF node off its core for 1 s after the tuner's SIGSTOP, and
+            # the cavity node named /llrf_node
             run_distributed(sc, 5.0, tmp_path, domain_id=151, on_started=stop_tuner, record=True,
-                            reply_timeout_s=1.0, grace_s=1.0,
+                            reply_timeout_s=3.0, grace_s=1.0,
                             env=dict(os.environ, FASTDDS_BUILTIN_TRANSPORTS='UDPv4'), **H.RUN)
         msg = str(ei.value)
         for w in ('tuner_node', '/tuner/piezo', 'reply_timeout_s'):
@@ -216,7 +219,7 @@ def test_hung_tuner_is_named_by_the_cavity_node_and_the_bag_is_finalised(tmp_pat
         t_err = H.ros_log_time(H.cavity_log(tmp_path),
                               'no answer at step')
         MEASURED['tuner SIGSTOP'] = (t_err - t_stop[0], None)
-        assert t_err - t_stop[0] < 1.0 + 2.0
+        assert t_err - t_stop[0] < 3.0 + 2.0
         res = ei.value.result
         assert res.status == 'failed' and res.lockstep['steps'] > 0
         assert res.lockstep['status'] == 'failed' and 'tuner_node' in res.lockstep['reason']
