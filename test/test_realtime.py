@@ -1,5 +1,8 @@
 """The real-time mode's loop without ROS: the plant and the RF loop with the piezo command held
 from outside (virtual_cavity.sim.realtime)."""
+import ctypes
+import time
+
 import control as ct
 import numpy as np
 import pytest
@@ -16,6 +19,7 @@ from virtual_cavity.sim.realtime import (CATCH_UP_BLOCKS, MISSING_CAUSES, NORMAL
                                          replay_schedule, run_with_latency)
 from virtual_cavity.sim.rtblock import BlockCall
 from virtual_cavity.sim.series import Series
+from virtual_cavity.wire.cdr import Vector3StampedCodec
 
 
 @pytest.mark.slow
@@ -294,3 +298,41 @@ def test_the_block_in_one_call_of_one_argument_gives_advance_at_bit_for_bit(over
     assert sa.equal(sb)
     with pytest.raises(ValueError, match='outside'):
         call(n - 5, 10, 0.0)
+
+
+def test_the_block_call_publishes_each_tuner_sample_as_the_python_encoder_in_order():
+    # rt_block with publish_samples: the samples of every block (blocks of 1-119 steps, the
+    # tuner every 30 steps) go to the C function given, in order, byte for byte the bytes of
+    # Vector3StampedCodec; the series stay those of advance_at; a send time noted for each
+    sc = load_scenario(5)
+    n, div, ts_ns = 3000, 30, 10_000
+    a, b = HeldPiezoLoop(sc, n), HeldPiezoLoop(sc, n)
+    sa, sb = Series.empty(n, sc.plant.ts_s), Series.empty(n, sc.plant.ts_s)
+    call = BlockCall(b, sb)
+    got = []
+
+    @ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
+    def publish(pub, msg, _alloc):
+        words = ctypes.cast(msg, ctypes.POINTER(ctypes.c_int64))
+        got.append((pub, ctypes.string_at(words[0], words[1])))
+        return 0 if len(got) != 7 else 1          # the 7th publication fails: counted
+
+    enc = Vector3StampedCodec('detuning').encode
+    sent = call.publish_samples(1234, ctypes.cast(publish, ctypes.c_void_p).value,
+                                enc(0, 0, 0.0, 0.0, 0.0), div, ts_ns, -(-n // div))
+    t0 = time.monotonic_ns()
+    rng = np.random.default_rng(2)
+    k = 0
+    while k < n:
+        m = min(int(rng.integers(1, 120)), n - k)
+        assert a.advance_at(sa, k, m, 0.002 * (k // 100)) == call(k, m, 0.002 * (k // 100))
+        k += m
+    assert sa.equal(sb)
+    steps = range(0, n, div)
+    want = [enc(*divmod(j * ts_ns, 10**9), float(sb.detuning_estimate_hz[j]),
+                float(sb.half_bandwidth_estimate_hz[j]), 0.0) for j in steps]
+    assert [g[1] for g in got] == want and {g[0] for g in got} == {1234}
+    assert len({w[-24:] for w in want}) > 40                      # the values vary
+    assert (call.published, call.failed) == (len(want) - 1, 1)
+    assert np.all(np.diff(sent) >= 0) and t0 <= sent[0] and sent[-1] <= time.monotonic_ns()
+    assert 0 < call.spent_s < 10.0

@@ -53,7 +53,7 @@ from rclpy import signals as rclpy_signals
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.ros.common_node import Waiter
-from virtual_cavity.ros.rt_publish import PublishQueue
+from virtual_cavity.ros.rt_publish import PublishQueue, rcl_symbols
 from virtual_cavity.sim.engine import compile_kernels, with_note
 from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
 from virtual_cavity.sim.recording import BlockFeed
@@ -294,6 +294,27 @@ class TunerLink:
         self.bag_out: tuple[list, list, list] = ([], [], [])
         self.ledger = SampleLedger(-(-int(n_steps) // div), div)
         self.block = 0                         # the loop's block now (the ledger's clock)
+        self.n_samples = -(-int(n_steps) // div)
+        #: the send times [ns] by sample when the block's compiled call publishes the samples
+        #: (:meth:`publish_from`), else None (published here, through rclpy)
+        self.sent_ns = None
+        self.failed = None
+        self.how = 'rclpy, from the loop'
+
+    def publish_from(self, block_call, publisher) -> str:
+        """Let the block's compiled call publish the samples (``block_call``: the loop's
+        :class:`~virtual_cavity.sim.rtblock.BlockCall`, ``publisher``: the rclpy publisher of
+        ``/cavity/detuning``) where ``librcl`` is at hand; returns how they go out."""
+        syms = rcl_symbols()
+        if syms is None:
+            self.how = 'rclpy, from the loop (librcl not found)'
+            return self.how
+        self.sent_ns = block_call.publish_samples(
+            publisher.handle.pointer, syms[0], self.encode(0, 0, 0.0, 0.0, 0.0), self.div,
+            self.ts_ns, self.n_samples)
+        self.failed = lambda: block_call.failed
+        self.how = 'from the block\'s compiled call (rcl, without the GIL)'
+        return self.how
 
     def start(self, t0: float) -> None:
         """The wait for the first answer counts from ``t0`` (monotonic, [s])."""
@@ -381,14 +402,22 @@ class TunerLink:
     def publish_samples(self, k: int, k_end: int, detuning_hz, half_bandwidth_hz) -> None:
         """Publish the tuner's samples among steps ``k`` .. ``k_end - 1`` (``detuning_hz``,
         ``half_bandwidth_hz``: the LLRF's estimates [Hz] by step, x and y of the message) and
-        note when each went out."""
+        note when each went out; after :meth:`publish_from` the block's call has published
+        them: only noted here (a failed publication raises RuntimeError: as rclpy's, an
+        interruption when the context is down)."""
         counts, ts_ns, div = self.counts, self.ts_ns, self.div
-        ledger, block = self.ledger, self.block
+        ledger, block, sent_ns = self.ledger, self.block, self.sent_ns
+        if sent_ns is not None and self.failed():
+            raise RuntimeError(f'{self.failed()} tuner samples could not be published '
+                               '(rcl_publish_serialized_message)')
         for j in range(k + (-k) % div, k_end, div):
-            sec, nsec = divmod(j * ts_ns, 1_000_000_000)
-            self.publish(self.encode(sec, nsec, float(detuning_hz[j]),
-                                     float(half_bandwidth_hz[j]), 0.0))
-            self.sent_wall[j] = time.monotonic()
+            if sent_ns is None:
+                sec, nsec = divmod(j * ts_ns, 1_000_000_000)
+                self.publish(self.encode(sec, nsec, float(detuning_hz[j]),
+                                         float(half_bandwidth_hz[j]), 0.0))
+                self.sent_wall[j] = time.monotonic()
+            else:                             # published by the block's call (publish_from)
+                self.sent_wall[j] = 1e-9 * int(sent_ns[j // div])
             ledger.published(j, block, self.newest_j < self.last_published)
             self.last_published = j
             counts['published'] += 1
@@ -503,6 +532,8 @@ class RealTimeRun:
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
         self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
                                float(own['reply_timeout_s']), self.n)
+        if self.has_tuner:     # its samples published by the block's compiled call
+            self.tuner.publish_from(self.block_call, pubs[1])
         self.live = LiveView(send[-1],
                              tuple((send[i], enc[i]) for i in (0, 2, 3, 4)),
                              int(own['clock_every']), int(own['monitor_every']), cav.ts_ns)
@@ -510,7 +541,9 @@ class RealTimeRun:
                      BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError,
                                     views=True))
         self.pacing = Pacing(self.ts, -(-self.n // self.block_steps), self.block_steps)
-        self.cost = [0.0, 0.0, 0.0]      # wall time in: answers, plant + RF loop, publishing [s]
+        # wall time [s] in: the answers, the block's call (plant, RF loop and, when it
+        # publishes them, the tuner's samples), the tuner's samples after it, the live view
+        self.cost = [0.0, 0.0, 0.0, 0.0]
         self.k = self.blocks = 0
         self.rt_os: dict[str, str] = {}
         self.signals: list = []          # SIGINT/SIGTERM during the loop (stop_signals)
@@ -539,6 +572,7 @@ class RealTimeRun:
                 if cav.bag is not None:
                     self.rt_os['bag_writer'] = cav.bag.where
                 self.rt_os['publishing'] = self.sender.pin()   # back on the loop's CPU
+                self.rt_os['tuner_samples'] = self.tuner.how
                 cav.log.info(f'real-time scheduling: {self.rt_os}')
                 cav.status(cav.T.STATUS_RUNNING)
                 gc.disable()
@@ -593,12 +627,14 @@ class RealTimeRun:
                 if has_tuner:                # the tuner's samples of the block, then the live view
                     tuner.block = block
                     tuner.publish_samples(k, k + done, detuning_hz, half_bw_hz)
+                pc3 = perf()
                 live.publish(k, k + done, d)
                 flush()
-                pc3 = perf()
+                pc4 = perf()
                 cost[0] += pc1 - pc0
                 cost[1] += pc2 - pc1
                 cost[2] += pc3 - pc2
+                cost[3] += pc4 - pc3
                 k += done
                 block += 1
                 if code != core.HEALTHY:
@@ -628,6 +664,7 @@ class RealTimeRun:
         tuner, pacing, wall = self.tuner, self.pacing, out.wall_s
         per = max(1, pacing.blocks)
         counts, lat = tuner.counts, latency_stats(tuner.latency_s)
+        in_call = self.block_call.spent_s     # publishing the samples inside the block's call
         rt = {'block_steps': self.block_steps, 'rate_divider': self.div, 'wall_s': wall,
               'real_time_factor': (self.k * self.ts / wall) if wall > 0 else 0.0,
               'lateness_max_s': pacing.late_max_s, 'blocks_late_over_1ms': pacing.late_1ms,
@@ -637,9 +674,14 @@ class RealTimeRun:
               'lateness': lateness_summary(pacing.late_s[:pacing.blocks]),
               'os': self.rt_os, 'cpu_s': out.cpu_s, 'calls': pacing.calls,
               'publications': self.sender.counts,
+              'tuner_samples': tuner.how,
               'loop_us_per_block': {'answers': 1e6 * self.cost[0] / per,
-                                    'plant_and_rf': 1e6 * self.cost[1] / per,
-                                    'publishing': 1e6 * self.cost[2] / per}}
+                                    'plant_and_rf': 1e6 * (self.cost[1] - in_call) / per,
+                                    'tuner_samples': 1e6 * (self.cost[2] + in_call) / per,
+                                    'tuner_samples_in_call': 1e6 * in_call / per,
+                                    'live_view': 1e6 * self.cost[3] / per,
+                                    'publishing': 1e6 * (self.cost[2] + in_call
+                                                         + self.cost[3]) / per}}
         note = (f"real time x{rt['real_time_factor']:.4f}; lateness max "
                 f"{1e3 * pacing.late_max_s:.3f} ms, {pacing.late_1ms} blocks > 1 ms; tuner "
                 f"latency p50 {1e6 * lat['p50_s']:.0f} us, p99 {1e6 * lat['p99_s']:.0f} us, max "

@@ -147,7 +147,7 @@ def publish_loop(hdr, data_addr, ctl, pubs, msg, msg_addr, publish_fn, read_fn, 
         _store_release(ctl, TAIL, tail + 1)
 
 
-def _symbols():
+def rcl_symbols():
     """(address of rcl_publish_serialized_message, address of libc read), or None."""
     try:
         rcl = ctypes.CDLL('librcl.so')
@@ -185,7 +185,7 @@ class PublishQueue:
         self.efd = -1
         rt = realtime_cpu()              # asked now: the loop's thread is pinned later
         self.cpus = None if rt is None else set(os.sched_getaffinity(0)) - {rt}
-        syms = _symbols() if hasattr(os, 'eventfd') else None
+        syms = rcl_symbols() if hasattr(os, 'eventfd') else None
         if syms is None:
             self.mode = 'rclpy publish in the loop (librcl or eventfd not available)'
             return

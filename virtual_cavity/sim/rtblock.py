@@ -11,6 +11,16 @@ of the run's series at step k and calls ``run_block`` (as ``blockloop.run_packed
 arguments in tuples: a call of 41 cannot be inlined).  The arithmetic is
 ``run_block``'s, so the series are the same bit for bit (test_realtime).  The arrays must stay
 where they are for the run (none of them is replaced during one).
+
+With :meth:`BlockCall.publish_samples` the same call also publishes the block's tuner samples
+(``/cavity/detuning``) right after computing them: their stamp and values written into one
+serialised message, ``rcl_publish_serialized_message`` called through its address, the send
+time taken with ``clock_gettime`` (time.monotonic's clock), all without the GIL.  Through
+rclpy from Python the loop paid about 15 us a sample (the encoding, the call, the time and the
+bookkeeping): at 10 kHz, 21 of the loop's 36 us a block (quiet machine, 10 s run).  The
+samples stay on the loop's thread and in order: handed to the publishing thread, they waited
+behind the tuner node on the other CPU (latency p50 0.63 s), and a later sample published by
+one thread before an earlier one by another would reach the tuner out of order.
 """
 from __future__ import annotations
 
@@ -21,6 +31,7 @@ from llvmlite import ir
 from numba import carray, cfunc, types
 from numba.extending import intrinsic
 
+from virtual_cavity.jit import kernel
 from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_packed
 
 #: the 1-D arrays of run_block before its block outputs, in its order (address, length each)
@@ -46,7 +57,20 @@ K = OFFSET0 + 1                       # the block: its first step, its steps
 M = K + 1
 DONE = M + 1                          # the results: steps done, code
 CODE = DONE + 1
-SLOTS = CODE + 1
+#: the tuner's samples published from the call (:meth:`BlockCall.publish_samples`; 0 at
+#: S_PUB: not): the publisher's and the two C functions' addresses, the message, its stamp's
+#: and x's addresses, the divider, Ts [ns], the samples' send times [ns] by sample and their
+#: number, a timespec, then what was done: samples published, failed publications, the time
+#: spent publishing them [ns]
+S_PUB = CODE + 1
+S_PUBLISH_FN, S_CLOCK_FN, S_MSG, S_STAMP, S_X = S_PUB + 1, S_PUB + 2, S_PUB + 3, S_PUB + 4, \
+    S_PUB + 5
+S_DIV, S_TS_NS, S_SENT, S_N_SENT, S_TIMESPEC = S_PUB + 6, S_PUB + 7, S_PUB + 8, S_PUB + 9, \
+    S_PUB + 10
+S_PUBLISHED, S_FAILED, S_SPENT_NS = S_PUB + 11, S_PUB + 12, S_PUB + 13
+SLOTS = S_PUB + 14
+#: CLOCK_MONOTONIC of Linux (time.monotonic's clock)
+CLOCK_MONOTONIC = 1
 
 
 @intrinsic
@@ -57,6 +81,60 @@ def _ptr(typingctx, addr):
     def codegen(context, builder, signature, args):
         return builder.inttoptr(args[0], ir.IntType(8).as_pointer())
     return sig, codegen
+
+
+@intrinsic
+def _call_c(typingctx, fn, a, b, c):
+    """``fn(a, b, c)``: the C function at address ``fn`` with three pointer-sized integer
+    arguments and an ``int`` result (``rcl_publish_serialized_message``; ``clock_gettime``
+    takes two, the third is ignored by the x86-64 and AArch64 calling conventions)."""
+    sig = types.int64(types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        i64 = ir.IntType(64)
+        fnty = ir.FunctionType(ir.IntType(32), [i64, i64, i64])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        return builder.sext(builder.call(f, list(args[1:])), i64)
+    return sig, codegen
+
+
+@kernel
+def publish_samples(d, k, m):
+    """The tuner's samples among steps ``k .. k + m - 1`` (every ``d[S_DIV]``-th step; x = the
+    detuning estimate [Hz], y = the half-bandwidth estimate [Hz], z = 0, stamped with the
+    step's time) written into the message of the table ``d`` and published, each one's send
+    time (CLOCK_MONOTONIC [ns]) noted by sample (module docstring of rtblock)."""
+    div, ts_ns = d[S_DIV], d[S_TS_NS]
+    x_est = carray(_ptr(d[OUT + 13] + 8 * k), (m,), np.float64)
+    y_est = carray(_ptr(d[OUT + 14] + 8 * k), (m,), np.float64)
+    stamp = carray(_ptr(d[S_STAMP]), (2,), np.int32)
+    xyz = carray(_ptr(d[S_X]), (3,), np.float64)
+    sent = carray(_ptr(d[S_SENT]), (d[S_N_SENT],), np.int64)
+    tspec = carray(_ptr(d[S_TIMESPEC]), (2,), np.int64)
+    j = k + (div - k % div) % div
+    if j >= k + m:
+        return
+    _call_c(d[S_CLOCK_FN], CLOCK_MONOTONIC, d[S_TIMESPEC], 0)
+    t0 = tspec[0] * 1_000_000_000 + tspec[1]
+    t = t0
+    while j < k + m:
+        t_ns = j * ts_ns
+        stamp[0] = t_ns // 1_000_000_000
+        stamp[1] = t_ns % 1_000_000_000
+        xyz[0] = x_est[j - k]
+        xyz[1] = y_est[j - k]
+        xyz[2] = 0.0
+        if _call_c(d[S_PUBLISH_FN], d[S_PUB], d[S_MSG], 0) == 0:
+            d[S_PUBLISHED] += 1
+        else:
+            d[S_FAILED] += 1
+        _call_c(d[S_CLOCK_FN], CLOCK_MONOTONIC, d[S_TIMESPEC], 0)
+        t = tspec[0] * 1_000_000_000 + tspec[1]
+        i = j // div
+        if i < sent.shape[0]:
+            sent[i] = t
+        j += div
+    d[S_SPENT_NS] += t - t0
 
 
 @cfunc(types.void(types.voidptr), nopython=True, cache=True, error_model='numpy')
@@ -102,6 +180,8 @@ def rt_block(desc_ptr):
         m)
     d[DONE] = done
     d[CODE] = code
+    if d[S_PUB] != 0:
+        publish_samples(d, k, done)
 
 
 class BlockCall:
@@ -146,6 +226,71 @@ class BlockCall:
         self.normals, self.mnoise = loop._normals, loop._meas_normals   # their streams (_Ahead)
         self._fn = ctypes.CFUNCTYPE(None, ctypes.c_void_p)(rt_block.address)
         self._addr = d.ctypes.data
+
+    def publish_samples(self, publisher: int, publish_fn: int, template: bytes, div: int,
+                        ts_ns: int, n_samples: int) -> np.ndarray:
+        """From now on each call also publishes the tuner's samples among its steps, right
+        after computing them and without the GIL (:func:`publish_samples`).
+
+        Parameters
+        ----------
+        publisher : int
+            The address of the ``rcl_publisher_t`` (``/cavity/detuning``).
+        publish_fn : int
+            The address of ``rcl_publish_serialized_message`` (or of any C function of its
+            signature: the tests give one that keeps the bytes).
+        template : bytes
+            The CDR ``Vector3Stamped`` of the topic with stamp 0 and x = y = z = 0: the
+            stamp is written at bytes 4-11, x, y, z in the last 24.
+        div : int
+            The tuner's rate divider [steps].
+        ts_ns : int
+            Sample time [ns].
+        n_samples : int
+            The samples of the run (the length of the send times).
+
+        Returns
+        -------
+        numpy.ndarray
+            The send time of each sample (index: step // div) [ns, CLOCK_MONOTONIC], -1 until
+            it went out; the counts are :attr:`published` and :attr:`failed`.
+        """
+        n = len(template)
+        if n < 36 or (n - 24 - 4) % 8:
+            raise ValueError(f'rt_block: {n} bytes are not a CDR Vector3Stamped')
+        # the bytes placed so that x, y, z are 8-byte and the stamp 4-byte aligned
+        raw = np.zeros(n + 16, dtype=np.uint8)
+        off = (-(raw.ctypes.data + n - 24)) % 8
+        raw[off:off + n] = np.frombuffer(template, np.uint8)
+        base = raw.ctypes.data + off
+        msg = np.zeros(8, dtype=np.int64)      # rcl_serialized_message_t: buffer, length,
+        msg[0], msg[1], msg[2] = base, n, n    # capacity, allocator (unused: zeros)
+        sent = np.full(max(1, int(n_samples)), -1, dtype=np.int64)
+        tspec = np.zeros(2, dtype=np.int64)
+        clock = ctypes.cast(ctypes.CDLL(None).clock_gettime, ctypes.c_void_p).value
+        self._sample_keep = (raw, msg, sent, tspec)
+        d = self.d
+        d[S_PUBLISH_FN], d[S_CLOCK_FN], d[S_MSG] = publish_fn, clock, msg.ctypes.data
+        d[S_STAMP], d[S_X] = base + 4, base + n - 24
+        d[S_DIV], d[S_TS_NS], d[S_SENT], d[S_N_SENT] = div, ts_ns, sent.ctypes.data, len(sent)
+        d[S_TIMESPEC] = tspec.ctypes.data
+        d[S_PUB] = publisher
+        return sent
+
+    @property
+    def published(self) -> int:
+        """Tuner samples published by the calls so far."""
+        return int(self.d[S_PUBLISHED])
+
+    @property
+    def spent_s(self) -> float:
+        """Wall time the calls spent publishing tuner samples so far [s]."""
+        return 1e-9 * int(self.d[S_SPENT_NS])
+
+    @property
+    def failed(self) -> int:
+        """Failed publications of tuner samples so far."""
+        return int(self.d[S_FAILED])
 
     def __call__(self, k: int, m: int, piezo_v: float) -> tuple[int, int]:
         """Steps ``k .. k + m - 1`` with the piezo command ``piezo_v`` [V]; ``(done, code)``
