@@ -99,7 +99,10 @@ def report(label: str, r: dict, fl: dict) -> str:
             f"tuner: {100 * miss:.2f} % unanswered ({rt['missing']} of {a['published']}"
             + (f': {causes}' if causes else '') + f"), latency p50 {_us(lat['p50_s'])}, p99 "
             f"{_us(lat['p99_s'])}; loop per 100 us block: answers {cost['answers']:.0f} us, "
-            f"plant+RF {cost['plant_and_rf']:.0f} us, publishing {cost['publishing']:.0f} us; "
+            f"plant+RF {cost['plant_and_rf']:.0f} us, publishing {cost['publishing']:.0f} us"
+            + (f" (tuner samples {cost['tuner_samples']:.0f} us, of it "
+               f"{cost['tuner_samples_in_call']:.0f} us in the block's call; live view "
+               f"{cost['live_view']:.0f} us)" if 'tuner_samples' in cost else '') + '; '
             f"{rt.get('calls', 0)} calls; load {r['load_before'][0]:.2f} -> "
             f"{r['load_after'][0]:.2f}; os {rt['os']}")
 

@@ -4,7 +4,8 @@ wall-clock pace, the tuner node over ROS 2 (virtual_cavity.ros.realtime_loop).
 * a 2 s real-time run of the scenario ``realtime`` completes, at real time within 5 %, with
   its tuner latency measured, and ``vcav replay`` of its bag re-runs it bit for bit;
 * a tuner node that stops answering (SIGSTOP) leaves its last command in force and fails the
-  run after reply_timeout_s naming it; the bag is finalised;
+  run after reply_timeout_s naming it; the bag is finalised; the samples after its last
+  answer are counted missing for the cause 'run_end';
 * Ctrl-C (SIGINT to the run's process group, as a terminal sends it) stops every node within
   2 s and leaves a finalised bag and the run's outputs.
 
@@ -140,6 +141,16 @@ def test_a_tuner_that_stops_answering_fails_the_real_time_run_naming_it(tmp_path
     k_last = int(round(t_last / TS_NS))
     tail = pv[k_last + 1:]
     assert len(tail) > 1000 and np.all(tail == v_last), (len(pv), k_last, v_last)
+    # a known cause: every sample published after the one the last applied answer answers
+    # (y of /cavity/piezo_applied) is missing for the tuner's stop, counted 'run_end' (no later
+    # sample answered), and no answer that came was left unapplied at the end
+    rt = json.loads(st['real_time'])
+    j_last = max(int(decode_vector3_stamped(raw).y)
+                 for _, _, _, raw in read_raw_messages(out / 'bag', [T.PIEZO_APPLIED]))
+    after = rt['answers']['published'] - 1 - j_last // rt['rate_divider']
+    causes = rt['missing_by_cause']
+    assert after > 10 and causes['run_end'] == after, (after, causes)
+    assert sum(causes.values()) == rt['missing'], (causes, rt['missing'])
 
 
 def test_ctrl_c_stops_a_real_time_run_within_2_s_and_keeps_its_outputs(tmp_path):

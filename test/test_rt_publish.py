@@ -3,8 +3,10 @@ never takes the GIL.
 
 The queue's kernel without ROS; with rclpy (own ROS_DOMAIN_ID 220, discovery on LOCALHOST): the
 thread publishes every message handed over, in order and byte for byte, while the test's own
-thread holds the GIL (a switch interval of 10 s: nothing else could run Python meanwhile).
+thread holds the GIL (a switch interval of 10 s: nothing else could run Python meanwhile), and
+the messages handed over by its C sender (the compiled call's way in) too.
 """
+import ctypes
 import os
 import sys
 import time
@@ -92,6 +94,24 @@ def test_the_thread_publishes_every_message_in_order_while_another_holds_the_gil
                     got[i].append(bytes(data))
         assert got[0] == sent[0] and got[1] == sent[1]
         assert queue.counts == {'published': 2 * n, 'failed': 0, 'dropped': 0}
+        # the C sender (what the block's compiled call is given): rcl_publish_serialized_
+        # message's signature, the message queued for its publisher and the thread woken
+        table, fn = queue.c_sender(0)
+        c_send = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_int64, ctypes.c_void_p,
+                                  ctypes.c_void_p)(fn)
+        later = [enc(2, i, -0.25 * i, 3.0, 0.0) for i in range(50)]
+        for m in later:
+            buf = ctypes.create_string_buffer(m, len(m))
+            words = (ctypes.c_int64 * 8)(ctypes.addressof(buf), len(m), len(m))
+            assert c_send(table, ctypes.addressof(words), None) == 0
+        more = []
+        t_end = time.monotonic() + 30
+        while len(more) < len(later) and time.monotonic() < t_end:
+            if 0 in waiter.wait(0.2):
+                while (data := waiter.take(0)) is not None:
+                    more.append(bytes(data))
+        assert more == later
+        assert queue.counts == {'published': 2 * n + 50, 'failed': 0, 'dropped': 0}
         waiter.close()
         queue.close()
         assert not queue.thread.is_alive()

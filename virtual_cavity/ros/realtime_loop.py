@@ -301,19 +301,26 @@ class TunerLink:
         self.failed = None
         self.how = 'rclpy, from the loop'
 
-    def publish_from(self, block_call, publisher) -> str:
+    def publish_from(self, block_call, publisher, queue=None) -> str:
         """Let the block's compiled call publish the samples (``block_call``: the loop's
         :class:`~virtual_cavity.sim.rtblock.BlockCall`, ``publisher``: the rclpy publisher of
-        ``/cavity/detuning``) where ``librcl`` is at hand; returns how they go out."""
+        ``/cavity/detuning``) where ``librcl`` is at hand: through ``rcl`` itself, or with a
+        ``queue`` (a :class:`~virtual_cavity.ros.rt_publish.PublishQueue` of that publisher
+        alone) handed to its thread in order; returns how they go out."""
         syms = rcl_symbols()
-        if syms is None:
+        c_send = None if queue is None else queue.c_sender(0)
+        if syms is None and c_send is None:
             self.how = 'rclpy, from the loop (librcl not found)'
             return self.how
+        target, fn = c_send or (publisher.handle.pointer, syms[0])
         self.sent_ns = block_call.publish_samples(
-            publisher.handle.pointer, syms[0], self.encode(0, 0, 0.0, 0.0, 0.0), self.div,
-            self.ts_ns, self.n_samples)
-        self.failed = lambda: block_call.failed
-        self.how = 'from the block\'s compiled call (rcl, without the GIL)'
+            target, fn, self.encode(0, 0, 0.0, 0.0, 0.0), self.div, self.ts_ns, self.n_samples)
+        if c_send is None:
+            self.failed = lambda: block_call.failed
+            self.how = 'from the block\'s compiled call (rcl, without the GIL)'
+        else:           # a full queue is counted there (dropped), not a failure of the run
+            self.failed = lambda: 0
+            self.how = 'queued by the block\'s compiled call, published by a thread of their own'
         return self.how
 
     def start(self, t0: float) -> None:
@@ -532,8 +539,13 @@ class RealTimeRun:
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
         self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
                                float(own['reply_timeout_s']), self.n)
-        if self.has_tuner:     # its samples published by the block's compiled call
-            self.tuner.publish_from(self.block_call, pubs[1])
+        # the tuner's samples published by the block's compiled call, on this thread (or
+        # handed to a thread of their own: rt_sample_thread; measured: not better here, the
+        # wake-up of a thread on the other CPU costs the loop 9 of the 15 us of a DDS write)
+        self.sample_q = (PublishQueue([pubs[1]], int(own['rt_priority']))
+                         if self.has_tuner and own['rt_sample_thread'] else None)
+        if self.has_tuner:
+            self.tuner.publish_from(self.block_call, pubs[1], self.sample_q)
         self.live = LiveView(send[-1],
                              tuple((send[i], enc[i]) for i in (0, 2, 3, 4)),
                              int(own['clock_every']), int(own['monitor_every']), cav.ts_ns)
@@ -572,6 +584,8 @@ class RealTimeRun:
                 if cav.bag is not None:
                     self.rt_os['bag_writer'] = cav.bag.where
                 self.rt_os['publishing'] = self.sender.pin()   # back on the loop's CPU
+                if self.sample_q is not None:
+                    self.tuner.how += f' ({self.sample_q.pin()})'
                 self.rt_os['tuner_samples'] = self.tuner.how
                 cav.log.info(f'real-time scheduling: {self.rt_os}')
                 cav.status(cav.T.STATUS_RUNNING)
@@ -582,6 +596,8 @@ class RealTimeRun:
                     self.loop(out)
                 out.wall_s = time.monotonic() - self.pacing.t0
                 self.sender.close()
+                if self.sample_q is not None:
+                    self.sample_q.close()
                 out.cpu_s = time.process_time() - cpu0
         except cav.NodeError as e:
             out.failed(str(e), 2, time.monotonic() - self.pacing.t0)
@@ -674,6 +690,8 @@ class RealTimeRun:
               'lateness': lateness_summary(pacing.late_s[:pacing.blocks]),
               'os': self.rt_os, 'cpu_s': out.cpu_s, 'calls': pacing.calls,
               'publications': self.sender.counts,
+              **({} if self.sample_q is None else
+                 {'sample_publications': self.sample_q.counts}),
               'tuner_samples': tuner.how,
               'loop_us_per_block': {'answers': 1e6 * self.cost[0] / per,
                                     'plant_and_rf': 1e6 * (self.cost[1] - in_call) / per,
@@ -725,6 +743,8 @@ class RealTimeRun:
         node lingering for late subscribers (not after an interruption); the error on stderr."""
         cav, own = self.cav, self.cav.own
         self.sender.close()          # (done after the loop unless it failed or was stopped)
+        if self.sample_q is not None:
+            self.sample_q.close()
         if cav.bag is not None:
             self.close_bag(out, rt, note)
         summary = self.summary(out, rt)

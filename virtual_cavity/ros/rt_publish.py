@@ -30,7 +30,7 @@ import threading
 
 import numpy as np
 from llvmlite import ir
-from numba import types
+from numba import carray, cfunc, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
@@ -147,6 +147,39 @@ def publish_loop(hdr, data_addr, ctl, pubs, msg, msg_addr, publish_fn, read_fn, 
         _store_release(ctl, TAIL, tail + 1)
 
 
+@intrinsic
+def _as_ptr(typingctx, addr):
+    """The address ``addr`` (int64) as a ``void *``."""
+    sig = types.voidptr(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], ir.IntType(8).as_pointer())
+    return sig, codegen
+
+
+#: words of a C sender's table (:meth:`PublishQueue.c_sender`): the header's, the data's and
+#: the control array's addresses, the slots, the publisher's index, the eventfd, the address
+#: of libc ``write`` and of a uint64 1 (the eventfd's increment)
+C_HDR, C_DATA, C_CTL, C_SLOTS, C_PUB, C_EFD, C_WRITE, C_ONE = range(8)
+
+
+@cfunc(types.int32(types.int64, types.int64, types.int64), nopython=True, cache=True)
+def queue_publish(table, msg_addr, _allocation):
+    """``rcl_publish_serialized_message``'s signature, publishing through the queue: the
+    ``rcl_serialized_message_t`` at ``msg_addr`` queued for the publisher of the C sender's
+    table at ``table`` (:meth:`PublishQueue.c_sender`) and the thread woken; 0, or 1 when the
+    queue had no room (counted in its ``dropped``)."""
+    d = carray(_as_ptr(table), (8,), np.int64)
+    hdr = carray(_as_ptr(d[C_HDR]), (d[C_SLOTS], 2), np.int64)
+    data = carray(_as_ptr(d[C_DATA]), (d[C_SLOTS], SLOT_BYTES), np.uint8)
+    ctl = carray(_as_ptr(d[C_CTL]), (8,), np.int64)
+    m = carray(_as_ptr(msg_addr), (2,), np.int64)
+    if enqueue(hdr, data, ctl, d[C_PUB], carray(_as_ptr(m[0]), (m[1],), np.uint8)) == 0:
+        return 1
+    _call3_ssize(d[C_WRITE], d[C_EFD], d[C_ONE], 8)
+    return 0
+
+
 def rcl_symbols():
     """(address of rcl_publish_serialized_message, address of libc read), or None."""
     try:
@@ -250,6 +283,24 @@ class PublishQueue:
         def send(msg: bytes) -> None:
             enqueue(hdr, data, ctl, index, frombuffer(msg, u8))
         return send
+
+    def c_sender(self, index: int) -> tuple[int, int] | None:
+        """``(table, function)``: the addresses of a C function with the signature of
+        ``rcl_publish_serialized_message`` (:func:`queue_publish`) and of its first argument,
+        which queue a serialised message for publisher ``index`` and wake the thread, for
+        compiled code that publishes (:meth:`virtual_cavity.sim.rtblock.BlockCall.
+        publish_samples`); None without the thread."""
+        if self.thread is None:
+            return None
+        one = np.ones(1, dtype=np.uint64)
+        table = np.zeros(8, dtype=np.int64)
+        table[C_HDR], table[C_DATA], table[C_CTL] = (self.hdr.ctypes.data, self.data.ctypes.data,
+                                                     self.ctl.ctypes.data)
+        table[C_SLOTS], table[C_PUB], table[C_EFD] = SLOTS, index, self.efd
+        table[C_WRITE] = ctypes.cast(ctypes.CDLL(None).write, ctypes.c_void_p).value
+        table[C_ONE] = one.ctypes.data
+        self._c_keep = getattr(self, '_c_keep', []) + [(table, one)]
+        return table.ctypes.data, queue_publish.address
 
     def flush(self) -> None:
         """Wake the thread for what was queued (once per block, after its messages)."""

@@ -137,6 +137,11 @@ class CavityNodeParams:
     rt_priority : int
         Real-time mode: SCHED_FIFO priority of the loop (0 = do not ask); what was in force is
         reported.
+    rt_sample_thread : bool
+        Real-time mode: the tuner's samples handed by the block's compiled call to a thread of
+        their own on the other CPU (SCHED_FIFO ``rt_priority``), which publishes them in order;
+        false: the call publishes them itself (docs/realtime.md: measured, the thread does not
+        pay on this machine).
     rt_mlock : bool
         Real-time mode: mlockall (reported).
     scenario_file : str
@@ -175,6 +180,8 @@ class CavityNodeParams:
     monitor_every: int = _steps(100, 'real-time mode: live-view period (0 = never)')
     rt_priority: int = param(10, '1', 0, 99, 'real-time mode: SCHED_FIFO priority (0 = not '
                              'asked)')
+    rt_sample_thread: bool = _text(False, "real-time mode: the tuner's samples published by "
+                                   'a thread of their own')
     rt_mlock: bool = _text(True, 'real-time mode: mlockall')
     scenario_file: str = _text('', "real-time mode: the run's parameter file")
 
