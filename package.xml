@@ -27,7 +27,8 @@
   <!-- Runtime dependencies without a rosdep key (ros/rosdistro rosdep/python.yaml has none for
        them): installed from PyPI by `pip install .` (setup.py install_requires):
        control (python-control, loop analysis), mcap >= 1.6 < 1.7 and mcap-ros2-support
-       (recordings), threadpoolctl (one BLAS thread in the nodes and the paper analysis). -->
+       (recordings), threadpoolctl (one BLAS thread in the nodes and the paper analysis), zlib-ng (the
+       bags' CRC-32; without it zlib's, the same values). -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
