@@ -44,11 +44,15 @@ setup(
         'numba>=0.60',
     ],
     extras_require={
-        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
+        # softioc: the epics_node's embedded IOC (pythonSoftIOC: Channel Access and PV Access
+        # from the same records; docs/epics.md)
+        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces', 'softioc>=4.5'],
         'test': ['pytest>=7', 'hypothesis>=6', 'ruff>=0.6', 'colcon-core', 'colcon-ros',
                  'colcon-python-setup-py', 'dask[distributed]>=2024.1', 'pyarrow>=14',
                  # test_bag_content: another reader of the bags
-                 'rosbags>=0.10'],
+                 'rosbags>=0.10',
+                 # test_epics: independent Channel Access and PV Access clients
+                 'pyepics>=3.5', 'p4p>=4.1'],
         # the documentation site: mkdocs.yml, test/test_docs_site.py (mkdocs build --strict)
         'docs': ['mkdocs>=1.6', 'mkdocstrings[python]>=0.26'],
         # vcav sweep --scheduler (a Dask cluster or LocalCluster)
