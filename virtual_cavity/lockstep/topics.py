@@ -81,6 +81,16 @@ RECORDER_ACK = '/recorder/ack'
 #: rclpy's parameter events (every accepted ``ros2 param set``): recorded by the time master
 PARAMETER_EVENTS = '/parameter_events'
 PARAMETER_EVENT_TYPE = 'rcl_interfaces/msg/ParameterEvent'
+#: the thinned live view of a run, in both modes (one message every ``monitor_every`` steps:
+#: what an observer such as the epics_node reads instead of every per-step message)
+MONITOR = '/cavity/monitor'
+MONITOR_TYPE = 'std_msgs/msg/Float64MultiArray'
+#: the values of a ``/cavity/monitor`` message, in this order (SI units; ``data[i]``): the step
+#: k, the measured probe, forward and reflected waves (I, Q [V]), the LLRF's detuning estimate
+#: and its half-bandwidth estimate [Hz], the true detuning [Hz], the piezo command in force [V]
+MONITOR_FIELDS = ('k', 'probe_i_v', 'probe_q_v', 'forward_i_v', 'forward_q_v',
+                  'reflected_i_v', 'reflected_q_v', 'detuning_estimate_hz',
+                  'half_bandwidth_estimate_hz', 'detuning_hz', 'piezo_v')
 
 #: frame_id of each sample topic
 FRAME_IDS = {
@@ -117,6 +127,7 @@ TYPES = {
 for _events in EVENTS.values():
     TYPES[_events] = STRING_TYPE
 TYPES[PARAMETER_EVENTS] = PARAMETER_EVENT_TYPE
+TYPES[MONITOR] = MONITOR_TYPE
 
 #: topics the cavity node publishes at every step (in this order: the controllers' inputs first;
 #: the truth topics only when the measurement is not ideal)
@@ -191,6 +202,10 @@ DESCRIPTIONS = {
                    'stamp = t_(n-1)', 'recorder_node (latched; docs/distributed.md "Recording")'),
     PARAMETER_EVENTS: ("rclpy's parameter events: every accepted `ros2 param set`",
                        'every node; in the bag: the accepted sets (recorded by the time master)'),
+    MONITOR: ('the live view: `data` = step k, probe I/Q [V], forward I/Q [V], reflected I/Q '
+              '[V] (measured), detuning estimate and half-bandwidth estimate [Hz], true '
+              'detuning [Hz], piezo command in force [V] (`topics.MONITOR_FIELDS`)',
+              'cavity_node, every `monitor_every` steps in both modes (not recorded)'),
 }
 
 #: unit of the x, y, z of each sample topic (as the topic table of docs/distributed.md says)

@@ -76,7 +76,7 @@ from virtual_cavity.sim.engine import (DivergenceCheck, clip_note, make_plant, q
 from virtual_cavity.sim.recording import QUEUE_BLOCKS, BagSink, BlockFeed, recording_topics
 from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import BagError
-from virtual_cavity.wire.cdr import Vector3StampedCodec
+from virtual_cavity.wire.cdr import Vector3StampedCodec, encode_float64_array
 
 NODE_NAME = 'cavity_node'
 
@@ -154,6 +154,9 @@ class CavityNode(TimeMasterNode):
             self.msgs[t] = m
         self.clock_pub = n.create_publisher(Clock, T.CLOCK, Q.clock_qos())
         self.clock_msg = Clock()
+        # the thinned live view of both modes (the epics_node's input)
+        self.monitor_pub = n.create_publisher(Q.message_class(T.MONITOR), T.MONITOR,
+                                              Q.monitor_qos())
         self.reply_subscriptions(Q.realtime_reader_qos() if own['real_time'] else None)
         # recorder: true -> the recorder handshake (virtual_cavity.ros.recorder_node.RecorderSync)
         self.rec = None
@@ -286,6 +289,8 @@ class PlantSteps:
         self.encs = tuple(Vector3StampedCodec(T.FRAME_IDS[t]).encode
                           for t in T.CAVITY_SAMPLE_TOPICS)
         self.clock_pub, self.clock_msg = cav.clock_pub, cav.clock_msg
+        self.monitor_every = int(own['monitor_every'])
+        self.monitor_pub = cav.monitor_pub
         self.held: list[tuple] = []       # (publisher, bytes): the detuning samples held back
         self.held_an: list[tuple] = []    # and the analysis samples
         # forward, reflected, detuning_parts, truth probe, truth forward subscribed
@@ -394,6 +399,8 @@ class PlantSteps:
         rm_a[k] = rm
         de_a[k] = s.detuning_estimate_hz
         hb_a[k] = s.half_bandwidth_estimate_hz
+        if self.monitor_every and k % self.monitor_every == 0:
+            self.publish_monitor(k, s)
         # the tuner's answers that came (not awaited: the piezo delay lets them be late)
         if self.has_tuner:
             master.poll_late(k)
@@ -407,6 +414,17 @@ class PlantSteps:
             # computed while the LLRF controller works
             master.give(k, k - self.lead, k, self.flush)
             plant.step_mechanics()
+
+    def publish_monitor(self, k: int, s) -> None:
+        """The live view of step k (``/cavity/monitor``, topics.MONITOR_FIELDS): the sample
+        ``s`` as measured, its true detuning and the piezo command of step k - d - 1 (d = the
+        tuner lead: the newest one the master surely holds; it acts on the plant d steps
+        later)."""
+        pm, fm, rm = s.probe_measured, s.forward_measured, s.reflected_measured
+        piezo = float(self.piezo_a[k - self.lead - 1]) if k > self.lead else 0.0
+        self.monitor_pub.publish(encode_float64_array((
+            float(k), pm.real, pm.imag, fm.real, fm.imag, rm.real, rm.imag,
+            s.detuning_estimate_hz, s.half_bandwidth_estimate_hz, s.detuning_hz, piezo)))
 
     def resend(self, k: int, pending) -> None:
         self.pubs[0].publish(self.probe_b)

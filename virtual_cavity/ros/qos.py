@@ -5,9 +5,10 @@ from __future__ import annotations
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import String
+from std_msgs.msg import Float64MultiArray, String
 
-from virtual_cavity.lockstep.topics import CLOCK_TYPE, QOS_DEPTH, TYPES, VECTOR3_STAMPED
+from virtual_cavity.lockstep.topics import (CLOCK_TYPE, MONITOR_TYPE, QOS_DEPTH, TYPES,
+                                            VECTOR3_STAMPED)
 
 
 def sample_qos():
@@ -51,6 +52,26 @@ def ack_qos():
     return status_qos()
 
 
+#: the depth of the live view's queues: a reader that stalls loses the oldest, never waits
+MONITOR_DEPTH = 100
+
+
+def monitor_qos():
+    """QoS of the publisher of ``/cavity/monitor``: reliable (it matches any reader),
+    keep-last MONITOR_DEPTH (it never waits for a reader), volatile."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=MONITOR_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def monitor_reader_qos():
+    """QoS of a reader of ``/cavity/monitor`` (the epics_node): best effort, so that the time
+    master never repairs a sample for it; keep-last MONITOR_DEPTH, volatile."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=MONITOR_DEPTH,
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
 def message_class(topic: str):
     """The Python message class of a topic of the contract."""
     t = TYPES[topic]
@@ -58,4 +79,6 @@ def message_class(topic: str):
         return Vector3Stamped
     if t == CLOCK_TYPE:
         return Clock
+    if t == MONITOR_TYPE:
+        return Float64MultiArray
     return String

@@ -62,7 +62,7 @@ from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import BagError
 from virtual_cavity.threads import (fifo_threads, other_threads_normal, pin_realtime_thread,
                                     unpin_thread)
-from virtual_cavity.wire.cdr import Vector3StampedCodec, encode_clock
+from virtual_cavity.wire.cdr import Vector3StampedCodec, encode_clock, encode_float64_array
 from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
 
@@ -402,7 +402,8 @@ class TunerLink:
 
 class LiveView:
     """The live view of a real-time run: ``/clock`` every ``clock_every`` steps and the probe,
-    forward, reflected and detuning parts every ``monitor_every`` steps (the newest sample).
+    forward, reflected and detuning parts every ``monitor_every`` steps (the newest sample),
+    with the ``/cavity/monitor`` message of that sample (``monitor``).
 
     Parameters
     ----------
@@ -416,12 +417,15 @@ class LiveView:
         Steps between the monitor samples (0: none).
     ts_ns : int
         Sample time [ns].
+    monitor : callable, optional
+        ``send(bytes)``: publishes a serialised ``/cavity/monitor`` message (None: none).
     """
 
     def __init__(self, clock: Callable, monitors: tuple, clock_every: int, monitor_every: int,
-                 ts_ns: int):
+                 ts_ns: int, monitor: Callable | None = None):
         self.clock_send = clock
         self.monitors = monitors
+        self.monitor_send = monitor
         self.clock_every, self.mon, self.ts_ns = clock_every, monitor_every, ts_ns
 
     def publish(self, k: int, k_end: int, d: dict) -> None:
@@ -443,6 +447,12 @@ class LiveView:
             p_ref(e_ref(sec, nsec, r.real, r.imag, 0.0))
             p_parts(e_parts(sec, nsec, float(d['lorentz_hz'][j]),
                             float(d['microphonics_hz'][j]), float(d['piezo_hz'][j])))
+            if self.monitor_send is not None:      # topics.MONITOR_FIELDS
+                self.monitor_send(encode_float64_array((
+                    float(j), v.real, v.imag, f.real, f.imag, r.real, r.imag,
+                    float(d['detuning_estimate_hz'][j]),
+                    float(d['half_bandwidth_estimate_hz'][j]), float(d['detuning_hz'][j]),
+                    float(d['piezo_v'][j]))))
 
 
 class RealTimeRun:
@@ -497,15 +507,16 @@ class RealTimeRun:
         # the publications, serialised: the tuner's samples at once from this thread (through
         # the queue their latency's p99 doubled: 1.9-2.4 ms against 1.0-1.1 ms at load 4), the
         # live view handed to a thread without the GIL on the other CPU (rt_publish)
-        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS] + [cav.clock_pub]
+        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS] + [cav.clock_pub, cav.monitor_pub]
         self.sender = PublishQueue(pubs, max(0, int(own['rt_priority']) - 2))
         send = [self.sender.sender(i) for i in range(len(pubs))]
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
         self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
                                float(own['reply_timeout_s']), self.n)
-        self.live = LiveView(send[-1],
+        self.live = LiveView(send[-2],
                              tuple((send[i], enc[i]) for i in (0, 2, 3, 4)),
-                             int(own['clock_every']), int(own['monitor_every']), cav.ts_ns)
+                             int(own['clock_every']), int(own['monitor_every']), cav.ts_ns,
+                             monitor=send[-1])
         self.feed = (None if cav.bag is None else
                      BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError,
                                     views=True))

@@ -94,6 +94,23 @@ def encode_clock(sec: int, nanosec: int) -> bytes:
     return _CLOCK_STRUCT.pack(_ENCAPSULATION, sec, nanosec)
 
 
+def encode_float64_array(values) -> bytes:
+    """CDR bytes of std_msgs/msg/Float64MultiArray with an empty layout (no dimensions,
+    data_offset 0) and ``values`` as its data (float64)."""
+    n = len(values)
+    # dim (empty sequence), data_offset, data length, 4 bytes of padding to align the doubles
+    return _ENCAPSULATION + struct.pack(f'<III4x{n}d', 0, 0, n, *values)
+
+
+def decode_float64_array(data: bytes) -> tuple[float, ...]:
+    """The data of a std_msgs/msg/Float64MultiArray in CDR bytes whose layout has no
+    dimensions (as :func:`encode_float64_array` writes it); ValueError otherwise."""
+    n_dim, _offset, n = struct.unpack_from('<III', data, 4)
+    if n_dim:
+        raise ValueError('Float64MultiArray with a layout: not a monitor message')
+    return struct.unpack_from(f'<{n}d', data, 20)
+
+
 class StampedLayout(NamedTuple):
     """Where a fixed-size stamped message keeps its stamp and its float64 fields.
 
