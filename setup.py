@@ -18,7 +18,9 @@ setup(
                                     'llrf_controller', 'llrf_controller.*',
                                     'tuner_controller', 'tuner_controller.*']),
     # the report templates of vcav paper (read with importlib.resources)
-    package_data={'virtual_cavity.paper': ['templates/*.md']},
+    package_data={'virtual_cavity.paper': ['templates/*.md'],
+                  # the epics_node's default access-security file (virtual_cavity/epics/ioc.py)
+                  'virtual_cavity.epics': ['vcav.acf']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -27,6 +29,9 @@ setup(
         ('share/' + package_name + '/launch', sorted(glob('launch/*.launch.py'))),
         # the Foxglove layout of a recorded run (README, "Recordings")
         ('share/' + package_name + '/foxglove', sorted(glob('docs/foxglove/*.json'))),
+        # the epics_node's access-security file and the Phoebus display (docs/epics.md)
+        ('share/' + package_name + '/epics', sorted(glob('virtual_cavity/epics/*.acf')
+                                                    + glob('virtual_cavity/epics/*.bob'))),
     ],
     python_requires='>=3.10',
     install_requires=[
@@ -71,6 +76,7 @@ setup(
             'tuner_node = tuner_controller.node:main',
             'recorder_node = virtual_cavity.ros.recorder_node:main',
             'player_node = virtual_cavity.ros.player_node:main',
+            'epics_node = virtual_cavity.ros.epics_node:main',
         ],
     },
 )

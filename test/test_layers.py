@@ -12,6 +12,7 @@ level or inside a function):
     virtual_cavity.storage      CDR, MCAP/rosbag2 I/O
     virtual_cavity.sim          configuration, engines, series (and series <-> bag)
     virtual_cavity.analysis     metrics, loop analysis, calibration, figures
+    virtual_cavity.epics        the PV table and the embedded IOC of the epics_node (no rclpy)
     virtual_cavity.ros, llrf_controller.node, tuner_controller.node   the ROS 2 nodes
     virtual_cavity.orchestration  process orchestration (a run or a replay as processes)
     virtual_cavity.paper        the reproduction
@@ -35,6 +36,7 @@ LAYERS = [
     ('virtual_cavity.storage',),
     ('virtual_cavity.sim',),
     ('virtual_cavity.analysis',),
+    ('virtual_cavity.epics',),
     ('virtual_cavity.ros', 'llrf_controller.node', 'tuner_controller.node'),
     ('virtual_cavity.orchestration',),
     ('virtual_cavity.paper',),

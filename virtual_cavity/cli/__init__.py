@@ -129,6 +129,18 @@ def _parser() -> argparse.ArgumentParser:
                    help='distributed engine: also record these topics of other nodes (e.g. a '
                         'foreign controller\'s diagnostics) into the bag, as a second storage '
                         'file (recorder_node; docs/running.md, "Recorder and replay")')
+    r.add_argument('--epics', default=None, metavar='PREFIX',
+                   help='distributed engine: also serve the run as EPICS PVs (Channel Access '
+                        'and PV Access, an epics_node; docs/epics.md), PREFIX prepended verbatim '
+                        '(--epics VCAV: gives VCAV:CAV:AMPL); ports from EPICS_CAS_SERVER_PORT, '
+                        'EPICS_PVAS_SERVER_PORT, EPICS_PVAS_BROADCAST_PORT (default 5064, 5075, '
+                        '5076)')
+    r.add_argument('--epics-interfaces', default='127.0.0.1', metavar='ADDRS',
+                   help='with --epics: the addresses served, space separated (default '
+                        '127.0.0.1: this host only)')
+    r.add_argument('--epics-access', default='', metavar='FILE',
+                   help='with --epics: the EPICS access-security file (default: the shipped '
+                        'one, share/virtual_cavity/epics/vcav.acf: writes from 127.0.0.1 only)')
     r.add_argument('--quiet', action='store_true', help='no progress display')
     rp = sub.add_parser('report', help='recompute metrics and figures from a recording alone')
     rp.add_argument('bag', help='bag directory (or .mcap file) written by vcav run')

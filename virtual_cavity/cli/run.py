@@ -69,16 +69,9 @@ def cmd_run(args) -> int:
     except (ConfigError, BagError, DisturbanceExhausted) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT
-    bad_topics = [t for t in args.record_extra if not t.startswith('/') or t in T.TYPES]
-    if args.record_extra and (args.engine != 'distributed' or args.no_bag or bad_topics):
-        print('vcav: error: --record-extra TOPIC...: records topics of other nodes into the bag '
-              'of a distributed run (no --engine inprocess, no --no-bag); each an absolute name '
-              'that the cavity node does not record already'
-              + (f' (not: {", ".join(bad_topics)})' if bad_topics else ''), file=sys.stderr)
-        return EXIT_BAD_INPUT
-    if args.real_time and (args.engine != 'distributed' or 'llrf' in args.external):
-        print('vcav: error: --real-time runs the distributed engine with the RF loop in the '
-              'cavity node: no --engine inprocess, no --external llrf', file=sys.stderr)
+    why = _bad_options(args)
+    if why:
+        print(f'vcav: error: {why}', file=sys.stderr)
         return EXIT_BAD_INPUT
     why = ros2_missing() if args.engine == 'distributed' else None
     if why:
@@ -119,7 +112,8 @@ def cmd_run(args) -> int:
                                real_time_factor=args.real_time_factor,
                                reply_timeout_s=args.reply_timeout, domain=args.domain,
                                bag_options=_bag_options(args), real_time=args.real_time,
-                               progress=not args.quiet, record_extra=args.record_extra)
+                               progress=not args.quiet, record_extra=args.record_extra,
+                               epics=epics_options(args))
         if isinstance(res, int):
             return res
     # the open-loop twin runs the built-in RF controller: a run with an external RF controller
@@ -182,10 +176,41 @@ def external_description(description: str, external) -> str:
     return (description + '; ' if description else '') + 'external: ' + ', '.join(external)
 
 
+def _bad_options(args) -> str:
+    """Why the options of ``vcav run`` do not go together ('' when they do)."""
+    bad_topics = [t for t in args.record_extra if not t.startswith('/') or t in T.TYPES]
+    if args.record_extra and (args.engine != 'distributed' or args.no_bag or bad_topics):
+        return ('--record-extra TOPIC...: records topics of other nodes into the bag '
+                'of a distributed run (no --engine inprocess, no --no-bag); each an absolute name '
+                'that the cavity node does not record already'
+                + (f' (not: {", ".join(bad_topics)})' if bad_topics else ''))
+    if args.epics is not None and args.engine != 'distributed':
+        return '--epics PREFIX serves a distributed run (no --engine inprocess)'
+    if args.real_time and (args.engine != 'distributed' or 'llrf' in args.external):
+        return ('--real-time runs the distributed engine with the RF loop in the '
+                'cavity node: no --engine inprocess, no --external llrf')
+    return ''
+
+
+def epics_options(args, env=None) -> dict | None:
+    """The epics_node's parameters of ``vcav run --epics PREFIX`` (None without --epics): the
+    prefix, the interfaces, the access file and the ports of the environment's EPICS server
+    variables (their defaults without them)."""
+    if args.epics is None:
+        return None
+    env = os.environ if env is None else env
+    return {'prefix': args.epics, 'interfaces': args.epics_interfaces,
+            'access_file': args.epics_access,
+            'ca_port': int(env.get('EPICS_CAS_SERVER_PORT', env.get('EPICS_CA_SERVER_PORT', 5064))),
+            'pva_port': int(env.get('EPICS_PVAS_SERVER_PORT', 5075)),
+            'pva_udp_port': int(env.get('EPICS_PVAS_BROADCAST_PORT', 5076))}
+
+
 def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                      real_time_factor: float = 0.0, reply_timeout_s: float = 10.0,
                      domain: int | None = None, bag_options: dict | None = None,
-                     real_time: bool = False, progress: bool = False, record_extra=()):
+                     real_time: bool = False, progress: bool = False, record_extra=(),
+                     epics=None):
     """The distributed run (its time master, the cavity node, writes out/bag).  Ctrl-C / SIGTERM stop every
     node (the bag is finalised as 'interrupted'): exit code EXIT_INTERRUPTED.  A failure is
     reported (the bag is finalised as 'failed', with the reason); the partial result (status
@@ -212,7 +237,7 @@ def _run_distributed(sc, duration, out: Path, record: bool, external=(),
                                    discovery_range=discovery_range,
                                    node_overrides=over if record else None,
                                    real_time=real_time, progress=progress,
-                                   record_extra=tuple(record_extra))
+                                   record_extra=tuple(record_extra), epics=epics)
     except (KeyboardInterrupt, Terminated):
         problem = bag_problem(out / 'bag') if record else ''
         print('vcav: interrupted; every node is stopped'

@@ -51,6 +51,7 @@ NODES = {
     'llrf': ('llrf_node', 'llrf_controller.node'),
     'tuner': ('tuner_node', 'tuner_controller.node'),
     'recorder': ('recorder_node', 'virtual_cavity.ros.recorder_node'),
+    'epics': ('epics_node', 'virtual_cavity.ros.epics_node'),
 }
 CONTROLLER_ROLES = ('llrf', 'tuner')
 SUBDIR = 'distributed'
@@ -230,6 +231,7 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
                     real_time: bool = False,
                     progress: bool = False,
                     record_extra: Sequence[str] = (),
+                    epics: Mapping[str, object] | None = None,
                     ) -> DistributedRunResult:
     """Run ``scenario`` with the cavity, LLRF and tuner nodes as separate processes.
 
@@ -278,6 +280,11 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     progress : bool
         Show the run's progress, followed on ``/clock`` (``virtual_cavity.orchestration.clock_watch``):
         a bar on a terminal, a line every few seconds in a log (stderr).
+    epics : mapping, optional
+        Also start an ``epics_node`` (the run as EPICS PVs, docs/epics.md) with these of its
+        parameters (``prefix``, ``interfaces``, ``ca_port``, ``pva_port``, ``pva_udp_port``,
+        ``access_file``; the run's parameter file, mode and live-view period are given by
+        the run); it starts first and is stopped with the run.
     record : bool
         Also start a ``recorder_node`` that records every topic into ``<out_dir>/bag``
         (rosbag2, see ``virtual_cavity.ros.recorder_node``); the cavity node waits for its
@@ -301,7 +308,8 @@ def run_distributed(scenario: Scenario, duration_s: float | None = None,
     plan = _plan_distributed(scenario, duration_s, out_dir, tuple(external), domain_id,
                              discovery_range, static_peers, env, reply_timeout_s,
                              discovery_timeout_s, external_wait_s, real_time_factor, clock_every,
-                             run_timeout_s, node_overrides, record, real_time, record_extra)
+                             run_timeout_s, node_overrides, record, real_time, record_extra,
+                             epics)
     sc, files = plan.sc, plan.files
     procs: dict[str, _Proc] = {}
     failure = ''
@@ -364,6 +372,8 @@ class _DistributedPlan:
         The parameters of the cavity node and of the controller nodes.
     recorder_p : dict or None
         The extra-topics recorder's parameters (None: none is started).
+    epics_p : dict or None
+        The epics_node's parameters (None: none is started).
     ready : Path or None
         The file the extra-topics recorder writes once subscribed.
     abort_file : Path or None
@@ -386,6 +396,7 @@ class _DistributedPlan:
     cavity_p: dict
     ctrl_p: dict
     recorder_p: dict | None
+    epics_p: dict | None
     ready: Path | None
     abort_file: Path | None
     files: dict
@@ -394,7 +405,7 @@ class _DistributedPlan:
 def _plan_distributed(scenario, duration_s, out_dir, external, domain_id, discovery_range,
                       static_peers, env, reply_timeout_s, discovery_timeout_s, external_wait_s,
                       real_time_factor, clock_every, run_timeout_s, node_overrides, record,
-                      real_time, record_extra) -> _DistributedPlan:
+                      real_time, record_extra, epics=None) -> _DistributedPlan:
     """Check the roles (ValueError), make the run's directory and parameter file, the bag
     (``record``) and the parameters of every node (the arguments are
     :func:`run_distributed`'s)."""
@@ -456,9 +467,14 @@ def _plan_distributed(scenario, duration_s, out_dir, external, domain_id, discov
         ctrl_p['rt_priority'] = max(0, int(cavity_p.get('rt_priority', RT_PRIORITY)) - 1)
     files = {'params': str(params_file), 'series': str(run_dir / 'series.npz'),
              'run': str(run_dir / 'cavity_run.json')}
+    epics_p = None
+    if epics is not None:
+        epics_p = {**dict(epics), 'scenario_file': str(params_file), 'real_time': bool(real_time),
+                   'monitor_every': int(cavity_p.get('monitor_every', 100))}
+        epics_p.update(overrides['epics'])
     return _DistributedPlan(external, roles, sc, base, run_dir, logs, params_file, penv, n,
-                            run_timeout_s, overrides, cavity_p, ctrl_p, recorder_p, ready,
-                            abort_file, files)
+                            run_timeout_s, overrides, cavity_p, ctrl_p, recorder_p, epics_p,
+                            ready, abort_file, files)
 
 
 def _plan_extra_recorder(base: Path, run_dir: Path, record_extra) -> tuple[dict | None, Path | None]:
@@ -491,6 +507,9 @@ def _start_nodes(plan: _DistributedPlan, procs: dict, python: str, node_prefix, 
         if not _wait_for_file(plan.ready, procs['recorder'], EXTRA_WAIT_S):
             say(f'not every extra topic has a publisher after {EXTRA_WAIT_S:g} s: the run '
                 'starts; they are recorded from when they appear')
+    if plan.epics_p is not None:     # first: its IOC is up (about 1 s) before the run starts
+        procs['epics'] = _start('epics', params_file, plan.epics_p, python, penv, logs,
+                                node_prefix, files)
     for role in plan.roles:
         if role in plan.external:
             continue
@@ -765,6 +784,8 @@ def _role_text(role: str, pid: int) -> str:
         what = f'the {role} controller answering on {T.ROLES[role][1]}'
     elif role == 'recorder':
         what = f'recording the run, acknowledging on {T.RECORDER_ACK}'
+    elif role == 'epics':
+        what = f'serving the run as EPICS PVs from {T.MONITOR}'
     else:
         what = role
     return f'{NODES[role][0]} (pid {pid}, {what})'

@@ -705,5 +705,14 @@ def ros_value(v) -> str:
     if isinstance(v, (list, tuple)):
         return '[' + ','.join(ros_value(x) for x in v) + ']'
     if isinstance(v, str):
-        return v if v else "''"
+        return v if v and _reads_as(v) else "'" + v.replace("'", "''") + "'"
     return str(v)
+
+
+def _reads_as(text: str) -> bool:
+    """True when the YAML of ``text`` unquoted is the string ``text`` (``VCAV:`` is not: YAML
+    reads a mapping)."""
+    try:
+        return yaml.safe_load(text) == text
+    except yaml.YAMLError:
+        return False

@@ -132,8 +132,9 @@ class CavityNodeParams:
     rt_block_steps : int
         Real-time mode: steps per block (10 = 100 us).
     monitor_every : int
-        Real-time mode: probe, forward, reflected, detuning parts published every N steps (the
-        live view; 0 = never).
+        The live view: ``/cavity/monitor`` every N steps in both modes (the epics_node's
+        input), and in the real-time mode the probe, forward, reflected and detuning parts
+        too (0 = never).
     rt_priority : int
         Real-time mode: SCHED_FIFO priority of the loop (0 = do not ask); what was in force is
         reported.
@@ -172,7 +173,7 @@ class CavityNodeParams:
     abort_reason_file: str = _text('', 'reason of a stop by the orchestrator')
     real_time: bool = _text(False, 'the real-time mode (plant and RF loop at wall-clock pace)')
     rt_block_steps: int = _steps(10, 'real-time mode: steps per block', 1)
-    monitor_every: int = _steps(100, 'real-time mode: live-view period (0 = never)')
+    monitor_every: int = _steps(100, 'live view (/cavity/monitor) period (0 = never)')
     rt_priority: int = param(10, '1', 0, 99, 'real-time mode: SCHED_FIFO priority (0 = not '
                              'asked)')
     rt_mlock: bool = _text(True, 'real-time mode: mlockall')
@@ -312,3 +313,49 @@ class RecorderNodeParams:
     sched_idle: bool = _text(True, 'run every thread under SCHED_IDLE')
     extra_topics: list[str] = param(lambda: [''], '-', text='record these foreign topics instead')
     extra_ready_file: str = _text('', 'written once every extra topic is subscribed and matched')
+
+
+@dataclass
+class EpicsNodeParams:
+    """The runtime parameters of the epics_node (``virtual_cavity.ros.epics_node``: the run
+    served as EPICS PVs; docs/epics.md).
+
+    Attributes
+    ----------
+    prefix : str
+        Prepended verbatim to every PV name (``VCAV:`` gives ``VCAV:CAV:AMPL``).
+    interfaces : str
+        The addresses served, space separated (EPICS_CAS_INTF_ADDR_LIST and
+        EPICS_PVAS_INTF_ADDR_LIST; 127.0.0.1 = this host only).
+    ca_port : int
+        Channel Access server port (TCP and UDP).
+    pva_port : int
+        PV Access server port (TCP).
+    pva_udp_port : int
+        PV Access search port (UDP).
+    access_file : str
+        EPICS access-security file ('' = the shipped one: writes from 127.0.0.1 only).
+    scenario_file : str
+        The run's parameter file (the controllers' sections give the writable PVs' starting
+        values; '' = the defaults).
+    real_time : bool
+        The run is in the real-time mode: the RF loop's parameters are the cavity node's.
+    monitor_every : int
+        The time master's live-view period (sizes the waveforms of the last 0.1 s).
+    update_period_s : float
+        Wall-clock period of the read-backs' updates [s].
+    linger_s : float
+        Stay up this long after the run's 'finished' status (the final values stay readable).
+    """
+    prefix: str = _text('VCAV:', 'prepended verbatim to every PV name')
+    interfaces: str = _text('127.0.0.1', 'addresses served (space separated)')
+    ca_port: int = param(5064, '-', 1, 65535, 'Channel Access server port')
+    pva_port: int = param(5075, '-', 1, 65535, 'PV Access server port (TCP)')
+    pva_udp_port: int = param(5076, '-', 1, 65535, 'PV Access search port (UDP)')
+    access_file: str = _text('', "access-security file ('' = writes from 127.0.0.1 only)")
+    scenario_file: str = _text('', "the run's parameter file (the writable PVs' start values)")
+    real_time: bool = _text(False, "real-time run: the RF loop's parameters are the cavity "
+                            "node's")
+    monitor_every: int = _steps(100, "the time master's live-view period", 1)
+    update_period_s: float = param(0.05, 's', 0.001, 10.0, 'period of the read-backs\' updates')
+    linger_s: float = _wait(1.0, "stay up after the run's 'finished' status")

@@ -93,10 +93,13 @@ PLAYER_RUNTIME = table(NP.PlayerNodeParams)
 #: the runtime parameters of the recorder node (recorder_node.RecorderNode)
 RECORDER_RUNTIME = table(NP.RecorderNodeParams)
 
+#: the runtime parameters of the epics node (epics_node.EpicsNode)
+EPICS_RUNTIME = table(NP.EpicsNodeParams)
+
 #: (title in docs/parameters.md, declaration) of the nodes' runtime parameters
 RUNTIME_TABLES = (('`llrf_node`, `tuner_node` (the controllers)', NP.ControllerNodeParams),
                   ('`cavity_node`', NP.CavityNodeParams), ('`player_node`', NP.PlayerNodeParams),
-                  ('`recorder_node`', NP.RecorderNodeParams))
+                  ('`recorder_node`', NP.RecorderNodeParams), ('`epics_node`', NP.EpicsNodeParams))
 
 #: the tables of each section a node reads
 SECTIONS = {'/**': SHARED, 'llrf_node': LLRF, 'tuner_node': TUNER}
@@ -104,10 +107,11 @@ SECTIONS = {'/**': SHARED, 'llrf_node': LLRF, 'tuner_node': TUNER}
 
 def info(section: str, name: str) -> ParamInfo | None:
     """The ParamInfo of ``name`` in ``section`` ('/**', 'llrf_node', 'tuner_node',
-    'controller', 'cavity_node', 'player_node' or 'recorder_node' for the runtime
-    parameters), None when unknown."""
+    'controller', 'cavity_node', 'player_node', 'recorder_node' or 'epics_node' for the
+    runtime parameters), None when unknown."""
     table = {'controller': CONTROLLER_RUNTIME, 'cavity_node': CAVITY_RUNTIME,
-             'player_node': PLAYER_RUNTIME, 'recorder_node': RECORDER_RUNTIME}.get(section)
+             'player_node': PLAYER_RUNTIME, 'recorder_node': RECORDER_RUNTIME,
+             'epics_node': EPICS_RUNTIME}.get(section)
     if table is None:
         table = SECTIONS.get(section, {})
     return table.get(name)
