@@ -57,8 +57,9 @@ class ReadPv:
 @dataclass(frozen=True)
 class WritePv:
     """A writable PV (an ``ao`` record, with the long string ``name:MSG`` beside it): it sets
-    the ROS 2 parameter ``param`` of the node of ``role`` ('llrf' or 'tuner'), ``scale`` PV
-    units per SI unit of the parameter (MV: 1e-6 per V); ``diagonal``: the parameter is a 2 x 2
+    the ROS 2 parameter ``param`` of the node of ``role`` ('llrf' or 'tuner'), ``si`` SI units
+    of the parameter per PV unit (MV: 1e6 V; a multiplication one way and a division the
+    other, so that 8.5 MV is 8.5e6 V and back exactly); ``diagonal``: the parameter is a 2 x 2
     matrix, row-major, and the PV sets both diagonal entries (off-diagonal 0).  The LLRF's
     gains are in drive units (line-side current, A) per V: unit ``A/V``."""
     name: str
@@ -66,7 +67,7 @@ class WritePv:
     text: str
     role: str
     param: str
-    scale: float = 1.0
+    si: float = 1.0
     prec: int = 4
     diagonal: bool = False
 
@@ -78,18 +79,18 @@ class WritePv:
     def limits(self) -> tuple[float, float]:
         """The range of the PV [its unit]: the parameter's range, scaled."""
         i = self.info()
-        return i.lo * self.scale, i.hi * self.scale
+        return i.lo / self.si, i.hi / self.si
 
     def to_param(self, value: float):
         """The parameter value of the PV value ``value`` (SI; the matrix for ``diagonal``)."""
-        v = float(value) / self.scale
+        v = float(value) * self.si
         return [v, 0.0, 0.0, v] if self.diagonal else v
 
     def from_param(self, value) -> float:
         """The PV value of the parameter value ``value``."""
         if self.diagonal:
             value = value[0]
-        return float(value) * self.scale
+        return float(value) / self.si
 
 
 READBACKS = (
@@ -132,7 +133,7 @@ WAVEFORMS = (
 )
 
 SETTINGS = (
-    WritePv('LLRF:AMPL_SP', 'MV', 'field set point (amplitude)', 'llrf', 'setpoint_v', 1e-6, 4),
+    WritePv('LLRF:AMPL_SP', 'MV', 'field set point (amplitude)', 'llrf', 'setpoint_v', 1e6, 4),
     WritePv('LLRF:PHASE_SP', 'deg', 'field set point (phase)', 'llrf', 'setpoint_phase_deg',
             1.0, 4),
     WritePv('LLRF:KP', 'A/V', 'RF PI proportional gain (Eq. 1)', 'llrf', 'kp', 1.0, 9),

@@ -84,6 +84,10 @@ class EpicsNode:
         n.create_subscription(ParameterEvent, T.PARAMETER_EVENTS, self._on_parameter_event, 100)
         self.clients = {node: AsyncParameterClient(n, node) for node in set(self.targets.values())}
         self.records = None
+        #: the writable PVs whose write is being processed (their record is locked meanwhile)
+        self.writing: set[str] = set()
+        #: {writable PV: value} set elsewhere (parameter events), for the next update
+        self.follow: dict[str, float] = {}
 
     def _scenario(self, own, rest):
         """The run's scenario: ``scenario_file`` (the controllers' sections with it), else the
@@ -133,9 +137,17 @@ class EpicsNode:
             self.log.warning(f'{s.name}: {why}')
             return why
         done = threading.Event()
-        fut = client.set_parameters([Parameter(s.param, value=s.to_param(value))])
-        fut.add_done_callback(lambda _f: done.set())
-        if not done.wait(_WRITE_WAIT_S):
+        with self.lock:
+            self.writing.add(s.name)
+        try:
+            fut = client.set_parameters([Parameter(s.param, value=s.to_param(value))])
+            fut.add_done_callback(lambda _f: done.set())
+            answered = done.wait(_WRITE_WAIT_S)
+        finally:
+            with self.lock:
+                self.writing.discard(s.name)
+                self.follow.pop(s.name, None)
+        if not answered:
             why = f'{value!r} {s.unit} refused: no answer from /{target} within {_WRITE_WAIT_S:g} s'
         else:
             r = fut.result().results[0]
@@ -175,7 +187,9 @@ class EpicsNode:
             self.quench = True
 
     def _on_parameter_event(self, ev) -> None:
-        """A set accepted by a controller node (by us or anyone): the writable PV follows."""
+        """A set accepted by a controller node (by us or anyone): the writable PV follows at
+        the next update (not the one being written: its record is locked by the write, and it
+        takes the value when the write is accepted)."""
         node = ev.node.lstrip('/')
         for s in P.SETTINGS:
             if self.targets[s.role] != node:
@@ -185,8 +199,8 @@ class EpicsNode:
                     value = s.from_param(plain(Parameter.from_parameter_msg(p).value))
                     with self.lock:
                         self.values[s.name] = value
-                    if self.records is not None:
-                        self.records.set_quiet(s.name, value)
+                        if s.name not in self.writing:
+                            self.follow[s.name] = value
 
     # --- output --------------------------------------------------------------------------
 
@@ -197,6 +211,9 @@ class EpicsNode:
             row = self.row
             waves = self.window.arrays() if row is not None else None
             values = self._readings(row) if row is not None else None
+            follow, self.follow = self.follow, {}
+        for name, v in follow.items():
+            rec.set_quiet(name, v)
         if values is not None:
             for name, v in values.items():
                 rec.set(name, v)

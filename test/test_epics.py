@@ -1,0 +1,163 @@
+"""The EPICS face (issue 27): an epics_node beside a lockstep run, read and written by two
+independent clients, pyepics (Channel Access) and p4p (PV Access), on this host only.
+
+The clients find the IOC through the test's own server ports on 127.0.0.1 with every automatic
+address list off (EPICS_CA_ADDR_LIST=127.0.0.1, EPICS_CA_AUTO_ADDR_LIST=NO, the PVA ones alike),
+so that no other IOC and no other test is seen.  ROS_DOMAIN_ID 176 and 177, discovery on
+LOCALHOST; every process is stopped by pid and none may be left.
+"""
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+#: the tier (pytest.ini): these tests start ROS 2 node processes
+pytestmark = pytest.mark.ros
+
+pytest.importorskip('rclpy')
+pytest.importorskip('softioc')
+pytest.importorskip('epics')
+pytest.importorskip('p4p')
+
+from virtual_cavity.orchestration.orchestrate import leftover_processes  # noqa: E402
+from virtual_cavity.sim.config import load_scenario  # noqa: E402
+
+import ros_helpers as H  # noqa: E402
+
+#: the test's own server ports: CA (TCP/UDP), PVA (TCP), PVA search (UDP)
+CA_PORT, PVA_PORT, PVA_UDP_PORT = 15164, 15175, 15176
+CLIENT_ENV = {'EPICS_CA_ADDR_LIST': '127.0.0.1', 'EPICS_CA_AUTO_ADDR_LIST': 'NO',
+              'EPICS_CA_SERVER_PORT': str(CA_PORT),
+              'EPICS_PVA_ADDR_LIST': '127.0.0.1', 'EPICS_PVA_AUTO_ADDR_LIST': 'NO',
+              'EPICS_PVA_SERVER_PORT': str(PVA_PORT), 'EPICS_PVA_BROADCAST_PORT': str(PVA_UDP_PORT)}
+SERVER = {'interfaces': '127.0.0.1', 'ca_port': CA_PORT, 'pva_port': PVA_PORT,
+          'pva_udp_port': PVA_UDP_PORT}
+
+
+@pytest.fixture(scope='module')
+def clients():
+    """(pyepics module, p4p Context) with the test's client environment."""
+    os.environ.update(CLIENT_ENV)
+    import epics
+    from p4p.client.thread import Context
+    ctx = Context('pva', nt=False)
+    yield epics, ctx
+    ctx.close()
+
+
+def wait_until(what, pred, timeout_s: float, every_s: float = 0.1):
+    """The last value of ``what()`` once ``pred`` holds (AssertionError after ``timeout_s``)."""
+    t_end = time.monotonic() + timeout_s
+    v = None
+    while time.monotonic() < t_end:
+        v = what()
+        if v is not None and pred(v):
+            return v
+        time.sleep(every_s)
+    raise AssertionError(f'not within {timeout_s} s: last value {v!r}')
+
+
+def pva_value(ctx, name):
+    return ctx.get(name, timeout=5.0)['value']
+
+
+def test_ca_and_pva_read_the_field_follow_a_set_point_and_refuse_what_is_refused(clients,
+                                                                                  tmp_path):
+    """During a lockstep run of scenario 1: both clients read CAV:AMPL within 1 % of 9 MV; a CA
+    write of LLRF:AMPL_SP = 8.5 MV is accepted and the field follows it within 1 % (both
+    clients); a PVA write of TUNE:KP is accepted; a value outside the parameter's range (CA) and
+    one the node refuses (PVA: the ADRC gain on a PI loop) are refused, the value unchanged,
+    MINOR alarm, the reason in :MSG.  The accepted sets are in the bag as any ros2 param set;
+    the epics_node stops with the run, no process is left."""
+    from virtual_cavity.orchestration.orchestrate import run_distributed
+    from virtual_cavity.sim.recording import parameter_changes
+    epics, ctx = clients
+    pre = 'T27A:'
+    sc = load_scenario(1)
+    out = tmp_path / 'run'
+    result, pids = {}, {}
+
+    def run():
+        try:
+            result['res'] = run_distributed(sc, 0.4, out, domain_id=176, record=True,
+                                            on_started=pids.update,
+                                            epics={'prefix': pre, **SERVER}, **H.RUN)
+        except BaseException as e:      # noqa: BLE001 - reported by the test
+            result['error'] = e
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    try:
+        ampl = wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
+                          lambda v: abs(v - 9.0) < 0.09, 120)
+        assert abs(pva_value(ctx, pre + 'CAV:AMPL') - 9.0) < 0.09, ampl
+        assert epics.caget(pre + 'RUN:STATUS', as_string=True) == 'running'
+        assert epics.caput(pre + 'LLRF:AMPL_SP', 8.5, wait=True, timeout=10) == 1
+        assert 'accepted' in epics.caget(pre + 'LLRF:AMPL_SP:MSG', as_string=True)
+        wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
+                   lambda v: abs(v - 8.5) < 0.085, 60)
+        assert abs(pva_value(ctx, pre + 'CAV:AMPL') - 8.5) < 0.085
+        ctx.put(pre + 'TUNE:KP', 0.5, wait=True, timeout=10)
+        assert pva_value(ctx, pre + 'TUNE:KP') == 0.5
+        # refused by the record (outside 0.1 .. 100 MV) and by the node (not used by a PI)
+        epics.caput(pre + 'LLRF:AMPL_SP', 500.0, wait=True, timeout=10)
+        ctx.put(pre + 'LLRF:ADRC_KP', 1000.0, wait=True, timeout=10)
+        for name, kept, why in (('LLRF:AMPL_SP', 8.5, 'outside the range'),
+                                ('LLRF:ADRC_KP', 6283.2, 'not used by this node')):
+            assert epics.caget(pre + name) == kept, name
+            assert pva_value(ctx, pre + name) == kept, name
+            assert why in epics.caget(pre + name + ':MSG', as_string=True), name
+            wait_until(lambda: epics.caget(pre + name + '.SEVR'), lambda v: v == 1, 5)
+        assert th.is_alive(), 'the run ended before the writes were done: lengthen it'
+        th.join(240)
+    finally:
+        th.join(240)
+        H.stop(pids.values())
+    assert 'error' not in result, result
+    res = result['res']
+    assert res.status == 'completed', (res.status, res.reason)
+    assert res.lockstep['exit_codes']['epics_node'] == 0
+    assert leftover_processes(pids.values()) == [], pids
+    changes = parameter_changes(res.files['bag'])
+    (k_sp, sets), = changes['llrf']
+    assert sets == {'setpoint_v': 8.5e6} and 0 < k_sp < res.lockstep['steps']
+    assert [s for _k, s in changes['tuner']] == [{'kp': 0.5}]
+
+
+NO_WRITER = """ASG(DEFAULT) { RULE(1, READ) }
+ASG(READONLY) { RULE(1, READ) }
+ASG(WRITERS) { RULE(1, READ) }
+"""
+
+
+def test_an_access_file_without_writers_refuses_every_write(clients, tmp_path):
+    """An epics_node with an access-security file that lists no writer: a CA write and a PVA
+    write of LLRF:AMPL_SP are refused by the server, the value stays 9 MV; SIGTERM stops it."""
+    epics, ctx = clients
+    pre = 'T27B:'
+    acf = tmp_path / 'nobody.acf'
+    acf.write_text(NO_WRITER)
+    cmd = [sys.executable, '-m', 'virtual_cavity.ros.epics_node', '--ros-args',
+           '-p', f"prefix:='{pre}'", '-p', f'access_file:={acf}']
+    cmd += [x for k, v in SERVER.items() for x in ('-p', f'{k}:={v}')]
+    log = tmp_path / 'epics_node.log'
+    with open(log, 'wb') as f:
+        p = subprocess.Popen(cmd, env=H.env(177), stdout=f, stderr=subprocess.STDOUT)
+    try:
+        assert H.wait_for_text(log, 'IOC up', 60, p), H.read(log)
+        assert epics.caget(pre + 'LLRF:AMPL_SP', timeout=10) == 9.0
+        pv = epics.PV(pre + 'LLRF:AMPL_SP')
+        assert pv.wait_for_connection(10) and not pv.write_access
+        with pytest.raises(Exception, match='[Ww]rite access denied'):
+            epics.caput(pre + 'LLRF:AMPL_SP', 8.0, wait=True, timeout=5)
+        with pytest.raises(Exception):
+            ctx.put(pre + 'LLRF:AMPL_SP', 8.0, wait=True, timeout=5)
+        assert epics.caget(pre + 'LLRF:AMPL_SP') == 9.0
+        assert pva_value(ctx, pre + 'LLRF:AMPL_SP') == 9.0
+    finally:
+        H.terminate(p, 10)
+    assert p.returncode in (0, 130), H.read(log)
+    assert leftover_processes([p.pid]) == []
