@@ -32,6 +32,7 @@ nav:
       - Distributed engine: distributed.md
       - ros2 launch: launch.md
       - Interfaces: interfaces.md
+      - EPICS (CA and PVA): epics.md
   - Model: model.md
   - Parameters:
       - Configuration files: configuration.md
