@@ -3,8 +3,8 @@ independent clients, pyepics (Channel Access) and p4p (PV Access), on this host 
 
 The clients find the IOC through the test's own server ports on 127.0.0.1 with every automatic
 address list off (EPICS_CA_ADDR_LIST=127.0.0.1, EPICS_CA_AUTO_ADDR_LIST=NO, the PVA ones alike),
-so that no other IOC and no other test is seen.  ROS_DOMAIN_ID 176 and 177, discovery on
-LOCALHOST; every process is stopped by pid and none may be left.
+so that no other IOC and no other test is seen.  ROS_DOMAIN_ID 175, 176 and 177, discovery on
+LOCALHOST (175 the real-time run); every process is stopped by pid and none may be left.
 """
 import os
 import subprocess
@@ -161,3 +161,54 @@ def test_an_access_file_without_writers_refuses_every_write(clients, tmp_path):
         H.terminate(p, 10)
     assert p.returncode in (0, 130), H.read(log)
     assert leftover_processes([p.pid]) == []
+
+
+def test_real_time_mode_rf_set_point_is_live_recorded_and_replayed_bit_for_bit(clients,
+                                                                               tmp_path):
+    """A real-time run (scenario realtime, the RF loop inside the cavity node): a CA write of
+    LLRF:AMPL_SP = 8.5 MV is a parameter set of the cavity node, applied at the start of a
+    block, said on /llrf/events and recorded; the field follows it within 1 %; vcav replay's
+    re-run of the recording (the recorded piezo schedule and RF set) gives every recorded
+    field bit for bit."""
+    from virtual_cavity.orchestration.orchestrate import run_distributed
+    from virtual_cavity.sim.realtime import replay_realtime
+    from virtual_cavity.sim.recording import parameter_changes
+    epics, _ctx = clients
+    pre = 'T27C:'
+    sc = load_scenario('realtime')
+    out = tmp_path / 'rt'
+    result, pids = {}, {}
+
+    def run():
+        try:
+            result['res'] = run_distributed(sc, 5.0, out, domain_id=175, record=True,
+                                            real_time=True, on_started=pids.update,
+                                            epics={'prefix': pre, **SERVER}, **H.RUN)
+        except BaseException as e:      # noqa: BLE001 - reported by the test
+            result['error'] = e
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    try:
+        wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
+                   lambda v: abs(v - 9.0) < 0.09, 60)
+        assert epics.caput(pre + 'LLRF:AMPL_SP', 8.5, wait=True, timeout=10) == 1
+        assert 'accepted' in epics.caget(pre + 'LLRF:AMPL_SP:MSG', as_string=True)
+        wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
+                   lambda v: abs(v - 8.5) < 0.085, 10)
+        assert 'setpoint_v = 8500000.0' in epics.caget(pre + 'LLRF:EVENT', as_string=True)
+        assert th.is_alive(), 'the run ended before the write was done: lengthen it'
+        th.join(120)
+    finally:
+        th.join(120)
+        H.stop(pids.values())
+    assert 'error' not in result, result
+    res = result['res']
+    assert res.status in ('completed', 'degraded'), (res.status, res.reason)
+    assert leftover_processes(pids.values()) == [], pids
+    bag = res.files['bag']
+    (k_sp, sets), = parameter_changes(bag)['llrf']
+    assert sets == {'setpoint_v': 8.5e6} and 0 < k_sp < len(res.series)
+    assert abs(abs(res.series.probe[-1]) - 8.5e6) < 0.01 * 8.5e6
+    _ser, rec, differ = replay_realtime(bag)
+    assert differ == [] and len(rec) == len(res.series), differ

@@ -64,7 +64,7 @@ from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.common_node import Waiter, run_main, scenario_of
 from virtual_cavity.ros.master_services import MasterServices
 from virtual_cavity.ros.parameters import scenario_values
-from virtual_cavity.ros.realtime_loop import RealTimeRun
+from virtual_cavity.ros.realtime_loop import RealTimeRun, RfLive
 from virtual_cavity.ros.recorder_node import RecorderSync
 from virtual_cavity.ros.time_master import TimeMasterNode
 from virtual_cavity.sim import node_params as NP
@@ -166,9 +166,14 @@ class CavityNode(TimeMasterNode):
         # every parameter declared with its descriptor (a set is refused: the plant and the run
         # are built from them), the parameter services served from the waits of the lockstep,
         # other nodes' parameter changes and events recorded into the bag
+        # the real-time mode runs the RF loop here: its set point and gains are live
+        self.rf_live = RfLive(self) if own['real_time'] else None
         self.services = MasterServices(n, NODE_NAME, {**scenario_values(sc, '/**'), **own},
                                        own, self.bag, self.ts_ns, NodeError,
-                                       own_info=PI.table(self.PARAMS))
+                                       own_info=PI.table(self.PARAMS),
+                                       live_values=self.rf_live.declared() if self.rf_live
+                                       else None,
+                                       apply=self.rf_live.accept if self.rf_live else None)
 
     def _open_bag(self, own, sc):
         """The BagSink of ``own['bag']`` (NodeError naming the parameter when it cannot be)."""

@@ -199,6 +199,16 @@ def missing_lockstep_peers(roles, pubs, reply_subs) -> list:
     return missing
 
 
+def applied_text(changes: Mapping[str, Any], before: Mapping[str, Any], k: int,
+                 ts_s: float) -> str:
+    """The events topic's text of a set applied from step ``k``: ``parameters set: kp = 1e-06
+    (was 2e-06); applied from step k=... (t = ... s)`` (what ``sim.recording.parameter_changes``
+    reads back from a bag)."""
+    parts = [f'{name} = {value!r} (was {before.get(name)!r})' for name, value in changes.items()]
+    return (f'parameters set: {", ".join(parts)}; applied from step k={k} '
+            f'(t = {k * ts_s:.9g} s)')
+
+
 def own_node(node: Node) -> Node:
     """Register ``node`` to be destroyed by :func:`run_main` at the end of the process."""
     _OWNED_NODES.append(node)
@@ -431,13 +441,10 @@ class ControllerNode:
         self.pending = None
         self.compute.retune(sc2)
         self.scenario = sc2
-        parts = []
+        text = applied_text(changes, self.values, k, self.ts_s)
         for name, value in changes.items():
-            parts.append(f'{name} = {value!r} (was {self.values.get(name)!r})')
             self.values[name] = value
             self.applied.append((name, value, k))
-        text = (f'parameters set: {", ".join(parts)}; applied from step k={k} '
-                f'(t = {k * self.ts_s:.9g} s)')
         self.events_pub.publish(self.String(data=text))
         self.node.get_logger().info(text)
 

@@ -11,14 +11,15 @@ from the monitor messages of the last 0.1 s of simulated time.
 
 Writes: a value written to a writable PV (``LLRF:AMPL_SP``, ...) is a ROS 2 parameter set of the
 controller node (``llrf_node``, ``tuner_node``; in the real-time mode the RF loop's parameters
-are the ``cavity_node``'s), through its parameter service as ``ros2 param set`` does: the node
+are the ``cavity_node``'s, live there: ``virtual_cavity.ros.realtime_loop.RfLive``), through its
+parameter service as ``ros2 param set`` does: the node
 applies it at its next step, says so on its events topic, the time master records it in the bag
 and a replay applies it at the same step.  The IOC's record waits for the answer: a value the
 node refuses is refused by the record (its last accepted value kept, MINOR alarm, the reason in
 ``<PV>:MSG``).
 
-The node exits ``linger_s`` after the run's ``finished`` status, or on SIGINT/SIGTERM; it runs
-on the CPUs the real-time loop does not own.
+The node exits ``linger_s`` after the run's ``finished`` status, or on SIGINT/SIGTERM; in a
+real-time run it runs on the CPUs the real-time loop does not own.
 """
 from __future__ import annotations
 
@@ -122,10 +123,11 @@ class EpicsNode:
         self.records, took = ioc.start(
             lambda: ioc.Records(own['prefix'], self.scenario, n_wave, self.values,
                                 self._on_write), access)
+        # a real-time run's loop owns a CPU: keep off it (a lockstep has no such CPU)
+        cpus = f'; {keep_off_realtime_cpu()}' if own['real_time'] else ''
         self.log.info(f'IOC up in {took:.2f} s: {len(self.records.rec)} PVs under '
                       f'{own["prefix"]!r} on {own["interfaces"]} (CA port {own["ca_port"]}, '
-                      f'PVA port {own["pva_port"]}); access security {access}; '
-                      f'{keep_off_realtime_cpu()}')
+                      f'PVA port {own["pva_port"]}); access security {access}{cpus}')
 
     def _on_write(self, s: P.WritePv, value: float) -> str:
         """A write inside the PV's range (the IOC's server thread): the parameter set of the
@@ -245,7 +247,7 @@ class EpicsNode:
             return 130
         finally:
             self.log.info(f'stopping: {self.status or "no status"}; {self.n_monitor} monitor '
-                          f'messages, {updates} updates')
+                          f'messages, {updates} updates; cpu {time.process_time():.2f} s')
             ex.remove_node(self.node)
             ex.shutdown(0)
         return 0

@@ -35,22 +35,29 @@ class MasterServices:
 
     def __init__(self, node, node_name: str, values: Mapping[str, Any], own_names,
                  bag=None, ts_ns: int = 0, error_cls=ValueError,
-                 period_s: float = IDLE_PERIOD_S, also_fixed=(), own_info=None):
+                 period_s: float = IDLE_PERIOD_S, also_fixed=(), own_info=None,
+                 live_values=None, apply=None):
         """``values``: the parameters to declare (the node's runtime ones, ``own_names``,
         described by param_info's table of ``node_name``, and the shared ones); ``also_fixed``:
         other declared parameters a set is refused for too; ``own_info``: {name: ParamInfo}
-        of own parameters that the table does not have (a subclass's, e.g. a benchmark's)."""
+        of own parameters that the table does not have (a subclass's, e.g. a benchmark's);
+        ``live_values``: parameters of the ``llrf_node`` section declared too and set live
+        (the real-time mode's RF loop), handed to ``apply`` (``SetGuard``'s: '' = accepted)."""
         own_names = set(own_names)
         own_info = dict(own_info or {})
+        live_values = dict(live_values or {})
 
         def infos(name):
             if name in own_names:
                 return own_info.get(name) or PI.info(node_name, name)
+            if name in live_values:
+                return PI.info('llrf_node', name)
             return PI.info('/**', name)
 
-        declare_all(node, values, infos, error_cls)
+        declare_all(node, {**values, **live_values}, infos, error_cls)
         node.add_on_set_parameters_callback(SetGuard(
-            node_name, fixed=list(values) + list(also_fixed), live=(),
+            node_name, fixed=list(values) + list(also_fixed), live=list(live_values),
+            apply=apply,
             how_to_change='give another value at the start (vcav run --set ..., or the '
                           "node's --params-file / -p)"))
         self.bag = bag

@@ -52,7 +52,11 @@ from rclpy import signals as rclpy_signals
 
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.model import stepcore as core
-from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.paramspec import live_used
+from virtual_cavity.ros import qos as Q
+from virtual_cavity.ros.common_node import Waiter, applied_text, plain
+from virtual_cavity.ros.parameters import scenario_values
+from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
 from virtual_cavity.ros.rt_publish import PublishQueue
 from virtual_cavity.sim.engine import compile_kernels, with_note
 from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
@@ -455,6 +459,53 @@ class LiveView:
                     float(d['piezo_v'][j]))))
 
 
+class RfLive:
+    """The real-time mode's RF loop (in the cavity node) with a live set point and gains: its
+    live parameters (``live_used`` of the scenario's RF controller: ``setpoint_v``,
+    ``setpoint_phase_deg``, ``kp``, ``ki`` for a PI) are declared on the cavity node; a set is
+    validated with the whole scenario (:meth:`accept`, ``SetGuard``'s apply) and applied at the
+    start of the next block (:meth:`apply`, from the loop): the controller's parameters rebuilt
+    in place, its state kept, the event said on ``/llrf/events`` (recorded in the bag as
+    ``llrf_node``'s are; ``vcav replay`` of the recording applies it at the same step)."""
+
+    def __init__(self, cav):
+        self.cav = cav
+        self.values = scenario_values(cav.scenario, 'llrf_node')
+        self.names = live_used(cav.scenario.llrf)
+        #: (llrf parameters, {name: value}) accepted, not applied yet
+        self.pending = None
+        self.pub = cav.node.create_publisher(Q.message_class(cav.T.EVENTS['llrf']),
+                                             cav.T.EVENTS['llrf'], Q.status_qos())
+
+    def declared(self) -> dict:
+        """{name: value} of the live parameters (declared on the cavity node)."""
+        return {n: self.values[n] for n in self.names}
+
+    def accept(self, params) -> str:
+        """A set of live parameters: '' (pending, applied at the next block) or why not."""
+        current, changes = dict(self.values), {}
+        for p in params:
+            current[p.name] = changes[p.name] = plain(p.value)
+        try:
+            sc2 = scenario_from_ros_params(current, 'cavity_node (ros2 param set)', 'llrf_node')
+        except ConfigError as e:
+            return str(e)
+        if self.pending is not None:           # two sets before a block: both are applied
+            changes = {**self.pending[1], **changes}
+        self.pending = (sc2.llrf, changes)
+        return ''
+
+    def apply(self, k: int, loop) -> None:
+        """The pending set into ``loop`` (sim.realtime.HeldPiezoLoop) from step ``k``."""
+        llrf, changes = self.pending
+        self.pending = None
+        loop.retune(llrf)
+        text = applied_text(changes, self.values, k, self.cav.scenario.plant.ts_s)
+        self.values.update(changes)
+        self.pub.publish(Q.message_class(self.cav.T.EVENTS['llrf'])(data=text))
+        self.cav.log.info(text)
+
+
 class RealTimeRun:
     """The real-time loop of a :class:`virtual_cavity.ros.cavity_node.CavityNode` (its node,
     publishers, tuner subscription, parameters and bag).
@@ -577,7 +628,7 @@ class RealTimeRun:
         """The blocks of the run at wall-clock pace, each: the parameter services when due,
         the tuner's answers, the plant and the RF loop, the tuner's samples and the live view,
         the bag fed.  Ends after the last step or when the plant stops (``out`` says why)."""
-        services, poller = self.cav.services, self.cav.services.poller
+        services, poller, rf = self.cav.services, self.cav.services.poller, self.cav.rf_live
         tuner, live, pacing, feed = self.tuner, self.live, self.pacing, self.feed
         advance, has_tuner, cost = self.block_call, self.has_tuner, self.cost
         n, d = self.n, self.ser.data
@@ -594,6 +645,8 @@ class RealTimeRun:
                 pc0 = perf()
                 if now >= poller.t_next:     # the parameter services, every 50 ms at most
                     services.idle(k, now)
+                    if rf.pending is not None:   # an accepted RF set: from this block on
+                        rf.apply(k, self.plant_loop)
                 if has_tuner:
                     tuner.take_and_apply(k, now)
                 m = min(pacing.steps_due(k, now), n - k)

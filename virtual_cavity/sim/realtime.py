@@ -15,18 +15,21 @@ is taken from the schedule instead of being computed in the loop.
 """
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+import llrf_controller
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.model import stepcore as core
 from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block, run_schedule
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import DivergenceCheck, _block_arrays, compiled_controllers, make_objects
-from virtual_cavity.sim.recording import series_from_bag, ts_ns
+from virtual_cavity.model.plant import b0_per_s
+from virtual_cavity.sim.recording import parameter_changes, series_from_bag, ts_ns
 from virtual_cavity.sim.series import Series
 from virtual_cavity.sim.progress import Progress
 from virtual_cavity.storage.bag import BagError, bag_info
@@ -111,6 +114,18 @@ class HeldPiezoLoop:
     def k(self) -> int:
         """The next step of the plant."""
         return self.plant.k
+
+    def retune(self, llrf) -> None:
+        """The RF controller's parameters (set point, gains) from ``llrf`` (LlrfParams) from
+        the next block on: its parameter array rebuilt in place (the compiled block call holds
+        its address), its state (integrators, observer) kept; as ``llrf_node`` applies a
+        ``ros2 param set`` at a step boundary."""
+        p = self.sc.plant
+        new = llrf_controller.make_controller(llrf, p.ts_s, b0_per_s(p), plant=p)
+        if new.kind != self.llrf.kind:
+            raise ValueError(f'retune: the RF algorithm cannot change ({llrf.algorithm})')
+        self.llrf.prm[:] = new.prm
+        self.sc = dataclasses.replace(self.sc, llrf=llrf)
 
     def advance_schedule(self, out: Series, m: int, edges: np.ndarray, values: np.ndarray,
                          e: int) -> tuple[int, int, int]:
@@ -349,9 +364,12 @@ class SampleLedger:
                 'run_end': int(end.sum())}
 
 
-def replay_schedule(sc, n: int, applied_steps, applied_v, progress=None) -> tuple[Series, int]:
+def replay_schedule(sc, n: int, applied_steps, applied_v, progress=None,
+                    rf_sets=()) -> tuple[Series, int]:
     """Re-run ``n`` steps of scenario ``sc`` with the piezo command ``applied_v[i]`` [V] in force
     from step ``applied_steps[i]`` on (0 V before the first); returns ``(series, code)``.
+    ``rf_sets``: ``[(k, {name: value})]``, the RF controller's parameters set from step k (the
+    live sets of the run, :meth:`HeldPiezoLoop.retune`).
 
     The steps must increase.  With the same scenario, seed and RF controller this is the
     series of the real-time run that recorded the schedule, bit for bit (the block lengths do
@@ -365,9 +383,12 @@ def replay_schedule(sc, n: int, applied_steps, applied_v, progress=None) -> tupl
         raise ValueError('applied_steps must increase from 0 on, one value per step')
     loop = HeldPiezoLoop(sc, n)
     ser = Series.empty(n, sc.plant.ts_s)
+    sets = sorted((int(j), dict(v)) for j, v in rf_sets)
     k, e, code = 0, 0, 0
     while k < n:
-        m = min(SCHEDULE_BLOCK_STEPS, n - k)
+        while sets and sets[0][0] <= k:          # the RF sets applied from this step
+            loop.retune(dataclasses.replace(loop.sc.llrf, **sets.pop(0)[1]))
+        m = min(SCHEDULE_BLOCK_STEPS, n - k, (sets[0][0] - k) if sets else n)
         view = Series(ser.ts_s, {f: a[k:k + m] for f, a in ser.data.items()})
         done, code, e = loop.advance_schedule(view, m, steps, vals, e)
         k += done
@@ -417,7 +438,8 @@ def run_with_latency(sc, duration_s: float, latency_s: float) -> tuple[Series, i
 
 def replay_realtime(bag_path, progress: bool = False):
     """Re-run a real-time recording in-process with its recorded schedule of applied piezo
-    commands: ``(replayed series, recorded series, [fields that differ])``.  The plant and the
+    commands and its RF parameter sets (``/llrf/events``, each from its step): ``(replayed
+    series, recorded series, [fields that differ])``.  The plant and the
     RF controller are those of the recorded resolved parameters; the only nondeterminism of a
     real-time run (when the tuner's answers arrived) is in the schedule, so the list is empty.
     BagError for a bag that is not a real-time recording.  ``progress``: show the messages
@@ -441,8 +463,10 @@ def replay_realtime(bag_path, progress: bool = False):
     applied = read_vector3_columns(bag_path, [T.PIEZO_APPLIED])[T.PIEZO_APPLIED]
     steps, vals = applied.log_ns // dt, applied.x
     rec = series_from_bag(bag_path, progress=progress)
+    rf_sets = parameter_changes(bag_path).get('llrf', [])
     with Progress(len(rec), f're-running {bag_path}', 'step', enabled=progress) as bar:
-        ser, _code = replay_schedule(sc, len(rec), steps, vals, progress=bar.update_to)
+        ser, _code = replay_schedule(sc, len(rec), steps, vals, progress=bar.update_to,
+                                     rf_sets=rf_sets)
         bar.update_to(len(rec))
     differ = [f for f in rec.data if f != 't_s' and not np.array_equal(
         ser.data[f][:len(rec)], rec.data[f], equal_nan=True)]
