@@ -123,8 +123,10 @@ class EpicsNode:
         self.records, took = ioc.start(
             lambda: ioc.Records(own['prefix'], self.scenario, n_wave, self.values,
                                 self._on_write), access)
-        # a real-time run's loop owns a CPU: keep off it (a lockstep has no such CPU)
+        # a real-time run's loop owns a CPU: keep off it (a lockstep has no such CPU); below
+        # the run's nodes in any case
         cpus = f'; {keep_off_realtime_cpu()}' if own['real_time'] else ''
+        cpus += f'; nice {os.nice(own["nice"])}'
         self.log.info(f'IOC up in {took:.2f} s: {len(self.records.rec)} PVs under '
                       f'{own["prefix"]!r} on {own["interfaces"]} (CA port {own["ca_port"]}, '
                       f'PVA port {own["pva_port"]}); access security {access}{cpus}')
@@ -267,7 +269,7 @@ usage: epics_node --ros-args [--params-file FILE] -p prefix:=VCAV: [-p name:=val
   /parameter_events; serves PREFIX + CAV:AMPL, CAV:PHASE, CAV:DETUNING, ... (docs/epics.md);
   a write to LLRF:AMPL_SP, LLRF:KP, TUNE:KP, ... is a parameter set of the controller node.
   parameters: prefix, interfaces (127.0.0.1), ca_port, pva_port, pva_udp_port, access_file,
-  scenario_file, real_time, monitor_every, update_period_s, linger_s (docs/parameters.md).
+  scenario_file, real_time, monitor_every, update_period_s, linger_s, nice (docs/parameters.md).
 """
     node = EpicsNode()
     node.start_ioc()

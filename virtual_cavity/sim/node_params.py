@@ -346,6 +346,9 @@ class EpicsNodeParams:
         Wall-clock period of the read-backs' updates [s].
     linger_s : float
         Stay up this long after the run's 'finished' status (the final values stay readable).
+    nice : int
+        The node's nice value (os.nice): its wake-ups yield to the run's nodes on a busy
+        machine (the lockstep waits for the CPU at every step; the PVs can wait).
     """
     prefix: str = _text('VCAV:', 'prepended verbatim to every PV name')
     interfaces: str = _text('127.0.0.1', 'addresses served (space separated)')
@@ -359,3 +362,4 @@ class EpicsNodeParams:
     monitor_every: int = _steps(100, "the time master's live-view period", 1)
     update_period_s: float = param(0.05, 's', 0.001, 10.0, 'period of the read-backs\' updates')
     linger_s: float = _wait(1.0, "stay up after the run's 'finished' status")
+    nice: int = param(10, '1', 0, 19, "the node's nice value (yields to the run's nodes)")
