@@ -60,7 +60,8 @@ def one(sc, duration: float, out: Path, real_time: bool, epics: bool, domain: in
                               epics={'prefix': 'BENCH:', **PORTS} if epics else None)
     finally:
         done.write_text('')
-        reads = int(rd.communicate(timeout=30)[0] or 0) if rd is not None else 0
+        # the client's count is its last line (pyepics prints its warnings to stdout too)
+        reads = int((rd.communicate(timeout=30)[0].split() or ['0'])[-1]) if rd else 0
     ls = res.lockstep
     row = {'epics': epics, 'status': res.status, 'steps_per_s': ls.get('steps_per_s', 0.0),
            'load': (load0, os.getloadavg()[0]), 'reads': reads}

@@ -102,7 +102,8 @@ def pytest_sessionstart(session):
 #: collected, so that no long module is left for the end of the run
 _LONGEST_FIRST = ('test_ros_distributed.py', 'test_faults.py', 'test_ros_recording.py',
                   'test_stepcore.py', 'test_progress.py', 'test_ros_parameters.py',
-                  'test_realtime.py', 'test_ros_realtime.py', 'test_paper.py', 'test_sweep.py',
+                  'test_realtime.py', 'test_ros_realtime.py', 'test_epics.py', 'test_paper.py',
+                  'test_sweep.py',
                   'test_config_fuzz.py', 'test_without_ros.py', 'test_ros_colcon.py',
                   'test_ros_cli.py')
 

@@ -124,6 +124,67 @@ def fifo_threads(priority: int, skip_self: bool = True) -> str:
             + (f' (refused: {"; ".join(refused[:3])})' if refused else ''))
 
 
+#: Linux capability CAP_SYS_NICE (linux/capability.h) and the capability ABI version 3
+_CAP_SYS_NICE, _CAP_V3 = 23, 0x20080522
+
+
+def give_up_realtime_scheduling() -> str:
+    """Drop CAP_SYS_NICE from this process (effective and permitted, Linux ``capset``), so that
+    no thread of it can be made SCHED_FIFO later (EPICS base makes its threads so whenever it
+    may); returns 'on' or why not.  A process without the capability: nothing to do."""
+    import ctypes  # local: only the processes that give it up load libc for it
+
+    class Header(ctypes.Structure):
+        _fields_ = [('version', ctypes.c_uint32), ('pid', ctypes.c_int)]
+
+    class Data(ctypes.Structure):
+        _fields_ = [('effective', ctypes.c_uint32), ('permitted', ctypes.c_uint32),
+                    ('inheritable', ctypes.c_uint32)]
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        hdr, data = Header(_CAP_V3, 0), (Data * 2)()
+        if libc.capget(ctypes.byref(hdr), data) != 0:
+            raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+        bit = 1 << _CAP_SYS_NICE
+        if not data[0].permitted & bit:
+            return 'on (not held)'
+        data[0].effective &= ~bit
+        data[0].permitted &= ~bit
+        if libc.capset(ctypes.byref(hdr), data) != 0:
+            raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+        return 'on'
+    except (OSError, AttributeError) as e:
+        return f'off ({e})'
+
+
+def realtime_threads() -> int:
+    """How many threads of this process are under SCHED_FIFO or SCHED_RR."""
+    n = 0
+    for tid in _task_ids():
+        try:
+            n += os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR)
+        except OSError:          # the thread has just ended
+            pass
+    return n
+
+
+def realtime_threads_normal() -> int:
+    """Every thread of this process under SCHED_FIFO or SCHED_RR back under SCHED_OTHER;
+    returns how many were.  EPICS base gives its threads (the IOC's scan, callback and
+    Channel Access server threads, up to priority 70) SCHED_FIFO whenever the process may
+    (root): above a real-time run's loop (priority 10) and its tuner node.  Needs
+    CAP_SYS_NICE (do it before :func:`give_up_realtime_scheduling`)."""
+    moved = 0
+    for tid in _task_ids():
+        try:
+            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                moved += 1
+        except OSError:          # the thread has just ended
+            pass
+    return moved
+
+
 def other_threads_normal() -> None:
     """The threads of this process other than the calling one back under SCHED_OTHER (after
     :func:`fifo_threads`)."""

@@ -43,7 +43,8 @@ from virtual_cavity.ros.common_node import (NodeError, own_node, plain, run_main
                                             take_own_parameters)
 from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim.config import ConfigError, load_scenario
-from virtual_cavity.threads import keep_off_realtime_cpu
+from virtual_cavity.threads import (give_up_realtime_scheduling, keep_off_realtime_cpu,
+                                    realtime_threads, realtime_threads_normal)
 
 NODE_NAME = 'epics_node'
 
@@ -120,6 +121,12 @@ class EpicsNode:
         os.environ.update(ioc.server_env(own['interfaces'], own['ca_port'], own['pva_port'],
                                          own['pva_udp_port']))
         n_wave = self.window.n
+        # no SCHED_FIFO for the IOC's threads (EPICS gives them up to priority 70 when it may:
+        # above the run's nodes, and above a real-time run's loop): the one made at softioc's
+        # import back under SCHED_OTHER, then CAP_SYS_NICE dropped, so that EPICS makes none
+        # (the order matters: without the capability a thread cannot leave SCHED_FIFO)
+        moved = realtime_threads_normal()
+        no_fifo = give_up_realtime_scheduling()
         self.records, took = ioc.start(
             lambda: ioc.Records(own['prefix'], self.scenario, n_wave, self.values,
                                 self._on_write), access)
@@ -127,6 +134,8 @@ class EpicsNode:
         # the run's nodes in any case
         cpus = f'; {keep_off_realtime_cpu()}' if own['real_time'] else ''
         cpus += f'; nice {os.nice(own["nice"])}'
+        cpus += (f'; {moved} threads from SCHED_FIFO to SCHED_OTHER, CAP_SYS_NICE dropped: '
+                 f'{no_fifo}; threads under SCHED_FIFO now: {realtime_threads()}')
         self.log.info(f'IOC up in {took:.2f} s: {len(self.records.rec)} PVs under '
                       f'{own["prefix"]!r} on {own["interfaces"]} (CA port {own["ca_port"]}, '
                       f'PVA port {own["pva_port"]}); access security {access}{cpus}')
@@ -233,8 +242,8 @@ class EpicsNode:
         ex = SingleThreadedExecutor()
         ex.add_node(self.node)
         period = self.own['update_period_s']
-        t_next = time.monotonic()
-        updates = 0
+        t_next = t_threads = time.monotonic()
+        updates = moved = 0
         try:
             while True:
                 ex.spin_once(timeout_sec=min(period, 0.05))
@@ -243,18 +252,24 @@ class EpicsNode:
                     t_next = now + period
                     self.publish()
                     updates += 1
+                    if now >= t_threads:     # should one be SCHED_FIFO all the same
+                        t_threads = now + THREADS_EVERY_S
+                        moved = max(moved, realtime_threads())
                 if self.done_at is not None and now - self.done_at > self.own['linger_s']:
                     break
         except (KeyboardInterrupt, ExternalShutdownException):
             return 130
         finally:
             self.log.info(f'stopping: {self.status or "no status"}; {self.n_monitor} monitor '
-                          f'messages, {updates} updates; cpu {time.process_time():.2f} s')
+                          f'messages, {updates} updates; at most {moved} threads under '
+                          f'SCHED_FIFO; cpu {time.process_time():.2f} s')
             ex.remove_node(self.node)
             ex.shutdown(0)
         return 0
 
 
+#: how often the node counts its threads under SCHED_FIFO (none expected; the log says) [s]
+THREADS_EVERY_S = 1.0
 #: seconds a write waits for the controller node's answer (the tuner node answered its
 #: parameter services in 0.29-0.42 s under the lockstep, machine loaded: docs/nodes.md)
 _WRITE_WAIT_S = 5.0
