@@ -1,9 +1,9 @@
 """Benchmark: what an epics_node beside a run costs it (issue 27: the lockstep slowed by at most
 5 %, no late blocks added to the real-time mode).
 
-Paired runs, alternating (A: without, B: with ``epics={...}`` and a client process reading
-CAV:AMPL and the amplitude waveform over CA every 0.1 s, as a panel would; the order A B, B A,
-A B, ...), the same scenario and
+Paired runs, alternating (A: without, B: with ``epics={...}`` and a client process holding CA
+monitors of CAV:AMPL and the amplitude waveform, as a panel would; the order A B, B A, A B,
+...), the same scenario and
 duration, recorded as ``vcav run`` records; each pair in the same minutes, with the load average
 before and after.  The lockstep: the cavity node's steps per second of each run, their ratio
 B / A per pair and the mean.  ``--real-time``: the real-time factor, the blocks more than 1 ms
@@ -30,17 +30,22 @@ CLIENT_ENV = {'EPICS_CA_ADDR_LIST': '127.0.0.1', 'EPICS_CA_AUTO_ADDR_LIST': 'NO'
               'EPICS_CA_SERVER_PORT': str(PORTS['ca_port'])}
 
 
-#: the CA client of a B run, a process of its own (as a panel or a script would be)
+#: the CA client of a B run, a process of its own: monitors (subscriptions) of the amplitude
+#: and its waveform, as a panel (Phoebus) holds them; it prints the updates it got.  (A
+#: pyepics loop of caget every 0.1 s woke up 2600 times a second here: pyepics polls while it
+#: waits for a get, which measured the client, not the IOC.)
 READER = """
 import os, sys, time
 import epics
-stop, n = time.monotonic() + float(sys.argv[1]), 0
+n = [0]
+def count(**kw):
+    n[0] += 1
+pvs = [epics.PV(name, callback=count, auto_monitor=True)
+       for name in ('BENCH:CAV:AMPL', 'BENCH:CAV:AMPL:WF')]
+stop = time.monotonic() + float(sys.argv[1])
 while time.monotonic() < stop and not os.path.exists(sys.argv[2]):
-    v = epics.caget('BENCH:CAV:AMPL', timeout=0.5)
-    w = epics.caget('BENCH:CAV:AMPL:WF', timeout=0.5)
-    n += v is not None and w is not None
-    time.sleep(0.1)
-print(n)
+    time.sleep(0.2)
+print(n[0])
 """
 
 
@@ -64,7 +69,7 @@ def one(sc, duration: float, out: Path, real_time: bool, epics: bool, domain: in
         reads = int((rd.communicate(timeout=30)[0].split() or ['0'])[-1]) if rd else 0
     ls = res.lockstep
     row = {'epics': epics, 'status': res.status, 'steps_per_s': ls.get('steps_per_s', 0.0),
-           'load': (load0, os.getloadavg()[0]), 'reads': reads}
+           'load': (load0, os.getloadavg()[0]), 'updates': reads}
     rt = ls.get('real_time') or {}
     if rt:
         row.update(factor=rt.get('real_time_factor'), late_1ms=rt.get('blocks_late_over_1ms'),
