@@ -30,13 +30,18 @@ def test_colcon_build_installs_the_ament_package_and_a_node_runs(tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     pkg = tmp_path / 'install' / 'virtual_cavity'
     lib = pkg / 'lib' / 'virtual_cavity'
-    for exe in ('cavity_node', 'llrf_node', 'tuner_node'):
+    for exe in ('cavity_node', 'llrf_node', 'tuner_node', 'epics_node'):
         assert (lib / exe).is_file() and os.access(lib / exe, os.X_OK), exe
     share = pkg / 'share'
     assert (share / 'virtual_cavity' / 'package.xml').is_file()
     assert (share / 'ament_index' / 'resource_index' / 'packages' / 'virtual_cavity').is_file()
     configs = sorted(p.name for p in (share / 'virtual_cavity' / 'config').glob('*.yaml'))
     assert 'plant.yaml' in configs and 'scenario5.yaml' in configs
+    # the epics_node's access-security file and the Phoebus display (docs/epics.md), and the
+    # default access file as package data beside its module
+    epics = share / 'virtual_cavity' / 'epics'
+    assert (epics / 'vcav.acf').is_file() and (epics / 'cavity.bob').is_file()
+    assert next(pkg.glob('lib/python3*/site-packages/virtual_cavity/epics/vcav.acf')).is_file()
 
     # start cavity_node from the install tree (as `ros2 run` would, with the install's
     # site-packages first and the ament prefix set), open loop for 300 steps
