@@ -47,6 +47,8 @@ setup(
         'tqdm>=4.60',
         'threadpoolctl>=3',
         'numba>=0.60',
+        # the bags' chunk CRC (virtual_cavity/storage/crc.py): 9x zlib's here, the same values
+        'zlib-ng>=0.5',
     ],
     extras_require={
         # softioc: the epics_node's embedded IOC (pythonSoftIOC: Channel Access and PV Access

@@ -39,8 +39,8 @@ from virtual_cavity import paramspec as PS
 from virtual_cavity.epics import pvs as P
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.ros import qos as Q
-from virtual_cavity.ros.common_node import (NodeError, own_node, plain, run_main, scenario_of,
-                                            take_own_parameters)
+from virtual_cavity.ros.common_node import plain, scenario_of, take_own_parameters
+from virtual_cavity.ros.node_process import NodeError, own_node, run_main
 from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.threads import (give_up_realtime_scheduling, keep_off_realtime_cpu,

@@ -57,7 +57,7 @@ from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.common_node import Waiter, applied_text, plain
 from virtual_cavity.ros.parameters import scenario_values
 from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
-from virtual_cavity.ros.rt_publish import PublishQueue
+from virtual_cavity.ros.rt_publish import PublishQueue, rcl_symbols
 from virtual_cavity.sim.engine import compile_kernels, with_note
 from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
 from virtual_cavity.sim.recording import BlockFeed
@@ -298,6 +298,34 @@ class TunerLink:
         self.bag_out: tuple[list, list, list] = ([], [], [])
         self.ledger = SampleLedger(-(-int(n_steps) // div), div)
         self.block = 0                         # the loop's block now (the ledger's clock)
+        self.n_samples = -(-int(n_steps) // div)
+        #: the send times [ns] by sample when the block's compiled call publishes the samples
+        #: (:meth:`publish_from`), else None (published here, through rclpy)
+        self.sent_ns = None
+        self.failed = None
+        self.how = 'rclpy, from the loop'
+
+    def publish_from(self, block_call, publisher, queue=None) -> str:
+        """Let the block's compiled call publish the samples (``block_call``: the loop's
+        :class:`~virtual_cavity.sim.rtblock.BlockCall`, ``publisher``: the rclpy publisher of
+        ``/cavity/detuning``) where ``librcl`` is at hand: through ``rcl`` itself, or with a
+        ``queue`` (a :class:`~virtual_cavity.ros.rt_publish.PublishQueue` of that publisher
+        alone) handed to its thread in order; returns how they go out."""
+        syms = rcl_symbols()
+        c_send = None if queue is None else queue.c_sender(0)
+        if syms is None and c_send is None:
+            self.how = 'rclpy, from the loop (librcl not found)'
+            return self.how
+        target, fn = c_send or (publisher.handle.pointer, syms[0])
+        self.sent_ns = block_call.publish_samples(
+            target, fn, self.encode(0, 0, 0.0, 0.0, 0.0), self.div, self.ts_ns, self.n_samples)
+        if c_send is None:
+            self.failed = lambda: block_call.failed
+            self.how = 'from the block\'s compiled call (rcl, without the GIL)'
+        else:           # a full queue is counted there (dropped), not a failure of the run
+            self.failed = lambda: 0
+            self.how = 'queued by the block\'s compiled call, published by a thread of their own'
+        return self.how
 
     def start(self, t0: float) -> None:
         """The wait for the first answer counts from ``t0`` (monotonic, [s])."""
@@ -385,14 +413,22 @@ class TunerLink:
     def publish_samples(self, k: int, k_end: int, detuning_hz, half_bandwidth_hz) -> None:
         """Publish the tuner's samples among steps ``k`` .. ``k_end - 1`` (``detuning_hz``,
         ``half_bandwidth_hz``: the LLRF's estimates [Hz] by step, x and y of the message) and
-        note when each went out."""
+        note when each went out; after :meth:`publish_from` the block's call has published
+        them: only noted here (a failed publication raises RuntimeError: as rclpy's, an
+        interruption when the context is down)."""
         counts, ts_ns, div = self.counts, self.ts_ns, self.div
-        ledger, block = self.ledger, self.block
+        ledger, block, sent_ns = self.ledger, self.block, self.sent_ns
+        if sent_ns is not None and self.failed():
+            raise RuntimeError(f'{self.failed()} tuner samples could not be published '
+                               '(rcl_publish_serialized_message)')
         for j in range(k + (-k) % div, k_end, div):
-            sec, nsec = divmod(j * ts_ns, 1_000_000_000)
-            self.publish(self.encode(sec, nsec, float(detuning_hz[j]),
-                                     float(half_bandwidth_hz[j]), 0.0))
-            self.sent_wall[j] = time.monotonic()
+            if sent_ns is None:
+                sec, nsec = divmod(j * ts_ns, 1_000_000_000)
+                self.publish(self.encode(sec, nsec, float(detuning_hz[j]),
+                                         float(half_bandwidth_hz[j]), 0.0))
+                self.sent_wall[j] = time.monotonic()
+            else:                             # published by the block's call (publish_from)
+                self.sent_wall[j] = 1e-9 * int(sent_ns[j // div])
             ledger.published(j, block, self.newest_j < self.last_published)
             self.last_published = j
             counts['published'] += 1
@@ -507,7 +543,7 @@ class RfLive:
 
 
 class RealTimeRun:
-    """The real-time loop of a :class:`virtual_cavity.ros.cavity_node.CavityNode` (its node,
+    """The real-time loop of a :class:`virtual_cavity.ros.cavity_master.CavityNode` (its node,
     publishers, tuner subscription, parameters and bag).
 
     :meth:`run` prepares the loop (:meth:`prepare`), runs it guarded against failures and
@@ -564,6 +600,13 @@ class RealTimeRun:
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
         self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
                                float(own['reply_timeout_s']), self.n)
+        # the tuner's samples published by the block's compiled call, on this thread (or
+        # handed to a thread of their own: rt_sample_thread; measured: not better here, the
+        # wake-up of a thread on the other CPU costs the loop 9 of the 15 us of a DDS write)
+        self.sample_q = (PublishQueue([pubs[1]], int(own['rt_priority']))
+                         if self.has_tuner and own['rt_sample_thread'] else None)
+        if self.has_tuner:
+            self.tuner.publish_from(self.block_call, pubs[1], self.sample_q)
         self.live = LiveView(send[-2],
                              tuple((send[i], enc[i]) for i in (0, 2, 3, 4)),
                              int(own['clock_every']), int(own['monitor_every']), cav.ts_ns,
@@ -572,7 +615,9 @@ class RealTimeRun:
                      BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError,
                                     views=True))
         self.pacing = Pacing(self.ts, -(-self.n // self.block_steps), self.block_steps)
-        self.cost = [0.0, 0.0, 0.0]      # wall time in: answers, plant + RF loop, publishing [s]
+        # wall time [s] in: the answers, the block's call (plant, RF loop and, when it
+        # publishes them, the tuner's samples), the tuner's samples after it, the live view
+        self.cost = [0.0, 0.0, 0.0, 0.0]
         self.k = self.blocks = 0
         self.rt_os: dict[str, str] = {}
         self.signals: list = []          # SIGINT/SIGTERM during the loop (stop_signals)
@@ -601,6 +646,9 @@ class RealTimeRun:
                 if cav.bag is not None:
                     self.rt_os['bag_writer'] = cav.bag.where
                 self.rt_os['publishing'] = self.sender.pin()   # back on the loop's CPU
+                if self.sample_q is not None:
+                    self.tuner.how += f' ({self.sample_q.pin()})'
+                self.rt_os['tuner_samples'] = self.tuner.how
                 cav.log.info(f'real-time scheduling: {self.rt_os}')
                 cav.status(cav.T.STATUS_RUNNING)
                 gc.disable()
@@ -610,6 +658,8 @@ class RealTimeRun:
                     self.loop(out)
                 out.wall_s = time.monotonic() - self.pacing.t0
                 self.sender.close()
+                if self.sample_q is not None:
+                    self.sample_q.close()
                 out.cpu_s = time.process_time() - cpu0
         except cav.NodeError as e:
             out.failed(str(e), 2, time.monotonic() - self.pacing.t0)
@@ -657,12 +707,14 @@ class RealTimeRun:
                 if has_tuner:                # the tuner's samples of the block, then the live view
                     tuner.block = block
                     tuner.publish_samples(k, k + done, detuning_hz, half_bw_hz)
+                pc3 = perf()
                 live.publish(k, k + done, d)
                 flush()
-                pc3 = perf()
+                pc4 = perf()
                 cost[0] += pc1 - pc0
                 cost[1] += pc2 - pc1
                 cost[2] += pc3 - pc2
+                cost[3] += pc4 - pc3
                 k += done
                 block += 1
                 if code != core.HEALTHY:
@@ -692,6 +744,7 @@ class RealTimeRun:
         tuner, pacing, wall = self.tuner, self.pacing, out.wall_s
         per = max(1, pacing.blocks)
         counts, lat = tuner.counts, latency_stats(tuner.latency_s)
+        in_call = self.block_call.spent_s     # publishing the samples inside the block's call
         rt = {'block_steps': self.block_steps, 'rate_divider': self.div, 'wall_s': wall,
               'real_time_factor': (self.k * self.ts / wall) if wall > 0 else 0.0,
               'lateness_max_s': pacing.late_max_s, 'blocks_late_over_1ms': pacing.late_1ms,
@@ -701,9 +754,16 @@ class RealTimeRun:
               'lateness': lateness_summary(pacing.late_s[:pacing.blocks]),
               'os': self.rt_os, 'cpu_s': out.cpu_s, 'calls': pacing.calls,
               'publications': self.sender.counts,
+              **({} if self.sample_q is None else
+                 {'sample_publications': self.sample_q.counts}),
+              'tuner_samples': tuner.how,
               'loop_us_per_block': {'answers': 1e6 * self.cost[0] / per,
-                                    'plant_and_rf': 1e6 * self.cost[1] / per,
-                                    'publishing': 1e6 * self.cost[2] / per}}
+                                    'plant_and_rf': 1e6 * (self.cost[1] - in_call) / per,
+                                    'tuner_samples': 1e6 * (self.cost[2] + in_call) / per,
+                                    'tuner_samples_in_call': 1e6 * in_call / per,
+                                    'live_view': 1e6 * self.cost[3] / per,
+                                    'publishing': 1e6 * (self.cost[2] + in_call
+                                                         + self.cost[3]) / per}}
         note = (f"real time x{rt['real_time_factor']:.4f}; lateness max "
                 f"{1e3 * pacing.late_max_s:.3f} ms, {pacing.late_1ms} blocks > 1 ms; tuner "
                 f"latency p50 {1e6 * lat['p50_s']:.0f} us, p99 {1e6 * lat['p99_s']:.0f} us, max "
@@ -747,6 +807,8 @@ class RealTimeRun:
         node lingering for late subscribers (not after an interruption); the error on stderr."""
         cav, own = self.cav, self.cav.own
         self.sender.close()          # (done after the loop unless it failed or was stopped)
+        if self.sample_q is not None:
+            self.sample_q.close()
         if cav.bag is not None:
             self.close_bag(out, rt, note)
         summary = self.summary(out, rt)
