@@ -18,7 +18,9 @@ setup(
                                     'llrf_controller', 'llrf_controller.*',
                                     'tuner_controller', 'tuner_controller.*']),
     # the report templates of vcav paper (read with importlib.resources)
-    package_data={'virtual_cavity.paper': ['templates/*.md']},
+    package_data={'virtual_cavity.paper': ['templates/*.md'],
+                  # the epics_node's default access-security file (virtual_cavity/epics/ioc.py)
+                  'virtual_cavity.epics': ['vcav.acf']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -27,6 +29,9 @@ setup(
         ('share/' + package_name + '/launch', sorted(glob('launch/*.launch.py'))),
         # the Foxglove layout of a recorded run (README, "Recordings")
         ('share/' + package_name + '/foxglove', sorted(glob('docs/foxglove/*.json'))),
+        # the epics_node's access-security file and the Phoebus display (docs/epics.md)
+        ('share/' + package_name + '/epics', sorted(glob('virtual_cavity/epics/*.acf')
+                                                    + glob('virtual_cavity/epics/*.bob'))),
     ],
     python_requires='>=3.10',
     install_requires=[
@@ -46,13 +51,17 @@ setup(
         'zlib-ng>=0.5',
     ],
     extras_require={
-        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
+        # softioc: the epics_node's embedded IOC (pythonSoftIOC: Channel Access and PV Access
+        # from the same records; docs/epics.md)
+        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces', 'softioc>=4.5'],
         # pytest-xdist: `make test` runs the suite on 2 workers (docs/testing.md)
         'test': ['pytest>=7', 'pytest-xdist>=3.5', 'hypothesis>=6', 'ruff>=0.6', 'colcon-core',
                  'colcon-ros',
                  'colcon-python-setup-py', 'dask[distributed]>=2024.1', 'pyarrow>=14',
                  # test_bag_content: another reader of the bags
-                 'rosbags>=0.10'],
+                 'rosbags>=0.10',
+                 # test_epics: independent Channel Access and PV Access clients
+                 'pyepics>=3.5', 'p4p>=4.1'],
         # the documentation site: mkdocs.yml, test/test_docs_site.py (mkdocs build --strict)
         'docs': ['mkdocs>=1.6', 'mkdocstrings[python]>=0.26'],
         # vcav sweep --scheduler (a Dask cluster or LocalCluster)
@@ -71,6 +80,7 @@ setup(
             'tuner_node = tuner_controller.node:main',
             'recorder_node = virtual_cavity.ros.recorder_node:main',
             'player_node = virtual_cavity.ros.player_node:main',
+            'epics_node = virtual_cavity.ros.epics_node:main',
         ],
     },
 )

@@ -52,7 +52,11 @@ from rclpy import signals as rclpy_signals
 
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.model import stepcore as core
-from virtual_cavity.ros.common_node import Waiter
+from virtual_cavity.paramspec import live_used
+from virtual_cavity.ros import qos as Q
+from virtual_cavity.ros.common_node import Waiter, applied_text, plain
+from virtual_cavity.ros.parameters import scenario_values
+from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
 from virtual_cavity.ros.rt_publish import PublishQueue, rcl_symbols
 from virtual_cavity.sim.engine import compile_kernels, with_note
 from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
@@ -62,7 +66,7 @@ from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import BagError
 from virtual_cavity.threads import (fifo_threads, other_threads_normal, pin_realtime_thread,
                                     unpin_thread)
-from virtual_cavity.wire.cdr import Vector3StampedCodec, encode_clock
+from virtual_cavity.wire.cdr import Vector3StampedCodec, encode_clock, encode_float64_array
 from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
 
@@ -438,7 +442,8 @@ class TunerLink:
 
 class LiveView:
     """The live view of a real-time run: ``/clock`` every ``clock_every`` steps and the probe,
-    forward, reflected and detuning parts every ``monitor_every`` steps (the newest sample).
+    forward, reflected and detuning parts every ``monitor_every`` steps (the newest sample),
+    with the ``/cavity/monitor`` message of that sample (``monitor``).
 
     Parameters
     ----------
@@ -452,12 +457,15 @@ class LiveView:
         Steps between the monitor samples (0: none).
     ts_ns : int
         Sample time [ns].
+    monitor : callable, optional
+        ``send(bytes)``: publishes a serialised ``/cavity/monitor`` message (None: none).
     """
 
     def __init__(self, clock: Callable, monitors: tuple, clock_every: int, monitor_every: int,
-                 ts_ns: int):
+                 ts_ns: int, monitor: Callable | None = None):
         self.clock_send = clock
         self.monitors = monitors
+        self.monitor_send = monitor
         self.clock_every, self.mon, self.ts_ns = clock_every, monitor_every, ts_ns
 
     def publish(self, k: int, k_end: int, d: dict) -> None:
@@ -479,6 +487,59 @@ class LiveView:
             p_ref(e_ref(sec, nsec, r.real, r.imag, 0.0))
             p_parts(e_parts(sec, nsec, float(d['lorentz_hz'][j]),
                             float(d['microphonics_hz'][j]), float(d['piezo_hz'][j])))
+            if self.monitor_send is not None:      # topics.MONITOR_FIELDS
+                self.monitor_send(encode_float64_array((
+                    float(j), v.real, v.imag, f.real, f.imag, r.real, r.imag,
+                    float(d['detuning_estimate_hz'][j]),
+                    float(d['half_bandwidth_estimate_hz'][j]), float(d['detuning_hz'][j]),
+                    float(d['piezo_v'][j]))))
+
+
+class RfLive:
+    """The real-time mode's RF loop (in the cavity node) with a live set point and gains: its
+    live parameters (``live_used`` of the scenario's RF controller: ``setpoint_v``,
+    ``setpoint_phase_deg``, ``kp``, ``ki`` for a PI) are declared on the cavity node; a set is
+    validated with the whole scenario (:meth:`accept`, ``SetGuard``'s apply) and applied at the
+    start of the next block (:meth:`apply`, from the loop): the controller's parameters rebuilt
+    in place, its state kept, the event said on ``/llrf/events`` (recorded in the bag as
+    ``llrf_node``'s are; ``vcav replay`` of the recording applies it at the same step)."""
+
+    def __init__(self, cav):
+        self.cav = cav
+        self.values = scenario_values(cav.scenario, 'llrf_node')
+        self.names = live_used(cav.scenario.llrf)
+        #: (llrf parameters, {name: value}) accepted, not applied yet
+        self.pending = None
+        self.pub = cav.node.create_publisher(Q.message_class(cav.T.EVENTS['llrf']),
+                                             cav.T.EVENTS['llrf'], Q.status_qos())
+
+    def declared(self) -> dict:
+        """{name: value} of the live parameters (declared on the cavity node)."""
+        return {n: self.values[n] for n in self.names}
+
+    def accept(self, params) -> str:
+        """A set of live parameters: '' (pending, applied at the next block) or why not."""
+        current, changes = dict(self.values), {}
+        for p in params:
+            current[p.name] = changes[p.name] = plain(p.value)
+        try:
+            sc2 = scenario_from_ros_params(current, 'cavity_node (ros2 param set)', 'llrf_node')
+        except ConfigError as e:
+            return str(e)
+        if self.pending is not None:           # two sets before a block: both are applied
+            changes = {**self.pending[1], **changes}
+        self.pending = (sc2.llrf, changes)
+        return ''
+
+    def apply(self, k: int, loop) -> None:
+        """The pending set into ``loop`` (sim.realtime.HeldPiezoLoop) from step ``k``."""
+        llrf, changes = self.pending
+        self.pending = None
+        loop.retune(llrf)
+        text = applied_text(changes, self.values, k, self.cav.scenario.plant.ts_s)
+        self.values.update(changes)
+        self.pub.publish(Q.message_class(self.cav.T.EVENTS['llrf'])(data=text))
+        self.cav.log.info(text)
 
 
 class RealTimeRun:
@@ -533,7 +594,7 @@ class RealTimeRun:
         # the publications, serialised: the tuner's samples at once from this thread (through
         # the queue their latency's p99 doubled: 1.9-2.4 ms against 1.0-1.1 ms at load 4), the
         # live view handed to a thread without the GIL on the other CPU (rt_publish)
-        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS] + [cav.clock_pub]
+        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS] + [cav.clock_pub, cav.monitor_pub]
         self.sender = PublishQueue(pubs, max(0, int(own['rt_priority']) - 2))
         send = [self.sender.sender(i) for i in range(len(pubs))]
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
@@ -546,9 +607,10 @@ class RealTimeRun:
                          if self.has_tuner and own['rt_sample_thread'] else None)
         if self.has_tuner:
             self.tuner.publish_from(self.block_call, pubs[1], self.sample_q)
-        self.live = LiveView(send[-1],
+        self.live = LiveView(send[-2],
                              tuple((send[i], enc[i]) for i in (0, 2, 3, 4)),
-                             int(own['clock_every']), int(own['monitor_every']), cav.ts_ns)
+                             int(own['clock_every']), int(own['monitor_every']), cav.ts_ns,
+                             monitor=send[-1])
         self.feed = (None if cav.bag is None else
                      BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError,
                                     views=True))
@@ -616,7 +678,7 @@ class RealTimeRun:
         """The blocks of the run at wall-clock pace, each: the parameter services when due,
         the tuner's answers, the plant and the RF loop, the tuner's samples and the live view,
         the bag fed.  Ends after the last step or when the plant stops (``out`` says why)."""
-        services, poller = self.cav.services, self.cav.services.poller
+        services, poller, rf = self.cav.services, self.cav.services.poller, self.cav.rf_live
         tuner, live, pacing, feed = self.tuner, self.live, self.pacing, self.feed
         advance, has_tuner, cost = self.block_call, self.has_tuner, self.cost
         n, d = self.n, self.ser.data
@@ -633,6 +695,8 @@ class RealTimeRun:
                 pc0 = perf()
                 if now >= poller.t_next:     # the parameter services, every 50 ms at most
                     services.idle(k, now)
+                    if rf.pending is not None:   # an accepted RF set: from this block on
+                        rf.apply(k, self.plant_loop)
                 if has_tuner:
                     tuner.take_and_apply(k, now)
                 m = min(pacing.steps_due(k, now), n - k)
