@@ -121,6 +121,10 @@ def test_ca_and_pva_read_the_field_follow_a_set_point_and_refuse_what_is_refused
     assert res.status == 'completed', (res.status, res.reason)
     assert res.lockstep['exit_codes']['epics_node'] == 0
     assert leftover_processes(pids.values()) == [], pids
+    # the run's nodes start once the IOC is up (its start-up is not taken from the run)
+    t_ioc = H.ros_log_time(res.files['log_epics'], 'IOC up')
+    t_cav = H.ros_log_time(res.files['log_cavity'], '.')
+    assert t_ioc is not None and t_cav is not None and t_ioc < t_cav, (t_ioc, t_cav)
     changes = parameter_changes(res.files['bag'])
     (k_sp, sets), = changes['llrf']
     assert sets == {'setpoint_v': 8.5e6} and 0 < k_sp < res.lockstep['steps']

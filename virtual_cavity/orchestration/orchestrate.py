@@ -469,8 +469,11 @@ def _plan_distributed(scenario, duration_s, out_dir, external, domain_id, discov
              'run': str(run_dir / 'cavity_run.json')}
     epics_p = None
     if epics is not None:
+        ready = run_dir / 'epics_node.ready'
+        ready.unlink(missing_ok=True)
         epics_p = {**dict(epics), 'scenario_file': str(params_file), 'real_time': bool(real_time),
-                   'monitor_every': int(cavity_p.get('monitor_every', 100))}
+                   'monitor_every': int(cavity_p.get('monitor_every', 100)),
+                   'ready_file': str(ready)}
         epics_p.update(overrides['epics'])
     return _DistributedPlan(external, roles, sc, base, run_dir, logs, params_file, penv, n,
                             run_timeout_s, overrides, cavity_p, ctrl_p, recorder_p, epics_p,
@@ -507,9 +510,15 @@ def _start_nodes(plan: _DistributedPlan, procs: dict, python: str, node_prefix, 
         if not _wait_for_file(plan.ready, procs['recorder'], EXTRA_WAIT_S):
             say(f'not every extra topic has a publisher after {EXTRA_WAIT_S:g} s: the run '
                 'starts; they are recorded from when they appear')
-    if plan.epics_p is not None:     # first: its IOC is up (about 1 s) before the run starts
+    if plan.epics_p is not None:
+        # first, and the run's nodes once its IOC is up: its start-up (about 1.7 s of CPU)
+        # would otherwise be taken from the run's first seconds (the lockstep measured 6-8 %
+        # slower beside it in 4 s runs), and the PVs exist from the first step
         procs['epics'] = _start('epics', params_file, plan.epics_p, python, penv, logs,
                                 node_prefix, files)
+        if not _wait_for_file(Path(plan.epics_p['ready_file']), procs['epics'], EPICS_WAIT_S):
+            say(f'the epics_node\'s IOC is not up after {EPICS_WAIT_S:g} s (or it exited): the '
+                'run starts')
     for role in plan.roles:
         if role in plan.external:
             continue
@@ -851,6 +860,10 @@ def collect_result(sc: Scenario, run_dir: Path,
 EXTRA_BAG = 'bag.extra'
 #: how long a run waits for the extra topics to be subscribed before it starts [s]
 EXTRA_WAIT_S = 10.0
+
+
+#: seconds the run waits for the epics_node's IOC before it starts without it [s]
+EPICS_WAIT_S = 30.0
 
 
 def _wait_for_file(path: Path, proc: _Proc, timeout_s: float) -> bool:

@@ -27,6 +27,7 @@ import os
 import sys
 import threading
 import time
+from pathlib import Path
 
 from rcl_interfaces.msg import ParameterEvent
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -139,6 +140,8 @@ class EpicsNode:
         self.log.info(f'IOC up in {took:.2f} s: {len(self.records.rec)} PVs under '
                       f'{own["prefix"]!r} on {own["interfaces"]} (CA port {own["ca_port"]}, '
                       f'PVA port {own["pva_port"]}); access security {access}{cpus}')
+        if own['ready_file']:
+            Path(own['ready_file']).write_text('')
 
     def _on_write(self, s: P.WritePv, value: float) -> str:
         """A write inside the PV's range (the IOC's server thread): the parameter set of the

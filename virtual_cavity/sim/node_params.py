@@ -356,6 +356,10 @@ class EpicsNodeParams:
     nice : int
         The node's nice value (os.nice): its wake-ups yield to the run's nodes on a busy
         machine (the lockstep waits for the CPU at every step; the PVs can wait).
+    ready_file : str
+        Written once the IOC is up ('' = none): ``vcav run --epics`` starts the run's nodes
+        after it, so that the node's start-up (about 1.7 s of CPU) is not taken from the run
+        and the PVs exist from the first step.
     """
     prefix: str = _text('VCAV:', 'prepended verbatim to every PV name')
     interfaces: str = _text('127.0.0.1', 'addresses served (space separated)')
@@ -370,3 +374,4 @@ class EpicsNodeParams:
     update_period_s: float = param(0.05, 's', 0.001, 10.0, 'period of the read-backs\' updates')
     linger_s: float = _wait(1.0, "stay up after the run's 'finished' status")
     nice: int = param(10, '1', 0, 19, "the node's nice value (yields to the run's nodes)")
+    ready_file: str = _text('', "written once the IOC is up ('' = none)")
