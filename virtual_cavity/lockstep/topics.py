@@ -81,8 +81,9 @@ RECORDER_ACK = '/recorder/ack'
 #: rclpy's parameter events (every accepted ``ros2 param set``): recorded by the time master
 PARAMETER_EVENTS = '/parameter_events'
 PARAMETER_EVENT_TYPE = 'rcl_interfaces/msg/ParameterEvent'
-#: the thinned live view of a run, in both modes (one message every ``monitor_every`` steps:
-#: what an observer such as the epics_node reads instead of every per-step message)
+#: the thinned live view of a run, in both modes (a row every ``monitor_every`` steps: what an
+#: observer such as the epics_node reads instead of every per-step message; a message holds
+#: one row or more, rows of MONITOR_FIELDS end to end)
 MONITOR = '/cavity/monitor'
 MONITOR_TYPE = 'std_msgs/msg/Float64MultiArray'
 #: the values of a ``/cavity/monitor`` message, in this order (SI units; ``data[i]``): the step
@@ -91,6 +92,10 @@ MONITOR_TYPE = 'std_msgs/msg/Float64MultiArray'
 MONITOR_FIELDS = ('k', 'probe_i_v', 'probe_q_v', 'forward_i_v', 'forward_q_v',
                   'reflected_i_v', 'reflected_q_v', 'detuning_estimate_hz',
                   'half_bandwidth_estimate_hz', 'detuning_hz', 'piezo_v')
+#: the lockstep sends the rows of the live view at most once per this wall time [s], batched
+#: (a reader's wake-up per message cost the lockstep 6 % at 70 messages a second; the
+#: real-time mode sends a row a message from its live-view thread)
+MONITOR_BATCH_S = 0.05
 
 #: frame_id of each sample topic
 FRAME_IDS = {
@@ -202,10 +207,13 @@ DESCRIPTIONS = {
                    'stamp = t_(n-1)', 'recorder_node (latched; docs/distributed.md "Recording")'),
     PARAMETER_EVENTS: ("rclpy's parameter events: every accepted `ros2 param set`",
                        'every node; in the bag: the accepted sets (recorded by the time master)'),
-    MONITOR: ('the live view: `data` = step k, probe I/Q [V], forward I/Q [V], reflected I/Q '
-              '[V] (measured), detuning estimate and half-bandwidth estimate [Hz], true '
-              'detuning [Hz], piezo command in force [V] (`topics.MONITOR_FIELDS`)',
-              'cavity_node, every `monitor_every` steps in both modes (not recorded)'),
+    MONITOR: ('the live view: `data` = rows of step k, probe I/Q [V], forward I/Q [V], '
+              'reflected I/Q [V] (measured), detuning estimate and half-bandwidth estimate [Hz], '
+              'true detuning [Hz], piezo command in force [V] (`topics.MONITOR_FIELDS`), end to '
+              'end',
+              'cavity_node, a row every `monitor_every` steps in both modes (the lockstep: the '
+              'rows of up to `topics.MONITOR_BATCH_S` of wall time in one message; not '
+              'recorded)'),
 }
 
 #: unit of the x, y, z of each sample topic (as the topic table of docs/distributed.md says)

@@ -51,11 +51,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from pathlib import Path
 
 from geometry_msgs.msg import Vector3Stamped
 from rosgraph_msgs.msg import Clock
 
+from virtual_cavity.lockstep import topics as T
 from virtual_cavity.lockstep.master import LockstepMaster
 from virtual_cavity.lockstep.protocol import (LockstepError, Schedule, n_steps, parse_roles,
                                               ts_ns_of)
@@ -301,6 +303,8 @@ class PlantSteps:
         self.clock_pub, self.clock_msg = cav.clock_pub, cav.clock_msg
         self.monitor_every = int(own['monitor_every'])
         self.monitor_pub = cav.monitor_pub
+        self.monitor_rows: list[float] = []          # rows not sent yet (publish_monitor)
+        self.monitor_sent = time.monotonic()
         self.held: list[tuple] = []       # (publisher, bytes): the detuning samples held back
         self.held_an: list[tuple] = []    # and the analysis samples
         # forward, reflected, detuning_parts, truth probe, truth forward subscribed
@@ -432,9 +436,20 @@ class PlantSteps:
         later)."""
         pm, fm, rm = s.probe_measured, s.forward_measured, s.reflected_measured
         piezo = float(self.piezo_a[k - self.lead - 1]) if k > self.lead else 0.0
-        self.monitor_pub.publish(encode_float64_array((
+        self.monitor_rows.extend((
             float(k), pm.real, pm.imag, fm.real, fm.imag, rm.real, rm.imag,
-            s.detuning_estimate_hz, s.half_bandwidth_estimate_hz, s.detuning_hz, piezo)))
+            s.detuning_estimate_hz, s.half_bandwidth_estimate_hz, s.detuning_hz, piezo))
+        if time.monotonic() - self.monitor_sent >= T.MONITOR_BATCH_S:
+            self.send_monitor()
+
+    def send_monitor(self) -> None:
+        """The rows of the live view not sent yet, in one message (every row of every
+        ``monitor_every`` steps, at most one message per ``topics.MONITOR_BATCH_S`` of wall
+        time: a reader's wake-up per message cost the lockstep 6 % at 70 messages a second)."""
+        if self.monitor_rows:
+            self.monitor_pub.publish(encode_float64_array(self.monitor_rows))
+            self.monitor_rows = []
+        self.monitor_sent = time.monotonic()
 
     def resend(self, k: int, pending) -> None:
         self.pubs[0].publish(self.probe_b)
@@ -488,6 +503,7 @@ class PlantSteps:
         return None
 
     def end(self) -> None:
+        self.send_monitor()
         # every step done: the tuner's last answers, for the series and the bag
         n = self.n
         self.master.give(n - 1, n - 1, n - 1, self.flush)
@@ -498,6 +514,7 @@ class PlantSteps:
     # --- the end -----------------------------------------------------------------------------
 
     def failed(self, k_done: int, interrupted: bool) -> int:
+        self.send_monitor()
         master = self.master
         if not interrupted:
             wait_s = 0.0 if master.tuner_failed else min(1.0, master.timeout_s)

@@ -179,13 +179,16 @@ class EpicsNode:
     # --- inputs --------------------------------------------------------------------------
 
     def _on_monitor(self, msg) -> None:
-        row = msg.data
-        if len(row) != len(T.MONITOR_FIELDS):
+        """One or more rows of ``topics.MONITOR_FIELDS`` (the lockstep batches them)."""
+        data, w = msg.data, len(T.MONITOR_FIELDS)
+        if not data or len(data) % w:
             return
         with self.lock:
-            self.row = row
-            self.n_monitor += 1
-            self.window.append(self._readings(row))
+            for i in range(0, len(data), w):
+                row = data[i:i + w]
+                self.row = row
+                self.n_monitor += 1
+                self.window.append(self._readings(row))
 
     def _readings(self, row) -> dict[str, float]:
         return P.readings(row, self.ctx, self.values['LLRF:AMPL_SP'], self.values['LLRF:PHASE_SP'])
