@@ -503,7 +503,10 @@ class PlantSteps:
         return None
 
     def end(self) -> None:
-        self.send_monitor()
+        try:
+            self.send_monitor()       # the last rows of the live view
+        except Exception:  # noqa: BLE001 - the live view never fails a run that has ended
+            pass
         # every step done: the tuner's last answers, for the series and the bag
         n = self.n
         self.master.give(n - 1, n - 1, n - 1, self.flush)
@@ -514,7 +517,6 @@ class PlantSteps:
     # --- the end -----------------------------------------------------------------------------
 
     def failed(self, k_done: int, interrupted: bool) -> int:
-        self.send_monitor()
         master = self.master
         if not interrupted:
             wait_s = 0.0 if master.tuner_failed else min(1.0, master.timeout_s)
