@@ -19,9 +19,11 @@ from pathlib import Path
 import numba
 
 _ROOT = Path(__file__).resolve().parent.parent
-#: every module with @kernel functions (their callers' caches depend on them)
-KERNEL_MODULES = ('virtual_cavity/jit.py', 'virtual_cavity/model/stepcore.py',
-                  'virtual_cavity/model/amplifier.py', 'virtual_cavity/model/measurement.py',
+#: every module with @kernel functions or the intrinsics they inline (their callers' caches
+#: depend on them)
+KERNEL_MODULES = ('virtual_cavity/jit.py', 'virtual_cavity/ccall.py',
+                  'virtual_cavity/model/stepcore.py', 'virtual_cavity/model/amplifier.py',
+                  'virtual_cavity/model/measurement.py',
                   'virtual_cavity/storage/chunkcore.py', 'virtual_cavity/storage/chunkread.py',
                   'virtual_cavity/sim/blockloop.py', 'virtual_cavity/sim/rtblock.py',
                   'virtual_cavity/model/discretise.py',

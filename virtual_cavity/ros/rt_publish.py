@@ -34,6 +34,7 @@ from numba import carray, cfunc, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from virtual_cavity.ccall import as_ptr, call3
 from virtual_cavity.jit import kernel
 from virtual_cavity.threads import realtime_cpu
 
@@ -49,22 +50,9 @@ MSG_WORDS = 8
 
 
 @intrinsic
-def _call3(typingctx, fn, a, b, c):
-    """``fn(a, b, c)``: the C function at address ``fn`` with three pointer-sized integer
-    arguments, its ``int`` result (``rcl_publish_serialized_message``)."""
-    sig = types.int64(types.int64, types.int64, types.int64, types.int64)
-
-    def codegen(context, builder, signature, args):
-        i64 = ir.IntType(64)
-        fnty = ir.FunctionType(ir.IntType(32), [i64, i64, i64])
-        f = builder.inttoptr(args[0], fnty.as_pointer())
-        return builder.sext(builder.call(f, list(args[1:])), i64)
-    return sig, codegen
-
-
-@intrinsic
 def _call3_ssize(typingctx, fn, a, b, c):
-    """``fn(a, b, c)`` as :func:`_call3`, with a pointer-sized result (``read``)."""
+    """``fn(a, b, c)`` as :func:`virtual_cavity.ccall.call3`, with a pointer-sized result
+    (``read``)."""
     sig = types.int64(types.int64, types.int64, types.int64, types.int64)
 
     def codegen(context, builder, signature, args):
@@ -140,21 +128,11 @@ def publish_loop(hdr, data_addr, ctl, pubs, msg, msg_addr, publish_fn, read_fn, 
         msg[0] = data_addr + slot * stride
         msg[1] = hdr[slot, 1]
         msg[2] = stride
-        if _call3(publish_fn, pubs[hdr[slot, 0]], msg_addr, 0) == 0:
+        if call3(publish_fn, pubs[hdr[slot, 0]], msg_addr, 0) == 0:
             ctl[SENT] += 1
         else:
             ctl[FAILED] += 1
         _store_release(ctl, TAIL, tail + 1)
-
-
-@intrinsic
-def _as_ptr(typingctx, addr):
-    """The address ``addr`` (int64) as a ``void *``."""
-    sig = types.voidptr(types.int64)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], ir.IntType(8).as_pointer())
-    return sig, codegen
 
 
 #: words of a C sender's table (:meth:`PublishQueue.c_sender`): the header's, the data's and
@@ -169,12 +147,12 @@ def queue_publish(table, msg_addr, _allocation):
     ``rcl_serialized_message_t`` at ``msg_addr`` queued for the publisher of the C sender's
     table at ``table`` (:meth:`PublishQueue.c_sender`) and the thread woken; 0, or 1 when the
     queue had no room (counted in its ``dropped``)."""
-    d = carray(_as_ptr(table), (8,), np.int64)
-    hdr = carray(_as_ptr(d[C_HDR]), (d[C_SLOTS], 2), np.int64)
-    data = carray(_as_ptr(d[C_DATA]), (d[C_SLOTS], SLOT_BYTES), np.uint8)
-    ctl = carray(_as_ptr(d[C_CTL]), (8,), np.int64)
-    m = carray(_as_ptr(msg_addr), (2,), np.int64)
-    if enqueue(hdr, data, ctl, d[C_PUB], carray(_as_ptr(m[0]), (m[1],), np.uint8)) == 0:
+    d = carray(as_ptr(table), (8,), np.int64)
+    hdr = carray(as_ptr(d[C_HDR]), (d[C_SLOTS], 2), np.int64)
+    data = carray(as_ptr(d[C_DATA]), (d[C_SLOTS], SLOT_BYTES), np.uint8)
+    ctl = carray(as_ptr(d[C_CTL]), (8,), np.int64)
+    m = carray(as_ptr(msg_addr), (2,), np.int64)
+    if enqueue(hdr, data, ctl, d[C_PUB], carray(as_ptr(m[0]), (m[1],), np.uint8)) == 0:
         return 1
     _call3_ssize(d[C_WRITE], d[C_EFD], d[C_ONE], 8)
     return 0

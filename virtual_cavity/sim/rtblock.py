@@ -27,10 +27,9 @@ from __future__ import annotations
 import ctypes
 
 import numpy as np
-from llvmlite import ir
 from numba import carray, cfunc, types
-from numba.extending import intrinsic
 
+from virtual_cavity.ccall import as_ptr, call3
 from virtual_cavity.jit import kernel
 from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_packed
 
@@ -73,31 +72,6 @@ SLOTS = S_PUB + 14
 CLOCK_MONOTONIC = 1
 
 
-@intrinsic
-def _ptr(typingctx, addr):
-    """The address ``addr`` (int64) as a ``void *``."""
-    sig = types.voidptr(types.int64)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], ir.IntType(8).as_pointer())
-    return sig, codegen
-
-
-@intrinsic
-def _call_c(typingctx, fn, a, b, c):
-    """``fn(a, b, c)``: the C function at address ``fn`` with three pointer-sized integer
-    arguments and an ``int`` result (``rcl_publish_serialized_message``; ``clock_gettime``
-    takes two, the third is ignored by the x86-64 and AArch64 calling conventions)."""
-    sig = types.int64(types.int64, types.int64, types.int64, types.int64)
-
-    def codegen(context, builder, signature, args):
-        i64 = ir.IntType(64)
-        fnty = ir.FunctionType(ir.IntType(32), [i64, i64, i64])
-        f = builder.inttoptr(args[0], fnty.as_pointer())
-        return builder.sext(builder.call(f, list(args[1:])), i64)
-    return sig, codegen
-
-
 @kernel
 def publish_samples(d, k, m):
     """The tuner's samples among steps ``k .. k + m - 1`` (every ``d[S_DIV]``-th step; x = the
@@ -105,16 +79,16 @@ def publish_samples(d, k, m):
     step's time) written into the message of the table ``d`` and published, each one's send
     time (CLOCK_MONOTONIC [ns]) noted by sample (module docstring of rtblock)."""
     div, ts_ns = d[S_DIV], d[S_TS_NS]
-    x_est = carray(_ptr(d[OUT + 13] + 8 * k), (m,), np.float64)
-    y_est = carray(_ptr(d[OUT + 14] + 8 * k), (m,), np.float64)
-    stamp = carray(_ptr(d[S_STAMP]), (2,), np.int32)
-    xyz = carray(_ptr(d[S_X]), (3,), np.float64)
-    sent = carray(_ptr(d[S_SENT]), (d[S_N_SENT],), np.int64)
-    tspec = carray(_ptr(d[S_TIMESPEC]), (2,), np.int64)
+    x_est = carray(as_ptr(d[OUT + 13] + 8 * k), (m,), np.float64)
+    y_est = carray(as_ptr(d[OUT + 14] + 8 * k), (m,), np.float64)
+    stamp = carray(as_ptr(d[S_STAMP]), (2,), np.int32)
+    xyz = carray(as_ptr(d[S_X]), (3,), np.float64)
+    sent = carray(as_ptr(d[S_SENT]), (d[S_N_SENT],), np.int64)
+    tspec = carray(as_ptr(d[S_TIMESPEC]), (2,), np.int64)
     j = k + (div - k % div) % div
     if j >= k + m:
         return
-    _call_c(d[S_CLOCK_FN], CLOCK_MONOTONIC, d[S_TIMESPEC], 0)
+    call3(d[S_CLOCK_FN], CLOCK_MONOTONIC, d[S_TIMESPEC], 0)
     t0 = tspec[0] * 1_000_000_000 + tspec[1]
     t = t0
     while j < k + m:
@@ -124,11 +98,11 @@ def publish_samples(d, k, m):
         xyz[0] = x_est[j - k]
         xyz[1] = y_est[j - k]
         xyz[2] = 0.0
-        if _call_c(d[S_PUBLISH_FN], d[S_PUB], d[S_MSG], 0) == 0:
+        if call3(d[S_PUBLISH_FN], d[S_PUB], d[S_MSG], 0) == 0:
             d[S_PUBLISHED] += 1
         else:
             d[S_FAILED] += 1
-        _call_c(d[S_CLOCK_FN], CLOCK_MONOTONIC, d[S_TIMESPEC], 0)
+        call3(d[S_CLOCK_FN], CLOCK_MONOTONIC, d[S_TIMESPEC], 0)
         t = tspec[0] * 1_000_000_000 + tspec[1]
         i = j // div
         if i < sent.shape[0]:
@@ -143,40 +117,40 @@ def rt_block(desc_ptr):
     ``d[K] .. d[K] + d[M] - 1`` of the run's series; writes ``d[DONE]`` and ``d[CODE]``."""
     d = carray(desc_ptr, (SLOTS,), np.int64)
     f8, i8, c16 = np.float64, np.int64, np.complex128
-    mf = carray(_ptr(d[0]), (d[1],), f8)
-    mi = carray(_ptr(d[2]), (d[3],), i8)
-    sf = carray(_ptr(d[4]), (d[5],), f8)
-    si = carray(_ptr(d[6]), (d[7],), i8)
-    rec = carray(_ptr(d[8]), (d[9],), f8)
-    mm = carray(_ptr(d[10]), (d[11],), f8)
-    ms = carray(_ptr(d[12]), (d[13],), f8)
-    inj = carray(_ptr(d[14]), (d[15],), f8)
-    lp = carray(_ptr(d[16]), (d[17],), f8)
-    ls = carray(_ptr(d[18]), (d[19],), f8)
-    tp = carray(_ptr(d[20]), (d[21],), f8)
-    tst = carray(_ptr(d[22]), (d[23],), f8)
-    hold = carray(_ptr(d[24]), (d[25],), f8)
-    cp = carray(_ptr(d[26]), (d[27],), f8)
-    cs = carray(_ptr(d[28]), (d[29],), f8)
-    normals = carray(_ptr(d[NORMALS]), (d[NORMALS + 1], d[NORMALS + 2]), f8)
-    mnoise = carray(_ptr(d[MNOISE]), (d[MNOISE + 1], d[MNOISE + 2]), f8)
+    mf = carray(as_ptr(d[0]), (d[1],), f8)
+    mi = carray(as_ptr(d[2]), (d[3],), i8)
+    sf = carray(as_ptr(d[4]), (d[5],), f8)
+    si = carray(as_ptr(d[6]), (d[7],), i8)
+    rec = carray(as_ptr(d[8]), (d[9],), f8)
+    mm = carray(as_ptr(d[10]), (d[11],), f8)
+    ms = carray(as_ptr(d[12]), (d[13],), f8)
+    inj = carray(as_ptr(d[14]), (d[15],), f8)
+    lp = carray(as_ptr(d[16]), (d[17],), f8)
+    ls = carray(as_ptr(d[18]), (d[19],), f8)
+    tp = carray(as_ptr(d[20]), (d[21],), f8)
+    tst = carray(as_ptr(d[22]), (d[23],), f8)
+    hold = carray(as_ptr(d[24]), (d[25],), f8)
+    cp = carray(as_ptr(d[26]), (d[27],), f8)
+    cs = carray(as_ptr(d[28]), (d[29],), f8)
+    normals = carray(as_ptr(d[NORMALS]), (d[NORMALS + 1], d[NORMALS + 2]), f8)
+    mnoise = carray(as_ptr(d[MNOISE]), (d[MNOISE + 1], d[MNOISE + 2]), f8)
     n_total = d[N_TOTAL]
     k = d[K]
     m = d[M]
     o = OUT
     done, code = run_packed(
         mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, n_total,
-        carray(_ptr(d[OFFSET0]), (1,), f8)[0], (d[LLRF_KIND], lp, ls), (tp, tst),
+        carray(as_ptr(d[OFFSET0]), (1,), f8)[0], (d[LLRF_KIND], lp, ls), (tp, tst),
         d[RATE_DIVIDER], 1, hold, cp, cs,
-        (carray(_ptr(d[o] + 8 * k), (m,), f8), carray(_ptr(d[o + 1] + 16 * k), (m,), c16),
-         carray(_ptr(d[o + 2] + 16 * k), (m,), c16), carray(_ptr(d[o + 3] + 16 * k), (m,), c16),
-         carray(_ptr(d[o + 4] + 16 * k), (m,), c16), carray(_ptr(d[o + 5] + 8 * k), (m,), f8),
-         carray(_ptr(d[o + 6] + 8 * k), (m,), f8), carray(_ptr(d[o + 7] + 8 * k), (m,), f8),
-         carray(_ptr(d[o + 8] + 8 * k), (m,), f8), carray(_ptr(d[o + 9] + 8 * k), (m,), f8),
-         carray(_ptr(d[o + 10] + 16 * k), (m,), c16),
-         carray(_ptr(d[o + 11] + 16 * k), (m,), c16),
-         carray(_ptr(d[o + 12] + 16 * k), (m,), c16),
-         carray(_ptr(d[o + 13] + 8 * k), (m,), f8), carray(_ptr(d[o + 14] + 8 * k), (m,), f8)),
+        (carray(as_ptr(d[o] + 8 * k), (m,), f8), carray(as_ptr(d[o + 1] + 16 * k), (m,), c16),
+         carray(as_ptr(d[o + 2] + 16 * k), (m,), c16), carray(as_ptr(d[o + 3] + 16 * k), (m,), c16),
+         carray(as_ptr(d[o + 4] + 16 * k), (m,), c16), carray(as_ptr(d[o + 5] + 8 * k), (m,), f8),
+         carray(as_ptr(d[o + 6] + 8 * k), (m,), f8), carray(as_ptr(d[o + 7] + 8 * k), (m,), f8),
+         carray(as_ptr(d[o + 8] + 8 * k), (m,), f8), carray(as_ptr(d[o + 9] + 8 * k), (m,), f8),
+         carray(as_ptr(d[o + 10] + 16 * k), (m,), c16),
+         carray(as_ptr(d[o + 11] + 16 * k), (m,), c16),
+         carray(as_ptr(d[o + 12] + 16 * k), (m,), c16),
+         carray(as_ptr(d[o + 13] + 8 * k), (m,), f8), carray(as_ptr(d[o + 14] + 8 * k), (m,), f8)),
         m)
     d[DONE] = done
     d[CODE] = code
