@@ -64,6 +64,25 @@ def pva_value(ctx, name):
     return ctx.get(name, timeout=5.0)['value']
 
 
+def run_in_thread(sc, duration_s: float, out, pids: dict, **kw):
+    """``run_distributed(sc, duration_s, out, ...)`` started in a thread (the test talks to the
+    PVs meanwhile): ``(thread, result)``, ``result['res']`` its RunResult or ``result['error']``
+    what it raised; ``pids`` gets the nodes' pids as they start."""
+    from virtual_cavity.orchestration.orchestrate import run_distributed
+    result = {}
+
+    def run():
+        try:
+            result['res'] = run_distributed(sc, duration_s, out, record=True,
+                                            on_started=pids.update, **kw, **H.RUN)
+        except BaseException as e:      # noqa: BLE001 - reported by the test
+            result['error'] = e
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th, result
+
+
 def test_ca_and_pva_read_the_field_follow_a_set_point_and_refuse_what_is_refused(clients,
                                                                                   tmp_path):
     """During a lockstep run of scenario 1: both clients read CAV:AMPL within 1 % of 9 MV; a CA
@@ -72,24 +91,14 @@ def test_ca_and_pva_read_the_field_follow_a_set_point_and_refuse_what_is_refused
     one the node refuses (PVA: the ADRC gain on a PI loop) are refused, the value unchanged,
     MINOR alarm, the reason in :MSG.  The accepted sets are in the bag as any ros2 param set;
     the epics_node stops with the run, no process is left."""
-    from virtual_cavity.orchestration.orchestrate import run_distributed
     from virtual_cavity.sim.recording import parameter_changes
     epics, ctx = clients
     pre = 'T27A:'
     sc = load_scenario(1)
     out = tmp_path / 'run'
-    result, pids = {}, {}
-
-    def run():
-        try:
-            result['res'] = run_distributed(sc, 0.4, out, domain_id=176, record=True,
-                                            on_started=pids.update,
-                                            epics={'prefix': pre, **SERVER}, **H.RUN)
-        except BaseException as e:      # noqa: BLE001 - reported by the test
-            result['error'] = e
-
-    th = threading.Thread(target=run, daemon=True)
-    th.start()
+    pids = {}
+    th, result = run_in_thread(sc, 0.4, out, pids, domain_id=176,
+                               epics={'prefix': pre, **SERVER})
     try:
         ampl = wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
                           lambda v: abs(v - 9.0) < 0.09, 120)
@@ -174,25 +183,15 @@ def test_real_time_mode_rf_set_point_is_live_recorded_and_replayed_bit_for_bit(c
     block, said on /llrf/events and recorded; the field follows it within 1 %; vcav replay's
     re-run of the recording (the recorded piezo schedule and RF set) gives every recorded
     field bit for bit."""
-    from virtual_cavity.orchestration.orchestrate import run_distributed
     from virtual_cavity.sim.realtime import replay_realtime
     from virtual_cavity.sim.recording import parameter_changes
     epics, _ctx = clients
     pre = 'T27C:'
     sc = load_scenario('realtime')
     out = tmp_path / 'rt'
-    result, pids = {}, {}
-
-    def run():
-        try:
-            result['res'] = run_distributed(sc, 5.0, out, domain_id=175, record=True,
-                                            real_time=True, on_started=pids.update,
-                                            epics={'prefix': pre, **SERVER}, **H.RUN)
-        except BaseException as e:      # noqa: BLE001 - reported by the test
-            result['error'] = e
-
-    th = threading.Thread(target=run, daemon=True)
-    th.start()
+    pids = {}
+    th, result = run_in_thread(sc, 5.0, out, pids, domain_id=175, real_time=True,
+                               epics={'prefix': pre, **SERVER})
     try:
         wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
                    lambda v: abs(v - 9.0) < 0.09, 60)
