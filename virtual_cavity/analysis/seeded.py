@@ -118,13 +118,6 @@ def run_seeds(sc: Scenario, seeds: Iterable[int], duration_s: float = DURATION_S
             for s in seeds]
 
 
-def open_loop_rms(sc: Scenario, seeds: Iterable[int], duration_s: float = DURATION_S,
-                  settle_s: float = SETTLE_S, key: str = 'detuning_rms_hz') -> dict[int, float]:
-    """seed -> the detuning RMS [Hz] (or the row's ``key``, e.g. :data:`SCORE`) of ``sc`` with
-    the tuner loop open (NaN if it failed)."""
-    return {s: r[key] for s, r in open_loop_rows(sc, seeds, duration_s, settle_s).items()}
-
-
 def open_loop_rows(sc: Scenario, seeds: Iterable[int], duration_s: float = DURATION_S,
                    settle_s: float = SETTLE_S) -> dict[int, dict[str, float]]:
     """seed -> ``{'detuning_rms_hz', 'detuning_sd_hz'}`` [Hz] of ``sc`` with the tuner loop
