@@ -3,8 +3,10 @@
 threads as ``vcav run`` runs a cavity and its twin; ``metrics.json`` (per cavity, each judged
 by the status rule of one cavity, the vector sum: :mod:`virtual_cavity.analysis.cryomodule`), ``series.npz`` (a leading
 cavity axis), ``params.yaml`` and the figures.  ``--engine distributed``: the run over ROS 2
-(:mod:`virtual_cavity.orchestration.cryomodule`, either topology), the twin in-process.
-No bag (refused with the reason: docs/cryomodule.md)."""
+(:mod:`virtual_cavity.orchestration.cryomodule`, either topology), the twin in-process;
+``--epics PREFIX`` serves it as EPICS PVs (one epics_node: every cavity under
+``PREFIX CAV<i>:``, the module under PREFIX; docs/epics.md "A cryomodule").
+No bag in-process (refused with the reason: docs/cryomodule.md)."""
 from __future__ import annotations
 
 import dataclasses
@@ -20,7 +22,8 @@ import numpy as np
 
 from virtual_cavity.cli.exits import EXIT_BAD_INPUT, EXIT_INTERRUPTED, INTERRUPTED_REASON
 from virtual_cavity.cli.outputs import exit_code
-from virtual_cavity.cli.run import run_overrides, set_options, warn_line, with_sets_described
+from virtual_cavity.cli.run import (epics_options, run_overrides, set_options, warn_line,
+                                    with_sets_described)
 from virtual_cavity.sim.config import ConfigError
 from virtual_cavity.sim.cryomodule import load_cryomodule, write_params_file
 from virtual_cavity.sim.cryomodule_series import save_cavities
@@ -42,8 +45,15 @@ def refused_options(args) -> str:
     if args.real_time and (args.engine != 'distributed' or not args.no_bag):
         return ('--real-time runs the cavities over ROS 2 (no --engine inprocess) and records no '
                 'bag yet: give --no-bag (docs/cryomodule.md "In real time")')
-    if args.epics is not None or args.record_extra:
-        return '--epics and --record-extra are single-cavity options'
+    if args.record_extra:
+        return '--record-extra is a single-cavity option'
+    if args.epics is not None and args.engine != 'distributed':
+        return '--epics PREFIX serves a distributed run (no --engine inprocess)'
+    # local: start-up of vcav (the PV table loads the analysis layer)
+    from virtual_cavity.epics.cryomodule_pvs import prefix_problem
+    if args.epics is not None and (why := prefix_problem(args.epics, args.n_cavities,
+                                                         getattr(args, 'topology', 'per_cavity'))):
+        return f'--epics {args.epics}: {why}'
     try:
         external = external_roles(args.external, args.n_cavities, vector_sum)
     except ValueError as e:
@@ -151,6 +161,7 @@ def _main_run(args, out: Path):
         return run_cryomodule_distributed(
             cms, None, out, domain_id=args.domain, reply_timeout_s=args.reply_timeout,
             stop=stop, record=not args.no_bag, real_time=args.real_time,
+            epics=epics_options(args),
             external=external_roles(args.external, cms.n, cms.cm.topology == 'vector_sum'),
             log=None if args.quiet else lambda s: print(f'vcav: {s}', file=sys.stderr))
     return main

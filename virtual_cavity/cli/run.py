@@ -213,6 +213,10 @@ def _bad_options(args) -> str:
                 + (f' (not: {", ".join(bad_topics)})' if bad_topics else ''))
     if args.epics is not None and args.engine != 'distributed':
         return '--epics PREFIX serves a distributed run (no --engine inprocess)'
+    # local: start-up of vcav (the PV table loads the analysis layer)
+    from virtual_cavity.epics.cryomodule_pvs import prefix_problem
+    if args.epics is not None and (why := prefix_problem(args.epics)):
+        return f'--epics {args.epics}: {why}'
     if args.real_time and (args.engine != 'distributed' or 'llrf' in args.external):
         return ('--real-time runs the distributed engine with the RF loop in the '
                 'cavity node: no --engine inprocess, no --external llrf')

@@ -84,6 +84,8 @@ def _limits_fields(lim: P.Limits | None) -> dict:
 class Records:
     """The records of the PV table for the scenario ``sc`` under ``prefix`` (verbatim), made
     and served by :meth:`start`; the node feeds them with :meth:`set` and the waveforms.
+    ``readbacks``, ``waveforms``, ``settings``: the PVs (default the single cavity's table; a
+    cryomodule's cavities and its module PVs: :mod:`virtual_cavity.epics.cryomodule_pvs`).
 
     ``on_write(pv, value)`` is called for a write inside the PV's range, from the CA/PVA
     server's thread (it may block: the node waits for the controller node's answer); it returns '' when the value is
@@ -92,20 +94,21 @@ class Records:
     """
 
     def __init__(self, prefix: str, sc, n_wave: int, initial: dict[str, float],
-                 on_write: Callable[[P.WritePv, float], str]):
+                 on_write: Callable[[P.WritePv, float], str], readbacks=P.READBACKS,
+                 waveforms=P.WAVEFORMS, settings=P.SETTINGS):
         self.prefix, self.on_write = prefix, on_write
         self.limits = P.alarm_limits(sc)
         builder.SetSimpleRecordNames(None, '')
         self.rec: dict[str, object] = {}
         #: the writable PVs in alarm after a refused write
         self.alarmed: set[str] = set()
-        for p in P.READBACKS:
+        for p in readbacks:
             self.rec[p.name] = self._readback(p)
-        for w in P.WAVEFORMS:
+        for w in waveforms:
             self.rec[w.name] = builder.WaveformIn(prefix + w.name, length=n_wave, EGU=w.unit,
                                                   PREC=w.prec, DESC=w.text[:40], ASG='READONLY',
                                                   initial_value=np.zeros(0))
-        for s in P.SETTINGS:
+        for s in settings:
             self.rec[s.name + P.MSG] = builder.longStringIn(
                 prefix + s.name + P.MSG, length=P.LONG_STRING, ASG='READONLY', initial_value='')
             self.rec[s.name] = self._setting(s, initial[s.name])
@@ -115,6 +118,9 @@ class Records:
         if p.record == 'longStringIn':
             return builder.longStringIn(name, length=P.LONG_STRING, ASG='READONLY',
                                         initial_value='')
+        if p.record == 'longin':
+            return builder.longIn(name, EGU=p.unit, DESC=p.text[:40], ASG='READONLY',
+                                  initial_value=0)
         if p.record == 'bi':
             return builder.boolIn(name, ZNAM='no', ONAM='quench detected', OSV='MAJOR',
                                   ASG='READONLY', initial_value=0)
@@ -161,12 +167,12 @@ class Records:
         self.rec[name].set(value, process=False)
 
 
-def start(records_factory: Callable[[], Records],
-          access: Path) -> tuple[Records, float, access_watch.Watch]:
-    """Make the records, load them, install access security with write logging and the watch
-    of the clients it refuses (:mod:`virtual_cavity.epics.access_watch`: CA and PVA), and
-    start the IOC (``iocInit``, once per process); returns the records, the seconds it took
-    and the watch."""
+def start(records_factory: Callable[[], object],
+          access: Path) -> tuple[object, float, access_watch.Watch]:
+    """Make the records (``records_factory()``: a :class:`Records` or several), load them,
+    install access security with write logging and the watch of the clients it refuses
+    (:mod:`virtual_cavity.epics.access_watch`: CA and PVA), and start the IOC (``iocInit``,
+    once per process); returns the records, the seconds it took and the watch."""
     t0 = time.monotonic()
     recs = records_factory()
     builder.LoadDatabase()

@@ -26,11 +26,12 @@ import numpy as np
 
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.lockstep.topics import namespace_arguments
-from virtual_cavity.orchestration.orchestrate import (SUBDIR, DistributedRunError, _code, _Proc,
-                                                      bag_problem, collect_result, isolation,
-                                                      prepare_bag, realtime_controller_params,
-                                                      realtime_env, ros_env, stop_processes)
-from virtual_cavity.sim.config import write_ros_params_file
+from virtual_cavity.orchestration.orchestrate import (EPICS_WAIT_S, SUBDIR, DistributedRunError,
+                                                      _code, _Proc, _wait_for_file, bag_problem,
+                                                      collect_result, isolation, prepare_bag,
+                                                      realtime_controller_params, realtime_env,
+                                                      ros_env, stop_processes)
+from virtual_cavity.sim.config import write_ros_params_file, write_sections
 from virtual_cavity.sim.recording import CRYOMODULE_CAVITY_KEY, CRYOMODULE_KEY, provenance
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_FILE, VECTOR_SUM_NS,
@@ -41,7 +42,38 @@ from virtual_cavity.sim.cryomodule_shared import SharedInjection
 
 #: the python module of each process
 MODULES = {'llrf': 'llrf_controller.node', 'tuner': 'tuner_controller.node',
-           'cryomodule': 'virtual_cavity.ros.cryomodule_node'}
+           'cryomodule': 'virtual_cavity.ros.cryomodule_node',
+           'epics': 'virtual_cavity.ros.epics_node'}
+#: the epics_node's parameter file and the file it writes once its IOC is up (in the run's dir)
+EPICS_FILE, EPICS_READY = 'epics_node.yaml', 'epics_node.ready'
+
+
+def write_epics_file(run_dir: Path, module_ns: str, epics: Mapping, real_time: bool,
+                     node_params: Mapping | None) -> Path:
+    """The parameter file of the run's one epics_node (``<module_ns>/epics_node``: every
+    cavity's PVs and the module's, docs/epics.md "A cryomodule"): ``epics`` (prefix,
+    interfaces, ports, access file) with the run's cryomodule file, mode, live-view period and
+    ready file."""
+    (run_dir / EPICS_READY).unlink(missing_ok=True)
+    prm = {**dict(epics), 'cryomodule_file': str(run_dir / 'params.yaml'),
+           'real_time': bool(real_time),
+           'monitor_every': int((node_params or {}).get('monitor_every', 100)),
+           'ready_file': str(run_dir / EPICS_READY)}
+    return write_sections(run_dir / EPICS_FILE, f'the epics_node of the cryomodule in {module_ns}',
+                          {f'{module_ns}/epics_node': {'ros__parameters': prm}})
+
+
+def _start_epics(params_file: Path, logs: Path, module_ns: str, python: str, penv, procs,
+                 say) -> None:
+    """The epics_node (its file ``params_file``, :func:`write_epics_file`), waited for until
+    its IOC is up (at most ``EPICS_WAIT_S``): the run's processes start after it, so that its
+    start-up is not taken from the run and the PVs exist from the first step."""
+    cmd = [python, '-m', MODULES['epics'], '--ros-args', '-r', f'__ns:={module_ns}',
+           '--params-file', str(params_file)]
+    procs['epics'] = p = _Proc('epics_node', cmd, penv, logs / 'epics_node.log')
+    if not _wait_for_file(params_file.with_name(EPICS_READY), p, EPICS_WAIT_S):
+        say(f"the epics_node's IOC is not up after {EPICS_WAIT_S:g} s (or it exited): the run "
+            f'starts (its log: {p.log_path})')
 
 
 def plan_files(cms: CM.CryomoduleScenario, run_dir: Path, module_ns: str, *,
@@ -109,7 +141,8 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
                                stop: Callable[[], bool] | None = None,
                                external: Iterable[tuple[int, str]] = (),
                                record: bool = False, real_time: bool = False,
-                               node_params: Mapping | None = None):
+                               node_params: Mapping | None = None,
+                               epics: Mapping[str, object] | None = None):
     """Run ``cms`` (either topology) over ROS 2 in lockstep; returns the
     :class:`~virtual_cavity.sim.cryomodule_engine.CryomoduleResult` (``engine`` 'distributed'),
     bit-identical to :func:`virtual_cavity.sim.cryomodule_engine.run_cryomodule` of the same
@@ -134,6 +167,9 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     The vector_sum topology: one ``llrf_node`` in ``<module_ns>/vector_sum`` (``external``
     (-1, 'llrf') leaves it to yours), fed the vector sum; the cavities' tuners as above.
 
+    ``epics``: also one ``epics_node`` (one IOC for every cavity and the module, started
+    first) with these of its parameters (``prefix``, ports, ...: docs/epics.md "A cryomodule").
+
     Raises
     ------
     ValueError
@@ -142,16 +178,9 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     DistributedRunError
         A process died or the run did not end; the message names it and shows its log's end.
     """
-    if record and cms.cm.topology == 'vector_sum':
-        raise ValueError('record=True with the vector_sum topology: not built (a cavity node '
-                         "records the answers of its own controllers, and a cavity's drive "
-                         'comes from the vector-sum lane: its bag would lack the drive)')
-    if real_time and (record or any(role == 'llrf' for _c, role in external)):
-        raise ValueError('real_time: no bag yet, and the RF loops run in the cryomodule node '
-                         '(no external llrf)')
-    if real_time and cms.cm.topology == 'vector_sum':
-        raise ValueError("real_time with the vector_sum topology: not built (the real-time "
-                         'loop runs one RF loop per cavity; docs/cryomodule.md "Not yet")')
+    why = _not_built(cms, record, real_time, external)
+    if why:
+        raise ValueError(why)
     say = log or (lambda s: None)
     if duration_s is not None:
         cms = CM.CryomoduleScenario(dataclasses.replace(
@@ -175,14 +204,17 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     say(note)
     procs: dict[str, _Proc] = {}
     try:
+        if epics is not None:
+            _start_epics(write_epics_file(run_dir, module_ns, epics, real_time, node_params),
+                         logs, module_ns, python, penv, procs, say)
         _start(run_dir, logs, nss, module_ns, python, penv, procs,
                set(external) | ({(i, 'llrf') for i in range(cms.n)} if real_time else set()),
                cms.cm.topology == 'vector_sum')
         if on_started is not None:
             on_started({name: p.pid for name, p in procs.items()})
         say(f'started {len(procs)} processes: cryomodule_node and the controllers of '
-            f'{nss[0]} .. {nss[-1]}' + (f'; waiting for {len(set(external))} of your own'
-                                        if external else ''))
+            f'{nss[0]} .. {nss[-1]}' + (' and the epics_node' if epics is not None else '')
+            + (f'; waiting for {len(set(external))} of your own' if external else ''))
         rc, failure = _wait(procs, time.monotonic() + run_timeout_s, run_timeout_s, stop)
     finally:
         codes = stop_processes(procs, grace_s)
@@ -211,6 +243,21 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     # (each cavity's result keeps its node's summary: ``res.cavities[i].lockstep``)
     return assemble(cms, cavities, SharedInjection(cms, len(cavities[0].series)),
                     vs_arrays=_vector_sum_arrays(cms, run_dir))
+
+
+def _not_built(cms: CM.CryomoduleScenario, record: bool, real_time: bool, external) -> str:
+    """Why :func:`run_cryomodule_distributed` refuses these options ('' when it takes them)."""
+    if record and cms.cm.topology == 'vector_sum':
+        return ('record=True with the vector_sum topology: not built (a cavity node '
+                "records the answers of its own controllers, and a cavity's drive "
+                'comes from the vector-sum lane: its bag would lack the drive)')
+    if real_time and (record or any(role == 'llrf' for _c, role in external)):
+        return ('real_time: no bag yet, and the RF loops run in the cryomodule node '
+                '(no external llrf)')
+    if real_time and cms.cm.topology == 'vector_sum':
+        return ("real_time with the vector_sum topology: not built (the real-time "
+                'loop runs one RF loop per cavity; docs/cryomodule.md "Not yet")')
+    return ''
 
 
 def _vector_sum_arrays(cms: CM.CryomoduleScenario, run_dir: Path) -> dict | None:

@@ -364,6 +364,10 @@ class EpicsNodeParams:
     scenario_file : str
         The run's parameter file (the controllers' sections give the writable PVs' starting
         values; '' = the defaults).
+    cryomodule_file : str
+        A cryomodule's resolved file ('' = a single cavity): every cavity served under
+        ``<prefix>CAV<i>:`` from its namespace ``<the node's namespace>/cav<i>``, and the
+        module's PVs under the prefix (docs/epics.md "A cryomodule").
     real_time : bool
         The run is in the real-time mode: the RF loop's parameters are the cavity node's.
     monitor_every : int
@@ -387,6 +391,7 @@ class EpicsNodeParams:
     pva_udp_port: int = param(5076, '-', 1, 65535, 'PV Access search port (UDP)')
     access_file: str = _text('', "access-security file ('' = writes from 127.0.0.1 only)")
     scenario_file: str = _text('', "the run's parameter file (the writable PVs' start values)")
+    cryomodule_file: str = _text('', "a cryomodule's resolved file ('' = a single cavity)")
     real_time: bool = _text(False, "real-time run: the RF loop's parameters are the cavity "
                             "node's")
     monitor_every: int = _steps(100, "the time master's live-view period", 1)
