@@ -73,8 +73,15 @@ def monitor_reader_qos():
 
 
 def message_class(topic: str):
-    """The Python message class of a topic of the contract."""
-    t = TYPES[topic]
+    """The Python message class of a topic of the contract, also in a cavity's namespace
+    (``/cm1/cav3/llrf/events``: the contract's topic it ends with, the longest); KeyError for
+    any other."""
+    t = TYPES.get(topic)
+    if t is None:
+        ends = [name for name in TYPES if topic.endswith(name)]
+        if not ends:
+            raise KeyError(topic)
+        t = TYPES[max(ends, key=len)]
     if t == VECTOR3_STAMPED:
         return Vector3Stamped
     if t == CLOCK_TYPE:
