@@ -217,6 +217,13 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
     (['--real-time'], 'records no bag yet: give --no-bag'),
     (['--real-time', '--no-bag', '--engine', 'inprocess'], 'no --engine inprocess'),
     (['--engine', 'inprocess', '--no-bag', '--set', 'cryomodule.topology=ring'], 'not allowed'),
+    (['--engine', 'inprocess', '--no-bag', '--epics', 'VCAV:CM1:'],
+     '--epics PREFIX serves a distributed run'),
+    (['--engine', 'distributed', '--no-bag', '--epics', 'VCAV CM1.'],
+     "--epics VCAV CM1.: 'VCAV CM1.' is not a PV prefix: ' ' '.' cannot be"),
+    (['--engine', 'distributed', '--no-bag', '--epics', 'V' * 39],
+     'is too long a PV prefix: ' + 'V' * 39 + 'CAV0:CAV:DETUNING:TRUE has 61 characters'),
+    (['--engine', 'distributed', '--no-bag', '--record-extra', '/x'], 'a single-cavity option'),
     (['--engine', 'inprocess', '--no-bag', '--set', 'microphonics.source=bag', '--set',
       f'microphonics.bag_path={HERE}'], 'a single-cavity feature'),        # a directory
 ])

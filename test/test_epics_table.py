@@ -119,3 +119,82 @@ def test_the_window_keeps_the_last_samples_in_order():
     assert set(a) == {p.name for p in P.WAVEFORMS}
     assert np.array_equal(a['RUN:TIME:WF'], [2.0, 3.0, 4.0])
     assert P.waveform_points(1e-5, 100) == 100 and P.waveform_points(1e-5, 1) == P.WAVEFORM_MAX
+
+
+# --- a cryomodule (virtual_cavity/epics/cryomodule_pvs.py) --------------------------------
+
+from virtual_cavity.epics import cryomodule_pvs as CPV  # noqa: E402
+
+
+def test_the_module_table_is_the_generated_one():
+    for copy in CPV.COPIES:
+        text = (ROOT / copy).read_text()
+        assert docblock.current(text, CPV.BEGIN, CPV.END) == docblock.wrap(
+            CPV.BEGIN, CPV.markdown(), CPV.END), (
+            f'{copy}: regenerate it: python -m virtual_cavity.epics.cryomodule_pvs --write')
+
+
+def test_cavity_names_are_the_single_cavity_table_under_cav_i():
+    single = CPV.names('')
+    names = CPV.names('VCAV:CM1:', 8)
+    assert len(names) == len(set(names))        # no PV served twice
+    assert 'VCAV:CM1:CAV3:CAV:AMPL' in names and 'VCAV:CM1:CAV7:LLRF:AMPL_SP:MSG' in names
+    for i in range(8):
+        assert {n for n in names if n.startswith(f'VCAV:CM1:CAV{i}:')} == {
+            f'VCAV:CM1:CAV{i}:' + n for n in single}
+    assert 'VCAV:CM1:CAV8:CAV:AMPL' not in names
+    assert {'VCAV:CM1:N_CAVITIES', 'VCAV:CM1:RUN:STATUS'} <= set(names)
+    assert not any('VSUM' in n for n in names)
+    vs = CPV.names('P:', 2, 'vector_sum')
+    assert {'P:VSUM:AMPL', 'P:VSUM:PHASE', 'P:VSUM:AMPL_SP', 'P:VSUM:AMPL_SP:MSG'} <= set(vs)
+    assert not any(':LLRF:' in n and ('_SP' in n or ':K' in n) for n in vs)   # no own RF loop
+    assert 'P:CAV1:TUNE:KP' in vs and 'P:CAV1:LLRF:EVENT' in vs
+
+
+def test_a_prefix_is_refused_for_a_character_or_its_length():
+    assert CPV.prefix_problem('VCAV:CM1:', 8) == CPV.prefix_problem('', 8) == ''
+    assert "' ' '.' cannot be in an EPICS record name" in CPV.prefix_problem('A B.C')
+    assert 'cannot be' in CPV.prefix_problem('VCAV:$(P)')
+    # the longest names: 'CAV:DETUNING:TRUE' (17 characters), 'CAV7:' before it in a module
+    assert len('CAV:DETUNING:TRUE') == 17 and CPV.PVNAME_MAX == 60
+    assert CPV.prefix_problem('V' * 43) == '' and 'too long' in CPV.prefix_problem('V' * 44)
+    assert CPV.prefix_problem('V' * 38, 8) == '' and 'too long' in CPV.prefix_problem('V' * 39, 8)
+    assert 'too long' in CPV.prefix_problem('V' * 38, 11)        # CAV10: is one more
+
+
+def test_the_vector_sum_of_monitor_rows_is_sum_c_i_v_i():
+    import cmath
+    from virtual_cavity.sim import cryomodule as CM
+    cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 3,
+                                            'cryomodule.topology': 'vector_sum',
+                                            'cryomodule.drive_split_phase_deg': [0.0, 30.0, -20.0]})
+    cal = CM.calibration(cms)
+    # each cavity at 9 MV at the phase the loop means it to have: VS = 9 MV at phase 0
+    meant = CPV.meant_phase_deg(cal, 0.0, cms.base.llrf.setpoint_phase_deg)
+    assert meant == pytest.approx([0.0, 30.0, -20.0], abs=1e-12)
+    rows = []
+    for deg in meant:
+        v = 9e6 * cmath.exp(1j * math.radians(deg))
+        row = [0.0] * len(T.MONITOR_FIELDS)
+        row[P.FIELD['probe_i_v']], row[P.FIELD['probe_q_v']] = v.real, v.imag
+        rows.append(row)
+    vs = CPV.vector_sum(rows, cal)
+    assert abs(vs - 9e6) < 1e-6
+    r = CPV.vector_sum_readings(vs * cmath.exp(1j * math.radians(2.0)) * 0.99, 9.0, 0.0)
+    assert r['VSUM:AMPL'] == pytest.approx(8.91, rel=1e-12)
+    assert r['VSUM:AMPL:ERR'] == pytest.approx(-1.0, rel=1e-9)
+    assert r['VSUM:PHASE:ERR'] == pytest.approx(2.0, rel=1e-9)
+
+
+def test_the_module_status():
+    run, done = 'running', T.finished_text
+    assert CPV.module_status(['', 'waiting']) == 'waiting'
+    assert CPV.module_status(['running', 'waiting']) == 'running'
+    assert CPV.module_status([done('completed'), 'running']) == 'running'
+    assert CPV.module_status([done('completed')] * 3) == 'finished completed'
+    # the cavity that stopped is named, not the ones it interrupted
+    assert CPV.module_status([done('interrupted', 'the run stopped with cavity 1'),
+                              done('unstable', '|V| too high'), run][:2]) == (
+        'finished unstable: cavity 1: |V| too high')
+    assert CPV.module_status([done('completed'), done('interrupted', 'Ctrl-C')]) == (
+        'finished interrupted: cavity 1: Ctrl-C')
