@@ -16,12 +16,14 @@ from round to round:
 With an epics_node a client process holds CA monitors of every cavity's ``CAV:AMPL`` and
 ``CAV:AMPL:WF`` (as a panel does).  The rate of a run: the slowest cavity's steps over its
 lockstep's wall time (``cavity_run.json``, start-up excluded); the load average before and
-after each run.
+after each run; the CPU time the epics_node(s) took (their logs' last line: start-up, about
+1.7 s each, included).
 
     python benchmarks/cryomodule_epics_cost.py [--n 4] [--rounds 4] [--duration 0.05]
 """
 import argparse
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -112,8 +114,17 @@ def one(cms, mode: str, duration: float, domain: int, tmp: Path, k: int) -> dict
             p.wait(30)
         assert leftover_processes([p.pid for p in eps]) == []
     rates = [c.lockstep['steps_per_s'] for c in res.cavities]
+    logs = ([out / 'distributed' / 'logs' / 'epics_node.log'] if mode == 'one' else
+            [tmp / f'epics{i}.log' for i in range(cms.n)] if mode == 'per_cavity' else [])
     return {'mode': mode, 'status': res.status, 'steps_per_s': min(rates),
-            'load': (load0, os.getloadavg()[0]), 'updates': updates}
+            'load': (load0, os.getloadavg()[0]), 'updates': updates,
+            'epics_cpu_s': sum(epics_cpu_s(f) for f in logs)}
+
+
+def epics_cpu_s(log: Path) -> float:
+    """The CPU time an epics_node took, start-up included (its last log line: 'cpu N s')."""
+    found = re.findall(r'; cpu ([0-9.]+) s', log.read_text(errors='replace'))
+    return float(found[-1]) if found else float('nan')
 
 
 def main() -> int:

@@ -198,3 +198,18 @@ def test_the_module_status():
         'finished unstable: cavity 1: |V| too high')
     assert CPV.module_status([done('completed'), done('interrupted', 'Ctrl-C')]) == (
         'finished interrupted: cavity 1: Ctrl-C')
+
+
+def test_the_shipped_module_display_is_the_generated_one_and_names_served_pvs():
+    """cryomodule.bob: every PV it names is served (module PVs of either topology, each
+    cavity's under CAV<i>:), and each cavity's button opens cavity.bob with that prefix."""
+    assert D.MODULE_BOB.read_text() == D.text(D.module_display()), (
+        'regenerate: python -m virtual_cavity.epics.display --write')
+    served = set(CPV.names('$(P)', D.MODULE_CAVITIES)) | set(
+        CPV.names('$(P)', D.MODULE_CAVITIES, 'vector_sum'))
+    root = ET.fromstring(D.MODULE_BOB.read_text())
+    used = {e.text for e in root.iter() if e.tag == 'pv_name'}
+    assert used <= served, used - served
+    assert {f'$(P)CAV{i}:CAV:AMPL' for i in range(D.MODULE_CAVITIES)} <= used
+    opened = [(a.find('file').text, a.find('macros/P').text) for a in root.iter('action')]
+    assert opened == [('cavity.bob', f'$(P)CAV{i}:') for i in range(D.MODULE_CAVITIES)]

@@ -134,7 +134,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument('--epics', default=None, metavar='PREFIX',
                    help='distributed engine: also serve the run as EPICS PVs (Channel Access '
                         'and PV Access, an epics_node; docs/epics.md), PREFIX prepended verbatim '
-                        '(--epics VCAV: gives VCAV:CAV:AMPL); ports from EPICS_CAS_SERVER_PORT, '
+                        '(--epics VCAV: gives VCAV:CAV:AMPL; of a cryomodule, --epics VCAV:CM1: '
+                        'gives VCAV:CM1:CAV3:CAV:AMPL for cavity 3); ports from EPICS_CAS_SERVER_PORT, '
                         'EPICS_PVAS_SERVER_PORT, EPICS_PVAS_BROADCAST_PORT (default 5064, 5075, '
                         '5076)')
     r.add_argument('--epics-interfaces', default='127.0.0.1', metavar='ADDRS',

@@ -4,8 +4,13 @@ the read-backs (text updates with their alarm borders), the writable PVs (text e
 its ``:MSG``), the waveforms against their time axis (X/Y plots).  Its macro ``P`` is the prefix
 (default ``VCAV:``).
 
-``python -m virtual_cavity.epics.display --write`` rewrites the file; test/test_epics_table.py
-checks that the shipped file is the generated one.
+A cryomodule's overview (``cryomodule.bob``, 8 cavities; macro ``P`` the module's prefix,
+default ``VCAV:CM1:``): the module's PVs and a row per cavity, whose button opens that cavity's
+``cavity.bob`` with ``P`` = the cavity's prefix (:mod:`virtual_cavity.epics.cryomodule_pvs`).
+
+``python -m virtual_cavity.epics.display --write`` rewrites both files (``--cryomodule N``
+prints the overview of N cavities); test/test_epics_table.py checks that the shipped files are
+the generated ones.
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+from virtual_cavity.epics import cryomodule_pvs as CPV
 from virtual_cavity.epics import pvs as P
 
 #: the shipped display
@@ -110,10 +116,82 @@ def display() -> ET.ElementTree:
     return ET.ElementTree(root)
 
 
-def text() -> str:
-    """The display as the file holds it."""
+def text(tree: ET.ElementTree | None = None) -> str:
+    """The display ``tree`` (default the cavity's) as the file holds it."""
+    tree = display() if tree is None else tree
     return ('<?xml version="1.0" encoding="UTF-8"?>\n'
-            + ET.tostring(display().getroot(), encoding='unicode') + '\n')
+            + ET.tostring(tree.getroot(), encoding='unicode') + '\n')
+
+
+# --- a cryomodule's overview -------------------------------------------------------------
+
+#: the shipped overview of a cryomodule (8 cavities: the default n_cavities)
+MODULE_BOB = Path(__file__).with_name('cryomodule.bob')
+#: the cavities of the shipped overview
+MODULE_CAVITIES = 8
+#: the columns of a cavity's row: read-backs of the cavity table (then its amplitude set point)
+ROW_PVS = ('CAV:AMPL', 'CAV:AMPL:ERR', 'CAV:PHASE', 'CAV:PHASE:ERR', 'CAV:DETUNING',
+           'TUNE:PIEZO', 'CAV:QUENCH')
+COL_W = 110
+
+
+def _module_pvs(root, x: int, y: int) -> int:
+    """The module's read-backs and the vector sum's set points (empty in per_cavity)."""
+    reads, settings = CPV.module_pvs('vector_sum')
+    for p in reads:
+        _widget(root, 'label', '2.0.0', f'label {p.name}', x, y, LABEL_W, ROW - 2,
+                text=p.name, tooltip=p.text)
+        w = VALUE_W * (3 if p.record == 'longStringIn' else 1)
+        _widget(root, 'textupdate', '2.0.0', p.name, x + LABEL_W, y, w, ROW - 2,
+                pv_name=f'$(P){p.name}', border_alarm_sensitive='true')
+        y += ROW
+    for s in settings[:2]:          # the set points (the gains: in the cavity display's way)
+        _widget(root, 'label', '2.0.0', f'label {s.name}', x, y, LABEL_W, ROW - 2,
+                text=s.name, tooltip=f'{s.text} [{s.unit}]')
+        _widget(root, 'textentry', '3.0.0', s.name, x + LABEL_W, y, VALUE_W, ROW - 2,
+                pv_name=f'$(P){s.name}', border_alarm_sensitive='true')
+        _widget(root, 'textupdate', '2.0.0', s.name + P.MSG, x + LABEL_W + VALUE_W + 6, y,
+                3 * VALUE_W, ROW - 2, pv_name=f'$(P){s.name}{P.MSG}')
+        y += ROW
+    return y + ROW
+
+
+def _cavity_row(root, i: int, x: int, y: int) -> None:
+    """Cavity i's row: a button opening its cavity display (``cavity.bob``, P = its prefix),
+    its read-backs, its amplitude set point."""
+    pre = '$(P)' + CPV.CAVITY_PREFIX.format(i=i)
+    e = _widget(root, 'action_button', '3.0.0', f'open cavity {i}', x, y, 90, ROW - 2,
+                text=f'cavity {i}', tooltip=f'the display of {pre}')
+    a = _sub(_sub(e, 'actions'), 'action', type='open_display')
+    _sub(a, 'file', BOB.name)
+    _sub(_sub(a, 'macros'), 'P', pre)
+    _sub(a, 'target', 'tab')
+    _sub(a, 'description', f'cavity {i}')
+    for j, name in enumerate(ROW_PVS):
+        _widget(root, 'textupdate', '2.0.0', f'{name} {i}', x + 100 + j * COL_W, y, COL_W - 4,
+                ROW - 2, pv_name=pre + name, border_alarm_sensitive='true')
+    _widget(root, 'textentry', '3.0.0', f'LLRF:AMPL_SP {i}', x + 100 + len(ROW_PVS) * COL_W, y,
+            COL_W - 4, ROW - 2, pv_name=pre + 'LLRF:AMPL_SP', border_alarm_sensitive='true')
+
+
+def module_display(n: int = MODULE_CAVITIES) -> ET.ElementTree:
+    """The overview of a cryomodule of ``n`` cavities (an XML tree): the module's PVs, a row
+    per cavity (each opening that cavity's display)."""
+    root = ET.Element('display', version='2.0.0')
+    _sub(root, 'name', 'Virtual cryomodule')
+    _sub(_sub(root, 'macros'), 'P', 'VCAV:CM1:')
+    _sub(root, 'width', 1300)
+    _sub(root, 'height', 400 + ROW * n)
+    _widget(root, 'label', '2.0.0', 'title', 10, 6, 900, 30,
+            text=f'Virtual cryomodule of {n} cavities: $(P)')
+    y = _module_pvs(root, 10, 44)
+    for j, name in enumerate(ROW_PVS + ('LLRF:AMPL_SP',)):
+        _widget(root, 'label', '2.0.0', f'column {name}', 110 + j * COL_W, y, COL_W - 4, ROW - 2,
+                text=name)
+    for i in range(n):
+        _cavity_row(root, i, 10, y + ROW * (i + 1))
+    ET.indent(root)
+    return ET.ElementTree(root)
 
 
 def main(argv=None) -> int:
@@ -121,14 +199,21 @@ def main(argv=None) -> int:
     :data:`BOB`."""
     ap = argparse.ArgumentParser(prog='python -m virtual_cavity.epics.display',
                                  description='The Phoebus display of the cavity (.bob).')
-    ap.add_argument('--write', action='store_true', help=f'rewrite {BOB}')
+    ap.add_argument('--write', action='store_true',
+                    help=f'rewrite {BOB} and {MODULE_BOB}')
+    ap.add_argument('--cryomodule', type=int, default=None, metavar='N',
+                    help='print the overview of a cryomodule of N cavities instead')
     args = ap.parse_args(argv)
+    if args.cryomodule is not None:
+        sys.stdout.write(text(module_display(args.cryomodule)))
+        return 0
     if not args.write:
         sys.stdout.write(text())
         return 0
-    changed = not BOB.is_file() or BOB.read_text() != text()
-    BOB.write_text(text())
-    print(f'{BOB}: {"rewritten" if changed else "unchanged"}')
+    for path, content in ((BOB, text()), (MODULE_BOB, text(module_display()))):
+        changed = not path.is_file() or path.read_text() != content
+        path.write_text(content)
+        print(f'{path}: {"rewritten" if changed else "unchanged"}')
     return 0
 
 
