@@ -289,3 +289,18 @@ def test_a_single_cavity_run_refuses_a_cryomodule_role(capsys):
     assert main(['run', '1', '--engine', 'distributed', '--external', 'cav1.llrf',
                  '--duration', '0.001']) == 2
     assert "--external cav1.llrf: a cavity's controller is llrf or tuner" in capsys.readouterr().err
+
+
+def test_run_cryomodule_distributed_refuses_what_is_not_built_before_it_starts(tmp_path):
+    """The refusals of the distributed run (orchestration.cryomodule._not_built), raised
+    before any file is written or process started."""
+    from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed
+    vs, pc = _load(n_cavities=2, topology='vector_sum'), _load(n_cavities=2)
+    for cms, kw, why in ((vs, {'record': True}, 'record=True with the vector_sum topology'),
+                         (vs, {'real_time': True}, 'real_time with the vector_sum topology'),
+                         (pc, {'real_time': True, 'record': True}, 'real_time: no bag yet'),
+                         (pc, {'real_time': True, 'external': [(0, 'llrf')]},
+                          'real_time: no bag yet')):
+        with pytest.raises(ValueError, match=why):
+            run_cryomodule_distributed(cms, 0.01, tmp_path / 'x', **kw)
+    assert not (tmp_path / 'x').exists()
