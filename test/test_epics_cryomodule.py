@@ -117,8 +117,10 @@ def test_each_cavity_under_its_prefix_a_set_point_reaches_that_cavity_only(clien
             assert abs(epics.caget(f'{pre}CAV{i}:CAV:AMPL') - 9.0) < 0.09, i
             assert epics.caget(f'{pre}CAV{i}:LLRF:AMPL_SP') == 9.0, i
         ctx.put(pre + 'CAV1:TUNE:KP', kp[1] / 2, wait=True, timeout=10)
-        assert [epics.caget(f'{pre}CAV{i}:TUNE:KP') for i in range(3)] == [kp[0], kp[1] / 2,
-                                                                           kp[2]]
+        assert ctx.get(pre + 'CAV1:TUNE:KP', timeout=5.0)['value'] == kp[1] / 2
+        # (pyepics' caget of a PV it monitors gives the monitor's value: it follows)
+        wait_until(lambda: epics.caget(pre + 'CAV1:TUNE:KP'), lambda v: v == kp[1] / 2, 10)
+        assert [epics.caget(f'{pre}CAV{i}:TUNE:KP') for i in (0, 2)] == [kp[0], kp[2]]
         assert th.is_alive(), 'the run ended before the writes were done: lengthen it'
     finally:
         res = _finish(th, result, pids)
@@ -149,7 +151,8 @@ def test_vector_sum_amplitude_and_its_set_point(clients, tmp_path):
                    lambda v: abs(v - 8.5) < 0.0425, 60)
         event = epics.caget(pre + 'VSUM:EVENT', as_string=True)
         assert 'setpoint_v = 8500000.0' in event, event
-        assert epics.caget(pre + 'CAV1:LLRF:EVENT', as_string=True) == event
+        wait_until(lambda: epics.caget(pre + 'CAV1:LLRF:EVENT', as_string=True),
+                   lambda v: v == event, 10)
         assert not epics.PV(pre + 'CAV0:LLRF:AMPL_SP').wait_for_connection(2.0)
         assert th.is_alive(), 'the run ended before the writes were done: lengthen it'
     finally:
@@ -175,7 +178,8 @@ def test_real_time_a_cavitys_rf_set_point_is_live_and_its_own(clients, tmp_path)
         assert epics.caput(pre + 'CAV1:LLRF:AMPL_SP', 8.5, wait=True, timeout=10) == 1
         wait_until(lambda: epics.caget(pre + 'CAV1:CAV:AMPL', timeout=1.0),
                    lambda v: abs(v - 8.5) < 0.085, 10)
-        assert 'setpoint_v = 8500000.0' in epics.caget(pre + 'CAV1:LLRF:EVENT', as_string=True)
+        wait_until(lambda: epics.caget(pre + 'CAV1:LLRF:EVENT', as_string=True),
+                   lambda v: 'setpoint_v = 8500000.0' in v, 10)
         assert abs(epics.caget(pre + 'CAV0:CAV:AMPL') - 9.0) < 0.09
         assert epics.caget(pre + 'CAV0:LLRF:EVENT', as_string=True) == ''
         assert th.is_alive(), 'the run ended before the write was done: lengthen it'
