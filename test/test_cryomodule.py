@@ -207,7 +207,6 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
      'the vector_sum topology writes no bag yet'),
     (['--real-time', '--no-bag', '--set', 'cryomodule.topology=vector_sum'],
      'the vector_sum loop runs in lockstep only'),
-    (['--engine', 'inprocess'], 'an in-process cryomodule run writes no bag'),
     (['--engine', 'inprocess', '--no-bag', '--external', 'cav1.tuner'],
      'the controllers of a distributed run'),
     (['--no-bag', '--external', 'cav8.tuner'], 'N from 0 to 7'),

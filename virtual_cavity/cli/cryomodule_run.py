@@ -4,7 +4,9 @@ threads as ``vcav run`` runs a cavity and its twin; ``metrics.json`` (per cavity
 by the status rule of one cavity, the vector sum: :mod:`virtual_cavity.analysis.cryomodule`), ``series.npz`` (a leading
 cavity axis), ``params.yaml`` and the figures.  ``--engine distributed``: the run over ROS 2
 (:mod:`virtual_cavity.orchestration.cryomodule`, either topology), the twin in-process.
-No bag (refused with the reason: docs/cryomodule.md)."""
+Without ``--no-bag`` either engine records a bag per cavity, ``out/bag/cav<i>``, and the
+vector_sum topology the vector sum's, ``out/bag/vector_sum``
+(:mod:`virtual_cavity.sim.cryomodule_recording`)."""
 from __future__ import annotations
 
 import dataclasses
@@ -20,9 +22,11 @@ import numpy as np
 
 from virtual_cavity.cli.exits import EXIT_BAD_INPUT, EXIT_INTERRUPTED, INTERRUPTED_REASON
 from virtual_cavity.cli.outputs import exit_code
-from virtual_cavity.cli.run import run_overrides, set_options, warn_line, with_sets_described
+from virtual_cavity.cli.run import (bag_options_of, run_overrides, set_options, warn_line,
+                                    with_sets_described)
 from virtual_cavity.sim.config import ConfigError
 from virtual_cavity.sim.cryomodule import load_cryomodule, write_params_file
+from virtual_cavity.sim.cryomodule_recording import VECTOR_SUM_BAG, CryomoduleBags, cavity_bags
 from virtual_cavity.sim.cryomodule_series import save_cavities
 from virtual_cavity.sim.linac import vector_sum_amplifier_counts
 from virtual_cavity.sim.verdict import saturation_problems
@@ -36,9 +40,6 @@ def refused_options(args) -> str:
     if not args.no_bag and args.engine == 'distributed' and vector_sum:
         return ('the vector_sum topology writes no bag yet (a cavity\'s bag would lack its drive, '
                 'which the vector-sum lane gives it): give --no-bag (docs/cryomodule.md "Not yet")')
-    if not args.no_bag and args.engine != 'distributed':
-        return ('an in-process cryomodule run writes no bag (--engine distributed writes one '
-                'per cavity): give --no-bag (docs/cryomodule.md)')
     if args.real_time and (args.engine != 'distributed' or not args.no_bag):
         return ('--real-time runs the cavities over ROS 2 (no --engine inprocess) and records no '
                 'bag yet: give --no-bag (docs/cryomodule.md "In real time")')
@@ -109,14 +110,17 @@ def cmd_run_cryomodule(args) -> int:
     t0, cpu0 = time.perf_counter(), time.process_time()
     try:
         res, ol = _run_with_twin(cms, run_cryomodule, open_loop_cryomodule if twin else None,
-                                 progress=not args.quiet, main=_main_run(args, out),
+                                 progress=not args.quiet,
+                                 main=_main_run(args, out, run_cryomodule),
                                  after=args.real_time)
-    except RuntimeError as e:       # the distributed run's DistributedRunError
-        print(f'vcav: error: the distributed run failed: {e}', file=sys.stderr)
+    except RuntimeError as e:       # the distributed run's DistributedRunError, a plant's refusal
+        print(f'vcav: error: the {args.engine} run failed: {e}'
+              + ('' if args.no_bag else f'; the recordings in {out / "bag"} are finalised'),
+              file=sys.stderr)
         return exit_code('failed')
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     doc = outputs(cms, res, ol, out, wall, cpu, figures=not args.no_figures,
-                  external=tuple(args.external))
+                  external=tuple(args.external), recorded=not args.no_bag)
     print(summary(doc, startup_s))
     if res.status == 'interrupted':
         return EXIT_INTERRUPTED
@@ -132,18 +136,42 @@ def _warm_up(cms, run_cryomodule) -> None:
 
 
 def _bags(out: Path) -> list[str] | None:
-    """The cavities' bags of a distributed run (``out/bag/cav<i>``, in cavity order), None
-    without any."""
-    bags = sorted((out / 'bag').glob('cav*'), key=lambda p: int(p.name[3:]))
-    return [str(b) for b in bags if (b / 'metadata.yaml').is_file()] or None
+    """The cavities' bags of a run (``out/bag/cav<i>``, in cavity order), None without any."""
+    return [str(b) for b in cavity_bags(out / 'bag')] or None
 
 
-def _main_run(args, out: Path):
-    """The run of ``--engine distributed`` (None: in-process): the cryomodule over ROS 2
-    (:func:`virtual_cavity.orchestration.cryomodule.run_cryomodule_distributed`), its files in
-    ``out/distributed``; ``main(cms, stop)``."""
+def _vector_sum_bag(out: Path) -> str | None:
+    """The vector-sum bag of a run (``out/bag/vector_sum``), None without one."""
+    b = out / 'bag' / VECTOR_SUM_BAG
+    return str(b) if (b / 'metadata.yaml').is_file() else None
+
+
+def _recorded_inprocess(args, out: Path, run_cryomodule):
+    """The in-process run recorded into ``out/bag``
+    (:class:`virtual_cavity.sim.cryomodule_recording.CryomoduleBags`): ``main(cms, stop)``;
+    the bags are finalised however the run ends (an error: 'failed', with it)."""
+    opts = bag_options_of(args)
+
+    def main(cms, stop):
+        bags = CryomoduleBags(out / 'bag', cms, compression=opts['compression'],
+                              analysis=opts['analysis'])
+        try:
+            res = run_cryomodule(cms, None, stop=stop, progress=not args.quiet, record=bags)
+        except BaseException as e:
+            bags.fail(f'{type(e).__name__}: {e}')
+            raise
+        bags.close(res)
+        return res
+    return main
+
+
+def _main_run(args, out: Path, run_cryomodule=None):
+    """The run (None: in-process without a bag, ``_run_with_twin``'s own): in-process with
+    its bags (:func:`_recorded_inprocess`), or ``--engine distributed``, the cryomodule over
+    ROS 2 (:func:`virtual_cavity.orchestration.cryomodule.run_cryomodule_distributed`), its
+    files in ``out/distributed``; ``main(cms, stop)``."""
     if args.engine != 'distributed':
-        return None
+        return None if args.no_bag else _recorded_inprocess(args, out, run_cryomodule)
     # local: the distributed engine's orchestration only for a distributed run
     from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed
 
@@ -182,9 +210,10 @@ def _run_with_twin(cms, run_cryomodule, twin_of, progress: bool, main=None, afte
 
 
 def outputs(cms, res, ol, out: Path, wall_s: float, cpu_s: float, figures: bool = True,
-            external: tuple = ()) -> dict:
+            external: tuple = (), recorded: bool = False) -> dict:
     """metrics.json, series.npz and the figures of a cryomodule run; returns the document.
-    ``external``: the ``--external`` controllers of the run (named in the document).
+    ``external``: the ``--external`` controllers of the run (named in the document);
+    ``recorded``: the run wrote its bags (listed in the document: ``bag``, ``vector_sum_bag``).
 
     The metrics and the figures are the cryomodule analysis's
     (:func:`virtual_cavity.analysis.cryomodule.compute`, ``judged``, ``run_figures``), the
@@ -217,7 +246,9 @@ def outputs(cms, res, ol, out: Path, wall_s: float, cpu_s: float, figures: bool 
            'ts_s': cms.base.plant.ts_s, 'duration_s': dur, 'wall_time_s': wall_s,
            'cpu_time_s': cpu_s, 'external': list(external),
            'simulated_s_per_wall_s': dur / wall_s if wall_s > 0 else None,
-           'bag': _bags(out) if res.engine == 'distributed' else None, 'shared_weights': res.weights.tolist(),
+           'bag': _bags(out) if recorded else None,
+           'vector_sum_bag': _vector_sum_bag(out) if recorded else None,
+           'shared_weights': res.weights.tolist(),
            'shared_rms_hz': float(np.sqrt(np.mean(res.shared_hz ** 2))) if len(res.shared_hz)
            else None,
            'open_loop_reference': 'same cryomodule and seeds, every tuner loop open'

@@ -134,7 +134,7 @@ def cmd_run(args) -> int:
                                external=tuple(args.external),
                                real_time_factor=args.real_time_factor,
                                reply_timeout_s=args.reply_timeout, domain=args.domain,
-                               bag_options=_bag_options(args), real_time=args.real_time,
+                               bag_options=bag_options_of(args), real_time=args.real_time,
                                progress=not args.quiet, record_extra=args.record_extra,
                                epics=epics_options(args))
         if isinstance(res, int):
@@ -148,7 +148,7 @@ def cmd_run(args) -> int:
         # releases the GIL)
         res, metrics, ol = _run_inprocess_streamed(sc, duration, out, bag=not args.no_bag,
                                                    progress=not args.quiet, twin=twin,
-                                                   bag_options=_bag_options(args))
+                                                   bag_options=bag_options_of(args))
     wall = time.perf_counter() - t0
     cpu_s = time.process_time() - cpu0
     open_loop = open_loop_spectrum = None
@@ -324,7 +324,7 @@ def _run_streamed(sc, duration, extra_sinks=(), progress: bool = False, stop=Non
     return res, {**acc.result(), **counts.result()}
 
 
-def _bag_options(args) -> dict:
+def bag_options_of(args) -> dict:
     """The bag options of ``vcav run``: chunk compression and whether the analysis topics go in."""
     return {'compression': None if args.bag_compression == 'none' else args.bag_compression,
             'analysis': args.bag_topics == 'all'}

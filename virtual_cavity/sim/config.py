@@ -711,9 +711,14 @@ def write_sections(path: str | Path, comment: str, sections: dict) -> Path:
     ``{'ros__parameters': ...}``) as YAML, in its order, the directories made."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = yaml.safe_dump(sections, sort_keys=False, default_flow_style=None, width=100)
-    path.write_text(f'# {comment}\n' + text)
+    path.write_text(sections_text(comment, sections))
     return path
+
+
+def sections_text(comment: str, sections: dict) -> str:
+    """The text :func:`write_sections` writes: ``# comment`` and the YAML of ``sections``."""
+    text = yaml.safe_dump(sections, sort_keys=False, default_flow_style=None, width=100)
+    return f'# {comment}\n' + text
 
 
 def ros_value(v) -> str:

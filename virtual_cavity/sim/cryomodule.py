@@ -297,7 +297,16 @@ def cryomodule_sections(cms: CryomoduleScenario) -> dict:
     return secs
 
 
+def _params_comment(cms: CryomoduleScenario) -> str:
+    return f'resolved cryomodule {cms.name!r} from: {", ".join(cms.base.sources)}'
+
+
 def write_params_file(cms: CryomoduleScenario, path) -> Path:
     """Write the resolved cryomodule file (:func:`cryomodule_sections`)."""
-    return C.write_sections(path, f'resolved cryomodule {cms.name!r} from: '
-                            f'{", ".join(cms.base.sources)}', cryomodule_sections(cms))
+    return C.write_sections(path, _params_comment(cms), cryomodule_sections(cms))
+
+
+def params_text(cms: CryomoduleScenario) -> str:
+    """The text of :func:`write_params_file` (a cavity's recording holds it in its
+    provenance)."""
+    return C.sections_text(_params_comment(cms), cryomodule_sections(cms))

@@ -28,6 +28,7 @@ from virtual_cavity.model import stepcore as core
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.sim.cmblock import (AF_ALPHA, AF_RAPP, AF_SAT, AI_HEAD, AI_LAT, AS_FIFO,
                                         per_cavity_block, vector_sum_block)
+from virtual_cavity.sim.cryomodule_recording import vector_sum_scenario
 from virtual_cavity.sim.cryomodule_series import vector_sum
 # the shared disturbance's block (a module of its own: a cavity's recording recomputes it)
 from virtual_cavity.sim.cryomodule_shared import SharedDisturbance as _Shared
@@ -121,8 +122,7 @@ def _vector_sum_parts(cms: CM.CryomoduleScenario):
     # the quench detector is off: it takes its input for one cavity's field driven by its own
     # forward wave; the vector sum of detuned cavities is not one, and its smaller amplitude
     # reads as a low QL (it tripped on the start-up ramp of 3 cavities of the default spreads)
-    nominal, llrf, _tuner = make_objects(dataclasses.replace(
-        cms.base, llrf=dataclasses.replace(cms.base.llrf, quench_detector=False)))
+    nominal, llrf, _tuner = make_objects(vector_sum_scenario(cms))
     mf, mi = nominal.mf, nominal.mi
     af = np.zeros(3)
     af[AF_ALPHA], af[AF_SAT], af[AF_RAPP] = (mf[core.AMP_ALPHA], mf[core.AMP_SAT],
@@ -138,10 +138,13 @@ def _vector_sum_parts(cms: CM.CryomoduleScenario):
 def run_cryomodule(cms: CM.CryomoduleScenario, duration_s: float | None = None,
                    check_every: int = 100, block_steps: int = BLOCK_STEPS,
                    stop: Callable[[], bool] | None = None, progress: bool = False,
-                   shared: bool = True) -> CryomoduleResult:
+                   shared: bool = True, record=None) -> CryomoduleResult:
     """Run the cryomodule for ``duration_s`` (default: the base scenario's) in blocks of
     ``block_steps``; ``shared`` False: without the shared disturbance whatever its parameters
-    (the reference of the tests).  ``stop`` is asked after every block (True: 'interrupted')."""
+    (the reference of the tests).  ``stop`` is asked after every block (True: 'interrupted').
+    ``record``: given every block's samples once computed, ``record.write(whole, vs, k0, m)``
+    (the run's arrays, never written again: a
+    :class:`~virtual_cavity.sim.cryomodule_recording.CryomoduleBags`); the caller closes it."""
     base = cms.base
     ts = base.plant.ts_s
     n = int(round((base.run.duration_s if duration_s is None else duration_s) / ts))
@@ -171,6 +174,8 @@ def run_cryomodule(cms: CM.CryomoduleScenario, duration_s: float | None = None,
                 shared_hz[k0 + 1:k0 + 1 + m] = vals[:n - k0 - 1] if k0 + m >= n else vals
                 inj = np.ascontiguousarray(w[:, None] * vals[None, :])
             got = _one_block(st, cms, whole, vs, k0, m, n, inj, vs_parts, cal, codes, done)
+            if record is not None:
+                record.write(whole, vs, k0, got)
             k0 += got
             bar.update(got)
             if np.any(codes != core.HEALTHY):

@@ -38,6 +38,7 @@ from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.model.amplifier import amplifier_push
 from virtual_cavity.sim.cmblock import AF_ALPHA, AF_RAPP, AF_SAT, AI_HEAD, AI_LAT, AS_FIFO
 from virtual_cavity.sim.cryomodule_engine import CryomoduleResult, _vector_sum_parts
+from virtual_cavity.sim.cryomodule_recording import vector_sum_scenario
 from virtual_cavity.sim.cryomodule_shared import SharedInjection
 from virtual_cavity.sim.cryomodule_series import vector_sum
 from virtual_cavity.sim.result import RunResult
@@ -93,15 +94,6 @@ def write_cavity_file(path, sc, ns: str, cavity_params: dict,
     """Write :func:`cavity_sections` to ``path``."""
     return C.write_sections(path, f'{sc.name!r} in {ns} (a cryomodule over ROS 2)',
                             cavity_sections(sc, ns, cavity_params, controller_params))
-
-
-def vector_sum_scenario(cms: CM.CryomoduleScenario):
-    """The vector-sum controller's scenario: the base's (the nominal plant, whose B0 builds the
-    LLRF) without the quench detector, as the in-process engine builds it
-    (``cryomodule_engine._vector_sum_parts``: the vector sum of detuned cavities is not one
-    cavity)."""
-    base = cms.base
-    return dataclasses.replace(base, llrf=dataclasses.replace(base.llrf, quench_detector=False))
 
 
 def vector_sum_sections(cms: CM.CryomoduleScenario, ns: str, master_params: dict,
