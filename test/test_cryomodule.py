@@ -203,8 +203,6 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
 
 
 @pytest.mark.parametrize('options,why', [
-    (['--engine', 'distributed', '--set', 'cryomodule.topology=vector_sum'],
-     'the vector_sum topology writes no bag yet'),
     (['--real-time', '--no-bag', '--set', 'cryomodule.topology=vector_sum'],
      'the vector_sum loop runs in lockstep only'),
     (['--engine', 'inprocess', '--no-bag', '--external', 'cav1.tuner'],

@@ -37,9 +37,6 @@ def refused_options(args) -> str:
     if args.real_time and vector_sum:
         return ('--real-time runs the per_cavity topology: the vector_sum loop runs in lockstep '
                 'only (docs/cryomodule.md "Not yet")')
-    if not args.no_bag and args.engine == 'distributed' and vector_sum:
-        return ('the vector_sum topology writes no bag yet (a cavity\'s bag would lack its drive, '
-                'which the vector-sum lane gives it): give --no-bag (docs/cryomodule.md "Not yet")')
     if args.real_time and (args.engine != 'distributed' or not args.no_bag):
         return ('--real-time runs the cavities over ROS 2 (no --engine inprocess) and records no '
                 'bag yet: give --no-bag (docs/cryomodule.md "In real time")')
@@ -178,7 +175,8 @@ def _main_run(args, out: Path, run_cryomodule=None):
     def main(cms, stop):
         return run_cryomodule_distributed(
             cms, None, out, domain_id=args.domain, reply_timeout_s=args.reply_timeout,
-            stop=stop, record=not args.no_bag, real_time=args.real_time,
+            stop=stop, record=not args.no_bag, bag_options=bag_options_of(args),
+            real_time=args.real_time,
             external=external_roles(args.external, cms.n, cms.cm.topology == 'vector_sum'),
             log=None if args.quiet else lambda s: print(f'vcav: {s}', file=sys.stderr))
     return main

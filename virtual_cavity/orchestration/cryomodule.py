@@ -31,12 +31,14 @@ from virtual_cavity.orchestration.orchestrate import (SUBDIR, DistributedRunErro
                                                       prepare_bag, realtime_controller_params,
                                                       realtime_env, ros_env, stop_processes)
 from virtual_cavity.sim.config import write_ros_params_file
-from virtual_cavity.sim.recording import CRYOMODULE_CAVITY_KEY, CRYOMODULE_KEY, provenance
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_FILE, VECTOR_SUM_NS,
                                                     VECTOR_SUM_SERIES, assemble, cavity_file,
                                                     namespaces, vector_sum_namespace,
                                                     write_cavity_file, write_vector_sum_file)
+from virtual_cavity.sim.cryomodule_recording import (VECTOR_SUM_BAG, cavity_bag,
+                                                     cavity_provenance, vector_sum_provenance,
+                                                     vector_sum_scenario)
 from virtual_cavity.sim.cryomodule_shared import SharedInjection
 
 #: the python module of each process
@@ -47,11 +49,15 @@ MODULES = {'llrf': 'llrf_controller.node', 'tuner': 'tuner_controller.node',
 def plan_files(cms: CM.CryomoduleScenario, run_dir: Path, module_ns: str, *,
                reply_timeout_s: float, discovery_timeout_s: float,
                clock_every: int = 100, bag_dir: Path | None = None,
-               real_time: bool = False, node_params: Mapping | None = None) -> list[str]:
+               real_time: bool = False, node_params: Mapping | None = None,
+               bag_options: Mapping | None = None) -> list[str]:
     """The run's files: the resolved cryomodule ``params.yaml`` and each cavity's file with its
     cavity node's runtime parameters (``out_dir`` ``cav<i>/``; ``/clock`` from cavity 0 only;
-    with ``bag_dir`` its bag ``bag_dir/cav<i>``, the cryomodule in its provenance) and its
-    controllers'; returns the cavities' namespaces.  ``real_time``: the cavity nodes in the
+    with ``bag_dir`` its bag ``bag_dir/cav<i>``, the cryomodule in its provenance, and in the
+    vector_sum topology its drive recorded (``bag_drive``) and the vector sum's bag
+    ``bag_dir/vector_sum``: :mod:`virtual_cavity.sim.cryomodule_recording`) and its
+    controllers'; returns the cavities' namespaces.  ``bag_options``: ``compression`` (None,
+    'zstd', 'lz4') and ``analysis`` (the analysis topics recorded) of every bag.  ``real_time``: the cavity nodes in the
     real-time mode (the RF loop theirs, only the tuner a node; the scenario file of each,
     ``cav<i>_scenario.yaml``, configures its RF loop), the tuners as in a single cavity's
     real-time run (:func:`~virtual_cavity.orchestration.orchestrate.realtime_controller_params`).
@@ -62,13 +68,22 @@ def plan_files(cms: CM.CryomoduleScenario, run_dir: Path, module_ns: str, *,
     ctrl = {'start_timeout_s': float(discovery_timeout_s + 30.0),
             'idle_timeout_s': float(reply_timeout_s + 10.0)}
     vs = cms.cm.topology == 'vector_sum'
+    opts = bag_options or {}
+    recorded = {'bag_compression': opts.get('compression') or '',
+                'bag_analysis_topics': bool(opts.get('analysis', True))}
     if vs:
         (run_dir / VECTOR_SUM_NS / VECTOR_SUM_SERIES).unlink(missing_ok=True)
+        master = {'reply_timeout_s': float(reply_timeout_s),
+                  'discovery_timeout_s': float(discovery_timeout_s),
+                  'controllers': ['llrf'], 'out_dir': str(run_dir / VECTOR_SUM_NS)}
+        if bag_dir is not None:
+            (run_dir / VECTOR_SUM_NS).mkdir(parents=True, exist_ok=True)
+            master.update(recorded)
+            prepare_bag(vector_sum_scenario(cms), Path(bag_dir) / VECTOR_SUM_BAG,
+                        run_dir / VECTOR_SUM_NS, master, provenance=vector_sum_provenance(
+                            cms, cm_file.read_text(), 'distributed'))
         write_vector_sum_file(run_dir / VECTOR_SUM_FILE, cms, vector_sum_namespace(module_ns),
-                              {'reply_timeout_s': float(reply_timeout_s),
-                               'discovery_timeout_s': float(discovery_timeout_s),
-                               'controllers': ['llrf'],
-                               'out_dir': str(run_dir / VECTOR_SUM_NS)}, ctrl)
+                              master, ctrl)
     for i, (sc, ns) in enumerate(zip(CM.cavity_scenarios(cms), nss)):
         cav = {'controllers': ['tuner'] if vs else ['llrf', 'tuner'],
                'tuner_rate_divider': sc.tuner.rate_divider,
@@ -89,10 +104,10 @@ def plan_files(cms: CM.CryomoduleScenario, run_dir: Path, module_ns: str, *,
             (run_dir / f'cav{i}' / stale).unlink(missing_ok=True)
         if bag_dir is not None:
             (run_dir / f'cav{i}').mkdir(parents=True, exist_ok=True)
-            prov = {**provenance(sc, 'distributed'), CRYOMODULE_KEY: cm_file.read_text(),
-                    CRYOMODULE_CAVITY_KEY: str(i)}
-            prepare_bag(sc, Path(bag_dir) / f'cav{i}', run_dir / f'cav{i}', cav,
-                        provenance=prov)
+            cav.update(recorded, bag_drive=vs)
+            prepare_bag(sc, cavity_bag(bag_dir, i), run_dir / f'cav{i}', cav,
+                        provenance=cavity_provenance(sc, cm_file.read_text(), i,
+                                                     'distributed'))
         write_cavity_file(cavity_file(run_dir, i), sc, ns, cav, ctrl_i)
     return nss
 
@@ -109,7 +124,8 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
                                stop: Callable[[], bool] | None = None,
                                external: Iterable[tuple[int, str]] = (),
                                record: bool = False, real_time: bool = False,
-                               node_params: Mapping | None = None):
+                               node_params: Mapping | None = None,
+                               bag_options: Mapping | None = None):
     """Run ``cms`` (either topology) over ROS 2 in lockstep; returns the
     :class:`~virtual_cavity.sim.cryomodule_engine.CryomoduleResult` (``engine`` 'distributed'),
     bit-identical to :func:`virtual_cavity.sim.cryomodule_engine.run_cryomodule` of the same
@@ -120,7 +136,10 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
 
     ``record``: every cavity node writes its cavity's bag, ``<out_dir>/bag/cav<i>`` (a
     single-cavity recording; its provenance names the cryomodule and the cavity, from which
-    ``series_from_bag`` forms the true detuning with the shared disturbance).
+    ``series_from_bag`` forms the true detuning with the shared disturbance); in the vector_sum
+    topology with the drive its plant used, and the vector-sum lane writes
+    ``<out_dir>/bag/vector_sum`` (:mod:`virtual_cavity.sim.cryomodule_recording`).
+    ``bag_options``: :func:`plan_files`'s.
 
     ``real_time``: every cavity in one real-time loop of the cryomodule node, its RF loop
     inside, its tuner node over ROS 2 (docs/cryomodule.md "In real time"; no bag yet).
@@ -137,15 +156,11 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     Raises
     ------
     ValueError
-        ``record`` or ``real_time`` with the vector_sum topology (not built:
-        docs/cryomodule.md "Not yet"); ``real_time`` with ``record`` or an external llrf.
+        ``real_time`` with the vector_sum topology (not built: docs/cryomodule.md "Not
+        yet"); ``real_time`` with ``record`` or an external llrf.
     DistributedRunError
         A process died or the run did not end; the message names it and shows its log's end.
     """
-    if record and cms.cm.topology == 'vector_sum':
-        raise ValueError('record=True with the vector_sum topology: not built (a cavity node '
-                         "records the answers of its own controllers, and a cavity's drive "
-                         'comes from the vector-sum lane: its bag would lack the drive)')
     if real_time and (record or any(role == 'llrf' for _c, role in external)):
         raise ValueError('real_time: no bag yet, and the RF loops run in the cryomodule node '
                          '(no external llrf)')
@@ -163,7 +178,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     nss = plan_files(cms, run_dir, module_ns, reply_timeout_s=reply_timeout_s,
                      discovery_timeout_s=discovery_timeout_s,
                      bag_dir=Path(out_dir) / 'bag' if record else None, real_time=real_time,
-                     node_params=node_params)
+                     node_params=node_params, bag_options=bag_options)
     dom, rng, note = isolation((), domain_id)
     penv = ros_env(dom, rng, None, env)
     n = n_steps(cms.base.run.duration_s, cms.base.plant.ts_s)
@@ -197,8 +212,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
             break
         cavities.append(r)
     if record and not failure:
-        failure = '; '.join(f'cavity {i}: {b}' for i in range(cms.n)
-                            if (b := bag_problem(Path(out_dir) / 'bag' / f'cav{i}')))
+        failure = _bag_problems(cms, Path(out_dir) / 'bag')
     if failure or (rc != 0 and not interrupted):
         master = procs['cryomodule']
         raise DistributedRunError(failure or f'cryomodule_node exited with code {_code(rc)}: '
@@ -211,6 +225,14 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     # (each cavity's result keeps its node's summary: ``res.cavities[i].lockstep``)
     return assemble(cms, cavities, SharedInjection(cms, len(cavities[0].series)),
                     vs_arrays=_vector_sum_arrays(cms, run_dir))
+
+
+def _bag_problems(cms: CM.CryomoduleScenario, bag_dir: Path) -> str:
+    """What is wrong with the run's bags ('' when each is finalised and readable)."""
+    bags = [(f'cavity {i}', cavity_bag(bag_dir, i)) for i in range(cms.n)]
+    if cms.cm.topology == 'vector_sum':
+        bags.append(('the vector sum', bag_dir / VECTOR_SUM_BAG))
+    return '; '.join(f'{who}: {b}' for who, d in bags if (b := bag_problem(d)))
 
 
 def _vector_sum_arrays(cms: CM.CryomoduleScenario, run_dir: Path) -> dict | None:

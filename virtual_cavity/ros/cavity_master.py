@@ -195,7 +195,9 @@ class CavityNode(TimeMasterNode):
             extra = ((self.T.PIEZO, self.T.TYPES[self.T.PIEZO]),
                      (self.T.PIEZO_APPLIED, self.T.TYPES[self.T.PIEZO_APPLIED]))
         else:
-            topics = recording_topics(bool(own['bag_analysis_topics']), self.roles,
+            # a drive given by another lane (a cryomodule's vector sum) is recorded as applied
+            roles = self.roles + (('llrf',) if own['bag_drive'] else ())
+            topics = recording_topics(bool(own['bag_analysis_topics']), roles,
                                       int(own['clock_every']))
         kwargs = dict(clock_every=int(own['clock_every']),
                       compression=own['bag_compression'] or None, topics=topics,

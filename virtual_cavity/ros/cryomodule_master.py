@@ -174,4 +174,5 @@ class CryomoduleNode:
             publish(k)
             steps.publish_sum(k)
         last.publish = publish_then_sum
-        return (f'the vector sum ({self.vs.node.get_namespace()})', master, steps, None)
+        return (f'the vector sum ({self.vs.node.get_namespace()})', master, steps,
+                self.vs._close_bag)

@@ -6,7 +6,10 @@ speaks the LLRF half of the single-cavity contract there: it publishes the measu
 as ``cavity/probe`` (x = I, y = Q [V], stamped k x Ts), waits for ``llrf/drive`` with that stamp,
 and ``cavity/status`` (so the ordinary ``llrf_node``, started in that namespace, serves as the
 vector-sum controller unchanged).  The arithmetic is
-:class:`virtual_cavity.sim.cryomodule_lockstep.VectorSumLoop`'s.
+:class:`virtual_cavity.sim.cryomodule_lockstep.VectorSumLoop`'s.  With ``bag`` it records the
+namespace's bag (:mod:`virtual_cavity.sim.cryomodule_recording`: the measured vector sum as
+published, the true one, the drive as applied, the status), written as a cavity node writes
+its own: a :class:`~virtual_cavity.sim.recording.BagSink` fed the final steps in blocks.
 
 Its lane runs first in :func:`virtual_cavity.lockstep.master.run_together`'s round; the order of
 step k:
@@ -36,6 +39,9 @@ from virtual_cavity.ros.time_master import TimeMasterNode
 from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_NODE, VECTOR_SUM_SERIES,
                                                     VectorSumLoop)
+from virtual_cavity.sim.cryomodule_recording import VECTOR_SUM_TOPICS
+from virtual_cavity.sim.recording import QUEUE_BLOCKS, BagSink, BlockFeed
+from virtual_cavity.storage.bag import BagError
 from virtual_cavity.wire.cdr import Vector3StampedCodec
 
 #: the summary of the vector-sum lane (in its out_dir)
@@ -69,6 +75,19 @@ class VectorSumNode(TimeMasterNode):
         self.pubs = {T.PROBE: self.node.create_publisher(Vector3Stamped, T.PROBE,
                                                          Q.sample_qos())}
         self.reply_subscriptions()
+        self.bag = self._open_bag() if self.own['bag'] else None
+
+    def _open_bag(self) -> BagSink:
+        """The vector-sum bag (``bag``): the measured and true vector sum and the controller's
+        drive, as published and applied (NodeError naming the parameter when it cannot be)."""
+        own = self.own
+        try:
+            return BagSink(own['bag'], self.scenario, 'distributed', clock_every=0,
+                           compression=own['bag_compression'] or None, topics=VECTOR_SUM_TOPICS,
+                           provenance_record=self.provenance_record(),
+                           queue_blocks=QUEUE_BLOCKS)
+        except BagError as e:
+            raise self.NodeError(f"parameter 'bag' = {own['bag']!r}: {e}") from None
 
     def make_master(self) -> LockstepMaster:
         """The lockstep master: the LLRF's drive awaited at every step."""
@@ -98,6 +117,9 @@ class VectorSumSteps(StepSource):
         self.encode = Vector3StampedCodec(T.FRAME_IDS[T.PROBE]).encode
         self.probe_b = None
         self.discovery_s = 0.0
+        if vsn.bag is not None:         # a step is final once its drive is applied
+            master.feed = BlockFeed(vsn.bag, loop.ser, vsn.own['bag_block_steps'], vsn.NodeError)
+            master.bag, master.bag_dir = vsn.bag, vsn.own['bag']
 
     def discover(self) -> float:
         vsn = self.vsn

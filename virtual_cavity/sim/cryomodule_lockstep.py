@@ -42,6 +42,7 @@ from virtual_cavity.sim.cryomodule_recording import vector_sum_scenario
 from virtual_cavity.sim.cryomodule_shared import SharedInjection
 from virtual_cavity.sim.cryomodule_series import vector_sum
 from virtual_cavity.sim.result import RunResult
+from virtual_cavity.sim.series import Series
 
 #: the name of cavity i's parameter file in the run's directory
 CAVITY_FILE = 'cav{i}.yaml'
@@ -128,15 +129,19 @@ class VectorSumLoop:
     same state, FIFO and parameters as in-process) and returns each cavity's drive split[c] x u.
 
     Attributes ``probe``, ``probe_measured``, ``drive`` (n,): the true VS, the measured VS [V]
-    and the controller's drive [drive units] of each step (NaN until given).
+    and the controller's drive [drive units] of each step (NaN until given); they are the
+    fields of ``ser``, a run's series (its other fields unused), which the vector-sum bag
+    records (:data:`virtual_cavity.sim.cryomodule_recording.VECTOR_SUM_TOPICS`).
     """
 
     def __init__(self, cms: CM.CryomoduleScenario, n: int):
         _llrf, (self.af, self.ai, self.a_s), self.split = _vector_sum_parts(cms)
         self.cal = CM.calibration(cms)
-        self.probe = np.zeros(n, complex)
-        self.probe_measured = np.zeros(n, complex)
-        self.drive = np.full(n, complex(math.nan, math.nan))
+        self.ser = Series.empty(n, cms.base.plant.ts_s)
+        d = self.ser.data
+        d['t_s'][:] = np.arange(n) * cms.base.plant.ts_s
+        self.probe, self.probe_measured, self.drive = d['probe'], d['probe_measured'], d['drive']
+        self.drive[:] = complex(math.nan, math.nan)
 
     def sum(self, k: int, probes, measured) -> complex:
         """The measured VS of step k from the cavities' true and measured probes (cavity

@@ -120,6 +120,9 @@ class CavityNodeParams:
         bag.
     bag_block_steps : int
         Hand the steps to the bag writer in blocks of N.
+    bag_drive : bool
+        Record ``/llrf/drive`` (the drive the plant used) though no LLRF answers this node: its
+        drive is given by another lane of its process (a cryomodule's vector sum).
     provenance_file : str
         JSON object: the bag's run_provenance record (default: built from the scenario).
     abort_reason_file : str
@@ -174,6 +177,8 @@ class CavityNodeParams:
     bag_compression: str = _text('', "chunk compression: '', 'zstd', 'lz4'")
     bag_analysis_topics: bool = _text(True, 'record forward, reflected and detuning parts too')
     bag_block_steps: int = _steps(2048, 'steps handed to the bag writer per block', 1)
+    bag_drive: bool = _text(False, 'record /llrf/drive, the drive given by another lane '
+                            '(a cryomodule\'s vector sum)')
     provenance_file: str = _text('', "JSON file of the bag's run_provenance record")
     abort_reason_file: str = _text('', 'reason of a stop by the orchestrator')
     real_time: bool = _text(False, 'the real-time mode (plant and RF loop at wall-clock pace)')
