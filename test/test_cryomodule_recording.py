@@ -71,10 +71,12 @@ def test_every_cavity_and_the_vector_sum_read_back_bit_for_bit(tmp_path, topolog
         [T.PROBE, T.TRUTH_PROBE, T.DRIVE, T.STATUS])
 
 
-def test_vcav_run_cryomodule_inprocess_records_and_vcav_report_reads_a_cavity(tmp_path):
+def test_vcav_run_cryomodule_inprocess_records_and_vcav_report_reads_a_cavity(tmp_path, capsys):
     out = tmp_path / 'cm'
     assert main(['run', 'cryomodule', '--engine', 'inprocess', '--duration', '0.02', '--quiet',
                  '--no-figures', '--out', str(out), '--set', 'cryomodule.n_cavities=2']) == 0
+    assert f'recorded: a bag per cavity in {out / "bag"}/ (cav0 .. cav1)\n' in \
+        capsys.readouterr().out
     doc = json.loads((out / 'metrics.json').read_text())
     assert doc['bag'] == [str(out / 'bag' / 'cav0'), str(out / 'bag' / 'cav1')]
     assert doc['vector_sum_bag'] is None

@@ -316,4 +316,8 @@ def summary(doc: dict, startup_s: float) -> str:
     vs = doc['vector_sum']
     lines.append(f"  vector sum: amplitude error RMS {g(vs.get('amplitude_error_rel_rms'))}, "
                  f"phase error RMS {g(vs.get('phase_error_deg_rms'))} deg")
+    if doc.get('bag'):
+        lines.append(f"  recorded: a bag per cavity in {Path(doc['bag'][0]).parent}/ (cav0 .. "
+                     f"cav{len(doc['bag']) - 1})" + (', the vector sum\'s in vector_sum'
+                                                     if doc.get('vector_sum_bag') else ''))
     return '\n'.join(lines)
