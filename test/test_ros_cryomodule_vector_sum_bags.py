@@ -65,9 +65,9 @@ def _status(bag) -> str:
 def test_vcav_run_of_a_diverging_vector_sum_module_leaves_every_bag_readable(tmp_path):
     """Cavity 1 diverges (only it gets a 5 kHz line): vcav exits non-zero, and every bag is
     finalised and read back: cavity 1's 'unstable', the others and the vector sum's
-    'interrupted' naming it.  An interrupted cavity's bag ends at its last step whose tuner
-    command was given (up to the piezo delay's 11 whole samples before its series' end; measured
-    4 steps short), so each bag is compared with the run's series on their common steps."""
+    'interrupted' naming it; each bag holds its cavity node's series whole (an interrupted
+    lane takes the tuner answers on their way first: without, cavity 2's bag ended 4 steps
+    before its series, its last tuner commands not given)."""
     out = tmp_path / 'cm'
     sets = ['cryomodule.n_cavities=3', 'cryomodule.topology=vector_sum',
             'cryomodule.shared_rms_hz=0', 'run.divergence_detuning_hz=2000',
@@ -85,10 +85,10 @@ def test_vcav_run_of_a_diverging_vector_sum_module_leaves_every_bag_readable(tmp
         assert 1 < k < 1000
         for c in range(3):
             ser = series_from_bag(out / 'bag' / f'cav{c}')
-            m = min(len(ser), k)
-            assert m > k - 20, (c, len(ser), k)
-            assert np.array_equal(ser.probe[:m], z['probe'][c][:m])
-            assert np.array_equal(ser.drive[:m], z['drive'][c][:m])
+            with np.load(out / 'distributed' / f'cav{c}' / 'series.npz') as node:
+                assert [f for f in ser.data if f != 't_s' and not np.array_equal(
+                    ser.data[f], node[f], equal_nan=True)] == [], f'cavity {c}'
+            assert len(ser) >= k and np.array_equal(ser.drive[:k], z['drive'][c])
         vs = vector_sum_from_bag(out / 'bag' / VECTOR_SUM_BAG)
         assert len(vs['drive']) >= k
         assert np.array_equal(vs['drive'][:k], z['vector_sum_drive'])

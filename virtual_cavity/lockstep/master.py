@@ -547,6 +547,9 @@ class LockstepMaster:
                     status, reason = halted
                     stopped = k_done * self.ts_ns / 1e9 if k_done else 0.0
                     log.warning(f'run stopped as {status} at step k={k}: {reason}')
+                    # the answers on their way (the tuner's, behind by up to the piezo
+                    # delay): the series and the bag end at the same step
+                    k_done = source.failed(k_done, False)
                     break
                 if not tracker.complete:
                     self.await_answers(k, source, first)
