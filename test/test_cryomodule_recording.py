@@ -2,7 +2,6 @@
 "Recording"): a bag per cavity and the vector sum's, read back equal to the run's series; the
 command line's bags; a run that stops or fails still leaves readable recordings.  (Against a
 distributed run's bags: test/test_ros_cryomodule_bags.py.)"""
-import argparse
 import json
 
 import numpy as np
@@ -114,24 +113,31 @@ def test_a_stopped_run_leaves_every_bag_readable_with_its_cavitys_status(tmp_pat
                                              'cavity 1 (unstable)')
 
 
-def test_a_run_that_raises_leaves_its_bags_finalised_failed(tmp_path):
-    """An error in the run (here raised after the first block) finalises every bag as
-    'failed' with it, the blocks written before it kept, and goes on up (vcav: exit 2)."""
-    from virtual_cavity.cli.cryomodule_run import _recorded_inprocess
-    cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 2,
-                                            'cryomodule.topology': 'vector_sum',
-                                            'run.duration_s': 0.01})
-    args = argparse.Namespace(bag_compression='none', bag_topics='all', quiet=True)
+def test_a_run_that_raises_leaves_its_bags_finalised_failed(tmp_path, monkeypatch, capsys):
+    """An error in the run (here raised after the first block of 300 steps) finalises every
+    bag as 'failed' with it, the blocks written before it kept, and vcav exits 4 (failed)."""
+    from virtual_cavity.sim import cryomodule_engine
+    real = cryomodule_engine.run_cryomodule
 
-    def run(cms, duration, **kw):
-        return run_cryomodule(cms, duration, block_steps=300, **kw)
+    def run(cms, duration=None, **kw):
+        if kw.get('record') is None:          # the warm-up and the twin: as they are
+            return real(cms, duration, **kw)
 
-    def stop():
-        raise RuntimeError('the plant refused a step')
-    with pytest.raises(RuntimeError):
-        _recorded_inprocess(args, tmp_path, run)(cms, stop)
-    for bag in (tmp_path / 'bag' / 'cav0', tmp_path / 'bag' / 'cav1',
-                tmp_path / 'bag' / VECTOR_SUM_BAG):
-        assert _status(bag) == 'finished failed: RuntimeError: the plant refused a step'
-        assert bag_info(bag)['topics'][T.PROBE]['count'] == 300
-        assert bag_info(bag)['metadata']['run_status']['status'] == 'failed'
+        def stop():
+            raise RuntimeError('the plant refused a step')
+        return real(cms, duration, **{**kw, 'block_steps': 300, 'stop': stop})
+    monkeypatch.setattr(cryomodule_engine, 'run_cryomodule', run)
+    out = tmp_path / 'cm'
+    rc = main(['run', 'cryomodule', '--engine', 'inprocess', '--duration', '0.01', '--quiet',
+               '--no-figures', '--no-open-loop', '--out', str(out), '--set',
+               'cryomodule.n_cavities=2', '--set', 'cryomodule.topology=vector_sum'])
+    assert rc == 4
+    err = capsys.readouterr().err
+    assert ('vcav: error: the inprocess run failed: the plant refused a step; the recordings in '
+            f'{out / "bag"} are finalised (status failed)') in err, err
+    for bag in ('cav0', 'cav1', VECTOR_SUM_BAG):
+        assert _status(out / 'bag' / bag) == \
+            'finished failed: RuntimeError: the plant refused a step'
+        info = bag_info(out / 'bag' / bag)
+        assert info['topics'][T.PROBE]['count'] == 300
+        assert info['metadata']['run_status']['status'] == 'failed'

@@ -111,9 +111,10 @@ def cmd_run_cryomodule(args) -> int:
                                  main=_main_run(args, out, run_cryomodule),
                                  after=args.real_time)
     except RuntimeError as e:       # the distributed run's DistributedRunError, a plant's refusal
+        finalised = not args.no_bag and args.engine != 'distributed'   # _recorded_inprocess
         print(f'vcav: error: the {args.engine} run failed: {e}'
-              + ('' if args.no_bag else f'; the recordings in {out / "bag"} are finalised'),
-              file=sys.stderr)
+              + (f'; the recordings in {out / "bag"} are finalised (status failed)'
+                 if finalised else ''), file=sys.stderr)
         return exit_code('failed')
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     doc = outputs(cms, res, ol, out, wall, cpu, figures=not args.no_figures,
