@@ -218,7 +218,7 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
     (['--real-time', '--no-bag', '--engine', 'inprocess'], 'no --engine inprocess'),
     (['--engine', 'inprocess', '--no-bag', '--set', 'cryomodule.topology=ring'], 'not allowed'),
     (['--engine', 'inprocess', '--no-bag', '--set', 'microphonics.source=bag', '--set',
-      f'microphonics.bag_path={HERE}'], 'a single-cavity feature'),        # a directory
+      f'microphonics.bag_path={HERE}'], 'cryomodule.microphonics_bag_paths (one per cavity)'),
 ])
 def test_vcav_run_cryomodule_refuses_what_it_cannot_do_with_the_reason(tmp_path, capsys, options,
                                                                         why):

@@ -88,9 +88,15 @@ def _load(args):
 def cmd_run_cryomodule(args) -> int:
     """``vcav run`` of a cryomodule file; the exit status of the module's status."""
     t_start = time.perf_counter()
+    # local: start-up of vcav (the layers of a command load when it runs)
+    from virtual_cavity.model.microphonics import DisturbanceExhausted
+    from virtual_cavity.sim.cryomodule_replay import check_recordings
+    from virtual_cavity.storage.bag import BagError
     try:
         cms = _load(args)
-    except ConfigError as e:
+        # the replayed recordings read and checked before anything runs (a single cavity's rule)
+        check_recordings(cms, int(round(cms.base.run.duration_s / cms.base.plant.ts_s)))
+    except (ConfigError, BagError, DisturbanceExhausted) as e:
         print(f'vcav: error: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT
     args.topology, args.n_cavities = cms.cm.topology, cms.n
@@ -127,7 +133,8 @@ def _warm_up(cms, run_cryomodule) -> None:
     """Compile (or load from the cache) the kernels of this topology: 20 steps of 2 cavities
     (the types of the run's call for any n_cavities but 1), or of 1."""
     cm = dataclasses.replace(cms.cm, n_cavities=min(2, cms.n), beam_phase_deg=[],
-                             drive_split_phase_deg=[], shared_weights=[])
+                             drive_split_phase_deg=[], shared_weights=[], shared_source='model',
+                             microphonics_bag_paths=[])
     run_cryomodule(dataclasses.replace(cms, cm=cm), 20 * cms.base.plant.ts_s)
 
 

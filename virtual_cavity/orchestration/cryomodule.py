@@ -37,7 +37,7 @@ from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_FILE, VECTOR_SUM_
                                                     VECTOR_SUM_SERIES, assemble, cavity_file,
                                                     namespaces, vector_sum_namespace,
                                                     write_cavity_file, write_vector_sum_file)
-from virtual_cavity.sim.cryomodule_shared import SharedInjection
+from virtual_cavity.sim.cryomodule_replay import check_recordings, shared_injection
 
 #: the python module of each process
 MODULES = {'llrf': 'llrf_controller.node', 'tuner': 'tuner_controller.node',
@@ -139,6 +139,9 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     ValueError
         ``record`` or ``real_time`` with the vector_sum topology (not built:
         docs/cryomodule.md "Not yet"); ``real_time`` with ``record`` or an external llrf.
+    BagError, DisturbanceExhausted
+        A replayed recording unreadable, of another sample time or shorter than the run
+        (:func:`virtual_cavity.sim.cryomodule_replay.check_recordings`: before anything starts).
     DistributedRunError
         A process died or the run did not end; the message names it and shows its log's end.
     """
@@ -157,6 +160,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
         cms = CM.CryomoduleScenario(dataclasses.replace(
             cms.base, run=dataclasses.replace(cms.base.run, duration_s=float(duration_s))),
             cms.cm)
+    check_recordings(cms, n_steps(cms.base.run.duration_s, cms.base.plant.ts_s))
     run_dir = Path(out_dir) / SUBDIR
     logs = run_dir / 'logs'
     logs.mkdir(parents=True, exist_ok=True)
@@ -209,7 +213,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
         for r in cavities:
             r.status, r.reason = 'interrupted', 'stopped by the caller'
     # (each cavity's result keeps its node's summary: ``res.cavities[i].lockstep``)
-    return assemble(cms, cavities, SharedInjection(cms, len(cavities[0].series)),
+    return assemble(cms, cavities, shared_injection(cms, len(cavities[0].series)),
                     vs_arrays=_vector_sum_arrays(cms, run_dir))
 
 

@@ -42,7 +42,7 @@ from virtual_cavity.sim.config import ConfigError
 from virtual_cavity.sim.cryomodule import cavity_scenarios, load_cryomodule
 from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_FILE, VectorSumLoop, cavity_file,
                                                     vector_sum_namespace)
-from virtual_cavity.sim.cryomodule_shared import SharedInjection
+from virtual_cavity.sim.cryomodule_replay import shared_injection
 from virtual_cavity.ros.vector_sum_master import VectorSumNode, VectorSumSteps, vector_sum_node
 
 NODE_NAME = 'cryomodule_node'
@@ -140,7 +140,7 @@ class CryomoduleNode:
         """Every cavity in one real-time loop, the shared disturbance injected into each
         plant; each cavity's exit code."""
         n = n_steps(self.cms.base.run.duration_s, self.cms.base.plant.ts_s)
-        shared = SharedInjection(self.cms, n)
+        shared = shared_injection(self.cms, n)
         inj = [float(w) * shared.shared_hz if shared.on else None for w in shared.weights]
         return run_realtime_together(self.cavities, inj)
 
@@ -153,7 +153,7 @@ class CryomoduleNode:
             steps = PlantSteps(cav, master)
             steps.publish = cav.services.each_step(steps.publish)
             if shared is None:
-                shared = SharedInjection(self.cms, steps.n)
+                shared = shared_injection(self.cms, steps.n)
             steps.inject = shared.injector(i, steps.plant)
             lanes.append((f'cavity {i} ({cav.node.get_namespace()})', master, steps,
                           cav._close_bag))

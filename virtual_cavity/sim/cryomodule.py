@@ -66,6 +66,11 @@ class CryomoduleParams:
         Each cavity's beam phase [deg] (empty: every cavity the base's ``beam.phase_deg``).
     drive_split_phase_deg : list of float
         vector_sum: the phase of the drive split to each cavity [deg] (empty: all 0).
+    shared_source : str
+        'model': the shared disturbance is the seeded modal part and line below; 'bag': the
+        microphonics part of a recorded run (``shared_bag_path``) replayed, sample by sample.
+    shared_bag_path : str
+        The recording replayed as the shared disturbance at weight 1 (shared_source 'bag').
     shared_rms_hz : float
         RMS of the shared vibration's modal part at weight 1 [Hz] (0 = none).
     shared_line_hz, shared_line_amplitude_hz, shared_line_phase_deg : float
@@ -73,6 +78,10 @@ class CryomoduleParams:
     shared_weights : list of float
         Each cavity's weight of the shared disturbance [1] (empty: the default pattern
         1 - 0.5 i / (n - 1), 1 for a single cavity).
+    microphonics_bag_paths : list of str
+        Cavity i's own microphonics replayed from the recording ``microphonics_bag_paths[i]``
+        (a single cavity's ``microphonics.source: bag``); '' keeps cavity i's seeded model;
+        empty: every cavity its model.
     """
     n_cavities: int = param(8, '1', 1, MAX_CAVITIES, 'cavities of the cryomodule')
     topology: Literal['per_cavity', 'vector_sum'] = param(
@@ -89,14 +98,26 @@ class CryomoduleParams:
     drive_split_phase_deg: list[float] = param(list, 'deg', -360.0, 360.0, 'phase of the drive '
                                                'split to each cavity (empty: 0)',
                                                used=when(topology='vector_sum'))
+    shared_source: Literal['model', 'bag'] = param(
+        'model', '-', text="the shared disturbance: 'model' (the seeded modes and line) or "
+        "'bag' (a recording replayed)")
+    shared_bag_path: str = param('', '-', text="recording replayed as the shared disturbance "
+                                 "(its microphonics_hz, at weight 1)",
+                                 used=when(shared_source='bag'))
     shared_rms_hz: float = param(1.0, 'Hz', 0.0, 1e3, 'RMS of the shared vibration at weight 1 '
-                                 '(0 = none)')
-    shared_line_hz: float = param(30.0, 'Hz', 0.0, 1e4, 'frequency of the shared line')
+                                 '(0 = none)', used=when(shared_source='model'))
+    shared_line_hz: float = param(30.0, 'Hz', 0.0, 1e4, 'frequency of the shared line',
+                                  used=when(shared_source='model'))
     shared_line_amplitude_hz: float = param(0.0, 'Hz', 0.0, 1e3, 'amplitude of the shared line '
-                                            'at weight 1 (0 = none)')
-    shared_line_phase_deg: float = param(0.0, 'deg', -360.0, 360.0, 'phase of the shared line')
+                                            'at weight 1 (0 = none)',
+                                            used=when(shared_source='model'))
+    shared_line_phase_deg: float = param(0.0, 'deg', -360.0, 360.0, 'phase of the shared line',
+                                         used=when(shared_source='model'))
     shared_weights: list[float] = param(list, '1', 0.0, 10.0, "each cavity's weight of the "
                                         'shared disturbance (empty: 1 - 0.5 i / (n - 1))')
+    microphonics_bag_paths: list[str] = param(list, '-', text="each cavity's own microphonics "
+                                              "replayed from a recording ('': its seeded model; "
+                                              'empty: every cavity its model)')
 
 
 @dataclass
@@ -158,8 +179,10 @@ def weights(cm: CryomoduleParams) -> np.ndarray:
 
 
 def shared_on(cm: CryomoduleParams) -> bool:
-    """The shared disturbance reaches a cavity (a non-zero part and a non-zero weight)."""
-    part = cm.shared_rms_hz > 0 or cm.shared_line_amplitude_hz > 0
+    """The shared disturbance reaches a cavity (a non-zero part, or a replayed recording, and
+    a non-zero weight)."""
+    part = (cm.shared_source == 'bag' or cm.shared_rms_hz > 0
+            or cm.shared_line_amplitude_hz > 0)
     return bool(part and np.any(weights(cm) != 0.0))
 
 
@@ -205,7 +228,8 @@ def cavity_scenarios(cms: CryomoduleScenario) -> list[Scenario]:
         amp = p.amplifier if cm.topology == 'per_cavity' else dataclasses.replace(
             p.amplifier, bandwidth_hz=0.0, saturation_power_w=0.0, saturation=0.0,
             latency_samples=0)
-        plant = dataclasses.replace(p, electrical=e, mechanics=mech, beam=beam, amplifier=amp)
+        plant = dataclasses.replace(p, electrical=e, mechanics=mech, beam=beam, amplifier=amp,
+                                    microphonics=cavity_microphonics(cms, i))
         run = dataclasses.replace(base.run, seed=cavity_seed(base.run.seed, i))
         sc = dataclasses.replace(base, plant=plant, run=run, name=f'{base.name} cavity {i}')
         C.validate(sc, f'{base.sources[-1] if base.sources else base.name} (cavity {i})')
@@ -213,16 +237,43 @@ def cavity_scenarios(cms: CryomoduleScenario) -> list[Scenario]:
     return out
 
 
+def cavity_microphonics(cms: CryomoduleScenario, i: int) -> MicrophonicsParams:
+    """Cavity i's own microphonics: the base's, or with ``microphonics_bag_paths[i]`` the
+    single cavity's replay of that recording (``source: bag``, enabled)."""
+    mic = cms.base.plant.microphonics
+    paths = cms.cm.microphonics_bag_paths
+    if not paths or not paths[i]:
+        return mic
+    return dataclasses.replace(mic, enabled=True, source='bag', bag_path=paths[i])
+
+
 def shared_plant(cms: CryomoduleScenario) -> PlantParams:
     """The plant whose microphonics is the shared disturbance: the base's modes (nominal
     frequencies, the base's microphonics weights) driven by the shared RMS, and the shared
-    line."""
+    line; with ``shared_source`` 'bag' the replay of ``shared_bag_path`` instead (the single
+    cavity's ``source: bag``: no modal part, no line)."""
     cm = cms.cm
-    mic = MicrophonicsParams(enabled=True, source='model', rms_hz=cm.shared_rms_hz,
-                             line_hz=cm.shared_line_hz,
-                             line_amplitude_hz=cm.shared_line_amplitude_hz,
-                             line_phase_deg=cm.shared_line_phase_deg)
+    if cm.shared_source == 'bag':
+        mic = MicrophonicsParams(enabled=True, source='bag', rms_hz=0.0,
+                                 line_amplitude_hz=0.0, bag_path=cm.shared_bag_path)
+    else:
+        mic = MicrophonicsParams(enabled=True, source='model', rms_hz=cm.shared_rms_hz,
+                                 line_hz=cm.shared_line_hz,
+                                 line_amplitude_hz=cm.shared_line_amplitude_hz,
+                                 line_phase_deg=cm.shared_line_phase_deg)
     return dataclasses.replace(cms.base.plant, microphonics=mic)
+
+
+def recordings(cm: CryomoduleParams) -> list[tuple[str, str]]:
+    """The recordings a run replays, as (key, path): the shared one
+    (``/**.cryomodule.shared_bag_path``), then each cavity's
+    (``/**.cryomodule.microphonics_bag_paths[i]``)."""
+    out = []
+    if cm.shared_source == 'bag':
+        out.append((f'/**.{SECTION}.shared_bag_path', cm.shared_bag_path))
+    out += [(f'/**.{SECTION}.microphonics_bag_paths[{i}]', path)
+            for i, path in enumerate(cm.microphonics_bag_paths) if path]
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -268,22 +319,42 @@ def load_cryomodule(scenario, overrides=None, *, labels=None, warn=None,
                            skip_sections=(SECTION,))
     cms = CryomoduleScenario(base, cm)
     validate(cms, src)
-    return cms
+    return _absolute_recordings(cms)
+
+
+def _absolute_recordings(cms: CryomoduleScenario) -> CryomoduleScenario:
+    """The recordings' paths made absolute (the resolved file is every cavity node's and a
+    cavity recording's provenance: read from another directory, it must find them)."""
+    cm = cms.cm
+    shared = str(Path(cm.shared_bag_path).resolve()) if cm.shared_bag_path else ''
+    own = [str(Path(p).resolve()) if p else '' for p in cm.microphonics_bag_paths]
+    return dataclasses.replace(cms, cm=dataclasses.replace(
+        cm, shared_bag_path=shared, microphonics_bag_paths=own))
 
 
 def validate(cms: CryomoduleScenario, src: str) -> None:
     """The conditions between values: the lists of one value per cavity, the bag replay and
     the topology's needs."""
     cm = cms.cm
-    for name in ('beam_phase_deg', 'drive_split_phase_deg', 'shared_weights'):
+    for name in ('beam_phase_deg', 'drive_split_phase_deg', 'shared_weights',
+                 'microphonics_bag_paths'):
         v = getattr(cm, name)
         if v and len(v) != cm.n_cavities:
             raise C.ConfigError(src, f'/**.{SECTION}.{name}', f'expected {cm.n_cavities} values '
                                 f'(n_cavities) or none, got {len(v)}')
     mic = cms.base.plant.microphonics
     if mic.enabled and mic.source == 'bag':
-        raise C.ConfigError(src, '/**.microphonics.source', "'bag' (a replayed recording) is a "
-                            'single-cavity feature: a cryomodule draws each cavity\'s own')
+        raise C.ConfigError(src, '/**.microphonics.source', "'bag' would replay one recording "
+                            "as every cavity's own microphonics: give "
+                            f'{SECTION}.shared_source: bag and {SECTION}.shared_bag_path (the '
+                            f'shared disturbance) or {SECTION}.microphonics_bag_paths (one per '
+                            'cavity)')
+    if cm.shared_source == 'bag' and not cm.shared_bag_path:
+        raise C.ConfigError(src, f'/**.{SECTION}.shared_bag_path',
+                            "needed when cryomodule.shared_source is 'bag'")
+    for key, path in recordings(cm):
+        if not Path(path).exists():
+            raise C.ConfigError(src, key, f'no such bag: {path}')
     for key, obj, f in [(f'/**.{SECTION}.{n}', cm, f) for n, _o, f in PS.walk(CryomoduleParams)]:
         C.check_value(src, key, getattr(obj, f.name), f.metadata.get(PS.KEY),
                       PS.type_hints(CryomoduleParams)[f.name])

@@ -25,17 +25,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from virtual_cavity.model import stepcore as core
+from virtual_cavity.model.microphonics import DisturbanceExhausted
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.sim.cmblock import (AF_ALPHA, AF_RAPP, AF_SAT, AI_HEAD, AI_LAT, AS_FIFO,
                                         per_cavity_block, vector_sum_block)
 from virtual_cavity.sim.cryomodule_series import vector_sum
 # the shared disturbance's block (a module of its own: a cavity's recording recomputes it)
 from virtual_cavity.sim.cryomodule_shared import SharedDisturbance as _Shared
+from virtual_cavity.sim.cryomodule_replay import shared_recording
 from virtual_cavity.sim.engine import (DivergenceCheck, _block_arrays, make_objects,
                                        open_loop_variant, quench_info)
 from virtual_cavity.sim.progress import Progress
 from virtual_cavity.sim.result import RunResult
 from virtual_cavity.sim.series import BLOCK_STEPS, COMPLEX_FIELDS, FIELDS, Series
+from virtual_cavity.storage.bag import BagError
 
 
 @dataclass
@@ -80,9 +83,9 @@ def open_loop_cryomodule(cms: CM.CryomoduleScenario) -> CM.CryomoduleScenario:
 class _Stack:
     """Every cavity's arrays stacked (one row each), the objects pointed at their rows."""
 
-    def __init__(self, cms: CM.CryomoduleScenario, check_every: int):
+    def __init__(self, cms: CM.CryomoduleScenario, check_every: int, n: int):
         self.scs = CM.cavity_scenarios(cms)
-        objs = [make_objects(sc) for sc in self.scs]
+        objs = [_cavity_objects(sc, i, n) for i, sc in enumerate(self.scs)]
         self.plants = [o[0] for o in objs]
         self.llrfs = [o[1] for o in objs]
         self.tuners = [o[2] for o in objs]
@@ -90,7 +93,7 @@ class _Stack:
         ps = self.plants
         self.mf, self.mi = np.stack([p.mf for p in ps]), np.stack([p.mi for p in ps])
         self.sf, self.si = np.stack([p.sf for p in ps]), np.stack([p.si for p in ps])
-        self.rec = np.zeros((len(ps), 0))
+        self.rec = _stacked_recordings(ps, n)
         self.mm = np.stack([p.meas.mm for p in ps])
         self.ms = np.stack([p.meas.ms for p in ps])
         self.lp = np.stack([x.prm for x in self.llrfs])
@@ -110,8 +113,54 @@ class _Stack:
 
     def noise(self, m: int):
         """The block's microphonics and receiver normals of every cavity (cavities, m, ...)."""
-        return (np.stack([p.normals(m) for p in self.plants]),
+        return (_stack_padded([p.normals(m) for p in self.plants]),
                 np.stack([p.measurement_normals(m) for p in self.plants]))
+
+
+def _stack_padded(blocks: list) -> np.ndarray:
+    """The cavities' microphonics normals stacked (cavities, rows, columns): ``np.stack`` when
+    they have one shape, else each in the corner of a zero block of the largest (a cavity
+    replaying a recording draws none: its (1, 1) block, never read, its RANDOM_ON 0)."""
+    shapes = {b.shape for b in blocks}
+    if len(shapes) == 1:
+        return np.stack(blocks)
+    out = np.zeros((len(blocks), max(r for r, _c in shapes), max(c for _r, c in shapes)))
+    for i, b in enumerate(blocks):
+        out[i, :b.shape[0], :b.shape[1]] = b
+    return out
+
+
+def _cavity_objects(sc, i: int, n: int):
+    """Cavity i's plant and controllers (:func:`make_objects`); a replayed recording of its own
+    that cannot be read, is of another sample time or is shorter than the run's ``n`` samples
+    is refused naming ``/**.cryomodule.microphonics_bag_paths[i]`` and the file (as a single
+    cavity's run refuses its ``microphonics.bag_path``)."""
+    key = f'/**.{CM.SECTION}.microphonics_bag_paths[{i}]'
+    mic = sc.plant.microphonics
+    try:
+        objs = make_objects(sc)
+    except BagError as e:
+        raise BagError(f'{key} {mic.bag_path}: {e}') from None
+    rec = objs[0].rec
+    if mic.enabled and mic.source == 'bag' and len(rec) < n:
+        ts = sc.plant.ts_s
+        raise DisturbanceExhausted(f'{key} {mic.bag_path}: the recording has {len(rec)} '
+                                   f'samples ({len(rec) * ts:g} s), the run needs {n} '
+                                   f'({n * ts:g} s)')
+    return objs
+
+
+def _stacked_recordings(plants, n: int) -> np.ndarray:
+    """Every cavity's replayed microphonics, one row each, its first ``n`` samples (a row of
+    zeros for a cavity that replays none: its ``HAS_REC`` is 0, the row is not read);
+    (cavities, 0) when none replays."""
+    if not any(p.rec.shape[0] for p in plants):
+        return np.zeros((len(plants), 0))
+    out = np.zeros((len(plants), n))
+    for c, p in enumerate(plants):
+        if p.rec.shape[0]:
+            out[c] = p.rec[:n]
+    return out
 
 
 def _vector_sum_parts(cms: CM.CryomoduleScenario):
@@ -145,10 +194,10 @@ def run_cryomodule(cms: CM.CryomoduleScenario, duration_s: float | None = None,
     base = cms.base
     ts = base.plant.ts_s
     n = int(round((base.run.duration_s if duration_s is None else duration_s) / ts))
-    st = _Stack(cms, check_every)
+    st = _Stack(cms, check_every, n)
     n_cav = len(st.plants)
     w = CM.weights(cms.cm)
-    sh = _Shared(cms) if shared and CM.shared_on(cms.cm) else None
+    sh = _Shared(cms, shared_recording(cms, n)) if shared and CM.shared_on(cms.cm) else None
     # one column more than the run: a block's columns are never the whole rows, so its arrays
     # are of one layout (numba's 'A') whatever the block (one compiled kernel; a run of one
     # cavity has its own, 'C')

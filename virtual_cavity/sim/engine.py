@@ -52,10 +52,14 @@ def _recorded(bag_path: str, ts_s: float) -> np.ndarray:
 
     meta = Path(bag_path) / 'metadata.yaml'
     key = (str(bag_path), float(ts_s), meta.stat().st_mtime_ns if meta.is_file() else None)
-    if key not in _RECORDED:
+    # one lookup (a run and its open-loop twin build their plants in two threads: another
+    # thread may replace the entry between a test and a read)
+    rec = _RECORDED.get(key)
+    if rec is None:
+        rec = recorded_microphonics(bag_path, ts_s)
         _RECORDED.clear()
-        _RECORDED[key] = recorded_microphonics(bag_path, ts_s)
-    return _RECORDED[key].copy()
+        _RECORDED[key] = rec
+    return rec.copy()
 
 
 def make_objects(sc: Scenario):

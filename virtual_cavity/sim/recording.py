@@ -519,6 +519,31 @@ def write_series_bag(bag_dir, sc, ser: Series, status: str = 'completed', reason
     return Path(bag_dir)
 
 
+def write_trace_bag(bag_dir, microphonics_hz, ts_s: float, name: str = 'trace') -> Path:
+    """A measured detuning trace [Hz per sample, at ``ts_s`` s] as a recording that
+    ``microphonics.source: bag`` and a cryomodule's ``shared_bag_path`` /
+    ``microphonics_bag_paths`` replay: /cavity/probe (zeros: the rows) and
+    /cavity/detuning_parts (the trace as its microphonics part, Lorentz and piezo 0), its
+    provenance the sample time and ``name``.  The trace is replayed at the run's sample time,
+    which must be ``ts_s``: resample it first (a single cavity refuses a recording of another
+    sample time).  :func:`recorded_microphonics` reads the trace back bit for bit."""
+    trace = np.asarray(microphonics_hz, dtype=float)
+    if trace.ndim != 1 or len(trace) < 1 or not np.all(np.isfinite(trace)):
+        raise ValueError('microphonics_hz: one finite value per sample expected')
+    ser = Series.empty(len(trace), float(ts_s))
+    ser.data['t_s'][:] = np.arange(len(trace)) * float(ts_s)
+    ser.data['microphonics_hz'][:] = trace
+    prov = {'package': 'virtual_cavity', 'version': __version__, 'engine': 'trace',
+            'scenario': name, 'ts_s': repr(float(ts_s))}
+    sink = BagSink(bag_dir, None, 'trace', background=False, topics=(T.PROBE, T.DETUNING_PARTS),
+                   rate_divider=1, provenance_record=prov, ts_s=float(ts_s))
+    try:
+        sink.write_block(ser, 0)
+    finally:
+        sink.close('completed', '')
+    return Path(bag_dir)
+
+
 def recorded_microphonics(bag_path: str, ts_s: float) -> np.ndarray:
     """The microphonics part [Hz] of a recorded run, one value per sample (checks Ts): the
     disturbance that ``microphonics.source: bag`` replays."""
@@ -556,8 +581,9 @@ def _offsets(path, prov: dict, n: int):
     # local: a cryomodule's recording only (vcav report of one cavity loads no engine)
     from virtual_cavity.sim.cryomodule_shared import cavity_offsets
     try:
-        return cavity_offsets(prov[CRYOMODULE_KEY], int(prov[CRYOMODULE_CAVITY_KEY]), offset, n)
-    except (KeyError, ValueError) as e:
+        return cavity_offsets(prov[CRYOMODULE_KEY], int(prov[CRYOMODULE_CAVITY_KEY]), offset, n,
+                              read=recorded_microphonics)
+    except (KeyError, ValueError, BagError) as e:
         raise BagError(f'{path}: the cryomodule of its run_provenance: {e}') from None
 
 
