@@ -104,6 +104,21 @@ def test_each_cavitys_own_recording_is_its_single_cavity_replay_bit_for_bit(bags
     assert np.std(res.cavities[1].series.microphonics_hz) > 0.1     # cavity 1's model
 
 
+def test_the_vector_sum_topology_replays_both(bags):
+    """One LLRF loop on the vector sum (the settings that complete, test_cryomodule): the
+    shared recording in s, cavity 1's own recording as its microphonics."""
+    (pa, ta), (pb, tb) = bags['a'], bags['b']
+    cms = _load(n_cavities=3, topology='vector_sum', shared_source='bag', shared_bag_path=pa,
+                microphonics_bag_paths=['', pb, ''], **{
+                    'electrical.ql': 4.6e6, 'electrical.pretune_field_v': 0.0,
+                    'tuner_node.enable_s': 0.0, 'tuner_node.feedforward': 'none'})
+    res = run_cryomodule(cms, 0.02)
+    assert res.status == 'completed'
+    assert np.array_equal(res.shared_hz[1:], ta[1:2000])
+    assert np.array_equal(res.cavities[1].series.microphonics_hz, tb[:2000])
+    assert not np.array_equal(res.cavities[0].series.microphonics_hz, tb[:2000])
+
+
 def test_the_open_loop_correlation_with_a_replayed_shared_disturbance_follows_the_weights(
         tmp_path):
     """The issue's physics check (test_cryomodule's, the shared model replaced by a recording
