@@ -55,7 +55,7 @@ def test_three_cavities_replaying_recordings_bit_identical_to_inprocess(tmp_path
     cms = CM.load_cryomodule('cryomodule', {
         'cryomodule.n_cavities': 3, 'cryomodule.shared_source': 'bag',
         'cryomodule.shared_bag_path': sp, 'cryomodule.microphonics_bag_paths': ['', op, op]})
-    res, _pids = _run(cms, 0.01, tmp_path / 'run', 31, record=True)
+    res, _pids = _run(cms, 0.01, tmp_path / 'run', domain=31, record=True)
     ref = run_cryomodule(cms, 0.01)
     assert res.status == ref.status == 'completed'
     assert np.array_equal(res.shared_hz, ref.shared_hz)
@@ -83,7 +83,7 @@ def test_two_cavities_in_real_time_with_a_replayed_shared_disturbance(tmp_path):
     cms = CM.load_cryomodule('cryomodule_realtime', {
         'cryomodule.n_cavities': 2, 'cryomodule.shared_source': 'bag',
         'cryomodule.shared_bag_path': sp, 'cryomodule.microphonics_bag_paths': ['', op]})
-    res, pids = _run(cms, duration, tmp_path / 'run', 32, real_time=True)
+    res, pids = _run(cms, duration, tmp_path / 'run', domain=32, real_time=True)
     assert sorted(pids) == ['cav0_tuner_node', 'cav1_tuner_node', 'cryomodule']
     assert res.status in ('completed', 'degraded'), res.reason
     assert np.array_equal(res.shared_hz[1:], shared[1:n])
