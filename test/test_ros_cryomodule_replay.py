@@ -23,6 +23,7 @@ from virtual_cavity.orchestration.orchestrate import leftover_processes  # noqa:
 from virtual_cavity.sim import cryomodule as CM  # noqa: E402
 from virtual_cavity.sim.cryomodule_engine import run_cryomodule  # noqa: E402
 from virtual_cavity.sim.recording import series_from_bag, write_trace_bag  # noqa: E402
+from virtual_cavity.storage.bag import BagError  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
 
@@ -71,6 +72,10 @@ def test_three_cavities_replaying_recordings_bit_identical_to_inprocess(tmp_path
     for c in range(3):
         back = series_from_bag(tmp_path / 'run' / 'bag' / f'cav{c}')
         assert np.array_equal(back.detuning_hz, ref.cavities[c].series.detuning_hz), c
+    # the bag names the shared recording, it does not hold it: moved, the bag is refused
+    (tmp_path / 'shared').rename(tmp_path / 'moved')
+    with pytest.raises(BagError, match=f'shared_bag_path: no such bag: {sp}'):
+        series_from_bag(tmp_path / 'run' / 'bag' / 'cav0')
 
 
 def test_two_cavities_in_real_time_with_a_replayed_shared_disturbance(tmp_path):
