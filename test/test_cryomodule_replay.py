@@ -220,3 +220,32 @@ def test_vcav_run_cryomodule_replays_from_set_and_from_a_file(bags, tmp_path, ca
     assert err.startswith(f'vcav: error: /**.cryomodule.shared_bag_path {pa}: the recording has '
                           '3000 samples'), err
     assert not (tmp_path / 'short' / 'metrics.json').exists()
+
+
+def test_each_recording_is_read_once_per_process(bags, monkeypatch):
+    """The check before the run, the run and its open-loop twin share one read of each
+    recording (sim/engine.read_recorded); beyond the cache's bound the oldest is read again."""
+    from virtual_cavity.sim import engine
+    reads = []
+    real = engine.recorded_microphonics
+
+    def counted(path, ts_s):
+        reads.append(path)
+        return real(path, ts_s)
+    monkeypatch.setattr(engine, 'recorded_microphonics', counted)
+    monkeypatch.setattr(engine, '_RECORDED', engine.OrderedDict())
+    (pa, _ta), (pb, _tb) = bags['a'], bags['b']
+    cms = _load(n_cavities=3, shared_source='bag', shared_bag_path=pa,
+                microphonics_bag_paths=[pb, pb, ''])
+    check_recordings(cms, 1000)
+    res = run_cryomodule(cms, 0.01)
+    twin = run_cryomodule(open_loop_cryomodule(cms), 0.01)
+    assert res.status == twin.status == 'completed'
+    assert sorted(reads) == sorted([pa, pb])
+    # a bound below two recordings (3000 samples each): reading b drops a, read again after
+    monkeypatch.setattr(engine, 'RECORDED_CACHE_SAMPLES', 4000)
+    engine._RECORDED.clear()
+    del reads[:]
+    for path in (pa, pa, pb, pb, pa):
+        engine.read_recorded(path, TS)
+    assert reads == [pa, pb, pa] and [k[0] for k in engine._RECORDED] == [pa]

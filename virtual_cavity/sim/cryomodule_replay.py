@@ -2,7 +2,9 @@
 (``cryomodule.shared_source: bag``, ``shared_bag_path``) and each cavity's own microphonics
 from one (``cryomodule.microphonics_bag_paths``), read and refused as a single cavity's
 ``microphonics.source: bag`` is (:func:`virtual_cavity.sim.recording.recorded_microphonics`:
-the microphonics part of a recorded run at the run's sample time), the key and the file named.
+the microphonics part of a recorded run at the run's sample time), the key and the file named;
+each read once per process (:func:`virtual_cavity.sim.engine.read_recorded`: the check before
+a run, the run and its open-loop twin share it).
 
 A module of its own: the recording reader imports
 :mod:`virtual_cavity.sim.cryomodule_shared` (a cavity's bag recomputes the shared disturbance),
@@ -15,7 +17,7 @@ import numpy as np
 from virtual_cavity.model.microphonics import DisturbanceExhausted
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.sim.cryomodule_shared import SharedInjection
-from virtual_cavity.sim.recording import recorded_microphonics
+from virtual_cavity.sim.engine import read_recorded
 from virtual_cavity.storage.bag import BagError
 
 #: the key of the shared disturbance's recording
@@ -28,7 +30,7 @@ def read_recording(key: str, path: str, ts_s: float, n: int | None = None) -> np
     or was recorded at another sample time than ``ts_s`` [s], DisturbanceExhausted when it has
     fewer than ``n`` samples (the run's); the message starts with the key and the file."""
     try:
-        rec = recorded_microphonics(path, ts_s)
+        rec = read_recorded(path, ts_s)
     except (BagError, OSError) as e:
         raise BagError(f'{key} {path}: {e}') from None
     if n is not None and len(rec) < n:

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -38,27 +40,35 @@ def make_plant(sc: Scenario) -> Plant:
     p = sc.plant
     recorded = None
     if p.microphonics.enabled and p.microphonics.source == 'bag':
-        recorded = _recorded(p.microphonics.bag_path, p.ts_s)
+        recorded = read_recorded(p.microphonics.bag_path, p.ts_s)
     return Plant(p, seed=sc.run.seed, recorded_microphonics=recorded)
 
 
-#: the last replayed disturbance read: (bag path, Ts, the bag's metadata mtime) -> samples
-_RECORDED: dict[tuple, np.ndarray] = {}
+#: the replayed disturbances read: (bag path, Ts, the bag's metadata mtime) -> samples, the
+#: least recently used dropped beyond RECORDED_CACHE_SAMPLES (the newest always kept)
+_RECORDED: OrderedDict[tuple, np.ndarray] = OrderedDict()
+#: the samples the cache holds at most (2**24: 134 MB; a cryomodule of 8 cavities replaying a
+#: recording each and a shared one for 10 s holds 9e6)
+RECORDED_CACHE_SAMPLES = 2 ** 24
+_RECORDED_LOCK = threading.Lock()
 
 
-def _recorded(bag_path: str, ts_s: float) -> np.ndarray:
-    """recorded_microphonics, read once per bag (a sweep replays one bag in every point; the
-    bag's metadata.yaml changing re-reads it); a copy for every plant."""
-
+def read_recorded(bag_path: str, ts_s: float) -> np.ndarray:
+    """recorded_microphonics, read once per bag (a sweep replays one bag in every point; a
+    cryomodule checks its recordings before the run, then the run and its open-loop twin read
+    them in two threads; the bag's metadata.yaml changing re-reads it); a copy for every
+    plant.  Under a lock: the twin's thread waits for the run's read instead of reading too."""
     meta = Path(bag_path) / 'metadata.yaml'
     key = (str(bag_path), float(ts_s), meta.stat().st_mtime_ns if meta.is_file() else None)
-    # one lookup (a run and its open-loop twin build their plants in two threads: another
-    # thread may replace the entry between a test and a read)
-    rec = _RECORDED.get(key)
-    if rec is None:
-        rec = recorded_microphonics(bag_path, ts_s)
-        _RECORDED.clear()
-        _RECORDED[key] = rec
+    with _RECORDED_LOCK:
+        rec = _RECORDED.get(key)
+        if rec is None:
+            rec = recorded_microphonics(bag_path, ts_s)
+            _RECORDED[key] = rec
+            while (len(_RECORDED) > 1
+                   and sum(len(a) for a in _RECORDED.values()) > RECORDED_CACHE_SAMPLES):
+                _RECORDED.popitem(last=False)
+        _RECORDED.move_to_end(key)
     return rec.copy()
 
 

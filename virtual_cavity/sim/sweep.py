@@ -681,7 +681,7 @@ def _preload(raw, src) -> None:
 
     plant = single(_base(raw, src)).plant
     if plant.microphonics.enabled and plant.microphonics.source == 'bag':
-        engine._recorded(plant.microphonics.bag_path, plant.ts_s)
+        engine.read_recorded(plant.microphonics.bag_path, plant.ts_s)
 
 
 def _results_dask(raw, src, todo, workers, scheduler) -> Iterable[dict]:
