@@ -5,8 +5,9 @@ bag reads back with the replayed shared part in its true detuning.  And the same
 real time (the shared disturbance in each plant at its weight, a cavity's own recording as its
 microphonics).
 
-The module's own ROS_DOMAIN_IDs (31: lockstep, 32: real time), discovery on LOCALHOST, every
-wait bounded (run_timeout_s), every process stopped by pid and checked gone.
+The module's own ROS_DOMAIN_IDs (31: lockstep, 32: real time, 33: the vector-sum lockstep),
+discovery on LOCALHOST, every wait bounded (run_timeout_s), every process stopped by pid and
+checked gone.
 """
 import numpy as np
 import pytest
@@ -76,6 +77,30 @@ def test_three_cavities_replaying_recordings_bit_identical_to_inprocess(tmp_path
     (tmp_path / 'shared').rename(tmp_path / 'moved')
     with pytest.raises(BagError, match=f'shared_bag_path: no such bag: {sp}'):
         series_from_bag(tmp_path / 'run' / 'bag' / 'cav0')
+
+
+def test_the_vector_sum_topology_replaying_recordings_bit_identical_to_inprocess(tmp_path):
+    """One LLRF loop on the vector sum (its lane in the cryomodule node; the settings that
+    complete, test_ros_cryomodule_vector_sum's): the recordings enter the cavities' plants as
+    in per_cavity, the vector sum and its drive the in-process bits."""
+    shared, own = _trace(1500, 5), _trace(1500, 6, hz=40.0, rms=1.0)
+    sp = str(write_trace_bag(tmp_path / 'shared', shared, TS))
+    op = str(write_trace_bag(tmp_path / 'own', own, TS))
+    cms = CM.load_cryomodule('cryomodule', {
+        'cryomodule.n_cavities': 3, 'cryomodule.topology': 'vector_sum',
+        'cryomodule.shared_source': 'bag', 'cryomodule.shared_bag_path': sp,
+        'cryomodule.microphonics_bag_paths': ['', op, ''], 'electrical.ql': 4.6e6,
+        'electrical.pretune_field_v': 0.0, 'tuner_node.enable_s': 0.0,
+        'tuner_node.feedforward': 'none'})
+    res, _pids = _run(cms, 0.01, tmp_path / 'run', domain=33)
+    ref = run_cryomodule(cms, 0.01)
+    assert res.status == ref.status == 'completed'
+    assert np.array_equal(res.cavities[1].series.microphonics_hz, own[:1000])
+    for c in range(3):
+        a, b = res.cavities[c].series, ref.cavities[c].series
+        assert [f for f in b.data if not np.array_equal(a.data[f], b.data[f])] == [], c
+    for key in ('probe', 'probe_measured', 'drive'):
+        assert np.array_equal(res.vector_sum[key], ref.vector_sum[key]), key
 
 
 def test_two_cavities_in_real_time_with_a_replayed_shared_disturbance(tmp_path):
