@@ -203,11 +203,8 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
 
 
 @pytest.mark.parametrize('options,why', [
-    (['--engine', 'distributed', '--set', 'cryomodule.topology=vector_sum'],
-     'the vector_sum topology writes no bag yet'),
     (['--real-time', '--no-bag', '--set', 'cryomodule.topology=vector_sum'],
      'the vector_sum loop runs in lockstep only'),
-    (['--engine', 'inprocess'], 'an in-process cryomodule run writes no bag'),
     (['--engine', 'inprocess', '--no-bag', '--external', 'cav1.tuner'],
      'the controllers of a distributed run'),
     (['--no-bag', '--external', 'cav8.tuner'], 'N from 0 to 7'),
@@ -225,7 +222,7 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
      'is too long a PV prefix: ' + 'V' * 39 + 'CAV0:CAV:DETUNING:TRUE has 61 characters'),
     (['--engine', 'distributed', '--no-bag', '--record-extra', '/x'], 'a single-cavity option'),
     (['--engine', 'inprocess', '--no-bag', '--set', 'microphonics.source=bag', '--set',
-      f'microphonics.bag_path={HERE}'], 'a single-cavity feature'),        # a directory
+      f'microphonics.bag_path={HERE}'], 'cryomodule.microphonics_bag_paths (one per cavity)'),
 ])
 def test_vcav_run_cryomodule_refuses_what_it_cannot_do_with_the_reason(tmp_path, capsys, options,
                                                                         why):
