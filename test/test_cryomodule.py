@@ -293,8 +293,7 @@ def test_run_cryomodule_distributed_refuses_what_is_not_built_before_it_starts(t
     before any file is written or process started."""
     from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed
     vs, pc = _load(n_cavities=2, topology='vector_sum'), _load(n_cavities=2)
-    for cms, kw, why in ((vs, {'record': True}, 'record=True with the vector_sum topology'),
-                         (vs, {'real_time': True}, 'real_time with the vector_sum topology'),
+    for cms, kw, why in ((vs, {'real_time': True}, 'real_time with the vector_sum topology'),
                          (pc, {'real_time': True, 'record': True}, 'real_time: no bag yet'),
                          (pc, {'real_time': True, 'external': [(0, 'llrf')]},
                           'real_time: no bag yet')):

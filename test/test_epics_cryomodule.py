@@ -1,12 +1,16 @@
 """A cryomodule's EPICS face: one epics_node (one IOC) beside the cryomodule over ROS 2, every
 cavity's PVs under ``<prefix>CAV<i>:``, the module's under the prefix, read and written by
-pyepics (Channel Access) and p4p (PV Access) as test/test_epics.py does for one cavity.
+pyepics (Channel Access, in a process of its own) and p4p (PV Access) as test/test_epics.py
+does for one cavity.
 
 The clients find the IOC through the test's own ports on 127.0.0.1, every automatic address
 list off.  ROS_DOMAIN_ID 24 (per_cavity in lockstep), 25 (vector_sum), 26 (real time),
 discovery on LOCALHOST; every process is stopped by pid and none may be left.
 """
+import json
 import os
+import subprocess
+import sys
 import threading
 import time
 
@@ -40,15 +44,85 @@ VECTOR_SUM = {'cryomodule.topology': 'vector_sum', 'electrical.ql': 4.6e6,
               'tuner_node.feedforward': 'none'}
 
 
+#: the CA client, a process of its own: libca reads the environment once per process, when its
+#: context is made, so a pyepics of the test process would keep the ports of whichever EPICS
+#: test module ran first in it (test_epics.py's).  One request a line on stdin (JSON: [op,
+#: name, value, as_string]), one answer a line on stdout (JSON: [ok, value or the error]).
+CA_CLIENT = r"""
+import json, sys
+import epics
+for line in sys.stdin:
+    op, name, value, as_string = json.loads(line)
+    try:
+        if op == 'get':
+            out = epics.caget(name, timeout=2.0, as_string=as_string)
+        elif op == 'put':
+            out = epics.caput(name, value, wait=True, timeout=10)
+        else:
+            out = epics.PV(name).wait_for_connection(value)
+        print(json.dumps([True, out]), flush=True)
+    except Exception as e:  # noqa: BLE001 - sent to the test
+        print(json.dumps([False, f'{type(e).__name__}: {e}']), flush=True)
+"""
+
+
+class CaClient:
+    """pyepics in a process of its own (:data:`CA_CLIENT`): :meth:`caget`, :meth:`caput`,
+    :meth:`connects`."""
+
+    def __init__(self):
+        self.p = subprocess.Popen([sys.executable, '-c', CA_CLIENT], env={**os.environ,
+                                                                         **CLIENT_ENV},
+                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                  stderr=subprocess.DEVNULL, text=True)
+
+    def _ask(self, op, name, value=None, as_string=False):
+        self.p.stdin.write(json.dumps([op, name, value, as_string]) + '\n')
+        self.p.stdin.flush()
+        while True:
+            line = self.p.stdout.readline()
+            if not line:
+                raise AssertionError('the CA client process ended')
+            if line.startswith('['):      # (pyepics prints its warnings to stdout too)
+                ok, out = json.loads(line)
+                assert ok, out
+                return out
+
+    def caget(self, name, as_string=False):
+        """The value of ``name`` (None when it does not connect within 2 s)."""
+        return self._ask('get', name, as_string=as_string)
+
+    def caput(self, name, value):
+        """``caput(name, value, wait=True)``: 1 when done."""
+        return self._ask('put', name, value)
+
+    def connects(self, name, timeout_s: float) -> bool:
+        """Whether a channel of ``name`` connects within ``timeout_s``."""
+        return self._ask('connect', name, timeout_s)
+
+    def close(self):
+        self.p.stdin.close()
+        self.p.wait(10)
+
+
 @pytest.fixture(scope='module')
 def clients():
-    """(pyepics module, p4p Context) with the test's client environment."""
-    os.environ.update(CLIENT_ENV)
-    import epics
+    """(the CA client, a p4p Context) with the test's client environment."""
     from p4p.client.thread import Context
+    old = {k: os.environ.get(k) for k in CLIENT_ENV}
+    os.environ.update(CLIENT_ENV)
     ctx = Context('pva', nt=False)
-    yield epics, ctx
-    ctx.close()
+    ca = CaClient()
+    try:
+        yield ca, ctx
+    finally:
+        ca.close()
+        ctx.close()
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def wait_until(what, pred, timeout_s: float, every_s: float = 0.1):
@@ -102,15 +176,15 @@ def test_each_cavity_under_its_prefix_a_set_point_reaches_that_cavity_only(clien
     th, result = run_in_thread(cms, 0.5, tmp_path, pids, domain=24, epics={'prefix': pre, **SERVER})
     try:
         for i in range(3):
-            wait_until(lambda i=i: epics.caget(f'{pre}CAV{i}:CAV:AMPL', timeout=1.0),
+            wait_until(lambda i=i: epics.caget(f'{pre}CAV{i}:CAV:AMPL'),
                        lambda v: abs(v - 9.0) < 0.09, 180)
         assert epics.caget(pre + 'N_CAVITIES') == 3
         assert epics.caget(pre + 'RUN:STATUS', as_string=True) == 'running'
         assert epics.caget(pre + 'TOPOLOGY', as_string=True) == 'per_cavity'
         kp = [epics.caget(f'{pre}CAV{i}:TUNE:KP') for i in range(3)]
-        assert epics.caput(pre + 'CAV2:LLRF:AMPL_SP', 8.5, wait=True, timeout=10) == 1
+        assert epics.caput(pre + 'CAV2:LLRF:AMPL_SP', 8.5) == 1
         assert 'accepted' in epics.caget(pre + 'CAV2:LLRF:AMPL_SP:MSG', as_string=True)
-        wait_until(lambda: epics.caget(pre + 'CAV2:CAV:AMPL', timeout=1.0),
+        wait_until(lambda: epics.caget(pre + 'CAV2:CAV:AMPL'),
                    lambda v: abs(v - 8.5) < 0.085, 60)
         assert abs(ctx.get(pre + 'CAV2:CAV:AMPL', timeout=5.0)['value'] - 8.5) < 0.085
         for i in (0, 1):
@@ -143,17 +217,17 @@ def test_vector_sum_amplitude_and_its_set_point(clients, tmp_path):
     pids = {}
     th, result = run_in_thread(cms, 0.4, tmp_path, pids, domain=25, epics={'prefix': pre, **SERVER})
     try:
-        wait_until(lambda: epics.caget(pre + 'VSUM:AMPL', timeout=1.0),
+        wait_until(lambda: epics.caget(pre + 'VSUM:AMPL'),
                    lambda v: abs(v - 9.0) < 0.045, 180)
         assert epics.caget(pre + 'TOPOLOGY', as_string=True) == 'vector_sum'
-        assert epics.caput(pre + 'VSUM:AMPL_SP', 8.5, wait=True, timeout=10) == 1
-        wait_until(lambda: epics.caget(pre + 'VSUM:AMPL', timeout=1.0),
+        assert epics.caput(pre + 'VSUM:AMPL_SP', 8.5) == 1
+        wait_until(lambda: epics.caget(pre + 'VSUM:AMPL'),
                    lambda v: abs(v - 8.5) < 0.0425, 60)
         event = epics.caget(pre + 'VSUM:EVENT', as_string=True)
         assert 'setpoint_v = 8500000.0' in event, event
         wait_until(lambda: epics.caget(pre + 'CAV1:LLRF:EVENT', as_string=True),
                    lambda v: v == event, 10)
-        assert not epics.PV(pre + 'CAV0:LLRF:AMPL_SP').wait_for_connection(2.0)
+        assert not epics.connects(pre + 'CAV0:LLRF:AMPL_SP', 2.0)
         assert th.is_alive(), 'the run ended before the writes were done: lengthen it'
     finally:
         res = _finish(th, result, pids)
@@ -173,10 +247,10 @@ def test_real_time_a_cavitys_rf_set_point_is_live_and_its_own(clients, tmp_path)
     th, result = run_in_thread(cms, 6.0, tmp_path, pids, domain=26, real_time=True,
                                epics={'prefix': pre, **SERVER})
     try:
-        wait_until(lambda: epics.caget(pre + 'CAV1:CAV:AMPL', timeout=1.0),
+        wait_until(lambda: epics.caget(pre + 'CAV1:CAV:AMPL'),
                    lambda v: abs(v - 9.0) < 0.09, 120)
-        assert epics.caput(pre + 'CAV1:LLRF:AMPL_SP', 8.5, wait=True, timeout=10) == 1
-        wait_until(lambda: epics.caget(pre + 'CAV1:CAV:AMPL', timeout=1.0),
+        assert epics.caput(pre + 'CAV1:LLRF:AMPL_SP', 8.5) == 1
+        wait_until(lambda: epics.caget(pre + 'CAV1:CAV:AMPL'),
                    lambda v: abs(v - 8.5) < 0.085, 10)
         wait_until(lambda: epics.caget(pre + 'CAV1:LLRF:EVENT', as_string=True),
                    lambda v: 'setpoint_v = 8500000.0' in v, 10)

@@ -65,14 +65,17 @@ def write_epics_file(run_dir: Path, module_ns: str, epics: Mapping, real_time: b
                           {f'{module_ns}/epics_node': {'ros__parameters': prm}})
 
 
-def _start_epics(params_file: Path, logs: Path, module_ns: str, python: str, penv, procs,
-                 say) -> None:
-    """The epics_node (its file ``params_file``, :func:`write_epics_file`), waited for until
-    its IOC is up (at most ``EPICS_WAIT_S``): the run's processes start after it, so that its
-    start-up is not taken from the run and the PVs exist from the first step."""
+def _start_epics(epics: Mapping | None, run_dir: Path, module_ns: str, real_time: bool,
+                 node_params: Mapping | None, python: str, penv, procs, say) -> None:
+    """The epics_node of ``epics`` (nothing when None; its file :func:`write_epics_file`),
+    waited for until its IOC is up (at most ``EPICS_WAIT_S``): the run's processes start after
+    it, so that its start-up is not taken from the run and the PVs exist from the first step."""
+    if epics is None:
+        return
+    params_file = write_epics_file(run_dir, module_ns, epics, real_time, node_params)
     cmd = [python, '-m', MODULES['epics'], '--ros-args', '-r', f'__ns:={module_ns}',
            '--params-file', str(params_file)]
-    procs['epics'] = p = _Proc('epics_node', cmd, penv, logs / 'epics_node.log')
+    procs['epics'] = p = _Proc('epics_node', cmd, penv, run_dir / 'logs' / 'epics_node.log')
     if not _wait_for_file(params_file.with_name(EPICS_READY), p, EPICS_WAIT_S):
         say(f"the epics_node's IOC is not up after {EPICS_WAIT_S:g} s (or it exited): the run "
             f'starts (its log: {p.log_path})')
@@ -227,9 +230,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     say(note)
     procs: dict[str, _Proc] = {}
     try:
-        if epics is not None:
-            _start_epics(write_epics_file(run_dir, module_ns, epics, real_time, node_params),
-                         logs, module_ns, python, penv, procs, say)
+        _start_epics(epics, run_dir, module_ns, real_time, node_params, python, penv, procs, say)
         _start(run_dir, logs, nss, module_ns, python, penv, procs,
                set(external) | ({(i, 'llrf') for i in range(cms.n)} if real_time else set()),
                cms.cm.topology == 'vector_sum')
