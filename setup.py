@@ -82,6 +82,7 @@ setup(
             'player_node = virtual_cavity.ros.player_node:main',
             'epics_node = virtual_cavity.ros.epics_node:main',
             'cryomodule_node = virtual_cavity.ros.cryomodule_node:main',
+            'cryomodule_controllers = virtual_cavity.ros.cryomodule_controllers:main',
         ],
     },
 )

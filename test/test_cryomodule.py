@@ -214,6 +214,8 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
     (['--no-bag', '--external', 'llrf'], 'cavN.tuner or cavN.llrf'),
     (['--no-bag', '--external', 'vector_sum.llrf'], 'cavN.tuner or cavN.llrf'),
     (['--real-time', '--no-bag', '--external', 'cav0.llrf'], 'no --external cavN.llrf'),
+    (['--engine', 'inprocess', '--no-bag', '--controllers', 'one_node'],
+     'the controllers of a run over ROS 2'),
     (['--real-time'], 'records no bag yet: give --no-bag'),
     (['--real-time', '--no-bag', '--engine', 'inprocess'], 'no --engine inprocess'),
     (['--engine', 'inprocess', '--no-bag', '--set', 'cryomodule.topology=ring'], 'not allowed'),
@@ -282,3 +284,7 @@ def test_a_single_cavity_run_refuses_a_cryomodule_role(capsys):
     assert main(['run', '1', '--engine', 'distributed', '--external', 'cav1.llrf',
                  '--duration', '0.001']) == 2
     assert "--external cav1.llrf: a cavity's controller is llrf or tuner" in capsys.readouterr().err
+    assert main(['run', '1', '--engine', 'distributed', '--controllers', 'one_node',
+                 '--duration', '0.001']) == 2
+    assert "--controllers one_node: the controllers of a cryomodule's cavities in one process" \
+        in capsys.readouterr().err

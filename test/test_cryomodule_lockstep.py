@@ -2,14 +2,16 @@
 topics.py), the cavity files, and the shared disturbance injected step by step (the cavity
 node's per-step functions) against the compiled block of the in-process cryomodule."""
 import numpy as np
+import pytest
 import yaml
 
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.sim.cryomodule_engine import run_cryomodule
 from virtual_cavity.sim.cryomodule_lockstep import (VectorSumLoop, cavity_file,
-                                                    vector_sum_namespace, vector_sum_scenario,
-                                                    write_cavity_file, write_vector_sum_file)
+                                                    served_controllers, vector_sum_namespace,
+                                                    vector_sum_scenario, write_cavity_file,
+                                                    write_vector_sum_file)
 from virtual_cavity.sim.cryomodule_shared import SharedInjection, cavity_offsets
 from virtual_cavity.sim.engine import make_objects
 
@@ -178,3 +180,37 @@ def test_cavity_offsets_are_the_injected_offsets(tmp_path):
         want.append(plant.offset_hz)
     got = cavity_offsets(text, 2, offset0, n)
     assert np.array_equal(got, np.array(want)) and np.any(got != offset0)
+
+
+def _files(cms, d, **plan):
+    """``d`` with the run's files of ``cms`` (orchestration.cryomodule.plan_files)."""
+    from virtual_cavity.orchestration.cryomodule import plan_files
+    plan_files(cms, d, '/cm1', reply_timeout_s=1.0, discovery_timeout_s=1.0, **plan)
+    return d
+
+
+def test_served_controllers_are_what_each_time_master_awaits(tmp_path):
+    """The one node's controllers are read from the run's files (each time master's
+    ``controllers``): both roles per cavity in lockstep, the tuners only in real time, the
+    vector-sum LLRF and the cavities' tuners in the vector_sum topology; the external ones
+    left out, an unknown one refused with the module's controllers."""
+    cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 2})
+    d = _files(cms, tmp_path / 'lockstep')
+    got = served_controllers(d, 2)
+    assert [s.label for s in got] == ['cav0.llrf', 'cav0.tuner', 'cav1.llrf', 'cav1.tuner']
+    assert [(s.role, s.ns, s.path.name) for s in got[2:]] == [
+        ('llrf', '/cm1/cav1', 'cav1.yaml'), ('tuner', '/cm1/cav1', 'cav1.yaml')]
+    assert [s.label for s in served_controllers(d, 2, external=['cav1.tuner'])] == [
+        'cav0.llrf', 'cav0.tuner', 'cav1.llrf']
+    with pytest.raises(ValueError, match="external 'cav2.tuner': not a controller of this "
+                       r'cryomodule \(its controllers: cav0.llrf, cav0.tuner, cav1.llrf'):
+        served_controllers(d, 2, external=['cav2.tuner'])
+    d = _files(CM.load_cryomodule('cryomodule_realtime', {'cryomodule.n_cavities': 2}),
+                tmp_path / 'rt', real_time=True)
+    assert [s.label for s in served_controllers(d, 2)] == ['cav0.tuner', 'cav1.tuner']
+    vs = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 2,
+                                           'cryomodule.topology': 'vector_sum'})
+    d = _files(vs, tmp_path / 'vs')
+    got = served_controllers(d, 2, vector_sum=True)
+    assert [s.label for s in got] == ['vector_sum.llrf', 'cav0.tuner', 'cav1.tuner']
+    assert (got[0].ns, got[0].path.name) == ('/cm1/vector_sum', 'vector_sum.yaml')

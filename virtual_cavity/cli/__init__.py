@@ -92,6 +92,11 @@ def _parser() -> argparse.ArgumentParser:
                    'cryomodule: cavN.llrf, cavN.tuner, vector_sum.llrf) and wait for an '
                    'external node that speaks the topic contract (docs/distributed.md, '
                    'docs/cryomodule.md); repeatable')
+    r.add_argument('--controllers', choices=('per_cavity', 'one_node'), default='per_cavity',
+                   help='a cryomodule over ROS 2: per_cavity (default): an llrf_node and a '
+                   'tuner_node process per cavity in its namespace; one_node: one process '
+                   '(cryomodule_controllers) serving them all on the same topics, with the '
+                   'same answers (docs/cryomodule.md "One node serving all")')
     r.add_argument('--domain', type=int, default=None, metavar='N',
                    help='distributed engine: ROS_DOMAIN_ID of the run (default: the environment\'s; '
                    'without one, an own domain id with localhost discovery, printed)')

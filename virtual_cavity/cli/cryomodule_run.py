@@ -50,6 +50,9 @@ def refused_options(args) -> str:
         return str(e)
     if external and args.engine != 'distributed':
         return '--external: the controllers of a distributed run (no --engine inprocess)'
+    if args.controllers != 'per_cavity' and args.engine != 'distributed':
+        return ('--controllers: the controllers of a run over ROS 2 (no --engine inprocess, '
+                'whose controllers are objects in its loop)')
     if args.real_time and any(role == 'llrf' for _i, role in external):
         return ('--real-time: the RF loops run in the cryomodule node (no --external '
                 'cavN.llrf)')
@@ -116,7 +119,8 @@ def cmd_run_cryomodule(args) -> int:
         return exit_code('failed')
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     doc = outputs(cms, res, ol, out, wall, cpu, figures=not args.no_figures,
-                  external=tuple(args.external))
+                  external=tuple(args.external),
+                  controllers=args.controllers if args.engine == 'distributed' else None)
     print(summary(doc, startup_s))
     if res.status == 'interrupted':
         return EXIT_INTERRUPTED
@@ -151,6 +155,7 @@ def _main_run(args, out: Path):
         return run_cryomodule_distributed(
             cms, None, out, domain_id=args.domain, reply_timeout_s=args.reply_timeout,
             stop=stop, record=not args.no_bag, real_time=args.real_time,
+            controllers=args.controllers,
             external=external_roles(args.external, cms.n, cms.cm.topology == 'vector_sum'),
             log=None if args.quiet else lambda s: print(f'vcav: {s}', file=sys.stderr))
     return main
@@ -182,9 +187,11 @@ def _run_with_twin(cms, run_cryomodule, twin_of, progress: bool, main=None, afte
 
 
 def outputs(cms, res, ol, out: Path, wall_s: float, cpu_s: float, figures: bool = True,
-            external: tuple = ()) -> dict:
+            external: tuple = (), controllers: str | None = None) -> dict:
     """metrics.json, series.npz and the figures of a cryomodule run; returns the document.
-    ``external``: the ``--external`` controllers of the run (named in the document).
+    ``external``: the ``--external`` controllers of the run (named in the document);
+    ``controllers``: how a run over ROS 2 ran them (``per_cavity`` / ``one_node``; None:
+    in-process, not named).
 
     The metrics and the figures are the cryomodule analysis's
     (:func:`virtual_cavity.analysis.cryomodule.compute`, ``judged``, ``run_figures``), the
@@ -215,7 +222,7 @@ def outputs(cms, res, ol, out: Path, wall_s: float, cpu_s: float, figures: bool 
            'topology': cms.cm.topology, 'status': m['status'], 'reason': m['reason'],
            'stopped_at_s': res.stopped_at_s, 'seed': cms.base.run.seed,
            'ts_s': cms.base.plant.ts_s, 'duration_s': dur, 'wall_time_s': wall_s,
-           'cpu_time_s': cpu_s, 'external': list(external),
+           'cpu_time_s': cpu_s, 'external': list(external), 'controllers': controllers,
            'simulated_s_per_wall_s': dur / wall_s if wall_s > 0 else None,
            'bag': _bags(out) if res.engine == 'distributed' else None, 'shared_weights': res.weights.tolist(),
            'shared_rms_hz': float(np.sqrt(np.mean(res.shared_hz ** 2))) if len(res.shared_hz)

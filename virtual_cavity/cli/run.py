@@ -205,6 +205,9 @@ def _bad_options(args) -> str:
     if wrong:
         return (f'--external {wrong[0]}: a cavity\'s controller is llrf or tuner (cavN.llrf, '
                 'cavN.tuner and vector_sum.llrf name those of a cryomodule)')
+    if getattr(args, 'controllers', 'per_cavity') != 'per_cavity':
+        return ('--controllers one_node: the controllers of a cryomodule\'s cavities in one '
+                'process (vcav run cryomodule); a single cavity has one of each')
     bad_topics = [t for t in args.record_extra if not t.startswith('/') or t in T.TYPES]
     if args.record_extra and (args.engine != 'distributed' or args.no_bag or bad_topics):
         return ('--record-extra TOPIC...: records topics of other nodes into the bag '

@@ -35,13 +35,19 @@ from virtual_cavity.sim.recording import CRYOMODULE_CAVITY_KEY, CRYOMODULE_KEY, 
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_FILE, VECTOR_SUM_NS,
                                                     VECTOR_SUM_SERIES, assemble, cavity_file,
+                                                    controller_label,
                                                     namespaces, vector_sum_namespace,
                                                     write_cavity_file, write_vector_sum_file)
 from virtual_cavity.sim.cryomodule_shared import SharedInjection
 
 #: the python module of each process
 MODULES = {'llrf': 'llrf_controller.node', 'tuner': 'tuner_controller.node',
-           'cryomodule': 'virtual_cavity.ros.cryomodule_node'}
+           'cryomodule': 'virtual_cavity.ros.cryomodule_node',
+           'controllers': 'virtual_cavity.ros.cryomodule_controllers'}
+#: how the controllers run (``controllers=``, ``vcav run --controllers``): a process per
+#: controller in its cavity's namespace, or one process serving them all
+#: (``cryomodule_controllers``, docs/cryomodule.md "One node serving all")
+CONTROLLER_MODES = ('per_cavity', 'one_node')
 
 
 def plan_files(cms: CM.CryomoduleScenario, run_dir: Path, module_ns: str, *,
@@ -109,7 +115,8 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
                                stop: Callable[[], bool] | None = None,
                                external: Iterable[tuple[int, str]] = (),
                                record: bool = False, real_time: bool = False,
-                               node_params: Mapping | None = None):
+                               node_params: Mapping | None = None,
+                               controllers: str = 'per_cavity'):
     """Run ``cms`` (either topology) over ROS 2 in lockstep; returns the
     :class:`~virtual_cavity.sim.cryomodule_engine.CryomoduleResult` (``engine`` 'distributed'),
     bit-identical to :func:`virtual_cavity.sim.cryomodule_engine.run_cryomodule` of the same
@@ -134,24 +141,21 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     The vector_sum topology: one ``llrf_node`` in ``<module_ns>/vector_sum`` (``external``
     (-1, 'llrf') leaves it to yours), fed the vector sum; the cavities' tuners as above.
 
+    ``controllers``: 'per_cavity' (a process per controller, as above) or 'one_node': one
+    process, ``cryomodule_controllers``, serving every controller but the ``external`` ones on
+    the same topics and services, with the same parameters and answers (docs/cryomodule.md "One
+    node serving all").
+
     Raises
     ------
     ValueError
         ``record`` or ``real_time`` with the vector_sum topology (not built:
-        docs/cryomodule.md "Not yet"); ``real_time`` with ``record`` or an external llrf.
+        docs/cryomodule.md "Not yet"); ``real_time`` with ``record`` or an external llrf;
+        ``controllers`` not one of :data:`CONTROLLER_MODES`.
     DistributedRunError
         A process died or the run did not end; the message names it and shows its log's end.
     """
-    if record and cms.cm.topology == 'vector_sum':
-        raise ValueError('record=True with the vector_sum topology: not built (a cavity node '
-                         "records the answers of its own controllers, and a cavity's drive "
-                         'comes from the vector-sum lane: its bag would lack the drive)')
-    if real_time and (record or any(role == 'llrf' for _c, role in external)):
-        raise ValueError('real_time: no bag yet, and the RF loops run in the cryomodule node '
-                         '(no external llrf)')
-    if real_time and cms.cm.topology == 'vector_sum':
-        raise ValueError("real_time with the vector_sum topology: not built (the real-time "
-                         'loop runs one RF loop per cavity; docs/cryomodule.md "Not yet")')
+    _refuse(cms, record, real_time, external, controllers)
     say = log or (lambda s: None)
     if duration_s is not None:
         cms = CM.CryomoduleScenario(dataclasses.replace(
@@ -175,14 +179,19 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     say(note)
     procs: dict[str, _Proc] = {}
     try:
-        _start(run_dir, logs, nss, module_ns, python, penv, procs,
-               set(external) | ({(i, 'llrf') for i in range(cms.n)} if real_time else set()),
-               cms.cm.topology == 'vector_sum')
+        if controllers == 'one_node':
+            _start_one_node(run_dir, logs, module_ns, python, penv, procs, external)
+        else:
+            _start(run_dir, logs, nss, module_ns, python, penv, procs,
+                   set(external) | ({(i, 'llrf') for i in range(cms.n)} if real_time
+                                    else set()),
+                   cms.cm.topology == 'vector_sum')
         if on_started is not None:
             on_started({name: p.pid for name, p in procs.items()})
         say(f'started {len(procs)} processes: cryomodule_node and the controllers of '
-            f'{nss[0]} .. {nss[-1]}' + (f'; waiting for {len(set(external))} of your own'
-                                        if external else ''))
+            f'{nss[0]} .. {nss[-1]}' + (' (one process)' if controllers == 'one_node' else '')
+            + (f'; waiting for {len(set(external))} of your own'
+               if external else ''))
         rc, failure = _wait(procs, time.monotonic() + run_timeout_s, run_timeout_s, stop)
     finally:
         codes = stop_processes(procs, grace_s)
@@ -212,6 +221,22 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     return assemble(cms, cavities, SharedInjection(cms, len(cavities[0].series)),
                     vs_arrays=_vector_sum_arrays(cms, run_dir))
 
+
+def _refuse(cms: CM.CryomoduleScenario, record: bool, real_time: bool, external,
+            controllers: str) -> None:
+    """ValueError for what :func:`run_cryomodule_distributed` does not run (see there)."""
+    if record and cms.cm.topology == 'vector_sum':
+        raise ValueError('record=True with the vector_sum topology: not built (a cavity node '
+                         "records the answers of its own controllers, and a cavity's drive "
+                         'comes from the vector-sum lane: its bag would lack the drive)')
+    if real_time and (record or any(role == 'llrf' for _c, role in external)):
+        raise ValueError('real_time: no bag yet, and the RF loops run in the cryomodule node '
+                         '(no external llrf)')
+    if real_time and cms.cm.topology == 'vector_sum':
+        raise ValueError("real_time with the vector_sum topology: not built (the real-time "
+                         'loop runs one RF loop per cavity; docs/cryomodule.md "Not yet")')
+    if controllers not in CONTROLLER_MODES:
+        raise ValueError(f'controllers {controllers!r}: one of {", ".join(CONTROLLER_MODES)}')
 
 def _vector_sum_arrays(cms: CM.CryomoduleScenario, run_dir: Path) -> dict | None:
     """The vector-sum lane's arrays (None in the per_cavity topology); DistributedRunError
@@ -250,6 +275,19 @@ def _start(run_dir, logs, nss, module_ns, python, penv, procs, external,
            '-p', f'cavity_files_dir:={run_dir}']
     procs['cryomodule'] = _Proc('cryomodule_node', cmd, penv, logs / 'cryomodule_node.log')
 
+
+
+def _start_one_node(run_dir, logs, module_ns, python, penv, procs, external) -> None:
+    """The one process serving every controller (but the ``external`` (cavity, role) pairs),
+    ``cryomodule_controllers`` in the module's namespace, then the cryomodule node."""
+    labels = [controller_label(i, role) for i, role in sorted(set(external))] or ['none']
+    cmd = [python, '-m', MODULES['controllers'], '--ros-args', '-r', f'__ns:={module_ns}',
+           '-p', f'cryomodule_file:={run_dir / "params.yaml"}',
+           '-p', f'cavity_files_dir:={run_dir}',
+           '-p', 'external:=[' + ', '.join(f"'{x}'" for x in labels) + ']']
+    procs['controllers'] = _Proc('cryomodule_controllers', cmd, penv,
+                                 logs / 'cryomodule_controllers.log')
+    _start(run_dir, logs, [], module_ns, python, penv, procs, set(), False)
 
 #: what :func:`_wait` returns when the caller asked to stop
 INTERRUPTED = 'interrupted'

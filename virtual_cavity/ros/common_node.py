@@ -479,68 +479,24 @@ class ControllerNode:
     # --- main loop -----------------------------------------------------------------------
 
     def spin(self, housekeeping_s: float = 0.2) -> int:
-        """Answer samples until the end of the run.
+        """Answer samples until the end of the run (:func:`spin_controllers` of this node
+        alone)."""
+        return spin_controllers([self], housekeeping_s)
 
-        The samples (and the inputs of :meth:`add_input`) are taken by a :class:`Waiter` on their subscriptions; every
-        ``housekeeping_s`` the executor serves the rest of the node (status, /clock, parameter
-        services) without blocking.  Both paths call the same callbacks.  With ``latest_only``
-        (the real-time mode) an :class:`~virtual_cavity.ros.service_poller.IdlePoller` serves
-        the status and the parameter services instead: four ``spin_once`` of the executor took
-        1.6 ms every 0.2 s here, during which the samples of a 1 kHz tuner went unanswered.
-        """
-        ex = SingleThreadedExecutor()
-        ex.add_node(self.node)
-        waiter = Waiter(self.node, self.hot)
-        house = self._housekeeping(ex)
-        handlers = self.handlers
-        take, wait = waiter.take, waiter.wait
-        t_house = 0.0
-        cpu0 = time.process_time()
-        gc.disable()   # the sample path makes no reference cycles; no collector pauses
-        if self.latest_only:   # a real-time run: the cavity node's loop owns its CPU
-            self.node.get_logger().info(f'real-time run: this node on {keep_off_realtime_cpu()}')
-        if self.rt_priority > 0:   # its DDS threads too: an ordinary process delays none
-            self.node.get_logger().info(
-                f'scheduling: {fifo_threads(self.rt_priority, skip_self=False)}')
-        try:
-            latest_only = self.latest_only
-            while not self.done:
-                for i in wait(housekeeping_s):
-                    data = take(i)
-                    if latest_only and i == 0 and data is not None:
-                        while True:            # the newest sample of the queue
-                            newer = take(0)
-                            if newer is None:
-                                break
-                            self.skipped += 1
-                            data = newer
-                    if data is not None:
-                        handlers[i](data)
-                now = time.monotonic()
-                if now >= t_house:
-                    t_house = now + housekeeping_s
-                    house()
-                    self._watch()
-        except (KeyboardInterrupt, ExternalShutdownException):
-            self.done = self.done or 'interrupted'
-            return 130
-        finally:
-            gc.enable()
-            self.node.get_logger().info(
-                f'stopping: {self.done or "shutdown"}; answered {self.answered} samples, '
-                f'{self.cache.repeats} repeated, {self.cache.stale} stale, '
-                f'{self.bad_stamps} bad stamps'
-                + (f', {self.skipped} skipped (latest_only)' if self.latest_only else '')
-                + f'; cpu {time.process_time() - cpu0:.2f} s')
-            waiter.close()
-            getattr(house, 'close', lambda: None)()
-            ex.remove_node(self.node)
-            ex.shutdown(0)
-        return 0
+    def log_end(self, cpu_s: float) -> None:
+        """The node's last log line: why it stops, what it answered, the CPU time."""
+        self.node.get_logger().info(
+            f'stopping: {self.done or "shutdown"}; answered {self.answered} samples, '
+            f'{self.cache.repeats} repeated, {self.cache.stale} stale, '
+            f'{self.bad_stamps} bad stamps'
+            + (f', {self.skipped} skipped (latest_only)' if self.latest_only else '')
+            + f'; cpu {cpu_s:.2f} s')
 
     def _housekeeping(self, ex) -> Callable[[], None]:
-        """What serves the rest of the node now and then in :meth:`spin` (see there)."""
-        if self.latest_only:
+        """What serves the rest of the node now and then in :func:`spin_controllers`: the
+        executor ``ex`` (four ``spin_once``), or with ``latest_only`` or ``ex`` None an
+        :class:`~virtual_cavity.ros.service_poller.IdlePoller` (see there)."""
+        if self.latest_only or ex is None:
             poller = IdlePoller(self.node, [(self.status_sub, self._on_status)])
             house = functools.partial(poller.poll, force=True)
             house.close = poller.close
@@ -550,3 +506,77 @@ class ControllerNode:
             for _ in range(4):   # status, /clock (depth 1), parameter services
                 ex.spin_once(timeout_sec=0)
         return spin_four
+
+
+def spin_controllers(ctrls, housekeeping_s: float = 0.2) -> int:
+    """Answer the samples of every controller of ``ctrls`` (:class:`ControllerNode`, each its
+    rclpy node) in one loop until each one's run has ended; 130 when interrupted, else 0.
+
+    The samples (and the inputs of :meth:`ControllerNode.add_input`) are taken by one
+    :class:`Waiter` on every controller's subscriptions; every ``housekeeping_s`` the rest of
+    each node is served without blocking (status, parameter services): one controller alone
+    by an executor (four ``spin_once``), several (one process serving many cavities:
+    :mod:`virtual_cavity.ros.cryomodule_controllers`) or a ``latest_only`` one by an
+    :class:`~virtual_cavity.ros.service_poller.IdlePoller` each (an executor's ``spin_once``
+    rebuilds its wait set over every entity of every node it holds).  Both paths call the same
+    callbacks.  With ``latest_only`` (the real-time mode) a controller answers only the newest
+    of its queued samples: four ``spin_once`` of the executor took 1.6 ms every 0.2 s here,
+    during which the samples of a 1 kHz tuner went unanswered.
+    """
+    ctrls = list(ctrls)
+    ex = SingleThreadedExecutor() if len(ctrls) == 1 else None
+    if ex is not None:
+        ex.add_node(ctrls[0].node)
+    owner, handlers, newest = [], [], []
+    for c in ctrls:
+        for j, h in enumerate(c.handlers):
+            owner.append(c)
+            handlers.append(h)
+            newest.append(c.latest_only and j == 0)    # [0]: the controller's samples
+    waiter = Waiter(ctrls[0].node, [s for c in ctrls for s in c.hot])
+    houses = [c._housekeeping(ex) for c in ctrls]
+    take, wait = waiter.take, waiter.wait
+    t_house = 0.0
+    cpu0 = time.process_time()
+    gc.disable()   # the sample path makes no reference cycles; no collector pauses
+    log = ctrls[0].node.get_logger()
+    if any(c.latest_only for c in ctrls):   # a real-time run: the cavity loop owns its CPU
+        log.info(f'real-time run: this node on {keep_off_realtime_cpu()}')
+    prio = max(c.rt_priority for c in ctrls)
+    if prio > 0:   # its DDS threads too: an ordinary process delays none
+        log.info(f'scheduling: {fifo_threads(prio, skip_self=False)}')
+    try:
+        while not all(c.done for c in ctrls):
+            for i in wait(housekeeping_s):
+                data = take(i)
+                if newest[i] and data is not None:
+                    while True:            # the newest sample of the queue
+                        newer = take(i)
+                        if newer is None:
+                            break
+                        owner[i].skipped += 1
+                        data = newer
+                if data is not None:
+                    handlers[i](data)
+            now = time.monotonic()
+            if now >= t_house:
+                t_house = now + housekeeping_s
+                for c, house in zip(ctrls, houses):
+                    house()
+                    c._watch()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        for c in ctrls:
+            c.done = c.done or 'interrupted'
+        return 130
+    finally:
+        gc.enable()
+        cpu_s = time.process_time() - cpu0
+        for c in ctrls:
+            c.log_end(cpu_s)
+        waiter.close()
+        for house in houses:
+            getattr(house, 'close', lambda: None)()
+        if ex is not None:
+            ex.remove_node(ctrls[0].node)
+            ex.shutdown(0)
+    return 0

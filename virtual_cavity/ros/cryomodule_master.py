@@ -36,7 +36,7 @@ from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.ros.cavity_master import CavityNode, PlantSteps
 from virtual_cavity.ros.common_node import take_own_parameters
 from virtual_cavity.ros.cryomodule_realtime import run_realtime_together
-from virtual_cavity.ros.node_process import NodeError, own_node
+from virtual_cavity.ros.node_process import NodeError, namespaced_node
 from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim.config import ConfigError
 from virtual_cavity.sim.cryomodule import cavity_scenarios, load_cryomodule
@@ -51,11 +51,7 @@ NODE_NAME = 'cryomodule_node'
 def cavity_node(ns: str, params_file: Path) -> Node:
     """The rclpy node of one cavity: ``cavity_node`` in ``ns`` with the parameters of
     ``params_file`` only (not the process's arguments, which are the cryomodule node's)."""
-    return own_node(Node('cavity_node', namespace=ns,
-                         cli_args=['--ros-args', '--params-file', str(params_file)],
-                         use_global_arguments=False,
-                         automatically_declare_parameters_from_overrides=True,
-                         start_parameter_services=False))
+    return namespaced_node('cavity_node', ns, params_file)
 
 
 def _check_cavity(sc, expected, path: Path, cm_file: str) -> None:

@@ -105,6 +105,18 @@ def early_node(name: str) -> Node:
                          start_parameter_services=False))
 
 
+
+def namespaced_node(name: str, ns: str, params_file) -> Node:
+    """The rclpy node ``name`` in namespace ``ns`` with the parameters of ``params_file`` only
+    (not the process's command line: one process holding the nodes of many namespaces, each
+    with its own file), without parameter services (:func:`serve_parameters`); destroyed by
+    :func:`run_main` at the end of the process."""
+    return own_node(Node(name, namespace=ns,
+                         cli_args=['--ros-args', '--params-file', str(params_file)],
+                         use_global_arguments=False,
+                         automatically_declare_parameters_from_overrides=True,
+                         start_parameter_services=False))
+
 def serve_parameters(node: Node) -> ParameterService:
     """Start the parameter services of a node made by :func:`early_node` (what rclpy's
     ``Node(start_parameter_services=True)`` creates); ``ros2 param`` finds the node from now on."""

@@ -31,6 +31,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from virtual_cavity.lockstep import topics as T
 from virtual_cavity.sim import config as C
@@ -178,6 +179,62 @@ def namespaces(n: int, module: str = T.MODULE_NAMESPACE) -> list[str]:
     """The namespaces of ``n`` cavities of the module namespace ``module``."""
     return [T.cavity_namespace(i, module) for i in range(n)]
 
+
+
+@dataclasses.dataclass(frozen=True)
+class Served:
+    """One controller of a cryomodule over ROS 2: its ``label`` (``cav3.tuner``,
+    ``vector_sum.llrf``: the names of ``--external``), ``role`` ('llrf' / 'tuner'), namespace
+    ``ns`` and the parameter file ``path`` it takes its parameters from."""
+    label: str
+    role: str
+    ns: str
+    path: Path
+
+
+def controller_label(cavity: int, role: str) -> str:
+    """The name of cavity ``cavity``'s ``role`` controller (``cav3.tuner``; cavity -1: the
+    vector-sum controller, ``vector_sum.llrf``)."""
+    return f'{VECTOR_SUM_NS}.{role}' if cavity < 0 else f'cav{int(cavity)}.{role}'
+
+
+def awaited_roles(path: Path, section: str) -> list[str]:
+    """The roles the time master of ``path`` awaits (its section ``section``'s ``controllers``,
+    the cavity node's default ['llrf', 'tuner'] when not given); ValueError naming the file
+    when it has no such section."""
+    try:
+        doc = yaml.safe_load(Path(path).read_text()) or {}
+        prm = doc[section]['ros__parameters']
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as e:
+        raise ValueError(f'{path}: no section {section!r} with ros__parameters ({e})') from None
+    roles = prm.get('controllers', ['llrf', 'tuner'])
+    roles = [roles] if isinstance(roles, str) else list(roles)
+    return [r for r in roles if r != 'none']
+
+
+def served_controllers(files_dir, n: int, module: str = T.MODULE_NAMESPACE,
+                       vector_sum: bool = False, external=()) -> list[Served]:
+    """Every controller of a cryomodule of ``n`` cavities whose files are in ``files_dir``
+    (the run's ``cav<i>.yaml``, and ``vector_sum.yaml`` with ``vector_sum``), in the order
+    vector sum, then cavity 0's llrf, tuner, cavity 1's ...: those each time master awaits
+    (its file's ``controllers``) but the ``external`` labels (:func:`controller_label`).
+    ValueError for an external label that is no controller of the module, or a missing file."""
+    out = []
+    if vector_sum:
+        ns = vector_sum_namespace(module)
+        f = Path(files_dir) / VECTOR_SUM_FILE
+        out += [Served(controller_label(-1, r), r, ns, f)
+                for r in awaited_roles(f, f'{ns}/{VECTOR_SUM_NODE}')]
+    for i, ns in enumerate(namespaces(n, module)):
+        f = cavity_file(files_dir, i)
+        out += [Served(controller_label(i, r), r, ns, f)
+                for r in ('llrf', 'tuner') if r in awaited_roles(f, f'{ns}/cavity_node')]
+    labels = [s.label for s in out]
+    unknown = sorted(set(external) - set(labels))
+    if unknown:
+        raise ValueError(f'external {unknown[0]!r}: not a controller of this cryomodule (its '
+                         f'controllers: {", ".join(labels)})')
+    return [s for s in out if s.label not in set(external)]
 
 def assemble(cms: CM.CryomoduleScenario, cavities: list[RunResult],
              shared: SharedInjection, engine: str = 'distributed',

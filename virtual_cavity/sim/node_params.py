@@ -207,6 +207,30 @@ class CryomoduleNodeParams:
 
 
 @dataclass
+class ControllersNodeParams:
+    """The runtime parameters of the one node serving every controller of a cryomodule
+    (``virtual_cavity.ros.cryomodule_controllers``); each controller's own (of
+    :class:`ControllerNodeParams`) and its algorithm's are in its cavity's file.
+
+    Attributes
+    ----------
+    cryomodule_file : str
+        The resolved cryomodule file (``params.yaml`` of the run): the number of cavities and
+        the topology.
+    cavity_files_dir : str
+        The directory of the cavity files ``cav<i>.yaml`` (and ``vector_sum.yaml``): each
+        cavity's controllers and their sections in its namespace.
+    external : list of str
+        Controllers left to nodes of your own (``cav1.tuner``, ``cav2.llrf``,
+        ``vector_sum.llrf``): not served here.
+    """
+    cryomodule_file: str = _text('', 'the resolved cryomodule file (the cavities, the topology)')
+    cavity_files_dir: str = _text('', 'the directory of the cavity files cav<i>.yaml')
+    external: list[str] = param(lambda: ['none'], '-', text="controllers not served here "
+                                "(cav1.tuner, ...; 'none': every one is)")
+
+
+@dataclass
 class PlayerNodeParams:
     """The runtime parameters of the player node (``virtual_cavity.ros.player_node``).
 

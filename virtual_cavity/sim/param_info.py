@@ -102,7 +102,9 @@ RUNTIME_TABLES = (('`llrf_node`, `tuner_node` (the controllers)', NP.ControllerN
                   ('`cavity_node`', NP.CavityNodeParams), ('`player_node`', NP.PlayerNodeParams),
                   ('`recorder_node`', NP.RecorderNodeParams), ('`epics_node`', NP.EpicsNodeParams),
                   ('`cryomodule_node` (a cryomodule over ROS 2; each cavity\'s node: its cavity '
-                   'file)', NP.CryomoduleNodeParams))
+                   'file)', NP.CryomoduleNodeParams),
+                  ('`cryomodule_controllers` (one node serving every controller of a cryomodule; '
+                   "each controller's: its cavity file)", NP.ControllersNodeParams))
 
 #: the tables of each section a node reads
 SECTIONS = {'/**': SHARED, 'llrf_node': LLRF, 'tuner_node': TUNER}
