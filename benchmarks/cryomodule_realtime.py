@@ -13,11 +13,19 @@ the suppression against the open loop needs the twin: ``vcav run`` judges it).  
 (``benchmarks/rt_floor.c``, as ``benchmarks/realtime.py`` measures it) before the first run and
 after each, with the load average.
 
+``--controllers per_cavity,one_node`` runs each configuration with a tuner_node per cavity and
+with one process serving every tuner (``cryomodule_controllers``), ``--pairs`` times, the order
+alternating (per_cavity first in odd pairs): the tuners' CPU time (from their logs: the sum over
+the tuner processes, or the one process's) is printed with each run, and a line per pair.
+
     python benchmarks/cryomodule_realtime.py [--n 2,8] [--duration 10] [--block-steps 10]
+    python benchmarks/cryomodule_realtime.py --n 8 --duration 10 --controllers per_cavity,one_node --pairs 3
 """
 import argparse
 import json
 import os
+import re
+import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -31,12 +39,13 @@ from realtime import build_floor, floor  # noqa: E402  (benchmarks/realtime.py)
 
 
 def one(n: int, block_steps: int, duration: float, out: Path, domain: int,
-        monitor_every: int) -> dict:
-    """One real-time run of ``n`` cavities; each cavity's ``real_time`` figures and status."""
+        monitor_every: int, controllers: str = 'per_cavity') -> dict:
+    """One real-time run of ``n`` cavities; each cavity's ``real_time`` figures and status,
+    and the tuners' CPU time [s]."""
     cms = CM.load_cryomodule('cryomodule_realtime', {'cryomodule.n_cavities': n})
     load0 = os.getloadavg()
     res = run_cryomodule_distributed(
-        cms, duration, out, domain_id=domain, real_time=True,
+        cms, duration, out, domain_id=domain, real_time=True, controllers=controllers,
         node_params={'rt_block_steps': block_steps, 'monitor_every': monitor_every})
     cavs = []
     for i, r in enumerate(res.cavities):
@@ -44,7 +53,20 @@ def one(n: int, block_steps: int, duration: float, out: Path, domain: int,
         cavs.append({'cavity': i, 'status': r.status, 'rt': rt,
                      'problems': real_time_problems(rt, {}, r.scenario.run)})
     return {'status': res.status, 'cavities': cavs, 'load_before': load0,
-            'load_after': os.getloadavg()}
+            'load_after': os.getloadavg(), 'controllers': controllers,
+            'tuner_cpu_s': tuner_cpu_s(out / 'distributed' / 'logs')}
+
+
+def tuner_cpu_s(logs: Path) -> float:
+    """The tuners' CPU time [s] from their 'stopping: ...; cpu X s' log lines: the sum over
+    the tuner_node processes' logs, or the one process's (every controller of it logs the
+    process's CPU time: the largest)."""
+    def cpus(f):
+        return [float(x) for x in re.findall(r'; cpu ([0-9.]+) s', f.read_text(errors='replace'))]
+    one = logs / 'cryomodule_controllers.log'
+    if one.is_file():
+        return max(cpus(one), default=float('nan'))
+    return sum(max(cpus(f), default=0.0) for f in sorted(logs.glob('cav*_tuner_node.log')))
 
 
 def _us(x) -> str:
@@ -84,9 +106,32 @@ def report(label: str, r: dict, fl: dict) -> list[str]:
     head = (f"{label}: module {r['status']}; factor {min(factors):.4f} .. {max(factors):.4f}; "
             f"worst cavity: {100 * worst_late:.3f} % blocks > 1 ms late, lateness p99 "
             f"{_us(worst_p99)}, max {_us(worst_max)}; loop cost per block {total_cost:.0f} us "
-            f"(all cavities); load {r['load_before'][0]:.2f} -> {r['load_after'][0]:.2f} | "
+            f"(all cavities); tuners ({r['controllers']}) cpu {r['tuner_cpu_s']:.2f} s; "
+            f"load {r['load_before'][0]:.2f} -> {r['load_after'][0]:.2f} | "
             f"{fl_txt}")
     return [head] + lines
+
+
+def pair_line(pair: int, order, runs: dict) -> str:
+    """One pair's line: per mode, the tuners' latency p50 (median over the cavities, range) and
+    p99 (worst), the unanswered samples (all cavities), the blocks > 1 ms late (worst cavity),
+    the tuners' CPU, the load."""
+    parts = []
+    for mode in order:
+        r = runs[mode]
+        lat = [c['rt']['tuner_latency'] for c in r['cavities']]
+        p50 = [x['p50_s'] for x in lat]
+        p99 = [x['p99_s'] for x in lat]
+        miss = sum(c['rt']['missing'] for c in r['cavities'])
+        pub = sum(c['rt']['answers']['published'] for c in r['cavities'])
+        late = max(c['rt']['lateness']['over_1ms'] / max(1, c['rt']['lateness']['blocks'])
+                   for c in r['cavities'])
+        parts.append(f"{mode}: latency p50 median {_us(statistics.median(p50))} "
+                     f"({_us(min(p50))}-{_us(max(p50))}), p99 worst {_us(max(p99))}; "
+                     f"unanswered {miss} of {pub}; worst cavity {100 * late:.2f} % blocks > 1 ms "
+                     f"late; tuners cpu {r['tuner_cpu_s']:.2f} s; load "
+                     f"{r['load_before'][0]:.2f} -> {r['load_after'][0]:.2f}")
+    return f'PAIR {pair}: ' + ' | '.join(parts)
 
 
 def main(argv=None) -> int:
@@ -100,6 +145,10 @@ def main(argv=None) -> int:
     ap.add_argument('--floor-s', type=float, default=5.0,
                     help='seconds of each floor measurement (default 5)')
     ap.add_argument('--domain', type=int, default=98)
+    ap.add_argument('--controllers', default='per_cavity',
+                    help='per_cavity, one_node or both (per_cavity,one_node: paired, the order '
+                    'alternating; default per_cavity)')
+    ap.add_argument('--pairs', type=int, default=1, help='rounds of --controllers (default 1)')
     ap.add_argument('--json', default=None, metavar='FILE')
     args = ap.parse_args(argv)
     print('load average before: %.2f %.2f %.2f (cores: %d)' % (os.getloadavg() + (os.cpu_count(),)),
@@ -109,15 +158,23 @@ def main(argv=None) -> int:
         exe = build_floor(Path(tmp))
         fl = floor(exe, args.floor_s)
         print(f'floor before the runs: {fl}', flush=True)
+        modes = args.controllers.split(',')
         for bs in (int(x) for x in args.block_steps.split(',')):
             for n in (int(x) for x in args.n.split(',')):
-                label = (f'{n} cavities, blocks of {bs} steps ({10 * bs} us), tuners 1 kHz, '
-                         f'{args.duration:g} s')
-                r = one(n, bs, args.duration, Path(tmp) / f'{n}-{bs}', args.domain,
-                        args.monitor_every)
-                fl = floor(exe, args.floor_s)
-                rows.append({'label': label, 'run': r, 'floor_after': fl})
-                print('\n'.join(report(label, r, fl)), flush=True)
+                for pair in range(args.pairs):
+                    order = modes if pair % 2 == 0 else modes[::-1]
+                    runs = {}
+                    for mode in order:
+                        label = (f'{n} cavities, blocks of {bs} steps ({10 * bs} us), tuners '
+                                 f'1 kHz ({mode}), {args.duration:g} s, pair {pair + 1}')
+                        r = one(n, bs, args.duration, Path(tmp) / f'{n}-{bs}-{mode}', args.domain,
+                                args.monitor_every, mode)
+                        fl = floor(exe, args.floor_s)
+                        rows.append({'label': label, 'run': r, 'floor_after': fl})
+                        runs[mode] = r
+                        print('\n'.join(report(label, r, fl)), flush=True)
+                    if len(runs) > 1:
+                        print(pair_line(pair + 1, order, runs), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1, default=str))
     return 0

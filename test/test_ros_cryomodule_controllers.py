@@ -146,3 +146,23 @@ def test_one_node_serves_every_tuner_in_real_time(tmp_path):
     log = H.read(tmp_path / 'distributed' / 'logs' / 'cryomodule_controllers.log')
     assert 'serving 2 controllers in one process: cav0.tuner, cav1.tuner' in log
     assert 'real-time run: this node on' in log
+
+
+def test_one_node_serves_the_vector_sum_llrf_and_the_tuners(tmp_path):
+    """The vector_sum topology: the one node serves the vector-sum LLRF (/cm1/vector_sum, its
+    file vector_sum.yaml) and every cavity's tuner; every field of every cavity and the vector
+    sum as in-process (the settings that complete: docs/cryomodule.md "Two topologies")."""
+    cms = CM.load_cryomodule('cryomodule', {
+        'cryomodule.n_cavities': 2, 'cryomodule.topology': 'vector_sum', 'electrical.ql': 4.6e6,
+        'electrical.pretune_field_v': 0.0, 'tuner_node.enable_s': 0.0,
+        'tuner_node.feedforward': 'none'})
+    res, pids = _run(cms, 0.01, tmp_path, controllers='one_node')
+    ref = run_cryomodule(cms, 0.01)
+    assert sorted(pids) == ['controllers', 'cryomodule'] and res.status == 'completed'
+    for c in range(2):
+        assert _differ(res.cavities[c].series, ref.cavities[c].series) == [], f'cavity {c}'
+    for key in ('probe', 'probe_measured', 'drive'):
+        assert np.array_equal(res.vector_sum[key], ref.vector_sum[key]), key
+    log = H.read(tmp_path / 'distributed' / 'logs' / 'cryomodule_controllers.log')
+    assert 'serving 3 controllers in one process: vector_sum.llrf, cav0.tuner, cav1.tuner' in log
+    assert '[cm1.vector_sum.llrf_node]: llrf controller ready: /cm1/vector_sum/cavity/probe' in log

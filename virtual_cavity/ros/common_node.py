@@ -514,8 +514,10 @@ def spin_controllers(ctrls, housekeeping_s: float = 0.2) -> int:
 
     The samples (and the inputs of :meth:`ControllerNode.add_input`) are taken by one
     :class:`Waiter` on every controller's subscriptions; every ``housekeeping_s`` the rest of
-    each node is served without blocking (status, parameter services): one controller alone
-    by an executor (four ``spin_once``), several (one process serving many cavities:
+    each node is served without blocking (status, parameter services), one controller per
+    turn (N controllers: a turn every ``housekeeping_s`` / N; one round of all 16 of a
+    cryomodule at once took 0.3 ms, a stall of the samples): one controller alone by an
+    executor (four ``spin_once``), several (one process serving many cavities:
     :mod:`virtual_cavity.ros.cryomodule_controllers`) or a ``latest_only`` one by an
     :class:`~virtual_cavity.ros.service_poller.IdlePoller` each (an executor's ``spin_once``
     rebuilds its wait set over every entity of every node it holds).  Both paths call the same
@@ -536,7 +538,7 @@ def spin_controllers(ctrls, housekeeping_s: float = 0.2) -> int:
     waiter = Waiter(ctrls[0].node, [s for c in ctrls for s in c.hot])
     houses = [c._housekeeping(ex) for c in ctrls]
     take, wait = waiter.take, waiter.wait
-    t_house = 0.0
+    t_house, turn = 0.0, 0
     cpu0 = time.process_time()
     gc.disable()   # the sample path makes no reference cycles; no collector pauses
     log = ctrls[0].node.get_logger()
@@ -547,7 +549,7 @@ def spin_controllers(ctrls, housekeeping_s: float = 0.2) -> int:
         log.info(f'scheduling: {fifo_threads(prio, skip_self=False)}')
     try:
         while not all(c.done for c in ctrls):
-            for i in wait(housekeeping_s):
+            for i in wait(housekeeping_s / len(ctrls)):
                 data = take(i)
                 if newest[i] and data is not None:
                     while True:            # the newest sample of the queue
@@ -559,11 +561,11 @@ def spin_controllers(ctrls, housekeeping_s: float = 0.2) -> int:
                 if data is not None:
                     handlers[i](data)
             now = time.monotonic()
-            if now >= t_house:
-                t_house = now + housekeeping_s
-                for c, house in zip(ctrls, houses):
-                    house()
-                    c._watch()
+            if now >= t_house:          # one controller per turn: each every housekeeping_s
+                t_house = now + housekeeping_s / len(ctrls)
+                houses[turn]()
+                ctrls[turn]._watch()
+                turn = (turn + 1) % len(ctrls)
     except (KeyboardInterrupt, ExternalShutdownException):
         for c in ctrls:
             c.done = c.done or 'interrupted'
