@@ -30,7 +30,8 @@ def test_colcon_build_installs_the_ament_package_and_a_node_runs(tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     pkg = tmp_path / 'install' / 'virtual_cavity'
     lib = pkg / 'lib' / 'virtual_cavity'
-    for exe in ('cavity_node', 'llrf_node', 'tuner_node', 'epics_node'):
+    for exe in ('cavity_node', 'llrf_node', 'tuner_node', 'epics_node', 'cryomodule_node',
+                'cryomodule_controllers'):
         assert (lib / exe).is_file() and os.access(lib / exe, os.X_OK), exe
     share = pkg / 'share'
     assert (share / 'virtual_cavity' / 'package.xml').is_file()

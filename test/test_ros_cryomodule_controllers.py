@@ -166,3 +166,62 @@ def test_one_node_serves_the_vector_sum_llrf_and_the_tuners(tmp_path):
     log = H.read(tmp_path / 'distributed' / 'logs' / 'cryomodule_controllers.log')
     assert 'serving 3 controllers in one process: vector_sum.llrf, cav0.tuner, cav1.tuner' in log
     assert '[cm1.vector_sum.llrf_node]: llrf controller ready: /cm1/vector_sum/cavity/probe' in log
+
+
+def test_each_controllers_parameter_services_answer_in_its_namespace(tmp_path):
+    """During a one-node lockstep run, each controller is a node of the ROS graph in its
+    namespace, and its parameter services are the per-cavity node's: /cm1/cav1/tuner_node gives
+    cavity 1's kp (its cavity file's), and
+    a set of /cm1/cav0/llrf_node's set point is applied from one step k to cavity 0 alone
+    (said in the log); cavity 1 stays the in-process run's bit for bit, cavity 0 up to k."""
+    import threading
+
+    from rclpy.parameter import Parameter, parameter_value_to_python
+
+    cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 2})
+    scs = CM.cavity_scenarios(cms)
+    sp2 = 8.5e6
+    assert scs[0].llrf.setpoint_v != sp2
+    result = {}
+
+    def run():
+        try:
+            result['res'] = _run(cms, 0.1, tmp_path, controllers='one_node')[0]
+        except BaseException as e:      # noqa: BLE001 - reported by the test
+            result['error'] = e
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    log = tmp_path / 'distributed' / 'logs' / 'cryomodule_controllers.log'
+    pc = H.ParamClient(27)
+    try:
+        assert H.wait_for_text(tmp_path / 'distributed' / 'logs' / 'cryomodule_node.log',
+                               '[cm1.cav1.cavity_node]: discovery done', 120), result
+        assert pc.wait_ready('/cm1/cav1/tuner_node', 30) and th.is_alive(), result
+        names = set(pc.node.get_node_names_and_namespaces())   # as ros2 node list
+        assert {('llrf_node', '/cm1/cav0'), ('tuner_node', '/cm1/cav0'), ('llrf_node', '/cm1/cav1'),
+                ('tuner_node', '/cm1/cav1'), ('cryomodule_controllers', '/cm1')} <= names, names
+        r, _ = pc.call('/cm1/cav1/tuner_node', 'get_parameters', ['kp'])
+        assert r is not None and parameter_value_to_python(r.values[0]) == scs[1].tuner.kp
+        assert pc.wait_ready('/cm1/cav0/llrf_node', 30)
+        r, _ = pc.call('/cm1/cav0/llrf_node', 'set_parameters',
+                       [Parameter('setpoint_v', value=sp2)])
+        assert r is not None and r.results[0].successful, r
+        assert th.is_alive(), 'the run ended before the set: lengthen it'
+        th.join(240)
+    finally:
+        pc.close()
+    assert 'error' not in result, result
+    res = result['res']
+    assert res.status == 'completed', res.reason
+    text = H.read(log)
+    head = (f'[cm1.cav0.llrf_node]: parameters set: setpoint_v = {sp2!r} (was '
+            f'{scs[0].llrf.setpoint_v!r}); applied from step k=')
+    assert head in text, text
+    k = int(text.split(head)[1].split()[0])
+    assert 0 < k < len(res.cavities[0].series)
+    assert text.count('parameters set:') == 1          # cavity 0's LLRF only
+    ref = run_cryomodule(cms, 0.1)
+    assert _differ(res.cavities[1].series, ref.cavities[1].series) == []
+    a, b = res.cavities[0].series.drive, ref.cavities[0].series.drive
+    assert np.array_equal(a[:k], b[:k]) and not np.array_equal(a[k:], b[k:])
