@@ -225,3 +225,62 @@ def test_each_controllers_parameter_services_answer_in_its_namespace(tmp_path):
     assert _differ(res.cavities[1].series, ref.cavities[1].series) == []
     a, b = res.cavities[0].series.drive, ref.cavities[0].series.drive
     assert np.array_equal(a[:k], b[:k]) and not np.array_equal(a[k:], b[k:])
+
+
+def test_the_one_node_killed_fails_every_cavity_and_the_run_names_it(tmp_path):
+    """The one fault domain: the one process killed during the run; the run raises naming it,
+    the first cavity node to miss an answer fails on its reply timeout naming the controller,
+    the other ends interrupted, and no process is left."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from virtual_cavity.orchestration.orchestrate import DistributedRunError
+
+    cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 2})
+    log = tmp_path / 'distributed' / 'logs' / 'cryomodule_node.log'
+    killed = []
+
+    def kill_when_running(pids):
+        def later():
+            if H.wait_for_text(log, '[cm1.cav1.cavity_node]: discovery done', 90):
+                os.kill(pids['controllers'], signal.SIGKILL)
+                killed.append(pids['controllers'])
+        threading.Thread(target=later, daemon=True).start()
+    t0 = time.monotonic()
+    with pytest.raises(DistributedRunError) as ei:
+        pids = {}
+        try:
+            run_cryomodule_distributed(cms, 0.5, tmp_path, domain_id=27, env=ENV,
+                                       run_timeout_s=180.0, reply_timeout_s=3.0,
+                                       controllers='one_node',
+                                       on_started=lambda p: (pids.update(p),
+                                                             kill_when_running(p)))
+        finally:
+            assert leftover_processes(pids.values()) == [], pids
+    assert killed and time.monotonic() - t0 < 120
+    msg = str(ei.value)
+    # the run says the one process died; the first cavity to miss an answer names the
+    # controller it missed, the other ends interrupted naming that cavity
+    assert msg.startswith('cryomodule_controllers had exited with code -9 (SIGKILL) during the '
+                          'run; cryomodule_node exited with code 2: no answer at step'), msg
+    assert 's (reply_timeout_s) from /cm1/cav' in msg, msg
+    text = H.read(log)
+    assert 'run stopped as interrupted' in text and 'the run stopped with cavity' in text
+
+
+def test_an_external_name_that_is_no_controller_is_refused_naming_it(tmp_path):
+    """cryomodule_controllers with external:=['cav2.tuner'] of a 2-cavity module: exit 2, the
+    message names the parameter, the name and the module's controllers."""
+    from virtual_cavity.orchestration.cryomodule import plan_files
+    cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 2})
+    plan_files(cms, tmp_path, '/cm1', reply_timeout_s=1.0, discovery_timeout_s=1.0)
+    cmd = [sys.executable, '-m', 'virtual_cavity.ros.cryomodule_controllers', '--ros-args',
+           '-r', '__ns:=/cm1', '-p', f'cryomodule_file:={tmp_path / "params.yaml"}',
+           '-p', f'cavity_files_dir:={tmp_path}', '-p', "external:=['cav2.tuner']"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=ENV)
+    assert p.returncode == 2, p.stdout + p.stderr
+    assert ("parameter 'cavity_files_dir' / 'external': external 'cav2.tuner': not a controller "
+            'of this cryomodule (its controllers: cav0.llrf, cav0.tuner, cav1.llrf, cav1.tuner)'
+            in p.stderr), p.stderr

@@ -193,6 +193,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
             + (f'; waiting for {len(set(external))} of your own'
                if external else ''))
         rc, failure = _wait(procs, time.monotonic() + run_timeout_s, run_timeout_s, stop)
+        died = _died(procs)
     finally:
         codes = stop_processes(procs, grace_s)
     interrupted = rc is None and failure == INTERRUPTED
@@ -210,9 +211,10 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
                             if (b := bag_problem(Path(out_dir) / 'bag' / f'cav{i}')))
     if failure or (rc != 0 and not interrupted):
         master = procs['cryomodule']
-        raise DistributedRunError(failure or f'cryomodule_node exited with code {_code(rc)}: '
-                                  + '; '.join(_errors(master)) + '\n  last lines of '
-                                  f'{master.log_path}:\n{master.tail()}')
+        raise DistributedRunError(died + (failure or f'cryomodule_node exited with code '
+                                          f'{_code(rc)}: ' + '; '.join(_errors(master))
+                                          + '\n  last lines of '
+                                          f'{master.log_path}:\n{master.tail()}'))
     say('stopped ' + ', '.join(f'{p.name} (exit {_code(codes[k])})' for k, p in procs.items()))
     if interrupted:
         for r in cavities:
@@ -317,6 +319,13 @@ def _wait(procs: Mapping[str, _Proc], deadline: float, run_timeout_s: float, sto
                           f'  last lines of {master.log_path}:\n{master.tail()}')
         time.sleep(0.05)
 
+
+def _died(procs: Mapping[str, _Proc]) -> str:
+    """'<name> had exited with code ... during the run; ' for each controller process that
+    had ended with an error before it was stopped (a killed tuner_node, the one
+    cryomodule_controllers): the cavity node names only the answer it missed."""
+    return ''.join(f'{p.name} had exited with code {_code(p.poll())} during the run; '
+                   for k, p in procs.items() if k != 'cryomodule' and p.poll() not in (None, 0))
 
 def _errors(p: _Proc) -> list[str]:
     """The 'error: ...' lines of a process's log (each failed cavity's reason), or its last."""
