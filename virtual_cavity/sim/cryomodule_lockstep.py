@@ -39,9 +39,11 @@ from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.model.amplifier import amplifier_push
 from virtual_cavity.sim.cmblock import AF_ALPHA, AF_RAPP, AF_SAT, AI_HEAD, AI_LAT, AS_FIFO
 from virtual_cavity.sim.cryomodule_engine import CryomoduleResult, _vector_sum_parts
+from virtual_cavity.sim.cryomodule_recording import vector_sum_scenario
 from virtual_cavity.sim.cryomodule_shared import SharedInjection
 from virtual_cavity.sim.cryomodule_series import vector_sum
 from virtual_cavity.sim.result import RunResult
+from virtual_cavity.sim.series import Series
 
 #: the name of cavity i's parameter file in the run's directory
 CAVITY_FILE = 'cav{i}.yaml'
@@ -96,15 +98,6 @@ def write_cavity_file(path, sc, ns: str, cavity_params: dict,
                             cavity_sections(sc, ns, cavity_params, controller_params))
 
 
-def vector_sum_scenario(cms: CM.CryomoduleScenario):
-    """The vector-sum controller's scenario: the base's (the nominal plant, whose B0 builds the
-    LLRF) without the quench detector, as the in-process engine builds it
-    (``cryomodule_engine._vector_sum_parts``: the vector sum of detuned cavities is not one
-    cavity)."""
-    base = cms.base
-    return dataclasses.replace(base, llrf=dataclasses.replace(base.llrf, quench_detector=False))
-
-
 def vector_sum_sections(cms: CM.CryomoduleScenario, ns: str, master_params: dict,
                         controller_params: dict) -> dict:
     """The vector-sum namespace's parameter file (a mapping): ``/**`` the controller's scenario
@@ -137,15 +130,19 @@ class VectorSumLoop:
     same state, FIFO and parameters as in-process) and returns each cavity's drive split[c] x u.
 
     Attributes ``probe``, ``probe_measured``, ``drive`` (n,): the true VS, the measured VS [V]
-    and the controller's drive [drive units] of each step (NaN until given).
+    and the controller's drive [drive units] of each step (NaN until given); they are the
+    fields of ``ser``, a run's series (its other fields unused), which the vector-sum bag
+    records (:data:`virtual_cavity.sim.cryomodule_recording.VECTOR_SUM_TOPICS`).
     """
 
     def __init__(self, cms: CM.CryomoduleScenario, n: int):
         _llrf, (self.af, self.ai, self.a_s), self.split = _vector_sum_parts(cms)
         self.cal = CM.calibration(cms)
-        self.probe = np.zeros(n, complex)
-        self.probe_measured = np.zeros(n, complex)
-        self.drive = np.full(n, complex(math.nan, math.nan))
+        self.ser = Series.empty(n, cms.base.plant.ts_s)
+        d = self.ser.data
+        d['t_s'][:] = np.arange(n) * cms.base.plant.ts_s
+        self.probe, self.probe_measured, self.drive = d['probe'], d['probe_measured'], d['drive']
+        self.drive[:] = complex(math.nan, math.nan)
 
     def sum(self, k: int, probes, measured) -> complex:
         """The measured VS of step k from the cavities' true and measured probes (cavity
