@@ -40,7 +40,7 @@ from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_FILE, VECTOR_SUM_
 from virtual_cavity.sim.cryomodule_recording import (VECTOR_SUM_BAG, cavity_bag,
                                                      cavity_provenance, vector_sum_provenance,
                                                      vector_sum_scenario)
-from virtual_cavity.sim.cryomodule_shared import SharedInjection
+from virtual_cavity.sim.cryomodule_replay import check_recordings, shared_injection
 
 #: the python module of each process
 MODULES = {'llrf': 'llrf_controller.node', 'tuner': 'tuner_controller.node',
@@ -171,6 +171,9 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
         ``real_time`` with the vector_sum topology (not built: docs/cryomodule.md "Not
         yet"); ``real_time`` with ``record`` or an external llrf; ``controllers`` not one of
         :data:`CONTROLLER_MODES`.
+    BagError, DisturbanceExhausted
+        A replayed recording unreadable, of another sample time or shorter than the run
+        (:func:`virtual_cavity.sim.cryomodule_replay.check_recordings`: before anything starts).
     DistributedRunError
         A process died or the run did not end; the message names it and shows its log's end.
     """
@@ -180,6 +183,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
         cms = CM.CryomoduleScenario(dataclasses.replace(
             cms.base, run=dataclasses.replace(cms.base.run, duration_s=float(duration_s))),
             cms.cm)
+    check_recordings(cms, n_steps(cms.base.run.duration_s, cms.base.plant.ts_s))
     run_dir = Path(out_dir) / SUBDIR
     logs = run_dir / 'logs'
     logs.mkdir(parents=True, exist_ok=True)
@@ -202,10 +206,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
                          (run_dir, logs, nss, module_ns, python, penv, procs))
         if on_started is not None:
             on_started({name: p.pid for name, p in procs.items()})
-        say(f'started {len(procs)} processes: cryomodule_node and the controllers of '
-            f'{nss[0]} .. {nss[-1]}' + (' (one process)' if controllers == 'one_node' else '')
-            + (f'; waiting for {len(set(external))} of your own'
-               if external else ''))
+        say(_started(procs, nss, controllers, external))
         rc, failure = _wait(procs, time.monotonic() + run_timeout_s, run_timeout_s, stop)
         died = _died(procs)
     finally:
@@ -233,7 +234,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
         for r in cavities:
             r.status, r.reason = 'interrupted', 'stopped by the caller'
     # (each cavity's result keeps its node's summary: ``res.cavities[i].lockstep``)
-    return assemble(cms, cavities, SharedInjection(cms, len(cavities[0].series)),
+    return assemble(cms, cavities, shared_injection(cms, len(cavities[0].series)),
                     vs_arrays=_vector_sum_arrays(cms, run_dir))
 
 
@@ -307,6 +308,12 @@ def _start_processes(cms, controllers: str, real_time: bool, external, where) ->
         return
     inside = {(i, 'llrf') for i in range(cms.n)} if real_time else set()
     _start(*where, set(external) | inside, cms.cm.topology == 'vector_sum')
+
+def _started(procs, nss, controllers: str, external) -> str:
+    """The log line of the started processes."""
+    return (f'started {len(procs)} processes: cryomodule_node and the controllers of '
+            f'{nss[0]} .. {nss[-1]}' + (' (one process)' if controllers == 'one_node' else '')
+            + (f'; waiting for {len(set(external))} of your own' if external else ''))
 
 def _start_one_node(run_dir, logs, module_ns, python, penv, procs, external) -> None:
     """The one process serving every controller (but the ``external`` (cavity, role) pairs),
