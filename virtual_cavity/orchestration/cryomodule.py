@@ -297,7 +297,6 @@ def _start(run_dir, logs, nss, module_ns, python, penv, procs, external,
     procs['cryomodule'] = _Proc('cryomodule_node', cmd, penv, logs / 'cryomodule_node.log')
 
 
-
 def _start_processes(cms, controllers: str, real_time: bool, external, where) -> None:
     """Every process of the run (``where``: :func:`_start`'s first seven arguments): the
     controllers a process each, or (``controllers`` 'one_node') in one, then the cryomodule
@@ -309,11 +308,13 @@ def _start_processes(cms, controllers: str, real_time: bool, external, where) ->
     inside = {(i, 'llrf') for i in range(cms.n)} if real_time else set()
     _start(*where, set(external) | inside, cms.cm.topology == 'vector_sum')
 
+
 def _started(procs, nss, controllers: str, external) -> str:
     """The log line of the started processes."""
     return (f'started {len(procs)} processes: cryomodule_node and the controllers of '
             f'{nss[0]} .. {nss[-1]}' + (' (one process)' if controllers == 'one_node' else '')
             + (f'; waiting for {len(set(external))} of your own' if external else ''))
+
 
 def _start_one_node(run_dir, logs, module_ns, python, penv, procs, external) -> None:
     """The one process serving every controller (but the ``external`` (cavity, role) pairs),
@@ -362,6 +363,7 @@ def _died(procs: Mapping[str, _Proc]) -> str:
     cryomodule_controllers): the cavity node names only the answer it missed."""
     return ''.join(f'{p.name} had exited with code {_code(p.poll())} during the run; '
                    for k, p in procs.items() if k != 'cryomodule' and p.poll() not in (None, 0))
+
 
 def _errors(p: _Proc) -> list[str]:
     """The 'error: ...' lines of a process's log (each failed cavity's reason), or its last."""

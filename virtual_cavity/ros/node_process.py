@@ -105,7 +105,6 @@ def early_node(name: str) -> Node:
                          start_parameter_services=False))
 
 
-
 def namespaced_node(name: str, ns: str, params_file) -> Node:
     """The rclpy node ``name`` in namespace ``ns`` with the parameters of ``params_file`` only
     (not the process's command line: one process holding the nodes of many namespaces, each
@@ -116,6 +115,7 @@ def namespaced_node(name: str, ns: str, params_file) -> Node:
                          use_global_arguments=False,
                          automatically_declare_parameters_from_overrides=True,
                          start_parameter_services=False))
+
 
 def serve_parameters(node: Node) -> ParameterService:
     """Start the parameter services of a node made by :func:`early_node` (what rclpy's

@@ -177,7 +177,6 @@ def namespaces(n: int, module: str = T.MODULE_NAMESPACE) -> list[str]:
     return [T.cavity_namespace(i, module) for i in range(n)]
 
 
-
 @dataclasses.dataclass(frozen=True)
 class Served:
     """One controller of a cryomodule over ROS 2: its ``label`` (``cav3.tuner``,
@@ -232,6 +231,7 @@ def served_controllers(files_dir, n: int, module: str = T.MODULE_NAMESPACE,
         raise ValueError(f'external {unknown[0]!r}: not a controller of this cryomodule (its '
                          f'controllers: {", ".join(labels)})')
     return [s for s in out if s.label not in set(external)]
+
 
 def assemble(cms: CM.CryomoduleScenario, cavities: list[RunResult],
              shared: SharedInjection, engine: str = 'distributed',
