@@ -211,6 +211,8 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
     (['--no-bag', '--external', 'llrf'], 'cavN.tuner or cavN.llrf'),
     (['--no-bag', '--external', 'vector_sum.llrf'], 'cavN.tuner or cavN.llrf'),
     (['--real-time', '--no-bag', '--external', 'cav0.llrf'], 'no --external cavN.llrf'),
+    (['--engine', 'inprocess', '--no-bag', '--controllers', 'one_node'],
+     'the controllers of a run over ROS 2'),
     (['--real-time'], 'records no bag yet: give --no-bag'),
     (['--real-time', '--no-bag', '--engine', 'inprocess'], 'no --engine inprocess'),
     (['--engine', 'inprocess', '--no-bag', '--set', 'cryomodule.topology=ring'], 'not allowed'),
@@ -286,10 +288,14 @@ def test_a_single_cavity_run_refuses_a_cryomodule_role(capsys):
     assert main(['run', '1', '--engine', 'distributed', '--external', 'cav1.llrf',
                  '--duration', '0.001']) == 2
     assert "--external cav1.llrf: a cavity's controller is llrf or tuner" in capsys.readouterr().err
+    assert main(['run', '1', '--engine', 'distributed', '--controllers', 'one_node',
+                 '--duration', '0.001']) == 2
+    assert "--controllers one_node: the controllers of a cryomodule's cavities in one process" \
+        in capsys.readouterr().err
 
 
 def test_run_cryomodule_distributed_refuses_what_is_not_built_before_it_starts(tmp_path):
-    """The refusals of the distributed run (orchestration.cryomodule._not_built), raised
+    """The refusals of the distributed run (orchestration.cryomodule._refuse), raised
     before any file is written or process started."""
     from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed
     vs, pc = _load(n_cavities=2, topology='vector_sum'), _load(n_cavities=2)

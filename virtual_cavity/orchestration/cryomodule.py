@@ -35,6 +35,7 @@ from virtual_cavity.sim.config import write_ros_params_file, write_sections
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_FILE, VECTOR_SUM_NS,
                                                     VECTOR_SUM_SERIES, assemble, cavity_file,
+                                                    controller_label,
                                                     namespaces, vector_sum_namespace,
                                                     write_cavity_file, write_vector_sum_file)
 from virtual_cavity.sim.cryomodule_recording import (VECTOR_SUM_BAG, cavity_bag,
@@ -45,7 +46,12 @@ from virtual_cavity.sim.cryomodule_replay import check_recordings, shared_inject
 #: the python module of each process
 MODULES = {'llrf': 'llrf_controller.node', 'tuner': 'tuner_controller.node',
            'cryomodule': 'virtual_cavity.ros.cryomodule_node',
+           'controllers': 'virtual_cavity.ros.cryomodule_controllers',
            'epics': 'virtual_cavity.ros.epics_node'}
+#: how the controllers run (``controllers=``, ``vcav run --controllers``): a process per
+#: controller in its cavity's namespace, or one process serving them all
+#: (``cryomodule_controllers``, docs/cryomodule.md "One node serving all")
+CONTROLLER_MODES = ('per_cavity', 'one_node')
 #: the epics_node's parameter file and the file it writes once its IOC is up (in the run's dir)
 EPICS_FILE, EPICS_READY = 'epics_node.yaml', 'epics_node.ready'
 
@@ -161,6 +167,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
                                record: bool = False, real_time: bool = False,
                                node_params: Mapping | None = None,
                                bag_options: Mapping | None = None,
+                               controllers: str = 'per_cavity',
                                epics: Mapping[str, object] | None = None):
     """Run ``cms`` (either topology) over ROS 2 in lockstep; returns the
     :class:`~virtual_cavity.sim.cryomodule_engine.CryomoduleResult` (``engine`` 'distributed'),
@@ -189,23 +196,25 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     The vector_sum topology: one ``llrf_node`` in ``<module_ns>/vector_sum`` (``external``
     (-1, 'llrf') leaves it to yours), fed the vector sum; the cavities' tuners as above.
 
-    ``epics``: also one ``epics_node`` (one IOC for every cavity and the module, started
-    first) with these of its parameters (``prefix``, ports, ...: docs/epics.md "A cryomodule").
+    ``controllers``: 'per_cavity' (a process per controller, as above) or 'one_node': one
+    process, ``cryomodule_controllers``, serving every controller but the ``external`` ones on
+    the same topics and services, with the same parameters and answers (docs/cryomodule.md "One
+    node serving all").  ``epics``: its parameters (``prefix``, ports, ...) of one epics_node,
+    started first, serving every cavity and the module (docs/epics.md "A cryomodule").
 
     Raises
     ------
     ValueError
         ``real_time`` with the vector_sum topology (not built: docs/cryomodule.md "Not
-        yet"); ``real_time`` with ``record`` or an external llrf.
+        yet"); ``real_time`` with ``record`` or an external llrf; ``controllers`` not one of
+        :data:`CONTROLLER_MODES`.
     BagError, DisturbanceExhausted
         A replayed recording unreadable, of another sample time or shorter than the run
         (:func:`virtual_cavity.sim.cryomodule_replay.check_recordings`: before anything starts).
     DistributedRunError
         A process died or the run did not end; the message names it and shows its log's end.
     """
-    why = _not_built(cms, record, real_time, external)
-    if why:
-        raise ValueError(why)
+    _refuse(cms, record, real_time, external, controllers)
     say = log or (lambda s: None)
     if duration_s is not None:
         cms = CM.CryomoduleScenario(dataclasses.replace(
@@ -231,20 +240,17 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     procs: dict[str, _Proc] = {}
     try:
         _start_epics(epics, run_dir, module_ns, real_time, node_params, python, penv, procs, say)
-        _start(run_dir, logs, nss, module_ns, python, penv, procs,
-               set(external) | ({(i, 'llrf') for i in range(cms.n)} if real_time else set()),
-               cms.cm.topology == 'vector_sum')
+        _start_processes(cms, controllers, real_time, external,
+                         (run_dir, logs, nss, module_ns, python, penv, procs))
         if on_started is not None:
             on_started({name: p.pid for name, p in procs.items()})
-        say(f'started {len(procs)} processes: cryomodule_node and the controllers of '
-            f'{nss[0]} .. {nss[-1]}' + (' and the epics_node' if epics is not None else '')
-            + (f'; waiting for {len(set(external))} of your own' if external else ''))
+        say(_started(procs, nss, controllers, external))
         rc, failure = _wait(procs, time.monotonic() + run_timeout_s, run_timeout_s, stop)
+        died = _died(procs)
     finally:
         codes = stop_processes(procs, grace_s)
     interrupted = rc is None and failure == INTERRUPTED
-    if interrupted:
-        failure = ''
+    failure = '' if interrupted else failure
     cavities = []
     for i, sc in enumerate(CM.cavity_scenarios(cms)):
         r = collect_result(sc, run_dir / f'cav{i}', {})
@@ -256,9 +262,10 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
         failure = _bag_problems(cms, Path(out_dir) / 'bag')
     if failure or (rc != 0 and not interrupted):
         master = procs['cryomodule']
-        raise DistributedRunError(failure or f'cryomodule_node exited with code {_code(rc)}: '
-                                  + '; '.join(_errors(master)) + '\n  last lines of '
-                                  f'{master.log_path}:\n{master.tail()}')
+        raise DistributedRunError(died + (failure or f'cryomodule_node exited with code '
+                                          f'{_code(rc)}: ' + '; '.join(_errors(master))
+                                          + '\n  last lines of '
+                                          f'{master.log_path}:\n{master.tail()}'))
     say('stopped ' + ', '.join(f'{p.name} (exit {_code(codes[k])})' for k, p in procs.items()))
     if interrupted:
         for r in cavities:
@@ -268,15 +275,17 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
                     vs_arrays=_vector_sum_arrays(cms, run_dir))
 
 
-def _not_built(cms: CM.CryomoduleScenario, record: bool, real_time: bool, external) -> str:
-    """Why :func:`run_cryomodule_distributed` refuses these options ('' when it takes them)."""
+def _refuse(cms: CM.CryomoduleScenario, record: bool, real_time: bool, external,
+            controllers: str) -> None:
+    """ValueError for what :func:`run_cryomodule_distributed` does not run (see there)."""
     if real_time and (record or any(role == 'llrf' for _c, role in external)):
-        return ('real_time: no bag yet, and the RF loops run in the cryomodule node '
-                '(no external llrf)')
+        raise ValueError('real_time: no bag yet, and the RF loops run in the cryomodule node '
+                         '(no external llrf)')
     if real_time and cms.cm.topology == 'vector_sum':
-        return ("real_time with the vector_sum topology: not built (the real-time "
-                'loop runs one RF loop per cavity; docs/cryomodule.md "Not yet")')
-    return ''
+        raise ValueError("real_time with the vector_sum topology: not built (the real-time "
+                         'loop runs one RF loop per cavity; docs/cryomodule.md "Not yet")')
+    if controllers not in CONTROLLER_MODES:
+        raise ValueError(f'controllers {controllers!r}: one of {", ".join(CONTROLLER_MODES)}')
 
 
 def _bag_problems(cms: CM.CryomoduleScenario, bag_dir: Path) -> str:
@@ -325,6 +334,38 @@ def _start(run_dir, logs, nss, module_ns, python, penv, procs, external,
     procs['cryomodule'] = _Proc('cryomodule_node', cmd, penv, logs / 'cryomodule_node.log')
 
 
+def _start_processes(cms, controllers: str, real_time: bool, external, where) -> None:
+    """Every process of the run (``where``: :func:`_start`'s first seven arguments): the
+    controllers a process each, or (``controllers`` 'one_node') in one, then the cryomodule
+    node; the RF loops of a real-time run are the cryomodule node's."""
+    run_dir, logs, nss, module_ns, python, penv, procs = where
+    if controllers == 'one_node':
+        _start_one_node(run_dir, logs, module_ns, python, penv, procs, external)
+        return
+    inside = {(i, 'llrf') for i in range(cms.n)} if real_time else set()
+    _start(*where, set(external) | inside, cms.cm.topology == 'vector_sum')
+
+
+def _started(procs, nss, controllers: str, external) -> str:
+    """The log line of the started processes."""
+    return (f'started {len(procs)} processes: cryomodule_node and the controllers of '
+            f'{nss[0]} .. {nss[-1]}' + (' (one process)' if controllers == 'one_node' else '')
+            + (' and the epics_node' if 'epics' in procs else '')
+            + (f'; waiting for {len(set(external))} of your own' if external else ''))
+
+
+def _start_one_node(run_dir, logs, module_ns, python, penv, procs, external) -> None:
+    """The one process serving every controller (but the ``external`` (cavity, role) pairs),
+    ``cryomodule_controllers`` in the module's namespace, then the cryomodule node."""
+    labels = [controller_label(i, role) for i, role in sorted(set(external))] or ['none']
+    cmd = [python, '-m', MODULES['controllers'], '--ros-args', '-r', f'__ns:={module_ns}',
+           '-p', f'cryomodule_file:={run_dir / "params.yaml"}',
+           '-p', f'cavity_files_dir:={run_dir}',
+           '-p', 'external:=[' + ', '.join(f"'{x}'" for x in labels) + ']']
+    procs['controllers'] = _Proc('cryomodule_controllers', cmd, penv,
+                                 logs / 'cryomodule_controllers.log')
+    _start(run_dir, logs, [], module_ns, python, penv, procs, set(), False)
+
 #: what :func:`_wait` returns when the caller asked to stop
 INTERRUPTED = 'interrupted'
 
@@ -352,6 +393,14 @@ def _wait(procs: Mapping[str, _Proc], deadline: float, run_timeout_s: float, sto
                           f'(run_timeout_s); cryomodule_node is stopped.\n'
                           f'  last lines of {master.log_path}:\n{master.tail()}')
         time.sleep(0.05)
+
+
+def _died(procs: Mapping[str, _Proc]) -> str:
+    """'<name> had exited with code ... during the run; ' for each controller process that
+    had ended with an error before it was stopped (a killed tuner_node, the one
+    cryomodule_controllers): the cavity node names only the answer it missed."""
+    return ''.join(f'{p.name} had exited with code {_code(p.poll())} during the run; '
+                   for k, p in procs.items() if k != 'cryomodule' and p.poll() not in (None, 0))
 
 
 def _errors(p: _Proc) -> list[str]:
