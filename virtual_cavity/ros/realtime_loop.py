@@ -368,7 +368,13 @@ class TunerLink:
         self.take_answers(k)
         if self.pending is not None:
             self.apply(k, now)
-        elif now - self.t_last_answer > self.timeout_s and self.counts['published']:
+        else:
+            self.check_timeout(k, now)
+
+    def check_timeout(self, k: int, now: float) -> None:
+        """Fail the run when no answer has come for ``timeout_s`` at step ``k`` (monotonic
+        time ``now`` [s]) after a sample went out."""
+        if now - self.t_last_answer > self.timeout_s and self.counts['published']:
             raise self.cav.NodeError(
                 f'no answer from {self.cav._who("tuner")} for {self.timeout_s:g} s '
                 f'(reply_timeout_s) at step k={k} (t={k * self.ts_s:.6g} s); last applied '
@@ -460,14 +466,28 @@ class LiveView:
         Sample time [ns].
     monitor : callable, optional
         ``send(bytes)``: publishes a serialised ``/cavity/monitor`` message (None: none).
+    phase : int
+        The monitor samples are the steps ``j`` with ``(j + 1 + phase) % monitor_every == 0``
+        [steps] (0: the last step of each period; a cryomodule staggers its cavities').
     """
 
     def __init__(self, clock: Callable, monitors: tuple, clock_every: int, monitor_every: int,
-                 ts_ns: int, monitor: Callable | None = None):
+                 ts_ns: int, monitor: Callable | None = None, phase: int = 0):
         self.clock_send = clock
         self.monitors = monitors
         self.monitor_send = monitor
         self.clock_every, self.mon, self.ts_ns = clock_every, monitor_every, ts_ns
+        self.phase = int(phase) % monitor_every if monitor_every else 0
+
+    def next_end(self, k_end: int) -> int:
+        """After a block that ended at step ``k_end``: the least end of a later block that has
+        something to publish (the blocks are contiguous)."""
+        out = 1 << 62
+        if self.clock_every:
+            out = k_end + (-k_end) % self.clock_every + 1
+        if self.mon:
+            out = min(out, k_end + self.mon - (k_end + self.phase) % self.mon)
+        return out
 
     def publish(self, k: int, k_end: int, d: dict) -> None:
         """The live view of the block of steps ``k`` .. ``k_end - 1`` (``d``: the run's series
@@ -475,8 +495,8 @@ class LiveView:
         ts_ns, every, send = self.ts_ns, self.clock_every, self.clock_send
         for j in range(k + (-k) % every if every else k_end, k_end, every or 1):
             send(encode_clock(*divmod(j * ts_ns, 1_000_000_000)))
-        mon = self.mon
-        if mon and k_end // mon > k // mon:
+        mon, ph = self.mon, self.phase
+        if mon and (k_end + ph) // mon > (k + ph) // mon:
             j = k_end - 1
             sec, nsec = divmod(j * ts_ns, 1_000_000_000)
             (p_probe, e_probe), (p_fwd, e_fwd), (p_ref, e_ref), (p_parts, e_parts) = self.monitors
@@ -544,6 +564,12 @@ class RfLive:
         self.cav.log.info(text)
 
 
+def cavity_publishers(cav) -> list:
+    """The publishers a real-time run of the cavity node ``cav`` hands to its publishing
+    queue, in this order: the cavity's sample topics, ``/clock``, ``/cavity/monitor``."""
+    return [cav.pubs[t] for t in cav.T.CAVITY_SAMPLE_TOPICS] + [cav.clock_pub, cav.monitor_pub]
+
+
 class RealTimeRun:
     """The real-time loop of a :class:`virtual_cavity.ros.cavity_master.CavityNode` (its node,
     publishers, tuner subscription, parameters and bag).
@@ -559,13 +585,23 @@ class RealTimeRun:
     injection : numpy.ndarray, optional
         The detuning injection [Hz] of each step of the run (a cryomodule's shared
         disturbance at the cavity's weight; :mod:`virtual_cavity.ros.cryomodule_realtime`).
+    queue : tuple, optional
+        ``(PublishQueue, first index)``: a publishing queue shared with other runs, whose
+        publishers from that index are this run's :meth:`publishers` (None: its own).
+    live_phase : int
+        The live view's monitor phase [steps] (:class:`LiveView`'s ``phase``).
     """
 
-    def __init__(self, cav, injection=None):
+    def __init__(self, cav, injection=None, queue=None, live_phase: int = 0):
         self.cav = cav
         #: the detuning injection of the run (one value per step [Hz], added to the plant's
         #: static offset: a cryomodule's shared disturbance, :meth:`HeldPiezoLoop.inject`)
         self.injection = injection
+        self.queue, self.live_phase = queue, live_phase
+
+    def publishers(self) -> list:
+        """The run's publishers handed to its publishing queue (:func:`cavity_publishers`)."""
+        return cavity_publishers(self.cav)
 
     def run(self) -> int:
         """The real-time run from discovery to outputs; returns the exit code (0, 2 when it
@@ -606,9 +642,9 @@ class RealTimeRun:
         # the publications, serialised: the tuner's samples at once from this thread (through
         # the queue their latency's p99 doubled: 1.9-2.4 ms against 1.0-1.1 ms at load 4), the
         # live view handed to a thread without the GIL on the other CPU (rt_publish)
-        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS] + [cav.clock_pub, cav.monitor_pub]
-        self.sender = PublishQueue(pubs, max(0, int(own['rt_priority']) - 2))
-        send = [self.sender.sender(i) for i in range(len(pubs))]
+        pubs = self.publishers()
+        self.sender, first = self.queue or (PublishQueue(pubs, max(0, int(own['rt_priority']) - 2)), 0)
+        send = [self.sender.sender(first + i) for i in range(len(pubs))]
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
         self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
                                float(own['reply_timeout_s']), self.n)
@@ -622,7 +658,7 @@ class RealTimeRun:
         self.live = LiveView(send[-2],
                              tuple((send[i], enc[i]) for i in (0, 2, 3, 4)),
                              int(own['clock_every']), int(own['monitor_every']), cav.ts_ns,
-                             monitor=send[-1])
+                             monitor=send[-1], phase=self.live_phase)
         self.feed = (None if cav.bag is None else
                      BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError,
                                     views=True))

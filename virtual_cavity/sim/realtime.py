@@ -71,6 +71,16 @@ class _Ahead:
             self.pos = 0
             self._base = self.buf.ctypes.data
 
+    def reserve(self, m: int) -> tuple[int, int, int, int, int]:
+        """Room for ``m`` rows from :attr:`pos` (drawn now if the buffer lacks them), for a
+        cursor that compiled code advances (:class:`virtual_cavity.sim.rtmodule.ModuleCall`):
+        the buffer's address, rows, columns, :attr:`pos` and row stride [bytes] (off: the
+        fixed block of the draw, stride 0: not advancing)."""
+        if not self.on:
+            return self._base, self.buf.shape[0], self.buf.shape[1], 0, 0
+        self._refill(m)
+        return self._base, self.buf.shape[0], self.buf.shape[1], self.pos, self.buf.strides[0]
+
     def take(self, m: int) -> tuple[int, int, int]:
         """As a call, for :class:`~virtual_cavity.sim.rtblock.BlockCall`: the rows' address,
         rows and columns (off: the fixed block of the draw)."""

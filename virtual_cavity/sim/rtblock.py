@@ -67,7 +67,13 @@ S_PUBLISH_FN, S_CLOCK_FN, S_MSG, S_STAMP, S_X = S_PUB + 1, S_PUB + 2, S_PUB + 3,
 S_DIV, S_TS_NS, S_SENT, S_N_SENT, S_TIMESPEC = S_PUB + 6, S_PUB + 7, S_PUB + 8, S_PUB + 9, \
     S_PUB + 10
 S_PUBLISHED, S_FAILED, S_SPENT_NS = S_PUB + 11, S_PUB + 12, S_PUB + 13
-SLOTS = S_PUB + 14
+#: the cursors of the two streams of normals when compiled code takes their rows
+#: (:class:`virtual_cavity.sim.rtmodule.ModuleCall`): buffer address, rows, columns, the next
+#: row, row stride [bytes] (0: a fixed block, not advancing), of the plant's normals, then of
+#: the receivers' noise
+N_CUR = S_PUB + 14
+M_CUR = N_CUR + 5
+SLOTS = M_CUR + 5
 #: CLOCK_MONOTONIC of Linux (time.monotonic's clock)
 CLOCK_MONOTONIC = 1
 
@@ -111,11 +117,11 @@ def publish_samples(d, k, m):
     d[S_SPENT_NS] += t - t0
 
 
-@cfunc(types.void(types.voidptr), nopython=True, cache=True, error_model='numpy')
-def rt_block(desc_ptr):
-    """The block of the table at ``desc_ptr``: ``run_block`` of its arrays for steps
-    ``d[K] .. d[K] + d[M] - 1`` of the run's series; writes ``d[DONE]`` and ``d[CODE]``."""
-    d = carray(desc_ptr, (SLOTS,), np.int64)
+@kernel
+def block_of(d):
+    """The block of the table ``d``: ``run_block`` of its arrays for steps
+    ``d[K] .. d[K] + d[M] - 1`` of the run's series, then its tuner samples published (when
+    :meth:`BlockCall.publish_samples` set it); writes ``d[DONE]`` and ``d[CODE]``."""
     f8, i8, c16 = np.float64, np.int64, np.complex128
     mf = carray(as_ptr(d[0]), (d[1],), f8)
     mi = carray(as_ptr(d[2]), (d[3],), i8)
@@ -156,6 +162,12 @@ def rt_block(desc_ptr):
     d[CODE] = code
     if d[S_PUB] != 0:
         publish_samples(d, k, done)
+
+
+@cfunc(types.void(types.voidptr), nopython=True, cache=True, error_model='numpy')
+def rt_block(desc_ptr):
+    """The block of the table at ``desc_ptr`` (:func:`block_of`)."""
+    block_of(carray(desc_ptr, (SLOTS,), np.int64))
 
 
 class BlockCall:
