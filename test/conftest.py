@@ -34,6 +34,7 @@ def _compile_block_loop():
 
 def _compile_rt_block():
     import virtual_cavity.ros.rt_publish  # noqa: F401  (its C sender, a cfunc, too)
+    import virtual_cavity.ros.rt_take  # noqa: F401  (the answers' take, a cfunc)
     import virtual_cavity.sim.rtblock  # noqa: F401  (its cfunc compiles on import)
     import virtual_cavity.sim.rtmodule  # noqa: F401  (the cryomodule's, too)
 

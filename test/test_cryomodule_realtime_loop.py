@@ -3,6 +3,7 @@ blocks (one compiled call over all of them) and stand-ins for their ROS 2 parts:
 series equals its own block calls under the answers applied to it, the samples and the live
 views noted and sent when due (the monitors staggered), a plant that stops ending the others
 after the block, 'interrupted' naming it."""
+import time
 import types
 
 import numpy as np
@@ -48,6 +49,17 @@ class _Tuner:
         pass
 
 
+class _Pacing(Pacing):
+    """The module's pace without the wall clock: every block at once, one block a call (the
+    monitors' samples are then those of the blocks of ``BLOCK`` steps)."""
+
+    def wait_for(self, k):
+        return time.monotonic()
+
+    def steps_due(self, k, now):
+        return BLOCK
+
+
 def _run(i, sc, n, script, pacing, sent):
     loop = HeldPiezoLoop(sc, n)
     ser = Series.empty(n, sc.plant.ts_s)
@@ -72,7 +84,7 @@ def _run(i, sc, n, script, pacing, sent):
 def _module(n, scripts):
     cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': len(scripts)})
     scs = CM.cavity_scenarios(cms)
-    pacing = Pacing(scs[0].plant.ts_s, -(-n // BLOCK), BLOCK)
+    pacing = _Pacing(scs[0].plant.ts_s, -(-n // BLOCK), BLOCK)
     pacing.start()
     sent = []
     runs = [_run(i, sc, n, s, pacing, sent) for i, (sc, s) in enumerate(zip(scs, scripts))]
@@ -84,7 +96,7 @@ def test_each_cavity_runs_its_own_blocks_under_its_answers_and_sends_its_stagger
     scripts = [{200: 0.5, 700: -0.3}, {300: 1.0}, {}]
     scs, runs, sent = _module(n, scripts)
     outs = [Outcome() for _ in runs]
-    ModuleLoop(runs).loop(outs)
+    ModuleLoop(runs, compiled_take=False).loop(outs)
     assert all(o.status == 'completed' for o in outs) and [r.k for r in runs] == [n] * 3
     for i, (sc, r) in enumerate(zip(scs, runs)):
         own = HeldPiezoLoop(sc, n)
@@ -106,7 +118,7 @@ def test_a_plant_that_stops_ends_the_others_after_the_block():
     n = 1000
     scs, runs, _sent = _module(n, [{}, {300: float('nan')}, {}])
     outs = [Outcome() for _ in runs]
-    ModuleLoop(runs).loop(outs)
+    ModuleLoop(runs, compiled_take=False).loop(outs)
     assert outs[1].status == 'unstable' and 300 < runs[1].k < n
     last = runs[0].k
     assert 300 < last < n and runs[2].k == last and last % BLOCK == 0   # ended after that block

@@ -34,3 +34,17 @@ def call3(typingctx, fn, a, b, c):
         f = builder.inttoptr(args[0], fnty.as_pointer())
         return builder.sext(builder.call(f, list(args[1:])), i64)
     return sig, codegen
+
+
+@intrinsic
+def call4(typingctx, fn, a, b, c, d):
+    """``fn(a, b, c, d)``: the C function at address ``fn`` with four pointer-sized integer
+    arguments and an ``int`` result (``rcl_take_serialized_message``)."""
+    sig = types.int64(types.int64, types.int64, types.int64, types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        i64 = ir.IntType(64)
+        fnty = ir.FunctionType(ir.IntType(32), [i64, i64, i64, i64])
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        return builder.sext(builder.call(f, list(args[1:])), i64)
+    return sig, codegen

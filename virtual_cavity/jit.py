@@ -31,7 +31,7 @@ KERNEL_MODULES = ('virtual_cavity/jit.py', 'virtual_cavity/ccall.py',
                   'virtual_cavity/model/discretise.py',
                   'llrf_controller/drive_limit.py',
                   'llrf_controller/kernels.py', 'tuner_controller/kernels.py',
-                  'virtual_cavity/ros/rt_publish.py')
+                  'virtual_cavity/ros/rt_publish.py', 'virtual_cavity/ros/rt_take.py')
 
 
 def _source_hash() -> str:

@@ -30,6 +30,7 @@ import time
 
 from virtual_cavity.ros.realtime_loop import Outcome, RealTimeRun, cavity_publishers, guarded
 from virtual_cavity.ros.rt_publish import PublishQueue
+from virtual_cavity.ros.rt_take import Inbox, Inboxes, take_symbols
 from virtual_cavity.sim.rtmodule import ModuleCall
 
 #: no event due (a step count beyond any run)
@@ -44,9 +45,12 @@ class ModuleLoop:
     ----------
     runs : list of RealTimeRun
         The cavities' runs, in cavity order (they share the first run's pacing).
+    compiled_take : bool
+        The tuners' answers taken by one compiled call a block (:meth:`inboxes`; False: each
+        tuner link takes its own through rclpy).
     """
 
-    def __init__(self, runs: list[RealTimeRun]):
+    def __init__(self, runs: list[RealTimeRun], compiled_take: bool = True):
         self.runs = runs
         self.call = ModuleCall([r.block_call for r in runs])
         self.tuned = [(i, r.tuner) for i, r in enumerate(runs) if r.has_tuner]
@@ -59,6 +63,21 @@ class ModuleLoop:
         self.next_live = 0                   # the least block end with a live view due
         self.feeds = [r for r in runs if r.feed is not None]
         self.cost = [0.0, 0.0, 0.0, 0.0]     # answers, the call, samples noted, live views
+        self.boxes, self.take = self.inboxes() if compiled_take else ([], None)
+
+    def inboxes(self):
+        """The tuners' answers taken by one compiled call a block (:mod:`~virtual_cavity.ros.
+        rt_take`; each tuner link then reads its inbox): ``(inboxes, call)``, or ``([], None)``
+        where librcl is not at hand (each link takes through rclpy)."""
+        syms = take_symbols()
+        if syms is None or not self.tuned:
+            return [], None
+        boxes = []
+        for i, tuner in self.tuned:
+            boxes.append(Inbox(self.runs[i].waiter.subs[0], syms))
+            tuner.take = boxes[-1].take
+            tuner.how += '; answers taken by a compiled call (rcl, without the GIL)'
+        return boxes, Inboxes(boxes)
 
     def services(self, k: int, now: float) -> None:
         """Each run's parameter services when due (its accepted RF sets applied) and its
@@ -71,11 +90,18 @@ class ModuleLoop:
                     cav.rf_live.apply(k, r.plant_loop)
         for _i, tuner in self.tuned:
             tuner.check_timeout(k, now)
+        for box in self.boxes:
+            if box.failed:
+                raise self.runs[0].cav.NodeError(
+                    f'{box.failed} takes of {box.sub.topic_name} failed '
+                    '(rcl_take_serialized_message)')
         self.t_services = min(r.cav.services.poller.t_next for r in self.runs)
 
     def answers(self, k: int, now: float) -> None:
         """Every tuner's answers taken, the newest applied to its cavity's next block."""
         call = self.call
+        if self.take is not None and self.take() == 0:
+            return
         for i, tuner in self.tuned:
             tuner.take_answers(k)
             if tuner.pending is not None:
@@ -154,6 +180,8 @@ class ModuleLoop:
     def close(self, ks: list[int], block: int) -> None:
         """Each run's steps and blocks done; the module's cost shared out to its runs (each
         run's ``loop_us_per_block`` is then its share of the module's loop)."""
+        for box in self.boxes:
+            box.close()
         n = len(self.runs)
         for r, kr in zip(self.runs, ks):
             r.k, r.blocks = kr, block
