@@ -146,9 +146,9 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
         raise ValueError('record=True with the vector_sum topology: not built (a cavity node '
                          "records the answers of its own controllers, and a cavity's drive "
                          'comes from the vector-sum lane: its bag would lack the drive)')
-    if real_time and (record or any(role == 'llrf' for _c, role in external)):
-        raise ValueError('real_time: no bag yet, and the RF loops run in the cryomodule node '
-                         '(no external llrf)')
+    if real_time and any(role == 'llrf' for _c, role in external):
+        raise ValueError('real_time: the RF loops run in the cryomodule node (no external '
+                         'llrf)')
     if real_time and cms.cm.topology == 'vector_sum':
         raise ValueError("real_time with the vector_sum topology: not built (the real-time "
                          'loop runs one RF loop per cavity; docs/cryomodule.md "Not yet")')

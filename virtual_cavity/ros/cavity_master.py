@@ -192,8 +192,9 @@ class CavityNode(TimeMasterNode):
             # they were applied at (virtual_cavity.ros.realtime_loop)
             topics = recording_topics(bool(own['bag_analysis_topics']), ('llrf',),
                                       int(own['clock_every']))
-            extra = ((self.T.PIEZO, self.T.TYPES[self.T.PIEZO]),
-                     (self.T.PIEZO_APPLIED, self.T.TYPES[self.T.PIEZO_APPLIED]))
+            # (a cavity's bag is a single-cavity recording: the names outside its namespace)
+            extra = ((CONTRACT.PIEZO, CONTRACT.TYPES[CONTRACT.PIEZO]),
+                     (CONTRACT.PIEZO_APPLIED, CONTRACT.TYPES[CONTRACT.PIEZO_APPLIED]))
         else:
             topics = recording_topics(bool(own['bag_analysis_topics']), self.roles,
                                       int(own['clock_every']))

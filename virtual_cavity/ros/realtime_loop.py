@@ -341,7 +341,7 @@ class TunerLink:
                 return
             counts['answers'] += 1
             if bag is not None:
-                self.to_bag(self.T.PIEZO, bytes(raw), k_now * ts_ns)
+                self.to_bag(CONTRACT.PIEZO, bytes(raw), k_now * ts_ns)   # (the bag's names)
             sec, nsec, _f, x, _y, _z = dec(raw)
             j, rem = divmod(sec * 1_000_000_000 + nsec, ts_ns)
             if rem or j % div:
@@ -399,7 +399,7 @@ class TunerLink:
         self.applied_j = j
         if self.bag is not None:
             sec, nsec = divmod(k * self.ts_ns, 1_000_000_000)
-            self.to_bag(self.T.PIEZO_APPLIED, self.encode_applied(sec, nsec, v, float(j), lat),
+            self.to_bag(CONTRACT.PIEZO_APPLIED, self.encode_applied(sec, nsec, v, float(j), lat),
                         k * self.ts_ns)
         for old in [s for s in sent_wall if s < j]:
             del sent_wall[old]

@@ -74,15 +74,23 @@ def cavity_offsets(cryomodule_text: str, c: int, offset0: float, n: int) -> np.n
     ``cryomodule_text`` (a recording's provenance): ``offset0`` at sample 0, then ``offset0 +
     w_c x shared[k]`` (the value its plant had, :meth:`SharedInjection.injector`), so that a
     cavity's recorded parts give its true detuning bit for bit."""
+    out = np.full(n, float(offset0))
+    inj = cavity_injection(cryomodule_text, c, n)
+    if inj is not None:
+        out[1:] = float(offset0) + inj[1:]
+    return out
+
+
+def cavity_injection(cryomodule_text: str, c: int, n: int) -> np.ndarray | None:
+    """Cavity c's detuning injection ``w_c x shared[k]`` at each of ``n`` steps [Hz] in a run
+    of the cryomodule file ``cryomodule_text`` (a recording's provenance), as its run injected
+    it (the real-time loop: :meth:`virtual_cavity.sim.realtime.HeldPiezoLoop.inject`); None
+    when the module has no shared disturbance.  ValueError for a cavity not of the module."""
     with tempfile.TemporaryDirectory(prefix='vcav-cm-') as d:
         f = Path(d) / 'cryomodule.yaml'
         f.write_text(cryomodule_text)
         cms = CM.load_cryomodule(f)
     if not 0 <= c < cms.n:
         raise ValueError(f'cavity {c} of {cms.n}')
-    out = np.full(n, float(offset0))
     sh = SharedInjection(cms, n)
-    if sh.on:
-        w = float(sh.weights[c])
-        out[1:] = float(offset0) + w * sh.shared_hz[1:]
-    return out
+    return float(sh.weights[c]) * sh.shared_hz if sh.on else None

@@ -29,7 +29,8 @@ from virtual_cavity.sim.blockloop import HOLD_PIEZO_V, run_block, run_schedule
 from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import DivergenceCheck, _block_arrays, compiled_controllers, make_objects
 from virtual_cavity.model.plant import b0_per_s
-from virtual_cavity.sim.recording import parameter_changes, series_from_bag, ts_ns
+from virtual_cavity.sim.recording import (CRYOMODULE_CAVITY_KEY, CRYOMODULE_KEY, parameter_changes,
+                                         series_from_bag, ts_ns)
 from virtual_cavity.sim.series import Series
 from virtual_cavity.sim.progress import Progress
 from virtual_cavity.storage.bag import BagError, bag_info
@@ -385,11 +386,13 @@ class SampleLedger:
 
 
 def replay_schedule(sc, n: int, applied_steps, applied_v, progress=None,
-                    rf_sets=()) -> tuple[Series, int]:
+                    rf_sets=(), injection=None) -> tuple[Series, int]:
     """Re-run ``n`` steps of scenario ``sc`` with the piezo command ``applied_v[i]`` [V] in force
     from step ``applied_steps[i]`` on (0 V before the first); returns ``(series, code)``.
     ``rf_sets``: ``[(k, {name: value})]``, the RF controller's parameters set from step k (the
-    live sets of the run, :meth:`HeldPiezoLoop.retune`).
+    live sets of the run, :meth:`HeldPiezoLoop.retune`).  ``injection``: the detuning
+    injection of each step [Hz] (a cryomodule cavity's shared disturbance,
+    :meth:`HeldPiezoLoop.inject`), or None.
 
     The steps must increase.  With the same scenario, seed and RF controller this is the
     series of the real-time run that recorded the schedule, bit for bit (the block lengths do
@@ -402,6 +405,8 @@ def replay_schedule(sc, n: int, applied_steps, applied_v, progress=None,
     if len(steps) != len(vals) or np.any(np.diff(steps) <= 0) or (len(steps) and steps[0] < 0):
         raise ValueError('applied_steps must increase from 0 on, one value per step')
     loop = HeldPiezoLoop(sc, n)
+    if injection is not None:
+        loop.inject(injection)
     ser = Series.empty(n, sc.plant.ts_s)
     sets = sorted((int(j), dict(v)) for j, v in rf_sets)
     k, e, code = 0, 0, 0
@@ -456,6 +461,19 @@ def run_with_latency(sc, duration_s: float, latency_s: float) -> tuple[Series, i
     return ser, code
 
 
+def _cryomodule_injection(bag_path, prov: dict, n: int):
+    """The shared disturbance a cryomodule cavity's recording had injected (its provenance
+    names the module and the cavity), or None for a single cavity's recording."""
+    if CRYOMODULE_KEY not in prov:
+        return None
+    # local: a cryomodule's recording only (the module's loader)
+    from virtual_cavity.sim.cryomodule_shared import cavity_injection
+    try:
+        return cavity_injection(prov[CRYOMODULE_KEY], int(prov[CRYOMODULE_CAVITY_KEY]), n)
+    except (KeyError, ValueError) as e:
+        raise BagError(f'{bag_path}: the cryomodule of its run_provenance: {e}') from None
+
+
 def replay_realtime(bag_path, progress: bool = False):
     """Re-run a real-time recording in-process with its recorded schedule of applied piezo
     commands and its RF parameter sets (``/llrf/events``, each from its step): ``(replayed
@@ -484,9 +502,10 @@ def replay_realtime(bag_path, progress: bool = False):
     steps, vals = applied.log_ns // dt, applied.x
     rec = series_from_bag(bag_path, progress=progress)
     rf_sets = parameter_changes(bag_path).get('llrf', [])
+    injection = _cryomodule_injection(bag_path, prov, len(rec))
     with Progress(len(rec), f're-running {bag_path}', 'step', enabled=progress) as bar:
         ser, _code = replay_schedule(sc, len(rec), steps, vals, progress=bar.update_to,
-                                     rf_sets=rf_sets)
+                                     rf_sets=rf_sets, injection=injection)
         bar.update_to(len(rec))
     differ = [f for f in rec.data if f != 't_s' and not np.array_equal(
         ser.data[f][:len(rec)], rec.data[f], equal_nan=True)]
