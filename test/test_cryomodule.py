@@ -203,18 +203,14 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
 
 
 @pytest.mark.parametrize('options,why', [
-    (['--engine', 'distributed', '--set', 'cryomodule.topology=vector_sum'],
-     'the vector_sum topology writes no bag yet'),
     (['--real-time', '--no-bag', '--set', 'cryomodule.topology=vector_sum'],
      'the vector_sum loop runs in lockstep only'),
-    (['--engine', 'inprocess'], 'an in-process cryomodule run writes no bag'),
     (['--engine', 'inprocess', '--no-bag', '--external', 'cav1.tuner'],
      'the controllers of a distributed run'),
     (['--no-bag', '--external', 'cav8.tuner'], 'N from 0 to 7'),
     (['--no-bag', '--external', 'llrf'], 'cavN.tuner or cavN.llrf'),
     (['--no-bag', '--external', 'vector_sum.llrf'], 'cavN.tuner or cavN.llrf'),
     (['--real-time', '--no-bag', '--external', 'cav0.llrf'], 'no --external cavN.llrf'),
-    (['--real-time'], 'records no bag yet: give --no-bag'),
     (['--real-time', '--no-bag', '--engine', 'inprocess'], 'no --engine inprocess'),
     (['--engine', 'inprocess', '--no-bag', '--set', 'cryomodule.topology=ring'], 'not allowed'),
     (['--engine', 'inprocess', '--no-bag', '--set', 'microphonics.source=bag', '--set',
