@@ -30,7 +30,7 @@ from virtual_cavity.sim.config import ConfigError, load_scenario
 from virtual_cavity.sim.engine import DivergenceCheck, _block_arrays, compiled_controllers, make_objects
 from virtual_cavity.model.plant import b0_per_s
 from virtual_cavity.sim.recording import (CRYOMODULE_CAVITY_KEY, CRYOMODULE_KEY, parameter_changes,
-                                         series_from_bag, ts_ns)
+                                         recorded_microphonics, series_from_bag, ts_ns)
 from virtual_cavity.sim.series import Series
 from virtual_cavity.sim.progress import Progress
 from virtual_cavity.storage.bag import BagError, bag_info
@@ -469,8 +469,9 @@ def _cryomodule_injection(bag_path, prov: dict, n: int):
     # local: a cryomodule's recording only (the module's loader)
     from virtual_cavity.sim.cryomodule_shared import cavity_injection
     try:
-        return cavity_injection(prov[CRYOMODULE_KEY], int(prov[CRYOMODULE_CAVITY_KEY]), n)
-    except (KeyError, ValueError) as e:
+        return cavity_injection(prov[CRYOMODULE_KEY], int(prov[CRYOMODULE_CAVITY_KEY]), n,
+                                read=recorded_microphonics)
+    except (KeyError, ValueError, BagError) as e:
         raise BagError(f'{bag_path}: the cryomodule of its run_provenance: {e}') from None
 
 
