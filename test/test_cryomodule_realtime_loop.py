@@ -1,4 +1,4 @@
-"""The cryomodule's real-time loop (ros/cryomodule_realtime.ModuleLoop) with the cavities' real
+"""The cryomodule's real-time loop (ros/rt_blocks.BlockLoop) with the cavities' real
 blocks (one compiled call over all of them) and stand-ins for their ROS 2 parts: each cavity's
 series equals its own block calls under the answers applied to it, the samples and the live
 views noted and sent when due (the monitors staggered), a plant that stops ending the others
@@ -13,7 +13,7 @@ pytest.importorskip('rclpy')
 pytestmark = pytest.mark.ros
 
 from virtual_cavity.model.stepcore import HEALTHY  # noqa: E402
-from virtual_cavity.ros.cryomodule_realtime import ModuleLoop  # noqa: E402
+from virtual_cavity.ros.rt_blocks import BlockLoop  # noqa: E402
 from virtual_cavity.ros.realtime_loop import LiveView, Outcome  # noqa: E402
 from virtual_cavity.sim import cryomodule as CM  # noqa: E402
 from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing  # noqa: E402
@@ -96,7 +96,7 @@ def test_each_cavity_runs_its_own_blocks_under_its_answers_and_sends_its_stagger
     scripts = [{200: 0.5, 700: -0.3}, {300: 1.0}, {}]
     scs, runs, sent = _module(n, scripts)
     outs = [Outcome() for _ in runs]
-    ModuleLoop(runs, compiled_take=False).loop(outs)
+    BlockLoop(runs, compiled_take=False).loop(outs)
     assert all(o.status == 'completed' for o in outs) and [r.k for r in runs] == [n] * 3
     for i, (sc, r) in enumerate(zip(scs, runs)):
         own = HeldPiezoLoop(sc, n)
@@ -118,7 +118,7 @@ def test_a_plant_that_stops_ends_the_others_after_the_block():
     n = 1000
     scs, runs, _sent = _module(n, [{}, {300: float('nan')}, {}])
     outs = [Outcome() for _ in runs]
-    ModuleLoop(runs, compiled_take=False).loop(outs)
+    BlockLoop(runs, compiled_take=False).loop(outs)
     assert outs[1].status == 'unstable' and 300 < runs[1].k < n
     last = runs[0].k
     assert 300 < last < n and runs[2].k == last and last % BLOCK == 0   # ended after that block

@@ -9,7 +9,8 @@ lockstep.  Why it is built so (docs/distributed.md, "Real-time mode"):
   monotonic clock: block k0 is computed when the wall clock reaches t0 + k0 Ts (a sleep, with
   a timer slack of 1 ns asked for), so the run keeps real time on average (a late block is
   followed at once by the next ones), never ahead; the tuner's answers queue in their
-  subscription meanwhile and are taken (without waiting) at the start of each block;
+  subscription meanwhile and are taken (without waiting) at the start of each block (one
+  compiled call over the subscriptions, :mod:`virtual_cavity.ros.rt_take`);
 * the **tuner loop crosses ROS 2 for real**: every ``tuner_rate_divider``-th sample goes out on
   ``/cavity/detuning``; the tuner node (ours or anyone's) answers on ``/tuner/piezo`` with the
   sample's stamp; the newest answer that has arrived is applied at the start of the next block
@@ -52,12 +53,12 @@ from rclpy import signals as rclpy_signals
 
 from virtual_cavity.lockstep import topics as CONTRACT  # the names outside a namespace
 from virtual_cavity.lockstep.protocol import n_steps
-from virtual_cavity.model import stepcore as core
 from virtual_cavity.paramspec import live_used
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.common_node import Waiter, applied_text, plain
 from virtual_cavity.ros.parameters import scenario_values
 from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
+from virtual_cavity.ros.rt_blocks import BlockLoop
 from virtual_cavity.ros.rt_publish import PublishQueue, rcl_symbols
 from virtual_cavity.sim.engine import compile_kernels, with_note
 from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
@@ -575,7 +576,8 @@ class RealTimeRun:
     publishers, tuner subscription, parameters and bag).
 
     :meth:`run` prepares the loop (:meth:`prepare`), runs it guarded against failures and
-    interruptions (:meth:`guarded_loop`, :meth:`loop`), measures it (:meth:`measured`) and
+    interruptions (:meth:`guarded_loop`: the blocks of :class:`~virtual_cavity.ros.rt_blocks.
+    BlockLoop`), measures it (:meth:`measured`) and
     closes the bag and writes the outputs (:meth:`finish`).
 
     Parameters
@@ -687,61 +689,7 @@ class RealTimeRun:
     def guarded_loop(self) -> Outcome:
         """Discovery, then the loop with the operating system set for it (:func:`realtime_os`,
         the garbage collector off); a failure or an interruption ends it with its outcome."""
-        return guarded([self], lambda outs: self.loop(outs[0]))[0]
-
-    def loop(self, out: Outcome) -> None:
-        """The blocks of the run at wall-clock pace (:meth:`one_block` each).  Ends after the
-        last step or when the plant stops (``out`` says why)."""
-        pacing, n, signals, one_block = self.pacing, self.n, self.signals, self.one_block
-        k = block = 0
-        try:
-            while k < n:
-                now = pacing.wait_for(k)
-                if signals:                  # SIGINT/SIGTERM (stop_signals)
-                    raise KeyboardInterrupt
-                done, code = one_block(k, min(pacing.steps_due(k, now), n - k), now, block)
-                k += done
-                block += 1
-                if code != core.HEALTHY:
-                    self.plant_stopped(out, code, k)
-                    break
-        finally:
-            self.k, self.blocks = k, block
-
-    def one_block(self, k: int, m: int, now: float, block: int) -> tuple[int, int]:
-        """The block of ``m`` steps from step ``k`` started at monotonic time ``now`` [s] (the
-        loop's ``block``-th): the parameter services when due, the tuner's answers, the plant
-        and the RF loop, the tuner's samples and the live view, the bag fed (unless the plant
-        stopped); returns ``(done, code)`` as :class:`~virtual_cavity.sim.rtblock.BlockCall`."""
-        services, tuner, cost, perf = self.cav.services, self.tuner, self.cost, time.perf_counter
-        pc0 = perf()
-        if now >= services.poller.t_next:     # the parameter services, every 50 ms at most
-            services.idle(k, now)
-            if self.cav.rf_live.pending is not None:   # an accepted RF set: from this block on
-                self.cav.rf_live.apply(k, self.plant_loop)
-        if self.has_tuner:
-            tuner.take_and_apply(k, now)
-        pc1 = perf()
-        done, code = self.block_call(k, m, tuner.hold)
-        pc2 = perf()
-        self.pacing.record(k, done, now, now + (pc2 - pc0))
-        if self.has_tuner:                    # the tuner's samples of the block, then the live view
-            tuner.block = block
-            # what the tuner gets: the LLRF's estimates (the truth stays in the series)
-            tuner.publish_samples(k, k + done, self.detuning_hz, self.half_bw_hz)
-        pc3 = perf()
-        self.live.publish(k, k + done, self.ser.data)
-        self.sender.flush()
-        pc4 = perf()
-        cost[0] += pc1 - pc0
-        cost[1] += pc2 - pc1
-        cost[2] += pc3 - pc2
-        cost[3] += pc4 - pc3
-        feed = self.feed
-        if code == core.HEALTHY and feed is not None and feed.due(k + done):
-            feed.feed(k + done)
-            tuner.flush_bag()
-        return done, code
+        return guarded([self], BlockLoop([self]).loop)[0]
 
     def plant_stopped(self, out: Outcome, code: int, k: int) -> None:
         """The plant stopped the run with ``code`` (> 0: the divergence check's, < 0: a
