@@ -96,7 +96,7 @@ def test_each_cavity_runs_its_own_blocks_under_its_answers_and_sends_its_stagger
     scripts = [{200: 0.5, 700: -0.3}, {300: 1.0}, {}]
     scs, runs, sent = _module(n, scripts)
     outs = [Outcome() for _ in runs]
-    BlockLoop(runs, compiled_take=False).loop(outs)
+    BlockLoop(runs, compiled_io=False).loop(outs)
     assert all(o.status == 'completed' for o in outs) and [r.k for r in runs] == [n] * 3
     for i, (sc, r) in enumerate(zip(scs, runs)):
         own = HeldPiezoLoop(sc, n)
@@ -118,7 +118,7 @@ def test_a_plant_that_stops_ends_the_others_after_the_block():
     n = 1000
     scs, runs, _sent = _module(n, [{}, {300: float('nan')}, {}])
     outs = [Outcome() for _ in runs]
-    BlockLoop(runs, compiled_take=False).loop(outs)
+    BlockLoop(runs, compiled_io=False).loop(outs)
     assert outs[1].status == 'unstable' and 300 < runs[1].k < n
     last = runs[0].k
     assert 300 < last < n and runs[2].k == last and last % BLOCK == 0   # ended after that block

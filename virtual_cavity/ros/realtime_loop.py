@@ -59,7 +59,7 @@ from virtual_cavity.ros.common_node import Waiter, applied_text, plain
 from virtual_cavity.ros.parameters import scenario_values
 from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
 from virtual_cavity.ros.rt_blocks import BlockLoop
-from virtual_cavity.ros.rt_publish import PublishQueue, rcl_symbols
+from virtual_cavity.ros.rt_publish import PublishQueue, queue_only, rcl_symbols
 from virtual_cavity.sim.engine import compile_kernels, with_note
 from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
 from virtual_cavity.sim.recording import BlockFeed
@@ -68,7 +68,9 @@ from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import BagError
 from virtual_cavity.threads import (fifo_threads, other_threads_normal, pin_realtime_thread,
                                     unpin_thread)
-from virtual_cavity.wire.cdr import Vector3StampedCodec, encode_clock, encode_float64_array
+from virtual_cavity.sim.rtlive import LiveTable
+from virtual_cavity.wire.cdr import (Vector3StampedCodec, clock_layout, encode_clock,
+                                     encode_float64_array, vector3_stamped_layout)
 from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
 
@@ -565,6 +567,16 @@ class RfLive:
         self.cav.log.info(text)
 
 
+#: where each value of a ``/cavity/monitor`` message (``topics.MONITOR_FIELDS``) is in the
+#: run's series: (field, part of a complex); None: the step itself (LiveView.publish's order)
+MONITOR_SOURCES = ((None, None), ('probe_measured', 'real'), ('probe_measured', 'imag'),
+                   ('forward_measured', 'real'), ('forward_measured', 'imag'),
+                   ('reflected_measured', 'real'), ('reflected_measured', 'imag'),
+                   ('detuning_estimate_hz', None), ('half_bandwidth_estimate_hz', None),
+                   ('detuning_hz', None), ('piezo_v', None))
+assert len(MONITOR_SOURCES) == len(CONTRACT.MONITOR_FIELDS)
+
+
 def cavity_publishers(cav) -> list:
     """The publishers a real-time run of the cavity node ``cav`` hands to its publishing
     queue, in this order: the cavity's sample topics, ``/clock``, ``/cavity/monitor``."""
@@ -646,6 +658,7 @@ class RealTimeRun:
         # live view handed to a thread without the GIL on the other CPU (rt_publish)
         pubs = self.publishers()
         self.sender, first = self.queue or (PublishQueue(pubs, max(0, int(own['rt_priority']) - 2)), 0)
+        self.first_pub = first
         send = [self.sender.sender(first + i) for i in range(len(pubs))]
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
         self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
@@ -671,6 +684,36 @@ class RealTimeRun:
         self.k = self.blocks = 0
         self.rt_os: dict[str, str] = {}
         self.signals: list = []          # SIGINT/SIGTERM during the loop (stop_signals)
+
+    def live_table(self):
+        """The live view as the block's compiled call writes it (a
+        :class:`~virtual_cavity.sim.rtlive.LiveTable` of this run's :class:`LiveView`: the
+        same messages at the same steps, queued without the GIL), or None where the queue has
+        no thread (rclpy publishes in the loop)."""
+        q, first, T, live = self.sender, self.first_pub, self.cav.T, self.live
+        if q.thread is None:
+            return None
+        n_pubs = len(self.publishers())
+
+        def target(i: int) -> int:
+            return q.c_sender(first + (i % n_pubs))[0]
+        d = self.ser.data
+        v3 = [(i, vector3_stamped_layout(T.FRAME_IDS[T.CAVITY_SAMPLE_TOPICS[i]])) for i in (0, 2, 3, 4)]
+        fields = [[('probe_measured', 'real'), ('probe_measured', 'imag')],
+                  [('forward_measured', 'real'), ('forward_measured', 'imag')],
+                  [('reflected_measured', 'real'), ('reflected_measured', 'imag')],
+                  [('lorentz_hz', None), ('microphonics_hz', None), ('piezo_hz', None)]]
+        monitors = [(target(i), lay.template, lay.sec_offset, lay.nanosec_offset,
+                     [(lay.field_offsets[f], d[name], part) for f, (name, part) in enumerate(fl)])
+                    for (i, lay), fl in zip(v3, fields)]
+        mon = encode_float64_array((0.0,) * len(MONITOR_SOURCES))
+        m0 = len(mon) - 8 * len(MONITOR_SOURCES)
+        monitors.append((target(-1), mon, -1, -1, [
+            (m0 + 8 * f, None if name is None else d[name], part)
+            for f, (name, part) in enumerate(MONITOR_SOURCES)]))
+        clock = ((target(-2), clock_layout(), live.clock_every) if live.clock_every else None)
+        return LiveTable(queue_only.address, self.cav.ts_ns, clock, monitors, live.mon,
+                         live.phase)
 
     def discover(self) -> None:
         """Wait for the controllers' endpoints (status ``waiting``) and say what will run."""

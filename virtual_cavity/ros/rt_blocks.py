@@ -35,12 +35,13 @@ class BlockLoop:
     runs : list of RealTimeRun
         The cavities' runs, in cavity order (they share the first run's pacing; one for a
         single cavity).
-    compiled_take : bool
-        The tuners' answers taken by one compiled call a block (:meth:`inboxes`; False: each
-        tuner link takes its own through rclpy).
+    compiled_io : bool
+        The tuners' answers taken by one compiled call a block (:meth:`inboxes`) and the live
+        views written by the block's call (:meth:`compiled_live`); False: each tuner link takes
+        its own through rclpy, each live view is encoded in Python.
     """
 
-    def __init__(self, runs: list, compiled_take: bool = True):
+    def __init__(self, runs: list, compiled_io: bool = True):
         self.runs = runs
         self.call = ModuleCall([r.block_call for r in runs])
         self.tuned = [(i, r.tuner) for i, r in enumerate(runs) if r.has_tuner]
@@ -52,8 +53,23 @@ class BlockLoop:
         self.next_sample = 0                 # the first step of the next tuner sample
         self.next_live = 0                   # the least block end with a live view due
         self.feeds = [r for r in runs if r.feed is not None]
+        self.queues = list({id(r.sender): r.sender for r in runs}.values())
         self.cost = [0.0, 0.0, 0.0, 0.0]     # answers, the call, samples noted, live views
-        self.boxes, self.take = self.inboxes() if compiled_take else ([], None)
+        self.boxes, self.take = self.inboxes() if compiled_io else ([], None)
+        #: the runs whose live view the compiled call writes (:meth:`compiled_live`)
+        self.live_in_call = self.compiled_live() if compiled_io else set()
+
+    def compiled_live(self) -> set[int]:
+        """Every run's live view written by the block's compiled call where its queue has a
+        thread (:meth:`~virtual_cavity.ros.realtime_loop.RealTimeRun.live_table`); the
+        runs so written."""
+        out = set()
+        for i, r in enumerate(self.runs):
+            table = r.live_table()
+            if table is not None:
+                self.call.live(i, table)
+                out.add(i)
+        return out
 
     def inboxes(self):
         """The tuners' answers taken by one compiled call a block (:mod:`~virtual_cavity.ros.
@@ -112,8 +128,10 @@ class BlockLoop:
         pc1 = perf()
         if k_end >= self.next_live:
             for i, r in enumerate(runs):
-                r.live.publish(k, k + call.done(i), r.ser.data)
-            runs[0].sender.flush()
+                if i not in self.live_in_call:
+                    r.live.publish(k, k + call.done(i), r.ser.data)
+            for q in self.queues:
+                q.flush()
             self.next_live = min(r.live.next_end(k_end) for r in runs)
         self.cost[2] += pc1 - pc0
         self.cost[3] += perf() - pc1

@@ -142,6 +142,18 @@ C_HDR, C_DATA, C_CTL, C_SLOTS, C_PUB, C_EFD, C_WRITE, C_ONE = range(8)
 
 
 @cfunc(types.int32(types.int64, types.int64, types.int64), nopython=True, cache=True)
+def queue_only(table, msg_addr, _allocation):
+    """As :func:`queue_publish`, without waking the thread (the caller wakes it once for what
+    it queued: :meth:`PublishQueue.flush`, the live view of a real-time block)."""
+    d = carray(as_ptr(table), (8,), np.int64)
+    hdr = carray(as_ptr(d[C_HDR]), (d[C_SLOTS], 2), np.int64)
+    data = carray(as_ptr(d[C_DATA]), (d[C_SLOTS], SLOT_BYTES), np.uint8)
+    ctl = carray(as_ptr(d[C_CTL]), (8,), np.int64)
+    m = carray(as_ptr(msg_addr), (2,), np.int64)
+    return 1 - enqueue(hdr, data, ctl, d[C_PUB], carray(as_ptr(m[0]), (m[1],), np.uint8))
+
+
+@cfunc(types.int32(types.int64, types.int64, types.int64), nopython=True, cache=True)
 def queue_publish(table, msg_addr, _allocation):
     """``rcl_publish_serialized_message``'s signature, publishing through the queue: the
     ``rcl_serialized_message_t`` at ``msg_addr`` queued for the publisher of the C sender's

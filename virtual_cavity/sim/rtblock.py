@@ -73,7 +73,10 @@ S_PUBLISHED, S_FAILED, S_SPENT_NS = S_PUB + 11, S_PUB + 12, S_PUB + 13
 #: the receivers' noise
 N_CUR = S_PUB + 14
 M_CUR = N_CUR + 5
-SLOTS = M_CUR + 5
+#: the live view written by the module's call (:mod:`virtual_cavity.sim.rtlive`; 0: none):
+#: the live table's address and length, the messages that did not fit in the queue
+LIVE, LIVE_N, LIVE_LOST = M_CUR + 5, M_CUR + 6, M_CUR + 7
+SLOTS = M_CUR + 8
 #: CLOCK_MONOTONIC of Linux (time.monotonic's clock)
 CLOCK_MONOTONIC = 1
 

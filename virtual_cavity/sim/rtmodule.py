@@ -24,8 +24,9 @@ from numba import carray, cfunc, types
 from virtual_cavity.ccall import as_ptr
 from virtual_cavity.jit import kernel
 from virtual_cavity.sim.blockloop import HOLD_PIEZO_V
-from virtual_cavity.sim.rtblock import (CODE, DONE, K, M, M_CUR, MNOISE, N_CUR, NORMALS, SLOTS,
-                                        block_of)
+from virtual_cavity.sim.rtblock import (CODE, DONE, K, LIVE, LIVE_LOST, LIVE_N, M, M_CUR, MNOISE,
+                                        N_CUR, NORMALS, SLOTS, block_of)
+from virtual_cavity.sim.rtlive import live_view
 
 #: the module table: the cavities, the block's first step and steps, the first cavity whose
 #: plant stopped in it (-1: none), then each cavity's table address
@@ -62,6 +63,9 @@ def rt_module(tab_ptr):
         d[K] = k
         d[M] = m
         block_of(d)
+        if d[LIVE] != 0:
+            d[LIVE_LOST] += live_view(carray(as_ptr(d[LIVE]), (d[LIVE_N],), np.int64), k,
+                                      d[DONE])
         if d[CODE] != 0 and t[STOPPED] < 0:
             t[STOPPED] = i
 
@@ -110,6 +114,17 @@ class ModuleCall:
     def hold(self, i: int, piezo_v: float) -> None:
         """Cavity ``i``'s piezo command [V] from its next block on."""
         self.calls[i].hold[HOLD_PIEZO_V] = piezo_v
+
+    def live(self, i: int, table) -> None:
+        """Cavity ``i``'s live view written by the calls from now on (``table``: a
+        :class:`~virtual_cavity.sim.rtlive.LiveTable`, kept while the calls run)."""
+        d = self.calls[i].d
+        self._live = getattr(self, '_live', []) + [table]
+        d[LIVE], d[LIVE_N] = table.address, len(table.lv)
+
+    def live_lost(self, i: int) -> int:
+        """Cavity ``i``'s live-view messages that did not fit in the queue so far."""
+        return int(self.calls[i].d[LIVE_LOST])
 
     def done(self, i: int) -> int:
         """The steps cavity ``i``'s plant did in the last call."""
