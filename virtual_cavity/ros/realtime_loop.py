@@ -307,6 +307,7 @@ class TunerLink:
         #: (:meth:`publish_from`), else None (published here, through rclpy)
         self.sent_ns = None
         self.failed = None
+        self.first_note = ''                   # the first application, to be logged
         self.how = 'rclpy, from the loop'
 
     def publish_from(self, block_call, publisher, queue=None) -> str:
@@ -376,7 +377,10 @@ class TunerLink:
 
     def check_timeout(self, k: int, now: float) -> None:
         """Fail the run when no answer has come for ``timeout_s`` at step ``k`` (monotonic
-        time ``now`` [s]) after a sample went out."""
+        time ``now`` [s]) after a sample went out; the first application logged here."""
+        if self.first_note:
+            self.cav.log.info(self.first_note)
+            self.first_note = ''
         if now - self.t_last_answer > self.timeout_s and self.counts['published']:
             raise self.cav.NodeError(
                 f'no answer from {self.cav._who("tuner")} for {self.timeout_s:g} s '
@@ -394,9 +398,9 @@ class TunerLink:
         self.latency_s.append(lat)
         self.counts['applied'] += 1
         self.ledger.answered(j)
-        if self.counts['applied'] == 1:
-            self.cav.log.info(f'first tuner answer applied at step k={k} (t={k * self.ts_s:.6g} s): '
-                              f'sample {j}, latency {1e3 * lat:.3g} ms')
+        if self.counts['applied'] == 1:   # logged with the next check (a log call: ~0.1 ms)
+            self.first_note = (f'first tuner answer applied at step k={k} (t={k * self.ts_s:.6g}'
+                               f' s): sample {j}, latency {1e3 * lat:.3g} ms')
         if self.last_published > j:
             self.counts['late'] += 1
         self.applied_j = j

@@ -44,12 +44,14 @@ class BlockLoop:
     def __init__(self, runs: list, compiled_io: bool = True):
         self.runs = runs
         self.call = ModuleCall([r.block_call for r in runs])
+        self.call.prime()
         self.tuned = [(i, r.tuner) for i, r in enumerate(runs) if r.has_tuner]
         lead = runs[0]
         for r in runs[1:]:
             r.pacing = lead.pacing
         self.div = lead.div
         self.t_services = 0.0
+        self.svc_next = 0                    # the run whose services are looked at first
         self.next_sample = 0                 # the first step of the next tuner sample
         self.next_live = 0                   # the least block end with a live view due
         self.feeds = [r for r in runs if r.feed is not None]
@@ -86,14 +88,20 @@ class BlockLoop:
         return boxes, Inboxes(boxes)
 
     def services(self, k: int, now: float) -> None:
-        """Each run's parameter services when due (its accepted RF sets applied) and its
-        tuner's silence checked; the next time any is due."""
-        for r in self.runs:
+        """One run's parameter services when due (its accepted RF sets applied; the runs in
+        turn, one a block: the eight cavities' services in one block, every 50 ms, made it
+        about 0.7 ms late), the tuners' silence checked; the next time any is due."""
+        runs = self.runs
+        for j in range(len(runs)):
+            i = (self.svc_next + j) % len(runs)
+            r = runs[i]
             cav = r.cav
             if now >= cav.services.poller.t_next:
                 cav.services.idle(k, now)
                 if cav.rf_live.pending is not None:
                     cav.rf_live.apply(k, r.plant_loop)
+                self.svc_next = i + 1
+                break
         for _i, tuner in self.tuned:
             tuner.check_timeout(k, now)
         for box in self.boxes:

@@ -28,6 +28,8 @@ from virtual_cavity.sim.rtblock import (CODE, DONE, K, LIVE, LIVE_LOST, LIVE_N, 
                                         N_CUR, NORMALS, SLOTS, block_of)
 from virtual_cavity.sim.rtlive import live_view
 
+#: a stream with fewer rows left than this is drawn ahead (one stream a call)
+TOP_UP_ROWS = 500
 #: the module table: the cavities, the block's first step and steps, the first cavity whose
 #: plant stopped in it (-1: none), then each cavity's table address
 N_CAV, K0, M0, STOPPED, TABLES = 0, 1, 2, 3, 4
@@ -96,20 +98,34 @@ class ModuleCall:
         self._fn = ctypes.CFUNCTYPE(None, ctypes.c_void_p)(rt_module.address)
         self._addr = t.ctypes.data
 
-    def _reserve(self, m: int) -> None:
-        """Room for ``m`` rows in every stream (rows drawn where they lack); :attr:`room`."""
-        room = np.iinfo(np.int64).max
-        for c in self.calls:
-            d = c.d
-            for stream, cur in ((c.normals, N_CUR), (c.mnoise, M_CUR)):
-                if self._synced and d[cur + 4]:
-                    stream.pos = int(d[cur + 3])   # the rows the calls took
-                base, rows, cols, pos, stride = stream.reserve(m)
-                d[cur:cur + 5] = base, rows, cols, pos, stride
-                if stride:
-                    room = min(room, rows - pos)
+    def _streams(self):
+        """(table, stream, cursor slot) of every stream of normals."""
+        return [(c.d, stream, cur) for c in self.calls
+                for stream, cur in ((c.normals, N_CUR), (c.mnoise, M_CUR))]
+
+    def _reserve(self, m: int, streams=None) -> None:
+        """Room for ``m`` rows in ``streams`` (default: every one; rows drawn where they lack);
+        :attr:`room`, the least room of every stream, updated."""
+        for d, stream, cur in streams or self._streams():
+            if self._synced and d[cur + 4]:
+                stream.pos = int(d[cur + 3])       # the rows the calls took
+            d[cur:cur + 5] = stream.reserve(m)
         self._synced = True
-        self.room = room
+        rooms = [d[cur + 1] - d[cur + 3] for d, _s, cur in self._streams() if d[cur + 4]]
+        self.room = int(min(rooms)) if rooms else np.iinfo(np.int64).max
+
+    def _top_up(self) -> None:
+        """The stream with the least room drawn ahead (one a call: the 16 draws of a
+        cryomodule's eight cavities in one block, every ``NORMALS_CHUNK`` steps, made that
+        block about 0.7 ms late)."""
+        d, stream, cur = min((x for x in self._streams() if x[0][x[2] + 4]),
+                             key=lambda x: x[0][x[2] + 1] - x[0][x[2] + 3])
+        self._reserve(int(d[cur + 1] - d[cur + 3]) + 1, [(d, stream, cur)])
+
+    def prime(self) -> None:
+        """Every stream's first rows drawn now (before the run's clock starts: drawn in the
+        first block they made it about 1.5 ms late)."""
+        self._reserve(2 * TOP_UP_ROWS)
 
     def hold(self, i: int, piezo_v: float) -> None:
         """Cavity ``i``'s piezo command [V] from its next block on."""
@@ -139,6 +155,8 @@ class ModuleCall:
             raise ValueError(f'rt_module: steps {k} .. {k + m - 1} outside the series')
         if m > self.room:
             self._reserve(m)
+        elif self.room < TOP_UP_ROWS:
+            self._top_up()
         self.room -= m
         t = self.t
         t[K0], t[M0] = k, m
