@@ -213,7 +213,6 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
     (['--real-time', '--no-bag', '--external', 'cav0.llrf'], 'no --external cavN.llrf'),
     (['--engine', 'inprocess', '--no-bag', '--controllers', 'one_node'],
      'the controllers of a run over ROS 2'),
-    (['--real-time'], 'records no bag yet: give --no-bag'),
     (['--real-time', '--no-bag', '--engine', 'inprocess'], 'no --engine inprocess'),
     (['--engine', 'inprocess', '--no-bag', '--set', 'cryomodule.topology=ring'], 'not allowed'),
     (['--engine', 'inprocess', '--no-bag', '--epics', 'VCAV:CM1:'],
@@ -300,9 +299,9 @@ def test_run_cryomodule_distributed_refuses_what_is_not_built_before_it_starts(t
     from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed
     vs, pc = _load(n_cavities=2, topology='vector_sum'), _load(n_cavities=2)
     for cms, kw, why in ((vs, {'real_time': True}, 'real_time with the vector_sum topology'),
-                         (pc, {'real_time': True, 'record': True}, 'real_time: no bag yet'),
                          (pc, {'real_time': True, 'external': [(0, 'llrf')]},
-                          'real_time: no bag yet')):
+                          'real_time: the RF loops run in the cryomodule node'),
+                         (pc, {'controllers': 'many'}, "controllers 'many': one of")):
         with pytest.raises(ValueError, match=why):
             run_cryomodule_distributed(cms, 0.01, tmp_path / 'x', **kw)
     assert not (tmp_path / 'x').exists()

@@ -26,11 +26,12 @@ KERNEL_MODULES = ('virtual_cavity/jit.py', 'virtual_cavity/ccall.py',
                   'virtual_cavity/model/measurement.py',
                   'virtual_cavity/storage/chunkcore.py', 'virtual_cavity/storage/chunkread.py',
                   'virtual_cavity/sim/blockloop.py', 'virtual_cavity/sim/rtblock.py',
+                  'virtual_cavity/sim/rtmodule.py', 'virtual_cavity/sim/rtlive.py',
                   'virtual_cavity/sim/cmblock.py',
                   'virtual_cavity/model/discretise.py',
                   'llrf_controller/drive_limit.py',
                   'llrf_controller/kernels.py', 'tuner_controller/kernels.py',
-                  'virtual_cavity/ros/rt_publish.py')
+                  'virtual_cavity/ros/rt_publish.py', 'virtual_cavity/ros/rt_take.py')
 
 
 def _source_hash() -> str:

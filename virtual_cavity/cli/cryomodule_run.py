@@ -39,9 +39,9 @@ def refused_options(args) -> str:
     if args.real_time and vector_sum:
         return ('--real-time runs the per_cavity topology: the vector_sum loop runs in lockstep '
                 'only (docs/cryomodule.md "Not yet")')
-    if args.real_time and (args.engine != 'distributed' or not args.no_bag):
-        return ('--real-time runs the cavities over ROS 2 (no --engine inprocess) and records no '
-                'bag yet: give --no-bag (docs/cryomodule.md "In real time")')
+    if args.real_time and args.engine != 'distributed':
+        return ('--real-time runs the cavities over ROS 2 (no --engine inprocess; '
+                'docs/cryomodule.md "In real time")')
     if args.record_extra:
         return '--record-extra is a single-cavity option'
     if args.epics is not None and args.engine != 'distributed':

@@ -167,8 +167,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
                                record: bool = False, real_time: bool = False,
                                node_params: Mapping | None = None,
                                bag_options: Mapping | None = None,
-                               controllers: str = 'per_cavity',
-                               epics: Mapping[str, object] | None = None):
+                               controllers: str = 'per_cavity', epics: Mapping | None = None):
     """Run ``cms`` (either topology) over ROS 2 in lockstep; returns the
     :class:`~virtual_cavity.sim.cryomodule_engine.CryomoduleResult` (``engine`` 'distributed'),
     bit-identical to :func:`virtual_cavity.sim.cryomodule_engine.run_cryomodule` of the same
@@ -185,7 +184,8 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     ``bag_options``: :func:`plan_files`'s.
 
     ``real_time``: every cavity in one real-time loop of the cryomodule node, its RF loop
-    inside, its tuner node over ROS 2 (docs/cryomodule.md "In real time"; no bag yet).
+    inside, its tuner node over ROS 2 (docs/cryomodule.md "In real time"); with ``record``
+    each cavity's bag is a single cavity's real-time recording (``vcav replay`` re-runs it).
     ``node_params``: more runtime parameters of every cavity node (:func:`plan_files`).
 
     ``external``: (cavity, role) pairs ('llrf' / 'tuner') not started here, left to a node of
@@ -206,7 +206,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     ------
     ValueError
         ``real_time`` with the vector_sum topology (not built: docs/cryomodule.md "Not
-        yet"); ``real_time`` with ``record`` or an external llrf; ``controllers`` not one of
+        yet"); ``real_time`` with an external llrf; ``controllers`` not one of
         :data:`CONTROLLER_MODES`.
     BagError, DisturbanceExhausted
         A replayed recording unreadable, of another sample time or shorter than the run
@@ -278,9 +278,9 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
 def _refuse(cms: CM.CryomoduleScenario, record: bool, real_time: bool, external,
             controllers: str) -> None:
     """ValueError for what :func:`run_cryomodule_distributed` does not run (see there)."""
-    if real_time and (record or any(role == 'llrf' for _c, role in external)):
-        raise ValueError('real_time: no bag yet, and the RF loops run in the cryomodule node '
-                         '(no external llrf)')
+    if real_time and any(role == 'llrf' for _c, role in external):
+        raise ValueError('real_time: the RF loops run in the cryomodule node (no external '
+                         'llrf)')
     if real_time and cms.cm.topology == 'vector_sum':
         raise ValueError("real_time with the vector_sum topology: not built (the real-time "
                          'loop runs one RF loop per cavity; docs/cryomodule.md "Not yet")')

@@ -3,16 +3,17 @@ wall-clock pace, every cavity's tuner over ROS 2 (docs/cryomodule.md, "In real t
 
 One thread, the single-cavity loop's (:mod:`virtual_cavity.ros.realtime_loop`: the operating
 system set once for it, :func:`~virtual_cavity.ros.realtime_loop.guarded`), steps every cavity
-block by block: when the wall clock reaches block k0 (the first cavity's
-:class:`~virtual_cavity.sim.realtime.Pacing`), each cavity in turn takes its tuner's answers and
-applies the newest, computes its block (its plant and RF loop in one compiled call,
-:class:`~virtual_cavity.sim.rtblock.BlockCall`, which also publishes the cavity's tuner samples
-on its namespaced ``detuning`` topic), and sends its live view: each cavity's
-:meth:`~virtual_cavity.ros.realtime_loop.RealTimeRun.one_block`, the single cavity's block.
-So every cavity keeps the single-cavity real-time contract in its namespace, its own figures
-(lateness of its blocks, tuner latency, unanswered samples by cause) and its own outputs.
-The shared disturbance enters each plant as the detuning injection of the in-process engine
-(``w_i x shared``, :class:`~virtual_cavity.sim.cryomodule_shared.SharedInjection`).
+block by block, every cavity's block in one compiled call
+(:class:`~virtual_cavity.ros.rt_blocks.BlockLoop`, the single cavity's loop over several
+runs).  Each cavity keeps the single-cavity real-time contract in its namespace (its tuner
+samples published on its namespaced ``detuning`` topic from the call, its answers taken and
+the newest applied at its next block) and its own figures (tuner latency, unanswered samples
+by cause) and outputs; the lateness is the module's blocks' (every cavity's block is in the
+module's call).  Here: one publishing thread for the live views of every cavity
+(:func:`shared_queue`), the monitor samples of cavity i ``i`` blocks after cavity 0's
+(staggered: the eight views in one block cost the loop about 80 us).  The shared disturbance
+enters each plant as the detuning injection of the in-process engine (``w_i x shared``,
+:class:`~virtual_cavity.sim.cryomodule_shared.SharedInjection`).
 
 A cavity whose plant stops (unstable, quench) ends the others after the block ('interrupted',
 naming it), as in the lockstep; a failure (a tuner silent for ``reply_timeout_s``) or
@@ -20,52 +21,20 @@ SIGINT/SIGTERM ends every cavity.
 """
 from __future__ import annotations
 
-import time
-
-from virtual_cavity.model import stepcore as core
-from virtual_cavity.ros.realtime_loop import Outcome, RealTimeRun, guarded
-
-
-def loop_together(runs: list[RealTimeRun], outs: list[Outcome]) -> None:
-    """The blocks of every run (the same steps), each cavity's
-    :meth:`~virtual_cavity.ros.realtime_loop.RealTimeRun.one_block` in cavity order, at the
-    first run's pace; a plant that stops ends the loop after the block (the others
-    'interrupted', naming its cavity)."""
-    lead = runs[0]
-    pacing, n, signals = lead.pacing, lead.n, lead.signals
-    k = block = 0
-    ks = [0] * len(runs)
-    try:
-        while k < n:
-            now = pacing.wait_for(k)
-            if signals:                  # SIGINT/SIGTERM (stop_signals)
-                raise KeyboardInterrupt
-            m = min(pacing.steps_due(k, now), n - k)
-            stopped = None
-            for i, run in enumerate(runs):
-                done, code = run.one_block(k, m, now if i == 0 else time.monotonic(), block)
-                ks[i] = k + done
-                if code != core.HEALTHY and stopped is None:
-                    run.plant_stopped(outs[i], code, ks[i])
-                    stopped = i
-            k += m
-            block += 1
-            if stopped is not None:
-                _interrupted(runs, outs, stopped, ks)
-                break
-    finally:
-        for run, kr in zip(runs, ks):
-            run.k, run.blocks = kr, block
+from virtual_cavity.ros.realtime_loop import RealTimeRun, cavity_publishers, guarded
+from virtual_cavity.ros.rt_blocks import BlockLoop
+from virtual_cavity.ros.rt_publish import PublishQueue
 
 
-def _interrupted(runs: list[RealTimeRun], outs: list[Outcome], c: int, ks: list[int]) -> None:
-    """Every run but ``c`` 'interrupted' because cavity ``c``'s plant stopped (``ks``: each
-    run's steps done)."""
-    why = f'cavity {c} ({runs[c].cav.node.get_namespace()}) stopped: {outs[c].status}'
-    for i, out in enumerate(outs):
-        if i != c and out.status == 'completed':
-            out.status, out.reason = 'interrupted', why
-            out.stopped_at_s = (ks[i] - 1) * runs[i].ts
+def shared_queue(cavities) -> list[tuple]:
+    """One publishing queue for the live views of every cavity (one thread woken once a
+    block, not one per cavity): ``(queue, first index)`` of each cavity's publishers."""
+    pubs, firsts = [], []
+    for cav in cavities:
+        firsts.append(len(pubs))
+        pubs += cavity_publishers(cav)
+    q = PublishQueue(pubs, max(0, int(cavities[0].own['rt_priority']) - 2))
+    return [(q, f) for f in firsts]
 
 
 def run_realtime_together(cavities, injections) -> list[int]:
@@ -74,13 +43,17 @@ def run_realtime_together(cavities, injections) -> list[int]:
     steps) in one loop; ``injections[i]``: cavity i's detuning injection per step [Hz] or None.
     Each cavity's outputs are written as a single cavity's real-time run writes them; returns
     each cavity's exit code (0, 2 failed, 130 interrupted)."""
-    runs = [RealTimeRun(cav, inj) for cav, inj in zip(cavities, injections)]
+    queues = shared_queue(cavities)
+    runs = []
+    for i, (cav, inj) in enumerate(zip(cavities, injections)):
+        phase = i * int(cav.own['rt_block_steps'])
+        runs.append(RealTimeRun(cav, inj, queue=queues[i], live_phase=phase))
     for run in runs:
         run.prepare()
     if len({run.n for run in runs}) != 1:
         raise ValueError(f'cavities of {sorted({run.n for run in runs})} steps: one loop needs '
                          'the same steps for every cavity')
-    outs = guarded(runs, lambda o: loop_together(runs, o))
+    outs = guarded(runs, BlockLoop(runs).loop)
     codes = []
     for run, out in zip(runs, outs):
         rt, note = run.measured(out)

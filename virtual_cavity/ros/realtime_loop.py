@@ -9,7 +9,8 @@ lockstep.  Why it is built so (docs/distributed.md, "Real-time mode"):
   monotonic clock: block k0 is computed when the wall clock reaches t0 + k0 Ts (a sleep, with
   a timer slack of 1 ns asked for), so the run keeps real time on average (a late block is
   followed at once by the next ones), never ahead; the tuner's answers queue in their
-  subscription meanwhile and are taken (without waiting) at the start of each block;
+  subscription meanwhile and are taken (without waiting) at the start of each block (one
+  compiled call over the subscriptions, :mod:`virtual_cavity.ros.rt_take`);
 * the **tuner loop crosses ROS 2 for real**: every ``tuner_rate_divider``-th sample goes out on
   ``/cavity/detuning``; the tuner node (ours or anyone's) answers on ``/tuner/piezo`` with the
   sample's stamp; the newest answer that has arrived is applied at the start of the next block
@@ -52,13 +53,13 @@ from rclpy import signals as rclpy_signals
 
 from virtual_cavity.lockstep import topics as CONTRACT  # the names outside a namespace
 from virtual_cavity.lockstep.protocol import n_steps
-from virtual_cavity.model import stepcore as core
 from virtual_cavity.paramspec import live_used
 from virtual_cavity.ros import qos as Q
 from virtual_cavity.ros.common_node import Waiter, applied_text, plain
 from virtual_cavity.ros.parameters import scenario_values
 from virtual_cavity.sim.config import ConfigError, scenario_from_ros_params
-from virtual_cavity.ros.rt_publish import PublishQueue, rcl_symbols
+from virtual_cavity.ros.rt_blocks import BlockLoop
+from virtual_cavity.ros.rt_publish import PublishQueue, queue_only, rcl_symbols
 from virtual_cavity.sim.engine import compile_kernels, with_note
 from virtual_cavity.sim.realtime import HeldPiezoLoop, Pacing, SampleLedger, lateness_summary
 from virtual_cavity.sim.recording import BlockFeed
@@ -67,7 +68,9 @@ from virtual_cavity.sim.series import Series
 from virtual_cavity.storage.bag import BagError
 from virtual_cavity.threads import (fifo_threads, other_threads_normal, pin_realtime_thread,
                                     unpin_thread)
-from virtual_cavity.wire.cdr import Vector3StampedCodec, encode_clock, encode_float64_array
+from virtual_cavity.sim.rtlive import LiveTable
+from virtual_cavity.wire.cdr import (Vector3StampedCodec, clock_layout, encode_clock,
+                                     encode_float64_array, vector3_stamped_layout)
 from virtual_cavity.wire.cdr import decode_vector3_stamped as dec
 
 
@@ -304,6 +307,7 @@ class TunerLink:
         #: (:meth:`publish_from`), else None (published here, through rclpy)
         self.sent_ns = None
         self.failed = None
+        self.first_note = ''                   # the first application, to be logged
         self.how = 'rclpy, from the loop'
 
     def publish_from(self, block_call, publisher, queue=None) -> str:
@@ -341,7 +345,7 @@ class TunerLink:
                 return
             counts['answers'] += 1
             if bag is not None:
-                self.to_bag(self.T.PIEZO, bytes(raw), k_now * ts_ns)
+                self.to_bag(CONTRACT.PIEZO, bytes(raw), k_now * ts_ns)   # (the bag's names)
             sec, nsec, _f, x, _y, _z = dec(raw)
             j, rem = divmod(sec * 1_000_000_000 + nsec, ts_ns)
             if rem or j % div:
@@ -368,7 +372,16 @@ class TunerLink:
         self.take_answers(k)
         if self.pending is not None:
             self.apply(k, now)
-        elif now - self.t_last_answer > self.timeout_s and self.counts['published']:
+        else:
+            self.check_timeout(k, now)
+
+    def check_timeout(self, k: int, now: float) -> None:
+        """Fail the run when no answer has come for ``timeout_s`` at step ``k`` (monotonic
+        time ``now`` [s]) after a sample went out; the first application logged here."""
+        if self.first_note:
+            self.cav.log.info(self.first_note)
+            self.first_note = ''
+        if now - self.t_last_answer > self.timeout_s and self.counts['published']:
             raise self.cav.NodeError(
                 f'no answer from {self.cav._who("tuner")} for {self.timeout_s:g} s '
                 f'(reply_timeout_s) at step k={k} (t={k * self.ts_s:.6g} s); last applied '
@@ -385,15 +398,15 @@ class TunerLink:
         self.latency_s.append(lat)
         self.counts['applied'] += 1
         self.ledger.answered(j)
-        if self.counts['applied'] == 1:
-            self.cav.log.info(f'first tuner answer applied at step k={k} (t={k * self.ts_s:.6g} s): '
-                              f'sample {j}, latency {1e3 * lat:.3g} ms')
+        if self.counts['applied'] == 1:   # logged with the next check (a log call: ~0.1 ms)
+            self.first_note = (f'first tuner answer applied at step k={k} (t={k * self.ts_s:.6g}'
+                               f' s): sample {j}, latency {1e3 * lat:.3g} ms')
         if self.last_published > j:
             self.counts['late'] += 1
         self.applied_j = j
         if self.bag is not None:
             sec, nsec = divmod(k * self.ts_ns, 1_000_000_000)
-            self.to_bag(self.T.PIEZO_APPLIED, self.encode_applied(sec, nsec, v, float(j), lat),
+            self.to_bag(CONTRACT.PIEZO_APPLIED, self.encode_applied(sec, nsec, v, float(j), lat),
                         k * self.ts_ns)
         for old in [s for s in sent_wall if s < j]:
             del sent_wall[old]
@@ -460,14 +473,28 @@ class LiveView:
         Sample time [ns].
     monitor : callable, optional
         ``send(bytes)``: publishes a serialised ``/cavity/monitor`` message (None: none).
+    phase : int
+        The monitor samples are the steps ``j`` with ``(j + 1 + phase) % monitor_every == 0``
+        [steps] (0: the last step of each period; a cryomodule staggers its cavities').
     """
 
     def __init__(self, clock: Callable, monitors: tuple, clock_every: int, monitor_every: int,
-                 ts_ns: int, monitor: Callable | None = None):
+                 ts_ns: int, monitor: Callable | None = None, phase: int = 0):
         self.clock_send = clock
         self.monitors = monitors
         self.monitor_send = monitor
         self.clock_every, self.mon, self.ts_ns = clock_every, monitor_every, ts_ns
+        self.phase = int(phase) % monitor_every if monitor_every else 0
+
+    def next_end(self, k_end: int) -> int:
+        """After a block that ended at step ``k_end``: the least end of a later block that has
+        something to publish (the blocks are contiguous)."""
+        out = 1 << 62
+        if self.clock_every:
+            out = k_end + (-k_end) % self.clock_every + 1
+        if self.mon:
+            out = min(out, k_end + self.mon - (k_end + self.phase) % self.mon)
+        return out
 
     def publish(self, k: int, k_end: int, d: dict) -> None:
         """The live view of the block of steps ``k`` .. ``k_end - 1`` (``d``: the run's series
@@ -475,8 +502,8 @@ class LiveView:
         ts_ns, every, send = self.ts_ns, self.clock_every, self.clock_send
         for j in range(k + (-k) % every if every else k_end, k_end, every or 1):
             send(encode_clock(*divmod(j * ts_ns, 1_000_000_000)))
-        mon = self.mon
-        if mon and k_end // mon > k // mon:
+        mon, ph = self.mon, self.phase
+        if mon and (k_end + ph) // mon > (k + ph) // mon:
             j = k_end - 1
             sec, nsec = divmod(j * ts_ns, 1_000_000_000)
             (p_probe, e_probe), (p_fwd, e_fwd), (p_ref, e_ref), (p_parts, e_parts) = self.monitors
@@ -544,12 +571,29 @@ class RfLive:
         self.cav.log.info(text)
 
 
+#: where each value of a ``/cavity/monitor`` message (``topics.MONITOR_FIELDS``) is in the
+#: run's series: (field, part of a complex); None: the step itself (LiveView.publish's order)
+MONITOR_SOURCES = ((None, None), ('probe_measured', 'real'), ('probe_measured', 'imag'),
+                   ('forward_measured', 'real'), ('forward_measured', 'imag'),
+                   ('reflected_measured', 'real'), ('reflected_measured', 'imag'),
+                   ('detuning_estimate_hz', None), ('half_bandwidth_estimate_hz', None),
+                   ('detuning_hz', None), ('piezo_v', None))
+assert len(MONITOR_SOURCES) == len(CONTRACT.MONITOR_FIELDS)
+
+
+def cavity_publishers(cav) -> list:
+    """The publishers a real-time run of the cavity node ``cav`` hands to its publishing
+    queue, in this order: the cavity's sample topics, ``/clock``, ``/cavity/monitor``."""
+    return [cav.pubs[t] for t in cav.T.CAVITY_SAMPLE_TOPICS] + [cav.clock_pub, cav.monitor_pub]
+
+
 class RealTimeRun:
     """The real-time loop of a :class:`virtual_cavity.ros.cavity_master.CavityNode` (its node,
     publishers, tuner subscription, parameters and bag).
 
     :meth:`run` prepares the loop (:meth:`prepare`), runs it guarded against failures and
-    interruptions (:meth:`guarded_loop`, :meth:`loop`), measures it (:meth:`measured`) and
+    interruptions (:meth:`guarded_loop`: the blocks of :class:`~virtual_cavity.ros.rt_blocks.
+    BlockLoop`), measures it (:meth:`measured`) and
     closes the bag and writes the outputs (:meth:`finish`).
 
     Parameters
@@ -559,13 +603,23 @@ class RealTimeRun:
     injection : numpy.ndarray, optional
         The detuning injection [Hz] of each step of the run (a cryomodule's shared
         disturbance at the cavity's weight; :mod:`virtual_cavity.ros.cryomodule_realtime`).
+    queue : tuple, optional
+        ``(PublishQueue, first index)``: a publishing queue shared with other runs, whose
+        publishers from that index are this run's :meth:`publishers` (None: its own).
+    live_phase : int
+        The live view's monitor phase [steps] (:class:`LiveView`'s ``phase``).
     """
 
-    def __init__(self, cav, injection=None):
+    def __init__(self, cav, injection=None, queue=None, live_phase: int = 0):
         self.cav = cav
         #: the detuning injection of the run (one value per step [Hz], added to the plant's
         #: static offset: a cryomodule's shared disturbance, :meth:`HeldPiezoLoop.inject`)
         self.injection = injection
+        self.queue, self.live_phase = queue, live_phase
+
+    def publishers(self) -> list:
+        """The run's publishers handed to its publishing queue (:func:`cavity_publishers`)."""
+        return cavity_publishers(self.cav)
 
     def run(self) -> int:
         """The real-time run from discovery to outputs; returns the exit code (0, 2 when it
@@ -606,9 +660,10 @@ class RealTimeRun:
         # the publications, serialised: the tuner's samples at once from this thread (through
         # the queue their latency's p99 doubled: 1.9-2.4 ms against 1.0-1.1 ms at load 4), the
         # live view handed to a thread without the GIL on the other CPU (rt_publish)
-        pubs = [cav.pubs[t] for t in T.CAVITY_SAMPLE_TOPICS] + [cav.clock_pub, cav.monitor_pub]
-        self.sender = PublishQueue(pubs, max(0, int(own['rt_priority']) - 2))
-        send = [self.sender.sender(i) for i in range(len(pubs))]
+        pubs = self.publishers()
+        self.sender, first = self.queue or (PublishQueue(pubs, max(0, int(own['rt_priority']) - 2)), 0)
+        self.first_pub = first
+        send = [self.sender.sender(first + i) for i in range(len(pubs))]
         enc = [Vector3StampedCodec(T.FRAME_IDS[t]).encode for t in T.CAVITY_SAMPLE_TOPICS]
         self.tuner = TunerLink(cav, self.waiter.take, pubs[1].publish, enc[1], self.div,
                                float(own['reply_timeout_s']), self.n)
@@ -622,7 +677,7 @@ class RealTimeRun:
         self.live = LiveView(send[-2],
                              tuple((send[i], enc[i]) for i in (0, 2, 3, 4)),
                              int(own['clock_every']), int(own['monitor_every']), cav.ts_ns,
-                             monitor=send[-1])
+                             monitor=send[-1], phase=self.live_phase)
         self.feed = (None if cav.bag is None else
                      BlockFeed(cav.bag, self.ser, own['bag_block_steps'], cav.NodeError,
                                     views=True))
@@ -633,6 +688,36 @@ class RealTimeRun:
         self.k = self.blocks = 0
         self.rt_os: dict[str, str] = {}
         self.signals: list = []          # SIGINT/SIGTERM during the loop (stop_signals)
+
+    def live_table(self):
+        """The live view as the block's compiled call writes it (a
+        :class:`~virtual_cavity.sim.rtlive.LiveTable` of this run's :class:`LiveView`: the
+        same messages at the same steps, queued without the GIL), or None where the queue has
+        no thread (rclpy publishes in the loop)."""
+        q, first, T, live = self.sender, self.first_pub, self.cav.T, self.live
+        if q.thread is None:
+            return None
+        n_pubs = len(self.publishers())
+
+        def target(i: int) -> int:
+            return q.c_sender(first + (i % n_pubs))[0]
+        d = self.ser.data
+        v3 = [(i, vector3_stamped_layout(T.FRAME_IDS[T.CAVITY_SAMPLE_TOPICS[i]])) for i in (0, 2, 3, 4)]
+        fields = [[('probe_measured', 'real'), ('probe_measured', 'imag')],
+                  [('forward_measured', 'real'), ('forward_measured', 'imag')],
+                  [('reflected_measured', 'real'), ('reflected_measured', 'imag')],
+                  [('lorentz_hz', None), ('microphonics_hz', None), ('piezo_hz', None)]]
+        monitors = [(target(i), lay.template, lay.sec_offset, lay.nanosec_offset,
+                     [(lay.field_offsets[f], d[name], part) for f, (name, part) in enumerate(fl)])
+                    for (i, lay), fl in zip(v3, fields)]
+        mon = encode_float64_array((0.0,) * len(MONITOR_SOURCES))
+        m0 = len(mon) - 8 * len(MONITOR_SOURCES)
+        monitors.append((target(-1), mon, -1, -1, [
+            (m0 + 8 * f, None if name is None else d[name], part)
+            for f, (name, part) in enumerate(MONITOR_SOURCES)]))
+        clock = ((target(-2), clock_layout(), live.clock_every) if live.clock_every else None)
+        return LiveTable(queue_only.address, self.cav.ts_ns, clock, monitors, live.mon,
+                         live.phase)
 
     def discover(self) -> None:
         """Wait for the controllers' endpoints (status ``waiting``) and say what will run."""
@@ -651,61 +736,7 @@ class RealTimeRun:
     def guarded_loop(self) -> Outcome:
         """Discovery, then the loop with the operating system set for it (:func:`realtime_os`,
         the garbage collector off); a failure or an interruption ends it with its outcome."""
-        return guarded([self], lambda outs: self.loop(outs[0]))[0]
-
-    def loop(self, out: Outcome) -> None:
-        """The blocks of the run at wall-clock pace (:meth:`one_block` each).  Ends after the
-        last step or when the plant stops (``out`` says why)."""
-        pacing, n, signals, one_block = self.pacing, self.n, self.signals, self.one_block
-        k = block = 0
-        try:
-            while k < n:
-                now = pacing.wait_for(k)
-                if signals:                  # SIGINT/SIGTERM (stop_signals)
-                    raise KeyboardInterrupt
-                done, code = one_block(k, min(pacing.steps_due(k, now), n - k), now, block)
-                k += done
-                block += 1
-                if code != core.HEALTHY:
-                    self.plant_stopped(out, code, k)
-                    break
-        finally:
-            self.k, self.blocks = k, block
-
-    def one_block(self, k: int, m: int, now: float, block: int) -> tuple[int, int]:
-        """The block of ``m`` steps from step ``k`` started at monotonic time ``now`` [s] (the
-        loop's ``block``-th): the parameter services when due, the tuner's answers, the plant
-        and the RF loop, the tuner's samples and the live view, the bag fed (unless the plant
-        stopped); returns ``(done, code)`` as :class:`~virtual_cavity.sim.rtblock.BlockCall`."""
-        services, tuner, cost, perf = self.cav.services, self.tuner, self.cost, time.perf_counter
-        pc0 = perf()
-        if now >= services.poller.t_next:     # the parameter services, every 50 ms at most
-            services.idle(k, now)
-            if self.cav.rf_live.pending is not None:   # an accepted RF set: from this block on
-                self.cav.rf_live.apply(k, self.plant_loop)
-        if self.has_tuner:
-            tuner.take_and_apply(k, now)
-        pc1 = perf()
-        done, code = self.block_call(k, m, tuner.hold)
-        pc2 = perf()
-        self.pacing.record(k, done, now, now + (pc2 - pc0))
-        if self.has_tuner:                    # the tuner's samples of the block, then the live view
-            tuner.block = block
-            # what the tuner gets: the LLRF's estimates (the truth stays in the series)
-            tuner.publish_samples(k, k + done, self.detuning_hz, self.half_bw_hz)
-        pc3 = perf()
-        self.live.publish(k, k + done, self.ser.data)
-        self.sender.flush()
-        pc4 = perf()
-        cost[0] += pc1 - pc0
-        cost[1] += pc2 - pc1
-        cost[2] += pc3 - pc2
-        cost[3] += pc4 - pc3
-        feed = self.feed
-        if code == core.HEALTHY and feed is not None and feed.due(k + done):
-            feed.feed(k + done)
-            tuner.flush_bag()
-        return done, code
+        return guarded([self], BlockLoop([self]).loop)[0]
 
     def plant_stopped(self, out: Outcome, code: int, k: int) -> None:
         """The plant stopped the run with ``code`` (> 0: the divergence check's, < 0: a

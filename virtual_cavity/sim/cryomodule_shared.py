@@ -87,13 +87,25 @@ def cavity_offsets(cryomodule_text: str, c: int, offset0: float, n: int,
     microphonics part of a recording (the reader's
     :func:`~virtual_cavity.sim.recording.recorded_microphonics`), for a module whose shared
     disturbance was replayed (``shared_source: bag``: the file names the recording)."""
+    out = np.full(n, float(offset0))
+    inj = cavity_injection(cryomodule_text, c, n, read)
+    if inj is not None:
+        out[1:] = float(offset0) + inj[1:]
+    return out
+
+
+def cavity_injection(cryomodule_text: str, c: int, n: int, read=None) -> np.ndarray | None:
+    """Cavity c's detuning injection ``w_c x shared[k]`` at each of ``n`` steps [Hz] in a run
+    of the cryomodule file ``cryomodule_text`` (a recording's provenance), as its run injected
+    it (the real-time loop: :meth:`virtual_cavity.sim.realtime.HeldPiezoLoop.inject`); None
+    when the module has no shared disturbance.  ``read``: as :func:`cavity_offsets`'s.
+    ValueError for a cavity not of the module."""
     with tempfile.TemporaryDirectory(prefix='vcav-cm-') as d:
         f = Path(d) / 'cryomodule.yaml'
         f.write_text(cryomodule_text)
         cms = CM.load_cryomodule(f)
     if not 0 <= c < cms.n:
         raise ValueError(f'cavity {c} of {cms.n}')
-    out = np.full(n, float(offset0))
     rec = None
     if cms.cm.shared_source == 'bag':
         if read is None:
@@ -101,7 +113,4 @@ def cavity_offsets(cryomodule_text: str, c: int, offset0: float, n: int,
                              'is needed')
         rec = read(cms.cm.shared_bag_path, cms.base.plant.ts_s)
     sh = SharedInjection(cms, n, rec)
-    if sh.on:
-        w = float(sh.weights[c])
-        out[1:] = float(offset0) + w * sh.shared_hz[1:]
-    return out
+    return float(sh.weights[c]) * sh.shared_hz if sh.on else None
