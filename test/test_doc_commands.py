@@ -19,12 +19,20 @@ def make_demo_out() -> str:
 
 
 def commands(page: Path):
-    """The shell commands of ``page``'s code blocks (4-space indented lines) that run vcav."""
-    for n, line in enumerate(page.read_text().splitlines(), 1):
+    """The shell commands of ``page``'s code blocks (4-space indented lines, a line ending in
+    a backslash continued on the next) that run vcav."""
+    lines = page.read_text().splitlines()
+    n = 0
+    while n < len(lines):
+        first, line = n + 1, lines[n]
+        while line.endswith('\\') and n + 1 < len(lines):
+            n += 1
+            line = line[:-1] + ' ' + lines[n].strip()
+        n += 1
         if line.startswith('    ') and re.search(r'\bvcav\b', line):
             cmd = line.split('#', 1)[0].strip().rstrip('&').strip()
             if cmd:
-                yield n, shlex.split(cmd)
+                yield first, shlex.split(cmd)
 
 
 def missing_inputs(page: Path, made=()) -> list[str]:
@@ -69,3 +77,13 @@ def test_documented_files_exist():
             for a in argv:
                 if re.match(r'(config|examples)/\S+\.(ya?ml|py)$', a):
                     assert (ROOT / a).is_file(), f'{page.name}:{n}: {a} does not exist'
+
+
+def test_a_command_continued_on_the_next_line_is_read_whole(tmp_path):
+    page = tmp_path / 'p.md'
+    page.write_text('    vcav run cryomodule --out out/cm \\\n'
+                    "        --set 'cryomodule.shared_bag_path=out/s1/bag'\n")
+    assert [a for _n, a in commands(page)] == [
+        ['vcav', 'run', 'cryomodule', '--out', 'out/cm', '--set',
+         'cryomodule.shared_bag_path=out/s1/bag']]
+    assert missing_inputs(page) == ['p.md:1: reads out/s1, which no earlier command writes']
