@@ -213,3 +213,18 @@ def test_the_shipped_module_display_is_the_generated_one_and_names_served_pvs():
     assert {f'$(P)CAV{i}:CAV:AMPL' for i in range(D.MODULE_CAVITIES)} <= used
     opened = [(a.find('file').text, a.find('macros/P').text) for a in root.iter('action')]
     assert opened == [('cavity.bob', f'$(P)CAV{i}:') for i in range(D.MODULE_CAVITIES)]
+
+
+def test_the_table_command_prints_the_table_and_rewrites_only_a_stale_copy(tmp_path, capsys):
+    from virtual_cavity.epics import cryomodule_pvs as CPV  # local: this test alone
+    block = CPV.BEGIN + '\n' + CPV.markdown() + '\n' + CPV.END
+    assert CPV.main([]) == 0 and capsys.readouterr().out == block + '\n'
+    f = tmp_path / 'page.md'
+    f.write_text(f'before\n{CPV.BEGIN}\nold\n{CPV.END}\nafter\n')
+    assert CPV.main(['--write', str(f)]) == 0
+    assert f.read_text() == f'before\n{block}\nafter\n' and 'rewritten' in capsys.readouterr().out
+    assert CPV.main(['--write', str(f)]) == 0 and 'unchanged' in capsys.readouterr().out
+    bare = tmp_path / 'bare.md'
+    bare.write_text('no table here\n')
+    with pytest.raises(ValueError, match='no module PV table block'):
+        CPV.main(['--write', str(bare)])

@@ -2,7 +2,8 @@
 generator rewrites and a test compares (:func:`current`, :func:`rewrite`).  The topic table
 (:mod:`virtual_cavity.lockstep.topic_table`) and the README's verdicts of the reproduction
 (:mod:`virtual_cavity.paper.summary_table`) are such blocks; :func:`show_or_write` is the command
-line of a generator (the API pages' too, :mod:`virtual_cavity.api_pages`)."""
+line of a generator (the API pages' too, :mod:`virtual_cavity.api_pages`), :func:`table_command`
+that of a table written into named files (the PV tables, :mod:`virtual_cavity.epics.pvs`)."""
 from __future__ import annotations
 
 import argparse
@@ -47,4 +48,25 @@ def show_or_write(argv: Sequence[str] | None, prog: str, description: str, write
     p.add_argument('--write', action='store_true', help=write_help)
     args = p.parse_args(argv)
     (write if args.write else show)()
+    return 0
+
+
+def table_command(argv: Sequence[str] | None, prog: str, description: str, block: str,
+                  copies: Sequence[str], what: str) -> int:
+    """The command line of a generated table: print ``block`` without arguments, ``--write
+    [FILE ...]``: put it into each FILE (default: ``copies``, paths from the repository's
+    root) in the place of its old block (:func:`rewrite`, ``what`` naming it), saying which
+    changed; returns the exit code (0)."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument('--write', nargs='*', metavar='FILE',
+                   help=f'rewrite the table in FILE (default: {", ".join(copies)})')
+    args = p.parse_args(argv)
+    if args.write is None:
+        print(block)
+        return 0
+    begin, end = block.splitlines()[0], block.splitlines()[-1]
+    root = Path(__file__).resolve().parents[1]
+    for f in args.write or [root / c for c in copies]:
+        changed = rewrite(f, begin, end, block, what)
+        print(f'{f}: {"rewritten" if changed else "unchanged"}')
     return 0

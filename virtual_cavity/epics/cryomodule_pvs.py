@@ -17,13 +17,11 @@ Nothing here imports EPICS or ROS 2; the table of docs/epics.md is :func:`markdo
 """
 from __future__ import annotations
 
-import argparse
 import cmath
 import dataclasses
 import math
 import re
 import sys
-from pathlib import Path
 
 from virtual_cavity import docblock
 from virtual_cavity.epics import pvs as P
@@ -201,20 +199,9 @@ def markdown() -> str:
 def main(argv=None) -> int:
     """``python -m virtual_cavity.epics.cryomodule_pvs [--write [FILE ...]]``: print the
     module's PV table, or rewrite it in its copies (default :data:`COPIES`)."""
-    ap = argparse.ArgumentParser(prog='python -m virtual_cavity.epics.cryomodule_pvs',
-                                 description="The PV table of a cryomodule's module PVs.")
-    ap.add_argument('--write', nargs='*', metavar='FILE',
-                    help=f'rewrite the table in FILE (default: {", ".join(COPIES)})')
-    args = ap.parse_args(argv)
-    block = docblock.wrap(BEGIN, markdown(), END)
-    if args.write is None:
-        print(block)
-        return 0
-    root = Path(__file__).resolve().parents[2]
-    for f in args.write or [root / c for c in COPIES]:
-        changed = docblock.rewrite(f, BEGIN, END, block, 'module PV table')
-        print(f'{f}: {"rewritten" if changed else "unchanged"}')
-    return 0
+    return docblock.table_command(argv, 'python -m virtual_cavity.epics.cryomodule_pvs',
+                                  "The PV table of a cryomodule's module PVs.",
+                                  docblock.wrap(BEGIN, markdown(), END), COPIES, 'module PV table')
 
 
 if __name__ == '__main__':

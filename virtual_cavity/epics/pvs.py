@@ -16,12 +16,10 @@ powers the measured forward and reflected waves' with the forward-power factor o
 """
 from __future__ import annotations
 
-import argparse
 import cmath
 import math
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -290,20 +288,9 @@ def markdown(sc=None) -> str:
 def main(argv=None) -> int:
     """``python -m virtual_cavity.epics.pvs [--write [FILE ...]]``: print the PV table, or
     rewrite it in its copies (default :data:`COPIES`)."""
-    ap = argparse.ArgumentParser(prog='python -m virtual_cavity.epics.pvs',
-                                 description='The PV table of the epics_node (markdown).')
-    ap.add_argument('--write', nargs='*', metavar='FILE',
-                    help=f'rewrite the table in FILE (default: {", ".join(COPIES)})')
-    args = ap.parse_args(argv)
-    block = docblock.wrap(BEGIN, markdown(), END)
-    if args.write is None:
-        print(block)
-        return 0
-    root = Path(__file__).resolve().parents[2]
-    for f in args.write or [root / c for c in COPIES]:
-        changed = docblock.rewrite(f, BEGIN, END, block, 'PV table')
-        print(f'{f}: {"rewritten" if changed else "unchanged"}')
-    return 0
+    return docblock.table_command(argv, 'python -m virtual_cavity.epics.pvs',
+                                  'The PV table of the epics_node (markdown).',
+                                  docblock.wrap(BEGIN, markdown(), END), COPIES, 'PV table')
 
 
 if __name__ == '__main__':
