@@ -75,6 +75,19 @@ def cavity_log(run_dir) -> Path:
     return Path(run_dir) / 'distributed' / 'logs' / 'cavity_node.log'
 
 
+def kill_once_logged(log, text: str, name: str, killed: list, timeout: float = 90.0):
+    """An ``on_started`` callback of a run: SIGKILL its process ``name`` once ``text`` is in
+    the log file ``log`` (waited for on a thread, up to ``timeout`` s), its pid then appended
+    to ``killed``."""
+    def on_started(pids):
+        def later():
+            if wait_for_text(log, text, timeout):
+                os.kill(pids[name], signal.SIGKILL)
+                killed.append(pids[name])
+        threading.Thread(target=later, daemon=True).start()
+    return on_started
+
+
 def wait_for_text(path, text: str, timeout: float = 90.0, proc=None) -> bool:
     """True once ``text`` is in the file ``path``; False after ``timeout`` s or when ``proc``
     (a Popen) has ended."""

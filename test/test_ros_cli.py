@@ -108,3 +108,14 @@ def test_record_extra_refuses_what_it_cannot_record(tmp_path):
     assert r.returncode == 2, r.stderr
     assert '--record-extra' in r.stderr and '/cavity/probe' in r.stderr
     assert 'relative/name' in r.stderr and 'Traceback' not in r.stderr
+
+
+def test_the_extra_recording_ends_only_when_its_topics_have_gone_quiet_after_finished():
+    from virtual_cavity.ros.extra_recorder import DRAIN_CAP_S, ExtraRecording
+    rec = ExtraRecording.__new__(ExtraRecording)       # its end rule alone
+    rec.drain_s, rec.finished_at, rec.t_last_msg = 0.1, 100.0, 99.0
+    assert not rec.drained(100.05) and rec.drained(100.11)        # quiet since before finished
+    rec.t_last_msg = 100.3                                         # messages after finished
+    assert not rec.drained(100.35) and rec.drained(100.41)
+    rec.t_last_msg = 100.0 + DRAIN_CAP_S                           # never quiet: the cap
+    assert rec.drained(100.0 + DRAIN_CAP_S) and not rec.drained(100.0 + DRAIN_CAP_S - 0.5)

@@ -6,11 +6,8 @@ The module's own ROS_DOMAIN_ID (178), discovery on LOCALHOST, every wait bounded
 (run_timeout_s, subprocess timeouts), every process stopped by pid and checked gone.
 """
 import json
-import os
-import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -129,13 +126,8 @@ def test_a_killed_controller_fails_its_cavity_and_ends_the_others(tmp_path):
     cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 2})
     log = tmp_path / 'distributed' / 'logs' / 'cryomodule_node.log'
     killed = []
-
-    def kill_when_running(pids):
-        def later():
-            if H.wait_for_text(log, '[cm1.cav1.cavity_node]: discovery done', 90):
-                os.kill(pids['cav1_tuner_node'], signal.SIGKILL)
-                killed.append(pids['cav1_tuner_node'])
-        threading.Thread(target=later, daemon=True).start()
+    kill_when_running = H.kill_once_logged(log, '[cm1.cav1.cavity_node]: discovery done',
+                                           'cav1_tuner_node', killed)
     t0 = time.monotonic()
     with pytest.raises(DistributedRunError) as ei:
         _run(cms, 0.5, tmp_path, reply_timeout_s=3.0, on_started=kill_when_running)

@@ -231,9 +231,6 @@ def test_the_one_node_killed_fails_every_cavity_and_the_run_names_it(tmp_path):
     """The one fault domain: the one process killed during the run; the run raises naming it,
     the first cavity node to miss an answer fails on its reply timeout naming the controller,
     the other ends interrupted, and no process is left."""
-    import os
-    import signal
-    import threading
     import time
 
     from virtual_cavity.orchestration.orchestrate import DistributedRunError
@@ -241,13 +238,8 @@ def test_the_one_node_killed_fails_every_cavity_and_the_run_names_it(tmp_path):
     cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 2})
     log = tmp_path / 'distributed' / 'logs' / 'cryomodule_node.log'
     killed = []
-
-    def kill_when_running(pids):
-        def later():
-            if H.wait_for_text(log, '[cm1.cav1.cavity_node]: discovery done', 90):
-                os.kill(pids['controllers'], signal.SIGKILL)
-                killed.append(pids['controllers'])
-        threading.Thread(target=later, daemon=True).start()
+    kill_when_running = H.kill_once_logged(log, '[cm1.cav1.cavity_node]: discovery done',
+                                           'controllers', killed)
     t0 = time.monotonic()
     with pytest.raises(DistributedRunError) as ei:
         pids = {}

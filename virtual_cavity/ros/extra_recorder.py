@@ -12,8 +12,9 @@ own, which the orchestrator adds to the run's bag as a second storage file
 Log time of a message: its ``header.stamp`` when the type starts with a ``std_msgs/Header``
 (the simulated time of the sample it belongs to, as the run's own topics), else the latest
 ``/clock`` received (simulated time, as ``ros2 bag record --use-sim-time``; 0 before the
-first).  The recording ends ``drain_s`` after the time master's 'finished' status, or on
-SIGINT/SIGTERM; the bag is finalised in every case.
+first).  The recording ends when no extra message has come for ``drain_s`` after the time
+master's 'finished' status (at most :data:`DRAIN_CAP_S` after it), or on SIGINT/SIGTERM; the
+bag is finalised in every case.
 """
 from __future__ import annotations
 
@@ -36,6 +37,9 @@ from virtual_cavity.wire.cdr import STAMP_OFFSET, STAMP_STRUCT, stamp_ns
 DEPTH = 1000
 #: how often the ROS graph is looked at for extra topics not subscribed yet [s]
 DISCOVER_EVERY_S = 0.2
+#: the longest the recording goes on after the time master's 'finished' [s] (a topic that never goes
+#: quiet)
+DRAIN_CAP_S = 10.0
 
 
 def message_class_of_type(type_name: str):
@@ -76,6 +80,7 @@ class ExtraRecording:
         self.counts = {t: 0 for t in self.topics}
         self.clock_ns = 0
         self.finished_at: float | None = None
+        self.t_last_msg = 0.0                 # monotonic time of the last extra message
         self.stop_signal = ''
         node.create_subscription(String, T.STATUS, self._on_status, Q.status_qos())
         node.create_subscription(Q.message_class(T.CLOCK), T.CLOCK, self._on_clock,
@@ -101,6 +106,7 @@ class ExtraRecording:
                 t = self.clock_ns
             write(topic, data, t)
             counts[topic] += 1
+            self.t_last_msg = time.monotonic()
         return on_message
 
     # ---- discovery ----------------------------------------------------------------------
@@ -153,9 +159,26 @@ class ExtraRecording:
     def _on_signal(self, signum, frame) -> None:
         self.stop_signal = signal.Signals(signum).name
 
+    def drained(self, now: float) -> bool:
+        """After 'finished': no extra message for ``drain_s`` (the foreign node's last ones may
+        come after the time master's end: beside two busy processes the last 7 of 200
+        diagnostics came more than 0.1 s after it), or :data:`DRAIN_CAP_S` since 'finished'
+        (a topic published for ever)."""
+        return (now - max(self.finished_at, self.t_last_msg) >= self.drain_s
+                or now - self.finished_at >= DRAIN_CAP_S)
+
+    def take_queued(self, ex) -> None:
+        """Take what has come and waits in the subscriptions (the executor takes one message
+        a turn): until three turns in a row took no extra message."""
+        idle = 0
+        while idle < 3:
+            before = sum(self.counts.values())
+            ex.spin_once(timeout_sec=0.0)
+            idle = idle + 1 if sum(self.counts.values()) == before else 0
+
     def run(self) -> int:
-        """Record until ``drain_s`` after 'finished' (exit 0) or SIGINT/SIGTERM (130); the bag
-        is finalised in both cases."""
+        """Record until no extra message for ``drain_s`` after 'finished' (exit 0;
+        :meth:`drained`) or SIGINT/SIGTERM (130); the bag is finalised in both cases."""
         uninstall_signal_handlers()
         signal.signal(signal.SIGINT, self._on_signal)
         signal.signal(signal.SIGTERM, self._on_signal)
@@ -169,7 +192,8 @@ class ExtraRecording:
                     self.subscribe_new()
                     self.check_ready()
                     t_discover = now + (DISCOVER_EVERY_S if self.finished_at is None else 1e9)
-                if self.finished_at is not None and now - self.finished_at >= self.drain_s:
+                if self.finished_at is not None and self.drained(now):
+                    self.take_queued(ex)
                     break
                 ex.spin_once(timeout_sec=0.05)
         finally:
