@@ -28,16 +28,15 @@ class _Tuner:
     block from step k; the samples noted are kept."""
 
     def __init__(self, script):
-        self.script, self.pending, self.hold, self.block = dict(script), None, 0.0, 0
+        self.script, self.hold, self.block = dict(script), 0.0, 0
         self.noted, self.applied = [], []
 
-    def take_answers(self, k):
-        if k in self.script:
-            self.pending = self.script[k]
-
-    def apply(self, k, now):
-        self.hold, self.pending = self.pending, None
+    def take_and_apply(self, k, now):
+        if k not in self.script:
+            return False
+        self.hold = self.script[k]
         self.applied.append(k)
+        return True
 
     def check_timeout(self, k, now):
         pass

@@ -366,14 +366,15 @@ class TunerLink:
                 self.ledger.superseded(self.pending[0])
             self.pending = (j, x)
 
-    def take_and_apply(self, k: int, now: float) -> None:
+    def take_and_apply(self, k: int, now: float) -> bool:
         """At the start of the block from step ``k`` (monotonic time ``now`` [s]): take the
-        answers, apply the newest; fail the run after ``timeout_s`` without any."""
+        answers, apply the newest; True when one was applied (:attr:`hold` changed).  The
+        silence of the tuner is :meth:`check_timeout`'s (the loop asks it every 50 ms)."""
         self.take_answers(k)
-        if self.pending is not None:
-            self.apply(k, now)
-        else:
-            self.check_timeout(k, now)
+        if self.pending is None:
+            return False
+        self.apply(k, now)
+        return True
 
     def check_timeout(self, k: int, now: float) -> None:
         """Fail the run when no answer has come for ``timeout_s`` at step ``k`` (monotonic

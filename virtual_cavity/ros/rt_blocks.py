@@ -22,10 +22,6 @@ import time
 from virtual_cavity.ros.rt_take import Inbox, Inboxes, take_symbols
 from virtual_cavity.sim.rtmodule import ModuleCall
 
-#: no event due (a step count beyond any run)
-NEVER = 1 << 62
-
-
 class BlockLoop:
     """The blocks of every run (:class:`~virtual_cavity.ros.realtime_loop.RealTimeRun`, the same
     steps, prepared) at the first run's pace, in one compiled call a block (module docstring).
@@ -117,9 +113,7 @@ class BlockLoop:
         if self.take is not None and self.take() == 0:
             return
         for i, tuner in self.tuned:
-            tuner.take_answers(k)
-            if tuner.pending is not None:
-                tuner.apply(k, now)
+            if tuner.take_and_apply(k, now):
                 call.hold(i, tuner.hold)
 
     def after(self, k: int, block: int) -> None:
