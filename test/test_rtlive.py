@@ -8,7 +8,8 @@ pytest.importorskip('rclpy')
 pytestmark = pytest.mark.ros
 
 from virtual_cavity.lockstep import topics as T  # noqa: E402
-from virtual_cavity.ros.realtime_loop import MONITOR_SOURCES, LiveView  # noqa: E402
+from virtual_cavity.ros.realtime_loop import (LIVE_VECTOR_SOURCES, MONITOR_SOURCES,  # noqa: E402
+                                             LiveView)
 from virtual_cavity.ros.rt_publish import (C_CTL, C_DATA, C_HDR, C_PUB, C_SLOTS, DROPPED,  # noqa: E402
                                            HEAD, SLOT_BYTES, queue_only)
 from virtual_cavity.sim.config import load_scenario  # noqa: E402
@@ -56,10 +57,9 @@ def _series(n):
 def _tables(q, ser, clock_every, mon, phase):
     d = ser.data
     fids = [T.FRAME_IDS[t] for t in (T.PROBE, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS)]
-    srcs = [[('probe_measured', 'real'), ('probe_measured', 'imag')],
-            [('forward_measured', 'real'), ('forward_measured', 'imag')],
-            [('reflected_measured', 'real'), ('reflected_measured', 'imag')],
-            [('lorentz_hz', None), ('microphonics_hz', None), ('piezo_hz', None)]]
+    assert [T.CAVITY_SAMPLE_TOPICS[i] for i, _f in LIVE_VECTOR_SOURCES] == [
+        T.PROBE, T.FORWARD, T.REFLECTED, T.DETUNING_PARTS]
+    srcs = [fl for _i, fl in LIVE_VECTOR_SOURCES]
     monitors = []
     for i, (fid, fl) in enumerate(zip(fids, srcs)):
         lay = vector3_stamped_layout(fid)

@@ -572,6 +572,14 @@ class RfLive:
         self.cav.log.info(text)
 
 
+#: the live view's Vector3Stamped messages: the index of each topic in the contract's
+#: CAVITY_SAMPLE_TOPICS (probe, forward, reflected, detuning parts) and where its x, y (, z)
+#: are in the run's series: (field, part of a complex) (LiveView.publish's values)
+LIVE_VECTOR_SOURCES = (
+    (0, (('probe_measured', 'real'), ('probe_measured', 'imag'))),
+    (2, (('forward_measured', 'real'), ('forward_measured', 'imag'))),
+    (3, (('reflected_measured', 'real'), ('reflected_measured', 'imag'))),
+    (4, (('lorentz_hz', None), ('microphonics_hz', None), ('piezo_hz', None))))
 #: where each value of a ``/cavity/monitor`` message (``topics.MONITOR_FIELDS``) is in the
 #: run's series: (field, part of a complex); None: the step itself (LiveView.publish's order)
 MONITOR_SOURCES = ((None, None), ('probe_measured', 'real'), ('probe_measured', 'imag'),
@@ -703,14 +711,11 @@ class RealTimeRun:
         def target(i: int) -> int:
             return q.c_sender(first + (i % n_pubs))[0]
         d = self.ser.data
-        v3 = [(i, vector3_stamped_layout(T.FRAME_IDS[T.CAVITY_SAMPLE_TOPICS[i]])) for i in (0, 2, 3, 4)]
-        fields = [[('probe_measured', 'real'), ('probe_measured', 'imag')],
-                  [('forward_measured', 'real'), ('forward_measured', 'imag')],
-                  [('reflected_measured', 'real'), ('reflected_measured', 'imag')],
-                  [('lorentz_hz', None), ('microphonics_hz', None), ('piezo_hz', None)]]
+        v3 = [(i, vector3_stamped_layout(T.FRAME_IDS[T.CAVITY_SAMPLE_TOPICS[i]]), fl)
+              for i, fl in LIVE_VECTOR_SOURCES]
         monitors = [(target(i), lay.template, lay.sec_offset, lay.nanosec_offset,
                      [(lay.field_offsets[f], d[name], part) for f, (name, part) in enumerate(fl)])
-                    for (i, lay), fl in zip(v3, fields)]
+                    for i, lay, fl in v3]
         mon = encode_float64_array((0.0,) * len(MONITOR_SOURCES))
         m0 = len(mon) - 8 * len(MONITOR_SOURCES)
         monitors.append((target(-1), mon, -1, -1, [
