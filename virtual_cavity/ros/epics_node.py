@@ -63,7 +63,18 @@ from virtual_cavity.threads import (give_up_realtime_scheduling, keep_off_realti
 NODE_NAME = 'epics_node'
 
 
-class Face:
+class _Follows:
+    """What a face's writable PVs share: ``follow`` ({writable PV: value} set elsewhere,
+    parameter events, for the next update) under ``lock``."""
+
+    def take_follow(self) -> dict[str, float]:
+        """The writable PVs set elsewhere since the last call (their records follow)."""
+        with self.lock:
+            follow, self.follow = self.follow, {}
+        return follow
+
+
+class Face(_Follows):
     """One cavity served: the PVs of the cavity table under ``prefix`` fed from the contract
     in namespace ``ns`` ('' = the root, a single cavity's run; ``/cm1/cav3``), its writable PVs
     ``settings`` set on the nodes ``targets`` ({role: the node's full name}).  ``llrf_events``:
@@ -138,12 +149,6 @@ class Face:
         """The run of this cavity has ended (its ``finished`` status came)."""
         return self.status.startswith(T.STATUS_FINISHED_PREFIX)
 
-    def take_follow(self) -> dict[str, float]:
-        """The writable PVs set elsewhere since the last call (their records follow)."""
-        with self.lock:
-            follow, self.follow = self.follow, {}
-        return follow
-
     def publish(self) -> None:
         """The read-backs from the newest monitor message, the waveforms, status and events."""
         rec = self.records
@@ -164,7 +169,7 @@ class Face:
         rec.set('TUNE:EVENT', self.events['tuner'][:P.LONG_STRING - 1])
 
 
-class ModuleFace:
+class ModuleFace(_Follows):
     """A cryomodule's own PVs under the module's ``prefix`` (:mod:`virtual_cavity.epics.cryomodule_pvs`):
     the number of cavities, the topology, the module's run status and time from the cavity
     faces ``cavities``; in the vector_sum topology the vector sum of the cavities' measured
@@ -199,12 +204,6 @@ class ModuleFace:
         deg = self.values['VSUM:PHASE_SP']
         return self.values['VSUM:AMPL_SP'], CPV.meant_phase_deg(self.cal[i:i + 1], deg,
                                                                 base_deg)[0]
-
-    def take_follow(self) -> dict[str, float]:
-        """The writable PVs set elsewhere since the last call (their records follow)."""
-        with self.lock:
-            follow, self.follow = self.follow, {}
-        return follow
 
     def publish(self) -> None:
         """The module's read-backs (and the vector sum's) from the cavities' newest rows."""
