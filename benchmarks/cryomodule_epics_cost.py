@@ -38,7 +38,7 @@ from virtual_cavity.orchestration.orchestrate import leftover_processes, ros_env
 from virtual_cavity.sim import cryomodule as CM
 
 #: the benchmark's own ports: the one IOC's, and cavity i's in per_cavity mode (+ 10 i)
-CA, PVA, PVA_UDP = 15664, 15675, 15676
+CA, PVA, PVA_UDP = 6564, 6575, 6576
 PREFIX = 'BENCH:CM1:'
 
 #: the CA client (a process of its own): monitors of the names in argv[3:], until argv[2]

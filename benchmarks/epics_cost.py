@@ -25,7 +25,7 @@ from virtual_cavity.orchestration.orchestrate import run_distributed
 from virtual_cavity.sim.config import load_scenario
 
 #: the benchmark's own ports (no other IOC is met) and the clients' environment
-PORTS = {'ca_port': 15464, 'pva_port': 15475, 'pva_udp_port': 15476}
+PORTS = {'ca_port': 7064, 'pva_port': 7075, 'pva_udp_port': 7076}
 CLIENT_ENV = {'EPICS_CA_ADDR_LIST': '127.0.0.1', 'EPICS_CA_AUTO_ADDR_LIST': 'NO',
               'EPICS_CA_SERVER_PORT': str(PORTS['ca_port'])}
 

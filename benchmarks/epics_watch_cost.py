@@ -17,7 +17,7 @@ import subprocess
 import sys
 
 #: the benchmark's own ports (no other IOC is met)
-CA_PORT, PVA_PORT, PVA_UDP_PORT = 15564, 15575, 15576
+CA_PORT, PVA_PORT, PVA_UDP_PORT = 6964, 6975, 6976
 PV = 'BW27:SP'
 
 CLIENT = """

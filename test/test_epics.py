@@ -28,7 +28,7 @@ from virtual_cavity.sim.config import load_scenario  # noqa: E402
 import ros_helpers as H  # noqa: E402
 
 #: the test's own server ports: CA (TCP/UDP), PVA (TCP), PVA search (UDP)
-CA_PORT, PVA_PORT, PVA_UDP_PORT = 15164, 15175, 15176
+CA_PORT, PVA_PORT, PVA_UDP_PORT = 7164, 7175, 7176
 CLIENT_ENV = {'EPICS_CA_ADDR_LIST': '127.0.0.1', 'EPICS_CA_AUTO_ADDR_LIST': 'NO',
               'EPICS_CA_SERVER_PORT': str(CA_PORT),
               'EPICS_PVA_ADDR_LIST': '127.0.0.1', 'EPICS_PVA_AUTO_ADDR_LIST': 'NO',
@@ -213,9 +213,13 @@ def test_an_access_file_without_writers_refuses_every_write_and_logs_who(clients
         p = subprocess.Popen(cmd, env=H.env(177), stdout=f, stderr=subprocess.STDOUT)
     try:
         assert H.wait_for_text(log, 'IOC up', 60, p), H.read(log)
-        # the first connection waits on the condition: the IOC runs at nice 10 and, beside two
-        # busy loops, answered no caget within 10 s once
-        wait_until(lambda: epics.caget(pre + 'LLRF:AMPL_SP', timeout=1.0), lambda v: v == 9.0, 120)
+        # the first connection waits on the condition (the IOC runs at nice 10); an IOC that is
+        # up and never found is what a port taken by DDS gave (test_domain_ids.py): its log
+        try:
+            wait_until(lambda: epics.caget(pre + 'LLRF:AMPL_SP', timeout=1.0),
+                       lambda v: v == 9.0, 60)
+        except AssertionError as e:
+            raise AssertionError(f'{e}; the epics_node log:\n{H.read(log)}') from None
         before = {n: epics.caget(pre + n, timeout=10) for n in ('TUNE:KP', 'LLRF:PHASE_SP')}
         pv = epics.PV(pre + 'LLRF:AMPL_SP')
         assert pv.wait_for_connection(10) and not pv.write_access

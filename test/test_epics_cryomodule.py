@@ -31,7 +31,7 @@ from virtual_cavity.sim import cryomodule as CM  # noqa: E402
 import ros_helpers as H  # noqa: E402
 
 #: the test's own server ports (not test_epics.py's): CA, PVA (TCP), PVA search (UDP)
-CA_PORT, PVA_PORT, PVA_UDP_PORT = 15364, 15375, 15376
+CA_PORT, PVA_PORT, PVA_UDP_PORT = 7264, 7275, 7276
 CLIENT_ENV = {'EPICS_CA_ADDR_LIST': '127.0.0.1', 'EPICS_CA_AUTO_ADDR_LIST': 'NO',
               'EPICS_CA_SERVER_PORT': str(CA_PORT),
               'EPICS_PVA_ADDR_LIST': '127.0.0.1', 'EPICS_PVA_AUTO_ADDR_LIST': 'NO',
