@@ -203,8 +203,10 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
 
 
 @pytest.mark.parametrize('options,why', [
-    (['--real-time', '--no-bag', '--set', 'cryomodule.topology=vector_sum'],
-     'the vector_sum loop runs in lockstep only'),
+    (['--real-time', '--set', 'cryomodule.topology=vector_sum'],
+     'with the vector_sum topology records no bags: add --no-bag'),
+    (['--real-time', '--no-bag', '--controllers', 'one_node', '--set',
+      'cryomodule.topology=vector_sum'], 'its tuners a process each'),
     (['--engine', 'inprocess', '--no-bag', '--external', 'cav1.tuner'],
      'the controllers of a distributed run'),
     (['--no-bag', '--external', 'cav8.tuner'], 'N from 0 to 7'),

@@ -184,7 +184,8 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     ``bag_options``: :func:`plan_files`'s.
 
     ``real_time``: every cavity in one real-time loop of the cryomodule node, its RF loop
-    inside, its tuner node over ROS 2 (docs/cryomodule.md "In real time"); with ``record``
+    inside (the vector_sum topology: the one vector-sum loop, ``res.vector_sum`` from the
+    node's series of it), its tuner node over ROS 2 (docs/cryomodule.md "In real time"); with ``record``
     each cavity's bag is a single cavity's real-time recording (``vcav replay`` re-runs it).
     ``node_params``: more runtime parameters of every cavity node (:func:`plan_files`).
 
@@ -205,8 +206,8 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     Raises
     ------
     ValueError
-        ``real_time`` with the vector_sum topology (not built: docs/cryomodule.md "Not
-        yet"); ``real_time`` with an external llrf; ``controllers`` not one of
+        ``real_time`` with the vector_sum topology and ``record`` (no bags: docs/cryomodule.md
+        "The vector sum in real time"); ``real_time`` with an external llrf; ``controllers`` not one of
         :data:`CONTROLLER_MODES`.
     BagError, DisturbanceExhausted
         A replayed recording unreadable, of another sample time or shorter than the run
@@ -281,9 +282,13 @@ def _refuse(cms: CM.CryomoduleScenario, record: bool, real_time: bool, external,
     if real_time and any(role == 'llrf' for _c, role in external):
         raise ValueError('real_time: the RF loops run in the cryomodule node (no external '
                          'llrf)')
-    if real_time and cms.cm.topology == 'vector_sum':
-        raise ValueError("real_time with the vector_sum topology: not built (the real-time "
-                         'loop runs one RF loop per cavity; docs/cryomodule.md "Not yet")')
+    if real_time and record and cms.cm.topology == 'vector_sum':
+        raise ValueError('real_time with the vector_sum topology records no bags (--no-bag): '
+                         "a cavity's real-time bag replays it with its own RF loop, not the "
+                         'vector sum\'s (docs/cryomodule.md "The vector sum in real time")')
+    if real_time and cms.cm.topology == 'vector_sum' and controllers != 'per_cavity':
+        raise ValueError('real_time with the vector_sum topology: its tuners a process each '
+                         "(controllers 'per_cavity')")
     if controllers not in CONTROLLER_MODES:
         raise ValueError(f'controllers {controllers!r}: one of {", ".join(CONTROLLER_MODES)}')
 
@@ -342,7 +347,7 @@ def _start_processes(cms, controllers: str, real_time: bool, external, where) ->
     if controllers == 'one_node':
         _start_one_node(run_dir, logs, module_ns, python, penv, procs, external)
         return
-    inside = {(i, 'llrf') for i in range(cms.n)} if real_time else set()
+    inside = {(i, 'llrf') for i in range(-1, cms.n)} if real_time else set()
     _start(*where, set(external) | inside, cms.cm.topology == 'vector_sum')
 
 

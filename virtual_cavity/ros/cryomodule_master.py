@@ -40,7 +40,8 @@ from virtual_cavity.ros.node_process import NodeError, namespaced_node
 from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim.config import ConfigError
 from virtual_cavity.sim.cryomodule import cavity_scenarios, load_cryomodule
-from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_FILE, VectorSumLoop, cavity_file,
+from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_FILE, VECTOR_SUM_SERIES,
+                                                    VectorSumLoop, cavity_file,
                                                     vector_sum_namespace)
 from virtual_cavity.sim.cryomodule_replay import shared_injection
 from virtual_cavity.ros.vector_sum_master import VectorSumNode, VectorSumSteps, vector_sum_node
@@ -123,8 +124,12 @@ class CryomoduleNode:
             raise NodeError("parameter 'real_time': every cavity file must give the same (one "
                             'loop runs all cavities)')
         if modes == {True} and self.vs is not None:
-            raise NodeError("parameter 'real_time': the vector_sum topology has no real-time "
-                            'loop yet (its cavities in lockstep only)')
+            bagged = [c for c in self.cavities if c.own['bag']] + (
+                [self.vs] if self.vs.own['bag'] else [])
+            if bagged:
+                raise NodeError(f"{bagged[0].node.get_namespace()}: parameter 'bag': the "
+                                'vector_sum topology in real time records no bags (a cavity\'s '
+                                'real-time bag replays it with its own RF loop); bag: \'\'')
         if modes == {True}:
             codes = self.run_realtime()
         else:
@@ -134,11 +139,18 @@ class CryomoduleNode:
 
     def run_realtime(self) -> list[int]:
         """Every cavity in one real-time loop, the shared disturbance injected into each
-        plant; each cavity's exit code."""
+        plant (the vector_sum topology: one RF loop on the vector sum, its series written to
+        the vector-sum namespace's ``out_dir``); each cavity's exit code."""
         n = n_steps(self.cms.base.run.duration_s, self.cms.base.plant.ts_s)
         shared = shared_injection(self.cms, n)
         inj = [float(w) * shared.shared_hz if shared.on else None for w in shared.weights]
-        return run_realtime_together(self.cavities, inj)
+        vs = None
+        if self.vs is not None:          # the vector sum's series where its lane writes them
+            out = self.vs.own['out_dir']
+            if out:
+                Path(out).mkdir(parents=True, exist_ok=True)
+            vs = (self.cms, Path(out) / VECTOR_SUM_SERIES if out else None)
+        return run_realtime_together(self.cavities, inj, vs)
 
     def run_lockstep(self) -> list[int]:
         """Every cavity's lockstep together; each cavity's exit code."""

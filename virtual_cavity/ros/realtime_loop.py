@@ -539,6 +539,8 @@ class RfLive:
         self.names = live_used(cav.scenario.llrf)
         #: (llrf parameters, {name: value}) accepted, not applied yet
         self.pending = None
+        #: why every set is refused ('': sets accepted; the vector_sum topology's loop sets it)
+        self.refused = ''
         # (the class by the contract's name: in a cavity's namespace the name has its prefix)
         self.pub = cav.node.create_publisher(Q.message_class(CONTRACT.EVENTS['llrf']),
                                              cav.T.EVENTS['llrf'], Q.status_qos())
@@ -549,6 +551,8 @@ class RfLive:
 
     def accept(self, params) -> str:
         """A set of live parameters: '' (pending, applied at the next block) or why not."""
+        if self.refused:
+            return self.refused
         current, changes = dict(self.values), {}
         for p in params:
             current[p.name] = changes[p.name] = plain(p.value)

@@ -35,11 +35,15 @@ class BlockLoop:
         The tuners' answers taken by one compiled call a block (:meth:`inboxes`) and the live
         views written by the block's call (:meth:`compiled_live`); False: each tuner link takes
         its own through rclpy, each live view is encoded in Python.
+    call : ModuleCall, optional
+        The block's compiled call over the runs' block calls (default: a
+        :class:`~virtual_cavity.sim.rtmodule.ModuleCall`, each cavity's own RF loop; the
+        vector_sum topology's: a :class:`~virtual_cavity.sim.rtvsum.VectorSumCall`).
     """
 
-    def __init__(self, runs: list, compiled_io: bool = True):
+    def __init__(self, runs: list, compiled_io: bool = True, call: ModuleCall | None = None):
         self.runs = runs
-        self.call = ModuleCall([r.block_call for r in runs])
+        self.call = call if call is not None else ModuleCall([r.block_call for r in runs])
         self.call.prime()
         self.tuned = [(i, r.tuner) for i, r in enumerate(runs) if r.has_tuner]
         lead = runs[0]

@@ -110,11 +110,13 @@ def _sense(mf, sf, mm, ms, mnoise, row, k, cal, out, mo):
 
 @kernel
 def vector_sum_block(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, inj_k0, n_total,
-                     offset0, llrf, vs, tuner, rate_divider, hold, cp, cs, arrays, vs_arrays,
-                     amp, codes, n):
+                     offset0, llrf, vs, tuner, rate_divider, tuner_external, hold, cp, cs,
+                     arrays, vs_arrays, amp, codes, n):
     """``n`` steps of the vector-sum loop (module docstring).  ``llrf`` = (kind, parameters,
     state) of the one LLRF controller; ``vs`` = (cal, split): complex (cavities,) coefficients
-    of the sum and of the drive split; ``tuner`` = (parameters, states) rows; ``vs_arrays`` =
+    of the sum and of the drive split; ``tuner`` = (parameters, states) rows;
+    ``tuner_external`` 1: no tuner step, each cavity's piezo command is its ``hold`` row as
+    given (the real-time block: :mod:`virtual_cavity.sim.rtvsum`), as in run_packed; ``vs_arrays`` =
     (true VS, measured VS, LLRF drive) (n,); ``amp`` = (af, ai, as) of the one amplifier.
     Returns the samples written; ``codes[c]`` each cavity's divergence code (a non-zero one
     ends the block after that sample; negative: the plant refused a step)."""
@@ -149,7 +151,7 @@ def vector_sum_block(mf, mi, sf, si, rec, normals, mm, ms, mnoise, inj, inj_k0, 
         vs_d_a[i] = complex(d_i, d_q)
         stop = False
         for c in range(n_cav):
-            if tuning:
+            if tuning and tuner_external == 0:
                 hold[c, HOLD_PIEZO_V] = tuner_step(tp[c], tst[c], t, mo[c, 6])
             dc = split[c] * u
             _record(arrays, c, i, t, out[c], mo[c], dc.real, dc.imag, hold[c, HOLD_PIEZO_V])

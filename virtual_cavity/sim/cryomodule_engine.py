@@ -164,7 +164,7 @@ def _stacked_recordings(plants, n: int) -> np.ndarray:
     return out
 
 
-def _vector_sum_parts(cms: CM.CryomoduleScenario):
+def vector_sum_parts(cms: CM.CryomoduleScenario):
     """The vector-sum loop's LLRF controller (of the nominal plant, no quench detector), its amplifier (af, ai,
     as: the base's amplifier, the saturation in drive units of the nominal cavity) and the
     complex split of each cavity."""
@@ -208,7 +208,7 @@ def run_cryomodule(cms: CM.CryomoduleScenario, duration_s: float | None = None,
     vs = {'probe': np.zeros(n, complex), 'probe_measured': np.zeros(n, complex),
           'drive': np.full(n, complex(math.nan, math.nan))}
     shared_hz = np.zeros(n)
-    vs_parts = _vector_sum_parts(cms) if cms.cm.topology == 'vector_sum' else None
+    vs_parts = vector_sum_parts(cms) if cms.cm.topology == 'vector_sum' else None
     cal = CM.calibration(cms)
     codes = np.zeros(n_cav, dtype=np.int64)
     done = np.zeros(n_cav, dtype=np.int64)
@@ -262,7 +262,7 @@ def _one_block(st: _Stack, cms, whole, vs, k0, m, n, inj, vs_parts, cal, codes, 
                  vs['drive'][k0:k0 + m])
     return int(vector_sum_block(st.mf, st.mi, st.sf, st.si, st.rec, normals, st.mm, st.ms,
                                 mnoise, inj, k0 + 1, n, st.offset0, (llrf.kind, llrf.prm, llrf.st),
-                                (cal, split), (st.tp, st.tst), st.div, st.hold, st.cp, st.cs,
+                                (cal, split), (st.tp, st.tst), st.div, 0, st.hold, st.cp, st.cs,
                                 arrays, vs_arrays, amp, codes, m))
 
 

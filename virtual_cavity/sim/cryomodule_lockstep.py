@@ -38,7 +38,7 @@ from virtual_cavity.sim import config as C
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.model.amplifier import amplifier_push
 from virtual_cavity.sim.cmblock import AF_ALPHA, AF_RAPP, AF_SAT, AI_HEAD, AI_LAT, AS_FIFO
-from virtual_cavity.sim.cryomodule_engine import CryomoduleResult, _vector_sum_parts
+from virtual_cavity.sim.cryomodule_engine import CryomoduleResult, vector_sum_parts
 from virtual_cavity.sim.cryomodule_recording import vector_sum_scenario
 from virtual_cavity.sim.cryomodule_shared import SharedInjection
 from virtual_cavity.sim.cryomodule_series import vector_sum
@@ -136,7 +136,7 @@ class VectorSumLoop:
     """
 
     def __init__(self, cms: CM.CryomoduleScenario, n: int):
-        _llrf, (self.af, self.ai, self.a_s), self.split = _vector_sum_parts(cms)
+        _llrf, (self.af, self.ai, self.a_s), self.split = vector_sum_parts(cms)
         self.cal = CM.calibration(cms)
         self.ser = Series.empty(n, cms.base.plant.ts_s)
         d = self.ser.data

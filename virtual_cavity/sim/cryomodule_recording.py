@@ -72,7 +72,7 @@ def cavity_provenance(sc, cryomodule_text: str, i: int, engine: str) -> dict[str
 def vector_sum_scenario(cms: CM.CryomoduleScenario):
     """The vector-sum controller's scenario: the base's (the nominal plant, whose B0 builds the
     LLRF) without the quench detector, as the in-process engine builds it
-    (``cryomodule_engine._vector_sum_parts``: the vector sum of detuned cavities is not one
+    (``cryomodule_engine.vector_sum_parts``: the vector sum of detuned cavities is not one
     cavity)."""
     base = cms.base
     return dataclasses.replace(base, llrf=dataclasses.replace(base.llrf, quench_detector=False))

@@ -49,6 +49,17 @@ def take_rows(d, cur, slot, m):
     d[slot + 2] = d[cur + 2]
 
 
+@kernel
+def cavity_after(t, i, d, k):
+    """After cavity ``i``'s block from step ``k`` (its table ``d``): its live view written
+    (when it has one) and ``t[STOPPED]`` = i if its plant stopped and none before it did."""
+    if d[LIVE] != 0:
+        d[LIVE_LOST] += live_view(carray(as_ptr(d[LIVE]), (d[LIVE_N],), np.int64), k,
+                                  d[DONE])
+    if d[CODE] != 0 and t[STOPPED] < 0:
+        t[STOPPED] = i
+
+
 @cfunc(types.void(types.voidptr), nopython=True, cache=True, error_model='numpy')
 def rt_module(tab_ptr):
     """The block of every cavity of the module table at ``tab_ptr``, in cavity order: steps
@@ -65,11 +76,7 @@ def rt_module(tab_ptr):
         d[K] = k
         d[M] = m
         block_of(d)
-        if d[LIVE] != 0:
-            d[LIVE_LOST] += live_view(carray(as_ptr(d[LIVE]), (d[LIVE_N],), np.int64), k,
-                                      d[DONE])
-        if d[CODE] != 0 and t[STOPPED] < 0:
-            t[STOPPED] = i
+        cavity_after(t, i, d, k)
 
 
 class ModuleCall:
