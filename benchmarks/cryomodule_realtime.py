@@ -17,9 +17,12 @@ after each, with the load average.
 with one process serving every tuner (``cryomodule_controllers``), ``--pairs`` times, the order
 alternating (per_cavity first in odd pairs): the tuners' CPU time (from their logs: the sum over
 the tuner processes, or the one process's) is printed with each run, and a line per pair.
+``--topology per_cavity,vector_sum`` pairs the two topologies the same way (vector_sum with
+:data:`VECTOR_SUM_RT`, the vector sum's largest deviation from its set point printed).
 
     python benchmarks/cryomodule_realtime.py [--n 2,8] [--duration 10] [--block-steps 10]
     python benchmarks/cryomodule_realtime.py --n 8 --duration 10 --controllers per_cavity,one_node --pairs 3
+    python benchmarks/cryomodule_realtime.py --n 8 --duration 10 --topology per_cavity,vector_sum --pairs 2
 """
 import argparse
 import json
@@ -30,6 +33,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.sim.verdict import real_time_problems
@@ -38,11 +43,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from realtime import build_floor, floor  # noqa: E402  (benchmarks/realtime.py)
 
 
+#: the vector_sum topology's settings of ``--topology vector_sum`` (docs/cryomodule.md "The
+#: vector sum in real time": at the file's 9 MV its 1 kHz tuners do not hold the cavities)
+VECTOR_SUM_RT = {'cryomodule.topology': 'vector_sum', 'electrical.ql': 4.6e6,
+                 'electrical.pretune_field_v': 0, 'tuner_node.enable_s': 0,
+                 'llrf_node.setpoint_v': 4.5e6}
+#: the vector sum's amplitude is judged from this time on [s] (after the ramp)
+SETTLED_S = 0.3
+
+
 def one(n: int, block_steps: int, duration: float, out: Path, domain: int,
-        monitor_every: int, controllers: str = 'per_cavity') -> dict:
+        monitor_every: int, controllers: str = 'per_cavity', topology: str = 'per_cavity') -> dict:
     """One real-time run of ``n`` cavities; each cavity's ``real_time`` figures and status,
-    and the tuners' CPU time [s]."""
-    cms = CM.load_cryomodule('cryomodule_realtime', {'cryomodule.n_cavities': n})
+    the tuners' CPU time [s] and (vector_sum) the vector sum's largest relative deviation from
+    its set point after ``SETTLED_S``."""
+    cms = CM.load_cryomodule('cryomodule_realtime', {'cryomodule.n_cavities': n, **(
+        VECTOR_SUM_RT if topology == 'vector_sum' else {})})
     load0 = os.getloadavg()
     res = run_cryomodule_distributed(
         cms, duration, out, domain_id=domain, real_time=True, controllers=controllers,
@@ -52,8 +68,14 @@ def one(n: int, block_steps: int, duration: float, out: Path, domain: int,
         rt = r.lockstep['real_time']
         cavs.append({'cavity': i, 'status': r.status, 'rt': rt,
                      'problems': real_time_problems(rt, {}, r.scenario.run)})
+    vs_dev = float('nan')
+    if topology == 'vector_sum':
+        k0 = int(SETTLED_S / cms.base.plant.ts_s)
+        amp = np.abs(res.vector_sum['probe_measured'][k0:]) / cms.base.llrf.setpoint_v
+        vs_dev = float(np.max(np.abs(amp - 1.0))) if len(amp) else float('nan')
     return {'status': res.status, 'cavities': cavs, 'load_before': load0,
-            'load_after': os.getloadavg(), 'controllers': controllers,
+            'load_after': os.getloadavg(), 'controllers': controllers, 'topology': topology,
+            'vector_sum_max_dev': vs_dev,
             'tuner_cpu_s': tuner_cpu_s(out / 'distributed' / 'logs')}
 
 
@@ -107,7 +129,9 @@ def report(label: str, r: dict, fl: dict) -> list[str]:
             f"worst cavity: {100 * worst_late:.3f} % blocks > 1 ms late, lateness p99 "
             f"{_us(worst_p99)}, max {_us(worst_max)}; loop cost per block {total_cost:.0f} us "
             f"(all cavities); tuners ({r['controllers']}) cpu {r['tuner_cpu_s']:.2f} s; "
-            f"load {r['load_before'][0]:.2f} -> {r['load_after'][0]:.2f} | "
+            + (f"vector sum max |A/A_set - 1| after {SETTLED_S:g} s "
+               f"{r['vector_sum_max_dev']:.2e}; " if r['topology'] == 'vector_sum' else '')
+            + f"load {r['load_before'][0]:.2f} -> {r['load_after'][0]:.2f} | "
             f"{fl_txt}")
     return [head] + lines
 
@@ -148,7 +172,11 @@ def main(argv=None) -> int:
     ap.add_argument('--controllers', default='per_cavity',
                     help='per_cavity, one_node or both (per_cavity,one_node: paired, the order '
                     'alternating; default per_cavity)')
-    ap.add_argument('--pairs', type=int, default=1, help='rounds of --controllers (default 1)')
+    ap.add_argument('--topology', default='per_cavity',
+                    help='per_cavity, vector_sum or both (paired with --controllers, the order '
+                    'alternating; vector_sum with VECTOR_SUM_RT; default per_cavity)')
+    ap.add_argument('--pairs', type=int, default=1,
+                    help='rounds of --controllers x --topology (default 1)')
     ap.add_argument('--json', default=None, metavar='FILE')
     args = ap.parse_args(argv)
     print('load average before: %.2f %.2f %.2f (cores: %d)' % (os.getloadavg() + (os.cpu_count(),)),
@@ -158,23 +186,24 @@ def main(argv=None) -> int:
         exe = build_floor(Path(tmp))
         fl = floor(exe, args.floor_s)
         print(f'floor before the runs: {fl}', flush=True)
-        modes = args.controllers.split(',')
+        modes = [(c, t) for t in args.topology.split(',') for c in args.controllers.split(',')]
         for bs in (int(x) for x in args.block_steps.split(',')):
             for n in (int(x) for x in args.n.split(',')):
                 for pair in range(args.pairs):
                     order = modes if pair % 2 == 0 else modes[::-1]
                     runs = {}
-                    for mode in order:
+                    for ctl, topo in order:
+                        mode = ctl if topo == 'per_cavity' else f'{ctl}, {topo}'
                         label = (f'{n} cavities, blocks of {bs} steps ({10 * bs} us), tuners '
                                  f'1 kHz ({mode}), {args.duration:g} s, pair {pair + 1}')
-                        r = one(n, bs, args.duration, Path(tmp) / f'{n}-{bs}-{mode}', args.domain,
-                                args.monitor_every, mode)
+                        r = one(n, bs, args.duration, Path(tmp) / f'{n}-{bs}-{ctl}-{topo}',
+                                args.domain, args.monitor_every, ctl, topo)
                         fl = floor(exe, args.floor_s)
                         rows.append({'label': label, 'run': r, 'floor_after': fl})
                         runs[mode] = r
                         print('\n'.join(report(label, r, fl)), flush=True)
                     if len(runs) > 1:
-                        print(pair_line(pair + 1, order, runs), flush=True)
+                        print(pair_line(pair + 1, list(runs), runs), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1, default=str))
     return 0
