@@ -183,10 +183,9 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     ``<out_dir>/bag/vector_sum`` (:mod:`virtual_cavity.sim.cryomodule_recording`).
     ``bag_options``: :func:`plan_files`'s.
 
-    ``real_time``: every cavity in one real-time loop of the cryomodule node, its RF loop
-    inside (the vector_sum topology: the one vector-sum loop, ``res.vector_sum`` from the
-    node's series of it), its tuner node over ROS 2 (docs/cryomodule.md "In real time"); with ``record``
-    each cavity's bag is a single cavity's real-time recording (``vcav replay`` re-runs it).
+    ``real_time``: every cavity in one real-time loop of the cryomodule node, its RF loop (or
+    the one vector-sum loop) inside, its tuner node over ROS 2 (docs/cryomodule.md "In real
+    time"); with ``record`` each cavity's bag is a single cavity's real-time recording.
     ``node_params``: more runtime parameters of every cavity node (:func:`plan_files`).
 
     ``external``: (cavity, role) pairs ('llrf' / 'tuner') not started here, left to a node of
