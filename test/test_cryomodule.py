@@ -203,8 +203,6 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
 
 
 @pytest.mark.parametrize('options,why', [
-    (['--real-time', '--set', 'cryomodule.topology=vector_sum'],
-     'with the vector_sum topology records no bags: add --no-bag'),
     (['--real-time', '--no-bag', '--controllers', 'one_node', '--set',
       'cryomodule.topology=vector_sum'], 'its tuners a process each'),
     (['--engine', 'inprocess', '--no-bag', '--external', 'cav1.tuner'],
@@ -300,9 +298,7 @@ def test_run_cryomodule_distributed_refuses_what_is_not_built_before_it_starts(t
     before any file is written or process started."""
     from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed
     vs, pc = _load(n_cavities=2, topology='vector_sum'), _load(n_cavities=2)
-    for cms, kw, why in ((vs, {'real_time': True, 'record': True},
-                          'real_time with the vector_sum topology records no bags'),
-                         (vs, {'real_time': True, 'controllers': 'one_node'},
+    for cms, kw, why in ((vs, {'real_time': True, 'controllers': 'one_node'},
                           'real_time with the vector_sum topology: its tuners a process each'),
                          (pc, {'real_time': True, 'external': [(0, 'llrf')]},
                           'real_time: the RF loops run in the cryomodule node'),

@@ -18,6 +18,8 @@ from virtual_cavity.lockstep.protocol import n_steps  # noqa: E402
 from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed  # noqa: E402
 from virtual_cavity.orchestration.orchestrate import leftover_processes  # noqa: E402
 from virtual_cavity.sim import cryomodule as CM  # noqa: E402
+from virtual_cavity.sim.realtime import replay_realtime  # noqa: E402
+from virtual_cavity.sim.rtvsum_replay import replay_vector_sum  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
 
@@ -32,13 +34,14 @@ SETTLED_S = 0.3
 VS_TOLERANCE = 1e-3
 
 
-def test_two_cavities_vector_sum_in_real_time_the_sum_held_and_every_tuner_answering(tmp_path):
+def test_two_cavities_vector_sum_in_real_time_the_sum_held_every_tuner_answering_bags_replay(
+        tmp_path):
     cms = CM.load_cryomodule('cryomodule_realtime', VECTOR_SUM_RT)
     pids = {}
     try:
         res = run_cryomodule_distributed(cms, DURATION_S, tmp_path, domain_id=131,
                                          env=H.env(131), run_timeout_s=120.0,
-                                         on_started=pids.update, real_time=True)
+                                         on_started=pids.update, real_time=True, record=True)
     finally:
         assert leftover_processes(pids.values()) == [], f'processes left: {pids}'
     # the processes: the cryomodule node and one tuner per cavity (the one RF loop inside)
@@ -70,3 +73,12 @@ def test_two_cavities_vector_sum_in_real_time_the_sum_held_and_every_tuner_answe
     cav_amp = [np.mean(np.abs(r.series.probe[k0:])) / cms.base.llrf.setpoint_v
                for r in res.cavities]
     assert max(abs(a - 1.0) for a in cav_amp) > 10 * VS_TOLERANCE, cav_amp
+    # each cavity's bag (a single cavity's real-time recording) replays with the whole module:
+    # every cavity's series bit for bit from the schedules of applied answers
+    bags = [tmp_path / 'bag' / f'cav{i}' for i in range(cms.n)]
+    for i, (ser, rec, differ) in enumerate(replay_vector_sum(bags)):
+        assert differ == [] and len(ser) == n, (i, differ)
+        assert np.array_equal(ser.probe, res.cavities[i].series.probe)
+    ser, _rec, differ = replay_realtime(bags[1])             # vcav replay bag/cav1
+    assert differ == [] and np.array_equal(ser.detuning_hz, res.cavities[1].series.detuning_hz)
+    assert not (tmp_path / 'bag' / 'vector_sum').exists()

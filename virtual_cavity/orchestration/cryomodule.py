@@ -117,7 +117,7 @@ def plan_files(cms: CM.CryomoduleScenario, run_dir: Path, module_ns: str, *,
         master = {'reply_timeout_s': float(reply_timeout_s),
                   'discovery_timeout_s': float(discovery_timeout_s),
                   'controllers': ['llrf'], 'out_dir': str(run_dir / VECTOR_SUM_NS)}
-        if bag_dir is not None:
+        if bag_dir is not None and not real_time:   # (real time: the series, no bag)
             (run_dir / VECTOR_SUM_NS).mkdir(parents=True, exist_ok=True)
             master.update(recorded)
             prepare_bag(vector_sum_scenario(cms), Path(bag_dir) / VECTOR_SUM_BAG,
@@ -145,7 +145,7 @@ def plan_files(cms: CM.CryomoduleScenario, run_dir: Path, module_ns: str, *,
             (run_dir / f'cav{i}' / stale).unlink(missing_ok=True)
         if bag_dir is not None:
             (run_dir / f'cav{i}').mkdir(parents=True, exist_ok=True)
-            cav.update(recorded, bag_drive=vs)
+            cav.update(recorded, bag_drive=vs and not real_time)
             prepare_bag(sc, cavity_bag(bag_dir, i), run_dir / f'cav{i}', cav,
                         provenance=cavity_provenance(sc, cm_file.read_text(), i,
                                                      'distributed'))
@@ -205,8 +205,8 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     Raises
     ------
     ValueError
-        ``real_time`` with the vector_sum topology and ``record`` (no bags: docs/cryomodule.md
-        "The vector sum in real time"); ``real_time`` with an external llrf; ``controllers`` not one of
+        ``real_time`` with an external llrf, or with the vector_sum topology and
+        ``controllers`` 'one_node'; ``controllers`` not one of
         :data:`CONTROLLER_MODES`.
     BagError, DisturbanceExhausted
         A replayed recording unreadable, of another sample time or shorter than the run
@@ -259,7 +259,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
             break
         cavities.append(r)
     if record and not failure:
-        failure = _bag_problems(cms, Path(out_dir) / 'bag')
+        failure = _bag_problems(cms, Path(out_dir) / 'bag', real_time)
     if failure or (rc != 0 and not interrupted):
         master = procs['cryomodule']
         raise DistributedRunError(died + (failure or f'cryomodule_node exited with code '
@@ -281,10 +281,6 @@ def _refuse(cms: CM.CryomoduleScenario, record: bool, real_time: bool, external,
     if real_time and any(role == 'llrf' for _c, role in external):
         raise ValueError('real_time: the RF loops run in the cryomodule node (no external '
                          'llrf)')
-    if real_time and record and cms.cm.topology == 'vector_sum':
-        raise ValueError('real_time with the vector_sum topology records no bags (--no-bag): '
-                         "a cavity's real-time bag replays it with its own RF loop, not the "
-                         'vector sum\'s (docs/cryomodule.md "The vector sum in real time")')
     if real_time and cms.cm.topology == 'vector_sum' and controllers != 'per_cavity':
         raise ValueError('real_time with the vector_sum topology: its tuners a process each '
                          "(controllers 'per_cavity')")
@@ -292,10 +288,11 @@ def _refuse(cms: CM.CryomoduleScenario, record: bool, real_time: bool, external,
         raise ValueError(f'controllers {controllers!r}: one of {", ".join(CONTROLLER_MODES)}')
 
 
-def _bag_problems(cms: CM.CryomoduleScenario, bag_dir: Path) -> str:
-    """What is wrong with the run's bags ('' when each is finalised and readable)."""
+def _bag_problems(cms: CM.CryomoduleScenario, bag_dir: Path, real_time: bool = False) -> str:
+    """What is wrong with the run's bags ('' when each is finalised and readable; a real-time
+    run has no vector-sum bag)."""
     bags = [(f'cavity {i}', cavity_bag(bag_dir, i)) for i in range(cms.n)]
-    if cms.cm.topology == 'vector_sum':
+    if cms.cm.topology == 'vector_sum' and not real_time:
         bags.append(('the vector sum', bag_dir / VECTOR_SUM_BAG))
     return '; '.join(f'{who}: {b}' for who, d in bags if (b := bag_problem(d)))
 

@@ -123,13 +123,10 @@ class CryomoduleNode:
         if len(modes) != 1:
             raise NodeError("parameter 'real_time': every cavity file must give the same (one "
                             'loop runs all cavities)')
-        if modes == {True} and self.vs is not None:
-            bagged = [c for c in self.cavities if c.own['bag']] + (
-                [self.vs] if self.vs.own['bag'] else [])
-            if bagged:
-                raise NodeError(f"{bagged[0].node.get_namespace()}: parameter 'bag': the "
-                                'vector_sum topology in real time records no bags (a cavity\'s '
-                                'real-time bag replays it with its own RF loop); bag: \'\'')
+        if modes == {True} and self.vs is not None and self.vs.own['bag']:
+            raise NodeError(f"{self.vs.node.get_namespace()}: parameter 'bag': the vector_sum "
+                            "topology in real time writes the vector sum's series, no bag of it "
+                            "(the cavities' bags replay the module); bag: ''")
         if modes == {True}:
             codes = self.run_realtime()
         else:

@@ -475,16 +475,10 @@ def _cryomodule_injection(bag_path, prov: dict, n: int):
         raise BagError(f'{bag_path}: the cryomodule of its run_provenance: {e}') from None
 
 
-def replay_realtime(bag_path, progress: bool = False):
-    """Re-run a real-time recording in-process with its recorded schedule of applied piezo
-    commands and its RF parameter sets (``/llrf/events``, each from its step): ``(replayed
-    series, recorded series, [fields that differ])``.  The plant and the
-    RF controller are those of the recorded resolved parameters; the only nondeterminism of a
-    real-time run (when the tuner's answers arrived) is in the schedule, so the list is empty.
-    BagError for a bag that is not a real-time recording.  ``progress``: show the messages
-    read and the steps re-run (``sim.progress``)."""
-
-
+def recorded_schedule(bag_path):
+    """A real-time recording's ``(run_provenance, scenario, applied steps, applied values
+    [V])``: its resolved parameters and its schedule of applied piezo commands
+    (``/cavity/piezo_applied``); BagError for a bag that is not a real-time recording."""
     info = bag_info(bag_path)
     if T.PIEZO_APPLIED not in info['topics']:
         raise BagError(f'{bag_path}: no {T.PIEZO_APPLIED} topic: not a real-time recording')
@@ -500,7 +494,26 @@ def replay_realtime(bag_path, progress: bool = False):
             raise BagError(f'{bag_path}: recorded parameters: {e}') from None
     dt = ts_ns(sc.plant.ts_s)
     applied = read_vector3_columns(bag_path, [T.PIEZO_APPLIED])[T.PIEZO_APPLIED]
-    steps, vals = applied.log_ns // dt, applied.x
+    return prov, sc, applied.log_ns // dt, applied.x
+
+
+def replay_realtime(bag_path, progress: bool = False):
+    """Re-run a real-time recording in-process with its recorded schedule of applied piezo
+    commands and its RF parameter sets (``/llrf/events``, each from its step): ``(replayed
+    series, recorded series, [fields that differ])``.  The plant and the
+    RF controller are those of the recorded resolved parameters; the only nondeterminism of a
+    real-time run (when the tuner's answers arrived) is in the schedule, so the list is empty.
+    BagError for a bag that is not a real-time recording.  ``progress``: show the messages
+    read and the steps re-run (``sim.progress``).  A cavity of a vector_sum module's run is
+    re-run with the whole module, from every cavity's bag beside it
+    (:func:`virtual_cavity.sim.rtvsum_replay.cavity_of_vector_sum`)."""
+    prov, sc, steps, vals = recorded_schedule(bag_path)
+    if CRYOMODULE_KEY in prov:
+        # local: a cryomodule's recording only (the vector_sum topology's module replay)
+        from virtual_cavity.sim.rtvsum_replay import cavity_of_vector_sum
+        got = cavity_of_vector_sum(bag_path, prov, progress)
+        if got is not None:
+            return got
     rec = series_from_bag(bag_path, progress=progress)
     rf_sets = parameter_changes(bag_path).get('llrf', [])
     injection = _cryomodule_injection(bag_path, prov, len(rec))
