@@ -155,7 +155,10 @@ def run_in_thread(cms, duration_s: float, out, pids: dict, domain: int, **kw):
     return th, result
 
 
-def _finish(th, result, pids):
+def _finish(th, result, pids, done=None):
+    """The run's result once it has ended (``done`` set first: the test's checks are over)."""
+    if done is not None:
+        done.set()
     th.join(300)
     H.stop(pids.values())
     assert 'error' not in result, result
@@ -168,12 +171,14 @@ def test_each_cavity_under_its_prefix_a_set_point_reaches_that_cavity_only(clien
     CAV:AMPL at 9 MV; a CA write of cavity 2's LLRF:AMPL_SP = 8.5 MV is accepted, cavity 2's
     field follows within 1 % (CA and PVA) while cavities 0 and 1 stay at 9 MV and their set
     points at 9; a PVA write of cavity 1's TUNE:KP changes cavity 1's only.  After the run:
-    cavity 2's last field is 8.5 MV, the others' 9 MV (the series, not the PVs)."""
+    cavity 2's last field is 8.5 MV, the others' 9 MV (the series, not the PVs).  The run is
+    stopped once the checks are done (its duration only a bound): 'interrupted'."""
     epics, ctx = clients
     pre = 'T28A:CM1:'
     cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 3})
-    pids = {}
-    th, result = run_in_thread(cms, 0.5, tmp_path, pids, domain=24, epics={'prefix': pre, **SERVER})
+    pids, done = {}, threading.Event()
+    th, result = run_in_thread(cms, 5.0, tmp_path, pids, domain=24, stop=done.is_set,
+                               epics={'prefix': pre, **SERVER})
     try:
         for i in range(3):
             wait_until(lambda i=i: epics.caget(f'{pre}CAV{i}:CAV:AMPL'),
@@ -197,8 +202,8 @@ def test_each_cavity_under_its_prefix_a_set_point_reaches_that_cavity_only(clien
         assert [epics.caget(f'{pre}CAV{i}:TUNE:KP') for i in (0, 2)] == [kp[0], kp[2]]
         assert th.is_alive(), 'the run ended before the writes were done: lengthen it'
     finally:
-        res = _finish(th, result, pids)
-    assert res.status != 'failed', res.reason
+        res = _finish(th, result, pids, done)
+    assert res.status == 'interrupted', (res.status, res.reason)
     last = [abs(c.series.probe[-1]) for c in res.cavities]
     assert abs(last[2] - 8.5e6) < 0.01 * 8.5e6 and all(abs(v - 9e6) < 0.01 * 9e6
                                                         for v in last[:2]), last
@@ -210,12 +215,14 @@ def test_each_cavity_under_its_prefix_a_set_point_reaches_that_cavity_only(clien
 def test_vector_sum_amplitude_and_its_set_point(clients, tmp_path):
     """2 cavities of the vector_sum topology: VSUM:AMPL at 9 MV; a CA write of VSUM:AMPL_SP =
     8.5 MV sets the vector-sum controller, VSUM:AMPL follows within 0.5 %; no cavity has an
-    LLRF:AMPL_SP of its own; each cavity's LLRF:EVENT is the vector-sum controller's."""
+    LLRF:AMPL_SP of its own; each cavity's LLRF:EVENT is the vector-sum controller's.  Stopped
+    once the checks are done: 'interrupted'."""
     epics, _ctx = clients
     pre = 'T28B:'
     cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 2, **VECTOR_SUM})
-    pids = {}
-    th, result = run_in_thread(cms, 0.4, tmp_path, pids, domain=25, epics={'prefix': pre, **SERVER})
+    pids, done = {}, threading.Event()
+    th, result = run_in_thread(cms, 5.0, tmp_path, pids, domain=25, stop=done.is_set,
+                               epics={'prefix': pre, **SERVER})
     try:
         wait_until(lambda: epics.caget(pre + 'VSUM:AMPL'),
                    lambda v: abs(v - 9.0) < 0.045, 180)
@@ -230,8 +237,8 @@ def test_vector_sum_amplitude_and_its_set_point(clients, tmp_path):
         assert not epics.connects(pre + 'CAV0:LLRF:AMPL_SP', 2.0)
         assert th.is_alive(), 'the run ended before the writes were done: lengthen it'
     finally:
-        res = _finish(th, result, pids)
-    assert res.status != 'failed', res.reason
+        res = _finish(th, result, pids, done)
+    assert res.status == 'interrupted', (res.status, res.reason)
     vs = abs(res.vector_sum['probe_measured'][-1])
     assert abs(vs - 8.5e6) < 0.005 * 8.5e6, vs
 

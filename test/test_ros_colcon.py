@@ -55,9 +55,10 @@ def test_colcon_build_installs_the_ament_package_and_a_node_runs(tmp_path):
     cmd = [str(lib / 'cavity_node'), '--ros-args', '--params-file', str(plant),
            '--params-file', str(scenario), '-p', 'controllers:=none',
            '-p', 'run.duration_s:=0.003', '-p', f'out_dir:={out}', '-p', 'linger_s:=0.0']
-    # (the install tree's kernels are other files to numba: a cold compile, 27-31 s in the suite
-    # on an idle machine; beside two busy loops and other work, at load 12, 120 s was exceeded)
-    r = subprocess.run(cmd, env=run_env, capture_output=True, text=True, timeout=400,
+    # (the install tree's kernels are other files to numba: a cold compile of the lockstep
+    # kernels, 4-5 s idle; 27-31 s, and over 120 s at load 12, while a lockstep node also
+    # compiled the real-time loop's calls)
+    r = subprocess.run(cmd, env=run_env, capture_output=True, text=True, timeout=300,
                        cwd=tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     summary = json.loads((out / 'cavity_run.json').read_text())

@@ -69,7 +69,6 @@ from virtual_cavity.ros.common_node import Waiter, scenario_of
 from virtual_cavity.ros.master_services import MasterServices
 from virtual_cavity.ros.node_process import serve_parameters
 from virtual_cavity.ros.parameters import scenario_values
-from virtual_cavity.ros.realtime_loop import RealTimeRun, RfLive
 from virtual_cavity.ros.recorder_node import RecorderSync
 from virtual_cavity.ros.time_master import TimeMasterNode
 from virtual_cavity.sim import node_params as NP
@@ -99,6 +98,14 @@ def piezo_lead_of(sc) -> int:
 
 RUN_FILE = 'cavity_run.json'
 
+
+def realtime_loop():
+    """The module of the real-time loop, imported by a real-time run only: its compiled calls
+    (cfuncs) are compiled, or loaded from the cache, when it is imported, about 25 s of CPU on
+    a cold cache that a lockstep node need not spend."""
+    # local: the real-time loop's compiled calls only in a real-time run
+    from virtual_cavity.ros import realtime_loop as module
+    return module
 
 class CavityNode(TimeMasterNode):
     """The time master.  Build with the parsed ROS arguments, then :meth:`run`."""
@@ -175,7 +182,7 @@ class CavityNode(TimeMasterNode):
         if node is not None:   # the services MasterServices serves (created by rclpy otherwise)
             serve_parameters(n)
         # the real-time mode runs the RF loop here: its set point and gains are live
-        self.rf_live = RfLive(self) if own['real_time'] else None
+        self.rf_live = realtime_loop().RfLive(self) if own['real_time'] else None
         self.services = MasterServices(n, NODE_NAME, {**scenario_values(sc, '/**'), **own},
                                        own, self.bag, self.ts_ns, NodeError,
                                        own_info=PI.table(self.PARAMS),
@@ -261,7 +268,7 @@ class CavityNode(TimeMasterNode):
 
     def run(self) -> int:
         if self.own['real_time']:
-            return RealTimeRun(self).run()
+            return realtime_loop().RealTimeRun(self).run()
         master = self.make_master()
         steps = PlantSteps(self, master)
         steps.publish = self.services.each_step(steps.publish)   # also when nothing is awaited

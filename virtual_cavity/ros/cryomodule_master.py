@@ -35,7 +35,6 @@ from virtual_cavity.lockstep.master import run_together
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.ros.cavity_master import CavityNode, PlantSteps
 from virtual_cavity.ros.common_node import take_own_parameters
-from virtual_cavity.ros.cryomodule_realtime import run_realtime_together
 from virtual_cavity.ros.node_process import NodeError, namespaced_node
 from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim.config import ConfigError
@@ -138,6 +137,8 @@ class CryomoduleNode:
         n = n_steps(self.cms.base.run.duration_s, self.cms.base.plant.ts_s)
         shared = shared_injection(self.cms, n)
         inj = [float(w) * shared.shared_hz if shared.on else None for w in shared.weights]
+        # local: the real-time loop's compiled calls only in a real-time run (cavity_master)
+        from virtual_cavity.ros.cryomodule_realtime import run_realtime_together
         return run_realtime_together(self.cavities, inj)
 
     def run_lockstep(self) -> list[int]:
