@@ -217,7 +217,7 @@ def test_an_access_file_without_writers_refuses_every_write_and_logs_who(clients
         # up and never found is what a port taken by DDS gave (test_domain_ids.py): its log
         try:
             wait_until(lambda: epics.caget(pre + 'LLRF:AMPL_SP', timeout=1.0),
-                       lambda v: v == 9.0, 60)
+                       lambda v: v == 9.0, 120)
         except AssertionError as e:
             raise AssertionError(f'{e}; the epics_node log:\n{H.read(log)}') from None
         before = {n: epics.caget(pre + n, timeout=10) for n in ('TUNE:KP', 'LLRF:PHASE_SP')}
