@@ -100,15 +100,18 @@ def pytest_sessionstart(session):
                 fcntl.flock(f, fcntl.LOCK_UN)
 
 
-#: the modules that took longest (a suite run at load 4-7, 2026-12-23; 50-190 s each), longest
-#: first: under xdist the modules are handed out in this order, then the others in the order
-#: collected, so that no long module is left for the end of the run
-_LONGEST_FIRST = ('test_ros_distributed.py', 'test_faults.py', 'test_ros_recording.py',
-                  'test_stepcore.py', 'test_progress.py', 'test_ros_parameters.py',
-                  'test_realtime.py', 'test_ros_realtime.py', 'test_epics.py', 'test_paper.py',
-                  'test_sweep.py',
-                  'test_config_fuzz.py', 'test_without_ros.py', 'test_ros_colcon.py',
-                  'test_ros_cli.py')
+#: the modules that took longest (their tests' durations summed, a suite run on an idle machine
+#: with a warm cache, 2026-12-24: 13-70 s each; the cryomodule's in-process modules compile its
+#: kernels on a cold cache, 25-40 s), longest first: under xdist the modules are handed out in
+#: this order, then the others in the order collected, so that no long module is left for the
+#: end of the run
+_LONGEST_FIRST = ('test_faults.py', 'test_ros_distributed.py', 'test_epics_cryomodule.py',
+                  'test_ros_cryomodule_controllers.py', 'test_ros_cryomodule.py',
+                  'test_cryomodule_lockstep.py', 'test_cryomodule.py', 'test_epics.py',
+                  'test_progress.py', 'test_ros_recording.py', 'test_ros_realtime.py',
+                  'test_realtime.py', 'test_ros_cryomodule_vector_sum.py',
+                  'test_ros_cryomodule_replay.py', 'test_ros_parameters.py', 'test_paper.py',
+                  'test_ros_cryomodule_vector_sum_bags.py', 'test_ros_cli.py', 'test_stepcore.py')
 
 
 def pytest_configure(config):
