@@ -35,7 +35,6 @@ from virtual_cavity.lockstep.master import run_together
 from virtual_cavity.lockstep.protocol import n_steps
 from virtual_cavity.ros.cavity_master import CavityNode, PlantSteps
 from virtual_cavity.ros.common_node import take_own_parameters
-from virtual_cavity.ros.cryomodule_realtime import run_realtime_together
 from virtual_cavity.ros.node_process import NodeError, namespaced_node
 from virtual_cavity.sim import node_params as NP
 from virtual_cavity.sim.config import ConfigError
@@ -147,6 +146,8 @@ class CryomoduleNode:
             if out:
                 Path(out).mkdir(parents=True, exist_ok=True)
             vs = (self.cms, Path(out) / VECTOR_SUM_SERIES if out else None)
+        # local: the real-time loop's compiled calls only in a real-time run (cavity_master)
+        from virtual_cavity.ros.cryomodule_realtime import run_realtime_together
         return run_realtime_together(self.cavities, inj, vs)
 
     def run_lockstep(self) -> list[int]:
