@@ -34,6 +34,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed
 from virtual_cavity.sim import cryomodule as CM
@@ -53,12 +54,14 @@ SETTLED_S = 0.3
 
 
 def one(n: int, block_steps: int, duration: float, out: Path, domain: int,
-        monitor_every: int, controllers: str = 'per_cavity', topology: str = 'per_cavity') -> dict:
+        monitor_every: int, controllers: str = 'per_cavity', topology: str = 'per_cavity',
+        sets: dict | None = None) -> dict:
     """One real-time run of ``n`` cavities; each cavity's ``real_time`` figures and status,
     the tuners' CPU time [s] and (vector_sum) the vector sum's largest relative deviation from
     its set point after ``SETTLED_S``."""
-    cms = CM.load_cryomodule('cryomodule_realtime', {'cryomodule.n_cavities': n, **(
-        VECTOR_SUM_RT if topology == 'vector_sum' else {})})
+    cms = CM.load_cryomodule('cryomodule_realtime', {'cryomodule.n_cavities': n, **(sets or {}),
+                                                     **(VECTOR_SUM_RT if topology == 'vector_sum'
+                                                        else {})})
     load0 = os.getloadavg()
     res = run_cryomodule_distributed(
         cms, duration, out, domain_id=domain, real_time=True, controllers=controllers,
@@ -175,10 +178,14 @@ def main(argv=None) -> int:
     ap.add_argument('--topology', default='per_cavity',
                     help='per_cavity, vector_sum or both (paired with --controllers, the order '
                     'alternating; vector_sum with VECTOR_SUM_RT; default per_cavity)')
+    ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help="an override of every run's module (as vcav run's --set; the "
+                    "vector_sum runs' own VECTOR_SUM_RT on top)")
     ap.add_argument('--pairs', type=int, default=1,
                     help='rounds of --controllers x --topology (default 1)')
     ap.add_argument('--json', default=None, metavar='FILE')
     args = ap.parse_args(argv)
+    sets = {k: yaml.safe_load(v) for k, _eq, v in (x.partition('=') for x in args.set)}
     print('load average before: %.2f %.2f %.2f (cores: %d)' % (os.getloadavg() + (os.cpu_count(),)),
           flush=True)
     rows = []
@@ -197,7 +204,7 @@ def main(argv=None) -> int:
                         label = (f'{n} cavities, blocks of {bs} steps ({10 * bs} us), tuners '
                                  f'1 kHz ({mode}), {args.duration:g} s, pair {pair + 1}')
                         r = one(n, bs, args.duration, Path(tmp) / f'{n}-{bs}-{ctl}-{topo}',
-                                args.domain, args.monitor_every, ctl, topo)
+                                args.domain, args.monitor_every, ctl, topo, sets)
                         fl = floor(exe, args.floor_s)
                         rows.append({'label': label, 'run': r, 'floor_after': fl})
                         runs[mode] = r
