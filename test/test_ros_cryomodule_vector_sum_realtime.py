@@ -19,7 +19,8 @@ from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed  
 from virtual_cavity.orchestration.orchestrate import leftover_processes  # noqa: E402
 from virtual_cavity.sim import cryomodule as CM  # noqa: E402
 from virtual_cavity.sim.realtime import replay_realtime  # noqa: E402
-from virtual_cavity.sim.rtvsum_replay import replay_vector_sum  # noqa: E402
+from virtual_cavity.sim.rtvsum_replay import replay_cavity, replay_vector_sum  # noqa: E402
+from virtual_cavity.storage.bag import BagError  # noqa: E402
 
 import ros_helpers as H  # noqa: E402
 
@@ -79,6 +80,8 @@ def test_two_cavities_vector_sum_in_real_time_the_sum_held_every_tuner_answering
     for i, (ser, rec, differ) in enumerate(replay_vector_sum(bags)):
         assert differ == [] and len(ser) == n, (i, differ)
         assert np.array_equal(ser.probe, res.cavities[i].series.probe)
-    ser, _rec, differ = replay_realtime(bags[1])             # vcav replay bag/cav1
+    ser, _rec, differ = replay_cavity(bags[1])               # vcav replay bag/cav1
     assert differ == [] and np.array_equal(ser.detuning_hz, res.cavities[1].series.detuning_hz)
+    with pytest.raises(BagError, match='a cavity of a vector_sum module'):
+        replay_realtime(bags[1])                             # not as a cavity of its own
     assert not (tmp_path / 'bag' / 'vector_sum').exists()

@@ -50,10 +50,11 @@ def add_parser(sub) -> None:
 def _replay_realtime(args) -> int:
     """``vcav replay`` of a real-time recording: re-run it in-process with its recorded schedule
     of applied piezo commands and compare; exit 0 when bit-identical, 4 when not."""
-    from virtual_cavity.sim.realtime import replay_realtime  # local: start-up
+    # local: start-up (a vector_sum module's cavity: the module re-run from its bags)
+    from virtual_cavity.sim.rtvsum_replay import replay_cavity
     out = Path(args.out or 'out/replay')
     out.mkdir(parents=True, exist_ok=True)
-    ser, rec, differ = replay_realtime(args.bag, progress=not args.quiet)
+    ser, rec, differ = replay_cavity(args.bag, progress=not args.quiet)
     ser.save(out / 'series.npz')
     print(f'vcav replay: {args.bag} is a real-time recording: re-ran {len(ser)} steps in-process '
           f'with its {_applied_count(args.bag)} recorded piezo applications -> {out / "series.npz"}')

@@ -94,16 +94,21 @@ def cavity_offsets(cryomodule_text: str, c: int, offset0: float, n: int,
     return out
 
 
+def module_of(cryomodule_text: str) -> CM.CryomoduleScenario:
+    """The cryomodule of a recording's provenance (the module file's text)."""
+    with tempfile.TemporaryDirectory(prefix='vcav-cm-') as d:
+        f = Path(d) / 'cryomodule.yaml'
+        f.write_text(cryomodule_text)
+        return CM.load_cryomodule(f)
+
+
 def cavity_injection(cryomodule_text: str, c: int, n: int, read=None) -> np.ndarray | None:
     """Cavity c's detuning injection ``w_c x shared[k]`` at each of ``n`` steps [Hz] in a run
     of the cryomodule file ``cryomodule_text`` (a recording's provenance), as its run injected
     it (the real-time loop: :meth:`virtual_cavity.sim.realtime.HeldPiezoLoop.inject`); None
     when the module has no shared disturbance.  ``read``: as :func:`cavity_offsets`'s.
     ValueError for a cavity not of the module."""
-    with tempfile.TemporaryDirectory(prefix='vcav-cm-') as d:
-        f = Path(d) / 'cryomodule.yaml'
-        f.write_text(cryomodule_text)
-        cms = CM.load_cryomodule(f)
+    cms = module_of(cryomodule_text)
     if not 0 <= c < cms.n:
         raise ValueError(f'cavity {c} of {cms.n}')
     rec = None

@@ -497,6 +497,19 @@ def recorded_schedule(bag_path):
     return prov, sc, applied.log_ns // dt, applied.x
 
 
+def vector_sum_cavity(bag_path, prov: dict) -> bool:
+    """Whether the recording of provenance ``prov`` is of a cavity of a vector_sum module
+    (BagError naming the bag when its module cannot be read)."""
+    if CRYOMODULE_KEY not in prov:
+        return False
+    # local: a cryomodule's recording only (the module's loader)
+    from virtual_cavity.sim.cryomodule_shared import module_of
+    try:
+        return module_of(prov[CRYOMODULE_KEY]).cm.topology == 'vector_sum'
+    except (KeyError, ValueError, ConfigError) as e:
+        raise BagError(f'{bag_path}: the cryomodule of its run_provenance: {e}') from None
+
+
 def replay_realtime(bag_path, progress: bool = False):
     """Re-run a real-time recording in-process with its recorded schedule of applied piezo
     commands and its RF parameter sets (``/llrf/events``, each from its step): ``(replayed
@@ -505,15 +518,13 @@ def replay_realtime(bag_path, progress: bool = False):
     real-time run (when the tuner's answers arrived) is in the schedule, so the list is empty.
     BagError for a bag that is not a real-time recording.  ``progress``: show the messages
     read and the steps re-run (``sim.progress``).  A cavity of a vector_sum module's run is
-    re-run with the whole module, from every cavity's bag beside it
-    (:func:`virtual_cavity.sim.rtvsum_replay.cavity_of_vector_sum`)."""
+    refused (BagError): it is re-run with the whole module
+    (:func:`virtual_cavity.sim.rtvsum_replay.replay_cavity`)."""
     prov, sc, steps, vals = recorded_schedule(bag_path)
-    if CRYOMODULE_KEY in prov:
-        # local: a cryomodule's recording only (the vector_sum topology's module replay)
-        from virtual_cavity.sim.rtvsum_replay import cavity_of_vector_sum
-        got = cavity_of_vector_sum(bag_path, prov, progress)
-        if got is not None:
-            return got
+    if vector_sum_cavity(bag_path, prov):
+        raise BagError(f'{bag_path}: a cavity of a vector_sum module, whose RF loop is the '
+                       "module's: replay the module (sim.rtvsum_replay.replay_cavity, vcav "
+                       'replay)')
     rec = series_from_bag(bag_path, progress=progress)
     rf_sets = parameter_changes(bag_path).get('llrf', [])
     injection = _cryomodule_injection(bag_path, prov, len(rec))

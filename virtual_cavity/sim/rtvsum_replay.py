@@ -14,14 +14,13 @@ cavity's series is the recorded one bit for bit.
 """
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from virtual_cavity.sim import cryomodule as CM
-from virtual_cavity.sim.cryomodule_shared import cavity_injection
-from virtual_cavity.sim.realtime import HeldPiezoLoop, recorded_schedule
+from virtual_cavity.sim.cryomodule_shared import cavity_injection, module_of
+from virtual_cavity.sim.realtime import (HeldPiezoLoop, recorded_schedule, replay_realtime,
+                                         vector_sum_cavity)
 from virtual_cavity.sim.recording import (CRYOMODULE_CAVITY_KEY, CRYOMODULE_KEY,
                                           recorded_microphonics, series_from_bag)
 from virtual_cavity.sim.rtblock import BlockCall
@@ -33,25 +32,16 @@ from virtual_cavity.storage.bag import BagError
 REPLAY_BLOCK_STEPS = 1000
 
 
-def module_of(text: str) -> CM.CryomoduleScenario:
-    """The cryomodule of a recording's provenance (the module file's text)."""
-    with tempfile.TemporaryDirectory(prefix='vcav-cm-') as d:
-        f = Path(d) / 'cryomodule.yaml'
-        f.write_text(text)
-        return CM.load_cryomodule(f)
-
-
-def cavity_of_vector_sum(bag_path, prov: dict, progress: bool = False):
-    """``replay_realtime``'s ``(replayed, recorded, differ)`` of the cavity whose bag is
-    ``bag_path`` (provenance ``prov``) when its module is of the vector_sum topology (the
-    module replayed from the bags beside it: :func:`replay_vector_sum`); None otherwise."""
-    try:
-        cms = module_of(prov[CRYOMODULE_KEY])
-        c = int(prov[CRYOMODULE_CAVITY_KEY])
-    except (KeyError, ValueError) as e:
-        raise BagError(f'{bag_path}: the cryomodule of its run_provenance: {e}') from None
-    if cms.cm.topology != 'vector_sum':
-        return None
+def replay_cavity(bag_path, progress: bool = False):
+    """``(replayed, recorded, differ)`` of a real-time recording: a cavity of a vector_sum
+    module's run re-run with the whole module from the bags beside it
+    (:func:`replay_vector_sum`), any other by
+    :func:`~virtual_cavity.sim.realtime.replay_realtime` (``vcav replay``)."""
+    prov, _sc, _st, _v = recorded_schedule(bag_path)
+    if not vector_sum_cavity(bag_path, prov):
+        return replay_realtime(bag_path, progress)
+    cms = module_of(prov[CRYOMODULE_KEY])
+    c = int(prov[CRYOMODULE_CAVITY_KEY])
     bags = [Path(bag_path).parent / f'cav{i}' for i in range(cms.n)]
     return replay_vector_sum(bags, progress)[c]
 
