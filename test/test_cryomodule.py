@@ -203,8 +203,6 @@ def test_vcav_run_cryomodule_writes_per_cavity_metrics_and_a_cavity_axis(tmp_pat
 
 
 @pytest.mark.parametrize('options,why', [
-    (['--real-time', '--no-bag', '--controllers', 'one_node', '--set',
-      'cryomodule.topology=vector_sum'], 'its tuners a process each'),
     (['--engine', 'inprocess', '--no-bag', '--external', 'cav1.tuner'],
      'the controllers of a distributed run'),
     (['--no-bag', '--external', 'cav8.tuner'], 'N from 0 to 7'),
@@ -297,10 +295,8 @@ def test_run_cryomodule_distributed_refuses_what_is_not_built_before_it_starts(t
     """The refusals of the distributed run (orchestration.cryomodule._refuse), raised
     before any file is written or process started."""
     from virtual_cavity.orchestration.cryomodule import run_cryomodule_distributed
-    vs, pc = _load(n_cavities=2, topology='vector_sum'), _load(n_cavities=2)
-    for cms, kw, why in ((vs, {'real_time': True, 'controllers': 'one_node'},
-                          'real_time with the vector_sum topology: its tuners a process each'),
-                         (pc, {'real_time': True, 'external': [(0, 'llrf')]},
+    pc = _load(n_cavities=2)
+    for cms, kw, why in ((pc, {'real_time': True, 'external': [(0, 'llrf')]},
                           'real_time: the RF loops run in the cryomodule node'),
                          (pc, {'controllers': 'many'}, "controllers 'many': one of")):
         with pytest.raises(ValueError, match=why):

@@ -35,18 +35,23 @@ SETTLED_S = 0.3
 VS_TOLERANCE = 1e-3
 
 
+@pytest.mark.parametrize('controllers,processes', [
+    ('per_cavity', ['cav0_tuner_node', 'cav1_tuner_node', 'cryomodule']),
+    ('one_node', ['controllers', 'cryomodule'])])
 def test_two_cavities_vector_sum_in_real_time_the_sum_held_every_tuner_answering_bags_replay(
-        tmp_path):
+        tmp_path, controllers, processes):
     cms = CM.load_cryomodule('cryomodule_realtime', VECTOR_SUM_RT)
     pids = {}
     try:
         res = run_cryomodule_distributed(cms, DURATION_S, tmp_path, domain_id=131,
                                          env=H.env(131), run_timeout_s=120.0,
-                                         on_started=pids.update, real_time=True, record=True)
+                                         on_started=pids.update, real_time=True, record=True,
+                                         controllers=controllers)
     finally:
         assert leftover_processes(pids.values()) == [], f'processes left: {pids}'
-    # the processes: the cryomodule node and one tuner per cavity (the one RF loop inside)
-    assert sorted(pids) == ['cav0_tuner_node', 'cav1_tuner_node', 'cryomodule']
+    # the processes: the cryomodule node and the tuners (a process each, or one serving both;
+    # the one RF loop inside the cryomodule node, no llrf_node)
+    assert sorted(pids) == processes
     assert res.status in ('completed', 'degraded'), res.reason
     n = n_steps(DURATION_S, cms.base.plant.ts_s)
     div = cms.base.tuner.rate_divider

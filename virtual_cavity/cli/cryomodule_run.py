@@ -36,9 +36,6 @@ from virtual_cavity.sim.verdict import saturation_problems
 def refused_options(args) -> str:
     """Why ``vcav run`` of a cryomodule refuses the options ('' when it takes them)."""
     vector_sum = getattr(args, 'topology', 'per_cavity') == 'vector_sum'
-    if args.real_time and vector_sum and args.controllers != 'per_cavity':
-        return ('--real-time with the vector_sum topology: its tuners a process each (no '
-                '--controllers one_node; docs/cryomodule.md "The vector sum in real time")')
     if args.real_time and args.engine != 'distributed':
         return ('--real-time runs the cavities over ROS 2 (no --engine inprocess; '
                 'docs/cryomodule.md "In real time")')

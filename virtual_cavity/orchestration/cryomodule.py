@@ -205,8 +205,7 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     Raises
     ------
     ValueError
-        ``real_time`` with an external llrf, or with the vector_sum topology and
-        ``controllers`` 'one_node'; ``controllers`` not one of
+        ``real_time`` with an external llrf; ``controllers`` not one of
         :data:`CONTROLLER_MODES`.
     BagError, DisturbanceExhausted
         A replayed recording unreadable, of another sample time or shorter than the run
@@ -281,9 +280,6 @@ def _refuse(cms: CM.CryomoduleScenario, record: bool, real_time: bool, external,
     if real_time and any(role == 'llrf' for _c, role in external):
         raise ValueError('real_time: the RF loops run in the cryomodule node (no external '
                          'llrf)')
-    if real_time and cms.cm.topology == 'vector_sum' and controllers != 'per_cavity':
-        raise ValueError('real_time with the vector_sum topology: its tuners a process each '
-                         "(controllers 'per_cavity')")
     if controllers not in CONTROLLER_MODES:
         raise ValueError(f'controllers {controllers!r}: one of {", ".join(CONTROLLER_MODES)}')
 
@@ -340,8 +336,9 @@ def _start_processes(cms, controllers: str, real_time: bool, external, where) ->
     controllers a process each, or (``controllers`` 'one_node') in one, then the cryomodule
     node; the RF loops of a real-time run are the cryomodule node's."""
     run_dir, logs, nss, module_ns, python, penv, procs = where
-    if controllers == 'one_node':
-        _start_one_node(run_dir, logs, module_ns, python, penv, procs, external)
+    if controllers == 'one_node':        # (real time: the vector-sum LLRF is the loop's)
+        inside = {(-1, 'llrf')} if real_time and cms.cm.topology == 'vector_sum' else set()
+        _start_one_node(run_dir, logs, module_ns, python, penv, procs, set(external) | inside)
         return
     inside = {(i, 'llrf') for i in range(-1, cms.n)} if real_time else set()
     _start(*where, set(external) | inside, cms.cm.topology == 'vector_sum')
