@@ -32,6 +32,7 @@ import numpy as np
 from virtual_cavity.ros.realtime_loop import RealTimeRun, cavity_publishers, guarded
 from virtual_cavity.ros.rt_blocks import BlockLoop
 from virtual_cavity.ros.rt_publish import PublishQueue
+from virtual_cavity.sim.realtime import CATCH_UP_BLOCKS
 from virtual_cavity.sim.rtvsum import VectorSumCall, VectorSumStack
 
 
@@ -76,7 +77,9 @@ def run_realtime_together(cavities, injections, vector_sum=None) -> list[int]:
     call = stack = None
     if vector_sum is not None:
         stack = VectorSumStack([r.plant_loop for r in runs], vector_sum[0])
-        call = VectorSumCall([r.block_call for r in runs], stack)
+        # the stacked blocks for the longest block, a late loop's catch-up (not allocated in it)
+        call = VectorSumCall([r.block_call for r in runs], stack,
+                             rows=CATCH_UP_BLOCKS * runs[0].block_steps)
         for cav in cavities:
             if cav.rf_live is not None:
                 cav.rf_live.refused = NOT_LIVE

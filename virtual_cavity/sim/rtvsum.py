@@ -288,9 +288,12 @@ class VectorSumCall(ModuleCall):
         The cavities' block calls (cavity order), of the loops of ``stack``.
     stack : VectorSumStack
         The cavities' loops stacked, the one RF loop, the vector sum's series.
+    rows : int
+        The stacked blocks' rows allocated now (the longest block expected: a longer one
+        allocates them again, in its call).
     """
 
-    def __init__(self, calls, stack: VectorSumStack):
+    def __init__(self, calls, stack: VectorSumStack, rows: int = 64):
         super().__init__(calls)
         if len(self.calls) != len(stack.loops) or self.n != stack.n:
             raise ValueError('rtvsum: the block calls are not those of the stacked loops')
@@ -305,7 +308,7 @@ class VectorSumCall(ModuleCall):
         for c, call in enumerate(self.calls):
             self._point(c, call)
         self._rows = 0
-        self._scratch(64)
+        self._scratch(max(1, int(rows)))
         self._fn = ctypes.CFUNCTYPE(None, ctypes.c_void_p)(rt_vector_sum.address)
         self._addr = t.ctypes.data
 
