@@ -5,7 +5,8 @@ collected, so that three nodes started together do not each compile, and no test
 first compile inside its timeouts.  Three compiles take a cold cache's minutes (measured on the
 shared 2-core machine at load 4-6: about 65 s of CPU for the block loop ``run_block``, 70 s for
 the real-time loop's one-argument block, ``virtual_cavity.sim.rtblock``, compiled when it is
-imported, 20 s for the per-step functions of the nodes; the bag's kernels, about 10 s, are
+imported (with the cryomodule's calls, ``rtmodule`` and the vector sum's ``rtvsum``, about 30 s
+more), 20 s for the per-step functions of the nodes; the bag's kernels, about 10 s, are
 compiled here too, not by the first cavity node that records).  Under pytest-xdist (``make
 test``: ``-n 2``) one worker compiles the block loop and the bag's while the other compiles the
 other two, at
@@ -37,6 +38,7 @@ def _compile_rt_block():
     import virtual_cavity.ros.rt_take  # noqa: F401  (the answers' take, a cfunc)
     import virtual_cavity.sim.rtblock  # noqa: F401  (its cfunc compiles on import)
     import virtual_cavity.sim.rtmodule  # noqa: F401  (the cryomodule's, too)
+    import virtual_cavity.sim.rtvsum  # noqa: F401  (the vector-sum module's, too)
 
 
 def _compile_step_functions():
