@@ -61,14 +61,28 @@ def _compile_bag_kernels():
         series_from_bag(Path(d) / 'bag')
 
 
+def _compile_cryomodule_kernels():
+    """The cryomodule's in-process blocks (virtual_cavity.sim.cmblock, both topologies): the
+    first cryomodule test compiles them otherwise, and the two workers' at once when both start
+    with a cryomodule module (beside two busy loops, 66 and 73 s of a test each)."""
+    from virtual_cavity.sim import cryomodule as CM
+    from virtual_cavity.sim.cryomodule_engine import run_cryomodule
+
+    for topology in ('per_cavity', 'vector_sum'):
+        cms = CM.load_cryomodule('cryomodule', {'cryomodule.n_cavities': 2,
+                                                'cryomodule.topology': topology})
+        run_cryomodule(cms, 0.001)
+
+
 #: the warm-up tasks (virtual_cavity.sim.engine.compile_kernels, the real-time block and the
 #: bag's kernels) in the order of one process and of xdist worker 0 (gw0)
 _TASKS = {'block_loop': _compile_block_loop, 'bag': _compile_bag_kernels,
-          'rt_block': _compile_rt_block, 'step_functions': _compile_step_functions}
+          'cryomodule': _compile_cryomodule_kernels, 'rt_block': _compile_rt_block,
+          'step_functions': _compile_step_functions}
 #: the order of worker 1 (gw1): the real-time block, then the per-step functions while worker 0
-#: compiles the block loop and the bag's kernels (about as long as both); then, from the cache,
-#: the others
-_ORDER_GW1 = ('rt_block', 'step_functions', 'bag', 'block_loop')
+#: compiles the block loop, the bag's kernels and the cryomodule's (about as long as both);
+#: then, from the cache, the others
+_ORDER_GW1 = ('rt_block', 'step_functions', 'bag', 'block_loop', 'cryomodule')
 
 
 def _is_xdist_controller(config) -> bool:
