@@ -34,11 +34,22 @@ def _compile_block_loop():
 
 
 def _compile_rt_block():
-    import virtual_cavity.ros.rt_publish  # noqa: F401  (its C sender, a cfunc, too)
+    """The real-time loop's compiled calls (cfuncs, compiled on import), its publishing
+    thread's kernels and the replay's schedule kernel: the first real-time test compiled the
+    last two otherwise (8 s of a test warm, 37 s from this warm-up's cache alone)."""
+    import numpy as np
+
+    from virtual_cavity.ros import rt_publish  # (its C sender, a cfunc, too)
     import virtual_cavity.ros.rt_take  # noqa: F401  (the answers' take, a cfunc)
     import virtual_cavity.sim.rtblock  # noqa: F401  (its cfunc compiles on import)
     import virtual_cavity.sim.rtmodule  # noqa: F401  (the cryomodule's, too)
     import virtual_cavity.sim.rtvsum  # noqa: F401  (the vector-sum module's, too)
+    from virtual_cavity.sim.config import load_scenario
+    from virtual_cavity.sim.realtime import replay_schedule
+
+    rt_publish.load_kernels()
+    replay_schedule(load_scenario('realtime'), 20, np.array([0, 10], np.int64),
+                    np.array([0.0, 1.0]))
 
 
 def _compile_step_functions():

@@ -181,6 +181,26 @@ def rcl_symbols():
         return None
 
 
+def load_kernels(hdr=None, data=None, pubs=None, msg=None, scratch=None, publish_fn: int = 0,
+                 read_fn: int = 0, efd: int = -1) -> None:
+    """Both kernels of the thread compiled, or loaded from the cache, now and not at the first
+    message: a queue message of no bytes (read only, as the loop's ``np.frombuffer`` of bytes:
+    another type would compile again, 12 ms at the run's first block) into a control vector of
+    its own, and a loop told to stop (the queue empty: it returns at once, calling neither
+    function).  Without arguments: on arrays of the queue's types (a warm-up)."""
+    hdr = np.zeros((SLOTS, 2), dtype=np.int64) if hdr is None else hdr
+    data = np.zeros((SLOTS, SLOT_BYTES), dtype=np.uint8) if data is None else data
+    pubs = np.zeros(1, dtype=np.int64) if pubs is None else pubs
+    msg = np.zeros(MSG_WORDS, dtype=np.int64) if msg is None else msg
+    scratch = np.zeros(1, dtype=np.int64) if scratch is None else scratch
+    ctl = np.zeros(8, dtype=np.int64)
+    enqueue(hdr, data, ctl, 0, np.frombuffer(b'', np.uint8))
+    ctl[:] = 0
+    ctl[STOP] = 1
+    publish_loop(hdr, data.ctypes.data, ctl, pubs, msg, msg.ctypes.data, publish_fn, read_fn,
+                 efd, scratch.ctypes.data)
+
+
 class PublishQueue:
     """Publishes the serialised messages the real-time loop hands over, in order, from a
     thread that never takes the GIL (module docstring).
@@ -248,16 +268,8 @@ class PublishQueue:
 
     def _run(self, publish_fn: int, read_fn: int) -> None:
         self.tid = threading.get_native_id()
-        # both kernels loaded now, not at the first message: a queue message of no bytes (read
-        # only, as the loop's np.frombuffer of bytes: another type would compile again, 12 ms
-        # at the run's first block), a loop told to stop
-        enqueue(self.hdr, self.data, self.ctl, 0, np.frombuffer(b'', np.uint8))
-        self.ctl[:] = 0
-        stop = np.zeros_like(self.ctl)
-        stop[STOP] = 1
-        publish_loop(self.hdr, self.data.ctypes.data, stop, self.pubs, self.msg,
-                     self.msg.ctypes.data, publish_fn, read_fn, self.efd,
-                     self.scratch.ctypes.data)
+        load_kernels(self.hdr, self.data, self.pubs, self.msg, self.scratch, publish_fn,
+                     read_fn, self.efd)
         self._started.set()
         publish_loop(self.hdr, self.data.ctypes.data, self.ctl, self.pubs, self.msg,
                      self.msg.ctypes.data, publish_fn, read_fn, self.efd,
