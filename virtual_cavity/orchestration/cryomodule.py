@@ -30,7 +30,8 @@ from virtual_cavity.orchestration.orchestrate import (EPICS_WAIT_S, SUBDIR, Dist
                                                       _code, _Proc, _wait_for_file, bag_problem,
                                                       collect_result, isolation, prepare_bag,
                                                       realtime_controller_params, realtime_env,
-                                                      ros_env, stop_processes)
+                                                      ros_env, stop_processes,
+                                                      teardown_watchdog_fired)
 from virtual_cavity.sim.config import write_ros_params_file, write_sections
 from virtual_cavity.sim import cryomodule as CM
 from virtual_cavity.sim.cryomodule_lockstep import (VECTOR_SUM_FILE, VECTOR_SUM_NS,
@@ -257,8 +258,9 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
             failure = failure or f'cavity {i} ({nss[i]}) wrote no series in {run_dir}/cav{i}'
             break
         cavities.append(r)
-    if record and not failure:
-        failure = _bag_problems(cms, Path(out_dir) / 'bag', real_time)
+    failure = failure or (_bag_problems(cms, Path(out_dir) / 'bag', real_time) if record else '')
+    if rc == 1 and not failure and _only_teardown_hung(procs['cryomodule'], cavities, say):
+        rc = 0
     if failure or (rc != 0 and not interrupted):
         master = procs['cryomodule']
         raise DistributedRunError(died + (failure or f'cryomodule_node exited with code '
@@ -272,6 +274,17 @@ def run_cryomodule_distributed(cms: CM.CryomoduleScenario, duration_s: float | N
     # (each cavity's result keeps its node's summary: ``res.cavities[i].lockstep``)
     return assemble(cms, cavities, shared_injection(cms, len(cavities[0].series)),
                     vs_arrays=_vector_sum_arrays(cms, run_dir))
+
+
+def _only_teardown_hung(master: _Proc, cavities, say) -> bool:
+    """Whether the cryomodule node's exit code 1 is its teardown watchdog's after every
+    cavity's run was over (none failed, each series written; said as a warning): the DDS
+    teardown livelocked, the run did not fail."""
+    if any(r.status == 'failed' for r in cavities) or not teardown_watchdog_fired(master.tail(40)):
+        return False
+    say(f'warning: cryomodule_node (pid {master.pid}) ended with code 1 after the run: its '
+        "teardown's watchdog (Fast DDS destroying the participant; its log)")
+    return True
 
 
 def _refuse(cms: CM.CryomoduleScenario, record: bool, real_time: bool, external,

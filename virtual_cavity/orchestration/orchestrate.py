@@ -633,6 +633,17 @@ def _check_recording(base: Path, result, files: dict, failure: str, codes, procs
     return failure
 
 
+def teardown_watchdog_fired(log_text: str) -> bool:
+    """Whether a node's log ends with the teardown watchdog's dump
+    (:func:`virtual_cavity.ros.node_process.run_main`: faulthandler's "Timeout (0:00:05)!" and
+    a stack inside run_main's destroying of the nodes or rclpy's shutdown, after which the
+    process ended with exit code 1): the node's run was over, its outputs written, and its
+    exit code tells only that the DDS teardown livelocked."""
+    _, found, dump = log_text.rpartition('Timeout (')
+    return (bool(found) and 'in run_main' in dump and 'Traceback' not in dump
+            and ('in destroy_node' in dump or 'in try_shutdown' in dump or 'in shutdown' in dump))
+
+
 def _final_result(result, failure: str, run_dir: Path, codes, procs, say):
     """The result of a run, or DistributedRunError (with the partial result) when it failed."""
     if failure:
