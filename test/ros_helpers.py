@@ -53,6 +53,32 @@ def env(domain: int) -> dict:
     return ros_env(domain, 'LOCALHOST')
 
 
+def epics_ports(ca_port: int, pva_port: int, pva_udp_port: int) -> tuple[dict, dict]:
+    """``(client environment, epics_node server parameters)`` of an EPICS test with its own
+    ports on 127.0.0.1, every automatic address list off (no other IOC and no other test is
+    seen): CA (TCP and UDP), PVA (TCP), PVA search (UDP)."""
+    client = {'EPICS_CA_ADDR_LIST': '127.0.0.1', 'EPICS_CA_AUTO_ADDR_LIST': 'NO',
+              'EPICS_CA_SERVER_PORT': str(ca_port),
+              'EPICS_PVA_ADDR_LIST': '127.0.0.1', 'EPICS_PVA_AUTO_ADDR_LIST': 'NO',
+              'EPICS_PVA_SERVER_PORT': str(pva_port),
+              'EPICS_PVA_BROADCAST_PORT': str(pva_udp_port)}
+    server = {'interfaces': '127.0.0.1', 'ca_port': ca_port, 'pva_port': pva_port,
+              'pva_udp_port': pva_udp_port}
+    return client, server
+
+
+def wait_until(what, pred, timeout_s: float, every_s: float = 0.1):
+    """The last value of ``what()`` once ``pred`` holds (AssertionError after ``timeout_s``)."""
+    t_end = time.monotonic() + timeout_s
+    v = None
+    while time.monotonic() < t_end:
+        v = what()
+        if v is not None and pred(v):
+            return v
+        time.sleep(every_s)
+    raise AssertionError(f'not within {timeout_s} s: last value {v!r}')
+
+
 def env_with_repo(base=None) -> dict:
     """``base`` (default os.environ) with the repository root on PYTHONPATH, so that node
     processes find ``benchmarks.pingpong_node``."""

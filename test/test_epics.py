@@ -10,7 +10,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
 
@@ -29,12 +28,7 @@ import ros_helpers as H  # noqa: E402
 
 #: the test's own server ports: CA (TCP/UDP), PVA (TCP), PVA search (UDP)
 CA_PORT, PVA_PORT, PVA_UDP_PORT = 7164, 7175, 7176
-CLIENT_ENV = {'EPICS_CA_ADDR_LIST': '127.0.0.1', 'EPICS_CA_AUTO_ADDR_LIST': 'NO',
-              'EPICS_CA_SERVER_PORT': str(CA_PORT),
-              'EPICS_PVA_ADDR_LIST': '127.0.0.1', 'EPICS_PVA_AUTO_ADDR_LIST': 'NO',
-              'EPICS_PVA_SERVER_PORT': str(PVA_PORT), 'EPICS_PVA_BROADCAST_PORT': str(PVA_UDP_PORT)}
-SERVER = {'interfaces': '127.0.0.1', 'ca_port': CA_PORT, 'pva_port': PVA_PORT,
-          'pva_udp_port': PVA_UDP_PORT}
+CLIENT_ENV, SERVER = H.epics_ports(CA_PORT, PVA_PORT, PVA_UDP_PORT)
 
 
 @pytest.fixture(scope='module')
@@ -46,18 +40,6 @@ def clients():
     ctx = Context('pva', nt=False)
     yield epics, ctx
     ctx.close()
-
-
-def wait_until(what, pred, timeout_s: float, every_s: float = 0.1):
-    """The last value of ``what()`` once ``pred`` holds (AssertionError after ``timeout_s``)."""
-    t_end = time.monotonic() + timeout_s
-    v = None
-    while time.monotonic() < t_end:
-        v = what()
-        if v is not None and pred(v):
-            return v
-        time.sleep(every_s)
-    raise AssertionError(f'not within {timeout_s} s: last value {v!r}')
 
 
 def pva_value(ctx, name):
@@ -100,13 +82,13 @@ def test_ca_and_pva_read_the_field_follow_a_set_point_and_refuse_what_is_refused
     th, result = run_in_thread(sc, 0.4, out, pids, domain_id=176,
                                epics={'prefix': pre, **SERVER})
     try:
-        ampl = wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
+        ampl = H.wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
                           lambda v: abs(v - 9.0) < 0.09, 120)
         assert abs(pva_value(ctx, pre + 'CAV:AMPL') - 9.0) < 0.09, ampl
         assert epics.caget(pre + 'RUN:STATUS', as_string=True) == 'running'
         assert epics.caput(pre + 'LLRF:AMPL_SP', 8.5, wait=True, timeout=10) == 1
         assert 'accepted' in epics.caget(pre + 'LLRF:AMPL_SP:MSG', as_string=True)
-        wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
+        H.wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
                    lambda v: abs(v - 8.5) < 0.085, 60)
         assert abs(pva_value(ctx, pre + 'CAV:AMPL') - 8.5) < 0.085
         ctx.put(pre + 'TUNE:KP', 0.5, wait=True, timeout=10)
@@ -119,7 +101,7 @@ def test_ca_and_pva_read_the_field_follow_a_set_point_and_refuse_what_is_refused
             assert epics.caget(pre + name) == kept, name
             assert pva_value(ctx, pre + name) == kept, name
             assert why in epics.caget(pre + name + ':MSG', as_string=True), name
-            wait_until(lambda: epics.caget(pre + name + '.SEVR'), lambda v: v == 1, 5)
+            H.wait_until(lambda: epics.caget(pre + name + '.SEVR'), lambda v: v == 1, 5)
         assert th.is_alive(), 'the run ended before the writes were done: lengthen it'
         th.join(240)
     finally:
@@ -216,7 +198,7 @@ def test_an_access_file_without_writers_refuses_every_write_and_logs_who(clients
         # the first connection waits on the condition (the IOC runs at nice 10); an IOC that is
         # up and never found is what a port taken by DDS gave (test_domain_ids.py): its log
         try:
-            wait_until(lambda: epics.caget(pre + 'LLRF:AMPL_SP', timeout=1.0),
+            H.wait_until(lambda: epics.caget(pre + 'LLRF:AMPL_SP', timeout=1.0),
                        lambda v: v == 9.0, 120)
         except AssertionError as e:
             raise AssertionError(f'{e}; the epics_node log:\n{H.read(log)}') from None
@@ -272,11 +254,11 @@ def test_real_time_mode_rf_set_point_is_live_recorded_and_replayed_bit_for_bit(c
     th, result = run_in_thread(sc, 5.0, out, pids, domain_id=175, real_time=True,
                                epics={'prefix': pre, **SERVER})
     try:
-        wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
+        H.wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
                    lambda v: abs(v - 9.0) < 0.09, 60)
         assert epics.caput(pre + 'LLRF:AMPL_SP', 8.5, wait=True, timeout=10) == 1
         assert 'accepted' in epics.caget(pre + 'LLRF:AMPL_SP:MSG', as_string=True)
-        wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
+        H.wait_until(lambda: epics.caget(pre + 'CAV:AMPL', timeout=1.0),
                    lambda v: abs(v - 8.5) < 0.085, 10)
         assert 'setpoint_v = 8500000.0' in epics.caget(pre + 'LLRF:EVENT', as_string=True)
         assert th.is_alive(), 'the run ended before the write was done: lengthen it'

@@ -12,7 +12,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
 
@@ -32,16 +31,9 @@ import ros_helpers as H  # noqa: E402
 
 #: the test's own server ports (not test_epics.py's): CA, PVA (TCP), PVA search (UDP)
 CA_PORT, PVA_PORT, PVA_UDP_PORT = 7264, 7275, 7276
-CLIENT_ENV = {'EPICS_CA_ADDR_LIST': '127.0.0.1', 'EPICS_CA_AUTO_ADDR_LIST': 'NO',
-              'EPICS_CA_SERVER_PORT': str(CA_PORT),
-              'EPICS_PVA_ADDR_LIST': '127.0.0.1', 'EPICS_PVA_AUTO_ADDR_LIST': 'NO',
-              'EPICS_PVA_SERVER_PORT': str(PVA_PORT), 'EPICS_PVA_BROADCAST_PORT': str(PVA_UDP_PORT)}
-SERVER = {'interfaces': '127.0.0.1', 'ca_port': CA_PORT, 'pva_port': PVA_PORT,
-          'pva_udp_port': PVA_UDP_PORT}
+CLIENT_ENV, SERVER = H.epics_ports(CA_PORT, PVA_PORT, PVA_UDP_PORT)
 #: docs/cryomodule.md's settings of the vector-sum loop over ROS 2
-VECTOR_SUM = {'cryomodule.topology': 'vector_sum', 'electrical.ql': 4.6e6,
-              'electrical.pretune_field_v': 0.0, 'tuner_node.enable_s': 0.0,
-              'tuner_node.feedforward': 'none'}
+VECTOR_SUM = CM.VECTOR_SUM_SETTINGS
 
 
 #: the CA client, a process of its own: libca reads the environment once per process, when its
@@ -125,18 +117,6 @@ def clients():
                 os.environ[k] = v
 
 
-def wait_until(what, pred, timeout_s: float, every_s: float = 0.1):
-    """The last value of ``what()`` once ``pred`` holds (AssertionError after ``timeout_s``)."""
-    t_end = time.monotonic() + timeout_s
-    v = None
-    while time.monotonic() < t_end:
-        v = what()
-        if v is not None and pred(v):
-            return v
-        time.sleep(every_s)
-    raise AssertionError(f'not within {timeout_s} s: last value {v!r}')
-
-
 def run_in_thread(cms, duration_s: float, out, pids: dict, domain: int, **kw):
     """``run_cryomodule_distributed`` with an epics_node started in a thread: ``(thread,
     result)``, ``result['res']`` the module's result or ``result['error']``."""
@@ -181,7 +161,7 @@ def test_each_cavity_under_its_prefix_a_set_point_reaches_that_cavity_only(clien
                                epics={'prefix': pre, **SERVER})
     try:
         for i in range(3):
-            wait_until(lambda i=i: epics.caget(f'{pre}CAV{i}:CAV:AMPL'),
+            H.wait_until(lambda i=i: epics.caget(f'{pre}CAV{i}:CAV:AMPL'),
                        lambda v: abs(v - 9.0) < 0.09, 180)
         assert epics.caget(pre + 'N_CAVITIES') == 3
         assert epics.caget(pre + 'RUN:STATUS', as_string=True) == 'running'
@@ -189,7 +169,7 @@ def test_each_cavity_under_its_prefix_a_set_point_reaches_that_cavity_only(clien
         kp = [epics.caget(f'{pre}CAV{i}:TUNE:KP') for i in range(3)]
         assert epics.caput(pre + 'CAV2:LLRF:AMPL_SP', 8.5) == 1
         assert 'accepted' in epics.caget(pre + 'CAV2:LLRF:AMPL_SP:MSG', as_string=True)
-        wait_until(lambda: epics.caget(pre + 'CAV2:CAV:AMPL'),
+        H.wait_until(lambda: epics.caget(pre + 'CAV2:CAV:AMPL'),
                    lambda v: abs(v - 8.5) < 0.085, 60)
         assert abs(ctx.get(pre + 'CAV2:CAV:AMPL', timeout=5.0)['value'] - 8.5) < 0.085
         for i in (0, 1):
@@ -198,7 +178,7 @@ def test_each_cavity_under_its_prefix_a_set_point_reaches_that_cavity_only(clien
         ctx.put(pre + 'CAV1:TUNE:KP', kp[1] / 2, wait=True, timeout=10)
         assert ctx.get(pre + 'CAV1:TUNE:KP', timeout=5.0)['value'] == kp[1] / 2
         # (pyepics' caget of a PV it monitors gives the monitor's value: it follows)
-        wait_until(lambda: epics.caget(pre + 'CAV1:TUNE:KP'), lambda v: v == kp[1] / 2, 10)
+        H.wait_until(lambda: epics.caget(pre + 'CAV1:TUNE:KP'), lambda v: v == kp[1] / 2, 10)
         assert [epics.caget(f'{pre}CAV{i}:TUNE:KP') for i in (0, 2)] == [kp[0], kp[2]]
         assert th.is_alive(), 'the run ended before the writes were done: lengthen it'
     finally:
@@ -224,15 +204,15 @@ def test_vector_sum_amplitude_and_its_set_point(clients, tmp_path):
     th, result = run_in_thread(cms, 5.0, tmp_path, pids, domain=25, stop=done.is_set,
                                epics={'prefix': pre, **SERVER})
     try:
-        wait_until(lambda: epics.caget(pre + 'VSUM:AMPL'),
+        H.wait_until(lambda: epics.caget(pre + 'VSUM:AMPL'),
                    lambda v: abs(v - 9.0) < 0.045, 180)
         assert epics.caget(pre + 'TOPOLOGY', as_string=True) == 'vector_sum'
         assert epics.caput(pre + 'VSUM:AMPL_SP', 8.5) == 1
-        wait_until(lambda: epics.caget(pre + 'VSUM:AMPL'),
+        H.wait_until(lambda: epics.caget(pre + 'VSUM:AMPL'),
                    lambda v: abs(v - 8.5) < 0.0425, 60)
         event = epics.caget(pre + 'VSUM:EVENT', as_string=True)
         assert 'setpoint_v = 8500000.0' in event, event
-        wait_until(lambda: epics.caget(pre + 'CAV1:LLRF:EVENT', as_string=True),
+        H.wait_until(lambda: epics.caget(pre + 'CAV1:LLRF:EVENT', as_string=True),
                    lambda v: v == event, 10)
         assert not epics.connects(pre + 'CAV0:LLRF:AMPL_SP', 2.0)
         assert th.is_alive(), 'the run ended before the writes were done: lengthen it'
@@ -254,12 +234,12 @@ def test_real_time_a_cavitys_rf_set_point_is_live_and_its_own(clients, tmp_path)
     th, result = run_in_thread(cms, 6.0, tmp_path, pids, domain=26, real_time=True,
                                epics={'prefix': pre, **SERVER})
     try:
-        wait_until(lambda: epics.caget(pre + 'CAV1:CAV:AMPL'),
+        H.wait_until(lambda: epics.caget(pre + 'CAV1:CAV:AMPL'),
                    lambda v: abs(v - 9.0) < 0.09, 120)
         assert epics.caput(pre + 'CAV1:LLRF:AMPL_SP', 8.5) == 1
-        wait_until(lambda: epics.caget(pre + 'CAV1:CAV:AMPL'),
+        H.wait_until(lambda: epics.caget(pre + 'CAV1:CAV:AMPL'),
                    lambda v: abs(v - 8.5) < 0.085, 10)
-        wait_until(lambda: epics.caget(pre + 'CAV1:LLRF:EVENT', as_string=True),
+        H.wait_until(lambda: epics.caget(pre + 'CAV1:LLRF:EVENT', as_string=True),
                    lambda v: 'setpoint_v = 8500000.0' in v, 10)
         assert abs(epics.caget(pre + 'CAV0:CAV:AMPL') - 9.0) < 0.09
         assert epics.caget(pre + 'CAV0:LLRF:EVENT', as_string=True) == ''
