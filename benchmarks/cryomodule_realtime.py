@@ -46,9 +46,7 @@ from realtime import build_floor, floor  # noqa: E402  (benchmarks/realtime.py)
 
 #: the vector_sum topology's settings of ``--topology vector_sum`` (docs/cryomodule.md "The
 #: vector sum in real time": at the file's 9 MV its 1 kHz tuners do not hold the cavities)
-VECTOR_SUM_RT = {'cryomodule.topology': 'vector_sum', 'electrical.ql': 4.6e6,
-                 'electrical.pretune_field_v': 0, 'tuner_node.enable_s': 0,
-                 'llrf_node.setpoint_v': 4.5e6}
+VECTOR_SUM_RT = CM.VECTOR_SUM_REALTIME_SETTINGS
 #: the vector sum's amplitude is judged from this time on [s] (after the ramp)
 SETTLED_S = 0.3
 

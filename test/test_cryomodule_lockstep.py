@@ -87,9 +87,7 @@ def test_step_functions_with_the_injection_equal_the_compiled_block():
 
 
 #: the vector_sum settings that complete in-process (docs/cryomodule.md "Two topologies")
-VECTOR_SUM = {'cryomodule.topology': 'vector_sum', 'electrical.ql': 4.6e6,
-              'electrical.pretune_field_v': 0, 'tuner_node.enable_s': 0,
-              'tuner_node.feedforward': 'none'}
+VECTOR_SUM = CM.VECTOR_SUM_SETTINGS
 #: a real amplifier for the module (plant.yaml's SSA: 1 MHz, 3.8 kW, one sample of latency),
 #: so that the one amplifier's state and FIFO are exercised (the file's is ideal)
 AMPLIFIER = {'amplifier.bandwidth_hz': 1.0e6, 'amplifier.saturation_power_w': 3800.0,

@@ -26,9 +26,7 @@ import ros_helpers as H  # noqa: E402
 
 DURATION_S = 1.0
 #: the real-time module's vector_sum settings (docs/cryomodule.md "The vector sum in real time")
-VECTOR_SUM_RT = {'cryomodule.n_cavities': 2, 'cryomodule.topology': 'vector_sum',
-                 'electrical.ql': 4.6e6, 'electrical.pretune_field_v': 0,
-                 'tuner_node.enable_s': 0, 'llrf_node.setpoint_v': 4.5e6}
+VECTOR_SUM_RT = {'cryomodule.n_cavities': 2, **CM.VECTOR_SUM_REALTIME_SETTINGS}
 #: the vector sum's amplitude from this time on [s] (after the 0.1 s ramp and its settling) ...
 SETTLED_S = 0.3
 #: ... within this of its set point [1] (in-process, 8 cavities: 1.8e-5 at most)

@@ -15,9 +15,7 @@ from virtual_cavity.sim.series import Series
 
 #: the real-time module's vector_sum settings that complete in-process (docs/cryomodule.md
 #: "The vector sum in real time": at 9 MV its 1 kHz tuners do not hold the cavities)
-VECTOR_SUM = {'cryomodule.topology': 'vector_sum', 'electrical.ql': 4.6e6,
-              'electrical.pretune_field_v': 0, 'tuner_node.enable_s': 0,
-              'llrf_node.setpoint_v': 4.5e6}
+VECTOR_SUM = CM.VECTOR_SUM_REALTIME_SETTINGS
 #: a real amplifier (plant.yaml's SSA: 1 MHz, 3.8 kW, one sample of latency): the one
 #: amplifier's state and FIFO exercised (the file's is ideal)
 AMPLIFIER = {'amplifier.bandwidth_hz': 1.0e6, 'amplifier.saturation_power_w': 3800.0,

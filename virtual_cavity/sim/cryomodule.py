@@ -42,6 +42,17 @@ SEED_TAG = 28
 STREAM_SPREAD, STREAM_CAVITY, STREAM_SHARED = 0, 1, 2
 #: the most cavities of one run
 MAX_CAVITIES = 256
+#: the settings of docs/cryomodule.md's vector_sum examples (``--set`` keys): the pulsed
+#: machines' QL (European XFEL's 4.6e6), no motor pre-tune, the piezo loop from the start,
+#: no adaptive feedforward ("Two topologies": at the file's QL the sum does not settle)
+VECTOR_SUM_SETTINGS = {'cryomodule.topology': 'vector_sum', 'electrical.ql': 4.6e6,
+                       'electrical.pretune_field_v': 0.0, 'tuner_node.enable_s': 0.0,
+                       'tuner_node.feedforward': 'none'}
+#: the same for the real-time module (the file's feedforward kept) at 4.5 MV ("The vector sum
+#: in real time": at the file's 9 MV its 1 kHz tuners do not hold the cavities)
+VECTOR_SUM_REALTIME_SETTINGS = {'cryomodule.topology': 'vector_sum', 'electrical.ql': 4.6e6,
+                                'electrical.pretune_field_v': 0.0, 'tuner_node.enable_s': 0.0,
+                                'llrf_node.setpoint_v': 4.5e6}
 
 
 @dataclass
