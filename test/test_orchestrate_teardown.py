@@ -1,6 +1,7 @@
 """The teardown watchdog's dump told from other ends of a node's log
 (orchestrate.teardown_watchdog_fired): a cryomodule run whose node's DDS teardown livelocked
-after every cavity's run is not failed for it (orchestration/cryomodule.py)."""
+after every cavity's run is not failed for it (orchestration/cryomodule.py), nor a single
+cavity's whose cavity_node's did (orchestrate._failure_of)."""
 from virtual_cavity.orchestration.orchestrate import teardown_watchdog_fired
 
 #: the end of cryomodule_node's log in a suite run (2026-12-24), both cavities completed
@@ -22,3 +23,25 @@ def test_the_watchdogs_dump_in_the_teardown_is_told_from_a_crash_and_a_hang_else
     assert not teardown_watchdog_fired(FIRED.replace('in run_main', 'in _body'))
     assert not teardown_watchdog_fired(FIRED.split('Timeout')[0])
     assert not teardown_watchdog_fired('')
+
+
+class _Log:
+    """A process of which _failure_of reads the pid and the log."""
+
+    def __init__(self, path):
+        self.pid, self.log_path = 4242, path
+
+    def tail(self, n: int = 12) -> str:
+        return '\n'.join(self.log_path.read_text().splitlines()[-n:])
+
+
+def test_a_single_cavitys_run_is_failed_by_its_cavity_node_unless_the_watchdog_ended_it(tmp_path):
+    from virtual_cavity.orchestration.orchestrate import _failure_of
+    log = tmp_path / 'cavity_node.log'
+    log.write_text(FIRED)
+    assert _failure_of({'cavity': _Log(log)}, 1, None, 0.0) == ''
+    # a crash (exit code 1, a traceback), another exit code with the dump: the run failed
+    log.write_text('error: boom\nTraceback (most recent call last):\n  File "x"\n')
+    assert 'exited with code 1' in _failure_of({'cavity': _Log(log)}, 1, None, 0.0)
+    log.write_text(FIRED)
+    assert 'exited with code 2' in _failure_of({'cavity': _Log(log)}, 2, None, 0.0)

@@ -598,8 +598,9 @@ def _failure_of(procs: Mapping[str, _Proc], rc, dead, grace_s: float) -> str:
         return (f'{what}; cavity_node (exit code {_code(rc)}): {_error_line(cav)}\n'
                 f'  last lines of {p.log_path}:\n{p.tail()}')
     # (a process that died after the cavity node had every answer of the run does not
-    # fail it; its exit code is reported below, the recorder's bag is checked)
-    if rc != 0:
+    # fail it; its exit code is reported below, the recorder's bag is checked; nor does the
+    # cavity node's own teardown watchdog after its run: its result says how the run went)
+    if rc != 0 and not (rc == 1 and teardown_watchdog_fired(cav.tail(40))):
         why = (f'killed by a signal ({_code(rc)}): the run is stopped' if rc < 0
                else _error_line(cav))
         return (f'cavity_node (pid {cav.pid}) exited with code {_code(rc)}: {why}\n'
@@ -654,13 +655,15 @@ def _final_result(result, failure: str, run_dir: Path, codes, procs, say):
         raise DistributedRunError(f'cavity_node wrote no series in {run_dir}')
     if result.status == 'failed':
         raise DistributedRunError(result.reason, result)
-    # the run is complete and its series collected: a controller's exit code now only tells
-    # how its teardown went (stopped by us after grace_s, or the DDS teardown watchdog)
+    # the run is complete and its series collected: a node's exit code now only tells how its
+    # teardown went (stopped by us after grace_s, or the DDS teardown watchdog: the cavity
+    # node's too, _failure_of)
     result.lockstep['exit_codes'] = {NODES[r][0]: c for r, c in codes.items()}
     for r, c in codes.items():
-        if r != 'cavity' and c not in (0, None):
+        if c not in (0, None):
             say(f'warning: {NODES[r][0]} (pid {procs[r].pid}) ended with code {_code(c)} after '
-                f'the run' + (' (stopped after grace_s)' if procs[r].stopped_by_us else ''))
+                f'the run' + (' (stopped after grace_s)' if procs[r].stopped_by_us else '')
+                + (" (its teardown's watchdog: its log)" if r == 'cavity' else ''))
     ls = result.lockstep
     say(f'{result.status}: {ls.get("steps")} steps in {ls.get("wall_s", 0):.2f} s '
         f'({ls.get("steps_per_s", 0):.0f} steps/s)')
